@@ -1,0 +1,152 @@
+"""Discrete representations of shapes, and the chain rule back to the vertices.
+
+Each representation is a set of elements with a point (where the kernel looks) and an
+attribute (what the pairing pairs), plus the exact map from element gradients to vertex
+gradients. They depend on the shape only, not on the metric's parameters, and are kept on
+the shape once computed.
+
+    currents        point: face centre / edge midpoint    attribute: n_f = (e1 x e2) / 2 or t_e
+    normal cycle    point: vertex                         attribute: U_i = sum of unit edge vectors
+    varifold        point: face centre / edge midpoint    attribute: (unit normal u, weight |n|)
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import numpy as np
+
+from .shapes import Shape
+
+
+@dataclasses.dataclass(frozen=True)
+class Elements:
+    """Points and attributes of one representation of a shape.
+
+    points : (m, p) float64
+    attrs : (m, a) float64
+    backprop : (gp (m, p), ga (m, a)) -> (n, dim) vertex gradient
+    """
+
+    points: np.ndarray
+    attrs: np.ndarray
+    backprop: Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+    @property
+    def fields(self) -> np.ndarray:
+        """(p + a, m) float64: the structure-of-arrays layout the kernels read."""
+        return np.ascontiguousarray(np.concatenate([self.points, self.attrs], axis=1).T)
+
+    @property
+    def pdim(self) -> int:
+        return self.points.shape[1]
+
+    @property
+    def adim(self) -> int:
+        return self.attrs.shape[1]
+
+    def vertex_gradient(self, grad_fields: np.ndarray) -> np.ndarray:
+        """(m, p + a) element gradient -> (n, dim) vertex gradient."""
+        return self.backprop(grad_fields[:, : self.pdim], grad_fields[:, self.pdim :])
+
+
+def _scatter(n: int, index: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """out[index[k]] += values[k] for (k, d) values; bincount per column is much faster
+    than np.add.at."""
+    out = np.empty((n, values.shape[1]))
+    for c in range(values.shape[1]):
+        out[:, c] = np.bincount(index, weights=values[:, c], minlength=n)
+    return out
+
+
+def _cached(name: str):
+    def wrap(fn):
+        def get(shape: Shape) -> Elements:
+            hit = shape._cache.get(name)
+            if hit is None:
+                hit = shape._cache[name] = fn(shape)
+            return hit
+
+        get.__doc__ = fn.__doc__
+        get.__name__ = fn.__name__
+        return get
+
+    return wrap
+
+
+@_cached("currents")
+def currents(shape: Shape) -> Elements:
+    """Face centres and area-weighted normals n_f = (x_b - x_a) x (x_c - x_a) / 2, or edge
+    midpoints and vectors t_e = x_b - x_a. A planar surface's normal is its z component
+    (the signed area), so its attribute has one number."""
+    x, el, n = shape.vertices, shape.elements, shape.n_vertices
+    if shape.kind == "curve":
+        a, b = x[el[:, 0]], x[el[:, 1]]
+
+        def backprop(gc, gt):
+            flat = el.T.reshape(-1)
+            return _scatter(n, flat, np.concatenate([0.5 * gc - gt, 0.5 * gc + gt]))
+
+        return Elements(0.5 * (a + b), b - a, backprop)
+
+    xa, xb, xc = x[el[:, 0]], x[el[:, 1]], x[el[:, 2]]
+    e1, e2 = xb - xa, xc - xa
+    if shape.dim == 3:
+        normals = 0.5 * np.cross(e1, e2)
+    else:
+        normals = 0.5 * (e1[:, :1] * e2[:, 1:] - e1[:, 1:] * e2[:, :1])
+
+    def backprop(gc, gn):
+        # dE = gn . d(e1 x e2)/2 = de1 . (e2 x gn)/2 + de2 . (gn x e1)/2
+        if shape.dim == 3:
+            g1 = 0.5 * np.cross(e2, gn)
+            g2 = 0.5 * np.cross(gn, e1)
+        else:
+            g1 = 0.5 * gn * np.stack([e2[:, 1], -e2[:, 0]], 1)
+            g2 = 0.5 * gn * np.stack([-e1[:, 1], e1[:, 0]], 1)
+        third = gc / 3.0
+        flat = el.T.reshape(-1)
+        return _scatter(n, flat, np.concatenate([third - g1 - g2, third + g1, third + g2]))
+
+    return Elements((xa + xb + xc) / 3.0, normals, backprop)
+
+
+@_cached("normal_cycle")
+def normal_cycle(shape: Shape) -> Elements:
+    """Curves only (eq. 37): for every vertex on an edge, U_i = sum over incident edges
+    (i, j) of (x_j - x_i) / |x_j - x_i|. The constant c is applied by the metric."""
+    if shape.kind != "curve":
+        raise ValueError("the vertex normal cycle is defined for curves")
+    x, el, n = shape.vertices, shape.elements, shape.n_vertices
+    v = x[el[:, 1]] - x[el[:, 0]]
+    length = np.linalg.norm(v, axis=1, keepdims=True)
+    u = v / length
+    flat = el.T.reshape(-1)
+    U = _scatter(n, flat, np.concatenate([u, -u]))
+    used = np.unique(flat)
+
+    def backprop(gp, gU):
+        full = np.zeros((n, x.shape[1]))
+        full[used] = gU
+        g = full[el[:, 0]] - full[el[:, 1]]  # dE/du of each edge: U_a has +u, U_b has -u
+        gv = (g - np.sum(g * u, axis=1, keepdims=True) * u) / length
+        out = _scatter(n, flat, np.concatenate([-gv, gv]))
+        out[used] += gp
+        return out
+
+    return Elements(x[used], U[used], backprop)
+
+
+@_cached("varifold")
+def varifold(shape: Shape) -> Elements:
+    """Centres, unit normals (unit edge vectors) u = n / |n| and weights |n| (area, length)."""
+    cur = currents(shape)
+    w = np.linalg.norm(cur.attrs, axis=1, keepdims=True)
+    u = cur.attrs / w
+
+    def backprop(gc, gattr):
+        gu, gw = gattr[:, :-1], gattr[:, -1:]
+        gn = (gu - np.sum(gu * u, axis=1, keepdims=True) * u) / w + gw * u
+        return cur.backprop(gc, gn)
+
+    return Elements(cur.points, np.concatenate([u, w], axis=1), backprop)

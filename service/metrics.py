@@ -1,0 +1,172 @@
+"""Metric specifications: parsing, normalisation, and what each metric asks of the kernels.
+
+A ``MetricSpec`` is the normalised, hashable form of the JSON metric object of api.md: every
+default filled in, only the options that apply to the metric kept. ``plan`` turns a spec
+and a shape into the elements, the pair kernel and the constant in front of the sum.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any
+
+from . import geometry
+from .opencl import PairKernel
+from .shapes import Shape
+
+METRICS = ("currents", "normal_cycles", "varifold")
+KERNELS = ("gaussian", "cauchy")
+ORIENTATIONS = ("oriented", "unoriented")
+NORMALIZATIONS = ("seed", "exact")
+QUADRATURES = ("midpoint", "gauss2")
+PRECISIONS = ("single", "double")
+_FIELDS = ("metric", "kernel", "lengthscale", "orientation", "normal_lengthscale",
+           "normalization", "quadrature", "precision")
+
+
+class MetricError(ValueError):
+    """A metric specification that cannot be used; ``field`` names the culprit."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
+        self.message = message
+
+
+def _choice(obj: dict, field: str, choices: tuple[str, ...], default: str) -> str:
+    value = obj.get(field, default)
+    if value not in choices:
+        raise MetricError(field, f"{field} must be one of {', '.join(choices)}; got {value!r}")
+    return value
+
+
+def _positive(value: Any, field: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise MetricError(field, f"{field} must be a positive number; got {value!r}")
+    v = float(value)
+    if not math.isfinite(v) or v <= 0:
+        raise MetricError(field, f"{field} must be a positive number; got {value!r}")
+    return v
+
+
+@dataclasses.dataclass(frozen=True)
+class MetricSpec:
+    metric: str
+    kernel: str
+    lengthscale: tuple[float, ...]
+    precision: str
+    orientation: str | None = None
+    normal_lengthscale: float | None = None
+    normalization: str | None = None
+    quadrature: str | None = None
+
+    @classmethod
+    def parse(cls, obj: "dict | MetricSpec | None" = None, **overrides) -> "MetricSpec":
+        """Validate a metric object (api.md) and fill in its defaults.
+
+        Raises MetricError for unknown fields, values or options that do not apply.
+        """
+        if isinstance(obj, MetricSpec):
+            obj = obj.to_dict()
+        obj = dict(obj or {})
+        obj.update({k: v for k, v in overrides.items() if v is not None})
+        unknown = set(obj) - set(_FIELDS)
+        if unknown:
+            raise MetricError(sorted(unknown)[0], f"unknown metric field(s): {', '.join(sorted(unknown))}")
+        metric = _choice(obj, "metric", METRICS, "currents")
+        kernel = _choice(obj, "kernel", KERNELS, "gaussian")
+        precision = _choice(obj, "precision", PRECISIONS, "single")
+        if "lengthscale" not in obj:
+            raise MetricError("lengthscale", "lengthscale is required (a number or a list of numbers, > 0)")
+        ls = obj["lengthscale"]
+        if isinstance(ls, (list, tuple)):
+            if not ls:
+                raise MetricError("lengthscale", "lengthscale list is empty")
+            scales = tuple(sorted((_positive(v, "lengthscale") for v in ls), reverse=True))
+        else:
+            scales = (_positive(ls, "lengthscale"),)
+
+        def only_for(field: str, allowed: bool, where: str):
+            if field in obj and not allowed:
+                raise MetricError(field, f"{field} applies to {where} only")
+
+        only_for("orientation", metric == "varifold", "metric 'varifold'")
+        only_for("normalization", metric == "normal_cycles", "metric 'normal_cycles'")
+        only_for("quadrature", metric == "normal_cycles", "metric 'normal_cycles'")
+        orientation = normal_ls = normalization = quadrature = None
+        if metric == "varifold":
+            orientation = _choice(obj, "orientation", ORIENTATIONS, "oriented")
+            only_for("normal_lengthscale", orientation == "oriented", "the oriented varifold")
+            if orientation == "oriented":
+                normal_ls = _positive(obj.get("normal_lengthscale", 0.5), "normal_lengthscale")
+        else:
+            only_for("normal_lengthscale", False, "the oriented varifold")
+        if metric == "normal_cycles":
+            normalization = _choice(obj, "normalization", NORMALIZATIONS, "seed")
+            quadrature = _choice(obj, "quadrature", QUADRATURES, "midpoint")
+        return cls(metric, kernel, scales, precision, orientation, normal_ls, normalization, quadrature)
+
+    def to_dict(self) -> dict:
+        """The normalised JSON form (a single lengthscale as a number)."""
+        out = {"metric": self.metric, "kernel": self.kernel,
+               "lengthscale": self.lengthscale[0] if len(self.lengthscale) == 1 else list(self.lengthscale)}
+        for field in ("orientation", "normal_lengthscale", "normalization", "quadrature"):
+            value = getattr(self, field)
+            if value is not None:
+                out[field] = value
+        out["precision"] = self.precision
+        return out
+
+    def key(self) -> str:
+        """A canonical string, for cache keys."""
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+
+
+class IncompatibleShapes(ValueError):
+    """Two shapes that a metric cannot compare (kind or dimension differ)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """How a metric is computed on one shape: E = scale * sum k pair over ``elements``."""
+
+    elements: geometry.Elements
+    kernel: PairKernel
+    scale: float
+
+
+def plan(spec: MetricSpec, shape: Shape) -> Plan:
+    """The elements, pair kernel and constant of ``spec`` on ``shape``."""
+    if spec.kernel == "gaussian":
+        coefs = tuple(1.0 / (2.0 * l * l) for l in spec.lengthscale)
+    else:
+        coefs = tuple(1.0 / (l * l) for l in spec.lengthscale)
+    double = spec.precision == "double"
+    scale, param, pairing = 1.0, 0.0, "dot"
+    if spec.metric == "currents":
+        elements = geometry.currents(shape)
+    elif spec.metric == "varifold":
+        elements = geometry.varifold(shape)
+        pairing = "varifold_" + spec.orientation
+        if spec.orientation == "oriented":
+            param = 2.0 / spec.normal_lengthscale**2
+    else:
+        if shape.kind != "curve":
+            raise MetricError(
+                "metric", "normal cycles of surfaces are not available yet: use a curve, or currents/varifold"
+            )
+        elements = geometry.normal_cycle(shape)
+        if spec.normalization == "seed":
+            scale = math.pi**2 / 4.0
+        else:
+            scale = 4.0 if shape.dim == 2 else math.pi**2
+    kernel = PairKernel(elements.pdim, elements.adim, spec.kernel, coefs, pairing, param, double)
+    return Plan(elements, kernel, scale)
+
+
+def check_compatible(source: Shape, target: Shape) -> None:
+    if source.kind != target.kind:
+        raise IncompatibleShapes(f"cannot compare a {source.kind} with a {target.kind}")
+    if source.dim != target.dim:
+        raise IncompatibleShapes(f"cannot compare a {source.dim}D shape with a {target.dim}D shape")

@@ -1,0 +1,352 @@
+"""Files -> ``Shape``: trimesh's formats, legacy VTK POLYDATA, and JSON arrays.
+
+Vertex order is kept as in the file (gradients come back in that order), except for STL,
+which has no shared vertices: there, exactly equal coordinates are merged, in order of first
+appearance.
+"""
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .shapes import Shape, ShapeError, from_arrays
+
+TRIMESH_FORMATS = ("ply", "obj", "stl", "off", "glb")
+FORMATS = TRIMESH_FORMATS + ("vtk", "json")
+
+
+def format_from_name(filename: str) -> str:
+    """The format named by a file's extension (``.VTK`` -> ``vtk``), or raise."""
+    suffix = Path(filename).suffix.lower().lstrip(".")
+    if suffix == "gltf":
+        raise ShapeError("unknown_format", "glTF with external buffers is not supported: send the binary .glb")
+    return normalise_format(suffix or filename)
+
+
+def normalise_format(fmt: str) -> str:
+    f = (fmt or "").lower().lstrip(".")
+    if f not in FORMATS:
+        raise ShapeError(
+            "unknown_format", f"unknown format {fmt!r}: expected one of {', '.join(FORMATS)}"
+        )
+    return f
+
+
+def read_shape(source, format: str | None = None, name: str | None = None) -> Shape:
+    """Read a shape from a path or from the bytes of a file.
+
+    Parameters
+    ----------
+    source : str | Path | bytes
+    format : one of ``FORMATS``; by default from the file name's extension.
+    name : a label kept on the shape (defaults to the file name).
+    """
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        if format is None:
+            raise ShapeError("unknown_format", "the format must be given for data without a file name")
+        data = bytes(source)
+    else:
+        path = Path(source)
+        format = format or format_from_name(path.name)
+        name = name or path.name
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise ShapeError("unreadable", f"cannot read {path}: {exc.strerror}") from None
+    fmt = normalise_format(format)
+    if not data.strip():
+        raise ShapeError("empty", "the file is empty")
+    if fmt == "vtk":
+        return read_vtk(data, name)
+    if fmt == "json":
+        return read_json(data, name)
+    return read_trimesh(data, fmt, name)
+
+
+# ---------------------------------------------------------------- trimesh formats
+
+
+def read_trimesh(data: bytes, fmt: str, name: str | None = None) -> Shape:
+    """PLY, OBJ, STL, OFF, GLB through trimesh, without its processing (no merging,
+    no reordering, no removal of faces: validation and dropping happen here)."""
+    import trimesh
+
+    try:
+        loaded = trimesh.load(
+            io.BytesIO(data), file_type=fmt, process=False, maintain_order=True, skip_materials=True
+        )
+    except Exception as exc:  # trimesh raises anything from ValueError to IndexError
+        raise ShapeError("unreadable", f"could not read the {fmt.upper()} data: {exc}") from None
+
+    parts = []
+    if isinstance(loaded, trimesh.Scene):
+        # each placed geometry with its scene transform; visuals are not copied
+        for node in loaded.graph.nodes_geometry:
+            transform, geom_name = loaded.graph[node]
+            geom = loaded.geometry[geom_name]
+            if isinstance(geom, trimesh.Trimesh):
+                v = np.asarray(geom.vertices, np.float64)
+                v = v @ transform[:3, :3].T + transform[:3, 3]
+                parts.append((v, np.asarray(geom.faces, np.int64)))
+    elif isinstance(loaded, trimesh.Trimesh):
+        parts.append((np.asarray(loaded.vertices, np.float64), np.asarray(loaded.faces, np.int64)))
+    if not parts:
+        raise ShapeError("no_elements", f"the {fmt.upper()} data holds no triangle mesh")
+
+    offsets = np.cumsum([0] + [len(v) for v, _ in parts])
+    vertices = np.concatenate([v for v, _ in parts]) if parts else np.zeros((0, 3))
+    faces = np.concatenate([f.reshape(-1, 3) + o for (_, f), o in zip(parts, offsets)])
+    if fmt == "stl":
+        vertices, faces = _merge_equal_vertices(vertices, faces)
+    return from_arrays(vertices, faces=faces, name=name)
+
+
+def _merge_equal_vertices(vertices: np.ndarray, faces: np.ndarray):
+    """Merge bitwise-equal vertices, keeping the order of first appearance."""
+    _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)  # unique rows sorted by first appearance
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return vertices[first[order]], rank[inverse.reshape(-1)][faces]
+
+
+# ---------------------------------------------------------------- JSON arrays
+
+
+def read_json(data: bytes | str | dict, name: str | None = None) -> Shape:
+    """``{"vertices": [[x, y(, z)], ...], "faces": [[i, j, k], ...]}`` or ``"edges"``."""
+    if isinstance(data, dict):
+        obj = data
+    else:
+        try:
+            obj = json.loads(data)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise ShapeError("unreadable", f"not valid JSON: {exc}") from None
+    if not isinstance(obj, dict) or "vertices" not in obj:
+        raise ShapeError("bad_array", 'JSON shapes are objects with "vertices" and "faces" or "edges"')
+    unknown = set(obj) - {"vertices", "faces", "edges", "name"}
+    if unknown:
+        raise ShapeError("bad_array", f"unknown JSON fields: {', '.join(sorted(unknown))}")
+    return from_arrays(obj["vertices"], faces=obj.get("faces"), edges=obj.get("edges"),
+                       name=obj.get("name") or name)
+
+
+# ---------------------------------------------------------------- legacy VTK
+
+_VTK_TYPES = {
+    "float": "f4", "double": "f8", "int": "i4", "unsigned_int": "u4", "short": "i2",
+    "unsigned_short": "u2", "char": "i1", "unsigned_char": "u1", "long": "i8",
+    "unsigned_long": "u8", "vtktypeint64": "i8", "vtktypeint32": "i4", "vtkidtype": "i8",
+}
+_CELL_SECTIONS = ("VERTICES", "LINES", "POLYGONS", "TRIANGLE_STRIPS")
+_STOP_SECTIONS = ("POINT_DATA", "CELL_DATA", "FIELD")
+_KEYWORDS = ("POINTS",) + _CELL_SECTIONS + _STOP_SECTIONS + ("METADATA",)
+
+
+class _AsciiStream:
+    """Whitespace-separated tokens of an ASCII legacy VTK body."""
+
+    def __init__(self, body: bytes):
+        self.tokens = body.split()
+        self.i = 0
+
+    def done(self) -> bool:
+        return self.i >= len(self.tokens)
+
+    def peek(self) -> str:
+        return self.tokens[self.i].decode("ascii", "replace") if not self.done() else ""
+
+    def word(self) -> str:
+        w = self.peek()
+        self.i += 1
+        return w
+
+    def array(self, count: int, code: str, what: str) -> np.ndarray:
+        chunk = self.tokens[self.i : self.i + count]
+        if len(chunk) < count:
+            raise ShapeError("unreadable", f"VTK file ends inside {what}: expected {count} numbers, found {len(chunk)}")
+        self.i += count
+        try:
+            return np.array(chunk).astype(np.float64 if code[0] == "f" else np.int64)
+        except ValueError:
+            raise ShapeError("unreadable", f"VTK {what} holds something that is not a number") from None
+
+    def skip_metadata(self) -> None:
+        while not self.done() and self.peek() not in _KEYWORDS:
+            self.i += 1
+
+
+class _BinaryStream:
+    """Keyword lines and big-endian arrays of a BINARY legacy VTK body."""
+
+    def __init__(self, body: bytes):
+        self.data = body
+        self.pos = 0
+        self.pending: list[str] = []
+
+    def _skip_space(self):
+        while self.pos < len(self.data) and self.data[self.pos] in b" \t\r\n":
+            self.pos += 1
+
+    def done(self) -> bool:
+        if self.pending:
+            return False
+        self._skip_space()
+        return self.pos >= len(self.data)
+
+    def _line(self):
+        self._skip_space()
+        end = self.data.find(b"\n", self.pos)
+        end = len(self.data) if end < 0 else end
+        self.pending = self.data[self.pos : end].decode("ascii", "replace").split()
+        self.pos = end + 1
+
+    def peek(self) -> str:
+        if self.pending:
+            return self.pending[0]
+        self._skip_space()
+        rest = self.data[self.pos : self.pos + 24].split(maxsplit=1)
+        return rest[0].decode("ascii", "replace") if rest else ""
+
+    def word(self) -> str:
+        if not self.pending:
+            self._line()
+        return self.pending.pop(0) if self.pending else ""
+
+    def array(self, count: int, code: str, what: str) -> np.ndarray:
+        self.pending = []
+        dtype = np.dtype(">" + code)
+        end = self.pos + count * dtype.itemsize
+        if end > len(self.data):
+            raise ShapeError("unreadable", f"VTK file ends inside {what}: expected {count} values")
+        out = np.frombuffer(self.data, dtype, count, self.pos)
+        self.pos = end
+        return out.astype(np.float64 if code[0] == "f" else np.int64)
+
+    def skip_metadata(self) -> None:
+        # METADATA blocks end at an empty line
+        end = self.data.find(b"\n\n", self.pos)
+        self.pos = len(self.data) if end < 0 else end + 2
+        self.pending = []
+
+
+def _int(word: str, what: str) -> int:
+    try:
+        v = int(word)
+    except ValueError:
+        raise ShapeError("unreadable", f"VTK {what}: expected a count, found {word!r}") from None
+    if v < 0:
+        raise ShapeError("unreadable", f"VTK {what}: negative count {v}")
+    return v
+
+
+def _read_cells(stream, section: str, n_vertices_hint: int):
+    """One cell section -> (offsets (c+1,), connectivity (k,)) in either cell layout."""
+    n_cells = _int(stream.word(), section)
+    size = _int(stream.word(), section)
+    if stream.peek() == "OFFSETS":  # layout of file version 5.x
+        stream.word()
+        code = _VTK_TYPES.get(stream.word().lower(), "i8")
+        offsets = stream.array(n_cells, code, f"{section} offsets")
+        if stream.word() != "CONNECTIVITY":
+            raise ShapeError("unreadable", f"VTK {section}: CONNECTIVITY must follow OFFSETS")
+        code = _VTK_TYPES.get(stream.word().lower(), "i8")
+        conn = stream.array(size, code, f"{section} connectivity")
+        if n_cells == 0 or offsets[0] != 0 or np.any(np.diff(offsets) < 0) or offsets[-1] != size:
+            if n_cells:
+                raise ShapeError("unreadable", f"VTK {section}: offsets are not increasing from 0 to {size}")
+            offsets = np.zeros(1, np.int64)
+        return offsets, conn
+    flat = stream.array(size, "i4", f"{section} cells")
+    # legacy layout: [k, i_1 .. i_k] per cell
+    if n_cells and flat.size % n_cells == 0 and flat.size // n_cells >= 1:
+        k = flat.size // n_cells - 1
+        if np.all(flat[:: k + 1] == k):
+            offsets = np.arange(n_cells + 1, dtype=np.int64) * k
+            conn = flat.reshape(n_cells, k + 1)[:, 1:].reshape(-1)
+            return offsets, conn
+    offsets = [0]
+    conn = []
+    pos = 0
+    for _ in range(n_cells):
+        if pos >= flat.size:
+            raise ShapeError("unreadable", f"VTK {section}: {n_cells} cells announced, data ends early")
+        k = int(flat[pos])
+        if k < 0 or pos + 1 + k > flat.size:
+            raise ShapeError("unreadable", f"VTK {section}: a cell of {k} points overruns the data")
+        conn.append(flat[pos + 1 : pos + 1 + k])
+        offsets.append(offsets[-1] + k)
+        pos += 1 + k
+    conn = np.concatenate(conn) if conn else np.zeros(0, np.int64)
+    return np.asarray(offsets, np.int64), conn
+
+
+def _runs(offsets: np.ndarray, drop: int):
+    """For cells of n points giving n - drop pieces: (cell start, index within cell) per piece."""
+    counts = np.diff(offsets)
+    n = np.maximum(counts - drop, 0)
+    start = np.repeat(offsets[:-1], n)
+    local = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+    return start, local
+
+
+def read_vtk(data: bytes, name: str | None = None) -> Shape:
+    """Legacy VTK POLYDATA, ASCII or BINARY, cells in the 4.x or the 5.x layout.
+
+    POLYGONS of 3+ points are fan-triangulated, 2-point POLYGONS and LINES are curve edges,
+    TRIANGLE_STRIPS alternate orientation like VTK. Point and cell data are ignored.
+    """
+    head = data.split(b"\n", 4)
+    if len(head) < 4 or not head[0].lstrip().lower().startswith(b"# vtk datafile"):
+        raise ShapeError("unreadable", "not a legacy VTK file: the first line must be '# vtk DataFile Version ...'")
+    mode = head[2].strip().upper()
+    body = head[3] + b"\n" + (head[4] if len(head) > 4 else b"")
+    if mode == b"ASCII":
+        stream = _AsciiStream(body)
+    elif mode == b"BINARY":
+        stream = _BinaryStream(body)
+    else:
+        raise ShapeError("unreadable", f"VTK: third line must be ASCII or BINARY, found {mode.decode(errors='replace')!r}")
+    if stream.word().upper() != "DATASET" or stream.word().upper() != "POLYDATA":
+        raise ShapeError("unreadable", "VTK: only 'DATASET POLYDATA' is supported")
+
+    points = None
+    faces, edges = [], []
+    while not stream.done():
+        key = stream.word().upper()
+        if key == "POINTS":
+            n = _int(stream.word(), "POINTS")
+            code = _VTK_TYPES.get(stream.word().lower())
+            if code is None:
+                raise ShapeError("unreadable", "VTK POINTS: unknown data type")
+            points = stream.array(3 * n, code, "POINTS").reshape(n, 3)
+        elif key in _CELL_SECTIONS:
+            offsets, conn = _read_cells(stream, key, 0 if points is None else len(points))
+            counts = np.diff(offsets)
+            if key == "LINES":
+                s, i = _runs(offsets, 1)
+                edges.append(np.stack([conn[s + i], conn[s + i + 1]], 1))
+            elif key == "POLYGONS":
+                two = offsets[:-1][counts == 2]
+                edges.append(np.stack([conn[two], conn[two + 1]], 1))
+                s, i = _runs(offsets, 2)
+                faces.append(np.stack([conn[s], conn[s + i + 1], conn[s + i + 2]], 1))
+            elif key == "TRIANGLE_STRIPS":
+                s, i = _runs(offsets, 2)
+                odd = (i % 2).astype(bool)
+                a, b = conn[s + i], conn[s + i + 1]
+                faces.append(np.stack([np.where(odd, b, a), np.where(odd, a, b), conn[s + i + 2]], 1))
+        elif key == "METADATA":
+            stream.skip_metadata()
+        elif key in _STOP_SECTIONS:
+            break
+        else:
+            raise ShapeError("unreadable", f"VTK: unexpected section {key!r}")
+    if points is None:
+        raise ShapeError("unreadable", "VTK: the file has no POINTS section")
+    f = np.concatenate(faces) if faces else np.zeros((0, 3), np.int64)
+    e = np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
+    return from_arrays(points, faces=f, edges=e, name=name)

@@ -1,0 +1,31 @@
+"""The one settings object: every option is an environment variable with the CURRENTS_ prefix."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Service configuration (see the README's table of CURRENTS_* variables)."""
+
+    model_config = SettingsConfigDict(env_prefix="CURRENTS_", extra="ignore")
+
+    data_dir: Path = Field(Path("./data"), description="where the SQLite store lives")
+    host: str = Field("127.0.0.1", description="address `currents serve` binds to")
+    port: int = Field(8000, ge=1, le=65535, description="port `currents serve` listens on")
+    opencl_platform: str | None = Field(
+        None, description="substring of the OpenCL platform name to use (default: PoCL, then any)"
+    )
+    opencl_device: str | None = Field(None, description="substring of the OpenCL device name to use")
+    pocl_threads: int | None = Field(
+        None, ge=1, description="worker threads of PoCL's CPU device (default: all cores)"
+    )
+    max_upload_mb: float = Field(64.0, gt=0, description="largest accepted upload, MiB")
+
+    def apply_pocl_environment(self) -> None:
+        """Pass the PoCL thread count on; PoCL reads it once, when its device is created."""
+        if self.pocl_threads is not None:
+            os.environ["POCL_MAX_PTHREAD_COUNT"] = str(self.pocl_threads)

@@ -1,0 +1,200 @@
+"""Shapes: triangle meshes and polylines, validated, with their degenerate elements dropped.
+
+A ``Shape`` is immutable once built; its discrete representations (``service.geometry``)
+are computed on first use and kept on it.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+
+import numpy as np
+
+
+class ShapeError(ValueError):
+    """Input that is not a usable shape. ``code`` names the problem for machines."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+# relative size below which a face is taken as having zero area: |e1 x e2| <= tol |e1| |e2|
+DEGENERATE_SINE = 1e-12
+
+
+@dataclasses.dataclass(eq=False)
+class Shape:
+    """A surface (triangles) or a curve (edges) in 2D or 3D.
+
+    Attributes
+    ----------
+    vertices : (n, dim) float64
+        Coordinates; ``dim`` is 2 for planar input (2 columns, or a z column of zeros).
+    elements : (m, 3) or (m, 2) int64
+        Faces of a surface or edges of a curve, indices into ``vertices``.
+    kind : "surface" | "curve"
+    input_dim : int
+        Number of coordinate columns as uploaded (gradients are returned with as many).
+    dropped : int
+        Zero-area faces / zero-length edges removed at ingestion.
+    """
+
+    vertices: np.ndarray
+    elements: np.ndarray
+    kind: str
+    input_dim: int
+    dropped: int = 0
+    name: str | None = None
+    _cache: dict = dataclasses.field(default_factory=dict, repr=False)
+
+    @property
+    def dim(self) -> int:
+        return self.vertices.shape[1]
+
+    @property
+    def n_vertices(self) -> int:
+        return self.vertices.shape[0]
+
+    @property
+    def n_elements(self) -> int:
+        return self.elements.shape[0]
+
+    @property
+    def faces(self) -> np.ndarray | None:
+        return self.elements if self.kind == "surface" else None
+
+    @property
+    def edges(self) -> np.ndarray | None:
+        return self.elements if self.kind == "curve" else None
+
+    def content_hash(self) -> str:
+        """Hex digest of the canonical arrays: the same geometry gives the same id."""
+        h = hashlib.sha256()
+        h.update(f"{self.kind}:{self.dim}:{self.input_dim}:".encode())
+        h.update(np.ascontiguousarray(self.vertices, "<f8").tobytes())
+        h.update(np.ascontiguousarray(self.elements, "<i8").tobytes())
+        return h.hexdigest()
+
+    def full_gradient(self, grad: np.ndarray) -> np.ndarray:
+        """(n, dim) gradient -> (n, input_dim): a planar shape given with z = 0 gets a zero
+        z column, which is the exact derivative (the metrics are even under z -> -z)."""
+        if self.input_dim == self.dim:
+            return grad
+        out = np.zeros((grad.shape[0], self.input_dim))
+        out[:, : self.dim] = grad
+        return out
+
+
+def _as_vertices(vertices) -> np.ndarray:
+    try:
+        v = np.asarray(vertices, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ShapeError("bad_array", f"vertices must be an array of numbers: {exc}") from None
+    if v.ndim != 2 or v.shape[1] not in (2, 3):
+        raise ShapeError(
+            "wrong_dimension",
+            f"vertices must be an (n, 2) or (n, 3) array, got shape {tuple(v.shape)}",
+        )
+    if v.shape[0] == 0:
+        raise ShapeError("empty", "the shape has no vertices")
+    bad = ~np.isfinite(v).all(axis=1)
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        more = f" (and {idx.size - 1} more)" if idx.size > 1 else ""
+        raise ShapeError(
+            "non_finite", f"vertex {idx[0]} has a non-finite coordinate (NaN or infinity){more}"
+        )
+    return v
+
+
+def _as_indices(name: str, cells, width: int, n_vertices: int) -> np.ndarray:
+    try:
+        a = np.asarray(cells)
+        if a.size == 0:
+            a = a.reshape(0, width)
+        if a.dtype.kind not in "iu":
+            f = a.astype(np.float64)
+            if not np.all(np.isfinite(f)) or np.any(f != np.round(f)):
+                raise ShapeError("bad_array", f"{name} must hold integer vertex indices")
+            a = f.astype(np.int64)
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, ShapeError):
+            raise
+        raise ShapeError("bad_array", f"{name} must be an array of integer vertex indices: {exc}") from None
+    if a.ndim != 2 or a.shape[1] != width:
+        raise ShapeError(
+            "wrong_dimension", f"{name} must be an (m, {width}) array, got shape {tuple(a.shape)}"
+        )
+    a = a.astype(np.int64)
+    if a.size and a.min() < 0:
+        i = int(np.flatnonzero((a < 0).any(axis=1))[0])
+        raise ShapeError("negative_index", f"{name[:-1]} {i} has a negative vertex index {int(a[i].min())}")
+    if a.size and a.max() >= n_vertices:
+        i = int(np.flatnonzero((a >= n_vertices).any(axis=1))[0])
+        raise ShapeError(
+            "index_out_of_range",
+            f"{name[:-1]} {i} refers to vertex {int(a[i].max())}, but there are only "
+            f"{n_vertices} vertices (indices start at 0)",
+        )
+    return a
+
+
+def degenerate_mask(vertices: np.ndarray, elements: np.ndarray) -> np.ndarray:
+    """(m,) bool: faces of zero area (to ``DEGENERATE_SINE``) or edges of zero length."""
+    x = vertices
+    if elements.shape[1] == 2:
+        t = x[elements[:, 1]] - x[elements[:, 0]]
+        return ~(np.abs(t) > 0).any(axis=1)
+    e1 = x[elements[:, 1]] - x[elements[:, 0]]
+    e2 = x[elements[:, 2]] - x[elements[:, 0]]
+    if x.shape[1] == 2:
+        cross = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    else:
+        cross = np.linalg.norm(np.cross(e1, e2), axis=1)
+    scale = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
+    return ~(cross > DEGENERATE_SINE * scale)
+
+
+def from_arrays(vertices, faces=None, edges=None, name: str | None = None) -> Shape:
+    """Build a validated shape from a vertex array and either faces or edges.
+
+    Parameters
+    ----------
+    vertices : (n, 2) or (n, 3) array_like of float
+    faces : (m, 3) array_like of int, optional
+    edges : (m, 2) array_like of int, optional
+
+    Raises
+    ------
+    ShapeError
+        With ``code`` one of: bad_array, wrong_dimension, empty, non_finite, mixed_elements,
+        no_elements, negative_index, index_out_of_range.
+    """
+    v = _as_vertices(vertices)
+    has_faces = faces is not None and np.size(faces) > 0
+    has_edges = edges is not None and np.size(edges) > 0
+    if has_faces and has_edges:
+        raise ShapeError(
+            "mixed_elements",
+            "the shape has both faces and edges: give a surface (faces) or a curve (edges), not both",
+        )
+    if not has_faces and not has_edges:
+        raise ShapeError("no_elements", "the shape has no faces and no edges")
+    kind = "surface" if has_faces else "curve"
+    cells = _as_indices("faces" if has_faces else "edges", faces if has_faces else edges,
+                        3 if has_faces else 2, v.shape[0])
+
+    input_dim = v.shape[1]
+    if input_dim == 3 and not np.any(v[:, 2]):
+        v = v[:, :2]  # planar input stored with z = 0
+    v = np.ascontiguousarray(v)
+
+    bad = degenerate_mask(v, cells)
+    dropped = int(bad.sum())
+    if dropped == cells.shape[0]:
+        what = "faces have zero area" if kind == "surface" else "edges have zero length"
+        raise ShapeError("no_elements", f"all {dropped} {what}: nothing is left to compare")
+    cells = np.ascontiguousarray(cells[~bad])
+    return Shape(vertices=v, elements=cells, kind=kind, input_dim=input_dim, dropped=dropped, name=name)
