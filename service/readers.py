@@ -207,7 +207,7 @@ class _BinaryStream:
     def peek(self) -> str:
         if self.pending:
             return self.pending[0]
-        self._skip_space()
+        # look without moving: binary data may follow, whose bytes can look like spaces
         rest = self.data[self.pos : self.pos + 24].split(maxsplit=1)
         return rest[0].decode("ascii", "replace") if rest else ""
 

@@ -1,0 +1,91 @@
+"""The kernels against the float64 numpy reference, for every metric x kernel x precision x
+kind of shape, within the bounds of metrics.md."""
+import numpy as np
+import pytest
+
+import reference as ref
+from factories import deform, disk2d, ellipse, helix, icosphere, shape
+from service import engine
+
+BOUND = {"single": 1e-5, "double": 1e-11}
+
+SHAPES = {
+    "curve2d": (lambda: ellipse(60), 0.4),
+    "curve3d": (lambda: helix(50), 0.5),
+    "surface": (lambda: icosphere(2), 0.4),
+    "surface2d": (lambda: disk2d(24), 0.5),
+}
+
+METRICS = [
+    {"metric": "currents", "kernel": "gaussian"},
+    {"metric": "currents", "kernel": "cauchy"},
+    {"metric": "currents", "kernel": "gaussian", "multiscale": True},
+    {"metric": "currents", "kernel": "cauchy", "multiscale": True},
+    {"metric": "varifold", "orientation": "oriented", "kernel": "gaussian"},
+    {"metric": "varifold", "orientation": "oriented", "kernel": "cauchy", "normal_lengthscale": 0.8},
+    {"metric": "varifold", "orientation": "unoriented", "kernel": "gaussian"},
+    {"metric": "varifold", "orientation": "unoriented", "kernel": "cauchy"},
+    {"metric": "normal_cycles", "kernel": "gaussian", "normalization": "seed"},
+    {"metric": "normal_cycles", "kernel": "cauchy", "normalization": "exact"},
+]
+
+
+def spec_for(m, lengthscale, precision):
+    spec = {k: v for k, v in m.items() if k != "multiscale"}
+    spec["lengthscale"] = [2 * lengthscale, lengthscale, lengthscale / 2] if m.get("multiscale") else lengthscale
+    spec["precision"] = precision
+    return spec
+
+
+def pair(kind):
+    make, ls = SHAPES[kind]
+    x, el = make()
+    y = deform(x, 0.15, seed=1)
+    return (x, el), (y, el), ls
+
+
+def mid(m):
+    return "-".join(str(v) for k, v in m.items() if k not in ("normal_lengthscale",))
+
+
+@pytest.mark.parametrize("precision", ["single", "double"])
+@pytest.mark.parametrize("kind", list(SHAPES))
+@pytest.mark.parametrize("m", METRICS, ids=mid)
+def test_squared_distance_matches_reference(m, kind, precision, device):
+    if m["metric"] == "normal_cycles" and kind.startswith("surface"):
+        pytest.skip("normal cycles of surfaces come with issue 8")
+    S, T, ls = pair(kind)
+    spec = spec_for(m, ls, precision)
+    want, scale = ref.squared_distance(spec, S, T)
+    got = engine.squared_distance(shape(*S), shape(*T), spec, gradient="none", device=device)
+    assert want > 1e-3 * scale  # the pair is not trivially close
+    assert abs(got.squared_distance - want) <= BOUND[precision] * scale
+
+
+SMALL = {
+    "curve2d": (lambda: ellipse(24), 0.4),
+    "curve3d": (lambda: helix(20), 0.5),
+    "surface": (lambda: icosphere(1), 0.5),
+    "surface2d": (lambda: disk2d(10), 0.5),
+}
+
+
+@pytest.mark.parametrize("kind", list(SMALL))
+@pytest.mark.parametrize("m", METRICS, ids=mid)
+def test_gradients_match_finite_differences(m, kind, device):
+    """Exact gradients of d^2 (double and single) against central differences of the
+    float64 reference, for the source and the target."""
+    if m["metric"] == "normal_cycles" and kind.startswith("surface"):
+        pytest.skip("normal cycles of surfaces come with issue 8")
+    make, ls = SMALL[kind]
+    x, el = make()
+    S, T = (x, el), (deform(x, 0.15, seed=2), el)
+    spec = spec_for(m, ls, "double")
+    fd_s = ref.fd_gradient(spec, S, T, which="source")
+    fd_t = ref.fd_gradient(spec, S, T, which="target")
+    for precision, tol in (("double", 1e-6), ("single", 1e-4)):
+        spec["precision"] = precision
+        r = engine.squared_distance(shape(*S), shape(*T), spec, gradient="both", device=device)
+        for got, want in ((r.source_gradient, fd_s), (r.target_gradient, fd_t)):
+            assert got.shape == want.shape
+            assert np.abs(got - want).max() <= tol * np.abs(want).max(), precision
