@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -75,9 +76,11 @@ def read_trimesh(data: bytes, fmt: str, name: str | None = None) -> Shape:
     import trimesh
 
     try:
-        loaded = trimesh.load(
-            io.BytesIO(data), file_type=fmt, process=False, maintain_order=True, skip_materials=True
-        )
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # texture-coordinate noise that does not concern geometry
+            loaded = trimesh.load(
+                io.BytesIO(data), file_type=fmt, process=False, maintain_order=True, skip_materials=True
+            )
     except Exception as exc:  # trimesh raises anything from ValueError to IndexError
         raise ShapeError("unreadable", f"could not read the {fmt.upper()} data: {exc}") from None
 

@@ -70,7 +70,7 @@ def write_vtk(path, vertices, cells, *, binary=False, layout="legacy", section=N
     out += f"# vtk DataFile Version {version}\nwritten by the tests\n{'BINARY' if binary else 'ASCII'}\n".encode()
     out += b"DATASET POLYDATA\n"
     out += f"POINTS {len(v)} double\n".encode()
-    out += v.astype(">f8").tobytes() + b"\n" if binary else ("\n".join(" ".join(repr(c) for c in row) for row in v) + "\n").encode()
+    out += v.astype(">f8").tobytes() + b"\n" if binary else ("\n".join(" ".join("%.17g" % c for c in row) for row in v) + "\n").encode()
     if layout == "legacy":
         flat = [x for c in cells for x in [len(c), *c]]
         out += f"{section} {len(cells)} {len(flat)}\n".encode()

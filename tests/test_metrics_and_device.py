@@ -1,0 +1,85 @@
+"""Metric specifications, incompatible shapes, and the OpenCL device the engine runs on."""
+import os
+import subprocess
+import sys
+
+import pytest
+
+from factories import ellipse, helix, icosphere, shape
+from service import engine
+from service.metrics import IncompatibleShapes, MetricError, MetricSpec
+
+
+def test_defaults_are_filled_in_and_options_kept_to_their_metric():
+    assert MetricSpec.parse({"lengthscale": 5}).to_dict() == {
+        "metric": "currents", "kernel": "gaussian", "lengthscale": 5.0, "precision": "single"}
+    assert MetricSpec.parse({"metric": "varifold", "lengthscale": [1, 4]}).to_dict() == {
+        "metric": "varifold", "kernel": "gaussian", "lengthscale": [4.0, 1.0], "orientation": "oriented",
+        "normal_lengthscale": 0.5, "precision": "single"}
+    assert MetricSpec.parse({"metric": "normal_cycles", "lengthscale": 2}).to_dict() == {
+        "metric": "normal_cycles", "kernel": "gaussian", "lengthscale": 2.0, "normalization": "seed",
+        "quadrature": "midpoint", "precision": "single"}
+    # the same metric written two ways has one key
+    assert MetricSpec.parse({"lengthscale": [2, 1]}).key() == MetricSpec.parse({"lengthscale": [1.0, 2.0]}).key()
+
+
+@pytest.mark.parametrize("obj,field,message", [
+    ({}, "lengthscale", "lengthscale is required (a number or a list of numbers, > 0)"),
+    ({"lengthscale": 0}, "lengthscale", "lengthscale must be a positive number; got 0"),
+    ({"lengthscale": -1.5}, "lengthscale", "lengthscale must be a positive number; got -1.5"),
+    ({"lengthscale": "5"}, "lengthscale", "lengthscale must be a positive number; got '5'"),
+    ({"lengthscale": []}, "lengthscale", "lengthscale list is empty"),
+    ({"lengthscale": [1, float("nan")]}, "lengthscale", "lengthscale must be a positive number; got nan"),
+    ({"lengthscale": 1, "metric": "foo"}, "metric",
+     "metric must be one of currents, normal_cycles, varifold; got 'foo'"),
+    ({"lengthscale": 1, "kernel": "laplace"}, "kernel", "kernel must be one of gaussian, cauchy; got 'laplace'"),
+    ({"lengthscale": 1, "precision": "half"}, "precision", "precision must be one of single, double; got 'half'"),
+    ({"lengthscale": 1, "orientation": "unoriented"}, "orientation", "orientation applies to metric 'varifold' only"),
+    ({"lengthscale": 1, "metric": "varifold", "orientation": "unoriented", "normal_lengthscale": 1},
+     "normal_lengthscale", "normal_lengthscale applies to the oriented varifold only"),
+    ({"lengthscale": 1, "metric": "varifold", "normal_lengthscale": 0}, "normal_lengthscale",
+     "normal_lengthscale must be a positive number; got 0"),
+    ({"lengthscale": 1, "normalization": "exact"}, "normalization",
+     "normalization applies to metric 'normal_cycles' only"),
+    ({"lengthscale": 1, "metric": "normal_cycles", "quadrature": "simpson"}, "quadrature",
+     "quadrature must be one of midpoint, gauss2; got 'simpson'"),
+    ({"lengthscale": 1, "sigma": 2}, "sigma", "unknown metric field(s): sigma"),
+])
+def test_bad_specs(obj, field, message):
+    with pytest.raises(MetricError) as err:
+        MetricSpec.parse(obj)
+    assert (err.value.field, str(err.value)) == (field, message)
+
+
+def test_incompatible_shapes_are_refused(device):
+    surf, c2, c3 = shape(*icosphere(1)), shape(*ellipse(10)), shape(*helix(10))
+    with pytest.raises(IncompatibleShapes, match="cannot compare a surface with a curve"):
+        engine.squared_distance(surf, c3, {"lengthscale": 1}, device=device)
+    with pytest.raises(IncompatibleShapes, match="cannot compare a 2D shape with a 3D shape"):
+        engine.squared_distance(c2, c3, {"lengthscale": 1}, device=device)
+    with pytest.raises(MetricError, match="normal cycles of surfaces are not available yet"):
+        engine.squared_distance(surf, surf, {"metric": "normal_cycles", "lengthscale": 1}, device=device)
+    with pytest.raises(ValueError, match="gradient must be one of none, source, both"):
+        engine.squared_distance(c2, c2, {"lengthscale": 1}, gradient="target", device=device)
+
+
+def test_runs_on_pocl_cpu_and_builds_each_program_once(device):
+    assert "portable computing language" in device.info.platform.lower()
+    assert device.is_cpu and device.info.compute_units >= 1
+    s = shape(*icosphere(1))
+    engine.self_energy(s, {"lengthscale": 0.7, "kernel": "cauchy"}, device)
+    built = len(device._kernels)
+    for ls in (0.3, 0.5, 0.9):  # lengthscales are arguments, not build defines
+        engine.self_energy(s, {"lengthscale": ls, "kernel": "cauchy"}, device)
+    assert len(device._kernels) == built
+
+
+def test_missing_device_is_one_clear_sentence():
+    env = dict(os.environ, CURRENTS_OPENCL_PLATFORM="no-such-platform")
+    code = "from service.opencl import default_device; default_device()"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode != 0
+    last = out.stderr.strip().splitlines()[-1]
+    assert last.startswith("service.opencl.NoDeviceError: No OpenCL device with float64 support matching "
+                           "platform='no-such-platform'")
+    assert "looked for the PoCL CPU device from the 'pocl-binary-distribution' package" in last

@@ -1,0 +1,155 @@
+"""Properties every metric must have, whatever the discretisation."""
+import numpy as np
+import pytest
+
+from factories import deform, ellipse, helix, icosphere, random_rotation, shape
+from service import engine, geometry
+
+SPECS = [
+    {"metric": "currents", "lengthscale": 0.4},
+    {"metric": "varifold", "lengthscale": 0.4, "orientation": "oriented"},
+    {"metric": "varifold", "lengthscale": 0.4, "orientation": "unoriented"},
+    {"metric": "normal_cycles", "lengthscale": 0.4},
+]
+KINDS = {"curve2d": lambda: ellipse(50), "curve3d": lambda: helix(40), "surface": lambda: icosphere(2)}
+
+
+def _cases():
+    for spec in SPECS:
+        for kind in KINDS:
+            if spec["metric"] == "normal_cycles" and kind == "surface":
+                continue
+            yield pytest.param(spec, kind, id=f"{spec['metric']}-{spec.get('orientation', '')}-{kind}")
+
+
+CASES = list(_cases())
+
+
+@pytest.mark.parametrize("spec,kind", CASES)
+@pytest.mark.parametrize("precision", ["single", "double"])
+def test_zero_self_distance_and_symmetry(spec, kind, precision, device):
+    x, el = KINDS[kind]()
+    S, T = shape(x, el), shape(deform(x, 0.2, seed=3), el)
+    spec = dict(spec, precision=precision)
+    same = engine.squared_distance(S, S, spec, gradient="source", device=device)
+    scale = 2 * same.self_energies[0]
+    assert abs(same.squared_distance) <= 1e-12 * scale
+    # the gradient of d^2 at its minimum vanishes
+    assert np.abs(same.source_gradient).max() <= (1e-5 if precision == "single" else 1e-11) * scale
+    st = engine.squared_distance(S, T, spec, gradient="none", device=device)
+    ts = engine.squared_distance(T, S, spec, gradient="none", device=device)
+    bound = (1e-5 if precision == "single" else 1e-11) * sum(st.self_energies)
+    assert st.squared_distance > 100 * bound
+    assert abs(st.squared_distance - ts.squared_distance) <= bound
+
+
+@pytest.mark.parametrize("spec,kind", CASES)
+def test_invariant_under_rigid_motions(spec, kind, device):
+    x, el = KINDS[kind]()
+    y = deform(x, 0.2, seed=4)
+    d = x.shape[1]
+    R, t = random_rotation(d, seed=5), np.arange(1, d + 1) * 3.7
+    spec = dict(spec, precision="double")
+    base = engine.squared_distance(shape(x, el), shape(y, el), spec, gradient="source", device=device)
+    moved = engine.squared_distance(shape(x @ R.T + t, el), shape(y @ R.T + t, el), spec,
+                                    gradient="source", device=device)
+    assert abs(moved.squared_distance - base.squared_distance) <= 1e-11 * sum(base.self_energies)
+    # gradients rotate with the shape
+    np.testing.assert_allclose(moved.source_gradient, base.source_gradient @ R.T,
+                               atol=1e-9 * np.abs(base.source_gradient).max())
+
+
+def test_refining_a_sphere_changes_currents_self_energy_less_and_less(device):
+    spec = {"metric": "currents", "lengthscale": 0.5, "precision": "double"}
+    energies = [engine.self_energy(shape(*icosphere(k)), spec, device) for k in range(1, 6)]
+    steps = np.abs(np.diff(energies)) / energies[-1]
+    assert np.all(np.diff(steps) < 0), steps  # each refinement moves it less
+    assert steps[-1] < 1e-3
+
+
+def test_orientation_matters_for_currents_but_not_unoriented_varifolds(device):
+    x, f = icosphere(2)
+    y = deform(x, 0.1, seed=6)
+    S, T, T_rev = shape(x, f), shape(y, f), shape(y, f[:, ::-1])
+    for spec, changes in (
+        ({"metric": "currents", "lengthscale": 0.4}, True),
+        ({"metric": "varifold", "lengthscale": 0.4, "orientation": "oriented"}, True),
+        ({"metric": "varifold", "lengthscale": 0.4, "orientation": "unoriented"}, False),
+    ):
+        spec["precision"] = "double"
+        a = engine.squared_distance(S, T, spec, device=device)
+        b = engine.squared_distance(S, T_rev, spec, device=device)
+        if changes:
+            assert b.squared_distance > 10 * a.squared_distance
+        else:
+            assert abs(b.squared_distance - a.squared_distance) <= 1e-11 * sum(a.self_energies)
+            np.testing.assert_allclose(b.source_gradient, a.source_gradient, rtol=0,
+                                       atol=1e-10 * np.abs(a.source_gradient).max())
+
+
+def test_curve_orientation_is_ignored_by_normal_cycles(device):
+    x, e = ellipse(40)
+    y = deform(x, 0.1, seed=7)
+    spec = {"metric": "normal_cycles", "lengthscale": 0.3, "precision": "double"}
+    a = engine.squared_distance(shape(x, e), shape(y, e), spec, device=device)
+    b = engine.squared_distance(shape(x, e), shape(y, e[:, ::-1]), spec, device=device)
+    assert abs(a.squared_distance - b.squared_distance) <= 1e-11 * sum(a.self_energies)
+
+
+def test_straight_interior_vertices_carry_no_normal_cycle():
+    x = np.stack([np.linspace(0, 1, 6), np.zeros(6)], 1)
+    e = np.stack([np.arange(5), np.arange(1, 6)], 1)
+    U = geometry.normal_cycle(shape(x, e)).attrs
+    np.testing.assert_allclose(U[1:-1], 0, atol=1e-15)
+    np.testing.assert_allclose(U[0], [1, 0])
+    np.testing.assert_allclose(U[-1], [-1, 0])
+
+
+def test_unreferenced_vertices_get_zero_gradient_and_rows_follow_input(device):
+    x, f = icosphere(1)
+    extra = np.array([[5.0, 5.0, 5.0]])
+    xs = np.concatenate([extra, x])  # the unused vertex comes first
+    S = shape(xs, f + 1)
+    T = shape(deform(x, 0.1, seed=8), f)
+    r = engine.squared_distance(S, T, {"lengthscale": 0.5, "precision": "double"}, gradient="both",
+                                device=device)
+    assert r.source_gradient.shape == (len(xs), 3) and r.target_gradient.shape == (len(x), 3)
+    assert np.all(r.source_gradient[0] == 0)
+    plain = engine.squared_distance(shape(x, f), T, {"lengthscale": 0.5, "precision": "double"},
+                                    device=device)
+    np.testing.assert_allclose(r.source_gradient[1:], plain.source_gradient, rtol=1e-12, atol=1e-15)
+
+
+def test_planar_input_with_z_column_gets_a_zero_z_gradient(device):
+    x, e = ellipse(30)
+    x3 = np.concatenate([x, np.zeros((len(x), 1))], 1)
+    y3 = np.concatenate([deform(x, 0.1, seed=9), np.zeros((len(x), 1))], 1)
+    S, T = shape(x3, e), shape(y3, e)
+    assert S.dim == 2 and S.input_dim == 3
+    r = engine.squared_distance(S, T, {"lengthscale": 0.3, "precision": "double"}, device=device)
+    assert r.source_gradient.shape == (30, 3) and np.all(r.source_gradient[:, 2] == 0)
+    # the 3D computation of the same curves agrees: z is not special
+    lifted = engine.squared_distance(shape(x3 + [0, 0, 1e-30], e), shape(y3 + [0, 0, 1e-30], e),
+                                     {"lengthscale": 0.3, "precision": "double"}, device=device)
+    assert abs(lifted.squared_distance - r.squared_distance) <= 1e-11 * sum(r.self_energies)
+
+
+def test_value_does_not_depend_on_the_gradient_request(device):
+    x, f = icosphere(2)
+    S, T = shape(x, f), shape(deform(x, 0.2, seed=10), f)
+    spec = {"lengthscale": 0.3}
+    vals = [engine.squared_distance(S, T, spec, gradient=g, device=device) for g in ("none", "source", "both")]
+    bound = 1e-5 * sum(vals[0].self_energies)
+    assert max(v.squared_distance for v in vals) - min(v.squared_distance for v in vals) <= bound
+    assert vals[0].source_gradient is None and vals[1].target_gradient is None
+
+
+def test_cached_self_energies_are_used(device):
+    x, f = icosphere(2)
+    S, T = shape(x, f), shape(deform(x, 0.2, seed=11), f)
+    spec = {"lengthscale": 0.3, "precision": "double"}
+    full = engine.squared_distance(S, T, spec, gradient="none", device=device)
+    before = device.launches
+    again = engine.squared_distance(S, T, spec, gradient="none", device=device, self_energies=full.self_energies)
+    assert device.launches - before == 1  # only the cross term ran
+    assert again.squared_distance == full.squared_distance
