@@ -1,0 +1,155 @@
+"""Pair-kernel speed: our OpenCL kernels next to blocked numpy float64, in one process.
+
+Currents d^2 between an icosphere and a smoothly deformed copy; "pairs" counts all three
+terms (3 F^2). Prints a table (ms and ns per pair, min over repeats) and writes JSON.
+
+    python bench/pair.py                 # 1k, 5k, 20k, 80k faces
+    python bench/pair.py --sizes 1280 5120 --repeats 5 --numpy-max 5120
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import platform
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from service import engine, geometry  # noqa: E402
+from service.opencl import default_device  # noqa: E402
+from service.shapes import from_arrays  # noqa: E402
+
+SUBDIVISIONS = {80: 1, 320: 2, 1280: 3, 5120: 4, 20480: 5, 81920: 6}
+
+
+def icosphere_pair(faces: int):
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=SUBDIVISIONS[faces])
+    x = np.asarray(s.vertices)
+    y = x + 0.05 * np.sin(3.0 * x[:, [1, 2, 0]])
+    return from_arrays(x, faces=s.faces), from_arrays(y, faces=s.faces)
+
+
+# ------------------------------------------------------------ blocked numpy float64
+
+
+def _numpy_term(P, A, Q, B, c, grad, block=1024, threads=2):
+    """sum_ij exp(-c |p_i - q_j|^2) <a_i, b_j> and the gradient in (p_i, a_i), blocked over
+    rows; numpy releases the GIL inside its loops, so row blocks run on `threads` threads."""
+
+    def rows(i):
+        p, a = P[i : i + block], A[i : i + block]
+        value, gp, ga = 0.0, np.zeros_like(p), np.zeros_like(a)
+        for j in range(0, len(Q), block):
+            q, b = Q[j : j + block], B[j : j + block]
+            r2 = (p * p).sum(1)[:, None] + (q * q).sum(1)[None, :] - 2.0 * p @ q.T
+            K = np.exp(-c * np.maximum(r2, 0.0))
+            W = K * (a @ b.T)
+            value += W.sum()
+            if grad:
+                ga += K @ b
+                gp += -2.0 * c * (W.sum(1)[:, None] * p - W @ q)
+        return value, gp, ga
+
+    with ThreadPoolExecutor(threads) as pool:
+        parts = list(pool.map(rows, range(0, len(P), block)))
+    value = sum(v for v, _, _ in parts)
+    if not grad:
+        return value, None
+    return value, np.concatenate([np.concatenate([gp, ga], 1) for _, gp, ga in parts])
+
+
+def numpy_distance(S, T, lengthscale, grad):
+    es, et = geometry.currents(S), geometry.currents(T)
+    c = 1.0 / (2 * lengthscale**2)
+    ss, gss = _numpy_term(es.points, es.attrs, es.points, es.attrs, c, grad)
+    st, gst = _numpy_term(es.points, es.attrs, et.points, et.attrs, c, grad)
+    tt, _ = _numpy_term(et.points, et.attrs, et.points, et.attrs, c, False)
+    d2 = ss - 2 * st + tt
+    return d2, (es.vertex_gradient(2 * gss - 2 * gst) if grad else None)
+
+
+# ------------------------------------------------------------ the run
+
+
+def best_of(fn, repeats):
+    fn()  # warm-up: program build, first-touch of buffers
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def calibration() -> float:
+    """ms for a fixed numpy workload: compare runs only when this agrees."""
+    x = np.random.default_rng(0).standard_normal((1000, 1000))
+    t0 = time.perf_counter()
+    for _ in range(5):
+        np.exp(-x * x).sum()
+    return 1000 * (time.perf_counter() - t0)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1280, 5120, 20480, 81920], choices=sorted(SUBDIVISIONS))
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--numpy-max", type=int, default=81920, help="largest size also run in numpy")
+    ap.add_argument("--lengthscale", type=float, default=0.2)
+    ap.add_argument("--json", type=Path, default=None, help="where to write the results")
+    args = ap.parse_args(argv)
+
+    dev = default_device()
+    print(f"device: {dev.info.platform} / {dev.info.name} ({dev.info.compute_units} compute units)")
+    print(f"calibration (numpy exp, 5M): {calibration():.1f} ms")
+    rows = []
+    header = f"{'faces':>7} {'method':<22} {'d2 ms':>10} {'d2 ns/pair':>11} {'+grad ms':>10} {'+grad ns/pair':>14}"
+    print(header)
+    print("-" * len(header))
+    for F in args.sizes:
+        S, T = icosphere_pair(F)
+        pairs = 3.0 * F * F
+        methods = [(f"opencl {p}", p) for p in ("single", "double")]
+        if F <= args.numpy_max:
+            methods.append(("numpy float64 blocked", None))
+        for name, precision in methods:
+            rep = args.repeats if precision or F <= 5120 else 1
+            if precision:
+                spec = {"lengthscale": args.lengthscale, "precision": precision}
+                t_d2 = best_of(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev), rep)
+                t_gr = best_of(lambda: engine.squared_distance(S, T, spec, gradient="source", device=dev), rep)
+            else:
+                t_d2 = best_of(lambda: numpy_distance(S, T, args.lengthscale, False), rep)
+                t_gr = best_of(lambda: numpy_distance(S, T, args.lengthscale, True), rep)
+            row = {"faces": F, "method": name, "pairs": pairs, "d2_ms": 1e3 * t_d2, "d2_ns_per_pair": 1e9 * t_d2 / pairs,
+                   "grad_ms": 1e3 * t_gr, "grad_ns_per_pair": 1e9 * t_gr / pairs}
+            rows.append(row)
+            print(f"{F:>7} {name:<22} {row['d2_ms']:>10.1f} {row['d2_ns_per_pair']:>11.3f} "
+                  f"{row['grad_ms']:>10.1f} {row['grad_ns_per_pair']:>14.3f}", flush=True)
+        by = {r["method"]: r for r in rows if r["faces"] == F}
+        if "numpy float64 blocked" in by:
+            np_row = by["numpy float64 blocked"]
+            for p in ("single", "double"):
+                r = by[f"opencl {p}"]
+                print(f"{'':>7} speed-up of {p} over numpy: d2 {np_row['d2_ms'] / r['d2_ms']:.1f}x, "
+                      f"+grad {np_row['grad_ms'] / r['grad_ms']:.1f}x")
+
+    out = args.json or Path(__file__).parent / "results" / f"pair-{dt.datetime.now():%Y%m%d-%H%M%S}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({
+        "bench": "pair", "when": dt.datetime.now().isoformat(timespec="seconds"),
+        "machine": platform.processor() or platform.machine(), "device": dev.info.__dict__,
+        "lengthscale": args.lengthscale, "rows": rows}, indent=1))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,87 @@
+"""The ``currents`` command: ``distance`` (and ``serve``, ``matrix`` as they land)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .metrics import MetricError, MetricSpec, IncompatibleShapes
+from .opencl import NoDeviceError
+from .shapes import ShapeError
+
+
+def _metric_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("metric (api.md's metric object)")
+    g.add_argument("--metric", choices=["currents", "normal_cycles", "varifold"], default=None)
+    g.add_argument("--kernel", choices=["gaussian", "cauchy"], default=None)
+    g.add_argument("--lengthscale", type=float, nargs="+", required=True, metavar="L",
+                   help="one lengthscale, or several for a multiscale kernel (their sum)")
+    g.add_argument("--orientation", choices=["oriented", "unoriented"], default=None, help="varifold only")
+    g.add_argument("--normal-lengthscale", type=float, default=None, help="oriented varifold only")
+    g.add_argument("--normalization", choices=["seed", "exact"], default=None, help="normal cycles of curves")
+    g.add_argument("--quadrature", choices=["midpoint", "gauss2"], default=None, help="normal cycles of surfaces")
+    g.add_argument("--precision", choices=["single", "double"], default=None)
+
+
+def _spec(args) -> MetricSpec:
+    obj = {
+        "metric": args.metric, "kernel": args.kernel, "orientation": args.orientation,
+        "normal_lengthscale": args.normal_lengthscale, "normalization": args.normalization,
+        "quadrature": args.quadrature, "precision": args.precision,
+        "lengthscale": args.lengthscale[0] if len(args.lengthscale) == 1 else args.lengthscale,
+    }
+    return MetricSpec.parse({k: v for k, v in obj.items() if v is not None})
+
+
+def cmd_distance(args) -> int:
+    from . import engine
+    from .readers import read_shape
+
+    spec = _spec(args)
+
+    def read(path):
+        try:
+            return read_shape(path)
+        except ShapeError as exc:
+            raise ShapeError(exc.code, f"{path}: {exc}") from None
+
+    source, target = read(args.a), read(args.b)
+    result = engine.squared_distance(source, target, spec, gradient=args.gradient)
+    text = json.dumps(result.to_dict(source=args.a, target=args.b), indent=args.indent)
+    if args.output:
+        with open(args.output, "w") as fh:
+            fh.write(text + "\n")
+    else:
+        print(text)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="currents", description="Kernel shape distances on OpenCL.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("distance", help="squared distance and gradients between two shape files, as JSON")
+    d.add_argument("a", help="source shape file (ply, obj, stl, off, glb, vtk, json)")
+    d.add_argument("b", help="target shape file")
+    _metric_options(d)
+    d.add_argument("--gradient", choices=["none", "source", "both"], default="source")
+    d.add_argument("--indent", type=int, default=None, help="pretty-print the JSON")
+    d.add_argument("-o", "--output", help="write the JSON here instead of stdout")
+    d.set_defaults(func=cmd_distance)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ShapeError, MetricError, IncompatibleShapes) as exc:
+        print(f"currents {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except NoDeviceError as exc:
+        print(f"currents {args.command}: {exc}", file=sys.stderr)
+        return 3
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
