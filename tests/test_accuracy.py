@@ -48,12 +48,15 @@ def mid(m):
     return "-".join(str(v) for k, v in m.items() if k not in ("normal_lengthscale",))
 
 
+def combos(shapes):
+    """metric x kind of shape (normal cycles of surfaces: issue 8, refused for now)."""
+    return [pytest.param(m, kind, id=f"{mid(m)}-{kind}") for m in METRICS for kind in shapes
+            if not (m["metric"] == "normal_cycles" and kind.startswith("surface"))]
+
+
 @pytest.mark.parametrize("precision", ["single", "double"])
-@pytest.mark.parametrize("kind", list(SHAPES))
-@pytest.mark.parametrize("m", METRICS, ids=mid)
+@pytest.mark.parametrize("m,kind", combos(SHAPES))
 def test_squared_distance_matches_reference(m, kind, precision, device):
-    if m["metric"] == "normal_cycles" and kind.startswith("surface"):
-        pytest.skip("normal cycles of surfaces come with issue 8")
     S, T, ls = pair(kind)
     spec = spec_for(m, ls, precision)
     want, scale = ref.squared_distance(spec, S, T)
@@ -70,13 +73,10 @@ SMALL = {
 }
 
 
-@pytest.mark.parametrize("kind", list(SMALL))
-@pytest.mark.parametrize("m", METRICS, ids=mid)
+@pytest.mark.parametrize("m,kind", combos(SMALL))
 def test_gradients_match_finite_differences(m, kind, device):
     """Exact gradients of d^2 (double and single) against central differences of the
     float64 reference, for the source and the target."""
-    if m["metric"] == "normal_cycles" and kind.startswith("surface"):
-        pytest.skip("normal cycles of surfaces come with issue 8")
     make, ls = SMALL[kind]
     x, el = make()
     S, T = (x, el), (deform(x, 0.15, seed=2), el)
