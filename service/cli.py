@@ -56,6 +56,30 @@ def cmd_distance(args) -> int:
     return 0
 
 
+def cmd_serve(args) -> int:
+    import uvicorn
+
+    from .app import create_app
+    from .settings import Settings
+
+    overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("data_dir", args.data_dir)) if v}
+    settings = Settings(**overrides)
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=args.log_level)
+    return 0
+
+
+def cmd_openapi(args) -> int:
+    from .app import create_app
+
+    text = json.dumps(create_app().openapi(), indent=2, sort_keys=True) + "\n"
+    if args.output:
+        with open(args.output, "w") as fh:
+            fh.write(text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="currents", description="Kernel shape distances on OpenCL.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -68,6 +92,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--indent", type=int, default=None, help="pretty-print the JSON")
     d.add_argument("-o", "--output", help="write the JSON here instead of stdout")
     d.set_defaults(func=cmd_distance)
+
+    s = sub.add_parser("serve", help="run the HTTP service (settings from CURRENTS_* variables)")
+    s.add_argument("--host", default=None, help="default: CURRENTS_HOST or 127.0.0.1")
+    s.add_argument("--port", type=int, default=None, help="default: CURRENTS_PORT or 8000")
+    s.add_argument("--data-dir", default=None, help="default: CURRENTS_DATA_DIR or ./data")
+    s.add_argument("--log-level", default="info")
+    s.set_defaults(func=cmd_serve)
+
+    o = sub.add_parser("openapi", help="print the OpenAPI document of the HTTP API (openapi.json)")
+    o.add_argument("-o", "--output", help="write it here instead of stdout")
+    o.set_defaults(func=cmd_openapi)
     return parser
 
 

@@ -22,16 +22,39 @@ GRADIENTS = ("none", "source", "both")
 
 
 @dataclasses.dataclass
+class SelfTerm:
+    """<S, S> under one metric and, when computed, its vertex gradient d<S,S>/dx (n, dim).
+
+    Both depend on the shape and the metric only, so callers may cache them.
+    """
+
+    energy: float
+    gradient: np.ndarray | None = None
+
+    def covers(self, need_gradient: bool) -> bool:
+        return not need_gradient or self.gradient is not None
+
+
+@dataclasses.dataclass
 class DistanceResult:
-    """squared_distance, distance = sqrt(max(d^2, 0)); gradients (n, input_dim) or None."""
+    """squared_distance, distance = sqrt(max(d^2, 0)); gradients (n, input_dim) or None.
+
+    self_terms are the <S,S> and <T,T> used; computed_self_terms how many of them ran
+    on the device for this call (0 when both came from the caller).
+    """
 
     metric: MetricSpec
     squared_distance: float
     source_gradient: np.ndarray | None
     target_gradient: np.ndarray | None
     elapsed_ms: float
-    self_energies: tuple[float, float]
+    self_terms: tuple[SelfTerm, SelfTerm]
     cross_term: float
+    computed_self_terms: int = 0
+
+    @property
+    def self_energies(self) -> tuple[float, float]:
+        return self.self_terms[0].energy, self.self_terms[1].energy
 
     @property
     def distance(self) -> float:
@@ -68,14 +91,22 @@ def inner_product(source: Shape, target: Shape, metric, device: Device | None = 
     return ps.scale * value, ps.scale * ps.elements.vertex_gradient(g)
 
 
+def self_term(shape: Shape, metric, device: Device | None = None, gradient: bool = False) -> SelfTerm:
+    """<S, S> and, with ``gradient``, d<S,S>/dx = 2 x the one-sided pair-sum gradient."""
+    spec = MetricSpec.parse(metric)
+    p = plan(spec, shape)
+    value, g = _device(device).pairsum(p.kernel, p.elements.fields, p.elements.fields, gradient)
+    return SelfTerm(p.scale * value, 2.0 * p.scale * p.elements.vertex_gradient(g) if gradient else None)
+
+
 def self_energy(shape: Shape, metric, device: Device | None = None) -> float:
     """<S, S> under ``metric``."""
-    return inner_product(shape, shape, metric, device)[0]
+    return self_term(shape, metric, device).energy
 
 
 def squared_distance(source: Shape, target: Shape, metric, gradient: str = "source",
                      device: Device | None = None,
-                     self_energies: tuple[float | None, float | None] = (None, None)) -> DistanceResult:
+                     self_terms: tuple[SelfTerm | None, SelfTerm | None] = (None, None)) -> DistanceResult:
     """d^2(S, T) and its gradients.
 
     Parameters
@@ -83,8 +114,8 @@ def squared_distance(source: Shape, target: Shape, metric, gradient: str = "sour
     metric : dict | MetricSpec
         The metric object of api.md (``lengthscale`` required).
     gradient : "none" | "source" | "both"
-    self_energies : known <S,S> and <T,T> (from a cache); None entries are computed.
-        Ignored for a side whose gradient is wanted: its self-term is computed anyway.
+    self_terms : known <S,S> and <T,T> (from a cache); missing ones, or ones without the
+        gradient a side needs, are computed and returned in the result.
 
     Returns
     -------
@@ -98,25 +129,23 @@ def squared_distance(source: Shape, target: Shape, metric, gradient: str = "sour
     dev = _device(device)
     ps, pt = plan(spec, source), plan(spec, target)
     fs, ft = ps.elements.fields, pt.elements.fields
-    kern, c = ps.kernel, ps.scale
+    c = ps.scale
     want_s, want_t = gradient in ("source", "both"), gradient == "both"
 
-    e_ss, e_tt = self_energies
-    g_s = g_t = None
-    cross, g_st = dev.pairsum(kern, fs, ft, want_s)
-    if want_s:
-        e_ss_raw, g_ss = dev.pairsum(kern, fs, fs, True)
-        e_ss = c * e_ss_raw
-        g_s = source.full_gradient(c * ps.elements.vertex_gradient(2.0 * g_ss - 2.0 * g_st))
-    elif e_ss is None:
-        e_ss = c * dev.pairsum(kern, fs, fs)[0]
-    if want_t:
-        e_tt_raw, g_tt = dev.pairsum(kern, ft, ft, True)
-        e_tt = c * e_tt_raw
-        _, g_ts = dev.pairsum(kern, ft, fs, True)
-        g_t = target.full_gradient(c * pt.elements.vertex_gradient(2.0 * g_tt - 2.0 * g_ts))
-    elif e_tt is None:
-        e_tt = c * dev.pairsum(kern, ft, ft)[0]
+    computed = 0
+    ss, tt = self_terms
+    if ss is None or not ss.covers(want_s):
+        ss, computed = self_term(source, spec, dev, want_s), computed + 1
+    if tt is None or not tt.covers(want_t):
+        tt, computed = self_term(target, spec, dev, want_t), computed + 1
+
+    cross, g_st = dev.pairsum(ps.kernel, fs, ft, want_s)
     cross *= c
-    d2 = e_ss - 2.0 * cross + e_tt
-    return DistanceResult(spec, d2, g_s, g_t, 1000.0 * (time.perf_counter() - t0), (e_ss, e_tt), cross)
+    g_s = g_t = None
+    if want_s:
+        g_s = source.full_gradient(ss.gradient - 2.0 * c * ps.elements.vertex_gradient(g_st))
+    if want_t:
+        _, g_ts = dev.pairsum(pt.kernel, ft, fs, True)
+        g_t = target.full_gradient(tt.gradient - 2.0 * c * pt.elements.vertex_gradient(g_ts))
+    d2 = ss.energy - 2.0 * cross + tt.energy
+    return DistanceResult(spec, d2, g_s, g_t, 1000.0 * (time.perf_counter() - t0), (ss, tt), cross, computed)

@@ -12,6 +12,7 @@ the shape once computed.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable
 
 import numpy as np
@@ -59,94 +60,127 @@ def _scatter(n: int, index: np.ndarray, values: np.ndarray) -> np.ndarray:
     return out
 
 
-def _cached(name: str):
-    def wrap(fn):
-        def get(shape: Shape) -> Elements:
-            hit = shape._cache.get(name)
-            if hit is None:
-                hit = shape._cache[name] = fn(shape)
-            return hit
-
-        get.__doc__ = fn.__doc__
-        get.__name__ = fn.__name__
-        return get
-
-    return wrap
-
-
-@_cached("currents")
-def currents(shape: Shape) -> Elements:
+def _currents(shape: Shape):
     """Face centres and area-weighted normals n_f = (x_b - x_a) x (x_c - x_a) / 2, or edge
     midpoints and vectors t_e = x_b - x_a. A planar surface's normal is its z component
     (the signed area), so its attribute has one number."""
-    x, el, n = shape.vertices, shape.elements, shape.n_vertices
+    x, el = shape.vertices, shape.elements
     if shape.kind == "curve":
         a, b = x[el[:, 0]], x[el[:, 1]]
-
-        def backprop(gc, gt):
-            flat = el.T.reshape(-1)
-            return _scatter(n, flat, np.concatenate([0.5 * gc - gt, 0.5 * gc + gt]))
-
-        return Elements(0.5 * (a + b), b - a, backprop)
-
+        return 0.5 * (a + b), b - a
     xa, xb, xc = x[el[:, 0]], x[el[:, 1]], x[el[:, 2]]
     e1, e2 = xb - xa, xc - xa
     if shape.dim == 3:
         normals = 0.5 * np.cross(e1, e2)
     else:
         normals = 0.5 * (e1[:, :1] * e2[:, 1:] - e1[:, 1:] * e2[:, :1])
-
-    def backprop(gc, gn):
-        # dE = gn . d(e1 x e2)/2 = de1 . (e2 x gn)/2 + de2 . (gn x e1)/2
-        if shape.dim == 3:
-            g1 = 0.5 * np.cross(e2, gn)
-            g2 = 0.5 * np.cross(gn, e1)
-        else:
-            g1 = 0.5 * gn * np.stack([e2[:, 1], -e2[:, 0]], 1)
-            g2 = 0.5 * gn * np.stack([-e1[:, 1], e1[:, 0]], 1)
-        third = gc / 3.0
-        flat = el.T.reshape(-1)
-        return _scatter(n, flat, np.concatenate([third - g1 - g2, third + g1, third + g2]))
-
-    return Elements((xa + xb + xc) / 3.0, normals, backprop)
+    return (xa + xb + xc) / 3.0, normals
 
 
-@_cached("normal_cycle")
-def normal_cycle(shape: Shape) -> Elements:
+def _currents_backprop(shape: Shape, gc: np.ndarray, gn: np.ndarray) -> np.ndarray:
+    x, el, n = shape.vertices, shape.elements, shape.n_vertices
+    flat = el.T.reshape(-1)
+    if shape.kind == "curve":
+        return _scatter(n, flat, np.concatenate([0.5 * gc - gn, 0.5 * gc + gn]))
+    xa = x[el[:, 0]]
+    e1, e2 = x[el[:, 1]] - xa, x[el[:, 2]] - xa
+    # dE = gn . d(e1 x e2)/2 = de1 . (e2 x gn)/2 + de2 . (gn x e1)/2
+    if shape.dim == 3:
+        g1 = 0.5 * np.cross(e2, gn)
+        g2 = 0.5 * np.cross(gn, e1)
+    else:
+        g1 = 0.5 * gn * np.stack([e2[:, 1], -e2[:, 0]], 1)
+        g2 = 0.5 * gn * np.stack([-e1[:, 1], e1[:, 0]], 1)
+    third = gc / 3.0
+    return _scatter(n, flat, np.concatenate([third - g1 - g2, third + g1, third + g2]))
+
+
+def _unit_edges(shape: Shape):
+    v = shape.vertices[shape.elements[:, 1]] - shape.vertices[shape.elements[:, 0]]
+    length = np.linalg.norm(v, axis=1, keepdims=True)
+    return v / length, length
+
+
+def _normal_cycle(shape: Shape):
     """Curves only (eq. 37): for every vertex on an edge, U_i = sum over incident edges
     (i, j) of (x_j - x_i) / |x_j - x_i|. The constant c is applied by the metric."""
     if shape.kind != "curve":
         raise ValueError("the vertex normal cycle is defined for curves")
-    x, el, n = shape.vertices, shape.elements, shape.n_vertices
-    v = x[el[:, 1]] - x[el[:, 0]]
-    length = np.linalg.norm(v, axis=1, keepdims=True)
-    u = v / length
-    flat = el.T.reshape(-1)
-    U = _scatter(n, flat, np.concatenate([u, -u]))
+    u, _ = _unit_edges(shape)
+    flat = shape.elements.T.reshape(-1)
+    U = _scatter(shape.n_vertices, flat, np.concatenate([u, -u]))
     used = np.unique(flat)
-
-    def backprop(gp, gU):
-        full = np.zeros((n, x.shape[1]))
-        full[used] = gU
-        g = full[el[:, 0]] - full[el[:, 1]]  # dE/du of each edge: U_a has +u, U_b has -u
-        gv = (g - np.sum(g * u, axis=1, keepdims=True) * u) / length
-        out = _scatter(n, flat, np.concatenate([-gv, gv]))
-        out[used] += gp
-        return out
-
-    return Elements(x[used], U[used], backprop)
+    return shape.vertices[used], U[used]
 
 
-@_cached("varifold")
-def varifold(shape: Shape) -> Elements:
+def _normal_cycle_backprop(shape: Shape, gp: np.ndarray, gU: np.ndarray) -> np.ndarray:
+    el, n = shape.elements, shape.n_vertices
+    u, length = _unit_edges(shape)
+    flat = el.T.reshape(-1)
+    used = np.unique(flat)
+    full = np.zeros((n, shape.dim))
+    full[used] = gU
+    g = full[el[:, 0]] - full[el[:, 1]]  # dE/du of each edge: U_a holds +u, U_b holds -u
+    gv = (g - np.sum(g * u, axis=1, keepdims=True) * u) / length
+    out = _scatter(n, flat, np.concatenate([-gv, gv]))
+    out[used] += gp
+    return out
+
+
+def _varifold(shape: Shape):
     """Centres, unit normals (unit edge vectors) u = n / |n| and weights |n| (area, length)."""
-    cur = currents(shape)
+    cur = representation(shape, "currents")
     w = np.linalg.norm(cur.attrs, axis=1, keepdims=True)
-    u = cur.attrs / w
+    return cur.points, np.concatenate([cur.attrs / w, w], axis=1)
 
-    def backprop(gc, gattr):
-        gu, gw = gattr[:, :-1], gattr[:, -1:]
-        gn = (gu - np.sum(gu * u, axis=1, keepdims=True) * u) / w + gw * u
-        return cur.backprop(gc, gn)
 
-    return Elements(cur.points, np.concatenate([u, w], axis=1), backprop)
+def _varifold_backprop(shape: Shape, gc: np.ndarray, gattr: np.ndarray) -> np.ndarray:
+    attrs = representation(shape, "varifold").attrs
+    u, w = attrs[:, :-1], attrs[:, -1:]
+    gu, gw = gattr[:, :-1], gattr[:, -1:]
+    gn = (gu - np.sum(gu * u, axis=1, keepdims=True) * u) / w + gw * u
+    return _currents_backprop(shape, gc, gn)
+
+
+# name -> (shape -> (points, attrs), (shape, gp, ga) -> vertex gradient)
+_REPRESENTATIONS = {
+    "currents": (_currents, _currents_backprop),
+    "normal_cycle": (_normal_cycle, _normal_cycle_backprop),
+    "varifold": (_varifold, _varifold_backprop),
+}
+
+
+def names_for(shape: Shape) -> tuple[str, ...]:
+    """The representations that exist for this shape."""
+    if shape.kind == "curve":
+        return ("currents", "normal_cycle", "varifold")
+    return ("currents", "varifold")
+
+
+def representation(shape: Shape, name: str) -> Elements:
+    """The ``name`` representation of ``shape``, computed once and kept on it."""
+    hit = shape._cache.get(name)
+    if hit is None:
+        compute, _ = _REPRESENTATIONS[name]
+        hit = attach(shape, name, *compute(shape))
+    return hit
+
+
+def attach(shape: Shape, name: str, points: np.ndarray, attrs: np.ndarray) -> Elements:
+    """Keep already computed (e.g. stored) points and attributes on ``shape``."""
+    _, backprop = _REPRESENTATIONS[name]
+    el = Elements(points, attrs, functools.partial(backprop, shape))
+    shape._cache[name] = el
+    return el
+
+
+def currents(shape: Shape) -> Elements:
+    return representation(shape, "currents")
+
+
+def normal_cycle(shape: Shape) -> Elements:
+    return representation(shape, "normal_cycle")
+
+
+def varifold(shape: Shape) -> Elements:
+    return representation(shape, "varifold")

@@ -147,6 +147,12 @@ class Device:
         self.lock = threading.RLock()
         self.launches = 0  # kernel launches so far (tests and benches read it)
 
+    def release(self) -> None:
+        """Wait for queued work and drop the built kernels; the context goes with the object."""
+        with self.lock:
+            self.queue.finish()
+            self._kernels.clear()
+
     def _kernel(self, kernel: PairKernel, with_grad: bool):
         defines = kernel.defines(with_grad)
         key = tuple(sorted(defines.items()))

@@ -144,12 +144,35 @@ def test_value_does_not_depend_on_the_gradient_request(device):
     assert vals[0].source_gradient is None and vals[1].target_gradient is None
 
 
-def test_cached_self_energies_are_used(device):
+def test_cached_self_terms_are_used(device):
     x, f = icosphere(2)
     S, T = shape(x, f), shape(deform(x, 0.2, seed=11), f)
-    spec = {"lengthscale": 0.3, "precision": "double"}
-    full = engine.squared_distance(S, T, spec, gradient="none", device=device)
-    before = device.launches
-    again = engine.squared_distance(S, T, spec, gradient="none", device=device, self_energies=full.self_energies)
-    assert device.launches - before == 1  # only the cross term ran
-    assert again.squared_distance == full.squared_distance
+    for gradient, launches in (("none", 1), ("source", 1), ("both", 2)):
+        spec = {"lengthscale": 0.3, "precision": "double"}
+        full = engine.squared_distance(S, T, spec, gradient=gradient, device=device)
+        assert full.computed_self_terms == 2
+        before = device.launches
+        again = engine.squared_distance(S, T, spec, gradient=gradient, device=device, self_terms=full.self_terms)
+        assert device.launches - before == launches and again.computed_self_terms == 0
+        assert again.squared_distance == full.squared_distance
+        for a, b in ((again.source_gradient, full.source_gradient), (again.target_gradient, full.target_gradient)):
+            assert (a is None and b is None) or np.array_equal(a, b)
+
+
+def test_a_cached_energy_without_gradient_is_completed(device):
+    x, f = icosphere(1)
+    S, T = shape(x, f), shape(deform(x, 0.2, seed=12), f)
+    spec = {"lengthscale": 0.3}
+    plain = engine.squared_distance(S, T, spec, gradient="none", device=device)
+    r = engine.squared_distance(S, T, spec, gradient="source", device=device, self_terms=plain.self_terms)
+    assert r.computed_self_terms == 1 and r.self_terms[0].gradient is not None
+
+
+def test_value_and_gradient_kernels_give_the_same_bits(device):
+    """The value comes out of the gradient kernel unchanged, so cached energies do not
+    depend on which request computed them."""
+    for spec in ({"lengthscale": 0.3}, {"lengthscale": [0.5, 0.2], "kernel": "cauchy", "precision": "double"},
+                 {"lengthscale": 0.3, "metric": "varifold"}):
+        x, f = icosphere(3)
+        S = shape(x, f)
+        assert engine.self_term(S, spec, device).energy == engine.self_term(S, spec, device, gradient=True).energy

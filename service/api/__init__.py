@@ -1,0 +1,1 @@
+"""The HTTP layer: routers by resource and problem+json errors. No math lives here."""

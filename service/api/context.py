@@ -1,0 +1,55 @@
+"""What the routers share: settings, store, device, a cache of loaded shapes, counters."""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import threading
+
+from fastapi import Request
+
+from ..opencl import Device
+from ..settings import Settings
+from ..shapes import Shape
+from ..store import Store
+from .problems import not_found
+
+
+class ShapeCache:
+    """Shapes loaded from the store (with their representations), most recent kept."""
+
+    def __init__(self, store: Store, size: int = 256):
+        self.store, self.size = store, size
+        self._items: collections.OrderedDict[str, Shape] = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, sid: str) -> Shape:
+        with self._lock:
+            shape = self._items.get(sid)
+            if shape is not None:
+                self._items.move_to_end(sid)
+                return shape
+        shape = self.store.load_shape(sid)
+        if shape is None:
+            raise not_found("shape", sid)
+        with self._lock:
+            self._items[sid] = shape
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+        return shape
+
+    def forget(self, sid: str) -> None:
+        with self._lock:
+            self._items.pop(sid, None)
+
+
+@dataclasses.dataclass
+class AppContext:
+    settings: Settings
+    store: Store
+    device: Device
+    shapes: ShapeCache
+    counters: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+
+
+def get_context(request: Request) -> AppContext:
+    return request.app.state.ctx

@@ -1,0 +1,34 @@
+"""/distances: the squared distance between two stored shapes, with gradients."""
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends
+
+from .. import engine
+from ..metrics import MetricSpec, check_compatible
+from .context import AppContext, get_context
+from .models import DistanceRequest, DistanceResponse
+
+router = APIRouter(tags=["distances"])
+Ctx = Annotated[AppContext, Depends(get_context)]
+
+
+@router.post("/distances", operation_id="compute_distance", response_model=DistanceResponse)
+def compute_distance(req: DistanceRequest, ctx: Ctx):
+    """d^2 under the metric, from the shapes' stored representations and cached self-terms;
+    only what is missing runs on the device. A plain `def`: FastAPI runs it in its thread
+    pool, so the event loop never waits for the kernels."""
+    spec = MetricSpec.parse(req.metric)
+    source, target = ctx.shapes.get(req.source), ctx.shapes.get(req.target)
+    check_compatible(source, target)
+    key = spec.key()
+    known = (ctx.store.get_self_term(req.source, key), ctx.store.get_self_term(req.target, key))
+    result = engine.squared_distance(source, target, spec, gradient=req.gradient, device=ctx.device,
+                                     self_terms=known)
+    for sid, old, new in zip((req.source, req.target), known, result.self_terms):
+        if new is not old:
+            ctx.store.put_self_term(sid, key, new)
+    ctx.counters["self_terms_computed"] += result.computed_self_terms
+    ctx.counters["distances"] += 1
+    return result.to_dict(source=req.source, target=req.target)

@@ -1,0 +1,64 @@
+"""Upload size limit, enforced before the body is read: from Content-Length when the client
+sends one, else while the body streams in."""
+from __future__ import annotations
+
+import json
+
+MEDIA_TYPE = "application/problem+json"
+
+
+class _TooLarge(Exception):
+    pass
+
+
+class BodyLimit:
+    """Pure ASGI middleware: 413 with a problem+json body for requests over ``max_mb`` MiB."""
+
+    def __init__(self, app, max_mb: float):
+        self.app, self.max_mb = app, max_mb
+        self.max_bytes = int(max_mb * 2**20)
+
+    async def _reject(self, send) -> None:
+        mib = self.max_mb
+        body = json.dumps({"type": "/problems/too-large", "title": "Payload too large", "status": 413,
+                           "detail": f"the request body is larger than the limit of {mib:g} MiB "
+                                     "(CURRENTS_MAX_UPLOAD_MB)"}).encode()
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", MEDIA_TYPE.encode()), (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})
+        await send({"type": "http.response.body", "body": body})
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length":
+                try:
+                    too_big = int(value) > self.max_bytes
+                except ValueError:
+                    too_big = False
+                if too_big:
+                    return await self._reject(send)
+        seen = 0
+        started = False
+
+        async def limited_receive():
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _TooLarge
+            return message
+
+        async def tracking_send(message):
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, limited_receive, tracking_send)
+        except _TooLarge:
+            if not started:
+                await self._reject(send)

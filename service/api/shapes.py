@@ -1,0 +1,103 @@
+"""/shapes: upload (multipart file or JSON arrays), list, get, delete."""
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Query, Request, Response
+from starlette.concurrency import run_in_threadpool
+
+from ..readers import FORMATS, format_from_name, normalise_format, read_json, read_shape
+from .context import AppContext, get_context
+from .models import ShapeArrays, ShapeList, ShapeRecord
+from .problems import Problem, not_found
+
+router = APIRouter(tags=["shapes"])
+Ctx = Annotated[AppContext, Depends(get_context)]
+
+UPLOAD_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {
+                        "file": {"type": "string", "format": "binary",
+                                 "description": f"a shape file: {', '.join(FORMATS)}"},
+                        "format": {"type": "string", "enum": list(FORMATS),
+                                   "description": "overrides the format given by the file name"},
+                        "name": {"type": "string"},
+                    },
+                }
+            },
+            "application/json": {"schema": ShapeArrays.model_json_schema()},
+        },
+    }
+}
+
+
+async def _parse_upload(request: Request):
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype == "application/json":
+        body = await request.body()
+        try:
+            obj = json.loads(body)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise Problem(400, "Invalid JSON", f"the body is not valid JSON: {exc}", code="invalid-json")
+        return lambda: read_json(obj)
+    if ctype == "multipart/form-data":
+        form = await request.form()
+        upload = form.get("file")
+        if upload is None or isinstance(upload, str):
+            raise Problem(422, "Invalid request", "multipart uploads need a 'file' field holding the shape file",
+                          code="invalid-request")
+        fmt = form.get("format") or None
+        name = form.get("name") or upload.filename
+        fmt = normalise_format(fmt) if fmt else format_from_name(upload.filename or "")
+        data = await upload.read()
+        return lambda: read_shape(data, fmt, name)
+    raise Problem(415, "Unsupported media type",
+                  f"send multipart/form-data with a 'file' field, or application/json; got {ctype or 'nothing'!r}",
+                  code="unsupported-media-type")
+
+
+@router.post("/shapes", operation_id="upload_shape", status_code=201, response_model=ShapeRecord,
+             openapi_extra=UPLOAD_BODY, responses={200: {"model": ShapeRecord, "description": "already stored"}})
+async def upload_shape(request: Request, response: Response, ctx: Ctx):
+    """Upload a shape; the id comes from its content, so a re-upload answers 200 with the same id."""
+    parse = await _parse_upload(request)
+    shape = await run_in_threadpool(parse)
+    rec, created = await run_in_threadpool(ctx.store.add_shape, shape)
+    response.status_code = 201 if created else 200
+    response.headers["Location"] = f"/shapes/{rec['id']}"
+    return rec
+
+
+@router.get("/shapes", operation_id="list_shapes", response_model=ShapeList)
+def list_shapes(ctx: Ctx, limit: Annotated[int, Query(ge=1, le=1000)] = 100, cursor: str | None = None):
+    """Stored shapes in upload order, a page at a time."""
+    try:
+        after = int(cursor) if cursor else 0
+    except ValueError:
+        raise Problem(422, "Invalid request", f"cursor {cursor!r} is not one this service gave", code="invalid-cursor")
+    records, nxt = ctx.store.list_records(limit=limit, cursor=after)
+    return {"shapes": records, "next_cursor": None if nxt is None else str(nxt)}
+
+
+@router.get("/shapes/{shape_id}", operation_id="get_shape", response_model=ShapeRecord)
+def get_shape(shape_id: str, ctx: Ctx):
+    rec = ctx.store.get_record(shape_id)
+    if rec is None:
+        raise not_found("shape", shape_id)
+    return rec
+
+
+@router.delete("/shapes/{shape_id}", operation_id="delete_shape", status_code=204)
+def delete_shape(shape_id: str, ctx: Ctx):
+    """Remove the shape and everything cached for it."""
+    if not ctx.store.delete_shape(shape_id):
+        raise not_found("shape", shape_id)
+    ctx.shapes.forget(shape_id)
+    return Response(status_code=204)

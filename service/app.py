@@ -1,0 +1,43 @@
+"""The FastAPI application: ``create_app(settings)``.
+
+The lifespan creates the OpenCL context and queue (programs are built on first use and kept
+for the context's life) and opens the store; both are released at shutdown.
+"""
+from __future__ import annotations
+
+import contextlib
+
+from fastapi import FastAPI
+
+from .api import distances, health, problems, shapes
+from .api.context import AppContext, ShapeCache
+from .api.limits import BodyLimit
+from .opencl import Device
+from .settings import Settings
+from .store import Store
+
+API_VERSION = "0.1.0"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        settings.apply_pocl_environment()
+        device = Device(settings.opencl_platform, settings.opencl_device)
+        store = Store(settings.data_dir)
+        app.state.ctx = AppContext(settings=settings, store=store, device=device, shapes=ShapeCache(store))
+        try:
+            yield
+        finally:
+            store.close()
+            device.release()
+
+    app = FastAPI(title="currents-service", version=API_VERSION, lifespan=lifespan,
+                  description="Kernel shape distances (currents, normal cycles, varifolds) on OpenCL.")
+    problems.install(app)
+    app.add_middleware(BodyLimit, max_mb=settings.max_upload_mb)
+    for module in (shapes, distances, health):
+        app.include_router(module.router)
+    return app

@@ -1,0 +1,202 @@
+"""The embedded store: SQLite (WAL) in the data directory.
+
+Holds each shape's record and geometry, its discrete representations (points and
+attributes of each, so that distances never re-parse or recompute them) and a cache of
+self-terms <S,S> (with their vertex gradient once one was asked for) keyed by shape and
+normalised metric. A shape and everything cached for it are written in one transaction
+and deleted together (foreign keys with ON DELETE CASCADE).
+"""
+from __future__ import annotations
+
+import datetime as dt
+import io
+import sqlite3
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from . import geometry
+from .engine import SelfTerm
+from .shapes import Shape
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS shapes (
+    seq          INTEGER PRIMARY KEY AUTOINCREMENT,
+    id           TEXT NOT NULL UNIQUE,
+    name         TEXT,
+    kind         TEXT NOT NULL,
+    dim          INTEGER NOT NULL,
+    input_dim    INTEGER NOT NULL,
+    n_vertices   INTEGER NOT NULL,
+    n_elements   INTEGER NOT NULL,
+    dropped      INTEGER NOT NULL,
+    created_at   TEXT NOT NULL,
+    vertices     BLOB NOT NULL,
+    elements     BLOB NOT NULL
+);
+CREATE TABLE IF NOT EXISTS representations (
+    shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
+    name         TEXT NOT NULL,
+    points       BLOB NOT NULL,
+    attrs        BLOB NOT NULL,
+    PRIMARY KEY (shape_id, name)
+);
+CREATE TABLE IF NOT EXISTS self_terms (
+    shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
+    metric       TEXT NOT NULL,
+    energy       REAL NOT NULL,
+    gradient     BLOB,
+    PRIMARY KEY (shape_id, metric)
+);
+"""
+
+
+def _blob(a: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _array(b: bytes) -> np.ndarray:
+    return np.load(io.BytesIO(b), allow_pickle=False)
+
+
+def shape_id(shape: Shape) -> str:
+    """Content-derived id: the same geometry uploaded twice gets the same id."""
+    return shape.content_hash()[:32]
+
+
+def record(row: sqlite3.Row) -> dict:
+    """The shape record of api.md."""
+    return {
+        "id": row["id"], "name": row["name"], "kind": row["kind"], "dim": row["dim"],
+        "n_vertices": row["n_vertices"], "n_elements": row["n_elements"],
+        "dropped_elements": row["dropped"], "created_at": row["created_at"],
+    }
+
+
+class Store:
+    """SQLite store; safe to use from several threads (one connection per thread)."""
+
+    def __init__(self, data_dir: Path | str):
+        self.data_dir = Path(data_dir)
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.path = self.data_dir / "currents.sqlite3"
+        self._local = threading.local()
+        self._all: list[sqlite3.Connection] = []
+        self._lock = threading.Lock()
+        with self._conn() as c:
+            c.executescript(SCHEMA)
+
+    def _conn(self) -> sqlite3.Connection:
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            conn = sqlite3.connect(self.path, timeout=30.0, check_same_thread=False)
+            conn.row_factory = sqlite3.Row
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute("PRAGMA foreign_keys=ON")
+            conn.execute("PRAGMA synchronous=NORMAL")
+            self._local.conn = conn
+            with self._lock:
+                self._all.append(conn)
+        return conn
+
+    def close(self) -> None:
+        with self._lock:
+            for conn in self._all:
+                conn.close()
+            self._all.clear()
+        self._local = threading.local()
+
+    # ------------------------------------------------------------ shapes
+
+    def add_shape(self, shape: Shape) -> tuple[dict, bool]:
+        """Store a shape with all its representations; (record, created). Nothing is
+        written unless everything is."""
+        sid = shape_id(shape)
+        existing = self.get_record(sid)
+        if existing is not None:
+            return existing, False
+        reps = {name: geometry.representation(shape, name) for name in geometry.names_for(shape)}
+        now = dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds")
+        conn = self._conn()
+        try:
+            with conn:  # one transaction
+                conn.execute(
+                    "INSERT INTO shapes (id, name, kind, dim, input_dim, n_vertices, n_elements, dropped,"
+                    " created_at, vertices, elements) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+                    (sid, shape.name, shape.kind, shape.dim, shape.input_dim, shape.n_vertices,
+                     shape.n_elements, shape.dropped, now, _blob(shape.vertices), _blob(shape.elements)),
+                )
+                conn.executemany(
+                    "INSERT INTO representations (shape_id, name, points, attrs) VALUES (?,?,?,?)",
+                    [(sid, name, _blob(el.points), _blob(el.attrs)) for name, el in reps.items()],
+                )
+        except sqlite3.IntegrityError:  # the same content raced in from another request
+            return self.get_record(sid), False
+        return self.get_record(sid), True
+
+    def get_record(self, sid: str) -> dict | None:
+        row = self._conn().execute("SELECT * FROM shapes WHERE id = ?", (sid,)).fetchone()
+        return None if row is None else record(row)
+
+    def list_records(self, limit: int = 100, cursor: int = 0, kind: str | None = None,
+                     dim: int | None = None) -> tuple[list[dict], int | None]:
+        """Records in upload order after ``cursor``; (records, next cursor or None)."""
+        sql, args = "SELECT * FROM shapes WHERE seq > ?", [cursor]
+        if kind is not None:
+            sql, args = sql + " AND kind = ?", args + [kind]
+        if dim is not None:
+            sql, args = sql + " AND dim = ?", args + [dim]
+        rows = self._conn().execute(sql + " ORDER BY seq LIMIT ?", (*args, limit + 1)).fetchall()
+        nxt = rows[limit - 1]["seq"] if len(rows) > limit else None
+        return [record(r) for r in rows[:limit]], nxt
+
+    def load_shape(self, sid: str) -> Shape | None:
+        """The shape with its stored representations attached (nothing recomputed)."""
+        conn = self._conn()
+        row = conn.execute("SELECT * FROM shapes WHERE id = ?", (sid,)).fetchone()
+        if row is None:
+            return None
+        shape = Shape(vertices=_array(row["vertices"]), elements=_array(row["elements"]), kind=row["kind"],
+                      input_dim=row["input_dim"], dropped=row["dropped"], name=row["name"])
+        for rep in conn.execute("SELECT name, points, attrs FROM representations WHERE shape_id = ?", (sid,)):
+            geometry.attach(shape, rep["name"], _array(rep["points"]), _array(rep["attrs"]))
+        return shape
+
+    def delete_shape(self, sid: str) -> bool:
+        conn = self._conn()
+        with conn:
+            cur = conn.execute("DELETE FROM shapes WHERE id = ?", (sid,))
+        return cur.rowcount > 0
+
+    # ------------------------------------------------------------ self-terms
+
+    def get_self_term(self, sid: str, metric_key: str) -> SelfTerm | None:
+        row = self._conn().execute(
+            "SELECT energy, gradient FROM self_terms WHERE shape_id = ? AND metric = ?", (sid, metric_key)
+        ).fetchone()
+        if row is None:
+            return None
+        return SelfTerm(row["energy"], None if row["gradient"] is None else _array(row["gradient"]))
+
+    def put_self_term(self, sid: str, metric_key: str, term: SelfTerm) -> None:
+        """Keep a self-term; an entry with a gradient is never replaced by one without."""
+        grad = None if term.gradient is None else _blob(term.gradient)
+        conn = self._conn()
+        try:
+            with conn:
+                conn.execute(
+                    "INSERT INTO self_terms (shape_id, metric, energy, gradient) VALUES (?,?,?,?)"
+                    " ON CONFLICT (shape_id, metric) DO UPDATE SET energy = excluded.energy,"
+                    " gradient = COALESCE(excluded.gradient, self_terms.gradient)",
+                    (sid, metric_key, term.energy, grad),
+                )
+        except sqlite3.IntegrityError:
+            pass  # the shape was deleted meanwhile: nothing to cache
+
+    def count_self_terms(self, sid: str | None = None) -> int:
+        if sid is None:
+            return self._conn().execute("SELECT COUNT(*) FROM self_terms").fetchone()[0]
+        return self._conn().execute("SELECT COUNT(*) FROM self_terms WHERE shape_id = ?", (sid,)).fetchone()[0]
