@@ -176,3 +176,23 @@ def test_value_and_gradient_kernels_give_the_same_bits(device):
         x, f = icosphere(3)
         S = shape(x, f)
         assert engine.self_term(S, spec, device).energy == engine.self_term(S, spec, device, gradient=True).energy
+
+
+def test_threads_sharing_one_device_get_the_same_answers(device):
+    from concurrent.futures import ThreadPoolExecutor
+
+    x, f = icosphere(2)
+    shapes = [shape(deform(x, 0.1, seed=30 + k), f) for k in range(4)]
+    specs = [{"lengthscale": 0.3}, {"metric": "varifold", "lengthscale": 0.5}]
+    jobs = [(i, j, s) for i in range(4) for j in range(4) for s in range(2)]
+
+    def run(job):
+        i, j, s = job
+        r = engine.squared_distance(shapes[i], shapes[j], specs[s], gradient="source", device=device)
+        return r.squared_distance, r.source_gradient
+
+    serial = [run(j) for j in jobs]
+    with ThreadPoolExecutor(6) as pool:
+        parallel = list(pool.map(run, jobs * 2))
+    for (d0, g0), (d1, g1) in zip(serial * 2, parallel):
+        assert d0 == d1 and np.array_equal(g0, g1)
