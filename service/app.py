@@ -9,9 +9,10 @@ import contextlib
 
 from fastapi import FastAPI
 
-from .api import distances, health, problems, shapes
+from .api import distances, health, matrices, problems, shapes
 from .api.context import AppContext, ShapeCache
 from .api.limits import BodyLimit
+from .jobs import JobRunner
 from .opencl import Device
 from .settings import Settings
 from .store import Store
@@ -27,10 +28,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         settings.apply_pocl_environment()
         device = Device(settings.opencl_platform, settings.opencl_device)
         store = Store(settings.data_dir)
-        app.state.ctx = AppContext(settings=settings, store=store, device=device, shapes=ShapeCache(store))
+        cache = ShapeCache(store)
+        jobs = JobRunner(store, device, cache.get, settings.tile_evaluations)
+        app.state.ctx = AppContext(settings=settings, store=store, device=device, shapes=cache, jobs=jobs)
+        jobs.resume_unfinished()
         try:
             yield
         finally:
+            jobs.shutdown()
             store.close()
             device.release()
 
@@ -38,6 +43,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   description="Kernel shape distances (currents, normal cycles, varifolds) on OpenCL.")
     problems.install(app)
     app.add_middleware(BodyLimit, max_mb=settings.max_upload_mb)
-    for module in (shapes, distances, health):
+    for module in (shapes, distances, matrices, health):
         app.include_router(module.router)
     return app

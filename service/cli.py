@@ -56,6 +56,52 @@ def cmd_distance(args) -> int:
     return 0
 
 
+class _ProgressBar:
+    """A progress bar on stderr when it is a terminal; silent otherwise."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        frac = 1.0 if total == 0 else done / total
+        bar = "#" * int(30 * frac)
+        sys.stderr.write(f"\r[{bar:<30}] {100 * frac:5.1f}%  {done}/{total} pairs")
+        if done >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def cmd_matrix(args) -> int:
+    import numpy as np
+
+    from .jobs import compute_matrix
+    from .opencl import default_device
+    from .readers import read_shape
+
+    spec = _spec(args)
+    out = args.output
+    if not (out.endswith(".npy") or out.endswith(".json")):
+        print("currents matrix: -o must name a .npy or a .json file", file=sys.stderr)
+        return 2
+    shapes = []
+    for path in args.files:
+        try:
+            shapes.append(read_shape(path))
+        except ShapeError as exc:
+            raise ShapeError(exc.code, f"{path}: {exc}") from None
+    d2 = compute_matrix(shapes, None, spec, default_device(), progress=_ProgressBar(sys.stderr.isatty()))
+    if out.endswith(".npy"):
+        np.save(out, d2)
+    else:
+        with open(out, "w") as fh:
+            json.dump({"rows": args.files, "columns": args.files, "metric": spec.to_dict(),
+                       "squared_distances": d2.tolist(), "distances": np.sqrt(np.maximum(d2, 0)).tolist()}, fh)
+    print(f"wrote {out}: {len(shapes)} x {len(shapes)} squared distances", file=sys.stderr)
+    return 0
+
+
 def cmd_serve(args) -> int:
     import uvicorn
 
@@ -92,6 +138,12 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--indent", type=int, default=None, help="pretty-print the JSON")
     d.add_argument("-o", "--output", help="write the JSON here instead of stdout")
     d.set_defaults(func=cmd_distance)
+
+    m = sub.add_parser("matrix", help="the squared-distance matrix of shape files, as .npy or .json")
+    m.add_argument("files", nargs="+", help="shape files (one kind and dimension)")
+    _metric_options(m)
+    m.add_argument("-o", "--output", required=True, help="OUT.npy or OUT.json")
+    m.set_defaults(func=cmd_matrix)
 
     s = sub.add_parser("serve", help="run the HTTP service (settings from CURRENTS_* variables)")
     s.add_argument("--host", default=None, help="default: CURRENTS_HOST or 127.0.0.1")

@@ -17,6 +17,7 @@ PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3}
 
 VW = 8  # source elements per work-item, must match kernels/pairsum.h
 SUB = 64  # targets summed in real_t before a flush into double
+LOCAL = 8  # work-group size; launches are padded to a multiple of it with no-op units
 
 
 class NoDeviceError(RuntimeError):
@@ -168,15 +169,77 @@ class Device:
             knl = self._kernels[key] = self._cl.Kernel(prog, "pairsum")
         return knl
 
-    def _plan(self, n_blocks: int, n_tgt: int) -> tuple[int, int]:
-        """Split targets so that the launch has enough work-items for every core."""
-        want = 32 * self.info.compute_units
-        splits = max(1, -(-want // n_blocks))
-        splits = min(splits, max(1, n_tgt // 256))  # keep at least 256 targets per item
-        chunk = -(-n_tgt // splits)
-        chunk = -(-chunk // SUB) * SUB
-        splits = -(-n_tgt // chunk)
-        return splits, chunk
+    def pack(self, sets: list[np.ndarray], kernel: PairKernel, origin: np.ndarray | None = None) -> "Packed":
+        """Upload element sets (each (fields, n) float64) side by side into one device buffer.
+
+        Coordinates are shifted by a common origin (the centre of all the points' bounding
+        box unless given) in float64 before the cast, so that float32 differences stay exact
+        for shapes far from the origin (scanner coordinates).
+        """
+        fields = kernel.pdim + kernel.adim
+        for a in sets:
+            if a.shape[0] != fields:
+                raise ValueError(f"element arrays must have {fields} rows, got {a.shape}")
+        counts = np.array([a.shape[1] for a in sets], np.int64)
+        padded = -(-counts // VW) * VW
+        offsets = np.concatenate([[0], np.cumsum(padded)[:-1]]).astype(np.int64)
+        stride = int(padded.sum()) or VW
+        if stride >= 2**31:
+            raise ValueError("too many elements for one launch (2^31)")
+        if origin is None:
+            lo = np.min([a[: kernel.pdim].min(axis=1) for a in sets if a.shape[1]], axis=0)
+            hi = np.max([a[: kernel.pdim].max(axis=1) for a in sets if a.shape[1]], axis=0)
+            origin = 0.5 * (lo + hi)
+        host = np.zeros((fields, stride), kernel.dtype)  # padding: zero attributes contribute 0
+        for a, off in zip(sets, offsets):
+            block = np.array(a, np.float64)
+            block[: kernel.pdim] -= origin[:, None]
+            host[:, off : off + a.shape[1]] = block
+        mf = self._cl.mem_flags
+        buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=host)
+        return Packed(buf, stride, offsets, counts, origin, kernel.dtype)
+
+    def _launch_size(self) -> int:
+        """Units wanted in a launch for every core to stay busy to the end."""
+        return 64 * self.info.compute_units
+
+    def run_units(self, kernel: PairKernel, packed: "Packed", units: np.ndarray, with_grad: bool = False):
+        """One launch over a work list; (values (n,), grads (n, fields, VW) or None)."""
+        cl = self._cl
+        n = len(units)
+        if n == 0:
+            return np.zeros(0), (np.zeros((0, kernel.pdim + kernel.adim, VW)) if with_grad else None)
+        n_launch = -(-n // LOCAL) * LOCAL
+        work = np.zeros((n_launch, 4), np.int32)  # trailing no-op units: begin = end = 0
+        work[:n] = units
+        value_h = np.empty(n_launch, np.float64)
+        grad_h = np.empty((n_launch, kernel.pdim + kernel.adim, VW), np.float64) if with_grad else None
+        mf = cl.mem_flags
+        with self.lock:
+            knl = self._kernel(kernel, with_grad)
+            units_b = cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=work)
+            coef_b = cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                               hostbuf=np.asarray(kernel.coefs, kernel.dtype))
+            value_b = cl.Buffer(self.context, mf.WRITE_ONLY, value_h.nbytes)
+            args = [np.int32(packed.stride), packed.buffer, units_b, coef_b, kernel.dtype(kernel.param), value_b]
+            if with_grad:
+                grad_b = cl.Buffer(self.context, mf.WRITE_ONLY, grad_h.nbytes)
+                args.append(grad_b)
+            knl(self.queue, (n_launch,), (LOCAL,), *args)
+            self.launches += 1
+            cl.enqueue_copy(self.queue, value_h, value_b)
+            if with_grad:
+                cl.enqueue_copy(self.queue, grad_h, grad_b)
+            self.queue.finish()
+        return value_h[:n], (grad_h[:n] if with_grad else None)
+
+    def cross_terms(self, kernel: PairKernel, packed: "Packed", pairs: np.ndarray) -> np.ndarray:
+        """E(S_a, S_b) for every row (a, b) of ``pairs`` (k, 2), indices into the packed
+        sets, in as few launches as the work list allows (one for a typical tile)."""
+        pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+        units, owner = plan_units(packed, pairs, self._launch_size())
+        values, _ = self.run_units(kernel, packed, units)
+        return np.bincount(owner, weights=values, minlength=len(pairs))
 
     def pairsum(self, kernel: PairKernel, src: np.ndarray, tgt: np.ndarray, with_grad: bool = False):
         """E = sum_ij k(p_i, q_j) pair(a_i, b_j) and, optionally, dE/d(fields of source i).
@@ -186,65 +249,75 @@ class Device:
         src : (pdim + adim, n) float
             Source elements: point coordinates, then attributes, one column per element.
         tgt : (pdim + adim, m) float
-            Target elements, same layout.
+            Target elements, same layout (may be the same array as ``src``).
 
         Returns
         -------
         value : float
         grad : (n, pdim + adim) float64 or None
         """
-        cl = self._cl
         fields = kernel.pdim + kernel.adim
-        if src.shape[0] != fields or tgt.shape[0] != fields:
-            raise ValueError(f"element arrays must have {fields} rows, got {src.shape} and {tgt.shape}")
         n, m = src.shape[1], tgt.shape[1]
         if n == 0 or m == 0:
             return 0.0, (np.zeros((n, fields)) if with_grad else None)
-
-        # a common origin for both point sets keeps float32 differences exact for shapes
-        # far from the origin (scanner coordinates)
-        pts = np.concatenate([src[: kernel.pdim], tgt[: kernel.pdim]], axis=1)
-        origin = 0.5 * (pts.min(axis=1) + pts.max(axis=1))
-        dtype = kernel.dtype
-        n_pad = -(-n // VW) * VW
-        src_c = np.array(src, dtype=np.float64)
-        src_c[: kernel.pdim] -= origin[:, None]
-        src_h = np.zeros((fields, n_pad), dtype)  # padding: zero attributes contribute 0
-        src_h[:, :n] = src_c
-        tgt_h = np.array(tgt, dtype=np.float64)
-        tgt_h[: kernel.pdim] -= origin[:, None]
-        tgt_h = np.ascontiguousarray(tgt_h, dtype=dtype)
-
-        n_blocks = n_pad // VW
-        splits, chunk = self._plan(n_blocks, m)
-        value_h = np.empty((splits, n_blocks), np.float64)
-        grad_h = np.empty((splits, fields, n_pad), np.float64) if with_grad else None
-        coefs = np.asarray(kernel.coefs, dtype)
-
-        mf = cl.mem_flags
-        with self.lock:
-            knl = self._kernel(kernel, with_grad)
-            ctx = self.context
-            src_b = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=src_h)
-            tgt_b = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=tgt_h)
-            coef_b = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=coefs)
-            value_b = cl.Buffer(ctx, mf.WRITE_ONLY, value_h.nbytes)
-            args = [np.int32(n_pad), src_b, np.int32(m), np.int32(m), tgt_b, np.int32(chunk),
-                    coef_b, dtype(kernel.param), value_b]
-            if with_grad:
-                grad_b = cl.Buffer(ctx, mf.WRITE_ONLY, grad_h.nbytes)
-                args.append(grad_b)
-            knl(self.queue, (n_blocks, splits), None, *args)
-            self.launches += 1
-            cl.enqueue_copy(self.queue, value_h, value_b)
-            if with_grad:
-                cl.enqueue_copy(self.queue, grad_h, grad_b)
-            self.queue.finish()
-
-        value = float(value_h.sum())
+        same = src is tgt
+        packed = self.pack([src] if same else [src, tgt], kernel)
+        units, _ = plan_units(packed, np.array([[0, 0 if same else 1]]), self._launch_size())
+        values, grads = self.run_units(kernel, packed, units, with_grad)
+        value = float(values.sum())
         if not with_grad:
             return value, None
-        return value, grad_h.sum(axis=0)[:, :n].T.copy()
+        # units run block-major: `splits` consecutive units per source block
+        n_blocks = packed.blocks(0)
+        g = grads.reshape(n_blocks, -1, fields, VW).sum(axis=1)  # (blocks, fields, VW)
+        return value, g.transpose(0, 2, 1).reshape(n_blocks * VW, fields)[:n].copy()
+
+
+@dataclasses.dataclass
+class Packed:
+    """Element sets resident on the device: set k occupies columns offsets[k] .. + counts[k]."""
+
+    buffer: object
+    stride: int
+    offsets: np.ndarray
+    counts: np.ndarray
+    origin: np.ndarray
+    dtype: type
+
+    def blocks(self, k: int) -> int:
+        return int(-(-self.counts[k] // VW))
+
+
+def plan_units(packed: Packed, pairs: np.ndarray, want: int) -> tuple[np.ndarray, np.ndarray]:
+    """Work list for ``pairs`` (k, 2) of packed sets: (units (N, 4) int32, owner (N,) pair).
+
+    Each pair gives one unit per source block and target range. Targets are split only when
+    the pairs' source blocks alone would leave cores idle (fewer than ``want`` units), and
+    never below 256 targets per unit, so small shapes in large batches stay one unit per
+    block and one large pair is spread over every core.
+    """
+    src, tgt = pairs[:, 0], pairs[:, 1]
+    n_blocks = -(-packed.counts[src] // VW)
+    n_tgt = packed.counts[tgt]
+    total = int(n_blocks.sum())
+    splits = np.maximum(1, -(-want // max(total, 1)))
+    splits = np.minimum(splits, np.maximum(1, n_tgt // 256))
+    chunk = -(-n_tgt // splits)
+    chunk = -(-chunk // SUB) * SUB
+    splits = -(-n_tgt // np.maximum(chunk, 1))
+    per_pair = n_blocks * splits
+    owner = np.repeat(np.arange(len(pairs)), per_pair)
+    local = np.arange(per_pair.sum()) - np.repeat(np.cumsum(per_pair) - per_pair, per_pair)
+    sp = splits[owner]
+    block = local // sp
+    split = local % sp
+    begin = packed.offsets[tgt][owner] + split * chunk[owner]
+    end = np.minimum(begin + chunk[owner], packed.offsets[tgt][owner] + n_tgt[owner])
+    units = np.zeros((len(owner), 4), np.int32)
+    units[:, 0] = packed.offsets[src][owner] // VW + block
+    units[:, 1] = begin
+    units[:, 2] = end
+    return units, owner
 
 
 _default: Device | None = None

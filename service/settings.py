@@ -23,6 +23,9 @@ class Settings(BaseSettings):
     pocl_threads: int | None = Field(
         None, ge=1, description="worker threads of PoCL's CPU device (default: all cores)"
     )
+    tile_evaluations: int = Field(
+        200_000_000, ge=1000, description="kernel evaluations per matrix tile (a tile is one launch)"
+    )
     max_upload_mb: float = Field(64.0, gt=0, description="largest accepted upload, MiB")
 
     def apply_pocl_environment(self) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import datetime as dt
 import io
+import json
 import sqlite3
 import threading
 from pathlib import Path
@@ -42,6 +43,26 @@ CREATE TABLE IF NOT EXISTS representations (
     attrs        BLOB NOT NULL,
     PRIMARY KEY (shape_id, name)
 );
+CREATE TABLE IF NOT EXISTS jobs (
+    id               TEXT PRIMARY KEY,
+    status           TEXT NOT NULL,
+    metric_key       TEXT NOT NULL,
+    rows             TEXT NOT NULL,
+    columns          TEXT,
+    total_pairs      INTEGER NOT NULL,
+    done_pairs       INTEGER NOT NULL DEFAULT 0,
+    tile_evaluations INTEGER NOT NULL,
+    error            TEXT,
+    created_at       TEXT NOT NULL,
+    updated_at       TEXT NOT NULL,
+    result           BLOB
+);
+CREATE TABLE IF NOT EXISTS tiles (
+    job_id       TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
+    tile         INTEGER NOT NULL,
+    cross_terms  BLOB NOT NULL,
+    PRIMARY KEY (job_id, tile)
+);
 CREATE TABLE IF NOT EXISTS self_terms (
     shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
     metric       TEXT NOT NULL,
@@ -60,6 +81,10 @@ def _blob(a: np.ndarray) -> bytes:
 
 def _array(b: bytes) -> np.ndarray:
     return np.load(io.BytesIO(b), allow_pickle=False)
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds")
 
 
 def shape_id(shape: Shape) -> str:
@@ -119,7 +144,7 @@ class Store:
         if existing is not None:
             return existing, False
         reps = {name: geometry.representation(shape, name) for name in geometry.names_for(shape)}
-        now = dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds")
+        now = _now()
         conn = self._conn()
         try:
             with conn:  # one transaction
@@ -200,3 +225,91 @@ class Store:
         if sid is None:
             return self._conn().execute("SELECT COUNT(*) FROM self_terms").fetchone()[0]
         return self._conn().execute("SELECT COUNT(*) FROM self_terms WHERE shape_id = ?", (sid,)).fetchone()[0]
+
+    # ------------------------------------------------------------ jobs
+
+    def create_job(self, job_id: str, metric_key: str, rows: list[str], columns: list[str] | None,
+                   total_pairs: int, tile_evaluations: int) -> None:
+        now = _now()
+        conn = self._conn()
+        with conn:
+            conn.execute(
+                "INSERT INTO jobs (id, status, metric_key, rows, columns, total_pairs, tile_evaluations,"
+                " created_at, updated_at) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?)",
+                (job_id, metric_key, json.dumps(rows), None if columns is None else json.dumps(columns),
+                 total_pairs, tile_evaluations, now, now),
+            )
+
+    def get_job(self, job_id: str) -> dict | None:
+        row = self._conn().execute(
+            "SELECT id, status, metric_key, rows, columns, total_pairs, done_pairs, tile_evaluations, error,"
+            " created_at, updated_at, result IS NOT NULL AS has_result FROM jobs WHERE id = ?", (job_id,)
+        ).fetchone()
+        if row is None:
+            return None
+        job = dict(row)
+        job["rows"] = json.loads(job["rows"])
+        job["columns"] = None if job["columns"] is None else json.loads(job["columns"])
+        return job
+
+    def set_job_status(self, job_id: str, status: str) -> None:
+        conn = self._conn()
+        with conn:
+            conn.execute("UPDATE jobs SET status = ?, updated_at = ? WHERE id = ? AND status IN ('queued', 'running')",
+                         (status, _now(), job_id))
+
+    def cancel_job(self, job_id: str) -> bool:
+        """queued/running -> cancelled; False when the job had already ended."""
+        conn = self._conn()
+        with conn:
+            cur = conn.execute("UPDATE jobs SET status = 'cancelled', updated_at = ? WHERE id = ?"
+                               " AND status IN ('queued', 'running')", (_now(), job_id))
+        return cur.rowcount > 0
+
+    def finish_job(self, job_id: str, status: str, error: str | None = None) -> None:
+        conn = self._conn()
+        with conn:
+            conn.execute("UPDATE jobs SET status = ?, error = ?, updated_at = ? WHERE id = ?"
+                         " AND status IN ('queued', 'running')", (status, error, _now(), job_id))
+
+    def put_tile(self, job_id: str, tile: int, cross_terms: np.ndarray, n_pairs: int) -> None:
+        """Keep a finished tile and count its pairs done, in one transaction."""
+        conn = self._conn()
+        with conn:
+            cur = conn.execute("INSERT OR IGNORE INTO tiles (job_id, tile, cross_terms) VALUES (?, ?, ?)",
+                               (job_id, tile, _blob(cross_terms)))
+            if cur.rowcount:
+                conn.execute("UPDATE jobs SET done_pairs = done_pairs + ?, updated_at = ? WHERE id = ?",
+                             (n_pairs, _now(), job_id))
+
+    def job_tiles(self, job_id: str) -> dict[int, np.ndarray]:
+        rows = self._conn().execute("SELECT tile, cross_terms FROM tiles WHERE job_id = ?", (job_id,))
+        return {r["tile"]: _array(r["cross_terms"]) for r in rows}
+
+    def put_result(self, job_id: str, squared_distances: np.ndarray) -> None:
+        """Keep the matrix, mark the job succeeded and drop its tiles, in one transaction."""
+        conn = self._conn()
+        with conn:
+            cur = conn.execute(
+                "UPDATE jobs SET result = ?, status = 'succeeded', done_pairs = total_pairs, updated_at = ?"
+                " WHERE id = ? AND status IN ('queued', 'running')", (_blob(squared_distances), _now(), job_id))
+            if cur.rowcount:
+                conn.execute("DELETE FROM tiles WHERE job_id = ?", (job_id,))
+
+    def job_result(self, job_id: str) -> np.ndarray | None:
+        row = self._conn().execute("SELECT result FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None or row["result"] is None else _array(row["result"])
+
+    def unfinished_jobs(self) -> list[str]:
+        rows = self._conn().execute(
+            "SELECT id FROM jobs WHERE status IN ('queued', 'running') ORDER BY created_at").fetchall()
+        return [r["id"] for r in rows]
+
+    def shape_ids(self, kind: str | None = None, dim: int | None = None) -> list[str]:
+        sql, args = "SELECT id FROM shapes", []
+        if kind is not None:
+            sql, args = sql + " WHERE kind = ? AND dim = ?", [kind, dim]
+        return [r["id"] for r in self._conn().execute(sql + " ORDER BY seq", args)]
+
+    def kinds(self) -> list[tuple[str, int]]:
+        return [(r["kind"], r["dim"]) for r in self._conn().execute("SELECT DISTINCT kind, dim FROM shapes")]

@@ -310,4 +310,5 @@ def test_openapi_json_is_up_to_date():
     committed = json.loads((Path(__file__).resolve().parents[1] / "openapi.json").read_text())
     assert committed == create_app().openapi()
     ops = [op["operationId"] for path in committed["paths"].values() for op in path.values()]
-    assert sorted(ops) == ["compute_distance", "delete_shape", "get_shape", "health", "list_shapes", "upload_shape"]
+    assert sorted(ops) == ["cancel_job", "compute_distance", "create_matrix_job", "delete_shape", "get_job",
+                           "get_job_result", "get_shape", "health", "list_shapes", "upload_shape"]

@@ -60,3 +60,22 @@ def test_errors_name_the_file_and_the_problem(tmp_path):
     out = run("distance", good, good, "--lengthscale", "1", "--metric", "currents", "--orientation", "oriented")
     assert out.returncode == 2
     assert out.stderr.strip() == "currents distance: orientation applies to metric 'varifold' only"
+
+
+def test_matrix_command_writes_npy_and_json(tmp_path, device):
+    x, e = ellipse(30)
+    paths = [write_vtk(tmp_path / f"c{k}.vtk", deform(x, 0.2, seed=k), e.tolist()) for k in range(4)]
+    out = run("matrix", *paths, "--lengthscale", "0.3", "-o", tmp_path / "m.npy")
+    assert out.returncode == 0, out.stderr
+    d2 = np.load(tmp_path / "m.npy")
+    assert d2.shape == (4, 4) and np.all(np.diag(d2) == 0) and np.array_equal(d2, d2.T)
+    want = engine.squared_distance(shape(deform(x, 0.2, seed=0), e), shape(deform(x, 0.2, seed=3), e),
+                                   {"lengthscale": 0.3}, gradient="none", device=device)
+    assert abs(d2[0, 3] - want.squared_distance) <= 1e-5 * sum(want.self_energies)
+    out = run("matrix", *paths, "--lengthscale", "0.3", "--metric", "normal_cycles", "-o", tmp_path / "m.json")
+    assert out.returncode == 0, out.stderr
+    body = json.loads((tmp_path / "m.json").read_text())
+    assert body["rows"] == [str(p) for p in paths] and np.shape(body["squared_distances"]) == (4, 4)
+    assert body["metric"]["metric"] == "normal_cycles"
+    bad = run("matrix", paths[0], "--lengthscale", "0.3", "-o", tmp_path / "m.csv")
+    assert bad.returncode == 2 and "-o must name a .npy or a .json file" in bad.stderr

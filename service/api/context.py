@@ -7,6 +7,7 @@ import threading
 
 from fastapi import Request
 
+from ..jobs import JobRunner
 from ..opencl import Device
 from ..settings import Settings
 from ..shapes import Shape
@@ -48,6 +49,7 @@ class AppContext:
     store: Store
     device: Device
     shapes: ShapeCache
+    jobs: "JobRunner"
     counters: collections.Counter = dataclasses.field(default_factory=collections.Counter)
 
 

@@ -1,0 +1,294 @@
+"""Distance matrices: planning tiles of shape pairs, computing them on the device, and the
+job runner that persists their progress.
+
+A matrix over shapes S_1..S_n (or rows x columns) needs the self-terms <S_i,S_i> and the
+cross terms <S_i,S_j> of the pairs: for a square matrix only i < j (it is symmetric with a
+zero diagonal). Pairs are grouped into tiles of about ``tile_evaluations`` kernel
+evaluations; a tile is one kernel launch over all its pairs (``Device.cross_terms``), with
+every shape's elements uploaded once per job.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import queue
+import threading
+import time
+import uuid
+from typing import Callable
+
+import numpy as np
+
+from . import engine
+from .metrics import MetricSpec, check_compatible, plan
+from .opencl import Device
+from .shapes import Shape
+
+log = logging.getLogger(__name__)
+
+DEFAULT_TILE_EVALUATIONS = 200_000_000  # about 0.1-0.3 s of kernel time on two cores
+
+
+@dataclasses.dataclass(frozen=True)
+class MatrixLayout:
+    """Which shapes a matrix is over, as indices into one combined list of unique shapes.
+
+    rows, cols : (r,), (c,) int indices into the combined list; cols is rows for a square
+    matrix (``square`` True).
+    """
+
+    rows: np.ndarray
+    cols: np.ndarray
+    square: bool
+
+    @classmethod
+    def build(cls, row_ids: list[str], col_ids: list[str] | None) -> tuple["MatrixLayout", list[str]]:
+        """(layout, combined ids): the rows first, then the columns not among them."""
+        combined = list(row_ids)
+        if col_ids is None:
+            idx = np.arange(len(row_ids))
+            return cls(idx, idx, True), combined
+        where = {sid: k for k, sid in enumerate(combined)}
+        for sid in col_ids:
+            if sid not in where:
+                where[sid] = len(combined)
+                combined.append(sid)
+        return cls(np.arange(len(row_ids)), np.array([where[s] for s in col_ids], np.int64), False), combined
+
+    def pairs(self) -> np.ndarray:
+        """(k, 2) combined indices of the cross terms needed, in a fixed order."""
+        if self.square:
+            i, j = np.triu_indices(len(self.rows), k=1)
+            return np.stack([self.rows[i], self.cols[j]], 1)
+        i, j = np.meshgrid(self.rows, self.cols, indexing="ij")
+        p = np.stack([i.ravel(), j.ravel()], 1)
+        return p[p[:, 0] != p[:, 1]]  # the same shape on both sides: d^2 = 0, no work
+
+    def total_pairs(self) -> int:
+        r = len(self.rows)
+        return r * (r - 1) // 2 if self.square else r * len(self.cols)
+
+
+def plan_tiles(pairs: np.ndarray, sizes: np.ndarray, budget: int) -> list[np.ndarray]:
+    """Split ``pairs`` (k, 2) into consecutive tiles of about ``budget`` evaluations.
+
+    Deterministic in (pairs, sizes, budget): a resumed job finds the same tiles.
+    """
+    if len(pairs) == 0:
+        return []
+    cost = sizes[pairs[:, 0]] * sizes[pairs[:, 1]]
+    tile_of = np.floor_divide(np.cumsum(cost) - cost, max(int(budget), 1))
+    cuts = np.flatnonzero(np.diff(tile_of)) + 1
+    return np.split(pairs, cuts)
+
+
+class MatrixComputation:
+    """The device side of one matrix: elements packed once, self-terms, tiles.
+
+    shapes : the combined list of unique shapes (MatrixLayout.build's ids, loaded)
+    """
+
+    def __init__(self, shapes: list[Shape], layout: MatrixLayout, spec: MetricSpec, device: Device,
+                 tile_evaluations: int = DEFAULT_TILE_EVALUATIONS):
+        if not shapes:
+            raise ValueError("a matrix needs at least one shape")
+        for s in shapes[1:]:
+            check_compatible(shapes[0], s)
+        self.shapes, self.layout, self.spec, self.device = shapes, layout, spec, device
+        plans = [plan(spec, s) for s in shapes]
+        self.kernel, self.scale = plans[0].kernel, plans[0].scale
+        self.sizes = np.array([p.elements.points.shape[0] for p in plans], np.int64)
+        self._fields = [p.elements.fields for p in plans]
+        self._packed = None
+        self.pairs = layout.pairs()
+        self.tiles = plan_tiles(self.pairs, self.sizes, tile_evaluations)
+
+    @property
+    def packed(self):
+        if self._packed is None:  # uploaded on first use, once for the whole job
+            self._packed = self.device.pack(self._fields, self.kernel)
+        return self._packed
+
+    def self_terms(self, known: list[engine.SelfTerm | None]) -> list[engine.SelfTerm]:
+        """<S_i, S_i> for every shape: the known ones kept, the rest in one batched launch.
+
+        The batched values equal ``engine.self_term``'s only to rounding (another work list),
+        so cached values are preferred whenever they exist.
+        """
+        missing = [k for k, t in enumerate(known) if t is None]
+        out = list(known)
+        if missing:
+            idx = np.array(missing)
+            values = self.device.cross_terms(self.kernel, self.packed, np.stack([idx, idx], 1))
+            for k, v in zip(missing, values):
+                out[k] = engine.SelfTerm(self.scale * float(v))
+        return out
+
+    def run_tile(self, t: int) -> np.ndarray:
+        """Cross terms <S_a, S_b> of tile t's pairs, (k,) float64."""
+        return self.scale * self.device.cross_terms(self.kernel, self.packed, self.tiles[t])
+
+    def assemble(self, energies: np.ndarray, tile_values: dict[int, np.ndarray]) -> np.ndarray:
+        """The (r, c) squared distances from self-energies and every tile's cross terms."""
+        n = len(energies)
+        cross = np.zeros((n, n))
+        for t, pairs in enumerate(self.tiles):
+            cross[pairs[:, 0], pairs[:, 1]] = tile_values[t]
+        r, c = self.layout.rows, self.layout.cols
+        d2 = energies[r][:, None] + energies[c][None, :] - 2.0 * cross[np.ix_(r, c)]
+        if self.layout.square:
+            upper = np.triu(d2, 1)
+            d2 = upper + upper.T
+        else:
+            d2[r[:, None] == c[None, :]] = 0.0
+        return d2
+
+
+def compute_matrix(shapes: list[Shape], columns: list[Shape] | None, metric, device: Device,
+                   progress: Callable[[int, int], None] | None = None,
+                   tile_evaluations: int = DEFAULT_TILE_EVALUATIONS) -> np.ndarray:
+    """Squared distances between ``shapes`` (square) or ``shapes`` x ``columns``, in-process.
+
+    ``progress(done_pairs, total_pairs)`` is called after every tile.
+    """
+    spec = MetricSpec.parse(metric)
+    ids = [str(k) for k in range(len(shapes))]
+    col_ids = None
+    all_shapes = list(shapes)
+    if columns is not None:
+        col_ids = [str(len(shapes) + k) for k in range(len(columns))]
+        all_shapes += list(columns)
+    layout, combined = MatrixLayout.build(ids, col_ids)
+    comp = MatrixComputation([all_shapes[int(i)] for i in combined], layout, spec, device, tile_evaluations)
+    energies = np.array([t.energy for t in comp.self_terms([None] * len(combined))])
+    values, done = {}, 0
+    for t in range(len(comp.tiles)):
+        values[t] = comp.run_tile(t)
+        done += len(comp.tiles[t])
+        if progress:
+            progress(done, layout.total_pairs())
+    return comp.assemble(energies, values)
+
+
+# ------------------------------------------------------------------ the job runner
+
+
+class JobCancelled(Exception):
+    pass
+
+
+class JobRunner:
+    """Runs matrix jobs one at a time on a background thread, persisting every tile.
+
+    ``load_shape(id) -> Shape`` gives stored shapes; the store keeps jobs, tiles, results.
+    A job interrupted by a shutdown stays ``running`` in the store and is resumed from its
+    finished tiles by the next runner (``resume_unfinished``).
+    """
+
+    def __init__(self, store, device: Device, load_shape: Callable[[str], Shape],
+                 tile_evaluations: int = DEFAULT_TILE_EVALUATIONS):
+        self.store, self.device, self.load_shape = store, device, load_shape
+        self.tile_evaluations = tile_evaluations
+        self._queue: queue.Queue[str | None] = queue.Queue()
+        self._cancelled: set[str] = set()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="currents-jobs", daemon=True)
+        self._thread.start()
+
+    # -------------------------------------------------------------- API side
+
+    def submit(self, row_ids: list[str], col_ids: list[str] | None, spec: MetricSpec) -> str:
+        layout, _ = MatrixLayout.build(row_ids, col_ids)
+        job_id = uuid.uuid4().hex
+        self.store.create_job(job_id, spec.key(), row_ids, col_ids, layout.total_pairs(), self.tile_evaluations)
+        self._queue.put(job_id)
+        return job_id
+
+    def cancel(self, job_id: str) -> bool:
+        """Mark a queued or running job cancelled; False if it had already finished."""
+        if not self.store.cancel_job(job_id):
+            return False
+        self._cancelled.add(job_id)
+        return True
+
+    def resume_unfinished(self) -> list[str]:
+        ids = self.store.unfinished_jobs()
+        for job_id in ids:
+            self._queue.put(job_id)
+        return ids
+
+    def shutdown(self, timeout: float = 30.0) -> None:
+        """Stop after the current tile; an unfinished job stays resumable."""
+        self._stop.set()
+        self._queue.put(None)
+        self._thread.join(timeout)
+
+    # -------------------------------------------------------------- worker side
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            job_id = self._queue.get()
+            if job_id is None or self._stop.is_set():
+                break
+            try:
+                self._run(job_id)
+            except JobCancelled:
+                log.info("job %s cancelled", job_id)
+            except Exception as exc:  # a job must end failed with a reason, never hang running
+                log.exception("job %s failed", job_id)
+                self.store.finish_job(job_id, "failed", error=f"{type(exc).__name__}: {exc}")
+
+    def _check(self, job_id: str) -> None:
+        if job_id in self._cancelled:
+            raise JobCancelled
+        if self._stop.is_set():
+            raise _Interrupted
+
+    def _run(self, job_id: str) -> None:
+        job = self.store.get_job(job_id)
+        if job is None or job["status"] not in ("queued", "running"):
+            return
+        self.store.set_job_status(job_id, "running")
+        spec = MetricSpec.parse(json.loads(job["metric_key"]))
+        layout, combined = MatrixLayout.build(job["rows"], job["columns"])
+        shapes = []
+        for sid in combined:
+            try:
+                shapes.append(self.load_shape(sid))
+            except Exception:
+                raise RuntimeError(f"shape {sid} is no longer stored") from None
+        comp = MatrixComputation(shapes, layout, spec, self.device, job["tile_evaluations"])
+        key = spec.key()
+        known = [self.store.get_self_term(sid, key) for sid in combined]
+        terms = comp.self_terms(known)
+        for sid, old, new in zip(combined, known, terms):
+            if old is None:
+                self.store.put_self_term(sid, key, new)
+        energies = np.array([t.energy for t in terms])
+        values = self.store.job_tiles(job_id)
+        try:
+            for t in range(len(comp.tiles)):
+                if t in values:
+                    continue
+                self._check(job_id)
+                values[t] = comp.run_tile(t)
+                self.store.put_tile(job_id, t, values[t], len(comp.tiles[t]))
+        except _Interrupted:
+            return  # left running in the store: the next runner resumes it
+        self._check(job_id)
+        self.store.put_result(job_id, comp.assemble(energies, values))
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def wait_for(store, job_id: str, timeout: float = 60.0, poll: float = 0.05) -> dict:
+    """Poll a job until it leaves queued/running (for tests and scripts)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        job = store.get_job(job_id)
+        if job["status"] not in ("queued", "running") or time.monotonic() > deadline:
+            return job
+        time.sleep(poll)

@@ -1,0 +1,184 @@
+"""Distance-matrix jobs: results, progress, cancel, restart-resume, bad requests."""
+import io
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+import reference as ref
+from factories import deform, ellipse, helix, icosphere, shape
+from service import engine, jobs
+from service.app import create_app
+from service.settings import Settings
+from test_api import assert_problem, upload_arrays
+
+
+def make_client(path, **settings):
+    return TestClient(create_app(Settings(data_dir=path, **settings)))
+
+
+def wait(client, job_id, statuses=("succeeded", "failed", "cancelled"), timeout=60):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = client.get(f"/jobs/{job_id}").json()
+        if job["status"] in statuses:
+            return job
+        time.sleep(0.02)
+    raise AssertionError(f"job still {job['status']} after {timeout} s")
+
+
+def curves(n=8, points=40):
+    x, e = ellipse(points)
+    return [(deform(x, 0.25, seed=40 + k), e) for k in range(n)]
+
+
+def test_matrix_equals_pairwise_distances_and_the_reference(tmp_path):
+    spec = {"lengthscale": 0.3, "metric": "varifold"}
+    with make_client(tmp_path) as c:
+        ids = [upload_arrays(c, x, e)["id"] for x, e in curves(6)]
+        r = c.post("/matrices", json={"shapes": ids, "metric": spec})
+        assert r.status_code == 202
+        body = r.json()
+        assert body["status"] == "queued" and r.headers["location"] == f"/jobs/{body['job_id']}"
+        assert body["links"] == {"self": f"/jobs/{body['job_id']}", "result": f"/jobs/{body['job_id']}/result"}
+        job = wait(c, body["job_id"])
+        assert job["status"] == "succeeded" and job["progress"] == {"done_pairs": 15, "total_pairs": 15, "fraction": 1.0}
+        res = c.get(f"/jobs/{body['job_id']}/result").json()
+        assert res["rows"] == ids and res["columns"] == ids and res["metric"]["metric"] == "varifold"
+        d2 = np.array(res["squared_distances"])
+        assert np.array_equal(d2, d2.T) and np.all(np.diag(d2) == 0)
+        np.testing.assert_allclose(np.array(res["distances"]), np.sqrt(np.maximum(d2, 0)))
+        raw = c.get(f"/jobs/{body['job_id']}/result", params={"format": "npy"})
+        assert raw.headers["content-type"] == "application/octet-stream"
+        assert np.array_equal(np.load(io.BytesIO(raw.content)), d2)
+        shapes_ = curves(6)
+        for i in range(6):
+            for j in range(6):
+                if i == j:
+                    continue
+                pair = c.post("/distances", json={"source": ids[i], "target": ids[j], "metric": spec,
+                                                  "gradient": "none"}).json()
+                want, scale = ref.squared_distance(dict(spec, precision="double"), shapes_[i], shapes_[j])
+                assert abs(d2[i, j] - want) <= 1e-5 * scale
+                assert abs(d2[i, j] - pair["squared_distance"]) <= 1e-5 * scale
+
+
+def test_rectangular_matrix(tmp_path, device):
+    cs = curves(5)
+    with make_client(tmp_path) as c:
+        ids = [upload_arrays(c, x, e)["id"] for x, e in cs]
+        rows, cols = ids[:2], ids[1:]
+        job = c.post("/matrices", json={"shapes": rows, "columns": cols, "metric": {"lengthscale": 0.3}}).json()
+        assert wait(c, job["job_id"])["progress"]["total_pairs"] == 8
+        res = c.get(f"/jobs/{job['job_id']}/result").json()
+    d2 = np.array(res["squared_distances"])
+    assert d2.shape == (2, 4) and res["columns"] == cols
+    assert d2[1, 0] == 0  # the same shape on both sides
+    for i in range(2):
+        for j in range(4):
+            want = engine.squared_distance(shape(*cs[i]), shape(*cs[j + 1]), {"lengthscale": 0.3},
+                                           gradient="none", device=device)
+            assert abs(d2[i, j] - want.squared_distance) <= 1e-5 * sum(want.self_energies)
+
+
+def test_default_is_every_stored_shape_of_the_one_kind(tmp_path):
+    with make_client(tmp_path) as c:
+        ids = [upload_arrays(c, x, e)["id"] for x, e in curves(3)]
+        job = c.post("/matrices", json={"metric": {"lengthscale": 0.3}}).json()
+        wait(c, job["job_id"])
+        assert c.get(f"/jobs/{job['job_id']}/result").json()["rows"] == ids
+        upload_arrays(c, *icosphere(1))
+        assert_problem(c.post("/matrices", json={"metric": {"lengthscale": 0.3}}), 422,
+                       "the store holds shapes of several kinds (curve 2D, surface 3D): list the shapes of the matrix")
+
+
+def many_surfaces(c, n):
+    x, f = icosphere(2)
+    return [upload_arrays(c, deform(x, 0.2, seed=60 + k), f)["id"] for k in range(n)]
+
+
+def test_progress_moves_and_cancel_stops_the_job(tmp_path):
+    with make_client(tmp_path, tile_evaluations=1000) as c:  # one pair per tile
+        ids = many_surfaces(c, 40)
+        job_id = c.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()["job_id"]
+        seen = set()
+        deadline = time.monotonic() + 60
+        while len([v for v in seen if 0 < v < 780]) < 3 and time.monotonic() < deadline:
+            seen.add(c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"])
+            time.sleep(0.01)
+        assert len([v for v in seen if 0 < v < 780]) >= 3, seen  # intermediate values were seen
+        assert_problem(c.get(f"/jobs/{job_id}/result"), 409)
+        t0 = time.monotonic()
+        r = c.delete(f"/jobs/{job_id}")
+        assert r.status_code == 200 and r.json()["status"] == "cancelled"
+        time.sleep(1.0)
+        done = c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"]
+        time.sleep(0.5)
+        job = c.get(f"/jobs/{job_id}").json()
+        assert job["status"] == "cancelled" and job["progress"]["done_pairs"] == done < 780
+        assert time.monotonic() - t0 < 3
+        assert_problem(c.get(f"/jobs/{job_id}/result"), 409, f"job {job_id} is cancelled: the result exists once it has succeeded")
+        assert_problem(c.delete(f"/jobs/{job_id}"), 409, f"job {job_id} has already ended (cancelled)")
+
+
+def test_an_interrupted_job_resumes_from_its_tiles_after_a_restart(tmp_path, device):
+    with make_client(tmp_path, tile_evaluations=1000) as c:
+        ids = many_surfaces(c, 30)
+        job_id = c.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()["job_id"]
+        while c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"] < 20:
+            time.sleep(0.01)
+    # the server stopped mid-job: the job stays resumable, its finished tiles kept
+    with make_client(tmp_path, tile_evaluations=1000) as c:
+        first = c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"]
+        assert 20 <= first < 435
+        job = wait(c, job_id)
+        assert job["status"] == "succeeded" and job["progress"]["done_pairs"] == 435
+        d2 = np.array(c.get(f"/jobs/{job_id}/result").json()["squared_distances"])
+        store = c.app.state.ctx.store
+        loaded = [store.load_shape(s) for s in ids]
+    want = jobs.compute_matrix(loaded, None, {"lengthscale": 0.3}, device)
+    scale = np.abs(want).max()
+    assert np.abs(d2 - want).max() <= 1e-6 * scale
+    # a finished job's result survives another restart
+    with make_client(tmp_path) as c:
+        again = np.array(c.get(f"/jobs/{job_id}/result").json()["squared_distances"])
+        assert np.array_equal(again, d2)
+
+
+def test_bad_matrix_requests(tmp_path):
+    with make_client(tmp_path) as c:
+        cid = upload_arrays(c, *ellipse(10))["id"]
+        hid = upload_arrays(c, *helix(10))["id"]
+        sid = upload_arrays(c, *icosphere(1))["id"]
+        m = {"lengthscale": 1}
+        assert_problem(c.post("/matrices", json={"shapes": [], "metric": m}), 422,
+                       "shapes is empty: a matrix needs at least one shape")
+        assert_problem(c.post("/matrices", json={"shapes": [cid, "nope"], "metric": m}), 404, "no shape with id 'nope'")
+        assert_problem(c.post("/matrices", json={"shapes": [cid, cid], "metric": m}), 422,
+                       f"shape {cid!r} appears twice in shapes")
+        assert_problem(c.post("/matrices", json={"shapes": [cid, hid], "metric": m}), 422,
+                       f"shape {hid} is a 3D curve, shape {cid} a 2D curve: a matrix compares shapes of one kind and dimension")
+        assert_problem(c.post("/matrices", json={"shapes": [cid], "columns": [sid], "metric": m}), 422)
+        assert_problem(c.post("/matrices", json={"shapes": [cid], "metric": {"lengthscale": -1}}), 422,
+                       "lengthscale must be a positive number; got -1")
+        assert_problem(c.post("/matrices", json={"shapes": [sid], "metric": {"lengthscale": 1, "metric": "normal_cycles"}}), 422)
+        assert_problem(c.post("/matrices", json={"shapes": [cid]}), 422)
+        assert_problem(c.get("/jobs/nope"), 404, "no job with id 'nope'")
+        assert_problem(c.delete("/jobs/nope"), 404)
+        assert_problem(c.get("/jobs/nope/result"), 404)
+        job = c.post("/matrices", json={"shapes": [cid], "metric": m}).json()
+        done = wait(c, job["job_id"])
+        assert done["status"] == "succeeded" and done["progress"]["total_pairs"] == 0
+        assert c.get(f"/jobs/{job['job_id']}/result").json()["squared_distances"] == [[0.0]]
+        assert_problem(c.delete(f"/jobs/{job['job_id']}"), 409)
+        assert_problem(c.get(f"/jobs/{job['job_id']}/result", params={"format": "csv"}), 422)
+
+
+def test_plan_tiles_is_deterministic_and_covers_every_pair():
+    layout, _ = jobs.MatrixLayout.build([str(k) for k in range(30)], None)
+    sizes = np.random.default_rng(0).integers(10, 2000, 30)
+    a = jobs.plan_tiles(layout.pairs(), sizes, 5_000_000)
+    b = jobs.plan_tiles(layout.pairs(), sizes, 5_000_000)
+    assert len(a) > 1 and all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert np.array_equal(np.concatenate(a), layout.pairs()) and len(layout.pairs()) == 435
