@@ -1,0 +1,151 @@
+"""Distance-matrix speed: batched tiles next to pair-by-pair engine calls, in one process.
+
+Sets: the 100 starmen curves and the 74 hippocampi of ../shared/data (skipped when absent)
+and a synthetic set of 200 tori of 2,000 faces. For each: wall time of the batched matrix,
+pairs/s, ns per kernel evaluation (every pair term counted, self-terms included), the same
+matrix pair by pair through ``engine.squared_distance`` (self-terms computed once and
+reused), and the time of one large pair with the same number of kernel evaluations (the
+aim: the batched matrix within 2x of it).
+
+    python bench/matrix.py
+    python bench/matrix.py --sets starmen --pairwise-max 2000
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+SHARED = ROOT.parent / "shared" / "data"
+
+from service import engine, jobs  # noqa: E402
+from service.metrics import MetricSpec, plan  # noqa: E402
+from service.opencl import default_device  # noqa: E402
+from service.readers import read_shape  # noqa: E402
+from service.shapes import from_arrays  # noqa: E402
+
+
+def torus(n_major=50, n_minor=20, seed=0):
+    """A randomly deformed torus of 2 n_major n_minor faces."""
+    rng = np.random.default_rng(seed)
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, n_major, endpoint=False),
+                       np.linspace(0, 2 * np.pi, n_minor, endpoint=False), indexing="ij")
+    R, r = 1.0 + 0.1 * rng.standard_normal(), 0.35 + 0.05 * rng.standard_normal()
+    x = np.stack([(R + r * np.cos(v)) * np.cos(u), (R + r * np.cos(v)) * np.sin(u), r * np.sin(v)], -1).reshape(-1, 3)
+    x = x + 0.05 * np.sin(x @ rng.standard_normal((3, 3)))
+    i, j = np.meshgrid(np.arange(n_major), np.arange(n_minor), indexing="ij")
+    a = i * n_minor + j
+    b = ((i + 1) % n_major) * n_minor + j
+    c = ((i + 1) % n_major) * n_minor + (j + 1) % n_minor
+    d = i * n_minor + (j + 1) % n_minor
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    return from_arrays(x, faces=faces)
+
+
+def load_set(name):
+    if name == "starmen":
+        files = sorted((SHARED / "starmen").glob("*.vtk"))
+        return ([read_shape(p) for p in files], {"lengthscale": 0.3}) if files else (None, None)
+    if name == "hippocampi":
+        files = sorted((SHARED / "hippocampi").glob("*.vtk"))
+        return ([read_shape(p) for p in files], {"lengthscale": 5.0}) if files else (None, None)
+    if name == "tori":
+        return [torus(seed=k) for k in range(200)], {"lengthscale": 0.2}
+    raise SystemExit(f"unknown set {name}")
+
+
+def evaluations(shapes, spec):
+    sizes = np.array([plan(MetricSpec.parse(spec), s).elements.points.shape[0] for s in shapes], float)
+    total = sizes.sum()
+    cross = (total**2 - (sizes**2).sum()) / 2
+    return cross + (sizes**2).sum(), len(shapes) * (len(shapes) - 1) // 2
+
+
+def one_large_pair(shapes, spec, evals, device):
+    """Seconds for one pair of the same kind with `evals` kernel evaluations (value only)."""
+    n = int(math.sqrt(evals))
+    p = plan(MetricSpec.parse(spec), shapes[0])
+    rng = np.random.default_rng(0)
+    # elements spread like the set's: points resampled from its shapes, attributes likewise
+    pool = np.concatenate([plan(MetricSpec.parse(spec), s).elements.fields for s in shapes[:20]], axis=1)
+    src = pool[:, rng.integers(0, pool.shape[1], n)]
+    tgt = pool[:, rng.integers(0, pool.shape[1], n)]
+    device.pairsum(p.kernel, src, tgt)
+    best = math.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        device.pairsum(p.kernel, src, tgt)
+        best = min(best, time.perf_counter() - t0)
+    return best, n
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sets", nargs="+", default=["starmen", "hippocampi", "tori"])
+    ap.add_argument("--pairwise-max", type=int, default=20000, help="most pairs timed one by one (then extrapolated)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    dev = default_device()
+    print(f"device: {dev.info.platform} / {dev.info.name}")
+    header = (f"{'set':<11} {'shapes':>6} {'pairs':>7} {'evals':>9} {'batched s':>10} {'pairs/s':>9} {'ns/eval':>8} "
+              f"{'pairwise s':>11} {'speed-up':>9} {'1 pair s':>9} {'vs 1 pair':>9}")
+    print(header)
+    print("-" * len(header))
+    rows = []
+    for name in args.sets:
+        shapes, spec = load_set(name)
+        if shapes is None:
+            print(f"{name:<11} skipped: {SHARED / name} is absent")
+            continue
+        evals, pairs = evaluations(shapes, spec)
+        jobs.compute_matrix(shapes[:3], None, spec, dev)  # build the programs
+        t_batch = math.inf
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            d2 = jobs.compute_matrix(shapes, None, spec, dev)
+            t_batch = min(t_batch, time.perf_counter() - t0)
+
+        # pair by pair through the engine, self-terms computed once and reused
+        t0 = time.perf_counter()
+        terms = [engine.self_term(s, spec, dev) for s in shapes]
+        done, worst = 0, 0.0
+        n = len(shapes)
+        for i in range(n):
+            for j in range(i + 1, n):
+                if done >= args.pairwise_max:
+                    break
+                r = engine.squared_distance(shapes[i], shapes[j], spec, gradient="none", device=dev,
+                                            self_terms=(terms[i], terms[j]))
+                worst = max(worst, abs(r.squared_distance - d2[i, j]) / (terms[i].energy + terms[j].energy))
+                done += 1
+        t_pairwise = (time.perf_counter() - t0) * pairs / max(done, 1)
+        t_large, n_large = one_large_pair(shapes, spec, evals, dev)
+        row = {"set": name, "shapes": n, "pairs": pairs, "evaluations": evals, "batched_s": t_batch,
+               "pairs_per_s": pairs / t_batch, "ns_per_eval": 1e9 * t_batch / evals,
+               "pairwise_s": t_pairwise, "pairwise_pairs_timed": done, "speedup_over_pairwise": t_pairwise / t_batch,
+               "one_large_pair_s": t_large, "one_large_pair_n": n_large, "ratio_to_one_large_pair": t_batch / t_large,
+               "max_relative_difference_to_pairwise": worst, "metric": MetricSpec.parse(spec).to_dict()}
+        rows.append(row)
+        print(f"{name:<11} {n:>6} {pairs:>7} {evals:>9.3g} {t_batch:>10.3f} {row['pairs_per_s']:>9.0f} "
+              f"{row['ns_per_eval']:>8.3f} {t_pairwise:>11.2f} {row['speedup_over_pairwise']:>8.1f}x "
+              f"{t_large:>9.3f} {row['ratio_to_one_large_pair']:>8.2f}x", flush=True)
+        print(f"{'':<11} batched vs pairwise: max |diff| / (<S,S> + <T,T>) = {worst:.2e}"
+              + ("" if done == pairs else f" (pairwise timed on {done} pairs, extrapolated)"))
+    out = args.json or Path(__file__).parent / "results" / f"matrix-{dt.datetime.now():%Y%m%d-%H%M%S}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"bench": "matrix", "when": dt.datetime.now().isoformat(timespec="seconds"),
+                               "device": dev.info.__dict__, "rows": rows}, indent=1))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
