@@ -21,12 +21,12 @@ def free_port() -> int:
 
 
 class Server:
-    def __init__(self, data_dir, port):
-        self.data_dir, self.port = data_dir, port
+    def __init__(self, data_dir, port, **env):
+        self.data_dir, self.port, self.env = data_dir, port, env
         self.url = f"http://127.0.0.1:{port}"
 
     def __enter__(self):
-        env = dict(os.environ, CURRENTS_DATA_DIR=str(self.data_dir))
+        env = dict(os.environ, CURRENTS_DATA_DIR=str(self.data_dir), **self.env)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), "--log-level", "warning"],
             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
@@ -83,3 +83,35 @@ def test_upload_distance_restart_same_answer(tmp_path):
         again = httpx.post(server.url + "/distances", json=body, timeout=120).json()
     first.pop("elapsed_ms"), again.pop("elapsed_ms")
     assert again == first
+
+
+def test_a_killed_server_resumes_its_matrix_job(tmp_path, device):
+    """SIGKILL mid-job (no shutdown at all): the restarted server finishes the job from its
+    stored tiles, and the matrix is the in-process one."""
+    from service import jobs
+    from service.readers import read_json
+
+    x, f = icosphere(2)
+    bodies = [{"vertices": deform(x, 0.2, seed=k).tolist(), "faces": f.tolist()} for k in range(30)]
+    port = free_port()
+    env = {"CURRENTS_TILE_EVALUATIONS": "1000"}  # one pair per tile
+    server = Server(tmp_path / "store", port, **env).__enter__()
+    try:
+        ids = [httpx.post(server.url + "/shapes", json=b, timeout=30).json()["id"] for b in bodies]
+        job_id = httpx.post(server.url + "/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()["job_id"]
+        deadline = time.monotonic() + 60
+        while httpx.get(f"{server.url}/jobs/{job_id}").json()["progress"]["done_pairs"] < 30:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+    finally:
+        server.proc.kill()
+        server.proc.wait()
+    with Server(tmp_path / "store", port, **env) as server:
+        deadline = time.monotonic() + 120
+        while (job := httpx.get(f"{server.url}/jobs/{job_id}").json())["status"] in ("queued", "running"):
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert job["status"] == "succeeded", job
+        d2 = np.array(httpx.get(f"{server.url}/jobs/{job_id}/result").json()["squared_distances"])
+    want = jobs.compute_matrix([read_json(b) for b in bodies], None, {"lengthscale": 0.3}, device)
+    assert np.abs(d2 - want).max() <= 1e-6 * np.abs(want).max()
