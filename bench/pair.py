@@ -66,6 +66,44 @@ def _numpy_term(P, A, Q, B, c, grad, block=1024, threads=2):
     return value, np.concatenate([np.concatenate([gp, ga], 1) for _, gp, ga in parts])
 
 
+def variant_distance(dev, S, T, lengthscale, precision, grad, **variant):
+    """The engine's three pair sums with a kernel variant (vw, exp_impl) swapped in."""
+    import dataclasses
+
+    from service.metrics import MetricSpec, plan
+
+    spec = MetricSpec.parse({"lengthscale": lengthscale, "precision": precision})
+    ps, pt = plan(spec, S), plan(spec, T)
+    kern = dataclasses.replace(ps.kernel, **variant)
+    fs, ft = ps.elements.fields, pt.elements.fields
+    ss, gss = dev.pairsum(kern, fs, fs, grad)
+    st, gst = dev.pairsum(kern, fs, ft, grad)
+    tt, _ = dev.pairsum(kern, ft, ft)
+    return ss - 2 * st + tt, (ps.elements.vertex_gradient(2 * gss - 2 * gst) if grad else None)
+
+
+def keops_distance(S, T, lengthscale, grad):
+    """KeOps (pykeops) float32 LazyTensor reduction, when installed."""
+    import torch
+    from pykeops.torch import LazyTensor
+
+    es, et = geometry.currents(S), geometry.currents(T)
+    xs = torch.tensor(es.points, dtype=torch.float32, requires_grad=grad)
+    ns = torch.tensor(es.attrs, dtype=torch.float32, requires_grad=grad)
+    xt = torch.tensor(et.points, dtype=torch.float32)
+    nt = torch.tensor(et.attrs, dtype=torch.float32)
+    c = 1.0 / (2 * lengthscale**2)
+
+    def term(x, n, y, m):
+        K = (-c * LazyTensor(x[:, None, :]).sqdist(LazyTensor(y[None, :, :]))).exp()
+        return (K * (LazyTensor(n[:, None, :]) | LazyTensor(m[None, :, :]))).sum(1).sum()
+
+    d2 = term(xs, ns, xs, ns) - 2 * term(xs, ns, xt, nt) + term(xt, nt, xt, nt)
+    if grad:
+        d2.backward()
+    return float(d2), None
+
+
 def numpy_distance(S, T, lengthscale, grad):
     es, et = geometry.currents(S), geometry.currents(T)
     c = 1.0 / (2 * lengthscale**2)
@@ -105,24 +143,46 @@ def main(argv=None):
     ap.add_argument("--numpy-max", type=int, default=81920, help="largest size also run in numpy")
     ap.add_argument("--lengthscale", type=float, default=0.2)
     ap.add_argument("--json", type=Path, default=None, help="where to write the results")
+    ap.add_argument("--variants", nargs="*", default=[],
+                    help="kernel variants next to the default, e.g. vw=16,exp_impl=2 (single precision)")
+    ap.add_argument("--keops", action="store_true", help="also run pykeops (when installed)")
     args = ap.parse_args(argv)
 
     dev = default_device()
     print(f"device: {dev.info.platform} / {dev.info.name} ({dev.info.compute_units} compute units)")
     print(f"calibration (numpy exp, 5M): {calibration():.1f} ms")
+    from service.metrics import MetricSpec, plan
+
+    default_kernel = plan(MetricSpec.parse({"lengthscale": 1.0}), icosphere_pair(80)[0]).kernel
+    exp_rate = dev.exp_throughput(vw=default_kernel.vw, exp_impl=default_kernel.exp_impl)
+    print(f"exp roofline (kernels/roofline.cl, the default kernel's exp, float): {exp_rate / 1e9:.2f} G exp/s "
+          f"= {1e9 / exp_rate:.3f} ns per pair at best")
+    variants = []
+    for text in args.variants:
+        kv = dict(item.split("=") for item in text.split(","))
+        variants.append((f"variant {text}", {k: int(v) for k, v in kv.items()}))
     rows = []
-    header = f"{'faces':>7} {'method':<22} {'d2 ms':>10} {'d2 ns/pair':>11} {'+grad ms':>10} {'+grad ns/pair':>14}"
+    header = f"{'faces':>7} {'method':<30} {'d2 ms':>10} {'d2 ns/pair':>11} {'+grad ms':>10} {'+grad ns/pair':>14}"
     print(header)
     print("-" * len(header))
     for F in args.sizes:
         S, T = icosphere_pair(F)
         pairs = 3.0 * F * F
-        methods = [(f"opencl {p}", p) for p in ("single", "double")]
+        methods = [(f"opencl {p}", p, None) for p in ("single", "double")]
+        methods += [(name, "single", v) for name, v in variants]
         if F <= args.numpy_max:
-            methods.append(("numpy float64 blocked", None))
-        for name, precision in methods:
+            methods.append(("numpy float64 blocked", None, None))
+        if args.keops:
+            methods.append(("keops float32", "keops", None))
+        for name, precision, variant in methods:
             rep = args.repeats if precision or F <= 5120 else 1
-            if precision:
+            if variant is not None:
+                t_d2 = best_of(lambda: variant_distance(dev, S, T, args.lengthscale, precision, False, **variant), rep)
+                t_gr = best_of(lambda: variant_distance(dev, S, T, args.lengthscale, precision, True, **variant), rep)
+            elif precision == "keops":
+                t_d2 = best_of(lambda: keops_distance(S, T, args.lengthscale, False), rep)
+                t_gr = best_of(lambda: keops_distance(S, T, args.lengthscale, True), rep)
+            elif precision:
                 spec = {"lengthscale": args.lengthscale, "precision": precision}
                 t_d2 = best_of(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev), rep)
                 t_gr = best_of(lambda: engine.squared_distance(S, T, spec, gradient="source", device=dev), rep)
@@ -130,24 +190,28 @@ def main(argv=None):
                 t_d2 = best_of(lambda: numpy_distance(S, T, args.lengthscale, False), rep)
                 t_gr = best_of(lambda: numpy_distance(S, T, args.lengthscale, True), rep)
             row = {"faces": F, "method": name, "pairs": pairs, "d2_ms": 1e3 * t_d2, "d2_ns_per_pair": 1e9 * t_d2 / pairs,
-                   "grad_ms": 1e3 * t_gr, "grad_ns_per_pair": 1e9 * t_gr / pairs}
+                   "grad_ms": 1e3 * t_gr, "grad_ns_per_pair": 1e9 * t_gr / pairs,
+                   "d2_fraction_of_exp_roofline": (pairs / exp_rate) / t_d2}
             rows.append(row)
-            print(f"{F:>7} {name:<22} {row['d2_ms']:>10.1f} {row['d2_ns_per_pair']:>11.3f} "
+            print(f"{F:>7} {name:<30} {row['d2_ms']:>10.1f} {row['d2_ns_per_pair']:>11.3f} "
                   f"{row['grad_ms']:>10.1f} {row['grad_ns_per_pair']:>14.3f}", flush=True)
         by = {r["method"]: r for r in rows if r["faces"] == F}
-        if "numpy float64 blocked" in by:
-            np_row = by["numpy float64 blocked"]
-            for p in ("single", "double"):
-                r = by[f"opencl {p}"]
-                print(f"{'':>7} speed-up of {p} over numpy: d2 {np_row['d2_ms'] / r['d2_ms']:.1f}x, "
-                      f"+grad {np_row['grad_ms'] / r['grad_ms']:.1f}x")
+        ours = by["opencl single"]
+        print(f"{'':>7} opencl single d2 at {100 * ours['d2_fraction_of_exp_roofline']:.0f}% of the exp roofline")
+        for other in ("numpy float64 blocked", "keops float32"):
+            if other in by:
+                for p in ("single", "double"):
+                    r = by[f"opencl {p}"]
+                    print(f"{'':>7} speed-up of {p} over {other}: d2 {by[other]['d2_ms'] / r['d2_ms']:.1f}x, "
+                          f"+grad {by[other]['grad_ms'] / r['grad_ms']:.1f}x")
 
     out = args.json or Path(__file__).parent / "results" / f"pair-{dt.datetime.now():%Y%m%d-%H%M%S}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({
         "bench": "pair", "when": dt.datetime.now().isoformat(timespec="seconds"),
         "machine": platform.processor() or platform.machine(), "device": dev.info.__dict__,
-        "lengthscale": args.lengthscale, "rows": rows}, indent=1))
+        "lengthscale": args.lengthscale, "exp_per_s": exp_rate, "default_kernel": {"vw": default_kernel.vw,
+        "exp_impl": default_kernel.exp_impl}, "rows": rows}, indent=1))
     print(f"wrote {out}")
 
 

@@ -34,9 +34,9 @@ __kernel void pairsum(
 
     realv p[PDIM], a[ADIM];
     for (int f = 0; f < PDIM; ++f)
-        p[f] = vload8(blk, elems + f * stride);
+        p[f] = VLOAD(blk, elems + f * stride);
     for (int c = 0; c < ADIM; ++c)
-        a[c] = vload8(blk, elems + (PDIM + c) * stride);
+        a[c] = VLOAD(blk, elems + (PDIM + c) * stride);
 
     accv acc = (accv)(0);
 #if WITH_GRAD
@@ -82,13 +82,13 @@ __kernel void pairsum(
 #endif
     }
 
-    value[u] = ((acc.s0 + acc.s1) + (acc.s2 + acc.s3)) + ((acc.s4 + acc.s5) + (acc.s6 + acc.s7));
+    value[u] = lane_sum(acc);
 #if WITH_GRAD
     __global double *g = grad + (size_t)u * FIELDS * VW;
     /* d r2 / d p_i = 2 (p_i - q_j) */
     for (int f = 0; f < PDIM; ++f)
-        vstore8((double)2 * acc_gp[f], f, g);
+        VSTORE((double)2 * acc_gp[f], f, g);
     for (int c = 0; c < ADIM; ++c)
-        vstore8(acc_ga[c], PDIM + c, g);
+        VSTORE(acc_ga[c], PDIM + c, g);
 #endif
 }

@@ -15,6 +15,8 @@
  *   PAIRING        PAIRING_DOT | PAIRING_VARIFOLD_UNORIENTED | PAIRING_VARIFOLD_ORIENTED
  *   WITH_GRAD      0 | 1: also accumulate d/dp_i and d/da_i
  *   SUB            targets summed in `real_t` before each flush into the double accumulator
+ *   VW             sources per work-item (vector width, 8 or 16)
+ *   EXP_IMPL       which exp (see kexp)
  *
  * A work-item owns VW source elements held in the lanes of one vector (`realv`): the inner
  * loop over targets is then explicitly vectorised, whatever the compiler does with
@@ -29,20 +31,78 @@
 #define PAIRING_VARIFOLD_UNORIENTED 2
 #define PAIRING_VARIFOLD_ORIENTED 3
 
+/* VW: sources per work-item, the lanes of one vector (4, 8 or 16; 16 gives two independent
+ * 8-wide chains on AVX2, which hides the latency of exp) */
+#ifndef VW
 #define VW 8
-
+#endif
+#define CAT_(a, b) a##b
+#define CAT(a, b) CAT_(a, b)
 #if REAL_DOUBLE
 typedef double real_t;
-typedef double8 realv;
+typedef CAT(double, VW) realv;
 #define TO_ACC(x) (x)
 #else
 typedef float real_t;
-typedef float8 realv;
-#define TO_ACC(x) convert_double8(x)
+typedef CAT(float, VW) realv;
+#define TO_ACC(x) CAT(convert_double, VW)(x)
 #endif
-typedef double8 accv;
+typedef CAT(double, VW) accv;
+#define VLOAD CAT(vload, VW)
+#define VSTORE CAT(vstore, VW)
+
+/* sum of the lanes, in a fixed order */
+inline double lane_sum(const accv x)
+{
+#if VW == 16
+    const double8 h = x.lo + x.hi;
+    const double4 q = h.lo + h.hi;
+#elif VW == 8
+    const double4 q = x.lo + x.hi;
+#elif VW == 4
+    const double4 q = x;
+#else
+#error "VW must be 4, 8 or 16"
+#endif
+    return (q.s0 + q.s1) + (q.s2 + q.s3);
+}
 
 #define FIELDS (PDIM + ADIM)
+
+/*
+ * exp for the kernels. EXP_IMPL 0: the builtin exp; 1: native_exp; 2 (float only): 2^n 2^f
+ * with n = rint(x log2 e) and 2^f a degree-6 polynomial on [-1/2, 1/2] (relative error
+ * below 2e-7, i.e. float rounding), the argument clamped at 2^-126 so that far pairs give
+ * a tiny normal number instead of a slow or denormal path.
+ */
+#ifndef EXP_IMPL
+#define EXP_IMPL 0
+#endif
+typedef CAT(int, VW) intv;
+#define AS_INTV CAT(as_int, VW)
+#define AS_REALV CAT(as_float, VW)
+#define CONVERT_INTV CAT(convert_int, VW)
+
+inline realv kexp(const realv x)
+{
+#if EXP_IMPL == 2 && !REAL_DOUBLE
+    const realv t = fmax(x * 1.442695041f, -126.0f);
+    const realv n = rint(t);
+    const realv f = t - n;
+    realv p = 1.5403530393381609e-4f;
+    p = p * f + 1.3333558146428443e-3f;
+    p = p * f + 9.6181291076284772e-3f;
+    p = p * f + 5.5504108664821580e-2f;
+    p = p * f + 2.4022650695910071e-1f;
+    p = p * f + 6.9314718055994531e-1f;
+    p = p * f + 1.0f;
+    return AS_REALV(AS_INTV(p) + (CONVERT_INTV(n) << 23));
+#elif EXP_IMPL == 1
+    return native_exp(x);
+#else
+    return exp(x);
+#endif
+}
 
 /*
  * Point kernel k(r2) for r2 = |p - q|^2, summed over the NSCALES coefficients, and its
@@ -57,7 +117,7 @@ inline realv point_kernel(const realv r2, __constant const real_t *coef, realv *
     for (int s = 0; s < NSCALES; ++s) {
         const real_t c = coef[s];
 #if POINT_KERNEL == KERNEL_GAUSSIAN
-        const realv e = exp(-c * r2);
+        const realv e = kexp(-c * r2);
         dk -= c * e;
 #elif POINT_KERNEL == KERNEL_CAUCHY
         const realv e = (real_t)1 / ((real_t)1 + c * r2);
@@ -97,7 +157,7 @@ inline realv pairing(const realv *a, const real_t *b, realv *da, const real_t pa
     const realv g = s * s;
     const realv dg = (real_t)2 * s;
 #else
-    const realv g = exp(param * (s - (real_t)1));
+    const realv g = kexp(param * (s - (real_t)1));
     const realv dg = param * g;
 #endif
     const realv ww = a[W] * b[W];

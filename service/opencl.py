@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,6 @@ import numpy as np
 KERNEL_CODES = {"gaussian": 1, "cauchy": 2}
 PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3}
 
-VW = 8  # source elements per work-item, must match kernels/pairsum.h
 SUB = 64  # targets summed in real_t before a flush into double
 LOCAL = 8  # work-group size; launches are padded to a multiple of it with no-op units
 
@@ -52,6 +52,8 @@ class PairKernel:
     pairing: str
     param: float = 0.0
     double: bool = False
+    vw: int = 8  # sources per work-item (vector lanes): 4, 8 or 16
+    exp_impl: int = 0  # 0 builtin exp, 1 native_exp, 2 polynomial (float only); see pairsum.h
 
     @property
     def dtype(self):
@@ -67,6 +69,8 @@ class PairKernel:
             "PAIRING": PAIRING_CODES[self.pairing],
             "WITH_GRAD": int(with_grad),
             "SUB": SUB,
+            "VW": self.vw,
+            "EXP_IMPL": self.exp_impl,
         }
 
 
@@ -144,7 +148,7 @@ class Device:
         )
         self.is_cpu = bool(cl_device.type & cl.device_type.CPU)
         self._kernels: dict[tuple, object] = {}  # build defines -> built cl.Kernel
-        self._source = (kernel_dir() / "pairsum.cl").read_text()
+        self._sources: dict[str, str] = {}
         self.lock = threading.RLock()
         self.launches = 0  # kernel launches so far (tests and benches read it)
 
@@ -155,19 +159,43 @@ class Device:
             self._kernels.clear()
 
     def _kernel(self, kernel: PairKernel, with_grad: bool):
-        defines = kernel.defines(with_grad)
-        key = tuple(sorted(defines.items()))
+        return self._build("pairsum", kernel.defines(with_grad), denormals_to_zero=not kernel.double)
+
+    def _build(self, name: str, defines: dict[str, int], denormals_to_zero: bool = False):
+        """Kernel ``name`` of ``kernels/<name>.cl`` built with ``defines``, once per context."""
+        key = (name, tuple(sorted(defines.items())))
         knl = self._kernels.get(key)
         if knl is None:
             options = [f"-D{k}={v}" for k, v in defines.items()]
             options += ["-I", str(kernel_dir())]
-            if not kernel.double:
+            if denormals_to_zero:
                 # denormal products of tiny area-weighted normals cost 1.4-1.8x (perf-notes);
                 # flushing them changes results far below the accuracy bounds
                 options.append("-cl-denorms-are-zero")
-            prog = self._cl.Program(self.context, self._source).build(options=options)
-            knl = self._kernels[key] = self._cl.Kernel(prog, "pairsum")
+            source = self._sources.get(name)
+            if source is None:
+                source = self._sources[name] = (kernel_dir() / f"{name}.cl").read_text()
+            prog = self._cl.Program(self.context, source).build(options=options)
+            knl = self._kernels[key] = self._cl.Kernel(prog, "pairsum" if name == "pairsum" else "exp_fma")
         return knl
+
+    def exp_throughput(self, double: bool = False, vw: int = 8, exp_impl: int = 0, iters: int = 2000) -> float:
+        """Measured exps per second of ``kernels/roofline.cl`` (exp + FMA only): the roofline
+        the pair kernels are compared with."""
+        cl = self._cl
+        dtype = np.float64 if double else np.float32
+        knl = self._build("roofline", {"REAL_DOUBLE": int(double), "VW": vw, "EXP_IMPL": exp_impl},
+                          denormals_to_zero=not double)
+        n = 64 * 64 * self.info.compute_units
+        out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, 8 * n)
+        best = float("inf")
+        with self.lock:
+            for _ in range(4):
+                t0 = time.perf_counter()
+                knl(self.queue, (n,), (LOCAL,), np.int32(iters), dtype(1e-5), out)
+                self.queue.finish()
+                best = min(best, time.perf_counter() - t0)
+        return n * iters * 4 * vw / best
 
     def pack(self, sets: list[np.ndarray], kernel: PairKernel, origin: np.ndarray | None = None) -> "Packed":
         """Upload element sets (each (fields, n) float64) side by side into one device buffer.
@@ -181,9 +209,10 @@ class Device:
             if a.shape[0] != fields:
                 raise ValueError(f"element arrays must have {fields} rows, got {a.shape}")
         counts = np.array([a.shape[1] for a in sets], np.int64)
-        padded = -(-counts // VW) * VW
+        vw = kernel.vw
+        padded = -(-counts // vw) * vw
         offsets = np.concatenate([[0], np.cumsum(padded)[:-1]]).astype(np.int64)
-        stride = int(padded.sum()) or VW
+        stride = int(padded.sum()) or vw
         if stride >= 2**31:
             raise ValueError("too many elements for one launch (2^31)")
         if origin is None:
@@ -197,23 +226,23 @@ class Device:
             host[:, off : off + a.shape[1]] = block
         mf = self._cl.mem_flags
         buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=host)
-        return Packed(buf, stride, offsets, counts, origin, kernel.dtype)
+        return Packed(buf, stride, offsets, counts, origin, kernel.dtype, vw)
 
     def _launch_size(self) -> int:
         """Units wanted in a launch for every core to stay busy to the end."""
         return 64 * self.info.compute_units
 
     def run_units(self, kernel: PairKernel, packed: "Packed", units: np.ndarray, with_grad: bool = False):
-        """One launch over a work list; (values (n,), grads (n, fields, VW) or None)."""
+        """One launch over a work list; (values (n,), grads (n, fields, vw) or None)."""
         cl = self._cl
         n = len(units)
         if n == 0:
-            return np.zeros(0), (np.zeros((0, kernel.pdim + kernel.adim, VW)) if with_grad else None)
+            return np.zeros(0), (np.zeros((0, kernel.pdim + kernel.adim, kernel.vw)) if with_grad else None)
         n_launch = -(-n // LOCAL) * LOCAL
         work = np.zeros((n_launch, 4), np.int32)  # trailing no-op units: begin = end = 0
         work[:n] = units
         value_h = np.empty(n_launch, np.float64)
-        grad_h = np.empty((n_launch, kernel.pdim + kernel.adim, VW), np.float64) if with_grad else None
+        grad_h = np.empty((n_launch, kernel.pdim + kernel.adim, kernel.vw), np.float64) if with_grad else None
         mf = cl.mem_flags
         with self.lock:
             knl = self._kernel(kernel, with_grad)
@@ -269,8 +298,8 @@ class Device:
             return value, None
         # units run block-major: `splits` consecutive units per source block
         n_blocks = packed.blocks(0)
-        g = grads.reshape(n_blocks, -1, fields, VW).sum(axis=1)  # (blocks, fields, VW)
-        return value, g.transpose(0, 2, 1).reshape(n_blocks * VW, fields)[:n].copy()
+        g = grads.reshape(n_blocks, -1, fields, kernel.vw).sum(axis=1)  # (blocks, fields, vw)
+        return value, g.transpose(0, 2, 1).reshape(n_blocks * kernel.vw, fields)[:n].copy()
 
 
 @dataclasses.dataclass
@@ -283,9 +312,10 @@ class Packed:
     counts: np.ndarray
     origin: np.ndarray
     dtype: type
+    vw: int
 
     def blocks(self, k: int) -> int:
-        return int(-(-self.counts[k] // VW))
+        return int(-(-self.counts[k] // self.vw))
 
 
 def plan_units(packed: Packed, pairs: np.ndarray, want: int) -> tuple[np.ndarray, np.ndarray]:
@@ -297,7 +327,7 @@ def plan_units(packed: Packed, pairs: np.ndarray, want: int) -> tuple[np.ndarray
     block and one large pair is spread over every core.
     """
     src, tgt = pairs[:, 0], pairs[:, 1]
-    n_blocks = -(-packed.counts[src] // VW)
+    n_blocks = -(-packed.counts[src] // packed.vw)
     n_tgt = packed.counts[tgt]
     total = int(n_blocks.sum())
     splits = np.maximum(1, -(-want // max(total, 1)))
@@ -314,7 +344,7 @@ def plan_units(packed: Packed, pairs: np.ndarray, want: int) -> tuple[np.ndarray
     begin = packed.offsets[tgt][owner] + split * chunk[owner]
     end = np.minimum(begin + chunk[owner], packed.offsets[tgt][owner] + n_tgt[owner])
     units = np.zeros((len(owner), 4), np.int32)
-    units[:, 0] = packed.offsets[src][owner] // VW + block
+    units[:, 0] = packed.offsets[src][owner] // packed.vw + block
     units[:, 1] = begin
     units[:, 2] = end
     return units, owner

@@ -6,7 +6,7 @@ each distinct request once, then lets N client threads issue random requests fro
 for the given time and checks every answer against the recorded one, bit for bit.
 Prints requests/s and latency percentiles, writes JSON.
 
-    python bench/concurrent.py --clients 8 --seconds 60
+    python bench/clients.py --clients 8 --seconds 60
 """
 from __future__ import annotations
 
@@ -123,7 +123,7 @@ def main(argv=None):
         proc.wait(30)
 
     lat = np.array(latencies) * 1000
-    row = {"bench": "concurrent", "when": dt.datetime.now().isoformat(timespec="seconds"), "shapes": what,
+    row = {"bench": "clients", "when": dt.datetime.now().isoformat(timespec="seconds"), "shapes": what,
            "clients": args.clients, "seconds": wall, "distinct_requests": len(requests),
            "first_pass_s": warm_s, "requests": len(latencies), "wrong": len(wrong), "errors": len(errors),
            "requests_per_s": len(latencies) / wall, "p50_ms": float(np.percentile(lat, 50)),
@@ -133,7 +133,7 @@ def main(argv=None):
     print(f"{'clients':>8} {'requests':>9} {'wrong':>6} {'errors':>7} {'req/s':>8} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8}")
     print(f"{args.clients:>8} {row['requests']:>9} {row['wrong']:>6} {row['errors']:>7} {row['requests_per_s']:>8.1f} "
           f"{row['p50_ms']:>8.1f} {row['p90_ms']:>8.1f} {row['p99_ms']:>8.1f}")
-    out = args.json or Path(__file__).parent / "results" / f"concurrent-{dt.datetime.now():%Y%m%d-%H%M%S}.json"
+    out = args.json or Path(__file__).parent / "results" / f"clients-{dt.datetime.now():%Y%m%d-%H%M%S}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(row, indent=1))
     print(f"wrong answers: {len(wrong)}; wrote {out}")
