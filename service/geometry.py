@@ -33,9 +33,10 @@ class Elements:
     attrs: np.ndarray
     backprop: Callable[[np.ndarray, np.ndarray], np.ndarray]
 
-    @property
+    @functools.cached_property
     def fields(self) -> np.ndarray:
-        """(p + a, m) float64: the structure-of-arrays layout the kernels read."""
+        """(p + a, m) float64: the structure-of-arrays layout the kernels read (one array,
+        so passing it as source and target packs it once)."""
         return np.ascontiguousarray(np.concatenate([self.points, self.attrs], axis=1).T)
 
     @property

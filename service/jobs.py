@@ -237,7 +237,9 @@ class JobRunner:
                 log.info("job %s cancelled", job_id)
             except Exception as exc:  # a job must end failed with a reason, never hang running
                 log.exception("job %s failed", job_id)
-                self.store.finish_job(job_id, "failed", error=f"{type(exc).__name__}: {exc}")
+                self.store.finish_job(job_id, "failed", error=str(exc))
+            finally:
+                self._cancelled.discard(job_id)
 
     def _check(self, job_id: str) -> None:
         if job_id in self._cancelled:
@@ -257,7 +259,7 @@ class JobRunner:
             try:
                 shapes.append(self.load_shape(sid))
             except Exception:
-                raise RuntimeError(f"shape {sid} is no longer stored") from None
+                raise RuntimeError(f"shape {sid} is no longer stored (deleted after the job was submitted)") from None
         comp = MatrixComputation(shapes, layout, spec, self.device, job["tile_evaluations"])
         key = spec.key()
         known = [self.store.get_self_term(sid, key) for sid in combined]

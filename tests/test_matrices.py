@@ -182,3 +182,13 @@ def test_plan_tiles_is_deterministic_and_covers_every_pair():
     b = jobs.plan_tiles(layout.pairs(), sizes, 5_000_000)
     assert len(a) > 1 and all(np.array_equal(x, y) for x, y in zip(a, b))
     assert np.array_equal(np.concatenate(a), layout.pairs()) and len(layout.pairs()) == 435
+
+
+def test_a_job_whose_shape_disappeared_fails_with_a_reason(tmp_path):
+    with make_client(tmp_path) as c:
+        ids = [upload_arrays(c, x, e)["id"] for x, e in curves(3)]
+        runner = c.app.state.ctx.jobs
+        job_id = runner.submit(ids + ["0" * 32], None, jobs.MetricSpec.parse({"lengthscale": 0.3}))
+        job = wait(c, job_id)
+        assert job["status"] == "failed"
+        assert job["error"] == f"shape {'0' * 32} is no longer stored (deleted after the job was submitted)"
