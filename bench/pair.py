@@ -101,7 +101,44 @@ def keops_distance(S, T, lengthscale, grad):
     d2 = term(xs, ns, xs, ns) - 2 * term(xs, ns, xt, nt) + term(xt, nt, xt, nt)
     if grad:
         d2.backward()
-    return float(d2), None
+    return float(d2.detach()), None
+
+
+def torch_distance(S, T, lengthscale, grad, block=2048):
+    """torch float32 on the CPU, blocked like the numpy one (exp argument clamped, see
+    perf-notes), gradient by hand; when installed."""
+    import torch
+
+    es, et = geometry.currents(S), geometry.currents(T)
+    P, A = torch.tensor(es.points, dtype=torch.float32), torch.tensor(es.attrs, dtype=torch.float32)
+    Q, B = torch.tensor(et.points, dtype=torch.float32), torch.tensor(et.attrs, dtype=torch.float32)
+    c = 1.0 / (2 * lengthscale**2)
+
+    def term(P, A, Q, B, want):
+        value = torch.zeros((), dtype=torch.float64)
+        gp, ga = torch.zeros_like(P), torch.zeros_like(A)
+        for i in range(0, len(P), block):
+            p, a = P[i : i + block], A[i : i + block]
+            for j in range(0, len(Q), block):
+                q, b = Q[j : j + block], B[j : j + block]
+                K = torch.exp(torch.clamp(-c * torch.cdist(p, q) ** 2, min=-80.0))
+                W = K * (a @ b.T)
+                value += W.sum(dtype=torch.float64)
+                if want:
+                    ga[i : i + block] += K @ b
+                    gp[i : i + block] += -2.0 * c * (W.sum(1, keepdim=True) * p - W @ q)
+        return float(value), (torch.cat([gp, ga], 1).double().numpy() if want else None)
+
+    ss, gss = term(P, A, P, A, grad)
+    st, gst = term(P, A, Q, B, grad)
+    tt, _ = term(Q, B, Q, B, False)
+    return ss - 2 * st + tt, (es.vertex_gradient(2 * gss - 2 * gst) if grad else None)
+
+
+def available(module: str) -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec(module) is not None
 
 
 def numpy_distance(S, T, lengthscale, grad):
@@ -145,7 +182,8 @@ def main(argv=None):
     ap.add_argument("--json", type=Path, default=None, help="where to write the results")
     ap.add_argument("--variants", nargs="*", default=[],
                     help="kernel variants next to the default, e.g. vw=16,exp_impl=2 (single precision)")
-    ap.add_argument("--keops", action="store_true", help="also run pykeops (when installed)")
+    ap.add_argument("--peers-max", type=int, default=20480,
+                    help="largest size also run in pykeops and torch (each when installed)")
     args = ap.parse_args(argv)
 
     dev = default_device()
@@ -172,16 +210,19 @@ def main(argv=None):
         methods += [(name, "single", v) for name, v in variants]
         if F <= args.numpy_max:
             methods.append(("numpy float64 blocked", None, None))
-        if args.keops:
+        if F <= args.peers_max and available("pykeops") and available("torch"):
             methods.append(("keops float32", "keops", None))
+        if F <= args.peers_max and available("torch"):
+            methods.append(("torch float32 blocked", "torch", None))
         for name, precision, variant in methods:
-            rep = args.repeats if precision or F <= 5120 else 1
+            rep = args.repeats if precision in ("single", "double") or F <= 5120 else 1
             if variant is not None:
                 t_d2 = best_of(lambda: variant_distance(dev, S, T, args.lengthscale, precision, False, **variant), rep)
                 t_gr = best_of(lambda: variant_distance(dev, S, T, args.lengthscale, precision, True, **variant), rep)
-            elif precision == "keops":
-                t_d2 = best_of(lambda: keops_distance(S, T, args.lengthscale, False), rep)
-                t_gr = best_of(lambda: keops_distance(S, T, args.lengthscale, True), rep)
+            elif precision in ("keops", "torch"):
+                fn = keops_distance if precision == "keops" else torch_distance
+                t_d2 = best_of(lambda: fn(S, T, args.lengthscale, False), rep)
+                t_gr = best_of(lambda: fn(S, T, args.lengthscale, True), rep)
             elif precision:
                 spec = {"lengthscale": args.lengthscale, "precision": precision}
                 t_d2 = best_of(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev), rep)
@@ -198,7 +239,7 @@ def main(argv=None):
         by = {r["method"]: r for r in rows if r["faces"] == F}
         ours = by["opencl single"]
         print(f"{'':>7} opencl single d2 at {100 * ours['d2_fraction_of_exp_roofline']:.0f}% of the exp roofline")
-        for other in ("numpy float64 blocked", "keops float32"):
+        for other in ("numpy float64 blocked", "keops float32", "torch float32 blocked"):
             if other in by:
                 for p in ("single", "double"):
                     r = by[f"opencl {p}"]

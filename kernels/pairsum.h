@@ -31,8 +31,8 @@
 #define PAIRING_VARIFOLD_UNORIENTED 2
 #define PAIRING_VARIFOLD_ORIENTED 3
 
-/* VW: sources per work-item, the lanes of one vector (4, 8 or 16; 16 gives two independent
- * 8-wide chains on AVX2, which hides the latency of exp) */
+/* VW: sources per work-item, the lanes of one vector (4, 8 or 16; 16 fills an AVX-512
+ * register, or gives two independent 8-wide chains on AVX2, which hides exp's latency) */
 #ifndef VW
 #define VW 8
 #endif

@@ -161,8 +161,9 @@ def plan(spec: MetricSpec, shape: Shape) -> Plan:
             scale = math.pi**2 / 4.0
         else:
             scale = 4.0 if shape.dim == 2 else math.pi**2
-    # 16 float lanes per work-item (two AVX2 chains that hide exp's latency) measured 1.5x
-    # faster than 8; in double 8 lanes, as 16 spill (bench/results/pair-*.json)
+    # 16 float lanes per work-item (one AVX-512 register, or two AVX2 chains that hide exp's
+    # latency) measured 1.5x faster than 8; in double 8 lanes: 16 was slower on PyPI's PoCL
+    # (bench/results/pair-*.json)
     kernel = PairKernel(elements.pdim, elements.adim, spec.kernel, coefs, pairing, param, double,
                         vw=8 if double else 16)
     return Plan(elements, kernel, scale)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import threading
 import time
 from pathlib import Path
@@ -114,12 +115,17 @@ def _find_device(platform_hint: str | None, device_hint: str | None):
             hint = f" matching platform={platform_hint!r} device={device_hint!r}"
         raise NoDeviceError(f"No OpenCL device with float64 support{hint} found: {looked_for}.")
 
-    # default: PoCL's CPU device first, then any CPU, then the rest
+    # default: PoCL's CPU device first (the newest PoCL when several are installed: a newer
+    # LLVM targets the CPU better, e.g. Debian's 3.1 emits AVX-512 where PyPI's 3.0 stops at
+    # AVX2, measured 20% faster), then any CPU, then the rest
     def rank(pd):
         platform, device = pd
+        found = re.search(r"PoCL (\d+)\.(\d+)", platform.version)
+        version = (int(found.group(1)), int(found.group(2))) if found else (0, 0)
         return (
             "portable computing language" not in platform.name.lower(),
             not (device.type & cl.device_type.CPU),
+            (-version[0], -version[1]),
         )
 
     return sorted(candidates, key=rank)[0]

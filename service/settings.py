@@ -29,6 +29,39 @@ class Settings(BaseSettings):
     max_upload_mb: float = Field(64.0, gt=0, description="largest accepted upload, MiB")
 
     def apply_pocl_environment(self) -> None:
-        """Pass the PoCL thread count on; PoCL reads it once, when its device is created."""
+        """Pass the PoCL thread count on (PoCL reads it once, when its device is created):
+        CURRENTS_POCL_THREADS if set, else an explicit POCL_MAX_PTHREAD_COUNT, else the CPU
+        allowance of the process (a container's quota or CPU set) when it is below the
+        machine's core count."""
         if self.pocl_threads is not None:
             os.environ["POCL_MAX_PTHREAD_COUNT"] = str(self.pocl_threads)
+        elif "POCL_MAX_PTHREAD_COUNT" not in os.environ:
+            allowed = cpu_allowance()
+            if allowed is not None and allowed < (os.cpu_count() or allowed):
+                os.environ["POCL_MAX_PTHREAD_COUNT"] = str(allowed)
+
+
+def cpu_allowance(cgroup_root: Path = Path("/sys/fs/cgroup")) -> int | None:
+    """Cores this process may use: the CFS quota (cgroup v2 ``cpu.max`` or v1
+    ``cpu.cfs_quota_us``), rounded up, and the CPU affinity set; None when unlimited."""
+    limits = []
+    try:
+        limits.append(len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        pass
+    quota = period = None
+    try:
+        q, p = (cgroup_root / "cpu.max").read_text().split()[:2]
+        if q != "max":
+            quota, period = int(q), int(p)
+    except (OSError, ValueError):
+        try:
+            q = int((cgroup_root / "cpu" / "cpu.cfs_quota_us").read_text())
+            p = int((cgroup_root / "cpu" / "cpu.cfs_period_us").read_text())
+            if q > 0:
+                quota, period = q, p
+        except (OSError, ValueError):
+            pass
+    if quota and period:
+        limits.append(max(1, -(-quota // period)))
+    return min(limits) if limits else None

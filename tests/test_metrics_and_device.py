@@ -83,3 +83,26 @@ def test_missing_device_is_one_clear_sentence():
     assert last.startswith("service.opencl.NoDeviceError: No OpenCL device with float64 support matching "
                            "platform='no-such-platform'")
     assert "looked for the PoCL CPU device from the 'pocl-binary-distribution' package" in last
+
+
+def test_cpu_allowance_follows_the_cgroup_quota(tmp_path, monkeypatch):
+    from service.settings import cpu_allowance
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(64)))
+    (tmp_path / "cpu.max").write_text("max 100000\n")
+    assert cpu_allowance(tmp_path) == 64  # no quota: the affinity set
+    (tmp_path / "cpu.max").write_text("250000 100000\n")
+    assert cpu_allowance(tmp_path) == 3  # 2.5 CPUs -> 3 threads
+    (tmp_path / "cpu.max").unlink()
+    (tmp_path / "cpu").mkdir()
+    (tmp_path / "cpu" / "cpu.cfs_quota_us").write_text("100000\n")
+    (tmp_path / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
+    assert cpu_allowance(tmp_path) == 1  # cgroup v1
+
+
+def test_pocl_threads_setting_is_passed_on(monkeypatch):
+    from service.settings import Settings
+
+    monkeypatch.delenv("POCL_MAX_PTHREAD_COUNT", raising=False)
+    Settings(pocl_threads=3).apply_pocl_environment()
+    assert os.environ["POCL_MAX_PTHREAD_COUNT"] == "3"
