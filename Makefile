@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install serve test bench clean
+.PHONY: install serve test test-image bench clean
 
 install: $(STAMP)
 
@@ -19,6 +19,10 @@ serve: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+# builds docker/Dockerfile with buildah on a debootstrap base and checks the running image
+test-image: $(STAMP)
+	PY=$(PY) bash docker/test-image.sh
 
 bench: $(STAMP)
 	$(PY) bench/pair.py $(BENCH_ARGS)
