@@ -9,6 +9,11 @@ aim: the batched matrix within 2x of it).
 
     python bench/matrix.py
     python bench/matrix.py --sets starmen --pairwise-max 2000
+    python bench/matrix.py --dask local            # starts a scheduler and 2 single-core workers
+    python bench/matrix.py --dask tcp://host:8786  # an existing cluster
+
+With --dask: the same tiles in-process and on the cluster, the speed-up, and the time per
+tile spent outside the kernel (scheduling, transfer, result handling).
 """
 from __future__ import annotations
 
@@ -87,13 +92,82 @@ def one_large_pair(shapes, spec, evals, device):
     return best, n
 
 
+def start_local_cluster(workers=2):
+    """A scheduler and `workers` single-core `currents worker` processes on 127.0.0.1."""
+    import os
+    import socket
+    import subprocess
+
+    from distributed import Client
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                               "--port", str(port), "--no-dashboard"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)]
+    env = dict(os.environ, POCL_MAX_PTHREAD_COUNT="1")
+    for k in range(workers):
+        procs.append(subprocess.Popen([sys.executable, "-m", "service.cli", "worker", address, "--host", "127.0.0.1"],
+                                      cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                      start_new_session=True))
+    with Client(address, timeout=60) as c:
+        c.wait_for_workers(workers, timeout=120)
+    return address, procs
+
+
+def dask_comparison(name, shapes, spec, dev, address, tile_evaluations, repeats):
+    from distributed import Client
+
+    from service import cluster
+
+    layout, combined = jobs.MatrixLayout.build([str(k) for k in range(len(shapes))], None)
+    comp = jobs.MatrixComputation(shapes, layout, MetricSpec.parse(spec), dev, tile_evaluations)
+    todo = list(range(len(comp.tiles)))
+    t_local = t_dask = math.inf
+    device_s = 0.0
+    with Client(address, timeout=60, set_as_default=False) as client:
+        n_workers = len(client.scheduler_info()["workers"])
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            local = dict(jobs.InProcessTiles(comp).run(todo))
+            t_local = min(t_local, time.perf_counter() - t0)
+            backend = cluster.DaskTiles(client, comp)
+            t0 = time.perf_counter()
+            remote = {t: v for t, v in backend.run(todo) if t is not None}
+            elapsed = time.perf_counter() - t0
+            backend.close()
+            if elapsed < t_dask:
+                t_dask, device_s = elapsed, backend.device_seconds
+    same = all(np.array_equal(local[t], remote[t]) for t in todo)
+    overhead_ms = 1e3 * (n_workers * t_dask - device_s) / len(todo)
+    return {"set": name, "tiles": len(todo), "tile_evaluations": tile_evaluations, "workers": n_workers,
+            "in_process_s": t_local, "dask_s": t_dask, "speedup": t_local / t_dask,
+            "device_s_on_workers": device_s, "overhead_ms_per_tile": overhead_ms, "bit_for_bit": same}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sets", nargs="+", default=["starmen", "hippocampi", "tori"])
     ap.add_argument("--pairwise-max", type=int, default=20000, help="most pairs timed one by one (then extrapolated)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--dask", default=None, help="scheduler address, or 'local' to start 2 single-core workers")
+    ap.add_argument("--tile-evaluations", type=int, default=20_000_000, help="tile size for the --dask comparison")
     args = ap.parse_args(argv)
+    procs = []
+    if args.dask == "local":
+        args.dask, procs = start_local_cluster()
+        print(f"started a scheduler and 2 single-core workers at {args.dask}")
+    try:
+        return run(args)
+    finally:
+        for p in procs:
+            p.terminate()
+
+
+def run(args):
     dev = default_device()
     print(f"device: {dev.info.platform} / {dev.info.name}")
     header = (f"{'set':<11} {'shapes':>6} {'pairs':>7} {'evals':>9} {'batched s':>10} {'pairs/s':>9} {'ns/eval':>8} "
@@ -140,6 +214,13 @@ def main(argv=None):
               f"{t_large:>9.3f} {row['ratio_to_one_large_pair']:>8.2f}x", flush=True)
         print(f"{'':<11} batched vs pairwise: max |diff| / (<S,S> + <T,T>) = {worst:.2e}"
               + ("" if done == pairs else f" (pairwise timed on {done} pairs, extrapolated)"))
+        if args.dask:
+            d = dask_comparison(name, shapes, spec, dev, args.dask, args.tile_evaluations, args.repeats)
+            row["dask"] = d
+            print(f"{'':<11} dask, {d['workers']} workers, {d['tiles']} tiles of {d['tile_evaluations']:.0e} evals: "
+                  f"in-process {d['in_process_s']:.3f} s, cluster {d['dask_s']:.3f} s, speed-up {d['speedup']:.2f}x, "
+                  f"{d['overhead_ms_per_tile']:.1f} ms per tile outside the kernel, bit for bit: {d['bit_for_bit']}",
+                  flush=True)
     out = args.json or Path(__file__).parent / "results" / f"matrix-{dt.datetime.now():%Y%m%d-%H%M%S}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"bench": "matrix", "when": dt.datetime.now().isoformat(timespec="seconds"),

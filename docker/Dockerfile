@@ -19,7 +19,7 @@ COPY service /src/service
 COPY kernels /src/kernels
 RUN if [ -n "$PIP_CERT" ]; then export PIP_CERT; else unset PIP_CERT; fi \
  && /opt/currents/bin/pip install --upgrade pip \
- && /opt/currents/bin/pip install '/src[pocl]'
+ && /opt/currents/bin/pip install '/src[pocl,cluster]'
 
 FROM ${BASE_IMAGE}
 RUN apt-get update \

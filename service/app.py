@@ -29,7 +29,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         device = Device(settings.opencl_platform, settings.opencl_device)
         store = Store(settings.data_dir)
         cache = ShapeCache(store)
-        jobs = JobRunner(store, device, cache.get, settings.tile_evaluations)
+        jobs = JobRunner(store, device, cache.get, settings.tile_evaluations, settings.dask_scheduler)
         app.state.ctx = AppContext(settings=settings, store=store, device=device, shapes=cache, jobs=jobs)
         jobs.resume_unfinished()
         try:

@@ -114,6 +114,21 @@ def cmd_serve(args) -> int:
     return 0
 
 
+def cmd_worker(args) -> int:
+    """A Dask worker with the engine preloaded: one Dask thread per process, PoCL using the
+    cores (CURRENTS_POCL_THREADS / POCL_MAX_PTHREAD_COUNT to share them)."""
+    import os
+
+    cmd = [sys.executable, "-m", "distributed.cli.dask_worker", args.scheduler, "--nthreads", "1",
+           "--nworkers", str(args.nworkers), "--preload", "service.cluster", "--no-dashboard"]
+    if args.name:
+        cmd += ["--name", args.name]
+    if args.host:
+        cmd += ["--host", args.host]
+    os.execv(sys.executable, cmd)
+    return 0  # not reached
+
+
 def cmd_openapi(args) -> int:
     from .app import create_app
 
@@ -151,6 +166,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data-dir", default=None, help="default: CURRENTS_DATA_DIR or ./data")
     s.add_argument("--log-level", default="info")
     s.set_defaults(func=cmd_serve)
+
+    w = sub.add_parser("worker", help="a Dask worker for matrix tiles (needs the 'cluster' extra)")
+    w.add_argument("scheduler", help="the scheduler's address, e.g. tcp://10.0.0.5:8786")
+    w.add_argument("--nworkers", type=int, default=1, help="worker processes (one Dask thread each)")
+    w.add_argument("--name", default=None)
+    w.add_argument("--host", default=None, help="address the worker listens on")
+    w.set_defaults(func=cmd_worker)
 
     o = sub.add_parser("openapi", help="print the OpenAPI document of the HTTP API (openapi.json)")
     o.add_argument("-o", "--output", help="write it here instead of stdout")

@@ -99,7 +99,7 @@ class MatrixComputation:
         plans = [plan(spec, s) for s in shapes]
         self.kernel, self.scale = plans[0].kernel, plans[0].scale
         self.sizes = np.array([p.elements.points.shape[0] for p in plans], np.int64)
-        self._fields = [p.elements.fields for p in plans]
+        self.fields = [p.elements.fields for p in plans]
         self._packed = None
         self.pairs = layout.pairs()
         self.tiles = plan_tiles(self.pairs, self.sizes, tile_evaluations)
@@ -107,7 +107,7 @@ class MatrixComputation:
     @property
     def packed(self):
         if self._packed is None:  # uploaded on first use, once for the whole job
-            self._packed = self.device.pack(self._fields, self.kernel)
+            self._packed = self.device.pack(self.fields, self.kernel)
         return self._packed
 
     def self_terms(self, known: list[engine.SelfTerm | None]) -> list[engine.SelfTerm]:
@@ -143,6 +143,20 @@ class MatrixComputation:
         else:
             d2[r[:, None] == c[None, :]] = 0.0
         return d2
+
+
+class InProcessTiles:
+    """Tiles on this process's device, one after the other (the default backend)."""
+
+    def __init__(self, comp: MatrixComputation):
+        self.comp = comp
+
+    def run(self, todo: list[int]):
+        for t in todo:
+            yield t, self.comp.run_tile(t)
+
+    def close(self) -> None:
+        pass
 
 
 def compute_matrix(shapes: list[Shape], columns: list[Shape] | None, metric, device: Device,
@@ -187,14 +201,29 @@ class JobRunner:
     """
 
     def __init__(self, store, device: Device, load_shape: Callable[[str], Shape],
-                 tile_evaluations: int = DEFAULT_TILE_EVALUATIONS):
+                 tile_evaluations: int = DEFAULT_TILE_EVALUATIONS, dask_scheduler: str | None = None):
         self.store, self.device, self.load_shape = store, device, load_shape
         self.tile_evaluations = tile_evaluations
+        self.dask_scheduler = dask_scheduler
+        self._client = None
         self._queue: queue.Queue[str | None] = queue.Queue()
         self._cancelled: set[str] = set()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="currents-jobs", daemon=True)
         self._thread.start()
+
+    def _backend(self, comp: MatrixComputation):
+        """Where tiles run: this process, or the Dask cluster when a scheduler is set."""
+        if self.dask_scheduler is None:
+            return InProcessTiles(comp)
+        from . import cluster
+
+        if self._client is None:
+            try:
+                self._client = cluster.connect(self.dask_scheduler)
+            except Exception as exc:
+                raise RuntimeError(f"cannot reach the Dask scheduler at {self.dask_scheduler}: {exc}") from None
+        return cluster.DaskTiles(self._client, comp)
 
     # -------------------------------------------------------------- API side
 
@@ -223,6 +252,8 @@ class JobRunner:
         self._stop.set()
         self._queue.put(None)
         self._thread.join(timeout)
+        if self._client is not None:
+            self._client.close()
 
     # -------------------------------------------------------------- worker side
 
@@ -269,16 +300,23 @@ class JobRunner:
                 self.store.put_self_term(sid, key, new)
         energies = np.array([t.energy for t in terms])
         values = self.store.job_tiles(job_id)
+        todo = [t for t in range(len(comp.tiles)) if t not in values]
+        backend = None
         try:
-            for t in range(len(comp.tiles)):
-                if t in values:
-                    continue
+            self._check(job_id)
+            backend = self._backend(comp) if todo else None
+            for t, tile_values in (backend.run(todo) if todo else ()):
+                if t is not None:  # None: a heartbeat, to look for a cancel
+                    values[t] = tile_values
+                    self.store.put_tile(job_id, t, tile_values, len(comp.tiles[t]))
                 self._check(job_id)
-                values[t] = comp.run_tile(t)
-                self.store.put_tile(job_id, t, values[t], len(comp.tiles[t]))
         except _Interrupted:
             return  # left running in the store: the next runner resumes it
-        self._check(job_id)
+        finally:
+            if backend is not None:
+                backend.close()
+        if job_id in self._cancelled:
+            raise JobCancelled
         self.store.put_result(job_id, comp.assemble(energies, values))
 
 

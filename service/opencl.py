@@ -235,8 +235,10 @@ class Device:
         return Packed(buf, stride, offsets, counts, origin, kernel.dtype, vw)
 
     def _launch_size(self) -> int:
-        """Units wanted in a launch for every core to stay busy to the end."""
-        return 64 * self.info.compute_units
+        """Units wanted in a launch for every core to stay busy to the end. Never below
+        that of two cores, so that a one-thread PoCL (a Dask worker) lays out the same
+        work list, hence the same sums to the bit, as a two-core one."""
+        return 64 * max(2, self.info.compute_units)
 
     def run_units(self, kernel: PairKernel, packed: "Packed", units: np.ndarray, with_grad: bool = False):
         """One launch over a work list; (values (n,), grads (n, fields, vw) or None)."""

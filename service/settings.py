@@ -26,6 +26,9 @@ class Settings(BaseSettings):
     tile_evaluations: int = Field(
         200_000_000, ge=1000, description="kernel evaluations per matrix tile (a tile is one launch)"
     )
+    dask_scheduler: str | None = Field(
+        None, description="Dask scheduler address (tcp://host:8786) for matrix tiles; default: in-process"
+    )
     max_upload_mb: float = Field(64.0, gt=0, description="largest accepted upload, MiB")
 
     def apply_pocl_environment(self) -> None:

@@ -1,0 +1,105 @@
+"""Matrix tiles on a Dask distributed cluster (CURRENTS_DASK_SCHEDULER=tcp://host:8786).
+
+The server keeps planning, progress, cancel and results (``jobs.JobRunner``); this module
+only moves tiles: each job's element arrays are scattered to every worker once (so a dead
+worker loses no data), each tile is one task, and each worker process builds its own
+OpenCL device and packs a job's elements on it once (a per-process lazy global: contexts,
+queues and programs are never pickled).
+
+Start workers with ``currents worker tcp://host:8786`` (one Dask thread per process, PoCL
+using the cores), or ``dask worker ADDRESS --nthreads 1 --preload service.cluster``.
+"""
+from __future__ import annotations
+
+import collections
+import threading
+import time
+import uuid
+
+import numpy as np
+
+_lock = threading.Lock()
+_device = None
+_packed: "collections.OrderedDict[str, object]" = collections.OrderedDict()
+_PACKED_JOBS = 2  # jobs whose elements a worker keeps on its device
+
+
+def worker_device():
+    """This process's OpenCL device, created on first use."""
+    global _device
+    with _lock:
+        if _device is None:
+            from .opencl import Device
+            from .settings import Settings
+
+            s = Settings()
+            s.apply_pocl_environment()
+            _device = Device(s.opencl_platform, s.opencl_device)
+        return _device
+
+
+def run_tile(job_key: str, kernel, fields: tuple, pairs: np.ndarray) -> tuple[np.ndarray, float]:
+    """Worker side: (cross terms of ``pairs`` (k,), seconds spent on the device)."""
+    device = worker_device()
+    with _lock:
+        packed = _packed.get(job_key)
+        if packed is None:
+            packed = _packed[job_key] = device.pack(list(fields), kernel)
+            while len(_packed) > _PACKED_JOBS:
+                _packed.popitem(last=False)
+        else:
+            _packed.move_to_end(job_key)
+    t0 = time.perf_counter()
+    values = device.cross_terms(kernel, packed, pairs)
+    return values, time.perf_counter() - t0
+
+
+def dask_setup(worker) -> None:
+    """``--preload service.cluster``: build the device when the worker starts, not on its
+    first tile."""
+    worker_device()
+
+
+class DaskTiles:
+    """Runs a MatrixComputation's tiles as Dask tasks; ``run`` yields (tile, values) as
+    they finish and (None, None) every ``tick`` seconds so the caller can check for cancel."""
+
+    def __init__(self, client, comp, tick: float = 0.2):
+        self.client, self.comp, self.tick = client, comp, tick
+        self.job_key = uuid.uuid4().hex
+        # one object, one key, on every worker
+        self.data = client.scatter([tuple(comp.fields)], broadcast=True, hash=False)[0]
+        self.pending: dict = {}
+        self.device_seconds = 0.0
+
+    def run(self, todo: list[int]):
+        for t in todo:
+            fut = self.client.submit(run_tile, self.job_key, self.comp.kernel, self.data, self.comp.tiles[t],
+                                     key=f"currents-tile-{self.job_key}-{t}", pure=False)
+            self.pending[fut] = t
+        last = time.monotonic()
+        while self.pending:
+            done = [f for f in self.pending if f.done()]
+            for fut in done:
+                t = self.pending.pop(fut)
+                values, seconds = fut.result()  # a task lost with its worker was rerun elsewhere
+                self.device_seconds += seconds
+                yield t, self.comp.scale * values
+            if not done:
+                if time.monotonic() - last >= self.tick:
+                    last = time.monotonic()
+                    yield None, None
+                time.sleep(0.005)
+
+    def close(self) -> None:
+        if self.pending:
+            self.client.cancel(list(self.pending))
+            self.pending.clear()
+        self.client.cancel([self.data])
+
+
+def connect(address: str, timeout: float = 10.0):
+    """A Dask client for the scheduler at ``address``."""
+    from distributed import Client
+
+    return Client(address, timeout=timeout, set_as_default=False)

@@ -1,0 +1,115 @@
+"""Matrix jobs on a real Dask cluster: a `dask scheduler` and two `currents worker`
+processes on 127.0.0.1 (not a mock, not an in-process LocalCluster)."""
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+pytest.importorskip("distributed", reason="the 'cluster' extra (dask distributed) is not installed")
+
+from factories import deform, icosphere  # noqa: E402
+from service.app import create_app  # noqa: E402
+from service.settings import Settings  # noqa: E402
+from test_api import upload_arrays  # noqa: E402
+from test_matrices import wait  # noqa: E402
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from distributed import Client
+
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                               "--port", str(port), "--no-dashboard"], start_new_session=True,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    env = dict(os.environ, POCL_MAX_PTHREAD_COUNT="1")  # two single-core workers
+    workers = []
+    for k in range(2):
+        workers.append(subprocess.Popen([sys.executable, "-m", "service.cli", "worker", address, "--name", f"w{k}",
+                                         "--host", "127.0.0.1"], env=env, start_new_session=True,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    procs += workers
+    try:
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(2, timeout=120)
+        yield address, workers
+    finally:
+        for p in reversed(procs):
+            try:
+                os.killpg(p.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        for p in procs:
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+
+
+def surfaces(n, seed=70):
+    x, f = icosphere(2)
+    return [(deform(x, 0.2, seed=seed + k), f) for k in range(n)]
+
+
+def matrix(tmp_path, shapes, dask=None, tile_evaluations=1000):
+    with TestClient(create_app(Settings(data_dir=tmp_path, dask_scheduler=dask, tile_evaluations=tile_evaluations))) as c:
+        ids = [upload_arrays(c, x, f)["id"] for x, f in shapes]
+        job = c.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()
+        done = wait(c, job["job_id"], timeout=180)
+        assert done["status"] == "succeeded", done
+        return np.array(c.get(f"/jobs/{job['job_id']}/result").json()["squared_distances"])
+
+
+def test_cluster_matrix_equals_in_process_bit_for_bit(cluster, tmp_path):
+    shapes = surfaces(12)
+    on_cluster = matrix(tmp_path / "a", shapes, dask=cluster[0], tile_evaluations=2_000_000)
+    in_process = matrix(tmp_path / "b", shapes)
+    assert np.array_equal(on_cluster, in_process)
+
+
+def test_progress_and_cancel_on_the_cluster(cluster, tmp_path):
+    with TestClient(create_app(Settings(data_dir=tmp_path, dask_scheduler=cluster[0], tile_evaluations=1000))) as c:
+        ids = [upload_arrays(c, x, f)["id"] for x, f in surfaces(40, seed=90)]
+        job_id = c.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()["job_id"]
+        seen = set()
+        deadline = time.monotonic() + 120
+        while len([v for v in seen if 0 < v < 780]) < 3 and time.monotonic() < deadline:
+            seen.add(c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"])
+            time.sleep(0.02)
+        assert len([v for v in seen if 0 < v < 780]) >= 3, seen
+        assert c.delete(f"/jobs/{job_id}").json()["status"] == "cancelled"
+        time.sleep(1.5)
+        done = c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"]
+        time.sleep(1.0)
+        job = c.get(f"/jobs/{job_id}").json()
+        assert job["status"] == "cancelled" and job["progress"]["done_pairs"] == done < 780
+
+
+def test_a_worker_killed_mid_job_loses_only_its_tiles(cluster, tmp_path):
+    address, workers = cluster
+    shapes = surfaces(30, seed=120)
+    with TestClient(create_app(Settings(data_dir=tmp_path / "a", dask_scheduler=address, tile_evaluations=1000))) as c:
+        ids = [upload_arrays(c, x, f)["id"] for x, f in shapes]
+        job_id = c.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()["job_id"]
+        deadline = time.monotonic() + 120
+        while c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"] < 40:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        os.killpg(workers[1].pid, signal.SIGKILL)  # the worker and its nanny, mid-job
+        job = wait(c, job_id, timeout=180)
+        assert job["status"] == "succeeded" and job["progress"]["done_pairs"] == 435
+        d2 = np.array(c.get(f"/jobs/{job_id}/result").json()["squared_distances"])
+    assert np.array_equal(d2, matrix(tmp_path / "b", shapes))
