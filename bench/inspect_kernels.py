@@ -60,7 +60,7 @@ def build_one(v: dict) -> int:
 
     x = np.random.default_rng(0).standard_normal((30, 3))
     s = from_arrays(x, faces=np.arange(30).reshape(10, 3))
-    p = plan(MetricSpec.parse({"lengthscale": 1.0, "precision": "double" if v["double"] else "single"}), s)
+    p = plan(MetricSpec.parse({"lengthscale": 1.0, "precision": "double" if v["double"] else "single"}), s).terms[0]
     kern = dataclasses.replace(p.kernel, vw=v["vw"], exp_impl=v["exp_impl"])
     default_device().pairsum(kern, p.elements.fields, p.elements.fields, v["grad"])
     return 0

@@ -68,19 +68,20 @@ def load_set(name):
 
 
 def evaluations(shapes, spec):
-    sizes = np.array([plan(MetricSpec.parse(spec), s).elements.points.shape[0] for s in shapes], float)
-    total = sizes.sum()
-    cross = (total**2 - (sizes**2).sum()) / 2
+    sizes = np.array([[t.elements.points.shape[0] for t in plan(MetricSpec.parse(spec), s).terms]
+                      for s in shapes], float)
+    total = sizes.sum(axis=0)
+    cross = ((total**2 - (sizes**2).sum(axis=0)) / 2).sum()
     return cross + (sizes**2).sum(), len(shapes) * (len(shapes) - 1) // 2
 
 
 def one_large_pair(shapes, spec, evals, device):
     """Seconds for one pair of the same kind with `evals` kernel evaluations (value only)."""
     n = int(math.sqrt(evals))
-    p = plan(MetricSpec.parse(spec), shapes[0])
+    p = plan(MetricSpec.parse(spec), shapes[0]).terms[0]
     rng = np.random.default_rng(0)
     # elements spread like the set's: points resampled from its shapes, attributes likewise
-    pool = np.concatenate([plan(MetricSpec.parse(spec), s).elements.fields for s in shapes[:20]], axis=1)
+    pool = np.concatenate([plan(MetricSpec.parse(spec), s).terms[0].elements.fields for s in shapes[:20]], axis=1)
     src = pool[:, rng.integers(0, pool.shape[1], n)]
     tgt = pool[:, rng.integers(0, pool.shape[1], n)]
     device.pairsum(p.kernel, src, tgt)

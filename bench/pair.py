@@ -1,7 +1,8 @@
 """Pair-kernel speed: our OpenCL kernels next to blocked numpy float64, in one process.
 
 Currents d^2 between an icosphere and a smoothly deformed copy; "pairs" counts all three
-terms (3 F^2). Prints a table (ms and ns per pair, min over repeats) and writes JSON.
+terms (3 F^2); with --normal-cycles also the normal cycles of the same surfaces, per edge
+pair (3 E^2, E = 1.5 F edges; gauss2 evaluates 4 node pairs per edge pair). Prints a table (ms and ns per pair, min over repeats) and writes JSON.
 
     python bench/pair.py                 # 1k, 5k, 20k, 80k faces
     python bench/pair.py --sizes 1280 5120 --repeats 5 --numpy-max 5120
@@ -74,12 +75,13 @@ def variant_distance(dev, S, T, lengthscale, precision, grad, **variant):
 
     spec = MetricSpec.parse({"lengthscale": lengthscale, "precision": precision})
     ps, pt = plan(spec, S), plan(spec, T)
-    kern = dataclasses.replace(ps.kernel, **variant)
-    fs, ft = ps.elements.fields, pt.elements.fields
+    a, b = ps.terms[0], pt.terms[0]
+    kern = dataclasses.replace(a.kernel, **variant)
+    fs, ft = a.elements.fields, b.elements.fields
     ss, gss = dev.pairsum(kern, fs, fs, grad)
     st, gst = dev.pairsum(kern, fs, ft, grad)
     tt, _ = dev.pairsum(kern, ft, ft)
-    return ss - 2 * st + tt, (ps.elements.vertex_gradient(2 * gss - 2 * gst) if grad else None)
+    return ss - 2 * st + tt, (a.elements.vertex_gradient(2 * gss - 2 * gst) if grad else None)
 
 
 def keops_distance(S, T, lengthscale, grad):
@@ -182,6 +184,8 @@ def main(argv=None):
     ap.add_argument("--json", type=Path, default=None, help="where to write the results")
     ap.add_argument("--variants", nargs="*", default=[],
                     help="kernel variants next to the default, e.g. vw=16,exp_impl=2 (single precision)")
+    ap.add_argument("--normal-cycles", action="store_true",
+                    help="also normal cycles of the surfaces (ns per edge pair, both quadratures)")
     ap.add_argument("--peers-max", type=int, default=20480,
                     help="largest size also run in pykeops and torch (each when installed)")
     args = ap.parse_args(argv)
@@ -191,7 +195,7 @@ def main(argv=None):
     print(f"calibration (numpy exp, 5M): {calibration():.1f} ms")
     from service.metrics import MetricSpec, plan
 
-    default_kernel = plan(MetricSpec.parse({"lengthscale": 1.0}), icosphere_pair(80)[0]).kernel
+    default_kernel = plan(MetricSpec.parse({"lengthscale": 1.0}), icosphere_pair(80)[0]).terms[0].kernel
     exp_rate = dev.exp_throughput(vw=default_kernel.vw, exp_impl=default_kernel.exp_impl)
     print(f"exp roofline (kernels/roofline.cl, the default kernel's exp, float): {exp_rate / 1e9:.2f} G exp/s "
           f"= {1e9 / exp_rate:.3f} ns per pair at best")
@@ -207,6 +211,9 @@ def main(argv=None):
         S, T = icosphere_pair(F)
         pairs = 3.0 * F * F
         methods = [(f"opencl {p}", p, None) for p in ("single", "double")]
+        if args.normal_cycles:
+            methods += [(f"opencl {p} normal cycles {q}", p, {"quadrature": q})
+                        for p in ("single", "double") for q in ("midpoint", "gauss2")]
         methods += [(name, "single", v) for name, v in variants]
         if F <= args.numpy_max:
             methods.append(("numpy float64 blocked", None, None))
@@ -216,7 +223,11 @@ def main(argv=None):
             methods.append(("torch float32 blocked", "torch", None))
         for name, precision, variant in methods:
             rep = args.repeats if precision in ("single", "double") or F <= 5120 else 1
-            if variant is not None:
+            if variant is not None and "quadrature" in variant:
+                spec = {"metric": "normal_cycles", "lengthscale": args.lengthscale, "precision": precision, **variant}
+                t_d2 = best_of(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev), rep)
+                t_gr = best_of(lambda: engine.squared_distance(S, T, spec, gradient="source", device=dev), rep)
+            elif variant is not None:
                 t_d2 = best_of(lambda: variant_distance(dev, S, T, args.lengthscale, precision, False, **variant), rep)
                 t_gr = best_of(lambda: variant_distance(dev, S, T, args.lengthscale, precision, True, **variant), rep)
             elif precision in ("keops", "torch"):
@@ -230,9 +241,12 @@ def main(argv=None):
             else:
                 t_d2 = best_of(lambda: numpy_distance(S, T, args.lengthscale, False), rep)
                 t_gr = best_of(lambda: numpy_distance(S, T, args.lengthscale, True), rep)
-            row = {"faces": F, "method": name, "pairs": pairs, "d2_ms": 1e3 * t_d2, "d2_ns_per_pair": 1e9 * t_d2 / pairs,
-                   "grad_ms": 1e3 * t_gr, "grad_ns_per_pair": 1e9 * t_gr / pairs,
-                   "d2_fraction_of_exp_roofline": (pairs / exp_rate) / t_d2}
+            n_pairs = pairs
+            if variant is not None and "quadrature" in variant:  # per edge pair (x4 nodes with gauss2)
+                n_pairs = 3.0 * (1.5 * F) ** 2
+            row = {"faces": F, "method": name, "pairs": n_pairs, "d2_ms": 1e3 * t_d2, "d2_ns_per_pair": 1e9 * t_d2 / n_pairs,
+                   "grad_ms": 1e3 * t_gr, "grad_ns_per_pair": 1e9 * t_gr / n_pairs,
+                   "d2_fraction_of_exp_roofline": (n_pairs / exp_rate) / t_d2}
             rows.append(row)
             print(f"{F:>7} {name:<30} {row['d2_ms']:>10.1f} {row['d2_ns_per_pair']:>11.3f} "
                   f"{row['grad_ms']:>10.1f} {row['grad_ns_per_pair']:>14.3f}", flush=True)

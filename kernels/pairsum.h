@@ -12,7 +12,8 @@
  *   PDIM, ADIM     point and attribute sizes (1..3, 1..4)
  *   POINT_KERNEL   KERNEL_GAUSSIAN | KERNEL_CAUCHY
  *   NSCALES        number of lengthscales summed (multiscale kernels), >= 1
- *   PAIRING        PAIRING_DOT | PAIRING_VARIFOLD_UNORIENTED | PAIRING_VARIFOLD_ORIENTED
+ *   PAIRING        PAIRING_DOT | PAIRING_VARIFOLD_UNORIENTED | PAIRING_VARIFOLD_ORIENTED |
+ *                  PAIRING_DOTDOT
  *   WITH_GRAD      0 | 1: also accumulate d/dp_i and d/da_i
  *   SUB            targets summed in `real_t` before each flush into the double accumulator
  *   VW             sources per work-item (vector width, 8 or 16)
@@ -30,6 +31,7 @@
 #define PAIRING_DOT 1
 #define PAIRING_VARIFOLD_UNORIENTED 2
 #define PAIRING_VARIFOLD_ORIENTED 3
+#define PAIRING_DOTDOT 4
 
 /* VW: sources per work-item, the lanes of one vector (4, 8 or 16; 16 fills an AVX-512
  * register, or gives two independent 8-wide chains on AVX2, which hides exp's latency) */
@@ -135,6 +137,8 @@ inline realv point_kernel(const realv r2, __constant const real_t *coef, realv *
  * pair(a, b) for VW source attributes `a` against one target attribute `b`, and
  * d pair / d a in `da`.
  *   DOT:       <a, b>                                   (currents, normal cycles)
+ *   DOTDOT:    a = (a1, a2) two halves: <a1, b1> <a2, b2>   (normal cycles of surfaces:
+ *              edge vectors and normal jumps)
  *   VARIFOLD:  a = (u, w), w the last field:  w w' g(<u, u'>)
  *              unoriented g(s) = s^2, oriented g(s) = exp(param (s - 1)), param = 2 / s_n^2
  */
@@ -148,6 +152,20 @@ inline realv pairing(const realv *a, const real_t *b, realv *da, const real_t pa
         da[c] = (realv)(b[c]);
     }
     return s;
+#elif PAIRING == PAIRING_DOTDOT
+#define H (ADIM / 2)
+    realv s1 = a[0] * b[0];
+    realv s2 = a[H] * b[H];
+    for (int c = 1; c < H; ++c) {
+        s1 += a[c] * b[c];
+        s2 += a[H + c] * b[H + c];
+    }
+    for (int c = 0; c < H; ++c) {
+        da[c] = s2 * b[c];
+        da[H + c] = s1 * b[H + c];
+    }
+    return s1 * s2;
+#undef H
 #elif PAIRING == PAIRING_VARIFOLD_UNORIENTED || PAIRING == PAIRING_VARIFOLD_ORIENTED
 #define W (ADIM - 1)
     realv s = a[0] * b[0];

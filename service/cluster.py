@@ -18,6 +18,8 @@ import uuid
 
 import numpy as np
 
+from .jobs import combine
+
 _lock = threading.Lock()
 _device = None
 _packed: "collections.OrderedDict[str, object]" = collections.OrderedDict()
@@ -38,19 +40,19 @@ def worker_device():
         return _device
 
 
-def run_tile(job_key: str, kernel, fields: tuple, pairs: np.ndarray) -> tuple[np.ndarray, float]:
-    """Worker side: (cross terms of ``pairs`` (k,), seconds spent on the device)."""
+def run_tile(job_key: str, kernels: list, fields: tuple, pairs: np.ndarray) -> tuple[list, float]:
+    """Worker side: (per metric term, the pair sums of ``pairs`` (k,); seconds on the device)."""
     device = worker_device()
     with _lock:
         packed = _packed.get(job_key)
         if packed is None:
-            packed = _packed[job_key] = device.pack(list(fields), kernel)
+            packed = _packed[job_key] = [device.pack(list(f), k) for f, k in zip(fields, kernels)]
             while len(_packed) > _PACKED_JOBS:
                 _packed.popitem(last=False)
         else:
             _packed.move_to_end(job_key)
     t0 = time.perf_counter()
-    values = device.cross_terms(kernel, packed, pairs)
+    values = [device.cross_terms(k, p, pairs) for k, p in zip(kernels, packed)]
     return values, time.perf_counter() - t0
 
 
@@ -68,13 +70,13 @@ class DaskTiles:
         self.client, self.comp, self.tick = client, comp, tick
         self.job_key = uuid.uuid4().hex
         # one object, one key, on every worker
-        self.data = client.scatter([tuple(comp.fields)], broadcast=True, hash=False)[0]
+        self.data = client.scatter([tuple(tuple(f) for f in comp.fields)], broadcast=True, hash=False)[0]
         self.pending: dict = {}
         self.device_seconds = 0.0
 
     def run(self, todo: list[int]):
         for t in todo:
-            fut = self.client.submit(run_tile, self.job_key, self.comp.kernel, self.data, self.comp.tiles[t],
+            fut = self.client.submit(run_tile, self.job_key, self.comp.kernels, self.data, self.comp.tiles[t],
                                      key=f"currents-tile-{self.job_key}-{t}", pure=False)
             self.pending[fut] = t
         last = time.monotonic()
@@ -84,7 +86,7 @@ class DaskTiles:
                 t = self.pending.pop(fut)
                 values, seconds = fut.result()  # a task lost with its worker was rerun elsewhere
                 self.device_seconds += seconds
-                yield t, self.comp.scale * values
+                yield t, combine(self.comp.scales, values)
             if not done:
                 if time.monotonic() - last >= self.tick:
                     last = time.monotonic()

@@ -79,24 +79,32 @@ def _device(device: Device | None) -> Device:
     return device if device is not None else default_device()
 
 
+def _pair(dev: Device, ps, pt, gradient: bool):
+    """sum over the plans' terms of scale * pair sum; with ``gradient`` the source's vertex
+    gradient (n, dim) of that sum."""
+    value, grad = 0.0, None
+    for a, b in zip(ps.terms, pt.terms):
+        v, g = dev.pairsum(a.kernel, a.elements.fields, b.elements.fields, gradient)
+        value += a.scale * v
+        if gradient:
+            gv = a.scale * a.elements.vertex_gradient(g)
+            grad = gv if grad is None else grad + gv
+    return value, grad
+
+
 def inner_product(source: Shape, target: Shape, metric, device: Device | None = None,
                   gradient: bool = False):
     """<S, T> under ``metric`` and, with ``gradient``, d<S,T>/d(source vertices) (n, dim)."""
     spec = MetricSpec.parse(metric)
     check_compatible(source, target)
-    ps, pt = plan(spec, source), plan(spec, target)
-    value, g = _device(device).pairsum(ps.kernel, ps.elements.fields, pt.elements.fields, gradient)
-    if not gradient:
-        return ps.scale * value, None
-    return ps.scale * value, ps.scale * ps.elements.vertex_gradient(g)
+    return _pair(_device(device), plan(spec, source), plan(spec, target), gradient)
 
 
 def self_term(shape: Shape, metric, device: Device | None = None, gradient: bool = False) -> SelfTerm:
     """<S, S> and, with ``gradient``, d<S,S>/dx = 2 x the one-sided pair-sum gradient."""
-    spec = MetricSpec.parse(metric)
-    p = plan(spec, shape)
-    value, g = _device(device).pairsum(p.kernel, p.elements.fields, p.elements.fields, gradient)
-    return SelfTerm(p.scale * value, 2.0 * p.scale * p.elements.vertex_gradient(g) if gradient else None)
+    p = plan(MetricSpec.parse(metric), shape)
+    value, grad = _pair(_device(device), p, p, gradient)
+    return SelfTerm(value, 2.0 * grad if gradient else None)
 
 
 def self_energy(shape: Shape, metric, device: Device | None = None) -> float:
@@ -128,8 +136,6 @@ def squared_distance(source: Shape, target: Shape, metric, gradient: str = "sour
     check_compatible(source, target)
     dev = _device(device)
     ps, pt = plan(spec, source), plan(spec, target)
-    fs, ft = ps.elements.fields, pt.elements.fields
-    c = ps.scale
     want_s, want_t = gradient in ("source", "both"), gradient == "both"
 
     computed = 0
@@ -139,13 +145,12 @@ def squared_distance(source: Shape, target: Shape, metric, gradient: str = "sour
     if tt is None or not tt.covers(want_t):
         tt, computed = self_term(target, spec, dev, want_t), computed + 1
 
-    cross, g_st = dev.pairsum(ps.kernel, fs, ft, want_s)
-    cross *= c
+    cross, g_st = _pair(dev, ps, pt, want_s)
     g_s = g_t = None
     if want_s:
-        g_s = source.full_gradient(ss.gradient - 2.0 * c * ps.elements.vertex_gradient(g_st))
+        g_s = source.full_gradient(ss.gradient - 2.0 * g_st)
     if want_t:
-        _, g_ts = dev.pairsum(pt.kernel, ft, fs, True)
-        g_t = target.full_gradient(tt.gradient - 2.0 * c * pt.elements.vertex_gradient(g_ts))
+        _, g_ts = _pair(dev, pt, ps, True)
+        g_t = target.full_gradient(tt.gradient - 2.0 * g_ts)
     d2 = ss.energy - 2.0 * cross + tt.energy
     return DistanceResult(spec, d2, g_s, g_t, 1000.0 * (time.perf_counter() - t0), (ss, tt), cross, computed)

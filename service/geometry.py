@@ -8,6 +8,8 @@ the shape once computed.
     currents        point: face centre / edge midpoint    attribute: n_f = (e1 x e2) / 2 or t_e
     normal cycle    point: vertex                         attribute: U_i = sum of unit edge vectors
     varifold        point: face centre / edge midpoint    attribute: (unit normal u, weight |n|)
+    nc_edges        point: edge midpoint (3D surfaces)    attribute: (edge vector, normal jump N_e)
+    nc_boundary     point: boundary vertex                attribute: A_v (weighted unit edge vectors)
 """
 from __future__ import annotations
 
@@ -143,11 +145,129 @@ def _varifold_backprop(shape: Shape, gc: np.ndarray, gattr: np.ndarray) -> np.nd
     return _currents_backprop(shape, gc, gn)
 
 
+def _surface_edges(shape: Shape):
+    """Unique edges of a triangle mesh and how each face side maps onto them.
+
+    Returns edges (E, 2) with edges[:, 0] < edges[:, 1], and for the 3m face sides (face
+    f's sides (p0,p1), (p1,p2), (p2,p0) at 3f .. 3f+2): side -> edge index, eps = +1 where
+    the side runs along the edge's direction, else -1.
+    """
+    hit = shape._cache.get("_surface_edges")
+    if hit is not None:
+        return hit
+    f, n = shape.elements, shape.n_vertices
+    sides = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 1).reshape(-1, 2)
+    lo, hi = sides.min(axis=1), sides.max(axis=1)
+    keys, side_edge = np.unique(lo * n + hi, return_inverse=True)
+    edges = np.stack([keys // n, keys % n], 1)
+    eps = np.where(sides[:, 0] == lo, 1.0, -1.0)
+    hit = shape._cache["_surface_edges"] = (edges, side_edge.reshape(-1), eps)
+    return hit
+
+
+def _unit_face_normals(shape: Shape):
+    """(m, 3) unit normals u_f = m_f / |m_f| with m_f = (x_b - x_a) x (x_c - x_a), and |m_f|."""
+    x, f = shape.vertices, shape.elements
+    m = np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]])
+    norm = np.linalg.norm(m, axis=1, keepdims=True)
+    return m / norm, norm
+
+
+def _nc_edges(shape: Shape):
+    """Normal cycles of a surface, edge term: midpoints c_e, and attributes (v_e, N_e) with
+    v_e = x_b - x_a the edge vector and N_e = sum over faces on e of eps_{f,e} u_f."""
+    if shape.kind != "surface" or shape.dim != 3:
+        raise ValueError("the edge normal cycle is defined for 3D surfaces")
+    x = shape.vertices
+    edges, side_edge, eps = _surface_edges(shape)
+    u, _ = _unit_face_normals(shape)
+    N = _scatter(len(edges), side_edge, eps[:, None] * np.repeat(u, 3, axis=0))
+    a, b = x[edges[:, 0]], x[edges[:, 1]]
+    return 0.5 * (a + b), np.concatenate([b - a, N], axis=1)
+
+
+def _nc_edges_backprop(shape: Shape, gc: np.ndarray, gattr: np.ndarray) -> np.ndarray:
+    x, f, n = shape.vertices, shape.elements, shape.n_vertices
+    edges, side_edge, eps = _surface_edges(shape)
+    gv, gN = gattr[:, :3], gattr[:, 3:]
+    out = _scatter(n, edges.T.reshape(-1), np.concatenate([0.5 * gc - gv, 0.5 * gc + gv]))
+    # through the unit face normals: dE/du_f = sum over f's sides of eps dE/dN_e
+    gu = (eps[:, None] * gN[side_edge]).reshape(-1, 3, 3).sum(axis=1)
+    u, norm = _unit_face_normals(shape)
+    gm = (gu - np.sum(gu * u, axis=1, keepdims=True) * u) / norm
+    xa = x[f[:, 0]]
+    e1, e2 = x[f[:, 1]] - xa, x[f[:, 2]] - xa
+    g1, g2 = np.cross(e2, gm), np.cross(gm, e1)  # m = e1 x e2
+    return out + _scatter(n, f.T.reshape(-1), np.concatenate([-g1 - g2, g1, g2]))
+
+
+GAUSS2 = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))  # nodes on [0, 1], weights 1/2
+
+
+def _nc_edges_gauss2(shape: Shape):
+    """The edge term with two Gauss-Legendre nodes per edge: points c_e + (s - 1/2) v_e,
+    attributes (v_e / 2, N_e), so that each pair of nodes carries its weight 1/4."""
+    mid = representation(shape, "nc_edges")
+    v, N = mid.attrs[:, :3], mid.attrs[:, 3:]
+    pts = np.concatenate([mid.points + (s - 0.5) * v for s in GAUSS2])
+    attrs = np.concatenate([np.concatenate([0.5 * v, N], axis=1)] * 2)
+    return pts, attrs
+
+
+def _nc_edges_gauss2_backprop(shape: Shape, gp: np.ndarray, gattr: np.ndarray) -> np.ndarray:
+    E = gp.shape[0] // 2
+    gc = gp[:E] + gp[E:]
+    gv = (GAUSS2[0] - 0.5) * gp[:E] + (GAUSS2[1] - 0.5) * gp[E:] + 0.5 * (gattr[:E, :3] + gattr[E:, :3])
+    gN = gattr[:E, 3:] + gattr[E:, 3:]
+    return _nc_edges_backprop(shape, gc, np.concatenate([gv, gN], axis=1))
+
+
+def _boundary_weights(shape: Shape):
+    """Per edge, 1 - F_e / 2 with F_e the number of faces on it (boundary 1/2, interior 0,
+    non-manifold negative), and the vertices that some weighted edge touches."""
+    edges, side_edge, _ = _surface_edges(shape)
+    faces_on = np.bincount(side_edge, minlength=len(edges))
+    w = 1.0 - 0.5 * faces_on
+    used = np.unique(edges[w != 0].reshape(-1))
+    return edges, w, used
+
+
+def _nc_boundary(shape: Shape):
+    """Normal cycles of a surface, vertex term: A_v = sum over edges e at v of
+    (1 - F_e/2) unit(x_other - x_v), at the vertices where it need not vanish."""
+    if shape.kind != "surface" or shape.dim != 3:
+        raise ValueError("the boundary normal cycle is defined for 3D surfaces")
+    x, n = shape.vertices, shape.n_vertices
+    edges, w, used = _boundary_weights(shape)
+    v = x[edges[:, 1]] - x[edges[:, 0]]
+    u = w[:, None] * v / np.linalg.norm(v, axis=1, keepdims=True)
+    A = _scatter(n, edges.T.reshape(-1), np.concatenate([u, -u]))
+    return x[used], A[used]
+
+
+def _nc_boundary_backprop(shape: Shape, gp: np.ndarray, gA: np.ndarray) -> np.ndarray:
+    x, n = shape.vertices, shape.n_vertices
+    edges, w, used = _boundary_weights(shape)
+    v = x[edges[:, 1]] - x[edges[:, 0]]
+    length = np.linalg.norm(v, axis=1, keepdims=True)
+    u = v / length
+    full = np.zeros((n, 3))
+    full[used] = gA
+    g = w[:, None] * (full[edges[:, 0]] - full[edges[:, 1]])
+    gv = (g - np.sum(g * u, axis=1, keepdims=True) * u) / length
+    out = _scatter(n, edges.T.reshape(-1), np.concatenate([-gv, gv]))
+    out[used] += gp
+    return out
+
+
 # name -> (shape -> (points, attrs), (shape, gp, ga) -> vertex gradient)
 _REPRESENTATIONS = {
     "currents": (_currents, _currents_backprop),
     "normal_cycle": (_normal_cycle, _normal_cycle_backprop),
     "varifold": (_varifold, _varifold_backprop),
+    "nc_edges": (_nc_edges, _nc_edges_backprop),
+    "nc_edges_gauss2": (_nc_edges_gauss2, _nc_edges_gauss2_backprop),
+    "nc_boundary": (_nc_boundary, _nc_boundary_backprop),
 }
 
 
@@ -155,6 +275,8 @@ def names_for(shape: Shape) -> tuple[str, ...]:
     """The representations that exist for this shape."""
     if shape.kind == "curve":
         return ("currents", "normal_cycle", "varifold")
+    if shape.dim == 3:
+        return ("currents", "varifold", "nc_edges", "nc_boundary")
     return ("currents", "varifold")
 
 

@@ -70,14 +70,24 @@ class MatrixLayout:
         return r * (r - 1) // 2 if self.square else r * len(self.cols)
 
 
+def combine(scales, values) -> np.ndarray:
+    """sum_k scales[k] * values[k], the terms added in a fixed order."""
+    total = scales[0] * values[0]
+    for c, v in zip(scales[1:], values[1:]):
+        total = total + c * v
+    return total
+
+
 def plan_tiles(pairs: np.ndarray, sizes: np.ndarray, budget: int) -> list[np.ndarray]:
-    """Split ``pairs`` (k, 2) into consecutive tiles of about ``budget`` evaluations.
+    """Split ``pairs`` (k, 2) into consecutive tiles of about ``budget`` evaluations;
+    ``sizes`` (n,) or (n, terms) element counts.
 
     Deterministic in (pairs, sizes, budget): a resumed job finds the same tiles.
     """
     if len(pairs) == 0:
         return []
-    cost = sizes[pairs[:, 0]] * sizes[pairs[:, 1]]
+    sizes = sizes.reshape(len(sizes), -1)
+    cost = (sizes[pairs[:, 0]] * sizes[pairs[:, 1]]).sum(axis=1)
     tile_of = np.floor_divide(np.cumsum(cost) - cost, max(int(budget), 1))
     cuts = np.flatnonzero(np.diff(tile_of)) + 1
     return np.split(pairs, cuts)
@@ -97,9 +107,13 @@ class MatrixComputation:
             check_compatible(shapes[0], s)
         self.shapes, self.layout, self.spec, self.device = shapes, layout, spec, device
         plans = [plan(spec, s) for s in shapes]
-        self.kernel, self.scale = plans[0].kernel, plans[0].scale
-        self.sizes = np.array([p.elements.points.shape[0] for p in plans], np.int64)
-        self.fields = [p.elements.fields for p in plans]
+        first = plans[0].terms
+        self.kernels = [t.kernel for t in first]
+        self.scales = [t.scale for t in first]
+        # fields[k][i]: term k of shape i; sizes (n, terms) element counts
+        self.fields = [[p.terms[k].elements.fields for p in plans] for k in range(len(first))]
+        self.sizes = np.array([[p.terms[k].elements.points.shape[0] for k in range(len(first))] for p in plans],
+                              np.int64)
         self._packed = None
         self.pairs = layout.pairs()
         self.tiles = plan_tiles(self.pairs, self.sizes, tile_evaluations)
@@ -107,8 +121,12 @@ class MatrixComputation:
     @property
     def packed(self):
         if self._packed is None:  # uploaded on first use, once for the whole job
-            self._packed = self.device.pack(self.fields, self.kernel)
+            self._packed = [self.device.pack(f, k) for f, k in zip(self.fields, self.kernels)]
         return self._packed
+
+    def cross_terms(self, pairs: np.ndarray) -> np.ndarray:
+        """sum over the terms of scale * E(S_a, S_b) for every row (a, b) of ``pairs``."""
+        return combine(self.scales, [self.device.cross_terms(k, p, pairs) for k, p in zip(self.kernels, self.packed)])
 
     def self_terms(self, known: list[engine.SelfTerm | None]) -> list[engine.SelfTerm]:
         """<S_i, S_i> for every shape: the known ones kept, the rest in one batched launch.
@@ -120,14 +138,14 @@ class MatrixComputation:
         out = list(known)
         if missing:
             idx = np.array(missing)
-            values = self.device.cross_terms(self.kernel, self.packed, np.stack([idx, idx], 1))
+            values = self.cross_terms(np.stack([idx, idx], 1))
             for k, v in zip(missing, values):
-                out[k] = engine.SelfTerm(self.scale * float(v))
+                out[k] = engine.SelfTerm(float(v))
         return out
 
     def run_tile(self, t: int) -> np.ndarray:
         """Cross terms <S_a, S_b> of tile t's pairs, (k,) float64."""
-        return self.scale * self.device.cross_terms(self.kernel, self.packed, self.tiles[t])
+        return self.cross_terms(self.tiles[t])
 
     def assemble(self, energies: np.ndarray, tile_values: dict[int, np.ndarray]) -> np.ndarray:
         """The (r, c) squared distances from self-energies and every tile's cross terms."""

@@ -2,7 +2,7 @@
 
 A ``MetricSpec`` is the normalised, hashable form of the JSON metric object of api.md: every
 default filled in, only the options that apply to the metric kept. ``plan`` turns a spec
-and a shape into the elements, the pair kernel and the constant in front of the sum.
+and a shape into its terms: elements, pair kernel and the constant in front of each sum.
 """
 from __future__ import annotations
 
@@ -128,45 +128,56 @@ class IncompatibleShapes(ValueError):
 
 
 @dataclasses.dataclass(frozen=True)
-class Plan:
-    """How a metric is computed on one shape: E = scale * sum k pair over ``elements``."""
+class Term:
+    """One pair sum of a metric: scale * sum_ij k(p_i, q_j) pair(a_i, b_j) over ``elements``."""
 
     elements: geometry.Elements
     kernel: PairKernel
     scale: float
 
 
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """How a metric is computed on one shape: the sum of its terms (one for every metric
+    but the normal cycles of surfaces, which add a boundary term to the edge term)."""
+
+    terms: tuple[Term, ...]
+
+
 def plan(spec: MetricSpec, shape: Shape) -> Plan:
-    """The elements, pair kernel and constant of ``spec`` on ``shape``."""
+    """The terms (elements, pair kernel, constant) of ``spec`` on ``shape``."""
     if spec.kernel == "gaussian":
         coefs = tuple(1.0 / (2.0 * l * l) for l in spec.lengthscale)
     else:
         coefs = tuple(1.0 / (l * l) for l in spec.lengthscale)
     double = spec.precision == "double"
-    scale, param, pairing = 1.0, 0.0, "dot"
+
+    def term(elements, pairing="dot", scale=1.0, param=0.0) -> Term:
+        # 16 float lanes per work-item (one AVX-512 register, or two AVX2 chains that hide
+        # exp's latency) measured 1.5x faster than 8; in double 8 lanes: 16 was slower on
+        # PyPI's PoCL (bench/results/pair-*.json)
+        kernel = PairKernel(elements.pdim, elements.adim, spec.kernel, coefs, pairing, param, double,
+                            vw=8 if double else 16)
+        return Term(elements, kernel, scale)
+
     if spec.metric == "currents":
-        elements = geometry.currents(shape)
-    elif spec.metric == "varifold":
-        elements = geometry.varifold(shape)
-        pairing = "varifold_" + spec.orientation
-        if spec.orientation == "oriented":
-            param = 2.0 / spec.normal_lengthscale**2
-    else:
-        if shape.kind != "curve":
-            raise MetricError(
-                "metric", "normal cycles of surfaces are not available yet: use a curve, or currents/varifold"
-            )
-        elements = geometry.normal_cycle(shape)
+        return Plan((term(geometry.currents(shape)),))
+    if spec.metric == "varifold":
+        param = 2.0 / spec.normal_lengthscale**2 if spec.orientation == "oriented" else 0.0
+        return Plan((term(geometry.varifold(shape), "varifold_" + spec.orientation, param=param),))
+    if shape.kind == "curve":
         if spec.normalization == "seed":
             scale = math.pi**2 / 4.0
         else:
             scale = 4.0 if shape.dim == 2 else math.pi**2
-    # 16 float lanes per work-item (one AVX-512 register, or two AVX2 chains that hide exp's
-    # latency) measured 1.5x faster than 8; in double 8 lanes: 16 was slower on PyPI's PoCL
-    # (bench/results/pair-*.json)
-    kernel = PairKernel(elements.pdim, elements.adim, spec.kernel, coefs, pairing, param, double,
-                        vw=8 if double else 16)
-    return Plan(elements, kernel, scale)
+        return Plan((term(geometry.normal_cycle(shape), scale=scale),))
+    if shape.dim != 3:
+        raise MetricError("metric", "normal cycles of planar (2D) surfaces are not defined: "
+                          "use their boundary curve, or currents/varifold")
+    # surfaces: 4 sum [int_e int_e' k] <t_e,t_e'><N_e,N_e'> + pi^2 sum k <A_v,A_v'> (metrics.md)
+    edges = geometry.representation(shape, "nc_edges" if spec.quadrature == "midpoint" else "nc_edges_gauss2")
+    return Plan((term(edges, "dotdot", scale=4.0),
+                 term(geometry.representation(shape, "nc_boundary"), scale=math.pi**2)))
 
 
 def check_compatible(source: Shape, target: Shape) -> None:

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 KERNEL_CODES = {"gaussian": 1, "cauchy": 2}
-PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3}
+PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3, "dotdot": 4}
 
 SUB = 64  # targets summed in real_t before a flush into double
 LOCAL = 8  # work-group size; launches are padded to a multiple of it with no-op units
@@ -41,7 +41,7 @@ class PairKernel:
     pdim, adim : point and attribute sizes of an element
     point_kernel : "gaussian" | "cauchy"
     coefs : per-scale coefficients, 1/(2 l^2) (gaussian) or 1/l^2 (cauchy)
-    pairing : "dot" | "varifold_unoriented" | "varifold_oriented"
+    pairing : "dot" | "varifold_unoriented" | "varifold_oriented" | "dotdot"
     param : pairing parameter (2 / s_n^2 for the oriented varifold)
     double : float64 pair terms instead of float32
     """
@@ -222,9 +222,13 @@ class Device:
         if stride >= 2**31:
             raise ValueError("too many elements for one launch (2^31)")
         if origin is None:
-            lo = np.min([a[: kernel.pdim].min(axis=1) for a in sets if a.shape[1]], axis=0)
-            hi = np.max([a[: kernel.pdim].max(axis=1) for a in sets if a.shape[1]], axis=0)
-            origin = 0.5 * (lo + hi)
+            filled = [a[: kernel.pdim] for a in sets if a.shape[1]]
+            if filled:
+                lo = np.min([a.min(axis=1) for a in filled], axis=0)
+                hi = np.max([a.max(axis=1) for a in filled], axis=0)
+                origin = 0.5 * (lo + hi)
+            else:
+                origin = np.zeros(kernel.pdim)
         host = np.zeros((fields, stride), kernel.dtype)  # padding: zero attributes contribute 0
         for a, off in zip(sets, offsets):
             block = np.array(a, np.float64)

@@ -103,3 +103,35 @@ def shape(x, el, name=None):
     if el.shape[1] == 3:
         return from_arrays(x, faces=el, name=name)
     return from_arrays(x, edges=el, name=name)
+
+
+def cylinder_piece(n_theta=8, n_z=4, angle=np.pi, radius=1.0, height=1.5):
+    """(vertices, faces) of an open piece of a cylinder (a boundary all round)."""
+    th = np.linspace(0, angle, n_theta)
+    z = np.linspace(0, height, n_z)
+    T, Z = np.meshgrid(th, z, indexing="ij")
+    x = np.stack([radius * np.cos(T), radius * np.sin(T), Z], -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(n_theta - 1), np.arange(n_z - 1), indexing="ij")
+    a, b, c, d = i * n_z + j, (i + 1) * n_z + j, (i + 1) * n_z + j + 1, i * n_z + j + 1
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    return x, faces
+
+
+def open_square(n=4, size=1.0, z=1.0, bump=None):
+    """(vertices, faces) of a flat square grid at height z (3D), optionally with z + bump(x, y)."""
+    g = np.linspace(0, size, n)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    Z = np.full_like(X, z) if bump is None else z + bump(X, Y)
+    x = np.stack([X, Y, Z], -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(n - 1), np.arange(n - 1), indexing="ij")
+    a, b, c, d = i * n + j, (i + 1) * n + j, (i + 1) * n + j + 1, i * n + j + 1
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    return x, faces
+
+
+def book(pages=3):
+    """(vertices, faces): `pages` triangles sharing the edge (0, 1), a non-manifold edge."""
+    spine = [[0.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    tips = [[np.cos(a), np.sin(a), 0.5] for a in np.linspace(0, 2 * np.pi, pages, endpoint=False) + 0.3]
+    faces = [[0, 1, 2 + k] for k in range(pages)]
+    return np.array(spine + tips), np.array(faces)

@@ -85,6 +85,8 @@ def elements(spec, shape):
 
 def inner(spec, S, T):
     """<S, T> as a blocked dense sum in float64."""
+    if spec.get("metric") == "normal_cycles" and S[1].shape[1] == 3:
+        return surface_normal_cycle_inner(spec, S, T)
     P, A = elements(spec, S)
     Q, B = elements(spec, T)
     total = 0.0
@@ -119,3 +121,51 @@ def fd_gradient(spec, S, T, h=None, which="source"):
                     vals.append(squared_distance(spec, S, (y, T[1]))[0])
             grad[i, c] = (vals[0] - vals[1]) / (2 * h)
     return grad
+
+
+# ------------------------------------------------------------------ normal cycles of surfaces
+
+GAUSS2 = (0.5 - 0.5 / math.sqrt(3.0), 0.5 + 0.5 / math.sqrt(3.0))
+
+
+def surface_normal_cycle_elements(x, faces, quadrature="midpoint"):
+    """Edge term (points, t, N, weight) and boundary term (points, A), written with plain
+    loops from metrics.md: N_e = sum_f eps_{f,e} u_f, A_v = sum_e (1 - F_e/2) unit(x_o - x_v)."""
+    sides = {}
+    unit = []
+    for fi, (a, b, c) in enumerate(faces):
+        m = np.cross(x[b] - x[a], x[c] - x[a])
+        unit.append(m / np.linalg.norm(m))
+        for p, q in ((a, b), (b, c), (c, a)):
+            key = (min(p, q), max(p, q))
+            sides.setdefault(key, []).append((fi, 1.0 if p < q else -1.0))
+    pts, ts, Ns, ws = [], [], [], []
+    A = {}
+    for (a, b), on in sides.items():
+        t = x[b] - x[a]
+        N = sum(eps * unit[fi] for fi, eps in on)
+        nodes = [(0.5, 1.0)] if quadrature == "midpoint" else [(s, 0.5) for s in GAUSS2]
+        for s, w in nodes:
+            pts.append(x[a] + s * t)
+            ts.append(t)
+            Ns.append(N)
+            ws.append(w)
+        coef = 1.0 - len(on) / 2.0
+        if coef != 0:
+            u = t / np.linalg.norm(t)
+            A[a] = A.get(a, 0.0) + coef * u
+            A[b] = A.get(b, 0.0) - coef * u
+    verts = sorted(A)
+    bpts = np.array([x[v] for v in verts]).reshape(-1, 3)
+    bA = np.array([A[v] for v in verts]).reshape(-1, 3)
+    return (np.array(pts), np.array(ts), np.array(Ns), np.array(ws)), (bpts, bA)
+
+
+def surface_normal_cycle_inner(spec, S, T):
+    """<N(S), N(T)> = 4 sum [int int k] <t,t'><N,N'> + pi^2 sum k <A, A'>, dense float64."""
+    q = spec.get("quadrature", "midpoint")
+    (P, t, N, w), (BP, BA) = surface_normal_cycle_elements(*S, q)
+    (Q, t2, N2, w2), (BQ, BB) = surface_normal_cycle_elements(*T, q)
+    edge = (point_kernel(spec, P, Q) * (t @ t2.T) * (N @ N2.T) * np.outer(w, w2)).sum()
+    vertex = (point_kernel(spec, BP, BQ) * (BA @ BB.T)).sum() if len(BP) and len(BQ) else 0.0
+    return 4.0 * edge + math.pi**2 * vertex

@@ -49,7 +49,7 @@ def mid(m):
 
 
 def combos(shapes):
-    """metric x kind of shape (normal cycles of surfaces: issue 8, refused for now)."""
+    """metric x kind of shape (normal cycles of surfaces: test_normal_cycles_surfaces.py)."""
     return [pytest.param(m, kind, id=f"{mid(m)}-{kind}") for m in METRICS for kind in shapes
             if not (m["metric"] == "normal_cycles" and kind.startswith("surface"))]
 

@@ -7,7 +7,7 @@ import pytest
 import trimesh
 from fastapi.testclient import TestClient
 
-from factories import deform, ellipse, helix, icosphere, shape, write_vtk
+from factories import deform, disk2d, ellipse, helix, icosphere, shape, write_vtk
 from service import engine
 from service.app import create_app
 from service.readers import read_shape
@@ -231,8 +231,8 @@ def test_second_identical_request_does_no_self_energy_work(client):
     ({"source": "A", "target": "A", "metric": {"lengthscale": -2}}, 422, "lengthscale must be a positive number; got -2"),
     ({"source": "A", "target": "A", "metric": {"lengthscale": 1, "metric": "l2"}}, 422,
      "metric must be one of currents, normal_cycles, varifold; got 'l2'"),
-    ({"source": "A", "target": "A", "metric": {"lengthscale": 1, "metric": "normal_cycles"}}, 422,
-     "normal cycles of surfaces are not available yet: use a curve, or currents/varifold"),
+    ({"source": "P", "target": "P", "metric": {"lengthscale": 1, "metric": "normal_cycles"}}, 422,
+     "normal cycles of planar (2D) surfaces are not defined: use their boundary curve, or currents/varifold"),
     ({"source": "A", "target": "C", "metric": {"lengthscale": 1}}, 422, "cannot compare a surface with a curve"),
     ({"source": "C", "target": "D", "metric": {"lengthscale": 1}}, 422, "cannot compare a 2D shape with a 3D shape"),
     ({"source": "A", "target": "A", "metric": {"lengthscale": 1}, "gradient": "all"}, 422, None),
@@ -241,7 +241,7 @@ def test_second_identical_request_does_no_self_energy_work(client):
 ])
 def test_bad_distance_requests(client, body, status, detail):
     ids = {"A": upload_arrays(client, *icosphere(1))["id"], "C": upload_arrays(client, *ellipse(10))["id"],
-           "D": upload_arrays(client, *helix(10))["id"]}
+           "D": upload_arrays(client, *helix(10))["id"], "P": upload_arrays(client, *disk2d(8))["id"]}
     body = {k: ids.get(v, v) if k in ("source", "target") else v for k, v in body.items()}
     problem = assert_problem(client.post("/distances", json=body), status, detail)
     if "metric" in body and body.get("gradient") is None and status == 422 and "lengthscale" in (detail or ""):

@@ -7,7 +7,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 import reference as ref
-from factories import deform, ellipse, helix, icosphere, shape
+from factories import deform, disk2d, ellipse, helix, icosphere, shape
 from service import engine, jobs
 from service.app import create_app
 from service.settings import Settings
@@ -162,7 +162,9 @@ def test_bad_matrix_requests(tmp_path):
         assert_problem(c.post("/matrices", json={"shapes": [cid], "columns": [sid], "metric": m}), 422)
         assert_problem(c.post("/matrices", json={"shapes": [cid], "metric": {"lengthscale": -1}}), 422,
                        "lengthscale must be a positive number; got -1")
-        assert_problem(c.post("/matrices", json={"shapes": [sid], "metric": {"lengthscale": 1, "metric": "normal_cycles"}}), 422)
+        pid = upload_arrays(c, *disk2d(8))["id"]
+        assert_problem(c.post("/matrices", json={"shapes": [pid], "metric": {"lengthscale": 1, "metric": "normal_cycles"}}), 422,
+                       "normal cycles of planar (2D) surfaces are not defined: use their boundary curve, or currents/varifold")
         assert_problem(c.post("/matrices", json={"shapes": [cid]}), 422)
         assert_problem(c.get("/jobs/nope"), 404, "no job with id 'nope'")
         assert_problem(c.delete("/jobs/nope"), 404)

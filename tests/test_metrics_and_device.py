@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from factories import ellipse, helix, icosphere, shape
+from factories import disk2d, ellipse, helix, icosphere, shape
 from service import engine
 from service.metrics import IncompatibleShapes, MetricError, MetricSpec
 
@@ -57,8 +57,9 @@ def test_incompatible_shapes_are_refused(device):
         engine.squared_distance(surf, c3, {"lengthscale": 1}, device=device)
     with pytest.raises(IncompatibleShapes, match="cannot compare a 2D shape with a 3D shape"):
         engine.squared_distance(c2, c3, {"lengthscale": 1}, device=device)
-    with pytest.raises(MetricError, match="normal cycles of surfaces are not available yet"):
-        engine.squared_distance(surf, surf, {"metric": "normal_cycles", "lengthscale": 1}, device=device)
+    disk = shape(*disk2d(8))
+    with pytest.raises(MetricError, match="normal cycles of planar \\(2D\\) surfaces are not defined"):
+        engine.squared_distance(disk, disk, {"metric": "normal_cycles", "lengthscale": 1}, device=device)
     with pytest.raises(ValueError, match="gradient must be one of none, source, both"):
         engine.squared_distance(c2, c2, {"lengthscale": 1}, gradient="target", device=device)
 

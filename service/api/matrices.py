@@ -10,7 +10,7 @@ from fastapi import APIRouter, Depends, Query, Response
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..metrics import MetricSpec
+from ..metrics import MetricSpec, plan
 from .context import AppContext, get_context
 from .models import METRIC_DOC
 from .problems import Problem, not_found
@@ -110,9 +110,7 @@ def create_matrix_job(req: MatrixRequest, ctx: Ctx):
                           f"shape {rec['id']} is a {rec['dim']}D {rec['kind']}, shape {first['id']} a "
                           f"{first['dim']}D {first['kind']}: a matrix compares shapes of one kind and dimension",
                           code="incompatible-shapes")
-    if spec.metric == "normal_cycles" and first["kind"] == "surface":
-        raise Problem(422, "Invalid metric", "normal cycles of surfaces are not available yet: "
-                      "use a curve, or currents/varifold", code="invalid-metric", field="metric")
+    plan(spec, ctx.shapes.get(first["id"]))  # a metric that does not apply to these shapes: 422 now
     job_id = ctx.jobs.submit(rows, req.columns, spec)
     links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}
     return JSONResponse({"job_id": job_id, "status": "queued", "links": links}, status_code=202,
