@@ -134,3 +134,20 @@ def _fine_edge_quadrature(spec_, S, T, nodes=24):
     edge = (kint * (t @ t2.T) * (N @ N2.T)).sum()
     vertex = (ref.point_kernel(spec_, BP, BQ) * (BA @ BB.T)).sum()
     return 4.0 * edge + np.pi**2 * vertex
+
+
+def test_quadrature_errors_shrink_at_the_stated_rates():
+    """metrics.md: midpoint error ~ C (h/l)^2, gauss2 ~ (h/l)^4. Doubling l must divide them
+    by about 4 and 16 (observed orders between 1.7-2.3 and 3.4-4.6), against edge integrals
+    by a 24-point Gauss rule."""
+    x, f = cylinder_piece(5, 3)
+    S, T = (x, f), (deform(x, 0.1, seed=8), f)
+    errors = {"midpoint": [], "gauss2": []}
+    for ls in (1.0, 2.0, 4.0):
+        m = spec(ls, "midpoint")
+        exact = _fine_edge_quadrature(m, S, T)
+        for q in errors:
+            errors[q].append(abs(ref.surface_normal_cycle_inner(dict(m, quadrature=q), S, T) - exact) / abs(exact))
+    for q, (lo, hi) in (("midpoint", (1.7, 2.3)), ("gauss2", (3.4, 4.6))):
+        orders = np.log2(np.array(errors[q][:-1]) / np.array(errors[q][1:]))
+        assert np.all((orders > lo) & (orders < hi)), (q, orders, errors[q])
