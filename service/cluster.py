@@ -19,30 +19,16 @@ import uuid
 import numpy as np
 
 from .jobs import combine
+from .opencl import default_device
 
 _lock = threading.Lock()
-_device = None
 _packed: "collections.OrderedDict[str, object]" = collections.OrderedDict()
 _PACKED_JOBS = 2  # jobs whose elements a worker keeps on its device
 
 
-def worker_device():
-    """This process's OpenCL device, created on first use."""
-    global _device
-    with _lock:
-        if _device is None:
-            from .opencl import Device
-            from .settings import Settings
-
-            s = Settings()
-            s.apply_pocl_environment()
-            _device = Device(s.opencl_platform, s.opencl_device)
-        return _device
-
-
 def run_tile(job_key: str, kernels: list, fields: tuple, pairs: np.ndarray) -> tuple[list, float]:
     """Worker side: (per metric term, the pair sums of ``pairs`` (k,); seconds on the device)."""
-    device = worker_device()
+    device = default_device()  # this process's own, created on first use
     with _lock:
         packed = _packed.get(job_key)
         if packed is None:
@@ -59,7 +45,7 @@ def run_tile(job_key: str, kernels: list, fields: tuple, pairs: np.ndarray) -> t
 def dask_setup(worker) -> None:
     """``--preload service.cluster``: build the device when the worker starts, not on its
     first tile."""
-    worker_device()
+    default_device()
 
 
 class DaskTiles:

@@ -17,7 +17,7 @@ from factories import deform, icosphere  # noqa: E402
 from service.app import create_app  # noqa: E402
 from service.settings import Settings  # noqa: E402
 from test_api import upload_arrays  # noqa: E402
-from test_matrices import wait  # noqa: E402
+from test_matrices import assert_progress_then_cancel, wait  # noqa: E402
 
 
 def free_port():
@@ -84,18 +84,7 @@ def test_progress_and_cancel_on_the_cluster(cluster, tmp_path):
     with TestClient(create_app(Settings(data_dir=tmp_path, dask_scheduler=cluster[0], tile_evaluations=1000))) as c:
         ids = [upload_arrays(c, x, f)["id"] for x, f in surfaces(40, seed=90)]
         job_id = c.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()["job_id"]
-        seen = set()
-        deadline = time.monotonic() + 120
-        while len([v for v in seen if 0 < v < 780]) < 3 and time.monotonic() < deadline:
-            seen.add(c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"])
-            time.sleep(0.02)
-        assert len([v for v in seen if 0 < v < 780]) >= 3, seen
-        assert c.delete(f"/jobs/{job_id}").json()["status"] == "cancelled"
-        time.sleep(1.5)
-        done = c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"]
-        time.sleep(1.0)
-        job = c.get(f"/jobs/{job_id}").json()
-        assert job["status"] == "cancelled" and job["progress"]["done_pairs"] == done < 780
+        assert_progress_then_cancel(c, job_id, 780)
 
 
 def test_a_worker_killed_mid_job_loses_only_its_tiles(cluster, tmp_path):

@@ -98,26 +98,32 @@ def many_surfaces(c, n):
     return [upload_arrays(c, deform(x, 0.2, seed=60 + k), f)["id"] for k in range(n)]
 
 
+def assert_progress_then_cancel(c, job_id, total):
+    """Poll until several intermediate progress values were seen, cancel, and check that
+    the job stops counting within a second or two. Returns the time the cancel took."""
+    seen = set()
+    deadline = time.monotonic() + 120
+    while len([v for v in seen if 0 < v < total]) < 3 and time.monotonic() < deadline:
+        seen.add(c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"])
+        time.sleep(0.01)
+    assert len([v for v in seen if 0 < v < total]) >= 3, seen  # intermediate values were seen
+    assert_problem(c.get(f"/jobs/{job_id}/result"), 409)
+    t0 = time.monotonic()
+    r = c.delete(f"/jobs/{job_id}")
+    assert r.status_code == 200 and r.json()["status"] == "cancelled"
+    time.sleep(1.5)
+    done = c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"]
+    time.sleep(0.5)
+    job = c.get(f"/jobs/{job_id}").json()
+    assert job["status"] == "cancelled" and job["progress"]["done_pairs"] == done < total
+    return time.monotonic() - t0
+
+
 def test_progress_moves_and_cancel_stops_the_job(tmp_path):
     with make_client(tmp_path, tile_evaluations=1000) as c:  # one pair per tile
         ids = many_surfaces(c, 40)
         job_id = c.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()["job_id"]
-        seen = set()
-        deadline = time.monotonic() + 60
-        while len([v for v in seen if 0 < v < 780]) < 3 and time.monotonic() < deadline:
-            seen.add(c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"])
-            time.sleep(0.01)
-        assert len([v for v in seen if 0 < v < 780]) >= 3, seen  # intermediate values were seen
-        assert_problem(c.get(f"/jobs/{job_id}/result"), 409)
-        t0 = time.monotonic()
-        r = c.delete(f"/jobs/{job_id}")
-        assert r.status_code == 200 and r.json()["status"] == "cancelled"
-        time.sleep(1.0)
-        done = c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"]
-        time.sleep(0.5)
-        job = c.get(f"/jobs/{job_id}").json()
-        assert job["status"] == "cancelled" and job["progress"]["done_pairs"] == done < 780
-        assert time.monotonic() - t0 < 3
+        assert assert_progress_then_cancel(c, job_id, 780) < 3
         assert_problem(c.get(f"/jobs/{job_id}/result"), 409, f"job {job_id} is cancelled: the result exists once it has succeeded")
         assert_problem(c.delete(f"/jobs/{job_id}"), 409, f"job {job_id} has already ended (cancelled)")
 
