@@ -151,3 +151,45 @@ def test_quadrature_errors_shrink_at_the_stated_rates():
     for q, (lo, hi) in (("midpoint", (1.7, 2.3)), ("gauss2", (3.4, 4.6))):
         orders = np.log2(np.array(errors[q][:-1]) / np.array(errors[q][1:]))
         assert np.all((orders > lo) & (orders < hi)), (q, orders, errors[q])
+
+
+def tetrahedron():
+    x = np.array([[0.0, 0.0, 0.2], [1.0, 0.1, 0.0], [0.2, 1.0, 0.1], [0.3, 0.3, 1.0]])
+    f = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])
+    return x, f
+
+
+TINY = {"tetrahedron": tetrahedron, "square": lambda: open_square(3), "cylinder": lambda: cylinder_piece(4, 3)}
+
+
+@pytest.mark.parametrize("mesh", list(TINY))
+def test_closed_form_equals_a_brute_force_quadrature_of_the_normal_bundle(mesh):
+    """With exact edge integrals, the closed form (edge + boundary terms) is the whole normal
+    bundle's pairing: sheets, edge circles, vertex regions, inclusion-exclusion."""
+    import normal_bundle
+
+    x, f = TINY[mesh]()
+    S, T = (x, f), (deform(x, 0.1, seed=9), f)
+    for ls in (0.5, 2.0):
+        m = spec(ls, "midpoint")
+        for a, b in ((S, S), (S, T), (T, T)):
+            brute = normal_bundle.inner(m, a, b)
+            closed = _fine_edge_quadrature(m, a, b)
+            assert abs(brute - closed) <= 1e-11 * abs(closed), (mesh, ls, brute, closed)
+
+
+@pytest.mark.parametrize("mesh", list(TINY))
+def test_gauss2_converges_to_the_brute_force_at_fourth_order(mesh, device):
+    """metrics.md: the 2 x 2 Gauss rule errs by O((h/l)^4): doubling the lengthscale divides
+    the engine's error against the brute-force normal bundle by about 16."""
+    import normal_bundle
+
+    x, f = TINY[mesh]()
+    S, T = (x, f), (deform(x, 0.1, seed=10), f)
+    errors = []
+    for ls in (1.0, 2.0, 4.0):
+        brute = normal_bundle.inner(spec(ls, "midpoint"), S, T)
+        got = engine.inner_product(shape(*S), shape(*T), spec(ls, "gauss2"), device)[0]
+        errors.append(abs(got - brute) / abs(brute))
+    orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
+    assert np.all((orders > 3.4) & (orders < 4.6)), (mesh, orders, errors)
