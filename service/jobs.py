@@ -14,7 +14,6 @@ import json
 import logging
 import queue
 import threading
-import time
 import uuid
 from typing import Callable
 
@@ -195,8 +194,8 @@ def compute_matrix(shapes: list[Shape], columns: list[Shape] | None, metric, dev
     comp = MatrixComputation([all_shapes[int(i)] for i in combined], layout, spec, device, tile_evaluations)
     energies = np.array([t.energy for t in comp.self_terms([None] * len(combined))])
     values, done = {}, 0
-    for t in range(len(comp.tiles)):
-        values[t] = comp.run_tile(t)
+    for t, tile_values in InProcessTiles(comp).run(list(range(len(comp.tiles)))):
+        values[t] = tile_values
         done += len(comp.tiles[t])
         if progress:
             progress(done, layout.total_pairs())
@@ -340,13 +339,3 @@ class JobRunner:
 
 class _Interrupted(Exception):
     pass
-
-
-def wait_for(store, job_id: str, timeout: float = 60.0, poll: float = 0.05) -> dict:
-    """Poll a job until it leaves queued/running (for tests and scripts)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        job = store.get_job(job_id)
-        if job["status"] not in ("queued", "running") or time.monotonic() > deadline:
-            return job
-        time.sleep(poll)

@@ -165,11 +165,11 @@ class Device:
             self._kernels.clear()
 
     def _kernel(self, kernel: PairKernel, with_grad: bool):
-        return self._build("pairsum", kernel.defines(with_grad), denormals_to_zero=not kernel.double)
+        return self._build("pairsum", "pairsum", kernel.defines(with_grad), denormals_to_zero=not kernel.double)
 
-    def _build(self, name: str, defines: dict[str, int], denormals_to_zero: bool = False):
-        """Kernel ``name`` of ``kernels/<name>.cl`` built with ``defines``, once per context."""
-        key = (name, tuple(sorted(defines.items())))
+    def _build(self, source: str, function: str, defines: dict[str, int], denormals_to_zero: bool = False):
+        """Kernel ``function`` of ``kernels/<source>.cl`` built with ``defines``, once per context."""
+        key = (source, function, tuple(sorted(defines.items())))
         knl = self._kernels.get(key)
         if knl is None:
             options = [f"-D{k}={v}" for k, v in defines.items()]
@@ -178,11 +178,11 @@ class Device:
                 # denormal products of tiny area-weighted normals cost 1.4-1.8x (perf-notes);
                 # flushing them changes results far below the accuracy bounds
                 options.append("-cl-denorms-are-zero")
-            source = self._sources.get(name)
-            if source is None:
-                source = self._sources[name] = (kernel_dir() / f"{name}.cl").read_text()
-            prog = self._cl.Program(self.context, source).build(options=options)
-            knl = self._kernels[key] = self._cl.Kernel(prog, "pairsum" if name == "pairsum" else "exp_fma")
+            text = self._sources.get(source)
+            if text is None:
+                text = self._sources[source] = (kernel_dir() / f"{source}.cl").read_text()
+            prog = self._cl.Program(self.context, text).build(options=options)
+            knl = self._kernels[key] = self._cl.Kernel(prog, function)
         return knl
 
     def exp_throughput(self, double: bool = False, vw: int = 8, exp_impl: int = 0, iters: int = 2000) -> float:
@@ -190,7 +190,7 @@ class Device:
         the pair kernels are compared with."""
         cl = self._cl
         dtype = np.float64 if double else np.float32
-        knl = self._build("roofline", {"REAL_DOUBLE": int(double), "VW": vw, "EXP_IMPL": exp_impl},
+        knl = self._build("roofline", "exp_fma", {"REAL_DOUBLE": int(double), "VW": vw, "EXP_IMPL": exp_impl},
                           denormals_to_zero=not double)
         n = 64 * 64 * self.info.compute_units
         out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, 8 * n)
