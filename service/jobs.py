@@ -10,7 +10,6 @@ every shape's elements uploaded once per job.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import queue
 import threading
@@ -300,7 +299,7 @@ class JobRunner:
         if job is None or job["status"] not in ("queued", "running"):
             return
         self.store.set_job_status(job_id, "running")
-        spec = MetricSpec.parse(json.loads(job["metric_key"]))
+        spec = MetricSpec.from_key(job["metric_key"])
         layout, combined = MatrixLayout.build(job["rows"], job["columns"])
         shapes = []
         for sid in combined:
@@ -309,12 +308,9 @@ class JobRunner:
             except Exception:
                 raise RuntimeError(f"shape {sid} is no longer stored (deleted after the job was submitted)") from None
         comp = MatrixComputation(shapes, layout, spec, self.device, job["tile_evaluations"])
-        key = spec.key()
-        known = [self.store.get_self_term(sid, key) for sid in combined]
+        known = self.store.get_self_terms(combined, spec.key())
         terms = comp.self_terms(known)
-        for sid, old, new in zip(combined, known, terms):
-            if old is None:
-                self.store.put_self_term(sid, key, new)
+        self.store.keep_self_terms(combined, spec.key(), known, terms)
         energies = np.array([t.energy for t in terms])
         values = self.store.job_tiles(job_id)
         todo = [t for t in range(len(comp.tiles)) if t not in values]

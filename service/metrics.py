@@ -122,6 +122,11 @@ class MetricSpec:
         """A canonical string, for cache keys."""
         return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
 
+    @classmethod
+    def from_key(cls, key: str) -> "MetricSpec":
+        """The spec a ``key()`` was made from (e.g. as stored with a job)."""
+        return cls.parse(json.loads(key))
+
 
 class IncompatibleShapes(ValueError):
     """Two shapes that a metric cannot compare (kind or dimension differ)."""

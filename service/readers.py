@@ -246,7 +246,7 @@ def _int(word: str, what: str) -> int:
     return v
 
 
-def _read_cells(stream, section: str, n_vertices_hint: int):
+def _read_cells(stream, section: str):
     """One cell section -> (offsets (c+1,), connectivity (k,)) in either cell layout."""
     n_cells = _int(stream.word(), section)
     size = _int(stream.word(), section)
@@ -327,7 +327,7 @@ def read_vtk(data: bytes, name: str | None = None) -> Shape:
                 raise ShapeError("unreadable", "VTK POINTS: unknown data type")
             points = stream.array(3 * n, code, "POINTS").reshape(n, 3)
         elif key in _CELL_SECTIONS:
-            offsets, conn = _read_cells(stream, key, 0 if points is None else len(points))
+            offsets, conn = _read_cells(stream, key)
             counts = np.diff(offsets)
             if key == "LINES":
                 s, i = _runs(offsets, 1)

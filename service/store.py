@@ -166,15 +166,10 @@ class Store:
         row = self._conn().execute("SELECT * FROM shapes WHERE id = ?", (sid,)).fetchone()
         return None if row is None else record(row)
 
-    def list_records(self, limit: int = 100, cursor: int = 0, kind: str | None = None,
-                     dim: int | None = None) -> tuple[list[dict], int | None]:
+    def list_records(self, limit: int = 100, cursor: int = 0) -> tuple[list[dict], int | None]:
         """Records in upload order after ``cursor``; (records, next cursor or None)."""
-        sql, args = "SELECT * FROM shapes WHERE seq > ?", [cursor]
-        if kind is not None:
-            sql, args = sql + " AND kind = ?", args + [kind]
-        if dim is not None:
-            sql, args = sql + " AND dim = ?", args + [dim]
-        rows = self._conn().execute(sql + " ORDER BY seq LIMIT ?", (*args, limit + 1)).fetchall()
+        rows = self._conn().execute("SELECT * FROM shapes WHERE seq > ? ORDER BY seq LIMIT ?",
+                                    (cursor, limit + 1)).fetchall()
         nxt = rows[limit - 1]["seq"] if len(rows) > limit else None
         return [record(r) for r in rows[:limit]], nxt
 
@@ -205,6 +200,15 @@ class Store:
         if row is None:
             return None
         return SelfTerm(row["energy"], None if row["gradient"] is None else _array(row["gradient"]))
+
+    def get_self_terms(self, sids: list[str], metric_key: str) -> list[SelfTerm | None]:
+        return [self.get_self_term(sid, metric_key) for sid in sids]
+
+    def keep_self_terms(self, sids: list[str], metric_key: str, known: list, used) -> None:
+        """Store the self-terms of ``used`` that are not the ``known`` (cached) objects."""
+        for sid, old, new in zip(sids, known, used):
+            if new is not old:
+                self.put_self_term(sid, metric_key, new)
 
     def put_self_term(self, sid: str, metric_key: str, term: SelfTerm) -> None:
         """Keep a self-term; an entry with a gradient is never replaced by one without."""
@@ -305,11 +309,9 @@ class Store:
             "SELECT id FROM jobs WHERE status IN ('queued', 'running') ORDER BY created_at").fetchall()
         return [r["id"] for r in rows]
 
-    def shape_ids(self, kind: str | None = None, dim: int | None = None) -> list[str]:
-        sql, args = "SELECT id FROM shapes", []
-        if kind is not None:
-            sql, args = sql + " WHERE kind = ? AND dim = ?", [kind, dim]
-        return [r["id"] for r in self._conn().execute(sql + " ORDER BY seq", args)]
+    def shape_ids(self) -> list[str]:
+        """Every stored shape's id, in upload order."""
+        return [r["id"] for r in self._conn().execute("SELECT id FROM shapes ORDER BY seq")]
 
     def kinds(self) -> list[tuple[str, int]]:
         return [(r["kind"], r["dim"]) for r in self._conn().execute("SELECT DISTINCT kind, dim FROM shapes")]

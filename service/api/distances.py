@@ -22,13 +22,11 @@ def compute_distance(req: DistanceRequest, ctx: Ctx):
     spec = MetricSpec.parse(req.metric)
     source, target = ctx.shapes.get(req.source), ctx.shapes.get(req.target)
     check_compatible(source, target)
-    key = spec.key()
-    known = (ctx.store.get_self_term(req.source, key), ctx.store.get_self_term(req.target, key))
+    ids = [req.source, req.target]
+    known = ctx.store.get_self_terms(ids, spec.key())
     result = engine.squared_distance(source, target, spec, gradient=req.gradient, device=ctx.device,
-                                     self_terms=known)
-    for sid, old, new in zip((req.source, req.target), known, result.self_terms):
-        if new is not old:
-            ctx.store.put_self_term(sid, key, new)
+                                     self_terms=tuple(known))
+    ctx.store.keep_self_terms(ids, spec.key(), known, result.self_terms)
     ctx.counters["self_terms_computed"] += result.computed_self_terms
     ctx.counters["distances"] += 1
     return result.to_dict(source=req.source, target=req.target)

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import io
-import json
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -83,7 +82,7 @@ def _status(job: dict) -> dict:
         "job_id": job["id"], "status": job["status"], "error": job["error"],
         "progress": {"done_pairs": job["done_pairs"], "total_pairs": total,
                      "fraction": 1.0 if total == 0 else job["done_pairs"] / total},
-        "metric": MetricSpec.parse(json.loads(job["metric_key"])).to_dict(),
+        "metric": MetricSpec.from_key(job["metric_key"]).to_dict(),
         "created_at": job["created_at"], "updated_at": job["updated_at"],
     }
 
@@ -155,4 +154,4 @@ def get_job_result(job_id: str, ctx: Ctx, format: Annotated[Literal["json", "npy
     rows = job["rows"]
     return {"rows": rows, "columns": rows if job["columns"] is None else job["columns"],
             "squared_distances": d2.tolist(), "distances": np.sqrt(np.maximum(d2, 0.0)).tolist(),
-            "metric": MetricSpec.parse(json.loads(job["metric_key"])).to_dict()}
+            "metric": MetricSpec.from_key(job["metric_key"]).to_dict()}
