@@ -1,4 +1,4 @@
-"""The ``currents`` command: ``distance`` (and ``serve``, ``matrix`` as they land)."""
+"""The ``currents`` command: ``distance``, ``matrix``, ``serve``, ``worker`` and ``openapi``."""
 from __future__ import annotations
 
 import argparse
@@ -56,34 +56,56 @@ def cmd_distance(args) -> int:
     return 0
 
 
-class _ProgressBar:
-    """A progress bar on stderr when it is a terminal; silent otherwise."""
+class _Lines:
+    """A stream for tqdm that turns its in-place updates into one line each (batch logs)."""
 
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
+    def __init__(self, stream):
+        self.stream = stream
+
+    def write(self, text: str) -> None:
+        text = text.strip("\r\n")
+        if text:
+            self.stream.write(text + "\n")
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+
+class Progress:
+    """``progress(done, total)`` as a tqdm bar with rate and ETA on stderr: in place on a
+    terminal, a line every ``interval`` seconds otherwise."""
+
+    def __init__(self, unit: str = "pair", interval: float = 10.0, stream=None):
+        self.stream = stream or sys.stderr
+        self.tty = self.stream.isatty()
+        self.unit, self.interval = unit, interval
+        self.bar = None
 
     def __call__(self, done: int, total: int) -> None:
-        if not self.enabled:
-            return
-        frac = 1.0 if total == 0 else done / total
-        bar = "#" * int(30 * frac)
-        sys.stderr.write(f"\r[{bar:<30}] {100 * frac:5.1f}%  {done}/{total} pairs")
-        if done >= total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+        from tqdm import tqdm
+
+        if self.bar is None:
+            self.bar = tqdm(total=total, unit=self.unit, file=self.stream if self.tty else _Lines(self.stream),
+                            mininterval=0.1 if self.tty else self.interval, ascii=not self.tty,
+                            dynamic_ncols=self.tty)
+        self.bar.update(done - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def cmd_matrix(args) -> int:
-    import numpy as np
-
     from .jobs import compute_matrix
     from .opencl import default_device
     from .readers import read_shape
+    from .results import RESULT_FORMATS, LabelledMatrix
 
     spec = _spec(args)
     out = args.output
-    if not (out.endswith(".npy") or out.endswith(".json")):
-        print("currents matrix: -o must name a .npy or a .json file", file=sys.stderr)
+    fmt = out.rsplit(".", 1)[-1].lower() if "." in out else ""
+    if fmt not in RESULT_FORMATS:
+        print(f"currents matrix: -o must name a {', '.join('.' + f for f in RESULT_FORMATS)} file", file=sys.stderr)
         return 2
     shapes = []
     for path in args.files:
@@ -91,13 +113,15 @@ def cmd_matrix(args) -> int:
             shapes.append(read_shape(path))
         except ShapeError as exc:
             raise ShapeError(exc.code, f"{path}: {exc}") from None
-    d2 = compute_matrix(shapes, None, spec, default_device(), progress=_ProgressBar(sys.stderr.isatty()))
-    if out.endswith(".npy"):
-        np.save(out, d2)
-    else:
-        with open(out, "w") as fh:
-            json.dump({"rows": args.files, "columns": args.files, "metric": spec.to_dict(),
-                       "squared_distances": d2.tolist(), "distances": np.sqrt(np.maximum(d2, 0)).tolist()}, fh)
+    progress = Progress()
+    try:
+        d2 = compute_matrix(shapes, None, spec, default_device(), progress=progress)
+    finally:
+        progress.close()
+    result = LabelledMatrix(d2, list(args.files), list(args.files), list(args.files), list(args.files),
+                            spec.to_dict())
+    with open(out, "wb") as fh:
+        fh.write(result.encode(fmt))
     print(f"wrote {out}: {len(shapes)} x {len(shapes)} squared distances", file=sys.stderr)
     return 0
 
@@ -154,10 +178,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("-o", "--output", help="write the JSON here instead of stdout")
     d.set_defaults(func=cmd_distance)
 
-    m = sub.add_parser("matrix", help="the squared-distance matrix of shape files, as .npy or .json")
+    m = sub.add_parser("matrix", help="the squared-distance matrix of shape files (.json, .npy, .npz or .csv)")
     m.add_argument("files", nargs="+", help="shape files (one kind and dimension)")
     _metric_options(m)
-    m.add_argument("-o", "--output", required=True, help="OUT.npy or OUT.json")
+    m.add_argument("-o", "--output", required=True,
+                   help="OUT.json, OUT.npy, OUT.npz (with ids and labels) or OUT.csv (header row, label column)")
     m.set_defaults(func=cmd_matrix)
 
     s = sub.add_parser("serve", help="run the HTTP service (settings from CURRENTS_* variables)")
@@ -190,6 +215,9 @@ def main(argv: list[str] | None = None) -> int:
     except NoDeviceError as exc:
         print(f"currents {args.command}: {exc}", file=sys.stderr)
         return 3
+    except KeyboardInterrupt:
+        print(f"\ncurrents {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

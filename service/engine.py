@@ -96,8 +96,10 @@ def inner_product(source: Shape, target: Shape, metric, device: Device | None = 
                   gradient: bool = False):
     """<S, T> under ``metric`` and, with ``gradient``, d<S,T>/d(source vertices) (n, dim)."""
     spec = MetricSpec.parse(metric)
-    check_compatible(source, target)
-    return _pair(_device(device), plan(spec, source), plan(spec, target), gradient)
+    dim = check_compatible(source, target)
+    source, target = source.embedded(dim), target.embedded(dim)
+    value, grad = _pair(_device(device), plan(spec, source), plan(spec, target), gradient)
+    return value, (source.full_gradient(grad) if gradient else None)
 
 
 def self_term(shape: Shape, metric, device: Device | None = None, gradient: bool = False) -> SelfTerm:
@@ -122,8 +124,9 @@ def squared_distance(source: Shape, target: Shape, metric, gradient: str = "sour
     metric : dict | MetricSpec
         The metric object of api.md (``lengthscale`` required).
     gradient : "none" | "source" | "both"
-    self_terms : known <S,S> and <T,T> (from a cache); missing ones, or ones without the
-        gradient a side needs, are computed and returned in the result.
+    self_terms : known <S,S> and <T,T> (from a cache, under ``metrics.self_term_key``);
+        missing ones, or ones without the gradient a side needs, are computed and returned
+        in the result. A planar shape against a 3D one is compared in 3D at z = 0.
 
     Returns
     -------
@@ -133,7 +136,8 @@ def squared_distance(source: Shape, target: Shape, metric, gradient: str = "sour
     if gradient not in GRADIENTS:
         raise ValueError(f"gradient must be one of {', '.join(GRADIENTS)}; got {gradient!r}")
     spec = MetricSpec.parse(metric)
-    check_compatible(source, target)
+    dim = check_compatible(source, target)
+    source, target = source.embedded(dim), target.embedded(dim)
     dev = _device(device)
     ps, pt = plan(spec, source), plan(spec, target)
     want_s, want_t = gradient in ("source", "both"), gradient == "both"

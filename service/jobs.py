@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from . import engine
-from .metrics import MetricSpec, check_compatible, plan
+from .metrics import MetricSpec, check_matrix_compatible, plan, self_term_key
 from .opencl import Device
 from .shapes import Shape
 
@@ -30,10 +30,11 @@ DEFAULT_TILE_EVALUATIONS = 200_000_000  # about 0.1-0.3 s of kernel time on two 
 
 @dataclasses.dataclass(frozen=True)
 class MatrixLayout:
-    """Which shapes a matrix is over, as indices into one combined list of unique shapes.
+    """Which shapes a matrix is over, as indices into one combined list of distinct shapes.
 
-    rows, cols : (r,), (c,) int indices into the combined list; cols is rows for a square
-    matrix (``square`` True).
+    rows, cols : (r,), (c,) int indices into the combined list, in the order asked for,
+    repeats included (two files can hold the same geometry, hence the same id); cols is
+    rows for a square matrix (``square`` True).
     """
 
     rows: np.ndarray
@@ -42,30 +43,39 @@ class MatrixLayout:
 
     @classmethod
     def build(cls, row_ids: list[str], col_ids: list[str] | None) -> tuple["MatrixLayout", list[str]]:
-        """(layout, combined ids): the rows first, then the columns not among them."""
-        combined = list(row_ids)
+        """(layout, combined ids): each distinct id once, in order of first appearance,
+        the rows' before the columns'."""
+        combined: list[str] = []
+        where: dict[str, int] = {}
+
+        def index(ids: list[str]) -> np.ndarray:
+            for sid in ids:
+                if sid not in where:
+                    where[sid] = len(combined)
+                    combined.append(sid)
+            return np.array([where[s] for s in ids], np.int64)
+
+        rows = index(row_ids)
         if col_ids is None:
-            idx = np.arange(len(row_ids))
-            return cls(idx, idx, True), combined
-        where = {sid: k for k, sid in enumerate(combined)}
-        for sid in col_ids:
-            if sid not in where:
-                where[sid] = len(combined)
-                combined.append(sid)
-        return cls(np.arange(len(row_ids)), np.array([where[s] for s in col_ids], np.int64), False), combined
+            return cls(rows, rows, True), combined
+        return cls(rows, index(col_ids), False), combined
 
     def pairs(self) -> np.ndarray:
-        """(k, 2) combined indices of the cross terms needed, in a fixed order."""
+        """(k, 2) combined indices (a < b) of the distinct cross terms needed, sorted: each
+        pair of distinct shapes once, however often either appears."""
         if self.square:
-            i, j = np.triu_indices(len(self.rows), k=1)
-            return np.stack([self.rows[i], self.cols[j]], 1)
-        i, j = np.meshgrid(self.rows, self.cols, indexing="ij")
-        p = np.stack([i.ravel(), j.ravel()], 1)
-        return p[p[:, 0] != p[:, 1]]  # the same shape on both sides: d^2 = 0, no work
+            u = np.unique(self.rows)
+            i, j = np.triu_indices(len(u), k=1)
+            return np.stack([u[i], u[j]], 1)
+        a, b = np.meshgrid(self.rows, self.cols, indexing="ij")
+        lo, hi = np.minimum(a, b).ravel(), np.maximum(a, b).ravel()
+        keep = lo != hi  # the same shape on both sides: d^2 = 0, no work
+        if not keep.any():
+            return np.zeros((0, 2), np.int64)
+        return np.unique(np.stack([lo[keep], hi[keep]], 1), axis=0)
 
     def total_pairs(self) -> int:
-        r = len(self.rows)
-        return r * (r - 1) // 2 if self.square else r * len(self.cols)
+        return len(self.pairs())
 
 
 def combine(scales, values) -> np.ndarray:
@@ -94,15 +104,18 @@ def plan_tiles(pairs: np.ndarray, sizes: np.ndarray, budget: int) -> list[np.nda
 class MatrixComputation:
     """The device side of one matrix: elements packed once, self-terms, tiles.
 
-    shapes : the combined list of unique shapes (MatrixLayout.build's ids, loaded)
+    shapes : the combined list of distinct shapes (MatrixLayout.build's ids, loaded); all
+    are compared in one dimension (planar shapes at z = 0 when some shape is 3D).
+    device : may be None to plan and assemble without computing (partial results).
     """
 
-    def __init__(self, shapes: list[Shape], layout: MatrixLayout, spec: MetricSpec, device: Device,
+    def __init__(self, shapes: list[Shape], layout: MatrixLayout, spec: MetricSpec, device: Device | None,
                  tile_evaluations: int = DEFAULT_TILE_EVALUATIONS):
         if not shapes:
             raise ValueError("a matrix needs at least one shape")
-        for s in shapes[1:]:
-            check_compatible(shapes[0], s)
+        self.dim = check_matrix_compatible([(s.kind, s.dim) for s in shapes], spec)
+        self.self_term_keys = [self_term_key(spec, s.dim, self.dim) for s in shapes]
+        shapes = [s.embedded(self.dim) for s in shapes]
         self.shapes, self.layout, self.spec, self.device = shapes, layout, spec, device
         plans = [plan(spec, s) for s in shapes]
         first = plans[0].terms
@@ -146,18 +159,21 @@ class MatrixComputation:
         return self.cross_terms(self.tiles[t])
 
     def assemble(self, energies: np.ndarray, tile_values: dict[int, np.ndarray]) -> np.ndarray:
-        """The (r, c) squared distances from self-energies and every tile's cross terms."""
+        """The (r, c) squared distances from self-energies and the tiles' cross terms.
+
+        Rows and columns of a repeated shape are equal; the entries of pairs whose tile or
+        self-terms are missing are NaN (a partial result), those of a shape with itself 0.
+        """
         n = len(energies)
-        cross = np.zeros((n, n))
+        cross = np.full((n, n), np.nan)
         for t, pairs in enumerate(self.tiles):
-            cross[pairs[:, 0], pairs[:, 1]] = tile_values[t]
+            if t in tile_values:
+                cross[pairs[:, 0], pairs[:, 1]] = tile_values[t]
+                cross[pairs[:, 1], pairs[:, 0]] = tile_values[t]
         r, c = self.layout.rows, self.layout.cols
+        # symmetric to the bit: E_a + E_b == E_b + E_a and the cross term is stored once
         d2 = energies[r][:, None] + energies[c][None, :] - 2.0 * cross[np.ix_(r, c)]
-        if self.layout.square:
-            upper = np.triu(d2, 1)
-            d2 = upper + upper.T
-        else:
-            d2[r[:, None] == c[None, :]] = 0.0
+        d2[r[:, None] == c[None, :]] = 0.0
         return d2
 
 
@@ -180,24 +196,23 @@ def compute_matrix(shapes: list[Shape], columns: list[Shape] | None, metric, dev
                    tile_evaluations: int = DEFAULT_TILE_EVALUATIONS) -> np.ndarray:
     """Squared distances between ``shapes`` (square) or ``shapes`` x ``columns``, in-process.
 
-    ``progress(done_pairs, total_pairs)`` is called after every tile.
+    Shapes of equal geometry (the same content hash) are computed once and give equal
+    rows. ``progress(done_pairs, total_pairs)`` is called after every tile.
     """
     spec = MetricSpec.parse(metric)
-    ids = [str(k) for k in range(len(shapes))]
-    col_ids = None
-    all_shapes = list(shapes)
-    if columns is not None:
-        col_ids = [str(len(shapes) + k) for k in range(len(columns))]
-        all_shapes += list(columns)
+    ids = [s.content_hash() for s in shapes]
+    col_ids = None if columns is None else [s.content_hash() for s in columns]
+    by_id = {sid: s for sid, s in zip(ids + (col_ids or []), list(shapes) + list(columns or []))}
     layout, combined = MatrixLayout.build(ids, col_ids)
-    comp = MatrixComputation([all_shapes[int(i)] for i in combined], layout, spec, device, tile_evaluations)
+    comp = MatrixComputation([by_id[sid] for sid in combined], layout, spec, device, tile_evaluations)
     energies = np.array([t.energy for t in comp.self_terms([None] * len(combined))])
     values, done = {}, 0
+    total = layout.total_pairs()
     for t, tile_values in InProcessTiles(comp).run(list(range(len(comp.tiles)))):
         values[t] = tile_values
         done += len(comp.tiles[t])
         if progress:
-            progress(done, layout.total_pairs())
+            progress(done, total)
     return comp.assemble(energies, values)
 
 
@@ -206,6 +221,10 @@ def compute_matrix(shapes: list[Shape], columns: list[Shape] | None, metric, dev
 
 class JobCancelled(Exception):
     pass
+
+
+class ShapeGone(LookupError):
+    """A shape a job needs was deleted after the job was submitted."""
 
 
 class JobRunner:
@@ -257,6 +276,23 @@ class JobRunner:
         self._cancelled.add(job_id)
         return True
 
+    def partial_matrix(self, job: dict) -> np.ndarray:
+        """The squared distances of ``job`` from what it has finished: the pairs of missing
+        tiles (and of shapes whose self-term was not computed yet) are NaN."""
+        spec = MetricSpec.from_key(job["metric_key"])
+        layout, combined = MatrixLayout.build(job["rows"], job["columns"])
+        comp = MatrixComputation([self._load(sid) for sid in combined], layout, spec, None,
+                                 job["tile_evaluations"])
+        known = self.store.get_self_terms(combined, comp.self_term_keys)
+        energies = np.array([np.nan if t is None else t.energy for t in known])
+        return comp.assemble(energies, self.store.job_tiles(job["id"]))
+
+    def _load(self, sid: str) -> Shape:
+        try:
+            return self.load_shape(sid)
+        except Exception:
+            raise ShapeGone(f"shape {sid} is no longer stored (deleted after the job was submitted)") from None
+
     def resume_unfinished(self) -> list[str]:
         ids = self.store.unfinished_jobs()
         for job_id in ids:
@@ -301,16 +337,11 @@ class JobRunner:
         self.store.set_job_status(job_id, "running")
         spec = MetricSpec.from_key(job["metric_key"])
         layout, combined = MatrixLayout.build(job["rows"], job["columns"])
-        shapes = []
-        for sid in combined:
-            try:
-                shapes.append(self.load_shape(sid))
-            except Exception:
-                raise RuntimeError(f"shape {sid} is no longer stored (deleted after the job was submitted)") from None
+        shapes = [self._load(sid) for sid in combined]
         comp = MatrixComputation(shapes, layout, spec, self.device, job["tile_evaluations"])
-        known = self.store.get_self_terms(combined, spec.key())
+        known = self.store.get_self_terms(combined, comp.self_term_keys)
         terms = comp.self_terms(known)
-        self.store.keep_self_terms(combined, spec.key(), known, terms)
+        self.store.keep_self_terms(combined, comp.self_term_keys, known, terms)
         energies = np.array([t.energy for t in terms])
         values = self.store.job_tiles(job_id)
         todo = [t for t in range(len(comp.tiles)) if t not in values]

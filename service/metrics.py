@@ -185,8 +185,47 @@ def plan(spec: MetricSpec, shape: Shape) -> Plan:
                  term(geometry.representation(shape, "nc_boundary"), scale=math.pi**2)))
 
 
-def check_compatible(source: Shape, target: Shape) -> None:
+def check_compatible(source: Shape, target: Shape) -> int:
+    """The dimension two shapes are compared in (metrics.md): the same kind is required;
+    two planar shapes are compared in 2D, a planar and a 3D shape in 3D (the planar one at
+    z = 0)."""
     if source.kind != target.kind:
         raise IncompatibleShapes(f"cannot compare a {source.kind} with a {target.kind}")
-    if source.dim != target.dim:
-        raise IncompatibleShapes(f"cannot compare a {source.dim}D shape with a {target.dim}D shape")
+    return max(source.dim, target.dim)
+
+
+def depends_on_dimension(spec: MetricSpec, kind: str) -> bool:
+    """Whether a planar pair compared in 2D gets another value than in 3D: the exact
+    normalisation of curves' normal cycles (4 in 2D, pi^2 in 3D), and the normal cycles of
+    surfaces (defined in 3D only). Currents, varifolds and the seed normalisation give the
+    same numbers in either dimension."""
+    if spec.metric != "normal_cycles":
+        return False
+    return kind == "surface" or spec.normalization == "exact"
+
+
+def check_matrix_compatible(kinds: list[tuple[str, int]], spec: MetricSpec) -> int:
+    """The dimension a matrix over shapes of these (kind, dim) is computed in (every pair in
+    one dimension).
+
+    Raises IncompatibleShapes for two kinds, or for planar and 3D shapes together under a
+    metric whose value depends on the comparison's dimension.
+    """
+    kind = kinds[0][0]
+    for other, _ in kinds:
+        if other != kind:
+            raise IncompatibleShapes(f"cannot compare a {kind} with a {other}: a matrix compares shapes of one kind")
+    dims = {d for _, d in kinds}
+    if len(dims) > 1 and depends_on_dimension(spec, kind):
+        what = ("normal cycles of surfaces are defined in 3D only" if kind == "surface"
+                else "the exact normalisation of normal cycles is 4 in 2D and pi^2 in 3D")
+        raise IncompatibleShapes(
+            f"this matrix mixes planar and 3D {kind}s, and {what}: a pair of planar shapes "
+            "would not be compared as in /distances; compute the planar shapes in a matrix of their own")
+    return max(dims)
+
+
+def self_term_key(spec: MetricSpec, shape_dim: int, dim: int) -> str:
+    """The cache key of <S,S> for a ``shape_dim`` shape compared in ``dim`` dimensions
+    (a planar shape's self-term in 3D is another sum, rounded apart)."""
+    return spec.key() if shape_dim == dim else f"{spec.key()}|{dim}d"

@@ -1,8 +1,9 @@
 """Files -> ``Shape``: trimesh's formats, legacy VTK POLYDATA, and JSON arrays.
 
-Vertex order is kept as in the file (gradients come back in that order), except for STL,
-which has no shared vertices: there, exactly equal coordinates are merged, in order of first
-appearance.
+The vertex rows of a shape are the file's vertex records in file order (gradients come back
+in that order), whatever texture coordinates or normals the file also holds; the exception is
+STL, which has no shared vertices: there, exactly equal coordinates are merged, in order of
+first appearance.
 """
 from __future__ import annotations
 
@@ -15,8 +16,8 @@ import numpy as np
 
 from .shapes import Shape, ShapeError, from_arrays
 
-TRIMESH_FORMATS = ("ply", "obj", "stl", "off", "glb")
-FORMATS = TRIMESH_FORMATS + ("vtk", "json")
+TRIMESH_FORMATS = ("ply", "stl", "off", "glb")
+FORMATS = ("ply", "obj", "stl", "off", "glb", "vtk", "json")
 
 
 def format_from_name(filename: str) -> str:
@@ -64,15 +65,97 @@ def read_shape(source, format: str | None = None, name: str | None = None) -> Sh
         return read_vtk(data, name)
     if fmt == "json":
         return read_json(data, name)
+    if fmt == "obj":
+        return read_obj(data, name)
     return read_trimesh(data, fmt, name)
+
+
+# ---------------------------------------------------------------- Wavefront OBJ
+
+# statements that carry no geometry of ours: texture coordinates, normals, groups, materials
+_OBJ_IGNORED = {"vt", "vn", "vp", "o", "g", "s", "usemtl", "mtllib", "cstype", "deg", "curv", "curv2",
+                "surf", "parm", "trim", "hole", "scrv", "sp", "end", "con", "mg", "bevel", "c_interp",
+                "d_interp", "lod", "shadow_obj", "trace_obj", "ctech", "stech", "bmat", "step", "p"}
+
+
+def read_obj(data: bytes, name: str | None = None) -> Shape:
+    """Wavefront OBJ: ``v`` records are the vertices, in file order; ``f`` polygons are
+    fan-triangulated, ``l`` polylines give curve edges. Indices may be 1-based or negative
+    (relative to the vertices read so far); ``v/vt/vn`` references keep only the ``v``."""
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        text = data.decode("latin-1")  # only comments and names can hold such bytes
+    vertices: list[list[float]] = []
+    faces: list[tuple[int, int, int]] = []
+    edges: list[tuple[int, int]] = []
+
+    def index(token: str, lineno: int) -> int:
+        ref = token.split("/", 1)[0]
+        try:
+            k = int(ref)
+        except ValueError:
+            raise ShapeError("unreadable", f"OBJ line {lineno}: {token!r} is not a vertex reference") from None
+        if k == 0:
+            raise ShapeError("index_out_of_range", f"OBJ line {lineno}: vertex index 0 (OBJ indices start at 1)")
+        i = k - 1 if k > 0 else len(vertices) + k
+        if not 0 <= i < len(vertices):
+            raise ShapeError("index_out_of_range",
+                             f"OBJ line {lineno}: vertex {k} does not exist ({len(vertices)} vertices so far)")
+        return i
+
+    lines = text.splitlines()
+    lineno = 0
+    while lineno < len(lines):
+        line = lines[lineno]
+        lineno += 1
+        while line.endswith("\\") and lineno < len(lines):  # continuation lines
+            line = line[:-1] + " " + lines[lineno]
+            lineno += 1
+        words = line.split("#", 1)[0].split()
+        if not words:
+            continue
+        key, args = words[0], words[1:]
+        if key == "v":
+            if len(args) < 3:
+                raise ShapeError("unreadable", f"OBJ line {lineno}: a vertex needs 3 coordinates, found {len(args)}")
+            try:
+                vertices.append([float(a) for a in args[:3]])
+            except ValueError:
+                raise ShapeError("unreadable", f"OBJ line {lineno}: vertex coordinates {' '.join(args[:3])!r} "
+                                 "are not all numbers") from None
+        elif key == "f":
+            if len(args) < 3:
+                raise ShapeError("unreadable", f"OBJ line {lineno}: a face needs 3 or more vertices, found {len(args)}")
+            idx = [index(a, lineno) for a in args]
+            faces.extend((idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1))
+        elif key == "l":
+            if len(args) < 2:
+                raise ShapeError("unreadable", f"OBJ line {lineno}: a line needs 2 or more vertices, found {len(args)}")
+            idx = [index(a, lineno) for a in args]
+            edges.extend(zip(idx[:-1], idx[1:]))
+        elif key not in _OBJ_IGNORED:
+            raise ShapeError("unreadable", f"OBJ line {lineno}: unknown statement {key[:40]!r}")
+    if not vertices:
+        raise ShapeError("empty", "the OBJ file has no vertices ('v' lines)")
+    return from_arrays(np.array(vertices), faces=np.array(faces, np.int64).reshape(-1, 3),
+                       edges=np.array(edges, np.int64).reshape(-1, 2), name=name)
 
 
 # ---------------------------------------------------------------- trimesh formats
 
 
+_TRIMESH_HINTS = {
+    "ply": "the header does not match the body (counts, property types) or the body is cut short",
+    "stl": "neither a complete binary STL (80-byte header, count, 50 bytes a triangle) nor ASCII 'solid ... facet' text",
+    "off": "the 'OFF' header, the counts line or the vertex and face lines do not agree",
+    "glb": "not a complete binary glTF (magic 'glTF', JSON chunk, BIN chunk)",
+}
+
+
 def read_trimesh(data: bytes, fmt: str, name: str | None = None) -> Shape:
-    """PLY, OBJ, STL, OFF, GLB through trimesh, without its processing (no merging,
-    no reordering, no removal of faces: validation and dropping happen here)."""
+    """PLY, STL, OFF, GLB through trimesh, without its processing (no merging, no
+    reordering, no removal of faces: validation and dropping happen here)."""
     import trimesh
 
     try:
@@ -82,7 +165,8 @@ def read_trimesh(data: bytes, fmt: str, name: str | None = None) -> Shape:
                 io.BytesIO(data), file_type=fmt, process=False, maintain_order=True, skip_materials=True
             )
     except Exception as exc:  # trimesh raises anything from ValueError to IndexError
-        raise ShapeError("unreadable", f"could not read the {fmt.upper()} data: {exc}") from None
+        raise ShapeError("unreadable", f"could not read the {fmt.upper()} data: {_TRIMESH_HINTS.get(fmt, 'the file is malformed')}"
+                         f" (the parser said: {type(exc).__name__}: {exc})") from None
 
     parts = []
     if isinstance(loaded, trimesh.Scene):
@@ -97,14 +181,35 @@ def read_trimesh(data: bytes, fmt: str, name: str | None = None) -> Shape:
     elif isinstance(loaded, trimesh.Trimesh):
         parts.append((np.asarray(loaded.vertices, np.float64), np.asarray(loaded.faces, np.int64)))
     if not parts:
+        if fmt == "ply":
+            _check_ply_counts(data, parts)
         raise ShapeError("no_elements", f"the {fmt.upper()} data holds no triangle mesh")
 
+    if fmt == "ply":
+        _check_ply_counts(data, parts)
     offsets = np.cumsum([0] + [len(v) for v, _ in parts])
     vertices = np.concatenate([v for v, _ in parts]) if parts else np.zeros((0, 3))
     faces = np.concatenate([f.reshape(-1, 3) + o for (_, f), o in zip(parts, offsets)])
     if fmt == "stl":
         vertices, faces = _merge_equal_vertices(vertices, faces)
     return from_arrays(vertices, faces=faces, name=name)
+
+
+def _check_ply_counts(data: bytes, parts) -> None:
+    """The PLY header's vertex and face counts against what was read: a body cut short
+    must not pass as a smaller mesh."""
+    end = data.find(b"end_header")
+    announced = {}
+    for line in data[: max(end, 0)].decode("ascii", "replace").splitlines():
+        words = line.split()
+        if len(words) == 3 and words[0] == "element" and words[2].isdigit():
+            announced[words[1]] = int(words[2])
+    got_v = sum(len(v) for v, _ in parts)
+    got_f = sum(len(f) for _, f in parts)
+    want_v, want_f = announced.get("vertex"), announced.get("face")
+    if (want_v is not None and got_v < want_v) or (want_f is not None and got_f < want_f):
+        raise ShapeError("unreadable", f"could not read the PLY data: the header announces {want_v} vertices and "
+                         f"{want_f or 0} faces, the body holds {got_v} and {got_f}: the file is cut short")
 
 
 def _merge_equal_vertices(vertices: np.ndarray, faces: np.ndarray):

@@ -78,13 +78,37 @@ class Shape:
         return h.hexdigest()
 
     def full_gradient(self, grad: np.ndarray) -> np.ndarray:
-        """(n, dim) gradient -> (n, input_dim): a planar shape given with z = 0 gets a zero
-        z column, which is the exact derivative (the metrics are even under z -> -z)."""
-        if self.input_dim == self.dim:
+        """(n, d) gradient in the comparison's dimension d -> (n, input_dim), the columns
+        of the upload.
+
+        A planar shape uploaded with a zero z column and compared in 2D gets a zero z
+        column, which is the exact derivative (the metrics are even under z -> -z); one
+        uploaded with 2 columns and compared in 3D gets the x and y columns only.
+        """
+        d = grad.shape[1]
+        if self.input_dim == d:
             return grad
+        if self.input_dim < d:
+            return np.ascontiguousarray(grad[:, : self.input_dim])
         out = np.zeros((grad.shape[0], self.input_dim))
-        out[:, : self.dim] = grad
+        out[:, :d] = grad
         return out
+
+    def embedded(self, dim: int) -> "Shape":
+        """This shape in ``dim`` coordinates: a planar shape in 3D lies at z = 0. The
+        same object when it already has ``dim`` columns; kept on the shape once built."""
+        if dim == self.dim:
+            return self
+        if dim < self.dim:
+            raise ValueError(f"a {self.dim}D shape cannot be compared in {dim}D")
+        hit = self._cache.get(f"_embedded{dim}")
+        if hit is None:
+            v = np.zeros((self.n_vertices, dim))
+            v[:, : self.dim] = self.vertices
+            hit = self._cache[f"_embedded{dim}"] = Shape(
+                vertices=v, elements=self.elements, kind=self.kind, input_dim=self.input_dim,
+                dropped=self.dropped, name=self.name)
+        return hit
 
 
 def _as_vertices(vertices) -> np.ndarray:

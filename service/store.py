@@ -13,6 +13,7 @@ import io
 import json
 import sqlite3
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +64,12 @@ CREATE TABLE IF NOT EXISTS tiles (
     cross_terms  BLOB NOT NULL,
     PRIMARY KEY (job_id, tile)
 );
+CREATE TABLE IF NOT EXISTS shape_names (
+    seq          INTEGER PRIMARY KEY AUTOINCREMENT,
+    shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
+    name         TEXT NOT NULL,
+    UNIQUE (shape_id, name)
+);
 CREATE TABLE IF NOT EXISTS self_terms (
     shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
     metric       TEXT NOT NULL,
@@ -92,10 +99,11 @@ def shape_id(shape: Shape) -> str:
     return shape.content_hash()[:32]
 
 
-def record(row: sqlite3.Row) -> dict:
-    """The shape record of api.md."""
+def record(row: sqlite3.Row, names: list[str]) -> dict:
+    """The shape record of api.md; ``names`` every label it was uploaded under, in order."""
     return {
-        "id": row["id"], "name": row["name"], "kind": row["kind"], "dim": row["dim"],
+        "id": row["id"], "name": names[0] if names else row["name"], "names": names,
+        "kind": row["kind"], "dim": row["dim"], "input_dim": row["input_dim"],
         "n_vertices": row["n_vertices"], "n_elements": row["n_elements"],
         "dropped_elements": row["dropped"], "created_at": row["created_at"],
     }
@@ -113,6 +121,18 @@ class Store:
         self._lock = threading.Lock()
         with self._conn() as c:
             c.executescript(SCHEMA)
+            self._migrate(c)
+
+    @staticmethod
+    def _migrate(c: sqlite3.Connection) -> None:
+        """Bring a store written by an earlier version up to this schema."""
+        have = {r["name"] for r in c.execute("PRAGMA table_info(jobs)")}
+        for column, decl in (("run_started_at", "REAL"), ("run_start_pairs", "INTEGER")):
+            if column not in have:
+                c.execute(f"ALTER TABLE jobs ADD COLUMN {column} {decl}")
+        # shapes stored before labels were kept: their one name becomes their first label
+        c.execute("INSERT OR IGNORE INTO shape_names (shape_id, name) SELECT id, name FROM shapes"
+                  " WHERE name IS NOT NULL AND id NOT IN (SELECT shape_id FROM shape_names) ORDER BY seq")
 
     def _conn(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
@@ -138,11 +158,12 @@ class Store:
 
     def add_shape(self, shape: Shape) -> tuple[dict, bool]:
         """Store a shape with all its representations; (record, created). Nothing is
-        written unless everything is."""
+        written unless everything is. The same geometry stored again only adds its name to
+        the shape's labels."""
         sid = shape_id(shape)
-        existing = self.get_record(sid)
-        if existing is not None:
-            return existing, False
+        if self.get_record(sid) is not None:
+            self.add_name(sid, shape.name)
+            return self.get_record(sid), False
         reps = {name: geometry.representation(shape, name) for name in geometry.names_for(shape)}
         now = _now()
         conn = self._conn()
@@ -158,20 +179,49 @@ class Store:
                     "INSERT INTO representations (shape_id, name, points, attrs) VALUES (?,?,?,?)",
                     [(sid, name, _blob(el.points), _blob(el.attrs)) for name, el in reps.items()],
                 )
+                if shape.name is not None:
+                    conn.execute("INSERT INTO shape_names (shape_id, name) VALUES (?, ?)", (sid, shape.name))
         except sqlite3.IntegrityError:  # the same content raced in from another request
+            self.add_name(sid, shape.name)
             return self.get_record(sid), False
         return self.get_record(sid), True
 
+    def add_name(self, sid: str, name: str | None) -> None:
+        """Add a label to a stored shape (kept once, in the order first given)."""
+        if name is None:
+            return
+        conn = self._conn()
+        try:
+            with conn:
+                conn.execute("INSERT OR IGNORE INTO shape_names (shape_id, name) VALUES (?, ?)", (sid, name))
+        except sqlite3.IntegrityError:
+            pass  # the shape was deleted meanwhile
+
+    def names(self, sids: list[str]) -> dict[str, list[str]]:
+        """Every label of each of ``sids``, in the order they were given."""
+        out: dict[str, list[str]] = {sid: [] for sid in sids}
+        conn = self._conn()
+        unique = list(out)
+        for k in range(0, len(unique), 500):  # SQLite's limit on bound parameters
+            chunk = unique[k : k + 500]
+            marks = ",".join("?" * len(chunk))
+            for r in conn.execute(f"SELECT shape_id, name FROM shape_names WHERE shape_id IN ({marks})"
+                                  " ORDER BY seq", chunk):
+                out[r["shape_id"]].append(r["name"])
+        return out
+
     def get_record(self, sid: str) -> dict | None:
         row = self._conn().execute("SELECT * FROM shapes WHERE id = ?", (sid,)).fetchone()
-        return None if row is None else record(row)
+        return None if row is None else record(row, self.names([sid])[sid])
 
     def list_records(self, limit: int = 100, cursor: int = 0) -> tuple[list[dict], int | None]:
         """Records in upload order after ``cursor``; (records, next cursor or None)."""
         rows = self._conn().execute("SELECT * FROM shapes WHERE seq > ? ORDER BY seq LIMIT ?",
                                     (cursor, limit + 1)).fetchall()
         nxt = rows[limit - 1]["seq"] if len(rows) > limit else None
-        return [record(r) for r in rows[:limit]], nxt
+        rows = rows[:limit]
+        names = self.names([r["id"] for r in rows])
+        return [record(r, names[r["id"]]) for r in rows], nxt
 
     def load_shape(self, sid: str) -> Shape | None:
         """The shape with its stored representations attached (nothing recomputed)."""
@@ -193,22 +243,23 @@ class Store:
 
     # ------------------------------------------------------------ self-terms
 
-    def get_self_term(self, sid: str, metric_key: str) -> SelfTerm | None:
+    def get_self_term(self, sid: str, key: str) -> SelfTerm | None:
         row = self._conn().execute(
-            "SELECT energy, gradient FROM self_terms WHERE shape_id = ? AND metric = ?", (sid, metric_key)
+            "SELECT energy, gradient FROM self_terms WHERE shape_id = ? AND metric = ?", (sid, key)
         ).fetchone()
         if row is None:
             return None
         return SelfTerm(row["energy"], None if row["gradient"] is None else _array(row["gradient"]))
 
-    def get_self_terms(self, sids: list[str], metric_key: str) -> list[SelfTerm | None]:
-        return [self.get_self_term(sid, metric_key) for sid in sids]
+    def get_self_terms(self, sids: list[str], keys: list[str]) -> list[SelfTerm | None]:
+        """The cached <S,S> of each shape under its key (``metrics.self_term_key``)."""
+        return [self.get_self_term(sid, key) for sid, key in zip(sids, keys)]
 
-    def keep_self_terms(self, sids: list[str], metric_key: str, known: list, used) -> None:
+    def keep_self_terms(self, sids: list[str], keys: list[str], known: list, used) -> None:
         """Store the self-terms of ``used`` that are not the ``known`` (cached) objects."""
-        for sid, old, new in zip(sids, known, used):
+        for sid, key, old, new in zip(sids, keys, known, used):
             if new is not old:
-                self.put_self_term(sid, metric_key, new)
+                self.put_self_term(sid, key, new)
 
     def put_self_term(self, sid: str, metric_key: str, term: SelfTerm) -> None:
         """Keep a self-term; an entry with a gradient is never replaced by one without."""
@@ -244,23 +295,48 @@ class Store:
                  total_pairs, tile_evaluations, now, now),
             )
 
-    def get_job(self, job_id: str) -> dict | None:
-        row = self._conn().execute(
-            "SELECT id, status, metric_key, rows, columns, total_pairs, done_pairs, tile_evaluations, error,"
-            " created_at, updated_at, result IS NOT NULL AS has_result FROM jobs WHERE id = ?", (job_id,)
-        ).fetchone()
-        if row is None:
-            return None
+    _JOB_COLUMNS = ("id, status, metric_key, rows, columns, total_pairs, done_pairs, tile_evaluations, error,"
+                    " created_at, updated_at, run_started_at, run_start_pairs, result IS NOT NULL AS has_result")
+
+    @staticmethod
+    def _job(row: sqlite3.Row) -> dict:
         job = dict(row)
         job["rows"] = json.loads(job["rows"])
         job["columns"] = None if job["columns"] is None else json.loads(job["columns"])
         return job
 
+    def get_job(self, job_id: str) -> dict | None:
+        row = self._conn().execute(f"SELECT {self._JOB_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None else self._job(row)
+
+    def list_jobs(self, limit: int = 100, cursor: int | None = None,
+                  status: str | None = None) -> tuple[list[dict], int | None]:
+        """Jobs newest first, optionally of one status; (jobs, next cursor or None)."""
+        where, args = [], []
+        if cursor is not None:
+            where.append("rowid < ?")
+            args.append(cursor)
+        if status is not None:
+            where.append("status = ?")
+            args.append(status)
+        sql = f"SELECT rowid AS seq, {self._JOB_COLUMNS} FROM jobs"
+        if where:
+            sql += " WHERE " + " AND ".join(where)
+        rows = self._conn().execute(sql + " ORDER BY rowid DESC LIMIT ?", (*args, limit + 1)).fetchall()
+        nxt = rows[limit - 1]["seq"] if len(rows) > limit else None
+        return [self._job(r) for r in rows[:limit]], nxt
+
     def set_job_status(self, job_id: str, status: str) -> None:
+        """queued/running -> ``status``; entering ``running`` starts the clock of its ETA."""
         conn = self._conn()
         with conn:
-            conn.execute("UPDATE jobs SET status = ?, updated_at = ? WHERE id = ? AND status IN ('queued', 'running')",
-                         (status, _now(), job_id))
+            if status == "running":
+                conn.execute("UPDATE jobs SET status = 'running', updated_at = ?, run_started_at = ?,"
+                             " run_start_pairs = done_pairs WHERE id = ? AND status IN ('queued', 'running')",
+                             (_now(), time.time(), job_id))
+            else:
+                conn.execute("UPDATE jobs SET status = ?, updated_at = ? WHERE id = ?"
+                             " AND status IN ('queued', 'running')", (status, _now(), job_id))
 
     def cancel_job(self, job_id: str) -> bool:
         """queued/running -> cancelled; False when the job had already ended."""

@@ -62,7 +62,9 @@ def test_json_upload_and_reupload_give_the_same_id(client):
     assert r.headers["location"] == f"/shapes/{rec['id']}"
     again = client.post("/shapes", json={"vertices": x.tolist(), "faces": f.tolist(), "name": "other"})
     assert again.status_code == 200 and again.json()["id"] == rec["id"]
-    assert client.get(f"/shapes/{rec['id']}").json() == rec
+    # the same geometry under another name: one shape, both labels, the first name first
+    assert again.json() == dict(rec, names=["ico", "other"])
+    assert client.get(f"/shapes/{rec['id']}").json() == again.json()
 
 
 @pytest.mark.parametrize("fmt", ["ply", "obj", "stl", "off", "glb", "vtk", "json"])
@@ -234,7 +236,6 @@ def test_second_identical_request_does_no_self_energy_work(client):
     ({"source": "P", "target": "P", "metric": {"lengthscale": 1, "metric": "normal_cycles"}}, 422,
      "normal cycles of planar (2D) surfaces are not defined: use their boundary curve, or currents/varifold"),
     ({"source": "A", "target": "C", "metric": {"lengthscale": 1}}, 422, "cannot compare a surface with a curve"),
-    ({"source": "C", "target": "D", "metric": {"lengthscale": 1}}, 422, "cannot compare a 2D shape with a 3D shape"),
     ({"source": "A", "target": "A", "metric": {"lengthscale": 1}, "gradient": "all"}, 422, None),
     ({"source": "A", "metric": {"lengthscale": 1}}, 422, "target: Field required"),
     ({"source": "A", "target": "A", "metric": {"lengthscale": 1}, "extra": 1}, 422, None),
@@ -311,4 +312,5 @@ def test_openapi_json_is_up_to_date():
     assert committed == create_app().openapi()
     ops = [op["operationId"] for path in committed["paths"].values() for op in path.values()]
     assert sorted(ops) == ["cancel_job", "compute_distance", "create_matrix_job", "delete_shape", "get_job",
-                           "get_job_result", "get_shape", "health", "list_shapes", "upload_shape"]
+                           "get_job_result", "get_shape", "get_shape_geometry", "health", "list_jobs", "list_shapes",
+                           "upload_shape"]

@@ -77,5 +77,5 @@ def test_matrix_command_writes_npy_and_json(tmp_path, device):
     body = json.loads((tmp_path / "m.json").read_text())
     assert body["rows"] == [str(p) for p in paths] and np.shape(body["squared_distances"]) == (4, 4)
     assert body["metric"]["metric"] == "normal_cycles"
-    bad = run("matrix", paths[0], "--lengthscale", "0.3", "-o", tmp_path / "m.csv")
-    assert bad.returncode == 2 and "-o must name a .npy or a .json file" in bad.stderr
+    bad = run("matrix", paths[0], "--lengthscale", "0.3", "-o", tmp_path / "m.xlsx")
+    assert bad.returncode == 2 and "-o must name a .json, .npy, .npz, .csv file" in bad.stderr

@@ -70,7 +70,8 @@ def test_rectangular_matrix(tmp_path, device):
         ids = [upload_arrays(c, x, e)["id"] for x, e in cs]
         rows, cols = ids[:2], ids[1:]
         job = c.post("/matrices", json={"shapes": rows, "columns": cols, "metric": {"lengthscale": 0.3}}).json()
-        assert wait(c, job["job_id"])["progress"]["total_pairs"] == 8
+        # 2 x 4 entries, one of them a shape with itself: 7 distinct pairs to compute
+        assert wait(c, job["job_id"])["progress"]["total_pairs"] == 7
         res = c.get(f"/jobs/{job['job_id']}/result").json()
     d2 = np.array(res["squared_distances"])
     assert d2.shape == (2, 4) and res["columns"] == cols
@@ -90,7 +91,7 @@ def test_default_is_every_stored_shape_of_the_one_kind(tmp_path):
         assert c.get(f"/jobs/{job['job_id']}/result").json()["rows"] == ids
         upload_arrays(c, *icosphere(1))
         assert_problem(c.post("/matrices", json={"metric": {"lengthscale": 0.3}}), 422,
-                       "the store holds shapes of several kinds (curve 2D, surface 3D): list the shapes of the matrix")
+                       "the store holds both surfaces and curves: list the shapes of the matrix")
 
 
 def many_surfaces(c, n):
@@ -124,7 +125,8 @@ def test_progress_moves_and_cancel_stops_the_job(tmp_path):
         ids = many_surfaces(c, 40)
         job_id = c.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()["job_id"]
         assert assert_progress_then_cancel(c, job_id, 780) < 3
-        assert_problem(c.get(f"/jobs/{job_id}/result"), 409, f"job {job_id} is cancelled: the result exists once it has succeeded")
+        assert_problem(c.get(f"/jobs/{job_id}/result"), 409, f"job {job_id} is cancelled: the result exists once it has succeeded (or ask for what it finished "
+                       "with partial=true)")
         assert_problem(c.delete(f"/jobs/{job_id}"), 409, f"job {job_id} has already ended (cancelled)")
 
 
@@ -161,11 +163,13 @@ def test_bad_matrix_requests(tmp_path):
         assert_problem(c.post("/matrices", json={"shapes": [], "metric": m}), 422,
                        "shapes is empty: a matrix needs at least one shape")
         assert_problem(c.post("/matrices", json={"shapes": [cid, "nope"], "metric": m}), 404, "no shape with id 'nope'")
-        assert_problem(c.post("/matrices", json={"shapes": [cid, cid], "metric": m}), 422,
-                       f"shape {cid!r} appears twice in shapes")
-        assert_problem(c.post("/matrices", json={"shapes": [cid, hid], "metric": m}), 422,
-                       f"shape {hid} is a 3D curve, shape {cid} a 2D curve: a matrix compares shapes of one kind and dimension")
-        assert_problem(c.post("/matrices", json={"shapes": [cid], "columns": [sid], "metric": m}), 422)
+        assert_problem(c.post("/matrices", json={"shapes": [cid, hid], "metric": dict(
+            m, metric="normal_cycles", normalization="exact")}), 422,
+            "this matrix mixes planar and 3D curves, and the exact normalisation of normal cycles is 4 in 2D and "
+            "pi^2 in 3D: a pair of planar shapes would not be compared as in /distances; compute the planar shapes "
+            "in a matrix of their own")
+        assert_problem(c.post("/matrices", json={"shapes": [cid], "columns": [sid], "metric": m}), 422,
+                       "cannot compare a curve with a surface: a matrix compares shapes of one kind")
         assert_problem(c.post("/matrices", json={"shapes": [cid], "metric": {"lengthscale": -1}}), 422,
                        "lengthscale must be a positive number; got -1")
         pid = upload_arrays(c, *disk2d(8))["id"]
@@ -180,7 +184,7 @@ def test_bad_matrix_requests(tmp_path):
         assert done["status"] == "succeeded" and done["progress"]["total_pairs"] == 0
         assert c.get(f"/jobs/{job['job_id']}/result").json()["squared_distances"] == [[0.0]]
         assert_problem(c.delete(f"/jobs/{job['job_id']}"), 409)
-        assert_problem(c.get(f"/jobs/{job['job_id']}/result", params={"format": "csv"}), 422)
+        assert_problem(c.get(f"/jobs/{job['job_id']}/result", params={"format": "xlsx"}), 422)
 
 
 def test_plan_tiles_is_deterministic_and_covers_every_pair():

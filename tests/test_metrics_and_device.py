@@ -55,8 +55,8 @@ def test_incompatible_shapes_are_refused(device):
     surf, c2, c3 = shape(*icosphere(1)), shape(*ellipse(10)), shape(*helix(10))
     with pytest.raises(IncompatibleShapes, match="cannot compare a surface with a curve"):
         engine.squared_distance(surf, c3, {"lengthscale": 1}, device=device)
-    with pytest.raises(IncompatibleShapes, match="cannot compare a 2D shape with a 3D shape"):
-        engine.squared_distance(c2, c3, {"lengthscale": 1}, device=device)
+    # a planar curve against a 3D one is compared in 3D (tests/test_collections.py)
+    assert engine.squared_distance(c2, c3, {"lengthscale": 1}, device=device).squared_distance > 0
     disk = shape(*disk2d(8))
     with pytest.raises(MetricError, match="normal cycles of planar \\(2D\\) surfaces are not defined"):
         engine.squared_distance(disk, disk, {"metric": "normal_cycles", "lengthscale": 1}, device=device)

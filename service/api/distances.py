@@ -6,7 +6,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends
 
 from .. import engine
-from ..metrics import MetricSpec, check_compatible
+from ..metrics import MetricSpec, check_compatible, self_term_key
 from .context import AppContext, get_context
 from .models import DistanceRequest, DistanceResponse
 
@@ -21,12 +21,13 @@ def compute_distance(req: DistanceRequest, ctx: Ctx):
     pool, so the event loop never waits for the kernels."""
     spec = MetricSpec.parse(req.metric)
     source, target = ctx.shapes.get(req.source), ctx.shapes.get(req.target)
-    check_compatible(source, target)
+    dim = check_compatible(source, target)
     ids = [req.source, req.target]
-    known = ctx.store.get_self_terms(ids, spec.key())
+    keys = [self_term_key(spec, s.dim, dim) for s in (source, target)]
+    known = ctx.store.get_self_terms(ids, keys)
     result = engine.squared_distance(source, target, spec, gradient=req.gradient, device=ctx.device,
                                      self_terms=tuple(known))
-    ctx.store.keep_self_terms(ids, spec.key(), known, result.self_terms)
+    ctx.store.keep_self_terms(ids, keys, known, result.self_terms)
     ctx.counters["self_terms_computed"] += result.computed_self_terms
     ctx.counters["distances"] += 1
     return result.to_dict(source=req.source, target=req.target)

@@ -1,26 +1,30 @@
-"""/matrices and /jobs: distance-matrix jobs with progress, cancel and results."""
+"""/matrices and /jobs: distance-matrix jobs with progress, ETA, cancel and labelled results."""
 from __future__ import annotations
 
-import io
+import time
 from typing import Annotated, Any, Literal
 
-import numpy as np
 from fastapi import APIRouter, Depends, Query, Response
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..metrics import MetricSpec, plan
+from ..jobs import ShapeGone
+from ..metrics import MetricSpec, check_matrix_compatible, plan
+from ..results import MEDIA_TYPES, RESULT_FORMATS, LabelledMatrix, label
 from .context import AppContext, get_context
 from .models import METRIC_DOC
 from .problems import Problem, not_found
 
 router = APIRouter(tags=["matrices"])
 Ctx = Annotated[AppContext, Depends(get_context)]
+JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 
 
 class MatrixRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    shapes: list[str] | None = Field(None, description="rows (default: every stored shape, if all are of one kind and dim)")
+    shapes: list[str] | None = Field(
+        None, description="rows, in order; an id may repeat (its rows are then equal). "
+                          "Default: every stored shape, if all are of one kind")
     columns: list[str] | None = Field(None, description="columns of a rectangular matrix (default: square)")
     metric: dict[str, Any] = Field(..., description=METRIC_DOC)
 
@@ -38,7 +42,7 @@ class JobAccepted(BaseModel):
 
 class Progress(BaseModel):
     done_pairs: int
-    total_pairs: int
+    total_pairs: int = Field(description="distinct pairs of distinct shapes the matrix needs")
     fraction: float
 
 
@@ -46,43 +50,57 @@ class JobStatus(BaseModel):
     job_id: str
     status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
     progress: Progress
+    eta_s: float | None = Field(description="seconds left at the rate measured since the job started running")
     error: str | None
     metric: dict[str, Any]
+    n_rows: int
+    n_columns: int
     created_at: str
     updated_at: str
+
+
+class JobList(BaseModel):
+    jobs: list[JobStatus]
+    next_cursor: str | None = Field(None, description="pass as `cursor` for the next page; null on the last")
 
 
 class MatrixResult(BaseModel):
     rows: list[str]
     columns: list[str]
-    squared_distances: list[list[float]]
-    distances: list[list[float]]
+    row_labels: list[str] = Field(description="each row's shape names joined by ' | ' (its id if it has none)")
+    column_labels: list[str]
+    squared_distances: list[list[float | None]] = Field(description="null only in a partial result")
+    distances: list[list[float | None]]
     metric: dict[str, Any]
+    partial: bool
 
 
 def _check_ids(ctx: AppContext, ids: list[str], what: str) -> list[dict]:
     if not ids:
         raise Problem(422, "Invalid request", f"{what} is empty: a matrix needs at least one shape", code="empty-matrix")
-    seen = set()
-    records = []
+    records = {}
     for sid in ids:
-        if sid in seen:
-            raise Problem(422, "Invalid request", f"shape {sid!r} appears twice in {what}", code="duplicate-shape")
-        seen.add(sid)
-        rec = ctx.store.get_record(sid)
-        if rec is None:
-            raise not_found("shape", sid)
-        records.append(rec)
-    return records
+        if sid not in records:
+            rec = ctx.store.get_record(sid)
+            if rec is None:
+                raise not_found("shape", sid)
+            records[sid] = rec
+    return list(records.values())
 
 
 def _status(job: dict) -> dict:
-    total = job["total_pairs"]
+    total, done = job["total_pairs"], job["done_pairs"]
+    eta = None
+    if job["status"] == "running" and job["run_started_at"] is not None:
+        since = done - (job["run_start_pairs"] or 0)
+        if since > 0:
+            eta = max(0.0, (time.time() - job["run_started_at"]) / since * (total - done))
     return {
         "job_id": job["id"], "status": job["status"], "error": job["error"],
-        "progress": {"done_pairs": job["done_pairs"], "total_pairs": total,
-                     "fraction": 1.0 if total == 0 else job["done_pairs"] / total},
+        "progress": {"done_pairs": done, "total_pairs": total, "fraction": 1.0 if total == 0 else done / total},
+        "eta_s": eta,
         "metric": MetricSpec.from_key(job["metric_key"]).to_dict(),
+        "n_rows": len(job["rows"]), "n_columns": len(job["rows"] if job["columns"] is None else job["columns"]),
         "created_at": job["created_at"], "updated_at": job["updated_at"],
     }
 
@@ -93,23 +111,17 @@ def create_matrix_job(req: MatrixRequest, ctx: Ctx):
     spec = MetricSpec.parse(req.metric)
     rows = req.shapes
     if rows is None:
-        kinds = ctx.store.kinds()
+        kinds = {kind for kind, _ in ctx.store.kinds()}
         if len(kinds) > 1:
-            listed = ", ".join(f"{k} {d}D" for k, d in sorted(kinds))
-            raise Problem(422, "Invalid request", f"the store holds shapes of several kinds ({listed}): "
+            raise Problem(422, "Invalid request", "the store holds both surfaces and curves: "
                           "list the shapes of the matrix", code="mixed-shapes")
         rows = ctx.store.shape_ids()
     records = _check_ids(ctx, rows, "shapes")
     if req.columns is not None:
         records += _check_ids(ctx, req.columns, "columns")
-    first = records[0]
-    for rec in records[1:]:
-        if (rec["kind"], rec["dim"]) != (first["kind"], first["dim"]):
-            raise Problem(422, "Incompatible shapes",
-                          f"shape {rec['id']} is a {rec['dim']}D {rec['kind']}, shape {first['id']} a "
-                          f"{first['dim']}D {first['kind']}: a matrix compares shapes of one kind and dimension",
-                          code="incompatible-shapes")
-    plan(spec, ctx.shapes.get(first["id"]))  # a metric that does not apply to these shapes: 422 now
+    dim = check_matrix_compatible([(r["kind"], r["dim"]) for r in records], spec)
+    # a metric that does not apply to these shapes: 422 now, not a failed job later
+    plan(spec, ctx.shapes.get(records[0]["id"]).embedded(dim))
     job_id = ctx.jobs.submit(rows, req.columns, spec)
     links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}
     return JSONResponse({"job_id": job_id, "status": "queued", "links": links}, status_code=202,
@@ -121,6 +133,18 @@ def _job(ctx: AppContext, job_id: str) -> dict:
     if job is None:
         raise not_found("job", job_id)
     return job
+
+
+@router.get("/jobs", operation_id="list_jobs", response_model=JobList)
+def list_jobs(ctx: Ctx, status: Annotated[Literal[JOB_STATUSES] | None, Query()] = None,  # type: ignore[valid-type]
+              limit: Annotated[int, Query(ge=1, le=1000)] = 100, cursor: str | None = None):
+    """Jobs, newest first, a page at a time; optionally only those of one status."""
+    try:
+        before = int(cursor) if cursor else None
+    except ValueError:
+        raise Problem(422, "Invalid request", f"cursor {cursor!r} is not one this service gave", code="invalid-cursor")
+    jobs, nxt = ctx.store.list_jobs(limit=limit, cursor=before, status=status)
+    return {"jobs": [_status(j) for j in jobs], "next_cursor": None if nxt is None else str(nxt)}
 
 
 @router.get("/jobs/{job_id}", operation_id="get_job", response_model=JobStatus)
@@ -137,21 +161,37 @@ def cancel_job(job_id: str, ctx: Ctx):
     return _status(_job(ctx, job_id))
 
 
-@router.get("/jobs/{job_id}/result", operation_id="get_job_result", response_model=MatrixResult,
-            responses={200: {"content": {"application/octet-stream": {}},
-                             "description": "JSON, or with format=npy the squared distances as a .npy file"}})
-def get_job_result(job_id: str, ctx: Ctx, format: Annotated[Literal["json", "npy"], Query()] = "json"):
-    job = _job(ctx, job_id)
-    if job["status"] != "succeeded":
-        raise Problem(409, "Conflict", f"job {job_id} is {job['status']}: the result exists once it has succeeded",
-                      code="job-not-finished", status_of_job=job["status"])
-    d2 = ctx.store.job_result(job_id)
-    if format == "npy":
-        buf = io.BytesIO()
-        np.save(buf, d2, allow_pickle=False)
-        return Response(buf.getvalue(), media_type="application/octet-stream",
-                        headers={"Content-Disposition": f'attachment; filename="{job_id}.npy"'})
+def labelled_result(ctx: AppContext, job: dict, partial: bool) -> LabelledMatrix:
     rows = job["rows"]
-    return {"rows": rows, "columns": rows if job["columns"] is None else job["columns"],
-            "squared_distances": d2.tolist(), "distances": np.sqrt(np.maximum(d2, 0.0)).tolist(),
-            "metric": MetricSpec.from_key(job["metric_key"]).to_dict()}
+    cols = rows if job["columns"] is None else job["columns"]
+    if job["status"] == "succeeded":
+        d2, partial = ctx.store.job_result(job["id"]), False
+    else:
+        try:
+            d2 = ctx.jobs.partial_matrix(job)
+        except ShapeGone as exc:
+            raise Problem(409, "Conflict", f"job {job['id']} cannot be assembled: {exc}", code="shape-gone")
+    names = ctx.store.names(list(dict.fromkeys(rows + cols)))
+    return LabelledMatrix(d2, rows, cols, [label(names[s], s) for s in rows], [label(names[s], s) for s in cols],
+                          MetricSpec.from_key(job["metric_key"]).to_dict(), partial)
+
+
+@router.get("/jobs/{job_id}/result", operation_id="get_job_result", response_model=MatrixResult,
+            responses={200: {"content": {"application/octet-stream": {}, "text/csv": {}},
+                             "description": "JSON; with format=npy the squared distances as a .npy file; "
+                                            "npz: squared_distances, rows, columns, row_labels, column_labels; "
+                                            "csv: a header row and a label column"}})
+def get_job_result(job_id: str, ctx: Ctx,
+                   format: Annotated[Literal[RESULT_FORMATS], Query()] = "json",  # type: ignore[valid-type]
+                   partial: Annotated[bool, Query(description="what a running, cancelled or failed job has "
+                                                              "finished: missing pairs null (NaN in arrays)")] = False):
+    job = _job(ctx, job_id)
+    if job["status"] != "succeeded" and not partial:
+        raise Problem(409, "Conflict", f"job {job_id} is {job['status']}: the result exists once it has succeeded "
+                      "(or ask for what it finished with partial=true)",
+                      code="job-not-finished", status_of_job=job["status"])
+    result = labelled_result(ctx, job, partial)
+    if format == "json":
+        return result.to_json()
+    return Response(result.encode(format), media_type=MEDIA_TYPES[format],
+                    headers={"Content-Disposition": f'attachment; filename="{job_id}.{format}"'})

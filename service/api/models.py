@@ -14,9 +14,11 @@ METRIC_DOC = (
 
 class ShapeRecord(BaseModel):
     id: str
-    name: str | None
+    name: str | None = Field(description="the first name the shape was uploaded under")
+    names: list[str] = Field(description="every name the same geometry was uploaded under, in order")
     kind: Literal["surface", "curve"]
-    dim: Literal[2, 3]
+    dim: Literal[2, 3] = Field(description="2 for a planar shape (2 columns, or z identically 0)")
+    input_dim: Literal[2, 3] = Field(description="coordinate columns of the upload (and of its gradients)")
     n_vertices: int
     n_elements: int
     dropped_elements: int

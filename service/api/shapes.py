@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import json
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
+from .. import writers
 from ..readers import FORMATS, format_from_name, normalise_format, read_json, read_shape
+from ..writers import CURVE_CELLS, GEOMETRY_FORMATS
 from .context import AppContext, get_context
 from .models import ShapeArrays, ShapeList, ShapeRecord
 from .problems import Problem, not_found
@@ -92,6 +94,25 @@ def get_shape(shape_id: str, ctx: Ctx):
     if rec is None:
         raise not_found("shape", shape_id)
     return rec
+
+
+@router.get("/shapes/{shape_id}/geometry", operation_id="get_shape_geometry",
+            responses={200: {"content": {"application/json": {}, "application/octet-stream": {}},
+                             "description": "json: {vertices, faces | edges, name} (the body POST /shapes takes); "
+                                            "vtk: legacy ASCII POLYDATA; ply: ASCII PLY (surfaces)"}})
+def get_shape_geometry(shape_id: str, ctx: Ctx,
+                       format: Annotated[Literal[GEOMETRY_FORMATS], Query()] = "json",  # type: ignore[valid-type]
+                       curve_cells: Annotated[Literal[CURVE_CELLS], Query(  # type: ignore[valid-type]
+                           description="VTK cells of a curve's edges: LINES, or 2-point POLYGONS")] = "lines"):
+    """The stored vertices (as many columns as uploaded) and faces or edges, in upload order:
+    the rows gradients index, so a moved shape can be uploaded again."""
+    shape = ctx.shapes.get(shape_id)
+    if format == "ply" and shape.kind != "surface":
+        raise Problem(422, "Invalid request", "PLY output holds surfaces: ask for format=json or vtk for a curve",
+                      code="unsupported-output")
+    data, media = writers.write(shape, format, curve_cells)
+    filename = f"{shape_id}.{format}"
+    return Response(data, media_type=media, headers={"Content-Disposition": f'attachment; filename="{filename}"'})
 
 
 @router.delete("/shapes/{shape_id}", operation_id="delete_shape", status_code=204)
