@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 serve: $(STAMP)
-	CURRENTS_DATA_DIR=$${CURRENTS_DATA_DIR:-./data} $(VENV)/bin/currents serve --host 127.0.0.1 --port 8000
+	$(VENV)/bin/currents serve   # CURRENTS_HOST, CURRENTS_PORT, CURRENTS_DATA_DIR (127.0.0.1, 8000, ./data)
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS)

@@ -1,7 +1,7 @@
 """Concurrent clients against a real server: every answer must be right.
 
 Starts `currents serve` on a free loopback port with a fresh data directory, uploads shapes
-(the hippocampi of ../shared/data when present, else icospheres), records the answer of
+(the hippocampi of $CURRENTS_TEST_DATA when set, else icospheres), records the answer of
 each distinct request once, then lets N client threads issue random requests from that set
 for the given time and checks every answer against the recorded one, bit for bit.
 Prints requests/s and latency percentiles, writes JSON.
@@ -28,7 +28,8 @@ import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data"
+# a folder of real shapes (hippocampi/ inside), as the tests take it
+DATA = Path(os.environ["CURRENTS_TEST_DATA"]) if os.environ.get("CURRENTS_TEST_DATA") else None
 
 
 def free_port() -> int:
@@ -38,9 +39,9 @@ def free_port() -> int:
 
 
 def shapes_to_upload(n: int):
-    if (SHARED / "hippocampi").is_dir():
-        files = sorted((SHARED / "hippocampi").glob("sub-*.vtk"))[:n]
-        return [(p.name, p.read_bytes()) for p in files], "hippocampi (../shared/data)", [3.0, 6.0]
+    if DATA is not None and (DATA / "hippocampi").is_dir():
+        files = sorted((DATA / "hippocampi").glob("sub-*.vtk"))[:n]
+        return [(p.name, p.read_bytes()) for p in files], f"hippocampi ({DATA})", [3.0, 6.0]
     import trimesh
 
     out = []

@@ -1,6 +1,6 @@
 """Distance-matrix speed: batched tiles next to pair-by-pair engine calls, in one process.
 
-Sets: the 100 starmen curves and the 74 hippocampi of ../shared/data (skipped when absent)
+Sets: the starmen curves and the hippocampi of $CURRENTS_TEST_DATA (default: the few shipped in tests/data)
 and a synthetic set of 200 tori of 2,000 faces. For each: wall time of the batched matrix,
 pairs/s, ns per kernel evaluation (every pair term counted, self-terms included), the same
 matrix pair by pair through ``engine.squared_distance`` (self-terms computed once and
@@ -21,6 +21,7 @@ import argparse
 import datetime as dt
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -29,7 +30,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-SHARED = ROOT.parent / "shared" / "data"
+# a folder of real shapes (starmen/, hippocampi/ inside), as the tests take it
+SHARED = Path(os.environ.get("CURRENTS_TEST_DATA") or ROOT / "tests" / "data")
 
 from service import engine, jobs  # noqa: E402
 from service.metrics import MetricSpec, plan  # noqa: E402

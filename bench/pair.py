@@ -107,8 +107,8 @@ def keops_distance(S, T, lengthscale, grad):
 
 
 def torch_distance(S, T, lengthscale, grad, block=2048):
-    """torch float32 on the CPU, blocked like the numpy one (exp argument clamped, see
-    perf-notes), gradient by hand; when installed."""
+    """torch float32 on the CPU, blocked like the numpy one (exp argument clamped: some
+    exps slow down 10-40x on arguments below -87), gradient by hand; when installed."""
     import torch
 
     es, et = geometry.currents(S), geometry.currents(T)

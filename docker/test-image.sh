@@ -7,7 +7,7 @@
 #   make test-image          (CI=true installs buildah and debootstrap when missing)
 #
 # Environment: CURRENTS_IMAGE_CACHE (default /var/tmp/currents-image-cache) keeps the
-# debootstrap base between runs; DEBIAN_MIRROR (default http://deb.debian.org/debian).
+# debootstrap base between runs; DEBIAN_MIRROR (default: debootstrap's own choice).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -25,7 +25,7 @@ fi
 
 PY=${PY:-.venv/bin/python}
 CACHE=${CURRENTS_IMAGE_CACHE:-/var/tmp/currents-image-cache}
-MIRROR=${DEBIAN_MIRROR:-http://deb.debian.org/debian}
+MIRROR=${DEBIAN_MIRROR:-}
 export STORAGE_DRIVER=vfs          # overlay needs kernel support a sandbox may lack
 export BUILDAH_ISOLATION=chroot    # podman-style runtimes fail here on setrlimit
 BASE=localhost/currents-base:bookworm
@@ -48,7 +48,7 @@ if ! buildah inspect --type image "$BASE" >/dev/null 2>&1; then
     echo "== debootstrap bookworm (python3, venv, pip) into $CACHE"
     t0=$(date +%s)
     debootstrap --variant=minbase --include=python3,python3-venv,python3-pip,ca-certificates \
-      bookworm "$WORK/rootfs" "$MIRROR" >"$WORK/debootstrap.log" 2>&1 \
+      bookworm "$WORK/rootfs" ${MIRROR:+"$MIRROR"} >"$WORK/debootstrap.log" 2>&1 \
       || { tail -20 "$WORK/debootstrap.log"; exit 1; }
     rm -rf "$WORK/rootfs/var/cache/apt/archives/"*.deb
     tar -C "$WORK/rootfs" -cf "$CACHE/bookworm-python.tar" .

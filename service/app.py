@@ -9,7 +9,7 @@ import contextlib
 
 from fastapi import FastAPI
 
-from .api import distances, health, matrices, problems, shapes
+from .api import distances, docs, health, matrices, problems, shapes
 from .api.context import AppContext, ShapeCache
 from .api.limits import BodyLimit
 from .jobs import JobRunner
@@ -39,9 +39,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             store.close()
             device.release()
 
-    app = FastAPI(title="currents-service", version=API_VERSION, lifespan=lifespan,
+    app = FastAPI(title="currents-service", version=API_VERSION, lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="Kernel shape distances (currents, normal cycles, varifolds) on OpenCL.")
     problems.install(app)
+    docs.install(app)
     app.add_middleware(BodyLimit, max_mb=settings.max_upload_mb)
     for module in (shapes, distances, matrices, health):
         app.include_router(module.router)

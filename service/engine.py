@@ -95,8 +95,8 @@ def _pair(dev: Device, ps, pt, gradient: bool):
 def inner_product(source: Shape, target: Shape, metric, device: Device | None = None,
                   gradient: bool = False):
     """<S, T> under ``metric`` and, with ``gradient``, d<S,T>/d(source vertices) (n, dim)."""
-    spec = MetricSpec.parse(metric)
     dim = check_compatible(source, target)
+    spec = MetricSpec.parse(metric).for_kind(source.kind)
     source, target = source.embedded(dim), target.embedded(dim)
     value, grad = _pair(_device(device), plan(spec, source), plan(spec, target), gradient)
     return value, (source.full_gradient(grad) if gradient else None)
@@ -104,7 +104,7 @@ def inner_product(source: Shape, target: Shape, metric, device: Device | None = 
 
 def self_term(shape: Shape, metric, device: Device | None = None, gradient: bool = False) -> SelfTerm:
     """<S, S> and, with ``gradient``, d<S,S>/dx = 2 x the one-sided pair-sum gradient."""
-    p = plan(MetricSpec.parse(metric), shape)
+    p = plan(MetricSpec.parse(metric).for_kind(shape.kind), shape)
     value, grad = _pair(_device(device), p, p, gradient)
     return SelfTerm(value, 2.0 * grad if gradient else None)
 
@@ -135,8 +135,8 @@ def squared_distance(source: Shape, target: Shape, metric, gradient: str = "sour
     t0 = time.perf_counter()
     if gradient not in GRADIENTS:
         raise ValueError(f"gradient must be one of {', '.join(GRADIENTS)}; got {gradient!r}")
-    spec = MetricSpec.parse(metric)
     dim = check_compatible(source, target)
+    spec = MetricSpec.parse(metric).for_kind(source.kind)
     source, target = source.embedded(dim), target.embedded(dim)
     dev = _device(device)
     ps, pt = plan(spec, source), plan(spec, target)

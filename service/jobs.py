@@ -114,6 +114,7 @@ class MatrixComputation:
         if not shapes:
             raise ValueError("a matrix needs at least one shape")
         self.dim = check_matrix_compatible([(s.kind, s.dim) for s in shapes], spec)
+        spec = spec.for_kind(shapes[0].kind)
         self.self_term_keys = [self_term_key(spec, s.dim, self.dim) for s in shapes]
         shapes = [s.embedded(self.dim) for s in shapes]
         self.shapes, self.layout, self.spec, self.device = shapes, layout, spec, device

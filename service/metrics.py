@@ -1,7 +1,7 @@
 """Metric specifications: parsing, normalisation, and what each metric asks of the kernels.
 
-A ``MetricSpec`` is the normalised, hashable form of the JSON metric object of api.md: every
-default filled in, only the options that apply to the metric kept. ``plan`` turns a spec
+A ``MetricSpec`` is the normalised, hashable form of the metric object (validated by the
+models of ``metric_schema``): every default filled in, only the options that apply kept. ``plan`` turns a spec
 and a shape into its terms: elements, pair kernel and the constant in front of each sum.
 """
 from __future__ import annotations
@@ -9,49 +9,20 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from typing import Any
 
-from . import geometry
+from pydantic import BaseModel
+
+from . import geometry, metric_schema
+from .metric_schema import MetricError
 from .opencl import PairKernel
 from .shapes import Shape
 
-METRICS = ("currents", "normal_cycles", "varifold")
-KERNELS = ("gaussian", "cauchy")
-ORIENTATIONS = ("oriented", "unoriented")
-NORMALIZATIONS = ("seed", "exact")
-QUADRATURES = ("midpoint", "gauss2")
-PRECISIONS = ("single", "double")
-_FIELDS = ("metric", "kernel", "lengthscale", "orientation", "normal_lengthscale",
-           "normalization", "quadrature", "precision")
-
-
-class MetricError(ValueError):
-    """A metric specification that cannot be used; ``field`` names the culprit."""
-
-    def __init__(self, field: str, message: str):
-        super().__init__(message)
-        self.field = field
-        self.message = message
-
-
-def _choice(obj: dict, field: str, choices: tuple[str, ...], default: str) -> str:
-    value = obj.get(field, default)
-    if value not in choices:
-        raise MetricError(field, f"{field} must be one of {', '.join(choices)}; got {value!r}")
-    return value
-
-
-def _positive(value: Any, field: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise MetricError(field, f"{field} must be a positive number; got {value!r}")
-    v = float(value)
-    if not math.isfinite(v) or v <= 0:
-        raise MetricError(field, f"{field} must be a positive number; got {value!r}")
-    return v
-
-
 @dataclasses.dataclass(frozen=True)
 class MetricSpec:
+    """A metric object validated (``metric_schema``) and normalised: lengthscales sorted,
+    defaults filled in. ``normalization`` (curves) and ``quadrature`` (surfaces) of normal
+    cycles stay None until ``for_kind`` knows which kind of shape is compared."""
+
     metric: str
     kernel: str
     lengthscale: tuple[float, ...]
@@ -62,50 +33,47 @@ class MetricSpec:
     quadrature: str | None = None
 
     @classmethod
-    def parse(cls, obj: "dict | MetricSpec | None" = None, **overrides) -> "MetricSpec":
-        """Validate a metric object (api.md) and fill in its defaults.
+    def parse(cls, obj: "dict | MetricSpec | BaseModel | None" = None, **overrides) -> "MetricSpec":
+        """Validate a metric object and fill in its defaults.
 
         Raises MetricError for unknown fields, values or options that do not apply.
         """
+        if isinstance(obj, MetricSpec) and not overrides:
+            return obj
         if isinstance(obj, MetricSpec):
             obj = obj.to_dict()
+        elif isinstance(obj, BaseModel):
+            obj = obj.model_dump(exclude_none=True)
+        if obj is not None and not isinstance(obj, dict):
+            metric_schema.validate(obj)  # raises: not an object
         obj = dict(obj or {})
         obj.update({k: v for k, v in overrides.items() if v is not None})
-        unknown = set(obj) - set(_FIELDS)
-        if unknown:
-            raise MetricError(sorted(unknown)[0], f"unknown metric field(s): {', '.join(sorted(unknown))}")
-        metric = _choice(obj, "metric", METRICS, "currents")
-        kernel = _choice(obj, "kernel", KERNELS, "gaussian")
-        precision = _choice(obj, "precision", PRECISIONS, "single")
-        if "lengthscale" not in obj:
-            raise MetricError("lengthscale", "lengthscale is required (a number or a list of numbers, > 0)")
-        ls = obj["lengthscale"]
-        if isinstance(ls, (list, tuple)):
-            if not ls:
-                raise MetricError("lengthscale", "lengthscale list is empty")
-            scales = tuple(sorted((_positive(v, "lengthscale") for v in ls), reverse=True))
-        else:
-            scales = (_positive(ls, "lengthscale"),)
-
-        def only_for(field: str, allowed: bool, where: str):
-            if field in obj and not allowed:
-                raise MetricError(field, f"{field} applies to {where} only")
-
-        only_for("orientation", metric == "varifold", "metric 'varifold'")
-        only_for("normalization", metric == "normal_cycles", "metric 'normal_cycles'")
-        only_for("quadrature", metric == "normal_cycles", "metric 'normal_cycles'")
+        m = metric_schema.validate(obj)
+        ls = m.lengthscale
+        scales = tuple(sorted(ls, reverse=True)) if isinstance(ls, tuple) else (ls,)
         orientation = normal_ls = normalization = quadrature = None
-        if metric == "varifold":
-            orientation = _choice(obj, "orientation", ORIENTATIONS, "oriented")
-            only_for("normal_lengthscale", orientation == "oriented", "the oriented varifold")
+        if m.metric == "varifold":
+            orientation = m.orientation
             if orientation == "oriented":
-                normal_ls = _positive(obj.get("normal_lengthscale", 0.5), "normal_lengthscale")
-        else:
-            only_for("normal_lengthscale", False, "the oriented varifold")
-        if metric == "normal_cycles":
-            normalization = _choice(obj, "normalization", NORMALIZATIONS, "seed")
-            quadrature = _choice(obj, "quadrature", QUADRATURES, "midpoint")
-        return cls(metric, kernel, scales, precision, orientation, normal_ls, normalization, quadrature)
+                normal_ls = 0.5 if m.normal_lengthscale is None else m.normal_lengthscale
+        elif m.metric == "normal_cycles":
+            normalization, quadrature = m.normalization, m.quadrature
+        return cls(m.metric, m.kernel, scales, m.precision, orientation, normal_ls, normalization, quadrature)
+
+    def for_kind(self, kind: str) -> "MetricSpec":
+        """This spec for shapes of ``kind`` ("surface" | "curve"): the normal-cycle option of
+        the other kind refused, the default of this kind's filled in."""
+        if self.metric != "normal_cycles":
+            return self
+        if kind == "curve":
+            if self.quadrature is not None:
+                raise MetricError("quadrature", "quadrature applies to normal cycles of surfaces; these shapes are "
+                                  "curves (their normal cycles are exact at the vertices)")
+            return dataclasses.replace(self, normalization=self.normalization or "seed")
+        if self.normalization is not None:
+            raise MetricError("normalization", "normalization applies to normal cycles of curves; surfaces have "
+                              "only the exact normalisation")
+        return dataclasses.replace(self, quadrature=self.quadrature or "midpoint")
 
     def to_dict(self) -> dict:
         """The normalised JSON form (a single lengthscale as a number)."""
@@ -151,6 +119,7 @@ class Plan:
 
 def plan(spec: MetricSpec, shape: Shape) -> Plan:
     """The terms (elements, pair kernel, constant) of ``spec`` on ``shape``."""
+    spec = spec.for_kind(shape.kind)
     if spec.kernel == "gaussian":
         coefs = tuple(1.0 / (2.0 * l * l) for l in spec.lengthscale)
     else:

@@ -175,7 +175,7 @@ class Device:
             options = [f"-D{k}={v}" for k, v in defines.items()]
             options += ["-I", str(kernel_dir())]
             if denormals_to_zero:
-                # denormal products of tiny area-weighted normals cost 1.4-1.8x (perf-notes);
+                # denormal products of tiny area-weighted normals cost 1.4-1.8x (measured);
                 # flushing them changes results far below the accuracy bounds
                 options.append("-cl-denorms-are-zero")
             text = self._sources.get(source)

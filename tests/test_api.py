@@ -1,5 +1,4 @@
 """The HTTP API through TestClient: every endpoint and every error."""
-import io
 import json
 
 import numpy as np
@@ -12,8 +11,7 @@ from service import engine
 from service.app import create_app
 from service.readers import read_shape
 from service.settings import Settings
-
-PROBLEM = "application/problem+json"
+from helpers import assert_problem, upload_arrays
 
 
 @pytest.fixture(scope="module")
@@ -25,28 +23,6 @@ def client(tmp_path_factory):
 
 def ctx(client):
     return client.app.state.ctx
-
-
-def upload_arrays(client, x, el, name=None):
-    key = "faces" if np.shape(el)[1] == 3 else "edges"
-    body = {"vertices": np.asarray(x).tolist(), key: np.asarray(el).tolist()}
-    if name:
-        body["name"] = name
-    r = client.post("/shapes", json=body)
-    assert r.status_code in (200, 201), r.text
-    return r.json()
-
-
-def assert_problem(r, status, detail=None, startswith=None):
-    assert r.status_code == status, r.text
-    assert r.headers["content-type"] == PROBLEM
-    body = r.json()
-    assert set(body) >= {"type", "title", "status", "detail"} and body["status"] == status
-    if detail is not None:
-        assert body["detail"] == detail
-    if startswith is not None:
-        assert body["detail"].startswith(startswith), body["detail"]
-    return body
 
 
 # ------------------------------------------------------------------ shapes

@@ -2,7 +2,6 @@
 processes on 127.0.0.1 (not a mock, not an in-process LocalCluster)."""
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,14 +15,7 @@ pytest.importorskip("distributed", reason="the 'cluster' extra (dask distributed
 from factories import deform, icosphere  # noqa: E402
 from service.app import create_app  # noqa: E402
 from service.settings import Settings  # noqa: E402
-from test_api import upload_arrays  # noqa: E402
-from test_matrices import assert_progress_then_cancel, wait  # noqa: E402
-
-
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from helpers import assert_progress_then_cancel, free_port, upload_arrays, wait  # noqa: E402
 
 
 @pytest.fixture(scope="module")

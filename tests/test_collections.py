@@ -15,14 +15,12 @@ import trimesh
 from fastapi.testclient import TestClient
 
 import reference as ref
-from factories import cylinder_piece, deform, ellipse, helix, icosphere, open_square, shape, write_vtk
-from service import engine
+from factories import cylinder_piece, deform, ellipse, helix, icosphere, open_square, write_vtk
 from service.app import create_app
 from service.readers import read_shape
 from service.settings import Settings
 from service.shapes import ShapeError
-from test_api import assert_problem, upload_arrays
-from test_matrices import wait
+from helpers import assert_problem, upload_arrays, wait
 
 
 @pytest.fixture()
@@ -75,18 +73,18 @@ def test_a_repeated_id_gives_equal_rows_bit_for_bit(client):
     assert np.array_equal(got[:, :3], want) and np.all(got[:, 3] == 0)
 
 
-def test_the_template_equal_to_a_subject_in_deformetricas_data(client, shared_data):
-    """Deformetrica's own atlas example ships a template byte-identical to a subject."""
-    folder = shared_data / "deformetrica"
-    files = sorted(folder.glob("Registration2__skull_*_curve_1.vtk"))
-    recs = [upload_file(client, p) for p in files]
-    ids = [r["id"] for r in recs]
-    again = upload_file(client, files[0], name="template.vtk")  # the same bytes under another name
-    assert again["id"] == ids[0] and again["names"] == [files[0].name, "template.vtk"]
+def test_a_file_identical_to_another_in_a_collection(client, collection):
+    """Collections ship files with the same bytes (Deformetrica's two lattices; a template
+    copied from a subject): one shape, both names, equal rows."""
+    first, second = collection.identical
+    others = collection.skulls[:2] if read_shape(first).kind == "curve" else collection.hippocampi[:2]
+    ids = [upload_file(client, p)["id"] for p in [first, *others]]
+    again = upload_file(client, second)
+    assert again["id"] == ids[0] and again["names"] == [first.name, second.name]
     _, res = matrix(client, ids + [again["id"]], metric={"lengthscale": 20.0})
     d2 = np.array(res.json()["squared_distances"])
-    assert d2[0, -1] == 0 and np.array_equal(d2[0], d2[-1])
-    assert res.json()["row_labels"][-1] == f"{files[0].name} | template.vtk"
+    assert d2[0, -1] == 0 and np.array_equal(d2[0], d2[-1]) and d2[0, 1] > 0
+    assert res.json()["row_labels"][-1] == res.json()["row_labels"][0] == f"{first.name} | {second.name}"
 
 
 # ------------------------------------------------------------------ 2. planar against 3D

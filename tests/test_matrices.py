@@ -3,7 +3,6 @@ import io
 import time
 
 import numpy as np
-import pytest
 from fastapi.testclient import TestClient
 
 import reference as ref
@@ -11,21 +10,11 @@ from factories import deform, disk2d, ellipse, helix, icosphere, shape
 from service import engine, jobs
 from service.app import create_app
 from service.settings import Settings
-from test_api import assert_problem, upload_arrays
+from helpers import assert_problem, assert_progress_then_cancel, upload_arrays, wait
 
 
 def make_client(path, **settings):
     return TestClient(create_app(Settings(data_dir=path, **settings)))
-
-
-def wait(client, job_id, statuses=("succeeded", "failed", "cancelled"), timeout=60):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        job = client.get(f"/jobs/{job_id}").json()
-        if job["status"] in statuses:
-            return job
-        time.sleep(0.02)
-    raise AssertionError(f"job still {job['status']} after {timeout} s")
 
 
 def curves(n=8, points=40):
@@ -97,27 +86,6 @@ def test_default_is_every_stored_shape_of_the_one_kind(tmp_path):
 def many_surfaces(c, n):
     x, f = icosphere(2)
     return [upload_arrays(c, deform(x, 0.2, seed=60 + k), f)["id"] for k in range(n)]
-
-
-def assert_progress_then_cancel(c, job_id, total):
-    """Poll until several intermediate progress values were seen, cancel, and check that
-    the job stops counting within a second or two. Returns the time the cancel took."""
-    seen = set()
-    deadline = time.monotonic() + 120
-    while len([v for v in seen if 0 < v < total]) < 3 and time.monotonic() < deadline:
-        seen.add(c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"])
-        time.sleep(0.01)
-    assert len([v for v in seen if 0 < v < total]) >= 3, seen  # intermediate values were seen
-    assert_problem(c.get(f"/jobs/{job_id}/result"), 409)
-    t0 = time.monotonic()
-    r = c.delete(f"/jobs/{job_id}")
-    assert r.status_code == 200 and r.json()["status"] == "cancelled"
-    time.sleep(1.5)
-    done = c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"]
-    time.sleep(0.5)
-    job = c.get(f"/jobs/{job_id}").json()
-    assert job["status"] == "cancelled" and job["progress"]["done_pairs"] == done < total
-    return time.monotonic() - t0
 
 
 def test_progress_moves_and_cancel_stops_the_job(tmp_path):

@@ -16,9 +16,13 @@ def test_defaults_are_filled_in_and_options_kept_to_their_metric():
     assert MetricSpec.parse({"metric": "varifold", "lengthscale": [1, 4]}).to_dict() == {
         "metric": "varifold", "kernel": "gaussian", "lengthscale": [4.0, 1.0], "orientation": "oriented",
         "normal_lengthscale": 0.5, "precision": "single"}
-    assert MetricSpec.parse({"metric": "normal_cycles", "lengthscale": 2}).to_dict() == {
+    nc = MetricSpec.parse({"metric": "normal_cycles", "lengthscale": 2})
+    assert nc.for_kind("curve").to_dict() == {
         "metric": "normal_cycles", "kernel": "gaussian", "lengthscale": 2.0, "normalization": "seed",
-        "quadrature": "midpoint", "precision": "single"}
+        "precision": "single"}
+    assert nc.for_kind("surface").to_dict() == {
+        "metric": "normal_cycles", "kernel": "gaussian", "lengthscale": 2.0, "quadrature": "midpoint",
+        "precision": "single"}
     # the same metric written two ways has one key
     assert MetricSpec.parse({"lengthscale": [2, 1]}).key() == MetricSpec.parse({"lengthscale": [1.0, 2.0]}).key()
 
@@ -43,7 +47,13 @@ def test_defaults_are_filled_in_and_options_kept_to_their_metric():
      "normalization applies to metric 'normal_cycles' only"),
     ({"lengthscale": 1, "metric": "normal_cycles", "quadrature": "simpson"}, "quadrature",
      "quadrature must be one of midpoint, gauss2; got 'simpson'"),
-    ({"lengthscale": 1, "sigma": 2}, "sigma", "unknown metric field(s): sigma"),
+    ({"lengthscale": 1, "sigma": 2}, "sigma", "unknown metric field(s): sigma; kernels here take a lengthscale l "
+     "in exp(-r^2 / (2 l^2)): for exp(-r^2 / sigma^2) (Deformetrica, KeOps) use lengthscale = sigma / sqrt(2)"),
+    ({"lengthscale": 1, "foo": 2, "bar": 1}, "bar", "unknown metric field(s): bar, foo"),
+    ({"lengthscale": True}, "lengthscale", "lengthscale must be a positive number; got True"),
+    ({"lengthscale": [1] * 17}, "lengthscale", "lengthscale lists hold at most 16 scales; got 17"),
+    ({"lengthscale": 1, "metric": 3}, "metric", "metric must be one of currents, normal_cycles, varifold; got 3"),
+    ({"lengthscale": 1, "quadrature": "gauss2"}, "quadrature", "quadrature applies to metric 'normal_cycles' only"),
 ])
 def test_bad_specs(obj, field, message):
     with pytest.raises(MetricError) as err:
@@ -107,3 +117,22 @@ def test_pocl_threads_setting_is_passed_on(monkeypatch):
     monkeypatch.delenv("POCL_MAX_PTHREAD_COUNT", raising=False)
     Settings(pocl_threads=3).apply_pocl_environment()
     assert os.environ["POCL_MAX_PTHREAD_COUNT"] == "3"
+
+
+def test_options_of_the_other_kind_of_shape_are_refused(device):
+    curve, surf = shape(*ellipse(10)), shape(*icosphere(1))
+    with pytest.raises(MetricError, match="quadrature applies to normal cycles of surfaces; these shapes are curves"):
+        engine.squared_distance(curve, curve, {"metric": "normal_cycles", "lengthscale": 1, "quadrature": "midpoint"},
+                                device=device)
+    with pytest.raises(MetricError, match="normalization applies to normal cycles of curves"):
+        engine.squared_distance(surf, surf, {"metric": "normal_cycles", "lengthscale": 1, "normalization": "exact"},
+                                device=device)
+    r = engine.squared_distance(curve, curve, {"metric": "normal_cycles", "lengthscale": 1}, device=device)
+    assert r.metric.to_dict()["normalization"] == "seed" and "quadrature" not in r.metric.to_dict()
+
+
+def test_the_metric_is_not_an_object():
+    for bad in (5, "currents", [1.0]):
+        with pytest.raises(MetricError) as err:
+            MetricSpec.parse(bad)
+        assert err.value.field == "metric" and str(err.value) == f"the metric must be an object with a lengthscale; got {bad!r}"

@@ -1,5 +1,4 @@
 """Reading shapes: every format, real files, and every rejection with its exact message."""
-import io
 import json
 
 import numpy as np
@@ -97,20 +96,32 @@ def test_format_from_name():
     assert format_from_name("x.STL") == "stl"
 
 
-def test_real_trimesh_models(shared_data):
-    for path in sorted((shared_data / "trimesh").iterdir()):
+def test_collection_meshes(collection):
+    assert len(collection.meshes) >= 5
+    for path in collection.meshes:
         s = read_shape(path)
-        assert s.kind == "surface" and s.n_elements > 0, path.name
+        assert s.kind == "surface" and s.dim == 3 and s.n_elements > 0, path.name
 
 
-def test_real_vtk_files(shared_data):
-    starman = read_shape(shared_data / "starmen" / "starmen_0.vtk")
+def test_collection_vtk_files(collection):
+    for path in collection.starmen:
+        s = read_shape(path)
+        assert (s.kind, s.dim, s.n_vertices, s.n_elements) == ("curve", 2, 115, 115), path.name
+    for path in collection.skulls + [p for pair in collection.skull_pieces for p in pair]:
+        s = read_shape(path)  # 2-point POLYGONS: curves, stored with z = 0
+        assert (s.kind, s.dim, s.input_dim) == ("curve", 2, 3) and s.n_elements > 0, path.name
+    for path in collection.hippocampi:
+        s = read_shape(path)
+        assert (s.kind, s.dim) == ("surface", 3) and s.n_elements > 0, path.name
+
+
+@pytest.mark.real_data
+def test_real_files_as_published(real_dir):
+    starman = read_shape(real_dir / "starmen" / "starmen_0.vtk")
     assert (starman.kind, starman.dim, starman.n_vertices, starman.n_elements) == ("curve", 2, 115, 115)
-    skull = read_shape(shared_data / "deformetrica" / "Registration2__skull_sapiens_curve_1.vtk")
-    assert (skull.kind, skull.dim) == ("curve", 2)
-    hippo = read_shape(shared_data / "hippocampi" / "sub-ADNI002S0729_ses-M00.vtk")
+    hippo = read_shape(real_dir / "hippocampi" / "sub-ADNI002S0729_ses-M00.vtk")
     assert (hippo.kind, hippo.dim, hippo.n_vertices) == ("surface", 3, 475)
-    for path in sorted(shared_data.glob("*/*.vtk")):
+    for path in sorted(real_dir.glob("*/*.vtk")):
         assert read_shape(path).n_elements > 0, path.name
 
 

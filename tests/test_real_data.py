@@ -1,4 +1,5 @@
-"""Distances between real shapes (../shared/data) against the float64 reference."""
+"""Distances between the shapes of a collection (shipped, and real ones when
+CURRENTS_TEST_DATA is set) against the float64 reference."""
 import numpy as np
 import pytest
 
@@ -33,24 +34,22 @@ def _check(a, b, spec, device, grad_check=True):
 
 
 @pytest.mark.parametrize("spec", CURVE_SPECS, ids=lambda s: f"{s['metric']}-{s.get('orientation', '')}")
-def test_skull_curves(spec, shared_data, device):
-    d = shared_data / "deformetrica"
-    sapiens = read_shape(d / "Registration1__skull_sapiens.vtk")
-    for other in ("australopithecus", "neandertalis"):
-        _check(sapiens, read_shape(d / f"Registration1__skull_{other}.vtk"), spec, device)
-    for k in (1, 4):
-        _check(read_shape(d / f"Registration2__skull_sapiens_curve_{k}.vtk"),
-               read_shape(d / f"Registration2__skull_neandertalis_curve_{k}.vtk"), spec, device)
+def test_skull_curves(spec, collection, device):
+    first = read_shape(collection.skulls[0])
+    for other in collection.skulls[1:]:
+        _check(first, read_shape(other), spec, device)
+    for a, b in collection.skull_pieces:
+        _check(read_shape(a), read_shape(b), spec, device)
 
 
 @pytest.mark.parametrize("spec", SURFACE_SPECS, ids=lambda s: f"{s['metric']}-{s.get('kernel', '')}")
-def test_hippocampus_surfaces(spec, shared_data, device):
-    h = sorted((shared_data / "hippocampi").glob("sub-*.vtk"))
+def test_hippocampus_surfaces(spec, collection, device):
+    h = collection.hippocampi
     pairs = [(h[0], h[1]), (h[0], h[-1])]
     for a, b in pairs:
         _check(read_shape(a), read_shape(b), spec, device, grad_check=(a, b) == pairs[0])
 
 
-def test_starmen(shared_data, device):
-    s = sorted((shared_data / "starmen").glob("*.vtk"))
+def test_starmen(collection, device):
+    s = collection.starmen
     _check(read_shape(s[0]), read_shape(s[1]), {"metric": "normal_cycles", "lengthscale": 0.3}, device)

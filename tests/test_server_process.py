@@ -1,71 +1,15 @@
 """A real uvicorn process on a free loopback port: upload, distance, restart, same answer."""
-import os
-import signal
-import socket
-import subprocess
-import sys
 import time
 
 import httpx
 import numpy as np
-import pytest
-import trimesh
 
-from factories import deform, icosphere, write_vtk
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from factories import deform, icosphere
+from helpers import Server, free_port
 
 
-class Server:
-    def __init__(self, data_dir, port, **env):
-        self.data_dir, self.port, self.env = data_dir, port, env
-        self.url = f"http://127.0.0.1:{port}"
-
-    def __enter__(self):
-        env = dict(os.environ, CURRENTS_DATA_DIR=str(self.data_dir), **self.env)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), "--log-level", "warning"],
-            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited: {self.proc.stdout.read().decode()}")
-            try:
-                if httpx.get(self.url + "/health", timeout=2).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                time.sleep(0.2)
-        raise RuntimeError("server did not answer /health within 60 s")
-
-    def __exit__(self, *exc):
-        self.proc.send_signal(signal.SIGINT)
-        try:
-            self.proc.wait(20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-
-
-def real_files(tmp_path, shared):
-    """Two real files: hippocampi from ../shared/data when present, else made here."""
-    if shared is not None:
-        files = sorted((shared / "hippocampi").glob("sub-*.vtk"))[:2]
-        return files, {"metric": "varifold", "lengthscale": 5.0}
-    x, f = icosphere(3)
-    a = write_vtk(tmp_path / "a.vtk", x, f.tolist(), binary=True)
-    b = tmp_path / "b.ply"
-    b.write_bytes(trimesh.Trimesh(deform(x, 0.1, seed=1), f, process=False).export(file_type="ply"))
-    return [a, b], {"lengthscale": 0.3}
-
-
-def test_upload_distance_restart_same_answer(tmp_path):
-    from conftest import SHARED_DATA
-
-    files, metric = real_files(tmp_path, SHARED_DATA if SHARED_DATA.is_dir() else None)
+def test_upload_distance_restart_same_answer(tmp_path, collection):
+    files, metric = collection.hippocampi[:2], {"metric": "varifold", "lengthscale": 5.0}
     port = free_port()
     with Server(tmp_path / "store", port) as server:
         ids = []

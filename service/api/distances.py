@@ -19,9 +19,9 @@ def compute_distance(req: DistanceRequest, ctx: Ctx):
     """d^2 under the metric, from the shapes' stored representations and cached self-terms;
     only what is missing runs on the device. A plain `def`: FastAPI runs it in its thread
     pool, so the event loop never waits for the kernels."""
-    spec = MetricSpec.parse(req.metric)
     source, target = ctx.shapes.get(req.source), ctx.shapes.get(req.target)
     dim = check_compatible(source, target)
+    spec = MetricSpec.parse(req.metric).for_kind(source.kind)
     ids = [req.source, req.target]
     keys = [self_term_key(spec, s.dim, dim) for s in (source, target)]
     known = ctx.store.get_self_terms(ids, keys)

@@ -12,7 +12,8 @@ from ..jobs import ShapeGone
 from ..metrics import MetricSpec, check_matrix_compatible, plan
 from ..results import MEDIA_TYPES, RESULT_FORMATS, LabelledMatrix, label
 from .context import AppContext, get_context
-from .models import METRIC_DOC
+from ..metric_schema import Metric
+from .models import METRIC_DOC, METRIC_EXAMPLE
 from .problems import Problem, not_found
 
 router = APIRouter(tags=["matrices"])
@@ -21,12 +22,12 @@ JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 
 
 class MatrixRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"metric": METRIC_EXAMPLE}]})
     shapes: list[str] | None = Field(
         None, description="rows, in order; an id may repeat (its rows are then equal). "
                           "Default: every stored shape, if all are of one kind")
     columns: list[str] | None = Field(None, description="columns of a rectangular matrix (default: square)")
-    metric: dict[str, Any] = Field(..., description=METRIC_DOC)
+    metric: Metric = Field(..., description=METRIC_DOC, examples=[METRIC_EXAMPLE])
 
 
 class JobLinks(BaseModel):
@@ -120,6 +121,7 @@ def create_matrix_job(req: MatrixRequest, ctx: Ctx):
     if req.columns is not None:
         records += _check_ids(ctx, req.columns, "columns")
     dim = check_matrix_compatible([(r["kind"], r["dim"]) for r in records], spec)
+    spec = spec.for_kind(records[0]["kind"])
     # a metric that does not apply to these shapes: 422 now, not a failed job later
     plan(spec, ctx.shapes.get(records[0]["id"]).embedded(dim))
     job_id = ctx.jobs.submit(rows, req.columns, spec)

@@ -5,11 +5,11 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-METRIC_DOC = (
-    "Metric object: {metric: currents|normal_cycles|varifold, kernel: gaussian|cauchy, "
-    "lengthscale: number or list (required), orientation, normal_lengthscale, normalization, "
-    "quadrature, precision: single|double}. Answers echo it with every default filled in."
-)
+from ..metric_schema import Metric
+
+METRIC_DOC = ("The metric: currents (default), normal_cycles or varifold, with its options; "
+              "answers echo it with every default filled in")
+METRIC_EXAMPLE = {"metric": "currents", "kernel": "gaussian", "lengthscale": 1.0, "precision": "single"}
 
 
 class ShapeRecord(BaseModel):
@@ -41,11 +41,13 @@ class ShapeArrays(BaseModel):
 
 
 class DistanceRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    source: str
-    target: str
-    metric: dict[str, Any] = Field(..., description=METRIC_DOC)
-    gradient: Literal["none", "source", "both"] = "source"
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"source": "SOURCE_ID", "target": "TARGET_ID", "metric": METRIC_EXAMPLE, "gradient": "source"}]})
+    source: str = Field(description="id of a stored shape (from POST /shapes)")
+    target: str = Field(description="id of a stored shape of the same kind")
+    metric: Metric = Field(..., description=METRIC_DOC, examples=[METRIC_EXAMPLE])
+    gradient: Literal["none", "source", "both"] = Field(
+        "source", description="which gradients of d^2 to return, one row per uploaded vertex")
 
 
 class DistanceResponse(BaseModel):

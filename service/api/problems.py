@@ -7,6 +7,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from ..metric_schema import metric_error
 from ..metrics import IncompatibleShapes, MetricError
 from ..opencl import NoDeviceError
 from ..shapes import ShapeError
@@ -63,6 +64,14 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError):
+        # the metric object: the same sentences as from the CLI and the Python API
+        in_metric = [dict(e, loc=tuple(e["loc"][2:])) for e in exc.errors()
+                     if tuple(e.get("loc", ()))[:2] == ("body", "metric") and not
+                     (len(e["loc"]) == 2 and e["type"] == "missing")]
+        if in_metric:
+            body = exc.body if isinstance(exc.body, dict) else {}
+            err = metric_error(in_metric, body.get("metric"))
+            return problem_response(422, "Invalid metric", str(err), "invalid-metric", field=err.field)
         parts = []
         for err in exc.errors():
             loc = ".".join(str(p) for p in err.get("loc", ()) if p != "body")

@@ -1,0 +1,187 @@
+"""The metric object as a typed schema: one pydantic model per metric, a union on ``metric``.
+
+The same models validate the HTTP bodies, the CLI's options and the Python API's dicts, and
+give ``openapi.json`` every field with its type, default and bounds. Their errors are
+translated into ``MetricError`` with the field named and a sentence a person can act on.
+"""
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, TypeAdapter, ValidationError, model_validator
+from pydantic.functional_validators import PlainValidator
+from pydantic.json_schema import WithJsonSchema
+from pydantic_core import PydanticCustomError
+
+METRICS = ("currents", "normal_cycles", "varifold")
+KERNELS = ("gaussian", "cauchy")
+ORIENTATIONS = ("oriented", "unoriented")
+NORMALIZATIONS = ("seed", "exact")
+QUADRATURES = ("midpoint", "gauss2")
+PRECISIONS = ("single", "double")
+MAX_SCALES = 16  # lengthscales of one multiscale kernel: each is a full pass over the pairs
+
+# options that belong to one metric (or one kind of shape), and where they apply
+APPLIES_TO = {
+    "orientation": "metric 'varifold'",
+    "normal_lengthscale": "the oriented varifold",
+    "normalization": "metric 'normal_cycles'",
+    "quadrature": "metric 'normal_cycles'",
+}
+HINTS = {
+    "sigma": "; kernels here take a lengthscale l in exp(-r^2 / (2 l^2)): for exp(-r^2 / sigma^2) "
+             "(Deformetrica, KeOps) use lengthscale = sigma / sqrt(2)",
+    "width": "; for Deformetrica's kernel width use lengthscale = width / sqrt(2)",
+}
+
+
+class MetricError(ValueError):
+    """A metric specification that cannot be used; ``field`` names the culprit."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
+        self.message = message
+
+
+def _refuse(field: str, message: str):
+    return PydanticCustomError("metric_value", "{message}", {"field": field, "message": message})
+
+
+def _positive(value: Any, field: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _refuse(field, f"{field} must be a positive number; got {value!r}")
+    try:
+        v = float(value)
+    except OverflowError:
+        v = math.inf
+    if not math.isfinite(v) or v <= 0:
+        raise _refuse(field, f"{field} must be a positive number; got {value!r}")
+    return v
+
+
+def _lengthscales(value: Any) -> float | tuple[float, ...]:
+    if isinstance(value, (list, tuple)):
+        if not value:
+            raise _refuse("lengthscale", "lengthscale list is empty")
+        if len(value) > MAX_SCALES:
+            raise _refuse("lengthscale", f"lengthscale lists hold at most {MAX_SCALES} scales; got {len(value)}")
+        return tuple(_positive(v, "lengthscale") for v in value)
+    return _positive(value, "lengthscale")
+
+
+_POSITIVE = {"type": "number", "exclusiveMinimum": 0}
+Lengthscale = Annotated[
+    Any, PlainValidator(_lengthscales),
+    WithJsonSchema({"oneOf": [_POSITIVE, {"type": "array", "items": _POSITIVE, "minItems": 1,
+                                          "maxItems": MAX_SCALES}],
+                    "description": "l of the point kernel, > 0; a list means the sum of the kernels (multiscale)",
+                    "examples": [1.0, [2.0, 0.5]]}),
+]
+NormalLengthscale = Annotated[
+    Any, PlainValidator(lambda v: _positive(v, "normal_lengthscale")),
+    WithJsonSchema({**_POSITIVE, "default": 0.5, "description": "s_n of the oriented varifold, > 0"}),
+]
+
+
+class _Metric(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kernel: Literal["gaussian", "cauchy"] = Field(
+        "gaussian", description="gaussian exp(-r^2 / (2 l^2)) or cauchy 1 / (1 + r^2 / l^2)")
+    lengthscale: Lengthscale = Field(...)
+    precision: Literal["single", "double"] = Field(
+        "single", description="float32 pair terms with float64 sums, or float64 throughout")
+
+
+class CurrentsMetric(_Metric):
+    """Currents: face centres and area-weighted normals (edge midpoints and vectors)."""
+
+    metric: Literal["currents"] = "currents"
+    model_config = ConfigDict(extra="forbid", frozen=True,
+                              json_schema_extra={"examples": [{"metric": "currents", "lengthscale": 1.0}]})
+
+
+class NormalCyclesMetric(_Metric):
+    """Normal cycles: curvature-sensitive (vertices of curves; edges and boundary of surfaces)."""
+
+    metric: Literal["normal_cycles"]
+    normalization: Literal["seed", "exact"] | None = Field(
+        None, description="curves only (default seed: pi^2/4; exact: 4 in 2D, pi^2 in 3D)")
+    quadrature: Literal["midpoint", "gauss2"] | None = Field(
+        None, description="surfaces only (default midpoint; gauss2: 2 x 2 Gauss nodes per edge pair)")
+
+
+class VarifoldMetric(_Metric):
+    """Varifolds: unit normals weighted by area, paired by g(<u, v>)."""
+
+    metric: Literal["varifold"]
+    orientation: Literal["oriented", "unoriented"] = Field(
+        "oriented", description="oriented: g(s) = exp(2 (s - 1) / s_n^2); unoriented: g(s) = s^2")
+    normal_lengthscale: NormalLengthscale | None = Field(None)
+
+    @model_validator(mode="after")
+    def _normal_lengthscale_is_oriented(self):
+        if self.orientation == "unoriented" and self.normal_lengthscale is not None:
+            raise _refuse("normal_lengthscale", "normal_lengthscale applies to the oriented varifold only")
+        return self
+
+
+def _tag(value: Any) -> Any:
+    if isinstance(value, dict):
+        return value.get("metric", "currents")
+    return getattr(value, "metric", None)
+
+
+Metric = Annotated[
+    Union[Annotated[CurrentsMetric, Tag("currents")], Annotated[NormalCyclesMetric, Tag("normal_cycles")],
+          Annotated[VarifoldMetric, Tag("varifold")]],
+    Discriminator(_tag),
+]
+_ADAPTER = TypeAdapter(Metric)
+_CHOICES = {"metric": METRICS, "kernel": KERNELS, "precision": PRECISIONS, "orientation": ORIENTATIONS,
+            "normalization": NORMALIZATIONS, "quadrature": QUADRATURES}
+_ALL_FIELDS = set(_CHOICES) | {"lengthscale", "normal_lengthscale"}
+
+
+def metric_error(errors: list[dict], obj: Any = None) -> MetricError:
+    """The one MetricError for pydantic's errors of a metric object (locations relative to
+    it): unknown fields first, then options that apply elsewhere, then the first bad value."""
+    if not isinstance(obj, (dict, BaseModel)) and obj is not None:
+        return MetricError("metric", f"the metric must be an object with a lengthscale; got {obj!r}")
+    extras = sorted({str(e["loc"][-1]) for e in errors if e["type"] == "extra_forbidden"})
+    unknown = [f for f in extras if f not in _ALL_FIELDS]
+    if unknown:
+        hint = "".join(HINTS.get(f, "") for f in unknown)
+        return MetricError(unknown[0], f"unknown metric field(s): {', '.join(unknown)}{hint}")
+    if extras:
+        return MetricError(extras[0], f"{extras[0]} applies to {APPLIES_TO[extras[0]]} only")
+    for e in errors:
+        loc = [str(p) for p in e["loc"]]
+        field = loc[1] if len(loc) > 1 else "metric"
+        if e["type"] in ("union_tag_invalid", "union_tag_not_found"):
+            got = obj.get("metric") if isinstance(obj, dict) else None
+            return MetricError("metric", f"metric must be one of {', '.join(METRICS)}; got {got!r}")
+        if e["type"] == "metric_value":
+            return MetricError(e["ctx"]["field"], e["ctx"]["message"])
+        if e["type"] == "missing" and field == "lengthscale":
+            return MetricError("lengthscale", "lengthscale is required (a number or a list of numbers, > 0)")
+        if e["type"] == "literal_error" and field in _CHOICES:
+            return MetricError(field, f"{field} must be one of {', '.join(_CHOICES[field])}; got {e['input']!r}")
+        if e["type"] in ("model_type", "model_attributes_type", "dict_type"):
+            return MetricError("metric", f"the metric must be an object with a lengthscale; got {e['input']!r}")
+    first = errors[0]
+    return MetricError(str(first["loc"][-1]) if first["loc"] else "metric", str(first["msg"]))
+
+
+def validate(obj: Any) -> CurrentsMetric | NormalCyclesMetric | VarifoldMetric:
+    """The metric object as its model; raises MetricError."""
+    if isinstance(obj, (CurrentsMetric, NormalCyclesMetric, VarifoldMetric)):
+        return obj
+    if not isinstance(obj, dict):
+        raise metric_error([], obj)
+    try:
+        return _ADAPTER.validate_python(obj)
+    except ValidationError as exc:
+        raise metric_error(exc.errors(include_url=False), obj) from None

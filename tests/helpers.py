@@ -1,0 +1,101 @@
+"""What the tests share: HTTP helpers, a real server process, free ports, job polling."""
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import httpx
+import numpy as np
+
+PROBLEM = "application/problem+json"
+
+
+def upload_arrays(client, x, el, name=None):
+    key = "faces" if np.shape(el)[1] == 3 else "edges"
+    body = {"vertices": np.asarray(x).tolist(), key: np.asarray(el).tolist()}
+    if name:
+        body["name"] = name
+    r = client.post("/shapes", json=body)
+    assert r.status_code in (200, 201), r.text
+    return r.json()
+
+
+def assert_problem(r, status, detail=None, startswith=None):
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"] == PROBLEM
+    body = r.json()
+    assert set(body) >= {"type", "title", "status", "detail"} and body["status"] == status
+    if detail is not None:
+        assert body["detail"] == detail
+    if startswith is not None:
+        assert body["detail"].startswith(startswith), body["detail"]
+    return body
+
+
+def wait(client, job_id, statuses=("succeeded", "failed", "cancelled"), timeout=60):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = client.get(f"/jobs/{job_id}").json()
+        if job["status"] in statuses:
+            return job
+        time.sleep(0.02)
+    raise AssertionError(f"job still {job['status']} after {timeout} s")
+
+
+def assert_progress_then_cancel(c, job_id, total):
+    """Poll until several intermediate progress values were seen, cancel, and check that
+    the job stops counting within a second or two. Returns the time the cancel took."""
+    seen = set()
+    deadline = time.monotonic() + 120
+    while len([v for v in seen if 0 < v < total]) < 3 and time.monotonic() < deadline:
+        seen.add(c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"])
+        time.sleep(0.01)
+    assert len([v for v in seen if 0 < v < total]) >= 3, seen  # intermediate values were seen
+    assert_problem(c.get(f"/jobs/{job_id}/result"), 409)
+    t0 = time.monotonic()
+    r = c.delete(f"/jobs/{job_id}")
+    assert r.status_code == 200 and r.json()["status"] == "cancelled"
+    time.sleep(1.5)
+    done = c.get(f"/jobs/{job_id}").json()["progress"]["done_pairs"]
+    time.sleep(0.5)
+    job = c.get(f"/jobs/{job_id}").json()
+    assert job["status"] == "cancelled" and job["progress"]["done_pairs"] == done < total
+    return time.monotonic() - t0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    def __init__(self, data_dir, port, **env):
+        self.data_dir, self.port, self.env = data_dir, port, env
+        self.url = f"http://127.0.0.1:{port}"
+
+    def __enter__(self):
+        env = dict(os.environ, CURRENTS_DATA_DIR=str(self.data_dir), **self.env)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), "--log-level", "warning"],
+            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited: {self.proc.stdout.read().decode()}")
+            try:
+                if httpx.get(self.url + "/health", timeout=2).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        raise RuntimeError("server did not answer /health within 60 s")
+
+    def __exit__(self, *exc):
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
