@@ -463,3 +463,26 @@ def test_cli_matrix_ctrl_c_exits_130_with_one_line(tmp_path):
     assert proc.returncode == 130, err
     assert err.strip().splitlines()[-1] == "currents matrix: interrupted"
     assert "Traceback" not in err and not (tmp_path / "m.npy").exists()
+
+
+def test_cli_distance_planar_against_3d_and_an_obj_with_uv(tmp_path):
+    x, e = ellipse(30)
+    hx, he = helix(30)
+    planar = write_vtk(tmp_path / "outline.vtk", x, e.tolist())  # z = 0 in the file
+    curve3 = write_vtk(tmp_path / "helix.vtk", hx, he.tolist())
+    out = run("distance", planar, curve3, "--lengthscale", "0.7", "--precision", "double")
+    assert out.returncode == 0, out.stderr
+    body = json.loads(out.stdout)
+    x3 = np.concatenate([x, np.zeros((len(x), 1))], 1)
+    want, scale = ref.squared_distance({"lengthscale": 0.7}, (x3, e), (hx, he))
+    assert abs(body["squared_distance"] - want) <= 1e-11 * scale
+    assert np.shape(body["source_gradient"]) == (30, 3)  # the file's three columns
+    y, f = icosphere(1)
+    obj = tmp_path / "uv.obj"
+    obj.write_bytes(obj_with_uv_and_negative_indices(y, f))
+    ply = tmp_path / "ball.ply"
+    ply.write_bytes(trimesh.Trimesh(1.2 * y, f, process=False).export(file_type="ply"))
+    out = run("distance", obj, ply, "--lengthscale", "0.6", "--precision", "double")
+    assert out.returncode == 0, out.stderr
+    fd = ref.fd_gradient({"lengthscale": 0.6}, (y, f), (1.2 * y, f))
+    np.testing.assert_allclose(np.array(json.loads(out.stdout)["source_gradient"]), fd, atol=1e-6 * np.abs(fd).max())
