@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install serve test test-image bench clean
+.PHONY: install serve test test-fast lint test-image bench clean
 
 install: $(STAMP)
 
@@ -17,8 +17,16 @@ $(STAMP): pyproject.toml
 serve: $(STAMP)
 	$(VENV)/bin/currents serve   # CURRENTS_HOST, CURRENTS_PORT, CURRENTS_DATA_DIR (127.0.0.1, 8000, ./data)
 
-test: $(STAMP)
+test: lint
 	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+# everything but the tests that start processes (servers, Dask, the CLI, browsers): seconds
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check service tests bench
+	$(VENV)/bin/ruff format --check service tests bench
 
 # builds docker/Dockerfile with buildah on a debootstrap base and checks the running image
 test-image: $(STAMP)

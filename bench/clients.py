@@ -8,6 +8,7 @@ Prints requests/s and latency percentiles, writes JSON.
 
     python bench/clients.py --clients 8 --seconds 60
 """
+
 from __future__ import annotations
 
 import argparse
@@ -64,8 +65,9 @@ def main(argv=None):
     url = f"http://127.0.0.1:{port}"
     data_dir = tempfile.mkdtemp(prefix="currents-bench-")
     env = dict(os.environ, CURRENTS_DATA_DIR=data_dir)
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--log-level", "warning"],
-                            cwd=ROOT, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--log-level", "warning"], cwd=ROOT, env=env
+    )
     try:
         for _ in range(300):
             try:
@@ -81,8 +83,14 @@ def main(argv=None):
                 if i != j:
                     for ls in lengthscales:
                         for metric in ("currents", "varifold"):
-                            requests.append({"source": ids[i], "target": ids[j], "gradient": "source",
-                                             "metric": {"metric": metric, "lengthscale": ls}})
+                            requests.append(
+                                {
+                                    "source": ids[i],
+                                    "target": ids[j],
+                                    "gradient": "source",
+                                    "metric": {"metric": metric, "lengthscale": ls},
+                                }
+                            )
         expected = {}
         t0 = time.perf_counter()
         for body in requests:
@@ -108,7 +116,9 @@ def main(argv=None):
                             continue
                         latencies.append(dt_)
                         got = r.json()
-                        if (got["squared_distance"], got["source_gradient"]) != expected[json.dumps(body, sort_keys=True)]:
+                        if (got["squared_distance"], got["source_gradient"]) != expected[
+                            json.dumps(body, sort_keys=True)
+                        ]:
                             wrong.append(body)
 
         threads = [threading.Thread(target=client, args=(k,)) for k in range(args.clients)]
@@ -124,16 +134,32 @@ def main(argv=None):
         proc.wait(30)
 
     lat = np.array(latencies) * 1000
-    row = {"bench": "clients", "when": dt.datetime.now().isoformat(timespec="seconds"), "shapes": what,
-           "clients": args.clients, "seconds": wall, "distinct_requests": len(requests),
-           "first_pass_s": warm_s, "requests": len(latencies), "wrong": len(wrong), "errors": len(errors),
-           "requests_per_s": len(latencies) / wall, "p50_ms": float(np.percentile(lat, 50)),
-           "p90_ms": float(np.percentile(lat, 90)), "p99_ms": float(np.percentile(lat, 99)),
-           "device": health["device"]}
+    row = {
+        "bench": "clients",
+        "when": dt.datetime.now().isoformat(timespec="seconds"),
+        "shapes": what,
+        "clients": args.clients,
+        "seconds": wall,
+        "distinct_requests": len(requests),
+        "first_pass_s": warm_s,
+        "requests": len(latencies),
+        "wrong": len(wrong),
+        "errors": len(errors),
+        "requests_per_s": len(latencies) / wall,
+        "p50_ms": float(np.percentile(lat, 50)),
+        "p90_ms": float(np.percentile(lat, 90)),
+        "p99_ms": float(np.percentile(lat, 99)),
+        "device": health["device"],
+    }
     print(f"shapes: {what}; {len(requests)} distinct requests (d^2 + source gradient), first pass {warm_s:.1f} s")
-    print(f"{'clients':>8} {'requests':>9} {'wrong':>6} {'errors':>7} {'req/s':>8} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8}")
-    print(f"{args.clients:>8} {row['requests']:>9} {row['wrong']:>6} {row['errors']:>7} {row['requests_per_s']:>8.1f} "
-          f"{row['p50_ms']:>8.1f} {row['p90_ms']:>8.1f} {row['p99_ms']:>8.1f}")
+    print(
+        f"{'clients':>8} {'requests':>9} {'wrong':>6} {'errors':>7} {'req/s':>8} "
+        f"{'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8}"
+    )
+    print(
+        f"{args.clients:>8} {row['requests']:>9} {row['wrong']:>6} {row['errors']:>7} {row['requests_per_s']:>8.1f} "
+        f"{row['p50_ms']:>8.1f} {row['p90_ms']:>8.1f} {row['p99_ms']:>8.1f}"
+    )
     out = args.json or Path(__file__).parent / "results" / f"clients-{dt.datetime.now():%Y%m%d-%H%M%S}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(row, indent=1))

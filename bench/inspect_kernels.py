@@ -8,6 +8,7 @@ CURRENTS_OPENCL_DEVICE).
 
     python bench/inspect_kernels.py
 """
+
 from __future__ import annotations
 
 import json
@@ -37,32 +38,34 @@ def main() -> int:
                 env = dict(os.environ, POCL_CACHE_DIR=cache)
                 subprocess.run([sys.executable, __file__, "--one", json.dumps(dict(v, grad=grad))], env=env, check=True)
                 libs = list(Path(cache).rglob("*.so"))
-                text = subprocess.run(["objdump", "-d", "--no-show-raw-insn", str(libs[0])],
-                                      capture_output=True, text=True).stdout
+                text = subprocess.run(
+                    ["objdump", "-d", "--no-show-raw-insn", str(libs[0])], capture_output=True, text=True
+                ).stdout
             insns = [line for line in text.splitlines() if re.match(r"\s+[0-9a-f]+:\t", line)]
             count = lambda pat: sum(1 for line in insns if re.search(pat, line))  # noqa: E731
             spills, calls = count(r"\(%rsp\)"), count(r"\bcall")
             name = ",".join(f"{k}={int(x) if isinstance(x, bool) else x}" for k, x in v.items())
-            print(f"{name:<34} {str(grad):>5} {len(insns):>7} {count('%ymm'):>6} {count('%zmm'):>6} "
-                  f"{spills:>9} {calls:>6}")
+            print(
+                f"{name:<34} {str(grad):>5} {len(insns):>7} {count('%ymm'):>6} {count('%zmm'):>6} "
+                f"{spills:>9} {calls:>6}"
+            )
     return 0
 
 
 def build_one(v: dict) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    import dataclasses
-
     import numpy as np
 
-    from service.metrics import MetricSpec, plan
-    from service.opencl import default_device
-    from service.shapes import from_arrays
+    from service.compute.opencl import default_device
+    from service.domain.metrics import MetricSpec, plan
+    from service.domain.shapes import from_arrays
 
     x = np.random.default_rng(0).standard_normal((30, 3))
     s = from_arrays(x, faces=np.arange(30).reshape(10, 3))
     p = plan(MetricSpec.parse({"lengthscale": 1.0, "precision": "double" if v["double"] else "single"}), s).terms[0]
-    kern = dataclasses.replace(p.kernel, vw=v["vw"], exp_impl=v["exp_impl"])
-    default_device().pairsum(kern, p.elements.fields, p.elements.fields, v["grad"])
+    dev = default_device()
+    kern = dev.kernel(p.kernel, vw=v["vw"], exp_impl=v["exp_impl"])
+    dev.pair_sums(kern, dev.pack([p.elements.fields], kern), np.array([[0, 0]]), with_grad=v["grad"])
     return 0
 
 

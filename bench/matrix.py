@@ -15,6 +15,7 @@ aim: the batched matrix within 2x of it).
 With --dask: the same tiles in-process and on the cluster, the speed-up, and the time per
 tile spent outside the kernel (scheduling, transfer, result handling).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,18 +34,22 @@ sys.path.insert(0, str(ROOT))
 # a folder of real shapes (starmen/, hippocampi/ inside), as the tests take it
 SHARED = Path(os.environ.get("CURRENTS_TEST_DATA") or ROOT / "tests" / "data")
 
-from service import engine, jobs  # noqa: E402
-from service.metrics import MetricSpec, plan  # noqa: E402
-from service.opencl import default_device  # noqa: E402
-from service.readers import read_shape  # noqa: E402
-from service.shapes import from_arrays  # noqa: E402
+from service.compute import engine  # noqa: E402
+from service.compute import matrix as jobs  # noqa: E402
+from service.compute.opencl import default_device  # noqa: E402
+from service.domain.metrics import MetricSpec, plan  # noqa: E402
+from service.domain.readers import read_shape  # noqa: E402
+from service.domain.shapes import from_arrays  # noqa: E402
 
 
 def torus(n_major=50, n_minor=20, seed=0):
     """A randomly deformed torus of 2 n_major n_minor faces."""
     rng = np.random.default_rng(seed)
-    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, n_major, endpoint=False),
-                       np.linspace(0, 2 * np.pi, n_minor, endpoint=False), indexing="ij")
+    u, v = np.meshgrid(
+        np.linspace(0, 2 * np.pi, n_major, endpoint=False),
+        np.linspace(0, 2 * np.pi, n_minor, endpoint=False),
+        indexing="ij",
+    )
     R, r = 1.0 + 0.1 * rng.standard_normal(), 0.35 + 0.05 * rng.standard_normal()
     x = np.stack([(R + r * np.cos(v)) * np.cos(u), (R + r * np.cos(v)) * np.sin(u), r * np.sin(v)], -1).reshape(-1, 3)
     x = x + 0.05 * np.sin(x @ rng.standard_normal((3, 3)))
@@ -70,8 +75,9 @@ def load_set(name):
 
 
 def evaluations(shapes, spec):
-    sizes = np.array([[t.elements.points.shape[0] for t in plan(MetricSpec.parse(spec), s).terms]
-                      for s in shapes], float)
+    sizes = np.array(
+        [[t.elements.points.shape[0] for t in plan(MetricSpec.parse(spec), s).terms] for s in shapes], float
+    )
     total = sizes.sum(axis=0)
     cross = ((total**2 - (sizes**2).sum(axis=0)) / 2).sum()
     return cross + (sizes**2).sum(), len(shapes) * (len(shapes) - 1) // 2
@@ -86,11 +92,16 @@ def one_large_pair(shapes, spec, evals, device):
     pool = np.concatenate([plan(MetricSpec.parse(spec), s).terms[0].elements.fields for s in shapes[:20]], axis=1)
     src = pool[:, rng.integers(0, pool.shape[1], n)]
     tgt = pool[:, rng.integers(0, pool.shape[1], n)]
-    device.pairsum(p.kernel, src, tgt)
+    kern = device.kernel(p.kernel)
+
+    def once():
+        device.pair_sums(kern, device.pack([src, tgt], kern), np.array([[0, 1]]))
+
+    once()
     best = math.inf
     for _ in range(3):
         t0 = time.perf_counter()
-        device.pairsum(p.kernel, src, tgt)
+        once()
         best = min(best, time.perf_counter() - t0)
     return best, n
 
@@ -107,14 +118,35 @@ def start_local_cluster(workers=2):
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     address = f"tcp://127.0.0.1:{port}"
-    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
-                               "--port", str(port), "--no-dashboard"], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)]
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "distributed.cli.dask_scheduler",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--no-dashboard",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+    ]
     env = dict(os.environ, POCL_MAX_PTHREAD_COUNT="1")
-    for k in range(workers):
-        procs.append(subprocess.Popen([sys.executable, "-m", "service.cli", "worker", address, "--host", "127.0.0.1"],
-                                      cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                      start_new_session=True))
+    for _ in range(workers):
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, "-m", "service.cli", "worker", address, "--host", "127.0.0.1"],
+                cwd=ROOT,
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                start_new_session=True,
+            )
+        )
     with Client(address, timeout=60) as c:
         c.wait_for_workers(workers, timeout=120)
     return address, procs
@@ -125,7 +157,7 @@ def dask_comparison(name, shapes, spec, dev, address, tile_evaluations, repeats)
 
     from service import cluster
 
-    layout, combined = jobs.MatrixLayout.build([str(k) for k in range(len(shapes))], None)
+    layout = jobs.MatrixLayout.build([str(k) for k in range(len(shapes))], None)
     comp = jobs.MatrixComputation(shapes, layout, MetricSpec.parse(spec), dev, tile_evaluations)
     todo = list(range(len(comp.tiles)))
     t_local = t_dask = math.inf
@@ -145,9 +177,18 @@ def dask_comparison(name, shapes, spec, dev, address, tile_evaluations, repeats)
                 t_dask, device_s = elapsed, backend.device_seconds
     same = all(np.array_equal(local[t], remote[t]) for t in todo)
     overhead_ms = 1e3 * (n_workers * t_dask - device_s) / len(todo)
-    return {"set": name, "tiles": len(todo), "tile_evaluations": tile_evaluations, "workers": n_workers,
-            "in_process_s": t_local, "dask_s": t_dask, "speedup": t_local / t_dask,
-            "device_s_on_workers": device_s, "overhead_ms_per_tile": overhead_ms, "bit_for_bit": same}
+    return {
+        "set": name,
+        "tiles": len(todo),
+        "tile_evaluations": tile_evaluations,
+        "workers": n_workers,
+        "in_process_s": t_local,
+        "dask_s": t_dask,
+        "speedup": t_local / t_dask,
+        "device_s_on_workers": device_s,
+        "overhead_ms_per_tile": overhead_ms,
+        "bit_for_bit": same,
+    }
 
 
 def main(argv=None):
@@ -173,8 +214,10 @@ def main(argv=None):
 def run(args):
     dev = default_device()
     print(f"device: {dev.info.platform} / {dev.info.name}")
-    header = (f"{'set':<11} {'shapes':>6} {'pairs':>7} {'evals':>9} {'batched s':>10} {'pairs/s':>9} {'ns/eval':>8} "
-              f"{'pairwise s':>11} {'speed-up':>9} {'1 pair s':>9} {'vs 1 pair':>9}")
+    header = (
+        f"{'set':<11} {'shapes':>6} {'pairs':>7} {'evals':>9} {'batched s':>10} {'pairs/s':>9} {'ns/eval':>8} "
+        f"{'pairwise s':>11} {'speed-up':>9} {'1 pair s':>9} {'vs 1 pair':>9}"
+    )
     print(header)
     print("-" * len(header))
     rows = []
@@ -200,34 +243,63 @@ def run(args):
             for j in range(i + 1, n):
                 if done >= args.pairwise_max:
                     break
-                r = engine.squared_distance(shapes[i], shapes[j], spec, gradient="none", device=dev,
-                                            self_terms=(terms[i], terms[j]))
+                r = engine.squared_distance(
+                    shapes[i], shapes[j], spec, gradient="none", device=dev, self_terms=(terms[i], terms[j])
+                )
                 worst = max(worst, abs(r.squared_distance - d2[i, j]) / (terms[i].energy + terms[j].energy))
                 done += 1
         t_pairwise = (time.perf_counter() - t0) * pairs / max(done, 1)
         t_large, n_large = one_large_pair(shapes, spec, evals, dev)
-        row = {"set": name, "shapes": n, "pairs": pairs, "evaluations": evals, "batched_s": t_batch,
-               "pairs_per_s": pairs / t_batch, "ns_per_eval": 1e9 * t_batch / evals,
-               "pairwise_s": t_pairwise, "pairwise_pairs_timed": done, "speedup_over_pairwise": t_pairwise / t_batch,
-               "one_large_pair_s": t_large, "one_large_pair_n": n_large, "ratio_to_one_large_pair": t_batch / t_large,
-               "max_relative_difference_to_pairwise": worst, "metric": MetricSpec.parse(spec).to_dict()}
+        row = {
+            "set": name,
+            "shapes": n,
+            "pairs": pairs,
+            "evaluations": evals,
+            "batched_s": t_batch,
+            "pairs_per_s": pairs / t_batch,
+            "ns_per_eval": 1e9 * t_batch / evals,
+            "pairwise_s": t_pairwise,
+            "pairwise_pairs_timed": done,
+            "speedup_over_pairwise": t_pairwise / t_batch,
+            "one_large_pair_s": t_large,
+            "one_large_pair_n": n_large,
+            "ratio_to_one_large_pair": t_batch / t_large,
+            "max_relative_difference_to_pairwise": worst,
+            "metric": MetricSpec.parse(spec).to_dict(),
+        }
         rows.append(row)
-        print(f"{name:<11} {n:>6} {pairs:>7} {evals:>9.3g} {t_batch:>10.3f} {row['pairs_per_s']:>9.0f} "
-              f"{row['ns_per_eval']:>8.3f} {t_pairwise:>11.2f} {row['speedup_over_pairwise']:>8.1f}x "
-              f"{t_large:>9.3f} {row['ratio_to_one_large_pair']:>8.2f}x", flush=True)
-        print(f"{'':<11} batched vs pairwise: max |diff| / (<S,S> + <T,T>) = {worst:.2e}"
-              + ("" if done == pairs else f" (pairwise timed on {done} pairs, extrapolated)"))
+        print(
+            f"{name:<11} {n:>6} {pairs:>7} {evals:>9.3g} {t_batch:>10.3f} {row['pairs_per_s']:>9.0f} "
+            f"{row['ns_per_eval']:>8.3f} {t_pairwise:>11.2f} {row['speedup_over_pairwise']:>8.1f}x "
+            f"{t_large:>9.3f} {row['ratio_to_one_large_pair']:>8.2f}x",
+            flush=True,
+        )
+        print(
+            f"{'':<11} batched vs pairwise: max |diff| / (<S,S> + <T,T>) = {worst:.2e}"
+            + ("" if done == pairs else f" (pairwise timed on {done} pairs, extrapolated)")
+        )
         if args.dask:
             d = dask_comparison(name, shapes, spec, dev, args.dask, args.tile_evaluations, args.repeats)
             row["dask"] = d
-            print(f"{'':<11} dask, {d['workers']} workers, {d['tiles']} tiles of {d['tile_evaluations']:.0e} evals: "
-                  f"in-process {d['in_process_s']:.3f} s, cluster {d['dask_s']:.3f} s, speed-up {d['speedup']:.2f}x, "
-                  f"{d['overhead_ms_per_tile']:.1f} ms per tile outside the kernel, bit for bit: {d['bit_for_bit']}",
-                  flush=True)
+            print(
+                f"{'':<11} dask, {d['workers']} workers, {d['tiles']} tiles of {d['tile_evaluations']:.0e} evals: "
+                f"in-process {d['in_process_s']:.3f} s, cluster {d['dask_s']:.3f} s, speed-up {d['speedup']:.2f}x, "
+                f"{d['overhead_ms_per_tile']:.1f} ms per tile outside the kernel, bit for bit: {d['bit_for_bit']}",
+                flush=True,
+            )
     out = args.json or Path(__file__).parent / "results" / f"matrix-{dt.datetime.now():%Y%m%d-%H%M%S}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"bench": "matrix", "when": dt.datetime.now().isoformat(timespec="seconds"),
-                               "device": dev.info.__dict__, "rows": rows}, indent=1))
+    out.write_text(
+        json.dumps(
+            {
+                "bench": "matrix",
+                "when": dt.datetime.now().isoformat(timespec="seconds"),
+                "device": dev.info.__dict__,
+                "rows": rows,
+            },
+            indent=1,
+        )
+    )
     print(f"wrote {out}")
 
 

@@ -2,11 +2,13 @@
 
 Currents d^2 between an icosphere and a smoothly deformed copy; "pairs" counts all three
 terms (3 F^2); with --normal-cycles also the normal cycles of the same surfaces, per edge
-pair (3 E^2, E = 1.5 F edges; gauss2 evaluates 4 node pairs per edge pair). Prints a table (ms and ns per pair, min over repeats) and writes JSON.
+pair (3 E^2, E = 1.5 F edges; gauss2 evaluates 4 node pairs per edge pair). Prints a table
+(ms and ns per pair, min over repeats) and writes JSON.
 
     python bench/pair.py                 # 1k, 5k, 20k, 80k faces
     python bench/pair.py --sizes 1280 5120 --repeats 5 --numpy-max 5120
 """
+
 from __future__ import annotations
 
 import argparse
@@ -22,9 +24,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service import engine, geometry  # noqa: E402
-from service.opencl import default_device  # noqa: E402
-from service.shapes import from_arrays  # noqa: E402
+from service.compute import engine  # noqa: E402
+from service.compute.opencl import default_device  # noqa: E402
+from service.domain import geometry
+from service.domain.shapes import from_arrays  # noqa: E402
 
 SUBDIVISIONS = {80: 1, 320: 2, 1280: 3, 5120: 4, 20480: 5, 81920: 6}
 
@@ -68,20 +71,47 @@ def _numpy_term(P, A, Q, B, c, grad, block=1024, threads=2):
 
 
 def variant_distance(dev, S, T, lengthscale, precision, grad, **variant):
-    """The engine's three pair sums with a kernel variant (vw, exp_impl) swapped in."""
-    import dataclasses
-
-    from service.metrics import MetricSpec, plan
+    """The engine's pair sums (as ``engine.squared_distance`` lays them out) with a kernel
+    variant (vw, exp_impl) swapped in."""
+    from service.domain.metrics import MetricSpec, plan
 
     spec = MetricSpec.parse({"lengthscale": lengthscale, "precision": precision})
-    ps, pt = plan(spec, S), plan(spec, T)
-    a, b = ps.terms[0], pt.terms[0]
-    kern = dataclasses.replace(a.kernel, **variant)
-    fs, ft = a.elements.fields, b.elements.fields
-    ss, gss = dev.pairsum(kern, fs, fs, grad)
-    st, gst = dev.pairsum(kern, fs, ft, grad)
-    tt, _ = dev.pairsum(kern, ft, ft)
-    return ss - 2 * st + tt, (a.elements.vertex_gradient(2 * gss - 2 * gst) if grad else None)
+    a, b = plan(spec, S).terms[0], plan(spec, T).terms[0]
+    kern = dev.kernel(a.kernel, **variant)
+    packed = dev.pack([a.elements.fields, b.elements.fields], kern)
+    graded = [(0, 0), (0, 1)] if grad else []
+    plain = [(1, 1)] if grad else [(0, 0), (0, 1), (1, 1)]
+    values = dict(zip(plain, dev.pair_sums(kern, packed, np.array(plain))[0]))
+    g = None
+    if grad:
+        v, (gss, gst) = dev.pair_sums(kern, packed, np.array(graded), with_grad=True)
+        values.update(zip(graded, v))
+        g = a.elements.vertex_gradient(2 * gss - 2 * gst)
+    return values[(0, 0)] + values[(1, 1)] - 2 * values[(0, 1)], g
+
+
+def exp_throughput(dev, double: bool = False, vw: int = 8, exp_impl: int = 0, iters: int = 2000) -> float:
+    """Measured exps per second of bench/roofline.cl (exp + FMA only): the roofline the pair
+    kernels are compared with."""
+    import pyopencl as cl
+
+    dtype = np.float64 if double else np.float32
+    knl = dev.build(
+        Path(__file__).resolve().parent / "roofline.cl",
+        "exp_fma",
+        {"REAL_DOUBLE": int(double), "VW": vw, "EXP_IMPL": exp_impl},
+        denormals_to_zero=not double,
+    )
+    n = 64 * 64 * dev.info.compute_units
+    out = cl.Buffer(dev.context, cl.mem_flags.WRITE_ONLY, 8 * n)
+    best = float("inf")
+    with dev.lock:
+        for _ in range(4):
+            t0 = time.perf_counter()
+            knl(dev.queue, (n,), (8,), np.int32(iters), dtype(1e-5), out)
+            dev.queue.finish()
+            best = min(best, time.perf_counter() - t0)
+    return n * iters * 4 * vw / best
 
 
 def keops_distance(S, T, lengthscale, grad):
@@ -182,23 +212,33 @@ def main(argv=None):
     ap.add_argument("--numpy-max", type=int, default=81920, help="largest size also run in numpy")
     ap.add_argument("--lengthscale", type=float, default=0.2)
     ap.add_argument("--json", type=Path, default=None, help="where to write the results")
-    ap.add_argument("--variants", nargs="*", default=[],
-                    help="kernel variants next to the default, e.g. vw=16,exp_impl=2 (single precision)")
-    ap.add_argument("--normal-cycles", action="store_true",
-                    help="also normal cycles of the surfaces (ns per edge pair, both quadratures)")
-    ap.add_argument("--peers-max", type=int, default=20480,
-                    help="largest size also run in pykeops and torch (each when installed)")
+    ap.add_argument(
+        "--variants",
+        nargs="*",
+        default=[],
+        help="kernel variants next to the default, e.g. vw=16,exp_impl=2 (single precision)",
+    )
+    ap.add_argument(
+        "--normal-cycles",
+        action="store_true",
+        help="also normal cycles of the surfaces (ns per edge pair, both quadratures)",
+    )
+    ap.add_argument(
+        "--peers-max", type=int, default=20480, help="largest size also run in pykeops and torch (each when installed)"
+    )
     args = ap.parse_args(argv)
 
     dev = default_device()
     print(f"device: {dev.info.platform} / {dev.info.name} ({dev.info.compute_units} compute units)")
     print(f"calibration (numpy exp, 5M): {calibration():.1f} ms")
-    from service.metrics import MetricSpec, plan
+    from service.domain.metrics import MetricSpec, plan
 
-    default_kernel = plan(MetricSpec.parse({"lengthscale": 1.0}), icosphere_pair(80)[0]).terms[0].kernel
-    exp_rate = dev.exp_throughput(vw=default_kernel.vw, exp_impl=default_kernel.exp_impl)
-    print(f"exp roofline (kernels/roofline.cl, the default kernel's exp, float): {exp_rate / 1e9:.2f} G exp/s "
-          f"= {1e9 / exp_rate:.3f} ns per pair at best")
+    default_kernel = dev.kernel(plan(MetricSpec.parse({"lengthscale": 1.0}), icosphere_pair(80)[0]).terms[0].kernel)
+    exp_rate = exp_throughput(dev, vw=default_kernel.vw, exp_impl=default_kernel.exp_impl)
+    print(
+        f"exp roofline (bench/roofline.cl, the default kernel's exp, float): {exp_rate / 1e9:.2f} G exp/s "
+        f"= {1e9 / exp_rate:.3f} ns per pair at best"
+    )
     variants = []
     for text in args.variants:
         kv = dict(item.split("=") for item in text.split(","))
@@ -212,8 +252,11 @@ def main(argv=None):
         pairs = 3.0 * F * F
         methods = [(f"opencl {p}", p, None) for p in ("single", "double")]
         if args.normal_cycles:
-            methods += [(f"opencl {p} normal cycles {q}", p, {"quadrature": q})
-                        for p in ("single", "double") for q in ("midpoint", "gauss2")]
+            methods += [
+                (f"opencl {p} normal cycles {q}", p, {"quadrature": q})
+                for p in ("single", "double")
+                for q in ("midpoint", "gauss2")
+            ]
         methods += [(name, "single", v) for name, v in variants]
         if F <= args.numpy_max:
             methods.append(("numpy float64 blocked", None, None))
@@ -244,12 +287,22 @@ def main(argv=None):
             n_pairs = pairs
             if variant is not None and "quadrature" in variant:  # per edge pair (x4 nodes with gauss2)
                 n_pairs = 3.0 * (1.5 * F) ** 2
-            row = {"faces": F, "method": name, "pairs": n_pairs, "d2_ms": 1e3 * t_d2, "d2_ns_per_pair": 1e9 * t_d2 / n_pairs,
-                   "grad_ms": 1e3 * t_gr, "grad_ns_per_pair": 1e9 * t_gr / n_pairs,
-                   "d2_fraction_of_exp_roofline": (n_pairs / exp_rate) / t_d2}
+            row = {
+                "faces": F,
+                "method": name,
+                "pairs": n_pairs,
+                "d2_ms": 1e3 * t_d2,
+                "d2_ns_per_pair": 1e9 * t_d2 / n_pairs,
+                "grad_ms": 1e3 * t_gr,
+                "grad_ns_per_pair": 1e9 * t_gr / n_pairs,
+                "d2_fraction_of_exp_roofline": (n_pairs / exp_rate) / t_d2,
+            }
             rows.append(row)
-            print(f"{F:>7} {name:<30} {row['d2_ms']:>10.1f} {row['d2_ns_per_pair']:>11.3f} "
-                  f"{row['grad_ms']:>10.1f} {row['grad_ns_per_pair']:>14.3f}", flush=True)
+            print(
+                f"{F:>7} {name:<30} {row['d2_ms']:>10.1f} {row['d2_ns_per_pair']:>11.3f} "
+                f"{row['grad_ms']:>10.1f} {row['grad_ns_per_pair']:>14.3f}",
+                flush=True,
+            )
         by = {r["method"]: r for r in rows if r["faces"] == F}
         ours = by["opencl single"]
         print(f"{'':>7} opencl single d2 at {100 * ours['d2_fraction_of_exp_roofline']:.0f}% of the exp roofline")
@@ -257,16 +310,28 @@ def main(argv=None):
             if other in by:
                 for p in ("single", "double"):
                     r = by[f"opencl {p}"]
-                    print(f"{'':>7} speed-up of {p} over {other}: d2 {by[other]['d2_ms'] / r['d2_ms']:.1f}x, "
-                          f"+grad {by[other]['grad_ms'] / r['grad_ms']:.1f}x")
+                    print(
+                        f"{'':>7} speed-up of {p} over {other}: d2 {by[other]['d2_ms'] / r['d2_ms']:.1f}x, "
+                        f"+grad {by[other]['grad_ms'] / r['grad_ms']:.1f}x"
+                    )
 
     out = args.json or Path(__file__).parent / "results" / f"pair-{dt.datetime.now():%Y%m%d-%H%M%S}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({
-        "bench": "pair", "when": dt.datetime.now().isoformat(timespec="seconds"),
-        "machine": platform.processor() or platform.machine(), "device": dev.info.__dict__,
-        "lengthscale": args.lengthscale, "exp_per_s": exp_rate, "default_kernel": {"vw": default_kernel.vw,
-        "exp_impl": default_kernel.exp_impl}, "rows": rows}, indent=1))
+    out.write_text(
+        json.dumps(
+            {
+                "bench": "pair",
+                "when": dt.datetime.now().isoformat(timespec="seconds"),
+                "machine": platform.processor() or platform.machine(),
+                "device": dev.info.__dict__,
+                "lengthscale": args.lengthscale,
+                "exp_per_s": exp_rate,
+                "default_kernel": {"vw": default_kernel.vw, "exp_impl": default_kernel.exp_impl},
+                "rows": rows,
+            },
+            indent=1,
+        )
+    )
     print(f"wrote {out}")
 
 

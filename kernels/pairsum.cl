@@ -7,11 +7,15 @@
  * (structure of arrays); every set starts at a multiple of VW and is padded with zero
  * attributes, so VW consecutive elements of a set load as one vector.
  *
- * Work list: work-item u takes units[u] = (source block, target begin, target end, -) and
- * sums the VW sources VW*block .. VW*block + VW-1 against the targets begin .. end-1. The
- * host lays out the units: one pair split over its source blocks and target ranges, or
- * the pairs of a whole distance-matrix tile in one launch; it adds the units' partial
+ * Work list: work-item u takes units[u] = (source block, target begin, target end, pair)
+ * and sums the VW sources VW*block .. VW*block + VW-1 against the targets begin .. end-1.
+ * The host lays out the units: one pair split over its source blocks and target ranges, or
+ * the pairs of a whole distance-matrix tile in one launch (per metric term); it adds the units' partial
  * results in double.
+ *
+ * Frames: each set is stored relative to its own centre; shifts[pair] (PDIM of 4 numbers)
+ * is the source's centre minus the target's, added to the source points once per
+ * work-item, so that a pair's sums never depend on the other sets of the launch.
  */
 #include "pairsum.h"
 
@@ -19,6 +23,7 @@ __kernel void pairsum(
     const int stride,
     __global const real_t *restrict elems,  /* (FIELDS, stride) */
     __global const int4 *restrict units,    /* (n_units,) */
+    __global const real_t *restrict shifts, /* (n_pairs, 4) */
     __constant const real_t *coef,          /* (NSCALES,) */
     const real_t param,
     __global double *restrict value         /* (n_units,) */
@@ -34,7 +39,7 @@ __kernel void pairsum(
 
     realv p[PDIM], a[ADIM];
     for (int f = 0; f < PDIM; ++f)
-        p[f] = VLOAD(blk, elems + f * stride);
+        p[f] = VLOAD(blk, elems + f * stride) + shifts[4 * unit.w + f];
     for (int c = 0; c < ADIM; ++c)
         a[c] = VLOAD(blk, elems + (PDIM + c) * stride);
 

@@ -9,7 +9,7 @@
  * The host chooses the point kernel, the pairing and the sizes with build defines:
  *
  *   REAL_DOUBLE    0: float pair terms (accumulated in double), 1: double throughout
- *   PDIM, ADIM     point and attribute sizes (1..3, 1..4)
+ *   PDIM, ADIM     point and attribute sizes (1..3, 1..6: DOTDOT pairs two 3-vectors)
  *   POINT_KERNEL   KERNEL_GAUSSIAN | KERNEL_CAUCHY
  *   NSCALES        number of lengthscales summed (multiscale kernels), >= 1
  *   PAIRING        PAIRING_DOT | PAIRING_VARIFOLD_UNORIENTED | PAIRING_VARIFOLD_ORIENTED |

@@ -3,21 +3,21 @@
 The lifespan creates the OpenCL context and queue (programs are built on first use and kept
 for the context's life) and opens the store; both are released at shutdown.
 """
+
 from __future__ import annotations
 
 import contextlib
 
 from fastapi import FastAPI
 
+from . import __version__
 from .api import distances, docs, health, matrices, problems, shapes
 from .api.context import AppContext, ShapeCache
 from .api.limits import BodyLimit
+from .compute.opencl import Device
 from .jobs import JobRunner
-from .opencl import Device
 from .settings import Settings
 from .store import Store
-
-API_VERSION = "0.1.0"
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -39,8 +39,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             store.close()
             device.release()
 
-    app = FastAPI(title="currents-service", version=API_VERSION, lifespan=lifespan, docs_url=None, redoc_url=None,
-                  description="Kernel shape distances (currents, normal cycles, varifolds) on OpenCL.")
+    app = FastAPI(
+        title="currents-service",
+        version=__version__,
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+        description="Kernel shape distances (currents, normal cycles, varifolds) on OpenCL.",
+    )
     problems.install(app)
     docs.install(app)
     app.add_middleware(BodyLimit, max_mb=settings.max_upload_mb)

@@ -1,21 +1,27 @@
 """The ``currents`` command: ``distance``, ``matrix``, ``serve``, ``worker`` and ``openapi``."""
+
 from __future__ import annotations
 
 import argparse
 import json
 import sys
 
-from .metrics import MetricError, MetricSpec, IncompatibleShapes
-from .opencl import NoDeviceError
-from .shapes import ShapeError
+from .domain.errors import CurrentsError, NoDeviceError, ShapeError
+from .domain.metrics import MetricSpec
 
 
 def _metric_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("metric (api.md's metric object)")
     g.add_argument("--metric", choices=["currents", "normal_cycles", "varifold"], default=None)
     g.add_argument("--kernel", choices=["gaussian", "cauchy"], default=None)
-    g.add_argument("--lengthscale", type=float, nargs="+", required=True, metavar="L",
-                   help="one lengthscale, or several for a multiscale kernel (their sum)")
+    g.add_argument(
+        "--lengthscale",
+        type=float,
+        nargs="+",
+        required=True,
+        metavar="L",
+        help="one lengthscale, or several for a multiscale kernel (their sum)",
+    )
     g.add_argument("--orientation", choices=["oriented", "unoriented"], default=None, help="varifold only")
     g.add_argument("--normal-lengthscale", type=float, default=None, help="oriented varifold only")
     g.add_argument("--normalization", choices=["seed", "exact"], default=None, help="normal cycles of curves")
@@ -25,17 +31,21 @@ def _metric_options(p: argparse.ArgumentParser) -> None:
 
 def _spec(args) -> MetricSpec:
     obj = {
-        "metric": args.metric, "kernel": args.kernel, "orientation": args.orientation,
-        "normal_lengthscale": args.normal_lengthscale, "normalization": args.normalization,
-        "quadrature": args.quadrature, "precision": args.precision,
+        "metric": args.metric,
+        "kernel": args.kernel,
+        "orientation": args.orientation,
+        "normal_lengthscale": args.normal_lengthscale,
+        "normalization": args.normalization,
+        "quadrature": args.quadrature,
+        "precision": args.precision,
         "lengthscale": args.lengthscale[0] if len(args.lengthscale) == 1 else args.lengthscale,
     }
     return MetricSpec.parse({k: v for k, v in obj.items() if v is not None})
 
 
 def cmd_distance(args) -> int:
-    from . import engine
-    from .readers import read_shape
+    from .compute import engine
+    from .domain.readers import read_shape
 
     spec = _spec(args)
 
@@ -85,9 +95,14 @@ class Progress:
         from tqdm import tqdm
 
         if self.bar is None:
-            self.bar = tqdm(total=total, unit=self.unit, file=self.stream if self.tty else _Lines(self.stream),
-                            mininterval=0.1 if self.tty else self.interval, ascii=not self.tty,
-                            dynamic_ncols=self.tty)
+            self.bar = tqdm(
+                total=total,
+                unit=self.unit,
+                file=self.stream if self.tty else _Lines(self.stream),
+                mininterval=0.1 if self.tty else self.interval,
+                ascii=not self.tty,
+                dynamic_ncols=self.tty,
+            )
         self.bar.update(done - self.bar.n)
 
     def close(self) -> None:
@@ -96,10 +111,10 @@ class Progress:
 
 
 def cmd_matrix(args) -> int:
-    from .jobs import compute_matrix
-    from .opencl import default_device
-    from .readers import read_shape
-    from .results import RESULT_FORMATS, LabelledMatrix
+    from .compute.matrix import compute_matrix
+    from .compute.opencl import default_device
+    from .domain.readers import read_shape
+    from .domain.results import RESULT_FORMATS, LabelledMatrix
 
     spec = _spec(args)
     out = args.output
@@ -118,8 +133,7 @@ def cmd_matrix(args) -> int:
         d2 = compute_matrix(shapes, None, spec, default_device(), progress=progress)
     finally:
         progress.close()
-    result = LabelledMatrix(d2, list(args.files), list(args.files), list(args.files), list(args.files),
-                            spec.to_dict())
+    result = LabelledMatrix(d2, list(args.files), list(args.files), list(args.files), list(args.files), spec.to_dict())
     with open(out, "wb") as fh:
         fh.write(result.encode(fmt))
     print(f"wrote {out}: {len(shapes)} x {len(shapes)} squared distances", file=sys.stderr)
@@ -143,8 +157,19 @@ def cmd_worker(args) -> int:
     cores (CURRENTS_POCL_THREADS / POCL_MAX_PTHREAD_COUNT to share them)."""
     import os
 
-    cmd = [sys.executable, "-m", "distributed.cli.dask_worker", args.scheduler, "--nthreads", "1",
-           "--nworkers", str(args.nworkers), "--preload", "service.cluster", "--no-dashboard"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "distributed.cli.dask_worker",
+        args.scheduler,
+        "--nthreads",
+        "1",
+        "--nworkers",
+        str(args.nworkers),
+        "--preload",
+        "service.cluster",
+        "--no-dashboard",
+    ]
     if args.name:
         cmd += ["--name", args.name]
     if args.host:
@@ -181,8 +206,12 @@ def build_parser() -> argparse.ArgumentParser:
     m = sub.add_parser("matrix", help="the squared-distance matrix of shape files (.json, .npy, .npz or .csv)")
     m.add_argument("files", nargs="+", help="shape files (one kind and dimension)")
     _metric_options(m)
-    m.add_argument("-o", "--output", required=True,
-                   help="OUT.json, OUT.npy, OUT.npz (with ids and labels) or OUT.csv (header row, label column)")
+    m.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        help="OUT.json, OUT.npy, OUT.npz (with ids and labels) or OUT.csv (header row, label column)",
+    )
     m.set_defaults(func=cmd_matrix)
 
     s = sub.add_parser("serve", help="run the HTTP service (settings from CURRENTS_* variables)")
@@ -209,12 +238,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ShapeError, MetricError, IncompatibleShapes) as exc:
-        print(f"currents {args.command}: {exc}", file=sys.stderr)
-        return 2
     except NoDeviceError as exc:
         print(f"currents {args.command}: {exc}", file=sys.stderr)
         return 3
+    except CurrentsError as exc:  # what the user gave is wrong: one line, no traceback
+        print(f"currents {args.command}: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"\ncurrents {args.command}: interrupted", file=sys.stderr)
         return 130

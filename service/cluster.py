@@ -1,7 +1,7 @@
 """Matrix tiles on a Dask distributed cluster (CURRENTS_DASK_SCHEDULER=tcp://host:8786).
 
 The server keeps planning, progress, cancel and results (``jobs.JobRunner``); this module
-only moves tiles: each job's element arrays are scattered to every worker once (so a dead
+is a ``TileBackend`` that only moves tiles: each job's element arrays are scattered to every worker once (so a dead
 worker loses no data), each tile is one task, and each worker process builds its own
 OpenCL device and packs a job's elements on it once (a per-process lazy global: contexts,
 queues and programs are never pickled).
@@ -9,6 +9,7 @@ queues and programs are never pickled).
 Start workers with ``currents worker tcp://host:8786`` (one Dask thread per process, PoCL
 using the cores), or ``dask worker ADDRESS --nthreads 1 --preload service.cluster``.
 """
+
 from __future__ import annotations
 
 import collections
@@ -18,27 +19,27 @@ import uuid
 
 import numpy as np
 
-from .jobs import combine
-from .opencl import default_device
+from .compute.opencl import default_device
 
 _lock = threading.Lock()
-_packed: "collections.OrderedDict[str, object]" = collections.OrderedDict()
+_packed: collections.OrderedDict[str, object] = collections.OrderedDict()
 _PACKED_JOBS = 2  # jobs whose elements a worker keeps on its device
 
 
-def run_tile(job_key: str, kernels: list, fields: tuple, pairs: np.ndarray) -> tuple[list, float]:
+def run_tile(job_key: str, specs: list, fields: tuple, pairs: np.ndarray) -> tuple[list, float]:
     """Worker side: (per metric term, the pair sums of ``pairs`` (k,); seconds on the device)."""
     device = default_device()  # this process's own, created on first use
     with _lock:
         packed = _packed.get(job_key)
         if packed is None:
-            packed = _packed[job_key] = [device.pack(list(f), k) for f, k in zip(fields, kernels)]
+            kernels = [device.kernel(s) for s in specs]
+            packed = _packed[job_key] = [(k, device.pack(list(f), k)) for f, k in zip(fields, kernels)]
             while len(_packed) > _PACKED_JOBS:
                 _packed.popitem(last=False)
         else:
             _packed.move_to_end(job_key)
     t0 = time.perf_counter()
-    values = [device.cross_terms(k, p, pairs) for k, p in zip(kernels, packed)]
+    values = [device.pair_sums(k, p, pairs)[0] for k, p in packed]
     return values, time.perf_counter() - t0
 
 
@@ -62,8 +63,15 @@ class DaskTiles:
 
     def run(self, todo: list[int]):
         for t in todo:
-            fut = self.client.submit(run_tile, self.job_key, self.comp.kernels, self.data, self.comp.tiles[t],
-                                     key=f"currents-tile-{self.job_key}-{t}", pure=False)
+            fut = self.client.submit(
+                run_tile,
+                self.job_key,
+                self.comp.kernel_specs,
+                self.data,
+                self.comp.tiles[t],
+                key=f"currents-tile-{self.job_key}-{t}",
+                pure=False,
+            )
             self.pending[fut] = t
         last = time.monotonic()
         while self.pending:
@@ -72,7 +80,7 @@ class DaskTiles:
                 t = self.pending.pop(fut)
                 values, seconds = fut.result()  # a task lost with its worker was rerun elsewhere
                 self.device_seconds += seconds
-                yield t, combine(self.comp.scales, values)
+                yield t, self.comp.total(values)
             if not done:
                 if time.monotonic() - last >= self.tick:
                     last = time.monotonic()

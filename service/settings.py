@@ -1,4 +1,5 @@
 """The one settings object: every option is an environment variable with the CURRENTS_ prefix."""
+
 from __future__ import annotations
 
 import os
@@ -6,6 +7,8 @@ from pathlib import Path
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+TILE_EVALUATIONS = 200_000_000  # kernel evaluations per matrix tile: about 0.1-0.3 s on two cores
 
 
 class Settings(BaseSettings):
@@ -20,11 +23,9 @@ class Settings(BaseSettings):
         None, description="substring of the OpenCL platform name to use (default: PoCL, then any)"
     )
     opencl_device: str | None = Field(None, description="substring of the OpenCL device name to use")
-    pocl_threads: int | None = Field(
-        None, ge=1, description="worker threads of PoCL's CPU device (default: all cores)"
-    )
+    pocl_threads: int | None = Field(None, ge=1, description="worker threads of PoCL's CPU device (default: all cores)")
     tile_evaluations: int = Field(
-        200_000_000, ge=1000, description="kernel evaluations per matrix tile (a tile is one launch)"
+        TILE_EVALUATIONS, ge=1000, description="kernel evaluations per matrix tile (one launch per metric term)"
     )
     dask_scheduler: str | None = Field(
         None, description="Dask scheduler address (tcp://host:8786) for matrix tiles; default: in-process"

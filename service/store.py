@@ -6,6 +6,7 @@ self-terms <S,S> (with their vertex gradient once one was asked for) keyed by sh
 normalised metric. A shape and everything cached for it are written in one transaction
 and deleted together (foreign keys with ON DELETE CASCADE).
 """
+
 from __future__ import annotations
 
 import datetime as dt
@@ -18,9 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import geometry
-from .engine import SelfTerm
-from .shapes import Shape
+from .domain import geometry
+from .domain.geometry import Elements
+from .domain.metrics import SelfTerm
+from .domain.shapes import Shape
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS shapes (
@@ -102,10 +104,16 @@ def shape_id(shape: Shape) -> str:
 def record(row: sqlite3.Row, names: list[str]) -> dict:
     """The shape record of api.md; ``names`` every label it was uploaded under, in order."""
     return {
-        "id": row["id"], "name": names[0] if names else row["name"], "names": names,
-        "kind": row["kind"], "dim": row["dim"], "input_dim": row["input_dim"],
-        "n_vertices": row["n_vertices"], "n_elements": row["n_elements"],
-        "dropped_elements": row["dropped"], "created_at": row["created_at"],
+        "id": row["id"],
+        "name": names[0] if names else row["name"],
+        "names": names,
+        "kind": row["kind"],
+        "dim": row["dim"],
+        "input_dim": row["input_dim"],
+        "n_vertices": row["n_vertices"],
+        "n_elements": row["n_elements"],
+        "dropped_elements": row["dropped"],
+        "created_at": row["created_at"],
     }
 
 
@@ -131,8 +139,10 @@ class Store:
             if column not in have:
                 c.execute(f"ALTER TABLE jobs ADD COLUMN {column} {decl}")
         # shapes stored before labels were kept: their one name becomes their first label
-        c.execute("INSERT OR IGNORE INTO shape_names (shape_id, name) SELECT id, name FROM shapes"
-                  " WHERE name IS NOT NULL AND id NOT IN (SELECT shape_id FROM shape_names) ORDER BY seq")
+        c.execute(
+            "INSERT OR IGNORE INTO shape_names (shape_id, name) SELECT id, name FROM shapes"
+            " WHERE name IS NOT NULL AND id NOT IN (SELECT shape_id FROM shape_names) ORDER BY seq"
+        )
 
     def _conn(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
@@ -156,15 +166,15 @@ class Store:
 
     # ------------------------------------------------------------ shapes
 
-    def add_shape(self, shape: Shape) -> tuple[dict, bool]:
-        """Store a shape with all its representations; (record, created). Nothing is
-        written unless everything is. The same geometry stored again only adds its name to
-        the shape's labels."""
+    def add_shape(self, shape: Shape, representations: dict[str, Elements]) -> tuple[dict, bool]:
+        """Store a shape with its representations (``geometry.all_representations``, computed
+        by the caller); (record, created). Nothing is written unless everything is. The same
+        geometry stored again only adds its name to the shape's labels."""
         sid = shape_id(shape)
         if self.get_record(sid) is not None:
             self.add_name(sid, shape.name)
             return self.get_record(sid), False
-        reps = {name: geometry.representation(shape, name) for name in geometry.names_for(shape)}
+        reps = representations
         now = _now()
         conn = self._conn()
         try:
@@ -172,8 +182,19 @@ class Store:
                 conn.execute(
                     "INSERT INTO shapes (id, name, kind, dim, input_dim, n_vertices, n_elements, dropped,"
                     " created_at, vertices, elements) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
-                    (sid, shape.name, shape.kind, shape.dim, shape.input_dim, shape.n_vertices,
-                     shape.n_elements, shape.dropped, now, _blob(shape.vertices), _blob(shape.elements)),
+                    (
+                        sid,
+                        shape.name,
+                        shape.kind,
+                        shape.dim,
+                        shape.input_dim,
+                        shape.n_vertices,
+                        shape.n_elements,
+                        shape.dropped,
+                        now,
+                        _blob(shape.vertices),
+                        _blob(shape.elements),
+                    ),
                 )
                 conn.executemany(
                     "INSERT INTO representations (shape_id, name, points, attrs) VALUES (?,?,?,?)",
@@ -205,8 +226,9 @@ class Store:
         for k in range(0, len(unique), 500):  # SQLite's limit on bound parameters
             chunk = unique[k : k + 500]
             marks = ",".join("?" * len(chunk))
-            for r in conn.execute(f"SELECT shape_id, name FROM shape_names WHERE shape_id IN ({marks})"
-                                  " ORDER BY seq", chunk):
+            for r in conn.execute(
+                f"SELECT shape_id, name FROM shape_names WHERE shape_id IN ({marks}) ORDER BY seq", chunk
+            ):
                 out[r["shape_id"]].append(r["name"])
         return out
 
@@ -216,8 +238,11 @@ class Store:
 
     def list_records(self, limit: int = 100, cursor: int = 0) -> tuple[list[dict], int | None]:
         """Records in upload order after ``cursor``; (records, next cursor or None)."""
-        rows = self._conn().execute("SELECT * FROM shapes WHERE seq > ? ORDER BY seq LIMIT ?",
-                                    (cursor, limit + 1)).fetchall()
+        rows = (
+            self._conn()
+            .execute("SELECT * FROM shapes WHERE seq > ? ORDER BY seq LIMIT ?", (cursor, limit + 1))
+            .fetchall()
+        )
         nxt = rows[limit - 1]["seq"] if len(rows) > limit else None
         rows = rows[:limit]
         names = self.names([r["id"] for r in rows])
@@ -229,8 +254,14 @@ class Store:
         row = conn.execute("SELECT * FROM shapes WHERE id = ?", (sid,)).fetchone()
         if row is None:
             return None
-        shape = Shape(vertices=_array(row["vertices"]), elements=_array(row["elements"]), kind=row["kind"],
-                      input_dim=row["input_dim"], dropped=row["dropped"], name=row["name"])
+        shape = Shape(
+            vertices=_array(row["vertices"]),
+            elements=_array(row["elements"]),
+            kind=row["kind"],
+            input_dim=row["input_dim"],
+            dropped=row["dropped"],
+            name=row["name"],
+        )
         for rep in conn.execute("SELECT name, points, attrs FROM representations WHERE shape_id = ?", (sid,)):
             geometry.attach(shape, rep["name"], _array(rep["points"]), _array(rep["attrs"]))
         return shape
@@ -244,9 +275,11 @@ class Store:
     # ------------------------------------------------------------ self-terms
 
     def get_self_term(self, sid: str, key: str) -> SelfTerm | None:
-        row = self._conn().execute(
-            "SELECT energy, gradient FROM self_terms WHERE shape_id = ? AND metric = ?", (sid, key)
-        ).fetchone()
+        row = (
+            self._conn()
+            .execute("SELECT energy, gradient FROM self_terms WHERE shape_id = ? AND metric = ?", (sid, key))
+            .fetchone()
+        )
         if row is None:
             return None
         return SelfTerm(row["energy"], None if row["gradient"] is None else _array(row["gradient"]))
@@ -262,15 +295,16 @@ class Store:
                 self.put_self_term(sid, key, new)
 
     def put_self_term(self, sid: str, metric_key: str, term: SelfTerm) -> None:
-        """Keep a self-term; an entry with a gradient is never replaced by one without."""
+        """Keep a self-term. A stored value is never replaced (every path computes the same
+        bits, see ``compute.opencl``); a gradient computed later is added to it."""
         grad = None if term.gradient is None else _blob(term.gradient)
         conn = self._conn()
         try:
             with conn:
                 conn.execute(
                     "INSERT INTO self_terms (shape_id, metric, energy, gradient) VALUES (?,?,?,?)"
-                    " ON CONFLICT (shape_id, metric) DO UPDATE SET energy = excluded.energy,"
-                    " gradient = COALESCE(excluded.gradient, self_terms.gradient)",
+                    " ON CONFLICT (shape_id, metric) DO UPDATE SET"
+                    " gradient = COALESCE(self_terms.gradient, excluded.gradient)",
                     (sid, metric_key, term.energy, grad),
                 )
         except sqlite3.IntegrityError:
@@ -283,20 +317,37 @@ class Store:
 
     # ------------------------------------------------------------ jobs
 
-    def create_job(self, job_id: str, metric_key: str, rows: list[str], columns: list[str] | None,
-                   total_pairs: int, tile_evaluations: int) -> None:
+    def create_job(
+        self,
+        job_id: str,
+        metric_key: str,
+        rows: list[str],
+        columns: list[str] | None,
+        total_pairs: int,
+        tile_evaluations: int,
+    ) -> None:
         now = _now()
         conn = self._conn()
         with conn:
             conn.execute(
                 "INSERT INTO jobs (id, status, metric_key, rows, columns, total_pairs, tile_evaluations,"
                 " created_at, updated_at) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?)",
-                (job_id, metric_key, json.dumps(rows), None if columns is None else json.dumps(columns),
-                 total_pairs, tile_evaluations, now, now),
+                (
+                    job_id,
+                    metric_key,
+                    json.dumps(rows),
+                    None if columns is None else json.dumps(columns),
+                    total_pairs,
+                    tile_evaluations,
+                    now,
+                    now,
+                ),
             )
 
-    _JOB_COLUMNS = ("id, status, metric_key, rows, columns, total_pairs, done_pairs, tile_evaluations, error,"
-                    " created_at, updated_at, run_started_at, run_start_pairs, result IS NOT NULL AS has_result")
+    _JOB_COLUMNS = (
+        "id, status, metric_key, rows, columns, total_pairs, done_pairs, tile_evaluations, error,"
+        " created_at, updated_at, run_started_at, run_start_pairs"
+    )
 
     @staticmethod
     def _job(row: sqlite3.Row) -> dict:
@@ -309,8 +360,9 @@ class Store:
         row = self._conn().execute(f"SELECT {self._JOB_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
         return None if row is None else self._job(row)
 
-    def list_jobs(self, limit: int = 100, cursor: int | None = None,
-                  status: str | None = None) -> tuple[list[dict], int | None]:
+    def list_jobs(
+        self, limit: int = 100, cursor: int | None = None, status: str | None = None
+    ) -> tuple[list[dict], int | None]:
         """Jobs newest first, optionally of one status; (jobs, next cursor or None)."""
         where, args = [], []
         if cursor is not None:
@@ -331,36 +383,49 @@ class Store:
         conn = self._conn()
         with conn:
             if status == "running":
-                conn.execute("UPDATE jobs SET status = 'running', updated_at = ?, run_started_at = ?,"
-                             " run_start_pairs = done_pairs WHERE id = ? AND status IN ('queued', 'running')",
-                             (_now(), time.time(), job_id))
+                conn.execute(
+                    "UPDATE jobs SET status = 'running', updated_at = ?, run_started_at = ?,"
+                    " run_start_pairs = done_pairs WHERE id = ? AND status IN ('queued', 'running')",
+                    (_now(), time.time(), job_id),
+                )
             else:
-                conn.execute("UPDATE jobs SET status = ?, updated_at = ? WHERE id = ?"
-                             " AND status IN ('queued', 'running')", (status, _now(), job_id))
+                conn.execute(
+                    "UPDATE jobs SET status = ?, updated_at = ? WHERE id = ? AND status IN ('queued', 'running')",
+                    (status, _now(), job_id),
+                )
 
     def cancel_job(self, job_id: str) -> bool:
         """queued/running -> cancelled; False when the job had already ended."""
         conn = self._conn()
         with conn:
-            cur = conn.execute("UPDATE jobs SET status = 'cancelled', updated_at = ? WHERE id = ?"
-                               " AND status IN ('queued', 'running')", (_now(), job_id))
+            cur = conn.execute(
+                "UPDATE jobs SET status = 'cancelled', updated_at = ? WHERE id = ? AND status IN ('queued', 'running')",
+                (_now(), job_id),
+            )
         return cur.rowcount > 0
 
     def finish_job(self, job_id: str, status: str, error: str | None = None) -> None:
         conn = self._conn()
         with conn:
-            conn.execute("UPDATE jobs SET status = ?, error = ?, updated_at = ? WHERE id = ?"
-                         " AND status IN ('queued', 'running')", (status, error, _now(), job_id))
+            conn.execute(
+                "UPDATE jobs SET status = ?, error = ?, updated_at = ? WHERE id = ?"
+                " AND status IN ('queued', 'running')",
+                (status, error, _now(), job_id),
+            )
 
     def put_tile(self, job_id: str, tile: int, cross_terms: np.ndarray, n_pairs: int) -> None:
         """Keep a finished tile and count its pairs done, in one transaction."""
         conn = self._conn()
         with conn:
-            cur = conn.execute("INSERT OR IGNORE INTO tiles (job_id, tile, cross_terms) VALUES (?, ?, ?)",
-                               (job_id, tile, _blob(cross_terms)))
+            cur = conn.execute(
+                "INSERT OR IGNORE INTO tiles (job_id, tile, cross_terms) VALUES (?, ?, ?)",
+                (job_id, tile, _blob(cross_terms)),
+            )
             if cur.rowcount:
-                conn.execute("UPDATE jobs SET done_pairs = done_pairs + ?, updated_at = ? WHERE id = ?",
-                             (n_pairs, _now(), job_id))
+                conn.execute(
+                    "UPDATE jobs SET done_pairs = done_pairs + ?, updated_at = ? WHERE id = ?",
+                    (n_pairs, _now(), job_id),
+                )
 
     def job_tiles(self, job_id: str) -> dict[int, np.ndarray]:
         rows = self._conn().execute("SELECT tile, cross_terms FROM tiles WHERE job_id = ?", (job_id,))
@@ -372,7 +437,9 @@ class Store:
         with conn:
             cur = conn.execute(
                 "UPDATE jobs SET result = ?, status = 'succeeded', done_pairs = total_pairs, updated_at = ?"
-                " WHERE id = ? AND status IN ('queued', 'running')", (_blob(squared_distances), _now(), job_id))
+                " WHERE id = ? AND status IN ('queued', 'running')",
+                (_blob(squared_distances), _now(), job_id),
+            )
             if cur.rowcount:
                 conn.execute("DELETE FROM tiles WHERE job_id = ?", (job_id,))
 
@@ -381,8 +448,11 @@ class Store:
         return None if row is None or row["result"] is None else _array(row["result"])
 
     def unfinished_jobs(self) -> list[str]:
-        rows = self._conn().execute(
-            "SELECT id FROM jobs WHERE status IN ('queued', 'running') ORDER BY created_at").fetchall()
+        rows = (
+            self._conn()
+            .execute("SELECT id FROM jobs WHERE status IN ('queued', 'running') ORDER BY created_at")
+            .fetchall()
+        )
         return [r["id"] for r in rows]
 
     def shape_ids(self) -> list[str]:

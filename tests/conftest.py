@@ -6,6 +6,7 @@ Every test that takes ``collection`` runs on the shapes shipped in ``tests/data`
 marked ``real_data`` need that folder; without it they are deselected, not skipped, so a
 clone alone runs the whole suite with zero skips.
 """
+
 import dataclasses
 import os
 import sys
@@ -44,8 +45,9 @@ def shipped() -> Collection:
     return Collection(
         "shipped",
         skulls=[d / "skulls" / f"skull_{n}.vtk" for n in ("alpha", "beta", "gamma")],
-        skull_pieces=[(d / "skulls" / f"skull_alpha_piece_{k}.vtk", d / "skulls" / f"skull_beta_piece_{k}.vtk")
-                      for k in (1, 4)],
+        skull_pieces=[
+            (d / "skulls" / f"skull_alpha_piece_{k}.vtk", d / "skulls" / f"skull_beta_piece_{k}.vtk") for k in (1, 4)
+        ],
         hippocampi=sorted((d / "hippocampi").glob("sub-*.vtk")),
         starmen=sorted((d / "starmen").glob("*.vtk")),
         meshes=sorted((d / "meshes").iterdir()),
@@ -58,8 +60,10 @@ def real(d: Path) -> Collection:
     return Collection(
         "real",
         skulls=[f / f"Registration1__skull_{n}.vtk" for n in ("sapiens", "australopithecus", "neandertalis")],
-        skull_pieces=[(f / f"Registration2__skull_sapiens_curve_{k}.vtk", f / f"Registration2__skull_neandertalis_curve_{k}.vtk")
-                      for k in (1, 4)],
+        skull_pieces=[
+            (f / f"Registration2__skull_sapiens_curve_{k}.vtk", f / f"Registration2__skull_neandertalis_curve_{k}.vtk")
+            for k in (1, 4)
+        ],
         hippocampi=sorted((d / "hippocampi").glob("sub-*.vtk")),
         starmen=sorted((d / "starmen").glob("*.vtk")),
         meshes=sorted((d / "trimesh").iterdir()),
@@ -126,7 +130,7 @@ def pytest_terminal_summary(terminalreporter):
 @pytest.fixture(scope="session")
 def device():
     """The real OpenCL device the engine uses (PoCL's CPU device by default)."""
-    from service.opencl import default_device
+    from service.compute.opencl import default_device
 
     return default_device()
 

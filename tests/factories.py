@@ -1,4 +1,5 @@
 """Shapes the tests build themselves (so a fresh clone tests itself), and a legacy VTK writer."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -70,7 +71,11 @@ def write_vtk(path, vertices, cells, *, binary=False, layout="legacy", section=N
     out += f"# vtk DataFile Version {version}\nwritten by the tests\n{'BINARY' if binary else 'ASCII'}\n".encode()
     out += b"DATASET POLYDATA\n"
     out += f"POINTS {len(v)} double\n".encode()
-    out += v.astype(">f8").tobytes() + b"\n" if binary else ("\n".join(" ".join("%.17g" % c for c in row) for row in v) + "\n").encode()
+    out += (
+        v.astype(">f8").tobytes() + b"\n"
+        if binary
+        else ("\n".join(" ".join("%.17g" % c for c in row) for row in v) + "\n").encode()
+    )
     if layout == "legacy":
         flat = [x for c in cells for x in [len(c), *c]]
         out += f"{section} {len(cells)} {len(flat)}\n".encode()
@@ -97,7 +102,7 @@ def write_vtk(path, vertices, cells, *, binary=False, layout="legacy", section=N
 
 def shape(x, el, name=None):
     """A service Shape from (vertices, faces or edges), telling them apart by width."""
-    from service.shapes import from_arrays
+    from service.domain.shapes import from_arrays
 
     el = np.asarray(el)
     if el.shape[1] == 3:

@@ -1,4 +1,5 @@
 """What the tests share: HTTP helpers, a real server process, free ports, job polling."""
+
 import os
 import signal
 import socket
@@ -80,7 +81,10 @@ class Server:
         env = dict(os.environ, CURRENTS_DATA_DIR=str(self.data_dir), **self.env)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), "--log-level", "warning"],
-            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

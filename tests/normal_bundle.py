@@ -24,6 +24,7 @@ where S_f = sum of the sheets' normals, W_e = int over e's arcs of (n x t) dthet
 V_v = int over v's spherical regions of n dA, each integral done here by Gauss quadrature
 over the arcs and regions themselves (never by the closed form's N_e or A_v).
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -4,6 +4,7 @@ geometry code: dense pair sums over blocks, and central finite differences for g
 A shape here is a plain tuple ``(vertices (n, d), elements (m, 3 | 2))``; 2D shapes have
 2 columns. A metric is the api.md dict with ``lengthscale`` a number or a list.
 """
+
 from __future__ import annotations
 
 import math

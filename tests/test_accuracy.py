@@ -1,11 +1,13 @@
 """The kernels against the float64 numpy reference, for every metric x kernel x precision x
 kind of shape, within the bounds of metrics.md."""
+
 import numpy as np
 import pytest
 
+from service.compute import engine
+
 import reference as ref
 from factories import deform, disk2d, ellipse, helix, icosphere, shape
-from service import engine
 
 BOUND = {"single": 1e-5, "double": 1e-11}
 
@@ -50,8 +52,12 @@ def mid(m):
 
 def combos(shapes):
     """metric x kind of shape (normal cycles of surfaces: test_normal_cycles_surfaces.py)."""
-    return [pytest.param(m, kind, id=f"{mid(m)}-{kind}") for m in METRICS for kind in shapes
-            if not (m["metric"] == "normal_cycles" and kind.startswith("surface"))]
+    return [
+        pytest.param(m, kind, id=f"{mid(m)}-{kind}")
+        for m in METRICS
+        for kind in shapes
+        if not (m["metric"] == "normal_cycles" and kind.startswith("surface"))
+    ]
 
 
 @pytest.mark.parametrize("precision", ["single", "double"])

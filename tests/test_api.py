@@ -1,4 +1,5 @@
 """The HTTP API through TestClient: every endpoint and every error."""
+
 import json
 
 import numpy as np
@@ -6,11 +7,13 @@ import pytest
 import trimesh
 from fastapi.testclient import TestClient
 
-from factories import deform, disk2d, ellipse, helix, icosphere, shape, write_vtk
-from service import engine
 from service.app import create_app
-from service.readers import read_shape
+from service.compute import engine
+from service.domain import geometry
+from service.domain.readers import read_shape
 from service.settings import Settings
+
+from factories import deform, disk2d, ellipse, helix, icosphere, shape, write_vtk
 from helpers import assert_problem, upload_arrays
 
 
@@ -71,29 +74,59 @@ def test_curves_upload_as_2d(client, tmp_path):
     assert (rec["kind"], rec["dim"], rec["n_vertices"], rec["n_elements"]) == ("curve", 2, 20, 20)
 
 
-@pytest.mark.parametrize("kwargs,status,detail", [
-    (dict(content=b'{"vertices": [[0, 0, 0], [1, 0, 0], [NaN, 1, 0]], "faces": [[0, 1, 2]]}',
-          headers={"content-type": "application/json"}), 422, None),
-    (dict(json={"vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0]], "faces": [[0, 1, 5]]}), 422,
-     "face 0 refers to vertex 5, but there are only 3 vertices (indices start at 0)"),
-    (dict(json={"vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0]], "faces": [[0, -1, 2]]}), 422,
-     "face 0 has a negative vertex index -1"),
-    (dict(json={"vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0]], "faces": [[0, 1, 2]], "edges": [[0, 1]]}), 422,
-     "the shape has both faces and edges: give a surface (faces) or a curve (edges), not both"),
-    (dict(json={"vertices": [], "faces": []}), 422, "vertices must be an (n, 2) or (n, 3) array, got shape (0,)"),
-    (dict(json={"vertices": [[0, 0, 0]]}), 422, "the shape has no faces and no edges"),
-    (dict(json={"vertices": [[0, 0, 0, 1]] * 3, "faces": [[0, 1, 2]]}), 422,
-     "vertices must be an (n, 2) or (n, 3) array, got shape (3, 4)"),
-    (dict(files={"file": ("a.xyz", b"1 2 3")}), 415,
-     "unknown format 'xyz': expected one of ply, obj, stl, off, glb, vtk, json"),
-    (dict(files={"file": ("a.vtk", b"# vtk DataFile Version 3.0\nx\nASCII\nDATASET POLYDATA\n")}), 422,
-     "VTK: the file has no POINTS section"),
-    (dict(files={"file": ("a.off", b"")}), 422, "the file is empty"),
-    (dict(files={"other": ("a.off", b"OFF")}), 422, "multipart uploads need a 'file' field holding the shape file"),
-    (dict(content=b"{nope", headers={"content-type": "application/json"}), 400, None),
-    (dict(content=b"x", headers={"content-type": "text/plain"}), 415,
-     "send multipart/form-data with a 'file' field, or application/json; got 'text/plain'"),
-])
+@pytest.mark.parametrize(
+    "kwargs,status,detail",
+    [
+        (
+            dict(
+                content=b'{"vertices": [[0, 0, 0], [1, 0, 0], [NaN, 1, 0]], "faces": [[0, 1, 2]]}',
+                headers={"content-type": "application/json"},
+            ),
+            422,
+            None,
+        ),
+        (
+            dict(json={"vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0]], "faces": [[0, 1, 5]]}),
+            422,
+            "face 0 refers to vertex 5, but there are only 3 vertices (indices start at 0)",
+        ),
+        (
+            dict(json={"vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0]], "faces": [[0, -1, 2]]}),
+            422,
+            "face 0 has a negative vertex index -1",
+        ),
+        (
+            dict(json={"vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0]], "faces": [[0, 1, 2]], "edges": [[0, 1]]}),
+            422,
+            "the shape has both faces and edges: give a surface (faces) or a curve (edges), not both",
+        ),
+        (dict(json={"vertices": [], "faces": []}), 422, "vertices must be an (n, 2) or (n, 3) array, got shape (0,)"),
+        (dict(json={"vertices": [[0, 0, 0]]}), 422, "the shape has no faces and no edges"),
+        (
+            dict(json={"vertices": [[0, 0, 0, 1]] * 3, "faces": [[0, 1, 2]]}),
+            422,
+            "vertices must be an (n, 2) or (n, 3) array, got shape (3, 4)",
+        ),
+        (
+            dict(files={"file": ("a.xyz", b"1 2 3")}),
+            415,
+            "unknown format 'xyz': expected one of ply, obj, stl, off, glb, vtk, json",
+        ),
+        (
+            dict(files={"file": ("a.vtk", b"# vtk DataFile Version 3.0\nx\nASCII\nDATASET POLYDATA\n")}),
+            422,
+            "VTK: the file has no POINTS section",
+        ),
+        (dict(files={"file": ("a.off", b"")}), 422, "the file is empty"),
+        (dict(files={"other": ("a.off", b"OFF")}), 422, "multipart uploads need a 'file' field holding the shape file"),
+        (dict(content=b"{nope", headers={"content-type": "application/json"}), 400, None),
+        (
+            dict(content=b"x", headers={"content-type": "text/plain"}),
+            415,
+            "send multipart/form-data with a 'file' field, or application/json; got 'text/plain'",
+        ),
+    ],
+)
 def test_bad_uploads_are_4xx_problems_and_store_nothing(client, kwargs, status, detail):
     before = ctx(client).store.list_records(limit=1000)[0]
     body = assert_problem(client.post("/shapes", **kwargs), status, detail)
@@ -117,7 +150,8 @@ def test_a_failure_while_writing_leaves_nothing_behind(client, monkeypatch):
     monkeypatch.setattr(store_module, "_blob", failing)
     x, f = helix(12)
     with pytest.raises(OSError):
-        ctx(client).store.add_shape(shape(x, f))
+        s = shape(x, f)
+        ctx(client).store.add_shape(s, geometry.all_representations(s))
     monkeypatch.setattr(store_module, "_blob", real)
     sid = store_module.shape_id(shape(x, f))
     assert ctx(client).store.get_record(sid) is None
@@ -159,8 +193,11 @@ def _two_surfaces(client, seed=20):
 
 def test_distance_equals_the_engine_to_the_last_bit(client, device):
     S, T, a, b = _two_surfaces(client, seed=21)
-    for spec, gradient in (({"lengthscale": 0.4}, "source"), ({"metric": "varifold", "lengthscale": [0.5, 0.2]}, "both"),
-                           ({"lengthscale": 0.3, "kernel": "cauchy", "precision": "double"}, "none")):
+    for spec, gradient in (
+        ({"lengthscale": 0.4}, "source"),
+        ({"metric": "varifold", "lengthscale": [0.5, 0.2]}, "both"),
+        ({"lengthscale": 0.3, "kernel": "cauchy", "precision": "double"}, "none"),
+    ):
         r = client.post("/distances", json={"source": a, "target": b, "metric": spec, "gradient": gradient})
         assert r.status_code == 200, r.text
         got = r.json()
@@ -180,7 +217,9 @@ def test_gradient_rows_follow_the_uploaded_vertices(client, tmp_path, device):
     x, f = icosphere(1)
     xs = np.concatenate([[[9.0, 9.0, 9.0]], x[::-1]])  # an unused vertex first, order reversed
     fs = (len(x) - 1 - f) + 1
-    a = client.post("/shapes", files={"file": ("a.ply", trimesh.Trimesh(xs, fs, process=False).export(file_type="ply"))}).json()
+    a = client.post(
+        "/shapes", files={"file": ("a.ply", trimesh.Trimesh(xs, fs, process=False).export(file_type="ply"))}
+    ).json()
     b = upload_arrays(client, deform(x, 0.1, seed=22), f)
     got = client.post("/distances", json={"source": a["id"], "target": b["id"], "metric": {"lengthscale": 0.5}}).json()
     g = np.array(got["source_gradient"])
@@ -203,22 +242,43 @@ def test_second_identical_request_does_no_self_energy_work(client):
     assert ctx(client).store.count_self_terms(a) >= 1
 
 
-@pytest.mark.parametrize("body,status,detail", [
-    ({"source": "A", "target": "nope", "metric": {"lengthscale": 1}}, 404, "no shape with id 'nope'"),
-    ({"source": "A", "target": "A", "metric": {}}, 422, "lengthscale is required (a number or a list of numbers, > 0)"),
-    ({"source": "A", "target": "A", "metric": {"lengthscale": -2}}, 422, "lengthscale must be a positive number; got -2"),
-    ({"source": "A", "target": "A", "metric": {"lengthscale": 1, "metric": "l2"}}, 422,
-     "metric must be one of currents, normal_cycles, varifold; got 'l2'"),
-    ({"source": "P", "target": "P", "metric": {"lengthscale": 1, "metric": "normal_cycles"}}, 422,
-     "normal cycles of planar (2D) surfaces are not defined: use their boundary curve, or currents/varifold"),
-    ({"source": "A", "target": "C", "metric": {"lengthscale": 1}}, 422, "cannot compare a surface with a curve"),
-    ({"source": "A", "target": "A", "metric": {"lengthscale": 1}, "gradient": "all"}, 422, None),
-    ({"source": "A", "metric": {"lengthscale": 1}}, 422, "target: Field required"),
-    ({"source": "A", "target": "A", "metric": {"lengthscale": 1}, "extra": 1}, 422, None),
-])
+@pytest.mark.parametrize(
+    "body,status,detail",
+    [
+        ({"source": "A", "target": "nope", "metric": {"lengthscale": 1}}, 404, "no shape with id 'nope'"),
+        (
+            {"source": "A", "target": "A", "metric": {}},
+            422,
+            "lengthscale is required (a number or a list of numbers, > 0)",
+        ),
+        (
+            {"source": "A", "target": "A", "metric": {"lengthscale": -2}},
+            422,
+            "lengthscale must be a positive number; got -2",
+        ),
+        (
+            {"source": "A", "target": "A", "metric": {"lengthscale": 1, "metric": "l2"}},
+            422,
+            "metric must be one of currents, normal_cycles, varifold; got 'l2'",
+        ),
+        (
+            {"source": "P", "target": "P", "metric": {"lengthscale": 1, "metric": "normal_cycles"}},
+            422,
+            "normal cycles of planar (2D) surfaces are not defined: use their boundary curve, or currents/varifold",
+        ),
+        ({"source": "A", "target": "C", "metric": {"lengthscale": 1}}, 422, "cannot compare a surface with a curve"),
+        ({"source": "A", "target": "A", "metric": {"lengthscale": 1}, "gradient": "all"}, 422, None),
+        ({"source": "A", "metric": {"lengthscale": 1}}, 422, "target: Field required"),
+        ({"source": "A", "target": "A", "metric": {"lengthscale": 1}, "extra": 1}, 422, None),
+    ],
+)
 def test_bad_distance_requests(client, body, status, detail):
-    ids = {"A": upload_arrays(client, *icosphere(1))["id"], "C": upload_arrays(client, *ellipse(10))["id"],
-           "D": upload_arrays(client, *helix(10))["id"], "P": upload_arrays(client, *disk2d(8))["id"]}
+    ids = {
+        "A": upload_arrays(client, *icosphere(1))["id"],
+        "C": upload_arrays(client, *ellipse(10))["id"],
+        "D": upload_arrays(client, *helix(10))["id"],
+        "P": upload_arrays(client, *disk2d(8))["id"],
+    }
     body = {k: ids.get(v, v) if k in ("source", "target") else v for k, v in body.items()}
     problem = assert_problem(client.post("/distances", json=body), status, detail)
     if "metric" in body and body.get("gradient") is None and status == 422 and "lengthscale" in (detail or ""):
@@ -259,8 +319,11 @@ def test_upload_limit_is_413_before_the_body_is_read(tmp_path):
     with TestClient(create_app(Settings(data_dir=tmp_path, max_upload_mb=0.001))) as c:
         x, f = icosphere(2)
         big = json.dumps({"vertices": x.tolist(), "faces": f.tolist()}).encode()
-        assert_problem(c.post("/shapes", content=big, headers={"content-type": "application/json"}), 413,
-                       "the request body is larger than the limit of 0.001 MiB (CURRENTS_MAX_UPLOAD_MB)")
+        assert_problem(
+            c.post("/shapes", content=big, headers={"content-type": "application/json"}),
+            413,
+            "the request body is larger than the limit of 0.001 MiB (CURRENTS_MAX_UPLOAD_MB)",
+        )
 
         def chunks():  # no Content-Length: counted while it streams
             for k in range(0, len(big), 256):
@@ -287,6 +350,17 @@ def test_openapi_json_is_up_to_date():
     committed = json.loads((Path(__file__).resolve().parents[1] / "openapi.json").read_text())
     assert committed == create_app().openapi()
     ops = [op["operationId"] for path in committed["paths"].values() for op in path.values()]
-    assert sorted(ops) == ["cancel_job", "compute_distance", "create_matrix_job", "delete_shape", "get_job",
-                           "get_job_result", "get_shape", "get_shape_geometry", "health", "list_jobs", "list_shapes",
-                           "upload_shape"]
+    assert sorted(ops) == [
+        "cancel_job",
+        "compute_distance",
+        "create_matrix_job",
+        "delete_shape",
+        "get_job",
+        "get_job_result",
+        "get_shape",
+        "get_shape_geometry",
+        "health",
+        "list_jobs",
+        "list_shapes",
+        "upload_shape",
+    ]

@@ -1,13 +1,18 @@
 """The `currents distance` command, run as a real process on real files."""
+
 import json
 import subprocess
 import sys
 
 import numpy as np
+import pytest
 import trimesh
 
+from service.compute import engine
+
 from factories import deform, ellipse, icosphere, shape, write_vtk
-from service import engine
+
+pytestmark = pytest.mark.slow  # starts processes
 
 
 def run(*args):
@@ -23,13 +28,25 @@ def test_distance_between_two_files_prints_the_api_answer(tmp_path, device):
     out = run("distance", a, b, "--lengthscale", "0.4", "--precision", "double", "--gradient", "both")
     assert out.returncode == 0, out.stderr
     answer = json.loads(out.stdout)
-    assert set(answer) == {"source", "target", "metric", "squared_distance", "distance",
-                           "source_gradient", "target_gradient", "elapsed_ms"}
+    assert set(answer) == {
+        "source",
+        "target",
+        "metric",
+        "squared_distance",
+        "distance",
+        "source_gradient",
+        "target_gradient",
+        "elapsed_ms",
+    }
     assert answer["source"] == str(a) and answer["target"] == str(b)
-    assert answer["metric"] == {"metric": "currents", "kernel": "gaussian", "lengthscale": 0.4,
-                                "precision": "double"}
-    want = engine.squared_distance(shape(x, f), shape(np.asarray(y, np.float32).astype(float), f),
-                                   {"lengthscale": 0.4, "precision": "double"}, gradient="both", device=device)
+    assert answer["metric"] == {"metric": "currents", "kernel": "gaussian", "lengthscale": 0.4, "precision": "double"}
+    want = engine.squared_distance(
+        shape(x, f),
+        shape(np.asarray(y, np.float32).astype(float), f),
+        {"lengthscale": 0.4, "precision": "double"},
+        gradient="both",
+        device=device,
+    )
     # the OBJ text holds y to the digits trimesh writes
     assert abs(answer["squared_distance"] - want.squared_distance) <= 1e-6 * sum(want.self_energies)
     assert abs(answer["distance"] - answer["squared_distance"] ** 0.5) < 1e-15
@@ -41,8 +58,20 @@ def test_multiscale_varifold_on_vtk_curves(tmp_path):
     x, e = ellipse(30)
     a = write_vtk(tmp_path / "a.vtk", x, e.tolist())
     b = write_vtk(tmp_path / "b.vtk", deform(x, 0.1, seed=2), e.tolist(), binary=True)
-    out = run("distance", a, b, "--metric", "varifold", "--orientation", "unoriented",
-              "--lengthscale", "0.5", "0.25", "--gradient", "none")
+    out = run(
+        "distance",
+        a,
+        b,
+        "--metric",
+        "varifold",
+        "--orientation",
+        "unoriented",
+        "--lengthscale",
+        "0.5",
+        "0.25",
+        "--gradient",
+        "none",
+    )
     assert out.returncode == 0, out.stderr
     answer = json.loads(out.stdout)
     assert answer["metric"]["lengthscale"] == [0.5, 0.25] and answer["source_gradient"] is None
@@ -69,8 +98,13 @@ def test_matrix_command_writes_npy_and_json(tmp_path, device):
     assert out.returncode == 0, out.stderr
     d2 = np.load(tmp_path / "m.npy")
     assert d2.shape == (4, 4) and np.all(np.diag(d2) == 0) and np.array_equal(d2, d2.T)
-    want = engine.squared_distance(shape(deform(x, 0.2, seed=0), e), shape(deform(x, 0.2, seed=3), e),
-                                   {"lengthscale": 0.3}, gradient="none", device=device)
+    want = engine.squared_distance(
+        shape(deform(x, 0.2, seed=0), e),
+        shape(deform(x, 0.2, seed=3), e),
+        {"lengthscale": 0.3},
+        gradient="none",
+        device=device,
+    )
     assert abs(d2[0, 3] - want.squared_distance) <= 1e-5 * sum(want.self_energies)
     out = run("matrix", *paths, "--lengthscale", "0.3", "--metric", "normal_cycles", "-o", tmp_path / "m.json")
     assert out.returncode == 0, out.stderr

@@ -1,5 +1,6 @@
 """Matrix jobs on a real Dask cluster: a `dask scheduler` and two `currents worker`
 processes on 127.0.0.1 (not a mock, not an in-process LocalCluster)."""
+
 import os
 import signal
 import subprocess
@@ -12,10 +13,14 @@ from fastapi.testclient import TestClient
 
 pytest.importorskip("distributed", reason="the 'cluster' extra (dask distributed) is not installed")
 
-from factories import deform, icosphere  # noqa: E402
 from service.app import create_app  # noqa: E402
+from service.compute import engine  # noqa: E402
 from service.settings import Settings  # noqa: E402
+
+from factories import deform, icosphere, shape  # noqa: E402
 from helpers import assert_progress_then_cancel, free_port, upload_arrays, wait  # noqa: E402
+
+pytestmark = pytest.mark.slow  # starts processes
 
 
 @pytest.fixture(scope="module")
@@ -24,15 +29,35 @@ def cluster():
 
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
-    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
-                               "--port", str(port), "--no-dashboard"], start_new_session=True,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "distributed.cli.dask_scheduler",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--no-dashboard",
+            ],
+            start_new_session=True,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+    ]
     env = dict(os.environ, POCL_MAX_PTHREAD_COUNT="1")  # two single-core workers
     workers = []
     for k in range(2):
-        workers.append(subprocess.Popen([sys.executable, "-m", "service.cli", "worker", address, "--name", f"w{k}",
-                                         "--host", "127.0.0.1"], env=env, start_new_session=True,
-                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        workers.append(
+            subprocess.Popen(
+                [sys.executable, "-m", "service.cli", "worker", address, "--name", f"w{k}", "--host", "127.0.0.1"],
+                env=env,
+                start_new_session=True,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+        )
     procs += workers
     try:
         with Client(address, timeout=60) as client:
@@ -57,7 +82,9 @@ def surfaces(n, seed=70):
 
 
 def matrix(tmp_path, shapes, dask=None, tile_evaluations=1000):
-    with TestClient(create_app(Settings(data_dir=tmp_path, dask_scheduler=dask, tile_evaluations=tile_evaluations))) as c:
+    with TestClient(
+        create_app(Settings(data_dir=tmp_path, dask_scheduler=dask, tile_evaluations=tile_evaluations))
+    ) as c:
         ids = [upload_arrays(c, x, f)["id"] for x, f in shapes]
         job = c.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()
         done = wait(c, job["job_id"], timeout=180)
@@ -70,6 +97,10 @@ def test_cluster_matrix_equals_in_process_bit_for_bit(cluster, tmp_path):
     on_cluster = matrix(tmp_path / "a", shapes, dask=cluster[0], tile_evaluations=2_000_000)
     in_process = matrix(tmp_path / "b", shapes)
     assert np.array_equal(on_cluster, in_process)
+    # and a worker's tiles are the single distances' bits (tests/test_one_path.py)
+    (x, f), (y, g) = shapes[3], shapes[7]
+    one = engine.squared_distance(shape(x, f), shape(y, g), {"lengthscale": 0.3}, gradient="none")
+    assert on_cluster[3, 7] == on_cluster[7, 3] == one.squared_distance
 
 
 def test_progress_and_cancel_on_the_cluster(cluster, tmp_path):

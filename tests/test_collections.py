@@ -1,5 +1,6 @@
 """Real shape collections: repeated ids, planar against 3D shapes, readers that keep the
 file's vertices, names as labels, geometry out, jobs listed, partial results, the CLI."""
+
 import csv
 import io
 import json
@@ -14,12 +15,13 @@ import pytest
 import trimesh
 from fastapi.testclient import TestClient
 
+from service.app import create_app
+from service.domain.readers import read_shape
+from service.domain.shapes import ShapeError
+from service.settings import Settings
+
 import reference as ref
 from factories import cylinder_piece, deform, ellipse, helix, icosphere, open_square, write_vtk
-from service.app import create_app
-from service.readers import read_shape
-from service.settings import Settings
-from service.shapes import ShapeError
 from helpers import assert_problem, upload_arrays, wait
 
 
@@ -99,6 +101,7 @@ SPECS_3D = [
 ]
 
 
+@pytest.mark.slow  # finite differences of the python reference
 @pytest.mark.parametrize("spec", SPECS_3D, ids=lambda s: "-".join(str(v) for v in s.values()))
 @pytest.mark.parametrize("precision", ["single", "double"])
 def test_planar_square_against_a_cylinder_piece_is_a_3d_comparison(client, spec, precision):
@@ -135,8 +138,10 @@ def test_planar_curve_against_a_3d_curve_and_its_cache_is_apart(client):
     pid = upload_arrays(client, x, e)["id"]
     hid = upload_arrays(client, hx, he)["id"]
     x3 = np.concatenate([x, np.zeros((len(x), 1))], 1)
-    for spec in ({"lengthscale": 0.7, "precision": "double"},
-                 {"lengthscale": 0.7, "metric": "normal_cycles", "normalization": "exact", "precision": "double"}):
+    for spec in (
+        {"lengthscale": 0.7, "precision": "double"},
+        {"lengthscale": 0.7, "metric": "normal_cycles", "normalization": "exact", "precision": "double"},
+    ):
         want, scale = ref.squared_distance(spec, (x3, e), (hx, he))
         got = client.post("/distances", json={"source": pid, "target": hid, "metric": spec}).json()
         assert abs(got["squared_distance"] - want) <= 1e-11 * scale
@@ -203,16 +208,27 @@ def test_obj_polylines_are_curves_and_quads_fan():
     np.testing.assert_array_equal(read_shape(quad, "obj").faces, [[0, 1, 2], [0, 2, 3]])
 
 
-@pytest.mark.parametrize("data,code,message", [
-    (b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 -8\n", "index_out_of_range", "OBJ line 4: vertex -8 does not exist (3 vertices so far)"),
-    (b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0 1 2\n", "index_out_of_range", "OBJ line 4: vertex index 0 (OBJ indices start at 1)"),
-    (b"v 0 0 0\nv 1 0\n", "unreadable", "OBJ line 2: a vertex needs 3 coordinates, found 2"),
-    (b"v 0 0 0\nv 1 0 x\n", "unreadable", "OBJ line 2: vertex coordinates '1 0 x' are not all numbers"),
-    (b"v 0 0 0\nv 1 0 0\nf 1 2\n", "unreadable", "OBJ line 3: a face needs 3 or more vertices, found 2"),
-    (b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 a 3\n", "unreadable", "OBJ line 4: 'a' is not a vertex reference"),
-    (b"hello world\n", "unreadable", "OBJ line 1: unknown statement 'hello'"),
-    (b"# only a comment\nvt 0 0\n", "empty", "the OBJ file has no vertices ('v' lines)"),
-])
+@pytest.mark.parametrize(
+    "data,code,message",
+    [
+        (
+            b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 -8\n",
+            "index-out-of-range",
+            "OBJ line 4: vertex -8 does not exist (3 vertices so far)",
+        ),
+        (
+            b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0 1 2\n",
+            "index-out-of-range",
+            "OBJ line 4: vertex index 0 (OBJ indices start at 1)",
+        ),
+        (b"v 0 0 0\nv 1 0\n", "unreadable", "OBJ line 2: a vertex needs 3 coordinates, found 2"),
+        (b"v 0 0 0\nv 1 0 x\n", "unreadable", "OBJ line 2: vertex coordinates '1 0 x' are not all numbers"),
+        (b"v 0 0 0\nv 1 0 0\nf 1 2\n", "unreadable", "OBJ line 3: a face needs 3 or more vertices, found 2"),
+        (b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 a 3\n", "unreadable", "OBJ line 4: 'a' is not a vertex reference"),
+        (b"hello world\n", "unreadable", "OBJ line 1: unknown statement 'hello'"),
+        (b"# only a comment\nvt 0 0\n", "empty", "the OBJ file has no vertices ('v' lines)"),
+    ],
+)
 def test_obj_rejections_name_the_line(data, code, message):
     with pytest.raises(ShapeError) as err:
         read_shape(data, "obj")
@@ -229,21 +245,27 @@ def test_ply_glb_off_with_texture_coordinates_keep_the_vertex_records(tmp_path):
         np.testing.assert_allclose(s.vertices, x, rtol=1e-6, atol=1e-7)
         np.testing.assert_array_equal(s.faces, f)
     # a PLY whose faces carry their own texture coordinates (as some scanners write)
-    ply = (b"ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
-           b"element face 2\nproperty list uchar int vertex_indices\nproperty list uchar float texcoord\n"
-           b"end_header\n0 0 1\n1 0 1\n1 1 1\n0 1 1\n3 0 1 2 6 0 0 1 0 1 1\n3 0 2 3 6 0 0 1 1 0 1\n")
+    ply = (
+        b"ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+        b"element face 2\nproperty list uchar int vertex_indices\nproperty list uchar float texcoord\n"
+        b"end_header\n0 0 1\n1 0 1\n1 1 1\n0 1 1\n3 0 1 2 6 0 0 1 0 1 1\n3 0 2 3 6 0 0 1 1 0 1\n"
+    )
     s = read_shape(ply, "ply")
     assert s.n_vertices == 4 and s.faces.tolist() == [[0, 1, 2], [0, 2, 3]]
 
 
 def test_reader_failures_say_what_is_wrong_with_the_file():
-    bad = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n" \
-          b"element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n"
+    bad = (
+        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        b"element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n"
+    )
     with pytest.raises(ShapeError) as err:
         read_shape(bad, "ply")
     msg = str(err.value)
-    assert msg == ("could not read the PLY data: the header announces 3 vertices and 1 faces, the body holds 2 "
-                   "and 0: the file is cut short"), msg
+    assert msg == (
+        "could not read the PLY data: the header announces 3 vertices and 1 faces, the body holds 2 "
+        "and 0: the file is cut short"
+    ), msg
     with pytest.raises(ShapeError) as err:
         read_shape(b"glTF\x02\x00\x00\x00garbage", "glb")
     assert "not a complete binary glTF" in str(err.value)
@@ -271,8 +293,9 @@ def test_names_are_labels_in_every_result_format(client, tmp_path):
     labels = ["sub-00.vtk", "sub-01.vtk | control-7", "sub-02.vtk"]
     assert body["row_labels"] == labels and body["column_labels"] == labels and body["partial"] is False
     d2 = np.array(body["squared_distances"])
-    npz = np.load(io.BytesIO(client.get(f"/jobs/{job_id}/result", params={"format": "npz"}).content),
-                  allow_pickle=False)
+    npz = np.load(
+        io.BytesIO(client.get(f"/jobs/{job_id}/result", params={"format": "npz"}).content), allow_pickle=False
+    )
     assert np.array_equal(npz["squared_distances"], d2)
     assert npz["rows"].tolist() == ids and npz["row_labels"].tolist() == labels
     assert npz["column_labels"].tolist() == labels and npz["columns"].tolist() == ids
@@ -282,8 +305,9 @@ def test_names_are_labels_in_every_result_format(client, tmp_path):
     assert table[0] == ["label", *labels]
     assert [row[0] for row in table[1:]] == labels
     assert np.array_equal(np.array([[float(v) for v in row[1:]] for row in table[1:]]), d2)
-    assert np.array_equal(np.load(io.BytesIO(client.get(f"/jobs/{job_id}/result",
-                                                        params={"format": "npy"}).content)), d2)
+    assert np.array_equal(
+        np.load(io.BytesIO(client.get(f"/jobs/{job_id}/result", params={"format": "npy"}).content)), d2
+    )
 
 
 def test_a_json_upload_without_a_name_has_no_label(client):
@@ -309,8 +333,11 @@ def _curve_and_surface(client):
 def test_geometry_round_trips_through_every_format(client, fmt):
     for rec in _curve_and_surface(client):
         if fmt == "ply" and rec["kind"] == "curve":
-            assert_problem(client.get(f"/shapes/{rec['id']}/geometry", params={"format": fmt}), 422,
-                           "PLY output holds surfaces: ask for format=json or vtk for a curve")
+            assert_problem(
+                client.get(f"/shapes/{rec['id']}/geometry", params={"format": fmt}),
+                422,
+                "PLY output holds surfaces: ask for format=json or vtk for a curve",
+            )
             continue
         stored = client.app.state.ctx.shapes.get(rec["id"])
         r = client.get(f"/shapes/{rec['id']}/geometry", params={"format": fmt})
@@ -382,6 +409,7 @@ def test_jobs_are_listed_newest_first_paginated_and_filtered(client):
     assert first["n_rows"] == first["n_columns"] == 2 and first["eta_s"] is None
 
 
+@pytest.mark.slow  # polls a running job for seconds
 def test_eta_and_partial_results_of_a_cancelled_job(tmp_path):
     with TestClient(create_app(Settings(data_dir=tmp_path, tile_evaluations=1000))) as c:  # a pair a tile
         x, f = icosphere(2)
@@ -426,6 +454,7 @@ def run(*args, **kw):
     return subprocess.run([sys.executable, "-m", "service.cli", *map(str, args)], capture_output=True, text=True, **kw)
 
 
+@pytest.mark.slow
 def test_cli_matrix_labels_repeats_and_plain_progress_lines(tmp_path, device):
     x, e = ellipse(30)
     paths = [write_vtk(tmp_path / f"c{k}.vtk", deform(x, 0.2, seed=k), e.tolist()) for k in range(3)]
@@ -448,14 +477,30 @@ def test_cli_matrix_labels_repeats_and_plain_progress_lines(tmp_path, device):
     assert np.array_equal(np.array(body["squared_distances"]), d2)
 
 
+@pytest.mark.slow
 def test_cli_matrix_ctrl_c_exits_130_with_one_line(tmp_path):
     x, f = icosphere(5)  # 20,480 faces: about a second a pair in double
     paths = [tmp_path / f"s{k}.ply" for k in range(6)]
     for k, p in enumerate(paths):
         p.write_bytes(trimesh.Trimesh(deform(x, 0.1, seed=k), f, process=False).export(file_type="ply"))
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "matrix", *map(str, paths), "--lengthscale", "0.05",
-                             "--precision", "double", "-o", str(tmp_path / "m.npy")],
-                            stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "matrix",
+            *map(str, paths),
+            "--lengthscale",
+            "0.05",
+            "--precision",
+            "double",
+            "-o",
+            str(tmp_path / "m.npy"),
+        ],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     first = proc.stderr.readline()  # the progress bar's first line: the work has started
     assert "0/15" in first, first
     proc.send_signal(signal.SIGINT)
@@ -465,6 +510,7 @@ def test_cli_matrix_ctrl_c_exits_130_with_one_line(tmp_path):
     assert "Traceback" not in err and not (tmp_path / "m.npy").exists()
 
 
+@pytest.mark.slow
 def test_cli_distance_planar_against_3d_and_an_obj_with_uv(tmp_path):
     x, e = ellipse(30)
     hx, he = helix(30)

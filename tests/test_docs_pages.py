@@ -1,5 +1,6 @@
 """/docs and /redoc render offline in headless Chromium, and Swagger's "Try it out" sends a
 request that passes validation as it stands."""
+
 import json
 from pathlib import Path
 
@@ -58,7 +59,9 @@ def test_try_it_out_sends_a_valid_distance_request(server, browser):
     sent = json.loads(body.get_attribute("value"))
     assert sent["metric"]["lengthscale"] == 1.0 and sent["metric"]["metric"] == "currents"
     browser.find_element(By.CSS_SELECTOR, "#operations-distances-compute_distance .execute").click()
-    status = wait_for(browser, "#operations-distances-compute_distance .live-responses-table tbody .response-col_status")[0]
+    status = wait_for(
+        browser, "#operations-distances-compute_distance .live-responses-table tbody .response-col_status"
+    )[0]
     # the example's ids are placeholders: the body passed validation, the shape is unknown
     assert status.text.strip().startswith("404"), status.text
 

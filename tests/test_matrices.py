@@ -1,15 +1,20 @@
 """Distance-matrix jobs: results, progress, cancel, restart-resume, bad requests."""
+
 import io
 import time
 
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.compute import engine
+from service.compute import matrix as jobs
+from service.domain.metrics import MetricSpec
+from service.settings import Settings
 
 import reference as ref
 from factories import deform, disk2d, ellipse, helix, icosphere, shape
-from service import engine, jobs
-from service.app import create_app
-from service.settings import Settings
 from helpers import assert_problem, assert_progress_then_cancel, upload_arrays, wait
 
 
@@ -32,7 +37,11 @@ def test_matrix_equals_pairwise_distances_and_the_reference(tmp_path):
         assert body["status"] == "queued" and r.headers["location"] == f"/jobs/{body['job_id']}"
         assert body["links"] == {"self": f"/jobs/{body['job_id']}", "result": f"/jobs/{body['job_id']}/result"}
         job = wait(c, body["job_id"])
-        assert job["status"] == "succeeded" and job["progress"] == {"done_pairs": 15, "total_pairs": 15, "fraction": 1.0}
+        assert job["status"] == "succeeded" and job["progress"] == {
+            "done_pairs": 15,
+            "total_pairs": 15,
+            "fraction": 1.0,
+        }
         res = c.get(f"/jobs/{body['job_id']}/result").json()
         assert res["rows"] == ids and res["columns"] == ids and res["metric"]["metric"] == "varifold"
         d2 = np.array(res["squared_distances"])
@@ -46,8 +55,9 @@ def test_matrix_equals_pairwise_distances_and_the_reference(tmp_path):
             for j in range(6):
                 if i == j:
                     continue
-                pair = c.post("/distances", json={"source": ids[i], "target": ids[j], "metric": spec,
-                                                  "gradient": "none"}).json()
+                pair = c.post(
+                    "/distances", json={"source": ids[i], "target": ids[j], "metric": spec, "gradient": "none"}
+                ).json()
                 want, scale = ref.squared_distance(dict(spec, precision="double"), shapes_[i], shapes_[j])
                 assert abs(d2[i, j] - want) <= 1e-5 * scale
                 assert abs(d2[i, j] - pair["squared_distance"]) <= 1e-5 * scale
@@ -67,8 +77,9 @@ def test_rectangular_matrix(tmp_path, device):
     assert d2[1, 0] == 0  # the same shape on both sides
     for i in range(2):
         for j in range(4):
-            want = engine.squared_distance(shape(*cs[i]), shape(*cs[j + 1]), {"lengthscale": 0.3},
-                                           gradient="none", device=device)
+            want = engine.squared_distance(
+                shape(*cs[i]), shape(*cs[j + 1]), {"lengthscale": 0.3}, gradient="none", device=device
+            )
             assert abs(d2[i, j] - want.squared_distance) <= 1e-5 * sum(want.self_energies)
 
 
@@ -79,8 +90,11 @@ def test_default_is_every_stored_shape_of_the_one_kind(tmp_path):
         wait(c, job["job_id"])
         assert c.get(f"/jobs/{job['job_id']}/result").json()["rows"] == ids
         upload_arrays(c, *icosphere(1))
-        assert_problem(c.post("/matrices", json={"metric": {"lengthscale": 0.3}}), 422,
-                       "the store holds both surfaces and curves: list the shapes of the matrix")
+        assert_problem(
+            c.post("/matrices", json={"metric": {"lengthscale": 0.3}}),
+            422,
+            "the store holds both surfaces and curves: list the shapes of the matrix",
+        )
 
 
 def many_surfaces(c, n):
@@ -88,13 +102,18 @@ def many_surfaces(c, n):
     return [upload_arrays(c, deform(x, 0.2, seed=60 + k), f)["id"] for k in range(n)]
 
 
+@pytest.mark.slow  # polls a running job for seconds
 def test_progress_moves_and_cancel_stops_the_job(tmp_path):
     with make_client(tmp_path, tile_evaluations=1000) as c:  # one pair per tile
         ids = many_surfaces(c, 40)
         job_id = c.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()["job_id"]
         assert assert_progress_then_cancel(c, job_id, 780) < 3
-        assert_problem(c.get(f"/jobs/{job_id}/result"), 409, f"job {job_id} is cancelled: the result exists once it has succeeded (or ask for what it finished "
-                       "with partial=true)")
+        assert_problem(
+            c.get(f"/jobs/{job_id}/result"),
+            409,
+            f"job {job_id} is cancelled: the result exists once it has succeeded (or ask for what it finished "
+            "with partial=true)",
+        )
         assert_problem(c.delete(f"/jobs/{job_id}"), 409, f"job {job_id} has already ended (cancelled)")
 
 
@@ -128,21 +147,38 @@ def test_bad_matrix_requests(tmp_path):
         hid = upload_arrays(c, *helix(10))["id"]
         sid = upload_arrays(c, *icosphere(1))["id"]
         m = {"lengthscale": 1}
-        assert_problem(c.post("/matrices", json={"shapes": [], "metric": m}), 422,
-                       "shapes is empty: a matrix needs at least one shape")
+        assert_problem(
+            c.post("/matrices", json={"shapes": [], "metric": m}),
+            422,
+            "shapes is empty: a matrix needs at least one shape",
+        )
         assert_problem(c.post("/matrices", json={"shapes": [cid, "nope"], "metric": m}), 404, "no shape with id 'nope'")
-        assert_problem(c.post("/matrices", json={"shapes": [cid, hid], "metric": dict(
-            m, metric="normal_cycles", normalization="exact")}), 422,
+        assert_problem(
+            c.post(
+                "/matrices",
+                json={"shapes": [cid, hid], "metric": dict(m, metric="normal_cycles", normalization="exact")},
+            ),
+            422,
             "this matrix mixes planar and 3D curves, and the exact normalisation of normal cycles is 4 in 2D and "
             "pi^2 in 3D: a pair of planar shapes would not be compared as in /distances; compute the planar shapes "
-            "in a matrix of their own")
-        assert_problem(c.post("/matrices", json={"shapes": [cid], "columns": [sid], "metric": m}), 422,
-                       "cannot compare a curve with a surface: a matrix compares shapes of one kind")
-        assert_problem(c.post("/matrices", json={"shapes": [cid], "metric": {"lengthscale": -1}}), 422,
-                       "lengthscale must be a positive number; got -1")
+            "in a matrix of their own",
+        )
+        assert_problem(
+            c.post("/matrices", json={"shapes": [cid], "columns": [sid], "metric": m}),
+            422,
+            "cannot compare a curve with a surface: a matrix compares shapes of one kind",
+        )
+        assert_problem(
+            c.post("/matrices", json={"shapes": [cid], "metric": {"lengthscale": -1}}),
+            422,
+            "lengthscale must be a positive number; got -1",
+        )
         pid = upload_arrays(c, *disk2d(8))["id"]
-        assert_problem(c.post("/matrices", json={"shapes": [pid], "metric": {"lengthscale": 1, "metric": "normal_cycles"}}), 422,
-                       "normal cycles of planar (2D) surfaces are not defined: use their boundary curve, or currents/varifold")
+        assert_problem(
+            c.post("/matrices", json={"shapes": [pid], "metric": {"lengthscale": 1, "metric": "normal_cycles"}}),
+            422,
+            "normal cycles of planar (2D) surfaces are not defined: use their boundary curve, or currents/varifold",
+        )
         assert_problem(c.post("/matrices", json={"shapes": [cid]}), 422)
         assert_problem(c.get("/jobs/nope"), 404, "no job with id 'nope'")
         assert_problem(c.delete("/jobs/nope"), 404)
@@ -156,7 +192,7 @@ def test_bad_matrix_requests(tmp_path):
 
 
 def test_plan_tiles_is_deterministic_and_covers_every_pair():
-    layout, _ = jobs.MatrixLayout.build([str(k) for k in range(30)], None)
+    layout = jobs.MatrixLayout.build([str(k) for k in range(30)], None)
     sizes = np.random.default_rng(0).integers(10, 2000, 30)
     a = jobs.plan_tiles(layout.pairs(), sizes, 5_000_000)
     b = jobs.plan_tiles(layout.pairs(), sizes, 5_000_000)
@@ -168,7 +204,7 @@ def test_a_job_whose_shape_disappeared_fails_with_a_reason(tmp_path):
     with make_client(tmp_path) as c:
         ids = [upload_arrays(c, x, e)["id"] for x, e in curves(3)]
         runner = c.app.state.ctx.jobs
-        job_id = runner.submit(ids + ["0" * 32], None, jobs.MetricSpec.parse({"lengthscale": 0.3}))
+        job_id = runner.submit(ids + ["0" * 32], None, MetricSpec.parse({"lengthscale": 0.3}))
         job = wait(c, job_id)
         assert job["status"] == "failed"
         assert job["error"] == f"shape {'0' * 32} is no longer stored (deleted after the job was submitted)"

@@ -1,60 +1,105 @@
 """Metric specifications, incompatible shapes, and the OpenCL device the engine runs on."""
+
 import os
 import subprocess
 import sys
 
 import pytest
 
+from service.compute import engine
+from service.domain.metrics import IncompatibleShapes, MetricError, MetricSpec
+
 from factories import disk2d, ellipse, helix, icosphere, shape
-from service import engine
-from service.metrics import IncompatibleShapes, MetricError, MetricSpec
 
 
 def test_defaults_are_filled_in_and_options_kept_to_their_metric():
     assert MetricSpec.parse({"lengthscale": 5}).to_dict() == {
-        "metric": "currents", "kernel": "gaussian", "lengthscale": 5.0, "precision": "single"}
+        "metric": "currents",
+        "kernel": "gaussian",
+        "lengthscale": 5.0,
+        "precision": "single",
+    }
     assert MetricSpec.parse({"metric": "varifold", "lengthscale": [1, 4]}).to_dict() == {
-        "metric": "varifold", "kernel": "gaussian", "lengthscale": [4.0, 1.0], "orientation": "oriented",
-        "normal_lengthscale": 0.5, "precision": "single"}
+        "metric": "varifold",
+        "kernel": "gaussian",
+        "lengthscale": [4.0, 1.0],
+        "orientation": "oriented",
+        "normal_lengthscale": 0.5,
+        "precision": "single",
+    }
     nc = MetricSpec.parse({"metric": "normal_cycles", "lengthscale": 2})
     assert nc.for_kind("curve").to_dict() == {
-        "metric": "normal_cycles", "kernel": "gaussian", "lengthscale": 2.0, "normalization": "seed",
-        "precision": "single"}
+        "metric": "normal_cycles",
+        "kernel": "gaussian",
+        "lengthscale": 2.0,
+        "normalization": "seed",
+        "precision": "single",
+    }
     assert nc.for_kind("surface").to_dict() == {
-        "metric": "normal_cycles", "kernel": "gaussian", "lengthscale": 2.0, "quadrature": "midpoint",
-        "precision": "single"}
+        "metric": "normal_cycles",
+        "kernel": "gaussian",
+        "lengthscale": 2.0,
+        "quadrature": "midpoint",
+        "precision": "single",
+    }
     # the same metric written two ways has one key
     assert MetricSpec.parse({"lengthscale": [2, 1]}).key() == MetricSpec.parse({"lengthscale": [1.0, 2.0]}).key()
 
 
-@pytest.mark.parametrize("obj,field,message", [
-    ({}, "lengthscale", "lengthscale is required (a number or a list of numbers, > 0)"),
-    ({"lengthscale": 0}, "lengthscale", "lengthscale must be a positive number; got 0"),
-    ({"lengthscale": -1.5}, "lengthscale", "lengthscale must be a positive number; got -1.5"),
-    ({"lengthscale": "5"}, "lengthscale", "lengthscale must be a positive number; got '5'"),
-    ({"lengthscale": []}, "lengthscale", "lengthscale list is empty"),
-    ({"lengthscale": [1, float("nan")]}, "lengthscale", "lengthscale must be a positive number; got nan"),
-    ({"lengthscale": 1, "metric": "foo"}, "metric",
-     "metric must be one of currents, normal_cycles, varifold; got 'foo'"),
-    ({"lengthscale": 1, "kernel": "laplace"}, "kernel", "kernel must be one of gaussian, cauchy; got 'laplace'"),
-    ({"lengthscale": 1, "precision": "half"}, "precision", "precision must be one of single, double; got 'half'"),
-    ({"lengthscale": 1, "orientation": "unoriented"}, "orientation", "orientation applies to metric 'varifold' only"),
-    ({"lengthscale": 1, "metric": "varifold", "orientation": "unoriented", "normal_lengthscale": 1},
-     "normal_lengthscale", "normal_lengthscale applies to the oriented varifold only"),
-    ({"lengthscale": 1, "metric": "varifold", "normal_lengthscale": 0}, "normal_lengthscale",
-     "normal_lengthscale must be a positive number; got 0"),
-    ({"lengthscale": 1, "normalization": "exact"}, "normalization",
-     "normalization applies to metric 'normal_cycles' only"),
-    ({"lengthscale": 1, "metric": "normal_cycles", "quadrature": "simpson"}, "quadrature",
-     "quadrature must be one of midpoint, gauss2; got 'simpson'"),
-    ({"lengthscale": 1, "sigma": 2}, "sigma", "unknown metric field(s): sigma; kernels here take a lengthscale l "
-     "in exp(-r^2 / (2 l^2)): for exp(-r^2 / sigma^2) (Deformetrica, KeOps) use lengthscale = sigma / sqrt(2)"),
-    ({"lengthscale": 1, "foo": 2, "bar": 1}, "bar", "unknown metric field(s): bar, foo"),
-    ({"lengthscale": True}, "lengthscale", "lengthscale must be a positive number; got True"),
-    ({"lengthscale": [1] * 17}, "lengthscale", "lengthscale lists hold at most 16 scales; got 17"),
-    ({"lengthscale": 1, "metric": 3}, "metric", "metric must be one of currents, normal_cycles, varifold; got 3"),
-    ({"lengthscale": 1, "quadrature": "gauss2"}, "quadrature", "quadrature applies to metric 'normal_cycles' only"),
-])
+@pytest.mark.parametrize(
+    "obj,field,message",
+    [
+        ({}, "lengthscale", "lengthscale is required (a number or a list of numbers, > 0)"),
+        ({"lengthscale": 0}, "lengthscale", "lengthscale must be a positive number; got 0"),
+        ({"lengthscale": -1.5}, "lengthscale", "lengthscale must be a positive number; got -1.5"),
+        ({"lengthscale": "5"}, "lengthscale", "lengthscale must be a positive number; got '5'"),
+        ({"lengthscale": []}, "lengthscale", "lengthscale list is empty"),
+        ({"lengthscale": [1, float("nan")]}, "lengthscale", "lengthscale must be a positive number; got nan"),
+        (
+            {"lengthscale": 1, "metric": "foo"},
+            "metric",
+            "metric must be one of currents, normal_cycles, varifold; got 'foo'",
+        ),
+        ({"lengthscale": 1, "kernel": "laplace"}, "kernel", "kernel must be one of gaussian, cauchy; got 'laplace'"),
+        ({"lengthscale": 1, "precision": "half"}, "precision", "precision must be one of single, double; got 'half'"),
+        (
+            {"lengthscale": 1, "orientation": "unoriented"},
+            "orientation",
+            "orientation applies to metric 'varifold' only",
+        ),
+        (
+            {"lengthscale": 1, "metric": "varifold", "orientation": "unoriented", "normal_lengthscale": 1},
+            "normal_lengthscale",
+            "normal_lengthscale applies to the oriented varifold only",
+        ),
+        (
+            {"lengthscale": 1, "metric": "varifold", "normal_lengthscale": 0},
+            "normal_lengthscale",
+            "normal_lengthscale must be a positive number; got 0",
+        ),
+        (
+            {"lengthscale": 1, "normalization": "exact"},
+            "normalization",
+            "normalization applies to metric 'normal_cycles' only",
+        ),
+        (
+            {"lengthscale": 1, "metric": "normal_cycles", "quadrature": "simpson"},
+            "quadrature",
+            "quadrature must be one of midpoint, gauss2; got 'simpson'",
+        ),
+        (
+            {"lengthscale": 1, "sigma": 2},
+            "sigma",
+            "unknown metric field(s): sigma; kernels here take a lengthscale l "
+            "in exp(-r^2 / (2 l^2)): for exp(-r^2 / sigma^2) (Deformetrica, KeOps) use lengthscale = sigma / sqrt(2)",
+        ),
+        ({"lengthscale": 1, "foo": 2, "bar": 1}, "bar", "unknown metric field(s): bar, foo"),
+        ({"lengthscale": True}, "lengthscale", "lengthscale must be a positive number; got True"),
+        ({"lengthscale": [1] * 17}, "lengthscale", "lengthscale lists hold at most 16 scales; got 17"),
+        ({"lengthscale": 1, "metric": 3}, "metric", "metric must be one of currents, normal_cycles, varifold; got 3"),
+        ({"lengthscale": 1, "quadrature": "gauss2"}, "quadrature", "quadrature applies to metric 'normal_cycles' only"),
+    ],
+)
 def test_bad_specs(obj, field, message):
     with pytest.raises(MetricError) as err:
         MetricSpec.parse(obj)
@@ -85,14 +130,17 @@ def test_runs_on_pocl_cpu_and_builds_each_program_once(device):
     assert len(device._kernels) == built
 
 
+@pytest.mark.slow
 def test_missing_device_is_one_clear_sentence():
     env = dict(os.environ, CURRENTS_OPENCL_PLATFORM="no-such-platform")
-    code = "from service.opencl import default_device; default_device()"
+    code = "from service.compute.opencl import default_device; default_device()"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode != 0
     last = out.stderr.strip().splitlines()[-1]
-    assert last.startswith("service.opencl.NoDeviceError: No OpenCL device with float64 support matching "
-                           "platform='no-such-platform'")
+    assert last.startswith(
+        "service.domain.errors.NoDeviceError: No OpenCL device with float64 support matching "
+        "platform='no-such-platform'"
+    )
     assert "looked for the PoCL CPU device from the 'pocl-binary-distribution' package" in last
 
 
@@ -122,11 +170,13 @@ def test_pocl_threads_setting_is_passed_on(monkeypatch):
 def test_options_of_the_other_kind_of_shape_are_refused(device):
     curve, surf = shape(*ellipse(10)), shape(*icosphere(1))
     with pytest.raises(MetricError, match="quadrature applies to normal cycles of surfaces; these shapes are curves"):
-        engine.squared_distance(curve, curve, {"metric": "normal_cycles", "lengthscale": 1, "quadrature": "midpoint"},
-                                device=device)
+        engine.squared_distance(
+            curve, curve, {"metric": "normal_cycles", "lengthscale": 1, "quadrature": "midpoint"}, device=device
+        )
     with pytest.raises(MetricError, match="normalization applies to normal cycles of curves"):
-        engine.squared_distance(surf, surf, {"metric": "normal_cycles", "lengthscale": 1, "normalization": "exact"},
-                                device=device)
+        engine.squared_distance(
+            surf, surf, {"metric": "normal_cycles", "lengthscale": 1, "normalization": "exact"}, device=device
+        )
     r = engine.squared_distance(curve, curve, {"metric": "normal_cycles", "lengthscale": 1}, device=device)
     assert r.metric.to_dict()["normalization"] == "seed" and "quadrature" not in r.metric.to_dict()
 
@@ -135,4 +185,7 @@ def test_the_metric_is_not_an_object():
     for bad in (5, "currents", [1.0]):
         with pytest.raises(MetricError) as err:
             MetricSpec.parse(bad)
-        assert err.value.field == "metric" and str(err.value) == f"the metric must be an object with a lengthscale; got {bad!r}"
+        assert (
+            err.value.field == "metric"
+            and str(err.value) == f"the metric must be an object with a lengthscale; got {bad!r}"
+        )

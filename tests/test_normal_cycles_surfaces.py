@@ -1,11 +1,14 @@
 """Normal cycles of triangle meshes (metrics.md, "Normal cycles of surfaces"): the closed form
 against a float64 loop implementation, gradients against finite differences, properties."""
+
 import numpy as np
 import pytest
 
+from service.compute import engine
+from service.domain import geometry
+
 import reference as ref
 from factories import book, cylinder_piece, deform, icosphere, open_square, random_rotation, shape
-from service import engine, geometry
 
 MESHES = {
     "icosphere": (lambda: icosphere(1), 0.6),
@@ -17,8 +20,13 @@ BOUND = {"single": 1e-5, "double": 1e-11}
 
 
 def spec(ls, quadrature, precision="double", kernel="gaussian"):
-    return {"metric": "normal_cycles", "lengthscale": ls, "quadrature": quadrature, "precision": precision,
-            "kernel": kernel}
+    return {
+        "metric": "normal_cycles",
+        "lengthscale": ls,
+        "quadrature": quadrature,
+        "precision": precision,
+        "kernel": kernel,
+    }
 
 
 @pytest.mark.parametrize("precision", ["single", "double"])
@@ -36,6 +44,7 @@ def test_matches_the_closed_form(mesh, kernel, quadrature, precision, device):
     assert abs(got.squared_distance - want) <= BOUND[precision] * scale
 
 
+@pytest.mark.slow  # finite differences of a python reference: seconds each
 @pytest.mark.parametrize("quadrature", ["midpoint", "gauss2"])
 @pytest.mark.parametrize("mesh", list(MESHES))
 def test_gradients_match_finite_differences(mesh, quadrature, device):
@@ -99,8 +108,9 @@ def test_separates_meshes_that_currents_cannot(device):
     flat = shape(*open_square(17))
     ridges = shape(*open_square(17, bump=lambda X, Y: 0.03 * np.where(np.round(X * 16) % 2 == 0, 0.0, 1.0)))
     l = 0.5
-    cur = engine.squared_distance(flat, ridges, {"metric": "currents", "lengthscale": l, "precision": "double"},
-                                  device=device)
+    cur = engine.squared_distance(
+        flat, ridges, {"metric": "currents", "lengthscale": l, "precision": "double"}, device=device
+    )
     nc = engine.squared_distance(flat, ridges, spec(l, "midpoint"), device=device)
     rel = lambda r: r.squared_distance / sum(r.self_energies)  # noqa: E731
     assert rel(cur) < 1e-3 and rel(nc) > 20 * rel(cur), (rel(cur), rel(nc))
@@ -162,6 +172,7 @@ def tetrahedron():
 TINY = {"tetrahedron": tetrahedron, "square": lambda: open_square(3), "cylinder": lambda: cylinder_piece(4, 3)}
 
 
+@pytest.mark.slow  # a brute-force quadrature in python
 @pytest.mark.parametrize("mesh", list(TINY))
 def test_closed_form_equals_a_brute_force_quadrature_of_the_normal_bundle(mesh):
     """With exact edge integrals, the closed form (edge + boundary terms) is the whole normal
@@ -178,6 +189,7 @@ def test_closed_form_equals_a_brute_force_quadrature_of_the_normal_bundle(mesh):
             assert abs(brute - closed) <= 1e-11 * abs(closed), (mesh, ls, brute, closed)
 
 
+@pytest.mark.slow  # a brute-force quadrature in python
 @pytest.mark.parametrize("mesh", list(TINY))
 def test_gauss2_converges_to_the_brute_force_at_fourth_order(mesh, device):
     """metrics.md: the 2 x 2 Gauss rule errs by O((h/l)^4): doubling the lengthscale divides

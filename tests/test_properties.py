@@ -1,9 +1,12 @@
 """Properties every metric must have, whatever the discretisation."""
+
 import numpy as np
 import pytest
 
+from service.compute import engine
+from service.domain import geometry
+
 from factories import deform, ellipse, helix, icosphere, random_rotation, shape
-from service import engine, geometry
 
 SPECS = [
     {"metric": "currents", "lengthscale": 0.4},
@@ -51,12 +54,14 @@ def test_invariant_under_rigid_motions(spec, kind, device):
     R, t = random_rotation(d, seed=5), np.arange(1, d + 1) * 3.7
     spec = dict(spec, precision="double")
     base = engine.squared_distance(shape(x, el), shape(y, el), spec, gradient="source", device=device)
-    moved = engine.squared_distance(shape(x @ R.T + t, el), shape(y @ R.T + t, el), spec,
-                                    gradient="source", device=device)
+    moved = engine.squared_distance(
+        shape(x @ R.T + t, el), shape(y @ R.T + t, el), spec, gradient="source", device=device
+    )
     assert abs(moved.squared_distance - base.squared_distance) <= 1e-11 * sum(base.self_energies)
     # gradients rotate with the shape
-    np.testing.assert_allclose(moved.source_gradient, base.source_gradient @ R.T,
-                               atol=1e-9 * np.abs(base.source_gradient).max())
+    np.testing.assert_allclose(
+        moved.source_gradient, base.source_gradient @ R.T, atol=1e-9 * np.abs(base.source_gradient).max()
+    )
 
 
 def test_refining_a_sphere_changes_currents_self_energy_less_and_less(device):
@@ -83,8 +88,9 @@ def test_orientation_matters_for_currents_but_not_unoriented_varifolds(device):
             assert b.squared_distance > 10 * a.squared_distance
         else:
             assert abs(b.squared_distance - a.squared_distance) <= 1e-11 * sum(a.self_energies)
-            np.testing.assert_allclose(b.source_gradient, a.source_gradient, rtol=0,
-                                       atol=1e-10 * np.abs(a.source_gradient).max())
+            np.testing.assert_allclose(
+                b.source_gradient, a.source_gradient, rtol=0, atol=1e-10 * np.abs(a.source_gradient).max()
+            )
 
 
 def test_curve_orientation_is_ignored_by_normal_cycles(device):
@@ -111,12 +117,10 @@ def test_unreferenced_vertices_get_zero_gradient_and_rows_follow_input(device):
     xs = np.concatenate([extra, x])  # the unused vertex comes first
     S = shape(xs, f + 1)
     T = shape(deform(x, 0.1, seed=8), f)
-    r = engine.squared_distance(S, T, {"lengthscale": 0.5, "precision": "double"}, gradient="both",
-                                device=device)
+    r = engine.squared_distance(S, T, {"lengthscale": 0.5, "precision": "double"}, gradient="both", device=device)
     assert r.source_gradient.shape == (len(xs), 3) and r.target_gradient.shape == (len(x), 3)
     assert np.all(r.source_gradient[0] == 0)
-    plain = engine.squared_distance(shape(x, f), T, {"lengthscale": 0.5, "precision": "double"},
-                                    device=device)
+    plain = engine.squared_distance(shape(x, f), T, {"lengthscale": 0.5, "precision": "double"}, device=device)
     np.testing.assert_allclose(r.source_gradient[1:], plain.source_gradient, rtol=1e-12, atol=1e-15)
 
 
@@ -129,8 +133,12 @@ def test_planar_input_with_z_column_gets_a_zero_z_gradient(device):
     r = engine.squared_distance(S, T, {"lengthscale": 0.3, "precision": "double"}, device=device)
     assert r.source_gradient.shape == (30, 3) and np.all(r.source_gradient[:, 2] == 0)
     # the 3D computation of the same curves agrees: z is not special
-    lifted = engine.squared_distance(shape(x3 + [0, 0, 1e-30], e), shape(y3 + [0, 0, 1e-30], e),
-                                     {"lengthscale": 0.3, "precision": "double"}, device=device)
+    lifted = engine.squared_distance(
+        shape(x3 + [0, 0, 1e-30], e),
+        shape(y3 + [0, 0, 1e-30], e),
+        {"lengthscale": 0.3, "precision": "double"},
+        device=device,
+    )
     assert abs(lifted.squared_distance - r.squared_distance) <= 1e-11 * sum(r.self_energies)
 
 
@@ -147,7 +155,10 @@ def test_value_does_not_depend_on_the_gradient_request(device):
 def test_cached_self_terms_are_used(device):
     x, f = icosphere(2)
     S, T = shape(x, f), shape(deform(x, 0.2, seed=11), f)
-    for gradient, launches in (("none", 1), ("source", 1), ("both", 2)):
+    # the cross term is summed with the shape of the smaller id as the source (as in
+    # matrices); a source gradient for the other one costs one more, value-only, launch
+    reversed_ = S.content_hash() > T.content_hash()
+    for gradient, launches in (("none", 1), ("source", 2 if reversed_ else 1), ("both", 1)):
         spec = {"lengthscale": 0.3, "precision": "double"}
         full = engine.squared_distance(S, T, spec, gradient=gradient, device=device)
         assert full.computed_self_terms == 2
@@ -171,8 +182,11 @@ def test_a_cached_energy_without_gradient_is_completed(device):
 def test_value_and_gradient_kernels_give_the_same_bits(device):
     """The value comes out of the gradient kernel unchanged, so cached energies do not
     depend on which request computed them."""
-    for spec in ({"lengthscale": 0.3}, {"lengthscale": [0.5, 0.2], "kernel": "cauchy", "precision": "double"},
-                 {"lengthscale": 0.3, "metric": "varifold"}):
+    for spec in (
+        {"lengthscale": 0.3},
+        {"lengthscale": [0.5, 0.2], "kernel": "cauchy", "precision": "double"},
+        {"lengthscale": 0.3, "metric": "varifold"},
+    ):
         x, f = icosphere(3)
         S = shape(x, f)
         assert engine.self_term(S, spec, device).energy == engine.self_term(S, spec, device, gradient=True).energy

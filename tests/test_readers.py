@@ -1,13 +1,15 @@
 """Reading shapes: every format, real files, and every rejection with its exact message."""
+
 import json
 
 import numpy as np
 import pytest
 import trimesh
 
+from service.domain.readers import format_from_name, read_shape
+from service.domain.shapes import ShapeError, from_arrays
+
 from factories import ellipse, icosphere, write_vtk
-from service.readers import format_from_name, read_shape
-from service.shapes import ShapeError, from_arrays
 
 
 def _trimesh_bytes(x, f, fmt):
@@ -29,8 +31,9 @@ def test_trimesh_formats_round_trip(fmt, tmp_path):
         np.testing.assert_allclose(s.vertices, x, rtol=1e-6)
         np.testing.assert_array_equal(s.faces, f)
     # the geometry is the same either way: the same triangles in space
-    np.testing.assert_allclose(np.sort(s.vertices[s.faces].reshape(-1, 9), axis=0),
-                               np.sort(x[f].reshape(-1, 9), axis=0), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(
+        np.sort(s.vertices[s.faces].reshape(-1, 9), axis=0), np.sort(x[f].reshape(-1, 9), axis=0), rtol=1e-6, atol=1e-7
+    )
 
 
 def test_obj_polygons_are_fan_triangulated_and_order_kept():
@@ -49,7 +52,7 @@ def test_vtk_polygons(binary, layout, tmp_path):
     s = read_shape(path)
     assert s.kind == "surface" and s.dim == 3
     np.testing.assert_array_equal(s.faces[: len(f)], f)
-    np.testing.assert_array_equal(s.faces[len(f):], [[0, 1, 2], [0, 2, 3]])
+    np.testing.assert_array_equal(s.faces[len(f) :], [[0, 1, 2], [0, 2, 3]])
     np.testing.assert_array_equal(s.vertices, x)
 
 
@@ -131,46 +134,100 @@ TRI = [[0, 1, 2]]
 V3 = [[0, 0, 1], [1, 0, 1], [0, 1, 1]]
 
 
-@pytest.mark.parametrize("call,code,message", [
-    (lambda: from_arrays([], faces=TRI), "wrong_dimension", "vertices must be an (n, 2) or (n, 3) array, got shape (0,)"),
-    (lambda: from_arrays(np.zeros((0, 3)), faces=TRI), "empty", "the shape has no vertices"),
-    (lambda: from_arrays(V3, faces=[]), "no_elements", "the shape has no faces and no edges"),
-    (lambda: from_arrays(V3), "no_elements", "the shape has no faces and no edges"),
-    (lambda: from_arrays([[0, 0, 0], [np.nan, 0, 0], [0, 1, 0]], faces=TRI), "non_finite",
-     "vertex 1 has a non-finite coordinate (NaN or infinity)"),
-    (lambda: from_arrays([[0, 0, np.inf], [np.nan, 0, 0], [0, 1, 0]], faces=TRI), "non_finite",
-     "vertex 0 has a non-finite coordinate (NaN or infinity) (and 1 more)"),
-    (lambda: from_arrays(V3, faces=[[0, 1, 3]]), "index_out_of_range",
-     "face 0 refers to vertex 3, but there are only 3 vertices (indices start at 0)"),
-    (lambda: from_arrays(V3, edges=[[0, 1], [1, -1]]), "negative_index", "edge 1 has a negative vertex index -1"),
-    (lambda: from_arrays(V3, faces=TRI, edges=[[0, 1]]), "mixed_elements",
-     "the shape has both faces and edges: give a surface (faces) or a curve (edges), not both"),
-    (lambda: from_arrays([[0, 0, 0, 0]] * 3, faces=TRI), "wrong_dimension",
-     "vertices must be an (n, 2) or (n, 3) array, got shape (3, 4)"),
-    (lambda: from_arrays(V3, faces=[[0, 1]]), "wrong_dimension", "faces must be an (m, 3) array, got shape (1, 2)"),
-    (lambda: from_arrays(V3, faces=[[0, 1, 1.5]]), "bad_array", "faces must hold integer vertex indices"),
-    (lambda: from_arrays([["a", 0, 0]] * 3, faces=TRI), "bad_array",
-     "vertices must be an array of numbers: could not convert string to float: 'a'"),
-    (lambda: from_arrays([[0, 0, 0], [1, 0, 0], [2, 0, 0]], faces=TRI), "no_elements",
-     "all 1 faces have zero area: nothing is left to compare"),
-    (lambda: read_shape(b"solid x", "xyz"), "unknown_format",
-     "unknown format 'xyz': expected one of ply, obj, stl, off, glb, vtk, json"),
-    (lambda: read_shape(b"   ", "ply"), "empty", "the file is empty"),
-    (lambda: read_shape(b"# vtk DataFile Version 3.0\nx\nASCII\nDATASET UNSTRUCTURED_GRID\n", "vtk"),
-     "unreadable", "VTK: only 'DATASET POLYDATA' is supported"),
-    (lambda: read_shape(b"hello\nworld\nASCII\nDATASET POLYDATA\n", "vtk"), "unreadable",
-     "not a legacy VTK file: the first line must be '# vtk DataFile Version ...'"),
-    (lambda: read_shape(b"# vtk DataFile Version 3.0\nx\nASCII\nDATASET POLYDATA\nPOINTS 3 float\n0 0 0 1 0 0\n",
-                        "vtk"), "unreadable", "VTK file ends inside POINTS: expected 9 numbers, found 6"),
-    (lambda: read_shape(b"# vtk DataFile Version 3.0\nx\nASCII\nDATASET POLYDATA\nPOINTS 3 float\n"
-                        b"0 0 0 1 0 0 0 1 0\nPOLYGONS 1 4\n3 0 1 2\nLINES 1 3\n2 0 1\n", "vtk"),
-     "mixed_elements", "the shape has both faces and edges: give a surface (faces) or a curve (edges), not both"),
-    (lambda: read_shape(b"{not json", "json"), "unreadable",
-     "not valid JSON: Expecting property name enclosed in double quotes: line 1 column 2 (char 1)"),
-    (lambda: read_shape(b'{"vertices": [[0, 0]], "triangles": []}', "json"), "bad_array",
-     "unknown JSON fields: triangles"),
-    (lambda: read_shape(b"ply\nformat ascii 1.0\nelement vertex 2\nend_header\n", "ply"), "unreadable", None),
-])
+@pytest.mark.parametrize(
+    "call,code,message",
+    [
+        (
+            lambda: from_arrays([], faces=TRI),
+            "wrong-dimension",
+            "vertices must be an (n, 2) or (n, 3) array, got shape (0,)",
+        ),
+        (lambda: from_arrays(np.zeros((0, 3)), faces=TRI), "empty", "the shape has no vertices"),
+        (lambda: from_arrays(V3, faces=[]), "no-elements", "the shape has no faces and no edges"),
+        (lambda: from_arrays(V3), "no-elements", "the shape has no faces and no edges"),
+        (
+            lambda: from_arrays([[0, 0, 0], [np.nan, 0, 0], [0, 1, 0]], faces=TRI),
+            "non-finite",
+            "vertex 1 has a non-finite coordinate (NaN or infinity)",
+        ),
+        (
+            lambda: from_arrays([[0, 0, np.inf], [np.nan, 0, 0], [0, 1, 0]], faces=TRI),
+            "non-finite",
+            "vertex 0 has a non-finite coordinate (NaN or infinity) (and 1 more)",
+        ),
+        (
+            lambda: from_arrays(V3, faces=[[0, 1, 3]]),
+            "index-out-of-range",
+            "face 0 refers to vertex 3, but there are only 3 vertices (indices start at 0)",
+        ),
+        (lambda: from_arrays(V3, edges=[[0, 1], [1, -1]]), "negative-index", "edge 1 has a negative vertex index -1"),
+        (
+            lambda: from_arrays(V3, faces=TRI, edges=[[0, 1]]),
+            "mixed-elements",
+            "the shape has both faces and edges: give a surface (faces) or a curve (edges), not both",
+        ),
+        (
+            lambda: from_arrays([[0, 0, 0, 0]] * 3, faces=TRI),
+            "wrong-dimension",
+            "vertices must be an (n, 2) or (n, 3) array, got shape (3, 4)",
+        ),
+        (lambda: from_arrays(V3, faces=[[0, 1]]), "wrong-dimension", "faces must be an (m, 3) array, got shape (1, 2)"),
+        (lambda: from_arrays(V3, faces=[[0, 1, 1.5]]), "bad-array", "faces must hold integer vertex indices"),
+        (
+            lambda: from_arrays([["a", 0, 0]] * 3, faces=TRI),
+            "bad-array",
+            "vertices must be an array of numbers: could not convert string to float: 'a'",
+        ),
+        (
+            lambda: from_arrays([[0, 0, 0], [1, 0, 0], [2, 0, 0]], faces=TRI),
+            "no-elements",
+            "all 1 faces have zero area: nothing is left to compare",
+        ),
+        (
+            lambda: read_shape(b"solid x", "xyz"),
+            "unknown-format",
+            "unknown format 'xyz': expected one of ply, obj, stl, off, glb, vtk, json",
+        ),
+        (lambda: read_shape(b"   ", "ply"), "empty", "the file is empty"),
+        (
+            lambda: read_shape(b"# vtk DataFile Version 3.0\nx\nASCII\nDATASET UNSTRUCTURED_GRID\n", "vtk"),
+            "unreadable",
+            "VTK: only 'DATASET POLYDATA' is supported",
+        ),
+        (
+            lambda: read_shape(b"hello\nworld\nASCII\nDATASET POLYDATA\n", "vtk"),
+            "unreadable",
+            "not a legacy VTK file: the first line must be '# vtk DataFile Version ...'",
+        ),
+        (
+            lambda: read_shape(
+                b"# vtk DataFile Version 3.0\nx\nASCII\nDATASET POLYDATA\nPOINTS 3 float\n0 0 0 1 0 0\n", "vtk"
+            ),
+            "unreadable",
+            "VTK file ends inside POINTS: expected 9 numbers, found 6",
+        ),
+        (
+            lambda: read_shape(
+                b"# vtk DataFile Version 3.0\nx\nASCII\nDATASET POLYDATA\nPOINTS 3 float\n"
+                b"0 0 0 1 0 0 0 1 0\nPOLYGONS 1 4\n3 0 1 2\nLINES 1 3\n2 0 1\n",
+                "vtk",
+            ),
+            "mixed-elements",
+            "the shape has both faces and edges: give a surface (faces) or a curve (edges), not both",
+        ),
+        (
+            lambda: read_shape(b"{not json", "json"),
+            "unreadable",
+            "not valid JSON: Expecting property name enclosed in double quotes: line 1 column 2 (char 1)",
+        ),
+        (
+            lambda: read_shape(b'{"vertices": [[0, 0]], "triangles": []}', "json"),
+            "bad-array",
+            "unknown JSON fields: triangles",
+        ),
+        (lambda: read_shape(b"ply\nformat ascii 1.0\nelement vertex 2\nend_header\n", "ply"), "unreadable", None),
+    ],
+)
 def test_rejections(call, code, message):
     with pytest.raises(ShapeError) as err:
         call()

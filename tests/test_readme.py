@@ -1,6 +1,7 @@
 """The README and docs/api.md run as written: the quick start's `make serve` starts the live
 server, then every `sh` block runs in bash and every `python` block in the project's Python,
 from the repository's root, one block at a time."""
+
 import os
 import re
 import signal
@@ -33,8 +34,9 @@ def served(tmp_path_factory):
     assert commands == ["make serve", "make test"], quick
     port = free_port()
     env = dict(os.environ, CURRENTS_PORT=str(port), CURRENTS_DATA_DIR=str(tmp_path_factory.mktemp("store")))
-    proc = subprocess.Popen(["make", "serve"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        ["make", "serve"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
+    )
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 300  # make may install first
@@ -68,8 +70,9 @@ def test_the_docs_have_runnable_blocks():
 
 @pytest.mark.parametrize("doc,k,block", SH, ids=[f"{d}-sh{k}" for d, k, _ in SH])
 def test_shell_block(served, doc, k, block):
-    out = subprocess.run(["bash", "-euo", "pipefail", "-c", block], cwd=ROOT, env=served, capture_output=True,
-                         text=True, timeout=300)
+    out = subprocess.run(
+        ["bash", "-euo", "pipefail", "-c", block], cwd=ROOT, env=served, capture_output=True, text=True, timeout=300
+    )
     assert out.returncode == 0, f"{doc} block {k} failed:\n{block}\n--- stdout\n{out.stdout}\n--- stderr\n{out.stderr}"
     problems = PROBLEM.findall(out.stdout)
     if "sigma" in block:  # the example of an error

@@ -1,11 +1,13 @@
 """Distances between the shapes of a collection (shipped, and real ones when
 CURRENTS_TEST_DATA is set) against the float64 reference."""
+
 import numpy as np
 import pytest
 
+from service.compute import engine
+from service.domain.readers import read_shape
+
 import reference as ref
-from service import engine
-from service.readers import read_shape
 
 CURVE_SPECS = [
     {"metric": "currents", "lengthscale": 15.0},

@@ -1,11 +1,15 @@
 """A real uvicorn process on a free loopback port: upload, distance, restart, same answer."""
+
 import time
 
 import httpx
 import numpy as np
+import pytest
 
 from factories import deform, icosphere
 from helpers import Server, free_port
+
+pytestmark = pytest.mark.slow  # starts processes
 
 
 def test_upload_distance_restart_same_answer(tmp_path, collection):
@@ -32,8 +36,8 @@ def test_upload_distance_restart_same_answer(tmp_path, collection):
 def test_a_killed_server_resumes_its_matrix_job(tmp_path, device):
     """SIGKILL mid-job (no shutdown at all): the restarted server finishes the job from its
     stored tiles, and the matrix is the in-process one."""
-    from service import jobs
-    from service.readers import read_json
+    from service.compute import matrix as jobs
+    from service.domain.readers import read_json
 
     x, f = icosphere(2)
     bodies = [{"vertices": deform(x, 0.2, seed=k).tolist(), "faces": f.tolist()} for k in range(30)]
@@ -42,7 +46,9 @@ def test_a_killed_server_resumes_its_matrix_job(tmp_path, device):
     server = Server(tmp_path / "store", port, **env).__enter__()
     try:
         ids = [httpx.post(server.url + "/shapes", json=b, timeout=30).json()["id"] for b in bodies]
-        job_id = httpx.post(server.url + "/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()["job_id"]
+        job_id = httpx.post(server.url + "/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()[
+            "job_id"
+        ]
         deadline = time.monotonic() + 60
         while httpx.get(f"{server.url}/jobs/{job_id}").json()["progress"]["done_pairs"] < 30:
             assert time.monotonic() < deadline

@@ -1,18 +1,17 @@
 """What the routers share: settings, store, device, a cache of loaded shapes, counters."""
+
 from __future__ import annotations
 
 import collections
 import dataclasses
 import threading
 
-from fastapi import Request
-
+from ..compute.opencl import Device
+from ..domain.errors import NotFound
+from ..domain.shapes import Shape
 from ..jobs import JobRunner
-from ..opencl import Device
 from ..settings import Settings
-from ..shapes import Shape
 from ..store import Store
-from .problems import not_found
 
 
 class ShapeCache:
@@ -31,7 +30,7 @@ class ShapeCache:
                 return shape
         shape = self.store.load_shape(sid)
         if shape is None:
-            raise not_found("shape", sid)
+            raise NotFound("shape", sid)
         with self._lock:
             self._items[sid] = shape
             while len(self._items) > self.size:
@@ -49,9 +48,5 @@ class AppContext:
     store: Store
     device: Device
     shapes: ShapeCache
-    jobs: "JobRunner"
+    jobs: JobRunner
     counters: collections.Counter = dataclasses.field(default_factory=collections.Counter)
-
-
-def get_context(request: Request) -> AppContext:
-    return request.app.state.ctx

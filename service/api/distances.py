@@ -1,21 +1,19 @@
 """/distances: the squared distance between two stored shapes, with gradients."""
+
 from __future__ import annotations
 
-from typing import Annotated
+from fastapi import APIRouter
 
-from fastapi import APIRouter, Depends
-
-from .. import engine
-from ..metrics import MetricSpec, check_compatible, self_term_key
-from .context import AppContext, get_context
+from ..compute import engine
+from ..domain.metrics import MetricSpec, check_compatible, self_term_key
+from .deps import Context
 from .models import DistanceRequest, DistanceResponse
 
 router = APIRouter(tags=["distances"])
-Ctx = Annotated[AppContext, Depends(get_context)]
 
 
 @router.post("/distances", operation_id="compute_distance", response_model=DistanceResponse)
-def compute_distance(req: DistanceRequest, ctx: Ctx):
+def compute_distance(req: DistanceRequest, ctx: Context):
     """d^2 under the metric, from the shapes' stored representations and cached self-terms;
     only what is missing runs on the device. A plain `def`: FastAPI runs it in its thread
     pool, so the event loop never waits for the kernels."""
@@ -25,8 +23,9 @@ def compute_distance(req: DistanceRequest, ctx: Ctx):
     ids = [req.source, req.target]
     keys = [self_term_key(spec, s.dim, dim) for s in (source, target)]
     known = ctx.store.get_self_terms(ids, keys)
-    result = engine.squared_distance(source, target, spec, gradient=req.gradient, device=ctx.device,
-                                     self_terms=tuple(known))
+    result = engine.squared_distance(
+        source, target, spec, gradient=req.gradient, device=ctx.device, self_terms=tuple(known)
+    )
     ctx.store.keep_self_terms(ids, keys, known, result.self_terms)
     ctx.counters["self_terms_computed"] += result.computed_self_terms
     ctx.counters["distances"] += 1

@@ -1,17 +1,16 @@
 """/health: liveness and the OpenCL device the service computes on."""
+
 from __future__ import annotations
 
 import platform
 from importlib import metadata
-from typing import Annotated
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter
 
-from .context import AppContext, get_context
+from .deps import Context
 from .models import Health
 
 router = APIRouter(tags=["service"])
-Ctx = Annotated[AppContext, Depends(get_context)]
 
 
 def _version(dist: str) -> str:
@@ -22,13 +21,21 @@ def _version(dist: str) -> str:
 
 
 @router.get("/health", operation_id="health", response_model=Health)
-def health(ctx: Ctx):
+def health(ctx: Context):
     info = ctx.device.info
     return {
         "status": "ok",
-        "device": {"platform": info.platform, "name": info.name, "version": info.version,
-                   "compute_units": info.compute_units},
-        "versions": {"currents-service": _version("currents-service"), "python": platform.python_version(),
-                     "numpy": _version("numpy"), "pyopencl": _version("pyopencl"),
-                     "pocl-binary-distribution": _version("pocl-binary-distribution")},
+        "device": {
+            "platform": info.platform,
+            "name": info.name,
+            "version": info.version,
+            "compute_units": info.compute_units,
+        },
+        "versions": {
+            "currents-service": _version("currents-service"),
+            "python": platform.python_version(),
+            "numpy": _version("numpy"),
+            "pyopencl": _version("pyopencl"),
+            "pocl-binary-distribution": _version("pocl-binary-distribution"),
+        },
     }

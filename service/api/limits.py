@@ -1,5 +1,6 @@
 """Upload size limit, enforced before the body is read: from Content-Length when the client
 sends one, else while the body streams in."""
+
 from __future__ import annotations
 
 import json
@@ -20,12 +21,25 @@ class BodyLimit:
 
     async def _reject(self, send) -> None:
         mib = self.max_mb
-        body = json.dumps({"type": "/problems/too-large", "title": "Payload too large", "status": 413,
-                           "detail": f"the request body is larger than the limit of {mib:g} MiB "
-                                     "(CURRENTS_MAX_UPLOAD_MB)"}).encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", MEDIA_TYPE.encode()), (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})
+        body = json.dumps(
+            {
+                "type": "/problems/too-large",
+                "title": "Payload too large",
+                "status": 413,
+                "detail": f"the request body is larger than the limit of {mib:g} MiB (CURRENTS_MAX_UPLOAD_MB)",
+            }
+        ).encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", MEDIA_TYPE.encode()),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})
 
     async def __call__(self, scope, receive, send):

@@ -1,31 +1,33 @@
 """/matrices and /jobs: distance-matrix jobs with progress, ETA, cancel and labelled results."""
+
 from __future__ import annotations
 
 import time
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, Query, Response
+from fastapi import APIRouter, Query, Response
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..jobs import ShapeGone
-from ..metrics import MetricSpec, check_matrix_compatible, plan
-from ..results import MEDIA_TYPES, RESULT_FORMATS, LabelledMatrix, label
-from .context import AppContext, get_context
-from ..metric_schema import Metric
+from ..domain.errors import Conflict, InvalidRequest, NotFound
+from ..domain.metric_schema import Metric
+from ..domain.metrics import MetricSpec, check_matrix_compatible
+from ..domain.results import MEDIA_TYPES, RESULT_FORMATS, LabelledMatrix, label
+from .context import AppContext
+from .deps import Context, StoredJob
 from .models import METRIC_DOC, METRIC_EXAMPLE
-from .problems import Problem, not_found
 
 router = APIRouter(tags=["matrices"])
-Ctx = Annotated[AppContext, Depends(get_context)]
 JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 
 
 class MatrixRequest(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"metric": METRIC_EXAMPLE}]})
     shapes: list[str] | None = Field(
-        None, description="rows, in order; an id may repeat (its rows are then equal). "
-                          "Default: every stored shape, if all are of one kind")
+        None,
+        description="rows, in order; an id may repeat (its rows are then equal). "
+        "Default: every stored shape, if all are of one kind",
+    )
     columns: list[str] | None = Field(None, description="columns of a rectangular matrix (default: square)")
     metric: Metric = Field(..., description=METRIC_DOC, examples=[METRIC_EXAMPLE])
 
@@ -78,13 +80,13 @@ class MatrixResult(BaseModel):
 
 def _check_ids(ctx: AppContext, ids: list[str], what: str) -> list[dict]:
     if not ids:
-        raise Problem(422, "Invalid request", f"{what} is empty: a matrix needs at least one shape", code="empty-matrix")
+        raise InvalidRequest(f"{what} is empty: a matrix needs at least one shape", code="empty-matrix")
     records = {}
     for sid in ids:
         if sid not in records:
             rec = ctx.store.get_record(sid)
             if rec is None:
-                raise not_found("shape", sid)
+                raise NotFound("shape", sid)
             records[sid] = rec
     return list(records.values())
 
@@ -97,70 +99,71 @@ def _status(job: dict) -> dict:
         if since > 0:
             eta = max(0.0, (time.time() - job["run_started_at"]) / since * (total - done))
     return {
-        "job_id": job["id"], "status": job["status"], "error": job["error"],
+        "job_id": job["id"],
+        "status": job["status"],
+        "error": job["error"],
         "progress": {"done_pairs": done, "total_pairs": total, "fraction": 1.0 if total == 0 else done / total},
         "eta_s": eta,
         "metric": MetricSpec.from_key(job["metric_key"]).to_dict(),
-        "n_rows": len(job["rows"]), "n_columns": len(job["rows"] if job["columns"] is None else job["columns"]),
-        "created_at": job["created_at"], "updated_at": job["updated_at"],
+        "n_rows": len(job["rows"]),
+        "n_columns": len(job["rows"] if job["columns"] is None else job["columns"]),
+        "created_at": job["created_at"],
+        "updated_at": job["updated_at"],
     }
 
 
 @router.post("/matrices", operation_id="create_matrix_job", status_code=202, response_model=JobAccepted)
-def create_matrix_job(req: MatrixRequest, ctx: Ctx):
+def create_matrix_job(req: MatrixRequest, ctx: Context):
     """Start a distance-matrix job; answers at once, the work runs in the background."""
     spec = MetricSpec.parse(req.metric)
     rows = req.shapes
     if rows is None:
         kinds = {kind for kind, _ in ctx.store.kinds()}
         if len(kinds) > 1:
-            raise Problem(422, "Invalid request", "the store holds both surfaces and curves: "
-                          "list the shapes of the matrix", code="mixed-shapes")
+            raise InvalidRequest(
+                "the store holds both surfaces and curves: list the shapes of the matrix", code="mixed-shapes"
+            )
         rows = ctx.store.shape_ids()
     records = _check_ids(ctx, rows, "shapes")
     if req.columns is not None:
         records += _check_ids(ctx, req.columns, "columns")
-    dim = check_matrix_compatible([(r["kind"], r["dim"]) for r in records], spec)
-    spec = spec.for_kind(records[0]["kind"])
-    # a metric that does not apply to these shapes: 422 now, not a failed job later
-    plan(spec, ctx.shapes.get(records[0]["id"]).embedded(dim))
+    # shapes that cannot be compared, or a metric that does not apply to them: 422 now,
+    # not a failed job later
+    _, spec = check_matrix_compatible([(r["kind"], r["dim"]) for r in records], spec)
     job_id = ctx.jobs.submit(rows, req.columns, spec)
     links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}
-    return JSONResponse({"job_id": job_id, "status": "queued", "links": links}, status_code=202,
-                        headers={"Location": links["self"]})
-
-
-def _job(ctx: AppContext, job_id: str) -> dict:
-    job = ctx.store.get_job(job_id)
-    if job is None:
-        raise not_found("job", job_id)
-    return job
+    return JSONResponse(
+        {"job_id": job_id, "status": "queued", "links": links}, status_code=202, headers={"Location": links["self"]}
+    )
 
 
 @router.get("/jobs", operation_id="list_jobs", response_model=JobList)
-def list_jobs(ctx: Ctx, status: Annotated[Literal[JOB_STATUSES] | None, Query()] = None,  # type: ignore[valid-type]
-              limit: Annotated[int, Query(ge=1, le=1000)] = 100, cursor: str | None = None):
+def list_jobs(
+    ctx: Context,
+    status: Annotated[Literal[JOB_STATUSES] | None, Query()] = None,  # type: ignore[valid-type]
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    cursor: str | None = None,
+):
     """Jobs, newest first, a page at a time; optionally only those of one status."""
     try:
         before = int(cursor) if cursor else None
     except ValueError:
-        raise Problem(422, "Invalid request", f"cursor {cursor!r} is not one this service gave", code="invalid-cursor")
+        raise InvalidRequest(f"cursor {cursor!r} is not one this service gave", code="invalid-cursor") from None
     jobs, nxt = ctx.store.list_jobs(limit=limit, cursor=before, status=status)
     return {"jobs": [_status(j) for j in jobs], "next_cursor": None if nxt is None else str(nxt)}
 
 
 @router.get("/jobs/{job_id}", operation_id="get_job", response_model=JobStatus)
-def get_job(job_id: str, ctx: Ctx):
-    return _status(_job(ctx, job_id))
+def get_job(job: StoredJob):
+    return _status(job)
 
 
 @router.delete("/jobs/{job_id}", operation_id="cancel_job", response_model=JobStatus)
-def cancel_job(job_id: str, ctx: Ctx):
+def cancel_job(job: StoredJob, ctx: Context):
     """Cancel a queued or running job (the runner stops at its next tile, within a second or so)."""
-    job = _job(ctx, job_id)
-    if not ctx.jobs.cancel(job_id):
-        raise Problem(409, "Conflict", f"job {job_id} has already ended ({job['status']})", code="job-ended")
-    return _status(_job(ctx, job_id))
+    if not ctx.jobs.cancel(job["id"]):
+        raise Conflict(f"job {job['id']} has already ended ({job['status']})", code="job-ended")
+    return _status(ctx.store.get_job(job["id"]))
 
 
 def labelled_result(ctx: AppContext, job: dict, partial: bool) -> LabelledMatrix:
@@ -169,31 +172,54 @@ def labelled_result(ctx: AppContext, job: dict, partial: bool) -> LabelledMatrix
     if job["status"] == "succeeded":
         d2, partial = ctx.store.job_result(job["id"]), False
     else:
-        try:
-            d2 = ctx.jobs.partial_matrix(job)
-        except ShapeGone as exc:
-            raise Problem(409, "Conflict", f"job {job['id']} cannot be assembled: {exc}", code="shape-gone")
+        d2 = ctx.jobs.partial_matrix(job)
     names = ctx.store.names(list(dict.fromkeys(rows + cols)))
-    return LabelledMatrix(d2, rows, cols, [label(names[s], s) for s in rows], [label(names[s], s) for s in cols],
-                          MetricSpec.from_key(job["metric_key"]).to_dict(), partial)
+    return LabelledMatrix(
+        d2,
+        rows,
+        cols,
+        [label(names[s], s) for s in rows],
+        [label(names[s], s) for s in cols],
+        MetricSpec.from_key(job["metric_key"]).to_dict(),
+        partial,
+    )
 
 
-@router.get("/jobs/{job_id}/result", operation_id="get_job_result", response_model=MatrixResult,
-            responses={200: {"content": {"application/octet-stream": {}, "text/csv": {}},
-                             "description": "JSON; with format=npy the squared distances as a .npy file; "
-                                            "npz: squared_distances, rows, columns, row_labels, column_labels; "
-                                            "csv: a header row and a label column"}})
-def get_job_result(job_id: str, ctx: Ctx,
-                   format: Annotated[Literal[RESULT_FORMATS], Query()] = "json",  # type: ignore[valid-type]
-                   partial: Annotated[bool, Query(description="what a running, cancelled or failed job has "
-                                                              "finished: missing pairs null (NaN in arrays)")] = False):
-    job = _job(ctx, job_id)
+@router.get(
+    "/jobs/{job_id}/result",
+    operation_id="get_job_result",
+    response_model=MatrixResult,
+    responses={
+        200: {
+            "content": {"application/octet-stream": {}, "text/csv": {}},
+            "description": "JSON; with format=npy the squared distances as a .npy file; "
+            "npz: squared_distances, rows, columns, row_labels, column_labels; "
+            "csv: a header row and a label column",
+        }
+    },
+)
+def get_job_result(
+    job: StoredJob,
+    ctx: Context,
+    format: Annotated[Literal[RESULT_FORMATS], Query()] = "json",  # type: ignore[valid-type]
+    partial: Annotated[
+        bool,
+        Query(description="what a running, cancelled or failed job has finished: missing pairs null (NaN in arrays)"),
+    ] = False,
+):
+    job_id = job["id"]
     if job["status"] != "succeeded" and not partial:
-        raise Problem(409, "Conflict", f"job {job_id} is {job['status']}: the result exists once it has succeeded "
-                      "(or ask for what it finished with partial=true)",
-                      code="job-not-finished", status_of_job=job["status"])
+        raise Conflict(
+            f"job {job_id} is {job['status']}: the result exists once it has succeeded "
+            "(or ask for what it finished with partial=true)",
+            code="job-not-finished",
+            status_of_job=job["status"],
+        )
     result = labelled_result(ctx, job, partial)
     if format == "json":
         return result.to_json()
-    return Response(result.encode(format), media_type=MEDIA_TYPES[format],
-                    headers={"Content-Disposition": f'attachment; filename="{job_id}.{format}"'})
+    return Response(
+        result.encode(format),
+        media_type=MEDIA_TYPES[format],
+        headers={"Content-Disposition": f'attachment; filename="{job_id}.{format}"'},
+    )

@@ -1,14 +1,17 @@
 """Request and response bodies (api.md), for validation and the OpenAPI document."""
+
 from __future__ import annotations
 
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..metric_schema import Metric
+from ..domain.metric_schema import Metric
 
-METRIC_DOC = ("The metric: currents (default), normal_cycles or varifold, with its options; "
-              "answers echo it with every default filled in")
+METRIC_DOC = (
+    "The metric: currents (default), normal_cycles or varifold, with its options; "
+    "answers echo it with every default filled in"
+)
 METRIC_EXAMPLE = {"metric": "currents", "kernel": "gaussian", "lengthscale": 1.0, "precision": "single"}
 
 
@@ -41,13 +44,18 @@ class ShapeArrays(BaseModel):
 
 
 class DistanceRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
-        {"source": "SOURCE_ID", "target": "TARGET_ID", "metric": METRIC_EXAMPLE, "gradient": "source"}]})
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [{"source": "SOURCE_ID", "target": "TARGET_ID", "metric": METRIC_EXAMPLE, "gradient": "source"}]
+        },
+    )
     source: str = Field(description="id of a stored shape (from POST /shapes)")
     target: str = Field(description="id of a stored shape of the same kind")
     metric: Metric = Field(..., description=METRIC_DOC, examples=[METRIC_EXAMPLE])
     gradient: Literal["none", "source", "both"] = Field(
-        "source", description="which gradients of d^2 to return, one row per uploaded vertex")
+        "source", description="which gradients of d^2 to return, one row per uploaded vertex"
+    )
 
 
 class DistanceResponse(BaseModel):

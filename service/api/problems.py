@@ -1,5 +1,6 @@
-"""problem+json errors (RFC 9457): one exception type, and the map from the engine's
-exceptions to HTTP statuses, in one place."""
+"""problem+json errors (RFC 9457): the one table from the service's exceptions to HTTP
+statuses (as TiTiler keeps it), and the handlers that answer with it."""
+
 from __future__ import annotations
 
 from fastapi import FastAPI, Request
@@ -7,25 +8,56 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from ..metric_schema import metric_error
-from ..metrics import IncompatibleShapes, MetricError
-from ..opencl import NoDeviceError
-from ..shapes import ShapeError
+from ..domain.errors import (
+    Conflict,
+    CurrentsError,
+    IncompatibleShapes,
+    InvalidRequest,
+    MetricError,
+    NoDeviceError,
+    NotFound,
+    ShapeError,
+    ShapeGone,
+    UnknownFormat,
+)
+from ..domain.metric_schema import metric_error
 
 MEDIA_TYPE = "application/problem+json"
 
-# ShapeError codes that are not 422
-_SHAPE_STATUS = {"unknown_format": 415}
+
+class InvalidBody(CurrentsError):
+    """A body that cannot be parsed at all (not JSON)."""
+
+    code = "invalid-json"
 
 
-class Problem(Exception):
-    """An error answered as problem+json."""
+class UnsupportedMediaType(CurrentsError):
+    code = "unsupported-media-type"
 
-    def __init__(self, status: int, title: str, detail: str, code: str | None = None, **extra):
-        super().__init__(detail)
-        self.status, self.title, self.detail = status, title, detail
-        self.code = code or title.lower().replace(" ", "-")
-        self.extra = extra
+
+# exception class -> (status, title); the most specific class in an exception's MRO wins
+STATUS = {
+    InvalidBody: (400, "Invalid JSON"),
+    NotFound: (404, "Not found"),
+    Conflict: (409, "Conflict"),
+    ShapeGone: (409, "Conflict"),
+    UnknownFormat: (415, "Unsupported format"),
+    UnsupportedMediaType: (415, "Unsupported media type"),
+    ShapeError: (422, "Invalid shape"),
+    MetricError: (422, "Invalid metric"),
+    IncompatibleShapes: (422, "Incompatible shapes"),
+    InvalidRequest: (422, "Invalid request"),
+    NoDeviceError: (503, "No OpenCL device"),
+    CurrentsError: (500, "Internal error"),
+}
+HTTP_TITLES = {400: "Bad request", 404: "Not found", 405: "Method not allowed", 413: "Payload too large"}
+
+
+def status_of(exc: CurrentsError) -> tuple[int, str]:
+    for cls in type(exc).__mro__:
+        if cls in STATUS:
+            return STATUS[cls]
+    return 500, "Internal error"
 
 
 def problem_response(status: int, title: str, detail: str, code: str, **extra) -> JSONResponse:
@@ -33,45 +65,26 @@ def problem_response(status: int, title: str, detail: str, code: str, **extra) -
     return JSONResponse(body, status_code=status, media_type=MEDIA_TYPE)
 
 
-def not_found(what: str, ident: str) -> Problem:
-    return Problem(404, "Not found", f"no {what} with id {ident!r}", code="not-found")
-
-
 def install(app: FastAPI) -> None:
     """Register the handlers that turn exceptions into problem+json answers."""
 
-    @app.exception_handler(Problem)
-    async def _problem(_: Request, exc: Problem):
-        return problem_response(exc.status, exc.title, exc.detail, exc.code, **exc.extra)
-
-    @app.exception_handler(ShapeError)
-    async def _shape(_: Request, exc: ShapeError):
-        status = _SHAPE_STATUS.get(exc.code, 422)
-        title = "Unsupported format" if status == 415 else "Invalid shape"
-        return problem_response(status, title, str(exc), exc.code.replace("_", "-"))
-
-    @app.exception_handler(MetricError)
-    async def _metric(_: Request, exc: MetricError):
-        return problem_response(422, "Invalid metric", str(exc), "invalid-metric", field=exc.field)
-
-    @app.exception_handler(IncompatibleShapes)
-    async def _incompatible(_: Request, exc: IncompatibleShapes):
-        return problem_response(422, "Incompatible shapes", str(exc), "incompatible-shapes")
-
-    @app.exception_handler(NoDeviceError)
-    async def _no_device(_: Request, exc: NoDeviceError):
-        return problem_response(503, "No OpenCL device", str(exc), "no-device")
+    @app.exception_handler(CurrentsError)
+    async def _currents(_: Request, exc: CurrentsError):
+        status, title = status_of(exc)
+        return problem_response(status, title, str(exc), exc.code, **exc.extra)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError):
         # the metric object: the same sentences as from the CLI and the Python API
-        in_metric = [dict(e, loc=tuple(e["loc"][2:])) for e in exc.errors()
-                     if tuple(e.get("loc", ()))[:2] == ("body", "metric") and not
-                     (len(e["loc"]) == 2 and e["type"] == "missing")]
+        in_metric = [
+            dict(e, loc=tuple(e["loc"][2:]))
+            for e in exc.errors()
+            if tuple(e.get("loc", ()))[:2] == ("body", "metric") and not (len(e["loc"]) == 2 and e["type"] == "missing")
+        ]
         if in_metric:
             body = exc.body if isinstance(exc.body, dict) else {}
             err = metric_error(in_metric, body.get("metric"))
-            return problem_response(422, "Invalid metric", str(err), "invalid-metric", field=err.field)
+            return problem_response(422, "Invalid metric", str(err), err.code, **err.extra)
         parts = []
         for err in exc.errors():
             loc = ".".join(str(p) for p in err.get("loc", ()) if p != "body")
@@ -80,6 +93,6 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException):
-        titles = {404: "Not found", 405: "Method not allowed", 413: "Payload too large"}
-        return problem_response(exc.status_code, titles.get(exc.status_code, "Error"), str(exc.detail),
-                                f"http-{exc.status_code}")
+        return problem_response(
+            exc.status_code, HTTP_TITLES.get(exc.status_code, "Error"), str(exc.detail), f"http-{exc.status_code}"
+        )

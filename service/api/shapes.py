@@ -1,21 +1,22 @@
-"""/shapes: upload (multipart file or JSON arrays), list, get, delete."""
+"""/shapes: upload (multipart file or JSON arrays), list, get, geometry, delete."""
+
 from __future__ import annotations
 
 import json
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi import APIRouter, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from .. import writers
-from ..readers import FORMATS, format_from_name, normalise_format, read_json, read_shape
-from ..writers import CURVE_CELLS, GEOMETRY_FORMATS
-from .context import AppContext, get_context
+from ..domain import geometry, writers
+from ..domain.errors import InvalidRequest, NotFound
+from ..domain.readers import FORMATS, format_from_name, normalise_format, read_json, read_shape
+from ..domain.writers import CURVE_CELLS, GEOMETRY_FORMATS
+from .deps import Context, ShapeRecordDep, StoredShape
 from .models import ShapeArrays, ShapeList, ShapeRecord
-from .problems import Problem, not_found
+from .problems import InvalidBody, UnsupportedMediaType
 
 router = APIRouter(tags=["shapes"])
-Ctx = Annotated[AppContext, Depends(get_context)]
 
 UPLOAD_BODY = {
     "requestBody": {
@@ -26,10 +27,16 @@ UPLOAD_BODY = {
                     "type": "object",
                     "required": ["file"],
                     "properties": {
-                        "file": {"type": "string", "format": "binary",
-                                 "description": f"a shape file: {', '.join(FORMATS)}"},
-                        "format": {"type": "string", "enum": list(FORMATS),
-                                   "description": "overrides the format given by the file name"},
+                        "file": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": f"a shape file: {', '.join(FORMATS)}",
+                        },
+                        "format": {
+                            "type": "string",
+                            "enum": list(FORMATS),
+                            "description": "overrides the format given by the file name",
+                        },
                         "name": {"type": "string"},
                     },
                 }
@@ -47,78 +54,101 @@ async def _parse_upload(request: Request):
         try:
             obj = json.loads(body)
         except (ValueError, UnicodeDecodeError) as exc:
-            raise Problem(400, "Invalid JSON", f"the body is not valid JSON: {exc}", code="invalid-json")
+            raise InvalidBody(f"the body is not valid JSON: {exc}") from None
         return lambda: read_json(obj)
     if ctype == "multipart/form-data":
         form = await request.form()
         upload = form.get("file")
         if upload is None or isinstance(upload, str):
-            raise Problem(422, "Invalid request", "multipart uploads need a 'file' field holding the shape file",
-                          code="invalid-request")
+            raise InvalidRequest("multipart uploads need a 'file' field holding the shape file")
         fmt = form.get("format") or None
         name = form.get("name") or upload.filename
         fmt = normalise_format(fmt) if fmt else format_from_name(upload.filename or "")
         data = await upload.read()
         return lambda: read_shape(data, fmt, name)
-    raise Problem(415, "Unsupported media type",
-                  f"send multipart/form-data with a 'file' field, or application/json; got {ctype or 'nothing'!r}",
-                  code="unsupported-media-type")
+    raise UnsupportedMediaType(
+        f"send multipart/form-data with a 'file' field, or application/json; got {ctype or 'nothing'!r}"
+    )
 
 
-@router.post("/shapes", operation_id="upload_shape", status_code=201, response_model=ShapeRecord,
-             openapi_extra=UPLOAD_BODY, responses={200: {"model": ShapeRecord, "description": "already stored"}})
-async def upload_shape(request: Request, response: Response, ctx: Ctx):
+def _ingest(parse):
+    """Read the shape and compute what the store keeps of it (off the event loop)."""
+    shape = parse()
+    return shape, geometry.all_representations(shape)
+
+
+@router.post(
+    "/shapes",
+    operation_id="upload_shape",
+    status_code=201,
+    response_model=ShapeRecord,
+    openapi_extra=UPLOAD_BODY,
+    responses={200: {"model": ShapeRecord, "description": "already stored"}},
+)
+async def upload_shape(request: Request, response: Response, ctx: Context):
     """Upload a shape; the id comes from its content, so a re-upload answers 200 with the same id."""
     parse = await _parse_upload(request)
-    shape = await run_in_threadpool(parse)
-    rec, created = await run_in_threadpool(ctx.store.add_shape, shape)
+    shape, reps = await run_in_threadpool(_ingest, parse)
+    rec, created = await run_in_threadpool(ctx.store.add_shape, shape, reps)
     response.status_code = 201 if created else 200
     response.headers["Location"] = f"/shapes/{rec['id']}"
     return rec
 
 
 @router.get("/shapes", operation_id="list_shapes", response_model=ShapeList)
-def list_shapes(ctx: Ctx, limit: Annotated[int, Query(ge=1, le=1000)] = 100, cursor: str | None = None):
+def list_shapes(ctx: Context, limit: Annotated[int, Query(ge=1, le=1000)] = 100, cursor: str | None = None):
     """Stored shapes in upload order, a page at a time."""
     try:
         after = int(cursor) if cursor else 0
     except ValueError:
-        raise Problem(422, "Invalid request", f"cursor {cursor!r} is not one this service gave", code="invalid-cursor")
+        raise InvalidRequest(f"cursor {cursor!r} is not one this service gave", code="invalid-cursor") from None
     records, nxt = ctx.store.list_records(limit=limit, cursor=after)
     return {"shapes": records, "next_cursor": None if nxt is None else str(nxt)}
 
 
 @router.get("/shapes/{shape_id}", operation_id="get_shape", response_model=ShapeRecord)
-def get_shape(shape_id: str, ctx: Ctx):
-    rec = ctx.store.get_record(shape_id)
-    if rec is None:
-        raise not_found("shape", shape_id)
+def get_shape(rec: ShapeRecordDep):
     return rec
 
 
-@router.get("/shapes/{shape_id}/geometry", operation_id="get_shape_geometry",
-            responses={200: {"content": {"application/json": {}, "application/octet-stream": {}},
-                             "description": "json: {vertices, faces | edges, name} (the body POST /shapes takes); "
-                                            "vtk: legacy ASCII POLYDATA; ply: ASCII PLY (surfaces)"}})
-def get_shape_geometry(shape_id: str, ctx: Ctx,
-                       format: Annotated[Literal[GEOMETRY_FORMATS], Query()] = "json",  # type: ignore[valid-type]
-                       curve_cells: Annotated[Literal[CURVE_CELLS], Query(  # type: ignore[valid-type]
-                           description="VTK cells of a curve's edges: LINES, or 2-point POLYGONS")] = "lines"):
+@router.get(
+    "/shapes/{shape_id}/geometry",
+    operation_id="get_shape_geometry",
+    responses={
+        200: {
+            "content": {"application/json": {}, "application/octet-stream": {}},
+            "description": "json: {vertices, faces | edges, name} (the body POST /shapes takes); "
+            "vtk: legacy ASCII POLYDATA; ply: ASCII PLY (surfaces)",
+        }
+    },
+)
+def get_shape_geometry(
+    shape_id: str,
+    shape: StoredShape,
+    format: Annotated[Literal[GEOMETRY_FORMATS], Query()] = "json",  # type: ignore[valid-type]
+    curve_cells: Annotated[
+        Literal[CURVE_CELLS],
+        Query(  # type: ignore[valid-type]
+            description="VTK cells of a curve's edges: LINES, or 2-point POLYGONS"
+        ),
+    ] = "lines",
+):
     """The stored vertices (as many columns as uploaded) and faces or edges, in upload order:
     the rows gradients index, so a moved shape can be uploaded again."""
-    shape = ctx.shapes.get(shape_id)
     if format == "ply" and shape.kind != "surface":
-        raise Problem(422, "Invalid request", "PLY output holds surfaces: ask for format=json or vtk for a curve",
-                      code="unsupported-output")
+        raise InvalidRequest(
+            "PLY output holds surfaces: ask for format=json or vtk for a curve", code="unsupported-output"
+        )
     data, media = writers.write(shape, format, curve_cells)
-    filename = f"{shape_id}.{format}"
-    return Response(data, media_type=media, headers={"Content-Disposition": f'attachment; filename="{filename}"'})
+    return Response(
+        data, media_type=media, headers={"Content-Disposition": f'attachment; filename="{shape_id}.{format}"'}
+    )
 
 
 @router.delete("/shapes/{shape_id}", operation_id="delete_shape", status_code=204)
-def delete_shape(shape_id: str, ctx: Ctx):
+def delete_shape(shape_id: str, ctx: Context):
     """Remove the shape and everything cached for it."""
     if not ctx.store.delete_shape(shape_id):
-        raise not_found("shape", shape_id)
+        raise NotFound("shape", shape_id)
     ctx.shapes.forget(shape_id)
     return Response(status_code=204)

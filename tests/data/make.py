@@ -13,6 +13,7 @@ layouts real tools write. Deterministic: running it again gives the same bytes.
 - meshes/       one surface per other format: binary PLY, ASCII STL, OFF, GLB, and an OBJ
                 with vt/vn lines, negative indices and quads
 """
+
 from __future__ import annotations
 
 import shutil
@@ -66,9 +67,11 @@ def ring(n: int) -> list[list[int]]:
 
 
 def write_ply_binary(path: Path, x, f) -> None:
-    head = (f"ply\nformat binary_little_endian 1.0\ncomment generated for the tests\nelement vertex {len(x)}\n"
-            "property float x\nproperty float y\nproperty float z\n"
-            f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n").encode()
+    head = (
+        f"ply\nformat binary_little_endian 1.0\ncomment generated for the tests\nelement vertex {len(x)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
+    ).encode()
     body = np.asarray(x, "<f4").tobytes()
     body += b"".join(struct.pack("<B3i", 3, *map(int, tri)) for tri in f)
     path.write_bytes(head + body)
@@ -124,8 +127,9 @@ def main() -> None:
         _vtk_deformetrica(HERE / "skulls" / f"skull_{name}.vtk", x, ring(len(x)))
         for piece, (lo, hi) in ((1, (10, 24)), (4, (120, 150))):
             p = x[lo:hi]
-            _vtk_deformetrica(HERE / "skulls" / f"skull_{name}_piece_{piece}.vtk", p,
-                              [[i, i + 1] for i in range(len(p) - 1)])
+            _vtk_deformetrica(
+                HERE / "skulls" / f"skull_{name}_piece_{piece}.vtk", p, [[i, i + 1] for i in range(len(p) - 1)]
+            )
     y, f = icosphere(2)
     y = y * np.array([12.0, 7.0, 5.0])
     for k in range(3):

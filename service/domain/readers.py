@@ -5,6 +5,7 @@ in that order), whatever texture coordinates or normals the file also holds; the
 STL, which has no shared vertices: there, exactly equal coordinates are merged, in order of
 first appearance.
 """
+
 from __future__ import annotations
 
 import io
@@ -14,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .shapes import Shape, ShapeError, from_arrays
+from .errors import ShapeError, UnknownFormat
+from .shapes import Shape, from_arrays
 
 TRIMESH_FORMATS = ("ply", "stl", "off", "glb")
 FORMATS = ("ply", "obj", "stl", "off", "glb", "vtk", "json")
@@ -24,16 +26,14 @@ def format_from_name(filename: str) -> str:
     """The format named by a file's extension (``.VTK`` -> ``vtk``), or raise."""
     suffix = Path(filename).suffix.lower().lstrip(".")
     if suffix == "gltf":
-        raise ShapeError("unknown_format", "glTF with external buffers is not supported: send the binary .glb")
+        raise UnknownFormat("glTF with external buffers is not supported: send the binary .glb")
     return normalise_format(suffix or filename)
 
 
 def normalise_format(fmt: str) -> str:
     f = (fmt or "").lower().lstrip(".")
     if f not in FORMATS:
-        raise ShapeError(
-            "unknown_format", f"unknown format {fmt!r}: expected one of {', '.join(FORMATS)}"
-        )
+        raise UnknownFormat(f"unknown format {fmt!r}: expected one of {', '.join(FORMATS)}")
     return f
 
 
@@ -48,7 +48,7 @@ def read_shape(source, format: str | None = None, name: str | None = None) -> Sh
     """
     if isinstance(source, (bytes, bytearray, memoryview)):
         if format is None:
-            raise ShapeError("unknown_format", "the format must be given for data without a file name")
+            raise UnknownFormat("the format must be given for data without a file name")
         data = bytes(source)
     else:
         path = Path(source)
@@ -73,9 +73,40 @@ def read_shape(source, format: str | None = None, name: str | None = None) -> Sh
 # ---------------------------------------------------------------- Wavefront OBJ
 
 # statements that carry no geometry of ours: texture coordinates, normals, groups, materials
-_OBJ_IGNORED = {"vt", "vn", "vp", "o", "g", "s", "usemtl", "mtllib", "cstype", "deg", "curv", "curv2",
-                "surf", "parm", "trim", "hole", "scrv", "sp", "end", "con", "mg", "bevel", "c_interp",
-                "d_interp", "lod", "shadow_obj", "trace_obj", "ctech", "stech", "bmat", "step", "p"}
+_OBJ_IGNORED = {
+    "vt",
+    "vn",
+    "vp",
+    "o",
+    "g",
+    "s",
+    "usemtl",
+    "mtllib",
+    "cstype",
+    "deg",
+    "curv",
+    "curv2",
+    "surf",
+    "parm",
+    "trim",
+    "hole",
+    "scrv",
+    "sp",
+    "end",
+    "con",
+    "mg",
+    "bevel",
+    "c_interp",
+    "d_interp",
+    "lod",
+    "shadow_obj",
+    "trace_obj",
+    "ctech",
+    "stech",
+    "bmat",
+    "step",
+    "p",
+}
 
 
 def read_obj(data: bytes, name: str | None = None) -> Shape:
@@ -97,11 +128,12 @@ def read_obj(data: bytes, name: str | None = None) -> Shape:
         except ValueError:
             raise ShapeError("unreadable", f"OBJ line {lineno}: {token!r} is not a vertex reference") from None
         if k == 0:
-            raise ShapeError("index_out_of_range", f"OBJ line {lineno}: vertex index 0 (OBJ indices start at 1)")
+            raise ShapeError("index-out-of-range", f"OBJ line {lineno}: vertex index 0 (OBJ indices start at 1)")
         i = k - 1 if k > 0 else len(vertices) + k
         if not 0 <= i < len(vertices):
-            raise ShapeError("index_out_of_range",
-                             f"OBJ line {lineno}: vertex {k} does not exist ({len(vertices)} vertices so far)")
+            raise ShapeError(
+                "index-out-of-range", f"OBJ line {lineno}: vertex {k} does not exist ({len(vertices)} vertices so far)"
+            )
         return i
 
     lines = text.splitlines()
@@ -122,8 +154,9 @@ def read_obj(data: bytes, name: str | None = None) -> Shape:
             try:
                 vertices.append([float(a) for a in args[:3]])
             except ValueError:
-                raise ShapeError("unreadable", f"OBJ line {lineno}: vertex coordinates {' '.join(args[:3])!r} "
-                                 "are not all numbers") from None
+                raise ShapeError(
+                    "unreadable", f"OBJ line {lineno}: vertex coordinates {' '.join(args[:3])!r} are not all numbers"
+                ) from None
         elif key == "f":
             if len(args) < 3:
                 raise ShapeError("unreadable", f"OBJ line {lineno}: a face needs 3 or more vertices, found {len(args)}")
@@ -138,8 +171,12 @@ def read_obj(data: bytes, name: str | None = None) -> Shape:
             raise ShapeError("unreadable", f"OBJ line {lineno}: unknown statement {key[:40]!r}")
     if not vertices:
         raise ShapeError("empty", "the OBJ file has no vertices ('v' lines)")
-    return from_arrays(np.array(vertices), faces=np.array(faces, np.int64).reshape(-1, 3),
-                       edges=np.array(edges, np.int64).reshape(-1, 2), name=name)
+    return from_arrays(
+        np.array(vertices),
+        faces=np.array(faces, np.int64).reshape(-1, 3),
+        edges=np.array(edges, np.int64).reshape(-1, 2),
+        name=name,
+    )
 
 
 # ---------------------------------------------------------------- trimesh formats
@@ -147,7 +184,8 @@ def read_obj(data: bytes, name: str | None = None) -> Shape:
 
 _TRIMESH_HINTS = {
     "ply": "the header does not match the body (counts, property types) or the body is cut short",
-    "stl": "neither a complete binary STL (80-byte header, count, 50 bytes a triangle) nor ASCII 'solid ... facet' text",
+    "stl": "neither a complete binary STL (80-byte header, count, 50 bytes a triangle) nor ASCII 'solid ... "
+    "facet' text",
     "off": "the 'OFF' header, the counts line or the vertex and face lines do not agree",
     "glb": "not a complete binary glTF (magic 'glTF', JSON chunk, BIN chunk)",
 }
@@ -165,8 +203,11 @@ def read_trimesh(data: bytes, fmt: str, name: str | None = None) -> Shape:
                 io.BytesIO(data), file_type=fmt, process=False, maintain_order=True, skip_materials=True
             )
     except Exception as exc:  # trimesh raises anything from ValueError to IndexError
-        raise ShapeError("unreadable", f"could not read the {fmt.upper()} data: {_TRIMESH_HINTS.get(fmt, 'the file is malformed')}"
-                         f" (the parser said: {type(exc).__name__}: {exc})") from None
+        raise ShapeError(
+            "unreadable",
+            f"could not read the {fmt.upper()} data: {_TRIMESH_HINTS.get(fmt, 'the file is malformed')}"
+            f" (the parser said: {type(exc).__name__}: {exc})",
+        ) from None
 
     parts = []
     if isinstance(loaded, trimesh.Scene):
@@ -183,7 +224,7 @@ def read_trimesh(data: bytes, fmt: str, name: str | None = None) -> Shape:
     if not parts:
         if fmt == "ply":
             _check_ply_counts(data, parts)
-        raise ShapeError("no_elements", f"the {fmt.upper()} data holds no triangle mesh")
+        raise ShapeError("no-elements", f"the {fmt.upper()} data holds no triangle mesh")
 
     if fmt == "ply":
         _check_ply_counts(data, parts)
@@ -208,8 +249,11 @@ def _check_ply_counts(data: bytes, parts) -> None:
     got_f = sum(len(f) for _, f in parts)
     want_v, want_f = announced.get("vertex"), announced.get("face")
     if (want_v is not None and got_v < want_v) or (want_f is not None and got_f < want_f):
-        raise ShapeError("unreadable", f"could not read the PLY data: the header announces {want_v} vertices and "
-                         f"{want_f or 0} faces, the body holds {got_v} and {got_f}: the file is cut short")
+        raise ShapeError(
+            "unreadable",
+            f"could not read the PLY data: the header announces {want_v} vertices and "
+            f"{want_f or 0} faces, the body holds {got_v} and {got_f}: the file is cut short",
+        )
 
 
 def _merge_equal_vertices(vertices: np.ndarray, faces: np.ndarray):
@@ -234,20 +278,29 @@ def read_json(data: bytes | str | dict, name: str | None = None) -> Shape:
         except (ValueError, UnicodeDecodeError) as exc:
             raise ShapeError("unreadable", f"not valid JSON: {exc}") from None
     if not isinstance(obj, dict) or "vertices" not in obj:
-        raise ShapeError("bad_array", 'JSON shapes are objects with "vertices" and "faces" or "edges"')
+        raise ShapeError("bad-array", 'JSON shapes are objects with "vertices" and "faces" or "edges"')
     unknown = set(obj) - {"vertices", "faces", "edges", "name"}
     if unknown:
-        raise ShapeError("bad_array", f"unknown JSON fields: {', '.join(sorted(unknown))}")
-    return from_arrays(obj["vertices"], faces=obj.get("faces"), edges=obj.get("edges"),
-                       name=obj.get("name") or name)
+        raise ShapeError("bad-array", f"unknown JSON fields: {', '.join(sorted(unknown))}")
+    return from_arrays(obj["vertices"], faces=obj.get("faces"), edges=obj.get("edges"), name=obj.get("name") or name)
 
 
 # ---------------------------------------------------------------- legacy VTK
 
 _VTK_TYPES = {
-    "float": "f4", "double": "f8", "int": "i4", "unsigned_int": "u4", "short": "i2",
-    "unsigned_short": "u2", "char": "i1", "unsigned_char": "u1", "long": "i8",
-    "unsigned_long": "u8", "vtktypeint64": "i8", "vtktypeint32": "i4", "vtkidtype": "i8",
+    "float": "f4",
+    "double": "f8",
+    "int": "i4",
+    "unsigned_int": "u4",
+    "short": "i2",
+    "unsigned_short": "u2",
+    "char": "i1",
+    "unsigned_char": "u1",
+    "long": "i8",
+    "unsigned_long": "u8",
+    "vtktypeint64": "i8",
+    "vtktypeint32": "i4",
+    "vtkidtype": "i8",
 }
 _CELL_SECTIONS = ("VERTICES", "LINES", "POLYGONS", "TRIANGLE_STRIPS")
 _STOP_SECTIONS = ("POINT_DATA", "CELL_DATA", "FIELD")
@@ -417,7 +470,9 @@ def read_vtk(data: bytes, name: str | None = None) -> Shape:
     elif mode == b"BINARY":
         stream = _BinaryStream(body)
     else:
-        raise ShapeError("unreadable", f"VTK: third line must be ASCII or BINARY, found {mode.decode(errors='replace')!r}")
+        raise ShapeError(
+            "unreadable", f"VTK: third line must be ASCII or BINARY, found {mode.decode(errors='replace')!r}"
+        )
     if stream.word().upper() != "DATASET" or stream.word().upper() != "POLYDATA":
         raise ShapeError("unreadable", "VTK: only 'DATASET POLYDATA' is supported")
 

@@ -11,11 +11,12 @@ the shape once computed.
     nc_edges        point: edge midpoint (3D surfaces)    attribute: (edge vector, normal jump N_e)
     nc_boundary     point: boundary vertex                attribute: A_v (weighted unit edge vectors)
 """
+
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -152,17 +153,17 @@ def _surface_edges(shape: Shape):
     f's sides (p0,p1), (p1,p2), (p2,p0) at 3f .. 3f+2): side -> edge index, eps = +1 where
     the side runs along the edge's direction, else -1.
     """
-    hit = shape._cache.get("_surface_edges")
-    if hit is not None:
-        return hit
+    return shape.cached("surface-edges", lambda: _find_surface_edges(shape))
+
+
+def _find_surface_edges(shape: Shape):
     f, n = shape.elements, shape.n_vertices
     sides = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 1).reshape(-1, 2)
     lo, hi = sides.min(axis=1), sides.max(axis=1)
     keys, side_edge = np.unique(lo * n + hi, return_inverse=True)
     edges = np.stack([keys // n, keys % n], 1)
     eps = np.where(sides[:, 0] == lo, 1.0, -1.0)
-    hit = shape._cache["_surface_edges"] = (edges, side_edge.reshape(-1), eps)
-    return hit
+    return edges, side_edge.reshape(-1), eps
 
 
 def _unit_face_normals(shape: Shape):
@@ -282,19 +283,19 @@ def names_for(shape: Shape) -> tuple[str, ...]:
 
 def representation(shape: Shape, name: str) -> Elements:
     """The ``name`` representation of ``shape``, computed once and kept on it."""
-    hit = shape._cache.get(name)
-    if hit is None:
-        compute, _ = _REPRESENTATIONS[name]
-        hit = attach(shape, name, *compute(shape))
-    return hit
+    compute, backprop = _REPRESENTATIONS[name]
+    return shape.cached(name, lambda: Elements(*compute(shape), functools.partial(backprop, shape)))
 
 
 def attach(shape: Shape, name: str, points: np.ndarray, attrs: np.ndarray) -> Elements:
     """Keep already computed (e.g. stored) points and attributes on ``shape``."""
     _, backprop = _REPRESENTATIONS[name]
-    el = Elements(points, attrs, functools.partial(backprop, shape))
-    shape._cache[name] = el
-    return el
+    return shape.cached(name, lambda: Elements(points, attrs, functools.partial(backprop, shape)))
+
+
+def all_representations(shape: Shape) -> dict[str, Elements]:
+    """Every representation that exists for ``shape`` (what the store keeps at ingest)."""
+    return {name: representation(shape, name) for name in names_for(shape)}
 
 
 def currents(shape: Shape) -> Elements:

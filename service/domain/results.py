@@ -3,6 +3,7 @@
 One ``LabelledMatrix`` serves the HTTP results and the CLI's outputs, so that both write
 the same files. Missing entries of a partial result are NaN in arrays and null in JSON.
 """
+
 from __future__ import annotations
 
 import csv
@@ -14,8 +15,12 @@ import math
 import numpy as np
 
 RESULT_FORMATS = ("json", "npy", "npz", "csv")
-MEDIA_TYPES = {"json": "application/json", "npy": "application/octet-stream",
-               "npz": "application/octet-stream", "csv": "text/csv; charset=utf-8"}
+MEDIA_TYPES = {
+    "json": "application/json",
+    "npy": "application/octet-stream",
+    "npz": "application/octet-stream",
+    "csv": "text/csv; charset=utf-8",
+}
 
 
 def label(names: list[str], fallback: str) -> str:
@@ -45,9 +50,16 @@ class LabelledMatrix:
         def rows_of(a: np.ndarray):
             return [[None if math.isnan(x) else x for x in row] for row in a.tolist()]
 
-        return {"rows": self.rows, "columns": self.columns, "row_labels": self.row_labels,
-                "column_labels": self.column_labels, "squared_distances": rows_of(self.squared_distances),
-                "distances": rows_of(self.distances), "metric": self.metric, "partial": self.partial}
+        return {
+            "rows": self.rows,
+            "columns": self.columns,
+            "row_labels": self.row_labels,
+            "column_labels": self.column_labels,
+            "squared_distances": rows_of(self.squared_distances),
+            "distances": rows_of(self.distances),
+            "metric": self.metric,
+            "partial": self.partial,
+        }
 
     def to_npy(self) -> bytes:
         buf = io.BytesIO()
@@ -58,9 +70,14 @@ class LabelledMatrix:
         """squared_distances, rows, columns (ids), row_labels, column_labels: plain arrays,
         readable with ``np.load(..., allow_pickle=False)``."""
         buf = io.BytesIO()
-        np.savez(buf, squared_distances=self.squared_distances, rows=np.array(self.rows, dtype=str),
-                 columns=np.array(self.columns, dtype=str), row_labels=np.array(self.row_labels, dtype=str),
-                 column_labels=np.array(self.column_labels, dtype=str))
+        np.savez(
+            buf,
+            squared_distances=self.squared_distances,
+            rows=np.array(self.rows, dtype=str),
+            columns=np.array(self.columns, dtype=str),
+            row_labels=np.array(self.row_labels, dtype=str),
+            column_labels=np.array(self.column_labels, dtype=str),
+        )
         return buf.getvalue()
 
     def to_csv(self) -> bytes:

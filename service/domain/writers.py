@@ -4,6 +4,7 @@ What is written is what gradients index: the vertices as uploaded (as many colum
 upload had) and the faces or edges kept at ingestion (degenerate ones were dropped then).
 Every file written here reads back through ``service.readers`` to the same shape.
 """
+
 from __future__ import annotations
 
 import json
@@ -63,9 +64,11 @@ def to_ply(shape: Shape) -> bytes:
         raise ValueError("PLY output holds surfaces: write a curve as json or vtk")
     v = np.zeros((shape.n_vertices, 3))
     v[:, : shape.dim] = shape.vertices
-    head = ("ply\nformat ascii 1.0\ncomment written by currents-service\n"
-            f"element vertex {len(v)}\nproperty double x\nproperty double y\nproperty double z\n"
-            f"element face {shape.n_elements}\nproperty list uchar int vertex_indices\nend_header\n")
+    head = (
+        "ply\nformat ascii 1.0\ncomment written by currents-service\n"
+        f"element vertex {len(v)}\nproperty double x\nproperty double y\nproperty double z\n"
+        f"element face {shape.n_elements}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
     body = [" ".join(_number(c) for c in row) + "\n" for row in v]
     body += ["3 " + " ".join(map(str, row)) + "\n" for row in shape.elements.tolist()]
     return (head + "".join(body)).encode()

@@ -4,18 +4,20 @@ A ``MetricSpec`` is the normalised, hashable form of the metric object (validate
 models of ``metric_schema``): every default filled in, only the options that apply kept. ``plan`` turns a spec
 and a shape into its terms: elements, pair kernel and the constant in front of each sum.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import json
 import math
 
+import numpy as np
 from pydantic import BaseModel
 
 from . import geometry, metric_schema
-from .metric_schema import MetricError
-from .opencl import PairKernel
+from .errors import IncompatibleShapes, MetricError
 from .shapes import Shape
+
 
 @dataclasses.dataclass(frozen=True)
 class MetricSpec:
@@ -33,7 +35,7 @@ class MetricSpec:
     quadrature: str | None = None
 
     @classmethod
-    def parse(cls, obj: "dict | MetricSpec | BaseModel | None" = None, **overrides) -> "MetricSpec":
+    def parse(cls, obj: dict | MetricSpec | BaseModel | None = None, **overrides) -> MetricSpec:
         """Validate a metric object and fill in its defaults.
 
         Raises MetricError for unknown fields, values or options that do not apply.
@@ -60,25 +62,33 @@ class MetricSpec:
             normalization, quadrature = m.normalization, m.quadrature
         return cls(m.metric, m.kernel, scales, m.precision, orientation, normal_ls, normalization, quadrature)
 
-    def for_kind(self, kind: str) -> "MetricSpec":
+    def for_kind(self, kind: str) -> MetricSpec:
         """This spec for shapes of ``kind`` ("surface" | "curve"): the normal-cycle option of
         the other kind refused, the default of this kind's filled in."""
         if self.metric != "normal_cycles":
             return self
         if kind == "curve":
             if self.quadrature is not None:
-                raise MetricError("quadrature", "quadrature applies to normal cycles of surfaces; these shapes are "
-                                  "curves (their normal cycles are exact at the vertices)")
+                raise MetricError(
+                    "quadrature",
+                    "quadrature applies to normal cycles of surfaces; these shapes are "
+                    "curves (their normal cycles are exact at the vertices)",
+                )
             return dataclasses.replace(self, normalization=self.normalization or "seed")
         if self.normalization is not None:
-            raise MetricError("normalization", "normalization applies to normal cycles of curves; surfaces have "
-                              "only the exact normalisation")
+            raise MetricError(
+                "normalization",
+                "normalization applies to normal cycles of curves; surfaces have only the exact normalisation",
+            )
         return dataclasses.replace(self, quadrature=self.quadrature or "midpoint")
 
     def to_dict(self) -> dict:
         """The normalised JSON form (a single lengthscale as a number)."""
-        out = {"metric": self.metric, "kernel": self.kernel,
-               "lengthscale": self.lengthscale[0] if len(self.lengthscale) == 1 else list(self.lengthscale)}
+        out = {
+            "metric": self.metric,
+            "kernel": self.kernel,
+            "lengthscale": self.lengthscale[0] if len(self.lengthscale) == 1 else list(self.lengthscale),
+        }
         for field in ("orientation", "normal_lengthscale", "normalization", "quadrature"):
             value = getattr(self, field)
             if value is not None:
@@ -91,13 +101,35 @@ class MetricSpec:
         return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
 
     @classmethod
-    def from_key(cls, key: str) -> "MetricSpec":
+    def from_key(cls, key: str) -> MetricSpec:
         """The spec a ``key()`` was made from (e.g. as stored with a job)."""
         return cls.parse(json.loads(key))
 
 
-class IncompatibleShapes(ValueError):
-    """Two shapes that a metric cannot compare (kind or dimension differ)."""
+POINT_KERNELS = ("gaussian", "cauchy")
+PAIRINGS = ("dot", "varifold_unoriented", "varifold_oriented", "dotdot")
+
+
+@dataclasses.dataclass(frozen=True)
+class KernelSpec:
+    """What one pair sum computes, independent of any device (the device chooses how:
+    vector width, exp).
+
+    pdim, adim : point and attribute sizes of an element
+    point_kernel : "gaussian" | "cauchy"
+    coefs : per-scale coefficients, 1/(2 l^2) (gaussian) or 1/l^2 (cauchy)
+    pairing : "dot" | "varifold_unoriented" | "varifold_oriented" | "dotdot"
+    param : pairing parameter (2 / s_n^2 for the oriented varifold)
+    double : float64 pair terms instead of float32
+    """
+
+    pdim: int
+    adim: int
+    point_kernel: str
+    coefs: tuple[float, ...]
+    pairing: str
+    param: float = 0.0
+    double: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,8 +137,22 @@ class Term:
     """One pair sum of a metric: scale * sum_ij k(p_i, q_j) pair(a_i, b_j) over ``elements``."""
 
     elements: geometry.Elements
-    kernel: PairKernel
+    kernel: KernelSpec
     scale: float
+
+
+@dataclasses.dataclass
+class SelfTerm:
+    """<S, S> under one metric and, when computed, its vertex gradient d<S,S>/dx (n, dim).
+
+    Both depend on the shape and the metric only, so callers may cache them.
+    """
+
+    energy: float
+    gradient: np.ndarray | None = None
+
+    def covers(self, need_gradient: bool) -> bool:
+        return not need_gradient or self.gradient is not None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,10 +162,36 @@ class Plan:
 
     terms: tuple[Term, ...]
 
+    def total(self, values):
+        """sum_k scale_k * values[k] over the terms, added in one fixed order (floats or
+        arrays alike): every path combines a metric's terms with this one expression."""
+        total = self.terms[0].scale * values[0]
+        for term, v in zip(self.terms[1:], values[1:]):
+            total = total + term.scale * v
+        return total
+
+
+def squared_from(ss, tt, st):
+    """d^2 = (<S,S> + <T,T>) - 2 <S,T>: one expression, for floats and arrays, so that a
+    matrix entry and a single distance round alike."""
+    return (ss + tt) - 2.0 * st
+
+
+def applicable(spec: MetricSpec, kind: str, dim: int) -> MetricSpec:
+    """``spec`` for shapes of ``kind`` compared in ``dim`` dimensions, or MetricError where
+    it does not apply (an option of the other kind; normal cycles of surfaces in 2D)."""
+    spec = spec.for_kind(kind)
+    if spec.metric == "normal_cycles" and kind == "surface" and dim != 3:
+        raise MetricError(
+            "metric",
+            "normal cycles of planar (2D) surfaces are not defined: use their boundary curve, or currents/varifold",
+        )
+    return spec
+
 
 def plan(spec: MetricSpec, shape: Shape) -> Plan:
     """The terms (elements, pair kernel, constant) of ``spec`` on ``shape``."""
-    spec = spec.for_kind(shape.kind)
+    spec = applicable(spec, shape.kind, shape.dim)
     if spec.kernel == "gaussian":
         coefs = tuple(1.0 / (2.0 * l * l) for l in spec.lengthscale)
     else:
@@ -127,12 +199,9 @@ def plan(spec: MetricSpec, shape: Shape) -> Plan:
     double = spec.precision == "double"
 
     def term(elements, pairing="dot", scale=1.0, param=0.0) -> Term:
-        # 16 float lanes per work-item (one AVX-512 register, or two AVX2 chains that hide
-        # exp's latency) measured 1.5x faster than 8; in double 8 lanes: 16 was slower on
-        # PyPI's PoCL (bench/results/pair-*.json)
-        kernel = PairKernel(elements.pdim, elements.adim, spec.kernel, coefs, pairing, param, double,
-                            vw=8 if double else 16)
-        return Term(elements, kernel, scale)
+        return Term(
+            elements, KernelSpec(elements.pdim, elements.adim, spec.kernel, coefs, pairing, param, double), scale
+        )
 
     if spec.metric == "currents":
         return Plan((term(geometry.currents(shape)),))
@@ -145,13 +214,11 @@ def plan(spec: MetricSpec, shape: Shape) -> Plan:
         else:
             scale = 4.0 if shape.dim == 2 else math.pi**2
         return Plan((term(geometry.normal_cycle(shape), scale=scale),))
-    if shape.dim != 3:
-        raise MetricError("metric", "normal cycles of planar (2D) surfaces are not defined: "
-                          "use their boundary curve, or currents/varifold")
     # surfaces: 4 sum [int_e int_e' k] <t_e,t_e'><N_e,N_e'> + pi^2 sum k <A_v,A_v'> (metrics.md)
     edges = geometry.representation(shape, "nc_edges" if spec.quadrature == "midpoint" else "nc_edges_gauss2")
-    return Plan((term(edges, "dotdot", scale=4.0),
-                 term(geometry.representation(shape, "nc_boundary"), scale=math.pi**2)))
+    return Plan(
+        (term(edges, "dotdot", scale=4.0), term(geometry.representation(shape, "nc_boundary"), scale=math.pi**2))
+    )
 
 
 def check_compatible(source: Shape, target: Shape) -> int:
@@ -173,12 +240,13 @@ def depends_on_dimension(spec: MetricSpec, kind: str) -> bool:
     return kind == "surface" or spec.normalization == "exact"
 
 
-def check_matrix_compatible(kinds: list[tuple[str, int]], spec: MetricSpec) -> int:
+def check_matrix_compatible(kinds: list[tuple[str, int]], spec: MetricSpec) -> tuple[int, MetricSpec]:
     """The dimension a matrix over shapes of these (kind, dim) is computed in (every pair in
-    one dimension).
+    one dimension), and ``spec`` as it applies to them.
 
     Raises IncompatibleShapes for two kinds, or for planar and 3D shapes together under a
-    metric whose value depends on the comparison's dimension.
+    metric whose value depends on the comparison's dimension; MetricError where the metric
+    does not apply.
     """
     kind = kinds[0][0]
     for other, _ in kinds:
@@ -186,12 +254,17 @@ def check_matrix_compatible(kinds: list[tuple[str, int]], spec: MetricSpec) -> i
             raise IncompatibleShapes(f"cannot compare a {kind} with a {other}: a matrix compares shapes of one kind")
     dims = {d for _, d in kinds}
     if len(dims) > 1 and depends_on_dimension(spec, kind):
-        what = ("normal cycles of surfaces are defined in 3D only" if kind == "surface"
-                else "the exact normalisation of normal cycles is 4 in 2D and pi^2 in 3D")
+        what = (
+            "normal cycles of surfaces are defined in 3D only"
+            if kind == "surface"
+            else "the exact normalisation of normal cycles is 4 in 2D and pi^2 in 3D"
+        )
         raise IncompatibleShapes(
             f"this matrix mixes planar and 3D {kind}s, and {what}: a pair of planar shapes "
-            "would not be compared as in /distances; compute the planar shapes in a matrix of their own")
-    return max(dims)
+            "would not be compared as in /distances; compute the planar shapes in a matrix of their own"
+        )
+    dim = max(dims)
+    return dim, applicable(spec, kind, dim)
 
 
 def self_term_key(spec: MetricSpec, shape_dim: int, dim: int) -> str:

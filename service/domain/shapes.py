@@ -1,24 +1,20 @@
 """Shapes: triangle meshes and polylines, validated, with their degenerate elements dropped.
 
-A ``Shape`` is immutable once built; its discrete representations (``service.geometry``)
-are computed on first use and kept on it.
+A ``Shape`` is immutable once built (its arrays are read-only); what is derived from it (the
+discrete representations of ``geometry``, its embedding in 3D) is computed on first use and
+kept on it through ``Shape.cached``.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
-
-class ShapeError(ValueError):
-    """Input that is not a usable shape. ``code`` names the problem for machines."""
-
-    def __init__(self, code: str, message: str):
-        super().__init__(message)
-        self.code = code
-        self.message = message
-
+from .errors import ShapeError
 
 # relative size below which a face is taken as having zero area: |e1 x e2| <= tol |e1| |e2|
 DEGENERATE_SINE = 1e-12
@@ -48,6 +44,19 @@ class Shape:
     dropped: int = 0
     name: str | None = None
     _cache: dict = dataclasses.field(default_factory=dict, repr=False)
+
+    def __post_init__(self):
+        for field in ("vertices", "elements"):
+            a = getattr(self, field).view()
+            a.flags.writeable = False  # shared by every cached representation
+            object.__setattr__(self, field, a)
+
+    def cached(self, key: str, compute: Callable[[], Any]) -> Any:
+        """What ``compute()`` derives from this shape, computed once and kept on it."""
+        hit = self._cache.get(key)
+        if hit is None:
+            hit = self._cache[key] = compute()
+        return hit
 
     @property
     def dim(self) -> int:
@@ -94,31 +103,37 @@ class Shape:
         out[:, :d] = grad
         return out
 
-    def embedded(self, dim: int) -> "Shape":
+    def embedded(self, dim: int) -> Shape:
         """This shape in ``dim`` coordinates: a planar shape in 3D lies at z = 0. The
         same object when it already has ``dim`` columns; kept on the shape once built."""
         if dim == self.dim:
             return self
         if dim < self.dim:
             raise ValueError(f"a {self.dim}D shape cannot be compared in {dim}D")
-        hit = self._cache.get(f"_embedded{dim}")
-        if hit is None:
+
+        def embed():
             v = np.zeros((self.n_vertices, dim))
             v[:, : self.dim] = self.vertices
-            hit = self._cache[f"_embedded{dim}"] = Shape(
-                vertices=v, elements=self.elements, kind=self.kind, input_dim=self.input_dim,
-                dropped=self.dropped, name=self.name)
-        return hit
+            return Shape(
+                vertices=v,
+                elements=self.elements,
+                kind=self.kind,
+                input_dim=self.input_dim,
+                dropped=self.dropped,
+                name=self.name,
+            )
+
+        return self.cached(f"embedded-{dim}d", embed)
 
 
 def _as_vertices(vertices) -> np.ndarray:
     try:
         v = np.asarray(vertices, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ShapeError("bad_array", f"vertices must be an array of numbers: {exc}") from None
+        raise ShapeError("bad-array", f"vertices must be an array of numbers: {exc}") from None
     if v.ndim != 2 or v.shape[1] not in (2, 3):
         raise ShapeError(
-            "wrong_dimension",
+            "wrong-dimension",
             f"vertices must be an (n, 2) or (n, 3) array, got shape {tuple(v.shape)}",
         )
     if v.shape[0] == 0:
@@ -127,9 +142,7 @@ def _as_vertices(vertices) -> np.ndarray:
     if bad.any():
         idx = np.flatnonzero(bad)
         more = f" (and {idx.size - 1} more)" if idx.size > 1 else ""
-        raise ShapeError(
-            "non_finite", f"vertex {idx[0]} has a non-finite coordinate (NaN or infinity){more}"
-        )
+        raise ShapeError("non-finite", f"vertex {idx[0]} has a non-finite coordinate (NaN or infinity){more}")
     return v
 
 
@@ -141,24 +154,22 @@ def _as_indices(name: str, cells, width: int, n_vertices: int) -> np.ndarray:
         if a.dtype.kind not in "iu":
             f = a.astype(np.float64)
             if not np.all(np.isfinite(f)) or np.any(f != np.round(f)):
-                raise ShapeError("bad_array", f"{name} must hold integer vertex indices")
+                raise ShapeError("bad-array", f"{name} must hold integer vertex indices")
             a = f.astype(np.int64)
     except (TypeError, ValueError) as exc:
         if isinstance(exc, ShapeError):
             raise
-        raise ShapeError("bad_array", f"{name} must be an array of integer vertex indices: {exc}") from None
+        raise ShapeError("bad-array", f"{name} must be an array of integer vertex indices: {exc}") from None
     if a.ndim != 2 or a.shape[1] != width:
-        raise ShapeError(
-            "wrong_dimension", f"{name} must be an (m, {width}) array, got shape {tuple(a.shape)}"
-        )
+        raise ShapeError("wrong-dimension", f"{name} must be an (m, {width}) array, got shape {tuple(a.shape)}")
     a = a.astype(np.int64)
     if a.size and a.min() < 0:
         i = int(np.flatnonzero((a < 0).any(axis=1))[0])
-        raise ShapeError("negative_index", f"{name[:-1]} {i} has a negative vertex index {int(a[i].min())}")
+        raise ShapeError("negative-index", f"{name[:-1]} {i} has a negative vertex index {int(a[i].min())}")
     if a.size and a.max() >= n_vertices:
         i = int(np.flatnonzero((a >= n_vertices).any(axis=1))[0])
         raise ShapeError(
-            "index_out_of_range",
+            "index-out-of-range",
             f"{name[:-1]} {i} refers to vertex {int(a[i].max())}, but there are only "
             f"{n_vertices} vertices (indices start at 0)",
         )
@@ -193,22 +204,23 @@ def from_arrays(vertices, faces=None, edges=None, name: str | None = None) -> Sh
     Raises
     ------
     ShapeError
-        With ``code`` one of: bad_array, wrong_dimension, empty, non_finite, mixed_elements,
-        no_elements, negative_index, index_out_of_range.
+        With ``code`` one of: bad-array, wrong-dimension, empty, non-finite, mixed-elements,
+        no-elements, negative-index, index-out-of-range.
     """
     v = _as_vertices(vertices)
     has_faces = faces is not None and np.size(faces) > 0
     has_edges = edges is not None and np.size(edges) > 0
     if has_faces and has_edges:
         raise ShapeError(
-            "mixed_elements",
+            "mixed-elements",
             "the shape has both faces and edges: give a surface (faces) or a curve (edges), not both",
         )
     if not has_faces and not has_edges:
-        raise ShapeError("no_elements", "the shape has no faces and no edges")
+        raise ShapeError("no-elements", "the shape has no faces and no edges")
     kind = "surface" if has_faces else "curve"
-    cells = _as_indices("faces" if has_faces else "edges", faces if has_faces else edges,
-                        3 if has_faces else 2, v.shape[0])
+    cells = _as_indices(
+        "faces" if has_faces else "edges", faces if has_faces else edges, 3 if has_faces else 2, v.shape[0]
+    )
 
     input_dim = v.shape[1]
     if input_dim == 3 and not np.any(v[:, 2]):
@@ -219,6 +231,6 @@ def from_arrays(vertices, faces=None, edges=None, name: str | None = None) -> Sh
     dropped = int(bad.sum())
     if dropped == cells.shape[0]:
         what = "faces have zero area" if kind == "surface" else "edges have zero length"
-        raise ShapeError("no_elements", f"all {dropped} {what}: nothing is left to compare")
+        raise ShapeError("no-elements", f"all {dropped} {what}: nothing is left to compare")
     cells = np.ascontiguousarray(cells[~bad])
     return Shape(vertices=v, elements=cells, kind=kind, input_dim=input_dim, dropped=dropped, name=name)

@@ -1,33 +1,41 @@
-"""OpenCL host side: device selection, programs built once per context, pair-sum launches.
+"""OpenCL host side: device selection, programs built once per context, and the one pair-sum
+primitive every computation goes through.
 
-Nothing here knows about HTTP, storage or shapes: it sums pair terms of two element sets
-given as ``(fields, n)`` arrays (see ``kernels/pairsum.h``).
+Nothing here knows about HTTP, storage or shapes: it sums pair terms between element sets
+given as ``(fields, n)`` arrays (see ``kernels/pairsum.h``), packed once onto the device.
+
+One primitive, one answer: ``Device.pair_sums(kernel, packed, pairs)`` gives E(S_a, S_b)
+for every pair (a, b) of packed sets, and the bits of each value depend on the two sets
+only, never on what else is packed or launched with them: each set is stored relative to
+its own centre, each pair is shifted into its own frame, and each pair's work list is laid
+out from its own sizes. A single distance is then a 1 x 1 batch of the matrices' primitive,
+and a cached self-term is the same number whichever call computed it.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import os
 import re
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
+
+from ..domain.errors import NoDeviceError
+from ..domain.metrics import KernelSpec
 
 KERNEL_CODES = {"gaussian": 1, "cauchy": 2}
 PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3, "dotdot": 4}
 
 SUB = 64  # targets summed in real_t before a flush into double
 LOCAL = 8  # work-group size; launches are padded to a multiple of it with no-op units
-
-
-class NoDeviceError(RuntimeError):
-    """No usable OpenCL device was found."""
+MIN_TARGETS = 256  # a unit's target range is never split below this
 
 
 def kernel_dir() -> Path:
     """Folder holding ``pairsum.cl``: ``service/kernels`` in a wheel, ``kernels/`` in a checkout."""
-    here = Path(__file__).resolve().parent
+    here = Path(__file__).resolve().parents[1]
     for candidate in (here / "kernels", here.parent / "kernels"):
         if (candidate / "pairsum.cl").is_file():
             return candidate
@@ -36,38 +44,31 @@ def kernel_dir() -> Path:
 
 @dataclasses.dataclass(frozen=True)
 class PairKernel:
-    """What the pair-sum kernel computes, as far as its build depends on it.
+    """A ``KernelSpec`` as a device runs it: with its vector width (sources per work-item,
+    the lanes of one vector: 4, 8 or 16) and its exp (0 builtin, 1 native_exp, 2 a
+    polynomial, float only; see pairsum.h)."""
 
-    pdim, adim : point and attribute sizes of an element
-    point_kernel : "gaussian" | "cauchy"
-    coefs : per-scale coefficients, 1/(2 l^2) (gaussian) or 1/l^2 (cauchy)
-    pairing : "dot" | "varifold_unoriented" | "varifold_oriented" | "dotdot"
-    param : pairing parameter (2 / s_n^2 for the oriented varifold)
-    double : float64 pair terms instead of float32
-    """
-
-    pdim: int
-    adim: int
-    point_kernel: str
-    coefs: tuple[float, ...]
-    pairing: str
-    param: float = 0.0
-    double: bool = False
-    vw: int = 8  # sources per work-item (vector lanes): 4, 8 or 16
-    exp_impl: int = 0  # 0 builtin exp, 1 native_exp, 2 polynomial (float only); see pairsum.h
+    spec: KernelSpec
+    vw: int
+    exp_impl: int = 0
 
     @property
     def dtype(self):
-        return np.float64 if self.double else np.float32
+        return np.float64 if self.spec.double else np.float32
+
+    @property
+    def fields(self) -> int:
+        return self.spec.pdim + self.spec.adim
 
     def defines(self, with_grad: bool) -> dict[str, int]:
+        s = self.spec
         return {
-            "REAL_DOUBLE": int(self.double),
-            "PDIM": self.pdim,
-            "ADIM": self.adim,
-            "POINT_KERNEL": KERNEL_CODES[self.point_kernel],
-            "NSCALES": len(self.coefs),
-            "PAIRING": PAIRING_CODES[self.pairing],
+            "REAL_DOUBLE": int(s.double),
+            "PDIM": s.pdim,
+            "ADIM": s.adim,
+            "POINT_KERNEL": KERNEL_CODES[s.point_kernel],
+            "NSCALES": len(s.coefs),
+            "PAIRING": PAIRING_CODES[s.pairing],
             "WITH_GRAD": int(with_grad),
             "SUB": SUB,
             "VW": self.vw,
@@ -131,6 +132,22 @@ def _find_device(platform_hint: str | None, device_hint: str | None):
     return sorted(candidates, key=rank)[0]
 
 
+@dataclasses.dataclass
+class Packed:
+    """Element sets resident on the device: set k occupies columns offsets[k] .. + counts[k],
+    its points stored relative to ``origins[k]`` (float64)."""
+
+    buffer: object
+    stride: int
+    offsets: np.ndarray
+    counts: np.ndarray
+    origins: np.ndarray
+    vw: int
+
+    def blocks(self, k: int) -> int:
+        return int(-(-self.counts[k] // self.vw))
+
+
 class Device:
     """One OpenCL context and queue, with the pair-sum programs built once per define set.
 
@@ -157,6 +174,10 @@ class Device:
         self._sources: dict[str, str] = {}
         self.lock = threading.RLock()
         self.launches = 0  # kernel launches so far (tests and benches read it)
+        # units one large pair is spread over, for every core to stay busy to the end; never
+        # below that of two cores, so that a one-thread PoCL (a Dask worker) lays out the
+        # same work list, hence the same sums to the bit, as a two-core one
+        self.units_wanted = 64 * max(2, self.info.compute_units)
 
     def release(self) -> None:
         """Wait for queued work and drop the built kernels; the context goes with the object."""
@@ -164,12 +185,16 @@ class Device:
             self.queue.finish()
             self._kernels.clear()
 
-    def _kernel(self, kernel: PairKernel, with_grad: bool):
-        return self._build("pairsum", "pairsum", kernel.defines(with_grad), denormals_to_zero=not kernel.double)
+    def kernel(self, spec: KernelSpec, vw: int | None = None, exp_impl: int = 0) -> PairKernel:
+        """How this device runs ``spec``: 16 float lanes per work-item (one AVX-512 register,
+        or two AVX2 chains that hide exp's latency: 1.5x faster than 8), 8 in double (16
+        was slower on PyPI's PoCL; bench/results/pair-*.json)."""
+        return PairKernel(spec, vw or (8 if spec.double else 16), exp_impl)
 
-    def _build(self, source: str, function: str, defines: dict[str, int], denormals_to_zero: bool = False):
-        """Kernel ``function`` of ``kernels/<source>.cl`` built with ``defines``, once per context."""
-        key = (source, function, tuple(sorted(defines.items())))
+    def build(self, path: Path, function: str, defines: dict[str, int], denormals_to_zero: bool = False):
+        """Kernel ``function`` of the OpenCL source ``path`` built with ``defines``, once per
+        context (``pairsum.h`` is on the include path)."""
+        key = (str(path), function, tuple(sorted(defines.items())))
         knl = self._kernels.get(key)
         if knl is None:
             options = [f"-D{k}={v}" for k, v in defines.items()]
@@ -178,39 +203,26 @@ class Device:
                 # denormal products of tiny area-weighted normals cost 1.4-1.8x (measured);
                 # flushing them changes results far below the accuracy bounds
                 options.append("-cl-denorms-are-zero")
-            text = self._sources.get(source)
+            text = self._sources.get(str(path))
             if text is None:
-                text = self._sources[source] = (kernel_dir() / f"{source}.cl").read_text()
+                text = self._sources[str(path)] = Path(path).read_text()
             prog = self._cl.Program(self.context, text).build(options=options)
             knl = self._kernels[key] = self._cl.Kernel(prog, function)
         return knl
 
-    def exp_throughput(self, double: bool = False, vw: int = 8, exp_impl: int = 0, iters: int = 2000) -> float:
-        """Measured exps per second of ``kernels/roofline.cl`` (exp + FMA only): the roofline
-        the pair kernels are compared with."""
-        cl = self._cl
-        dtype = np.float64 if double else np.float32
-        knl = self._build("roofline", "exp_fma", {"REAL_DOUBLE": int(double), "VW": vw, "EXP_IMPL": exp_impl},
-                          denormals_to_zero=not double)
-        n = 64 * 64 * self.info.compute_units
-        out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, 8 * n)
-        best = float("inf")
-        with self.lock:
-            for _ in range(4):
-                t0 = time.perf_counter()
-                knl(self.queue, (n,), (LOCAL,), np.int32(iters), dtype(1e-5), out)
-                self.queue.finish()
-                best = min(best, time.perf_counter() - t0)
-        return n * iters * 4 * vw / best
+    def _pairsum_kernel(self, kernel: PairKernel, with_grad: bool):
+        return self.build(
+            kernel_dir() / "pairsum.cl", "pairsum", kernel.defines(with_grad), denormals_to_zero=not kernel.spec.double
+        )
 
-    def pack(self, sets: list[np.ndarray], kernel: PairKernel, origin: np.ndarray | None = None) -> "Packed":
+    def pack(self, sets: list[np.ndarray], kernel: PairKernel) -> Packed:
         """Upload element sets (each (fields, n) float64) side by side into one device buffer.
 
-        Coordinates are shifted by a common origin (the centre of all the points' bounding
-        box unless given) in float64 before the cast, so that float32 differences stay exact
-        for shapes far from the origin (scanner coordinates).
+        Each set's points are stored relative to the centre of its own bounding box, in
+        float64 before the cast, so that float32 differences stay exact for shapes far from
+        the origin (scanner coordinates) and no set depends on the others packed with it.
         """
-        fields = kernel.pdim + kernel.adim
+        fields, pdim = kernel.fields, kernel.spec.pdim
         for a in sets:
             if a.shape[0] != fields:
                 raise ValueError(f"element arrays must have {fields} rows, got {a.shape}")
@@ -221,48 +233,80 @@ class Device:
         stride = int(padded.sum()) or vw
         if stride >= 2**31:
             raise ValueError("too many elements for one launch (2^31)")
-        if origin is None:
-            filled = [a[: kernel.pdim] for a in sets if a.shape[1]]
-            if filled:
-                lo = np.min([a.min(axis=1) for a in filled], axis=0)
-                hi = np.max([a.max(axis=1) for a in filled], axis=0)
-                origin = 0.5 * (lo + hi)
-            else:
-                origin = np.zeros(kernel.pdim)
+        origins = np.zeros((len(sets), pdim))
         host = np.zeros((fields, stride), kernel.dtype)  # padding: zero attributes contribute 0
-        for a, off in zip(sets, offsets):
+        for k, (a, off) in enumerate(zip(sets, offsets)):
+            if a.shape[1]:
+                origins[k] = 0.5 * (a[:pdim].min(axis=1) + a[:pdim].max(axis=1))
             block = np.array(a, np.float64)
-            block[: kernel.pdim] -= origin[:, None]
+            block[:pdim] -= origins[k][:, None]
             host[:, off : off + a.shape[1]] = block
         mf = self._cl.mem_flags
         buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=host)
-        return Packed(buf, stride, offsets, counts, origin, kernel.dtype, vw)
+        return Packed(buf, stride, offsets, counts, origins, vw)
 
-    def _launch_size(self) -> int:
-        """Units wanted in a launch for every core to stay busy to the end. Never below
-        that of two cores, so that a one-thread PoCL (a Dask worker) lays out the same
-        work list, hence the same sums to the bit, as a two-core one."""
-        return 64 * max(2, self.info.compute_units)
+    def pair_sums(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad: bool = False):
+        """E(S_a, S_b) = sum_ij k(p_i, q_j) pair(a_i, b_j) for every row (a, b) of ``pairs``
+        (k, 2), indices into the packed sets, in one launch.
 
-    def run_units(self, kernel: PairKernel, packed: "Packed", units: np.ndarray, with_grad: bool = False):
+        Returns
+        -------
+        values : (k,) float64
+        grads : with ``with_grad``, for each pair the (n_a, fields) float64 gradient of its
+            value with respect to the fields (points, then attributes) of S_a's elements
+        """
+        pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+        if len(pairs) == 0:
+            return np.zeros(0), ([] if with_grad else None)
+        units, owner, per_pair = plan_units(packed, pairs, self.units_wanted)
+        shifts = np.zeros((len(pairs), 4))
+        shifts[:, : kernel.spec.pdim] = packed.origins[pairs[:, 0]] - packed.origins[pairs[:, 1]]
+        unit_values, unit_grads = self._run(kernel, packed, units, shifts, with_grad)
+        values = np.bincount(owner, weights=unit_values, minlength=len(pairs))
+        if not with_grad:
+            return values, None
+        grads, start = [], 0
+        for (a, _), n_units in zip(pairs, per_pair):
+            n_blocks = packed.blocks(a)
+            if n_units == 0:  # an empty set (a closed surface's boundary term)
+                grads.append(np.zeros((packed.counts[a], kernel.fields)))
+                continue
+            g = unit_grads[start : start + n_units].reshape(n_blocks, -1, kernel.fields, kernel.vw).sum(axis=1)
+            grads.append(g.transpose(0, 2, 1).reshape(n_blocks * kernel.vw, kernel.fields)[: packed.counts[a]].copy())
+            start += n_units
+        return values, grads
+
+    def _run(self, kernel: PairKernel, packed: Packed, units: np.ndarray, shifts: np.ndarray, with_grad: bool):
         """One launch over a work list; (values (n,), grads (n, fields, vw) or None)."""
         cl = self._cl
         n = len(units)
-        if n == 0:
-            return np.zeros(0), (np.zeros((0, kernel.pdim + kernel.adim, kernel.vw)) if with_grad else None)
+        if n == 0:  # only empty sets (a closed surface's boundary term)
+            return np.zeros(0), (np.zeros((0, kernel.fields, kernel.vw)) if with_grad else None)
         n_launch = -(-n // LOCAL) * LOCAL
         work = np.zeros((n_launch, 4), np.int32)  # trailing no-op units: begin = end = 0
         work[:n] = units
         value_h = np.empty(n_launch, np.float64)
-        grad_h = np.empty((n_launch, kernel.pdim + kernel.adim, kernel.vw), np.float64) if with_grad else None
+        grad_h = np.empty((n_launch, kernel.fields, kernel.vw), np.float64) if with_grad else None
         mf = cl.mem_flags
         with self.lock:
-            knl = self._kernel(kernel, with_grad)
+            knl = self._pairsum_kernel(kernel, with_grad)
             units_b = cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=work)
-            coef_b = cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                               hostbuf=np.asarray(kernel.coefs, kernel.dtype))
+            shifts_b = cl.Buffer(
+                self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(shifts, kernel.dtype)
+            )
+            coef_b = cl.Buffer(
+                self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.asarray(kernel.spec.coefs, kernel.dtype)
+            )
             value_b = cl.Buffer(self.context, mf.WRITE_ONLY, value_h.nbytes)
-            args = [np.int32(packed.stride), packed.buffer, units_b, coef_b, kernel.dtype(kernel.param), value_b]
+            args = [
+                np.int32(packed.stride),
+                packed.buffer,
+                units_b,
+                shifts_b,
+                coef_b,
+                kernel.dtype(kernel.spec.param),
+                value_b,
+            ]
             if with_grad:
                 grad_b = cl.Buffer(self.context, mf.WRITE_ONLY, grad_h.nbytes)
                 args.append(grad_b)
@@ -274,76 +318,22 @@ class Device:
             self.queue.finish()
         return value_h[:n], (grad_h[:n] if with_grad else None)
 
-    def cross_terms(self, kernel: PairKernel, packed: "Packed", pairs: np.ndarray) -> np.ndarray:
-        """E(S_a, S_b) for every row (a, b) of ``pairs`` (k, 2), indices into the packed
-        sets, in as few launches as the work list allows (one for a typical tile)."""
-        pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
-        units, owner = plan_units(packed, pairs, self._launch_size())
-        values, _ = self.run_units(kernel, packed, units)
-        return np.bincount(owner, weights=values, minlength=len(pairs))
 
-    def pairsum(self, kernel: PairKernel, src: np.ndarray, tgt: np.ndarray, with_grad: bool = False):
-        """E = sum_ij k(p_i, q_j) pair(a_i, b_j) and, optionally, dE/d(fields of source i).
+def plan_units(packed: Packed, pairs: np.ndarray, wanted: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Work list for ``pairs`` (k, 2) of packed sets: (units (N, 4) int32, owner (N,) pair,
+    units per pair (k,)).
 
-        Parameters
-        ----------
-        src : (pdim + adim, n) float
-            Source elements: point coordinates, then attributes, one column per element.
-        tgt : (pdim + adim, m) float
-            Target elements, same layout (may be the same array as ``src``).
-
-        Returns
-        -------
-        value : float
-        grad : (n, pdim + adim) float64 or None
-        """
-        fields = kernel.pdim + kernel.adim
-        n, m = src.shape[1], tgt.shape[1]
-        if n == 0 or m == 0:
-            return 0.0, (np.zeros((n, fields)) if with_grad else None)
-        same = src is tgt
-        packed = self.pack([src] if same else [src, tgt], kernel)
-        units, _ = plan_units(packed, np.array([[0, 0 if same else 1]]), self._launch_size())
-        values, grads = self.run_units(kernel, packed, units, with_grad)
-        value = float(values.sum())
-        if not with_grad:
-            return value, None
-        # units run block-major: `splits` consecutive units per source block
-        n_blocks = packed.blocks(0)
-        g = grads.reshape(n_blocks, -1, fields, kernel.vw).sum(axis=1)  # (blocks, fields, vw)
-        return value, g.transpose(0, 2, 1).reshape(n_blocks * kernel.vw, fields)[:n].copy()
-
-
-@dataclasses.dataclass
-class Packed:
-    """Element sets resident on the device: set k occupies columns offsets[k] .. + counts[k]."""
-
-    buffer: object
-    stride: int
-    offsets: np.ndarray
-    counts: np.ndarray
-    origin: np.ndarray
-    dtype: type
-    vw: int
-
-    def blocks(self, k: int) -> int:
-        return int(-(-self.counts[k] // self.vw))
-
-
-def plan_units(packed: Packed, pairs: np.ndarray, want: int) -> tuple[np.ndarray, np.ndarray]:
-    """Work list for ``pairs`` (k, 2) of packed sets: (units (N, 4) int32, owner (N,) pair).
-
-    Each pair gives one unit per source block and target range. Targets are split only when
-    the pairs' source blocks alone would leave cores idle (fewer than ``want`` units), and
-    never below 256 targets per unit, so small shapes in large batches stay one unit per
-    block and one large pair is spread over every core.
+    Each pair gives one unit per source block and target range, block-major, from its own
+    sizes alone (so its sums are the same bits in any batch): its targets are split until
+    the pair has about ``wanted`` units, never below ``MIN_TARGETS`` targets a unit.
+    A large pair is spread over every core; a tile of many small pairs keeps one unit per
+    block. ``units[:, 3]`` is the pair's row, where the kernel finds its frame shift.
     """
     src, tgt = pairs[:, 0], pairs[:, 1]
     n_blocks = -(-packed.counts[src] // packed.vw)
     n_tgt = packed.counts[tgt]
-    total = int(n_blocks.sum())
-    splits = np.maximum(1, -(-want // max(total, 1)))
-    splits = np.minimum(splits, np.maximum(1, n_tgt // 256))
+    splits = np.maximum(1, -(-wanted // np.maximum(n_blocks, 1)))
+    splits = np.minimum(splits, np.maximum(1, n_tgt // MIN_TARGETS))
     chunk = -(-n_tgt // splits)
     chunk = -(-chunk // SUB) * SUB
     splits = -(-n_tgt // np.maximum(chunk, 1))
@@ -359,7 +349,8 @@ def plan_units(packed: Packed, pairs: np.ndarray, want: int) -> tuple[np.ndarray
     units[:, 0] = packed.offsets[src][owner] // packed.vw + block
     units[:, 1] = begin
     units[:, 2] = end
-    return units, owner
+    units[:, 3] = owner
+    return units, owner, per_pair
 
 
 _default: Device | None = None
@@ -367,11 +358,12 @@ _default_lock = threading.Lock()
 
 
 def default_device() -> Device:
-    """The process-wide device for the Python API and the CLI, created on first use."""
+    """The process-wide device for the Python API, the CLI and Dask workers, created on
+    first use."""
     global _default
     with _default_lock:
         if _default is None:
-            from .settings import Settings
+            from ..settings import Settings
 
             s = Settings()
             s.apply_pocl_environment()

@@ -4,15 +4,18 @@ The same models validate the HTTP bodies, the CLI's options and the Python API's
 give ``openapi.json`` every field with its type, default and bounds. Their errors are
 translated into ``MetricError`` with the field named and a sentence a person can act on.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, TypeAdapter, ValidationError, model_validator
 from pydantic.functional_validators import PlainValidator
 from pydantic.json_schema import WithJsonSchema
 from pydantic_core import PydanticCustomError
+
+from .errors import MetricError
 
 METRICS = ("currents", "normal_cycles", "varifold")
 KERNELS = ("gaussian", "cauchy")
@@ -31,18 +34,9 @@ APPLIES_TO = {
 }
 HINTS = {
     "sigma": "; kernels here take a lengthscale l in exp(-r^2 / (2 l^2)): for exp(-r^2 / sigma^2) "
-             "(Deformetrica, KeOps) use lengthscale = sigma / sqrt(2)",
+    "(Deformetrica, KeOps) use lengthscale = sigma / sqrt(2)",
     "width": "; for Deformetrica's kernel width use lengthscale = width / sqrt(2)",
 }
-
-
-class MetricError(ValueError):
-    """A metric specification that cannot be used; ``field`` names the culprit."""
-
-    def __init__(self, field: str, message: str):
-        super().__init__(message)
-        self.field = field
-        self.message = message
 
 
 def _refuse(field: str, message: str):
@@ -73,14 +67,19 @@ def _lengthscales(value: Any) -> float | tuple[float, ...]:
 
 _POSITIVE = {"type": "number", "exclusiveMinimum": 0}
 Lengthscale = Annotated[
-    Any, PlainValidator(_lengthscales),
-    WithJsonSchema({"oneOf": [_POSITIVE, {"type": "array", "items": _POSITIVE, "minItems": 1,
-                                          "maxItems": MAX_SCALES}],
-                    "description": "l of the point kernel, > 0; a list means the sum of the kernels (multiscale)",
-                    "examples": [1.0, [2.0, 0.5]]}),
+    Any,
+    PlainValidator(_lengthscales),
+    WithJsonSchema(
+        {
+            "oneOf": [_POSITIVE, {"type": "array", "items": _POSITIVE, "minItems": 1, "maxItems": MAX_SCALES}],
+            "description": "l of the point kernel, > 0; a list means the sum of the kernels (multiscale)",
+            "examples": [1.0, [2.0, 0.5]],
+        }
+    ),
 ]
 NormalLengthscale = Annotated[
-    Any, PlainValidator(lambda v: _positive(v, "normal_lengthscale")),
+    Any,
+    PlainValidator(lambda v: _positive(v, "normal_lengthscale")),
     WithJsonSchema({**_POSITIVE, "default": 0.5, "description": "s_n of the oriented varifold, > 0"}),
 ]
 
@@ -89,18 +88,21 @@ class _Metric(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     kernel: Literal["gaussian", "cauchy"] = Field(
-        "gaussian", description="gaussian exp(-r^2 / (2 l^2)) or cauchy 1 / (1 + r^2 / l^2)")
+        "gaussian", description="gaussian exp(-r^2 / (2 l^2)) or cauchy 1 / (1 + r^2 / l^2)"
+    )
     lengthscale: Lengthscale = Field(...)
     precision: Literal["single", "double"] = Field(
-        "single", description="float32 pair terms with float64 sums, or float64 throughout")
+        "single", description="float32 pair terms with float64 sums, or float64 throughout"
+    )
 
 
 class CurrentsMetric(_Metric):
     """Currents: face centres and area-weighted normals (edge midpoints and vectors)."""
 
     metric: Literal["currents"] = "currents"
-    model_config = ConfigDict(extra="forbid", frozen=True,
-                              json_schema_extra={"examples": [{"metric": "currents", "lengthscale": 1.0}]})
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, json_schema_extra={"examples": [{"metric": "currents", "lengthscale": 1.0}]}
+    )
 
 
 class NormalCyclesMetric(_Metric):
@@ -108,9 +110,11 @@ class NormalCyclesMetric(_Metric):
 
     metric: Literal["normal_cycles"]
     normalization: Literal["seed", "exact"] | None = Field(
-        None, description="curves only (default seed: pi^2/4; exact: 4 in 2D, pi^2 in 3D)")
+        None, description="curves only (default seed: pi^2/4; exact: 4 in 2D, pi^2 in 3D)"
+    )
     quadrature: Literal["midpoint", "gauss2"] | None = Field(
-        None, description="surfaces only (default midpoint; gauss2: 2 x 2 Gauss nodes per edge pair)")
+        None, description="surfaces only (default midpoint; gauss2: 2 x 2 Gauss nodes per edge pair)"
+    )
 
 
 class VarifoldMetric(_Metric):
@@ -118,7 +122,8 @@ class VarifoldMetric(_Metric):
 
     metric: Literal["varifold"]
     orientation: Literal["oriented", "unoriented"] = Field(
-        "oriented", description="oriented: g(s) = exp(2 (s - 1) / s_n^2); unoriented: g(s) = s^2")
+        "oriented", description="oriented: g(s) = exp(2 (s - 1) / s_n^2); unoriented: g(s) = s^2"
+    )
     normal_lengthscale: NormalLengthscale | None = Field(None)
 
     @model_validator(mode="after")
@@ -135,13 +140,20 @@ def _tag(value: Any) -> Any:
 
 
 Metric = Annotated[
-    Union[Annotated[CurrentsMetric, Tag("currents")], Annotated[NormalCyclesMetric, Tag("normal_cycles")],
-          Annotated[VarifoldMetric, Tag("varifold")]],
+    Annotated[CurrentsMetric, Tag("currents")]
+    | Annotated[NormalCyclesMetric, Tag("normal_cycles")]
+    | Annotated[VarifoldMetric, Tag("varifold")],
     Discriminator(_tag),
 ]
 _ADAPTER = TypeAdapter(Metric)
-_CHOICES = {"metric": METRICS, "kernel": KERNELS, "precision": PRECISIONS, "orientation": ORIENTATIONS,
-            "normalization": NORMALIZATIONS, "quadrature": QUADRATURES}
+_CHOICES = {
+    "metric": METRICS,
+    "kernel": KERNELS,
+    "precision": PRECISIONS,
+    "orientation": ORIENTATIONS,
+    "normalization": NORMALIZATIONS,
+    "quadrature": QUADRATURES,
+}
 _ALL_FIELDS = set(_CHOICES) | {"lengthscale", "normal_lengthscale"}
 
 

@@ -1,7 +1,8 @@
 /*
  * The exp roofline: only exp and FMA, as many exps per element as the pair kernels need
  * per pair, in four independent VW-wide chains per work-item. bench/pair.py times it to
- * tell how close the pair kernels come to the device's exp throughput.
+ * tell how close the pair kernels come to the device's exp throughput (it includes
+ * kernels/pairsum.h for the same exp and types).
  * Build defines: REAL_DOUBLE, VW, EXP_IMPL (as for pairsum.cl).
  */
 #define PDIM 1

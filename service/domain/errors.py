@@ -1,0 +1,89 @@
+"""The one error vocabulary: every error the service reports is a ``CurrentsError`` with a
+``code`` (kebab-case, the last part of a problem's ``type``) and a sentence a person can act
+on. Which HTTP status each class maps to is decided in one table (``service.api.problems``);
+the CLI maps them to exit statuses.
+"""
+
+from __future__ import annotations
+
+
+class CurrentsError(Exception):
+    """Base of the service's errors. ``code`` names the problem for machines."""
+
+    code = "error"
+
+    def __init__(self, message: str, code: str | None = None, **extra):
+        super().__init__(message)
+        self.message = message
+        if code is not None:
+            self.code = code
+        self.extra = extra  # more fields for the problem body (e.g. the metric's field)
+
+
+class ShapeError(CurrentsError, ValueError):
+    """Input that is not a usable shape: empty, NaN coordinates, an index out of range, a
+    file that cannot be read (codes such as ``empty``, ``non-finite``, ``unreadable``)."""
+
+    code = "invalid-shape"
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message, code)
+
+
+class UnknownFormat(ShapeError):
+    """A file format the readers do not know."""
+
+    def __init__(self, message: str):
+        super().__init__("unknown-format", message)
+
+
+class MetricError(CurrentsError, ValueError):
+    """A metric specification that cannot be used; ``field`` names the culprit."""
+
+    code = "invalid-metric"
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message, field=field)
+        self.field = field
+
+
+class IncompatibleShapes(CurrentsError, ValueError):
+    """Two shapes a metric cannot compare (a surface and a curve, or a mix that the metric's
+    dimension-dependent constants forbid)."""
+
+    code = "incompatible-shapes"
+
+
+class NotFound(CurrentsError, LookupError):
+    """An id that names nothing stored."""
+
+    code = "not-found"
+
+    def __init__(self, what: str, ident: str):
+        super().__init__(f"no {what} with id {ident!r}")
+        self.what, self.ident = what, ident
+
+
+class ShapeGone(CurrentsError, LookupError):
+    """A shape that a job needs was deleted after the job was submitted."""
+
+    code = "shape-gone"
+
+
+class Conflict(CurrentsError):
+    """A request that the state of a resource does not allow now (a result before its job
+    has finished, cancelling a job that has ended)."""
+
+    code = "conflict"
+
+
+class InvalidRequest(CurrentsError, ValueError):
+    """A request whose parts do not fit together (an empty matrix, a bad cursor)."""
+
+    code = "invalid-request"
+
+
+class NoDeviceError(CurrentsError, RuntimeError):
+    """No usable OpenCL device was found."""
+
+    code = "no-device"

@@ -1,0 +1,179 @@
+"""One path per computation: a pair's d^2 and gradient are the same bits from /distances
+(before and after a matrix job over it, in either direction), a matrix, the Python API and
+the CLI (a Dask worker's tiles: tests/test_cluster.py); and the layers import downwards."""
+
+import ast
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.compute import engine
+from service.compute.matrix import compute_matrix
+from service.settings import Settings
+
+from factories import deform, ellipse, icosphere, shape, write_vtk
+from helpers import upload_arrays, wait
+
+ROOT = Path(__file__).resolve().parents[1]
+SPECS = [
+    {"lengthscale": 0.4},
+    {"lengthscale": 0.4, "precision": "double"},
+    {"lengthscale": [0.6, 0.2], "metric": "varifold"},
+    {"lengthscale": 0.5, "metric": "normal_cycles"},
+]
+
+
+def surfaces():
+    x, f = icosphere(2)
+    return [(deform(x, 0.15, seed=k), f) for k in range(3)]
+
+
+def distance(c, a, b, spec, gradient="source"):
+    r = c.post("/distances", json={"source": a, "target": b, "metric": spec, "gradient": gradient})
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def matrix(c, ids, spec):
+    job = c.post("/matrices", json={"shapes": ids, "metric": spec}).json()["job_id"]
+    assert wait(c, job)["status"] == "succeeded"
+    return np.array(c.get(f"/jobs/{job}/result").json()["squared_distances"])
+
+
+@pytest.mark.parametrize("spec", SPECS, ids=lambda s: "-".join(map(str, s.values())))
+def test_distances_matrices_and_the_python_api_agree_to_the_bit(tmp_path, spec, device):
+    shapes = surfaces()
+    # a store where the distance comes first, and one where the matrix does
+    with (
+        TestClient(create_app(Settings(data_dir=tmp_path / "a"))) as c1,
+        TestClient(create_app(Settings(data_dir=tmp_path / "b"))) as c2,
+    ):
+        ids = [upload_arrays(c1, x, f)["id"] for x, f in shapes]
+        assert [upload_arrays(c2, x, f)["id"] for x, f in shapes] == ids
+        first = distance(c1, ids[0], ids[1], spec)
+        m1 = matrix(c1, ids, spec)
+        after = distance(c1, ids[0], ids[1], spec)
+        m2 = matrix(c2, ids, spec)
+        later = distance(c2, ids[0], ids[1], spec)
+        back = distance(c2, ids[1], ids[0], spec, gradient="both")
+    assert first == dict(after, elapsed_ms=first["elapsed_ms"]) == dict(later, elapsed_ms=first["elapsed_ms"])
+    d2 = first["squared_distance"]
+    assert m1[0, 1] == m1[1, 0] == m2[0, 1] == d2 == back["squared_distance"]
+    assert np.array_equal(m1, m2)
+    assert back["target_gradient"] == first["source_gradient"]
+    S, T = (shape(x, f) for x, f in shapes[:2])
+    api = engine.squared_distance(S, T, spec, gradient="source", device=device)
+    assert api.squared_distance == d2 and np.array_equal(api.source_gradient, np.array(first["source_gradient"]))
+    assert np.array_equal(compute_matrix([shape(x, f) for x, f in shapes], None, spec, device), m1)
+
+
+@pytest.mark.slow
+def test_the_cli_gives_the_same_bits(tmp_path, device):
+    x, e = ellipse(40)
+    a = write_vtk(tmp_path / "a.vtk", x, e.tolist())
+    b = write_vtk(tmp_path / "b.vtk", deform(x, 0.2, seed=2), e.tolist())
+    out = subprocess.run(
+        [sys.executable, "-m", "service.cli", "distance", a, b, "--lengthscale", "0.3"], capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    cli = json.loads(out.stdout)
+    from service.domain.readers import read_shape
+
+    api = engine.squared_distance(read_shape(a), read_shape(b), {"lengthscale": 0.3}, device=device)
+    assert cli["squared_distance"] == api.squared_distance
+    assert np.array_equal(np.array(cli["source_gradient"]), api.source_gradient)
+
+
+def test_a_self_term_is_cached_once_and_never_rewritten(tmp_path):
+    shapes = surfaces()
+    spec = {"lengthscale": 0.4}
+    with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
+        ids = [upload_arrays(c, x, f)["id"] for x, f in shapes]
+        matrix(c, ids, spec)
+        store = c.app.state.ctx.store
+        key = '{"kernel":"gaussian","lengthscale":0.4,"metric":"currents","precision":"single"}'
+        before = store.get_self_term(ids[0], key)
+        assert before is not None and before.gradient is None
+        distance(c, ids[0], ids[1], spec)  # adds the gradient, keeps the value
+        after = store.get_self_term(ids[0], key)
+        assert after.energy == before.energy and after.gradient is not None
+
+
+def test_a_distance_without_gradients_computes_none(device):
+    S, T = (shape(x, f) for x, f in surfaces()[:2])
+    r = engine.squared_distance(S, T, {"lengthscale": 0.4}, gradient="none", device=device)
+    assert all(t.gradient is None for t in r.self_terms)
+
+
+# ------------------------------------------------------------------ the layers
+
+
+LAYERS = {"domain": 0, "settings": 0, "compute": 1, "service": 2}
+
+
+def _module_imports() -> dict[str, set[str]]:
+    """Every import (module level or inside functions) between the package's modules."""
+    graph, files = {}, {}
+    for path in (ROOT / "service").rglob("*.py"):
+        rel = path.relative_to(ROOT).with_suffix("")
+        name = ".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)
+        package = name if rel.name == "__init__" else name.rsplit(".", 1)[0]
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package.split(".")
+                    base = base[: len(base) - node.level + 1]
+                    mod = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    mod = node.module or ""
+                if mod.startswith("service"):
+                    deps.add(mod)
+                    deps.update(f"{mod}.{a.name}" for a in node.names)
+            elif isinstance(node, ast.Import):
+                deps.update(a.name for a in node.names if a.name.startswith("service"))
+        graph[name] = deps
+        files[name] = path
+    modules = set(graph)
+    return {m: {d for d in deps if d in modules and d != m} for m, deps in graph.items()}, files
+
+
+def _layer(module: str) -> int:
+    parts = module.split(".")
+    if len(parts) > 1 and parts[1] in LAYERS:
+        return LAYERS[parts[1]]
+    return LAYERS["service"]
+
+
+def test_no_import_cycle_among_the_modules():
+    graph, _ = _module_imports()
+    state: dict[str, int] = {}
+
+    def visit(m, stack):
+        state[m] = 1
+        for d in graph.get(m, ()):
+            if state.get(d) == 1:
+                raise AssertionError("import cycle: " + " -> ".join(stack + [m, d]))
+            if state.get(d) is None:
+                visit(d, stack + [m])
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [])
+
+
+def test_layers_import_downwards_only():
+    graph, files = _module_imports()
+    upward = [(m, d) for m, deps in graph.items() for d in deps if d != "service" and _layer(d) > _layer(m)]
+    assert upward == []
+    for m in graph:  # geometry never knows FastAPI, the device never knows HTTP or SQL
+        if _layer(m) < 2:
+            text = files[m].read_text()
+            assert "fastapi" not in text and "sqlite3" not in text, m
