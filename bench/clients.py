@@ -27,6 +27,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import results_file
 
 ROOT = Path(__file__).resolve().parents[1]
 # a folder of real shapes (hippocampi/ inside), as the tests take it
@@ -160,10 +161,8 @@ def main(argv=None):
         f"{args.clients:>8} {row['requests']:>9} {row['wrong']:>6} {row['errors']:>7} {row['requests_per_s']:>8.1f} "
         f"{row['p50_ms']:>8.1f} {row['p90_ms']:>8.1f} {row['p99_ms']:>8.1f}"
     )
-    out = args.json or Path(__file__).parent / "results" / f"clients-{dt.datetime.now():%Y%m%d-%H%M%S}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(row, indent=1))
-    print(f"wrong answers: {len(wrong)}; wrote {out}")
+    print(f"wrong answers: {len(wrong)}")
+    results_file.write("clients", row, args.json)
     return 1 if wrong or errors else 0
 
 

@@ -19,8 +19,6 @@ tile spent outside the kernel (scheduling, transfer, result handling).
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import json
 import math
 import os
 import sys
@@ -33,6 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 # a folder of real shapes (starmen/, hippocampi/ inside), as the tests take it
 SHARED = Path(os.environ.get("CURRENTS_TEST_DATA") or ROOT / "tests" / "data")
+
+import results_file  # noqa: E402
 
 from service.compute import engine  # noqa: E402
 from service.compute import matrix as jobs  # noqa: E402
@@ -106,52 +106,6 @@ def one_large_pair(shapes, spec, evals, device):
     return best, n
 
 
-def start_local_cluster(workers=2):
-    """A scheduler and `workers` single-core `currents worker` processes on 127.0.0.1."""
-    import os
-    import socket
-    import subprocess
-
-    from distributed import Client
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    address = f"tcp://127.0.0.1:{port}"
-    procs = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "distributed.cli.dask_scheduler",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(port),
-                "--no-dashboard",
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            start_new_session=True,
-        )
-    ]
-    env = dict(os.environ, POCL_MAX_PTHREAD_COUNT="1")
-    for _ in range(workers):
-        procs.append(
-            subprocess.Popen(
-                [sys.executable, "-m", "service.cli", "worker", address, "--host", "127.0.0.1"],
-                cwd=ROOT,
-                env=env,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-                start_new_session=True,
-            )
-        )
-    with Client(address, timeout=60) as c:
-        c.wait_for_workers(workers, timeout=120)
-    return address, procs
-
-
 def dask_comparison(name, shapes, spec, dev, address, tile_evaluations, repeats):
     from distributed import Client
 
@@ -200,15 +154,14 @@ def main(argv=None):
     ap.add_argument("--dask", default=None, help="scheduler address, or 'local' to start 2 single-core workers")
     ap.add_argument("--tile-evaluations", type=int, default=20_000_000, help="tile size for the --dask comparison")
     args = ap.parse_args(argv)
-    procs = []
-    if args.dask == "local":
-        args.dask, procs = start_local_cluster()
-        print(f"started a scheduler and 2 single-core workers at {args.dask}")
-    try:
+    if args.dask != "local":
         return run(args)
-    finally:
-        for p in procs:
-            p.terminate()
+    from service.cluster import LocalProcesses
+
+    with LocalProcesses(workers=2, threads=1) as cluster:
+        args.dask = cluster.address
+        print(f"started a scheduler and 2 single-core workers at {args.dask}")
+        return run(args)
 
 
 def run(args):
@@ -287,20 +240,7 @@ def run(args):
                 f"{d['overhead_ms_per_tile']:.1f} ms per tile outside the kernel, bit for bit: {d['bit_for_bit']}",
                 flush=True,
             )
-    out = args.json or Path(__file__).parent / "results" / f"matrix-{dt.datetime.now():%Y%m%d-%H%M%S}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(
-        json.dumps(
-            {
-                "bench": "matrix",
-                "when": dt.datetime.now().isoformat(timespec="seconds"),
-                "device": dev.info.__dict__,
-                "rows": rows,
-            },
-            indent=1,
-        )
-    )
-    print(f"wrote {out}")
+    results_file.write("matrix", {"rows": rows}, args.json, dev)
 
 
 if __name__ == "__main__":

@@ -12,9 +12,6 @@ pair (3 E^2, E = 1.5 F edges; gauss2 evaluates 4 node pairs per edge pair). Prin
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import json
-import platform
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -23,6 +20,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import results_file  # noqa: E402
 
 from service.compute import engine  # noqa: E402
 from service.compute.opencl import default_device  # noqa: E402
@@ -315,24 +314,9 @@ def main(argv=None):
                         f"+grad {by[other]['grad_ms'] / r['grad_ms']:.1f}x"
                     )
 
-    out = args.json or Path(__file__).parent / "results" / f"pair-{dt.datetime.now():%Y%m%d-%H%M%S}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(
-        json.dumps(
-            {
-                "bench": "pair",
-                "when": dt.datetime.now().isoformat(timespec="seconds"),
-                "machine": platform.processor() or platform.machine(),
-                "device": dev.info.__dict__,
-                "lengthscale": args.lengthscale,
-                "exp_per_s": exp_rate,
-                "default_kernel": {"vw": default_kernel.vw, "exp_impl": default_kernel.exp_impl},
-                "rows": rows,
-            },
-            indent=1,
-        )
-    )
-    print(f"wrote {out}")
+    default = {"vw": default_kernel.vw, "exp_impl": default_kernel.exp_impl}
+    results_file.write("pair", {"lengthscale": args.lengthscale, "exp_per_s": exp_rate, "default_kernel": default,
+                                "rows": rows}, args.json, dev)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -99,3 +99,64 @@ def connect(address: str, timeout: float = 10.0):
     from distributed import Client
 
     return Client(address, timeout=timeout, set_as_default=False)
+
+
+class LocalProcesses:
+    """A real Dask cluster on this machine: ``dask scheduler`` and ``workers`` processes of
+    ``currents worker`` (one Dask thread, ``threads`` PoCL threads each) on 127.0.0.1, for
+    tests, benchmarks and trying the cluster path without a second machine.
+
+        with LocalProcesses(workers=2) as cluster:
+            settings = Settings(dask_scheduler=cluster.address)
+    """
+
+    def __init__(self, workers: int = 2, threads: int = 1, timeout: float = 120.0):
+        self.n_workers, self.threads, self.timeout = workers, threads, timeout
+        self.address = None
+        self.scheduler = None
+        self.workers: list = []
+
+    def __enter__(self) -> LocalProcesses:
+        import os
+        import socket
+        import subprocess
+        import sys
+
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        self.address = f"tcp://127.0.0.1:{port}"
+        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "start_new_session": True}
+        self.scheduler = subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", str(port),
+             "--no-dashboard"], **quiet)  # fmt: skip
+        env = dict(os.environ, POCL_MAX_PTHREAD_COUNT=str(self.threads))
+        for k in range(self.n_workers):
+            self.workers.append(subprocess.Popen(
+                [sys.executable, "-m", "service.cli", "worker", self.address, "--name", f"w{k}", "--host", "127.0.0.1"],
+                env=env, **quiet))  # fmt: skip
+        try:
+            with connect(self.address, timeout=60) as client:
+                client.wait_for_workers(self.n_workers, timeout=self.timeout)
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import os
+        import signal
+        import subprocess
+
+        procs = [p for p in [self.scheduler, *self.workers] if p is not None]
+        for p in reversed(procs):
+            try:
+                os.killpg(p.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        for p in procs:
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()

@@ -3,8 +3,6 @@ processes on 127.0.0.1 (not a mock, not an in-process LocalCluster)."""
 
 import os
 import signal
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -18,62 +16,17 @@ from service.compute import engine  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
 from factories import deform, icosphere, shape  # noqa: E402
-from helpers import assert_progress_then_cancel, free_port, upload_arrays, wait  # noqa: E402
+from helpers import assert_progress_then_cancel, upload_arrays, wait  # noqa: E402
 
 pytestmark = pytest.mark.slow  # starts processes
 
 
 @pytest.fixture(scope="module")
 def cluster():
-    from distributed import Client
+    from service.cluster import LocalProcesses
 
-    port = free_port()
-    address = f"tcp://127.0.0.1:{port}"
-    procs = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "distributed.cli.dask_scheduler",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(port),
-                "--no-dashboard",
-            ],
-            start_new_session=True,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-    ]
-    env = dict(os.environ, POCL_MAX_PTHREAD_COUNT="1")  # two single-core workers
-    workers = []
-    for k in range(2):
-        workers.append(
-            subprocess.Popen(
-                [sys.executable, "-m", "service.cli", "worker", address, "--name", f"w{k}", "--host", "127.0.0.1"],
-                env=env,
-                start_new_session=True,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-            )
-        )
-    procs += workers
-    try:
-        with Client(address, timeout=60) as client:
-            client.wait_for_workers(2, timeout=120)
-        yield address, workers
-    finally:
-        for p in reversed(procs):
-            try:
-                os.killpg(p.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-        for p in procs:
-            try:
-                p.wait(20)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
+    with LocalProcesses(workers=2, threads=1) as c:  # two single-core worker processes
+        yield c.address, c.workers
 
 
 def surfaces(n, seed=70):

@@ -20,24 +20,17 @@ def install(app: FastAPI) -> None:
     """Serve the two pages and their assets (create the app with docs_url=None, redoc_url=None)."""
     app.mount(ASSETS_URL, StaticFiles(directory=ASSETS), name="docs-assets")
 
+    def page(request: Request, render, what: str, **assets) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        urls = {key: f"{root}{ASSETS_URL}/{name}" for key, name in assets.items()}
+        return render(openapi_url=f"{root}{app.openapi_url}", title=f"{app.title} - {what}", **urls)
+
     @app.get("/docs", include_in_schema=False)
     async def swagger(request: Request) -> HTMLResponse:
-        root = request.scope.get("root_path", "")
-        return get_swagger_ui_html(
-            openapi_url=f"{root}{app.openapi_url}",
-            title=f"{app.title} - Swagger UI",
-            swagger_js_url=f"{root}{ASSETS_URL}/swagger-ui-bundle.js",
-            swagger_css_url=f"{root}{ASSETS_URL}/swagger-ui.css",
-            swagger_favicon_url=f"{root}{ASSETS_URL}/favicon.png",
-        )
+        return page(request, get_swagger_ui_html, "Swagger UI", swagger_js_url="swagger-ui-bundle.js",
+                    swagger_css_url="swagger-ui.css", swagger_favicon_url="favicon.png")  # fmt: skip
 
     @app.get("/redoc", include_in_schema=False)
     async def redoc(request: Request) -> HTMLResponse:
-        root = request.scope.get("root_path", "")
-        return get_redoc_html(
-            openapi_url=f"{root}{app.openapi_url}",
-            title=f"{app.title} - ReDoc",
-            redoc_js_url=f"{root}{ASSETS_URL}/redoc.standalone.js",
-            redoc_favicon_url=f"{root}{ASSETS_URL}/favicon.png",
-            with_google_fonts=False,
-        )
+        return page(request, lambda **kw: get_redoc_html(with_google_fonts=False, **kw), "ReDoc",
+                    redoc_js_url="redoc.standalone.js", redoc_favicon_url="favicon.png")  # fmt: skip

@@ -28,36 +28,24 @@ MEDIA_TYPE = "application/problem+json"
 class InvalidBody(CurrentsError):
     """A body that cannot be parsed at all (not JSON)."""
 
-    code = "invalid-json"
+    code, title = "invalid-json", "Invalid JSON"
 
 
 class UnsupportedMediaType(CurrentsError):
-    code = "unsupported-media-type"
+    code, title = "unsupported-media-type", "Unsupported media type"
 
 
-# exception class -> (status, title); the most specific class in an exception's MRO wins
-STATUS = {
-    InvalidBody: (400, "Invalid JSON"),
-    NotFound: (404, "Not found"),
-    Conflict: (409, "Conflict"),
-    ShapeGone: (409, "Conflict"),
-    UnknownFormat: (415, "Unsupported format"),
-    UnsupportedMediaType: (415, "Unsupported media type"),
-    ShapeError: (422, "Invalid shape"),
-    MetricError: (422, "Invalid metric"),
-    IncompatibleShapes: (422, "Incompatible shapes"),
-    InvalidRequest: (422, "Invalid request"),
-    NoDeviceError: (503, "No OpenCL device"),
-    CurrentsError: (500, "Internal error"),
-}
+# the one table from exceptions to HTTP statuses; the most specific class in an
+# exception's MRO wins, and its ``title`` names the problem
+STATUS = {InvalidBody: 400, NotFound: 404, Conflict: 409, ShapeGone: 409, UnknownFormat: 415,
+          UnsupportedMediaType: 415, ShapeError: 422, MetricError: 422, IncompatibleShapes: 422,
+          InvalidRequest: 422, NoDeviceError: 503, CurrentsError: 500}  # fmt: skip
 HTTP_TITLES = {400: "Bad request", 404: "Not found", 405: "Method not allowed", 413: "Payload too large"}
 
 
 def status_of(exc: CurrentsError) -> tuple[int, str]:
-    for cls in type(exc).__mro__:
-        if cls in STATUS:
-            return STATUS[cls]
-    return 500, "Internal error"
+    status = next(STATUS[cls] for cls in type(exc).__mro__ if cls in STATUS)
+    return status, exc.title
 
 
 def problem_response(status: int, title: str, detail: str, code: str, **extra) -> JSONResponse:

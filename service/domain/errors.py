@@ -11,6 +11,7 @@ class CurrentsError(Exception):
     """Base of the service's errors. ``code`` names the problem for machines."""
 
     code = "error"
+    title = "Internal error"
 
     def __init__(self, message: str, code: str | None = None, **extra):
         super().__init__(message)
@@ -25,6 +26,7 @@ class ShapeError(CurrentsError, ValueError):
     file that cannot be read (codes such as ``empty``, ``non-finite``, ``unreadable``)."""
 
     code = "invalid-shape"
+    title = "Invalid shape"
 
     def __init__(self, code: str, message: str):
         super().__init__(message, code)
@@ -32,6 +34,8 @@ class ShapeError(CurrentsError, ValueError):
 
 class UnknownFormat(ShapeError):
     """A file format the readers do not know."""
+
+    title = "Unsupported format"
 
     def __init__(self, message: str):
         super().__init__("unknown-format", message)
@@ -41,6 +45,7 @@ class MetricError(CurrentsError, ValueError):
     """A metric specification that cannot be used; ``field`` names the culprit."""
 
     code = "invalid-metric"
+    title = "Invalid metric"
 
     def __init__(self, field: str, message: str):
         super().__init__(message, field=field)
@@ -52,12 +57,14 @@ class IncompatibleShapes(CurrentsError, ValueError):
     dimension-dependent constants forbid)."""
 
     code = "incompatible-shapes"
+    title = "Incompatible shapes"
 
 
 class NotFound(CurrentsError, LookupError):
     """An id that names nothing stored."""
 
     code = "not-found"
+    title = "Not found"
 
     def __init__(self, what: str, ident: str):
         super().__init__(f"no {what} with id {ident!r}")
@@ -68,6 +75,7 @@ class ShapeGone(CurrentsError, LookupError):
     """A shape that a job needs was deleted after the job was submitted."""
 
     code = "shape-gone"
+    title = "Conflict"
 
 
 class Conflict(CurrentsError):
@@ -75,15 +83,18 @@ class Conflict(CurrentsError):
     has finished, cancelling a job that has ended)."""
 
     code = "conflict"
+    title = "Conflict"
 
 
 class InvalidRequest(CurrentsError, ValueError):
     """A request whose parts do not fit together (an empty matrix, a bad cursor)."""
 
     code = "invalid-request"
+    title = "Invalid request"
 
 
 class NoDeviceError(CurrentsError, RuntimeError):
     """No usable OpenCL device was found."""
 
     code = "no-device"
+    title = "No OpenCL device"

@@ -42,13 +42,8 @@ class Elements:
         so passing it as source and target packs it once)."""
         return np.ascontiguousarray(np.concatenate([self.points, self.attrs], axis=1).T)
 
-    @property
-    def pdim(self) -> int:
-        return self.points.shape[1]
-
-    @property
-    def adim(self) -> int:
-        return self.attrs.shape[1]
+    pdim = property(lambda self: self.points.shape[1], doc="point coordinates per element")
+    adim = property(lambda self: self.attrs.shape[1], doc="attribute numbers per element")
 
     def vertex_gradient(self, grad_fields: np.ndarray) -> np.ndarray:
         """(m, p + a) element gradient -> (n, dim) vertex gradient."""
