@@ -66,10 +66,13 @@ class MatrixLayout:
             a, b = a[keep], b[keep]
         if len(a) == 0:
             return np.zeros((0, 2), np.int64)
-        ids = np.array(self.ids)
-        swap = ids[a] > ids[b]
+        n = len(self.ids)
+        rank = np.empty(n, np.int64)
+        rank[sorted(range(n), key=self.ids.__getitem__)] = np.arange(n)
+        swap = rank[a] > rank[b]
         a, b = np.where(swap, b, a), np.where(swap, a, b)
-        return np.unique(np.stack([a, b], 1), axis=0)
+        key = np.unique(a * n + b)  # distinct pairs, sorted
+        return np.stack([key // n, key % n], 1)
 
     def total_pairs(self) -> int:
         return len(self.pairs())
