@@ -26,7 +26,12 @@ def _metric_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--normal-lengthscale", type=float, default=None, help="oriented varifold only")
     g.add_argument("--normalization", choices=["seed", "exact"], default=None, help="normal cycles of curves")
     g.add_argument("--quadrature", choices=["midpoint", "gauss2"], default=None, help="normal cycles of surfaces")
-    g.add_argument("--precision", choices=["single", "double"], default=None)
+    g.add_argument(
+        "--precision",
+        choices=["auto", "single", "double"],
+        default=None,
+        help="default auto: single, redone in double where its error bound is too large",
+    )
 
 
 def _spec(args) -> MetricSpec:
@@ -130,10 +135,12 @@ def cmd_matrix(args) -> int:
             raise ShapeError(exc.code, f"{path}: {exc}") from None
     progress = Progress()
     try:
-        d2 = compute_matrix(shapes, None, spec, default_device(), progress=progress)
+        d2, bounds = compute_matrix(shapes, None, spec, default_device(), progress=progress, with_bounds=True)
     finally:
         progress.close()
-    result = LabelledMatrix(d2, list(args.files), list(args.files), list(args.files), list(args.files), spec.to_dict())
+    result = LabelledMatrix(
+        d2, bounds, list(args.files), list(args.files), list(args.files), list(args.files), spec.to_dict()
+    )
     with open(out, "wb") as fh:
         fh.write(result.encode(fmt))
     print(f"wrote {out}: {len(shapes)} x {len(shapes)} squared distances", file=sys.stderr)

@@ -39,7 +39,7 @@ def run_tile(job_key: str, specs: list, fields: tuple, pairs: np.ndarray) -> tup
         else:
             _packed.move_to_end(job_key)
     t0 = time.perf_counter()
-    values = [device.pair_sums(k, p, pairs)[0] for k, p in packed]
+    values = [np.stack(device.pair_sums(k, p, pairs)[:2]) for k, p in packed]
     return values, time.perf_counter() - t0
 
 

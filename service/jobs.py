@@ -15,7 +15,14 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .compute.matrix import DEFAULT_TILE_EVALUATIONS, InProcessTiles, MatrixComputation, MatrixLayout, TileBackend
+from .compute.matrix import (
+    DEFAULT_TILE_EVALUATIONS,
+    InProcessTiles,
+    MatrixComputation,
+    MatrixLayout,
+    MatrixRun,
+    TileBackend,
+)
 from .compute.opencl import Device
 from .domain.errors import ShapeGone
 from .domain.metrics import MetricSpec
@@ -83,15 +90,32 @@ class JobRunner:
         self._cancelled.add(job_id)
         return True
 
-    def partial_matrix(self, job: dict) -> np.ndarray:
-        """The squared distances of ``job`` from what it has finished: the pairs of missing
-        tiles (and of shapes whose self-term was not computed yet) are NaN."""
-        spec = MetricSpec.from_key(job["metric_key"])
+    def _matrix(self, job: dict, device: Device | None) -> MatrixRun:
         layout = MatrixLayout.build(job["rows"], job["columns"])
-        comp = MatrixComputation([self._load(sid) for sid in layout.ids], layout, spec, None, job["tile_evaluations"])
-        known = self.store.get_self_terms(list(layout.ids), comp.self_term_keys)
-        energies = np.array([np.nan if t is None else t.energy for t in known])
-        return comp.assemble(energies, self.store.job_tiles(job["id"]))
+        return MatrixRun([self._load(sid) for sid in layout.ids], layout, MetricSpec.from_key(job["metric_key"]),
+                         device, job["tile_evaluations"])  # fmt: skip
+
+    def _terms(self, comp: MatrixComputation, needed=None, compute: bool = True) -> list:
+        """The self-terms of a phase: cached ones, the missing ones computed and cached."""
+        ids = list(comp.layout.ids)
+        known = self.store.get_self_terms(ids, comp.self_term_keys)
+        if not compute:
+            return known
+        terms = comp.self_terms(known, needed)
+        self.store.keep_self_terms(ids, comp.self_term_keys, known, terms)
+        return terms
+
+    def partial_matrix(self, job: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The squared distances of ``job`` and their bounds from what it has finished: the
+        pairs of missing tiles (and of shapes whose self-term was not computed yet) are NaN."""
+        run = self._matrix(job, None)
+        values = self.store.job_tiles(job["id"])
+        terms = self._terms(run.first, compute=False)
+        terms2 = None
+        if all(t in values for t in range(len(run.first.tiles))) and None not in terms:
+            second = run.second_phase(terms, values)
+            terms2 = None if second is None else self._terms(second, compute=False)
+        return run.assemble(terms, values, terms2)
 
     def _load(self, sid: str) -> Shape:
         try:
@@ -141,33 +165,37 @@ class JobRunner:
         if job is None or job["status"] not in ("queued", "running"):
             return
         self.store.set_job_status(job_id, "running")
-        spec = MetricSpec.from_key(job["metric_key"])
-        layout = MatrixLayout.build(job["rows"], job["columns"])
-        ids = list(layout.ids)
-        comp = MatrixComputation([self._load(sid) for sid in ids], layout, spec, self.device, job["tile_evaluations"])
-        known = self.store.get_self_terms(ids, comp.self_term_keys)
-        terms = comp.self_terms(known)
-        self.store.keep_self_terms(ids, comp.self_term_keys, known, terms)
-        energies = np.array([t.energy for t in terms])
+        run = self._matrix(job, self.device)
         values = self.store.job_tiles(job_id)
-        todo = [t for t in range(len(comp.tiles)) if t not in values]
-        backend = None
         try:
-            self._check(job_id)
-            backend = self._backend(comp) if todo else None
-            for t, tile_values in backend.run(todo) if todo else ():
-                if t is not None:  # None: a heartbeat, to look for a cancel
-                    values[t] = tile_values
-                    self.store.put_tile(job_id, t, tile_values, len(comp.tiles[t]))
-                self._check(job_id)
+            terms = self._terms(run.first)
+            self._tiles(job_id, run.first, values, 0, count=True)
+            terms2 = None
+            second = run.second_phase(terms, values)
+            if second is not None:  # auto: the pairs single precision could not bound, in double
+                terms2 = self._terms(second, run.needed_in_second())
+                self._tiles(job_id, second, values, len(run.first.tiles), count=False)
         except _Interrupted:
             return  # left running in the store: the next runner resumes it
-        finally:
-            if backend is not None:
-                backend.close()
         if job_id in self._cancelled:
             raise JobCancelled
-        self.store.put_result(job_id, comp.assemble(energies, values))
+        self.store.put_result(job_id, *run.assemble(terms, values, terms2))
+
+    def _tiles(self, job_id: str, comp: MatrixComputation, values: dict, offset: int, count: bool) -> None:
+        """Run a phase's missing tiles (stored as ``offset + t``), persisting each."""
+        todo = [t for t in range(len(comp.tiles)) if offset + t not in values]
+        self._check(job_id)
+        if not todo:
+            return
+        backend = self._backend(comp)
+        try:
+            for t, tile_values in backend.run(todo):
+                if t is not None:  # None: a heartbeat, to look for a cancel
+                    values[offset + t] = tile_values
+                    self.store.put_tile(job_id, offset + t, tile_values, len(comp.tiles[t]) if count else 0)
+                self._check(job_id)
+        finally:
+            backend.close()
 
 
 class _Interrupted(Exception):

@@ -76,6 +76,7 @@ CREATE TABLE IF NOT EXISTS self_terms (
     shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
     metric       TEXT NOT NULL,
     energy       REAL NOT NULL,
+    bound        REAL NOT NULL,
     gradient     BLOB,
     PRIMARY KEY (shape_id, metric)
 );
@@ -138,6 +139,10 @@ class Store:
         for column, decl in (("run_started_at", "REAL"), ("run_start_pairs", "INTEGER")):
             if column not in have:
                 c.execute(f"ALTER TABLE jobs ADD COLUMN {column} {decl}")
+        # self-terms cached before they carried their error bound: a cache, dropped
+        if "bound" not in {r["name"] for r in c.execute("PRAGMA table_info(self_terms)")}:
+            c.execute("DROP TABLE self_terms")
+            c.executescript(SCHEMA)
         # shapes stored before labels were kept: their one name becomes their first label
         c.execute(
             "INSERT OR IGNORE INTO shape_names (shape_id, name) SELECT id, name FROM shapes"
@@ -277,12 +282,12 @@ class Store:
     def get_self_term(self, sid: str, key: str) -> SelfTerm | None:
         row = (
             self._conn()
-            .execute("SELECT energy, gradient FROM self_terms WHERE shape_id = ? AND metric = ?", (sid, key))
+            .execute("SELECT energy, bound, gradient FROM self_terms WHERE shape_id = ? AND metric = ?", (sid, key))
             .fetchone()
         )
         if row is None:
             return None
-        return SelfTerm(row["energy"], None if row["gradient"] is None else _array(row["gradient"]))
+        return SelfTerm(row["energy"], None if row["gradient"] is None else _array(row["gradient"]), row["bound"])
 
     def get_self_terms(self, sids: list[str], keys: list[str]) -> list[SelfTerm | None]:
         """The cached <S,S> of each shape under its key (``metrics.self_term_key``)."""
@@ -302,10 +307,10 @@ class Store:
         try:
             with conn:
                 conn.execute(
-                    "INSERT INTO self_terms (shape_id, metric, energy, gradient) VALUES (?,?,?,?)"
+                    "INSERT INTO self_terms (shape_id, metric, energy, bound, gradient) VALUES (?,?,?,?,?)"
                     " ON CONFLICT (shape_id, metric) DO UPDATE SET"
                     " gradient = COALESCE(self_terms.gradient, excluded.gradient)",
-                    (sid, metric_key, term.energy, grad),
+                    (sid, metric_key, term.energy, term.bound, grad),
                 )
         except sqlite3.IntegrityError:
             pass  # the shape was deleted meanwhile: nothing to cache
@@ -428,24 +433,33 @@ class Store:
                 )
 
     def job_tiles(self, job_id: str) -> dict[int, np.ndarray]:
+        """Finished tiles: (2, k) cross terms and their bounds (tiles an earlier version
+        stored without bounds are left out: they are computed again)."""
         rows = self._conn().execute("SELECT tile, cross_terms FROM tiles WHERE job_id = ?", (job_id,))
-        return {r["tile"]: _array(r["cross_terms"]) for r in rows}
+        tiles = {r["tile"]: _array(r["cross_terms"]) for r in rows}
+        return {t: a for t, a in tiles.items() if a.ndim == 2}
 
-    def put_result(self, job_id: str, squared_distances: np.ndarray) -> None:
-        """Keep the matrix, mark the job succeeded and drop its tiles, in one transaction."""
+    def put_result(self, job_id: str, squared_distances: np.ndarray, bounds: np.ndarray) -> None:
+        """Keep the matrix and its bounds, mark the job succeeded and drop its tiles, in
+        one transaction."""
         conn = self._conn()
         with conn:
             cur = conn.execute(
                 "UPDATE jobs SET result = ?, status = 'succeeded', done_pairs = total_pairs, updated_at = ?"
                 " WHERE id = ? AND status IN ('queued', 'running')",
-                (_blob(squared_distances), _now(), job_id),
+                (_blob(np.stack([squared_distances, bounds])), _now(), job_id),
             )
             if cur.rowcount:
                 conn.execute("DELETE FROM tiles WHERE job_id = ?", (job_id,))
 
-    def job_result(self, job_id: str) -> np.ndarray | None:
+    def job_result(self, job_id: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """(squared distances, their bounds); the bounds are NaN for a result an earlier
+        version stored without them."""
         row = self._conn().execute("SELECT result FROM jobs WHERE id = ?", (job_id,)).fetchone()
-        return None if row is None or row["result"] is None else _array(row["result"])
+        if row is None or row["result"] is None:
+            return None
+        a = _array(row["result"])
+        return (a[0], a[1]) if a.ndim == 3 else (a, np.full_like(a, np.nan))
 
     def unfinished_jobs(self) -> list[str]:
         rows = (

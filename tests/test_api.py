@@ -236,7 +236,10 @@ def test_second_identical_request_does_no_self_energy_work(client):
     launches = ctx(client).device.launches
     second = client.post("/distances", json=body).json()
     assert ctx(client).counters["self_terms_computed"] == computed
-    assert ctx(client).device.launches - launches == 1  # the cross term only
+    # the cross term only (twice, value and gradient, when the target's id is the smaller,
+    # the orientation every path sums it in)
+    assert ctx(client).device.launches - launches == (2 if b < a else 1)
+    assert second["precision_used"] == "single"
     assert second["squared_distance"] == first["squared_distance"]
     assert second["source_gradient"] == first["source_gradient"]
     assert ctx(client).store.count_self_terms(a) >= 1

@@ -36,6 +36,8 @@ def test_distance_between_two_files_prints_the_api_answer(tmp_path, device):
         "distance",
         "source_gradient",
         "target_gradient",
+        "error_bound",
+        "precision_used",
         "elapsed_ms",
     }
     assert answer["source"] == str(a) and answer["target"] == str(b)

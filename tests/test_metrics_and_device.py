@@ -17,7 +17,7 @@ def test_defaults_are_filled_in_and_options_kept_to_their_metric():
         "metric": "currents",
         "kernel": "gaussian",
         "lengthscale": 5.0,
-        "precision": "single",
+        "precision": "auto",
     }
     assert MetricSpec.parse({"metric": "varifold", "lengthscale": [1, 4]}).to_dict() == {
         "metric": "varifold",
@@ -25,7 +25,7 @@ def test_defaults_are_filled_in_and_options_kept_to_their_metric():
         "lengthscale": [4.0, 1.0],
         "orientation": "oriented",
         "normal_lengthscale": 0.5,
-        "precision": "single",
+        "precision": "auto",
     }
     nc = MetricSpec.parse({"metric": "normal_cycles", "lengthscale": 2})
     assert nc.for_kind("curve").to_dict() == {
@@ -33,14 +33,14 @@ def test_defaults_are_filled_in_and_options_kept_to_their_metric():
         "kernel": "gaussian",
         "lengthscale": 2.0,
         "normalization": "seed",
-        "precision": "single",
+        "precision": "auto",
     }
     assert nc.for_kind("surface").to_dict() == {
         "metric": "normal_cycles",
         "kernel": "gaussian",
         "lengthscale": 2.0,
         "quadrature": "midpoint",
-        "precision": "single",
+        "precision": "auto",
     }
     # the same metric written two ways has one key
     assert MetricSpec.parse({"lengthscale": [2, 1]}).key() == MetricSpec.parse({"lengthscale": [1.0, 2.0]}).key()
@@ -61,7 +61,11 @@ def test_defaults_are_filled_in_and_options_kept_to_their_metric():
             "metric must be one of currents, normal_cycles, varifold; got 'foo'",
         ),
         ({"lengthscale": 1, "kernel": "laplace"}, "kernel", "kernel must be one of gaussian, cauchy; got 'laplace'"),
-        ({"lengthscale": 1, "precision": "half"}, "precision", "precision must be one of single, double; got 'half'"),
+        (
+            {"lengthscale": 1, "precision": "half"},
+            "precision",
+            "precision must be one of auto, single, double; got 'half'",
+        ),
         (
             {"lengthscale": 1, "orientation": "unoriented"},
             "orientation",

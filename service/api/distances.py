@@ -21,12 +21,12 @@ def compute_distance(req: DistanceRequest, ctx: Context):
     dim = check_compatible(source, target)
     spec = MetricSpec.parse(req.metric).for_kind(source.kind)
     ids = [req.source, req.target]
-    keys = [self_term_key(spec, s.dim, dim) for s in (source, target)]
-    known = ctx.store.get_self_terms(ids, keys)
-    result = engine.squared_distance(
-        source, target, spec, gradient=req.gradient, device=ctx.device, self_terms=tuple(known)
-    )
-    ctx.store.keep_self_terms(ids, keys, known, result.self_terms)
+    keys = {p: [self_term_key(spec.with_precision(p), s.dim, dim) for s in (source, target)] for p in spec.precisions}
+    known = {p: ctx.store.get_self_terms(ids, keys[p]) for p in spec.precisions}
+    result = engine.squared_distance(source, target, spec, gradient=req.gradient, device=ctx.device,
+                                     self_terms={p: tuple(k) for p, k in known.items()})  # fmt: skip
+    for p, used in result.self_terms_by_precision.items():
+        ctx.store.keep_self_terms(ids, keys[p], known[p], used)
     ctx.counters["self_terms_computed"] += result.computed_self_terms
     ctx.counters["distances"] += 1
     return result.to_dict(source=req.source, target=req.target)

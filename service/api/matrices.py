@@ -73,6 +73,9 @@ class MatrixResult(BaseModel):
     row_labels: list[str] = Field(description="each row's shape names joined by ' | ' (its id if it has none)")
     column_labels: list[str]
     squared_distances: list[list[float | None]] = Field(description="null only in a partial result")
+    error_bounds: list[list[float | None]] = Field(
+        description="bounds on |squared_distance - exact| from float rounding (null where unknown)"
+    )
     distances: list[list[float | None]]
     metric: dict[str, Any]
     partial: bool
@@ -170,12 +173,13 @@ def labelled_result(ctx: AppContext, job: dict, partial: bool) -> LabelledMatrix
     rows = job["rows"]
     cols = rows if job["columns"] is None else job["columns"]
     if job["status"] == "succeeded":
-        d2, partial = ctx.store.job_result(job["id"]), False
+        (d2, bounds), partial = ctx.store.job_result(job["id"]), False
     else:
-        d2 = ctx.jobs.partial_matrix(job)
+        d2, bounds = ctx.jobs.partial_matrix(job)
     names = ctx.store.names(list(dict.fromkeys(rows + cols)))
     return LabelledMatrix(
         d2,
+        bounds,
         rows,
         cols,
         [label(names[s], s) for s in rows],

@@ -66,6 +66,8 @@ class DistanceResponse(BaseModel):
     distance: float
     source_gradient: list[list[float]] | None
     target_gradient: list[list[float]] | None
+    error_bound: float = Field(description="a computed bound on |squared_distance - exact| from float rounding")
+    precision_used: Literal["single", "double"] = Field(description="the precision the answer was computed in")
     elapsed_ms: float
 
 

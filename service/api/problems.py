@@ -16,6 +16,7 @@ from ..domain.errors import (
     MetricError,
     NoDeviceError,
     NotFound,
+    OutOfRange,
     ShapeError,
     ShapeGone,
     UnknownFormat,
@@ -39,7 +40,7 @@ class UnsupportedMediaType(CurrentsError):
 # exception's MRO wins, and its ``title`` names the problem
 STATUS = {InvalidBody: 400, NotFound: 404, Conflict: 409, ShapeGone: 409, UnknownFormat: 415,
           UnsupportedMediaType: 415, ShapeError: 422, MetricError: 422, IncompatibleShapes: 422,
-          InvalidRequest: 422, NoDeviceError: 503, CurrentsError: 500}  # fmt: skip
+          InvalidRequest: 422, OutOfRange: 422, NoDeviceError: 503, CurrentsError: 500}  # fmt: skip
 HTTP_TITLES = {400: "Bad request", 404: "Not found", 405: "Method not allowed", 413: "Payload too large"}
 
 

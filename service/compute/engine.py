@@ -15,7 +15,19 @@ import time
 
 import numpy as np
 
-from ..domain.metrics import MetricSpec, Plan, SelfTerm, check_compatible, plan, squared_from
+from ..domain.errors import OutOfRange
+from ..domain.metrics import (
+    AUTO_TOLERANCE,
+    EPS64,
+    MetricSpec,
+    Plan,
+    SelfTerm,
+    check_compatible,
+    needs_double,
+    plan,
+    squared_bound,
+    squared_from,
+)
 from ..domain.shapes import Shape
 from .opencl import Device, default_device
 
@@ -37,6 +49,9 @@ class DistanceResult:
     elapsed_ms: float
     self_terms: tuple[SelfTerm, SelfTerm]
     computed_self_terms: int = 0
+    error_bound: float = 0.0  # |squared_distance - exact| <= error_bound (float rounding)
+    precision_used: str = "single"
+    self_terms_by_precision: dict = dataclasses.field(default_factory=dict)
 
     @property
     def self_energies(self) -> tuple[float, float]:
@@ -57,6 +72,8 @@ class DistanceResult:
             "distance": self.distance,
             "source_gradient": grad(self.source_gradient),
             "target_gradient": grad(self.target_gradient),
+            "error_bound": self.error_bound,
+            "precision_used": self.precision_used,
             "elapsed_ms": self.elapsed_ms,
         }
 
@@ -67,32 +84,36 @@ def _device(device: Device | None) -> Device:
 
 def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], gradients=()):
     """The one way a sum is computed: for every pair (a, b) of ``plans`` (one per shape, one
-    metric), <S_a, S_b> = sum over the terms of scale * E(S_a, S_b), each term's sets
-    packed once and its pairs run as one batch; for the pairs listed in ``gradients`` also
-    d<S_a, S_b>/d(S_a's vertices) (n_a, dim).
+    metric, one precision), <S_a, S_b> = sum over the terms of scale * E(S_a, S_b), each
+    term's sets packed once and its pairs run as one batch, with a bound on its rounding;
+    for the pairs listed in ``gradients`` also d<S_a, S_b>/d(S_a's vertices) (n_a, dim).
 
-    Returns (values {pair: float}, gradients {pair: (n_a, dim) float64}).
+    Returns (values {pair: float}, bounds {pair: float}, gradients {pair: (n_a, dim)}).
     """
     pairs = list(dict.fromkeys(pairs))
     graded = [p for p in pairs if p in set(gradients)]
     plain = [p for p in pairs if p not in set(gradients)]
     per_term: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
+    per_bound: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
     grads: dict[tuple[int, int], np.ndarray] = {}
     for k, first in enumerate(plans[0].terms):
         kernel = dev.kernel(first.kernel)
         packed = dev.pack([p.terms[k].elements.fields for p in plans], kernel)
-        if plain:
-            values, _ = dev.pair_sums(kernel, packed, np.array(plain))
-            for p, v in zip(plain, values):
-                per_term[p].append(float(v))
-        if graded:
-            values, field_grads = dev.pair_sums(kernel, packed, np.array(graded), with_grad=True)
-            for p, v, g in zip(graded, values, field_grads):
-                per_term[p].append(float(v))
-                term = plans[p[0]].terms[k]
-                gv = term.scale * term.elements.vertex_gradient(g)
-                grads[p] = gv if p not in grads else grads[p] + gv
-    return {p: plans[0].total(v) for p, v in per_term.items()}, grads
+        for batch, with_grad in ((plain, False), (graded, True)):
+            if not batch:
+                continue
+            values, bounds, field_grads = dev.pair_sums(kernel, packed, np.array(batch), with_grad)
+            for n, p in enumerate(batch):
+                per_term[p].append(float(values[n]))
+                per_bound[p].append(float(bounds[n]))
+                if with_grad:
+                    term = plans[p[0]].terms[k]
+                    gv = term.scale * term.elements.vertex_gradient(field_grads[n])
+                    grads[p] = gv if p not in grads else grads[p] + gv
+    total = plans[0].total
+    values = {p: total(v) for p, v in per_term.items()}
+    bounds = {p: total(b) + 2.0 * EPS64 * abs(values[p]) for p, b in per_bound.items()}
+    return values, bounds, grads
 
 
 def _canonical(a: int, b: int, ids: list[str]) -> tuple[int, int]:
@@ -106,27 +127,53 @@ def _prepare(source: Shape, target: Shape, metric):
     dim = check_compatible(source, target)
     spec = MetricSpec.parse(metric).for_kind(source.kind)
     ids = [source.content_hash(), target.content_hash()]
-    source, target = source.embedded(dim), target.embedded(dim)
-    return spec, [plan(spec, source), plan(spec, target)], ids, (source, target)
+    return spec, ids, (source.embedded(dim), target.embedded(dim))
+
+
+def _in_precisions(spec: MetricSpec, run):
+    """``run(spec in one precision)`` in the first of ``spec.precisions`` that holds the
+    numbers and, for auto, whose result ``good`` says is accurate enough; (spec, result)."""
+    last = len(spec.precisions) - 1
+    for n, precision in enumerate(spec.precisions):
+        concrete = spec.with_precision(precision)
+        try:
+            result, good = run(concrete)
+        except OutOfRange:
+            if n == last:
+                raise
+            continue
+        if good or n == last:
+            return concrete, result
+    raise AssertionError("unreachable")
 
 
 def inner_product(source: Shape, target: Shape, metric, device: Device | None = None, gradient: bool = False):
     """<S, T> under ``metric`` and, with ``gradient``, d<S,T>/d(source vertices)
     (n, input_dim)."""
-    spec, plans, ids, (s, _) = _prepare(source, target, metric)
+    spec, ids, (s, t) = _prepare(source, target, metric)
     pair = _canonical(0, 1, ids)
-    values, grads = pair_sums(
-        _device(device), plans, [pair, (0, 1)] if gradient else [pair], [(0, 1)] if gradient else ()
-    )
-    return values[pair], (s.full_gradient(grads[(0, 1)]) if gradient else None)
+
+    def run(concrete):
+        values, bounds, grads = pair_sums(_device(device), [plan(concrete, s), plan(concrete, t)],
+                                          [pair, (0, 1)] if gradient else [pair], [(0, 1)] if gradient else ())  # fmt: skip
+        return (values[pair], grads.get((0, 1))), bounds[pair] <= AUTO_TOLERANCE * abs(values[pair])
+
+    _, (value, grad) = _in_precisions(spec, run)
+    return value, (s.full_gradient(grad) if gradient else None)
 
 
 def self_term(shape: Shape, metric, device: Device | None = None, gradient: bool = False) -> SelfTerm:
     """<S, S> and, with ``gradient``, d<S,S>/dx = 2 x the one-sided pair-sum gradient, in
-    the shape's own dimension."""
-    p = plan(MetricSpec.parse(metric).for_kind(shape.kind), shape)
-    values, grads = pair_sums(_device(device), [p], [(0, 0)], [(0, 0)] if gradient else ())
-    return SelfTerm(values[(0, 0)], 2.0 * grads[(0, 0)] if gradient else None)
+    the shape's own dimension, with its rounding bound."""
+    spec = MetricSpec.parse(metric).for_kind(shape.kind)
+
+    def run(concrete):
+        values, bounds, grads = pair_sums(_device(device), [plan(concrete, shape)], [(0, 0)],
+                                          [(0, 0)] if gradient else ())  # fmt: skip
+        term = SelfTerm(values[(0, 0)], 2.0 * grads[(0, 0)] if gradient else None, bounds[(0, 0)])
+        return term, term.bound <= AUTO_TOLERANCE * abs(term.energy)
+
+    return _in_precisions(spec, run)[1]
 
 
 def self_energy(shape: Shape, metric, device: Device | None = None) -> float:
@@ -134,35 +181,9 @@ def self_energy(shape: Shape, metric, device: Device | None = None) -> float:
     return self_term(shape, metric, device).energy
 
 
-def squared_distance(
-    source: Shape,
-    target: Shape,
-    metric,
-    gradient: str = "source",
-    device: Device | None = None,
-    self_terms: tuple[SelfTerm | None, SelfTerm | None] = (None, None),
-) -> DistanceResult:
-    """d^2(S, T) and its gradients, as a 1 x 1 batch of the matrices' primitive.
-
-    Parameters
-    ----------
-    metric : dict | MetricSpec
-        The metric object (``lengthscale`` required).
-    gradient : "none" | "source" | "both"
-    self_terms : known <S,S> and <T,T> (from a cache, under ``metrics.self_term_key``);
-        missing ones, or ones without the gradient a side needs, are computed and returned
-        in the result. A planar shape against a 3D one is compared in 3D at z = 0.
-
-    Returns
-    -------
-    DistanceResult
-    """
-    t0 = time.perf_counter()
-    if gradient not in GRADIENTS:
-        raise ValueError(f"gradient must be one of {', '.join(GRADIENTS)}; got {gradient!r}")
-    spec, plans, ids, (source, target) = _prepare(source, target, metric)
-    want = (gradient in ("source", "both"), gradient == "both")
-    known = list(self_terms)
+def _distance_in(spec, shapes, ids, want, known, dev):
+    """d^2 in one concrete precision: (d^2, bound, self-terms, gradients, computed)."""
+    plans = [plan(spec, s) for s in shapes]
     cross = _canonical(0, 1, ids)
     pairs, graded = [cross], []
     computed = 0
@@ -172,24 +193,69 @@ def squared_distance(
             computed += 1
             if want[side]:
                 graded.append((side, side))
-    if want[0]:
-        pairs.append((0, 1))
-        graded.append((0, 1))
-    if want[1]:
-        pairs.append((1, 0))
-        graded.append((1, 0))
-    values, grads = pair_sums(_device(device), plans, pairs, graded)
+    for side, pair in ((0, (0, 1)), (1, (1, 0))):
+        if want[side]:
+            pairs.append(pair)
+            graded.append(pair)
+    values, bounds, grads = pair_sums(dev, plans, pairs, graded)
     terms = []
     for side in (0, 1):
         if (side, side) in values:
             g = grads.get((side, side))
-            terms.append(SelfTerm(values[(side, side)], None if g is None else 2.0 * g))
+            terms.append(SelfTerm(values[(side, side)], None if g is None else 2.0 * g, bounds[(side, side)]))
         else:
             terms.append(known[side])
-    shapes = (source, target)
     out = [None, None]
     for side, pair in ((0, (0, 1)), (1, (1, 0))):
         if want[side]:
             out[side] = shapes[side].full_gradient(terms[side].gradient - 2.0 * grads[pair])
-    d2 = squared_from(terms[0].energy, terms[1].energy, values[cross])
-    return DistanceResult(spec, d2, out[0], out[1], 1000.0 * (time.perf_counter() - t0), tuple(terms), computed)
+    ss, tt, st = terms[0].energy, terms[1].energy, values[cross]
+    d2 = squared_from(ss, tt, st)
+    bound = squared_bound(ss, tt, st, terms[0].bound, terms[1].bound, bounds[cross])
+    return d2, bound, tuple(terms), out, computed
+
+
+def squared_distance(source: Shape, target: Shape, metric, gradient: str = "source",
+                     device: Device | None = None, self_terms=(None, None)) -> DistanceResult:  # fmt: skip
+    """d^2(S, T) and its gradients, as a 1 x 1 batch of the matrices' primitive, with a
+    bound on its rounding error.
+
+    Parameters
+    ----------
+    metric : dict | MetricSpec
+        The metric object (``lengthscale`` required). With ``precision: "auto"`` (the
+        default) d^2 is computed in single precision and again in double when the single
+        bound exceeds 1e-5 (<S,S> + <T,T>) (or the numbers do not fit float32).
+    gradient : "none" | "source" | "both"
+    self_terms : known <S,S> and <T,T> (from a cache): a pair for the spec's one precision,
+        or {precision: pair} (under ``metrics.self_term_key`` of that precision); missing
+        ones, or ones without the gradient a side needs, are computed and returned in the
+        result. A planar shape against a 3D one is compared in 3D at z = 0.
+
+    Returns
+    -------
+    DistanceResult
+    """
+    t0 = time.perf_counter()
+    if gradient not in GRADIENTS:
+        raise ValueError(f"gradient must be one of {', '.join(GRADIENTS)}; got {gradient!r}")
+    spec, ids, shapes = _prepare(source, target, metric)
+    want = (gradient in ("source", "both"), gradient == "both")
+    dev = _device(device)
+    if not isinstance(self_terms, dict):
+        self_terms = {p: tuple(self_terms) for p in spec.precisions}
+    used: dict[str, tuple] = {}
+    computed = 0
+
+    def run(concrete):
+        nonlocal computed
+        d2, bound, terms, grads, n = _distance_in(concrete, shapes, ids, want, self_terms.get(concrete.precision,
+                                                  (None, None)), dev)  # fmt: skip
+        used[concrete.precision] = terms
+        computed += n
+        return (d2, bound, terms, grads), not needs_double(terms[0].energy, terms[1].energy, bound)
+
+    concrete, (d2, bound, terms, grads) = _in_precisions(spec, run)
+    elapsed = 1000.0 * (time.perf_counter() - t0)
+    return DistanceResult(spec, d2, grads[0], grads[1], elapsed, terms, computed, error_bound=bound,
+                          precision_used=concrete.precision, self_terms_by_precision=used)  # fmt: skip

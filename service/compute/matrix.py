@@ -15,7 +15,17 @@ from typing import Protocol
 
 import numpy as np
 
-from ..domain.metrics import MetricSpec, SelfTerm, check_matrix_compatible, plan, self_term_key, squared_from
+from ..domain.metrics import (
+    EPS64,
+    MetricSpec,
+    SelfTerm,
+    check_matrix_compatible,
+    needs_double,
+    plan,
+    self_term_key,
+    squared_bound,
+    squared_from,
+)
 from ..domain.shapes import Shape
 from ..settings import TILE_EVALUATIONS as DEFAULT_TILE_EVALUATIONS
 from .opencl import Device
@@ -94,21 +104,18 @@ def plan_tiles(pairs: np.ndarray, sizes: np.ndarray, budget: int) -> list[np.nda
 
 
 class MatrixComputation:
-    """One matrix: its shapes' plans, its tiles and, on a device, their sums.
+    """One phase of a matrix in one precision: its shapes' plans, its pairs in tiles and, on
+    a device, their sums with their rounding bounds.
 
     shapes : the layout's distinct shapes, in the order of ``layout.ids``; all are compared
     in one dimension (planar shapes at z = 0 when some shape is 3D).
+    spec : a concrete precision (``MatrixRun`` sequences auto's two).
     device : may be None to plan and assemble without computing (partial results).
+    pairs : the pairs of this phase (default: every pair the layout needs).
     """
 
-    def __init__(
-        self,
-        shapes: list[Shape],
-        layout: MatrixLayout,
-        spec: MetricSpec,
-        device: Device | None,
-        tile_evaluations: int = DEFAULT_TILE_EVALUATIONS,
-    ):
+    def __init__(self, shapes: list[Shape], layout: MatrixLayout, spec: MetricSpec, device: Device | None,
+                 tile_evaluations: int = DEFAULT_TILE_EVALUATIONS, pairs: np.ndarray | None = None):  # fmt: skip
         if not shapes:
             raise ValueError("a matrix needs at least one shape")
         self.dim, spec = check_matrix_compatible([(s.kind, s.dim) for s in shapes], spec)
@@ -120,53 +127,124 @@ class MatrixComputation:
         self.fields = [[p.terms[k].elements.fields for p in self.plans] for k in range(n_terms)]
         self.kernel_specs = [t.kernel for t in self.plans[0].terms]
         sizes = np.array([[f.shape[1] for f in term] for term in self.fields], np.int64).T
-        self.pairs = layout.pairs()
+        self.pairs = layout.pairs() if pairs is None else pairs
         self.tiles = plan_tiles(self.pairs, sizes, tile_evaluations)
         self._packed = None
 
     def total(self, per_term: list[np.ndarray]) -> np.ndarray:
-        """The metric's value from its terms' sums (the expression every path uses)."""
-        return self.plans[0].total(per_term)
+        """A tile's (2, k) values and bounds from its terms' (2, k) sums and bounds (the
+        expression every path uses)."""
+        values = self.plans[0].total([t[0] for t in per_term])
+        bounds = self.plans[0].total([t[1] for t in per_term]) + 2.0 * EPS64 * np.abs(values)
+        return np.stack([values, bounds])
 
     def cross_terms(self, pairs: np.ndarray) -> np.ndarray:
-        """<S_a, S_b> for every row (a, b) of ``pairs``, one launch per term."""
+        """(2, k): <S_a, S_b> and its rounding bound for every row (a, b) of ``pairs``, one
+        launch per term."""
         if self._packed is None:  # uploaded on first use, once for the whole matrix
             kernels = [self.device.kernel(s) for s in self.kernel_specs]
             self._packed = [(k, self.device.pack(f, k)) for k, f in zip(kernels, self.fields)]
-        return self.total([self.device.pair_sums(k, p, pairs)[0] for k, p in self._packed])
+        return self.total([np.stack(self.device.pair_sums(k, p, pairs)[:2]) for k, p in self._packed])
 
-    def self_terms(self, known: list[SelfTerm | None]) -> list[SelfTerm]:
-        """<S_i, S_i> for every shape: the known ones kept, the rest in one batch (the same
-        bits as any other path's, so a cached value is never replaced by another)."""
-        missing = [k for k, t in enumerate(known) if t is None]
+    def self_terms(self, known: list[SelfTerm | None], needed: np.ndarray | None = None) -> list[SelfTerm | None]:
+        """<S_i, S_i> for every shape (or the ``needed`` ones): the known ones kept, the rest
+        in one batch (the same bits as any other path's, so a cached value is never
+        replaced by another)."""
+        wanted = range(len(known)) if needed is None else needed
+        missing = [k for k in wanted if known[k] is None]
         out = list(known)
         if missing:
             idx = np.array(missing)
-            for k, v in zip(missing, self.cross_terms(np.stack([idx, idx], 1))):
-                out[k] = SelfTerm(float(v))
+            values, bounds = self.cross_terms(np.stack([idx, idx], 1))
+            for k, v, b in zip(missing, values, bounds):
+                out[k] = SelfTerm(float(v), None, float(b))
         return out
 
     def run_tile(self, t: int) -> np.ndarray:
-        """Cross terms <S_a, S_b> of tile t's pairs, (k,) float64."""
+        """(2, k): cross terms <S_a, S_b> of tile t's pairs and their bounds."""
         return self.cross_terms(self.tiles[t])
 
-    def assemble(self, energies: np.ndarray, tile_values: dict[int, np.ndarray]) -> np.ndarray:
-        """The (r, c) squared distances from self-energies and the tiles' cross terms.
-
-        Rows and columns of a repeated shape are equal; the entries of pairs whose tile or
-        self-terms are missing are NaN (a partial result), those of a shape with itself 0.
-        """
-        n = len(energies)
-        cross = np.full((n, n), np.nan)
+    def cross(self, tile_values: dict[int, np.ndarray], first_tile: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(n, n) cross terms and their bounds from this phase's tiles (stored from
+        ``first_tile`` on), NaN where a tile is missing."""
+        n = len(self.layout.ids)
+        cross, bound = np.full((n, n), np.nan), np.full((n, n), np.nan)
         for t, pairs in enumerate(self.tiles):
-            if t in tile_values:
-                cross[pairs[:, 0], pairs[:, 1]] = tile_values[t]
-                cross[pairs[:, 1], pairs[:, 0]] = tile_values[t]
+            values = tile_values.get(first_tile + t)
+            if values is not None:
+                for m, v in ((cross, values[0]), (bound, values[1])):
+                    m[pairs[:, 0], pairs[:, 1]] = v
+                    m[pairs[:, 1], pairs[:, 0]] = v
+        return cross, bound
+
+
+def _energies(terms: list[SelfTerm | None]) -> tuple[np.ndarray, np.ndarray]:
+    e = np.array([np.nan if t is None else t.energy for t in terms])
+    b = np.array([np.nan if t is None else t.bound for t in terms])
+    return e, b
+
+
+class MatrixRun:
+    """A matrix in its phases: every pair in the first precision of the metric (single for
+    auto), then, for auto, the pairs whose single-precision bound misses the accuracy auto
+    promises, again in double. Deterministic: a pair's precision depends on its own sums."""
+
+    def __init__(self, shapes: list[Shape], layout: MatrixLayout, spec: MetricSpec, device: Device | None,
+                 tile_evaluations: int = DEFAULT_TILE_EVALUATIONS):  # fmt: skip
+        self.shapes, self.layout, self.spec, self.device = shapes, layout, spec, device
+        self.tile_evaluations = tile_evaluations
+        self.first = MatrixComputation(shapes, layout, spec.with_precision(spec.precisions[0]), device,
+                                       tile_evaluations)  # fmt: skip
+        self.second: MatrixComputation | None = None
+
+    @property
+    def auto(self) -> bool:
+        return len(self.spec.precisions) > 1
+
+    def second_phase(self, terms: list[SelfTerm], tile_values: dict[int, np.ndarray]) -> MatrixComputation | None:
+        """The double-precision phase over the pairs the first one could not bound well
+        enough (None when there are none or the metric is not auto)."""
+        if not self.auto:
+            return None
+        pairs = self.first.pairs
+        if len(pairs):
+            e, b = _energies(terms)
+            cross, bound = self.first.cross(tile_values)
+            a, c = pairs[:, 0], pairs[:, 1]
+            st, bst = cross[a, c], bound[a, c]
+            d2_bound = squared_bound(e[a], e[c], st, b[a], b[c], bst)
+            pairs = pairs[needs_double(e[a], e[c], d2_bound)]
+        if not len(pairs):
+            return None
+        self.second = MatrixComputation(self.shapes, self.layout, self.spec.with_precision("double"), self.device,
+                                        self.tile_evaluations, pairs=pairs)  # fmt: skip
+        return self.second
+
+    def needed_in_second(self) -> np.ndarray:
+        return np.unique(self.second.pairs) if self.second is not None else np.zeros(0, np.int64)
+
+    def assemble(self, terms: list, tile_values: dict[int, np.ndarray], terms2: list | None = None):
+        """(r, c) squared distances and their bounds from the self-terms and tiles of both
+        phases. Rows and columns of a repeated shape are equal; a shape with itself is 0;
+        pairs whose tiles or self-terms are missing are NaN (a partial result)."""
+        e, b = _energies(terms)
+        cross, bound = self.first.cross(tile_values)
         r, c = self.layout.rows, self.layout.cols
+        rr, cc = np.ix_(r, c)
         # symmetric to the bit: E_a + E_b == E_b + E_a and the cross term is stored once
-        d2 = squared_from(energies[r][:, None], energies[c][None, :], cross[np.ix_(r, c)])
-        d2[r[:, None] == c[None, :]] = 0.0
-        return d2
+        d2 = squared_from(e[r][:, None], e[c][None, :], cross[rr, cc])
+        bounds = squared_bound(e[r][:, None], e[c][None, :], cross[rr, cc], b[r][:, None], b[c][None, :], bound[rr, cc])
+        if self.second is not None and terms2 is not None:
+            e2, b2 = _energies(terms2)
+            cross2, bound2 = self.second.cross(tile_values, len(self.first.tiles))
+            redo = ~np.isnan(cross2[rr, cc])
+            d2_2 = squared_from(e2[r][:, None], e2[c][None, :], cross2[rr, cc])
+            bounds_2 = squared_bound(e2[r][:, None], e2[c][None, :], cross2[rr, cc], b2[r][:, None], b2[c][None, :],
+                                     bound2[rr, cc])  # fmt: skip
+            d2, bounds = np.where(redo, d2_2, d2), np.where(redo, bounds_2, bounds)
+        same = r[:, None] == c[None, :]
+        d2[same], bounds[same] = 0.0, 0.0
+        return d2, bounds
 
 
 class TileBackend(Protocol):
@@ -192,15 +270,11 @@ class InProcessTiles:
         pass
 
 
-def compute_matrix(
-    shapes: list[Shape],
-    columns: list[Shape] | None,
-    metric,
-    device: Device,
-    progress: Callable[[int, int], None] | None = None,
-    tile_evaluations: int = DEFAULT_TILE_EVALUATIONS,
-) -> np.ndarray:
-    """Squared distances between ``shapes`` (square) or ``shapes`` x ``columns``, in-process.
+def compute_matrix(shapes: list[Shape], columns: list[Shape] | None, metric, device: Device,
+                   progress: Callable[[int, int], None] | None = None,
+                   tile_evaluations: int = DEFAULT_TILE_EVALUATIONS, with_bounds: bool = False):  # fmt: skip
+    """Squared distances between ``shapes`` (square) or ``shapes`` x ``columns``, in-process
+    (and their error bounds, with ``with_bounds``).
 
     Shapes of equal geometry (the same content hash) are computed once and give equal
     rows. ``progress(done_pairs, total_pairs)`` is called after every tile.
@@ -210,13 +284,21 @@ def compute_matrix(
     col_ids = None if columns is None else [s.content_hash() for s in columns]
     by_id = {sid: s for sid, s in zip(ids + (col_ids or []), list(shapes) + list(columns or []))}
     layout = MatrixLayout.build(ids, col_ids)
-    comp = MatrixComputation([by_id[sid] for sid in layout.ids], layout, spec, device, tile_evaluations)
-    energies = np.array([t.energy for t in comp.self_terms([None] * len(layout.ids))])
+    run = MatrixRun([by_id[sid] for sid in layout.ids], layout, spec, device, tile_evaluations)
+    terms = run.first.self_terms([None] * len(layout.ids))
     values, done = {}, 0
-    total = len(comp.pairs)
-    for t, tile_values in InProcessTiles(comp).run(list(range(len(comp.tiles)))):
+    total = len(run.first.pairs)
+    for t, tile_values in InProcessTiles(run.first).run(list(range(len(run.first.tiles)))):
         values[t] = tile_values
-        done += len(comp.tiles[t])
+        done += len(run.first.tiles[t])
         if progress:
             progress(done, total)
-    return comp.assemble(energies, values)
+    terms2 = None
+    second = run.second_phase(terms, values)
+    if second is not None:
+        terms2 = second.self_terms([None] * len(layout.ids), run.needed_in_second())
+        offset = len(run.first.tiles)
+        for t, tile_values in InProcessTiles(second).run(list(range(len(second.tiles)))):
+            values[offset + t] = tile_values
+    d2, bounds = run.assemble(terms, values, terms2)
+    return (d2, bounds) if with_bounds else d2

@@ -15,6 +15,7 @@ and a cached self-term is the same number whichever call computed it.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import re
 import threading
@@ -22,13 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..domain.errors import NoDeviceError
+from ..domain.errors import NoDeviceError, OutOfRange
 from ..domain.metrics import KernelSpec
 
 KERNEL_CODES = {"gaussian": 1, "cauchy": 2}
 PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3, "dotdot": 4}
 
-SUB = 64  # targets summed in real_t before a flush into double
+SUB = 16  # targets summed in real_t before a flush into double (its rounding enters the bound)
 LOCAL = 8  # work-group size; launches are padded to a multiple of it with no-op units
 MIN_TARGETS = 256  # a unit's target range is never split below this
 
@@ -42,11 +43,30 @@ def kernel_dir() -> Path:
     raise FileNotFoundError(f"pairsum.cl not found in {here / 'kernels'} or {here.parent / 'kernels'}")
 
 
+EPS = {False: 2.0**-24, True: 2.0**-53}  # unit roundoff of float32, float64
+# normalised coordinates (in units of the smallest lengthscale) a precision can square:
+# beyond it a point is farther than any kernel reaches, and is refused or computed in double
+MAX_RADIUS = {False: 1e17, True: 1e140}
+MAX_SHIFT = {False: 1e18, True: 1e150}
+EXP_ULP = 3  # OpenCL's bound on exp's error, in ulp
+SMALLEST_NORMAL = 2.0**-126  # float32 products below it are flushed (-cl-denorms-are-zero)
+
+
+def power_of_two(x: float) -> float:
+    """The power of two nearest to x > 0: scaling by it is exact."""
+    return math.ldexp(1.0, round(math.log2(x)))
+
+
 @dataclasses.dataclass(frozen=True)
 class PairKernel:
     """A ``KernelSpec`` as a device runs it: with its vector width (sources per work-item,
     the lanes of one vector: 4, 8 or 16) and its exp (0 builtin, 1 native_exp, 2 a
-    polynomial, float only; see pairsum.h)."""
+    polynomial, float only; see pairsum.h).
+
+    Points are normalised by ``unit``, a power of two near the smallest lengthscale, so the
+    kernel's coefficients are of order one and r2 neither overflows nor underflows; the
+    attributes of each set by powers of two per group (``groups``) that bring them near 1.
+    """
 
     spec: KernelSpec
     vw: int
@@ -60,20 +80,55 @@ class PairKernel:
     def fields(self) -> int:
         return self.spec.pdim + self.spec.adim
 
+    @property
+    def unit(self) -> float:
+        return power_of_two(min(self.spec.lengthscales))
+
+    @property
+    def coefs(self) -> np.ndarray:
+        """Per-scale coefficients in normalised units: 1/(2 l^2) (gaussian), 1/l^2 (cauchy)."""
+        rel = np.array([self.unit / l for l in self.spec.lengthscales])
+        return rel * rel * (0.5 if self.spec.point_kernel == "gaussian" else 1.0)
+
+    @property
+    def groups(self) -> list[slice]:
+        """Attribute groups scaled apart (the pairing is homogeneous in each): all of a dot;
+        each half of a dotdot; the weight of a varifold (its unit normal stays as it is)."""
+        a = self.spec.adim
+        if self.spec.pairing == "dot":
+            return [slice(0, a)]
+        if self.spec.pairing == "dotdot":
+            return [slice(0, a // 2), slice(a // 2, a)]
+        return [slice(a - 1, a)]
+
+    def magnitude(self, attrs: np.ndarray) -> np.ndarray:
+        """(n,) from (adim, n) normalised attributes: m_i with |pair(a_i, b_j)| <= m_i m_j,
+        and the pairing's rounding at most pairing_rounding() eps m_i m_j."""
+        if self.spec.pairing == "dot":
+            return np.sqrt((attrs * attrs).sum(axis=0))
+        if self.spec.pairing == "dotdot":
+            h = self.spec.adim // 2
+            return np.sqrt((attrs[:h] ** 2).sum(axis=0)) * np.sqrt((attrs[h:] ** 2).sum(axis=0))
+        return np.abs(attrs[-1])
+
+    def pairing_rounding(self) -> float:
+        """Units of roundoff in one pairing, relative to m_i m_j (the casts included)."""
+        a, s = self.spec.adim, self.spec
+        if s.pairing == "dot":
+            return a + 2
+        if s.pairing == "dotdot":
+            return 2 * (a // 2 + 2) + 1
+        if s.pairing == "varifold_unoriented":
+            return 2 * (a + 1) + 4
+        return s.param * (a + 1) + 6  # exp(param (s - 1)): param times the error of s
+
     def defines(self, with_grad: bool) -> dict[str, int]:
         s = self.spec
         return {
-            "REAL_DOUBLE": int(s.double),
-            "PDIM": s.pdim,
-            "ADIM": s.adim,
-            "POINT_KERNEL": KERNEL_CODES[s.point_kernel],
-            "NSCALES": len(s.coefs),
-            "PAIRING": PAIRING_CODES[s.pairing],
-            "WITH_GRAD": int(with_grad),
-            "SUB": SUB,
-            "VW": self.vw,
-            "EXP_IMPL": self.exp_impl,
-        }
+            "REAL_DOUBLE": int(s.double), "PDIM": s.pdim, "ADIM": s.adim, "POINT_KERNEL": KERNEL_CODES[s.point_kernel],
+            "NSCALES": len(s.lengthscales), "PAIRING": PAIRING_CODES[s.pairing], "WITH_GRAD": int(with_grad),
+            "SUB": SUB, "VW": self.vw, "EXP_IMPL": self.exp_impl,
+        }  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,13 +190,17 @@ def _find_device(platform_hint: str | None, device_hint: str | None):
 @dataclasses.dataclass
 class Packed:
     """Element sets resident on the device: set k occupies columns offsets[k] .. + counts[k],
-    its points stored relative to ``origins[k]`` (float64)."""
+    its points stored as (p - origins[k]) / unit, within radii[k] of 0, its attribute group
+    g divided by scales[k, g] (powers of two)."""
 
     buffer: object
     stride: int
     offsets: np.ndarray
     counts: np.ndarray
     origins: np.ndarray
+    radii: np.ndarray
+    scales: np.ndarray
+    unit: float
     vw: int
 
     def blocks(self, k: int) -> int:
@@ -219,10 +278,13 @@ class Device:
         """Upload element sets (each (fields, n) float64) side by side into one device buffer.
 
         Each set's points are stored relative to the centre of its own bounding box, in
-        float64 before the cast, so that float32 differences stay exact for shapes far from
-        the origin (scanner coordinates) and no set depends on the others packed with it.
+        units of ``kernel.unit``, in float64 before the cast, so that float32 differences
+        stay exact for shapes far from the origin (scanner coordinates) and no set depends
+        on the others packed with it; its attributes are brought near 1 by powers of two
+        (exact), and a last row holds each element's magnitude (for the error bound).
+        Raises OutOfRange when a set is more lengthscales across than the precision holds.
         """
-        fields, pdim = kernel.fields, kernel.spec.pdim
+        fields, pdim, spec = kernel.fields, kernel.spec.pdim, kernel.spec
         for a in sets:
             if a.shape[0] != fields:
                 raise ValueError(f"element arrays must have {fields} rows, got {a.shape}")
@@ -233,90 +295,135 @@ class Device:
         stride = int(padded.sum()) or vw
         if stride >= 2**31:
             raise ValueError("too many elements for one launch (2^31)")
+        groups = kernel.groups
         origins = np.zeros((len(sets), pdim))
-        host = np.zeros((fields, stride), kernel.dtype)  # padding: zero attributes contribute 0
+        radii = np.zeros(len(sets))
+        scales = np.ones((len(sets), len(groups)))
+        host = np.zeros((fields + 1, stride), kernel.dtype)  # padding: zero attributes contribute 0
         for k, (a, off) in enumerate(zip(sets, offsets)):
-            if a.shape[1]:
-                origins[k] = 0.5 * (a[:pdim].min(axis=1) + a[:pdim].max(axis=1))
+            if not a.shape[1]:
+                continue
             block = np.array(a, np.float64)
-            block[:pdim] -= origins[k][:, None]
-            host[:, off : off + a.shape[1]] = block
+            origins[k] = 0.5 * (a[:pdim].min(axis=1) + a[:pdim].max(axis=1))
+            block[:pdim] = (block[:pdim] - origins[k][:, None]) / kernel.unit
+            radii[k] = float(np.abs(block[:pdim]).max())
+            attrs = block[pdim:]
+            for g, sl in enumerate(groups):
+                top = float(np.abs(attrs[sl]).max())
+                if top > 0:
+                    scales[k, g] = power_of_two(top)
+                    attrs[sl] /= scales[k, g]
+            host[:fields, off : off + a.shape[1]] = block
+            host[fields, off : off + a.shape[1]] = kernel.magnitude(attrs)
+        if radii.max(initial=0.0) > MAX_RADIUS[spec.double]:
+            raise OutOfRange(
+                f"the shapes are {2 * radii.max():.3g} lengthscales across, more than "
+                f"{'double' if spec.double else 'single'} precision can square ({2 * MAX_RADIUS[spec.double]:g}): "
+                + ("use precision double or auto, or a larger lengthscale" if not spec.double
+                   else "use a larger lengthscale"))  # fmt: skip
         mf = self._cl.mem_flags
         buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=host)
-        return Packed(buf, stride, offsets, counts, origins, vw)
+        return Packed(buf, stride, offsets, counts, origins, radii, scales, kernel.unit, vw)
 
     def pair_sums(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad: bool = False):
         """E(S_a, S_b) = sum_ij k(p_i, q_j) pair(a_i, b_j) for every row (a, b) of ``pairs``
-        (k, 2), indices into the packed sets, in one launch.
+        (k, 2), indices into the packed sets, in one launch, with a bound on its rounding.
 
         Returns
         -------
         values : (k,) float64
+        bounds : (k,) float64, |value - exact| <= bound (for the elements as given)
         grads : with ``with_grad``, for each pair the (n_a, fields) float64 gradient of its
             value with respect to the fields (points, then attributes) of S_a's elements
         """
         pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
         if len(pairs) == 0:
-            return np.zeros(0), ([] if with_grad else None)
+            return np.zeros(0), np.zeros(0), ([] if with_grad else None)
+        spec, pdim = kernel.spec, kernel.spec.pdim
+        a, b = pairs[:, 0], pairs[:, 1]
         units, owner, per_pair = plan_units(packed, pairs, self.units_wanted)
         shifts = np.zeros((len(pairs), 4))
-        shifts[:, : kernel.spec.pdim] = packed.origins[pairs[:, 0]] - packed.origins[pairs[:, 1]]
-        unit_values, unit_grads = self._run(kernel, packed, units, shifts, with_grad)
-        values = np.bincount(owner, weights=unit_values, minlength=len(pairs))
+        shift = (packed.origins[a] - packed.origins[b]) / packed.unit
+        limit = MAX_SHIFT[spec.double]
+        shifts[:, :pdim] = np.clip(shift, -limit, limit)  # farther apart: k = 0 either way
+        # the bound's constants (units of roundoff, docs/metrics.md): c_rest on every term,
+        # c_arg on the gaussian's argument x; both grow with how far the pair's points lie
+        # from their frames' centres, where the float32 coordinates round
+        eps = EPS[spec.double]
+        far = 2 * packed.radii[a] + 2 * np.abs(shifts[:, :pdim]).max(axis=1) + packed.radii[b]
+        centring = (np.abs(packed.origins[a]).max(axis=1) + np.abs(packed.origins[b]).max(axis=1)) / packed.unit
+        far = far + centring * (EPS[True] / eps)  # the float64 centring of the raw coordinates
+        coords = math.sqrt(pdim * float(kernel.coefs.max())) * far
+        c_rest = EXP_ULP + 1 + kernel.pairing_rounding() + (SUB - 1) + (len(spec.lengthscales) - 1) + coords
+        c_arg = pdim + 2 + coords
+        shifts[:, 3] = c_arg / c_rest
+        raw, raw_b, unit_grads = self._run(kernel, packed, units, shifts, with_grad)
+        factor = np.prod(packed.scales[a] * packed.scales[b], axis=1)  # exact: powers of two
+        with np.errstate(over="ignore", invalid="ignore"):
+            values = np.bincount(owner, weights=raw, minlength=len(pairs)) * factor
+            magnitude = np.bincount(owner, weights=raw_b, minlength=len(pairs)) * factor
+        chunks = -(-packed.counts[b] // SUB) + 4 + per_pair  # the float64 sums after the kernel's
+        bounds = 1.01 * (eps * c_rest + EPS[True] * chunks) * magnitude
+        if not spec.double:  # products flushed to zero below float32's smallest normal number
+            bounds = bounds + factor * (packed.counts[a] * packed.counts[b] * len(spec.lengthscales) * 4.0
+                                        * SMALLEST_NORMAL)  # fmt: skip
+        if not (np.all(np.isfinite(values)) and np.all(np.isfinite(bounds))):
+            raise OutOfRange("the sums of these shapes are beyond float64's range (their areas or lengths are "
+                             "too large to multiply): rescale the shapes")  # fmt: skip
         if not with_grad:
-            return values, None
+            return values, bounds, None
         grads, start = [], 0
-        for (a, _), n_units in zip(pairs, per_pair):
-            n_blocks = packed.blocks(a)
+        for k, ((sa, _), n_units) in enumerate(zip(pairs, per_pair)):
+            n_blocks = packed.blocks(sa)
             if n_units == 0:  # an empty set (a closed surface's boundary term)
-                grads.append(np.zeros((packed.counts[a], kernel.fields)))
+                grads.append(np.zeros((packed.counts[sa], kernel.fields)))
                 continue
             g = unit_grads[start : start + n_units].reshape(n_blocks, -1, kernel.fields, kernel.vw).sum(axis=1)
-            grads.append(g.transpose(0, 2, 1).reshape(n_blocks * kernel.vw, kernel.fields)[: packed.counts[a]].copy())
+            g = g.transpose(0, 2, 1).reshape(n_blocks * kernel.vw, kernel.fields)[: packed.counts[sa]]
+            g = g * factor[k]
+            g[:, :pdim] /= packed.unit
+            for gi, sl in enumerate(kernel.groups):
+                g[:, pdim + sl.start : pdim + sl.stop] /= packed.scales[sa, gi]
+            if not np.all(np.isfinite(g)):
+                raise OutOfRange("the gradient of these shapes is beyond float64's range: rescale the shapes")
+            grads.append(g)
             start += n_units
-        return values, grads
+        return values, bounds, grads
 
     def _run(self, kernel: PairKernel, packed: Packed, units: np.ndarray, shifts: np.ndarray, with_grad: bool):
-        """One launch over a work list; (values (n,), grads (n, fields, vw) or None)."""
+        """One launch over a work list; (values (n,), magnitudes (n,), grads (n, fields, vw) or None)."""
         cl = self._cl
         n = len(units)
         if n == 0:  # only empty sets (a closed surface's boundary term)
-            return np.zeros(0), (np.zeros((0, kernel.fields, kernel.vw)) if with_grad else None)
+            return np.zeros(0), np.zeros(0), (np.zeros((0, kernel.fields, kernel.vw)) if with_grad else None)
         n_launch = -(-n // LOCAL) * LOCAL
         work = np.zeros((n_launch, 4), np.int32)  # trailing no-op units: begin = end = 0
         work[:n] = units
         value_h = np.empty(n_launch, np.float64)
+        bound_h = np.empty(n_launch, np.float64)
         grad_h = np.empty((n_launch, kernel.fields, kernel.vw), np.float64) if with_grad else None
         mf = cl.mem_flags
+        ro = mf.READ_ONLY | mf.COPY_HOST_PTR
         with self.lock:
             knl = self._pairsum_kernel(kernel, with_grad)
-            units_b = cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=work)
-            shifts_b = cl.Buffer(
-                self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(shifts, kernel.dtype)
-            )
-            coef_b = cl.Buffer(
-                self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.asarray(kernel.spec.coefs, kernel.dtype)
-            )
+            units_b = cl.Buffer(self.context, ro, hostbuf=work)
+            shifts_b = cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(shifts, kernel.dtype))
+            coef_b = cl.Buffer(self.context, ro, hostbuf=np.asarray(kernel.coefs, kernel.dtype))
             value_b = cl.Buffer(self.context, mf.WRITE_ONLY, value_h.nbytes)
-            args = [
-                np.int32(packed.stride),
-                packed.buffer,
-                units_b,
-                shifts_b,
-                coef_b,
-                kernel.dtype(kernel.spec.param),
-                value_b,
-            ]
+            bound_b = cl.Buffer(self.context, mf.WRITE_ONLY, bound_h.nbytes)
+            args = [np.int32(packed.stride), packed.buffer, units_b, shifts_b, coef_b,
+                    kernel.dtype(kernel.spec.param), value_b, bound_b]  # fmt: skip
             if with_grad:
                 grad_b = cl.Buffer(self.context, mf.WRITE_ONLY, grad_h.nbytes)
                 args.append(grad_b)
             knl(self.queue, (n_launch,), (LOCAL,), *args)
             self.launches += 1
             cl.enqueue_copy(self.queue, value_h, value_b)
+            cl.enqueue_copy(self.queue, bound_h, bound_b)
             if with_grad:
                 cl.enqueue_copy(self.queue, grad_h, grad_b)
             self.queue.finish()
-        return value_h[:n], (grad_h[:n] if with_grad else None)
+        return value_h[:n], bound_h[:n], (grad_h[:n] if with_grad else None)
 
 
 def plan_units(packed: Packed, pairs: np.ndarray, wanted: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -60,6 +60,14 @@ class IncompatibleShapes(CurrentsError, ValueError):
     title = "Incompatible shapes"
 
 
+class OutOfRange(CurrentsError, ValueError):
+    """Numbers beyond what the chosen precision (or float64 at all) can hold: coordinates,
+    lengthscales relative to the shapes, or results that would overflow."""
+
+    code = "out-of-range"
+    title = "Out of range"
+
+
 class NotFound(CurrentsError, LookupError):
     """An id that names nothing stored."""
 

@@ -22,8 +22,12 @@ KERNELS = ("gaussian", "cauchy")
 ORIENTATIONS = ("oriented", "unoriented")
 NORMALIZATIONS = ("seed", "exact")
 QUADRATURES = ("midpoint", "gauss2")
-PRECISIONS = ("single", "double")
+PRECISIONS = ("auto", "single", "double")
 MAX_SCALES = 16  # lengthscales of one multiscale kernel: each is a full pass over the pairs
+# lengthscales float64 can square and divide by, with room for the coordinates around them
+LENGTHSCALE_RANGE = (1e-150, 1e150)
+MAX_SCALE_RATIO = 1e15  # largest / smallest lengthscale of a multiscale kernel (float32 coefficients)
+NORMAL_LENGTHSCALE_RANGE = (1e-4, 1e4)  # 2 / s_n^2 stays a float32
 
 # options that belong to one metric (or one kind of shape), and where they apply
 APPLIES_TO = {
@@ -43,15 +47,22 @@ def _refuse(field: str, message: str):
     return PydanticCustomError("metric_value", "{message}", {"field": field, "message": message})
 
 
-def _positive(value: Any, field: str) -> float:
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else f"{text[:20]}...{text[-8:]} ({len(text)} characters)"
+
+
+def _positive(value: Any, field: str, bounds: tuple[float, float] | None = None) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _refuse(field, f"{field} must be a positive number; got {value!r}")
+        raise _refuse(field, f"{field} must be a positive number; got {_shown(value)}")
     try:
         v = float(value)
     except OverflowError:
         v = math.inf
-    if not math.isfinite(v) or v <= 0:
-        raise _refuse(field, f"{field} must be a positive number; got {value!r}")
+    if math.isnan(v) or v <= 0:
+        raise _refuse(field, f"{field} must be a positive number; got {_shown(value)}")
+    if bounds is not None and not bounds[0] <= v <= bounds[1]:
+        raise _refuse(field, f"{field} must be between {bounds[0]:g} and {bounds[1]:g}; got {_shown(value)}")
     return v
 
 
@@ -61,11 +72,15 @@ def _lengthscales(value: Any) -> float | tuple[float, ...]:
             raise _refuse("lengthscale", "lengthscale list is empty")
         if len(value) > MAX_SCALES:
             raise _refuse("lengthscale", f"lengthscale lists hold at most {MAX_SCALES} scales; got {len(value)}")
-        return tuple(_positive(v, "lengthscale") for v in value)
-    return _positive(value, "lengthscale")
+        scales = tuple(_positive(v, "lengthscale", LENGTHSCALE_RANGE) for v in value)
+        if max(scales) > MAX_SCALE_RATIO * min(scales):
+            raise _refuse("lengthscale", f"the largest lengthscale of a list may be at most {MAX_SCALE_RATIO:g} "
+                          f"times the smallest; got {max(scales):g} and {min(scales):g}")  # fmt: skip
+        return scales
+    return _positive(value, "lengthscale", LENGTHSCALE_RANGE)
 
 
-_POSITIVE = {"type": "number", "exclusiveMinimum": 0}
+_POSITIVE = {"type": "number", "minimum": LENGTHSCALE_RANGE[0], "maximum": LENGTHSCALE_RANGE[1]}
 Lengthscale = Annotated[
     Any,
     PlainValidator(_lengthscales),
@@ -79,8 +94,16 @@ Lengthscale = Annotated[
 ]
 NormalLengthscale = Annotated[
     Any,
-    PlainValidator(lambda v: _positive(v, "normal_lengthscale")),
-    WithJsonSchema({**_POSITIVE, "default": 0.5, "description": "s_n of the oriented varifold, > 0"}),
+    PlainValidator(lambda v: _positive(v, "normal_lengthscale", NORMAL_LENGTHSCALE_RANGE)),
+    WithJsonSchema(
+        {
+            "type": "number",
+            "minimum": NORMAL_LENGTHSCALE_RANGE[0],
+            "maximum": NORMAL_LENGTHSCALE_RANGE[1],
+            "default": 0.5,
+            "description": "s_n of the oriented varifold",
+        }
+    ),  # fmt: skip
 ]
 
 
@@ -91,8 +114,10 @@ class _Metric(BaseModel):
         "gaussian", description="gaussian exp(-r^2 / (2 l^2)) or cauchy 1 / (1 + r^2 / l^2)"
     )
     lengthscale: Lengthscale = Field(...)
-    precision: Literal["single", "double"] = Field(
-        "single", description="float32 pair terms with float64 sums, or float64 throughout"
+    precision: Literal["auto", "single", "double"] = Field(
+        "auto",
+        description="single: float32 pair terms with float64 sums; double: float64 throughout; auto: single, "
+        "redone in double where the single-precision error bound exceeds 1e-5 (<S,S> + <T,T>)",
     )
 
 

@@ -62,6 +62,14 @@ class MetricSpec:
             normalization, quadrature = m.normalization, m.quadrature
         return cls(m.metric, m.kernel, scales, m.precision, orientation, normal_ls, normalization, quadrature)
 
+    def with_precision(self, precision: str) -> MetricSpec:
+        return dataclasses.replace(self, precision=precision)
+
+    @property
+    def precisions(self) -> tuple[str, ...]:
+        """The precisions a computation under this spec may run in, in order."""
+        return ("single", "double") if self.precision == "auto" else (self.precision,)
+
     def for_kind(self, kind: str) -> MetricSpec:
         """This spec for shapes of ``kind`` ("surface" | "curve"): the normal-cycle option of
         the other kind refused, the default of this kind's filled in."""
@@ -117,7 +125,7 @@ class KernelSpec:
 
     pdim, adim : point and attribute sizes of an element
     point_kernel : "gaussian" | "cauchy"
-    coefs : per-scale coefficients, 1/(2 l^2) (gaussian) or 1/l^2 (cauchy)
+    lengthscales : the kernel's lengthscales (a sum of kernels when several)
     pairing : "dot" | "varifold_unoriented" | "varifold_oriented" | "dotdot"
     param : pairing parameter (2 / s_n^2 for the oriented varifold)
     double : float64 pair terms instead of float32
@@ -126,7 +134,7 @@ class KernelSpec:
     pdim: int
     adim: int
     point_kernel: str
-    coefs: tuple[float, ...]
+    lengthscales: tuple[float, ...]
     pairing: str
     param: float = 0.0
     double: bool = False
@@ -150,6 +158,7 @@ class SelfTerm:
 
     energy: float
     gradient: np.ndarray | None = None
+    bound: float = 0.0  # on |energy - exact| from float rounding
 
     def covers(self, need_gradient: bool) -> bool:
         return not need_gradient or self.gradient is not None
@@ -177,6 +186,22 @@ def squared_from(ss, tt, st):
     return (ss + tt) - 2.0 * st
 
 
+EPS64 = 2.0**-53
+AUTO_TOLERANCE = 1e-5  # precision auto redoes in double what single cannot bound by this x (<S,S> + <T,T>)
+
+
+def squared_bound(ss, tt, st, b_ss, b_tt, b_st):
+    """A bound on |d^2 - d^2_exact| from the three sums' bounds and the rounding of
+    ``squared_from`` itself (floats or arrays)."""
+    return (b_ss + b_tt + 2.0 * b_st) + 4.0 * EPS64 * (abs(ss) + abs(tt) + 2.0 * abs(st))
+
+
+def needs_double(ss, tt, bound):
+    """Whether a single-precision d^2 with this bound misses the accuracy precision auto
+    promises (floats or arrays)."""
+    return bound > AUTO_TOLERANCE * (abs(ss) + abs(tt))
+
+
 def applicable(spec: MetricSpec, kind: str, dim: int) -> MetricSpec:
     """``spec`` for shapes of ``kind`` compared in ``dim`` dimensions, or MetricError where
     it does not apply (an option of the other kind; normal cycles of surfaces in 2D)."""
@@ -192,15 +217,15 @@ def applicable(spec: MetricSpec, kind: str, dim: int) -> MetricSpec:
 def plan(spec: MetricSpec, shape: Shape) -> Plan:
     """The terms (elements, pair kernel, constant) of ``spec`` on ``shape``."""
     spec = applicable(spec, shape.kind, shape.dim)
-    if spec.kernel == "gaussian":
-        coefs = tuple(1.0 / (2.0 * l * l) for l in spec.lengthscale)
-    else:
-        coefs = tuple(1.0 / (l * l) for l in spec.lengthscale)
+    if spec.precision == "auto":
+        raise ValueError("plan a concrete precision: auto runs single, then double where needed")
     double = spec.precision == "double"
 
     def term(elements, pairing="dot", scale=1.0, param=0.0) -> Term:
         return Term(
-            elements, KernelSpec(elements.pdim, elements.adim, spec.kernel, coefs, pairing, param, double), scale
+            elements,
+            KernelSpec(elements.pdim, elements.adim, spec.kernel, spec.lengthscale, pairing, param, double),
+            scale,
         )
 
     if spec.metric == "currents":

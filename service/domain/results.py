@@ -31,9 +31,11 @@ def label(names: list[str], fallback: str) -> str:
 
 @dataclasses.dataclass
 class LabelledMatrix:
-    """squared_distances (r, c) float64 with the ids and labels of its rows and columns."""
+    """squared_distances (r, c) float64 and their error bounds (r, c), with the ids and
+    labels of its rows and columns."""
 
     squared_distances: np.ndarray
+    error_bounds: np.ndarray
     rows: list[str]
     columns: list[str]
     row_labels: list[str]
@@ -56,6 +58,7 @@ class LabelledMatrix:
             "row_labels": self.row_labels,
             "column_labels": self.column_labels,
             "squared_distances": rows_of(self.squared_distances),
+            "error_bounds": rows_of(self.error_bounds),
             "distances": rows_of(self.distances),
             "metric": self.metric,
             "partial": self.partial,
@@ -67,12 +70,13 @@ class LabelledMatrix:
         return buf.getvalue()
 
     def to_npz(self) -> bytes:
-        """squared_distances, rows, columns (ids), row_labels, column_labels: plain arrays,
+        """squared_distances, error_bounds, rows, columns (ids), row_labels, column_labels: plain arrays,
         readable with ``np.load(..., allow_pickle=False)``."""
         buf = io.BytesIO()
         np.savez(
             buf,
             squared_distances=self.squared_distances,
+            error_bounds=self.error_bounds,
             rows=np.array(self.rows, dtype=str),
             columns=np.array(self.columns, dtype=str),
             row_labels=np.array(self.row_labels, dtype=str),

@@ -16,6 +16,9 @@ import numpy as np
 
 from .errors import ShapeError
 
+# coordinates whose squares (areas) and products of areas float64 holds
+COORDINATE_RANGE = (1e-75, 1e75)
+
 # relative size below which a face is taken as having zero area: |e1 x e2| <= tol |e1| |e2|
 DEGENERATE_SINE = 1e-12
 
@@ -143,6 +146,14 @@ def _as_vertices(vertices) -> np.ndarray:
         idx = np.flatnonzero(bad)
         more = f" (and {idx.size - 1} more)" if idx.size > 1 else ""
         raise ShapeError("non-finite", f"vertex {idx[0]} has a non-finite coordinate (NaN or infinity){more}")
+    big = float(np.abs(v).max())
+    if big > COORDINATE_RANGE[1]:
+        raise ShapeError("out-of-range", f"coordinates must be at most {COORDINATE_RANGE[1]:g} in magnitude (areas "
+                         f"and their products must stay within float64); the largest is {big:g}")  # fmt: skip
+    if 0 < big < COORDINATE_RANGE[0]:
+        raise ShapeError("out-of-range", f"the shape is smaller than float64 can hold its areas' products: "
+                         f"its largest coordinate is {big:g}, at least {COORDINATE_RANGE[0]:g} is needed; "
+                         "rescale it")  # fmt: skip
     return v
 
 
@@ -177,8 +188,11 @@ def _as_indices(name: str, cells, width: int, n_vertices: int) -> np.ndarray:
 
 
 def degenerate_mask(vertices: np.ndarray, elements: np.ndarray) -> np.ndarray:
-    """(m,) bool: faces of zero area (to ``DEGENERATE_SINE``) or edges of zero length."""
-    x = vertices
+    """(m,) bool: faces of zero area (to ``DEGENERATE_SINE``) or edges of zero length,
+    relative to each element's own size (a mesh in nanometres or in light-years alike)."""
+    big = float(np.abs(vertices).max())
+    # by a power of two (exact), so that products neither overflow nor underflow
+    x = vertices * 2.0 ** -np.frexp(big)[1] if big > 0 else vertices
     if elements.shape[1] == 2:
         t = x[elements[:, 1]] - x[elements[:, 0]]
         return ~(np.abs(t) > 0).any(axis=1)
