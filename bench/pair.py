@@ -28,6 +28,12 @@ from service.compute.opencl import default_device  # noqa: E402
 from service.domain import geometry
 from service.domain.shapes import from_arrays  # noqa: E402
 
+try:  # the precision auto and its error bound exist from the version that states bounds on
+    from service.domain.metric_schema import PRECISIONS
+
+    AUTO = "auto" in PRECISIONS
+except ImportError:
+    AUTO = False
 SUBDIVISIONS = {80: 1, 320: 2, 1280: 3, 5120: 4, 20480: 5, 81920: 6}
 
 
@@ -250,6 +256,8 @@ def main(argv=None):
         S, T = icosphere_pair(F)
         pairs = 3.0 * F * F
         methods = [(f"opencl {p}", p, None) for p in ("single", "double")]
+        if AUTO:  # the default precision: single, redone in double where its bound is too loose
+            methods.append(("opencl auto", "auto", None))
         if args.normal_cycles:
             methods += [
                 (f"opencl {p} normal cycles {q}", p, {"quadrature": q})
@@ -278,6 +286,9 @@ def main(argv=None):
                 t_gr = best_of(lambda: fn(S, T, args.lengthscale, True), rep)
             elif precision:
                 spec = {"lengthscale": args.lengthscale, "precision": precision}
+                used = engine.squared_distance(S, T, spec, gradient="none", device=dev).precision_used
+                if precision == "auto":
+                    print(f"{'':>7} auto answered in {used}")
                 t_d2 = best_of(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev), rep)
                 t_gr = best_of(lambda: engine.squared_distance(S, T, spec, gradient="source", device=dev), rep)
             else:

@@ -154,8 +154,9 @@ def inner_product(source: Shape, target: Shape, metric, device: Device | None = 
     pair = _canonical(0, 1, ids)
 
     def run(concrete):
-        values, bounds, grads = pair_sums(_device(device), [plan(concrete, s), plan(concrete, t)],
-                                          [pair, (0, 1)] if gradient else [pair], [(0, 1)] if gradient else ())  # fmt: skip
+        graded = [(0, 1)] if gradient else []
+        plans = [plan(concrete, s), plan(concrete, t)]
+        values, bounds, grads = pair_sums(_device(device), plans, [pair, *graded], graded)
         return (values[pair], grads.get((0, 1))), bounds[pair] <= AUTO_TOLERANCE * abs(values[pair])
 
     _, (value, grad) = _in_precisions(spec, run)
