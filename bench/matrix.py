@@ -76,7 +76,11 @@ def load_set(name):
 
 def evaluations(shapes, spec):
     sizes = np.array(
-        [[t.elements.points.shape[0] for t in plan(MetricSpec.parse(spec), s).terms] for s in shapes], float
+        [
+            [t.elements.points.shape[0] for t in plan(MetricSpec.parse(spec).with_precision("single"), s).terms]
+            for s in shapes
+        ],
+        float,
     )
     total = sizes.sum(axis=0)
     cross = ((total**2 - (sizes**2).sum(axis=0)) / 2).sum()
@@ -86,10 +90,12 @@ def evaluations(shapes, spec):
 def one_large_pair(shapes, spec, evals, device):
     """Seconds for one pair of the same kind with `evals` kernel evaluations (value only)."""
     n = int(math.sqrt(evals))
-    p = plan(MetricSpec.parse(spec), shapes[0]).terms[0]
+    p = plan(MetricSpec.parse(spec).with_precision("single"), shapes[0]).terms[0]
     rng = np.random.default_rng(0)
     # elements spread like the set's: points resampled from its shapes, attributes likewise
-    pool = np.concatenate([plan(MetricSpec.parse(spec), s).terms[0].elements.fields for s in shapes[:20]], axis=1)
+    pool = np.concatenate(
+        [plan(MetricSpec.parse(spec).with_precision("single"), s).terms[0].elements.fields for s in shapes[:20]], axis=1
+    )
     src = pool[:, rng.integers(0, pool.shape[1], n)]
     tgt = pool[:, rng.integers(0, pool.shape[1], n)]
     kern = device.kernel(p.kernel)
@@ -112,7 +118,9 @@ def dask_comparison(name, shapes, spec, dev, address, tile_evaluations, repeats)
     from service import cluster
 
     layout = jobs.MatrixLayout.build([str(k) for k in range(len(shapes))], None)
-    comp = jobs.MatrixComputation(shapes, layout, MetricSpec.parse(spec), dev, tile_evaluations)
+    comp = jobs.MatrixComputation(
+        shapes, layout, MetricSpec.parse(spec).with_precision("single"), dev, tile_evaluations
+    )
     todo = list(range(len(comp.tiles)))
     t_local = t_dask = math.inf
     device_s = 0.0

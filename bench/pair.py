@@ -238,7 +238,9 @@ def main(argv=None):
     print(f"calibration (numpy exp, 5M): {calibration():.1f} ms")
     from service.domain.metrics import MetricSpec, plan
 
-    default_kernel = dev.kernel(plan(MetricSpec.parse({"lengthscale": 1.0}), icosphere_pair(80)[0]).terms[0].kernel)
+    default_kernel = dev.kernel(
+        plan(MetricSpec.parse({"lengthscale": 1.0, "precision": "single"}), icosphere_pair(80)[0]).terms[0].kernel
+    )
     exp_rate = exp_throughput(dev, vw=default_kernel.vw, exp_impl=default_kernel.exp_impl)
     print(
         f"exp roofline (bench/roofline.cl, the default kernel's exp, float): {exp_rate / 1e9:.2f} G exp/s "

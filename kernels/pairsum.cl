@@ -79,11 +79,11 @@ __kernel void pairsum(
             for (int c = 0; c < ADIM; ++c)
                 b[c] = elems[(PDIM + c) * stride + j];
 
-            realv dk, kb, da[ADIM];
-            const realv k = point_kernel(r2, coef, &dk, &kb, w);
+            realv dk, da[ADIM];
+            const real_t m = elems[FIELDS * stride + j];
+            const realv k = point_kernel(r2, coef, &dk, &part_b, m, w * m);
             const realv pr = pairing(a, b, da, param);
             part += k * pr;
-            part_b += kb * elems[FIELDS * stride + j];
 #if WITH_GRAD
             const realv w = dk * pr;
             for (int f = 0; f < PDIM; ++f) gp[f] += w * diff[f];

@@ -108,37 +108,38 @@ inline realv kexp(const realv x)
 
 /*
  * Point kernel k(r2) for r2 = |p - q|^2, summed over the NSCALES coefficients, its
- * derivative dk/dr2 (dead code, hence free, when WITH_GRAD is 0), and kb >= k, what the
- * rounding error of k is proportional to: a relative error d in x = coef r2 moves the
- * gaussian by e x d, so kb = e (1 + w x) with w the host's ratio of the argument's
- * rounding to the rest; the cauchy kernel by at most e d, so kb = e.
+ * derivative dk/dr2 (dead code, hence free, when WITH_GRAD is 0), and, added to *bnd,
+ * m kb with kb >= k what the rounding error of k is proportional to (m the target's
+ * magnitude, wm = w m): a relative error d in x = coef r2 moves the gaussian by e x d, so
+ * kb = e (1 + w x) with w the host's ratio of the argument's rounding to the rest; the
+ * cauchy kernel by at most e d, so kb = e.
  *   gaussian: coef = 1 / (2 l^2),  k = exp(-coef r2)
  *   cauchy:   coef = 1 / l^2,      k = 1 / (1 + coef r2)
  * (coef and r2 in the units the host normalised the points to.)
  */
-inline realv point_kernel(const realv r2, __constant const real_t *coef, realv *dk_dr2, realv *kb, const real_t w)
+inline realv point_kernel(const realv r2, __constant const real_t *coef, realv *dk_dr2, realv *bnd,
+                          const real_t m, const real_t wm)
 {
     realv k = (realv)(0);
     realv dk = (realv)(0);
-    realv b = (realv)(0);
     for (int s = 0; s < NSCALES; ++s) {
         const real_t c = coef[s];
         const realv x = c * r2;
 #if POINT_KERNEL == KERNEL_GAUSSIAN
         const realv e = kexp(-x);
         dk -= c * e;
-        b += e * ((real_t)1 + w * x);
+        /* bnd += m e (1 + w x), in two fused operations */
+        *bnd = e * (wm * x + m) + *bnd;
 #elif POINT_KERNEL == KERNEL_CAUCHY
         const realv e = (real_t)1 / ((real_t)1 + x);
         dk -= c * e * e;
-        b += e;
+        *bnd = e * m + *bnd;
 #else
 #error "unknown POINT_KERNEL"
 #endif
         k += e;
     }
     *dk_dr2 = dk;
-    *kb = b;
     return k;
 }
 

@@ -78,3 +78,25 @@ def test_a_worker_killed_mid_job_loses_only_its_tiles(cluster, tmp_path):
         assert job["status"] == "succeeded" and job["progress"]["done_pairs"] == 435
         d2 = np.array(c.get(f"/jobs/{job_id}/result").json()["squared_distances"])
     assert np.array_equal(d2, matrix(tmp_path / "b", shapes))
+
+
+def test_auto_precision_falls_back_per_pair_on_the_cluster_too(cluster, tmp_path):
+    """A lengthscale far above the shapes: single cannot bound their cancellation, so every
+    pair is computed again in double, on the workers as in-process, to the bit."""
+    shapes = surfaces(5, seed=200)
+
+    def run(path, dask):
+        settings = Settings(data_dir=path, dask_scheduler=dask, tile_evaluations=1000)
+        with TestClient(create_app(settings)) as c:
+            ids = [upload_arrays(c, x, f)["id"] for x, f in shapes]
+            job = c.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 50.0}}).json()
+            assert wait(c, job["job_id"], timeout=180)["status"] == "succeeded"
+            res = c.get(f"/jobs/{job['job_id']}/result").json()
+            d = c.post("/distances", json={"source": ids[0], "target": ids[1], "metric": {"lengthscale": 50.0}})
+            return np.array(res["squared_distances"]), np.array(res["error_bounds"]), d.json()
+
+    on_cluster, b1, one = run(tmp_path / "a", cluster[0])
+    in_process, b2, _ = run(tmp_path / "b", None)
+    assert np.array_equal(on_cluster, in_process) and np.array_equal(b1, b2)
+    assert one["precision_used"] == "double" and one["squared_distance"] == on_cluster[0, 1]
+    assert one["error_bound"] == b1[0, 1]
