@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from .domain.errors import CurrentsError, NoDeviceError, ShapeError
 from .domain.metrics import MetricSpec
@@ -155,7 +156,12 @@ def cmd_serve(args) -> int:
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("data_dir", args.data_dir)) if v}
     settings = Settings(**overrides)
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=args.log_level)
+    from .store import lock_directory
+
+    Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
+    lock_directory(Path(settings.data_dir)).close()  # in use: say so now, before uvicorn starts
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=args.log_level,
+                limit_concurrency=settings.max_connections, timeout_keep_alive=5)  # fmt: skip
     return 0
 
 

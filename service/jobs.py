@@ -58,8 +58,7 @@ class JobRunner:
         self._queue: queue.Queue[str | None] = queue.Queue()
         self._cancelled: set[str] = set()
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="currents-jobs", daemon=True)
-        self._thread.start()
+        self._start()
 
     def _backend(self, comp: MatrixComputation) -> TileBackend:
         """Where tiles run: this process, or the Dask cluster when a scheduler is set."""
@@ -139,6 +138,28 @@ class JobRunner:
 
     # -------------------------------------------------------------- worker side
 
+    def alive(self) -> bool:
+        """Whether the runner's thread runs (restarted here if it died)."""
+        if not self._thread.is_alive() and not self._stop.is_set():
+            log.error("the job runner's thread had died: restarting it")
+            self._start()
+        return self._thread.is_alive()
+
+    def queued(self) -> int:
+        return self._queue.qsize()
+
+    def resume(self, job_id: str) -> bool:
+        """A failed or cancelled job back in the queue, keeping its finished tiles."""
+        if not self.store.requeue_job(job_id):
+            return False
+        self._cancelled.discard(job_id)
+        self._queue.put(job_id)
+        return True
+
+    def _start(self) -> None:
+        self._thread = threading.Thread(target=self._loop, name="currents-jobs", daemon=True)
+        self._thread.start()
+
     def _loop(self) -> None:
         while not self._stop.is_set():
             job_id = self._queue.get()
@@ -150,9 +171,24 @@ class JobRunner:
                 log.info("job %s cancelled", job_id)
             except Exception as exc:  # a job must end failed with a reason, never hang running
                 log.exception("job %s failed", job_id)
-                self.store.finish_job(job_id, "failed", error=str(exc))
+                reason = str(exc) or type(exc).__name__
+                self._retry(lambda: self.store.finish_job(job_id, "failed", error=reason), job_id)
             finally:
                 self._cancelled.discard(job_id)
+
+    def _retry(self, write, job_id: str, attempts: int = 8) -> None:
+        """A store write the runner must not lose: retried with backoff while the store is
+        locked or full; given up (logged) after ``attempts``, the runner going on."""
+        delay = 0.5
+        for attempt in range(attempts):
+            try:
+                return write()
+            except Exception:  # noqa: BLE001 - a locked or full store: wait, then try again
+                if attempt == attempts - 1:
+                    log.exception("job %s: could not record its end in the store", job_id)
+                    return
+                self._stop.wait(delay)
+                delay = min(2 * delay, 30.0)
 
     def _check(self, job_id: str) -> None:
         if job_id in self._cancelled:

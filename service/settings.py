@@ -31,6 +31,12 @@ class Settings(BaseSettings):
         None, description="Dask scheduler address (tcp://host:8786) for matrix tiles; default: in-process"
     )
     max_upload_mb: float = Field(64.0, gt=0, description="largest accepted upload, MiB")
+    max_connections: int = Field(
+        256, ge=1, description="concurrent connections `currents serve` accepts (uvicorn answers 503 beyond)"
+    )
+    max_elements: int = Field(
+        2_000_000, ge=1, description="most faces (edges) or vertices of one shape, after parsing and instancing"
+    )
 
     def apply_pocl_environment(self) -> None:
         """Pass the PoCL thread count on (PoCL reads it once, when its device is created):

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .domain import geometry
+from .domain.errors import CurrentsError
 from .domain.geometry import Elements
 from .domain.metrics import SelfTerm
 from .domain.shapes import Shape
@@ -118,12 +119,41 @@ def record(row: sqlite3.Row, names: list[str]) -> dict:
     }
 
 
+class DirectoryInUse(CurrentsError):
+    code, title = "directory-in-use", "Data directory in use"
+
+
+def lock_directory(data_dir: Path):
+    """Take the data directory's lock (an flock on ``server.lock``, holding our pid), or
+    raise DirectoryInUse naming the pid that holds it."""
+    import fcntl
+    import os
+
+    fh = open(data_dir / "server.lock", "a+")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.seek(0)
+        pid = fh.read().strip() or "unknown"
+        fh.close()
+        raise DirectoryInUse(f"the data directory {data_dir} is in use by another currents server (pid {pid}); "
+                             "one server per directory: scale out with Dask workers instead") from None  # fmt: skip
+    fh.seek(0)
+    fh.truncate()
+    fh.write(str(os.getpid()))
+    fh.flush()
+    return fh
+
+
 class Store:
     """SQLite store; safe to use from several threads (one connection per thread)."""
 
-    def __init__(self, data_dir: Path | str):
+    def __init__(self, data_dir: Path | str, exclusive: bool = False):
+        """``exclusive``: this process is the directory's one server (``DirectoryInUse``
+        when another holds it; the lock dies with its process, a killed one included)."""
         self.data_dir = Path(data_dir)
         self.data_dir.mkdir(parents=True, exist_ok=True)
+        self._lockfile = lock_directory(self.data_dir) if exclusive else None
         self.path = self.data_dir / "currents.sqlite3"
         self._local = threading.local()
         self._all: list[sqlite3.Connection] = []
@@ -163,6 +193,9 @@ class Store:
         return conn
 
     def close(self) -> None:
+        if self._lockfile is not None:
+            self._lockfile.close()  # releases the directory
+            self._lockfile = None
         with self._lock:
             for conn in self._all:
                 conn.close()
@@ -398,6 +431,17 @@ class Store:
                     "UPDATE jobs SET status = ?, updated_at = ? WHERE id = ? AND status IN ('queued', 'running')",
                     (status, _now(), job_id),
                 )
+
+    def requeue_job(self, job_id: str) -> bool:
+        """failed/cancelled -> queued (its tiles are kept); False otherwise."""
+        conn = self._conn()
+        with conn:
+            cur = conn.execute(
+                "UPDATE jobs SET status = 'queued', error = NULL, updated_at = ? WHERE id = ?"
+                " AND status IN ('failed', 'cancelled')",
+                (_now(), job_id),
+            )
+        return cur.rowcount > 0
 
     def cancel_job(self, job_id: str) -> bool:
         """queued/running -> cancelled; False when the job had already ended."""

@@ -118,7 +118,11 @@ def test_curves_upload_as_2d(client, tmp_path):
             "VTK: the file has no POINTS section",
         ),
         (dict(files={"file": ("a.off", b"")}), 422, "the file is empty"),
-        (dict(files={"other": ("a.off", b"OFF")}), 422, "multipart uploads need a 'file' field holding the shape file"),
+        (
+            dict(files={"other": ("a.off", b"OFF")}),
+            422,
+            "multipart uploads need exactly one 'file' field holding the shape file",
+        ),
         (dict(content=b"{nope", headers={"content-type": "application/json"}), 400, None),
         (
             dict(content=b"x", headers={"content-type": "text/plain"}),
@@ -365,5 +369,6 @@ def test_openapi_json_is_up_to_date():
         "health",
         "list_jobs",
         "list_shapes",
+        "resume_job",
         "upload_shape",
     ]

@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from ..domain.errors import NotFound
+from ..domain.errors import InvalidRequest, NotFound
 from ..domain.shapes import Shape
 from .context import AppContext
 
@@ -36,6 +36,19 @@ def stored_job(job_id: str, ctx: Context) -> dict:
     if job is None:
         raise NotFound("job", job_id)
     return job
+
+
+def page_cursor(cursor: str | None, default):
+    """A page cursor this service gave: a row number."""
+    if not cursor:
+        return default
+    try:
+        value = int(cursor)
+    except ValueError:
+        value = -1
+    if not 0 <= value < 2**63:
+        raise InvalidRequest(f"cursor {cursor[:40]!r} is not one this service gave", code="invalid-cursor")
+    return value
 
 
 StoredShape = Annotated[Shape, Depends(stored_shape)]

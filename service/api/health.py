@@ -6,6 +6,7 @@ import platform
 from importlib import metadata
 
 from fastapi import APIRouter
+from fastapi.responses import JSONResponse
 
 from .deps import Context
 from .models import Health
@@ -20,11 +21,15 @@ def _version(dist: str) -> str:
         return "not installed"
 
 
-@router.get("/health", operation_id="health", response_model=Health)
-def health(ctx: Context):
+@router.get("/health", operation_id="health", response_model=Health,
+            responses={503: {"model": Health, "description": "the job runner is dead"}})  # fmt: skip
+async def health(ctx: Context):
+    """Liveness: answers on the event loop, whatever the device is doing (no device call)."""
     info = ctx.device.info
-    return {
-        "status": "ok",
+    alive = ctx.jobs.alive()
+    body = {
+        "status": "ok" if alive else "unhealthy",
+        "jobs": {"runner": "running" if alive else "dead", "queued": ctx.jobs.queued()},
         "device": {
             "platform": info.platform,
             "name": info.name,
@@ -39,3 +44,4 @@ def health(ctx: Context):
             "pocl-binary-distribution": _version("pocl-binary-distribution"),
         },
     }
+    return body if alive else JSONResponse(body, status_code=503)

@@ -54,19 +54,28 @@ class BodyLimit:
                 if too_big:
                     return await self._reject(send)
         seen = 0
-        started = False
+        started = rejected = False
 
         async def limited_receive():
-            nonlocal seen
+            nonlocal seen, rejected
+            if rejected:
+                return {"type": "http.disconnect"}
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.max_bytes:
+                    # answer 413 now, whatever the route does with the body (FastAPI would
+                    # turn an error here into a 400), and tell the route the client left
+                    rejected = True
+                    if not started:
+                        await self._reject(send)
                     raise _TooLarge
             return message
 
         async def tracking_send(message):
             nonlocal started
+            if rejected:
+                return  # the 413 has been sent
             if message["type"] == "http.response.start":
                 started = True
             await send(message)
@@ -74,5 +83,7 @@ class BodyLimit:
         try:
             await self.app(scope, limited_receive, tracking_send)
         except _TooLarge:
-            if not started:
-                await self._reject(send)
+            pass
+        except Exception:
+            if not rejected:
+                raise

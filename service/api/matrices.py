@@ -14,7 +14,7 @@ from ..domain.metric_schema import Metric
 from ..domain.metrics import MetricSpec, check_matrix_compatible
 from ..domain.results import MEDIA_TYPES, RESULT_FORMATS, LabelledMatrix, label
 from .context import AppContext
-from .deps import Context, StoredJob
+from .deps import Context, StoredJob, page_cursor
 from .models import METRIC_DOC, METRIC_EXAMPLE
 
 router = APIRouter(tags=["matrices"])
@@ -148,10 +148,7 @@ def list_jobs(
     cursor: str | None = None,
 ):
     """Jobs, newest first, a page at a time; optionally only those of one status."""
-    try:
-        before = int(cursor) if cursor else None
-    except ValueError:
-        raise InvalidRequest(f"cursor {cursor!r} is not one this service gave", code="invalid-cursor") from None
+    before = page_cursor(cursor, None)
     jobs, nxt = ctx.store.list_jobs(limit=limit, cursor=before, status=status)
     return {"jobs": [_status(j) for j in jobs], "next_cursor": None if nxt is None else str(nxt)}
 
@@ -166,6 +163,15 @@ def cancel_job(job: StoredJob, ctx: Context):
     """Cancel a queued or running job (the runner stops at its next tile, within a second or so)."""
     if not ctx.jobs.cancel(job["id"]):
         raise Conflict(f"job {job['id']} has already ended ({job['status']})", code="job-ended")
+    return _status(ctx.store.get_job(job["id"]))
+
+
+@router.post("/jobs/{job_id}/resume", operation_id="resume_job", response_model=JobStatus)
+def resume_job(job: StoredJob, ctx: Context):
+    """Put a failed or cancelled job back in the queue; it goes on from its finished tiles."""
+    if not ctx.jobs.resume(job["id"]):
+        raise Conflict(f"job {job['id']} is {job['status']}: only a failed or cancelled job can be resumed",
+                       code="job-not-resumable")  # fmt: skip
     return _status(ctx.store.get_job(job["id"]))
 
 

@@ -78,7 +78,13 @@ class DeviceModel(BaseModel):
     compute_units: int
 
 
+class JobsHealth(BaseModel):
+    runner: Literal["running", "dead"] = Field(description="the background thread that runs matrix jobs")
+    queued: int = Field(description="jobs waiting for the runner")
+
+
 class Health(BaseModel):
-    status: Literal["ok"]
+    status: Literal["ok", "unhealthy"]
     device: DeviceModel
+    jobs: JobsHealth
     versions: dict[str, str]

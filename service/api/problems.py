@@ -3,10 +3,15 @@ statuses (as TiTiler keeps it), and the handlers that answer with it."""
 
 from __future__ import annotations
 
+import logging
+import sqlite3
+import uuid
+
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from ..domain.errors import (
     Conflict,
@@ -19,11 +24,15 @@ from ..domain.errors import (
     OutOfRange,
     ShapeError,
     ShapeGone,
+    StoreBusy,
+    StoreFull,
+    TooLarge,
     UnknownFormat,
 )
 from ..domain.metric_schema import metric_error
 
 MEDIA_TYPE = "application/problem+json"
+log = logging.getLogger("service.api")
 
 
 class InvalidBody(CurrentsError):
@@ -40,7 +49,8 @@ class UnsupportedMediaType(CurrentsError):
 # exception's MRO wins, and its ``title`` names the problem
 STATUS = {InvalidBody: 400, NotFound: 404, Conflict: 409, ShapeGone: 409, UnknownFormat: 415,
           UnsupportedMediaType: 415, ShapeError: 422, MetricError: 422, IncompatibleShapes: 422,
-          InvalidRequest: 422, OutOfRange: 422, NoDeviceError: 503, CurrentsError: 500}  # fmt: skip
+          InvalidRequest: 422, OutOfRange: 422, TooLarge: 413, StoreBusy: 503, StoreFull: 507,
+          NoDeviceError: 503, CurrentsError: 500}  # fmt: skip
 HTTP_TITLES = {400: "Bad request", 404: "Not found", 405: "Method not allowed", 413: "Payload too large"}
 
 
@@ -52,6 +62,18 @@ def status_of(exc: CurrentsError) -> tuple[int, str]:
 def problem_response(status: int, title: str, detail: str, code: str, **extra) -> JSONResponse:
     body = {"type": f"/problems/{code}", "title": title, "status": status, "detail": detail, **extra}
     return JSONResponse(body, status_code=status, media_type=MEDIA_TYPE)
+
+
+def _methods(routes, scope) -> set[str]:
+    """The methods of the routes (included routers' too) whose path matches ``scope``'s."""
+    found: set[str] = set()
+    for route in routes:
+        inner = getattr(route, "original_router", None)
+        if inner is not None:
+            found |= _methods(inner.routes, scope)
+        elif getattr(route, "methods", None) and route.matches(scope)[0] != Match.NONE:
+            found |= route.methods
+    return found
 
 
 def install(app: FastAPI) -> None:
@@ -81,7 +103,36 @@ def install(app: FastAPI) -> None:
         return problem_response(422, "Invalid request", "; ".join(parts), "invalid-request")
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http(_: Request, exc: StarletteHTTPException):
-        return problem_response(
+    async def _http(request: Request, exc: StarletteHTTPException):
+        response = problem_response(
             exc.status_code, HTTP_TITLES.get(exc.status_code, "Error"), str(exc.detail), f"http-{exc.status_code}"
         )
+        response.headers.update(exc.headers or {})
+        if exc.status_code == 405:  # every method some route of this path takes
+            allowed = _methods(request.app.routes, request.scope)
+            response.headers["Allow"] = ", ".join(sorted(allowed))
+        return response
+
+    @app.exception_handler(RecursionError)
+    async def _deep(_: Request, exc: RecursionError):
+        return problem_response(400, "Invalid JSON", "the body is not valid JSON: nested too deeply", "invalid-json")
+
+    @app.exception_handler(sqlite3.OperationalError)
+    async def _store(request: Request, exc: sqlite3.OperationalError):
+        text = str(exc)
+        if "locked" in text or "busy" in text:
+            detail = "the store is busy (locked by another writer for longer than its timeout): nothing was written"
+            response = problem_response(503, "Service unavailable", detail + "; try again", "store-busy")
+            response.headers["Retry-After"] = "5"
+            return response
+        if "full" in text or "disk I/O" in text:
+            return problem_response(507, "Insufficient storage", "the store's disk is full: nothing was written",
+                                    "store-full")  # fmt: skip
+        return await _unexpected(request, exc)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception):
+        request_id = uuid.uuid4().hex[:16]
+        log.error("request %s (%s %s) failed", request_id, request.method, request.url.path, exc_info=exc)
+        return problem_response(500, "Internal error", "an unexpected error; it is in the service's log as "
+                                f"request {request_id}", "internal-error", request_id=request_id)  # fmt: skip

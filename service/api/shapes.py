@@ -10,9 +10,10 @@ from starlette.concurrency import run_in_threadpool
 
 from ..domain import geometry, writers
 from ..domain.errors import InvalidRequest, NotFound
-from ..domain.readers import FORMATS, format_from_name, normalise_format, read_json, read_shape
+from ..domain.readers import FORMATS, check_size, format_from_name, normalise_format, read_json, read_shape
+from ..domain.shapes import check_name
 from ..domain.writers import CURVE_CELLS, GEOMETRY_FORMATS
-from .deps import Context, ShapeRecordDep, StoredShape
+from .deps import Context, ShapeRecordDep, StoredShape, page_cursor
 from .models import ShapeArrays, ShapeList, ShapeRecord
 from .problems import InvalidBody, UnsupportedMediaType
 
@@ -47,25 +48,38 @@ UPLOAD_BODY = {
 }
 
 
-async def _parse_upload(request: Request):
+def _text_field(form, field: str) -> str | None:
+    values = form.getlist(field)
+    if len(values) > 1:
+        raise InvalidRequest(f"multipart uploads take one '{field}' field; got {len(values)}")
+    if values and not isinstance(values[0], str):
+        raise InvalidRequest(f"the '{field}' field is text, not a file")
+    return values[0] if values else None
+
+
+async def _parse_upload(request: Request, max_elements: int):
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype == "application/json":
         body = await request.body()
         try:
             obj = json.loads(body)
+        except RecursionError:
+            raise InvalidBody("the body is not valid JSON: nested too deeply") from None
         except (ValueError, UnicodeDecodeError) as exc:
             raise InvalidBody(f"the body is not valid JSON: {exc}") from None
-        return lambda: read_json(obj)
+        return lambda: check_size(read_json(obj), max_elements)
     if ctype == "multipart/form-data":
         form = await request.form()
-        upload = form.get("file")
-        if upload is None or isinstance(upload, str):
-            raise InvalidRequest("multipart uploads need a 'file' field holding the shape file")
-        fmt = form.get("format") or None
-        name = form.get("name") or upload.filename
+        uploads = form.getlist("file")
+        if len(uploads) != 1 or isinstance(uploads[0], str):
+            raise InvalidRequest("multipart uploads need exactly one 'file' field holding the shape file"
+                                 + (f"; got {len(uploads)}" if len(uploads) > 1 else ""))  # fmt: skip
+        upload = uploads[0]
+        fmt = _text_field(form, "format") or None
+        name = check_name(_text_field(form, "name") or upload.filename or "upload")
         fmt = normalise_format(fmt) if fmt else format_from_name(upload.filename or "")
         data = await upload.read()
-        return lambda: read_shape(data, fmt, name)
+        return lambda: read_shape(data, fmt, name, max_elements)
     raise UnsupportedMediaType(
         f"send multipart/form-data with a 'file' field, or application/json; got {ctype or 'nothing'!r}"
     )
@@ -87,7 +101,7 @@ def _ingest(parse):
 )
 async def upload_shape(request: Request, response: Response, ctx: Context):
     """Upload a shape; the id comes from its content, so a re-upload answers 200 with the same id."""
-    parse = await _parse_upload(request)
+    parse = await _parse_upload(request, ctx.settings.max_elements)
     shape, reps = await run_in_threadpool(_ingest, parse)
     rec, created = await run_in_threadpool(ctx.store.add_shape, shape, reps)
     response.status_code = 201 if created else 200
@@ -98,10 +112,7 @@ async def upload_shape(request: Request, response: Response, ctx: Context):
 @router.get("/shapes", operation_id="list_shapes", response_model=ShapeList)
 def list_shapes(ctx: Context, limit: Annotated[int, Query(ge=1, le=1000)] = 100, cursor: str | None = None):
     """Stored shapes in upload order, a page at a time."""
-    try:
-        after = int(cursor) if cursor else 0
-    except ValueError:
-        raise InvalidRequest(f"cursor {cursor!r} is not one this service gave", code="invalid-cursor") from None
+    after = page_cursor(cursor, 0)
     records, nxt = ctx.store.list_records(limit=limit, cursor=after)
     return {"shapes": records, "next_cursor": None if nxt is None else str(nxt)}
 

@@ -41,6 +41,27 @@ class UnknownFormat(ShapeError):
         super().__init__("unknown-format", message)
 
 
+class TooLarge(ShapeError):
+    """A shape with more elements than the service's limit (CURRENTS_MAX_ELEMENTS)."""
+
+    title = "Payload too large"
+
+    def __init__(self, message: str):
+        super().__init__("too-large", message)
+
+
+class StoreBusy(CurrentsError):
+    """The store is locked by other writers for longer than its timeout: try again."""
+
+    code, title = "store-busy", "Service unavailable"
+
+
+class StoreFull(CurrentsError):
+    """The store's disk is full (or its quota reached): nothing was written."""
+
+    code, title = "store-full", "Insufficient storage"
+
+
 class MetricError(CurrentsError, ValueError):
     """A metric specification that cannot be used; ``field`` names the culprit."""
 

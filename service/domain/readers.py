@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ShapeError, UnknownFormat
-from .shapes import Shape, from_arrays
+from .errors import ShapeError, TooLarge, UnknownFormat
+from .shapes import Shape, check_name, from_arrays
 
 TRIMESH_FORMATS = ("ply", "stl", "off", "glb")
 FORMATS = ("ply", "obj", "stl", "off", "glb", "vtk", "json")
@@ -37,7 +37,7 @@ def normalise_format(fmt: str) -> str:
     return f
 
 
-def read_shape(source, format: str | None = None, name: str | None = None) -> Shape:
+def read_shape(source, format: str | None = None, name: str | None = None, max_elements: int | None = None) -> Shape:
     """Read a shape from a path or from the bytes of a file.
 
     Parameters
@@ -45,6 +45,7 @@ def read_shape(source, format: str | None = None, name: str | None = None) -> Sh
     source : str | Path | bytes
     format : one of ``FORMATS``; by default from the file name's extension.
     name : a label kept on the shape (defaults to the file name).
+    max_elements : refuse shapes with more faces (edges) or vertices than this.
     """
     if isinstance(source, (bytes, bytearray, memoryview)):
         if format is None:
@@ -62,12 +63,22 @@ def read_shape(source, format: str | None = None, name: str | None = None) -> Sh
     if not data.strip():
         raise ShapeError("empty", "the file is empty")
     if fmt == "vtk":
-        return read_vtk(data, name)
-    if fmt == "json":
-        return read_json(data, name)
-    if fmt == "obj":
-        return read_obj(data, name)
-    return read_trimesh(data, fmt, name)
+        shape = read_vtk(data, name)
+    elif fmt == "json":
+        shape = read_json(data, name)
+    elif fmt == "obj":
+        shape = read_obj(data, name)
+    else:
+        shape = read_trimesh(data, fmt, name, max_elements)
+    return check_size(shape, max_elements)
+
+
+def check_size(shape: Shape, max_elements: int | None) -> Shape:
+    """``shape``, or ShapeError ``too-large`` past ``max_elements`` faces (edges) or vertices."""
+    if max_elements is not None and max(shape.n_elements + shape.dropped, shape.n_vertices) > max_elements:
+        raise TooLarge(f"the shape has {shape.n_vertices} vertices and {shape.n_elements + shape.dropped} "
+                         f"elements, more than the limit of {max_elements} (CURRENTS_MAX_ELEMENTS)")  # fmt: skip
+    return shape
 
 
 # ---------------------------------------------------------------- Wavefront OBJ
@@ -182,6 +193,19 @@ def read_obj(data: bytes, name: str | None = None) -> Shape:
 # ---------------------------------------------------------------- trimesh formats
 
 
+def _as_utf8_text(data: bytes, fmt: str) -> bytes:
+    """ASCII OFF and STL files with bytes outside UTF-8 (comments or names in Latin-1):
+    transcoded, so that trimesh never guesses an encoding."""
+    text_like = fmt == "off" or (fmt == "stl" and data[:5].lower() == b"solid" and b"facet" in data[:4096])
+    if not text_like:
+        return data
+    try:
+        data.decode("utf-8")
+        return data
+    except UnicodeDecodeError:
+        return data.decode("latin-1").encode("utf-8")
+
+
 _TRIMESH_HINTS = {
     "ply": "the header does not match the body (counts, property types) or the body is cut short",
     "stl": "neither a complete binary STL (80-byte header, count, 50 bytes a triangle) nor ASCII 'solid ... "
@@ -191,11 +215,12 @@ _TRIMESH_HINTS = {
 }
 
 
-def read_trimesh(data: bytes, fmt: str, name: str | None = None) -> Shape:
+def read_trimesh(data: bytes, fmt: str, name: str | None = None, max_elements: int | None = None) -> Shape:
     """PLY, STL, OFF, GLB through trimesh, without its processing (no merging, no
     reordering, no removal of faces: validation and dropping happen here)."""
     import trimesh
 
+    data = _as_utf8_text(data, fmt)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # texture-coordinate noise that does not concern geometry
@@ -211,14 +236,24 @@ def read_trimesh(data: bytes, fmt: str, name: str | None = None) -> Shape:
 
     parts = []
     if isinstance(loaded, trimesh.Scene):
-        # each placed geometry with its scene transform; visuals are not copied
-        for node in loaded.graph.nodes_geometry:
-            transform, geom_name = loaded.graph[node]
-            geom = loaded.geometry[geom_name]
-            if isinstance(geom, trimesh.Trimesh):
-                v = np.asarray(geom.vertices, np.float64)
-                v = v @ transform[:3, :3].T + transform[:3, 3]
-                parts.append((v, np.asarray(geom.faces, np.int64)))
+        # each placed geometry with its scene transform; visuals are not copied. The faces
+        # of every placement are counted before any is built: a small file can place one
+        # large mesh many times.
+        try:
+            placed = [(node, *loaded.graph[node]) for node in loaded.graph.nodes_geometry]
+        except (RecursionError, KeyError, ValueError, IndexError, TypeError) as exc:
+            raise ShapeError("unreadable", f"the {fmt.upper()} scene graph is malformed (a cycle or a dangling "
+                             f"node: {type(exc).__name__})") from None  # fmt: skip
+        meshes = [(t, loaded.geometry.get(g)) for _, t, g in placed]
+        meshes = [(t, g) for t, g in meshes if isinstance(g, trimesh.Trimesh)]
+        total = sum(len(g.faces) for _, g in meshes)
+        if max_elements is not None and total > max_elements:
+            raise TooLarge(f"the {fmt.upper()} scene places {len(meshes)} meshes with {total} faces in "
+                             f"all, more than the limit of {max_elements} (CURRENTS_MAX_ELEMENTS)")  # fmt: skip
+        for transform, geom in meshes:
+            v = np.asarray(geom.vertices, np.float64)
+            v = v @ transform[:3, :3].T + transform[:3, 3]
+            parts.append((v, np.asarray(geom.faces, np.int64)))
     elif isinstance(loaded, trimesh.Trimesh):
         parts.append((np.asarray(loaded.vertices, np.float64), np.asarray(loaded.faces, np.int64)))
     if not parts:
@@ -268,21 +303,44 @@ def _merge_equal_vertices(vertices: np.ndarray, faces: np.ndarray):
 # ---------------------------------------------------------------- JSON arrays
 
 
-def read_json(data: bytes | str | dict, name: str | None = None) -> Shape:
-    """``{"vertices": [[x, y(, z)], ...], "faces": [[i, j, k], ...]}`` or ``"edges"``."""
-    if isinstance(data, dict):
-        obj = data
-    else:
-        try:
-            obj = json.loads(data)
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise ShapeError("unreadable", f"not valid JSON: {exc}") from None
+def parse_json(data: bytes | str):
+    """JSON text -> Python objects; ShapeError for text that is not JSON or nests deeper
+    than any shape does."""
+    try:
+        return json.loads(data)
+    except RecursionError:
+        raise ShapeError("unreadable", "not valid JSON: nested too deeply") from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ShapeError("unreadable", f"not valid JSON: {exc}") from None
+
+
+def _numbers(value, field: str, integers: bool = False):
+    """A nested list of JSON numbers (not strings, not booleans) as an array."""
+    try:
+        a = np.asarray(value)
+    except (ValueError, TypeError):
+        raise ShapeError("bad-array", f"{field} must be a rectangular array: its rows differ in length") from None
+    if a.dtype.kind not in ("iu" if integers else "iuf") and a.size:
+        what = "integer vertex indices" if integers else "numbers"
+        raise ShapeError("bad-array", f"{field} must hold {what}, not {a.dtype.kind == 'b' and 'booleans' or 'strings'}"
+                         if a.dtype.kind in "bUS" else f"{field} must be an array of {what}")  # fmt: skip
+    return a
+
+
+def read_json(data, name: str | None = None) -> Shape:
+    """``{"vertices": [[x, y(, z)], ...], "faces": [[i, j, k], ...]}`` or ``"edges"``, as
+    text or as already parsed JSON."""
+    obj = parse_json(data) if isinstance(data, (bytes, bytearray, str)) else data
     if not isinstance(obj, dict) or "vertices" not in obj:
         raise ShapeError("bad-array", 'JSON shapes are objects with "vertices" and "faces" or "edges"')
     unknown = set(obj) - {"vertices", "faces", "edges", "name"}
     if unknown:
-        raise ShapeError("bad-array", f"unknown JSON fields: {', '.join(sorted(unknown))}")
-    return from_arrays(obj["vertices"], faces=obj.get("faces"), edges=obj.get("edges"), name=obj.get("name") or name)
+        raise ShapeError("bad-array", f"unknown JSON fields: {', '.join(sorted(unknown)[:5])}")
+    label = obj.get("name")
+    faces = None if obj.get("faces") is None else _numbers(obj["faces"], "faces", integers=True)
+    edges = None if obj.get("edges") is None else _numbers(obj["edges"], "edges", integers=True)
+    return from_arrays(_numbers(obj["vertices"], "vertices"), faces=faces, edges=edges,
+                       name=check_name(label) if label is not None else name)  # fmt: skip
 
 
 # ---------------------------------------------------------------- legacy VTK
@@ -332,8 +390,8 @@ class _AsciiStream:
         self.i += count
         try:
             return np.array(chunk).astype(np.float64 if code[0] == "f" else np.int64)
-        except ValueError:
-            raise ShapeError("unreadable", f"VTK {what} holds something that is not a number") from None
+        except (ValueError, OverflowError):
+            raise ShapeError("unreadable", f"VTK {what} holds something that is not a number, or past int64") from None
 
     def skip_metadata(self) -> None:
         while not self.done() and self.peek() not in _KEYWORDS:
@@ -398,9 +456,11 @@ def _int(word: str, what: str) -> int:
     try:
         v = int(word)
     except ValueError:
-        raise ShapeError("unreadable", f"VTK {what}: expected a count, found {word!r}") from None
+        raise ShapeError("unreadable", f"VTK {what}: expected a count, found {word[:40]!r}") from None
     if v < 0:
         raise ShapeError("unreadable", f"VTK {what}: negative count {v}")
+    if v >= 2**31:
+        raise ShapeError("unreadable", f"VTK {what}: a count of {v} is more than any file here can hold")
     return v
 
 

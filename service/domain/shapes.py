@@ -129,6 +129,20 @@ class Shape:
         return self.cached(f"embedded-{dim}d", embed)
 
 
+MAX_NAME = 256  # characters of a shape's name
+
+
+def check_name(name) -> str:
+    """A shape's name: a string of at most MAX_NAME printable characters."""
+    if not isinstance(name, str):
+        raise ShapeError("bad-name", f"name must be a string; got {type(name).__name__}")
+    if len(name) > MAX_NAME:
+        raise ShapeError("bad-name", f"name is {len(name)} characters long, more than the limit of {MAX_NAME}")
+    if not name.isprintable():
+        raise ShapeError("bad-name", "name holds control characters (a name is one printable line)")
+    return name
+
+
 def _as_vertices(vertices) -> np.ndarray:
     try:
         v = np.asarray(vertices, dtype=np.float64)
