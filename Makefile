@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install serve test test-fast lint test-image bench clean
+.PHONY: install serve test test-fast fuzz lint test-image bench clean
 
 install: $(STAMP)
 
@@ -23,6 +23,10 @@ test: lint
 # everything but the tests that start processes (servers, Dask, the CLI, browsers): seconds
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
+
+# schemathesis against a real server, longer than in make test
+fuzz: $(STAMP)
+	CURRENTS_FUZZ_EXAMPLES=$${CURRENTS_FUZZ_EXAMPLES:-300} $(PY) -m pytest -q -s tests/test_fuzz.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check service tests bench

@@ -48,6 +48,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description="Kernel shape distances (currents, normal cycles, varifolds) on OpenCL.",
     )
     problems.install(app)
+    default_openapi = app.openapi
+
+    def openapi():
+        if app.openapi_schema is None:
+            app.openapi_schema = problems.document_problems(default_openapi())
+        return app.openapi_schema
+
+    app.openapi = openapi
     docs.install(app)
     app.add_middleware(BodyLimit, max_mb=settings.max_upload_mb)
     for module in (shapes, distances, matrices, health):

@@ -64,6 +64,68 @@ def problem_response(status: int, title: str, detail: str, code: str, **extra) -
     return JSONResponse(body, status_code=status, media_type=MEDIA_TYPE)
 
 
+# the problems each operation may answer with (in openapi.json, with the Problem schema)
+OPERATION_PROBLEMS = {
+    "upload_shape": (400, 413, 415, 422, 500, 503, 507),
+    "list_shapes": (422, 500),
+    "get_shape": (404, 500),
+    "get_shape_geometry": (404, 422, 500),
+    "delete_shape": (404, 500, 503, 507),
+    "compute_distance": (400, 404, 413, 422, 500, 503),
+    "create_matrix_job": (400, 404, 413, 422, 500, 503, 507),
+    "list_jobs": (422, 500),
+    "get_job": (404, 500),
+    "cancel_job": (404, 409, 500),
+    "resume_job": (404, 409, 500),
+    "get_job_result": (404, 409, 422, 500),
+}
+PROBLEM_SCHEMA = {
+    "title": "Problem",
+    "type": "object",
+    "description": "RFC 9457 problem details",
+    "required": ["type", "title", "status", "detail"],
+    "properties": {
+        "type": {"type": "string", "description": "/problems/<code>"},
+        "title": {"type": "string"},
+        "status": {"type": "integer"},
+        "detail": {"type": "string", "description": "what is wrong, and where"},
+        "field": {"type": "string", "description": "the metric field at fault (invalid-metric)"},
+        "request_id": {"type": "string", "description": "the failed request's id in the log (500)"},
+    },
+}
+
+
+def document_problems(schema: dict) -> dict:
+    """Add every operation's problem responses to an OpenAPI document (in place)."""
+    schema.setdefault("components", {}).setdefault("schemas", {})["Problem"] = PROBLEM_SCHEMA
+    for path in schema["paths"].values():
+        for op in path.values():
+            responses = op.setdefault("responses", {})
+            statuses = set(OPERATION_PROBLEMS.get(op.get("operationId"), ())) | ({422} if "422" in responses else set())
+            for status in sorted(statuses):
+                responses[str(status)] = {
+                    "description": HTTP_TITLES.get(status) or _TITLES.get(status, "Error"),
+                    "content": {MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}},
+                }
+    for op_id, status, param, pointer, targets in LINKS:
+        op = next(o for p in schema["paths"].values() for o in p.values() if o.get("operationId") == op_id)
+        op["responses"][status]["links"] = {
+            t: {"operationId": t, "parameters": {param: f"$response.body#/{pointer}"}} for t in targets
+        }
+    schema["components"]["schemas"].pop("HTTPValidationError", None)
+    schema["components"]["schemas"].pop("ValidationError", None)
+    return schema
+
+
+# OpenAPI links: what a created resource's id leads to (clients and stateful tests follow them)
+LINKS = [
+    ("upload_shape", "201", "shape_id", "id", ("get_shape", "get_shape_geometry", "delete_shape")),
+    ("create_matrix_job", "202", "job_id", "job_id", ("get_job", "get_job_result", "cancel_job", "resume_job")),
+]
+_TITLES = {409: "Conflict", 415: "Unsupported media type", 422: "Invalid request", 500: "Internal error",
+           503: "Service unavailable", 507: "Insufficient storage"}  # fmt: skip
+
+
 def _methods(routes, scope) -> set[str]:
     """The methods of the routes (included routers' too) whose path matches ``scope``'s."""
     found: set[str] = set()
