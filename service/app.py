@@ -30,7 +30,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         store = Store(settings.data_dir, exclusive=True)
         cache = ShapeCache(store)
         jobs = JobRunner(store, device, cache.get, settings.tile_evaluations, settings.dask_scheduler)
-        app.state.ctx = AppContext(settings=settings, store=store, device=device, shapes=cache, jobs=jobs)
+        app.state.ctx = AppContext(settings=settings, store=store, device=device, shapes=cache, jobs=jobs,
+                                   queue=distances.DeviceQueue(settings.max_queued))  # fmt: skip
         jobs.resume_unfinished()
         try:
             yield

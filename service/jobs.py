@@ -82,6 +82,14 @@ class JobRunner:
         self._queue.put(job_id)
         return job_id
 
+    def submit_distance(self, source: str, target: str, spec: MetricSpec, gradient: str, cost: int) -> str:
+        """One distance as a job: its answer, the one of POST /distances, at /jobs/{id}/result."""
+        job_id = uuid.uuid4().hex
+        self.store.create_job(job_id, spec.key(), [source], [target], 1, cost, kind="distance",
+                              params={"gradient": gradient})  # fmt: skip
+        self._queue.put(job_id)
+        return job_id
+
     def cancel(self, job_id: str) -> bool:
         """Mark a queued or running job cancelled; False if it had already finished."""
         if not self.store.cancel_job(job_id):
@@ -201,6 +209,8 @@ class JobRunner:
         if job is None or job["status"] not in ("queued", "running"):
             return
         self.store.set_job_status(job_id, "running")
+        if job["kind"] == "distance":
+            return self._run_distance(job)
         run = self._matrix(job, self.device)
         values = self.store.job_tiles(job_id)
         try:
@@ -216,6 +226,18 @@ class JobRunner:
         if job_id in self._cancelled:
             raise JobCancelled
         self.store.put_result(job_id, *run.assemble(terms, values, terms2))
+
+    def _run_distance(self, job: dict) -> None:
+        from .pairs import cached_distance
+
+        (source,), (target,) = job["rows"], job["columns"]
+        self._check(job["id"])
+        spec = MetricSpec.from_key(job["metric_key"])
+        result = cached_distance(self.store, self.device, source, self._load(source), target, self._load(target),
+                                 spec, job["params"].get("gradient", "source"))  # fmt: skip
+        if job["id"] in self._cancelled:
+            raise JobCancelled
+        self.store.put_answer(job["id"], result.to_dict(source=source, target=target))
 
     def _tiles(self, job_id: str, comp: MatrixComputation, values: dict, offset: int, count: bool) -> None:
         """Run a phase's missing tiles (stored as ``offset + t``), persisting each."""

@@ -34,6 +34,10 @@ class Settings(BaseSettings):
     max_connections: int = Field(
         256, ge=1, description="concurrent connections `currents serve` accepts (uvicorn answers 503 beyond)"
     )
+    max_pair_evaluations: float = Field(
+        4e9, gt=0, description="largest distance /distances computes at once (kernel evaluations); beyond: a job"
+    )
+    max_queued: int = Field(32, ge=1, description="distances waiting for the device before /distances answers 503")
     max_elements: int = Field(
         2_000_000, ge=1, description="most faces (edges) or vertices of one shape, after parsing and instancing"
     )

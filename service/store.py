@@ -166,7 +166,8 @@ class Store:
     def _migrate(c: sqlite3.Connection) -> None:
         """Bring a store written by an earlier version up to this schema."""
         have = {r["name"] for r in c.execute("PRAGMA table_info(jobs)")}
-        for column, decl in (("run_started_at", "REAL"), ("run_start_pairs", "INTEGER")):
+        for column, decl in (("run_started_at", "REAL"), ("run_start_pairs", "INTEGER"),
+                             ("kind", "TEXT NOT NULL DEFAULT 'matrix'"), ("params", "TEXT")):  # fmt: skip
             if column not in have:
                 c.execute(f"ALTER TABLE jobs ADD COLUMN {column} {decl}")
         # self-terms cached before they carried their error bound: a cache, dropped
@@ -355,41 +356,41 @@ class Store:
 
     # ------------------------------------------------------------ jobs
 
-    def create_job(
-        self,
-        job_id: str,
-        metric_key: str,
-        rows: list[str],
-        columns: list[str] | None,
-        total_pairs: int,
-        tile_evaluations: int,
-    ) -> None:
+    def create_job(self, job_id: str, metric_key: str, rows: list[str], columns: list[str] | None, total_pairs: int,
+                   tile_evaluations: int, kind: str = "matrix", params: dict | None = None) -> None:  # fmt: skip
         now = _now()
         conn = self._conn()
         with conn:
             conn.execute(
                 "INSERT INTO jobs (id, status, metric_key, rows, columns, total_pairs, tile_evaluations,"
-                " created_at, updated_at) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?)",
-                (
-                    job_id,
-                    metric_key,
-                    json.dumps(rows),
-                    None if columns is None else json.dumps(columns),
-                    total_pairs,
-                    tile_evaluations,
-                    now,
-                    now,
-                ),
+                " created_at, updated_at, kind, params) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (job_id, metric_key, json.dumps(rows), None if columns is None else json.dumps(columns), total_pairs,
+                 tile_evaluations, now, now, kind, None if params is None else json.dumps(params)),
+            )  # fmt: skip
+
+    def put_answer(self, job_id: str, answer: dict) -> None:
+        """Keep a distance job's answer (JSON) and mark it succeeded."""
+        conn = self._conn()
+        with conn:
+            conn.execute(
+                "UPDATE jobs SET result = ?, status = 'succeeded', done_pairs = total_pairs, updated_at = ?"
+                " WHERE id = ? AND status IN ('queued', 'running')",
+                (json.dumps(answer).encode(), _now(), job_id),
             )
+
+    def job_answer(self, job_id: str) -> dict | None:
+        row = self._conn().execute("SELECT result FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None or row["result"] is None else json.loads(row["result"])
 
     _JOB_COLUMNS = (
         "id, status, metric_key, rows, columns, total_pairs, done_pairs, tile_evaluations, error,"
-        " created_at, updated_at, run_started_at, run_start_pairs"
+        " created_at, updated_at, run_started_at, run_start_pairs, kind, params"
     )
 
     @staticmethod
     def _job(row: sqlite3.Row) -> dict:
         job = dict(row)
+        job["params"] = json.loads(job["params"]) if job.get("params") else {}
         job["rows"] = json.loads(job["rows"])
         job["columns"] = None if job["columns"] is None else json.loads(job["columns"])
         return job

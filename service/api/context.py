@@ -49,4 +49,5 @@ class AppContext:
     device: Device
     shapes: ShapeCache
     jobs: JobRunner
+    queue: object = None  # api.distances.DeviceQueue
     counters: collections.Counter = dataclasses.field(default_factory=collections.Counter)

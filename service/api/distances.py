@@ -1,32 +1,99 @@
-"""/distances: the squared distance between two stored shapes, with gradients."""
+"""/distances: the squared distance between two stored shapes, with gradients, admitted by
+cost and by the length of the device's queue; as a job when it is large."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+import asyncio
+from typing import Annotated
 
-from ..compute import engine
-from ..domain.metrics import MetricSpec, check_compatible, self_term_key
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
+
+from ..domain.errors import Busy, TooLarge
+from ..domain.metrics import MetricSpec
+from ..pairs import cached_distance, evaluations
 from .deps import Context
-from .models import DistanceRequest, DistanceResponse
+from .models import DistanceRequest, DistanceResponse, JobAccepted
 
 router = APIRouter(tags=["distances"])
 
 
-@router.post("/distances", operation_id="compute_distance", response_model=DistanceResponse)
-def compute_distance(req: DistanceRequest, ctx: Context):
+class ClientGone(Exception):
+    """The client disconnected while its request waited: nothing is computed."""
+
+
+class DeviceQueue:
+    """Distances wait for the device here, on the event loop (not in the thread pool, so
+    that /health and the rest stay answered), at most ``limit`` of them; a waiting request
+    whose client went away leaves the queue."""
+
+    def __init__(self, limit: int):
+        self.limit, self.waiting = limit, 0
+        self._lock = asyncio.Lock()
+
+    async def run(self, request: Request, fn):
+        if self.waiting >= self.limit:
+            raise Busy(f"{self.waiting} distances are waiting for the device (CURRENTS_MAX_QUEUED = {self.limit}): "
+                       "try again shortly, or submit large work as a job", retry_after=2)  # fmt: skip
+        self.waiting += 1
+        try:
+            while True:
+                try:
+                    await asyncio.wait_for(self._lock.acquire(), timeout=0.1)
+                    break
+                except TimeoutError:
+                    if await request.is_disconnected():
+                        raise ClientGone from None
+        finally:
+            self.waiting -= 1
+        try:
+            if await request.is_disconnected():
+                raise ClientGone
+            return await run_in_threadpool(fn)
+        finally:
+            self._lock.release()
+
+
+@router.post(
+    "/distances",
+    operation_id="compute_distance",
+    response_model=DistanceResponse,
+    responses={202: {"model": JobAccepted, "description": "with async=true: the distance runs as a job"}},
+)
+async def compute_distance(
+    req: DistanceRequest,
+    request: Request,
+    ctx: Context,
+    as_job: Annotated[
+        bool, Query(alias="async", description="run as a job (202), for distances over the limit")
+    ] = False,
+):
     """d^2 under the metric, from the shapes' stored representations and cached self-terms;
-    only what is missing runs on the device. A plain `def`: FastAPI runs it in its thread
-    pool, so the event loop never waits for the kernels."""
+    only what is missing runs on the device. Over ``CURRENTS_MAX_PAIR_EVALUATIONS`` kernel
+    evaluations it answers 413 unless ``async=true``, which makes it a job with the answer
+    at ``/jobs/{id}/result``."""
+    spec = MetricSpec.parse(req.metric)
     source, target = ctx.shapes.get(req.source), ctx.shapes.get(req.target)
-    dim = check_compatible(source, target)
-    spec = MetricSpec.parse(req.metric).for_kind(source.kind)
-    ids = [req.source, req.target]
-    keys = {p: [self_term_key(spec.with_precision(p), s.dim, dim) for s in (source, target)] for p in spec.precisions}
-    known = {p: ctx.store.get_self_terms(ids, keys[p]) for p in spec.precisions}
-    result = engine.squared_distance(source, target, spec, gradient=req.gradient, device=ctx.device,
-                                     self_terms={p: tuple(k) for p, k in known.items()})  # fmt: skip
-    for p, used in result.self_terms_by_precision.items():
-        ctx.store.keep_self_terms(ids, keys[p], known[p], used)
-    ctx.counters["self_terms_computed"] += result.computed_self_terms
-    ctx.counters["distances"] += 1
-    return result.to_dict(source=req.source, target=req.target)
+    cost = evaluations(source, target, spec)
+    if as_job:
+        job_id = ctx.jobs.submit_distance(req.source, req.target, spec, req.gradient, cost)
+        links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}
+        return JSONResponse({"job_id": job_id, "status": "queued", "links": links}, status_code=202,
+                            headers={"Location": links["self"]})  # fmt: skip
+    limit = ctx.settings.max_pair_evaluations
+    if cost > limit:
+        raise TooLarge(f"this distance needs about {cost:.3g} kernel evaluations, more than the limit of {limit:.3g} "
+                       "(CURRENTS_MAX_PAIR_EVALUATIONS): run it as a job with POST /distances?async=true")  # fmt: skip
+
+    def compute():
+        result = cached_distance(ctx.store, ctx.device, req.source, source, req.target, target, spec, req.gradient)
+        ctx.counters["self_terms_computed"] += result.computed_self_terms
+        ctx.counters["distances"] += 1
+        return result.to_dict(source=req.source, target=req.target)
+
+    try:
+        return await ctx.queue.run(request, compute)
+    except ClientGone:
+        ctx.counters["dropped"] += 1
+        return JSONResponse({}, status_code=499)  # nobody reads it

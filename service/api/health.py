@@ -30,6 +30,7 @@ async def health(ctx: Context):
     body = {
         "status": "ok" if alive else "unhealthy",
         "jobs": {"runner": "running" if alive else "dead", "queued": ctx.jobs.queued()},
+        "queue": {"waiting": ctx.queue.waiting, "limit": ctx.queue.limit, "dropped": ctx.counters["dropped"]},
         "device": {
             "platform": info.platform,
             "name": info.name,

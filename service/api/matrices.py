@@ -15,7 +15,7 @@ from ..domain.metrics import MetricSpec, check_matrix_compatible
 from ..domain.results import MEDIA_TYPES, RESULT_FORMATS, LabelledMatrix, label
 from .context import AppContext
 from .deps import Context, StoredJob, page_cursor
-from .models import METRIC_DOC, METRIC_EXAMPLE
+from .models import METRIC_DOC, METRIC_EXAMPLE, JobAccepted
 
 router = APIRouter(tags=["matrices"])
 JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
@@ -30,17 +30,6 @@ class MatrixRequest(BaseModel):
     )
     columns: list[str] | None = Field(None, description="columns of a rectangular matrix (default: square)")
     metric: Metric = Field(..., description=METRIC_DOC, examples=[METRIC_EXAMPLE])
-
-
-class JobLinks(BaseModel):
-    self: str
-    result: str
-
-
-class JobAccepted(BaseModel):
-    job_id: str
-    status: str
-    links: JobLinks
 
 
 class Progress(BaseModel):
@@ -218,6 +207,11 @@ def get_job_result(
     ] = False,
 ):
     job_id = job["id"]
+    if job["kind"] == "distance":
+        if job["status"] != "succeeded":
+            raise Conflict(f"job {job_id} is {job['status']}: the answer exists once it has succeeded",
+                           code="job-not-finished", status_of_job=job["status"])  # fmt: skip
+        return JSONResponse(ctx.store.job_answer(job_id))
     if job["status"] != "succeeded" and not partial:
         raise Conflict(
             f"job {job_id} is {job['status']}: the result exists once it has succeeded "

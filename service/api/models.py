@@ -71,6 +71,17 @@ class DistanceResponse(BaseModel):
     elapsed_ms: float
 
 
+class JobLinks(BaseModel):
+    self: str
+    result: str
+
+
+class JobAccepted(BaseModel):
+    job_id: str
+    status: str
+    links: JobLinks
+
+
 class DeviceModel(BaseModel):
     platform: str
     name: str
@@ -83,8 +94,15 @@ class JobsHealth(BaseModel):
     queued: int = Field(description="jobs waiting for the runner")
 
 
+class QueueHealth(BaseModel):
+    waiting: int = Field(description="distances waiting for the device")
+    limit: int = Field(description="CURRENTS_MAX_QUEUED: beyond it /distances answers 503")
+    dropped: int = Field(description="distances dropped because their client went away while they waited")
+
+
 class Health(BaseModel):
     status: Literal["ok", "unhealthy"]
     device: DeviceModel
     jobs: JobsHealth
+    queue: QueueHealth
     versions: dict[str, str]

@@ -14,6 +14,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from ..domain.errors import (
+    Busy,
     Conflict,
     CurrentsError,
     IncompatibleShapes,
@@ -49,7 +50,7 @@ class UnsupportedMediaType(CurrentsError):
 # exception's MRO wins, and its ``title`` names the problem
 STATUS = {InvalidBody: 400, NotFound: 404, Conflict: 409, ShapeGone: 409, UnknownFormat: 415,
           UnsupportedMediaType: 415, ShapeError: 422, MetricError: 422, IncompatibleShapes: 422,
-          InvalidRequest: 422, OutOfRange: 422, TooLarge: 413, StoreBusy: 503, StoreFull: 507,
+          InvalidRequest: 422, OutOfRange: 422, TooLarge: 413, Busy: 503, StoreBusy: 503, StoreFull: 507,
           NoDeviceError: 503, CurrentsError: 500}  # fmt: skip
 HTTP_TITLES = {400: "Bad request", 404: "Not found", 405: "Method not allowed", 413: "Payload too large"}
 
@@ -144,7 +145,12 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(CurrentsError)
     async def _currents(_: Request, exc: CurrentsError):
         status, title = status_of(exc)
-        return problem_response(status, title, str(exc), exc.code, **exc.extra)
+        extra = dict(exc.extra)
+        retry_after = extra.pop("retry_after", None)
+        response = problem_response(status, title, str(exc), exc.code, **extra)
+        if retry_after is not None:
+            response.headers["Retry-After"] = str(retry_after)
+        return response
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError):

@@ -50,6 +50,12 @@ class TooLarge(ShapeError):
         super().__init__("too-large", message)
 
 
+class Busy(CurrentsError):
+    """Too much work is waiting already: try again later (Retry-After)."""
+
+    code, title = "busy", "Service unavailable"
+
+
 class StoreBusy(CurrentsError):
     """The store is locked by other writers for longer than its timeout: try again."""
 
