@@ -14,6 +14,7 @@ from . import __version__
 from .api import distances, docs, health, matrices, problems, shapes
 from .api.context import AppContext, ShapeCache
 from .api.limits import BodyLimit
+from .api.security import Guard
 from .compute.opencl import Device
 from .jobs import JobRunner
 from .settings import Settings
@@ -59,6 +60,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.openapi = openapi
     docs.install(app)
     app.add_middleware(BodyLimit, max_mb=settings.max_upload_mb)
+    if settings.cors_origins:
+        from fastapi.middleware.cors import CORSMiddleware
+
+        origins = [o.strip() for o in settings.cors_origins.split(",") if o.strip()]
+        app.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["*"], allow_headers=["*"])
+    app.add_middleware(Guard, settings=settings)  # outermost: before the body is read
     for module in (shapes, distances, matrices, health):
         app.include_router(module.router)
     return app

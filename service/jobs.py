@@ -75,18 +75,20 @@ class JobRunner:
 
     # -------------------------------------------------------------- API side
 
-    def submit(self, row_ids: list[str], col_ids: list[str] | None, spec: MetricSpec) -> str:
+    def submit(self, row_ids: list[str], col_ids: list[str] | None, spec: MetricSpec, owner: str = "") -> str:
         layout = MatrixLayout.build(row_ids, col_ids)
         job_id = uuid.uuid4().hex
-        self.store.create_job(job_id, spec.key(), row_ids, col_ids, layout.total_pairs(), self.tile_evaluations)
+        self.store.create_job(job_id, spec.key(), row_ids, col_ids, layout.total_pairs(), self.tile_evaluations,
+                              owner=owner)  # fmt: skip
         self._queue.put(job_id)
         return job_id
 
-    def submit_distance(self, source: str, target: str, spec: MetricSpec, gradient: str, cost: int) -> str:
+    def submit_distance(self, source: str, target: str, spec: MetricSpec, gradient: str, cost: int,
+                        owner: str = "") -> str:  # fmt: skip
         """One distance as a job: its answer, the one of POST /distances, at /jobs/{id}/result."""
         job_id = uuid.uuid4().hex
         self.store.create_job(job_id, spec.key(), [source], [target], 1, cost, kind="distance",
-                              params={"gradient": gradient})  # fmt: skip
+                              params={"gradient": gradient}, owner=owner)  # fmt: skip
         self._queue.put(job_id)
         return job_id
 

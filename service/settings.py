@@ -38,6 +38,13 @@ class Settings(BaseSettings):
         4e9, gt=0, description="largest distance /distances computes at once (kernel evaluations); beyond: a job"
     )
     max_queued: int = Field(32, ge=1, description="distances waiting for the device before /distances answers 503")
+    api_keys: str | None = Field(None, description="comma-separated API keys; with keys, every request needs one")
+    api_keys_file: Path | None = Field(None, description="a file of SHA-256 hex digests of API keys, one a line")
+    admin_keys: str | None = Field(None, description="comma-separated keys that see every owner's shapes and jobs")
+    allowed_hosts: str = Field(
+        "127.0.0.1,localhost,[::1],testserver", description="Host headers answered (comma-separated; * for any)"
+    )
+    cors_origins: str | None = Field(None, description="origins allowed to read answers from a browser (CORS)")
     max_elements: int = Field(
         2_000_000, ge=1, description="most faces (edges) or vertices of one shape, after parsing and instancing"
     )

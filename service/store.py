@@ -67,11 +67,17 @@ CREATE TABLE IF NOT EXISTS tiles (
     cross_terms  BLOB NOT NULL,
     PRIMARY KEY (job_id, tile)
 );
-CREATE TABLE IF NOT EXISTS shape_names (
+CREATE TABLE IF NOT EXISTS shape_owners (
+    shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
+    owner        TEXT NOT NULL,
+    PRIMARY KEY (shape_id, owner)
+);
+CREATE TABLE IF NOT EXISTS shape_labels (
     seq          INTEGER PRIMARY KEY AUTOINCREMENT,
     shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
+    owner        TEXT NOT NULL,
     name         TEXT NOT NULL,
-    UNIQUE (shape_id, name)
+    UNIQUE (shape_id, owner, name)
 );
 CREATE TABLE IF NOT EXISTS self_terms (
     shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
@@ -174,11 +180,20 @@ class Store:
         if "bound" not in {r["name"] for r in c.execute("PRAGMA table_info(self_terms)")}:
             c.execute("DROP TABLE self_terms")
             c.executescript(SCHEMA)
-        # shapes stored before labels were kept: their one name becomes their first label
+        if "owner" not in {r["name"] for r in c.execute("PRAGMA table_info(jobs)")}:
+            c.execute("ALTER TABLE jobs ADD COLUMN owner TEXT NOT NULL DEFAULT ''")
+        # labels kept by an earlier version (before owners), or a shape's one name before that
+        if c.execute("SELECT name FROM sqlite_master WHERE name = 'shape_names'").fetchone():
+            c.execute("INSERT OR IGNORE INTO shape_labels (shape_id, owner, name) SELECT shape_id, '', name"
+                      " FROM shape_names ORDER BY seq")  # fmt: skip
+            c.execute("DROP TABLE shape_names")
         c.execute(
-            "INSERT OR IGNORE INTO shape_names (shape_id, name) SELECT id, name FROM shapes"
-            " WHERE name IS NOT NULL AND id NOT IN (SELECT shape_id FROM shape_names) ORDER BY seq"
+            "INSERT OR IGNORE INTO shape_labels (shape_id, owner, name) SELECT id, '', name FROM shapes"
+            " WHERE name IS NOT NULL AND id NOT IN (SELECT shape_id FROM shape_labels) ORDER BY seq"
         )
+        # shapes stored before owners: the one user's (the owner of a service without keys)
+        c.execute("INSERT OR IGNORE INTO shape_owners (shape_id, owner) SELECT id, '' FROM shapes"
+                  " WHERE id NOT IN (SELECT shape_id FROM shape_owners)")  # fmt: skip
 
     def _conn(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
@@ -205,15 +220,15 @@ class Store:
 
     # ------------------------------------------------------------ shapes
 
-    def add_shape(self, shape: Shape, representations: dict[str, Elements]) -> tuple[dict, bool]:
+    def add_shape(self, shape: Shape, representations: dict[str, Elements], owner: str = "") -> tuple[dict, bool]:
         """Store a shape with its representations (``geometry.all_representations``, computed
-        by the caller); (record, created). Nothing is written unless everything is. The same
-        geometry stored again only adds its name to the shape's labels."""
+        by the caller) for ``owner``; (record, created). Nothing is written unless
+        everything is. The same geometry stored again (by anyone: it is computed once) only
+        adds ``owner`` and its name to the shape's owners and labels."""
         sid = shape_id(shape)
-        if self.get_record(sid) is not None:
-            self.add_name(sid, shape.name)
-            return self.get_record(sid), False
-        reps = representations
+        if self.exists(sid):
+            new_owner = self._own(sid, owner, shape.name)
+            return self.get_record(sid, owner), new_owner
         now = _now()
         conn = self._conn()
         try:
@@ -221,70 +236,90 @@ class Store:
                 conn.execute(
                     "INSERT INTO shapes (id, name, kind, dim, input_dim, n_vertices, n_elements, dropped,"
                     " created_at, vertices, elements) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
-                    (
-                        sid,
-                        shape.name,
-                        shape.kind,
-                        shape.dim,
-                        shape.input_dim,
-                        shape.n_vertices,
-                        shape.n_elements,
-                        shape.dropped,
-                        now,
-                        _blob(shape.vertices),
-                        _blob(shape.elements),
-                    ),
-                )
+                    (sid, shape.name, shape.kind, shape.dim, shape.input_dim, shape.n_vertices, shape.n_elements,
+                     shape.dropped, now, _blob(shape.vertices), _blob(shape.elements)),
+                )  # fmt: skip
                 conn.executemany(
                     "INSERT INTO representations (shape_id, name, points, attrs) VALUES (?,?,?,?)",
-                    [(sid, name, _blob(el.points), _blob(el.attrs)) for name, el in reps.items()],
+                    [(sid, name, _blob(el.points), _blob(el.attrs)) for name, el in representations.items()],
                 )
-                if shape.name is not None:
-                    conn.execute("INSERT INTO shape_names (shape_id, name) VALUES (?, ?)", (sid, shape.name))
+                self._own_in(conn, sid, owner, shape.name)
         except sqlite3.IntegrityError:  # the same content raced in from another request
-            self.add_name(sid, shape.name)
-            return self.get_record(sid), False
-        return self.get_record(sid), True
+            self._own(sid, owner, shape.name)
+            return self.get_record(sid, owner), False
+        return self.get_record(sid, owner), True
 
-    def add_name(self, sid: str, name: str | None) -> None:
-        """Add a label to a stored shape (kept once, in the order first given)."""
-        if name is None:
-            return
+    @staticmethod
+    def _own_in(conn, sid: str, owner: str, name: str | None) -> bool:
+        """Add ``owner`` (and its label) to a shape; True when the owner is new."""
+        cur = conn.execute("INSERT OR IGNORE INTO shape_owners (shape_id, owner) VALUES (?, ?)", (sid, owner))
+        if name is not None:
+            conn.execute("INSERT OR IGNORE INTO shape_labels (shape_id, owner, name) VALUES (?, ?, ?)",
+                         (sid, owner, name))  # fmt: skip
+        return cur.rowcount > 0
+
+    def _own(self, sid: str, owner: str, name: str | None) -> bool:
         conn = self._conn()
         try:
             with conn:
-                conn.execute("INSERT OR IGNORE INTO shape_names (shape_id, name) VALUES (?, ?)", (sid, name))
+                return self._own_in(conn, sid, owner, name)
         except sqlite3.IntegrityError:
-            pass  # the shape was deleted meanwhile
+            return False  # the shape was deleted meanwhile
 
-    def names(self, sids: list[str]) -> dict[str, list[str]]:
-        """Every label of each of ``sids``, in the order they were given."""
+    def add_name(self, sid: str, name: str | None, owner: str = "") -> None:
+        """Add a label to a stored shape (kept once, in the order first given)."""
+        self._own(sid, owner, name)
+
+    def exists(self, sid: str) -> bool:
+        return self._conn().execute("SELECT 1 FROM shapes WHERE id = ?", (sid,)).fetchone() is not None
+
+    def owns(self, sid: str, owner: str | None) -> bool:
+        """Whether ``owner`` may see shape ``sid`` (None: an administrator, who sees all)."""
+        if owner is None:
+            return self.exists(sid)
+        q = "SELECT 1 FROM shape_owners WHERE shape_id = ? AND owner = ?"
+        return self._conn().execute(q, (sid, owner)).fetchone() is not None
+
+    def names(self, sids: list[str], owner: str | None = None) -> dict[str, list[str]]:
+        """Every label of each of ``sids`` (``owner``'s, or everyone's), in the order given."""
         out: dict[str, list[str]] = {sid: [] for sid in sids}
         conn = self._conn()
         unique = list(out)
         for k in range(0, len(unique), 500):  # SQLite's limit on bound parameters
             chunk = unique[k : k + 500]
             marks = ",".join("?" * len(chunk))
-            for r in conn.execute(
-                f"SELECT shape_id, name FROM shape_names WHERE shape_id IN ({marks}) ORDER BY seq", chunk
-            ):
-                out[r["shape_id"]].append(r["name"])
+            sql = f"SELECT shape_id, name FROM shape_labels WHERE shape_id IN ({marks})"
+            args = list(chunk)
+            if owner is not None:
+                sql += " AND owner = ?"
+                args.append(owner)
+            for r in conn.execute(sql + " ORDER BY seq", args):
+                if r["name"] not in out[r["shape_id"]]:
+                    out[r["shape_id"]].append(r["name"])
         return out
 
-    def get_record(self, sid: str) -> dict | None:
-        row = self._conn().execute("SELECT * FROM shapes WHERE id = ?", (sid,)).fetchone()
-        return None if row is None else record(row, self.names([sid])[sid])
+    _RECORD_COLUMNS = "seq, id, name, kind, dim, input_dim, n_vertices, n_elements, dropped, created_at"
 
-    def list_records(self, limit: int = 100, cursor: int = 0) -> tuple[list[dict], int | None]:
-        """Records in upload order after ``cursor``; (records, next cursor or None)."""
-        rows = (
-            self._conn()
-            .execute("SELECT * FROM shapes WHERE seq > ? ORDER BY seq LIMIT ?", (cursor, limit + 1))
-            .fetchall()
-        )
+    def get_record(self, sid: str, owner: str | None = None) -> dict | None:
+        if not self.owns(sid, owner):
+            return None
+        row = self._conn().execute(f"SELECT {self._RECORD_COLUMNS} FROM shapes WHERE id = ?", (sid,)).fetchone()
+        return None if row is None else record(row, self.names([sid], owner)[sid])
+
+    def list_records(
+        self, limit: int = 100, cursor: int = 0, owner: str | None = None
+    ) -> tuple[list[dict], int | None]:
+        """``owner``'s (or every) records in upload order after ``cursor``; (records, next
+        cursor or None)."""
+        sql = f"SELECT {self._RECORD_COLUMNS} FROM shapes WHERE seq > ?"
+        args: list = [cursor]
+        if owner is not None:
+            sql += " AND id IN (SELECT shape_id FROM shape_owners WHERE owner = ?)"
+            args.append(owner)
+        rows = self._conn().execute(sql + " ORDER BY seq LIMIT ?", (*args, limit + 1)).fetchall()
         nxt = rows[limit - 1]["seq"] if len(rows) > limit else None
         rows = rows[:limit]
-        names = self.names([r["id"] for r in rows])
+        names = self.names([r["id"] for r in rows], owner)
         return [record(r, names[r["id"]]) for r in rows], nxt
 
     def load_shape(self, sid: str) -> Shape | None:
@@ -305,11 +340,20 @@ class Store:
             geometry.attach(shape, rep["name"], _array(rep["points"]), _array(rep["attrs"]))
         return shape
 
-    def delete_shape(self, sid: str) -> bool:
+    def delete_shape(self, sid: str, owner: str | None = None) -> bool:
+        """``owner``'s hold on the shape removed, the shape itself (and all cached for it)
+        once nobody holds it; an administrator (None) removes it for everyone."""
         conn = self._conn()
         with conn:
+            if owner is not None:
+                cur = conn.execute("DELETE FROM shape_owners WHERE shape_id = ? AND owner = ?", (sid, owner))
+                if not cur.rowcount:
+                    return False
+                conn.execute("DELETE FROM shape_labels WHERE shape_id = ? AND owner = ?", (sid, owner))
+                if conn.execute("SELECT 1 FROM shape_owners WHERE shape_id = ?", (sid,)).fetchone():
+                    return True
             cur = conn.execute("DELETE FROM shapes WHERE id = ?", (sid,))
-        return cur.rowcount > 0
+        return cur.rowcount > 0 or owner is not None
 
     # ------------------------------------------------------------ self-terms
 
@@ -357,15 +401,16 @@ class Store:
     # ------------------------------------------------------------ jobs
 
     def create_job(self, job_id: str, metric_key: str, rows: list[str], columns: list[str] | None, total_pairs: int,
-                   tile_evaluations: int, kind: str = "matrix", params: dict | None = None) -> None:  # fmt: skip
+                   tile_evaluations: int, kind: str = "matrix", params: dict | None = None,
+                   owner: str = "") -> None:  # fmt: skip
         now = _now()
         conn = self._conn()
         with conn:
             conn.execute(
                 "INSERT INTO jobs (id, status, metric_key, rows, columns, total_pairs, tile_evaluations,"
-                " created_at, updated_at, kind, params) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                " created_at, updated_at, kind, params, owner) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (job_id, metric_key, json.dumps(rows), None if columns is None else json.dumps(columns), total_pairs,
-                 tile_evaluations, now, now, kind, None if params is None else json.dumps(params)),
+                 tile_evaluations, now, now, kind, None if params is None else json.dumps(params), owner),
             )  # fmt: skip
 
     def put_answer(self, job_id: str, answer: dict) -> None:
@@ -384,7 +429,7 @@ class Store:
 
     _JOB_COLUMNS = (
         "id, status, metric_key, rows, columns, total_pairs, done_pairs, tile_evaluations, error,"
-        " created_at, updated_at, run_started_at, run_start_pairs, kind, params"
+        " created_at, updated_at, run_started_at, run_start_pairs, kind, params, owner"
     )
 
     @staticmethod
@@ -395,15 +440,21 @@ class Store:
         job["columns"] = None if job["columns"] is None else json.loads(job["columns"])
         return job
 
-    def get_job(self, job_id: str) -> dict | None:
+    def get_job(self, job_id: str, owner: str | None = None) -> dict | None:
+        """The job (None when unknown, or not ``owner``'s when an owner is given)."""
         row = self._conn().execute(f"SELECT {self._JOB_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
-        return None if row is None else self._job(row)
+        if row is None or (owner is not None and row["owner"] != owner):
+            return None
+        return self._job(row)
 
     def list_jobs(
-        self, limit: int = 100, cursor: int | None = None, status: str | None = None
+        self, limit: int = 100, cursor: int | None = None, status: str | None = None, owner: str | None = None
     ) -> tuple[list[dict], int | None]:
-        """Jobs newest first, optionally of one status; (jobs, next cursor or None)."""
+        """Jobs newest first, optionally of one status and one owner; (jobs, next cursor)."""
         where, args = [], []
+        if owner is not None:
+            where.append("owner = ?")
+            args.append(owner)
         if cursor is not None:
             where.append("rowid < ?")
             args.append(cursor)
@@ -514,9 +565,9 @@ class Store:
         )
         return [r["id"] for r in rows]
 
-    def shape_ids(self) -> list[str]:
-        """Every stored shape's id, in upload order."""
-        return [r["id"] for r in self._conn().execute("SELECT id FROM shapes ORDER BY seq")]
+    def shape_ids(self, owner: str | None = None) -> list[str]:
+        """Every stored shape's id (``owner``'s), in upload order."""
+        return [r["id"] for r in self.list_records(limit=10**9, owner=owner)[0]]
 
-    def kinds(self) -> list[tuple[str, int]]:
-        return [(r["kind"], r["dim"]) for r in self._conn().execute("SELECT DISTINCT kind, dim FROM shapes")]
+    def kinds(self, owner: str | None = None) -> list[tuple[str, int]]:
+        return sorted({(r["kind"], r["dim"]) for r in self.list_records(limit=10**9, owner=owner)[0]})

@@ -9,6 +9,7 @@ from fastapi import Depends, Request
 from ..domain.errors import InvalidRequest, NotFound
 from ..domain.shapes import Shape
 from .context import AppContext
+from .security import Caller
 
 
 def get_context(request: Request) -> AppContext:
@@ -18,21 +19,36 @@ def get_context(request: Request) -> AppContext:
 Context = Annotated[AppContext, Depends(get_context)]
 
 
-def stored_shape(shape_id: str, ctx: Context) -> Shape:
-    """The stored shape named by the path's ``shape_id`` (404 when unknown)."""
+def get_caller(request: Request) -> Caller:
+    """Who asks (api.security.Guard set it): whose resources it makes, and may see."""
+    return request.scope.get("state", {}).get("caller") or Caller(owner="", sees=None)
+
+
+CallerDep = Annotated[Caller, Depends(get_caller)]
+
+
+def visible_shape(ctx: AppContext, caller: Caller, shape_id: str) -> Shape:
+    """A stored shape the caller may use (404 otherwise: another owner's is unknown here)."""
+    if caller.sees is not None and not ctx.store.owns(shape_id, caller.sees):
+        raise NotFound("shape", shape_id)
     return ctx.shapes.get(shape_id)
 
 
-def shape_record(shape_id: str, ctx: Context) -> dict:
-    rec = ctx.store.get_record(shape_id)
+def stored_shape(shape_id: str, ctx: Context, caller: CallerDep) -> Shape:
+    """The stored shape named by the path's ``shape_id`` (404 when unknown)."""
+    return visible_shape(ctx, caller, shape_id)
+
+
+def shape_record(shape_id: str, ctx: Context, caller: CallerDep) -> dict:
+    rec = ctx.store.get_record(shape_id, caller.sees)
     if rec is None:
         raise NotFound("shape", shape_id)
     return rec
 
 
-def stored_job(job_id: str, ctx: Context) -> dict:
-    """The job named by the path's ``job_id`` (404 when unknown)."""
-    job = ctx.store.get_job(job_id)
+def stored_job(job_id: str, ctx: Context, caller: CallerDep) -> dict:
+    """The job named by the path's ``job_id`` (404 when unknown, or another owner's)."""
+    job = ctx.store.get_job(job_id, caller.sees)
     if job is None:
         raise NotFound("job", job_id)
     return job

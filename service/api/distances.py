@@ -13,7 +13,7 @@ from starlette.concurrency import run_in_threadpool
 from ..domain.errors import Busy, TooLarge
 from ..domain.metrics import MetricSpec
 from ..pairs import cached_distance, evaluations
-from .deps import Context
+from .deps import CallerDep, Context, visible_shape
 from .models import DistanceRequest, DistanceResponse, JobAccepted
 
 router = APIRouter(tags=["distances"])
@@ -65,6 +65,7 @@ async def compute_distance(
     req: DistanceRequest,
     request: Request,
     ctx: Context,
+    caller: CallerDep,
     as_job: Annotated[
         bool, Query(alias="async", description="run as a job (202), for distances over the limit")
     ] = False,
@@ -74,10 +75,10 @@ async def compute_distance(
     evaluations it answers 413 unless ``async=true``, which makes it a job with the answer
     at ``/jobs/{id}/result``."""
     spec = MetricSpec.parse(req.metric)
-    source, target = ctx.shapes.get(req.source), ctx.shapes.get(req.target)
+    source, target = visible_shape(ctx, caller, req.source), visible_shape(ctx, caller, req.target)
     cost = evaluations(source, target, spec)
     if as_job:
-        job_id = ctx.jobs.submit_distance(req.source, req.target, spec, req.gradient, cost)
+        job_id = ctx.jobs.submit_distance(req.source, req.target, spec, req.gradient, cost, owner=caller.owner)
         links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}
         return JSONResponse({"job_id": job_id, "status": "queued", "links": links}, status_code=202,
                             headers={"Location": links["self"]})  # fmt: skip

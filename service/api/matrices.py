@@ -14,7 +14,7 @@ from ..domain.metric_schema import Metric
 from ..domain.metrics import MetricSpec, check_matrix_compatible
 from ..domain.results import MEDIA_TYPES, RESULT_FORMATS, LabelledMatrix, label
 from .context import AppContext
-from .deps import Context, StoredJob, page_cursor
+from .deps import CallerDep, Context, StoredJob, page_cursor
 from .models import METRIC_DOC, METRIC_EXAMPLE, JobAccepted
 
 router = APIRouter(tags=["matrices"])
@@ -70,13 +70,13 @@ class MatrixResult(BaseModel):
     partial: bool
 
 
-def _check_ids(ctx: AppContext, ids: list[str], what: str) -> list[dict]:
+def _check_ids(ctx: AppContext, ids: list[str], what: str, sees: str | None) -> list[dict]:
     if not ids:
         raise InvalidRequest(f"{what} is empty: a matrix needs at least one shape", code="empty-matrix")
     records = {}
     for sid in ids:
         if sid not in records:
-            rec = ctx.store.get_record(sid)
+            rec = ctx.store.get_record(sid, sees)
             if rec is None:
                 raise NotFound("shape", sid)
             records[sid] = rec
@@ -105,24 +105,24 @@ def _status(job: dict) -> dict:
 
 
 @router.post("/matrices", operation_id="create_matrix_job", status_code=202, response_model=JobAccepted)
-def create_matrix_job(req: MatrixRequest, ctx: Context):
+def create_matrix_job(req: MatrixRequest, ctx: Context, caller: CallerDep):
     """Start a distance-matrix job; answers at once, the work runs in the background."""
     spec = MetricSpec.parse(req.metric)
     rows = req.shapes
     if rows is None:
-        kinds = {kind for kind, _ in ctx.store.kinds()}
+        kinds = {kind for kind, _ in ctx.store.kinds(caller.sees)}
         if len(kinds) > 1:
             raise InvalidRequest(
                 "the store holds both surfaces and curves: list the shapes of the matrix", code="mixed-shapes"
             )
-        rows = ctx.store.shape_ids()
-    records = _check_ids(ctx, rows, "shapes")
+        rows = ctx.store.shape_ids(caller.sees)
+    records = _check_ids(ctx, rows, "shapes", caller.sees)
     if req.columns is not None:
-        records += _check_ids(ctx, req.columns, "columns")
+        records += _check_ids(ctx, req.columns, "columns", caller.sees)
     # shapes that cannot be compared, or a metric that does not apply to them: 422 now,
     # not a failed job later
     _, spec = check_matrix_compatible([(r["kind"], r["dim"]) for r in records], spec)
-    job_id = ctx.jobs.submit(rows, req.columns, spec)
+    job_id = ctx.jobs.submit(rows, req.columns, spec, owner=caller.owner)
     links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}
     return JSONResponse(
         {"job_id": job_id, "status": "queued", "links": links}, status_code=202, headers={"Location": links["self"]}
@@ -132,13 +132,14 @@ def create_matrix_job(req: MatrixRequest, ctx: Context):
 @router.get("/jobs", operation_id="list_jobs", response_model=JobList)
 def list_jobs(
     ctx: Context,
+    caller: CallerDep,
     status: Annotated[Literal[JOB_STATUSES] | None, Query()] = None,  # type: ignore[valid-type]
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     cursor: str | None = None,
 ):
     """Jobs, newest first, a page at a time; optionally only those of one status."""
     before = page_cursor(cursor, None)
-    jobs, nxt = ctx.store.list_jobs(limit=limit, cursor=before, status=status)
+    jobs, nxt = ctx.store.list_jobs(limit=limit, cursor=before, status=status, owner=caller.sees)
     return {"jobs": [_status(j) for j in jobs], "next_cursor": None if nxt is None else str(nxt)}
 
 

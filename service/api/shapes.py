@@ -13,7 +13,7 @@ from ..domain.errors import InvalidRequest, NotFound
 from ..domain.readers import FORMATS, check_size, format_from_name, normalise_format, read_json, read_shape
 from ..domain.shapes import check_name
 from ..domain.writers import CURVE_CELLS, GEOMETRY_FORMATS
-from .deps import Context, ShapeRecordDep, StoredShape, page_cursor
+from .deps import CallerDep, Context, ShapeRecordDep, StoredShape, page_cursor
 from .models import ShapeArrays, ShapeList, ShapeRecord
 from .problems import InvalidBody, UnsupportedMediaType
 
@@ -99,21 +99,23 @@ def _ingest(parse):
     openapi_extra=UPLOAD_BODY,
     responses={200: {"model": ShapeRecord, "description": "already stored"}},
 )
-async def upload_shape(request: Request, response: Response, ctx: Context):
+async def upload_shape(request: Request, response: Response, ctx: Context, caller: CallerDep):
     """Upload a shape; the id comes from its content, so a re-upload answers 200 with the same id."""
     parse = await _parse_upload(request, ctx.settings.max_elements)
     shape, reps = await run_in_threadpool(_ingest, parse)
-    rec, created = await run_in_threadpool(ctx.store.add_shape, shape, reps)
+    rec, created = await run_in_threadpool(ctx.store.add_shape, shape, reps, caller.owner)
     response.status_code = 201 if created else 200
     response.headers["Location"] = f"/shapes/{rec['id']}"
     return rec
 
 
 @router.get("/shapes", operation_id="list_shapes", response_model=ShapeList)
-def list_shapes(ctx: Context, limit: Annotated[int, Query(ge=1, le=1000)] = 100, cursor: str | None = None):
+def list_shapes(
+    ctx: Context, caller: CallerDep, limit: Annotated[int, Query(ge=1, le=1000)] = 100, cursor: str | None = None
+):
     """Stored shapes in upload order, a page at a time."""
     after = page_cursor(cursor, 0)
-    records, nxt = ctx.store.list_records(limit=limit, cursor=after)
+    records, nxt = ctx.store.list_records(limit=limit, cursor=after, owner=caller.sees)
     return {"shapes": records, "next_cursor": None if nxt is None else str(nxt)}
 
 
@@ -157,9 +159,11 @@ def get_shape_geometry(
 
 
 @router.delete("/shapes/{shape_id}", operation_id="delete_shape", status_code=204)
-def delete_shape(shape_id: str, ctx: Context):
-    """Remove the shape and everything cached for it."""
-    if not ctx.store.delete_shape(shape_id):
+def delete_shape(shape_id: str, ctx: Context, caller: CallerDep):
+    """Remove the shape and everything cached for it (for one owner of several: that
+    owner's hold on it)."""
+    if not ctx.store.delete_shape(shape_id, caller.sees):
         raise NotFound("shape", shape_id)
-    ctx.shapes.forget(shape_id)
+    if not ctx.store.exists(shape_id):
+        ctx.shapes.forget(shape_id)
     return Response(status_code=204)
