@@ -59,7 +59,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.openapi = openapi
     docs.install(app)
-    app.add_middleware(BodyLimit, max_mb=settings.max_upload_mb)
+    app.add_middleware(BodyLimit, max_mb=settings.max_upload_mb, timeout=settings.body_timeout)
     if settings.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
 

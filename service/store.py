@@ -270,6 +270,11 @@ class Store:
         """Add a label to a stored shape (kept once, in the order first given)."""
         self._own(sid, owner, name)
 
+    def size_mb(self) -> float:
+        """The store's size on disk (database and write-ahead log), MiB."""
+        files = [self.path, self.path.with_name(self.path.name + "-wal")]
+        return sum(f.stat().st_size for f in files if f.exists()) / 2**20
+
     def exists(self, sid: str) -> bool:
         return self._conn().execute("SELECT 1 FROM shapes WHERE id = ?", (sid,)).fetchone() is not None
 

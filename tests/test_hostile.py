@@ -329,3 +329,51 @@ def test_json_problem_bodies_are_json(client):
     assert r.status_code == 422 and r.headers["content-type"] == PROBLEM
     json.loads(r.text)
     assert isinstance(io.BytesIO(r.content).read(), bytes)
+
+
+# ------------------------------------------------------------------ slow clients
+
+
+@pytest.mark.slow
+def test_slow_clients_are_closed_while_a_normal_one_is_served(tmp_path):
+    import socket
+
+    import httpx
+
+    port = free_port()
+    with Server(tmp_path, port, CURRENTS_HEADER_TIMEOUT="1", CURRENTS_BODY_TIMEOUT="1") as server:
+        stalled = []
+        for _ in range(50):  # mid-header
+            s = socket.create_connection(("127.0.0.1", port))
+            s.sendall(b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: ")
+            stalled.append(s)
+        body = socket.create_connection(("127.0.0.1", port))  # mid-body
+        body.sendall(b"POST /shapes HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                     b"Content-Length: 1000\r\n\r\n{\"vertices\": ")  # fmt: skip
+        t0 = time.monotonic()
+        assert httpx.get(server.url + "/health", timeout=5).status_code == 200  # served meanwhile
+        assert time.monotonic() - t0 < 1.0
+        time.sleep(2.5)
+        for s in stalled:
+            s.settimeout(2)
+            assert s.recv(100) == b""  # closed by the server
+            s.close()
+        body.settimeout(3)
+        answer = body.recv(1000)
+        assert answer.startswith(b"HTTP/1.1 408") and b"/problems/body-timeout" in answer
+        body.close()
+        assert httpx.get(server.url + "/shapes", timeout=5).status_code == 200
+
+
+def test_a_store_quota_answers_507(tmp_path):
+    with TestClient(create_app(Settings(data_dir=tmp_path, max_store_mb=0.3))) as c:
+        statuses = []
+        for k in range(40):
+            x, f = icosphere(3)
+            statuses.append(c.post("/shapes", json={"vertices": deform(x, 0.1, seed=k).tolist(),
+                                                     "faces": f.tolist()}).status_code)  # fmt: skip
+            if statuses[-1] == 507:
+                break
+        assert statuses[0] == 201 and statuses[-1] == 507
+        assert_problem(c.post("/shapes", json=TRI), 507, startswith="the store holds")
+        assert c.get("/shapes").status_code == 200

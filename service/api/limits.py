@@ -3,6 +3,7 @@ sends one, else while the body streams in."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 
 MEDIA_TYPE = "application/problem+json"
@@ -15,9 +16,18 @@ class _TooLarge(Exception):
 class BodyLimit:
     """Pure ASGI middleware: 413 with a problem+json body for requests over ``max_mb`` MiB."""
 
-    def __init__(self, app, max_mb: float):
-        self.app, self.max_mb = app, max_mb
+    def __init__(self, app, max_mb: float, timeout: float = 30.0):
+        self.app, self.max_mb, self.timeout = app, max_mb, timeout
         self.max_bytes = int(max_mb * 2**20)
+
+    async def _slow(self, send) -> None:
+        body = json.dumps({"type": "/problems/body-timeout", "title": "Request timeout", "status": 408,
+                           "detail": f"the request body paused for over {self.timeout:g} s "
+                                     "(CURRENTS_BODY_TIMEOUT)"}).encode()  # fmt: skip
+        await send({"type": "http.response.start", "status": 408,
+                    "headers": [(b"content-type", MEDIA_TYPE.encode()), (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})  # fmt: skip
+        await send({"type": "http.response.body", "body": body})
 
     async def _reject(self, send) -> None:
         mib = self.max_mb
@@ -54,14 +64,23 @@ class BodyLimit:
                 if too_big:
                     return await self._reject(send)
         seen = 0
-        started = rejected = False
+        started = rejected = body_done = False
 
         async def limited_receive():
-            nonlocal seen, rejected
+            nonlocal seen, rejected, body_done
             if rejected:
                 return {"type": "http.disconnect"}
-            message = await receive()
+            if body_done:  # waiting for a disconnect, not for a body: no deadline
+                return await receive()
+            try:
+                message = await asyncio.wait_for(receive(), self.timeout)
+            except TimeoutError:
+                rejected = True
+                if not started:
+                    await self._slow(send)
+                raise _TooLarge from None
             if message["type"] == "http.request":
+                body_done = not message.get("more_body", False)
                 seen += len(message.get("body", b""))
                 if seen > self.max_bytes:
                     # answer 413 now, whatever the route does with the body (FastAPI would
