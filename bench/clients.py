@@ -7,6 +7,11 @@ for the given time and checks every answer against the recorded one, bit for bit
 Prints requests/s and latency percentiles, writes JSON.
 
     python bench/clients.py --clients 8 --seconds 60
+    python bench/clients.py --clients 16 --seconds 180 --mixed   # uploads, distances, matrices, deletes
+
+With --mixed each client also uploads new shapes (and deletes its own), runs small matrix
+jobs over the fixed shapes (their entries must equal the recorded distances to the bit) and
+lists shapes; the server's resident memory is sampled to see that it stays flat.
 """
 
 from __future__ import annotations
@@ -60,6 +65,7 @@ def main(argv=None):
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--shapes", type=int, default=6)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--mixed", action="store_true", help="uploads, matrices, deletes and lists beside distances")
     args = ap.parse_args(argv)
 
     port = free_port()
@@ -103,10 +109,73 @@ def main(argv=None):
         lock = threading.Lock()
         stop = time.perf_counter() + args.seconds
 
+        counts = {"distance": 0, "upload": 0, "delete": 0, "matrix": 0, "list": 0}
+        rss = []
+
+        def sample_rss():
+            while time.perf_counter() < stop:
+                for line in open(f"/proc/{proc.pid}/status"):
+                    if line.startswith("VmRSS"):
+                        rss.append((time.perf_counter(), int(line.split()[1]) / 1024))
+                time.sleep(2.0)
+
+        def other(c, rng, mine):
+            """One request of the mixed load; False when its answer is wrong."""
+            roll = rng.random()
+            if roll < 0.4:
+                import trimesh
+
+                s = trimesh.creation.icosphere(subdivisions=2)
+                x = s.vertices + 0.05 * np.sin(rng.uniform(1, 9) * s.vertices[:, [1, 2, 0]])
+                r = c.post("/shapes", json={"vertices": x.tolist(), "faces": s.faces.tolist()})
+                kind = "upload"
+                ok = r.status_code in (200, 201) and r.json()["n_elements"] == len(s.faces)
+                if ok:
+                    mine.append(r.json()["id"])
+            elif roll < 0.6 and mine:
+                r = c.delete(f"/shapes/{mine.pop()}")
+                kind, ok = "delete", r.status_code in (204, 404)
+            elif roll < 0.8:
+                picked = rng.sample(range(len(ids)), 3)
+                ls, metric = rng.choice(lengthscales), rng.choice(("currents", "varifold"))
+                job = c.post("/matrices", json={"shapes": [ids[k] for k in picked],
+                                                "metric": {"metric": metric, "lengthscale": ls}})  # fmt: skip
+                kind, ok = "matrix", job.status_code == 202
+                while ok:
+                    status = c.get(f"/jobs/{job.json()['job_id']}").json()["status"]
+                    if status in ("succeeded", "failed", "cancelled"):
+                        break
+                    time.sleep(0.02)
+                if ok:
+                    r = c.get(f"/jobs/{job.json()['job_id']}/result")
+                    d2 = r.json()["squared_distances"]
+                    for a in range(3):
+                        for b in range(3):
+                            if a != b:
+                                key = {"source": ids[picked[a]], "target": ids[picked[b]], "gradient": "source",
+                                       "metric": {"metric": metric, "lengthscale": ls}}  # fmt: skip
+                                ok = ok and d2[a][b] == expected[json.dumps(key, sort_keys=True)][0]
+            else:
+                r = c.get("/shapes", params={"limit": 50})
+                kind, ok = "list", r.status_code == 200
+            return kind, r.status_code, ok
+
         def client(seed):
             rng = random.Random(seed)
+            mine = []
             with httpx.Client(base_url=url, timeout=120) as c:
                 while time.perf_counter() < stop:
+                    if args.mixed and rng.random() < 0.4:
+                        t = time.perf_counter()
+                        kind, status, ok = other(c, rng, mine)
+                        with lock:
+                            counts[kind] += 1
+                            latencies.append(time.perf_counter() - t)
+                            if status >= 500:
+                                errors.append(status)
+                            elif not ok:
+                                wrong.append(kind)
+                        continue
                     body = rng.choice(requests)
                     t = time.perf_counter()
                     r = c.post("/distances", json=body)
@@ -116,6 +185,7 @@ def main(argv=None):
                             errors.append(r.status_code)
                             continue
                         latencies.append(dt_)
+                        counts["distance"] += 1
                         got = r.json()
                         if (got["squared_distance"], got["source_gradient"]) != expected[
                             json.dumps(body, sort_keys=True)
@@ -123,6 +193,7 @@ def main(argv=None):
                             wrong.append(body)
 
         threads = [threading.Thread(target=client, args=(k,)) for k in range(args.clients)]
+        threads.append(threading.Thread(target=sample_rss))
         t0 = time.perf_counter()
         for t in threads:
             t.start()
@@ -150,6 +221,9 @@ def main(argv=None):
         "p50_ms": float(np.percentile(lat, 50)),
         "p90_ms": float(np.percentile(lat, 90)),
         "p99_ms": float(np.percentile(lat, 99)),
+        "mixed": args.mixed,
+        "by_kind": counts,
+        "rss_mb": [round(m, 1) for _, m in rss],
         "device": health["device"],
     }
     print(f"shapes: {what}; {len(requests)} distinct requests (d^2 + source gradient), first pass {warm_s:.1f} s")
@@ -161,7 +235,11 @@ def main(argv=None):
         f"{args.clients:>8} {row['requests']:>9} {row['wrong']:>6} {row['errors']:>7} {row['requests_per_s']:>8.1f} "
         f"{row['p50_ms']:>8.1f} {row['p90_ms']:>8.1f} {row['p99_ms']:>8.1f}"
     )
-    print(f"wrong answers: {len(wrong)}")
+    print(f"wrong answers: {len(wrong)}; by kind: {counts}")
+    if rss:
+        warm = [m for t, m in rss if t >= rss[0][0] + 0.2 * args.seconds]
+        print(f"server RSS: {rss[0][1]:.0f} MiB at the start, {min(warm or [0]):.0f}-{max(warm or [0]):.0f} MiB "
+              f"after the first fifth, {rss[-1][1]:.0f} MiB at the end")  # fmt: skip
     results_file.write("clients", row, args.json)
     return 1 if wrong or errors else 0
 
