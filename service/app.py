@@ -28,7 +28,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI):
         settings.apply_pocl_environment()
         device = Device(settings.opencl_platform, settings.opencl_device)
-        store = Store(settings.data_dir, exclusive=True)
+        store = Store(settings.data_dir, exclusive=True, timeout=settings.store_timeout)
         cache = ShapeCache(store)
         jobs = JobRunner(store, device, cache.get, settings.tile_evaluations, settings.dask_scheduler)
         app.state.ctx = AppContext(settings=settings, store=store, device=device, shapes=cache, jobs=jobs,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import sqlite3
 import threading
 import uuid
 from collections.abc import Callable
@@ -58,6 +59,7 @@ class JobRunner:
         self._queue: queue.Queue[str | None] = queue.Queue()
         self._cancelled: set[str] = set()
         self._stop = threading.Event()
+        self._locked: dict[str, int] = {}  # job -> times it met a locked store
         self._start()
 
     def _backend(self, comp: MatrixComputation) -> TileBackend:
@@ -179,12 +181,26 @@ class JobRunner:
                 self._run(job_id)
             except JobCancelled:
                 log.info("job %s cancelled", job_id)
+            except sqlite3.OperationalError as exc:
+                if "locked" not in str(exc) and "busy" not in str(exc):
+                    self._fail(job_id, exc)
+                elif self._locked.get(job_id, 0) < 8:  # a transient lock: the job goes on later
+                    self._locked[job_id] = self._locked.get(job_id, 0) + 1
+                    log.warning("job %s: the store is locked, trying again", job_id)
+                    self._stop.wait(min(0.5 * 2 ** self._locked[job_id], 30.0))
+                    self._queue.put(job_id)
+                else:
+                    self._fail(job_id, exc)
             except Exception as exc:  # a job must end failed with a reason, never hang running
-                log.exception("job %s failed", job_id)
-                reason = str(exc) or type(exc).__name__
-                self._retry(lambda: self.store.finish_job(job_id, "failed", error=reason), job_id)
+                self._fail(job_id, exc)
             finally:
                 self._cancelled.discard(job_id)
+
+    def _fail(self, job_id: str, exc: Exception) -> None:
+        log.error("job %s failed", job_id, exc_info=exc)
+        reason = str(exc) or type(exc).__name__
+        self._locked.pop(job_id, None)
+        self._retry(lambda: self.store.finish_job(job_id, "failed", error=reason), job_id)
 
     def _retry(self, write, job_id: str, attempts: int = 8) -> None:
         """A store write the runner must not lose: retried with backoff while the store is

@@ -47,6 +47,7 @@ class Settings(BaseSettings):
     cors_origins: str | None = Field(None, description="origins allowed to read answers from a browser (CORS)")
     header_timeout: float = Field(10.0, gt=0, description="seconds a connection has to send a request's headers")
     body_timeout: float = Field(30.0, gt=0, description="seconds a request's body may pause between two parts")
+    store_timeout: float = Field(30.0, gt=0, description="seconds a store write waits for another writer's lock")
     max_store_mb: float | None = Field(None, gt=0, description="quota of the store on disk, MiB (507 beyond)")
     max_elements: int = Field(
         2_000_000, ge=1, description="most faces (edges) or vertices of one shape, after parsing and instancing"

@@ -154,12 +154,13 @@ def lock_directory(data_dir: Path):
 class Store:
     """SQLite store; safe to use from several threads (one connection per thread)."""
 
-    def __init__(self, data_dir: Path | str, exclusive: bool = False):
+    def __init__(self, data_dir: Path | str, exclusive: bool = False, timeout: float = 30.0):
         """``exclusive``: this process is the directory's one server (``DirectoryInUse``
         when another holds it; the lock dies with its process, a killed one included)."""
         self.data_dir = Path(data_dir)
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self._lockfile = lock_directory(self.data_dir) if exclusive else None
+        self.timeout = timeout  # seconds a write waits for another writer's lock
         self.path = self.data_dir / "currents.sqlite3"
         self._local = threading.local()
         self._all: list[sqlite3.Connection] = []
@@ -198,7 +199,7 @@ class Store:
     def _conn(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
         if conn is None:
-            conn = sqlite3.connect(self.path, timeout=30.0, check_same_thread=False)
+            conn = sqlite3.connect(self.path, timeout=self.timeout, check_same_thread=False)
             conn.row_factory = sqlite3.Row
             conn.execute("PRAGMA journal_mode=WAL")
             conn.execute("PRAGMA foreign_keys=ON")

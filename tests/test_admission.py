@@ -51,8 +51,9 @@ def _big_pair(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_busy_device_keeps_health_answered_bounds_its_queue_and_drops_the_departed(tmp_path):
-    with Server(tmp_path / "store", free_port(), CURRENTS_MAX_QUEUED="8") as server:
+@pytest.mark.parametrize("limit,sent", [(64, 50), (8, 20)], ids=["50-queued", "queue-full"])
+def test_a_busy_device_keeps_health_answered_bounds_its_queue_and_drops_the_departed(tmp_path, limit, sent):
+    with Server(tmp_path / "store", free_port(), CURRENTS_MAX_QUEUED=str(limit)) as server:
 
         def upload(**kw):
             return httpx.post(server.url + "/shapes", timeout=60, **kw).json()["id"]
@@ -60,8 +61,8 @@ def test_a_busy_device_keeps_health_answered_bounds_its_queue_and_drops_the_depa
         ids = [upload(files={"file": (p.name, p.read_bytes())}) for p in _big_pair(tmp_path)]
         x, f = icosphere(1)
         small = [upload(json={"vertices": deform(x, 0.1, seed=k).tolist(), "faces": f.tolist()}) for k in range(2)]
-        big = {"source": ids[0], "target": ids[1], "metric": {"lengthscale": 0.2, "precision": "double"},
-               "gradient": "both"}  # fmt: skip
+        big = {"source": ids[0], "target": ids[1], "gradient": "both",
+               "metric": {"metric": "varifold", "lengthscale": [0.3, 0.1], "precision": "double"}}  # fmt: skip
         tiny = {"source": small[0], "target": small[1], "metric": {"lengthscale": 0.5}}
         statuses, lock = [], threading.Lock()
 
@@ -77,21 +78,25 @@ def test_a_busy_device_keeps_health_answered_bounds_its_queue_and_drops_the_depa
         first = threading.Thread(target=post, args=(big,))
         first.start()
         time.sleep(0.5)  # the big pair holds the device
-        waiting = [threading.Thread(target=post, args=(tiny,)) for _ in range(20)]
+        waiting = [threading.Thread(target=post, args=(tiny,)) for _ in range(sent)]
         for t in waiting:
             t.start()
-        time.sleep(0.5)
-        t0 = time.monotonic()
-        health = httpx.get(server.url + "/health", timeout=5)
-        took = time.monotonic() - t0
-        assert health.status_code == 200 and took < 1.0, took
-        assert health.json()["queue"]["waiting"] == 8
+        deadline = time.monotonic() + 10
+        while True:  # every look at /health is fast, while the queue fills behind the big pair
+            t0 = time.monotonic()
+            health = httpx.get(server.url + "/health", timeout=5)
+            took = time.monotonic() - t0
+            assert health.status_code == 200 and took < 1.0, took
+            if health.json()["queue"]["waiting"] == min(limit, sent) or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+        assert health.json()["queue"]["waiting"] == min(limit, sent)
         assert httpx.get(server.url + "/shapes", timeout=5).status_code == 200
         for t in [first, *waiting]:
             t.join(180)
         codes = [s for s, _ in statuses]
-        assert codes.count(503) == 12 and all(r == "2" for s, r in statuses if s == 503)
-        assert codes.count(200) == 9
+        assert codes.count(503) == max(0, sent - limit) and all(r == "2" for s, r in statuses if s == 503)
+        assert codes.count(200) == 1 + min(limit, sent)
         # a client that gives up while waiting: its request leaves the queue, unanswered
         again = threading.Thread(target=post, args=(big,))
         again.start()

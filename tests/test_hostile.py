@@ -377,3 +377,30 @@ def test_a_store_quota_answers_507(tmp_path):
         assert statuses[0] == 201 and statuses[-1] == 507
         assert_problem(c.post("/shapes", json=TRI), 507, startswith="the store holds")
         assert c.get("/shapes").status_code == 200
+
+
+def test_the_runner_outlasts_a_store_locked_longer_than_its_timeout(tmp_path, caplog):
+    """Another process's write lock held for 3 s while a job writes its tiles, the store's
+    timeout 0.2 s: the job goes on once the lock goes, from its stored tiles, and ends with
+    the same matrix as without the lock; the runner and /health stay up meanwhile."""
+    x, f = icosphere(2)
+    shapes = [(deform(x, 0.2, seed=k), f) for k in range(12)]
+    results = []
+    caplog.set_level(logging.WARNING, logger="service.jobs")
+    for locked in (True, False):
+        path = tmp_path / str(locked)
+        with TestClient(create_app(Settings(data_dir=path, store_timeout=0.2, tile_evaluations=1000))) as c:
+            ids = [upload_arrays(c, *s)["id"] for s in shapes]
+            blocker = sqlite3.connect(path / "currents.sqlite3", isolation_level=None)
+            job_id = c.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()["job_id"]
+            if locked:
+                blocker.execute("BEGIN EXCLUSIVE")
+                time.sleep(3.0)
+                assert c.app.state.ctx.jobs.alive()
+                blocker.execute("COMMIT")
+            blocker.close()
+            assert wait(c, job_id, timeout=120)["status"] == "succeeded"
+            results.append(c.get(f"/jobs/{job_id}/result").json()["squared_distances"])
+            assert c.get("/health").json()["status"] == "ok"
+    assert results[0] == results[1]
+    assert any("the store is locked, trying again" in r.getMessage() for r in caplog.records)
