@@ -9,7 +9,24 @@ Layers, each importing only those below it:
 
 from importlib import metadata as _metadata
 
+__all__ = ["distance", "matrix"]
+
 try:
     __version__ = _metadata.version("currents-service")
 except _metadata.PackageNotFoundError:  # a checkout that was never installed
     __version__ = "0.0.0+unknown"
+
+
+def distance(source, target, metric, gradient: str = "source", device=None):
+    """d^2 between two shapes (paths, trimesh meshes, (vertices, faces | edges) arrays, or
+    Shapes) with its gradients and error bound, on the default device: see service.local."""
+    from .local import distance as _distance
+
+    return _distance(source, target, metric, gradient, device)
+
+
+def matrix(shapes, metric, columns=None, device=None, with_bounds: bool = False):
+    """Squared distances between shapes (as for ``distance``), (r, c): see service.local."""
+    from .local import matrix as _matrix
+
+    return _matrix(shapes, metric, columns, device, with_bounds)

@@ -1,0 +1,181 @@
+"""A Python client of the HTTP service, on httpx: shapes in (files, trimesh meshes, arrays),
+distances and labelled matrices out as numpy arrays.
+
+    from service.client import Client
+
+    c = Client("http://127.0.0.1:8000")          # api_key defaults to $CURRENTS_API_KEY
+    a = c.upload("sub-01.vtk")["id"]
+    r = c.distance(a, b, {"lengthscale": 5.0})     # r.squared_distance, r.source_gradient (n, d)
+    m = c.matrix([a, b, a], {"lengthscale": 5.0})  # m.squared_distances (3, 3), m.row_labels, m.to_pandas()
+
+Every error the service answers raises ``ServiceError`` with its status, code and detail.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import os
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+
+class ServiceError(Exception):
+    """A problem the service answered with: ``status`` (HTTP), ``code`` (the last part of
+    the problem's type), ``detail`` (what is wrong), and the whole ``problem`` body."""
+
+    def __init__(self, status: int, code: str, detail: str, problem: dict):
+        super().__init__(f"{status} {code}: {detail}")
+        self.status, self.code, self.detail, self.problem = status, code, detail, problem
+
+
+@dataclasses.dataclass
+class Distance:
+    """The answer of POST /distances, gradients as (n, d) float64 arrays (or None)."""
+
+    squared_distance: float
+    distance: float
+    error_bound: float
+    precision_used: str
+    source_gradient: np.ndarray | None
+    target_gradient: np.ndarray | None
+    metric: dict
+    raw: dict
+
+
+@dataclasses.dataclass
+class Matrix:
+    """A matrix job's result: squared distances (r, c) and their error bounds as arrays,
+    the ids and labels of rows and columns."""
+
+    squared_distances: np.ndarray
+    error_bounds: np.ndarray
+    rows: list[str]
+    columns: list[str]
+    row_labels: list[str]
+    column_labels: list[str]
+    metric: dict
+    job_id: str
+
+    @property
+    def distances(self) -> np.ndarray:
+        return np.sqrt(np.maximum(self.squared_distances, 0.0))
+
+    def to_pandas(self):
+        """The squared distances as a DataFrame indexed by the row and column labels."""
+        import pandas as pd
+
+        return pd.DataFrame(self.squared_distances, index=self.row_labels, columns=self.column_labels)
+
+
+def _array(a) -> np.ndarray | None:
+    return None if a is None else np.asarray(a, dtype=np.float64)
+
+
+class Client:
+    """A session with one service. ``api_key`` (default: ``$CURRENTS_API_KEY``) is sent as
+    ``Authorization: Bearer <key>``."""
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None, timeout: float = 300.0):
+        key = api_key if api_key is not None else os.environ.get("CURRENTS_API_KEY")
+        headers = {"Authorization": f"Bearer {key}"} if key else {}
+        self.http = httpx.Client(base_url=base_url.rstrip("/"), headers=headers, timeout=timeout)
+
+    def close(self) -> None:
+        self.http.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _check(self, r: httpx.Response) -> httpx.Response:
+        if r.status_code >= 400:
+            try:
+                problem = r.json()
+            except ValueError:
+                problem = {"type": f"/problems/http-{r.status_code}", "detail": r.text[:500]}
+            code = str(problem.get("type", "")).rsplit("/", 1)[-1] or f"http-{r.status_code}"
+            raise ServiceError(r.status_code, code, str(problem.get("detail", "")), problem)
+        return r
+
+    # ------------------------------------------------------------ shapes
+
+    def upload(self, shape, name: str | None = None) -> dict:
+        """Upload a file path, a ``trimesh.Trimesh``, or ``(vertices, faces | edges)``
+        arrays (edges when the second array has 2 columns); the shape record."""
+        if isinstance(shape, (str, Path)):
+            path = Path(shape)
+            data = {"name": name} if name else {}
+            r = self.http.post("/shapes", files={"file": (path.name, path.read_bytes())}, data=data)
+        elif hasattr(shape, "vertices") and hasattr(shape, "faces"):  # a trimesh.Trimesh
+            body = {"vertices": np.asarray(shape.vertices).tolist(), "faces": np.asarray(shape.faces).tolist()}
+            r = self.http.post("/shapes", json={**body, **({"name": name} if name else {})})
+        else:
+            vertices, cells = shape
+            cells = np.asarray(cells)
+            key = "edges" if cells.ndim == 2 and cells.shape[1] == 2 else "faces"
+            body = {"vertices": np.asarray(vertices, dtype=float).tolist(), key: cells.tolist()}
+            r = self.http.post("/shapes", json={**body, **({"name": name} if name else {})})
+        return self._check(r).json()
+
+    def shapes(self) -> list[dict]:
+        """Every stored shape's record (all pages)."""
+        out, cursor = [], None
+        while True:
+            params = {"limit": 1000, **({"cursor": cursor} if cursor else {})}
+            page = self._check(self.http.get("/shapes", params=params)).json()
+            out += page["shapes"]
+            cursor = page["next_cursor"]
+            if cursor is None:
+                return out
+
+    def geometry(self, shape_id: str) -> tuple[np.ndarray, np.ndarray]:
+        """(vertices (n, d), faces or edges (m, k)) of a stored shape, in upload order."""
+        body = self._check(self.http.get(f"/shapes/{shape_id}/geometry")).json()
+        return np.asarray(body["vertices"], float), np.asarray(body.get("faces") or body.get("edges"), np.int64)
+
+    def delete(self, shape_id: str) -> None:
+        self._check(self.http.delete(f"/shapes/{shape_id}"))
+
+    # ------------------------------------------------------------ distances and matrices
+
+    def distance(self, source: str, target: str, metric: dict, gradient: str = "source") -> Distance:
+        """d^2 between two stored shapes, with its gradients as arrays."""
+        body = {"source": source, "target": target, "metric": metric, "gradient": gradient}
+        raw = self._check(self.http.post("/distances", json=body)).json()
+        return Distance(raw["squared_distance"], raw["distance"], raw["error_bound"], raw["precision_used"],
+                        _array(raw["source_gradient"]), _array(raw["target_gradient"]), raw["metric"], raw)  # fmt: skip
+
+    def matrix(self, shapes: list[str], metric: dict, columns: list[str] | None = None, progress: bool = True,
+               poll: float = 0.2) -> Matrix:  # fmt: skip
+        """Submit a matrix job, follow its progress (a tqdm bar, notebook-aware) and return
+        its labelled result."""
+        body = {"shapes": shapes, "metric": metric, **({"columns": columns} if columns is not None else {})}
+        job_id = self._check(self.http.post("/matrices", json=body)).json()["job_id"]
+        bar = None
+        try:
+            while True:
+                job = self._check(self.http.get(f"/jobs/{job_id}")).json()
+                if progress:
+                    if bar is None:
+                        from tqdm.auto import tqdm
+
+                        bar = tqdm(total=job["progress"]["total_pairs"], unit="pair", desc="matrix")
+                    bar.update(job["progress"]["done_pairs"] - bar.n)
+                if job["status"] in ("succeeded", "failed", "cancelled"):
+                    break
+                time.sleep(poll)
+        finally:
+            if bar is not None:
+                bar.close()
+        if job["status"] != "succeeded":
+            raise ServiceError(409, f"job-{job['status']}", job.get("error") or f"job {job_id} {job['status']}", job)
+        npz = np.load(io.BytesIO(self._check(self.http.get(f"/jobs/{job_id}/result",
+                                                           params={"format": "npz"})).content))  # fmt: skip
+        return Matrix(npz["squared_distances"], npz["error_bounds"], npz["rows"].tolist(), npz["columns"].tolist(),
+                      npz["row_labels"].tolist(), npz["column_labels"].tolist(), job["metric"], job_id)  # fmt: skip

@@ -1,0 +1,44 @@
+"""The in-process Python API behind ``service.distance`` and ``service.matrix``: shapes given
+as paths, trimesh meshes, ``(vertices, faces | edges)`` arrays or ``Shape`` objects, the
+process's default OpenCL device unless one is given."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .compute import engine
+from .compute.matrix import compute_matrix
+from .compute.opencl import Device, default_device
+from .domain.readers import read_shape
+from .domain.shapes import Shape, from_arrays
+
+
+def as_shape(obj) -> Shape:
+    """A Shape from a path, a trimesh mesh, (vertices, cells) arrays, or a Shape."""
+    if isinstance(obj, Shape):
+        return obj
+    if isinstance(obj, (str, Path)):
+        return read_shape(obj)
+    if hasattr(obj, "vertices") and hasattr(obj, "faces"):
+        return from_arrays(np.asarray(obj.vertices), faces=np.asarray(obj.faces))
+    vertices, cells = obj
+    cells = np.asarray(cells)
+    if cells.ndim == 2 and cells.shape[1] == 2:
+        return from_arrays(vertices, edges=cells)
+    return from_arrays(vertices, faces=cells)
+
+
+def distance(source, target, metric, gradient: str = "source", device: Device | None = None):
+    """``engine.DistanceResult`` of d^2(source, target): squared_distance, error_bound,
+    source_gradient (n, d), ..."""
+    return engine.squared_distance(as_shape(source), as_shape(target), metric, gradient=gradient,
+                                   device=device or default_device())  # fmt: skip
+
+
+def matrix(shapes, metric, columns=None, device: Device | None = None, with_bounds: bool = False):
+    """Squared distances (r, c) between shapes (and their error bounds with ``with_bounds``)."""
+    cols = None if columns is None else [as_shape(s) for s in columns]
+    return compute_matrix([as_shape(s) for s in shapes], cols, metric, device or default_device(),
+                          with_bounds=with_bounds)  # fmt: skip

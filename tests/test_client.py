@@ -1,0 +1,83 @@
+"""The Python client against a real uvicorn process (uploads of every kind, distance,
+matrix with progress, errors, keys), and the in-process API on trimesh meshes and arrays."""
+
+import numpy as np
+import pytest
+import trimesh
+
+import service
+from service.client import Client, ServiceError
+
+from factories import deform, ellipse, icosphere, write_vtk
+from helpers import Server, free_port
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    with Server(tmp_path_factory.mktemp("store"), free_port()) as s:
+        yield s
+
+
+@pytest.mark.slow
+def test_the_client_uploads_computes_and_labels(server, tmp_path, capsys):
+    x, f = icosphere(2)
+    y = deform(x, 0.2, seed=3)
+    e = ellipse(20)
+    path = write_vtk(tmp_path / "ring.vtk", *e)
+    with Client(server.url) as c:
+        a = c.upload(trimesh.Trimesh(x, f, process=False), name="ball")["id"]
+        b = c.upload((y, f), name="blob")["id"]
+        ring = c.upload(path)
+        assert ring["kind"] == "curve" and ring["names"] == ["ring.vtk"]
+        z = np.concatenate([e[0], np.zeros((len(e[0]), 1))], 1)  # VTK holds a z column
+        assert c.upload((z, e[1]))["id"] == ring["id"]  # the same geometry, as arrays
+        assert {s["id"] for s in c.shapes()} == {a, b, ring["id"]}
+        d = c.distance(a, b, {"lengthscale": 0.4, "precision": "double"}, gradient="both")
+        want = service.distance((x, f), (y, f), {"lengthscale": 0.4, "precision": "double"}, gradient="both")
+        assert d.squared_distance == want.squared_distance and d.error_bound == want.error_bound
+        assert isinstance(d.source_gradient, np.ndarray) and d.source_gradient.shape == (len(x), 3)
+        assert np.array_equal(d.target_gradient, want.target_gradient)
+        m = c.matrix([a, b, a], {"lengthscale": 0.4}, progress=True)
+        assert m.squared_distances.shape == (3, 3) and m.squared_distances[0, 2] == 0
+        assert m.row_labels == ["ball", "blob", "ball"] and m.rows == [a, b, a]
+        assert m.squared_distances[0, 1] == c.distance(a, b, {"lengthscale": 0.4}).squared_distance
+        assert "pair" in capsys.readouterr().err  # tqdm's progress
+        v, g = c.geometry(b)
+        assert np.array_equal(v, y) and np.array_equal(g, f)
+        with pytest.raises(ServiceError) as err:
+            c.distance(a, ring["id"], {"lengthscale": 0.4})
+        assert (err.value.status, err.value.code) == (422, "incompatible-shapes")
+        with pytest.raises(ServiceError) as err:
+            c.distance(a, b, {"lengthscale": -1})
+        assert err.value.code == "invalid-metric" and err.value.problem["field"] == "lengthscale"
+        c.delete(ring["id"])
+        with pytest.raises(ServiceError) as err:
+            c.delete(ring["id"])
+        assert err.value.status == 404
+
+
+@pytest.mark.slow
+def test_the_client_sends_its_key(tmp_path, monkeypatch):
+    with Server(tmp_path / "store", free_port(), CURRENTS_API_KEYS="s3cret") as s:
+        with Client(s.url) as anonymous, pytest.raises(ServiceError) as err:
+            anonymous.shapes()
+        assert err.value.status == 401
+        monkeypatch.setenv("CURRENTS_API_KEY", "s3cret")
+        with Client(s.url) as c:
+            assert c.shapes() == []
+
+
+def test_the_in_process_api_takes_meshes_arrays_and_paths(tmp_path, device):
+    x, f = icosphere(1)
+    y = deform(x, 0.2, seed=4)
+    mesh = trimesh.Trimesh(y, f, process=False)
+    path = tmp_path / "y.ply"
+    path.write_bytes(mesh.export(file_type="ply"))
+    spec = {"lengthscale": 0.5, "precision": "double"}
+    r = service.distance((x, f), mesh, spec)
+    assert r.source_gradient.shape == (len(x), 3)
+    assert service.distance((x, f), path, spec).squared_distance == pytest.approx(r.squared_distance, rel=1e-6)
+    d2 = service.matrix([(x, f), mesh, (x, f)], spec)
+    assert d2.shape == (3, 3) and d2[0, 1] == r.squared_distance and d2[0, 2] == 0
+    d2, bounds = service.matrix([(x, f), mesh], spec, with_bounds=True)
+    assert bounds.shape == (2, 2) and np.all(bounds >= 0)
