@@ -11,7 +11,7 @@ install: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[pocl,test,cluster]'
+	$(PY) -m pip install --quiet -e '.[pocl,test,cluster,plots]'
 	touch $(STAMP)
 
 serve: $(STAMP)

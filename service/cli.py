@@ -64,6 +64,12 @@ def cmd_distance(args) -> int:
     source, target = read(args.a), read(args.b)
     result = engine.squared_distance(source, target, spec, gradient=args.gradient)
     text = json.dumps(result.to_dict(source=args.a, target=args.b), indent=args.indent)
+    if args.plot:
+        from . import plots
+
+        if result.source_gradient is None:
+            raise ShapeError("no-gradient", "--plot shows the source gradient: leave --gradient at source or both")
+        plots.gradient(source.vertices, source.elements, result.source_gradient[:, : source.dim], path=args.plot)
     if args.output:
         with open(args.output, "w") as fh:
             fh.write(text + "\n")
@@ -139,9 +145,17 @@ def cmd_matrix(args) -> int:
         d2, bounds = compute_matrix(shapes, None, spec, default_device(), progress=progress, with_bounds=True)
     finally:
         progress.close()
-    result = LabelledMatrix(
-        d2, bounds, list(args.files), list(args.files), list(args.files), list(args.files), spec.to_dict()
-    )
+    files = list(args.files)
+    result = LabelledMatrix(d2, bounds, files, files, files, files, spec.to_dict())
+    if args.plot or args.embedding:
+        from . import plots
+
+        names = [Path(f).name for f in files]
+        if args.plot:
+            plots.heatmap(d2, names, path=args.plot)
+        if args.embedding:
+            _, _, stress = plots.embedding(d2, names, path=args.embedding)
+            print(f"embedding: classical MDS, stress {stress:.3f}", file=sys.stderr)
     with open(out, "wb") as fh:
         fh.write(result.encode(fmt))
     print(f"wrote {out}: {len(shapes)} x {len(shapes)} squared distances", file=sys.stderr)
@@ -217,11 +231,14 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--gradient", choices=["none", "source", "both"], default="source")
     d.add_argument("--indent", type=int, default=None, help="pretty-print the JSON")
     d.add_argument("-o", "--output", help="write the JSON here instead of stdout")
+    d.add_argument("--plot", help="PNG of the source coloured by the norm of its d^2 gradient")
     d.set_defaults(func=cmd_distance)
 
     m = sub.add_parser("matrix", help="the squared-distance matrix of shape files (.json, .npy, .npz or .csv)")
     m.add_argument("files", nargs="+", help="shape files (one kind and dimension)")
     _metric_options(m)
+    m.add_argument("--plot", help="PNG heatmap of the matrix (rows clustered)")
+    m.add_argument("--embedding", help="PNG of a 2D classical MDS embedding of the shapes")
     m.add_argument(
         "-o",
         "--output",

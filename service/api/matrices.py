@@ -165,6 +165,55 @@ def resume_job(job: StoredJob, ctx: Context):
     return _status(ctx.store.get_job(job["id"]))
 
 
+def _finished_square(job: dict, ctx: AppContext) -> LabelledMatrix:
+    if job["kind"] != "matrix" or job["status"] != "succeeded":
+        raise Conflict(f"job {job['id']} is a {job['kind']} job, {job['status']}: pictures are of succeeded "
+                       "matrix jobs", code="job-not-finished")  # fmt: skip
+    return labelled_result(ctx, job, False)
+
+
+PNG = {200: {"content": {"image/png": {}}, "description": "a PNG picture"}}
+
+
+@router.get("/jobs/{job_id}/heatmap.png", operation_id="get_job_heatmap", responses=PNG, response_class=Response)
+def get_job_heatmap(job: StoredJob, ctx: Context):
+    """The matrix as a heatmap, a square one's rows reordered by hierarchical clustering."""
+    from .. import plots
+
+    m = _finished_square(job, ctx)
+    png = plots.heatmap(m.squared_distances, m.row_labels, m.column_labels)
+    return Response(png, media_type="image/png")
+
+
+class Embedding(BaseModel):
+    labels: list[str]
+    coordinates: list[list[float]] = Field(description="(n, 2) classical MDS of the distances")
+    stress: float = Field(description="sqrt(sum (d_ij - |x_i - x_j|)^2 / sum d_ij^2)")
+
+
+@router.get("/jobs/{job_id}/embedding", operation_id="get_job_embedding", response_model=Embedding)
+def get_job_embedding(job: StoredJob, ctx: Context):
+    """A 2D embedding of a square matrix's shapes (classical MDS), with its stress."""
+    from .. import plots
+
+    m = _finished_square(job, ctx)
+    if job["columns"] is not None:
+        raise Conflict("an embedding is of a square matrix (shapes x shapes)", code="not-square")
+    x, stress = plots.mds(m.squared_distances)
+    return {"labels": m.row_labels, "coordinates": x.tolist(), "stress": stress}
+
+
+@router.get("/jobs/{job_id}/embedding.png", operation_id="get_job_embedding_png", responses=PNG,
+            response_class=Response)  # fmt: skip
+def get_job_embedding_png(job: StoredJob, ctx: Context):
+    from .. import plots
+
+    m = _finished_square(job, ctx)
+    if job["columns"] is not None:
+        raise Conflict("an embedding is of a square matrix (shapes x shapes)", code="not-square")
+    return Response(plots.embedding(m.squared_distances, m.row_labels)[0], media_type="image/png")
+
+
 def labelled_result(ctx: AppContext, job: dict, partial: bool) -> LabelledMatrix:
     rows = job["rows"]
     cols = rows if job["columns"] is None else job["columns"]

@@ -79,6 +79,9 @@ OPERATION_PROBLEMS = {
     "cancel_job": (404, 409, 500),
     "resume_job": (404, 409, 500),
     "get_job_result": (404, 409, 422, 500),
+    "get_job_heatmap": (404, 409, 500),
+    "get_job_embedding": (404, 409, 500),
+    "get_job_embedding_png": (404, 409, 500),
 }
 PROBLEM_SCHEMA = {
     "title": "Problem",

@@ -1,0 +1,135 @@
+"""Pictures of distances, with matplotlib (the optional extra ``plots``): a heatmap of a
+matrix with rows reordered by hierarchical clustering, a 2D embedding of the shapes by
+classical MDS (with its stress), and a shape coloured by the norm of its d^2 gradient.
+
+Each function returns PNG bytes (and writes them to ``path`` when given).
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+
+def _figure(width=6.4, height=5.2):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt, plt.figure(figsize=(width, height), dpi=100)
+
+
+def _png(plt, fig, path: str | Path | None) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    data = buf.getvalue()
+    if path is not None:
+        Path(path).write_bytes(data)
+    return data
+
+
+def cluster_order(d2: np.ndarray) -> np.ndarray:
+    """(n,) row order of a square matrix of squared distances by average-linkage
+    hierarchical clustering of the distances (the identity for fewer than 3 rows)."""
+    n = d2.shape[0]
+    if n < 3 or d2.shape[0] != d2.shape[1]:
+        return np.arange(n)
+    from scipy.cluster.hierarchy import leaves_list, linkage
+    from scipy.spatial.distance import squareform
+
+    d = np.sqrt(np.maximum(np.nan_to_num(0.5 * (d2 + d2.T), nan=np.nanmax(d2)), 0.0))
+    np.fill_diagonal(d, 0.0)
+    return leaves_list(linkage(squareform(d, checks=False), method="average"))
+
+
+def heatmap(d2: np.ndarray, row_labels: list[str], column_labels: list[str] | None = None,
+            path: str | Path | None = None, title: str = "squared distances",
+            layout: dict | None = None) -> bytes:  # fmt: skip
+    """A heatmap of (r, c) squared distances; a square matrix's rows and columns reordered by
+    hierarchical clustering, so that groups show as blocks. ``layout`` (a dict) receives the
+    row order and the image's pixel box (left, top, right, bottom) in the PNG."""
+    column_labels = row_labels if column_labels is None else column_labels
+    order_r = cluster_order(d2) if d2.shape[0] == d2.shape[1] else np.arange(d2.shape[0])
+    order_c = order_r if d2.shape[0] == d2.shape[1] else np.arange(d2.shape[1])
+    m = d2[np.ix_(order_r, order_c)]
+    plt, fig = _figure()
+    ax = fig.add_subplot(1, 1, 1)
+    im = ax.imshow(m, cmap="viridis", interpolation="nearest")
+    fig.colorbar(im, ax=ax, label="d^2")
+    if len(order_r) <= 60:
+        ax.set_yticks(range(len(order_r)), [row_labels[k] for k in order_r], fontsize=7)
+    if len(order_c) <= 60:
+        ax.set_xticks(range(len(order_c)), [column_labels[k] for k in order_c], fontsize=7, rotation=90)
+    ax.set_title(title)
+    fig.tight_layout()
+    if layout is not None:
+        fig.canvas.draw()
+        box = ax.get_window_extent()
+        height = fig.get_size_inches()[1] * fig.dpi
+        layout.update(order=order_r, box=(box.x0, height - box.y1, box.x1, height - box.y0))
+    return _png(plt, fig, path)
+
+
+def mds(d2: np.ndarray, dim: int = 2) -> tuple[np.ndarray, float]:
+    """Classical multidimensional scaling of squared distances (n, n): coordinates (n, dim)
+    and the stress sqrt(sum (d_ij - |x_i - x_j|)^2 / sum d_ij^2)."""
+    n = d2.shape[0]
+    d2 = np.maximum(0.5 * (d2 + d2.T), 0.0)
+    j = np.eye(n) - 1.0 / n
+    b = -0.5 * j @ d2 @ j
+    w, v = np.linalg.eigh(b)
+    top = np.argsort(w)[::-1][:dim]
+    x = v[:, top] * np.sqrt(np.maximum(w[top], 0.0))
+    d = np.sqrt(d2)
+    e = np.sqrt(((x[:, None, :] - x[None, :, :]) ** 2).sum(-1))
+    total = float((d**2).sum())
+    stress = float(np.sqrt(((d - e) ** 2).sum() / total)) if total > 0 else 0.0
+    return x, stress
+
+
+def embedding(d2: np.ndarray, labels: list[str], path: str | Path | None = None) -> tuple[bytes, np.ndarray, float]:
+    """A 2D embedding of the shapes by classical MDS: (PNG, coordinates (n, 2), stress)."""
+    x, stress = mds(d2)
+    plt, fig = _figure(6.4, 5.6)
+    ax = fig.add_subplot(1, 1, 1)
+    ax.scatter(x[:, 0], x[:, 1], s=30, c="tab:blue")
+    if len(labels) <= 60:
+        for (px, py), text in zip(x, labels):
+            ax.annotate(text, (px, py), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_title(f"classical MDS of the distances (stress {stress:.3f})")
+    ax.set_aspect("equal", adjustable="datalim")
+    return _png(plt, fig, path), x, stress
+
+
+def gradient(vertices: np.ndarray, cells: np.ndarray, grad: np.ndarray, path: str | Path | None = None,
+             title: str = "|d d^2 / d x| per vertex") -> bytes:  # fmt: skip
+    """A shape coloured by the norm of its d^2 gradient per vertex: curves as coloured
+    segments, surfaces as a shaded 3D surface (planar ones flat)."""
+    norm = np.linalg.norm(grad, axis=1)
+    plt, fig = _figure()
+    from matplotlib import cm, colors
+
+    scale = colors.Normalize(vmin=0.0, vmax=float(norm.max()) or 1.0)
+    if cells.shape[1] == 2:
+        from matplotlib.collections import LineCollection
+
+        ax = fig.add_subplot(1, 1, 1)
+        segs = vertices[cells][:, :, :2]
+        lines = LineCollection(segs, array=norm[cells].mean(axis=1), cmap="inferno", norm=scale, linewidths=2.5)
+        ax.add_collection(lines)
+        ax.autoscale()
+        ax.set_aspect("equal", adjustable="datalim")
+        fig.colorbar(lines, ax=ax, label="gradient norm")
+    else:
+        v = vertices if vertices.shape[1] == 3 else np.concatenate([vertices, np.zeros((len(vertices), 1))], 1)
+        ax = fig.add_subplot(1, 1, 1, projection="3d")
+        face_values = norm[cells].mean(axis=1)
+        surf = ax.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=cells, shade=False, linewidth=0)
+        surf.set_facecolors(cm.inferno(scale(face_values)))
+        fig.colorbar(cm.ScalarMappable(norm=scale, cmap="inferno"), ax=ax, label="gradient norm", shrink=0.7)
+    ax.set_title(title)
+    return _png(plt, fig, path)
