@@ -11,7 +11,7 @@ import contextlib
 from fastapi import FastAPI
 
 from . import __version__
-from .api import distances, docs, health, matrices, problems, shapes
+from .api import distances, docs, health, matrices, problems, shapes, web
 from .api.context import AppContext, ShapeCache
 from .api.limits import BodyLimit
 from .api.security import Guard
@@ -59,6 +59,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.openapi = openapi
     docs.install(app)
+    web.install(app)
     app.add_middleware(BodyLimit, max_mb=settings.max_upload_mb, timeout=settings.body_timeout)
     if settings.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware

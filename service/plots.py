@@ -130,6 +130,7 @@ def gradient(vertices: np.ndarray, cells: np.ndarray, grad: np.ndarray, path: st
         face_values = norm[cells].mean(axis=1)
         surf = ax.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=cells, shade=False, linewidth=0)
         surf.set_facecolors(cm.inferno(scale(face_values)))
+        ax.set_box_aspect(np.maximum(np.ptp(v, axis=0), 1e-9 * np.ptp(v).max()))  # true proportions
         fig.colorbar(cm.ScalarMappable(norm=scale, cmap="inferno"), ax=ax, label="gradient norm", shrink=0.7)
     ax.set_title(title)
     return _png(plt, fig, path)

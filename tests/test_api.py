@@ -372,6 +372,7 @@ def test_openapi_json_is_up_to_date():
         "health",
         "list_jobs",
         "list_shapes",
+        "picture_distance_gradient",
         "resume_job",
         "upload_shape",
     ]

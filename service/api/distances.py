@@ -7,7 +7,7 @@ import asyncio
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from ..domain.errors import Busy, TooLarge
@@ -98,3 +98,31 @@ async def compute_distance(
     except ClientGone:
         ctx.counters["dropped"] += 1
         return JSONResponse({}, status_code=499)  # nobody reads it
+
+
+@router.post(
+    "/distances/gradient.png",
+    operation_id="picture_distance_gradient",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}, "description": "the source coloured by its gradient's norm"}},
+)
+async def picture_distance_gradient(req: DistanceRequest, request: Request, ctx: Context, caller: CallerDep):
+    """The source shape coloured by the norm of its d^2 gradient per vertex (PNG)."""
+    from .. import plots
+
+    spec = MetricSpec.parse(req.metric)
+    source, target = visible_shape(ctx, caller, req.source), visible_shape(ctx, caller, req.target)
+    limit = ctx.settings.max_pair_evaluations
+    if (cost := evaluations(source, target, spec)) > limit:
+        raise TooLarge(f"this distance needs about {cost:.3g} kernel evaluations, more than the limit of {limit:.3g} "
+                       "(CURRENTS_MAX_PAIR_EVALUATIONS)")  # fmt: skip
+
+    def draw():
+        r = cached_distance(ctx.store, ctx.device, req.source, source, req.target, target, spec, "source")
+        return plots.gradient(source.vertices, source.elements, r.source_gradient[:, : source.dim],
+                              title=f"|d d^2 / d x| of {source.name or req.source}")  # fmt: skip
+
+    try:
+        return Response(await ctx.queue.run(request, draw), media_type="image/png")
+    except ClientGone:
+        return Response(status_code=499)

@@ -13,7 +13,8 @@ from pathlib import Path
 
 from ..settings import Settings
 
-PUBLIC = ("/health", "/docs", "/redoc", "/docs-assets", "/openapi.json")  # no key needed: no data in them
+# no key needed: no data in them (the page asks for data through the API, with the key)
+PUBLIC = ("/health", "/docs", "/redoc", "/docs-assets", "/openapi.json", "/web")
 UNSAFE = {"POST", "PUT", "PATCH", "DELETE"}
 
 
@@ -90,7 +91,7 @@ class Guard:
                                        "a request from another site's page may not change anything here")  # fmt: skip
         path = scope.get("path", "")
         caller = self.keys.caller(headers.get("authorization"))
-        if caller is None and not any(path == p or path.startswith(p + "/") for p in PUBLIC):
+        if caller is None and path != "/" and not any(path == p or path.startswith(p + "/") for p in PUBLIC):
             return await self._problem(send, 401, "Unauthorized", "unauthorized",
                                        "this service needs an API key: send Authorization: Bearer <key>",
                                        [(b"www-authenticate", b'Bearer realm="currents"')])  # fmt: skip
