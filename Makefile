@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install serve test test-fast fuzz lint test-image bench clean
+.PHONY: install serve test test-fast test-torch fuzz lint test-image bench clean
 
 install: $(STAMP)
 
@@ -23,6 +23,11 @@ test: lint
 # everything but the tests that start processes (servers, Dask, the CLI, browsers): seconds
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
+
+# the PyTorch bridge: torch installed into .venv (the CPU build), then its tests
+test-torch: $(STAMP)
+	$(PY) -m pip install --quiet 'torch==2.13.0'
+	$(PY) -m pytest -q tests/test_torch.py
 
 # schemathesis against a real server, longer than in make test
 fuzz: $(STAMP)

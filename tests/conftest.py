@@ -79,11 +79,25 @@ def collections() -> list[Collection]:
 def pytest_configure(config):
     config.addinivalue_line("markers", "real_data: needs the real shapes of CURRENTS_TEST_DATA")
     config.addinivalue_line("markers", "slow: starts processes or runs long (make test-fast leaves them out)")
+    config.addinivalue_line("markers", "torch: needs PyTorch (make test-torch installs it and runs them)")
 
 
 def pytest_generate_tests(metafunc):
     if "collection" in metafunc.fixturenames:
         metafunc.parametrize("collection", collections(), ids=lambda c: c.source)
+
+
+def _has_torch() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("torch") is not None
+
+
+def pytest_ignore_collect(collection_path, config):
+    # without PyTorch the bridge's tests are not collected (make test-torch runs them)
+    if collection_path.name == "test_torch.py" and not _has_torch():
+        return True
+    return None
 
 
 def pytest_collection_modifyitems(config, items):
