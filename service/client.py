@@ -151,6 +151,21 @@ class Client:
         return Distance(raw["squared_distance"], raw["distance"], raw["error_bound"], raw["precision_used"],
                         _array(raw["source_gradient"]), _array(raw["target_gradient"]), raw["metric"], raw)  # fmt: skip
 
+    def heatmap(self, job_id: str, path: str | Path | None = None) -> bytes:
+        """A matrix job's heatmap (rows clustered), as PNG bytes (also written to ``path``)."""
+        data = self._check(self.http.get(f"/jobs/{job_id}/heatmap.png")).content
+        if path is not None:
+            Path(path).write_bytes(data)
+        return data
+
+    def embedding(self, job_id: str, path: str | Path | None = None) -> tuple[np.ndarray, float, list[str]]:
+        """A square matrix job's classical MDS embedding: (coordinates (n, 2), stress,
+        labels); its picture written to ``path`` when given."""
+        body = self._check(self.http.get(f"/jobs/{job_id}/embedding")).json()
+        if path is not None:
+            Path(path).write_bytes(self._check(self.http.get(f"/jobs/{job_id}/embedding.png")).content)
+        return np.asarray(body["coordinates"]), body["stress"], body["labels"]
+
     def matrix(self, shapes: list[str], metric: dict, columns: list[str] | None = None, progress: bool = True,
                poll: float = 0.2) -> Matrix:  # fmt: skip
         """Submit a matrix job, follow its progress (a tqdm bar, notebook-aware) and return

@@ -42,6 +42,12 @@ def test_the_client_uploads_computes_and_labels(server, tmp_path, capsys):
         assert m.row_labels == ["ball", "blob", "ball"] and m.rows == [a, b, a]
         assert m.squared_distances[0, 1] == c.distance(a, b, {"lengthscale": 0.4}).squared_distance
         assert "pair" in capsys.readouterr().err  # tqdm's progress
+        png = c.heatmap(m.job_id, tmp_path / "h.png")
+        assert png[:4] == b"\x89PNG" and (tmp_path / "h.png").read_bytes() == png
+        coords, stress, labels = c.embedding(m.job_id, tmp_path / "e.png")
+        assert coords.shape == (3, 2) and stress >= 0 and labels == m.row_labels
+        frame = m.to_pandas()
+        assert list(frame.index) == m.row_labels and frame.shape == (3, 3) and frame.iloc[0, 2] == 0
         v, g = c.geometry(b)
         assert np.array_equal(v, y) and np.array_equal(g, f)
         with pytest.raises(ServiceError) as err:
