@@ -22,6 +22,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from .domain.results import LabelledMatrix
+
 
 class ServiceError(Exception):
     """A problem the service answered with: ``status`` (HTTP), ``code`` (the last part of
@@ -47,28 +49,11 @@ class Distance:
 
 
 @dataclasses.dataclass
-class Matrix:
-    """A matrix job's result: squared distances (r, c) and their error bounds as arrays,
-    the ids and labels of rows and columns."""
+class Matrix(LabelledMatrix):
+    """A matrix job's result (``LabelledMatrix``: squared distances and error bounds as
+    arrays, ids and labels, ``to_pandas()``), with the job's id."""
 
-    squared_distances: np.ndarray
-    error_bounds: np.ndarray
-    rows: list[str]
-    columns: list[str]
-    row_labels: list[str]
-    column_labels: list[str]
-    metric: dict
-    job_id: str
-
-    @property
-    def distances(self) -> np.ndarray:
-        return np.sqrt(np.maximum(self.squared_distances, 0.0))
-
-    def to_pandas(self):
-        """The squared distances as a DataFrame indexed by the row and column labels."""
-        import pandas as pd
-
-        return pd.DataFrame(self.squared_distances, index=self.row_labels, columns=self.column_labels)
+    job_id: str = ""
 
 
 def _array(a) -> np.ndarray | None:
@@ -192,5 +177,5 @@ class Client:
             raise ServiceError(409, f"job-{job['status']}", job.get("error") or f"job {job_id} {job['status']}", job)
         npz = np.load(io.BytesIO(self._check(self.http.get(f"/jobs/{job_id}/result",
                                                            params={"format": "npz"})).content))  # fmt: skip
-        return Matrix(npz["squared_distances"], npz["error_bounds"], npz["rows"].tolist(), npz["columns"].tolist(),
-                      npz["row_labels"].tolist(), npz["column_labels"].tolist(), job["metric"], job_id)  # fmt: skip
+        ids_and_labels = [npz[k].tolist() for k in ("rows", "columns", "row_labels", "column_labels")]
+        return Matrix(npz["squared_distances"], npz["error_bounds"], *ids_and_labels, job["metric"], job_id=job_id)

@@ -48,6 +48,12 @@ class LabelledMatrix:
         with np.errstate(invalid="ignore"):
             return np.sqrt(np.maximum(self.squared_distances, 0.0))
 
+    def to_pandas(self):
+        """The squared distances as a DataFrame indexed by the row and column labels."""
+        import pandas as pd
+
+        return pd.DataFrame(self.squared_distances, index=self.row_labels, columns=self.column_labels)
+
     def to_json(self) -> dict:
         def rows_of(a: np.ndarray):
             return [[None if math.isnan(x) else x for x in row] for row in a.tolist()]
