@@ -43,9 +43,6 @@ def timed_protocol(header_timeout: float) -> type[H11Protocol]:
             if not self._between_requests():
                 self._disarm()  # the headers are in: the request runs
 
-        def on_response_complete(self) -> None:
-            super().on_response_complete()  # keep-alive's own timer closes idle connections
-
         def connection_lost(self, exc) -> None:
             self._disarm()
             super().connection_lost(exc)

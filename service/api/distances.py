@@ -82,10 +82,7 @@ async def compute_distance(
         links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}
         return JSONResponse({"job_id": job_id, "status": "queued", "links": links}, status_code=202,
                             headers={"Location": links["self"]})  # fmt: skip
-    limit = ctx.settings.max_pair_evaluations
-    if cost > limit:
-        raise TooLarge(f"this distance needs about {cost:.3g} kernel evaluations, more than the limit of {limit:.3g} "
-                       "(CURRENTS_MAX_PAIR_EVALUATIONS): run it as a job with POST /distances?async=true")  # fmt: skip
+    _admit(ctx, cost)
 
     def compute():
         result = cached_distance(ctx.store, ctx.device, req.source, source, req.target, target, spec, req.gradient)
@@ -93,11 +90,24 @@ async def compute_distance(
         ctx.counters["distances"] += 1
         return result.to_dict(source=req.source, target=req.target)
 
+    return await _on_device(ctx, request, compute)
+
+
+def _admit(ctx: Context, cost: int) -> None:
+    """413 for a distance over the cost limit (CURRENTS_MAX_PAIR_EVALUATIONS)."""
+    limit = ctx.settings.max_pair_evaluations
+    if cost > limit:
+        raise TooLarge(f"this distance needs about {cost:.3g} kernel evaluations, more than the limit of {limit:.3g} "
+                       "(CURRENTS_MAX_PAIR_EVALUATIONS): run it as a job with POST /distances?async=true")  # fmt: skip
+
+
+async def _on_device(ctx: Context, request: Request, fn):
+    """``fn()`` through the device's queue; an empty 499 when the client left meanwhile."""
     try:
-        return await ctx.queue.run(request, compute)
+        return await ctx.queue.run(request, fn)
     except ClientGone:
         ctx.counters["dropped"] += 1
-        return JSONResponse({}, status_code=499)  # nobody reads it
+        return Response(status_code=499)  # nobody reads it
 
 
 @router.post(
@@ -112,17 +122,12 @@ async def picture_distance_gradient(req: DistanceRequest, request: Request, ctx:
 
     spec = MetricSpec.parse(req.metric)
     source, target = visible_shape(ctx, caller, req.source), visible_shape(ctx, caller, req.target)
-    limit = ctx.settings.max_pair_evaluations
-    if (cost := evaluations(source, target, spec)) > limit:
-        raise TooLarge(f"this distance needs about {cost:.3g} kernel evaluations, more than the limit of {limit:.3g} "
-                       "(CURRENTS_MAX_PAIR_EVALUATIONS)")  # fmt: skip
+    _admit(ctx, evaluations(source, target, spec))
 
     def draw():
         r = cached_distance(ctx.store, ctx.device, req.source, source, req.target, target, spec, "source")
-        return plots.gradient(source.vertices, source.elements, r.source_gradient[:, : source.dim],
-                              title=f"|d d^2 / d x| of {source.name or req.source}")  # fmt: skip
+        png = plots.gradient(source.vertices, source.elements, r.source_gradient[:, : source.dim],
+                             title=f"|d d^2 / d x| of {source.name or req.source}")  # fmt: skip
+        return Response(png, media_type="image/png")
 
-    try:
-        return Response(await ctx.queue.run(request, draw), media_type="image/png")
-    except ClientGone:
-        return Response(status_code=499)
+    return await _on_device(ctx, request, draw)

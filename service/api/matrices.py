@@ -165,10 +165,13 @@ def resume_job(job: StoredJob, ctx: Context):
     return _status(ctx.store.get_job(job["id"]))
 
 
-def _finished_square(job: dict, ctx: AppContext) -> LabelledMatrix:
+def _finished_matrix(job: dict, ctx: AppContext, square: bool = False) -> LabelledMatrix:
+    """A succeeded matrix job's result (409 otherwise, or when ``square`` and it is not)."""
     if job["kind"] != "matrix" or job["status"] != "succeeded":
         raise Conflict(f"job {job['id']} is a {job['kind']} job, {job['status']}: pictures are of succeeded "
                        "matrix jobs", code="job-not-finished")  # fmt: skip
+    if square and job["columns"] is not None:
+        raise Conflict("an embedding is of a square matrix (shapes x shapes)", code="not-square")
     return labelled_result(ctx, job, False)
 
 
@@ -180,7 +183,7 @@ def get_job_heatmap(job: StoredJob, ctx: Context):
     """The matrix as a heatmap, a square one's rows reordered by hierarchical clustering."""
     from .. import plots
 
-    m = _finished_square(job, ctx)
+    m = _finished_matrix(job, ctx)
     png = plots.heatmap(m.squared_distances, m.row_labels, m.column_labels)
     return Response(png, media_type="image/png")
 
@@ -196,9 +199,7 @@ def get_job_embedding(job: StoredJob, ctx: Context):
     """A 2D embedding of a square matrix's shapes (classical MDS), with its stress."""
     from .. import plots
 
-    m = _finished_square(job, ctx)
-    if job["columns"] is not None:
-        raise Conflict("an embedding is of a square matrix (shapes x shapes)", code="not-square")
+    m = _finished_matrix(job, ctx, square=True)
     x, stress = plots.mds(m.squared_distances)
     return {"labels": m.row_labels, "coordinates": x.tolist(), "stress": stress}
 
@@ -208,9 +209,7 @@ def get_job_embedding(job: StoredJob, ctx: Context):
 def get_job_embedding_png(job: StoredJob, ctx: Context):
     from .. import plots
 
-    m = _finished_square(job, ctx)
-    if job["columns"] is not None:
-        raise Conflict("an embedding is of a square matrix (shapes x shapes)", code="not-square")
+    m = _finished_matrix(job, ctx, square=True)
     return Response(plots.embedding(m.squared_distances, m.row_labels)[0], media_type="image/png")
 
 
