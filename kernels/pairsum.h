@@ -15,9 +15,11 @@
  *   PAIRING        PAIRING_DOT | PAIRING_VARIFOLD_UNORIENTED | PAIRING_VARIFOLD_ORIENTED |
  *                  PAIRING_DOTDOT
  *   WITH_GRAD      0 | 1: also accumulate d/dp_i and d/da_i
- *   SUB            targets summed in `real_t` before each flush into the double accumulator
- *   VW             sources per work-item (vector width, 8 or 16)
+ *   VW             sources per work-item (vector width, 4, 8 or 16), and targets summed in
+ *                  `real_t` before each flush into the double accumulator (a target block)
  *   EXP_IMPL       which exp (see kexp)
+ *   WITH_BOUND     1 (default) | 0: accumulate sum m_i m_j k for the error bound (0 only
+ *                  to price it in bench/pair.py)
  *
  * A work-item owns VW source elements held in the lanes of one vector (`realv`): the inner
  * loop over targets is then explicitly vectorised, whatever the compiler does with
@@ -71,11 +73,19 @@ inline double lane_sum(const accv x)
 
 #define FIELDS (PDIM + ADIM)
 
+#ifndef WITH_BOUND
+#define WITH_BOUND 1
+#endif
+
 /*
- * exp for the kernels. EXP_IMPL 0: the builtin exp; 1: native_exp; 2 (float only): 2^n 2^f
- * with n = rint(x log2 e) and 2^f a degree-6 polynomial on [-1/2, 1/2] (relative error
- * below 2e-7, i.e. float rounding), the argument clamped at 2^-126 so that far pairs give
- * a tiny normal number instead of a slow or denormal path.
+ * exp for the kernels. EXP_IMPL 0: the builtin exp; 1: native_exp; 2 (float only, the
+ * default in single precision): 2^n 2^f with t = x log2 e, n = t rounded to an integer by
+ * adding and subtracting 1.5 2^23 (no rint, no conversion), f = t - n in [-1/2, 1/2] and
+ * 2^f a degree-6 polynomial (relative error below 2^-22 besides the rounding of t, which
+ * the host counts with the argument's; tests/test_exp.py checks it over the whole range),
+ * t clamped at -126 so that far pairs give a tiny normal number instead of a slow or
+ * denormal path. The builtins are out-of-line calls in PoCL's kernels (every live vector
+ * then goes through the stack), hence operators instead of fmax or rint.
  */
 #ifndef EXP_IMPL
 #define EXP_IMPL 0
@@ -83,14 +93,14 @@ inline double lane_sum(const accv x)
 typedef CAT(int, VW) intv;
 #define AS_INTV CAT(as_int, VW)
 #define AS_REALV CAT(as_float, VW)
-#define CONVERT_INTV CAT(convert_int, VW)
 
-inline realv kexp(const realv x)
-{
 #if EXP_IMPL == 2 && !REAL_DOUBLE
-    const realv t = fmax(x * 1.442695041f, -126.0f);
-    const realv n = rint(t);
-    const realv f = t - n;
+/* 2^t0 */
+inline realv kexp2(const realv t0)
+{
+    const realv t = t0 < -126.0f ? (realv)(-126.0f) : t0;
+    const realv r = t + 0x1.8p23f;
+    const realv f = t - (r - 0x1.8p23f);
     realv p = 1.5403530393381609e-4f;
     p = p * f + 1.3333558146428443e-3f;
     p = p * f + 9.6181291076284772e-3f;
@@ -98,7 +108,14 @@ inline realv kexp(const realv x)
     p = p * f + 2.4022650695910071e-1f;
     p = p * f + 6.9314718055994531e-1f;
     p = p * f + 1.0f;
-    return AS_REALV(AS_INTV(p) + (CONVERT_INTV(n) << 23));
+    return AS_REALV(AS_INTV(p) + ((AS_INTV(r) - 0x4B400000) << 23));
+}
+#endif
+
+inline realv kexp(const realv x)
+{
+#if EXP_IMPL == 2 && !REAL_DOUBLE
+    return kexp2(x * 1.442695041f);
 #elif EXP_IMPL == 1
     return native_exp(x);
 #else
@@ -106,38 +123,43 @@ inline realv kexp(const realv x)
 #endif
 }
 
+/* exp(a y), with a uniform: a log2 e folded into one number for EXP_IMPL 2 */
+inline realv kexp_scaled(const real_t a, const realv y)
+{
+#if EXP_IMPL == 2 && !REAL_DOUBLE
+    return kexp2((a * 1.442695041f) * y);
+#else
+    return kexp(a * y);
+#endif
+}
+
 /*
  * Point kernel k(r2) for r2 = |p - q|^2, summed over the NSCALES coefficients, its
- * derivative dk/dr2 (dead code, hence free, when WITH_GRAD is 0), and, added to *bnd,
- * m kb with kb >= k what the rounding error of k is proportional to (m the target's
- * magnitude, wm = w m): a relative error d in x = coef r2 moves the gaussian by e x d, so
- * kb = e (1 + w x) with w the host's ratio of the argument's rounding to the rest; the
- * cauchy kernel by at most e d, so kb = e.
+ * derivative dk/dr2 (dead code, hence free, when WITH_GRAD is 0), and, with WITH_BOUND,
+ * m k added to *bnd (m the target's magnitude): one fused operation per pair, from which
+ * the host bounds the rounding of the sum (the gaussian's sensitivity to its argument, k x,
+ * is bounded there from the same sum, see opencl.py).
  *   gaussian: coef = 1 / (2 l^2),  k = exp(-coef r2)
  *   cauchy:   coef = 1 / l^2,      k = 1 / (1 + coef r2)
  * (coef and r2 in the units the host normalised the points to.)
  */
-inline realv point_kernel(const realv r2, __constant const real_t *coef, realv *dk_dr2, realv *bnd,
-                          const real_t m, const real_t wm)
+inline realv point_kernel(const realv r2, __constant const real_t *coef, realv *dk_dr2)
 {
-    realv k = (realv)(0);
-    realv dk = (realv)(0);
+    realv k, dk;  /* set by the first scale (0 + e would cost an addition: -0 + 0 is not -0) */
+    #pragma unroll
     for (int s = 0; s < NSCALES; ++s) {
         const real_t c = coef[s];
-        const realv x = c * r2;
 #if POINT_KERNEL == KERNEL_GAUSSIAN
-        const realv e = kexp(-x);
-        dk -= c * e;
-        /* bnd += m e (1 + w x), in two fused operations */
-        *bnd = e * (wm * x + m) + *bnd;
+        const realv e = kexp_scaled(-c, r2);
+        const realv de = -c * e;
 #elif POINT_KERNEL == KERNEL_CAUCHY
-        const realv e = (real_t)1 / ((real_t)1 + x);
-        dk -= c * e * e;
-        *bnd = e * m + *bnd;
+        const realv e = (real_t)1 / ((real_t)1 + c * r2);
+        const realv de = -c * e * e;
 #else
 #error "unknown POINT_KERNEL"
 #endif
-        k += e;
+        k = s == 0 ? e : k + e;
+        dk = s == 0 ? de : dk + de;
     }
     *dk_dr2 = dk;
     return k;
@@ -157,6 +179,7 @@ inline realv pairing(const realv *a, const real_t *b, realv *da, const real_t pa
 #if PAIRING == PAIRING_DOT
     realv s = a[0] * b[0];
     da[0] = (realv)(b[0]);
+    #pragma unroll
     for (int c = 1; c < ADIM; ++c) {
         s += a[c] * b[c];
         da[c] = (realv)(b[c]);
@@ -166,10 +189,12 @@ inline realv pairing(const realv *a, const real_t *b, realv *da, const real_t pa
 #define H (ADIM / 2)
     realv s1 = a[0] * b[0];
     realv s2 = a[H] * b[H];
+    #pragma unroll
     for (int c = 1; c < H; ++c) {
         s1 += a[c] * b[c];
         s2 += a[H + c] * b[H + c];
     }
+    #pragma unroll
     for (int c = 0; c < H; ++c) {
         da[c] = s2 * b[c];
         da[H + c] = s1 * b[H + c];
@@ -179,6 +204,7 @@ inline realv pairing(const realv *a, const real_t *b, realv *da, const real_t pa
 #elif PAIRING == PAIRING_VARIFOLD_UNORIENTED || PAIRING == PAIRING_VARIFOLD_ORIENTED
 #define W (ADIM - 1)
     realv s = a[0] * b[0];
+    #pragma unroll
     for (int c = 1; c < W; ++c)
         s += a[c] * b[c];
 #if PAIRING == PAIRING_VARIFOLD_UNORIENTED
@@ -189,6 +215,7 @@ inline realv pairing(const realv *a, const real_t *b, realv *da, const real_t pa
     const realv dg = param * g;
 #endif
     const realv ww = a[W] * b[W];
+    #pragma unroll
     for (int c = 0; c < W; ++c)
         da[c] = ww * dg * b[c];
     da[W] = b[W] * g;

@@ -25,11 +25,11 @@ import numpy as np
 
 from ..domain.errors import NoDeviceError, OutOfRange
 from ..domain.metrics import KernelSpec
+from .layout import block_frames, spatial_order
 
 KERNEL_CODES = {"gaussian": 1, "cauchy": 2}
 PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3, "dotdot": 4}
 
-SUB = 16  # targets summed in real_t before a flush into double (its rounding enters the bound)
 LOCAL = 8  # work-group size; launches are padded to a multiple of it with no-op units
 MIN_TARGETS = 256  # a unit's target range is never split below this
 
@@ -48,7 +48,10 @@ EPS = {False: 2.0**-24, True: 2.0**-53}  # unit roundoff of float32, float64
 # beyond it a point is farther than any kernel reaches, and is refused or computed in double
 MAX_RADIUS = {False: 1e17, True: 1e140}
 MAX_SHIFT = {False: 1e18, True: 1e150}
-EXP_ULP = 3  # OpenCL's bound on exp's error, in ulp
+# exp's relative error in units of roundoff: OpenCL's 3 ulp for the builtin (an ulp is up
+# to twice the unit roundoff); for the float polynomial (EXP_IMPL 2) 3.73 measured over
+# 3.3e8 arguments (tests/test_exp.py checks 4 over every binade), 5 stated
+EXP_ROUNDING = {0: 6, 1: 6, 2: 5}
 SMALLEST_NORMAL = 2.0**-126  # float32 products below it are flushed (-cl-denorms-are-zero)
 
 
@@ -71,6 +74,7 @@ class PairKernel:
     spec: KernelSpec
     vw: int
     exp_impl: int = 0
+    with_bound: int = 1  # 0 only to price the bound's accumulation (bench/pair.py): no bound then
 
     @property
     def dtype(self):
@@ -111,6 +115,17 @@ class PairKernel:
             return np.sqrt((attrs[:h] ** 2).sum(axis=0)) * np.sqrt((attrs[h:] ** 2).sum(axis=0))
         return np.abs(attrs[-1])
 
+    @property
+    def exp_rounding(self) -> float:
+        """Units of roundoff in one exp, relative to its value."""
+        return EXP_ROUNDING[self.exp_impl]
+
+    @property
+    def exp_argument(self) -> float:
+        """Units of roundoff exp adds to its argument, relative to it (the polynomial's
+        x log2 e: the constant and the product)."""
+        return 2.0 if self.exp_impl == 2 else 0.0
+
     def pairing_rounding(self) -> float:
         """Units of roundoff in one pairing, relative to m_i m_j (the casts included)."""
         a, s = self.spec.adim, self.spec
@@ -120,14 +135,16 @@ class PairKernel:
             return 2 * (a // 2 + 2) + 1
         if s.pairing == "varifold_unoriented":
             return 2 * (a + 1) + 4
-        return s.param * (a + 1) + 6  # exp(param (s - 1)): param times the error of s
+        # exp(param (s - 1)): param times the error of s, the argument's own, exp, products
+        return s.param * (a + 1 + 2 * self.exp_argument) + self.exp_rounding + 3
 
     def defines(self, with_grad: bool) -> dict[str, int]:
         s = self.spec
         return {
             "REAL_DOUBLE": int(s.double), "PDIM": s.pdim, "ADIM": s.adim, "POINT_KERNEL": KERNEL_CODES[s.point_kernel],
             "NSCALES": len(s.lengthscales), "PAIRING": PAIRING_CODES[s.pairing], "WITH_GRAD": int(with_grad),
-            "SUB": SUB, "VW": self.vw, "EXP_IMPL": self.exp_impl,
+            "VW": self.vw, "EXP_IMPL": self.exp_impl,
+            "WITH_BOUND": self.with_bound,
         }  # fmt: skip
 
 
@@ -190,10 +207,15 @@ def _find_device(platform_hint: str | None, device_hint: str | None):
 @dataclasses.dataclass
 class Packed:
     """Element sets resident on the device: set k occupies columns offsets[k] .. + counts[k],
-    its points stored as (p - origins[k]) / unit, within radii[k] of 0, its attribute group
-    g divided by scales[k, g] (powers of two)."""
+    its elements in the spatial order orders[k] (indices into the set as given), its points
+    at (p - origins[k]) / unit within radii[k] of 0 and stored relative to the centre of
+    their block (``blocks``: (5, stride / vw + vw) float64 rows of the blocks' centres (3),
+    radii and sums of stored magnitudes), its attribute
+    group g divided by scales[k, g] (powers of two)."""
 
     buffer: object
+    blocks: object
+    orders: list
     stride: int
     offsets: np.ndarray
     counts: np.ndarray
@@ -203,8 +225,10 @@ class Packed:
     unit: float
     vw: int
 
-    def blocks(self, k: int) -> int:
-        return int(-(-self.counts[k] // self.vw))
+    def blocks_of(self, k):
+        """Blocks of set(s) k: int for an int, an array for an array."""
+        out = -(-self.counts[k] // self.vw)
+        return int(out) if np.ndim(out) == 0 else out
 
 
 class Device:
@@ -244,11 +268,16 @@ class Device:
             self.queue.finish()
             self._kernels.clear()
 
-    def kernel(self, spec: KernelSpec, vw: int | None = None, exp_impl: int = 0) -> PairKernel:
+    def kernel(
+        self, spec: KernelSpec, vw: int | None = None, exp_impl: int | None = None, with_bound: int = 1
+    ) -> PairKernel:
         """How this device runs ``spec``: 16 float lanes per work-item (one AVX-512 register,
         or two AVX2 chains that hide exp's latency: 1.5x faster than 8), 8 in double (16
-        was slower on PyPI's PoCL; bench/results/pair-*.json)."""
-        return PairKernel(spec, vw or (8 if spec.double else 16), exp_impl)
+        was slower on PyPI's PoCL; bench/results/pair-*.json); the inline polynomial exp in
+        single precision (the builtin is an out-of-line call, docs/performance.md)."""
+        if exp_impl is None:
+            exp_impl = 0 if spec.double else 2
+        return PairKernel(spec, vw or (8 if spec.double else 16), exp_impl, with_bound)
 
     def build(self, path: Path, function: str, defines: dict[str, int], denormals_to_zero: bool = False):
         """Kernel ``function`` of the OpenCL source ``path`` built with ``defines``, once per
@@ -277,11 +306,12 @@ class Device:
     def pack(self, sets: list[np.ndarray], kernel: PairKernel) -> Packed:
         """Upload element sets (each (fields, n) float64) side by side into one device buffer.
 
-        Each set's points are stored relative to the centre of its own bounding box, in
-        units of ``kernel.unit``, in float64 before the cast, so that float32 differences
-        stay exact for shapes far from the origin (scanner coordinates) and no set depends
-        on the others packed with it; its attributes are brought near 1 by powers of two
-        (exact), and a last row holds each element's magnitude (for the error bound).
+        Each set's points are taken relative to the centre of its own bounding box, in units
+        of ``kernel.unit``, sorted spatially and cut into blocks of ``kernel.vw``, and stored
+        relative to their block's centre, in float64 before the cast: the float32 numbers
+        then stay exact at the scale of a block whatever the shape's size or position, and
+        no set depends on the others packed with it. Attributes are brought near 1 by powers
+        of two (exact), and a last row holds each element's magnitude (for the error bound).
         Raises OutOfRange when a set is more lengthscales across than the precision holds.
         """
         fields, pdim, spec = kernel.fields, kernel.spec.pdim, kernel.spec
@@ -299,22 +329,37 @@ class Device:
         origins = np.zeros((len(sets), pdim))
         radii = np.zeros(len(sets))
         scales = np.ones((len(sets), len(groups)))
+        orders = []
         host = np.zeros((fields + 1, stride), kernel.dtype)  # padding: zero attributes contribute 0
+        blocks = np.zeros((5, stride // vw + vw))  # rows padded for the kernel's vector loads
         for k, (a, off) in enumerate(zip(sets, offsets)):
-            if not a.shape[1]:
+            n = a.shape[1]
+            if not n:
+                orders.append(np.zeros(0, np.int64))
                 continue
-            block = np.array(a, np.float64)
             origins[k] = 0.5 * (a[:pdim].min(axis=1) + a[:pdim].max(axis=1))
-            block[:pdim] = (block[:pdim] - origins[k][:, None]) / kernel.unit
-            radii[k] = float(np.abs(block[:pdim]).max())
+            points = (a[:pdim] - origins[k][:, None]) / kernel.unit
+            radii[k] = float(np.abs(points).max())
+            order = spatial_order(points)
+            orders.append(order)
+            block = np.array(a[:, order], np.float64)
+            points = points[:, order]
+            centres, block_radii = block_frames(points, vw)
+            first = off // vw
+            blocks[:pdim, first : first + len(centres)] = centres.T
+            blocks[3, first : first + len(centres)] = block_radii
+            block[:pdim] = points - np.repeat(centres.T, vw, axis=1)[:, :n]
             attrs = block[pdim:]
             for g, sl in enumerate(groups):
                 top = float(np.abs(attrs[sl]).max())
                 if top > 0:
                     scales[k, g] = power_of_two(top)
                     attrs[sl] /= scales[k, g]
-            host[:fields, off : off + a.shape[1]] = block
-            host[fields, off : off + a.shape[1]] = kernel.magnitude(attrs)
+            host[:fields, off : off + n] = block
+            host[fields, off : off + n] = kernel.magnitude(attrs)
+            stored = np.zeros(len(centres) * vw)
+            stored[:n] = host[fields, off : off + n]
+            blocks[4, first : first + len(centres)] = stored.reshape(-1, vw).sum(axis=1)
         if radii.max(initial=0.0) > MAX_RADIUS[spec.double]:
             raise OutOfRange(
                 f"the shapes are {2 * radii.max():.3g} lengthscales across, more than "
@@ -323,7 +368,8 @@ class Device:
                    else "use a larger lengthscale"))  # fmt: skip
         mf = self._cl.mem_flags
         buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=host)
-        return Packed(buf, stride, offsets, counts, origins, radii, scales, kernel.unit, vw)
+        blocks_buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=blocks)
+        return Packed(buf, blocks_buf, orders, stride, offsets, counts, origins, radii, scales, kernel.unit, vw)
 
     def pair_sums(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad: bool = False):
         """E(S_a, S_b) = sum_ij k(p_i, q_j) pair(a_i, b_j) for every row (a, b) of ``pairs``
@@ -342,30 +388,36 @@ class Device:
         spec, pdim = kernel.spec, kernel.spec.pdim
         a, b = pairs[:, 0], pairs[:, 1]
         units, owner, per_pair = plan_units(packed, pairs, self.units_wanted)
+        eps = EPS[spec.double]
         shifts = np.zeros((len(pairs), 4))
         shift = (packed.origins[a] - packed.origins[b]) / packed.unit
         limit = MAX_SHIFT[spec.double]
         shifts[:, :pdim] = np.clip(shift, -limit, limit)  # farther apart: k = 0 either way
-        # the bound's constants (units of roundoff, docs/metrics.md): c_rest on every term,
-        # c_arg on the gaussian's argument x; both grow with how far the pair's points lie
-        # from their frames' centres, where the float32 coordinates round
-        eps = EPS[spec.double]
-        far = 2 * packed.radii[a] + 2 * np.abs(shifts[:, :pdim]).max(axis=1) + packed.radii[b]
+        # the float64 steps before the cast (centring, block frames, the shift between
+        # blocks), in units of the precision's roundoff on a coordinate of size 1
         centring = (np.abs(packed.origins[a]).max(axis=1) + np.abs(packed.origins[b]).max(axis=1)) / packed.unit
-        far = far + centring * (EPS[True] / eps)  # the float64 centring of the raw coordinates
-        coords = math.sqrt(pdim * float(kernel.coefs.max())) * far
-        c_rest = EXP_ULP + 1 + kernel.pairing_rounding() + (SUB - 1) + (len(spec.lengthscales) - 1) + coords
-        c_arg = pdim + 2 + coords
-        shifts[:, 3] = c_arg / c_rest
-        raw, raw_b, unit_grads = self._run(kernel, packed, units, shifts, with_grad)
+        reach = centring + packed.radii[a] + packed.radii[b] + np.abs(shifts[:, :pdim]).max(axis=1)
+        shifts[:, 3] = 2 * reach * (EPS[True] / eps)
+        # the bound's constants in units of roundoff (docs/metrics.md; the kernel adds what
+        # depends on the blocks): exp, the product, the pairing, a block's partial sum, the
+        # multiscale sum on every term; the rounding of the argument x, relative to x. A
+        # block's partial sum: 4 interleaved sums of vw / 4 terms, added pairwise
+        partial = packed.vw // 4 + 1
+        c_rest = kernel.exp_rounding + 1 + kernel.pairing_rounding() + partial + (len(spec.lengthscales) - 1)
+        c_arg = pdim + 2 + 4 + kernel.exp_argument  # the arithmetic; the points at their distance; exp's
+        bc = (float(c_rest), float(c_arg), math.sqrt(float(kernel.coefs.max())), 0.0)
+        raw, raw_b, unit_grads = self._run(kernel, packed, units, shifts, bc, with_grad)
         factor = np.prod(packed.scales[a] * packed.scales[b], axis=1)  # exact: powers of two
         with np.errstate(over="ignore", invalid="ignore"):
             values = np.bincount(owner, weights=raw, minlength=len(pairs)) * factor
-            magnitude = np.bincount(owner, weights=raw_b, minlength=len(pairs)) * factor
-        chunks = -(-packed.counts[b] // SUB) + 4 + per_pair  # the float64 sums after the kernel's
-        bounds = 1.01 * (eps * c_rest + EPS[True] * chunks) * magnitude
-        if not spec.double:  # products flushed to zero below float32's smallest normal number
-            bounds = bounds + factor * (packed.counts[a] * packed.counts[b] * len(spec.lengthscales) * 4.0
+            weighted = np.bincount(owner, weights=raw_b, minlength=len(pairs)) * factor
+        # the float64 sums after the kernel's: a flush per target block, the lanes, the units;
+        # relative to sum |terms| <= weighted / c_rest
+        chunks = packed.blocks_of(b) + 4 + per_pair
+        bounds = 1.01 * (eps + EPS[True] * chunks / c_rest) * weighted
+        if not spec.double:  # products flushed to zero below float32's smallest normal number, and
+            # far pairs' k held at 2^-126 by the polynomial exp (normalised m_i m_j <= 36)
+            bounds = bounds + factor * (packed.counts[a] * packed.counts[b] * len(spec.lengthscales) * 64.0
                                         * SMALLEST_NORMAL)  # fmt: skip
         if not (np.all(np.isfinite(values)) and np.all(np.isfinite(bounds))):
             raise OutOfRange("the sums of these shapes are beyond float64's range (their areas or lengths are "
@@ -374,12 +426,13 @@ class Device:
             return values, bounds, None
         grads, start = [], 0
         for k, ((sa, _), n_units) in enumerate(zip(pairs, per_pair)):
-            n_blocks = packed.blocks(sa)
+            n_blocks = packed.blocks_of(sa)
             if n_units == 0:  # an empty set (a closed surface's boundary term)
                 grads.append(np.zeros((packed.counts[sa], kernel.fields)))
                 continue
             g = unit_grads[start : start + n_units].reshape(n_blocks, -1, kernel.fields, kernel.vw).sum(axis=1)
             g = g.transpose(0, 2, 1).reshape(n_blocks * kernel.vw, kernel.fields)[: packed.counts[sa]]
+            g[packed.orders[sa]] = g.copy()  # back to the set's own order
             g = g * factor[k]
             g[:, :pdim] /= packed.unit
             for gi, sl in enumerate(kernel.groups):
@@ -390,7 +443,7 @@ class Device:
             start += n_units
         return values, bounds, grads
 
-    def _run(self, kernel: PairKernel, packed: Packed, units: np.ndarray, shifts: np.ndarray, with_grad: bool):
+    def _run(self, kernel: PairKernel, packed: Packed, units: np.ndarray, shifts: np.ndarray, bc, with_grad: bool):
         """One launch over a work list; (values (n,), magnitudes (n,), grads (n, fields, vw) or None)."""
         cl = self._cl
         n = len(units)
@@ -407,12 +460,12 @@ class Device:
         with self.lock:
             knl = self._pairsum_kernel(kernel, with_grad)
             units_b = cl.Buffer(self.context, ro, hostbuf=work)
-            shifts_b = cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(shifts, kernel.dtype))
+            shifts_b = cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(shifts, np.float64))
             coef_b = cl.Buffer(self.context, ro, hostbuf=np.asarray(kernel.coefs, kernel.dtype))
             value_b = cl.Buffer(self.context, mf.WRITE_ONLY, value_h.nbytes)
             bound_b = cl.Buffer(self.context, mf.WRITE_ONLY, bound_h.nbytes)
-            args = [np.int32(packed.stride), packed.buffer, units_b, shifts_b, coef_b,
-                    kernel.dtype(kernel.spec.param), value_b, bound_b]  # fmt: skip
+            args = [np.int32(packed.stride), packed.buffer, packed.blocks, units_b, shifts_b, coef_b,
+                    kernel.dtype(kernel.spec.param), np.array(bc, cl.cltypes.double4), value_b, bound_b]  # fmt: skip
             if with_grad:
                 grad_b = cl.Buffer(self.context, mf.WRITE_ONLY, grad_h.nbytes)
                 args.append(grad_b)
@@ -442,7 +495,7 @@ def plan_units(packed: Packed, pairs: np.ndarray, wanted: int) -> tuple[np.ndarr
     splits = np.maximum(1, -(-wanted // np.maximum(n_blocks, 1)))
     splits = np.minimum(splits, np.maximum(1, n_tgt // MIN_TARGETS))
     chunk = -(-n_tgt // splits)
-    chunk = -(-chunk // SUB) * SUB
+    chunk = -(-chunk // packed.vw) * packed.vw  # whole target blocks
     splits = -(-n_tgt // np.maximum(chunk, 1))
     per_pair = n_blocks * splits
     owner = np.repeat(np.arange(len(pairs)), per_pair)
@@ -451,7 +504,8 @@ def plan_units(packed: Packed, pairs: np.ndarray, wanted: int) -> tuple[np.ndarr
     block = local // sp
     split = local % sp
     begin = packed.offsets[tgt][owner] + split * chunk[owner]
-    end = np.minimum(begin + chunk[owner], packed.offsets[tgt][owner] + n_tgt[owner])
+    n_cols = packed.blocks_of(tgt) * packed.vw  # a set's columns, its padding included
+    end = np.minimum(begin + chunk[owner], packed.offsets[tgt][owner] + n_cols[owner])
     units = np.zeros((len(owner), 4), np.int32)
     units[:, 0] = packed.offsets[src][owner] // packed.vw + block
     units[:, 1] = begin

@@ -1,0 +1,59 @@
+"""How element sets are laid out for the pair-sum kernel: spatial order and blocks.
+
+The kernel takes the elements of a set VW at a time (a block: the lanes of one vector) and
+moves each source block into each target block's frame (``kernels/pairsum.cl``). Blocks of
+nearby elements keep both the float32 differences and the error bound at the scale of the
+blocks, so each set is sorted along a Morton (Z-order) curve before it is cut into blocks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_BITS = {1: 63, 2: 31, 3: 21}  # bits per coordinate in a 63-bit code
+
+
+# bit spreading by masks (bit b of a coordinate to bit dim * b): (shift, mask) steps
+_SPREAD_STEPS = {
+    2: [(16, 0x0000FFFF0000FFFF), (8, 0x00FF00FF00FF00FF), (4, 0x0F0F0F0F0F0F0F0F),
+        (2, 0x3333333333333333), (1, 0x5555555555555555)],
+    3: [(32, 0x001F00000000FFFF), (16, 0x001F0000FF0000FF), (8, 0x100F00F00F00F00F),
+        (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)],
+}  # fmt: skip
+
+
+def _spread(v: np.ndarray, dim: int) -> np.ndarray:
+    """(n,) uint64 with bit b of v (< 2^_BITS[dim]) moved to bit dim * b."""
+    for shift, mask in _SPREAD_STEPS.get(dim, []):
+        v = (v | (v << np.uint64(shift))) & np.uint64(mask)
+    return v
+
+
+def spatial_order(points: np.ndarray) -> np.ndarray:
+    """(n,) int permutation sorting points (dim, n) float along a Morton curve over their
+    bounding box (stable, so equal codes keep their order)."""
+    dim, n = points.shape
+    if n < 2:
+        return np.arange(n)
+    lo, hi = points.min(axis=1), points.max(axis=1)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    top = float(2 ** _BITS[dim] - 1)
+    code = np.zeros(n, np.uint64)
+    for f in range(dim):
+        q = np.floor((points[f] - lo[f]) / span[f] * top).clip(0, top).astype(np.uint64)
+        code |= _spread(q, dim) << np.uint64(f)
+    return np.argsort(code, kind="stable")
+
+
+def block_frames(points: np.ndarray, vw: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per block of ``vw`` consecutive points (dim, n): the centre of its bounding box
+    (n_blocks, dim) and its radius (n_blocks,), the largest distance of a point from it."""
+    dim, n = points.shape
+    nb = -(-n // vw)
+    padded = np.empty((dim, nb * vw))
+    padded[:, :n] = points
+    padded[:, n:] = points[:, -1:] if n else 0.0  # repeat the last point: no effect on boxes
+    cells = padded.reshape(dim, nb, vw)
+    centres = 0.5 * (cells.min(axis=2) + cells.max(axis=2))  # (dim, nb)
+    radii = np.sqrt(((cells - centres[:, :, None]) ** 2).sum(axis=0)).max(axis=1)
+    return centres.T, radii
