@@ -214,6 +214,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1280, 5120, 20480, 81920], choices=sorted(SUBDIVISIONS))
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument(
+        "--rounds", type=int, default=1, help="rounds over all methods of a size (minimum kept): alternation for noise"
+    )
     ap.add_argument("--numpy-max", type=int, default=81920, help="largest size also run in numpy")
     ap.add_argument("--lengthscale", type=float, default=0.2)
     ap.add_argument("--json", type=Path, default=None, help="where to write the results")
@@ -260,6 +263,10 @@ def main(argv=None):
         methods = [(f"opencl {p}", p, None) for p in ("single", "double")]
         if AUTO:  # the default precision: single, redone in double where its bound is too loose
             methods.append(("opencl auto", "auto", None))
+            # the pair sums alone (no engine around them), and what the error bound costs: the
+            # same kernel with its accumulation compiled out
+            methods.append(("opencl single, pair sums", "single", {}))
+            methods.append(("opencl single, no bound", "single", {"with_bound": 0}))
         if args.normal_cycles:
             methods += [
                 (f"opencl {p} normal cycles {q}", p, {"quadrature": q})
@@ -273,51 +280,71 @@ def main(argv=None):
             methods.append(("keops float32", "keops", None))
         if F <= args.peers_max and available("torch"):
             methods.append(("torch float32 blocked", "torch", None))
-        for name, precision, variant in methods:
-            rep = args.repeats if precision in ("single", "double") or F <= 5120 else 1
-            if variant is not None and "quadrature" in variant:
-                spec = {"metric": "normal_cycles", "lengthscale": args.lengthscale, "precision": precision, **variant}
-                t_d2 = best_of(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev), rep)
-                t_gr = best_of(lambda: engine.squared_distance(S, T, spec, gradient="source", device=dev), rep)
-            elif variant is not None:
-                t_d2 = best_of(lambda: variant_distance(dev, S, T, args.lengthscale, precision, False, **variant), rep)
-                t_gr = best_of(lambda: variant_distance(dev, S, T, args.lengthscale, precision, True, **variant), rep)
-            elif precision in ("keops", "torch"):
-                fn = keops_distance if precision == "keops" else torch_distance
-                t_d2 = best_of(lambda: fn(S, T, args.lengthscale, False), rep)
-                t_gr = best_of(lambda: fn(S, T, args.lengthscale, True), rep)
-            elif precision:
-                spec = {"lengthscale": args.lengthscale, "precision": precision}
-                used = engine.squared_distance(S, T, spec, gradient="none", device=dev).precision_used
-                if precision == "auto":
-                    print(f"{'':>7} auto answered in {used}")
-                t_d2 = best_of(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev), rep)
-                t_gr = best_of(lambda: engine.squared_distance(S, T, spec, gradient="source", device=dev), rep)
-            else:
-                t_d2 = best_of(lambda: numpy_distance(S, T, args.lengthscale, False), rep)
-                t_gr = best_of(lambda: numpy_distance(S, T, args.lengthscale, True), rep)
-            n_pairs = pairs
-            if variant is not None and "quadrature" in variant:  # per edge pair (x4 nodes with gauss2)
-                n_pairs = 3.0 * (1.5 * F) ** 2
-            row = {
-                "faces": F,
-                "method": name,
-                "pairs": n_pairs,
-                "d2_ms": 1e3 * t_d2,
-                "d2_ns_per_pair": 1e9 * t_d2 / n_pairs,
-                "grad_ms": 1e3 * t_gr,
-                "grad_ns_per_pair": 1e9 * t_gr / n_pairs,
-                "d2_fraction_of_exp_roofline": (n_pairs / exp_rate) / t_d2,
-            }
-            rows.append(row)
-            print(
-                f"{F:>7} {name:<30} {row['d2_ms']:>10.1f} {row['d2_ns_per_pair']:>11.3f} "
-                f"{row['grad_ms']:>10.1f} {row['grad_ns_per_pair']:>14.3f}",
-                flush=True,
-            )
+        best = {}
+        for _ in range(args.rounds):
+            for name, precision, variant in methods:
+                rep = args.repeats if precision in ("single", "double") or F <= 5120 else 1
+                if variant is not None and "quadrature" in variant:
+                    spec = {
+                        "metric": "normal_cycles",
+                        "lengthscale": args.lengthscale,
+                        "precision": precision,
+                        **variant,
+                    }
+                    t_d2 = best_of(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev), rep)
+                    t_gr = best_of(lambda: engine.squared_distance(S, T, spec, gradient="source", device=dev), rep)
+                elif variant is not None:
+                    t_d2 = best_of(
+                        lambda: variant_distance(dev, S, T, args.lengthscale, precision, False, **variant), rep
+                    )
+                    t_gr = best_of(
+                        lambda: variant_distance(dev, S, T, args.lengthscale, precision, True, **variant), rep
+                    )
+                elif precision in ("keops", "torch"):
+                    fn = keops_distance if precision == "keops" else torch_distance
+                    t_d2 = best_of(lambda: fn(S, T, args.lengthscale, False), rep)
+                    t_gr = best_of(lambda: fn(S, T, args.lengthscale, True), rep)
+                elif precision:
+                    spec = {"lengthscale": args.lengthscale, "precision": precision}
+                    used = engine.squared_distance(S, T, spec, gradient="none", device=dev).precision_used
+                    if precision == "auto":
+                        print(f"{'':>7} auto answered in {used}")
+                    t_d2 = best_of(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev), rep)
+                    t_gr = best_of(lambda: engine.squared_distance(S, T, spec, gradient="source", device=dev), rep)
+                else:
+                    t_d2 = best_of(lambda: numpy_distance(S, T, args.lengthscale, False), rep)
+                    t_gr = best_of(lambda: numpy_distance(S, T, args.lengthscale, True), rep)
+                n_pairs = pairs
+                if variant is not None and "quadrature" in variant:  # per edge pair (x4 nodes with gauss2)
+                    n_pairs = 3.0 * (1.5 * F) ** 2
+                row = {
+                    "faces": F,
+                    "method": name,
+                    "pairs": n_pairs,
+                    "d2_ms": 1e3 * t_d2,
+                    "d2_ns_per_pair": 1e9 * t_d2 / n_pairs,
+                    "grad_ms": 1e3 * t_gr,
+                    "grad_ns_per_pair": 1e9 * t_gr / n_pairs,
+                    "d2_fraction_of_exp_roofline": (n_pairs / exp_rate) / t_d2,
+                }
+                if name not in best or row["d2_ms"] + row["grad_ms"] < best[name]["d2_ms"] + best[name]["grad_ms"]:
+                    best[name] = row
+                print(
+                    f"{F:>7} {name:<30} {row['d2_ms']:>10.1f} {row['d2_ns_per_pair']:>11.3f} "
+                    f"{row['grad_ms']:>10.1f} {row['grad_ns_per_pair']:>14.3f}",
+                    flush=True,
+                )
+        rows += best.values()
         by = {r["method"]: r for r in rows if r["faces"] == F}
         ours = by["opencl single"]
         print(f"{'':>7} opencl single d2 at {100 * ours['d2_fraction_of_exp_roofline']:.0f}% of the exp roofline")
+        if "opencl single, no bound" in by:
+            bare = by["opencl single, no bound"]
+            for name in ("opencl single, pair sums", "opencl single", "opencl auto"):
+                print(
+                    f"{'':>7} {name} over the pair sums without the bound: d2 "
+                    f"{by[name]['d2_ms'] / bare['d2_ms']:.3f}x, +grad {by[name]['grad_ms'] / bare['grad_ms']:.3f}x"
+                )
         for other in ("numpy float64 blocked", "keops float32", "torch float32 blocked"):
             if other in by:
                 for p in ("single", "double"):

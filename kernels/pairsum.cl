@@ -34,7 +34,7 @@
 /* a block pair whose kernel values spread less than a factor e^SPREAD, or lie below
  * e^-FAR, is bounded as a whole from its least distance: no per-pair work */
 #define SPREAD 1.0
-#define FAR 16.0
+#define FAR 8.0
 
 typedef CAT(long, VW) longv;
 #define AS_LONGV CAT(as_long, VW)

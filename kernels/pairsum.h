@@ -78,23 +78,25 @@ inline double lane_sum(const accv x)
 #endif
 
 /*
- * exp for the kernels. EXP_IMPL 0: the builtin exp; 1: native_exp; 2 (float only, the
- * default in single precision): 2^n 2^f with t = x log2 e, n = t rounded to an integer by
- * adding and subtracting 1.5 2^23 (no rint, no conversion), f = t - n in [-1/2, 1/2] and
- * 2^f a degree-6 polynomial (relative error below 2^-22 besides the rounding of t, which
- * the host counts with the argument's; tests/test_exp.py checks it over the whole range),
- * t clamped at -126 so that far pairs give a tiny normal number instead of a slow or
- * denormal path. The builtins are out-of-line calls in PoCL's kernels (every live vector
- * then goes through the stack), hence operators instead of fmax or rint.
+ * exp for the kernels. EXP_IMPL 0: the builtin exp; 1: native_exp; 2 (the default): 2^n 2^f
+ * with t = x log2 e, n = t rounded to an integer by adding and subtracting 1.5 2^23 (float)
+ * or 1.5 2^52 (double) (no rint, no conversion), f = t - n in [-1/2, 1/2] (exact), 2^f a
+ * polynomial (float: degree 6 minimax; double: degree 13 Taylor) and 2^n put into the
+ * exponent bits. Its error besides the rounding of t (which the host counts with the
+ * argument's) is below 4 roundoffs; tests/test_exp.py checks it over the whole range. t is
+ * clamped at the smallest normal exponent so that far pairs give a tiny normal number
+ * instead of a slow or denormal path. The builtins are out-of-line calls in PoCL's kernels
+ * (every live vector then goes through the stack), hence operators instead of fmax or rint.
  */
 #ifndef EXP_IMPL
 #define EXP_IMPL 0
 #endif
+
+#if EXP_IMPL == 2 && !REAL_DOUBLE
 typedef CAT(int, VW) intv;
 #define AS_INTV CAT(as_int, VW)
 #define AS_REALV CAT(as_float, VW)
 
-#if EXP_IMPL == 2 && !REAL_DOUBLE
 /* 2^t0 */
 inline realv kexp2(const realv t0)
 {
@@ -110,12 +112,39 @@ inline realv kexp2(const realv t0)
     p = p * f + 1.0f;
     return AS_REALV(AS_INTV(p) + ((AS_INTV(r) - 0x4B400000) << 23));
 }
+#elif EXP_IMPL == 2
+typedef CAT(long, VW) intv;
+#define AS_INTV CAT(as_long, VW)
+#define AS_REALV CAT(as_double, VW)
+
+/* 2^t0 */
+inline realv kexp2(const realv t0)
+{
+    const realv t = t0 < -1022.0 ? (realv)(-1022.0) : t0;
+    const realv r = t + 0x1.8p52;
+    const realv f = t - (r - 0x1.8p52);
+    realv p = 1.3691488853904124e-12;
+    p = p * f + 2.5678435993488196e-11;
+    p = p * f + 4.44553827187081e-10;
+    p = p * f + 7.054911620801121e-09;
+    p = p * f + 1.0178086009239696e-07;
+    p = p * f + 1.3215486790144305e-06;
+    p = p * f + 1.5252733804059838e-05;
+    p = p * f + 0.00015403530393381606;
+    p = p * f + 0.0013333558146428441;
+    p = p * f + 0.009618129107628477;
+    p = p * f + 0.055504108664821576;
+    p = p * f + 0.2402265069591007;
+    p = p * f + 0.6931471805599453;
+    p = p * f + 1.0;
+    return AS_REALV(AS_INTV(p) + ((AS_INTV(r) - 0x4338000000000000L) << 52));
+}
 #endif
 
 inline realv kexp(const realv x)
 {
-#if EXP_IMPL == 2 && !REAL_DOUBLE
-    return kexp2(x * 1.442695041f);
+#if EXP_IMPL == 2
+    return kexp2(x * (real_t)1.4426950408889634);
 #elif EXP_IMPL == 1
     return native_exp(x);
 #else
@@ -126,8 +155,8 @@ inline realv kexp(const realv x)
 /* exp(a y), with a uniform: a log2 e folded into one number for EXP_IMPL 2 */
 inline realv kexp_scaled(const real_t a, const realv y)
 {
-#if EXP_IMPL == 2 && !REAL_DOUBLE
-    return kexp2((a * 1.442695041f) * y);
+#if EXP_IMPL == 2
+    return kexp2((a * (real_t)1.4426950408889634) * y);
 #else
     return kexp(a * y);
 #endif

@@ -90,10 +90,12 @@ CREATE TABLE IF NOT EXISTS self_terms (
 """
 
 
-def _blob(a: np.ndarray) -> bytes:
+def _blob(a: np.ndarray) -> memoryview:
+    """The .npy bytes of ``a``, as a view of the buffer they were written to (no second copy:
+    large shapes' arrays are tens of MiB)."""
     buf = io.BytesIO()
     np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
-    return buf.getvalue()
+    return buf.getbuffer()
 
 
 def _array(b: bytes) -> np.ndarray:
@@ -240,10 +242,11 @@ class Store:
                     (sid, shape.name, shape.kind, shape.dim, shape.input_dim, shape.n_vertices, shape.n_elements,
                      shape.dropped, now, _blob(shape.vertices), _blob(shape.elements)),
                 )  # fmt: skip
-                conn.executemany(
-                    "INSERT INTO representations (shape_id, name, points, attrs) VALUES (?,?,?,?)",
-                    [(sid, name, _blob(el.points), _blob(el.attrs)) for name, el in representations.items()],
-                )
+                for name, el in representations.items():  # one blob pair at a time: a large mesh's
+                    conn.execute(  # representations are hundreds of MiB
+                        "INSERT INTO representations (shape_id, name, points, attrs) VALUES (?,?,?,?)",
+                        (sid, name, _blob(el.points), _blob(el.attrs)),
+                    )
                 self._own_in(conn, sid, owner, shape.name)
         except sqlite3.IntegrityError:  # the same content raced in from another request
             self._own(sid, owner, shape.name)

@@ -5,7 +5,7 @@ __kernel void kexp_values(__global const real_t *x, __global real_t *out, const 
 {
     const int i = get_global_id(0);
     const realv v = VLOAD(i, x);
-#if EXP_IMPL == 2 && !REAL_DOUBLE
+#if EXP_IMPL == 2
     VSTORE(log2_domain ? kexp2(v) : kexp(v), i, out);
 #else
     VSTORE(kexp(v), i, out);

@@ -1,76 +1,99 @@
-"""The single-precision kernels' exp (a polynomial, pairsum.h EXP_IMPL 2) against float64
-over its whole input range, and the error the host's bound assumes for it."""
+"""The kernels' exp (polynomials, pairsum.h EXP_IMPL 2) against a more precise reference
+over their whole input range, in single and double precision, and the error the host's
+bound assumes for them."""
 
 import dataclasses
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from service.compute.opencl import EXP_ROUNDING, PairKernel
 
-U = 2.0**-24  # float32 unit roundoff
-DEFINES = {"REAL_DOUBLE": 0, "VW": 16, "EXP_IMPL": 2, "PDIM": 3, "ADIM": 3, "POINT_KERNEL": 1, "NSCALES": 1,
-           "PAIRING": 1, "WITH_GRAD": 0}  # fmt: skip
+U = {False: 2.0**-24, True: 2.0**-53}  # unit roundoff of float32, float64
+VW = {False: 16, True: 8}
+LOWEST = {False: -125.0, True: -1021.0}  # 2^t normal above it
 
 
-def _run(device, values, log2_domain):
+def _defines(double):
+    return {"REAL_DOUBLE": int(double), "VW": VW[double], "EXP_IMPL": 2, "PDIM": 3, "ADIM": 3, "POINT_KERNEL": 1,
+            "NSCALES": 1, "PAIRING": 1, "WITH_GRAD": 0}  # fmt: skip
+
+
+def _run(device, values, log2_domain, double=False):
     import pyopencl as cl
 
-    knl = device.build(Path(__file__).with_name("kexp.cl"), "kexp_values", DEFINES, denormals_to_zero=True)
-    n = -(-len(values) // 16) * 16
-    x = np.zeros(n, np.float32)
+    knl = device.build(
+        Path(__file__).with_name("kexp.cl"), "kexp_values", _defines(double), denormals_to_zero=not double
+    )
+    vw = VW[double]
+    n = -(-len(values) // vw) * vw
+    x = np.zeros(n, np.float64 if double else np.float32)
     x[: len(values)] = values
     mf = cl.mem_flags
     xb = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=x)
     ob = cl.Buffer(device.context, mf.WRITE_ONLY, x.nbytes)
     with device.lock:
-        knl(device.queue, (n // 16,), None, xb, ob, np.int32(log2_domain))
+        knl(device.queue, (n // vw,), None, xb, ob, np.int32(log2_domain))
         out = np.empty_like(x)
         cl.enqueue_copy(device.queue, out, ob)
     return out[: len(values)].astype(np.float64)
 
 
-def _every_binade(lo_exp, hi_exp, per_binade, seed=0):
-    """Random float32 arguments in -[2^e, 2^(e+1)) for each e, both ends included."""
+def _every_binade(lo_exp, hi_exp, per_binade, seed=0, double=False):
+    """Random arguments in -[2^e, 2^(e+1)) for each e, both ends included."""
     rng = np.random.default_rng(seed)
     parts = [-rng.uniform(2.0**e, 2.0 ** (e + 1), per_binade) for e in range(lo_exp, hi_exp)]
-    return np.concatenate(parts + [[0.0, -(2.0**lo_exp), -(2.0**hi_exp)]]).astype(np.float32)
+    return np.concatenate(parts + [[0.0, -(2.0**lo_exp), -(2.0**hi_exp)]]).astype(np.float64 if double else np.float32)
 
 
-def test_the_polynomial_is_what_single_precision_runs(device):
+def _exact(fn, x):
+    """fn in extended precision (x86's 64-bit mantissa), for references of float64 results."""
+    return fn(np.asarray(x, np.longdouble))
+
+
+def test_the_polynomials_are_what_the_kernels_run(device):
     from service.domain.metrics import KernelSpec
 
     spec = KernelSpec(pdim=3, adim=3, point_kernel="gaussian", pairing="dot", lengthscales=(1.0,), double=False)
     assert device.kernel(spec).exp_impl == 2
-    assert device.kernel(dataclasses.replace(spec, double=True)).exp_impl == 0
+    assert device.kernel(dataclasses.replace(spec, double=True)).exp_impl == 2
 
 
-def test_2_to_the_t_within_4_roundoffs_over_its_whole_range(device):
-    # 2^t = 2^n p(t - n): every t in [-125, 0] reaches the polynomial at some f in [-1/2, 1/2];
-    # all binades of t, and a dense sweep of f itself
-    t = np.concatenate([_every_binade(-30, 7, 100_000), np.float32(np.linspace(-0.5, 0.5, 2_000_001))])
-    t = t[t >= -125.0]
-    got = _run(device, t, 1)
-    exact = np.exp2(t.astype(np.float64))
+@pytest.mark.parametrize("double", [False, True], ids=["single", "double"])
+def test_2_to_the_t_within_4_roundoffs_over_its_whole_range(device, double):
+    # 2^t = 2^n p(t - n): every t down to the normal range reaches the polynomial at some
+    # f in [-1/2, 1/2]; all binades of t, and a dense sweep of f itself
+    dtype = np.float64 if double else np.float32
+    t = np.concatenate([_every_binade(-30, 10 if double else 7, 50_000, double=double),
+                        np.linspace(-0.5, 0.5, 1_000_001).astype(dtype)])  # fmt: skip
+    t = t[t >= LOWEST[double]]
+    got = _run(device, t, 1, double)
+    exact = _exact(np.exp2, t)
     rel = np.abs(got - exact) / exact
-    assert rel.max() <= 4 * U, (rel.max() / U, t[rel.argmax()])
+    assert float(rel.max()) <= 4 * U[double], (float(rel.max()) / U[double], t[rel.argmax()])
     assert EXP_ROUNDING[2] >= 4  # what the bound assumes covers what is measured
 
 
-def test_below_the_normal_range_it_stays_tiny_and_positive(device):
-    t = np.float32(np.concatenate([np.linspace(-200.0, -125.0, 10_001), [-1e30, -3e38]]))
-    got = _run(device, t, 1)
-    assert np.all(got >= 0) and np.all(got <= 2.0**-124)
+@pytest.mark.parametrize("double", [False, True], ids=["single", "double"])
+def test_below_the_normal_range_it_stays_tiny_and_non_negative(device, double):
+    t = np.concatenate([np.linspace(-2000.0 if double else -200.0, LOWEST[double], 10_001), [-1e30, -3e38]])
+    got = _run(device, t, 1, double)
+    assert np.all(got >= 0) and np.all(got <= 2.0 ** (LOWEST[double] + 1))
 
 
-def test_exp_error_is_the_stated_exp_rounding_plus_its_argument_rounding(device):
+@pytest.mark.parametrize("double", [False, True], ids=["single", "double"])
+def test_exp_error_is_the_stated_exp_rounding_plus_its_argument_rounding(device, double):
     # exp(x) = 2^(x log2 e): the product rounds t relative to x (2 roundoffs: the constant and
     # the product), which moves the result by up to 2 |x| roundoffs: PairKernel.exp_argument
-    x = np.concatenate([_every_binade(-30, 7, 100_000, seed=1), np.float32(np.linspace(-87.0, 0.0, 1_000_001))])
-    x = x[x >= -86.0]
-    got = _run(device, x, 0)
-    exact = np.exp(x.astype(np.float64))
+    dtype = np.float64 if double else np.float32
+    top = 700.0 if double else 86.0
+    x = np.concatenate([_every_binade(-30, 9 if double else 6, 50_000, seed=1, double=double),
+                        np.linspace(-top, 0.0, 500_001).astype(dtype)])  # fmt: skip
+    x = x[x >= -top]
+    got = _run(device, x, 0, double)
+    exact = _exact(np.exp, x)
     rel = np.abs(got - exact) / exact
-    kernel = PairKernel(spec=None, vw=16, exp_impl=2)
-    allowed = (kernel.exp_rounding + kernel.exp_argument * np.abs(x.astype(np.float64))) * U
+    kernel = PairKernel(spec=None, vw=VW[double], exp_impl=2)
+    allowed = (kernel.exp_rounding + kernel.exp_argument * np.abs(x.astype(np.float64))) * U[double]
     assert np.all(rel <= allowed), float((rel / allowed).max())

@@ -49,8 +49,9 @@ EPS = {False: 2.0**-24, True: 2.0**-53}  # unit roundoff of float32, float64
 MAX_RADIUS = {False: 1e17, True: 1e140}
 MAX_SHIFT = {False: 1e18, True: 1e150}
 # exp's relative error in units of roundoff: OpenCL's 3 ulp for the builtin (an ulp is up
-# to twice the unit roundoff); for the float polynomial (EXP_IMPL 2) 3.73 measured over
-# 3.3e8 arguments (tests/test_exp.py checks 4 over every binade), 5 stated
+# to twice the unit roundoff); for the polynomials (EXP_IMPL 2) at most 3.73 measured in
+# single over 3.3e8 arguments, 1.13 in double (tests/test_exp.py checks 4 over every binade, in single and
+# double), 5 stated
 EXP_ROUNDING = {0: 6, 1: 6, 2: 5}
 SMALLEST_NORMAL = 2.0**-126  # float32 products below it are flushed (-cl-denorms-are-zero)
 
@@ -276,7 +277,7 @@ class Device:
         was slower on PyPI's PoCL; bench/results/pair-*.json); the inline polynomial exp in
         single precision (the builtin is an out-of-line call, docs/performance.md)."""
         if exp_impl is None:
-            exp_impl = 0 if spec.double else 2
+            exp_impl = 2
         return PairKernel(spec, vw or (8 if spec.double else 16), exp_impl, with_bound)
 
     def build(self, path: Path, function: str, defines: dict[str, int], denormals_to_zero: bool = False):
@@ -415,10 +416,10 @@ class Device:
         # relative to sum |terms| <= weighted / c_rest
         chunks = packed.blocks_of(b) + 4 + per_pair
         bounds = 1.01 * (eps + EPS[True] * chunks / c_rest) * weighted
-        if not spec.double:  # products flushed to zero below float32's smallest normal number, and
-            # far pairs' k held at 2^-126 by the polynomial exp (normalised m_i m_j <= 36)
-            bounds = bounds + factor * (packed.counts[a] * packed.counts[b] * len(spec.lengthscales) * 64.0
-                                        * SMALLEST_NORMAL)  # fmt: skip
+        # products flushed to zero below float32's smallest normal number, and far pairs' k held
+        # at the smallest normal number by the polynomial exp (normalised m_i m_j <= 36)
+        tiny = SMALLEST_NORMAL if not spec.double else 2.0**-1022
+        bounds = bounds + factor * (packed.counts[a] * packed.counts[b] * len(spec.lengthscales) * 64.0 * tiny)
         if not (np.all(np.isfinite(values)) and np.all(np.isfinite(bounds))):
             raise OutOfRange("the sums of these shapes are beyond float64's range (their areas or lengths are "
                              "too large to multiply): rescale the shapes")  # fmt: skip

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ShapeError, TooLarge, UnknownFormat
+from .ply import read_ply
 from .shapes import Shape, check_name, from_arrays
 
 TRIMESH_FORMATS = ("ply", "stl", "off", "glb")
@@ -68,6 +69,8 @@ def read_shape(source, format: str | None = None, name: str | None = None, max_e
         shape = read_json(data, name)
     elif fmt == "obj":
         shape = read_obj(data, name)
+    elif fmt == "ply" and (arrays := read_ply(data, max_elements)) is not None:
+        shape = _from_ply(*arrays, name=name)
     else:
         shape = read_trimesh(data, fmt, name, max_elements)
     return check_size(shape, max_elements)
@@ -269,6 +272,16 @@ def read_trimesh(data: bytes, fmt: str, name: str | None = None, max_elements: i
     if fmt == "stl":
         vertices, faces = _merge_equal_vertices(vertices, faces)
     return from_arrays(vertices, faces=faces, name=name)
+
+
+def _from_ply(vertices, faces, edges, name=None) -> Shape:
+    """A shape from read_ply's arrays: a surface, or a curve of its edges (faces win when a
+    file has both, as in trimesh)."""
+    if faces is not None and len(faces):
+        return from_arrays(vertices, faces=faces, name=name)
+    if edges is not None and len(edges):
+        return from_arrays(vertices, edges=edges, name=name)
+    raise ShapeError("no-elements", "the PLY data holds no triangle mesh (no faces, no edges)")
 
 
 def _check_ply_counts(data: bytes, parts) -> None:

@@ -201,12 +201,21 @@ def _as_indices(name: str, cells, width: int, n_vertices: int) -> np.ndarray:
     return a
 
 
+_CHUNK = 1 << 18  # elements per slice of the degenerate check: its temporaries stay small
+
+
 def degenerate_mask(vertices: np.ndarray, elements: np.ndarray) -> np.ndarray:
     """(m,) bool: faces of zero area (to ``DEGENERATE_SINE``) or edges of zero length,
     relative to each element's own size (a mesh in nanometres or in light-years alike)."""
     big = float(np.abs(vertices).max())
     # by a power of two (exact), so that products neither overflow nor underflow
     x = vertices * 2.0 ** -np.frexp(big)[1] if big > 0 else vertices
+    if len(elements) > _CHUNK:  # slices, so that a large mesh does not cost 10 copies of itself
+        return np.concatenate([_degenerate(x, elements[k : k + _CHUNK]) for k in range(0, len(elements), _CHUNK)])
+    return _degenerate(x, elements)
+
+
+def _degenerate(x: np.ndarray, elements: np.ndarray) -> np.ndarray:
     if elements.shape[1] == 2:
         t = x[elements[:, 1]] - x[elements[:, 0]]
         return ~(np.abs(t) > 0).any(axis=1)

@@ -1,0 +1,244 @@
+"""PLY (Stanford polygon files): a reader that maps the file instead of building objects.
+
+A binary PLY whose vertex records are fixed-size and whose faces all have the same number
+of corners (what scanners and mesh tools write) is read as numpy views on the bytes: the
+memory it costs is the file plus the float64 vertices and int64 faces; faces of several
+sizes are read record by record. ASCII bodies are parsed by numpy in one pass. Anything
+else (ASCII faces of several sizes, list properties on other elements) returns None, and
+the caller falls back to a general parser. Polygons are fanned into triangles.
+
+The header's counts are checked against ``max_elements`` before anything is allocated, and
+against the body: a body cut short is an error, never a smaller mesh.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from .errors import ShapeError, TooLarge
+
+_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}  # fmt: skip
+_FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
+_FACE_LISTS = ("vertex_indices", "vertex_index")
+_HEADER_LIMIT = 1 << 20  # bytes of header searched for end_header
+
+
+def _fail(detail: str) -> ShapeError:
+    return ShapeError("unreadable", f"could not read the PLY data: {detail}")
+
+
+def _cut_short(elements, element, held: int) -> ShapeError:
+    """The body ends within ``element``, after ``held`` of its records."""
+    count = {e.name: e.count for e in elements}
+    got = {"vertex": count.get("vertex", 0), "face": count.get("face", 0)}
+    got[element.name] = held
+    if element.name == "vertex":
+        got["face"] = 0
+    return _fail(f"the header announces {count.get('vertex')} vertices and {count.get('face', 0)} faces, the body "
+                 f"holds {got['vertex']} and {got['face']}: the file is cut short")  # fmt: skip
+
+
+class _Element:
+    def __init__(self, name: str, count: int):
+        self.name, self.count = name, count
+        self.props: list[tuple[str, str, str | None]] = []  # (name, type, list count type or None)
+
+    @property
+    def fixed(self) -> bool:
+        return all(lt is None for _, _, lt in self.props)
+
+
+def _header(data: bytes):
+    """(format, elements, offset of the body)."""
+    if not data.startswith(b"ply"):
+        raise _fail("it does not start with 'ply'")
+    m = re.search(rb"end_header[ \t]*\r?\n", data[:_HEADER_LIMIT])
+    if m is None:
+        raise _fail("no 'end_header' line in its first MiB")
+    fmt, elements = None, []
+    for lineno, raw in enumerate(data[: m.start()].split(b"\n")[1:], start=2):
+        words = raw.decode("ascii", "replace").split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format" and len(words) == 3 and words[1] in _FORMATS:
+            fmt = words[1]
+        elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
+            elements.append(_Element(words[1], int(words[2])))
+        elif words[0] == "property" and elements and len(words) == 3 and words[1] in _TYPES:
+            elements[-1].props.append((words[2], _TYPES[words[1]], None))
+        elif (words[0] == "property" and elements and len(words) == 5 and words[1] == "list"
+              and words[2] in _TYPES and words[3] in _TYPES):  # fmt: skip
+            elements[-1].props.append((words[4], _TYPES[words[3]], _TYPES[words[2]]))
+        else:
+            raise _fail(f"header line {lineno} is not a PLY header line: {raw[:80]!r}")
+    if fmt is None:
+        raise _fail("the header has no 'format ascii|binary_little_endian|binary_big_endian 1.0' line")
+    return fmt, elements, m.end()
+
+
+def _check_counts(elements: list[_Element], max_elements: int | None) -> None:
+    if max_elements is None:
+        return
+    for e in elements:
+        if e.name in ("vertex", "face", "edge") and e.count > max_elements:
+            raise TooLarge(f"the PLY header announces {e.count} {e.name} records, more than the limit of "
+                           f"{max_elements} (CURRENTS_MAX_ELEMENTS)")  # fmt: skip
+
+
+def _coordinates(names: list[str], columns) -> np.ndarray:
+    """(n, 2 or 3) float64 from the x, y (and z) columns."""
+    if "x" not in names or "y" not in names:
+        raise _fail("the vertex element has no x and y properties")
+    keys = ["x", "y", "z"] if "z" in names else ["x", "y"]
+    return np.stack([np.asarray(columns(k), np.float64) for k in keys], axis=1)
+
+
+def read_ply(data: bytes, max_elements: int | None = None):
+    """(vertices (n, d) float64, triangles (t, 3) int64 or None (polygons fanned), edges
+    (m, 2) int64 or None), or None when the layout needs a general parser (ASCII faces of
+    several sizes, list properties on other elements)."""
+    fmt, elements, body = _header(data)
+    _check_counts(elements, max_elements)
+    if fmt == "ascii":
+        return _read_ascii(data, elements, body)
+    return _read_binary(data, elements, body, _FORMATS[fmt])
+
+
+def _face_list(e: _Element) -> int | None:
+    """Index of the face element's corner list among its properties."""
+    for k, (name, _, lt) in enumerate(e.props):
+        if lt is not None and name in _FACE_LISTS:
+            return k
+    return None
+
+
+def _fan(polygons: np.ndarray) -> np.ndarray:
+    """(m, k) polygons as (m (k - 2), 3) triangles, each polygon's fan in file order."""
+    k = polygons.shape[1]
+    if k == 3:
+        return polygons
+    fans = np.stack([polygons[:, [0, c, c + 1]] for c in range(1, k - 1)], axis=1)
+    return fans.reshape(-1, 3)
+
+
+def _mixed_faces(data: bytes, elements: list[_Element], e: _Element, k: int, offset: int, order: str):
+    """Faces of several sizes, record by record (the layout gives no shortcut); (triangles
+    (t, 3) int64, offset after them)."""
+    before = np.dtype([(n, order + t) for n, t, _ in e.props[:k]]).itemsize
+    after = np.dtype([(n, order + t) for n, t, _ in e.props[k + 1 :]]).itemsize
+    count_t, index_t = np.dtype(order + e.props[k][2]), np.dtype(order + e.props[k][1])
+    triangles, at = [], offset
+    for r in range(e.count):
+        if at + before + count_t.itemsize > len(data):
+            raise _cut_short(elements, e, r)
+        corners = int(np.frombuffer(data, count_t, 1, at + before)[0])
+        start = at + before + count_t.itemsize
+        if start + corners * index_t.itemsize + after > len(data):
+            raise _cut_short(elements, e, r)
+        idx = np.frombuffer(data, index_t, corners, start).astype(np.int64)
+        triangles.extend((idx[0], idx[c], idx[c + 1]) for c in range(1, corners - 1))
+        at = start + corners * index_t.itemsize + after
+    return np.array(triangles, np.int64).reshape(-1, 3), at
+
+
+def _read_binary(data: bytes, elements: list[_Element], offset: int, order: str):
+    vertices = faces = edges = None
+    for e in elements:
+        if e.fixed:
+            dtype = np.dtype([(n, order + t) for n, t, _ in e.props])
+            need = dtype.itemsize * e.count
+            if offset + need > len(data):
+                raise _cut_short(elements, e, (len(data) - offset) // max(dtype.itemsize, 1))
+            records = np.frombuffer(data, dtype, e.count, offset)
+            if e.name == "vertex":
+                vertices = _coordinates(list(dtype.names), lambda k: records[k])
+            elif e.name == "edge" and {"vertex1", "vertex2"} <= set(dtype.names):
+                edges = np.stack([records["vertex1"], records["vertex2"]], axis=1).astype(np.int64)
+            offset += need
+            continue
+        k = _face_list(e) if e.name == "face" else None
+        if k is None or sum(lt is not None for _, _, lt in e.props) != 1:
+            return None  # lists elsewhere: the general parser
+        if e.count == 0:
+            faces = np.zeros((0, 3), np.int64)
+            continue
+        # the corners of the first face fix the record size; every count equal to it proves
+        # the layout (each record then starts where the view puts it)
+        head = np.dtype([(n, order + (lt or t)) for n, t, lt in e.props[:k]] + [("n", order + e.props[k][2])])
+        if offset + head.itemsize > len(data):
+            raise _cut_short(elements, e, 0)
+        corners = int(np.frombuffer(data, head, 1, offset)["n"][0])
+        fields = [(n, order + t) for n, t, _ in e.props[:k]] + [("n", order + e.props[k][2])]
+        fields += [("v", order + e.props[k][1], (corners,))] if corners else []
+        fields += [(n, order + t) for n, t, _ in e.props[k + 1 :]]
+        dtype = np.dtype(fields)
+        records = None
+        if corners >= 3 and offset + dtype.itemsize * e.count <= len(data):
+            records = np.frombuffer(data, dtype, e.count, offset)
+            if not np.all(records["n"] == corners):
+                records = None
+        if records is None:  # faces of several sizes (or cut short): record by record
+            faces, offset = _mixed_faces(data, elements, e, k, offset, order)
+            continue
+        faces = _fan(records["v"].astype(np.int64))
+        offset += dtype.itemsize * e.count
+    if vertices is None:
+        raise _fail("the file has no vertex element")
+    return vertices, faces, edges
+
+
+def _read_ascii(data: bytes, elements: list[_Element], offset: int):
+    if any(not e.fixed for e in elements if e.name != "face"):
+        return None
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # numpy warns where it stops at a word that is no number
+        numbers = np.fromstring(data[offset:].decode("ascii", "replace"), sep=" ")
+    vertices = faces = edges = None
+    at = 0
+    for e in elements:
+        if e.fixed:
+            width = len(e.props)
+            block = numbers[at : at + width * e.count]
+            if block.size < width * e.count:
+                raise _cut_short(elements, e, block.size // max(width, 1))
+            block = block.reshape(e.count, width)
+            names = [n for n, _, _ in e.props]
+            if e.name == "vertex":
+                vertices = _coordinates(names, lambda k: block[:, names.index(k)])
+            elif e.name == "edge" and {"vertex1", "vertex2"} <= set(names):
+                edges = block[:, [names.index("vertex1"), names.index("vertex2")]].astype(np.int64)
+            at += width * e.count
+            continue
+        k = _face_list(e)
+        if k is None or sum(lt is not None for _, _, lt in e.props) != 1:
+            return None
+        if e.count == 0:
+            faces = np.zeros((0, 3), np.int64)
+            continue
+        if at + k >= numbers.size:
+            raise _cut_short(elements, e, 0)
+        corners = int(numbers[at + k])
+        width = len(e.props) + corners
+        block = numbers[at : at + width * e.count]
+        if block.size < width * e.count:
+            return None  # cut short, or faces of other sizes further on: the general parser tells
+        block = block.reshape(e.count, width)
+        if corners < 3 or not np.all(block[:, k] == corners):
+            return None
+        idx = block[:, k + 1 : k + 1 + corners]
+        if not np.all(idx == np.round(idx)):
+            raise _fail("a face index is not an integer")
+        faces = _fan(idx.astype(np.int64))
+        at += width * e.count
+    if vertices is None:
+        raise _fail("the file has no vertex element")
+    return vertices, faces, edges
