@@ -201,6 +201,26 @@ def best_of(fn, repeats):
     return min(times)
 
 
+def bound_cost(dev, S, T, lengthscale, runs: int) -> dict:
+    """Paired runs, alternating: the pair sums with their error bound, then without (the
+    accumulation compiled out), ``runs`` times; the median and quartiles of the ratios of
+    neighbouring runs, which a slow drift of the machine's speed does not move."""
+    out = {}
+    for grad in (False, True):
+        ratios = []
+        for k in range(runs):
+            order = (1, 0) if k % 2 else (0, 1)  # which goes first alternates too
+            t = {}
+            for with_bound in order:
+                t0 = time.perf_counter()
+                variant_distance(dev, S, T, lengthscale, "single", grad, with_bound=with_bound)
+                t[with_bound] = time.perf_counter() - t0
+            ratios.append(t[1] / t[0])
+        q1, med, q3 = np.percentile(ratios, [25, 50, 75])
+        out["grad" if grad else "d2"] = {"median": float(med), "q1": float(q1), "q3": float(q3), "runs": runs}
+    return out
+
+
 def calibration() -> float:
     """ms for a fixed numpy workload: compare runs only when this agrees."""
     x = np.random.default_rng(0).standard_normal((1000, 1000))
@@ -214,6 +234,13 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1280, 5120, 20480, 81920], choices=sorted(SUBDIVISIONS))
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument(
+        "--bound-cost",
+        type=int,
+        default=0,
+        metavar="RUNS",
+        help="only price the error bound: RUNS paired runs with and without it per size (median ratio)",
+    )
     ap.add_argument(
         "--rounds", type=int, default=1, help="rounds over all methods of a size (minimum kept): alternation for noise"
     )
@@ -249,6 +276,23 @@ def main(argv=None):
         f"exp roofline (bench/roofline.cl, the default kernel's exp, float): {exp_rate / 1e9:.2f} G exp/s "
         f"= {1e9 / exp_rate:.3f} ns per pair at best"
     )
+    if args.bound_cost:
+        rows = []
+        for F in args.sizes:
+            S, T = icosphere_pair(F)
+            for grad in (False, True):  # build both kernels first
+                for wb in (0, 1):
+                    variant_distance(dev, S, T, args.lengthscale, "single", grad, with_bound=wb)
+            cost = bound_cost(dev, S, T, args.lengthscale, args.bound_cost)
+            rows.append({"faces": F, **cost})
+            for what, c in cost.items():
+                print(
+                    f"{F:>7} l={args.lengthscale:g} {what:<5} with / without the bound: median {c['median']:.3f}x "
+                    f"(quartiles {c['q1']:.3f}-{c['q3']:.3f}, {c['runs']} paired runs)",
+                    flush=True,
+                )
+        results_file.write("bound-cost", {"lengthscale": args.lengthscale, "rows": rows}, args.json, dev)
+        return
     variants = []
     for text in args.variants:
         kv = dict(item.split("=") for item in text.split(","))

@@ -34,7 +34,7 @@
 /* a block pair whose kernel values spread less than a factor e^SPREAD, or lie below
  * e^-FAR, is bounded as a whole from its least distance: no per-pair work */
 #define SPREAD 1.0
-#define FAR 8.0
+#define FAR 4.0
 
 typedef CAT(long, VW) longv;
 #define AS_LONGV CAT(as_long, VW)
@@ -83,7 +83,8 @@ inline accv exp_upper(const accv y)
  * kernel moves by at most k (c_arg + sqrt(PDIM c) far): rho = 0.
  *
  * Blocks at distances with x in [lo, hi]: where k spreads little (hi - lo <= SPREAD) or is
- * negligible (lo >= FAR), sum_ij m_i m_j r_ij k_ij <= r(hi) e^-lo m_i mt, added `once`
+ * negligible (lo >= FAR), sum_ij m_i m_j r_ij k_ij <= e^-lo r(clamp(1, lo, hi)) m_i mt (since
+ * e^-x r(x) decreases for x >= 1), added `once`
  * (whole = true); elsewhere the kernel sums m_j k_ij (1 + rho r2_ij) pair by pair, times a0.
  * bc = (c_rest, c_arg, sqrt(c_max), far of the pair's float64 steps).
  */
@@ -111,7 +112,10 @@ inline longv block_weights(const double *base, const double rs, const accv *ct, 
     const accv r_hi = bc.z * (s_up + rs + rt), r_lo = bc.z * vmax(s_low - rs - rt, (accv)(0));
     const accv lo = r_lo * r_lo, hi = r_hi * r_hi;
     const longv whole = (hi - lo <= SPREAD) | (lo >= FAR);
-    *once = whole ? (bc.x + bc.y * hi + gc * r_hi) * exp_upper(lo) * mt : (accv)(0);
+    /* e^-x r(x) decreases for x >= 1: its largest value over [lo, hi] is at most
+     * e^-lo r(clamp(1, lo, hi)) (sqrt(x) clamped as r_lo, r_hi already are square roots) */
+    const accv rm = vmin(vmax((accv)(1), r_lo), r_hi);
+    *once = whole ? (bc.x + bc.y * rm * rm + gc * rm) * exp_upper(lo) * mt : (accv)(0);
     return whole;
 #else
     *once = (accv)(0);
