@@ -24,6 +24,7 @@ VARIANTS = [
     {"vw": 16, "exp_impl": 0, "double": False},
     {"vw": 16, "exp_impl": 2, "double": False},
     {"vw": 8, "exp_impl": 0, "double": True},
+    {"vw": 8, "exp_impl": 2, "double": True},
     {"vw": 16, "exp_impl": 0, "double": True},
 ]
 

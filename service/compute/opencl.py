@@ -49,9 +49,9 @@ EPS = {False: 2.0**-24, True: 2.0**-53}  # unit roundoff of float32, float64
 MAX_RADIUS = {False: 1e17, True: 1e140}
 MAX_SHIFT = {False: 1e18, True: 1e150}
 # exp's relative error in units of roundoff: OpenCL's 3 ulp for the builtin (an ulp is up
-# to twice the unit roundoff); for the polynomials (EXP_IMPL 2) at most 3.73 measured in
-# single over 3.3e8 arguments, 1.13 in double (tests/test_exp.py checks 4 over every binade, in single and
-# double), 5 stated
+# to twice the unit roundoff); for the polynomials (EXP_IMPL 2, the default) at most 3.73
+# measured in single over 3.3e8 arguments, 1.13 in double (tests/test_exp.py checks 4 over
+# every binade in both), 5 stated
 EXP_ROUNDING = {0: 6, 1: 6, 2: 5}
 SMALLEST_NORMAL = 2.0**-126  # float32 products below it are flushed (-cl-denorms-are-zero)
 
@@ -74,7 +74,7 @@ class PairKernel:
 
     spec: KernelSpec
     vw: int
-    exp_impl: int = 0
+    exp_impl: int = 2
     with_bound: int = 1  # 0 only to price the bound's accumulation (bench/pair.py): no bound then
 
     @property
@@ -211,8 +211,8 @@ class Packed:
     its elements in the spatial order orders[k] (indices into the set as given), its points
     at (p - origins[k]) / unit within radii[k] of 0 and stored relative to the centre of
     their block (``blocks``: (5, stride / vw + vw) float64 rows of the blocks' centres (3),
-    radii and sums of stored magnitudes), its attribute
-    group g divided by scales[k, g] (powers of two)."""
+    radii and sums of stored magnitudes), its attribute group g divided by scales[k, g]
+    (powers of two)."""
 
     buffer: object
     blocks: object
@@ -269,15 +269,11 @@ class Device:
             self.queue.finish()
             self._kernels.clear()
 
-    def kernel(
-        self, spec: KernelSpec, vw: int | None = None, exp_impl: int | None = None, with_bound: int = 1
-    ) -> PairKernel:
+    def kernel(self, spec: KernelSpec, vw: int | None = None, exp_impl: int = 2, with_bound: int = 1) -> PairKernel:
         """How this device runs ``spec``: 16 float lanes per work-item (one AVX-512 register,
         or two AVX2 chains that hide exp's latency: 1.5x faster than 8), 8 in double (16
-        was slower on PyPI's PoCL; bench/results/pair-*.json); the inline polynomial exp in
-        single precision (the builtin is an out-of-line call, docs/performance.md)."""
-        if exp_impl is None:
-            exp_impl = 2
+        was slower on PyPI's PoCL; bench/results/pair-*.json); the inline polynomial exp
+        (PoCL's builtin is an out-of-line call, docs/performance.md)."""
         return PairKernel(spec, vw or (8 if spec.double else 16), exp_impl, with_bound)
 
     def build(self, path: Path, function: str, defines: dict[str, int], denormals_to_zero: bool = False):
