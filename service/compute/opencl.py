@@ -15,6 +15,7 @@ and a cached self-term is the same number whichever call computed it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import re
@@ -34,8 +35,10 @@ LOCAL = 8  # work-group size; launches are padded to a multiple of it with no-op
 MIN_TARGETS = 256  # a unit's target range is never split below this
 
 
+@functools.cache
 def kernel_dir() -> Path:
-    """Folder holding ``pairsum.cl``: ``service/kernels`` in a wheel, ``kernels/`` in a checkout."""
+    """Folder holding ``pairsum.cl``: ``service/kernels`` in a wheel, ``kernels/`` in a checkout
+    (found once: resolving paths cost 0.7 ms a distance, a quarter of a small pair's)."""
     here = Path(__file__).resolve().parents[1]
     for candidate in (here / "kernels", here.parent / "kernels"):
         if (candidate / "pairsum.cl").is_file():
