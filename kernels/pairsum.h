@@ -81,7 +81,7 @@ inline double lane_sum(const accv x)
  * exp for the kernels. EXP_IMPL 0: the builtin exp; 1: native_exp; 2 (the default): 2^n 2^f
  * with t = x log2 e, n = t rounded to an integer by adding and subtracting 1.5 2^23 (float)
  * or 1.5 2^52 (double) (no rint, no conversion), f = t - n in [-1/2, 1/2] (exact), 2^f a
- * polynomial (float: degree 6 minimax; double: degree 13 Taylor) and 2^n put into the
+ * polynomial (float: degree 6; double: degree 11, least squares on Chebyshev nodes) and 2^n put into the
  * exponent bits. Its error besides the rounding of t (which the host counts with the
  * argument's) is below 4 roundoffs; tests/test_exp.py checks it over the whole range. t is
  * clamped at the smallest normal exponent so that far pairs give a tiny normal number
@@ -123,18 +123,16 @@ inline realv kexp2(const realv t0)
     const realv t = t0 < -1022.0 ? (realv)(-1022.0) : t0;
     const realv r = t + 0x1.8p52;
     const realv f = t - (r - 0x1.8p52);
-    realv p = 1.3691488853904124e-12;
-    p = p * f + 2.5678435993488196e-11;
-    p = p * f + 4.44553827187081e-10;
-    p = p * f + 7.054911620801121e-09;
-    p = p * f + 1.0178086009239696e-07;
-    p = p * f + 1.3215486790144305e-06;
-    p = p * f + 1.5252733804059838e-05;
-    p = p * f + 0.00015403530393381606;
-    p = p * f + 0.0013333558146428441;
-    p = p * f + 0.009618129107628477;
-    p = p * f + 0.055504108664821576;
-    p = p * f + 0.2402265069591007;
+    realv p = 4.456458627812614e-10;
+    p = p * f + 7.0741955534839785e-09;
+    p = p * f + 1.0178052876899314e-07;
+    p = p * f + 1.3215432531215588e-06;
+    p = p * f + 1.5252733851479713e-05;
+    p = p * f + 0.00015403530463724554;
+    p = p * f + 0.0013333558146396453;
+    p = p * f + 0.009618129107587272;
+    p = p * f + 0.055504108664821666;
+    p = p * f + 0.24022650695910158;
     p = p * f + 0.6931471805599453;
     p = p * f + 1.0;
     return AS_REALV(AS_INTV(p) + ((AS_INTV(r) - 0x4338000000000000L) << 52));

@@ -53,7 +53,7 @@ MAX_RADIUS = {False: 1e17, True: 1e140}
 MAX_SHIFT = {False: 1e18, True: 1e150}
 # exp's relative error in units of roundoff: OpenCL's 3 ulp for the builtin (an ulp is up
 # to twice the unit roundoff); for the polynomials (EXP_IMPL 2, the default) at most 3.73
-# measured in single over 3.3e8 arguments, 1.13 in double (tests/test_exp.py checks 4 over
+# measured in single over 3.3e8 arguments, 1.25 in double (tests/test_exp.py checks 4 over
 # every binade in both), 5 stated
 EXP_ROUNDING = {0: 6, 1: 6, 2: 5}
 SMALLEST_NORMAL = 2.0**-126  # float32 products below it are flushed (-cl-denorms-are-zero)
