@@ -26,7 +26,7 @@ import numpy as np
 
 from ..domain.errors import NoDeviceError, OutOfRange
 from ..domain.metrics import KernelSpec
-from .layout import block_frames, spatial_order
+from .layout import block_frames, spatial_order, truncated_units
 
 KERNEL_CODES = {"gaussian": 1, "cauchy": 2}
 PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3, "dotdot": 4}
@@ -220,6 +220,7 @@ class Packed:
     buffer: object
     blocks: object
     orders: list
+    block_table: np.ndarray
     stride: int
     offsets: np.ndarray
     counts: np.ndarray
@@ -369,11 +370,16 @@ class Device:
         mf = self._cl.mem_flags
         buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=host)
         blocks_buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=blocks)
-        return Packed(buf, blocks_buf, orders, stride, offsets, counts, origins, radii, scales, kernel.unit, vw)
+        return Packed(buf, blocks_buf, orders, blocks, stride, offsets, counts, origins, radii, scales, kernel.unit, vw)
 
-    def pair_sums(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad: bool = False):
+    def pair_sums(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad: bool = False,
+                  budgets=None):  # fmt: skip
         """E(S_a, S_b) = sum_ij k(p_i, q_j) pair(a_i, b_j) for every row (a, b) of ``pairs``
         (k, 2), indices into the packed sets, in one launch, with a bound on its rounding.
+
+        ``budgets`` (k,) (gaussian kernels only): for each pair, how much of the sum
+        may be left out; block pairs far enough apart are then skipped (layout.truncated_units)
+        and the bound includes what they could hold. None: every pair is summed (the default).
 
         Returns
         -------
@@ -387,12 +393,21 @@ class Device:
             return np.zeros(0), np.zeros(0), ([] if with_grad else None)
         spec, pdim = kernel.spec, kernel.spec.pdim
         a, b = pairs[:, 0], pairs[:, 1]
-        units, owner, per_pair = plan_units(packed, pairs, self.units_wanted)
         eps = EPS[spec.double]
         shifts = np.zeros((len(pairs), 4))
         shift = (packed.origins[a] - packed.origins[b]) / packed.unit
         limit = MAX_SHIFT[spec.double]
         shifts[:, :pdim] = np.clip(shift, -limit, limit)  # farther apart: k = 0 either way
+        factor = np.prod(packed.scales[a] * packed.scales[b], axis=1)  # exact: powers of two
+        skipped = np.zeros(len(pairs))
+        if budgets is None:
+            units, owner, per_pair = plan_units(packed, pairs, self.units_wanted)
+        else:
+            if spec.point_kernel != "gaussian":
+                raise ValueError("only gaussian kernels' sums can be truncated with a bound")
+            units, skipped = self._truncated_plan(kernel, packed, pairs, shifts, np.asarray(budgets, float) / factor)
+            owner = units[:, 3].astype(np.int64)
+            per_pair = np.bincount(owner, minlength=len(pairs))
         # the float64 steps before the cast (centring, block frames, the shift between
         # blocks), in units of the precision's roundoff on a coordinate of size 1
         centring = (np.abs(packed.origins[a]).max(axis=1) + np.abs(packed.origins[b]).max(axis=1)) / packed.unit
@@ -407,7 +422,6 @@ class Device:
         c_arg = pdim + 2 + 4 + kernel.exp_argument  # the arithmetic; the points at their distance; exp's
         bc = (float(c_rest), float(c_arg), math.sqrt(float(kernel.coefs.max())), 0.0)
         raw, raw_b, unit_grads = self._run(kernel, packed, units, shifts, bc, with_grad)
-        factor = np.prod(packed.scales[a] * packed.scales[b], axis=1)  # exact: powers of two
         with np.errstate(over="ignore", invalid="ignore"):
             values = np.bincount(owner, weights=raw, minlength=len(pairs)) * factor
             weighted = np.bincount(owner, weights=raw_b, minlength=len(pairs)) * factor
@@ -419,6 +433,7 @@ class Device:
         # at the smallest normal number by the polynomial exp (normalised m_i m_j <= 36)
         tiny = SMALLEST_NORMAL if not spec.double else 2.0**-1022
         bounds = bounds + factor * (packed.counts[a] * packed.counts[b] * len(spec.lengthscales) * 64.0 * tiny)
+        bounds = bounds + factor * skipped
         if not (np.all(np.isfinite(values)) and np.all(np.isfinite(bounds))):
             raise OutOfRange("the sums of these shapes are beyond float64's range (their areas or lengths are "
                              "too large to multiply): rescale the shapes")  # fmt: skip
@@ -430,7 +445,12 @@ class Device:
             if n_units == 0:  # an empty set (a closed surface's boundary term)
                 grads.append(np.zeros((packed.counts[sa], kernel.fields)))
                 continue
-            g = unit_grads[start : start + n_units].reshape(n_blocks, -1, kernel.fields, kernel.vw).sum(axis=1)
+            if budgets is None:  # every block has the same number of units
+                g = unit_grads[start : start + n_units].reshape(n_blocks, -1, kernel.fields, kernel.vw).sum(axis=1)
+            else:  # a block's units are as many as the cells it does not skip
+                g = np.zeros((n_blocks, kernel.fields, kernel.vw))
+                np.add.at(g, units[start : start + n_units, 0] - packed.offsets[sa] // packed.vw,
+                          unit_grads[start : start + n_units])  # fmt: skip
             g = g.transpose(0, 2, 1).reshape(n_blocks * kernel.vw, kernel.fields)[: packed.counts[sa]]
             g[packed.orders[sa]] = g.copy()  # back to the set's own order
             g = g * factor[k]
@@ -442,6 +462,19 @@ class Device:
             grads.append(g)
             start += n_units
         return values, bounds, grads
+
+    def _truncated_plan(self, kernel, packed, pairs, shifts, budgets):
+        """Units of every pair (pair by pair, rows grouped by pair) and their skipped bounds,
+        in the packed sets' normalised units."""
+        units, skipped = [], np.zeros(len(pairs))
+        for k, (sa, sb) in enumerate(pairs):
+            u, skipped[k] = truncated_units(
+                packed.block_table, packed.offsets[sa] // packed.vw, packed.blocks_of(sa),
+                packed.offsets[sb] // packed.vw, packed.blocks_of(sb), np.pad(shifts[k, : kernel.spec.pdim],
+                (0, 3 - kernel.spec.pdim)), packed.vw, float(kernel.coefs.min()), len(kernel.spec.lengthscales),
+                float(budgets[k]), k)  # fmt: skip
+            units.append(u)
+        return np.concatenate(units), skipped
 
     def _run(self, kernel: PairKernel, packed: Packed, units: np.ndarray, shifts: np.ndarray, bc, with_grad: bool):
         """One launch over a work list; (values (n,), magnitudes (n,), grads (n, fields, vw) or None)."""

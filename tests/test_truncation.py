@@ -1,0 +1,99 @@
+"""Truncated pair sums (Device.pair_sums with budgets): far block pairs skipped, with what
+they could hold in the bound. The primitive the tolerance of metrics is to be built on."""
+
+import numpy as np
+import pytest
+
+from service.domain.metrics import MetricSpec, plan
+from service.domain.shapes import from_arrays
+
+from factories import deform, ellipse, icosphere
+from reference import point_kernel
+
+PAIRS = np.array([[0, 0], [0, 1], [1, 1]])
+
+
+def _packed(device, S, T, spec):
+    a, b = plan(spec, S).terms[0], plan(spec, T).terms[0]
+    kernel = device.kernel(a.kernel)
+    return kernel, device.pack([a.elements.fields, b.elements.fields], kernel), a, b
+
+
+def pair_sum(spec, a, b):
+    """float64 sum_ij k(p_i, q_j) <a_i, b_j> of two currents terms, by rows."""
+    d = {"lengthscale": list(spec.lengthscale)}
+    pa, na, pb, nb = a.elements.points, a.elements.attrs, b.elements.points, b.elements.attrs
+    return sum((point_kernel(d, pa[i : i + 500], pb) * (na[i : i + 500] @ nb.T)).sum() for i in range(0, len(pa), 500))
+
+
+def _surfaces(sub=3, seed=1):
+    x, f = icosphere(sub)
+    return from_arrays(x, faces=f), from_arrays(deform(x, 0.1, seed=seed), faces=f)
+
+
+@pytest.mark.parametrize("precision", ["single", "double"])
+@pytest.mark.parametrize("lengthscale", [0.05, [0.1, 0.03]], ids=["one scale", "two scales"])
+def test_truncated_sums_are_within_their_bound_of_the_exact_ones(device, precision, lengthscale):
+    S, T = _surfaces(sub=4)
+    spec = MetricSpec.parse({"lengthscale": lengthscale, "precision": precision})
+    kernel, packed, a, b = _packed(device, S, T, spec)
+    exact = np.array([pair_sum(spec, e, f) for e, f in ((a, a), (a, b), (b, b))])  # float64 reference
+    full, _, _ = device.pair_sums(kernel, packed, PAIRS)
+    for tolerance in (1e-6, 1e-3):
+        budgets = tolerance * (full[0] + full[2]) * np.array([0.5, 0.25, 0.5])
+        values, bounds, _ = device.pair_sums(kernel, packed, PAIRS, budgets=budgets)
+        assert np.all(np.abs(values - exact) <= bounds), (values - exact, bounds)
+        _, rounding, _ = device.pair_sums(kernel, packed, PAIRS)
+        assert np.all(bounds - rounding <= budgets * 1.000001)  # the skipped part stays within budget
+
+
+def test_far_pairs_are_skipped(device):
+    S, T = _surfaces(sub=5)
+    spec = MetricSpec.parse({"lengthscale": 0.02, "precision": "single"})
+    kernel, packed, _, _ = _packed(device, S, T, spec)
+    full, _, _ = device.pair_sums(kernel, packed, PAIRS)
+    units, _ = device._truncated_plan(kernel, packed, PAIRS, np.zeros((3, 4)), 1e-6 * (full[0] + full[2]) / 4
+                                      * np.ones(3))  # fmt: skip
+    kept = ((units[:, 2] - units[:, 1]).astype(np.int64) * packed.vw).sum() / (3 * packed.counts[0] ** 2)
+    assert kept < 0.3  # at l = 2% of the diameter most block pairs hold nothing of the sum
+
+
+def test_a_budget_larger_than_the_sum_skips_everything_and_bounds_it(device):
+    S, T = _surfaces(sub=2)
+    spec = MetricSpec.parse({"lengthscale": 0.3, "precision": "double"})
+    kernel, packed, a, b = _packed(device, S, T, spec)
+    full, _, _ = device.pair_sums(kernel, packed, PAIRS)
+    everything = np.full(3, 1e6 * np.abs(full).max())
+    values, bounds, grads = device.pair_sums(kernel, packed, PAIRS, with_grad=True, budgets=everything)
+    assert np.all(values == 0) and np.all(bounds >= np.abs(full))
+    assert all(np.all(g == 0) for g in grads)
+
+
+def test_truncated_gradients_match_the_exact_ones(device):
+    S, T = _surfaces(sub=4, seed=3)
+    spec = MetricSpec.parse({"lengthscale": 0.05, "precision": "double"})
+    kernel, packed, _, _ = _packed(device, S, T, spec)
+    full, _, exact = device.pair_sums(kernel, packed, PAIRS, with_grad=True)
+    budgets = 1e-9 * (full[0] + full[2]) * np.ones(3)
+    _, _, grads = device.pair_sums(kernel, packed, PAIRS, with_grad=True, budgets=budgets)
+    for g, e in zip(grads, exact):
+        assert np.abs(g - e).max() <= 1e-6 * np.abs(e).max()
+
+
+def test_curves_and_planar_sets(device):
+    (x, e), (y, _) = ellipse(400, 2.0, 1.0), ellipse(400, 1.8, 1.1)
+    S, T = from_arrays(x, edges=e), from_arrays(y, edges=e)
+    spec = MetricSpec.parse({"lengthscale": 0.05, "precision": "double"})
+    kernel, packed, a, b = _packed(device, S, T, spec)
+    exact = np.array([pair_sum(spec, e, f) for e, f in ((a, a), (a, b), (b, b))])
+    budgets = 1e-6 * (exact[0] + exact[2]) * np.ones(3)
+    values, bounds, _ = device.pair_sums(kernel, packed, PAIRS, budgets=budgets)
+    assert np.all(np.abs(values - exact) <= bounds)
+
+
+def test_the_cauchy_kernel_is_not_truncated(device):
+    S, T = _surfaces(sub=2)
+    spec = MetricSpec.parse({"lengthscale": 0.3, "kernel": "cauchy"})
+    kernel, packed, _, _ = _packed(device, S, T, spec.with_precision("single"))
+    with pytest.raises(ValueError, match="only gaussian kernels"):
+        device.pair_sums(kernel, packed, PAIRS, budgets=np.ones(3))
