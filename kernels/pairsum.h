@@ -92,50 +92,48 @@ inline double lane_sum(const accv x)
 #define EXP_IMPL 0
 #endif
 
-#if EXP_IMPL == 2 && !REAL_DOUBLE
-typedef CAT(int, VW) intv;
-#define AS_INTV CAT(as_int, VW)
-#define AS_REALV CAT(as_float, VW)
-
-/* 2^t0 */
-inline realv kexp2(const realv t0)
-{
-    const realv t = t0 < -126.0f ? (realv)(-126.0f) : t0;
-    const realv r = t + 0x1.8p23f;
-    const realv f = t - (r - 0x1.8p23f);
-    realv p = 1.5403530393381609e-4f;
-    p = p * f + 1.3333558146428443e-3f;
-    p = p * f + 9.6181291076284772e-3f;
-    p = p * f + 5.5504108664821580e-2f;
-    p = p * f + 2.4022650695910071e-1f;
-    p = p * f + 6.9314718055994531e-1f;
-    p = p * f + 1.0f;
-    return AS_REALV(AS_INTV(p) + ((AS_INTV(r) - 0x4B400000) << 23));
-}
-#elif EXP_IMPL == 2
+#if EXP_IMPL == 2
+/* the precision's pieces of 2^t: its integer type, the smallest normal exponent, the
+ * rounding constant 1.5 2^(mantissa bits), its bits, and the polynomial of 2^f, constant
+ * term first */
+#if REAL_DOUBLE
 typedef CAT(long, VW) intv;
 #define AS_INTV CAT(as_long, VW)
 #define AS_REALV CAT(as_double, VW)
+#define EXP2_MIN -1022.0
+#define EXP2_ROUND 0x1.8p52
+#define EXP2_ROUND_BITS 0x4338000000000000L
+#define EXP2_MANTISSA 52
+#define EXP2_DEGREE 11
+__constant double EXP2_POLY[EXP2_DEGREE + 1] = {
+    1.0, 0.6931471805599453, 0.24022650695910158, 0.055504108664821666, 0.009618129107587272,
+    0.0013333558146396453, 0.00015403530463724554, 1.5252733851479713e-05, 1.3215432531215588e-06,
+    1.0178052876899314e-07, 7.0741955534839785e-09, 4.456458627812614e-10};
+#else
+typedef CAT(int, VW) intv;
+#define AS_INTV CAT(as_int, VW)
+#define AS_REALV CAT(as_float, VW)
+#define EXP2_MIN -126.0f
+#define EXP2_ROUND 0x1.8p23f
+#define EXP2_ROUND_BITS 0x4B400000
+#define EXP2_MANTISSA 23
+#define EXP2_DEGREE 6
+__constant float EXP2_POLY[EXP2_DEGREE + 1] = {
+    1.0f, 6.9314718055994531e-1f, 2.4022650695910071e-1f, 5.5504108664821580e-2f,
+    9.6181291076284772e-3f, 1.3333558146428443e-3f, 1.5403530393381609e-4f};
+#endif
 
 /* 2^t0 */
 inline realv kexp2(const realv t0)
 {
-    const realv t = t0 < -1022.0 ? (realv)(-1022.0) : t0;
-    const realv r = t + 0x1.8p52;
-    const realv f = t - (r - 0x1.8p52);
-    realv p = 4.456458627812614e-10;
-    p = p * f + 7.0741955534839785e-09;
-    p = p * f + 1.0178052876899314e-07;
-    p = p * f + 1.3215432531215588e-06;
-    p = p * f + 1.5252733851479713e-05;
-    p = p * f + 0.00015403530463724554;
-    p = p * f + 0.0013333558146396453;
-    p = p * f + 0.009618129107587272;
-    p = p * f + 0.055504108664821666;
-    p = p * f + 0.24022650695910158;
-    p = p * f + 0.6931471805599453;
-    p = p * f + 1.0;
-    return AS_REALV(AS_INTV(p) + ((AS_INTV(r) - 0x4338000000000000L) << 52));
+    const realv t = t0 < EXP2_MIN ? (realv)(EXP2_MIN) : t0;
+    const realv r = t + EXP2_ROUND;
+    const realv f = t - (r - EXP2_ROUND);
+    realv p = (realv)(EXP2_POLY[EXP2_DEGREE]);
+    #pragma unroll
+    for (int c = EXP2_DEGREE - 1; c >= 0; --c)
+        p = p * f + EXP2_POLY[c];
+    return AS_REALV(AS_INTV(p) + ((AS_INTV(r) - EXP2_ROUND_BITS) << EXP2_MANTISSA));
 }
 #endif
 
