@@ -33,6 +33,13 @@ def _metric_options(p: argparse.ArgumentParser) -> None:
         default=None,
         help="default auto: single, redone in double where its error bound is too large",
     )
+    g.add_argument(
+        "--tolerance",
+        type=float,
+        default=None,
+        metavar="T",
+        help="gaussian kernels: skip pairs while |d^2 - exact| <= T (<S,S> + <T,T>) (default 0: every pair)",
+    )
 
 
 def _spec(args) -> MetricSpec:
@@ -44,6 +51,7 @@ def _spec(args) -> MetricSpec:
         "normalization": args.normalization,
         "quadrature": args.quadrature,
         "precision": args.precision,
+        "tolerance": args.tolerance,
         "lengthscale": args.lengthscale[0] if len(args.lengthscale) == 1 else args.lengthscale,
     }
     return MetricSpec.parse({k: v for k, v in obj.items() if v is not None})

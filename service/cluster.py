@@ -26,8 +26,9 @@ _packed: collections.OrderedDict[str, object] = collections.OrderedDict()
 _PACKED_JOBS = 2  # jobs whose elements a worker keeps on its device
 
 
-def run_tile(job_key: str, specs: list, fields: tuple, pairs: np.ndarray) -> tuple[list, float]:
-    """Worker side: (per metric term, the pair sums of ``pairs`` (k,); seconds on the device)."""
+def run_tile(job_key: str, specs: list, fields: tuple, pairs: np.ndarray, budgets=None) -> tuple[list, float]:
+    """Worker side: (per metric term, the pair sums of ``pairs`` (k,); seconds on the device);
+    ``budgets`` per term (a tolerance's, MatrixComputation.term_budgets) or None."""
     device = default_device()  # this process's own, created on first use
     with _lock:
         packed = _packed.get(job_key)
@@ -39,7 +40,8 @@ def run_tile(job_key: str, specs: list, fields: tuple, pairs: np.ndarray) -> tup
         else:
             _packed.move_to_end(job_key)
     t0 = time.perf_counter()
-    values = [np.stack(device.pair_sums(k, p, pairs)[:2]) for k, p in packed]
+    values = [np.stack(device.pair_sums(k, p, pairs, budgets=None if budgets is None else budgets[n])[:2])
+              for n, (k, p) in enumerate(packed)]  # fmt: skip
     return values, time.perf_counter() - t0
 
 
@@ -69,6 +71,7 @@ class DaskTiles:
                 self.comp.kernel_specs,
                 self.data,
                 self.comp.tiles[t],
+                self.comp.term_budgets(self.comp.tiles[t]),
                 key=f"currents-tile-{self.job_key}-{t}",
                 pure=False,
             )

@@ -34,12 +34,12 @@ def surfaces(n, seed=70):
     return [(deform(x, 0.2, seed=seed + k), f) for k in range(n)]
 
 
-def matrix(tmp_path, shapes, dask=None, tile_evaluations=1000):
+def matrix(tmp_path, shapes, dask=None, tile_evaluations=1000, metric=None):
     with TestClient(
         create_app(Settings(data_dir=tmp_path, dask_scheduler=dask, tile_evaluations=tile_evaluations))
     ) as c:
         ids = [upload_arrays(c, x, f)["id"] for x, f in shapes]
-        job = c.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()
+        job = c.post("/matrices", json={"shapes": ids, "metric": metric or {"lengthscale": 0.3}}).json()
         done = wait(c, job["job_id"], timeout=180)
         assert done["status"] == "succeeded", done
         return np.array(c.get(f"/jobs/{job['job_id']}/result").json()["squared_distances"])
@@ -54,6 +54,17 @@ def test_cluster_matrix_equals_in_process_bit_for_bit(cluster, tmp_path):
     (x, f), (y, g) = shapes[3], shapes[7]
     one = engine.squared_distance(shape(x, f), shape(y, g), {"lengthscale": 0.3}, gradient="none")
     assert on_cluster[3, 7] == on_cluster[7, 3] == one.squared_distance
+
+
+def test_a_tolerance_truncates_the_workers_tiles_as_in_process(cluster, tmp_path):
+    shapes = surfaces(6)
+    metric = {"lengthscale": 0.1, "tolerance": 1e-6}
+    on_cluster = matrix(tmp_path / "a", shapes, dask=cluster[0], tile_evaluations=200_000, metric=metric)
+    in_process = matrix(tmp_path / "b", shapes, metric=metric)
+    assert np.array_equal(on_cluster, in_process)
+    (x, f), (y, g) = shapes[1], shapes[4]
+    one = engine.squared_distance(shape(x, f), shape(y, g), metric, gradient="none")
+    assert on_cluster[1, 4] == one.squared_distance
 
 
 def test_progress_and_cancel_on_the_cluster(cluster, tmp_path):

@@ -29,6 +29,7 @@ from ..domain.metrics import (
     squared_from,
 )
 from ..domain.shapes import Shape
+from . import truncation
 from .opencl import Device, default_device
 
 GRADIENTS = ("none", "source", "both")
@@ -82,11 +83,13 @@ def _device(device: Device | None) -> Device:
     return device if device is not None else default_device()
 
 
-def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], gradients=()):
+def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], gradients=(), budgets=None):
     """The one way a sum is computed: for every pair (a, b) of ``plans`` (one per shape, one
     metric, one precision), <S_a, S_b> = sum over the terms of scale * E(S_a, S_b), each
     term's sets packed once and its pairs run as one batch, with a bound on its rounding;
     for the pairs listed in ``gradients`` also d<S_a, S_b>/d(S_a's vertices) (n_a, dim).
+    ``budgets`` {pair: float} (a metric's tolerance, see truncation.py): how much each sum
+    may leave out (0: whole); the bound then includes what was left out.
 
     Returns (values {pair: float}, bounds {pair: float}, gradients {pair: (n_a, dim)}).
     """
@@ -102,7 +105,10 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
         for batch, with_grad in ((plain, False), (graded, True)):
             if not batch:
                 continue
-            values, bounds, field_grads = dev.pair_sums(kernel, packed, np.array(batch), with_grad)
+            cut = None
+            if budgets is not None:  # the term's share of each pair's budget
+                cut = truncation.term_budgets(plans[0], [budgets[p] for p in batch])[k]
+            values, bounds, field_grads = dev.pair_sums(kernel, packed, np.array(batch), with_grad, budgets=cut)
             for n, p in enumerate(batch):
                 per_term[p].append(float(values[n]))
                 per_bound[p].append(float(bounds[n]))
@@ -169,10 +175,13 @@ def self_term(shape: Shape, metric, device: Device | None = None, gradient: bool
     spec = MetricSpec.parse(metric).for_kind(shape.kind)
 
     def run(concrete):
-        values, bounds, grads = pair_sums(_device(device), [plan(concrete, shape)], [(0, 0)],
-                                          [(0, 0)] if gradient else ())  # fmt: skip
+        plans, graded = [plan(concrete, shape)], [(0, 0)] if gradient else []
+        if concrete.tolerance > 0:
+            values, bounds, grads = _truncated(_device(device), concrete, plans, [(0, 0)], graded, None)
+        else:
+            values, bounds, grads = pair_sums(_device(device), plans, [(0, 0)], graded)
         term = SelfTerm(values[(0, 0)], 2.0 * grads[(0, 0)] if gradient else None, bounds[(0, 0)])
-        return term, term.bound <= AUTO_TOLERANCE * abs(term.energy)
+        return term, term.bound <= (AUTO_TOLERANCE + spec.tolerance / 2) * abs(term.energy)
 
     return _in_precisions(spec, run)[1]
 
@@ -198,7 +207,10 @@ def _distance_in(spec, shapes, ids, want, known, dev):
         if want[side]:
             pairs.append(pair)
             graded.append(pair)
-    values, bounds, grads = pair_sums(dev, plans, pairs, graded)
+    if spec.tolerance > 0:
+        values, bounds, grads = _truncated(dev, spec, plans, pairs, graded, known)
+    else:
+        values, bounds, grads = pair_sums(dev, plans, pairs, graded)
     terms = []
     for side in (0, 1):
         if (side, side) in values:
@@ -214,6 +226,41 @@ def _distance_in(spec, shapes, ids, want, known, dev):
     d2 = squared_from(ss, tt, st)
     bound = squared_bound(ss, tt, st, terms[0].bound, terms[1].bound, bounds[cross])
     return d2, bound, tuple(terms), out, computed
+
+
+def _diagonal(dev: Device, p: Plan) -> float:
+    return truncation.diagonal(p, lambda spec, attrs: dev.kernel(spec).magnitude(attrs))
+
+
+def _truncated(dev, spec, plans, pairs, graded, known):
+    """pair_sums of a distance under spec.tolerance: the self-terms it computes first, with
+    verified budgets, then the cross terms with budgets from the self-terms' lower bounds
+    (truncation.py)."""
+    values, bounds, grads = {}, {}, {}
+    selfs = [p for p in pairs if p[0] == p[1]]
+    if selfs:
+
+        def run(budgets, idx):
+            chosen = [selfs[i] for i in idx]
+            v, b, g = pair_sums(dev, plans, chosen, [p for p in chosen if p in graded], dict(zip(chosen, budgets)))
+            return [v[p] for p in chosen], [b[p] for p in chosen], [g.get(p) for p in chosen]
+
+        diagonals = [_diagonal(dev, plans[p[0]]) for p in selfs]
+        v, b, g = truncation.verified_self_sums(run, diagonals, spec.tolerance)
+        for p, vv, bb, gg in zip(selfs, v, b, g):
+            values[p], bounds[p] = float(vv), float(bb)
+            if gg is not None:
+                grads[p] = gg
+    rest = [p for p in pairs if p[0] != p[1]]
+    if rest:
+        low = [truncation.lower(values[(s, s)], bounds[(s, s)]) if (s, s) in values
+               else truncation.lower(known[s].energy, known[s].bound) for s in (0, 1)]  # fmt: skip
+        budget = truncation.cross_budget(spec.tolerance, low[0], low[1])
+        v, b, g = pair_sums(dev, plans, rest, [p for p in rest if p in graded], {p: budget for p in rest})
+        values.update(v)
+        bounds.update(b)
+        grads.update(g)
+    return values, bounds, grads
 
 
 def squared_distance(source: Shape, target: Shape, metric, gradient: str = "source",
@@ -254,7 +301,7 @@ def squared_distance(source: Shape, target: Shape, metric, gradient: str = "sour
                                                   (None, None)), dev)  # fmt: skip
         used[concrete.precision] = terms
         computed += n
-        return (d2, bound, terms, grads), not needs_double(terms[0].energy, terms[1].energy, bound)
+        return (d2, bound, terms, grads), not needs_double(terms[0].energy, terms[1].energy, bound, spec.tolerance)
 
     concrete, (d2, bound, terms, grads) = _in_precisions(spec, run)
     elapsed = 1000.0 * (time.perf_counter() - t0)

@@ -93,7 +93,7 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
     every = n_scales * ma.sum() * mc.sum()
     if every <= 0:
         return np.zeros((0, 4), np.int32), 0.0
-    L = math.log(every / budget) if budget < every else 0.0
+    L = math.inf if budget <= 0 else (math.log(every / budget) if budget < every else 0.0)
     out, skipped = [], 0.0
     step = max(1, 4_000_000 // len(starts_b))
     for i0 in range(0, nb_a, step):

@@ -28,6 +28,7 @@ from ..domain.metrics import (
 )
 from ..domain.shapes import Shape
 from ..settings import TILE_EVALUATIONS as DEFAULT_TILE_EVALUATIONS
+from . import truncation
 from .opencl import Device
 
 
@@ -130,6 +131,9 @@ class MatrixComputation:
         self.pairs = layout.pairs() if pairs is None else pairs
         self.tiles = plan_tiles(self.pairs, sizes, tile_evaluations)
         self._packed = None
+        # lower bounds of the self-terms, known once self_terms has run: the budgets of a
+        # tolerance's cross terms (truncation.py)
+        self._lower = np.full(len(shapes), np.nan)
 
     def total(self, per_term: list[np.ndarray]) -> np.ndarray:
         """A tile's (2, k) values and bounds from its terms' (2, k) sums and bounds (the
@@ -138,13 +142,25 @@ class MatrixComputation:
         bounds = self.plans[0].total([t[1] for t in per_term]) + 2.0 * EPS64 * np.abs(values)
         return np.stack([values, bounds])
 
-    def cross_terms(self, pairs: np.ndarray) -> np.ndarray:
+    def cross_terms(self, pairs: np.ndarray, budgets=None) -> np.ndarray:
         """(2, k): <S_a, S_b> and its rounding bound for every row (a, b) of ``pairs``, one
-        launch per term."""
+        launch per term; with ``budgets`` (per term, see term_budgets) truncated."""
         if self._packed is None:  # uploaded on first use, once for the whole matrix
             kernels = [self.device.kernel(s) for s in self.kernel_specs]
             self._packed = [(k, self.device.pack(f, k)) for k, f in zip(kernels, self.fields)]
-        return self.total([np.stack(self.device.pair_sums(k, p, pairs)[:2]) for k, p in self._packed])
+        return self.total([np.stack(self.device.pair_sums(k, p, pairs, budgets=None if budgets is None else
+                                                          budgets[n])[:2])
+                           for n, (k, p) in enumerate(self._packed)])  # fmt: skip
+
+    def term_budgets(self, pairs: np.ndarray) -> list[np.ndarray] | None:
+        """Per metric term, the truncation budgets of cross terms ``pairs`` under the spec's
+        tolerance (None: exact), from the self-terms' lower bounds."""
+        if self.spec.tolerance <= 0:
+            return None
+        low = self._lower[pairs[:, 0]], self._lower[pairs[:, 1]]
+        if np.isnan(low[0]).any() or np.isnan(low[1]).any():
+            raise RuntimeError("a tolerance's cross terms need their self-terms first")
+        return truncation.term_budgets(self.plans[0], truncation.cross_budget(self.spec.tolerance, *low))
 
     def self_terms(self, known: list[SelfTerm | None], needed: np.ndarray | None = None) -> list[SelfTerm | None]:
         """<S_i, S_i> for every shape (or the ``needed`` ones): the known ones kept, the rest
@@ -155,14 +171,30 @@ class MatrixComputation:
         out = list(known)
         if missing:
             idx = np.array(missing)
-            values, bounds = self.cross_terms(np.stack([idx, idx], 1))
+            if self.spec.tolerance > 0:
+
+                def run(budgets, sub):
+                    chosen = idx[sub]
+                    v, b = self.cross_terms(np.stack([chosen, chosen], 1),
+                                            truncation.term_budgets(self.plans[0], budgets))  # fmt: skip
+                    return v, b, None
+
+                kernels = {}
+                diagonals = [truncation.diagonal(self.plans[k], lambda s, a: kernels.setdefault(
+                    s, self.device.kernel(s)).magnitude(a)) for k in missing]  # fmt: skip
+                values, bounds, _ = truncation.verified_self_sums(run, diagonals, self.spec.tolerance)
+            else:
+                values, bounds = self.cross_terms(np.stack([idx, idx], 1))
             for k, v, b in zip(missing, values, bounds):
                 out[k] = SelfTerm(float(v), None, float(b))
+        for k, term in enumerate(out):
+            if term is not None:
+                self._lower[k] = truncation.lower(term.energy, term.bound)
         return out
 
     def run_tile(self, t: int) -> np.ndarray:
         """(2, k): cross terms <S_a, S_b> of tile t's pairs and their bounds."""
-        return self.cross_terms(self.tiles[t])
+        return self.cross_terms(self.tiles[t], self.term_budgets(self.tiles[t]))
 
     def cross(self, tile_values: dict[int, np.ndarray], first_tile: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(n, n) cross terms and their bounds from this phase's tiles (stored from
@@ -213,7 +245,7 @@ class MatrixRun:
             a, c = pairs[:, 0], pairs[:, 1]
             st, bst = cross[a, c], bound[a, c]
             d2_bound = squared_bound(e[a], e[c], st, b[a], b[c], bst)
-            pairs = pairs[needs_double(e[a], e[c], d2_bound)]
+            pairs = pairs[needs_double(e[a], e[c], d2_bound, self.spec.tolerance)]
         if not len(pairs):
             return None
         self.second = MatrixComputation(self.shapes, self.layout, self.spec.with_precision("double"), self.device,

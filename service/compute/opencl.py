@@ -465,14 +465,30 @@ class Device:
 
     def _truncated_plan(self, kernel, packed, pairs, shifts, budgets):
         """Units of every pair (pair by pair, rows grouped by pair) and their skipped bounds,
-        in the packed sets' normalised units."""
+        in the packed sets' normalised units. A pair whose sets lie too close for anything to
+        be skipped, or that would keep most of its pairs, is laid out as an exact one (the
+        small units of a truncated plan cost more than the pairs they save)."""
         units, skipped = [], np.zeros(len(pairs))
+        pdim, c_min, n_s = kernel.spec.pdim, float(kernel.coefs.min()), len(kernel.spec.lengthscales)
         for k, (sa, sb) in enumerate(pairs):
-            u, skipped[k] = truncated_units(
-                packed.block_table, packed.offsets[sa] // packed.vw, packed.blocks_of(sa),
-                packed.offsets[sb] // packed.vw, packed.blocks_of(sb), np.pad(shifts[k, : kernel.spec.pdim],
-                (0, 3 - kernel.spec.pdim)), packed.vw, float(kernel.coefs.min()), len(kernel.spec.lengthscales),
-                float(budgets[k]), k)  # fmt: skip
+            first_a, nb_a = packed.offsets[sa] // packed.vw, packed.blocks_of(sa)
+            first_b, nb_b = packed.offsets[sb] // packed.vw, packed.blocks_of(sb)
+            every = n_s * packed.block_table[4, first_a : first_a + nb_a].sum() * packed.block_table[
+                4, first_b : first_b + nb_b].sum()  # fmt: skip
+            reach = float(np.linalg.norm(shifts[k, :pdim])) + math.sqrt(pdim) * (packed.radii[sa] + packed.radii[sb])
+            u = None
+            if budgets[k] > 0 and every > budgets[k] * math.exp(min(c_min * reach * reach, 700.0)):
+                pass  # no block pair is far enough apart to be skipped
+            elif budgets[k] > 0:
+                u, skipped[k] = truncated_units(packed.block_table, first_a, nb_a, first_b, nb_b,
+                                                np.pad(shifts[k, :pdim], (0, 3 - pdim)), packed.vw, c_min, n_s,
+                                                float(budgets[k]), k)  # fmt: skip
+                kept = (u[:, 2] - u[:, 1]).astype(np.int64).sum() / max(nb_b * packed.vw, 1) / max(nb_a, 1)
+                if kept > 0.6:
+                    u, skipped[k] = None, 0.0
+            if u is None:
+                u, _, _ = plan_units(packed, pairs[k : k + 1], self.units_wanted)
+                u[:, 3] = k
             units.append(u)
         return np.concatenate(units), skipped
 

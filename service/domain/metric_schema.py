@@ -28,6 +28,7 @@ MAX_SCALES = 16  # lengthscales of one multiscale kernel: each is a full pass ov
 LENGTHSCALE_RANGE = (1e-150, 1e150)
 MAX_SCALE_RATIO = 1e15  # largest / smallest lengthscale of a multiscale kernel (float32 coefficients)
 NORMAL_LENGTHSCALE_RANGE = (1e-4, 1e4)  # 2 / s_n^2 stays a float32
+MAX_TOLERANCE = 0.1  # the largest tolerance of a truncated sum, relative to <S,S> + <T,T>
 
 # options that belong to one metric (or one kind of shape), and where they apply
 APPLIES_TO = {
@@ -92,6 +93,34 @@ Lengthscale = Annotated[
         }
     ),
 ]
+
+
+def _tolerance(value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _refuse("tolerance", f"tolerance must be a number from 0 to {MAX_TOLERANCE:g}; got {_shown(value)}")
+    try:
+        v = float(value)
+    except OverflowError:
+        v = math.inf
+    if not 0.0 <= v <= MAX_TOLERANCE:
+        raise _refuse("tolerance", f"tolerance must be a number from 0 to {MAX_TOLERANCE:g}; got {_shown(value)}")
+    return v
+
+
+Tolerance = Annotated[
+    Any,
+    PlainValidator(_tolerance),
+    WithJsonSchema(
+        {
+            "type": "number",
+            "minimum": 0,
+            "maximum": MAX_TOLERANCE,
+            "default": 0,
+            "description": "0: every pair summed; t > 0 (gaussian kernels): pairs may be skipped while "
+            "|d^2 - d^2_exact| <= t (<S,S> + <T,T>) beyond float rounding, stated in error_bound",
+        }
+    ),
+]
 NormalLengthscale = Annotated[
     Any,
     PlainValidator(lambda v: _positive(v, "normal_lengthscale", NORMAL_LENGTHSCALE_RANGE)),
@@ -119,6 +148,14 @@ class _Metric(BaseModel):
         description="single: float32 pair terms with float64 sums; double: float64 throughout; auto: single, "
         "redone in double where the single-precision error bound exceeds 1e-5 (<S,S> + <T,T>)",
     )
+    tolerance: Tolerance = Field(0.0)
+
+    @model_validator(mode="after")
+    def _tolerance_needs_a_gaussian(self):
+        if self.kernel == "cauchy" and self.tolerance > 0:
+            raise _refuse("tolerance", "a tolerance needs the gaussian kernel: the cauchy kernel's tails fall as "
+                          "1 / r^2, so no pair is negligible with a bound")  # fmt: skip
+        return self
 
 
 class CurrentsMetric(_Metric):
@@ -179,7 +216,7 @@ _CHOICES = {
     "normalization": NORMALIZATIONS,
     "quadrature": QUADRATURES,
 }
-_ALL_FIELDS = set(_CHOICES) | {"lengthscale", "normal_lengthscale"}
+_ALL_FIELDS = set(_CHOICES) | {"lengthscale", "normal_lengthscale", "tolerance"}
 
 
 def metric_error(errors: list[dict], obj: Any = None) -> MetricError:

@@ -33,6 +33,7 @@ class MetricSpec:
     normal_lengthscale: float | None = None
     normalization: str | None = None
     quadrature: str | None = None
+    tolerance: float = 0.0
 
     @classmethod
     def parse(cls, obj: dict | MetricSpec | BaseModel | None = None, **overrides) -> MetricSpec:
@@ -60,7 +61,8 @@ class MetricSpec:
                 normal_ls = 0.5 if m.normal_lengthscale is None else m.normal_lengthscale
         elif m.metric == "normal_cycles":
             normalization, quadrature = m.normalization, m.quadrature
-        return cls(m.metric, m.kernel, scales, m.precision, orientation, normal_ls, normalization, quadrature)
+        return cls(m.metric, m.kernel, scales, m.precision, orientation, normal_ls, normalization, quadrature,
+                   float(m.tolerance))  # fmt: skip
 
     def with_precision(self, precision: str) -> MetricSpec:
         return dataclasses.replace(self, precision=precision)
@@ -102,6 +104,8 @@ class MetricSpec:
             if value is not None:
                 out[field] = value
         out["precision"] = self.precision
+        if self.tolerance > 0:  # exact sums keep the keys they always had
+            out["tolerance"] = self.tolerance
         return out
 
     def key(self) -> str:
@@ -196,10 +200,10 @@ def squared_bound(ss, tt, st, b_ss, b_tt, b_st):
     return (b_ss + b_tt + 2.0 * b_st) + 4.0 * EPS64 * (abs(ss) + abs(tt) + 2.0 * abs(st))
 
 
-def needs_double(ss, tt, bound):
+def needs_double(ss, tt, bound, tolerance: float = 0.0):
     """Whether a single-precision d^2 with this bound misses the accuracy precision auto
-    promises (floats or arrays)."""
-    return bound > AUTO_TOLERANCE * (abs(ss) + abs(tt))
+    promises (floats or arrays), beyond the ``tolerance`` a truncated sum was given."""
+    return bound > (AUTO_TOLERANCE + tolerance) * (abs(ss) + abs(tt))
 
 
 def applicable(spec: MetricSpec, kind: str, dim: int) -> MetricSpec:

@@ -1,0 +1,85 @@
+"""Large meshes with a tolerance: truncated sums next to exact ones, in one process.
+
+Two icospheres of the given subdivision (the second smoothly deformed), currents, single
+precision, lengthscales as fractions of the diameter (2). For each: d^2 with the tolerance
+(and with the source gradient), the stated bound, and, where --exact-max allows, the exact
+d^2 for the speed-up and the measured difference. Prints a table and writes JSON.
+
+    python bench/huge.py                                  # subdivision 6, l = 0.5% .. 50%
+    python bench/huge.py --subdivisions 7 --fractions 0.01 --exact-max 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import results_file  # noqa: E402
+
+from service.compute import engine  # noqa: E402
+from service.compute.opencl import default_device  # noqa: E402
+from service.domain.shapes import from_arrays  # noqa: E402
+
+
+def spheres(subdivisions: int):
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=subdivisions)
+    x = np.asarray(s.vertices)
+    return from_arrays(x, faces=s.faces), from_arrays(x + 0.05 * np.sin(3.0 * x[:, [1, 2, 0]]), faces=s.faces)
+
+
+def timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--subdivisions", type=int, nargs="+", default=[6])
+    ap.add_argument("--fractions", type=float, nargs="+", default=[0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5],
+                    help="lengthscales as fractions of the diameter")  # fmt: skip
+    ap.add_argument("--tolerance", type=float, default=1e-6)
+    ap.add_argument("--exact-max", type=int, default=81920, help="largest face count also summed exactly")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    dev = default_device()
+    print(f"device: {dev.info.platform} / {dev.info.name}; tolerance {args.tolerance:g}")
+    header = (f"{'faces':>8} {'l/diam':>7} {'exact s':>8} {'trunc s':>8} {'+grad s':>8} {'speed-up':>8} "
+              f"{'|diff|/(SS+TT)':>15} {'bound/(SS+TT)':>14}")  # fmt: skip
+    print(header)
+    print("-" * len(header))
+    rows = []
+    for sub in args.subdivisions:
+        S, T = spheres(sub)
+        faces = S.n_elements
+        for frac in args.fractions:
+            spec = {"lengthscale": 2.0 * frac, "precision": "single"}
+            cut_spec = {**spec, "tolerance": args.tolerance}
+            engine.squared_distance(S, T, cut_spec, gradient="none", device=dev)  # builds, warms
+            cut, t_cut = timed(lambda: engine.squared_distance(S, T, cut_spec, gradient="none", device=dev))
+            _, t_grad = timed(lambda: engine.squared_distance(S, T, cut_spec, gradient="source", device=dev))
+            ss, tt = cut.self_energies
+            row = {"faces": faces, "fraction": frac, "truncated_s": t_cut, "truncated_grad_s": t_grad,
+                   "d2": cut.squared_distance, "bound": cut.error_bound, "scale": ss + tt}  # fmt: skip
+            if faces <= args.exact_max:
+                exact, t_exact = timed(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev))
+                row.update(exact_s=t_exact, exact_d2=exact.squared_distance, exact_bound=exact.error_bound)
+            rows.append(row)
+            ex = row.get("exact_s")
+            diff = abs(row["d2"] - row["exact_d2"]) / row["scale"] if ex else float("nan")
+            print(f"{faces:>8} {frac:>7.3f} {ex if ex else float('nan'):>8.2f} {t_cut:>8.2f} {t_grad:>8.2f} "
+                  f"{(ex / t_cut) if ex else float('nan'):>8.2f} {diff:>15.2e} {row['bound'] / row['scale']:>14.2e}",
+                  flush=True)  # fmt: skip
+    results_file.write("huge", {"tolerance": args.tolerance, "rows": rows}, args.json, dev)
+
+
+if __name__ == "__main__":
+    main()

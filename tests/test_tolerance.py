@@ -1,0 +1,130 @@
+"""A metric's tolerance: truncated sums whose stated bound holds, everywhere a metric goes."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.compute import engine
+from service.settings import Settings
+
+import reference as ref
+from factories import deform, helix, icosphere, shape
+from helpers import assert_problem, upload_arrays, wait
+
+METRICS = [
+    {"metric": "currents"},
+    {"metric": "varifold"},
+    {"metric": "varifold", "orientation": "unoriented"},
+    {"metric": "normal_cycles"},
+]
+
+
+@pytest.fixture()
+def client(tmp_path):
+    with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
+        yield c
+
+
+def _spheres(sub=3):
+    x, f = icosphere(sub)
+    return (x, f), (deform(x, 0.1, seed=8), f)
+
+
+@pytest.mark.parametrize("metric", METRICS, ids=lambda m: "-".join(m.values()))
+@pytest.mark.parametrize("precision", ["single", "double"])
+def test_the_stated_bound_holds_and_the_truncation_stays_within_the_tolerance(metric, precision):
+    S, T = _spheres()
+    for tolerance in (1e-6, 1e-3, 0.1):
+        spec = {**metric, "lengthscale": 0.08, "precision": precision, "tolerance": tolerance}
+        want, scale = ref.squared_distance(dict(spec, precision="double", tolerance=0), S, T)
+        exact = engine.squared_distance(shape(*S), shape(*T), {**spec, "tolerance": 0}, gradient="none")
+        cut = engine.squared_distance(shape(*S), shape(*T), spec, gradient="none")
+        assert np.isfinite(cut.squared_distance)
+        assert abs(cut.squared_distance - want) <= cut.error_bound
+        assert cut.error_bound <= exact.error_bound * 1.001 + tolerance * scale  # rounding + what was skipped
+
+
+def test_curves_too():
+    x, e = helix(300, turns=3)
+    y = deform(x, 0.05, seed=2)
+    for metric in ({"metric": "currents"}, {"metric": "normal_cycles"}):
+        spec = {**metric, "lengthscale": 0.05, "precision": "double", "tolerance": 1e-6}
+        want, scale = ref.squared_distance(dict(spec, tolerance=0), (x, e), (y, e))
+        cut = engine.squared_distance(shape(x, e), shape(y, e), spec, gradient="none")
+        assert abs(cut.squared_distance - want) <= cut.error_bound <= 1e-6 * scale + 1e-9 * scale
+
+
+def test_gradients_are_truncated_with_the_sums():
+    S, T = _spheres(4)
+    spec = {"lengthscale": 0.05, "precision": "double"}
+    exact = engine.squared_distance(shape(*S), shape(*T), spec, gradient="both")
+    cut = engine.squared_distance(shape(*S), shape(*T), {**spec, "tolerance": 1e-6}, gradient="both")
+    for g, e in ((cut.source_gradient, exact.source_gradient), (cut.target_gradient, exact.target_gradient)):
+        assert np.abs(g - e).max() <= 1e-4 * np.abs(e).max()
+
+
+def test_tolerance_zero_is_todays_answer_bit_for_bit(client):
+    S, T = _spheres()
+    a, b = upload_arrays(client, *S)["id"], upload_arrays(client, *T)["id"]
+    body = {"source": a, "target": b, "gradient": "source"}
+    plain = client.post("/distances", json={**body, "metric": {"lengthscale": 0.2}}).json()
+    zero = client.post("/distances", json={**body, "metric": {"lengthscale": 0.2, "tolerance": 0}}).json()
+    assert zero["squared_distance"] == plain["squared_distance"] and zero["error_bound"] == plain["error_bound"]
+    assert zero["source_gradient"] == plain["source_gradient"]
+    assert "tolerance" not in zero["metric"]  # the normalised metric (and every cache key) is unchanged
+
+
+def test_distances_and_matrices_agree_under_a_tolerance(client):
+    shapes = [_spheres()[0], _spheres()[1], (deform(icosphere(3)[0], 0.2, seed=3), icosphere(3)[1])]
+    ids = [upload_arrays(client, *s)["id"] for s in shapes]
+    metric = {"lengthscale": 0.1, "tolerance": 1e-5}
+    job = client.post("/matrices", json={"shapes": ids, "metric": metric}).json()["job_id"]
+    assert wait(client, job)["status"] == "succeeded"
+    res = client.get(f"/jobs/{job}/result").json()
+    d2, bounds = np.array(res["squared_distances"]), np.array(res["error_bounds"])
+    one = client.post("/distances", json={"source": ids[0], "target": ids[2], "metric": metric}).json()
+    assert one["squared_distance"] == d2[0, 2] and one["error_bound"] == bounds[0, 2]
+    assert one["metric"]["tolerance"] == 1e-5
+    want, _ = ref.squared_distance({"lengthscale": 0.1, "precision": "double"}, shapes[0], shapes[2])
+    assert abs(d2[0, 2] - want) <= bounds[0, 2]
+
+
+@pytest.mark.parametrize(
+    "metric,detail",
+    [
+        (
+            {"lengthscale": 0.2, "kernel": "cauchy", "tolerance": 1e-6},
+            "a tolerance needs the gaussian kernel: the cauchy kernel's tails fall as 1 / r^2, so no pair is "
+            "negligible with a bound",
+        ),  # fmt: skip
+        ({"lengthscale": 0.2, "tolerance": -1e-6}, "tolerance must be a number from 0 to 0.1; got -1e-06"),
+        ({"lengthscale": 0.2, "tolerance": 0.5}, "tolerance must be a number from 0 to 0.1; got 0.5"),
+        ({"lengthscale": 0.2, "tolerance": "1e-6"}, "tolerance must be a number from 0 to 0.1; got '1e-6'"),
+    ],
+)
+def test_bad_tolerances_are_refused(client, metric, detail):
+    S, T = _spheres(2)
+    a, b = upload_arrays(client, *S)["id"], upload_arrays(client, *T)["id"]
+    r = client.post("/distances", json={"source": a, "target": b, "metric": metric})
+    assert assert_problem(r, 422)["detail"] == detail
+
+
+def test_the_cli_takes_a_tolerance(tmp_path):
+    S, T = _spheres()
+    paths = []
+    for k, (x, f) in enumerate((S, T)):
+        p = tmp_path / f"s{k}.json"
+        p.write_text(json.dumps({"vertices": x.tolist(), "faces": f.tolist()}))
+        paths.append(str(p))
+    command = [sys.executable, "-m", "service.cli", "distance", *paths, "--lengthscale", "0.08", "--tolerance", "1e-6",
+               "--gradient", "none"]  # fmt: skip
+    out = subprocess.run(command, capture_output=True, text=True, check=True)
+    got = json.loads(out.stdout)
+    assert got["metric"]["tolerance"] == 1e-6
+    want, _ = ref.squared_distance({"lengthscale": 0.08, "precision": "double"}, S, T)
+    assert abs(got["squared_distance"] - want) <= got["error_bound"]
