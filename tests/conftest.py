@@ -155,3 +155,15 @@ def real_dir():
     d = real_data_dir()
     assert d is not None, "marked real_data: deselected when CURRENTS_TEST_DATA is not set"
     return d
+
+
+@pytest.fixture()
+def client(tmp_path):
+    """The real app over a fresh store in tmp_path (files with other settings define their own)."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
+        yield c

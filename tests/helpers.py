@@ -12,6 +12,14 @@ import numpy as np
 
 PROBLEM = "application/problem+json"
 
+# one metric of each family, for tests that go through all of them
+METRIC_FAMILIES = [
+    {"metric": "currents"},
+    {"metric": "varifold"},
+    {"metric": "varifold", "orientation": "unoriented"},
+    {"metric": "normal_cycles"},
+]
+
 
 def upload_arrays(client, x, el, name=None):
     key = "faces" if np.shape(el)[1] == 3 else "edges"

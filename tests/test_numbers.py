@@ -6,32 +6,18 @@ import math
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from service.app import create_app
 from service.compute import engine
 from service.domain.errors import OutOfRange
 from service.domain.readers import read_shape
-from service.settings import Settings
 
 import reference as ref
 from factories import deform, ellipse, helix, icosphere, shape
-from helpers import PROBLEM, upload_arrays, wait
+from helpers import METRIC_FAMILIES, PROBLEM, upload_arrays, wait
 
-METRICS = [
-    {"metric": "currents"},
-    {"metric": "varifold"},
-    {"metric": "varifold", "orientation": "unoriented"},
-    {"metric": "normal_cycles"},
-]
-
-
-@pytest.fixture()
-def client(tmp_path):
-    with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
-        yield c
+METRICS = METRIC_FAMILIES
 
 
 def _reference(spec, S, T):

@@ -6,28 +6,14 @@ import sys
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
-from service.app import create_app
 from service.compute import engine
-from service.settings import Settings
 
 import reference as ref
 from factories import deform, helix, icosphere, shape
-from helpers import assert_problem, upload_arrays, wait
+from helpers import METRIC_FAMILIES, assert_problem, upload_arrays, wait
 
-METRICS = [
-    {"metric": "currents"},
-    {"metric": "varifold"},
-    {"metric": "varifold", "orientation": "unoriented"},
-    {"metric": "normal_cycles"},
-]
-
-
-@pytest.fixture()
-def client(tmp_path):
-    with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
-        yield c
+METRICS = METRIC_FAMILIES
 
 
 def _spheres(sub=3):
