@@ -87,12 +87,17 @@ def main(argv=None):
             first = httpx.post(url + "/distances", json=req, timeout=300).json()
             walls, servers = [], []
             for _ in range(args.repeats):
-                kernel = cross_term_seconds(S, T, args.lengthscale, 1)  # alternate with the kernel alone
+                # the kernel alone, then the request, in turn; a pause between them, since PoCL's
+                # threads in this process keep spinning a moment after a launch and would take
+                # the cores from the server
+                kernel = cross_term_seconds(S, T, args.lengthscale, 1)
+                time.sleep(0.5)
                 t0 = time.perf_counter()
                 r = httpx.post(url + "/distances", json=req, timeout=300).json()
                 walls.append((time.perf_counter() - t0, kernel))
                 servers.append(r["elapsed_ms"] / 1e3)
                 assert r["squared_distance"] == first["squared_distance"]
+                time.sleep(0.5)
         finally:
             proc.terminate()
             proc.wait(20)
