@@ -99,15 +99,18 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
     per_term: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
     per_bound: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
     grads: dict[tuple[int, int], np.ndarray] = {}
+
+    def shares(batch):  # each term's share of each pair's budget
+        return None if budgets is None or not batch else truncation.term_budgets(plans[0], [budgets[p] for p in batch])
+
+    batches = ((plain, False, shares(plain)), (graded, True, shares(graded)))
     for k, first in enumerate(plans[0].terms):
         kernel = dev.kernel(first.kernel)
         packed = dev.pack([p.terms[k].elements.fields for p in plans], kernel)
-        for batch, with_grad in ((plain, False), (graded, True)):
+        for batch, with_grad, cuts in batches:
             if not batch:
                 continue
-            cut = None
-            if budgets is not None:  # the term's share of each pair's budget
-                cut = truncation.term_budgets(plans[0], [budgets[p] for p in batch])[k]
+            cut = None if cuts is None else cuts[k]
             values, bounds, field_grads = dev.pair_sums(kernel, packed, np.array(batch), with_grad, budgets=cut)
             for n, p in enumerate(batch):
                 per_term[p].append(float(values[n]))
@@ -228,10 +231,6 @@ def _distance_in(spec, shapes, ids, want, known, dev):
     return d2, bound, tuple(terms), out, computed
 
 
-def _diagonal(dev: Device, p: Plan) -> float:
-    return truncation.diagonal(p, lambda spec, attrs: dev.kernel(spec).magnitude(attrs))
-
-
 def _truncated(dev, spec, plans, pairs, graded, known):
     """pair_sums of a distance under spec.tolerance: the self-terms it computes first, with
     verified budgets, then the cross terms with budgets from the self-terms' lower bounds
@@ -245,7 +244,7 @@ def _truncated(dev, spec, plans, pairs, graded, known):
             v, b, g = pair_sums(dev, plans, chosen, [p for p in chosen if p in graded], dict(zip(chosen, budgets)))
             return [v[p] for p in chosen], [b[p] for p in chosen], [g.get(p) for p in chosen]
 
-        diagonals = [_diagonal(dev, plans[p[0]]) for p in selfs]
+        diagonals = [truncation.diagonal(plans[p[0]], dev) for p in selfs]
         v, b, g = truncation.verified_self_sums(run, diagonals, spec.tolerance)
         for p, vv, bb, gg in zip(selfs, v, b, g):
             values[p], bounds[p] = float(vv), float(bb)

@@ -179,9 +179,7 @@ class MatrixComputation:
                                             truncation.term_budgets(self.plans[0], budgets))  # fmt: skip
                     return v, b, None
 
-                kernels = {}
-                diagonals = [truncation.diagonal(self.plans[k], lambda s, a: kernels.setdefault(
-                    s, self.device.kernel(s)).magnitude(a)) for k in missing]  # fmt: skip
+                diagonals = [truncation.diagonal(self.plans[k], self.device) for k in missing]
                 values, bounds, _ = truncation.verified_self_sums(run, diagonals, self.spec.tolerance)
             else:
                 values, bounds = self.cross_terms(np.stack([idx, idx], 1))

@@ -476,10 +476,9 @@ class Device:
             every = n_s * packed.block_table[4, first_a : first_a + nb_a].sum() * packed.block_table[
                 4, first_b : first_b + nb_b].sum()  # fmt: skip
             reach = float(np.linalg.norm(shifts[k, :pdim])) + math.sqrt(pdim) * (packed.radii[sa] + packed.radii[sb])
+            # some block pair can be skipped only if the farthest points are far enough apart
             u = None
-            if budgets[k] > 0 and every > budgets[k] * math.exp(min(c_min * reach * reach, 700.0)):
-                pass  # no block pair is far enough apart to be skipped
-            elif budgets[k] > 0:
+            if 0 < budgets[k] and every <= budgets[k] * math.exp(min(c_min * reach * reach, 700.0)):
                 u, skipped[k] = truncated_units(packed.block_table, first_a, nb_a, first_b, nb_b,
                                                 np.pad(shifts[k, :pdim], (0, 3 - pdim)), packed.vw, c_min, n_s,
                                                 float(budgets[k]), k)  # fmt: skip

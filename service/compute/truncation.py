@@ -20,13 +20,12 @@ import numpy as np
 from ..domain.metrics import Plan
 
 
-def diagonal(plan: Plan, magnitude: Callable) -> float:
+def diagonal(plan: Plan, device) -> float:
     """n_scales sum_i m_i^2 over the plan's terms (|scale| times each): the i = j part of
-    <S,S> in absolute value; ``magnitude(kernel_spec, attrs (adim, n))`` gives m."""
+    <S,S> in absolute value, m as ``device`` runs the term (``PairKernel.magnitude``)."""
     total = 0.0
     for term in plan.terms:
-        f = term.elements.fields
-        m = magnitude(term.kernel, f[term.kernel.pdim :])
+        m = device.kernel(term.kernel).magnitude(term.elements.fields[term.kernel.pdim :])
         total += abs(term.scale) * len(term.kernel.lengthscales) * float(m @ m)
     return total
 

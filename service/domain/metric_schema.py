@@ -53,15 +53,22 @@ def _shown(value: Any) -> str:
     return text if len(text) <= 40 else f"{text[:20]}...{text[-8:]} ({len(text)} characters)"
 
 
-def _positive(value: Any, field: str, bounds: tuple[float, float] | None = None) -> float:
+def _number(value: Any, field: str, wrong: str) -> float:
+    """``value`` as a float (a huge integer as inf), or the refusal ``wrong`` for anything
+    that is no number (booleans included)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _refuse(field, f"{field} must be a positive number; got {_shown(value)}")
+        raise _refuse(field, f"{wrong}; got {_shown(value)}")
     try:
-        v = float(value)
+        return float(value)
     except OverflowError:
-        v = math.inf
+        return math.inf
+
+
+def _positive(value: Any, field: str, bounds: tuple[float, float] | None = None) -> float:
+    wrong = f"{field} must be a positive number"
+    v = _number(value, field, wrong)
     if math.isnan(v) or v <= 0:
-        raise _refuse(field, f"{field} must be a positive number; got {_shown(value)}")
+        raise _refuse(field, f"{wrong}; got {_shown(value)}")
     if bounds is not None and not bounds[0] <= v <= bounds[1]:
         raise _refuse(field, f"{field} must be between {bounds[0]:g} and {bounds[1]:g}; got {_shown(value)}")
     return v
@@ -96,14 +103,10 @@ Lengthscale = Annotated[
 
 
 def _tolerance(value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _refuse("tolerance", f"tolerance must be a number from 0 to {MAX_TOLERANCE:g}; got {_shown(value)}")
-    try:
-        v = float(value)
-    except OverflowError:
-        v = math.inf
+    wrong = f"tolerance must be a number from 0 to {MAX_TOLERANCE:g}"
+    v = _number(value, "tolerance", wrong)
     if not 0.0 <= v <= MAX_TOLERANCE:
-        raise _refuse("tolerance", f"tolerance must be a number from 0 to {MAX_TOLERANCE:g}; got {_shown(value)}")
+        raise _refuse("tolerance", f"{wrong}; got {_shown(value)}")
     return v
 
 
