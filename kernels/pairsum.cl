@@ -7,11 +7,13 @@
  * (structure of arrays); every set starts at a multiple of VW and is padded with zero
  * attributes, so VW consecutive elements of a set, a block, load as one vector.
  *
- * Work list: work-item u takes units[u] = (source block, target begin, target end, pair)
- * and sums the VW sources VW*block .. VW*block + VW-1 against the targets begin .. end-1
- * (whole target blocks). The host lays out the units: one pair split over its source
- * blocks and target ranges, or the pairs of a whole distance-matrix tile in one launch (per
- * metric term); it adds the units' partial results in double.
+ * Work list: work-item u takes units[u] = (source block, first range, end range, pair)
+ * and sums the VW sources VW*block .. VW*block + VW-1 against the target columns of
+ * ranges[first] .. ranges[end - 1] (each [begin, end) of whole target blocks). The host
+ * lays out the units: one pair split over its source blocks and target ranges (one range
+ * a unit), or the pairs of a whole distance-matrix tile in one launch (per metric term), or
+ * a truncated pair's near target cells (a source block's ranges in one unit); it adds the
+ * units' partial results in double.
  *
  * Frames: the host sorts each set's elements spatially, so that a block is a small cluster,
  * and stores its points relative to the block's centre (`blocks`: centres, radii, sums of
@@ -189,6 +191,7 @@ __kernel void pairsum(
     __global const real_t *restrict elems,  /* (FIELDS + 1, stride): points, attributes, magnitude */
     __global const double *restrict blocks, /* (5, stride / VW + VW): centre (3), radius, sum of m */
     __global const int4 *restrict units,    /* (n_units,) */
+    __global const int2 *restrict ranges,   /* (n_ranges,) target columns [begin, end) */
     __global const double4 *restrict shifts, /* (n_pairs,): set shift (PDIM), far of the pair */
     __constant const real_t *coef,          /* (NSCALES,) */
     const real_t param,
@@ -203,7 +206,6 @@ __kernel void pairsum(
     const int u = get_global_id(0);
     const int4 unit = units[u];
     const int blk = unit.x;
-    const int j_end = unit.z;
 
     const int nb = stride / VW + VW;  /* a row of `blocks`, padded for vector loads */
     const double4 sh = shifts[unit.w];
@@ -230,7 +232,9 @@ __kernel void pairsum(
     for (int c = 0; c < ADIM; ++c) acc_ga[c] = (accv)(0);
 #endif
 
-    for (int jg = unit.y; jg < j_end; jg += VW * VW) {
+    for (int r = unit.y; r < unit.z; ++r) {
+    const int j_begin = ranges[r].x, j_end = ranges[r].y;
+    for (int jg = j_begin; jg < j_end; jg += VW * VW) {
         /* VW target blocks at a time: their bound constants, one per lane */
         const int b0 = jg / VW;
         const int jg_end = jg + VW * VW < j_end ? jg + VW * VW : j_end;
@@ -290,6 +294,7 @@ __kernel void pairsum(
             for (int c = 0; c < ADIM; ++c) acc_ga[c] += TO_ACC(ga[c]);
 #endif
         }
+    }
     }
 
     value[u] = lane_sum(acc);

@@ -52,10 +52,21 @@ def test_far_pairs_are_skipped(device):
     spec = MetricSpec.parse({"lengthscale": 0.02, "precision": "single"})
     kernel, packed, _, _ = _packed(device, S, T, spec)
     full, _, _ = device.pair_sums(kernel, packed, PAIRS)
-    units, _ = device._truncated_plan(kernel, packed, PAIRS, np.zeros((3, 4)), 1e-6 * (full[0] + full[2]) / 4
-                                      * np.ones(3))  # fmt: skip
-    kept = ((units[:, 2] - units[:, 1]).astype(np.int64) * packed.vw).sum() / (3 * packed.counts[0] ** 2)
+    _, _, ranges, _ = device._truncated_plan(kernel, packed, PAIRS, np.zeros((3, 4)),
+                                             1e-6 * (full[0] + full[2]) / 4 * np.ones(3), True)  # fmt: skip
+    kept = ((ranges[:, 1] - ranges[:, 0]).astype(np.int64) * packed.vw).sum() / (3 * packed.counts[0] ** 2)
     assert kept < 0.3  # at l = 2% of the diameter most block pairs hold nothing of the sum
+    # without a gradient a self-term sums about half its block pairs (its sum is symmetric)
+    cut = 1e-6 * (full[0] + full[2]) / 4 * np.ones(3)
+    units, weights, ranges_half, _ = device._truncated_plan(kernel, packed, PAIRS, np.zeros((3, 4)), cut, False)
+    whole, _, _, _ = device._truncated_plan(kernel, packed, PAIRS, np.zeros((3, 4)), cut, True)
+
+    def work(r, u, k):  # target columns of pair k's units
+        return sum(int((r[a:b, 1] - r[a:b, 0]).sum()) for a, b in u[u[:, 3] == k, 1:3])
+
+    for k in (0, 2):
+        assert work(ranges_half, units, k) < 0.6 * work(ranges, whole, k)
+    assert set(np.unique(weights)) == {1.0, 2.0}
 
 
 def test_a_budget_larger_than_the_sum_skips_everything_and_bounds_it(device):

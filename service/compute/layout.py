@@ -62,55 +62,145 @@ def block_frames(points: np.ndarray, vw: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 CELL_BLOCKS = 8  # target blocks per cell of the truncated work lists
+GROUP_CELLS = 8  # cells of a target group, source blocks of a source group: CELL_BLOCKS times this
 
 
-def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_scales, budget, pair):
-    """Work-list units for one pair of packed sets whose far block pairs may be skipped.
+def one_range_units(units: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Units (u, 4) (block, begin, end, pair) as the kernel takes them: (units whose
+    columns 1, 2 index ``ranges``, ranges (u, 2) int32 of target columns)."""
+    ranges = np.ascontiguousarray(units[:, 1:3], np.int32)
+    out = units.astype(np.int32, copy=True)
+    out[:, 1] = np.arange(len(units))
+    out[:, 2] = out[:, 1] + 1
+    return out, ranges
+
+
+def _boxes(table, starts, first, n):
+    """Bounding boxes of consecutive runs of blocks first + starts[c] .. (c + 1): centres
+    (m, 3), radii (m,), sums of magnitudes (m,)."""
+    t = table[:, first : first + n]
+    lo = np.minimum.reduceat(t[:3] - t[3], starts, axis=1).T
+    hi = np.maximum.reduceat(t[:3] + t[3], starts, axis=1).T
+    return 0.5 * (lo + hi), 0.5 * np.sqrt(((hi - lo) ** 2).sum(axis=1)), np.add.reduceat(t[4], starts)
+
+
+def _gap(ca, ra, cb, rb, c_min):
+    """c_min (max(d - r_a - r_b, 0))^2 for every pair of balls: (m_a, m_b)."""
+    # |a - b|^2 expanded (a BLAS product), less its rounding: the distance is never overstated
+    na, nb = (ca * ca).sum(axis=1), (cb * cb).sum(axis=1)
+    d2 = na[:, None] + nb[None, :] - 2.0 * (ca @ cb.T) - 1e-12 * (na[:, None] + nb[None, :])
+    d = np.sqrt(np.maximum(d2, 0.0))
+    d -= ra[:, None]
+    d -= rb[None, :]
+    np.maximum(d, 0.0, out=d)
+    d *= d
+    d *= c_min
+    return d
+
+
+def _runs(near, cidx):
+    """Runs of near cells along each row of ``near`` (rows, m), the columns being the cells
+    ``cidx`` (m,) ascending; a run breaks where the next cell is not adjacent. Returns
+    (row, first column, last column) of every run, row-major."""
+    joined = np.zeros(len(cidx), bool)
+    joined[1:] = cidx[1:] == cidx[:-1] + 1
+    starts = near.copy()
+    starts[:, 1:] &= ~(near[:, :-1] & joined[None, 1:])
+    ends = near.copy()
+    ends[:, :-1] &= ~(near[:, 1:] & joined[None, 1:])
+    rows, first = np.nonzero(starts)
+    _, last = np.nonzero(ends)
+    return rows, first, last
+
+
+def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_scales, budget, pair,
+                    symmetric=False):  # fmt: skip
+    """Work list for one pair of packed sets whose far block pairs may be skipped.
 
     ``table`` (5, n) is the packed sets' block table (centres, radii, sums of magnitudes),
     set a's blocks are first_a .. first_a + nb_a - 1 (likewise b's), ``shift`` (3,) moves a's
     frame into b's. Target blocks are grouped into cells of CELL_BLOCKS consecutive blocks
-    (neighbours along the Morton curve); a source block skips a cell whose least distance
-    d gives n_scales e^(-c_min d^2) m_i m_j no larger than budget spread over every pair,
-    e^-L = budget / (n_scales sum_i m_i sum_j m_j) (k <= n_scales e^(-c_min r^2) for any
-    mixture of gaussians, c_min the least coefficient).
+    (neighbours along the Morton curve). Block pair terms n_scales e^(-c_min d^2) m_i m_j
+    (k <= n_scales e^(-c_min r^2) for any mixture of gaussians, c_min the least coefficient,
+    d the least distance of two boxes) are skipped when at most the budget spread over every
+    pair, e^-L = budget / (n_scales sum_i m_i sum_j m_j). The test runs on two levels: groups
+    of GROUP_CELLS cells against groups of as many cells' worth of source blocks first, and
+    source block against cell only inside groups that are near.
 
-    Returns (units (u, 4) int32: block, column range, pair; skipped: a bound on
+    ``symmetric``: a set against itself (shift 0), whose sum is symmetric: a block keeps its
+    own cell (weight 1) and the cells after it (weight 2), not those before.
+
+    Returns (units (u, 4) int32: block, first range, end range, pair; weights (u,) of the
+    units' sums; ranges (r, 2) int32 of target columns; skipped: a bound on
     sum_ij m_i m_j k_ij over the skipped pairs, <= budget).
     """
+    none = np.zeros((0, 4), np.int32), np.zeros(0), np.zeros((0, 2), np.int32), 0.0
     if nb_a == 0 or nb_b == 0:
-        return np.zeros((0, 4), np.int32), 0.0
-    blocks_a = first_a + np.arange(nb_a)
-    ca = table[:3, blocks_a].T + shift
-    ra, ma = table[3, blocks_a], table[4, blocks_a]
-    starts_b = np.arange(0, nb_b, CELL_BLOCKS)  # cell c: blocks starts_b[c] .. ends_b[c] - 1 of b
-    ends_b = np.minimum(starts_b + CELL_BLOCKS, nb_b)
-    tb = table[:, first_b : first_b + nb_b]
-    lo = np.minimum.reduceat(tb[:3] - tb[3], starts_b, axis=1).T
-    hi = np.maximum.reduceat(tb[:3] + tb[3], starts_b, axis=1).T
-    cc, rc = 0.5 * (lo + hi), 0.5 * np.sqrt(((hi - lo) ** 2).sum(axis=1))
-    mc = np.add.reduceat(tb[4], starts_b)
+        return none
+    cells = np.arange(0, nb_b, CELL_BLOCKS)  # cell c: blocks cells[c] .. cells[c] + CELL_BLOCKS - 1 of b
+    cc, rc, mc = _boxes(table, cells, first_b, nb_b)
+    ca = table[:3, first_a : first_a + nb_a].T + shift
+    ra, ma = table[3, first_a : first_a + nb_a], table[4, first_a : first_a + nb_a]
     every = n_scales * ma.sum() * mc.sum()
     if every <= 0:
-        return np.zeros((0, 4), np.int32), 0.0
+        return none
     L = math.inf if budget <= 0 else (math.log(every / budget) if budget < every else 0.0)
-    out, skipped = [], 0.0
-    step = max(1, 4_000_000 // len(starts_b))
-    for i0 in range(0, nb_a, step):
-        d = np.sqrt(((ca[i0 : i0 + step, None, :] - cc[None, :, :]) ** 2).sum(axis=2))
-        x = c_min * np.maximum(d - ra[i0 : i0 + step, None] - rc[None, :], 0.0) ** 2
-        near = x < L
-        skipped += float(ma[i0 : i0 + step] @ ((n_scales * np.exp(-x) * ~near) @ mc))
-        # runs of near cells along each row: (row, first cell, end cell)
-        edge = np.diff(np.pad(near.astype(np.int8), ((0, 0), (1, 1))), axis=1)
-        rows, starts = np.nonzero(edge == 1)
-        _, ends = np.nonzero(edge == -1)
-        if len(rows):
-            u = np.empty((len(rows), 4), np.int64)
-            u[:, 0] = blocks_a[i0 + rows]
-            u[:, 1] = (first_b + starts_b[starts]) * vw
-            u[:, 2] = (first_b + ends_b[ends - 1]) * vw
-            u[:, 3] = pair
-            out.append(u)
-    units = np.concatenate(out).astype(np.int32) if out else np.zeros((0, 4), np.int32)
-    return units, skipped
+    g = CELL_BLOCKS * GROUP_CELLS  # source blocks of a source group
+    ga_c, ga_r, ga_m = _boxes(table, np.arange(0, nb_a, g), first_a, nb_a)
+    ga_c = ga_c + shift
+    gb = np.arange(0, len(cells), GROUP_CELLS)
+    gb_c, gb_r, gb_m = _boxes(np.vstack([np.vstack([cc.T, rc]), mc]), gb, 0, len(cells))
+    x = _gap(ga_c, ga_r, gb_c, gb_r, c_min)
+    near_groups = x < L
+    # a symmetric sum: groups after the row's twice (for their mirror images), before it never
+    mirror = np.triu(np.full(x.shape, 2.0), 1) + np.eye(*x.shape) if symmetric else 1.0
+    skipped = float(ga_m @ ((mirror * n_scales * np.exp(-x) * ~near_groups) @ gb_m))
+    units, weights, ranges, n_ranges = [], [], [], 0
+    end_col = (first_b + nb_b) * vw
+    for i in np.nonzero(near_groups.any(axis=1))[0]:
+        js = np.nonzero(near_groups[i, i:] if symmetric else near_groups[i])[0] + (i if symmetric else 0)
+        cidx = (js[:, None] * GROUP_CELLS + np.arange(GROUP_CELLS)).ravel()
+        cidx = cidx[cidx < len(cells)]  # ascending: the cells of near groups, in order
+        rows = np.arange(i * g, min((i + 1) * g, nb_a))
+        xb = _gap(ca[rows], ra[rows], cc[cidx], rc[cidx], c_min)
+        near = xb < L
+        far_terms = n_scales * np.exp(-xb) * ~near
+        if symmetric:
+            own = rows // CELL_BLOCKS  # the row's own cell: always near (its ball holds the block)
+            after = cidx[None, :] > own[:, None]
+            far_terms *= 2.0 * after
+            near &= after
+        skipped += float(ma[rows] @ (far_terms @ mc[cidx]))
+        r, first, last = _runs(near, cidx)
+        rg = np.empty((len(r), 2), np.int64)
+        rg[:, 0] = (first_b + cells[cidx[first]]) * vw
+        rg[:, 1] = np.minimum((first_b + cells[cidx[last]] + CELL_BLOCKS) * vw, end_col)
+        per_row = np.bincount(r, minlength=len(rows))
+        if symmetric:  # each row's own cell first, as a unit of its own
+            own_rg = np.empty((len(rows), 2), np.int64)
+            own_rg[:, 0] = (first_b + cells[own]) * vw
+            own_rg[:, 1] = np.minimum(own_rg[:, 0] + CELL_BLOCKS * vw, end_col)
+            rg = np.concatenate([own_rg, rg])
+        kept = np.nonzero(per_row)[0]
+        u = np.empty((len(kept), 4), np.int64)
+        ends = np.cumsum(per_row)[kept] + n_ranges + (len(rows) if symmetric else 0)
+        u[:, 0] = first_a + rows[kept]
+        u[:, 1] = ends - per_row[kept]
+        u[:, 2] = ends
+        u[:, 3] = pair
+        w = np.full(len(kept), 2.0 if symmetric else 1.0)
+        if symmetric:
+            mine = np.empty((len(rows), 4), np.int64)
+            mine[:, 0] = first_a + rows
+            mine[:, 1] = n_ranges + np.arange(len(rows))
+            mine[:, 2] = mine[:, 1] + 1
+            mine[:, 3] = pair
+            u, w = np.concatenate([mine, u]), np.concatenate([np.ones(len(rows)), w])
+        units.append(u)
+        weights.append(w)
+        ranges.append(rg)
+        n_ranges += len(rg)
+    if not units:
+        return np.zeros((0, 4), np.int32), np.zeros(0), np.zeros((0, 2), np.int32), skipped
+    return (np.concatenate(units).astype(np.int32), np.concatenate(weights),
+            np.concatenate(ranges).astype(np.int32), skipped)  # fmt: skip

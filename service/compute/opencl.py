@@ -26,7 +26,7 @@ import numpy as np
 
 from ..domain.errors import NoDeviceError, OutOfRange
 from ..domain.metrics import KernelSpec
-from .layout import block_frames, spatial_order, truncated_units
+from .layout import block_frames, one_range_units, spatial_order, truncated_units
 
 KERNEL_CODES = {"gaussian": 1, "cauchy": 2}
 PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3, "dotdot": 4}
@@ -402,10 +402,13 @@ class Device:
         skipped = np.zeros(len(pairs))
         if budgets is None:
             units, owner, per_pair = plan_units(packed, pairs, self.units_wanted)
+            units, ranges = one_range_units(units)
+            weights = None
         else:
             if spec.point_kernel != "gaussian":
                 raise ValueError("only gaussian kernels' sums can be truncated with a bound")
-            units, skipped = self._truncated_plan(kernel, packed, pairs, shifts, np.asarray(budgets, float) / factor)
+            cut = np.asarray(budgets, float) / factor
+            units, weights, ranges, skipped = self._truncated_plan(kernel, packed, pairs, shifts, cut, with_grad)
             owner = units[:, 3].astype(np.int64)
             per_pair = np.bincount(owner, minlength=len(pairs))
         # the float64 steps before the cast (centring, block frames, the shift between
@@ -421,7 +424,9 @@ class Device:
         c_rest = kernel.exp_rounding + 1 + kernel.pairing_rounding() + partial + (len(spec.lengthscales) - 1)
         c_arg = pdim + 2 + 4 + kernel.exp_argument  # the arithmetic; the points at their distance; exp's
         bc = (float(c_rest), float(c_arg), math.sqrt(float(kernel.coefs.max())), 0.0)
-        raw, raw_b, unit_grads = self._run(kernel, packed, units, shifts, bc, with_grad)
+        raw, raw_b, unit_grads = self._run(kernel, packed, units, ranges, shifts, bc, with_grad)
+        if weights is not None:  # a symmetric sum's units stand for their mirror images too
+            raw, raw_b = raw * weights, raw_b * weights
         with np.errstate(over="ignore", invalid="ignore"):
             values = np.bincount(owner, weights=raw, minlength=len(pairs)) * factor
             weighted = np.bincount(owner, weights=raw_b, minlength=len(pairs)) * factor
@@ -447,7 +452,7 @@ class Device:
                 continue
             if budgets is None:  # every block has the same number of units
                 g = unit_grads[start : start + n_units].reshape(n_blocks, -1, kernel.fields, kernel.vw).sum(axis=1)
-            else:  # a block's units are as many as the cells it does not skip
+            else:  # at most one unit a block: those that keep anything
                 g = np.zeros((n_blocks, kernel.fields, kernel.vw))
                 np.add.at(g, units[start : start + n_units, 0] - packed.offsets[sa] // packed.vw,
                           unit_grads[start : start + n_units])  # fmt: skip
@@ -463,12 +468,14 @@ class Device:
             start += n_units
         return values, bounds, grads
 
-    def _truncated_plan(self, kernel, packed, pairs, shifts, budgets):
+    def _truncated_plan(self, kernel, packed, pairs, shifts, budgets, with_grad):
         """Units of every pair (pair by pair, rows grouped by pair) and their skipped bounds,
         in the packed sets' normalised units. A pair whose sets lie too close for anything to
         be skipped, or that would keep most of its pairs, is laid out as an exact one (the
-        small units of a truncated plan cost more than the pairs they save)."""
-        units, skipped = [], np.zeros(len(pairs))
+        small units of a truncated plan cost more than the pairs they save). A set against
+        itself without a gradient sums half its block pairs (their sum is symmetric).
+        Returns (units, their weights, ranges, skipped (k,))."""
+        units, weights, ranges, skipped, n_ranges = [], [], [], np.zeros(len(pairs)), 0
         pdim, c_min, n_s = kernel.spec.pdim, float(kernel.coefs.min()), len(kernel.spec.lengthscales)
         for k, (sa, sb) in enumerate(pairs):
             first_a, nb_a = packed.offsets[sa] // packed.vw, packed.blocks_of(sa)
@@ -479,20 +486,30 @@ class Device:
             # some block pair can be skipped only if the farthest points are far enough apart
             u = None
             if 0 < budgets[k] and every <= budgets[k] * math.exp(min(c_min * reach * reach, 700.0)):
-                u, skipped[k] = truncated_units(packed.block_table, first_a, nb_a, first_b, nb_b,
-                                                np.pad(shifts[k, :pdim], (0, 3 - pdim)), packed.vw, c_min, n_s,
-                                                float(budgets[k]), k)  # fmt: skip
-                kept = (u[:, 2] - u[:, 1]).astype(np.int64).sum() / max(nb_b * packed.vw, 1) / max(nb_a, 1)
+                shift = np.pad(shifts[k, :pdim], (0, 3 - pdim))
+                u, w, rg, skipped[k] = truncated_units(packed.block_table, first_a, nb_a, first_b, nb_b, shift,
+                                                       packed.vw, c_min, n_s, float(budgets[k]), k,
+                                                       sa == sb and not with_grad)  # fmt: skip
+                # the work kept (a symmetric sum's half), against the exact layout's
+                kept = (rg[:, 1] - rg[:, 0]).astype(np.int64).sum() / max(nb_b * packed.vw, 1) / max(nb_a, 1)
                 if kept > 0.6:
                     u, skipped[k] = None, 0.0
             if u is None:
                 u, _, _ = plan_units(packed, pairs[k : k + 1], self.units_wanted)
                 u[:, 3] = k
+                u, rg = one_range_units(u)
+                w = np.ones(len(u))
+            u[:, 1:3] += n_ranges
+            n_ranges += len(rg)
             units.append(u)
-        return np.concatenate(units), skipped
+            weights.append(w)
+            ranges.append(rg)
+        return np.concatenate(units), np.concatenate(weights), np.concatenate(ranges), skipped
 
-    def _run(self, kernel: PairKernel, packed: Packed, units: np.ndarray, shifts: np.ndarray, bc, with_grad: bool):
-        """One launch over a work list; (values (n,), magnitudes (n,), grads (n, fields, vw) or None)."""
+    def _run(self, kernel: PairKernel, packed: Packed, units: np.ndarray, ranges: np.ndarray, shifts: np.ndarray,
+             bc, with_grad: bool):  # fmt: skip
+        """One launch over a work list (units (n, 4) and the target ranges (r, 2) they
+        index); (values (n,), magnitudes (n,), grads (n, fields, vw) or None)."""
         cl = self._cl
         n = len(units)
         if n == 0:  # only empty sets (a closed surface's boundary term)
@@ -508,11 +525,12 @@ class Device:
         with self.lock:
             knl = self._pairsum_kernel(kernel, with_grad)
             units_b = cl.Buffer(self.context, ro, hostbuf=work)
+            ranges_b = cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(ranges, np.int32))
             shifts_b = cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(shifts, np.float64))
             coef_b = cl.Buffer(self.context, ro, hostbuf=np.asarray(kernel.coefs, kernel.dtype))
             value_b = cl.Buffer(self.context, mf.WRITE_ONLY, value_h.nbytes)
             bound_b = cl.Buffer(self.context, mf.WRITE_ONLY, bound_h.nbytes)
-            args = [np.int32(packed.stride), packed.buffer, packed.blocks, units_b, shifts_b, coef_b,
+            args = [np.int32(packed.stride), packed.buffer, packed.blocks, units_b, ranges_b, shifts_b, coef_b,
                     kernel.dtype(kernel.spec.param), np.array(bc, cl.cltypes.double4), value_b, bound_b]  # fmt: skip
             if with_grad:
                 grad_b = cl.Buffer(self.context, mf.WRITE_ONLY, grad_h.nbytes)
