@@ -1,0 +1,171 @@
+"""LDDMM on control points: geodesic shooting, the flow of a shape's vertices, and the
+exact reverse pass through both.
+
+The deformation is the flow of the velocity field v(x) = sum_j K(x, q_j) p_j, where the
+control points q (n, d) and momenta p (n, d) follow Hamilton's equations for
+H(q, p) = 1/2 sum_ij K(q_i, q_j) p_i . p_j with the Gaussian K(x, y) = exp(-|x - y|^2 / (2 l^2)):
+
+    dq_i/dt = sum_j K_ij p_j
+    dp_i/dt = (1 / l^2) sum_j K_ij (p_i . p_j) (q_i - q_j)
+
+over t in [0, 1], discretised in ``time_points - 1`` steps of the explicit midpoint rule
+(RK2); the vertices move with the same stages, so the whole scheme is second order and the
+reverse pass below is the exact derivative of what the forward pass computed (not of the
+continuous equations). All arrays are float64; ``c`` is 1 / l^2 throughout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+def gaussian(x: np.ndarray, y: np.ndarray, c: float) -> np.ndarray:
+    """K(x_i, y_j) (n, m) for points x (n, d) and y (m, d), the squared distances summed
+    coordinate by coordinate (no cancellation of |x|^2 + |y|^2 - 2 x.y)."""
+    r2 = np.zeros((len(x), len(y)))
+    for f in range(x.shape[1]):
+        r2 += (x[:, f, None] - y[None, :, f]) ** 2
+    return np.exp(-0.5 * c * r2)
+
+
+def _weighted_diff(w: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """sum_j w_ij (x_i - y_j): (n, d) for weights w (n, m), without forming the differences."""
+    return x * w.sum(axis=1)[:, None] - w @ y
+
+
+def velocity(x: np.ndarray, q: np.ndarray, p: np.ndarray, c: float, k=None) -> np.ndarray:
+    """v(x) = sum_j K(x, q_j) p_j: (n, d) at the points x (n, d); ``k`` K(x, q) if known."""
+    return (gaussian(x, q, c) if k is None else k) @ p
+
+
+def hamiltonian_rates(q: np.ndarray, p: np.ndarray, c: float, k=None) -> tuple[np.ndarray, np.ndarray]:
+    """(dq/dt, dp/dt), each (n, d), at the state (q, p); ``k`` K(q, q) if known."""
+    k = gaussian(q, q, c) if k is None else k
+    return k @ p, c * _weighted_diff(k * (p @ p.T), q, q)
+
+
+def regularity(q: np.ndarray, p: np.ndarray, c: float) -> float:
+    """p' K(q, q) p = 2 H(q, p)."""
+    return float(np.einsum("ij,ij->", gaussian(q, q, c), p @ p.T))
+
+
+def regularity_grad(q: np.ndarray, p: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """d(p' K p)/dq and d(p' K p)/dp, each (n, d)."""
+    k = gaussian(q, q, c)
+    return -2.0 * c * _weighted_diff(k * (p @ p.T), q, q), 2.0 * (k @ p)
+
+
+def _rates_vjp(q, p, c, a, b, k):
+    """Cotangents of (q, p) from those (a, b) of (dq/dt, dp/dt) = hamiltonian_rates(q, p),
+    k = K(q, q)."""
+    # dq/dt_i = sum_j K_ij p_j, paired with a_i
+    s = a @ p.T  # a_i . p_j
+    gq = -c * _weighted_diff(k * (s + s.T), q, q)
+    gp = k @ a
+    # dp/dt_i = c sum_j K_ij (p_i . p_j) (q_i - q_j), paired with b_i
+    bd = (b * q).sum(axis=1)[:, None] - b @ q.T  # b_i . (q_i - q_j)
+    gp += c * (k * (bd + bd.T)) @ p
+    kpp = k * (p @ p.T)
+    gq += c * (b * kpp.sum(axis=1)[:, None] - kpp @ b)
+    e = kpp * bd
+    gq -= c * c * _weighted_diff(e + e.T, q, q)
+    return gq, gp
+
+
+def _velocity_vjp(x, q, p, c, e, k):
+    """Cotangents of (x, q, p) from that e (n_x, d) of velocity(x, q, p), k = K(x, q)."""
+    w = k * (e @ p.T)  # K_mj e_m . p_j
+    return -c * _weighted_diff(w, x, q), -c * _weighted_diff(w.T, q, x), k.T @ e
+
+
+KEEP_KERNELS = 1 << 24  # kernel entries a shooting keeps for its reverse pass (128 MiB)
+
+
+@dataclasses.dataclass
+class Trajectory:
+    """A shooting's states: q, p, x at every time point (T, n, d) and at every midpoint
+    (T - 1, n, d), the step h, and the kernels K(q, q), K(x, q) of every stage (the first
+    stage of step k at 2 k, its midpoint at 2 k + 1) when they were small enough to keep."""
+
+    q: np.ndarray
+    p: np.ndarray
+    x: np.ndarray
+    q_mid: np.ndarray
+    p_mid: np.ndarray
+    x_mid: np.ndarray
+    h: float
+    kernels: list | None
+
+    @property
+    def final(self) -> np.ndarray:
+        return self.x[-1]
+
+
+def shoot(q0: np.ndarray, p0: np.ndarray, x0: np.ndarray, lengthscale: float, time_points: int) -> Trajectory:
+    """Shoot (q0, p0) (n, d) over [0, 1] in ``time_points - 1`` midpoint steps, carrying the
+    points x0 (m, d) along."""
+    if time_points < 2:
+        raise ValueError("time_points must be at least 2")
+    c = 1.0 / lengthscale**2
+    h = 1.0 / (time_points - 1)
+    steps = time_points - 1
+    n, m = len(q0), len(x0)
+    keep = 2 * steps * (n * n + m * n) <= KEEP_KERNELS
+    kernels = [] if keep else None
+    qs, ps, xs = (np.empty((time_points, *a.shape)) for a in (q0, p0, x0))
+    qm, pm, xm = (np.empty((steps, *a.shape)) for a in (q0, p0, x0))
+    qs[0], ps[0], xs[0] = q0, p0, x0
+
+    def rates(q, p, x):
+        kq, kx = gaussian(q, q, c), gaussian(x, q, c)
+        if keep:
+            kernels.append((kq, kx))
+        return (*hamiltonian_rates(q, p, c, kq), velocity(x, q, p, c, kx))
+
+    for k in range(steps):
+        q, p, x = qs[k], ps[k], xs[k]
+        dq, dp, vx = rates(q, p, x)
+        qm[k], pm[k], xm[k] = q + 0.5 * h * dq, p + 0.5 * h * dp, x + 0.5 * h * vx
+        dq, dp, vx = rates(qm[k], pm[k], xm[k])
+        qs[k + 1], ps[k + 1], xs[k + 1] = q + h * dq, p + h * dp, x + h * vx
+    return Trajectory(qs, ps, xs, qm, pm, xm, h, kernels)
+
+
+def pullback(traj: Trajectory, gx: np.ndarray, lengthscale: float) -> tuple[np.ndarray, np.ndarray]:
+    """The gradient of a function of the final points with respect to (q0, p0), from its
+    gradient ``gx`` (m, d) with respect to the final points: the reverse pass of ``shoot``."""
+    c = 1.0 / lengthscale**2
+    h = traj.h
+    gq, gp, gx = np.zeros_like(traj.q[0]), np.zeros_like(traj.p[0]), np.array(gx, float)
+
+    def stage(q, p, x, i, wq, wp, wx):
+        kq, kx = traj.kernels[i] if traj.kernels is not None else (gaussian(q, q, c), gaussian(x, q, c))
+        aq, ap = _rates_vjp(q, p, c, wq, wp, kq)
+        bx, bq, bp = _velocity_vjp(x, q, p, c, wx, kx)
+        return aq + bq, ap + bp, bx
+
+    for k in range(len(traj.q_mid) - 1, -1, -1):
+        # second stage: (q, p, x)_{k+1} = (q, p, x)_k + h rates(mid)
+        sq, sp, sx = stage(traj.q_mid[k], traj.p_mid[k], traj.x_mid[k], 2 * k + 1, h * gq, h * gp, h * gx)
+        mq, mp, mx = sq, sp, sx  # cotangents of the midpoint
+        # first stage: mid = state_k + h/2 rates(state_k)
+        sq, sp, sx = stage(traj.q[k], traj.p[k], traj.x[k], 2 * k, 0.5 * h * mq, 0.5 * h * mp, 0.5 * h * mx)
+        gq, gp, gx = gq + mq + sq, gp + mp + sp, gx + mx + sx
+    return gq, gp
+
+
+def regular_grid(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Control points on a regular grid of ``spacing`` over the bounding box of ``points``
+    (m, d), centred in it along each axis (one point at the centre of an axis shorter than
+    the spacing): (n, d)."""
+    if not spacing > 0:
+        raise ValueError("the control points' spacing must be positive")
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    axes = []
+    for a, b in zip(lo, hi):
+        n = int(np.floor((b - a) / spacing)) + 1
+        start = 0.5 * (a + b) - 0.5 * (n - 1) * spacing
+        axes.append(start + spacing * np.arange(n))
+    return np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)

@@ -1,0 +1,268 @@
+"""Registration: the LDDMM deformation of a source shape that best matches a target.
+
+    J(q0, p0) = D(phi(S), T) / sigma^2 + p0' K(q0, q0) p0
+
+with phi the flow of the geodesic shot from (q0, p0) (``lddmm``), D the squared distance of
+any metric of the service (its gradient from the kernels), sigma the noise standard
+deviation. J and its exact gradient (``lddmm.pullback``) go to scipy's L-BFGS-B.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from ..domain.errors import InvalidRequest
+from ..domain.metrics import MetricSpec
+from ..domain.shapes import Shape
+from . import engine, lddmm
+from .opencl import Device
+
+MAX_CONTROL_POINTS = 20_000  # K(q, q) and its differences are dense: (n, n, d) float64
+
+
+@dataclasses.dataclass(frozen=True)
+class Deformation:
+    """The deformation model: Gaussian kernel of ``lengthscale`` (l_V), control points
+    on a ``"grid"`` of ``spacing`` (default sqrt(2) l_V) or given (n, d), ``time_points``
+    of the shooting, control points optimised unless ``freeze_control_points``."""
+
+    lengthscale: float
+    control_points: str | tuple = "grid"
+    spacing: float | None = None
+    time_points: int = 20
+    freeze_control_points: bool = False
+
+    @staticmethod
+    def parse(obj: dict | None) -> Deformation:
+        obj = dict(obj or {})
+        unknown = set(obj) - {f.name for f in dataclasses.fields(Deformation)}
+        if unknown:
+            raise InvalidRequest(f"unknown deformation fields: {', '.join(sorted(unknown))}", code="bad-deformation")
+        l = obj.get("lengthscale")
+        if not _positive(l):
+            raise InvalidRequest(
+                f"deformation.lengthscale must be a positive number; got {l!r}", code="bad-deformation"
+            )
+        spacing = obj.get("spacing")
+        if spacing is not None and not _positive(spacing):
+            raise InvalidRequest(f"deformation.spacing must be a positive number; got {spacing!r}",
+                                 code="bad-deformation")  # fmt: skip
+        tp = obj.get("time_points", 20)
+        if isinstance(tp, bool) or not isinstance(tp, int) or not 2 <= tp <= 1000:
+            raise InvalidRequest(f"deformation.time_points must be an integer from 2 to 1000; got {tp!r}",
+                                 code="bad-deformation")  # fmt: skip
+        freeze = obj.get("freeze_control_points", False)
+        if not isinstance(freeze, bool):
+            raise InvalidRequest("deformation.freeze_control_points must be true or false", code="bad-deformation")
+        cp = obj.get("control_points", "grid")
+        if not isinstance(cp, str):
+            try:
+                arr = np.asarray(cp, float)
+            except (TypeError, ValueError):
+                raise InvalidRequest("deformation.control_points must be \"grid\" or a list of points",
+                                     code="bad-deformation") from None  # fmt: skip
+            if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] not in (2, 3) or not np.all(np.isfinite(arr)):
+                raise InvalidRequest("deformation.control_points must be a non-empty list of finite 2D or 3D points",
+                                     code="bad-deformation")  # fmt: skip
+            cp = tuple(map(tuple, arr.tolist()))
+        elif cp != "grid":
+            raise InvalidRequest(f"deformation.control_points must be \"grid\" or a list of points; got {cp!r}",
+                                 code="bad-deformation")  # fmt: skip
+        return Deformation(float(l), cp, None if spacing is None else float(spacing), tp, freeze)
+
+    def initial_points(self, vertices: np.ndarray) -> np.ndarray:
+        """q0 (n, d) for a source with these vertices (m, d)."""
+        d = vertices.shape[1]
+        if self.control_points == "grid":
+            q = lddmm.regular_grid(vertices, self.spacing or math.sqrt(2.0) * self.lengthscale)
+        else:
+            q = np.asarray(self.control_points, float)
+            if q.shape[1] != d:
+                if q.shape[1] == 3 and d == 2 and not np.any(q[:, 2]):
+                    q = q[:, :2]
+                else:
+                    raise InvalidRequest(f"the control points have {q.shape[1]} coordinates; the shapes are "
+                                         f"compared in {d}D", code="bad-deformation")  # fmt: skip
+        if len(q) > MAX_CONTROL_POINTS:
+            raise InvalidRequest(f"{len(q)} control points: at most {MAX_CONTROL_POINTS} (raise the spacing)",
+                                 code="too-many-control-points")  # fmt: skip
+        return q
+
+    def to_dict(self) -> dict:
+        out = dataclasses.asdict(self)
+        if self.control_points != "grid":
+            out["control_points"] = [list(p) for p in self.control_points]
+        out["spacing"] = self.spacing if self.spacing is not None else math.sqrt(2.0) * self.lengthscale
+        return out
+
+
+def _positive(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+
+@dataclasses.dataclass
+class Registration:
+    """The answer: J and its terms, the optimised (q0, p0), the flowed source vertices
+    (n_vertices, input_dim) in upload order, the history per iteration."""
+
+    J: float
+    data_term: float
+    regularity: float
+    control_points: np.ndarray
+    momenta: np.ndarray
+    deformed_vertices: np.ndarray
+    history: list[dict]
+    iterations: int
+    evaluations: int
+    converged: bool
+    message: str
+    elapsed_s: float
+
+    def to_dict(self) -> dict:
+        return {
+            "J": self.J,
+            "data_term": self.data_term,
+            "regularity": self.regularity,
+            "control_points": self.control_points.tolist(),
+            "momenta": self.momenta.tolist(),
+            "deformed_vertices": self.deformed_vertices.tolist(),
+            "history": self.history,
+            "iterations": self.iterations,
+            "evaluations": self.evaluations,
+            "converged": self.converged,
+            "message": self.message,
+            "elapsed_s": self.elapsed_s,
+        }
+
+
+class Objective:
+    """J(q0, p0) and its gradient for one source, target, metric and deformation; the
+    target's self-term is computed once and reused."""
+
+    def __init__(self, source: Shape, target: Shape, metric: MetricSpec, deformation: Deformation, noise_std: float,
+                 device: Device | None = None):  # fmt: skip
+        if source.kind != target.kind:
+            raise InvalidRequest(f"a {source.kind} cannot be registered onto a {target.kind}", code="mixed-shapes")
+        self.dim = max(source.dim, target.dim)
+        self.source = source.embedded(self.dim)
+        self.target = target.embedded(self.dim)
+        self.metric, self.deformation, self.device = metric, deformation, device
+        self.weight = 1.0 / noise_std**2
+        self.c = 1.0 / deformation.lengthscale**2
+        self.q0 = deformation.initial_points(self.source.vertices)
+        self._target_terms = None
+        self.evaluations = 0
+
+    def shape_at(self, vertices: np.ndarray) -> Shape:
+        """The source's elements on other vertices (n, dim)."""
+        s = self.source
+        return Shape(vertices=vertices, elements=s.elements, kind=s.kind, input_dim=self.dim, name=s.name)
+
+    def data(self, vertices: np.ndarray, gradient: bool = True):
+        """D(shape at vertices, T) and its gradient (n, dim) with respect to the vertices."""
+        res = engine.squared_distance(self.shape_at(vertices), self.target, self.metric,
+                                      gradient="source" if gradient else "none", device=self.device,
+                                      self_terms=self._target_terms or (None, None))  # fmt: skip
+        if self._target_terms is None:
+            self._target_terms = {p: (None, t[1]) for p, t in res.self_terms_by_precision.items()}
+        self.evaluations += 1
+        return res.squared_distance, res.source_gradient
+
+    def value_and_grad(self, q0: np.ndarray, p0: np.ndarray, with_grad: bool = True):
+        """(J, D, regularity, dJ/dq0, dJ/dp0, final vertices)."""
+        d = self.deformation
+        traj = lddmm.shoot(q0, p0, self.source.vertices, d.lengthscale, d.time_points)
+        D, gD = self.data(traj.final, with_grad)
+        R = lddmm.regularity(q0, p0, self.c)
+        J = self.weight * D + R
+        if not with_grad:
+            return J, D, R, None, None, traj.final
+        gq, gp = lddmm.pullback(traj, self.weight * gD, d.lengthscale)
+        rq, rp = lddmm.regularity_grad(q0, p0, self.c)
+        return J, D, R, gq + rq, gp + rp, traj.final
+
+
+class Cancelled(Exception):
+    pass
+
+
+def register(source: Shape, target: Shape, metric, deformation: Deformation | dict, noise_std: float = 1.0,
+             max_iterations: int = 100, tolerance: float = 1e-6, device: Device | None = None,
+             progress: Callable[[dict], bool | None] | None = None, momenta: np.ndarray | None = None,
+             ) -> Registration:  # fmt: skip
+    """Register ``source`` onto ``target``: minimise J over p0 (and q0 unless frozen) with
+    L-BFGS-B from p0 = 0 (or ``momenta``), for at most ``max_iterations`` iterations or until
+    J decreases by less than ``tolerance`` relatively.
+
+    ``progress(record)`` is called after every iteration with {iteration, J, data_term,
+    regularity}; it returns False to stop (the job is cancelled: ``Cancelled`` is raised).
+    """
+    from scipy.optimize import minimize
+
+    t0 = time.perf_counter()
+    spec = metric if isinstance(metric, MetricSpec) else MetricSpec.parse(metric)
+    if not isinstance(deformation, Deformation):
+        deformation = Deformation.parse(deformation)
+    if not _positive(noise_std):
+        raise InvalidRequest(f"noise_std must be a positive number; got {noise_std!r}", code="bad-registration")
+    obj = Objective(source, target, spec, deformation, float(noise_std), device)
+    q0 = obj.q0
+    n, d = q0.shape
+    p_init = np.zeros((n, d)) if momenta is None else np.asarray(momenta, float).reshape(n, d)
+    free_q = not deformation.freeze_control_points
+    last: dict = {}
+
+    def unpack(z):
+        p = z[: n * d].reshape(n, d)
+        q = z[n * d :].reshape(n, d) if free_q else q0
+        return q, p
+
+    def fun(z):
+        q, p = unpack(z)
+        J, D, R, gq, gp, x = obj.value_and_grad(q, p)
+        if not (math.isfinite(J) and np.all(np.isfinite(gp)) and np.all(np.isfinite(gq))):
+            return math.inf, np.zeros_like(z)
+        last.update(z=z.copy(), J=J, D=D, R=R, x=x)
+        g = gp.ravel() if not free_q else np.concatenate([gp.ravel(), gq.ravel()])
+        return J, g
+
+    z0 = p_init.ravel() if not free_q else np.concatenate([p_init.ravel(), q0.ravel()])
+    J0, D0, R0, _, _, x0 = obj.value_and_grad(q0, p_init, with_grad=False)
+    history = [{"iteration": 0, "J": J0, "data_term": D0, "regularity": R0, "elapsed_s": time.perf_counter() - t0}]
+    if progress is not None and progress(history[-1]) is False:
+        raise Cancelled
+    best = {"z": z0, "J": J0, "D": D0, "R": R0, "x": x0}
+
+    def callback(zk):
+        if last.get("z") is None or not np.array_equal(last["z"], zk):
+            fun(zk)  # the iterate L-BFGS kept is not the last point it tried
+        best.update(z=zk.copy(), J=last["J"], D=last["D"], R=last["R"], x=last["x"])
+        history.append({"iteration": len(history), "J": last["J"], "data_term": last["D"], "regularity": last["R"],
+                        "elapsed_s": time.perf_counter() - t0})  # fmt: skip
+        if progress is not None and progress(history[-1]) is False:
+            raise Cancelled
+
+    res = minimize(fun, z0, jac=True, method="L-BFGS-B", callback=callback,
+                   options={"maxiter": int(max_iterations), "ftol": float(tolerance), "gtol": 0.0, "maxcor": 10,
+                            "maxfun": max(20 * int(max_iterations), 100)})  # fmt: skip
+    q, p = unpack(best["z"])
+    deformed = source.full_gradient(best["x"]) if source.dim == obj.dim else best["x"]
+    return Registration(
+        J=float(best["J"]),
+        data_term=float(best["D"]),
+        regularity=float(best["R"]),
+        control_points=q.copy(),
+        momenta=p.copy(),
+        deformed_vertices=np.asarray(deformed, float),
+        history=history,
+        iterations=len(history) - 1,
+        evaluations=obj.evaluations,
+        converged=bool(res.success),
+        message=str(res.message),
+        elapsed_s=time.perf_counter() - t0,
+    )
