@@ -9,7 +9,7 @@ Layers, each importing only those below it:
 
 from importlib import metadata as _metadata
 
-__all__ = ["distance", "matrix"]
+__all__ = ["distance", "matrix", "register"]
 
 try:
     __version__ = _metadata.version("currents-service")
@@ -30,3 +30,12 @@ def matrix(shapes, metric, columns=None, device=None, with_bounds: bool = False)
     from .local import matrix as _matrix
 
     return _matrix(shapes, metric, columns, device, with_bounds)
+
+
+def register(source, target, metric, deformation, noise_std=1.0, max_iterations=100, tolerance=1e-6, device=None,
+             progress=None):  # fmt: skip
+    """Deform ``source`` onto ``target`` (LDDMM on control points, ``metric``'s d^2 as the
+    data term, ``deformation`` {"lengthscale", ...}): see service.local."""
+    from .local import register as _register
+
+    return _register(source, target, metric, deformation, noise_std, max_iterations, tolerance, device, progress)

@@ -11,7 +11,7 @@ import contextlib
 from fastapi import FastAPI
 
 from . import __version__
-from .api import distances, docs, health, matrices, problems, shapes, web
+from .api import distances, docs, health, matrices, problems, registrations, shapes, web
 from .api.context import AppContext, ShapeCache
 from .api.limits import BodyLimit
 from .api.security import Guard
@@ -67,6 +67,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         origins = [o.strip() for o in settings.cors_origins.split(",") if o.strip()]
         app.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["*"], allow_headers=["*"])
     app.add_middleware(Guard, settings=settings)  # outermost: before the body is read
-    for module in (shapes, distances, matrices, health):
+    for module in (shapes, distances, matrices, registrations, health):
         app.include_router(module.router)
     return app

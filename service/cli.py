@@ -1,4 +1,4 @@
-"""The ``currents`` command: ``distance``, ``matrix``, ``serve``, ``worker`` and ``openapi``."""
+"""The ``currents`` command: ``distance``, ``matrix``, ``register``, ``serve``, ``worker`` and ``openapi``."""
 
 from __future__ import annotations
 
@@ -170,6 +170,50 @@ def cmd_matrix(args) -> int:
     return 0
 
 
+def cmd_register(args) -> int:
+    from .compute.opencl import default_device
+    from .compute.registration import register
+    from .domain import writers
+    from .domain.readers import format_from_name, read_shape
+    from .domain.shapes import from_arrays
+
+    spec = _spec(args)
+    fmt = None
+    if args.output:
+        fmt = format_from_name(args.output)
+        if fmt not in writers.GEOMETRY_FORMATS:
+            raise ShapeError("unknown-format", f"-o {args.output}: write .{' or .'.join(writers.GEOMETRY_FORMATS)}")
+    source, target = read_shape(args.source), read_shape(args.target)
+    deformation = {"lengthscale": args.deformation_lengthscale, "time_points": args.time_points,
+                   "freeze_control_points": args.freeze_control_points}  # fmt: skip
+    if args.spacing is not None:
+        deformation["spacing"] = args.spacing
+    bar = Progress(unit="iteration", interval=args.log_interval)
+
+    def progress(record):
+        bar(record["iteration"], args.max_iterations)
+        if bar.bar is not None:
+            bar.bar.set_postfix(J=f"{record['J']:.5g}", D=f"{record['data_term']:.4g}", refresh=False)
+
+    try:
+        result = register(source, target, spec, deformation, args.noise_std, args.max_iterations, args.stop_tolerance,
+                          default_device(), progress)  # fmt: skip
+    finally:
+        bar.close()
+    summary = {k: v for k, v in result.to_dict().items() if k in ("J", "data_term", "regularity", "iterations",
+                                                                  "evaluations", "converged", "elapsed_s")}  # fmt: skip
+    if args.output:
+        elements = {"faces" if source.kind == "surface" else "edges": source.elements}
+        deformed = from_arrays(result.deformed_vertices, name=source.name, **elements)
+        data, _ = writers.write(deformed, fmt)
+        Path(args.output).write_bytes(data)
+        summary["output"] = args.output
+    if args.json:
+        Path(args.json).write_text(json.dumps(result.to_dict()) + "\n")
+    print(json.dumps(summary))
+    return 0
+
+
 def cmd_serve(args) -> int:
     import uvicorn
 
@@ -254,6 +298,25 @@ def build_parser() -> argparse.ArgumentParser:
         help="OUT.json, OUT.npy, OUT.npz (with ids and labels) or OUT.csv (header row, label column)",
     )
     m.set_defaults(func=cmd_matrix)
+
+    r = sub.add_parser("register", help="deform a shape file onto another (LDDMM), the deformed shape to a file")
+    r.add_argument("source", help="shape file to deform")
+    r.add_argument("target", help="shape file to match")
+    _metric_options(r)
+    g = r.add_argument_group("deformation")
+    g.add_argument("--deformation-lengthscale", type=float, required=True, metavar="L_V",
+                   help="of K(x, y) = exp(-|x - y|^2 / (2 L_V^2)) (Deformetrica's kernel width / sqrt(2))")  # fmt: skip
+    g.add_argument("--spacing", type=float, default=None, help="of the control points' grid (default sqrt(2) L_V)")
+    g.add_argument("--time-points", type=int, default=20)
+    g.add_argument("--freeze-control-points", action="store_true")
+    g.add_argument("--noise-std", type=float, default=1.0, help="sigma of J = D / sigma^2 + p'Kp")
+    g.add_argument("--max-iterations", type=int, default=100)
+    g.add_argument("--stop-tolerance", type=float, default=1e-6,
+                   help="stop when J decreases by less than this, relatively (default 1e-6)")  # fmt: skip
+    r.add_argument("-o", "--output", help="the deformed source: OUT.vtk, OUT.ply or OUT.json")
+    r.add_argument("--json", help="the whole result (control points, momenta, history) as JSON here")
+    r.add_argument("--log-interval", type=float, default=10.0, help="seconds between progress lines off a terminal")
+    r.set_defaults(func=cmd_register)
 
     s = sub.add_parser("serve", help="run the HTTP service (settings from CURRENTS_* variables)")
     s.add_argument("--host", default=None, help="default: CURRENTS_HOST or 127.0.0.1")

@@ -151,12 +151,9 @@ class Client:
             Path(path).write_bytes(self._check(self.http.get(f"/jobs/{job_id}/embedding.png")).content)
         return np.asarray(body["coordinates"]), body["stress"], body["labels"]
 
-    def matrix(self, shapes: list[str], metric: dict, columns: list[str] | None = None, progress: bool = True,
-               poll: float = 0.2) -> Matrix:  # fmt: skip
-        """Submit a matrix job, follow its progress (a tqdm bar, notebook-aware) and return
-        its labelled result."""
-        body = {"shapes": shapes, "metric": metric, **({"columns": columns} if columns is not None else {})}
-        job_id = self._check(self.http.post("/matrices", json=body)).json()["job_id"]
+    def _follow(self, job_id: str, unit: str, progress: bool, poll: float) -> dict:
+        """Poll a job until it ends, with a tqdm bar (notebook-aware); its last status, or
+        ServiceError when it did not succeed."""
         bar = None
         try:
             while True:
@@ -165,8 +162,10 @@ class Client:
                     if bar is None:
                         from tqdm.auto import tqdm
 
-                        bar = tqdm(total=job["progress"]["total_pairs"], unit="pair", desc="matrix")
+                        bar = tqdm(total=job["progress"]["total_pairs"], unit=unit, desc=job["kind"])
                     bar.update(job["progress"]["done_pairs"] - bar.n)
+                    if job.get("registration"):
+                        bar.set_postfix(J=f"{job['registration']['J']:.4g}", refresh=False)
                 if job["status"] in ("succeeded", "failed", "cancelled"):
                     break
                 time.sleep(poll)
@@ -175,6 +174,31 @@ class Client:
                 bar.close()
         if job["status"] != "succeeded":
             raise ServiceError(409, f"job-{job['status']}", job.get("error") or f"job {job_id} {job['status']}", job)
+        return job
+
+    def register(self, source: str, target: str, metric: dict, deformation: dict, noise_std: float = 1.0,
+                 max_iterations: int = 100, tolerance: float = 1e-6, store_result: bool = False,
+                 progress: bool = True, poll: float = 0.2) -> dict:  # fmt: skip
+        """Register a stored shape onto another as a job, following its iterations; the
+        job's result (J, data_term, regularity, control_points, momenta, history as
+        lists; deformed_vertices as an (n, d) array; shape_id with ``store_result``)."""
+        body = {"source": source, "target": target, "metric": metric, "deformation": deformation,
+                "noise_std": noise_std, "max_iterations": max_iterations, "tolerance": tolerance,
+                "store_result": store_result}  # fmt: skip
+        job_id = self._check(self.http.post("/registrations", json=body)).json()["job_id"]
+        self._follow(job_id, "iteration", progress, poll)
+        result = self._check(self.http.get(f"/jobs/{job_id}/result")).json()
+        result["deformed_vertices"] = np.asarray(result["deformed_vertices"], float)
+        result["job_id"] = job_id
+        return result
+
+    def matrix(self, shapes: list[str], metric: dict, columns: list[str] | None = None, progress: bool = True,
+               poll: float = 0.2) -> Matrix:  # fmt: skip
+        """Submit a matrix job, follow its progress (a tqdm bar, notebook-aware) and return
+        its labelled result."""
+        body = {"shapes": shapes, "metric": metric, **({"columns": columns} if columns is not None else {})}
+        job_id = self._check(self.http.post("/matrices", json=body)).json()["job_id"]
+        job = self._follow(job_id, "pair", progress, poll)
         npz = np.load(io.BytesIO(self._check(self.http.get(f"/jobs/{job_id}/result",
                                                            params={"format": "npz"})).content))  # fmt: skip
         ids_and_labels = [npz[k].tolist() for k in ("rows", "columns", "row_labels", "column_labels")]

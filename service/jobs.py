@@ -94,6 +94,15 @@ class JobRunner:
         self._queue.put(job_id)
         return job_id
 
+    def submit_registration(self, source: str, target: str, spec: MetricSpec, params: dict, owner: str = "") -> str:
+        """A registration as a job (``params``: deformation, noise_std, max_iterations,
+        tolerance, store_result); its answer at /jobs/{id}/result."""
+        job_id = uuid.uuid4().hex
+        self.store.create_job(job_id, spec.key(), [source], [target], int(params["max_iterations"]), 0,
+                              kind="registration", params=params, owner=owner)  # fmt: skip
+        self._queue.put(job_id)
+        return job_id
+
     def cancel(self, job_id: str) -> bool:
         """Mark a queued or running job cancelled; False if it had already finished."""
         if not self.store.cancel_job(job_id):
@@ -229,6 +238,8 @@ class JobRunner:
         self.store.set_job_status(job_id, "running")
         if job["kind"] == "distance":
             return self._run_distance(job)
+        if job["kind"] == "registration":
+            return self._run_registration(job)
         run = self._matrix(job, self.device)
         values = self.store.job_tiles(job_id)
         try:
@@ -257,6 +268,45 @@ class JobRunner:
             raise JobCancelled
         self.store.put_answer(job["id"], result.to_dict(source=source, target=target))
 
+    def _run_registration(self, job: dict) -> None:
+        """Register the job's source onto its target from the start (an interrupted
+        registration begins again), its progress written after every iteration."""
+        from .compute.registration import Cancelled, register
+        from .domain import geometry
+        from .domain.shapes import from_arrays
+
+        (source_id,), (target_id,) = job["rows"], job["columns"]
+        source, target = self._load(source_id), self._load(target_id)
+        params, spec = job["params"], MetricSpec.from_key(job["metric_key"])
+
+        def progress(record: dict) -> bool:
+            if job["id"] in self._cancelled or self._stop.is_set():
+                return False
+            self.store.set_job_progress(job["id"], record["iteration"], record)
+            return True
+
+        try:
+            result = register(source, target, spec, params["deformation"],
+                              params["noise_std"], params["max_iterations"], params["tolerance"], self.device,
+                              progress)  # fmt: skip
+        except Cancelled:
+            if self._stop.is_set() and job["id"] not in self._cancelled:
+                return  # left running: the next runner starts it again
+            raise JobCancelled from None
+        answer = {"source": source_id, "target": target_id, "metric": spec.to_dict(),
+                  "deformation": params["deformation"], "noise_std": params["noise_std"]}  # fmt: skip
+        answer.update(result.to_dict())
+        if params.get("store_result"):
+            base = registered_name(source.name or source_id)
+            faces = source.elements if source.kind == "surface" else None
+            edges = source.elements if source.kind == "curve" else None
+            shape = from_arrays(result.deformed_vertices, faces=faces, edges=edges, name=base)
+            rec, _ = self.store.add_shape(shape, geometry.all_representations(shape), job.get("owner", ""))
+            answer["shape_id"] = rec["id"]
+        if job["id"] in self._cancelled:
+            raise JobCancelled
+        self.store.put_answer(job["id"], answer)
+
     def _tiles(self, job_id: str, comp: MatrixComputation, values: dict, offset: int, count: bool) -> None:
         """Run a phase's missing tiles (stored as ``offset + t``), persisting each."""
         todo = [t for t in range(len(comp.tiles)) if offset + t not in values]
@@ -272,6 +322,21 @@ class JobRunner:
                 self._check(job_id)
         finally:
             backend.close()
+
+
+def registered_name(name: str) -> str:
+    """The name a registered shape is stored under: its source's, less a file extension,
+    with "-registered"."""
+    from .domain.readers import format_from_name
+
+    stem, dot, ext = name.rpartition(".")
+    if dot and stem:
+        try:
+            format_from_name(name)
+            name = stem
+        except Exception:  # noqa: BLE001 - not a shape file's extension: the name as it is
+            pass
+    return f"{name[:240]}-registered"
 
 
 class _Interrupted(Exception):

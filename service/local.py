@@ -1,4 +1,5 @@
-"""The in-process Python API behind ``service.distance`` and ``service.matrix``: shapes given
+"""The in-process Python API behind ``service.distance``, ``service.matrix`` and
+``service.register``: shapes given
 as paths, trimesh meshes, ``(vertices, faces | edges)`` arrays or ``Shape`` objects, the
 process's default OpenCL device unless one is given."""
 
@@ -42,3 +43,14 @@ def matrix(shapes, metric, columns=None, device: Device | None = None, with_boun
     cols = None if columns is None else [as_shape(s) for s in columns]
     return compute_matrix([as_shape(s) for s in shapes], cols, metric, device or default_device(),
                           with_bounds=with_bounds)  # fmt: skip
+
+
+def register(source, target, metric, deformation: dict, noise_std: float = 1.0, max_iterations: int = 100,
+             tolerance: float = 1e-6, device: Device | None = None, progress=None):  # fmt: skip
+    """``registration.Registration`` of source onto target (LDDMM on control points, the
+    metric's d^2 as the data term): J, data_term, regularity, control_points, momenta,
+    deformed_vertices (n, input_dim), history. ``progress(record)`` after every iteration."""
+    from .compute.registration import register as _register
+
+    return _register(as_shape(source), as_shape(target), metric, deformation, noise_std, max_iterations, tolerance,
+                     device or default_device(), progress)  # fmt: skip

@@ -176,7 +176,8 @@ class Store:
         """Bring a store written by an earlier version up to this schema."""
         have = {r["name"] for r in c.execute("PRAGMA table_info(jobs)")}
         for column, decl in (("run_started_at", "REAL"), ("run_start_pairs", "INTEGER"),
-                             ("kind", "TEXT NOT NULL DEFAULT 'matrix'"), ("params", "TEXT")):  # fmt: skip
+                             ("kind", "TEXT NOT NULL DEFAULT 'matrix'"), ("params", "TEXT"),
+                             ("progress", "TEXT")):  # fmt: skip
             if column not in have:
                 c.execute(f"ALTER TABLE jobs ADD COLUMN {column} {decl}")
         # self-terms cached before they carried their error bound: a cache, dropped
@@ -438,13 +439,14 @@ class Store:
 
     _JOB_COLUMNS = (
         "id, status, metric_key, rows, columns, total_pairs, done_pairs, tile_evaluations, error,"
-        " created_at, updated_at, run_started_at, run_start_pairs, kind, params, owner"
+        " created_at, updated_at, run_started_at, run_start_pairs, kind, params, owner, progress"
     )
 
     @staticmethod
     def _job(row: sqlite3.Row) -> dict:
         job = dict(row)
         job["params"] = json.loads(job["params"]) if job.get("params") else {}
+        job["progress"] = json.loads(job["progress"]) if job.get("progress") else None
         job["rows"] = json.loads(job["rows"])
         job["columns"] = None if job["columns"] is None else json.loads(job["columns"])
         return job
@@ -521,6 +523,15 @@ class Store:
                 "UPDATE jobs SET status = ?, error = ?, updated_at = ? WHERE id = ?"
                 " AND status IN ('queued', 'running')",
                 (status, error, _now(), job_id),
+            )
+
+    def set_job_progress(self, job_id: str, done: int, progress: dict) -> None:
+        """A running job's steps done (a registration's iterations) and its latest figures."""
+        conn = self._conn()
+        with conn:
+            conn.execute(
+                "UPDATE jobs SET done_pairs = ?, progress = ?, updated_at = ? WHERE id = ? AND status = 'running'",
+                (done, json.dumps(progress), _now(), job_id),
             )
 
     def put_tile(self, job_id: str, tile: int, cross_terms: np.ndarray, n_pairs: int) -> None:

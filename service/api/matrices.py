@@ -33,15 +33,28 @@ class MatrixRequest(BaseModel):
 
 
 class Progress(BaseModel):
-    done_pairs: int
-    total_pairs: int = Field(description="distinct pairs of distinct shapes the matrix needs")
+    done_pairs: int = Field(description="pairs done; of a registration, its iterations")
+    total_pairs: int = Field(description="distinct pairs of distinct shapes the matrix needs; of a registration, "
+                             "its max_iterations")  # fmt: skip
     fraction: float
+
+
+class RegistrationProgress(BaseModel):
+    iteration: int
+    J: float
+    data_term: float
+    regularity: float
+    elapsed_s: float
 
 
 class JobStatus(BaseModel):
     job_id: str
+    kind: Literal["matrix", "distance", "registration"]
     status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
     progress: Progress
+    registration: RegistrationProgress | None = Field(
+        None, description="a registration's latest iteration (null before its first and for other jobs)"
+    )
     eta_s: float | None = Field(description="seconds left at the rate measured since the job started running")
     error: str | None
     metric: dict[str, Any]
@@ -92,6 +105,8 @@ def _status(job: dict) -> dict:
             eta = max(0.0, (time.time() - job["run_started_at"]) / since * (total - done))
     return {
         "job_id": job["id"],
+        "kind": job["kind"],
+        "registration": job["progress"] if job["kind"] == "registration" else None,
         "status": job["status"],
         "error": job["error"],
         "progress": {"done_pairs": done, "total_pairs": total, "fraction": 1.0 if total == 0 else done / total},
@@ -240,7 +255,8 @@ def labelled_result(ctx: AppContext, job: dict, partial: bool) -> LabelledMatrix
     responses={
         200: {
             "content": {"application/octet-stream": {}, "text/csv": {}},
-            "description": "JSON; with format=npy the squared distances as a .npy file; "
+            "description": "a matrix as JSON (a distance or registration job: its answer as JSON, see "
+            "POST /distances and POST /registrations); with format=npy the squared distances as a .npy file; "
             "npz: squared_distances, rows, columns, row_labels, column_labels; "
             "csv: a header row and a label column",
         }
@@ -256,7 +272,7 @@ def get_job_result(
     ] = False,
 ):
     job_id = job["id"]
-    if job["kind"] == "distance":
+    if job["kind"] in ("distance", "registration"):
         if job["status"] != "succeeded":
             raise Conflict(f"job {job_id} is {job['status']}: the answer exists once it has succeeded",
                            code="job-not-finished", status_of_job=job["status"])  # fmt: skip

@@ -1,0 +1,74 @@
+"""/registrations: deform a stored shape onto another (LDDMM on control points) as a job."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..compute.registration import Deformation
+from ..domain.metric_schema import Metric
+from ..domain.metrics import MetricSpec, applicable, check_compatible
+from .deps import CallerDep, Context, visible_shape
+from .models import METRIC_DOC, METRIC_EXAMPLE, JobAccepted
+
+router = APIRouter(tags=["registrations"])
+
+
+class DeformationModel(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    lengthscale: float = Field(..., gt=0, description="l_V of K(x, y) = exp(-|x - y|^2 / (2 l_V^2)) "
+                               "(Deformetrica's kernel width is sqrt(2) l_V)")  # fmt: skip
+    control_points: Literal["grid"] | list[list[float]] = Field(
+        "grid", description='"grid": a regular grid over the source\'s bounding box; or the points (n, d)'
+    )
+    spacing: float | None = Field(None, gt=0, description="of the grid; default sqrt(2) l_V")
+    time_points: int = Field(20, ge=2, le=1000, description="of the shooting over [0, 1] (midpoint rule)")
+    freeze_control_points: bool = Field(False, description="optimise the momenta only")
+
+
+REGISTRATION_EXAMPLE = {
+    "source": "SOURCE_ID",
+    "target": "TARGET_ID",
+    "metric": {"metric": "currents", "lengthscale": 21.2},
+    "deformation": {"lengthscale": 28.3},
+    "noise_std": 0.01,
+    "max_iterations": 100,
+}
+
+
+class RegistrationRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [REGISTRATION_EXAMPLE]})
+    source: str = Field(description="id of the stored shape to deform")
+    target: str = Field(description="id of a stored shape of the same kind")
+    metric: Metric = Field(..., description=METRIC_DOC + "; its d^2 is the data term D", examples=[METRIC_EXAMPLE])
+    deformation: DeformationModel
+    noise_std: float = Field(1.0, gt=0, description="sigma of J = D / sigma^2 + p0' K(q0, q0) p0")
+    max_iterations: int = Field(100, ge=1, le=100_000, description="of L-BFGS")
+    tolerance: float = Field(1e-6, ge=0, lt=1, description="stop when J decreases by less than this, relatively")
+    store_result: bool = Field(False, description="store the deformed source as a shape (its id in the result)")
+
+
+@router.post("/registrations", operation_id="create_registration_job", status_code=202, response_model=JobAccepted)
+def create_registration_job(req: RegistrationRequest, ctx: Context, caller: CallerDep):
+    """Register the source onto the target as a job: LDDMM on control points, the data term
+    any metric of the service, J minimised by L-BFGS with its exact gradient. The job's
+    status reports the iteration and J, D and the regularity; the result is at
+    ``/jobs/{id}/result``: J, data_term, regularity, control_points, momenta,
+    deformed_vertices (the flowed source in upload order), history (J, data_term and
+    regularity per iteration), iterations, evaluations, converged, message, elapsed_s, and
+    with store_result the deformed shape's shape_id."""
+    spec = MetricSpec.parse(req.metric)
+    source, target = visible_shape(ctx, caller, req.source), visible_shape(ctx, caller, req.target)
+    dim = check_compatible(source, target)
+    spec = applicable(spec, source.kind, dim)
+    deformation = Deformation.parse(req.deformation.model_dump())
+    deformation.initial_points(source.embedded(dim).vertices)  # too many control points, wrong dimension: 422 now
+    params = {"deformation": deformation.to_dict(), "noise_std": req.noise_std, "max_iterations": req.max_iterations,
+              "tolerance": req.tolerance, "store_result": req.store_result}  # fmt: skip
+    job_id = ctx.jobs.submit_registration(req.source, req.target, spec, params, owner=caller.owner)
+    links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}
+    return JSONResponse({"job_id": job_id, "status": "queued", "links": links}, status_code=202,
+                        headers={"Location": links["self"]})  # fmt: skip
