@@ -83,11 +83,44 @@ def _velocity_vjp(x, q, p, c, e, k):
 KEEP_KERNELS = 1 << 24  # kernel entries a shooting keeps for its reverse pass (128 MiB)
 
 
+class DeviceFlow:
+    """The vertices' sums on an OpenCL device, in double precision: v(x) = sum_j K(x, q_j) p_j
+    and its reverse, each a currents pair sum of the kernel K with its gradient. With points
+    x carrying attributes e and q carrying p, E = sum_mj K(x_m, q_j) e_m . p_j has
+    dE/de_m = v(x_m), dE/dx_m the cotangent of x, and (swapping the sets) dE/dq_j and
+    dE/dp_j those of q and p."""
+
+    def __init__(self, device, lengthscale: float, dim: int):
+        from ..domain.metrics import KernelSpec
+
+        spec = KernelSpec(pdim=dim, adim=dim, point_kernel="gaussian", lengthscales=(lengthscale,), pairing="dot",
+                          double=True)  # fmt: skip
+        self.device, self.kernel = device, device.kernel(spec)
+
+    def _sums(self, x, e, q, p, pairs):
+        packed = self.device.pack([np.vstack([x.T, e.T]), np.vstack([q.T, p.T])], self.kernel)
+        return self.device.pair_sums(self.kernel, packed, np.array(pairs), with_grad=True)[2]
+
+    def velocity(self, x, q, p):
+        (g,) = self._sums(x, np.ones_like(x), q, p, [(0, 1)])
+        return g[:, x.shape[1] :]
+
+    def velocity_vjp(self, x, q, p, e):
+        d = x.shape[1]
+        gx, gq = self._sums(x, e, q, p, [(0, 1), (1, 0)])
+        return gx[:, :d], gq[:, :d], gq[:, d:]
+
+
+DEVICE_PAIRS = 1 << 19  # vertices x control points from which the device flows the vertices (faster from
+# about 5e5 pairs on two cores: bench/registration.py; below, packing the sets costs more than numpy)
+
+
 @dataclasses.dataclass
 class Trajectory:
     """A shooting's states: q, p, x at every time point (T, n, d) and at every midpoint
-    (T - 1, n, d), the step h, and the kernels K(q, q), K(x, q) of every stage (the first
-    stage of step k at 2 k, its midpoint at 2 k + 1) when they were small enough to keep."""
+    (T - 1, n, d), the step h, the kernels K(q, q), K(x, q) of every stage (the first
+    stage of step k at 2 k, its midpoint at 2 k + 1) when they were small enough to keep
+    (K(x, q) None where the device flows the vertices), and that device's ``flow``."""
 
     q: np.ndarray
     p: np.ndarray
@@ -97,32 +130,36 @@ class Trajectory:
     x_mid: np.ndarray
     h: float
     kernels: list | None
+    flow: DeviceFlow | None = None
 
     @property
     def final(self) -> np.ndarray:
         return self.x[-1]
 
 
-def shoot(q0: np.ndarray, p0: np.ndarray, x0: np.ndarray, lengthscale: float, time_points: int) -> Trajectory:
+def shoot(q0: np.ndarray, p0: np.ndarray, x0: np.ndarray, lengthscale: float, time_points: int,
+          flow: DeviceFlow | None = None) -> Trajectory:  # fmt: skip
     """Shoot (q0, p0) (n, d) over [0, 1] in ``time_points - 1`` midpoint steps, carrying the
-    points x0 (m, d) along."""
+    points x0 (m, d) along (their sums on ``flow``'s device when given)."""
     if time_points < 2:
         raise ValueError("time_points must be at least 2")
     c = 1.0 / lengthscale**2
     h = 1.0 / (time_points - 1)
     steps = time_points - 1
     n, m = len(q0), len(x0)
-    keep = 2 * steps * (n * n + m * n) <= KEEP_KERNELS
+    keep = 2 * steps * (n * n + (m * n if flow is None else 0)) <= KEEP_KERNELS
     kernels = [] if keep else None
     qs, ps, xs = (np.empty((time_points, *a.shape)) for a in (q0, p0, x0))
     qm, pm, xm = (np.empty((steps, *a.shape)) for a in (q0, p0, x0))
     qs[0], ps[0], xs[0] = q0, p0, x0
 
     def rates(q, p, x):
-        kq, kx = gaussian(q, q, c), gaussian(x, q, c)
+        kq = gaussian(q, q, c)
+        kx = gaussian(x, q, c) if flow is None else None
         if keep:
             kernels.append((kq, kx))
-        return (*hamiltonian_rates(q, p, c, kq), velocity(x, q, p, c, kx))
+        vx = velocity(x, q, p, c, kx) if flow is None else flow.velocity(x, q, p)
+        return (*hamiltonian_rates(q, p, c, kq), vx)
 
     for k in range(steps):
         q, p, x = qs[k], ps[k], xs[k]
@@ -130,7 +167,7 @@ def shoot(q0: np.ndarray, p0: np.ndarray, x0: np.ndarray, lengthscale: float, ti
         qm[k], pm[k], xm[k] = q + 0.5 * h * dq, p + 0.5 * h * dp, x + 0.5 * h * vx
         dq, dp, vx = rates(qm[k], pm[k], xm[k])
         qs[k + 1], ps[k + 1], xs[k + 1] = q + h * dq, p + h * dp, x + h * vx
-    return Trajectory(qs, ps, xs, qm, pm, xm, h, kernels)
+    return Trajectory(qs, ps, xs, qm, pm, xm, h, kernels, flow)
 
 
 def pullback(traj: Trajectory, gx: np.ndarray, lengthscale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -141,9 +178,12 @@ def pullback(traj: Trajectory, gx: np.ndarray, lengthscale: float) -> tuple[np.n
     gq, gp, gx = np.zeros_like(traj.q[0]), np.zeros_like(traj.p[0]), np.array(gx, float)
 
     def stage(q, p, x, i, wq, wp, wx):
-        kq, kx = traj.kernels[i] if traj.kernels is not None else (gaussian(q, q, c), gaussian(x, q, c))
+        kq, kx = traj.kernels[i] if traj.kernels is not None else (gaussian(q, q, c), None)
         aq, ap = _rates_vjp(q, p, c, wq, wp, kq)
-        bx, bq, bp = _velocity_vjp(x, q, p, c, wx, kx)
+        if traj.flow is not None:
+            bx, bq, bp = traj.flow.velocity_vjp(x, q, p, wx)
+        else:
+            bx, bq, bp = _velocity_vjp(x, q, p, c, wx, gaussian(x, q, c) if kx is None else kx)
         return aq + bq, ap + bp, bx
 
     for k in range(len(traj.q_mid) - 1, -1, -1):

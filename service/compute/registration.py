@@ -157,6 +157,9 @@ class Objective:
         self.q0 = deformation.initial_points(self.source.vertices)
         self._target_terms = None
         self.evaluations = 0
+        # the vertices' sums on the device once they are many: numpy is faster below (bench/registration.py)
+        big = self.source.n_vertices * len(self.q0) >= lddmm.DEVICE_PAIRS
+        self.flow = lddmm.DeviceFlow(device, deformation.lengthscale, self.dim) if big and device is not None else None
 
     def shape_at(self, vertices: np.ndarray) -> Shape:
         """The source's elements on other vertices (n, dim)."""
@@ -176,7 +179,7 @@ class Objective:
     def value_and_grad(self, q0: np.ndarray, p0: np.ndarray, with_grad: bool = True):
         """(J, D, regularity, dJ/dq0, dJ/dp0, final vertices)."""
         d = self.deformation
-        traj = lddmm.shoot(q0, p0, self.source.vertices, d.lengthscale, d.time_points)
+        traj = lddmm.shoot(q0, p0, self.source.vertices, d.lengthscale, d.time_points, self.flow)
         D, gD = self.data(traj.final, with_grad)
         R = lddmm.regularity(q0, p0, self.c)
         J = self.weight * D + R

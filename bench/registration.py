@@ -1,0 +1,199 @@
+"""Registration through the API, next to Deformetrica 4.3's published figures, and how the
+time per iteration grows with vertices and control points.
+
+1. Deformetrica's skull tutorial (Registration1: australopithecus -> sapiens; deformation
+   kernel width 40, data kernel width 30, noise std 0.01, 20 time points, control points
+   every 40, optimised) with the currents and the unoriented varifold data terms, through
+   POST /registrations on the real app (in process, a fresh store): 100 iterations, and
+   until L-BFGS stops (tolerance 1e-6, at most --max-iterations). Wall time from the POST
+   to the result, the time the history says J first reached Deformetrica's J, D, p'Kp, J.
+2. A hippocampus pair (the template onto a subject, surfaces) with its figures.
+3. Time per evaluation of J and its gradient, split into the deformation (shooting and
+   reverse pass, numpy) and the data term (the kernels), against the number of vertices
+   (icospheres) and of control points (the grid's spacing).
+
+    python bench/registration.py                  # needs CURRENTS_TEST_DATA for 1 and 2
+    python bench/registration.py --skip-data      # 3 only
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import results_file  # noqa: E402
+
+from service.compute import lddmm  # noqa: E402
+from service.compute.opencl import default_device  # noqa: E402
+from service.compute.registration import Deformation, Objective  # noqa: E402
+from service.domain.metrics import MetricSpec  # noqa: E402
+from service.domain.shapes import from_arrays  # noqa: E402
+
+# Deformetrica 4.3 on this kind of machine, one thread (the issue's figures)
+DEFORMETRICA = {
+    "currents": {"100": {"s": 1.40, "D": 99.2, "J": 1.014e6}, "converged": {"s": 4.5, "J": 4.07e5, "iterations": 318}},
+    "varifold": {"100": {"s": 1.45, "D": 380.9, "J": 3.84e6}, "converged": {"s": 7.0, "J": 1.68e6}},
+}
+METRICS = {"currents": {"metric": "currents"}, "varifold": {"metric": "varifold", "orientation": "unoriented"}}
+
+
+def run_job(client, body):
+    t0 = time.perf_counter()
+    job = client.post("/registrations", json=body).json()["job_id"]
+    while client.get(f"/jobs/{job}").json()["status"] in ("queued", "running"):
+        time.sleep(0.01)
+    res = client.get(f"/jobs/{job}/result").json()
+    return res, time.perf_counter() - t0
+
+
+def first_reaching(history, J):
+    for h in history:
+        if h["J"] <= J:
+            return h["elapsed_s"], h["iteration"]
+    return None, None
+
+
+def skulls(client, data: Path, max_iterations: int, rows: list):
+    f = data / "deformetrica"
+    ids = []
+    for name in ("Registration1__skull_australopithecus.vtk", "Registration1__skull_sapiens.vtk"):
+        ids.append(client.post("/shapes", files={"file": (name, (f / name).read_bytes())}).json()["id"])
+    print("\nskull tutorial (double precision data term), Deformetrica 4.3 beside")
+    head = (f"{'data term':>9} {'run':>9} {'iters':>6} {'wall s':>7} {'D0':>9} {'D':>8} {'pKp':>9} {'J':>10} "
+            f"{'Def. J':>9} {'Def. s':>7} {'ours to Def. J':>15}")  # fmt: skip
+    print(head)
+    print("-" * len(head))
+    for name, metric in METRICS.items():
+        for run, iters, tol in (("100", 100, 0.0), ("converged", max_iterations, 1e-6)):
+            body = {"source": ids[0], "target": ids[1], "noise_std": 0.01, "max_iterations": iters, "tolerance": tol,
+                    "metric": {**metric, "lengthscale": 30 / math.sqrt(2), "precision": "double"},
+                    "deformation": {"lengthscale": 40 / math.sqrt(2), "spacing": 40.0, "time_points": 20}}  # fmt: skip
+            res, wall = run_job(client, body)
+            ref = DEFORMETRICA[name][run]
+            at, it = first_reaching(res["history"], ref["J"])
+            row = {"data_term": name, "run": run, "iterations": res["iterations"], "wall_s": wall,
+                   "in_job_s": res["elapsed_s"], "D0": res["history"][0]["data_term"], "D": res["data_term"],
+                   "regularity": res["regularity"], "J": res["J"], "control_points": len(res["control_points"]),
+                   "deformetrica": ref, "reached_deformetrica_J_s": at, "reached_at_iteration": it,
+                   "converged": res["converged"], "message": res["message"]}  # fmt: skip
+            rows.append(row)
+            reach = f"{at:.2f} s (it {it})" if at is not None else "not reached"
+            print(f"{name:>9} {run:>9} {res['iterations']:>6} {wall:>7.2f} {row['D0']:>9.1f} {res['data_term']:>8.2f} "
+                  f"{res['regularity']:>9.4g} {res['J']:>10.4g} {ref['J']:>9.4g} {ref['s']:>7.2f} {reach:>15}",
+                  flush=True)  # fmt: skip
+
+
+def hippocampi(client, data: Path, rows: list):
+    f = data / "hippocampi"
+    names = ("ForInitialization_Template_FromRegression_Smooth.vtk", "sub-ADNI002S0729_ses-M00.vtk")
+    ids = [client.post("/shapes", files={"file": (n, (f / n).read_bytes())}).json()["id"] for n in names]
+    print("\nhippocampus: template (642 vertices) onto sub-ADNI002S0729_ses-M00 (475 vertices); "
+          "deformation width 10, data width 5, noise 0.5")  # fmt: skip
+    for name, metric in METRICS.items():
+        for precision in ("single", "double"):
+            body = {"source": ids[0], "target": ids[1], "noise_std": 0.5, "max_iterations": 100, "tolerance": 0.0,
+                    "metric": {**metric, "lengthscale": 5 / math.sqrt(2), "precision": precision},
+                    "deformation": {"lengthscale": 10 / math.sqrt(2)}}  # fmt: skip
+            res, wall = run_job(client, body)
+            row = {"case": "hippocampus", "data_term": name, "precision": precision, "iterations": res["iterations"],
+                   "wall_s": wall, "D0": res["history"][0]["data_term"], "D": res["data_term"],
+                   "regularity": res["regularity"], "J": res["J"],
+                   "control_points": len(res["control_points"])}  # fmt: skip
+            rows.append(row)
+            print(
+                f"  {name:>9} {precision:>6}: {res['iterations']} iterations in {wall:.2f} s "
+                f"({1000 * wall / max(res['iterations'], 1):.1f} ms each), {row['control_points']} control points, "
+                f"D {row['D0']:.1f} -> {row['D']:.2f}, p'Kp {row['regularity']:.4g}, J {row['J']:.4g}",
+                flush=True,
+            )
+
+
+def scaling(rows: list, repeats: int):
+    import trimesh
+
+    dev = default_device()
+    print(
+        "\ntime per evaluation of J and its gradient (currents, single, 20 time points), median of",
+        repeats,
+        "\n(deform: the shooting and its reverse, the vertices' sums in numpy or on the device; * the one chosen)",
+    )
+    head = (f"{'vertices':>8} {'faces':>7} {'ctrl pts':>8} {'numpy ms':>9} {'device ms':>10} {'data ms':>9} "
+            f"{'total ms':>9}")  # fmt: skip
+    print(head)
+    print("-" * len(head))
+    for sub, spacing in ((2, 0.6), (3, 0.6), (4, 0.6), (5, 0.6), (5, 1.2), (4, 1.2), (4, 0.4), (4, 0.3), (4, 0.2)):
+        s = trimesh.creation.icosphere(subdivisions=sub)
+        x = np.asarray(s.vertices)
+        S = from_arrays(x, faces=s.faces)
+        T = from_arrays(x + 0.05 * np.sin(3 * x[:, [1, 2, 0]]), faces=s.faces)
+        obj = Objective(S, T, MetricSpec.parse({"lengthscale": 0.2, "precision": "single"}),
+                        Deformation.parse({"lengthscale": 0.3, "spacing": spacing}), 0.1, dev)  # fmt: skip
+        p = 0.01 * np.random.default_rng(0).normal(size=obj.q0.shape)
+        chosen = "device" if obj.flow is not None else "numpy"
+        data_ms = []
+        inner = obj.data
+
+        def timed_data(v, g=True):
+            t = time.perf_counter()
+            out = inner(v, g)
+            data_ms.append(1000 * (time.perf_counter() - t))
+            return out
+
+        obj.data = timed_data
+        deform = {}
+        for way, flow in (("numpy", None), ("device", lddmm.DeviceFlow(dev, 0.3, 3))):
+            obj.flow = flow
+            obj.value_and_grad(obj.q0, p)  # warm
+            data_ms.clear()
+            total = []
+            for _ in range(repeats):
+                t = time.perf_counter()
+                obj.value_and_grad(obj.q0, p)
+                total.append(1000 * (time.perf_counter() - t))
+            deform[way] = float(np.median(total)) - float(np.median(data_ms))
+        dat = float(np.median(data_ms))
+        tot = deform[chosen] + dat
+        row = {"vertices": S.n_vertices, "faces": S.n_elements, "control_points": len(obj.q0),
+               "deformation_numpy_ms": deform["numpy"], "deformation_device_ms": deform["device"], "chosen": chosen,
+               "data_ms": dat, "total_ms": tot}  # fmt: skip
+        rows.append(row)
+        mark = {w: "*" if w == chosen else " " for w in deform}
+        print(f"{S.n_vertices:>8} {S.n_elements:>7} {len(obj.q0):>8} {deform['numpy']:>8.1f}{mark['numpy']} "
+              f"{deform['device']:>9.1f}{mark['device']} {dat:>9.1f} {tot:>9.1f}", flush=True)  # fmt: skip
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=os.environ.get("CURRENTS_TEST_DATA"))
+    ap.add_argument("--skip-data", action="store_true", help="only the scaling table")
+    ap.add_argument("--max-iterations", type=int, default=2000, help="of the runs to convergence")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    rows: list = []
+    if not args.skip_data:
+        if args.data is None:
+            ap.error("the real shapes are needed: set CURRENTS_TEST_DATA or pass --data (or --skip-data)")
+        from fastapi.testclient import TestClient
+
+        from service.app import create_app
+        from service.settings import Settings
+
+        with tempfile.TemporaryDirectory() as d, TestClient(create_app(Settings(data_dir=Path(d)))) as client:
+            skulls(client, Path(args.data), args.max_iterations, rows)
+            hippocampi(client, Path(args.data), rows)
+    scaling(rows, args.repeats)
+    results_file.write("registration", {"rows": rows}, args.json, default_device())
+
+
+if __name__ == "__main__":
+    main()
