@@ -7,6 +7,7 @@ d^2 for the speed-up and the measured difference. Prints a table and writes JSON
 
     python bench/huge.py                                  # subdivision 6, l = 0.5% .. 50%
     python bench/huge.py --subdivisions 7 --fractions 0.01 --exact-max 0
+    python bench/huge.py --subdivisions 7 --fractions 0.01 --exact-max 327680 --precision double
 """
 
 from __future__ import annotations
@@ -47,11 +48,13 @@ def main(argv=None):
     ap.add_argument("--fractions", type=float, nargs="+", default=[0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5],
                     help="lengthscales as fractions of the diameter")  # fmt: skip
     ap.add_argument("--tolerance", type=float, default=1e-6)
+    ap.add_argument("--precision", choices=["single", "double"], default="single",
+                    help="double: the bound is then the skipped part's, rounding being negligible")  # fmt: skip
     ap.add_argument("--exact-max", type=int, default=81920, help="largest face count also summed exactly")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     dev = default_device()
-    print(f"device: {dev.info.platform} / {dev.info.name}; tolerance {args.tolerance:g}")
+    print(f"device: {dev.info.platform} / {dev.info.name}; tolerance {args.tolerance:g}, {args.precision} precision")
     header = (f"{'faces':>8} {'l/diam':>7} {'exact s':>8} {'trunc s':>8} {'+grad s':>8} {'speed-up':>8} "
               f"{'|diff|/(SS+TT)':>15} {'bound/(SS+TT)':>14}")  # fmt: skip
     print(header)
@@ -61,7 +64,7 @@ def main(argv=None):
         S, T = spheres(sub)
         faces = S.n_elements
         for frac in args.fractions:
-            spec = {"lengthscale": 2.0 * frac, "precision": "single"}
+            spec = {"lengthscale": 2.0 * frac, "precision": args.precision}
             cut_spec = {**spec, "tolerance": args.tolerance}
             engine.squared_distance(S, T, cut_spec, gradient="none", device=dev)  # builds, warms
             cut, t_cut = timed(lambda: engine.squared_distance(S, T, cut_spec, gradient="none", device=dev))
@@ -78,7 +81,7 @@ def main(argv=None):
             print(f"{faces:>8} {frac:>7.3f} {ex if ex else float('nan'):>8.2f} {t_cut:>8.2f} {t_grad:>8.2f} "
                   f"{(ex / t_cut) if ex else float('nan'):>8.2f} {diff:>15.2e} {row['bound'] / row['scale']:>14.2e}",
                   flush=True)  # fmt: skip
-    results_file.write("huge", {"tolerance": args.tolerance, "rows": rows}, args.json, dev)
+    results_file.write("huge", {"tolerance": args.tolerance, "precision": args.precision, "rows": rows}, args.json, dev)
 
 
 if __name__ == "__main__":

@@ -77,6 +77,9 @@ def test_distances_and_matrices_agree_under_a_tolerance(client):
     # not the same bits: the matrix sums a self-term without its gradient over half its block
     # pairs (it is symmetric), /distances with it over all of them; both within their bounds
     assert abs(one["squared_distance"] - d2[0, 2]) <= one["error_bound"] + bounds[0, 2]
+    plain = client.post("/distances", json={"source": ids[1], "target": ids[2], "metric": metric,
+                                            "gradient": "none"}).json()  # fmt: skip
+    assert plain["squared_distance"] == d2[1, 2] and plain["error_bound"] == bounds[1, 2]
     assert one["metric"]["tolerance"] == 1e-5
     want, _ = ref.squared_distance({"lengthscale": 0.1, "precision": "double"}, shapes[0], shapes[2])
     assert abs(d2[0, 2] - want) <= bounds[0, 2]

@@ -113,6 +113,15 @@ def _runs(near, cidx):
     return rows, first, last
 
 
+def _units(blocks, counts, first_range, pair):
+    """Units (k, 4) of source ``blocks`` (k,) taking ``counts`` (k,) consecutive ranges each,
+    from range ``first_range`` on."""
+    u = np.empty((len(blocks), 4), np.int64)
+    ends = first_range + np.cumsum(counts)
+    u[:, 0], u[:, 1], u[:, 2], u[:, 3] = blocks, ends - counts, ends, pair
+    return u
+
+
 def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_scales, budget, pair,
                     symmetric=False):  # fmt: skip
     """Work list for one pair of packed sets whose far block pairs may be skipped.
@@ -156,7 +165,11 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
     mirror = np.triu(np.full(x.shape, 2.0), 1) + np.eye(*x.shape) if symmetric else 1.0
     skipped = float(ga_m @ ((mirror * n_scales * np.exp(-x) * ~near_groups) @ gb_m))
     units, weights, ranges, n_ranges = [], [], [], 0
-    end_col = (first_b + nb_b) * vw
+
+    def columns(c_first, c_last):  # target columns (k, 2) of the cells c_first .. c_last
+        end = np.minimum(first_b + cells[c_last] + CELL_BLOCKS, first_b + nb_b)
+        return np.stack([(first_b + cells[c_first]) * vw, end * vw], axis=1)
+
     for i in np.nonzero(near_groups.any(axis=1))[0]:
         js = np.nonzero(near_groups[i, i:] if symmetric else near_groups[i])[0] + (i if symmetric else 0)
         cidx = (js[:, None] * GROUP_CELLS + np.arange(GROUP_CELLS)).ravel()
@@ -172,32 +185,17 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
             near &= after
         skipped += float(ma[rows] @ (far_terms @ mc[cidx]))
         r, first, last = _runs(near, cidx)
-        rg = np.empty((len(r), 2), np.int64)
-        rg[:, 0] = (first_b + cells[cidx[first]]) * vw
-        rg[:, 1] = np.minimum((first_b + cells[cidx[last]] + CELL_BLOCKS) * vw, end_col)
-        per_row = np.bincount(r, minlength=len(rows))
-        if symmetric:  # each row's own cell first, as a unit of its own
-            own_rg = np.empty((len(rows), 2), np.int64)
-            own_rg[:, 0] = (first_b + cells[own]) * vw
-            own_rg[:, 1] = np.minimum(own_rg[:, 0] + CELL_BLOCKS * vw, end_col)
-            rg = np.concatenate([own_rg, rg])
+        rg, per_row = columns(cidx[first], cidx[last]), np.bincount(r, minlength=len(rows))
         kept = np.nonzero(per_row)[0]
-        u = np.empty((len(kept), 4), np.int64)
-        ends = np.cumsum(per_row)[kept] + n_ranges + (len(rows) if symmetric else 0)
-        u[:, 0] = first_a + rows[kept]
-        u[:, 1] = ends - per_row[kept]
-        u[:, 2] = ends
-        u[:, 3] = pair
-        w = np.full(len(kept), 2.0 if symmetric else 1.0)
-        if symmetric:
-            mine = np.empty((len(rows), 4), np.int64)
-            mine[:, 0] = first_a + rows
-            mine[:, 1] = n_ranges + np.arange(len(rows))
-            mine[:, 2] = mine[:, 1] + 1
-            mine[:, 3] = pair
-            u, w = np.concatenate([mine, u]), np.concatenate([np.ones(len(rows)), w])
-        units.append(u)
-        weights.append(w)
+        if symmetric:  # each row's own cell first, as a unit of its own
+            rg = np.concatenate([columns(own, own), rg])
+            u = [_units(first_a + rows, np.ones(len(rows), np.int64), n_ranges, pair),
+                 _units(first_a + rows[kept], per_row[kept], n_ranges + len(rows), pair)]  # fmt: skip
+            w = [np.ones(len(rows)), np.full(len(kept), 2.0)]
+        else:
+            u, w = [_units(first_a + rows[kept], per_row[kept], n_ranges, pair)], [np.ones(len(kept))]
+        units += u
+        weights += w
         ranges.append(rg)
         n_ranges += len(rg)
     if not units:
