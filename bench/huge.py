@@ -8,6 +8,7 @@ d^2 for the speed-up and the measured difference. Prints a table and writes JSON
     python bench/huge.py                                  # subdivision 6, l = 0.5% .. 50%
     python bench/huge.py --subdivisions 7 --fractions 0.01 --exact-max 0
     python bench/huge.py --subdivisions 7 --fractions 0.01 --exact-max 327680 --precision double
+    python bench/huge.py --matrix 20 --subdivisions 7 --fractions 0.01    # a 20 x 20 matrix job's sums
 """
 
 from __future__ import annotations
@@ -36,6 +37,45 @@ def spheres(subdivisions: int):
     return from_arrays(x, faces=s.faces), from_arrays(x + 0.05 * np.sin(3.0 * x[:, [1, 2, 0]]), faces=s.faces)
 
 
+def deformed_spheres(subdivisions: int, n: int):
+    """n icospheres, each smoothly deformed its own way."""
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=subdivisions)
+    x = np.asarray(s.vertices)
+    rng = np.random.default_rng(0)
+    out = []
+    for _ in range(n):
+        w, phase = rng.normal(size=(3, 3)), rng.uniform(0, 2 * np.pi, 3)
+        out.append(from_arrays(x + 0.05 * np.sin(3.0 * x @ w + phase), faces=s.faces))
+    return out
+
+
+def matrix_run(args, dev):
+    """A matrix over --matrix deformed spheres with the tolerance, against its exact cost
+    extrapolated from one pair summed exactly (its cross term and both self-terms)."""
+    from service.compute.matrix import compute_matrix
+
+    sub, frac = args.subdivisions[0], args.fractions[0]
+    shapes = deformed_spheres(sub, args.matrix)
+    spec = {"lengthscale": 2.0 * frac, "precision": args.precision}
+    n_pairs = args.matrix * (args.matrix - 1) // 2
+    print(f"matrix: {args.matrix} spheres of {shapes[0].n_elements} faces, l/diam {frac}, {n_pairs} pairs")
+    (d2, bounds), t_cut = timed(lambda: compute_matrix(shapes, None, {**spec, "tolerance": args.tolerance}, dev,
+                                                       with_bounds=True))  # fmt: skip
+    one, t_one = timed(lambda: engine.squared_distance(shapes[0], shapes[1], spec, gradient="none", device=dev))
+    ss, tt = one.self_energies
+    # exact: each pair's cross term costs a third of a pair with both self-terms, each shape's self-term once
+    exact = t_one / 3 * (n_pairs + args.matrix)
+    diff = abs(d2[0, 1] - one.squared_distance) / (ss + tt)
+    print(f"  truncated matrix {t_cut:.1f} s; exact extrapolated {exact:.0f} s ({exact / t_cut:.1f}x), from one "
+          f"pair in {t_one:.1f} s; entry (0, 1) vs exact: |diff|/(SS+TT) {diff:.2e}, bound/(SS+TT) "
+          f"{bounds[0, 1] / (ss + tt):.2e}")  # fmt: skip
+    return {"matrix": args.matrix, "faces": shapes[0].n_elements, "fraction": frac, "truncated_s": t_cut,
+            "exact_pair_s": t_one, "exact_extrapolated_s": exact, "entry_diff": diff,
+            "entry_bound": float(bounds[0, 1] / (ss + tt)), "max_bound": float(np.nanmax(bounds))}  # fmt: skip
+
+
 def timed(fn):
     t0 = time.perf_counter()
     out = fn()
@@ -51,9 +91,16 @@ def main(argv=None):
     ap.add_argument("--precision", choices=["single", "double"], default="single",
                     help="double: the bound is then the skipped part's, rounding being negligible")  # fmt: skip
     ap.add_argument("--exact-max", type=int, default=81920, help="largest face count also summed exactly")
+    ap.add_argument("--matrix", type=int, default=0, help="a matrix over this many spheres instead (the first "
+                    "subdivision and fraction)")  # fmt: skip
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     dev = default_device()
+    if args.matrix:
+        row = matrix_run(args, dev)
+        results_file.write("huge-matrix", {"tolerance": args.tolerance, "precision": args.precision, "rows": [row]},
+                           args.json, dev)  # fmt: skip
+        return
     print(f"device: {dev.info.platform} / {dev.info.name}; tolerance {args.tolerance:g}, {args.precision} precision")
     header = (f"{'faces':>8} {'l/diam':>7} {'exact s':>8} {'trunc s':>8} {'+grad s':>8} {'speed-up':>8} "
               f"{'|diff|/(SS+TT)':>15} {'bound/(SS+TT)':>14}")  # fmt: skip

@@ -133,7 +133,15 @@ inline realv kexp2(const realv t0)
     #pragma unroll
     for (int c = EXP2_DEGREE - 1; c >= 0; --c)
         p = p * f + EXP2_POLY[c];
-    return AS_REALV(AS_INTV(p) + ((AS_INTV(r) - EXP2_ROUND_BITS) << EXP2_MANTISSA));
+    const realv v = AS_REALV(AS_INTV(p) + ((AS_INTV(r) - EXP2_ROUND_BITS) << EXP2_MANTISSA));
+#if REAL_DOUBLE
+    /* 0 below the normal range, not its smallest number: the products of far pairs' k
+     * would be subnormal, which x86 computes about 6x slower (no flush-to-zero for double
+     * in OpenCL); 2^t0 < 2^-1022 either way, as the host's bound allows per pair */
+    return t0 < EXP2_MIN ? (realv)(0) : v;
+#else
+    return v;
+#endif
 }
 #endif
 

@@ -80,6 +80,8 @@ def test_below_the_normal_range_it_stays_tiny_and_non_negative(device, double):
     t = np.concatenate([np.linspace(-2000.0 if double else -200.0, LOWEST[double], 10_001), [-1e30, -3e38]])
     got = _run(device, t, 1, double)
     assert np.all(got >= 0) and np.all(got <= 2.0 ** (LOWEST[double] + 1))
+    if double:  # exactly 0 below the normal range: far pairs' products are never subnormal
+        assert np.all(got[t < -1022.0] == 0)
 
 
 @pytest.mark.parametrize("double", [False, True], ids=["single", "double"])

@@ -435,7 +435,8 @@ class Device:
         chunks = packed.blocks_of(b) + 4 + per_pair
         bounds = 1.01 * (eps + EPS[True] * chunks / c_rest) * weighted
         # products flushed to zero below float32's smallest normal number, and far pairs' k held
-        # at the smallest normal number by the polynomial exp (normalised m_i m_j <= 36)
+        # at the smallest normal number by the polynomial exp (0 in double: pairsum.h), each
+        # off by less than it times m_i m_j (normalised m_i m_j <= 36)
         tiny = SMALLEST_NORMAL if not spec.double else 2.0**-1022
         bounds = bounds + factor * (packed.counts[a] * packed.counts[b] * len(spec.lengthscales) * 64.0 * tiny)
         bounds = bounds + factor * skipped
