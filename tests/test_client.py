@@ -63,6 +63,26 @@ def test_the_client_uploads_computes_and_labels(server, tmp_path, capsys):
 
 
 @pytest.mark.slow
+def test_the_client_registers_and_follows_the_iterations(server, capsys):
+    x, e = ellipse(30)
+    y = deform(x, 0.15, seed=4)
+    metric, deformation = {"lengthscale": 0.3, "precision": "double"}, {"lengthscale": 0.5}
+    with Client(server.url) as c:
+        a, b = c.upload((x, e), name="ring")["id"], c.upload((y, e))["id"]
+        r = c.register(a, b, metric, deformation, noise_std=0.05, max_iterations=15, store_result=True)
+        assert "iteration" in capsys.readouterr().err  # tqdm's progress
+        assert isinstance(r["deformed_vertices"], np.ndarray) and r["deformed_vertices"].shape == (30, 2)
+        assert r["J"] < r["history"][0]["J"] and len(r["history"]) == r["iterations"] + 1
+        v, _ = c.geometry(r["shape_id"])
+        np.testing.assert_allclose(v, r["deformed_vertices"], rtol=1e-12)
+        local = service.register((x, e), (y, e), metric, deformation, noise_std=0.05, max_iterations=15)
+        assert local.J == pytest.approx(r["J"], rel=1e-9)
+        with pytest.raises(ServiceError) as err:
+            c.register(a, b, metric, {"lengthscale": -1})
+        assert err.value.status == 422
+
+
+@pytest.mark.slow
 def test_the_client_sends_its_key(tmp_path, monkeypatch):
     with Server(tmp_path / "store", free_port(), CURRENTS_API_KEYS="s3cret") as s:
         with Client(s.url) as anonymous, pytest.raises(ServiceError) as err:
