@@ -361,6 +361,7 @@ def test_openapi_json_is_up_to_date():
         "cancel_job",
         "compute_distance",
         "create_matrix_job",
+        "create_registration_job",
         "delete_shape",
         "get_job",
         "get_job_embedding",

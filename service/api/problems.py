@@ -74,6 +74,7 @@ OPERATION_PROBLEMS = {
     "delete_shape": (404, 500, 503, 507),
     "compute_distance": (400, 404, 413, 422, 500, 503),
     "create_matrix_job": (400, 404, 413, 422, 500, 503, 507),
+    "create_registration_job": (400, 404, 413, 422, 500, 503, 507),
     "list_jobs": (422, 500),
     "get_job": (404, 500),
     "cancel_job": (404, 409, 500),
@@ -126,6 +127,7 @@ def document_problems(schema: dict) -> dict:
 LINKS = [
     ("upload_shape", "201", "shape_id", "id", ("get_shape", "get_shape_geometry", "delete_shape")),
     ("create_matrix_job", "202", "job_id", "job_id", ("get_job", "get_job_result", "cancel_job", "resume_job")),
+    ("create_registration_job", "202", "job_id", "job_id", ("get_job", "get_job_result", "cancel_job")),
 ]
 _TITLES = {409: "Conflict", 415: "Unsupported media type", 422: "Invalid request", 500: "Internal error",
            503: "Service unavailable", 507: "Insufficient storage"}  # fmt: skip
