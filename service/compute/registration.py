@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+from scipy.optimize import minimize  # imported with the module: 0.5 s on a first registration otherwise
 
 from ..domain.errors import InvalidRequest
 from ..domain.metrics import MetricSpec
@@ -205,8 +206,6 @@ def register(source: Shape, target: Shape, metric, deformation: Deformation | di
     ``progress(record)`` is called after every iteration with {iteration, J, data_term,
     regularity}; it returns False to stop (the job is cancelled: ``Cancelled`` is raised).
     """
-    from scipy.optimize import minimize
-
     t0 = time.perf_counter()
     spec = metric if isinstance(metric, MetricSpec) else MetricSpec.parse(metric)
     if not isinstance(deformation, Deformation):
