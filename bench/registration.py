@@ -5,7 +5,7 @@ time per iteration grows with vertices and control points.
    kernel width 40, data kernel width 30, noise std 0.01, 20 time points, control points
    every 40, optimised) with the currents and the unoriented varifold data terms, through
    POST /registrations on the real app (in process, a fresh store): 100 iterations, and
-   until L-BFGS stops (tolerance 1e-6, at most --max-iterations). Wall time from the POST
+   until L-BFGS stops (the default tolerance 1e-4, and 1e-5). Wall time from the POST
    to the result, the time the history says J first reached Deformetrica's J, D, p'Kp, J.
 2. A hippocampus pair (the template onto a subject, surfaces) with its figures.
 3. Time per evaluation of J and its gradient, split into the deformation (shooting and
@@ -73,12 +73,16 @@ def skulls(client, data: Path, max_iterations: int, rows: list):
     print(head)
     print("-" * len(head))
     for name, metric in METRICS.items():
-        for run, iters, tol in (("100", 100, 0.0), ("converged", max_iterations, 1e-6)):
+        for run, iters, tol in (
+            ("100", 100, 0.0),
+            ("converged", max_iterations, 1e-4),
+            ("tol 1e-5", max_iterations, 1e-5),
+        ):
             body = {"source": ids[0], "target": ids[1], "noise_std": 0.01, "max_iterations": iters, "tolerance": tol,
                     "metric": {**metric, "lengthscale": 30 / math.sqrt(2), "precision": "double"},
                     "deformation": {"lengthscale": 40 / math.sqrt(2), "spacing": 40.0, "time_points": 20}}  # fmt: skip
             res, wall = run_job(client, body)
-            ref = DEFORMETRICA[name][run]
+            ref = DEFORMETRICA[name]["100" if run == "100" else "converged"]
             at, it = first_reaching(res["history"], ref["J"])
             row = {"data_term": name, "run": run, "iterations": res["iterations"], "wall_s": wall,
                    "in_job_s": res["elapsed_s"], "D0": res["history"][0]["data_term"], "D": res["data_term"],
@@ -175,7 +179,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=os.environ.get("CURRENTS_TEST_DATA"))
     ap.add_argument("--skip-data", action="store_true", help="only the scaling table")
-    ap.add_argument("--max-iterations", type=int, default=2000, help="of the runs to convergence")
+    ap.add_argument("--max-iterations", type=int, default=5000, help="of the runs to convergence")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)

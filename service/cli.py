@@ -311,8 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--freeze-control-points", action="store_true")
     g.add_argument("--noise-std", type=float, default=1.0, help="sigma of J = D / sigma^2 + p'Kp")
     g.add_argument("--max-iterations", type=int, default=100)
-    g.add_argument("--stop-tolerance", type=float, default=1e-6,
-                   help="stop when J decreases by less than this, relatively (default 1e-6)")  # fmt: skip
+    g.add_argument("--stop-tolerance", type=float, default=1e-4,
+                   help="stop when J decreases by less than this, relatively (default 1e-4)")  # fmt: skip
     r.add_argument("-o", "--output", help="the deformed source: OUT.vtk, OUT.ply or OUT.json")
     r.add_argument("--json", help="the whole result (control points, momenta, history) as JSON here")
     r.add_argument("--log-interval", type=float, default=10.0, help="seconds between progress lines off a terminal")

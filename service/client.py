@@ -177,7 +177,7 @@ class Client:
         return job
 
     def register(self, source: str, target: str, metric: dict, deformation: dict, noise_std: float = 1.0,
-                 max_iterations: int = 100, tolerance: float = 1e-6, store_result: bool = False,
+                 max_iterations: int = 100, tolerance: float = 1e-4, store_result: bool = False,
                  progress: bool = True, poll: float = 0.2) -> dict:  # fmt: skip
         """Register a stored shape onto another as a job, following its iterations; the
         job's result (J, data_term, regularity, control_points, momenta, history as

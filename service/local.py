@@ -46,7 +46,7 @@ def matrix(shapes, metric, columns=None, device: Device | None = None, with_boun
 
 
 def register(source, target, metric, deformation: dict, noise_std: float = 1.0, max_iterations: int = 100,
-             tolerance: float = 1e-6, device: Device | None = None, progress=None):  # fmt: skip
+             tolerance: float = 1e-4, device: Device | None = None, progress=None):  # fmt: skip
     """``registration.Registration`` of source onto target (LDDMM on control points, the
     metric's d^2 as the data term): J, data_term, regularity, control_points, momenta,
     deformed_vertices (n, input_dim), history. ``progress(record)`` after every iteration."""

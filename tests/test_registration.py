@@ -354,6 +354,7 @@ def test_deformetricas_skull_tutorial_gives_its_numbers(real_dir, metric, start,
     S = read_shape(f / "Registration1__skull_australopithecus.vtk")
     T = read_shape(f / "Registration1__skull_sapiens.vtk")
     r = register(S, T, {**metric, "lengthscale": 30 / math.sqrt(2), "precision": "double"},
-                 {"lengthscale": 40 / math.sqrt(2)}, noise_std=0.01, max_iterations=100, device=device)  # fmt: skip
+                 {"lengthscale": 40 / math.sqrt(2)}, noise_std=0.01, max_iterations=100, tolerance=0.0,
+                 device=device)  # fmt: skip
     assert r.history[0]["data_term"] == pytest.approx(start, abs=5)
     assert r.J <= J100

@@ -47,7 +47,13 @@ class RegistrationRequest(BaseModel):
     deformation: DeformationModel
     noise_std: float = Field(1.0, gt=0, description="sigma of J = D / sigma^2 + p0' K(q0, q0) p0")
     max_iterations: int = Field(100, ge=1, le=100_000, description="of L-BFGS")
-    tolerance: float = Field(1e-6, ge=0, lt=1, description="stop when J decreases by less than this, relatively")
+    tolerance: float = Field(
+        1e-4,
+        ge=0,
+        lt=1,
+        description="stop when J decreases by less than this, relatively "
+        "(Deformetrica's default convergence tolerance)",
+    )
     store_result: bool = Field(False, description="store the deformed source as a shape (its id in the result)")
 
 

@@ -196,7 +196,7 @@ class Cancelled(Exception):
 
 
 def register(source: Shape, target: Shape, metric, deformation: Deformation | dict, noise_std: float = 1.0,
-             max_iterations: int = 100, tolerance: float = 1e-6, device: Device | None = None,
+             max_iterations: int = 100, tolerance: float = 1e-4, device: Device | None = None,
              progress: Callable[[dict], bool | None] | None = None, momenta: np.ndarray | None = None,
              ) -> Registration:  # fmt: skip
     """Register ``source`` onto ``target``: minimise J over p0 (and q0 unless frozen) with
