@@ -11,6 +11,7 @@ import logging
 import queue
 import sqlite3
 import threading
+import time
 import uuid
 from collections.abc import Callable
 
@@ -30,6 +31,7 @@ from .domain.metrics import MetricSpec
 from .domain.shapes import Shape
 
 log = logging.getLogger(__name__)
+PROGRESS_INTERVAL = 0.2  # seconds between a registration's progress writes
 
 
 class JobCancelled(Exception):
@@ -279,10 +281,16 @@ class JobRunner:
         source, target = self._load(source_id), self._load(target_id)
         params, spec = job["params"], MetricSpec.from_key(job["metric_key"])
 
+        written = [0.0]
+
         def progress(record: dict) -> bool:
             if job["id"] in self._cancelled or self._stop.is_set():
                 return False
-            self.store.set_job_progress(job["id"], record["iteration"], record)
+            # a store commit per iteration would cost more than an iteration of a small
+            # registration: the status is at most PROGRESS_INTERVAL behind (the last is written)
+            if time.monotonic() - written[0] >= PROGRESS_INTERVAL:
+                self.store.set_job_progress(job["id"], record["iteration"], record)
+                written[0] = time.monotonic()
             return True
 
         try:
@@ -305,6 +313,7 @@ class JobRunner:
             answer["shape_id"] = rec["id"]
         if job["id"] in self._cancelled:
             raise JobCancelled
+        self.store.set_job_progress(job["id"], result.iterations, result.history[-1])
         self.store.put_answer(job["id"], answer)
 
     def _tiles(self, job_id: str, comp: MatrixComputation, values: dict, offset: int, count: bool) -> None:
