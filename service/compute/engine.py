@@ -83,13 +83,15 @@ def _device(device: Device | None) -> Device:
     return device if device is not None else default_device()
 
 
-def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], gradients=(), budgets=None):
+def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], gradients=(), budgets=None,
+              packs: dict | None = None):  # fmt: skip
     """The one way a sum is computed: for every pair (a, b) of ``plans`` (one per shape, one
     metric, one precision), <S_a, S_b> = sum over the terms of scale * E(S_a, S_b), each
     term's sets packed once and its pairs run as one batch, with a bound on its rounding;
     for the pairs listed in ``gradients`` also d<S_a, S_b>/d(S_a's vertices) (n_a, dim).
     ``budgets`` {pair: float} (a metric's tolerance, see truncation.py): how much each sum
-    may leave out (0: whole); the bound then includes what was left out.
+    may leave out (0: whole); the bound then includes what was left out. ``packs`` {term:
+    Packed}: the terms' packed sets, kept there for the next call on the same plans.
 
     Returns (values {pair: float}, bounds {pair: float}, gradients {pair: (n_a, dim)}).
     """
@@ -106,7 +108,11 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
     batches = ((plain, False, shares(plain)), (graded, True, shares(graded)))
     for k, first in enumerate(plans[0].terms):
         kernel = dev.kernel(first.kernel)
-        packed = dev.pack([p.terms[k].elements.fields for p in plans], kernel)
+        packed = None if packs is None else packs.get(k)
+        if packed is None:
+            packed = dev.pack([p.terms[k].elements.fields for p in plans], kernel)
+            if packs is not None:
+                packs[k] = packed
         for batch, with_grad, cuts in batches:
             if not batch:
                 continue
@@ -235,13 +241,14 @@ def _truncated(dev, spec, plans, pairs, graded, known):
     """pair_sums of a distance under spec.tolerance: the self-terms it computes first, with
     verified budgets, then the cross terms with budgets from the self-terms' lower bounds
     (truncation.py)."""
-    values, bounds, grads = {}, {}, {}
+    values, bounds, grads, packs = {}, {}, {}, {}  # the sets packed once for every pass
     selfs = [p for p in pairs if p[0] == p[1]]
     if selfs:
 
         def run(budgets, idx):
             chosen = [selfs[i] for i in idx]
-            v, b, g = pair_sums(dev, plans, chosen, [p for p in chosen if p in graded], dict(zip(chosen, budgets)))
+            v, b, g = pair_sums(dev, plans, chosen, [p for p in chosen if p in graded], dict(zip(chosen, budgets)),
+                                packs)  # fmt: skip
             return [v[p] for p in chosen], [b[p] for p in chosen], [g.get(p) for p in chosen]
 
         diagonals = [truncation.diagonal(plans[p[0]], dev) for p in selfs]
@@ -255,7 +262,7 @@ def _truncated(dev, spec, plans, pairs, graded, known):
         low = [truncation.lower(values[(s, s)], bounds[(s, s)]) if (s, s) in values
                else truncation.lower(known[s].energy, known[s].bound) for s in (0, 1)]  # fmt: skip
         budget = truncation.cross_budget(spec.tolerance, low[0], low[1])
-        v, b, g = pair_sums(dev, plans, rest, [p for p in rest if p in graded], {p: budget for p in rest})
+        v, b, g = pair_sums(dev, plans, rest, [p for p in rest if p in graded], {p: budget for p in rest}, packs)
         values.update(v)
         bounds.update(b)
         grads.update(g)

@@ -170,7 +170,7 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
         end = np.minimum(first_b + cells[c_last] + CELL_BLOCKS, first_b + nb_b)
         return np.stack([(first_b + cells[c_first]) * vw, end * vw], axis=1)
 
-    for i in np.nonzero(near_groups.any(axis=1))[0]:
+    def group(i):  # the units of source group i, their ranges numbered from 0, and what it skips
         js = np.nonzero(near_groups[i, i:] if symmetric else near_groups[i])[0] + (i if symmetric else 0)
         cidx = (js[:, None] * GROUP_CELLS + np.arange(GROUP_CELLS)).ravel()
         cidx = cidx[cidx < len(cells)]  # ascending: the cells of near groups, in order
@@ -183,21 +183,26 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
             after = cidx[None, :] > own[:, None]
             far_terms *= 2.0 * after
             near &= after
-        skipped += float(ma[rows] @ (far_terms @ mc[cidx]))
+        skip = float(ma[rows] @ (far_terms @ mc[cidx]))
         r, first, last = _runs(near, cidx)
         rg, per_row = columns(cidx[first], cidx[last]), np.bincount(r, minlength=len(rows))
         kept = np.nonzero(per_row)[0]
         if symmetric:  # each row's own cell first, as a unit of its own
             rg = np.concatenate([columns(own, own), rg])
-            u = [_units(first_a + rows, np.ones(len(rows), np.int64), n_ranges, pair),
-                 _units(first_a + rows[kept], per_row[kept], n_ranges + len(rows), pair)]  # fmt: skip
-            w = [np.ones(len(rows)), np.full(len(kept), 2.0)]
+            u = np.concatenate([_units(first_a + rows, np.ones(len(rows), np.int64), 0, pair),
+                                _units(first_a + rows[kept], per_row[kept], len(rows), pair)])  # fmt: skip
+            w = np.concatenate([np.ones(len(rows)), np.full(len(kept), 2.0)])
         else:
-            u, w = [_units(first_a + rows[kept], per_row[kept], n_ranges, pair)], [np.ones(len(kept))]
-        units += u
-        weights += w
+            u, w = _units(first_a + rows[kept], per_row[kept], 0, pair), np.ones(len(kept))
+        return u, w, rg, skip
+
+    for u, w, rg, skip in map(group, np.nonzero(near_groups.any(axis=1))[0]):
+        u[:, 1:3] += n_ranges
+        units.append(u)
+        weights.append(w)
         ranges.append(rg)
         n_ranges += len(rg)
+        skipped += skip
     if not units:
         return np.zeros((0, 4), np.int32), np.zeros(0), np.zeros((0, 2), np.int32), skipped
     return (np.concatenate(units).astype(np.int32), np.concatenate(weights),
