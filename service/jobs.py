@@ -336,14 +336,15 @@ class JobRunner:
 def registered_name(name: str) -> str:
     """The name a registered shape is stored under: its source's, less a file extension,
     with "-registered"."""
+    from .domain.errors import UnknownFormat
     from .domain.readers import format_from_name
 
-    stem, dot, ext = name.rpartition(".")
+    stem, dot, _ = name.rpartition(".")
     if dot and stem:
         try:
             format_from_name(name)
             name = stem
-        except Exception:  # noqa: BLE001 - not a shape file's extension: the name as it is
+        except UnknownFormat:  # not a shape file's extension: the name as it is
             pass
     return f"{name[:240]}-registered"
 

@@ -241,7 +241,7 @@ def test_a_registration_job_reports_its_iterations_and_stores_the_result(client,
     assert np.shape(res["deformed_vertices"]) == (source.n_vertices, source.input_dim)
     geo = client.get(f"/shapes/{res['shape_id']}/geometry").json()
     np.testing.assert_allclose(geo["vertices"], res["deformed_vertices"], rtol=1e-12)
-    assert client.get(f"/shapes/{res['shape_id']}").json()["name"].endswith("-registered")
+    assert client.get(f"/shapes/{res['shape_id']}").json()["name"] == f"{collection.skulls[0].stem}-registered"
     assert client.get(f"/shapes/{res['shape_id']}/geometry", params={"format": "vtk"}).status_code == 200
     # the answer is the one the Python API gives for the same request
     again = register(source, read_shape(collection.skulls[1]), body["metric"], body["deformation"],
