@@ -4,7 +4,8 @@ time per iteration grows with vertices and control points.
 1. Deformetrica's skull tutorial (Registration1: australopithecus -> sapiens; deformation
    kernel width 40, data kernel width 30, noise std 0.01, 20 time points, control points
    every 40, optimised) with the currents and the unoriented varifold data terms, through
-   POST /registrations on the real app (in process, a fresh store): 100 iterations, and
+   POST /registrations on the real app (in process, a fresh store, warmed by one registration): 100
+   iterations, and
    until L-BFGS stops (the default tolerance 1e-4, and 1e-5). Wall time from the POST
    to the result, the time the history says J first reached Deformetrica's J, D, p'Kp, J.
 2. A hippocampus pair (the template onto a subject, surfaces) with its figures.
@@ -67,6 +68,9 @@ def skulls(client, data: Path, max_iterations: int, rows: list):
     ids = []
     for name in ("Registration1__skull_australopithecus.vtk", "Registration1__skull_sapiens.vtk"):
         ids.append(client.post("/shapes", files={"file": (name, (f / name).read_bytes())}).json()["id"])
+    # a warm server: its first registration imports the optimiser (about 0.5 s, once a process)
+    run_job(client, {"source": ids[0], "target": ids[1], "metric": {"lengthscale": 20.0},
+                     "deformation": {"lengthscale": 28.0}, "max_iterations": 1})  # fmt: skip
     print("\nskull tutorial (double precision data term), Deformetrica 4.3 beside")
     head = (f"{'data term':>9} {'run':>9} {'iters':>6} {'wall s':>7} {'D0':>9} {'D':>8} {'pKp':>9} {'J':>10} "
             f"{'Def. J':>9} {'Def. s':>7} {'ours to Def. J':>15}")  # fmt: skip

@@ -175,7 +175,7 @@ def cmd_register(args) -> int:
     from .compute.registration import register
     from .domain import writers
     from .domain.readers import format_from_name, read_shape
-    from .domain.shapes import from_arrays
+    from .domain.shapes import with_vertices
 
     spec = _spec(args)
     fmt = None
@@ -203,9 +203,7 @@ def cmd_register(args) -> int:
     summary = {k: v for k, v in result.to_dict().items() if k in ("J", "data_term", "regularity", "iterations",
                                                                   "evaluations", "converged", "elapsed_s")}  # fmt: skip
     if args.output:
-        elements = {"faces" if source.kind == "surface" else "edges": source.elements}
-        deformed = from_arrays(result.deformed_vertices, name=source.name, **elements)
-        data, _ = writers.write(deformed, fmt)
+        data, _ = writers.write(with_vertices(source, result.deformed_vertices, source.name), fmt)
         Path(args.output).write_bytes(data)
         summary["output"] = args.output
     if args.json:

@@ -275,7 +275,7 @@ class JobRunner:
         registration begins again), its progress written after every iteration."""
         from .compute.registration import Cancelled, register
         from .domain import geometry
-        from .domain.shapes import from_arrays
+        from .domain.shapes import with_vertices
 
         (source_id,), (target_id,) = job["rows"], job["columns"]
         source, target = self._load(source_id), self._load(target_id)
@@ -305,10 +305,7 @@ class JobRunner:
                   "deformation": params["deformation"], "noise_std": params["noise_std"]}  # fmt: skip
         answer.update(result.to_dict())
         if params.get("store_result"):
-            base = registered_name(source.name or source_id)
-            faces = source.elements if source.kind == "surface" else None
-            edges = source.elements if source.kind == "curve" else None
-            shape = from_arrays(result.deformed_vertices, faces=faces, edges=edges, name=base)
+            shape = with_vertices(source, result.deformed_vertices, registered_name(source.name or source_id))
             rec, _ = self.store.add_shape(shape, geometry.all_representations(shape), job.get("owner", ""))
             answer["shape_id"] = rec["id"]
         if job["id"] in self._cancelled:

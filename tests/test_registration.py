@@ -11,6 +11,7 @@ import pytest
 
 from service.compute import engine, lddmm
 from service.compute.registration import Deformation, Objective, register
+from service.domain.deformation import regular_grid
 from service.domain.metrics import MetricSpec
 from service.domain.readers import read_shape
 
@@ -206,7 +207,7 @@ def test_frozen_control_points_stay_where_they_were_given(device):
 
 
 def test_the_grid_is_centred_in_the_bounding_box():
-    q = lddmm.regular_grid(np.array([[0.0, 0.0], [10.0, 3.0]]), 4.0)
+    q = regular_grid(np.array([[0.0, 0.0], [10.0, 3.0]]), 4.0)
     assert sorted(set(q[:, 0].tolist())) == [1.0, 5.0, 9.0] and sorted(set(q[:, 1].tolist())) == [1.5]
 
 

@@ -8,7 +8,7 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..compute.registration import Deformation
+from ..domain.deformation import Deformation
 from ..domain.metric_schema import Metric
 from ..domain.metrics import MetricSpec, applicable, check_compatible
 from .deps import CallerDep, Context, visible_shape

@@ -194,18 +194,3 @@ def pullback(traj: Trajectory, gx: np.ndarray, lengthscale: float) -> tuple[np.n
         sq, sp, sx = stage(traj.q[k], traj.p[k], traj.x[k], 2 * k, 0.5 * h * mq, 0.5 * h * mp, 0.5 * h * mx)
         gq, gp, gx = gq + mq + sq, gp + mp + sp, gx + mx + sx
     return gq, gp
-
-
-def regular_grid(points: np.ndarray, spacing: float) -> np.ndarray:
-    """Control points on a regular grid of ``spacing`` over the bounding box of ``points``
-    (m, d), centred in it along each axis (one point at the centre of an axis shorter than
-    the spacing): (n, d)."""
-    if not spacing > 0:
-        raise ValueError("the control points' spacing must be positive")
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    axes = []
-    for a, b in zip(lo, hi):
-        n = int(np.floor((b - a) / spacing)) + 1
-        start = 0.5 * (a + b) - 0.5 * (n - 1) * spacing
-        axes.append(start + spacing * np.arange(n))
-    return np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)

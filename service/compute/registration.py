@@ -15,95 +15,14 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from scipy.optimize import minimize  # imported with the module: 0.5 s on a first registration otherwise
+from scipy.optimize import minimize  # 0.5 s: this module is imported when a registration runs, not at start-up
 
+from ..domain.deformation import Deformation, positive
 from ..domain.errors import InvalidRequest
-from ..domain.metrics import MetricSpec
+from ..domain.metrics import MetricSpec, check_compatible
 from ..domain.shapes import Shape
 from . import engine, lddmm
 from .opencl import Device
-
-MAX_CONTROL_POINTS = 20_000  # K(q, q) and its differences are dense: (n, n, d) float64
-
-
-@dataclasses.dataclass(frozen=True)
-class Deformation:
-    """The deformation model: Gaussian kernel of ``lengthscale`` (l_V), control points
-    on a ``"grid"`` of ``spacing`` (default sqrt(2) l_V) or given (n, d), ``time_points``
-    of the shooting, control points optimised unless ``freeze_control_points``."""
-
-    lengthscale: float
-    control_points: str | tuple = "grid"
-    spacing: float | None = None
-    time_points: int = 20
-    freeze_control_points: bool = False
-
-    @staticmethod
-    def parse(obj: dict | None) -> Deformation:
-        obj = dict(obj or {})
-        unknown = set(obj) - {f.name for f in dataclasses.fields(Deformation)}
-        if unknown:
-            raise InvalidRequest(f"unknown deformation fields: {', '.join(sorted(unknown))}", code="bad-deformation")
-        l = obj.get("lengthscale")
-        if not _positive(l):
-            raise InvalidRequest(
-                f"deformation.lengthscale must be a positive number; got {l!r}", code="bad-deformation"
-            )
-        spacing = obj.get("spacing")
-        if spacing is not None and not _positive(spacing):
-            raise InvalidRequest(f"deformation.spacing must be a positive number; got {spacing!r}",
-                                 code="bad-deformation")  # fmt: skip
-        tp = obj.get("time_points", 20)
-        if isinstance(tp, bool) or not isinstance(tp, int) or not 2 <= tp <= 1000:
-            raise InvalidRequest(f"deformation.time_points must be an integer from 2 to 1000; got {tp!r}",
-                                 code="bad-deformation")  # fmt: skip
-        freeze = obj.get("freeze_control_points", False)
-        if not isinstance(freeze, bool):
-            raise InvalidRequest("deformation.freeze_control_points must be true or false", code="bad-deformation")
-        cp = obj.get("control_points", "grid")
-        if not isinstance(cp, str):
-            try:
-                arr = np.asarray(cp, float)
-            except (TypeError, ValueError):
-                raise InvalidRequest("deformation.control_points must be \"grid\" or a list of points",
-                                     code="bad-deformation") from None  # fmt: skip
-            if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] not in (2, 3) or not np.all(np.isfinite(arr)):
-                raise InvalidRequest("deformation.control_points must be a non-empty list of finite 2D or 3D points",
-                                     code="bad-deformation")  # fmt: skip
-            cp = tuple(map(tuple, arr.tolist()))
-        elif cp != "grid":
-            raise InvalidRequest(f"deformation.control_points must be \"grid\" or a list of points; got {cp!r}",
-                                 code="bad-deformation")  # fmt: skip
-        return Deformation(float(l), cp, None if spacing is None else float(spacing), tp, freeze)
-
-    def initial_points(self, vertices: np.ndarray) -> np.ndarray:
-        """q0 (n, d) for a source with these vertices (m, d)."""
-        d = vertices.shape[1]
-        if self.control_points == "grid":
-            q = lddmm.regular_grid(vertices, self.spacing or math.sqrt(2.0) * self.lengthscale)
-        else:
-            q = np.asarray(self.control_points, float)
-            if q.shape[1] != d:
-                if q.shape[1] == 3 and d == 2 and not np.any(q[:, 2]):
-                    q = q[:, :2]
-                else:
-                    raise InvalidRequest(f"the control points have {q.shape[1]} coordinates; the shapes are "
-                                         f"compared in {d}D", code="bad-deformation")  # fmt: skip
-        if len(q) > MAX_CONTROL_POINTS:
-            raise InvalidRequest(f"{len(q)} control points: at most {MAX_CONTROL_POINTS} (raise the spacing)",
-                                 code="too-many-control-points")  # fmt: skip
-        return q
-
-    def to_dict(self) -> dict:
-        out = dataclasses.asdict(self)
-        if self.control_points != "grid":
-            out["control_points"] = [list(p) for p in self.control_points]
-        out["spacing"] = self.spacing if self.spacing is not None else math.sqrt(2.0) * self.lengthscale
-        return out
-
-
-def _positive(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
 
 
 @dataclasses.dataclass
@@ -147,9 +66,7 @@ class Objective:
 
     def __init__(self, source: Shape, target: Shape, metric: MetricSpec, deformation: Deformation, noise_std: float,
                  device: Device | None = None):  # fmt: skip
-        if source.kind != target.kind:
-            raise InvalidRequest(f"a {source.kind} cannot be registered onto a {target.kind}", code="mixed-shapes")
-        self.dim = max(source.dim, target.dim)
+        self.dim = check_compatible(source, target)
         self.source = source.embedded(self.dim)
         self.target = target.embedded(self.dim)
         self.metric, self.deformation, self.device = metric, deformation, device
@@ -210,7 +127,7 @@ def register(source: Shape, target: Shape, metric, deformation: Deformation | di
     spec = metric if isinstance(metric, MetricSpec) else MetricSpec.parse(metric)
     if not isinstance(deformation, Deformation):
         deformation = Deformation.parse(deformation)
-    if not _positive(noise_std):
+    if not positive(noise_std):
         raise InvalidRequest(f"noise_std must be a positive number; got {noise_std!r}", code="bad-registration")
     obj = Objective(source, target, spec, deformation, float(noise_std), device)
     q0 = obj.q0

@@ -271,3 +271,10 @@ def from_arrays(vertices, faces=None, edges=None, name: str | None = None) -> Sh
         raise ShapeError("no-elements", f"all {dropped} {what}: nothing is left to compare")
     cells = np.ascontiguousarray(cells[~bad])
     return Shape(vertices=v, elements=cells, kind=kind, input_dim=input_dim, dropped=dropped, name=name)
+
+
+def with_vertices(shape: Shape, vertices, name: str | None = None) -> Shape:
+    """A validated shape with ``shape``'s faces or edges on other vertices (n, d) (a
+    deformed copy)."""
+    cells = {"faces" if shape.kind == "surface" else "edges": shape.elements}
+    return from_arrays(vertices, name=name, **cells)

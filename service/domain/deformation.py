@@ -1,0 +1,110 @@
+"""The deformation model of a registration as asked for: its kernel's lengthscale, its control
+points (a grid over the source, or given), the shooting's time points, validated with clear
+errors (``InvalidRequest``) before anything runs."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .errors import InvalidRequest
+
+MAX_CONTROL_POINTS = 20_000  # K(q, q) and its differences are dense: (n, n, d) float64
+
+
+@dataclasses.dataclass(frozen=True)
+class Deformation:
+    """The deformation model: Gaussian kernel of ``lengthscale`` (l_V), control points
+    on a ``"grid"`` of ``spacing`` (default sqrt(2) l_V) or given (n, d), ``time_points``
+    of the shooting, control points optimised unless ``freeze_control_points``."""
+
+    lengthscale: float
+    control_points: str | tuple = "grid"
+    spacing: float | None = None
+    time_points: int = 20
+    freeze_control_points: bool = False
+
+    @staticmethod
+    def parse(obj: dict | None) -> Deformation:
+        obj = dict(obj or {})
+        unknown = set(obj) - {f.name for f in dataclasses.fields(Deformation)}
+        if unknown:
+            raise InvalidRequest(f"unknown deformation fields: {', '.join(sorted(unknown))}", code="bad-deformation")
+        l = obj.get("lengthscale")
+        if not positive(l):
+            raise InvalidRequest(
+                f"deformation.lengthscale must be a positive number; got {l!r}", code="bad-deformation"
+            )
+        spacing = obj.get("spacing")
+        if spacing is not None and not positive(spacing):
+            raise InvalidRequest(f"deformation.spacing must be a positive number; got {spacing!r}",
+                                 code="bad-deformation")  # fmt: skip
+        tp = obj.get("time_points", 20)
+        if isinstance(tp, bool) or not isinstance(tp, int) or not 2 <= tp <= 1000:
+            raise InvalidRequest(f"deformation.time_points must be an integer from 2 to 1000; got {tp!r}",
+                                 code="bad-deformation")  # fmt: skip
+        freeze = obj.get("freeze_control_points", False)
+        if not isinstance(freeze, bool):
+            raise InvalidRequest("deformation.freeze_control_points must be true or false", code="bad-deformation")
+        cp = obj.get("control_points", "grid")
+        if not isinstance(cp, str):
+            try:
+                arr = np.asarray(cp, float)
+            except (TypeError, ValueError):
+                raise InvalidRequest("deformation.control_points must be \"grid\" or a list of points",
+                                     code="bad-deformation") from None  # fmt: skip
+            if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] not in (2, 3) or not np.all(np.isfinite(arr)):
+                raise InvalidRequest("deformation.control_points must be a non-empty list of finite 2D or 3D points",
+                                     code="bad-deformation")  # fmt: skip
+            cp = tuple(map(tuple, arr.tolist()))
+        elif cp != "grid":
+            raise InvalidRequest(f"deformation.control_points must be \"grid\" or a list of points; got {cp!r}",
+                                 code="bad-deformation")  # fmt: skip
+        return Deformation(float(l), cp, None if spacing is None else float(spacing), tp, freeze)
+
+    def initial_points(self, vertices: np.ndarray) -> np.ndarray:
+        """q0 (n, d) for a source with these vertices (m, d)."""
+        d = vertices.shape[1]
+        if self.control_points == "grid":
+            q = regular_grid(vertices, self.spacing or math.sqrt(2.0) * self.lengthscale)
+        else:
+            q = np.asarray(self.control_points, float)
+            if q.shape[1] != d:
+                if q.shape[1] == 3 and d == 2 and not np.any(q[:, 2]):
+                    q = q[:, :2]
+                else:
+                    raise InvalidRequest(f"the control points have {q.shape[1]} coordinates; the shapes are "
+                                         f"compared in {d}D", code="bad-deformation")  # fmt: skip
+        if len(q) > MAX_CONTROL_POINTS:
+            raise InvalidRequest(f"{len(q)} control points: at most {MAX_CONTROL_POINTS} (raise the spacing)",
+                                 code="too-many-control-points")  # fmt: skip
+        return q
+
+    def to_dict(self) -> dict:
+        out = dataclasses.asdict(self)
+        if self.control_points != "grid":
+            out["control_points"] = [list(p) for p in self.control_points]
+        out["spacing"] = self.spacing if self.spacing is not None else math.sqrt(2.0) * self.lengthscale
+        return out
+
+
+def positive(x) -> bool:
+    """Whether x is a finite positive number (not a boolean)."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+
+def regular_grid(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Control points on a regular grid of ``spacing`` over the bounding box of ``points``
+    (m, d), centred in it along each axis (one point at the centre of an axis shorter than
+    the spacing): (n, d)."""
+    if not spacing > 0:
+        raise ValueError("the control points' spacing must be positive")
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    axes = []
+    for a, b in zip(lo, hi):
+        n = int(np.floor((b - a) / spacing)) + 1
+        start = 0.5 * (a + b) - 0.5 * (n - 1) * spacing
+        axes.append(start + spacing * np.arange(n))
+    return np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
