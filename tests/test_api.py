@@ -46,10 +46,14 @@ def test_json_upload_and_reupload_give_the_same_id(client):
     assert client.get(f"/shapes/{rec['id']}").json() == again.json()
 
 
-@pytest.mark.parametrize("fmt", ["ply", "obj", "stl", "off", "glb", "vtk", "json"])
+UPLOAD_FORMATS = ["ply", "obj", "stl", "off", "glb", "vtk", "json"]
+
+
+@pytest.mark.parametrize("fmt", UPLOAD_FORMATS)
 def test_multipart_upload_in_every_format(client, fmt, tmp_path):
     x, f = icosphere(1)
-    x = deform(x, 0.05, seed=hash(fmt) % 100)
+    # a geometry of its own per format (hash(fmt) changes with each process: two could collide)
+    x = deform(x, 0.05, seed=UPLOAD_FORMATS.index(fmt))
     if fmt == "vtk":
         data = write_vtk(tmp_path / "s.vtk", x, f.tolist(), binary=True).read_bytes()
     elif fmt == "json":
