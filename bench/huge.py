@@ -103,7 +103,7 @@ def main(argv=None):
         return
     print(f"device: {dev.info.platform} / {dev.info.name}; tolerance {args.tolerance:g}, {args.precision} precision")
     header = (f"{'faces':>8} {'l/diam':>7} {'exact s':>8} {'trunc s':>8} {'+grad s':>8} {'speed-up':>8} "
-              f"{'|diff|/(SS+TT)':>15} {'bound/(SS+TT)':>14}")  # fmt: skip
+              f"{'|diff|/(SS+TT)':>15} {'bound/(SS+TT)':>14} {'grad bound/max row':>19}")  # fmt: skip
     print(header)
     print("-" * len(header))
     rows = []
@@ -115,10 +115,12 @@ def main(argv=None):
             cut_spec = {**spec, "tolerance": args.tolerance}
             engine.squared_distance(S, T, cut_spec, gradient="none", device=dev)  # builds, warms
             cut, t_cut = timed(lambda: engine.squared_distance(S, T, cut_spec, gradient="none", device=dev))
-            _, t_grad = timed(lambda: engine.squared_distance(S, T, cut_spec, gradient="source", device=dev))
+            graded, t_grad = timed(lambda: engine.squared_distance(S, T, cut_spec, gradient="source", device=dev))
             ss, tt = cut.self_energies
+            top_row = float(np.sqrt((graded.source_gradient**2).sum(axis=1)).max())
             row = {"faces": faces, "fraction": frac, "truncated_s": t_cut, "truncated_grad_s": t_grad,
-                   "d2": cut.squared_distance, "bound": cut.error_bound, "scale": ss + tt}  # fmt: skip
+                   "d2": cut.squared_distance, "bound": cut.error_bound, "scale": ss + tt,
+                   "gradient_bound": graded.gradient_error_bounds[0], "largest_gradient_row": top_row}  # fmt: skip
             if faces <= args.exact_max:
                 exact, t_exact = timed(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev))
                 row.update(exact_s=t_exact, exact_d2=exact.squared_distance, exact_bound=exact.error_bound)
@@ -126,7 +128,8 @@ def main(argv=None):
             ex = row.get("exact_s")
             diff = abs(row["d2"] - row["exact_d2"]) / row["scale"] if ex else float("nan")
             print(f"{faces:>8} {frac:>7.3f} {ex if ex else float('nan'):>8.2f} {t_cut:>8.2f} {t_grad:>8.2f} "
-                  f"{(ex / t_cut) if ex else float('nan'):>8.2f} {diff:>15.2e} {row['bound'] / row['scale']:>14.2e}",
+                  f"{(ex / t_cut) if ex else float('nan'):>8.2f} {diff:>15.2e} {row['bound'] / row['scale']:>14.2e} "
+                  f"{row['gradient_bound'] / top_row:>19.2e}",
                   flush=True)  # fmt: skip
     results_file.write("huge", {"tolerance": args.tolerance, "precision": args.precision, "rows": rows}, args.json, dev)
 

@@ -46,6 +46,9 @@ class Distance:
     target_gradient: np.ndarray | None
     metric: dict
     raw: dict
+    # bounds on every gradient row's error from what a tolerance left out (None: no gradient)
+    source_gradient_error_bound: float | None = None
+    target_gradient_error_bound: float | None = None
 
 
 @dataclasses.dataclass
@@ -134,7 +137,8 @@ class Client:
         body = {"source": source, "target": target, "metric": metric, "gradient": gradient}
         raw = self._check(self.http.post("/distances", json=body)).json()
         return Distance(raw["squared_distance"], raw["distance"], raw["error_bound"], raw["precision_used"],
-                        _array(raw["source_gradient"]), _array(raw["target_gradient"]), raw["metric"], raw)  # fmt: skip
+                        _array(raw["source_gradient"]), _array(raw["target_gradient"]), raw["metric"], raw,
+                        raw.get("source_gradient_error_bound"), raw.get("target_gradient_error_bound"))  # fmt: skip
 
     def heatmap(self, job_id: str, path: str | Path | None = None) -> bytes:
         """A matrix job's heatmap (rows clustered), as PNG bytes (also written to ``path``)."""

@@ -85,6 +85,7 @@ CREATE TABLE IF NOT EXISTS self_terms (
     energy       REAL NOT NULL,
     bound        REAL NOT NULL,
     gradient     BLOB,
+    gradient_bound REAL NOT NULL DEFAULT 0,
     PRIMARY KEY (shape_id, metric)
 );
 """
@@ -180,8 +181,8 @@ class Store:
                              ("progress", "TEXT")):  # fmt: skip
             if column not in have:
                 c.execute(f"ALTER TABLE jobs ADD COLUMN {column} {decl}")
-        # self-terms cached before they carried their error bound: a cache, dropped
-        if "bound" not in {r["name"] for r in c.execute("PRAGMA table_info(self_terms)")}:
+        # self-terms cached before they carried their error bounds: a cache, dropped
+        if not {"bound", "gradient_bound"} <= {r["name"] for r in c.execute("PRAGMA table_info(self_terms)")}:
             c.execute("DROP TABLE self_terms")
             c.executescript(SCHEMA)
         if "owner" not in {r["name"] for r in c.execute("PRAGMA table_info(jobs)")}:
@@ -370,12 +371,16 @@ class Store:
     def get_self_term(self, sid: str, key: str) -> SelfTerm | None:
         row = (
             self._conn()
-            .execute("SELECT energy, bound, gradient FROM self_terms WHERE shape_id = ? AND metric = ?", (sid, key))
+            .execute(
+                "SELECT energy, bound, gradient, gradient_bound FROM self_terms WHERE shape_id = ? AND metric = ?",
+                (sid, key),
+            )
             .fetchone()
         )
         if row is None:
             return None
-        return SelfTerm(row["energy"], None if row["gradient"] is None else _array(row["gradient"]), row["bound"])
+        grad = None if row["gradient"] is None else _array(row["gradient"])
+        return SelfTerm(row["energy"], grad, row["bound"], row["gradient_bound"])
 
     def get_self_terms(self, sids: list[str], keys: list[str]) -> list[SelfTerm | None]:
         """The cached <S,S> of each shape under its key (``metrics.self_term_key``)."""
@@ -389,16 +394,18 @@ class Store:
 
     def put_self_term(self, sid: str, metric_key: str, term: SelfTerm) -> None:
         """Keep a self-term. A stored value is never replaced (every path computes the same
-        bits, see ``compute.opencl``); a gradient computed later is added to it."""
+        bits, see ``compute.opencl``); a gradient computed later is added to it, with its bound."""
         grad = None if term.gradient is None else _blob(term.gradient)
         conn = self._conn()
         try:
             with conn:
                 conn.execute(
-                    "INSERT INTO self_terms (shape_id, metric, energy, bound, gradient) VALUES (?,?,?,?,?)"
-                    " ON CONFLICT (shape_id, metric) DO UPDATE SET"
+                    "INSERT INTO self_terms (shape_id, metric, energy, bound, gradient, gradient_bound)"
+                    " VALUES (?,?,?,?,?,?) ON CONFLICT (shape_id, metric) DO UPDATE SET"
+                    " gradient_bound = CASE WHEN self_terms.gradient IS NULL THEN excluded.gradient_bound"
+                    " ELSE self_terms.gradient_bound END,"
                     " gradient = COALESCE(self_terms.gradient, excluded.gradient)",
-                    (sid, metric_key, term.energy, term.bound, grad),
+                    (sid, metric_key, term.energy, term.bound, grad, term.gradient_bound),
                 )
         except sqlite3.IntegrityError:
             pass  # the shape was deleted meanwhile: nothing to cache

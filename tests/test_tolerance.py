@@ -10,7 +10,7 @@ import pytest
 from service.compute import engine
 
 import reference as ref
-from factories import deform, helix, icosphere, shape
+from factories import deform, ellipse, helix, icosphere, shape
 from helpers import METRIC_FAMILIES, assert_problem, upload_arrays, wait
 
 METRICS = METRIC_FAMILIES
@@ -119,3 +119,102 @@ def test_the_cli_takes_a_tolerance(tmp_path):
     assert got["metric"]["tolerance"] == 1e-6
     want, _ = ref.squared_distance({"lengthscale": 0.08, "precision": "double"}, S, T)
     assert abs(got["squared_distance"] - want) <= got["error_bound"]
+
+
+def _rows(g):
+    return np.sqrt((np.asarray(g) ** 2).sum(axis=1))
+
+
+def _helices():
+    x, e = helix(4000, turns=4, pitch=1.0)
+    return (x, e), (deform(x, 0.05, seed=2), e)
+
+
+SHAPES = {
+    "sphere": lambda: _spheres(4),
+    "helix": lambda: _helices(),
+    "ellipse": lambda: (ellipse(2000, 2.0, 1.0), ellipse(2000, 1.8, 1.1)),
+}
+
+
+@pytest.mark.parametrize("metric", METRICS, ids=lambda m: "-".join(m.values()))
+@pytest.mark.parametrize("precision", ["single", "double"])
+@pytest.mark.parametrize("which", list(SHAPES))
+def test_gradient_bounds_hold_and_stay_within_the_tolerance(metric, precision, which):
+    """Every row of a truncated gradient is within its stated bound of the exact one (float
+    rounding apart: single precision's own, measured on the exact sum), and the bound within
+    tolerance x the largest row."""
+    S, T = SHAPES[which]()
+    spec = {**metric, "lengthscale": 0.05, "precision": precision}
+    exact = engine.squared_distance(shape(*S), shape(*T), dict(spec, precision="double"), gradient="both")
+    rounding = [0.0, 0.0]
+    if precision == "single":
+        plain = engine.squared_distance(shape(*S), shape(*T), spec, gradient="both")
+        rounding = [_rows(plain.source_gradient - exact.source_gradient).max(),
+                    _rows(plain.target_gradient - exact.target_gradient).max()]  # fmt: skip
+    skipped_something = False
+    for tolerance in (1e-6, 1e-3, 0.1):
+        cut = engine.squared_distance(shape(*S), shape(*T), {**spec, "tolerance": tolerance}, gradient="both")
+        for side, (g, e) in enumerate(((cut.source_gradient, exact.source_gradient),
+                                       (cut.target_gradient, exact.target_gradient))):  # fmt: skip
+            bound = cut.gradient_error_bounds[side]
+            assert np.isfinite(bound) and 0 <= bound <= tolerance * _rows(g).max()
+            assert _rows(g - e).max() <= bound + 4 * rounding[side] + 1e-12 * _rows(e).max()
+            skipped_something |= bound > 0
+    assert skipped_something
+
+
+def test_a_gradient_whose_bound_misses_the_tolerance_is_summed_again_tighter():
+    """A target much like the source: d^2's gradient is small against each sum's, so the
+    first budgets' gradient bound is over tolerance x its largest row; the answer still
+    keeps its promise."""
+    (x, f), _ = _spheres(4)
+    y = deform(x, 0.002, seed=3)
+    spec = {"lengthscale": 0.1, "precision": "double"}
+    exact = engine.squared_distance(shape(x, f), shape(y, f), spec, gradient="source")
+    cut = engine.squared_distance(shape(x, f), shape(y, f), {**spec, "tolerance": 1e-3}, gradient="source")
+    bound = cut.gradient_error_bounds[0]
+    assert bound <= 1e-3 * _rows(cut.source_gradient).max()
+    error = _rows(cut.source_gradient - exact.source_gradient).max()
+    assert error <= bound + 1e-12 * _rows(exact.source_gradient).max()
+
+
+def test_the_answer_states_the_gradient_bounds(client):
+    S, T = _spheres(4)
+    a, b = upload_arrays(client, *S)["id"], upload_arrays(client, *T)["id"]
+    metric = {"lengthscale": 0.05, "precision": "double"}
+    body = {"source": a, "target": b, "gradient": "both"}
+    for tolerance in (0, 0.1):
+        first = client.post("/distances", json={**body, "metric": {**metric, "tolerance": tolerance}}).json()
+        again = client.post("/distances", json={**body, "metric": {**metric, "tolerance": tolerance}}).json()
+        for side in ("source", "target"):
+            bound = first[f"{side}_gradient_error_bound"]
+            assert bound == again[f"{side}_gradient_error_bound"]  # the cached self-term keeps its bound
+            assert (bound == 0) if tolerance == 0 else (0 < bound <= tolerance * _rows(first[f"{side}_gradient"]).max())
+    none = client.post("/distances", json={**body, "gradient": "none", "metric": {**metric, "tolerance": 0.1}}).json()
+    assert none["source_gradient_error_bound"] is None and none["target_gradient_error_bound"] is None
+
+
+def test_self_terms_cached_before_gradient_bounds_are_dropped_on_opening(tmp_path):
+    """A store written before self-terms carried their gradient's bound: its cached
+    gradients (possibly truncated, bound unknown) must not come back with a bound of 0."""
+    import sqlite3
+
+    from service.domain.metrics import SelfTerm
+    from service.store import Store
+
+    Store(tmp_path)._conn().close()
+    conn = sqlite3.connect(tmp_path / "currents.sqlite3")
+    conn.executescript(
+        "DROP TABLE self_terms;"
+        "CREATE TABLE self_terms (shape_id TEXT NOT NULL, metric TEXT NOT NULL, energy REAL NOT NULL,"
+        " bound REAL NOT NULL, gradient BLOB, PRIMARY KEY (shape_id, metric));"
+        "INSERT INTO self_terms VALUES ('s', 'k', 1.0, 0.0, NULL);"
+    )
+    conn.commit()
+    conn.close()
+    store = Store(tmp_path)
+    assert store.count_self_terms() == 0
+    assert "gradient_bound" in {r[1] for r in store._conn().execute("PRAGMA table_info(self_terms)")}
+    store.put_self_term("s", "k", SelfTerm(1.0, None, 0.0))  # not a stored shape: nothing kept, no error
+    assert store.count_self_terms() == 0

@@ -66,7 +66,16 @@ class DistanceResponse(BaseModel):
     distance: float
     source_gradient: list[list[float]] | None
     target_gradient: list[list[float]] | None
-    error_bound: float = Field(description="a computed bound on |squared_distance - exact| from float rounding")
+    error_bound: float = Field(
+        description="a computed bound on |squared_distance - exact| from float rounding and, with a tolerance, "
+        "the pairs left out"
+    )
+    source_gradient_error_bound: float | None = Field(
+        None,
+        description="with source_gradient: a bound on every row's |error| (Euclidean norm) from the pairs a "
+        "tolerance left out, at most tolerance x the largest row (0 without a tolerance; float rounding apart)",
+    )
+    target_gradient_error_bound: float | None = Field(None, description="the same for target_gradient")
     precision_used: Literal["single", "double"] = Field(description="the precision the answer was computed in")
     elapsed_ms: float
 

@@ -51,6 +51,8 @@ class DistanceResult:
     self_terms: tuple[SelfTerm, SelfTerm]
     computed_self_terms: int = 0
     error_bound: float = 0.0  # |squared_distance - exact| <= error_bound (float rounding)
+    # per gradient (or None): every row's |gradient - exact| <= it, beyond float rounding
+    gradient_error_bounds: tuple = (None, None)
     precision_used: str = "single"
     self_terms_by_precision: dict = dataclasses.field(default_factory=dict)
 
@@ -74,6 +76,8 @@ class DistanceResult:
             "source_gradient": grad(self.source_gradient),
             "target_gradient": grad(self.target_gradient),
             "error_bound": self.error_bound,
+            "source_gradient_error_bound": self.gradient_error_bounds[0],
+            "target_gradient_error_bound": self.gradient_error_bounds[1],
             "precision_used": self.precision_used,
             "elapsed_ms": self.elapsed_ms,
         }
@@ -93,7 +97,9 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
     may leave out (0: whole); the bound then includes what was left out. ``packs`` {term:
     Packed}: the terms' packed sets, kept there for the next call on the same plans.
 
-    Returns (values {pair: float}, bounds {pair: float}, gradients {pair: (n_a, dim)}).
+    Returns (values {pair: float}, bounds {pair: float}, gradients {pair: (n_a, dim)},
+    gradient bounds {pair: (n_a,)}: with budgets, bounds on the norms of what the pairs left
+    out add to each row of a gradient (absent: nothing left out)).
     """
     pairs = list(dict.fromkeys(pairs))
     graded = [p for p in pairs if p in set(gradients)]
@@ -101,6 +107,7 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
     per_term: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
     per_bound: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
     grads: dict[tuple[int, int], np.ndarray] = {}
+    grad_bounds: dict[tuple[int, int], np.ndarray] = {}
 
     def shares(batch):  # each term's share of each pair's budget
         return None if budgets is None or not batch else truncation.term_budgets(plans[0], [budgets[p] for p in batch])
@@ -117,7 +124,8 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
             if not batch:
                 continue
             cut = None if cuts is None else cuts[k]
-            values, bounds, field_grads = dev.pair_sums(kernel, packed, np.array(batch), with_grad, budgets=cut)
+            values, bounds, field_grads, field_bounds = dev.pair_sums(kernel, packed, np.array(batch), with_grad,
+                                                                      budgets=cut)  # fmt: skip
             for n, p in enumerate(batch):
                 per_term[p].append(float(values[n]))
                 per_bound[p].append(float(bounds[n]))
@@ -125,10 +133,13 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
                     term = plans[p[0]].terms[k]
                     gv = term.scale * term.elements.vertex_gradient(field_grads[n])
                     grads[p] = gv if p not in grads else grads[p] + gv
+                    if cut is not None and field_bounds[n].any():
+                        bv = abs(term.scale) * term.elements.vertex_gradient_bound(field_bounds[n])
+                        grad_bounds[p] = bv if p not in grad_bounds else grad_bounds[p] + bv
     total = plans[0].total
     values = {p: total(v) for p, v in per_term.items()}
     bounds = {p: total(b) + 2.0 * EPS64 * abs(values[p]) for p, b in per_bound.items()}
-    return values, bounds, grads
+    return values, bounds, grads, grad_bounds
 
 
 def _canonical(a: int, b: int, ids: list[str]) -> tuple[int, int]:
@@ -171,7 +182,7 @@ def inner_product(source: Shape, target: Shape, metric, device: Device | None = 
     def run(concrete):
         graded = [(0, 1)] if gradient else []
         plans = [plan(concrete, s), plan(concrete, t)]
-        values, bounds, grads = pair_sums(_device(device), plans, [pair, *graded], graded)
+        values, bounds, grads, _ = pair_sums(_device(device), plans, [pair, *graded], graded)
         return (values[pair], grads.get((0, 1))), bounds[pair] <= AUTO_TOLERANCE * abs(values[pair])
 
     _, (value, grad) = _in_precisions(spec, run)
@@ -186,10 +197,10 @@ def self_term(shape: Shape, metric, device: Device | None = None, gradient: bool
     def run(concrete):
         plans, graded = [plan(concrete, shape)], [(0, 0)] if gradient else []
         if concrete.tolerance > 0:
-            values, bounds, grads = _truncated(_device(device), concrete, plans, [(0, 0)], graded, None)
+            values, bounds, grads, grad_bounds = _truncated(_device(device), concrete, plans, [(0, 0)], graded, None)
         else:
-            values, bounds, grads = pair_sums(_device(device), plans, [(0, 0)], graded)
-        term = SelfTerm(values[(0, 0)], 2.0 * grads[(0, 0)] if gradient else None, bounds[(0, 0)])
+            values, bounds, grads, grad_bounds = pair_sums(_device(device), plans, [(0, 0)], graded)
+        term = _self_term(values, bounds, grads, grad_bounds, (0, 0))
         return term, term.bound <= (AUTO_TOLERANCE + spec.tolerance / 2) * abs(term.energy)
 
     return _in_precisions(spec, run)[1]
@@ -201,7 +212,25 @@ def self_energy(shape: Shape, metric, device: Device | None = None) -> float:
 
 
 def _distance_in(spec, shapes, ids, want, known, dev):
-    """d^2 in one concrete precision: (d^2, bound, self-terms, gradients, computed)."""
+    """d^2 in one concrete precision: (d^2, bound, self-terms, gradients, their bounds,
+    computed). Under a tolerance a gradient is kept only if its bound is at most tolerance x
+    its largest row; otherwise its sums run again with budgets cut by what it missed by
+    (a quarter of it), and then whole."""
+    tighten, computed = 1.0, 0
+    while True:
+        d2, bound, terms, out, out_bounds, n = _distance_once(spec, shapes, ids, want, known, dev, tighten)
+        computed += n
+        rows = [None if g is None else float(np.sqrt((g * g).sum(axis=1)).max(initial=0.0)) for g in out]
+        over = [s for s in (0, 1) if want[s] and out_bounds[s] > spec.tolerance * rows[s]]
+        if not over or tighten == 0.0:
+            return d2, bound, terms, out, out_bounds, computed
+        missed = min(spec.tolerance * rows[s] / out_bounds[s] for s in over)
+        tighten = 0.25 * missed if tighten == 1.0 else 0.0
+        known = tuple(None if s in over else terms[s] for s in (0, 1))
+
+
+def _distance_once(spec, shapes, ids, want, known, dev, tighten):
+    """_distance_in's sums, the budgets of those with a gradient times ``tighten``."""
     plans = [plan(spec, s) for s in shapes]
     cross = _canonical(0, 1, ids)
     pairs, graded = [cross], []
@@ -217,56 +246,72 @@ def _distance_in(spec, shapes, ids, want, known, dev):
             pairs.append(pair)
             graded.append(pair)
     if spec.tolerance > 0:
-        values, bounds, grads = _truncated(dev, spec, plans, pairs, graded, known)
+        values, bounds, grads, grad_bounds = _truncated(dev, spec, plans, pairs, graded, known, tighten)
     else:
-        values, bounds, grads = pair_sums(dev, plans, pairs, graded)
-    terms = []
-    for side in (0, 1):
-        if (side, side) in values:
-            g = grads.get((side, side))
-            terms.append(SelfTerm(values[(side, side)], None if g is None else 2.0 * g, bounds[(side, side)]))
-        else:
-            terms.append(known[side])
-    out = [None, None]
+        values, bounds, grads, grad_bounds = pair_sums(dev, plans, pairs, graded)
+    terms = [_self_term(values, bounds, grads, grad_bounds, (side, side)) if (side, side) in values else known[side]
+             for side in (0, 1)]  # fmt: skip
+    out, out_bounds = [None, None], [None, None]
     for side, pair in ((0, (0, 1)), (1, (1, 0))):
         if want[side]:
             out[side] = shapes[side].full_gradient(terms[side].gradient - 2.0 * grads[pair])
+            out_bounds[side] = terms[side].gradient_bound + 2.0 * _largest(grad_bounds.get(pair))
     ss, tt, st = terms[0].energy, terms[1].energy, values[cross]
     d2 = squared_from(ss, tt, st)
     bound = squared_bound(ss, tt, st, terms[0].bound, terms[1].bound, bounds[cross])
-    return d2, bound, tuple(terms), out, computed
+    return d2, bound, tuple(terms), out, out_bounds, computed
 
 
-def _truncated(dev, spec, plans, pairs, graded, known):
+def _largest(row_bounds) -> float:
+    """The largest of a gradient's row bounds (None: nothing was left out)."""
+    return 0.0 if row_bounds is None else float(row_bounds.max(initial=0.0))
+
+
+def _self_term(values, bounds, grads, grad_bounds, pair) -> SelfTerm:
+    """<S,S> from the sums of ``pair`` = (s, s): d<S,S>/dx is twice the one-sided gradient."""
+    g = grads.get(pair)
+    return SelfTerm(values[pair], None if g is None else 2.0 * g, bounds[pair],
+                    2.0 * _largest(grad_bounds.get(pair)))  # fmt: skip
+
+
+def _truncated(dev, spec, plans, pairs, graded, known, tighten=1.0):
     """pair_sums of a distance under spec.tolerance: the self-terms it computes first, with
     verified budgets, then the cross terms with budgets from the self-terms' lower bounds
-    (truncation.py)."""
-    values, bounds, grads, packs = {}, {}, {}, {}  # the sets packed once for every pass
+    (truncation.py); the budgets of the ``graded`` pairs times ``tighten``."""
+
+    def cut(chosen, budgets):
+        return {p: b * tighten if p in graded else b for p, b in zip(chosen, budgets)}
+
+    values, bounds, grads, grad_bounds, packs = {}, {}, {}, {}, {}  # the sets packed once for every pass
     selfs = [p for p in pairs if p[0] == p[1]]
     if selfs:
 
         def run(budgets, idx):
             chosen = [selfs[i] for i in idx]
-            v, b, g = pair_sums(dev, plans, chosen, [p for p in chosen if p in graded], dict(zip(chosen, budgets)),
-                                packs)  # fmt: skip
-            return [v[p] for p in chosen], [b[p] for p in chosen], [g.get(p) for p in chosen]
+            v, b, g, gb = pair_sums(dev, plans, chosen, [p for p in chosen if p in graded], cut(chosen, budgets),
+                                    packs)  # fmt: skip
+            return [v[p] for p in chosen], [b[p] for p in chosen], [(g.get(p), gb.get(p)) for p in chosen]
 
         diagonals = [truncation.diagonal(plans[p[0]], dev) for p in selfs]
         v, b, g = truncation.verified_self_sums(run, diagonals, spec.tolerance)
-        for p, vv, bb, gg in zip(selfs, v, b, g):
+        for p, vv, bb, (gg, gb) in zip(selfs, v, b, g):
             values[p], bounds[p] = float(vv), float(bb)
             if gg is not None:
                 grads[p] = gg
+            if gb is not None:
+                grad_bounds[p] = gb
     rest = [p for p in pairs if p[0] != p[1]]
     if rest:
         low = [truncation.lower(values[(s, s)], bounds[(s, s)]) if (s, s) in values
                else truncation.lower(known[s].energy, known[s].bound) for s in (0, 1)]  # fmt: skip
         budget = truncation.cross_budget(spec.tolerance, low[0], low[1])
-        v, b, g = pair_sums(dev, plans, rest, [p for p in rest if p in graded], {p: budget for p in rest}, packs)
+        v, b, g, gb = pair_sums(dev, plans, rest, [p for p in rest if p in graded], cut(rest, [budget] * len(rest)),
+                                packs)  # fmt: skip
         values.update(v)
         bounds.update(b)
         grads.update(g)
-    return values, bounds, grads
+        grad_bounds.update(gb)
+    return values, bounds, grads, grad_bounds
 
 
 def squared_distance(source: Shape, target: Shape, metric, gradient: str = "source",
@@ -303,13 +348,16 @@ def squared_distance(source: Shape, target: Shape, metric, gradient: str = "sour
 
     def run(concrete):
         nonlocal computed
-        d2, bound, terms, grads, n = _distance_in(concrete, shapes, ids, want, self_terms.get(concrete.precision,
-                                                  (None, None)), dev)  # fmt: skip
+        d2, bound, terms, grads, grad_bounds, n = _distance_in(
+            concrete, shapes, ids, want, self_terms.get(concrete.precision, (None, None)), dev
+        )
         used[concrete.precision] = terms
         computed += n
-        return (d2, bound, terms, grads), not needs_double(terms[0].energy, terms[1].energy, bound, spec.tolerance)
+        return (d2, bound, grads, grad_bounds), not needs_double(terms[0].energy, terms[1].energy, bound,
+                                                                  spec.tolerance)  # fmt: skip
 
-    concrete, (d2, bound, terms, grads) = _in_precisions(spec, run)
+    concrete, (d2, bound, grads, grad_bounds) = _in_precisions(spec, run)
     elapsed = 1000.0 * (time.perf_counter() - t0)
-    return DistanceResult(spec, d2, grads[0], grads[1], elapsed, terms, computed, error_bound=bound,
+    return DistanceResult(spec, d2, grads[0], grads[1], elapsed, used[concrete.precision], computed,
+                          error_bound=bound, gradient_error_bounds=tuple(grad_bounds),
                           precision_used=concrete.precision, self_terms_by_precision=used)  # fmt: skip

@@ -122,8 +122,15 @@ def _units(blocks, counts, first_range, pair):
     return u
 
 
+def slope(x, c_min, c_max):
+    """sup over d' >= d of 2 c_max d' e^(-c_min d'^2), from x = c_min d^2 (any shape): what
+    |grad_p k| can be at distance d or more, k a sum of gaussians of coefficients <= c_max."""
+    X = np.maximum(x, 0.5)  # 2 c d e^(-c d^2) rises up to d^2 = 1 / (2 c), then falls
+    return 2.0 * c_max * np.sqrt(X / c_min) * np.exp(-X)
+
+
 def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_scales, budget, pair,
-                    symmetric=False):  # fmt: skip
+                    symmetric=False, c_max=None):  # fmt: skip
     """Work list for one pair of packed sets whose far block pairs may be skipped.
 
     ``table`` (5, n) is the packed sets' block table (centres, radii, sums of magnitudes),
@@ -139,11 +146,17 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
     ``symmetric``: a set against itself (shift 0), whose sum is symmetric: a block keeps its
     own cell (weight 1) and the cells after it (weight 2), not those before.
 
+    ``c_max`` (the largest coefficient; a gradient is wanted, not with ``symmetric``): also
+    what each source block skipped, for the gradient's bound.
+
     Returns (units (u, 4) int32: block, first range, end range, pair; weights (u,) of the
     units' sums; ranges (r, 2) int32 of target columns; skipped: a bound on
-    sum_ij m_i m_j k_ij over the skipped pairs, <= budget).
+    sum_ij m_i m_j k_ij over the skipped pairs, <= budget; with ``c_max``, far (2, nb_a):
+    per source block, sum_j m_j bounds of k_ij (row 0) and of |grad_p k_ij| (row 1) over
+    the targets it skipped, else None).
     """
-    none = np.zeros((0, 4), np.int32), np.zeros(0), np.zeros((0, 2), np.int32), 0.0
+    far = np.zeros((2, nb_a)) if c_max is not None else None
+    none = np.zeros((0, 4), np.int32), np.zeros(0), np.zeros((0, 2), np.int32), 0.0, far
     if nb_a == 0 or nb_b == 0:
         return none
     cells = np.arange(0, nb_b, CELL_BLOCKS)  # cell c: blocks cells[c] .. cells[c] + CELL_BLOCKS - 1 of b
@@ -163,7 +176,11 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
     near_groups = x < L
     # a symmetric sum: groups after the row's twice (for their mirror images), before it never
     mirror = np.triu(np.full(x.shape, 2.0), 1) + np.eye(*x.shape) if symmetric else 1.0
-    skipped = float(ga_m @ ((mirror * n_scales * np.exp(-x) * ~near_groups) @ gb_m))
+    far_groups = mirror * n_scales * np.exp(-x) * ~near_groups
+    skipped = float(ga_m @ (far_groups @ gb_m))
+    if far is not None:  # every block of a source group skips what its group skips
+        far[0] = np.repeat(far_groups @ gb_m, g)[:nb_a]
+        far[1] = np.repeat((n_scales * slope(x, c_min, c_max) * ~near_groups) @ gb_m, g)[:nb_a]
     units, weights, ranges, n_ranges = [], [], [], 0
 
     def columns(c_first, c_last):  # target columns (k, 2) of the cells c_first .. c_last
@@ -183,7 +200,11 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
             after = cidx[None, :] > own[:, None]
             far_terms *= 2.0 * after
             near &= after
-        skip = float(ma[rows] @ (far_terms @ mc[cidx]))
+        per_block = far_terms @ mc[cidx]
+        skip = float(ma[rows] @ per_block)
+        if far is not None:
+            far[0, rows] += per_block
+            far[1, rows] += (n_scales * slope(xb, c_min, c_max) * ~near) @ mc[cidx]
         r, first, last = _runs(near, cidx)
         rg, per_row = columns(cidx[first], cidx[last]), np.bincount(r, minlength=len(rows))
         kept = np.nonzero(per_row)[0]
@@ -204,6 +225,6 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
         n_ranges += len(rg)
         skipped += skip
     if not units:
-        return np.zeros((0, 4), np.int32), np.zeros(0), np.zeros((0, 2), np.int32), skipped
+        return np.zeros((0, 4), np.int32), np.zeros(0), np.zeros((0, 2), np.int32), skipped, far
     return (np.concatenate(units).astype(np.int32), np.concatenate(weights),
-            np.concatenate(ranges).astype(np.int32), skipped)  # fmt: skip
+            np.concatenate(ranges).astype(np.int32), skipped, far)  # fmt: skip

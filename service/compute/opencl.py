@@ -21,6 +21,7 @@ import os
 import re
 import threading
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -120,6 +121,31 @@ class PairKernel:
         return np.abs(attrs[-1])
 
     @property
+    def parts(self) -> list[tuple[slice, int | None]]:
+        """Attribute parts whose gradients are bounded apart (those the chain rule to the
+        vertices takes apart), each with its group in ``groups`` (None: not scaled): all of a
+        dot; each half of a dotdot; a varifold's unit normal and its weight."""
+        a = self.spec.adim
+        if self.spec.pairing == "dot":
+            return [(slice(0, a), 0)]
+        if self.spec.pairing == "dotdot":
+            return [(slice(0, a // 2), 0), (slice(a // 2, a), 1)]
+        return [(slice(0, a - 1), None), (slice(a - 1, a), 0)]
+
+    def part_coefficients(self, attrs: np.ndarray) -> np.ndarray:
+        """(len(parts), n) from (adim, n) normalised attributes: c_i with
+        |d pair(a_i, b_j) / d a_i[part]| <= c_i m_j for every b_j."""
+        s = self.spec
+        if s.pairing == "dot":  # d/da_i = b_j
+            return np.ones((1, attrs.shape[1]))
+        if s.pairing == "dotdot":  # (t_j <N_i,N_j>, N_j <t_i,t_j>)
+            h = s.adim // 2
+            return np.stack([np.sqrt((attrs[h:] ** 2).sum(axis=0)), np.sqrt((attrs[:h] ** 2).sum(axis=0))])
+        # (w_i w_j g'(s) u_j, w_j g(s)), |s| <= 1: g' <= 2 (unoriented s^2), param (oriented)
+        slope = 2.0 if s.pairing == "varifold_unoriented" else s.param
+        return np.stack([slope * np.abs(attrs[-1]), np.ones(attrs.shape[1])]) * (1.0 + 1e-12)
+
+    @property
     def exp_rounding(self) -> float:
         """Units of roundoff in one exp, relative to its value."""
         return EXP_ROUNDING[self.exp_impl]
@@ -215,7 +241,8 @@ class Packed:
     at (p - origins[k]) / unit within radii[k] of 0 and stored relative to the centre of
     their block (``blocks``: (5, stride / vw + vw) float64 rows of the blocks' centres (3),
     radii and sums of stored magnitudes), its attribute group g divided by scales[k, g]
-    (powers of two)."""
+    (powers of two); ``norms`` (1 + len(parts), stride) float64 holds each stored element's
+    magnitude and part coefficients (``PairKernel.part_coefficients``), for gradient bounds."""
 
     buffer: object
     blocks: object
@@ -229,11 +256,21 @@ class Packed:
     scales: np.ndarray
     unit: float
     vw: int
+    norms: np.ndarray
 
     def blocks_of(self, k):
         """Blocks of set(s) k: int for an int, an array for an array."""
         out = -(-self.counts[k] // self.vw)
         return int(out) if np.ndim(out) == 0 else out
+
+
+class Sums(NamedTuple):
+    """What ``Device.pair_sums`` returns (see there)."""
+
+    values: np.ndarray
+    bounds: np.ndarray
+    grads: list | None
+    grad_bounds: list | None
 
 
 class Device:
@@ -333,6 +370,7 @@ class Device:
         orders = []
         host = np.zeros((fields + 1, stride), kernel.dtype)  # padding: zero attributes contribute 0
         blocks = np.zeros((5, stride // vw + vw))  # rows padded for the kernel's vector loads
+        norms = np.zeros((1 + len(kernel.parts), stride))
         for k, (a, off) in enumerate(zip(sets, offsets)):
             n = a.shape[1]
             if not n:
@@ -357,7 +395,9 @@ class Device:
                     scales[k, g] = power_of_two(top)
                     attrs[sl] /= scales[k, g]
             host[:fields, off : off + n] = block
-            host[fields, off : off + n] = kernel.magnitude(attrs)
+            norms[0, off : off + n] = kernel.magnitude(attrs)
+            host[fields, off : off + n] = norms[0, off : off + n]
+            norms[1:, off : off + n] = kernel.part_coefficients(attrs)
             stored = np.zeros(len(centres) * vw)
             stored[:n] = host[fields, off : off + n]
             blocks[4, first : first + len(centres)] = stored.reshape(-1, vw).sum(axis=1)
@@ -370,7 +410,8 @@ class Device:
         mf = self._cl.mem_flags
         buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=host)
         blocks_buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=blocks)
-        return Packed(buf, blocks_buf, orders, blocks, stride, offsets, counts, origins, radii, scales, kernel.unit, vw)
+        return Packed(buf, blocks_buf, orders, blocks, stride, offsets, counts, origins, radii, scales, kernel.unit, vw,
+                      norms)  # fmt: skip
 
     def pair_sums(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad: bool = False,
                   budgets=None):  # fmt: skip
@@ -387,10 +428,13 @@ class Device:
         bounds : (k,) float64, |value - exact| <= bound (for the elements as given)
         grads : with ``with_grad``, for each pair the (n_a, fields) float64 gradient of its
             value with respect to the fields (points, then attributes) of S_a's elements
+        grad_bounds : with ``with_grad``, for each pair (n_a, 1 + len(kernel.parts)) bounds on
+            the norms of what the skipped pairs add to each element's gradient: its point
+            part, then each attribute part (zero where nothing was skipped)
         """
         pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
         if len(pairs) == 0:
-            return np.zeros(0), np.zeros(0), ([] if with_grad else None)
+            return Sums(np.zeros(0), np.zeros(0), [] if with_grad else None, [] if with_grad else None)
         spec, pdim = kernel.spec, kernel.spec.pdim
         a, b = pairs[:, 0], pairs[:, 1]
         eps = EPS[spec.double]
@@ -399,7 +443,7 @@ class Device:
         limit = MAX_SHIFT[spec.double]
         shifts[:, :pdim] = np.clip(shift, -limit, limit)  # farther apart: k = 0 either way
         factor = np.prod(packed.scales[a] * packed.scales[b], axis=1)  # exact: powers of two
-        skipped = np.zeros(len(pairs))
+        skipped, far = np.zeros(len(pairs)), None
         if budgets is None:
             units, owner, per_pair = plan_units(packed, pairs, self.units_wanted)
             units, ranges = one_range_units(units)
@@ -408,7 +452,7 @@ class Device:
             if spec.point_kernel != "gaussian":
                 raise ValueError("only gaussian kernels' sums can be truncated with a bound")
             cut = np.asarray(budgets, float) / factor
-            units, weights, ranges, skipped = self._truncated_plan(kernel, packed, pairs, shifts, cut, with_grad)
+            units, weights, ranges, skipped, far = self._truncated_plan(kernel, packed, pairs, shifts, cut, with_grad)
             owner = units[:, 3].astype(np.int64)
             per_pair = np.bincount(owner, minlength=len(pairs))
         # the float64 steps before the cast (centring, block frames, the shift between
@@ -444,10 +488,11 @@ class Device:
             raise OutOfRange("the sums of these shapes are beyond float64's range (their areas or lengths are "
                              "too large to multiply): rescale the shapes")  # fmt: skip
         if not with_grad:
-            return values, bounds, None
-        grads, start = [], 0
+            return Sums(values, bounds, None, None)
+        grads, grad_bounds, start = [], [], 0
         for k, ((sa, _), n_units) in enumerate(zip(pairs, per_pair)):
             n_blocks = packed.blocks_of(sa)
+            grad_bounds.append(_skipped_gradients(kernel, packed, sa, factor[k], None if far is None else far[k]))
             if n_units == 0:  # an empty set (a closed surface's boundary term)
                 grads.append(np.zeros((packed.counts[sa], kernel.fields)))
                 continue
@@ -467,7 +512,7 @@ class Device:
                 raise OutOfRange("the gradient of these shapes is beyond float64's range: rescale the shapes")
             grads.append(g)
             start += n_units
-        return values, bounds, grads
+        return Sums(values, bounds, grads, grad_bounds)
 
     def _truncated_plan(self, kernel, packed, pairs, shifts, budgets, with_grad):
         """Units of every pair (pair by pair, rows grouped by pair) and their skipped bounds,
@@ -475,9 +520,12 @@ class Device:
         be skipped, or that would keep most of its pairs, is laid out as an exact one (the
         small units of a truncated plan cost more than the pairs they save). A set against
         itself without a gradient sums half its block pairs (their sum is symmetric).
-        Returns (units, their weights, ranges, skipped (k,))."""
+        Returns (units, their weights, ranges, skipped (k,), far: per pair the (2, blocks of
+        S_a) sums of what each source block skipped, with ``with_grad``, else None)."""
         units, weights, ranges, skipped, n_ranges = [], [], [], np.zeros(len(pairs)), 0
         pdim, c_min, n_s = kernel.spec.pdim, float(kernel.coefs.min()), len(kernel.spec.lengthscales)
+        c_max = float(kernel.coefs.max()) if with_grad else None
+        far = [np.zeros((2, packed.blocks_of(sa))) for sa in pairs[:, 0]] if with_grad else None
         for k, (sa, sb) in enumerate(pairs):
             first_a, nb_a = packed.offsets[sa] // packed.vw, packed.blocks_of(sa)
             first_b, nb_b = packed.offsets[sb] // packed.vw, packed.blocks_of(sb)
@@ -488,13 +536,15 @@ class Device:
             u = None
             if 0 < budgets[k] and every <= budgets[k] * math.exp(min(c_min * reach * reach, 700.0)):
                 shift = np.pad(shifts[k, :pdim], (0, 3 - pdim))
-                u, w, rg, skipped[k] = truncated_units(packed.block_table, first_a, nb_a, first_b, nb_b, shift,
-                                                       packed.vw, c_min, n_s, float(budgets[k]), k,
-                                                       sa == sb and not with_grad)  # fmt: skip
+                u, w, rg, skipped[k], skipped_by_block = truncated_units(
+                    packed.block_table, first_a, nb_a, first_b, nb_b, shift, packed.vw, c_min, n_s,
+                    float(budgets[k]), k, sa == sb and not with_grad, c_max)  # fmt: skip
                 # the work kept (a symmetric sum's half), against the exact layout's
                 kept = (rg[:, 1] - rg[:, 0]).astype(np.int64).sum() / max(nb_b * packed.vw, 1) / max(nb_a, 1)
                 if kept > 0.6:
                     u, skipped[k] = None, 0.0
+                elif with_grad:
+                    far[k] = skipped_by_block
             if u is None:
                 u, _, _ = plan_units(packed, pairs[k : k + 1], self.units_wanted)
                 u[:, 3] = k
@@ -505,7 +555,7 @@ class Device:
             units.append(u)
             weights.append(w)
             ranges.append(rg)
-        return np.concatenate(units), np.concatenate(weights), np.concatenate(ranges), skipped
+        return np.concatenate(units), np.concatenate(weights), np.concatenate(ranges), skipped, far
 
     def _run(self, kernel: PairKernel, packed: Packed, units: np.ndarray, ranges: np.ndarray, shifts: np.ndarray,
              bc, with_grad: bool):  # fmt: skip
@@ -544,6 +594,25 @@ class Device:
                 cl.enqueue_copy(self.queue, grad_h, grad_b)
             self.queue.finish()
         return value_h[:n], bound_h[:n], (grad_h[:n] if with_grad else None)
+
+
+def _skipped_gradients(kernel: PairKernel, packed: Packed, k: int, factor: float, far) -> np.ndarray:
+    """(n_k, 1 + parts) bounds on what skipped pairs add to the gradient of set k's elements
+    (in its own order and units), from ``far`` (2, blocks of k), what each block skipped
+    (layout.truncated_units; None: nothing): |point part| <= m_i sum_j m_j |grad k_ij| and
+    |attribute part| <= c_i sum_j m_j k_ij, as the gradient's own normalisation is undone."""
+    n = packed.counts[k]
+    out = np.zeros((n, 1 + len(kernel.parts)))
+    if far is None or n == 0:
+        return out
+    cols = slice(packed.offsets[k], packed.offsets[k] + n)
+    per_element = np.repeat(far, packed.vw, axis=1)[:, :n]
+    out[:, 0] = packed.norms[0, cols] * per_element[1] * (factor / packed.unit)
+    for p, (_, group) in enumerate(kernel.parts):
+        scale = 1.0 if group is None else packed.scales[k, group]
+        out[:, 1 + p] = packed.norms[1 + p, cols] * per_element[0] * (factor / scale)
+    out[packed.orders[k]] = out.copy()  # back to the set's own order
+    return out
 
 
 def plan_units(packed: Packed, pairs: np.ndarray, wanted: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -30,11 +30,15 @@ class Elements:
     points : (m, p) float64
     attrs : (m, a) float64
     backprop : (gp (m, p), ga (m, a)) -> (n, dim) vertex gradient
+    backprop_bound : (ep (m,), ea (m, parts)) -> (n,): bounds on the norms of the vertex
+        gradient's rows from bounds on the norms of the element gradient's point part and
+        attribute parts (the pairing's parts, ``PairKernel.parts``)
     """
 
     points: np.ndarray
     attrs: np.ndarray
     backprop: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    backprop_bound: Callable[[np.ndarray, np.ndarray], np.ndarray]
 
     @functools.cached_property
     def fields(self) -> np.ndarray:
@@ -49,6 +53,11 @@ class Elements:
         """(m, p + a) element gradient -> (n, dim) vertex gradient."""
         return self.backprop(grad_fields[:, : self.pdim], grad_fields[:, self.pdim :])
 
+    def vertex_gradient_bound(self, element_bounds: np.ndarray) -> np.ndarray:
+        """(m, 1 + parts) bounds on an element gradient's errors (point part, attribute
+        parts) -> (n,) bounds on the errors of the vertex gradient's rows (Euclidean norms)."""
+        return self.backprop_bound(element_bounds[:, 0], element_bounds[:, 1:])
+
 
 def _scatter(n: int, index: np.ndarray, values: np.ndarray) -> np.ndarray:
     """out[index[k]] += values[k] for (k, d) values; bincount per column is much faster
@@ -56,6 +65,53 @@ def _scatter(n: int, index: np.ndarray, values: np.ndarray) -> np.ndarray:
     out = np.empty((n, values.shape[1]))
     for c in range(values.shape[1]):
         out[:, c] = np.bincount(index, weights=values[:, c], minlength=n)
+    return out
+
+
+def _scatter_sum(n: int, index: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(n,) out[index[k]] += values[k]."""
+    return np.bincount(index, weights=values, minlength=n)
+
+
+def _opposite_sides(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(m, 3) lengths of the side opposite each corner of triangles ``tri`` (m, 3): what
+    bounds the derivative of (x_b - x_a) x (x_c - x_a) in that corner."""
+    a, b, c = x[tri[:, 0]], x[tri[:, 1]], x[tri[:, 2]]
+    return np.linalg.norm(np.stack([c - b, c - a, b - a], axis=1), axis=2)
+
+
+def _currents_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.ndarray:
+    # the transposed Jacobian of each corner: 1/3 (1/2 on an edge) of the point's, and
+    # |d n_f / d x_corner| <= |opposite side| / 2 (1 for an edge vector)
+    el, n = shape.elements, shape.n_vertices
+    if shape.kind == "curve":
+        per = 0.5 * ep + ea[:, 0]
+        return _scatter_sum(n, el.T.reshape(-1), np.concatenate([per, per]))
+    per = ep[:, None] / 3.0 + 0.5 * ea[:, :1] * _opposite_sides(shape.vertices, el)
+    return _scatter_sum(n, el.T.reshape(-1), per.T.reshape(-1))
+
+
+def _varifold_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.ndarray:
+    w = representation(shape, "varifold").attrs[:, -1]
+    # |(gu - <gu,u> u) / w + gw u| <= |gu| / w + |gw|
+    return _currents_bound(shape, ep, (ea[:, 0] / w + ea[:, 1])[:, None])
+
+
+def _unit_edge_bound(n, edges, length, weight, e_used, used):
+    """Bounds through U_v = sum_e weight_e unit(x_other - x_v) from bounds ``e_used`` on
+    dE/dU at the vertices ``used``: |d unit(v) / dv| <= 1 / |v|."""
+    full = np.zeros(n)
+    full[used] = e_used
+    per = np.abs(weight) * (full[edges[:, 0]] + full[edges[:, 1]]) / length
+    return _scatter_sum(n, edges.T.reshape(-1), np.concatenate([per, per]))
+
+
+def _normal_cycle_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.ndarray:
+    el, n = shape.elements, shape.n_vertices
+    _, length = _unit_edges(shape)
+    used = np.unique(el.reshape(-1))
+    out = _unit_edge_bound(n, el, length[:, 0], 1.0, ea[:, 0], used)
+    out[used] += ep
     return out
 
 
@@ -197,6 +253,16 @@ def _nc_edges_backprop(shape: Shape, gc: np.ndarray, gattr: np.ndarray) -> np.nd
     return out + _scatter(n, f.T.reshape(-1), np.concatenate([-g1 - g2, g1, g2]))
 
 
+def _nc_edges_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.ndarray:
+    x, f, n = shape.vertices, shape.elements, shape.n_vertices
+    edges, side_edge, _ = _surface_edges(shape)
+    per = 0.5 * ep + ea[:, 0]
+    out = _scatter_sum(n, edges.T.reshape(-1), np.concatenate([per, per]))
+    # through u_f = m_f / |m_f|: |dE/du_f| <= the sum over its sides, |d u / d m| <= 1 / |m|
+    gm = ea[side_edge, 1].reshape(-1, 3).sum(axis=1) / _unit_face_normals(shape)[1][:, 0]
+    return out + _scatter_sum(n, f.T.reshape(-1), (gm[:, None] * _opposite_sides(x, f)).T.reshape(-1))
+
+
 GAUSS2 = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))  # nodes on [0, 1], weights 1/2
 
 
@@ -216,6 +282,13 @@ def _nc_edges_gauss2_backprop(shape: Shape, gp: np.ndarray, gattr: np.ndarray) -
     gv = (GAUSS2[0] - 0.5) * gp[:E] + (GAUSS2[1] - 0.5) * gp[E:] + 0.5 * (gattr[:E, :3] + gattr[E:, :3])
     gN = gattr[:E, 3:] + gattr[E:, 3:]
     return _nc_edges_backprop(shape, gc, np.concatenate([gv, gN], axis=1))
+
+
+def _nc_edges_gauss2_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.ndarray:
+    E = ep.shape[0] // 2
+    ec = ep[:E] + ep[E:]
+    ev = abs(GAUSS2[0] - 0.5) * ep[:E] + abs(GAUSS2[1] - 0.5) * ep[E:] + 0.5 * (ea[:E, 0] + ea[E:, 0])
+    return _nc_edges_bound(shape, ec, np.stack([ev, ea[:E, 1] + ea[E:, 1]], axis=1))
 
 
 def _boundary_weights(shape: Shape):
@@ -256,14 +329,23 @@ def _nc_boundary_backprop(shape: Shape, gp: np.ndarray, gA: np.ndarray) -> np.nd
     return out
 
 
-# name -> (shape -> (points, attrs), (shape, gp, ga) -> vertex gradient)
+def _nc_boundary_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.ndarray:
+    x, n = shape.vertices, shape.n_vertices
+    edges, w, used = _boundary_weights(shape)
+    length = np.linalg.norm(x[edges[:, 1]] - x[edges[:, 0]], axis=1)
+    out = _unit_edge_bound(n, edges, length, w, ea[:, 0], used)
+    out[used] += ep
+    return out
+
+
+# name -> (shape -> (points, attrs), (shape, gp, ga) -> vertex gradient, its bound)
 _REPRESENTATIONS = {
-    "currents": (_currents, _currents_backprop),
-    "normal_cycle": (_normal_cycle, _normal_cycle_backprop),
-    "varifold": (_varifold, _varifold_backprop),
-    "nc_edges": (_nc_edges, _nc_edges_backprop),
-    "nc_edges_gauss2": (_nc_edges_gauss2, _nc_edges_gauss2_backprop),
-    "nc_boundary": (_nc_boundary, _nc_boundary_backprop),
+    "currents": (_currents, _currents_backprop, _currents_bound),
+    "normal_cycle": (_normal_cycle, _normal_cycle_backprop, _normal_cycle_bound),
+    "varifold": (_varifold, _varifold_backprop, _varifold_bound),
+    "nc_edges": (_nc_edges, _nc_edges_backprop, _nc_edges_bound),
+    "nc_edges_gauss2": (_nc_edges_gauss2, _nc_edges_gauss2_backprop, _nc_edges_gauss2_bound),
+    "nc_boundary": (_nc_boundary, _nc_boundary_backprop, _nc_boundary_bound),
 }
 
 
@@ -278,14 +360,18 @@ def names_for(shape: Shape) -> tuple[str, ...]:
 
 def representation(shape: Shape, name: str) -> Elements:
     """The ``name`` representation of ``shape``, computed once and kept on it."""
-    compute, backprop = _REPRESENTATIONS[name]
-    return shape.cached(name, lambda: Elements(*compute(shape), functools.partial(backprop, shape)))
+    compute, backprop, bound = _REPRESENTATIONS[name]
+    return shape.cached(
+        name, lambda: Elements(*compute(shape), functools.partial(backprop, shape), functools.partial(bound, shape))
+    )
 
 
 def attach(shape: Shape, name: str, points: np.ndarray, attrs: np.ndarray) -> Elements:
     """Keep already computed (e.g. stored) points and attributes on ``shape``."""
-    _, backprop = _REPRESENTATIONS[name]
-    return shape.cached(name, lambda: Elements(points, attrs, functools.partial(backprop, shape)))
+    _, backprop, bound = _REPRESENTATIONS[name]
+    return shape.cached(
+        name, lambda: Elements(points, attrs, functools.partial(backprop, shape), functools.partial(bound, shape))
+    )
 
 
 def all_representations(shape: Shape) -> dict[str, Elements]:

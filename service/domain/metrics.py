@@ -163,6 +163,7 @@ class SelfTerm:
     energy: float
     gradient: np.ndarray | None = None
     bound: float = 0.0  # on |energy - exact| from float rounding
+    gradient_bound: float = 0.0  # on every row's |gradient - exact| from pairs a tolerance left out
 
     def covers(self, need_gradient: bool) -> bool:
         return not need_gradient or self.gradient is not None
