@@ -2,12 +2,14 @@
 
 Two icospheres of the given subdivision (the second smoothly deformed), currents, single
 precision, lengthscales as fractions of the diameter (2). For each: d^2 with the tolerance
-(and with the source gradient), the stated bound, and, where --exact-max allows, the exact
-d^2 for the speed-up and the measured difference. Prints a table and writes JSON.
+(and with the source gradient), the stated bounds (the gradient's relative to its largest
+row), and, where --exact-max allows, the exact d^2 for the speed-up and the measured
+difference (with --gradient-error also the exact gradient's). Prints a table and writes JSON.
 
     python bench/huge.py                                  # subdivision 6, l = 0.5% .. 50%
     python bench/huge.py --subdivisions 7 --fractions 0.01 --exact-max 0
     python bench/huge.py --subdivisions 7 --fractions 0.01 --exact-max 327680 --precision double
+    python bench/huge.py --precision double --gradient-error    # the gradients' bound against their error
     python bench/huge.py --matrix 20 --subdivisions 7 --fractions 0.01    # a 20 x 20 matrix job's sums
 """
 
@@ -91,6 +93,11 @@ def main(argv=None):
     ap.add_argument("--precision", choices=["single", "double"], default="single",
                     help="double: the bound is then the skipped part's, rounding being negligible")  # fmt: skip
     ap.add_argument("--exact-max", type=int, default=81920, help="largest face count also summed exactly")
+    ap.add_argument(
+        "--gradient-error",
+        action="store_true",
+        help="where summed exactly, also the exact gradient: the largest row error against its bound",
+    )
     ap.add_argument("--matrix", type=int, default=0, help="a matrix over this many spheres instead (the first "
                     "subdivision and fraction)")  # fmt: skip
     ap.add_argument("--json", type=Path, default=None)
@@ -103,7 +110,8 @@ def main(argv=None):
         return
     print(f"device: {dev.info.platform} / {dev.info.name}; tolerance {args.tolerance:g}, {args.precision} precision")
     header = (f"{'faces':>8} {'l/diam':>7} {'exact s':>8} {'trunc s':>8} {'+grad s':>8} {'speed-up':>8} "
-              f"{'|diff|/(SS+TT)':>15} {'bound/(SS+TT)':>14} {'grad bound/max row':>19}")  # fmt: skip
+              f"{'|diff|/(SS+TT)':>15} {'bound/(SS+TT)':>14} {'grad bound/max row':>19}"
+              + (f" {'grad err/max row':>17}" if args.gradient_error else ""))  # fmt: skip
     print(header)
     print("-" * len(header))
     rows = []
@@ -124,12 +132,16 @@ def main(argv=None):
             if faces <= args.exact_max:
                 exact, t_exact = timed(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev))
                 row.update(exact_s=t_exact, exact_d2=exact.squared_distance, exact_bound=exact.error_bound)
+                if args.gradient_error:
+                    whole = engine.squared_distance(S, T, spec, gradient="source", device=dev).source_gradient
+                    row["gradient_error"] = float(np.sqrt(((graded.source_gradient - whole) ** 2).sum(axis=1)).max())
             rows.append(row)
             ex = row.get("exact_s")
             diff = abs(row["d2"] - row["exact_d2"]) / row["scale"] if ex else float("nan")
             print(f"{faces:>8} {frac:>7.3f} {ex if ex else float('nan'):>8.2f} {t_cut:>8.2f} {t_grad:>8.2f} "
                   f"{(ex / t_cut) if ex else float('nan'):>8.2f} {diff:>15.2e} {row['bound'] / row['scale']:>14.2e} "
-                  f"{row['gradient_bound'] / top_row:>19.2e}",
+                  f"{row['gradient_bound'] / top_row:>19.2e}"
+                  + (f" {row['gradient_error'] / top_row:>17.2e}" if "gradient_error" in row else ""),
                   flush=True)  # fmt: skip
     results_file.write("huge", {"tolerance": args.tolerance, "precision": args.precision, "rows": rows}, args.json, dev)
 

@@ -33,6 +33,7 @@ from . import truncation
 from .opencl import Device, default_device
 
 GRADIENTS = ("none", "source", "both")
+GRADIENT_BUDGET = 0.25  # of a sum's budget, for a sum with its gradient: its bound then mostly within tolerance
 
 
 @dataclasses.dataclass
@@ -216,7 +217,7 @@ def _distance_in(spec, shapes, ids, want, known, dev):
     computed). Under a tolerance a gradient is kept only if its bound is at most tolerance x
     its largest row; otherwise its sums run again with budgets cut by what it missed by
     (a quarter of it), and then whole."""
-    tighten, computed = 1.0, 0
+    tighten, computed = GRADIENT_BUDGET, 0
     while True:
         d2, bound, terms, out, out_bounds, n = _distance_once(spec, shapes, ids, want, known, dev, tighten)
         computed += n
@@ -225,7 +226,7 @@ def _distance_in(spec, shapes, ids, want, known, dev):
         if not over or tighten == 0.0:
             return d2, bound, terms, out, out_bounds, computed
         missed = min(spec.tolerance * rows[s] / out_bounds[s] for s in over)
-        tighten = 0.25 * missed if tighten == 1.0 else 0.0
+        tighten = 0.25 * missed * tighten if tighten == GRADIENT_BUDGET else 0.0
         known = tuple(None if s in over else terms[s] for s in (0, 1))
 
 

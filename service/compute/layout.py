@@ -122,11 +122,15 @@ def _units(blocks, counts, first_range, pair):
     return u
 
 
-def slope(x, c_min, c_max):
-    """sup over d' >= d of 2 c_max d' e^(-c_min d'^2), from x = c_min d^2 (any shape): what
-    |grad_p k| can be at distance d or more, k a sum of gaussians of coefficients <= c_max."""
-    X = np.maximum(x, 0.5)  # 2 c d e^(-c d^2) rises up to d^2 = 1 / (2 c), then falls
-    return 2.0 * c_max * np.sqrt(X / c_min) * np.exp(-X)
+def slopes(far_terms, x, c_min, c_max, L):
+    """From ``far_terms`` = n_s e^(-x) at x = c_min d^2 where x >= L (skipped; 0 elsewhere):
+    n_s times the sup over d' >= d of 2 c_max d' e^(-c_min d'^2), what |grad_p k| can be at
+    distance d or more for k a sum of gaussians of coefficients <= c_max."""
+    # 2 c d e^(-c d^2) rises up to d^2 = 1 / (2 c), x = 1/2, then falls
+    if L >= 0.5:  # the usual case: skipped pairs lie far out, where it falls
+        return far_terms * ((2.0 * c_max / math.sqrt(c_min)) * np.sqrt(x))
+    X = np.maximum(x, 0.5)
+    return far_terms * ((2.0 * c_max / math.sqrt(c_min)) * np.sqrt(X) * np.exp(x - X))
 
 
 def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_scales, budget, pair,
@@ -180,7 +184,7 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
     skipped = float(ga_m @ (far_groups @ gb_m))
     if far is not None:  # every block of a source group skips what its group skips
         far[0] = np.repeat(far_groups @ gb_m, g)[:nb_a]
-        far[1] = np.repeat((n_scales * slope(x, c_min, c_max) * ~near_groups) @ gb_m, g)[:nb_a]
+        far[1] = np.repeat(slopes(far_groups, x, c_min, c_max, L) @ gb_m, g)[:nb_a]
     units, weights, ranges, n_ranges = [], [], [], 0
 
     def columns(c_first, c_last):  # target columns (k, 2) of the cells c_first .. c_last
@@ -204,7 +208,7 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
         skip = float(ma[rows] @ per_block)
         if far is not None:
             far[0, rows] += per_block
-            far[1, rows] += (n_scales * slope(xb, c_min, c_max) * ~near) @ mc[cidx]
+            far[1, rows] += slopes(far_terms, xb, c_min, c_max, L) @ mc[cidx]
         r, first, last = _runs(near, cidx)
         rg, per_row = columns(cidx[first], cidx[last]), np.bincount(r, minlength=len(rows))
         kept = np.nonzero(per_row)[0]
