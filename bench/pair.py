@@ -89,7 +89,7 @@ def variant_distance(dev, S, T, lengthscale, precision, grad, **variant):
     values = dict(zip(plain, dev.pair_sums(kern, packed, np.array(plain))[0]))
     g = None
     if grad:
-        v, _, (gss, gst), _ = dev.pair_sums(kern, packed, np.array(graded), with_grad=True)
+        v, _, (gss, gst), _, _ = dev.pair_sums(kern, packed, np.array(graded), with_grad=True)
         values.update(zip(graded, v))
         g = a.elements.vertex_gradient(2 * gss - 2 * gst)
     return values[(0, 0)] + values[(1, 1)] - 2 * values[(0, 1)], g

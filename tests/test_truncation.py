@@ -38,12 +38,12 @@ def test_truncated_sums_are_within_their_bound_of_the_exact_ones(device, precisi
     spec = MetricSpec.parse({"lengthscale": lengthscale, "precision": precision})
     kernel, packed, a, b = _packed(device, S, T, spec)
     exact = np.array([pair_sum(spec, e, f) for e, f in ((a, a), (a, b), (b, b))])  # float64 reference
-    full, _, _, _ = device.pair_sums(kernel, packed, PAIRS)
+    full, _, _, _, _ = device.pair_sums(kernel, packed, PAIRS)
     for tolerance in (1e-6, 1e-3):
         budgets = tolerance * (full[0] + full[2]) * np.array([0.5, 0.25, 0.5])
-        values, bounds, _, _ = device.pair_sums(kernel, packed, PAIRS, budgets=budgets)
+        values, bounds, _, _, _ = device.pair_sums(kernel, packed, PAIRS, budgets=budgets)
         assert np.all(np.abs(values - exact) <= bounds), (values - exact, bounds)
-        _, rounding, _, _ = device.pair_sums(kernel, packed, PAIRS)
+        _, rounding, _, _, _ = device.pair_sums(kernel, packed, PAIRS)
         assert np.all(bounds - rounding <= budgets * 1.000001)  # the skipped part stays within budget
 
 
@@ -51,7 +51,7 @@ def test_far_pairs_are_skipped(device):
     S, T = _surfaces(sub=5)
     spec = MetricSpec.parse({"lengthscale": 0.02, "precision": "single"})
     kernel, packed, _, _ = _packed(device, S, T, spec)
-    full, _, _, _ = device.pair_sums(kernel, packed, PAIRS)
+    full, _, _, _, _ = device.pair_sums(kernel, packed, PAIRS)
     _, _, ranges, _, _ = device._truncated_plan(kernel, packed, PAIRS, np.zeros((3, 4)),
                                              1e-6 * (full[0] + full[2]) / 4 * np.ones(3), True)  # fmt: skip
     kept = ((ranges[:, 1] - ranges[:, 0]).astype(np.int64) * packed.vw).sum() / (3 * packed.counts[0] ** 2)
@@ -73,9 +73,9 @@ def test_a_budget_larger_than_the_sum_skips_everything_and_bounds_it(device):
     S, T = _surfaces(sub=2)
     spec = MetricSpec.parse({"lengthscale": 0.3, "precision": "double"})
     kernel, packed, a, b = _packed(device, S, T, spec)
-    full, _, _, _ = device.pair_sums(kernel, packed, PAIRS)
+    full, _, _, _, _ = device.pair_sums(kernel, packed, PAIRS)
     everything = np.full(3, 1e6 * np.abs(full).max())
-    values, bounds, grads, _ = device.pair_sums(kernel, packed, PAIRS, with_grad=True, budgets=everything)
+    values, bounds, grads, _, _ = device.pair_sums(kernel, packed, PAIRS, with_grad=True, budgets=everything)
     assert np.all(values == 0) and np.all(bounds >= np.abs(full))
     assert all(np.all(g == 0) for g in grads)
 
@@ -84,9 +84,9 @@ def test_truncated_gradients_match_the_exact_ones(device):
     S, T = _surfaces(sub=4, seed=3)
     spec = MetricSpec.parse({"lengthscale": 0.05, "precision": "double"})
     kernel, packed, _, _ = _packed(device, S, T, spec)
-    full, _, exact, _ = device.pair_sums(kernel, packed, PAIRS, with_grad=True)
+    full, _, exact, _, _ = device.pair_sums(kernel, packed, PAIRS, with_grad=True)
     budgets = 1e-9 * (full[0] + full[2]) * np.ones(3)
-    _, _, grads, _ = device.pair_sums(kernel, packed, PAIRS, with_grad=True, budgets=budgets)
+    _, _, grads, _, _ = device.pair_sums(kernel, packed, PAIRS, with_grad=True, budgets=budgets)
     for g, e in zip(grads, exact):
         assert np.abs(g - e).max() <= 1e-6 * np.abs(e).max()
 
@@ -98,7 +98,7 @@ def test_curves_and_planar_sets(device):
     kernel, packed, a, b = _packed(device, S, T, spec)
     exact = np.array([pair_sum(spec, e, f) for e, f in ((a, a), (a, b), (b, b))])
     budgets = 1e-6 * (exact[0] + exact[2]) * np.ones(3)
-    values, bounds, _, _ = device.pair_sums(kernel, packed, PAIRS, budgets=budgets)
+    values, bounds, _, _, _ = device.pair_sums(kernel, packed, PAIRS, budgets=budgets)
     assert np.all(np.abs(values - exact) <= bounds)
 
 
@@ -146,9 +146,9 @@ def test_when_everything_is_skipped_the_gradient_bounds_cover_the_whole_gradient
     for a, b in zip(plan(spec, S).terms, plan(spec, T).terms):
         kernel = device.kernel(a.kernel)
         packed = device.pack([a.elements.fields, b.elements.fields], kernel)
-        full, _, exact, _ = device.pair_sums(kernel, packed, PAIRS, with_grad=True)
+        full, _, exact, _, _ = device.pair_sums(kernel, packed, PAIRS, with_grad=True)
         everything = np.full(3, 1e6 * np.abs(full).max() + 1.0)
-        _, _, grads, grad_bounds = device.pair_sums(kernel, packed, PAIRS, with_grad=True, budgets=everything)
+        _, _, grads, grad_bounds, _ = device.pair_sums(kernel, packed, PAIRS, with_grad=True, budgets=everything)
         for (sa, _), g, e, bound in zip(PAIRS, grads, exact, grad_bounds):
             elements = (a, b)[sa].elements
             assert np.all(g == 0)
@@ -159,3 +159,27 @@ def test_when_everything_is_skipped_the_gradient_bounds_cover_the_whole_gradient
                               <= bound[:, 1 + p] * (1 + 1e-9) + 1e-300)  # fmt: skip
             rows = np.linalg.norm(elements.vertex_gradient(e), axis=1)
             assert np.all(rows <= elements.vertex_gradient_bound(bound) * (1 + 1e-9))
+
+
+@pytest.mark.parametrize("with_grad", [False, True])
+def test_what_a_smaller_budget_adds_is_summed_alone(device, with_grad):
+    """kept_budgets: an earlier call's block pairs left out, so that its sums plus these are
+    the sums under the smaller budget: the same as a fresh call with it, to rounding."""
+    S, T = _surfaces(sub=4)
+    spec = MetricSpec.parse({"lengthscale": 0.05, "precision": "double"})
+    kernel, packed, a, b = _packed(device, S, T, spec)
+    pairs = np.array([[0, 1], [1, 0]]) if not with_grad else PAIRS  # a self-term with a gradient: not symmetric
+    full = device.pair_sums(kernel, packed, pairs, with_grad)
+    loose = 1e-3 * np.abs(full.values).max() * np.ones(len(pairs))
+    tight = 1e-3 * loose
+    first = device.pair_sums(kernel, packed, pairs, with_grad, budgets=loose)
+    fresh = device.pair_sums(kernel, packed, pairs, with_grad, budgets=tight)
+    more = device.pair_sums(kernel, packed, pairs, with_grad, budgets=tight, kept_budgets=loose)
+    assert np.all(first.skipped > 0) and np.all(more.skipped < first.skipped)
+    np.testing.assert_allclose(first.values + more.values, fresh.values, rtol=1e-12)
+    np.testing.assert_array_equal(more.skipped, fresh.skipped)  # the same pairs left out in the end
+    assert np.all(np.abs(first.values + more.values - full.values) <= first.bounds - first.skipped + more.bounds)
+    if with_grad:
+        for g1, g2, g, gb, gf in zip(first.grads, more.grads, fresh.grads, more.grad_bounds, fresh.grad_bounds):
+            np.testing.assert_allclose(g1 + g2, g, rtol=1e-9, atol=1e-12 * np.abs(g).max())
+            np.testing.assert_array_equal(gb, gf)

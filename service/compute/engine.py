@@ -33,7 +33,6 @@ from . import truncation
 from .opencl import Device, default_device
 
 GRADIENTS = ("none", "source", "both")
-GRADIENT_BUDGET = 0.25  # of a sum's budget, for a sum with its gradient: its bound then mostly within tolerance
 
 
 @dataclasses.dataclass
@@ -88,32 +87,72 @@ def _device(device: Device | None) -> Device:
     return device if device is not None else default_device()
 
 
+@dataclasses.dataclass
+class PairSums:
+    """Sums <S_a, S_b> by pair (a, b): values, bounds (rounding and what was left out), the
+    part of the bounds that is what was left out, gradients d<S_a, S_b>/d(S_a's vertices)
+    (n_a, dim) and bounds on the norms of what was left out of their rows (n_a,) (absent:
+    nothing), and the budgets they were truncated with (absent: summed whole)."""
+
+    values: dict = dataclasses.field(default_factory=dict)
+    bounds: dict = dataclasses.field(default_factory=dict)
+    skipped: dict = dataclasses.field(default_factory=dict)
+    grads: dict = dataclasses.field(default_factory=dict)
+    grad_bounds: dict = dataclasses.field(default_factory=dict)
+    budgets: dict = dataclasses.field(default_factory=dict)
+
+    def update(self, other: PairSums, pairs=None) -> None:
+        """Take ``other``'s sums of ``pairs`` (all of its pairs by default) instead of these."""
+        for p in other.values if pairs is None else pairs:
+            for f in dataclasses.fields(self):
+                _take(getattr(self, f.name), getattr(other, f.name), p)
+
+    def add(self, more: PairSums, pairs) -> None:
+        """Add ``more``, the sums of what smaller budgets add to these ``pairs``' sums
+        (``kept_budgets``): values and gradients add up; the bounds are the rounding of both
+        and what the smaller budgets left out."""
+        for p in pairs:
+            self.values[p] += more.values[p]
+            self.bounds[p] = self.bounds[p] - self.skipped[p] + more.bounds[p]
+            self.skipped[p] = more.skipped[p]
+            if p in more.grads:
+                self.grads[p] = self.grads[p] + more.grads[p]
+            _take(self.grad_bounds, more.grad_bounds, p)
+            _take(self.budgets, more.budgets, p)
+
+
+def _take(mine: dict, theirs: dict, key) -> None:
+    mine.pop(key, None)
+    if key in theirs:
+        mine[key] = theirs[key]
+
+
 def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], gradients=(), budgets=None,
-              packs: dict | None = None):  # fmt: skip
+              packs: dict | None = None, kept_budgets=None) -> PairSums:  # fmt: skip
     """The one way a sum is computed: for every pair (a, b) of ``plans`` (one per shape, one
     metric, one precision), <S_a, S_b> = sum over the terms of scale * E(S_a, S_b), each
     term's sets packed once and its pairs run as one batch, with a bound on its rounding;
     for the pairs listed in ``gradients`` also d<S_a, S_b>/d(S_a's vertices) (n_a, dim).
     ``budgets`` {pair: float} (a metric's tolerance, see truncation.py): how much each sum
-    may leave out (0: whole); the bound then includes what was left out. ``packs`` {term:
-    Packed}: the terms' packed sets, kept there for the next call on the same plans.
-
-    Returns (values {pair: float}, bounds {pair: float}, gradients {pair: (n_a, dim)},
-    gradient bounds {pair: (n_a,)}: with budgets, bounds on the norms of what the pairs left
-    out add to each row of a gradient (absent: nothing left out)).
+    may leave out (0: whole); the bound then includes what was left out, and a gradient's
+    rows get bounds on what was left out of them. ``kept_budgets`` {pair: float}: the
+    budgets of earlier sums of these pairs, whose pairs of elements are left out (what the
+    smaller budgets add to them, for ``PairSums.add``). ``packs`` {term: Packed}: the terms'
+    packed sets, kept there for the next call on the same plans.
     """
     pairs = list(dict.fromkeys(pairs))
     graded = [p for p in pairs if p in set(gradients)]
     plain = [p for p in pairs if p not in set(gradients)]
     per_term: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
     per_bound: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
-    grads: dict[tuple[int, int], np.ndarray] = {}
-    grad_bounds: dict[tuple[int, int], np.ndarray] = {}
+    per_skip: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
+    out = PairSums()
 
-    def shares(batch):  # each term's share of each pair's budget
-        return None if budgets is None or not batch else truncation.term_budgets(plans[0], [budgets[p] for p in batch])
+    def shares(batch, by_pair):  # each term's share of each pair's budget
+        return None if by_pair is None or not batch else truncation.term_budgets(plans[0], [by_pair[p] for p in batch])
 
-    batches = ((plain, False, shares(plain)), (graded, True, shares(graded)))
+    batches = ((plain, False, shares(plain, budgets), shares(plain, kept_budgets)),
+               (graded, True, shares(graded, budgets), shares(graded, kept_budgets)))  # fmt: skip
     for k, first in enumerate(plans[0].terms):
         kernel = dev.kernel(first.kernel)
         packed = None if packs is None else packs.get(k)
@@ -121,26 +160,30 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
             packed = dev.pack([p.terms[k].elements.fields for p in plans], kernel)
             if packs is not None:
                 packs[k] = packed
-        for batch, with_grad, cuts in batches:
+        for batch, with_grad, cuts, kept in batches:
             if not batch:
                 continue
             cut = None if cuts is None else cuts[k]
-            values, bounds, field_grads, field_bounds = dev.pair_sums(kernel, packed, np.array(batch), with_grad,
-                                                                      budgets=cut)  # fmt: skip
+            sums = dev.pair_sums(kernel, packed, np.array(batch), with_grad, budgets=cut,
+                                 kept_budgets=None if kept is None else kept[k])  # fmt: skip
             for n, p in enumerate(batch):
-                per_term[p].append(float(values[n]))
-                per_bound[p].append(float(bounds[n]))
+                per_term[p].append(float(sums.values[n]))
+                per_bound[p].append(float(sums.bounds[n]))
+                per_skip[p].append(float(sums.skipped[n]))
                 if with_grad:
                     term = plans[p[0]].terms[k]
-                    gv = term.scale * term.elements.vertex_gradient(field_grads[n])
-                    grads[p] = gv if p not in grads else grads[p] + gv
-                    if cut is not None and field_bounds[n].any():
-                        bv = abs(term.scale) * term.elements.vertex_gradient_bound(field_bounds[n])
-                        grad_bounds[p] = bv if p not in grad_bounds else grad_bounds[p] + bv
+                    gv = term.scale * term.elements.vertex_gradient(sums.grads[n])
+                    out.grads[p] = gv if p not in out.grads else out.grads[p] + gv
+                    if cut is not None and sums.grad_bounds[n].any():
+                        bv = abs(term.scale) * term.elements.vertex_gradient_bound(sums.grad_bounds[n])
+                        out.grad_bounds[p] = bv if p not in out.grad_bounds else out.grad_bounds[p] + bv
     total = plans[0].total
-    values = {p: total(v) for p, v in per_term.items()}
-    bounds = {p: total(b) + 2.0 * EPS64 * abs(values[p]) for p, b in per_bound.items()}
-    return values, bounds, grads, grad_bounds
+    out.values = {p: total(v) for p, v in per_term.items()}
+    out.bounds = {p: total(b) + 2.0 * EPS64 * abs(out.values[p]) for p, b in per_bound.items()}
+    out.skipped = {p: total(b) for p, b in per_skip.items()}
+    if budgets is not None:
+        out.budgets = {p: budgets[p] for p in pairs}
+    return out
 
 
 def _canonical(a: int, b: int, ids: list[str]) -> tuple[int, int]:
@@ -183,8 +226,9 @@ def inner_product(source: Shape, target: Shape, metric, device: Device | None = 
     def run(concrete):
         graded = [(0, 1)] if gradient else []
         plans = [plan(concrete, s), plan(concrete, t)]
-        values, bounds, grads, _ = pair_sums(_device(device), plans, [pair, *graded], graded)
-        return (values[pair], grads.get((0, 1))), bounds[pair] <= AUTO_TOLERANCE * abs(values[pair])
+        sums = pair_sums(_device(device), plans, [pair, *graded], graded)
+        value = sums.values[pair]
+        return (value, sums.grads.get((0, 1))), sums.bounds[pair] <= AUTO_TOLERANCE * abs(value)
 
     _, (value, grad) = _in_precisions(spec, run)
     return value, (s.full_gradient(grad) if gradient else None)
@@ -198,10 +242,10 @@ def self_term(shape: Shape, metric, device: Device | None = None, gradient: bool
     def run(concrete):
         plans, graded = [plan(concrete, shape)], [(0, 0)] if gradient else []
         if concrete.tolerance > 0:
-            values, bounds, grads, grad_bounds = _truncated(_device(device), concrete, plans, [(0, 0)], graded, None)
+            sums = _truncated(_device(device), concrete, plans, [(0, 0)], graded, None, {})
         else:
-            values, bounds, grads, grad_bounds = pair_sums(_device(device), plans, [(0, 0)], graded)
-        term = _self_term(values, bounds, grads, grad_bounds, (0, 0))
+            sums = pair_sums(_device(device), plans, [(0, 0)], graded)
+        term = _self_term(sums, (0, 0))
         return term, term.bound <= (AUTO_TOLERANCE + spec.tolerance / 2) * abs(term.energy)
 
     return _in_precisions(spec, run)[1]
@@ -215,27 +259,12 @@ def self_energy(shape: Shape, metric, device: Device | None = None) -> float:
 def _distance_in(spec, shapes, ids, want, known, dev):
     """d^2 in one concrete precision: (d^2, bound, self-terms, gradients, their bounds,
     computed). Under a tolerance a gradient is kept only if its bound is at most tolerance x
-    its largest row; otherwise its sums run again with budgets cut by what it missed by
-    (a quarter of it), and then whole."""
-    tighten, computed = GRADIENT_BUDGET, 0
-    while True:
-        d2, bound, terms, out, out_bounds, n = _distance_once(spec, shapes, ids, want, known, dev, tighten)
-        computed += n
-        rows = [None if g is None else float(np.sqrt((g * g).sum(axis=1)).max(initial=0.0)) for g in out]
-        over = [s for s in (0, 1) if want[s] and out_bounds[s] > spec.tolerance * rows[s]]
-        if not over or tighten == 0.0:
-            return d2, bound, terms, out, out_bounds, computed
-        missed = min(spec.tolerance * rows[s] / out_bounds[s] for s in over)
-        tighten = 0.25 * missed * tighten if tighten == GRADIENT_BUDGET else 0.0
-        known = tuple(None if s in over else terms[s] for s in (0, 1))
-
-
-def _distance_once(spec, shapes, ids, want, known, dev, tighten):
-    """_distance_in's sums, the budgets of those with a gradient times ``tighten``."""
+    its largest row; otherwise what budgets cut by a quarter of the ratio it missed by add
+    to its sums is summed and added (a pass over the shell of pairs between the two
+    thresholds), and should that not do, its sums run whole."""
     plans = [plan(spec, s) for s in shapes]
     cross = _canonical(0, 1, ids)
-    pairs, graded = [cross], []
-    computed = 0
+    pairs, graded, computed = [cross], [], 0
     for side in (0, 1):
         if known[side] is None or not known[side].covers(want[side]):
             pairs.append((side, side))
@@ -246,21 +275,50 @@ def _distance_once(spec, shapes, ids, want, known, dev, tighten):
         if want[side]:
             pairs.append(pair)
             graded.append(pair)
-    if spec.tolerance > 0:
-        values, bounds, grads, grad_bounds = _truncated(dev, spec, plans, pairs, graded, known, tighten)
-    else:
-        values, bounds, grads, grad_bounds = pair_sums(dev, plans, pairs, graded)
-    terms = [_self_term(values, bounds, grads, grad_bounds, (side, side)) if (side, side) in values else known[side]
-             for side in (0, 1)]  # fmt: skip
+    if spec.tolerance <= 0:
+        return (*_assemble(shapes, want, known, pair_sums(dev, plans, pairs, graded), cross), computed)
+    packs: dict = {}  # the sets packed once for every pass
+    sums = _truncated(dev, spec, plans, pairs, graded, known, packs)
+    for attempt in range(3):
+        d2, bound, terms, out, out_bounds = result = _assemble(shapes, want, known, sums, cross)
+        rows = [None if g is None else float(np.sqrt((g * g).sum(axis=1)).max(initial=0.0)) for g in out]
+        over = [s for s in (0, 1) if want[s] and out_bounds[s] > spec.tolerance * rows[s]]
+        if not over or attempt == 2:
+            return (*result, computed)
+        missed = min(spec.tolerance * rows[s] / out_bounds[s] for s in over)
+        # the sums of the sides over: a self-term from the cache (not exact) is summed here now
+        redo = [(s, s) for s in over if (s, s) in sums.values or terms[s].gradient_bound > 0]
+        redo += [(s, 1 - s) for s in over]
+        cached = [p for p in redo if p not in sums.values]
+        computed += len(cached)
+        known = tuple(None if (s, s) in cached else known[s] for s in (0, 1))
+        if attempt == 0:
+            for p in cached:
+                sums.budgets[p] = 0.5 * spec.tolerance * truncation.lower(terms[p[0]].energy, terms[p[0]].bound)
+            tight = {p: 0.25 * missed * sums.budgets.get(p, 0.0) for p in redo}
+            shell = [p for p in redo if p in sums.grad_bounds]  # those that skipped something
+            whole = [p for p in redo if p in cached]
+            if shell:
+                sums.add(pair_sums(dev, plans, shell, shell, tight, packs, kept_budgets=sums.budgets), shell)
+            if whole:
+                sums.update(pair_sums(dev, plans, whole, whole, tight, packs))
+        else:  # summed whole: no bound left to state
+            sums.update(pair_sums(dev, plans, redo, redo, packs=packs))
+
+
+def _assemble(shapes, want, known, sums: PairSums, cross):
+    """(d^2, bound, self-terms, gradients, their bounds) from a distance's sums and the
+    self-terms ``known`` that are not among them."""
+    terms = [_self_term(sums, (s, s)) if (s, s) in sums.values else known[s] for s in (0, 1)]
     out, out_bounds = [None, None], [None, None]
     for side, pair in ((0, (0, 1)), (1, (1, 0))):
         if want[side]:
-            out[side] = shapes[side].full_gradient(terms[side].gradient - 2.0 * grads[pair])
-            out_bounds[side] = terms[side].gradient_bound + 2.0 * _largest(grad_bounds.get(pair))
-    ss, tt, st = terms[0].energy, terms[1].energy, values[cross]
+            out[side] = shapes[side].full_gradient(terms[side].gradient - 2.0 * sums.grads[pair])
+            out_bounds[side] = terms[side].gradient_bound + 2.0 * _largest(sums.grad_bounds.get(pair))
+    ss, tt, st = terms[0].energy, terms[1].energy, sums.values[cross]
     d2 = squared_from(ss, tt, st)
-    bound = squared_bound(ss, tt, st, terms[0].bound, terms[1].bound, bounds[cross])
-    return d2, bound, tuple(terms), out, out_bounds, computed
+    bound = squared_bound(ss, tt, st, terms[0].bound, terms[1].bound, sums.bounds[cross])
+    return d2, bound, tuple(terms), out, out_bounds
 
 
 def _largest(row_bounds) -> float:
@@ -268,51 +326,35 @@ def _largest(row_bounds) -> float:
     return 0.0 if row_bounds is None else float(row_bounds.max(initial=0.0))
 
 
-def _self_term(values, bounds, grads, grad_bounds, pair) -> SelfTerm:
+def _self_term(sums: PairSums, pair) -> SelfTerm:
     """<S,S> from the sums of ``pair`` = (s, s): d<S,S>/dx is twice the one-sided gradient."""
-    g = grads.get(pair)
-    return SelfTerm(values[pair], None if g is None else 2.0 * g, bounds[pair],
-                    2.0 * _largest(grad_bounds.get(pair)))  # fmt: skip
+    g = sums.grads.get(pair)
+    return SelfTerm(sums.values[pair], None if g is None else 2.0 * g, sums.bounds[pair],
+                    2.0 * _largest(sums.grad_bounds.get(pair)))  # fmt: skip
 
 
-def _truncated(dev, spec, plans, pairs, graded, known, tighten=1.0):
+def _truncated(dev, spec, plans, pairs, graded, known, packs) -> PairSums:
     """pair_sums of a distance under spec.tolerance: the self-terms it computes first, with
     verified budgets, then the cross terms with budgets from the self-terms' lower bounds
-    (truncation.py); the budgets of the ``graded`` pairs times ``tighten``."""
-
-    def cut(chosen, budgets):
-        return {p: b * tighten if p in graded else b for p, b in zip(chosen, budgets)}
-
-    values, bounds, grads, grad_bounds, packs = {}, {}, {}, {}, {}  # the sets packed once for every pass
+    (truncation.py). ``packs`` as for pair_sums."""
+    sums = PairSums()
     selfs = [p for p in pairs if p[0] == p[1]]
     if selfs:
 
-        def run(budgets, idx):
+        def run(budgets, idx):  # a pass over some self-terms: the latest pass of a pair is kept
             chosen = [selfs[i] for i in idx]
-            v, b, g, gb = pair_sums(dev, plans, chosen, [p for p in chosen if p in graded], cut(chosen, budgets),
-                                    packs)  # fmt: skip
-            return [v[p] for p in chosen], [b[p] for p in chosen], [(g.get(p), gb.get(p)) for p in chosen]
+            part = pair_sums(dev, plans, chosen, [p for p in chosen if p in graded], dict(zip(chosen, budgets)), packs)
+            sums.update(part)
+            return [part.values[p] for p in chosen], [part.bounds[p] for p in chosen], None
 
-        diagonals = [truncation.diagonal(plans[p[0]], dev) for p in selfs]
-        v, b, g = truncation.verified_self_sums(run, diagonals, spec.tolerance)
-        for p, vv, bb, (gg, gb) in zip(selfs, v, b, g):
-            values[p], bounds[p] = float(vv), float(bb)
-            if gg is not None:
-                grads[p] = gg
-            if gb is not None:
-                grad_bounds[p] = gb
+        truncation.verified_self_sums(run, [truncation.diagonal(plans[p[0]], dev) for p in selfs], spec.tolerance)
     rest = [p for p in pairs if p[0] != p[1]]
     if rest:
-        low = [truncation.lower(values[(s, s)], bounds[(s, s)]) if (s, s) in values
+        low = [truncation.lower(sums.values[(s, s)], sums.bounds[(s, s)]) if (s, s) in sums.values
                else truncation.lower(known[s].energy, known[s].bound) for s in (0, 1)]  # fmt: skip
         budget = truncation.cross_budget(spec.tolerance, low[0], low[1])
-        v, b, g, gb = pair_sums(dev, plans, rest, [p for p in rest if p in graded], cut(rest, [budget] * len(rest)),
-                                packs)  # fmt: skip
-        values.update(v)
-        bounds.update(b)
-        grads.update(g)
-        grad_bounds.update(gb)
-    return values, bounds, grads, grad_bounds
+        sums.update(pair_sums(dev, plans, rest, [p for p in rest if p in graded], {p: budget for p in rest}, packs))
+    return sums
 
 
 def squared_distance(source: Shape, target: Shape, metric, gradient: str = "source",

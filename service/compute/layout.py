@@ -62,6 +62,7 @@ def block_frames(points: np.ndarray, vw: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 CELL_BLOCKS = 8  # target blocks per cell of the truncated work lists
+KEPT_MARGIN = 1e-9  # relative: far beyond two BLAS products' rounding apart, of x = c d^2 near a threshold
 GROUP_CELLS = 8  # cells of a target group, source blocks of a source group: CELL_BLOCKS times this
 
 
@@ -134,7 +135,7 @@ def slopes(far_terms, x, c_min, c_max, L):
 
 
 def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_scales, budget, pair,
-                    symmetric=False, c_max=None):  # fmt: skip
+                    symmetric=False, c_max=None, kept_budget=0.0):  # fmt: skip
     """Work list for one pair of packed sets whose far block pairs may be skipped.
 
     ``table`` (5, n) is the packed sets' block table (centres, radii, sums of magnitudes),
@@ -152,6 +153,12 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
 
     ``c_max`` (the largest coefficient; a gradient is wanted, not with ``symmetric``): also
     what each source block skipped, for the gradient's bound.
+
+    ``kept_budget`` (> budget; not with ``symmetric``): the budget of an earlier plan of this
+    pair, whose block pairs are left out: the units sum what this budget adds to that plan.
+    The two plans' distances come from different products, which may round apart: a block
+    pair within a hair (KEPT_MARGIN) of the earlier threshold, of which it is not known
+    whether the earlier plan summed it, is not summed and counted as skipped.
 
     Returns (units (u, 4) int32: block, first range, end range, pair; weights (u,) of the
     units' sums; ranges (r, 2) int32 of target columns; skipped: a bound on
@@ -171,6 +178,10 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
     if every <= 0:
         return none
     L = math.inf if budget <= 0 else (math.log(every / budget) if budget < every else 0.0)
+    # the earlier plan's threshold, by the same expression as it (-1: none; 0 kept nothing)
+    L_kept = math.log(every / kept_budget) if 0 < kept_budget < every else -1.0
+    hair = KEPT_MARGIN * (1.0 + L_kept)
+    least = min(L, L_kept - hair) if L_kept >= 0 else L  # the least x of a pair skipped here
     g = CELL_BLOCKS * GROUP_CELLS  # source blocks of a source group
     ga_c, ga_r, ga_m = _boxes(table, np.arange(0, nb_a, g), first_a, nb_a)
     ga_c = ga_c + shift
@@ -178,13 +189,14 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
     gb_c, gb_r, gb_m = _boxes(np.vstack([np.vstack([cc.T, rc]), mc]), gb, 0, len(cells))
     x = _gap(ga_c, ga_r, gb_c, gb_r, c_min)
     near_groups = x < L
+    kept_groups, maybe_groups = x < L_kept - hair, x < L_kept + hair  # surely, perhaps summed before
     # a symmetric sum: groups after the row's twice (for their mirror images), before it never
     mirror = np.triu(np.full(x.shape, 2.0), 1) + np.eye(*x.shape) if symmetric else 1.0
     far_groups = mirror * n_scales * np.exp(-x) * ~near_groups
     skipped = float(ga_m @ (far_groups @ gb_m))
     if far is not None:  # every block of a source group skips what its group skips
         far[0] = np.repeat(far_groups @ gb_m, g)[:nb_a]
-        far[1] = np.repeat(slopes(far_groups, x, c_min, c_max, L) @ gb_m, g)[:nb_a]
+        far[1] = np.repeat(slopes(far_groups, x, c_min, c_max, least) @ gb_m, g)[:nb_a]
     units, weights, ranges, n_ranges = [], [], [], 0
 
     def columns(c_first, c_last):  # target columns (k, 2) of the cells c_first .. c_last
@@ -198,7 +210,13 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
         rows = np.arange(i * g, min((i + 1) * g, nb_a))
         xb = _gap(ca[rows], ra[rows], cc[cidx], rc[cidx], c_min)
         near = xb < L
-        far_terms = n_scales * np.exp(-xb) * ~near
+        if L_kept >= 0:  # leave out what the earlier plan summed, and skip what it may have
+            before = (xb < L_kept - hair) & kept_groups[i, cidx // GROUP_CELLS][None, :]
+            unsure = ~before & (xb < L_kept + hair) & maybe_groups[i, cidx // GROUP_CELLS][None, :]
+            near &= ~before & ~unsure
+            far_terms = n_scales * np.exp(-xb) * (unsure | (xb >= L))
+        else:
+            far_terms = n_scales * np.exp(-xb) * ~near
         if symmetric:
             own = rows // CELL_BLOCKS  # the row's own cell: always near (its ball holds the block)
             after = cidx[None, :] > own[:, None]
@@ -208,7 +226,7 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
         skip = float(ma[rows] @ per_block)
         if far is not None:
             far[0, rows] += per_block
-            far[1, rows] += slopes(far_terms, xb, c_min, c_max, L) @ mc[cidx]
+            far[1, rows] += slopes(far_terms, xb, c_min, c_max, least) @ mc[cidx]
         r, first, last = _runs(near, cidx)
         rg, per_row = columns(cidx[first], cidx[last]), np.bincount(r, minlength=len(rows))
         kept = np.nonzero(per_row)[0]

@@ -271,6 +271,7 @@ class Sums(NamedTuple):
     bounds: np.ndarray
     grads: list | None
     grad_bounds: list | None
+    skipped: np.ndarray
 
 
 class Device:
@@ -414,13 +415,17 @@ class Device:
                       norms)  # fmt: skip
 
     def pair_sums(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad: bool = False,
-                  budgets=None):  # fmt: skip
+                  budgets=None, kept_budgets=None):  # fmt: skip
         """E(S_a, S_b) = sum_ij k(p_i, q_j) pair(a_i, b_j) for every row (a, b) of ``pairs``
         (k, 2), indices into the packed sets, in one launch, with a bound on its rounding.
 
         ``budgets`` (k,) (gaussian kernels only): for each pair, how much of the sum
         may be left out; block pairs far enough apart are then skipped (layout.truncated_units)
         and the bound includes what they could hold. None: every pair is summed (the default).
+        ``kept_budgets`` (k,) (with ``budgets``, not for a self-term without gradient): the
+        budgets of an earlier truncated call on these pairs (<= 0: none), whose block pairs
+        are left out: its sums plus these are the sums under ``budgets`` (and the bound is
+        these bounds less what the earlier call skipped).
 
         Returns
         -------
@@ -431,10 +436,11 @@ class Device:
         grad_bounds : with ``with_grad``, for each pair (n_a, 1 + len(kernel.parts)) bounds on
             the norms of what the skipped pairs add to each element's gradient: its point
             part, then each attribute part (zero where nothing was skipped)
+        skipped : (k,) float64, the part of ``bounds`` that bounds what was skipped
         """
         pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
         if len(pairs) == 0:
-            return Sums(np.zeros(0), np.zeros(0), [] if with_grad else None, [] if with_grad else None)
+            return Sums(np.zeros(0), np.zeros(0), [] if with_grad else None, [] if with_grad else None, np.zeros(0))
         spec, pdim = kernel.spec, kernel.spec.pdim
         a, b = pairs[:, 0], pairs[:, 1]
         eps = EPS[spec.double]
@@ -452,7 +458,9 @@ class Device:
             if spec.point_kernel != "gaussian":
                 raise ValueError("only gaussian kernels' sums can be truncated with a bound")
             cut = np.asarray(budgets, float) / factor
-            units, weights, ranges, skipped, far = self._truncated_plan(kernel, packed, pairs, shifts, cut, with_grad)
+            kept = None if kept_budgets is None else np.asarray(kept_budgets, float) / factor
+            units, weights, ranges, skipped, far = self._truncated_plan(kernel, packed, pairs, shifts, cut, with_grad,
+                                                                        kept)  # fmt: skip
             owner = units[:, 3].astype(np.int64)
             per_pair = np.bincount(owner, minlength=len(pairs))
         # the float64 steps before the cast (centring, block frames, the shift between
@@ -488,7 +496,7 @@ class Device:
             raise OutOfRange("the sums of these shapes are beyond float64's range (their areas or lengths are "
                              "too large to multiply): rescale the shapes")  # fmt: skip
         if not with_grad:
-            return Sums(values, bounds, None, None)
+            return Sums(values, bounds, None, None, factor * skipped)
         grads, grad_bounds, start = [], [], 0
         for k, ((sa, _), n_units) in enumerate(zip(pairs, per_pair)):
             n_blocks = packed.blocks_of(sa)
@@ -512,14 +520,16 @@ class Device:
                 raise OutOfRange("the gradient of these shapes is beyond float64's range: rescale the shapes")
             grads.append(g)
             start += n_units
-        return Sums(values, bounds, grads, grad_bounds)
+        return Sums(values, bounds, grads, grad_bounds, factor * skipped)
 
-    def _truncated_plan(self, kernel, packed, pairs, shifts, budgets, with_grad):
+    def _truncated_plan(self, kernel, packed, pairs, shifts, budgets, with_grad, kept=None):
         """Units of every pair (pair by pair, rows grouped by pair) and their skipped bounds,
         in the packed sets' normalised units. A pair whose sets lie too close for anything to
         be skipped, or that would keep most of its pairs, is laid out as an exact one (the
         small units of a truncated plan cost more than the pairs they save). A set against
         itself without a gradient sums half its block pairs (their sum is symmetric).
+        A pair with a ``kept`` budget (> 0, an earlier plan's) always gets the units of what
+        its budget adds to that plan.
         Returns (units, their weights, ranges, skipped (k,), far: per pair the (2, blocks of
         S_a) sums of what each source block skipped, with ``with_grad``, else None)."""
         units, weights, ranges, skipped, n_ranges = [], [], [], np.zeros(len(pairs)), 0
@@ -533,15 +543,15 @@ class Device:
                 4, first_b : first_b + nb_b].sum()  # fmt: skip
             reach = float(np.linalg.norm(shifts[k, :pdim])) + math.sqrt(pdim) * (packed.radii[sa] + packed.radii[sb])
             # some block pair can be skipped only if the farthest points are far enough apart
-            u = None
-            if 0 < budgets[k] and every <= budgets[k] * math.exp(min(c_min * reach * reach, 700.0)):
+            u, kept_k = None, 0.0 if kept is None else float(kept[k])
+            if kept_k > 0 or (0 < budgets[k] and every <= budgets[k] * math.exp(min(c_min * reach * reach, 700.0))):
                 shift = np.pad(shifts[k, :pdim], (0, 3 - pdim))
                 u, w, rg, skipped[k], skipped_by_block = truncated_units(
                     packed.block_table, first_a, nb_a, first_b, nb_b, shift, packed.vw, c_min, n_s,
-                    float(budgets[k]), k, sa == sb and not with_grad, c_max)  # fmt: skip
+                    float(budgets[k]), k, sa == sb and not with_grad, c_max, kept_k)  # fmt: skip
                 # the work kept (a symmetric sum's half), against the exact layout's
-                kept = (rg[:, 1] - rg[:, 0]).astype(np.int64).sum() / max(nb_b * packed.vw, 1) / max(nb_a, 1)
-                if kept > 0.6:
+                share = (rg[:, 1] - rg[:, 0]).astype(np.int64).sum() / max(nb_b * packed.vw, 1) / max(nb_a, 1)
+                if share > 0.6 and kept_k <= 0:
                     u, skipped[k] = None, 0.0
                 elif with_grad:
                     far[k] = skipped_by_block
