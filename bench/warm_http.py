@@ -5,8 +5,9 @@ bench/pair.py (two 20k-face icospheres), asks POST /distances once (the self-ter
 computed and cached) and then N more times (only the cross term is left to compute), and
 times, beside it in this process, the same cross term as bare pair sums
 (`Device.pair_sums` on the packed sets, what the server's engine calls). Prints the ratio
-of the warm request's wall time (client side) and its `elapsed_ms` (server side) to the
-kernel's, and writes JSON.
+of the warm request's wall time (client side, one kept connection) and its `elapsed_ms`
+(server side) to the kernel's: the pair sums alone on sets already packed, and packed from
+scratch too. Writes JSON.
 
     python bench/warm_http.py --faces 20480 --repeats 5
 """
@@ -49,18 +50,22 @@ def serve(data_dir: str, port: int):
 
 
 def cross_term_seconds(S, T, lengthscale, repeats):
-    """Best time of the bare cross-term pair sums (single precision) in this process."""
+    """Best times of the cross term's pair sums (single precision) in this process: packed
+    from scratch and summed, and summed alone on sets already on the device."""
     dev = default_device()
     spec = MetricSpec.parse({"lengthscale": lengthscale, "precision": "single"})
     a, b = plan(spec, S).terms[0], plan(spec, T).terms[0]
     kern = dev.kernel(a.kernel)
-    best = float("inf")
+    best, alone = float("inf"), float("inf")
     for _ in range(repeats + 1):
         t0 = time.perf_counter()
         packed = dev.pack([a.elements.fields, b.elements.fields], kern)
+        t1 = time.perf_counter()
         dev.pair_sums(kern, packed, np.array([[0, 1]]))
-        best = min(best, time.perf_counter() - t0)
-    return best
+        t2 = time.perf_counter()
+        dev.pair_sums(kern, packed, np.array([[0, 1]]))
+        best, alone = min(best, t2 - t0), min(alone, t2 - t1, time.perf_counter() - t2)
+    return best, alone
 
 
 def main(argv=None):
@@ -86,30 +91,34 @@ def main(argv=None):
                    "metric": {"lengthscale": args.lengthscale, "precision": "single"}}  # fmt: skip
             first = httpx.post(url + "/distances", json=req, timeout=300).json()
             walls, servers = [], []
-            for _ in range(args.repeats):
-                # the kernel alone, then the request, in turn; a pause between them, since PoCL's
-                # threads in this process keep spinning a moment after a launch and would take
-                # the cores from the server
-                kernel = cross_term_seconds(S, T, args.lengthscale, 1)
-                time.sleep(0.5)
-                t0 = time.perf_counter()
-                r = httpx.post(url + "/distances", json=req, timeout=300).json()
-                walls.append((time.perf_counter() - t0, kernel))
-                servers.append(r["elapsed_ms"] / 1e3)
-                assert r["squared_distance"] == first["squared_distance"]
-                time.sleep(0.5)
+            with httpx.Client(base_url=url, timeout=300) as client:  # one connection, as a client keeps
+                for _ in range(args.repeats):
+                    # the kernel alone, then the request, in turn; a pause between them, since PoCL's
+                    # threads in this process keep spinning a moment after a launch and would take
+                    # the cores from the server
+                    kernel, alone = cross_term_seconds(S, T, args.lengthscale, 1)
+                    time.sleep(0.5)
+                    t0 = time.perf_counter()
+                    r = client.post("/distances", json=req).json()
+                    walls.append((time.perf_counter() - t0, kernel, alone))
+                    servers.append(r["elapsed_ms"] / 1e3)
+                    assert r["squared_distance"] == first["squared_distance"]
+                    time.sleep(0.5)
         finally:
             proc.terminate()
             proc.wait(20)
-    wall = min(w for w, _ in walls)
-    kernel = min(k for _, k in walls)
+    wall = min(w for w, _, _ in walls)
+    kernel = min(k for _, k, _ in walls)
+    alone = min(a for _, _, a in walls)
     server = min(servers)
-    print(f"{args.faces} faces, l = {args.lengthscale}: cross-term pair sums {1e3 * kernel:.1f} ms; warm /distances "
-          f"{1e3 * wall:.1f} ms at the client ({wall / kernel:.3f}x), {1e3 * server:.1f} ms in the engine "
-          f"({server / kernel:.3f}x); the first request (self-terms too) {first['elapsed_ms']:.1f} ms")  # fmt: skip
+    print(f"{args.faces} faces, l = {args.lengthscale}: cross-term pair sums {1e3 * alone:.1f} ms on packed sets, "
+          f"{1e3 * kernel:.1f} ms packed from scratch; warm /distances {1e3 * wall:.1f} ms at the client "
+          f"({wall / alone:.3f}x / {wall / kernel:.3f}x), {1e3 * server:.1f} ms in the engine "
+          f"({server / alone:.3f}x / {server / kernel:.3f}x); the first request (self-terms too) "
+          f"{first['elapsed_ms']:.1f} ms")  # fmt: skip
     results_file.write("warm-http", {"faces": args.faces, "lengthscale": args.lengthscale,
-                                     "kernel_s": kernel, "wall_s": wall, "engine_s": server,
-                                     "runs": [{"wall_s": w, "kernel_s": k} for w, k in walls],
+                                     "kernel_s": kernel, "sums_alone_s": alone, "wall_s": wall, "engine_s": server,
+                                     "runs": [{"wall_s": w, "kernel_s": k, "sums_alone_s": a} for w, k, a in walls],
                                      "first_ms": first["elapsed_ms"]}, args.json, default_device())  # fmt: skip
 
 

@@ -12,14 +12,14 @@ from .context import AppContext
 from .security import Caller
 
 
-def get_context(request: Request) -> AppContext:
+async def get_context(request: Request) -> AppContext:
     return request.app.state.ctx
 
 
 Context = Annotated[AppContext, Depends(get_context)]
 
 
-def get_caller(request: Request) -> Caller:
+async def get_caller(request: Request) -> Caller:
     """Who asks (api.security.Guard set it): whose resources it makes, and may see."""
     return request.scope.get("state", {}).get("caller") or Caller(owner="", sees=None)
 

@@ -157,7 +157,8 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
         kernel = dev.kernel(first.kernel)
         packed = None if packs is None else packs.get(k)
         if packed is None:
-            packed = dev.pack([p.terms[k].elements.fields for p in plans], kernel)
+            elements = [p.terms[k].elements for p in plans]
+            packed = dev.pack([e.fields for e in elements], kernel, [e.memo for e in elements])
             if packs is not None:
                 packs[k] = packed
         for batch, with_grad, cuts, kept in batches:

@@ -168,6 +168,12 @@ class PairKernel:
         # exp(param (s - 1)): param times the error of s, the argument's own, exp, products
         return s.param * (a + 1 + 2 * self.exp_argument) + self.exp_rounding + 3
 
+    @property
+    def layout_key(self) -> tuple:
+        """What a set's layout (``set_layout``) depends on."""
+        s = self.spec
+        return (s.pdim, s.adim, s.pairing, s.param, s.double, self.vw, self.unit)
+
     def defines(self, with_grad: bool) -> dict[str, int]:
         s = self.spec
         return {
@@ -342,66 +348,34 @@ class Device:
             kernel_dir() / "pairsum.cl", "pairsum", kernel.defines(with_grad), denormals_to_zero=not kernel.spec.double
         )
 
-    def pack(self, sets: list[np.ndarray], kernel: PairKernel) -> Packed:
+    def pack(self, sets: list[np.ndarray], kernel: PairKernel, memos: list | None = None) -> Packed:
         """Upload element sets (each (fields, n) float64) side by side into one device buffer.
 
-        Each set's points are taken relative to the centre of its own bounding box, in units
-        of ``kernel.unit``, sorted spatially and cut into blocks of ``kernel.vw``, and stored
-        relative to their block's centre, in float64 before the cast: the float32 numbers
-        then stay exact at the scale of a block whatever the shape's size or position, and
-        no set depends on the others packed with it. Attributes are brought near 1 by powers
-        of two (exact), and a last row holds each element's magnitude (for the error bound).
+        Each set is laid out on its own (``set_layout``), or taken from ``memos`` (per set, a
+        dict kept with its elements, or None), where its layout is kept for the next call
+        with the same layout parameters (``PairKernel.layout_key``; the last LAYOUTS_KEPT).
         Raises OutOfRange when a set is more lengthscales across than the precision holds.
         """
-        fields, pdim, spec = kernel.fields, kernel.spec.pdim, kernel.spec
+        fields, pdim, spec, vw = kernel.fields, kernel.spec.pdim, kernel.spec, kernel.vw
         for a in sets:
             if a.shape[0] != fields:
                 raise ValueError(f"element arrays must have {fields} rows, got {a.shape}")
         counts = np.array([a.shape[1] for a in sets], np.int64)
-        vw = kernel.vw
         padded = -(-counts // vw) * vw
         offsets = np.concatenate([[0], np.cumsum(padded)[:-1]]).astype(np.int64)
         stride = int(padded.sum()) or vw
         if stride >= 2**31:
             raise ValueError("too many elements for one launch (2^31)")
-        groups = kernel.groups
-        origins = np.zeros((len(sets), pdim))
-        radii = np.zeros(len(sets))
-        scales = np.ones((len(sets), len(groups)))
-        orders = []
+        layouts = [_kept_layout(a, kernel, None if memos is None else memos[k]) for k, a in enumerate(sets)]
         host = np.zeros((fields + 1, stride), kernel.dtype)  # padding: zero attributes contribute 0
         blocks = np.zeros((5, stride // vw + vw))  # rows padded for the kernel's vector loads
         norms = np.zeros((1 + len(kernel.parts), stride))
-        for k, (a, off) in enumerate(zip(sets, offsets)):
-            n = a.shape[1]
-            if not n:
-                orders.append(np.zeros(0, np.int64))
-                continue
-            origins[k] = 0.5 * (a[:pdim].min(axis=1) + a[:pdim].max(axis=1))
-            points = (a[:pdim] - origins[k][:, None]) / kernel.unit
-            radii[k] = float(np.abs(points).max())
-            order = spatial_order(points)
-            orders.append(order)
-            block = np.array(a[:, order], np.float64)
-            points = points[:, order]
-            centres, block_radii = block_frames(points, vw)
-            first = off // vw
-            blocks[:pdim, first : first + len(centres)] = centres.T
-            blocks[3, first : first + len(centres)] = block_radii
-            block[:pdim] = points - np.repeat(centres.T, vw, axis=1)[:, :n]
-            attrs = block[pdim:]
-            for g, sl in enumerate(groups):
-                top = float(np.abs(attrs[sl]).max())
-                if top > 0:
-                    scales[k, g] = power_of_two(top)
-                    attrs[sl] /= scales[k, g]
-            host[:fields, off : off + n] = block
-            norms[0, off : off + n] = kernel.magnitude(attrs)
-            host[fields, off : off + n] = norms[0, off : off + n]
-            norms[1:, off : off + n] = kernel.part_coefficients(attrs)
-            stored = np.zeros(len(centres) * vw)
-            stored[:n] = host[fields, off : off + n]
-            blocks[4, first : first + len(centres)] = stored.reshape(-1, vw).sum(axis=1)
+        for lay, off in zip(layouts, offsets):
+            cols, first = slice(off, off + lay.n), off // vw
+            host[:, cols] = lay.host
+            norms[:, cols] = lay.norms
+            blocks[:, first : first + lay.blocks.shape[1]] = lay.blocks
+        radii = np.array([lay.radius for lay in layouts])
         if radii.max(initial=0.0) > MAX_RADIUS[spec.double]:
             raise OutOfRange(
                 f"the shapes are {2 * radii.max():.3g} lengthscales across, more than "
@@ -411,8 +385,10 @@ class Device:
         mf = self._cl.mem_flags
         buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=host)
         blocks_buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=blocks)
-        return Packed(buf, blocks_buf, orders, blocks, stride, offsets, counts, origins, radii, scales, kernel.unit, vw,
-                      norms)  # fmt: skip
+        origins = np.array([lay.origin for lay in layouts]).reshape(len(sets), pdim)
+        scales = np.array([lay.scales for lay in layouts]).reshape(len(sets), len(kernel.groups))
+        return Packed(buf, blocks_buf, [lay.order for lay in layouts], blocks, stride, offsets, counts, origins, radii,
+                      scales, kernel.unit, vw, norms)  # fmt: skip
 
     def pair_sums(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad: bool = False,
                   budgets=None, kept_budgets=None):  # fmt: skip
@@ -604,6 +580,81 @@ class Device:
                 cl.enqueue_copy(self.queue, grad_h, grad_b)
             self.queue.finish()
         return value_h[:n], bound_h[:n], (grad_h[:n] if with_grad else None)
+
+
+LAYOUTS_KEPT = 2  # layouts a set keeps in its memo (one per lengthscale's unit, precision, pairing)
+
+
+@dataclasses.dataclass(frozen=True)
+class SetLayout:
+    """One element set as ``Device.pack`` lays it out: its points relative to the centre of
+    its bounding box (``origin``), in units of ``kernel.unit``, within ``radius`` of 0,
+    sorted by ``order`` and cut into blocks of ``vw``, stored relative to their block's
+    centre; attribute group g divided by ``scales[g]``; ``host`` (fields + 1, n) the stored
+    numbers and magnitudes in the kernel's precision, ``norms`` (1 + parts, n) float64,
+    ``blocks`` (5, n_blocks) the blocks' centres (3), radii and sums of magnitudes."""
+
+    n: int
+    origin: np.ndarray
+    radius: float
+    order: np.ndarray
+    host: np.ndarray
+    norms: np.ndarray
+    blocks: np.ndarray
+    scales: np.ndarray
+
+
+def set_layout(a: np.ndarray, kernel: PairKernel) -> SetLayout:
+    """The layout of one element set (fields, n) float64, in float64 before the cast: the
+    float32 numbers then stay exact at the scale of a block whatever the shape's size or
+    position, and no set depends on the others packed with it. Attributes are brought
+    near 1 by powers of two (exact)."""
+    pdim, fields, vw, n = kernel.spec.pdim, kernel.fields, kernel.vw, a.shape[1]
+    groups = kernel.groups
+    scales = np.ones(len(groups))
+    if not n:
+        return SetLayout(0, np.zeros(pdim), 0.0, np.zeros(0, np.int64), np.zeros((fields + 1, 0), kernel.dtype),
+                         np.zeros((1 + len(kernel.parts), 0)), np.zeros((5, 0)), scales)  # fmt: skip
+    origin = 0.5 * (a[:pdim].min(axis=1) + a[:pdim].max(axis=1))
+    points = (a[:pdim] - origin[:, None]) / kernel.unit
+    radius = float(np.abs(points).max())
+    order = spatial_order(points)
+    block = np.array(a[:, order], np.float64)
+    points = points[:, order]
+    centres, block_radii = block_frames(points, vw)
+    block[:pdim] = points - np.repeat(centres.T, vw, axis=1)[:, :n]
+    attrs = block[pdim:]
+    for g, sl in enumerate(groups):
+        top = float(np.abs(attrs[sl]).max())
+        if top > 0:
+            scales[g] = power_of_two(top)
+            attrs[sl] /= scales[g]
+    host = np.empty((fields + 1, n), kernel.dtype)
+    host[:fields] = block
+    norms = np.empty((1 + len(kernel.parts), n))
+    norms[0] = kernel.magnitude(attrs)
+    host[fields] = norms[0]
+    norms[1:] = kernel.part_coefficients(attrs)
+    stored = np.zeros(len(centres) * vw)
+    stored[:n] = host[fields]
+    blocks = np.zeros((5, len(centres)))
+    blocks[:pdim] = centres.T
+    blocks[3] = block_radii
+    blocks[4] = stored.reshape(-1, vw).sum(axis=1)
+    return SetLayout(n, origin, radius, order, host, norms, blocks, scales)
+
+
+def _kept_layout(a: np.ndarray, kernel: PairKernel, memo: dict | None) -> SetLayout:
+    if memo is None:
+        return set_layout(a, kernel)
+    key = kernel.layout_key
+    lay = memo.pop(key, None)
+    if lay is None:
+        lay = set_layout(a, kernel)
+    memo[key] = lay  # the latest last
+    while len(memo) > LAYOUTS_KEPT:
+        memo.pop(next(iter(memo)))
+    return lay
 
 
 def _skipped_gradients(kernel: PairKernel, packed: Packed, k: int, factor: float, far) -> np.ndarray:

@@ -46,6 +46,11 @@ class Elements:
         so passing it as source and target packs it once)."""
         return np.ascontiguousarray(np.concatenate([self.points, self.attrs], axis=1).T)
 
+    @functools.cached_property
+    def memo(self) -> dict:
+        """What devices keep with these elements (their layouts, ``opencl.Device.pack``)."""
+        return {}
+
     pdim = property(lambda self: self.points.shape[1], doc="point coordinates per element")
     adim = property(lambda self: self.attrs.shape[1], doc="attribute numbers per element")
 

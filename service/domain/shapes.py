@@ -83,6 +83,9 @@ class Shape:
 
     def content_hash(self) -> str:
         """Hex digest of the canonical arrays: the same geometry gives the same id."""
+        return self.cached("content-hash", self._digest)
+
+    def _digest(self) -> str:
         h = hashlib.sha256()
         h.update(f"{self.kind}:{self.dim}:{self.input_dim}:".encode())
         h.update(np.ascontiguousarray(self.vertices, "<f8").tobytes())
