@@ -574,10 +574,11 @@ class Device:
                 args.append(grad_b)
             knl(self.queue, (n_launch,), (LOCAL,), *args)
             self.launches += 1
-            cl.enqueue_copy(self.queue, value_h, value_b)
-            cl.enqueue_copy(self.queue, bound_h, bound_b)
+            # one wait for all of them (each blocking copy would wake the host once more)
+            cl.enqueue_copy(self.queue, value_h, value_b, is_blocking=False)
+            cl.enqueue_copy(self.queue, bound_h, bound_b, is_blocking=False)
             if with_grad:
-                cl.enqueue_copy(self.queue, grad_h, grad_b)
+                cl.enqueue_copy(self.queue, grad_h, grad_b, is_blocking=False)
             self.queue.finish()
         return value_h[:n], bound_h[:n], (grad_h[:n] if with_grad else None)
 
