@@ -574,8 +574,9 @@ class Device:
                 args.append(grad_b)
             knl(self.queue, (n_launch,), (LOCAL,), *args)
             self.launches += 1
-            # one wait for all of them (each blocking copy would wake the host once more)
-            cl.enqueue_copy(self.queue, value_h, value_b, is_blocking=False)
+            # the first copy waits for the kernel, without the GIL (queue.finish() and PoCL's
+            # non-blocking copies keep it); the others are queued behind it and waited for once
+            cl.enqueue_copy(self.queue, value_h, value_b)
             cl.enqueue_copy(self.queue, bound_h, bound_b, is_blocking=False)
             if with_grad:
                 cl.enqueue_copy(self.queue, grad_h, grad_b, is_blocking=False)
