@@ -218,3 +218,80 @@ def test_self_terms_cached_before_gradient_bounds_are_dropped_on_opening(tmp_pat
     assert "gradient_bound" in {r[1] for r in store._conn().execute("PRAGMA table_info(self_terms)")}
     store.put_self_term("s", "k", SelfTerm(1.0, None, 0.0))  # not a stored shape: nothing kept, no error
     assert store.count_self_terms() == 0
+
+
+def _refined(path, times=2):
+    """A real surface with each triangle split in four ``times`` times (the same geometry,
+    16x the faces: enough for far cells at a lengthscale of a few faces)."""
+    import trimesh
+
+    from service.domain.readers import read_shape
+
+    s = read_shape(path)
+    x, f = s.vertices, s.elements
+    for _ in range(times):
+        x, f = trimesh.remesh.subdivide(x, f)
+    return shape(x, f)
+
+
+@pytest.mark.parametrize("metric", METRICS, ids=lambda m: "-".join(m.values()))
+def test_hippocampi_under_a_tolerance(collection, metric):
+    """Two real hippocampi (refined): values and gradient rows within their stated bounds of
+    the exact ones, the bounds within the tolerance, in both precisions."""
+    a, b = (_refined(p) for p in collection.hippocampi[:2])
+    spec = {**metric, "lengthscale": 0.5}
+    exact = engine.squared_distance(a, b, dict(spec, precision="double"), gradient="both")
+    scale = sum(exact.self_energies)
+    skipped = 0.0
+    for precision in ("single", "double"):
+        plain = engine.squared_distance(a, b, dict(spec, precision=precision), gradient="both")
+        rounding = [_rows(plain.source_gradient - exact.source_gradient).max(),
+                    _rows(plain.target_gradient - exact.target_gradient).max()]  # fmt: skip
+        for tolerance in (1e-6, 1e-3):
+            cut = engine.squared_distance(a, b, {**spec, "precision": precision, "tolerance": tolerance},
+                                          gradient="both")  # fmt: skip
+            assert abs(cut.squared_distance - exact.squared_distance) <= cut.error_bound + exact.error_bound
+            assert cut.error_bound <= plain.error_bound * 1.001 + tolerance * scale
+            for side, (g, e) in enumerate(((cut.source_gradient, exact.source_gradient),
+                                           (cut.target_gradient, exact.target_gradient))):  # fmt: skip
+                bound = cut.gradient_error_bounds[side]
+                assert 0 <= bound <= tolerance * _rows(g).max()
+                assert _rows(g - e).max() <= bound + 4 * rounding[side] + 1e-12 * _rows(e).max()
+                skipped += bound
+    assert skipped > 0
+
+
+def _clusters(n, spacing, radius, seed):
+    """n small spheres (80 faces each) of ``radius`` on a line ``spacing`` apart, jittered:
+    one shape whose elements lie in clusters far from each other."""
+    x, f = icosphere(1)
+    rng = np.random.default_rng(seed)
+    xs, fs = [], []
+    for k in range(n):
+        xs.append(radius * deform(x, 0.05, seed=seed + k) + [spacing * k, 0.0, 0.0] + 0.1 * radius * rng.normal(size=3))
+        fs.append(f + k * len(x))
+    return np.concatenate(xs), np.concatenate(fs)
+
+
+@pytest.mark.parametrize("precision", ["single", "double"])
+def test_every_cell_far_from_the_others_and_all_in_one_cell(precision):
+    """Clusters of elements far apart (each of a cell's size: everything but a block's own
+    cluster is skipped), and two one-cell shapes far apart (their cross term skipped whole):
+    values and gradients within their bounds, bounds within the tolerance."""
+    # gaps of ~8 lengthscales: far enough to skip, near enough to leave a bound to state
+    far = (_clusters(16, 0.06, 0.01, seed=1), _clusters(16, 0.06, 0.01, seed=40))
+    x, f = icosphere(1)
+    lone = ((0.01 * x, f), (0.01 * deform(x, 0.1, seed=2) + [0.06, 0, 0], f))  # 80 faces each: one cell
+    for S, T in (far, lone):
+        spec = {"lengthscale": 0.005, "precision": precision}
+        exact = engine.squared_distance(shape(*S), shape(*T), dict(spec, precision="double"), gradient="both")
+        plain = engine.squared_distance(shape(*S), shape(*T), spec, gradient="both")
+        cut = engine.squared_distance(shape(*S), shape(*T), {**spec, "tolerance": 1e-3}, gradient="both")
+        assert abs(cut.squared_distance - exact.squared_distance) <= cut.error_bound + exact.error_bound
+        assert cut.error_bound <= plain.error_bound * 1.001 + 1e-3 * sum(exact.self_energies)
+        sides = ((cut.source_gradient, exact.source_gradient, plain.source_gradient),
+                 (cut.target_gradient, exact.target_gradient, plain.target_gradient))  # fmt: skip
+        for side, (g, e, p) in enumerate(sides):
+            bound = cut.gradient_error_bounds[side]
+            assert 0 < bound <= 1e-3 * _rows(g).max()  # something was skipped, and bounded
+            assert _rows(g - e).max() <= bound + 4 * _rows(p - e).max() + 1e-12 * _rows(e).max()

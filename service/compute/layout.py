@@ -32,17 +32,20 @@ def _spread(v: np.ndarray, dim: int) -> np.ndarray:
 
 
 def spatial_order(points: np.ndarray) -> np.ndarray:
-    """(n,) int permutation sorting points (dim, n) float along a Morton curve over their
-    bounding box (stable, so equal codes keep their order)."""
+    """(n,) int permutation sorting points (dim, n) float along a Morton curve over the cube
+    around their bounding box (stable, so equal codes keep their order). A cube, not the box
+    itself: the box's own proportions would give a thin axis as many bits as a long one, and
+    the blocks of an elongated or flat shape would straddle it from end to end."""
     dim, n = points.shape
     if n < 2:
         return np.arange(n)
     lo, hi = points.min(axis=1), points.max(axis=1)
-    span = np.where(hi > lo, hi - lo, 1.0)
+    span = float((hi - lo).max())
+    span = span if span > 0 else 1.0
     top = float(2 ** _BITS[dim] - 1)
     code = np.zeros(n, np.uint64)
     for f in range(dim):
-        q = np.floor((points[f] - lo[f]) / span[f] * top).clip(0, top).astype(np.uint64)
+        q = np.floor((points[f] - lo[f]) / span * top).clip(0, top).astype(np.uint64)
         code |= _spread(q, dim) << np.uint64(f)
     return np.argsort(code, kind="stable")
 
