@@ -643,6 +643,8 @@ def set_layout(a: np.ndarray, kernel: PairKernel) -> SetLayout:
     blocks[:pdim] = centres.T
     blocks[3] = block_radii
     blocks[4] = stored.reshape(-1, vw).sum(axis=1)
+    for kept in (order, host, norms, blocks, scales):
+        kept.flags.writeable = False  # shared by every later pack of the set
     return SetLayout(n, origin, radius, order, host, norms, blocks, scales)
 
 
