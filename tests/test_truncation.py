@@ -132,7 +132,8 @@ def _case_shapes(kind):
         f = f[x[f].mean(axis=1)[:, 2] < 0.5]
     if kind == "planar":
         x = x[:, :2]
-        f = f[np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]]) > 1e-3]
+        e1, e2 = x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]]
+        f = f[e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] > 1e-3]  # the upper half's faces, seen from above
     return from_arrays(x, faces=f), from_arrays(deform(x, 0.1, seed=4), faces=f)
 
 
