@@ -294,9 +294,10 @@ def _distance_in(spec, shapes, ids, want, known, dev):
         computed += len(cached)
         known = tuple(None if (s, s) in cached else known[s] for s in (0, 1))
         if attempt == 0:
-            for p in cached:
-                sums.budgets[p] = 0.5 * spec.tolerance * truncation.lower(terms[p[0]].energy, terms[p[0]].bound)
-            tight = {p: 0.25 * missed * sums.budgets.get(p, 0.0) for p in redo}
+            budgets = dict(sums.budgets)
+            for p in cached:  # the budget a pass here gives a self-term: (t / 2) its lower bound
+                budgets[p] = 0.5 * spec.tolerance * truncation.lower(terms[p[0]].energy, terms[p[0]].bound)
+            tight = {p: 0.25 * missed * budgets.get(p, 0.0) for p in redo}
             shell = [p for p in redo if p in sums.grad_bounds]  # those that skipped something
             whole = [p for p in redo if p in cached]
             if shell:

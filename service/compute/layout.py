@@ -170,16 +170,16 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
     the targets it skipped, else None).
     """
     far = np.zeros((2, nb_a)) if c_max is not None else None
-    none = np.zeros((0, 4), np.int32), np.zeros(0), np.zeros((0, 2), np.int32), 0.0, far
+    empty = np.zeros((0, 4), np.int32), np.zeros(0), np.zeros((0, 2), np.int32)
     if nb_a == 0 or nb_b == 0:
-        return none
+        return (*empty, 0.0, far)
     cells = np.arange(0, nb_b, CELL_BLOCKS)  # cell c: blocks cells[c] .. cells[c] + CELL_BLOCKS - 1 of b
     cc, rc, mc = _boxes(table, cells, first_b, nb_b)
     ca = table[:3, first_a : first_a + nb_a].T + shift
     ra, ma = table[3, first_a : first_a + nb_a], table[4, first_a : first_a + nb_a]
     every = n_scales * ma.sum() * mc.sum()
     if every <= 0:
-        return none
+        return (*empty, 0.0, far)
     L = math.inf if budget <= 0 else (math.log(every / budget) if budget < every else 0.0)
     # the earlier plan's threshold, by the same expression as it (-1: none; 0 kept nothing)
     L_kept = math.log(every / kept_budget) if 0 < kept_budget < every else -1.0
@@ -213,13 +213,13 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
         rows = np.arange(i * g, min((i + 1) * g, nb_a))
         xb = _gap(ca[rows], ra[rows], cc[cidx], rc[cidx], c_min)
         near = xb < L
+        left = ~near  # skipped
         if L_kept >= 0:  # leave out what the earlier plan summed, and skip what it may have
             before = (xb < L_kept - hair) & kept_groups[i, cidx // GROUP_CELLS][None, :]
             unsure = ~before & (xb < L_kept + hair) & maybe_groups[i, cidx // GROUP_CELLS][None, :]
             near &= ~before & ~unsure
-            far_terms = n_scales * np.exp(-xb) * (unsure | (xb >= L))
-        else:
-            far_terms = n_scales * np.exp(-xb) * ~near
+            left |= unsure
+        far_terms = n_scales * np.exp(-xb) * left
         if symmetric:
             own = rows // CELL_BLOCKS  # the row's own cell: always near (its ball holds the block)
             after = cidx[None, :] > own[:, None]
@@ -250,6 +250,6 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
         n_ranges += len(rg)
         skipped += skip
     if not units:
-        return np.zeros((0, 4), np.int32), np.zeros(0), np.zeros((0, 2), np.int32), skipped, far
+        return (*empty, skipped, far)
     return (np.concatenate(units).astype(np.int32), np.concatenate(weights),
             np.concatenate(ranges).astype(np.int32), skipped, far)  # fmt: skip

@@ -99,7 +99,7 @@ class DeviceFlow:
 
     def _sums(self, x, e, q, p, pairs):
         packed = self.device.pack([np.vstack([x.T, e.T]), np.vstack([q.T, p.T])], self.kernel)
-        return self.device.pair_sums(self.kernel, packed, np.array(pairs), with_grad=True)[2]
+        return self.device.pair_sums(self.kernel, packed, np.array(pairs), with_grad=True).grads
 
     def velocity(self, x, q, p):
         (g,) = self._sums(x, np.ones_like(x), q, p, [(0, 1)])
