@@ -126,7 +126,11 @@ __constant float EXP2_POLY[EXP2_DEGREE + 1] = {
 /* 2^t0 */
 inline realv kexp2(const realv t0)
 {
+#if REAL_DOUBLE
+    const realv t = t0;  /* no clamp: what lies below the normal range is set to 0 below */
+#else
     const realv t = t0 < EXP2_MIN ? (realv)(EXP2_MIN) : t0;
+#endif
     const realv r = t + EXP2_ROUND;
     const realv f = t - (r - EXP2_ROUND);
     realv p = (realv)(EXP2_POLY[EXP2_DEGREE]);
