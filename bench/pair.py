@@ -84,15 +84,18 @@ def variant_distance(dev, S, T, lengthscale, precision, grad, **variant):
     a, b = plan(spec, S).terms[0], plan(spec, T).terms[0]
     kern = dev.kernel(a.kernel, **variant)
     packed = dev.pack([a.elements.fields, b.elements.fields], kern)
-    graded = [(0, 0), (0, 1)] if grad else []
-    plain = [(1, 1)] if grad else [(0, 0), (0, 1), (1, 1)]
-    values = dict(zip(plain, dev.pair_sums(kern, packed, np.array(plain))[0]))
+    # the cross term oriented as the engine does (smaller id as the source), and once more
+    # the other way for a source gradient when it is the other way; one launch
+    cross = engine._canonical(0, 1, [S.content_hash(), T.content_hash()])
+    pairs = [cross, (0, 0), (1, 1)] + ([(0, 1)] if grad and cross != (0, 1) else [])
+    graded = np.array([grad and p in ((0, 0), (0, 1)) for p in pairs])
+    sums = dev.pair_sums(kern, packed, np.array(pairs), graded)
+    values = dict(zip(pairs, sums.values))
     g = None
     if grad:
-        v, _, (gss, gst), _, _ = dev.pair_sums(kern, packed, np.array(graded), with_grad=True)
-        values.update(zip(graded, v))
-        g = a.elements.vertex_gradient(2 * gss - 2 * gst)
-    return values[(0, 0)] + values[(1, 1)] - 2 * values[(0, 1)], g
+        grads = dict(zip(pairs, sums.grads))
+        g = a.elements.vertex_gradient(2 * grads[(0, 0)] - 2 * grads[(0, 1)])
+    return values[(0, 0)] + values[(1, 1)] - 2 * values[cross], g
 
 
 def exp_throughput(dev, double: bool = False, vw: int = 8, exp_impl: int = 0, iters: int = 2000) -> float:
@@ -305,6 +308,9 @@ def main(argv=None):
         S, T = icosphere_pair(F)
         pairs = 3.0 * F * F
         methods = [(f"opencl {p}", p, None) for p in ("single", "double")]
+        # the same pair the other way round: the source gradient of the shape with the larger
+        # content id needs the cross term once more (one of the two directions pays it)
+        methods.append(("opencl single, T to S", "single", "swapped"))
         if AUTO:  # the default precision: single, redone in double where its bound is too loose
             methods.append(("opencl auto", "auto", None))
             # the pair sums alone (no engine around them), and what the error bound costs: the
@@ -337,6 +343,10 @@ def main(argv=None):
                     }
                     t_d2 = best_of(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev), rep)
                     t_gr = best_of(lambda: engine.squared_distance(S, T, spec, gradient="source", device=dev), rep)
+                elif variant == "swapped":
+                    spec = {"lengthscale": args.lengthscale, "precision": precision}
+                    t_d2 = best_of(lambda: engine.squared_distance(T, S, spec, gradient="none", device=dev), rep)
+                    t_gr = best_of(lambda: engine.squared_distance(T, S, spec, gradient="source", device=dev), rep)
                 elif variant is not None:
                     t_d2 = best_of(
                         lambda: variant_distance(dev, S, T, args.lengthscale, precision, False, **variant), rep

@@ -13,7 +13,9 @@
  * lays out the units: one pair split over its source blocks and target ranges (one range
  * a unit), or the pairs of a whole distance-matrix tile in one launch (per metric term), or
  * a truncated pair's near target cells (a source block's ranges in one unit); it adds the
- * units' partial results in double.
+ * units' partial results in double. With WITH_GRAD, a unit whose pair is wanted without
+ * its gradient holds ~pair (< 0): it sums the value only, with the same arithmetic as the
+ * kernel without WITH_GRAD (the same bits), and writes no gradient.
  *
  * Frames: the host sorts each set's elements spatially, so that a block is a small cluster,
  * and stores its points relative to the block's centre (`blocks`: centres, radii, sums of
@@ -135,18 +137,14 @@ inline longv block_weights(const double *base, const double rs, const accv *ct, 
  * One target block (VW targets from js) against the work-item's VW sources p, a: the
  * float32 partial sums into sum (LANES_SUM interleaved sums, target j in
  * sum[j % LANES_SUM]: each gathers VW / LANES_SUM roundings instead of VW, and their chains
- * overlap), with pairwise_bound sum_j m_j k_ij (1 + rho r2_ij) into *sum_b, and the
- * gradient's partial sums. Called with a constant pairwise_bound: each call site is its
- * own loop.
+ * overlap), with pairwise_bound sum_j m_j k_ij (1 + rho r2_ij) into *sum_b, and with grad
+ * the gradient's partial sums into gp, ga. Called with constant pairwise_bound and grad:
+ * each call site is its own loop, and the sum's arithmetic is the same in all of them.
  */
 __attribute__((always_inline)) inline void target_block(
     const realv *p, const realv *a, __global const real_t *restrict elems, const int stride, const int js,
     __constant const real_t *coef, const real_t param, const int pairwise_bound, const real_t rho,
-    realv *sum, realv *sum_b
-#if WITH_GRAD
-    , realv *gp, realv *ga
-#endif
-)
+    realv *sum, realv *sum_b, const int grad, realv *gp, realv *ga)
 {
     for (int t = 0; t < VW; t += LANES_SUM)
     #pragma unroll
@@ -176,14 +174,34 @@ __attribute__((always_inline)) inline void target_block(
             *sum_b += k * m;
 #endif
         }
-#if WITH_GRAD
-        const realv w = dk * pr;
-        #pragma unroll
-        for (int f = 0; f < PDIM; ++f) gp[f] += w * diff[f];
-        #pragma unroll
-        for (int c = 0; c < ADIM; ++c) ga[c] += k * da[c];
-#endif
+        if (grad) {
+            const realv w = dk * pr;
+            #pragma unroll
+            for (int f = 0; f < PDIM; ++f) gp[f] += w * diff[f];
+            #pragma unroll
+            for (int c = 0; c < ADIM; ++c) ga[c] += k * da[c];
+        }
     }
+}
+
+/*
+ * One target block's sums (target_block) with the bound's pairwise accumulation where the
+ * block pair needs it (whole: bounded as a whole), a0 its weight; grad constant as there.
+ */
+__attribute__((always_inline)) inline void block_sums(
+    const realv *p, const realv *a, __global const real_t *restrict elems, const int stride, const int js,
+    __constant const real_t *coef, const real_t param, const long whole, const double a0, const real_t rho,
+    realv *sum, accv *acc_b, const int grad, realv *gp, realv *ga)
+{
+    realv part_b = (realv)(0);
+#if WITH_BOUND
+    if (!whole) {
+        target_block(p, a, elems, stride, js, coef, param, 1, rho, sum, &part_b, grad, gp, ga);
+        *acc_b += a0 * TO_ACC(part_b);
+        return;
+    }
+#endif
+    target_block(p, a, elems, stride, js, coef, param, 0, 0, sum, &part_b, grad, gp, ga);
 }
 
 __kernel void pairsum(
@@ -196,8 +214,7 @@ __kernel void pairsum(
     __constant const real_t *coef,          /* (NSCALES,) */
     const real_t param,
     const double4 bc,                       /* the bound's constants, see block_weights */
-    __global double *restrict value,        /* (n_units,) */
-    __global double *restrict bound         /* (n_units,) */
+    __global double2 *restrict sums         /* (n_units,): value, bound */
 #if WITH_GRAD
     , __global double *restrict grad        /* (n_units, FIELDS, VW) */
 #endif
@@ -206,9 +223,16 @@ __kernel void pairsum(
     const int u = get_global_id(0);
     const int4 unit = units[u];
     const int blk = unit.x;
+#if WITH_GRAD
+    /* a unit of a pair summed without its gradient holds ~pair: one launch serves both */
+    const int graded = unit.w >= 0;
+    const int pair = graded ? unit.w : ~unit.w;
+#else
+    const int pair = unit.w;
+#endif
 
     const int nb = stride / VW + VW;  /* a row of `blocks`, padded for vector loads */
-    const double4 sh = shifts[unit.w];
+    const double4 sh = shifts[pair];
     const double base[3] = {blocks[blk] + sh.x, blocks[nb + blk] + sh.y, blocks[2 * nb + blk] + sh.z};
     const double rs = blocks[3 * nb + blk];
     const double4 bcp = (double4)(bc.x, bc.y, bc.z, bc.w + sh.w);
@@ -261,45 +285,49 @@ __kernel void pairsum(
                 /* the shift as two real_t numbers, the small one added first: p lands in
                  * the target block's frame rounded at its own size there, not the shift's */
                 const double d = base[f] - blocks[f * nb + tb];
+#if REAL_DOUBLE
+                p[f] = p0[f] + d;  /* lo is 0 in double */
+#else
                 const real_t hi = (real_t)d, lo = (real_t)(d - (double)hi);
                 p[f] = (p0[f] + lo) + hi;
+#endif
             }
-            realv part[LANES_SUM], part_b = (realv)(0);
+            realv part[LANES_SUM];
             #pragma unroll
             for (int q = 0; q < LANES_SUM; ++q) part[q] = (realv)(0);
-#if WITH_GRAD
-            realv gp[PDIM], ga[ADIM];
-            #pragma unroll
-            for (int f = 0; f < PDIM; ++f) gp[f] = (realv)(0);
-            #pragma unroll
-            for (int c = 0; c < ADIM; ++c) ga[c] = (realv)(0);
-#define GRAD_ARGS , gp, ga
-#else
-#define GRAD_ARGS
-#endif
 #if WITH_BOUND
-            if (!whole_of[tb - b0]) {
-                target_block(p, a, elems, stride, js, coef, param, 1, (real_t)rho_of[tb - b0], part, &part_b
-                             GRAD_ARGS);
-                acc_b += a0_of[tb - b0] * TO_ACC(part_b);
+            const long whole = whole_of[tb - b0];
+            const double a0 = a0_of[tb - b0];
+            const real_t rho = (real_t)rho_of[tb - b0];
+#else
+            const long whole = 1;
+            const double a0 = 0;
+            const real_t rho = 0;
+#endif
+            realv gp[PDIM], ga[ADIM];
+#if WITH_GRAD
+            if (graded) {
+                #pragma unroll
+                for (int f = 0; f < PDIM; ++f) gp[f] = (realv)(0);
+                #pragma unroll
+                for (int c = 0; c < ADIM; ++c) ga[c] = (realv)(0);
+                block_sums(p, a, elems, stride, js, coef, param, whole, a0, rho, part, &acc_b, 1, gp, ga);
+                #pragma unroll
+                for (int f = 0; f < PDIM; ++f) acc_gp[f] += TO_ACC(gp[f]);
+                #pragma unroll
+                for (int c = 0; c < ADIM; ++c) acc_ga[c] += TO_ACC(ga[c]);
             } else
 #endif
-                target_block(p, a, elems, stride, js, coef, param, 0, 0, part, &part_b GRAD_ARGS);
-#undef GRAD_ARGS
+                block_sums(p, a, elems, stride, js, coef, param, whole, a0, rho, part, &acc_b, 0, gp, ga);
             acc += TO_ACC((part[0] + part[1]) + (part[2] + part[3]));
-#if WITH_GRAD
-            #pragma unroll
-            for (int f = 0; f < PDIM; ++f) acc_gp[f] += TO_ACC(gp[f]);
-            #pragma unroll
-            for (int c = 0; c < ADIM; ++c) acc_ga[c] += TO_ACC(ga[c]);
-#endif
         }
     }
     }
 
-    value[u] = lane_sum(acc);
-    bound[u] = lane_sum((acc_b + once_all) * TO_ACC(mag));
+    sums[u] = (double2)(lane_sum(acc), lane_sum((acc_b + once_all) * TO_ACC(mag)));
 #if WITH_GRAD
+    if (!graded)
+        return;
     __global double *g = grad + (size_t)u * FIELDS * VW;
     /* d r2 / d p_i = 2 (p_i - q_j) */
     #pragma unroll

@@ -111,6 +111,69 @@ def test_a_distance_without_gradients_computes_none(device):
     assert all(t.gradient is None for t in r.self_terms)
 
 
+MIXED = [
+    ({"lengthscale": 0.4}, "surface"),
+    ({"lengthscale": [0.8, 0.3], "kernel": "cauchy"}, "surface"),
+    ({"lengthscale": 0.5, "metric": "varifold"}, "surface"),
+    ({"lengthscale": 0.5, "metric": "varifold", "orientation": "unoriented"}, "surface"),
+    ({"lengthscale": 0.5, "metric": "normal_cycles"}, "surface"),
+    ({"lengthscale": 0.5, "metric": "normal_cycles"}, "curve"),
+]
+
+
+@pytest.mark.parametrize("precision", ["single", "double"])
+@pytest.mark.parametrize(
+    "spec,kind,budget",
+    [(s, k, b) for s, k in MIXED for b in (0.0, 1e-3) if not b or s.get("kernel", "gaussian") == "gaussian"],
+    ids=lambda v: "-".join(map(str, v.values())) if isinstance(v, dict) else str(v),
+)
+def test_one_launch_with_and_without_gradients_gives_the_bits_of_two(device, spec, kind, precision, budget):
+    # the pairs summed without their gradients in a launch with gradients (pairsum.cl: ~pair
+    # units) are the bits of a launch without any, and the others those of one with all
+    from service.domain.metrics import MetricSpec, plan
+
+    if budget:  # three copies in a row: far block pairs to skip
+        x, f = icosphere(2) if kind == "surface" else ellipse(150)
+        step = np.eye(x.shape[1])[0] * 4.0
+        row = lambda v: np.concatenate([v + k * step for k in range(3)])  # noqa: E731
+        cells = np.concatenate([np.asarray(f) + k * len(x) for k in range(3)])
+        S, T = shape(row(x), cells), shape(row(deform(x, 0.15, seed=1)), cells)
+        spec = dict(spec, lengthscale=0.3 if kind == "surface" else 0.2)
+    elif kind == "surface":
+        (x, f), (y, _) = surfaces()[:2]
+        S, T = shape(x, f), shape(y, f)
+    else:
+        x, e = ellipse(40)
+        S, T = shape(x, e), shape(deform(x, 0.2, seed=2), e)
+    concrete = MetricSpec.parse({**spec, "precision": precision}).for_kind(S.kind)
+    plans = [plan(concrete, S), plan(concrete, T)]
+    pairs = np.array([(0, 0), (0, 1), (1, 0), (1, 1)])
+    graded = np.array([True, False, True, False])
+    moved = skipped = False
+    for k, term in enumerate(plans[0].terms):
+        kernel = device.kernel(term.kernel)
+        packed = device.pack([p.terms[k].elements.fields for p in plans], kernel)
+        cut = None
+        if budget:
+            cut = budget * np.abs(device.pair_sums(kernel, packed, pairs).values)
+        launches = device.launches
+        mixed = device.pair_sums(kernel, packed, pairs, graded, budgets=cut)
+        assert device.launches - launches <= 1  # none for an empty term (a closed surface's boundary)
+        skipped |= bool(mixed.skipped.any())
+        plain = device.pair_sums(kernel, packed, pairs[~graded], budgets=None if cut is None else cut[~graded])
+        with_grads = device.pair_sums(kernel, packed, pairs[graded], True, budgets=None if cut is None else cut[graded])
+        for part, mask in ((plain, ~graded), (with_grads, graded)):
+            assert np.array_equal(mixed.values[mask], part.values)
+            assert np.array_equal(mixed.bounds[mask], part.bounds)
+        assert [g is None for g in mixed.grads] == list(~graded)
+        for n, g in zip(np.flatnonzero(graded), with_grads.grads):
+            assert np.array_equal(mixed.grads[n], g)
+            moved |= bool(np.any(g != 0))
+        for n, b in zip(np.flatnonzero(graded), with_grads.grad_bounds):
+            assert np.array_equal(mixed.grad_bounds[n], b)
+    assert moved and skipped == bool(budget)
+
+
 # ------------------------------------------------------------------ the layers
 
 

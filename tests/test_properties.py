@@ -156,9 +156,9 @@ def test_cached_self_terms_are_used(device):
     x, f = icosphere(2)
     S, T = shape(x, f), shape(deform(x, 0.2, seed=11), f)
     # the cross term is summed with the shape of the smaller id as the source (as in
-    # matrices); a source gradient for the other one costs one more, value-only, launch
-    reversed_ = S.content_hash() > T.content_hash()
-    for gradient, launches in (("none", 1), ("source", 2 if reversed_ else 1), ("both", 1)):
+    # matrices); a source gradient for the other one sums it once more, value-only, in the
+    # same launch
+    for gradient, launches in (("none", 1), ("source", 1), ("both", 1)):
         spec = {"lengthscale": 0.3, "precision": "double"}
         full = engine.squared_distance(S, T, spec, gradient=gradient, device=device)
         assert full.computed_self_terms == 2

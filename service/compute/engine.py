@@ -141,18 +141,16 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
     packed sets, kept there for the next call on the same plans.
     """
     pairs = list(dict.fromkeys(pairs))
-    graded = [p for p in pairs if p in set(gradients)]
-    plain = [p for p in pairs if p not in set(gradients)]
+    graded = np.array([p in set(gradients) for p in pairs], bool)
     per_term: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
     per_bound: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
     per_skip: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
     out = PairSums()
 
-    def shares(batch, by_pair):  # each term's share of each pair's budget
-        return None if by_pair is None or not batch else truncation.term_budgets(plans[0], [by_pair[p] for p in batch])
+    def shares(by_pair):  # each term's share of each pair's budget
+        return None if by_pair is None or not pairs else truncation.term_budgets(plans[0], [by_pair[p] for p in pairs])
 
-    batches = ((plain, False, shares(plain, budgets), shares(plain, kept_budgets)),
-               (graded, True, shares(graded, budgets), shares(graded, kept_budgets)))  # fmt: skip
+    cuts, kept = shares(budgets), shares(kept_budgets)
     for k, first in enumerate(plans[0].terms):
         kernel = dev.kernel(first.kernel)
         packed = None if packs is None else packs.get(k)
@@ -161,23 +159,23 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
             packed = dev.pack([e.fields for e in elements], kernel, [e.memo for e in elements])
             if packs is not None:
                 packs[k] = packed
-        for batch, with_grad, cuts, kept in batches:
-            if not batch:
-                continue
-            cut = None if cuts is None else cuts[k]
-            sums = dev.pair_sums(kernel, packed, np.array(batch), with_grad, budgets=cut,
-                                 kept_budgets=None if kept is None else kept[k])  # fmt: skip
-            for n, p in enumerate(batch):
-                per_term[p].append(float(sums.values[n]))
-                per_bound[p].append(float(sums.bounds[n]))
-                per_skip[p].append(float(sums.skipped[n]))
-                if with_grad:
-                    term = plans[p[0]].terms[k]
-                    gv = term.scale * term.elements.vertex_gradient(sums.grads[n])
-                    out.grads[p] = gv if p not in out.grads else out.grads[p] + gv
-                    if cut is not None and sums.grad_bounds[n].any():
-                        bv = abs(term.scale) * term.elements.vertex_gradient_bound(sums.grad_bounds[n])
-                        out.grad_bounds[p] = bv if p not in out.grad_bounds else out.grad_bounds[p] + bv
+        if not pairs:
+            continue
+        # one launch for the pairs with gradients and those without (the same bits as apart)
+        cut = None if cuts is None else cuts[k]
+        sums = dev.pair_sums(kernel, packed, np.array(pairs), graded, budgets=cut,
+                             kept_budgets=None if kept is None else kept[k])  # fmt: skip
+        for n, p in enumerate(pairs):
+            per_term[p].append(float(sums.values[n]))
+            per_bound[p].append(float(sums.bounds[n]))
+            per_skip[p].append(float(sums.skipped[n]))
+            if graded[n]:
+                term = plans[p[0]].terms[k]
+                gv = term.scale * term.elements.vertex_gradient(sums.grads[n])
+                out.grads[p] = gv if p not in out.grads else out.grads[p] + gv
+                if cut is not None and sums.grad_bounds[n].any():
+                    bv = abs(term.scale) * term.elements.vertex_gradient_bound(sums.grad_bounds[n])
+                    out.grad_bounds[p] = bv if p not in out.grad_bounds else out.grad_bounds[p] + bv
     total = plans[0].total
     out.values = {p: total(v) for p, v in per_term.items()}
     out.bounds = {p: total(b) + 2.0 * EPS64 * abs(out.values[p]) for p, b in per_bound.items()}

@@ -304,6 +304,7 @@ class Device:
         self.is_cpu = bool(cl_device.type & cl.device_type.CPU)
         self._kernels: dict[tuple, object] = {}  # build defines -> built cl.Kernel
         self._sources: dict[str, str] = {}
+        self._launchables: dict[tuple, tuple] = {}  # (PairKernel, with_grad) -> (cl.Kernel, coefficients)
         self.lock = threading.RLock()
         self.launches = 0  # kernel launches so far (tests and benches read it)
         # units one large pair is spread over, for every core to stay busy to the end; never
@@ -316,6 +317,7 @@ class Device:
         with self.lock:
             self.queue.finish()
             self._kernels.clear()
+            self._launchables.clear()
 
     def kernel(self, spec: KernelSpec, vw: int | None = None, exp_impl: int = 2, with_bound: int = 1) -> PairKernel:
         """How this device runs ``spec``: 16 float lanes per work-item (one AVX-512 register,
@@ -343,10 +345,21 @@ class Device:
             knl = self._kernels[key] = self._cl.Kernel(prog, function)
         return knl
 
-    def _pairsum_kernel(self, kernel: PairKernel, with_grad: bool):
-        return self.build(
-            kernel_dir() / "pairsum.cl", "pairsum", kernel.defines(with_grad), denormals_to_zero=not kernel.spec.double
-        )
+    def _launchable(self, kernel: PairKernel, with_grad: bool):
+        """(built kernel, coefficient buffer) of ``kernel``, kept per kernel: looking them up
+        again (defines, build key, an upload) cost ~0.1 ms a launch."""
+        key = (kernel, with_grad)
+        hit = self._launchables.get(key)
+        if hit is None:
+            if len(self._launchables) >= 256:  # many lengthscales over a server's life
+                self._launchables.clear()
+            coefs = np.asarray(kernel.coefs, kernel.dtype)
+            mf = self._cl.mem_flags
+            buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=coefs)
+            knl = self.build(kernel_dir() / "pairsum.cl", "pairsum", kernel.defines(with_grad),
+                             denormals_to_zero=not kernel.spec.double)  # fmt: skip
+            hit = self._launchables[key] = (knl, buf)
+        return hit
 
     def pack(self, sets: list[np.ndarray], kernel: PairKernel, memos: list | None = None) -> Packed:
         """Upload element sets (each (fields, n) float64) side by side into one device buffer.
@@ -390,10 +403,12 @@ class Device:
         return Packed(buf, blocks_buf, [lay.order for lay in layouts], blocks, stride, offsets, counts, origins, radii,
                       scales, kernel.unit, vw, norms)  # fmt: skip
 
-    def pair_sums(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad: bool = False,
+    def pair_sums(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad=False,
                   budgets=None, kept_budgets=None):  # fmt: skip
         """E(S_a, S_b) = sum_ij k(p_i, q_j) pair(a_i, b_j) for every row (a, b) of ``pairs``
         (k, 2), indices into the packed sets, in one launch, with a bound on its rounding.
+        ``with_grad``: bool, or (k,) bools, the pairs whose gradients are wanted (the others
+        run in the same launch without theirs, and give the same bits as without any).
 
         ``budgets`` (k,) (gaussian kernels only): for each pair, how much of the sum
         may be left out; block pairs far enough apart are then skipped (layout.truncated_units)
@@ -409,12 +424,15 @@ class Device:
         bounds : (k,) float64, |value - exact| <= bound (for the elements as given)
         grads : with ``with_grad``, for each pair the (n_a, fields) float64 gradient of its
             value with respect to the fields (points, then attributes) of S_a's elements
+            (None for a pair whose gradient is not wanted)
         grad_bounds : with ``with_grad``, for each pair (n_a, 1 + len(kernel.parts)) bounds on
             the norms of what the skipped pairs add to each element's gradient: its point
-            part, then each attribute part (zero where nothing was skipped)
+            part, then each attribute part (zero where nothing was skipped; None as grads)
         skipped : (k,) float64, the part of ``bounds`` that bounds what was skipped
         """
         pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+        graded = np.broadcast_to(np.asarray(with_grad, bool), len(pairs))
+        with_grad = bool(graded.any()) or (np.ndim(with_grad) == 0 and bool(with_grad))
         if len(pairs) == 0:
             return Sums(np.zeros(0), np.zeros(0), [] if with_grad else None, [] if with_grad else None, np.zeros(0))
         spec, pdim = kernel.spec, kernel.spec.pdim
@@ -435,10 +453,12 @@ class Device:
                 raise ValueError("only gaussian kernels' sums can be truncated with a bound")
             cut = np.asarray(budgets, float) / factor
             kept = None if kept_budgets is None else np.asarray(kept_budgets, float) / factor
-            units, weights, ranges, skipped, far = self._truncated_plan(kernel, packed, pairs, shifts, cut, with_grad,
+            units, weights, ranges, skipped, far = self._truncated_plan(kernel, packed, pairs, shifts, cut, graded,
                                                                         kept)  # fmt: skip
             owner = units[:, 3].astype(np.int64)
             per_pair = np.bincount(owner, minlength=len(pairs))
+        if with_grad:  # the units of pairs without a gradient hold ~pair (pairsum.cl)
+            units[~graded[owner], 3] = ~units[~graded[owner], 3]
         # the float64 steps before the cast (centring, block frames, the shift between
         # blocks), in units of the precision's roundoff on a coordinate of size 1
         centring = (np.abs(packed.origins[a]).max(axis=1) + np.abs(packed.origins[b]).max(axis=1)) / packed.unit
@@ -475,6 +495,11 @@ class Device:
             return Sums(values, bounds, None, None, factor * skipped)
         grads, grad_bounds, start = [], [], 0
         for k, ((sa, _), n_units) in enumerate(zip(pairs, per_pair)):
+            if not graded[k]:
+                grads.append(None)
+                grad_bounds.append(None)
+                start += n_units
+                continue
             n_blocks = packed.blocks_of(sa)
             grad_bounds.append(_skipped_gradients(kernel, packed, sa, factor[k], None if far is None else far[k]))
             if n_units == 0:  # an empty set (a closed surface's boundary term)
@@ -487,18 +512,21 @@ class Device:
                 np.add.at(g, units[start : start + n_units, 0] - packed.offsets[sa] // packed.vw,
                           unit_grads[start : start + n_units])  # fmt: skip
             g = g.transpose(0, 2, 1).reshape(n_blocks * kernel.vw, kernel.fields)[: packed.counts[sa]]
-            g[packed.orders[sa]] = g.copy()  # back to the set's own order
-            g = g * factor[k]
-            g[:, :pdim] /= packed.unit
+            # the normalisation undone (powers of two: one exact product per number)
+            scale = np.full(kernel.fields, factor[k])
+            scale[:pdim] /= packed.unit
             for gi, sl in enumerate(kernel.groups):
-                g[:, pdim + sl.start : pdim + sl.stop] /= packed.scales[sa, gi]
+                scale[pdim + sl.start : pdim + sl.stop] /= packed.scales[sa, gi]
+            out = np.empty_like(g)
+            out[packed.orders[sa]] = g * scale  # back to the set's own order
+            g = out
             if not np.all(np.isfinite(g)):
                 raise OutOfRange("the gradient of these shapes is beyond float64's range: rescale the shapes")
             grads.append(g)
             start += n_units
         return Sums(values, bounds, grads, grad_bounds, factor * skipped)
 
-    def _truncated_plan(self, kernel, packed, pairs, shifts, budgets, with_grad, kept=None):
+    def _truncated_plan(self, kernel, packed, pairs, shifts, budgets, graded, kept=None):
         """Units of every pair (pair by pair, rows grouped by pair) and their skipped bounds,
         in the packed sets' normalised units. A pair whose sets lie too close for anything to
         be skipped, or that would keep most of its pairs, is laid out as an exact one (the
@@ -507,12 +535,15 @@ class Device:
         A pair with a ``kept`` budget (> 0, an earlier plan's) always gets the units of what
         its budget adds to that plan.
         Returns (units, their weights, ranges, skipped (k,), far: per pair the (2, blocks of
-        S_a) sums of what each source block skipped, with ``with_grad``, else None)."""
+        S_a) sums of what each source block skipped, for the ``graded`` pairs (bool or (k,)),
+        else None)."""
         units, weights, ranges, skipped, n_ranges = [], [], [], np.zeros(len(pairs)), 0
         pdim, c_min, n_s = kernel.spec.pdim, float(kernel.coefs.min()), len(kernel.spec.lengthscales)
-        c_max = float(kernel.coefs.max()) if with_grad else None
-        far = [np.zeros((2, packed.blocks_of(sa))) for sa in pairs[:, 0]] if with_grad else None
+        c_max = float(kernel.coefs.max())
+        graded = np.broadcast_to(np.asarray(graded, bool), len(pairs))
+        far = [np.zeros((2, packed.blocks_of(sa))) if g else None for sa, g in zip(pairs[:, 0], graded)]
         for k, (sa, sb) in enumerate(pairs):
+            with_grad = bool(graded[k])
             first_a, nb_a = packed.offsets[sa] // packed.vw, packed.blocks_of(sa)
             first_b, nb_b = packed.offsets[sb] // packed.vw, packed.blocks_of(sb)
             every = n_s * packed.block_table[4, first_a : first_a + nb_a].sum() * packed.block_table[
@@ -524,7 +555,7 @@ class Device:
                 shift = np.pad(shifts[k, :pdim], (0, 3 - pdim))
                 u, w, rg, skipped[k], skipped_by_block = truncated_units(
                     packed.block_table, first_a, nb_a, first_b, nb_b, shift, packed.vw, c_min, n_s,
-                    float(budgets[k]), k, sa == sb and not with_grad, c_max, kept_k)  # fmt: skip
+                    float(budgets[k]), k, sa == sb and not with_grad, c_max if with_grad else None, kept_k)  # fmt: skip
                 # the work kept (a symmetric sum's half), against the exact layout's
                 share = (rg[:, 1] - rg[:, 0]).astype(np.int64).sum() / max(nb_b * packed.vw, 1) / max(nb_a, 1)
                 if share > 0.6 and kept_k <= 0:
@@ -554,34 +585,30 @@ class Device:
         n_launch = -(-n // LOCAL) * LOCAL
         work = np.zeros((n_launch, 4), np.int32)  # trailing no-op units: begin = end = 0
         work[:n] = units
-        value_h = np.empty(n_launch, np.float64)
-        bound_h = np.empty(n_launch, np.float64)
+        sums_h = np.empty((n_launch, 2), np.float64)  # value, bound
         grad_h = np.empty((n_launch, kernel.fields, kernel.vw), np.float64) if with_grad else None
         mf = cl.mem_flags
         ro = mf.READ_ONLY | mf.COPY_HOST_PTR
         with self.lock:
-            knl = self._pairsum_kernel(kernel, with_grad)
+            knl, coef_b = self._launchable(kernel, with_grad)
             units_b = cl.Buffer(self.context, ro, hostbuf=work)
             ranges_b = cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(ranges, np.int32))
             shifts_b = cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(shifts, np.float64))
-            coef_b = cl.Buffer(self.context, ro, hostbuf=np.asarray(kernel.coefs, kernel.dtype))
-            value_b = cl.Buffer(self.context, mf.WRITE_ONLY, value_h.nbytes)
-            bound_b = cl.Buffer(self.context, mf.WRITE_ONLY, bound_h.nbytes)
+            sums_b = cl.Buffer(self.context, mf.WRITE_ONLY, sums_h.nbytes)
             args = [np.int32(packed.stride), packed.buffer, packed.blocks, units_b, ranges_b, shifts_b, coef_b,
-                    kernel.dtype(kernel.spec.param), np.array(bc, cl.cltypes.double4), value_b, bound_b]  # fmt: skip
+                    kernel.dtype(kernel.spec.param), np.array(bc, cl.cltypes.double4), sums_b]  # fmt: skip
             if with_grad:
                 grad_b = cl.Buffer(self.context, mf.WRITE_ONLY, grad_h.nbytes)
                 args.append(grad_b)
             knl(self.queue, (n_launch,), (LOCAL,), *args)
             self.launches += 1
             # the first copy waits for the kernel, without the GIL (queue.finish() and PoCL's
-            # non-blocking copies keep it); the others are queued behind it and waited for once
-            cl.enqueue_copy(self.queue, value_h, value_b)
-            cl.enqueue_copy(self.queue, bound_h, bound_b, is_blocking=False)
+            # non-blocking copies keep it); the gradient's is queued behind it and waited for
+            cl.enqueue_copy(self.queue, sums_h, sums_b)
             if with_grad:
                 cl.enqueue_copy(self.queue, grad_h, grad_b, is_blocking=False)
-            self.queue.finish()
-        return value_h[:n], bound_h[:n], (grad_h[:n] if with_grad else None)
+                self.queue.finish()
+        return sums_h[:n, 0], sums_h[:n, 1], (grad_h[:n] if with_grad else None)
 
 
 LAYOUTS_KEPT = 2  # layouts a set keeps in its memo (one per lengthscale's unit, precision, pairing)

@@ -137,17 +137,27 @@ def _currents(shape: Shape):
     return (xa + xb + xc) / 3.0, normals
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(m, 3) row-wise a x b: np.cross's arithmetic (the same bits) without its axis
+    handling, which costs more than the products on a small mesh."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
 def _currents_backprop(shape: Shape, gc: np.ndarray, gn: np.ndarray) -> np.ndarray:
     x, el, n = shape.vertices, shape.elements, shape.n_vertices
     flat = el.T.reshape(-1)
     if shape.kind == "curve":
         return _scatter(n, flat, np.concatenate([0.5 * gc - gn, 0.5 * gc + gn]))
-    xa = x[el[:, 0]]
-    e1, e2 = x[el[:, 1]] - xa, x[el[:, 2]] - xa
+    corners = x.take(flat, axis=0).reshape(3, len(el), shape.dim)  # one gather for the three
+    e1, e2 = corners[1] - corners[0], corners[2] - corners[0]
     # dE = gn . d(e1 x e2)/2 = de1 . (e2 x gn)/2 + de2 . (gn x e1)/2
     if shape.dim == 3:
-        g1 = 0.5 * np.cross(e2, gn)
-        g2 = 0.5 * np.cross(gn, e1)
+        g1 = 0.5 * _cross(e2, gn)
+        g2 = 0.5 * _cross(gn, e1)
     else:
         g1 = 0.5 * gn * np.stack([e2[:, 1], -e2[:, 0]], 1)
         g2 = 0.5 * gn * np.stack([-e1[:, 1], e1[:, 0]], 1)
@@ -254,7 +264,7 @@ def _nc_edges_backprop(shape: Shape, gc: np.ndarray, gattr: np.ndarray) -> np.nd
     gm = (gu - np.sum(gu * u, axis=1, keepdims=True) * u) / norm
     xa = x[f[:, 0]]
     e1, e2 = x[f[:, 1]] - xa, x[f[:, 2]] - xa
-    g1, g2 = np.cross(e2, gm), np.cross(gm, e1)  # m = e1 x e2
+    g1, g2 = _cross(e2, gm), _cross(gm, e1)  # m = e1 x e2
     return out + _scatter(n, f.T.reshape(-1), np.concatenate([-g1 - g2, g1, g2]))
 
 
