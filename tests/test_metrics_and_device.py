@@ -193,3 +193,33 @@ def test_the_metric_is_not_an_object():
             err.value.field == "metric"
             and str(err.value) == f"the metric must be an object with a lengthscale; got {bad!r}"
         )
+
+
+def test_layouts_and_small_packs_are_kept_and_give_the_bits_of_fresh_ones(device):
+    import numpy as np
+
+    from service.compute import opencl
+    from service.domain.metrics import plan
+
+    x, f = icosphere(2)
+    S, T = shape(x, f), shape(x * 1.1, f)
+    spec = MetricSpec.parse({"lengthscale": 0.5, "precision": "single"})
+    a, b = plan(spec, S).terms[0], plan(spec, T).terms[0]
+    kernel = device.kernel(a.kernel)
+    sets, memos = [a.elements.fields, b.elements.fields], [a.elements.memo, b.elements.memo]
+    kept = device.pack(sets, kernel, memos)
+    assert device.pack(sets, kernel, memos) is kept  # the layouts' memo and the device's packs
+    fresh = device.pack(sets, kernel)  # laid out again, not kept
+    assert fresh is not kept and device.pack(sets, kernel) is not fresh
+    pairs = np.array([(0, 1), (1, 0), (0, 0)])
+    one, other = device.pair_sums(kernel, kept, pairs, True), device.pair_sums(kernel, fresh, pairs, True)
+    assert np.array_equal(one.values, other.values) and all(map(np.array_equal, one.grads, other.grads))
+    # another lengthscale's unit: another layout, another pack; the device keeps a few
+    wide = device.kernel(plan(MetricSpec.parse({"lengthscale": 3.0, "precision": "single"}), S).terms[0].kernel)
+    assert device.pack(sets, wide, memos) is not kept
+    for n in range(opencl.PACKS_KEPT + 1):
+        extra = shape(x * (1.2 + n / 10), f)
+        e = plan(spec, extra).terms[0].elements
+        device.pack([e.fields, b.elements.fields], kernel, [e.memo, b.elements.memo])
+    assert len(device._packs) <= opencl.PACKS_KEPT
+    assert device.pack(sets, kernel, memos) is not kept  # pushed out by the later ones

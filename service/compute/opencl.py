@@ -305,6 +305,7 @@ class Device:
         self._kernels: dict[tuple, object] = {}  # build defines -> built cl.Kernel
         self._sources: dict[str, str] = {}
         self._launchables: dict[tuple, tuple] = {}  # (PairKernel, with_grad) -> (cl.Kernel, coefficients)
+        self._packs: dict[tuple, tuple] = {}  # (layout key, layout ids) -> (layouts, Packed), see pack
         self.lock = threading.RLock()
         self.launches = 0  # kernel launches so far (tests and benches read it)
         # units one large pair is spread over, for every core to stay busy to the end; never
@@ -318,6 +319,7 @@ class Device:
             self.queue.finish()
             self._kernels.clear()
             self._launchables.clear()
+            self._packs.clear()
 
     def kernel(self, spec: KernelSpec, vw: int | None = None, exp_impl: int = 2, with_bound: int = 1) -> PairKernel:
         """How this device runs ``spec``: 16 float lanes per work-item (one AVX-512 register,
@@ -353,6 +355,7 @@ class Device:
         if hit is None:
             if len(self._launchables) >= 256:  # many lengthscales over a server's life
                 self._launchables.clear()
+            self._packs.clear()
             coefs = np.asarray(kernel.coefs, kernel.dtype)
             mf = self._cl.mem_flags
             buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=coefs)
@@ -380,6 +383,13 @@ class Device:
         if stride >= 2**31:
             raise ValueError("too many elements for one launch (2^31)")
         layouts = [_kept_layout(a, kernel, None if memos is None else memos[k]) for k, a in enumerate(sets)]
+        # a small pair packed from kept layouts is kept too: packing it again (concatenation,
+        # upload) is a few percent of its sums; a key holds its layouts, so no id is reused
+        keep = memos is not None and all(m is not None for m in memos) and len(sets) <= 2 and stride <= PACKS_KEPT_MAX
+        key = (kernel.layout_key, *map(id, layouts))
+        if keep and key in self._packs:
+            self._packs[key] = self._packs.pop(key)  # the latest last
+            return self._packs[key][1]
         host = np.zeros((fields + 1, stride), kernel.dtype)  # padding: zero attributes contribute 0
         blocks = np.zeros((5, stride // vw + vw))  # rows padded for the kernel's vector loads
         norms = np.zeros((1 + len(kernel.parts), stride))
@@ -400,8 +410,13 @@ class Device:
         blocks_buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=blocks)
         origins = np.array([lay.origin for lay in layouts]).reshape(len(sets), pdim)
         scales = np.array([lay.scales for lay in layouts]).reshape(len(sets), len(kernel.groups))
-        return Packed(buf, blocks_buf, [lay.order for lay in layouts], blocks, stride, offsets, counts, origins, radii,
-                      scales, kernel.unit, vw, norms)  # fmt: skip
+        packed = Packed(buf, blocks_buf, [lay.order for lay in layouts], blocks, stride, offsets, counts, origins,
+                        radii, scales, kernel.unit, vw, norms)  # fmt: skip
+        if keep:
+            self._packs[key] = (layouts, packed)
+            while len(self._packs) > PACKS_KEPT:
+                self._packs.pop(next(iter(self._packs)))
+        return packed
 
     def pair_sums(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad=False,
                   budgets=None, kept_budgets=None):  # fmt: skip
@@ -577,7 +592,8 @@ class Device:
     def _run(self, kernel: PairKernel, packed: Packed, units: np.ndarray, ranges: np.ndarray, shifts: np.ndarray,
              bc, with_grad: bool):  # fmt: skip
         """One launch over a work list (units (n, 4) and the target ranges (r, 2) they
-        index); (values (n,), magnitudes (n,), grads (n, fields, vw) or None)."""
+        index); (values (n,), magnitudes (n,), grads (n, fields, vw) or None: rows of units
+        without a gradient, ~pair, are not written)."""
         cl = self._cl
         n = len(units)
         if n == 0:  # only empty sets (a closed surface's boundary term)
@@ -612,6 +628,7 @@ class Device:
 
 
 LAYOUTS_KEPT = 2  # layouts a set keeps in its memo (one per lengthscale's unit, precision, pairing)
+PACKS_KEPT, PACKS_KEPT_MAX = 4, 2**16  # packed pairs a device keeps, of at most so many columns
 
 
 @dataclasses.dataclass(frozen=True)
