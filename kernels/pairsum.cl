@@ -208,20 +208,20 @@ __kernel void pairsum(
     const int stride,
     __global const real_t *restrict elems,  /* (FIELDS + 1, stride): points, attributes, magnitude */
     __global const double *restrict blocks, /* (5, stride / VW + VW): centre (3), radius, sum of m */
-    __global const int4 *restrict units,    /* (n_units,) */
-    __global const int2 *restrict ranges,   /* (n_ranges,) target columns [begin, end) */
+    __global const int4 *restrict work,     /* (n_units,) units, then (n_ranges,) int2 ranges */
     __global const double4 *restrict shifts, /* (n_pairs,): set shift (PDIM), far of the pair */
     __constant const real_t *coef,          /* (NSCALES,) */
     const real_t param,
     const double4 bc,                       /* the bound's constants, see block_weights */
-    __global double2 *restrict sums         /* (n_units,): value, bound */
-#if WITH_GRAD
-    , __global double *restrict grad        /* (n_units, FIELDS, VW) */
-#endif
+    __global double *restrict out           /* (n_units, 2): value, bound; with WITH_GRAD then
+                                               (n_units, FIELDS, VW) gradients */
 )
 {
+    /* one buffer in and one out: each buffer and read is a command PoCL schedules (~0.1 ms) */
     const int u = get_global_id(0);
-    const int4 unit = units[u];
+    const int n_units = get_global_size(0);
+    const int4 unit = work[u];
+    __global const int2 *restrict ranges = (__global const int2 *)(work + n_units);
     const int blk = unit.x;
 #if WITH_GRAD
     /* a unit of a pair summed without its gradient holds ~pair: one launch serves both */
@@ -324,11 +324,12 @@ __kernel void pairsum(
     }
     }
 
-    sums[u] = (double2)(lane_sum(acc), lane_sum((acc_b + once_all) * TO_ACC(mag)));
+    out[2 * u] = lane_sum(acc);
+    out[2 * u + 1] = lane_sum((acc_b + once_all) * TO_ACC(mag));
 #if WITH_GRAD
     if (!graded)
         return;
-    __global double *g = grad + (size_t)u * FIELDS * VW;
+    __global double *g = out + 2 * (size_t)n_units + (size_t)u * FIELDS * VW;
     /* d r2 / d p_i = 2 (p_i - q_j) */
     #pragma unroll
     for (int f = 0; f < PDIM; ++f)

@@ -599,33 +599,28 @@ class Device:
         if n == 0:  # only empty sets (a closed surface's boundary term)
             return np.zeros(0), np.zeros(0), (np.zeros((0, kernel.fields, kernel.vw)) if with_grad else None)
         n_launch = -(-n // LOCAL) * LOCAL
-        work = np.zeros((n_launch, 4), np.int32)  # trailing no-op units: begin = end = 0
-        work[:n] = units
-        sums_h = np.empty((n_launch, 2), np.float64)  # value, bound
-        grad_h = np.empty((n_launch, kernel.fields, kernel.vw), np.float64) if with_grad else None
+        # units (trailing no-op units: begin = end = 0), then the ranges: one buffer
+        work = np.zeros(4 * n_launch + 2 * len(ranges), np.int32)
+        work[: 4 * n] = units.reshape(-1)
+        work[4 * n_launch :] = np.asarray(ranges, np.int32).reshape(-1)
+        grad_size = n_launch * kernel.fields * kernel.vw if with_grad else 0
+        out_h = np.empty(2 * n_launch + grad_size, np.float64)  # value, bound per unit; gradients
         mf = cl.mem_flags
         ro = mf.READ_ONLY | mf.COPY_HOST_PTR
         with self.lock:
             knl, coef_b = self._launchable(kernel, with_grad)
-            units_b = cl.Buffer(self.context, ro, hostbuf=work)
-            ranges_b = cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(ranges, np.int32))
+            work_b = cl.Buffer(self.context, ro, hostbuf=work)
             shifts_b = cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(shifts, np.float64))
-            sums_b = cl.Buffer(self.context, mf.WRITE_ONLY, sums_h.nbytes)
-            args = [np.int32(packed.stride), packed.buffer, packed.blocks, units_b, ranges_b, shifts_b, coef_b,
-                    kernel.dtype(kernel.spec.param), np.array(bc, cl.cltypes.double4), sums_b]  # fmt: skip
-            if with_grad:
-                grad_b = cl.Buffer(self.context, mf.WRITE_ONLY, grad_h.nbytes)
-                args.append(grad_b)
-            knl(self.queue, (n_launch,), (LOCAL,), *args)
+            out_b = cl.Buffer(self.context, mf.WRITE_ONLY, out_h.nbytes)
+            knl(self.queue, (n_launch,), (LOCAL,), np.int32(packed.stride), packed.buffer, packed.blocks, work_b,
+                shifts_b, coef_b, kernel.dtype(kernel.spec.param), np.array(bc, cl.cltypes.double4), out_b)  # fmt: skip
             self.launches += 1
-            # the first copy waits for the kernel, without the GIL (queue.finish() and PoCL's
-            # non-blocking copies keep it); the gradient's is queued behind it and waited for
-            cl.enqueue_copy(self.queue, sums_h, sums_b)
-            if with_grad:
-                cl.enqueue_copy(self.queue, grad_h, grad_b, is_blocking=False)
-                self.queue.finish()
-        return sums_h[:n, 0], sums_h[:n, 1], (grad_h[:n] if with_grad else None)
-
+            # one blocking copy: it waits for the kernel without the GIL (queue.finish() and
+            # PoCL's non-blocking copies keep it)
+            cl.enqueue_copy(self.queue, out_h, out_b)
+        sums = out_h[: 2 * n_launch].reshape(n_launch, 2)
+        grads = out_h[2 * n_launch :].reshape(n_launch, kernel.fields, kernel.vw)[:n] if with_grad else None
+        return sums[:n, 0], sums[:n, 1], grads
 
 LAYOUTS_KEPT = 2  # layouts a set keeps in its memo (one per lengthscale's unit, precision, pairing)
 PACKS_KEPT, PACKS_KEPT_MAX = 4, 2**16  # packed pairs a device keeps, of at most so many columns
