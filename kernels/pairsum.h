@@ -81,12 +81,15 @@ inline double lane_sum(const accv x)
  * exp for the kernels. EXP_IMPL 0: the builtin exp; 1: native_exp; 2 (the default): 2^n 2^f
  * with t = x log2 e, n = t rounded to an integer by adding and subtracting 1.5 2^23 (float)
  * or 1.5 2^52 (double) (no rint, no conversion), f = t - n in [-1/2, 1/2] (exact), 2^f a
- * polynomial (float: degree 6; double: degree 11, least squares on Chebyshev nodes) and 2^n put into the
- * exponent bits. Its error besides the rounding of t (which the host counts with the
- * argument's) is below 4 roundoffs; tests/test_exp.py checks it over the whole range. t is
- * clamped at the smallest normal exponent so that far pairs give a tiny normal number
- * instead of a slow or denormal path. The builtins are out-of-line calls in PoCL's kernels
- * (every live vector then goes through the stack), hence operators instead of fmax or rint.
+ * polynomial (float: degree 6; double: degree 10, a near-minimax fit of the relative error,
+ * Lawson's iteration on Chebyshev nodes: one FMA fewer than degree 11 for 3.0 roundoffs
+ * instead of 1.25) and 2^n put into the exponent bits. Its error besides the rounding of t
+ * (which the host counts with the argument's) is below 4 roundoffs; tests/test_exp.py
+ * checks it over the whole range. In single, t is clamped at the smallest normal exponent
+ * so that far pairs give a tiny normal number instead of a slow or denormal path; in
+ * double the result is 0 there (see kexp2). The builtins are out-of-line calls in PoCL's
+ * kernels (every live vector then goes through the stack), hence operators instead of
+ * fmax or rint.
  */
 #ifndef EXP_IMPL
 #define EXP_IMPL 0
@@ -104,11 +107,11 @@ typedef CAT(long, VW) intv;
 #define EXP2_ROUND 0x1.8p52
 #define EXP2_ROUND_BITS 0x4338000000000000L
 #define EXP2_MANTISSA 52
-#define EXP2_DEGREE 11
+#define EXP2_DEGREE 10
 __constant double EXP2_POLY[EXP2_DEGREE + 1] = {
-    1.0, 0.6931471805599453, 0.24022650695910158, 0.055504108664821666, 0.009618129107587272,
-    0.0013333558146396453, 0.00015403530463724554, 1.5252733851479713e-05, 1.3215432531215588e-06,
-    1.0178052876899314e-07, 7.0741955534839785e-09, 4.456458627812614e-10};
+    1.0, 0.6931471805599492, 0.240226506959091, 0.05550410866448182, 0.009618129107983122,
+    0.00133335582258001, 0.00015403529994265569, 1.5252659427746876e-05, 1.321565358451238e-06,
+    1.0208322993234137e-07, 7.038181452451175e-09};
 #else
 typedef CAT(int, VW) intv;
 #define AS_INTV CAT(as_int, VW)

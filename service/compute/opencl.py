@@ -54,8 +54,8 @@ MAX_RADIUS = {False: 1e17, True: 1e140}
 MAX_SHIFT = {False: 1e18, True: 1e150}
 # exp's relative error in units of roundoff: OpenCL's 3 ulp for the builtin (an ulp is up
 # to twice the unit roundoff); for the polynomials (EXP_IMPL 2, the default) at most 3.73
-# measured in single over 3.3e8 arguments, 1.25 in double (tests/test_exp.py checks 4 over
-# every binade in both), 5 stated
+# measured in single over 3.3e8 arguments, 3.03 in double over 2e7 (its degree-10
+# polynomial; tests/test_exp.py checks 4 over every binade in both), 5 stated
 EXP_ROUNDING = {0: 6, 1: 6, 2: 5}
 SMALLEST_NORMAL = 2.0**-126  # float32 products below it are flushed (-cl-denorms-are-zero)
 
@@ -621,6 +621,7 @@ class Device:
         sums = out_h[: 2 * n_launch].reshape(n_launch, 2)
         grads = out_h[2 * n_launch :].reshape(n_launch, kernel.fields, kernel.vw)[:n] if with_grad else None
         return sums[:n, 0], sums[:n, 1], grads
+
 
 LAYOUTS_KEPT = 2  # layouts a set keeps in its memo (one per lengthscale's unit, precision, pairing)
 PACKS_KEPT, PACKS_KEPT_MAX = 4, 2**16  # packed pairs a device keeps, of at most so many columns
