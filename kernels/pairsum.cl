@@ -262,10 +262,29 @@ __kernel void pairsum(
         /* VW target blocks at a time: their bound constants, one per lane */
         const int b0 = jg / VW;
         const int jg_end = jg + VW * VW < j_end ? jg + VW * VW : j_end;
-#if WITH_BOUND
-        accv ct[PDIM], a0, rho, once;
+        accv ct[PDIM];
         #pragma unroll
         for (int f = 0; f < PDIM; ++f) ct[f] = VLOAD(0, blocks + f * nb + b0);
+        /* the shift from the source block to each target block, as two real_t numbers
+         * (in double one), VW blocks at a time: the small one is added first, so that the
+         * sources land in a target block's frame rounded at their size there, not the shift's */
+        real_t hi_of[PDIM][VW];
+#if !REAL_DOUBLE
+        real_t lo_of[PDIM][VW];
+#endif
+        #pragma unroll
+        for (int f = 0; f < PDIM; ++f) {
+            const accv d = base[f] - ct[f];
+#if REAL_DOUBLE
+            VSTORE(d, 0, hi_of[f]);
+#else
+            const realv hi = CAT(convert_float, VW)(d);
+            VSTORE(hi, 0, hi_of[f]);
+            VSTORE(CAT(convert_float, VW)(d - TO_ACC(hi)), 0, lo_of[f]);
+#endif
+        }
+#if WITH_BOUND
+        accv a0, rho, once;
         const longv whole = block_weights(base, rs, ct, VLOAD(0, blocks + 3 * nb + b0),
                                           VLOAD(0, blocks + 4 * nb + b0), bcp, &a0, &rho, &once);
         once_all += lane_sum(LANE_INDEX < (jg_end - jg) / VW ? once : (accv)(0));
@@ -281,17 +300,12 @@ __kernel void pairsum(
             const int tb = js / VW;
             realv p[PDIM];
             #pragma unroll
-            for (int f = 0; f < PDIM; ++f) {
-                /* the shift as two real_t numbers, the small one added first: p lands in
-                 * the target block's frame rounded at its own size there, not the shift's */
-                const double d = base[f] - blocks[f * nb + tb];
+            for (int f = 0; f < PDIM; ++f)
 #if REAL_DOUBLE
-                p[f] = p0[f] + d;  /* lo is 0 in double */
+                p[f] = p0[f] + hi_of[f][tb - b0];
 #else
-                const real_t hi = (real_t)d, lo = (real_t)(d - (double)hi);
-                p[f] = (p0[f] + lo) + hi;
+                p[f] = (p0[f] + lo_of[f][tb - b0]) + hi_of[f][tb - b0];
 #endif
-            }
             realv part[LANES_SUM];
             #pragma unroll
             for (int q = 0; q < LANES_SUM; ++q) part[q] = (realv)(0);
