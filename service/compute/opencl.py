@@ -355,7 +355,6 @@ class Device:
         if hit is None:
             if len(self._launchables) >= 256:  # many lengthscales over a server's life
                 self._launchables.clear()
-            self._packs.clear()
             coefs = np.asarray(kernel.coefs, kernel.dtype)
             mf = self._cl.mem_flags
             buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=coefs)
