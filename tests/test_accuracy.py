@@ -95,3 +95,25 @@ def test_gradients_match_finite_differences(m, kind, device):
         for got, want in ((r.source_gradient, fd_s), (r.target_gradient, fd_t)):
             assert got.shape == want.shape
             assert np.abs(got - want).max() <= tol * np.abs(want).max(), precision
+
+
+LARGE = {  # sets of at least HALF_MIN_BLOCKS blocks: a self-term sums half its block pairs
+    "surface": (lambda: icosphere(4), 0.3),
+    "curve2d": (lambda: ellipse(4200), 0.2),
+}
+
+
+@pytest.mark.parametrize("precision", ["single", "double"])
+@pytest.mark.parametrize(
+    "m,kind",
+    [(METRICS[i], k) for i in (0, 1, 2, 4, 6) for k in LARGE]
+    + [({"metric": "normal_cycles", "kernel": "cauchy"}, "surface"), (METRICS[8], "curve2d")],
+)
+def test_self_terms_of_large_sets_match_reference(m, kind, precision, device):
+    make, ls = LARGE[kind]
+    x, el = make()
+    spec = spec_for(m, ls, precision)
+    want = ref.inner(spec, (x, el), (x, el))
+    got = engine.self_term(shape(x, el), spec, device)
+    assert abs(got.energy - want) <= BOUND[precision] * abs(want)
+    assert abs(got.energy - want) <= got.bound  # the stated bound holds for the half too

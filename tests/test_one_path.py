@@ -132,11 +132,11 @@ def test_one_launch_with_and_without_gradients_gives_the_bits_of_two(device, spe
     # units) are the bits of a launch without any, and the others those of one with all
     from service.domain.metrics import MetricSpec, plan
 
-    if budget:  # three copies in a row: far block pairs to skip
+    if budget:  # five copies in a row: far block pairs to skip
         x, f = icosphere(2) if kind == "surface" else ellipse(150)
         step = np.eye(x.shape[1])[0] * 4.0
-        row = lambda v: np.concatenate([v + k * step for k in range(3)])  # noqa: E731
-        cells = np.concatenate([np.asarray(f) + k * len(x) for k in range(3)])
+        row = lambda v: np.concatenate([v + k * step for k in range(5)])  # noqa: E731
+        cells = np.concatenate([np.asarray(f) + k * len(x) for k in range(5)])
         S, T = shape(row(x), cells), shape(row(deform(x, 0.15, seed=1)), cells)
         spec = dict(spec, lengthscale=0.3 if kind == "surface" else 0.2)
     elif kind == "surface":
@@ -172,6 +172,41 @@ def test_one_launch_with_and_without_gradients_gives_the_bits_of_two(device, spe
         for n, b in zip(np.flatnonzero(graded), with_grads.grad_bounds):
             assert np.array_equal(mixed.grad_bounds[n], b)
     assert moved and skipped == bool(budget)
+
+
+@pytest.mark.parametrize("precision", ["single", "double"])
+def test_a_self_term_sums_half_its_block_pairs_and_is_the_same_bits_with_a_gradient(device, precision):
+    # a set of at least HALF_MIN_BLOCKS blocks against itself: each block pair once (twice
+    # weighted), with a gradient too (beside the gradient's own sum, in the same launch)
+    from service.compute import opencl
+    from service.domain.metrics import MetricSpec, plan
+
+    x, f = icosphere(4)
+    S, T = shape(x, f), shape(deform(x, 0.15, seed=5), f)
+    spec = MetricSpec.parse({"lengthscale": 0.3, "precision": precision})
+    a, b = plan(spec, S).terms[0], plan(spec, T).terms[0]
+    kernel = device.kernel(a.kernel)
+    packed = device.pack([a.elements.fields, b.elements.fields], kernel)
+    pairs = np.array([(0, 0), (0, 1), (1, 1)])
+    assert list(opencl.halves(packed, pairs, np.zeros(3, bool))) == [True, False, True]
+    units, weights = opencl.exact_units(packed, pairs, opencl.halves(packed, pairs, np.zeros(3, bool)), 128)
+    nb = packed.blocks_of(0)
+    work = np.bincount(units[:, 3], weights=(units[:, 2] - units[:, 1]) * weights) / packed.vw
+    assert np.array_equal(work, [nb * nb, nb * nb, nb * nb])  # every block pair, once or mirrored
+    assert (units[units[:, 3] == 0, 2] - units[units[:, 3] == 0, 1]).sum() < 0.51 * nb * nb * packed.vw
+    plain = device.pair_sums(kernel, packed, pairs)
+    mixed = device.pair_sums(kernel, packed, pairs, np.array([True, True, False]))
+    alone = device.pair_sums(kernel, packed, pairs[:1], True)
+    assert np.array_equal(plain.values, mixed.values) and np.array_equal(plain.bounds, mixed.bounds)
+    assert alone.values[0] == plain.values[0] and np.array_equal(alone.grads[0], mixed.grads[0])
+    # the half against every block pair summed: the same set packed twice, a cross pair
+    twin = device.pack([a.elements.fields, a.elements.fields], kernel)
+    whole = device.pair_sums(kernel, twin, np.array([(0, 1)]))
+    assert abs(whole.values[0] - plain.values[0]) <= whole.bounds[0] + plain.bounds[0]
+    # the engine: a shape against an equal one is 0 to the bit, with its gradient
+    r = engine.squared_distance(S, shape(x.copy(), f), {"lengthscale": 0.3, "precision": precision},
+                                gradient="source", device=device)  # fmt: skip
+    assert r.squared_distance == 0.0 and not np.any(r.source_gradient)
 
 
 # ------------------------------------------------------------------ the layers

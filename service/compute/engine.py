@@ -188,8 +188,11 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
 def _canonical(a: int, b: int, ids: list[str]) -> tuple[int, int]:
     """The orientation in which <S_a, S_b> is computed wherever it is needed: the shape of
     the smaller content id as the source, so that /distances, matrices and every other
-    path sum it in the same order."""
-    return (a, b) if ids[a] <= ids[b] else (b, a)
+    path sum it in the same order; for two shapes of the same geometry, <S_a, S_a> (a
+    self-term is summed over half its block pairs: d^2 is then 0 to the bit)."""
+    if ids[a] == ids[b]:
+        return (a, a)
+    return (a, b) if ids[a] < ids[b] else (b, a)
 
 
 def _prepare(source: Shape, target: Shape, metric):

@@ -449,6 +449,15 @@ class Device:
         with_grad = bool(graded.any()) or (np.ndim(with_grad) == 0 and bool(with_grad))
         if len(pairs) == 0:
             return Sums(np.zeros(0), np.zeros(0), [] if with_grad else None, [] if with_grad else None, np.zeros(0))
+        asked = len(pairs)
+        if budgets is None:
+            # a set against itself is summed over half its block pairs (exact_units); with a
+            # gradient, which needs them all, its value still comes from the half, summed
+            # beside it in the same launch: a self-term is the same bits whatever was asked
+            mirror = np.flatnonzero(halves(packed, pairs, ~graded))
+            if len(mirror):
+                pairs = np.concatenate([pairs, pairs[mirror]])
+                graded = np.concatenate([graded, np.zeros(len(mirror), bool)])
         spec, pdim = kernel.spec, kernel.spec.pdim
         a, b = pairs[:, 0], pairs[:, 1]
         eps = EPS[spec.double]
@@ -459,9 +468,10 @@ class Device:
         factor = np.prod(packed.scales[a] * packed.scales[b], axis=1)  # exact: powers of two
         skipped, far = np.zeros(len(pairs)), None
         if budgets is None:
-            units, owner, per_pair = plan_units(packed, pairs, self.units_wanted)
+            units, weights = exact_units(packed, pairs, halves(packed, pairs, graded), self.units_wanted)
+            owner = units[:, 3].astype(np.int64)
+            per_pair = np.bincount(owner, minlength=len(pairs))
             units, ranges = one_range_units(units)
-            weights = None
         else:
             if spec.point_kernel != "gaussian":
                 raise ValueError("only gaussian kernels' sums can be truncated with a bound")
@@ -486,7 +496,9 @@ class Device:
         c_rest = kernel.exp_rounding + 1 + kernel.pairing_rounding() + partial + (len(spec.lengthscales) - 1)
         c_arg = pdim + 2 + 4 + kernel.exp_argument  # the arithmetic; the points at their distance; exp's
         bc = (float(c_rest), float(c_arg), math.sqrt(float(kernel.coefs.max())), 0.0)
-        raw, raw_b, unit_grads = self._run(kernel, packed, units, ranges, shifts, bc, with_grad)
+        # a half sum's units range from a block to a whole set: launched heavy and light in turn
+        balance = weights is not None and bool((weights != 1).any())
+        raw, raw_b, unit_grads = self._run(kernel, packed, units, ranges, shifts, bc, with_grad, balance)
         if weights is not None:  # a symmetric sum's units stand for their mirror images too
             raw, raw_b = raw * weights, raw_b * weights
         with np.errstate(over="ignore", invalid="ignore"):
@@ -505,8 +517,11 @@ class Device:
         if not (np.all(np.isfinite(values)) and np.all(np.isfinite(bounds))):
             raise OutOfRange("the sums of these shapes are beyond float64's range (their areas or lengths are "
                              "too large to multiply): rescale the shapes")  # fmt: skip
+        if len(pairs) > asked:  # the graded self pairs' values and bounds from their halves
+            values[mirror], bounds[mirror] = values[asked:], bounds[asked:]
+            values, bounds, skipped = values[:asked], bounds[:asked], skipped[:asked]
         if not with_grad:
-            return Sums(values, bounds, None, None, factor * skipped)
+            return Sums(values, bounds, None, None, factor[:asked] * skipped)
         grads, grad_bounds, start = [], [], 0
         for k, ((sa, _), n_units) in enumerate(zip(pairs, per_pair)):
             if not graded[k]:
@@ -538,7 +553,7 @@ class Device:
                 raise OutOfRange("the gradient of these shapes is beyond float64's range: rescale the shapes")
             grads.append(g)
             start += n_units
-        return Sums(values, bounds, grads, grad_bounds, factor * skipped)
+        return Sums(values, bounds, grads[:asked], grad_bounds[:asked], factor[:asked] * skipped)
 
     def _truncated_plan(self, kernel, packed, pairs, shifts, budgets, graded, kept=None):
         """Units of every pair (pair by pair, rows grouped by pair) and their skipped bounds,
@@ -558,6 +573,7 @@ class Device:
         far = [np.zeros((2, packed.blocks_of(sa))) if g else None for sa, g in zip(pairs[:, 0], graded)]
         for k, (sa, sb) in enumerate(pairs):
             with_grad = bool(graded[k])
+            symmetric = bool(sa == sb and not with_grad)  # summed over half its block pairs
             first_a, nb_a = packed.offsets[sa] // packed.vw, packed.blocks_of(sa)
             first_b, nb_b = packed.offsets[sb] // packed.vw, packed.blocks_of(sb)
             every = n_s * packed.block_table[4, first_a : first_a + nb_a].sum() * packed.block_table[
@@ -569,18 +585,18 @@ class Device:
                 shift = np.pad(shifts[k, :pdim], (0, 3 - pdim))
                 u, w, rg, skipped[k], skipped_by_block = truncated_units(
                     packed.block_table, first_a, nb_a, first_b, nb_b, shift, packed.vw, c_min, n_s,
-                    float(budgets[k]), k, sa == sb and not with_grad, c_max if with_grad else None, kept_k)  # fmt: skip
-                # the work kept (a symmetric sum's half), against the exact layout's
+                    float(budgets[k]), k, symmetric, c_max if with_grad else None, kept_k)  # fmt: skip
+                # the work kept, against the exact layout's (a symmetric sum's: half)
                 share = (rg[:, 1] - rg[:, 0]).astype(np.int64).sum() / max(nb_b * packed.vw, 1) / max(nb_a, 1)
-                if share > 0.6 and kept_k <= 0:
+                if share > 0.6 * (0.5 if symmetric else 1.0) and kept_k <= 0:
                     u, skipped[k] = None, 0.0
                 elif with_grad:
                     far[k] = skipped_by_block
             if u is None:
-                u, _, _ = plan_units(packed, pairs[k : k + 1], self.units_wanted)
+                u, w = exact_units(packed, pairs[k : k + 1], halves(packed, pairs[k : k + 1], graded[k : k + 1]),
+                                   self.units_wanted)  # fmt: skip
                 u[:, 3] = k
                 u, rg = one_range_units(u)
-                w = np.ones(len(u))
             u[:, 1:3] += n_ranges
             n_ranges += len(rg)
             units.append(u)
@@ -589,18 +605,20 @@ class Device:
         return np.concatenate(units), np.concatenate(weights), np.concatenate(ranges), skipped, far
 
     def _run(self, kernel: PairKernel, packed: Packed, units: np.ndarray, ranges: np.ndarray, shifts: np.ndarray,
-             bc, with_grad: bool):  # fmt: skip
+             bc, with_grad: bool, balance: bool = False):  # fmt: skip
         """One launch over a work list (units (n, 4) and the target ranges (r, 2) they
         index); (values (n,), magnitudes (n,), grads (n, fields, vw) or None: rows of units
-        without a gradient, ~pair, are not written)."""
+        without a gradient, ~pair, are not written). ``balance``: launched in
+        ``launch_order`` (units of very unequal sizes), results in the units' order."""
         cl = self._cl
         n = len(units)
         if n == 0:  # only empty sets (a closed surface's boundary term)
             return np.zeros(0), np.zeros(0), (np.zeros((0, kernel.fields, kernel.vw)) if with_grad else None)
         n_launch = -(-n // LOCAL) * LOCAL
+        order = launch_order(units, ranges, with_grad) if balance else np.arange(n)
         # units (trailing no-op units: begin = end = 0), then the ranges: one buffer
         work = np.zeros(4 * n_launch + 2 * len(ranges), np.int32)
-        work[: 4 * n] = units.reshape(-1)
+        work[: 4 * n] = units[order].reshape(-1)
         work[4 * n_launch :] = np.asarray(ranges, np.int32).reshape(-1)
         grad_size = n_launch * kernel.fields * kernel.vw if with_grad else 0
         out_h = np.empty(2 * n_launch + grad_size, np.float64)  # value, bound per unit; gradients
@@ -617,9 +635,35 @@ class Device:
             # one blocking copy: it waits for the kernel without the GIL (queue.finish() and
             # PoCL's non-blocking copies keep it)
             cl.enqueue_copy(self.queue, out_h, out_b)
-        sums = out_h[: 2 * n_launch].reshape(n_launch, 2)
+        sums = out_h[: 2 * n_launch].reshape(n_launch, 2)[:n]
         grads = out_h[2 * n_launch :].reshape(n_launch, kernel.fields, kernel.vw)[:n] if with_grad else None
-        return sums[:n, 0], sums[:n, 1], grads
+        if balance:  # back to the units' order
+            sums, grads = _unpermuted(sums, order), None if grads is None else _unpermuted(grads, order)
+        return sums[:, 0], sums[:, 1], grads
+
+
+def _unpermuted(x: np.ndarray, order: np.ndarray) -> np.ndarray:
+    out = np.empty_like(x)
+    out[order] = x
+    return out
+
+
+def launch_order(units: np.ndarray, ranges: np.ndarray, with_grad: bool) -> np.ndarray:
+    """(n,) the order in which to launch ``units`` (n, 4): heavy and light in turn (by the
+    targets a unit sums, those with a gradient counted 1.6 times). PoCL's threads take the
+    work-groups in chunks of half what is left, so a launch whose heavy units come first
+    keeps one core busy alone at its end; in turn, every chunk weighs about the same. The
+    results go back to the units' own order, so every pair's float64 sums keep their bits."""
+    n = len(units)
+    cum = np.concatenate([[0], np.cumsum(ranges[:, 1].astype(np.int64) - ranges[:, 0])])
+    cost = (cum[units[:, 2]] - cum[units[:, 1]]).astype(float)
+    if with_grad:
+        cost[units[:, 3] >= 0] *= 1.6
+    by_cost = np.argsort(cost, kind="stable")
+    order = np.empty(n, np.int64)
+    order[0::2] = by_cost[::-1][: (n + 1) // 2]
+    order[1::2] = by_cost[: n // 2]
+    return order
 
 
 LAYOUTS_KEPT = 2  # layouts a set keeps in its memo (one per lengthscale's unit, precision, pairing)
@@ -717,6 +761,63 @@ def _skipped_gradients(kernel: PairKernel, packed: Packed, k: int, factor: float
         out[:, 1 + p] = packed.norms[1 + p, cols] * per_element[0] * (factor / scale)
     out[packed.orders[k]] = out.copy()  # back to the set's own order
     return out
+
+
+HALF_MIN_BLOCKS = 256  # a set of fewer blocks is summed against itself over all its block pairs
+
+
+def halves(packed: Packed, pairs: np.ndarray, graded: np.ndarray) -> np.ndarray:
+    """(k,) which of ``pairs`` (k, 2) sum half their block pairs (``half_units``): a set
+    against itself, not ``graded``, of at least HALF_MIN_BLOCKS blocks (below, the small
+    units of its diagonal cost more than the pairs they save); a function of the set alone."""
+    return (pairs[:, 0] == pairs[:, 1]) & ~graded & (packed.blocks_of(pairs[:, 0]) >= HALF_MIN_BLOCKS)
+
+
+def exact_units(packed: Packed, pairs: np.ndarray, half: np.ndarray, wanted: int) -> tuple[np.ndarray, np.ndarray]:
+    """Work list of exact sums for ``pairs`` (k, 2), pair by pair: (units (N, 4), weights (N,)).
+    A pair flagged in ``half`` (k,) (a set against itself, without gradient) sums each block
+    pair once: every block against itself (weight 1) and against the blocks after it
+    (weight 2, for their mirror images: the pair sum is symmetric); the others all their
+    block pairs (``plan_units``). Each pair's units depend on its own sizes only."""
+    if not half.any():
+        units, _, _ = plan_units(packed, pairs, wanted)
+        return units, np.ones(len(units))
+    units, weights = [], []
+    for k in range(len(pairs)):
+        if half[k]:
+            u, w = half_units(packed, int(pairs[k, 0]), wanted)
+        else:
+            u, _, _ = plan_units(packed, pairs[k : k + 1], wanted)
+            w = np.ones(len(u))
+        u[:, 3] = k
+        units.append(u)
+        weights.append(w)
+    return np.concatenate(units), np.concatenate(weights)
+
+
+def half_units(packed: Packed, s: int, wanted: int) -> tuple[np.ndarray, np.ndarray]:
+    """Units (block, begin, end, 0) and weights of set ``s`` against itself over half its block
+    pairs: block i against itself (weight 1), then against the columns of blocks i + 1 ..
+    (weight 2) in ranges of about a ``wanted``-th of that triangle, whole target blocks, never
+    below MIN_TARGETS (but for a block's last range)."""
+    vw, nb, off = packed.vw, packed.blocks_of(s), int(packed.offsets[s])
+    if nb == 0:
+        return np.zeros((0, 4), np.int32), np.zeros(0)
+    first = off // vw
+    rest = (nb - 1 - np.arange(nb)) * vw  # columns after each block
+    chunk = max(MIN_TARGETS, -(-int(rest.sum()) // wanted))
+    chunk = -(-chunk // vw) * vw
+    pieces = -(-rest // chunk)
+    per_block = 1 + pieces
+    block = np.repeat(np.arange(nb), per_block)
+    local = np.arange(per_block.sum()) - np.repeat(np.cumsum(per_block) - per_block, per_block)
+    begin = np.where(local == 0, block * vw, (block + 1) * vw + (local - 1) * chunk)
+    end = np.where(local == 0, (block + 1) * vw, np.minimum(begin + chunk, nb * vw))
+    units = np.zeros((len(block), 4), np.int32)
+    units[:, 0] = first + block
+    units[:, 1] = off + begin
+    units[:, 2] = off + end
+    return units, np.where(local == 0, 1.0, 2.0)
 
 
 def plan_units(packed: Packed, pairs: np.ndarray, wanted: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
