@@ -306,6 +306,7 @@ class Device:
         self._sources: dict[str, str] = {}
         self._launchables: dict[tuple, tuple] = {}  # (PairKernel, with_grad) -> (cl.Kernel, coefficients)
         self._packs: dict[tuple, tuple] = {}  # (layout key, layout ids) -> (layouts, Packed), see pack
+        self._packs_lock = threading.Lock()
         self.lock = threading.RLock()
         self.launches = 0  # kernel launches so far (tests and benches read it)
         # units one large pair is spread over, for every core to stay busy to the end; never
@@ -319,7 +320,8 @@ class Device:
             self.queue.finish()
             self._kernels.clear()
             self._launchables.clear()
-            self._packs.clear()
+            with self._packs_lock:
+                self._packs.clear()
 
     def kernel(self, spec: KernelSpec, vw: int | None = None, exp_impl: int = 2, with_bound: int = 1) -> PairKernel:
         """How this device runs ``spec``: 16 float lanes per work-item (one AVX-512 register,
@@ -386,9 +388,12 @@ class Device:
         # upload) is a few percent of its sums; a key holds its layouts, so no id is reused
         keep = memos is not None and all(m is not None for m in memos) and len(sets) <= 2 and stride <= PACKS_KEPT_MAX
         key = (kernel.layout_key, *map(id, layouts))
-        if keep and key in self._packs:
-            self._packs[key] = self._packs.pop(key)  # the latest last
-            return self._packs[key][1]
+        if keep:
+            with self._packs_lock:  # jobs' threads pack too
+                hit = self._packs.pop(key, None)
+                if hit is not None:
+                    self._packs[key] = hit  # the latest last
+                    return hit[1]
         host = np.zeros((fields + 1, stride), kernel.dtype)  # padding: zero attributes contribute 0
         blocks = np.zeros((5, stride // vw + vw))  # rows padded for the kernel's vector loads
         norms = np.zeros((1 + len(kernel.parts), stride))
@@ -412,9 +417,10 @@ class Device:
         packed = Packed(buf, blocks_buf, [lay.order for lay in layouts], blocks, stride, offsets, counts, origins,
                         radii, scales, kernel.unit, vw, norms)  # fmt: skip
         if keep:
-            self._packs[key] = (layouts, packed)
-            while len(self._packs) > PACKS_KEPT:
-                self._packs.pop(next(iter(self._packs)))
+            with self._packs_lock:
+                self._packs[key] = (layouts, packed)
+                while len(self._packs) > PACKS_KEPT:
+                    self._packs.pop(next(iter(self._packs)))
         return packed
 
     def pair_sums(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad=False,
