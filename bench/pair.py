@@ -1,7 +1,8 @@
 """Pair-kernel speed: our OpenCL kernels next to blocked numpy float64, in one process.
 
 Currents d^2 between an icosphere and a smoothly deformed copy; "pairs" counts all three
-terms (3 F^2); with --normal-cycles also the normal cycles of the same surfaces, per edge
+terms (3 F^2; a self-term summed over half its block pairs counts as what it stands for);
+with --normal-cycles also the normal cycles of the same surfaces, per edge
 pair (3 E^2, E = 1.5 F edges; gauss2 evaluates 4 node pairs per edge pair). Prints a table
 (ms and ns per pair, min over repeats) and writes JSON.
 

@@ -428,7 +428,9 @@ class Device:
         """E(S_a, S_b) = sum_ij k(p_i, q_j) pair(a_i, b_j) for every row (a, b) of ``pairs``
         (k, 2), indices into the packed sets, in one launch, with a bound on its rounding.
         ``with_grad``: bool, or (k,) bools, the pairs whose gradients are wanted (the others
-        run in the same launch without theirs, and give the same bits as without any).
+        run in the same launch without theirs, and give the same bits as without any). An
+        exact sum of a set against itself of at least HALF_MIN_BLOCKS blocks runs over half
+        its block pairs (``half_units``), its value the same bits with or without gradient.
 
         ``budgets`` (k,) (gaussian kernels only): for each pair, how much of the sum
         may be left out; block pairs far enough apart are then skipped (layout.truncated_units)
