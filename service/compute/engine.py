@@ -141,7 +141,8 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
     packed sets, kept there for the next call on the same plans.
     """
     pairs = list(dict.fromkeys(pairs))
-    graded = np.array([p in set(gradients) for p in pairs], bool)
+    wanted = set(gradients)
+    graded = np.array([p in wanted for p in pairs], bool)
     per_term: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
     per_bound: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
     per_skip: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}

@@ -128,10 +128,9 @@ def _currents(shape: Shape):
     if shape.kind == "curve":
         a, b = x[el[:, 0]], x[el[:, 1]]
         return 0.5 * (a + b), b - a
-    xa, xb, xc = x[el[:, 0]], x[el[:, 1]], x[el[:, 2]]
-    e1, e2 = xb - xa, xc - xa
+    xa, e1, e2, xb, xc = _face_sides(shape)
     if shape.dim == 3:
-        normals = 0.5 * np.cross(e1, e2)
+        normals = 0.5 * _cross(e1, e2)
     else:
         normals = 0.5 * (e1[:, :1] * e2[:, 1:] - e1[:, 1:] * e2[:, :1])
     return (xa + xb + xc) / 3.0, normals
@@ -147,13 +146,19 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+def _face_sides(shape: Shape) -> tuple[np.ndarray, ...]:
+    """(x_a, x_b - x_a, x_c - x_a, x_b, x_c), each (m, dim), of every triangle, the corners
+    gathered at once."""
+    xa, xb, xc = shape.vertices.take(shape.elements.T.reshape(-1), axis=0).reshape(3, len(shape.elements), shape.dim)
+    return xa, xb - xa, xc - xa, xb, xc
+
+
 def _currents_backprop(shape: Shape, gc: np.ndarray, gn: np.ndarray) -> np.ndarray:
-    x, el, n = shape.vertices, shape.elements, shape.n_vertices
+    el, n = shape.elements, shape.n_vertices
     flat = el.T.reshape(-1)
     if shape.kind == "curve":
         return _scatter(n, flat, np.concatenate([0.5 * gc - gn, 0.5 * gc + gn]))
-    corners = x.take(flat, axis=0).reshape(3, len(el), shape.dim)  # one gather for the three
-    e1, e2 = corners[1] - corners[0], corners[2] - corners[0]
+    _, e1, e2, _, _ = _face_sides(shape)
     # dE = gn . d(e1 x e2)/2 = de1 . (e2 x gn)/2 + de2 . (gn x e1)/2
     if shape.dim == 3:
         g1 = 0.5 * _cross(e2, gn)
@@ -234,8 +239,8 @@ def _find_surface_edges(shape: Shape):
 
 def _unit_face_normals(shape: Shape):
     """(m, 3) unit normals u_f = m_f / |m_f| with m_f = (x_b - x_a) x (x_c - x_a), and |m_f|."""
-    x, f = shape.vertices, shape.elements
-    m = np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]])
+    _, e1, e2, _, _ = _face_sides(shape)
+    m = _cross(e1, e2)
     norm = np.linalg.norm(m, axis=1, keepdims=True)
     return m / norm, norm
 
@@ -254,7 +259,7 @@ def _nc_edges(shape: Shape):
 
 
 def _nc_edges_backprop(shape: Shape, gc: np.ndarray, gattr: np.ndarray) -> np.ndarray:
-    x, f, n = shape.vertices, shape.elements, shape.n_vertices
+    f, n = shape.elements, shape.n_vertices
     edges, side_edge, eps = _surface_edges(shape)
     gv, gN = gattr[:, :3], gattr[:, 3:]
     out = _scatter(n, edges.T.reshape(-1), np.concatenate([0.5 * gc - gv, 0.5 * gc + gv]))
@@ -262,8 +267,7 @@ def _nc_edges_backprop(shape: Shape, gc: np.ndarray, gattr: np.ndarray) -> np.nd
     gu = (eps[:, None] * gN[side_edge]).reshape(-1, 3, 3).sum(axis=1)
     u, norm = _unit_face_normals(shape)
     gm = (gu - np.sum(gu * u, axis=1, keepdims=True) * u) / norm
-    xa = x[f[:, 0]]
-    e1, e2 = x[f[:, 1]] - xa, x[f[:, 2]] - xa
+    _, e1, e2, _, _ = _face_sides(shape)
     g1, g2 = _cross(e2, gm), _cross(gm, e1)  # m = e1 x e2
     return out + _scatter(n, f.T.reshape(-1), np.concatenate([-g1 - g2, g1, g2]))
 
@@ -375,18 +379,17 @@ def names_for(shape: Shape) -> tuple[str, ...]:
 
 def representation(shape: Shape, name: str) -> Elements:
     """The ``name`` representation of ``shape``, computed once and kept on it."""
-    compute, backprop, bound = _REPRESENTATIONS[name]
-    return shape.cached(
-        name, lambda: Elements(*compute(shape), functools.partial(backprop, shape), functools.partial(bound, shape))
-    )
+    return shape.cached(name, lambda: _elements(shape, name, *_REPRESENTATIONS[name][0](shape)))
 
 
 def attach(shape: Shape, name: str, points: np.ndarray, attrs: np.ndarray) -> Elements:
     """Keep already computed (e.g. stored) points and attributes on ``shape``."""
+    return shape.cached(name, lambda: _elements(shape, name, points, attrs))
+
+
+def _elements(shape: Shape, name: str, points: np.ndarray, attrs: np.ndarray) -> Elements:
     _, backprop, bound = _REPRESENTATIONS[name]
-    return shape.cached(
-        name, lambda: Elements(points, attrs, functools.partial(backprop, shape), functools.partial(bound, shape))
-    )
+    return Elements(points, attrs, functools.partial(backprop, shape), functools.partial(bound, shape))
 
 
 def all_representations(shape: Shape) -> dict[str, Elements]:
