@@ -223,3 +223,44 @@ def test_layouts_and_small_packs_are_kept_and_give_the_bits_of_fresh_ones(device
         device.pack([e.fields, b.elements.fields], kernel, [e.memo, b.elements.memo])
     assert len(device._packs) <= opencl.PACKS_KEPT
     assert device.pack(sets, kernel, memos) is not kept  # pushed out by the later ones
+
+
+def test_a_distances_launch_is_kept_with_its_pack_and_gives_the_bits_of_a_fresh_one(device, monkeypatch):
+    import numpy as np
+
+    from service.compute import opencl
+    from service.domain.metrics import plan
+
+    x, f = icosphere(2)
+    S, T = shape(x, f), shape(x * 1.1 + 0.05, f)
+    spec = MetricSpec.parse({"lengthscale": 0.5, "precision": "single"})
+    a, b = plan(spec, S).terms[0], plan(spec, T).terms[0]
+    kernel = device.kernel(a.kernel)
+    sets = [a.elements.fields, b.elements.fields]
+    packed = device.pack(sets, kernel)
+    pairs, graded = np.array([(0, 1), (1, 1), (0, 0)]), np.array([True, False, True])
+    first = device.pair_sums(kernel, packed, pairs, graded)
+    assert len(packed.launches) == 1
+    calls = []
+    original = opencl.exact_units
+
+    def counted(*args):
+        calls.append(1)
+        return original(*args)
+
+    monkeypatch.setattr(opencl, "exact_units", counted)
+    again = device.pair_sums(kernel, packed, pairs, graded)
+    assert calls == []  # the kept work list, not laid out again
+    fresh = device.pair_sums(kernel, device.pack(sets, kernel), pairs, graded)
+    assert calls == [1]
+    for one in (again, fresh):
+        assert np.array_equal(one.values, first.values) and np.array_equal(one.bounds, first.bounds)
+        assert one.grads[1] is None and all(np.array_equal(g, h) for g, h in zip(one.grads[::2], first.grads[::2]))
+    # other pairs, or the same pairs with other gradients, are other launches; a few kept
+    for k in range(opencl.LAUNCHES_KEPT + 1):
+        device.pair_sums(kernel, packed, pairs[: 1 + k % 3], [bool(k & 4)] * (1 + k % 3))
+    assert 1 < len(packed.launches) <= opencl.LAUNCHES_KEPT
+    # truncated sums depend on their budgets: laid out every time, never kept
+    before = dict(packed.launches)
+    device.pair_sums(kernel, packed, pairs, graded, budgets=np.full(3, 1e-3))
+    assert packed.launches == before

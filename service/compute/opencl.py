@@ -263,6 +263,7 @@ class Packed:
     unit: float
     vw: int
     norms: np.ndarray
+    launches: dict = dataclasses.field(default_factory=dict)  # (kernel, pairs) -> Launch, see pair_sums
 
     def blocks_of(self, k):
         """Blocks of set(s) k: int for an int, an array for an array."""
@@ -278,6 +279,47 @@ class Sums(NamedTuple):
     grads: list | None
     grad_bounds: list | None
     skipped: np.ndarray
+
+
+LAUNCH_PAIRS_KEPT = 8  # an exact launch of at most this many pairs is kept with its pack (a distance's)
+LAUNCHES_KEPT = 8  # per pack, the latest
+
+
+@dataclasses.dataclass
+class Launch:
+    """What a ``Device.pair_sums`` launch needs besides the sums (see there): the pairs (k, 2)
+    as launched (the asked ones, then the hidden halves of graded self-terms, whose values
+    go to rows ``mirror``), ``graded`` (k,), the units (n, 4) int32 and target ranges (r, 2)
+    of the work list, each unit's pair (``owner``, (n,)) and weight (``weights``, (n,) or
+    None), units per pair, frame shifts (k, 4) and bound constants ``bc``, the order the
+    units launch in (``balance``: see ``launch_order``); per pair the
+    normalisation ``factor``, what truncation ``skipped`` (and per source block ``far``),
+    the bound's ``relative`` part, its floor ``tiny``, ``far_off`` (factor * skipped), and
+    ``grad_scales`` (k, fields) undoing the gradients' normalisation. ``buffers``: the
+    work list and shifts on the device, once launched."""
+
+    pairs: np.ndarray
+    graded: np.ndarray
+    asked: int
+    mirror: np.ndarray
+    exact: bool
+    units: np.ndarray
+    weights: np.ndarray | None
+    ranges: np.ndarray
+    owner: np.ndarray
+    per_pair: np.ndarray
+    shifts: np.ndarray
+    bc: tuple
+    balance: bool
+    factor: np.ndarray
+    skipped: np.ndarray
+    far: list | None
+    relative: np.ndarray
+    tiny: np.ndarray
+    far_off: np.ndarray
+    grad_scales: np.ndarray
+    order: np.ndarray
+    buffers: tuple | None = None
 
 
 class Device:
@@ -457,7 +499,69 @@ class Device:
         with_grad = bool(graded.any()) or (np.ndim(with_grad) == 0 and bool(with_grad))
         if len(pairs) == 0:
             return Sums(np.zeros(0), np.zeros(0), [] if with_grad else None, [] if with_grad else None, np.zeros(0))
-        asked = len(pairs)
+        # an exact launch's work list depends on the pairs alone: kept with the pack, for a
+        # distance asked again (a warm server) to go straight to the kernel
+        key = None
+        if budgets is None and len(pairs) <= LAUNCH_PAIRS_KEPT:
+            key = (kernel, with_grad, self.units_wanted, pairs.tobytes(), graded.tobytes())
+            launch = packed.launches.get(key)
+        if key is None or launch is None:
+            launch = self._launch(kernel, packed, pairs, graded, with_grad, budgets, kept_budgets)
+            if key is not None:
+                with self._packs_lock:
+                    packed.launches[key] = launch
+                    while len(packed.launches) > LAUNCHES_KEPT:
+                        packed.launches.pop(next(iter(packed.launches)))
+        pairs, graded, asked, mirror = launch.pairs, launch.graded, launch.asked, launch.mirror
+        units, weights, owner, per_pair = launch.units, launch.weights, launch.owner, launch.per_pair
+        factor, skipped, far = launch.factor, launch.skipped, launch.far
+        raw, raw_b, unit_grads = self._run(kernel, packed, launch, with_grad)
+        if weights is not None:  # a symmetric sum's units stand for their mirror images too
+            raw, raw_b = raw * weights, raw_b * weights
+        with np.errstate(over="ignore", invalid="ignore"):
+            values = np.bincount(owner, weights=raw, minlength=len(pairs)) * factor
+            weighted = np.bincount(owner, weights=raw_b, minlength=len(pairs)) * factor
+        bounds = launch.relative * weighted + launch.tiny + launch.far_off
+        if not (np.all(np.isfinite(values)) and np.all(np.isfinite(bounds))):
+            raise OutOfRange("the sums of these shapes are beyond float64's range (their areas or lengths are "
+                             "too large to multiply): rescale the shapes")  # fmt: skip
+        if len(pairs) > asked:  # the graded self pairs' values and bounds from their halves
+            values[mirror], bounds[mirror] = values[asked:], bounds[asked:]
+            values, bounds, skipped = values[:asked], bounds[:asked], skipped[:asked]
+        if not with_grad:
+            return Sums(values, bounds, None, None, factor[:asked] * skipped)
+        grads, grad_bounds, start = [], [], 0
+        for k, ((sa, _), n_units) in enumerate(zip(pairs, per_pair)):
+            if not graded[k]:
+                grads.append(None)
+                grad_bounds.append(None)
+                start += n_units
+                continue
+            n_blocks = packed.blocks_of(sa)
+            grad_bounds.append(_skipped_gradients(kernel, packed, sa, factor[k], None if far is None else far[k]))
+            if n_units == 0:  # an empty set (a closed surface's boundary term)
+                grads.append(np.zeros((packed.counts[sa], kernel.fields)))
+                continue
+            if launch.exact:  # every block has the same number of units
+                g = unit_grads[start : start + n_units].reshape(n_blocks, -1, kernel.fields, kernel.vw).sum(axis=1)
+            else:  # at most one unit a block: those that keep anything
+                g = np.zeros((n_blocks, kernel.fields, kernel.vw))
+                np.add.at(g, units[start : start + n_units, 0] - packed.offsets[sa] // packed.vw,
+                          unit_grads[start : start + n_units])  # fmt: skip
+            g = g.transpose(0, 2, 1).reshape(n_blocks * kernel.vw, kernel.fields)[: packed.counts[sa]]
+            out = np.empty_like(g)
+            out[packed.orders[sa]] = g * launch.grad_scales[k]  # back to the set's own order
+            g = out
+            if not np.all(np.isfinite(g)):
+                raise OutOfRange("the gradient of these shapes is beyond float64's range: rescale the shapes")
+            grads.append(g)
+            start += n_units
+        return Sums(values, bounds, grads[:asked], grad_bounds[:asked], factor[:asked] * skipped)
+
+    def _launch(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, graded: np.ndarray, with_grad: bool,
+                budgets=None, kept_budgets=None) -> Launch:  # fmt: skip
+        """The work list and constants of ``pair_sums``'s launch (see there)."""
+        asked, mirror = len(pairs), np.zeros(0, np.int64)
         if budgets is None:
             # a set against itself is summed over half its block pairs (exact_units); with a
             # gradient, which needs them all, its value still comes from the half, summed
@@ -504,64 +608,26 @@ class Device:
         c_rest = kernel.exp_rounding + 1 + kernel.pairing_rounding() + partial + (len(spec.lengthscales) - 1)
         c_arg = pdim + 2 + 4 + kernel.exp_argument  # the arithmetic; the points at their distance; exp's
         bc = (float(c_rest), float(c_arg), math.sqrt(float(kernel.coefs.max())), 0.0)
-        # a half sum's units range from a block to a whole set: launched heavy and light in turn
-        balance = weights is not None and bool((weights != 1).any())
-        raw, raw_b, unit_grads = self._run(kernel, packed, units, ranges, shifts, bc, with_grad, balance)
-        if weights is not None:  # a symmetric sum's units stand for their mirror images too
-            raw, raw_b = raw * weights, raw_b * weights
-        with np.errstate(over="ignore", invalid="ignore"):
-            values = np.bincount(owner, weights=raw, minlength=len(pairs)) * factor
-            weighted = np.bincount(owner, weights=raw_b, minlength=len(pairs)) * factor
         # the float64 sums after the kernel's: a flush per target block, the lanes, the units;
         # relative to sum |terms| <= weighted / c_rest
         chunks = packed.blocks_of(b) + 4 + per_pair
-        bounds = 1.01 * (eps + EPS[True] * chunks / c_rest) * weighted
+        relative = 1.01 * (eps + EPS[True] * chunks / c_rest)
         # products flushed to zero below float32's smallest normal number, and far pairs' k held
         # at the smallest normal number by the polynomial exp (0 in double: pairsum.h), each
         # off by less than it times m_i m_j (normalised m_i m_j <= 36)
         tiny = SMALLEST_NORMAL if not spec.double else 2.0**-1022
-        bounds = bounds + factor * (packed.counts[a] * packed.counts[b] * len(spec.lengthscales) * 64.0 * tiny)
-        bounds = bounds + factor * skipped
-        if not (np.all(np.isfinite(values)) and np.all(np.isfinite(bounds))):
-            raise OutOfRange("the sums of these shapes are beyond float64's range (their areas or lengths are "
-                             "too large to multiply): rescale the shapes")  # fmt: skip
-        if len(pairs) > asked:  # the graded self pairs' values and bounds from their halves
-            values[mirror], bounds[mirror] = values[asked:], bounds[asked:]
-            values, bounds, skipped = values[:asked], bounds[:asked], skipped[:asked]
-        if not with_grad:
-            return Sums(values, bounds, None, None, factor[:asked] * skipped)
-        grads, grad_bounds, start = [], [], 0
-        for k, ((sa, _), n_units) in enumerate(zip(pairs, per_pair)):
-            if not graded[k]:
-                grads.append(None)
-                grad_bounds.append(None)
-                start += n_units
-                continue
-            n_blocks = packed.blocks_of(sa)
-            grad_bounds.append(_skipped_gradients(kernel, packed, sa, factor[k], None if far is None else far[k]))
-            if n_units == 0:  # an empty set (a closed surface's boundary term)
-                grads.append(np.zeros((packed.counts[sa], kernel.fields)))
-                continue
-            if budgets is None:  # every block has the same number of units
-                g = unit_grads[start : start + n_units].reshape(n_blocks, -1, kernel.fields, kernel.vw).sum(axis=1)
-            else:  # at most one unit a block: those that keep anything
-                g = np.zeros((n_blocks, kernel.fields, kernel.vw))
-                np.add.at(g, units[start : start + n_units, 0] - packed.offsets[sa] // packed.vw,
-                          unit_grads[start : start + n_units])  # fmt: skip
-            g = g.transpose(0, 2, 1).reshape(n_blocks * kernel.vw, kernel.fields)[: packed.counts[sa]]
-            # the normalisation undone (powers of two: one exact product per number)
-            scale = np.full(kernel.fields, factor[k])
-            scale[:pdim] /= packed.unit
-            for gi, sl in enumerate(kernel.groups):
-                scale[pdim + sl.start : pdim + sl.stop] /= packed.scales[sa, gi]
-            out = np.empty_like(g)
-            out[packed.orders[sa]] = g * scale  # back to the set's own order
-            g = out
-            if not np.all(np.isfinite(g)):
-                raise OutOfRange("the gradient of these shapes is beyond float64's range: rescale the shapes")
-            grads.append(g)
-            start += n_units
-        return Sums(values, bounds, grads[:asked], grad_bounds[:asked], factor[:asked] * skipped)
+        tiny = factor * (packed.counts[a] * packed.counts[b] * len(spec.lengthscales) * 64.0 * tiny)
+        # the gradients' normalisation undone (powers of two: one exact product per number)
+        grad_scales = np.repeat(factor[:, None], kernel.fields, axis=1)
+        grad_scales[:, :pdim] /= packed.unit
+        for gi, sl in enumerate(kernel.groups):
+            grad_scales[:, pdim + sl.start : pdim + sl.stop] /= packed.scales[a, gi][:, None]
+        # a half sum's units range from a block to a whole set: launched heavy and light in turn
+        balance = weights is not None and bool((weights != 1).any())
+        order = launch_order(units, ranges, with_grad) if balance else np.arange(len(units))
+        return Launch(pairs, graded, asked, mirror, budgets is None, units, weights, ranges, owner, per_pair, shifts,
+                      bc, balance, factor, skipped, far, relative, tiny, factor * skipped, grad_scales,
+                      order)  # fmt: skip
 
     def _truncated_plan(self, kernel, packed, pairs, shifts, budgets, graded, kept=None):
         """Units of every pair (pair by pair, rows grouped by pair) and their skipped bounds,
@@ -612,41 +678,43 @@ class Device:
             ranges.append(rg)
         return np.concatenate(units), np.concatenate(weights), np.concatenate(ranges), skipped, far
 
-    def _run(self, kernel: PairKernel, packed: Packed, units: np.ndarray, ranges: np.ndarray, shifts: np.ndarray,
-             bc, with_grad: bool, balance: bool = False):  # fmt: skip
-        """One launch over a work list (units (n, 4) and the target ranges (r, 2) they
-        index); (values (n,), magnitudes (n,), grads (n, fields, vw) or None: rows of units
-        without a gradient, ~pair, are not written). ``balance``: launched in
-        ``launch_order`` (units of very unequal sizes), results in the units' order."""
+    def _run(self, kernel: PairKernel, packed: Packed, launch: Launch, with_grad: bool):
+        """One launch over ``launch``'s work list (units (n, 4) and the target ranges (r, 2)
+        they index); (values (n,), magnitudes (n,), grads (n, fields, vw) or None: rows of
+        units without a gradient, ~pair, are not written). Units of very unequal sizes
+        (``launch.balance``) run in ``launch_order``, their results in the units' order. The
+        work list and shifts go to the device once a launch (kept with it)."""
         cl = self._cl
-        n = len(units)
+        n = len(launch.units)
         if n == 0:  # only empty sets (a closed surface's boundary term)
             return np.zeros(0), np.zeros(0), (np.zeros((0, kernel.fields, kernel.vw)) if with_grad else None)
         n_launch = -(-n // LOCAL) * LOCAL
-        order = launch_order(units, ranges, with_grad) if balance else np.arange(n)
-        # units (trailing no-op units: begin = end = 0), then the ranges: one buffer
-        work = np.zeros(4 * n_launch + 2 * len(ranges), np.int32)
-        work[: 4 * n] = units[order].reshape(-1)
-        work[4 * n_launch :] = np.asarray(ranges, np.int32).reshape(-1)
         grad_size = n_launch * kernel.fields * kernel.vw if with_grad else 0
         out_h = np.empty(2 * n_launch + grad_size, np.float64)  # value, bound per unit; gradients
         mf = cl.mem_flags
-        ro = mf.READ_ONLY | mf.COPY_HOST_PTR
         with self.lock:
             knl, coef_b = self._launchable(kernel, with_grad)
-            work_b = cl.Buffer(self.context, ro, hostbuf=work)
-            shifts_b = cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(shifts, np.float64))
+            if launch.buffers is None:
+                # units (trailing no-op units: begin = end = 0), then the ranges: one buffer
+                work = np.zeros(4 * n_launch + 2 * len(launch.ranges), np.int32)
+                work[: 4 * n] = launch.units[launch.order].reshape(-1)
+                work[4 * n_launch :] = np.asarray(launch.ranges, np.int32).reshape(-1)
+                ro = mf.READ_ONLY | mf.COPY_HOST_PTR
+                launch.buffers = (cl.Buffer(self.context, ro, hostbuf=work),
+                                  cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(launch.shifts)))  # fmt: skip
+            work_b, shifts_b = launch.buffers
             out_b = cl.Buffer(self.context, mf.WRITE_ONLY, out_h.nbytes)
             knl(self.queue, (n_launch,), (LOCAL,), np.int32(packed.stride), packed.buffer, packed.blocks, work_b,
-                shifts_b, coef_b, kernel.dtype(kernel.spec.param), np.array(bc, cl.cltypes.double4), out_b)  # fmt: skip
+                shifts_b, coef_b, kernel.dtype(kernel.spec.param), np.array(launch.bc, cl.cltypes.double4),
+                out_b)  # fmt: skip
             self.launches += 1
             # one blocking copy: it waits for the kernel without the GIL (queue.finish() and
             # PoCL's non-blocking copies keep it)
             cl.enqueue_copy(self.queue, out_h, out_b)
         sums = out_h[: 2 * n_launch].reshape(n_launch, 2)[:n]
         grads = out_h[2 * n_launch :].reshape(n_launch, kernel.fields, kernel.vw)[:n] if with_grad else None
-        if balance:  # back to the units' order
-            sums, grads = _unpermuted(sums, order), None if grads is None else _unpermuted(grads, order)
+        if launch.balance:  # back to the units' order
+            sums, grads = _unpermuted(sums, launch.order), None if grads is None else _unpermuted(grads, launch.order)
         return sums[:, 0], sums[:, 1], grads
 
 
