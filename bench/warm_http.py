@@ -7,7 +7,9 @@ times, beside it in this process, the same cross term as bare pair sums
 (`Device.pair_sums` on the packed sets, what the server's engine calls). Prints the ratio
 of the warm request's wall time (client side, one kept connection) and its `elapsed_ms`
 (server side) to the kernel's: the pair sums alone on sets already packed, and packed from
-scratch too. Writes JSON.
+scratch too; and to the pair sums alone after the same pause as the request's (a call after
+0.5 s idle runs cold on this kind of machine: the PoCL threads and the cores wake up, caches
+refill; 0.2 ms of engine code takes ~0.7 ms then). Writes JSON.
 
     python bench/warm_http.py --faces 20480 --repeats 5
 """
@@ -49,9 +51,10 @@ def serve(data_dir: str, port: int):
     raise RuntimeError("the server did not come up")
 
 
-def cross_term_seconds(S, T, lengthscale, repeats):
+def cross_term_seconds(S, T, lengthscale, repeats, pause: float = 0.5):
     """Best times of the cross term's pair sums (single precision) in this process: packed
-    from scratch and summed, and summed alone on sets already on the device."""
+    from scratch and summed, summed alone on sets already on the device, and summed alone
+    ``pause`` seconds after that (cold, as the server's request after its pause)."""
     dev = default_device()
     spec = MetricSpec.parse({"lengthscale": lengthscale, "precision": "single"})
     a, b = plan(spec, S).terms[0], plan(spec, T).terms[0]
@@ -65,7 +68,10 @@ def cross_term_seconds(S, T, lengthscale, repeats):
         t2 = time.perf_counter()
         dev.pair_sums(kern, packed, np.array([[0, 1]]))
         best, alone = min(best, t2 - t0), min(alone, t2 - t1, time.perf_counter() - t2)
-    return best, alone
+    time.sleep(pause)
+    t0 = time.perf_counter()
+    dev.pair_sums(kern, packed, np.array([[0, 1]]))
+    return best, alone, time.perf_counter() - t0
 
 
 def main(argv=None):
@@ -96,29 +102,30 @@ def main(argv=None):
                     # the kernel alone, then the request, in turn; a pause between them, since PoCL's
                     # threads in this process keep spinning a moment after a launch and would take
                     # the cores from the server
-                    kernel, alone = cross_term_seconds(S, T, args.lengthscale, 1)
+                    kernel, alone, cold = cross_term_seconds(S, T, args.lengthscale, 1)
                     time.sleep(0.5)
                     t0 = time.perf_counter()
                     r = client.post("/distances", json=req).json()
-                    walls.append((time.perf_counter() - t0, kernel, alone))
+                    walls.append((time.perf_counter() - t0, kernel, alone, cold))
                     servers.append(r["elapsed_ms"] / 1e3)
                     assert r["squared_distance"] == first["squared_distance"]
                     time.sleep(0.5)
         finally:
             proc.terminate()
             proc.wait(20)
-    wall = min(w for w, _, _ in walls)
-    kernel = min(k for _, k, _ in walls)
-    alone = min(a for _, _, a in walls)
+    wall, kernel, alone, cold = (min(run[i] for run in walls) for i in range(4))
     server = min(servers)
     print(f"{args.faces} faces, l = {args.lengthscale}: cross-term pair sums {1e3 * alone:.1f} ms on packed sets, "
           f"{1e3 * kernel:.1f} ms packed from scratch; warm /distances {1e3 * wall:.1f} ms at the client "
           f"({wall / alone:.3f}x / {wall / kernel:.3f}x), {1e3 * server:.1f} ms in the engine "
           f"({server / alone:.3f}x / {server / kernel:.3f}x); the first request (self-terms too) "
-          f"{first['elapsed_ms']:.1f} ms")  # fmt: skip
+          f"{first['elapsed_ms']:.1f} ms; the pair sums alone after the request's pause {1e3 * cold:.1f} ms: "
+          f"the request {wall / cold:.3f}x at the client, {server / cold:.3f}x in the engine")  # fmt: skip
     results_file.write("warm-http", {"faces": args.faces, "lengthscale": args.lengthscale,
-                                     "kernel_s": kernel, "sums_alone_s": alone, "wall_s": wall, "engine_s": server,
-                                     "runs": [{"wall_s": w, "kernel_s": k, "sums_alone_s": a} for w, k, a in walls],
+                                     "kernel_s": kernel, "sums_alone_s": alone, "sums_alone_paused_s": cold,
+                                     "wall_s": wall, "engine_s": server,
+                                     "runs": [{"wall_s": w, "kernel_s": k, "sums_alone_s": a, "sums_alone_paused_s": c}
+                                              for w, k, a, c in walls],
                                      "first_ms": first["elapsed_ms"]}, args.json, default_device())  # fmt: skip
 
 

@@ -38,13 +38,16 @@ class DeviceQueue:
                        "try again shortly, or submit large work as a job", retry_after=2)  # fmt: skip
         self.waiting += 1
         try:
-            while True:
-                try:
-                    await asyncio.wait_for(self._lock.acquire(), timeout=0.1)
-                    break
-                except TimeoutError:
-                    if await request.is_disconnected():
-                        raise ClientGone from None
+            if not self._lock.locked():  # nobody ahead: no timed wait (a task and a timer)
+                await self._lock.acquire()
+            else:
+                while True:
+                    try:
+                        await asyncio.wait_for(self._lock.acquire(), timeout=0.1)
+                        break
+                    except TimeoutError:
+                        if await request.is_disconnected():
+                            raise ClientGone from None
         finally:
             self.waiting -= 1
         try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import platform
 from importlib import metadata
 
@@ -14,6 +15,7 @@ from .models import Health
 router = APIRouter(tags=["service"])
 
 
+@functools.cache  # a lookup reads the installed packages' metadata (~0.3 ms each)
 def _version(dist: str) -> str:
     try:
         return metadata.version(dist)
