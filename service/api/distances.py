@@ -91,7 +91,11 @@ async def compute_distance(
         result = cached_distance(ctx.store, ctx.device, req.source, source, req.target, target, spec, req.gradient)
         ctx.counters["self_terms_computed"] += result.computed_self_terms
         ctx.counters["distances"] += 1
-        return result.to_dict(source=req.source, target=req.target)
+        # serialised here, off the event loop, as FastAPI would (the model's serialiser) but
+        # without validating what the engine built: checking a gradient's rows number by
+        # number cost more than the JSON (~3 ms for 2,562 vertices)
+        body = DistanceResponse.model_construct(**result.to_dict(source=req.source, target=req.target))
+        return Response(body.model_dump_json(), media_type="application/json")
 
     return await _on_device(ctx, request, compute)
 
