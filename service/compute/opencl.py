@@ -501,13 +501,12 @@ class Device:
             return Sums(np.zeros(0), np.zeros(0), [] if with_grad else None, [] if with_grad else None, np.zeros(0))
         # an exact launch's work list depends on the pairs alone: kept with the pack, for a
         # distance asked again (a warm server) to go straight to the kernel
-        key = None
-        if budgets is None and len(pairs) <= LAUNCH_PAIRS_KEPT:
-            key = (kernel, with_grad, self.units_wanted, pairs.tobytes(), graded.tobytes())
-            launch = packed.launches.get(key)
-        if key is None or launch is None:
+        kept = budgets is None and len(pairs) <= LAUNCH_PAIRS_KEPT
+        key = (kernel, with_grad, self.units_wanted, pairs.tobytes(), graded.tobytes()) if kept else None
+        launch = packed.launches.get(key) if kept else None
+        if launch is None:
             launch = self._launch(kernel, packed, pairs, graded, with_grad, budgets, kept_budgets)
-            if key is not None:
+            if kept:
                 with self._packs_lock:
                     packed.launches[key] = launch
                     while len(packed.launches) > LAUNCHES_KEPT:
