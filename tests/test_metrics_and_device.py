@@ -264,3 +264,29 @@ def test_a_distances_launch_is_kept_with_its_pack_and_gives_the_bits_of_a_fresh_
     before = dict(packed.launches)
     device.pair_sums(kernel, packed, pairs, graded, budgets=np.full(3, 1e-3))
     assert packed.launches == before
+
+
+def test_launches_in_turn_on_one_built_kernel_each_get_their_own_arguments(device):
+    import numpy as np
+
+    from service.domain.metrics import plan
+
+    x, f = icosphere(2)
+    S, T = shape(x, f), shape(x * 1.1 + 0.05, f)
+    # two lengthscales with the same layout unit: one pack, one program, two coefficient buffers
+    specs = [MetricSpec.parse({"lengthscale": l, "precision": "single"}) for l in (0.5, 0.6)]
+    kernels = [device.kernel(plan(s, S).terms[0].kernel) for s in specs]
+    assert kernels[0].layout_key == kernels[1].layout_key and kernels[0] != kernels[1]
+    a, b = plan(specs[0], S).terms[0], plan(specs[0], T).terms[0]
+    packed = device.pack([a.elements.fields, b.elements.fields], kernels[0])
+    calls = [(kernels[0], [(0, 1)], False), (kernels[0], [(1, 0)], False), (kernels[1], [(0, 1)], False),
+             (kernels[0], [(0, 1)], True)]  # fmt: skip
+    first = [device.pair_sums(k, packed, np.array(p), g) for k, p, g in calls]
+    for _ in range(2):  # in turn, each launch kept: the arguments move between them
+        for (k, p, g), want in zip(calls, first):
+            got = device.pair_sums(k, packed, np.array(p), g)
+            assert np.array_equal(got.values, want.values) and np.array_equal(got.bounds, want.bounds)
+    assert first[0].values[0] != first[1].values[0] and first[0].values[0] != first[2].values[0]
+    fresh = device.pack([a.elements.fields, b.elements.fields], kernels[0])
+    for (k, p, g), want in zip(calls, first):
+        assert np.array_equal(device.pair_sums(k, fresh, np.array(p), g).values, want.values)

@@ -285,7 +285,7 @@ LAUNCH_PAIRS_KEPT = 8  # an exact launch of at most this many pairs is kept with
 LAUNCHES_KEPT = 8  # per pack, the latest
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(eq=False)  # one launch is itself only (arrays inside)
 class Launch:
     """What a ``Device.pair_sums`` launch needs besides the sums (see there): the pairs (k, 2)
     as launched (the asked ones, then the hidden halves of graded self-terms, whose values
@@ -347,6 +347,7 @@ class Device:
         self._kernels: dict[tuple, object] = {}  # build defines -> built cl.Kernel
         self._sources: dict[str, str] = {}
         self._launchables: dict[tuple, tuple] = {}  # (PairKernel, with_grad) -> (cl.Kernel, coefficients)
+        self._arguments: dict[int, tuple] = {}  # built kernel's pointer -> (Launch, coefficients) its arguments are
         self._packs: dict[tuple, tuple] = {}  # (layout key, layout ids) -> (layouts, Packed), see pack
         self._packs_lock = threading.Lock()
         self.lock = threading.RLock()
@@ -362,6 +363,7 @@ class Device:
             self.queue.finish()
             self._kernels.clear()
             self._launchables.clear()
+            self._arguments.clear()
             with self._packs_lock:
                 self._packs.clear()
 
@@ -700,12 +702,19 @@ class Device:
                 work[4 * n_launch :] = np.asarray(launch.ranges, np.int32).reshape(-1)
                 ro = mf.READ_ONLY | mf.COPY_HOST_PTR
                 launch.buffers = (cl.Buffer(self.context, ro, hostbuf=work),
-                                  cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(launch.shifts)))  # fmt: skip
-            work_b, shifts_b = launch.buffers
-            out_b = cl.Buffer(self.context, mf.WRITE_ONLY, out_h.nbytes)
-            knl(self.queue, (n_launch,), (LOCAL,), np.int32(packed.stride), packed.buffer, packed.blocks, work_b,
-                shifts_b, coef_b, kernel.dtype(kernel.spec.param), np.array(launch.bc, cl.cltypes.double4),
-                out_b)  # fmt: skip
+                                  cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(launch.shifts)),
+                                  cl.Buffer(self.context, mf.WRITE_ONLY, out_h.nbytes))  # fmt: skip
+            work_b, shifts_b, out_b = launch.buffers
+            # a built kernel keeps its arguments (one program serves every kernel of the same
+            # defines): set again only when another launch used it since, or its coefficients
+            # were uploaded again (pyopencl's invoker sets them all every call: ~50 us)
+            last = self._arguments.get(knl.int_ptr)
+            if last is None or last[0] is not launch or last[1] is not coef_b:
+                knl.set_args(np.int32(packed.stride), packed.buffer, packed.blocks, work_b, shifts_b, coef_b,
+                             kernel.dtype(kernel.spec.param), np.array(launch.bc, cl.cltypes.double4),
+                             out_b)  # fmt: skip
+                self._arguments[knl.int_ptr] = (launch, coef_b)
+            cl.enqueue_nd_range_kernel(self.queue, knl, (n_launch,), (LOCAL,))
             self.launches += 1
             # one blocking copy: it waits for the kernel without the GIL (queue.finish() and
             # PoCL's non-blocking copies keep it)
