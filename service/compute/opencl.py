@@ -264,11 +264,22 @@ class Packed:
     vw: int
     norms: np.ndarray
     launches: dict = dataclasses.field(default_factory=dict)  # (kernel, pairs) -> Launch, see pair_sums
+    inverses: dict = dataclasses.field(default_factory=dict)  # k -> inverse_order(k)
 
     def blocks_of(self, k):
         """Blocks of set(s) k: int for an int, an array for an array."""
         out = -(-self.counts[k] // self.vw)
         return int(out) if np.ndim(out) == 0 else out
+
+    def inverse_order(self, k: int) -> np.ndarray:
+        """(counts[k],) int64: where each of set k's elements lies in its packed order
+        (``orders[k]`` inverted), made on first use."""
+        inv = self.inverses.get(k)
+        if inv is None:
+            inv = np.empty(self.counts[k], np.int64)
+            inv[self.orders[k]] = np.arange(self.counts[k])
+            self.inverses[k] = inv
+        return inv
 
 
 class Sums(NamedTuple):
@@ -543,16 +554,20 @@ class Device:
             if n_units == 0:  # an empty set (a closed surface's boundary term)
                 grads.append(np.zeros((packed.counts[sa], kernel.fields)))
                 continue
-            if launch.exact:  # every block has the same number of units
-                g = unit_grads[start : start + n_units].reshape(n_blocks, -1, kernel.fields, kernel.vw).sum(axis=1)
+            if launch.exact:  # every block has the same number of units, one per target range
+                per_block = unit_grads[start : start + n_units].reshape(n_blocks, -1, kernel.fields, kernel.vw)
+                g = per_block[:, 0]
+                if per_block.shape[1] > 1:  # added in numpy's own order of .sum(axis=1)
+                    g = g.copy()
+                    for j in range(1, per_block.shape[1]):
+                        g += per_block[:, j]
             else:  # at most one unit a block: those that keep anything
                 g = np.zeros((n_blocks, kernel.fields, kernel.vw))
                 np.add.at(g, units[start : start + n_units, 0] - packed.offsets[sa] // packed.vw,
                           unit_grads[start : start + n_units])  # fmt: skip
-            g = g.transpose(0, 2, 1).reshape(n_blocks * kernel.vw, kernel.fields)[: packed.counts[sa]]
-            out = np.empty_like(g)
-            out[packed.orders[sa]] = g * launch.grad_scales[k]  # back to the set's own order
-            g = out
+            g = g.transpose(0, 2, 1).reshape(n_blocks * kernel.vw, kernel.fields)
+            g = g.take(packed.inverse_order(sa), axis=0)  # back to the set's own order
+            g *= launch.grad_scales[k]
             if not np.all(np.isfinite(g)):
                 raise OutOfRange("the gradient of these shapes is beyond float64's range: rescale the shapes")
             grads.append(g)
