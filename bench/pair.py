@@ -234,6 +234,29 @@ def calibration() -> float:
     return 1000 * (time.perf_counter() - t0)
 
 
+def summary(rows: list[dict]) -> None:
+    """The ratios that compare runs on a noisy machine: each size's ns per pair against the
+    largest size's, both orientations, and double against single (d2 / + gradient)."""
+    by = {(r["faces"], r["method"]): r for r in rows}
+    sizes = sorted({r["faces"] for r in rows})
+    if not sizes or (sizes[-1], "opencl single") not in by:
+        return
+    top = by[(sizes[-1], "opencl single")]
+    for F in sizes:
+        parts = []
+        for name in ("opencl single", "opencl single, T to S"):
+            r = by.get((F, name))
+            if r is not None and F != sizes[-1]:
+                d2, grad = r["d2_ns_per_pair"] / top["d2_ns_per_pair"], r["grad_ns_per_pair"] / top["grad_ns_per_pair"]
+                parts.append(f"{name[7:]} {d2:.2f}x / {grad:.2f}x the {sizes[-1]}-face single rate")
+        single, double = by.get((F, "opencl single")), by.get((F, "opencl double"))
+        if single and double:
+            parts.append(f"double {double['d2_ns_per_pair'] / single['d2_ns_per_pair']:.2f}x / "
+                         f"{double['grad_ns_per_pair'] / single['grad_ns_per_pair']:.2f}x single")  # fmt: skip
+        if parts:
+            print(f"{F:>7} per pair, d2 / +grad: " + "; ".join(parts))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1280, 5120, 20480, 81920], choices=sorted(SUBDIVISIONS))
@@ -409,6 +432,7 @@ def main(argv=None):
                         f"+grad {by[other]['grad_ms'] / r['grad_ms']:.1f}x"
                     )
 
+    summary(rows)
     default = {"vw": default_kernel.vw, "exp_impl": default_kernel.exp_impl}
     results_file.write("pair", {"lengthscale": args.lengthscale, "exp_per_s": exp_rate, "default_kernel": default,
                                 "rows": rows}, args.json, dev)  # fmt: skip
