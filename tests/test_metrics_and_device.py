@@ -264,6 +264,11 @@ def test_a_distances_launch_is_kept_with_its_pack_and_gives_the_bits_of_a_fresh_
     before = dict(packed.launches)
     device.pair_sums(kernel, packed, pairs, graded, budgets=np.full(3, 1e-3))
     assert packed.launches == before
+    # nor are the launches of a pack larger than the device keeps (their buffers are large)
+    monkeypatch.setattr(opencl, "PACKS_KEPT_MAX", packed.stride - 1)
+    large = device.pack(sets, kernel)
+    again = device.pair_sums(kernel, large, pairs, graded)
+    assert large.launches == {} and np.array_equal(again.values, first.values)
 
 
 def test_launches_in_turn_on_one_built_kernel_each_get_their_own_arguments(device):

@@ -20,6 +20,7 @@ import math
 import os
 import re
 import threading
+import weakref
 from pathlib import Path
 from typing import NamedTuple
 
@@ -514,7 +515,9 @@ class Device:
             return Sums(np.zeros(0), np.zeros(0), [] if with_grad else None, [] if with_grad else None, np.zeros(0))
         # an exact launch's work list depends on the pairs alone: kept with the pack, for a
         # distance asked again (a warm server) to go straight to the kernel
-        kept = budgets is None and len(pairs) <= LAUNCH_PAIRS_KEPT
+        # (on a small pack only, as the device keeps those: a large one's output buffer alone
+        # can hold tens of MB, and its sums take long enough that laying them out is nothing)
+        kept = budgets is None and len(pairs) <= LAUNCH_PAIRS_KEPT and packed.stride <= PACKS_KEPT_MAX
         key = (kernel, with_grad, self.units_wanted, pairs.tobytes(), graded.tobytes()) if kept else None
         launch = packed.launches.get(key) if kept else None
         if launch is None:
@@ -724,11 +727,12 @@ class Device:
             # defines): set again only when another launch used it since, or its coefficients
             # were uploaded again (pyopencl's invoker sets them all every call: ~50 us)
             last = self._arguments.get(knl.int_ptr)
-            if last is None or last[0] is not launch or last[1] is not coef_b:
+            if last is None or last[0]() is not launch or last[1] is not coef_b:
                 knl.set_args(np.int32(packed.stride), packed.buffer, packed.blocks, work_b, shifts_b, coef_b,
                              kernel.dtype(kernel.spec.param), np.array(launch.bc, cl.cltypes.double4),
                              out_b)  # fmt: skip
-                self._arguments[knl.int_ptr] = (launch, coef_b)
+                # weakly: a launch that is gone frees its buffers, and the next one sets its own
+                self._arguments[knl.int_ptr] = (weakref.ref(launch), coef_b)
             cl.enqueue_nd_range_kernel(self.queue, knl, (n_launch,), (LOCAL,))
             self.launches += 1
             # one blocking copy: it waits for the kernel without the GIL (queue.finish() and
