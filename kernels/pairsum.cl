@@ -163,13 +163,14 @@ __attribute__((always_inline)) inline void target_block(
             b[c] = elems[(PDIM + c) * stride + j];
 
         realv dk, da[ADIM];
-        const realv k = point_kernel(r2, coef, &dk);
+        maskv keep;  /* all lanes but those LEAVE_OUT_FAR leaves out (pairsum.h) */
+        const realv k = point_kernel(r2, coef, &dk, &keep);
         const realv pr = pairing(a, b, da, param);
-        sum[q] += k * pr;
+        sum[q] = keep ? sum[q] + k * pr : sum[q];
         if (pairwise_bound) {
             const real_t m = elems[FIELDS * stride + j];
 #if POINT_KERNEL == KERNEL_GAUSSIAN
-            *sum_b += k * ((rho * m) * r2 + m);
+            *sum_b = keep ? *sum_b + k * ((rho * m) * r2 + m) : *sum_b;
 #else
             *sum_b += k * m;
 #endif
@@ -177,9 +178,9 @@ __attribute__((always_inline)) inline void target_block(
         if (grad) {
             const realv w = dk * pr;
             #pragma unroll
-            for (int f = 0; f < PDIM; ++f) gp[f] += w * diff[f];
+            for (int f = 0; f < PDIM; ++f) gp[f] = keep ? gp[f] + w * diff[f] : gp[f];
             #pragma unroll
-            for (int c = 0; c < ADIM; ++c) ga[c] += k * da[c];
+            for (int c = 0; c < ADIM; ++c) ga[c] = keep ? ga[c] + k * da[c] : ga[c];
         }
     }
 }

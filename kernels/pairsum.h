@@ -126,11 +126,11 @@ __constant float EXP2_POLY[EXP2_DEGREE + 1] = {
     9.6181291076284772e-3f, 1.3333558146428443e-3f, 1.5403530393381609e-4f};
 #endif
 
-/* 2^t0 */
-inline realv kexp2(const realv t0)
+/* 2^t0 where t0 >= EXP2_MIN; below, in double, a meaningless number (kexp2 zeroes it) */
+inline realv kexp2_unzeroed(const realv t0)
 {
 #if REAL_DOUBLE
-    const realv t = t0;  /* no clamp: what lies below the normal range is set to 0 below */
+    const realv t = t0;  /* no clamp: what lies below the normal range is left out, see kexp2 */
 #else
     const realv t = t0 < EXP2_MIN ? (realv)(EXP2_MIN) : t0;
 #endif
@@ -140,16 +140,41 @@ inline realv kexp2(const realv t0)
     #pragma unroll
     for (int c = EXP2_DEGREE - 1; c >= 0; --c)
         p = p * f + EXP2_POLY[c];
-    const realv v = AS_REALV(AS_INTV(p) + ((AS_INTV(r) - EXP2_ROUND_BITS) << EXP2_MANTISSA));
+    return AS_REALV(AS_INTV(p) + ((AS_INTV(r) - EXP2_ROUND_BITS) << EXP2_MANTISSA));
+}
+
+/* 2^t0 */
+inline realv kexp2(const realv t0)
+{
 #if REAL_DOUBLE
     /* 0 below the normal range, not its smallest number: the products of far pairs' k
      * would be subnormal, which x86 computes about 6x slower (no flush-to-zero for double
      * in OpenCL); 2^t0 < 2^-1022 either way, as the host's bound allows per pair */
-    return t0 < EXP2_MIN ? (realv)(0) : v;
+    return t0 < EXP2_MIN ? (realv)(0) : kexp2_unzeroed(t0);
 #else
-    return v;
+    return kexp2_unzeroed(t0);
 #endif
 }
+#endif
+
+/* lane masks of realv comparisons */
+#if REAL_DOUBLE
+typedef CAT(long, VW) maskv;
+#else
+typedef CAT(int, VW) maskv;
+#endif
+
+/* LEAVE_OUT_FAR 1: the point kernel's k below the normal range is not zeroed but left out of
+ * every sum it enters (target_block), through the `keep` mask point_kernel returns: the same
+ * bits as adding its zero (a sum of terms never becomes -0), the comparison kept and the
+ * zeroing move gone (x86: masked FMAs), one operation a pair less. In double with one
+ * gaussian scale, without gradients only: single clamps instead, a multiscale k adds its
+ * scales first, and with the gradient's six more masked sums PoCL spilled more than the
+ * move saved (measured 3% slower). */
+#if REAL_DOUBLE && EXP_IMPL == 2 && POINT_KERNEL == KERNEL_GAUSSIAN && NSCALES == 1 && !WITH_GRAD
+#define LEAVE_OUT_FAR 1
+#else
+#define LEAVE_OUT_FAR 0
 #endif
 
 inline realv kexp(const realv x)
@@ -183,13 +208,20 @@ inline realv kexp_scaled(const real_t a, const realv y)
  *   cauchy:   coef = 1 / l^2,      k = 1 / (1 + coef r2)
  * (coef and r2 in the units the host normalised the points to.)
  */
-inline realv point_kernel(const realv r2, __constant const real_t *coef, realv *dk_dr2)
+inline realv point_kernel(const realv r2, __constant const real_t *coef, realv *dk_dr2, maskv *keep)
 {
     realv k, dk;  /* set by the first scale (0 + e would cost an addition: -0 + 0 is not -0) */
+    *keep = (maskv)(-1);
     #pragma unroll
     for (int s = 0; s < NSCALES; ++s) {
         const real_t c = coef[s];
-#if POINT_KERNEL == KERNEL_GAUSSIAN
+#if LEAVE_OUT_FAR
+        /* kexp_scaled's arithmetic, its zeroing left to the sums (LEAVE_OUT_FAR) */
+        const realv t = (-c * (real_t)1.4426950408889634) * r2;
+        const realv e = kexp2_unzeroed(t);
+        *keep = !(t < EXP2_MIN);
+        const realv de = -c * e;
+#elif POINT_KERNEL == KERNEL_GAUSSIAN
         const realv e = kexp_scaled(-c, r2);
         const realv de = -c * e;
 #elif POINT_KERNEL == KERNEL_CAUCHY

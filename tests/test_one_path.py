@@ -174,6 +174,37 @@ def test_one_launch_with_and_without_gradients_gives_the_bits_of_two(device, spe
     assert moved and skipped == bool(budget)
 
 
+def test_far_pairs_in_double_are_left_out_as_their_zeros_with_or_without_gradients(device):
+    # five copies 4 apart under l = 0.15: most pairs lie below double's normal range (x > 708),
+    # which the kernel without gradients leaves out of its sums (pairsum.h: LEAVE_OUT_FAR) and
+    # the one with them zeroes: the same bits, and the float64 reference within the bound
+    from service.domain.metrics import MetricSpec, plan
+
+    import reference
+
+    x, f = icosphere(2)
+    step = np.array([4.0, 0.0, 0.0])
+    row = lambda v: np.concatenate([v + k * step for k in range(5)])  # noqa: E731
+    cells = np.concatenate([np.asarray(f) + k * len(x) for k in range(5)])
+    arrays = [(row(x), cells), (row(deform(x, 0.15, seed=1)), cells)]
+    S, T = (shape(*a) for a in arrays)
+    spec = MetricSpec.parse({"lengthscale": 0.15, "precision": "double"})
+    c = 1 / (2 * 0.15**2)
+    centres = [plan(spec, s).terms[0].elements.points for s in (S, T)]
+    d2 = ((centres[0][:, None, :] - centres[1][None, :, :]) ** 2).sum(-1)
+    assert (c * d2 > 708).mean() > 0.4  # about half the pairs: every copy against those 8 or more away
+    plans = [plan(spec, S), plan(spec, T)]
+    kernel = device.kernel(plans[0].terms[0].kernel)
+    packed = device.pack([p.terms[0].elements.fields for p in plans], kernel)
+    pairs, graded = np.array([(0, 0), (0, 1), (1, 0), (1, 1)]), np.array([True, False, True, False])
+    mixed = device.pair_sums(kernel, packed, pairs, graded)
+    plain = device.pair_sums(kernel, packed, pairs)
+    assert np.array_equal(mixed.values, plain.values) and np.array_equal(mixed.bounds, plain.bounds)
+    for (a, b), value, bound in zip(pairs, plain.values, plain.bounds):
+        exact = reference.inner({"lengthscale": 0.15}, arrays[a], arrays[b])
+        assert abs(value - exact) <= bound, (a, b, value, exact, bound)
+
+
 @pytest.mark.parametrize("precision", ["single", "double"])
 def test_a_self_term_sums_half_its_block_pairs_and_is_the_same_bits_with_a_gradient(device, precision):
     # a set of at least HALF_MIN_BLOCKS blocks against itself: each block pair once (twice
