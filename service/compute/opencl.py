@@ -308,7 +308,7 @@ class Launch:
     normalisation ``factor``, what truncation ``skipped`` (and per source block ``far``),
     the bound's ``relative`` part, its floor ``tiny``, ``far_off`` (factor * skipped), and
     ``grad_scales`` (k, fields) undoing the gradients' normalisation. ``buffers``: the
-    work list and shifts on the device, once launched."""
+    work list, shifts and output on the device, made by its first run."""
 
     pairs: np.ndarray
     graded: np.ndarray
@@ -359,7 +359,8 @@ class Device:
         self._kernels: dict[tuple, object] = {}  # build defines -> built cl.Kernel
         self._sources: dict[str, str] = {}
         self._launchables: dict[tuple, tuple] = {}  # (PairKernel, with_grad) -> (cl.Kernel, coefficients)
-        self._arguments: dict[int, tuple] = {}  # built kernel's pointer -> (Launch, coefficients) its arguments are
+        # built kernel's pointer -> (weak reference to the Launch, coefficient buffer) it was last set for
+        self._arguments: dict[int, tuple] = {}
         self._packs: dict[tuple, tuple] = {}  # (layout key, layout ids) -> (layouts, Packed), see pack
         self._packs_lock = threading.Lock()
         self.lock = threading.RLock()
