@@ -304,11 +304,11 @@ class Launch:
     go to rows ``mirror``), ``graded`` (k,), the units (n, 4) int32 and target ranges (r, 2)
     of the work list, each unit's pair (``owner``, (n,)) and weight (``weights``, (n,) or
     None), units per pair, frame shifts (k, 4) and bound constants ``bc``, the order the
-    units launch in (``balance``: see ``launch_order``); per pair the
-    normalisation ``factor``, what truncation ``skipped`` (and per source block ``far``),
-    the bound's ``relative`` part, its floor ``tiny``, ``far_off`` (factor * skipped), and
-    ``grad_scales`` (k, fields) undoing the gradients' normalisation. ``buffers``: the
-    work list, shifts and output on the device, made by its first run."""
+    units launch in (``launch_order``; None: their own); per pair the normalisation
+    ``factor``, what truncation ``skipped`` (and per source block ``far``), the bound's
+    ``relative`` part and its floor ``tiny``, and ``grad_scales`` (k, fields) undoing the
+    gradients' normalisation. ``buffers``: the work list, shifts and output on the device,
+    made by its first run."""
 
     pairs: np.ndarray
     graded: np.ndarray
@@ -322,15 +322,13 @@ class Launch:
     per_pair: np.ndarray
     shifts: np.ndarray
     bc: tuple
-    balance: bool
     factor: np.ndarray
     skipped: np.ndarray
     far: list | None
     relative: np.ndarray
     tiny: np.ndarray
-    far_off: np.ndarray
     grad_scales: np.ndarray
-    order: np.ndarray
+    order: np.ndarray | None
     buffers: tuple | None = None
 
 
@@ -530,14 +528,15 @@ class Device:
                         packed.launches.pop(next(iter(packed.launches)))
         pairs, graded, asked, mirror = launch.pairs, launch.graded, launch.asked, launch.mirror
         units, weights, owner, per_pair = launch.units, launch.weights, launch.owner, launch.per_pair
-        factor, skipped, far = launch.factor, launch.skipped, launch.far
+        factor, far = launch.factor, launch.far
+        skipped = factor * launch.skipped  # what the bound holds for the pairs left out
         raw, raw_b, unit_grads = self._run(kernel, packed, launch, with_grad)
         if weights is not None:  # a symmetric sum's units stand for their mirror images too
             raw, raw_b = raw * weights, raw_b * weights
         with np.errstate(over="ignore", invalid="ignore"):
             values = np.bincount(owner, weights=raw, minlength=len(pairs)) * factor
             weighted = np.bincount(owner, weights=raw_b, minlength=len(pairs)) * factor
-        bounds = launch.relative * weighted + launch.tiny + launch.far_off
+        bounds = launch.relative * weighted + launch.tiny + skipped
         if not (np.all(np.isfinite(values)) and np.all(np.isfinite(bounds))):
             raise OutOfRange("the sums of these shapes are beyond float64's range (their areas or lengths are "
                              "too large to multiply): rescale the shapes")  # fmt: skip
@@ -545,7 +544,7 @@ class Device:
             values[mirror], bounds[mirror] = values[asked:], bounds[asked:]
             values, bounds, skipped = values[:asked], bounds[:asked], skipped[:asked]
         if not with_grad:
-            return Sums(values, bounds, None, None, factor[:asked] * skipped)
+            return Sums(values, bounds, None, None, skipped)
         grads, grad_bounds, start = [], [], 0
         for k, ((sa, _), n_units) in enumerate(zip(pairs, per_pair)):
             if not graded[k]:
@@ -576,7 +575,7 @@ class Device:
                 raise OutOfRange("the gradient of these shapes is beyond float64's range: rescale the shapes")
             grads.append(g)
             start += n_units
-        return Sums(values, bounds, grads[:asked], grad_bounds[:asked], factor[:asked] * skipped)
+        return Sums(values, bounds, grads[:asked], grad_bounds[:asked], skipped)
 
     def _launch(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, graded: np.ndarray, with_grad: bool,
                 budgets=None, kept_budgets=None) -> Launch:  # fmt: skip
@@ -644,10 +643,9 @@ class Device:
             grad_scales[:, pdim + sl.start : pdim + sl.stop] /= packed.scales[a, gi][:, None]
         # a half sum's units range from a block to a whole set: launched heavy and light in turn
         balance = weights is not None and bool((weights != 1).any())
-        order = launch_order(units, ranges, with_grad) if balance else np.arange(len(units))
+        order = launch_order(units, ranges, with_grad) if balance else None
         return Launch(pairs, graded, asked, mirror, budgets is None, units, weights, ranges, owner, per_pair, shifts,
-                      bc, balance, factor, skipped, far, relative, tiny, factor * skipped, grad_scales,
-                      order)  # fmt: skip
+                      bc, factor, skipped, far, relative, tiny, grad_scales, order)  # fmt: skip
 
     def _truncated_plan(self, kernel, packed, pairs, shifts, budgets, graded, kept=None):
         """Units of every pair (pair by pair, rows grouped by pair) and their skipped bounds,
@@ -701,9 +699,9 @@ class Device:
     def _run(self, kernel: PairKernel, packed: Packed, launch: Launch, with_grad: bool):
         """One launch over ``launch``'s work list (units (n, 4) and the target ranges (r, 2)
         they index); (values (n,), magnitudes (n,), grads (n, fields, vw) or None: rows of
-        units without a gradient, ~pair, are not written). Units of very unequal sizes
-        (``launch.balance``) run in ``launch_order``, their results in the units' order. The
-        work list and shifts go to the device once a launch (kept with it)."""
+        units without a gradient, ~pair, are not written). Units of very unequal sizes run in
+        ``launch.order``, their results in the units' order. The work list, shifts and output
+        buffer are made on the device once a launch (kept with it)."""
         cl = self._cl
         n = len(launch.units)
         if n == 0:  # only empty sets (a closed surface's boundary term)
@@ -717,7 +715,7 @@ class Device:
             if launch.buffers is None:
                 # units (trailing no-op units: begin = end = 0), then the ranges: one buffer
                 work = np.zeros(4 * n_launch + 2 * len(launch.ranges), np.int32)
-                work[: 4 * n] = launch.units[launch.order].reshape(-1)
+                work[: 4 * n] = (launch.units if launch.order is None else launch.units[launch.order]).reshape(-1)
                 work[4 * n_launch :] = np.asarray(launch.ranges, np.int32).reshape(-1)
                 ro = mf.READ_ONLY | mf.COPY_HOST_PTR
                 launch.buffers = (cl.Buffer(self.context, ro, hostbuf=work),
@@ -741,7 +739,7 @@ class Device:
             cl.enqueue_copy(self.queue, out_h, out_b)
         sums = out_h[: 2 * n_launch].reshape(n_launch, 2)[:n]
         grads = out_h[2 * n_launch :].reshape(n_launch, kernel.fields, kernel.vw)[:n] if with_grad else None
-        if launch.balance:  # back to the units' order
+        if launch.order is not None:  # back to the units' order
             sums, grads = _unpermuted(sums, launch.order), None if grads is None else _unpermuted(grads, launch.order)
         return sums[:, 0], sums[:, 1], grads
 

@@ -238,11 +238,12 @@ def _find_surface_edges(shape: Shape):
 
 
 def _unit_face_normals(shape: Shape):
-    """(m, 3) unit normals u_f = m_f / |m_f| with m_f = (x_b - x_a) x (x_c - x_a), and |m_f|."""
+    """(m, 3) unit normals u_f = m_f / |m_f| with m_f = e1 x e2, |m_f| (m, 1), and the sides
+    e1 = x_b - x_a, e2 = x_c - x_a (m, 3) they are made of."""
     _, e1, e2, _, _ = _face_sides(shape)
     m = _cross(e1, e2)
     norm = np.linalg.norm(m, axis=1, keepdims=True)
-    return m / norm, norm
+    return m / norm, norm, e1, e2
 
 
 def _nc_edges(shape: Shape):
@@ -252,7 +253,7 @@ def _nc_edges(shape: Shape):
         raise ValueError("the edge normal cycle is defined for 3D surfaces")
     x = shape.vertices
     edges, side_edge, eps = _surface_edges(shape)
-    u, _ = _unit_face_normals(shape)
+    u = _unit_face_normals(shape)[0]
     N = _scatter(len(edges), side_edge, eps[:, None] * np.repeat(u, 3, axis=0))
     a, b = x[edges[:, 0]], x[edges[:, 1]]
     return 0.5 * (a + b), np.concatenate([b - a, N], axis=1)
@@ -265,9 +266,8 @@ def _nc_edges_backprop(shape: Shape, gc: np.ndarray, gattr: np.ndarray) -> np.nd
     out = _scatter(n, edges.T.reshape(-1), np.concatenate([0.5 * gc - gv, 0.5 * gc + gv]))
     # through the unit face normals: dE/du_f = sum over f's sides of eps dE/dN_e
     gu = (eps[:, None] * gN[side_edge]).reshape(-1, 3, 3).sum(axis=1)
-    u, norm = _unit_face_normals(shape)
+    u, norm, e1, e2 = _unit_face_normals(shape)
     gm = (gu - np.sum(gu * u, axis=1, keepdims=True) * u) / norm
-    _, e1, e2, _, _ = _face_sides(shape)
     g1, g2 = _cross(e2, gm), _cross(gm, e1)  # m = e1 x e2
     return out + _scatter(n, f.T.reshape(-1), np.concatenate([-g1 - g2, g1, g2]))
 
