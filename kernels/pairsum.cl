@@ -209,7 +209,8 @@ __kernel void pairsum(
     const int stride,
     __global const real_t *restrict elems,  /* (FIELDS + 1, stride): points, attributes, magnitude */
     __global const double *restrict blocks, /* (5, stride / VW + VW): centre (3), radius, sum of m */
-    __global const int4 *restrict work,     /* (n_units,) units, then (n_ranges,) int2 ranges */
+    __global const int4 *restrict work,     /* (n_units,) units, (n_units,) int rows, then
+                                               (n_ranges,) int2 ranges */
     __global const double4 *restrict shifts, /* (n_pairs,): set shift (PDIM), far of the pair */
     __constant const real_t *coef,          /* (NSCALES,) */
     const real_t param,
@@ -222,7 +223,11 @@ __kernel void pairsum(
     const int u = get_global_id(0);
     const int n_units = get_global_size(0);
     const int4 unit = work[u];
-    __global const int2 *restrict ranges = (__global const int2 *)(work + n_units);
+    /* the units run in an order of their own (heavy and light in turn), and each writes its
+     * results to its own row: they arrive in the units' order, with nothing to reorder */
+    __global const int *restrict rows = (__global const int *)(work + n_units);
+    const int row = rows[u];
+    __global const int2 *restrict ranges = (__global const int2 *)(rows + n_units);
     const int blk = unit.x;
 #if WITH_GRAD
     /* a unit of a pair summed without its gradient holds ~pair: one launch serves both */
@@ -339,12 +344,12 @@ __kernel void pairsum(
     }
     }
 
-    out[2 * u] = lane_sum(acc);
-    out[2 * u + 1] = lane_sum((acc_b + once_all) * TO_ACC(mag));
+    out[2 * row] = lane_sum(acc);
+    out[2 * row + 1] = lane_sum((acc_b + once_all) * TO_ACC(mag));
 #if WITH_GRAD
     if (!graded)
         return;
-    __global double *g = out + 2 * (size_t)n_units + (size_t)u * FIELDS * VW;
+    __global double *g = out + 2 * (size_t)n_units + (size_t)row * FIELDS * VW;
     /* d r2 / d p_i = 2 (p_i - q_j) */
     #pragma unroll
     for (int f = 0; f < PDIM; ++f)

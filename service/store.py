@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .compute.opencl import SUMS_VERSION
 from .domain import geometry
 from .domain.errors import CurrentsError
 from .domain.geometry import Elements
@@ -87,6 +88,10 @@ CREATE TABLE IF NOT EXISTS self_terms (
     gradient     BLOB,
     gradient_bound REAL NOT NULL DEFAULT 0,
     PRIMARY KEY (shape_id, metric)
+);
+CREATE TABLE IF NOT EXISTS meta (
+    key          TEXT PRIMARY KEY,
+    value        TEXT NOT NULL
 );
 """
 
@@ -199,6 +204,13 @@ class Store:
         # shapes stored before owners: the one user's (the owner of a service without keys)
         c.execute("INSERT OR IGNORE INTO shape_owners (shape_id, owner) SELECT id, '' FROM shapes"
                   " WHERE id NOT IN (SELECT shape_id FROM shape_owners)")  # fmt: skip
+        # sums cached by a version whose sums have other bits (SUMS_VERSION): dropped, for every
+        # path to give the same bits again (a running job's tiles are summed again)
+        stamp = c.execute("SELECT value FROM meta WHERE key = 'sums'").fetchone()
+        if stamp is None or stamp["value"] != SUMS_VERSION:
+            c.execute("DELETE FROM self_terms")
+            c.execute("DELETE FROM tiles")
+            c.execute("INSERT OR REPLACE INTO meta (key, value) VALUES ('sums', ?)", (SUMS_VERSION,))
 
     def _conn(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)

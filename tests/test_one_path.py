@@ -105,6 +105,37 @@ def test_a_self_term_is_cached_once_and_never_rewritten(tmp_path):
         assert after.energy == before.energy and after.gradient is not None
 
 
+def test_sums_cached_by_a_version_with_other_bits_are_dropped_on_opening(tmp_path):
+    # a store whose self-terms and tiles another layout of the sums computed: summed again,
+    # so that a cached self-term is still the bits a fresh one has
+    import sqlite3
+
+    from service.compute.opencl import SUMS_VERSION
+    from service.store import Store
+
+    shapes = surfaces()
+    with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
+        ids = [upload_arrays(c, x, f)["id"] for x, f in shapes]
+        matrix(c, ids, {"lengthscale": 0.4})
+        assert c.app.state.ctx.store.count_self_terms() == len(ids)
+    Store(tmp_path).close()  # the same version: kept
+    assert Store(tmp_path).count_self_terms() == len(ids)
+    conn = sqlite3.connect(tmp_path / "currents.sqlite3")
+    with conn:
+        assert conn.execute("SELECT value FROM meta WHERE key = 'sums'").fetchone() == (SUMS_VERSION,)
+        conn.execute("UPDATE meta SET value = 'an earlier one' WHERE key = 'sums'")
+        conn.execute("INSERT INTO tiles (job_id, tile, cross_terms) SELECT id, 7, x'00' FROM jobs LIMIT 1")
+    conn.close()
+    store = Store(tmp_path)
+    assert store.count_self_terms() == 0
+    assert store._conn().execute("SELECT COUNT(*) FROM tiles").fetchone()[0] == 0
+    assert len(store.shape_ids()) == len(ids)  # the shapes themselves stay
+    with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
+        fresh = distance(c, ids[0], ids[1], {"lengthscale": 0.4})
+        assert np.isfinite(fresh["squared_distance"])
+        assert c.app.state.ctx.store.count_self_terms() == 2
+
+
 def test_a_distance_without_gradients_computes_none(device):
     S, T = (shape(x, f) for x, f in surfaces()[:2])
     r = engine.squared_distance(S, T, {"lengthscale": 0.4}, gradient="none", device=device)
@@ -219,8 +250,8 @@ def test_a_self_term_sums_half_its_block_pairs_and_is_the_same_bits_with_a_gradi
     kernel = device.kernel(a.kernel)
     packed = device.pack([a.elements.fields, b.elements.fields], kernel)
     pairs = np.array([(0, 0), (0, 1), (1, 1)])
-    assert list(opencl.halves(packed, pairs, np.zeros(3, bool))) == [True, False, True]
-    units, weights = opencl.exact_units(packed, pairs, opencl.halves(packed, pairs, np.zeros(3, bool)), 128)
+    assert list(opencl.halves(packed, pairs)) == [True, False, True]
+    units, weights = opencl.exact_units(packed, pairs, opencl.halves(packed, pairs), 128)
     nb = packed.blocks_of(0)
     work = np.bincount(units[:, 3], weights=(units[:, 2] - units[:, 1]) * weights) / packed.vw
     assert np.array_equal(work, [nb * nb, nb * nb, nb * nb])  # every block pair, once or mirrored
@@ -238,6 +269,40 @@ def test_a_self_term_sums_half_its_block_pairs_and_is_the_same_bits_with_a_gradi
     r = engine.squared_distance(S, shape(x.copy(), f), {"lengthscale": 0.3, "precision": precision},
                                 gradient="source", device=device)  # fmt: skip
     assert r.squared_distance == 0.0 and not np.any(r.source_gradient)
+
+
+@pytest.mark.parametrize("subdivisions", [2, 3, 5])
+def test_a_graded_self_term_adds_the_blocks_before_each_block_to_its_half(device, subdivisions):
+    # its units: the half's (the value's), then each block against those before it (weight
+    # 0, for the gradient) and empty ranges, as many units a block; every block pair once
+    from service.compute import opencl
+    from service.domain.metrics import MetricSpec, plan
+
+    x, f = icosphere(subdivisions)
+    S = shape(x, f)
+    spec = MetricSpec.parse({"lengthscale": 0.3, "precision": "single"})
+    a = plan(spec, S).terms[0]
+    kernel = device.kernel(a.kernel)
+    packed = device.pack([a.elements.fields], kernel)
+    nb, vw = packed.blocks_of(0), packed.vw
+    assert nb >= opencl.HALF_MIN_BLOCKS
+    half, hw = opencl.half_units(packed, 0, device.units_wanted)
+    whole, ww = opencl.half_units(packed, 0, device.units_wanted, whole=True)
+    assert np.array_equal(whole[ww != 0], half) and np.array_equal(ww[ww != 0], hw)
+    per_block = np.bincount(whole[:, 0], minlength=nb)
+    assert (per_block == per_block[0]).all() and np.all(np.diff(whole[:, 0]) >= 0)
+    cover = np.zeros((nb, nb * vw), int)  # how often each block meets each target column
+    for blk, begin, end, _ in whole:
+        cover[blk, begin:end] += 1
+    assert (cover == 1).all()
+    graded = device.pair_sums(kernel, packed, np.array([(0, 0)]), True)
+    plain = device.pair_sums(kernel, packed, np.array([(0, 0)]))
+    assert graded.values[0] == plain.values[0] and graded.bounds[0] == plain.bounds[0]
+    # the gradient of every pair: as the same set against a copy of itself, a cross pair
+    twin = device.pack([a.elements.fields, a.elements.fields], kernel)
+    cross = device.pair_sums(kernel, twin, np.array([(0, 1)]), True)
+    g, want = graded.grads[0], cross.grads[0]
+    assert np.abs(g - want).max() <= 1e-5 * np.abs(want).max()
 
 
 # ------------------------------------------------------------------ the layers

@@ -274,8 +274,9 @@ def _distance_in(spec, shapes, ids, want, known, dev):
             computed += 1
             if want[side]:
                 graded.append((side, side))
-    for side, pair in ((0, (0, 1)), (1, (1, 0))):
+    for side in (0, 1):
         if want[side]:
+            pair = _cross_gradient(side, cross)
             pairs.append(pair)
             graded.append(pair)
     if spec.tolerance <= 0:
@@ -291,7 +292,7 @@ def _distance_in(spec, shapes, ids, want, known, dev):
         missed = min(spec.tolerance * rows[s] / out_bounds[s] for s in over)
         # the sums of the sides over: a self-term from the cache (not exact) is summed here now
         redo = [(s, s) for s in over if (s, s) in sums.values or terms[s].gradient_bound > 0]
-        redo += [(s, 1 - s) for s in over]
+        redo = list(dict.fromkeys(redo + [_cross_gradient(s, cross) for s in over]))
         cached = [p for p in redo if p not in sums.values]
         computed += len(cached)
         known = tuple(None if (s, s) in cached else known[s] for s in (0, 1))
@@ -315,14 +316,22 @@ def _assemble(shapes, want, known, sums: PairSums, cross):
     self-terms ``known`` that are not among them."""
     terms = [_self_term(sums, (s, s)) if (s, s) in sums.values else known[s] for s in (0, 1)]
     out, out_bounds = [None, None], [None, None]
-    for side, pair in ((0, (0, 1)), (1, (1, 0))):
+    for side in (0, 1):
         if want[side]:
+            pair = _cross_gradient(side, cross)
             out[side] = shapes[side].full_gradient(terms[side].gradient - 2.0 * sums.grads[pair])
             out_bounds[side] = terms[side].gradient_bound + 2.0 * _largest(sums.grad_bounds.get(pair))
     ss, tt, st = terms[0].energy, terms[1].energy, sums.values[cross]
     d2 = squared_from(ss, tt, st)
     bound = squared_bound(ss, tt, st, terms[0].bound, terms[1].bound, sums.bounds[cross])
     return d2, bound, tuple(terms), out, out_bounds
+
+
+def _cross_gradient(side: int, cross: tuple[int, int]) -> tuple[int, int]:
+    """The pair whose gradient is d<S, T>/dS for S = shapes[side]: (side, other), or for two
+    shapes of one geometry (``cross`` a self pair) (side, side), the same sum, so that
+    2 G(S, S) - 2 G(S, T) is 0 to the bit."""
+    return (side, side) if cross[0] == cross[1] else (side, 1 - side)
 
 
 def _largest(row_bounds) -> float:

@@ -33,6 +33,10 @@ from .layout import block_frames, one_range_units, spatial_order, truncated_unit
 KERNEL_CODES = {"gaussian": 1, "cauchy": 2}
 PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3, "dotdot": 4}
 
+# the bits of the sums: changed with every change to the work lists or the kernel's arithmetic
+# that changes a sum's bits (a store drops the sums it cached under another)
+SUMS_VERSION = "2"
+
 LOCAL = 8  # work-group size; launches are padded to a multiple of it with no-op units
 MIN_TARGETS = 256  # a unit's target range is never split below this
 
@@ -299,9 +303,8 @@ LAUNCHES_KEPT = 8  # per pack, the latest
 
 @dataclasses.dataclass(eq=False)  # one launch is itself only (arrays inside)
 class Launch:
-    """What a ``Device.pair_sums`` launch needs besides the sums (see there): the pairs (k, 2)
-    as launched (the asked ones, then the hidden halves of graded self-terms, whose values
-    go to rows ``mirror``), ``graded`` (k,), the units (n, 4) int32 and target ranges (r, 2)
+    """What a ``Device.pair_sums`` launch needs besides the sums (see there): the pairs (k, 2),
+    ``graded`` (k,), whether it is ``exact`` (not truncated), the units (n, 4) int32 and target ranges (r, 2)
     of the work list, each unit's pair (``owner``, (n,)) and weight (``weights``, (n,) or
     None), units per pair, frame shifts (k, 4) and bound constants ``bc``, the order the
     units launch in (``launch_order``; None: their own); per pair the normalisation
@@ -312,8 +315,6 @@ class Launch:
 
     pairs: np.ndarray
     graded: np.ndarray
-    asked: int
-    mirror: np.ndarray
     exact: bool
     units: np.ndarray
     weights: np.ndarray | None
@@ -526,7 +527,7 @@ class Device:
                     packed.launches[key] = launch
                     while len(packed.launches) > LAUNCHES_KEPT:
                         packed.launches.pop(next(iter(packed.launches)))
-        pairs, graded, asked, mirror = launch.pairs, launch.graded, launch.asked, launch.mirror
+        pairs, graded = launch.pairs, launch.graded
         units, weights, owner, per_pair = launch.units, launch.weights, launch.owner, launch.per_pair
         factor, far = launch.factor, launch.far
         skipped = factor * launch.skipped  # what the bound holds for the pairs left out
@@ -540,9 +541,6 @@ class Device:
         if not (np.all(np.isfinite(values)) and np.all(np.isfinite(bounds))):
             raise OutOfRange("the sums of these shapes are beyond float64's range (their areas or lengths are "
                              "too large to multiply): rescale the shapes")  # fmt: skip
-        if len(pairs) > asked:  # the graded self pairs' values and bounds from their halves
-            values[mirror], bounds[mirror] = values[asked:], bounds[asked:]
-            values, bounds, skipped = values[:asked], bounds[:asked], skipped[:asked]
         if not with_grad:
             return Sums(values, bounds, None, None, skipped)
         grads, grad_bounds, start = [], [], 0
@@ -575,20 +573,11 @@ class Device:
                 raise OutOfRange("the gradient of these shapes is beyond float64's range: rescale the shapes")
             grads.append(g)
             start += n_units
-        return Sums(values, bounds, grads[:asked], grad_bounds[:asked], skipped)
+        return Sums(values, bounds, grads, grad_bounds, skipped)
 
     def _launch(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, graded: np.ndarray, with_grad: bool,
                 budgets=None, kept_budgets=None) -> Launch:  # fmt: skip
         """The work list and constants of ``pair_sums``'s launch (see there)."""
-        asked, mirror = len(pairs), np.zeros(0, np.int64)
-        if budgets is None:
-            # a set against itself is summed over half its block pairs (exact_units); with a
-            # gradient, which needs them all, its value still comes from the half, summed
-            # beside it in the same launch: a self-term is the same bits whatever was asked
-            mirror = np.flatnonzero(halves(packed, pairs, ~graded))
-            if len(mirror):
-                pairs = np.concatenate([pairs, pairs[mirror]])
-                graded = np.concatenate([graded, np.zeros(len(mirror), bool)])
         spec, pdim = kernel.spec, kernel.spec.pdim
         a, b = pairs[:, 0], pairs[:, 1]
         eps = EPS[spec.double]
@@ -599,7 +588,9 @@ class Device:
         factor = np.prod(packed.scales[a] * packed.scales[b], axis=1)  # exact: powers of two
         skipped, far = np.zeros(len(pairs)), None
         if budgets is None:
-            units, weights = exact_units(packed, pairs, halves(packed, pairs, graded), self.units_wanted)
+            # a set against itself takes its value from half its block pairs, with a gradient
+            # too (which needs them all, the rest weighing 0): the same bits whatever was asked
+            units, weights = exact_units(packed, pairs, halves(packed, pairs), self.units_wanted, graded)
             owner = units[:, 3].astype(np.int64)
             per_pair = np.bincount(owner, minlength=len(pairs))
             units, ranges = one_range_units(units)
@@ -627,9 +618,11 @@ class Device:
         c_rest = kernel.exp_rounding + 1 + kernel.pairing_rounding() + partial + (len(spec.lengthscales) - 1)
         c_arg = pdim + 2 + 4 + kernel.exp_argument  # the arithmetic; the points at their distance; exp's
         bc = (float(c_rest), float(c_arg), math.sqrt(float(kernel.coefs.max())), 0.0)
-        # the float64 sums after the kernel's: a flush per target block, the lanes, the units;
-        # relative to sum |terms| <= weighted / c_rest
-        chunks = packed.blocks_of(b) + 4 + per_pair
+        # the float64 sums after the kernel's: a flush per target block, the lanes, the units
+        # that add to the value (those of weight 0 add exact zeros); relative to
+        # sum |terms| <= weighted / c_rest
+        adding = per_pair if weights is None else np.bincount(owner, weights=weights != 0, minlength=len(pairs))
+        chunks = packed.blocks_of(b) + 4 + adding
         relative = 1.01 * (eps + EPS[True] * chunks / c_rest)
         # products flushed to zero below float32's smallest normal number, and far pairs' k held
         # at the smallest normal number by the polynomial exp (0 in double: pairsum.h), each
@@ -644,7 +637,7 @@ class Device:
         # a half sum's units range from a block to a whole set: launched heavy and light in turn
         balance = weights is not None and bool((weights != 1).any())
         order = launch_order(units, ranges, with_grad) if balance else None
-        return Launch(pairs, graded, asked, mirror, budgets is None, units, weights, ranges, owner, per_pair, shifts,
+        return Launch(pairs, graded, budgets is None, units, weights, ranges, owner, per_pair, shifts,
                       bc, factor, skipped, far, relative, tiny, grad_scales, order)  # fmt: skip
 
     def _truncated_plan(self, kernel, packed, pairs, shifts, budgets, graded, kept=None):
@@ -685,8 +678,8 @@ class Device:
                 elif with_grad:
                     far[k] = skipped_by_block
             if u is None:
-                u, w = exact_units(packed, pairs[k : k + 1], halves(packed, pairs[k : k + 1], graded[k : k + 1]),
-                                   self.units_wanted)  # fmt: skip
+                u, w = exact_units(packed, pairs[k : k + 1], halves(packed, pairs[k : k + 1]), self.units_wanted,
+                                   graded[k : k + 1])  # fmt: skip
                 u[:, 3] = k
                 u, rg = one_range_units(u)
             u[:, 1:3] += n_ranges
@@ -713,10 +706,15 @@ class Device:
         with self.lock:
             knl, coef_b = self._launchable(kernel, with_grad)
             if launch.buffers is None:
-                # units (trailing no-op units: begin = end = 0), then the ranges: one buffer
-                work = np.zeros(4 * n_launch + 2 * len(launch.ranges), np.int32)
-                work[: 4 * n] = (launch.units if launch.order is None else launch.units[launch.order]).reshape(-1)
-                work[4 * n_launch :] = np.asarray(launch.ranges, np.int32).reshape(-1)
+                # units (trailing no-op units: begin = end = 0), the output row of each (its
+                # place among the units), then the ranges: one buffer
+                work = np.zeros(5 * n_launch + 2 * len(launch.ranges), np.int32)
+                rows = np.arange(n_launch, dtype=np.int32)
+                if launch.order is not None:
+                    rows[:n] = launch.order
+                work[: 4 * n] = launch.units[rows[:n]].reshape(-1)
+                work[4 * n_launch : 5 * n_launch] = rows
+                work[5 * n_launch :] = np.asarray(launch.ranges, np.int32).reshape(-1)
                 ro = mf.READ_ONLY | mf.COPY_HOST_PTR
                 launch.buffers = (cl.Buffer(self.context, ro, hostbuf=work),
                                   cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(launch.shifts)),
@@ -739,15 +737,7 @@ class Device:
             cl.enqueue_copy(self.queue, out_h, out_b)
         sums = out_h[: 2 * n_launch].reshape(n_launch, 2)[:n]
         grads = out_h[2 * n_launch :].reshape(n_launch, kernel.fields, kernel.vw)[:n] if with_grad else None
-        if launch.order is not None:  # back to the units' order
-            sums, grads = _unpermuted(sums, launch.order), None if grads is None else _unpermuted(grads, launch.order)
         return sums[:, 0], sums[:, 1], grads
-
-
-def _unpermuted(x: np.ndarray, order: np.ndarray) -> np.ndarray:
-    out = np.empty_like(x)
-    out[order] = x
-    return out
 
 
 def launch_order(units: np.ndarray, ranges: np.ndarray, with_grad: bool) -> np.ndarray:
@@ -865,29 +855,34 @@ def _skipped_gradients(kernel: PairKernel, packed: Packed, k: int, factor: float
     return out
 
 
-HALF_MIN_BLOCKS = 256  # a set of fewer blocks is summed against itself over all its block pairs
+HALF_MIN_BLOCKS = 16  # a set of fewer blocks is summed against itself over all its block pairs
 
 
-def halves(packed: Packed, pairs: np.ndarray, graded: np.ndarray) -> np.ndarray:
-    """(k,) which of ``pairs`` (k, 2) sum half their block pairs (``half_units``): a set
-    against itself, not ``graded``, of at least HALF_MIN_BLOCKS blocks (below, the small
-    units of its diagonal cost more than the pairs they save); a function of the set alone."""
-    return (pairs[:, 0] == pairs[:, 1]) & ~graded & (packed.blocks_of(pairs[:, 0]) >= HALF_MIN_BLOCKS)
+def halves(packed: Packed, pairs: np.ndarray) -> np.ndarray:
+    """(k,) which of ``pairs`` (k, 2) take their values from half their block pairs
+    (``half_units``): a set against itself of at least HALF_MIN_BLOCKS blocks (below, the
+    small units of its diagonal cost more than the pairs they save); a function of the set
+    alone, so that a self-term is the same bits whatever else is asked of it."""
+    return (pairs[:, 0] == pairs[:, 1]) & (packed.blocks_of(pairs[:, 0]) >= HALF_MIN_BLOCKS)
 
 
-def exact_units(packed: Packed, pairs: np.ndarray, half: np.ndarray, wanted: int) -> tuple[np.ndarray, np.ndarray]:
+def exact_units(packed: Packed, pairs: np.ndarray, half: np.ndarray, wanted: int,
+                graded=False) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Work list of exact sums for ``pairs`` (k, 2), pair by pair: (units (N, 4), weights (N,)).
-    A pair flagged in ``half`` (k,) (a set against itself, without gradient) sums each block
+    A pair flagged in ``half`` (k,) (a set against itself) takes its value from each block
     pair once: every block against itself (weight 1) and against the blocks after it
-    (weight 2, for their mirror images: the pair sum is symmetric); the others all their
-    block pairs (``plan_units``). Each pair's units depend on its own sizes only."""
+    (weight 2, for their mirror images: the pair sum is symmetric); ``graded`` (bool or
+    (k,)) such a pair's units also hold each block against the blocks before it (weight 0),
+    for its gradient, which needs them all (``half_units``). The others sum all their block
+    pairs (``plan_units``). Each pair's units depend on its own sizes only."""
     if not half.any():
         units, _, _ = plan_units(packed, pairs, wanted)
         return units, np.ones(len(units))
+    graded = np.broadcast_to(np.asarray(graded, bool), len(pairs))
     units, weights = [], []
     for k in range(len(pairs)):
         if half[k]:
-            u, w = half_units(packed, int(pairs[k, 0]), wanted)
+            u, w = half_units(packed, int(pairs[k, 0]), wanted, whole=bool(graded[k]))
         else:
             u, _, _ = plan_units(packed, pairs[k : k + 1], wanted)
             w = np.ones(len(u))
@@ -897,11 +892,15 @@ def exact_units(packed: Packed, pairs: np.ndarray, half: np.ndarray, wanted: int
     return np.concatenate(units), np.concatenate(weights)
 
 
-def half_units(packed: Packed, s: int, wanted: int) -> tuple[np.ndarray, np.ndarray]:
+def half_units(packed: Packed, s: int, wanted: int, whole: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Units (block, begin, end, 0) and weights of set ``s`` against itself over half its block
     pairs: block i against itself (weight 1), then against the columns of blocks i + 1 ..
     (weight 2) in ranges of about a ``wanted``-th of that triangle, whole target blocks, never
-    below MIN_TARGETS (but for a block's last range)."""
+    below MIN_TARGETS (but for a block's last range); with ``whole``, then against the
+    columns of blocks 0 .. i - 1 in ranges of the same size, and empty ranges after them,
+    for every block to have as many units (weight 0: what the gradient needs besides, and
+    the units a block's gradient is the sum of, as for a pair of two sets). Block by block,
+    the half's units are the same with or without ``whole``."""
     vw, nb, off = packed.vw, packed.blocks_of(s), int(packed.offsets[s])
     if nb == 0:
         return np.zeros((0, 4), np.int32), np.zeros(0)
@@ -909,17 +908,25 @@ def half_units(packed: Packed, s: int, wanted: int) -> tuple[np.ndarray, np.ndar
     rest = (nb - 1 - np.arange(nb)) * vw  # columns after each block
     chunk = max(MIN_TARGETS, -(-int(rest.sum()) // wanted))
     chunk = -(-chunk // vw) * vw
-    pieces = -(-rest // chunk)
-    per_block = 1 + pieces
+    after = -(-rest // chunk)
+    before = -(-(np.arange(nb) * vw) // chunk) if whole else np.zeros(nb, np.int64)
+    per_block = 1 + after + before
+    if whole:
+        per_block[:] = per_block.max()
     block = np.repeat(np.arange(nb), per_block)
     local = np.arange(per_block.sum()) - np.repeat(np.cumsum(per_block) - per_block, per_block)
+    upper = local <= after[block]  # the block itself (local 0) and the ranges after it
     begin = np.where(local == 0, block * vw, (block + 1) * vw + (local - 1) * chunk)
     end = np.where(local == 0, (block + 1) * vw, np.minimum(begin + chunk, nb * vw))
+    low = (local - 1 - after[block]) * chunk  # the ranges before it
+    begin = np.where(upper, begin, low)
+    end = np.where(upper, end, np.minimum(low + chunk, block * vw))
+    begin = np.minimum(begin, end)  # the empty ranges at a block's end
     units = np.zeros((len(block), 4), np.int32)
     units[:, 0] = first + block
     units[:, 1] = off + begin
     units[:, 2] = off + end
-    return units, np.where(local == 0, 1.0, 2.0)
+    return units, np.where(local == 0, 1.0, np.where(upper, 2.0, 0.0))
 
 
 def plan_units(packed: Packed, pairs: np.ndarray, wanted: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
