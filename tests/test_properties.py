@@ -210,3 +210,20 @@ def test_threads_sharing_one_device_get_the_same_answers(device):
         parallel = list(pool.map(run, jobs * 2))
     for (d0, g0), (d1, g1) in zip(serial * 2, parallel):
         assert d0 == d1 and np.array_equal(g0, g1)
+
+
+@pytest.mark.parametrize("kind", ["surface", "planar", "curve"])
+def test_the_kept_chain_rule_gives_the_bits_of_the_one_computed_each_time(kind, monkeypatch):
+    # a small shape keeps its corner incidence and halved sides (geometry._kept_chain); a
+    # large one computes them each call: the same vertex gradients to the bit
+    x, el = ellipse(200) if kind == "curve" else icosphere(2)
+    if kind == "planar":
+        x = x[:, :2] * [1.0, 0.5]
+    m = len(geometry.currents(shape(x, el)).points)
+    rng = np.random.default_rng(7)
+    g = rng.standard_normal((m, {"surface": 6, "planar": 3, "curve": 4}[kind])) * 10.0 ** rng.integers(-30, 30, (m, 1))
+    grads = []
+    for kept_max in (1 << 18, 0):
+        monkeypatch.setattr(geometry, "CHAIN_KEPT_MAX", kept_max)
+        grads.append(geometry.currents(shape(x, el)).vertex_gradient(g))
+    assert np.array_equal(grads[0], grads[1]) and np.all(np.isfinite(grads[0]))

@@ -269,12 +269,23 @@ class Packed:
     vw: int
     norms: np.ndarray
     launches: dict = dataclasses.field(default_factory=dict)  # (kernel, pairs) -> Launch, see pair_sums
-    inverses: dict = dataclasses.field(default_factory=dict)  # k -> inverse_order(k)
+    inverses: dict = dataclasses.field(default_factory=dict)  # k -> inverse_order(k), and gradient_gather's
 
     def blocks_of(self, k):
         """Blocks of set(s) k: int for an int, an array for an array."""
         out = -(-self.counts[k] // self.vw)
         return int(out) if np.ndim(out) == 0 else out
+
+    def gradient_gather(self, k: int, fields: int) -> np.ndarray:
+        """(counts[k], fields) int64: where each element's gradient field lies in the flat
+        (blocks of k, fields, vw) array the kernel's units give, in the set's own order (one
+        gather instead of a transpose and a take), made on first use."""
+        key = ("gather", k, fields)
+        idx = self.inverses.get(key)
+        if idx is None:
+            p = self.inverse_order(k)[:, None]
+            idx = self.inverses[key] = ((p // self.vw) * fields + np.arange(fields)) * self.vw + p % self.vw
+        return idx
 
     def inverse_order(self, k: int) -> np.ndarray:
         """(counts[k],) int64: where each of set k's elements lies in its packed order
@@ -311,7 +322,7 @@ class Launch:
     ``factor``, what truncation ``skipped`` (and per source block ``far``), the bound's
     ``relative`` part and its floor ``tiny``, and ``grad_scales`` (k, fields) undoing the
     gradients' normalisation. ``buffers``: the work list, shifts and output on the device,
-    made by its first run."""
+    made by its first run; ``host``: the array the output is read into, while no call holds it."""
 
     pairs: np.ndarray
     graded: np.ndarray
@@ -331,6 +342,7 @@ class Launch:
     grad_scales: np.ndarray
     order: np.ndarray | None
     buffers: tuple | None = None
+    host: np.ndarray | None = None
 
 
 class Device:
@@ -509,7 +521,11 @@ class Device:
         skipped : (k,) float64, the part of ``bounds`` that bounds what was skipped
         """
         pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
-        graded = np.broadcast_to(np.asarray(with_grad, bool), len(pairs))
+        graded = np.asarray(with_grad, bool)
+        if graded.ndim == 0:  # (np.broadcast_to alone took ~20 us)
+            graded = np.full(len(pairs), bool(graded))
+        elif graded.shape != (len(pairs),):
+            raise ValueError(f"with_grad: one bool or one per pair ({len(pairs)}), got {graded.shape}")
         with_grad = bool(graded.any()) or (np.ndim(with_grad) == 0 and bool(with_grad))
         if len(pairs) == 0:
             return Sums(np.zeros(0), np.zeros(0), [] if with_grad else None, [] if with_grad else None, np.zeros(0))
@@ -531,17 +547,18 @@ class Device:
         units, weights, owner, per_pair = launch.units, launch.weights, launch.owner, launch.per_pair
         factor, far = launch.factor, launch.far
         skipped = factor * launch.skipped  # what the bound holds for the pairs left out
-        raw, raw_b, unit_grads = self._run(kernel, packed, launch, with_grad)
+        raw, raw_b, unit_grads, out_h = self._run(kernel, packed, launch, with_grad)
         if weights is not None:  # a symmetric sum's units stand for their mirror images too
             raw, raw_b = raw * weights, raw_b * weights
         with np.errstate(over="ignore", invalid="ignore"):
             values = np.bincount(owner, weights=raw, minlength=len(pairs)) * factor
             weighted = np.bincount(owner, weights=raw_b, minlength=len(pairs)) * factor
         bounds = launch.relative * weighted + launch.tiny + skipped
-        if not (np.all(np.isfinite(values)) and np.all(np.isfinite(bounds))):
+        if not (np.isfinite(values).all() and np.isfinite(bounds).all()):
             raise OutOfRange("the sums of these shapes are beyond float64's range (their areas or lengths are "
                              "too large to multiply): rescale the shapes")  # fmt: skip
         if not with_grad:
+            launch.host = out_h  # back to the launch: nothing here refers to it any more
             return Sums(values, bounds, None, None, skipped)
         grads, grad_bounds, start = [], [], 0
         for k, ((sa, _), n_units) in enumerate(zip(pairs, per_pair)):
@@ -566,13 +583,13 @@ class Device:
                 g = np.zeros((n_blocks, kernel.fields, kernel.vw))
                 np.add.at(g, units[start : start + n_units, 0] - packed.offsets[sa] // packed.vw,
                           unit_grads[start : start + n_units])  # fmt: skip
-            g = g.transpose(0, 2, 1).reshape(n_blocks * kernel.vw, kernel.fields)
-            g = g.take(packed.inverse_order(sa), axis=0)  # back to the set's own order
+            g = g.reshape(-1).take(packed.gradient_gather(sa, kernel.fields))  # (n, fields), the set's order
             g *= launch.grad_scales[k]
-            if not np.all(np.isfinite(g)):
+            if not np.isfinite(g).all():
                 raise OutOfRange("the gradient of these shapes is beyond float64's range: rescale the shapes")
             grads.append(g)
             start += n_units
+        launch.host = out_h
         return Sums(values, bounds, grads, grad_bounds, skipped)
 
     def _launch(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, graded: np.ndarray, with_grad: bool,
@@ -692,18 +709,23 @@ class Device:
     def _run(self, kernel: PairKernel, packed: Packed, launch: Launch, with_grad: bool):
         """One launch over ``launch``'s work list (units (n, 4) and the target ranges (r, 2)
         they index); (values (n,), magnitudes (n,), grads (n, fields, vw) or None: rows of
-        units without a gradient, ~pair, are not written). Units of very unequal sizes run in
-        ``launch.order``, their results in the units' order. The work list, shifts and output
-        buffer are made on the device once a launch (kept with it)."""
+        units without a gradient, ~pair, are not written; the host array they are views of).
+        Units of very unequal sizes run in ``launch.order``, their results in the units' order.
+        The work list, shifts and output buffer are made on the device once a launch (kept
+        with it), and the host array is the launch's when it is free (``Launch.host``)."""
         cl = self._cl
         n = len(launch.units)
         if n == 0:  # only empty sets (a closed surface's boundary term)
-            return np.zeros(0), np.zeros(0), (np.zeros((0, kernel.fields, kernel.vw)) if with_grad else None)
+            return np.zeros(0), np.zeros(0), (np.zeros((0, kernel.fields, kernel.vw)) if with_grad else None), None
         n_launch = -(-n // LOCAL) * LOCAL
         grad_size = n_launch * kernel.fields * kernel.vw if with_grad else 0
-        out_h = np.empty(2 * n_launch + grad_size, np.float64)  # value, bound per unit; gradients
         mf = cl.mem_flags
         with self.lock:
+            # value, bound per unit, then gradients: the launch's array, taken by one call at a
+            # time (a fresh one of some 100 kB costs its page faults on every call)
+            out_h, launch.host = launch.host, None
+            if out_h is None:
+                out_h = np.empty(2 * n_launch + grad_size, np.float64)
             knl, coef_b = self._launchable(kernel, with_grad)
             if launch.buffers is None:
                 # units (trailing no-op units: begin = end = 0), the output row of each (its
@@ -737,7 +759,7 @@ class Device:
             cl.enqueue_copy(self.queue, out_h, out_b)
         sums = out_h[: 2 * n_launch].reshape(n_launch, 2)[:n]
         grads = out_h[2 * n_launch :].reshape(n_launch, kernel.fields, kernel.vw)[:n] if with_grad else None
-        return sums[:, 0], sums[:, 1], grads
+        return sums[:, 0], sums[:, 1], grads, out_h
 
 
 def launch_order(units: np.ndarray, ranges: np.ndarray, with_grad: bool) -> np.ndarray:

@@ -153,21 +153,55 @@ def _face_sides(shape: Shape) -> tuple[np.ndarray, ...]:
     return xa, xb - xa, xc - xa, xb, xc
 
 
+CHAIN_KEPT_MAX = 1 << 18  # elements: a shape up to this size keeps its chain rule's constants
+
+
+def _kept_chain(shape: Shape):
+    """(corner incidence (n, corners) CSR, a surface's halved sides (e1 / 2, e2 / 2) (m, dim)
+    each, or None for a curve) of a shape of at most CHAIN_KEPT_MAX elements, kept on it; None
+    for a larger one. The incidence times the (corners, dim) rows, corner by corner as
+    ``elements.T.reshape(-1)`` lists them, is ``_scatter``'s sums to the bit (each vertex's
+    rows added in the same order, from 0) in one call instead of one per column."""
+    if len(shape.elements) > CHAIN_KEPT_MAX:
+        return None
+
+    def build():
+        import scipy.sparse
+
+        flat = shape.elements.T.reshape(-1)
+        corners = np.arange(len(flat))
+        inc = scipy.sparse.csr_matrix((np.ones(len(flat)), (flat, corners)), shape=(shape.n_vertices, len(flat)))
+        inc.sort_indices()
+        if shape.kind == "curve":
+            return inc, None
+        _, e1, e2, _, _ = _face_sides(shape)
+        return inc, (0.5 * e1, 0.5 * e2)
+
+    return shape.cached("currents chain rule", build)
+
+
 def _currents_backprop(shape: Shape, gc: np.ndarray, gn: np.ndarray) -> np.ndarray:
     el, n = shape.elements, shape.n_vertices
-    flat = el.T.reshape(-1)
+    kept = _kept_chain(shape)
     if shape.kind == "curve":
-        return _scatter(n, flat, np.concatenate([0.5 * gc - gn, 0.5 * gc + gn]))
-    _, e1, e2, _, _ = _face_sides(shape)
-    # dE = gn . d(e1 x e2)/2 = de1 . (e2 x gn)/2 + de2 . (gn x e1)/2
-    if shape.dim == 3:
-        g1 = 0.5 * _cross(e2, gn)
-        g2 = 0.5 * _cross(gn, e1)
+        rows = np.concatenate([0.5 * gc - gn, 0.5 * gc + gn])
     else:
-        g1 = 0.5 * gn * np.stack([e2[:, 1], -e2[:, 0]], 1)
-        g2 = 0.5 * gn * np.stack([-e1[:, 1], e1[:, 0]], 1)
-    third = gc / 3.0
-    return _scatter(n, flat, np.concatenate([third - g1 - g2, third + g1, third + g2]))
+        if kept is not None:
+            h1, h2 = kept[1]
+        else:
+            _, e1, e2, _, _ = _face_sides(shape)
+            h1, h2 = 0.5 * e1, 0.5 * e2
+        # dE = gn . d(e1 x e2)/2 = de1 . (e2 x gn)/2 + de2 . (gn x e1)/2 (halving the sides
+        # first is the same: a power of two)
+        if shape.dim == 3:
+            g1 = _cross(h2, gn)
+            g2 = _cross(gn, h1)
+        else:
+            g1 = gn * np.stack([h2[:, 1], -h2[:, 0]], 1)
+            g2 = gn * np.stack([-h1[:, 1], h1[:, 0]], 1)
+        third = gc / 3.0
+        rows = np.concatenate([third - g1 - g2, third + g1, third + g2])
+    return kept[0] @ rows if kept is not None else _scatter(n, el.T.reshape(-1), rows)
 
 
 def _unit_edges(shape: Shape):
