@@ -4,7 +4,10 @@ Currents d^2 between an icosphere and a smoothly deformed copy; "pairs" counts a
 terms (3 F^2; a self-term summed over half its block pairs counts as what it stands for);
 with --normal-cycles also the normal cycles of the same surfaces, per edge
 pair (3 E^2, E = 1.5 F edges; gauss2 evaluates 4 node pairs per edge pair). Prints a table
-(ms and ns per pair, min over repeats) and writes JSON.
+(ms and ns per pair, min over repeats) and writes JSON. "S to T" and "T to S": the two
+orientations; the one whose source has the smaller content id sums the cross term once,
+the other needs it once more for its gradient, and which one that is differs from size to
+size, so the summary also compares each size's orientations like with like.
 
     python bench/pair.py                 # 1k, 5k, 20k, 80k faces
     python bench/pair.py --sizes 1280 5120 --repeats 5 --numpy-max 5120
@@ -234,6 +237,11 @@ def calibration() -> float:
     return 1000 * (time.perf_counter() - t0)
 
 
+def _oriented(rows: list[dict], faces: int, smaller_first: bool) -> dict | None:
+    """The single-precision row of ``faces`` whose source has the smaller content id (or not)."""
+    return next((r for r in rows if r["faces"] == faces and r.get("source_has_smaller_id") is smaller_first), None)
+
+
 def summary(rows: list[dict]) -> None:
     """The ratios that compare runs on a noisy machine: each size's ns per pair against the
     largest size's, both orientations, and double against single (d2 / + gradient)."""
@@ -249,6 +257,15 @@ def summary(rows: list[dict]) -> None:
             if r is not None and F != sizes[-1]:
                 d2, grad = r["d2_ns_per_pair"] / top["d2_ns_per_pair"], r["grad_ns_per_pair"] / top["grad_ns_per_pair"]
                 parts.append(f"{name[7:]} {d2:.2f}x / {grad:.2f}x the {sizes[-1]}-face single rate")
+        # like with like: the orientation that sums the cross term once (the source of the
+        # smaller content id), and the other, whichever of S to T and T to S each size's is
+        for once in (True, False):
+            mine, theirs = (_oriented(rows, size, once) for size in (F, sizes[-1]))
+            if mine is not None and theirs is not None and F != sizes[-1]:
+                d2 = mine["d2_ns_per_pair"] / theirs["d2_ns_per_pair"]
+                grad = mine["grad_ns_per_pair"] / theirs["grad_ns_per_pair"]
+                which = "smaller" if once else "larger"
+                parts.append(f"source of the {which} id {d2:.2f}x / {grad:.2f}x its rate at {sizes[-1]}")
         single, double = by.get((F, "opencl single")), by.get((F, "opencl double"))
         if single and double:
             parts.append(f"double {double['d2_ns_per_pair'] / single['d2_ns_per_pair']:.2f}x / "
@@ -330,6 +347,7 @@ def main(argv=None):
     print("-" * len(header))
     for F in args.sizes:
         S, T = icosphere_pair(F)
+        smaller_first = engine._canonical(0, 1, [S.content_hash(), T.content_hash()]) == (0, 1)
         pairs = 3.0 * F * F
         methods = [(f"opencl {p}", p, None) for p in ("single", "double")]
         # the same pair the other way round: the source gradient of the shape with the larger
@@ -405,6 +423,9 @@ def main(argv=None):
                     "grad_ns_per_pair": 1e9 * t_gr / n_pairs,
                     "d2_fraction_of_exp_roofline": (n_pairs / exp_rate) / t_d2,
                 }
+                if name in ("opencl single", "opencl single, T to S"):
+                    # which way round sums the cross term once: the source of the smaller content id
+                    row["source_has_smaller_id"] = smaller_first != (variant == "swapped")
                 if name not in best or row["d2_ms"] + row["grad_ms"] < best[name]["d2_ms"] + best[name]["grad_ms"]:
                     best[name] = row
                 print(
