@@ -315,14 +315,15 @@ LAUNCHES_KEPT = 8  # per pack, the latest
 @dataclasses.dataclass(eq=False)  # one launch is itself only (arrays inside)
 class Launch:
     """What a ``Device.pair_sums`` launch needs besides the sums (see there): the pairs (k, 2),
-    ``graded`` (k,), whether it is ``exact`` (not truncated), the units (n, 4) int32 and target ranges (r, 2)
-    of the work list, each unit's pair (``owner``, (n,)) and weight (``weights``, (n,) or
-    None), units per pair, frame shifts (k, 4) and bound constants ``bc``, the order the
-    units launch in (``launch_order``; None: their own); per pair the normalisation
-    ``factor``, what truncation ``skipped`` (and per source block ``far``), the bound's
-    ``relative`` part and its floor ``tiny``, and ``grad_scales`` (k, fields) undoing the
-    gradients' normalisation. ``buffers``: the work list, shifts and output on the device,
-    made by its first run; ``host``: the array the output is read into, while no call holds it."""
+    ``graded`` (k,), whether it is ``exact`` (not truncated), the units (n, 4) int32 and
+    target ranges (r, 2) of the work list, each unit's pair (``owner``, (n,)) and weight
+    (``weights``, (n,) or None), units per pair, frame shifts (k, 4) and bound constants
+    ``bc``, the order the units launch in (``launch_order``; None: their own); per pair the
+    normalisation ``factor``, what truncation ``skipped`` (and per source block ``far``), the
+    bound's ``relative`` part and its floor ``tiny``, and ``grad_scales`` (k, fields) undoing
+    the gradients' normalisation. ``buffers``: the work list, shifts and output on the
+    device, made by its first run; ``host``: the array the output is read into, while no
+    call holds it."""
 
     pairs: np.ndarray
     graded: np.ndarray
