@@ -295,3 +295,33 @@ def test_launches_in_turn_on_one_built_kernel_each_get_their_own_arguments(devic
     fresh = device.pack([a.elements.fields, b.elements.fields], kernels[0])
     for (k, p, g), want in zip(calls, first):
         assert np.array_equal(device.pair_sums(k, fresh, np.array(p), g).values, want.values)
+
+
+def test_a_kept_launch_called_from_threads_at_once_gives_every_caller_its_own_bits(device):
+    # each kept launch lends its host output array to one call at a time: callers that
+    # overlap (a server's request and a job), on one launch or on two, each read their own
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numpy as np
+
+    from service.domain.metrics import plan
+
+    x, f = icosphere(3)
+    S, T = shape(x, f), shape(x * 1.1 + 0.05, f)
+    spec = MetricSpec.parse({"lengthscale": 0.5, "precision": "single"})
+    a, b = plan(spec, S).terms[0], plan(spec, T).terms[0]
+    kernel = device.kernel(a.kernel)
+    packed = device.pack([a.elements.fields, b.elements.fields], kernel)
+    calls = [(np.array([(0, 1), (0, 0), (1, 1)]), np.array([True, True, False])), (np.array([(1, 0)]), False)]
+    want = [device.pair_sums(kernel, packed, p, g) for p, g in calls]
+    assert len(packed.launches) == 2
+
+    def run(k):
+        p, g = calls[k % 2]
+        return k % 2, device.pair_sums(kernel, packed, p, g)
+
+    with ThreadPoolExecutor(4) as pool:
+        for k, got in pool.map(run, range(40)):
+            assert np.array_equal(got.values, want[k].values) and np.array_equal(got.bounds, want[k].bounds)
+            if k == 0:
+                assert all(np.array_equal(g, h) for g, h in zip(got.grads[:2], want[0].grads[:2]))
