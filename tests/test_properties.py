@@ -214,8 +214,8 @@ def test_threads_sharing_one_device_get_the_same_answers(device):
 
 @pytest.mark.parametrize("kind", ["surface", "planar", "curve"])
 def test_the_kept_chain_rule_gives_the_bits_of_the_one_computed_each_time(kind, monkeypatch):
-    # a small shape keeps its corner incidence and halved sides (geometry._kept_chain); a
-    # large one computes them each call: the same vertex gradients to the bit
+    # a small shape keeps its corner incidence and halved sides (geometry._corner_sums,
+    # _halved_sides); a large one computes them each call: the same vertex gradients to the bit
     x, el = ellipse(200) if kind == "curve" else icosphere(2)
     if kind == "planar":
         x = x[:, :2] * [1.0, 0.5]

@@ -269,7 +269,8 @@ class Packed:
     vw: int
     norms: np.ndarray
     launches: dict = dataclasses.field(default_factory=dict)  # (kernel, pairs) -> Launch, see pair_sums
-    inverses: dict = dataclasses.field(default_factory=dict)  # k -> inverse_order(k), and gradient_gather's
+    inverses: dict = dataclasses.field(default_factory=dict)  # k -> inverse_order(k)
+    gathers: dict = dataclasses.field(default_factory=dict)  # (k, fields) -> gradient_gather(k, fields)
 
     def blocks_of(self, k):
         """Blocks of set(s) k: int for an int, an array for an array."""
@@ -280,11 +281,10 @@ class Packed:
         """(counts[k], fields) int64: where each element's gradient field lies in the flat
         (blocks of k, fields, vw) array the kernel's units give, in the set's own order (one
         gather instead of a transpose and a take), made on first use."""
-        key = ("gather", k, fields)
-        idx = self.inverses.get(key)
+        idx = self.gathers.get((k, fields))
         if idx is None:
             p = self.inverse_order(k)[:, None]
-            idx = self.inverses[key] = ((p // self.vw) * fields + np.arange(fields)) * self.vw + p % self.vw
+            idx = self.gathers[k, fields] = ((p // self.vw) * fields + np.arange(fields)) * self.vw + p % self.vw
         return idx
 
     def inverse_order(self, k: int) -> np.ndarray:
@@ -317,7 +317,7 @@ class Launch:
     """What a ``Device.pair_sums`` launch needs besides the sums (see there): the pairs (k, 2),
     ``graded`` (k,), whether it is ``exact`` (not truncated), the units (n, 4) int32 and
     target ranges (r, 2) of the work list, each unit's pair (``owner``, (n,)) and weight
-    (``weights``, (n,) or None), units per pair, frame shifts (k, 4) and bound constants
+    (``weights``, (n,)), units per pair, frame shifts (k, 4) and bound constants
     ``bc``, the order the units launch in (``launch_order``; None: their own); per pair the
     normalisation ``factor``, what truncation ``skipped`` (and per source block ``far``), the
     bound's ``relative`` part and its floor ``tiny``, and ``grad_scales`` (k, fields) undoing
@@ -329,7 +329,7 @@ class Launch:
     graded: np.ndarray
     exact: bool
     units: np.ndarray
-    weights: np.ndarray | None
+    weights: np.ndarray
     ranges: np.ndarray
     owner: np.ndarray
     per_pair: np.ndarray
@@ -549,8 +549,9 @@ class Device:
         factor, far = launch.factor, launch.far
         skipped = factor * launch.skipped  # what the bound holds for the pairs left out
         raw, raw_b, unit_grads, out_h = self._run(kernel, packed, launch, with_grad)
-        if weights is not None:  # a symmetric sum's units stand for their mirror images too
-            raw, raw_b = raw * weights, raw_b * weights
+        # a symmetric sum's units stand for their mirror images too (weight 2), the rest of a
+        # graded self-term's for nothing (0)
+        raw, raw_b = raw * weights, raw_b * weights
         with np.errstate(over="ignore", invalid="ignore"):
             values = np.bincount(owner, weights=raw, minlength=len(pairs)) * factor
             weighted = np.bincount(owner, weights=raw_b, minlength=len(pairs)) * factor
@@ -639,8 +640,7 @@ class Device:
         # the float64 sums after the kernel's: a flush per target block, the lanes, the units
         # that add to the value (those of weight 0 add exact zeros); relative to
         # sum |terms| <= weighted / c_rest
-        adding = per_pair if weights is None else np.bincount(owner, weights=weights != 0, minlength=len(pairs))
-        chunks = packed.blocks_of(b) + 4 + adding
+        chunks = packed.blocks_of(b) + 4 + np.bincount(owner, weights=weights != 0, minlength=len(pairs))
         relative = 1.01 * (eps + EPS[True] * chunks / c_rest)
         # products flushed to zero below float32's smallest normal number, and far pairs' k held
         # at the smallest normal number by the polynomial exp (0 in double: pairsum.h), each
@@ -653,7 +653,7 @@ class Device:
         for gi, sl in enumerate(kernel.groups):
             grad_scales[:, pdim + sl.start : pdim + sl.stop] /= packed.scales[a, gi][:, None]
         # a half sum's units range from a block to a whole set: launched heavy and light in turn
-        balance = weights is not None and bool((weights != 1).any())
+        balance = bool((weights != 1).any())
         order = launch_order(units, ranges, with_grad) if balance else None
         return Launch(pairs, graded, budgets is None, units, weights, ranges, owner, per_pair, shifts,
                       bc, factor, skipped, far, relative, tiny, grad_scales, order)  # fmt: skip

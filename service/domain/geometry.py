@@ -156,52 +156,52 @@ def _face_sides(shape: Shape) -> tuple[np.ndarray, ...]:
 CHAIN_KEPT_MAX = 1 << 18  # elements: a shape up to this size keeps its chain rule's constants
 
 
-def _kept_chain(shape: Shape):
-    """(corner incidence (n, corners) CSR, a surface's halved sides (e1 / 2, e2 / 2) (m, dim)
-    each, or None for a curve) of a shape of at most CHAIN_KEPT_MAX elements, kept on it; None
-    for a larger one. The incidence times the (corners, dim) rows, corner by corner as
-    ``elements.T.reshape(-1)`` lists them, is ``_scatter``'s sums to the bit (each vertex's
-    rows added in the same order, from 0) in one call instead of one per column."""
+def _corner_sums(shape: Shape, rows: np.ndarray) -> np.ndarray:
+    """(n, dim) each vertex's sum of ``rows`` (corners, dim), one row per element corner as
+    ``elements.T.reshape(-1)`` lists them: ``_scatter``'s sums. A shape of at most
+    CHAIN_KEPT_MAX elements keeps its corner incidence (n, corners) CSR, whose product gives
+    the same bits (each vertex's rows added in the same order, from 0) in one call instead of
+    one per column."""
+    flat = shape.elements.T.reshape(-1)
     if len(shape.elements) > CHAIN_KEPT_MAX:
-        return None
+        return _scatter(shape.n_vertices, flat, rows)
 
-    def build():
+    def incidence():
         import scipy.sparse
 
-        flat = shape.elements.T.reshape(-1)
-        corners = np.arange(len(flat))
-        inc = scipy.sparse.csr_matrix((np.ones(len(flat)), (flat, corners)), shape=(shape.n_vertices, len(flat)))
+        inc = scipy.sparse.csr_matrix((np.ones(len(flat)), (flat, np.arange(len(flat)))),
+                                      shape=(shape.n_vertices, len(flat)))  # fmt: skip
         inc.sort_indices()
-        if shape.kind == "curve":
-            return inc, None
-        _, e1, e2, _, _ = _face_sides(shape)
-        return inc, (0.5 * e1, 0.5 * e2)
+        return inc
 
-    return shape.cached("currents chain rule", build)
+    return shape.cached("corner incidence", incidence) @ rows
+
+
+def _halved_sides(shape: Shape) -> tuple[np.ndarray, np.ndarray]:
+    """(e1 / 2, e2 / 2) (m, dim) of every triangle, kept on a shape of at most CHAIN_KEPT_MAX
+    elements."""
+
+    def halved():
+        _, e1, e2, _, _ = _face_sides(shape)
+        return 0.5 * e1, 0.5 * e2
+
+    return halved() if len(shape.elements) > CHAIN_KEPT_MAX else shape.cached("halved sides", halved)
 
 
 def _currents_backprop(shape: Shape, gc: np.ndarray, gn: np.ndarray) -> np.ndarray:
-    el, n = shape.elements, shape.n_vertices
-    kept = _kept_chain(shape)
     if shape.kind == "curve":
-        rows = np.concatenate([0.5 * gc - gn, 0.5 * gc + gn])
+        return _corner_sums(shape, np.concatenate([0.5 * gc - gn, 0.5 * gc + gn]))
+    h1, h2 = _halved_sides(shape)
+    # dE = gn . d(e1 x e2)/2 = de1 . (e2 x gn)/2 + de2 . (gn x e1)/2 (halving the sides
+    # first is the same: a power of two)
+    if shape.dim == 3:
+        g1 = _cross(h2, gn)
+        g2 = _cross(gn, h1)
     else:
-        if kept is not None:
-            h1, h2 = kept[1]
-        else:
-            _, e1, e2, _, _ = _face_sides(shape)
-            h1, h2 = 0.5 * e1, 0.5 * e2
-        # dE = gn . d(e1 x e2)/2 = de1 . (e2 x gn)/2 + de2 . (gn x e1)/2 (halving the sides
-        # first is the same: a power of two)
-        if shape.dim == 3:
-            g1 = _cross(h2, gn)
-            g2 = _cross(gn, h1)
-        else:
-            g1 = gn * np.stack([h2[:, 1], -h2[:, 0]], 1)
-            g2 = gn * np.stack([-h1[:, 1], h1[:, 0]], 1)
-        third = gc / 3.0
-        rows = np.concatenate([third - g1 - g2, third + g1, third + g2])
-    return kept[0] @ rows if kept is not None else _scatter(n, el.T.reshape(-1), rows)
+        g1 = gn * np.stack([h2[:, 1], -h2[:, 0]], 1)
+        g2 = gn * np.stack([-h1[:, 1], h1[:, 0]], 1)
+    third = gc / 3.0
+    return _corner_sums(shape, np.concatenate([third - g1 - g2, third + g1, third + g2]))
 
 
 def _unit_edges(shape: Shape):
@@ -231,7 +231,7 @@ def _normal_cycle_backprop(shape: Shape, gp: np.ndarray, gU: np.ndarray) -> np.n
     full[used] = gU
     g = full[el[:, 0]] - full[el[:, 1]]  # dE/du of each edge: U_a holds +u, U_b holds -u
     gv = (g - np.sum(g * u, axis=1, keepdims=True) * u) / length
-    out = _scatter(n, flat, np.concatenate([-gv, gv]))
+    out = _corner_sums(shape, np.concatenate([-gv, gv]))
     out[used] += gp
     return out
 
@@ -294,7 +294,7 @@ def _nc_edges(shape: Shape):
 
 
 def _nc_edges_backprop(shape: Shape, gc: np.ndarray, gattr: np.ndarray) -> np.ndarray:
-    f, n = shape.elements, shape.n_vertices
+    n = shape.n_vertices
     edges, side_edge, eps = _surface_edges(shape)
     gv, gN = gattr[:, :3], gattr[:, 3:]
     out = _scatter(n, edges.T.reshape(-1), np.concatenate([0.5 * gc - gv, 0.5 * gc + gv]))
@@ -303,7 +303,7 @@ def _nc_edges_backprop(shape: Shape, gc: np.ndarray, gattr: np.ndarray) -> np.nd
     u, norm, e1, e2 = _unit_face_normals(shape)
     gm = (gu - np.sum(gu * u, axis=1, keepdims=True) * u) / norm
     g1, g2 = _cross(e2, gm), _cross(gm, e1)  # m = e1 x e2
-    return out + _scatter(n, f.T.reshape(-1), np.concatenate([-g1 - g2, g1, g2]))
+    return out + _corner_sums(shape, np.concatenate([-g1 - g2, g1, g2]))
 
 
 def _nc_edges_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.ndarray:
