@@ -652,7 +652,7 @@ class Device:
         grad_scales[:, :pdim] /= packed.unit
         for gi, sl in enumerate(kernel.groups):
             grad_scales[:, pdim + sl.start : pdim + sl.stop] /= packed.scales[a, gi][:, None]
-        # a half sum's units range from a block to a whole set: launched heavy and light in turn
+        # a half sum's units range from a block to a whole set: launched lightest first
         balance = bool((weights != 1).any())
         order = launch_order(units, ranges, with_grad) if balance else None
         return Launch(pairs, graded, budgets is None, units, weights, ranges, owner, per_pair, shifts,
@@ -764,21 +764,19 @@ class Device:
 
 
 def launch_order(units: np.ndarray, ranges: np.ndarray, with_grad: bool) -> np.ndarray:
-    """(n,) the order in which to launch ``units`` (n, 4): heavy and light in turn (by the
-    targets a unit sums, those with a gradient counted 1.6 times). PoCL's threads take the
-    work-groups in chunks of half what is left, so a launch whose heavy units come first
-    keeps one core busy alone at its end; in turn, every chunk weighs about the same. The
-    results go back to the units' own order, so every pair's float64 sums keep their bits."""
-    n = len(units)
+    """(n,) the order in which to launch ``units`` (n, 4): lightest first (by the targets a
+    unit sums, those with a gradient counted 1.6 times; ties in their own order). PoCL's
+    threads take the work-groups in chunks of half of what is left, then smaller: a launch
+    whose heavy units come first keeps one core busy alone at its end, and light first keeps
+    like units together (a pair's, graded or not: the same branch of the kernel unit after
+    unit), which measured 7-23% faster than heavy and light in turn on pairs of 320-1,280
+    faces (docs/performance.md). The results go back to the units' own order, so every
+    pair's float64 sums keep their bits."""
     cum = np.concatenate([[0], np.cumsum(ranges[:, 1].astype(np.int64) - ranges[:, 0])])
     cost = (cum[units[:, 2]] - cum[units[:, 1]]).astype(float)
     if with_grad:
         cost[units[:, 3] >= 0] *= 1.6
-    by_cost = np.argsort(cost, kind="stable")
-    order = np.empty(n, np.int64)
-    order[0::2] = by_cost[::-1][: (n + 1) // 2]
-    order[1::2] = by_cost[: n // 2]
-    return order
+    return np.argsort(cost, kind="stable")
 
 
 LAYOUTS_KEPT = 2  # layouts a set keeps in its memo (one per lengthscale's unit, precision, pairing)
