@@ -35,9 +35,8 @@ PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3, "do
 
 # the bits of the sums: changed with every change to the work lists or the kernel's arithmetic
 # that changes a sum's bits (a store drops the sums it cached under another)
-SUMS_VERSION = "2"
+SUMS_VERSION = "3"
 
-LOCAL = 8  # work-group size; launches are padded to a multiple of it with no-op units
 MIN_TARGETS = 256  # a unit's target range is never split below this
 
 
@@ -379,8 +378,12 @@ class Device:
         self.launches = 0  # kernel launches so far (tests and benches read it)
         # units one large pair is spread over, for every core to stay busy to the end; never
         # below that of two cores, so that a one-thread PoCL (a Dask worker) lays out the
-        # same work list, hence the same sums to the bit, as a two-core one
-        self.units_wanted = 64 * max(2, self.info.compute_units)
+        # same work list, hence the same sums to the bit, as a two-core one. On a CPU, 8 a
+        # core in work-groups of 4: PoCL's threads balance those to the end, and fewer, longer
+        # units leave less to add up on the host (64 a core in groups of 8 cost a pair of
+        # 1,280 faces with a gradient 8% more; docs/performance.md)
+        self.units_wanted = (8 if self.is_cpu else 64) * max(2, self.info.compute_units)
+        self.local_size = 4 if self.is_cpu else 8  # launches are padded to a multiple of it with no-op units
 
     def release(self) -> None:
         """Wait for queued work and drop the built kernels; the context goes with the object."""
@@ -718,7 +721,7 @@ class Device:
         n = len(launch.units)
         if n == 0:  # only empty sets (a closed surface's boundary term)
             return np.zeros(0), np.zeros(0), (np.zeros((0, kernel.fields, kernel.vw)) if with_grad else None), None
-        n_launch = -(-n // LOCAL) * LOCAL
+        n_launch = -(-n // self.local_size) * self.local_size
         grad_size = n_launch * kernel.fields * kernel.vw if with_grad else 0
         mf = cl.mem_flags
         with self.lock:
@@ -753,7 +756,7 @@ class Device:
                              out_b)  # fmt: skip
                 # weakly: a launch that is gone frees its buffers, and the next one sets its own
                 self._arguments[knl.int_ptr] = (weakref.ref(launch), coef_b)
-            cl.enqueue_nd_range_kernel(self.queue, knl, (n_launch,), (LOCAL,))
+            cl.enqueue_nd_range_kernel(self.queue, knl, (n_launch,), (self.local_size,))
             self.launches += 1
             # one blocking copy: it waits for the kernel without the GIL (queue.finish() and
             # PoCL's non-blocking copies keep it)
