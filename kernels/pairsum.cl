@@ -223,10 +223,13 @@ __kernel void pairsum(
     const int u = get_global_id(0);
     const int n_units = get_global_size(0);
     const int4 unit = work[u];
-    /* the units run in an order of their own (heavy and light in turn), and each writes its
-     * results to its own row: they arrive in the units' order, with nothing to reorder */
+    /* the units run in an order of their own (lightest first), and each writes its results
+     * to its own row: they arrive in the units' order, with nothing to reorder. A row held
+     * as ~row (< 0): a unit whose value the host weighs 0 (it sums a gradient only), which
+     * skips the bound's pairwise terms */
     __global const int *restrict rows = (__global const int *)(work + n_units);
-    const int row = rows[u];
+    const int row = rows[u] >= 0 ? rows[u] : ~rows[u];
+    const int value_wanted = rows[u] >= 0;
     __global const int2 *restrict ranges = (__global const int2 *)(rows + n_units);
     const int blk = unit.x;
 #if WITH_GRAD
@@ -331,7 +334,8 @@ __kernel void pairsum(
                 for (int f = 0; f < PDIM; ++f) gp[f] = (realv)(0);
                 #pragma unroll
                 for (int c = 0; c < ADIM; ++c) ga[c] = (realv)(0);
-                block_sums(p, a, elems, stride, js, coef, param, whole, a0, rho, part, &acc_b, 1, gp, ga);
+                block_sums(p, a, elems, stride, js, coef, param, whole | !value_wanted, a0, rho, part, &acc_b, 1,
+                           gp, ga);
                 #pragma unroll
                 for (int f = 0; f < PDIM; ++f) acc_gp[f] += TO_ACC(gp[f]);
                 #pragma unroll

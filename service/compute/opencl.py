@@ -739,6 +739,10 @@ class Device:
                 if launch.order is not None:
                     rows[:n] = launch.order
                 work[: 4 * n] = launch.units[rows[:n]].reshape(-1)
+                # a graded unit of weight 0 adds nothing to the value: its row as ~row, for
+                # the kernel to sum its gradient without the bound (pairsum.cl)
+                units_of = rows[:n].copy()
+                rows[:n] = np.where(launch.weights[units_of] == 0, ~units_of, units_of)
                 work[4 * n_launch : 5 * n_launch] = rows
                 work[5 * n_launch :] = np.asarray(launch.ranges, np.int32).reshape(-1)
                 ro = mf.READ_ONLY | mf.COPY_HOST_PTR
