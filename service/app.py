@@ -37,6 +37,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
+            app.state.ctx.queue.close()
             jobs.shutdown()
             store.close()
             device.release()

@@ -4,11 +4,11 @@ cost and by the length of the device's queue; as a job when it is large."""
 from __future__ import annotations
 
 import asyncio
+from concurrent.futures import ThreadPoolExecutor
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import JSONResponse, Response
-from starlette.concurrency import run_in_threadpool
 
 from ..domain.errors import Busy, TooLarge
 from ..domain.metrics import MetricSpec
@@ -31,14 +31,21 @@ class DeviceQueue:
     def __init__(self, limit: int):
         self.limit, self.waiting = limit, 0
         self._lock = asyncio.Lock()
+        # the one thread the distances run on, one at a time (the lock): handing work to it
+        # and back costs less than the shared thread pool's hops (~0.1 ms a request, cold)
+        self._thread = ThreadPoolExecutor(1, thread_name_prefix="currents-device")
+
+    def close(self) -> None:
+        self._thread.shutdown(wait=False)
 
     async def run(self, request: Request, fn):
         if self.waiting >= self.limit:
             raise Busy(f"{self.waiting} distances are waiting for the device (CURRENTS_MAX_QUEUED = {self.limit}): "
                        "try again shortly, or submit large work as a job", retry_after=2)  # fmt: skip
         self.waiting += 1
+        waited = self._lock.locked()
         try:
-            if not self._lock.locked():  # nobody ahead: no timed wait (a task and a timer)
+            if not waited:  # nobody ahead: no timed wait (a task and a timer)
                 await self._lock.acquire()
             else:
                 while True:
@@ -51,9 +58,9 @@ class DeviceQueue:
         finally:
             self.waiting -= 1
         try:
-            if await request.is_disconnected():
+            if waited and await request.is_disconnected():  # it may have left while it waited
                 raise ClientGone
-            return await run_in_threadpool(fn)
+            return await asyncio.get_running_loop().run_in_executor(self._thread, fn)
         finally:
             self._lock.release()
 
