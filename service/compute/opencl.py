@@ -93,11 +93,12 @@ class PairKernel:
     def fields(self) -> int:
         return self.spec.pdim + self.spec.adim
 
-    @property
+    # (cached: a frozen instance is read on every call of a distance)
+    @functools.cached_property
     def unit(self) -> float:
         return power_of_two(min(self.spec.lengthscales))
 
-    @property
+    @functools.cached_property
     def coefs(self) -> np.ndarray:
         """Per-scale coefficients in normalised units: 1/(2 l^2) (gaussian), 1/l^2 (cauchy)."""
         rel = np.array([self.unit / l for l in self.spec.lengthscales])
@@ -172,7 +173,7 @@ class PairKernel:
         # exp(param (s - 1)): param times the error of s, the argument's own, exp, products
         return s.param * (a + 1 + 2 * self.exp_argument) + self.exp_rounding + 3
 
-    @property
+    @functools.cached_property
     def layout_key(self) -> tuple:
         """What a set's layout (``set_layout``) depends on."""
         s = self.spec
@@ -320,7 +321,8 @@ class Launch:
     ``bc``, the order the units launch in (``launch_order``; None: their own); per pair the
     normalisation ``factor``, what truncation ``skipped`` (and per source block ``far``), the
     bound's ``relative`` part and its floor ``tiny``, and ``grad_scales`` (k, fields) undoing
-    the gradients' normalisation. ``buffers``: the work list, shifts and output on the
+    the gradients' normalisation. The pairs are the caller's in the order ``perm`` (the graded
+    first: only their units' rows of the output hold gradients). ``buffers``: the work list, shifts and output on the
     device, made by its first run; ``host``: the array the output is read into, while no
     call holds it."""
 
@@ -343,6 +345,7 @@ class Launch:
     order: np.ndarray | None
     buffers: tuple | None = None
     host: np.ndarray | None = None
+    perm: np.ndarray | None = None  # the caller's pairs in this launch's order (None: as given)
 
 
 class Device:
@@ -541,7 +544,16 @@ class Device:
         key = (kernel, with_grad, self.units_wanted, pairs.tobytes(), graded.tobytes()) if kept else None
         launch = packed.launches.get(key) if kept else None
         if launch is None:
-            launch = self._launch(kernel, packed, pairs, graded, with_grad, budgets, kept_budgets)
+            # the graded pairs first: their units' gradient rows are then the output's first
+            # rows and the only ones copied back (a pair's sums do not depend on its place)
+            perm = np.argsort(~graded, kind="stable") if with_grad and not graded.all() else None
+            if perm is None:
+                launch = self._launch(kernel, packed, pairs, graded, with_grad, budgets, kept_budgets)
+            else:
+                launch = self._launch(kernel, packed, pairs[perm], graded[perm], with_grad,
+                                      None if budgets is None else np.asarray(budgets)[perm],
+                                      None if kept_budgets is None else np.asarray(kept_budgets)[perm])  # fmt: skip
+                launch.perm = perm
             if kept:
                 with self._packs_lock:
                     packed.launches[key] = launch
@@ -595,6 +607,11 @@ class Device:
             grads.append(g)
             start += n_units
         launch.host = out_h
+        if launch.perm is not None:  # back to the caller's order
+            back = np.empty_like(launch.perm)
+            back[launch.perm] = np.arange(len(back))
+            values, bounds, skipped = values[back], bounds[back], skipped[back]
+            grads, grad_bounds = [grads[i] for i in back], [grad_bounds[i] for i in back]
         return Sums(values, bounds, grads, grad_bounds, skipped)
 
     def _launch(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, graded: np.ndarray, with_grad: bool,
@@ -722,7 +739,9 @@ class Device:
         if n == 0:  # only empty sets (a closed surface's boundary term)
             return np.zeros(0), np.zeros(0), (np.zeros((0, kernel.fields, kernel.vw)) if with_grad else None), None
         n_launch = -(-n // self.local_size) * self.local_size
-        grad_size = n_launch * kernel.fields * kernel.vw if with_grad else 0
+        # gradient rows for the graded pairs' units, the first ones (``Launch.perm``)
+        graded_rows = int(launch.per_pair[launch.graded].sum()) if with_grad else 0
+        grad_size = graded_rows * kernel.fields * kernel.vw
         mf = cl.mem_flags
         with self.lock:
             # value, bound per unit, then gradients: the launch's array, taken by one call at a
@@ -739,6 +758,8 @@ class Device:
                 if launch.order is not None:
                     rows[:n] = launch.order
                 work[: 4 * n] = launch.units[rows[:n]].reshape(-1)
+                if with_grad:  # the trailing no-op units sum no gradient (they have no row for one)
+                    work[4 * n + 3 : 4 * n_launch : 4] = ~0
                 # a graded unit of weight 0 adds nothing to the value: its row as ~row, for
                 # the kernel to sum its gradient without the bound (pairsum.cl)
                 units_of = rows[:n].copy()
@@ -766,7 +787,7 @@ class Device:
             # PoCL's non-blocking copies keep it)
             cl.enqueue_copy(self.queue, out_h, out_b)
         sums = out_h[: 2 * n_launch].reshape(n_launch, 2)[:n]
-        grads = out_h[2 * n_launch :].reshape(n_launch, kernel.fields, kernel.vw)[:n] if with_grad else None
+        grads = out_h[2 * n_launch :].reshape(graded_rows, kernel.fields, kernel.vw) if with_grad else None
         return sums[:, 0], sums[:, 1], grads, out_h
 
 

@@ -200,8 +200,16 @@ def _currents_backprop(shape: Shape, gc: np.ndarray, gn: np.ndarray) -> np.ndarr
     else:
         g1 = gn * np.stack([h2[:, 1], -h2[:, 0]], 1)
         g2 = gn * np.stack([-h1[:, 1], h1[:, 0]], 1)
-    third = gc / 3.0
-    return _corner_sums(shape, np.concatenate([third - g1 - g2, third + g1, third + g2]))
+    # the corners' rows (third - g1 - g2, third + g1, third + g2) written in place: on a
+    # small mesh the temporaries and their concatenation cost as much as the arithmetic
+    m = len(gc)
+    rows = np.empty((3 * m, gc.shape[1]))
+    third = np.divide(gc, 3.0, out=rows[m : 2 * m])
+    np.add(third, g2, out=rows[2 * m :])
+    np.subtract(third, g1, out=rows[:m])
+    rows[:m] -= g2
+    third += g1
+    return _corner_sums(shape, rows)
 
 
 def _unit_edges(shape: Shape):
