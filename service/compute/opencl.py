@@ -452,10 +452,8 @@ class Device:
         for a in sets:
             if a.shape[0] != fields:
                 raise ValueError(f"element arrays must have {fields} rows, got {a.shape}")
-        counts = np.array([a.shape[1] for a in sets], np.int64)
-        padded = -(-counts // vw) * vw
-        offsets = np.concatenate([[0], np.cumsum(padded)[:-1]]).astype(np.int64)
-        stride = int(padded.sum()) or vw
+        counts = [a.shape[1] for a in sets]
+        stride = sum(-(-c // vw) * vw for c in counts) or vw
         if stride >= 2**31:
             raise ValueError("too many elements for one launch (2^31)")
         layouts = [_kept_layout(a, kernel, None if memos is None else memos[k]) for k, a in enumerate(sets)]
@@ -469,6 +467,9 @@ class Device:
                 if hit is not None:
                     self._packs[key] = hit  # the latest last
                     return hit[1]
+        counts = np.array(counts, np.int64)
+        padded = -(-counts // vw) * vw
+        offsets = np.concatenate([[0], np.cumsum(padded)[:-1]]).astype(np.int64)
         host = np.zeros((fields + 1, stride), kernel.dtype)  # padding: zero attributes contribute 0
         blocks = np.zeros((5, stride // vw + vw))  # rows padded for the kernel's vector loads
         norms = np.zeros((1 + len(kernel.parts), stride))

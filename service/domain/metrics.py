@@ -65,7 +65,7 @@ class MetricSpec:
                    float(m.tolerance))  # fmt: skip
 
     def with_precision(self, precision: str) -> MetricSpec:
-        return dataclasses.replace(self, precision=precision)
+        return self if precision == self.precision else dataclasses.replace(self, precision=precision)
 
     @property
     def precisions(self) -> tuple[str, ...]:
