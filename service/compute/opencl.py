@@ -346,6 +346,10 @@ class Launch:
     buffers: tuple | None = None
     host: np.ndarray | None = None
     perm: np.ndarray | None = None  # the caller's pairs in this launch's order (None: as given)
+    back: np.ndarray | None = None  # where each caller's pair lies in this order (perm inverted)
+    # per pair, (set, first unit, units, blocks of the set) of a graded one, else None (the
+    # read-back's walk over the pairs, in Python numbers: numpy scalars cost ~1 us an operation)
+    readback: list | None = None
 
 
 class Device:
@@ -555,6 +559,8 @@ class Device:
                                       None if budgets is None else np.asarray(budgets)[perm],
                                       None if kept_budgets is None else np.asarray(kept_budgets)[perm])  # fmt: skip
                 launch.perm = perm
+                launch.back = np.empty_like(perm)
+                launch.back[perm] = np.arange(len(perm))
             if kept:
                 with self._packs_lock:
                     packed.launches[key] = launch
@@ -578,14 +584,17 @@ class Device:
         if not with_grad:
             launch.host = out_h  # back to the launch: nothing here refers to it any more
             return Sums(values, bounds, None, None, skipped)
-        grads, grad_bounds, start = [], [], 0
-        for k, ((sa, _), n_units) in enumerate(zip(pairs, per_pair)):
-            if not graded[k]:
+        grads, grad_bounds = [], []
+        if launch.readback is None:
+            first = np.concatenate([[0], np.cumsum(per_pair)[:-1]]).tolist()
+            launch.readback = [(sa, first[k], int(per_pair[k]), packed.blocks_of(sa)) if graded[k] else None
+                               for k, sa in enumerate(pairs[:, 0].tolist())]  # fmt: skip
+        for k, walk in enumerate(launch.readback):
+            if walk is None:
                 grads.append(None)
                 grad_bounds.append(None)
-                start += n_units
                 continue
-            n_blocks = packed.blocks_of(sa)
+            sa, start, n_units, n_blocks = walk
             grad_bounds.append(_skipped_gradients(kernel, packed, sa, factor[k], None if far is None else far[k]))
             if n_units == 0:  # an empty set (a closed surface's boundary term)
                 grads.append(np.zeros((packed.counts[sa], kernel.fields)))
@@ -606,11 +615,9 @@ class Device:
             if not np.isfinite(g).all():
                 raise OutOfRange("the gradient of these shapes is beyond float64's range: rescale the shapes")
             grads.append(g)
-            start += n_units
         launch.host = out_h
         if launch.perm is not None:  # back to the caller's order
-            back = np.empty_like(launch.perm)
-            back[launch.perm] = np.arange(len(back))
+            back = launch.back
             values, bounds, skipped = values[back], bounds[back], skipped[back]
             grads, grad_bounds = [grads[i] for i in back], [grad_bounds[i] for i in back]
         return Sums(values, bounds, grads, grad_bounds, skipped)
