@@ -2,7 +2,7 @@
 
 Holds each shape's record and geometry, its discrete representations (points and
 attributes of each, so that distances never re-parse or recompute them) and a cache of
-self-terms <S,S> (with their vertex gradient once one was asked for) keyed by shape and
+self-terms <S,S> (with their gradient on the elements once one was asked for) keyed by shape and
 normalised metric. A shape and everything cached for it are written in one transaction
 and deleted together (foreign keys with ON DELETE CASCADE).
 """
@@ -106,6 +106,18 @@ def _blob(a: np.ndarray) -> memoryview:
 
 def _array(b: bytes) -> np.ndarray:
     return np.load(io.BytesIO(b), allow_pickle=False)
+
+
+def _blob_of_arrays(arrays) -> memoryview:
+    """The .npz bytes of a sequence of arrays (a self-term's gradient, one per metric term)."""
+    buf = io.BytesIO()
+    np.savez(buf, *[np.ascontiguousarray(a) for a in arrays])
+    return buf.getbuffer()
+
+
+def _arrays(b: bytes) -> tuple:
+    with np.load(io.BytesIO(b), allow_pickle=False) as f:
+        return tuple(f[f"arr_{k}"] for k in range(len(f.files)))
 
 
 def _now() -> str:
@@ -391,8 +403,8 @@ class Store:
         )
         if row is None:
             return None
-        grad = None if row["gradient"] is None else _array(row["gradient"])
-        return SelfTerm(row["energy"], grad, row["bound"], row["gradient_bound"])
+        grads = None if row["gradient"] is None else _arrays(row["gradient"])
+        return SelfTerm(row["energy"], None, row["bound"], row["gradient_bound"], element_gradients=grads)
 
     def get_self_terms(self, sids: list[str], keys: list[str]) -> list[SelfTerm | None]:
         """The cached <S,S> of each shape under its key (``metrics.self_term_key``)."""
@@ -407,7 +419,7 @@ class Store:
     def put_self_term(self, sid: str, metric_key: str, term: SelfTerm) -> None:
         """Keep a self-term. A stored value is never replaced (every path computes the same
         bits, see ``compute.opencl``); a gradient computed later is added to it, with its bound."""
-        grad = None if term.gradient is None else _blob(term.gradient)
+        grad = None if term.element_gradients is None else _blob_of_arrays(term.element_gradients)
         conn = self._conn()
         try:
             with conn:

@@ -7,7 +7,7 @@ import pytest
 from service.compute import engine
 
 import reference as ref
-from factories import deform, disk2d, ellipse, helix, icosphere, shape
+from factories import deform, disk2d, ellipse, helix, icosphere, open_square, shape
 
 BOUND = {"single": 1e-5, "double": 1e-11}
 
@@ -117,3 +117,22 @@ def test_self_terms_of_large_sets_match_reference(m, kind, precision, device):
     got = engine.self_term(shape(x, el), spec, device)
     assert abs(got.energy - want) <= BOUND[precision] * abs(want)
     assert abs(got.energy - want) <= got.bound  # the stated bound holds for the half too
+
+
+@pytest.mark.parametrize("m", [{}, {"metric": "normal_cycles"}, {"metric": "varifold"}])
+def test_a_self_terms_vertex_gradient_matches_finite_differences(m, device):
+    # engine.self_term takes the gradient it keeps on each term's elements (the edge and
+    # boundary terms of an open surface's normal cycles) to the vertices
+    x, f = open_square(5, bump=lambda X, Y: 0.3 * np.sin(2 * X) * Y)
+    spec = dict(m, lengthscale=0.6, precision="double")
+    h = 1e-5
+    want = np.zeros_like(x)
+    for i in range(len(x)):
+        for c in range(3):
+            up, down = x.copy(), x.copy()
+            up[i, c] += h
+            down[i, c] -= h
+            want[i, c] = (ref.inner(spec, (up, f), (up, f)) - ref.inner(spec, (down, f), (down, f))) / (2 * h)
+    got = engine.self_term(shape(x, f), spec, device, gradient=True)
+    assert len(got.element_gradients) == (2 if m.get("metric") == "normal_cycles" else 1)
+    assert np.abs(got.gradient - want).max() <= 1e-6 * np.abs(want).max()

@@ -99,10 +99,10 @@ def test_a_self_term_is_cached_once_and_never_rewritten(tmp_path):
         store = c.app.state.ctx.store
         key = '{"kernel":"gaussian","lengthscale":0.4,"metric":"currents","precision":"single"}'
         before = store.get_self_term(ids[0], key)
-        assert before is not None and before.gradient is None
+        assert before is not None and before.element_gradients is None
         distance(c, ids[0], ids[1], spec)  # adds the gradient, keeps the value
         after = store.get_self_term(ids[0], key)
-        assert after.energy == before.energy and after.gradient is not None
+        assert after.energy == before.energy and after.element_gradients is not None
 
 
 def test_sums_cached_by_a_version_with_other_bits_are_dropped_on_opening(tmp_path):
@@ -371,3 +371,58 @@ def test_layers_import_downwards_only():
         if _layer(m) < 2:
             text = files[m].read_text()
             assert "fastapi" not in text and "sqlite3" not in text, m
+
+
+def test_a_distance_from_cached_self_terms_is_the_bits_of_a_fresh_one(tmp_path, device):
+    # a self-term's gradient is kept on its elements, one array per term (an open surface's
+    # normal cycles: the edge and the boundary term), through the store's bytes and back
+    from service.domain.metrics import MetricSpec, self_term_key
+
+    from factories import open_square
+
+    x, f = open_square(6, bump=lambda X, Y: 0.2 * np.cos(3 * X) * Y)
+    y = deform(x, 0.1, seed=3)
+    spec = {"lengthscale": 0.5, "metric": "normal_cycles", "precision": "single"}
+    want = engine.squared_distance(shape(x, f), shape(y, f), spec, gradient="both", device=device)
+    with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
+        a, b = upload_arrays(c, x, f)["id"], upload_arrays(c, y, f)["id"]
+        counters = c.app.state.ctx.counters
+        first = distance(c, a, b, spec, gradient="both")
+        computed = counters["self_terms_computed"]
+        again = distance(c, a, b, spec, gradient="both")
+        back = distance(c, b, a, spec, gradient="both")
+        assert computed == 2 and counters["self_terms_computed"] == computed  # the second and third from the store
+        concrete = MetricSpec.parse(spec).for_kind("surface").with_precision(first["precision_used"])
+        key = self_term_key(concrete, 3, 3)
+        kept = c.app.state.ctx.store.get_self_terms([a, b], [key, key])
+    assert all(t is not None and len(t.element_gradients) == 2 for t in kept)
+    for got in (first, again):
+        assert got["squared_distance"] == want.squared_distance
+        assert np.array_equal(got["source_gradient"], want.source_gradient)
+        assert np.array_equal(got["target_gradient"], want.target_gradient)
+    assert back["squared_distance"] == want.squared_distance
+    assert np.array_equal(back["source_gradient"], want.target_gradient)
+    assert np.array_equal(back["target_gradient"], want.source_gradient)
+
+
+def test_the_order_a_launch_runs_its_units_in_changes_no_bits(device, monkeypatch):
+    # a half sum's units run lightest first (opencl.launch_order); in any other order each
+    # writes the same row and every sum is the same bits
+    from service.compute import opencl
+    from service.domain.metrics import MetricSpec, plan
+
+    x, f = icosphere(4)
+    spec = MetricSpec.parse({"lengthscale": 0.3, "precision": "single"})
+    a, b = plan(spec, shape(x, f)).terms[0], plan(spec, shape(deform(x, 0.15, seed=5), f)).terms[0]
+    kernel = device.kernel(a.kernel)
+    pairs, graded = np.array([(0, 1), (0, 0), (1, 1)]), np.array([True, True, False])
+    packed = device.pack([a.elements.fields, b.elements.fields], kernel)
+    lightest = device.pair_sums(kernel, packed, pairs, graded)
+    (launch,) = packed.launches.values()
+    cum = np.concatenate([[0], np.cumsum(launch.ranges[:, 1] - launch.ranges[:, 0])])
+    cost = (cum[launch.units[:, 2]] - cum[launch.units[:, 1]]) * np.where(launch.units[:, 3] >= 0, 1.6, 1.0)
+    assert launch.order is not None and np.all(np.diff(cost[launch.order]) >= 0)
+    monkeypatch.setattr(opencl, "launch_order", lambda units, ranges, with_grad: np.arange(len(units))[::-1].copy())
+    reversed_ = device.pair_sums(kernel, device.pack([a.elements.fields, b.elements.fields], kernel), pairs, graded)
+    assert np.array_equal(lightest.values, reversed_.values) and np.array_equal(lightest.bounds, reversed_.bounds)
+    assert all(np.array_equal(g, h) for g, h in zip(lightest.grads[:2], reversed_.grads[:2]))

@@ -176,7 +176,7 @@ def test_a_cached_energy_without_gradient_is_completed(device):
     spec = {"lengthscale": 0.3}
     plain = engine.squared_distance(S, T, spec, gradient="none", device=device)
     r = engine.squared_distance(S, T, spec, gradient="source", device=device, self_terms=plain.self_terms)
-    assert r.computed_self_terms == 1 and r.self_terms[0].gradient is not None
+    assert r.computed_self_terms == 1 and r.self_terms[0].element_gradients is not None
 
 
 def test_value_and_gradient_kernels_give_the_same_bits(device):

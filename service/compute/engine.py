@@ -4,7 +4,9 @@
     d d^2 / d S = 2 G(S, S) - 2 G(S, T)
 
 with G(X, Y) the element gradient of the pair sum over X's elements (the pairings and
-point kernels are symmetric, so d<S,S>/dS is twice the one-sided gradient).
+point kernels are symmetric, so d<S,S>/dS is twice the one-sided gradient). The two are
+combined on the elements and taken to the vertices in one chain rule (``Plan.vertex_gradient``),
+so a self-term keeps, and a cache holds, its gradient on its elements.
 """
 
 from __future__ import annotations
@@ -90,8 +92,9 @@ def _device(device: Device | None) -> Device:
 @dataclasses.dataclass
 class PairSums:
     """Sums <S_a, S_b> by pair (a, b): values, bounds (rounding and what was left out), the
-    part of the bounds that is what was left out, gradients d<S_a, S_b>/d(S_a's vertices)
-    (n_a, dim) and bounds on the norms of what was left out of their rows (n_a,) (absent:
+    part of the bounds that is what was left out, gradients with respect to S_a's elements,
+    one (m_k, p + a) array per metric term (the vertices': ``Plan.vertex_gradient``), and
+    bounds on the norms of what was left out of the vertex gradient's rows (n_a,) (absent:
     nothing), and the budgets they were truncated with (absent: summed whole)."""
 
     values: dict = dataclasses.field(default_factory=dict)
@@ -116,7 +119,7 @@ class PairSums:
             self.bounds[p] = self.bounds[p] - self.skipped[p] + more.bounds[p]
             self.skipped[p] = more.skipped[p]
             if p in more.grads:
-                self.grads[p] = self.grads[p] + more.grads[p]
+                self.grads[p] = [g + h for g, h in zip(self.grads[p], more.grads[p])]
             _take(self.grad_bounds, more.grad_bounds, p)
             _take(self.budgets, more.budgets, p)
 
@@ -132,7 +135,7 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
     """The one way a sum is computed: for every pair (a, b) of ``plans`` (one per shape, one
     metric, one precision), <S_a, S_b> = sum over the terms of scale * E(S_a, S_b), each
     term's sets packed once and its pairs run as one batch, with a bound on its rounding;
-    for the pairs listed in ``gradients`` also d<S_a, S_b>/d(S_a's vertices) (n_a, dim).
+    for the pairs listed in ``gradients`` also its gradient on S_a's elements (``PairSums``).
     ``budgets`` {pair: float} (a metric's tolerance, see truncation.py): how much each sum
     may leave out (0: whole); the bound then includes what was left out, and a gradient's
     rows get bounds on what was left out of them. ``kept_budgets`` {pair: float}: the
@@ -172,8 +175,7 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
             per_skip[p].append(float(sums.skipped[n]))
             if graded[n]:
                 term = plans[p[0]].terms[k]
-                gv = term.scale * term.elements.vertex_gradient(sums.grads[n])
-                out.grads[p] = gv if p not in out.grads else out.grads[p] + gv
+                out.grads.setdefault(p, []).append(sums.grads[n])  # term k's
                 if cut is not None and sums.grad_bounds[n].any():
                     bv = abs(term.scale) * term.elements.vertex_gradient_bound(sums.grad_bounds[n])
                     out.grad_bounds[p] = bv if p not in out.grad_bounds else out.grad_bounds[p] + bv
@@ -231,7 +233,8 @@ def inner_product(source: Shape, target: Shape, metric, device: Device | None = 
         plans = [plan(concrete, s), plan(concrete, t)]
         sums = pair_sums(_device(device), plans, [pair, *graded], graded)
         value = sums.values[pair]
-        return (value, sums.grads.get((0, 1))), sums.bounds[pair] <= AUTO_TOLERANCE * abs(value)
+        grad = plans[0].vertex_gradient(sums.grads[(0, 1)]) if gradient else None
+        return (value, grad), sums.bounds[pair] <= AUTO_TOLERANCE * abs(value)
 
     _, (value, grad) = _in_precisions(spec, run)
     return value, (s.full_gradient(grad) if gradient else None)
@@ -249,6 +252,8 @@ def self_term(shape: Shape, metric, device: Device | None = None, gradient: bool
         else:
             sums = pair_sums(_device(device), plans, [(0, 0)], graded)
         term = _self_term(sums, (0, 0))
+        if gradient:
+            term = dataclasses.replace(term, gradient=plans[0].vertex_gradient(term.element_gradients))
         return term, term.bound <= (AUTO_TOLERANCE + spec.tolerance / 2) * abs(term.energy)
 
     return _in_precisions(spec, run)[1]
@@ -280,11 +285,11 @@ def _distance_in(spec, shapes, ids, want, known, dev):
             pairs.append(pair)
             graded.append(pair)
     if spec.tolerance <= 0:
-        return (*_assemble(shapes, want, known, pair_sums(dev, plans, pairs, graded), cross), computed)
+        return (*_assemble(shapes, plans, want, known, pair_sums(dev, plans, pairs, graded), cross), computed)
     packs: dict = {}  # the sets packed once for every pass
     sums = _truncated(dev, spec, plans, pairs, graded, known, packs)
     for attempt in range(3):
-        d2, bound, terms, out, out_bounds = result = _assemble(shapes, want, known, sums, cross)
+        d2, bound, terms, out, out_bounds = result = _assemble(shapes, plans, want, known, sums, cross)
         rows = [None if g is None else float(np.sqrt((g * g).sum(axis=1)).max(initial=0.0)) for g in out]
         over = [s for s in (0, 1) if want[s] and out_bounds[s] > spec.tolerance * rows[s]]
         if not over or attempt == 2:
@@ -311,7 +316,7 @@ def _distance_in(spec, shapes, ids, want, known, dev):
             sums.update(pair_sums(dev, plans, redo, redo, packs=packs))
 
 
-def _assemble(shapes, want, known, sums: PairSums, cross):
+def _assemble(shapes, plans, want, known, sums: PairSums, cross):
     """(d^2, bound, self-terms, gradients, their bounds) from a distance's sums and the
     self-terms ``known`` that are not among them."""
     terms = [_self_term(sums, (s, s)) if (s, s) in sums.values else known[s] for s in (0, 1)]
@@ -319,7 +324,9 @@ def _assemble(shapes, want, known, sums: PairSums, cross):
     for side in (0, 1):
         if want[side]:
             pair = _cross_gradient(side, cross)
-            out[side] = shapes[side].full_gradient(terms[side].gradient - 2.0 * sums.grads[pair])
+            # 2 G(S, S) - 2 G(S, T) on each term's elements, then one chain rule to the vertices
+            on_elements = [g - 2.0 * h for g, h in zip(terms[side].element_gradients, sums.grads[pair])]
+            out[side] = shapes[side].full_gradient(plans[side].vertex_gradient(on_elements))
             out_bounds[side] = terms[side].gradient_bound + 2.0 * _largest(sums.grad_bounds.get(pair))
     ss, tt, st = terms[0].energy, terms[1].energy, sums.values[cross]
     d2 = squared_from(ss, tt, st)
@@ -340,10 +347,10 @@ def _largest(row_bounds) -> float:
 
 
 def _self_term(sums: PairSums, pair) -> SelfTerm:
-    """<S,S> from the sums of ``pair`` = (s, s): d<S,S>/dx is twice the one-sided gradient."""
+    """<S,S> from the sums of ``pair`` = (s, s): its gradient is twice the one-sided one."""
     g = sums.grads.get(pair)
-    return SelfTerm(sums.values[pair], None if g is None else 2.0 * g, sums.bounds[pair],
-                    2.0 * _largest(sums.grad_bounds.get(pair)))  # fmt: skip
+    return SelfTerm(sums.values[pair], None, sums.bounds[pair], 2.0 * _largest(sums.grad_bounds.get(pair)),
+                    None if g is None else tuple(2.0 * x for x in g))  # fmt: skip
 
 
 def _truncated(dev, spec, plans, pairs, graded, known, packs) -> PairSums:

@@ -35,7 +35,7 @@ PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3, "do
 
 # the bits of the sums: changed with every change to the work lists or the kernel's arithmetic
 # that changes a sum's bits (a store drops the sums it cached under another)
-SUMS_VERSION = "3"
+SUMS_VERSION = "4"
 
 MIN_TARGETS = 256  # a unit's target range is never split below this
 

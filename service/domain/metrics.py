@@ -155,18 +155,23 @@ class Term:
 
 @dataclasses.dataclass
 class SelfTerm:
-    """<S, S> under one metric and, when computed, its vertex gradient d<S,S>/dx (n, dim).
+    """<S, S> under one metric and, when computed, its gradient: ``element_gradients``, one
+    (m_k, p + a) array per term of the metric's plan, with respect to the term's elements (what
+    a distance's gradient combines with its cross term's before one chain rule, and what a
+    cache keeps), and ``gradient``, the vertex gradient d<S,S>/dx (n, dim), where asked for
+    (``engine.self_term``; ``Plan.vertex_gradient`` of the former).
 
-    Both depend on the shape and the metric only, so callers may cache them.
+    All depend on the shape and the metric only, so callers may cache them.
     """
 
     energy: float
     gradient: np.ndarray | None = None
     bound: float = 0.0  # on |energy - exact| from float rounding
     gradient_bound: float = 0.0  # on every row's |gradient - exact| from pairs a tolerance left out
+    element_gradients: tuple | None = None
 
     def covers(self, need_gradient: bool) -> bool:
-        return not need_gradient or self.gradient is not None
+        return not need_gradient or self.element_gradients is not None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,6 +188,11 @@ class Plan:
         for term, v in zip(self.terms[1:], values[1:]):
             total = total + term.scale * v
         return total
+
+    def vertex_gradient(self, element_gradients) -> np.ndarray:
+        """(n, dim): a gradient on each term's elements (m_k, p + a), taken to the vertices
+        and combined (``total``)."""
+        return self.total([t.elements.vertex_gradient(g) for t, g in zip(self.terms, element_gradients)])
 
 
 def squared_from(ss, tt, st):
