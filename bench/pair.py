@@ -11,6 +11,7 @@ size, so the summary also compares each size's orientations like with like.
 
     python bench/pair.py                 # 1k, 5k, 20k, 80k faces
     python bench/pair.py --sizes 1280 5120 --repeats 5 --numpy-max 5120
+    python bench/pair.py --sizes 1280 20480 --small-repeats 100   # many calls where each is short
 """
 
 from __future__ import annotations
@@ -278,6 +279,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1280, 5120, 20480, 81920], choices=sorted(SUBDIVISIONS))
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--small-repeats", type=int, default=None,
+                    help="repeats at 1,280 faces and below (default: --repeats): a call of a millisecond needs "
+                    "hundreds for its minimum, and in the same run the summary compares it with 20k faces")  # fmt: skip
     ap.add_argument(
         "--bound-cost",
         type=int,
@@ -376,6 +380,8 @@ def main(argv=None):
         for _ in range(args.rounds):
             for name, precision, variant in methods:
                 rep = args.repeats if precision in ("single", "double") or F <= 5120 else 1
+                if F <= 1280 and args.small_repeats is not None:
+                    rep = args.small_repeats
                 if variant is not None and "quadrature" in variant:
                     spec = {
                         "metric": "normal_cycles",

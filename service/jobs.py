@@ -120,7 +120,7 @@ class JobRunner:
     def _terms(self, comp: MatrixComputation, needed=None, compute: bool = True) -> list:
         """The self-terms of a phase: cached ones, the missing ones computed and cached."""
         ids = list(comp.layout.ids)
-        known = self.store.get_self_terms(ids, comp.self_term_keys)
+        known = self.store.get_self_terms(ids, comp.self_term_keys, [False] * len(ids))  # no gradients
         if not compute:
             return known
         terms = comp.self_terms(known, needed)

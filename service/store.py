@@ -109,15 +109,18 @@ def _array(b: bytes) -> np.ndarray:
 
 
 def _blob_of_arrays(arrays) -> memoryview:
-    """The .npz bytes of a sequence of arrays (a self-term's gradient, one per metric term)."""
+    """A sequence of arrays (a self-term's gradient, one per metric term) as .npy records one
+    after the other, their count first (a zip of them, .npz, took 10x longer to read)."""
     buf = io.BytesIO()
-    np.savez(buf, *[np.ascontiguousarray(a) for a in arrays])
+    np.save(buf, np.int64(len(arrays)), allow_pickle=False)
+    for a in arrays:
+        np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
     return buf.getbuffer()
 
 
 def _arrays(b: bytes) -> tuple:
-    with np.load(io.BytesIO(b), allow_pickle=False) as f:
-        return tuple(f[f"arr_{k}"] for k in range(len(f.files)))
+    f = io.BytesIO(b)
+    return tuple(np.load(f, allow_pickle=False) for _ in range(int(np.load(f, allow_pickle=False))))
 
 
 def _now() -> str:
@@ -392,11 +395,14 @@ class Store:
 
     # ------------------------------------------------------------ self-terms
 
-    def get_self_term(self, sid: str, key: str) -> SelfTerm | None:
+    def get_self_term(self, sid: str, key: str, gradient: bool = True) -> SelfTerm | None:
+        """The cached <S,S> of a shape under ``key``, with its gradient if one is kept and
+        ``gradient`` asks for it (read only then: a large shape's is megabytes)."""
         row = (
             self._conn()
             .execute(
-                "SELECT energy, bound, gradient, gradient_bound FROM self_terms WHERE shape_id = ? AND metric = ?",
+                f"SELECT energy, bound, {'gradient' if gradient else 'NULL AS gradient'}, gradient_bound"
+                " FROM self_terms WHERE shape_id = ? AND metric = ?",
                 (sid, key),
             )
             .fetchone()
@@ -406,9 +412,11 @@ class Store:
         grads = None if row["gradient"] is None else _arrays(row["gradient"])
         return SelfTerm(row["energy"], None, row["bound"], row["gradient_bound"], element_gradients=grads)
 
-    def get_self_terms(self, sids: list[str], keys: list[str]) -> list[SelfTerm | None]:
-        """The cached <S,S> of each shape under its key (``metrics.self_term_key``)."""
-        return [self.get_self_term(sid, key) for sid, key in zip(sids, keys)]
+    def get_self_terms(self, sids: list[str], keys: list[str], gradients=None) -> list[SelfTerm | None]:
+        """The cached <S,S> of each shape under its key (``metrics.self_term_key``), with its
+        gradient where ``gradients`` (one bool a shape; default: all) asks for it."""
+        gradients = [True] * len(sids) if gradients is None else gradients
+        return [self.get_self_term(sid, key, g) for sid, key, g in zip(sids, keys, gradients)]
 
     def keep_self_terms(self, sids: list[str], keys: list[str], known: list, used) -> None:
         """Store the self-terms of ``used`` that are not the ``known`` (cached) objects."""

@@ -395,7 +395,9 @@ def test_a_distance_from_cached_self_terms_is_the_bits_of_a_fresh_one(tmp_path, 
         concrete = MetricSpec.parse(spec).for_kind("surface").with_precision(first["precision_used"])
         key = self_term_key(concrete, 3, 3)
         kept = c.app.state.ctx.store.get_self_terms([a, b], [key, key])
+        plain = c.app.state.ctx.store.get_self_terms([a, b], [key, key], [False, False])  # the gradients not read
     assert all(t is not None and len(t.element_gradients) == 2 for t in kept)
+    assert [t.energy for t in plain] == [t.energy for t in kept] and all(t.element_gradients is None for t in plain)
     for got in (first, again):
         assert got["squared_distance"] == want.squared_distance
         assert np.array_equal(got["source_gradient"], want.source_gradient)
