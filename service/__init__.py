@@ -7,14 +7,22 @@ Layers, each importing only those below it:
     store, jobs, cluster, api/, app, cli    the service: storage, the job runner, HTTP, CLI
 """
 
-from importlib import metadata as _metadata
-
 __all__ = ["distance", "matrix", "register"]
 
-try:
-    __version__ = _metadata.version("currents-service")
-except _metadata.PackageNotFoundError:  # a checkout that was never installed
-    __version__ = "0.0.0+unknown"
+
+def __getattr__(name: str):
+    # __version__ from the installed metadata, read on first use: importlib.metadata takes
+    # ~50 ms to import, a tenth of a one-shot CLI distance
+    if name == "__version__":
+        from importlib import metadata
+
+        try:
+            version = metadata.version("currents-service")
+        except metadata.PackageNotFoundError:  # a checkout that was never installed
+            version = "0.0.0+unknown"
+        globals()["__version__"] = version
+        return version
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def distance(source, target, metric, gradient: str = "source", device=None):
