@@ -322,9 +322,9 @@ class Launch:
     normalisation ``factor``, what truncation ``skipped`` (and per source block ``far``), the
     bound's ``relative`` part and its floor ``tiny``, and ``grad_scales`` (k, fields) undoing
     the gradients' normalisation. The pairs are the caller's in the order ``perm`` (the graded
-    first: only their units' rows of the output hold gradients). ``buffers``: the work list, shifts and output on the
-    device, made by its first run; ``host``: the array the output is read into, while no
-    call holds it."""
+    first: only their units' rows of the output hold gradients). ``buffers``: the work list,
+    shifts and output on the device, made by its first run; ``host``: the array the output is
+    read into, while no call holds it."""
 
     pairs: np.ndarray
     graded: np.ndarray
@@ -552,15 +552,14 @@ class Device:
             # the graded pairs first: their units' gradient rows are then the output's first
             # rows and the only ones copied back (a pair's sums do not depend on its place)
             perm = np.argsort(~graded, kind="stable") if with_grad and not graded.all() else None
-            if perm is None:
-                launch = self._launch(kernel, packed, pairs, graded, with_grad, budgets, kept_budgets)
-            else:
-                launch = self._launch(kernel, packed, pairs[perm], graded[perm], with_grad,
-                                      None if budgets is None else np.asarray(budgets)[perm],
-                                      None if kept_budgets is None else np.asarray(kept_budgets)[perm])  # fmt: skip
-                launch.perm = perm
-                launch.back = np.empty_like(perm)
-                launch.back[perm] = np.arange(len(perm))
+
+            def ordered(x):  # per-pair arguments in the launch's order
+                return x if perm is None or x is None else np.asarray(x)[perm]
+
+            launch = self._launch(kernel, packed, ordered(pairs), ordered(graded), with_grad, ordered(budgets),
+                                  ordered(kept_budgets))  # fmt: skip
+            if perm is not None:
+                launch.perm, launch.back = perm, np.argsort(perm)
             if kept:
                 with self._packs_lock:
                     packed.launches[key] = launch
