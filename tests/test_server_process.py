@@ -65,3 +65,40 @@ def test_a_killed_server_resumes_its_matrix_job(tmp_path, device):
         d2 = np.array(httpx.get(f"{server.url}/jobs/{job_id}/result").json()["squared_distances"])
     want = jobs.compute_matrix([read_json(b) for b in bodies], None, {"lengthscale": 0.3}, device)
     assert np.abs(d2 - want).max() <= 1e-6 * np.abs(want).max()
+
+
+def test_a_distance_whose_client_leaves_while_it_waits_is_dropped(tmp_path):
+    # one distance holds the device; a second waits in the queue and its client hangs up:
+    # the server drops it without computing it (/health counts it) and answers the first
+    import json
+    import socket
+    from concurrent.futures import ThreadPoolExecutor
+
+    x, f = icosphere(5)  # 20k faces, double precision, both gradients: about a second here
+    bodies = [{"vertices": deform(x, 0.1, seed=k).tolist(), "faces": f.tolist()} for k in range(2)]
+    with Server(tmp_path / "store", free_port()) as server:
+        ids = [httpx.post(server.url + "/shapes", json=b, timeout=60).json()["id"] for b in bodies]
+        slow = {"source": ids[0], "target": ids[1], "gradient": "both",
+                "metric": {"lengthscale": 0.2, "precision": "double"}}  # fmt: skip
+        body = json.dumps(dict(slow, gradient="none")).encode()
+        with ThreadPoolExecutor(1) as pool:
+            first = pool.submit(httpx.post, server.url + "/distances", json=slow, timeout=120)
+            time.sleep(0.3)  # the first on the device
+            gone = socket.create_connection(("127.0.0.1", int(server.url.rsplit(":", 1)[1])))
+            gone.sendall(b"POST /distances HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                         b"Content-Length: %d\r\n\r\n%s" % (len(body), body))  # fmt: skip
+            deadline = time.monotonic() + 30
+            while httpx.get(server.url + "/health").json()["queue"]["waiting"] != 1:
+                assert time.monotonic() < deadline and not first.done(), "the second never waited"
+                time.sleep(0.01)
+            gone.close()
+            assert first.result().status_code == 200
+        deadline = time.monotonic() + 30
+        while (queue := httpx.get(server.url + "/health").json()["queue"])["dropped"] != 1:
+            assert time.monotonic() < deadline, queue
+            time.sleep(0.05)
+        assert queue["waiting"] == 0
+        again = httpx.post(server.url + "/distances", json=dict(slow, gradient="none"), timeout=120)
+        assert (
+            again.status_code == 200 and again.json()["squared_distance"] == first.result().json()["squared_distance"]
+        )
