@@ -115,20 +115,15 @@ def main(argv=None):
             proc.wait(20)
     wall, kernel, alone, cold = (min(run[i] for run in walls) for i in range(4))
     server = min(servers)
-    # each request against the sums timed just before it: what this machine's drift over a
-    # run (minutes; 3-5% here) leaves out of a ratio of minima taken at different times
-    paired = sorted(w / a for w, _, a, _ in walls)
     print(f"{args.faces} faces, l = {args.lengthscale}: cross-term pair sums {1e3 * alone:.1f} ms on packed sets, "
           f"{1e3 * kernel:.1f} ms packed from scratch; warm /distances {1e3 * wall:.1f} ms at the client "
           f"({wall / alone:.3f}x / {wall / kernel:.3f}x), {1e3 * server:.1f} ms in the engine "
           f"({server / alone:.3f}x / {server / kernel:.3f}x); the first request (self-terms too) "
           f"{first['elapsed_ms']:.1f} ms; the pair sums alone after the request's pause {1e3 * cold:.1f} ms: "
-          f"the request {wall / cold:.3f}x at the client, {server / cold:.3f}x in the engine; each request "
-          f"against the sums just before it: {paired[0]:.3f}x at best, "
-          f"{paired[len(paired) // 2]:.3f}x the median")  # fmt: skip
+          f"the request {wall / cold:.3f}x at the client, {server / cold:.3f}x in the engine")  # fmt: skip
     results_file.write("warm-http", {"faces": args.faces, "lengthscale": args.lengthscale,
                                      "kernel_s": kernel, "sums_alone_s": alone, "sums_alone_paused_s": cold,
-                                     "wall_s": wall, "engine_s": server, "paired_ratios": paired,
+                                     "wall_s": wall, "engine_s": server,
                                      "runs": [{"wall_s": w, "kernel_s": k, "sums_alone_s": a, "sums_alone_paused_s": c}
                                               for w, k, a, c in walls],
                                      "first_ms": first["elapsed_ms"]}, args.json, default_device())  # fmt: skip
