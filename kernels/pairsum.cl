@@ -216,7 +216,8 @@ __kernel void pairsum(
     const real_t param,
     const double4 bc,                       /* the bound's constants, see block_weights */
     __global double *restrict out           /* (n_units, 2): value, bound; with WITH_GRAD then
-                                               (n_units, FIELDS, VW) gradients */
+                                               (graded rows, FIELDS, VW) gradients: the graded
+                                               units' rows come first (opencl.Launch.perm) */
 )
 {
     /* one buffer in and one out: each buffer and read is a command PoCL schedules (~0.1 ms) */
@@ -229,13 +230,13 @@ __kernel void pairsum(
      * skips the bound's pairwise terms */
     __global const int *restrict rows = (__global const int *)(work + n_units);
     const int row = rows[u] >= 0 ? rows[u] : ~rows[u];
-    const int value_wanted = rows[u] >= 0;
     __global const int2 *restrict ranges = (__global const int2 *)(rows + n_units);
     const int blk = unit.x;
 #if WITH_GRAD
     /* a unit of a pair summed without its gradient holds ~pair: one launch serves both */
     const int graded = unit.w >= 0;
     const int pair = graded ? unit.w : ~unit.w;
+    const int value_wanted = rows[u] >= 0;
 #else
     const int pair = unit.w;
 #endif

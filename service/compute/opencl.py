@@ -343,13 +343,13 @@ class Launch:
     tiny: np.ndarray
     grad_scales: np.ndarray
     order: np.ndarray | None
-    buffers: tuple | None = None
-    host: np.ndarray | None = None
-    perm: np.ndarray | None = None  # the caller's pairs in this launch's order (None: as given)
-    back: np.ndarray | None = None  # where each caller's pair lies in this order (perm inverted)
     # per pair, (set, first unit, units, blocks of the set) of a graded one, else None (the
     # read-back's walk over the pairs, in Python numbers: numpy scalars cost ~1 us an operation)
-    readback: list | None = None
+    readback: list
+    perm: np.ndarray | None = None  # the caller's pairs in this launch's order (None: as given)
+    back: np.ndarray | None = None  # where each caller's pair lies in this order (perm inverted)
+    buffers: tuple | None = None
+    host: np.ndarray | None = None
 
 
 class Device:
@@ -557,16 +557,14 @@ class Device:
                 return x if perm is None or x is None else np.asarray(x)[perm]
 
             launch = self._launch(kernel, packed, ordered(pairs), ordered(graded), with_grad, ordered(budgets),
-                                  ordered(kept_budgets))  # fmt: skip
-            if perm is not None:
-                launch.perm, launch.back = perm, np.argsort(perm)
+                                  ordered(kept_budgets), perm)  # fmt: skip
             if kept:
                 with self._packs_lock:
                     packed.launches[key] = launch
                     while len(packed.launches) > LAUNCHES_KEPT:
                         packed.launches.pop(next(iter(packed.launches)))
-        pairs, graded = launch.pairs, launch.graded
-        units, weights, owner, per_pair = launch.units, launch.weights, launch.owner, launch.per_pair
+        pairs = launch.pairs
+        units, weights, owner = launch.units, launch.weights, launch.owner
         factor, far = launch.factor, launch.far
         skipped = factor * launch.skipped  # what the bound holds for the pairs left out
         raw, raw_b, unit_grads, out_h = self._run(kernel, packed, launch, with_grad)
@@ -584,10 +582,6 @@ class Device:
             launch.host = out_h  # back to the launch: nothing here refers to it any more
             return Sums(values, bounds, None, None, skipped)
         grads, grad_bounds = [], []
-        if launch.readback is None:
-            first = np.concatenate([[0], np.cumsum(per_pair)[:-1]]).tolist()
-            launch.readback = [(sa, first[k], int(per_pair[k]), packed.blocks_of(sa)) if graded[k] else None
-                               for k, sa in enumerate(pairs[:, 0].tolist())]  # fmt: skip
         for k, walk in enumerate(launch.readback):
             if walk is None:
                 grads.append(None)
@@ -622,8 +616,9 @@ class Device:
         return Sums(values, bounds, grads, grad_bounds, skipped)
 
     def _launch(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, graded: np.ndarray, with_grad: bool,
-                budgets=None, kept_budgets=None) -> Launch:  # fmt: skip
-        """The work list and constants of ``pair_sums``'s launch (see there)."""
+                budgets=None, kept_budgets=None, perm=None) -> Launch:  # fmt: skip
+        """The work list and constants of ``pair_sums``'s launch (see there), for ``pairs`` and
+        the per-pair arguments in the launch's order, the caller's ``perm``."""
         spec, pdim = kernel.spec, kernel.spec.pdim
         a, b = pairs[:, 0], pairs[:, 1]
         eps = EPS[spec.double]
@@ -682,8 +677,12 @@ class Device:
         # a half sum's units range from a block to a whole set: launched lightest first
         balance = bool((weights != 1).any())
         order = launch_order(units, ranges, with_grad) if balance else None
-        return Launch(pairs, graded, budgets is None, units, weights, ranges, owner, per_pair, shifts,
-                      bc, factor, skipped, far, relative, tiny, grad_scales, order)  # fmt: skip
+        first = np.concatenate([[0], np.cumsum(per_pair)[:-1]]).tolist()
+        readback = [(sa, first[k], int(per_pair[k]), packed.blocks_of(sa)) if graded[k] else None
+                    for k, sa in enumerate(pairs[:, 0].tolist())]  # fmt: skip
+        return Launch(pairs, graded, budgets is None, units, weights, ranges, owner, per_pair, shifts, bc, factor,
+                      skipped, far, relative, tiny, grad_scales, order, readback, perm,
+                      None if perm is None else np.argsort(perm))  # fmt: skip
 
     def _truncated_plan(self, kernel, packed, pairs, shifts, budgets, graded, kept=None):
         """Units of every pair (pair by pair, rows grouped by pair) and their skipped bounds,
