@@ -29,8 +29,7 @@ def cached_distance(store: Store, device: Device, source_id: str, source: Shape,
     spec = spec.for_kind(source.kind)
     ids = [source_id, target_id]
     keys = {p: [self_term_key(spec.with_precision(p), s.dim, dim) for s in (source, target)] for p in spec.precisions}
-    wanted = (gradient in ("source", "both"), gradient == "both")  # the gradients read from the cache
-    known = {p: store.get_self_terms(ids, keys[p], wanted) for p in spec.precisions}
+    known = {p: store.get_self_terms(ids, keys[p], engine.gradient_sides(gradient)) for p in spec.precisions}
     result = engine.squared_distance(source, target, spec, gradient=gradient, device=device,
                                      self_terms={p: tuple(k) for p, k in known.items()})  # fmt: skip
     for p, used in result.self_terms_by_precision.items():

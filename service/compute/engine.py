@@ -37,6 +37,11 @@ from .opencl import Device, default_device
 GRADIENTS = ("none", "source", "both")
 
 
+def gradient_sides(gradient: str) -> tuple[bool, bool]:
+    """Whether ``gradient`` (one of GRADIENTS) asks for the source's and the target's."""
+    return gradient in ("source", "both"), gradient == "both"
+
+
 @dataclasses.dataclass
 class DistanceResult:
     """squared_distance, distance = sqrt(max(d^2, 0)); gradients (n, input_dim) or None.
@@ -402,7 +407,7 @@ def squared_distance(source: Shape, target: Shape, metric, gradient: str = "sour
     if gradient not in GRADIENTS:
         raise ValueError(f"gradient must be one of {', '.join(GRADIENTS)}; got {gradient!r}")
     spec, ids, shapes = _prepare(source, target, metric)
-    want = (gradient in ("source", "both"), gradient == "both")
+    want = gradient_sides(gradient)
     dev = _device(device)
     if not isinstance(self_terms, dict):
         self_terms = {p: tuple(self_terms) for p in spec.precisions}
