@@ -305,8 +305,10 @@ class JobRunner:
                   "deformation": params["deformation"], "noise_std": params["noise_std"]}  # fmt: skip
         answer.update(result.to_dict())
         if params.get("store_result"):
-            shape = with_vertices(source, result.deformed_vertices, registered_name(source.name or source_id))
-            rec, _ = self.store.add_shape(shape, geometry.all_representations(shape), job.get("owner", ""))
+            owner = job.get("owner", "")
+            shape = with_vertices(source, result.deformed_vertices,
+                                  registered_name(self.store.label(source_id, owner) or source_id))  # fmt: skip
+            rec, _ = self.store.add_shape(shape, geometry.all_representations(shape), owner)
             answer["shape_id"] = rec["id"]
         if job["id"] in self._cancelled:
             raise JobCancelled

@@ -71,6 +71,7 @@ CREATE TABLE IF NOT EXISTS tiles (
 CREATE TABLE IF NOT EXISTS shape_owners (
     shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
     owner        TEXT NOT NULL,
+    created_at   TEXT,
     PRIMARY KEY (shape_id, owner)
 );
 CREATE TABLE IF NOT EXISTS shape_labels (
@@ -132,11 +133,13 @@ def shape_id(shape: Shape) -> str:
     return shape.content_hash()[:32]
 
 
-def record(row: sqlite3.Row, names: list[str]) -> dict:
-    """The shape record of api.md; ``names`` every label it was uploaded under, in order."""
+def record(row: sqlite3.Row, names: list[str], created_at: str | None = None) -> dict:
+    """The shape record of api.md as one owner sees it: ``names`` every label that owner
+    uploaded it under, in order, and ``created_at`` that owner's first upload (the content
+    is shared between owners; its labels and times are not)."""
     return {
         "id": row["id"],
-        "name": names[0] if names else row["name"],
+        "name": names[0] if names else None,
         "names": names,
         "kind": row["kind"],
         "dim": row["dim"],
@@ -144,7 +147,7 @@ def record(row: sqlite3.Row, names: list[str]) -> dict:
         "n_vertices": row["n_vertices"],
         "n_elements": row["n_elements"],
         "dropped_elements": row["dropped"],
-        "created_at": row["created_at"],
+        "created_at": created_at or row["created_at"],
     }
 
 
@@ -219,6 +222,14 @@ class Store:
         # shapes stored before owners: the one user's (the owner of a service without keys)
         c.execute("INSERT OR IGNORE INTO shape_owners (shape_id, owner) SELECT id, '' FROM shapes"
                   " WHERE id NOT IN (SELECT shape_id FROM shape_owners)")  # fmt: skip
+        # an owner's upload time, kept beside its hold since owners share content: the
+        # holds of an earlier version get the shape's time (the first uploader's, as shown then)
+        if "created_at" not in {r["name"] for r in c.execute("PRAGMA table_info(shape_owners)")}:
+            c.execute("ALTER TABLE shape_owners ADD COLUMN created_at TEXT")
+        c.execute("UPDATE shape_owners SET created_at = (SELECT created_at FROM shapes WHERE id = shape_id)"
+                  " WHERE created_at IS NULL")  # fmt: skip
+        # a shape's content row names nobody: its labels are its owners' (copied above)
+        c.execute("UPDATE shapes SET name = NULL WHERE name IS NOT NULL")
         # sums cached by a version whose sums have other bits (SUMS_VERSION): dropped, for every
         # path to give the same bits again (a running job's tiles are summed again)
         stamp = c.execute("SELECT value FROM meta WHERE key = 'sums'").fetchone()
@@ -268,7 +279,7 @@ class Store:
                 conn.execute(
                     "INSERT INTO shapes (id, name, kind, dim, input_dim, n_vertices, n_elements, dropped,"
                     " created_at, vertices, elements) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
-                    (sid, shape.name, shape.kind, shape.dim, shape.input_dim, shape.n_vertices, shape.n_elements,
+                    (sid, None, shape.kind, shape.dim, shape.input_dim, shape.n_vertices, shape.n_elements,
                      shape.dropped, now, _blob(shape.vertices), _blob(shape.elements)),
                 )  # fmt: skip
                 for name, el in representations.items():  # one blob pair at a time: a large mesh's
@@ -285,7 +296,8 @@ class Store:
     @staticmethod
     def _own_in(conn, sid: str, owner: str, name: str | None) -> bool:
         """Add ``owner`` (and its label) to a shape; True when the owner is new."""
-        cur = conn.execute("INSERT OR IGNORE INTO shape_owners (shape_id, owner) VALUES (?, ?)", (sid, owner))
+        cur = conn.execute("INSERT OR IGNORE INTO shape_owners (shape_id, owner, created_at) VALUES (?, ?, ?)",
+                           (sid, owner, _now()))  # fmt: skip
         if name is not None:
             conn.execute("INSERT OR IGNORE INTO shape_labels (shape_id, owner, name) VALUES (?, ?, ?)",
                          (sid, owner, name))  # fmt: skip
@@ -338,11 +350,29 @@ class Store:
 
     _RECORD_COLUMNS = "seq, id, name, kind, dim, input_dim, n_vertices, n_elements, dropped, created_at"
 
+    def created(self, sids: list[str], owner: str | None) -> dict[str, str]:
+        """When ``owner`` first uploaded each of ``sids`` (an administrator, None: nothing:
+        the shapes' own times are shown)."""
+        if owner is None:
+            return {}
+        out: dict[str, str] = {}
+        for k in range(0, len(sids), 500):
+            chunk = sids[k : k + 500]
+            q = (f"SELECT shape_id, created_at FROM shape_owners WHERE owner = ? AND shape_id IN"
+                 f" ({','.join('?' * len(chunk))})")  # fmt: skip
+            out.update({r["shape_id"]: r["created_at"] for r in self._conn().execute(q, (owner, *chunk))})
+        return out
+
     def get_record(self, sid: str, owner: str | None = None) -> dict | None:
         if not self.owns(sid, owner):
             return None
         row = self._conn().execute(f"SELECT {self._RECORD_COLUMNS} FROM shapes WHERE id = ?", (sid,)).fetchone()
-        return None if row is None else record(row, self.names([sid], owner)[sid])
+        return None if row is None else record(row, self.names([sid], owner)[sid], self.created([sid], owner).get(sid))
+
+    def label(self, sid: str, owner: str | None) -> str | None:
+        """The first name ``owner`` gave shape ``sid`` (None: it gave none)."""
+        names = self.names([sid], owner)[sid]
+        return names[0] if names else None
 
     def list_records(
         self, limit: int = 100, cursor: int = 0, owner: str | None = None
@@ -357,8 +387,9 @@ class Store:
         rows = self._conn().execute(sql + " ORDER BY seq LIMIT ?", (*args, limit + 1)).fetchall()
         nxt = rows[limit - 1]["seq"] if len(rows) > limit else None
         rows = rows[:limit]
-        names = self.names([r["id"] for r in rows], owner)
-        return [record(r, names[r["id"]]) for r in rows], nxt
+        ids = [r["id"] for r in rows]
+        names, created = self.names(ids, owner), self.created(ids, owner)
+        return [record(r, names[r["id"]], created.get(r["id"])) for r in rows], nxt
 
     def load_shape(self, sid: str) -> Shape | None:
         """The shape with its stored representations attached (nothing recomputed)."""
@@ -372,8 +403,7 @@ class Store:
             kind=row["kind"],
             input_dim=row["input_dim"],
             dropped=row["dropped"],
-            name=row["name"],
-        )
+        )  # no name: a name is an owner's label (``label``), the content is everyone's
         for rep in conn.execute("SELECT name, points, attrs FROM representations WHERE shape_id = ?", (sid,)):
             geometry.attach(shape, rep["name"], _array(rep["points"]), _array(rep["attrs"]))
         return shape

@@ -235,7 +235,8 @@ def labelled_result(ctx: AppContext, job: dict, partial: bool) -> LabelledMatrix
         (d2, bounds), partial = ctx.store.job_result(job["id"]), False
     else:
         d2, bounds = ctx.jobs.partial_matrix(job)
-    names = ctx.store.names(list(dict.fromkeys(rows + cols)))
+    # the labels of the job's owner: other owners of the same geometry have their own
+    names = ctx.store.names(list(dict.fromkeys(rows + cols)), job.get("owner", ""))
     return LabelledMatrix(
         d2,
         bounds,

@@ -17,15 +17,16 @@ METRIC_EXAMPLE = {"metric": "currents", "kernel": "gaussian", "lengthscale": 1.0
 
 class ShapeRecord(BaseModel):
     id: str
-    name: str | None = Field(description="the first name the shape was uploaded under")
-    names: list[str] = Field(description="every name the same geometry was uploaded under, in order")
+    name: str | None = Field(description="the first name the caller uploaded the shape under (null: none)")
+    names: list[str] = Field(description="every name the caller uploaded the same geometry under, in order "
+                             "(owners share stored geometry, never each other's names)")  # fmt: skip
     kind: Literal["surface", "curve"]
     dim: Literal[2, 3] = Field(description="2 for a planar shape (2 columns, or z identically 0)")
     input_dim: Literal[2, 3] = Field(description="coordinate columns of the upload (and of its gradients)")
     n_vertices: int
     n_elements: int
     dropped_elements: int
-    created_at: str
+    created_at: str = Field(description="when the caller first uploaded it (UTC, ISO 8601)")
 
 
 class ShapeList(BaseModel):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from typing import Annotated, Literal
 
@@ -142,6 +143,8 @@ def get_shape(rec: ShapeRecordDep):
 def get_shape_geometry(
     shape_id: str,
     shape: StoredShape,
+    ctx: Context,
+    caller: CallerDep,
     format: Annotated[Literal[GEOMETRY_FORMATS], Query()] = "json",  # type: ignore[valid-type]
     curve_cells: Annotated[
         Literal[CURVE_CELLS],
@@ -156,7 +159,9 @@ def get_shape_geometry(
         raise InvalidRequest(
             "PLY output holds surfaces: ask for format=json or vtk for a curve", code="unsupported-output"
         )
-    data, media = writers.write(shape, format, curve_cells)
+    # the caller's own name for it: stored geometry is shared by the owners who uploaded it
+    named = dataclasses.replace(shape, name=ctx.store.label(shape_id, caller.sees), _cache=shape._cache)
+    data, media = writers.write(named, format, curve_cells)
     return Response(
         data, media_type=media, headers={"Content-Disposition": f'attachment; filename="{shape_id}.{format}"'}
     )
