@@ -14,7 +14,7 @@ from . import __version__
 from .api import distances, docs, health, matrices, problems, registrations, shapes, web
 from .api.context import AppContext, ShapeCache
 from .api.limits import BodyLimit
-from .api.security import Guard
+from .api.security import Guard, Keys
 from .compute.opencl import Device
 from .jobs import JobRunner
 from .settings import Settings
@@ -22,7 +22,9 @@ from .store import Store
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
+    """The app; ``BadKeys`` at once (not at the first request) when the keys are unusable."""
     settings = settings or Settings()
+    keys = Keys(settings)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -67,7 +69,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
         origins = [o.strip() for o in settings.cors_origins.split(",") if o.strip()]
         app.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["*"], allow_headers=["*"])
-    app.add_middleware(Guard, settings=settings)  # outermost: before the body is read
+    app.add_middleware(Guard, settings=settings, keys=keys)  # outermost: before the body is read
     for module in (shapes, distances, matrices, registrations, health):
         app.include_router(module.router)
     return app

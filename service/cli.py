@@ -222,11 +222,12 @@ def cmd_serve(args) -> int:
     settings = Settings(**overrides)
     from .store import lock_directory
 
-    Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
-    lock_directory(Path(settings.data_dir)).close()  # in use: say so now, before uvicorn starts
+    # unusable keys, a read-only or busy directory: one line now, before uvicorn starts
+    app = create_app(settings)
+    lock_directory(Path(settings.data_dir)).close()
     from .http_protocol import timed_protocol
 
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=args.log_level,
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level,
                 limit_concurrency=settings.max_connections, timeout_keep_alive=5,
                 http=timed_protocol(settings.header_timeout))  # fmt: skip
     return 0

@@ -155,12 +155,35 @@ class DirectoryInUse(CurrentsError):
     code, title = "directory-in-use", "Data directory in use"
 
 
+class DirectoryUnusable(CurrentsError):
+    code, title = "directory-unusable", "Data directory unusable"
+
+
+def usable_directory(data_dir: Path) -> Path:
+    """``data_dir``, made if missing and checked writable (a file created and removed in
+    it); ``DirectoryUnusable`` naming the reason otherwise (read-only, not a folder, ...)."""
+    import os
+    import tempfile
+
+    data_dir = Path(data_dir)
+    try:
+        data_dir.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=data_dir)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise DirectoryUnusable(f"the data directory {str(data_dir)!r} cannot be written: "
+                                f"{exc.strerror or type(exc).__name__} (CURRENTS_DATA_DIR)") from None  # fmt: skip
+    return data_dir
+
+
 def lock_directory(data_dir: Path):
     """Take the data directory's lock (an flock on ``server.lock``, holding our pid), or
     raise DirectoryInUse naming the pid that holds it."""
     import fcntl
     import os
 
+    usable_directory(data_dir)
     fh = open(data_dir / "server.lock", "a+")
     try:
         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -183,8 +206,7 @@ class Store:
     def __init__(self, data_dir: Path | str, exclusive: bool = False, timeout: float = 30.0):
         """``exclusive``: this process is the directory's one server (``DirectoryInUse``
         when another holds it; the lock dies with its process, a killed one included)."""
-        self.data_dir = Path(data_dir)
-        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.data_dir = usable_directory(Path(data_dir))
         self._lockfile = lock_directory(self.data_dir) if exclusive else None
         self.timeout = timeout  # seconds a write waits for another writer's lock
         self.path = self.data_dir / "currents.sqlite3"

@@ -9,8 +9,10 @@ import dataclasses
 import hashlib
 import hmac
 import json
+import re
 from pathlib import Path
 
+from ..domain.errors import CurrentsError
 from ..settings import Settings
 
 # no key needed: no data in them (the page asks for data through the API, with the key)
@@ -31,18 +33,36 @@ class Caller:
     sees: str | None
 
 
+class BadKeys(CurrentsError):
+    """Keys were asked for (a setting names some) and none is usable: the service refuses
+    to start rather than answer everyone."""
+
+    code, title = "bad-keys", "Unusable API keys"
+
+
+HEX_DIGEST = re.compile(r"[0-9a-f]{64}")
+
+
 class Keys:
     """The configured keys, as SHA-256 digests (CURRENTS_API_KEYS, CURRENTS_API_KEYS_FILE,
-    CURRENTS_ADMIN_KEYS)."""
+    CURRENTS_ADMIN_KEYS). ``BadKeys`` when any of them is set and no user key results (a
+    file that is missing, or holds only comments; a list of blanks), or when a file's line
+    is not a digest: a setting that asked for keys never leaves the service open."""
 
     def __init__(self, settings: Settings):
         users = {digest(k) for k in _split(settings.api_keys)}
         if settings.api_keys_file:
-            lines = Path(settings.api_keys_file).read_text().splitlines()
-            users |= {line.strip().lower() for line in lines if line.strip() and not line.startswith("#")}
+            users |= read_digests(Path(settings.api_keys_file))
         self.admins = {digest(k) for k in _split(settings.admin_keys)}
         self.users = users | self.admins
         self.enabled = bool(self.users)
+        asked = [n for n, v in (("CURRENTS_API_KEYS", settings.api_keys), ("CURRENTS_API_KEYS_FILE",
+                 settings.api_keys_file), ("CURRENTS_ADMIN_KEYS", settings.admin_keys)) if v is not None]  # fmt: skip
+        if asked and not self.enabled:
+            raise BadKeys(f"{' and '.join(asked)} set, but no API key in {'them' if len(asked) > 1 else 'it'}: "
+                          "refusing to serve without keys (unset it for an open service)")  # fmt: skip
+        if settings.admin_keys is not None and not self.admins:
+            raise BadKeys("CURRENTS_ADMIN_KEYS is set, but holds no key")
 
     def caller(self, authorization: str | None) -> Caller | None:
         """The caller a request's Authorization header names (None: no valid key)."""
@@ -56,6 +76,26 @@ class Keys:
         return Caller(owner=d, sees=None if d in self.admins else d)
 
 
+def read_digests(path: Path) -> set[str]:
+    """The SHA-256 hex digests of a keys file: one a line, ``#`` starting a comment (a whole
+    line's or after the digest); ``BadKeys`` for a missing file or a line that is no digest."""
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else type(exc).__name__
+        raise BadKeys(f"CURRENTS_API_KEYS_FILE {str(path)!r} cannot be read: {reason}") from None
+    found = set()
+    for number, line in enumerate(text.splitlines(), 1):
+        value = line.split("#", 1)[0].strip().lower()
+        if not value:
+            continue
+        if not HEX_DIGEST.fullmatch(value):
+            raise BadKeys(f"CURRENTS_API_KEYS_FILE {str(path)!r}, line {number}: not a SHA-256 hex digest "
+                          "(64 hex digits; make one with: printf %s \"$KEY\" | sha256sum)")  # fmt: skip
+        found.add(value)
+    return found
+
+
 def _split(value: str | None) -> list[str]:
     return [v.strip() for v in (value or "").split(",") if v.strip()]
 
@@ -64,9 +104,9 @@ class Guard:
     """Pure ASGI middleware: Host, cross-site and key checks before any route runs;
     problem+json 400 / 403 / 401."""
 
-    def __init__(self, app, settings: Settings):
+    def __init__(self, app, settings: Settings, keys: Keys | None = None):
         self.app = app
-        self.keys = Keys(settings)
+        self.keys = keys or Keys(settings)
         self.hosts = {h.lower() for h in _split(settings.allowed_hosts)}
 
     async def _problem(self, send, status: int, title: str, code: str, detail: str, headers=()):
