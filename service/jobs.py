@@ -38,8 +38,18 @@ class JobCancelled(Exception):
     pass
 
 
+def lane_of(kind: str) -> str:
+    """The queue a job kind waits in: registrations (minutes to hours each) have their own,
+    so that none holds the matrices and distances queued behind it."""
+    return "registrations" if kind == "registration" else "compute"
+
+
+LANES = ("compute", "registrations")
+
+
 class JobRunner:
-    """Runs matrix jobs one at a time on a background thread, persisting every tile.
+    """Runs jobs on background threads, one a lane (``lane_of``): matrices and distances one
+    at a time on one, registrations one at a time on the other; every matrix tile persisted.
 
     ``load_shape(id) -> Shape`` gives stored shapes; the store keeps jobs, tiles, results.
     A job interrupted by a shutdown stays ``running`` in the store and is resumed from its
@@ -58,7 +68,8 @@ class JobRunner:
         self.tile_evaluations = tile_evaluations
         self.dask_scheduler = dask_scheduler
         self._client = None
-        self._queue: queue.Queue[str | None] = queue.Queue()
+        self._queues: dict[str, queue.Queue[str | None]] = {lane: queue.Queue() for lane in LANES}
+        self._threads: dict[str, threading.Thread] = {}
         self._cancelled: set[str] = set()
         self._stop = threading.Event()
         self._locked: dict[str, int] = {}  # job -> times it met a locked store
@@ -84,7 +95,7 @@ class JobRunner:
         job_id = uuid.uuid4().hex
         self.store.create_job(job_id, spec.key(), row_ids, col_ids, layout.total_pairs(), self.tile_evaluations,
                               owner=owner)  # fmt: skip
-        self._queue.put(job_id)
+        self._queues["compute"].put(job_id)
         return job_id
 
     def submit_distance(self, source: str, target: str, spec: MetricSpec, gradient: str, cost: int,
@@ -93,7 +104,7 @@ class JobRunner:
         job_id = uuid.uuid4().hex
         self.store.create_job(job_id, spec.key(), [source], [target], 1, cost, kind="distance",
                               params={"gradient": gradient}, owner=owner)  # fmt: skip
-        self._queue.put(job_id)
+        self._queues["compute"].put(job_id)
         return job_id
 
     def submit_registration(self, source: str, target: str, spec: MetricSpec, params: dict, owner: str = "") -> str:
@@ -102,7 +113,7 @@ class JobRunner:
         job_id = uuid.uuid4().hex
         self.store.create_job(job_id, spec.key(), [source], [target], int(params["max_iterations"]), 0,
                               kind="registration", params=params, owner=owner)  # fmt: skip
-        self._queue.put(job_id)
+        self._queues["registrations"].put(job_id)
         return job_id
 
     def cancel(self, job_id: str) -> bool:
@@ -145,47 +156,59 @@ class JobRunner:
         except Exception:
             raise ShapeGone(f"shape {sid} is no longer stored (deleted after the job was submitted)") from None
 
+    def _enqueue(self, job_id: str) -> None:
+        job = self.store.get_job(job_id)
+        self._queues[lane_of(job["kind"] if job else "matrix")].put(job_id)
+
     def resume_unfinished(self) -> list[str]:
         ids = self.store.unfinished_jobs()
         for job_id in ids:
-            self._queue.put(job_id)
+            self._enqueue(job_id)
         return ids
 
     def shutdown(self, timeout: float = 30.0) -> None:
-        """Stop after the current tile; an unfinished job stays resumable."""
+        """Stop after the current tile (a registration: its current time step); an
+        unfinished job stays resumable."""
         self._stop.set()
-        self._queue.put(None)
-        self._thread.join(timeout)
+        for q in self._queues.values():
+            q.put(None)
+        deadline = time.monotonic() + timeout
+        for thread in self._threads.values():
+            thread.join(max(0.0, deadline - time.monotonic()))
         if self._client is not None:
             self._client.close()
 
     # -------------------------------------------------------------- worker side
 
     def alive(self) -> bool:
-        """Whether the runner's thread runs (restarted here if it died)."""
-        if not self._thread.is_alive() and not self._stop.is_set():
-            log.error("the job runner's thread had died: restarting it")
-            self._start()
-        return self._thread.is_alive()
+        """Whether the runner's threads run (one that died is restarted here)."""
+        for lane, thread in list(self._threads.items()):
+            if not thread.is_alive() and not self._stop.is_set():
+                log.error("the job runner's %s thread had died: restarting it", lane)
+                self._start(lane)
+        return all(t.is_alive() for t in self._threads.values())
 
     def queued(self) -> int:
-        return self._queue.qsize()
+        return sum(q.qsize() for q in self._queues.values())
 
     def resume(self, job_id: str) -> bool:
         """A failed or cancelled job back in the queue, keeping its finished tiles."""
         if not self.store.requeue_job(job_id):
             return False
         self._cancelled.discard(job_id)
-        self._queue.put(job_id)
+        self._enqueue(job_id)
         return True
 
-    def _start(self) -> None:
-        self._thread = threading.Thread(target=self._loop, name="currents-jobs", daemon=True)
-        self._thread.start()
+    def _start(self, lane: str | None = None) -> None:
+        for name in LANES if lane is None else (lane,):
+            thread = threading.Thread(target=self._loop, args=(name,), name=f"currents-jobs-{name}", daemon=True)
+            self._threads[name] = thread
+            thread.start()
 
-    def _loop(self) -> None:
+    def _loop(self, lane: str) -> None:
+        q = self._queues[lane]
         while not self._stop.is_set():
-            job_id = self._queue.get()
+            job_id = q.get()
             if job_id is None or self._stop.is_set():
                 break
             try:
@@ -199,7 +222,7 @@ class JobRunner:
                     self._locked[job_id] = self._locked.get(job_id, 0) + 1
                     log.warning("job %s: the store is locked, trying again", job_id)
                     self._stop.wait(min(0.5 * 2 ** self._locked[job_id], 30.0))
-                    self._queue.put(job_id)
+                    q.put(job_id)
                 else:
                     self._fail(job_id, exc)
             except Exception as exc:  # a job must end failed with a reason, never hang running
@@ -293,10 +316,13 @@ class JobRunner:
                 written[0] = time.monotonic()
             return True
 
+        def stop() -> bool:
+            return job["id"] in self._cancelled or self._stop.is_set()
+
         try:
             result = register(source, target, spec, params["deformation"],
                               params["noise_std"], params["max_iterations"], params["tolerance"], self.device,
-                              progress)  # fmt: skip
+                              progress, stop=stop)  # fmt: skip
         except Cancelled:
             if self._stop.is_set() and job["id"] not in self._cancelled:
                 return  # left running: the next runner starts it again

@@ -37,6 +37,12 @@ class Settings(BaseSettings):
     max_pair_evaluations: float = Field(
         4e9, gt=0, description="largest distance /distances computes at once (kernel evaluations); beyond: a job"
     )
+    max_registration_mb: float = Field(
+        1024.0, gt=0, description="largest registration accepted, by its estimated peak memory, MiB (413 beyond)"
+    )
+    max_registration_evaluations: float = Field(
+        1e13, gt=0, description="largest registration accepted, by its estimated kernel evaluations (413 beyond)"
+    )
     max_queued: int = Field(32, ge=1, description="distances waiting for the device before /distances answers 503")
     api_keys: str | None = Field(None, description="comma-separated API keys; with keys, every request needs one")
     api_keys_file: Path | None = Field(None, description="a file of SHA-256 hex digests of API keys, one a line")

@@ -8,9 +8,12 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..domain.deformation import Deformation
+from ..compute.registration import footprint
+from ..domain.deformation import Deformation, check_noise_std
+from ..domain.errors import TooLarge
 from ..domain.metric_schema import Metric
 from ..domain.metrics import MetricSpec, applicable, check_compatible
+from ..pairs import evaluations
 from .deps import CallerDep, Context, visible_shape
 from .models import METRIC_DOC, METRIC_EXAMPLE, JobAccepted
 
@@ -57,6 +60,30 @@ class RegistrationRequest(BaseModel):
     store_result: bool = Field(False, description="store the deformed source as a shape (its id in the result)")
 
 
+def _admit(ctx, source, target, spec, deformation: Deformation, dim: int, max_iterations: int) -> None:
+    """422 for control points that cannot be (too many, of another dimension), 413 for a
+    registration whose estimated memory or work is over the settings' limits: counted from
+    the sizes, before any grid or kernel is built."""
+    vertices = source.embedded(dim).vertices
+    n = deformation.count_points(vertices)
+    if deformation.control_points != "grid":
+        deformation.initial_points(vertices)  # given points of another dimension: 422 now
+    est = footprint(n, source.n_vertices, dim, deformation.time_points, max_iterations,
+                    evaluations(source, target, spec))  # fmt: skip
+    mb, limit_mb = est.bytes / 2**20, ctx.settings.max_registration_mb
+    if mb > limit_mb:
+        raise TooLarge(f"this registration ({n} control points, {source.n_vertices} vertices, "
+                       f"{deformation.time_points} time points) needs about {mb:,.0f} MiB, more than the limit of "
+                       f"{limit_mb:g} MiB (CURRENTS_MAX_REGISTRATION_MB): raise the spacing or give fewer "
+                       "control points", estimate_mb=round(mb, 1))  # fmt: skip
+    limit = ctx.settings.max_registration_evaluations
+    if est.evaluations > limit:
+        raise TooLarge(f"this registration needs about {est.evaluations:.3g} kernel evaluations in "
+                       f"{max_iterations} iterations, more than the limit of {limit:.3g} "
+                       "(CURRENTS_MAX_REGISTRATION_EVALUATIONS): fewer iterations, time points or control points",
+                       estimate_evaluations=est.evaluations)  # fmt: skip
+
+
 @router.post("/registrations", operation_id="create_registration_job", status_code=202, response_model=JobAccepted)
 def create_registration_job(req: RegistrationRequest, ctx: Context, caller: CallerDep):
     """Register the source onto the target as a job: LDDMM on control points, the data term
@@ -71,7 +98,8 @@ def create_registration_job(req: RegistrationRequest, ctx: Context, caller: Call
     dim = check_compatible(source, target)
     spec = applicable(spec, source.kind, dim)
     deformation = Deformation.parse(req.deformation.model_dump())
-    deformation.initial_points(source.embedded(dim).vertices)  # too many control points, wrong dimension: 422 now
+    check_noise_std(req.noise_std)
+    _admit(ctx, source, target, spec, deformation, dim, req.max_iterations)
     params = {"deformation": deformation.to_dict(), "noise_std": req.noise_std, "max_iterations": req.max_iterations,
               "tolerance": req.tolerance, "store_result": req.store_result}  # fmt: skip
     job_id = ctx.jobs.submit_registration(req.source, req.target, spec, params, owner=caller.owner)

@@ -17,6 +17,7 @@ continuous equations). All arrays are float64; ``c`` is 1 / l^2 throughout.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 
@@ -138,9 +139,10 @@ class Trajectory:
 
 
 def shoot(q0: np.ndarray, p0: np.ndarray, x0: np.ndarray, lengthscale: float, time_points: int,
-          flow: DeviceFlow | None = None) -> Trajectory:  # fmt: skip
+          flow: DeviceFlow | None = None, check: Callable[[], None] | None = None) -> Trajectory:  # fmt: skip
     """Shoot (q0, p0) (n, d) over [0, 1] in ``time_points - 1`` midpoint steps, carrying the
-    points x0 (m, d) along (their sums on ``flow``'s device when given)."""
+    points x0 (m, d) along (their sums on ``flow``'s device when given). ``check()`` is
+    called before every step (it raises to stop: one step of many points takes seconds)."""
     if time_points < 2:
         raise ValueError("time_points must be at least 2")
     c = 1.0 / lengthscale**2
@@ -162,6 +164,8 @@ def shoot(q0: np.ndarray, p0: np.ndarray, x0: np.ndarray, lengthscale: float, ti
         return (*hamiltonian_rates(q, p, c, kq), vx)
 
     for k in range(steps):
+        if check is not None:
+            check()
         q, p, x = qs[k], ps[k], xs[k]
         dq, dp, vx = rates(q, p, x)
         qm[k], pm[k], xm[k] = q + 0.5 * h * dq, p + 0.5 * h * dp, x + 0.5 * h * vx
@@ -170,9 +174,11 @@ def shoot(q0: np.ndarray, p0: np.ndarray, x0: np.ndarray, lengthscale: float, ti
     return Trajectory(qs, ps, xs, qm, pm, xm, h, kernels, flow)
 
 
-def pullback(traj: Trajectory, gx: np.ndarray, lengthscale: float) -> tuple[np.ndarray, np.ndarray]:
+def pullback(traj: Trajectory, gx: np.ndarray, lengthscale: float,
+             check: Callable[[], None] | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The gradient of a function of the final points with respect to (q0, p0), from its
-    gradient ``gx`` (m, d) with respect to the final points: the reverse pass of ``shoot``."""
+    gradient ``gx`` (m, d) with respect to the final points: the reverse pass of ``shoot``
+    (``check()`` before every step, as there)."""
     c = 1.0 / lengthscale**2
     h = traj.h
     gq, gp, gx = np.zeros_like(traj.q[0]), np.zeros_like(traj.p[0]), np.array(gx, float)
@@ -187,6 +193,8 @@ def pullback(traj: Trajectory, gx: np.ndarray, lengthscale: float) -> tuple[np.n
         return aq + bq, ap + bp, bx
 
     for k in range(len(traj.q_mid) - 1, -1, -1):
+        if check is not None:
+            check()
         # second stage: (q, p, x)_{k+1} = (q, p, x)_k + h rates(mid)
         sq, sp, sx = stage(traj.q_mid[k], traj.p_mid[k], traj.x_mid[k], 2 * k + 1, h * gq, h * gp, h * gx)
         mq, mp, mx = sq, sp, sx  # cotangents of the midpoint

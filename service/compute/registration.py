@@ -17,7 +17,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.optimize import minimize  # 0.5 s: this module is imported when a registration runs, not at start-up
 
-from ..domain.deformation import Deformation, positive
+from ..domain.deformation import Deformation, check_noise_std
 from ..domain.errors import InvalidRequest
 from ..domain.metrics import MetricSpec, check_compatible
 from ..domain.shapes import Shape
@@ -65,11 +65,11 @@ class Objective:
     target's self-term is computed once and reused."""
 
     def __init__(self, source: Shape, target: Shape, metric: MetricSpec, deformation: Deformation, noise_std: float,
-                 device: Device | None = None):  # fmt: skip
+                 device: Device | None = None, check: Callable[[], None] | None = None):  # fmt: skip
         self.dim = check_compatible(source, target)
         self.source = source.embedded(self.dim)
         self.target = target.embedded(self.dim)
-        self.metric, self.deformation, self.device = metric, deformation, device
+        self.metric, self.deformation, self.device, self.check = metric, deformation, device, check
         self.weight = 1.0 / noise_std**2
         self.c = 1.0 / deformation.lengthscale**2
         self.q0 = deformation.initial_points(self.source.vertices)
@@ -97,13 +97,13 @@ class Objective:
     def value_and_grad(self, q0: np.ndarray, p0: np.ndarray, with_grad: bool = True):
         """(J, D, regularity, dJ/dq0, dJ/dp0, final vertices)."""
         d = self.deformation
-        traj = lddmm.shoot(q0, p0, self.source.vertices, d.lengthscale, d.time_points, self.flow)
+        traj = lddmm.shoot(q0, p0, self.source.vertices, d.lengthscale, d.time_points, self.flow, self.check)
         D, gD = self.data(traj.final, with_grad)
         R = lddmm.regularity(q0, p0, self.c)
         J = self.weight * D + R
         if not with_grad:
             return J, D, R, None, None, traj.final
-        gq, gp = lddmm.pullback(traj, self.weight * gD, d.lengthscale)
+        gq, gp = lddmm.pullback(traj, self.weight * gD, d.lengthscale, self.check)
         rq, rp = lddmm.regularity_grad(q0, p0, self.c)
         return J, D, R, gq + rq, gp + rp, traj.final
 
@@ -112,24 +112,60 @@ class Cancelled(Exception):
     pass
 
 
+@dataclasses.dataclass(frozen=True)
+class Footprint:
+    """What a registration will take, estimated from its sizes before it runs: the peak of
+    the arrays it holds at once (bytes) and the kernel evaluations of its iterations."""
+
+    bytes: int
+    evaluations: float
+
+
+# float64 arrays of the pairs of a stage held at once in the reverse pass (kernels, products,
+# differences): a bound measured with tracemalloc (tests/test_registration_limits.py)
+STAGE_ARRAYS = 10
+# evaluations of J and its gradient per L-BFGS iteration (line searches), on average and more
+EVALUATIONS_PER_ITERATION = 1.5
+
+
+def footprint(n_points: int, n_vertices: int, dim: int, time_points: int, max_iterations: int,
+              data_evaluations: float = 0.0) -> Footprint:  # fmt: skip
+    """The ``Footprint`` of a registration of ``n_points`` control points flowing a source of
+    ``n_vertices`` (m) in ``dim`` D over ``time_points``, for ``max_iterations``; its data
+    term costs ``data_evaluations`` kernel evaluations (d^2 with a gradient)."""
+    n, m, steps = int(n_points), int(n_vertices), int(time_points) - 1
+    pairs = n * n + (n * m if n * m < lddmm.DEVICE_PAIRS else 0)  # K(x, q) on the host below the device's share
+    kept = 8 * 2 * steps * pairs if 2 * steps * pairs <= lddmm.KEEP_KERNELS else 0
+    states = 8 * (2 * steps + 1) * (2 * n + m) * dim  # q, p and x at every time point and midpoint
+    per_evaluation = 2 * steps * 4 * (n * n + n * m) + 2 * data_evaluations  # forward and reverse stages
+    return Footprint(kept + STAGE_ARRAYS * 8 * pairs + states,
+                     max_iterations * EVALUATIONS_PER_ITERATION * per_evaluation)  # fmt: skip
+
+
 def register(source: Shape, target: Shape, metric, deformation: Deformation | dict, noise_std: float = 1.0,
              max_iterations: int = 100, tolerance: float = 1e-4, device: Device | None = None,
              progress: Callable[[dict], bool | None] | None = None, momenta: np.ndarray | None = None,
-             ) -> Registration:  # fmt: skip
+             stop: Callable[[], bool] | None = None) -> Registration:  # fmt: skip
     """Register ``source`` onto ``target``: minimise J over p0 (and q0 unless frozen) with
     L-BFGS-B from p0 = 0 (or ``momenta``), for at most ``max_iterations`` iterations or until
     J decreases by less than ``tolerance`` relatively.
 
     ``progress(record)`` is called after every iteration with {iteration, J, data_term,
     regularity}; it returns False to stop (the job is cancelled: ``Cancelled`` is raised).
+    ``stop()`` is asked before every time step of every shooting, and True raises
+    ``Cancelled`` there: a cancel need not wait for the iteration's end.
     """
     t0 = time.perf_counter()
     spec = metric if isinstance(metric, MetricSpec) else MetricSpec.parse(metric)
     if not isinstance(deformation, Deformation):
         deformation = Deformation.parse(deformation)
-    if not positive(noise_std):
-        raise InvalidRequest(f"noise_std must be a positive number; got {noise_std!r}", code="bad-registration")
-    obj = Objective(source, target, spec, deformation, float(noise_std), device)
+    check_noise_std(noise_std)
+
+    def check() -> None:
+        if stop is not None and stop():
+            raise Cancelled
+
+    obj = Objective(source, target, spec, deformation, float(noise_std), device, check)
     q0 = obj.q0
     n, d = q0.shape
     p_init = np.zeros((n, d)) if momenta is None else np.asarray(momenta, float).reshape(n, d)
@@ -152,6 +188,9 @@ def register(source: Shape, target: Shape, metric, deformation: Deformation | di
 
     z0 = p_init.ravel() if not free_q else np.concatenate([p_init.ravel(), q0.ravel()])
     J0, D0, R0, _, _, x0 = obj.value_and_grad(q0, p_init, with_grad=False)
+    if not math.isfinite(J0):
+        raise InvalidRequest(f"J = D / noise_std^2 + p'Kp is not a number at the start (D = {D0:.6g}, noise_std = "
+                             f"{noise_std:g}): raise noise_std", code="bad-registration")  # fmt: skip
     history = [{"iteration": 0, "J": J0, "data_term": D0, "regularity": R0, "elapsed_s": time.perf_counter() - t0}]
     if progress is not None and progress(history[-1]) is False:
         raise Cancelled

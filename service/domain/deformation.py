@@ -12,6 +12,10 @@ import numpy as np
 from .errors import InvalidRequest
 
 MAX_CONTROL_POINTS = 20_000  # K(q, q) and its differences are dense: (n, n, d) float64
+# lengthscales and spacings whose squares and inverse squares float64 holds as normal numbers
+LENGTH_RANGE = (1e-150, 1e150)
+# a kernel narrower than this fraction of the source moves each vertex alone: no deformation
+MIN_RELATIVE_LENGTHSCALE = 1e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +45,11 @@ class Deformation:
         if spacing is not None and not positive(spacing):
             raise InvalidRequest(f"deformation.spacing must be a positive number; got {spacing!r}",
                                  code="bad-deformation")  # fmt: skip
+        for field, value in (("lengthscale", l), ("spacing", spacing)):
+            if value is not None and not LENGTH_RANGE[0] <= value <= LENGTH_RANGE[1]:
+                raise InvalidRequest(f"deformation.{field} {value:g} is outside [{LENGTH_RANGE[0]:g}, "
+                                     f"{LENGTH_RANGE[1]:g}], where its square and inverse square are numbers",
+                                     code="bad-deformation")  # fmt: skip
         tp = obj.get("time_points", 20)
         if isinstance(tp, bool) or not isinstance(tp, int) or not 2 <= tp <= 1000:
             raise InvalidRequest(f"deformation.time_points must be an integer from 2 to 1000; got {tp!r}",
@@ -64,11 +73,34 @@ class Deformation:
                                  code="bad-deformation")  # fmt: skip
         return Deformation(float(l), cp, None if spacing is None else float(spacing), tp, freeze)
 
+    def grid_spacing(self) -> float:
+        return self.spacing or math.sqrt(2.0) * self.lengthscale
+
+    def count_points(self, vertices: np.ndarray) -> int:
+        """How many control points ``initial_points`` makes for this source (m, d), counted
+        without making them; the checks of ``initial_points`` that need no points."""
+        extent = float(np.linalg.norm(np.ptp(vertices, axis=0))) if len(vertices) else 0.0
+        if self.lengthscale < MIN_RELATIVE_LENGTHSCALE * extent:
+            raise InvalidRequest(f"deformation.lengthscale {self.lengthscale:g} is under {MIN_RELATIVE_LENGTHSCALE:g} "
+                                 f"of the source's size ({extent:.3g}): a kernel that narrow moves every vertex "
+                                 "alone", code="bad-deformation")  # fmt: skip
+        if self.control_points != "grid":
+            n = len(self.control_points)
+        else:
+            n = grid_count(vertices, self.grid_spacing())
+        if n > MAX_CONTROL_POINTS:
+            how = f"a grid of spacing {self.grid_spacing():g} over the source: raise the spacing"
+            raise InvalidRequest(f"{n:.4g} control points: at most {MAX_CONTROL_POINTS} "
+                                 f"({how if self.control_points == 'grid' else 'give fewer'})",
+                                 code="too-many-control-points")  # fmt: skip
+        return int(n)
+
     def initial_points(self, vertices: np.ndarray) -> np.ndarray:
         """q0 (n, d) for a source with these vertices (m, d)."""
         d = vertices.shape[1]
+        self.count_points(vertices)  # before a grid is built: it could hold billions of points
         if self.control_points == "grid":
-            q = regular_grid(vertices, self.spacing or math.sqrt(2.0) * self.lengthscale)
+            q = regular_grid(vertices, self.grid_spacing())
         else:
             q = np.asarray(self.control_points, float)
             if q.shape[1] != d:
@@ -77,9 +109,6 @@ class Deformation:
                 else:
                     raise InvalidRequest(f"the control points have {q.shape[1]} coordinates; the shapes are "
                                          f"compared in {d}D", code="bad-deformation")  # fmt: skip
-        if len(q) > MAX_CONTROL_POINTS:
-            raise InvalidRequest(f"{len(q)} control points: at most {MAX_CONTROL_POINTS} (raise the spacing)",
-                                 code="too-many-control-points")  # fmt: skip
         return q
 
     def to_dict(self) -> dict:
@@ -90,9 +119,37 @@ class Deformation:
         return out
 
 
+def check_noise_std(sigma) -> float:
+    """sigma of J = D / sigma^2 + p'Kp: a positive number whose 1 / sigma^2 is a normal
+    float64 (``InvalidRequest`` otherwise, before anything runs)."""
+    if not positive(sigma):
+        raise InvalidRequest(f"noise_std must be a positive number; got {sigma!r}", code="bad-registration")
+    if not LENGTH_RANGE[0] <= sigma <= LENGTH_RANGE[1]:
+        raise InvalidRequest(f"noise_std {sigma:g} is outside [{LENGTH_RANGE[0]:g}, {LENGTH_RANGE[1]:g}]: "
+                             "1 / noise_std^2 would not be a number", code="bad-registration")  # fmt: skip
+    return float(sigma)
+
+
 def positive(x) -> bool:
     """Whether x is a finite positive number (not a boolean)."""
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+
+def _axis_counts(points: np.ndarray, spacing: float) -> list[float]:
+    """Grid points along each axis of the bounding box of ``points`` (m, d), as floats (inf
+    when the box is too many spacings long for float64)."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    with np.errstate(over="ignore"):
+        return [math.floor(r) + 1.0 if math.isfinite(r := float((b - a) / spacing)) else math.inf
+                for a, b in zip(lo, hi)]  # fmt: skip
+
+
+def grid_count(points: np.ndarray, spacing: float) -> float:
+    """How many points ``regular_grid(points, spacing)`` holds, counted arithmetically (a
+    float: it may be astronomically large, or inf)."""
+    if not spacing > 0:
+        raise ValueError("the control points' spacing must be positive")
+    return math.prod(_axis_counts(points, spacing))
 
 
 def regular_grid(points: np.ndarray, spacing: float) -> np.ndarray:
@@ -101,10 +158,12 @@ def regular_grid(points: np.ndarray, spacing: float) -> np.ndarray:
     the spacing): (n, d)."""
     if not spacing > 0:
         raise ValueError("the control points' spacing must be positive")
+    if grid_count(points, spacing) > 100 * MAX_CONTROL_POINTS:
+        raise ValueError(f"a grid of {grid_count(points, spacing):.3g} points is not built")
     lo, hi = points.min(axis=0), points.max(axis=0)
     axes = []
-    for a, b in zip(lo, hi):
-        n = int(np.floor((b - a) / spacing)) + 1
+    for a, b, count in zip(lo, hi, _axis_counts(points, spacing)):
+        n = int(count)
         start = 0.5 * (a + b) - 0.5 * (n - 1) * spacing
         axes.append(start + spacing * np.arange(n))
     return np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)

@@ -46,8 +46,9 @@ class TooLarge(ShapeError):
 
     title = "Payload too large"
 
-    def __init__(self, message: str):
+    def __init__(self, message: str, **extra):
         super().__init__("too-large", message)
+        self.extra = extra  # the estimate that is over the limit, for machines
 
 
 class Busy(CurrentsError):

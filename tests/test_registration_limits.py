@@ -1,0 +1,153 @@
+"""Registrations within bounds: their memory estimated from their sizes before they are
+accepted (413 over the limit, the estimate an upper bound of what they hold), grids counted
+before they are built, numbers that cannot be computed with refused (422), a cancel that
+bites within an iteration, and a registration that never holds the matrices behind it."""
+
+import time
+import tracemalloc
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.compute.registration import Cancelled, Objective, footprint, register
+from service.domain.deformation import Deformation, grid_count
+from service.domain.metrics import MetricSpec
+from service.domain.shapes import from_arrays
+from service.settings import Settings
+
+from factories import deform, ellipse, icosphere
+from helpers import assert_problem, upload_arrays, wait
+
+
+@pytest.mark.parametrize("n, level, time_points", [(300, 2, 20), (1200, 2, 20), (400, 4, 8), (900, 1, 4)])
+def test_the_footprint_bounds_what_an_evaluation_holds(device, n, level, time_points):
+    x, f = icosphere(level)
+    source, target = from_arrays(x, faces=f), from_arrays(deform(x, 0.1), faces=f)
+    q = np.random.default_rng(0).normal(size=(n, 3))
+    d = Deformation.parse({"lengthscale": 0.5, "control_points": q.tolist(), "time_points": time_points})
+    obj = Objective(source, target, MetricSpec.parse({"lengthscale": 0.5}), d, 1.0, device)
+    p = 0.01 * np.random.default_rng(1).normal(size=q.shape)
+    obj.value_and_grad(obj.q0, p)  # the target's self-term and the kernels' programs: once
+    tracemalloc.start()
+    try:
+        obj.value_and_grad(obj.q0, p)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    est = footprint(n, source.n_vertices, 3, time_points, 1).bytes
+    assert peak <= est <= 4 * peak, (peak, est)
+
+
+def test_a_grid_is_counted_before_it_is_built():
+    box = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    assert grid_count(box, 0.25) == 125
+    assert grid_count(box, 5e-324) == float("inf")
+    tracemalloc.start()
+    try:
+        for spacing in (1e-3, 1e-5):
+            with pytest.raises(Exception, match="control points: at most 20000"):
+                Deformation.parse({"lengthscale": 1.0, "spacing": spacing}).initial_points(box)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 2**20  # nothing of the 10^9 or 10^15 points was made
+
+
+@pytest.fixture()
+def client(tmp_path):
+    with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
+        yield c
+
+
+def pair(client, n=30):
+    x, e = ellipse(n)
+    return upload_arrays(client, x, e)["id"], upload_arrays(client, deform(x, 0.2), e)["id"]
+
+
+@pytest.mark.parametrize(
+    "change, detail",
+    [
+        ({"deformation": {"lengthscale": 1e-300}}, "deformation.lengthscale 1e-300 is outside"),
+        ({"deformation": {"lengthscale": 5e-324}}, "deformation.lengthscale 4.94066e-324 is outside"),
+        ({"deformation": {"lengthscale": 1e-7}}, "is under 1e-06 of the source's size"),
+        ({"deformation": {"lengthscale": 1.0, "spacing": 1e-300}}, "deformation.spacing 1e-300 is outside"),
+        ({"deformation": {"lengthscale": 1.0, "spacing": 5e-324}}, "deformation.spacing 4.94066e-324 is outside"),
+        ({"deformation": {"lengthscale": 1.0, "spacing": 1e-5}}, "control points: at most 20000"),
+        ({"deformation": {"lengthscale": 1e-5}}, "control points: at most 20000"),
+        ({"noise_std": 1e-160}, "noise_std 1e-160 is outside"),
+        ({"noise_std": 1e-200}, "noise_std 1e-200 is outside"),
+    ],
+)
+def test_numbers_a_registration_cannot_compute_with_are_refused(client, change, detail):
+    a, b = pair(client)
+    body = {"source": a, "target": b, "metric": {"lengthscale": 0.3}, "deformation": {"lengthscale": 1.0}, **change}
+    problem = assert_problem(client.post("/registrations", json=body), 422)
+    assert detail in problem["detail"], problem["detail"]
+    assert client.get("/jobs").json()["jobs"] == []
+
+
+def test_a_registration_over_the_memory_limit_is_refused_with_its_estimate(client):
+    a, b = pair(client)
+    points = np.random.default_rng(0).uniform(-1, 1, size=(4000, 2)).tolist()
+    body = {"source": a, "target": b, "metric": {"lengthscale": 0.3},
+            "deformation": {"lengthscale": 0.5, "control_points": points}}  # fmt: skip
+    tracemalloc.start()
+    try:
+        r = client.post("/registrations", json=body)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    problem = assert_problem(r, 413)
+    assert (
+        "needs about 1,235 MiB, more than the limit of 1024 MiB (CURRENTS_MAX_REGISTRATION_MB)" in problem["detail"]
+    ), problem["detail"]
+    assert problem["estimate_mb"] == pytest.approx(1235, abs=1)
+    assert peak < 64 * 2**20 and client.get("/jobs").json()["jobs"] == []
+    body["deformation"]["control_points"] = points[:1000]  # 80 MiB: accepted
+    assert client.post("/registrations", json=body).status_code == 202
+
+
+def test_a_registration_over_the_work_limit_is_refused(tmp_path):
+    with TestClient(create_app(Settings(data_dir=tmp_path, max_registration_evaluations=1e7))) as c:
+        a, b = pair(c)
+        body = {"source": a, "target": b, "metric": {"lengthscale": 0.3}, "deformation": {"lengthscale": 0.3},
+                "max_iterations": 1000}  # fmt: skip
+        problem = assert_problem(c.post("/registrations", json=body), 413)
+        assert "(CURRENTS_MAX_REGISTRATION_EVALUATIONS)" in problem["detail"] and problem["estimate_evaluations"] > 1e7
+        body["max_iterations"] = 5
+        assert c.post("/registrations", json=body).status_code == 202
+
+
+def test_a_cancel_bites_within_an_iteration(device):
+    """``stop`` is asked at every time step: the registration ends at the step after it
+    says so, long before its first iteration would."""
+    x, e = ellipse(40)
+    source, target = from_arrays(x, edges=e), from_arrays(deform(x, 0.2), edges=e)
+    asked = []
+
+    def stop():
+        asked.append(time.monotonic())
+        return len(asked) > 5
+
+    with pytest.raises(Cancelled):
+        register(source, target, {"lengthscale": 0.3}, {"lengthscale": 0.5, "time_points": 50}, 0.1, 10,
+                 device=device, stop=stop)  # fmt: skip
+    assert len(asked) == 6  # the first shooting's sixth step of 49
+
+
+def test_a_running_registration_holds_no_matrix(client):
+    a, b = pair(client, 200)
+    body = {"source": a, "target": b, "metric": {"lengthscale": 0.05}, "deformation": {"lengthscale": 0.1},
+            "noise_std": 0.001, "max_iterations": 100000, "tolerance": 0}  # fmt: skip
+    reg = client.post("/registrations", json=body).json()["job_id"]
+    wait(client, reg, statuses=("running",))
+    m = client.post("/matrices", json={"shapes": [a, b], "metric": {"lengthscale": 0.3}}).json()["job_id"]
+    assert wait(client, m, timeout=30)["status"] == "succeeded"
+    assert client.get(f"/jobs/{reg}").json()["status"] == "running"
+    t0 = time.monotonic()
+    assert client.delete(f"/jobs/{reg}").json()["status"] == "cancelled"
+    again = client.post("/registrations", json={**body, "max_iterations": 3}).json()["job_id"]
+    assert wait(client, again, timeout=30)["status"] == "succeeded"
+    assert time.monotonic() - t0 < 30
