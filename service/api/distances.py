@@ -140,8 +140,9 @@ async def picture_distance_gradient(req: DistanceRequest, request: Request, ctx:
 
     def draw():
         r = cached_distance(ctx.store, ctx.device, req.source, source, req.target, target, spec, "source")
+        name = ctx.store.label(req.source, caller.sees) or req.source  # the caller's own name for it
         png = plots.gradient(source.vertices, source.elements, r.source_gradient[:, : source.dim],
-                             title=f"|d d^2 / d x| of {ctx.store.label(req.source, caller.sees) or req.source}")  # fmt: skip
+                             title=f"|d d^2 / d x| of {name}")  # fmt: skip
         return Response(png, media_type="image/png")
 
     return await _on_device(ctx, request, draw)
