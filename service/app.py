@@ -69,6 +69,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
         origins = [o.strip() for o in settings.cors_origins.split(",") if o.strip()]
         app.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["*"], allow_headers=["*"])
+    app.add_middleware(problems.CatchAll)  # outside BodyLimit, whose 413 is an exception inside it
     app.add_middleware(Guard, settings=settings, keys=keys)  # outermost: before the body is read
     for module in (shapes, distances, matrices, registrations, health):
         app.include_router(module.router)

@@ -84,6 +84,8 @@ def mds(d2: np.ndarray, dim: int = 2) -> tuple[np.ndarray, float]:
     w, v = np.linalg.eigh(b)
     top = np.argsort(w)[::-1][:dim]
     x = v[:, top] * np.sqrt(np.maximum(w[top], 0.0))
+    if x.shape[1] < dim:  # fewer shapes than dimensions: the missing coordinates are 0
+        x = np.concatenate([x, np.zeros((n, dim - x.shape[1]))], axis=1)
     d = np.sqrt(d2)
     e = np.sqrt(((x[:, None, :] - x[None, :, :]) ** 2).sum(-1))
     total = float((d**2).sum())

@@ -204,9 +204,41 @@ def install(app: FastAPI) -> None:
                                     "store-full")  # fmt: skip
         return await _unexpected(request, exc)
 
-    @app.exception_handler(Exception)
-    async def _unexpected(request: Request, exc: Exception):
-        request_id = uuid.uuid4().hex[:16]
-        log.error("request %s (%s %s) failed", request_id, request.method, request.url.path, exc_info=exc)
-        return problem_response(500, "Internal error", "an unexpected error; it is in the service's log as "
-                                f"request {request_id}", "internal-error", request_id=request_id)  # fmt: skip
+
+def unexpected_response(request: Request, exc: BaseException) -> JSONResponse:
+    """The 500 problem of an unexpected error, logged with the id the answer names."""
+    request_id = uuid.uuid4().hex[:16]
+    log.error("request %s (%s %s) failed", request_id, request.method, request.url.path, exc_info=exc)
+    return problem_response(500, "Internal error", "an unexpected error; it is in the service's log as "
+                            f"request {request_id}", "internal-error", request_id=request_id)  # fmt: skip
+
+
+async def _unexpected(request: Request, exc: Exception):
+    return unexpected_response(request, exc)
+
+
+class CatchAll:
+    """Pure ASGI middleware: an unexpected error is answered as a 500 problem here, and the
+    connection stays open (Starlette's last-resort handler answers, then raises again, and
+    uvicorn closes a connection whose app raised)."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        started = False
+
+        async def tracking_send(message):
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        except Exception as exc:
+            if started:  # half an answer is out: only closing the connection tells the client
+                raise
+            await unexpected_response(Request(scope), exc)(scope, receive, send)

@@ -13,6 +13,7 @@ against the body: a body cut short is an error, never a smaller mesh.
 
 from __future__ import annotations
 
+import math
 import re
 
 import numpy as np
@@ -30,8 +31,20 @@ _FACE_LISTS = ("vertex_indices", "vertex_index")
 _HEADER_LIMIT = 1 << 20  # bytes of header searched for end_header
 
 
+MAX_CORNERS = 1 << 16  # corners of one polygon: more is a lying count, not a face
+
+
 def _fail(detail: str) -> ShapeError:
     return ShapeError("unreadable", f"could not read the PLY data: {detail}")
+
+
+def _corner_count(value, face: int) -> int:
+    """A face's corner count as read (a number of the body), checked: an integer from 3 to
+    ``MAX_CORNERS`` (a count of -1 would read the rest of the file, 10^9 allocate it)."""
+    v = float(value)
+    if not (math.isfinite(v) and v.is_integer() and 3 <= v <= MAX_CORNERS):
+        raise _fail(f"face {face} has a corner count of {v:.10g}: a face has from 3 to {MAX_CORNERS} corners")
+    return int(v)
 
 
 def _cut_short(elements, element, held: int) -> ShapeError:
@@ -138,7 +151,7 @@ def _mixed_faces(data: bytes, elements: list[_Element], e: _Element, k: int, off
     for r in range(e.count):
         if at + before + count_t.itemsize > len(data):
             raise _cut_short(elements, e, r)
-        corners = int(np.frombuffer(data, count_t, 1, at + before)[0])
+        corners = _corner_count(np.frombuffer(data, count_t, 1, at + before)[0].item(), r)
         start = at + before + count_t.itemsize
         if start + corners * index_t.itemsize + after > len(data):
             raise _cut_short(elements, e, r)
@@ -174,13 +187,13 @@ def _read_binary(data: bytes, elements: list[_Element], offset: int, order: str)
         head = np.dtype([(n, order + (lt or t)) for n, t, lt in e.props[:k]] + [("n", order + e.props[k][2])])
         if offset + head.itemsize > len(data):
             raise _cut_short(elements, e, 0)
-        corners = int(np.frombuffer(data, head, 1, offset)["n"][0])
+        corners = _corner_count(np.frombuffer(data, head, 1, offset)["n"][0].item(), 0)
         fields = [(n, order + t) for n, t, _ in e.props[:k]] + [("n", order + e.props[k][2])]
         fields += [("v", order + e.props[k][1], (corners,))] if corners else []
         fields += [(n, order + t) for n, t, _ in e.props[k + 1 :]]
         dtype = np.dtype(fields)
         records = None
-        if corners >= 3 and offset + dtype.itemsize * e.count <= len(data):
+        if offset + dtype.itemsize * e.count <= len(data):
             records = np.frombuffer(data, dtype, e.count, offset)
             if not np.all(records["n"] == corners):
                 records = None
@@ -226,19 +239,40 @@ def _read_ascii(data: bytes, elements: list[_Element], offset: int):
             continue
         if at + k >= numbers.size:
             raise _cut_short(elements, e, 0)
-        corners = int(numbers[at + k])
+        corners = _corner_count(numbers[at + k], 0)
         width = len(e.props) + corners
         block = numbers[at : at + width * e.count]
-        if block.size < width * e.count:
-            return None  # cut short, or faces of other sizes further on: the general parser tells
-        block = block.reshape(e.count, width)
-        if corners < 3 or not np.all(block[:, k] == corners):
-            return None
-        idx = block[:, k + 1 : k + 1 + corners]
-        if not np.all(idx == np.round(idx)):
-            raise _fail("a face index is not an integer")
-        faces = _fan(idx.astype(np.int64))
-        at += width * e.count
+        if block.size == width * e.count and np.all((block := block.reshape(e.count, width))[:, k] == corners):
+            faces = _fan(_indices(block[:, k + 1 : k + 1 + corners]))
+            at += width * e.count
+        else:  # faces of several sizes (or cut short): record by record
+            faces, at = _ascii_mixed(numbers, elements, e, k, at)
     if vertices is None:
         raise _fail("the file has no vertex element")
     return vertices, faces, edges
+
+
+def _indices(values: np.ndarray) -> np.ndarray:
+    """Corner indices read as numbers, as int64: whole numbers only (0.5 is no vertex)."""
+    if not np.all(np.isfinite(values)) or not np.all(values == np.round(values)):
+        bad = float(values[~(np.isfinite(values) & (values == np.round(values)))].flat[0])
+        raise _fail(f"a face index is not an integer: {bad:.10g}")
+    return values.astype(np.int64)
+
+
+def _ascii_mixed(numbers: np.ndarray, elements, e: _Element, k: int, at: int):
+    """ASCII faces of several sizes, record by record; (triangles (t, 3) int64, position
+    after them)."""
+    after = len(e.props) - k - 1
+    triangles = []
+    for r in range(e.count):
+        if at + k >= numbers.size:
+            raise _cut_short(elements, e, r)
+        corners = _corner_count(numbers[at + k], r)
+        start = at + k + 1
+        if start + corners + after > numbers.size:
+            raise _cut_short(elements, e, r)
+        idx = _indices(numbers[start : start + corners])
+        triangles.extend((idx[0], idx[c], idx[c + 1]) for c in range(1, corners - 1))
+        at = start + corners + after
+    return np.array(triangles, np.int64).reshape(-1, 3), at

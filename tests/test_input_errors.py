@@ -1,0 +1,117 @@
+"""Input that once gave a 500: lying PLY corner counts, the embedding of a 1 x 1 matrix; and
+an unexpected error that is answered on a connection that stays open."""
+
+import http.client
+import json
+import struct
+import threading
+import time
+
+import pytest
+import uvicorn
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+
+from factories import ellipse
+from helpers import assert_problem, free_port, upload_arrays, wait
+
+PLY_HEAD = (
+    "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+    "element face 2\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 1 2\n"
+)
+
+
+def binary_ply(counts, count_type="char", fmt="b"):
+    head = (
+        "ply\nformat binary_little_endian 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
+        f"property float z\nelement face {len(counts)}\nproperty list {count_type} int vertex_indices\nend_header\n"
+    ).encode()
+    body = struct.pack("<12f", 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 1)
+    for c in counts:
+        body += struct.pack("<" + fmt, c) + struct.pack("<3i", 0, 1, 3)
+    return head + body
+
+
+@pytest.mark.parametrize("count", ["-1", "-3", "2147483647", "1000000000", "nan", "4000000000", "3.7", "1e30", "2"])
+def test_an_ascii_ply_face_with_a_lying_corner_count_is_refused(client, count):
+    r = client.post("/shapes", files={"file": ("lie.ply", (PLY_HEAD + f"{count} 0 1 3\n").encode())})
+    detail = assert_problem(r, 422)["detail"]
+    assert "face 1 has a corner count of" in detail and "a face has from 3 to 65536 corners" in detail, detail
+    assert client.get("/shapes").json()["shapes"] == []
+
+
+@pytest.mark.parametrize("index", ["0.5", "1.5", "nan"])
+def test_an_ascii_ply_face_index_that_is_no_integer_is_refused(client, index):
+    r = client.post("/shapes", files={"file": ("lie.ply", (PLY_HEAD + f"3 0 {index} 3\n").encode())})
+    assert "a face index is not an integer" in assert_problem(r, 422)["detail"]
+
+
+def test_an_ascii_ply_whose_count_runs_past_the_body_is_cut_short(client):
+    r = client.post("/shapes", files={"file": ("lie.ply", (PLY_HEAD + "255 0 1 3\n").encode())})
+    assert "the file is cut short" in assert_problem(r, 422)["detail"]
+
+
+@pytest.mark.parametrize(
+    "counts, count_type, fmt, face",
+    [([3, -7], "char", "b", 1), ([-1, 3], "char", "b", 0), ([3, 2**31 - 1], "int", "i", 1),
+     ([10**9], "int", "i", 0), ([3, 2], "uchar", "B", 1)],
+)  # fmt: skip
+def test_a_binary_ply_face_with_a_lying_corner_count_is_refused(client, counts, count_type, fmt, face):
+    r = client.post("/shapes", files={"file": ("lie.ply", binary_ply(counts, count_type, fmt))})
+    assert f"face {face} has a corner count of {counts[face]}" in assert_problem(r, 422)["detail"]
+    assert client.get("/shapes").json()["shapes"] == []
+
+
+def test_polygons_of_several_sizes_are_still_read(client):
+    body = PLY_HEAD.replace("element face 2", "element face 3") + "4 0 1 3 2\n3 1 2 3\n"
+    rec = client.post("/shapes", files={"file": ("ok.ply", body.encode())}).json()
+    assert rec["n_elements"] == 4  # a triangle, a quad's two, a triangle
+
+
+def test_the_embedding_of_one_shape_has_two_coordinates(client):
+    x, e = ellipse(20)
+    a = upload_arrays(client, x, e)["id"]
+    job = client.post("/matrices", json={"shapes": [a], "metric": {"lengthscale": 0.3}}).json()["job_id"]
+    assert wait(client, job)["status"] == "succeeded"
+    emb = client.get(f"/jobs/{job}/embedding").json()
+    assert emb["coordinates"] == [[0.0, 0.0]] and emb["stress"] == 0.0
+    png = client.get(f"/jobs/{job}/embedding.png")
+    assert png.status_code == 200 and png.content.startswith(b"\x89PNG")
+
+
+def test_an_unexpected_error_is_a_500_problem_on_a_connection_that_stays_open(tmp_path):
+    app = create_app(Settings(data_dir=tmp_path))
+
+    @app.get("/boom", include_in_schema=False)
+    def boom():
+        raise ZeroDivisionError("a bug")
+
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="critical"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 30
+        while not server.started and time.monotonic() < deadline:
+            time.sleep(0.05)
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+        conn.request("GET", "/boom")
+        r = conn.getresponse()
+        body = json.loads(r.read())
+        assert r.status == 500 and r.getheader("content-type") == "application/problem+json"
+        assert body["type"] == "/problems/internal-error" and len(body["request_id"]) == 16
+        conn.request("GET", "/health")  # the same connection
+        r = conn.getresponse()
+        assert r.status == 200 and json.loads(r.read())["status"] == "ok"
+        conn.close()
+    finally:
+        server.should_exit = True
+        thread.join(30)
+
+
+@pytest.fixture()
+def client(tmp_path):
+    with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
+        yield c
