@@ -43,6 +43,9 @@ class Settings(BaseSettings):
     max_registration_evaluations: float = Field(
         1e13, gt=0, description="largest registration accepted, by its estimated kernel evaluations (413 beyond)"
     )
+    max_matrix_cells: int = Field(
+        4_000_000, ge=1, description="most entries (rows x columns) of one matrix job's result (413 beyond)"
+    )
     max_queued: int = Field(32, ge=1, description="distances waiting for the device before /distances answers 503")
     api_keys: str | None = Field(None, description="comma-separated API keys; with keys, every request needs one")
     api_keys_file: Path | None = Field(None, description="a file of SHA-256 hex digests of API keys, one a line")

@@ -6,10 +6,10 @@ import time
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Response
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..domain.errors import Conflict, InvalidRequest, NotFound
+from ..domain.errors import Conflict, InvalidRequest, NotFound, TooLarge
 from ..domain.metric_schema import Metric
 from ..domain.metrics import MetricSpec, check_matrix_compatible
 from ..domain.results import MEDIA_TYPES, RESULT_FORMATS, LabelledMatrix, label
@@ -131,6 +131,11 @@ def create_matrix_job(req: MatrixRequest, ctx: Context, caller: CallerDep):
                 "the store holds both surfaces and curves: list the shapes of the matrix", code="mixed-shapes"
             )
         rows = ctx.store.shape_ids(caller.sees)
+    cells = len(rows) * len(rows if req.columns is None else req.columns)
+    if cells > ctx.settings.max_matrix_cells:
+        raise TooLarge(f"a {len(rows)} x {len(rows if req.columns is None else req.columns)} matrix has {cells:,} "
+                       f"entries, more than the limit of {ctx.settings.max_matrix_cells:,} (CURRENTS_MAX_MATRIX_CELLS): "
+                       "ask for blocks of rows or columns", estimate_cells=cells)  # fmt: skip
     records = _check_ids(ctx, rows, "shapes", caller.sees)
     if req.columns is not None:
         records += _check_ids(ctx, req.columns, "columns", caller.sees)
@@ -286,10 +291,7 @@ def get_job_result(
             status_of_job=job["status"],
         )
     result = labelled_result(ctx, job, partial)
-    if format == "json":
-        return result.to_json()
-    return Response(
-        result.encode(format),
-        media_type=MEDIA_TYPES[format],
-        headers={"Content-Disposition": f'attachment; filename="{job_id}.{format}"'},
-    )
+    # written as it is sent, a few rows at a time: a large matrix's text is never whole in
+    # memory, and the event loop runs between the chunks
+    headers = {} if format == "json" else {"Content-Disposition": f'attachment; filename="{job_id}.{format}"'}
+    return StreamingResponse(result.stream(format), media_type=MEDIA_TYPES[format], headers=headers)

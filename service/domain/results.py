@@ -11,6 +11,8 @@ import dataclasses
 import io
 import json
 import math
+import zipfile
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -55,53 +57,115 @@ class LabelledMatrix:
         return pd.DataFrame(self.squared_distances, index=self.row_labels, columns=self.column_labels)
 
     def to_json(self) -> dict:
-        def rows_of(a: np.ndarray):
-            return [[None if math.isnan(x) else x for x in row] for row in a.tolist()]
+        """The JSON result as a dict (small matrices; ``stream("json")`` writes the same text
+        a row at a time)."""
+        return json.loads(b"".join(self.stream("json")))
 
-        return {
-            "rows": self.rows,
-            "columns": self.columns,
-            "row_labels": self.row_labels,
-            "column_labels": self.column_labels,
-            "squared_distances": rows_of(self.squared_distances),
-            "error_bounds": rows_of(self.error_bounds),
-            "distances": rows_of(self.distances),
-            "metric": self.metric,
-            "partial": self.partial,
-        }
-
-    def to_npy(self) -> bytes:
-        buf = io.BytesIO()
-        np.save(buf, self.squared_distances, allow_pickle=False)
-        return buf.getvalue()
-
-    def to_npz(self) -> bytes:
-        """squared_distances, error_bounds, rows, columns (ids), row_labels, column_labels: plain arrays,
-        readable with ``np.load(..., allow_pickle=False)``."""
-        buf = io.BytesIO()
-        np.savez(
-            buf,
-            squared_distances=self.squared_distances,
-            error_bounds=self.error_bounds,
-            rows=np.array(self.rows, dtype=str),
-            columns=np.array(self.columns, dtype=str),
-            row_labels=np.array(self.row_labels, dtype=str),
-            column_labels=np.array(self.column_labels, dtype=str),
-        )
-        return buf.getvalue()
-
-    def to_csv(self) -> bytes:
-        """A header row (``label`` then the column labels) and one row per matrix row: its
-        label, then the squared distances (empty where missing)."""
-        buf = io.StringIO()
-        w = csv.writer(buf, lineterminator="\n")
-        w.writerow(["label", *self.column_labels])
-        for lab, row in zip(self.row_labels, self.squared_distances.tolist()):
-            w.writerow([lab, *("" if math.isnan(x) else repr(x) for x in row)])
-        return buf.getvalue().encode()
+    def stream(self, fmt: str, rows_a_chunk: int = 64) -> Iterator[bytes]:
+        """The bytes of the result in ``fmt`` (one of ``RESULT_FORMATS``), a few rows at a
+        time: an answer never holds more of its text than ``rows_a_chunk`` rows."""
+        return {"json": self._json, "npy": self._npy, "npz": self._npz, "csv": self._csv}[fmt](rows_a_chunk)
 
     def encode(self, fmt: str) -> bytes:
-        """The bytes of the result in ``fmt`` (one of ``RESULT_FORMATS``)."""
-        if fmt == "json":
-            return json.dumps(self.to_json()).encode()
-        return {"npy": self.to_npy, "npz": self.to_npz, "csv": self.to_csv}[fmt]()
+        """The bytes of the result in ``fmt``, whole (the CLI's files)."""
+        return b"".join(self.stream(fmt))
+
+    def _json(self, chunk: int) -> Iterator[bytes]:
+        head = {"rows": self.rows, "columns": self.columns, "row_labels": self.row_labels,
+                "column_labels": self.column_labels}  # fmt: skip
+        yield json.dumps(head)[:-1].encode()
+        for key, a in (("squared_distances", self.squared_distances), ("error_bounds", self.error_bounds),
+                       ("distances", None)):  # fmt: skip
+            yield f', "{key}": ['.encode()
+            for i in range(0, self.squared_distances.shape[0], chunk):
+                block = self.distances_of(i, i + chunk) if a is None else a[i : i + chunk]
+                text = ", ".join(json.dumps([None if math.isnan(x) else x for x in row]) for row in block.tolist())
+                yield ((", " if i else "") + text).encode()
+            yield b"]"
+        yield f', "metric": {json.dumps(self.metric)}, "partial": {json.dumps(self.partial)}}}'.encode()
+
+    def distances_of(self, start: int, stop: int) -> np.ndarray:
+        with np.errstate(invalid="ignore"):
+            return np.sqrt(np.maximum(self.squared_distances[start:stop], 0.0))
+
+    def _npy(self, chunk: int) -> Iterator[bytes]:
+        yield from _npy_member(self.squared_distances, chunk)
+
+    def _npz(self, chunk: int) -> Iterator[bytes]:
+        """squared_distances, error_bounds, rows, columns (ids), row_labels, column_labels:
+        plain arrays, readable with ``np.load(..., allow_pickle=False)``; a zip written as
+        it streams (sizes after each member, ZIP64)."""
+        sink = _Sink()
+        members = [("squared_distances", self.squared_distances), ("error_bounds", self.error_bounds),
+                   ("rows", np.array(self.rows, dtype=str)), ("columns", np.array(self.columns, dtype=str)),
+                   ("row_labels", np.array(self.row_labels, dtype=str)),
+                   ("column_labels", np.array(self.column_labels, dtype=str))]  # fmt: skip
+        with zipfile.ZipFile(sink, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for name, a in members:
+                with zf.open(name + ".npy", "w", force_zip64=True) as member:
+                    for part in _npy_member(a, chunk):
+                        member.write(part)
+                        yield sink.drain()
+        yield sink.drain()
+
+    def _csv(self, chunk: int) -> Iterator[bytes]:
+        """A header row (``label`` then the column labels) and one row per matrix row: its
+        label, then the squared distances (empty where missing). Labels that a spreadsheet
+        would take for a formula start with a quote."""
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(["label", *map(spreadsheet_text, self.column_labels)])
+        for i in range(0, self.squared_distances.shape[0], chunk):
+            for lab, row in zip(self.row_labels[i : i + chunk], self.squared_distances[i : i + chunk].tolist()):
+                w.writerow([spreadsheet_text(lab), *("" if math.isnan(x) else repr(x) for x in row)])
+            yield buf.getvalue().encode()
+            buf.seek(0)
+            buf.truncate()
+        yield buf.getvalue().encode()
+
+
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
+def spreadsheet_text(text: str) -> str:
+    """A text cell that a spreadsheet reads as text: one starting like a formula (OWASP's
+    characters) gets a leading quote, the rest is as it is."""
+    return "'" + text if text.startswith(FORMULA_STARTS) else text
+
+
+class _Sink(io.RawIOBase):
+    """A write-only stream whose bytes are taken out as they come (a zip written while it
+    is sent)."""
+
+    def __init__(self):
+        self._parts: list[bytes] = []
+        self._told = 0
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, b) -> int:
+        self._parts.append(bytes(b))
+        self._told += len(b)
+        return len(b)
+
+    def tell(self) -> int:
+        return self._told
+
+    def drain(self) -> bytes:
+        out = b"".join(self._parts)
+        self._parts.clear()
+        return out
+
+
+def _npy_member(a: np.ndarray, chunk: int) -> Iterator[bytes]:
+    """``a`` as .npy bytes: the header, then ``chunk`` rows at a time (strings whole)."""
+    a = np.ascontiguousarray(a)
+    head = io.BytesIO()
+    np.lib.format.write_array_header_1_0(head, np.lib.format.header_data_from_array_1_0(a))
+    yield head.getvalue()
+    if a.ndim < 2:
+        yield a.tobytes()
+        return
+    for i in range(0, a.shape[0], chunk):
+        yield a[i : i + chunk].tobytes()
