@@ -65,8 +65,8 @@ def test_a_large_result_streams_the_same_answer_in_every_format(client):
 def test_streaming_a_result_holds_a_few_rows_of_its_text():
     n = 600
     d2 = np.random.default_rng(0).uniform(0, 10, size=(n, n))
-    m = LabelledMatrix(d2, d2 * 1e-12, [f"{k:032x}" for k in range(n)], [f"{k:032x}" for k in range(n)],
-                       [f"shape {k}" for k in range(n)], [f"shape {k}" for k in range(n)], {"metric": "currents"})  # fmt: skip
+    ids, labels = [f"{k:032x}" for k in range(n)], [f"shape {k}" for k in range(n)]
+    m = LabelledMatrix(d2, d2 * 1e-12, ids, ids, labels, labels, {"metric": "currents"})
     for fmt in ("json", "csv", "npz"):
         tracemalloc.start()
         try:

@@ -131,11 +131,11 @@ def create_matrix_job(req: MatrixRequest, ctx: Context, caller: CallerDep):
                 "the store holds both surfaces and curves: list the shapes of the matrix", code="mixed-shapes"
             )
         rows = ctx.store.shape_ids(caller.sees)
-    cells = len(rows) * len(rows if req.columns is None else req.columns)
-    if cells > ctx.settings.max_matrix_cells:
-        raise TooLarge(f"a {len(rows)} x {len(rows if req.columns is None else req.columns)} matrix has {cells:,} "
-                       f"entries, more than the limit of {ctx.settings.max_matrix_cells:,} (CURRENTS_MAX_MATRIX_CELLS): "
-                       "ask for blocks of rows or columns", estimate_cells=cells)  # fmt: skip
+    n_cols = len(rows if req.columns is None else req.columns)
+    cells, limit = len(rows) * n_cols, ctx.settings.max_matrix_cells
+    if cells > limit:
+        raise TooLarge(f"a {len(rows)} x {n_cols} matrix has {cells:,} entries, more than the limit of {limit:,} "
+                       "(CURRENTS_MAX_MATRIX_CELLS): ask for blocks of rows or columns", estimate_cells=cells)  # fmt: skip
     records = _check_ids(ctx, rows, "shapes", caller.sees)
     if req.columns is not None:
         records += _check_ids(ctx, req.columns, "columns", caller.sees)
