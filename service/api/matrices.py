@@ -135,7 +135,8 @@ def create_matrix_job(req: MatrixRequest, ctx: Context, caller: CallerDep):
     cells, limit = len(rows) * n_cols, ctx.settings.max_matrix_cells
     if cells > limit:
         raise TooLarge(f"a {len(rows)} x {n_cols} matrix has {cells:,} entries, more than the limit of {limit:,} "
-                       "(CURRENTS_MAX_MATRIX_CELLS): ask for blocks of rows or columns", estimate_cells=cells)  # fmt: skip
+                       "(CURRENTS_MAX_MATRIX_CELLS): ask for blocks of rows or columns",
+                       estimate_cells=cells)  # fmt: skip
     records = _check_ids(ctx, rows, "shapes", caller.sees)
     if req.columns is not None:
         records += _check_ids(ctx, req.columns, "columns", caller.sees)
