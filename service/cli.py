@@ -225,11 +225,13 @@ def cmd_serve(args) -> int:
     # unusable keys, a read-only or busy directory: one line now, before uvicorn starts
     app = create_app(settings)
     lock_directory(Path(settings.data_dir)).close()
-    from .http_protocol import timed_protocol
+    from .http_protocol import guarded_protocol
 
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level,
-                limit_concurrency=settings.max_connections, timeout_keep_alive=5,
-                http=timed_protocol(settings.header_timeout))  # fmt: skip
+    # the protocol bounds the connections (per client address, and all of them, making room
+    # by closing stalled ones), so uvicorn's own cap, which 503s once stalled ones fill it, is off
+    protocol = guarded_protocol(settings.header_timeout, settings.max_connections, settings.max_connections_per_client)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level, timeout_keep_alive=5,
+                http=protocol)  # fmt: skip
     return 0
 
 

@@ -32,7 +32,16 @@ class Settings(BaseSettings):
     )
     max_upload_mb: float = Field(64.0, gt=0, description="largest accepted upload, MiB")
     max_connections: int = Field(
-        256, ge=1, description="concurrent connections `currents serve` accepts (uvicorn answers 503 beyond)"
+        256,
+        ge=1,
+        description="open connections `currents serve` keeps; beyond, a new one replaces the oldest "
+        "stalled one (503 when every one is in a request)",
+    )
+    max_connections_per_client: int = Field(
+        32,
+        ge=1,
+        description="open connections of one client address (a new one beyond is closed); behind a "
+        "proxy, every client has the proxy's address: raise it to CURRENTS_MAX_CONNECTIONS there",
     )
     max_pair_evaluations: float = Field(
         4e9, gt=0, description="largest distance /distances computes at once (kernel evaluations); beyond: a job"

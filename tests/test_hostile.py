@@ -341,7 +341,9 @@ def test_slow_clients_are_closed_while_a_normal_one_is_served(tmp_path):
     import httpx
 
     port = free_port()
-    with Server(tmp_path, port, CURRENTS_HEADER_TIMEOUT="1", CURRENTS_BODY_TIMEOUT="1") as server:
+    with Server(
+        tmp_path, port, CURRENTS_HEADER_TIMEOUT="1", CURRENTS_BODY_TIMEOUT="1", CURRENTS_MAX_CONNECTIONS_PER_CLIENT="64"
+    ) as server:  # all from 127.0.0.1
         stalled = []
         for _ in range(50):  # mid-header
             s = socket.create_connection(("127.0.0.1", port))
