@@ -20,11 +20,12 @@ import json
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
-_BUSY = json.dumps({"type": "/problems/busy", "title": "Service unavailable", "status": 503,
-                    "detail": "every connection is in a request (CURRENTS_MAX_CONNECTIONS): try again"}).encode()  # fmt: skip
+_BUSY_DETAIL = "every connection is in a request (CURRENTS_MAX_CONNECTIONS): try again"
+_BUSY = json.dumps({"type": "/problems/busy", "title": "Service unavailable", "status": 503, "detail": _BUSY_DETAIL})
+_BUSY_BYTES = _BUSY.encode()
 BUSY_RESPONSE = (
     b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/problem+json\r\nretry-after: 1\r\n"
-    b"connection: close\r\ncontent-length: " + str(len(_BUSY)).encode() + b"\r\n\r\n" + _BUSY
+    b"connection: close\r\ncontent-length: " + str(len(_BUSY_BYTES)).encode() + b"\r\n\r\n" + _BUSY_BYTES
 )
 
 
