@@ -309,17 +309,17 @@ class Store:
                         "INSERT INTO representations (shape_id, name, points, attrs) VALUES (?,?,?,?)",
                         (sid, name, _blob(el.points), _blob(el.attrs)),
                     )
-                self._own_in(conn, sid, owner, shape.name)
+                self._own_in(conn, sid, owner, shape.name, now)
         except sqlite3.IntegrityError:  # the same content raced in from another request
             self._own(sid, owner, shape.name)
             return self.get_record(sid, owner), False
         return self.get_record(sid, owner), True
 
     @staticmethod
-    def _own_in(conn, sid: str, owner: str, name: str | None) -> bool:
-        """Add ``owner`` (and its label) to a shape; True when the owner is new."""
+    def _own_in(conn, sid: str, owner: str, name: str | None, now: str | None = None) -> bool:
+        """Add ``owner`` (and its label) to a shape at ``now``; True when the owner is new."""
         cur = conn.execute("INSERT OR IGNORE INTO shape_owners (shape_id, owner, created_at) VALUES (?, ?, ?)",
-                           (sid, owner, _now()))  # fmt: skip
+                           (sid, owner, now or _now()))  # fmt: skip
         if name is not None:
             conn.execute("INSERT OR IGNORE INTO shape_labels (shape_id, owner, name) VALUES (?, ?, ?)",
                          (sid, owner, name))  # fmt: skip

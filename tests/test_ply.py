@@ -107,11 +107,12 @@ def test_binary_faces_of_several_sizes_are_read_record_by_record(fmt):
                               "holds 6 and 2: the file is cut short")  # fmt: skip
 
 
-def test_ascii_faces_of_several_sizes_go_to_the_general_parser():
+def test_ascii_faces_of_several_sizes_are_read_record_by_record():
+    """(Once left to trimesh's lenient parser, which stored files whose counts lied.)"""
     x = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0]], float)
     data = _ply("ascii", x, [np.array([0, 1, 2, 3]), np.array([1, 4, 2])])
-    assert read_ply(data) is None
-    assert read_shape(data, "ply").n_elements == 3  # trimesh fans the quad
+    assert read_ply(data)[1].tolist() == [[0, 1, 2], [0, 2, 3], [1, 4, 2]]  # the quad fanned
+    assert read_shape(data, "ply").n_elements == 3
 
 
 @pytest.mark.parametrize("fmt", list(FORMATS))

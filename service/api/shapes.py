@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Request, Response
+from fastapi.responses import StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
-from ..domain import geometry, writers
+from ..domain import geometry, jsontext, writers
 from ..domain.errors import InvalidRequest, NotFound, StoreFull
 from ..domain.readers import FORMATS, check_size, format_from_name, normalise_format, read_json, read_shape
 from ..domain.shapes import check_name
@@ -58,17 +58,21 @@ def _text_field(form, field: str) -> str | None:
     return values[0] if values else None
 
 
+def _json_body(body: bytes):
+    try:
+        with jsontext.collector_paused():  # off the event loop, a part at a time
+            return jsontext.loads(body)
+    except RecursionError:
+        raise InvalidBody("the body is not valid JSON: nested too deeply") from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise InvalidBody(f"the body is not valid JSON: {exc}") from None
+
+
 async def _parse_upload(request: Request, max_elements: int):
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype == "application/json":
         body = await request.body()
-        try:
-            obj = json.loads(body)
-        except RecursionError:
-            raise InvalidBody("the body is not valid JSON: nested too deeply") from None
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise InvalidBody(f"the body is not valid JSON: {exc}") from None
-        return lambda: check_size(read_json(obj), max_elements)
+        return lambda: check_size(read_json(_json_body(body), None, max_elements), max_elements)  # off the loop
     if ctype == "multipart/form-data":
         form = await request.form()
         uploads = form.getlist("file")
@@ -161,9 +165,10 @@ def get_shape_geometry(
         )
     # the caller's own name for it: stored geometry is shared by the owners who uploaded it
     named = dataclasses.replace(shape, name=ctx.store.label(shape_id, caller.sees), _cache=shape._cache)
-    data, media = writers.write(named, format, curve_cells)
-    return Response(
-        data, media_type=media, headers={"Content-Disposition": f'attachment; filename="{shape_id}.{format}"'}
+    # written as it is sent: a large mesh's text is never whole, the event loop runs between parts
+    parts, media = writers.stream(named, format, curve_cells)
+    return StreamingResponse(
+        parts, media_type=media, headers={"Content-Disposition": f'attachment; filename="{shape_id}.{format}"'}
     )
 
 

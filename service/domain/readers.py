@@ -9,12 +9,12 @@ first appearance.
 from __future__ import annotations
 
 import io
-import json
 import warnings
 from pathlib import Path
 
 import numpy as np
 
+from . import glb, jsontext
 from .errors import ShapeError, TooLarge, UnknownFormat
 from .ply import read_ply
 from .shapes import Shape, check_name, from_arrays
@@ -66,9 +66,9 @@ def read_shape(source, format: str | None = None, name: str | None = None, max_e
     if fmt == "vtk":
         shape = read_vtk(data, name)
     elif fmt == "json":
-        shape = read_json(data, name)
+        shape = read_json(data, name, max_elements)
     elif fmt == "obj":
-        shape = read_obj(data, name)
+        shape = read_obj(data, name, max_elements)
     elif fmt == "ply" and (arrays := read_ply(data, max_elements)) is not None:
         shape = _from_ply(*arrays, name=name)
     else:
@@ -123,10 +123,25 @@ _OBJ_IGNORED = {
 }
 
 
-def read_obj(data: bytes, name: str | None = None) -> Shape:
+def _count_obj(data: bytes, max_elements: int | None) -> None:
+    """``TooLarge`` before an OBJ is parsed when its ``v``, ``f`` or ``l`` lines alone pass
+    ``max_elements`` (each is at least one vertex, face or edge)."""
+    if max_elements is None:
+        return
+    for key, what in ((b"v", "vertex"), (b"f", "face"), (b"l", "line")):
+        n = sum(data.count(b"\n" + key + sep) + data.startswith(key + sep) for sep in (b" ", b"\t"))
+        if n > max_elements:
+            raise TooLarge(f"the OBJ file has {n} {what} lines, more than the limit of {max_elements} "
+                           "(CURRENTS_MAX_ELEMENTS)")  # fmt: skip
+
+
+def read_obj(data: bytes, name: str | None = None, max_elements: int | None = None) -> Shape:
     """Wavefront OBJ: ``v`` records are the vertices, in file order; ``f`` polygons are
     fan-triangulated, ``l`` polylines give curve edges. Indices may be 1-based or negative
-    (relative to the vertices read so far); ``v/vt/vn`` references keep only the ``v``."""
+    (relative to the vertices read so far); ``v/vt/vn`` references keep only the ``v``.
+    Past ``max_elements`` of anything, ``TooLarge`` (counted before parsing, and as it goes)."""
+    _count_obj(data, max_elements)
+    limit = max_elements if max_elements is not None else float("inf")
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError:
@@ -176,6 +191,9 @@ def read_obj(data: bytes, name: str | None = None) -> Shape:
                 raise ShapeError("unreadable", f"OBJ line {lineno}: a face needs 3 or more vertices, found {len(args)}")
             idx = [index(a, lineno) for a in args]
             faces.extend((idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1))
+            if len(faces) > limit:  # polygons fan into more triangles than their lines
+                raise TooLarge(f"the OBJ file's faces pass the limit of {max_elements} triangles by line {lineno} "
+                               "(CURRENTS_MAX_ELEMENTS)")  # fmt: skip
         elif key == "l":
             if len(args) < 2:
                 raise ShapeError("unreadable", f"OBJ line {lineno}: a line needs 2 or more vertices, found {len(args)}")
@@ -224,6 +242,8 @@ def read_trimesh(data: bytes, fmt: str, name: str | None = None, max_elements: i
     import trimesh
 
     data = _as_utf8_text(data, fmt)
+    if fmt == "glb":
+        glb.check_counts(data, max_elements)  # before trimesh builds the scene
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # texture-coordinate noise that does not concern geometry
@@ -320,15 +340,25 @@ def parse_json(data: bytes | str):
     """JSON text -> Python objects; ShapeError for text that is not JSON or nests deeper
     than any shape does."""
     try:
-        return json.loads(data)
+        with jsontext.collector_paused():
+            return jsontext.loads(data)
     except RecursionError:
         raise ShapeError("unreadable", "not valid JSON: nested too deeply") from None
     except (ValueError, UnicodeDecodeError) as exc:
         raise ShapeError("unreadable", f"not valid JSON: {exc}") from None
 
 
+_ROWS_AT_ONCE = 1 << 16  # rows of a JSON array made into numpy at a time (the interpreter is free between)
+
+
 def _numbers(value, field: str, integers: bool = False):
     """A nested list of JSON numbers (not strings, not booleans) as an array."""
+    if isinstance(value, list) and len(value) > _ROWS_AT_ONCE:
+        parts = [_numbers(value[k : k + _ROWS_AT_ONCE], field, integers) for k in range(0, len(value), _ROWS_AT_ONCE)]
+        try:
+            return np.concatenate(parts)
+        except ValueError:
+            raise ShapeError("bad-array", f"{field} must be a rectangular array: its rows differ in length") from None
     try:
         a = np.asarray(value)
     except (ValueError, TypeError):
@@ -340,12 +370,17 @@ def _numbers(value, field: str, integers: bool = False):
     return a
 
 
-def read_json(data, name: str | None = None) -> Shape:
+def read_json(data, name: str | None = None, max_elements: int | None = None) -> Shape:
     """``{"vertices": [[x, y(, z)], ...], "faces": [[i, j, k], ...]}`` or ``"edges"``, as
-    text or as already parsed JSON."""
+    text or as already parsed JSON; lists longer than ``max_elements`` are refused before
+    any array is made."""
     obj = parse_json(data) if isinstance(data, (bytes, bytearray, str)) else data
     if not isinstance(obj, dict) or "vertices" not in obj:
         raise ShapeError("bad-array", 'JSON shapes are objects with "vertices" and "faces" or "edges"')
+    sizes = {k: len(obj[k]) if isinstance(obj.get(k), list) else 0 for k in ("vertices", "faces", "edges")}
+    if max_elements is not None and max(sizes.values()) > max_elements:
+        raise TooLarge(f"the shape has {sizes['vertices']} vertices and {sizes['faces'] or sizes['edges']} elements, "
+                       f"more than the limit of {max_elements} (CURRENTS_MAX_ELEMENTS)")  # fmt: skip
     unknown = set(obj) - {"vertices", "faces", "edges", "name"}
     if unknown:
         raise ShapeError("bad-array", f"unknown JSON fields: {', '.join(sorted(unknown)[:5])}")

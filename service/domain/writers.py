@@ -8,6 +8,7 @@ Every file written here reads back through ``service.readers`` to the same shape
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -30,13 +31,45 @@ def _number(x: float) -> str:
     return repr(float(x))  # shortest text that reads back to the same float64
 
 
-def to_json(shape: Shape) -> dict:
+ROWS_A_CHUNK = 8192  # rows of vertices or elements written at a time: a download's text is never whole
+
+
+def _rows_json(a: np.ndarray, chunk: int) -> Iterator[bytes]:
+    """A 2D array as the text of a JSON list of lists, ``chunk`` rows at a time."""
+    yield b"["
+    for i in range(0, len(a), chunk):
+        text = json.dumps(a[i : i + chunk].tolist())[1:-1]
+        yield ((", " if i else "") + text).encode()
+    yield b"]"
+
+
+def stream_json(shape: Shape, chunk: int = ROWS_A_CHUNK) -> Iterator[bytes]:
     """``{"vertices", "faces" | "edges", "name"}``: the body ``POST /shapes`` takes."""
     key = "faces" if shape.kind == "surface" else "edges"
-    return {"vertices": upload_vertices(shape).tolist(), key: shape.elements.tolist(), "name": shape.name}
+    yield b'{"vertices": '
+    yield from _rows_json(upload_vertices(shape), chunk)
+    yield f', "{key}": '.encode()
+    yield from _rows_json(shape.elements, chunk)
+    yield f', "name": {json.dumps(shape.name)}}}'.encode()
 
 
-def to_vtk(shape: Shape, curve_cells: str = "lines", title: str | None = None) -> bytes:
+def _points(shape: Shape, chunk: int) -> Iterator[bytes]:
+    """The vertices as text lines of 3 coordinates (planar ones at z = 0)."""
+    for i in range(0, shape.n_vertices, chunk):
+        v = np.zeros((min(chunk, shape.n_vertices - i), 3))
+        v[:, : shape.dim] = shape.vertices[i : i + chunk]
+        yield "".join(" ".join(_number(c) for c in row) + "\n" for row in v).encode()
+
+
+def _cells(elements: np.ndarray, chunk: int) -> Iterator[bytes]:
+    """Faces or edges as text lines: their corner count, then their indices."""
+    k = elements.shape[1]
+    for i in range(0, len(elements), chunk):
+        yield "".join(f"{k} " + " ".join(map(str, row)) + "\n" for row in elements[i : i + chunk].tolist()).encode()
+
+
+def stream_vtk(shape: Shape, curve_cells: str = "lines", title: str | None = None,
+               chunk: int = ROWS_A_CHUNK) -> Iterator[bytes]:  # fmt: skip
     """ASCII legacy VTK (version 4.2, the layout ParaView and Deformetrica read) POLYDATA.
 
     Points always have 3 coordinates (planar shapes at z = 0, as VTK stores 2D data);
@@ -45,41 +78,46 @@ def to_vtk(shape: Shape, curve_cells: str = "lines", title: str | None = None) -
     """
     if curve_cells not in CURVE_CELLS:
         raise ValueError(f"curve_cells must be one of {', '.join(CURVE_CELLS)}")
-    v = np.zeros((shape.n_vertices, 3))
-    v[:, : shape.dim] = shape.vertices
     title = (title or shape.name or "currents-service shape").replace("\n", " ")[:255]
-    out = [f"# vtk DataFile Version 4.2\n{title}\nASCII\nDATASET POLYDATA\n", f"POINTS {len(v)} double\n"]
-    out += [" ".join(_number(c) for c in row) + "\n" for row in v]
+    yield f"# vtk DataFile Version 4.2\n{title}\nASCII\nDATASET POLYDATA\nPOINTS {shape.n_vertices} double\n".encode()
+    yield from _points(shape, chunk)
     el = shape.elements
-    k = el.shape[1]
     section = "POLYGONS" if shape.kind == "surface" or curve_cells == "polygons" else "LINES"
-    out.append(f"{section} {len(el)} {len(el) * (k + 1)}\n")
-    out += [f"{k} " + " ".join(map(str, row)) + "\n" for row in el.tolist()]
-    return "".join(out).encode()
+    yield f"{section} {len(el)} {len(el) * (el.shape[1] + 1)}\n".encode()
+    yield from _cells(el, chunk)
 
 
-def to_ply(shape: Shape) -> bytes:
+def stream_ply(shape: Shape, chunk: int = ROWS_A_CHUNK) -> Iterator[bytes]:
     """ASCII PLY of a surface: double-precision x y z vertices, triangle faces."""
     if shape.kind != "surface":
         raise ValueError("PLY output holds surfaces: write a curve as json or vtk")
-    v = np.zeros((shape.n_vertices, 3))
-    v[:, : shape.dim] = shape.vertices
-    head = (
+    yield (
         "ply\nformat ascii 1.0\ncomment written by currents-service\n"
-        f"element vertex {len(v)}\nproperty double x\nproperty double y\nproperty double z\n"
+        f"element vertex {shape.n_vertices}\nproperty double x\nproperty double y\nproperty double z\n"
         f"element face {shape.n_elements}\nproperty list uchar int vertex_indices\nend_header\n"
-    )
-    body = [" ".join(_number(c) for c in row) + "\n" for row in v]
-    body += ["3 " + " ".join(map(str, row)) + "\n" for row in shape.elements.tolist()]
-    return (head + "".join(body)).encode()
+    ).encode()
+    yield from _points(shape, chunk)
+    yield from _cells(shape.elements, chunk)
+
+
+MEDIA_TYPES = {"json": "application/json", "vtk": "application/octet-stream", "ply": "application/octet-stream"}
+
+
+def stream(shape: Shape, fmt: str, curve_cells: str = "lines") -> tuple[Iterator[bytes], str]:
+    """(bytes of ``shape`` in ``fmt`` a few thousand rows at a time, media type); ``fmt``
+    one of ``GEOMETRY_FORMATS``."""
+    if fmt == "json":
+        return stream_json(shape), MEDIA_TYPES[fmt]
+    if fmt == "vtk":
+        return stream_vtk(shape, curve_cells), MEDIA_TYPES[fmt]
+    if fmt == "ply":
+        if shape.kind != "surface":
+            raise ValueError("PLY output holds surfaces: write a curve as json or vtk")
+        return stream_ply(shape), MEDIA_TYPES[fmt]
+    raise ValueError(f"unknown geometry format {fmt!r}: expected one of {', '.join(GEOMETRY_FORMATS)}")
 
 
 def write(shape: Shape, fmt: str, curve_cells: str = "lines") -> tuple[bytes, str]:
-    """(bytes, media type) of ``shape`` in ``fmt`` (one of ``GEOMETRY_FORMATS``)."""
-    if fmt == "json":
-        return json.dumps(to_json(shape)).encode(), "application/json"
-    if fmt == "vtk":
-        return to_vtk(shape, curve_cells), "application/octet-stream"
-    if fmt == "ply":
-        return to_ply(shape), "application/octet-stream"
-    raise ValueError(f"unknown geometry format {fmt!r}: expected one of {', '.join(GEOMETRY_FORMATS)}")
+    """(bytes, media type) of ``shape`` in ``fmt``, whole (files the CLI writes)."""
+    parts, media = stream(shape, fmt, curve_cells)
+    return b"".join(parts), media
