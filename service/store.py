@@ -12,6 +12,7 @@ from __future__ import annotations
 import datetime as dt
 import io
 import json
+import logging
 import sqlite3
 import threading
 import time
@@ -95,6 +96,14 @@ CREATE TABLE IF NOT EXISTS meta (
     value        TEXT NOT NULL
 );
 """
+
+
+log = logging.getLogger(__name__)
+
+
+def _disk_full(exc: sqlite3.OperationalError) -> bool:
+    text = str(exc)
+    return "full" in text or "disk I/O" in text
 
 
 def _blob(a: np.ndarray) -> memoryview:
@@ -216,6 +225,7 @@ class Store:
         with self._conn() as c:
             c.executescript(SCHEMA)
             self._migrate(c)
+        self._reserve()
 
     @staticmethod
     def _migrate(c: sqlite3.Connection) -> None:
@@ -265,9 +275,15 @@ class Store:
         if conn is None:
             conn = sqlite3.connect(self.path, timeout=self.timeout, check_same_thread=False)
             conn.row_factory = sqlite3.Row
+            # a new store gives freed pages back to the disk (``_freeing``); an older one keeps
+            # them for its later writes (switching needs a VACUUM, twice its size on disk)
+            conn.execute("PRAGMA auto_vacuum=INCREMENTAL")
             conn.execute("PRAGMA journal_mode=WAL")
             conn.execute("PRAGMA foreign_keys=ON")
             conn.execute("PRAGMA synchronous=NORMAL")
+            # freed pages are not zeroed through the log (a build's default may be ON): a
+            # delete then writes a few pages, not the size of what it frees, and runs on a full disk
+            conn.execute("PRAGMA secure_delete=FAST")
             self._local.conn = conn
             with self._lock:
                 self._all.append(conn)
@@ -338,9 +354,57 @@ class Store:
         self._own(sid, owner, name)
 
     def size_mb(self) -> float:
-        """The store's size on disk (database and write-ahead log), MiB."""
-        files = [self.path, self.path.with_name(self.path.name + "-wal")]
-        return sum(f.stat().st_size for f in files if f.exists()) / 2**20
+        """What the store holds, MiB: the database's pages in use (pages freed by deletes
+        are not counted: later writes reuse them) and its write-ahead log. Shapes, cached
+        sums, jobs, tiles and results alike: this is what the quota counts."""
+        c = self._conn()
+        pages = c.execute("PRAGMA page_count").fetchone()[0] - c.execute("PRAGMA freelist_count").fetchone()[0]
+        size = pages * c.execute("PRAGMA page_size").fetchone()[0]
+        wal = self.path.with_name(self.path.name + "-wal")
+        return (size + (wal.stat().st_size if wal.exists() else 0)) / 2**20
+
+    # a file of this many bytes kept beside the database and given up when the disk is full,
+    # so that a delete (which writes to the log before it frees anything) can still run
+    RESERVE_BYTES = 8 * 2**20
+
+    def _reserve(self) -> None:
+        """Keep the reserve file (quietly not, on a disk that has no room for it)."""
+        path = self.data_dir / "reserve.bin"
+        if path.exists() and path.stat().st_size == self.RESERVE_BYTES:
+            return
+        try:
+            with open(path, "wb") as fh:
+                fh.write(bytes(self.RESERVE_BYTES))  # written, not sparse: the blocks are taken
+        except OSError:
+            path.unlink(missing_ok=True)
+
+    def _freeing(self, write):
+        """Run a write that frees space (a delete); on a full disk, give up the reserve file
+        and run it again, then shrink the log and take the reserve back if there is room."""
+        try:
+            out = write()
+        except sqlite3.OperationalError as exc:
+            if not _disk_full(exc):
+                raise
+            (self.data_dir / "reserve.bin").unlink(missing_ok=True)
+            out = write()
+        conn = self._conn()
+        reserve = self.data_dir / "reserve.bin"
+        try:
+            # the log into the database (which may have to grow for it: on a full disk, with
+            # the reserve's room), then the freed pages off the end of the file
+            if conn.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()[0] and reserve.exists():
+                reserve.unlink()
+                conn.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+            # a few hundred pages at a time, each moved through the log before the file shrinks
+            while conn.execute("PRAGMA freelist_count").fetchone()[0]:
+                conn.execute("PRAGMA incremental_vacuum(256)").fetchall()
+                if conn.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()[0]:
+                    break  # a reader holds the log: the rest at the next delete
+        except sqlite3.OperationalError as exc:
+            log.warning("after a delete, the store could not give its space back yet: %s", exc)
+        self._reserve()
+        return out
 
     def exists(self, sid: str) -> bool:
         return self._conn().execute("SELECT 1 FROM shapes WHERE id = ?", (sid,)).fetchone() is not None
@@ -432,7 +496,11 @@ class Store:
 
     def delete_shape(self, sid: str, owner: str | None = None) -> bool:
         """``owner``'s hold on the shape removed, the shape itself (and all cached for it)
-        once nobody holds it; an administrator (None) removes it for everyone."""
+        once nobody holds it; an administrator (None) removes it for everyone. Works on a
+        full disk too (``_freeing``)."""
+        return self._freeing(lambda: self._delete_shape(sid, owner))
+
+    def _delete_shape(self, sid: str, owner: str | None) -> bool:
         conn = self._conn()
         with conn:
             if owner is not None:
@@ -493,6 +561,10 @@ class Store:
                 )
         except sqlite3.IntegrityError:
             pass  # the shape was deleted meanwhile: nothing to cache
+        except sqlite3.OperationalError as exc:
+            if not _disk_full(exc):
+                raise
+            log.warning("the disk is full: a self-term was computed but not cached")
 
     def count_self_terms(self, sid: str | None = None) -> int:
         if sid is None:
@@ -596,6 +668,18 @@ class Store:
                 (_now(), job_id),
             )
         return cur.rowcount > 0
+
+    def delete_job(self, job_id: str) -> bool:
+        """Remove an ended job with its tiles and result (False: unknown, or still queued
+        or running); works on a full disk too."""
+
+        def delete() -> bool:
+            conn = self._conn()
+            with conn:
+                cur = conn.execute("DELETE FROM jobs WHERE id = ? AND status NOT IN ('queued', 'running')", (job_id,))
+            return cur.rowcount > 0
+
+        return self._freeing(delete)
 
     def cancel_job(self, job_id: str) -> bool:
         """queued/running -> cancelled; False when the job had already ended."""

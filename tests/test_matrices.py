@@ -114,7 +114,9 @@ def test_progress_moves_and_cancel_stops_the_job(tmp_path):
             f"job {job_id} is cancelled: the result exists once it has succeeded (or ask for what it finished "
             "with partial=true)",
         )
-        assert_problem(c.delete(f"/jobs/{job_id}"), 409, f"job {job_id} has already ended (cancelled)")
+        # an ended job is deleted by a second DELETE (once a 409: its result could not be removed)
+        assert c.delete(f"/jobs/{job_id}").status_code == 204
+        assert_problem(c.get(f"/jobs/{job_id}"), 404)
 
 
 def test_an_interrupted_job_resumes_from_its_tiles_after_a_restart(tmp_path, device):

@@ -7,7 +7,7 @@ import dataclasses
 import threading
 
 from ..compute.opencl import Device
-from ..domain.errors import NotFound
+from ..domain.errors import NotFound, StoreFull
 from ..domain.shapes import Shape
 from ..jobs import JobRunner
 from ..settings import Settings
@@ -51,3 +51,15 @@ class AppContext:
     jobs: JobRunner
     queue: object = None  # api.distances.DeviceQueue
     counters: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+
+    def check_quota(self, adds_mb: float = 0.0, what: str = "this") -> None:
+        """507 when the store already holds its quota (CURRENTS_MAX_STORE_MB), or would pass
+        it with the ``adds_mb`` that ``what`` will keep."""
+        quota = self.settings.max_store_mb
+        if quota is None:
+            return
+        used = self.store.size_mb()
+        if used >= quota or used + adds_mb > quota:
+            more = f"; {what} would add about {adds_mb:.1f} MiB" if adds_mb else ""
+            raise StoreFull(f"the store holds {used:.1f} MiB, its quota is {quota:g} MiB (CURRENTS_MAX_STORE_MB){more}: "
+                            "delete shapes or jobs first")  # fmt: skip

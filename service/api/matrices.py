@@ -137,6 +137,8 @@ def create_matrix_job(req: MatrixRequest, ctx: Context, caller: CallerDep):
         raise TooLarge(f"a {len(rows)} x {n_cols} matrix has {cells:,} entries, more than the limit of {limit:,} "
                        "(CURRENTS_MAX_MATRIX_CELLS): ask for blocks of rows or columns",
                        estimate_cells=cells)  # fmt: skip
+    # the result (distances and bounds, float64) and its tiles while it runs
+    ctx.check_quota(2 * 16 * cells / 2**20, "this matrix")
     records = _check_ids(ctx, rows, "shapes", caller.sees)
     if req.columns is not None:
         records += _check_ids(ctx, req.columns, "columns", caller.sees)
@@ -169,11 +171,16 @@ def get_job(job: StoredJob):
     return _status(job)
 
 
-@router.delete("/jobs/{job_id}", operation_id="cancel_job", response_model=JobStatus)
+@router.delete("/jobs/{job_id}", operation_id="cancel_job", response_model=JobStatus,
+               responses={204: {"description": "an ended job, deleted with its result"}})  # fmt: skip
 def cancel_job(job: StoredJob, ctx: Context):
-    """Cancel a queued or running job (the runner stops at its next tile, within a second or so)."""
-    if not ctx.jobs.cancel(job["id"]):
-        raise Conflict(f"job {job['id']} has already ended ({job['status']})", code="job-ended")
+    """Cancel a queued or running job (the runner stops at its next tile, within a second or
+    so; a registration at its next time step) and answer its status; delete an ended job
+    (succeeded, failed or cancelled) with its result and answer 204."""
+    if job["status"] not in ("queued", "running") or not ctx.jobs.cancel(job["id"]):
+        if not ctx.store.delete_job(job["id"]):
+            raise Conflict(f"job {job['id']} changed while it was being deleted: try again", code="job-busy")
+        return Response(status_code=204)
     return _status(ctx.store.get_job(job["id"]))
 
 

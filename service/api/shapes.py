@@ -10,7 +10,7 @@ from fastapi.responses import StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
 from ..domain import geometry, jsontext, writers
-from ..domain.errors import InvalidRequest, NotFound, StoreFull
+from ..domain.errors import InvalidRequest, NotFound
 from ..domain.readers import FORMATS, check_size, format_from_name, normalise_format, read_json, read_shape
 from ..domain.shapes import check_name
 from ..domain.writers import CURVE_CELLS, GEOMETRY_FORMATS
@@ -106,10 +106,7 @@ def _ingest(parse):
 )
 async def upload_shape(request: Request, response: Response, ctx: Context, caller: CallerDep):
     """Upload a shape; the id comes from its content, so a re-upload answers 200 with the same id."""
-    quota = ctx.settings.max_store_mb
-    if quota is not None and (used := ctx.store.size_mb()) >= quota:
-        raise StoreFull(f"the store holds {used:.1f} MiB, its quota is {quota:g} MiB (CURRENTS_MAX_STORE_MB): "
-                        "delete shapes or jobs first")  # fmt: skip
+    ctx.check_quota()
     parse = await _parse_upload(request, ctx.settings.max_elements)
     shape, reps = await run_in_threadpool(_ingest, parse)
     rec, created = await run_in_threadpool(ctx.store.add_shape, shape, reps, caller.owner)
