@@ -46,9 +46,9 @@ def test_an_ended_job_is_deleted_with_its_result_and_frees_the_quota(tmp_path):
         assert_problem(c.get(f"/jobs/{job}"), 404)
         assert_problem(c.get(f"/jobs/{job}/result"), 404)
         assert store.size_mb() < before + 1  # freed pages are not counted: later writes reuse them
-        running = c.post("/registrations", json={"source": a, "target": b, "metric": {"lengthscale": 0.05},
-                                                 "deformation": {"lengthscale": 0.1}, "noise_std": 0.001,
-                                                 "max_iterations": 100000, "tolerance": 0}).json()["job_id"]  # fmt: skip
+        long = {"source": a, "target": b, "metric": {"lengthscale": 0.05}, "deformation": {"lengthscale": 0.1},
+                "noise_std": 0.001, "max_iterations": 100000, "tolerance": 0}  # fmt: skip
+        running = c.post("/registrations", json=long).json()["job_id"]
         wait(c, running, statuses=("running",))
         assert c.delete(f"/jobs/{running}").json()["status"] == "cancelled"  # a running job is cancelled first
         wait(c, running, statuses=("cancelled",))
@@ -59,8 +59,19 @@ def _tmpfs_server(data_dir, port, size_mb):
     """``currents serve`` in a mount namespace of its own, its data directory a tmpfs of
     ``size_mb`` (root can mount one: the suite runs as root here and in CI)."""
     d = str(data_dir)
-    cmd = ["unshare", "-m", "sh", "-c", f'mount -t tmpfs -o size={size_mb}m tmpfs "{d}" && exec "$@"', "sh",
-           sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--data-dir", d, "--log-level", "warning"]  # fmt: skip
+    serve = [
+        sys.executable,
+        "-m",
+        "service.cli",
+        "serve",
+        "--port",
+        str(port),
+        "--data-dir",
+        d,
+        "--log-level",
+        "warning",
+    ]
+    cmd = ["unshare", "-m", "sh", "-c", f'mount -t tmpfs -o size={size_mb}m tmpfs "{d}" && exec "$@"', "sh", *serve]
     proc = subprocess.Popen(cmd, env={**os.environ, "CURRENTS_STORE_TIMEOUT": "2"}, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT)  # fmt: skip
     deadline = time.monotonic() + 60

@@ -61,5 +61,5 @@ class AppContext:
         used = self.store.size_mb()
         if used >= quota or used + adds_mb > quota:
             more = f"; {what} would add about {adds_mb:.1f} MiB" if adds_mb else ""
-            raise StoreFull(f"the store holds {used:.1f} MiB, its quota is {quota:g} MiB (CURRENTS_MAX_STORE_MB){more}: "
-                            "delete shapes or jobs first")  # fmt: skip
+            raise StoreFull(f"the store holds {used:.1f} MiB, its quota is {quota:g} MiB "
+                            f"(CURRENTS_MAX_STORE_MB){more}: delete shapes or jobs first")  # fmt: skip
