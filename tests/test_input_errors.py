@@ -115,3 +115,31 @@ def test_an_unexpected_error_is_a_500_problem_on_a_connection_that_stays_open(tm
 def client(tmp_path):
     with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
         yield c
+
+
+@pytest.mark.parametrize(
+    "metric, detail",
+    [({"lengthscale": 1e-150}, "more than double precision can square (2e+140): use a larger lengthscale"),
+     ({"lengthscale": 1e-150, "precision": "single"}, "more than double precision can square"),
+     ({"lengthscale": 1e-20, "precision": "single"}, "single precision can square (2e+17): use precision double or")],
+)  # fmt: skip
+def test_a_matrix_no_precision_can_compute_is_refused_at_once(client, metric, detail):
+    """As /distances answers (once accepted, to fail later with advice to use 'auto' to a
+    request that was auto)."""
+    x, e = ellipse(20)
+    ids = [upload_arrays(client, x, e)["id"], upload_arrays(client, 2 * x, e)["id"]]
+    r = client.post("/matrices", json={"shapes": ids, "metric": metric})
+    assert detail in assert_problem(r, 422)["detail"]
+    assert client.get("/jobs").json()["jobs"] == []
+    d = client.post("/distances", json={"source": ids[0], "target": ids[1], "metric": metric})
+    assert detail in assert_problem(d, 422)["detail"]  # the same advice (the size from other points)
+
+
+def test_an_auto_matrix_whose_single_pass_cannot_square_runs_in_double(client):
+    x, e = ellipse(20)
+    ids = [upload_arrays(client, x, e)["id"], upload_arrays(client, 2 * x, e)["id"]]
+    metric = {"lengthscale": 1e-20}
+    job = client.post("/matrices", json={"shapes": ids, "metric": metric}).json()["job_id"]
+    assert wait(client, job)["status"] == "succeeded"
+    d = client.post("/distances", json={"source": ids[0], "target": ids[1], "metric": metric}).json()
+    assert client.get(f"/jobs/{job}/result").json()["squared_distances"][0][1] == d["squared_distance"]

@@ -9,6 +9,7 @@ from fastapi import APIRouter, Query, Response
 from fastapi.responses import JSONResponse, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field
 
+from ..compute.opencl import range_precision
 from ..domain.errors import Conflict, InvalidRequest, NotFound, TooLarge
 from ..domain.metric_schema import Metric
 from ..domain.metrics import MetricSpec, check_matrix_compatible
@@ -145,6 +146,9 @@ def create_matrix_job(req: MatrixRequest, ctx: Context, caller: CallerDep):
     # shapes that cannot be compared, or a metric that does not apply to them: 422 now,
     # not a failed job later
     _, spec = check_matrix_compatible([(r["kind"], r["dim"]) for r in records], spec)
+    # numbers no precision holds: 422 now, as /distances answers (auto with coordinates single
+    # cannot square runs in double)
+    spec = range_precision([ctx.shapes.get(r["id"]) for r in records], spec)
     job_id = ctx.jobs.submit(rows, req.columns, spec, owner=caller.owner)
     links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}
     return JSONResponse(

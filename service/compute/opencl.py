@@ -64,6 +64,32 @@ EXP_ROUNDING = {0: 6, 1: 6, 2: 5}
 SMALLEST_NORMAL = 2.0**-126  # float32 products below it are flushed (-cl-denorms-are-zero)
 
 
+def range_precision(shapes, spec):
+    """``spec`` in a precision that can square the coordinates of all of ``shapes`` (their
+    half extent in units of the smallest lengthscale, as a launch packs them): itself when
+    it can; for ``auto`` whose single pass cannot, double alone; ``OutOfRange`` when its own
+    precision cannot (single), or double cannot either, saying what would."""
+    unit = power_of_two(min(spec.lengthscale))
+    radius = max((0.5 * float(np.ptp(s.vertices, axis=0).max()) / unit for s in shapes if s.n_vertices), default=0.0)
+    if radius <= MAX_RADIUS[False] or (spec.precision == "double" and radius <= MAX_RADIUS[True]):
+        return spec
+    if spec.precision == "auto" and radius <= MAX_RADIUS[True]:
+        return spec.with_precision("double")
+    raise out_of_range(radius, spec.precision != "single")
+
+
+def out_of_range(radius: float, double: bool):
+    """The error for coordinates ``radius`` lengthscales from their centre, more than the
+    precision asked for (``double``) can square; its advice is what would hold them."""
+    from ..domain.errors import OutOfRange
+
+    double = double or radius > MAX_RADIUS[True]  # single asked, but double could not either
+    return OutOfRange(f"the shapes are {2 * radius:.3g} lengthscales across, more than "
+                      f"{'double' if double else 'single'} precision can square ({2 * MAX_RADIUS[double]:g}): "
+                      + ("use a larger lengthscale" if double else "use precision double or auto, or a larger "
+                         "lengthscale"))  # fmt: skip
+
+
 def power_of_two(x: float) -> float:
     """The power of two nearest to x > 0: scaling by it is exact."""
     return math.ldexp(1.0, round(math.log2(x)))
@@ -484,11 +510,7 @@ class Device:
             blocks[:, first : first + lay.blocks.shape[1]] = lay.blocks
         radii = np.array([lay.radius for lay in layouts])
         if radii.max(initial=0.0) > MAX_RADIUS[spec.double]:
-            raise OutOfRange(
-                f"the shapes are {2 * radii.max():.3g} lengthscales across, more than "
-                f"{'double' if spec.double else 'single'} precision can square ({2 * MAX_RADIUS[spec.double]:g}): "
-                + ("use precision double or auto, or a larger lengthscale" if not spec.double
-                   else "use a larger lengthscale"))  # fmt: skip
+            raise out_of_range(float(radii.max()), spec.double)
         mf = self._cl.mem_flags
         buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=host)
         blocks_buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=blocks)
