@@ -60,7 +60,7 @@ class Settings(BaseSettings):
     api_keys_file: Path | None = Field(None, description="a file of SHA-256 hex digests of API keys, one a line")
     admin_keys: str | None = Field(None, description="comma-separated keys that see every owner's shapes and jobs")
     allowed_hosts: str = Field(
-        "127.0.0.1,localhost,[::1],testserver", description="Host headers answered (comma-separated; * for any)"
+        "127.0.0.1,localhost,[::1]", description="Host headers answered (comma-separated names; * for any)"
     )
     cors_origins: str | None = Field(None, description="origins allowed to read answers from a browser (CORS)")
     header_timeout: float = Field(10.0, gt=0, description="seconds a connection has to send a request's headers")

@@ -16,6 +16,10 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
+# Starlette's TestClient sends "Host: testserver", a name the service does not answer to by
+# default; the suite's apps allow it (tests/test_hosts.py checks the default without it)
+os.environ.setdefault("CURRENTS_ALLOWED_HOSTS", "127.0.0.1,localhost,[::1],testserver")
+
 SHIPPED = Path(__file__).resolve().parent / "data"
 
 

@@ -121,8 +121,8 @@ class Guard:
             return await self.app(scope, receive, send)
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", ())}
         host = headers.get("host", "")
-        name = host.rsplit(":", 1)[0] if not host.endswith("]") else host
-        if "*" not in self.hosts and name.lower() not in self.hosts:
+        name = host_name(host)
+        if name is None or ("*" not in self.hosts and name not in self.hosts):
             return await self._problem(send, 400, "Bad request", "host-not-allowed",
                                        f"the Host header {host[:80]!r} is not one this service answers to "
                                        "(CURRENTS_ALLOWED_HOSTS)")  # fmt: skip
@@ -137,6 +137,18 @@ class Guard:
                                        [(b"www-authenticate", b'Bearer realm="currents"')])  # fmt: skip
         scope.setdefault("state", {})["caller"] = caller or Caller(owner="", sees="")
         return await self.app(scope, receive, send)
+
+
+HOST = re.compile(r"(?P<name>\[[0-9a-fA-F:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]{0,251}[A-Za-z0-9])?)(?::(?P<port>[0-9]{1,5}))?")
+
+
+def host_name(host: str) -> str | None:
+    """The name of a Host header (lower case, without its port), or None when the header is
+    no host[:port] at all (``a:1@b``, ``a:abc``, a port over 65535, spaces...)."""
+    m = HOST.fullmatch(host)
+    if m is None or (m["port"] is not None and int(m["port"]) > 65535):
+        return None
+    return m["name"].lower()
 
 
 def _cross_site(headers: dict, host: str) -> bool:
