@@ -55,6 +55,9 @@ class Settings(BaseSettings):
     max_matrix_cells: int = Field(
         4_000_000, ge=1, description="most entries (rows x columns) of one matrix job's result (413 beyond)"
     )
+    max_jobs_per_owner: int = Field(
+        64, ge=1, description="queued and running jobs one key (owner) may have at once (429 beyond)"
+    )
     max_queued: int = Field(32, ge=1, description="distances waiting for the device before /distances answers 503")
     api_keys: str | None = Field(None, description="comma-separated API keys; with keys, every request needs one")
     api_keys_file: Path | None = Field(None, description="a file of SHA-256 hex digests of API keys, one a line")

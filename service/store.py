@@ -752,6 +752,11 @@ class Store:
         a = _array(row["result"])
         return (a[0], a[1]) if a.ndim == 3 else (a, np.full_like(a, np.nan))
 
+    def count_active_jobs(self, owner: str) -> int:
+        """``owner``'s queued and running jobs."""
+        q = "SELECT COUNT(*) FROM jobs WHERE owner = ? AND status IN ('queued', 'running')"
+        return self._conn().execute(q, (owner,)).fetchone()[0]
+
     def unfinished_jobs(self) -> list[str]:
         rows = (
             self._conn()

@@ -152,3 +152,28 @@ def test_a_store_of_the_earlier_layout_keeps_its_names_and_times(tmp_path):
     assert got["names"] == ["old-name"] and got["created_at"] == "2020-01-01T00:00:00.000+00:00"
     assert store.load_shape(rec["id"]).name is None
     store.close()
+
+
+def test_one_key_cannot_fill_the_job_queue(tmp_path):
+    settings = Settings(data_dir=tmp_path / "store", api_keys=f"{A},{B}", max_jobs_per_owner=3)
+    with TestClient(create_app(settings)) as c:
+        a = c.post("/shapes", json=curve(1), headers=auth(A)).json()["id"]
+        b = c.post("/shapes", json=curve(2), headers=auth(A)).json()["id"]
+        body = {"source": a, "target": b, "metric": {"lengthscale": 0.05}, "deformation": {"lengthscale": 0.1},
+                "noise_std": 0.001, "max_iterations": 100000, "tolerance": 0}  # fmt: skip
+        jobs = [c.post("/registrations", json=body, headers=auth(A)).json()["job_id"] for _ in range(3)]
+        r = c.post("/registrations", json=body, headers=auth(A))
+        problem = assert_problem(r, 429)
+        assert "(CURRENTS_MAX_JOBS_PER_OWNER = 3)" in problem["detail"] and r.headers["retry-after"] == "10"
+        m = c.post("/matrices", json={"shapes": [a, b], "metric": {"lengthscale": 0.3}}, headers=auth(A))
+        assert_problem(m, 429)
+        # another key is not held back by it
+        ba = c.post("/shapes", json=curve(1), headers=auth(B)).json()["id"]
+        assert (
+            c.post("/matrices", json={"shapes": [ba], "metric": {"lengthscale": 0.3}}, headers=auth(B)).status_code
+            == 202
+        )
+        for job in jobs:  # cancelled: room again
+            c.delete(f"/jobs/{job}", headers=auth(A))
+        assert c.post("/matrices", json={"shapes": [a, b], "metric": {"lengthscale": 0.3}},
+                      headers=auth(A)).status_code == 202  # fmt: skip

@@ -7,7 +7,7 @@ import dataclasses
 import threading
 
 from ..compute.opencl import Device
-from ..domain.errors import NotFound, StoreFull
+from ..domain.errors import NotFound, StoreFull, TooManyJobs
 from ..domain.shapes import Shape
 from ..jobs import JobRunner
 from ..settings import Settings
@@ -51,6 +51,14 @@ class AppContext:
     jobs: JobRunner
     queue: object = None  # api.distances.DeviceQueue
     counters: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+
+    def check_jobs(self, owner: str) -> None:
+        """429 when ``owner`` already has CURRENTS_MAX_JOBS_PER_OWNER jobs queued or running."""
+        limit = self.settings.max_jobs_per_owner
+        if (n := self.store.count_active_jobs(owner)) >= limit:
+            raise TooManyJobs(f"{n} of your jobs are queued or running, the most one key may have at once "
+                              f"(CURRENTS_MAX_JOBS_PER_OWNER = {limit}): wait for some to end, or cancel some",
+                              retry_after=10)  # fmt: skip
 
     def check_quota(self, adds_mb: float = 0.0, what: str = "this") -> None:
         """507 when the store already holds its quota (CURRENTS_MAX_STORE_MB), or would pass

@@ -88,6 +88,7 @@ async def compute_distance(
     source, target = visible_shape(ctx, caller, req.source), visible_shape(ctx, caller, req.target)
     cost = evaluations(source, target, spec)
     if as_job:
+        ctx.check_jobs(caller.owner)
         ctx.check_quota()  # a job's answer is kept
         job_id = ctx.jobs.submit_distance(req.source, req.target, spec, req.gradient, cost, owner=caller.owner)
         links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}

@@ -139,6 +139,7 @@ def create_matrix_job(req: MatrixRequest, ctx: Context, caller: CallerDep):
                        "(CURRENTS_MAX_MATRIX_CELLS): ask for blocks of rows or columns",
                        estimate_cells=cells)  # fmt: skip
     # the result (distances and bounds, float64) and its tiles while it runs
+    ctx.check_jobs(caller.owner)
     ctx.check_quota(2 * 16 * cells / 2**20, "this matrix")
     records = _check_ids(ctx, rows, "shapes", caller.sees)
     if req.columns is not None:

@@ -28,6 +28,7 @@ from ..domain.errors import (
     StoreBusy,
     StoreFull,
     TooLarge,
+    TooManyJobs,
     UnknownFormat,
 )
 from ..domain.metric_schema import metric_error
@@ -50,8 +51,8 @@ class UnsupportedMediaType(CurrentsError):
 # exception's MRO wins, and its ``title`` names the problem
 STATUS = {InvalidBody: 400, NotFound: 404, Conflict: 409, ShapeGone: 409, UnknownFormat: 415,
           UnsupportedMediaType: 415, ShapeError: 422, MetricError: 422, IncompatibleShapes: 422,
-          InvalidRequest: 422, OutOfRange: 422, TooLarge: 413, Busy: 503, StoreBusy: 503, StoreFull: 507,
-          NoDeviceError: 503, CurrentsError: 500}  # fmt: skip
+          InvalidRequest: 422, OutOfRange: 422, TooLarge: 413, TooManyJobs: 429, Busy: 503, StoreBusy: 503,
+          StoreFull: 507, NoDeviceError: 503, CurrentsError: 500}  # fmt: skip
 HTTP_TITLES = {400: "Bad request", 404: "Not found", 405: "Method not allowed", 413: "Payload too large"}
 
 
@@ -72,9 +73,9 @@ OPERATION_PROBLEMS = {
     "get_shape": (404, 500),
     "get_shape_geometry": (404, 422, 500),
     "delete_shape": (404, 500, 503, 507),
-    "compute_distance": (400, 404, 413, 422, 500, 503, 507),
-    "create_matrix_job": (400, 404, 413, 422, 500, 503, 507),
-    "create_registration_job": (400, 404, 413, 422, 500, 503, 507),
+    "compute_distance": (400, 404, 413, 422, 429, 500, 503, 507),
+    "create_matrix_job": (400, 404, 413, 422, 429, 500, 503, 507),
+    "create_registration_job": (400, 404, 413, 422, 429, 500, 503, 507),
     "list_jobs": (422, 500),
     "get_job": (404, 500),
     "cancel_job": (404, 409, 500, 503, 507),
@@ -129,8 +130,8 @@ LINKS = [
     ("create_matrix_job", "202", "job_id", "job_id", ("get_job", "get_job_result", "cancel_job", "resume_job")),
     ("create_registration_job", "202", "job_id", "job_id", ("get_job", "get_job_result", "cancel_job")),
 ]
-_TITLES = {409: "Conflict", 415: "Unsupported media type", 422: "Invalid request", 500: "Internal error",
-           503: "Service unavailable", 507: "Insufficient storage"}  # fmt: skip
+_TITLES = {409: "Conflict", 415: "Unsupported media type", 422: "Invalid request", 429: "Too many requests",
+           500: "Internal error", 503: "Service unavailable", 507: "Insufficient storage"}  # fmt: skip
 
 
 def _methods(routes, scope) -> set[str]:

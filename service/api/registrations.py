@@ -100,6 +100,7 @@ def create_registration_job(req: RegistrationRequest, ctx: Context, caller: Call
     deformation = Deformation.parse(req.deformation.model_dump())
     check_noise_std(req.noise_std)
     _admit(ctx, source, target, spec, deformation, dim, req.max_iterations)
+    ctx.check_jobs(caller.owner)
     ctx.check_quota()  # its result (and a stored deformed shape) is kept
     params = {"deformation": deformation.to_dict(), "noise_std": req.noise_std, "max_iterations": req.max_iterations,
               "tolerance": req.tolerance, "store_result": req.store_result}  # fmt: skip

@@ -57,6 +57,12 @@ class Busy(CurrentsError):
     code, title = "busy", "Service unavailable"
 
 
+class TooManyJobs(CurrentsError):
+    """An owner's queued and running jobs at the limit (CURRENTS_MAX_JOBS_PER_OWNER)."""
+
+    code, title = "too-many-jobs", "Too many requests"
+
+
 class StoreBusy(CurrentsError):
     """The store is locked by other writers for longer than its timeout: try again."""
 
