@@ -116,3 +116,14 @@ def test_cors_is_off_unless_configured(tmp_path):
     with TestClient(create_app(Settings(data_dir=tmp_path / "b", cors_origins="http://lab.example"))) as c:
         assert c.options("/distances", headers=pre).headers["access-control-allow-origin"] == "http://lab.example"
     assert PROBLEM
+
+
+def test_the_openapi_document_names_the_key_and_its_401(app):
+    doc = app.get("/openapi.json").json()
+    assert doc["components"]["securitySchemes"]["apiKey"]["scheme"] == "bearer"
+    for path, ops in doc["paths"].items():
+        for op in ops.values():
+            if path == "/health":
+                assert "security" not in op and "401" not in op["responses"]
+            else:
+                assert op["security"] == [{"apiKey": []}, {}] and "401" in op["responses"], (path, op["operationId"])

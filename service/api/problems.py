@@ -53,7 +53,8 @@ STATUS = {InvalidBody: 400, NotFound: 404, Conflict: 409, ShapeGone: 409, Unknow
           UnsupportedMediaType: 415, ShapeError: 422, MetricError: 422, IncompatibleShapes: 422,
           InvalidRequest: 422, OutOfRange: 422, TooLarge: 413, TooManyJobs: 429, Busy: 503, StoreBusy: 503,
           StoreFull: 507, NoDeviceError: 503, CurrentsError: 500}  # fmt: skip
-HTTP_TITLES = {400: "Bad request", 404: "Not found", 405: "Method not allowed", 413: "Payload too large"}
+HTTP_TITLES = {400: "Bad request", 401: "Unauthorized", 404: "Not found", 405: "Method not allowed",
+               413: "Payload too large"}  # fmt: skip
 
 
 def status_of(exc: CurrentsError) -> tuple[int, str]:
@@ -102,13 +103,29 @@ PROBLEM_SCHEMA = {
 }
 
 
+BEARER = {
+    "type": "http",
+    "scheme": "bearer",
+    "description": "an API key of CURRENTS_API_KEYS (or of the digests of CURRENTS_API_KEYS_FILE): needed when the "
+    "service has keys, and then every operation but /health and the API pages answers 401 without one",
+}
+
+
 def document_problems(schema: dict) -> dict:
-    """Add every operation's problem responses to an OpenAPI document (in place)."""
+    """Add every operation's problem responses, and the API key it may need, to an OpenAPI
+    document (in place)."""
+    from .security import PUBLIC
+
     schema.setdefault("components", {}).setdefault("schemas", {})["Problem"] = PROBLEM_SCHEMA
-    for path in schema["paths"].values():
+    schema["components"]["securitySchemes"] = {"apiKey": BEARER}
+    for route, path in schema["paths"].items():
+        public = any(route == p or route.startswith(p + "/") for p in PUBLIC)
         for op in path.values():
             responses = op.setdefault("responses", {})
             statuses = set(OPERATION_PROBLEMS.get(op.get("operationId"), ())) | ({422} if "422" in responses else set())
+            if not public:  # a key when the service has keys; none when it has not
+                op["security"] = [{"apiKey": []}, {}]
+                statuses.add(401)
             for status in sorted(statuses):
                 responses[str(status)] = {
                     "description": HTTP_TITLES.get(status) or _TITLES.get(status, "Error"),
