@@ -16,7 +16,7 @@ from ..domain.metrics import MetricSpec, check_matrix_compatible
 from ..domain.results import MEDIA_TYPES, RESULT_FORMATS, LabelledMatrix, label
 from .context import AppContext
 from .deps import CallerDep, Context, StoredJob, page_cursor
-from .models import METRIC_DOC, METRIC_EXAMPLE, JobAccepted
+from .models import METRIC_DOC, METRIC_EXAMPLE, DistanceResponse, JobAccepted, RegistrationResult
 
 router = APIRouter(tags=["matrices"])
 JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
@@ -270,7 +270,8 @@ def labelled_result(ctx: AppContext, job: dict, partial: bool) -> LabelledMatrix
 @router.get(
     "/jobs/{job_id}/result",
     operation_id="get_job_result",
-    response_model=MatrixResult,
+    # one model a job kind: a matrix's, a distance's (POST /distances's answer), a registration's
+    response_model=MatrixResult | DistanceResponse | RegistrationResult,
     responses={
         200: {
             "content": {"application/octet-stream": {}, "text/csv": {}},

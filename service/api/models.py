@@ -81,6 +81,39 @@ class DistanceResponse(BaseModel):
     elapsed_ms: float
 
 
+class RegistrationStep(BaseModel):
+    iteration: int
+    J: float
+    data_term: float
+    regularity: float
+    elapsed_s: float
+
+
+class RegistrationResult(BaseModel):
+    """A registration job's result (``GET /jobs/{id}/result``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    source: str
+    target: str
+    metric: dict[str, Any]
+    deformation: dict[str, Any] = Field(description="the deformation asked for, its defaults filled in")
+    noise_std: float
+    J: float = Field(description="data_term / noise_std^2 + regularity at the optimum")
+    data_term: float
+    regularity: float
+    control_points: list[list[float]] = Field(description="q0 (n, d)")
+    momenta: list[list[float]] = Field(description="p0 (n, d)")
+    deformed_vertices: list[list[float]] = Field(description="the flowed source, in upload order and columns")
+    history: list[RegistrationStep] = Field(description="per iteration, 0 the start")
+    iterations: int
+    evaluations: int
+    converged: bool
+    message: str
+    elapsed_s: float
+    shape_id: str | None = Field(None, description="with store_result: the deformed shape's id")
+
+
 class JobLinks(BaseModel):
     self: str
     result: str
