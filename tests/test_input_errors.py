@@ -143,3 +143,34 @@ def test_an_auto_matrix_whose_single_pass_cannot_square_runs_in_double(client):
     assert wait(client, job)["status"] == "succeeded"
     d = client.post("/distances", json={"source": ids[0], "target": ids[1], "metric": metric}).json()
     assert client.get(f"/jobs/{job}/result").json()["squared_distances"][0][1] == d["squared_distance"]
+
+
+OFF_BODY = "0 0 0\n1 0 0\n0 1 0\n0 0 1\n"
+
+
+@pytest.mark.parametrize(
+    "text, detail",
+    [("OFF\n999999 1 0\n" + OFF_BODY + "3 0 1 2\n", "the body holds 5 vertices: the file is cut short"),
+     ("OFF\n4 2 0\n" + OFF_BODY + "3 0 1 2\n", "the body holds 4 and 1: the file is cut short"),
+     ("OFF\n4 1 0\n" + OFF_BODY + "3 0 0.5 2\n", "face 0 has the vertex index '0.5'"),
+     ("OFF\n4 1 0\n" + OFF_BODY + "3 0 1.5 2\n", "face 0 has the vertex index '1.5'"),
+     ("OFF\n4 1 0\n" + OFF_BODY + "3 0 nan 2\n", "face 0 has the vertex index 'nan'"),
+     ("OFF\n4 1 0\n" + OFF_BODY + "3 0 -1 2\n", "face 0 has the vertex index '-1'"),
+     ("OFF\n4 1 0\n" + OFF_BODY + "-1 0 1 2\n", "face 0 has a corner count of '-1'"),
+     ("OFF\n4 1 0\n" + OFF_BODY + "7 0 1 2\n", "face 0 announces 7 corners and lists 3"),
+     ("OFF\n4 1 0\n" + OFF_BODY + "3 0 1 2\n3 0 1 3\n", "more records than the header's 4 vertices and 1 faces"),
+     ("OFF\n4.5 1 0\n" + OFF_BODY + "3 0 1 2\n", "the vertex count '4.5' is not a whole number"),
+     ("OFF\n4 1 0\n0 0 0\n1 0 x\n0 1 0\n0 0 1\n3 0 1 2\n", "vertex 1's coordinates '1 0 x' are not all numbers"),
+     ("OFF BINARY\n", "binary OFF is not read")],
+)  # fmt: skip
+def test_an_off_file_that_lies_is_refused(client, text, detail):
+    r = client.post("/shapes", files={"file": ("lie.off", text.encode())})
+    assert detail in assert_problem(r, 422)["detail"]
+    assert client.get("/shapes").json()["shapes"] == []
+
+
+def test_off_variants_and_their_extra_columns_are_read(client):
+    coff = "COFF 4 2 0\n0 0 0 255 0 0 255\n1 0 0 255 0 0 255\n0 1 0 0 0 0 255\n0 0 1 0 0 0 255\n"
+    coff += "# faces, one with a colour\n3 0 1 2\n4 0 1 3 2 1.0 0.0 0.0\n"
+    rec = client.post("/shapes", files={"file": ("c.off", coff.encode())}).json()
+    assert rec["n_vertices"] == 4 and rec["n_elements"] == 3

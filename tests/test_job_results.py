@@ -15,11 +15,20 @@ def test_each_job_kind_answers_its_documented_result(client):
     metric = {"lengthscale": 0.3}
     jobs = {
         "matrix": client.post("/matrices", json={"shapes": [a, b], "metric": metric}).json()["job_id"],
-        "distance": client.post("/distances", params={"async": "true"},
-                                json={"source": a, "target": b, "metric": metric}).json()["job_id"],  # fmt: skip
-        "registration": client.post("/registrations", json={"source": a, "target": b, "metric": metric,
-                                                            "deformation": {"lengthscale": 0.5}, "max_iterations": 3,
-                                                            "store_result": True}).json()["job_id"],  # fmt: skip
+        "distance": client.post(
+            "/distances", params={"async": "true"}, json={"source": a, "target": b, "metric": metric}
+        ).json()["job_id"],  # fmt: skip
+        "registration": client.post(
+            "/registrations",
+            json={
+                "source": a,
+                "target": b,
+                "metric": metric,
+                "deformation": {"lengthscale": 0.5},
+                "max_iterations": 3,
+                "store_result": True,
+            },
+        ).json()["job_id"],  # fmt: skip
     }
     models = {"matrix": MatrixResult, "distance": DistanceResponse, "registration": RegistrationResult}
     for kind, job in jobs.items():

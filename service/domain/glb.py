@@ -19,11 +19,12 @@ def _fail(detail: str) -> ShapeError:
 
 def header(data: bytes) -> dict:
     """The JSON chunk of a GLB file, parsed."""
+    whole = "not a complete binary glTF (magic 'glTF', JSON chunk, BIN chunk)"
     if len(data) < 20 or data[:4] != b"glTF":
-        raise _fail("not a binary glTF (it does not start with the magic 'glTF')")
+        raise _fail(f"{whole}: it does not start with the magic 'glTF'")
     length, kind = struct.unpack_from("<II", data, 12)
     if kind != 0x4E4F534A or 20 + length > len(data):  # "JSON"
-        raise _fail("its first chunk is not a complete JSON chunk")
+        raise _fail(f"{whole}: its first chunk is not a complete JSON chunk")
     try:
         with jsontext.collector_paused():  # a part at a time: a scene can be tens of MB of JSON
             doc = jsontext.loads(data[20 : 20 + length])

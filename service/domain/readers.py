@@ -16,6 +16,7 @@ import numpy as np
 
 from . import glb, jsontext
 from .errors import ShapeError, TooLarge, UnknownFormat
+from .off import read_off
 from .ply import read_ply
 from .shapes import Shape, check_name, from_arrays
 
@@ -71,6 +72,9 @@ def read_shape(source, format: str | None = None, name: str | None = None, max_e
         shape = read_obj(data, name, max_elements)
     elif fmt == "ply" and (arrays := read_ply(data, max_elements)) is not None:
         shape = _from_ply(*arrays, name=name)
+    elif fmt == "off":
+        vertices, faces = read_off(data, max_elements)
+        shape = from_arrays(vertices, faces=faces, name=name)
     else:
         shape = read_trimesh(data, fmt, name, max_elements)
     return check_size(shape, max_elements)
