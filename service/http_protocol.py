@@ -20,12 +20,19 @@ import json
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
-_BUSY_DETAIL = "every connection is in a request (CURRENTS_MAX_CONNECTIONS): try again"
-_BUSY = json.dumps({"type": "/problems/busy", "title": "Service unavailable", "status": 503, "detail": _BUSY_DETAIL})
-_BUSY_BYTES = _BUSY.encode()
-BUSY_RESPONSE = (
-    b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/problem+json\r\nretry-after: 1\r\n"
-    b"connection: close\r\ncontent-length: " + str(len(_BUSY_BYTES)).encode() + b"\r\n\r\n" + _BUSY_BYTES
+
+def _refusal(detail: str) -> bytes:
+    """A whole 503 problem answer, written before closing a connection that is not let in."""
+    body = json.dumps({"type": "/problems/busy", "title": "Service unavailable", "status": 503, "detail": detail})
+    return (
+        b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/problem+json\r\nretry-after: 1\r\n"
+        b"connection: close\r\ncontent-length: " + str(len(body)).encode() + b"\r\n\r\n" + body.encode()
+    )
+
+
+BUSY_RESPONSE = _refusal("every connection is in a request (CURRENTS_MAX_CONNECTIONS): try again")
+CROWDED_RESPONSE = _refusal(
+    "this address has as many connections open as one may (CURRENTS_MAX_CONNECTIONS_PER_CLIENT)"
 )
 
 
@@ -108,8 +115,8 @@ class GuardedH11Protocol(H11Protocol):
         super().connection_made(transport)
         self.address = self.client[0] if self.client else ""
         if not self.pool.admit(self):
-            if self.pool.by_client[self.address] < self.pool.max_per_client:
-                transport.write(BUSY_RESPONSE)  # the pool is busy, not this client
+            crowded = self.pool.by_client[self.address] >= self.pool.max_per_client
+            transport.write(CROWDED_RESPONSE if crowded else BUSY_RESPONSE)
             transport.close()
             return
         self._arm()

@@ -38,9 +38,9 @@ class Settings(BaseSettings):
         "stalled one (503 when every one is in a request)",
     )
     max_connections_per_client: int = Field(
-        32,
+        128,
         ge=1,
-        description="open connections of one client address (a new one beyond is closed); behind a "
+        description="open connections of one client address (a new one beyond is answered 503); behind a "
         "proxy, every client has the proxy's address: raise it to CURRENTS_MAX_CONNECTIONS there",
     )
     max_pair_evaluations: float = Field(

@@ -13,14 +13,17 @@ import pytest
 from helpers import Server, free_port
 
 pytestmark = pytest.mark.slow
+FUZZ_KEY = "fuzz-key-of-one-tenant"
 
 
 def test_schemathesis_finds_no_5xx_and_no_schema_violation(tmp_path):
     cli = shutil.which("schemathesis") or str(Path(sys.executable).with_name("schemathesis"))
     examples = os.environ.get("CURRENTS_FUZZ_EXAMPLES", "20")
-    with Server(tmp_path / "store", free_port()) as server:
+    # with keys: the operations are fuzzed as an authenticated caller (and without, they answer 401)
+    with Server(tmp_path / "store", free_port(), CURRENTS_API_KEYS=FUZZ_KEY) as server:
         out = subprocess.run(
             [cli, "run", f"{server.url}/openapi.json", "--checks", "all",
+             "--header", f"Authorization: Bearer {FUZZ_KEY}",
              # a cursor or an id the service never gave is schema-valid and rightly refused
              "--exclude-checks", "positive_data_acceptance",
              "--max-examples", examples, "--workers", "1", "--seed", "1"],

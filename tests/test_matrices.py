@@ -189,8 +189,8 @@ def test_bad_matrix_requests(tmp_path):
         done = wait(c, job["job_id"])
         assert done["status"] == "succeeded" and done["progress"]["total_pairs"] == 0
         assert c.get(f"/jobs/{job['job_id']}/result").json()["squared_distances"] == [[0.0]]
-        assert_problem(c.delete(f"/jobs/{job['job_id']}"), 409)
         assert_problem(c.get(f"/jobs/{job['job_id']}/result", params={"format": "xlsx"}), 422)
+        assert c.delete(f"/jobs/{job['job_id']}").status_code == 204  # an ended job is deleted (once a 409)
 
 
 def test_plan_tiles_is_deterministic_and_covers_every_pair():

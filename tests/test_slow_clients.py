@@ -106,14 +106,15 @@ def test_one_address_holds_a_bounded_number_of_connections(tmp_path):
             s.connect(("127.0.0.1", port))
             socks.append(s)
         time.sleep(0.5)
-        closed = 0
+        refused = 0
         for s in socks:
             s.settimeout(0.2)
             try:
-                closed += s.recv(10) == b""
+                answer = s.recv(1000)
+                refused += answer.startswith(b"HTTP/1.1 503") and b"CURRENTS_MAX_CONNECTIONS_PER_CLIENT" in answer
             except TimeoutError:
                 pass
             s.close()
-        assert closed == 4
+        assert refused == 4
         # another address is served meanwhile
         assert httpx.get(f"http://127.0.0.1:{port}/health", timeout=5).status_code == 200
