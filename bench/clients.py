@@ -12,11 +12,19 @@ Prints requests/s and latency percentiles, writes JSON.
 With --mixed each client also uploads new shapes (and deletes its own), runs small matrix
 jobs over the fixed shapes (their entries must equal the recorded distances to the bit) and
 lists shapes; the server's resident memory is sampled to see that it stays flat.
+
+Under load (``--slow 500 --registration 2500``): meanwhile 500 connections from 50 loopback
+addresses send their headers a byte a second and come back as soon as they are closed (the
+load of tests/test_slow_clients.py), and a registration of 2,500 control points runs; /health
+is timed every quarter second.
+
+    python bench/clients.py --clients 8 --seconds 60 --mixed --slow 500 --registration 2500
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import json
 import os
@@ -66,6 +74,8 @@ def main(argv=None):
     ap.add_argument("--shapes", type=int, default=6)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--mixed", action="store_true", help="uploads, matrices, deletes and lists beside distances")
+    ap.add_argument("--slow", type=int, default=0, help="slow connections (slowloris) kept up meanwhile")
+    ap.add_argument("--registration", type=int, default=0, help="control points of a registration run meanwhile")
     args = ap.parse_args(argv)
 
     port = free_port()
@@ -192,15 +202,45 @@ def main(argv=None):
                         ]:
                             wrong.append(body)
 
+        health_ms = []
+
+        def time_health():
+            with httpx.Client(base_url=url, timeout=30) as c:
+                while time.perf_counter() < stop:
+                    t = time.perf_counter()
+                    ok = c.get("/health").status_code == 200
+                    with lock:
+                        health_ms.append((time.perf_counter() - t) * 1000 if ok else float("inf"))
+                    time.sleep(0.25)
+
+        registration = None
+        if args.registration:
+            points = np.random.default_rng(0).uniform(-1.2, 1.2, size=(args.registration, 3)).tolist()
+            body = {"source": ids[0], "target": ids[1], "metric": {"lengthscale": lengthscales[0]}, "tolerance": 0,
+                    "deformation": {"lengthscale": 0.5, "control_points": points}, "max_iterations": 1000}  # fmt: skip
+            r = httpx.post(url + "/registrations", json=body, timeout=120)
+            assert r.status_code == 202, r.text
+            registration = r.json()["job_id"]
         threads = [threading.Thread(target=client, args=(k,)) for k in range(args.clients)]
-        threads.append(threading.Thread(target=sample_rss))
+        threads += [threading.Thread(target=sample_rss), threading.Thread(target=time_health)]
+        load = contextlib.nullcontext()
+        if args.slow:
+            sys.path.insert(0, str(ROOT / "tests"))
+            from test_slow_clients import SlowLoad  # the load the tests put on the server
+
+            load = SlowLoad(port, n=args.slow, limit_s=args.seconds + 60)
         t0 = time.perf_counter()
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        with load:
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
         wall = time.perf_counter() - t0
         health = httpx.get(url + "/health").json()
+        reg_status = None
+        if registration is not None:
+            reg_status = httpx.get(f"{url}/jobs/{registration}").json()
+            httpx.delete(f"{url}/jobs/{registration}")
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(30)
@@ -225,6 +265,18 @@ def main(argv=None):
         "by_kind": counts,
         "rss_mb": [round(m, 1) for _, m in rss],
         "device": health["device"],
+        "slow_connections": args.slow,
+        "slow_connects": getattr(load, "connects", 0),
+        "registration_points": args.registration,
+        "registration": None
+        if reg_status is None
+        else {"status": reg_status["status"], "iterations": reg_status["progress"]["done_pairs"]},  # fmt: skip
+        "health_ms": {
+            "n": len(health_ms),
+            "p50": float(np.percentile(health_ms, 50)),
+            "p99": float(np.percentile(health_ms, 99)),
+            "max": float(max(health_ms)),
+        },  # fmt: skip
     }
     print(f"shapes: {what}; {len(requests)} distinct requests (d^2 + source gradient), first pass {warm_s:.1f} s")
     print(
@@ -236,6 +288,12 @@ def main(argv=None):
         f"{row['p50_ms']:>8.1f} {row['p90_ms']:>8.1f} {row['p99_ms']:>8.1f}"
     )
     print(f"wrong answers: {len(wrong)}; by kind: {counts}")
+    h = row["health_ms"]
+    print(f"/health: {h['n']} looks, p50 {h['p50']:.1f} ms, p99 {h['p99']:.1f} ms, slowest {h['max']:.1f} ms")
+    if args.slow:
+        print(f"slow connections: {args.slow} kept up, {row['slow_connects']} connects in all")
+    if row["registration"]:
+        print(f"registration of {args.registration} control points: {row['registration']}")
     if rss:
         warm = [m for t, m in rss if t >= rss[0][0] + 0.2 * args.seconds]
         print(f"server RSS: {rss[0][1]:.0f} MiB at the start, {min(warm or [0]):.0f}-{max(warm or [0]):.0f} MiB "

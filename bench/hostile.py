@@ -1,0 +1,188 @@
+"""The server's peak memory and /health under hostile requests: one fresh `currents serve` a
+case (its peak resident memory is the process's VmHWM), the request's status and time, and
+the slowest /health answer while it ran. Run it on two checkouts to compare them.
+
+    python bench/hostile.py                      # every case
+    python bench/hostile.py --cases obj glb      # some of them
+
+Cases: registration (4,000 given control points), grid (a spacing of 1e-5 on a shape of size
+2), matrix (a 6,000 x 6,000 matrix of two shapes' ids, and its JSON result), json (a 60 MB
+upload of 1.3M vertices over an element limit of 400,000), obj (60 MB: 7.5M faces on three
+vertices), glb (a triangle placed a million times).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import results_file
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def ellipse(n=40):
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    x = np.stack([np.cos(t), 0.5 * np.sin(t)], 1)
+    return x, np.stack([np.arange(n), (np.arange(n) + 1) % n], 1)
+
+
+def glb(instances: int) -> bytes:
+    positions = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32).tobytes()
+    doc = {"asset": {"version": "2.0"}, "buffers": [{"byteLength": len(positions)}],
+           "bufferViews": [{"buffer": 0, "byteLength": len(positions)}],
+           "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}],
+           "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
+           "nodes": [{"mesh": 0, "translation": [k, 0, 0]} for k in range(instances)],
+           "scenes": [{"nodes": list(range(instances))}]}  # fmt: skip
+    text = json.dumps(doc).encode()
+    text += b" " * (-len(text) % 4)
+    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text + struct.pack("<II", len(positions), 0x004E4942)
+    chunks += positions
+    return b"glTF" + struct.pack("<II", 2, 12 + len(chunks)) + chunks
+
+
+def case_requests(name: str, url: str):
+    """(setup(), request()) of a case: setup uploads what it needs."""
+    state = {}
+
+    def two():
+        x, e = ellipse()
+        for k, scale in enumerate((1.0, 1.1)):
+            r = httpx.post(url + "/shapes", json={"vertices": (scale * x).tolist(), "edges": e.tolist()}, timeout=60)
+            state[k] = r.json()["id"]
+
+    if name == "registration":
+        points = np.random.default_rng(0).uniform(-1, 1, size=(4000, 2)).tolist()
+        return two, lambda: httpx.post(url + "/registrations", timeout=600, json={
+            "source": state[0], "target": state[1], "metric": {"lengthscale": 0.3}, "max_iterations": 2,
+            "deformation": {"lengthscale": 0.5, "control_points": points}})  # fmt: skip
+    if name == "grid":
+        return two, lambda: httpx.post(url + "/registrations", timeout=600, json={
+            "source": state[0], "target": state[1], "metric": {"lengthscale": 0.3}, "max_iterations": 2,
+            "deformation": {"lengthscale": 1.0, "spacing": 1e-5}})  # fmt: skip
+    if name == "matrix":
+
+        def matrix():
+            r = httpx.post(url + "/matrices", timeout=600,
+                           json={"shapes": [state[0], state[1]] * 3000, "metric": {"lengthscale": 0.3}})  # fmt: skip
+            if r.status_code != 202:
+                return r
+            job = r.json()["job_id"]
+            while httpx.get(f"{url}/jobs/{job}", timeout=60).json()["status"] in ("queued", "running"):
+                time.sleep(0.5)
+            return httpx.get(f"{url}/jobs/{job}/result", timeout=600)
+
+        return two, matrix
+    if name == "json":
+        v = np.random.default_rng(0).uniform(-1, 1, size=(1_300_000, 3)).round(9)
+        body = json.dumps({"vertices": v.tolist(), "faces": [[0, 1, 2]]}).encode()
+        return (lambda: None), lambda: httpx.post(url + "/shapes", content=body, timeout=600,
+                                                  headers={"content-type": "application/json"})  # fmt: skip
+    if name == "obj":
+        obj = b"v 0 0 0\nv 1 0 0\nv 0 1 0\n" + b"f 1 2 3\n" * 7_500_000
+        return (lambda: None), lambda: httpx.post(url + "/shapes", files={"file": ("a.obj", obj)}, timeout=600)
+    if name == "glb":
+        data = glb(1_000_000)
+        return (lambda: None), lambda: httpx.post(url + "/shapes", files={"file": ("a.glb", data)}, timeout=600)
+    raise SystemExit(f"unknown case {name}")
+
+
+CASES = ("registration", "grid", "matrix", "json", "obj", "glb")
+ENV = {"json": {"CURRENTS_MAX_ELEMENTS": "400000"}}
+
+
+def run_case(name: str) -> dict:
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    env = dict(os.environ, CURRENTS_DATA_DIR=tempfile.mkdtemp(prefix="currents-hostile-"), **ENV.get(name, {}))
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--log-level",
+                             "critical"], cwd=ROOT, env=env)  # fmt: skip
+    try:
+        for _ in range(300):
+            try:
+                if httpx.get(url + "/health", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        setup, request = case_requests(name, url)
+        setup()
+        base = peak_mb(proc.pid)
+        out, slowest = [], [0.0]
+
+        def work():
+            t0 = time.perf_counter()
+            try:
+                r = request()
+                out.append((r.status_code, len(r.content), time.perf_counter() - t0))
+            except httpx.HTTPError as exc:
+                out.append((type(exc).__name__, 0, time.perf_counter() - t0))
+
+        thread = threading.Thread(target=work)
+        thread.start()
+        with httpx.Client(base_url=url, timeout=120) as c:
+            while thread.is_alive():
+                t0 = time.perf_counter()
+                try:
+                    c.get("/health")
+                except httpx.HTTPError:
+                    pass
+                slowest[0] = max(slowest[0], time.perf_counter() - t0)
+                time.sleep(0.1)
+        thread.join()
+        status, size, seconds = out[0]
+        return {"case": name, "status": status, "answer_bytes": size, "seconds": round(seconds, 2),
+                "peak_rss_mb": round(peak_mb(proc.pid)), "rss_before_mb": round(base),
+                "slowest_health_s": round(slowest[0], 2)}  # fmt: skip
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def peak_mb(pid: int) -> float:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    rows = []
+    print(f"{'case':<13} {'status':>7} {'seconds':>8} {'peak MiB':>9} {'before':>7} {'/health max s':>14}")
+    for name in args.cases:
+        row = run_case(name)
+        rows.append(row)
+        print(f"{name:<13} {row['status']!s:>7} {row['seconds']:>8.2f} {row['peak_rss_mb']:>9} "
+              f"{row['rss_before_mb']:>7} {row['slowest_health_s']:>14.2f}", flush=True)  # fmt: skip
+    results_file.write("hostile", {"bench": "hostile", "when": dt.datetime.now().isoformat(timespec="seconds"),
+                                   "rows": rows}, args.json)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
