@@ -81,9 +81,10 @@ def test_large_uploads_and_downloads_leave_the_event_loop_free(tmp_path):
         (r,), slowest = health_while(url, lambda: httpx.post(url + "/shapes", files={"file": ("a.obj", obj)},
                                                              timeout=120))  # fmt: skip
         assert r.status_code == 413 and "500000 face lines" in r.json()["detail"] and slowest < 1.0
-        # GLBs placing one triangle 500,000 times, and 2^20 times from 21 nodes: counted from
-        # their JSON before trimesh builds a scene
-        for data, detail in ((glb(500_000), "the GLB scene has 500000 nodes, more than 65536"),
+        # GLBs placing one triangle 500,000 or 100,000 times, and 2^20 times from 21 nodes:
+        # counted from their JSON before trimesh builds a scene
+        for data, detail in ((glb(500_000), "the GLB's scene description (its JSON chunk) is 24.6 MiB, more than 8"),
+                             (glb(100_000), "the GLB scene has 100000 nodes, more than 65536"),
                              (glb(0, depth=20), "places 1048576 meshes with 1048576 faces in all")):  # fmt: skip
             (r,), slowest = health_while(url, lambda: httpx.post(url + "/shapes", files={"file": ("a.glb", data)},
                                                                  timeout=120))  # fmt: skip

@@ -10,6 +10,7 @@ from . import jsontext
 from .errors import ShapeError, TooLarge
 
 MAX_NODES = 1 << 16  # nodes of a scene graph: a body, an organ or a bone holds far fewer
+MAX_JSON = 8 << 20  # bytes of a GLB's JSON chunk (the scene; the geometry is in the BIN chunk)
 _TRIANGLES = 4  # primitive modes: points 0, lines 1-3, triangles 4, strip 5, fan 6
 
 
@@ -25,6 +26,9 @@ def header(data: bytes) -> dict:
     length, kind = struct.unpack_from("<II", data, 12)
     if kind != 0x4E4F534A or 20 + length > len(data):  # "JSON"
         raise _fail(f"{whole}: its first chunk is not a complete JSON chunk")
+    if length > MAX_JSON:
+        raise TooLarge(f"the GLB's scene description (its JSON chunk) is {length / 2**20:.1f} MiB, more than "
+                       f"{MAX_JSON >> 20} MiB: a scene of that many nodes or accessors is not read")  # fmt: skip
     try:
         with jsontext.collector_paused():  # a part at a time: a scene can be tens of MB of JSON
             doc = jsontext.loads(data[20 : 20 + length])
