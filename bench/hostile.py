@@ -73,9 +73,23 @@ def case_requests(name: str, url: str):
 
     if name == "registration":
         points = np.random.default_rng(0).uniform(-1, 1, size=(4000, 2)).tolist()
-        return two, lambda: httpx.post(url + "/registrations", timeout=600, json={
-            "source": state[0], "target": state[1], "metric": {"lengthscale": 0.3}, "max_iterations": 2,
-            "deformation": {"lengthscale": 0.5, "control_points": points}})  # fmt: skip
+
+        def registration():
+            """Accepted, it runs for its first iteration (or 60 s): its memory is the job's."""
+            r = httpx.post(url + "/registrations", timeout=600, json={
+                "source": state[0], "target": state[1], "metric": {"lengthscale": 0.3}, "max_iterations": 2,
+                "deformation": {"lengthscale": 0.5, "control_points": points}})  # fmt: skip
+            if r.status_code == 202:
+                job, deadline = r.json()["job_id"], time.monotonic() + 60
+                while time.monotonic() < deadline:
+                    status = httpx.get(f"{url}/jobs/{job}", timeout=60).json()
+                    if status["status"] not in ("queued", "running") or (status["registration"] or {}).get("iteration"):
+                        break
+                    time.sleep(0.5)
+                httpx.delete(f"{url}/jobs/{job}", timeout=60)
+            return r
+
+        return two, registration
     if name == "grid":
         return two, lambda: httpx.post(url + "/registrations", timeout=600, json={
             "source": state[0], "target": state[1], "metric": {"lengthscale": 0.3}, "max_iterations": 2,

@@ -11,7 +11,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
-from service.compute.registration import Cancelled, Objective, footprint, register
+from service.compute.lddmm import footprint
+from service.compute.registration import Cancelled, Objective, register
 from service.domain.deformation import Deformation, grid_count
 from service.domain.metrics import MetricSpec
 from service.domain.shapes import from_arrays

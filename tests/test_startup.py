@@ -90,3 +90,10 @@ def test_the_serve_command_refuses_with_one_line(tmp_path):
         assert out.returncode == 2, out
         lines = out.stderr.strip().splitlines()
         assert len(lines) == 1 and message in lines[0] and lines[0].startswith("currents serve: "), out.stderr
+
+
+def test_the_app_starts_without_the_registration_optimiser():
+    """scipy.optimize (half a second, tens of MB) is imported when a registration runs."""
+    code = "import sys, service.app; print(sorted(m for m in sys.modules if m.startswith('scipy')))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out

@@ -8,7 +8,7 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..compute.registration import footprint
+from ..compute.lddmm import footprint  # (compute.registration imports scipy: not at start-up)
 from ..domain.deformation import Deformation, check_noise_std
 from ..domain.errors import TooLarge
 from ..domain.metric_schema import Metric

@@ -202,3 +202,33 @@ def pullback(traj: Trajectory, gx: np.ndarray, lengthscale: float,
         sq, sp, sx = stage(traj.q[k], traj.p[k], traj.x[k], 2 * k, 0.5 * h * mq, 0.5 * h * mp, 0.5 * h * mx)
         gq, gp, gx = gq + mq + sq, gp + mp + sp, gx + mx + sx
     return gq, gp
+
+
+@dataclasses.dataclass(frozen=True)
+class Footprint:
+    """What a registration will take, estimated from its sizes before it runs: the peak of
+    the arrays it holds at once (bytes) and the kernel evaluations of its iterations."""
+
+    bytes: int
+    evaluations: float
+
+
+# float64 arrays of the pairs of a stage held at once in the reverse pass (kernels, products,
+# differences): a bound measured with tracemalloc (tests/test_registration_limits.py)
+STAGE_ARRAYS = 10
+# evaluations of J and its gradient per L-BFGS iteration (line searches), on average and more
+EVALUATIONS_PER_ITERATION = 1.5
+
+
+def footprint(n_points: int, n_vertices: int, dim: int, time_points: int, max_iterations: int,
+              data_evaluations: float = 0.0) -> Footprint:  # fmt: skip
+    """The ``Footprint`` of a registration of ``n_points`` control points flowing a source of
+    ``n_vertices`` (m) in ``dim`` D over ``time_points``, for ``max_iterations``; its data
+    term costs ``data_evaluations`` kernel evaluations (d^2 with a gradient)."""
+    n, m, steps = int(n_points), int(n_vertices), int(time_points) - 1
+    pairs = n * n + (n * m if n * m < DEVICE_PAIRS else 0)  # K(x, q) on the host below the device's share
+    kept = 8 * 2 * steps * pairs if 2 * steps * pairs <= KEEP_KERNELS else 0
+    states = 8 * (2 * steps + 1) * (2 * n + m) * dim  # q, p and x at every time point and midpoint
+    per_evaluation = 2 * steps * 4 * (n * n + n * m) + 2 * data_evaluations  # forward and reverse stages
+    return Footprint(kept + STAGE_ARRAYS * 8 * pairs + states,
+                     max_iterations * EVALUATIONS_PER_ITERATION * per_evaluation)  # fmt: skip
