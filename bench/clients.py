@@ -29,11 +29,7 @@ import datetime as dt
 import json
 import os
 import random
-import signal
-import socket
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -41,16 +37,11 @@ from pathlib import Path
 import httpx
 import numpy as np
 import results_file
+import serve
 
 ROOT = Path(__file__).resolve().parents[1]
 # a folder of real shapes (hippocampi/ inside), as the tests take it
 DATA = Path(os.environ["CURRENTS_TEST_DATA"]) if os.environ.get("CURRENTS_TEST_DATA") else None
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def shapes_to_upload(n: int):
@@ -78,20 +69,9 @@ def main(argv=None):
     ap.add_argument("--registration", type=int, default=0, help="control points of a registration run meanwhile")
     args = ap.parse_args(argv)
 
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    data_dir = tempfile.mkdtemp(prefix="currents-bench-")
-    env = dict(os.environ, CURRENTS_DATA_DIR=data_dir)
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--log-level", "warning"], cwd=ROOT, env=env
-    )
+    proc, url = serve.start()
+    port = int(url.rsplit(":", 1)[1])
     try:
-        for _ in range(300):
-            try:
-                if httpx.get(url + "/health", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.2)
         files, what, lengthscales = shapes_to_upload(args.shapes)
         ids = [httpx.post(url + "/shapes", files={"file": f}, timeout=60).json()["id"] for f in files]
         requests = []
@@ -242,8 +222,7 @@ def main(argv=None):
             reg_status = httpx.get(f"{url}/jobs/{registration}").json()
             httpx.delete(f"{url}/jobs/{registration}")
     finally:
-        proc.send_signal(signal.SIGINT)
-        proc.wait(30)
+        serve.stop(proc)
 
     lat = np.array(latencies) * 1000
     row = {

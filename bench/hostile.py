@@ -16,13 +16,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
-import os
-import signal
-import socket
 import struct
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -30,14 +24,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import results_file
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+import serve
 
 
 def ellipse(n=40):
@@ -126,18 +113,8 @@ ENV = {"json": {"CURRENTS_MAX_ELEMENTS": "400000"}}
 
 
 def run_case(name: str) -> dict:
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    env = dict(os.environ, CURRENTS_DATA_DIR=tempfile.mkdtemp(prefix="currents-hostile-"), **ENV.get(name, {}))
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--log-level",
-                             "critical"], cwd=ROOT, env=env)  # fmt: skip
+    proc, url = serve.start(ENV.get(name, {}), log_level="critical")
     try:
-        for _ in range(300):
-            try:
-                if httpx.get(url + "/health", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.2)
         setup, request = case_requests(name, url)
         setup()
         base = peak_mb(proc.pid)
@@ -168,11 +145,7 @@ def run_case(name: str) -> dict:
                 "peak_rss_mb": round(peak_mb(proc.pid)), "rss_before_mb": round(base),
                 "slowest_health_s": round(slowest[0], 2)}  # fmt: skip
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        serve.stop(proc)
 
 
 def peak_mb(pid: int) -> float:

@@ -43,10 +43,10 @@ def assert_problem(r, status, detail=None, startswith=None):
     return body
 
 
-def wait(client, job_id, statuses=("succeeded", "failed", "cancelled"), timeout=60):
+def wait(client, job_id, statuses=("succeeded", "failed", "cancelled"), timeout=60, headers=None):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        job = client.get(f"/jobs/{job_id}").json()
+        job = client.get(f"/jobs/{job_id}", headers=headers).json()
         if job["status"] in statuses:
             return job
         time.sleep(0.02)

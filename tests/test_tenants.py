@@ -13,6 +13,7 @@ from service import plots
 from service.app import create_app
 from service.settings import Settings
 
+import helpers
 from factories import deform, ellipse
 from helpers import assert_problem
 
@@ -37,12 +38,7 @@ def curve(seed):
 
 
 def wait(app, job_id, key):
-    for _ in range(1500):
-        job = app.get(f"/jobs/{job_id}", headers=auth(key)).json()
-        if job["status"] in ("succeeded", "failed", "cancelled"):
-            return job
-        time.sleep(0.02)
-    raise AssertionError(job)
+    return helpers.wait(app, job_id, headers=auth(key))
 
 
 def shared(app):
