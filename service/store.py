@@ -354,14 +354,13 @@ class Store:
         self._own(sid, owner, name)
 
     def size_mb(self) -> float:
-        """What the store holds, MiB: the database's pages in use (pages freed by deletes
-        are not counted: later writes reuse them) and its write-ahead log. Shapes, cached
-        sums, jobs, tiles and results alike: this is what the quota counts."""
+        """What the store holds, MiB: the database's pages in use, as its latest commit
+        sees them (those still in the write-ahead log included; pages freed by deletes are
+        not counted: later writes reuse them). Shapes, cached sums, jobs, tiles and results
+        alike: this is what the quota counts."""
         c = self._conn()
         pages = c.execute("PRAGMA page_count").fetchone()[0] - c.execute("PRAGMA freelist_count").fetchone()[0]
-        size = pages * c.execute("PRAGMA page_size").fetchone()[0]
-        wal = self.path.with_name(self.path.name + "-wal")
-        return (size + (wal.stat().st_size if wal.exists() else 0)) / 2**20
+        return pages * c.execute("PRAGMA page_size").fetchone()[0] / 2**20
 
     # a file of this many bytes kept beside the database and given up when the disk is full,
     # so that a delete (which writes to the log before it frees anything) can still run
