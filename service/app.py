@@ -14,7 +14,7 @@ from . import __version__
 from .api import distances, docs, health, matrices, problems, registrations, shapes, web
 from .api.context import AppContext, ShapeCache
 from .api.limits import BodyLimit
-from .api.security import Guard, Keys
+from .api.security import PUBLIC, Guard, Keys
 from .compute.opencl import Device
 from .jobs import JobRunner
 from .settings import Settings
@@ -57,7 +57,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     def openapi():
         if app.openapi_schema is None:
-            app.openapi_schema = problems.document_problems(default_openapi())
+            app.openapi_schema = problems.document_problems(default_openapi(), PUBLIC)
         return app.openapi_schema
 
     app.openapi = openapi

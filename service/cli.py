@@ -7,14 +7,15 @@ import json
 import sys
 from pathlib import Path
 
+from .domain import metric_schema as schema
 from .domain.errors import CurrentsError, NoDeviceError, ShapeError
-from .domain.metrics import MetricSpec
+from .domain.metrics import GRADIENTS, MetricSpec
 
 
 def _metric_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("metric (api.md's metric object)")
-    g.add_argument("--metric", choices=["currents", "normal_cycles", "varifold"], default=None)
-    g.add_argument("--kernel", choices=["gaussian", "cauchy"], default=None)
+    g.add_argument("--metric", choices=schema.METRICS, default=None)
+    g.add_argument("--kernel", choices=schema.KERNELS, default=None)
     g.add_argument(
         "--lengthscale",
         type=float,
@@ -23,13 +24,13 @@ def _metric_options(p: argparse.ArgumentParser) -> None:
         metavar="L",
         help="one lengthscale, or several for a multiscale kernel (their sum)",
     )
-    g.add_argument("--orientation", choices=["oriented", "unoriented"], default=None, help="varifold only")
+    g.add_argument("--orientation", choices=schema.ORIENTATIONS, default=None, help="varifold only")
     g.add_argument("--normal-lengthscale", type=float, default=None, help="oriented varifold only")
-    g.add_argument("--normalization", choices=["seed", "exact"], default=None, help="normal cycles of curves")
-    g.add_argument("--quadrature", choices=["midpoint", "gauss2"], default=None, help="normal cycles of surfaces")
+    g.add_argument("--normalization", choices=schema.NORMALIZATIONS, default=None, help="normal cycles of curves")
+    g.add_argument("--quadrature", choices=schema.QUADRATURES, default=None, help="normal cycles of surfaces")
     g.add_argument(
         "--precision",
-        choices=["auto", "single", "double"],
+        choices=schema.PRECISIONS,
         default=None,
         help="default auto: single, redone in double where its error bound is too large",
     )
@@ -281,7 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("a", help="source shape file (ply, obj, stl, off, glb, vtk, json)")
     d.add_argument("b", help="target shape file")
     _metric_options(d)
-    d.add_argument("--gradient", choices=["none", "source", "both"], default="source")
+    d.add_argument("--gradient", choices=GRADIENTS, default="source")
     d.add_argument("--indent", type=int, default=None, help="pretty-print the JSON")
     d.add_argument("-o", "--output", help="write the JSON here instead of stdout")
     d.add_argument("--plot", help="PNG of the source coloured by the norm of its d^2 gradient")

@@ -20,10 +20,12 @@ import json
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
+from .api.problems import problem
+
 
 def _refusal(detail: str) -> bytes:
     """A whole 503 problem answer, written before closing a connection that is not let in."""
-    body = json.dumps({"type": "/problems/busy", "title": "Service unavailable", "status": 503, "detail": detail})
+    body = json.dumps(problem(503, "Service unavailable", detail, "busy"))
     return (
         b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/problem+json\r\nretry-after: 1\r\n"
         b"connection: close\r\ncontent-length: " + str(len(body)).encode() + b"\r\n\r\n" + body.encode()

@@ -8,13 +8,13 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import Response
 
 from ..domain.errors import Busy, TooLarge
 from ..domain.metrics import MetricSpec
 from ..pairs import cached_distance, evaluations
 from .deps import CallerDep, Context, visible_shape
-from .models import DistanceRequest, DistanceResponse, JobAccepted
+from .models import DistanceRequest, DistanceResponse, JobAccepted, job_accepted
 
 router = APIRouter(tags=["distances"])
 
@@ -91,9 +91,7 @@ async def compute_distance(
         ctx.check_jobs(caller.owner)
         ctx.check_quota()  # a job's answer is kept
         job_id = ctx.jobs.submit_distance(req.source, req.target, spec, req.gradient, cost, owner=caller.owner)
-        links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}
-        return JSONResponse({"job_id": job_id, "status": "queued", "links": links}, status_code=202,
-                            headers={"Location": links["self"]})  # fmt: skip
+        return job_accepted(job_id)
     _admit(ctx, cost)
 
     def compute():

@@ -4,9 +4,8 @@ sends one, else while the body streams in."""
 from __future__ import annotations
 
 import asyncio
-import json
 
-MEDIA_TYPE = "application/problem+json"
+from .problems import send_problem
 
 
 class _TooLarge(Exception):
@@ -21,36 +20,12 @@ class BodyLimit:
         self.max_bytes = int(max_mb * 2**20)
 
     async def _slow(self, send) -> None:
-        body = json.dumps({"type": "/problems/body-timeout", "title": "Request timeout", "status": 408,
-                           "detail": f"the request body paused for over {self.timeout:g} s "
-                                     "(CURRENTS_BODY_TIMEOUT)"}).encode()  # fmt: skip
-        await send({"type": "http.response.start", "status": 408,
-                    "headers": [(b"content-type", MEDIA_TYPE.encode()), (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})  # fmt: skip
-        await send({"type": "http.response.body", "body": body})
+        await send_problem(send, 408, "Request timeout", f"the request body paused for over {self.timeout:g} s "
+                           "(CURRENTS_BODY_TIMEOUT)", "body-timeout", close=True)  # fmt: skip
 
     async def _reject(self, send) -> None:
-        mib = self.max_mb
-        body = json.dumps(
-            {
-                "type": "/problems/too-large",
-                "title": "Payload too large",
-                "status": 413,
-                "detail": f"the request body is larger than the limit of {mib:g} MiB (CURRENTS_MAX_UPLOAD_MB)",
-            }
-        ).encode()
-        await send(
-            {
-                "type": "http.response.start",
-                "status": 413,
-                "headers": [
-                    (b"content-type", MEDIA_TYPE.encode()),
-                    (b"content-length", str(len(body)).encode()),
-                    (b"connection", b"close"),
-                ],
-            }
-        )
-        await send({"type": "http.response.body", "body": body})
+        await send_problem(send, 413, "Payload too large", f"the request body is larger than the limit of "
+                           f"{self.max_mb:g} MiB (CURRENTS_MAX_UPLOAD_MB)", "too-large", close=True)  # fmt: skip
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":

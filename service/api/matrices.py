@@ -16,7 +16,7 @@ from ..domain.metrics import MetricSpec, check_matrix_compatible
 from ..domain.results import MEDIA_TYPES, RESULT_FORMATS, LabelledMatrix, label
 from .context import AppContext
 from .deps import CallerDep, Context, StoredJob, page_cursor
-from .models import METRIC_DOC, METRIC_EXAMPLE, DistanceResponse, JobAccepted, RegistrationResult
+from .models import METRIC_DOC, METRIC_EXAMPLE, DistanceResponse, JobAccepted, RegistrationResult, job_accepted
 
 router = APIRouter(tags=["matrices"])
 JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
@@ -151,10 +151,7 @@ def create_matrix_job(req: MatrixRequest, ctx: Context, caller: CallerDep):
     # cannot square runs in double)
     spec = range_precision([ctx.shapes.get(r["id"]) for r in records], spec)
     job_id = ctx.jobs.submit(rows, req.columns, spec, owner=caller.owner)
-    links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}
-    return JSONResponse(
-        {"job_id": job_id, "status": "queued", "links": links}, status_code=202, headers={"Location": links["self"]}
-    )
+    return job_accepted(job_id)
 
 
 @router.get("/jobs", operation_id="list_jobs", response_model=JobList)

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
+from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..domain.metric_schema import Metric
+from ..domain.metrics import GRADIENTS
 
 METRIC_DOC = (
     "The metric: currents (default), normal_cycles or varifold, with its options; "
@@ -54,7 +56,7 @@ class DistanceRequest(BaseModel):
     source: str = Field(description="id of a stored shape (from POST /shapes)")
     target: str = Field(description="id of a stored shape of the same kind")
     metric: Metric = Field(..., description=METRIC_DOC, examples=[METRIC_EXAMPLE])
-    gradient: Literal["none", "source", "both"] = Field(
+    gradient: Literal[GRADIENTS] = Field(  # type: ignore[valid-type]
         "source", description="which gradients of d^2 to return, one row per uploaded vertex"
     )
 
@@ -123,6 +125,13 @@ class JobAccepted(BaseModel):
     job_id: str
     status: str
     links: JobLinks
+
+
+def job_accepted(job_id: str) -> JSONResponse:
+    """The 202 answer to a job just queued: its id, status and links, Location its status."""
+    links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}
+    return JSONResponse({"job_id": job_id, "status": "queued", "links": links}, status_code=202,
+                        headers={"Location": links["self"]})  # fmt: skip
 
 
 class DeviceModel(BaseModel):

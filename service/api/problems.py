@@ -3,6 +3,7 @@ statuses (as TiTiler keeps it), and the handlers that answer with it."""
 
 from __future__ import annotations
 
+import json
 import logging
 import sqlite3
 import uuid
@@ -62,9 +63,24 @@ def status_of(exc: CurrentsError) -> tuple[int, str]:
     return status, exc.title
 
 
+def problem(status: int, title: str, detail: str, code: str, **extra) -> dict:
+    """The problem+json body: the one writer of its fields."""
+    return {"type": f"/problems/{code}", "title": title, "status": status, "detail": detail, **extra}
+
+
 def problem_response(status: int, title: str, detail: str, code: str, **extra) -> JSONResponse:
-    body = {"type": f"/problems/{code}", "title": title, "status": status, "detail": detail, **extra}
-    return JSONResponse(body, status_code=status, media_type=MEDIA_TYPE)
+    return JSONResponse(problem(status, title, detail, code, **extra), status_code=status, media_type=MEDIA_TYPE)
+
+
+async def send_problem(send, status: int, title: str, detail: str, code: str, headers=(), close: bool = False):
+    """A problem answered from a pure ASGI middleware (before any route runs); ``close``:
+    with ``Connection: close``, as after a body that was not read to its end."""
+    body = json.dumps(problem(status, title, detail, code)).encode()
+    head = [(b"content-type", MEDIA_TYPE.encode()), (b"content-length", str(len(body)).encode()), *headers]
+    if close:
+        head.append((b"connection", b"close"))
+    await send({"type": "http.response.start", "status": status, "headers": head})
+    await send({"type": "http.response.body", "body": body})
 
 
 # the problems each operation may answer with (in openapi.json, with the Problem schema)
@@ -111,19 +127,17 @@ BEARER = {
 }
 
 
-def document_problems(schema: dict) -> dict:
-    """Add every operation's problem responses, and the API key it may need, to an OpenAPI
-    document (in place)."""
-    from .security import PUBLIC
-
+def document_problems(schema: dict, public: tuple[str, ...] = ()) -> dict:
+    """Add every operation's problem responses, and the API key it may need (all but the
+    ``public`` paths' operations), to an OpenAPI document (in place)."""
     schema.setdefault("components", {}).setdefault("schemas", {})["Problem"] = PROBLEM_SCHEMA
     schema["components"]["securitySchemes"] = {"apiKey": BEARER}
     for route, path in schema["paths"].items():
-        public = any(route == p or route.startswith(p + "/") for p in PUBLIC)
+        keyless = any(route == p or route.startswith(p + "/") for p in public)
         for op in path.values():
             responses = op.setdefault("responses", {})
             statuses = set(OPERATION_PROBLEMS.get(op.get("operationId"), ())) | ({422} if "422" in responses else set())
-            if not public:  # a key when the service has keys; none when it has not
+            if not keyless:  # a key when the service has keys; none when it has not
                 op["security"] = [{"apiKey": []}, {}]
                 statuses.add(401)
             for status in sorted(statuses):

@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Literal
 
 from fastapi import APIRouter
-from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..compute.lddmm import footprint  # (compute.registration imports scipy: not at start-up)
@@ -15,7 +14,7 @@ from ..domain.metric_schema import Metric
 from ..domain.metrics import MetricSpec, applicable, check_compatible
 from ..pairs import evaluations
 from .deps import CallerDep, Context, visible_shape
-from .models import METRIC_DOC, METRIC_EXAMPLE, JobAccepted
+from .models import METRIC_DOC, METRIC_EXAMPLE, JobAccepted, job_accepted
 
 router = APIRouter(tags=["registrations"])
 
@@ -105,6 +104,4 @@ def create_registration_job(req: RegistrationRequest, ctx: Context, caller: Call
     params = {"deformation": deformation.to_dict(), "noise_std": req.noise_std, "max_iterations": req.max_iterations,
               "tolerance": req.tolerance, "store_result": req.store_result}  # fmt: skip
     job_id = ctx.jobs.submit_registration(req.source, req.target, spec, params, owner=caller.owner)
-    links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}
-    return JSONResponse({"job_id": job_id, "status": "queued", "links": links}, status_code=202,
-                        headers={"Location": links["self"]})  # fmt: skip
+    return job_accepted(job_id)

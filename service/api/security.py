@@ -8,12 +8,12 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import hmac
-import json
 import re
 from pathlib import Path
 
 from ..domain.errors import CurrentsError
 from ..settings import Settings
+from .problems import send_problem
 
 # no key needed: no data in them (the page asks for data through the API, with the key)
 PUBLIC = ("/health", "/docs", "/redoc", "/docs-assets", "/openapi.json", "/web")
@@ -110,11 +110,7 @@ class Guard:
         self.hosts = {h.lower() for h in _split(settings.allowed_hosts)}
 
     async def _problem(self, send, status: int, title: str, code: str, detail: str, headers=()):
-        body = json.dumps({"type": f"/problems/{code}", "title": title, "status": status, "detail": detail}).encode()
-        await send({"type": "http.response.start", "status": status,
-                    "headers": [(b"content-type", b"application/problem+json"),
-                                (b"content-length", str(len(body)).encode()), *headers]})  # fmt: skip
-        await send({"type": "http.response.body", "body": body})
+        await send_problem(send, status, title, detail, code, headers)
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":

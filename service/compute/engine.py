@@ -21,6 +21,7 @@ from ..domain.errors import OutOfRange
 from ..domain.metrics import (
     AUTO_TOLERANCE,
     EPS64,
+    GRADIENTS,
     MetricSpec,
     Plan,
     SelfTerm,
@@ -33,8 +34,6 @@ from ..domain.metrics import (
 from ..domain.shapes import Shape
 from . import truncation
 from .opencl import Device, default_device
-
-GRADIENTS = ("none", "source", "both")
 
 
 def gradient_sides(gradient: str) -> tuple[bool, bool]:

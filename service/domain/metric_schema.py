@@ -142,11 +142,11 @@ NormalLengthscale = Annotated[
 class _Metric(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    kernel: Literal["gaussian", "cauchy"] = Field(
+    kernel: Literal[KERNELS] = Field(
         "gaussian", description="gaussian exp(-r^2 / (2 l^2)) or cauchy 1 / (1 + r^2 / l^2)"
     )
     lengthscale: Lengthscale = Field(...)
-    precision: Literal["auto", "single", "double"] = Field(
+    precision: Literal[PRECISIONS] = Field(
         "auto",
         description="single: float32 pair terms with float64 sums; double: float64 throughout; auto: single, "
         "redone in double where the single-precision error bound exceeds 1e-5 (<S,S> + <T,T>)",
@@ -174,10 +174,10 @@ class NormalCyclesMetric(_Metric):
     """Normal cycles: curvature-sensitive (vertices of curves; edges and boundary of surfaces)."""
 
     metric: Literal["normal_cycles"]
-    normalization: Literal["seed", "exact"] | None = Field(
+    normalization: Literal[NORMALIZATIONS] | None = Field(
         None, description="curves only (default seed: pi^2/4; exact: 4 in 2D, pi^2 in 3D)"
     )
-    quadrature: Literal["midpoint", "gauss2"] | None = Field(
+    quadrature: Literal[QUADRATURES] | None = Field(
         None, description="surfaces only (default midpoint; gauss2: 2 x 2 Gauss nodes per edge pair)"
     )
 
@@ -186,7 +186,7 @@ class VarifoldMetric(_Metric):
     """Varifolds: unit normals weighted by area, paired by g(<u, v>)."""
 
     metric: Literal["varifold"]
-    orientation: Literal["oriented", "unoriented"] = Field(
+    orientation: Literal[ORIENTATIONS] = Field(
         "oriented", description="oriented: g(s) = exp(2 (s - 1) / s_n^2); unoriented: g(s) = s^2"
     )
     normal_lengthscale: NormalLengthscale | None = Field(None)

@@ -18,6 +18,9 @@ from . import geometry, metric_schema
 from .errors import IncompatibleShapes, MetricError
 from .shapes import Shape
 
+# what a distance may be asked the gradient of: the one list (the API, the CLI, the engine)
+GRADIENTS = ("none", "source", "both")
+
 
 @dataclasses.dataclass(frozen=True)
 class MetricSpec:
