@@ -25,8 +25,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import results_file  # noqa: E402
 
-CASES = [("single", False, "none"), ("single", False, "source"), ("single", True, "none"), ("single", True, "source"),
-         ("double", False, "none"), ("double", False, "source")]  # fmt: skip
+CASES = [
+    ("single", False, "none"),
+    ("single", False, "source"),
+    ("single", True, "none"),
+    ("single", True, "source"),
+    ("double", False, "none"),
+    ("double", False, "source"),
+]
 
 
 def measure(faces: int, calls: int) -> dict:
@@ -74,8 +80,18 @@ def main(argv=None):
     runs = {k: [] for k in trees}
     for _ in range(args.rounds):
         for label, tree in trees.items():
-            cmd = [sys.executable, __file__, str(args.before), str(args.after), "--faces", str(args.faces),
-                   "--calls", str(args.calls), "--child", str(tree)]  # fmt: skip
+            cmd = [
+                sys.executable,
+                __file__,
+                str(args.before),
+                str(args.after),
+                "--faces",
+                str(args.faces),
+                "--calls",
+                str(args.calls),
+                "--child",
+                str(tree),
+            ]
             done = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=tree)
             runs[label].append(json.loads(done.stdout.strip().splitlines()[-1]))
     best = {k: {case: min(r[case] for r in rs) for case in rs[0]} for k, rs in runs.items()}
@@ -83,9 +99,18 @@ def main(argv=None):
     for case, before in best["before"].items():
         after = best["after"][case]
         print(f"  {case:<52} before {before:9.3f} ms  after {after:9.3f} ms  after / before {after / before:.3f}")
-    results_file.write("checkouts", {"faces": args.faces, "calls": args.calls, "rounds": args.rounds,
-                                     "trees": {k: str(v) for k, v in trees.items()}, "best_ms": best,
-                                     "runs": runs}, args.json)  # fmt: skip
+    results_file.write(
+        "checkouts",
+        {
+            "faces": args.faces,
+            "calls": args.calls,
+            "rounds": args.rounds,
+            "trees": {k: str(v) for k, v in trees.items()},
+            "best_ms": best,
+            "runs": runs,
+        },
+        args.json,
+    )
 
 
 if __name__ == "__main__":

@@ -128,8 +128,10 @@ def main(argv=None):
             elif roll < 0.8:
                 picked = rng.sample(range(len(ids)), 3)
                 ls, metric = rng.choice(lengthscales), rng.choice(("currents", "varifold"))
-                job = c.post("/matrices", json={"shapes": [ids[k] for k in picked],
-                                                "metric": {"metric": metric, "lengthscale": ls}})  # fmt: skip
+                job = c.post(
+                    "/matrices",
+                    json={"shapes": [ids[k] for k in picked], "metric": {"metric": metric, "lengthscale": ls}},
+                )
                 kind, ok = "matrix", job.status_code == 202
                 while ok:
                     status = c.get(f"/jobs/{job.json()['job_id']}").json()["status"]
@@ -142,8 +144,12 @@ def main(argv=None):
                     for a in range(3):
                         for b in range(3):
                             if a != b:
-                                key = {"source": ids[picked[a]], "target": ids[picked[b]], "gradient": "source",
-                                       "metric": {"metric": metric, "lengthscale": ls}}  # fmt: skip
+                                key = {
+                                    "source": ids[picked[a]],
+                                    "target": ids[picked[b]],
+                                    "gradient": "source",
+                                    "metric": {"metric": metric, "lengthscale": ls},
+                                }
                                 ok = ok and d2[a][b] == expected[json.dumps(key, sort_keys=True)][0]
             else:
                 r = c.get("/shapes", params={"limit": 50})
@@ -196,8 +202,14 @@ def main(argv=None):
         registration = None
         if args.registration:
             points = np.random.default_rng(0).uniform(-1.2, 1.2, size=(args.registration, 3)).tolist()
-            body = {"source": ids[0], "target": ids[1], "metric": {"lengthscale": lengthscales[0]}, "tolerance": 0,
-                    "deformation": {"lengthscale": 0.5, "control_points": points}, "max_iterations": 1000}  # fmt: skip
+            body = {
+                "source": ids[0],
+                "target": ids[1],
+                "metric": {"lengthscale": lengthscales[0]},
+                "tolerance": 0,
+                "deformation": {"lengthscale": 0.5, "control_points": points},
+                "max_iterations": 1000,
+            }
             r = httpx.post(url + "/registrations", json=body, timeout=120)
             assert r.status_code == 202, r.text
             registration = r.json()["job_id"]
@@ -249,13 +261,13 @@ def main(argv=None):
         "registration_points": args.registration,
         "registration": None
         if reg_status is None
-        else {"status": reg_status["status"], "iterations": reg_status["progress"]["done_pairs"]},  # fmt: skip
+        else {"status": reg_status["status"], "iterations": reg_status["progress"]["done_pairs"]},
         "health_ms": {
             "n": len(health_ms),
             "p50": float(np.percentile(health_ms, 50)),
             "p99": float(np.percentile(health_ms, 99)),
             "max": float(max(health_ms)),
-        },  # fmt: skip
+        },
     }
     print(f"shapes: {what}; {len(requests)} distinct requests (d^2 + source gradient), first pass {warm_s:.1f} s")
     print(
@@ -275,8 +287,10 @@ def main(argv=None):
         print(f"registration of {args.registration} control points: {row['registration']}")
     if rss:
         warm = [m for t, m in rss if t >= rss[0][0] + 0.2 * args.seconds]
-        print(f"server RSS: {rss[0][1]:.0f} MiB at the start, {min(warm or [0]):.0f}-{max(warm or [0]):.0f} MiB "
-              f"after the first fifth, {rss[-1][1]:.0f} MiB at the end")  # fmt: skip
+        print(
+            f"server RSS: {rss[0][1]:.0f} MiB at the start, {min(warm or [0]):.0f}-{max(warm or [0]):.0f} MiB "
+            f"after the first fifth, {rss[-1][1]:.0f} MiB at the end"
+        )
     results_file.write("clients", row, args.json)
     return 1 if wrong or errors else 0
 

@@ -35,12 +35,15 @@ def ellipse(n=40):
 
 def glb(instances: int) -> bytes:
     positions = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32).tobytes()
-    doc = {"asset": {"version": "2.0"}, "buffers": [{"byteLength": len(positions)}],
-           "bufferViews": [{"buffer": 0, "byteLength": len(positions)}],
-           "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}],
-           "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
-           "nodes": [{"mesh": 0, "translation": [k, 0, 0]} for k in range(instances)],
-           "scenes": [{"nodes": list(range(instances))}]}  # fmt: skip
+    doc = {
+        "asset": {"version": "2.0"},
+        "buffers": [{"byteLength": len(positions)}],
+        "bufferViews": [{"buffer": 0, "byteLength": len(positions)}],
+        "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
+        "nodes": [{"mesh": 0, "translation": [k, 0, 0]} for k in range(instances)],
+        "scenes": [{"nodes": list(range(instances))}],
+    }
     text = json.dumps(doc).encode()
     text += b" " * (-len(text) % 4)
     chunks = struct.pack("<II", len(text), 0x4E4F534A) + text + struct.pack("<II", len(positions), 0x004E4942)
@@ -63,9 +66,17 @@ def case_requests(name: str, url: str):
 
         def registration():
             """Accepted, it runs for its first iteration (or 60 s): its memory is the job's."""
-            r = httpx.post(url + "/registrations", timeout=600, json={
-                "source": state[0], "target": state[1], "metric": {"lengthscale": 0.3}, "max_iterations": 2,
-                "deformation": {"lengthscale": 0.5, "control_points": points}})  # fmt: skip
+            r = httpx.post(
+                url + "/registrations",
+                timeout=600,
+                json={
+                    "source": state[0],
+                    "target": state[1],
+                    "metric": {"lengthscale": 0.3},
+                    "max_iterations": 2,
+                    "deformation": {"lengthscale": 0.5, "control_points": points},
+                },
+            )
             if r.status_code == 202:
                 job, deadline = r.json()["job_id"], time.monotonic() + 60
                 while time.monotonic() < deadline:
@@ -78,14 +89,25 @@ def case_requests(name: str, url: str):
 
         return two, registration
     if name == "grid":
-        return two, lambda: httpx.post(url + "/registrations", timeout=600, json={
-            "source": state[0], "target": state[1], "metric": {"lengthscale": 0.3}, "max_iterations": 2,
-            "deformation": {"lengthscale": 1.0, "spacing": 1e-5}})  # fmt: skip
+        return two, lambda: httpx.post(
+            url + "/registrations",
+            timeout=600,
+            json={
+                "source": state[0],
+                "target": state[1],
+                "metric": {"lengthscale": 0.3},
+                "max_iterations": 2,
+                "deformation": {"lengthscale": 1.0, "spacing": 1e-5},
+            },
+        )
     if name == "matrix":
 
         def matrix():
-            r = httpx.post(url + "/matrices", timeout=600,
-                           json={"shapes": [state[0], state[1]] * 3000, "metric": {"lengthscale": 0.3}})  # fmt: skip
+            r = httpx.post(
+                url + "/matrices",
+                timeout=600,
+                json={"shapes": [state[0], state[1]] * 3000, "metric": {"lengthscale": 0.3}},
+            )
             if r.status_code != 202:
                 return r
             job = r.json()["job_id"]
@@ -97,8 +119,9 @@ def case_requests(name: str, url: str):
     if name == "json":
         v = np.random.default_rng(0).uniform(-1, 1, size=(1_300_000, 3)).round(9)
         body = json.dumps({"vertices": v.tolist(), "faces": [[0, 1, 2]]}).encode()
-        return (lambda: None), lambda: httpx.post(url + "/shapes", content=body, timeout=600,
-                                                  headers={"content-type": "application/json"})  # fmt: skip
+        return (lambda: None), lambda: httpx.post(
+            url + "/shapes", content=body, timeout=600, headers={"content-type": "application/json"}
+        )
     if name == "obj":
         obj = b"v 0 0 0\nv 1 0 0\nv 0 1 0\n" + b"f 1 2 3\n" * 7_500_000
         return (lambda: None), lambda: httpx.post(url + "/shapes", files={"file": ("a.obj", obj)}, timeout=600)
@@ -141,9 +164,15 @@ def run_case(name: str) -> dict:
                 time.sleep(0.1)
         thread.join()
         status, size, seconds = out[0]
-        return {"case": name, "status": status, "answer_bytes": size, "seconds": round(seconds, 2),
-                "peak_rss_mb": round(peak_mb(proc.pid)), "rss_before_mb": round(base),
-                "slowest_health_s": round(slowest[0], 2)}  # fmt: skip
+        return {
+            "case": name,
+            "status": status,
+            "answer_bytes": size,
+            "seconds": round(seconds, 2),
+            "peak_rss_mb": round(peak_mb(proc.pid)),
+            "rss_before_mb": round(base),
+            "slowest_health_s": round(slowest[0], 2),
+        }
     finally:
         serve.stop(proc)
 
@@ -165,10 +194,16 @@ def main(argv=None):
     for name in args.cases:
         row = run_case(name)
         rows.append(row)
-        print(f"{name:<13} {row['status']!s:>7} {row['seconds']:>8.2f} {row['peak_rss_mb']:>9} "
-              f"{row['rss_before_mb']:>7} {row['slowest_health_s']:>14.2f}", flush=True)  # fmt: skip
-    results_file.write("hostile", {"bench": "hostile", "when": dt.datetime.now().isoformat(timespec="seconds"),
-                                   "rows": rows}, args.json)  # fmt: skip
+        print(
+            f"{name:<13} {row['status']!s:>7} {row['seconds']:>8.2f} {row['peak_rss_mb']:>9} "
+            f"{row['rss_before_mb']:>7} {row['slowest_health_s']:>14.2f}",
+            flush=True,
+        )
+    results_file.write(
+        "hostile",
+        {"bench": "hostile", "when": dt.datetime.now().isoformat(timespec="seconds"), "rows": rows},
+        args.json,
+    )
 
 
 if __name__ == "__main__":

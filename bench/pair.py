@@ -269,8 +269,10 @@ def summary(rows: list[dict]) -> None:
                 parts.append(f"source of the {which} id {d2:.2f}x / {grad:.2f}x its rate at {sizes[-1]}")
         single, double = by.get((F, "opencl single")), by.get((F, "opencl double"))
         if single and double:
-            parts.append(f"double {double['d2_ns_per_pair'] / single['d2_ns_per_pair']:.2f}x / "
-                         f"{double['grad_ns_per_pair'] / single['grad_ns_per_pair']:.2f}x single")  # fmt: skip
+            parts.append(
+                f"double {double['d2_ns_per_pair'] / single['d2_ns_per_pair']:.2f}x / "
+                f"{double['grad_ns_per_pair'] / single['grad_ns_per_pair']:.2f}x single"
+            )
         if parts:
             print(f"{F:>7} per pair, d2 / +grad: " + "; ".join(parts))
 
@@ -279,9 +281,13 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1280, 5120, 20480, 81920], choices=sorted(SUBDIVISIONS))
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--small-repeats", type=int, default=None,
-                    help="repeats at 1,280 faces and below (default: --repeats): a call of a millisecond needs "
-                    "hundreds for its minimum, and in the same run the summary compares it with 20k faces")  # fmt: skip
+    ap.add_argument(
+        "--small-repeats",
+        type=int,
+        default=None,
+        help="repeats at 1,280 faces and below (default: --repeats): a call of a millisecond needs "
+        "hundreds for its minimum, and in the same run the summary compares it with 20k faces",
+    )
     ap.add_argument(
         "--bound-cost",
         type=int,
@@ -461,8 +467,12 @@ def main(argv=None):
 
     summary(rows)
     default = {"vw": default_kernel.vw, "exp_impl": default_kernel.exp_impl}
-    results_file.write("pair", {"lengthscale": args.lengthscale, "exp_per_s": exp_rate, "default_kernel": default,
-                                "rows": rows}, args.json, dev)  # fmt: skip
+    results_file.write(
+        "pair",
+        {"lengthscale": args.lengthscale, "exp_per_s": exp_rate, "default_kernel": default, "rows": rows},
+        args.json,
+        dev,
+    )
 
 
 if __name__ == "__main__":

@@ -69,11 +69,21 @@ def skulls(client, data: Path, max_iterations: int, rows: list):
     for name in ("Registration1__skull_australopithecus.vtk", "Registration1__skull_sapiens.vtk"):
         ids.append(client.post("/shapes", files={"file": (name, (f / name).read_bytes())}).json()["id"])
     # a warm server: its first registration imports the optimiser (about 0.5 s, once a process)
-    run_job(client, {"source": ids[0], "target": ids[1], "metric": {"lengthscale": 20.0},
-                     "deformation": {"lengthscale": 28.0}, "max_iterations": 1})  # fmt: skip
+    run_job(
+        client,
+        {
+            "source": ids[0],
+            "target": ids[1],
+            "metric": {"lengthscale": 20.0},
+            "deformation": {"lengthscale": 28.0},
+            "max_iterations": 1,
+        },
+    )
     print("\nskull tutorial (double precision data term), Deformetrica 4.3 beside")
-    head = (f"{'data term':>9} {'run':>9} {'iters':>6} {'wall s':>7} {'D0':>9} {'D':>8} {'pKp':>9} {'J':>10} "
-            f"{'Def. J':>9} {'Def. s':>7} {'ours to Def. J':>15}")  # fmt: skip
+    head = (
+        f"{'data term':>9} {'run':>9} {'iters':>6} {'wall s':>7} {'D0':>9} {'D':>8} {'pKp':>9} {'J':>10} "
+        f"{'Def. J':>9} {'Def. s':>7} {'ours to Def. J':>15}"
+    )
     print(head)
     print("-" * len(head))
     for name, metric in METRICS.items():
@@ -82,40 +92,76 @@ def skulls(client, data: Path, max_iterations: int, rows: list):
             ("converged", max_iterations, 1e-4),
             ("tol 1e-5", max_iterations, 1e-5),
         ):
-            body = {"source": ids[0], "target": ids[1], "noise_std": 0.01, "max_iterations": iters, "tolerance": tol,
-                    "metric": {**metric, "lengthscale": 30 / math.sqrt(2), "precision": "double"},
-                    "deformation": {"lengthscale": 40 / math.sqrt(2), "spacing": 40.0, "time_points": 20}}  # fmt: skip
+            body = {
+                "source": ids[0],
+                "target": ids[1],
+                "noise_std": 0.01,
+                "max_iterations": iters,
+                "tolerance": tol,
+                "metric": {**metric, "lengthscale": 30 / math.sqrt(2), "precision": "double"},
+                "deformation": {"lengthscale": 40 / math.sqrt(2), "spacing": 40.0, "time_points": 20},
+            }
             res, wall = run_job(client, body)
             ref = DEFORMETRICA[name]["100" if run == "100" else "converged"]
             at, it = first_reaching(res["history"], ref["J"])
-            row = {"data_term": name, "run": run, "iterations": res["iterations"], "wall_s": wall,
-                   "in_job_s": res["elapsed_s"], "D0": res["history"][0]["data_term"], "D": res["data_term"],
-                   "regularity": res["regularity"], "J": res["J"], "control_points": len(res["control_points"]),
-                   "deformetrica": ref, "reached_deformetrica_J_s": at, "reached_at_iteration": it,
-                   "converged": res["converged"], "message": res["message"]}  # fmt: skip
+            row = {
+                "data_term": name,
+                "run": run,
+                "iterations": res["iterations"],
+                "wall_s": wall,
+                "in_job_s": res["elapsed_s"],
+                "D0": res["history"][0]["data_term"],
+                "D": res["data_term"],
+                "regularity": res["regularity"],
+                "J": res["J"],
+                "control_points": len(res["control_points"]),
+                "deformetrica": ref,
+                "reached_deformetrica_J_s": at,
+                "reached_at_iteration": it,
+                "converged": res["converged"],
+                "message": res["message"],
+            }
             rows.append(row)
             reach = f"{at:.2f} s (it {it})" if at is not None else "not reached"
-            print(f"{name:>9} {run:>9} {res['iterations']:>6} {wall:>7.2f} {row['D0']:>9.1f} {res['data_term']:>8.2f} "
-                  f"{res['regularity']:>9.4g} {res['J']:>10.4g} {ref['J']:>9.4g} {ref['s']:>7.2f} {reach:>15}",
-                  flush=True)  # fmt: skip
+            print(
+                f"{name:>9} {run:>9} {res['iterations']:>6} {wall:>7.2f} {row['D0']:>9.1f} {res['data_term']:>8.2f} "
+                f"{res['regularity']:>9.4g} {res['J']:>10.4g} {ref['J']:>9.4g} {ref['s']:>7.2f} {reach:>15}",
+                flush=True,
+            )
 
 
 def hippocampi(client, data: Path, rows: list):
     f = data / "hippocampi"
     names = ("ForInitialization_Template_FromRegression_Smooth.vtk", "sub-ADNI002S0729_ses-M00.vtk")
     ids = [client.post("/shapes", files={"file": (n, (f / n).read_bytes())}).json()["id"] for n in names]
-    print("\nhippocampus: template (642 vertices) onto sub-ADNI002S0729_ses-M00 (475 vertices); "
-          "deformation width 10, data width 5, noise 0.5")  # fmt: skip
+    print(
+        "\nhippocampus: template (642 vertices) onto sub-ADNI002S0729_ses-M00 (475 vertices); "
+        "deformation width 10, data width 5, noise 0.5"
+    )
     for name, metric in METRICS.items():
         for precision in ("single", "double"):
-            body = {"source": ids[0], "target": ids[1], "noise_std": 0.5, "max_iterations": 100, "tolerance": 0.0,
-                    "metric": {**metric, "lengthscale": 5 / math.sqrt(2), "precision": precision},
-                    "deformation": {"lengthscale": 10 / math.sqrt(2)}}  # fmt: skip
+            body = {
+                "source": ids[0],
+                "target": ids[1],
+                "noise_std": 0.5,
+                "max_iterations": 100,
+                "tolerance": 0.0,
+                "metric": {**metric, "lengthscale": 5 / math.sqrt(2), "precision": precision},
+                "deformation": {"lengthscale": 10 / math.sqrt(2)},
+            }
             res, wall = run_job(client, body)
-            row = {"case": "hippocampus", "data_term": name, "precision": precision, "iterations": res["iterations"],
-                   "wall_s": wall, "D0": res["history"][0]["data_term"], "D": res["data_term"],
-                   "regularity": res["regularity"], "J": res["J"],
-                   "control_points": len(res["control_points"])}  # fmt: skip
+            row = {
+                "case": "hippocampus",
+                "data_term": name,
+                "precision": precision,
+                "iterations": res["iterations"],
+                "wall_s": wall,
+                "D0": res["history"][0]["data_term"],
+                "D": res["data_term"],
+                "regularity": res["regularity"],
+                "J": res["J"],
+                "control_points": len(res["control_points"]),
+            }
             rows.append(row)
             print(
                 f"  {name:>9} {precision:>6}: {res['iterations']} iterations in {wall:.2f} s "
@@ -134,8 +180,9 @@ def scaling(rows: list, repeats: int):
         repeats,
         "\n(deform: the shooting and its reverse, the vertices' sums in numpy or on the device; * the one chosen)",
     )
-    head = (f"{'vertices':>8} {'faces':>7} {'ctrl pts':>8} {'numpy ms':>9} {'device ms':>10} {'data ms':>9} "
-            f"{'total ms':>9}")  # fmt: skip
+    head = (
+        f"{'vertices':>8} {'faces':>7} {'ctrl pts':>8} {'numpy ms':>9} {'device ms':>10} {'data ms':>9} {'total ms':>9}"
+    )
     print(head)
     print("-" * len(head))
     for sub, spacing in ((2, 0.6), (3, 0.6), (4, 0.6), (5, 0.6), (5, 1.2), (4, 1.2), (4, 0.4), (4, 0.3), (4, 0.2)):
@@ -143,8 +190,14 @@ def scaling(rows: list, repeats: int):
         x = np.asarray(s.vertices)
         S = from_arrays(x, faces=s.faces)
         T = from_arrays(x + 0.05 * np.sin(3 * x[:, [1, 2, 0]]), faces=s.faces)
-        obj = Objective(S, T, MetricSpec.parse({"lengthscale": 0.2, "precision": "single"}),
-                        Deformation.parse({"lengthscale": 0.3, "spacing": spacing}), 0.1, dev)  # fmt: skip
+        obj = Objective(
+            S,
+            T,
+            MetricSpec.parse({"lengthscale": 0.2, "precision": "single"}),
+            Deformation.parse({"lengthscale": 0.3, "spacing": spacing}),
+            0.1,
+            dev,
+        )
         p = 0.01 * np.random.default_rng(0).normal(size=obj.q0.shape)
         chosen = "device" if obj.flow is not None else "numpy"
         data_ms = []
@@ -170,13 +223,23 @@ def scaling(rows: list, repeats: int):
             deform[way] = float(np.median(total)) - float(np.median(data_ms))
         dat = float(np.median(data_ms))
         tot = deform[chosen] + dat
-        row = {"vertices": S.n_vertices, "faces": S.n_elements, "control_points": len(obj.q0),
-               "deformation_numpy_ms": deform["numpy"], "deformation_device_ms": deform["device"], "chosen": chosen,
-               "data_ms": dat, "total_ms": tot}  # fmt: skip
+        row = {
+            "vertices": S.n_vertices,
+            "faces": S.n_elements,
+            "control_points": len(obj.q0),
+            "deformation_numpy_ms": deform["numpy"],
+            "deformation_device_ms": deform["device"],
+            "chosen": chosen,
+            "data_ms": dat,
+            "total_ms": tot,
+        }
         rows.append(row)
         mark = {w: "*" if w == chosen else " " for w in deform}
-        print(f"{S.n_vertices:>8} {S.n_elements:>7} {len(obj.q0):>8} {deform['numpy']:>8.1f}{mark['numpy']} "
-              f"{deform['device']:>9.1f}{mark['device']} {dat:>9.1f} {tot:>9.1f}", flush=True)  # fmt: skip
+        print(
+            f"{S.n_vertices:>8} {S.n_elements:>7} {len(obj.q0):>8} {deform['numpy']:>8.1f}{mark['numpy']} "
+            f"{deform['device']:>9.1f}{mark['device']} {dat:>9.1f} {tot:>9.1f}",
+            flush=True,
+        )
 
 
 def main(argv=None):

@@ -15,8 +15,11 @@ def write(bench: str, payload: dict, path: Path | None = None, device=None) -> P
     now = dt.datetime.now()
     out = path or RESULTS / f"{bench}-{now:%Y%m%d-%H%M%S}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    head = {"bench": bench, "when": now.isoformat(timespec="seconds"),
-            "machine": platform.processor() or platform.machine()}  # fmt: skip
+    head = {
+        "bench": bench,
+        "when": now.isoformat(timespec="seconds"),
+        "machine": platform.processor() or platform.machine(),
+    }
     if device is not None:
         head["device"] = device.info.__dict__
     out.write_text(json.dumps({**head, **payload}, indent=1))

@@ -24,14 +24,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start(env: dict | None = None, data_dir: str | None = None, port: int | None = None,
-          log_level: str = "warning") -> tuple[subprocess.Popen, str]:  # fmt: skip
+def start(
+    env: dict | None = None, data_dir: str | None = None, port: int | None = None, log_level: str = "warning"
+) -> tuple[subprocess.Popen, str]:
     """(the server process, its URL) once /health answers; ``env`` adds CURRENTS_* settings."""
     port = port or free_port()
     data_dir = data_dir or tempfile.mkdtemp(prefix="currents-bench-")
     full = dict(os.environ, CURRENTS_DATA_DIR=data_dir, **(env or {}))
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--log-level",
-                             log_level], cwd=ROOT, env=full)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--log-level", log_level],
+        cwd=ROOT,
+        env=full,
+    )
     url = f"http://127.0.0.1:{port}"
     for _ in range(300):
         try:

@@ -37,8 +37,9 @@ from service.domain.metrics import MetricSpec, plan  # noqa: E402
 
 def serve(data_dir: str, port: int):
     env = dict(os.environ, CURRENTS_DATA_DIR=data_dir)
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--log-level",
-                             "warning"], env=env)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--log-level", "warning"], env=env
+    )
     import httpx
 
     for _ in range(300):
@@ -93,8 +94,12 @@ def main(argv=None):
             for s in (S, T):
                 body = {"vertices": np.asarray(s.vertices).tolist(), "faces": np.asarray(s.elements).tolist()}
                 ids.append(httpx.post(url + "/shapes", json=body, timeout=120).json()["id"])
-            req = {"source": ids[0], "target": ids[1], "gradient": "none",
-                   "metric": {"lengthscale": args.lengthscale, "precision": "single"}}  # fmt: skip
+            req = {
+                "source": ids[0],
+                "target": ids[1],
+                "gradient": "none",
+                "metric": {"lengthscale": args.lengthscale, "precision": "single"},
+            }
             first = httpx.post(url + "/distances", json=req, timeout=300).json()
             walls, servers = [], []
             with httpx.Client(base_url=url, timeout=300) as client:  # one connection, as a client keeps
@@ -115,18 +120,30 @@ def main(argv=None):
             proc.wait(20)
     wall, kernel, alone, cold = (min(run[i] for run in walls) for i in range(4))
     server = min(servers)
-    print(f"{args.faces} faces, l = {args.lengthscale}: cross-term pair sums {1e3 * alone:.1f} ms on packed sets, "
-          f"{1e3 * kernel:.1f} ms packed from scratch; warm /distances {1e3 * wall:.1f} ms at the client "
-          f"({wall / alone:.3f}x / {wall / kernel:.3f}x), {1e3 * server:.1f} ms in the engine "
-          f"({server / alone:.3f}x / {server / kernel:.3f}x); the first request (self-terms too) "
-          f"{first['elapsed_ms']:.1f} ms; the pair sums alone after the request's pause {1e3 * cold:.1f} ms: "
-          f"the request {wall / cold:.3f}x at the client, {server / cold:.3f}x in the engine")  # fmt: skip
-    results_file.write("warm-http", {"faces": args.faces, "lengthscale": args.lengthscale,
-                                     "kernel_s": kernel, "sums_alone_s": alone, "sums_alone_paused_s": cold,
-                                     "wall_s": wall, "engine_s": server,
-                                     "runs": [{"wall_s": w, "kernel_s": k, "sums_alone_s": a, "sums_alone_paused_s": c}
-                                              for w, k, a, c in walls],
-                                     "first_ms": first["elapsed_ms"]}, args.json, default_device())  # fmt: skip
+    print(
+        f"{args.faces} faces, l = {args.lengthscale}: cross-term pair sums {1e3 * alone:.1f} ms on packed sets, "
+        f"{1e3 * kernel:.1f} ms packed from scratch; warm /distances {1e3 * wall:.1f} ms at the client "
+        f"({wall / alone:.3f}x / {wall / kernel:.3f}x), {1e3 * server:.1f} ms in the engine "
+        f"({server / alone:.3f}x / {server / kernel:.3f}x); the first request (self-terms too) "
+        f"{first['elapsed_ms']:.1f} ms; the pair sums alone after the request's pause {1e3 * cold:.1f} ms: "
+        f"the request {wall / cold:.3f}x at the client, {server / cold:.3f}x in the engine"
+    )
+    results_file.write(
+        "warm-http",
+        {
+            "faces": args.faces,
+            "lengthscale": args.lengthscale,
+            "kernel_s": kernel,
+            "sums_alone_s": alone,
+            "sums_alone_paused_s": cold,
+            "wall_s": wall,
+            "engine_s": server,
+            "runs": [{"wall_s": w, "kernel_s": k, "sums_alone_s": a, "sums_alone_paused_s": c} for w, k, a, c in walls],
+            "first_ms": first["elapsed_ms"],
+        },
+        args.json,
+        default_device(),
+    )
 
 
 if __name__ == "__main__":

@@ -40,8 +40,9 @@ def matrix(shapes, metric, columns=None, device=None, with_bounds: bool = False)
     return _matrix(shapes, metric, columns, device, with_bounds)
 
 
-def register(source, target, metric, deformation, noise_std=1.0, max_iterations=100, tolerance=1e-4, device=None,
-             progress=None):  # fmt: skip
+def register(
+    source, target, metric, deformation, noise_std=1.0, max_iterations=100, tolerance=1e-4, device=None, progress=None
+):
     """Deform ``source`` onto ``target`` (LDDMM on control points, ``metric``'s d^2 as the
     data term, ``deformation`` {"lengthscale", ...}): see service.local."""
     from .local import register as _register

@@ -33,8 +33,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         store = Store(settings.data_dir, exclusive=True, timeout=settings.store_timeout)
         cache = ShapeCache(store)
         jobs = JobRunner(store, device, cache.get, settings.tile_evaluations, settings.dask_scheduler)
-        app.state.ctx = AppContext(settings=settings, store=store, device=device, shapes=cache, jobs=jobs,
-                                   queue=distances.DeviceQueue(settings.max_queued))  # fmt: skip
+        app.state.ctx = AppContext(
+            settings=settings,
+            store=store,
+            device=device,
+            shapes=cache,
+            jobs=jobs,
+            queue=distances.DeviceQueue(settings.max_queued),
+        )
         jobs.resume_unfinished()
         try:
             yield

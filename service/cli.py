@@ -185,8 +185,11 @@ def cmd_register(args) -> int:
         if fmt not in writers.GEOMETRY_FORMATS:
             raise ShapeError("unknown-format", f"-o {args.output}: write .{' or .'.join(writers.GEOMETRY_FORMATS)}")
     source, target = read_shape(args.source), read_shape(args.target)
-    deformation = {"lengthscale": args.deformation_lengthscale, "time_points": args.time_points,
-                   "freeze_control_points": args.freeze_control_points}  # fmt: skip
+    deformation = {
+        "lengthscale": args.deformation_lengthscale,
+        "time_points": args.time_points,
+        "freeze_control_points": args.freeze_control_points,
+    }
     if args.spacing is not None:
         deformation["spacing"] = args.spacing
     bar = Progress(unit="iteration", interval=args.log_interval)
@@ -197,12 +200,24 @@ def cmd_register(args) -> int:
             bar.bar.set_postfix(J=f"{record['J']:.5g}", D=f"{record['data_term']:.4g}", refresh=False)
 
     try:
-        result = register(source, target, spec, deformation, args.noise_std, args.max_iterations, args.stop_tolerance,
-                          default_device(), progress)  # fmt: skip
+        result = register(
+            source,
+            target,
+            spec,
+            deformation,
+            args.noise_std,
+            args.max_iterations,
+            args.stop_tolerance,
+            default_device(),
+            progress,
+        )
     finally:
         bar.close()
-    summary = {k: v for k, v in result.to_dict().items() if k in ("J", "data_term", "regularity", "iterations",
-                                                                  "evaluations", "converged", "elapsed_s")}  # fmt: skip
+    summary = {
+        k: v
+        for k, v in result.to_dict().items()
+        if k in ("J", "data_term", "regularity", "iterations", "evaluations", "converged", "elapsed_s")
+    }
     if args.output:
         data, _ = writers.write(with_vertices(source, result.deformed_vertices, source.name), fmt)
         Path(args.output).write_bytes(data)
@@ -231,8 +246,9 @@ def cmd_serve(args) -> int:
     # the protocol bounds the connections (per client address, and all of them, making room
     # by closing stalled ones), so uvicorn's own cap, which 503s once stalled ones fill it, is off
     protocol = guarded_protocol(settings.header_timeout, settings.max_connections, settings.max_connections_per_client)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level, timeout_keep_alive=5,
-                http=protocol)  # fmt: skip
+    uvicorn.run(
+        app, host=settings.host, port=settings.port, log_level=args.log_level, timeout_keep_alive=5, http=protocol
+    )
     return 0
 
 
@@ -306,15 +322,24 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("target", help="shape file to match")
     _metric_options(r)
     g = r.add_argument_group("deformation")
-    g.add_argument("--deformation-lengthscale", type=float, required=True, metavar="L_V",
-                   help="of K(x, y) = exp(-|x - y|^2 / (2 L_V^2)) (Deformetrica's kernel width / sqrt(2))")  # fmt: skip
+    g.add_argument(
+        "--deformation-lengthscale",
+        type=float,
+        required=True,
+        metavar="L_V",
+        help="of K(x, y) = exp(-|x - y|^2 / (2 L_V^2)) (Deformetrica's kernel width / sqrt(2))",
+    )
     g.add_argument("--spacing", type=float, default=None, help="of the control points' grid (default sqrt(2) L_V)")
     g.add_argument("--time-points", type=int, default=20)
     g.add_argument("--freeze-control-points", action="store_true")
     g.add_argument("--noise-std", type=float, default=1.0, help="sigma of J = D / sigma^2 + p'Kp")
     g.add_argument("--max-iterations", type=int, default=100)
-    g.add_argument("--stop-tolerance", type=float, default=1e-4,
-                   help="stop when J decreases by less than this, relatively (default 1e-4)")  # fmt: skip
+    g.add_argument(
+        "--stop-tolerance",
+        type=float,
+        default=1e-4,
+        help="stop when J decreases by less than this, relatively (default 1e-4)",
+    )
     r.add_argument("-o", "--output", help="the deformed source: OUT.vtk, OUT.ply or OUT.json")
     r.add_argument("--json", help="the whole result (control points, momenta, history) as JSON here")
     r.add_argument("--log-interval", type=float, default=10.0, help="seconds between progress lines off a terminal")

@@ -136,9 +136,18 @@ class Client:
         """d^2 between two stored shapes, with its gradients as arrays."""
         body = {"source": source, "target": target, "metric": metric, "gradient": gradient}
         raw = self._check(self.http.post("/distances", json=body)).json()
-        return Distance(raw["squared_distance"], raw["distance"], raw["error_bound"], raw["precision_used"],
-                        _array(raw["source_gradient"]), _array(raw["target_gradient"]), raw["metric"], raw,
-                        raw.get("source_gradient_error_bound"), raw.get("target_gradient_error_bound"))  # fmt: skip
+        return Distance(
+            raw["squared_distance"],
+            raw["distance"],
+            raw["error_bound"],
+            raw["precision_used"],
+            _array(raw["source_gradient"]),
+            _array(raw["target_gradient"]),
+            raw["metric"],
+            raw,
+            raw.get("source_gradient_error_bound"),
+            raw.get("target_gradient_error_bound"),
+        )
 
     def heatmap(self, job_id: str, path: str | Path | None = None) -> bytes:
         """A matrix job's heatmap (rows clustered), as PNG bytes (also written to ``path``)."""
@@ -180,15 +189,32 @@ class Client:
             raise ServiceError(409, f"job-{job['status']}", job.get("error") or f"job {job_id} {job['status']}", job)
         return job
 
-    def register(self, source: str, target: str, metric: dict, deformation: dict, noise_std: float = 1.0,
-                 max_iterations: int = 100, tolerance: float = 1e-4, store_result: bool = False,
-                 progress: bool = True, poll: float = 0.2) -> dict:  # fmt: skip
+    def register(
+        self,
+        source: str,
+        target: str,
+        metric: dict,
+        deformation: dict,
+        noise_std: float = 1.0,
+        max_iterations: int = 100,
+        tolerance: float = 1e-4,
+        store_result: bool = False,
+        progress: bool = True,
+        poll: float = 0.2,
+    ) -> dict:
         """Register a stored shape onto another as a job, following its iterations; the
         job's result (J, data_term, regularity, control_points, momenta, history as
         lists; deformed_vertices as an (n, d) array; shape_id with ``store_result``)."""
-        body = {"source": source, "target": target, "metric": metric, "deformation": deformation,
-                "noise_std": noise_std, "max_iterations": max_iterations, "tolerance": tolerance,
-                "store_result": store_result}  # fmt: skip
+        body = {
+            "source": source,
+            "target": target,
+            "metric": metric,
+            "deformation": deformation,
+            "noise_std": noise_std,
+            "max_iterations": max_iterations,
+            "tolerance": tolerance,
+            "store_result": store_result,
+        }
         job_id = self._check(self.http.post("/registrations", json=body)).json()["job_id"]
         self._follow(job_id, "iteration", progress, poll)
         result = self._check(self.http.get(f"/jobs/{job_id}/result")).json()
@@ -196,14 +222,21 @@ class Client:
         result["job_id"] = job_id
         return result
 
-    def matrix(self, shapes: list[str], metric: dict, columns: list[str] | None = None, progress: bool = True,
-               poll: float = 0.2) -> Matrix:  # fmt: skip
+    def matrix(
+        self,
+        shapes: list[str],
+        metric: dict,
+        columns: list[str] | None = None,
+        progress: bool = True,
+        poll: float = 0.2,
+    ) -> Matrix:
         """Submit a matrix job, follow its progress (a tqdm bar, notebook-aware) and return
         its labelled result."""
         body = {"shapes": shapes, "metric": metric, **({"columns": columns} if columns is not None else {})}
         job_id = self._check(self.http.post("/matrices", json=body)).json()["job_id"]
         job = self._follow(job_id, "pair", progress, poll)
-        npz = np.load(io.BytesIO(self._check(self.http.get(f"/jobs/{job_id}/result",
-                                                           params={"format": "npz"})).content))  # fmt: skip
+        npz = np.load(
+            io.BytesIO(self._check(self.http.get(f"/jobs/{job_id}/result", params={"format": "npz"})).content)
+        )
         ids_and_labels = [npz[k].tolist() for k in ("rows", "columns", "row_labels", "column_labels")]
         return Matrix(npz["squared_distances"], npz["error_bounds"], *ids_and_labels, job["metric"], job_id=job_id)

@@ -40,8 +40,10 @@ def run_tile(job_key: str, specs: list, fields: tuple, pairs: np.ndarray, budget
         else:
             _packed.move_to_end(job_key)
     t0 = time.perf_counter()
-    values = [np.stack(device.pair_sums(k, p, pairs, budgets=None if budgets is None else budgets[n])[:2])
-              for n, (k, p) in enumerate(packed)]  # fmt: skip
+    values = [
+        np.stack(device.pair_sums(k, p, pairs, budgets=None if budgets is None else budgets[n])[:2])
+        for n, (k, p) in enumerate(packed)
+    ]
     return values, time.perf_counter() - t0
 
 
@@ -131,13 +133,37 @@ class LocalProcesses:
         self.address = f"tcp://127.0.0.1:{port}"
         quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "start_new_session": True}
         self.scheduler = subprocess.Popen(
-            [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", str(port),
-             "--no-dashboard"], **quiet)  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "distributed.cli.dask_scheduler",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--no-dashboard",
+            ],
+            **quiet,
+        )
         env = dict(os.environ, POCL_MAX_PTHREAD_COUNT=str(self.threads))
         for k in range(self.n_workers):
-            self.workers.append(subprocess.Popen(
-                [sys.executable, "-m", "service.cli", "worker", self.address, "--name", f"w{k}", "--host", "127.0.0.1"],
-                env=env, **quiet))  # fmt: skip
+            self.workers.append(
+                subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-m",
+                        "service.cli",
+                        "worker",
+                        self.address,
+                        "--name",
+                        f"w{k}",
+                        "--host",
+                        "127.0.0.1",
+                    ],
+                    env=env,
+                    **quiet,
+                )
+            )
         try:
             with connect(self.address, timeout=60) as client:
                 client.wait_for_workers(self.n_workers, timeout=self.timeout)

@@ -93,17 +93,20 @@ class JobRunner:
     def submit(self, row_ids: list[str], col_ids: list[str] | None, spec: MetricSpec, owner: str = "") -> str:
         layout = MatrixLayout.build(row_ids, col_ids)
         job_id = uuid.uuid4().hex
-        self.store.create_job(job_id, spec.key(), row_ids, col_ids, layout.total_pairs(), self.tile_evaluations,
-                              owner=owner)  # fmt: skip
+        self.store.create_job(
+            job_id, spec.key(), row_ids, col_ids, layout.total_pairs(), self.tile_evaluations, owner=owner
+        )
         self._queues["compute"].put(job_id)
         return job_id
 
-    def submit_distance(self, source: str, target: str, spec: MetricSpec, gradient: str, cost: int,
-                        owner: str = "") -> str:  # fmt: skip
+    def submit_distance(
+        self, source: str, target: str, spec: MetricSpec, gradient: str, cost: int, owner: str = ""
+    ) -> str:
         """One distance as a job: its answer, the one of POST /distances, at /jobs/{id}/result."""
         job_id = uuid.uuid4().hex
-        self.store.create_job(job_id, spec.key(), [source], [target], 1, cost, kind="distance",
-                              params={"gradient": gradient}, owner=owner)  # fmt: skip
+        self.store.create_job(
+            job_id, spec.key(), [source], [target], 1, cost, kind="distance", params={"gradient": gradient}, owner=owner
+        )
         self._queues["compute"].put(job_id)
         return job_id
 
@@ -111,8 +114,17 @@ class JobRunner:
         """A registration as a job (``params``: deformation, noise_std, max_iterations,
         tolerance, store_result); its answer at /jobs/{id}/result."""
         job_id = uuid.uuid4().hex
-        self.store.create_job(job_id, spec.key(), [source], [target], int(params["max_iterations"]), 0,
-                              kind="registration", params=params, owner=owner)  # fmt: skip
+        self.store.create_job(
+            job_id,
+            spec.key(),
+            [source],
+            [target],
+            int(params["max_iterations"]),
+            0,
+            kind="registration",
+            params=params,
+            owner=owner,
+        )
         self._queues["registrations"].put(job_id)
         return job_id
 
@@ -125,8 +137,13 @@ class JobRunner:
 
     def _matrix(self, job: dict, device: Device | None) -> MatrixRun:
         layout = MatrixLayout.build(job["rows"], job["columns"])
-        return MatrixRun([self._load(sid) for sid in layout.ids], layout, MetricSpec.from_key(job["metric_key"]),
-                         device, job["tile_evaluations"])  # fmt: skip
+        return MatrixRun(
+            [self._load(sid) for sid in layout.ids],
+            layout,
+            MetricSpec.from_key(job["metric_key"]),
+            device,
+            job["tile_evaluations"],
+        )
 
     def _terms(self, comp: MatrixComputation, needed=None, compute: bool = True) -> list:
         """The self-terms of a phase: cached ones, the missing ones computed and cached."""
@@ -287,8 +304,16 @@ class JobRunner:
         (source,), (target,) = job["rows"], job["columns"]
         self._check(job["id"])
         spec = MetricSpec.from_key(job["metric_key"])
-        result = cached_distance(self.store, self.device, source, self._load(source), target, self._load(target),
-                                 spec, job["params"].get("gradient", "source"))  # fmt: skip
+        result = cached_distance(
+            self.store,
+            self.device,
+            source,
+            self._load(source),
+            target,
+            self._load(target),
+            spec,
+            job["params"].get("gradient", "source"),
+        )
         if job["id"] in self._cancelled:
             raise JobCancelled
         self.store.put_answer(job["id"], result.to_dict(source=source, target=target))
@@ -320,20 +345,35 @@ class JobRunner:
             return job["id"] in self._cancelled or self._stop.is_set()
 
         try:
-            result = register(source, target, spec, params["deformation"],
-                              params["noise_std"], params["max_iterations"], params["tolerance"], self.device,
-                              progress, stop=stop)  # fmt: skip
+            result = register(
+                source,
+                target,
+                spec,
+                params["deformation"],
+                params["noise_std"],
+                params["max_iterations"],
+                params["tolerance"],
+                self.device,
+                progress,
+                stop=stop,
+            )
         except Cancelled:
             if self._stop.is_set() and job["id"] not in self._cancelled:
                 return  # left running: the next runner starts it again
             raise JobCancelled from None
-        answer = {"source": source_id, "target": target_id, "metric": spec.to_dict(),
-                  "deformation": params["deformation"], "noise_std": params["noise_std"]}  # fmt: skip
+        answer = {
+            "source": source_id,
+            "target": target_id,
+            "metric": spec.to_dict(),
+            "deformation": params["deformation"],
+            "noise_std": params["noise_std"],
+        }
         answer.update(result.to_dict())
         if params.get("store_result"):
             owner = job.get("owner", "")
-            shape = with_vertices(source, result.deformed_vertices,
-                                  registered_name(self.store.label(source_id, owner) or source_id))  # fmt: skip
+            shape = with_vertices(
+                source, result.deformed_vertices, registered_name(self.store.label(source_id, owner) or source_id)
+            )
             rec, _ = self.store.add_shape(shape, geometry.all_representations(shape), owner)
             answer["shape_id"] = rec["id"]
         if job["id"] in self._cancelled:

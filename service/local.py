@@ -34,23 +34,43 @@ def as_shape(obj) -> Shape:
 def distance(source, target, metric, gradient: str = "source", device: Device | None = None):
     """``engine.DistanceResult`` of d^2(source, target): squared_distance, error_bound,
     source_gradient (n, d), ..."""
-    return engine.squared_distance(as_shape(source), as_shape(target), metric, gradient=gradient,
-                                   device=device or default_device())  # fmt: skip
+    return engine.squared_distance(
+        as_shape(source), as_shape(target), metric, gradient=gradient, device=device or default_device()
+    )
 
 
 def matrix(shapes, metric, columns=None, device: Device | None = None, with_bounds: bool = False):
     """Squared distances (r, c) between shapes (and their error bounds with ``with_bounds``)."""
     cols = None if columns is None else [as_shape(s) for s in columns]
-    return compute_matrix([as_shape(s) for s in shapes], cols, metric, device or default_device(),
-                          with_bounds=with_bounds)  # fmt: skip
+    return compute_matrix(
+        [as_shape(s) for s in shapes], cols, metric, device or default_device(), with_bounds=with_bounds
+    )
 
 
-def register(source, target, metric, deformation: dict, noise_std: float = 1.0, max_iterations: int = 100,
-             tolerance: float = 1e-4, device: Device | None = None, progress=None):  # fmt: skip
+def register(
+    source,
+    target,
+    metric,
+    deformation: dict,
+    noise_std: float = 1.0,
+    max_iterations: int = 100,
+    tolerance: float = 1e-4,
+    device: Device | None = None,
+    progress=None,
+):
     """``registration.Registration`` of source onto target (LDDMM on control points, the
     metric's d^2 as the data term): J, data_term, regularity, control_points, momenta,
     deformed_vertices (n, input_dim), history. ``progress(record)`` after every iteration."""
     from .compute.registration import register as _register
 
-    return _register(as_shape(source), as_shape(target), metric, deformation, noise_std, max_iterations, tolerance,
-                     device or default_device(), progress)  # fmt: skip
+    return _register(
+        as_shape(source),
+        as_shape(target),
+        metric,
+        deformation,
+        noise_std,
+        max_iterations,
+        tolerance,
+        device or default_device(),
+        progress,
+    )

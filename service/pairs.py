@@ -22,16 +22,25 @@ def evaluations(source: Shape, target: Shape, spec: MetricSpec) -> int:
     )
 
 
-def cached_distance(store: Store, device: Device, source_id: str, source: Shape, target_id: str, target: Shape,
-                    spec: MetricSpec, gradient: str) -> engine.DistanceResult:  # fmt: skip
+def cached_distance(
+    store: Store,
+    device: Device,
+    source_id: str,
+    source: Shape,
+    target_id: str,
+    target: Shape,
+    spec: MetricSpec,
+    gradient: str,
+) -> engine.DistanceResult:
     """d^2 and its gradients, from and into the store's cache of self-terms."""
     dim = check_compatible(source, target)
     spec = spec.for_kind(source.kind)
     ids = [source_id, target_id]
     keys = {p: [self_term_key(spec.with_precision(p), s.dim, dim) for s in (source, target)] for p in spec.precisions}
     known = {p: store.get_self_terms(ids, keys[p], engine.gradient_sides(gradient)) for p in spec.precisions}
-    result = engine.squared_distance(source, target, spec, gradient=gradient, device=device,
-                                     self_terms={p: tuple(k) for p, k in known.items()})  # fmt: skip
+    result = engine.squared_distance(
+        source, target, spec, gradient=gradient, device=device, self_terms={p: tuple(k) for p, k in known.items()}
+    )
     for p, used in result.self_terms_by_precision.items():
         store.keep_self_terms(ids, keys[p], known[p], used)
     return result

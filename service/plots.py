@@ -46,9 +46,14 @@ def cluster_order(d2: np.ndarray) -> np.ndarray:
     return leaves_list(linkage(squareform(d, checks=False), method="average"))
 
 
-def heatmap(d2: np.ndarray, row_labels: list[str], column_labels: list[str] | None = None,
-            path: str | Path | None = None, title: str = "squared distances",
-            layout: dict | None = None) -> bytes:  # fmt: skip
+def heatmap(
+    d2: np.ndarray,
+    row_labels: list[str],
+    column_labels: list[str] | None = None,
+    path: str | Path | None = None,
+    title: str = "squared distances",
+    layout: dict | None = None,
+) -> bytes:
     """A heatmap of (r, c) squared distances; a square matrix's rows and columns reordered by
     hierarchical clustering, so that groups show as blocks. ``layout`` (a dict) receives the
     row order and the image's pixel box (left, top, right, bottom) in the PNG."""
@@ -107,8 +112,13 @@ def embedding(d2: np.ndarray, labels: list[str], path: str | Path | None = None)
     return _png(plt, fig, path), x, stress
 
 
-def gradient(vertices: np.ndarray, cells: np.ndarray, grad: np.ndarray, path: str | Path | None = None,
-             title: str = "|d d^2 / d x| per vertex") -> bytes:  # fmt: skip
+def gradient(
+    vertices: np.ndarray,
+    cells: np.ndarray,
+    grad: np.ndarray,
+    path: str | Path | None = None,
+    title: str = "|d d^2 / d x| per vertex",
+) -> bytes:
     """A shape coloured by the norm of its d^2 gradient per vertex: curves as coloured
     segments, surfaces as a shaded 3D surface (planar ones flat)."""
     norm = np.linalg.norm(grad, axis=1)

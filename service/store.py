@@ -181,8 +181,10 @@ def usable_directory(data_dir: Path) -> Path:
         os.close(fd)
         os.unlink(probe)
     except OSError as exc:
-        raise DirectoryUnusable(f"the data directory {str(data_dir)!r} cannot be written: "
-                                f"{exc.strerror or type(exc).__name__} (CURRENTS_DATA_DIR)") from None  # fmt: skip
+        raise DirectoryUnusable(
+            f"the data directory {str(data_dir)!r} cannot be written: "
+            f"{exc.strerror or type(exc).__name__} (CURRENTS_DATA_DIR)"
+        ) from None
     return data_dir
 
 
@@ -200,8 +202,10 @@ def lock_directory(data_dir: Path):
         fh.seek(0)
         pid = fh.read().strip() or "unknown"
         fh.close()
-        raise DirectoryInUse(f"the data directory {data_dir} is in use by another currents server (pid {pid}); "
-                             "one server per directory: scale out with Dask workers instead") from None  # fmt: skip
+        raise DirectoryInUse(
+            f"the data directory {data_dir} is in use by another currents server (pid {pid}); "
+            "one server per directory: scale out with Dask workers instead"
+        ) from None
     fh.seek(0)
     fh.truncate()
     fh.write(str(os.getpid()))
@@ -231,9 +235,13 @@ class Store:
     def _migrate(c: sqlite3.Connection) -> None:
         """Bring a store written by an earlier version up to this schema."""
         have = {r["name"] for r in c.execute("PRAGMA table_info(jobs)")}
-        for column, decl in (("run_started_at", "REAL"), ("run_start_pairs", "INTEGER"),
-                             ("kind", "TEXT NOT NULL DEFAULT 'matrix'"), ("params", "TEXT"),
-                             ("progress", "TEXT")):  # fmt: skip
+        for column, decl in (
+            ("run_started_at", "REAL"),
+            ("run_start_pairs", "INTEGER"),
+            ("kind", "TEXT NOT NULL DEFAULT 'matrix'"),
+            ("params", "TEXT"),
+            ("progress", "TEXT"),
+        ):
             if column not in have:
                 c.execute(f"ALTER TABLE jobs ADD COLUMN {column} {decl}")
         # self-terms cached before they carried their error bounds: a cache, dropped
@@ -244,22 +252,28 @@ class Store:
             c.execute("ALTER TABLE jobs ADD COLUMN owner TEXT NOT NULL DEFAULT ''")
         # labels kept by an earlier version (before owners), or a shape's one name before that
         if c.execute("SELECT name FROM sqlite_master WHERE name = 'shape_names'").fetchone():
-            c.execute("INSERT OR IGNORE INTO shape_labels (shape_id, owner, name) SELECT shape_id, '', name"
-                      " FROM shape_names ORDER BY seq")  # fmt: skip
+            c.execute(
+                "INSERT OR IGNORE INTO shape_labels (shape_id, owner, name) SELECT shape_id, '', name"
+                " FROM shape_names ORDER BY seq"
+            )
             c.execute("DROP TABLE shape_names")
         c.execute(
             "INSERT OR IGNORE INTO shape_labels (shape_id, owner, name) SELECT id, '', name FROM shapes"
             " WHERE name IS NOT NULL AND id NOT IN (SELECT shape_id FROM shape_labels) ORDER BY seq"
         )
         # shapes stored before owners: the one user's (the owner of a service without keys)
-        c.execute("INSERT OR IGNORE INTO shape_owners (shape_id, owner) SELECT id, '' FROM shapes"
-                  " WHERE id NOT IN (SELECT shape_id FROM shape_owners)")  # fmt: skip
+        c.execute(
+            "INSERT OR IGNORE INTO shape_owners (shape_id, owner) SELECT id, '' FROM shapes"
+            " WHERE id NOT IN (SELECT shape_id FROM shape_owners)"
+        )
         # an owner's upload time, kept beside its hold since owners share content: the
         # holds of an earlier version get the shape's time (the first uploader's, as shown then)
         if "created_at" not in {r["name"] for r in c.execute("PRAGMA table_info(shape_owners)")}:
             c.execute("ALTER TABLE shape_owners ADD COLUMN created_at TEXT")
-        c.execute("UPDATE shape_owners SET created_at = (SELECT created_at FROM shapes WHERE id = shape_id)"
-                  " WHERE created_at IS NULL")  # fmt: skip
+        c.execute(
+            "UPDATE shape_owners SET created_at = (SELECT created_at FROM shapes WHERE id = shape_id)"
+            " WHERE created_at IS NULL"
+        )
         # a shape's content row names nobody: its labels are its owners' (copied above)
         c.execute("UPDATE shapes SET name = NULL WHERE name IS NOT NULL")
         # sums cached by a version whose sums have other bits (SUMS_VERSION): dropped, for every
@@ -317,9 +331,20 @@ class Store:
                 conn.execute(
                     "INSERT INTO shapes (id, name, kind, dim, input_dim, n_vertices, n_elements, dropped,"
                     " created_at, vertices, elements) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
-                    (sid, None, shape.kind, shape.dim, shape.input_dim, shape.n_vertices, shape.n_elements,
-                     shape.dropped, now, _blob(shape.vertices), _blob(shape.elements)),
-                )  # fmt: skip
+                    (
+                        sid,
+                        None,
+                        shape.kind,
+                        shape.dim,
+                        shape.input_dim,
+                        shape.n_vertices,
+                        shape.n_elements,
+                        shape.dropped,
+                        now,
+                        _blob(shape.vertices),
+                        _blob(shape.elements),
+                    ),
+                )
                 for name, el in representations.items():  # one blob pair at a time: a large mesh's
                     conn.execute(  # representations are hundreds of MiB
                         "INSERT INTO representations (shape_id, name, points, attrs) VALUES (?,?,?,?)",
@@ -334,11 +359,14 @@ class Store:
     @staticmethod
     def _own_in(conn, sid: str, owner: str, name: str | None, now: str | None = None) -> bool:
         """Add ``owner`` (and its label) to a shape at ``now``; True when the owner is new."""
-        cur = conn.execute("INSERT OR IGNORE INTO shape_owners (shape_id, owner, created_at) VALUES (?, ?, ?)",
-                           (sid, owner, now or _now()))  # fmt: skip
+        cur = conn.execute(
+            "INSERT OR IGNORE INTO shape_owners (shape_id, owner, created_at) VALUES (?, ?, ?)",
+            (sid, owner, now or _now()),
+        )
         if name is not None:
-            conn.execute("INSERT OR IGNORE INTO shape_labels (shape_id, owner, name) VALUES (?, ?, ?)",
-                         (sid, owner, name))  # fmt: skip
+            conn.execute(
+                "INSERT OR IGNORE INTO shape_labels (shape_id, owner, name) VALUES (?, ?, ?)", (sid, owner, name)
+            )
         return cur.rowcount > 0
 
     def _own(self, sid: str, owner: str, name: str | None) -> bool:
@@ -443,8 +471,10 @@ class Store:
         out: dict[str, str] = {}
         for k in range(0, len(sids), 500):
             chunk = sids[k : k + 500]
-            q = (f"SELECT shape_id, created_at FROM shape_owners WHERE owner = ? AND shape_id IN"
-                 f" ({','.join('?' * len(chunk))})")  # fmt: skip
+            q = (
+                f"SELECT shape_id, created_at FROM shape_owners WHERE owner = ? AND shape_id IN"
+                f" ({','.join('?' * len(chunk))})"
+            )
             out.update({r["shape_id"]: r["created_at"] for r in self._conn().execute(q, (owner, *chunk))})
         return out
 
@@ -572,18 +602,38 @@ class Store:
 
     # ------------------------------------------------------------ jobs
 
-    def create_job(self, job_id: str, metric_key: str, rows: list[str], columns: list[str] | None, total_pairs: int,
-                   tile_evaluations: int, kind: str = "matrix", params: dict | None = None,
-                   owner: str = "") -> None:  # fmt: skip
+    def create_job(
+        self,
+        job_id: str,
+        metric_key: str,
+        rows: list[str],
+        columns: list[str] | None,
+        total_pairs: int,
+        tile_evaluations: int,
+        kind: str = "matrix",
+        params: dict | None = None,
+        owner: str = "",
+    ) -> None:
         now = _now()
         conn = self._conn()
         with conn:
             conn.execute(
                 "INSERT INTO jobs (id, status, metric_key, rows, columns, total_pairs, tile_evaluations,"
                 " created_at, updated_at, kind, params, owner) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (job_id, metric_key, json.dumps(rows), None if columns is None else json.dumps(columns), total_pairs,
-                 tile_evaluations, now, now, kind, None if params is None else json.dumps(params), owner),
-            )  # fmt: skip
+                (
+                    job_id,
+                    metric_key,
+                    json.dumps(rows),
+                    None if columns is None else json.dumps(columns),
+                    total_pairs,
+                    tile_evaluations,
+                    now,
+                    now,
+                    kind,
+                    None if params is None else json.dumps(params),
+                    owner,
+                ),
+            )
 
     def put_answer(self, job_id: str, answer: dict) -> None:
         """Keep a distance job's answer (JSON) and mark it succeeded."""

@@ -51,8 +51,9 @@ def test_keys_isolate_two_users_shapes_and_jobs(app):
     assert_problem(app.get(f"/shapes/{a1['id']}/geometry", headers=auth(B)), 404)
     assert_problem(app.delete(f"/shapes/{a1['id']}", headers=auth(B)), 404)
     metric = {"lengthscale": 0.5}
-    assert_problem(app.post("/distances", json={"source": a1["id"], "target": a2, "metric": metric},
-                            headers=auth(B)), 404)  # fmt: skip
+    assert_problem(
+        app.post("/distances", json={"source": a1["id"], "target": a2, "metric": metric}, headers=auth(B)), 404
+    )
     assert_problem(app.post("/matrices", json={"shapes": [a1["id"], a2], "metric": metric}, headers=auth(B)), 404)
     # the same geometry under Bob's key: his shape too, computed once, his own labels
     b1 = app.post("/shapes", json={**curve(1), "name": "bob-1"}, headers=auth(B))
@@ -61,8 +62,12 @@ def test_keys_isolate_two_users_shapes_and_jobs(app):
     job = app.post("/matrices", json={"shapes": [a1["id"], a2], "metric": metric}, headers=auth(A)).json()
     jid = job["job_id"]
     assert wait_for(app, jid, A)["status"] == "succeeded"
-    for method, path in (("get", f"/jobs/{jid}"), ("get", f"/jobs/{jid}/result"), ("delete", f"/jobs/{jid}"),
-                         ("post", f"/jobs/{jid}/resume")):  # fmt: skip
+    for method, path in (
+        ("get", f"/jobs/{jid}"),
+        ("get", f"/jobs/{jid}/result"),
+        ("delete", f"/jobs/{jid}"),
+        ("post", f"/jobs/{jid}/resume"),
+    ):
         assert_problem(getattr(app, method)(path, headers=auth(B)), 404, f"no job with id {jid!r}")
     assert app.get("/jobs", headers=auth(B)).json()["jobs"] == []
     assert [j["job_id"] for j in app.get("/jobs", headers=auth(A)).json()["jobs"]] == [jid]
@@ -90,8 +95,9 @@ def wait_for(app, job_id, key):
 def test_host_headers_that_are_not_ours_are_refused(tmp_path):
     with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
         r = c.get("/shapes", headers={"host": "evil.example:8000"})
-        assert_problem(r, 400, "the Host header 'evil.example:8000' is not one this service answers to "
-                               "(CURRENTS_ALLOWED_HOSTS)")  # fmt: skip
+        assert_problem(
+            r, 400, "the Host header 'evil.example:8000' is not one this service answers to (CURRENTS_ALLOWED_HOSTS)"
+        )
         assert c.get("/shapes", headers={"host": "127.0.0.1:8000"}).status_code == 200
         assert c.get("/shapes", headers={"host": "localhost"}).status_code == 200
 

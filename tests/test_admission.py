@@ -61,8 +61,12 @@ def test_a_busy_device_keeps_health_answered_bounds_its_queue_and_drops_the_depa
         ids = [upload(files={"file": (p.name, p.read_bytes())}) for p in _big_pair(tmp_path)]
         x, f = icosphere(1)
         small = [upload(json={"vertices": deform(x, 0.1, seed=k).tolist(), "faces": f.tolist()}) for k in range(2)]
-        big = {"source": ids[0], "target": ids[1], "gradient": "both",
-               "metric": {"metric": "varifold", "lengthscale": [0.3, 0.1], "precision": "double"}}  # fmt: skip
+        big = {
+            "source": ids[0],
+            "target": ids[1],
+            "gradient": "both",
+            "metric": {"metric": "varifold", "lengthscale": [0.3, 0.1], "precision": "double"},
+        }
         tiny = {"source": small[0], "target": small[1], "metric": {"lengthscale": 0.5}}
         statuses, lock = [], threading.Lock()
 

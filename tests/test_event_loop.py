@@ -72,22 +72,30 @@ def test_large_uploads_and_downloads_leave_the_event_loop_free(tmp_path):
         v = np.random.default_rng(0).uniform(-1, 1, size=(1_300_000, 3)).round(9)
         body = json.dumps({"vertices": v.tolist(), "faces": [[0, 1, 2]]}).encode()
         assert len(body) > 40 * 2**20
-        (r,), slowest = health_while(url, lambda: httpx.post(url + "/shapes", content=body, timeout=120,
-                                                             headers={"content-type": "application/json"}))  # fmt: skip
+        (r,), slowest = health_while(
+            url,
+            lambda: httpx.post(
+                url + "/shapes", content=body, timeout=120, headers={"content-type": "application/json"}
+            ),
+        )
         assert r.status_code == 413 and "1300000 vertices" in r.json()["detail"]
         assert slowest < 1.0, slowest
         # an OBJ of 500,000 faces on three vertices: counted before it is parsed
         obj = b"v 0 0 0\nv 1 0 0\nv 0 1 0\n" + b"f 1 2 3\n" * 500_000
-        (r,), slowest = health_while(url, lambda: httpx.post(url + "/shapes", files={"file": ("a.obj", obj)},
-                                                             timeout=120))  # fmt: skip
+        (r,), slowest = health_while(
+            url, lambda: httpx.post(url + "/shapes", files={"file": ("a.obj", obj)}, timeout=120)
+        )
         assert r.status_code == 413 and "500000 face lines" in r.json()["detail"] and slowest < 1.0
         # GLBs placing one triangle 500,000 or 100,000 times, and 2^20 times from 21 nodes:
         # counted from their JSON before trimesh builds a scene
-        for data, detail in ((glb(500_000), "the GLB's scene description (its JSON chunk) is 24.6 MiB, more than 8"),
-                             (glb(100_000), "the GLB scene has 100000 nodes, more than 65536"),
-                             (glb(0, depth=20), "places 1048576 meshes with 1048576 faces in all")):  # fmt: skip
-            (r,), slowest = health_while(url, lambda: httpx.post(url + "/shapes", files={"file": ("a.glb", data)},
-                                                                 timeout=120))  # fmt: skip
+        for data, detail in (
+            (glb(500_000), "the GLB's scene description (its JSON chunk) is 24.6 MiB, more than 8"),
+            (glb(100_000), "the GLB scene has 100000 nodes, more than 65536"),
+            (glb(0, depth=20), "places 1048576 meshes with 1048576 faces in all"),
+        ):
+            (r,), slowest = health_while(
+                url, lambda: httpx.post(url + "/shapes", files={"file": ("a.glb", data)}, timeout=120)
+            )
             assert r.status_code == 413 and detail in r.json()["detail"], r.text
             assert slowest < 1.0
         # downloads of a 328k-face mesh, four at once, streamed
@@ -95,8 +103,10 @@ def test_large_uploads_and_downloads_leave_the_event_loop_free(tmp_path):
         sid = httpx.post(url + "/shapes", json={"vertices": x.tolist(), "faces": f.tolist()}, timeout=120).json()["id"]
 
         def downloads():
-            threads = [threading.Thread(target=lambda: httpx.get(f"{url}/shapes/{sid}/geometry", timeout=120))
-                       for _ in range(4)]  # fmt: skip
+            threads = [
+                threading.Thread(target=lambda: httpx.get(f"{url}/shapes/{sid}/geometry", timeout=120))
+                for _ in range(4)
+            ]
             for t in threads:
                 t.start()
             for t in threads:

@@ -16,8 +16,17 @@ LOWEST = {False: -125.0, True: -1021.0}  # 2^t normal above it
 
 
 def _defines(double):
-    return {"REAL_DOUBLE": int(double), "VW": VW[double], "EXP_IMPL": 2, "PDIM": 3, "ADIM": 3, "POINT_KERNEL": 1,
-            "NSCALES": 1, "PAIRING": 1, "WITH_GRAD": 0}  # fmt: skip
+    return {
+        "REAL_DOUBLE": int(double),
+        "VW": VW[double],
+        "EXP_IMPL": 2,
+        "PDIM": 3,
+        "ADIM": 3,
+        "POINT_KERNEL": 1,
+        "NSCALES": 1,
+        "PAIRING": 1,
+        "WITH_GRAD": 0,
+    }
 
 
 def _run(device, values, log2_domain, double=False):
@@ -65,8 +74,12 @@ def test_2_to_the_t_within_4_roundoffs_over_its_whole_range(device, double):
     # 2^t = 2^n p(t - n): every t down to the normal range reaches the polynomial at some
     # f in [-1/2, 1/2]; all binades of t, and a dense sweep of f itself
     dtype = np.float64 if double else np.float32
-    t = np.concatenate([_every_binade(-30, 10 if double else 7, 50_000, double=double),
-                        np.linspace(-0.5, 0.5, 1_000_001).astype(dtype)])  # fmt: skip
+    t = np.concatenate(
+        [
+            _every_binade(-30, 10 if double else 7, 50_000, double=double),
+            np.linspace(-0.5, 0.5, 1_000_001).astype(dtype),
+        ]
+    )
     t = t[t >= LOWEST[double]]
     got = _run(device, t, 1, double)
     exact = _exact(np.exp2, t)
@@ -90,8 +103,12 @@ def test_exp_error_is_the_stated_exp_rounding_plus_its_argument_rounding(device,
     # the product), which moves the result by up to 2 |x| roundoffs: PairKernel.exp_argument
     dtype = np.float64 if double else np.float32
     top = 700.0 if double else 86.0
-    x = np.concatenate([_every_binade(-30, 9 if double else 6, 50_000, seed=1, double=double),
-                        np.linspace(-top, 0.0, 500_001).astype(dtype)])  # fmt: skip
+    x = np.concatenate(
+        [
+            _every_binade(-30, 9 if double else 6, 50_000, seed=1, double=double),
+            np.linspace(-top, 0.0, 500_001).astype(dtype),
+        ]
+    )
     x = x[x >= -top]
     got = _run(device, x, 0, double)
     exact = _exact(np.exp, x)

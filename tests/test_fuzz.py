@@ -22,13 +22,28 @@ def test_schemathesis_finds_no_5xx_and_no_schema_violation(tmp_path):
     # with keys: the operations are fuzzed as an authenticated caller (and without, they answer 401)
     with Server(tmp_path / "store", free_port(), CURRENTS_API_KEYS=FUZZ_KEY) as server:
         out = subprocess.run(
-            [cli, "run", f"{server.url}/openapi.json", "--checks", "all",
-             "--header", f"Authorization: Bearer {FUZZ_KEY}",
-             # a cursor or an id the service never gave is schema-valid and rightly refused
-             "--exclude-checks", "positive_data_acceptance",
-             "--max-examples", examples, "--workers", "1", "--seed", "1"],
-            capture_output=True, text=True, timeout=900,
-        )  # fmt: skip
+            [
+                cli,
+                "run",
+                f"{server.url}/openapi.json",
+                "--checks",
+                "all",
+                "--header",
+                f"Authorization: Bearer {FUZZ_KEY}",
+                # a cursor or an id the service never gave is schema-valid and rightly refused
+                "--exclude-checks",
+                "positive_data_acceptance",
+                "--max-examples",
+                examples,
+                "--workers",
+                "1",
+                "--seed",
+                "1",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=900,
+        )
     tail = out.stdout[-3000:]
     assert out.returncode == 0, tail
     generated = [line for line in out.stdout.splitlines() if "generated" in line]

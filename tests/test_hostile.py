@@ -43,13 +43,13 @@ def _count(client):
             dict(content=b"null", headers={"content-type": "application/json"}),
             422,
             'JSON shapes are objects with "vertices" and "faces" or "edges"',
-        ),  # fmt: skip
+        ),
         (dict(json=3.0), 422, 'JSON shapes are objects with "vertices" and "faces" or "edges"'),
         (
             dict(json={"vertices": [[0, 0, 1], [1, 0, 1], [0, 1, 1]], "faces": [[0, 1, 2], [0, 1]]}),
             422,
             "faces must be a rectangular array: its rows differ in length",
-        ),  # fmt: skip
+        ),
         (dict(json={**TRI, "name": {}}), 422, "name must be a string; got dict"),
         (dict(json={**TRI, "name": "x" * 300}), 422, "name is 300 characters long, more than the limit of 256"),
         (dict(json={**TRI, "name": "a\nb"}), 422, "name holds control characters (a name is one printable line)"),
@@ -57,27 +57,27 @@ def _count(client):
             dict(json={"vertices": [["0", "0", "1"], ["1", "0", "1"], ["0", "1", "1"]], "faces": [[0, 1, 2]]}),
             422,
             "vertices must hold numbers, not strings",
-        ),  # fmt: skip
+        ),
         (
             dict(json={"vertices": TRI["vertices"], "faces": [[True, False, True]]}),
             422,
             "faces must hold integer vertex indices, not booleans",
-        ),  # fmt: skip
+        ),
         (
             dict(content=b"[" * 100_000 + b"]" * 100_000, headers={"content-type": "application/json"}),
             400,
             "the body is not valid JSON: nested too deeply",
-        ),  # fmt: skip
+        ),
         (
             dict(files={"file": ("a.off", b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"), "format": ("f", b"off")}),
             422,
             "the 'format' field is text, not a file",
-        ),  # fmt: skip
+        ),
         (
             dict(files={"file": ("a.off", b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"), "name": ("n", b"x")}),
             422,
             "the 'name' field is text, not a file",
-        ),  # fmt: skip
+        ),
         (
             dict(
                 files=[
@@ -87,7 +87,7 @@ def _count(client):
             ),
             422,
             "multipart uploads need exactly one 'file' field holding the shape file; got 2",
-        ),  # fmt: skip
+        ),
         (
             dict(
                 files={
@@ -100,7 +100,7 @@ def _count(client):
             ),
             422,
             None,
-        ),  # fmt: skip
+        ),
         (
             dict(
                 files={
@@ -113,7 +113,7 @@ def _count(client):
             ),
             422,
             None,
-        ),  # fmt: skip
+        ),
     ],
 )
 def test_hostile_uploads_are_4xx_problems_and_store_nothing(client, kwargs, status, detail):
@@ -126,8 +126,10 @@ def test_hostile_uploads_are_4xx_problems_and_store_nothing(client, kwargs, stat
 
 def test_latin1_bytes_in_text_formats_are_read(client):
     off = "OFF\n# créé à Montréal\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n".encode("latin-1")
-    stl = ("solid façade\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\nvertex 0 1 0\nendloop\n"
-           "endfacet\nendsolid façade\n").encode("latin-1")  # fmt: skip
+    stl = (
+        "solid façade\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\nvertex 0 1 0\nendloop\n"
+        "endfacet\nendsolid façade\n"
+    ).encode("latin-1")
     obj = "# créé\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n".encode("latin-1")
     for name, data in (("a.off", off), ("a.stl", stl), ("a.obj", obj)):
         r = client.post("/shapes", files={"file": (name, data)})
@@ -167,8 +169,9 @@ def test_a_glb_that_instances_one_mesh_many_times_is_refused_before_it_is_built(
 def test_a_large_mesh_is_refused_with_413(client):
     x, f = icosphere(6)  # 81,920 faces > 50,000
     r = client.post("/shapes", json={"vertices": x.tolist(), "faces": f.tolist()})
-    assert_problem(r, 413, "the shape has 40962 vertices and 81920 elements, more than the limit of 50000 "
-                           "(CURRENTS_MAX_ELEMENTS)")  # fmt: skip
+    assert_problem(
+        r, 413, "the shape has 40962 vertices and 81920 elements, more than the limit of 50000 (CURRENTS_MAX_ELEMENTS)"
+    )
 
 
 @pytest.mark.parametrize("cursor", ["99999999999999999999", "-1", "x"])
@@ -315,8 +318,12 @@ def test_a_second_app_on_a_directory_in_use_is_refused(tmp_path):
 def test_a_second_server_process_exits_at_once_naming_the_first(tmp_path):
     with Server(tmp_path, free_port()) as first:
         t0 = time.monotonic()
-        out = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--port", str(free_port()),
-                              "--data-dir", str(tmp_path)], capture_output=True, text=True, timeout=60)  # fmt: skip
+        out = subprocess.run(
+            [sys.executable, "-m", "service.cli", "serve", "--port", str(free_port()), "--data-dir", str(tmp_path)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert out.returncode == 2 and time.monotonic() - t0 < 20
         assert (
             f"the data directory {tmp_path} is in use by another currents server (pid {first.proc.pid})" in out.stderr
@@ -350,8 +357,10 @@ def test_slow_clients_are_closed_while_a_normal_one_is_served(tmp_path):
             s.sendall(b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: ")
             stalled.append(s)
         body = socket.create_connection(("127.0.0.1", port))  # mid-body
-        body.sendall(b"POST /shapes HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
-                     b"Content-Length: 1000\r\n\r\n{\"vertices\": ")  # fmt: skip
+        body.sendall(
+            b"POST /shapes HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+            b'Content-Length: 1000\r\n\r\n{"vertices": '
+        )
         t0 = time.monotonic()
         assert httpx.get(server.url + "/health", timeout=5).status_code == 200  # served meanwhile
         assert time.monotonic() - t0 < 1.0
@@ -372,8 +381,9 @@ def test_a_store_quota_answers_507(tmp_path):
         statuses = []
         for k in range(40):
             x, f = icosphere(3)
-            statuses.append(c.post("/shapes", json={"vertices": deform(x, 0.1, seed=k).tolist(),
-                                                     "faces": f.tolist()}).status_code)  # fmt: skip
+            statuses.append(
+                c.post("/shapes", json={"vertices": deform(x, 0.1, seed=k).tolist(), "faces": f.tolist()}).status_code
+            )
             if statuses[-1] == 507:
                 break
         assert statuses[0] == 201 and statuses[-1] == 507

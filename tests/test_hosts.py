@@ -16,11 +16,24 @@ DEFAULT = Settings.model_fields["allowed_hosts"].default
 
 @pytest.mark.parametrize(
     "host, name",
-    [("127.0.0.1", "127.0.0.1"), ("127.0.0.1:8000", "127.0.0.1"), ("LocalHost:1", "localhost"), ("[::1]:80", "[::1]"),
-     ("shapes.lab.example", "shapes.lab.example"), ("127.0.0.1:18101@evil.com", None), ("localhost:abc", None),
-     ("localhost:", None), ("localhost:99999", None), ("", None), ("a b", None), ("evil.com/x", None),
-     ("localhost:80:80", None), ("[::1", None), (".example", None)],
-)  # fmt: skip
+    [
+        ("127.0.0.1", "127.0.0.1"),
+        ("127.0.0.1:8000", "127.0.0.1"),
+        ("LocalHost:1", "localhost"),
+        ("[::1]:80", "[::1]"),
+        ("shapes.lab.example", "shapes.lab.example"),
+        ("127.0.0.1:18101@evil.com", None),
+        ("localhost:abc", None),
+        ("localhost:", None),
+        ("localhost:99999", None),
+        ("", None),
+        ("a b", None),
+        ("evil.com/x", None),
+        ("localhost:80:80", None),
+        ("[::1", None),
+        (".example", None),
+    ],
+)
 def test_a_host_header_is_a_name_and_a_port(host, name):
     assert host_name(host) == name
 

@@ -55,9 +55,14 @@ def test_an_ascii_ply_whose_count_runs_past_the_body_is_cut_short(client):
 
 @pytest.mark.parametrize(
     "counts, count_type, fmt, face",
-    [([3, -7], "char", "b", 1), ([-1, 3], "char", "b", 0), ([3, 2**31 - 1], "int", "i", 1),
-     ([10**9], "int", "i", 0), ([3, 2], "uchar", "B", 1)],
-)  # fmt: skip
+    [
+        ([3, -7], "char", "b", 1),
+        ([-1, 3], "char", "b", 0),
+        ([3, 2**31 - 1], "int", "i", 1),
+        ([10**9], "int", "i", 0),
+        ([3, 2], "uchar", "B", 1),
+    ],
+)
 def test_a_binary_ply_face_with_a_lying_corner_count_is_refused(client, counts, count_type, fmt, face):
     r = client.post("/shapes", files={"file": ("lie.ply", binary_ply(counts, count_type, fmt))})
     assert f"face {face} has a corner count of {counts[face]}" in assert_problem(r, 422)["detail"]
@@ -119,10 +124,12 @@ def client(tmp_path):
 
 @pytest.mark.parametrize(
     "metric, detail",
-    [({"lengthscale": 1e-150}, "more than double precision can square (2e+140): use a larger lengthscale"),
-     ({"lengthscale": 1e-150, "precision": "single"}, "more than double precision can square"),
-     ({"lengthscale": 1e-20, "precision": "single"}, "single precision can square (2e+17): use precision double or")],
-)  # fmt: skip
+    [
+        ({"lengthscale": 1e-150}, "more than double precision can square (2e+140): use a larger lengthscale"),
+        ({"lengthscale": 1e-150, "precision": "single"}, "more than double precision can square"),
+        ({"lengthscale": 1e-20, "precision": "single"}, "single precision can square (2e+17): use precision double or"),
+    ],
+)
 def test_a_matrix_no_precision_can_compute_is_refused_at_once(client, metric, detail):
     """As /distances answers (once accepted, to fail later with advice to use 'auto' to a
     request that was auto)."""
@@ -150,19 +157,21 @@ OFF_BODY = "0 0 0\n1 0 0\n0 1 0\n0 0 1\n"
 
 @pytest.mark.parametrize(
     "text, detail",
-    [("OFF\n999999 1 0\n" + OFF_BODY + "3 0 1 2\n", "the body holds 5 vertices: the file is cut short"),
-     ("OFF\n4 2 0\n" + OFF_BODY + "3 0 1 2\n", "the body holds 4 and 1: the file is cut short"),
-     ("OFF\n4 1 0\n" + OFF_BODY + "3 0 0.5 2\n", "face 0 has the vertex index '0.5'"),
-     ("OFF\n4 1 0\n" + OFF_BODY + "3 0 1.5 2\n", "face 0 has the vertex index '1.5'"),
-     ("OFF\n4 1 0\n" + OFF_BODY + "3 0 nan 2\n", "face 0 has the vertex index 'nan'"),
-     ("OFF\n4 1 0\n" + OFF_BODY + "3 0 -1 2\n", "face 0 has the vertex index '-1'"),
-     ("OFF\n4 1 0\n" + OFF_BODY + "-1 0 1 2\n", "face 0 has a corner count of '-1'"),
-     ("OFF\n4 1 0\n" + OFF_BODY + "7 0 1 2\n", "face 0 announces 7 corners and lists 3"),
-     ("OFF\n4 1 0\n" + OFF_BODY + "3 0 1 2\n3 0 1 3\n", "more records than the header's 4 vertices and 1 faces"),
-     ("OFF\n4.5 1 0\n" + OFF_BODY + "3 0 1 2\n", "the vertex count '4.5' is not a whole number"),
-     ("OFF\n4 1 0\n0 0 0\n1 0 x\n0 1 0\n0 0 1\n3 0 1 2\n", "vertex 1's coordinates '1 0 x' are not all numbers"),
-     ("OFF BINARY\n", "binary OFF is not read")],
-)  # fmt: skip
+    [
+        ("OFF\n999999 1 0\n" + OFF_BODY + "3 0 1 2\n", "the body holds 5 vertices: the file is cut short"),
+        ("OFF\n4 2 0\n" + OFF_BODY + "3 0 1 2\n", "the body holds 4 and 1: the file is cut short"),
+        ("OFF\n4 1 0\n" + OFF_BODY + "3 0 0.5 2\n", "face 0 has the vertex index '0.5'"),
+        ("OFF\n4 1 0\n" + OFF_BODY + "3 0 1.5 2\n", "face 0 has the vertex index '1.5'"),
+        ("OFF\n4 1 0\n" + OFF_BODY + "3 0 nan 2\n", "face 0 has the vertex index 'nan'"),
+        ("OFF\n4 1 0\n" + OFF_BODY + "3 0 -1 2\n", "face 0 has the vertex index '-1'"),
+        ("OFF\n4 1 0\n" + OFF_BODY + "-1 0 1 2\n", "face 0 has a corner count of '-1'"),
+        ("OFF\n4 1 0\n" + OFF_BODY + "7 0 1 2\n", "face 0 announces 7 corners and lists 3"),
+        ("OFF\n4 1 0\n" + OFF_BODY + "3 0 1 2\n3 0 1 3\n", "more records than the header's 4 vertices and 1 faces"),
+        ("OFF\n4.5 1 0\n" + OFF_BODY + "3 0 1 2\n", "the vertex count '4.5' is not a whole number"),
+        ("OFF\n4 1 0\n0 0 0\n1 0 x\n0 1 0\n0 0 1\n3 0 1 2\n", "vertex 1's coordinates '1 0 x' are not all numbers"),
+        ("OFF BINARY\n", "binary OFF is not read"),
+    ],
+)
 def test_an_off_file_that_lies_is_refused(client, text, detail):
     r = client.post("/shapes", files={"file": ("lie.off", text.encode())})
     assert detail in assert_problem(r, 422)["detail"]

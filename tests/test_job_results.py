@@ -17,7 +17,7 @@ def test_each_job_kind_answers_its_documented_result(client):
         "matrix": client.post("/matrices", json={"shapes": [a, b], "metric": metric}).json()["job_id"],
         "distance": client.post(
             "/distances", params={"async": "true"}, json={"source": a, "target": b, "metric": metric}
-        ).json()["job_id"],  # fmt: skip
+        ).json()["job_id"],
         "registration": client.post(
             "/registrations",
             json={
@@ -28,7 +28,7 @@ def test_each_job_kind_answers_its_documented_result(client):
                 "max_iterations": 3,
                 "store_result": True,
             },
-        ).json()["job_id"],  # fmt: skip
+        ).json()["job_id"],
     }
     models = {"matrix": MatrixResult, "distance": DistanceResponse, "registration": RegistrationResult}
     for kind, job in jobs.items():
@@ -38,5 +38,8 @@ def test_each_job_kind_answers_its_documented_result(client):
         assert set(body) == set(models[kind].model_fields), kind
     doc = client.get("/openapi.json").json()
     schema = doc["paths"]["/jobs/{job_id}/result"]["get"]["responses"]["200"]["content"]["application/json"]["schema"]
-    assert {r["$ref"].rsplit("/", 1)[1] for r in schema["anyOf"]} == {"MatrixResult", "DistanceResponse",
-                                                                      "RegistrationResult"}  # fmt: skip
+    assert {r["$ref"].rsplit("/", 1)[1] for r in schema["anyOf"]} == {
+        "MatrixResult",
+        "DistanceResponse",
+        "RegistrationResult",
+    }

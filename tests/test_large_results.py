@@ -83,7 +83,8 @@ def test_streaming_a_result_holds_a_few_rows_of_its_text():
 
 
 def test_csv_labels_that_a_spreadsheet_would_run_are_quoted():
-    m = LabelledMatrix(np.zeros((2, 2)), np.zeros((2, 2)), ["a", "b"], ["a", "b"], ["=HYPERLINK(1)", "@sum"],
-                       ["+1", "-x | fine"], {})  # fmt: skip
+    m = LabelledMatrix(
+        np.zeros((2, 2)), np.zeros((2, 2)), ["a", "b"], ["a", "b"], ["=HYPERLINK(1)", "@sum"], ["+1", "-x | fine"], {}
+    )
     rows = list(csv.reader(io.StringIO(m.encode("csv").decode())))
     assert rows[0] == ["label", "'+1", "'-x | fine"] and [r[0] for r in rows[1:]] == ["'=HYPERLINK(1)", "'@sum"]

@@ -284,8 +284,12 @@ def test_launches_in_turn_on_one_built_kernel_each_get_their_own_arguments(devic
     assert kernels[0].layout_key == kernels[1].layout_key and kernels[0] != kernels[1]
     a, b = plan(specs[0], S).terms[0], plan(specs[0], T).terms[0]
     packed = device.pack([a.elements.fields, b.elements.fields], kernels[0])
-    calls = [(kernels[0], [(0, 1)], False), (kernels[0], [(1, 0)], False), (kernels[1], [(0, 1)], False),
-             (kernels[0], [(0, 1)], True)]  # fmt: skip
+    calls = [
+        (kernels[0], [(0, 1)], False),
+        (kernels[0], [(1, 0)], False),
+        (kernels[1], [(0, 1)], False),
+        (kernels[0], [(0, 1)], True),
+    ]
     first = [device.pair_sums(k, packed, np.array(p), g) for k, p, g in calls]
     for _ in range(2):  # in turn, each launch kept: the arguments move between them
         for (k, p, g), want in zip(calls, first):

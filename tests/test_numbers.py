@@ -179,8 +179,9 @@ SHAPES = {
     precision=st.sampled_from(["auto", "single", "double"]),
     seed=st.integers(0, 100),
 )
-def test_property_the_answer_is_finite_and_within_its_bound(kind, log_scale, offset, rel_ls, metric, precision, seed,
-                                                             device):  # fmt: skip
+def test_property_the_answer_is_finite_and_within_its_bound(
+    kind, log_scale, offset, rel_ls, metric, precision, seed, device
+):
     x, el = SHAPES[kind]()
     if metric["metric"] == "normal_cycles" and el.shape[1] == 3:
         metric = {"metric": "currents"}

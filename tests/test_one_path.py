@@ -266,8 +266,9 @@ def test_a_self_term_sums_half_its_block_pairs_and_is_the_same_bits_with_a_gradi
     whole = device.pair_sums(kernel, twin, np.array([(0, 1)]))
     assert abs(whole.values[0] - plain.values[0]) <= whole.bounds[0] + plain.bounds[0]
     # the engine: a shape against an equal one is 0 to the bit, with its gradient
-    r = engine.squared_distance(S, shape(x.copy(), f), {"lengthscale": 0.3, "precision": precision},
-                                gradient="source", device=device)  # fmt: skip
+    r = engine.squared_distance(
+        S, shape(x.copy(), f), {"lengthscale": 0.3, "precision": precision}, gradient="source", device=device
+    )
     assert r.squared_distance == 0.0 and not np.any(r.source_gradient)
 
 

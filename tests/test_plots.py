@@ -92,8 +92,10 @@ def engine_distance(x, el, y, fl):
 def test_pictures_over_http(tmp_path):
     shapes, groups = two_groups()
     with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
-        ids = [upload_arrays(c, x, e, name=f"{'ellipse' if g == 0 else 'star'}-{k}")["id"]
-               for k, ((x, e), g) in enumerate(zip(shapes, groups))]  # fmt: skip
+        ids = [
+            upload_arrays(c, x, e, name=f"{'ellipse' if g == 0 else 'star'}-{k}")["id"]
+            for k, ((x, e), g) in enumerate(zip(shapes, groups))
+        ]
         job = c.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()["job_id"]
         assert wait(c, job)["status"] == "succeeded"
         r = c.get(f"/jobs/{job}/heatmap.png")
@@ -104,8 +106,9 @@ def test_pictures_over_http(tmp_path):
         c0, c1 = x[groups == 0].mean(0), x[groups == 1].mean(0)
         assert np.linalg.norm(c0 - c1) > np.linalg.norm(x[groups == 0] - c0, axis=1).max()
         assert c.get(f"/jobs/{job}/embedding.png").content[:4] == b"\x89PNG"
-        rect = c.post("/matrices", json={"shapes": ids[:2], "columns": ids[2:4],
-                                         "metric": {"lengthscale": 0.3}}).json()["job_id"]  # fmt: skip
+        rect = c.post(
+            "/matrices", json={"shapes": ids[:2], "columns": ids[2:4], "metric": {"lengthscale": 0.3}}
+        ).json()["job_id"]
         wait(c, rect)
         assert c.get(f"/jobs/{rect}/embedding").status_code == 409
 
@@ -115,14 +118,31 @@ def test_pictures_from_the_cli(tmp_path):
     shapes, _ = two_groups()
     paths = [write_vtk(tmp_path / f"s{k}.vtk", x, e.tolist()) for k, (x, e) in enumerate(shapes)]
     run = [sys.executable, "-m", "service.cli"]
-    out = subprocess.run([*run, "matrix", *map(str, paths), "--lengthscale", "0.3", "-o", str(tmp_path / "m.npz"),
-                          "--plot", str(tmp_path / "h.png"), "--embedding", str(tmp_path / "e.png")],
-                         capture_output=True, text=True)  # fmt: skip
+    out = subprocess.run(
+        [
+            *run,
+            "matrix",
+            *map(str, paths),
+            "--lengthscale",
+            "0.3",
+            "-o",
+            str(tmp_path / "m.npz"),
+            "--plot",
+            str(tmp_path / "h.png"),
+            "--embedding",
+            str(tmp_path / "e.png"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode == 0, out.stderr
     assert "embedding: classical MDS, stress" in out.stderr
     for name in ("h.png", "e.png"):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
-    out = subprocess.run([*run, "distance", str(paths[0]), str(paths[1]), "--lengthscale", "0.3",
-                          "--plot", str(tmp_path / "g.png")], capture_output=True, text=True)  # fmt: skip
+    out = subprocess.run(
+        [*run, "distance", str(paths[0]), str(paths[1]), "--lengthscale", "0.3", "--plot", str(tmp_path / "g.png")],
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "g.png").read_bytes()[:4] == b"\x89PNG"

@@ -103,8 +103,10 @@ def test_binary_faces_of_several_sizes_are_read_record_by_record(fmt):
     np.testing.assert_array_equal(shape.elements, [[0, 1, 2], [0, 2, 3], [1, 4, 2], [1, 4, 5], [1, 5, 2]])
     with pytest.raises(ShapeError) as err:
         read_shape(_ply(fmt, x, faces)[:-3], "ply")
-    assert str(err.value) == ("could not read the PLY data: the header announces 6 vertices and 3 faces, the body "
-                              "holds 6 and 2: the file is cut short")  # fmt: skip
+    assert str(err.value) == (
+        "could not read the PLY data: the header announces 6 vertices and 3 faces, the body "
+        "holds 6 and 2: the file is cut short"
+    )
 
 
 def test_ascii_faces_of_several_sizes_are_read_record_by_record():
@@ -135,8 +137,9 @@ def test_counts_beyond_the_limit_are_refused_from_the_header_alone():
     data += b"\x00" * 36
     with pytest.raises(TooLarge) as err:
         read_shape(data, "ply", max_elements=50_000)
-    assert str(err.value) == ("the PLY header announces 1000000000 face records, more than the limit of 50000 "
-                              "(CURRENTS_MAX_ELEMENTS)")  # fmt: skip
+    assert str(err.value) == (
+        "the PLY header announces 1000000000 face records, more than the limit of 50000 (CURRENTS_MAX_ELEMENTS)"
+    )
 
 
 @pytest.mark.parametrize(
@@ -148,11 +151,11 @@ def test_counts_beyond_the_limit_are_refused_from_the_header_alone():
         (
             b"ply\nformat ascii 1.0\nelement vertex 1\nproperty quaternion x\nend_header\n",
             "header line 4 is not a PLY header line",
-        ),  # fmt: skip
+        ),
         (
             b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float u\nproperty float v\nend_header\n0 0\n",
             "the vertex element has no x and y properties",
-        ),  # fmt: skip
+        ),
     ],
 )
 def test_malformed_headers_say_what_is_wrong(header, detail):

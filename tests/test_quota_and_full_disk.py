@@ -46,8 +46,15 @@ def test_an_ended_job_is_deleted_with_its_result_and_frees_the_quota(tmp_path):
         assert_problem(c.get(f"/jobs/{job}"), 404)
         assert_problem(c.get(f"/jobs/{job}/result"), 404)
         assert store.size_mb() < before + 1  # freed pages are not counted: later writes reuse them
-        long = {"source": a, "target": b, "metric": {"lengthscale": 0.05}, "deformation": {"lengthscale": 0.1},
-                "noise_std": 0.001, "max_iterations": 100000, "tolerance": 0}  # fmt: skip
+        long = {
+            "source": a,
+            "target": b,
+            "metric": {"lengthscale": 0.05},
+            "deformation": {"lengthscale": 0.1},
+            "noise_std": 0.001,
+            "max_iterations": 100000,
+            "tolerance": 0,
+        }
         running = c.post("/registrations", json=long).json()["job_id"]
         wait(c, running, statuses=("running",))
         assert c.delete(f"/jobs/{running}").json()["status"] == "cancelled"  # a running job is cancelled first
@@ -72,8 +79,9 @@ def _tmpfs_server(data_dir, port, size_mb):
         "warning",
     ]
     cmd = ["unshare", "-m", "sh", "-c", f'mount -t tmpfs -o size={size_mb}m tmpfs "{d}" && exec "$@"', "sh", *serve]
-    proc = subprocess.Popen(cmd, env={**os.environ, "CURRENTS_STORE_TIMEOUT": "2"}, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT)  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, env={**os.environ, "CURRENTS_STORE_TIMEOUT": "2"}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         if proc.poll() is not None:

@@ -133,8 +133,11 @@ def _surfaces():
 
 
 @pytest.mark.parametrize("shapes", [_curves, _surfaces], ids=["curves", "surfaces"])
-@pytest.mark.parametrize("metric", [{"metric": "currents"}, {"metric": "varifold", "orientation": "unoriented"}],
-                         ids=["currents", "varifold"])  # fmt: skip
+@pytest.mark.parametrize(
+    "metric",
+    [{"metric": "currents"}, {"metric": "varifold", "orientation": "unoriented"}],
+    ids=["currents", "varifold"],
+)
 def test_the_gradient_of_J_matches_finite_differences(shapes, metric, device):
     S, T = shapes()
     spec = MetricSpec.parse({**metric, "lengthscale": 0.5, "precision": "double"})
@@ -164,8 +167,15 @@ def test_the_gradient_of_J_matches_finite_differences(shapes, metric, device):
 
 def test_a_shape_registered_onto_itself_stays_put(device):
     S, _ = _surfaces()
-    r = register(S, S, {"lengthscale": 0.5, "precision": "double"}, {"lengthscale": 0.6}, noise_std=0.1,
-                 max_iterations=20, device=device)  # fmt: skip
+    r = register(
+        S,
+        S,
+        {"lengthscale": 0.5, "precision": "double"},
+        {"lengthscale": 0.6},
+        noise_std=0.1,
+        max_iterations=20,
+        device=device,
+    )
     assert r.data_term == pytest.approx(0.0, abs=1e-12)
     assert np.abs(r.momenta).max() < 1e-6
     np.testing.assert_allclose(r.deformed_vertices, S.vertices, atol=1e-6)
@@ -174,8 +184,15 @@ def test_a_shape_registered_onto_itself_stays_put(device):
 def test_a_translated_copy_is_recovered(device):
     x, e = ellipse(40)
     S, T = shape(x, e), shape(x + [0.25, -0.15], e)
-    r = register(S, T, {"lengthscale": 0.3, "precision": "double"}, {"lengthscale": 3.0}, noise_std=0.001,
-                 max_iterations=300, device=device)  # fmt: skip
+    r = register(
+        S,
+        T,
+        {"lengthscale": 0.3, "precision": "double"},
+        {"lengthscale": 3.0},
+        noise_std=0.001,
+        max_iterations=300,
+        device=device,
+    )
     assert r.data_term < 1e-3 * r.history[0]["data_term"]
     # the vertices land where their translated copies are (the kernels never saw which is which)
     assert np.abs(r.deformed_vertices - T.vertices).max() < 0.01  # of a translation by 0.29
@@ -184,8 +201,7 @@ def test_a_translated_copy_is_recovered(device):
 def test_the_reported_numbers_are_what_the_returned_geometry_gives(device):
     S, T = _curves()
     metric = {"lengthscale": 0.4, "precision": "double"}
-    r = register(S, T, metric, {"lengthscale": 0.6, "time_points": 6}, noise_std=0.05, max_iterations=15,
-                 device=device)  # fmt: skip
+    r = register(S, T, metric, {"lengthscale": 0.6, "time_points": 6}, noise_std=0.05, max_iterations=15, device=device)
     assert r.iterations == len(r.history) - 1 and r.J < r.history[0]["J"]
     _, _, x = _reference_shoot(r.control_points, r.momenta, S.vertices, 0.6, 6)
     np.testing.assert_allclose(r.deformed_vertices, x, atol=1e-10)
@@ -227,9 +243,15 @@ def _skull_ids(client, collection):
 def test_a_registration_job_reports_its_iterations_and_stores_the_result(client, collection):
     (src, tgt), source = _skull_ids(client, collection)
     size = float(np.ptp(source.vertices, axis=0).max())
-    body = {"source": src, "target": tgt, "metric": {"lengthscale": 0.2 * size, "precision": "double"},
-            "deformation": {"lengthscale": 0.3 * size}, "noise_std": 0.05 * size, "max_iterations": 25,
-            "store_result": True}  # fmt: skip
+    body = {
+        "source": src,
+        "target": tgt,
+        "metric": {"lengthscale": 0.2 * size, "precision": "double"},
+        "deformation": {"lengthscale": 0.3 * size},
+        "noise_std": 0.05 * size,
+        "max_iterations": 25,
+        "store_result": True,
+    }
     r = client.post("/registrations", json=body)
     assert r.status_code == 202 and r.headers["location"] == f"/jobs/{r.json()['job_id']}"
     job = wait(client, r.json()["job_id"])
@@ -245,8 +267,9 @@ def test_a_registration_job_reports_its_iterations_and_stores_the_result(client,
     assert client.get(f"/shapes/{res['shape_id']}").json()["name"] == f"{collection.skulls[0].stem}-registered"
     assert client.get(f"/shapes/{res['shape_id']}/geometry", params={"format": "vtk"}).status_code == 200
     # the answer is the one the Python API gives for the same request
-    again = register(source, read_shape(collection.skulls[1]), body["metric"], body["deformation"],
-                     body["noise_std"], 25)  # fmt: skip
+    again = register(
+        source, read_shape(collection.skulls[1]), body["metric"], body["deformation"], body["noise_std"], 25
+    )
     assert again.J == pytest.approx(res["J"], rel=1e-9)
 
 
@@ -254,8 +277,15 @@ def test_a_registration_can_be_cancelled(client):
     x, e = ellipse(200)
     a = upload_arrays(client, x, e)["id"]
     b = upload_arrays(client, deform(x, 0.2, seed=3), e)["id"]
-    body = {"source": a, "target": b, "metric": {"lengthscale": 0.05}, "deformation": {"lengthscale": 0.1},
-            "noise_std": 0.001, "max_iterations": 100000, "tolerance": 0}  # fmt: skip
+    body = {
+        "source": a,
+        "target": b,
+        "metric": {"lengthscale": 0.05},
+        "deformation": {"lengthscale": 0.1},
+        "noise_std": 0.001,
+        "max_iterations": 100000,
+        "tolerance": 0,
+    }
     job = client.post("/registrations", json=body).json()["job_id"]
     wait(client, job, statuses=("running",))
     while (client.get(f"/jobs/{job}").json()["registration"] or {}).get("iteration", 0) < 2:
@@ -298,8 +328,10 @@ def test_a_surface_is_not_registered_onto_a_curve(client):
     x, f = icosphere(1)
     y, e = ellipse(20)
     a, b = upload_arrays(client, x, f)["id"], upload_arrays(client, y, e)["id"]
-    r = client.post("/registrations", json={"source": a, "target": b, "metric": {"lengthscale": 0.3},
-                                            "deformation": {"lengthscale": 1.0}})  # fmt: skip
+    r = client.post(
+        "/registrations",
+        json={"source": a, "target": b, "metric": {"lengthscale": 0.3}, "deformation": {"lengthscale": 1.0}},
+    )
     assert_problem(r, 422)
 
 
@@ -330,23 +362,25 @@ def test_the_register_command_writes_the_deformed_shape(tmp_path, collection):
         "--json",
         full,
     ]
-    run = subprocess.run([sys.executable, "-m", "service.cli", *map(str, args)],
-                         capture_output=True, text=True)  # fmt: skip
+    run = subprocess.run([sys.executable, "-m", "service.cli", *map(str, args)], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     summary = json.loads(run.stdout)
     assert summary["iterations"] == 10 and summary["output"] == str(out)
     assert "iteration" in run.stderr  # the progress bar
     deformed = read_shape(out)
     result = json.loads(full.read_text())
-    np.testing.assert_allclose(deformed.vertices, np.asarray(result["deformed_vertices"])[:, : deformed.dim],
-                               atol=1e-5 * size)  # fmt: skip
+    np.testing.assert_allclose(
+        deformed.vertices, np.asarray(result["deformed_vertices"])[:, : deformed.dim], atol=1e-5 * size
+    )
     assert result["J"] == summary["J"]
 
 
 @pytest.mark.real_data
-@pytest.mark.parametrize("metric,start,J100", [({"metric": "currents"}, 41_860, 1.014e6),
-                                               ({"metric": "varifold", "orientation": "unoriented"}, 45_840, 3.84e6)],
-                         ids=["currents", "varifold"])  # fmt: skip
+@pytest.mark.parametrize(
+    "metric,start,J100",
+    [({"metric": "currents"}, 41_860, 1.014e6), ({"metric": "varifold", "orientation": "unoriented"}, 45_840, 3.84e6)],
+    ids=["currents", "varifold"],
+)
 def test_deformetricas_skull_tutorial_gives_its_numbers(real_dir, metric, start, J100, device):
     """Deformetrica 4.3 on Registration1 (kernel widths 40 and 30, noise 0.01, 20 time
     points, control points every 40): its D at the start, and its J after 100 iterations
@@ -354,8 +388,15 @@ def test_deformetricas_skull_tutorial_gives_its_numbers(real_dir, metric, start,
     f = real_dir / "deformetrica"
     S = read_shape(f / "Registration1__skull_australopithecus.vtk")
     T = read_shape(f / "Registration1__skull_sapiens.vtk")
-    r = register(S, T, {**metric, "lengthscale": 30 / math.sqrt(2), "precision": "double"},
-                 {"lengthscale": 40 / math.sqrt(2)}, noise_std=0.01, max_iterations=100, tolerance=0.0,
-                 device=device)  # fmt: skip
+    r = register(
+        S,
+        T,
+        {**metric, "lengthscale": 30 / math.sqrt(2), "precision": "double"},
+        {"lengthscale": 40 / math.sqrt(2)},
+        noise_std=0.01,
+        max_iterations=100,
+        tolerance=0.0,
+        device=device,
+    )
     assert r.history[0]["data_term"] == pytest.approx(start, abs=5)
     assert r.J <= J100

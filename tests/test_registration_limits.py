@@ -92,8 +92,12 @@ def test_numbers_a_registration_cannot_compute_with_are_refused(client, change, 
 def test_a_registration_over_the_memory_limit_is_refused_with_its_estimate(client):
     a, b = pair(client)
     points = np.random.default_rng(0).uniform(-1, 1, size=(4000, 2)).tolist()
-    body = {"source": a, "target": b, "metric": {"lengthscale": 0.3},
-            "deformation": {"lengthscale": 0.5, "control_points": points}}  # fmt: skip
+    body = {
+        "source": a,
+        "target": b,
+        "metric": {"lengthscale": 0.3},
+        "deformation": {"lengthscale": 0.5, "control_points": points},
+    }
     tracemalloc.start()
     try:
         r = client.post("/registrations", json=body)
@@ -113,8 +117,13 @@ def test_a_registration_over_the_memory_limit_is_refused_with_its_estimate(clien
 def test_a_registration_over_the_work_limit_is_refused(tmp_path):
     with TestClient(create_app(Settings(data_dir=tmp_path, max_registration_evaluations=1e7))) as c:
         a, b = pair(c)
-        body = {"source": a, "target": b, "metric": {"lengthscale": 0.3}, "deformation": {"lengthscale": 0.3},
-                "max_iterations": 1000}  # fmt: skip
+        body = {
+            "source": a,
+            "target": b,
+            "metric": {"lengthscale": 0.3},
+            "deformation": {"lengthscale": 0.3},
+            "max_iterations": 1000,
+        }
         problem = assert_problem(c.post("/registrations", json=body), 413)
         assert "(CURRENTS_MAX_REGISTRATION_EVALUATIONS)" in problem["detail"] and problem["estimate_evaluations"] > 1e7
         body["max_iterations"] = 5
@@ -133,15 +142,30 @@ def test_a_cancel_bites_within_an_iteration(device):
         return len(asked) > 5
 
     with pytest.raises(Cancelled):
-        register(source, target, {"lengthscale": 0.3}, {"lengthscale": 0.5, "time_points": 50}, 0.1, 10,
-                 device=device, stop=stop)  # fmt: skip
+        register(
+            source,
+            target,
+            {"lengthscale": 0.3},
+            {"lengthscale": 0.5, "time_points": 50},
+            0.1,
+            10,
+            device=device,
+            stop=stop,
+        )
     assert len(asked) == 6  # the first shooting's sixth step of 49
 
 
 def test_a_running_registration_holds_no_matrix(client):
     a, b = pair(client, 200)
-    body = {"source": a, "target": b, "metric": {"lengthscale": 0.05}, "deformation": {"lengthscale": 0.1},
-            "noise_std": 0.001, "max_iterations": 100000, "tolerance": 0}  # fmt: skip
+    body = {
+        "source": a,
+        "target": b,
+        "metric": {"lengthscale": 0.05},
+        "deformation": {"lengthscale": 0.1},
+        "noise_std": 0.001,
+        "max_iterations": 100000,
+        "tolerance": 0,
+    }
     reg = client.post("/registrations", json=body).json()["job_id"]
     wait(client, reg, statuses=("running",))
     m = client.post("/matrices", json={"shapes": [a, b], "metric": {"lengthscale": 0.3}}).json()["job_id"]

@@ -78,15 +78,21 @@ def test_a_distance_whose_client_leaves_while_it_waits_is_dropped(tmp_path):
     bodies = [{"vertices": deform(x, 0.1, seed=k).tolist(), "faces": f.tolist()} for k in range(2)]
     with Server(tmp_path / "store", free_port()) as server:
         ids = [httpx.post(server.url + "/shapes", json=b, timeout=60).json()["id"] for b in bodies]
-        slow = {"source": ids[0], "target": ids[1], "gradient": "both",
-                "metric": {"lengthscale": 0.2, "precision": "double"}}  # fmt: skip
+        slow = {
+            "source": ids[0],
+            "target": ids[1],
+            "gradient": "both",
+            "metric": {"lengthscale": 0.2, "precision": "double"},
+        }
         body = json.dumps(dict(slow, gradient="none")).encode()
         with ThreadPoolExecutor(1) as pool:
             first = pool.submit(httpx.post, server.url + "/distances", json=slow, timeout=120)
             time.sleep(0.3)  # the first on the device
             gone = socket.create_connection(("127.0.0.1", int(server.url.rsplit(":", 1)[1])))
-            gone.sendall(b"POST /distances HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
-                         b"Content-Length: %d\r\n\r\n%s" % (len(body), body))  # fmt: skip
+            gone.sendall(
+                b"POST /distances HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                b"Content-Length: %d\r\n\r\n%s" % (len(body), body)
+            )
             deadline = time.monotonic() + 30
             while httpx.get(server.url + "/health").json()["queue"]["waiting"] != 1:
                 assert time.monotonic() < deadline and not first.done(), "the second never waited"

@@ -71,8 +71,15 @@ def serve(env: dict, data_dir, read_only=False) -> subprocess.CompletedProcess:
         data_dir.mkdir(parents=True, exist_ok=True)
         if os.geteuid() == 0:  # root writes through file modes
             d = str(data_dir)
-            cmd = ["unshare", "-m", "sh", "-c", f'mount --bind "{d}" "{d}" && mount -o remount,bind,ro "{d}" && '
-                   'exec "$@"', "sh", *cmd]  # fmt: skip
+            cmd = [
+                "unshare",
+                "-m",
+                "sh",
+                "-c",
+                f'mount --bind "{d}" "{d}" && mount -o remount,bind,ro "{d}" && exec "$@"',
+                "sh",
+                *cmd,
+            ]
         else:
             data_dir.chmod(0o555)
     return subprocess.run(cmd, env={**os.environ, **env}, capture_output=True, text=True, timeout=60)

@@ -111,8 +111,9 @@ def test_gradient_pictures_and_registrations_carry_the_callers_name(app):
     png = app.post("/distances/gradient.png", json=req, headers=auth(A))
     d = app.post("/distances", json={**req, "gradient": "source"}, headers=auth(A)).json()
     x = np.array(curve(1)["vertices"])
-    expected = plots.gradient(x, np.array(curve(1)["edges"]), np.array(d["source_gradient"]),
-                              title="|d d^2 / d x| of A-name")  # fmt: skip
+    expected = plots.gradient(
+        x, np.array(curve(1)["edges"]), np.array(d["source_gradient"]), title="|d d^2 / d x| of A-name"
+    )
     assert png.status_code == 200 and png.content == expected
     body = {**req, "deformation": {"lengthscale": 1.0}, "max_iterations": 2, "store_result": True}
     job = app.post("/registrations", json=body, headers=auth(A)).json()["job_id"]
@@ -155,8 +156,15 @@ def test_one_key_cannot_fill_the_job_queue(tmp_path):
     with TestClient(create_app(settings)) as c:
         a = c.post("/shapes", json=curve(1), headers=auth(A)).json()["id"]
         b = c.post("/shapes", json=curve(2), headers=auth(A)).json()["id"]
-        body = {"source": a, "target": b, "metric": {"lengthscale": 0.05}, "deformation": {"lengthscale": 0.1},
-                "noise_std": 0.001, "max_iterations": 100000, "tolerance": 0}  # fmt: skip
+        body = {
+            "source": a,
+            "target": b,
+            "metric": {"lengthscale": 0.05},
+            "deformation": {"lengthscale": 0.1},
+            "noise_std": 0.001,
+            "max_iterations": 100000,
+            "tolerance": 0,
+        }
         jobs = [c.post("/registrations", json=body, headers=auth(A)).json()["job_id"] for _ in range(3)]
         r = c.post("/registrations", json=body, headers=auth(A))
         problem = assert_problem(r, 429)
@@ -171,5 +179,7 @@ def test_one_key_cannot_fill_the_job_queue(tmp_path):
         )
         for job in jobs:  # cancelled: room again
             c.delete(f"/jobs/{job}", headers=auth(A))
-        assert c.post("/matrices", json={"shapes": [a, b], "metric": {"lengthscale": 0.3}},
-                      headers=auth(A)).status_code == 202  # fmt: skip
+        assert (
+            c.post("/matrices", json={"shapes": [a, b], "metric": {"lengthscale": 0.3}}, headers=auth(A)).status_code
+            == 202
+        )

@@ -77,8 +77,9 @@ def test_distances_and_matrices_agree_under_a_tolerance(client):
     # not the same bits: the matrix sums a self-term without its gradient over half its block
     # pairs (it is symmetric), /distances with it over all of them; both within their bounds
     assert abs(one["squared_distance"] - d2[0, 2]) <= one["error_bound"] + bounds[0, 2]
-    plain = client.post("/distances", json={"source": ids[1], "target": ids[2], "metric": metric,
-                                            "gradient": "none"}).json()  # fmt: skip
+    plain = client.post(
+        "/distances", json={"source": ids[1], "target": ids[2], "metric": metric, "gradient": "none"}
+    ).json()
     assert plain["squared_distance"] == d2[1, 2] and plain["error_bound"] == bounds[1, 2]
     assert one["metric"]["tolerance"] == 1e-5
     want, _ = ref.squared_distance({"lengthscale": 0.1, "precision": "double"}, shapes[0], shapes[2])
@@ -92,7 +93,7 @@ def test_distances_and_matrices_agree_under_a_tolerance(client):
             {"lengthscale": 0.2, "kernel": "cauchy", "tolerance": 1e-6},
             "a tolerance needs the gaussian kernel: the cauchy kernel's tails fall as 1 / r^2, so no pair is "
             "negligible with a bound",
-        ),  # fmt: skip
+        ),
         ({"lengthscale": 0.2, "tolerance": -1e-6}, "tolerance must be a number from 0 to 0.1; got -1e-06"),
         ({"lengthscale": 0.2, "tolerance": 0.5}, "tolerance must be a number from 0 to 0.1; got 0.5"),
         ({"lengthscale": 0.2, "tolerance": "1e-6"}, "tolerance must be a number from 0 to 0.1; got '1e-6'"),
@@ -112,8 +113,19 @@ def test_the_cli_takes_a_tolerance(tmp_path):
         p = tmp_path / f"s{k}.json"
         p.write_text(json.dumps({"vertices": x.tolist(), "faces": f.tolist()}))
         paths.append(str(p))
-    command = [sys.executable, "-m", "service.cli", "distance", *paths, "--lengthscale", "0.08", "--tolerance", "1e-6",
-               "--gradient", "none"]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "service.cli",
+        "distance",
+        *paths,
+        "--lengthscale",
+        "0.08",
+        "--tolerance",
+        "1e-6",
+        "--gradient",
+        "none",
+    ]
     out = subprocess.run(command, capture_output=True, text=True, check=True)
     got = json.loads(out.stdout)
     assert got["metric"]["tolerance"] == 1e-6
@@ -150,13 +162,16 @@ def test_gradient_bounds_hold_and_stay_within_the_tolerance(metric, precision, w
     rounding = [0.0, 0.0]
     if precision == "single":
         plain = engine.squared_distance(shape(*S), shape(*T), spec, gradient="both")
-        rounding = [_rows(plain.source_gradient - exact.source_gradient).max(),
-                    _rows(plain.target_gradient - exact.target_gradient).max()]  # fmt: skip
+        rounding = [
+            _rows(plain.source_gradient - exact.source_gradient).max(),
+            _rows(plain.target_gradient - exact.target_gradient).max(),
+        ]
     skipped_something = False
     for tolerance in (1e-6, 1e-3, 0.1):
         cut = engine.squared_distance(shape(*S), shape(*T), {**spec, "tolerance": tolerance}, gradient="both")
-        for side, (g, e) in enumerate(((cut.source_gradient, exact.source_gradient),
-                                       (cut.target_gradient, exact.target_gradient))):  # fmt: skip
+        for side, (g, e) in enumerate(
+            ((cut.source_gradient, exact.source_gradient), (cut.target_gradient, exact.target_gradient))
+        ):
             bound = cut.gradient_error_bounds[side]
             assert np.isfinite(bound) and 0 <= bound <= tolerance * _rows(g).max()
             assert _rows(g - e).max() <= bound + 4 * rounding[side] + 1e-12 * _rows(e).max()
@@ -245,15 +260,19 @@ def test_hippocampi_under_a_tolerance(collection, metric):
     skipped = 0.0
     for precision in ("single", "double"):
         plain = engine.squared_distance(a, b, dict(spec, precision=precision), gradient="both")
-        rounding = [_rows(plain.source_gradient - exact.source_gradient).max(),
-                    _rows(plain.target_gradient - exact.target_gradient).max()]  # fmt: skip
+        rounding = [
+            _rows(plain.source_gradient - exact.source_gradient).max(),
+            _rows(plain.target_gradient - exact.target_gradient).max(),
+        ]
         for tolerance in (1e-6, 1e-3):
-            cut = engine.squared_distance(a, b, {**spec, "precision": precision, "tolerance": tolerance},
-                                          gradient="both")  # fmt: skip
+            cut = engine.squared_distance(
+                a, b, {**spec, "precision": precision, "tolerance": tolerance}, gradient="both"
+            )
             assert abs(cut.squared_distance - exact.squared_distance) <= cut.error_bound + exact.error_bound
             assert cut.error_bound <= plain.error_bound * 1.001 + tolerance * scale
-            for side, (g, e) in enumerate(((cut.source_gradient, exact.source_gradient),
-                                           (cut.target_gradient, exact.target_gradient))):  # fmt: skip
+            for side, (g, e) in enumerate(
+                ((cut.source_gradient, exact.source_gradient), (cut.target_gradient, exact.target_gradient))
+            ):
                 bound = cut.gradient_error_bounds[side]
                 assert 0 <= bound <= tolerance * _rows(g).max()
                 assert _rows(g - e).max() <= bound + 4 * rounding[side] + 1e-12 * _rows(e).max()
@@ -289,8 +308,10 @@ def test_every_cell_far_from_the_others_and_all_in_one_cell(precision):
         cut = engine.squared_distance(shape(*S), shape(*T), {**spec, "tolerance": 1e-3}, gradient="both")
         assert abs(cut.squared_distance - exact.squared_distance) <= cut.error_bound + exact.error_bound
         assert cut.error_bound <= plain.error_bound * 1.001 + 1e-3 * sum(exact.self_energies)
-        sides = ((cut.source_gradient, exact.source_gradient, plain.source_gradient),
-                 (cut.target_gradient, exact.target_gradient, plain.target_gradient))  # fmt: skip
+        sides = (
+            (cut.source_gradient, exact.source_gradient, plain.source_gradient),
+            (cut.target_gradient, exact.target_gradient, plain.target_gradient),
+        )
         for side, (g, e, p) in enumerate(sides):
             bound = cut.gradient_error_bounds[side]
             assert 0 < bound <= 1e-3 * _rows(g).max()  # something was skipped, and bounded

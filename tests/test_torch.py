@@ -17,8 +17,9 @@ from service.torch import shape_distance  # noqa: E402
 from factories import deform, ellipse, icosphere  # noqa: E402
 
 pytestmark = pytest.mark.torch
-EXAMPLE = re.findall(r"^```python\n(.*?)^```", (Path(__file__).resolve().parents[1] / "docs" / "torch.md").read_text(),
-                     re.S | re.M)[0]  # fmt: skip
+EXAMPLE = re.findall(
+    r"^```python\n(.*?)^```", (Path(__file__).resolve().parents[1] / "docs" / "torch.md").read_text(), re.S | re.M
+)[0]
 
 
 def test_gradcheck_in_double():
@@ -30,8 +31,9 @@ def test_gradcheck_in_double():
     s, tf = icosphere(1)
     st = torch.tensor(s, dtype=torch.float64, requires_grad=True)
     target = (deform(s, 0.2), tf)
-    assert torch.autograd.gradcheck(lambda v: shape_distance(v, tf, target, {"lengthscale": 0.5, "metric": "varifold"}),
-                                    (st,), eps=1e-6, atol=1e-6)  # fmt: skip
+    assert torch.autograd.gradcheck(
+        lambda v: shape_distance(v, tf, target, {"lengthscale": 0.5, "metric": "varifold"}), (st,), eps=1e-6, atol=1e-6
+    )
 
 
 def test_float32_and_the_engine_agree(tmp_path):

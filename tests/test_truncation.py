@@ -52,8 +52,9 @@ def test_far_pairs_are_skipped(device):
     spec = MetricSpec.parse({"lengthscale": 0.02, "precision": "single"})
     kernel, packed, _, _ = _packed(device, S, T, spec)
     full, _, _, _, _ = device.pair_sums(kernel, packed, PAIRS)
-    _, _, ranges, _, _ = device._truncated_plan(kernel, packed, PAIRS, np.zeros((3, 4)),
-                                             1e-6 * (full[0] + full[2]) / 4 * np.ones(3), True)  # fmt: skip
+    _, _, ranges, _, _ = device._truncated_plan(
+        kernel, packed, PAIRS, np.zeros((3, 4)), 1e-6 * (full[0] + full[2]) / 4 * np.ones(3), True
+    )
     kept = ((ranges[:, 1] - ranges[:, 0]).astype(np.int64) * packed.vw).sum() / (3 * packed.counts[0] ** 2)
     assert kept < 0.3  # at l = 2% of the diameter most block pairs hold nothing of the sum
     # without a gradient a self-term sums about half its block pairs (its sum is symmetric)
@@ -156,8 +157,10 @@ def test_when_everything_is_skipped_the_gradient_bounds_cover_the_whole_gradient
             pdim = kernel.spec.pdim
             assert np.all(np.linalg.norm(e[:, :pdim], axis=1) <= bound[:, 0] * (1 + 1e-9))
             for p, (part, _) in enumerate(kernel.parts):
-                assert np.all(np.linalg.norm(e[:, pdim + part.start : pdim + part.stop], axis=1)
-                              <= bound[:, 1 + p] * (1 + 1e-9) + 1e-300)  # fmt: skip
+                assert np.all(
+                    np.linalg.norm(e[:, pdim + part.start : pdim + part.stop], axis=1)
+                    <= bound[:, 1 + p] * (1 + 1e-9) + 1e-300
+                )
             rows = np.linalg.norm(elements.vertex_gradient(e), axis=1)
             assert np.all(rows <= elements.vertex_gradient_bound(bound) * (1 + 1e-9))
 

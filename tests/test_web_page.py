@@ -33,8 +33,13 @@ def test_upload_distance_and_matrix_through_the_page(tmp_path, browser, collecti
         picker = browser.find_element(By.ID, "files")
         browser.execute_script("arguments[0].hidden = false", picker)
         picker.send_keys("\n".join(files))
-        wait_until(browser, lambda d: len(d.find_elements(By.CSS_SELECTOR, "#upload-log li")) == 3
-                   and len(d.find_elements(By.CSS_SELECTOR, "#shape-rows tr")) == 3)  # fmt: skip
+        wait_until(
+            browser,
+            lambda d: (
+                len(d.find_elements(By.CSS_SELECTOR, "#upload-log li")) == 3
+                and len(d.find_elements(By.CSS_SELECTOR, "#shape-rows tr")) == 3
+            ),
+        )
         log = browser.find_element(By.ID, "upload-log").text
         assert "surface" in log and "error" not in browser.page_source.split("upload-log")[1][:200]
         browser.find_element(By.ID, "lengthscale").clear()
@@ -51,9 +56,14 @@ def test_upload_distance_and_matrix_through_the_page(tmp_path, browser, collecti
         screenshot(browser, "web-page-distance.png", tmp_path)
         browser.find_element(By.ID, "all").click()
         browser.find_element(By.ID, "matrix-go").click()
-        wait_until(browser, lambda d: d.execute_script(
-            "return ['heatmap-img', 'embedding-img'].every(k => { const i = document.getElementById(k);"
-            " return !i.hidden && i.naturalWidth > 0; })"), timeout=120)  # fmt: skip
+        wait_until(
+            browser,
+            lambda d: d.execute_script(
+                "return ['heatmap-img', 'embedding-img'].every(k => { const i = document.getElementById(k);"
+                " return !i.hidden && i.naturalWidth > 0; })"
+            ),
+            timeout=120,
+        )
         assert browser.find_element(By.ID, "matrix-status").text.startswith("succeeded: 3 / 3 pairs")
         screenshot(browser, "web-page-matrix.png", tmp_path)
         errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]

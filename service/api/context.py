@@ -56,9 +56,11 @@ class AppContext:
         """429 when ``owner`` already has CURRENTS_MAX_JOBS_PER_OWNER jobs queued or running."""
         limit = self.settings.max_jobs_per_owner
         if (n := self.store.count_active_jobs(owner)) >= limit:
-            raise TooManyJobs(f"{n} of your jobs are queued or running, the most one key may have at once "
-                              f"(CURRENTS_MAX_JOBS_PER_OWNER = {limit}): wait for some to end, or cancel some",
-                              retry_after=10)  # fmt: skip
+            raise TooManyJobs(
+                f"{n} of your jobs are queued or running, the most one key may have at once "
+                f"(CURRENTS_MAX_JOBS_PER_OWNER = {limit}): wait for some to end, or cancel some",
+                retry_after=10,
+            )
 
     def check_quota(self, adds_mb: float = 0.0, what: str = "this") -> None:
         """507 when the store already holds its quota (CURRENTS_MAX_STORE_MB), or would pass
@@ -69,5 +71,7 @@ class AppContext:
         used = self.store.size_mb()
         if used >= quota or used + adds_mb > quota:
             more = f"; {what} would add about {adds_mb:.1f} MiB" if adds_mb else ""
-            raise StoreFull(f"the store holds {used:.1f} MiB, its quota is {quota:g} MiB "
-                            f"(CURRENTS_MAX_STORE_MB){more}: delete shapes or jobs first")  # fmt: skip
+            raise StoreFull(
+                f"the store holds {used:.1f} MiB, its quota is {quota:g} MiB "
+                f"(CURRENTS_MAX_STORE_MB){more}: delete shapes or jobs first"
+            )

@@ -40,8 +40,11 @@ class DeviceQueue:
 
     async def run(self, request: Request, fn):
         if self.waiting >= self.limit:
-            raise Busy(f"{self.waiting} distances are waiting for the device (CURRENTS_MAX_QUEUED = {self.limit}): "
-                       "try again shortly, or submit large work as a job", retry_after=2)  # fmt: skip
+            raise Busy(
+                f"{self.waiting} distances are waiting for the device (CURRENTS_MAX_QUEUED = {self.limit}): "
+                "try again shortly, or submit large work as a job",
+                retry_after=2,
+            )
         self.waiting += 1
         waited = self._lock.locked()
         try:
@@ -111,8 +114,10 @@ def _admit(ctx: Context, cost: int) -> None:
     """413 for a distance over the cost limit (CURRENTS_MAX_PAIR_EVALUATIONS)."""
     limit = ctx.settings.max_pair_evaluations
     if cost > limit:
-        raise TooLarge(f"this distance needs about {cost:.3g} kernel evaluations, more than the limit of {limit:.3g} "
-                       "(CURRENTS_MAX_PAIR_EVALUATIONS): run it as a job with POST /distances?async=true")  # fmt: skip
+        raise TooLarge(
+            f"this distance needs about {cost:.3g} kernel evaluations, more than the limit of {limit:.3g} "
+            "(CURRENTS_MAX_PAIR_EVALUATIONS): run it as a job with POST /distances?async=true"
+        )
 
 
 async def _on_device(ctx: Context, request: Request, fn):
@@ -141,8 +146,9 @@ async def picture_distance_gradient(req: DistanceRequest, request: Request, ctx:
     def draw():
         r = cached_distance(ctx.store, ctx.device, req.source, source, req.target, target, spec, "source")
         name = ctx.store.label(req.source, caller.sees) or req.source  # the caller's own name for it
-        png = plots.gradient(source.vertices, source.elements, r.source_gradient[:, : source.dim],
-                             title=f"|d d^2 / d x| of {name}")  # fmt: skip
+        png = plots.gradient(
+            source.vertices, source.elements, r.source_gradient[:, : source.dim], title=f"|d d^2 / d x| of {name}"
+        )
         return Response(png, media_type="image/png")
 
     return await _on_device(ctx, request, draw)

@@ -27,10 +27,21 @@ def install(app: FastAPI) -> None:
 
     @app.get("/docs", include_in_schema=False)
     async def swagger(request: Request) -> HTMLResponse:
-        return page(request, get_swagger_ui_html, "Swagger UI", swagger_js_url="swagger-ui-bundle.js",
-                    swagger_css_url="swagger-ui.css", swagger_favicon_url="favicon.png")  # fmt: skip
+        return page(
+            request,
+            get_swagger_ui_html,
+            "Swagger UI",
+            swagger_js_url="swagger-ui-bundle.js",
+            swagger_css_url="swagger-ui.css",
+            swagger_favicon_url="favicon.png",
+        )
 
     @app.get("/redoc", include_in_schema=False)
     async def redoc(request: Request) -> HTMLResponse:
-        return page(request, lambda **kw: get_redoc_html(with_google_fonts=False, **kw), "ReDoc",
-                    redoc_js_url="redoc.standalone.js", redoc_favicon_url="favicon.png")  # fmt: skip
+        return page(
+            request,
+            lambda **kw: get_redoc_html(with_google_fonts=False, **kw),
+            "ReDoc",
+            redoc_js_url="redoc.standalone.js",
+            redoc_favicon_url="favicon.png",
+        )

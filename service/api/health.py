@@ -23,8 +23,12 @@ def _version(dist: str) -> str:
         return "not installed"
 
 
-@router.get("/health", operation_id="health", response_model=Health,
-            responses={503: {"model": Health, "description": "the job runner is dead"}})  # fmt: skip
+@router.get(
+    "/health",
+    operation_id="health",
+    response_model=Health,
+    responses={503: {"model": Health, "description": "the job runner is dead"}},
+)
 async def health(ctx: Context):
     """Liveness: answers on the event loop, whatever the device is doing (no device call)."""
     info = ctx.device.info

@@ -20,12 +20,24 @@ class BodyLimit:
         self.max_bytes = int(max_mb * 2**20)
 
     async def _slow(self, send) -> None:
-        await send_problem(send, 408, "Request timeout", f"the request body paused for over {self.timeout:g} s "
-                           "(CURRENTS_BODY_TIMEOUT)", "body-timeout", close=True)  # fmt: skip
+        await send_problem(
+            send,
+            408,
+            "Request timeout",
+            f"the request body paused for over {self.timeout:g} s (CURRENTS_BODY_TIMEOUT)",
+            "body-timeout",
+            close=True,
+        )
 
     async def _reject(self, send) -> None:
-        await send_problem(send, 413, "Payload too large", f"the request body is larger than the limit of "
-                           f"{self.max_mb:g} MiB (CURRENTS_MAX_UPLOAD_MB)", "too-large", close=True)  # fmt: skip
+        await send_problem(
+            send,
+            413,
+            "Payload too large",
+            f"the request body is larger than the limit of {self.max_mb:g} MiB (CURRENTS_MAX_UPLOAD_MB)",
+            "too-large",
+            close=True,
+        )
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":

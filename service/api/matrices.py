@@ -35,8 +35,9 @@ class MatrixRequest(BaseModel):
 
 class Progress(BaseModel):
     done_pairs: int = Field(description="pairs done; of a registration, its iterations")
-    total_pairs: int = Field(description="distinct pairs of distinct shapes the matrix needs; of a registration, "
-                             "its max_iterations")  # fmt: skip
+    total_pairs: int = Field(
+        description="distinct pairs of distinct shapes the matrix needs; of a registration, its max_iterations"
+    )
     fraction: float
 
 
@@ -135,9 +136,11 @@ def create_matrix_job(req: MatrixRequest, ctx: Context, caller: CallerDep):
     n_cols = len(rows if req.columns is None else req.columns)
     cells, limit = len(rows) * n_cols, ctx.settings.max_matrix_cells
     if cells > limit:
-        raise TooLarge(f"a {len(rows)} x {n_cols} matrix has {cells:,} entries, more than the limit of {limit:,} "
-                       "(CURRENTS_MAX_MATRIX_CELLS): ask for blocks of rows or columns",
-                       estimate_cells=cells)  # fmt: skip
+        raise TooLarge(
+            f"a {len(rows)} x {n_cols} matrix has {cells:,} entries, more than the limit of {limit:,} "
+            "(CURRENTS_MAX_MATRIX_CELLS): ask for blocks of rows or columns",
+            estimate_cells=cells,
+        )
     # the result (distances and bounds, float64) and its tiles while it runs
     ctx.check_jobs(caller.owner)
     ctx.check_quota(2 * 16 * cells / 2**20, "this matrix")
@@ -173,8 +176,12 @@ def get_job(job: StoredJob):
     return _status(job)
 
 
-@router.delete("/jobs/{job_id}", operation_id="cancel_job", response_model=JobStatus,
-               responses={204: {"description": "an ended job, deleted with its result"}})  # fmt: skip
+@router.delete(
+    "/jobs/{job_id}",
+    operation_id="cancel_job",
+    response_model=JobStatus,
+    responses={204: {"description": "an ended job, deleted with its result"}},
+)
 def cancel_job(job: StoredJob, ctx: Context):
     """Cancel a queued or running job (the runner stops at its next tile, within a second or
     so; a registration at its next time step) and answer its status; delete an ended job
@@ -190,16 +197,20 @@ def cancel_job(job: StoredJob, ctx: Context):
 def resume_job(job: StoredJob, ctx: Context):
     """Put a failed or cancelled job back in the queue; it goes on from its finished tiles."""
     if not ctx.jobs.resume(job["id"]):
-        raise Conflict(f"job {job['id']} is {job['status']}: only a failed or cancelled job can be resumed",
-                       code="job-not-resumable")  # fmt: skip
+        raise Conflict(
+            f"job {job['id']} is {job['status']}: only a failed or cancelled job can be resumed",
+            code="job-not-resumable",
+        )
     return _status(ctx.store.get_job(job["id"]))
 
 
 def _finished_matrix(job: dict, ctx: AppContext, square: bool = False) -> LabelledMatrix:
     """A succeeded matrix job's result (409 otherwise, or when ``square`` and it is not)."""
     if job["kind"] != "matrix" or job["status"] != "succeeded":
-        raise Conflict(f"job {job['id']} is a {job['kind']} job, {job['status']}: pictures are of succeeded "
-                       "matrix jobs", code="job-not-finished")  # fmt: skip
+        raise Conflict(
+            f"job {job['id']} is a {job['kind']} job, {job['status']}: pictures are of succeeded matrix jobs",
+            code="job-not-finished",
+        )
     if square and job["columns"] is not None:
         raise Conflict("an embedding is of a square matrix (shapes x shapes)", code="not-square")
     return labelled_result(ctx, job, False)
@@ -234,8 +245,9 @@ def get_job_embedding(job: StoredJob, ctx: Context):
     return {"labels": m.row_labels, "coordinates": x.tolist(), "stress": stress}
 
 
-@router.get("/jobs/{job_id}/embedding.png", operation_id="get_job_embedding_png", responses=PNG,
-            response_class=Response)  # fmt: skip
+@router.get(
+    "/jobs/{job_id}/embedding.png", operation_id="get_job_embedding_png", responses=PNG, response_class=Response
+)
 def get_job_embedding_png(job: StoredJob, ctx: Context):
     from .. import plots
 
@@ -291,8 +303,11 @@ def get_job_result(
     job_id = job["id"]
     if job["kind"] in ("distance", "registration"):
         if job["status"] != "succeeded":
-            raise Conflict(f"job {job_id} is {job['status']}: the answer exists once it has succeeded",
-                           code="job-not-finished", status_of_job=job["status"])  # fmt: skip
+            raise Conflict(
+                f"job {job_id} is {job['status']}: the answer exists once it has succeeded",
+                code="job-not-finished",
+                status_of_job=job["status"],
+            )
         return JSONResponse(ctx.store.job_answer(job_id))
     if job["status"] != "succeeded" and not partial:
         raise Conflict(

@@ -20,8 +20,10 @@ METRIC_EXAMPLE = {"metric": "currents", "kernel": "gaussian", "lengthscale": 1.0
 class ShapeRecord(BaseModel):
     id: str
     name: str | None = Field(description="the first name the caller uploaded the shape under (null: none)")
-    names: list[str] = Field(description="every name the caller uploaded the same geometry under, in order "
-                             "(owners share stored geometry, never each other's names)")  # fmt: skip
+    names: list[str] = Field(
+        description="every name the caller uploaded the same geometry under, in order "
+        "(owners share stored geometry, never each other's names)"
+    )
     kind: Literal["surface", "curve"]
     dim: Literal[2, 3] = Field(description="2 for a planar shape (2 columns, or z identically 0)")
     input_dim: Literal[2, 3] = Field(description="coordinate columns of the upload (and of its gradients)")
@@ -130,8 +132,9 @@ class JobAccepted(BaseModel):
 def job_accepted(job_id: str) -> JSONResponse:
     """The 202 answer to a job just queued: its id, status and links, Location its status."""
     links = {"self": f"/jobs/{job_id}", "result": f"/jobs/{job_id}/result"}
-    return JSONResponse({"job_id": job_id, "status": "queued", "links": links}, status_code=202,
-                        headers={"Location": links["self"]})  # fmt: skip
+    return JSONResponse(
+        {"job_id": job_id, "status": "queued", "links": links}, status_code=202, headers={"Location": links["self"]}
+    )
 
 
 class DeviceModel(BaseModel):

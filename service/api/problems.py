@@ -50,12 +50,33 @@ class UnsupportedMediaType(CurrentsError):
 
 # the one table from exceptions to HTTP statuses; the most specific class in an
 # exception's MRO wins, and its ``title`` names the problem
-STATUS = {InvalidBody: 400, NotFound: 404, Conflict: 409, ShapeGone: 409, UnknownFormat: 415,
-          UnsupportedMediaType: 415, ShapeError: 422, MetricError: 422, IncompatibleShapes: 422,
-          InvalidRequest: 422, OutOfRange: 422, TooLarge: 413, TooManyJobs: 429, Busy: 503, StoreBusy: 503,
-          StoreFull: 507, NoDeviceError: 503, CurrentsError: 500}  # fmt: skip
-HTTP_TITLES = {400: "Bad request", 401: "Unauthorized", 404: "Not found", 405: "Method not allowed",
-               413: "Payload too large"}  # fmt: skip
+STATUS = {
+    InvalidBody: 400,
+    NotFound: 404,
+    Conflict: 409,
+    ShapeGone: 409,
+    UnknownFormat: 415,
+    UnsupportedMediaType: 415,
+    ShapeError: 422,
+    MetricError: 422,
+    IncompatibleShapes: 422,
+    InvalidRequest: 422,
+    OutOfRange: 422,
+    TooLarge: 413,
+    TooManyJobs: 429,
+    Busy: 503,
+    StoreBusy: 503,
+    StoreFull: 507,
+    NoDeviceError: 503,
+    CurrentsError: 500,
+}
+HTTP_TITLES = {
+    400: "Bad request",
+    401: "Unauthorized",
+    404: "Not found",
+    405: "Method not allowed",
+    413: "Payload too large",
+}
 
 
 def status_of(exc: CurrentsError) -> tuple[int, str]:
@@ -161,8 +182,15 @@ LINKS = [
     ("create_matrix_job", "202", "job_id", "job_id", ("get_job", "get_job_result", "cancel_job", "resume_job")),
     ("create_registration_job", "202", "job_id", "job_id", ("get_job", "get_job_result", "cancel_job")),
 ]
-_TITLES = {409: "Conflict", 415: "Unsupported media type", 422: "Invalid request", 429: "Too many requests",
-           500: "Internal error", 503: "Service unavailable", 507: "Insufficient storage"}  # fmt: skip
+_TITLES = {
+    409: "Conflict",
+    415: "Unsupported media type",
+    422: "Invalid request",
+    429: "Too many requests",
+    500: "Internal error",
+    503: "Service unavailable",
+    507: "Insufficient storage",
+}
 
 
 def _methods(routes, scope) -> set[str]:
@@ -232,8 +260,9 @@ def install(app: FastAPI) -> None:
             response.headers["Retry-After"] = "5"
             return response
         if "full" in text or "disk I/O" in text:
-            return problem_response(507, "Insufficient storage", "the store's disk is full: nothing was written",
-                                    "store-full")  # fmt: skip
+            return problem_response(
+                507, "Insufficient storage", "the store's disk is full: nothing was written", "store-full"
+            )
         return await _unexpected(request, exc)
 
 
@@ -241,8 +270,13 @@ def unexpected_response(request: Request, exc: BaseException) -> JSONResponse:
     """The 500 problem of an unexpected error, logged with the id the answer names."""
     request_id = uuid.uuid4().hex[:16]
     log.error("request %s (%s %s) failed", request_id, request.method, request.url.path, exc_info=exc)
-    return problem_response(500, "Internal error", "an unexpected error; it is in the service's log as "
-                            f"request {request_id}", "internal-error", request_id=request_id)  # fmt: skip
+    return problem_response(
+        500,
+        "Internal error",
+        f"an unexpected error; it is in the service's log as request {request_id}",
+        "internal-error",
+        request_id=request_id,
+    )
 
 
 async def _unexpected(request: Request, exc: Exception):

@@ -21,8 +21,11 @@ router = APIRouter(tags=["registrations"])
 
 class DeformationModel(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    lengthscale: float = Field(..., gt=0, description="l_V of K(x, y) = exp(-|x - y|^2 / (2 l_V^2)) "
-                               "(Deformetrica's kernel width is sqrt(2) l_V)")  # fmt: skip
+    lengthscale: float = Field(
+        ...,
+        gt=0,
+        description="l_V of K(x, y) = exp(-|x - y|^2 / (2 l_V^2)) (Deformetrica's kernel width is sqrt(2) l_V)",
+    )
     control_points: Literal["grid"] | list[list[float]] = Field(
         "grid", description='"grid": a regular grid over the source\'s bounding box; or the points (n, d)'
     )
@@ -67,20 +70,26 @@ def _admit(ctx, source, target, spec, deformation: Deformation, dim: int, max_it
     n = deformation.count_points(vertices)
     if deformation.control_points != "grid":
         deformation.initial_points(vertices)  # given points of another dimension: 422 now
-    est = footprint(n, source.n_vertices, dim, deformation.time_points, max_iterations,
-                    evaluations(source, target, spec))  # fmt: skip
+    est = footprint(
+        n, source.n_vertices, dim, deformation.time_points, max_iterations, evaluations(source, target, spec)
+    )
     mb, limit_mb = est.bytes / 2**20, ctx.settings.max_registration_mb
     if mb > limit_mb:
-        raise TooLarge(f"this registration ({n} control points, {source.n_vertices} vertices, "
-                       f"{deformation.time_points} time points) needs about {mb:,.0f} MiB, more than the limit of "
-                       f"{limit_mb:g} MiB (CURRENTS_MAX_REGISTRATION_MB): raise the spacing or give fewer "
-                       "control points", estimate_mb=round(mb, 1))  # fmt: skip
+        raise TooLarge(
+            f"this registration ({n} control points, {source.n_vertices} vertices, "
+            f"{deformation.time_points} time points) needs about {mb:,.0f} MiB, more than the limit of "
+            f"{limit_mb:g} MiB (CURRENTS_MAX_REGISTRATION_MB): raise the spacing or give fewer "
+            "control points",
+            estimate_mb=round(mb, 1),
+        )
     limit = ctx.settings.max_registration_evaluations
     if est.evaluations > limit:
-        raise TooLarge(f"this registration needs about {est.evaluations:.3g} kernel evaluations in "
-                       f"{max_iterations} iterations, more than the limit of {limit:.3g} "
-                       "(CURRENTS_MAX_REGISTRATION_EVALUATIONS): fewer iterations, time points or control points",
-                       estimate_evaluations=est.evaluations)  # fmt: skip
+        raise TooLarge(
+            f"this registration needs about {est.evaluations:.3g} kernel evaluations in "
+            f"{max_iterations} iterations, more than the limit of {limit:.3g} "
+            "(CURRENTS_MAX_REGISTRATION_EVALUATIONS): fewer iterations, time points or control points",
+            estimate_evaluations=est.evaluations,
+        )
 
 
 @router.post("/registrations", operation_id="create_registration_job", status_code=202, response_model=JobAccepted)
@@ -101,7 +110,12 @@ def create_registration_job(req: RegistrationRequest, ctx: Context, caller: Call
     _admit(ctx, source, target, spec, deformation, dim, req.max_iterations)
     ctx.check_jobs(caller.owner)
     ctx.check_quota()  # its result (and a stored deformed shape) is kept
-    params = {"deformation": deformation.to_dict(), "noise_std": req.noise_std, "max_iterations": req.max_iterations,
-              "tolerance": req.tolerance, "store_result": req.store_result}  # fmt: skip
+    params = {
+        "deformation": deformation.to_dict(),
+        "noise_std": req.noise_std,
+        "max_iterations": req.max_iterations,
+        "tolerance": req.tolerance,
+        "store_result": req.store_result,
+    }
     job_id = ctx.jobs.submit_registration(req.source, req.target, spec, params, owner=caller.owner)
     return job_accepted(job_id)

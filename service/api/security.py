@@ -56,11 +56,20 @@ class Keys:
         self.admins = {digest(k) for k in _split(settings.admin_keys)}
         self.users = users | self.admins
         self.enabled = bool(self.users)
-        asked = [n for n, v in (("CURRENTS_API_KEYS", settings.api_keys), ("CURRENTS_API_KEYS_FILE",
-                 settings.api_keys_file), ("CURRENTS_ADMIN_KEYS", settings.admin_keys)) if v is not None]  # fmt: skip
+        asked = [
+            n
+            for n, v in (
+                ("CURRENTS_API_KEYS", settings.api_keys),
+                ("CURRENTS_API_KEYS_FILE", settings.api_keys_file),
+                ("CURRENTS_ADMIN_KEYS", settings.admin_keys),
+            )
+            if v is not None
+        ]
         if asked and not self.enabled:
-            raise BadKeys(f"{' and '.join(asked)} set, but no API key in {'them' if len(asked) > 1 else 'it'}: "
-                          "refusing to serve without keys (unset it for an open service)")  # fmt: skip
+            raise BadKeys(
+                f"{' and '.join(asked)} set, but no API key in {'them' if len(asked) > 1 else 'it'}: "
+                "refusing to serve without keys (unset it for an open service)"
+            )
         if settings.admin_keys is not None and not self.admins:
             raise BadKeys("CURRENTS_ADMIN_KEYS is set, but holds no key")
 
@@ -90,8 +99,10 @@ def read_digests(path: Path) -> set[str]:
         if not value:
             continue
         if not HEX_DIGEST.fullmatch(value):
-            raise BadKeys(f"CURRENTS_API_KEYS_FILE {str(path)!r}, line {number}: not a SHA-256 hex digest "
-                          "(64 hex digits; make one with: printf %s \"$KEY\" | sha256sum)")  # fmt: skip
+            raise BadKeys(
+                f"CURRENTS_API_KEYS_FILE {str(path)!r}, line {number}: not a SHA-256 hex digest "
+                '(64 hex digits; make one with: printf %s "$KEY" | sha256sum)'
+            )
         found.add(value)
     return found
 
@@ -119,18 +130,28 @@ class Guard:
         host = headers.get("host", "")
         name = host_name(host)
         if name is None or ("*" not in self.hosts and name not in self.hosts):
-            return await self._problem(send, 400, "Bad request", "host-not-allowed",
-                                       f"the Host header {host[:80]!r} is not one this service answers to "
-                                       "(CURRENTS_ALLOWED_HOSTS)")  # fmt: skip
+            return await self._problem(
+                send,
+                400,
+                "Bad request",
+                "host-not-allowed",
+                f"the Host header {host[:80]!r} is not one this service answers to (CURRENTS_ALLOWED_HOSTS)",
+            )
         if scope["method"] in UNSAFE and _cross_site(headers, host):
-            return await self._problem(send, 403, "Forbidden", "cross-site",
-                                       "a request from another site's page may not change anything here")  # fmt: skip
+            return await self._problem(
+                send, 403, "Forbidden", "cross-site", "a request from another site's page may not change anything here"
+            )
         path = scope.get("path", "")
         caller = self.keys.caller(headers.get("authorization"))
         if caller is None and path != "/" and not any(path == p or path.startswith(p + "/") for p in PUBLIC):
-            return await self._problem(send, 401, "Unauthorized", "unauthorized",
-                                       "this service needs an API key: send Authorization: Bearer <key>",
-                                       [(b"www-authenticate", b'Bearer realm="currents"')])  # fmt: skip
+            return await self._problem(
+                send,
+                401,
+                "Unauthorized",
+                "unauthorized",
+                "this service needs an API key: send Authorization: Bearer <key>",
+                [(b"www-authenticate", b'Bearer realm="currents"')],
+            )
         scope.setdefault("state", {})["caller"] = caller or Caller(owner="", sees="")
         return await self.app(scope, receive, send)
 

@@ -77,8 +77,10 @@ async def _parse_upload(request: Request, max_elements: int):
         form = await request.form()
         uploads = form.getlist("file")
         if len(uploads) != 1 or isinstance(uploads[0], str):
-            raise InvalidRequest("multipart uploads need exactly one 'file' field holding the shape file"
-                                 + (f"; got {len(uploads)}" if len(uploads) > 1 else ""))  # fmt: skip
+            raise InvalidRequest(
+                "multipart uploads need exactly one 'file' field holding the shape file"
+                + (f"; got {len(uploads)}" if len(uploads) > 1 else "")
+            )
         upload = uploads[0]
         fmt = _text_field(form, "format") or None
         name = check_name(_text_field(form, "name") or upload.filename or "upload")

@@ -134,8 +134,15 @@ def _take(mine: dict, theirs: dict, key) -> None:
         mine[key] = theirs[key]
 
 
-def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], gradients=(), budgets=None,
-              packs: dict | None = None, kept_budgets=None) -> PairSums:  # fmt: skip
+def pair_sums(
+    dev: Device,
+    plans: list[Plan],
+    pairs: list[tuple[int, int]],
+    gradients=(),
+    budgets=None,
+    packs: dict | None = None,
+    kept_budgets=None,
+) -> PairSums:
     """The one way a sum is computed: for every pair (a, b) of ``plans`` (one per shape, one
     metric, one precision), <S_a, S_b> = sum over the terms of scale * E(S_a, S_b), each
     term's sets packed once and its pairs run as one batch, with a bound on its rounding;
@@ -171,8 +178,9 @@ def pair_sums(dev: Device, plans: list[Plan], pairs: list[tuple[int, int]], grad
             continue
         # one launch for the pairs with gradients and those without (the same bits as apart)
         cut = None if cuts is None else cuts[k]
-        sums = dev.pair_sums(kernel, packed, np.array(pairs), graded, budgets=cut,
-                             kept_budgets=None if kept is None else kept[k])  # fmt: skip
+        sums = dev.pair_sums(
+            kernel, packed, np.array(pairs), graded, budgets=cut, kept_budgets=None if kept is None else kept[k]
+        )
         for n, p in enumerate(pairs):
             per_term[p].append(float(sums.values[n]))
             per_bound[p].append(float(sums.bounds[n]))
@@ -353,8 +361,13 @@ def _largest(row_bounds) -> float:
 def _self_term(sums: PairSums, pair) -> SelfTerm:
     """<S,S> from the sums of ``pair`` = (s, s): its gradient is twice the one-sided one."""
     g = sums.grads.get(pair)
-    return SelfTerm(sums.values[pair], None, sums.bounds[pair], 2.0 * _largest(sums.grad_bounds.get(pair)),
-                    None if g is None else tuple(2.0 * x for x in g))  # fmt: skip
+    return SelfTerm(
+        sums.values[pair],
+        None,
+        sums.bounds[pair],
+        2.0 * _largest(sums.grad_bounds.get(pair)),
+        None if g is None else tuple(2.0 * x for x in g),
+    )
 
 
 def _truncated(dev, spec, plans, pairs, graded, known, packs) -> PairSums:
@@ -374,15 +387,25 @@ def _truncated(dev, spec, plans, pairs, graded, known, packs) -> PairSums:
         truncation.verified_self_sums(run, [truncation.diagonal(plans[p[0]], dev) for p in selfs], spec.tolerance)
     rest = [p for p in pairs if p[0] != p[1]]
     if rest:
-        low = [truncation.lower(sums.values[(s, s)], sums.bounds[(s, s)]) if (s, s) in sums.values
-               else truncation.lower(known[s].energy, known[s].bound) for s in (0, 1)]  # fmt: skip
+        low = [
+            truncation.lower(sums.values[(s, s)], sums.bounds[(s, s)])
+            if (s, s) in sums.values
+            else truncation.lower(known[s].energy, known[s].bound)
+            for s in (0, 1)
+        ]
         budget = truncation.cross_budget(spec.tolerance, low[0], low[1])
         sums.update(pair_sums(dev, plans, rest, [p for p in rest if p in graded], {p: budget for p in rest}, packs))
     return sums
 
 
-def squared_distance(source: Shape, target: Shape, metric, gradient: str = "source",
-                     device: Device | None = None, self_terms=(None, None)) -> DistanceResult:  # fmt: skip
+def squared_distance(
+    source: Shape,
+    target: Shape,
+    metric,
+    gradient: str = "source",
+    device: Device | None = None,
+    self_terms=(None, None),
+) -> DistanceResult:
     """d^2(S, T) and its gradients, as a 1 x 1 batch of the matrices' primitive, with a
     bound on its rounding error.
 
@@ -420,11 +443,22 @@ def squared_distance(source: Shape, target: Shape, metric, gradient: str = "sour
         )
         used[concrete.precision] = terms
         computed += n
-        return (d2, bound, grads, grad_bounds), not needs_double(terms[0].energy, terms[1].energy, bound,
-                                                                  spec.tolerance)  # fmt: skip
+        return (d2, bound, grads, grad_bounds), not needs_double(
+            terms[0].energy, terms[1].energy, bound, spec.tolerance
+        )
 
     concrete, (d2, bound, grads, grad_bounds) = _in_precisions(spec, run)
     elapsed = 1000.0 * (time.perf_counter() - t0)
-    return DistanceResult(spec, d2, grads[0], grads[1], elapsed, used[concrete.precision], computed,
-                          error_bound=bound, gradient_error_bounds=tuple(grad_bounds),
-                          precision_used=concrete.precision, self_terms_by_precision=used)  # fmt: skip
+    return DistanceResult(
+        spec,
+        d2,
+        grads[0],
+        grads[1],
+        elapsed,
+        used[concrete.precision],
+        computed,
+        error_bound=bound,
+        gradient_error_bounds=tuple(grad_bounds),
+        precision_used=concrete.precision,
+        self_terms_by_precision=used,
+    )

@@ -17,11 +17,21 @@ _BITS = {1: 63, 2: 31, 3: 21}  # bits per coordinate in a 63-bit code
 
 # bit spreading by masks (bit b of a coordinate to bit dim * b): (shift, mask) steps
 _SPREAD_STEPS = {
-    2: [(16, 0x0000FFFF0000FFFF), (8, 0x00FF00FF00FF00FF), (4, 0x0F0F0F0F0F0F0F0F),
-        (2, 0x3333333333333333), (1, 0x5555555555555555)],
-    3: [(32, 0x001F00000000FFFF), (16, 0x001F0000FF0000FF), (8, 0x100F00F00F00F00F),
-        (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)],
-}  # fmt: skip
+    2: [
+        (16, 0x0000FFFF0000FFFF),
+        (8, 0x00FF00FF00FF00FF),
+        (4, 0x0F0F0F0F0F0F0F0F),
+        (2, 0x3333333333333333),
+        (1, 0x5555555555555555),
+    ],
+    3: [
+        (32, 0x001F00000000FFFF),
+        (16, 0x001F0000FF0000FF),
+        (8, 0x100F00F00F00F00F),
+        (4, 0x10C30C30C30C30C3),
+        (2, 0x1249249249249249),
+    ],
+}
 
 
 def _spread(v: np.ndarray, dim: int) -> np.ndarray:
@@ -137,8 +147,22 @@ def slopes(far_terms, x, c_min, c_max, L):
     return far_terms * ((2.0 * c_max / math.sqrt(c_min)) * np.sqrt(X) * np.exp(x - X))
 
 
-def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_scales, budget, pair,
-                    symmetric=False, c_max=None, kept_budget=0.0):  # fmt: skip
+def truncated_units(
+    table,
+    first_a,
+    nb_a,
+    first_b,
+    nb_b,
+    shift,
+    vw,
+    c_min,
+    n_scales,
+    budget,
+    pair,
+    symmetric=False,
+    c_max=None,
+    kept_budget=0.0,
+):
     """Work list for one pair of packed sets whose far block pairs may be skipped.
 
     ``table`` (5, n) is the packed sets' block table (centres, radii, sums of magnitudes),
@@ -235,8 +259,12 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
         kept = np.nonzero(per_row)[0]
         if symmetric:  # each row's own cell first, as a unit of its own
             rg = np.concatenate([columns(own, own), rg])
-            u = np.concatenate([_units(first_a + rows, np.ones(len(rows), np.int64), 0, pair),
-                                _units(first_a + rows[kept], per_row[kept], len(rows), pair)])  # fmt: skip
+            u = np.concatenate(
+                [
+                    _units(first_a + rows, np.ones(len(rows), np.int64), 0, pair),
+                    _units(first_a + rows[kept], per_row[kept], len(rows), pair),
+                ]
+            )
             w = np.concatenate([np.ones(len(rows)), np.full(len(kept), 2.0)])
         else:
             u, w = _units(first_a + rows[kept], per_row[kept], 0, pair), np.ones(len(kept))
@@ -251,5 +279,10 @@ def truncated_units(table, first_a, nb_a, first_b, nb_b, shift, vw, c_min, n_sca
         skipped += skip
     if not units:
         return (*empty, skipped, far)
-    return (np.concatenate(units).astype(np.int32), np.concatenate(weights),
-            np.concatenate(ranges).astype(np.int32), skipped, far)  # fmt: skip
+    return (
+        np.concatenate(units).astype(np.int32),
+        np.concatenate(weights),
+        np.concatenate(ranges).astype(np.int32),
+        skipped,
+        far,
+    )

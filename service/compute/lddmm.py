@@ -94,8 +94,9 @@ class DeviceFlow:
     def __init__(self, device, lengthscale: float, dim: int):
         from ..domain.metrics import KernelSpec
 
-        spec = KernelSpec(pdim=dim, adim=dim, point_kernel="gaussian", lengthscales=(lengthscale,), pairing="dot",
-                          double=True)  # fmt: skip
+        spec = KernelSpec(
+            pdim=dim, adim=dim, point_kernel="gaussian", lengthscales=(lengthscale,), pairing="dot", double=True
+        )
         self.device, self.kernel = device, device.kernel(spec)
 
     def _sums(self, x, e, q, p, pairs):
@@ -138,8 +139,15 @@ class Trajectory:
         return self.x[-1]
 
 
-def shoot(q0: np.ndarray, p0: np.ndarray, x0: np.ndarray, lengthscale: float, time_points: int,
-          flow: DeviceFlow | None = None, check: Callable[[], None] | None = None) -> Trajectory:  # fmt: skip
+def shoot(
+    q0: np.ndarray,
+    p0: np.ndarray,
+    x0: np.ndarray,
+    lengthscale: float,
+    time_points: int,
+    flow: DeviceFlow | None = None,
+    check: Callable[[], None] | None = None,
+) -> Trajectory:
     """Shoot (q0, p0) (n, d) over [0, 1] in ``time_points - 1`` midpoint steps, carrying the
     points x0 (m, d) along (their sums on ``flow``'s device when given). ``check()`` is
     called before every step (it raises to stop: one step of many points takes seconds)."""
@@ -174,8 +182,9 @@ def shoot(q0: np.ndarray, p0: np.ndarray, x0: np.ndarray, lengthscale: float, ti
     return Trajectory(qs, ps, xs, qm, pm, xm, h, kernels, flow)
 
 
-def pullback(traj: Trajectory, gx: np.ndarray, lengthscale: float,
-             check: Callable[[], None] | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def pullback(
+    traj: Trajectory, gx: np.ndarray, lengthscale: float, check: Callable[[], None] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """The gradient of a function of the final points with respect to (q0, p0), from its
     gradient ``gx`` (m, d) with respect to the final points: the reverse pass of ``shoot``
     (``check()`` before every step, as there)."""
@@ -220,8 +229,9 @@ STAGE_ARRAYS = 10
 EVALUATIONS_PER_ITERATION = 1.5
 
 
-def footprint(n_points: int, n_vertices: int, dim: int, time_points: int, max_iterations: int,
-              data_evaluations: float = 0.0) -> Footprint:  # fmt: skip
+def footprint(
+    n_points: int, n_vertices: int, dim: int, time_points: int, max_iterations: int, data_evaluations: float = 0.0
+) -> Footprint:
     """The ``Footprint`` of a registration of ``n_points`` control points flowing a source of
     ``n_vertices`` (m) in ``dim`` D over ``time_points``, for ``max_iterations``; its data
     term costs ``data_evaluations`` kernel evaluations (d^2 with a gradient)."""
@@ -230,5 +240,6 @@ def footprint(n_points: int, n_vertices: int, dim: int, time_points: int, max_it
     kept = 8 * 2 * steps * pairs if 2 * steps * pairs <= KEEP_KERNELS else 0
     states = 8 * (2 * steps + 1) * (2 * n + m) * dim  # q, p and x at every time point and midpoint
     per_evaluation = 2 * steps * 4 * (n * n + n * m) + 2 * data_evaluations  # forward and reverse stages
-    return Footprint(kept + STAGE_ARRAYS * 8 * pairs + states,
-                     max_iterations * EVALUATIONS_PER_ITERATION * per_evaluation)  # fmt: skip
+    return Footprint(
+        kept + STAGE_ARRAYS * 8 * pairs + states, max_iterations * EVALUATIONS_PER_ITERATION * per_evaluation
+    )

@@ -115,8 +115,15 @@ class MatrixComputation:
     pairs : the pairs of this phase (default: every pair the layout needs).
     """
 
-    def __init__(self, shapes: list[Shape], layout: MatrixLayout, spec: MetricSpec, device: Device | None,
-                 tile_evaluations: int = DEFAULT_TILE_EVALUATIONS, pairs: np.ndarray | None = None):  # fmt: skip
+    def __init__(
+        self,
+        shapes: list[Shape],
+        layout: MatrixLayout,
+        spec: MetricSpec,
+        device: Device | None,
+        tile_evaluations: int = DEFAULT_TILE_EVALUATIONS,
+        pairs: np.ndarray | None = None,
+    ):
         if not shapes:
             raise ValueError("a matrix needs at least one shape")
         self.dim, spec = check_matrix_compatible([(s.kind, s.dim) for s in shapes], spec)
@@ -148,9 +155,12 @@ class MatrixComputation:
         if self._packed is None:  # uploaded on first use, once for the whole matrix
             kernels = [self.device.kernel(s) for s in self.kernel_specs]
             self._packed = [(k, self.device.pack(f, k)) for k, f in zip(kernels, self.fields)]
-        return self.total([np.stack(self.device.pair_sums(k, p, pairs, budgets=None if budgets is None else
-                                                          budgets[n])[:2])
-                           for n, (k, p) in enumerate(self._packed)])  # fmt: skip
+        return self.total(
+            [
+                np.stack(self.device.pair_sums(k, p, pairs, budgets=None if budgets is None else budgets[n])[:2])
+                for n, (k, p) in enumerate(self._packed)
+            ]
+        )
 
     def term_budgets(self, pairs: np.ndarray) -> list[np.ndarray] | None:
         """Per metric term, the truncation budgets of cross terms ``pairs`` under the spec's
@@ -175,8 +185,9 @@ class MatrixComputation:
 
                 def run(budgets, sub):
                     chosen = idx[sub]
-                    v, b = self.cross_terms(np.stack([chosen, chosen], 1),
-                                            truncation.term_budgets(self.plans[0], budgets))  # fmt: skip
+                    v, b = self.cross_terms(
+                        np.stack([chosen, chosen], 1), truncation.term_budgets(self.plans[0], budgets)
+                    )
                     return v, b, None
 
                 diagonals = [truncation.diagonal(self.plans[k], self.device) for k in missing]
@@ -219,12 +230,19 @@ class MatrixRun:
     auto), then, for auto, the pairs whose single-precision bound misses the accuracy auto
     promises, again in double. Deterministic: a pair's precision depends on its own sums."""
 
-    def __init__(self, shapes: list[Shape], layout: MatrixLayout, spec: MetricSpec, device: Device | None,
-                 tile_evaluations: int = DEFAULT_TILE_EVALUATIONS):  # fmt: skip
+    def __init__(
+        self,
+        shapes: list[Shape],
+        layout: MatrixLayout,
+        spec: MetricSpec,
+        device: Device | None,
+        tile_evaluations: int = DEFAULT_TILE_EVALUATIONS,
+    ):
         self.shapes, self.layout, self.spec, self.device = shapes, layout, spec, device
         self.tile_evaluations = tile_evaluations
-        self.first = MatrixComputation(shapes, layout, spec.with_precision(spec.precisions[0]), device,
-                                       tile_evaluations)  # fmt: skip
+        self.first = MatrixComputation(
+            shapes, layout, spec.with_precision(spec.precisions[0]), device, tile_evaluations
+        )
         self.second: MatrixComputation | None = None
 
     @property
@@ -246,8 +264,14 @@ class MatrixRun:
             pairs = pairs[needs_double(e[a], e[c], d2_bound, self.spec.tolerance)]
         if not len(pairs):
             return None
-        self.second = MatrixComputation(self.shapes, self.layout, self.spec.with_precision("double"), self.device,
-                                        self.tile_evaluations, pairs=pairs)  # fmt: skip
+        self.second = MatrixComputation(
+            self.shapes,
+            self.layout,
+            self.spec.with_precision("double"),
+            self.device,
+            self.tile_evaluations,
+            pairs=pairs,
+        )
         return self.second
 
     def needed_in_second(self) -> np.ndarray:
@@ -269,8 +293,9 @@ class MatrixRun:
             cross2, bound2 = self.second.cross(tile_values, len(self.first.tiles))
             redo = ~np.isnan(cross2[rr, cc])
             d2_2 = squared_from(e2[r][:, None], e2[c][None, :], cross2[rr, cc])
-            bounds_2 = squared_bound(e2[r][:, None], e2[c][None, :], cross2[rr, cc], b2[r][:, None], b2[c][None, :],
-                                     bound2[rr, cc])  # fmt: skip
+            bounds_2 = squared_bound(
+                e2[r][:, None], e2[c][None, :], cross2[rr, cc], b2[r][:, None], b2[c][None, :], bound2[rr, cc]
+            )
             d2, bounds = np.where(redo, d2_2, d2), np.where(redo, bounds_2, bounds)
         same = r[:, None] == c[None, :]
         d2[same], bounds[same] = 0.0, 0.0
@@ -300,9 +325,15 @@ class InProcessTiles:
         pass
 
 
-def compute_matrix(shapes: list[Shape], columns: list[Shape] | None, metric, device: Device,
-                   progress: Callable[[int, int], None] | None = None,
-                   tile_evaluations: int = DEFAULT_TILE_EVALUATIONS, with_bounds: bool = False):  # fmt: skip
+def compute_matrix(
+    shapes: list[Shape],
+    columns: list[Shape] | None,
+    metric,
+    device: Device,
+    progress: Callable[[int, int], None] | None = None,
+    tile_evaluations: int = DEFAULT_TILE_EVALUATIONS,
+    with_bounds: bool = False,
+):
     """Squared distances between ``shapes`` (square) or ``shapes`` x ``columns``, in-process
     (and their error bounds, with ``with_bounds``).
 

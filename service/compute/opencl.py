@@ -84,10 +84,11 @@ def out_of_range(radius: float, double: bool):
     from ..domain.errors import OutOfRange
 
     double = double or radius > MAX_RADIUS[True]  # single asked, but double could not either
-    return OutOfRange(f"the shapes are {2 * radius:.3g} lengthscales across, more than "
-                      f"{'double' if double else 'single'} precision can square ({2 * MAX_RADIUS[double]:g}): "
-                      + ("use a larger lengthscale" if double else "use precision double or auto, or a larger "
-                         "lengthscale"))  # fmt: skip
+    return OutOfRange(
+        f"the shapes are {2 * radius:.3g} lengthscales across, more than "
+        f"{'double' if double else 'single'} precision can square ({2 * MAX_RADIUS[double]:g}): "
+        + ("use a larger lengthscale" if double else "use precision double or auto, or a larger lengthscale")
+    )
 
 
 def power_of_two(x: float) -> float:
@@ -208,11 +209,17 @@ class PairKernel:
     def defines(self, with_grad: bool) -> dict[str, int]:
         s = self.spec
         return {
-            "REAL_DOUBLE": int(s.double), "PDIM": s.pdim, "ADIM": s.adim, "POINT_KERNEL": KERNEL_CODES[s.point_kernel],
-            "NSCALES": len(s.lengthscales), "PAIRING": PAIRING_CODES[s.pairing], "WITH_GRAD": int(with_grad),
-            "VW": self.vw, "EXP_IMPL": self.exp_impl,
+            "REAL_DOUBLE": int(s.double),
+            "PDIM": s.pdim,
+            "ADIM": s.adim,
+            "POINT_KERNEL": KERNEL_CODES[s.point_kernel],
+            "NSCALES": len(s.lengthscales),
+            "PAIRING": PAIRING_CODES[s.pairing],
+            "WITH_GRAD": int(with_grad),
+            "VW": self.vw,
+            "EXP_IMPL": self.exp_impl,
             "WITH_BOUND": self.with_bound,
-        }  # fmt: skip
+        }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -465,8 +472,12 @@ class Device:
             coefs = np.asarray(kernel.coefs, kernel.dtype)
             mf = self._cl.mem_flags
             buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=coefs)
-            knl = self.build(kernel_dir() / "pairsum.cl", "pairsum", kernel.defines(with_grad),
-                             denormals_to_zero=not kernel.spec.double)  # fmt: skip
+            knl = self.build(
+                kernel_dir() / "pairsum.cl",
+                "pairsum",
+                kernel.defines(with_grad),
+                denormals_to_zero=not kernel.spec.double,
+            )
             hit = self._launchables[key] = (knl, buf)
         return hit
 
@@ -516,8 +527,21 @@ class Device:
         blocks_buf = self._cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=blocks)
         origins = np.array([lay.origin for lay in layouts]).reshape(len(sets), pdim)
         scales = np.array([lay.scales for lay in layouts]).reshape(len(sets), len(kernel.groups))
-        packed = Packed(buf, blocks_buf, [lay.order for lay in layouts], blocks, stride, offsets, counts, origins,
-                        radii, scales, kernel.unit, vw, norms)  # fmt: skip
+        packed = Packed(
+            buf,
+            blocks_buf,
+            [lay.order for lay in layouts],
+            blocks,
+            stride,
+            offsets,
+            counts,
+            origins,
+            radii,
+            scales,
+            kernel.unit,
+            vw,
+            norms,
+        )
         if keep:
             with self._packs_lock:
                 self._packs[key] = (layouts, packed)
@@ -525,8 +549,9 @@ class Device:
                     self._packs.pop(next(iter(self._packs)))
         return packed
 
-    def pair_sums(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad=False,
-                  budgets=None, kept_budgets=None):  # fmt: skip
+    def pair_sums(
+        self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad=False, budgets=None, kept_budgets=None
+    ):
         """E(S_a, S_b) = sum_ij k(p_i, q_j) pair(a_i, b_j) for every row (a, b) of ``pairs``
         (k, 2), indices into the packed sets, in one launch, with a bound on its rounding.
         ``with_grad``: bool, or (k,) bools, the pairs whose gradients are wanted (the others
@@ -578,8 +603,16 @@ class Device:
             def ordered(x):  # per-pair arguments in the launch's order
                 return x if perm is None or x is None else np.asarray(x)[perm]
 
-            launch = self._launch(kernel, packed, ordered(pairs), ordered(graded), with_grad, ordered(budgets),
-                                  ordered(kept_budgets), perm)  # fmt: skip
+            launch = self._launch(
+                kernel,
+                packed,
+                ordered(pairs),
+                ordered(graded),
+                with_grad,
+                ordered(budgets),
+                ordered(kept_budgets),
+                perm,
+            )
             if kept:
                 with self._packs_lock:
                     packed.launches[key] = launch
@@ -598,8 +631,10 @@ class Device:
             weighted = np.bincount(owner, weights=raw_b, minlength=len(pairs)) * factor
         bounds = launch.relative * weighted + launch.tiny + skipped
         if not (np.isfinite(values).all() and np.isfinite(bounds).all()):
-            raise OutOfRange("the sums of these shapes are beyond float64's range (their areas or lengths are "
-                             "too large to multiply): rescale the shapes")  # fmt: skip
+            raise OutOfRange(
+                "the sums of these shapes are beyond float64's range (their areas or lengths are "
+                "too large to multiply): rescale the shapes"
+            )
         if not with_grad:
             launch.host = out_h  # back to the launch: nothing here refers to it any more
             return Sums(values, bounds, None, None, skipped)
@@ -623,8 +658,11 @@ class Device:
                         g += per_block[:, j]
             else:  # at most one unit a block: those that keep anything
                 g = np.zeros((n_blocks, kernel.fields, kernel.vw))
-                np.add.at(g, units[start : start + n_units, 0] - packed.offsets[sa] // packed.vw,
-                          unit_grads[start : start + n_units])  # fmt: skip
+                np.add.at(
+                    g,
+                    units[start : start + n_units, 0] - packed.offsets[sa] // packed.vw,
+                    unit_grads[start : start + n_units],
+                )
             g = g.reshape(-1).take(packed.gradient_gather(sa, kernel.fields))  # (n, fields), the set's order
             g *= launch.grad_scales[k]
             if not np.isfinite(g).all():
@@ -637,8 +675,17 @@ class Device:
             grads, grad_bounds = [grads[i] for i in back], [grad_bounds[i] for i in back]
         return Sums(values, bounds, grads, grad_bounds, skipped)
 
-    def _launch(self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, graded: np.ndarray, with_grad: bool,
-                budgets=None, kept_budgets=None, perm=None) -> Launch:  # fmt: skip
+    def _launch(
+        self,
+        kernel: PairKernel,
+        packed: Packed,
+        pairs: np.ndarray,
+        graded: np.ndarray,
+        with_grad: bool,
+        budgets=None,
+        kept_budgets=None,
+        perm=None,
+    ) -> Launch:
         """The work list and constants of ``pair_sums``'s launch (see there), for ``pairs`` and
         the per-pair arguments in the launch's order, the caller's ``perm``."""
         spec, pdim = kernel.spec, kernel.spec.pdim
@@ -662,8 +709,9 @@ class Device:
                 raise ValueError("only gaussian kernels' sums can be truncated with a bound")
             cut = np.asarray(budgets, float) / factor
             kept = None if kept_budgets is None else np.asarray(kept_budgets, float) / factor
-            units, weights, ranges, skipped, far = self._truncated_plan(kernel, packed, pairs, shifts, cut, graded,
-                                                                        kept)  # fmt: skip
+            units, weights, ranges, skipped, far = self._truncated_plan(
+                kernel, packed, pairs, shifts, cut, graded, kept
+            )
             owner = units[:, 3].astype(np.int64)
             per_pair = np.bincount(owner, minlength=len(pairs))
         if with_grad:  # the units of pairs without a gradient hold ~pair (pairsum.cl)
@@ -700,11 +748,32 @@ class Device:
         balance = bool((weights != 1).any())
         order = launch_order(units, ranges, with_grad) if balance else None
         first = np.concatenate([[0], np.cumsum(per_pair)[:-1]]).tolist()
-        readback = [(sa, first[k], int(per_pair[k]), packed.blocks_of(sa)) if graded[k] else None
-                    for k, sa in enumerate(pairs[:, 0].tolist())]  # fmt: skip
-        return Launch(pairs, graded, budgets is None, units, weights, ranges, owner, per_pair, shifts, bc, factor,
-                      skipped, far, relative, tiny, grad_scales, order, readback, perm,
-                      None if perm is None else np.argsort(perm))  # fmt: skip
+        readback = [
+            (sa, first[k], int(per_pair[k]), packed.blocks_of(sa)) if graded[k] else None
+            for k, sa in enumerate(pairs[:, 0].tolist())
+        ]
+        return Launch(
+            pairs,
+            graded,
+            budgets is None,
+            units,
+            weights,
+            ranges,
+            owner,
+            per_pair,
+            shifts,
+            bc,
+            factor,
+            skipped,
+            far,
+            relative,
+            tiny,
+            grad_scales,
+            order,
+            readback,
+            perm,
+            None if perm is None else np.argsort(perm),
+        )
 
     def _truncated_plan(self, kernel, packed, pairs, shifts, budgets, graded, kept=None):
         """Units of every pair (pair by pair, rows grouped by pair) and their skipped bounds,
@@ -727,16 +796,32 @@ class Device:
             symmetric = bool(sa == sb and not with_grad)  # summed over half its block pairs
             first_a, nb_a = packed.offsets[sa] // packed.vw, packed.blocks_of(sa)
             first_b, nb_b = packed.offsets[sb] // packed.vw, packed.blocks_of(sb)
-            every = n_s * packed.block_table[4, first_a : first_a + nb_a].sum() * packed.block_table[
-                4, first_b : first_b + nb_b].sum()  # fmt: skip
+            every = (
+                n_s
+                * packed.block_table[4, first_a : first_a + nb_a].sum()
+                * packed.block_table[4, first_b : first_b + nb_b].sum()
+            )
             reach = float(np.linalg.norm(shifts[k, :pdim])) + math.sqrt(pdim) * (packed.radii[sa] + packed.radii[sb])
             # some block pair can be skipped only if the farthest points are far enough apart
             u, kept_k = None, 0.0 if kept is None else float(kept[k])
             if kept_k > 0 or (0 < budgets[k] and every <= budgets[k] * math.exp(min(c_min * reach * reach, 700.0))):
                 shift = np.pad(shifts[k, :pdim], (0, 3 - pdim))
                 u, w, rg, skipped[k], skipped_by_block = truncated_units(
-                    packed.block_table, first_a, nb_a, first_b, nb_b, shift, packed.vw, c_min, n_s,
-                    float(budgets[k]), k, symmetric, c_max if with_grad else None, kept_k)  # fmt: skip
+                    packed.block_table,
+                    first_a,
+                    nb_a,
+                    first_b,
+                    nb_b,
+                    shift,
+                    packed.vw,
+                    c_min,
+                    n_s,
+                    float(budgets[k]),
+                    k,
+                    symmetric,
+                    c_max if with_grad else None,
+                    kept_k,
+                )
                 # the work kept, against the exact layout's (a symmetric sum's: half)
                 share = (rg[:, 1] - rg[:, 0]).astype(np.int64).sum() / max(nb_b * packed.vw, 1) / max(nb_a, 1)
                 if share > 0.6 * (0.5 if symmetric else 1.0) and kept_k <= 0:
@@ -744,8 +829,9 @@ class Device:
                 elif with_grad:
                     far[k] = skipped_by_block
             if u is None:
-                u, w = exact_units(packed, pairs[k : k + 1], halves(packed, pairs[k : k + 1]), self.units_wanted,
-                                   graded[k : k + 1])  # fmt: skip
+                u, w = exact_units(
+                    packed, pairs[k : k + 1], halves(packed, pairs[k : k + 1]), self.units_wanted, graded[k : k + 1]
+                )
                 u[:, 3] = k
                 u, rg = one_range_units(u)
             u[:, 1:3] += n_ranges
@@ -795,18 +881,28 @@ class Device:
                 work[4 * n_launch : 5 * n_launch] = rows
                 work[5 * n_launch :] = np.asarray(launch.ranges, np.int32).reshape(-1)
                 ro = mf.READ_ONLY | mf.COPY_HOST_PTR
-                launch.buffers = (cl.Buffer(self.context, ro, hostbuf=work),
-                                  cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(launch.shifts)),
-                                  cl.Buffer(self.context, mf.WRITE_ONLY, out_h.nbytes))  # fmt: skip
+                launch.buffers = (
+                    cl.Buffer(self.context, ro, hostbuf=work),
+                    cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(launch.shifts)),
+                    cl.Buffer(self.context, mf.WRITE_ONLY, out_h.nbytes),
+                )
             work_b, shifts_b, out_b = launch.buffers
             # a built kernel keeps its arguments (one program serves every kernel of the same
             # defines): set again only when another launch used it since, or its coefficients
             # were uploaded again (pyopencl's invoker sets them all every call: ~50 us)
             last = self._arguments.get(knl.int_ptr)
             if last is None or last[0]() is not launch or last[1] is not coef_b:
-                knl.set_args(np.int32(packed.stride), packed.buffer, packed.blocks, work_b, shifts_b, coef_b,
-                             kernel.dtype(kernel.spec.param), np.array(launch.bc, cl.cltypes.double4),
-                             out_b)  # fmt: skip
+                knl.set_args(
+                    np.int32(packed.stride),
+                    packed.buffer,
+                    packed.blocks,
+                    work_b,
+                    shifts_b,
+                    coef_b,
+                    kernel.dtype(kernel.spec.param),
+                    np.array(launch.bc, cl.cltypes.double4),
+                    out_b,
+                )
                 # weakly: a launch that is gone frees its buffers, and the next one sets its own
                 self._arguments[knl.int_ptr] = (weakref.ref(launch), coef_b)
             cl.enqueue_nd_range_kernel(self.queue, knl, (n_launch,), (self.local_size,))
@@ -867,8 +963,16 @@ def set_layout(a: np.ndarray, kernel: PairKernel) -> SetLayout:
     groups = kernel.groups
     scales = np.ones(len(groups))
     if not n:
-        return SetLayout(0, np.zeros(pdim), 0.0, np.zeros(0, np.int64), np.zeros((fields + 1, 0), kernel.dtype),
-                         np.zeros((1 + len(kernel.parts), 0)), np.zeros((5, 0)), scales)  # fmt: skip
+        return SetLayout(
+            0,
+            np.zeros(pdim),
+            0.0,
+            np.zeros(0, np.int64),
+            np.zeros((fields + 1, 0), kernel.dtype),
+            np.zeros((1 + len(kernel.parts), 0)),
+            np.zeros((5, 0)),
+            scales,
+        )
     origin = 0.5 * (a[:pdim].min(axis=1) + a[:pdim].max(axis=1))
     points = (a[:pdim] - origin[:, None]) / kernel.unit
     radius = float(np.abs(points).max())
@@ -943,8 +1047,9 @@ def halves(packed: Packed, pairs: np.ndarray) -> np.ndarray:
     return (pairs[:, 0] == pairs[:, 1]) & (packed.blocks_of(pairs[:, 0]) >= HALF_MIN_BLOCKS)
 
 
-def exact_units(packed: Packed, pairs: np.ndarray, half: np.ndarray, wanted: int,
-                graded=False) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def exact_units(
+    packed: Packed, pairs: np.ndarray, half: np.ndarray, wanted: int, graded=False
+) -> tuple[np.ndarray, np.ndarray]:
     """Work list of exact sums for ``pairs`` (k, 2), pair by pair: (units (N, 4), weights (N,)).
     A pair flagged in ``half`` (k,) (a set against itself) takes its value from each block
     pair once: every block against itself (weight 1) and against the blocks after it

@@ -64,8 +64,16 @@ class Objective:
     """J(q0, p0) and its gradient for one source, target, metric and deformation; the
     target's self-term is computed once and reused."""
 
-    def __init__(self, source: Shape, target: Shape, metric: MetricSpec, deformation: Deformation, noise_std: float,
-                 device: Device | None = None, check: Callable[[], None] | None = None):  # fmt: skip
+    def __init__(
+        self,
+        source: Shape,
+        target: Shape,
+        metric: MetricSpec,
+        deformation: Deformation,
+        noise_std: float,
+        device: Device | None = None,
+        check: Callable[[], None] | None = None,
+    ):
         self.dim = check_compatible(source, target)
         self.source = source.embedded(self.dim)
         self.target = target.embedded(self.dim)
@@ -86,9 +94,14 @@ class Objective:
 
     def data(self, vertices: np.ndarray, gradient: bool = True):
         """D(shape at vertices, T) and its gradient (n, dim) with respect to the vertices."""
-        res = engine.squared_distance(self.shape_at(vertices), self.target, self.metric,
-                                      gradient="source" if gradient else "none", device=self.device,
-                                      self_terms=self._target_terms or (None, None))  # fmt: skip
+        res = engine.squared_distance(
+            self.shape_at(vertices),
+            self.target,
+            self.metric,
+            gradient="source" if gradient else "none",
+            device=self.device,
+            self_terms=self._target_terms or (None, None),
+        )
         if self._target_terms is None:
             self._target_terms = {p: (None, t[1]) for p, t in res.self_terms_by_precision.items()}
         self.evaluations += 1
@@ -112,10 +125,19 @@ class Cancelled(Exception):
     pass
 
 
-def register(source: Shape, target: Shape, metric, deformation: Deformation | dict, noise_std: float = 1.0,
-             max_iterations: int = 100, tolerance: float = 1e-4, device: Device | None = None,
-             progress: Callable[[dict], bool | None] | None = None, momenta: np.ndarray | None = None,
-             stop: Callable[[], bool] | None = None) -> Registration:  # fmt: skip
+def register(
+    source: Shape,
+    target: Shape,
+    metric,
+    deformation: Deformation | dict,
+    noise_std: float = 1.0,
+    max_iterations: int = 100,
+    tolerance: float = 1e-4,
+    device: Device | None = None,
+    progress: Callable[[dict], bool | None] | None = None,
+    momenta: np.ndarray | None = None,
+    stop: Callable[[], bool] | None = None,
+) -> Registration:
     """Register ``source`` onto ``target``: minimise J over p0 (and q0 unless frozen) with
     L-BFGS-B from p0 = 0 (or ``momenta``), for at most ``max_iterations`` iterations or until
     J decreases by less than ``tolerance`` relatively.
@@ -159,8 +181,11 @@ def register(source: Shape, target: Shape, metric, deformation: Deformation | di
     z0 = p_init.ravel() if not free_q else np.concatenate([p_init.ravel(), q0.ravel()])
     J0, D0, R0, _, _, x0 = obj.value_and_grad(q0, p_init, with_grad=False)
     if not math.isfinite(J0):
-        raise InvalidRequest(f"J = D / noise_std^2 + p'Kp is not a number at the start (D = {D0:.6g}, noise_std = "
-                             f"{noise_std:g}): raise noise_std", code="bad-registration")  # fmt: skip
+        raise InvalidRequest(
+            f"J = D / noise_std^2 + p'Kp is not a number at the start (D = {D0:.6g}, noise_std = "
+            f"{noise_std:g}): raise noise_std",
+            code="bad-registration",
+        )
     history = [{"iteration": 0, "J": J0, "data_term": D0, "regularity": R0, "elapsed_s": time.perf_counter() - t0}]
     if progress is not None and progress(history[-1]) is False:
         raise Cancelled
@@ -170,14 +195,32 @@ def register(source: Shape, target: Shape, metric, deformation: Deformation | di
         if last.get("z") is None or not np.array_equal(last["z"], zk):
             fun(zk)  # the iterate L-BFGS kept is not the last point it tried
         best.update(z=zk.copy(), J=last["J"], D=last["D"], R=last["R"], x=last["x"])
-        history.append({"iteration": len(history), "J": last["J"], "data_term": last["D"], "regularity": last["R"],
-                        "elapsed_s": time.perf_counter() - t0})  # fmt: skip
+        history.append(
+            {
+                "iteration": len(history),
+                "J": last["J"],
+                "data_term": last["D"],
+                "regularity": last["R"],
+                "elapsed_s": time.perf_counter() - t0,
+            }
+        )
         if progress is not None and progress(history[-1]) is False:
             raise Cancelled
 
-    res = minimize(fun, z0, jac=True, method="L-BFGS-B", callback=callback,
-                   options={"maxiter": int(max_iterations), "ftol": float(tolerance), "gtol": 0.0, "maxcor": 10,
-                            "maxfun": max(20 * int(max_iterations), 100)})  # fmt: skip
+    res = minimize(
+        fun,
+        z0,
+        jac=True,
+        method="L-BFGS-B",
+        callback=callback,
+        options={
+            "maxiter": int(max_iterations),
+            "ftol": float(tolerance),
+            "gtol": 0.0,
+            "maxcor": 10,
+            "maxfun": max(20 * int(max_iterations), 100),
+        },
+    )
     q, p = unpack(best["z"])
     deformed = source.full_gradient(best["x"]) if source.dim == obj.dim else best["x"]
     return Registration(

@@ -43,17 +43,21 @@ class Deformation:
             )
         spacing = obj.get("spacing")
         if spacing is not None and not positive(spacing):
-            raise InvalidRequest(f"deformation.spacing must be a positive number; got {spacing!r}",
-                                 code="bad-deformation")  # fmt: skip
+            raise InvalidRequest(
+                f"deformation.spacing must be a positive number; got {spacing!r}", code="bad-deformation"
+            )
         for field, value in (("lengthscale", l), ("spacing", spacing)):
             if value is not None and not LENGTH_RANGE[0] <= value <= LENGTH_RANGE[1]:
-                raise InvalidRequest(f"deformation.{field} {value:g} is outside [{LENGTH_RANGE[0]:g}, "
-                                     f"{LENGTH_RANGE[1]:g}], where its square and inverse square are numbers",
-                                     code="bad-deformation")  # fmt: skip
+                raise InvalidRequest(
+                    f"deformation.{field} {value:g} is outside [{LENGTH_RANGE[0]:g}, "
+                    f"{LENGTH_RANGE[1]:g}], where its square and inverse square are numbers",
+                    code="bad-deformation",
+                )
         tp = obj.get("time_points", 20)
         if isinstance(tp, bool) or not isinstance(tp, int) or not 2 <= tp <= 1000:
-            raise InvalidRequest(f"deformation.time_points must be an integer from 2 to 1000; got {tp!r}",
-                                 code="bad-deformation")  # fmt: skip
+            raise InvalidRequest(
+                f"deformation.time_points must be an integer from 2 to 1000; got {tp!r}", code="bad-deformation"
+            )
         freeze = obj.get("freeze_control_points", False)
         if not isinstance(freeze, bool):
             raise InvalidRequest("deformation.freeze_control_points must be true or false", code="bad-deformation")
@@ -62,15 +66,19 @@ class Deformation:
             try:
                 arr = np.asarray(cp, float)
             except (TypeError, ValueError):
-                raise InvalidRequest("deformation.control_points must be \"grid\" or a list of points",
-                                     code="bad-deformation") from None  # fmt: skip
+                raise InvalidRequest(
+                    'deformation.control_points must be "grid" or a list of points', code="bad-deformation"
+                ) from None
             if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] not in (2, 3) or not np.all(np.isfinite(arr)):
-                raise InvalidRequest("deformation.control_points must be a non-empty list of finite 2D or 3D points",
-                                     code="bad-deformation")  # fmt: skip
+                raise InvalidRequest(
+                    "deformation.control_points must be a non-empty list of finite 2D or 3D points",
+                    code="bad-deformation",
+                )
             cp = tuple(map(tuple, arr.tolist()))
         elif cp != "grid":
-            raise InvalidRequest(f"deformation.control_points must be \"grid\" or a list of points; got {cp!r}",
-                                 code="bad-deformation")  # fmt: skip
+            raise InvalidRequest(
+                f'deformation.control_points must be "grid" or a list of points; got {cp!r}', code="bad-deformation"
+            )
         return Deformation(float(l), cp, None if spacing is None else float(spacing), tp, freeze)
 
     def grid_spacing(self) -> float:
@@ -81,18 +89,23 @@ class Deformation:
         without making them; the checks of ``initial_points`` that need no points."""
         extent = float(np.linalg.norm(np.ptp(vertices, axis=0))) if len(vertices) else 0.0
         if self.lengthscale < MIN_RELATIVE_LENGTHSCALE * extent:
-            raise InvalidRequest(f"deformation.lengthscale {self.lengthscale:g} is under {MIN_RELATIVE_LENGTHSCALE:g} "
-                                 f"of the source's size ({extent:.3g}): a kernel that narrow moves every vertex "
-                                 "alone", code="bad-deformation")  # fmt: skip
+            raise InvalidRequest(
+                f"deformation.lengthscale {self.lengthscale:g} is under {MIN_RELATIVE_LENGTHSCALE:g} "
+                f"of the source's size ({extent:.3g}): a kernel that narrow moves every vertex "
+                "alone",
+                code="bad-deformation",
+            )
         if self.control_points != "grid":
             n = len(self.control_points)
         else:
             n = grid_count(vertices, self.grid_spacing())
         if n > MAX_CONTROL_POINTS:
             how = f"a grid of spacing {self.grid_spacing():g} over the source: raise the spacing"
-            raise InvalidRequest(f"{n:.4g} control points: at most {MAX_CONTROL_POINTS} "
-                                 f"({how if self.control_points == 'grid' else 'give fewer'})",
-                                 code="too-many-control-points")  # fmt: skip
+            raise InvalidRequest(
+                f"{n:.4g} control points: at most {MAX_CONTROL_POINTS} "
+                f"({how if self.control_points == 'grid' else 'give fewer'})",
+                code="too-many-control-points",
+            )
         return int(n)
 
     def initial_points(self, vertices: np.ndarray) -> np.ndarray:
@@ -107,8 +120,10 @@ class Deformation:
                 if q.shape[1] == 3 and d == 2 and not np.any(q[:, 2]):
                     q = q[:, :2]
                 else:
-                    raise InvalidRequest(f"the control points have {q.shape[1]} coordinates; the shapes are "
-                                         f"compared in {d}D", code="bad-deformation")  # fmt: skip
+                    raise InvalidRequest(
+                        f"the control points have {q.shape[1]} coordinates; the shapes are compared in {d}D",
+                        code="bad-deformation",
+                    )
         return q
 
     def to_dict(self) -> dict:
@@ -125,8 +140,11 @@ def check_noise_std(sigma) -> float:
     if not positive(sigma):
         raise InvalidRequest(f"noise_std must be a positive number; got {sigma!r}", code="bad-registration")
     if not LENGTH_RANGE[0] <= sigma <= LENGTH_RANGE[1]:
-        raise InvalidRequest(f"noise_std {sigma:g} is outside [{LENGTH_RANGE[0]:g}, {LENGTH_RANGE[1]:g}]: "
-                             "1 / noise_std^2 would not be a number", code="bad-registration")  # fmt: skip
+        raise InvalidRequest(
+            f"noise_std {sigma:g} is outside [{LENGTH_RANGE[0]:g}, {LENGTH_RANGE[1]:g}]: "
+            "1 / noise_std^2 would not be a number",
+            code="bad-registration",
+        )
     return float(sigma)
 
 
@@ -140,8 +158,9 @@ def _axis_counts(points: np.ndarray, spacing: float) -> list[float]:
     when the box is too many spacings long for float64)."""
     lo, hi = points.min(axis=0), points.max(axis=0)
     with np.errstate(over="ignore"):
-        return [math.floor(r) + 1.0 if math.isfinite(r := float((b - a) / spacing)) else math.inf
-                for a, b in zip(lo, hi)]  # fmt: skip
+        return [
+            math.floor(r) + 1.0 if math.isfinite(r := float((b - a) / spacing)) else math.inf for a, b in zip(lo, hi)
+        ]
 
 
 def grid_count(points: np.ndarray, spacing: float) -> float:

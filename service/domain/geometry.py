@@ -169,8 +169,9 @@ def _corner_sums(shape: Shape, rows: np.ndarray) -> np.ndarray:
     def incidence():
         import scipy.sparse
 
-        inc = scipy.sparse.csr_matrix((np.ones(len(flat)), (flat, np.arange(len(flat)))),
-                                      shape=(shape.n_vertices, len(flat)))  # fmt: skip
+        inc = scipy.sparse.csr_matrix(
+            (np.ones(len(flat)), (flat, np.arange(len(flat)))), shape=(shape.n_vertices, len(flat))
+        )
         inc.sort_indices()
         return inc
 

@@ -27,8 +27,10 @@ def header(data: bytes) -> dict:
     if kind != 0x4E4F534A or 20 + length > len(data):  # "JSON"
         raise _fail(f"{whole}: its first chunk is not a complete JSON chunk")
     if length > MAX_JSON:
-        raise TooLarge(f"the GLB's scene description (its JSON chunk) is {length / 2**20:.1f} MiB, more than "
-                       f"{MAX_JSON >> 20} MiB: a scene of that many nodes or accessors is not read")  # fmt: skip
+        raise TooLarge(
+            f"the GLB's scene description (its JSON chunk) is {length / 2**20:.1f} MiB, more than "
+            f"{MAX_JSON >> 20} MiB: a scene of that many nodes or accessors is not read"
+        )
     try:
         with jsontext.collector_paused():  # a part at a time: a scene can be tens of MB of JSON
             doc = jsontext.loads(data[20 : 20 + length])
@@ -116,8 +118,10 @@ def check_counts(data: bytes, max_elements: int | None) -> None:
             if done:
                 path.discard(k)
                 under = [placed[c] for c in children(k)]
-                placed[k] = (int(node(k).get("mesh") is not None) + sum(m for m, _ in under),
-                             own(k) + sum(f for _, f in under))  # fmt: skip
+                placed[k] = (
+                    int(node(k).get("mesh") is not None) + sum(m for m, _ in under),
+                    own(k) + sum(f for _, f in under),
+                )
                 continue
             if k in placed:
                 continue
@@ -133,5 +137,7 @@ def check_counts(data: bytes, max_elements: int | None) -> None:
         m, f = placed.get(root, (0, 0))
         meshes, total = meshes + m, total + f
     if max_elements is not None and total > max_elements:
-        raise TooLarge(f"the GLB scene places {meshes} meshes with {total} faces in all, more than the limit of "
-                       f"{max_elements} (CURRENTS_MAX_ELEMENTS)")  # fmt: skip
+        raise TooLarge(
+            f"the GLB scene places {meshes} meshes with {total} faces in all, more than the limit of "
+            f"{max_elements} (CURRENTS_MAX_ELEMENTS)"
+        )

@@ -82,8 +82,11 @@ def _lengthscales(value: Any) -> float | tuple[float, ...]:
             raise _refuse("lengthscale", f"lengthscale lists hold at most {MAX_SCALES} scales; got {len(value)}")
         scales = tuple(_positive(v, "lengthscale", LENGTHSCALE_RANGE) for v in value)
         if max(scales) > MAX_SCALE_RATIO * min(scales):
-            raise _refuse("lengthscale", f"the largest lengthscale of a list may be at most {MAX_SCALE_RATIO:g} "
-                          f"times the smallest; got {max(scales):g} and {min(scales):g}")  # fmt: skip
+            raise _refuse(
+                "lengthscale",
+                f"the largest lengthscale of a list may be at most {MAX_SCALE_RATIO:g} "
+                f"times the smallest; got {max(scales):g} and {min(scales):g}",
+            )
         return scales
     return _positive(value, "lengthscale", LENGTHSCALE_RANGE)
 
@@ -135,7 +138,7 @@ NormalLengthscale = Annotated[
             "default": 0.5,
             "description": "s_n of the oriented varifold",
         }
-    ),  # fmt: skip
+    ),
 ]
 
 
@@ -156,8 +159,11 @@ class _Metric(BaseModel):
     @model_validator(mode="after")
     def _tolerance_needs_a_gaussian(self):
         if self.kernel == "cauchy" and self.tolerance > 0:
-            raise _refuse("tolerance", "a tolerance needs the gaussian kernel: the cauchy kernel's tails fall as "
-                          "1 / r^2, so no pair is negligible with a bound")  # fmt: skip
+            raise _refuse(
+                "tolerance",
+                "a tolerance needs the gaussian kernel: the cauchy kernel's tails fall as "
+                "1 / r^2, so no pair is negligible with a bound",
+            )
         return self
 
 

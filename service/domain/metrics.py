@@ -64,8 +64,17 @@ class MetricSpec:
                 normal_ls = 0.5 if m.normal_lengthscale is None else m.normal_lengthscale
         elif m.metric == "normal_cycles":
             normalization, quadrature = m.normalization, m.quadrature
-        return cls(m.metric, m.kernel, scales, m.precision, orientation, normal_ls, normalization, quadrature,
-                   float(m.tolerance))  # fmt: skip
+        return cls(
+            m.metric,
+            m.kernel,
+            scales,
+            m.precision,
+            orientation,
+            normal_ls,
+            normalization,
+            quadrature,
+            float(m.tolerance),
+        )
 
     def with_precision(self, precision: str) -> MetricSpec:
         return self if precision == self.precision else dataclasses.replace(self, precision=precision)

@@ -46,14 +46,17 @@ def read_off(data: bytes, max_elements: int | None = None):
         raise _fail("the counts line (vertices faces [edges]) is missing")
     nv, nf = _count(counts[0], "vertex"), _count(counts[1], "face")
     if max_elements is not None and max(nv, nf) > max_elements:
-        raise TooLarge(f"the OFF header announces {nv} vertices and {nf} faces, more than the limit of "
-                       f"{max_elements} (CURRENTS_MAX_ELEMENTS)")  # fmt: skip
+        raise TooLarge(
+            f"the OFF header announces {nv} vertices and {nf} faces, more than the limit of "
+            f"{max_elements} (CURRENTS_MAX_ELEMENTS)"
+        )
     vertices = np.empty((nv, 3))
     for k in range(nv):
         row = next(words, None)
         if row is None:
-            raise _fail(f"the header announces {nv} vertices and {nf} faces, the body holds {k} vertices: "
-                        "the file is cut short")  # fmt: skip
+            raise _fail(
+                f"the header announces {nv} vertices and {nf} faces, the body holds {k} vertices: the file is cut short"
+            )
         if len(row) < 3:
             raise _fail(f"vertex {k} has {len(row)} coordinates, 3 are needed")
         try:
@@ -64,8 +67,9 @@ def read_off(data: bytes, max_elements: int | None = None):
     for k in range(nf):
         row = next(words, None)
         if row is None:
-            raise _fail(f"the header announces {nv} vertices and {nf} faces, the body holds {nv} and {k}: "
-                        "the file is cut short")  # fmt: skip
+            raise _fail(
+                f"the header announces {nv} vertices and {nf} faces, the body holds {nv} and {k}: the file is cut short"
+            )
         corners = _corners(row[0], k)
         if len(row) < corners + 1:
             raise _fail(f"face {k} announces {corners} corners and lists {len(row) - 1}")

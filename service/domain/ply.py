@@ -21,11 +21,23 @@ import numpy as np
 from .errors import ShapeError, TooLarge
 
 _TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}  # fmt: skip
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+}
 _FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
 _FACE_LISTS = ("vertex_indices", "vertex_index")
 _HEADER_LIMIT = 1 << 20  # bytes of header searched for end_header
@@ -54,8 +66,10 @@ def _cut_short(elements, element, held: int) -> ShapeError:
     got[element.name] = held
     if element.name == "vertex":
         got["face"] = 0
-    return _fail(f"the header announces {count.get('vertex')} vertices and {count.get('face', 0)} faces, the body "
-                 f"holds {got['vertex']} and {got['face']}: the file is cut short")  # fmt: skip
+    return _fail(
+        f"the header announces {count.get('vertex')} vertices and {count.get('face', 0)} faces, the body "
+        f"holds {got['vertex']} and {got['face']}: the file is cut short"
+    )
 
 
 class _Element:
@@ -86,8 +100,14 @@ def _header(data: bytes):
             elements.append(_Element(words[1], int(words[2])))
         elif words[0] == "property" and elements and len(words) == 3 and words[1] in _TYPES:
             elements[-1].props.append((words[2], _TYPES[words[1]], None))
-        elif (words[0] == "property" and elements and len(words) == 5 and words[1] == "list"
-              and words[2] in _TYPES and words[3] in _TYPES):  # fmt: skip
+        elif (
+            words[0] == "property"
+            and elements
+            and len(words) == 5
+            and words[1] == "list"
+            and words[2] in _TYPES
+            and words[3] in _TYPES
+        ):
             elements[-1].props.append((words[4], _TYPES[words[3]], _TYPES[words[2]]))
         else:
             raise _fail(f"header line {lineno} is not a PLY header line: {raw[:80]!r}")
@@ -101,8 +121,10 @@ def _check_counts(elements: list[_Element], max_elements: int | None) -> None:
         return
     for e in elements:
         if e.name in ("vertex", "face", "edge") and e.count > max_elements:
-            raise TooLarge(f"the PLY header announces {e.count} {e.name} records, more than the limit of "
-                           f"{max_elements} (CURRENTS_MAX_ELEMENTS)")  # fmt: skip
+            raise TooLarge(
+                f"the PLY header announces {e.count} {e.name} records, more than the limit of "
+                f"{max_elements} (CURRENTS_MAX_ELEMENTS)"
+            )
 
 
 def _coordinates(names: list[str], columns) -> np.ndarray:

@@ -83,8 +83,10 @@ def read_shape(source, format: str | None = None, name: str | None = None, max_e
 def check_size(shape: Shape, max_elements: int | None) -> Shape:
     """``shape``, or ShapeError ``too-large`` past ``max_elements`` faces (edges) or vertices."""
     if max_elements is not None and max(shape.n_elements + shape.dropped, shape.n_vertices) > max_elements:
-        raise TooLarge(f"the shape has {shape.n_vertices} vertices and {shape.n_elements + shape.dropped} "
-                         f"elements, more than the limit of {max_elements} (CURRENTS_MAX_ELEMENTS)")  # fmt: skip
+        raise TooLarge(
+            f"the shape has {shape.n_vertices} vertices and {shape.n_elements + shape.dropped} "
+            f"elements, more than the limit of {max_elements} (CURRENTS_MAX_ELEMENTS)"
+        )
     return shape
 
 
@@ -135,8 +137,9 @@ def _count_obj(data: bytes, max_elements: int | None) -> None:
     for key, what in ((b"v", "vertex"), (b"f", "face"), (b"l", "line")):
         n = sum(data.count(b"\n" + key + sep) + data.startswith(key + sep) for sep in (b" ", b"\t"))
         if n > max_elements:
-            raise TooLarge(f"the OBJ file has {n} {what} lines, more than the limit of {max_elements} "
-                           "(CURRENTS_MAX_ELEMENTS)")  # fmt: skip
+            raise TooLarge(
+                f"the OBJ file has {n} {what} lines, more than the limit of {max_elements} (CURRENTS_MAX_ELEMENTS)"
+            )
 
 
 def read_obj(data: bytes, name: str | None = None, max_elements: int | None = None) -> Shape:
@@ -196,8 +199,10 @@ def read_obj(data: bytes, name: str | None = None, max_elements: int | None = No
             idx = [index(a, lineno) for a in args]
             faces.extend((idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1))
             if len(faces) > limit:  # polygons fan into more triangles than their lines
-                raise TooLarge(f"the OBJ file's faces pass the limit of {max_elements} triangles by line {lineno} "
-                               "(CURRENTS_MAX_ELEMENTS)")  # fmt: skip
+                raise TooLarge(
+                    f"the OBJ file's faces pass the limit of {max_elements} triangles by line {lineno} "
+                    "(CURRENTS_MAX_ELEMENTS)"
+                )
         elif key == "l":
             if len(args) < 2:
                 raise ShapeError("unreadable", f"OBJ line {lineno}: a line needs 2 or more vertices, found {len(args)}")
@@ -269,14 +274,18 @@ def read_trimesh(data: bytes, fmt: str, name: str | None = None, max_elements: i
         try:
             placed = [(node, *loaded.graph[node]) for node in loaded.graph.nodes_geometry]
         except (RecursionError, KeyError, ValueError, IndexError, TypeError) as exc:
-            raise ShapeError("unreadable", f"the {fmt.upper()} scene graph is malformed (a cycle or a dangling "
-                             f"node: {type(exc).__name__})") from None  # fmt: skip
+            raise ShapeError(
+                "unreadable",
+                f"the {fmt.upper()} scene graph is malformed (a cycle or a dangling node: {type(exc).__name__})",
+            ) from None
         meshes = [(t, loaded.geometry.get(g)) for _, t, g in placed]
         meshes = [(t, g) for t, g in meshes if isinstance(g, trimesh.Trimesh)]
         total = sum(len(g.faces) for _, g in meshes)
         if max_elements is not None and total > max_elements:
-            raise TooLarge(f"the {fmt.upper()} scene places {len(meshes)} meshes with {total} faces in "
-                             f"all, more than the limit of {max_elements} (CURRENTS_MAX_ELEMENTS)")  # fmt: skip
+            raise TooLarge(
+                f"the {fmt.upper()} scene places {len(meshes)} meshes with {total} faces in "
+                f"all, more than the limit of {max_elements} (CURRENTS_MAX_ELEMENTS)"
+            )
         for transform, geom in meshes:
             v = np.asarray(geom.vertices, np.float64)
             v = v @ transform[:3, :3].T + transform[:3, 3]
@@ -369,8 +378,12 @@ def _numbers(value, field: str, integers: bool = False):
         raise ShapeError("bad-array", f"{field} must be a rectangular array: its rows differ in length") from None
     if a.dtype.kind not in ("iu" if integers else "iuf") and a.size:
         what = "integer vertex indices" if integers else "numbers"
-        raise ShapeError("bad-array", f"{field} must hold {what}, not {a.dtype.kind == 'b' and 'booleans' or 'strings'}"
-                         if a.dtype.kind in "bUS" else f"{field} must be an array of {what}")  # fmt: skip
+        raise ShapeError(
+            "bad-array",
+            f"{field} must hold {what}, not {a.dtype.kind == 'b' and 'booleans' or 'strings'}"
+            if a.dtype.kind in "bUS"
+            else f"{field} must be an array of {what}",
+        )
     return a
 
 
@@ -383,16 +396,22 @@ def read_json(data, name: str | None = None, max_elements: int | None = None) ->
         raise ShapeError("bad-array", 'JSON shapes are objects with "vertices" and "faces" or "edges"')
     sizes = {k: len(obj[k]) if isinstance(obj.get(k), list) else 0 for k in ("vertices", "faces", "edges")}
     if max_elements is not None and max(sizes.values()) > max_elements:
-        raise TooLarge(f"the shape has {sizes['vertices']} vertices and {sizes['faces'] or sizes['edges']} elements, "
-                       f"more than the limit of {max_elements} (CURRENTS_MAX_ELEMENTS)")  # fmt: skip
+        raise TooLarge(
+            f"the shape has {sizes['vertices']} vertices and {sizes['faces'] or sizes['edges']} elements, "
+            f"more than the limit of {max_elements} (CURRENTS_MAX_ELEMENTS)"
+        )
     unknown = set(obj) - {"vertices", "faces", "edges", "name"}
     if unknown:
         raise ShapeError("bad-array", f"unknown JSON fields: {', '.join(sorted(unknown)[:5])}")
     label = obj.get("name")
     faces = None if obj.get("faces") is None else _numbers(obj["faces"], "faces", integers=True)
     edges = None if obj.get("edges") is None else _numbers(obj["edges"], "edges", integers=True)
-    return from_arrays(_numbers(obj["vertices"], "vertices"), faces=faces, edges=edges,
-                       name=check_name(label) if label is not None else name)  # fmt: skip
+    return from_arrays(
+        _numbers(obj["vertices"], "vertices"),
+        faces=faces,
+        edges=edges,
+        name=check_name(label) if label is not None else name,
+    )
 
 
 # ---------------------------------------------------------------- legacy VTK

@@ -71,11 +71,18 @@ class LabelledMatrix:
         return b"".join(self.stream(fmt))
 
     def _json(self, chunk: int) -> Iterator[bytes]:
-        head = {"rows": self.rows, "columns": self.columns, "row_labels": self.row_labels,
-                "column_labels": self.column_labels}  # fmt: skip
+        head = {
+            "rows": self.rows,
+            "columns": self.columns,
+            "row_labels": self.row_labels,
+            "column_labels": self.column_labels,
+        }
         yield json.dumps(head)[:-1].encode()
-        for key, a in (("squared_distances", self.squared_distances), ("error_bounds", self.error_bounds),
-                       ("distances", None)):  # fmt: skip
+        for key, a in (
+            ("squared_distances", self.squared_distances),
+            ("error_bounds", self.error_bounds),
+            ("distances", None),
+        ):
             yield f', "{key}": ['.encode()
             for i in range(0, self.squared_distances.shape[0], chunk):
                 block = self.distances_of(i, i + chunk) if a is None else a[i : i + chunk]
@@ -96,10 +103,14 @@ class LabelledMatrix:
         plain arrays, readable with ``np.load(..., allow_pickle=False)``; a zip written as
         it streams (sizes after each member, ZIP64)."""
         sink = _Sink()
-        members = [("squared_distances", self.squared_distances), ("error_bounds", self.error_bounds),
-                   ("rows", np.array(self.rows, dtype=str)), ("columns", np.array(self.columns, dtype=str)),
-                   ("row_labels", np.array(self.row_labels, dtype=str)),
-                   ("column_labels", np.array(self.column_labels, dtype=str))]  # fmt: skip
+        members = [
+            ("squared_distances", self.squared_distances),
+            ("error_bounds", self.error_bounds),
+            ("rows", np.array(self.rows, dtype=str)),
+            ("columns", np.array(self.columns, dtype=str)),
+            ("row_labels", np.array(self.row_labels, dtype=str)),
+            ("column_labels", np.array(self.column_labels, dtype=str)),
+        ]
         with zipfile.ZipFile(sink, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
             for name, a in members:
                 with zf.open(name + ".npy", "w", force_zip64=True) as member:

@@ -165,12 +165,18 @@ def _as_vertices(vertices) -> np.ndarray:
         raise ShapeError("non-finite", f"vertex {idx[0]} has a non-finite coordinate (NaN or infinity){more}")
     big = float(np.abs(v).max())
     if big > COORDINATE_RANGE[1]:
-        raise ShapeError("out-of-range", f"coordinates must be at most {COORDINATE_RANGE[1]:g} in magnitude (areas "
-                         f"and their products must stay within float64); the largest is {big:g}")  # fmt: skip
+        raise ShapeError(
+            "out-of-range",
+            f"coordinates must be at most {COORDINATE_RANGE[1]:g} in magnitude (areas "
+            f"and their products must stay within float64); the largest is {big:g}",
+        )
     if 0 < big < COORDINATE_RANGE[0]:
-        raise ShapeError("out-of-range", f"the shape is smaller than float64 can hold its areas' products: "
-                         f"its largest coordinate is {big:g}, at least {COORDINATE_RANGE[0]:g} is needed; "
-                         "rescale it")  # fmt: skip
+        raise ShapeError(
+            "out-of-range",
+            f"the shape is smaller than float64 can hold its areas' products: "
+            f"its largest coordinate is {big:g}, at least {COORDINATE_RANGE[0]:g} is needed; "
+            "rescale it",
+        )
     return v
 
 

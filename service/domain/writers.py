@@ -68,8 +68,9 @@ def _cells(elements: np.ndarray, chunk: int) -> Iterator[bytes]:
         yield "".join(f"{k} " + " ".join(map(str, row)) + "\n" for row in elements[i : i + chunk].tolist()).encode()
 
 
-def stream_vtk(shape: Shape, curve_cells: str = "lines", title: str | None = None,
-               chunk: int = ROWS_A_CHUNK) -> Iterator[bytes]:  # fmt: skip
+def stream_vtk(
+    shape: Shape, curve_cells: str = "lines", title: str | None = None, chunk: int = ROWS_A_CHUNK
+) -> Iterator[bytes]:
     """ASCII legacy VTK (version 4.2, the layout ParaView and Deformetrica read) POLYDATA.
 
     Points always have 3 coordinates (planar shapes at z = 0, as VTK stores 2D data);
