@@ -54,26 +54,37 @@ def icosphere_pair(faces: int):
 # ------------------------------------------------------------ blocked numpy float64
 
 
-def _numpy_term(P, A, Q, B, c, grad, block=1024, threads=2):
-    """sum_ij exp(-c |p_i - q_j|^2) <a_i, b_j> and the gradient in (p_i, a_i), blocked over
-    rows; numpy releases the GIL inside its loops, so row blocks run on `threads` threads."""
+def _numpy_term(P, A, Q, B, c, grad, rows_a_block=256, cols_a_block=1024, threads=2):
+    """sum_ij exp(-c |p_i - q_j|^2) <a_i, b_j> and the gradient in (p_i, a_i), in tiles of
+    ``rows_a_block`` x ``cols_a_block`` that stay in L2 and are worked on in place (the
+    exponent built into the product's buffer, ``np.exp(K, out=K)``), the squared norms once;
+    numpy releases the GIL inside its loops, so row blocks run on ``threads`` threads."""
+    pp, qq = (P * P).sum(1), (Q * Q).sum(1)
 
     def rows(i):
-        p, a = P[i : i + block], A[i : i + block]
+        p, a, pi = P[i : i + rows_a_block], A[i : i + rows_a_block], pp[i : i + rows_a_block]
         value, gp, ga = 0.0, np.zeros_like(p), np.zeros_like(a)
-        for j in range(0, len(Q), block):
-            q, b = Q[j : j + block], B[j : j + block]
-            r2 = (p * p).sum(1)[:, None] + (q * q).sum(1)[None, :] - 2.0 * p @ q.T
-            K = np.exp(-c * np.maximum(r2, 0.0))
-            W = K * (a @ b.T)
-            value += W.sum()
+        K = np.empty((len(p), cols_a_block))
+        W = np.empty((len(p), cols_a_block))
+        for j in range(0, len(Q), cols_a_block):
+            q, b, qj = Q[j : j + cols_a_block], B[j : j + cols_a_block], qq[j : j + cols_a_block]
+            k, w = K[:, : len(q)], W[:, : len(q)]
+            np.matmul(p, q.T, out=k)
+            k *= 2.0 * c
+            k -= c * pi[:, None]
+            k -= c * qj[None, :]
+            np.minimum(k, 0.0, out=k)  # -c r^2, rounding kept from going positive
+            np.exp(k, out=k)
+            np.matmul(a, b.T, out=w)
+            w *= k
+            value += w.sum()
             if grad:
-                ga += K @ b
-                gp += -2.0 * c * (W.sum(1)[:, None] * p - W @ q)
+                ga += k @ b
+                gp += -2.0 * c * (w.sum(1)[:, None] * p - w @ q)
         return value, gp, ga
 
     with ThreadPoolExecutor(threads) as pool:
-        parts = list(pool.map(rows, range(0, len(P), block)))
+        parts = list(pool.map(rows, range(0, len(P), rows_a_block)))
     value = sum(v for v, _, _ in parts)
     if not grad:
         return value, None
