@@ -2,8 +2,7 @@
 job's is POST /distances's answer, a registration's its own): once documented as a matrix's
 for all three."""
 
-from service.api.matrices import MatrixResult
-from service.api.models import DistanceResponse, RegistrationResult
+from service.api.models import DistanceResponse, MatrixResult, RegistrationResult
 
 from factories import deform, ellipse
 from helpers import upload_arrays, wait

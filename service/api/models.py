@@ -161,3 +161,64 @@ class Health(BaseModel):
     jobs: JobsHealth
     queue: QueueHealth
     versions: dict[str, str]
+
+
+# ------------------------------------------------------------ jobs
+
+
+class Progress(BaseModel):
+    done_pairs: int = Field(description="pairs done; of a registration, its iterations")
+    total_pairs: int = Field(
+        description="distinct pairs of distinct shapes the matrix needs; of a registration, its max_iterations"
+    )
+    fraction: float
+
+
+class RegistrationProgress(BaseModel):
+    iteration: int
+    J: float
+    data_term: float
+    regularity: float
+    elapsed_s: float
+
+
+class JobStatus(BaseModel):
+    job_id: str
+    kind: Literal["matrix", "distance", "registration"]
+    status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    progress: Progress
+    registration: RegistrationProgress | None = Field(
+        None, description="a registration's latest iteration (null before its first and for other jobs)"
+    )
+    eta_s: float | None = Field(description="seconds left at the rate measured since the job started running")
+    error: str | None
+    metric: dict[str, Any]
+    n_rows: int
+    n_columns: int
+    created_at: str
+    updated_at: str
+
+
+class JobList(BaseModel):
+    jobs: list[JobStatus]
+    next_cursor: str | None = Field(None, description="pass as `cursor` for the next page; null on the last")
+
+
+class MatrixResult(BaseModel):
+    rows: list[str]
+    columns: list[str]
+    row_labels: list[str] = Field(description="each row's shape names joined by ' | ' (its id if it has none)")
+    column_labels: list[str]
+    squared_distances: list[list[float | None]] = Field(description="null only in a partial result")
+    error_bounds: list[list[float | None]] = Field(
+        description="bounds on |squared_distance - exact| from float rounding (null where unknown)"
+    )
+    distances: list[list[float | None]]
+    metric: dict[str, Any]
+    partial: bool
+
+
+class Embedding(BaseModel):
+    labels: list[str]
+    coordinates: list[list[float]] = Field(description="(n, 2) classical MDS of the distances")
+    stress: float = Field(description="sqrt(sum (d_ij - |x_i - x_j|)^2 / sum d_ij^2)")
