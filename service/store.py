@@ -61,7 +61,13 @@ CREATE TABLE IF NOT EXISTS jobs (
     error            TEXT,
     created_at       TEXT NOT NULL,
     updated_at       TEXT NOT NULL,
-    result           BLOB
+    result           BLOB,
+    run_started_at   REAL,
+    run_start_pairs  INTEGER,
+    kind             TEXT NOT NULL DEFAULT 'matrix',
+    params           TEXT,
+    progress         TEXT,
+    owner            TEXT NOT NULL DEFAULT ''
 );
 CREATE TABLE IF NOT EXISTS tiles (
     job_id       TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
@@ -233,7 +239,8 @@ class Store:
 
     @staticmethod
     def _migrate(c: sqlite3.Connection) -> None:
-        """Bring a store written by an earlier version up to this schema."""
+        """Bring a store written by an earlier version up to this schema (``SCHEMA`` is the
+        whole of it: a new store needs none of these steps)."""
         have = {r["name"] for r in c.execute("PRAGMA table_info(jobs)")}
         for column, decl in (
             ("run_started_at", "REAL"),

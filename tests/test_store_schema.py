@@ -1,0 +1,29 @@
+"""The store's schema: written whole in one place, and older stores brought up to it."""
+
+
+def test_a_new_store_has_the_whole_schema_and_an_old_one_is_brought_up_to_it(tmp_path):
+    """SCHEMA alone makes every column; a jobs table of the first layout gains them."""
+    import sqlite3
+
+    from service.store import SCHEMA, Store
+
+    fresh = sqlite3.connect(":memory:")
+    fresh.executescript(SCHEMA)
+    want = {r[1] for r in fresh.execute("PRAGMA table_info(jobs)")}
+    Store(tmp_path / "new").close()
+    old = tmp_path / "old"
+    old.mkdir()
+    conn = sqlite3.connect(old / "currents.sqlite3")
+    conn.executescript(SCHEMA.split("CREATE TABLE IF NOT EXISTS jobs")[0])
+    conn.execute(
+        "CREATE TABLE jobs (id TEXT PRIMARY KEY, status TEXT NOT NULL, metric_key TEXT NOT NULL, rows TEXT NOT "
+        "NULL, columns TEXT, total_pairs INTEGER NOT NULL, done_pairs INTEGER NOT NULL DEFAULT 0, "
+        "tile_evaluations INTEGER NOT NULL, error TEXT, created_at TEXT NOT NULL, updated_at TEXT NOT NULL, "
+        "result BLOB)"
+    )
+    conn.commit()
+    conn.close()
+    Store(old).close()
+    for folder in ("new", "old"):
+        got = sqlite3.connect(tmp_path / folder / "currents.sqlite3")
+        assert {r[1] for r in got.execute("PRAGMA table_info(jobs)")} == want, folder
