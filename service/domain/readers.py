@@ -1,4 +1,5 @@
-"""Files -> ``Shape``: trimesh's formats, legacy VTK POLYDATA, and JSON arrays.
+"""Files -> ``Shape``: PLY (ply.py), OFF (off.py), OBJ, legacy VTK POLYDATA and JSON arrays read
+here, each strictly; STL and GLB (its scene counted first: glb.py) through trimesh.
 
 The vertex rows of a shape are the file's vertex records in file order (gradients come back
 in that order), whatever texture coordinates or normals the file also holds; the exception is
@@ -20,7 +21,6 @@ from .off import read_off
 from .ply import read_ply
 from .shapes import Shape, check_name, from_arrays
 
-TRIMESH_FORMATS = ("ply", "stl", "off", "glb")
 FORMATS = ("ply", "obj", "stl", "off", "glb", "vtk", "json")
 
 
@@ -224,9 +224,9 @@ def read_obj(data: bytes, name: str | None = None, max_elements: int | None = No
 
 
 def _as_utf8_text(data: bytes, fmt: str) -> bytes:
-    """ASCII OFF and STL files with bytes outside UTF-8 (comments or names in Latin-1):
-    transcoded, so that trimesh never guesses an encoding."""
-    text_like = fmt == "off" or (fmt == "stl" and data[:5].lower() == b"solid" and b"facet" in data[:4096])
+    """ASCII STL files with bytes outside UTF-8 (names in Latin-1): transcoded, so that
+    trimesh never guesses an encoding."""
+    text_like = fmt == "stl" and data[:5].lower() == b"solid" and b"facet" in data[:4096]
     if not text_like:
         return data
     try:
@@ -240,14 +240,13 @@ _TRIMESH_HINTS = {
     "ply": "the header does not match the body (counts, property types) or the body is cut short",
     "stl": "neither a complete binary STL (80-byte header, count, 50 bytes a triangle) nor ASCII 'solid ... "
     "facet' text",
-    "off": "the 'OFF' header, the counts line or the vertex and face lines do not agree",
     "glb": "not a complete binary glTF (magic 'glTF', JSON chunk, BIN chunk)",
 }
 
 
 def read_trimesh(data: bytes, fmt: str, name: str | None = None, max_elements: int | None = None) -> Shape:
-    """PLY, STL, OFF, GLB through trimesh, without its processing (no merging, no
-    reordering, no removal of faces: validation and dropping happen here)."""
+    """STL, GLB (and PLY of layouts read_ply leaves) through trimesh, without its processing
+    (no merging, no reordering, no removal of faces: validation and dropping happen here)."""
     import trimesh
 
     data = _as_utf8_text(data, fmt)
