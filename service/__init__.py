@@ -11,8 +11,8 @@ __all__ = ["distance", "matrix", "register"]
 
 
 def __getattr__(name: str):
-    # __version__ from the installed metadata, read on first use: importlib.metadata takes
-    # ~50 ms to import, a tenth of a one-shot CLI distance
+    # __version__ from the installed metadata, read on first use: importlib.metadata is slow
+    # to import, and a one-shot CLI distance would pay for it
     if name == "__version__":
         from importlib import metadata
 

@@ -8,7 +8,7 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-TILE_EVALUATIONS = 200_000_000  # kernel evaluations per matrix tile: about 0.1-0.3 s on two cores
+TILE_EVALUATIONS = 200_000_000  # kernel evaluations per matrix tile: a fraction of a second on a CPU
 
 
 class Settings(BaseSettings):

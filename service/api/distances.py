@@ -32,7 +32,7 @@ class DeviceQueue:
         self.limit, self.waiting = limit, 0
         self._lock = asyncio.Lock()
         # the one thread the distances run on, one at a time (the lock): handing work to it
-        # and back costs less than the shared thread pool's hops (~0.1 ms a request, cold)
+        # and back costs less than the shared thread pool's hops
         self._thread = ThreadPoolExecutor(1, thread_name_prefix="currents-device")
 
     def close(self) -> None:
@@ -103,7 +103,7 @@ async def compute_distance(
         ctx.counters["distances"] += 1
         # serialised here, off the event loop, as FastAPI would (the model's serialiser) but
         # without validating what the engine built: checking a gradient's rows number by
-        # number cost more than the JSON (~3 ms for 2,562 vertices)
+        # number costs more than the JSON itself
         body = DistanceResponse.model_construct(**result.to_dict(source=req.source, target=req.target))
         return Response(body.model_dump_json(), media_type="application/json")
 

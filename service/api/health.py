@@ -15,7 +15,7 @@ from .models import Health
 router = APIRouter(tags=["service"])
 
 
-@functools.cache  # a lookup reads the installed packages' metadata (~0.3 ms each)
+@functools.cache  # a lookup reads the installed packages' metadata
 def _version(dist: str) -> str:
     try:
         return metadata.version(dist)

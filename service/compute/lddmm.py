@@ -113,8 +113,9 @@ class DeviceFlow:
         return gx[:, :d], gq[:, :d], gq[:, d:]
 
 
-DEVICE_PAIRS = 1 << 19  # vertices x control points from which the device flows the vertices (faster from
-# about 5e5 pairs on two cores: bench/registration.py; below, packing the sets costs more than numpy)
+# vertices x control points from which the device flows the vertices (measured faster from
+# about there: bench/registration.py; below, packing the sets costs more than numpy does)
+DEVICE_PAIRS = 1 << 19
 
 
 @dataclasses.dataclass

@@ -264,7 +264,7 @@ def _find_device(platform_hint: str | None, device_hint: str | None):
 
     # default: PoCL's CPU device first (the newest PoCL when several are installed: a newer
     # LLVM targets the CPU better, e.g. Debian's 3.1 emits AVX-512 where PyPI's 3.0 stops at
-    # AVX2, measured 20% faster), then any CPU, then the rest
+    # AVX2, measured faster: docs/performance.md), then any CPU, then the rest
     def rank(pd):
         platform, device = pd
         found = re.search(r"PoCL (\d+)\.(\d+)", platform.version)
@@ -377,7 +377,7 @@ class Launch:
     grad_scales: np.ndarray
     order: np.ndarray | None
     # per pair, (set, first unit, units, blocks of the set) of a graded one, else None (the
-    # read-back's walk over the pairs, in Python numbers: numpy scalars cost ~1 us an operation)
+    # read-back's walk over the pairs, in Python numbers: numpy scalars are slower to work on)
     readback: list
     perm: np.ndarray | None = None  # the caller's pairs in this launch's order (None: as given)
     back: np.ndarray | None = None  # where each caller's pair lies in this order (perm inverted)
@@ -420,8 +420,8 @@ class Device:
         # below that of two cores, so that a one-thread PoCL (a Dask worker) lays out the
         # same work list, hence the same sums to the bit, as a two-core one. On a CPU, 8 a
         # core in work-groups of 4: PoCL's threads balance those to the end, and fewer, longer
-        # units leave less to add up on the host (64 a core in groups of 8 cost a pair of
-        # 1,280 faces with a gradient 8% more; docs/performance.md)
+        # units leave less to add up on the host (64 a core in groups of 8 measured slower on
+        # small pairs with a gradient: docs/performance.md)
         self.units_wanted = (8 if self.is_cpu else 64) * max(2, self.info.compute_units)
         self.local_size = 4 if self.is_cpu else 8  # launches are padded to a multiple of it with no-op units
 
@@ -451,7 +451,7 @@ class Device:
             options = [f"-D{k}={v}" for k, v in defines.items()]
             options += ["-I", str(kernel_dir())]
             if denormals_to_zero:
-                # denormal products of tiny area-weighted normals cost 1.4-1.8x (measured);
+                # denormal products of tiny area-weighted normals are slow (measured);
                 # flushing them changes results far below the accuracy bounds
                 options.append("-cl-denorms-are-zero")
             text = self._sources.get(str(path))
@@ -463,7 +463,7 @@ class Device:
 
     def _launchable(self, kernel: PairKernel, with_grad: bool):
         """(built kernel, coefficient buffer) of ``kernel``, kept per kernel: looking them up
-        again (defines, build key, an upload) cost ~0.1 ms a launch."""
+        again (defines, build key, an upload) would cost every launch."""
         key = (kernel, with_grad)
         hit = self._launchables.get(key)
         if hit is None:
@@ -581,7 +581,7 @@ class Device:
         """
         pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
         graded = np.asarray(with_grad, bool)
-        if graded.ndim == 0:  # (np.broadcast_to alone took ~20 us)
+        if graded.ndim == 0:  # (cheaper than np.broadcast_to on this hot path)
             graded = np.full(len(pairs), bool(graded))
         elif graded.shape != (len(pairs),):
             raise ValueError(f"with_grad: one bool or one per pair ({len(pairs)}), got {graded.shape}")
@@ -889,7 +889,7 @@ class Device:
             work_b, shifts_b, out_b = launch.buffers
             # a built kernel keeps its arguments (one program serves every kernel of the same
             # defines): set again only when another launch used it since, or its coefficients
-            # were uploaded again (pyopencl's invoker sets them all every call: ~50 us)
+            # were uploaded again (pyopencl's invoker sets them all every call)
             last = self._arguments.get(knl.int_ptr)
             if last is None or last[0]() is not launch or last[1] is not coef_b:
                 knl.set_args(

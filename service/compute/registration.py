@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from scipy.optimize import minimize  # 0.5 s: this module is imported when a registration runs, not at start-up
+from scipy.optimize import minimize  # slow to import: this module is imported when a registration runs
 
 from ..domain.deformation import Deformation, check_noise_std
 from ..domain.errors import InvalidRequest
