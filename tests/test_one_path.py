@@ -13,7 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
-from service.compute import engine
+from service.compute import engine, layout
 from service.compute.matrix import compute_matrix
 from service.settings import Settings
 
@@ -276,7 +276,6 @@ def test_a_self_term_sums_half_its_block_pairs_and_is_the_same_bits_with_a_gradi
 def test_a_graded_self_term_adds_the_blocks_before_each_block_to_its_half(device, subdivisions):
     # its units: the half's (the value's), then each block against those before it (weight
     # 0, for the gradient) and empty ranges, as many units a block; every block pair once
-    from service.compute import opencl
     from service.domain.metrics import MetricSpec, plan
 
     x, f = icosphere(subdivisions)
@@ -286,9 +285,9 @@ def test_a_graded_self_term_adds_the_blocks_before_each_block_to_its_half(device
     kernel = device.kernel(a.kernel)
     packed = device.pack([a.elements.fields], kernel)
     nb, vw = packed.blocks_of(0), packed.vw
-    assert nb >= opencl.HALF_MIN_BLOCKS
-    half, hw = opencl.half_units(packed, 0, device.units_wanted)
-    whole, ww = opencl.half_units(packed, 0, device.units_wanted, whole=True)
+    assert nb >= layout.HALF_MIN_BLOCKS
+    half, hw = layout.half_units(packed, 0, device.units_wanted)
+    whole, ww = layout.half_units(packed, 0, device.units_wanted, whole=True)
     assert np.array_equal(whole[ww != 0], half) and np.array_equal(ww[ww != 0], hw)
     per_block = np.bincount(whole[:, 0], minlength=nb)
     assert (per_block == per_block[0]).all() and np.all(np.diff(whole[:, 0]) >= 0)

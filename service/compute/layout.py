@@ -9,6 +9,7 @@ blocks, so each set is sorted along a Morton (Z-order) curve before it is cut in
 from __future__ import annotations
 
 import math
+from typing import Protocol
 
 import numpy as np
 
@@ -286,3 +287,145 @@ def truncated_units(
         skipped,
         far,
     )
+
+
+# ------------------------------------------------------------ exact work lists
+
+MIN_TARGETS = 256  # a unit's target range is never split below this
+
+
+class PackedSets(Protocol):
+    """What planning reads of packed element sets (``opencl.Packed``): the vector width,
+    each set's offset and count of columns, its blocks."""
+
+    vw: int
+    offsets: np.ndarray
+    counts: np.ndarray
+
+    def blocks_of(self, sets) -> np.ndarray: ...
+
+
+def launch_order(units: np.ndarray, ranges: np.ndarray, with_grad: bool) -> np.ndarray:
+    """(n,) the order in which to launch ``units`` (n, 4): lightest first (by the targets a
+    unit sums, those with a gradient counted 1.6 times; ties in their own order). PoCL's
+    threads take the work-groups in chunks of half of what is left, then smaller: a launch
+    whose heavy units come first keeps one core busy alone at its end, and light first keeps
+    like units together (a pair's, graded or not: the same branch of the kernel unit after
+    unit), measured faster than heavy and light in turn on small pairs (docs/performance.md).
+    The results go back to the units' own order, so every pair's float64 sums keep their
+    bits."""
+    cum = np.concatenate([[0], np.cumsum(ranges[:, 1].astype(np.int64) - ranges[:, 0])])
+    cost = (cum[units[:, 2]] - cum[units[:, 1]]).astype(float)
+    if with_grad:
+        cost[units[:, 3] >= 0] *= 1.6
+    return np.argsort(cost, kind="stable")
+
+
+HALF_MIN_BLOCKS = 16  # a set of fewer blocks is summed against itself over all its block pairs
+
+
+def halves(packed: PackedSets, pairs: np.ndarray) -> np.ndarray:
+    """(k,) which of ``pairs`` (k, 2) take their values from half their block pairs
+    (``half_units``): a set against itself of at least HALF_MIN_BLOCKS blocks (below, the
+    small units of its diagonal cost more than the pairs they save); a function of the set
+    alone, so that a self-term is the same bits whatever else is asked of it."""
+    return (pairs[:, 0] == pairs[:, 1]) & (packed.blocks_of(pairs[:, 0]) >= HALF_MIN_BLOCKS)
+
+
+def exact_units(
+    packed: PackedSets, pairs: np.ndarray, half: np.ndarray, wanted: int, graded=False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Work list of exact sums for ``pairs`` (k, 2), pair by pair: (units (N, 4), weights (N,)).
+    A pair flagged in ``half`` (k,) (a set against itself) takes its value from each block
+    pair once: every block against itself (weight 1) and against the blocks after it
+    (weight 2, for their mirror images: the pair sum is symmetric); ``graded`` (bool or
+    (k,)) such a pair's units also hold each block against the blocks before it (weight 0),
+    for its gradient, which needs them all (``half_units``). The others sum all their block
+    pairs (``plan_units``). Each pair's units depend on its own sizes only."""
+    if not half.any():
+        units, _, _ = plan_units(packed, pairs, wanted)
+        return units, np.ones(len(units))
+    graded = np.broadcast_to(np.asarray(graded, bool), len(pairs))
+    units, weights = [], []
+    for k in range(len(pairs)):
+        if half[k]:
+            u, w = half_units(packed, int(pairs[k, 0]), wanted, whole=bool(graded[k]))
+        else:
+            u, _, _ = plan_units(packed, pairs[k : k + 1], wanted)
+            w = np.ones(len(u))
+        u[:, 3] = k
+        units.append(u)
+        weights.append(w)
+    return np.concatenate(units), np.concatenate(weights)
+
+
+def half_units(packed: PackedSets, s: int, wanted: int, whole: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Units (block, begin, end, 0) and weights of set ``s`` against itself over half its block
+    pairs: block i against itself (weight 1), then against the columns of blocks i + 1 ..
+    (weight 2) in ranges of about a ``wanted``-th of that triangle, whole target blocks, never
+    below MIN_TARGETS (but for a block's last range); with ``whole``, then against the
+    columns of blocks 0 .. i - 1 in ranges of the same size, and empty ranges after them,
+    for every block to have as many units (weight 0: what the gradient needs besides, and
+    the units a block's gradient is the sum of, as for a pair of two sets). Block by block,
+    the half's units are the same with or without ``whole``."""
+    vw, nb, off = packed.vw, packed.blocks_of(s), int(packed.offsets[s])
+    if nb == 0:
+        return np.zeros((0, 4), np.int32), np.zeros(0)
+    first = off // vw
+    rest = (nb - 1 - np.arange(nb)) * vw  # columns after each block
+    chunk = max(MIN_TARGETS, -(-int(rest.sum()) // wanted))
+    chunk = -(-chunk // vw) * vw
+    after = -(-rest // chunk)
+    before = -(-(np.arange(nb) * vw) // chunk) if whole else np.zeros(nb, np.int64)
+    per_block = 1 + after + before
+    if whole:
+        per_block[:] = per_block.max()
+    block = np.repeat(np.arange(nb), per_block)
+    local = np.arange(per_block.sum()) - np.repeat(np.cumsum(per_block) - per_block, per_block)
+    upper = local <= after[block]  # the block itself (local 0) and the ranges after it
+    begin = np.where(local == 0, block * vw, (block + 1) * vw + (local - 1) * chunk)
+    end = np.where(local == 0, (block + 1) * vw, np.minimum(begin + chunk, nb * vw))
+    low = (local - 1 - after[block]) * chunk  # the ranges before it
+    begin = np.where(upper, begin, low)
+    end = np.where(upper, end, np.minimum(low + chunk, block * vw))
+    begin = np.minimum(begin, end)  # the empty ranges at a block's end
+    units = np.zeros((len(block), 4), np.int32)
+    units[:, 0] = first + block
+    units[:, 1] = off + begin
+    units[:, 2] = off + end
+    return units, np.where(local == 0, 1.0, np.where(upper, 2.0, 0.0))
+
+
+def plan_units(packed: PackedSets, pairs: np.ndarray, wanted: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Work list for ``pairs`` (k, 2) of packed sets: (units (N, 4) int32, owner (N,) pair,
+    units per pair (k,)).
+
+    Each pair gives one unit per source block and target range, block-major, from its own
+    sizes alone (so its sums are the same bits in any batch): its targets are split until
+    the pair has about ``wanted`` units, never below ``MIN_TARGETS`` targets a unit.
+    A large pair is spread over every core; a tile of many small pairs keeps one unit per
+    block. ``units[:, 3]`` is the pair's row, where the kernel finds its frame shift.
+    """
+    src, tgt = pairs[:, 0], pairs[:, 1]
+    n_blocks = -(-packed.counts[src] // packed.vw)
+    n_tgt = packed.counts[tgt]
+    splits = np.maximum(1, -(-wanted // np.maximum(n_blocks, 1)))
+    splits = np.minimum(splits, np.maximum(1, n_tgt // MIN_TARGETS))
+    chunk = -(-n_tgt // splits)
+    chunk = -(-chunk // packed.vw) * packed.vw  # whole target blocks
+    splits = -(-n_tgt // np.maximum(chunk, 1))
+    per_pair = n_blocks * splits
+    owner = np.repeat(np.arange(len(pairs)), per_pair)
+    local = np.arange(per_pair.sum()) - np.repeat(np.cumsum(per_pair) - per_pair, per_pair)
+    sp = splits[owner]
+    block = local // sp
+    split = local % sp
+    begin = packed.offsets[tgt][owner] + split * chunk[owner]
+    n_cols = packed.blocks_of(tgt) * packed.vw  # a set's columns, its padding included
+    end = np.minimum(begin + chunk[owner], packed.offsets[tgt][owner] + n_cols[owner])
+    units = np.zeros((len(owner), 4), np.int32)
+    units[:, 0] = packed.offsets[src][owner] // packed.vw + block
+    units[:, 1] = begin
+    units[:, 2] = end
+    units[:, 3] = owner
+    return units, owner, per_pair
