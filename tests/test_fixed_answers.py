@@ -1,0 +1,23 @@
+"""A refactor changes no answer: the fixed requests of tests/answers/fixed_requests.py give the
+bits recorded before the moves (at commit 98d378a, on PoCL's CPU device): distances and
+gradients under every metric family and precision, a matrix, a registration, and distances
+through the HTTP app and its store. Record again (python tests/answers/fixed_requests.py
+tests/answers/recorded.json) only where a change means to change the bits, and say so."""
+
+import json
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent / "answers"
+
+
+def test_the_fixed_requests_give_the_recorded_bits():
+    sys.path.insert(0, str(HERE))
+    from fixed_requests import answers
+
+    recorded = json.loads((HERE / "recorded.json").read_text())
+    got = json.loads(json.dumps(answers(), sort_keys=True))
+    for section in recorded:
+        for key, value in recorded[section].items():
+            assert got[section][key] == value, (section, key)
+    assert got == recorded
