@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.compute.opencl import EXP_ROUNDING, PairKernel
+from service.compute.pair_kernel import EXP_ROUNDING, PairKernel
 
 U = {False: 2.0**-24, True: 2.0**-53}  # unit roundoff of float32, float64
 VW = {False: 16, True: 8}

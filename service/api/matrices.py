@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..compute.opencl import range_precision
+from ..compute.pair_kernel import range_precision
 from ..domain.errors import InvalidRequest, NotFound, TooLarge
 from ..domain.metric_schema import Metric
 from ..domain.metrics import MetricSpec, check_matrix_compatible

@@ -1,5 +1,6 @@
-"""OpenCL host side: device selection, programs built once per context, and the one pair-sum
-primitive every computation goes through.
+"""OpenCL host side: the device, its programs built once per context, and the one pair-sum
+primitive every computation goes through (which device: ``platforms``; a kernel and its
+rounding model: ``pair_kernel``; packed sets: ``packing``; work lists: ``layout``).
 
 Nothing here knows about HTTP, storage or shapes: it sums pair terms between element sets
 given as ``(fields, n)`` arrays (see ``kernels/pairsum.h``), packed once onto the device.
@@ -15,10 +16,7 @@ and a cached self-term is the same number whichever call computed it.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
-import os
-import re
 import threading
 import weakref
 from pathlib import Path
@@ -26,315 +24,31 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..domain.errors import NoDeviceError, OutOfRange
+from ..domain.errors import OutOfRange
 from ..domain.metrics import KernelSpec
 from .layout import (
-    block_frames,
     exact_units,
     halves,
     launch_order,
     one_range_units,
-    spatial_order,
     truncated_units,
 )
+from .packing import Packed, _kept_layout
+from .pair_kernel import (
+    EPS,
+    MAX_RADIUS,
+    MAX_SHIFT,
+    SMALLEST_NORMAL,
+    PairKernel,
+    out_of_range,
+)
+from .platforms import DeviceInfo, find_device, kernel_dir
 
-KERNEL_CODES = {"gaussian": 1, "cauchy": 2}
-PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3, "dotdot": 4}
+PACKS_KEPT, PACKS_KEPT_MAX = 4, 2**16  # packed pairs a device keeps, of at most so many columns
 
 # the bits of the sums: changed with every change to the work lists or the kernel's arithmetic
 # that changes a sum's bits (a store drops the sums it cached under another)
 SUMS_VERSION = "4"
-
-
-@functools.cache
-def kernel_dir() -> Path:
-    """Folder holding ``pairsum.cl``: ``service/kernels`` in a wheel, ``kernels/`` in a checkout
-    (found once: resolving paths cost 0.7 ms a distance, a quarter of a small pair's)."""
-    here = Path(__file__).resolve().parents[1]
-    for candidate in (here / "kernels", here.parent / "kernels"):
-        if (candidate / "pairsum.cl").is_file():
-            return candidate
-    raise FileNotFoundError(f"pairsum.cl not found in {here / 'kernels'} or {here.parent / 'kernels'}")
-
-
-EPS = {False: 2.0**-24, True: 2.0**-53}  # unit roundoff of float32, float64
-# normalised coordinates (in units of the smallest lengthscale) a precision can square:
-# beyond it a point is farther than any kernel reaches, and is refused or computed in double
-MAX_RADIUS = {False: 1e17, True: 1e140}
-MAX_SHIFT = {False: 1e18, True: 1e150}
-# exp's relative error in units of roundoff: OpenCL's 3 ulp for the builtin (an ulp is up
-# to twice the unit roundoff); for the polynomials (EXP_IMPL 2, the default) at most 3.73
-# measured in single over 3.3e8 arguments, 3.03 in double over 2e7 (its degree-10
-# polynomial; tests/test_exp.py checks 4 over every binade in both), 5 stated
-EXP_ROUNDING = {0: 6, 1: 6, 2: 5}
-SMALLEST_NORMAL = 2.0**-126  # float32 products below it are flushed (-cl-denorms-are-zero)
-
-
-def range_precision(shapes, spec):
-    """``spec`` in a precision that can square the coordinates of all of ``shapes`` (their
-    half extent in units of the smallest lengthscale, as a launch packs them): itself when
-    it can; for ``auto`` whose single pass cannot, double alone; ``OutOfRange`` when its own
-    precision cannot (single), or double cannot either, saying what would."""
-    unit = power_of_two(min(spec.lengthscale))
-    radius = max((0.5 * float(np.ptp(s.vertices, axis=0).max()) / unit for s in shapes if s.n_vertices), default=0.0)
-    if radius <= MAX_RADIUS[False] or (spec.precision == "double" and radius <= MAX_RADIUS[True]):
-        return spec
-    if spec.precision == "auto" and radius <= MAX_RADIUS[True]:
-        return spec.with_precision("double")
-    raise out_of_range(radius, spec.precision != "single")
-
-
-def out_of_range(radius: float, double: bool):
-    """The error for coordinates ``radius`` lengthscales from their centre, more than the
-    precision asked for (``double``) can square; its advice is what would hold them."""
-    from ..domain.errors import OutOfRange
-
-    double = double or radius > MAX_RADIUS[True]  # single asked, but double could not either
-    return OutOfRange(
-        f"the shapes are {2 * radius:.3g} lengthscales across, more than "
-        f"{'double' if double else 'single'} precision can square ({2 * MAX_RADIUS[double]:g}): "
-        + ("use a larger lengthscale" if double else "use precision double or auto, or a larger lengthscale")
-    )
-
-
-def power_of_two(x: float) -> float:
-    """The power of two nearest to x > 0: scaling by it is exact."""
-    return math.ldexp(1.0, round(math.log2(x)))
-
-
-@dataclasses.dataclass(frozen=True)
-class PairKernel:
-    """A ``KernelSpec`` as a device runs it: with its vector width (sources per work-item,
-    the lanes of one vector: 4, 8 or 16) and its exp (0 builtin, 1 native_exp, 2 a
-    polynomial, float only; see pairsum.h).
-
-    Points are normalised by ``unit``, a power of two near the smallest lengthscale, so the
-    kernel's coefficients are of order one and r2 neither overflows nor underflows; the
-    attributes of each set by powers of two per group (``groups``) that bring them near 1.
-    """
-
-    spec: KernelSpec
-    vw: int
-    exp_impl: int = 2
-    with_bound: int = 1  # 0 only to price the bound's accumulation (bench/pair.py): no bound then
-
-    @property
-    def dtype(self):
-        return np.float64 if self.spec.double else np.float32
-
-    @property
-    def fields(self) -> int:
-        return self.spec.pdim + self.spec.adim
-
-    # (cached: a frozen instance is read on every call of a distance)
-    @functools.cached_property
-    def unit(self) -> float:
-        return power_of_two(min(self.spec.lengthscales))
-
-    @functools.cached_property
-    def coefs(self) -> np.ndarray:
-        """Per-scale coefficients in normalised units: 1/(2 l^2) (gaussian), 1/l^2 (cauchy)."""
-        rel = np.array([self.unit / l for l in self.spec.lengthscales])
-        return rel * rel * (0.5 if self.spec.point_kernel == "gaussian" else 1.0)
-
-    @property
-    def groups(self) -> list[slice]:
-        """Attribute groups scaled apart (the pairing is homogeneous in each): all of a dot;
-        each half of a dotdot; the weight of a varifold (its unit normal stays as it is)."""
-        a = self.spec.adim
-        if self.spec.pairing == "dot":
-            return [slice(0, a)]
-        if self.spec.pairing == "dotdot":
-            return [slice(0, a // 2), slice(a // 2, a)]
-        return [slice(a - 1, a)]
-
-    def magnitude(self, attrs: np.ndarray) -> np.ndarray:
-        """(n,) from (adim, n) normalised attributes: m_i with |pair(a_i, b_j)| <= m_i m_j,
-        and the pairing's rounding at most pairing_rounding() eps m_i m_j."""
-        if self.spec.pairing == "dot":
-            return np.sqrt((attrs * attrs).sum(axis=0))
-        if self.spec.pairing == "dotdot":
-            h = self.spec.adim // 2
-            return np.sqrt((attrs[:h] ** 2).sum(axis=0)) * np.sqrt((attrs[h:] ** 2).sum(axis=0))
-        return np.abs(attrs[-1])
-
-    @property
-    def parts(self) -> list[tuple[slice, int | None]]:
-        """Attribute parts whose gradients are bounded apart (those the chain rule to the
-        vertices takes apart), each with its group in ``groups`` (None: not scaled): all of a
-        dot; each half of a dotdot; a varifold's unit normal and its weight."""
-        a = self.spec.adim
-        if self.spec.pairing == "dot":
-            return [(slice(0, a), 0)]
-        if self.spec.pairing == "dotdot":
-            return [(slice(0, a // 2), 0), (slice(a // 2, a), 1)]
-        return [(slice(0, a - 1), None), (slice(a - 1, a), 0)]
-
-    def part_coefficients(self, attrs: np.ndarray) -> np.ndarray:
-        """(len(parts), n) from (adim, n) normalised attributes: c_i with
-        |d pair(a_i, b_j) / d a_i[part]| <= c_i m_j for every b_j."""
-        s = self.spec
-        if s.pairing == "dot":  # d/da_i = b_j
-            return np.ones((1, attrs.shape[1]))
-        if s.pairing == "dotdot":  # (t_j <N_i,N_j>, N_j <t_i,t_j>)
-            h = s.adim // 2
-            return np.stack([np.sqrt((attrs[h:] ** 2).sum(axis=0)), np.sqrt((attrs[:h] ** 2).sum(axis=0))])
-        # (w_i w_j g'(s) u_j, w_j g(s)), |s| <= 1: g' <= 2 (unoriented s^2), param (oriented)
-        slope = 2.0 if s.pairing == "varifold_unoriented" else s.param
-        return np.stack([slope * np.abs(attrs[-1]), np.ones(attrs.shape[1])]) * (1.0 + 1e-12)
-
-    @property
-    def exp_rounding(self) -> float:
-        """Units of roundoff in one exp, relative to its value."""
-        return EXP_ROUNDING[self.exp_impl]
-
-    @property
-    def exp_argument(self) -> float:
-        """Units of roundoff exp adds to its argument, relative to it (the polynomial's
-        x log2 e: the constant and the product)."""
-        return 2.0 if self.exp_impl == 2 else 0.0
-
-    def pairing_rounding(self) -> float:
-        """Units of roundoff in one pairing, relative to m_i m_j (the casts included)."""
-        a, s = self.spec.adim, self.spec
-        if s.pairing == "dot":
-            return a + 2
-        if s.pairing == "dotdot":
-            return 2 * (a // 2 + 2) + 1
-        if s.pairing == "varifold_unoriented":
-            return 2 * (a + 1) + 4
-        # exp(param (s - 1)): param times the error of s, the argument's own, exp, products
-        return s.param * (a + 1 + 2 * self.exp_argument) + self.exp_rounding + 3
-
-    @functools.cached_property
-    def layout_key(self) -> tuple:
-        """What a set's layout (``set_layout``) depends on."""
-        s = self.spec
-        return (s.pdim, s.adim, s.pairing, s.param, s.double, self.vw, self.unit)
-
-    def defines(self, with_grad: bool) -> dict[str, int]:
-        s = self.spec
-        return {
-            "REAL_DOUBLE": int(s.double),
-            "PDIM": s.pdim,
-            "ADIM": s.adim,
-            "POINT_KERNEL": KERNEL_CODES[s.point_kernel],
-            "NSCALES": len(s.lengthscales),
-            "PAIRING": PAIRING_CODES[s.pairing],
-            "WITH_GRAD": int(with_grad),
-            "VW": self.vw,
-            "EXP_IMPL": self.exp_impl,
-            "WITH_BOUND": self.with_bound,
-        }
-
-
-@dataclasses.dataclass(frozen=True)
-class DeviceInfo:
-    platform: str
-    name: str
-    version: str
-    compute_units: int
-
-
-def _find_device(platform_hint: str | None, device_hint: str | None):
-    import pyopencl as cl
-
-    looked_for = (
-        "looked for the PoCL CPU device from the 'pocl-binary-distribution' package "
-        "(pip install 'pyopencl[pocl]') and any platform registered with the OpenCL ICD "
-        f"loader (OCL_ICD_VENDORS={os.environ.get('OCL_ICD_VENDORS', 'unset')})"
-    )
-    try:
-        platforms = cl.get_platforms()
-    except (cl.Error, RuntimeError) as exc:
-        raise NoDeviceError(f"No OpenCL platform found: {looked_for}; the loader said: {exc}") from exc
-    candidates = []
-    for platform in platforms:
-        if platform_hint and platform_hint.lower() not in platform.name.lower():
-            continue
-        try:
-            devices = platform.get_devices()
-        except cl.Error:
-            continue
-        for device in devices:
-            if device_hint and device_hint.lower() not in device.name.lower():
-                continue
-            if "cl_khr_fp64" not in device.extensions:
-                continue  # float64 accumulation is part of every precision
-            candidates.append((platform, device))
-    if not candidates:
-        hint = ""
-        if platform_hint or device_hint:
-            hint = f" matching platform={platform_hint!r} device={device_hint!r}"
-        raise NoDeviceError(f"No OpenCL device with float64 support{hint} found: {looked_for}.")
-
-    # default: PoCL's CPU device first (the newest PoCL when several are installed: a newer
-    # LLVM targets the CPU better, e.g. Debian's 3.1 emits AVX-512 where PyPI's 3.0 stops at
-    # AVX2, measured faster: docs/performance.md), then any CPU, then the rest
-    def rank(pd):
-        platform, device = pd
-        found = re.search(r"PoCL (\d+)\.(\d+)", platform.version)
-        version = (int(found.group(1)), int(found.group(2))) if found else (0, 0)
-        return (
-            "portable computing language" not in platform.name.lower(),
-            not (device.type & cl.device_type.CPU),
-            (-version[0], -version[1]),
-        )
-
-    return sorted(candidates, key=rank)[0]
-
-
-@dataclasses.dataclass
-class Packed:
-    """Element sets resident on the device: set k occupies columns offsets[k] .. + counts[k],
-    its elements in the spatial order orders[k] (indices into the set as given), its points
-    at (p - origins[k]) / unit within radii[k] of 0 and stored relative to the centre of
-    their block (``blocks``: (5, stride / vw + vw) float64 rows of the blocks' centres (3),
-    radii and sums of stored magnitudes), its attribute group g divided by scales[k, g]
-    (powers of two); ``norms`` (1 + len(parts), stride) float64 holds each stored element's
-    magnitude and part coefficients (``PairKernel.part_coefficients``), for gradient bounds."""
-
-    buffer: object
-    blocks: object
-    orders: list
-    block_table: np.ndarray
-    stride: int
-    offsets: np.ndarray
-    counts: np.ndarray
-    origins: np.ndarray
-    radii: np.ndarray
-    scales: np.ndarray
-    unit: float
-    vw: int
-    norms: np.ndarray
-    launches: dict = dataclasses.field(default_factory=dict)  # (kernel, pairs) -> Launch, see pair_sums
-    inverses: dict = dataclasses.field(default_factory=dict)  # k -> inverse_order(k)
-    gathers: dict = dataclasses.field(default_factory=dict)  # (k, fields) -> gradient_gather(k, fields)
-
-    def blocks_of(self, k):
-        """Blocks of set(s) k: int for an int, an array for an array."""
-        out = -(-self.counts[k] // self.vw)
-        return int(out) if np.ndim(out) == 0 else out
-
-    def gradient_gather(self, k: int, fields: int) -> np.ndarray:
-        """(counts[k], fields) int64: where each element's gradient field lies in the flat
-        (blocks of k, fields, vw) array the kernel's units give, in the set's own order (one
-        gather instead of a transpose and a take), made on first use."""
-        idx = self.gathers.get((k, fields))
-        if idx is None:
-            p = self.inverse_order(k)[:, None]
-            idx = self.gathers[k, fields] = ((p // self.vw) * fields + np.arange(fields)) * self.vw + p % self.vw
-        return idx
-
-    def inverse_order(self, k: int) -> np.ndarray:
-        """(counts[k],) int64: where each of set k's elements lies in its packed order
-        (``orders[k]`` inverted), made on first use."""
-        inv = self.inverses.get(k)
-        if inv is None:
-            inv = np.empty(self.counts[k], np.int64)
-            inv[self.orders[k]] = np.arange(self.counts[k])
-            self.inverses[k] = inv
-        return inv
 
 
 class Sums(NamedTuple):
@@ -402,7 +116,7 @@ class Device:
         import pyopencl as cl
 
         self._cl = cl
-        cl_platform, cl_device = _find_device(platform, device)
+        cl_platform, cl_device = find_device(platform, device)
         self.device = cl_device
         self.context = cl.Context([cl_device])
         self.queue = cl.CommandQueue(self.context)
@@ -919,92 +633,6 @@ class Device:
         sums = out_h[: 2 * n_launch].reshape(n_launch, 2)[:n]
         grads = out_h[2 * n_launch :].reshape(graded_rows, kernel.fields, kernel.vw) if with_grad else None
         return sums[:, 0], sums[:, 1], grads, out_h
-
-
-LAYOUTS_KEPT = 2  # layouts a set keeps in its memo (one per lengthscale's unit, precision, pairing)
-PACKS_KEPT, PACKS_KEPT_MAX = 4, 2**16  # packed pairs a device keeps, of at most so many columns
-
-
-@dataclasses.dataclass(frozen=True)
-class SetLayout:
-    """One element set as ``Device.pack`` lays it out: its points relative to the centre of
-    its bounding box (``origin``), in units of ``kernel.unit``, within ``radius`` of 0,
-    sorted by ``order`` and cut into blocks of ``vw``, stored relative to their block's
-    centre; attribute group g divided by ``scales[g]``; ``host`` (fields + 1, n) the stored
-    numbers and magnitudes in the kernel's precision, ``norms`` (1 + parts, n) float64,
-    ``blocks`` (5, n_blocks) the blocks' centres (3), radii and sums of magnitudes."""
-
-    n: int
-    origin: np.ndarray
-    radius: float
-    order: np.ndarray
-    host: np.ndarray
-    norms: np.ndarray
-    blocks: np.ndarray
-    scales: np.ndarray
-
-
-def set_layout(a: np.ndarray, kernel: PairKernel) -> SetLayout:
-    """The layout of one element set (fields, n) float64, in float64 before the cast: the
-    float32 numbers then stay exact at the scale of a block whatever the shape's size or
-    position, and no set depends on the others packed with it. Attributes are brought
-    near 1 by powers of two (exact)."""
-    pdim, fields, vw, n = kernel.spec.pdim, kernel.fields, kernel.vw, a.shape[1]
-    groups = kernel.groups
-    scales = np.ones(len(groups))
-    if not n:
-        return SetLayout(
-            0,
-            np.zeros(pdim),
-            0.0,
-            np.zeros(0, np.int64),
-            np.zeros((fields + 1, 0), kernel.dtype),
-            np.zeros((1 + len(kernel.parts), 0)),
-            np.zeros((5, 0)),
-            scales,
-        )
-    origin = 0.5 * (a[:pdim].min(axis=1) + a[:pdim].max(axis=1))
-    points = (a[:pdim] - origin[:, None]) / kernel.unit
-    radius = float(np.abs(points).max())
-    order = spatial_order(points)
-    block = np.array(a[:, order], np.float64)
-    points = points[:, order]
-    centres, block_radii = block_frames(points, vw)
-    block[:pdim] = points - np.repeat(centres.T, vw, axis=1)[:, :n]
-    attrs = block[pdim:]
-    for g, sl in enumerate(groups):
-        top = float(np.abs(attrs[sl]).max())
-        if top > 0:
-            scales[g] = power_of_two(top)
-            attrs[sl] /= scales[g]
-    host = np.empty((fields + 1, n), kernel.dtype)
-    host[:fields] = block
-    norms = np.empty((1 + len(kernel.parts), n))
-    norms[0] = kernel.magnitude(attrs)
-    host[fields] = norms[0]
-    norms[1:] = kernel.part_coefficients(attrs)
-    stored = np.zeros(len(centres) * vw)
-    stored[:n] = host[fields]
-    blocks = np.zeros((5, len(centres)))
-    blocks[:pdim] = centres.T
-    blocks[3] = block_radii
-    blocks[4] = stored.reshape(-1, vw).sum(axis=1)
-    for kept in (order, host, norms, blocks, scales):
-        kept.flags.writeable = False  # shared by every later pack of the set
-    return SetLayout(n, origin, radius, order, host, norms, blocks, scales)
-
-
-def _kept_layout(a: np.ndarray, kernel: PairKernel, memo: dict | None) -> SetLayout:
-    if memo is None:
-        return set_layout(a, kernel)
-    key = kernel.layout_key
-    lay = memo.pop(key, None)
-    if lay is None:
-        lay = set_layout(a, kernel)
-    memo[key] = lay  # the latest last
-    while len(memo) > LAYOUTS_KEPT:
-        memo.pop(next(iter(memo)))
-    return lay
 
 
 def _skipped_gradients(kernel: PairKernel, packed: Packed, k: int, factor: float, far) -> np.ndarray:

@@ -1,0 +1,186 @@
+"""A pair kernel as the device builds it: its codes and defines, its coefficients, and
+the rounding-error model of its sums (unit roundoffs, exp's error, the range a precision
+can square), with no device in sight."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import numpy as np
+
+from ..domain.errors import OutOfRange
+from ..domain.metrics import KernelSpec
+
+KERNEL_CODES = {"gaussian": 1, "cauchy": 2}
+PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3, "dotdot": 4}
+
+EPS = {False: 2.0**-24, True: 2.0**-53}  # unit roundoff of float32, float64
+# normalised coordinates (in units of the smallest lengthscale) a precision can square:
+# beyond it a point is farther than any kernel reaches, and is refused or computed in double
+MAX_RADIUS = {False: 1e17, True: 1e140}
+MAX_SHIFT = {False: 1e18, True: 1e150}
+# exp's relative error in units of roundoff: OpenCL's 3 ulp for the builtin (an ulp is up
+# to twice the unit roundoff); for the polynomials (EXP_IMPL 2, the default) at most 3.73
+# measured in single over 3.3e8 arguments, 3.03 in double over 2e7 (its degree-10
+# polynomial; tests/test_exp.py checks 4 over every binade in both), 5 stated
+EXP_ROUNDING = {0: 6, 1: 6, 2: 5}
+SMALLEST_NORMAL = 2.0**-126  # float32 products below it are flushed (-cl-denorms-are-zero)
+
+
+def range_precision(shapes, spec):
+    """``spec`` in a precision that can square the coordinates of all of ``shapes`` (their
+    half extent in units of the smallest lengthscale, as a launch packs them): itself when
+    it can; for ``auto`` whose single pass cannot, double alone; ``OutOfRange`` when its own
+    precision cannot (single), or double cannot either, saying what would."""
+    unit = power_of_two(min(spec.lengthscale))
+    radius = max((0.5 * float(np.ptp(s.vertices, axis=0).max()) / unit for s in shapes if s.n_vertices), default=0.0)
+    if radius <= MAX_RADIUS[False] or (spec.precision == "double" and radius <= MAX_RADIUS[True]):
+        return spec
+    if spec.precision == "auto" and radius <= MAX_RADIUS[True]:
+        return spec.with_precision("double")
+    raise out_of_range(radius, spec.precision != "single")
+
+
+def out_of_range(radius: float, double: bool):
+    """The error for coordinates ``radius`` lengthscales from their centre, more than the
+    precision asked for (``double``) can square; its advice is what would hold them."""
+
+    double = double or radius > MAX_RADIUS[True]  # single asked, but double could not either
+    return OutOfRange(
+        f"the shapes are {2 * radius:.3g} lengthscales across, more than "
+        f"{'double' if double else 'single'} precision can square ({2 * MAX_RADIUS[double]:g}): "
+        + ("use a larger lengthscale" if double else "use precision double or auto, or a larger lengthscale")
+    )
+
+
+def power_of_two(x: float) -> float:
+    """The power of two nearest to x > 0: scaling by it is exact."""
+    return math.ldexp(1.0, round(math.log2(x)))
+
+
+@dataclasses.dataclass(frozen=True)
+class PairKernel:
+    """A ``KernelSpec`` as a device runs it: with its vector width (sources per work-item,
+    the lanes of one vector: 4, 8 or 16) and its exp (0 builtin, 1 native_exp, 2 a
+    polynomial, float only; see pairsum.h).
+
+    Points are normalised by ``unit``, a power of two near the smallest lengthscale, so the
+    kernel's coefficients are of order one and r2 neither overflows nor underflows; the
+    attributes of each set by powers of two per group (``groups``) that bring them near 1.
+    """
+
+    spec: KernelSpec
+    vw: int
+    exp_impl: int = 2
+    with_bound: int = 1  # 0 only to price the bound's accumulation (bench/pair.py): no bound then
+
+    @property
+    def dtype(self):
+        return np.float64 if self.spec.double else np.float32
+
+    @property
+    def fields(self) -> int:
+        return self.spec.pdim + self.spec.adim
+
+    # (cached: a frozen instance is read on every call of a distance)
+    @functools.cached_property
+    def unit(self) -> float:
+        return power_of_two(min(self.spec.lengthscales))
+
+    @functools.cached_property
+    def coefs(self) -> np.ndarray:
+        """Per-scale coefficients in normalised units: 1/(2 l^2) (gaussian), 1/l^2 (cauchy)."""
+        rel = np.array([self.unit / l for l in self.spec.lengthscales])
+        return rel * rel * (0.5 if self.spec.point_kernel == "gaussian" else 1.0)
+
+    @property
+    def groups(self) -> list[slice]:
+        """Attribute groups scaled apart (the pairing is homogeneous in each): all of a dot;
+        each half of a dotdot; the weight of a varifold (its unit normal stays as it is)."""
+        a = self.spec.adim
+        if self.spec.pairing == "dot":
+            return [slice(0, a)]
+        if self.spec.pairing == "dotdot":
+            return [slice(0, a // 2), slice(a // 2, a)]
+        return [slice(a - 1, a)]
+
+    def magnitude(self, attrs: np.ndarray) -> np.ndarray:
+        """(n,) from (adim, n) normalised attributes: m_i with |pair(a_i, b_j)| <= m_i m_j,
+        and the pairing's rounding at most pairing_rounding() eps m_i m_j."""
+        if self.spec.pairing == "dot":
+            return np.sqrt((attrs * attrs).sum(axis=0))
+        if self.spec.pairing == "dotdot":
+            h = self.spec.adim // 2
+            return np.sqrt((attrs[:h] ** 2).sum(axis=0)) * np.sqrt((attrs[h:] ** 2).sum(axis=0))
+        return np.abs(attrs[-1])
+
+    @property
+    def parts(self) -> list[tuple[slice, int | None]]:
+        """Attribute parts whose gradients are bounded apart (those the chain rule to the
+        vertices takes apart), each with its group in ``groups`` (None: not scaled): all of a
+        dot; each half of a dotdot; a varifold's unit normal and its weight."""
+        a = self.spec.adim
+        if self.spec.pairing == "dot":
+            return [(slice(0, a), 0)]
+        if self.spec.pairing == "dotdot":
+            return [(slice(0, a // 2), 0), (slice(a // 2, a), 1)]
+        return [(slice(0, a - 1), None), (slice(a - 1, a), 0)]
+
+    def part_coefficients(self, attrs: np.ndarray) -> np.ndarray:
+        """(len(parts), n) from (adim, n) normalised attributes: c_i with
+        |d pair(a_i, b_j) / d a_i[part]| <= c_i m_j for every b_j."""
+        s = self.spec
+        if s.pairing == "dot":  # d/da_i = b_j
+            return np.ones((1, attrs.shape[1]))
+        if s.pairing == "dotdot":  # (t_j <N_i,N_j>, N_j <t_i,t_j>)
+            h = s.adim // 2
+            return np.stack([np.sqrt((attrs[h:] ** 2).sum(axis=0)), np.sqrt((attrs[:h] ** 2).sum(axis=0))])
+        # (w_i w_j g'(s) u_j, w_j g(s)), |s| <= 1: g' <= 2 (unoriented s^2), param (oriented)
+        slope = 2.0 if s.pairing == "varifold_unoriented" else s.param
+        return np.stack([slope * np.abs(attrs[-1]), np.ones(attrs.shape[1])]) * (1.0 + 1e-12)
+
+    @property
+    def exp_rounding(self) -> float:
+        """Units of roundoff in one exp, relative to its value."""
+        return EXP_ROUNDING[self.exp_impl]
+
+    @property
+    def exp_argument(self) -> float:
+        """Units of roundoff exp adds to its argument, relative to it (the polynomial's
+        x log2 e: the constant and the product)."""
+        return 2.0 if self.exp_impl == 2 else 0.0
+
+    def pairing_rounding(self) -> float:
+        """Units of roundoff in one pairing, relative to m_i m_j (the casts included)."""
+        a, s = self.spec.adim, self.spec
+        if s.pairing == "dot":
+            return a + 2
+        if s.pairing == "dotdot":
+            return 2 * (a // 2 + 2) + 1
+        if s.pairing == "varifold_unoriented":
+            return 2 * (a + 1) + 4
+        # exp(param (s - 1)): param times the error of s, the argument's own, exp, products
+        return s.param * (a + 1 + 2 * self.exp_argument) + self.exp_rounding + 3
+
+    @functools.cached_property
+    def layout_key(self) -> tuple:
+        """What a set's layout (``set_layout``) depends on."""
+        s = self.spec
+        return (s.pdim, s.adim, s.pairing, s.param, s.double, self.vw, self.unit)
+
+    def defines(self, with_grad: bool) -> dict[str, int]:
+        s = self.spec
+        return {
+            "REAL_DOUBLE": int(s.double),
+            "PDIM": s.pdim,
+            "ADIM": s.adim,
+            "POINT_KERNEL": KERNEL_CODES[s.point_kernel],
+            "NSCALES": len(s.lengthscales),
+            "PAIRING": PAIRING_CODES[s.pairing],
+            "WITH_GRAD": int(with_grad),
+            "VW": self.vw,
+            "EXP_IMPL": self.exp_impl,
+            "WITH_BOUND": self.with_bound,
+        }
