@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
-import struct
+import sys
 import threading
 import time
 from pathlib import Path
@@ -26,29 +26,8 @@ import numpy as np
 import results_file
 import serve
 
-
-def ellipse(n=40):
-    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    x = np.stack([np.cos(t), 0.5 * np.sin(t)], 1)
-    return x, np.stack([np.arange(n), (np.arange(n) + 1) % n], 1)
-
-
-def glb(instances: int) -> bytes:
-    positions = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32).tobytes()
-    doc = {
-        "asset": {"version": "2.0"},
-        "buffers": [{"byteLength": len(positions)}],
-        "bufferViews": [{"buffer": 0, "byteLength": len(positions)}],
-        "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}],
-        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
-        "nodes": [{"mesh": 0, "translation": [k, 0, 0]} for k in range(instances)],
-        "scenes": [{"nodes": list(range(instances))}],
-    }
-    text = json.dumps(doc).encode()
-    text += b" " * (-len(text) % 4)
-    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text + struct.pack("<II", len(positions), 0x004E4942)
-    chunks += positions
-    return b"glTF" + struct.pack("<II", 2, 12 + len(chunks)) + chunks
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from factories import ellipse, glb_placing  # noqa: E402 (the tests' shapes and files)
 
 
 def case_requests(name: str, url: str):
@@ -56,40 +35,14 @@ def case_requests(name: str, url: str):
     state = {}
 
     def two():
-        x, e = ellipse()
+        x, e = ellipse(40, b=0.5)
         for k, scale in enumerate((1.0, 1.1)):
             r = httpx.post(url + "/shapes", json={"vertices": (scale * x).tolist(), "edges": e.tolist()}, timeout=60)
             state[k] = r.json()["id"]
 
-    if name == "registration":
-        points = np.random.default_rng(0).uniform(-1, 1, size=(4000, 2)).tolist()
-
-        def registration():
-            """Accepted, it runs for its first iteration (or 60 s): its memory is the job's."""
-            r = httpx.post(
-                url + "/registrations",
-                timeout=600,
-                json={
-                    "source": state[0],
-                    "target": state[1],
-                    "metric": {"lengthscale": 0.3},
-                    "max_iterations": 2,
-                    "deformation": {"lengthscale": 0.5, "control_points": points},
-                },
-            )
-            if r.status_code == 202:
-                job, deadline = r.json()["job_id"], time.monotonic() + 60
-                while time.monotonic() < deadline:
-                    status = httpx.get(f"{url}/jobs/{job}", timeout=60).json()
-                    if status["status"] not in ("queued", "running") or (status["registration"] or {}).get("iteration"):
-                        break
-                    time.sleep(0.5)
-                httpx.delete(f"{url}/jobs/{job}", timeout=60)
-            return r
-
-        return two, registration
-    if name == "grid":
-        return two, lambda: httpx.post(
+    def registration(deformation: dict):
+        """Accepted, it runs for its first iteration (or 60 s): its memory is the job's."""
+        r = httpx.post(
             url + "/registrations",
             timeout=600,
             json={
@@ -97,9 +50,24 @@ def case_requests(name: str, url: str):
                 "target": state[1],
                 "metric": {"lengthscale": 0.3},
                 "max_iterations": 2,
-                "deformation": {"lengthscale": 1.0, "spacing": 1e-5},
+                "deformation": deformation,
             },
         )
+        if r.status_code == 202:
+            job, deadline = r.json()["job_id"], time.monotonic() + 60
+            while time.monotonic() < deadline:
+                status = httpx.get(f"{url}/jobs/{job}", timeout=60).json()
+                if status["status"] not in ("queued", "running") or (status["registration"] or {}).get("iteration"):
+                    break
+                time.sleep(0.5)
+            httpx.delete(f"{url}/jobs/{job}", timeout=60)
+        return r
+
+    if name == "registration":
+        points = np.random.default_rng(0).uniform(-1, 1, size=(4000, 2)).tolist()
+        return two, lambda: registration({"lengthscale": 0.5, "control_points": points})
+    if name == "grid":
+        return two, lambda: registration({"lengthscale": 1.0, "spacing": 1e-5})
     if name == "matrix":
 
         def matrix():
@@ -126,7 +94,7 @@ def case_requests(name: str, url: str):
         obj = b"v 0 0 0\nv 1 0 0\nv 0 1 0\n" + b"f 1 2 3\n" * 7_500_000
         return (lambda: None), lambda: httpx.post(url + "/shapes", files={"file": ("a.obj", obj)}, timeout=600)
     if name == "glb":
-        data = glb(1_000_000)
+        data = glb_placing(1_000_000)
         return (lambda: None), lambda: httpx.post(url + "/shapes", files={"file": ("a.glb", data)}, timeout=600)
     raise SystemExit(f"unknown case {name}")
 

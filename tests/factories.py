@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import struct
+
 import numpy as np
 import trimesh
 
@@ -140,3 +143,27 @@ def book(pages=3):
     tips = [[np.cos(a), np.sin(a), 0.5] for a in np.linspace(0, 2 * np.pi, pages, endpoint=False) + 0.3]
     faces = [[0, 1, 2 + k] for k in range(pages)]
     return np.array(spine + tips), np.array(faces)
+
+
+def glb_placing(instances: int, depth: int = 0) -> bytes:
+    """A GLB placing one triangle ``instances`` times (one node each), or with ``depth``
+    2^depth times through a chain of nodes that each place the next one twice."""
+    positions = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32).tobytes()
+    doc = {
+        "asset": {"version": "2.0"},
+        "buffers": [{"byteLength": len(positions)}],
+        "bufferViews": [{"buffer": 0, "byteLength": len(positions)}],
+        "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
+        "nodes": [{"mesh": 0, "translation": [k, 0, 0]} for k in range(instances)],
+        "scenes": [{"nodes": list(range(instances))}],
+    }
+    if depth:
+        doc["nodes"] = [{"children": [k + 1, k + 1], "translation": [1, 0, 0]} for k in range(depth)]
+        doc["nodes"].append({"mesh": 0})
+        doc["scenes"] = [{"nodes": [0]}]
+    text = json.dumps(doc).encode()
+    text += b" " * (-len(text) % 4)
+    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text + struct.pack("<II", len(positions), 0x004E4942)
+    chunks += positions
+    return b"glTF" + struct.pack("<II", 2, 12 + len(chunks)) + chunks

@@ -31,6 +31,20 @@ def upload_arrays(client, x, el, name=None):
     return r.json()
 
 
+def endless_registration(source: str, target: str) -> dict:
+    """A registration request that runs until it is cancelled (a narrow kernel, no
+    tolerance, 100,000 iterations): for tests of what runs beside it, and of cancelling."""
+    return {
+        "source": source,
+        "target": target,
+        "metric": {"lengthscale": 0.05},
+        "deformation": {"lengthscale": 0.1},
+        "noise_std": 0.001,
+        "max_iterations": 100000,
+        "tolerance": 0,
+    }
+
+
 def assert_problem(r, status, detail=None, startswith=None):
     assert r.status_code == status, r.text
     assert r.headers["content-type"] == PROBLEM

@@ -4,7 +4,6 @@ before anything is built), large geometry downloads (streamed). ``/health`` answ
 meanwhile, and the server's peak memory stays far below what building them took."""
 
 import json
-import struct
 import threading
 import time
 
@@ -12,7 +11,7 @@ import httpx
 import numpy as np
 import pytest
 
-from factories import icosphere
+from factories import glb_placing, icosphere
 from helpers import Server, free_port
 
 pytestmark = pytest.mark.slow
@@ -40,30 +39,6 @@ def peak_rss_mb(pid: int) -> float:
     raise AssertionError("no VmHWM")
 
 
-def glb(instances: int, depth: int = 0) -> bytes:
-    """A GLB placing one triangle ``instances`` times (one node each), or with ``depth``
-    2^depth times through a chain of nodes that each place the next one twice."""
-    positions = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32).tobytes()
-    doc = {
-        "asset": {"version": "2.0"},
-        "buffers": [{"byteLength": len(positions)}],
-        "bufferViews": [{"buffer": 0, "byteLength": len(positions)}],
-        "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}],
-        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
-        "nodes": [{"mesh": 0, "translation": [k, 0, 0]} for k in range(instances)],
-        "scenes": [{"nodes": list(range(instances))}],
-    }
-    if depth:
-        doc["nodes"] = [{"children": [k + 1, k + 1], "translation": [1, 0, 0]} for k in range(depth)]
-        doc["nodes"].append({"mesh": 0})
-        doc["scenes"] = [{"nodes": [0]}]
-    text = json.dumps(doc).encode()
-    text += b" " * (-len(text) % 4)
-    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text + struct.pack("<II", len(positions), 0x004E4942)
-    chunks += positions
-    return b"glTF" + struct.pack("<II", 2, 12 + len(chunks)) + chunks
-
-
 def test_large_uploads_and_downloads_leave_the_event_loop_free(tmp_path):
     port = free_port()
     with Server(tmp_path, port, CURRENTS_MAX_ELEMENTS="400000") as server:
@@ -89,9 +64,9 @@ def test_large_uploads_and_downloads_leave_the_event_loop_free(tmp_path):
         # GLBs placing one triangle 500,000 or 100,000 times, and 2^20 times from 21 nodes:
         # counted from their JSON before trimesh builds a scene
         for data, detail in (
-            (glb(500_000), "the GLB's scene description (its JSON chunk) is 24.6 MiB, more than 8"),
-            (glb(100_000), "the GLB scene has 100000 nodes, more than 65536"),
-            (glb(0, depth=20), "places 1048576 meshes with 1048576 faces in all"),
+            (glb_placing(500_000), "the GLB's scene description (its JSON chunk) is 24.6 MiB, more than 8"),
+            (glb_placing(100_000), "the GLB scene has 100000 nodes, more than 65536"),
+            (glb_placing(0, depth=20), "places 1048576 meshes with 1048576 faces in all"),
         ):
             (r,), slowest = health_while(
                 url, lambda: httpx.post(url + "/shapes", files={"file": ("a.glb", data)}, timeout=120)

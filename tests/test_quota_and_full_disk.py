@@ -17,7 +17,7 @@ from service.app import create_app
 from service.settings import Settings
 
 from factories import deform, ellipse, icosphere
-from helpers import assert_problem, free_port, upload_arrays, wait
+from helpers import assert_problem, endless_registration, free_port, upload_arrays, wait
 
 
 def test_a_matrix_whose_result_would_pass_the_quota_is_refused(tmp_path):
@@ -46,15 +46,7 @@ def test_an_ended_job_is_deleted_with_its_result_and_frees_the_quota(tmp_path):
         assert_problem(c.get(f"/jobs/{job}"), 404)
         assert_problem(c.get(f"/jobs/{job}/result"), 404)
         assert store.size_mb() < before + 1  # freed pages are not counted: later writes reuse them
-        long = {
-            "source": a,
-            "target": b,
-            "metric": {"lengthscale": 0.05},
-            "deformation": {"lengthscale": 0.1},
-            "noise_std": 0.001,
-            "max_iterations": 100000,
-            "tolerance": 0,
-        }
+        long = endless_registration(a, b)
         running = c.post("/registrations", json=long).json()["job_id"]
         wait(c, running, statuses=("running",))
         assert c.delete(f"/jobs/{running}").json()["status"] == "cancelled"  # a running job is cancelled first

@@ -16,7 +16,7 @@ from service.domain.metrics import MetricSpec
 from service.domain.readers import read_shape
 
 from factories import deform, ellipse, icosphere, shape
-from helpers import assert_problem, upload_arrays, wait
+from helpers import assert_problem, endless_registration, upload_arrays, wait
 
 
 def _hamiltonian(q, p, lv):
@@ -277,15 +277,7 @@ def test_a_registration_can_be_cancelled(client):
     x, e = ellipse(200)
     a = upload_arrays(client, x, e)["id"]
     b = upload_arrays(client, deform(x, 0.2, seed=3), e)["id"]
-    body = {
-        "source": a,
-        "target": b,
-        "metric": {"lengthscale": 0.05},
-        "deformation": {"lengthscale": 0.1},
-        "noise_std": 0.001,
-        "max_iterations": 100000,
-        "tolerance": 0,
-    }
+    body = endless_registration(a, b)
     job = client.post("/registrations", json=body).json()["job_id"]
     wait(client, job, statuses=("running",))
     while (client.get(f"/jobs/{job}").json()["registration"] or {}).get("iteration", 0) < 2:

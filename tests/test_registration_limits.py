@@ -19,7 +19,7 @@ from service.domain.shapes import from_arrays
 from service.settings import Settings
 
 from factories import deform, ellipse, icosphere
-from helpers import assert_problem, upload_arrays, wait
+from helpers import assert_problem, endless_registration, upload_arrays, wait
 
 
 @pytest.mark.parametrize("n, level, time_points", [(300, 2, 20), (1200, 2, 20), (400, 4, 8), (900, 1, 4)])
@@ -157,15 +157,7 @@ def test_a_cancel_bites_within_an_iteration(device):
 
 def test_a_running_registration_holds_no_matrix(client):
     a, b = pair(client, 200)
-    body = {
-        "source": a,
-        "target": b,
-        "metric": {"lengthscale": 0.05},
-        "deformation": {"lengthscale": 0.1},
-        "noise_std": 0.001,
-        "max_iterations": 100000,
-        "tolerance": 0,
-    }
+    body = endless_registration(a, b)
     reg = client.post("/registrations", json=body).json()["job_id"]
     wait(client, reg, statuses=("running",))
     m = client.post("/matrices", json={"shapes": [a, b], "metric": {"lengthscale": 0.3}}).json()["job_id"]

@@ -15,7 +15,7 @@ from service.settings import Settings
 
 import helpers
 from factories import deform, ellipse
-from helpers import assert_problem
+from helpers import assert_problem, endless_registration
 
 A, B, ADMIN = "key-of-alice", "key-of-bob", "key-of-the-admin"
 SECRET = "B-secret"
@@ -156,15 +156,7 @@ def test_one_key_cannot_fill_the_job_queue(tmp_path):
     with TestClient(create_app(settings)) as c:
         a = c.post("/shapes", json=curve(1), headers=auth(A)).json()["id"]
         b = c.post("/shapes", json=curve(2), headers=auth(A)).json()["id"]
-        body = {
-            "source": a,
-            "target": b,
-            "metric": {"lengthscale": 0.05},
-            "deformation": {"lengthscale": 0.1},
-            "noise_std": 0.001,
-            "max_iterations": 100000,
-            "tolerance": 0,
-        }
+        body = endless_registration(a, b)
         jobs = [c.post("/registrations", json=body, headers=auth(A)).json()["job_id"] for _ in range(3)]
         r = c.post("/registrations", json=body, headers=auth(A))
         problem = assert_problem(r, 429)
