@@ -10,6 +10,7 @@ and deleted together (foreign keys with ON DELETE CASCADE).
 from __future__ import annotations
 
 import logging
+import shutil
 import sqlite3
 import threading
 from pathlib import Path
@@ -376,16 +377,20 @@ class Store(JobRecords):
 
     def _freeing(self, write):
         """Run a write that frees space (a delete); on a full disk, give up the reserve file
-        and run it again, then shrink the log and take the reserve back if there is room."""
+        and run it again. When the disk is short of room, then give the freed pages back to
+        it and take the reserve back (otherwise later writes reuse them, and a delete costs
+        no checkpoint, which could wait for readers)."""
+        reserve = self.data_dir / "reserve.bin"
         try:
             out = write()
         except sqlite3.OperationalError as exc:
             if not _disk_full(exc):
                 raise
-            (self.data_dir / "reserve.bin").unlink(missing_ok=True)
+            reserve.unlink(missing_ok=True)
             out = write()
+        if reserve.exists() and shutil.disk_usage(self.data_dir).free >= 4 * self.RESERVE_BYTES:
+            return out
         conn = self._conn()
-        reserve = self.data_dir / "reserve.bin"
         try:
             # the log into the database (which may have to grow for it: on a full disk, with
             # the reserve's room), then the freed pages off the end of the file

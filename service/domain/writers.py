@@ -89,9 +89,8 @@ def stream_vtk(
 
 
 def stream_ply(shape: Shape, chunk: int = ROWS_A_CHUNK) -> Iterator[bytes]:
-    """ASCII PLY of a surface: double-precision x y z vertices, triangle faces."""
-    if shape.kind != "surface":
-        raise ValueError("PLY output holds surfaces: write a curve as json or vtk")
+    """ASCII PLY of a surface (``stream`` refuses a curve): double-precision x y z vertices,
+    triangle faces."""
     yield (
         "ply\nformat ascii 1.0\ncomment written by currents-service\n"
         f"element vertex {shape.n_vertices}\nproperty double x\nproperty double y\nproperty double z\n"
