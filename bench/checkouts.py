@@ -40,7 +40,7 @@ def measure(faces: int, calls: int) -> dict:
     import pair
 
     from service.compute import engine
-    from service.compute.opencl import default_device
+    from service.compute.device import default_device
 
     dev = default_device()
     S, T = pair.icosphere_pair(faces)

@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import results_file  # noqa: E402
 
 from service.compute import engine  # noqa: E402
-from service.compute.opencl import default_device  # noqa: E402
+from service.compute.device import default_device  # noqa: E402
 from service.domain.shapes import from_arrays  # noqa: E402
 
 

@@ -57,7 +57,7 @@ def build_one(v: dict) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     import numpy as np
 
-    from service.compute.opencl import default_device
+    from service.compute.device import default_device
     from service.domain.metrics import MetricSpec, plan
     from service.domain.shapes import from_arrays
 

@@ -36,10 +36,10 @@ import results_file  # noqa: E402
 
 from service.compute import engine  # noqa: E402
 from service.compute import matrix as jobs  # noqa: E402
-from service.compute.opencl import default_device  # noqa: E402
+from service.compute.device import default_device  # noqa: E402
 from service.domain.metrics import MetricSpec, plan  # noqa: E402
-from service.domain.readers import read_shape  # noqa: E402
 from service.domain.shapes import from_arrays  # noqa: E402
+from service.formats.readers import read_shape  # noqa: E402
 
 
 def torus(n_major=50, n_minor=20, seed=0):
@@ -115,7 +115,7 @@ def one_large_pair(shapes, spec, evals, device):
 def dask_comparison(name, shapes, spec, dev, address, tile_evaluations, repeats):
     from distributed import Client
 
-    from service import cluster
+    from service.jobs import cluster
 
     layout = jobs.MatrixLayout.build([str(k) for k in range(len(shapes))], None)
     comp = jobs.MatrixComputation(
@@ -164,7 +164,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.dask != "local":
         return run(args)
-    from service.cluster import LocalProcesses
+    from service.jobs.cluster import LocalProcesses
 
     with LocalProcesses(workers=2, threads=1) as cluster:
         args.dask = cluster.address

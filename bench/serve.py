@@ -32,7 +32,7 @@ def start(
     data_dir = data_dir or tempfile.mkdtemp(prefix="currents-bench-")
     full = dict(os.environ, CURRENTS_DATA_DIR=data_dir, **(env or {}))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--log-level", log_level],
+        [sys.executable, "-m", "service", "serve", "--port", str(port), "--log-level", log_level],
         cwd=ROOT,
         env=full,
     )

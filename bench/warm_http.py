@@ -31,14 +31,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pair  # noqa: E402
 import results_file  # noqa: E402
 
-from service.compute.opencl import default_device  # noqa: E402
+from service.compute.device import default_device  # noqa: E402
 from service.domain.metrics import MetricSpec, plan  # noqa: E402
 
 
 def serve(data_dir: str, port: int):
     env = dict(os.environ, CURRENTS_DATA_DIR=data_dir)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--log-level", "warning"], env=env
+        [sys.executable, "-m", "service", "serve", "--port", str(port), "--log-level", "warning"],
+        env=env,
     )
     import httpx
 

@@ -126,7 +126,7 @@ import numpy as np
 import trimesh
 
 from service.compute import engine
-from service.domain.readers import read_shape
+from service.formats.readers import read_shape
 
 port, work = sys.argv[1], Path(sys.argv[2])
 url = f"http://127.0.0.1:{port}"

@@ -27,15 +27,15 @@ def __getattr__(name: str):
 
 def distance(source, target, metric, gradient: str = "source", device=None):
     """d^2 between two shapes (paths, trimesh meshes, (vertices, faces | edges) arrays, or
-    Shapes) with its gradients and error bound, on the default device: see service.local."""
-    from .local import distance as _distance
+    Shapes) with its gradients and error bound, on the default device: see service.interfaces.python."""
+    from .interfaces.python import distance as _distance
 
     return _distance(source, target, metric, gradient, device)
 
 
 def matrix(shapes, metric, columns=None, device=None, with_bounds: bool = False):
-    """Squared distances between shapes (as for ``distance``), (r, c): see service.local."""
-    from .local import matrix as _matrix
+    """Squared distances between shapes (as for ``distance``), (r, c): see service.interfaces.python."""
+    from .interfaces.python import matrix as _matrix
 
     return _matrix(shapes, metric, columns, device, with_bounds)
 
@@ -44,7 +44,7 @@ def register(
     source, target, metric, deformation, noise_std=1.0, max_iterations=100, tolerance=1e-4, device=None, progress=None
 ):
     """Deform ``source`` onto ``target`` (LDDMM on control points, ``metric``'s d^2 as the
-    data term, ``deformation`` {"lengthscale", ...}): see service.local."""
-    from .local import register as _register
+    data term, ``deformation`` {"lengthscale", ...}): see service.interfaces.python."""
+    from .interfaces.python import register as _register
 
     return _register(source, target, metric, deformation, noise_std, max_iterations, tolerance, device, progress)

@@ -15,10 +15,10 @@ from .api import distances, docs, health, jobs, matrices, problems, registration
 from .api.context import AppContext, ShapeCache
 from .api.limits import BodyLimit
 from .api.security import PUBLIC, Guard, Keys
-from .compute.opencl import Device
-from .jobs import JobRunner
+from .compute.device import Device
+from .jobs.runner import JobRunner
 from .settings import Settings
-from .store import Store
+from .store.database import Store
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -148,7 +148,7 @@ def pytest_terminal_summary(terminalreporter):
 @pytest.fixture(scope="session")
 def device():
     """The real OpenCL device the engine uses (PoCL's CPU device by default)."""
-    from service.compute.opencl import default_device
+    from service.compute.device import default_device
 
     return default_device()
 

@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.compute import engine
 from service.domain import geometry
-from service.domain.readers import read_shape
+from service.formats.readers import read_shape
 from service.settings import Settings
 
 from factories import deform, disk2d, ellipse, helix, icosphere, shape, write_vtk
@@ -144,7 +144,7 @@ def test_bad_uploads_are_4xx_problems_and_store_nothing(client, kwargs, status, 
 
 
 def test_a_failure_while_writing_leaves_nothing_behind(client, monkeypatch):
-    import service.store as store_module
+    import service.store.shapes as store_module
 
     calls = {"n": 0}
     real = store_module._blob

@@ -16,7 +16,7 @@ pytestmark = pytest.mark.slow  # starts processes
 
 
 def run(*args):
-    return subprocess.run([sys.executable, "-m", "service.cli", *map(str, args)], capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "service", *map(str, args)], capture_output=True, text=True)
 
 
 def test_distance_between_two_files_prints_the_api_answer(tmp_path, device):

@@ -6,7 +6,7 @@ import pytest
 import trimesh
 
 import service
-from service.client import Client, ServiceError
+from service.interfaces.client import Client, ServiceError
 
 from factories import deform, ellipse, icosphere, write_vtk
 from helpers import Server, free_port

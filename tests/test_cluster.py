@@ -23,7 +23,7 @@ pytestmark = pytest.mark.slow  # starts processes
 
 @pytest.fixture(scope="module")
 def cluster():
-    from service.cluster import LocalProcesses
+    from service.jobs.cluster import LocalProcesses
 
     with LocalProcesses(workers=2, threads=1) as c:  # two single-core worker processes
         yield c.address, c.workers

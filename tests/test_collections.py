@@ -16,8 +16,8 @@ import trimesh
 from fastapi.testclient import TestClient
 
 from service.app import create_app
-from service.domain.readers import read_shape
 from service.domain.shapes import ShapeError
+from service.formats.readers import read_shape
 from service.settings import Settings
 
 import reference as ref
@@ -451,7 +451,7 @@ def test_eta_and_partial_results_of_a_cancelled_job(tmp_path):
 
 
 def run(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "service.cli", *map(str, args)], capture_output=True, text=True, **kw)
+    return subprocess.run([sys.executable, "-m", "service", *map(str, args)], capture_output=True, text=True, **kw)
 
 
 @pytest.mark.slow
@@ -487,7 +487,7 @@ def test_cli_matrix_ctrl_c_exits_130_with_one_line(tmp_path):
         [
             sys.executable,
             "-m",
-            "service.cli",
+            "service",
             "matrix",
             *map(str, paths),
             "--lengthscale",

@@ -319,7 +319,16 @@ def test_a_second_server_process_exits_at_once_naming_the_first(tmp_path):
     with Server(tmp_path, free_port()) as first:
         t0 = time.monotonic()
         out = subprocess.run(
-            [sys.executable, "-m", "service.cli", "serve", "--port", str(free_port()), "--data-dir", str(tmp_path)],
+            [
+                sys.executable,
+                "-m",
+                "service",
+                "serve",
+                "--port",
+                str(free_port()),
+                "--data-dir",
+                str(tmp_path),
+            ],
             capture_output=True,
             text=True,
             timeout=60,
@@ -398,7 +407,7 @@ def test_the_runner_outlasts_a_store_locked_longer_than_its_timeout(tmp_path, ca
     x, f = icosphere(2)
     shapes = [(deform(x, 0.2, seed=k), f) for k in range(12)]
     results = []
-    caplog.set_level(logging.WARNING, logger="service.jobs")
+    caplog.set_level(logging.WARNING, logger="service.jobs.runner")
     for locked in (True, False):
         path = tmp_path / str(locked)
         with TestClient(create_app(Settings(data_dir=path, store_timeout=0.2, tile_evaluations=1000))) as c:

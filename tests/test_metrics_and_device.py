@@ -137,7 +137,7 @@ def test_runs_on_pocl_cpu_and_builds_each_program_once(device):
 @pytest.mark.slow
 def test_missing_device_is_one_clear_sentence():
     env = dict(os.environ, CURRENTS_OPENCL_PLATFORM="no-such-platform")
-    code = "from service.compute.opencl import default_device; default_device()"
+    code = "from service.compute.device import default_device; default_device()"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode != 0
     last = out.stderr.strip().splitlines()[-1]
@@ -198,7 +198,7 @@ def test_the_metric_is_not_an_object():
 def test_layouts_and_small_packs_are_kept_and_give_the_bits_of_fresh_ones(device):
     import numpy as np
 
-    from service.compute import opencl
+    from service.compute import device as device_module
     from service.domain.metrics import plan
 
     x, f = icosphere(2)
@@ -217,18 +217,18 @@ def test_layouts_and_small_packs_are_kept_and_give_the_bits_of_fresh_ones(device
     # another lengthscale's unit: another layout, another pack; the device keeps a few
     wide = device.kernel(plan(MetricSpec.parse({"lengthscale": 3.0, "precision": "single"}), S).terms[0].kernel)
     assert device.pack(sets, wide, memos) is not kept
-    for n in range(opencl.PACKS_KEPT + 1):
+    for n in range(device_module.PACKS_KEPT + 1):
         extra = shape(x * (1.2 + n / 10), f)
         e = plan(spec, extra).terms[0].elements
         device.pack([e.fields, b.elements.fields], kernel, [e.memo, b.elements.memo])
-    assert len(device._packs) <= opencl.PACKS_KEPT
+    assert len(device._packs) <= device_module.PACKS_KEPT
     assert device.pack(sets, kernel, memos) is not kept  # pushed out by the later ones
 
 
 def test_a_distances_launch_is_kept_with_its_pack_and_gives_the_bits_of_a_fresh_one(device, monkeypatch):
     import numpy as np
 
-    from service.compute import opencl
+    from service.compute import device as device_module
     from service.domain.metrics import plan
 
     x, f = icosphere(2)
@@ -242,13 +242,13 @@ def test_a_distances_launch_is_kept_with_its_pack_and_gives_the_bits_of_a_fresh_
     first = device.pair_sums(kernel, packed, pairs, graded)
     assert len(packed.launches) == 1
     calls = []
-    original = opencl.exact_units
+    original = device_module.exact_units
 
     def counted(*args):
         calls.append(1)
         return original(*args)
 
-    monkeypatch.setattr(opencl, "exact_units", counted)
+    monkeypatch.setattr(device_module, "exact_units", counted)
     again = device.pair_sums(kernel, packed, pairs, graded)
     assert calls == []  # the kept work list, not laid out again
     fresh = device.pair_sums(kernel, device.pack(sets, kernel), pairs, graded)
@@ -257,15 +257,15 @@ def test_a_distances_launch_is_kept_with_its_pack_and_gives_the_bits_of_a_fresh_
         assert np.array_equal(one.values, first.values) and np.array_equal(one.bounds, first.bounds)
         assert one.grads[1] is None and all(np.array_equal(g, h) for g, h in zip(one.grads[::2], first.grads[::2]))
     # other pairs, or the same pairs with other gradients, are other launches; a few kept
-    for k in range(opencl.LAUNCHES_KEPT + 1):
+    for k in range(device_module.LAUNCHES_KEPT + 1):
         device.pair_sums(kernel, packed, pairs[: 1 + k % 3], [bool(k & 4)] * (1 + k % 3))
-    assert 1 < len(packed.launches) <= opencl.LAUNCHES_KEPT
+    assert 1 < len(packed.launches) <= device_module.LAUNCHES_KEPT
     # truncated sums depend on their budgets: laid out every time, never kept
     before = dict(packed.launches)
     device.pair_sums(kernel, packed, pairs, graded, budgets=np.full(3, 1e-3))
     assert packed.launches == before
     # nor are the launches of a pack larger than the device keeps (their buffers are large)
-    monkeypatch.setattr(opencl, "PACKS_KEPT_MAX", packed.stride - 1)
+    monkeypatch.setattr(device_module, "PACKS_KEPT_MAX", packed.stride - 1)
     large = device.pack(sets, kernel)
     again = device.pair_sums(kernel, large, pairs, graded)
     assert large.launches == {} and np.array_equal(again.values, first.values)

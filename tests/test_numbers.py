@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from service.compute import engine
 from service.domain.errors import OutOfRange
-from service.domain.readers import read_shape
+from service.formats.readers import read_shape
 
 import reference as ref
 from factories import deform, ellipse, helix, icosphere, shape

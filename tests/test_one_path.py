@@ -13,7 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
-from service.compute import engine, layout
+from service.compute import engine, plans
 from service.compute.matrix import compute_matrix
 from service.settings import Settings
 
@@ -79,11 +79,13 @@ def test_the_cli_gives_the_same_bits(tmp_path, device):
     a = write_vtk(tmp_path / "a.vtk", x, e.tolist())
     b = write_vtk(tmp_path / "b.vtk", deform(x, 0.2, seed=2), e.tolist())
     out = subprocess.run(
-        [sys.executable, "-m", "service.cli", "distance", a, b, "--lengthscale", "0.3"], capture_output=True, text=True
+        [sys.executable, "-m", "service", "distance", a, b, "--lengthscale", "0.3"],
+        capture_output=True,
+        text=True,
     )
     assert out.returncode == 0, out.stderr
     cli = json.loads(out.stdout)
-    from service.domain.readers import read_shape
+    from service.formats.readers import read_shape
 
     api = engine.squared_distance(read_shape(a), read_shape(b), {"lengthscale": 0.3}, device=device)
     assert cli["squared_distance"] == api.squared_distance
@@ -110,8 +112,8 @@ def test_sums_cached_by_a_version_with_other_bits_are_dropped_on_opening(tmp_pat
     # so that a cached self-term is still the bits a fresh one has
     import sqlite3
 
-    from service.compute.opencl import SUMS_VERSION
-    from service.store import Store
+    from service.compute.device import SUMS_VERSION
+    from service.store.database import Store
 
     shapes = surfaces()
     with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
@@ -240,7 +242,7 @@ def test_far_pairs_in_double_are_left_out_as_their_zeros_with_or_without_gradien
 def test_a_self_term_sums_half_its_block_pairs_and_is_the_same_bits_with_a_gradient(device, precision):
     # a set of at least HALF_MIN_BLOCKS blocks against itself: each block pair once (twice
     # weighted), with a gradient too (beside the gradient's own sum, in the same launch)
-    from service.compute import opencl
+    from service.compute import device as device_module
     from service.domain.metrics import MetricSpec, plan
 
     x, f = icosphere(4)
@@ -250,8 +252,8 @@ def test_a_self_term_sums_half_its_block_pairs_and_is_the_same_bits_with_a_gradi
     kernel = device.kernel(a.kernel)
     packed = device.pack([a.elements.fields, b.elements.fields], kernel)
     pairs = np.array([(0, 0), (0, 1), (1, 1)])
-    assert list(opencl.halves(packed, pairs)) == [True, False, True]
-    units, weights = opencl.exact_units(packed, pairs, opencl.halves(packed, pairs), 128)
+    assert list(device_module.halves(packed, pairs)) == [True, False, True]
+    units, weights = device_module.exact_units(packed, pairs, device_module.halves(packed, pairs), 128)
     nb = packed.blocks_of(0)
     work = np.bincount(units[:, 3], weights=(units[:, 2] - units[:, 1]) * weights) / packed.vw
     assert np.array_equal(work, [nb * nb, nb * nb, nb * nb])  # every block pair, once or mirrored
@@ -285,9 +287,9 @@ def test_a_graded_self_term_adds_the_blocks_before_each_block_to_its_half(device
     kernel = device.kernel(a.kernel)
     packed = device.pack([a.elements.fields], kernel)
     nb, vw = packed.blocks_of(0), packed.vw
-    assert nb >= layout.HALF_MIN_BLOCKS
-    half, hw = layout.half_units(packed, 0, device.units_wanted)
-    whole, ww = layout.half_units(packed, 0, device.units_wanted, whole=True)
+    assert nb >= plans.HALF_MIN_BLOCKS
+    half, hw = plans.half_units(packed, 0, device.units_wanted)
+    whole, ww = plans.half_units(packed, 0, device.units_wanted, whole=True)
     assert np.array_equal(whole[ww != 0], half) and np.array_equal(ww[ww != 0], hw)
     per_block = np.bincount(whole[:, 0], minlength=nb)
     assert (per_block == per_block[0]).all() and np.all(np.diff(whole[:, 0]) >= 0)
@@ -408,9 +410,9 @@ def test_a_distance_from_cached_self_terms_is_the_bits_of_a_fresh_one(tmp_path, 
 
 
 def test_the_order_a_launch_runs_its_units_in_changes_no_bits(device, monkeypatch):
-    # a half sum's units run lightest first (opencl.launch_order); in any other order each
+    # a half sum's units run lightest first (plans.launch_order); in any other order each
     # writes the same row and every sum is the same bits
-    from service.compute import opencl
+    from service.compute import device as device_module
     from service.domain.metrics import MetricSpec, plan
 
     x, f = icosphere(4)
@@ -424,7 +426,9 @@ def test_the_order_a_launch_runs_its_units_in_changes_no_bits(device, monkeypatc
     cum = np.concatenate([[0], np.cumsum(launch.ranges[:, 1] - launch.ranges[:, 0])])
     cost = (cum[launch.units[:, 2]] - cum[launch.units[:, 1]]) * np.where(launch.units[:, 3] >= 0, 1.6, 1.0)
     assert launch.order is not None and np.all(np.diff(cost[launch.order]) >= 0)
-    monkeypatch.setattr(opencl, "launch_order", lambda units, ranges, with_grad: np.arange(len(units))[::-1].copy())
+    monkeypatch.setattr(
+        device_module, "launch_order", lambda units, ranges, with_grad: np.arange(len(units))[::-1].copy()
+    )
     reversed_ = device.pair_sums(kernel, device.pack([a.elements.fields, b.elements.fields], kernel), pairs, graded)
     assert np.array_equal(lightest.values, reversed_.values) and np.array_equal(lightest.bounds, reversed_.bounds)
     assert all(np.array_equal(g, h) for g, h in zip(lightest.grads[:2], reversed_.grads[:2]))

@@ -24,7 +24,7 @@ def test_wheel_ships_the_kernels(tmp_path):
     names = set(zipfile.ZipFile(wheel).namelist())
     for source in sorted(p.name for p in (ROOT / "kernels").iterdir()):
         assert f"service/kernels/{source}" in names
-    assert "service/compute/opencl.py" in names and "service/api/app.py" not in names
+    assert "service/compute/device.py" in names and "service/api/app.py" not in names
     # installed from the wheel, the host code finds them inside the package
     site = tmp_path / "site"
     out = subprocess.run(
@@ -33,7 +33,7 @@ def test_wheel_ships_the_kernels(tmp_path):
         text=True,
     )
     assert out.returncode == 0, out.stderr[-2000:]
-    code = "from service.compute.opencl import kernel_dir; print(kernel_dir())"
+    code = "from service.compute.device import kernel_dir; print(kernel_dir())"
     found = subprocess.run(
         [sys.executable, "-c", code],
         cwd=tmp_path,

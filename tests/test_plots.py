@@ -11,8 +11,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 import service
-from service import plots
 from service.app import create_app
+from service.interfaces import plots
 from service.settings import Settings
 
 from factories import deform, ellipse, icosphere, shape, write_vtk
@@ -117,7 +117,7 @@ def test_pictures_over_http(tmp_path):
 def test_pictures_from_the_cli(tmp_path):
     shapes, _ = two_groups()
     paths = [write_vtk(tmp_path / f"s{k}.vtk", x, e.tolist()) for k, (x, e) in enumerate(shapes)]
-    run = [sys.executable, "-m", "service.cli"]
+    run = [sys.executable, "-m", "service"]
     out = subprocess.run(
         [
             *run,

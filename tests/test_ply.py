@@ -10,8 +10,8 @@ import pytest
 import trimesh
 
 from service.domain.errors import ShapeError, TooLarge
-from service.domain.ply import read_ply
-from service.domain.readers import read_shape, read_trimesh
+from service.formats.ply import read_ply
+from service.formats.readers import read_shape, read_trimesh
 
 from factories import deform, icosphere
 from helpers import Server, free_port

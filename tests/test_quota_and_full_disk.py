@@ -61,7 +61,7 @@ def _tmpfs_server(data_dir, port, size_mb):
     serve = [
         sys.executable,
         "-m",
-        "service.cli",
+        "service",
         "serve",
         "--port",
         str(port),

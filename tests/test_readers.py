@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from service.domain.readers import format_from_name, read_shape
 from service.domain.shapes import ShapeError, from_arrays
+from service.formats.readers import format_from_name, read_shape
 
 from factories import ellipse, icosphere, write_vtk
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from service.compute import engine
-from service.domain.readers import read_shape
+from service.formats.readers import read_shape
 
 import reference as ref
 

@@ -13,7 +13,7 @@ from service.compute import engine, lddmm
 from service.compute.registration import Deformation, Objective, register
 from service.domain.deformation import regular_grid
 from service.domain.metrics import MetricSpec
-from service.domain.readers import read_shape
+from service.formats.readers import read_shape
 
 from factories import deform, ellipse, icosphere, shape
 from helpers import assert_problem, endless_registration, upload_arrays, wait
@@ -354,7 +354,7 @@ def test_the_register_command_writes_the_deformed_shape(tmp_path, collection):
         "--json",
         full,
     ]
-    run = subprocess.run([sys.executable, "-m", "service.cli", *map(str, args)], capture_output=True, text=True)
+    run = subprocess.run([sys.executable, "-m", "service", *map(str, args)], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     summary = json.loads(run.stdout)
     assert summary["iterations"] == 10 and summary["output"] == str(out)

@@ -12,7 +12,7 @@ from fastapi.testclient import TestClient
 from service.api.security import BadKeys
 from service.app import create_app
 from service.settings import Settings
-from service.store import DirectoryUnusable
+from service.store.directory import DirectoryUnusable
 
 from helpers import free_port
 
@@ -66,7 +66,16 @@ def test_a_data_directory_that_cannot_be_written_is_refused(tmp_path):
 def serve(env: dict, data_dir, read_only=False) -> subprocess.CompletedProcess:
     """``currents serve`` with ``env``; ``read_only``: its data directory mounted read-only
     (a bind mount in a mount namespace of its own, as root; file modes otherwise)."""
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--port", str(free_port()), "--data-dir", str(data_dir)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "service",
+        "serve",
+        "--port",
+        str(free_port()),
+        "--data-dir",
+        str(data_dir),
+    ]
     if read_only:
         data_dir.mkdir(parents=True, exist_ok=True)
         if os.geteuid() == 0:  # root writes through file modes

@@ -5,7 +5,8 @@ def test_a_new_store_has_the_whole_schema_and_an_old_one_is_brought_up_to_it(tmp
     """SCHEMA alone makes every column; a jobs table of the first layout gains them."""
     import sqlite3
 
-    from service.store import SCHEMA, Store
+    from service.store.database import Store
+    from service.store.schema import SCHEMA
 
     fresh = sqlite3.connect(":memory:")
     fresh.executescript(SCHEMA)
@@ -27,3 +28,24 @@ def test_a_new_store_has_the_whole_schema_and_an_old_one_is_brought_up_to_it(tmp
     for folder in ("new", "old"):
         got = sqlite3.connect(tmp_path / folder / "currents.sqlite3")
         assert {r[1] for r in got.execute("PRAGMA table_info(jobs)")} == want, folder
+
+
+def test_a_store_is_stamped_with_its_version_and_a_newer_one_is_refused(tmp_path):
+    """Migrations run from the stamped version; a store from a later version is not opened
+    (its tables may mean something this version cannot read)."""
+    import sqlite3
+
+    import pytest
+
+    from service.store.database import Store
+    from service.store.directory import DirectoryUnusable
+    from service.store.schema import MIGRATIONS, VERSION
+
+    Store(tmp_path).close()
+    conn = sqlite3.connect(tmp_path / "currents.sqlite3")
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == VERSION == len(MIGRATIONS)
+    conn.execute(f"PRAGMA user_version = {VERSION + 1}")
+    conn.commit()
+    conn.close()
+    with pytest.raises(DirectoryUnusable, match=f"version {VERSION + 1}, newer"):
+        Store(tmp_path)

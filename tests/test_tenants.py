@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service import plots
 from service.app import create_app
+from service.interfaces import plots
 from service.settings import Settings
 
 import helpers
@@ -128,7 +128,7 @@ def test_a_store_of_the_earlier_layout_keeps_its_names_and_times(tmp_path):
     hold gets the shape's time, and the content row names nobody."""
     import sqlite3
 
-    from service.store import Store
+    from service.store.database import Store
 
     store = Store(tmp_path)
     conn = sqlite3.connect(tmp_path / "currents.sqlite3")
@@ -143,6 +143,7 @@ def test_a_store_of_the_earlier_layout_keeps_its_names_and_times(tmp_path):
         conn.execute("UPDATE shapes SET name = 'old-name', created_at = '2020-01-01T00:00:00.000+00:00'")
         conn.execute("DELETE FROM shape_labels")
         conn.execute("UPDATE shape_owners SET created_at = NULL")
+        conn.execute("PRAGMA user_version = 0")  # as every store written before versions were kept
     conn.close()
     store = Store(tmp_path)
     got = store.get_record(rec["id"], "")

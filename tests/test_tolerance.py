@@ -116,7 +116,7 @@ def test_the_cli_takes_a_tolerance(tmp_path):
     command = [
         sys.executable,
         "-m",
-        "service.cli",
+        "service",
         "distance",
         *paths,
         "--lengthscale",
@@ -216,7 +216,7 @@ def test_self_terms_cached_before_gradient_bounds_are_dropped_on_opening(tmp_pat
     import sqlite3
 
     from service.domain.metrics import SelfTerm
-    from service.store import Store
+    from service.store.database import Store
 
     Store(tmp_path)._conn().close()
     conn = sqlite3.connect(tmp_path / "currents.sqlite3")
@@ -225,6 +225,7 @@ def test_self_terms_cached_before_gradient_bounds_are_dropped_on_opening(tmp_pat
         "CREATE TABLE self_terms (shape_id TEXT NOT NULL, metric TEXT NOT NULL, energy REAL NOT NULL,"
         " bound REAL NOT NULL, gradient BLOB, PRIMARY KEY (shape_id, metric));"
         "INSERT INTO self_terms VALUES ('s', 'k', 1.0, 0.0, NULL);"
+        "PRAGMA user_version = 0;"  # as every store written before versions were kept
     )
     conn.commit()
     conn.close()
@@ -240,7 +241,7 @@ def _refined(path, times=2):
     16x the faces: enough for far cells at a lengthscale of a few faces)."""
     import trimesh
 
-    from service.domain.readers import read_shape
+    from service.formats.readers import read_shape
 
     s = read_shape(path)
     x, f = s.vertices, s.elements

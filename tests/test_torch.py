@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 
 from service.compute import engine  # noqa: E402
 from service.domain.shapes import from_arrays  # noqa: E402
-from service.torch import shape_distance  # noqa: E402
+from service.interfaces.torch import shape_distance  # noqa: E402
 
 from factories import deform, ellipse, icosphere  # noqa: E402
 

@@ -6,12 +6,12 @@ import collections
 import dataclasses
 import threading
 
-from ..compute.opencl import Device
+from ..compute.device import Device
 from ..domain.errors import NotFound, StoreFull, TooManyJobs
 from ..domain.shapes import Shape
-from ..jobs import JobRunner
+from ..jobs.runner import JobRunner
 from ..settings import Settings
-from ..store import Store
+from ..store.database import Store
 
 
 class ShapeCache:

@@ -12,7 +12,7 @@ from fastapi.responses import Response
 
 from ..domain.errors import Busy, TooLarge
 from ..domain.metrics import MetricSpec
-from ..pairs import cached_distance, evaluations
+from ..jobs.distances import cached_distance, evaluations
 from .deps import CallerDep, Context, visible_shape
 from .models import DistanceRequest, DistanceResponse, JobAccepted, job_accepted
 
@@ -137,7 +137,7 @@ async def _on_device(ctx: Context, request: Request, fn):
 )
 async def picture_distance_gradient(req: DistanceRequest, request: Request, ctx: Context, caller: CallerDep):
     """The source shape coloured by the norm of its d^2 gradient per vertex (PNG)."""
-    from .. import plots
+    from ..interfaces import plots
 
     spec = MetricSpec.parse(req.metric)
     source, target = visible_shape(ctx, caller, req.source), visible_shape(ctx, caller, req.target)

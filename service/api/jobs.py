@@ -108,7 +108,7 @@ PNG = {200: {"content": {"image/png": {}}, "description": "a PNG picture"}}
 @router.get("/jobs/{job_id}/heatmap.png", operation_id="get_job_heatmap", responses=PNG, response_class=Response)
 def get_job_heatmap(job: StoredJob, ctx: Context):
     """The matrix as a heatmap, a square one's rows reordered by hierarchical clustering."""
-    from .. import plots
+    from ..interfaces import plots
 
     m = _finished_matrix(job, ctx)
     png = plots.heatmap(m.squared_distances, m.row_labels, m.column_labels)
@@ -118,7 +118,7 @@ def get_job_heatmap(job: StoredJob, ctx: Context):
 @router.get("/jobs/{job_id}/embedding", operation_id="get_job_embedding", response_model=Embedding)
 def get_job_embedding(job: StoredJob, ctx: Context):
     """A 2D embedding of a square matrix's shapes (classical MDS), with its stress."""
-    from .. import plots
+    from ..interfaces import plots
 
     m = _finished_matrix(job, ctx, square=True)
     x, stress = plots.mds(m.squared_distances)
@@ -129,7 +129,7 @@ def get_job_embedding(job: StoredJob, ctx: Context):
     "/jobs/{job_id}/embedding.png", operation_id="get_job_embedding_png", responses=PNG, response_class=Response
 )
 def get_job_embedding_png(job: StoredJob, ctx: Context):
-    from .. import plots
+    from ..interfaces import plots
 
     m = _finished_matrix(job, ctx, square=True)
     return Response(plots.embedding(m.squared_distances, m.row_labels)[0], media_type="image/png")

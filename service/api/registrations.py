@@ -12,7 +12,7 @@ from ..domain.deformation import Deformation, check_noise_std
 from ..domain.errors import TooLarge
 from ..domain.metric_schema import Metric
 from ..domain.metrics import MetricSpec, applicable, check_compatible
-from ..pairs import evaluations
+from ..jobs.distances import evaluations
 from .deps import CallerDep, Context, visible_shape
 from .models import METRIC_DOC, METRIC_EXAMPLE, JobAccepted, job_accepted
 

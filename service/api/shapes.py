@@ -9,11 +9,12 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
-from ..domain import geometry, jsontext, writers
+from ..domain import geometry
 from ..domain.errors import InvalidRequest, NotFound
-from ..domain.readers import FORMATS, check_size, format_from_name, normalise_format, read_json, read_shape
 from ..domain.shapes import check_name
-from ..domain.writers import CURVE_CELLS, GEOMETRY_FORMATS
+from ..formats import jsontext, writers
+from ..formats.readers import FORMATS, check_size, format_from_name, normalise_format, read_json, read_shape
+from ..formats.writers import CURVE_CELLS, GEOMETRY_FORMATS
 from .deps import CallerDep, Context, ShapeRecordDep, StoredShape, page_cursor
 from .models import ShapeArrays, ShapeList, ShapeRecord
 from .problems import InvalidBody, UnsupportedMediaType

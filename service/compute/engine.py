@@ -33,7 +33,7 @@ from ..domain.metrics import (
 )
 from ..domain.shapes import Shape
 from . import truncation
-from .opencl import Device, default_device
+from .device import Device, default_device
 
 
 def gradient_sides(gradient: str) -> tuple[bool, bool]:

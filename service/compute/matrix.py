@@ -29,7 +29,7 @@ from ..domain.metrics import (
 from ..domain.shapes import Shape
 from ..settings import TILE_EVALUATIONS as DEFAULT_TILE_EVALUATIONS
 from . import truncation
-from .opencl import Device
+from .device import Device
 
 
 @dataclasses.dataclass(frozen=True)

@@ -22,7 +22,7 @@ from ..domain.errors import InvalidRequest
 from ..domain.metrics import MetricSpec, check_compatible
 from ..domain.shapes import Shape
 from . import engine, lddmm
-from .opencl import Device
+from .device import Device
 
 
 @dataclasses.dataclass

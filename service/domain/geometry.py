@@ -48,7 +48,7 @@ class Elements:
 
     @functools.cached_property
     def memo(self) -> dict:
-        """What devices keep with these elements (their layouts, ``opencl.Device.pack``)."""
+        """What devices keep with these elements (their layouts, ``device.Device.pack``)."""
         return {}
 
     pdim = property(lambda self: self.points.shape[1], doc="point coordinates per element")

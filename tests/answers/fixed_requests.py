@@ -43,10 +43,10 @@ def answers() -> dict:
 
     from service.app import create_app
     from service.compute import engine
+    from service.compute.device import default_device
     from service.compute.matrix import compute_matrix
-    from service.compute.opencl import default_device
     from service.compute.registration import register
-    from service.domain.readers import read_shape
+    from service.formats.readers import read_shape
     from service.settings import Settings
 
     dev = default_device()

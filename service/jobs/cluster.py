@@ -7,7 +7,7 @@ OpenCL device and packs a job's elements on it once (a per-process lazy global: 
 queues and programs are never pickled).
 
 Start workers with ``currents worker tcp://host:8786`` (one Dask thread per process, PoCL
-using the cores), or ``dask worker ADDRESS --nthreads 1 --preload service.cluster``.
+using the cores), or ``dask worker ADDRESS --nthreads 1 --preload service.jobs.cluster``.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import uuid
 
 import numpy as np
 
-from .compute.opencl import default_device
+from ..compute.device import default_device
 
 _lock = threading.Lock()
 _packed: collections.OrderedDict[str, object] = collections.OrderedDict()
@@ -48,7 +48,7 @@ def run_tile(job_key: str, specs: list, fields: tuple, pairs: np.ndarray, budget
 
 
 def dask_setup(worker) -> None:
-    """``--preload service.cluster``: build the device when the worker starts, not on its
+    """``--preload service.jobs.cluster``: build the device when the worker starts, not on its
     first tile."""
     default_device()
 
@@ -152,7 +152,7 @@ class LocalProcesses:
                     [
                         sys.executable,
                         "-m",
-                        "service.cli",
+                        "service",
                         "worker",
                         self.address,
                         "--name",

@@ -7,9 +7,9 @@ import json
 import sys
 from pathlib import Path
 
-from .domain import metric_schema as schema
-from .domain.errors import CurrentsError, NoDeviceError, ShapeError
-from .domain.metrics import GRADIENTS, MetricSpec
+from ..domain import metric_schema as schema
+from ..domain.errors import CurrentsError, NoDeviceError, ShapeError
+from ..domain.metrics import GRADIENTS, MetricSpec
 
 
 def _metric_options(p: argparse.ArgumentParser) -> None:
@@ -59,8 +59,8 @@ def _spec(args) -> MetricSpec:
 
 
 def cmd_distance(args) -> int:
-    from .compute import engine
-    from .domain.readers import read_shape
+    from ..compute import engine
+    from ..formats.readers import read_shape
 
     spec = _spec(args)
 
@@ -132,10 +132,10 @@ class Progress:
 
 
 def cmd_matrix(args) -> int:
-    from .compute.matrix import compute_matrix
-    from .compute.opencl import default_device
-    from .domain.readers import read_shape
-    from .domain.results import RESULT_FORMATS, LabelledMatrix
+    from ..compute.device import default_device
+    from ..compute.matrix import compute_matrix
+    from ..domain.results import RESULT_FORMATS, LabelledMatrix
+    from ..formats.readers import read_shape
 
     spec = _spec(args)
     out = args.output
@@ -172,11 +172,11 @@ def cmd_matrix(args) -> int:
 
 
 def cmd_register(args) -> int:
-    from .compute.opencl import default_device
-    from .compute.registration import register
-    from .domain import writers
-    from .domain.readers import format_from_name, read_shape
-    from .domain.shapes import with_vertices
+    from ..compute.device import default_device
+    from ..compute.registration import register
+    from ..domain.shapes import with_vertices
+    from ..formats import writers
+    from ..formats.readers import format_from_name, read_shape
 
     spec = _spec(args)
     fmt = None
@@ -231,17 +231,17 @@ def cmd_register(args) -> int:
 def cmd_serve(args) -> int:
     import uvicorn
 
-    from .app import create_app
-    from .settings import Settings
+    from ..app import create_app
+    from ..settings import Settings
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("data_dir", args.data_dir)) if v}
     settings = Settings(**overrides)
-    from .store import lock_directory
+    from ..store.directory import lock_directory
 
     # unusable keys, a read-only or busy directory: one line now, before uvicorn starts
     app = create_app(settings)
     lock_directory(Path(settings.data_dir)).close()
-    from .http_protocol import guarded_protocol
+    from ..api.http_protocol import guarded_protocol
 
     # the protocol bounds the connections (per client address, and all of them, making room
     # by closing stalled ones), so uvicorn's own cap, which 503s once stalled ones fill it, is off
@@ -267,7 +267,7 @@ def cmd_worker(args) -> int:
         "--nworkers",
         str(args.nworkers),
         "--preload",
-        "service.cluster",
+        "service.jobs.cluster",
         "--no-dashboard",
     ]
     if args.name:
@@ -279,7 +279,7 @@ def cmd_worker(args) -> int:
 
 
 def cmd_openapi(args) -> int:
-    from .app import create_app
+    from ..app import create_app
 
     text = json.dumps(create_app().openapi(), indent=2, sort_keys=True) + "\n"
     if args.output:

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..domain.errors import ShapeError, TooLarge, UnknownFormat
+from ..domain.shapes import Shape, check_name, from_arrays
 from . import glb, jsontext
-from .errors import ShapeError, TooLarge, UnknownFormat
 from .off import read_off
 from .ply import read_ply
-from .shapes import Shape, check_name, from_arrays
 
 FORMATS = ("ply", "obj", "stl", "off", "glb", "vtk", "json")
 

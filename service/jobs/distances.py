@@ -3,11 +3,11 @@
 
 from __future__ import annotations
 
-from .compute import engine
-from .compute.opencl import Device
-from .domain.metrics import MetricSpec, check_compatible, plan, self_term_key
-from .domain.shapes import Shape
-from .store import Store
+from ..compute import engine
+from ..compute.device import Device
+from ..domain.metrics import MetricSpec, check_compatible, plan, self_term_key
+from ..domain.shapes import Shape
+from ..store.database import Store
 
 
 def evaluations(source: Shape, target: Shape, spec: MetricSpec) -> int:

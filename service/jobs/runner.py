@@ -17,7 +17,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .compute.matrix import (
+from ..compute.device import Device
+from ..compute.matrix import (
     DEFAULT_TILE_EVALUATIONS,
     InProcessTiles,
     MatrixComputation,
@@ -25,10 +26,9 @@ from .compute.matrix import (
     MatrixRun,
     TileBackend,
 )
-from .compute.opencl import Device
-from .domain.errors import ShapeGone
-from .domain.metrics import MetricSpec
-from .domain.shapes import Shape
+from ..domain.errors import ShapeGone
+from ..domain.metrics import MetricSpec
+from ..domain.shapes import Shape
 
 log = logging.getLogger(__name__)
 PROGRESS_INTERVAL = 0.2  # seconds between a registration's progress writes
@@ -299,7 +299,7 @@ class JobRunner:
         self.store.put_result(job_id, *run.assemble(terms, values, terms2))
 
     def _run_distance(self, job: dict) -> None:
-        from .pairs import cached_distance
+        from .distances import cached_distance
 
         (source,), (target,) = job["rows"], job["columns"]
         self._check(job["id"])
@@ -321,9 +321,9 @@ class JobRunner:
     def _run_registration(self, job: dict) -> None:
         """Register the job's source onto its target from the start (an interrupted
         registration begins again), its progress written after every iteration."""
-        from .compute.registration import Cancelled, register
-        from .domain import geometry
-        from .domain.shapes import with_vertices
+        from ..compute.registration import Cancelled, register
+        from ..domain import geometry
+        from ..domain.shapes import with_vertices
 
         (source_id,), (target_id,) = job["rows"], job["columns"]
         source, target = self._load(source_id), self._load(target_id)
@@ -401,8 +401,8 @@ class JobRunner:
 def registered_name(name: str) -> str:
     """The name a registered shape is stored under: its source's, less a file extension,
     with "-registered"."""
-    from .domain.errors import UnknownFormat
-    from .domain.readers import format_from_name
+    from ..domain.errors import UnknownFormat
+    from ..formats.readers import format_from_name
 
     stem, dot, _ = name.rpartition(".")
     if dot and stem:

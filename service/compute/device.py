@@ -1,6 +1,6 @@
 """OpenCL host side: the device, its programs built once per context, and the one pair-sum
 primitive every computation goes through (which device: ``platforms``; a kernel and its
-rounding model: ``pair_kernel``; packed sets: ``packing``; work lists: ``layout``).
+rounding model: ``pair_kernel``; packed sets: ``packing``; work lists: ``plans``; spatial order and blocks: ``layout``).
 
 Nothing here knows about HTTP, storage or shapes: it sums pair terms between element sets
 given as ``(fields, n)`` arrays (see ``kernels/pairsum.h``), packed once onto the device.
@@ -26,13 +26,6 @@ import numpy as np
 
 from ..domain.errors import OutOfRange
 from ..domain.metrics import KernelSpec
-from .layout import (
-    exact_units,
-    halves,
-    launch_order,
-    one_range_units,
-    truncated_units,
-)
 from .packing import Packed, _kept_layout
 from .pair_kernel import (
     EPS,
@@ -41,6 +34,13 @@ from .pair_kernel import (
     SMALLEST_NORMAL,
     PairKernel,
     out_of_range,
+)
+from .plans import (
+    exact_units,
+    halves,
+    launch_order,
+    one_range_units,
+    truncated_units,
 )
 from .platforms import DeviceInfo, find_device, kernel_dir
 

@@ -20,7 +20,7 @@ import json
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
-from .api.problems import problem
+from .problems import problem
 
 
 def _refusal(detail: str) -> bytes:

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import struct
 
+from ..domain.errors import ShapeError, TooLarge
 from . import jsontext
-from .errors import ShapeError, TooLarge
 
 MAX_NODES = 1 << 16  # nodes of a scene graph: a body, an organ or a bone holds far fewer
 MAX_JSON = 8 << 20  # bytes of a GLB's JSON chunk (the scene; the geometry is in the BIN chunk)

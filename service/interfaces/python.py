@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .compute import engine
-from .compute.matrix import compute_matrix
-from .compute.opencl import Device, default_device
-from .domain.readers import read_shape
-from .domain.shapes import Shape, from_arrays
+from ..compute import engine
+from ..compute.device import Device, default_device
+from ..compute.matrix import compute_matrix
+from ..domain.shapes import Shape, from_arrays
+from ..formats.readers import read_shape
 
 
 def as_shape(obj) -> Shape:
@@ -61,7 +61,7 @@ def register(
     """``registration.Registration`` of source onto target (LDDMM on control points, the
     metric's d^2 as the data term): J, data_term, regularity, control_points, momenta,
     deformed_vertices (n, input_dim), history. ``progress(record)`` after every iteration."""
-    from .compute.registration import register as _register
+    from ..compute.registration import register as _register
 
     return _register(
         as_shape(source),

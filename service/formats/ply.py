@@ -18,7 +18,7 @@ import re
 
 import numpy as np
 
-from .errors import ShapeError, TooLarge
+from ..domain.errors import ShapeError, TooLarge
 
 _TYPES = {
     "char": "i1",

@@ -3,14 +3,14 @@ tensor and a fixed target, as a ``torch.autograd.Function`` whose backward is th
 exact gradient, so that it drops into PyTorch registration code as the data term.
 
     import torch
-    from service.torch import shape_distance
+    from service.interfaces.torch import shape_distance
 
     x = torch.tensor(vertices, requires_grad=True)
     loss = shape_distance(x, faces, "target.vtk", {"lengthscale": 5.0})
     loss.backward()                    # x.grad: d d^2 / d x, (n, d), in x's dtype
 
 ``target`` is a path, ``(vertices, faces | edges)`` arrays, a ``Shape``, or the id of a shape
-stored by a service (with ``client=service.client.Client(...)``). CPU tensors, float32 or
+stored by a service (with ``client=service.interfaces.client.Client(...)``). CPU tensors, float32 or
 float64; the distance itself is computed by the OpenCL kernels (in double for float64 input).
 """
 
@@ -19,10 +19,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .compute import engine
-from .compute.opencl import Device, default_device
-from .domain.shapes import Shape, from_arrays
-from .local import as_shape
+from ..compute import engine
+from ..compute.device import Device, default_device
+from ..domain.shapes import Shape, from_arrays
+from .python import as_shape
 
 
 def _target(target, client) -> Shape:

@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from .records import _array, _blob, _now
+from .codecs import _array, _blob, _now
 
 
 class JobRecords:

@@ -12,7 +12,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from .shapes import Shape
+from ..domain.shapes import Shape
 
 GEOMETRY_FORMATS = ("json", "vtk", "ply")
 CURVE_CELLS = ("lines", "polygons")

@@ -1,7 +1,7 @@
 """A Python client of the HTTP service, on httpx: shapes in (files, trimesh meshes, arrays),
 distances and labelled matrices out as numpy arrays.
 
-    from service.client import Client
+    from service.interfaces.client import Client
 
     c = Client("http://127.0.0.1:8000")          # api_key defaults to $CURRENTS_API_KEY
     a = c.upload("sub-01.vtk")["id"]
@@ -22,7 +22,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from .domain.results import LabelledMatrix
+from ..domain.results import LabelledMatrix
 
 
 class ServiceError(Exception):

@@ -11,7 +11,7 @@ import re
 
 import numpy as np
 
-from .errors import ShapeError, TooLarge
+from ..domain.errors import ShapeError, TooLarge
 
 _HEADER = re.compile(r"(ST)?(C)?(N)?OFF")
 _INTEGER = re.compile(r"[0-9]+")

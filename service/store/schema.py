@@ -1,0 +1,158 @@
+"""The store's tables, complete, and the migrations that bring an older store to them.
+
+``SCHEMA`` is the whole schema: a new store is made from it alone and stamped with the
+latest version (``PRAGMA user_version``). ``MIGRATIONS[v]`` brings a store of version ``v``
+to ``v + 1``; stores written before versions were kept are version 0, whatever their age,
+so the first migration inspects the tables instead of trusting a number.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from collections.abc import Callable
+
+from .directory import DirectoryUnusable
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS shapes (
+    seq          INTEGER PRIMARY KEY AUTOINCREMENT,
+    id           TEXT NOT NULL UNIQUE,
+    name         TEXT,
+    kind         TEXT NOT NULL,
+    dim          INTEGER NOT NULL,
+    input_dim    INTEGER NOT NULL,
+    n_vertices   INTEGER NOT NULL,
+    n_elements   INTEGER NOT NULL,
+    dropped      INTEGER NOT NULL,
+    created_at   TEXT NOT NULL,
+    vertices     BLOB NOT NULL,
+    elements     BLOB NOT NULL
+);
+CREATE TABLE IF NOT EXISTS representations (
+    shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
+    name         TEXT NOT NULL,
+    points       BLOB NOT NULL,
+    attrs        BLOB NOT NULL,
+    PRIMARY KEY (shape_id, name)
+);
+CREATE TABLE IF NOT EXISTS jobs (
+    id               TEXT PRIMARY KEY,
+    status           TEXT NOT NULL,
+    metric_key       TEXT NOT NULL,
+    rows             TEXT NOT NULL,
+    columns          TEXT,
+    total_pairs      INTEGER NOT NULL,
+    done_pairs       INTEGER NOT NULL DEFAULT 0,
+    tile_evaluations INTEGER NOT NULL,
+    error            TEXT,
+    created_at       TEXT NOT NULL,
+    updated_at       TEXT NOT NULL,
+    result           BLOB,
+    run_started_at   REAL,
+    run_start_pairs  INTEGER,
+    kind             TEXT NOT NULL DEFAULT 'matrix',
+    params           TEXT,
+    progress         TEXT,
+    owner            TEXT NOT NULL DEFAULT ''
+);
+CREATE TABLE IF NOT EXISTS tiles (
+    job_id       TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
+    tile         INTEGER NOT NULL,
+    cross_terms  BLOB NOT NULL,
+    PRIMARY KEY (job_id, tile)
+);
+CREATE TABLE IF NOT EXISTS shape_owners (
+    shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
+    owner        TEXT NOT NULL,
+    created_at   TEXT,
+    PRIMARY KEY (shape_id, owner)
+);
+CREATE TABLE IF NOT EXISTS shape_labels (
+    seq          INTEGER PRIMARY KEY AUTOINCREMENT,
+    shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
+    owner        TEXT NOT NULL,
+    name         TEXT NOT NULL,
+    UNIQUE (shape_id, owner, name)
+);
+CREATE TABLE IF NOT EXISTS self_terms (
+    shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
+    metric       TEXT NOT NULL,
+    energy       REAL NOT NULL,
+    bound        REAL NOT NULL,
+    gradient     BLOB,
+    gradient_bound REAL NOT NULL DEFAULT 0,
+    PRIMARY KEY (shape_id, metric)
+);
+CREATE TABLE IF NOT EXISTS meta (
+    key          TEXT PRIMARY KEY,
+    value        TEXT NOT NULL
+);
+"""
+
+
+def _catch_up_unversioned(c: sqlite3.Connection) -> None:
+    """Version 0 -> 1: a store of any version before migrations were numbered, brought to
+    ``SCHEMA`` by looking at what it has (each step does nothing where it is not needed)."""
+
+    have = {r["name"] for r in c.execute("PRAGMA table_info(jobs)")}
+    for column, decl in (
+        ("run_started_at", "REAL"),
+        ("run_start_pairs", "INTEGER"),
+        ("kind", "TEXT NOT NULL DEFAULT 'matrix'"),
+        ("params", "TEXT"),
+        ("progress", "TEXT"),
+    ):
+        if column not in have:
+            c.execute(f"ALTER TABLE jobs ADD COLUMN {column} {decl}")
+    # self-terms cached before they carried their error bounds: a cache, dropped
+    if not {"bound", "gradient_bound"} <= {r["name"] for r in c.execute("PRAGMA table_info(self_terms)")}:
+        c.execute("DROP TABLE self_terms")
+        c.executescript(SCHEMA)
+    if "owner" not in {r["name"] for r in c.execute("PRAGMA table_info(jobs)")}:
+        c.execute("ALTER TABLE jobs ADD COLUMN owner TEXT NOT NULL DEFAULT ''")
+    # labels kept by an earlier version (before owners), or a shape's one name before that
+    if c.execute("SELECT name FROM sqlite_master WHERE name = 'shape_names'").fetchone():
+        c.execute(
+            "INSERT OR IGNORE INTO shape_labels (shape_id, owner, name) SELECT shape_id, '', name"
+            " FROM shape_names ORDER BY seq"
+        )
+        c.execute("DROP TABLE shape_names")
+    c.execute(
+        "INSERT OR IGNORE INTO shape_labels (shape_id, owner, name) SELECT id, '', name FROM shapes"
+        " WHERE name IS NOT NULL AND id NOT IN (SELECT shape_id FROM shape_labels) ORDER BY seq"
+    )
+    # shapes stored before owners: the one user's (the owner of a service without keys)
+    c.execute(
+        "INSERT OR IGNORE INTO shape_owners (shape_id, owner) SELECT id, '' FROM shapes"
+        " WHERE id NOT IN (SELECT shape_id FROM shape_owners)"
+    )
+    # an owner's upload time, kept beside its hold since owners share content: the
+    # holds of an earlier version get the shape's time (the first uploader's, as shown then)
+    if "created_at" not in {r["name"] for r in c.execute("PRAGMA table_info(shape_owners)")}:
+        c.execute("ALTER TABLE shape_owners ADD COLUMN created_at TEXT")
+    c.execute(
+        "UPDATE shape_owners SET created_at = (SELECT created_at FROM shapes WHERE id = shape_id)"
+        " WHERE created_at IS NULL"
+    )
+    # a shape's content row names nobody: its labels are its owners' (copied above)
+    c.execute("UPDATE shapes SET name = NULL WHERE name IS NOT NULL")
+
+
+MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (_catch_up_unversioned,)
+VERSION = len(MIGRATIONS)
+
+
+def create_or_migrate(c: sqlite3.Connection) -> None:
+    """Make the schema in an empty database, or migrate an older one to ``VERSION`` (the
+    tables it lacks created first: a migration may read them)."""
+    fresh = c.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'shapes'").fetchone() is None
+    c.executescript(SCHEMA)
+    version = VERSION if fresh else c.execute("PRAGMA user_version").fetchone()[0]
+    if version > VERSION:
+        raise DirectoryUnusable(
+            f"the store in the data directory is of version {version}, newer than this service's"
+            f" {VERSION}: run a newer currents-service on it (CURRENTS_DATA_DIR)"
+        )
+    for step in MIGRATIONS[version:]:
+        step(c)
+    c.execute(f"PRAGMA user_version = {VERSION}")
