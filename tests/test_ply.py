@@ -11,7 +11,8 @@ import trimesh
 
 from service.domain.errors import ShapeError, TooLarge
 from service.formats.ply import read_ply
-from service.formats.readers import read_shape, read_trimesh
+from service.formats.readers import read_shape
+from service.formats.via_trimesh import read_trimesh
 
 from factories import deform, icosphere
 from helpers import Server, free_port

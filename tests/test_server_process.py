@@ -37,7 +37,7 @@ def test_a_killed_server_resumes_its_matrix_job(tmp_path, device):
     """SIGKILL mid-job (no shutdown at all): the restarted server finishes the job from its
     stored tiles, and the matrix is the in-process one."""
     from service.compute import matrix as jobs
-    from service.formats.readers import read_json
+    from service.formats.json_arrays import read_json
 
     x, f = icosphere(2)
     bodies = [{"vertices": deform(x, 0.2, seed=k).tolist(), "faces": f.tolist()} for k in range(30)]

@@ -13,7 +13,8 @@ from ..domain import geometry
 from ..domain.errors import InvalidRequest, NotFound
 from ..domain.shapes import check_name
 from ..formats import jsontext, writers
-from ..formats.readers import FORMATS, check_size, format_from_name, normalise_format, read_json, read_shape
+from ..formats.json_arrays import read_json
+from ..formats.readers import FORMATS, check_size, format_from_name, normalise_format, read_shape
 from ..formats.writers import CURVE_CELLS, GEOMETRY_FORMATS
 from .deps import CallerDep, Context, ShapeRecordDep, StoredShape, page_cursor
 from .models import ShapeArrays, ShapeList, ShapeRecord
