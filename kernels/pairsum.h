@@ -27,13 +27,12 @@
  */
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 
-#define KERNEL_GAUSSIAN 1
-#define KERNEL_CAUCHY 2
-
-#define PAIRING_DOT 1
-#define PAIRING_VARIFOLD_UNORIENTED 2
-#define PAIRING_VARIFOLD_ORIENTED 3
-#define PAIRING_DOTDOT 4
+/* KERNEL_GAUSSIAN, ..., PAIRING_DOT, ...: the codes of POINT_KERNEL and PAIRING, defined by
+ * the host from the tables of service/compute/formulas.py (a pairing is added there, with its
+ * branch of pairing() below) */
+#ifndef PAIRING_DOT
+#error "build with the codes of service/compute/formulas.py (formulas.codes())"
+#endif
 
 /* VW: sources per work-item, the lanes of one vector (4, 8 or 16; 16 fills an AVX-512
  * register, or gives two independent 8-wide chains on AVX2, which hides exp's latency) */

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from service.compute.formulas import PAIRINGS, POINT_KERNELS
 from service.compute.pair_kernel import EXP_ROUNDING, PairKernel
 
 U = {False: 2.0**-24, True: 2.0**-53}  # unit roundoff of float32, float64
@@ -22,9 +23,9 @@ def _defines(double):
         "EXP_IMPL": 2,
         "PDIM": 3,
         "ADIM": 3,
-        "POINT_KERNEL": 1,
+        "POINT_KERNEL": POINT_KERNELS["gaussian"].code,
         "NSCALES": 1,
-        "PAIRING": 1,
+        "PAIRING": PAIRINGS["dot"].code,
         "WITH_GRAD": 0,
     }
 

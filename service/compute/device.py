@@ -26,6 +26,7 @@ import numpy as np
 
 from ..domain.errors import OutOfRange
 from ..domain.metrics import KernelSpec
+from .formulas import codes
 from .packing import Packed, _kept_layout
 from .pair_kernel import (
     EPS,
@@ -164,11 +165,12 @@ class Device:
 
     def build(self, path: Path, function: str, defines: dict[str, int], denormals_to_zero: bool = False):
         """Kernel ``function`` of the OpenCL source ``path`` built with ``defines``, once per
-        context (``pairsum.h`` is on the include path)."""
+        context (``pairsum.h`` is on the include path, the codes of its point kernels and
+        pairings, ``formulas.codes()``, among the defines)."""
         key = (str(path), function, tuple(sorted(defines.items())))
         knl = self._kernels.get(key)
         if knl is None:
-            options = [f"-D{k}={v}" for k, v in defines.items()]
+            options = [f"-D{k}={v}" for k, v in {**codes(), **defines}.items()]
             options += ["-I", str(kernel_dir())]
             if denormals_to_zero:
                 # denormal products of tiny area-weighted normals are slow (measured);

@@ -12,9 +12,7 @@ import numpy as np
 
 from ..domain.errors import OutOfRange
 from ..domain.metrics import KernelSpec
-
-KERNEL_CODES = {"gaussian": 1, "cauchy": 2}
-PAIRING_CODES = {"dot": 1, "varifold_unoriented": 2, "varifold_oriented": 3, "dotdot": 4}
+from .formulas import PAIRINGS, POINT_KERNELS, ExpError, Pairing
 
 EPS = {False: 2.0**-24, True: 2.0**-53}  # unit roundoff of float32, float64
 # normalised coordinates (in units of the smallest lengthscale) a precision can square:
@@ -93,53 +91,33 @@ class PairKernel:
     def coefs(self) -> np.ndarray:
         """Per-scale coefficients in normalised units: 1/(2 l^2) (gaussian), 1/l^2 (cauchy)."""
         rel = np.array([self.unit / l for l in self.spec.lengthscales])
-        return rel * rel * (0.5 if self.spec.point_kernel == "gaussian" else 1.0)
+        return rel * rel * POINT_KERNELS[self.spec.point_kernel].coefficient
+
+    @functools.cached_property
+    def pairing(self) -> Pairing:
+        """The pairing's row of facts (``formulas.PAIRINGS``)."""
+        return PAIRINGS[self.spec.pairing]
 
     @property
     def groups(self) -> list[slice]:
-        """Attribute groups scaled apart (the pairing is homogeneous in each): all of a dot;
-        each half of a dotdot; the weight of a varifold (its unit normal stays as it is)."""
-        a = self.spec.adim
-        if self.spec.pairing == "dot":
-            return [slice(0, a)]
-        if self.spec.pairing == "dotdot":
-            return [slice(0, a // 2), slice(a // 2, a)]
-        return [slice(a - 1, a)]
+        """Attribute groups scaled apart (``formulas.Pairing.groups``)."""
+        return self.pairing.groups(self.spec.adim)
 
     def magnitude(self, attrs: np.ndarray) -> np.ndarray:
         """(n,) from (adim, n) normalised attributes: m_i with |pair(a_i, b_j)| <= m_i m_j,
         and the pairing's rounding at most pairing_rounding() eps m_i m_j."""
-        if self.spec.pairing == "dot":
-            return np.sqrt((attrs * attrs).sum(axis=0))
-        if self.spec.pairing == "dotdot":
-            h = self.spec.adim // 2
-            return np.sqrt((attrs[:h] ** 2).sum(axis=0)) * np.sqrt((attrs[h:] ** 2).sum(axis=0))
-        return np.abs(attrs[-1])
+        return self.pairing.magnitude(attrs)
 
     @property
     def parts(self) -> list[tuple[slice, int | None]]:
-        """Attribute parts whose gradients are bounded apart (those the chain rule to the
-        vertices takes apart), each with its group in ``groups`` (None: not scaled): all of a
-        dot; each half of a dotdot; a varifold's unit normal and its weight."""
-        a = self.spec.adim
-        if self.spec.pairing == "dot":
-            return [(slice(0, a), 0)]
-        if self.spec.pairing == "dotdot":
-            return [(slice(0, a // 2), 0), (slice(a // 2, a), 1)]
-        return [(slice(0, a - 1), None), (slice(a - 1, a), 0)]
+        """Attribute parts whose gradients are bounded apart, each with its group in
+        ``groups`` (``formulas.Pairing.parts``)."""
+        return self.pairing.parts(self.spec.adim)
 
     def part_coefficients(self, attrs: np.ndarray) -> np.ndarray:
         """(len(parts), n) from (adim, n) normalised attributes: c_i with
         |d pair(a_i, b_j) / d a_i[part]| <= c_i m_j for every b_j."""
-        s = self.spec
-        if s.pairing == "dot":  # d/da_i = b_j
-            return np.ones((1, attrs.shape[1]))
-        if s.pairing == "dotdot":  # (t_j <N_i,N_j>, N_j <t_i,t_j>)
-            h = s.adim // 2
-            return np.stack([np.sqrt((attrs[h:] ** 2).sum(axis=0)), np.sqrt((attrs[:h] ** 2).sum(axis=0))])
-        # (w_i w_j g'(s) u_j, w_j g(s)), |s| <= 1: g' <= 2 (unoriented s^2), param (oriented)
-        slope = 2.0 if s.pairing == "varifold_unoriented" else s.param
-        return np.stack([slope * np.abs(attrs[-1]), np.ones(attrs.shape[1])]) * (1.0 + 1e-12)
+        return self.pairing.coefficients(attrs, self.spec.param)
 
     @property
     def exp_rounding(self) -> float:
@@ -154,15 +132,7 @@ class PairKernel:
 
     def pairing_rounding(self) -> float:
         """Units of roundoff in one pairing, relative to m_i m_j (the casts included)."""
-        a, s = self.spec.adim, self.spec
-        if s.pairing == "dot":
-            return a + 2
-        if s.pairing == "dotdot":
-            return 2 * (a // 2 + 2) + 1
-        if s.pairing == "varifold_unoriented":
-            return 2 * (a + 1) + 4
-        # exp(param (s - 1)): param times the error of s, the argument's own, exp, products
-        return s.param * (a + 1 + 2 * self.exp_argument) + self.exp_rounding + 3
+        return self.pairing.rounding(self.spec.adim, self.spec.param, ExpError(self.exp_rounding, self.exp_argument))
 
     @functools.cached_property
     def layout_key(self) -> tuple:
@@ -176,9 +146,9 @@ class PairKernel:
             "REAL_DOUBLE": int(s.double),
             "PDIM": s.pdim,
             "ADIM": s.adim,
-            "POINT_KERNEL": KERNEL_CODES[s.point_kernel],
+            "POINT_KERNEL": POINT_KERNELS[s.point_kernel].code,
             "NSCALES": len(s.lengthscales),
-            "PAIRING": PAIRING_CODES[s.pairing],
+            "PAIRING": self.pairing.code,
             "WITH_GRAD": int(with_grad),
             "VW": self.vw,
             "EXP_IMPL": self.exp_impl,
