@@ -37,7 +37,7 @@ import results_file  # noqa: E402
 from service.compute import engine  # noqa: E402
 from service.compute import matrix as jobs  # noqa: E402
 from service.compute.device import default_device  # noqa: E402
-from service.domain.metrics import MetricSpec, plan  # noqa: E402
+from service.domain.metrics import MetricSpec, bind_matrix, plan  # noqa: E402
 from service.domain.shapes import from_arrays  # noqa: E402
 from service.formats.readers import read_shape  # noqa: E402
 
@@ -118,9 +118,8 @@ def dask_comparison(name, shapes, spec, dev, address, tile_evaluations, repeats)
     from service.jobs import cluster
 
     layout = jobs.MatrixLayout.build([str(k) for k in range(len(shapes))], None)
-    comp = jobs.MatrixComputation(
-        shapes, layout, MetricSpec.parse(spec).with_precision("single"), dev, tile_evaluations
-    )
+    bound = bind_matrix(MetricSpec.parse(spec).with_precision("single"), [(s.kind, s.dim) for s in shapes])
+    comp = jobs.MatrixComputation(shapes, layout, bound, dev, tile_evaluations)
     todo = list(range(len(comp.tiles)))
     t_local = t_dask = math.inf
     device_s = 0.0

@@ -45,6 +45,16 @@ def endless_registration(source: str, target: str) -> dict:
     }
 
 
+def submit_matrix(runner, ids, metric, kind="curve", dim=2) -> str:
+    """A matrix job submitted to the runner as the API would, without the API's checks (a
+    job over ids the store may not hold): its id."""
+    from service.domain.metrics import BoundMetric, MetricSpec
+    from service.jobs.kinds import MatrixJob
+
+    bound = BoundMetric(MetricSpec.parse(metric).for_kind(kind), kind, dim)
+    return runner.submit(MatrixJob(list(ids), None, bound, runner.tile_evaluations))
+
+
 def assert_problem(r, status, detail=None, startswith=None):
     assert r.status_code == status, r.text
     assert r.headers["content-type"] == PROBLEM

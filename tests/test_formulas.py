@@ -77,3 +77,9 @@ def test_a_pairing_is_homogeneous_in_each_of_its_groups(name):
         scaled = a.copy()
         scaled[sl] *= 8.0
         assert _pair(name, scaled, b, 3.0) == pytest.approx(8.0 * _pair(name, a, b, 3.0), rel=1e-12)
+
+
+def test_the_kernels_a_metric_may_name_are_the_tables():
+    from service.domain.metric_schema import KERNELS
+
+    assert set(KERNELS) == set(POINT_KERNELS)

@@ -20,7 +20,7 @@ from service.domain.errors import CurrentsError
 from service.settings import Settings
 
 from factories import deform, ellipse, icosphere
-from helpers import PROBLEM, Server, assert_problem, free_port, upload_arrays, wait
+from helpers import PROBLEM, Server, assert_problem, free_port, submit_matrix, upload_arrays, wait
 
 TRI = {"vertices": [[0, 0, 1], [1, 0, 1], [0, 1, 1]], "faces": [[0, 1, 2]]}
 
@@ -263,9 +263,7 @@ def test_the_runner_survives_a_store_that_fails_in_its_error_path(client, monkey
         return real(*a, **k)
 
     monkeypatch.setattr(ctx.store, "finish_job", flaky)
-    from service.domain.metrics import MetricSpec
-
-    bad = ctx.jobs.submit(ids + ["0" * 32], None, MetricSpec.parse({"lengthscale": 0.3}))
+    bad = submit_matrix(ctx.jobs, ids + ["0" * 32], {"lengthscale": 0.3})
     job = wait(client, bad, timeout=30)
     assert job["status"] == "failed" and "no longer stored" in job["error"] and calls["n"] == 3
     good = client.post("/matrices", json={"shapes": ids, "metric": {"lengthscale": 0.3}}).json()["job_id"]
@@ -290,9 +288,7 @@ def test_a_dead_runner_is_restarted_and_a_failed_job_resumed(client):
     client.delete(f"/shapes/{b}")
     job = client.post("/matrices", json={"shapes": [a], "columns": [a], "metric": {"lengthscale": 0.3}}).json()
     assert wait(client, job["job_id"])["status"] == "succeeded"
-    from service.domain.metrics import MetricSpec
-
-    failed = ctx.jobs.submit([a, b], None, MetricSpec.parse({"lengthscale": 0.3}))
+    failed = submit_matrix(ctx.jobs, [a, b], {"lengthscale": 0.3})
     assert wait(client, failed)["status"] == "failed"
     assert_problem(client.post(f"/jobs/{job['job_id']}/resume"), 409)
     assert upload_arrays(client, *b_shape)["id"] == b  # the shape is back

@@ -10,12 +10,11 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.compute import engine
 from service.compute import matrix as jobs
-from service.domain.metrics import MetricSpec
 from service.settings import Settings
 
 import reference as ref
 from factories import deform, disk2d, ellipse, helix, icosphere, shape
-from helpers import assert_problem, assert_progress_then_cancel, upload_arrays, wait
+from helpers import assert_problem, assert_progress_then_cancel, submit_matrix, upload_arrays, wait
 
 
 def make_client(path, **settings):
@@ -206,7 +205,7 @@ def test_a_job_whose_shape_disappeared_fails_with_a_reason(tmp_path):
     with make_client(tmp_path) as c:
         ids = [upload_arrays(c, x, e)["id"] for x, e in curves(3)]
         runner = c.app.state.ctx.jobs
-        job_id = runner.submit(ids + ["0" * 32], None, MetricSpec.parse({"lengthscale": 0.3}))
+        job_id = submit_matrix(runner, ids + ["0" * 32], {"lengthscale": 0.3})
         job = wait(c, job_id)
         assert job["status"] == "failed"
         assert job["error"] == f"shape {'0' * 32} is no longer stored (deleted after the job was submitted)"

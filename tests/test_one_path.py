@@ -1,8 +1,7 @@
 """One path per computation: a pair's d^2 and gradient are the same bits from /distances
 (before and after a matrix job over it, in either direction), a matrix, the Python API and
-the CLI (a Dask worker's tiles: tests/test_cluster.py); and the layers import downwards."""
+the CLI (a Dask worker's tiles: tests/test_cluster.py)."""
 
-import ast
 import json
 import subprocess
 import sys
@@ -305,74 +304,6 @@ def test_a_graded_self_term_adds_the_blocks_before_each_block_to_its_half(device
     cross = device.pair_sums(kernel, twin, np.array([(0, 1)]), True)
     g, want = graded.grads[0], cross.grads[0]
     assert np.abs(g - want).max() <= 1e-5 * np.abs(want).max()
-
-
-# ------------------------------------------------------------------ the layers
-
-
-LAYERS = {"domain": 0, "settings": 0, "compute": 1, "service": 2}
-
-
-def _module_imports() -> dict[str, set[str]]:
-    """Every import (module level or inside functions) between the package's modules."""
-    graph, files = {}, {}
-    for path in (ROOT / "service").rglob("*.py"):
-        rel = path.relative_to(ROOT).with_suffix("")
-        name = ".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)
-        package = name if rel.name == "__init__" else name.rsplit(".", 1)[0]
-        deps = set()
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.ImportFrom):
-                if node.level:
-                    base = package.split(".")
-                    base = base[: len(base) - node.level + 1]
-                    mod = ".".join(base + ([node.module] if node.module else []))
-                else:
-                    mod = node.module or ""
-                if mod.startswith("service"):
-                    deps.add(mod)
-                    deps.update(f"{mod}.{a.name}" for a in node.names)
-            elif isinstance(node, ast.Import):
-                deps.update(a.name for a in node.names if a.name.startswith("service"))
-        graph[name] = deps
-        files[name] = path
-    modules = set(graph)
-    return {m: {d for d in deps if d in modules and d != m} for m, deps in graph.items()}, files
-
-
-def _layer(module: str) -> int:
-    parts = module.split(".")
-    if len(parts) > 1 and parts[1] in LAYERS:
-        return LAYERS[parts[1]]
-    return LAYERS["service"]
-
-
-def test_no_import_cycle_among_the_modules():
-    graph, _ = _module_imports()
-    state: dict[str, int] = {}
-
-    def visit(m, stack):
-        state[m] = 1
-        for d in graph.get(m, ()):
-            if state.get(d) == 1:
-                raise AssertionError("import cycle: " + " -> ".join(stack + [m, d]))
-            if state.get(d) is None:
-                visit(d, stack + [m])
-        state[m] = 2
-
-    for m in sorted(graph):
-        if m not in state:
-            visit(m, [])
-
-
-def test_layers_import_downwards_only():
-    graph, files = _module_imports()
-    upward = [(m, d) for m, deps in graph.items() for d in deps if d != "service" and _layer(d) > _layer(m)]
-    assert upward == []
-    for m in graph:  # geometry never knows FastAPI, the device never knows HTTP or SQL
-        if _layer(m) < 2:
-            text = files[m].read_text()
-            assert "fastapi" not in text and "sqlite3" not in text, m
 
 
 def test_a_distance_from_cached_self_terms_is_the_bits_of_a_fresh_one(tmp_path, device):

@@ -49,3 +49,44 @@ def test_a_store_is_stamped_with_its_version_and_a_newer_one_is_refused(tmp_path
     conn.close()
     with pytest.raises(DirectoryUnusable, match=f"version {VERSION + 1}, newer"):
         Store(tmp_path)
+
+
+def test_jobs_of_an_earlier_version_gain_their_metrics_binding(tmp_path):
+    """Version 1 -> 2: a job kept before jobs carried their binding gets the kind of its
+    shapes and the largest of their dimensions; one whose shapes are gone reads as gone."""
+    import json
+    import sqlite3
+
+    import numpy as np
+    import pytest
+
+    from service.domain import geometry
+    from service.domain.errors import ShapeGone
+    from service.domain.shapes import from_arrays
+    from service.jobs.kinds import MatrixJob, job_of
+    from service.store.database import Store
+
+    store = Store(tmp_path)
+    t = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    flat = from_arrays(
+        np.stack([np.cos(t), np.sin(t)], 1), edges=np.stack([np.arange(12), (np.arange(12) + 1) % 12], 1)
+    )
+    raised = from_arrays(np.stack([np.cos(t), np.sin(t), 0.1 * t], 1), edges=np.asarray(flat.elements))
+    a = store.add_shape(flat, geometry.all_representations(flat))[0]["id"]
+    b = store.add_shape(raised, geometry.all_representations(raised))[0]["id"]
+    key = '{"kernel":"gaussian","lengthscale":0.5,"metric":"currents","precision":"auto"}'
+    store.create_job("old", key, [a, b], None, 3, 1000)
+    store.create_job("gone", key, [a, "0" * 32], None, 3, 1000)
+    store.close()
+    conn = sqlite3.connect(tmp_path / "currents.sqlite3")
+    conn.execute("PRAGMA user_version = 1")
+    conn.commit()
+    conn.close()
+    store = Store(tmp_path)
+    row = store.get_job("old")
+    assert row["params"]["bound"] == {"kind": "curve", "dim": 3}
+    job = job_of(row)
+    assert isinstance(job, MatrixJob) and (job.metric.kind, job.metric.dim) == ("curve", 3)
+    assert json.loads(key) == job.metric.spec.to_dict()
+    with pytest.raises(ShapeGone):
+        job_of(store.get_job("gone"))

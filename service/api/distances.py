@@ -11,8 +11,9 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 
 from ..domain.errors import Busy, TooLarge
-from ..domain.metrics import MetricSpec
+from ..domain.metrics import MetricSpec, bind
 from ..jobs.distances import cached_distance, evaluations
+from ..jobs.kinds import DistanceJob
 from .deps import CallerDep, Context, visible_shape
 from .models import DistanceRequest, DistanceResponse, JobAccepted, job_accepted
 
@@ -89,16 +90,17 @@ async def compute_distance(
     at ``/jobs/{id}/result``."""
     spec = MetricSpec.parse(req.metric)
     source, target = visible_shape(ctx, caller, req.source), visible_shape(ctx, caller, req.target)
-    cost = evaluations(source, target, spec)
+    bound = bind(spec, source, target)  # checked here, once: nothing below checks it again
+    cost = evaluations(source, target, bound)
     if as_job:
         ctx.check_jobs(caller.owner)
         ctx.check_quota()  # a job's answer is kept
-        job_id = ctx.jobs.submit_distance(req.source, req.target, spec, req.gradient, cost, owner=caller.owner)
-        return job_accepted(job_id)
+        job = DistanceJob(req.source, req.target, bound, req.gradient, cost)
+        return job_accepted(ctx.jobs.submit(job, owner=caller.owner))
     _admit(ctx, cost)
 
     def compute():
-        result = cached_distance(ctx.store, ctx.device, req.source, source, req.target, target, spec, req.gradient)
+        result = cached_distance(ctx.store, ctx.device, req.source, source, req.target, target, bound, req.gradient)
         ctx.counters["self_terms_computed"] += result.computed_self_terms
         ctx.counters["distances"] += 1
         # serialised here, off the event loop, as FastAPI would (the model's serialiser) but
@@ -141,10 +143,11 @@ async def picture_distance_gradient(req: DistanceRequest, request: Request, ctx:
 
     spec = MetricSpec.parse(req.metric)
     source, target = visible_shape(ctx, caller, req.source), visible_shape(ctx, caller, req.target)
-    _admit(ctx, evaluations(source, target, spec))
+    bound = bind(spec, source, target)
+    _admit(ctx, evaluations(source, target, bound))
 
     def draw():
-        r = cached_distance(ctx.store, ctx.device, req.source, source, req.target, target, spec, "source")
+        r = cached_distance(ctx.store, ctx.device, req.source, source, req.target, target, bound, "source")
         name = ctx.store.label(req.source, caller.sees) or req.source  # the caller's own name for it
         png = plots.gradient(
             source.vertices, source.elements, r.source_gradient[:, : source.dim], title=f"|d d^2 / d x| of {name}"

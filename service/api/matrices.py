@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from fastapi import APIRouter
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..compute.pair_kernel import range_precision
 from ..domain.errors import InvalidRequest, NotFound, TooLarge
 from ..domain.metric_schema import Metric
-from ..domain.metrics import MetricSpec, check_matrix_compatible
+from ..domain.metrics import MetricSpec, bind_matrix
+from ..jobs.kinds import MatrixJob
 from .context import AppContext
 from .deps import CallerDep, Context
 from .models import METRIC_DOC, METRIC_EXAMPLE, JobAccepted, job_accepted
@@ -68,9 +71,9 @@ def create_matrix_job(req: MatrixRequest, ctx: Context, caller: CallerDep):
         records += _check_ids(ctx, req.columns, "columns", caller.sees)
     # shapes that cannot be compared, or a metric that does not apply to them: 422 now,
     # not a failed job later
-    _, spec = check_matrix_compatible([(r["kind"], r["dim"]) for r in records], spec)
+    bound = bind_matrix(spec, [(r["kind"], r["dim"]) for r in records])
     # numbers no precision holds: 422 now, as /distances answers (auto with coordinates single
     # cannot square runs in double)
-    spec = range_precision([ctx.shapes.get(r["id"]) for r in records], spec)
-    job_id = ctx.jobs.submit(rows, req.columns, spec, owner=caller.owner)
-    return job_accepted(job_id)
+    spec = range_precision([ctx.shapes.get(r["id"]) for r in records], bound.spec)
+    job = MatrixJob(rows, req.columns, dataclasses.replace(bound, spec=spec), ctx.jobs.tile_evaluations)
+    return job_accepted(ctx.jobs.submit(job, owner=caller.owner))

@@ -11,8 +11,9 @@ from ..compute.lddmm import footprint  # (compute.registration imports scipy: no
 from ..domain.deformation import Deformation, check_noise_std
 from ..domain.errors import TooLarge
 from ..domain.metric_schema import Metric
-from ..domain.metrics import MetricSpec, applicable, check_compatible
+from ..domain.metrics import BoundMetric, MetricSpec, bind
 from ..jobs.distances import evaluations
+from ..jobs.kinds import RegistrationJob
 from .deps import CallerDep, Context, visible_shape
 from .models import METRIC_DOC, METRIC_EXAMPLE, JobAccepted, job_accepted
 
@@ -62,16 +63,17 @@ class RegistrationRequest(BaseModel):
     store_result: bool = Field(False, description="store the deformed source as a shape (its id in the result)")
 
 
-def _admit(ctx, source, target, spec, deformation: Deformation, dim: int, max_iterations: int) -> None:
+def _admit(ctx, source, target, bound: BoundMetric, deformation: Deformation, max_iterations: int) -> None:
     """422 for control points that cannot be (too many, of another dimension), 413 for a
     registration whose estimated memory or work is over the settings' limits: counted from
     the sizes, before any grid or kernel is built."""
+    dim = bound.dim
     vertices = source.embedded(dim).vertices
     n = deformation.count_points(vertices)
     if deformation.control_points != "grid":
         deformation.initial_points(vertices)  # given points of another dimension: 422 now
     est = footprint(
-        n, source.n_vertices, dim, deformation.time_points, max_iterations, evaluations(source, target, spec)
+        n, source.n_vertices, dim, deformation.time_points, max_iterations, evaluations(source, target, bound)
     )
     mb, limit_mb = est.bytes / 2**20, ctx.settings.max_registration_mb
     if mb > limit_mb:
@@ -103,19 +105,20 @@ def create_registration_job(req: RegistrationRequest, ctx: Context, caller: Call
     with store_result the deformed shape's shape_id."""
     spec = MetricSpec.parse(req.metric)
     source, target = visible_shape(ctx, caller, req.source), visible_shape(ctx, caller, req.target)
-    dim = check_compatible(source, target)
-    spec = applicable(spec, source.kind, dim)
+    bound = bind(spec, source, target)  # checked here, once, as the deformation below
     deformation = Deformation.parse(req.deformation.model_dump())
     check_noise_std(req.noise_std)
-    _admit(ctx, source, target, spec, deformation, dim, req.max_iterations)
+    _admit(ctx, source, target, bound, deformation, req.max_iterations)
     ctx.check_jobs(caller.owner)
     ctx.check_quota()  # its result (and a stored deformed shape) is kept
-    params = {
-        "deformation": deformation.to_dict(),
-        "noise_std": req.noise_std,
-        "max_iterations": req.max_iterations,
-        "tolerance": req.tolerance,
-        "store_result": req.store_result,
-    }
-    job_id = ctx.jobs.submit_registration(req.source, req.target, spec, params, owner=caller.owner)
-    return job_accepted(job_id)
+    job = RegistrationJob(
+        req.source,
+        req.target,
+        bound,
+        deformation,
+        req.noise_std,
+        req.max_iterations,
+        req.tolerance,
+        req.store_result,
+    )
+    return job_accepted(ctx.jobs.submit(job, owner=caller.owner))

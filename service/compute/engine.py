@@ -22,12 +22,13 @@ from ..domain.metrics import (
     AUTO_TOLERANCE,
     EPS64,
     GRADIENTS,
+    BoundMetric,
     MetricSpec,
     Plan,
     SelfTerm,
-    check_compatible,
+    bind,
+    bind_one,
     needs_double,
-    plan,
     squared_bound,
     squared_from,
 )
@@ -211,18 +212,19 @@ def _canonical(a: int, b: int, ids: list[str]) -> tuple[int, int]:
 
 
 def _prepare(source: Shape, target: Shape, metric):
-    dim = check_compatible(source, target)
-    spec = MetricSpec.parse(metric).for_kind(source.kind)
+    """(the metric bound to the pair, their content ids, the pair in its dimension): a
+    ``BoundMetric`` is taken as it is, anything else is bound (checked) here."""
+    bound = bind(metric, source, target)
     ids = [source.content_hash(), target.content_hash()]
-    return spec, ids, (source.embedded(dim), target.embedded(dim))
+    return bound, ids, (source.embedded(bound.dim), target.embedded(bound.dim))
 
 
-def _in_precisions(spec: MetricSpec, run):
-    """``run(spec in one precision)`` in the first of ``spec.precisions`` that holds the
-    numbers and, for auto, whose result ``good`` says is accurate enough; (spec, result)."""
-    last = len(spec.precisions) - 1
-    for n, precision in enumerate(spec.precisions):
-        concrete = spec.with_precision(precision)
+def _in_precisions(bound: BoundMetric, run):
+    """``run(bound in one precision)`` in the first of ``bound.precisions`` that holds the
+    numbers and, for auto, whose result ``good`` says is accurate enough; (bound, result)."""
+    last = len(bound.precisions) - 1
+    for n, precision in enumerate(bound.precisions):
+        concrete = bound.with_precision(precision)
         try:
             result, good = run(concrete)
         except OutOfRange:
@@ -237,30 +239,32 @@ def _in_precisions(spec: MetricSpec, run):
 def inner_product(source: Shape, target: Shape, metric, device: Device | None = None, gradient: bool = False):
     """<S, T> under ``metric`` and, with ``gradient``, d<S,T>/d(source vertices)
     (n, input_dim)."""
-    spec, ids, (s, t) = _prepare(source, target, metric)
+    bound, ids, (s, t) = _prepare(source, target, metric)
     pair = _canonical(0, 1, ids)
 
     def run(concrete):
         graded = [(0, 1)] if gradient else []
-        plans = [plan(concrete, s), plan(concrete, t)]
+        plans = [concrete.plan(s), concrete.plan(t)]
         sums = pair_sums(_device(device), plans, [pair, *graded], graded)
         value = sums.values[pair]
         grad = plans[0].vertex_gradient(sums.grads[(0, 1)]) if gradient else None
         return (value, grad), sums.bounds[pair] <= AUTO_TOLERANCE * abs(value)
 
-    _, (value, grad) = _in_precisions(spec, run)
+    _, (value, grad) = _in_precisions(bound, run)
     return value, (s.full_gradient(grad) if gradient else None)
 
 
 def self_term(shape: Shape, metric, device: Device | None = None, gradient: bool = False) -> SelfTerm:
     """<S, S> and, with ``gradient``, d<S,S>/dx = 2 x the one-sided pair-sum gradient, in
-    the shape's own dimension, with its rounding bound."""
-    spec = MetricSpec.parse(metric).for_kind(shape.kind)
+    the shape's own dimension (a ``BoundMetric``'s, the shape embedded in it), with its
+    rounding bound."""
+    bound = metric if isinstance(metric, BoundMetric) else bind_one(metric, shape)
+    spec = bound.spec
 
     def run(concrete):
-        plans, graded = [plan(concrete, shape)], [(0, 0)] if gradient else []
-        if concrete.tolerance > 0:
-            sums = _truncated(_device(device), concrete, plans, [(0, 0)], graded, None, {})
+        plans, graded = [concrete.plan(shape)], [(0, 0)] if gradient else []
+        if concrete.spec.tolerance > 0:
+            sums = _truncated(_device(device), concrete.spec, plans, [(0, 0)], graded, None, {})
         else:
             sums = pair_sums(_device(device), plans, [(0, 0)], graded)
         term = _self_term(sums, (0, 0))
@@ -268,7 +272,7 @@ def self_term(shape: Shape, metric, device: Device | None = None, gradient: bool
             term = dataclasses.replace(term, gradient=plans[0].vertex_gradient(term.element_gradients))
         return term, term.bound <= (AUTO_TOLERANCE + spec.tolerance / 2) * abs(term.energy)
 
-    return _in_precisions(spec, run)[1]
+    return _in_precisions(bound, run)[1]
 
 
 def self_energy(shape: Shape, metric, device: Device | None = None) -> float:
@@ -276,13 +280,14 @@ def self_energy(shape: Shape, metric, device: Device | None = None) -> float:
     return self_term(shape, metric, device).energy
 
 
-def _distance_in(spec, shapes, ids, want, known, dev):
+def _distance_in(bound: BoundMetric, shapes, ids, want, known, dev):
     """d^2 in one concrete precision: (d^2, bound, self-terms, gradients, their bounds,
     computed). Under a tolerance a gradient is kept only if its bound is at most tolerance x
     its largest row; otherwise what budgets cut by a quarter of the ratio it missed by add
     to its sums is summed and added (a pass over the shell of pairs between the two
     thresholds), and should that not do, its sums run whole."""
-    plans = [plan(spec, s) for s in shapes]
+    spec = bound.spec
+    plans = [bound.plan(s) for s in shapes]
     cross = _canonical(0, 1, ids)
     pairs, graded, computed = [cross], [], 0
     for side in (0, 1):
@@ -411,10 +416,12 @@ def squared_distance(
 
     Parameters
     ----------
-    metric : dict | MetricSpec
-        The metric object (``lengthscale`` required). With ``precision: "auto"`` (the
-        default) d^2 is computed in single precision and again in double when the single
-        bound exceeds 1e-5 (<S,S> + <T,T>) (or the numbers do not fit float32).
+    metric : dict | MetricSpec | BoundMetric
+        The metric object (``lengthscale`` required), checked against the pair here unless
+        it is already bound to it (``metrics.bind``: the service binds once, at the
+        request). With ``precision: "auto"`` (the default) d^2 is computed in single
+        precision and again in double when the single bound exceeds 1e-5 (<S,S> + <T,T>)
+        (or the numbers do not fit float32).
     gradient : "none" | "source" | "both"
     self_terms : known <S,S> and <T,T> (from a cache): a pair for the spec's one precision,
         or {precision: pair} (under ``metrics.self_term_key`` of that precision); missing
@@ -428,7 +435,8 @@ def squared_distance(
     t0 = time.perf_counter()
     if gradient not in GRADIENTS:
         raise ValueError(f"gradient must be one of {', '.join(GRADIENTS)}; got {gradient!r}")
-    spec, ids, shapes = _prepare(source, target, metric)
+    bound, ids, shapes = _prepare(source, target, metric)
+    spec = bound.spec
     want = gradient_sides(gradient)
     dev = _device(device)
     if not isinstance(self_terms, dict):
@@ -438,16 +446,16 @@ def squared_distance(
 
     def run(concrete):
         nonlocal computed
-        d2, bound, terms, grads, grad_bounds, n = _distance_in(
-            concrete, shapes, ids, want, self_terms.get(concrete.precision, (None, None)), dev
+        d2, error, terms, grads, grad_bounds, n = _distance_in(
+            concrete, shapes, ids, want, self_terms.get(concrete.spec.precision, (None, None)), dev
         )
-        used[concrete.precision] = terms
+        used[concrete.spec.precision] = terms
         computed += n
-        return (d2, bound, grads, grad_bounds), not needs_double(
-            terms[0].energy, terms[1].energy, bound, spec.tolerance
+        return (d2, error, grads, grad_bounds), not needs_double(
+            terms[0].energy, terms[1].energy, error, spec.tolerance
         )
 
-    concrete, (d2, bound, grads, grad_bounds) = _in_precisions(spec, run)
+    concrete, (d2, error, grads, grad_bounds) = _in_precisions(bound, run)
     elapsed = 1000.0 * (time.perf_counter() - t0)
     return DistanceResult(
         spec,
@@ -455,10 +463,10 @@ def squared_distance(
         grads[0],
         grads[1],
         elapsed,
-        used[concrete.precision],
+        used[concrete.spec.precision],
         computed,
-        error_bound=bound,
+        error_bound=error,
         gradient_error_bounds=tuple(grad_bounds),
-        precision_used=concrete.precision,
+        precision_used=concrete.spec.precision,
         self_terms_by_precision=used,
     )

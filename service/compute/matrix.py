@@ -17,12 +17,10 @@ import numpy as np
 
 from ..domain.metrics import (
     EPS64,
-    MetricSpec,
+    BoundMetric,
     SelfTerm,
-    check_matrix_compatible,
+    bind_matrix,
     needs_double,
-    plan,
-    self_term_key,
     squared_bound,
     squared_from,
 )
@@ -110,7 +108,8 @@ class MatrixComputation:
 
     shapes : the layout's distinct shapes, in the order of ``layout.ids``; all are compared
     in one dimension (planar shapes at z = 0 when some shape is 3D).
-    spec : a concrete precision (``MatrixRun`` sequences auto's two).
+    metric : bound to the matrix's shapes (``metrics.bind_matrix``), in a concrete precision
+        (``MatrixRun`` sequences auto's two).
     device : may be None to plan and assemble without computing (partial results).
     pairs : the pairs of this phase (default: every pair the layout needs).
     """
@@ -119,17 +118,17 @@ class MatrixComputation:
         self,
         shapes: list[Shape],
         layout: MatrixLayout,
-        spec: MetricSpec,
+        metric: BoundMetric,
         device: Device | None,
         tile_evaluations: int = DEFAULT_TILE_EVALUATIONS,
         pairs: np.ndarray | None = None,
     ):
         if not shapes:
             raise ValueError("a matrix needs at least one shape")
-        self.dim, spec = check_matrix_compatible([(s.kind, s.dim) for s in shapes], spec)
-        self.self_term_keys = [self_term_key(spec, s.dim, self.dim) for s in shapes]
-        self.layout, self.spec, self.device = layout, spec, device
-        self.plans = [plan(spec, s.embedded(self.dim)) for s in shapes]
+        self.metric, self.dim = metric, metric.dim
+        self.self_term_keys = [metric.self_term_key(s.dim) for s in shapes]
+        self.layout, self.spec, self.device = layout, metric.spec, device
+        self.plans = [metric.plan(s.embedded(self.dim)) for s in shapes]
         n_terms = len(self.plans[0].terms)
         # fields[k][i]: term k of shape i, the arrays a worker packs
         self.fields = [[p.terms[k].elements.fields for p in self.plans] for k in range(n_terms)]
@@ -234,14 +233,15 @@ class MatrixRun:
         self,
         shapes: list[Shape],
         layout: MatrixLayout,
-        spec: MetricSpec,
+        metric: BoundMetric,
         device: Device | None,
         tile_evaluations: int = DEFAULT_TILE_EVALUATIONS,
     ):
-        self.shapes, self.layout, self.spec, self.device = shapes, layout, spec, device
+        self.shapes, self.layout, self.metric, self.device = shapes, layout, metric, device
+        self.spec = metric.spec
         self.tile_evaluations = tile_evaluations
         self.first = MatrixComputation(
-            shapes, layout, spec.with_precision(spec.precisions[0]), device, tile_evaluations
+            shapes, layout, metric.with_precision(metric.precisions[0]), device, tile_evaluations
         )
         self.second: MatrixComputation | None = None
 
@@ -267,7 +267,7 @@ class MatrixRun:
         self.second = MatrixComputation(
             self.shapes,
             self.layout,
-            self.spec.with_precision("double"),
+            self.metric.with_precision("double"),
             self.device,
             self.tile_evaluations,
             pairs=pairs,
@@ -340,12 +340,15 @@ def compute_matrix(
     Shapes of equal geometry (the same content hash) are computed once and give equal
     rows. ``progress(done_pairs, total_pairs)`` is called after every tile.
     """
-    spec = MetricSpec.parse(metric)
+    if not shapes:
+        raise ValueError("a matrix needs at least one shape")
+    kinds = [(s.kind, s.dim) for s in [*shapes, *(columns or [])]]
+    bound = metric if isinstance(metric, BoundMetric) else bind_matrix(metric, kinds)
     ids = [s.content_hash() for s in shapes]
     col_ids = None if columns is None else [s.content_hash() for s in columns]
     by_id = {sid: s for sid, s in zip(ids + (col_ids or []), list(shapes) + list(columns or []))}
     layout = MatrixLayout.build(ids, col_ids)
-    run = MatrixRun([by_id[sid] for sid in layout.ids], layout, spec, device, tile_evaluations)
+    run = MatrixRun([by_id[sid] for sid in layout.ids], layout, bound, device, tile_evaluations)
     terms = run.first.self_terms([None] * len(layout.ids))
     values, done = {}, 0
     total = len(run.first.pairs)

@@ -19,7 +19,7 @@ from scipy.optimize import minimize  # slow to import: this module is imported w
 
 from ..domain.deformation import Deformation, check_noise_std
 from ..domain.errors import InvalidRequest
-from ..domain.metrics import MetricSpec, check_compatible
+from ..domain.metrics import BoundMetric, MetricSpec, bind
 from ..domain.shapes import Shape
 from . import engine, lddmm
 from .device import Device
@@ -68,13 +68,14 @@ class Objective:
         self,
         source: Shape,
         target: Shape,
-        metric: MetricSpec,
+        metric: BoundMetric | MetricSpec | dict,
         deformation: Deformation,
         noise_std: float,
         device: Device | None = None,
         check: Callable[[], None] | None = None,
     ):
-        self.dim = check_compatible(source, target)
+        metric = bind(metric, source, target)  # as it is when the caller bound it
+        self.dim = metric.dim
         self.source = source.embedded(self.dim)
         self.target = target.embedded(self.dim)
         self.metric, self.deformation, self.device, self.check = metric, deformation, device, check
@@ -148,7 +149,7 @@ def register(
     ``Cancelled`` there: a cancel need not wait for the iteration's end.
     """
     t0 = time.perf_counter()
-    spec = metric if isinstance(metric, MetricSpec) else MetricSpec.parse(metric)
+    bound = bind(metric, source, target)
     if not isinstance(deformation, Deformation):
         deformation = Deformation.parse(deformation)
     check_noise_std(noise_std)
@@ -157,7 +158,7 @@ def register(
         if stop is not None and stop():
             raise Cancelled
 
-    obj = Objective(source, target, spec, deformation, float(noise_std), device, check)
+    obj = Objective(source, target, bound, deformation, float(noise_std), device, check)
     q0 = obj.q0
     n, d = q0.shape
     p_init = np.zeros((n, d)) if momenta is None else np.asarray(momenta, float).reshape(n, d)

@@ -130,10 +130,6 @@ class MetricSpec:
         return cls.parse(json.loads(key))
 
 
-POINT_KERNELS = ("gaussian", "cauchy")
-PAIRINGS = ("dot", "varifold_unoriented", "varifold_oriented", "dotdot")
-
-
 @dataclasses.dataclass(frozen=True)
 class KernelSpec:
     """What one pair sum computes, independent of any device (the device chooses how:
@@ -242,8 +238,12 @@ def applicable(spec: MetricSpec, kind: str, dim: int) -> MetricSpec:
 
 
 def plan(spec: MetricSpec, shape: Shape) -> Plan:
-    """The terms (elements, pair kernel, constant) of ``spec`` on ``shape``."""
-    spec = applicable(spec, shape.kind, shape.dim)
+    """The terms (elements, pair kernel, constant) of ``spec`` on ``shape`` (checked to apply
+    to it: ``BoundMetric.plan`` is the same without the check)."""
+    return _plan(applicable(spec, shape.kind, shape.dim), shape)
+
+
+def _plan(spec: MetricSpec, shape: Shape) -> Plan:
     if spec.precision == "auto":
         raise ValueError("plan a concrete precision: auto runs single, then double where needed")
     double = spec.precision == "double"
@@ -323,3 +323,64 @@ def self_term_key(spec: MetricSpec, shape_dim: int, dim: int) -> str:
     """The cache key of <S,S> for a ``shape_dim`` shape compared in ``dim`` dimensions
     (a planar shape's self-term in 3D is another sum, rounded apart)."""
     return spec.key() if shape_dim == dim else f"{spec.key()}|{dim}d"
+
+
+@dataclasses.dataclass(frozen=True)
+class BoundMetric:
+    """A metric applied to shapes of one ``kind`` compared in ``dim`` dimensions: made once,
+    where a request is validated (``bind``, ``bind_matrix``), and passed down unchanged to
+    the store, the engine and the job runner, none of which checks it again. ``spec`` is the
+    kind's (``for_kind``) and applies to such shapes (``applicable``)."""
+
+    spec: MetricSpec
+    kind: str
+    dim: int
+
+    @property
+    def precisions(self) -> tuple[str, ...]:
+        return self.spec.precisions
+
+    def with_precision(self, precision: str) -> BoundMetric:
+        return (
+            self
+            if precision == self.spec.precision
+            else dataclasses.replace(self, spec=self.spec.with_precision(precision))
+        )
+
+    def plan(self, shape: Shape) -> Plan:
+        """The terms of the metric on ``shape``, a shape of this kind already in ``dim``
+        dimensions (``Shape.embedded``), in the spec's concrete precision."""
+        return _plan(self.spec, shape)
+
+    def self_term_key(self, shape_dim: int) -> str:
+        """The cache key of <S,S> of one of the shapes (of ``shape_dim`` dimensions)."""
+        return self_term_key(self.spec, shape_dim, self.dim)
+
+    def to_dict(self) -> dict:
+        """What a job keeps of the binding beside its metric's key."""
+        return {"kind": self.kind, "dim": self.dim}
+
+    @classmethod
+    def stored(cls, key: str, kind: str, dim: int) -> BoundMetric:
+        """A binding as a job record kept it (``MetricSpec.key``, ``to_dict``)."""
+        return cls(applicable(MetricSpec.from_key(key), kind, dim), kind, dim)
+
+
+def bind(metric: dict | MetricSpec | BoundMetric | BaseModel | None, source: Shape, target: Shape) -> BoundMetric:
+    """``metric`` applied to the pair (source, target): IncompatibleShapes for two kinds,
+    MetricError where the metric does not apply. A binding is returned as it is."""
+    if isinstance(metric, BoundMetric):
+        return metric
+    dim = check_compatible(source, target)
+    return BoundMetric(applicable(MetricSpec.parse(metric), source.kind, dim), source.kind, dim)
+
+
+def bind_matrix(metric: dict | MetricSpec | BaseModel, kinds: list[tuple[str, int]]) -> BoundMetric:
+    """``metric`` applied to a matrix over shapes of these (kind, dim) (``check_matrix_compatible``)."""
+    dim, spec = check_matrix_compatible(kinds, MetricSpec.parse(metric))
+    return BoundMetric(spec, kinds[0][0], dim)
+
+
+def bind_one(metric: dict | MetricSpec | BaseModel, shape: Shape) -> BoundMetric:
+    """``metric`` applied to one shape in its own dimension (its self-term)."""
+    return BoundMetric(applicable(MetricSpec.parse(metric), shape.kind, shape.dim), shape.kind, shape.dim)

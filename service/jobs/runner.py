@@ -1,5 +1,5 @@
-"""The job runner: matrix jobs one at a time on a background thread, each finished tile
-persisted, so that a job interrupted by a restart resumes where it stopped.
+"""The job runner: jobs of every kind (``kinds``) on background threads, one a lane, each
+finished matrix tile persisted, so that a job interrupted by a restart resumes where it stopped.
 
 Planning and computing a matrix is ``compute.matrix``'s; where the tiles run is a
 ``TileBackend``'s (this process, or a Dask cluster through ``cluster``).
@@ -22,13 +22,12 @@ from ..compute.matrix import (
     DEFAULT_TILE_EVALUATIONS,
     InProcessTiles,
     MatrixComputation,
-    MatrixLayout,
     MatrixRun,
     TileBackend,
 )
 from ..domain.errors import ShapeGone
-from ..domain.metrics import MetricSpec
 from ..domain.shapes import Shape
+from .kinds import LANES, DistanceJob, Job, MatrixJob, RegistrationJob, job_of, lane_of
 
 log = logging.getLogger(__name__)
 PROGRESS_INTERVAL = 0.2  # seconds between a registration's progress writes
@@ -36,15 +35,6 @@ PROGRESS_INTERVAL = 0.2  # seconds between a registration's progress writes
 
 class JobCancelled(Exception):
     pass
-
-
-def lane_of(kind: str) -> str:
-    """The queue a job kind waits in: registrations (minutes to hours each) have their own,
-    so that none holds the matrices and distances queued behind it."""
-    return "registrations" if kind == "registration" else "compute"
-
-
-LANES = ("compute", "registrations")
 
 
 class JobRunner:
@@ -90,42 +80,11 @@ class JobRunner:
 
     # -------------------------------------------------------------- API side
 
-    def submit(self, row_ids: list[str], col_ids: list[str] | None, spec: MetricSpec, owner: str = "") -> str:
-        layout = MatrixLayout.build(row_ids, col_ids)
+    def submit(self, job: Job, owner: str = "") -> str:
+        """Keep ``job`` for ``owner`` and queue it in its lane; its id."""
         job_id = uuid.uuid4().hex
-        self.store.create_job(
-            job_id, spec.key(), row_ids, col_ids, layout.total_pairs(), self.tile_evaluations, owner=owner
-        )
-        self._queues["compute"].put(job_id)
-        return job_id
-
-    def submit_distance(
-        self, source: str, target: str, spec: MetricSpec, gradient: str, cost: int, owner: str = ""
-    ) -> str:
-        """One distance as a job: its answer, the one of POST /distances, at /jobs/{id}/result."""
-        job_id = uuid.uuid4().hex
-        self.store.create_job(
-            job_id, spec.key(), [source], [target], 1, cost, kind="distance", params={"gradient": gradient}, owner=owner
-        )
-        self._queues["compute"].put(job_id)
-        return job_id
-
-    def submit_registration(self, source: str, target: str, spec: MetricSpec, params: dict, owner: str = "") -> str:
-        """A registration as a job (``params``: deformation, noise_std, max_iterations,
-        tolerance, store_result); its answer at /jobs/{id}/result."""
-        job_id = uuid.uuid4().hex
-        self.store.create_job(
-            job_id,
-            spec.key(),
-            [source],
-            [target],
-            int(params["max_iterations"]),
-            0,
-            kind="registration",
-            params=params,
-            owner=owner,
-        )
-        self._queues["registrations"].put(job_id)
+        self.store.create_job(job_id, **job.record(), owner=owner)
+        self._queues[job.LANE].put(job_id)
         return job_id
 
     def cancel(self, job_id: str) -> bool:
@@ -135,15 +94,9 @@ class JobRunner:
         self._cancelled.add(job_id)
         return True
 
-    def _matrix(self, job: dict, device: Device | None) -> MatrixRun:
-        layout = MatrixLayout.build(job["rows"], job["columns"])
-        return MatrixRun(
-            [self._load(sid) for sid in layout.ids],
-            layout,
-            MetricSpec.from_key(job["metric_key"]),
-            device,
-            job["tile_evaluations"],
-        )
+    def _matrix(self, job: MatrixJob, device: Device | None) -> MatrixRun:
+        layout = job.layout
+        return MatrixRun([self._load(sid) for sid in layout.ids], layout, job.metric, device, job.tile_evaluations)
 
     def _terms(self, comp: MatrixComputation, needed=None, compute: bool = True) -> list:
         """The self-terms of a phase: cached ones, the missing ones computed and cached."""
@@ -158,7 +111,10 @@ class JobRunner:
     def partial_matrix(self, job: dict) -> tuple[np.ndarray, np.ndarray]:
         """The squared distances of ``job`` and their bounds from what it has finished: the
         pairs of missing tiles (and of shapes whose self-term was not computed yet) are NaN."""
-        run = self._matrix(job, None)
+        typed = job_of(job)
+        if not isinstance(typed, MatrixJob):
+            raise TypeError(f"job {job['id']} is a {typed.KIND} job, not a matrix")
+        run = self._matrix(typed, None)
         values = self.store.job_tiles(job["id"])
         terms = self._terms(run.first, compute=False)
         terms2 = None
@@ -278,11 +234,12 @@ class JobRunner:
         if job is None or job["status"] not in ("queued", "running"):
             return
         self.store.set_job_status(job_id, "running")
-        if job["kind"] == "distance":
-            return self._run_distance(job)
-        if job["kind"] == "registration":
-            return self._run_registration(job)
-        run = self._matrix(job, self.device)
+        typed = job_of(job)
+        if isinstance(typed, DistanceJob):
+            return self._run_distance(job_id, typed)
+        if isinstance(typed, RegistrationJob):
+            return self._run_registration(job_id, typed, job.get("owner", ""))
+        run = self._matrix(typed, self.device)
         values = self.store.job_tiles(job_id)
         try:
             terms = self._terms(run.first)
@@ -298,88 +255,78 @@ class JobRunner:
             raise JobCancelled
         self.store.put_result(job_id, *run.assemble(terms, values, terms2))
 
-    def _run_distance(self, job: dict) -> None:
+    def _run_distance(self, job_id: str, job: DistanceJob) -> None:
         from .distances import cached_distance
 
-        (source,), (target,) = job["rows"], job["columns"]
-        self._check(job["id"])
-        spec = MetricSpec.from_key(job["metric_key"])
+        self._check(job_id)
+        source, target = self._load(job.source), self._load(job.target)
         result = cached_distance(
-            self.store,
-            self.device,
-            source,
-            self._load(source),
-            target,
-            self._load(target),
-            spec,
-            job["params"].get("gradient", "source"),
+            self.store, self.device, job.source, source, job.target, target, job.metric, job.gradient
         )
-        if job["id"] in self._cancelled:
+        if job_id in self._cancelled:
             raise JobCancelled
-        self.store.put_answer(job["id"], result.to_dict(source=source, target=target))
+        self.store.put_answer(job_id, result.to_dict(source=job.source, target=job.target))
 
-    def _run_registration(self, job: dict) -> None:
+    def _run_registration(self, job_id: str, job: RegistrationJob, owner: str) -> None:
         """Register the job's source onto its target from the start (an interrupted
         registration begins again), its progress written after every iteration."""
         from ..compute.registration import Cancelled, register
         from ..domain import geometry
         from ..domain.shapes import with_vertices
 
-        (source_id,), (target_id,) = job["rows"], job["columns"]
+        source_id, target_id = job.source, job.target
         source, target = self._load(source_id), self._load(target_id)
-        params, spec = job["params"], MetricSpec.from_key(job["metric_key"])
 
         written = [0.0]
 
         def progress(record: dict) -> bool:
-            if job["id"] in self._cancelled or self._stop.is_set():
+            if job_id in self._cancelled or self._stop.is_set():
                 return False
             # a store commit per iteration would cost more than an iteration of a small
             # registration: the status is at most PROGRESS_INTERVAL behind (the last is written)
             if time.monotonic() - written[0] >= PROGRESS_INTERVAL:
-                self.store.set_job_progress(job["id"], record["iteration"], record)
+                self.store.set_job_progress(job_id, record["iteration"], record)
                 written[0] = time.monotonic()
             return True
 
         def stop() -> bool:
-            return job["id"] in self._cancelled or self._stop.is_set()
+            return job_id in self._cancelled or self._stop.is_set()
 
         try:
             result = register(
                 source,
                 target,
-                spec,
-                params["deformation"],
-                params["noise_std"],
-                params["max_iterations"],
-                params["tolerance"],
+                job.metric,
+                job.deformation,
+                job.noise_std,
+                job.max_iterations,
+                job.tolerance,
                 self.device,
                 progress,
                 stop=stop,
             )
         except Cancelled:
-            if self._stop.is_set() and job["id"] not in self._cancelled:
+            if self._stop.is_set() and job_id not in self._cancelled:
                 return  # left running: the next runner starts it again
             raise JobCancelled from None
         answer = {
             "source": source_id,
             "target": target_id,
-            "metric": spec.to_dict(),
-            "deformation": params["deformation"],
-            "noise_std": params["noise_std"],
+            "metric": job.metric.spec.to_dict(),
+            "deformation": job.deformation.to_dict(),
+            "noise_std": job.noise_std,
         }
         answer.update(result.to_dict())
-        if params.get("store_result"):
-            owner = job.get("owner", "")
+        if job.store_result:
             shape = with_vertices(
                 source, result.deformed_vertices, registered_name(self.store.label(source_id, owner) or source_id)
             )
             rec, _ = self.store.add_shape(shape, geometry.all_representations(shape), owner)
             answer["shape_id"] = rec["id"]
-        if job["id"] in self._cancelled:
+        if job_id in self._cancelled:
             raise JobCancelled
-        self.store.set_job_progress(job["id"], result.iterations, result.history[-1])
-        self.store.put_answer(job["id"], answer)
+        self.store.set_job_progress(job_id, result.iterations, result.history[-1])
+        self.store.put_answer(job_id, answer)
 
     def _tiles(self, job_id: str, comp: MatrixComputation, values: dict, offset: int, count: bool) -> None:
         """Run a phase's missing tiles (stored as ``offset + t``), persisting each."""

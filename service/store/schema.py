@@ -8,6 +8,7 @@ so the first migration inspects the tables instead of trusting a number.
 
 from __future__ import annotations
 
+import json
 import sqlite3
 from collections.abc import Callable
 
@@ -138,7 +139,23 @@ def _catch_up_unversioned(c: sqlite3.Connection) -> None:
     c.execute("UPDATE shapes SET name = NULL WHERE name IS NOT NULL")
 
 
-MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (_catch_up_unversioned,)
+def _bind_job_metrics(c: sqlite3.Connection) -> None:
+    """Version 1 -> 2: every job keeps its metric's binding (``params.bound``: the kind of its
+    shapes and the dimension they are compared in, the largest of theirs), as jobs are now
+    submitted. A job whose shapes are gone keeps none (it fails, as it would have, when run)."""
+    for row in c.execute("SELECT id, rows, columns, params FROM jobs").fetchall():
+        params = json.loads(row[3]) if row[3] else {}
+        if "bound" in params:
+            continue
+        ids = list(dict.fromkeys(json.loads(row[1]) + (json.loads(row[2]) if row[2] else [])))
+        shapes = [c.execute("SELECT kind, dim FROM shapes WHERE id = ?", (sid,)).fetchone() for sid in ids]
+        if not ids or None in shapes:
+            continue
+        params["bound"] = {"kind": shapes[0][0], "dim": max(int(s[1]) for s in shapes)}
+        c.execute("UPDATE jobs SET params = ? WHERE id = ?", (json.dumps(params), row[0]))
+
+
+MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (_catch_up_unversioned, _bind_job_metrics)
 VERSION = len(MIGRATIONS)
 
 

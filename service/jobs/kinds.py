@@ -1,0 +1,152 @@
+"""What each kind of job holds, with its own fields, and how it is kept in a row of the
+store's ``jobs`` table and read back.
+
+A row's columns are shared by every kind: ``rows`` and ``columns`` are the ids of the shapes
+the job reads (a matrix's rows and columns; ``[source]`` and ``[target]`` otherwise),
+``total_pairs`` the units its progress counts (a matrix's pairs, a distance's one answer, a
+registration's iterations), ``tile_evaluations`` a matrix's tile budget (a distance's cost),
+and ``params`` the rest of a kind's fields as JSON, the metric's binding (``BoundMetric``:
+the kind and dimension of the shapes) among them. Only this module reads or writes that
+encoding (``Job.record``, ``job_of``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar
+
+from ..compute.matrix import MatrixLayout
+from ..domain.deformation import Deformation
+from ..domain.errors import ShapeGone
+from ..domain.metrics import BoundMetric
+
+LANES = ("compute", "registrations")
+
+
+@dataclasses.dataclass(frozen=True)
+class MatrixJob:
+    """Squared distances between ``rows`` and ``columns`` (None: square over ``rows``)."""
+
+    KIND: ClassVar[str] = "matrix"
+    LANE: ClassVar[str] = "compute"
+
+    rows: list[str]
+    columns: list[str] | None
+    metric: BoundMetric
+    tile_evaluations: int
+
+    @property
+    def layout(self) -> MatrixLayout:
+        return MatrixLayout.build(self.rows, self.columns)
+
+    def record(self) -> dict[str, Any]:
+        return _record(self, self.rows, self.columns, self.layout.total_pairs(), self.tile_evaluations, {})
+
+    @classmethod
+    def from_row(cls, row: dict[str, Any]) -> MatrixJob:
+        return cls(row["rows"], row["columns"], _metric(row), row["tile_evaluations"])
+
+
+@dataclasses.dataclass(frozen=True)
+class DistanceJob:
+    """d^2(source, target) with the gradients ``gradient`` asks for: the answer of
+    ``POST /distances``, for one that costs ``evaluations`` kernel evaluations."""
+
+    KIND: ClassVar[str] = "distance"
+    LANE: ClassVar[str] = "compute"
+
+    source: str
+    target: str
+    metric: BoundMetric
+    gradient: str
+    evaluations: int
+
+    def record(self) -> dict[str, Any]:
+        return _record(self, [self.source], [self.target], 1, self.evaluations, {"gradient": self.gradient})
+
+    @classmethod
+    def from_row(cls, row: dict[str, Any]) -> DistanceJob:
+        (source,), (target,) = row["rows"], row["columns"]
+        params = row["params"]
+        return cls(source, target, _metric(row), params.get("gradient", "source"), row["tile_evaluations"])
+
+
+@dataclasses.dataclass(frozen=True)
+class RegistrationJob:
+    """``source`` registered onto ``target`` (LDDMM on control points, the metric's d^2 as
+    the data term), the deformed source stored as a shape with ``store_result``."""
+
+    KIND: ClassVar[str] = "registration"
+    LANE: ClassVar[str] = "registrations"  # minutes to hours each: none holds the matrices queued behind it
+
+    source: str
+    target: str
+    metric: BoundMetric
+    deformation: Deformation
+    noise_std: float
+    max_iterations: int
+    tolerance: float
+    store_result: bool
+
+    def record(self) -> dict[str, Any]:
+        params = {
+            "deformation": self.deformation.to_dict(),
+            "noise_std": self.noise_std,
+            "max_iterations": self.max_iterations,
+            "tolerance": self.tolerance,
+            "store_result": self.store_result,
+        }
+        return _record(self, [self.source], [self.target], self.max_iterations, 0, params)
+
+    @classmethod
+    def from_row(cls, row: dict[str, Any]) -> RegistrationJob:
+        (source,), (target,) = row["rows"], row["columns"]
+        p = row["params"]
+        return cls(
+            source,
+            target,
+            _metric(row),
+            Deformation.parse(p["deformation"]),
+            p["noise_std"],
+            p["max_iterations"],
+            p["tolerance"],
+            bool(p.get("store_result")),
+        )
+
+
+Job = MatrixJob | DistanceJob | RegistrationJob
+KINDS: dict[str, type[MatrixJob] | type[DistanceJob] | type[RegistrationJob]] = {
+    k.KIND: k for k in (MatrixJob, DistanceJob, RegistrationJob)
+}
+
+
+def lane_of(kind: str) -> str:
+    """The queue a job kind waits in (its ``LANE``)."""
+    return KINDS[kind].LANE
+
+
+def job_of(row: dict[str, Any]) -> Job:
+    """The typed job of a store row (``Store.get_job``)."""
+    return KINDS[row["kind"]].from_row(row)
+
+
+def _record(
+    job: Job, rows: list[str], columns: list[str] | None, total: int, tile_evaluations: int, params: dict[str, Any]
+) -> dict[str, Any]:
+    """The columns of a job's row (``Store.create_job``'s arguments)."""
+    return {
+        "kind": job.KIND,
+        "metric_key": job.metric.spec.key(),
+        "rows": rows,
+        "columns": columns,
+        "total_pairs": int(total),
+        "tile_evaluations": int(tile_evaluations),
+        "params": {**params, "bound": job.metric.to_dict()},
+    }
+
+
+def _metric(row: dict[str, Any]) -> BoundMetric:
+    bound = row["params"].get("bound")
+    if bound is None:  # a job of an earlier version whose shapes were gone when the store was migrated
+        raise ShapeGone("a shape of this job is no longer stored (deleted after the job was submitted)")
+    return BoundMetric.stored(row["metric_key"], bound["kind"], bound["dim"])
