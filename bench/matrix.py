@@ -127,7 +127,7 @@ def dask_comparison(name, shapes, spec, dev, address, tile_evaluations, repeats)
         n_workers = len(client.scheduler_info()["workers"])
         for _ in range(repeats):
             t0 = time.perf_counter()
-            local = dict(jobs.InProcessTiles(comp).run(todo))
+            local = {t: comp.run_tile(t) for t in todo}
             t_local = min(t_local, time.perf_counter() - t0)
             backend = cluster.DaskTiles(client, comp)
             t0 = time.perf_counter()

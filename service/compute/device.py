@@ -20,14 +20,14 @@ import math
 import threading
 import weakref
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from ..domain.errors import OutOfRange
 from ..domain.metrics import KernelSpec
 from .formulas import codes
-from .packing import Packed, _kept_layout
+from .packing import Packed, SetLayout, _kept_layout
 from .pair_kernel import (
     EPS,
     MAX_RADIUS,
@@ -57,8 +57,8 @@ class Sums(NamedTuple):
 
     values: np.ndarray
     bounds: np.ndarray
-    grads: list | None
-    grad_bounds: list | None
+    grads: list[np.ndarray | None] | None
+    grad_bounds: list[np.ndarray | None] | None
     skipped: np.ndarray
 
 
@@ -89,20 +89,20 @@ class Launch:
     owner: np.ndarray
     per_pair: np.ndarray
     shifts: np.ndarray
-    bc: tuple
+    bc: tuple[Any, ...]
     factor: np.ndarray
     skipped: np.ndarray
-    far: list | None
+    far: list[np.ndarray | None] | None
     relative: np.ndarray
     tiny: np.ndarray
     grad_scales: np.ndarray
     order: np.ndarray | None
     # per pair, (set, first unit, units, blocks of the set) of a graded one, else None (the
     # read-back's walk over the pairs, in Python numbers: numpy scalars are slower to work on)
-    readback: list
+    readback: list[tuple[int, int, int, int] | None]
     perm: np.ndarray | None = None  # the caller's pairs in this launch's order (None: as given)
     back: np.ndarray | None = None  # where each caller's pair lies in this order (perm inverted)
-    buffers: tuple | None = None
+    buffers: tuple[Any, ...] | None = None
     host: np.ndarray | None = None
 
 
@@ -128,12 +128,16 @@ class Device:
             compute_units=int(cl_device.max_compute_units),
         )
         self.is_cpu = bool(cl_device.type & cl.device_type.CPU)
-        self._kernels: dict[tuple, object] = {}  # build defines -> built cl.Kernel
+        self._kernels: dict[tuple[Any, ...], Any] = {}  # build defines -> built cl.Kernel
         self._sources: dict[str, str] = {}
-        self._launchables: dict[tuple, tuple] = {}  # (PairKernel, with_grad) -> (cl.Kernel, coefficients)
+        self._launchables: dict[
+            tuple[PairKernel, bool], tuple[Any, Any]
+        ] = {}  # (PairKernel, with_grad) -> (cl.Kernel, coefficients)
         # built kernel's pointer -> (weak reference to the Launch, coefficient buffer) it was last set for
-        self._arguments: dict[int, tuple] = {}
-        self._packs: dict[tuple, tuple] = {}  # (layout key, layout ids) -> (layouts, Packed), see pack
+        self._arguments: dict[int, tuple[Any, Any]] = {}
+        self._packs: dict[
+            tuple[Any, ...], tuple[list[SetLayout], Packed]
+        ] = {}  # (layout key, layout ids) -> (layouts, Packed), see pack
         self._packs_lock = threading.Lock()
         self.lock = threading.RLock()
         self.launches = 0  # kernel launches so far (tests and benches read it)
@@ -163,7 +167,7 @@ class Device:
         (PoCL's builtin is an out-of-line call, docs/performance.md)."""
         return PairKernel(spec, vw or (8 if spec.double else 16), exp_impl, with_bound)
 
-    def build(self, path: Path, function: str, defines: dict[str, int], denormals_to_zero: bool = False):
+    def build(self, path: Path, function: str, defines: dict[str, int], denormals_to_zero: bool = False) -> Any:
         """Kernel ``function`` of the OpenCL source ``path`` built with ``defines``, once per
         context (``pairsum.h`` is on the include path, the codes of its point kernels and
         pairings, ``formulas.codes()``, among the defines)."""
@@ -183,7 +187,7 @@ class Device:
             knl = self._kernels[key] = self._cl.Kernel(prog, function)
         return knl
 
-    def _launchable(self, kernel: PairKernel, with_grad: bool):
+    def _launchable(self, kernel: PairKernel, with_grad: bool) -> tuple[Any, Any]:
         """(built kernel, coefficient buffer) of ``kernel``, kept per kernel: looking them up
         again (defines, build key, an upload) would cost every launch."""
         key = (kernel, with_grad)
@@ -203,7 +207,9 @@ class Device:
             hit = self._launchables[key] = (knl, buf)
         return hit
 
-    def pack(self, sets: list[np.ndarray], kernel: PairKernel, memos: list | None = None) -> Packed:
+    def pack(
+        self, sets: list[np.ndarray], kernel: PairKernel, memos: list[dict[Any, SetLayout] | None] | None = None
+    ) -> Packed:
         """Upload element sets (each (fields, n) float64) side by side into one device buffer.
 
         Each set is laid out on its own (``set_layout``), or taken from ``memos`` (per set, a
@@ -215,8 +221,8 @@ class Device:
         for a in sets:
             if a.shape[0] != fields:
                 raise ValueError(f"element arrays must have {fields} rows, got {a.shape}")
-        counts = [a.shape[1] for a in sets]
-        stride = sum(-(-c // vw) * vw for c in counts) or vw
+        sizes = [a.shape[1] for a in sets]
+        stride = sum(-(-c // vw) * vw for c in sizes) or vw
         if stride >= 2**31:
             raise ValueError("too many elements for one launch (2^31)")
         layouts = [_kept_layout(a, kernel, None if memos is None else memos[k]) for k, a in enumerate(sets)]
@@ -230,7 +236,7 @@ class Device:
                 if hit is not None:
                     self._packs[key] = hit  # the latest last
                     return hit[1]
-        counts = np.array(counts, np.int64)
+        counts = np.array(sizes, np.int64)
         padded = -(-counts // vw) * vw
         offsets = np.concatenate([[0], np.cumsum(padded)[:-1]]).astype(np.int64)
         host = np.zeros((fields + 1, stride), kernel.dtype)  # padding: zero attributes contribute 0
@@ -272,8 +278,14 @@ class Device:
         return packed
 
     def pair_sums(
-        self, kernel: PairKernel, packed: Packed, pairs: np.ndarray, with_grad=False, budgets=None, kept_budgets=None
-    ):
+        self,
+        kernel: PairKernel,
+        packed: Packed,
+        pairs: np.ndarray,
+        with_grad: bool | np.ndarray = False,
+        budgets: np.ndarray | None = None,
+        kept_budgets: np.ndarray | None = None,
+    ) -> Sums:
         """E(S_a, S_b) = sum_ij k(p_i, q_j) pair(a_i, b_j) for every row (a, b) of ``pairs``
         (k, 2), indices into the packed sets, in one launch, with a bound on its rounding.
         ``with_grad``: bool, or (k,) bools, the pairs whose gradients are wanted (the others
@@ -322,7 +334,7 @@ class Device:
             # rows and the only ones copied back (a pair's sums do not depend on its place)
             perm = np.argsort(~graded, kind="stable") if with_grad and not graded.all() else None
 
-            def ordered(x):  # per-pair arguments in the launch's order
+            def ordered(x: Any) -> Any:  # per-pair arguments in the launch's order
                 return x if perm is None or x is None else np.asarray(x)[perm]
 
             launch = self._launch(
@@ -357,10 +369,11 @@ class Device:
                 "the sums of these shapes are beyond float64's range (their areas or lengths are "
                 "too large to multiply): rescale the shapes"
             )
-        if not with_grad:
+        if not with_grad or unit_grads is None:
             launch.host = out_h  # back to the launch: nothing here refers to it any more
             return Sums(values, bounds, None, None, skipped)
-        grads, grad_bounds = [], []
+        grads: list[np.ndarray | None] = []
+        grad_bounds: list[np.ndarray | None] = []
         for k, walk in enumerate(launch.readback):
             if walk is None:
                 grads.append(None)
@@ -391,7 +404,7 @@ class Device:
                 raise OutOfRange("the gradient of these shapes is beyond float64's range: rescale the shapes")
             grads.append(g)
         launch.host = out_h
-        if launch.perm is not None:  # back to the caller's order
+        if launch.perm is not None and launch.back is not None:  # back to the caller's order
             back = launch.back
             values, bounds, skipped = values[back], bounds[back], skipped[back]
             grads, grad_bounds = [grads[i] for i in back], [grad_bounds[i] for i in back]
@@ -404,9 +417,9 @@ class Device:
         pairs: np.ndarray,
         graded: np.ndarray,
         with_grad: bool,
-        budgets=None,
-        kept_budgets=None,
-        perm=None,
+        budgets: np.ndarray | None = None,
+        kept_budgets: np.ndarray | None = None,
+        perm: np.ndarray | None = None,
     ) -> Launch:
         """The work list and constants of ``pair_sums``'s launch (see there), for ``pairs`` and
         the per-pair arguments in the launch's order, the caller's ``perm``."""
@@ -497,7 +510,16 @@ class Device:
             None if perm is None else np.argsort(perm),
         )
 
-    def _truncated_plan(self, kernel, packed, pairs, shifts, budgets, graded, kept=None):
+    def _truncated_plan(
+        self,
+        kernel: PairKernel,
+        packed: Packed,
+        pairs: np.ndarray,
+        shifts: np.ndarray,
+        budgets: np.ndarray,
+        graded: bool | np.ndarray,
+        kept: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[np.ndarray | None] | None]:
         """Units of every pair (pair by pair, rows grouped by pair) and their skipped bounds,
         in the packed sets' normalised units. A pair whose sets lie too close for anything to
         be skipped, or that would keep most of its pairs, is laid out as an exact one (the
@@ -563,7 +585,9 @@ class Device:
             ranges.append(rg)
         return np.concatenate(units), np.concatenate(weights), np.concatenate(ranges), skipped, far
 
-    def _run(self, kernel: PairKernel, packed: Packed, launch: Launch, with_grad: bool):
+    def _run(
+        self, kernel: PairKernel, packed: Packed, launch: Launch, with_grad: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
         """One launch over ``launch``'s work list (units (n, 4) and the target ranges (r, 2)
         they index); (values (n,), magnitudes (n,), grads (n, fields, vw) or None: rows of
         units without a gradient, ~pair, are not written; the host array they are views of).
@@ -637,7 +661,7 @@ class Device:
         return sums[:, 0], sums[:, 1], grads, out_h
 
 
-def _skipped_gradients(kernel: PairKernel, packed: Packed, k: int, factor: float, far) -> np.ndarray:
+def _skipped_gradients(kernel: PairKernel, packed: Packed, k: int, factor: float, far: np.ndarray | None) -> np.ndarray:
     """(n_k, 1 + parts) bounds on what skipped pairs add to the gradient of set k's elements
     (in its own order and units), from ``far`` (2, blocks of k), what each block skipped
     (layout.truncated_units; None: nothing): |point part| <= m_i sum_j m_j |grad k_ij| and

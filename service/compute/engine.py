@@ -14,6 +14,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable, Iterable
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -35,6 +37,10 @@ from ..domain.metrics import (
 from ..domain.shapes import Shape
 from . import truncation
 from .device import Device, default_device
+from .packing import Packed
+
+Pair = tuple[int, int]  # (a, b): <S_a, S_b>, indices into a call's shapes
+T = TypeVar("T")
 
 
 def gradient_sides(gradient: str) -> tuple[bool, bool]:
@@ -59,9 +65,9 @@ class DistanceResult:
     computed_self_terms: int = 0
     error_bound: float = 0.0  # |squared_distance - exact| <= error_bound (float rounding)
     # per gradient (or None): every row's |gradient - exact| <= it, beyond float rounding
-    gradient_error_bounds: tuple = (None, None)
+    gradient_error_bounds: tuple[float | None, float | None] = (None, None)
     precision_used: str = "single"
-    self_terms_by_precision: dict = dataclasses.field(default_factory=dict)
+    self_terms_by_precision: dict[str, tuple[SelfTerm, SelfTerm]] = dataclasses.field(default_factory=dict)
 
     @property
     def self_energies(self) -> tuple[float, float]:
@@ -71,9 +77,12 @@ class DistanceResult:
     def distance(self) -> float:
         return math.sqrt(max(self.squared_distance, 0.0))
 
-    def to_dict(self, source=None, target=None) -> dict:
+    def to_dict(self, source: str | None = None, target: str | None = None) -> dict[str, Any]:
         """The JSON answer of ``POST /distances`` (api.md)."""
-        grad = lambda g: None if g is None else g.tolist()  # noqa: E731
+
+        def grad(g: np.ndarray | None) -> list[Any] | None:
+            return None if g is None else list(g.tolist())
+
         return {
             "source": source,
             "target": target,
@@ -102,20 +111,20 @@ class PairSums:
     bounds on the norms of what was left out of the vertex gradient's rows (n_a,) (absent:
     nothing), and the budgets they were truncated with (absent: summed whole)."""
 
-    values: dict = dataclasses.field(default_factory=dict)
-    bounds: dict = dataclasses.field(default_factory=dict)
-    skipped: dict = dataclasses.field(default_factory=dict)
-    grads: dict = dataclasses.field(default_factory=dict)
-    grad_bounds: dict = dataclasses.field(default_factory=dict)
-    budgets: dict = dataclasses.field(default_factory=dict)
+    values: dict[Pair, float] = dataclasses.field(default_factory=dict)
+    bounds: dict[Pair, float] = dataclasses.field(default_factory=dict)
+    skipped: dict[Pair, float] = dataclasses.field(default_factory=dict)
+    grads: dict[Pair, list[np.ndarray]] = dataclasses.field(default_factory=dict)
+    grad_bounds: dict[Pair, np.ndarray] = dataclasses.field(default_factory=dict)
+    budgets: dict[Pair, float] = dataclasses.field(default_factory=dict)
 
-    def update(self, other: PairSums, pairs=None) -> None:
+    def update(self, other: PairSums, pairs: Iterable[Pair] | None = None) -> None:
         """Take ``other``'s sums of ``pairs`` (all of its pairs by default) instead of these."""
         for p in other.values if pairs is None else pairs:
             for f in dataclasses.fields(self):
                 _take(getattr(self, f.name), getattr(other, f.name), p)
 
-    def add(self, more: PairSums, pairs) -> None:
+    def add(self, more: PairSums, pairs: Iterable[Pair]) -> None:
         """Add ``more``, the sums of what smaller budgets add to these ``pairs``' sums
         (``kept_budgets``): values and gradients add up; the bounds are the rounding of both
         and what the smaller budgets left out."""
@@ -129,7 +138,7 @@ class PairSums:
             _take(self.budgets, more.budgets, p)
 
 
-def _take(mine: dict, theirs: dict, key) -> None:
+def _take(mine: dict[Pair, Any], theirs: dict[Pair, Any], key: Pair) -> None:
     mine.pop(key, None)
     if key in theirs:
         mine[key] = theirs[key]
@@ -138,11 +147,11 @@ def _take(mine: dict, theirs: dict, key) -> None:
 def pair_sums(
     dev: Device,
     plans: list[Plan],
-    pairs: list[tuple[int, int]],
-    gradients=(),
-    budgets=None,
-    packs: dict | None = None,
-    kept_budgets=None,
+    pairs: list[Pair],
+    gradients: Iterable[Pair] = (),
+    budgets: dict[Pair, float] | None = None,
+    packs: dict[int, Packed] | None = None,
+    kept_budgets: dict[Pair, float] | None = None,
 ) -> PairSums:
     """The one way a sum is computed: for every pair (a, b) of ``plans`` (one per shape, one
     metric, one precision), <S_a, S_b> = sum over the terms of scale * E(S_a, S_b), each
@@ -163,8 +172,10 @@ def pair_sums(
     per_skip: dict[tuple[int, int], list[float]] = {p: [] for p in pairs}
     out = PairSums()
 
-    def shares(by_pair):  # each term's share of each pair's budget
-        return None if by_pair is None or not pairs else truncation.term_budgets(plans[0], [by_pair[p] for p in pairs])
+    def shares(by_pair: dict[Pair, float] | None) -> list[np.ndarray] | None:  # each term's share of each pair's budget
+        if by_pair is None or not pairs:
+            return None
+        return truncation.term_budgets(plans[0], np.array([by_pair[p] for p in pairs]))
 
     cuts, kept = shares(budgets), shares(kept_budgets)
     for k, first in enumerate(plans[0].terms):
@@ -186,11 +197,13 @@ def pair_sums(
             per_term[p].append(float(sums.values[n]))
             per_bound[p].append(float(sums.bounds[n]))
             per_skip[p].append(float(sums.skipped[n]))
-            if graded[n]:
+            if graded[n] and sums.grads is not None and sums.grad_bounds is not None:
                 term = plans[p[0]].terms[k]
-                out.grads.setdefault(p, []).append(sums.grads[n])  # term k's
-                if cut is not None and sums.grad_bounds[n].any():
-                    bv = abs(term.scale) * term.elements.vertex_gradient_bound(sums.grad_bounds[n])
+                g, gb = sums.grads[n], sums.grad_bounds[n]
+                assert g is not None and gb is not None  # a graded pair's
+                out.grads.setdefault(p, []).append(g)  # term k's
+                if cut is not None and gb.any():
+                    bv = abs(term.scale) * term.elements.vertex_gradient_bound(gb)
                     out.grad_bounds[p] = bv if p not in out.grad_bounds else out.grad_bounds[p] + bv
     total = plans[0].total
     out.values = {p: total(v) for p, v in per_term.items()}
@@ -211,7 +224,9 @@ def _canonical(a: int, b: int, ids: list[str]) -> tuple[int, int]:
     return (a, b) if ids[a] < ids[b] else (b, a)
 
 
-def _prepare(source: Shape, target: Shape, metric):
+def _prepare(
+    source: Shape, target: Shape, metric: dict[str, Any] | MetricSpec | BoundMetric
+) -> tuple[BoundMetric, list[str], tuple[Shape, Shape]]:
     """(the metric bound to the pair, their content ids, the pair in its dimension): a
     ``BoundMetric`` is taken as it is, anything else is bound (checked) here."""
     bound = bind(metric, source, target)
@@ -219,7 +234,7 @@ def _prepare(source: Shape, target: Shape, metric):
     return bound, ids, (source.embedded(bound.dim), target.embedded(bound.dim))
 
 
-def _in_precisions(bound: BoundMetric, run):
+def _in_precisions(bound: BoundMetric, run: Callable[[BoundMetric], tuple[T, Any]]) -> tuple[BoundMetric, T]:
     """``run(bound in one precision)`` in the first of ``bound.precisions`` that holds the
     numbers and, for auto, whose result ``good`` says is accurate enough; (bound, result)."""
     last = len(bound.precisions) - 1
@@ -236,13 +251,19 @@ def _in_precisions(bound: BoundMetric, run):
     raise AssertionError("unreachable")
 
 
-def inner_product(source: Shape, target: Shape, metric, device: Device | None = None, gradient: bool = False):
+def inner_product(
+    source: Shape,
+    target: Shape,
+    metric: dict[str, Any] | MetricSpec | BoundMetric,
+    device: Device | None = None,
+    gradient: bool = False,
+) -> tuple[float, np.ndarray | None]:
     """<S, T> under ``metric`` and, with ``gradient``, d<S,T>/d(source vertices)
     (n, input_dim)."""
     bound, ids, (s, t) = _prepare(source, target, metric)
     pair = _canonical(0, 1, ids)
 
-    def run(concrete):
+    def run(concrete: BoundMetric) -> tuple[tuple[float, np.ndarray | None], bool]:
         graded = [(0, 1)] if gradient else []
         plans = [concrete.plan(s), concrete.plan(t)]
         sums = pair_sums(_device(device), plans, [pair, *graded], graded)
@@ -251,47 +272,62 @@ def inner_product(source: Shape, target: Shape, metric, device: Device | None = 
         return (value, grad), sums.bounds[pair] <= AUTO_TOLERANCE * abs(value)
 
     _, (value, grad) = _in_precisions(bound, run)
-    return value, (s.full_gradient(grad) if gradient else None)
+    return value, (s.full_gradient(grad) if grad is not None else None)
 
 
-def self_term(shape: Shape, metric, device: Device | None = None, gradient: bool = False) -> SelfTerm:
+def self_term(
+    shape: Shape,
+    metric: dict[str, Any] | MetricSpec | BoundMetric,
+    device: Device | None = None,
+    gradient: bool = False,
+) -> SelfTerm:
     """<S, S> and, with ``gradient``, d<S,S>/dx = 2 x the one-sided pair-sum gradient, in
     the shape's own dimension (a ``BoundMetric``'s, the shape embedded in it), with its
     rounding bound."""
     bound = metric if isinstance(metric, BoundMetric) else bind_one(metric, shape)
     spec = bound.spec
 
-    def run(concrete):
+    def run(concrete: BoundMetric) -> tuple[SelfTerm, bool]:
         plans, graded = [concrete.plan(shape)], [(0, 0)] if gradient else []
         if concrete.spec.tolerance > 0:
             sums = _truncated(_device(device), concrete.spec, plans, [(0, 0)], graded, None, {})
         else:
             sums = pair_sums(_device(device), plans, [(0, 0)], graded)
         term = _self_term(sums, (0, 0))
-        if gradient:
+        if gradient and term.element_gradients is not None:
             term = dataclasses.replace(term, gradient=plans[0].vertex_gradient(term.element_gradients))
         return term, term.bound <= (AUTO_TOLERANCE + spec.tolerance / 2) * abs(term.energy)
 
     return _in_precisions(bound, run)[1]
 
 
-def self_energy(shape: Shape, metric, device: Device | None = None) -> float:
+def self_energy(shape: Shape, metric: dict[str, Any] | MetricSpec | BoundMetric, device: Device | None = None) -> float:
     """<S,S> under ``metric``."""
     return self_term(shape, metric, device).energy
 
 
-def _distance_in(bound: BoundMetric, shapes, ids, want, known, dev):
+def _distance_in(
+    metric: BoundMetric,
+    shapes: tuple[Shape, Shape],
+    ids: list[str],
+    want: tuple[bool, bool],
+    known: tuple[SelfTerm | None, SelfTerm | None],
+    dev: Device,
+) -> tuple[float, float, tuple[SelfTerm, SelfTerm], list[np.ndarray | None], list[float | None], int]:
     """d^2 in one concrete precision: (d^2, bound, self-terms, gradients, their bounds,
     computed). Under a tolerance a gradient is kept only if its bound is at most tolerance x
     its largest row; otherwise what budgets cut by a quarter of the ratio it missed by add
     to its sums is summed and added (a pass over the shell of pairs between the two
     thresholds), and should that not do, its sums run whole."""
-    spec = bound.spec
-    plans = [bound.plan(s) for s in shapes]
+    spec = metric.spec
+    plans = [metric.plan(s) for s in shapes]
     cross = _canonical(0, 1, ids)
-    pairs, graded, computed = [cross], [], 0
+    pairs: list[Pair] = [cross]
+    graded: list[Pair] = []
+    computed = 0
     for side in (0, 1):
-        if known[side] is None or not known[side].covers(want[side]):
+        given = known[side]
+        if given is None or not given.covers(want[side]):
             pairs.append((side, side))
             computed += 1
             if want[side]:
@@ -303,11 +339,14 @@ def _distance_in(bound: BoundMetric, shapes, ids, want, known, dev):
             graded.append(pair)
     if spec.tolerance <= 0:
         return (*_assemble(shapes, plans, want, known, pair_sums(dev, plans, pairs, graded), cross), computed)
-    packs: dict = {}  # the sets packed once for every pass
+    packs: dict[int, Packed] = {}  # the sets packed once for every pass
     sums = _truncated(dev, spec, plans, pairs, graded, known, packs)
     for attempt in range(3):
-        d2, bound, terms, out, out_bounds = result = _assemble(shapes, plans, want, known, sums, cross)
-        rows = [None if g is None else float(np.sqrt((g * g).sum(axis=1)).max(initial=0.0)) for g in out]
+        result = _assemble(shapes, plans, want, known, sums, cross)
+        _, _, terms, out, bounds = result
+        # (a side without a gradient is never over: its row and its bound count as 0)
+        rows = [0.0 if g is None else float(np.sqrt((g * g).sum(axis=1)).max(initial=0.0)) for g in out]
+        out_bounds = [0.0 if b is None else b for b in bounds]
         over = [s for s in (0, 1) if want[s] and out_bounds[s] > spec.tolerance * rows[s]]
         if not over or attempt == 2:
             return (*result, computed)
@@ -317,7 +356,7 @@ def _distance_in(bound: BoundMetric, shapes, ids, want, known, dev):
         redo = list(dict.fromkeys(redo + [_cross_gradient(s, cross) for s in over]))
         cached = [p for p in redo if p not in sums.values]
         computed += len(cached)
-        known = tuple(None if (s, s) in cached else known[s] for s in (0, 1))
+        known = (None if (0, 0) in cached else known[0], None if (1, 1) in cached else known[1])
         if attempt == 0:
             budgets = dict(sums.budgets)
             for p in cached:  # the budget a pass here gives a self-term: (t / 2) its lower bound
@@ -331,24 +370,45 @@ def _distance_in(bound: BoundMetric, shapes, ids, want, known, dev):
                 sums.update(pair_sums(dev, plans, whole, whole, tight, packs))
         else:  # summed whole: no bound left to state
             sums.update(pair_sums(dev, plans, redo, redo, packs=packs))
+    raise AssertionError("unreachable: the third attempt returns")
 
 
-def _assemble(shapes, plans, want, known, sums: PairSums, cross):
+def _assemble(
+    shapes: tuple[Shape, Shape],
+    plans: list[Plan],
+    want: tuple[bool, bool],
+    known: tuple[SelfTerm | None, SelfTerm | None],
+    sums: PairSums,
+    cross: Pair,
+) -> tuple[float, float, tuple[SelfTerm, SelfTerm], list[np.ndarray | None], list[float | None]]:
     """(d^2, bound, self-terms, gradients, their bounds) from a distance's sums and the
     self-terms ``known`` that are not among them."""
-    terms = [_self_term(sums, (s, s)) if (s, s) in sums.values else known[s] for s in (0, 1)]
-    out, out_bounds = [None, None], [None, None]
+    terms = (_summed_or_known(sums, known, 0), _summed_or_known(sums, known, 1))
+    out: list[np.ndarray | None] = [None, None]
+    out_bounds: list[float | None] = [None, None]
     for side in (0, 1):
         if want[side]:
             pair = _cross_gradient(side, cross)
+            own = terms[side].element_gradients
+            assert own is not None  # a side with a gradient has its self-term's (``covers``)
             # 2 G(S, S) - 2 G(S, T) on each term's elements, then one chain rule to the vertices
-            on_elements = [g - 2.0 * h for g, h in zip(terms[side].element_gradients, sums.grads[pair])]
+            on_elements = [g - 2.0 * h for g, h in zip(own, sums.grads[pair])]
             out[side] = shapes[side].full_gradient(plans[side].vertex_gradient(on_elements))
             out_bounds[side] = terms[side].gradient_bound + 2.0 * _largest(sums.grad_bounds.get(pair))
     ss, tt, st = terms[0].energy, terms[1].energy, sums.values[cross]
     d2 = squared_from(ss, tt, st)
     bound = squared_bound(ss, tt, st, terms[0].bound, terms[1].bound, sums.bounds[cross])
-    return d2, bound, tuple(terms), out, out_bounds
+    return d2, bound, terms, out, out_bounds
+
+
+def _summed_or_known(sums: PairSums, known: tuple[SelfTerm | None, SelfTerm | None], side: int) -> SelfTerm:
+    """Side ``side``'s self-term: from this call's sums, else the one the caller knew."""
+    if (side, side) in sums.values:
+        return _self_term(sums, (side, side))
+    term = known[side]
+    if term is None:
+        raise AssertionError("a self-term neither known nor summed")
+    return term
 
 
 def _cross_gradient(side: int, cross: tuple[int, int]) -> tuple[int, int]:
@@ -358,12 +418,12 @@ def _cross_gradient(side: int, cross: tuple[int, int]) -> tuple[int, int]:
     return (side, side) if cross[0] == cross[1] else (side, 1 - side)
 
 
-def _largest(row_bounds) -> float:
+def _largest(row_bounds: np.ndarray | None) -> float:
     """The largest of a gradient's row bounds (None: nothing was left out)."""
     return 0.0 if row_bounds is None else float(row_bounds.max(initial=0.0))
 
 
-def _self_term(sums: PairSums, pair) -> SelfTerm:
+def _self_term(sums: PairSums, pair: Pair) -> SelfTerm:
     """<S,S> from the sums of ``pair`` = (s, s): its gradient is twice the one-sided one."""
     g = sums.grads.get(pair)
     return SelfTerm(
@@ -375,7 +435,15 @@ def _self_term(sums: PairSums, pair) -> SelfTerm:
     )
 
 
-def _truncated(dev, spec, plans, pairs, graded, known, packs) -> PairSums:
+def _truncated(
+    dev: Device,
+    spec: MetricSpec,
+    plans: list[Plan],
+    pairs: list[Pair],
+    graded: list[Pair],
+    known: tuple[SelfTerm | None, SelfTerm | None] | None,
+    packs: dict[int, Packed],
+) -> PairSums:
     """pair_sums of a distance under spec.tolerance: the self-terms it computes first, with
     verified budgets, then the cross terms with budgets from the self-terms' lower bounds
     (truncation.py). ``packs`` as for pair_sums."""
@@ -383,7 +451,9 @@ def _truncated(dev, spec, plans, pairs, graded, known, packs) -> PairSums:
     selfs = [p for p in pairs if p[0] == p[1]]
     if selfs:
 
-        def run(budgets, idx):  # a pass over some self-terms: the latest pass of a pair is kept
+        def run(
+            budgets: np.ndarray, idx: np.ndarray
+        ) -> tuple[list[float], list[float], None]:  # a pass over some self-terms: the latest pass of a pair is kept
             chosen = [selfs[i] for i in idx]
             part = pair_sums(dev, plans, chosen, [p for p in chosen if p in graded], dict(zip(chosen, budgets)), packs)
             sums.update(part)
@@ -392,12 +462,8 @@ def _truncated(dev, spec, plans, pairs, graded, known, packs) -> PairSums:
         truncation.verified_self_sums(run, [truncation.diagonal(plans[p[0]], dev) for p in selfs], spec.tolerance)
     rest = [p for p in pairs if p[0] != p[1]]
     if rest:
-        low = [
-            truncation.lower(sums.values[(s, s)], sums.bounds[(s, s)])
-            if (s, s) in sums.values
-            else truncation.lower(known[s].energy, known[s].bound)
-            for s in (0, 1)
-        ]
+        given = (None, None) if known is None else known
+        low = [truncation.lower(t.energy, t.bound) for t in (_summed_or_known(sums, given, s) for s in (0, 1))]
         budget = truncation.cross_budget(spec.tolerance, low[0], low[1])
         sums.update(pair_sums(dev, plans, rest, [p for p in rest if p in graded], {p: budget for p in rest}, packs))
     return sums
@@ -406,10 +472,10 @@ def _truncated(dev, spec, plans, pairs, graded, known, packs) -> PairSums:
 def squared_distance(
     source: Shape,
     target: Shape,
-    metric,
+    metric: dict[str, Any] | MetricSpec | BoundMetric,
     gradient: str = "source",
     device: Device | None = None,
-    self_terms=(None, None),
+    self_terms: Any = (None, None),
 ) -> DistanceResult:
     """d^2(S, T) and its gradients, as a 1 x 1 batch of the matrices' primitive, with a
     bound on its rounding error.
@@ -441,10 +507,12 @@ def squared_distance(
     dev = _device(device)
     if not isinstance(self_terms, dict):
         self_terms = {p: tuple(self_terms) for p in spec.precisions}
-    used: dict[str, tuple] = {}
+    used: dict[str, tuple[SelfTerm, SelfTerm]] = {}
     computed = 0
 
-    def run(concrete):
+    def run(
+        concrete: BoundMetric,
+    ) -> tuple[tuple[float, float, list[np.ndarray | None], list[float | None]], Any]:
         nonlocal computed
         d2, error, terms, grads, grad_bounds, n = _distance_in(
             concrete, shapes, ids, want, self_terms.get(concrete.spec.precision, (None, None)), dev
@@ -466,7 +534,7 @@ def squared_distance(
         used[concrete.spec.precision],
         computed,
         error_bound=error,
-        gradient_error_bounds=tuple(grad_bounds),
+        gradient_error_bounds=(grad_bounds[0], grad_bounds[1]),
         precision_used=concrete.spec.precision,
         self_terms_by_precision=used,
     )

@@ -55,12 +55,12 @@ class Pairing:
 
 
 def _norm(a: np.ndarray) -> np.ndarray:
-    return np.sqrt((a * a).sum(axis=0))
+    return np.asarray(np.sqrt((a * a).sum(axis=0)))
 
 
 def _halves_norms(a: np.ndarray) -> np.ndarray:
     h = a.shape[0] // 2
-    return np.sqrt((a[:h] ** 2).sum(axis=0)) * np.sqrt((a[h:] ** 2).sum(axis=0))
+    return np.asarray(np.sqrt((a[:h] ** 2).sum(axis=0)) * np.sqrt((a[h:] ** 2).sum(axis=0)))
 
 
 def _dotdot_coefficients(a: np.ndarray, param: float) -> np.ndarray:
@@ -86,7 +86,7 @@ def _varifold_parts(adim: int) -> list[tuple[slice, int | None]]:
 
 
 def _varifold_magnitude(a: np.ndarray) -> np.ndarray:
-    return np.abs(a[-1])
+    return np.asarray(np.abs(a[-1]))
 
 
 POINT_KERNELS: dict[str, PointKernel] = {

@@ -18,8 +18,12 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .device import Device
 
 
 def gaussian(x: np.ndarray, y: np.ndarray, c: float) -> np.ndarray:
@@ -28,20 +32,22 @@ def gaussian(x: np.ndarray, y: np.ndarray, c: float) -> np.ndarray:
     r2 = np.zeros((len(x), len(y)))
     for f in range(x.shape[1]):
         r2 += (x[:, f, None] - y[None, :, f]) ** 2
-    return np.exp(-0.5 * c * r2)
+    return np.asarray(np.exp(-0.5 * c * r2))
 
 
 def _weighted_diff(w: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """sum_j w_ij (x_i - y_j): (n, d) for weights w (n, m), without forming the differences."""
-    return x * w.sum(axis=1)[:, None] - w @ y
+    return np.asarray(x * w.sum(axis=1)[:, None] - w @ y)
 
 
-def velocity(x: np.ndarray, q: np.ndarray, p: np.ndarray, c: float, k=None) -> np.ndarray:
+def velocity(x: np.ndarray, q: np.ndarray, p: np.ndarray, c: float, k: np.ndarray | None = None) -> np.ndarray:
     """v(x) = sum_j K(x, q_j) p_j: (n, d) at the points x (n, d); ``k`` K(x, q) if known."""
-    return (gaussian(x, q, c) if k is None else k) @ p
+    return np.asarray((gaussian(x, q, c) if k is None else k) @ p)
 
 
-def hamiltonian_rates(q: np.ndarray, p: np.ndarray, c: float, k=None) -> tuple[np.ndarray, np.ndarray]:
+def hamiltonian_rates(
+    q: np.ndarray, p: np.ndarray, c: float, k: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(dq/dt, dp/dt), each (n, d), at the state (q, p); ``k`` K(q, q) if known."""
     k = gaussian(q, q, c) if k is None else k
     return k @ p, c * _weighted_diff(k * (p @ p.T), q, q)
@@ -58,7 +64,9 @@ def regularity_grad(q: np.ndarray, p: np.ndarray, c: float) -> tuple[np.ndarray,
     return -2.0 * c * _weighted_diff(k * (p @ p.T), q, q), 2.0 * (k @ p)
 
 
-def _rates_vjp(q, p, c, a, b, k):
+def _rates_vjp(
+    q: np.ndarray, p: np.ndarray, c: float, a: np.ndarray, b: np.ndarray, k: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Cotangents of (q, p) from those (a, b) of (dq/dt, dp/dt) = hamiltonian_rates(q, p),
     k = K(q, q)."""
     # dq/dt_i = sum_j K_ij p_j, paired with a_i
@@ -75,7 +83,9 @@ def _rates_vjp(q, p, c, a, b, k):
     return gq, gp
 
 
-def _velocity_vjp(x, q, p, c, e, k):
+def _velocity_vjp(
+    x: np.ndarray, q: np.ndarray, p: np.ndarray, c: float, e: np.ndarray, k: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cotangents of (x, q, p) from that e (n_x, d) of velocity(x, q, p), k = K(x, q)."""
     w = k * (e @ p.T)  # K_mj e_m . p_j
     return -c * _weighted_diff(w, x, q), -c * _weighted_diff(w.T, q, x), k.T @ e
@@ -91,7 +101,7 @@ class DeviceFlow:
     dE/de_m = v(x_m), dE/dx_m the cotangent of x, and (swapping the sets) dE/dq_j and
     dE/dp_j those of q and p."""
 
-    def __init__(self, device, lengthscale: float, dim: int):
+    def __init__(self, device: Device, lengthscale: float, dim: int):
         from ..domain.metrics import KernelSpec
 
         spec = KernelSpec(
@@ -99,15 +109,21 @@ class DeviceFlow:
         )
         self.device, self.kernel = device, device.kernel(spec)
 
-    def _sums(self, x, e, q, p, pairs):
+    def _sums(
+        self, x: np.ndarray, e: np.ndarray, q: np.ndarray, p: np.ndarray, pairs: list[tuple[int, int]]
+    ) -> list[np.ndarray]:
         packed = self.device.pack([np.vstack([x.T, e.T]), np.vstack([q.T, p.T])], self.kernel)
-        return self.device.pair_sums(self.kernel, packed, np.array(pairs), with_grad=True).grads
+        grads = self.device.pair_sums(self.kernel, packed, np.array(pairs), with_grad=True).grads
+        assert grads is not None and all(g is not None for g in grads)
+        return [g for g in grads if g is not None]
 
-    def velocity(self, x, q, p):
+    def velocity(self, x: np.ndarray, q: np.ndarray, p: np.ndarray) -> np.ndarray:
         (g,) = self._sums(x, np.ones_like(x), q, p, [(0, 1)])
         return g[:, x.shape[1] :]
 
-    def velocity_vjp(self, x, q, p, e):
+    def velocity_vjp(
+        self, x: np.ndarray, q: np.ndarray, p: np.ndarray, e: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         d = x.shape[1]
         gx, gq = self._sums(x, e, q, p, [(0, 1), (1, 0)])
         return gx[:, :d], gq[:, :d], gq[:, d:]
@@ -132,12 +148,12 @@ class Trajectory:
     p_mid: np.ndarray
     x_mid: np.ndarray
     h: float
-    kernels: list | None
+    kernels: list[tuple[np.ndarray, np.ndarray | None]] | None
     flow: DeviceFlow | None = None
 
     @property
     def final(self) -> np.ndarray:
-        return self.x[-1]
+        return np.asarray(self.x[-1])
 
 
 def shoot(
@@ -159,15 +175,15 @@ def shoot(
     steps = time_points - 1
     n, m = len(q0), len(x0)
     keep = 2 * steps * (n * n + (m * n if flow is None else 0)) <= KEEP_KERNELS
-    kernels = [] if keep else None
+    kernels: list[tuple[np.ndarray, np.ndarray | None]] | None = [] if keep else None
     qs, ps, xs = (np.empty((time_points, *a.shape)) for a in (q0, p0, x0))
     qm, pm, xm = (np.empty((steps, *a.shape)) for a in (q0, p0, x0))
     qs[0], ps[0], xs[0] = q0, p0, x0
 
-    def rates(q, p, x):
+    def rates(q: np.ndarray, p: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         kq = gaussian(q, q, c)
         kx = gaussian(x, q, c) if flow is None else None
-        if keep:
+        if kernels is not None:
             kernels.append((kq, kx))
         vx = velocity(x, q, p, c, kx) if flow is None else flow.velocity(x, q, p)
         return (*hamiltonian_rates(q, p, c, kq), vx)
@@ -193,7 +209,9 @@ def pullback(
     h = traj.h
     gq, gp, gx = np.zeros_like(traj.q[0]), np.zeros_like(traj.p[0]), np.array(gx, float)
 
-    def stage(q, p, x, i, wq, wp, wx):
+    def stage(
+        q: np.ndarray, p: np.ndarray, x: np.ndarray, i: int, wq: np.ndarray, wp: np.ndarray, wx: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         kq, kx = traj.kernels[i] if traj.kernels is not None else (gaussian(q, q, c), None)
         aq, ap = _rates_vjp(q, p, c, wq, wp, kq)
         if traj.flow is not None:

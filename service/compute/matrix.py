@@ -4,20 +4,21 @@ A matrix over shapes S_1..S_n (or rows x columns) needs the self-terms <S_i,S_i>
 cross terms <S_a,S_b> of the distinct pairs of distinct shapes. Pairs are grouped into tiles
 of about ``tile_evaluations`` kernel evaluations; a tile is one launch per metric term over
 all its pairs, with every shape's elements uploaded once per matrix. Where tiles run is a
-``TileBackend``'s business (this process, or a Dask cluster).
+``jobs.backends.TileBackend``'s business (this process, or a Dask cluster).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterator
-from typing import Protocol
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
 from ..domain.metrics import (
     EPS64,
     BoundMetric,
+    MetricSpec,
     SelfTerm,
     bind_matrix,
     needs_double,
@@ -28,6 +29,8 @@ from ..domain.shapes import Shape
 from ..settings import TILE_EVALUATIONS as DEFAULT_TILE_EVALUATIONS
 from . import truncation
 from .device import Device
+from .packing import Packed
+from .pair_kernel import PairKernel
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,7 +139,7 @@ class MatrixComputation:
         sizes = np.array([[f.shape[1] for f in term] for term in self.fields], np.int64).T
         self.pairs = layout.pairs() if pairs is None else pairs
         self.tiles = plan_tiles(self.pairs, sizes, tile_evaluations)
-        self._packed = None
+        self._packed: list[tuple[PairKernel, Packed]] | None = None
         # lower bounds of the self-terms, known once self_terms has run: the budgets of a
         # tolerance's cross terms (truncation.py)
         self._lower = np.full(len(shapes), np.nan)
@@ -148,18 +151,24 @@ class MatrixComputation:
         bounds = self.plans[0].total([t[1] for t in per_term]) + 2.0 * EPS64 * np.abs(values)
         return np.stack([values, bounds])
 
-    def cross_terms(self, pairs: np.ndarray, budgets=None) -> np.ndarray:
+    def cross_terms(self, pairs: np.ndarray, budgets: list[np.ndarray] | None = None) -> np.ndarray:
         """(2, k): <S_a, S_b> and its rounding bound for every row (a, b) of ``pairs``, one
         launch per term; with ``budgets`` (per term, see term_budgets) truncated."""
+        device = self._device()
         if self._packed is None:  # uploaded on first use, once for the whole matrix
-            kernels = [self.device.kernel(s) for s in self.kernel_specs]
-            self._packed = [(k, self.device.pack(f, k)) for k, f in zip(kernels, self.fields)]
+            kernels = [device.kernel(s) for s in self.kernel_specs]
+            self._packed = [(k, device.pack(f, k)) for k, f in zip(kernels, self.fields)]
         return self.total(
             [
-                np.stack(self.device.pair_sums(k, p, pairs, budgets=None if budgets is None else budgets[n])[:2])
+                np.stack(device.pair_sums(k, p, pairs, budgets=None if budgets is None else budgets[n])[:2])
                 for n, (k, p) in enumerate(self._packed)
             ]
         )
+
+    def _device(self) -> Device:
+        if self.device is None:
+            raise RuntimeError("this phase was planned without a device: it assembles, it does not compute")
+        return self.device
 
     def term_budgets(self, pairs: np.ndarray) -> list[np.ndarray] | None:
         """Per metric term, the truncation budgets of cross terms ``pairs`` under the spec's
@@ -169,7 +178,7 @@ class MatrixComputation:
         low = self._lower[pairs[:, 0]], self._lower[pairs[:, 1]]
         if np.isnan(low[0]).any() or np.isnan(low[1]).any():
             raise RuntimeError("a tolerance's cross terms need their self-terms first")
-        return truncation.term_budgets(self.plans[0], truncation.cross_budget(self.spec.tolerance, *low))
+        return truncation.term_budgets(self.plans[0], np.asarray(truncation.cross_budget(self.spec.tolerance, *low)))
 
     def self_terms(self, known: list[SelfTerm | None], needed: np.ndarray | None = None) -> list[SelfTerm | None]:
         """<S_i, S_i> for every shape (or the ``needed`` ones): the known ones kept, the rest
@@ -182,14 +191,14 @@ class MatrixComputation:
             idx = np.array(missing)
             if self.spec.tolerance > 0:
 
-                def run(budgets, sub):
+                def run(budgets: np.ndarray, sub: np.ndarray) -> tuple[np.ndarray, np.ndarray, None]:
                     chosen = idx[sub]
                     v, b = self.cross_terms(
                         np.stack([chosen, chosen], 1), truncation.term_budgets(self.plans[0], budgets)
                     )
                     return v, b, None
 
-                diagonals = [truncation.diagonal(self.plans[k], self.device) for k in missing]
+                diagonals = [truncation.diagonal(self.plans[k], self._device()) for k in missing]
                 values, bounds, _ = truncation.verified_self_sums(run, diagonals, self.spec.tolerance)
             else:
                 values, bounds = self.cross_terms(np.stack([idx, idx], 1))
@@ -218,7 +227,7 @@ class MatrixComputation:
         return cross, bound
 
 
-def _energies(terms: list[SelfTerm | None]) -> tuple[np.ndarray, np.ndarray]:
+def _energies(terms: Sequence[SelfTerm | None]) -> tuple[np.ndarray, np.ndarray]:
     e = np.array([np.nan if t is None else t.energy for t in terms])
     b = np.array([np.nan if t is None else t.bound for t in terms])
     return e, b
@@ -249,7 +258,9 @@ class MatrixRun:
     def auto(self) -> bool:
         return len(self.spec.precisions) > 1
 
-    def second_phase(self, terms: list[SelfTerm], tile_values: dict[int, np.ndarray]) -> MatrixComputation | None:
+    def second_phase(
+        self, terms: Sequence[SelfTerm | None], tile_values: dict[int, np.ndarray]
+    ) -> MatrixComputation | None:
         """The double-precision phase over the pairs the first one could not bound well
         enough (None when there are none or the metric is not auto)."""
         if not self.auto:
@@ -277,7 +288,12 @@ class MatrixRun:
     def needed_in_second(self) -> np.ndarray:
         return np.unique(self.second.pairs) if self.second is not None else np.zeros(0, np.int64)
 
-    def assemble(self, terms: list, tile_values: dict[int, np.ndarray], terms2: list | None = None):
+    def assemble(
+        self,
+        terms: list[SelfTerm | None],
+        tile_values: dict[int, np.ndarray],
+        terms2: list[SelfTerm | None] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(r, c) squared distances and their bounds from the self-terms and tiles of both
         phases. Rows and columns of a repeated shape are equal; a shape with itself is 0;
         pairs whose tiles or self-terms are missing are NaN (a partial result)."""
@@ -302,38 +318,15 @@ class MatrixRun:
         return d2, bounds
 
 
-class TileBackend(Protocol):
-    """Where a matrix's tiles run. ``run`` yields (tile, cross terms) as tiles finish, and
-    may yield (None, None) as a heartbeat so that the caller can look for a cancel."""
-
-    def run(self, todo: list[int]) -> Iterator[tuple[int | None, np.ndarray | None]]: ...
-
-    def close(self) -> None: ...
-
-
-class InProcessTiles:
-    """Tiles on this process's device, one after the other (the default backend)."""
-
-    def __init__(self, comp: MatrixComputation):
-        self.comp = comp
-
-    def run(self, todo: list[int]):
-        for t in todo:
-            yield t, self.comp.run_tile(t)
-
-    def close(self) -> None:
-        pass
-
-
 def compute_matrix(
     shapes: list[Shape],
     columns: list[Shape] | None,
-    metric,
+    metric: dict[str, Any] | MetricSpec | BoundMetric,
     device: Device,
     progress: Callable[[int, int], None] | None = None,
     tile_evaluations: int = DEFAULT_TILE_EVALUATIONS,
     with_bounds: bool = False,
-):
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Squared distances between ``shapes`` (square) or ``shapes`` x ``columns``, in-process
     (and their error bounds, with ``with_bounds``).
 
@@ -352,8 +345,8 @@ def compute_matrix(
     terms = run.first.self_terms([None] * len(layout.ids))
     values, done = {}, 0
     total = len(run.first.pairs)
-    for t, tile_values in InProcessTiles(run.first).run(list(range(len(run.first.tiles)))):
-        values[t] = tile_values
+    for t in range(len(run.first.tiles)):
+        values[t] = run.first.run_tile(t)
         done += len(run.first.tiles[t])
         if progress:
             progress(done, total)
@@ -362,7 +355,7 @@ def compute_matrix(
     if second is not None:
         terms2 = second.self_terms([None] * len(layout.ids), run.needed_in_second())
         offset = len(run.first.tiles)
-        for t, tile_values in InProcessTiles(second).run(list(range(len(second.tiles)))):
-            values[offset + t] = tile_values
+        for t in range(len(second.tiles)):
+            values[offset + t] = second.run_tile(t)
     d2, bounds = run.assemble(terms, values, terms2)
     return (d2, bounds) if with_bounds else d2

@@ -4,6 +4,7 @@ points in spatial order, in blocks) and the packed buffers of several sets on a 
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 
@@ -23,7 +24,7 @@ class Packed:
 
     buffer: object
     blocks: object
-    orders: list
+    orders: list[np.ndarray]
     block_table: np.ndarray
     stride: int
     offsets: np.ndarray
@@ -34,11 +35,13 @@ class Packed:
     unit: float
     vw: int
     norms: np.ndarray
-    launches: dict = dataclasses.field(default_factory=dict)  # (kernel, pairs) -> Launch, see pair_sums
-    inverses: dict = dataclasses.field(default_factory=dict)  # k -> inverse_order(k)
-    gathers: dict = dataclasses.field(default_factory=dict)  # (k, fields) -> gradient_gather(k, fields)
+    launches: dict[Any, Any] = dataclasses.field(default_factory=dict)  # (kernel, pairs) -> Launch, see pair_sums
+    inverses: dict[int, np.ndarray] = dataclasses.field(default_factory=dict)  # k -> inverse_order(k)
+    gathers: dict[tuple[int, int], np.ndarray] = dataclasses.field(
+        default_factory=dict
+    )  # (k, fields) -> gradient_gather(k, fields)
 
-    def blocks_of(self, k):
+    def blocks_of(self, k: Any) -> Any:
         """Blocks of set(s) k: int for an int, an array for an array."""
         out = -(-self.counts[k] // self.vw)
         return int(out) if np.ndim(out) == 0 else out
@@ -136,7 +139,7 @@ def set_layout(a: np.ndarray, kernel: PairKernel) -> SetLayout:
     return SetLayout(n, origin, radius, order, host, norms, blocks, scales)
 
 
-def _kept_layout(a: np.ndarray, kernel: PairKernel, memo: dict | None) -> SetLayout:
+def _kept_layout(a: np.ndarray, kernel: PairKernel, memo: dict[Any, SetLayout] | None) -> SetLayout:
     if memo is None:
         return set_layout(a, kernel)
     key = kernel.layout_key

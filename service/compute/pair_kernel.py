@@ -7,11 +7,14 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Iterable
+from typing import Any
 
 import numpy as np
 
 from ..domain.errors import OutOfRange
-from ..domain.metrics import KernelSpec
+from ..domain.metrics import KernelSpec, MetricSpec
+from ..domain.shapes import Shape
 from .formulas import PAIRINGS, POINT_KERNELS, ExpError, Pairing
 
 EPS = {False: 2.0**-24, True: 2.0**-53}  # unit roundoff of float32, float64
@@ -27,7 +30,7 @@ EXP_ROUNDING = {0: 6, 1: 6, 2: 5}
 SMALLEST_NORMAL = 2.0**-126  # float32 products below it are flushed (-cl-denorms-are-zero)
 
 
-def range_precision(shapes, spec):
+def range_precision(shapes: Iterable[Shape], spec: MetricSpec) -> MetricSpec:
     """``spec`` in a precision that can square the coordinates of all of ``shapes`` (their
     half extent in units of the smallest lengthscale, as a launch packs them): itself when
     it can; for ``auto`` whose single pass cannot, double alone; ``OutOfRange`` when its own
@@ -41,7 +44,7 @@ def range_precision(shapes, spec):
     raise out_of_range(radius, spec.precision != "single")
 
 
-def out_of_range(radius: float, double: bool):
+def out_of_range(radius: float, double: bool) -> OutOfRange:
     """The error for coordinates ``radius`` lengthscales from their centre, more than the
     precision asked for (``double``) can square; its advice is what would hold them."""
 
@@ -75,7 +78,7 @@ class PairKernel:
     with_bound: int = 1  # 0 only to price the bound's accumulation (bench/pair.py): no bound then
 
     @property
-    def dtype(self):
+    def dtype(self) -> type[np.floating[Any]]:
         return np.float64 if self.spec.double else np.float32
 
     @property
@@ -91,7 +94,7 @@ class PairKernel:
     def coefs(self) -> np.ndarray:
         """Per-scale coefficients in normalised units: 1/(2 l^2) (gaussian), 1/l^2 (cauchy)."""
         rel = np.array([self.unit / l for l in self.spec.lengthscales])
-        return rel * rel * POINT_KERNELS[self.spec.point_kernel].coefficient
+        return np.asarray(rel * rel * POINT_KERNELS[self.spec.point_kernel].coefficient)
 
     @functools.cached_property
     def pairing(self) -> Pairing:
@@ -135,7 +138,7 @@ class PairKernel:
         return self.pairing.rounding(self.spec.adim, self.spec.param, ExpError(self.exp_rounding, self.exp_argument))
 
     @functools.cached_property
-    def layout_key(self) -> tuple:
+    def layout_key(self) -> tuple[Any, ...]:
         """What a set's layout (``set_layout``) depends on."""
         s = self.spec
         return (s.pdim, s.adim, s.pairing, s.param, s.double, self.vw, self.unit)

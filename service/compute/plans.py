@@ -11,7 +11,7 @@ bits never depend on what it is launched with.
 from __future__ import annotations
 
 import math
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -30,7 +30,7 @@ def one_range_units(units: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return out, ranges
 
 
-def _boxes(table, starts, first, n):
+def _boxes(table: np.ndarray, starts: np.ndarray, first: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Bounding boxes of consecutive runs of blocks first + starts[c] .. (c + 1): centres
     (m, 3), radii (m,), sums of magnitudes (m,)."""
     t = table[:, first : first + n]
@@ -39,7 +39,7 @@ def _boxes(table, starts, first, n):
     return 0.5 * (lo + hi), 0.5 * np.sqrt(((hi - lo) ** 2).sum(axis=1)), np.add.reduceat(t[4], starts)
 
 
-def _gap(ca, ra, cb, rb, c_min):
+def _gap(ca: np.ndarray, ra: np.ndarray, cb: np.ndarray, rb: np.ndarray, c_min: float) -> np.ndarray:
     """c_min (max(d - r_a - r_b, 0))^2 for every pair of balls: (m_a, m_b)."""
     # |a - b|^2 expanded (a BLAS product), less its rounding: the distance is never overstated
     na, nb = (ca * ca).sum(axis=1), (cb * cb).sum(axis=1)
@@ -50,10 +50,10 @@ def _gap(ca, ra, cb, rb, c_min):
     np.maximum(d, 0.0, out=d)
     d *= d
     d *= c_min
-    return d
+    return np.asarray(d)
 
 
-def _runs(near, cidx):
+def _runs(near: np.ndarray, cidx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Runs of near cells along each row of ``near`` (rows, m), the columns being the cells
     ``cidx`` (m,) ascending; a run breaks where the next cell is not adjacent. Returns
     (row, first column, last column) of every run, row-major."""
@@ -68,7 +68,7 @@ def _runs(near, cidx):
     return rows, first, last
 
 
-def _units(blocks, counts, first_range, pair):
+def _units(blocks: np.ndarray, counts: np.ndarray, first_range: int, pair: int) -> np.ndarray:
     """Units (k, 4) of source ``blocks`` (k,) taking ``counts`` (k,) consecutive ranges each,
     from range ``first_range`` on."""
     u = np.empty((len(blocks), 4), np.int64)
@@ -77,33 +77,33 @@ def _units(blocks, counts, first_range, pair):
     return u
 
 
-def slopes(far_terms, x, c_min, c_max, L):
+def slopes(far_terms: np.ndarray, x: np.ndarray, c_min: float, c_max: float, L: float) -> np.ndarray:
     """From ``far_terms`` = n_s e^(-x) at x = c_min d^2 where x >= L (skipped; 0 elsewhere):
     n_s times the sup over d' >= d of 2 c_max d' e^(-c_min d'^2), what |grad_p k| can be at
     distance d or more for k a sum of gaussians of coefficients <= c_max."""
     # 2 c d e^(-c d^2) rises up to d^2 = 1 / (2 c), x = 1/2, then falls
     if L >= 0.5:  # the usual case: skipped pairs lie far out, where it falls
-        return far_terms * ((2.0 * c_max / math.sqrt(c_min)) * np.sqrt(x))
+        return np.asarray(far_terms * ((2.0 * c_max / math.sqrt(c_min)) * np.sqrt(x)))
     X = np.maximum(x, 0.5)
-    return far_terms * ((2.0 * c_max / math.sqrt(c_min)) * np.sqrt(X) * np.exp(x - X))
+    return np.asarray(far_terms * ((2.0 * c_max / math.sqrt(c_min)) * np.sqrt(X) * np.exp(x - X)))
 
 
 def truncated_units(
-    table,
-    first_a,
-    nb_a,
-    first_b,
-    nb_b,
-    shift,
-    vw,
-    c_min,
-    n_scales,
-    budget,
-    pair,
-    symmetric=False,
-    c_max=None,
-    kept_budget=0.0,
-):
+    table: np.ndarray,
+    first_a: int,
+    nb_a: int,
+    first_b: int,
+    nb_b: int,
+    shift: np.ndarray,
+    vw: int,
+    c_min: float,
+    n_scales: int,
+    budget: float,
+    pair: int,
+    symmetric: bool = False,
+    c_max: float | None = None,
+    kept_budget: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray | None]:
     """Work list for one pair of packed sets whose far block pairs may be skipped.
 
     ``table`` (5, n) is the packed sets' block table (centres, radii, sums of magnitudes),
@@ -134,8 +134,12 @@ def truncated_units(
     per source block, sum_j m_j bounds of k_ij (row 0) and of |grad_p k_ij| (row 1) over
     the targets it skipped, else None).
     """
-    far = np.zeros((2, nb_a)) if c_max is not None else None
-    empty = np.zeros((0, 4), np.int32), np.zeros(0), np.zeros((0, 2), np.int32)
+    far: np.ndarray | None = np.zeros((2, nb_a)) if c_max is not None else None
+    empty: tuple[np.ndarray, np.ndarray, np.ndarray] = (
+        np.zeros((0, 4), np.int32),
+        np.zeros(0),
+        np.zeros((0, 2), np.int32),
+    )
     if nb_a == 0 or nb_b == 0:
         return (*empty, 0.0, far)
     cells = np.arange(0, nb_b, CELL_BLOCKS)  # cell c: blocks cells[c] .. cells[c] + CELL_BLOCKS - 1 of b
@@ -162,16 +166,25 @@ def truncated_units(
     mirror = np.triu(np.full(x.shape, 2.0), 1) + np.eye(*x.shape) if symmetric else 1.0
     far_groups = mirror * n_scales * np.exp(-x) * ~near_groups
     skipped = float(ga_m @ (far_groups @ gb_m))
-    if far is not None:  # every block of a source group skips what its group skips
+    if far is not None and c_max is not None:  # every block of a source group skips what its group skips
         far[0] = np.repeat(far_groups @ gb_m, g)[:nb_a]
         far[1] = np.repeat(slopes(far_groups, x, c_min, c_max, least) @ gb_m, g)[:nb_a]
-    units, weights, ranges, n_ranges = [], [], [], 0
+    units: list[np.ndarray] = []
+    weights: list[np.ndarray] = []
+    ranges: list[np.ndarray] = []
+    n_ranges = 0
 
-    def columns(c_first, c_last):  # target columns (k, 2) of the cells c_first .. c_last
+    def columns(
+        c_first: np.ndarray, c_last: np.ndarray
+    ) -> np.ndarray:  # target columns (k, 2) of the cells c_first .. c_last
         end = np.minimum(first_b + cells[c_last] + CELL_BLOCKS, first_b + nb_b)
         return np.stack([(first_b + cells[c_first]) * vw, end * vw], axis=1)
 
-    def group(i):  # the units of source group i, their ranges numbered from 0, and what it skips
+    def group(
+        i: int,
+    ) -> tuple[
+        np.ndarray, np.ndarray, np.ndarray, float
+    ]:  # the units of source group i, their ranges numbered from 0, and what it skips
         js = np.nonzero(near_groups[i, i:] if symmetric else near_groups[i])[0] + (i if symmetric else 0)
         cidx = (js[:, None] * GROUP_CELLS + np.arange(GROUP_CELLS)).ravel()
         cidx = cidx[cidx < len(cells)]  # ascending: the cells of near groups, in order
@@ -192,7 +205,7 @@ def truncated_units(
             near &= after
         per_block = far_terms @ mc[cidx]
         skip = float(ma[rows] @ per_block)
-        if far is not None:
+        if far is not None and c_max is not None:
             far[0, rows] += per_block
             far[1, rows] += slopes(far_terms, xb, c_min, c_max, least) @ mc[cidx]
         r, first, last = _runs(near, cidx)
@@ -211,7 +224,7 @@ def truncated_units(
             u, w = _units(first_a + rows[kept], per_row[kept], 0, pair), np.ones(len(kept))
         return u, w, rg, skip
 
-    for u, w, rg, skip in map(group, np.nonzero(near_groups.any(axis=1))[0]):
+    for u, w, rg, skip in map(group, np.nonzero(near_groups.any(axis=1))[0].tolist()):
         u[:, 1:3] += n_ranges
         units.append(u)
         weights.append(w)
@@ -242,7 +255,7 @@ class PackedSets(Protocol):
     offsets: np.ndarray
     counts: np.ndarray
 
-    def blocks_of(self, sets) -> np.ndarray: ...
+    def blocks_of(self, sets: Any) -> Any: ...
 
 
 def launch_order(units: np.ndarray, ranges: np.ndarray, with_grad: bool) -> np.ndarray:
@@ -269,11 +282,11 @@ def halves(packed: PackedSets, pairs: np.ndarray) -> np.ndarray:
     (``half_units``): a set against itself of at least HALF_MIN_BLOCKS blocks (below, the
     small units of its diagonal cost more than the pairs they save); a function of the set
     alone, so that a self-term is the same bits whatever else is asked of it."""
-    return (pairs[:, 0] == pairs[:, 1]) & (packed.blocks_of(pairs[:, 0]) >= HALF_MIN_BLOCKS)
+    return np.asarray((pairs[:, 0] == pairs[:, 1]) & (packed.blocks_of(pairs[:, 0]) >= HALF_MIN_BLOCKS))
 
 
 def exact_units(
-    packed: PackedSets, pairs: np.ndarray, half: np.ndarray, wanted: int, graded=False
+    packed: PackedSets, pairs: np.ndarray, half: np.ndarray, wanted: int, graded: bool | np.ndarray = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """Work list of exact sums for ``pairs`` (k, 2), pair by pair: (units (N, 4), weights (N,)).
     A pair flagged in ``half`` (k,) (a set against itself) takes its value from each block
@@ -283,13 +296,14 @@ def exact_units(
     for its gradient, which needs them all (``half_units``). The others sum all their block
     pairs (``plan_units``). Each pair's units depend on its own sizes only."""
     if not half.any():
-        units, _, _ = plan_units(packed, pairs, wanted)
-        return units, np.ones(len(units))
-    graded = np.broadcast_to(np.asarray(graded, bool), len(pairs))
-    units, weights = [], []
+        every, _, _ = plan_units(packed, pairs, wanted)
+        return every, np.ones(len(every))
+    each_graded = np.broadcast_to(np.asarray(graded, bool), len(pairs))
+    units: list[np.ndarray] = []
+    weights: list[np.ndarray] = []
     for k in range(len(pairs)):
         if half[k]:
-            u, w = half_units(packed, int(pairs[k, 0]), wanted, whole=bool(graded[k]))
+            u, w = half_units(packed, int(pairs[k, 0]), wanted, whole=bool(each_graded[k]))
         else:
             u, _, _ = plan_units(packed, pairs[k : k + 1], wanted)
             w = np.ones(len(u))

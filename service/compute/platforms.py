@@ -7,6 +7,7 @@ import functools
 import os
 import re
 from pathlib import Path
+from typing import Any
 
 from ..domain.errors import NoDeviceError
 
@@ -30,7 +31,7 @@ class DeviceInfo:
     compute_units: int
 
 
-def find_device(platform_hint: str | None, device_hint: str | None):
+def find_device(platform_hint: str | None, device_hint: str | None) -> tuple[Any, Any]:
     """(platform, device) to compute on: the hints' match, else PoCL's CPU device first;
     ``NoDeviceError`` saying where it looked when there is none with float64."""
     import pyopencl as cl
@@ -67,7 +68,7 @@ def find_device(platform_hint: str | None, device_hint: str | None):
     # default: PoCL's CPU device first (the newest PoCL when several are installed: a newer
     # LLVM targets the CPU better, e.g. Debian's 3.1 emits AVX-512 where PyPI's 3.0 stops at
     # AVX2, measured faster: docs/performance.md), then any CPU, then the rest
-    def rank(pd):
+    def rank(pd: tuple[Any, Any]) -> tuple[bool, bool, tuple[int, int]]:
         platform, device = pd
         found = re.search(r"PoCL (\d+)\.(\d+)", platform.version)
         version = (int(found.group(1)), int(found.group(2))) if found else (0, 0)

@@ -13,13 +13,14 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from scipy.optimize import minimize  # slow to import: this module is imported when a registration runs
 
 from ..domain.deformation import Deformation, check_noise_std
 from ..domain.errors import InvalidRequest
-from ..domain.metrics import BoundMetric, MetricSpec, bind
+from ..domain.metrics import BoundMetric, MetricSpec, SelfTerm, bind
 from ..domain.shapes import Shape
 from . import engine, lddmm
 from .device import Device
@@ -36,14 +37,14 @@ class Registration:
     control_points: np.ndarray
     momenta: np.ndarray
     deformed_vertices: np.ndarray
-    history: list[dict]
+    history: list[dict[str, Any]]
     iterations: int
     evaluations: int
     converged: bool
     message: str
     elapsed_s: float
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {
             "J": self.J,
             "data_term": self.data_term,
@@ -68,7 +69,7 @@ class Objective:
         self,
         source: Shape,
         target: Shape,
-        metric: BoundMetric | MetricSpec | dict,
+        metric: BoundMetric | MetricSpec | dict[str, Any],
         deformation: Deformation,
         noise_std: float,
         device: Device | None = None,
@@ -82,7 +83,7 @@ class Objective:
         self.weight = 1.0 / noise_std**2
         self.c = 1.0 / deformation.lengthscale**2
         self.q0 = deformation.initial_points(self.source.vertices)
-        self._target_terms = None
+        self._target_terms: dict[str, tuple[None, SelfTerm]] | None = None
         self.evaluations = 0
         # the vertices' sums on the device once they are many: numpy is faster below (bench/registration.py)
         big = self.source.n_vertices * len(self.q0) >= lddmm.DEVICE_PAIRS
@@ -93,7 +94,7 @@ class Objective:
         s = self.source
         return Shape(vertices=vertices, elements=s.elements, kind=s.kind, input_dim=self.dim, name=s.name)
 
-    def data(self, vertices: np.ndarray, gradient: bool = True):
+    def data(self, vertices: np.ndarray, gradient: bool = True) -> tuple[float, np.ndarray | None]:
         """D(shape at vertices, T) and its gradient (n, dim) with respect to the vertices."""
         res = engine.squared_distance(
             self.shape_at(vertices),
@@ -108,14 +109,16 @@ class Objective:
         self.evaluations += 1
         return res.squared_distance, res.source_gradient
 
-    def value_and_grad(self, q0: np.ndarray, p0: np.ndarray, with_grad: bool = True):
+    def value_and_grad(
+        self, q0: np.ndarray, p0: np.ndarray, with_grad: bool = True
+    ) -> tuple[float, float, float, np.ndarray | None, np.ndarray | None, np.ndarray]:
         """(J, D, regularity, dJ/dq0, dJ/dp0, final vertices)."""
         d = self.deformation
         traj = lddmm.shoot(q0, p0, self.source.vertices, d.lengthscale, d.time_points, self.flow, self.check)
         D, gD = self.data(traj.final, with_grad)
         R = lddmm.regularity(q0, p0, self.c)
         J = self.weight * D + R
-        if not with_grad:
+        if not with_grad or gD is None:
             return J, D, R, None, None, traj.final
         gq, gp = lddmm.pullback(traj, self.weight * gD, d.lengthscale, self.check)
         rq, rp = lddmm.regularity_grad(q0, p0, self.c)
@@ -129,13 +132,13 @@ class Cancelled(Exception):
 def register(
     source: Shape,
     target: Shape,
-    metric,
-    deformation: Deformation | dict,
+    metric: BoundMetric | MetricSpec | dict[str, Any],
+    deformation: Deformation | dict[str, Any],
     noise_std: float = 1.0,
     max_iterations: int = 100,
     tolerance: float = 1e-4,
     device: Device | None = None,
-    progress: Callable[[dict], bool | None] | None = None,
+    progress: Callable[[dict[str, Any]], bool | None] | None = None,
     momenta: np.ndarray | None = None,
     stop: Callable[[], bool] | None = None,
 ) -> Registration:
@@ -163,16 +166,17 @@ def register(
     n, d = q0.shape
     p_init = np.zeros((n, d)) if momenta is None else np.asarray(momenta, float).reshape(n, d)
     free_q = not deformation.freeze_control_points
-    last: dict = {}
+    last: dict[str, Any] = {}
 
-    def unpack(z):
+    def unpack(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p = z[: n * d].reshape(n, d)
         q = z[n * d :].reshape(n, d) if free_q else q0
         return q, p
 
-    def fun(z):
+    def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
         q, p = unpack(z)
         J, D, R, gq, gp, x = obj.value_and_grad(q, p)
+        assert gq is not None and gp is not None  # with_grad
         if not (math.isfinite(J) and np.all(np.isfinite(gp)) and np.all(np.isfinite(gq))):
             return math.inf, np.zeros_like(z)
         last.update(z=z.copy(), J=J, D=D, R=R, x=x)
@@ -190,9 +194,9 @@ def register(
     history = [{"iteration": 0, "J": J0, "data_term": D0, "regularity": R0, "elapsed_s": time.perf_counter() - t0}]
     if progress is not None and progress(history[-1]) is False:
         raise Cancelled
-    best = {"z": z0, "J": J0, "D": D0, "R": R0, "x": x0}
+    best: dict[str, Any] = {"z": z0, "J": J0, "D": D0, "R": R0, "x": x0}
 
-    def callback(zk):
+    def callback(zk: np.ndarray) -> None:
         if last.get("z") is None or not np.array_equal(last["z"], zk):
             fun(zk)  # the iterate L-BFGS kept is not the last point it tried
         best.update(z=zk.copy(), J=last["J"], D=last["D"], R=last["R"], x=last["x"])

@@ -13,14 +13,18 @@ budgets from the self-terms' lower bounds. A budget of 0 means summed whole.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..domain.metrics import Plan
 
+if TYPE_CHECKING:
+    from .device import Device
 
-def diagonal(plan: Plan, device) -> float:
+
+def diagonal(plan: Plan, device: Device) -> float:
     """n_scales sum_i m_i^2 over the plan's terms (|scale| times each): the i = j part of
     <S,S> in absolute value, m as ``device`` runs the term (``PairKernel.magnitude``)."""
     total = 0.0
@@ -46,7 +50,11 @@ def term_budgets(plan: Plan, budgets: np.ndarray) -> list[np.ndarray]:
     return [np.asarray(budgets, float) / (n * abs(t.scale)) for t in plan.terms]
 
 
-def verified_self_sums(run: Callable, diagonals: np.ndarray, tolerance: float):
+def verified_self_sums(
+    run: Callable[[np.ndarray, np.ndarray], tuple[Any, Any, Any]],
+    diagonals: Sequence[float] | np.ndarray,
+    tolerance: float,
+) -> tuple[np.ndarray, np.ndarray, list[Any] | None]:
     """Self-terms under ``tolerance``: ``run(budgets (j,), idx (j,)) -> (values, bounds, extras)``
     sums the self-pairs ``idx`` (of k) with those total budgets (0: whole). Returns the k
     values, bounds and extras (or None), each from the pass its pair was kept from."""

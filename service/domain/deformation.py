@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any, TypeGuard
 
 import numpy as np
 
@@ -25,13 +26,13 @@ class Deformation:
     of the shooting, control points optimised unless ``freeze_control_points``."""
 
     lengthscale: float
-    control_points: str | tuple = "grid"
+    control_points: str | tuple[tuple[float, ...], ...] = "grid"
     spacing: float | None = None
     time_points: int = 20
     freeze_control_points: bool = False
 
     @staticmethod
-    def parse(obj: dict | None) -> Deformation:
+    def parse(obj: dict[str, Any] | None) -> Deformation:
         obj = dict(obj or {})
         unknown = set(obj) - {f.name for f in dataclasses.fields(Deformation)}
         if unknown:
@@ -79,6 +80,7 @@ class Deformation:
             raise InvalidRequest(
                 f'deformation.control_points must be "grid" or a list of points; got {cp!r}', code="bad-deformation"
             )
+        assert l is not None  # positive(l) above
         return Deformation(float(l), cp, None if spacing is None else float(spacing), tp, freeze)
 
     def grid_spacing(self) -> float:
@@ -95,10 +97,9 @@ class Deformation:
                 "alone",
                 code="bad-deformation",
             )
-        if self.control_points != "grid":
-            n = len(self.control_points)
-        else:
-            n = grid_count(vertices, self.grid_spacing())
+        n: float = (
+            len(self.control_points) if self.control_points != "grid" else grid_count(vertices, self.grid_spacing())
+        )
         if n > MAX_CONTROL_POINTS:
             how = f"a grid of spacing {self.grid_spacing():g} over the source: raise the spacing"
             raise InvalidRequest(
@@ -126,7 +127,7 @@ class Deformation:
                     )
         return q
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
         if self.control_points != "grid":
             out["control_points"] = [list(p) for p in self.control_points]
@@ -134,7 +135,7 @@ class Deformation:
         return out
 
 
-def check_noise_std(sigma) -> float:
+def check_noise_std(sigma: object) -> float:
     """sigma of J = D / sigma^2 + p'Kp: a positive number whose 1 / sigma^2 is a normal
     float64 (``InvalidRequest`` otherwise, before anything runs)."""
     if not positive(sigma):
@@ -148,7 +149,7 @@ def check_noise_std(sigma) -> float:
     return float(sigma)
 
 
-def positive(x) -> bool:
+def positive(x: object) -> TypeGuard[int | float]:
     """Whether x is a finite positive number (not a boolean)."""
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
 

@@ -13,7 +13,7 @@ class CurrentsError(Exception):
     code = "error"
     title = "Internal error"
 
-    def __init__(self, message: str, code: str | None = None, **extra):
+    def __init__(self, message: str, code: str | None = None, **extra: object):
         super().__init__(message)
         self.message = message
         if code is not None:
@@ -46,7 +46,7 @@ class TooLarge(ShapeError):
 
     title = "Payload too large"
 
-    def __init__(self, message: str, **extra):
+    def __init__(self, message: str, **extra: object):
         super().__init__("too-large", message)
         self.extra = extra  # the estimate that is over the limit, for machines
 

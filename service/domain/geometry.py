@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -47,7 +48,7 @@ class Elements:
         return np.ascontiguousarray(np.concatenate([self.points, self.attrs], axis=1).T)
 
     @functools.cached_property
-    def memo(self) -> dict:
+    def memo(self) -> dict[Any, Any]:
         """What devices keep with these elements (their layouts, ``device.Device.pack``)."""
         return {}
 
@@ -82,7 +83,7 @@ def _opposite_sides(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
     """(m, 3) lengths of the side opposite each corner of triangles ``tri`` (m, 3): what
     bounds the derivative of (x_b - x_a) x (x_c - x_a) in that corner."""
     a, b, c = x[tri[:, 0]], x[tri[:, 1]], x[tri[:, 2]]
-    return np.linalg.norm(np.stack([c - b, c - a, b - a], axis=1), axis=2)
+    return np.asarray(np.linalg.norm(np.stack([c - b, c - a, b - a], axis=1), axis=2))
 
 
 def _currents_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.ndarray:
@@ -102,7 +103,9 @@ def _varifold_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.ndarray:
     return _currents_bound(shape, ep, (ea[:, 0] / w + ea[:, 1])[:, None])
 
 
-def _unit_edge_bound(n, edges, length, weight, e_used, used):
+def _unit_edge_bound(
+    n: int, edges: np.ndarray, length: np.ndarray, weight: float | np.ndarray, e_used: np.ndarray, used: np.ndarray
+) -> np.ndarray:
     """Bounds through U_v = sum_e weight_e unit(x_other - x_v) from bounds ``e_used`` on
     dE/dU at the vertices ``used``: |d unit(v) / dv| <= 1 / |v|."""
     full = np.zeros(n)
@@ -120,7 +123,7 @@ def _normal_cycle_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.ndar
     return out
 
 
-def _currents(shape: Shape):
+def _currents(shape: Shape) -> tuple[np.ndarray, np.ndarray]:
     """Face centres and area-weighted normals n_f = (x_b - x_a) x (x_c - x_a) / 2, or edge
     midpoints and vectors t_e = x_b - x_a. A planar surface's normal is its z component
     (the signed area), so its attribute has one number."""
@@ -166,7 +169,7 @@ def _corner_sums(shape: Shape, rows: np.ndarray) -> np.ndarray:
     if len(shape.elements) > CHAIN_KEPT_MAX:
         return _scatter(shape.n_vertices, flat, rows)
 
-    def incidence():
+    def incidence() -> Any:
         import scipy.sparse
 
         inc = scipy.sparse.csr_matrix(
@@ -175,14 +178,14 @@ def _corner_sums(shape: Shape, rows: np.ndarray) -> np.ndarray:
         inc.sort_indices()
         return inc
 
-    return shape.cached("corner incidence", incidence) @ rows
+    return np.asarray(shape.cached("corner incidence", incidence) @ rows)
 
 
 def _halved_sides(shape: Shape) -> tuple[np.ndarray, np.ndarray]:
     """(e1 / 2, e2 / 2) (m, dim) of every triangle, kept on a shape of at most CHAIN_KEPT_MAX
     elements."""
 
-    def halved():
+    def halved() -> tuple[np.ndarray, np.ndarray]:
         _, e1, e2, _, _ = _face_sides(shape)
         return 0.5 * e1, 0.5 * e2
 
@@ -213,13 +216,13 @@ def _currents_backprop(shape: Shape, gc: np.ndarray, gn: np.ndarray) -> np.ndarr
     return _corner_sums(shape, rows)
 
 
-def _unit_edges(shape: Shape):
+def _unit_edges(shape: Shape) -> tuple[np.ndarray, np.ndarray]:
     v = shape.vertices[shape.elements[:, 1]] - shape.vertices[shape.elements[:, 0]]
     length = np.linalg.norm(v, axis=1, keepdims=True)
     return v / length, length
 
 
-def _normal_cycle(shape: Shape):
+def _normal_cycle(shape: Shape) -> tuple[np.ndarray, np.ndarray]:
     """Curves only (eq. 37): for every vertex on an edge, U_i = sum over incident edges
     (i, j) of (x_j - x_i) / |x_j - x_i|. The constant c is applied by the metric."""
     if shape.kind != "curve":
@@ -245,7 +248,7 @@ def _normal_cycle_backprop(shape: Shape, gp: np.ndarray, gU: np.ndarray) -> np.n
     return out
 
 
-def _varifold(shape: Shape):
+def _varifold(shape: Shape) -> tuple[np.ndarray, np.ndarray]:
     """Centres, unit normals (unit edge vectors) u = n / |n| and weights |n| (area, length)."""
     cur = representation(shape, "currents")
     w = np.linalg.norm(cur.attrs, axis=1, keepdims=True)
@@ -260,7 +263,7 @@ def _varifold_backprop(shape: Shape, gc: np.ndarray, gattr: np.ndarray) -> np.nd
     return _currents_backprop(shape, gc, gn)
 
 
-def _surface_edges(shape: Shape):
+def _surface_edges(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unique edges of a triangle mesh and how each face side maps onto them.
 
     Returns edges (E, 2) with edges[:, 0] < edges[:, 1], and for the 3m face sides (face
@@ -270,7 +273,7 @@ def _surface_edges(shape: Shape):
     return shape.cached("surface-edges", lambda: _find_surface_edges(shape))
 
 
-def _find_surface_edges(shape: Shape):
+def _find_surface_edges(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     f, n = shape.elements, shape.n_vertices
     sides = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 1).reshape(-1, 2)
     lo, hi = sides.min(axis=1), sides.max(axis=1)
@@ -280,7 +283,7 @@ def _find_surface_edges(shape: Shape):
     return edges, side_edge.reshape(-1), eps
 
 
-def _unit_face_normals(shape: Shape):
+def _unit_face_normals(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(m, 3) unit normals u_f = m_f / |m_f| with m_f = e1 x e2, |m_f| (m, 1), and the sides
     e1 = x_b - x_a, e2 = x_c - x_a (m, 3) they are made of."""
     _, e1, e2, _, _ = _face_sides(shape)
@@ -289,7 +292,7 @@ def _unit_face_normals(shape: Shape):
     return m / norm, norm, e1, e2
 
 
-def _nc_edges(shape: Shape):
+def _nc_edges(shape: Shape) -> tuple[np.ndarray, np.ndarray]:
     """Normal cycles of a surface, edge term: midpoints c_e, and attributes (v_e, N_e) with
     v_e = x_b - x_a the edge vector and N_e = sum over faces on e of eps_{f,e} u_f."""
     if shape.kind != "surface" or shape.dim != 3:
@@ -312,7 +315,7 @@ def _nc_edges_backprop(shape: Shape, gc: np.ndarray, gattr: np.ndarray) -> np.nd
     u, norm, e1, e2 = _unit_face_normals(shape)
     gm = (gu - np.sum(gu * u, axis=1, keepdims=True) * u) / norm
     g1, g2 = _cross(e2, gm), _cross(gm, e1)  # m = e1 x e2
-    return out + _corner_sums(shape, np.concatenate([-g1 - g2, g1, g2]))
+    return np.asarray(out + _corner_sums(shape, np.concatenate([-g1 - g2, g1, g2])))
 
 
 def _nc_edges_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.ndarray:
@@ -322,13 +325,13 @@ def _nc_edges_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.ndarray:
     out = _scatter_sum(n, edges.T.reshape(-1), np.concatenate([per, per]))
     # through u_f = m_f / |m_f|: |dE/du_f| <= the sum over its sides, |d u / d m| <= 1 / |m|
     gm = ea[side_edge, 1].reshape(-1, 3).sum(axis=1) / _unit_face_normals(shape)[1][:, 0]
-    return out + _scatter_sum(n, f.T.reshape(-1), (gm[:, None] * _opposite_sides(x, f)).T.reshape(-1))
+    return np.asarray(out + _scatter_sum(n, f.T.reshape(-1), (gm[:, None] * _opposite_sides(x, f)).T.reshape(-1)))
 
 
 GAUSS2 = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))  # nodes on [0, 1], weights 1/2
 
 
-def _nc_edges_gauss2(shape: Shape):
+def _nc_edges_gauss2(shape: Shape) -> tuple[np.ndarray, np.ndarray]:
     """The edge term with two Gauss-Legendre nodes per edge: points c_e + (s - 1/2) v_e,
     attributes (v_e / 2, N_e), so that each pair of nodes carries its weight 1/4."""
     mid = representation(shape, "nc_edges")
@@ -353,7 +356,7 @@ def _nc_edges_gauss2_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.n
     return _nc_edges_bound(shape, ec, np.stack([ev, ea[:E, 1] + ea[E:, 1]], axis=1))
 
 
-def _boundary_weights(shape: Shape):
+def _boundary_weights(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per edge, 1 - F_e / 2 with F_e the number of faces on it (boundary 1/2, interior 0,
     non-manifold negative), and the vertices that some weighted edge touches."""
     edges, side_edge, _ = _surface_edges(shape)
@@ -363,7 +366,7 @@ def _boundary_weights(shape: Shape):
     return edges, w, used
 
 
-def _nc_boundary(shape: Shape):
+def _nc_boundary(shape: Shape) -> tuple[np.ndarray, np.ndarray]:
     """Normal cycles of a surface, vertex term: A_v = sum over edges e at v of
     (1 - F_e/2) unit(x_other - x_v), at the vertices where it need not vanish."""
     if shape.kind != "surface" or shape.dim != 3:

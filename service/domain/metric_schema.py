@@ -8,7 +8,8 @@ translated into ``MetricError`` with the field named and a sentence a person can
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal
+from collections.abc import Mapping, Sequence
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, TypeAdapter, ValidationError, model_validator
 from pydantic.functional_validators import PlainValidator
@@ -17,12 +18,19 @@ from pydantic_core import PydanticCustomError
 
 from .errors import MetricError
 
-METRICS = ("currents", "normal_cycles", "varifold")
-KERNELS = ("gaussian", "cauchy")
-ORIENTATIONS = ("oriented", "unoriented")
-NORMALIZATIONS = ("seed", "exact")
-QUADRATURES = ("midpoint", "gauss2")
-PRECISIONS = ("auto", "single", "double")
+# each set of choices once: the Literal (the schema's enum) and its tuple (the CLI's choices)
+MetricName = Literal["currents", "normal_cycles", "varifold"]
+KernelName = Literal["gaussian", "cauchy"]
+Orientation = Literal["oriented", "unoriented"]
+Normalization = Literal["seed", "exact"]
+Quadrature = Literal["midpoint", "gauss2"]
+Precision = Literal["auto", "single", "double"]
+METRICS: tuple[str, ...] = get_args(MetricName)
+KERNELS: tuple[str, ...] = get_args(KernelName)
+ORIENTATIONS: tuple[str, ...] = get_args(Orientation)
+NORMALIZATIONS: tuple[str, ...] = get_args(Normalization)
+QUADRATURES: tuple[str, ...] = get_args(Quadrature)
+PRECISIONS: tuple[str, ...] = get_args(Precision)
 MAX_SCALES = 16  # lengthscales of one multiscale kernel: each is a full pass over the pairs
 # lengthscales float64 can square and divide by, with room for the coordinates around them
 LENGTHSCALE_RANGE = (1e-150, 1e150)
@@ -44,7 +52,7 @@ HINTS = {
 }
 
 
-def _refuse(field: str, message: str):
+def _refuse(field: str, message: str) -> PydanticCustomError:
     return PydanticCustomError("metric_value", "{message}", {"field": field, "message": message})
 
 
@@ -145,11 +153,9 @@ NormalLengthscale = Annotated[
 class _Metric(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    kernel: Literal[KERNELS] = Field(
-        "gaussian", description="gaussian exp(-r^2 / (2 l^2)) or cauchy 1 / (1 + r^2 / l^2)"
-    )
+    kernel: KernelName = Field("gaussian", description="gaussian exp(-r^2 / (2 l^2)) or cauchy 1 / (1 + r^2 / l^2)")
     lengthscale: Lengthscale = Field(...)
-    precision: Literal[PRECISIONS] = Field(
+    precision: Precision = Field(
         "auto",
         description="single: float32 pair terms with float64 sums; double: float64 throughout; auto: single, "
         "redone in double where the single-precision error bound exceeds 1e-5 (<S,S> + <T,T>)",
@@ -157,7 +163,7 @@ class _Metric(BaseModel):
     tolerance: Tolerance = Field(0.0)
 
     @model_validator(mode="after")
-    def _tolerance_needs_a_gaussian(self):
+    def _tolerance_needs_a_gaussian(self) -> _Metric:
         if self.kernel == "cauchy" and self.tolerance > 0:
             raise _refuse(
                 "tolerance",
@@ -180,10 +186,10 @@ class NormalCyclesMetric(_Metric):
     """Normal cycles: curvature-sensitive (vertices of curves; edges and boundary of surfaces)."""
 
     metric: Literal["normal_cycles"]
-    normalization: Literal[NORMALIZATIONS] | None = Field(
+    normalization: Normalization | None = Field(
         None, description="curves only (default seed: pi^2/4; exact: 4 in 2D, pi^2 in 3D)"
     )
-    quadrature: Literal[QUADRATURES] | None = Field(
+    quadrature: Quadrature | None = Field(
         None, description="surfaces only (default midpoint; gauss2: 2 x 2 Gauss nodes per edge pair)"
     )
 
@@ -192,13 +198,13 @@ class VarifoldMetric(_Metric):
     """Varifolds: unit normals weighted by area, paired by g(<u, v>)."""
 
     metric: Literal["varifold"]
-    orientation: Literal[ORIENTATIONS] = Field(
+    orientation: Orientation = Field(
         "oriented", description="oriented: g(s) = exp(2 (s - 1) / s_n^2); unoriented: g(s) = s^2"
     )
     normal_lengthscale: NormalLengthscale | None = Field(None)
 
     @model_validator(mode="after")
-    def _normal_lengthscale_is_oriented(self):
+    def _normal_lengthscale_is_oriented(self) -> VarifoldMetric:
         if self.orientation == "unoriented" and self.normal_lengthscale is not None:
             raise _refuse("normal_lengthscale", "normal_lengthscale applies to the oriented varifold only")
         return self
@@ -228,7 +234,7 @@ _CHOICES = {
 _ALL_FIELDS = set(_CHOICES) | {"lengthscale", "normal_lengthscale", "tolerance"}
 
 
-def metric_error(errors: list[dict], obj: Any = None) -> MetricError:
+def metric_error(errors: Sequence[Mapping[str, Any]], obj: Any = None) -> MetricError:
     """The one MetricError for pydantic's errors of a metric object (locations relative to
     it): unknown fields first, then options that apply elsewhere, then the first bad value."""
     if not isinstance(obj, (dict, BaseModel)) and obj is not None:

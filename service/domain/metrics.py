@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from collections.abc import Sequence
+from typing import Any, Literal, get_args
 
 import numpy as np
 from pydantic import BaseModel
@@ -19,7 +21,11 @@ from .errors import IncompatibleShapes, MetricError
 from .shapes import Shape
 
 # what a distance may be asked the gradient of: the one list (the API, the CLI, the engine)
-GRADIENTS = ("none", "source", "both")
+Gradient = Literal["none", "source", "both"]
+GRADIENTS: tuple[str, ...] = get_args(Gradient)
+# a float or an array of them: the expressions below serve both, so that a matrix entry and
+# a single distance round alike
+Real = Any
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,7 +45,7 @@ class MetricSpec:
     tolerance: float = 0.0
 
     @classmethod
-    def parse(cls, obj: dict | MetricSpec | BaseModel | None = None, **overrides) -> MetricSpec:
+    def parse(cls, obj: dict[str, Any] | MetricSpec | BaseModel | None = None, **overrides: Any) -> MetricSpec:
         """Validate a metric object and fill in its defaults.
 
         Raises MetricError for unknown fields, values or options that do not apply.
@@ -104,7 +110,7 @@ class MetricSpec:
             )
         return dataclasses.replace(self, quadrature=self.quadrature or "midpoint")
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         """The normalised JSON form (a single lengthscale as a number)."""
         out = {
             "metric": self.metric,
@@ -176,7 +182,7 @@ class SelfTerm:
     gradient: np.ndarray | None = None
     bound: float = 0.0  # on |energy - exact| from float rounding
     gradient_bound: float = 0.0  # on every row's |gradient - exact| from pairs a tolerance left out
-    element_gradients: tuple | None = None
+    element_gradients: tuple[np.ndarray, ...] | None = None
 
     def covers(self, need_gradient: bool) -> bool:
         return not need_gradient or self.element_gradients is not None
@@ -189,7 +195,7 @@ class Plan:
 
     terms: tuple[Term, ...]
 
-    def total(self, values):
+    def total(self, values: Sequence[Real]) -> Real:
         """sum_k scale_k * values[k] over the terms, added in one fixed order (floats or
         arrays alike): every path combines a metric's terms with this one expression."""
         total = self.terms[0].scale * values[0]
@@ -197,13 +203,13 @@ class Plan:
             total = total + term.scale * v
         return total
 
-    def vertex_gradient(self, element_gradients) -> np.ndarray:
+    def vertex_gradient(self, element_gradients: Sequence[np.ndarray]) -> np.ndarray:
         """(n, dim): a gradient on each term's elements (m_k, p + a), taken to the vertices
         and combined (``total``)."""
-        return self.total([t.elements.vertex_gradient(g) for t, g in zip(self.terms, element_gradients)])
+        return np.asarray(self.total([t.elements.vertex_gradient(g) for t, g in zip(self.terms, element_gradients)]))
 
 
-def squared_from(ss, tt, st):
+def squared_from(ss: Real, tt: Real, st: Real) -> Real:
     """d^2 = (<S,S> + <T,T>) - 2 <S,T>: one expression, for floats and arrays, so that a
     matrix entry and a single distance round alike."""
     return (ss + tt) - 2.0 * st
@@ -213,13 +219,13 @@ EPS64 = 2.0**-53
 AUTO_TOLERANCE = 1e-5  # precision auto redoes in double what single cannot bound by this x (<S,S> + <T,T>)
 
 
-def squared_bound(ss, tt, st, b_ss, b_tt, b_st):
+def squared_bound(ss: Real, tt: Real, st: Real, b_ss: Real, b_tt: Real, b_st: Real) -> Real:
     """A bound on |d^2 - d^2_exact| from the three sums' bounds and the rounding of
     ``squared_from`` itself (floats or arrays)."""
     return (b_ss + b_tt + 2.0 * b_st) + 4.0 * EPS64 * (abs(ss) + abs(tt) + 2.0 * abs(st))
 
 
-def needs_double(ss, tt, bound, tolerance: float = 0.0):
+def needs_double(ss: Real, tt: Real, bound: Real, tolerance: float = 0.0) -> Real:
     """Whether a single-precision d^2 with this bound misses the accuracy precision auto
     promises (floats or arrays), beyond the ``tolerance`` a truncated sum was given."""
     return bound > (AUTO_TOLERANCE + tolerance) * (abs(ss) + abs(tt))
@@ -248,7 +254,7 @@ def _plan(spec: MetricSpec, shape: Shape) -> Plan:
         raise ValueError("plan a concrete precision: auto runs single, then double where needed")
     double = spec.precision == "double"
 
-    def term(elements, pairing="dot", scale=1.0, param=0.0) -> Term:
+    def term(elements: geometry.Elements, pairing: str = "dot", scale: float = 1.0, param: float = 0.0) -> Term:
         return Term(
             elements,
             KernelSpec(elements.pdim, elements.adim, spec.kernel, spec.lengthscale, pairing, param, double),
@@ -258,8 +264,9 @@ def _plan(spec: MetricSpec, shape: Shape) -> Plan:
     if spec.metric == "currents":
         return Plan((term(geometry.currents(shape)),))
     if spec.metric == "varifold":
-        param = 2.0 / spec.normal_lengthscale**2 if spec.orientation == "oriented" else 0.0
-        return Plan((term(geometry.varifold(shape), "varifold_" + spec.orientation, param=param),))
+        orientation = spec.orientation or "oriented"
+        param = 2.0 / (spec.normal_lengthscale or 0.5) ** 2 if orientation == "oriented" else 0.0
+        return Plan((term(geometry.varifold(shape), "varifold_" + orientation, param=param),))
     if shape.kind == "curve":
         if spec.normalization == "seed":
             scale = math.pi**2 / 4.0
@@ -356,7 +363,7 @@ class BoundMetric:
         """The cache key of <S,S> of one of the shapes (of ``shape_dim`` dimensions)."""
         return self_term_key(self.spec, shape_dim, self.dim)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         """What a job keeps of the binding beside its metric's key."""
         return {"kind": self.kind, "dim": self.dim}
 
@@ -366,7 +373,9 @@ class BoundMetric:
         return cls(applicable(MetricSpec.from_key(key), kind, dim), kind, dim)
 
 
-def bind(metric: dict | MetricSpec | BoundMetric | BaseModel | None, source: Shape, target: Shape) -> BoundMetric:
+def bind(
+    metric: dict[str, Any] | MetricSpec | BoundMetric | BaseModel | None, source: Shape, target: Shape
+) -> BoundMetric:
     """``metric`` applied to the pair (source, target): IncompatibleShapes for two kinds,
     MetricError where the metric does not apply. A binding is returned as it is."""
     if isinstance(metric, BoundMetric):
@@ -375,12 +384,12 @@ def bind(metric: dict | MetricSpec | BoundMetric | BaseModel | None, source: Sha
     return BoundMetric(applicable(MetricSpec.parse(metric), source.kind, dim), source.kind, dim)
 
 
-def bind_matrix(metric: dict | MetricSpec | BaseModel, kinds: list[tuple[str, int]]) -> BoundMetric:
+def bind_matrix(metric: dict[str, Any] | MetricSpec | BaseModel, kinds: list[tuple[str, int]]) -> BoundMetric:
     """``metric`` applied to a matrix over shapes of these (kind, dim) (``check_matrix_compatible``)."""
     dim, spec = check_matrix_compatible(kinds, MetricSpec.parse(metric))
     return BoundMetric(spec, kinds[0][0], dim)
 
 
-def bind_one(metric: dict | MetricSpec | BaseModel, shape: Shape) -> BoundMetric:
+def bind_one(metric: dict[str, Any] | MetricSpec | BaseModel, shape: Shape) -> BoundMetric:
     """``metric`` applied to one shape in its own dimension (its self-term)."""
     return BoundMetric(applicable(MetricSpec.parse(metric), shape.kind, shape.dim), shape.kind, shape.dim)

@@ -13,6 +13,7 @@ import json
 import math
 import zipfile
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 
@@ -42,24 +43,25 @@ class LabelledMatrix:
     columns: list[str]
     row_labels: list[str]
     column_labels: list[str]
-    metric: dict
+    metric: dict[str, Any]
     partial: bool = False
 
     @property
     def distances(self) -> np.ndarray:
         with np.errstate(invalid="ignore"):
-            return np.sqrt(np.maximum(self.squared_distances, 0.0))
+            return np.asarray(np.sqrt(np.maximum(self.squared_distances, 0.0)))
 
-    def to_pandas(self):
+    def to_pandas(self) -> Any:
         """The squared distances as a DataFrame indexed by the row and column labels."""
         import pandas as pd
 
         return pd.DataFrame(self.squared_distances, index=self.row_labels, columns=self.column_labels)
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         """The JSON result as a dict (small matrices; ``stream("json")`` writes the same text
         a row at a time)."""
-        return json.loads(b"".join(self.stream("json")))
+        out: dict[str, Any] = json.loads(b"".join(self.stream("json")))
+        return out
 
     def stream(self, fmt: str, rows_a_chunk: int = 64) -> Iterator[bytes]:
         """The bytes of the result in ``fmt`` (one of ``RESULT_FORMATS``), a few rows at a
@@ -93,7 +95,7 @@ class LabelledMatrix:
 
     def distances_of(self, start: int, stop: int) -> np.ndarray:
         with np.errstate(invalid="ignore"):
-            return np.sqrt(np.maximum(self.squared_distances[start:stop], 0.0))
+            return np.asarray(np.sqrt(np.maximum(self.squared_distances[start:stop], 0.0)))
 
     def _npy(self, chunk: int) -> Iterator[bytes]:
         yield from _npy_member(self.squared_distances, chunk)
@@ -148,14 +150,14 @@ class _Sink(io.RawIOBase):
     """A write-only stream whose bytes are taken out as they come (a zip written while it
     is sent)."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self._parts: list[bytes] = []
         self._told = 0
 
     def writable(self) -> bool:
         return True
 
-    def write(self, b) -> int:
+    def write(self, b: Any) -> int:
         self._parts.append(bytes(b))
         self._told += len(b)
         return len(b)

@@ -10,11 +10,14 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import ShapeError
+
+T = TypeVar("T")
 
 # coordinates whose squares (areas) and products of areas float64 holds
 COORDINATE_RANGE = (1e-75, 1e75)
@@ -46,15 +49,15 @@ class Shape:
     input_dim: int
     dropped: int = 0
     name: str | None = None
-    _cache: dict = dataclasses.field(default_factory=dict, repr=False)
+    _cache: dict[str, Any] = dataclasses.field(default_factory=dict, repr=False)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         for field in ("vertices", "elements"):
             a = getattr(self, field).view()
             a.flags.writeable = False  # shared by every cached representation
             object.__setattr__(self, field, a)
 
-    def cached(self, key: str, compute: Callable[[], Any]) -> Any:
+    def cached(self, key: str, compute: Callable[[], T]) -> T:
         """What ``compute()`` derives from this shape, computed once and kept on it."""
         hit = self._cache.get(key)
         if hit is None:
@@ -63,15 +66,15 @@ class Shape:
 
     @property
     def dim(self) -> int:
-        return self.vertices.shape[1]
+        return int(self.vertices.shape[1])
 
     @property
     def n_vertices(self) -> int:
-        return self.vertices.shape[0]
+        return int(self.vertices.shape[0])
 
     @property
     def n_elements(self) -> int:
-        return self.elements.shape[0]
+        return int(self.elements.shape[0])
 
     @property
     def faces(self) -> np.ndarray | None:
@@ -117,7 +120,7 @@ class Shape:
         if dim < self.dim:
             raise ValueError(f"a {self.dim}D shape cannot be compared in {dim}D")
 
-        def embed():
+        def embed() -> Shape:
             v = np.zeros((self.n_vertices, dim))
             v[:, : self.dim] = self.vertices
             return Shape(
@@ -135,7 +138,7 @@ class Shape:
 MAX_NAME = 256  # characters of a shape's name
 
 
-def check_name(name) -> str:
+def check_name(name: object) -> str:
     """A shape's name: a string of at most MAX_NAME printable characters."""
     if not isinstance(name, str):
         raise ShapeError("bad-name", f"name must be a string; got {type(name).__name__}")
@@ -146,7 +149,7 @@ def check_name(name) -> str:
     return name
 
 
-def _as_vertices(vertices) -> np.ndarray:
+def _as_vertices(vertices: ArrayLike) -> np.ndarray:
     try:
         v = np.asarray(vertices, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -180,7 +183,7 @@ def _as_vertices(vertices) -> np.ndarray:
     return v
 
 
-def _as_indices(name: str, cells, width: int, n_vertices: int) -> np.ndarray:
+def _as_indices(name: str, cells: ArrayLike, width: int, n_vertices: int) -> np.ndarray:
     try:
         a = np.asarray(cells)
         if a.size == 0:
@@ -227,7 +230,7 @@ def degenerate_mask(vertices: np.ndarray, elements: np.ndarray) -> np.ndarray:
 def _degenerate(x: np.ndarray, elements: np.ndarray) -> np.ndarray:
     if elements.shape[1] == 2:
         t = x[elements[:, 1]] - x[elements[:, 0]]
-        return ~(np.abs(t) > 0).any(axis=1)
+        return np.asarray(~(np.abs(t) > 0).any(axis=1))
     e1 = x[elements[:, 1]] - x[elements[:, 0]]
     e2 = x[elements[:, 2]] - x[elements[:, 0]]
     if x.shape[1] == 2:
@@ -235,10 +238,12 @@ def _degenerate(x: np.ndarray, elements: np.ndarray) -> np.ndarray:
     else:
         cross = np.linalg.norm(np.cross(e1, e2), axis=1)
     scale = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
-    return ~(cross > DEGENERATE_SINE * scale)
+    return np.asarray(~(cross > DEGENERATE_SINE * scale))
 
 
-def from_arrays(vertices, faces=None, edges=None, name: str | None = None) -> Shape:
+def from_arrays(
+    vertices: ArrayLike, faces: ArrayLike | None = None, edges: ArrayLike | None = None, name: str | None = None
+) -> Shape:
     """Build a validated shape from a vertex array and either faces or edges.
 
     Parameters
@@ -264,9 +269,9 @@ def from_arrays(vertices, faces=None, edges=None, name: str | None = None) -> Sh
     if not has_faces and not has_edges:
         raise ShapeError("no-elements", "the shape has no faces and no edges")
     kind = "surface" if has_faces else "curve"
-    cells = _as_indices(
-        "faces" if has_faces else "edges", faces if has_faces else edges, 3 if has_faces else 2, v.shape[0]
-    )
+    given = faces if has_faces else edges
+    assert given is not None
+    cells = _as_indices("faces" if has_faces else "edges", given, 3 if has_faces else 2, v.shape[0])
 
     input_dim = v.shape[1]
     if input_dim == 3 and not np.any(v[:, 2]):
@@ -282,7 +287,7 @@ def from_arrays(vertices, faces=None, edges=None, name: str | None = None) -> Sh
     return Shape(vertices=v, elements=cells, kind=kind, input_dim=input_dim, dropped=dropped, name=name)
 
 
-def with_vertices(shape: Shape, vertices, name: str | None = None) -> Shape:
+def with_vertices(shape: Shape, vertices: ArrayLike, name: str | None = None) -> Shape:
     """A validated shape with ``shape``'s faces or edges on other vertices (n, d) (a
     deformed copy)."""
     cells = {"faces" if shape.kind == "surface" else "edges": shape.elements}

@@ -20,13 +20,12 @@ import numpy as np
 from ..compute.device import Device
 from ..compute.matrix import (
     DEFAULT_TILE_EVALUATIONS,
-    InProcessTiles,
     MatrixComputation,
     MatrixRun,
-    TileBackend,
 )
 from ..domain.errors import ShapeGone
 from ..domain.shapes import Shape
+from .backends import InProcessTiles, TileBackend
 from .kinds import LANES, DistanceJob, Job, MatrixJob, RegistrationJob, job_of, lane_of
 
 log = logging.getLogger(__name__)
