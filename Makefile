@@ -33,9 +33,11 @@ test-torch: $(STAMP)
 fuzz: $(STAMP)
 	CURRENTS_FUZZ_EXAMPLES=$${CURRENTS_FUZZ_EXAMPLES:-300} $(PY) -m pytest -q -s tests/test_fuzz.py
 
+# the linter, the formatter's check and the type checker (strict on domain/ and compute/: pyproject.toml)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check service tests bench
 	$(VENV)/bin/ruff format --check service tests bench
+	$(VENV)/bin/mypy
 
 # builds docker/Dockerfile with buildah on a debootstrap base and checks the running image
 test-image: $(STAMP)

@@ -1,13 +1,17 @@
 """currents-service: kernel shape distances (currents, normal cycles, varifolds) on OpenCL.
 
-Layers, each importing only those below it:
+Rooms, each importing only those below it (the README's Layout draws them):
 
-    domain/    shapes, readers and writers, discrete representations, metric specs, errors
-    compute/   the OpenCL device and its one pair-sum primitive, the engine, matrices
-    store, jobs, cluster, api/, app, cli    the service: storage, the job runner, HTTP, CLI
+    domain/      shapes, discrete representations, metric specs and bindings, errors
+    formats/     files in and out, one format a module
+    compute/     the OpenCL device and its one pair-sum primitive, the engine, matrices
+    store/       SQLite: shapes, self-terms, jobs
+    jobs/        job kinds, the runner and its backends
+    api/, app    HTTP
+    interfaces/  the CLI, the HTTP client (``service.Client``), this Python API, PyTorch
 """
 
-__all__ = ["distance", "matrix", "register"]
+__all__ = ["Client", "ServiceError", "distance", "matrix", "register"]
 
 
 def __getattr__(name: str):
@@ -22,6 +26,10 @@ def __getattr__(name: str):
             version = "0.0.0+unknown"
         globals()["__version__"] = version
         return version
+    if name in ("Client", "ServiceError"):  # the HTTP client, imported on first use (httpx)
+        from .interfaces import client
+
+        return getattr(client, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

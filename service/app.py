@@ -13,6 +13,7 @@ from fastapi import FastAPI
 from . import __version__
 from .api import distances, docs, health, jobs, matrices, problems, registrations, shapes, web
 from .api.context import AppContext, ShapeCache
+from .api.device_queue import DeviceQueue
 from .api.limits import BodyLimit
 from .api.security import PUBLIC, Guard, Keys
 from .compute.device import Device
@@ -39,7 +40,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             device=device,
             shapes=cache,
             jobs=jobs,
-            queue=distances.DeviceQueue(settings.max_queued),
+            queue=DeviceQueue(settings.max_queued),
         )
         jobs.resume_unfinished()
         try:
@@ -66,7 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.openapi_schema = problems.document_problems(default_openapi(), PUBLIC)
         return app.openapi_schema
 
-    app.openapi = openapi
+    app.openapi = openapi  # type: ignore[method-assign]  # FastAPI's documented way to extend the schema
     docs.install(app)
     web.install(app)
     app.add_middleware(BodyLimit, max_mb=settings.max_upload_mb, timeout=settings.body_timeout)

@@ -95,17 +95,18 @@ def cpu_allowance(cgroup_root: Path = Path("/sys/fs/cgroup")) -> int | None:
         limits.append(len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
         pass
-    quota = period = None
+    quota: int | None = None
+    period: int | None = None
     try:
         q, p = (cgroup_root / "cpu.max").read_text().split()[:2]
         if q != "max":
             quota, period = int(q), int(p)
     except (OSError, ValueError):
         try:
-            q = int((cgroup_root / "cpu" / "cpu.cfs_quota_us").read_text())
-            p = int((cgroup_root / "cpu" / "cpu.cfs_period_us").read_text())
-            if q > 0:
-                quota, period = q, p
+            q1 = int((cgroup_root / "cpu" / "cpu.cfs_quota_us").read_text())
+            p1 = int((cgroup_root / "cpu" / "cpu.cfs_period_us").read_text())
+            if q1 > 0:
+                quota, period = q1, p1
         except (OSError, ValueError):
             pass
     if quota and period:

@@ -107,3 +107,9 @@ def test_the_in_process_api_takes_meshes_arrays_and_paths(tmp_path, device):
     assert d2.shape == (3, 3) and d2[0, 1] == r.squared_distance and d2[0, 2] == 0
     d2, bounds = service.matrix([(x, f), mesh], spec, with_bounds=True)
     assert bounds.shape == (2, 2) and np.all(bounds >= 0)
+
+
+def test_the_client_is_at_the_top_of_the_package():
+    import service
+
+    assert service.Client is Client and service.ServiceError is ServiceError

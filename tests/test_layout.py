@@ -175,3 +175,11 @@ def test_a_matrix_binds_its_metric_at_the_request(client, monkeypatch):
     # the request's binding, then the record read back once by the runner: none per pair or tile
     assert calls["check_matrix_compatible"] == 1 and calls["check_compatible"] == 0
     assert calls["applicable"] == 2
+
+
+def test_the_job_kinds_the_api_names_are_the_runners():
+    from typing import get_args
+
+    from service.jobs.kinds import KINDS, JobKind
+
+    assert set(get_args(JobKind)) == set(KINDS)

@@ -1,4 +1,4 @@
-"""The PLY reader (service/domain/ply.py): every layout it maps against trimesh's reading of
+"""The PLY reader (service/formats/ply.py): every layout it maps against trimesh's reading of
 the same bytes, the layouts it leaves to trimesh, lying headers, and the memory an upload
 of a large PLY costs a real server."""
 

@@ -12,6 +12,7 @@ from ..domain.shapes import Shape
 from ..jobs.runner import JobRunner
 from ..settings import Settings
 from ..store.database import Store
+from .device_queue import DeviceQueue
 
 
 class ShapeCache:
@@ -49,7 +50,7 @@ class AppContext:
     device: Device
     shapes: ShapeCache
     jobs: JobRunner
-    queue: object = None  # api.distances.DeviceQueue
+    queue: DeviceQueue
     counters: collections.Counter = dataclasses.field(default_factory=collections.Counter)
 
     def check_jobs(self, owner: str) -> None:

@@ -44,7 +44,7 @@ class Pool:
 
     def __init__(self, max_total: int, max_per_client: int):
         self.max_total, self.max_per_client = max_total, max_per_client
-        self.open: dict[H11Protocol, None] = {}  # insertion-ordered: oldest first
+        self.open: dict[GuardedH11Protocol, None] = {}  # insertion-ordered: oldest first
         self.by_client: collections.Counter[str] = collections.Counter()
         self.refused = self.evicted = 0
 

@@ -4,20 +4,19 @@ labelled, in four formats; a distance's or registration's answer) and a matrix's
 from __future__ import annotations
 
 import time
-from typing import Annotated, Literal
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Response
 from fastapi.responses import JSONResponse, StreamingResponse
 
-from ..domain.errors import Conflict
+from ..domain.errors import Conflict, NotFound
 from ..domain.metrics import MetricSpec
-from ..domain.results import MEDIA_TYPES, RESULT_FORMATS, LabelledMatrix, label
+from ..domain.results import MEDIA_TYPES, LabelledMatrix, ResultFormat, label
 from .context import AppContext
 from .deps import CallerDep, Context, StoredJob, page_cursor
-from .models import DistanceResponse, Embedding, JobList, JobStatus, MatrixResult, RegistrationResult
+from .models import DistanceResponse, Embedding, JobList, JobStatus, JobStatusName, MatrixResult, RegistrationResult
 
 router = APIRouter(tags=["jobs"])
-JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 
 
 def _status(job: dict) -> dict:
@@ -47,7 +46,7 @@ def _status(job: dict) -> dict:
 def list_jobs(
     ctx: Context,
     caller: CallerDep,
-    status: Annotated[Literal[JOB_STATUSES] | None, Query()] = None,  # type: ignore[valid-type]
+    status: Annotated[JobStatusName | None, Query()] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     cursor: str | None = None,
 ):
@@ -76,7 +75,7 @@ def cancel_job(job: StoredJob, ctx: Context):
         if not ctx.store.delete_job(job["id"]):
             raise Conflict(f"job {job['id']} changed while it was being deleted: try again", code="job-busy")
         return Response(status_code=204)
-    return _status(ctx.store.get_job(job["id"]))
+    return _status(_current(ctx, job["id"]))
 
 
 @router.post("/jobs/{job_id}/resume", operation_id="resume_job", response_model=JobStatus)
@@ -87,7 +86,15 @@ def resume_job(job: StoredJob, ctx: Context):
             f"job {job['id']} is {job['status']}: only a failed or cancelled job can be resumed",
             code="job-not-resumable",
         )
-    return _status(ctx.store.get_job(job["id"]))
+    return _status(_current(ctx, job["id"]))
+
+
+def _current(ctx: AppContext, job_id: str) -> dict[str, Any]:
+    """The job as the store holds it now (NotFound: deleted meanwhile)."""
+    job = ctx.store.get_job(job_id)
+    if job is None:
+        raise NotFound("job", job_id)
+    return job
 
 
 def _finished_matrix(job: dict, ctx: AppContext, square: bool = False) -> LabelledMatrix:
@@ -102,7 +109,7 @@ def _finished_matrix(job: dict, ctx: AppContext, square: bool = False) -> Labell
     return labelled_result(ctx, job, False)
 
 
-PNG = {200: {"content": {"image/png": {}}, "description": "a PNG picture"}}
+PNG: dict[int | str, dict[str, Any]] = {200: {"content": {"image/png": {}}, "description": "a PNG picture"}}
 
 
 @router.get("/jobs/{job_id}/heatmap.png", operation_id="get_job_heatmap", responses=PNG, response_class=Response)
@@ -138,8 +145,9 @@ def get_job_embedding_png(job: StoredJob, ctx: Context):
 def labelled_result(ctx: AppContext, job: dict, partial: bool) -> LabelledMatrix:
     rows = job["rows"]
     cols = rows if job["columns"] is None else job["columns"]
-    if job["status"] == "succeeded":
-        (d2, bounds), partial = ctx.store.job_result(job["id"]), False
+    kept = ctx.store.job_result(job["id"]) if job["status"] == "succeeded" else None
+    if kept is not None:
+        (d2, bounds), partial = kept, False
     else:
         d2, bounds = ctx.jobs.partial_matrix(job)
     # the labels of the job's owner: other owners of the same geometry have their own
@@ -174,7 +182,7 @@ def labelled_result(ctx: AppContext, job: dict, partial: bool) -> LabelledMatrix
 def get_job_result(
     job: StoredJob,
     ctx: Context,
-    format: Annotated[Literal[RESULT_FORMATS], Query()] = "json",  # type: ignore[valid-type]
+    format: Annotated[ResultFormat, Query()] = "json",
     partial: Annotated[
         bool,
         Query(description="what a running, cancelled or failed job has finished: missing pairs null (NaN in arrays)"),

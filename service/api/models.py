@@ -8,13 +8,15 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..domain.metric_schema import Metric
-from ..domain.metrics import GRADIENTS
+from ..domain.metrics import Gradient
+from ..jobs.kinds import JobKind
 
 METRIC_DOC = (
     "The metric: currents (default), normal_cycles or varifold, with its options; "
     "answers echo it with every default filled in"
 )
-METRIC_EXAMPLE = {"metric": "currents", "kernel": "gaussian", "lengthscale": 1.0, "precision": "single"}
+JobStatusName = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+METRIC_EXAMPLE: dict[str, Any] = {"metric": "currents", "kernel": "gaussian", "lengthscale": 1.0, "precision": "single"}
 
 
 class ShapeRecord(BaseModel):
@@ -58,9 +60,7 @@ class DistanceRequest(BaseModel):
     source: str = Field(description="id of a stored shape (from POST /shapes)")
     target: str = Field(description="id of a stored shape of the same kind")
     metric: Metric = Field(..., description=METRIC_DOC, examples=[METRIC_EXAMPLE])
-    gradient: Literal[GRADIENTS] = Field(  # type: ignore[valid-type]
-        "source", description="which gradients of d^2 to return, one row per uploaded vertex"
-    )
+    gradient: Gradient = Field("source", description="which gradients of d^2 to return, one row per uploaded vertex")
 
 
 class DistanceResponse(BaseModel):
@@ -184,8 +184,8 @@ class RegistrationProgress(BaseModel):
 
 class JobStatus(BaseModel):
     job_id: str
-    kind: Literal["matrix", "distance", "registration"]
-    status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    kind: JobKind
+    status: JobStatusName
     progress: Progress
     registration: RegistrationProgress | None = Field(
         None, description="a registration's latest iteration (null before its first and for other jobs)"

@@ -161,9 +161,9 @@ def document_problems(schema: dict, public: tuple[str, ...] = ()) -> dict:
             if not keyless:  # a key when the service has keys; none when it has not
                 op["security"] = [{"apiKey": []}, {}]
                 statuses.add(401)
-            for status in sorted(statuses):
-                responses[str(status)] = {
-                    "description": HTTP_TITLES.get(status) or _TITLES.get(status, "Error"),
+            for code in sorted(statuses):
+                responses[str(code)] = {
+                    "description": HTTP_TITLES.get(code) or _TITLES.get(code, "Error"),
                     "content": {MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}},
                 }
     for op_id, status, param, pointer, targets in LINKS:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from fastapi import APIRouter
 from pydantic import BaseModel, ConfigDict, Field
@@ -35,7 +35,7 @@ class DeformationModel(BaseModel):
     freeze_control_points: bool = Field(False, description="optimise the momenta only")
 
 
-REGISTRATION_EXAMPLE = {
+REGISTRATION_EXAMPLE: dict[str, Any] = {
     "source": "SOURCE_ID",
     "target": "TARGET_ID",
     "metric": {"metric": "currents", "lengthscale": 21.2},

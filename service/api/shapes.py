@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import StreamingResponse
@@ -15,7 +15,7 @@ from ..domain.shapes import check_name
 from ..formats import jsontext, writers
 from ..formats.json_arrays import read_json
 from ..formats.readers import FORMATS, check_size, format_from_name, normalise_format, read_shape
-from ..formats.writers import CURVE_CELLS, GEOMETRY_FORMATS
+from ..formats.writers import CurveCells, GeometryFormat
 from .deps import CallerDep, Context, ShapeRecordDep, StoredShape, page_cursor
 from .models import ShapeArrays, ShapeList, ShapeRecord
 from .problems import InvalidBody, UnsupportedMediaType
@@ -150,12 +150,10 @@ def get_shape_geometry(
     shape: StoredShape,
     ctx: Context,
     caller: CallerDep,
-    format: Annotated[Literal[GEOMETRY_FORMATS], Query()] = "json",  # type: ignore[valid-type]
+    format: Annotated[GeometryFormat, Query()] = "json",
     curve_cells: Annotated[
-        Literal[CURVE_CELLS],
-        Query(  # type: ignore[valid-type]
-            description="VTK cells of a curve's edges: LINES, or 2-point POLYGONS"
-        ),
+        CurveCells,
+        Query(description="VTK cells of a curve's edges: LINES, or 2-point POLYGONS"),
     ] = "lines",
 ):
     """The stored vertices (as many columns as uploaded) and faces or edges, in upload order:

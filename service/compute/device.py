@@ -294,7 +294,7 @@ class Device:
         its block pairs (``half_units``), its value the same bits with or without gradient.
 
         ``budgets`` (k,) (gaussian kernels only): for each pair, how much of the sum
-        may be left out; block pairs far enough apart are then skipped (layout.truncated_units)
+        may be left out; block pairs far enough apart are then skipped (plans.truncated_units)
         and the bound includes what they could hold. None: every pair is summed (the default).
         ``kept_budgets`` (k,) (with ``budgets``, not for a self-term without gradient): the
         budgets of an earlier truncated call on these pairs (<= 0: none), whose block pairs
@@ -664,7 +664,7 @@ class Device:
 def _skipped_gradients(kernel: PairKernel, packed: Packed, k: int, factor: float, far: np.ndarray | None) -> np.ndarray:
     """(n_k, 1 + parts) bounds on what skipped pairs add to the gradient of set k's elements
     (in its own order and units), from ``far`` (2, blocks of k), what each block skipped
-    (layout.truncated_units; None: nothing): |point part| <= m_i sum_j m_j |grad k_ij| and
+    (plans.truncated_units; None: nothing): |point part| <= m_i sum_j m_j |grad k_ij| and
     |attribute part| <= c_i sum_j m_j k_ij, as the gradient's own normalisation is undone."""
     n = packed.counts[k]
     out = np.zeros((n, 1 + len(kernel.parts)))

@@ -13,11 +13,12 @@ import json
 import math
 import zipfile
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
-RESULT_FORMATS = ("json", "npy", "npz", "csv")
+ResultFormat = Literal["json", "npy", "npz", "csv"]
+RESULT_FORMATS: tuple[str, ...] = get_args(ResultFormat)
 MEDIA_TYPES = {
     "json": "application/json",
     "npy": "application/octet-stream",

@@ -3,6 +3,8 @@ parsed a little at a time (``jsontext``)."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from ..domain.errors import ShapeError, TooLarge
@@ -48,11 +50,15 @@ def _numbers(value, field: str, integers: bool = False):
     return a
 
 
-def read_json(data, name: str | None = None, max_elements: int | None = None) -> Shape:
+def read_json(data: Any, name: str | None = None, max_elements: int | None = None) -> Shape:
     """``{"vertices": [[x, y(, z)], ...], "faces": [[i, j, k], ...]}`` or ``"edges"``, as
     text or as already parsed JSON; lists longer than ``max_elements`` are refused before
     any array is made."""
-    obj = parse_json(data) if isinstance(data, (bytes, bytearray, str)) else data
+    obj = (
+        parse_json(bytes(data) if isinstance(data, bytearray) else data)
+        if isinstance(data, (bytes, bytearray, str))
+        else data
+    )
     if not isinstance(obj, dict) or "vertices" not in obj:
         raise ShapeError("bad-array", 'JSON shapes are objects with "vertices" and "faces" or "edges"')
     sizes = {k: len(obj[k]) if isinstance(obj.get(k), list) else 0 for k in ("vertices", "faces", "edges")}

@@ -11,6 +11,7 @@ import gc
 import json
 import re
 import threading
+from typing import Any
 
 _DECODER = json.JSONDecoder()
 _SPACE = re.compile(r"[ \t\n\r]*")
@@ -18,7 +19,14 @@ FLAT = 1 << 16  # characters of a list of scalars decoded in one C call
 MAX_DEPTH = 512  # lists and objects walked in Python; deeper ones go to the C decoder (which refuses)
 
 
-def loads(data: bytes | str):
+def _skip(s: str, i: int) -> int:
+    """The index of the first character at or after ``i`` that is not JSON whitespace."""
+    m = _SPACE.match(s, i)
+    assert m is not None  # the pattern matches the empty string
+    return m.end()
+
+
+def loads(data: bytes | bytearray | memoryview | str) -> Any:
     """The value of the JSON text ``data`` (``ValueError`` with ``json``'s message, or
     ``RecursionError`` for nesting too deep, as ``json.loads``)."""
     if isinstance(data, (bytes, bytearray, memoryview)):
@@ -30,20 +38,20 @@ def loads(data: bytes | str):
         text = data
     if text.startswith("\ufeff"):
         return json.loads(text)  # json's error for a byte-order mark
-    i = _SPACE.match(text, 0).end()
+    i = _skip(text, 0)
     value, i = _value(text, i, 0)
-    i = _SPACE.match(text, i).end()
+    i = _skip(text, i)
     if i != len(text):
         raise json.JSONDecodeError("Extra data", text, i)
     return value
 
 
-def _value(s: str, i: int, depth: int):
+def _value(s: str, i: int, depth: int) -> tuple[Any, int]:
     if depth < MAX_DEPTH and i < len(s):
         if s[i] == "{":
             return _object(s, i, depth)
         if s[i] == "[":
-            first = _SPACE.match(s, i + 1).end()
+            first = _skip(s, i + 1)
             if first < len(s) and s[first] in "[{":
                 return _array(s, i, depth)
             close = s.find("]", i)
@@ -57,9 +65,9 @@ def _value(s: str, i: int, depth: int):
         raise json.JSONDecodeError("Expecting value", s, i) from None
 
 
-def _array(s: str, i: int, depth: int):
-    out: list = []
-    i = _SPACE.match(s, i + 1).end()
+def _array(s: str, i: int, depth: int) -> tuple[list[Any], int]:
+    out: list[Any] = []
+    i = _skip(s, i + 1)
     if s.startswith("]", i):
         return out, i + 1
     next_try = i
@@ -78,37 +86,37 @@ def _array(s: str, i: int, depth: int):
                     stop = -1
                 if stop == len(run):
                     out.extend(items)
-                    i = _SPACE.match(s, cut + 2).end()
+                    i = _skip(s, cut + 2)
                     continue
             next_try = i + 4 * FLAT
         value, i = _value(s, i, depth + 1)
         out.append(value)
-        i = _SPACE.match(s, i).end()
+        i = _skip(s, i)
         if s.startswith(",", i):
-            i = _SPACE.match(s, i + 1).end()
+            i = _skip(s, i + 1)
         elif s.startswith("]", i):
             return out, i + 1
         else:
             raise json.JSONDecodeError("Expecting ',' delimiter", s, i)
 
 
-def _object(s: str, i: int, depth: int):
-    out = {}
-    i = _SPACE.match(s, i + 1).end()
+def _object(s: str, i: int, depth: int) -> tuple[dict[str, Any], int]:
+    out: dict[str, Any] = {}
+    i = _skip(s, i + 1)
     if s.startswith("}", i):
         return out, i + 1
     while True:
         if not s.startswith('"', i):
             raise json.JSONDecodeError("Expecting property name enclosed in double quotes", s, i)
         key, i = _DECODER.raw_decode(s, i)
-        i = _SPACE.match(s, i).end()
+        i = _skip(s, i)
         if not s.startswith(":", i):
             raise json.JSONDecodeError("Expecting ':' delimiter", s, i)
-        value, i = _value(s, _SPACE.match(s, i + 1).end(), depth + 1)
+        value, i = _value(s, _skip(s, i + 1), depth + 1)
         out[key] = value
-        i = _SPACE.match(s, i).end()
+        i = _skip(s, i)
         if s.startswith(",", i):
-            i = _SPACE.match(s, i + 1).end()
+            i = _skip(s, i + 1)
         elif s.startswith("}", i):
             return out, i + 1
         else:

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -38,7 +40,7 @@ _TYPES = {
     "double": "f8",
     "float64": "f8",
 }
-_FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
+_FORMATS: dict[str, str] = {"ascii": "", "binary_little_endian": "<", "binary_big_endian": ">"}
 _FACE_LISTS = ("vertex_indices", "vertex_index")
 _HEADER_LIMIT = 1 << 20  # bytes of header searched for end_header
 
@@ -82,7 +84,7 @@ class _Element:
         return all(lt is None for _, _, lt in self.props)
 
 
-def _header(data: bytes):
+def _header(data: bytes) -> tuple[str, list[_Element], int]:
     """(format, elements, offset of the body)."""
     if not data.startswith(b"ply"):
         raise _fail("it does not start with 'ply'")
@@ -127,7 +129,7 @@ def _check_counts(elements: list[_Element], max_elements: int | None) -> None:
             )
 
 
-def _coordinates(names: list[str], columns) -> np.ndarray:
+def _coordinates(names: list[str], columns: Callable[[str], Any]) -> np.ndarray:
     """(n, 2 or 3) float64 from the x, y (and z) columns."""
     if "x" not in names or "y" not in names:
         raise _fail("the vertex element has no x and y properties")
@@ -135,7 +137,9 @@ def _coordinates(names: list[str], columns) -> np.ndarray:
     return np.stack([np.asarray(columns(k), np.float64) for k in keys], axis=1)
 
 
-def read_ply(data: bytes, max_elements: int | None = None):
+def read_ply(
+    data: bytes, max_elements: int | None = None
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None] | None:
     """(vertices (n, d) float64, triangles (t, 3) int64 or None (polygons fanned), edges
     (m, 2) int64 or None), or None when the layout needs a general parser (ASCII faces of
     several sizes, list properties on other elements)."""
@@ -144,6 +148,13 @@ def read_ply(data: bytes, max_elements: int | None = None):
     if fmt == "ascii":
         return _read_ascii(data, elements, body)
     return _read_binary(data, elements, body, _FORMATS[fmt])
+
+
+def _list_count(e: _Element, k: int) -> str:
+    """The count type of list property ``k`` of ``e``."""
+    count = e.props[k][2]
+    assert count is not None  # a list property's
+    return count
 
 
 def _face_list(e: _Element) -> int | None:
@@ -163,13 +174,16 @@ def _fan(polygons: np.ndarray) -> np.ndarray:
     return fans.reshape(-1, 3)
 
 
-def _mixed_faces(data: bytes, elements: list[_Element], e: _Element, k: int, offset: int, order: str):
+def _mixed_faces(
+    data: bytes, elements: list[_Element], e: _Element, k: int, offset: int, order: str
+) -> tuple[np.ndarray, int]:
     """Faces of several sizes, record by record (the layout gives no shortcut); (triangles
     (t, 3) int64, offset after them)."""
     before = np.dtype([(n, order + t) for n, t, _ in e.props[:k]]).itemsize
     after = np.dtype([(n, order + t) for n, t, _ in e.props[k + 1 :]]).itemsize
-    count_t, index_t = np.dtype(order + e.props[k][2]), np.dtype(order + e.props[k][1])
-    triangles, at = [], offset
+    count_t, index_t = np.dtype(order + _list_count(e, k)), np.dtype(order + e.props[k][1])
+    triangles: list[tuple[int, int, int]] = []
+    at = offset
     for r in range(e.count):
         if at + before + count_t.itemsize > len(data):
             raise _cut_short(elements, e, r)
@@ -183,8 +197,12 @@ def _mixed_faces(data: bytes, elements: list[_Element], e: _Element, k: int, off
     return np.array(triangles, np.int64).reshape(-1, 3), at
 
 
-def _read_binary(data: bytes, elements: list[_Element], offset: int, order: str):
-    vertices = faces = edges = None
+def _read_binary(
+    data: bytes, elements: list[_Element], offset: int, order: str
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None] | None:
+    vertices: np.ndarray | None = None
+    faces: np.ndarray | None = None
+    edges: np.ndarray | None = None
     for e in elements:
         if e.fixed:
             dtype = np.dtype([(n, order + t) for n, t, _ in e.props])
@@ -193,8 +211,8 @@ def _read_binary(data: bytes, elements: list[_Element], offset: int, order: str)
                 raise _cut_short(elements, e, (len(data) - offset) // max(dtype.itemsize, 1))
             records = np.frombuffer(data, dtype, e.count, offset)
             if e.name == "vertex":
-                vertices = _coordinates(list(dtype.names), lambda k: records[k])
-            elif e.name == "edge" and {"vertex1", "vertex2"} <= set(dtype.names):
+                vertices = _coordinates(list(dtype.names or ()), lambda k: records[k])
+            elif e.name == "edge" and {"vertex1", "vertex2"} <= set(dtype.names or ()):
                 edges = np.stack([records["vertex1"], records["vertex2"]], axis=1).astype(np.int64)
             offset += need
             continue
@@ -206,23 +224,23 @@ def _read_binary(data: bytes, elements: list[_Element], offset: int, order: str)
             continue
         # the corners of the first face fix the record size; every count equal to it proves
         # the layout (each record then starts where the view puts it)
-        head = np.dtype([(n, order + (lt or t)) for n, t, lt in e.props[:k]] + [("n", order + e.props[k][2])])
+        head = np.dtype([(n, order + (lt or t)) for n, t, lt in e.props[:k]] + [("n", order + _list_count(e, k))])
         if offset + head.itemsize > len(data):
             raise _cut_short(elements, e, 0)
         corners = _corner_count(np.frombuffer(data, head, 1, offset)["n"][0].item(), 0)
-        fields = [(n, order + t) for n, t, _ in e.props[:k]] + [("n", order + e.props[k][2])]
+        fields: list[Any] = [(n, order + t) for n, t, _ in e.props[:k]] + [("n", order + _list_count(e, k))]
         fields += [("v", order + e.props[k][1], (corners,))] if corners else []
         fields += [(n, order + t) for n, t, _ in e.props[k + 1 :]]
         dtype = np.dtype(fields)
-        records = None
+        face_records: np.ndarray | None = None
         if offset + dtype.itemsize * e.count <= len(data):
-            records = np.frombuffer(data, dtype, e.count, offset)
-            if not np.all(records["n"] == corners):
-                records = None
-        if records is None:  # faces of several sizes (or cut short): record by record
+            face_records = np.frombuffer(data, dtype, e.count, offset)
+            if not np.all(face_records["n"] == corners):
+                face_records = None
+        if face_records is None:  # faces of several sizes (or cut short): record by record
             faces, offset = _mixed_faces(data, elements, e, k, offset, order)
             continue
-        faces = _fan(records["v"].astype(np.int64))
+        faces = _fan(face_records["v"].astype(np.int64))
         offset += dtype.itemsize * e.count
     if vertices is None:
         raise _fail("the file has no vertex element")
@@ -282,11 +300,11 @@ def _indices(values: np.ndarray) -> np.ndarray:
     return values.astype(np.int64)
 
 
-def _ascii_mixed(numbers: np.ndarray, elements, e: _Element, k: int, at: int):
+def _ascii_mixed(numbers: np.ndarray, elements: list[_Element], e: _Element, k: int, at: int) -> tuple[np.ndarray, int]:
     """ASCII faces of several sizes, record by record; (triangles (t, 3) int64, position
     after them)."""
     after = len(e.props) - k - 1
-    triangles = []
+    triangles: list[tuple[int, int, int]] = []
     for r in range(e.count):
         if at + k >= numbers.size:
             raise _cut_short(elements, e, r)

@@ -67,8 +67,8 @@ def read_trimesh(data: bytes, fmt: str, name: str | None = None, max_elements: i
                 "unreadable",
                 f"the {fmt.upper()} scene graph is malformed (a cycle or a dangling node: {type(exc).__name__})",
             ) from None
-        meshes = [(t, loaded.geometry.get(g)) for _, t, g in placed]
-        meshes = [(t, g) for t, g in meshes if isinstance(g, trimesh.Trimesh)]
+        found = [(t, loaded.geometry.get(g)) for _, t, g in placed]
+        meshes = [(t, g) for t, g in found if isinstance(g, trimesh.Trimesh)]
         total = sum(len(g.faces) for _, g in meshes)
         if max_elements is not None and total > max_elements:
             raise TooLarge(
@@ -96,7 +96,9 @@ def read_trimesh(data: bytes, fmt: str, name: str | None = None, max_elements: i
     return from_arrays(vertices, faces=faces, name=name)
 
 
-def from_ply(vertices, faces, edges, name=None) -> Shape:
+def from_ply(
+    vertices: np.ndarray, faces: np.ndarray | None, edges: np.ndarray | None, name: str | None = None
+) -> Shape:
     """A shape from read_ply's arrays: a surface, or a curve of its edges (faces win when a
     file has both, as in trimesh)."""
     if faces is not None and len(faces):

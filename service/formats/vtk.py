@@ -187,6 +187,7 @@ def read_vtk(data: bytes, name: str | None = None) -> Shape:
         raise ShapeError("unreadable", "not a legacy VTK file: the first line must be '# vtk DataFile Version ...'")
     mode = head[2].strip().upper()
     body = head[3] + b"\n" + (head[4] if len(head) > 4 else b"")
+    stream: _AsciiStream | _BinaryStream
     if mode == b"ASCII":
         stream = _AsciiStream(body)
     elif mode == b"BINARY":

@@ -9,13 +9,16 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator
+from typing import Literal, get_args
 
 import numpy as np
 
 from ..domain.shapes import Shape
 
-GEOMETRY_FORMATS = ("json", "vtk", "ply")
-CURVE_CELLS = ("lines", "polygons")
+GeometryFormat = Literal["json", "vtk", "ply"]
+CurveCells = Literal["lines", "polygons"]
+GEOMETRY_FORMATS: tuple[str, ...] = get_args(GeometryFormat)
+CURVE_CELLS: tuple[str, ...] = get_args(CurveCells)
 
 
 def upload_vertices(shape: Shape) -> np.ndarray:

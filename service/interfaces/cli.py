@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from ..domain import metric_schema as schema
 from ..domain.errors import CurrentsError, NoDeviceError, ShapeError
@@ -110,7 +111,7 @@ class Progress:
         self.stream = stream or sys.stderr
         self.tty = self.stream.isatty()
         self.unit, self.interval = unit, interval
-        self.bar = None
+        self.bar: Any = None  # a tqdm bar, made on the first call
 
     def __call__(self, done: int, total: int) -> None:
         from tqdm import tqdm
@@ -218,7 +219,7 @@ def cmd_register(args) -> int:
         for k, v in result.to_dict().items()
         if k in ("J", "data_term", "regularity", "iterations", "evaluations", "converged", "elapsed_s")
     }
-    if args.output:
+    if args.output and fmt is not None:
         data, _ = writers.write(with_vertices(source, result.deformed_vertices, source.name), fmt)
         Path(args.output).write_bytes(data)
         summary["output"] = args.output

@@ -238,5 +238,16 @@ class Client:
         npz = np.load(
             io.BytesIO(self._check(self.http.get(f"/jobs/{job_id}/result", params={"format": "npz"})).content)
         )
-        ids_and_labels = [npz[k].tolist() for k in ("rows", "columns", "row_labels", "column_labels")]
-        return Matrix(npz["squared_distances"], npz["error_bounds"], *ids_and_labels, job["metric"], job_id=job_id)
+        rows, columns, row_labels, column_labels = (
+            npz[k].tolist() for k in ("rows", "columns", "row_labels", "column_labels")
+        )
+        return Matrix(
+            npz["squared_distances"],
+            npz["error_bounds"],
+            rows,
+            columns,
+            row_labels,
+            column_labels,
+            job["metric"],
+            job_id=job_id,
+        )

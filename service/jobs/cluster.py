@@ -13,20 +13,31 @@ using the cores), or ``dask worker ADDRESS --nthreads 1 --preload service.jobs.c
 from __future__ import annotations
 
 import collections
+import subprocess
 import threading
 import time
 import uuid
+from typing import Any
 
 import numpy as np
 
 from ..compute.device import default_device
+from ..compute.packing import Packed
+from ..compute.pair_kernel import PairKernel
+from ..domain.metrics import KernelSpec
 
 _lock = threading.Lock()
-_packed: collections.OrderedDict[str, object] = collections.OrderedDict()
+_packed: collections.OrderedDict[str, list[tuple[PairKernel, Packed]]] = collections.OrderedDict()
 _PACKED_JOBS = 2  # jobs whose elements a worker keeps on its device
 
 
-def run_tile(job_key: str, specs: list, fields: tuple, pairs: np.ndarray, budgets=None) -> tuple[list, float]:
+def run_tile(
+    job_key: str,
+    specs: list[KernelSpec],
+    fields: tuple[list[np.ndarray], ...],
+    pairs: np.ndarray,
+    budgets: list[np.ndarray] | None = None,
+) -> tuple[list[np.ndarray], float]:
     """Worker side: (per metric term, the pair sums of ``pairs`` (k,); seconds on the device);
     ``budgets`` per term (a tolerance's, MatrixComputation.term_budgets) or None."""
     device = default_device()  # this process's own, created on first use
@@ -117,9 +128,9 @@ class LocalProcesses:
 
     def __init__(self, workers: int = 2, threads: int = 1, timeout: float = 120.0):
         self.n_workers, self.threads, self.timeout = workers, threads, timeout
-        self.address = None
-        self.scheduler = None
-        self.workers: list = []
+        self.address = ""
+        self.scheduler: subprocess.Popen[bytes] | None = None
+        self.workers: list[subprocess.Popen[bytes]] = []
 
     def __enter__(self) -> LocalProcesses:
         import os
@@ -131,7 +142,7 @@ class LocalProcesses:
             sock.bind(("127.0.0.1", 0))
             port = sock.getsockname()[1]
         self.address = f"tcp://127.0.0.1:{port}"
-        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "start_new_session": True}
+        quiet: dict[str, Any] = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "start_new_session": True}
         self.scheduler = subprocess.Popen(
             [
                 sys.executable,

@@ -13,7 +13,7 @@ encoding (``Job.record``, ``job_of``).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 from ..compute.matrix import MatrixLayout
 from ..domain.deformation import Deformation
@@ -21,6 +21,7 @@ from ..domain.errors import ShapeGone
 from ..domain.metrics import BoundMetric
 
 LANES = ("compute", "registrations")
+JobKind = Literal["matrix", "distance", "registration"]
 
 
 @dataclasses.dataclass(frozen=True)

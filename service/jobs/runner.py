@@ -19,12 +19,12 @@ import numpy as np
 
 from ..compute.device import Device
 from ..compute.matrix import (
-    DEFAULT_TILE_EVALUATIONS,
     MatrixComputation,
     MatrixRun,
 )
 from ..domain.errors import ShapeGone
 from ..domain.shapes import Shape
+from ..settings import TILE_EVALUATIONS as DEFAULT_TILE_EVALUATIONS
 from .backends import InProcessTiles, TileBackend
 from .kinds import LANES, DistanceJob, Job, MatrixJob, RegistrationJob, job_of, lane_of
 

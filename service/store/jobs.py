@@ -94,7 +94,8 @@ class JobRecords:
         self, limit: int = 100, cursor: int | None = None, status: str | None = None, owner: str | None = None
     ) -> tuple[list[dict], int | None]:
         """Jobs newest first, optionally of one status and one owner; (jobs, next cursor)."""
-        where, args = [], []
+        where: list[str] = []
+        args: list[str | int] = []
         if owner is not None:
             where.append("owner = ?")
             args.append(owner)

@@ -49,7 +49,7 @@ class SelfTermRecords:
 
     def put_self_term(self, sid: str, metric_key: str, term: SelfTerm) -> None:
         """Keep a self-term. A stored value is never replaced (every path computes the same
-        bits, see ``compute.opencl``); a gradient computed later is added to it, with its bound."""
+        bits, see ``compute.device``); a gradient computed later is added to it, with its bound."""
         grad = None if term.element_gradients is None else _blob_of_arrays(term.element_gradients)
         conn = self._conn()
         try:

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import sqlite3
 from collections.abc import Callable
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from ..domain import geometry
+from ..domain.errors import ShapeGone
 from ..domain.geometry import Elements
 from ..domain.shapes import Shape
 from .codecs import _array, _blob, _now
@@ -55,7 +56,7 @@ class ShapeRecords:
         sid = shape_id(shape)
         if self.exists(sid):
             new_owner = self._own(sid, owner, shape.name)
-            return self.get_record(sid, owner), new_owner
+            return self._held(sid, owner), new_owner
         now = _now()
         conn = self._conn()
         try:
@@ -85,8 +86,8 @@ class ShapeRecords:
                 self._own_in(conn, sid, owner, shape.name, now)
         except sqlite3.IntegrityError:  # the same content raced in from another request
             self._own(sid, owner, shape.name)
-            return self.get_record(sid, owner), False
-        return self.get_record(sid, owner), True
+            return self._held(sid, owner), False
+        return self._held(sid, owner), True
 
     @staticmethod
     def _own_in(conn, sid: str, owner: str, name: str | None, now: str | None = None) -> bool:
@@ -100,6 +101,13 @@ class ShapeRecords:
                 "INSERT OR IGNORE INTO shape_labels (shape_id, owner, name) VALUES (?, ?, ?)", (sid, owner, name)
             )
         return cur.rowcount > 0
+
+    def _held(self, sid: str, owner: str) -> dict[str, Any]:
+        """The record of a shape ``owner`` was just given (a shape deleted in between: gone)."""
+        rec = self.get_record(sid, owner)
+        if rec is None:
+            raise ShapeGone(f"shape {sid} was deleted while it was being stored: upload it again")
+        return rec
 
     def _own(self, sid: str, owner: str, name: str | None) -> bool:
         conn = self._conn()
