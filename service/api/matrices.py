@@ -5,29 +5,16 @@ from __future__ import annotations
 import dataclasses
 
 from fastapi import APIRouter
-from pydantic import BaseModel, ConfigDict, Field
 
 from ..compute.pair_kernel import range_precision
 from ..domain.errors import InvalidRequest, NotFound, TooLarge
-from ..domain.metric_schema import Metric
 from ..domain.metrics import MetricSpec, bind_matrix
 from ..jobs.kinds import MatrixJob
 from .context import AppContext
 from .deps import CallerDep, Context
-from .models import METRIC_DOC, METRIC_EXAMPLE, JobAccepted, job_accepted
+from .models import JobAccepted, MatrixRequest, job_accepted
 
 router = APIRouter(tags=["matrices"])
-
-
-class MatrixRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"metric": METRIC_EXAMPLE}]})
-    shapes: list[str] | None = Field(
-        None,
-        description="rows, in order; an id may repeat (its rows are then equal). "
-        "Default: every stored shape, if all are of one kind",
-    )
-    columns: list[str] | None = Field(None, description="columns of a rectangular matrix (default: square)")
-    metric: Metric = Field(..., description=METRIC_DOC, examples=[METRIC_EXAMPLE])
 
 
 def _check_ids(ctx: AppContext, ids: list[str], what: str, sees: str | None) -> list[dict]:

@@ -2,65 +2,18 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
-
 from fastapi import APIRouter
-from pydantic import BaseModel, ConfigDict, Field
 
 from ..compute.lddmm import footprint  # (compute.registration imports scipy: not at start-up)
 from ..domain.deformation import Deformation, check_noise_std
 from ..domain.errors import TooLarge
-from ..domain.metric_schema import Metric
 from ..domain.metrics import BoundMetric, MetricSpec, bind
 from ..jobs.distances import evaluations
 from ..jobs.kinds import RegistrationJob
 from .deps import CallerDep, Context, visible_shape
-from .models import METRIC_DOC, METRIC_EXAMPLE, JobAccepted, job_accepted
+from .models import JobAccepted, RegistrationRequest, job_accepted
 
 router = APIRouter(tags=["registrations"])
-
-
-class DeformationModel(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    lengthscale: float = Field(
-        ...,
-        gt=0,
-        description="l_V of K(x, y) = exp(-|x - y|^2 / (2 l_V^2)) (Deformetrica's kernel width is sqrt(2) l_V)",
-    )
-    control_points: Literal["grid"] | list[list[float]] = Field(
-        "grid", description='"grid": a regular grid over the source\'s bounding box; or the points (n, d)'
-    )
-    spacing: float | None = Field(None, gt=0, description="of the grid; default sqrt(2) l_V")
-    time_points: int = Field(20, ge=2, le=1000, description="of the shooting over [0, 1] (midpoint rule)")
-    freeze_control_points: bool = Field(False, description="optimise the momenta only")
-
-
-REGISTRATION_EXAMPLE: dict[str, Any] = {
-    "source": "SOURCE_ID",
-    "target": "TARGET_ID",
-    "metric": {"metric": "currents", "lengthscale": 21.2},
-    "deformation": {"lengthscale": 28.3},
-    "noise_std": 0.01,
-    "max_iterations": 100,
-}
-
-
-class RegistrationRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [REGISTRATION_EXAMPLE]})
-    source: str = Field(description="id of the stored shape to deform")
-    target: str = Field(description="id of a stored shape of the same kind")
-    metric: Metric = Field(..., description=METRIC_DOC + "; its d^2 is the data term D", examples=[METRIC_EXAMPLE])
-    deformation: DeformationModel
-    noise_std: float = Field(1.0, gt=0, description="sigma of J = D / sigma^2 + p0' K(q0, q0) p0")
-    max_iterations: int = Field(100, ge=1, le=100_000, description="of L-BFGS")
-    tolerance: float = Field(
-        1e-4,
-        ge=0,
-        lt=1,
-        description="stop when J decreases by less than this, relatively "
-        "(Deformetrica's default convergence tolerance)",
-    )
-    store_result: bool = Field(False, description="store the deformed source as a shape (its id in the result)")
 
 
 def _admit(ctx, source, target, bound: BoundMetric, deformation: Deformation, max_iterations: int) -> None:
