@@ -33,7 +33,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         device = Device(settings.opencl_platform, settings.opencl_device)
         store = Store(settings.data_dir, exclusive=True, timeout=settings.store_timeout)
         cache = ShapeCache(store)
-        jobs = JobRunner(store, device, cache.get, settings.tile_evaluations, settings.dask_scheduler)
+        jobs = JobRunner(
+            store, device, cache.get, settings.tile_evaluations, settings.dask_scheduler, settings.job_workers
+        )
         app.state.ctx = AppContext(
             settings=settings,
             store=store,

@@ -27,6 +27,13 @@ class Settings(BaseSettings):
     tile_evaluations: int = Field(
         TILE_EVALUATIONS, ge=1000, description="kernel evaluations per matrix tile (one launch per metric term)"
     )
+    job_workers: int = Field(
+        3,
+        ge=1,
+        le=64,
+        description="jobs run at once; registrations take at most all but one of them, so a matrix or "
+        "distance never waits for a registration to end (the device is shared call by call)",
+    )
     dask_scheduler: str | None = Field(
         None, description="Dask scheduler address (tcp://host:8786) for matrix tiles; default: in-process"
     )

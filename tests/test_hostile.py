@@ -278,9 +278,9 @@ def test_a_dead_runner_is_restarted_and_a_failed_job_resumed(client):
     dead = threading.Thread(target=lambda: None)
     dead.start()
     dead.join()
-    ctx.jobs._threads["compute"] = dead  # as if it had died
+    ctx.jobs._threads["0"] = dead  # as if it had died
     assert client.get("/health").status_code == 200  # seen, restarted
-    assert ctx.jobs._threads["compute"].is_alive()
+    assert ctx.jobs._threads["0"].is_alive()
     x, e = ellipse(20)
     a = upload_arrays(client, x, e)["id"]
     b_shape = (deform(x, 0.2), e)

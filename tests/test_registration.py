@@ -257,7 +257,9 @@ def test_a_registration_job_reports_its_iterations_and_stores_the_result(client,
     job = wait(client, r.json()["job_id"])
     assert job["status"] == "succeeded" and job["kind"] == "registration", job
     res = client.get(f"/jobs/{job['job_id']}/result").json()
-    assert job["progress"]["total_pairs"] == 25 and job["registration"]["iteration"] == res["iterations"]
+    progress = job["progress"]
+    assert progress == {"iteration": res["iterations"], "max_iterations": 25, "fraction": 1.0}
+    assert job["registration"]["iteration"] == res["iterations"]
     assert res["J"] == job["registration"]["J"] and len(res["history"]) == res["iterations"] + 1
     assert res["J"] < res["history"][0]["J"] and res["data_term"] < res["history"][0]["data_term"]
     assert res["deformation"]["spacing"] == pytest.approx(math.sqrt(2) * 0.3 * size)

@@ -168,3 +168,29 @@ def test_a_running_registration_holds_no_matrix(client):
     again = client.post("/registrations", json={**body, "max_iterations": 3}).json()["job_id"]
     assert wait(client, again, timeout=30)["status"] == "succeeded"
     assert time.monotonic() - t0 < 30
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_registrations_run_side_by_side_and_one_worker_is_kept_for_the_short_jobs(tmp_path, workers):
+    """CURRENTS_JOB_WORKERS jobs at once: registrations on all but one worker (with one
+    worker, one at a time), matrices on any free worker and never behind a registration."""
+    with TestClient(create_app(Settings(data_dir=tmp_path, job_workers=workers))) as client:
+        a, b = pair(client, 60)
+        regs = [client.post("/registrations", json=endless_registration(a, b)).json()["job_id"] for _ in range(3)]
+        side_by_side = max(1, workers - 1)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            statuses = [client.get(f"/jobs/{r}").json()["status"] for r in regs]
+            if statuses.count("running") >= side_by_side:
+                break
+            time.sleep(0.05)
+        time.sleep(0.3)  # no further one starts
+        statuses = [client.get(f"/jobs/{r}").json()["status"] for r in regs]
+        assert statuses.count("running") == side_by_side and statuses.count("queued") == 3 - side_by_side
+        if workers > 1:
+            m = client.post("/matrices", json={"shapes": [a, b], "metric": {"lengthscale": 0.3}}).json()["job_id"]
+            assert wait(client, m, timeout=30)["status"] == "succeeded"
+        for r in regs:
+            assert client.delete(f"/jobs/{r}").json()["status"] == "cancelled"
+        for r in regs:
+            assert wait(client, r, timeout=30)["status"] == "cancelled"

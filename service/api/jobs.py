@@ -32,7 +32,14 @@ def _status(job: dict) -> dict:
         "registration": job["progress"] if job["kind"] == "registration" else None,
         "status": job["status"],
         "error": job["error"],
-        "progress": {"done_pairs": done, "total_pairs": total, "fraction": 1.0 if total == 0 else done / total},
+        "progress": {
+            **(
+                {"iteration": done, "max_iterations": total}
+                if job["kind"] == "registration"
+                else {"done_pairs": done, "total_pairs": total}
+            ),
+            "fraction": 1.0 if total == 0 or job["status"] == "succeeded" else done / total,
+        },
         "eta_s": eta,
         "metric": MetricSpec.from_key(job["metric_key"]).to_dict(),
         "n_rows": len(job["rows"]),

@@ -221,11 +221,15 @@ class Health(BaseModel):
 
 
 class Progress(BaseModel):
-    done_pairs: int = Field(description="pairs done; of a registration, its iterations")
-    total_pairs: int = Field(
-        description="distinct pairs of distinct shapes the matrix needs; of a registration, its max_iterations"
-    )
+    done_pairs: int = Field(description="pairs done")
+    total_pairs: int = Field(description="distinct pairs of distinct shapes the matrix needs")
     fraction: float
+
+
+class IterationProgress(BaseModel):
+    iteration: int = Field(description="iterations done (at the end: those the optimiser took)")
+    max_iterations: int
+    fraction: float = Field(description="iteration / max_iterations; 1 once the job succeeded")
 
 
 class RegistrationProgress(BaseModel):
@@ -240,7 +244,9 @@ class JobStatus(BaseModel):
     job_id: str
     kind: JobKind
     status: JobStatusName
-    progress: Progress
+    progress: Progress | IterationProgress = Field(
+        description="a matrix's or distance's pairs, a registration's iterations"
+    )
     registration: RegistrationProgress | None = Field(
         None, description="a registration's latest iteration (null before its first and for other jobs)"
     )

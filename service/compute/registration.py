@@ -61,6 +61,31 @@ class Registration:
         }
 
 
+@dataclasses.dataclass
+class Checkpoint:
+    """Where a registration stands after an iteration: the history so far (iteration 0 the
+    start) and the current control points and momenta (n, d), to resume from."""
+
+    history: list[dict[str, Any]]
+    control_points: np.ndarray
+    momenta: np.ndarray
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "history": self.history,
+            "control_points": self.control_points.tolist(),
+            "momenta": self.momenta.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, obj: dict[str, Any]) -> Checkpoint:
+        return cls(
+            [dict(h) for h in obj["history"]],
+            np.asarray(obj["control_points"], float),
+            np.asarray(obj["momenta"], float),
+        )
+
+
 class Objective:
     """J(q0, p0) and its gradient for one source, target, metric and deformation; the
     target's self-term is computed once and reused."""
@@ -141,6 +166,8 @@ def register(
     progress: Callable[[dict[str, Any]], bool | None] | None = None,
     momenta: np.ndarray | None = None,
     stop: Callable[[], bool] | None = None,
+    resume: Checkpoint | None = None,
+    checkpoint: Callable[[Checkpoint], None] | None = None,
 ) -> Registration:
     """Register ``source`` onto ``target``: minimise J over p0 (and q0 unless frozen) with
     L-BFGS-B from p0 = 0 (or ``momenta``), for at most ``max_iterations`` iterations or until
@@ -150,8 +177,14 @@ def register(
     regularity}; it returns False to stop (the job is cancelled: ``Cancelled`` is raised).
     ``stop()`` is asked before every time step of every shooting, and True raises
     ``Cancelled`` there: a cancel need not wait for the iteration's end.
+
+    ``checkpoint(state)`` is called after every iteration with what ``resume`` takes to go on
+    from there (the iterations done, their history and the current q0 and p0): a resumed
+    registration runs the iterations left, its history continued. L-BFGS starts again with
+    an empty memory of curvature, so a resumed run's later iterates are not those of an
+    uninterrupted one, though their J is comparable (tests/test_registration_resume.py).
     """
-    t0 = time.perf_counter()
+    t0 = time.perf_counter() - (resume.history[-1]["elapsed_s"] if resume is not None else 0.0)
     bound = bind(metric, source, target)
     if not isinstance(deformation, Deformation):
         deformation = Deformation.parse(deformation)
@@ -165,6 +198,10 @@ def register(
     q0 = obj.q0
     n, d = q0.shape
     p_init = np.zeros((n, d)) if momenta is None else np.asarray(momenta, float).reshape(n, d)
+    q_start = q0
+    if resume is not None:
+        p_init = np.asarray(resume.momenta, float).reshape(n, d)
+        q_start = np.asarray(resume.control_points, float).reshape(n, d)
     free_q = not deformation.freeze_control_points
     last: dict[str, Any] = {}
 
@@ -183,17 +220,20 @@ def register(
         g = gp.ravel() if not free_q else np.concatenate([gp.ravel(), gq.ravel()])
         return J, g
 
-    z0 = p_init.ravel() if not free_q else np.concatenate([p_init.ravel(), q0.ravel()])
-    J0, D0, R0, _, _, x0 = obj.value_and_grad(q0, p_init, with_grad=False)
+    z0 = p_init.ravel() if not free_q else np.concatenate([p_init.ravel(), q_start.ravel()])
+    J0, D0, R0, _, _, x0 = obj.value_and_grad(q_start, p_init, with_grad=False)
     if not math.isfinite(J0):
         raise InvalidRequest(
             f"J = D / noise_std^2 + p'Kp is not a number at the start (D = {D0:.6g}, noise_std = "
             f"{noise_std:g}): raise noise_std",
             code="bad-registration",
         )
-    history = [{"iteration": 0, "J": J0, "data_term": D0, "regularity": R0, "elapsed_s": time.perf_counter() - t0}]
-    if progress is not None and progress(history[-1]) is False:
-        raise Cancelled
+    if resume is None:
+        history = [{"iteration": 0, "J": J0, "data_term": D0, "regularity": R0, "elapsed_s": time.perf_counter() - t0}]
+        if progress is not None and progress(history[-1]) is False:
+            raise Cancelled
+    else:
+        history = [dict(h) for h in resume.history]
     best: dict[str, Any] = {"z": z0, "J": J0, "D": D0, "R": R0, "x": x0}
 
     def callback(zk: np.ndarray) -> None:
@@ -209,23 +249,30 @@ def register(
                 "elapsed_s": time.perf_counter() - t0,
             }
         )
+        if checkpoint is not None:
+            cq, cp = unpack(zk)
+            checkpoint(Checkpoint([dict(h) for h in history], cq.copy(), cp.copy()))
         if progress is not None and progress(history[-1]) is False:
             raise Cancelled
 
-    res = minimize(
-        fun,
-        z0,
-        jac=True,
-        method="L-BFGS-B",
-        callback=callback,
-        options={
-            "maxiter": int(max_iterations),
-            "ftol": float(tolerance),
-            "gtol": 0.0,
-            "maxcor": 10,
-            "maxfun": max(20 * int(max_iterations), 100),
-        },
-    )
+    left = int(max_iterations) - (len(history) - 1)
+    converged, message = False, "the iterations were all done before the restart"
+    if left > 0:
+        res = minimize(
+            fun,
+            z0,
+            jac=True,
+            method="L-BFGS-B",
+            callback=callback,
+            options={
+                "maxiter": left,
+                "ftol": float(tolerance),
+                "gtol": 0.0,
+                "maxcor": 10,
+                "maxfun": max(20 * left, 100),
+            },
+        )
+        converged, message = bool(res.success), str(res.message)
     q, p = unpack(best["z"])
     deformed = source.full_gradient(best["x"]) if source.dim == obj.dim else best["x"]
     return Registration(
@@ -238,7 +285,7 @@ def register(
         history=history,
         iterations=len(history) - 1,
         evaluations=obj.evaluations,
-        converged=bool(res.success),
-        message=str(res.message),
+        converged=converged,
+        message=message,
         elapsed_s=time.perf_counter() - t0,
     )

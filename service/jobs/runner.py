@@ -7,8 +7,8 @@ Planning and computing a matrix is ``compute.matrix``'s; where the tiles run is 
 
 from __future__ import annotations
 
+import collections
 import logging
-import queue
 import sqlite3
 import threading
 import time
@@ -36,9 +36,62 @@ class JobCancelled(Exception):
     pass
 
 
+class Pending:
+    """The jobs waiting to run, by lane (``lane_of``), and how many of each lane run. A
+    worker takes the oldest matrix or distance first; a registration only while fewer than
+    ``workers - 1`` run (with one worker: while none does), so that one worker is always
+    free for the short jobs and a long registration never holds them queued."""
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        self._cond = threading.Condition()
+        self._waiting: dict[str, collections.deque[str]] = {lane: collections.deque() for lane in LANES}
+        self._running: collections.Counter[str] = collections.Counter()
+        self._closed = False
+
+    def put(self, job_id: str, lane: str) -> None:
+        with self._cond:
+            self._waiting[lane].append(job_id)
+            self._cond.notify_all()
+
+    def _lane_to_take(self) -> str | None:
+        if self._waiting["compute"]:
+            return "compute"
+        if self._waiting["registrations"] and self._running["registrations"] < max(1, self.workers - 1):
+            return "registrations"
+        return None
+
+    def take(self) -> tuple[str, str] | None:
+        """The next (job, lane) a worker may run, waiting for one; None once closed."""
+        with self._cond:
+            while not self._closed:
+                lane = self._lane_to_take()
+                if lane is not None:
+                    self._running[lane] += 1
+                    return self._waiting[lane].popleft(), lane
+                self._cond.wait()
+            return None
+
+    def done(self, lane: str) -> None:
+        with self._cond:
+            self._running[lane] -= 1
+            self._cond.notify_all()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def __len__(self) -> int:
+        with self._cond:
+            return sum(len(q) for q in self._waiting.values())
+
+
 class JobRunner:
-    """Runs jobs on background threads, one a lane (``lane_of``): matrices and distances one
-    at a time on one, registrations one at a time on the other; every matrix tile persisted.
+    """Runs jobs on ``workers`` background threads (``Pending`` says which job a free worker
+    takes); every matrix tile persisted. The device is shared call by call: each of its
+    launches holds its lock, so jobs side by side interleave their launches, and their
+    host-side work (numpy, the optimiser) runs in parallel.
 
     ``load_shape(id) -> Shape`` gives stored shapes; the store keeps jobs, tiles, results.
     A job interrupted by a shutdown stays ``running`` in the store and is resumed from its
@@ -52,12 +105,13 @@ class JobRunner:
         load_shape: Callable[[str], Shape],
         tile_evaluations: int = DEFAULT_TILE_EVALUATIONS,
         dask_scheduler: str | None = None,
+        workers: int = 3,
     ):
         self.store, self.device, self.load_shape = store, device, load_shape
         self.tile_evaluations = tile_evaluations
         self.dask_scheduler = dask_scheduler
         self._client = None
-        self._queues: dict[str, queue.Queue[str | None]] = {lane: queue.Queue() for lane in LANES}
+        self._pending = Pending(workers)
         self._threads: dict[str, threading.Thread] = {}
         self._cancelled: set[str] = set()
         self._stop = threading.Event()
@@ -83,7 +137,7 @@ class JobRunner:
         """Keep ``job`` for ``owner`` and queue it in its lane; its id."""
         job_id = uuid.uuid4().hex
         self.store.create_job(job_id, **job.record(), owner=owner)
-        self._queues[job.LANE].put(job_id)
+        self._pending.put(job_id, job.LANE)
         return job_id
 
     def cancel(self, job_id: str) -> bool:
@@ -130,7 +184,7 @@ class JobRunner:
 
     def _enqueue(self, job_id: str) -> None:
         job = self.store.get_job(job_id)
-        self._queues[lane_of(job["kind"] if job else "matrix")].put(job_id)
+        self._pending.put(job_id, lane_of(job["kind"] if job else "matrix"))
 
     def resume_unfinished(self) -> list[str]:
         ids = self.store.unfinished_jobs()
@@ -142,8 +196,7 @@ class JobRunner:
         """Stop after the current tile (a registration: its current time step); an
         unfinished job stays resumable."""
         self._stop.set()
-        for q in self._queues.values():
-            q.put(None)
+        self._pending.close()
         deadline = time.monotonic() + timeout
         for thread in self._threads.values():
             thread.join(max(0.0, deadline - time.monotonic()))
@@ -154,14 +207,14 @@ class JobRunner:
 
     def alive(self) -> bool:
         """Whether the runner's threads run (one that died is restarted here)."""
-        for lane, thread in list(self._threads.items()):
+        for name, thread in list(self._threads.items()):
             if not thread.is_alive() and not self._stop.is_set():
-                log.error("the job runner's %s thread had died: restarting it", lane)
-                self._start(lane)
+                log.error("the job runner's worker %s had died: restarting it", name)
+                self._start(name)
         return all(t.is_alive() for t in self._threads.values())
 
     def queued(self) -> int:
-        return sum(q.qsize() for q in self._queues.values())
+        return len(self._pending)
 
     def resume(self, job_id: str) -> bool:
         """A failed or cancelled job back in the queue, keeping its finished tiles."""
@@ -171,18 +224,18 @@ class JobRunner:
         self._enqueue(job_id)
         return True
 
-    def _start(self, lane: str | None = None) -> None:
-        for name in LANES if lane is None else (lane,):
-            thread = threading.Thread(target=self._loop, args=(name,), name=f"currents-jobs-{name}", daemon=True)
-            self._threads[name] = thread
+    def _start(self, name: str | None = None) -> None:
+        for worker in [str(k) for k in range(self._pending.workers)] if name is None else [name]:
+            thread = threading.Thread(target=self._loop, name=f"currents-jobs-{worker}", daemon=True)
+            self._threads[worker] = thread
             thread.start()
 
-    def _loop(self, lane: str) -> None:
-        q = self._queues[lane]
+    def _loop(self) -> None:
         while not self._stop.is_set():
-            job_id = q.get()
-            if job_id is None or self._stop.is_set():
+            taken = self._pending.take()
+            if taken is None or self._stop.is_set():
                 break
+            job_id, lane = taken
             try:
                 self._run(job_id)
             except JobCancelled:
@@ -194,13 +247,14 @@ class JobRunner:
                     self._locked[job_id] = self._locked.get(job_id, 0) + 1
                     log.warning("job %s: the store is locked, trying again", job_id)
                     self._stop.wait(min(0.5 * 2 ** self._locked[job_id], 30.0))
-                    q.put(job_id)
+                    self._pending.put(job_id, lane)
                 else:
                     self._fail(job_id, exc)
             except Exception as exc:  # a job must end failed with a reason, never hang running
                 self._fail(job_id, exc)
             finally:
                 self._cancelled.discard(job_id)
+                self._pending.done(lane)
 
     def _fail(self, job_id: str, exc: Exception) -> None:
         log.error("job %s failed", job_id, exc_info=exc)
@@ -267,16 +321,23 @@ class JobRunner:
         self.store.put_answer(job_id, result.to_dict(source=job.source, target=job.target))
 
     def _run_registration(self, job_id: str, job: RegistrationJob, owner: str) -> None:
-        """Register the job's source onto its target from the start (an interrupted
-        registration begins again), its progress written after every iteration."""
-        from ..compute.registration import Cancelled, register
+        """Register the job's source onto its target, from its latest checkpoint when it has
+        one (a restart, a resumed cancel); its progress and checkpoint written together,
+        at most every PROGRESS_INTERVAL."""
+        from ..compute.registration import Cancelled, Checkpoint, register
         from ..domain import geometry
         from ..domain.shapes import with_vertices
 
         source_id, target_id = job.source, job.target
         source, target = self._load(source_id), self._load(target_id)
+        kept = self.store.job_checkpoint(job_id)
+        resume = None if kept is None else Checkpoint.from_dict(kept)
 
         written = [0.0]
+        latest: list[Checkpoint | None] = [None]
+
+        def checkpoint(state: Checkpoint) -> None:
+            latest[0] = state
 
         def progress(record: dict) -> bool:
             if job_id in self._cancelled or self._stop.is_set():
@@ -284,7 +345,10 @@ class JobRunner:
             # a store commit per iteration would cost more than an iteration of a small
             # registration: the status is at most PROGRESS_INTERVAL behind (the last is written)
             if time.monotonic() - written[0] >= PROGRESS_INTERVAL:
-                self.store.set_job_progress(job_id, record["iteration"], record)
+                state = latest[0]
+                self.store.set_job_progress(
+                    job_id, record["iteration"], record, None if state is None else state.to_dict()
+                )
                 written[0] = time.monotonic()
             return True
 
@@ -303,6 +367,8 @@ class JobRunner:
                 self.device,
                 progress,
                 stop=stop,
+                resume=resume,
+                checkpoint=checkpoint,
             )
         except Cancelled:
             if self._stop.is_set() and job_id not in self._cancelled:

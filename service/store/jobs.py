@@ -60,7 +60,8 @@ class JobRecords:
         conn = self._conn()
         with conn:
             conn.execute(
-                "UPDATE jobs SET result = ?, status = 'succeeded', done_pairs = total_pairs, updated_at = ?"
+                "UPDATE jobs SET result = ?, status = 'succeeded', updated_at = ?,"
+                " done_pairs = CASE WHEN kind = 'registration' THEN done_pairs ELSE total_pairs END"
                 " WHERE id = ? AND status IN ('queued', 'running')",
                 (json.dumps(answer).encode(), _now(), job_id),
             )
@@ -170,14 +171,27 @@ class JobRecords:
                 (status, error, _now(), job_id),
             )
 
-    def set_job_progress(self, job_id: str, done: int, progress: dict) -> None:
-        """A running job's steps done (a registration's iterations) and its latest figures."""
+    def set_job_progress(self, job_id: str, done: int, progress: dict, checkpoint: dict | None = None) -> None:
+        """A running job's steps done (a registration's iterations) and its latest figures,
+        with (when given) where it stands, to resume from: in one transaction."""
         conn = self._conn()
         with conn:
-            conn.execute(
-                "UPDATE jobs SET done_pairs = ?, progress = ?, updated_at = ? WHERE id = ? AND status = 'running'",
-                (done, json.dumps(progress), _now(), job_id),
-            )
+            if checkpoint is None:
+                conn.execute(
+                    "UPDATE jobs SET done_pairs = ?, progress = ?, updated_at = ? WHERE id = ? AND status = 'running'",
+                    (done, json.dumps(progress), _now(), job_id),
+                )
+            else:
+                conn.execute(
+                    "UPDATE jobs SET done_pairs = ?, progress = ?, checkpoint = ?, updated_at = ?"
+                    " WHERE id = ? AND status = 'running'",
+                    (done, json.dumps(progress), json.dumps(checkpoint), _now(), job_id),
+                )
+
+    def job_checkpoint(self, job_id: str) -> dict | None:
+        """Where a registration stood at its latest checkpoint (None: none kept)."""
+        row = self._conn().execute("SELECT checkpoint FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None or row["checkpoint"] is None else json.loads(row["checkpoint"])
 
     def put_tile(self, job_id: str, tile: int, cross_terms: np.ndarray, n_pairs: int) -> None:
         """Keep a finished tile and count its pairs done, in one transaction."""
@@ -206,7 +220,7 @@ class JobRecords:
         conn = self._conn()
         with conn:
             cur = conn.execute(
-                "UPDATE jobs SET result = ?, status = 'succeeded', done_pairs = total_pairs, updated_at = ?"
+                "UPDATE jobs SET result = ?, status = 'succeeded', updated_at = ?, done_pairs = total_pairs"
                 " WHERE id = ? AND status IN ('queued', 'running')",
                 (_blob(np.stack([squared_distances, bounds])), _now(), job_id),
             )

@@ -54,7 +54,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     kind             TEXT NOT NULL DEFAULT 'matrix',
     params           TEXT,
     progress         TEXT,
-    owner            TEXT NOT NULL DEFAULT ''
+    owner            TEXT NOT NULL DEFAULT '',
+    checkpoint       TEXT
 );
 CREATE TABLE IF NOT EXISTS tiles (
     job_id       TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
@@ -155,7 +156,18 @@ def _bind_job_metrics(c: sqlite3.Connection) -> None:
         c.execute("UPDATE jobs SET params = ? WHERE id = ?", (json.dumps(params), row[0]))
 
 
-MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (_catch_up_unversioned, _bind_job_metrics)
+def _job_checkpoints(c: sqlite3.Connection) -> None:
+    """Version 2 -> 3: a registration keeps where it stands (``checkpoint``, JSON) to resume
+    from after a restart."""
+    if "checkpoint" not in {r[1] for r in c.execute("PRAGMA table_info(jobs)")}:
+        c.execute("ALTER TABLE jobs ADD COLUMN checkpoint TEXT")
+
+
+MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (
+    _catch_up_unversioned,
+    _bind_job_metrics,
+    _job_checkpoints,
+)
 VERSION = len(MIGRATIONS)
 
 

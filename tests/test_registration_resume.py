@@ -1,0 +1,108 @@
+"""A registration checkpoints where it stands (with its progress, at most every
+PROGRESS_INTERVAL) and a service killed with SIGKILL resumes it from there when it starts
+again: the iterations before the kill are the uninterrupted run's to the bit, the rest
+follow from the checkpoint (L-BFGS restarts with an empty curvature memory, so they are
+not the uninterrupted run's; their J is within a few percent of it)."""
+
+import signal
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from service.compute.device import default_device
+from service.compute.registration import register
+from service.domain.shapes import from_arrays
+
+from factories import deform, ellipse
+from helpers import Server, free_port
+
+METRIC, DEFORMATION, NOISE, ITERATIONS = {"lengthscale": 0.2}, {"lengthscale": 0.3, "time_points": 40}, 0.02, 150
+
+
+def _shapes():
+    x, e = ellipse(300)
+    return (x, e), (deform(x, 0.3, seed=3), e)
+
+
+def _upload(url, x, e):
+    r = httpx.post(url + "/shapes", json={"vertices": np.asarray(x).tolist(), "edges": np.asarray(e).tolist()})
+    assert r.status_code in (200, 201), r.text
+    return r.json()["id"]
+
+
+@pytest.mark.slow
+def test_a_registration_killed_mid_run_resumes_from_its_checkpoint(tmp_path):
+    (xs, es), (xt, et) = _shapes()
+    body = {
+        "metric": METRIC,
+        "deformation": DEFORMATION,
+        "noise_std": NOISE,
+        "max_iterations": ITERATIONS,
+        "tolerance": 0,
+    }
+    port = free_port()
+    with Server(tmp_path, port) as server:
+        body.update(source=_upload(server.url, xs, es), target=_upload(server.url, xt, et))
+        job = httpx.post(server.url + "/registrations", json=body).json()["job_id"]
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            status = httpx.get(f"{server.url}/jobs/{job}").json()
+            if (status["progress"]["iteration"] or 0) >= 20:
+                break
+            time.sleep(0.05)
+        before = status["progress"]["iteration"]
+        assert status["status"] == "running" and 20 <= before < ITERATIONS
+        server.proc.send_signal(signal.SIGKILL)
+        server.proc.wait(10)
+    with Server(tmp_path, port) as server:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            status = httpx.get(f"{server.url}/jobs/{job}").json()
+            if status["status"] not in ("queued", "running"):
+                break
+            time.sleep(0.1)
+        assert status["status"] == "succeeded", status
+        assert status["progress"] == {"iteration": ITERATIONS, "max_iterations": ITERATIONS, "fraction": 1.0}
+        resumed = httpx.get(f"{server.url}/jobs/{job}/result").json()
+
+    S, T = from_arrays(xs, edges=es), from_arrays(xt, edges=et)
+    whole = register(S, T, METRIC, DEFORMATION, NOISE, ITERATIONS, 0.0, default_device())
+    assert resumed["iterations"] == whole.iterations == ITERATIONS
+    assert len(resumed["history"]) == ITERATIONS + 1
+    same = [a["J"] == b["J"] for a, b in zip(resumed["history"], whole.history)]
+    kept = same.index(False)  # the first iterate after the checkpoint the restart went on from
+    assert before <= kept <= ITERATIONS  # the checkpoint was at least as far as the progress seen
+    assert all(same[:kept]) and not all(same[kept:])  # resumed, not started again from the identity
+    assert resumed["evaluations"] < ITERATIONS  # only the restarted part's evaluations
+    # the same run as one stopped at the checkpoint's iteration and resumed, to the bit
+    checkpoints = []
+    register(S, T, METRIC, DEFORMATION, NOISE, kept - 1, 0.0, default_device(), checkpoint=checkpoints.append)
+    again = register(S, T, METRIC, DEFORMATION, NOISE, ITERATIONS, 0.0, default_device(), resume=checkpoints[-1])
+    assert [h["J"] for h in again.history] == [h["J"] for h in resumed["history"]]
+    assert again.J == resumed["J"] and np.array_equal(again.momenta, resumed["momenta"])
+    # the restart effect: L-BFGS's lost memory costs a few percent of J at this iteration count
+    assert resumed["J"] < resumed["history"][kept - 1]["J"]
+    assert abs(resumed["J"] - whole.J) <= 0.10 * whole.J
+
+
+def test_a_cancelled_registration_resumed_goes_on_from_its_checkpoint(client):
+    from helpers import upload_arrays, wait
+
+    (xs, es), (xt, et) = _shapes()
+    a, b = upload_arrays(client, xs, es)["id"], upload_arrays(client, xt, et)["id"]
+    body = {"source": a, "target": b, "metric": METRIC, "deformation": DEFORMATION, "noise_std": NOISE}
+    job = client.post("/registrations", json={**body, "max_iterations": 60, "tolerance": 0}).json()["job_id"]
+    deadline = time.monotonic() + 60
+    while (client.get(f"/jobs/{job}").json()["progress"]["iteration"] or 0) < 10 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert client.delete(f"/jobs/{job}").json()["status"] == "cancelled"
+    stopped = wait(client, job)["progress"]["iteration"]
+    assert 10 <= stopped < 60
+    assert client.post(f"/jobs/{job}/resume").status_code == 200
+    done = wait(client, job, timeout=60)
+    result = client.get(f"/jobs/{job}/result").json()
+    assert done["status"] == "succeeded" and result["iterations"] == 60 and len(result["history"]) == 61
+    assert [h["iteration"] for h in result["history"]] == list(range(61))
+    assert result["evaluations"] < 60  # the iterations after the checkpoint only
