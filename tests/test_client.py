@@ -113,3 +113,17 @@ def test_the_client_is_at_the_top_of_the_package():
     import service
 
     assert service.Client is Client and service.ServiceError is ServiceError
+
+
+def test_the_client_registers_several_objects_given_as_records(server):
+    x, e = ellipse(24)
+    small = 0.4 * x + [1.6, 0.0]
+    metric, deformation = {"lengthscale": 0.3, "precision": "double"}, {"lengthscale": 0.6}
+    with Client(server.url) as c:
+        sources = [c.upload((x, e)), c.upload((small, e))]  # records, as upload returns them
+        targets = [c.upload((deform(x, 0.1, seed=1), e)), c.upload((deform(small, 0.05, seed=2), e))]
+        r = c.register(sources, targets, metric, deformation, [0.1, 0.05], 8, store_result=True, progress=False)
+        assert [v.shape for v in r["deformed_vertices"]] == [(24, 2), (24, 2)]
+        assert len(r["shape_id"]) == 2 and len(r["data_terms"]) == 2
+        for sid, v in zip(r["shape_id"], r["deformed_vertices"]):
+            np.testing.assert_allclose(c.geometry(sid)[0], v, rtol=1e-12)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
@@ -15,6 +15,7 @@ METRIC_DOC = (
     "The metric: currents (default), normal_cycles or varifold, with its options; "
     "answers echo it with every default filled in"
 )
+MAX_OBJECTS = 32  # objects of one registration
 JobStatusName = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 METRIC_EXAMPLE: dict[str, Any] = {"metric": "currents", "kernel": "gaussian", "lengthscale": 1.0, "precision": "single"}
 
@@ -101,11 +102,26 @@ REGISTRATION_EXAMPLE: dict[str, Any] = {
 
 class RegistrationRequest(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [REGISTRATION_EXAMPLE]})
-    source: str = Field(description="id of the stored shape to deform")
-    target: str = Field(description="id of a stored shape of the same kind")
-    metric: Metric = Field(..., description=METRIC_DOC + "; its d^2 is the data term D", examples=[METRIC_EXAMPLE])
+    source: str | Annotated[list[str], Field(min_length=1, max_length=MAX_OBJECTS)] = Field(
+        description="id of the stored shape to deform; or the ids of several objects, moved by one deformation"
+    )
+    target: str | Annotated[list[str], Field(min_length=1, max_length=MAX_OBJECTS)] = Field(
+        description="id of a stored shape of the same kind; with several objects, a list as long (k onto k)"
+    )
+    metric: Metric | Annotated[list[Metric], Field(min_length=1, max_length=MAX_OBJECTS)] = Field(
+        ...,
+        description=METRIC_DOC + "; its d^2 is the data term D (several objects: one for all, or one an object)",
+        examples=[METRIC_EXAMPLE],
+    )
     deformation: DeformationModel
-    noise_std: float = Field(1.0, gt=0, description="sigma of J = D / sigma^2 + p0' K(q0, q0) p0")
+    noise_std: (
+        Annotated[float, Field(gt=0)]
+        | Annotated[list[Annotated[float, Field(gt=0)]], Field(min_length=1, max_length=MAX_OBJECTS)]
+    ) = Field(
+        1.0,
+        description="sigma of J = D / sigma^2 + p0' K(q0, q0) p0 (several objects: "
+        "J = sum_k D_k / sigma_k^2 + p0' K p0, one sigma for all or one an object)",
+    )
     max_iterations: int = Field(100, ge=1, le=100_000, description="of L-BFGS")
     tolerance: float = Field(
         1e-4,

@@ -7,6 +7,7 @@ import json
 import logging
 import sqlite3
 import uuid
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -205,6 +206,29 @@ def _methods(routes, scope) -> set[str]:
     return found
 
 
+def _given_branch(errors: list[Any], body: dict[str, Any]) -> list[Any]:
+    """Errors of a field that takes one value or a list of them (``str | list[str]``) from the
+    branch the request chose: the list's when it sent a list, the value's otherwise, with the
+    branch's name left out of each location."""
+    out = []
+    for e in errors:
+        loc = tuple(e.get("loc", ()))
+        if len(loc) >= 3 and loc[0] == "body" and isinstance(loc[2], str) and _is_branch(loc[2]):
+            sent_list = isinstance(body.get(str(loc[1])), list)
+            if loc[2].startswith("list[") != sent_list:
+                continue
+            e = dict(e, loc=loc[:2] + loc[3:])
+        out.append(e)
+    return out or errors
+
+
+def _is_branch(part: str) -> bool:
+    """Whether a location part names a union's branch (pydantic's type labels)."""
+    return part in ("str", "int", "float", "bool", "constrained-float", "constrained-int") or part.startswith(
+        ("list[", "tagged-union[", "function-", "constrained-")
+    )
+
+
 def install(app: FastAPI) -> None:
     """Register the handlers that turn exceptions into problem+json answers."""
 
@@ -220,18 +244,28 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError):
-        # the metric object: the same sentences as from the CLI and the Python API
+        body = exc.body if isinstance(exc.body, dict) else {}
+        errors = _given_branch(list(exc.errors()), body)
+        # the metric object (or one of a list): the same sentences as from the CLI and the Python API
         in_metric = [
-            dict(e, loc=tuple(e["loc"][2:]))
-            for e in exc.errors()
+            e
+            for e in errors
             if tuple(e.get("loc", ()))[:2] == ("body", "metric") and not (len(e["loc"]) == 2 and e["type"] == "missing")
         ]
         if in_metric:
-            body = exc.body if isinstance(exc.body, dict) else {}
-            err = metric_error(in_metric, body.get("metric"))
-            return problem_response(422, "Invalid metric", str(err), err.code, **err.extra)
+            given, where = body.get("metric"), ""
+            first = in_metric[0]["loc"]
+            if isinstance(given, list) and len(first) > 2 and isinstance(first[2], int):
+                k = first[2]  # the first metric of the list that is wrong, alone
+                in_metric = [e for e in in_metric if len(e["loc"]) > 2 and e["loc"][2] == k]
+                in_metric = [dict(e, loc=tuple(e["loc"][3:])) for e in in_metric]
+                given, where = given[k], f"metric {k}: "
+            else:
+                in_metric = [dict(e, loc=tuple(e["loc"][2:])) for e in in_metric]
+            err = metric_error(in_metric, given)
+            return problem_response(422, "Invalid metric", where + str(err), err.code, **err.extra)
         parts = []
-        for err in exc.errors():
+        for err in errors:
             loc = ".".join(str(p) for p in err.get("loc", ()) if p != "body")
             parts.append(f"{loc}: {err.get('msg')}" if loc else str(err.get("msg")))
         return problem_response(422, "Invalid request", "; ".join(parts), "invalid-request")

@@ -2,36 +2,48 @@
 
 from __future__ import annotations
 
+from typing import Any
+
+import numpy as np
 from fastapi import APIRouter
 
 from ..compute.lddmm import footprint  # (compute.registration imports scipy: not at start-up)
 from ..domain.deformation import Deformation, check_noise_std
-from ..domain.errors import TooLarge
-from ..domain.metrics import BoundMetric, MetricSpec, bind
+from ..domain.errors import InvalidRequest, TooLarge
+from ..domain.metrics import BoundMetric, MetricSpec, bind_objects
+from ..domain.shapes import Shape
 from ..jobs.distances import evaluations
 from ..jobs.kinds import RegistrationJob
+from .context import AppContext
 from .deps import CallerDep, Context, visible_shape
 from .models import JobAccepted, RegistrationRequest, job_accepted
 
 router = APIRouter(tags=["registrations"])
 
 
-def _admit(ctx, source, target, bound: BoundMetric, deformation: Deformation, max_iterations: int) -> None:
+def _admit(
+    ctx: AppContext,
+    sources: list[Shape],
+    targets: list[Shape],
+    bound: list[BoundMetric],
+    deformation: Deformation,
+    max_iterations: int,
+) -> None:
     """422 for control points that cannot be (too many, of another dimension), 413 for a
     registration whose estimated memory or work is over the settings' limits: counted from
-    the sizes, before any grid or kernel is built."""
-    dim = bound.dim
-    vertices = source.embedded(dim).vertices
+    the sizes (every object's), before any grid or kernel is built."""
+    dim = bound[0].dim
+    vertices = np.concatenate([s.embedded(dim).vertices for s in sources])
     n = deformation.count_points(vertices)
     if deformation.control_points != "grid":
         deformation.initial_points(vertices)  # given points of another dimension: 422 now
-    est = footprint(
-        n, source.n_vertices, dim, deformation.time_points, max_iterations, evaluations(source, target, bound)
-    )
+    n_vertices = len(vertices)
+    cost = sum(evaluations(s, t, b) for s, t, b in zip(sources, targets, bound))
+    est = footprint(n, n_vertices, dim, deformation.time_points, max_iterations, cost)
     mb, limit_mb = est.bytes / 2**20, ctx.settings.max_registration_mb
     if mb > limit_mb:
         raise TooLarge(
-            f"this registration ({n} control points, {source.n_vertices} vertices, "
+            f"this registration ({n} control points, {n_vertices} vertices, "
             f"{deformation.time_points} time points) needs about {mb:,.0f} MiB, more than the limit of "
             f"{limit_mb:g} MiB (CURRENTS_MAX_REGISTRATION_MB): raise the spacing or give fewer "
             "control points",
@@ -47,6 +59,17 @@ def _admit(ctx, source, target, bound: BoundMetric, deformation: Deformation, ma
         )
 
 
+def _each(value: Any, n: int, what: str) -> list[Any]:
+    """One value an object: a list of n, or one for all."""
+    if not isinstance(value, list):
+        return [value] * n
+    if len(value) != n:
+        raise InvalidRequest(
+            f"{len(value)} {what} for {n} objects: give one for all, or one an object", code="bad-registration"
+        )
+    return value
+
+
 @router.post("/registrations", operation_id="create_registration_job", status_code=202, response_model=JobAccepted)
 def create_registration_job(req: RegistrationRequest, ctx: Context, caller: CallerDep):
     """Register the source onto the target as a job: LDDMM on control points, the data term
@@ -55,23 +78,39 @@ def create_registration_job(req: RegistrationRequest, ctx: Context, caller: Call
     ``/jobs/{id}/result``: J, data_term, regularity, control_points, momenta,
     deformed_vertices (the flowed source in upload order), history (J, data_term and
     regularity per iteration), iterations, evaluations, converged, message, elapsed_s, and
-    with store_result the deformed shape's shape_id."""
-    spec = MetricSpec.parse(req.metric)
-    source, target = visible_shape(ctx, caller, req.source), visible_shape(ctx, caller, req.target)
-    bound = bind(spec, source, target)  # checked here, once, as the deformation below
+    with store_result the deformed shape's shape_id. Several objects (``source`` and
+    ``target`` lists of equal length): one deformation moves them all, and
+    ``deformed_vertices``, ``shape_id`` and ``data_terms`` have one entry an object."""
+    several = isinstance(req.source, list) or isinstance(req.target, list)
+    source_ids = req.source if isinstance(req.source, list) else [req.source]
+    target_ids = req.target if isinstance(req.target, list) else [req.target]
+    if len(source_ids) != len(target_ids):
+        raise InvalidRequest(
+            f"{len(source_ids)} sources and {len(target_ids)} targets: a registration moves object k onto "
+            "object k, so give as many of each",
+            code="bad-registration",
+        )
+    n = len(source_ids)
+    specs = [MetricSpec.parse(m) for m in _each(req.metric, n, "metrics")]
+    noise = [float(v) for v in _each(req.noise_std, n, "noise_std values")]
+    sources = [visible_shape(ctx, caller, i) for i in source_ids]
+    targets = [visible_shape(ctx, caller, i) for i in target_ids]
+    bound = bind_objects(specs, sources, targets)  # checked here, once, as the deformation below
     deformation = Deformation.parse(req.deformation.model_dump())
-    check_noise_std(req.noise_std)
-    _admit(ctx, source, target, bound, deformation, req.max_iterations)
+    for sigma in noise:
+        check_noise_std(sigma)
+    _admit(ctx, sources, targets, bound, deformation, req.max_iterations)
     ctx.check_jobs(caller.owner)
-    ctx.check_quota()  # its result (and a stored deformed shape) is kept
+    ctx.check_quota()  # its result (and the stored deformed shapes) is kept
     job = RegistrationJob(
-        req.source,
-        req.target,
+        source_ids,
+        target_ids,
         bound,
         deformation,
-        req.noise_std,
+        noise,
         req.max_iterations,
         req.tolerance,
         req.store_result,
+        several,
     )
     return job_accepted(ctx.jobs.submit(job, owner=caller.owner))

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -20,7 +20,7 @@ from scipy.optimize import minimize  # slow to import: this module is imported w
 
 from ..domain.deformation import Deformation, check_noise_std
 from ..domain.errors import InvalidRequest
-from ..domain.metrics import BoundMetric, MetricSpec, SelfTerm, bind
+from ..domain.metrics import BoundMetric, MetricSpec, SelfTerm, bind_objects
 from ..domain.shapes import Shape
 from . import engine, lddmm
 from .device import Device
@@ -36,22 +36,26 @@ class Registration:
     regularity: float
     control_points: np.ndarray
     momenta: np.ndarray
-    deformed_vertices: np.ndarray
+    deformed_vertices: np.ndarray | list[np.ndarray]
     history: list[dict[str, Any]]
     iterations: int
     evaluations: int
     converged: bool
     message: str
     elapsed_s: float
+    data_terms: list[float] | None = None  # several objects: each D_k (data_term is their sum)
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        several = isinstance(self.deformed_vertices, list)
+        out = {
             "J": self.J,
             "data_term": self.data_term,
             "regularity": self.regularity,
             "control_points": self.control_points.tolist(),
             "momenta": self.momenta.tolist(),
-            "deformed_vertices": self.deformed_vertices.tolist(),
+            "deformed_vertices": [v.tolist() for v in self.deformed_vertices]
+            if isinstance(self.deformed_vertices, list)
+            else self.deformed_vertices.tolist(),
             "history": self.history,
             "iterations": self.iterations,
             "evaluations": self.evaluations,
@@ -59,6 +63,9 @@ class Registration:
             "message": self.message,
             "elapsed_s": self.elapsed_s,
         }
+        if several:
+            out["data_terms"] = self.data_terms
+        return out
 
 
 @dataclasses.dataclass
@@ -86,66 +93,133 @@ class Checkpoint:
         )
 
 
+@dataclasses.dataclass
+class DataTerm:
+    """Object k of a registration: its source (in the deformation's dimension), its rows in
+    the flowed vertices, its target, its metric bound to them and its weight 1 / sigma_k^2;
+    the target's self-terms, computed at the first evaluation and reused."""
+
+    source: Shape
+    rows: slice
+    target: Shape
+    metric: BoundMetric
+    weight: float
+    target_terms: dict[str, tuple[None, SelfTerm]] | None = None
+
+
+Objects = Shape | Sequence[Shape]
+Metrics = BoundMetric | MetricSpec | dict[str, Any]
+
+
+def _each(value: Any, n: int, what: str) -> list[Any]:
+    """``value`` for each of n objects: a list of n, or one value for all."""
+    if isinstance(value, (list, tuple)):
+        if len(value) != n:
+            raise InvalidRequest(
+                f"{len(value)} {what}s for {n} objects: give one, or one an object", code="bad-registration"
+            )
+        return list(value)
+    return [value] * n
+
+
 class Objective:
-    """J(q0, p0) and its gradient for one source, target, metric and deformation; the
-    target's self-term is computed once and reused."""
+    """J(q0, p0) = sum_k D_k(phi(S_k), T_k) / sigma_k^2 + p0' K(q0, q0) p0 and its gradient
+    for the objects (source_k, target_k), each with its metric and noise, all moved by one
+    deformation (a single object: lists of one)."""
 
     def __init__(
         self,
-        source: Shape,
-        target: Shape,
-        metric: BoundMetric | MetricSpec | dict[str, Any],
+        source: Objects,
+        target: Objects,
+        metric: Metrics | Sequence[Metrics],
         deformation: Deformation,
-        noise_std: float,
+        noise_std: float | Sequence[float],
         device: Device | None = None,
         check: Callable[[], None] | None = None,
     ):
-        metric = bind(metric, source, target)  # as it is when the caller bound it
-        self.dim = metric.dim
-        self.source = source.embedded(self.dim)
-        self.target = target.embedded(self.dim)
-        self.metric, self.deformation, self.device, self.check = metric, deformation, device, check
-        self.weight = 1.0 / noise_std**2
+        sources = [source] if isinstance(source, Shape) else list(source)
+        targets = [target] if isinstance(target, Shape) else list(target)
+        if not sources or len(sources) != len(targets):
+            raise InvalidRequest(
+                f"{len(sources)} sources and {len(targets)} targets: a registration moves object k onto object k",
+                code="bad-registration",
+            )
+        n = len(sources)
+        metrics = _each(metric, n, "metric")
+        noise = _each(noise_std, n, "noise_std")
+        bound = bind_objects(metrics, sources, targets)  # as they are when the caller bound them
+        self.dim = bound[0].dim
+        embedded = [s.embedded(self.dim) for s in sources]
+        ends = np.cumsum([0] + [s.n_vertices for s in embedded])
+        self.terms = [
+            DataTerm(s, slice(int(ends[k]), int(ends[k + 1])), t.embedded(self.dim), b, 1.0 / float(sigma) ** 2)
+            for k, (s, t, b, sigma) in enumerate(zip(embedded, targets, bound, noise))
+        ]
+        self.sources = sources
+        self.vertices = embedded[0].vertices if n == 1 else np.concatenate([s.vertices for s in embedded])
+        self.deformation, self.device, self.check = deformation, device, check
         self.c = 1.0 / deformation.lengthscale**2
-        self.q0 = deformation.initial_points(self.source.vertices)
-        self._target_terms: dict[str, tuple[None, SelfTerm]] | None = None
+        self.q0 = deformation.initial_points(self.vertices)
         self.evaluations = 0
+        self.last_data_terms: list[float] = []
         # the vertices' sums on the device once they are many: numpy is faster below (bench/registration.py)
-        big = self.source.n_vertices * len(self.q0) >= lddmm.DEVICE_PAIRS
+        big = len(self.vertices) * len(self.q0) >= lddmm.DEVICE_PAIRS
         self.flow = lddmm.DeviceFlow(device, deformation.lengthscale, self.dim) if big and device is not None else None
 
-    def shape_at(self, vertices: np.ndarray) -> Shape:
-        """The source's elements on other vertices (n, dim)."""
-        s = self.source
+    # a single object's fields, as before several were possible
+    source = property(lambda self: self.terms[0].source)
+    target = property(lambda self: self.terms[0].target)
+    metric = property(lambda self: self.terms[0].metric)
+    weight = property(lambda self: self.terms[0].weight)
+
+    def shape_at(self, vertices: np.ndarray, k: int = 0) -> Shape:
+        """Object k's source elements on other vertices (its rows, dim)."""
+        s = self.terms[k].source
         return Shape(vertices=vertices, elements=s.elements, kind=s.kind, input_dim=self.dim, name=s.name)
 
     def data(self, vertices: np.ndarray, gradient: bool = True) -> tuple[float, np.ndarray | None]:
-        """D(shape at vertices, T) and its gradient (n, dim) with respect to the vertices."""
-        res = engine.squared_distance(
-            self.shape_at(vertices),
-            self.target,
-            self.metric,
-            gradient="source" if gradient else "none",
-            device=self.device,
-            self_terms=self._target_terms or (None, None),
-        )
-        if self._target_terms is None:
-            self._target_terms = {p: (None, t[1]) for p, t in res.self_terms_by_precision.items()}
+        """sum_k w_k D_k of the flowed vertices (all objects' rows) and its gradient with
+        respect to them (None without ``gradient``); each D_k kept in ``last_data_terms``."""
+        values, grads = [], []
+        for k, term in enumerate(self.terms):
+            res = engine.squared_distance(
+                self.shape_at(vertices[term.rows], k),
+                term.target,
+                term.metric,
+                gradient="source" if gradient else "none",
+                device=self.device,
+                self_terms=term.target_terms or (None, None),
+            )
+            if term.target_terms is None:
+                term.target_terms = {p: (None, t[1]) for p, t in res.self_terms_by_precision.items()}
+            values.append(res.squared_distance)
+            if res.source_gradient is not None:
+                grads.append(term.weight * res.source_gradient)
         self.evaluations += 1
-        return res.squared_distance, res.source_gradient
+        self.last_data_terms = values
+        weighted = self.terms[0].weight * values[0]
+        for term, v in zip(self.terms[1:], values[1:]):
+            weighted = weighted + term.weight * v
+        if not gradient:
+            return weighted, None
+        return weighted, grads[0] if len(grads) == 1 else np.concatenate(grads)
 
     def value_and_grad(
         self, q0: np.ndarray, p0: np.ndarray, with_grad: bool = True
     ) -> tuple[float, float, float, np.ndarray | None, np.ndarray | None, np.ndarray]:
-        """(J, D, regularity, dJ/dq0, dJ/dp0, final vertices)."""
+        """(J, D, regularity, dJ/dq0, dJ/dp0, final vertices): D the sum of the objects'
+        data terms (each in ``last_data_terms``), J = sum_k D_k / sigma_k^2 + regularity."""
         d = self.deformation
-        traj = lddmm.shoot(q0, p0, self.source.vertices, d.lengthscale, d.time_points, self.flow, self.check)
-        D, gD = self.data(traj.final, with_grad)
+        traj = lddmm.shoot(q0, p0, self.vertices, d.lengthscale, d.time_points, self.flow, self.check)
+        weighted, gD = self.data(traj.final, with_grad)
+        D = self.last_data_terms[0]
+        for v in self.last_data_terms[1:]:
+            D = D + v
         R = lddmm.regularity(q0, p0, self.c)
-        J = self.weight * D + R
+        J = weighted + R
         if not with_grad or gD is None:
             return J, D, R, None, None, traj.final
-        gq, gp = lddmm.pullback(traj, self.weight * gD, d.lengthscale, self.check)
+        gq, gp = lddmm.pullback(traj, gD, d.lengthscale, self.check)
         rq, rp = lddmm.regularity_grad(q0, p0, self.c)
         return J, D, R, gq + rq, gp + rp, traj.final
 
@@ -155,11 +229,11 @@ class Cancelled(Exception):
 
 
 def register(
-    source: Shape,
-    target: Shape,
-    metric: BoundMetric | MetricSpec | dict[str, Any],
+    source: Objects,
+    target: Objects,
+    metric: Metrics | Sequence[Metrics],
     deformation: Deformation | dict[str, Any],
-    noise_std: float = 1.0,
+    noise_std: float | Sequence[float] = 1.0,
     max_iterations: int = 100,
     tolerance: float = 1e-4,
     device: Device | None = None,
@@ -171,7 +245,9 @@ def register(
 ) -> Registration:
     """Register ``source`` onto ``target``: minimise J over p0 (and q0 unless frozen) with
     L-BFGS-B from p0 = 0 (or ``momenta``), for at most ``max_iterations`` iterations or until
-    J decreases by less than ``tolerance`` relatively.
+    J decreases by less than ``tolerance`` relatively. Several objects: ``source`` and
+    ``target`` lists of equal length (object k onto object k), ``metric`` and ``noise_std``
+    one for all or one an object; the deformed vertices are then a list, one an object.
 
     ``progress(record)`` is called after every iteration with {iteration, J, data_term,
     regularity}; it returns False to stop (the job is cancelled: ``Cancelled`` is raised).
@@ -185,16 +261,16 @@ def register(
     uninterrupted one, though their J is comparable (tests/test_registration_resume.py).
     """
     t0 = time.perf_counter() - (resume.history[-1]["elapsed_s"] if resume is not None else 0.0)
-    bound = bind(metric, source, target)
     if not isinstance(deformation, Deformation):
         deformation = Deformation.parse(deformation)
-    check_noise_std(noise_std)
+    for sigma in noise_std if isinstance(noise_std, (list, tuple)) else [noise_std]:
+        check_noise_std(sigma)
 
     def check() -> None:
         if stop is not None and stop():
             raise Cancelled
 
-    obj = Objective(source, target, bound, deformation, float(noise_std), device, check)
+    obj = Objective(source, target, metric, deformation, noise_std, device, check)
     q0 = obj.q0
     n, d = q0.shape
     p_init = np.zeros((n, d)) if momenta is None else np.asarray(momenta, float).reshape(n, d)
@@ -216,7 +292,7 @@ def register(
         assert gq is not None and gp is not None  # with_grad
         if not (math.isfinite(J) and np.all(np.isfinite(gp)) and np.all(np.isfinite(gq))):
             return math.inf, np.zeros_like(z)
-        last.update(z=z.copy(), J=J, D=D, R=R, x=x)
+        last.update(z=z.copy(), J=J, D=D, R=R, x=x, Ds=list(obj.last_data_terms))
         g = gp.ravel() if not free_q else np.concatenate([gp.ravel(), gq.ravel()])
         return J, g
 
@@ -234,12 +310,12 @@ def register(
             raise Cancelled
     else:
         history = [dict(h) for h in resume.history]
-    best: dict[str, Any] = {"z": z0, "J": J0, "D": D0, "R": R0, "x": x0}
+    best: dict[str, Any] = {"z": z0, "J": J0, "D": D0, "R": R0, "x": x0, "Ds": list(obj.last_data_terms)}
 
     def callback(zk: np.ndarray) -> None:
         if last.get("z") is None or not np.array_equal(last["z"], zk):
             fun(zk)  # the iterate L-BFGS kept is not the last point it tried
-        best.update(z=zk.copy(), J=last["J"], D=last["D"], R=last["R"], x=last["x"])
+        best.update(z=zk.copy(), J=last["J"], D=last["D"], R=last["R"], x=last["x"], Ds=last["Ds"])
         history.append(
             {
                 "iteration": len(history),
@@ -274,14 +350,18 @@ def register(
         )
         converged, message = bool(res.success), str(res.message)
     q, p = unpack(best["z"])
-    deformed = source.full_gradient(best["x"]) if source.dim == obj.dim else best["x"]
+    deformed = [
+        np.asarray(s.full_gradient(best["x"][t.rows]) if s.dim == obj.dim else best["x"][t.rows], float)
+        for s, t in zip(obj.sources, obj.terms)
+    ]
     return Registration(
         J=float(best["J"]),
         data_term=float(best["D"]),
         regularity=float(best["R"]),
         control_points=q.copy(),
         momenta=p.copy(),
-        deformed_vertices=np.asarray(deformed, float),
+        deformed_vertices=deformed[0] if isinstance(source, Shape) else deformed,
+        data_terms=None if isinstance(source, Shape) else [float(v) for v in best["Ds"]],
         history=history,
         iterations=len(history) - 1,
         evaluations=obj.evaluations,

@@ -384,6 +384,25 @@ def bind(
     return BoundMetric(applicable(MetricSpec.parse(metric), source.kind, dim), source.kind, dim)
 
 
+def bind_in(metric: dict[str, Any] | MetricSpec | BaseModel, source: Shape, target: Shape, dim: int) -> BoundMetric:
+    """``metric`` applied to the pair compared in ``dim`` dimensions, at least theirs (the
+    objects of a registration moved together in the dimension of the largest)."""
+    check_compatible(source, target)
+    return BoundMetric(applicable(MetricSpec.parse(metric), source.kind, dim), source.kind, dim)
+
+
+def bind_objects(
+    metrics: Sequence[dict[str, Any] | MetricSpec | BoundMetric | BaseModel],
+    sources: Sequence[Shape],
+    targets: Sequence[Shape],
+) -> list[BoundMetric]:
+    """Each object k's metric bound to (sources[k], targets[k]), all in the dimension of the
+    largest pair (a registration moves them together): bindings already in it as they are."""
+    bound = [bind(m, s, t) for m, s, t in zip(metrics, sources, targets)]
+    dim = max(b.dim for b in bound)
+    return [b if b.dim == dim else bind_in(b.spec, s, t, dim) for b, s, t in zip(bound, sources, targets)]
+
+
 def bind_matrix(metric: dict[str, Any] | MetricSpec | BaseModel, kinds: list[tuple[str, int]]) -> BoundMetric:
     """``metric`` applied to a matrix over shapes of these (kind, dim) (``check_matrix_compatible``)."""
     dim, spec = check_matrix_compatible(kinds, MetricSpec.parse(metric))

@@ -180,12 +180,31 @@ def cmd_register(args) -> int:
     from ..formats.readers import format_from_name, read_shape
 
     spec = _spec(args)
-    fmt = None
-    if args.output:
-        fmt = format_from_name(args.output)
+    source_paths = ([args.source] if args.source else []) + list(args.sources)
+    target_paths = ([args.target] if args.target else []) + list(args.targets)
+    if not source_paths or len(source_paths) != len(target_paths):
+        raise ShapeError(
+            "bad-registration",
+            f"{len(source_paths)} sources and {len(target_paths)} targets: give SOURCE TARGET, or pairs of "
+            "--source and --target (object k onto object k)",
+        )
+    several = len(source_paths) > 1
+    outputs = list(args.output or [])
+    if outputs and len(outputs) != len(source_paths):
+        raise ShapeError(
+            "bad-registration", f"{len(outputs)} outputs for {len(source_paths)} objects: give one -o an object"
+        )
+    if len(args.noise_std) not in (1, len(source_paths)):
+        raise ShapeError(
+            "bad-registration", f"{len(args.noise_std)} --noise-std values for {len(source_paths)} objects"
+        )
+    formats = []
+    for out in outputs:
+        fmt = format_from_name(out)
         if fmt not in writers.GEOMETRY_FORMATS:
-            raise ShapeError("unknown-format", f"-o {args.output}: write .{' or .'.join(writers.GEOMETRY_FORMATS)}")
-    source, target = read_shape(args.source), read_shape(args.target)
+            raise ShapeError("unknown-format", f"-o {out}: write .{' or .'.join(writers.GEOMETRY_FORMATS)}")
+        formats.append(fmt)
+    sources, targets = [read_shape(f) for f in source_paths], [read_shape(f) for f in target_paths]
     deformation = {
         "lengthscale": args.deformation_lengthscale,
         "time_points": args.time_points,
@@ -202,11 +221,11 @@ def cmd_register(args) -> int:
 
     try:
         result = register(
-            source,
-            target,
+            sources if several else sources[0],
+            targets if several else targets[0],
             spec,
             deformation,
-            args.noise_std,
+            args.noise_std if len(args.noise_std) > 1 else args.noise_std[0],
             args.max_iterations,
             args.stop_tolerance,
             default_device(),
@@ -217,12 +236,14 @@ def cmd_register(args) -> int:
     summary = {
         k: v
         for k, v in result.to_dict().items()
-        if k in ("J", "data_term", "regularity", "iterations", "evaluations", "converged", "elapsed_s")
+        if k in ("J", "data_term", "data_terms", "regularity", "iterations", "evaluations", "converged", "elapsed_s")
     }
-    if args.output and fmt is not None:
-        data, _ = writers.write(with_vertices(source, result.deformed_vertices, source.name), fmt)
-        Path(args.output).write_bytes(data)
-        summary["output"] = args.output
+    deformed = result.deformed_vertices if isinstance(result.deformed_vertices, list) else [result.deformed_vertices]
+    for out, fmt, source, vertices in zip(outputs, formats, sources, deformed):
+        data, _ = writers.write(with_vertices(source, vertices, source.name), fmt)
+        Path(out).write_bytes(data)
+    if outputs:
+        summary["output"] = outputs if several else outputs[0]
     if args.json:
         Path(args.json).write_text(json.dumps(result.to_dict()) + "\n")
     print(json.dumps(summary))
@@ -318,9 +339,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     m.set_defaults(func=cmd_matrix)
 
-    r = sub.add_parser("register", help="deform a shape file onto another (LDDMM), the deformed shape to a file")
-    r.add_argument("source", help="shape file to deform")
-    r.add_argument("target", help="shape file to match")
+    r = sub.add_parser(
+        "register",
+        help="deform a shape file onto another (LDDMM), the deformed shape to a file; several objects "
+        "(--source A --target B, repeated) are moved by one deformation",
+    )
+    r.add_argument("source", nargs="?", help="shape file to deform")
+    r.add_argument("target", nargs="?", help="shape file to match")
+    r.add_argument(
+        "--source", dest="sources", action="append", default=[], metavar="FILE", help="an object to deform (repeat)"
+    )
+    r.add_argument(
+        "--target", dest="targets", action="append", default=[], metavar="FILE", help="its target (as many as --source)"
+    )
     _metric_options(r)
     g = r.add_argument_group("deformation")
     g.add_argument(
@@ -333,7 +364,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--spacing", type=float, default=None, help="of the control points' grid (default sqrt(2) L_V)")
     g.add_argument("--time-points", type=int, default=20)
     g.add_argument("--freeze-control-points", action="store_true")
-    g.add_argument("--noise-std", type=float, default=1.0, help="sigma of J = D / sigma^2 + p'Kp")
+    g.add_argument(
+        "--noise-std",
+        type=float,
+        nargs="+",
+        default=[1.0],
+        help="sigma of J = D / sigma^2 + p'Kp (several objects: one for all, or one an object)",
+    )
     g.add_argument("--max-iterations", type=int, default=100)
     g.add_argument(
         "--stop-tolerance",
@@ -341,7 +378,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=1e-4,
         help="stop when J decreases by less than this, relatively (default 1e-4)",
     )
-    r.add_argument("-o", "--output", help="the deformed source: OUT.vtk, OUT.ply or OUT.json")
+    r.add_argument(
+        "-o",
+        "--output",
+        action="append",
+        help="the deformed source: OUT.vtk, OUT.ply or OUT.json (several objects: one -o an object, in order)",
+    )
     r.add_argument("--json", help="the whole result (control points, momenta, history) as JSON here")
     r.add_argument("--log-interval", type=float, default=10.0, help="seconds between progress lines off a terminal")
     r.set_defaults(func=cmd_register)

@@ -18,6 +18,7 @@ import io
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -57,6 +58,11 @@ class Matrix(LabelledMatrix):
     arrays, ids and labels, ``to_pandas()``), with the job's id."""
 
     job_id: str = ""
+
+
+def _id(shape: Any) -> str:
+    """A shape's id from its id or its record (what ``upload`` returns)."""
+    return str(shape["id"]) if isinstance(shape, dict) else str(shape)
 
 
 def _array(a) -> np.ndarray | None:
@@ -191,11 +197,11 @@ class Client:
 
     def register(
         self,
-        source: str,
-        target: str,
-        metric: dict,
+        source: Any,
+        target: Any,
+        metric: dict | list[dict],
         deformation: dict,
-        noise_std: float = 1.0,
+        noise_std: float | list[float] = 1.0,
         max_iterations: int = 100,
         tolerance: float = 1e-4,
         store_result: bool = False,
@@ -204,10 +210,14 @@ class Client:
     ) -> dict:
         """Register a stored shape onto another as a job, following its iterations; the
         job's result (J, data_term, regularity, control_points, momenta, history as
-        lists; deformed_vertices as an (n, d) array; shape_id with ``store_result``)."""
+        lists; deformed_vertices as an (n, d) array; shape_id with ``store_result``).
+        Several objects: ``source`` and ``target`` lists (ids or records), ``metric`` and
+        ``noise_std`` one for all or one an object; ``deformed_vertices`` is then a list of
+        arrays, one an object, as are ``shape_id`` and ``data_terms``."""
+        several = isinstance(source, (list, tuple))
         body = {
-            "source": source,
-            "target": target,
+            "source": [_id(s) for s in source] if several else _id(source),
+            "target": [_id(t) for t in target] if isinstance(target, (list, tuple)) else _id(target),
             "metric": metric,
             "deformation": deformation,
             "noise_std": noise_std,
@@ -218,7 +228,10 @@ class Client:
         job_id = self._check(self.http.post("/registrations", json=body)).json()["job_id"]
         self._follow(job_id, "iteration", progress, poll)
         result = self._check(self.http.get(f"/jobs/{job_id}/result")).json()
-        result["deformed_vertices"] = np.asarray(result["deformed_vertices"], float)
+        if several:
+            result["deformed_vertices"] = [np.asarray(v, float) for v in result["deformed_vertices"]]
+        else:
+            result["deformed_vertices"] = np.asarray(result["deformed_vertices"], float)
         result["job_id"] = job_id
         return result
 

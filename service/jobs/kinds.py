@@ -74,44 +74,60 @@ class DistanceJob:
 
 @dataclasses.dataclass(frozen=True)
 class RegistrationJob:
-    """``source`` registered onto ``target`` (LDDMM on control points, the metric's d^2 as
-    the data term), the deformed source stored as a shape with ``store_result``."""
+    """``sources[k]`` registered onto ``targets[k]`` for every object k, all moved by one
+    deformation (LDDMM on control points, object k's metric's d^2 over its noise^2 its data
+    term), the deformed sources stored as shapes with ``store_result``. ``several``: the
+    request named lists (its answer then has a list an object), else one object."""
 
     KIND: ClassVar[str] = "registration"
     LANE: ClassVar[str] = "registrations"  # minutes to hours each: none holds the matrices queued behind it
 
-    source: str
-    target: str
-    metric: BoundMetric
+    sources: list[str]
+    targets: list[str]
+    metrics: list[BoundMetric]
     deformation: Deformation
-    noise_std: float
+    noise_stds: list[float]
     max_iterations: int
     tolerance: float
     store_result: bool
+    several: bool = False
+
+    @property
+    def metric(self) -> BoundMetric:
+        """The first object's (the one a job's status shows)."""
+        return self.metrics[0]
 
     def record(self) -> dict[str, Any]:
-        params = {
+        params: dict[str, Any] = {
             "deformation": self.deformation.to_dict(),
-            "noise_std": self.noise_std,
+            "noise_std": self.noise_stds if self.several else self.noise_stds[0],
             "max_iterations": self.max_iterations,
             "tolerance": self.tolerance,
             "store_result": self.store_result,
         }
-        return _record(self, [self.source], [self.target], self.max_iterations, 0, params)
+        if self.several:
+            params["objects"] = [{"metric": m.spec.key(), "bound": m.to_dict()} for m in self.metrics]
+        return _record(self, self.sources, self.targets, self.max_iterations, 0, params)
 
     @classmethod
     def from_row(cls, row: dict[str, Any]) -> RegistrationJob:
-        (source,), (target,) = row["rows"], row["columns"]
         p = row["params"]
+        several = "objects" in p
+        if several:
+            metrics = [BoundMetric.stored(o["metric"], o["bound"]["kind"], o["bound"]["dim"]) for o in p["objects"]]
+            noise = [float(v) for v in p["noise_std"]]
+        else:
+            metrics, noise = [_metric(row)], [float(p["noise_std"])]
         return cls(
-            source,
-            target,
-            _metric(row),
+            list(row["rows"]),
+            list(row["columns"]),
+            metrics,
             Deformation.parse(p["deformation"]),
-            p["noise_std"],
+            noise,
             p["max_iterations"],
             p["tolerance"],
             bool(p.get("store_result")),
+            several,
         )
 
 

@@ -14,6 +14,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -328,8 +329,7 @@ class JobRunner:
         from ..domain import geometry
         from ..domain.shapes import with_vertices
 
-        source_id, target_id = job.source, job.target
-        source, target = self._load(source_id), self._load(target_id)
+        sources, targets = [self._load(i) for i in job.sources], [self._load(i) for i in job.targets]
         kept = self.store.job_checkpoint(job_id)
         resume = None if kept is None else Checkpoint.from_dict(kept)
 
@@ -357,11 +357,11 @@ class JobRunner:
 
         try:
             result = register(
-                source,
-                target,
-                job.metric,
+                sources if job.several else sources[0],
+                targets if job.several else targets[0],
+                job.metrics if job.several else job.metrics[0],
                 job.deformation,
-                job.noise_std,
+                job.noise_stds if job.several else job.noise_stds[0],
                 job.max_iterations,
                 job.tolerance,
                 self.device,
@@ -374,20 +374,28 @@ class JobRunner:
             if self._stop.is_set() and job_id not in self._cancelled:
                 return  # left running: the next runner starts it again
             raise JobCancelled from None
+
+        def one_or_all(values: list[Any]) -> Any:  # the request's form: a list an object, or one
+            return values if job.several else values[0]
+
         answer = {
-            "source": source_id,
-            "target": target_id,
-            "metric": job.metric.spec.to_dict(),
+            "source": one_or_all(job.sources),
+            "target": one_or_all(job.targets),
+            "metric": one_or_all([m.spec.to_dict() for m in job.metrics]),
             "deformation": job.deformation.to_dict(),
-            "noise_std": job.noise_std,
+            "noise_std": one_or_all(job.noise_stds),
         }
         answer.update(result.to_dict())
         if job.store_result:
-            shape = with_vertices(
-                source, result.deformed_vertices, registered_name(self.store.label(source_id, owner) or source_id)
+            deformed = (
+                result.deformed_vertices if isinstance(result.deformed_vertices, list) else [result.deformed_vertices]
             )
-            rec, _ = self.store.add_shape(shape, geometry.all_representations(shape), owner)
-            answer["shape_id"] = rec["id"]
+            ids = []
+            for sid, source, vertices in zip(job.sources, sources, deformed):
+                shape = with_vertices(source, vertices, registered_name(self.store.label(sid, owner) or sid))
+                rec, _ = self.store.add_shape(shape, geometry.all_representations(shape), owner)
+                ids.append(rec["id"])
+            answer["shape_id"] = one_or_all(ids)
         if job_id in self._cancelled:
             raise JobCancelled
         self.store.set_job_progress(job_id, result.iterations, result.history[-1])
