@@ -36,6 +36,7 @@ import results_file  # noqa: E402
 from service.compute import lddmm  # noqa: E402
 from service.compute.device import default_device  # noqa: E402
 from service.compute.registration import Deformation, Objective  # noqa: E402
+from service.compute.shooting import DeviceShooting
 from service.domain.metrics import MetricSpec  # noqa: E402
 from service.domain.shapes import from_arrays  # noqa: E402
 
@@ -181,7 +182,8 @@ def scaling(rows: list, repeats: int):
         "\n(deform: the shooting and its reverse, the vertices' sums in numpy or on the device; * the one chosen)",
     )
     head = (
-        f"{'vertices':>8} {'faces':>7} {'ctrl pts':>8} {'numpy ms':>9} {'device ms':>10} {'data ms':>9} {'total ms':>9}"
+        f"{'vertices':>8} {'faces':>7} {'ctrl pts':>8} {'numpy ms':>9} {'device ms':>10} {'kernels ms':>10} "
+        f"{'data ms':>9} {'total ms':>9}"
     )
     print(head)
     print("-" * len(head))
@@ -223,21 +225,35 @@ def scaling(rows: list, repeats: int):
             deform[way] = float(np.median(total)) - float(np.median(data_ms))
         dat = float(np.median(data_ms))
         tot = deform[chosen] + dat
+        # the whole shooting and its reverse in lddmm.cl's kernels (not yet the one chosen)
+        shooting = DeviceShooting(dev, 0.3, 3, 20, len(obj.q0), S.n_vertices)
+        gx = np.random.default_rng(1).normal(size=(S.n_vertices, 3))
+        x0 = obj.vertices
+        shooting.shoot(obj.q0, p, x0)
+        shooting.pullback(gx)
+        kernels = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            shooting.shoot(obj.q0, p, x0)
+            shooting.pullback(gx)
+            kernels.append(1000 * (time.perf_counter() - t))
+        deform["kernels"] = float(np.median(kernels))
         row = {
             "vertices": S.n_vertices,
             "faces": S.n_elements,
             "control_points": len(obj.q0),
             "deformation_numpy_ms": deform["numpy"],
             "deformation_device_ms": deform["device"],
+            "deformation_kernels_ms": deform["kernels"],
             "chosen": chosen,
             "data_ms": dat,
             "total_ms": tot,
         }
         rows.append(row)
-        mark = {w: "*" if w == chosen else " " for w in deform}
+        mark = {w: "*" if w == chosen else " " for w in ("numpy", "device")}
         print(
             f"{S.n_vertices:>8} {S.n_elements:>7} {len(obj.q0):>8} {deform['numpy']:>8.1f}{mark['numpy']} "
-            f"{deform['device']:>9.1f}{mark['device']} {dat:>9.1f} {tot:>9.1f}",
+            f"{deform['device']:>9.1f}{mark['device']} {deform['kernels']:>10.1f} {dat:>9.1f} {tot:>9.1f}",
             flush=True,
         )
 

@@ -1,0 +1,176 @@
+"""The shooting and its reverse pass on the device (``kernels/lddmm.cl``), in double
+precision: ``lddmm.shoot`` and ``lddmm.pullback`` (the numpy reference) in five launches,
+the trajectory kept on the device between them.
+
+The control points' path (q, p) does not depend on the vertices, and each vertex moves,
+and its cotangent moves back, on its own along that path: the control points run in one
+work-group, the vertices one a work-item over the whole device, and what the vertices give
+back to the control points is summed a (stage, control point) a work-item.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from .device import Device
+from .platforms import kernel_dir
+
+GROUP = 64  # work-items of the control points' work-group
+SPREAD = 32
+
+
+class DeviceShooting:
+    """One deformation's shooting for ``n`` control points and ``m`` vertices in ``dim``
+    dimensions over ``time_points``, its buffers made once and reused by every evaluation.
+
+    ``shoot(q0, p0, x0)`` -> final vertices (m, dim); ``pullback(gx)`` -> (d/dq0, d/dp0)
+    (n, dim) of a function of the final vertices whose gradient is ``gx`` (m, dim), for
+    the latest shooting.
+    """
+
+    def __init__(self, device: Device, lengthscale: float, dim: int, time_points: int, n: int, m: int):
+        if time_points < 2:
+            raise ValueError("time_points must be at least 2")
+        import pyopencl as cl
+
+        self.cl, self.device = cl, device
+        self.n, self.m, self.dim, self.steps = n, m, dim, time_points - 1
+        self.c = 1.0 / lengthscale**2
+        self.h = 1.0 / (time_points - 1)
+        path = kernel_dir() / "lddmm.cl"
+        names = ("cp_forward", "x_forward", "x_backward", "cp_vertices", "cp_backward")
+        self.kernels = {k: device.build(path, k, {"DIM": dim}) for k in names}
+        states, stages = time_points, 2 * self.steps
+        sizes = {
+            "Q": states * n,
+            "P": states * n,
+            "QM": self.steps * n,
+            "PM": self.steps * n,
+            "X": states * m,
+            "XM": self.steps * m,
+            "GX": m,
+            "E": stages * m,
+            "CQ": stages * n,
+            "CP": stages * n,
+            "GQ": n,
+            "GP": n,
+            "WA": n,
+            "WB": n,
+            "MQ": n,
+            "MP": n,
+        }
+        mf = cl.mem_flags
+        self.buffers = {k: cl.Buffer(device.context, mf.READ_WRITE, 8 * max(v, 1) * dim) for k, v in sizes.items()}
+        self._shot = False
+
+    def _run(self, name: str, global_size: int, local_size: int | None, *args: Any) -> None:
+        knl = self.kernels[name]
+        sizes = (-(-global_size // local_size) * local_size,) if local_size else (global_size,)
+        knl(self.device.queue, sizes, (local_size,) if local_size else None, *args)
+
+    def _write(self, name: str, a: np.ndarray, offset_rows: int = 0) -> None:
+        data = np.ascontiguousarray(a, np.float64)
+        self.cl.enqueue_copy(
+            self.device.queue, self.buffers[name], data, dst_offset=8 * offset_rows * self.dim, is_blocking=True
+        )
+
+    def _read(self, name: str, rows: int, offset_rows: int = 0) -> np.ndarray:
+        out = np.empty((rows, self.dim))
+        self.cl.enqueue_copy(
+            self.device.queue, out, self.buffers[name], src_offset=8 * offset_rows * self.dim, is_blocking=True
+        )
+        return out
+
+    def shoot(
+        self, q0: np.ndarray, p0: np.ndarray, x0: np.ndarray, check: Callable[[], None] | None = None
+    ) -> np.ndarray:
+        """The vertices x0 (m, dim) at t = 1, shot along (q0, p0) (n, dim)."""
+        if check is not None:
+            check()
+        b, n, m, s = self.buffers, np.int32(self.n), np.int32(self.m), np.int32(self.steps)
+        c, h = np.float64(self.c), np.float64(self.h)
+        with self.device.lock:
+            self._write("Q", q0)
+            self._write("P", p0)
+            self._write("X", x0)
+            self._run("cp_forward", GROUP, GROUP, b["Q"], b["P"], b["QM"], b["PM"], n, s, c, h)
+            self._run("x_forward", self.m, SPREAD, b["Q"], b["P"], b["QM"], b["PM"], b["X"], b["XM"], n, m, s, c, h)
+            final = self._read("X", self.m, self.steps * self.m)
+            self.device.launches += 2
+        self._shot = True
+        return final
+
+    def pullback(self, gx: np.ndarray, check: Callable[[], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(d/dq0, d/dp0) (n, dim) from the gradient ``gx`` (m, dim) at the final vertices
+        of the latest ``shoot``."""
+        if not self._shot:
+            raise RuntimeError("pullback needs a shooting first")
+        if check is not None:
+            check()
+        b, n, m, s = self.buffers, np.int32(self.n), np.int32(self.m), np.int32(self.steps)
+        c, h = np.float64(self.c), np.float64(self.h)
+        with self.device.lock:
+            self._write("GX", gx)
+            self._run(
+                "x_backward",
+                self.m,
+                None,
+                b["Q"],
+                b["P"],
+                b["QM"],
+                b["PM"],
+                b["X"],
+                b["XM"],
+                b["GX"],
+                b["E"],
+                n,
+                m,
+                s,
+                c,
+                h,
+            )
+            self._run(
+                "cp_vertices",
+                2 * self.steps * self.n,
+                SPREAD,
+                b["Q"],
+                b["P"],
+                b["QM"],
+                b["PM"],
+                b["X"],
+                b["XM"],
+                b["E"],
+                b["CQ"],
+                b["CP"],
+                n,
+                m,
+                s,
+                c,
+            )
+            self._run(
+                "cp_backward",
+                GROUP,
+                GROUP,
+                b["Q"],
+                b["P"],
+                b["QM"],
+                b["PM"],
+                b["CQ"],
+                b["CP"],
+                b["GQ"],
+                b["GP"],
+                b["WA"],
+                b["WB"],
+                b["MQ"],
+                b["MP"],
+                n,
+                s,
+                c,
+                h,
+            )
+            gq, gp = self._read("GQ", self.n), self._read("GP", self.n)
+            self.device.launches += 3
+        return gq, gp
