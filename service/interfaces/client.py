@@ -178,11 +178,17 @@ class Client:
             while True:
                 job = self._check(self.http.get(f"/jobs/{job_id}")).json()
                 if progress:
+                    # a matrix counts pairs, a registration iterations
+                    done, total = (
+                        ("iteration", "max_iterations")
+                        if job["kind"] == "registration"
+                        else ("done_pairs", "total_pairs")
+                    )
                     if bar is None:
                         from tqdm.auto import tqdm
 
-                        bar = tqdm(total=job["progress"]["total_pairs"], unit=unit, desc=job["kind"])
-                    bar.update(job["progress"]["done_pairs"] - bar.n)
+                        bar = tqdm(total=job["progress"][total], unit=unit, desc=job["kind"])
+                    bar.update(job["progress"][done] - bar.n)
                     if job.get("registration"):
                         bar.set_postfix(J=f"{job['registration']['J']:.4g}", refresh=False)
                 if job["status"] in ("succeeded", "failed", "cancelled"):
