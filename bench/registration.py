@@ -33,10 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import results_file  # noqa: E402
 
-from service.compute import lddmm  # noqa: E402
 from service.compute.device import default_device  # noqa: E402
 from service.compute.registration import Deformation, Objective  # noqa: E402
-from service.compute.shooting import DeviceShooting
 from service.domain.metrics import MetricSpec  # noqa: E402
 from service.domain.shapes import from_arrays  # noqa: E402
 
@@ -179,11 +177,11 @@ def scaling(rows: list, repeats: int):
     print(
         "\ntime per evaluation of J and its gradient (currents, single, 20 time points), median of",
         repeats,
-        "\n(deform: the shooting and its reverse, the vertices' sums in numpy or on the device; * the one chosen)",
+        "\n(deform: the shooting and its reverse; numpy: the reference, kernels: lddmm.cl, the one registrations run)",
     )
     head = (
-        f"{'vertices':>8} {'faces':>7} {'ctrl pts':>8} {'numpy ms':>9} {'device ms':>10} {'kernels ms':>10} "
-        f"{'data ms':>9} {'total ms':>9}"
+        f"{'vertices':>8} {'faces':>7} {'ctrl pts':>8} {'numpy ms':>9} {'kernels ms':>10} {'data ms':>9} "
+        f"{'total ms':>9}"
     )
     print(head)
     print("-" * len(head))
@@ -201,7 +199,6 @@ def scaling(rows: list, repeats: int):
             dev,
         )
         p = 0.01 * np.random.default_rng(0).normal(size=obj.q0.shape)
-        chosen = "device" if obj.flow is not None else "numpy"
         data_ms = []
         inner = obj.data
 
@@ -213,8 +210,9 @@ def scaling(rows: list, repeats: int):
 
         obj.data = timed_data
         deform = {}
-        for way, flow in (("numpy", None), ("device", lddmm.DeviceFlow(dev, 0.3, 3))):
-            obj.flow = flow
+        kernels = obj.shooting
+        for way, shooting in (("numpy", None), ("kernels", kernels)):
+            obj.shooting = shooting
             obj.value_and_grad(obj.q0, p)  # warm
             data_ms.clear()
             total = []
@@ -224,36 +222,20 @@ def scaling(rows: list, repeats: int):
                 total.append(1000 * (time.perf_counter() - t))
             deform[way] = float(np.median(total)) - float(np.median(data_ms))
         dat = float(np.median(data_ms))
-        tot = deform[chosen] + dat
-        # the whole shooting and its reverse in lddmm.cl's kernels (not yet the one chosen)
-        shooting = DeviceShooting(dev, 0.3, 3, 20, len(obj.q0), S.n_vertices)
-        gx = np.random.default_rng(1).normal(size=(S.n_vertices, 3))
-        x0 = obj.vertices
-        shooting.shoot(obj.q0, p, x0)
-        shooting.pullback(gx)
-        kernels = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            shooting.shoot(obj.q0, p, x0)
-            shooting.pullback(gx)
-            kernels.append(1000 * (time.perf_counter() - t))
-        deform["kernels"] = float(np.median(kernels))
+        tot = deform["kernels"] + dat
         row = {
             "vertices": S.n_vertices,
             "faces": S.n_elements,
             "control_points": len(obj.q0),
             "deformation_numpy_ms": deform["numpy"],
-            "deformation_device_ms": deform["device"],
             "deformation_kernels_ms": deform["kernels"],
-            "chosen": chosen,
             "data_ms": dat,
             "total_ms": tot,
         }
         rows.append(row)
-        mark = {w: "*" if w == chosen else " " for w in ("numpy", "device")}
         print(
-            f"{S.n_vertices:>8} {S.n_elements:>7} {len(obj.q0):>8} {deform['numpy']:>8.1f}{mark['numpy']} "
-            f"{deform['device']:>9.1f}{mark['device']} {deform['kernels']:>10.1f} {dat:>9.1f} {tot:>9.1f}",
+            f"{S.n_vertices:>8} {S.n_elements:>7} {len(obj.q0):>8} {deform['numpy']:>9.1f} "
+            f"{deform['kernels']:>10.1f} {dat:>9.1f} {tot:>9.1f}",
             flush=True,
         )
 

@@ -26,6 +26,13 @@
 #error "build with DIM (2 or 3)"
 #endif
 
+/* coordinate f of the four rows j .. j + 3 of a (count, DIM) array, in the lanes of one
+   vector; HSUM adds a vector's lanes, in one fixed order */
+#define LANES4(a, j, f) ((double4)((a)[(j) * DIM + (f)], (a)[((j) + 1) * DIM + (f)], (a)[((j) + 2) * DIM + (f)], \
+                                    (a)[((j) + 3) * DIM + (f)]))
+
+#define HSUM(v) (((v).s0 + (v).s1) + ((v).s2 + (v).s3))
+
 inline double gauss(const __global double *a, const __global double *b, const double c)
 {
     /* the squared distance summed coordinate by coordinate, as lddmm.gaussian */
@@ -43,16 +50,39 @@ inline double dot(const __global double *a, const __global double *b)
     return s;
 }
 
-/* (dq_i, dp_i) at the state (q, p): written to dq, dp (DIM each) */
+/* (dq_i, dp_i) at the state (q, p): written to dq, dp (DIM each); four control points j
+   a vector, the rest one by one */
 inline void cp_rates(const __global double *q, const __global double *p, const int n, const int i,
                      const double c, double *dq, double *dp)
 {
-    double ws = 0.0, wq[DIM], kp[DIM];
+    const __global double *qi = q + i * DIM, *pi = p + i * DIM;
+    double4 ws4 = (double4)(0.0), wq4[DIM], kp4[DIM];
     for (int f = 0; f < DIM; ++f)
-        wq[f] = kp[f] = 0.0;
-    for (int j = 0; j < n; ++j) {
-        const double k = gauss(q + i * DIM, q + j * DIM, c);
-        const double w = k * dot(p + i * DIM, p + j * DIM);
+        wq4[f] = kp4[f] = (double4)(0.0);
+    int j = 0;
+    for (; j + 4 <= n; j += 4) {
+        double4 d = qi[0] - LANES4(q, j, 0), pp = pi[0] * LANES4(p, j, 0);
+        double4 r2 = d * d;
+        for (int f = 1; f < DIM; ++f) {
+            d = qi[f] - LANES4(q, j, f);
+            r2 += d * d;
+            pp += pi[f] * LANES4(p, j, f);
+        }
+        const double4 k = exp(-0.5 * c * r2), w = k * pp;
+        ws4 += w;
+        for (int f = 0; f < DIM; ++f) {
+            kp4[f] += k * LANES4(p, j, f);
+            wq4[f] += w * LANES4(q, j, f);
+        }
+    }
+    double ws = HSUM(ws4), wq[DIM], kp[DIM];
+    for (int f = 0; f < DIM; ++f) {
+        wq[f] = HSUM(wq4[f]);
+        kp[f] = HSUM(kp4[f]);
+    }
+    for (; j < n; ++j) {
+        const double k = gauss(qi, q + j * DIM, c);
+        const double w = k * dot(pi, p + j * DIM);
         ws += w;
         for (int f = 0; f < DIM; ++f) {
             kp[f] += k * p[j * DIM + f];
@@ -61,7 +91,7 @@ inline void cp_rates(const __global double *q, const __global double *p, const i
     }
     for (int f = 0; f < DIM; ++f) {
         dq[f] = kp[f];
-        dp[f] = c * (q[i * DIM + f] * ws - wq[f]);
+        dp[f] = c * (qi[f] * ws - wq[f]);
     }
 }
 
@@ -92,13 +122,28 @@ __kernel void cp_forward(__global double *Q, __global double *P, __global double
     }
 }
 
-/* v(x) = sum_j K(x, q_j) p_j at one point */
+/* v(x) = sum_j K(x, q_j) p_j at one point, four control points a vector */
 inline void velocity(const double *x, const __global double *q, const __global double *p, const int n,
                      const double c, double *v)
 {
+    double4 acc[DIM];
     for (int f = 0; f < DIM; ++f)
-        v[f] = 0.0;
-    for (int j = 0; j < n; ++j) {
+        acc[f] = (double4)(0.0);
+    int j = 0;
+    for (; j + 4 <= n; j += 4) {
+        double4 d = x[0] - LANES4(q, j, 0);
+        double4 r2 = d * d;
+        for (int f = 1; f < DIM; ++f) {
+            d = x[f] - LANES4(q, j, f);
+            r2 += d * d;
+        }
+        const double4 k = exp(-0.5 * c * r2);
+        for (int f = 0; f < DIM; ++f)
+            acc[f] += k * LANES4(p, j, f);
+    }
+    for (int f = 0; f < DIM; ++f)
+        v[f] = HSUM(acc[f]);
+    for (; j < n; ++j) {
         double r2 = (x[0] - q[j * DIM]) * (x[0] - q[j * DIM]);
         for (int f = 1; f < DIM; ++f)
             r2 += (x[f] - q[j * DIM + f]) * (x[f] - q[j * DIM + f]);
@@ -129,14 +174,31 @@ __kernel void x_forward(const __global double *Q, const __global double *P, cons
 }
 
 /* the vertex part of the velocity's VJP: -c (x sum_j w_j - sum_j w_j q_j),
-   w_j = K(x, q_j) (e . p_j) */
+   w_j = K(x, q_j) (e . p_j), four control points a vector */
 inline void x_vjp(const double *x, const double *e, const __global double *q, const __global double *p,
                   const int n, const double c, double *out)
 {
-    double ws = 0.0, wq[DIM];
+    double4 ws4 = (double4)(0.0), wq4[DIM];
     for (int f = 0; f < DIM; ++f)
-        wq[f] = 0.0;
-    for (int j = 0; j < n; ++j) {
+        wq4[f] = (double4)(0.0);
+    int j = 0;
+    for (; j + 4 <= n; j += 4) {
+        double4 d = x[0] - LANES4(q, j, 0), ep = e[0] * LANES4(p, j, 0);
+        double4 r2 = d * d;
+        for (int f = 1; f < DIM; ++f) {
+            d = x[f] - LANES4(q, j, f);
+            r2 += d * d;
+            ep += e[f] * LANES4(p, j, f);
+        }
+        const double4 w = exp(-0.5 * c * r2) * ep;
+        ws4 += w;
+        for (int f = 0; f < DIM; ++f)
+            wq4[f] += w * LANES4(q, j, f);
+    }
+    double ws = HSUM(ws4), wq[DIM];
+    for (int f = 0; f < DIM; ++f)
+        wq[f] = HSUM(wq4[f]);
+    for (; j < n; ++j) {
         double r2 = (x[0] - q[j * DIM]) * (x[0] - q[j * DIM]);
         double ep = e[0] * p[j * DIM];
         for (int f = 1; f < DIM; ++f) {
@@ -196,12 +258,34 @@ __kernel void cp_vertices(const __global double *Q, const __global double *P, co
     const int s = id / n, j = id % n, k = s / 2;
     const __global double *q = (s % 2 ? QM : Q) + k * n * DIM, *p = (s % 2 ? PM : P) + k * n * DIM;
     const __global double *x = (s % 2 ? XM : X) + k * m * DIM, *e = E + s * m * DIM;
-    double ws = 0.0, wx[DIM], ke[DIM];
+    const __global double *qj = q + j * DIM, *pj = p + j * DIM;
+    double4 ws4 = (double4)(0.0), wx4[DIM], ke4[DIM];
     for (int f = 0; f < DIM; ++f)
-        wx[f] = ke[f] = 0.0;
-    for (int v = 0; v < m; ++v) {
-        const double kv = gauss(x + v * DIM, q + j * DIM, c);
-        const double w = kv * dot(e + v * DIM, p + j * DIM);
+        wx4[f] = ke4[f] = (double4)(0.0);
+    int v = 0;
+    for (; v + 4 <= m; v += 4) {  /* four vertices a vector */
+        double4 d = LANES4(x, v, 0) - qj[0], ep = LANES4(e, v, 0) * pj[0];
+        double4 r2 = d * d;
+        for (int f = 1; f < DIM; ++f) {
+            d = LANES4(x, v, f) - qj[f];
+            r2 += d * d;
+            ep += LANES4(e, v, f) * pj[f];
+        }
+        const double4 kv = exp(-0.5 * c * r2), w = kv * ep;
+        ws4 += w;
+        for (int f = 0; f < DIM; ++f) {
+            wx4[f] += w * LANES4(x, v, f);
+            ke4[f] += kv * LANES4(e, v, f);
+        }
+    }
+    double ws = HSUM(ws4), wx[DIM], ke[DIM];
+    for (int f = 0; f < DIM; ++f) {
+        wx[f] = HSUM(wx4[f]);
+        ke[f] = HSUM(ke4[f]);
+    }
+    for (; v < m; ++v) {
+        const double kv = gauss(x + v * DIM, qj, c);
+        const double w = kv * dot(e + v * DIM, pj);
         ws += w;
         for (int f = 0; f < DIM; ++f) {
             wx[f] += w * x[v * DIM + f];
@@ -214,16 +298,60 @@ __kernel void cp_vertices(const __global double *Q, const __global double *P, co
     }
 }
 
-/* the VJP of the rates (dq/dt, dp/dt) at (q, p) weighted (a, b), row i, as lddmm._rates_vjp */
+/* the VJP of the rates (dq/dt, dp/dt) at (q, p) weighted (a, b), row i, as lddmm._rates_vjp;
+   four control points j a vector, the rest one by one */
 inline void cp_vjp(const __global double *q, const __global double *p, const __global double *a,
                    const __global double *b, const int n, const int i, const double c, double *gq, double *gp)
 {
     const __global double *qi = q + i * DIM, *pi = p + i * DIM, *ai = a + i * DIM, *bi = b + i * DIM;
     const double bq_i = dot(bi, qi);
-    double w1s = 0.0, w2s = 0.0, kps = 0.0, w1q[DIM], w2q[DIM], kpb[DIM], ka[DIM], kbp[DIM];
+    double4 w1s4 = (double4)(0.0), w2s4 = (double4)(0.0), kps4 = (double4)(0.0);
+    double4 w1q4[DIM], w2q4[DIM], kpb4[DIM], ka4[DIM], kbp4[DIM];
     for (int f = 0; f < DIM; ++f)
-        w1q[f] = w2q[f] = kpb[f] = ka[f] = kbp[f] = 0.0;
-    for (int j = 0; j < n; ++j) {
+        w1q4[f] = w2q4[f] = kpb4[f] = ka4[f] = kbp4[f] = (double4)(0.0);
+    int j = 0;
+    for (; j + 4 <= n; j += 4) {
+        double4 d = qi[0] - LANES4(q, j, 0);
+        double4 r2 = d * d;
+        double4 ap = ai[0] * LANES4(p, j, 0) + LANES4(a, j, 0) * pi[0];
+        double4 bqj = bi[0] * LANES4(q, j, 0), bjqj = LANES4(b, j, 0) * LANES4(q, j, 0);
+        double4 bjqi = LANES4(b, j, 0) * qi[0], pp = pi[0] * LANES4(p, j, 0);
+        for (int f = 1; f < DIM; ++f) {
+            d = qi[f] - LANES4(q, j, f);
+            r2 += d * d;
+            ap += ai[f] * LANES4(p, j, f) + LANES4(a, j, f) * pi[f];
+            bqj += bi[f] * LANES4(q, j, f);
+            bjqj += LANES4(b, j, f) * LANES4(q, j, f);
+            bjqi += LANES4(b, j, f) * qi[f];
+            pp += pi[f] * LANES4(p, j, f);
+        }
+        const double4 k = exp(-0.5 * c * r2);
+        const double4 w1 = k * ap;
+        const double4 bd_ij = bq_i - bqj, bd_ji = bjqj - bjqi;
+        const double4 kpp = k * pp;
+        const double4 w2 = kpp * bd_ij + kpp * bd_ji;
+        const double4 kb = k * (bd_ij + bd_ji);
+        w1s4 += w1;
+        w2s4 += w2;
+        kps4 += kpp;
+        for (int f = 0; f < DIM; ++f) {
+            w1q4[f] += w1 * LANES4(q, j, f);
+            w2q4[f] += w2 * LANES4(q, j, f);
+            kpb4[f] += kpp * LANES4(b, j, f);
+            ka4[f] += k * LANES4(a, j, f);
+            kbp4[f] += kb * LANES4(p, j, f);
+        }
+    }
+    double w1s = HSUM(w1s4), w2s = HSUM(w2s4), kps = HSUM(kps4);
+    double w1q[DIM], w2q[DIM], kpb[DIM], ka[DIM], kbp[DIM];
+    for (int f = 0; f < DIM; ++f) {
+        w1q[f] = HSUM(w1q4[f]);
+        w2q[f] = HSUM(w2q4[f]);
+        kpb[f] = HSUM(kpb4[f]);
+        ka[f] = HSUM(ka4[f]);
+        kbp[f] = HSUM(kbp4[f]);
+    }
+    for (; j < n; ++j) {
         const __global double *qj = q + j * DIM, *pj = p + j * DIM, *aj = a + j * DIM, *bj = b + j * DIM;
         const double k = gauss(qi, qj, c);
         const double w1 = k * (dot(ai, pj) + dot(aj, pi));

@@ -1,7 +1,9 @@
 """A refactor changes no answer: the fixed requests of tests/answers/fixed_requests.py give the
 bits recorded before the moves (at commit 98d378a, on PoCL's CPU device): distances and
 gradients under every metric family and precision, a matrix, a registration, and distances
-through the HTTP app and its store. Record again (python tests/answers/fixed_requests.py
+through the HTTP app and its store. The registration's were recorded again when its
+shooting moved onto the device (kernels/lddmm.cl: sums in another order, the same values
+to 1e-15); everything else is 98d378a's. Record again (python tests/answers/fixed_requests.py
 tests/answers/recorded.json) only where a change means to change the bits, and say so."""
 
 import json

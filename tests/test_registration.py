@@ -111,17 +111,6 @@ def test_the_reverse_pass_is_the_derivative_of_the_shooting():
         assert gp[i] == pytest.approx((f(q, p + e) - f(q, p - e)) / (2 * eps), abs=1e-7)
 
 
-def test_the_device_flows_the_vertices_as_numpy_does(device):
-    q, p = _state(12, 3, seed=7)
-    rng = np.random.default_rng(8)
-    x, w = rng.normal(size=(300, 3)), rng.normal(size=(300, 3))
-    flow = lddmm.DeviceFlow(device, 0.8, 3)
-    ref, dev = lddmm.shoot(q, p, x, 0.8, 9), lddmm.shoot(q, p, x, 0.8, 9, flow)
-    np.testing.assert_allclose(dev.final, ref.final, rtol=0, atol=1e-13 * np.abs(ref.final).max())
-    for a, b in zip(lddmm.pullback(dev, w, 0.8), lddmm.pullback(ref, w, 0.8)):
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())
-
-
 def _curves():
     x, e = ellipse(24)
     return shape(x, e), shape(deform(x, 0.15, seed=1) + [0.1, 0.05], e)

@@ -37,8 +37,9 @@ def test_the_footprint_bounds_what_an_evaluation_holds(device, n, level, time_po
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
+    held = peak + sum(b.size for b in obj.shooting.buffers.values())  # the host's and the device's
     est = footprint(n, source.n_vertices, 3, time_points, 1).bytes
-    assert peak <= est <= 4 * peak, (peak, est)
+    assert held <= est <= 4 * held, (peak, held, est)
 
 
 def test_a_grid_is_counted_before_it_is_built():
@@ -91,7 +92,7 @@ def test_numbers_a_registration_cannot_compute_with_are_refused(client, change, 
 
 def test_a_registration_over_the_memory_limit_is_refused_with_its_estimate(client):
     a, b = pair(client)
-    points = np.random.default_rng(0).uniform(-1, 1, size=(4000, 2)).tolist()
+    points = np.random.default_rng(0).uniform(-1, 1, size=(6000, 2)).tolist()
     body = {
         "source": a,
         "target": b,
@@ -105,12 +106,15 @@ def test_a_registration_over_the_memory_limit_is_refused_with_its_estimate(clien
     finally:
         tracemalloc.stop()
     problem = assert_problem(r, 413)
+    want = footprint(6000, 30, 2, 20, 100).bytes / 2**20  # (the data term's evaluations do not count in bytes)
+    assert want > 1024
     assert (
-        "needs about 1,235 MiB, more than the limit of 1024 MiB (CURRENTS_MAX_REGISTRATION_MB)" in problem["detail"]
+        f"needs about {want:,.0f} MiB, more than the limit of 1024 MiB (CURRENTS_MAX_REGISTRATION_MB)"
+        in problem["detail"]
     ), problem["detail"]
-    assert problem["estimate_mb"] == pytest.approx(1235, abs=1)
+    assert problem["estimate_mb"] == pytest.approx(want, abs=0.1)
     assert peak < 64 * 2**20 and client.get("/jobs").json()["jobs"] == []
-    body["deformation"]["control_points"] = points[:1000]  # 80 MiB: accepted
+    body["deformation"]["control_points"] = points[:1000]  # about 40 MiB: accepted
     assert client.post("/registrations", json=body).status_code == 202
 
 
@@ -131,15 +135,16 @@ def test_a_registration_over_the_work_limit_is_refused(tmp_path):
 
 
 def test_a_cancel_bites_within_an_iteration(device):
-    """``stop`` is asked at every time step: the registration ends at the step after it
-    says so, long before its first iteration would."""
+    """``stop`` is asked before every launch of the shooting and of its reverse pass: the
+    registration ends at the next launch after it says so, long before its first iteration
+    would."""
     x, e = ellipse(40)
     source, target = from_arrays(x, edges=e), from_arrays(deform(x, 0.2), edges=e)
     asked = []
 
     def stop():
         asked.append(time.monotonic())
-        return len(asked) > 5
+        return len(asked) > 2
 
     with pytest.raises(Cancelled):
         register(
@@ -152,7 +157,7 @@ def test_a_cancel_bites_within_an_iteration(device):
             device=device,
             stop=stop,
         )
-    assert len(asked) == 6  # the first shooting's sixth step of 49
+    assert len(asked) == 3  # the second evaluation's shooting: the first iteration is not over
 
 
 def test_a_running_registration_holds_no_matrix(client):

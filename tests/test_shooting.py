@@ -30,3 +30,11 @@ def test_a_pullback_needs_a_shooting(device):
     shooting = DeviceShooting(device, 1.0, 2, 3, 4, 5)
     with pytest.raises(RuntimeError, match="needs a shooting first"):
         shooting.pullback(np.zeros((5, 2)))
+
+
+def test_the_footprint_counts_the_device_buffers(device):
+    from service.compute.lddmm import device_bytes
+
+    for dim, n, m, t in [(2, 9, 31, 2), (3, 70, 45, 11)]:
+        shooting = DeviceShooting(device, 1.0, dim, t, n, m)
+        assert sum(b.size for b in shooting.buffers.values()) == device_bytes(n, m, dim, t)

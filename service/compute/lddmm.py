@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from .device import Device
+    pass
 
 
 def gaussian(x: np.ndarray, y: np.ndarray, c: float) -> np.ndarray:
@@ -94,52 +94,11 @@ def _velocity_vjp(
 KEEP_KERNELS = 1 << 24  # kernel entries a shooting keeps for its reverse pass (128 MiB)
 
 
-class DeviceFlow:
-    """The vertices' sums on an OpenCL device, in double precision: v(x) = sum_j K(x, q_j) p_j
-    and its reverse, each a currents pair sum of the kernel K with its gradient. With points
-    x carrying attributes e and q carrying p, E = sum_mj K(x_m, q_j) e_m . p_j has
-    dE/de_m = v(x_m), dE/dx_m the cotangent of x, and (swapping the sets) dE/dq_j and
-    dE/dp_j those of q and p."""
-
-    def __init__(self, device: Device, lengthscale: float, dim: int):
-        from ..domain.metrics import KernelSpec
-
-        spec = KernelSpec(
-            pdim=dim, adim=dim, point_kernel="gaussian", lengthscales=(lengthscale,), pairing="dot", double=True
-        )
-        self.device, self.kernel = device, device.kernel(spec)
-
-    def _sums(
-        self, x: np.ndarray, e: np.ndarray, q: np.ndarray, p: np.ndarray, pairs: list[tuple[int, int]]
-    ) -> list[np.ndarray]:
-        packed = self.device.pack([np.vstack([x.T, e.T]), np.vstack([q.T, p.T])], self.kernel)
-        grads = self.device.pair_sums(self.kernel, packed, np.array(pairs), with_grad=True).grads
-        assert grads is not None and all(g is not None for g in grads)
-        return [g for g in grads if g is not None]
-
-    def velocity(self, x: np.ndarray, q: np.ndarray, p: np.ndarray) -> np.ndarray:
-        (g,) = self._sums(x, np.ones_like(x), q, p, [(0, 1)])
-        return g[:, x.shape[1] :]
-
-    def velocity_vjp(
-        self, x: np.ndarray, q: np.ndarray, p: np.ndarray, e: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        d = x.shape[1]
-        gx, gq = self._sums(x, e, q, p, [(0, 1), (1, 0)])
-        return gx[:, :d], gq[:, :d], gq[:, d:]
-
-
-# vertices x control points from which the device flows the vertices (measured faster from
-# about there: bench/registration.py; below, packing the sets costs more than numpy does)
-DEVICE_PAIRS = 1 << 19
-
-
 @dataclasses.dataclass
 class Trajectory:
     """A shooting's states: q, p, x at every time point (T, n, d) and at every midpoint
     (T - 1, n, d), the step h, the kernels K(q, q), K(x, q) of every stage (the first
-    stage of step k at 2 k, its midpoint at 2 k + 1) when they were small enough to keep
-    (K(x, q) None where the device flows the vertices), and that device's ``flow``."""
+    stage of step k at 2 k, its midpoint at 2 k + 1) when they were small enough to keep."""
 
     q: np.ndarray
     p: np.ndarray
@@ -148,8 +107,7 @@ class Trajectory:
     p_mid: np.ndarray
     x_mid: np.ndarray
     h: float
-    kernels: list[tuple[np.ndarray, np.ndarray | None]] | None
-    flow: DeviceFlow | None = None
+    kernels: list[tuple[np.ndarray, np.ndarray]] | None
 
     @property
     def final(self) -> np.ndarray:
@@ -162,30 +120,29 @@ def shoot(
     x0: np.ndarray,
     lengthscale: float,
     time_points: int,
-    flow: DeviceFlow | None = None,
     check: Callable[[], None] | None = None,
 ) -> Trajectory:
     """Shoot (q0, p0) (n, d) over [0, 1] in ``time_points - 1`` midpoint steps, carrying the
-    points x0 (m, d) along (their sums on ``flow``'s device when given). ``check()`` is
-    called before every step (it raises to stop: one step of many points takes seconds)."""
+    points x0 (m, d) along: the numpy reference of ``shooting.DeviceShooting``. ``check()``
+    is called before every step (it raises to stop)."""
     if time_points < 2:
         raise ValueError("time_points must be at least 2")
     c = 1.0 / lengthscale**2
     h = 1.0 / (time_points - 1)
     steps = time_points - 1
     n, m = len(q0), len(x0)
-    keep = 2 * steps * (n * n + (m * n if flow is None else 0)) <= KEEP_KERNELS
-    kernels: list[tuple[np.ndarray, np.ndarray | None]] | None = [] if keep else None
+    keep = 2 * steps * (n * n + m * n) <= KEEP_KERNELS
+    kernels: list[tuple[np.ndarray, np.ndarray]] | None = [] if keep else None
     qs, ps, xs = (np.empty((time_points, *a.shape)) for a in (q0, p0, x0))
     qm, pm, xm = (np.empty((steps, *a.shape)) for a in (q0, p0, x0))
     qs[0], ps[0], xs[0] = q0, p0, x0
 
     def rates(q: np.ndarray, p: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         kq = gaussian(q, q, c)
-        kx = gaussian(x, q, c) if flow is None else None
+        kx = gaussian(x, q, c)
         if kernels is not None:
             kernels.append((kq, kx))
-        vx = velocity(x, q, p, c, kx) if flow is None else flow.velocity(x, q, p)
+        vx = velocity(x, q, p, c, kx)
         return (*hamiltonian_rates(q, p, c, kq), vx)
 
     for k in range(steps):
@@ -196,7 +153,7 @@ def shoot(
         qm[k], pm[k], xm[k] = q + 0.5 * h * dq, p + 0.5 * h * dp, x + 0.5 * h * vx
         dq, dp, vx = rates(qm[k], pm[k], xm[k])
         qs[k + 1], ps[k + 1], xs[k + 1] = q + h * dq, p + h * dp, x + h * vx
-    return Trajectory(qs, ps, xs, qm, pm, xm, h, kernels, flow)
+    return Trajectory(qs, ps, xs, qm, pm, xm, h, kernels)
 
 
 def pullback(
@@ -212,12 +169,9 @@ def pullback(
     def stage(
         q: np.ndarray, p: np.ndarray, x: np.ndarray, i: int, wq: np.ndarray, wp: np.ndarray, wx: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        kq, kx = traj.kernels[i] if traj.kernels is not None else (gaussian(q, q, c), None)
+        kq, kx = traj.kernels[i] if traj.kernels is not None else (gaussian(q, q, c), gaussian(x, q, c))
         aq, ap = _rates_vjp(q, p, c, wq, wp, kq)
-        if traj.flow is not None:
-            bx, bq, bp = traj.flow.velocity_vjp(x, q, p, wx)
-        else:
-            bx, bq, bp = _velocity_vjp(x, q, p, c, wx, gaussian(x, q, c) if kx is None else kx)
+        bx, bq, bp = _velocity_vjp(x, q, p, c, wx, kx)
         return aq + bq, ap + bp, bx
 
     for k in range(len(traj.q_mid) - 1, -1, -1):
@@ -241,9 +195,12 @@ class Footprint:
     evaluations: float
 
 
-# float64 arrays of the pairs of a stage held at once in the reverse pass (kernels, products,
-# differences): a bound measured with tracemalloc (tests/test_registration_limits.py)
-STAGE_ARRAYS = 10
+# (rows, dim) float64 arrays of the vertices and control points the host holds at once in an
+# evaluation (the data term's sets and gradients): a bound measured with tracemalloc
+# (tests/test_registration_limits.py)
+HOST_ARRAYS = 24
+# (n, n) float64 arrays the host holds at once for the regularity p'Kp and its gradient
+SQUARE_ARRAYS = 5
 # evaluations of J and its gradient per L-BFGS iteration (line searches), on average and more
 EVALUATIONS_PER_ITERATION = 1.5
 
@@ -252,13 +209,21 @@ def footprint(
     n_points: int, n_vertices: int, dim: int, time_points: int, max_iterations: int, data_evaluations: float = 0.0
 ) -> Footprint:
     """The ``Footprint`` of a registration of ``n_points`` control points flowing a source of
-    ``n_vertices`` (m) in ``dim`` D over ``time_points``, for ``max_iterations``; its data
-    term costs ``data_evaluations`` kernel evaluations (d^2 with a gradient)."""
+    ``n_vertices`` (m) in ``dim`` D over ``time_points``, for ``max_iterations``, as the device
+    runs it (``shooting.DeviceShooting``: its buffers, ``device_bytes``, and what the host
+    holds besides); its data term costs ``data_evaluations`` kernel evaluations (d^2 with a
+    gradient)."""
     n, m, steps = int(n_points), int(n_vertices), int(time_points) - 1
-    pairs = n * n + (n * m if n * m < DEVICE_PAIRS else 0)  # K(x, q) on the host below the device's share
-    kept = 8 * 2 * steps * pairs if 2 * steps * pairs <= KEEP_KERNELS else 0
-    states = 8 * (2 * steps + 1) * (2 * n + m) * dim  # q, p and x at every time point and midpoint
     per_evaluation = 2 * steps * 4 * (n * n + n * m) + 2 * data_evaluations  # forward and reverse stages
     return Footprint(
-        kept + STAGE_ARRAYS * 8 * pairs + states, max_iterations * EVALUATIONS_PER_ITERATION * per_evaluation
+        device_bytes(n, m, dim, time_points) + HOST_ARRAYS * 8 * (n + m) * dim + SQUARE_ARRAYS * 8 * n * n,
+        max_iterations * EVALUATIONS_PER_ITERATION * per_evaluation,
     )
+
+
+def device_bytes(n: int, m: int, dim: int, time_points: int) -> int:
+    """What ``shooting.DeviceShooting`` allocates: q, p and x at every time point and
+    midpoint, the vertices' cotangent weights and the control points' shares at every
+    stage, and a few (n, dim) and (m, dim) arrays."""
+    steps = time_points - 1
+    return 8 * dim * ((2 * steps + 1) * (2 * n + m) + 2 * steps * (m + 2 * n) + 6 * n + m)

@@ -24,6 +24,7 @@ from ..domain.metrics import BoundMetric, MetricSpec, SelfTerm, bind_objects
 from ..domain.shapes import Shape
 from . import engine, lddmm
 from .device import Device
+from .shooting import DeviceShooting
 
 
 @dataclasses.dataclass
@@ -162,9 +163,15 @@ class Objective:
         self.q0 = deformation.initial_points(self.vertices)
         self.evaluations = 0
         self.last_data_terms: list[float] = []
-        # the vertices' sums on the device once they are many: numpy is faster below (bench/registration.py)
-        big = len(self.vertices) * len(self.q0) >= lddmm.DEVICE_PAIRS
-        self.flow = lddmm.DeviceFlow(device, deformation.lengthscale, self.dim) if big and device is not None else None
+        # the shooting and its reverse on the device (kernels/lddmm.cl); numpy's (compute/lddmm.py)
+        # is the reference the tests compare it with, run only without a device
+        self.shooting = (
+            None
+            if device is None
+            else DeviceShooting(
+                device, deformation.lengthscale, self.dim, deformation.time_points, len(self.q0), len(self.vertices)
+            )
+        )
 
     # a single object's fields, as before several were possible
     source = property(lambda self: self.terms[0].source)
@@ -210,18 +217,25 @@ class Objective:
         """(J, D, regularity, dJ/dq0, dJ/dp0, final vertices): D the sum of the objects'
         data terms (each in ``last_data_terms``), J = sum_k D_k / sigma_k^2 + regularity."""
         d = self.deformation
-        traj = lddmm.shoot(q0, p0, self.vertices, d.lengthscale, d.time_points, self.flow, self.check)
-        weighted, gD = self.data(traj.final, with_grad)
+        if self.shooting is not None:
+            final = self.shooting.shoot(q0, p0, self.vertices, self.check)
+        else:
+            traj = lddmm.shoot(q0, p0, self.vertices, d.lengthscale, d.time_points, self.check)
+            final = traj.final
+        weighted, gD = self.data(final, with_grad)
         D = self.last_data_terms[0]
         for v in self.last_data_terms[1:]:
             D = D + v
         R = lddmm.regularity(q0, p0, self.c)
         J = weighted + R
         if not with_grad or gD is None:
-            return J, D, R, None, None, traj.final
-        gq, gp = lddmm.pullback(traj, gD, d.lengthscale, self.check)
+            return J, D, R, None, None, final
+        if self.shooting is not None:
+            gq, gp = self.shooting.pullback(gD, self.check)
+        else:
+            gq, gp = lddmm.pullback(traj, gD, d.lengthscale, self.check)
         rq, rp = lddmm.regularity_grad(q0, p0, self.c)
-        return J, D, R, gq + rq, gp + rp, traj.final
+        return J, D, R, gq + rq, gp + rp, final
 
 
 class Cancelled(Exception):
