@@ -257,7 +257,10 @@ def main(argv=None):
         from service.app import create_app
         from service.settings import Settings
 
-        with tempfile.TemporaryDirectory() as d, TestClient(create_app(Settings(data_dir=Path(d)))) as client:
+        with (
+            tempfile.TemporaryDirectory() as d,
+            TestClient(create_app(Settings(data_dir=Path(d), allowed_hosts="testserver"))) as client,
+        ):
             skulls(client, Path(args.data), args.max_iterations, rows)
             hippocampi(client, Path(args.data), rows)
     scaling(rows, args.repeats)

@@ -74,7 +74,10 @@ def answers() -> dict:
         "momenta": _digest(reg.momenta),
         "deformed": _digest(reg.deformed_vertices),
     }
-    with tempfile.TemporaryDirectory() as d, TestClient(create_app(Settings(data_dir=d))) as c:
+    with (
+        tempfile.TemporaryDirectory() as d,
+        TestClient(create_app(Settings(data_dir=d, allowed_hosts="testserver"))) as c,
+    ):
         ids = [c.post("/shapes", files={"file": (f.name, f.read_bytes())}).json()["id"] for f in HIPPO]
         for m in METRICS[:3]:
             r = c.post("/distances", json={"source": ids[0], "target": ids[1], "metric": m, "gradient": "both"})
