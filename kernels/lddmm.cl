@@ -25,6 +25,15 @@
 #ifndef DIM
 #error "build with DIM (2 or 3)"
 #endif
+/* KEEP 1: K(x_m, q_j) of every stage kept (KX, (stages, m, n)) by x_forward for the reverse
+   passes, which then read it instead of computing it again */
+#ifndef KEEP
+#define KEEP 0
+#endif
+/* KEEP_Q 1: K(q_i, q_j) of every stage kept (KQ, (stages, n, n)) by cp_forward for cp_backward */
+#ifndef KEEP_Q
+#define KEEP_Q 0
+#endif
 
 /* coordinate f of the four rows j .. j + 3 of a (count, DIM) array, in the lanes of one
    vector; HSUM adds a vector's lanes, in one fixed order */
@@ -53,7 +62,7 @@ inline double dot(const __global double *a, const __global double *b)
 /* (dq_i, dp_i) at the state (q, p): written to dq, dp (DIM each); four control points j
    a vector, the rest one by one */
 inline void cp_rates(const __global double *q, const __global double *p, const int n, const int i,
-                     const double c, double *dq, double *dp)
+                     const double c, double *dq, double *dp, __global double *kept)
 {
     const __global double *qi = q + i * DIM, *pi = p + i * DIM;
     double4 ws4 = (double4)(0.0), wq4[DIM], kp4[DIM];
@@ -69,6 +78,9 @@ inline void cp_rates(const __global double *q, const __global double *p, const i
             pp += pi[f] * LANES4(p, j, f);
         }
         const double4 k = exp(-0.5 * c * r2), w = k * pp;
+#if KEEP_Q
+        vstore4(k, 0, kept + j);
+#endif
         ws4 += w;
         for (int f = 0; f < DIM; ++f) {
             kp4[f] += k * LANES4(p, j, f);
@@ -82,6 +94,9 @@ inline void cp_rates(const __global double *q, const __global double *p, const i
     }
     for (; j < n; ++j) {
         const double k = gauss(qi, q + j * DIM, c);
+#if KEEP_Q
+        kept[j] = k;
+#endif
         const double w = k * dot(pi, p + j * DIM);
         ws += w;
         for (int f = 0; f < DIM; ++f) {
@@ -96,14 +111,14 @@ inline void cp_rates(const __global double *q, const __global double *p, const i
 }
 
 __kernel void cp_forward(__global double *Q, __global double *P, __global double *QM, __global double *PM,
-                         const int n, const int steps, const double c, const double h)
+                         __global double *KQ, const int n, const int steps, const double c, const double h)
 {
     const int lid = get_local_id(0), L = get_local_size(0);
     for (int k = 0; k < steps; ++k) {
         const __global double *q = Q + k * n * DIM, *p = P + k * n * DIM;
         for (int i = lid; i < n; i += L) {
             double dq[DIM], dp[DIM];
-            cp_rates(q, p, n, i, c, dq, dp);
+            cp_rates(q, p, n, i, c, dq, dp, KQ + ((size_t)(2 * k) * n + i) * n);
             for (int f = 0; f < DIM; ++f) {
                 QM[(k * n + i) * DIM + f] = q[i * DIM + f] + 0.5 * h * dq[f];
                 PM[(k * n + i) * DIM + f] = p[i * DIM + f] + 0.5 * h * dp[f];
@@ -112,7 +127,7 @@ __kernel void cp_forward(__global double *Q, __global double *P, __global double
         barrier(CLK_GLOBAL_MEM_FENCE);
         for (int i = lid; i < n; i += L) {
             double dq[DIM], dp[DIM];
-            cp_rates(QM + k * n * DIM, PM + k * n * DIM, n, i, c, dq, dp);
+            cp_rates(QM + k * n * DIM, PM + k * n * DIM, n, i, c, dq, dp, KQ + ((size_t)(2 * k + 1) * n + i) * n);
             for (int f = 0; f < DIM; ++f) {
                 Q[((k + 1) * n + i) * DIM + f] = q[i * DIM + f] + h * dq[f];
                 P[((k + 1) * n + i) * DIM + f] = p[i * DIM + f] + h * dp[f];
@@ -124,7 +139,7 @@ __kernel void cp_forward(__global double *Q, __global double *P, __global double
 
 /* v(x) = sum_j K(x, q_j) p_j at one point, four control points a vector */
 inline void velocity(const double *x, const __global double *q, const __global double *p, const int n,
-                     const double c, double *v)
+                     const double c, double *v, __global double *kept)
 {
     double4 acc[DIM];
     for (int f = 0; f < DIM; ++f)
@@ -138,6 +153,9 @@ inline void velocity(const double *x, const __global double *q, const __global d
             r2 += d * d;
         }
         const double4 k = exp(-0.5 * c * r2);
+#if KEEP
+        vstore4(k, 0, kept + j);
+#endif
         for (int f = 0; f < DIM; ++f)
             acc[f] += k * LANES4(p, j, f);
     }
@@ -148,14 +166,17 @@ inline void velocity(const double *x, const __global double *q, const __global d
         for (int f = 1; f < DIM; ++f)
             r2 += (x[f] - q[j * DIM + f]) * (x[f] - q[j * DIM + f]);
         const double k = exp(-0.5 * c * r2);
+#if KEEP
+        kept[j] = k;
+#endif
         for (int f = 0; f < DIM; ++f)
             v[f] += k * p[j * DIM + f];
     }
 }
 
 __kernel void x_forward(const __global double *Q, const __global double *P, const __global double *QM,
-                        const __global double *PM, __global double *X, __global double *XM, const int n,
-                        const int m, const int steps, const double c, const double h)
+                        const __global double *PM, __global double *X, __global double *XM, __global double *KX,
+                        const int n, const int m, const int steps, const double c, const double h)
 {
     const int v = get_global_id(0);
     if (v >= m)
@@ -164,10 +185,10 @@ __kernel void x_forward(const __global double *Q, const __global double *P, cons
     for (int f = 0; f < DIM; ++f)
         x[f] = X[v * DIM + f];
     for (int k = 0; k < steps; ++k) {
-        velocity(x, Q + k * n * DIM, P + k * n * DIM, n, c, vel);
+        velocity(x, Q + k * n * DIM, P + k * n * DIM, n, c, vel, KX + ((size_t)(2 * k) * m + v) * n);
         for (int f = 0; f < DIM; ++f)
             XM[(k * m + v) * DIM + f] = xm[f] = x[f] + 0.5 * h * vel[f];
-        velocity(xm, QM + k * n * DIM, PM + k * n * DIM, n, c, vel);
+        velocity(xm, QM + k * n * DIM, PM + k * n * DIM, n, c, vel, KX + ((size_t)(2 * k + 1) * m + v) * n);
         for (int f = 0; f < DIM; ++f)
             X[((k + 1) * m + v) * DIM + f] = x[f] = x[f] + h * vel[f];
     }
@@ -176,7 +197,7 @@ __kernel void x_forward(const __global double *Q, const __global double *P, cons
 /* the vertex part of the velocity's VJP: -c (x sum_j w_j - sum_j w_j q_j),
    w_j = K(x, q_j) (e . p_j), four control points a vector */
 inline void x_vjp(const double *x, const double *e, const __global double *q, const __global double *p,
-                  const int n, const double c, double *out)
+                  const int n, const double c, double *out, const __global double *kept)
 {
     double4 ws4 = (double4)(0.0), wq4[DIM];
     for (int f = 0; f < DIM; ++f)
@@ -190,7 +211,11 @@ inline void x_vjp(const double *x, const double *e, const __global double *q, co
             r2 += d * d;
             ep += e[f] * LANES4(p, j, f);
         }
+#if KEEP
+        const double4 w = vload4(0, kept + j) * ep;
+#else
         const double4 w = exp(-0.5 * c * r2) * ep;
+#endif
         ws4 += w;
         for (int f = 0; f < DIM; ++f)
             wq4[f] += w * LANES4(q, j, f);
@@ -205,7 +230,11 @@ inline void x_vjp(const double *x, const double *e, const __global double *q, co
             r2 += (x[f] - q[j * DIM + f]) * (x[f] - q[j * DIM + f]);
             ep += e[f] * p[j * DIM + f];
         }
+#if KEEP
+        const double w = kept[j] * ep;
+#else
         const double w = exp(-0.5 * c * r2) * ep;
+#endif
         ws += w;
         for (int f = 0; f < DIM; ++f)
             wq[f] += w * q[j * DIM + f];
@@ -216,8 +245,8 @@ inline void x_vjp(const double *x, const double *e, const __global double *q, co
 
 __kernel void x_backward(const __global double *Q, const __global double *P, const __global double *QM,
                          const __global double *PM, const __global double *X, const __global double *XM,
-                         const __global double *GX, __global double *E, const int n, const int m, const int steps,
-                         const double c, const double h)
+                         const __global double *GX, __global double *E, const __global double *KX, const int n,
+                         const int m, const int steps, const double c, const double h)
 {
     const int v = get_global_id(0);
     if (v >= m)
@@ -232,14 +261,14 @@ __kernel void x_backward(const __global double *Q, const __global double *P, con
             E[((2 * k + 1) * m + v) * DIM + f] = e[f];
             x[f] = XM[(k * m + v) * DIM + f];
         }
-        x_vjp(x, e, QM + k * n * DIM, PM + k * n * DIM, n, c, mx);
+        x_vjp(x, e, QM + k * n * DIM, PM + k * n * DIM, n, c, mx, KX + ((size_t)(2 * k + 1) * m + v) * n);
         /* first stage, at state k, weighted h/2 of the midpoint's cotangent */
         for (int f = 0; f < DIM; ++f) {
             e[f] = 0.5 * h * mx[f];
             E[(2 * k * m + v) * DIM + f] = e[f];
             x[f] = X[(k * m + v) * DIM + f];
         }
-        x_vjp(x, e, Q + k * n * DIM, P + k * n * DIM, n, c, sx);
+        x_vjp(x, e, Q + k * n * DIM, P + k * n * DIM, n, c, sx, KX + ((size_t)(2 * k) * m + v) * n);
         for (int f = 0; f < DIM; ++f)
             g[f] = g[f] + mx[f] + sx[f];
     }
@@ -249,8 +278,8 @@ __kernel void x_backward(const __global double *Q, const __global double *P, con
    -c (q_j sum_m w_mj - sum_m w_mj x_m) and sum_m K_mj e_m, w_mj = K_mj (e_m . p_j) */
 __kernel void cp_vertices(const __global double *Q, const __global double *P, const __global double *QM,
                           const __global double *PM, const __global double *X, const __global double *XM,
-                          const __global double *E, __global double *CQ, __global double *CP, const int n,
-                          const int m, const int steps, const double c)
+                          const __global double *E, const __global double *KX, __global double *CQ,
+                          __global double *CP, const int n, const int m, const int steps, const double c)
 {
     const int id = get_global_id(0);
     if (id >= 2 * steps * n)
@@ -271,7 +300,12 @@ __kernel void cp_vertices(const __global double *Q, const __global double *P, co
             r2 += d * d;
             ep += LANES4(e, v, f) * pj[f];
         }
+#if KEEP
+        const __global double *kept = KX + ((size_t)s * m + v) * n + j;
+        const double4 kv = (double4)(kept[0], kept[n], kept[2 * n], kept[3 * n]), w = kv * ep;
+#else
         const double4 kv = exp(-0.5 * c * r2), w = kv * ep;
+#endif
         ws4 += w;
         for (int f = 0; f < DIM; ++f) {
             wx4[f] += w * LANES4(x, v, f);
@@ -284,7 +318,11 @@ __kernel void cp_vertices(const __global double *Q, const __global double *P, co
         ke[f] = HSUM(ke4[f]);
     }
     for (; v < m; ++v) {
+#if KEEP
+        const double kv = KX[((size_t)s * m + v) * n + j];
+#else
         const double kv = gauss(x + v * DIM, qj, c);
+#endif
         const double w = kv * dot(e + v * DIM, pj);
         ws += w;
         for (int f = 0; f < DIM; ++f) {
@@ -301,7 +339,8 @@ __kernel void cp_vertices(const __global double *Q, const __global double *P, co
 /* the VJP of the rates (dq/dt, dp/dt) at (q, p) weighted (a, b), row i, as lddmm._rates_vjp;
    four control points j a vector, the rest one by one */
 inline void cp_vjp(const __global double *q, const __global double *p, const __global double *a,
-                   const __global double *b, const int n, const int i, const double c, double *gq, double *gp)
+                   const __global double *b, const int n, const int i, const double c, double *gq, double *gp,
+                   const __global double *kept)
 {
     const __global double *qi = q + i * DIM, *pi = p + i * DIM, *ai = a + i * DIM, *bi = b + i * DIM;
     const double bq_i = dot(bi, qi);
@@ -325,7 +364,11 @@ inline void cp_vjp(const __global double *q, const __global double *p, const __g
             bjqi += LANES4(b, j, f) * qi[f];
             pp += pi[f] * LANES4(p, j, f);
         }
+#if KEEP_Q
+        const double4 k = vload4(0, kept + j);
+#else
         const double4 k = exp(-0.5 * c * r2);
+#endif
         const double4 w1 = k * ap;
         const double4 bd_ij = bq_i - bqj, bd_ji = bjqj - bjqi;
         const double4 kpp = k * pp;
@@ -353,7 +396,11 @@ inline void cp_vjp(const __global double *q, const __global double *p, const __g
     }
     for (; j < n; ++j) {
         const __global double *qj = q + j * DIM, *pj = p + j * DIM, *aj = a + j * DIM, *bj = b + j * DIM;
+#if KEEP_Q
+        const double k = kept[j];
+#else
         const double k = gauss(qi, qj, c);
+#endif
         const double w1 = k * (dot(ai, pj) + dot(aj, pi));
         const double bd_ij = bq_i - dot(bi, qj), bd_ji = dot(bj, qj) - dot(bj, qi);
         const double kpp = k * dot(pi, pj);
@@ -377,8 +424,8 @@ inline void cp_vjp(const __global double *q, const __global double *p, const __g
 }
 
 __kernel void cp_backward(const __global double *Q, const __global double *P, const __global double *QM,
-                          const __global double *PM, const __global double *CQ, const __global double *CP,
-                          __global double *GQ, __global double *GP, __global double *WA, __global double *WB,
+                          const __global double *PM, const __global double *KQ, const __global double *CQ,
+                          const __global double *CP, __global double *GQ, __global double *GP, __global double *WA, __global double *WB,
                           __global double *MQ, __global double *MP, const int n, const int steps, const double c,
                           const double h)
 {
@@ -397,7 +444,7 @@ __kernel void cp_backward(const __global double *Q, const __global double *P, co
         const int s2 = 2 * k + 1;
         for (int i = lid; i < n; i += L) {
             double gq[DIM], gp[DIM];
-            cp_vjp(QM + k * n * DIM, PM + k * n * DIM, WA, WB, n, i, c, gq, gp);
+            cp_vjp(QM + k * n * DIM, PM + k * n * DIM, WA, WB, n, i, c, gq, gp, KQ + ((size_t)s2 * n + i) * n);
             for (int f = 0; f < DIM; ++f) {
                 MQ[i * DIM + f] = gq[f] + CQ[(s2 * n + i) * DIM + f];
                 MP[i * DIM + f] = gp[f] + CP[(s2 * n + i) * DIM + f];
@@ -413,7 +460,7 @@ __kernel void cp_backward(const __global double *Q, const __global double *P, co
         const int s1 = 2 * k;
         for (int i = lid; i < n; i += L) {
             double gq[DIM], gp[DIM];
-            cp_vjp(Q + k * n * DIM, P + k * n * DIM, WA, WB, n, i, c, gq, gp);
+            cp_vjp(Q + k * n * DIM, P + k * n * DIM, WA, WB, n, i, c, gq, gp, KQ + ((size_t)s1 * n + i) * n);
             for (int f = 0; f < DIM; ++f) {
                 GQ[i * DIM + f] = GQ[i * DIM + f] + MQ[i * DIM + f] + (gq[f] + CQ[(s1 * n + i) * DIM + f]);
                 GP[i * DIM + f] = GP[i * DIM + f] + MP[i * DIM + f] + (gp[f] + CP[(s1 * n + i) * DIM + f]);

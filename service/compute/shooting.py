@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from .device import Device
+from .lddmm import kept_control_kernels, kept_vertex_kernels
 from .platforms import kernel_dir
 
 GROUP = 64  # work-items of the control points' work-group
@@ -42,7 +43,10 @@ class DeviceShooting:
         self.h = 1.0 / (time_points - 1)
         path = kernel_dir() / "lddmm.cl"
         names = ("cp_forward", "x_forward", "x_backward", "cp_vertices", "cp_backward")
-        self.kernels = {k: device.build(path, k, {"DIM": dim}) for k in names}
+        # K(x, q) and K(q, q) of every stage, kept for the reverse passes when they fit
+        kept, kept_q = kept_vertex_kernels(n, m, time_points), kept_control_kernels(n, time_points)
+        defines = {"DIM": dim, "KEEP": int(kept > 0), "KEEP_Q": int(kept_q > 0)}
+        self.kernels = {k: device.build(path, k, defines) for k in names}
         states, stages = time_points, 2 * self.steps
         sizes = {
             "Q": states * n,
@@ -64,6 +68,8 @@ class DeviceShooting:
         }
         mf = cl.mem_flags
         self.buffers = {k: cl.Buffer(device.context, mf.READ_WRITE, 8 * max(v, 1) * dim) for k, v in sizes.items()}
+        self.buffers["KX"] = cl.Buffer(device.context, mf.READ_WRITE, max(kept, 8))
+        self.buffers["KQ"] = cl.Buffer(device.context, mf.READ_WRITE, max(kept_q, 8))
         self._shot = False
 
     def _run(self, name: str, global_size: int, local_size: int | None, *args: Any) -> None:
@@ -96,8 +102,10 @@ class DeviceShooting:
             self._write("Q", q0)
             self._write("P", p0)
             self._write("X", x0)
-            self._run("cp_forward", GROUP, GROUP, b["Q"], b["P"], b["QM"], b["PM"], n, s, c, h)
-            self._run("x_forward", self.m, SPREAD, b["Q"], b["P"], b["QM"], b["PM"], b["X"], b["XM"], n, m, s, c, h)
+            self._run("cp_forward", GROUP, GROUP, b["Q"], b["P"], b["QM"], b["PM"], b["KQ"], n, s, c, h)
+            self._run(
+                "x_forward", self.m, SPREAD, b["Q"], b["P"], b["QM"], b["PM"], b["X"], b["XM"], b["KX"], n, m, s, c, h
+            )
             final = self._read("X", self.m, self.steps * self.m)
             self.device.launches += 2
         self._shot = True
@@ -117,7 +125,7 @@ class DeviceShooting:
             self._run(
                 "x_backward",
                 self.m,
-                None,
+                SPREAD,
                 b["Q"],
                 b["P"],
                 b["QM"],
@@ -126,6 +134,7 @@ class DeviceShooting:
                 b["XM"],
                 b["GX"],
                 b["E"],
+                b["KX"],
                 n,
                 m,
                 s,
@@ -143,6 +152,7 @@ class DeviceShooting:
                 b["X"],
                 b["XM"],
                 b["E"],
+                b["KX"],
                 b["CQ"],
                 b["CP"],
                 n,
@@ -158,6 +168,7 @@ class DeviceShooting:
                 b["P"],
                 b["QM"],
                 b["PM"],
+                b["KQ"],
                 b["CQ"],
                 b["CP"],
                 b["GQ"],
