@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from fastapi import APIRouter
 
 from ..compute.lddmm import footprint  # (compute.registration imports scipy: not at start-up)
-from ..domain.deformation import Deformation, check_noise_std
+from ..domain.deformation import Deformation, check_noise_std, per_object
 from ..domain.errors import InvalidRequest, TooLarge
 from ..domain.metrics import BoundMetric, MetricSpec, bind_objects
 from ..domain.shapes import Shape
@@ -59,17 +57,6 @@ def _admit(
         )
 
 
-def _each(value: Any, n: int, what: str) -> list[Any]:
-    """One value an object: a list of n, or one for all."""
-    if not isinstance(value, list):
-        return [value] * n
-    if len(value) != n:
-        raise InvalidRequest(
-            f"{len(value)} {what} for {n} objects: give one for all, or one an object", code="bad-registration"
-        )
-    return value
-
-
 @router.post("/registrations", operation_id="create_registration_job", status_code=202, response_model=JobAccepted)
 def create_registration_job(req: RegistrationRequest, ctx: Context, caller: CallerDep):
     """Register the source onto the target as a job: LDDMM on control points, the data term
@@ -91,8 +78,8 @@ def create_registration_job(req: RegistrationRequest, ctx: Context, caller: Call
             code="bad-registration",
         )
     n = len(source_ids)
-    specs = [MetricSpec.parse(m) for m in _each(req.metric, n, "metrics")]
-    noise = [float(v) for v in _each(req.noise_std, n, "noise_std values")]
+    specs = [MetricSpec.parse(m) for m in per_object(req.metric, n, "metrics")]
+    noise = [float(v) for v in per_object(req.noise_std, n, "noise_std values")]
     sources = [visible_shape(ctx, caller, i) for i in source_ids]
     targets = [visible_shape(ctx, caller, i) for i in target_ids]
     bound = bind_objects(specs, sources, targets)  # checked here, once, as the deformation below

@@ -405,6 +405,10 @@ def _summed_or_known(sums: PairSums, known: tuple[SelfTerm | None, SelfTerm | No
     """Side ``side``'s self-term: from this call's sums, else the one the caller knew."""
     if (side, side) in sums.values:
         return _self_term(sums, (side, side))
+    return _known(known, side)
+
+
+def _known(known: tuple[SelfTerm | None, SelfTerm | None], side: int) -> SelfTerm:
     term = known[side]
     if term is None:
         raise AssertionError("a self-term neither known nor summed")
@@ -463,7 +467,12 @@ def _truncated(
     rest = [p for p in pairs if p[0] != p[1]]
     if rest:
         given = (None, None) if known is None else known
-        low = [truncation.lower(t.energy, t.bound) for t in (_summed_or_known(sums, given, s) for s in (0, 1))]
+        low = [
+            truncation.lower(sums.values[(s, s)], sums.bounds[(s, s)])
+            if (s, s) in sums.values
+            else truncation.lower(_known(given, s).energy, _known(given, s).bound)
+            for s in (0, 1)
+        ]
         budget = truncation.cross_budget(spec.tolerance, low[0], low[1])
         sums.update(pair_sums(dev, plans, rest, [p for p in rest if p in graded], {p: budget for p in rest}, packs))
     return sums

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize  # slow to import: this module is imported when a registration runs
 
-from ..domain.deformation import Deformation, check_noise_std
+from ..domain.deformation import Deformation, check_noise_std, per_object
 from ..domain.errors import InvalidRequest
 from ..domain.metrics import BoundMetric, MetricSpec, SelfTerm, bind_objects
 from ..domain.shapes import Shape
@@ -112,17 +112,6 @@ Objects = Shape | Sequence[Shape]
 Metrics = BoundMetric | MetricSpec | dict[str, Any]
 
 
-def _each(value: Any, n: int, what: str) -> list[Any]:
-    """``value`` for each of n objects: a list of n, or one value for all."""
-    if isinstance(value, (list, tuple)):
-        if len(value) != n:
-            raise InvalidRequest(
-                f"{len(value)} {what}s for {n} objects: give one, or one an object", code="bad-registration"
-            )
-        return list(value)
-    return [value] * n
-
-
 class Objective:
     """J(q0, p0) = sum_k D_k(phi(S_k), T_k) / sigma_k^2 + p0' K(q0, q0) p0 and its gradient
     for the objects (source_k, target_k), each with its metric and noise, all moved by one
@@ -146,8 +135,8 @@ class Objective:
                 code="bad-registration",
             )
         n = len(sources)
-        metrics = _each(metric, n, "metric")
-        noise = _each(noise_std, n, "noise_std")
+        metrics = per_object(metric, n, "metrics")
+        noise = per_object(noise_std, n, "noise_stds")
         bound = bind_objects(metrics, sources, targets)  # as they are when the caller bound them
         self.dim = bound[0].dim
         embedded = [s.embedded(self.dim) for s in sources]

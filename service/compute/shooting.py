@@ -20,7 +20,7 @@ from .lddmm import kept_control_kernels, kept_vertex_kernels
 from .platforms import kernel_dir
 
 GROUP = 64  # work-items of the control points' work-group
-SPREAD = 32
+SPREAD = 32  # work-items of a work-group of vertices (many groups: every core)
 
 
 class DeviceShooting:
@@ -77,6 +77,10 @@ class DeviceShooting:
         sizes = (-(-global_size // local_size) * local_size,) if local_size else (global_size,)
         knl(self.device.queue, sizes, (local_size,) if local_size else None, *args)
 
+    def _launch(self, name: str, global_size: int, local_size: int | None, buffers: str, *scalars: Any) -> None:
+        """Kernel ``name`` over ``buffers`` (their names, in its argument order), then ``scalars``."""
+        self._run(name, global_size, local_size, *(self.buffers[k] for k in buffers.split()), *scalars)
+
     def _write(self, name: str, a: np.ndarray, offset_rows: int = 0) -> None:
         data = np.ascontiguousarray(a, np.float64)
         self.cl.enqueue_copy(
@@ -96,16 +100,14 @@ class DeviceShooting:
         """The vertices x0 (m, dim) at t = 1, shot along (q0, p0) (n, dim)."""
         if check is not None:
             check()
-        b, n, m, s = self.buffers, np.int32(self.n), np.int32(self.m), np.int32(self.steps)
+        n, m, s = np.int32(self.n), np.int32(self.m), np.int32(self.steps)
         c, h = np.float64(self.c), np.float64(self.h)
         with self.device.lock:
             self._write("Q", q0)
             self._write("P", p0)
             self._write("X", x0)
-            self._run("cp_forward", GROUP, GROUP, b["Q"], b["P"], b["QM"], b["PM"], b["KQ"], n, s, c, h)
-            self._run(
-                "x_forward", self.m, SPREAD, b["Q"], b["P"], b["QM"], b["PM"], b["X"], b["XM"], b["KX"], n, m, s, c, h
-            )
+            self._launch("cp_forward", GROUP, GROUP, "Q P QM PM KQ", n, s, c, h)
+            self._launch("x_forward", self.m, SPREAD, "Q P QM PM X XM KX", n, m, s, c, h)
             final = self._read("X", self.m, self.steps * self.m)
             self.device.launches += 2
         self._shot = True
@@ -118,70 +120,13 @@ class DeviceShooting:
             raise RuntimeError("pullback needs a shooting first")
         if check is not None:
             check()
-        b, n, m, s = self.buffers, np.int32(self.n), np.int32(self.m), np.int32(self.steps)
+        n, m, s = np.int32(self.n), np.int32(self.m), np.int32(self.steps)
         c, h = np.float64(self.c), np.float64(self.h)
         with self.device.lock:
             self._write("GX", gx)
-            self._run(
-                "x_backward",
-                self.m,
-                SPREAD,
-                b["Q"],
-                b["P"],
-                b["QM"],
-                b["PM"],
-                b["X"],
-                b["XM"],
-                b["GX"],
-                b["E"],
-                b["KX"],
-                n,
-                m,
-                s,
-                c,
-                h,
-            )
-            self._run(
-                "cp_vertices",
-                2 * self.steps * self.n,
-                SPREAD,
-                b["Q"],
-                b["P"],
-                b["QM"],
-                b["PM"],
-                b["X"],
-                b["XM"],
-                b["E"],
-                b["KX"],
-                b["CQ"],
-                b["CP"],
-                n,
-                m,
-                s,
-                c,
-            )
-            self._run(
-                "cp_backward",
-                GROUP,
-                GROUP,
-                b["Q"],
-                b["P"],
-                b["QM"],
-                b["PM"],
-                b["KQ"],
-                b["CQ"],
-                b["CP"],
-                b["GQ"],
-                b["GP"],
-                b["WA"],
-                b["WB"],
-                b["MQ"],
-                b["MP"],
-                n,
-                s,
-                c,
-                h,
-            )
+            self._launch("x_backward", self.m, SPREAD, "Q P QM PM X XM GX E KX", n, m, s, c, h)
+            self._launch("cp_vertices", 2 * self.steps * self.n, SPREAD, "Q P QM PM X XM E KX CQ CP", n, m, s, c)
+            self._launch("cp_backward", GROUP, GROUP, "Q P QM PM KQ CQ CP GQ GP WA WB MQ MP", n, s, c, h)
             gq, gp = self._read("GQ", self.n), self._read("GP", self.n)
             self.device.launches += 3
         return gq, gp

@@ -149,6 +149,18 @@ def check_noise_std(sigma: object) -> float:
     return float(sigma)
 
 
+def per_object(value: Any, n: int, what: str) -> list[Any]:
+    """``value`` for each of a registration's n objects: a list (or tuple) of n, or one value
+    for all; ``InvalidRequest`` naming ``what`` (a plural) otherwise."""
+    if not isinstance(value, (list, tuple)):
+        return [value] * n
+    if len(value) != n:
+        raise InvalidRequest(
+            f"{len(value)} {what} for {n} objects: give one for all, or one an object", code="bad-registration"
+        )
+    return list(value)
+
+
 def positive(x: object) -> TypeGuard[int | float]:
     """Whether x is a finite positive number (not a boolean)."""
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0

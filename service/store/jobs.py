@@ -176,17 +176,11 @@ class JobRecords:
         with (when given) where it stands, to resume from: in one transaction."""
         conn = self._conn()
         with conn:
-            if checkpoint is None:
-                conn.execute(
-                    "UPDATE jobs SET done_pairs = ?, progress = ?, updated_at = ? WHERE id = ? AND status = 'running'",
-                    (done, json.dumps(progress), _now(), job_id),
-                )
-            else:
-                conn.execute(
-                    "UPDATE jobs SET done_pairs = ?, progress = ?, checkpoint = ?, updated_at = ?"
-                    " WHERE id = ? AND status = 'running'",
-                    (done, json.dumps(progress), json.dumps(checkpoint), _now(), job_id),
-                )
+            conn.execute(
+                "UPDATE jobs SET done_pairs = ?, progress = ?, checkpoint = COALESCE(?, checkpoint), updated_at = ?"
+                " WHERE id = ? AND status = 'running'",
+                (done, json.dumps(progress), None if checkpoint is None else json.dumps(checkpoint), _now(), job_id),
+            )
 
     def job_checkpoint(self, job_id: str) -> dict | None:
         """Where a registration stood at its latest checkpoint (None: none kept)."""
