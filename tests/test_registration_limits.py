@@ -3,6 +3,7 @@ accepted (413 over the limit, the estimate an upper bound of what they hold), gr
 before they are built, numbers that cannot be computed with refused (422), a cancel that
 bites within an iteration, and a registration that never holds the matrices behind it."""
 
+import math
 import time
 import tracemalloc
 
@@ -14,6 +15,7 @@ from service.app import create_app
 from service.compute.lddmm import footprint
 from service.compute.registration import Cancelled, Objective, register
 from service.domain.deformation import Deformation, grid_count
+from service.domain.errors import InvalidRequest
 from service.domain.metrics import MetricSpec
 from service.domain.shapes import from_arrays
 from service.settings import Settings
@@ -158,6 +160,31 @@ def test_a_cancel_bites_within_an_iteration(device):
             stop=stop,
         )
     assert len(asked) == 3  # the second evaluation's shooting: the first iteration is not over
+
+
+def test_momenta_whose_flow_overflows_give_an_infinite_J_not_an_error(device):
+    """A line search's trial step can carry momenta so large that the flowed vertices leave
+    float64: J is +inf there (the line search steps back), and the data term is not asked to
+    measure non-finite vertices. Starting from such momenta is refused by name."""
+    x, e = ellipse(60)
+    source, target = from_arrays(x, edges=e), from_arrays(deform(x, 0.2), edges=e)
+    deformation = Deformation.parse({"lengthscale": 0.3, "time_points": 20})
+    obj = Objective(source, target, MetricSpec.parse({"lengthscale": 0.2}), deformation, 0.02, device, lambda: None)
+    before = obj.evaluations
+    for scale in (1e8, 1e200):
+        J, D, R, gq, gp, final = obj.value_and_grad(obj.q0, np.full_like(obj.q0, scale))
+        assert J == math.inf and D == math.inf and gq is None and gp is None
+        assert not np.all(np.isfinite(final))
+    assert obj.evaluations == before
+    with pytest.raises(InvalidRequest, match="initial momenta flow the source beyond float64"):
+        register(
+            source, target, {"lengthscale": 0.2}, deformation, 0.02, 5, device=device, momenta=np.full_like(obj.q0, 1e8)
+        )
+    # with one noise_std an object, the message that names them formats the list
+    big, moved = from_arrays(1e6 * x, edges=e), from_arrays(1e6 * deform(x, 0.2), edges=e)
+    wide = {"lengthscale": 3e5, "time_points": 20}
+    with pytest.raises(InvalidRequest, match=r"noise_std = 1e-150, 1e-150\): raise noise_std"):
+        register([big, big], [moved, moved], {"lengthscale": 2e5}, wide, [1e-150, 1e-150], 5, device=device)
 
 
 def test_a_running_registration_holds_no_matrix(client):

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.optimize import minimize  # slow to import: this module is imported when a registration runs
 
 from ..domain.deformation import Deformation, check_noise_std, per_object
-from ..domain.errors import InvalidRequest
+from ..domain.errors import InvalidRequest, OutOfRange
 from ..domain.metrics import BoundMetric, MetricSpec, SelfTerm, bind_objects
 from ..domain.shapes import Shape
 from . import engine, lddmm
@@ -211,11 +211,15 @@ class Objective:
         else:
             traj = lddmm.shoot(q0, p0, self.vertices, d.lengthscale, d.time_points, self.check)
             final = traj.final
+        R = lddmm.regularity(q0, p0, self.c)
+        if not np.all(np.isfinite(final)):
+            # momenta so large that the flow leaves float64: J is +inf there, not an error
+            self.last_data_terms = [math.inf] * len(self.terms)
+            return math.inf, math.inf, R, None, None, final
         weighted, gD = self.data(final, with_grad)
         D = self.last_data_terms[0]
         for v in self.last_data_terms[1:]:
             D = D + v
-        R = lddmm.regularity(q0, p0, self.c)
         J = weighted + R
         if not with_grad or gD is None:
             return J, D, R, None, None, final
@@ -291,9 +295,13 @@ def register(
 
     def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
         q, p = unpack(z)
-        J, D, R, gq, gp, x = obj.value_and_grad(q, p)
-        assert gq is not None and gp is not None  # with_grad
-        if not (math.isfinite(J) and np.all(np.isfinite(gp)) and np.all(np.isfinite(gq))):
+        try:
+            J, D, R, gq, gp, x = obj.value_and_grad(q, p)
+        except OutOfRange:
+            # a line search's trial step long enough that the flowed shape's sums leave float64:
+            # +inf makes the line search step back, as it does where the flow itself overflows
+            return math.inf, np.zeros_like(z)
+        if gq is None or gp is None or not (math.isfinite(J) and np.all(np.isfinite(gp)) and np.all(np.isfinite(gq))):
             return math.inf, np.zeros_like(z)
         last.update(z=z.copy(), J=J, D=D, R=R, x=x, Ds=list(obj.last_data_terms))
         g = gp.ravel() if not free_q else np.concatenate([gp.ravel(), gq.ravel()])
@@ -302,9 +310,15 @@ def register(
     z0 = p_init.ravel() if not free_q else np.concatenate([p_init.ravel(), q_start.ravel()])
     J0, D0, R0, _, _, x0 = obj.value_and_grad(q_start, p_init, with_grad=False)
     if not math.isfinite(J0):
+        if not np.all(np.isfinite(x0)):
+            raise InvalidRequest(
+                "the initial momenta flow the source beyond float64's range: start from smaller momenta",
+                code="bad-registration",
+            )
+        sigmas = ", ".join(f"{s:g}" for s in (noise_std if isinstance(noise_std, (list, tuple)) else [noise_std]))
         raise InvalidRequest(
             f"J = D / noise_std^2 + p'Kp is not a number at the start (D = {D0:.6g}, noise_std = "
-            f"{noise_std:g}): raise noise_std",
+            f"{sigmas}): raise noise_std",
             code="bad-registration",
         )
     if resume is None:
