@@ -3,8 +3,11 @@ bits recorded before the moves (at commit 98d378a, on PoCL's CPU device): distan
 gradients under every metric family and precision, a matrix, a registration, and distances
 through the HTTP app and its store. The registration's were recorded again when its
 shooting moved onto the device (kernels/lddmm.cl: sums in another order, the same values
-to 1e-15); everything else is 98d378a's. Record again (python tests/answers/fixed_requests.py
-tests/answers/recorded.json) only where a change means to change the bits, and say so."""
+to 1e-15), and again when lddmm.cl took sixteen rows a vector and the polynomial exp (the
+shooting the same to 1e-15 again; the data term, in single precision, turns that into
+changes of 1e-7 of J once a line search's trial point differs); everything else is
+98d378a's. Record again (python tests/answers/fixed_requests.py tests/answers/recorded.json)
+only where a change means to change the bits, and say so."""
 
 import json
 import sys

@@ -1,6 +1,7 @@
 """The shooting and its reverse pass on the device (kernels/lddmm.cl) against the numpy
 reference (compute/lddmm.py), in double precision: the final vertices and the gradients
-with respect to (q0, p0) to 1e-12 of their largest row, in 2D and 3D, from random states."""
+with respect to (q0, p0) to 1e-12 of their largest row, in 2D and 3D, from random states,
+with counts that are not multiples of the kernels' vector width (the device pads them)."""
 
 import numpy as np
 import pytest

@@ -221,26 +221,21 @@ def footprint(
     )
 
 
-# the device keeps K(x, q) of every stage for the reverse passes up to this size
-KEEP_VERTEX_KERNELS = 64 * 2**20
+# rows a vector in lddmm.cl (its LW): two AVX-512 registers of doubles, two independent
+# chains through exp's polynomial
+LANES = 16
 
 
-def kept_vertex_kernels(n: int, m: int, time_points: int) -> int:
-    """Bytes of K(x, q) a shooting of m vertices and n control points keeps (0: recomputed)."""
-    size = 8 * 2 * (time_points - 1) * m * n
-    return size if size <= KEEP_VERTEX_KERNELS else 0
-
-
-def kept_control_kernels(n: int, time_points: int) -> int:
-    """Bytes of K(q, q) a shooting of n control points keeps (0: recomputed)."""
-    size = 8 * 2 * (time_points - 1) * n * n
-    return size if size <= KEEP_VERTEX_KERNELS else 0
+def padded(rows: int) -> int:
+    """Rows the device's arrays hold for ``rows`` control points or vertices: a multiple of
+    LANES (lddmm.cl's loops take LANES rows a vector)."""
+    return -(-int(rows) // LANES) * LANES
 
 
 def device_bytes(n: int, m: int, dim: int, time_points: int) -> int:
     """What ``shooting.DeviceShooting`` allocates: q, p and x at every time point and
     midpoint, the vertices' cotangent weights and the control points' shares at every
-    stage, a few (n, dim) and (m, dim) arrays, and the kernels' values where kept."""
-    steps = time_points - 1
-    arrays = 8 * dim * ((2 * steps + 1) * (2 * n + m) + 2 * steps * (m + 2 * n) + 6 * n + m)
-    return arrays + max(kept_vertex_kernels(n, m, time_points), 8) + max(kept_control_kernels(n, time_points), 8)
+    stage and a few (n, dim) and (m, dim) arrays, their rows ``padded``."""
+    steps, n, m_ = time_points - 1, padded(n), padded(m)
+    arrays = 8 * dim * ((2 * steps + 1) * (2 * n + m_) + 2 * steps * (m_ + 2 * n) + 6 * n + m_)
+    return arrays
