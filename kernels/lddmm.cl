@@ -9,14 +9,17 @@
  *   dx_m/dt = sum_j K(x_m, q_j) p_j
  *
  * The control points' path does not depend on the vertices, and each vertex moves (and its
- * cotangent moves back) on its own given that path, so the work is five launches:
- *   cp_forward     one work-group: (q, p) over every step, each state and midpoint kept
+ * cotangent moves back) on its own given that path, so the work is five launches (each
+ * over a batch of independent registrations, its second dimension):
+ *   cp_forward     one work-group a registration: (q, p) over every step, each state and
+ *                  midpoint kept
  *   x_forward      a work-item a vertex: its path through every step
  *   x_backward     a work-item a vertex: its cotangent back through every stage, the
  *                  weight e its velocity's VJP takes at each stage kept
  *   cp_vertices    a work-item a (stage, control point): what the vertices' VJPs give the
  *                  control point at that stage, sum_m over the vertices
- *   cp_backward    one work-group: the cotangents of (q, p) back through every stage
+ *   cp_backward    one work-group a registration: the cotangents of (q, p) back through
+ *                  every stage
  *
  * Layout: an array of `count` rows is stored coordinate-major, (DIM, count) doubles, so
  * that LW consecutive rows' coordinate f are one vector load; a trajectory is (states,
@@ -69,6 +72,15 @@ inline vec gaussv(const double c, const vec r2)
 #define HSUM(v) (((v).s0 + (v).s1) + ((v).s2 + (v).s3))
 #endif
 
+/* Batches: a launch's second dimension numbers the registrations it runs side by side, each
+   with its own arrays, one after the other in every buffer; these move a kernel's
+   pointers onto registration b's: a trajectory (steps + 1 states), the midpoints (steps),
+   the stages (2 steps), or one array, each of `rows` numbers (n DIM or m DIM) */
+#define STATES(a, rows) (a) += (size_t)b * (steps + 1) * (rows)
+#define MIDS(a, rows) (a) += (size_t)b * steps * (rows)
+#define STAGES(a, rows) (a) += (size_t)b * 2 * steps * (rows)
+#define ONE(a, rows) (a) += (size_t)b * (rows)
+
 /* (dq_i, dp_i) at the state (q, p) of n rows: written to dq, dp (DIM each) */
 inline void cp_rates(const __global double *q, const __global double *p, const int n, const int i,
                      const double c, double *dq, double *dp)
@@ -103,10 +115,22 @@ inline void cp_rates(const __global double *q, const __global double *p, const i
     }
 }
 
-__kernel void cp_forward(__global double *Q, __global double *P, __global double *QM, __global double *PM, const int n,
-                         const int steps, const double c, const double h)
+__kernel void cp_forward(const __global double *Q0, const __global double *P0, __global double *Q, __global double *P,
+                         __global double *QM, __global double *PM, const int n, const int steps, const double c,
+                         const double h)
 {
-    const int lid = get_local_id(0), L = get_local_size(0), nd = n * DIM;
+    const int lid = get_local_id(0), L = get_local_size(0), nd = n * DIM, b = get_global_id(1);
+    ONE(Q0, nd);
+    ONE(P0, nd);
+    STATES(Q, nd);
+    STATES(P, nd);
+    MIDS(QM, nd);
+    MIDS(PM, nd);
+    for (int r = lid; r < nd; r += L) {
+        Q[r] = Q0[r];
+        P[r] = P0[r];
+    }
+    barrier(CLK_GLOBAL_MEM_FENCE);
     for (int k = 0; k < steps; ++k) {
         const __global double *q = Q + k * nd, *p = P + k * nd;
         for (int i = lid; i < n; i += L) {
@@ -153,15 +177,24 @@ inline void velocity(const double *x, const __global double *q, const __global d
 }
 
 __kernel void x_forward(const __global double *Q, const __global double *P, const __global double *QM,
-                        const __global double *PM, __global double *X, __global double *XM,
-                        const int n, const int m, const int steps, const double c, const double h)
+                        const __global double *PM, const __global double *X0, __global double *X,
+                        __global double *XM, __global double *XF, const int n, const int m, const int steps,
+                        const double c, const double h)
 {
-    const int v = get_global_id(0), nd = n * DIM, md = m * DIM;
+    const int v = get_global_id(0), nd = n * DIM, md = m * DIM, b = get_global_id(1);
     if (v >= m)
         return;
+    STATES(Q, nd);
+    STATES(P, nd);
+    MIDS(QM, nd);
+    MIDS(PM, nd);
+    ONE(X0, md);
+    STATES(X, md);
+    MIDS(XM, md);
+    ONE(XF, md);
     double x[DIM], xm[DIM], vel[DIM];
     for (int f = 0; f < DIM; ++f)
-        x[f] = AT(X, m, v, f);
+        AT(X, m, v, f) = x[f] = AT(X0, m, v, f);
     for (int k = 0; k < steps; ++k) {
         velocity(x, Q + k * nd, P + k * nd, n, c, vel);
         for (int f = 0; f < DIM; ++f)
@@ -170,6 +203,8 @@ __kernel void x_forward(const __global double *Q, const __global double *P, cons
         for (int f = 0; f < DIM; ++f)
             AT(X + (k + 1) * md, m, v, f) = x[f] = x[f] + h * vel[f];
     }
+    for (int f = 0; f < DIM; ++f)
+        AT(XF, m, v, f) = x[f];
 }
 
 /* the vertex part of the velocity's VJP: -c (x sum_j w_j - sum_j w_j q_j),
@@ -203,9 +238,17 @@ __kernel void x_backward(const __global double *Q, const __global double *P, con
                          const __global double *GX, __global double *E, const int n,
                          const int m, const int steps, const double c, const double h)
 {
-    const int v = get_global_id(0), nd = n * DIM, md = m * DIM;
+    const int v = get_global_id(0), nd = n * DIM, md = m * DIM, b = get_global_id(1);
     if (v >= m)
         return;
+    STATES(Q, nd);
+    STATES(P, nd);
+    MIDS(QM, nd);
+    MIDS(PM, nd);
+    STATES(X, md);
+    MIDS(XM, md);
+    ONE(GX, md);
+    STAGES(E, md);
     double g[DIM], e[DIM], x[DIM], mx[DIM], sx[DIM];
     for (int f = 0; f < DIM; ++f)
         g[f] = AT(GX, m, v, f);
@@ -236,9 +279,18 @@ __kernel void cp_vertices(const __global double *Q, const __global double *P, co
                           const __global double *E, __global double *CQ,
                           __global double *CP, const int n, const int m, const int steps, const double c)
 {
-    const int id = get_global_id(0), nd = n * DIM, md = m * DIM;
+    const int id = get_global_id(0), nd = n * DIM, md = m * DIM, b = get_global_id(1);
     if (id >= 2 * steps * n)
         return;
+    STATES(Q, nd);
+    STATES(P, nd);
+    MIDS(QM, nd);
+    MIDS(PM, nd);
+    STATES(X, md);
+    MIDS(XM, md);
+    STAGES(E, md);
+    STAGES(CQ, nd);
+    STAGES(CP, nd);
     const int s = id / n, j = id % n, k = s / 2;
     const __global double *q = (s % 2 ? QM : Q) + k * nd, *p = (s % 2 ? PM : P) + k * nd;
     const __global double *x = (s % 2 ? XM : X) + k * md, *e = E + s * md;
@@ -336,7 +388,19 @@ __kernel void cp_backward(const __global double *Q, const __global double *P, co
                           __global double *WB, __global double *MQ, __global double *MP, const int n,
                           const int steps, const double c, const double h)
 {
-    const int lid = get_local_id(0), L = get_local_size(0), nd = n * DIM;
+    const int lid = get_local_id(0), L = get_local_size(0), nd = n * DIM, b = get_global_id(1);
+    STATES(Q, nd);
+    STATES(P, nd);
+    MIDS(QM, nd);
+    MIDS(PM, nd);
+    STAGES(CQ, nd);
+    STAGES(CP, nd);
+    ONE(GQ, nd);
+    ONE(GP, nd);
+    ONE(WA, nd);
+    ONE(WB, nd);
+    ONE(MQ, nd);
+    ONE(MP, nd);
     for (int r = lid; r < nd; r += L)
         GQ[r] = GP[r] = 0.0;
     barrier(CLK_GLOBAL_MEM_FENCE);

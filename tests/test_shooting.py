@@ -39,3 +39,37 @@ def test_the_footprint_counts_the_device_buffers(device):
     for dim, n, m, t in [(2, 9, 31, 2), (3, 70, 45, 11)]:
         shooting = DeviceShooting(device, 1.0, dim, t, n, m)
         assert sum(b.size for b in shooting.buffers.values()) == device_bytes(n, m, dim, t)
+        batch = DeviceShooting(device, 1.0, dim, t, n, m, batch=3)
+        assert sum(b.size for b in batch.buffers.values()) == device_bytes(n, m, dim, t, batch=3)
+
+
+def test_a_batch_shoots_each_registration_as_it_would_alone(device):
+    """Registrations of different sizes side by side in one launch a pass: each one's final
+    vertices and gradients are those of its own shooting, to the bit (the padding adds exact
+    zeros), and match numpy's."""
+    rng = np.random.default_rng(7)
+    sizes = [(9, 31), (20, 17), (3, 50)]
+    items = [
+        (rng.normal(size=(n, 3)), 0.4 * rng.normal(size=(n, 3)), rng.normal(size=(m, 3)), rng.normal(size=(m, 3)))
+        for n, m in sizes
+    ]
+    batch = DeviceShooting(device, 0.8, 3, 7, max(n for n, _ in sizes), max(m for _, m in sizes), batch=len(sizes))
+    finals = batch.shoot_batch([i[0] for i in items], [i[1] for i in items], [i[2] for i in items])
+    grads = batch.pullback_batch([i[3] for i in items])
+    for (q0, p0, x0, gx), final, (dq, dp) in zip(items, finals, grads):
+        alone = DeviceShooting(device, 0.8, 3, 7, batch.n, batch.m)
+        assert np.array_equal(alone.shoot(q0, p0, x0), final)
+        assert all(np.array_equal(a, b) for a, b in zip(alone.pullback(gx), (dq, dp)))
+        traj = lddmm.shoot(q0, p0, x0, 0.8, 7)
+        for got, want in zip((final, dq, dp), (traj.final, *lddmm.pullback(traj, gx, 0.8))):
+            assert got.shape == want.shape
+            assert np.abs(got - want).max() <= 1e-12 * np.sqrt((want**2).sum(axis=1)).max()
+
+
+def test_a_batch_refuses_arrays_it_cannot_hold(device):
+    batch = DeviceShooting(device, 1.0, 2, 3, 4, 5, batch=2)
+    z = np.zeros
+    with pytest.raises(ValueError, match="1 control point arrays for a batch of 2"):
+        batch.shoot_batch([z((4, 2))], [z((4, 2))], [z((5, 2))])
+    with pytest.raises(ValueError, match="6 vertex rows; this shooting holds 5"):
+        batch.shoot_batch([z((4, 2))] * 2, [z((4, 2))] * 2, [z((5, 2)), z((6, 2))])

@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any, TypeVar
 
 import numpy as np
@@ -547,3 +547,114 @@ def squared_distance(
         precision_used=concrete.spec.precision,
         self_terms_by_precision=used,
     )
+
+
+def source_distances(
+    pairs: Sequence[tuple[Shape, Shape]],
+    metric: BoundMetric,
+    device: Device | None = None,
+    target_terms: Sequence[dict[str, SelfTerm] | None] | None = None,
+) -> list[DistanceResult]:
+    """``squared_distance(S_b, T_b, metric, "source")`` for every pair b, with the same
+    bits, their sums in one launch a term: the data terms of a batch of registrations.
+    ``metric`` is bound to every pair (one kind, one dimension); ``target_terms[b]``:
+    {precision: <T_b, T_b>} known (a result's ``self_terms_by_precision`` gives the ones it
+    summed). A truncated metric (a tolerance) sums each pair on its own, as do the pairs of a
+    batch whose numbers do not fit a precision that precision auto tried first."""
+    dev = _device(device)
+    known = [{} if t is None else t for t in (target_terms or [None] * len(pairs))]
+    if metric.spec.tolerance > 0:
+        return [
+            squared_distance(s, t, metric, "source", dev, {p: (None, k.get(p)) for p in metric.precisions})
+            for (s, t), k in zip(pairs, known)
+        ]
+    t0 = time.perf_counter()
+    shapes = [(s.embedded(metric.dim), t.embedded(metric.dim)) for s, t in pairs]
+    ids = [[s.content_hash(), t.content_hash()] for s, t in pairs]
+    results: list[DistanceResult | None] = [None] * len(pairs)
+    pending = list(range(len(pairs)))
+    last = len(metric.precisions) - 1
+    for n, precision in enumerate(metric.precisions):
+        concrete = metric.with_precision(precision)
+        items = [(shapes[b], ids[b], (None, known[b].get(precision))) for b in pending]
+        try:
+            outs = _source_distances_in(concrete, items, dev)
+        except OutOfRange:
+            if n == last:
+                raise
+            for b in pending:
+                s, t = pairs[b]
+                given = {p: (None, known[b].get(p)) for p in metric.precisions}
+                results[b] = squared_distance(s, t, metric, "source", dev, given)
+            pending = []
+            break
+        still = []
+        for b, (d2, error, terms, grads, grad_bounds, computed) in zip(pending, outs):
+            if n == last or not needs_double(terms[0].energy, terms[1].energy, error, metric.spec.tolerance):
+                results[b] = DistanceResult(
+                    metric.spec,
+                    d2,
+                    grads[0],
+                    None,
+                    1000.0 * (time.perf_counter() - t0),
+                    terms,
+                    computed,
+                    error_bound=error,
+                    gradient_error_bounds=(grad_bounds[0], None),
+                    precision_used=precision,
+                    self_terms_by_precision={precision: terms},
+                )
+            else:
+                still.append(b)
+        pending = still
+        if not pending:
+            break
+    out = [r for r in results if r is not None]
+    assert len(out) == len(pairs)  # every pair ends in some precision
+    return out
+
+
+def _source_distances_in(
+    metric: BoundMetric,
+    items: Sequence[tuple[tuple[Shape, Shape], list[str], tuple[SelfTerm | None, SelfTerm | None]]],
+    dev: Device,
+) -> list[tuple[float, float, tuple[SelfTerm, SelfTerm], list[np.ndarray | None], list[float | None], int]]:
+    """``_distance_in`` for many (shapes, ids, known) with the source's gradient: pair b's
+    shapes are the call's b and B + b, every pair's sums in one ``pair_sums``."""
+    count = len(items)
+    plans = [metric.plan(shapes[0]) for shapes, _, _ in items] + [metric.plan(shapes[1]) for shapes, _, _ in items]
+    want = (True, False)
+    every: list[Pair] = []
+    graded: list[Pair] = []
+    local: list[tuple[Pair, list[tuple[Pair, Pair]], int]] = []
+    for b, (_, item_ids, given) in enumerate(items):
+        index = (b, count + b)
+        cross = _canonical(0, 1, item_ids)
+        mine: list[Pair] = [cross]
+        mine_graded: list[Pair] = []
+        computed = 0
+        for side in (0, 1):
+            term = given[side]
+            if term is None or not term.covers(want[side]):
+                mine.append((side, side))
+                computed += 1
+                if want[side]:
+                    mine_graded.append((side, side))
+        pair = _cross_gradient(0, cross)
+        mine.append(pair)
+        mine_graded.append(pair)
+        mapping = [(p, (index[p[0]], index[p[1]])) for p in dict.fromkeys(mine)]
+        every += [g for _, g in mapping]
+        graded += [(index[p[0]], index[p[1]]) for p in mine_graded]
+        local.append((cross, mapping, computed))
+    sums = pair_sums(dev, plans, every, graded)
+    out = []
+    for b, ((shapes, _, given), (cross, mapping, computed)) in enumerate(zip(items, local)):
+        mine_sums = PairSums()
+        for f in dataclasses.fields(PairSums):
+            theirs, ours = getattr(sums, f.name), getattr(mine_sums, f.name)
+            for p, g in mapping:
+                if g in theirs:
+                    ours[p] = theirs[g]
+        out.append((*_assemble(shapes, [plans[b], plans[count + b]], want, given, mine_sums, cross), computed))
+    return out

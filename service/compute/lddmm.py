@@ -232,10 +232,10 @@ def padded(rows: int) -> int:
     return -(-int(rows) // LANES) * LANES
 
 
-def device_bytes(n: int, m: int, dim: int, time_points: int) -> int:
-    """What ``shooting.DeviceShooting`` allocates: q, p and x at every time point and
-    midpoint, the vertices' cotangent weights and the control points' shares at every
-    stage and a few (n, dim) and (m, dim) arrays, their rows ``padded``."""
+def device_bytes(n: int, m: int, dim: int, time_points: int, batch: int = 1) -> int:
+    """What ``shooting.DeviceShooting`` allocates for ``batch`` registrations: q, p and x at
+    every time point and midpoint, the vertices' cotangent weights and the control points'
+    shares at every stage and a few (n, dim) and (m, dim) arrays, their rows ``padded``."""
     steps, n, m_ = time_points - 1, padded(n), padded(m)
-    arrays = 8 * dim * ((2 * steps + 1) * (2 * n + m_) + 2 * steps * (m_ + 2 * n) + 6 * n + m_)
-    return arrays
+    arrays = 8 * dim * ((2 * steps + 1) * (2 * n + m_) + 2 * steps * (m_ + 2 * n) + 8 * n + 3 * m_)
+    return batch * arrays

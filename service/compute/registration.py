@@ -109,6 +109,8 @@ class DataTerm:
 
 
 Objects = Shape | Sequence[Shape]
+# (J, D, regularity, dJ/dq0, dJ/dp0, final vertices): an evaluation (no gradients: None)
+Evaluation = tuple[float, float, float, np.ndarray | None, np.ndarray | None, np.ndarray]
 Metrics = BoundMetric | MetricSpec | dict[str, Any]
 
 
@@ -126,7 +128,10 @@ class Objective:
         noise_std: float | Sequence[float],
         device: Device | None = None,
         check: Callable[[], None] | None = None,
+        own_shooting: bool = True,
     ):
+        """``own_shooting`` False: no shooting of its own on the device (a ``BatchObjective``
+        shoots the batch's registrations together)."""
         sources = [source] if isinstance(source, Shape) else list(source)
         targets = [target] if isinstance(target, Shape) else list(target)
         if not sources or len(sources) != len(targets):
@@ -156,7 +161,7 @@ class Objective:
         # is the reference the tests compare it with, run only without a device
         self.shooting = (
             None
-            if device is None
+            if device is None or not own_shooting
             else DeviceShooting(
                 device, deformation.lengthscale, self.dim, deformation.time_points, len(self.q0), len(self.vertices)
             )
@@ -176,9 +181,8 @@ class Objective:
     def data(self, vertices: np.ndarray, gradient: bool = True) -> tuple[float, np.ndarray | None]:
         """sum_k w_k D_k of the flowed vertices (all objects' rows) and its gradient with
         respect to them (None without ``gradient``); each D_k kept in ``last_data_terms``."""
-        values, grads = [], []
-        for k, term in enumerate(self.terms):
-            res = engine.squared_distance(
+        results = [
+            engine.squared_distance(
                 self.shape_at(vertices[term.rows], k),
                 term.target,
                 term.metric,
@@ -186,6 +190,19 @@ class Objective:
                 device=self.device,
                 self_terms=term.target_terms or (None, None),
             )
+            for k, term in enumerate(self.terms)
+        ]
+        return self.combine(results, gradient)
+
+    def known_target_terms(self, k: int) -> dict[str, SelfTerm]:
+        """Object k's <T, T> by precision, as far as earlier evaluations summed them."""
+        return {p: t[1] for p, t in (self.terms[k].target_terms or {}).items()}
+
+    def combine(self, results: Sequence[engine.DistanceResult], gradient: bool) -> tuple[float, np.ndarray | None]:
+        """``data``'s answer from each object's d^2 (and source gradient): the targets'
+        self-terms kept for the next evaluation, each D_k in ``last_data_terms``."""
+        values, grads = [], []
+        for term, res in zip(self.terms, results):
             if term.target_terms is None:
                 term.target_terms = {p: (None, t[1]) for p, t in res.self_terms_by_precision.items()}
             values.append(res.squared_distance)
@@ -200,9 +217,30 @@ class Objective:
             return weighted, None
         return weighted, grads[0] if len(grads) == 1 else np.concatenate(grads)
 
-    def value_and_grad(
-        self, q0: np.ndarray, p0: np.ndarray, with_grad: bool = True
-    ) -> tuple[float, float, float, np.ndarray | None, np.ndarray | None, np.ndarray]:
+    def diverged(self, q0: np.ndarray, p0: np.ndarray, final: np.ndarray) -> tuple[float, float, float] | None:
+        """(J, D, regularity) = (+inf, +inf, p'Kp) where the flow left float64 (momenta so
+        large that the vertices are not finite: J is +inf there, not an error), else None."""
+        if np.all(np.isfinite(final)):
+            return None
+        self.last_data_terms = [math.inf] * len(self.terms)
+        return math.inf, math.inf, lddmm.regularity(q0, p0, self.c)
+
+    def total(self, q0: np.ndarray, p0: np.ndarray, weighted: float) -> tuple[float, float, float]:
+        """(J, D, regularity): J = sum_k w_k D_k + p0' K p0, D the objects' D_k summed."""
+        D = self.last_data_terms[0]
+        for v in self.last_data_terms[1:]:
+            D = D + v
+        R = lddmm.regularity(q0, p0, self.c)
+        return weighted + R, D, R
+
+    def with_regularity(
+        self, q0: np.ndarray, p0: np.ndarray, gq: np.ndarray, gp: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """dJ/dq0, dJ/dp0 from the data term's pulled back: p0' K p0's added."""
+        rq, rp = lddmm.regularity_grad(q0, p0, self.c)
+        return gq + rq, gp + rp
+
+    def value_and_grad(self, q0: np.ndarray, p0: np.ndarray, with_grad: bool = True) -> Evaluation:
         """(J, D, regularity, dJ/dq0, dJ/dp0, final vertices): D the sum of the objects'
         data terms (each in ``last_data_terms``), J = sum_k D_k / sigma_k^2 + regularity."""
         d = self.deformation
@@ -211,24 +249,102 @@ class Objective:
         else:
             traj = lddmm.shoot(q0, p0, self.vertices, d.lengthscale, d.time_points, self.check)
             final = traj.final
-        R = lddmm.regularity(q0, p0, self.c)
-        if not np.all(np.isfinite(final)):
-            # momenta so large that the flow leaves float64: J is +inf there, not an error
-            self.last_data_terms = [math.inf] * len(self.terms)
-            return math.inf, math.inf, R, None, None, final
+        off = self.diverged(q0, p0, final)
+        if off is not None:
+            return *off, None, None, final
         weighted, gD = self.data(final, with_grad)
-        D = self.last_data_terms[0]
-        for v in self.last_data_terms[1:]:
-            D = D + v
-        J = weighted + R
+        J, D, R = self.total(q0, p0, weighted)
         if not with_grad or gD is None:
             return J, D, R, None, None, final
         if self.shooting is not None:
             gq, gp = self.shooting.pullback(gD, self.check)
         else:
             gq, gp = lddmm.pullback(traj, gD, d.lengthscale, self.check)
-        rq, rp = lddmm.regularity_grad(q0, p0, self.c)
-        return J, D, R, gq + rq, gp + rp, final
+        return J, D, R, *self.with_regularity(q0, p0, gq, gp), final
+
+
+class BatchObjective:
+    """J and its gradient for a batch of registrations that share one deformation's
+    lengthscale and time points (each with its own objects, metrics, noise, control points
+    and momenta): their shootings and reverse passes in one launch a pass for all
+    (``DeviceShooting``'s batch), their data terms in one launch a term for each metric
+    (``engine.source_distances``). Registration b's answers are its own ``Objective``'s, to
+    the bit (the batch's padding adds exact zeros; tests/test_registration_batch.py)."""
+
+    def __init__(
+        self,
+        registrations: Sequence[tuple[Objects, Objects, Metrics | Sequence[Metrics], float | Sequence[float]]],
+        deformation: Deformation,
+        device: Device,
+        check: Callable[[], None] | None = None,
+    ):
+        if not registrations:
+            raise InvalidRequest("a batch of no registrations", code="bad-registration")
+        self.objectives = [
+            Objective(s, t, m, deformation, sigma, device, check, own_shooting=False)
+            for s, t, m, sigma in registrations
+        ]
+        dims = {o.dim for o in self.objectives}
+        if len(dims) > 1:
+            raise InvalidRequest(
+                f"a batch's registrations move shapes in one dimension; got {sorted(dims)}", code="bad-registration"
+            )
+        self.dim, self.device, self.check = dims.pop(), device, check
+        self.shooting = DeviceShooting(
+            device,
+            deformation.lengthscale,
+            self.dim,
+            deformation.time_points,
+            max(len(o.q0) for o in self.objectives),
+            max(len(o.vertices) for o in self.objectives),
+            batch=len(self.objectives),
+        )
+
+    def value_and_grad(
+        self, q0: Sequence[np.ndarray], p0: Sequence[np.ndarray], with_grad: bool = True
+    ) -> list[Evaluation]:
+        """``Objective.value_and_grad`` of every registration b at (q0[b], p0[b])."""
+        objs = self.objectives
+        finals = self.shooting.shoot_batch(q0, p0, [o.vertices for o in objs], self.check)
+        off = [o.diverged(q, p, x) for o, q, p, x in zip(objs, q0, p0, finals)]
+        live = [b for b in range(len(objs)) if off[b] is None]
+        # every object of every registration still finite, grouped by its bound metric
+        groups: dict[BoundMetric, list[tuple[int, int]]] = {}
+        for b in live:
+            for k, term in enumerate(objs[b].terms):
+                groups.setdefault(term.metric, []).append((b, k))
+        results: dict[tuple[int, int], engine.DistanceResult] = {}
+        for metric, members in groups.items():
+            pairs = [
+                (objs[b].shape_at(finals[b][objs[b].terms[k].rows], k), objs[b].terms[k].target) for b, k in members
+            ]
+            known = [objs[b].known_target_terms(k) for b, k in members]
+            for member, res in zip(members, engine.source_distances(pairs, metric, self.device, known)):
+                results[member] = res
+        data: dict[int, tuple[float, np.ndarray | None]] = {
+            b: objs[b].combine([results[(b, k)] for k in range(len(objs[b].terms))], True) for b in live
+        }
+        totals = {b: objs[b].total(q0[b], p0[b], data[b][0]) for b in live}
+        pulled: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(objs)
+        if with_grad and live:  # a registration off the map pulls a zero gradient back
+            gx = [data[b][1] if b in data else None for b in range(len(objs))]
+            back = self.shooting.pullback_batch(
+                [np.zeros_like(f) if g is None else g for f, g in zip(finals, gx)], self.check
+            )
+            pulled = [back[b] if b in data else None for b in range(len(objs))]
+        out: list[Evaluation] = []
+        for b, o in enumerate(objs):
+            state = off[b]
+            if state is not None:
+                out.append((*state, None, None, finals[b]))
+                continue
+            J, D, R = totals[b]
+            grads = pulled[b]
+            if grads is None:
+                out.append((J, D, R, None, None, finals[b]))
+            else:
+                out.append((J, D, R, *o.with_regularity(q0[b], p0[b], *grads), finals[b]))
+        return out
 
 
 class Cancelled(Exception):

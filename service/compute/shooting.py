@@ -12,7 +12,7 @@ arrays are coordinate-major, (dim, rows), their rows padded to a multiple of fou
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -26,21 +26,25 @@ SPREAD = 32  # work-items of a work-group of vertices (many groups: every core)
 
 
 class DeviceShooting:
-    """One deformation's shooting for ``n`` control points and ``m`` vertices in ``dim``
-    dimensions over ``time_points``, its buffers made once and reused by every evaluation.
+    """One deformation's shooting for up to ``n`` control points and ``m`` vertices in
+    ``dim`` dimensions over ``time_points``, for ``batch`` registrations side by side (one
+    launch a pass for all), its buffers made once and reused by every evaluation.
 
     ``shoot(q0, p0, x0)`` -> final vertices (m, dim); ``pullback(gx)`` -> (d/dq0, d/dp0)
     (n, dim) of a function of the final vertices whose gradient is ``gx`` (m, dim), for
-    the latest shooting.
+    the latest shooting. ``shoot_batch`` and ``pullback_batch`` take and give one such
+    array a registration, each with its own counts (at most n and m).
     """
 
-    def __init__(self, device: Device, lengthscale: float, dim: int, time_points: int, n: int, m: int):
+    def __init__(self, device: Device, lengthscale: float, dim: int, time_points: int, n: int, m: int, batch: int = 1):
         if time_points < 2:
             raise ValueError("time_points must be at least 2")
+        if batch < 1:
+            raise ValueError("batch must be at least 1")
         import pyopencl as cl
 
         self.cl, self.device = cl, device
-        self.n, self.m, self.dim, self.steps = n, m, dim, time_points - 1
+        self.n, self.m, self.dim, self.steps, self.batch = n, m, dim, time_points - 1, batch
         self.rows = {"n": padded(n), "m": padded(m)}
         self.c = 1.0 / lengthscale**2
         self.h = 1.0 / (time_points - 1)
@@ -51,12 +55,16 @@ class DeviceShooting:
         states, stages = time_points, 2 * self.steps
         N, M = self.rows["n"], self.rows["m"]
         sizes = {
+            "Q0": N,
+            "P0": N,
             "Q": states * N,
             "P": states * N,
             "QM": self.steps * N,
             "PM": self.steps * N,
+            "X0": M,
             "X": states * M,
             "XM": self.steps * M,
+            "XF": M,
             "GX": M,
             "E": stages * M,
             "CQ": stages * N,
@@ -69,61 +77,93 @@ class DeviceShooting:
             "MP": N,
         }
         mf = cl.mem_flags
-        self.buffers = {k: cl.Buffer(device.context, mf.READ_WRITE, 8 * max(v, 1) * dim) for k, v in sizes.items()}
-        self._shot = False
+        self.buffers = {
+            k: cl.Buffer(device.context, mf.READ_WRITE, 8 * max(v, 1) * dim * batch) for k, v in sizes.items()
+        }
+        self._shot: list[int] | None = None  # the latest shooting's vertex counts
 
-    def _run(self, name: str, global_size: int, local_size: int | None, *args: Any) -> None:
+    def _run(self, name: str, global_size: int, local_size: int, *args: Any) -> None:
         knl = self.kernels[name]
-        sizes = (-(-global_size // local_size) * local_size,) if local_size else (global_size,)
-        knl(self.device.queue, sizes, (local_size,) if local_size else None, *args)
+        sizes = (-(-global_size // local_size) * local_size, self.batch)
+        knl(self.device.queue, sizes, (local_size, 1), *args)
 
-    def _launch(self, name: str, global_size: int, local_size: int | None, buffers: str, *scalars: Any) -> None:
-        """Kernel ``name`` over ``buffers`` (their names, in its argument order), then ``scalars``."""
+    def _launch(self, name: str, global_size: int, local_size: int, buffers: str, *scalars: Any) -> None:
+        """Kernel ``name`` over ``buffers`` (their names, in its argument order), then
+        ``scalars``, for every registration of the batch."""
         self._run(name, global_size, local_size, *(self.buffers[k] for k in buffers.split()), *scalars)
 
-    def _write(self, name: str, a: np.ndarray, rows: str, pad_with_first: bool = False) -> None:
-        """``a`` (count, dim) into buffer ``name`` as (dim, padded count): the padding rows
-        zero, or copies of the first row (points: finite, and moved by zero momenta)."""
-        out = np.zeros((self.dim, self.rows[rows]))
-        a = np.asarray(a, np.float64)
-        out[:, : len(a)] = a.T
-        if pad_with_first and len(a):
-            out[:, len(a) :] = a[0][:, None]
+    def _write(self, name: str, arrays: Sequence[np.ndarray], rows: str, pad_with_first: bool = False) -> None:
+        """One (count, dim) array a registration into buffer ``name``, each as (dim, padded
+        count): the padding rows zero, or copies of the first row (points: finite, and moved
+        by zero momenta)."""
+        out = np.zeros((self.batch, self.dim, self.rows[rows]))
+        for b, a in enumerate(arrays):
+            a = np.asarray(a, np.float64)
+            out[b, :, : len(a)] = a.T
+            if pad_with_first and len(a):
+                out[b, :, len(a) :] = a[0][:, None]
         self.cl.enqueue_copy(self.device.queue, self.buffers[name], out, is_blocking=True)
 
-    def _read(self, name: str, rows: str, count: int, offset_rows: int = 0) -> np.ndarray:
-        """The first ``count`` rows (count, dim) of buffer ``name``'s (dim, padded) block
-        that starts ``offset_rows`` padded blocks in."""
-        out = np.empty((self.dim, self.rows[rows]))
-        offset = 8 * offset_rows * self.dim * self.rows[rows]
-        self.cl.enqueue_copy(self.device.queue, out, self.buffers[name], src_offset=offset, is_blocking=True)
-        return np.ascontiguousarray(out[:, :count].T)
+    def _read(self, name: str, rows: str, counts: Sequence[int]) -> list[np.ndarray]:
+        """The first ``counts[b]`` rows (count, dim) of each registration's array in buffer
+        ``name`` (one (dim, padded) array each)."""
+        out = np.empty((self.batch, self.dim, self.rows[rows]))
+        self.cl.enqueue_copy(self.device.queue, out, self.buffers[name], is_blocking=True)
+        return [np.ascontiguousarray(out[b, :, :k].T) for b, k in enumerate(counts)]
+
+    def _check_counts(self, arrays: Sequence[np.ndarray], most: int, what: str) -> None:
+        if len(arrays) != self.batch:
+            raise ValueError(f"{len(arrays)} {what} arrays for a batch of {self.batch}")
+        for a in arrays:
+            if len(a) > most:
+                raise ValueError(f"{len(a)} {what} rows; this shooting holds {most}")
 
     def shoot(
         self, q0: np.ndarray, p0: np.ndarray, x0: np.ndarray, check: Callable[[], None] | None = None
     ) -> np.ndarray:
         """The vertices x0 (m, dim) at t = 1, shot along (q0, p0) (n, dim)."""
+        return self.shoot_batch([q0], [p0], [x0], check)[0]
+
+    def shoot_batch(
+        self,
+        q0: Sequence[np.ndarray],
+        p0: Sequence[np.ndarray],
+        x0: Sequence[np.ndarray],
+        check: Callable[[], None] | None = None,
+    ) -> list[np.ndarray]:
+        """Registration b's vertices x0[b] (m_b, dim) at t = 1, shot along (q0[b], p0[b])
+        (n_b, dim), for every b of the batch at once."""
+        self._check_counts(q0, self.n, "control point")
+        self._check_counts(x0, self.m, "vertex")
         if check is not None:
             check()
         N, M = self.rows["n"], self.rows["m"]
         n, m, s = np.int32(N), np.int32(M), np.int32(self.steps)
         c, h = np.float64(self.c), np.float64(self.h)
         with self.device.lock:
-            self._write("Q", q0, "n", pad_with_first=True)
-            self._write("P", p0, "n")
-            self._write("X", x0, "m", pad_with_first=True)
-            self._launch("cp_forward", GROUP, GROUP, "Q P QM PM", n, s, c, h)
-            self._launch("x_forward", M, SPREAD, "Q P QM PM X XM", n, m, s, c, h)
-            final = self._read("X", "m", self.m, self.steps)
+            self._write("Q0", q0, "n", pad_with_first=True)
+            self._write("P0", p0, "n")
+            self._write("X0", x0, "m", pad_with_first=True)
+            self._launch("cp_forward", GROUP, GROUP, "Q0 P0 Q P QM PM", n, s, c, h)
+            self._launch("x_forward", M, SPREAD, "Q P QM PM X0 X XM XF", n, m, s, c, h)
+            final = self._read("XF", "m", [len(x) for x in x0])
             self.device.launches += 2
-        self._shot = True
+        self._shot = [len(q) for q in q0]
         return final
 
     def pullback(self, gx: np.ndarray, check: Callable[[], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(d/dq0, d/dp0) (n, dim) from the gradient ``gx`` (m, dim) at the final vertices
         of the latest ``shoot``."""
-        if not self._shot:
+        return self.pullback_batch([gx], check)[0]
+
+    def pullback_batch(
+        self, gx: Sequence[np.ndarray], check: Callable[[], None] | None = None
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(d/dq0[b], d/dp0[b]) (n_b, dim) from the gradient ``gx[b]`` (m_b, dim) at
+        registration b's final vertices, for the latest ``shoot_batch``."""
+        if self._shot is None:
             raise RuntimeError("pullback needs a shooting first")
+        self._check_counts(gx, self.m, "vertex gradient")
         if check is not None:
             check()
         N, M = self.rows["n"], self.rows["m"]
@@ -134,6 +174,6 @@ class DeviceShooting:
             self._launch("x_backward", M, SPREAD, "Q P QM PM X XM GX E", n, m, s, c, h)
             self._launch("cp_vertices", 2 * self.steps * N, SPREAD, "Q P QM PM X XM E CQ CP", n, m, s, c)
             self._launch("cp_backward", GROUP, GROUP, "Q P QM PM CQ CP GQ GP WA WB MQ MP", n, s, c, h)
-            gq, gp = self._read("GQ", "n", self.n), self._read("GP", "n", self.n)
+            gq, gp = self._read("GQ", "n", self._shot), self._read("GP", "n", self._shot)
             self.device.launches += 3
-        return gq, gp
+        return list(zip(gq, gp))
