@@ -12,6 +12,8 @@ time per iteration grows with vertices and control points.
 3. Time per evaluation of J and its gradient, split into the deformation (shooting and
    reverse pass, numpy) and the data term (the kernels), against the number of vertices
    (icospheres) and of control points (the grid's spacing).
+4. Sixteen registrations from one template evaluated in turn and as one batch
+   (BatchObjective), against one alone.
 
     python bench/registration.py                  # needs CURRENTS_TEST_DATA for 1 and 2
     python bench/registration.py --skip-data      # 3 only
@@ -34,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import results_file  # noqa: E402
 
 from service.compute.device import default_device  # noqa: E402
-from service.compute.registration import Deformation, Objective  # noqa: E402
+from service.compute.registration import BatchObjective, Deformation, Objective  # noqa: E402
 from service.domain.metrics import MetricSpec  # noqa: E402
 from service.domain.shapes import from_arrays  # noqa: E402
 
@@ -240,6 +242,71 @@ def scaling(rows: list, repeats: int):
         )
 
 
+def batched(rows: list, repeats: int, sizes=(16,)):
+    """One template (an icosphere) onto B different targets, one deformation: B registrations
+    evaluated apart (B x one Objective) and together (one BatchObjective: one launch a pass
+    for all the shootings, one a term for all the data terms)."""
+    import trimesh
+
+    dev = default_device()
+    print(
+        "\nbatched: B registrations from one template (currents, single, 20 time points), median of",
+        repeats,
+        "evaluations of J and its gradient\n(one: a single registration; apart: B in turn; batch: all B at once)",
+    )
+    head = (
+        f"{'vertices':>8} {'ctrl pts':>8} {'B':>3} {'one ms':>8} {'apart ms':>9} {'batch ms':>9} "
+        f"{'batch/one':>9} {'apart/batch':>11}"
+    )
+    print(head)
+    print("-" * len(head))
+    for sub, spacing in ((2, 0.6), (3, 0.6)):
+        s = trimesh.creation.icosphere(subdivisions=sub)
+        x = np.asarray(s.vertices)
+        S = from_arrays(x, faces=s.faces)
+        metric = MetricSpec.parse({"lengthscale": 0.2, "precision": "single"})
+        deformation = Deformation.parse({"lengthscale": 0.3, "spacing": spacing})
+        for B in sizes:
+            targets = [from_arrays(x + 0.05 * np.sin((3 + 0.1 * b) * x[:, [1, 2, 0]]), faces=s.faces) for b in range(B)]
+            apart = [Objective(S, T, metric, deformation, 0.1, dev) for T in targets]
+            batch = BatchObjective([(S, T, metric, 0.1) for T in targets], deformation, dev)
+            rng = np.random.default_rng(0)
+            ps = [0.01 * rng.normal(size=apart[0].q0.shape) for _ in range(B)]
+            qs = [o.q0 for o in apart]
+            batch.value_and_grad(qs, ps)  # warm: the targets' self-terms
+            for o, p in zip(apart, ps):
+                o.value_and_grad(o.q0, p)
+            one, each, together = [], [], []
+            for _ in range(repeats):
+                t = time.perf_counter()
+                apart[0].value_and_grad(qs[0], ps[0])
+                one.append(1000 * (time.perf_counter() - t))
+                t = time.perf_counter()
+                for o, q, p in zip(apart, qs, ps):
+                    o.value_and_grad(q, p)
+                each.append(1000 * (time.perf_counter() - t))
+                t = time.perf_counter()
+                batch.value_and_grad(qs, ps)
+                together.append(1000 * (time.perf_counter() - t))
+            o1, ea, to = (float(np.median(v)) for v in (one, each, together))
+            rows.append(
+                {
+                    "case": "batched",
+                    "vertices": S.n_vertices,
+                    "control_points": len(qs[0]),
+                    "batch": B,
+                    "one_ms": o1,
+                    "apart_ms": ea,
+                    "batch_ms": to,
+                }
+            )
+            print(
+                f"{S.n_vertices:>8} {len(qs[0]):>8} {B:>3} {o1:>8.1f} {ea:>9.1f} {to:>9.1f} {to / o1:>9.2f} "
+                f"{ea / to:>11.2f}",
+                flush=True,
+            )
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=os.environ.get("CURRENTS_TEST_DATA"))
@@ -264,6 +331,7 @@ def main(argv=None):
             skulls(client, Path(args.data), args.max_iterations, rows)
             hippocampi(client, Path(args.data), rows)
     scaling(rows, args.repeats)
+    batched(rows, args.repeats)
     results_file.write("registration", {"rows": rows}, args.json, default_device())
 
 

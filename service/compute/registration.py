@@ -175,8 +175,7 @@ class Objective:
 
     def shape_at(self, vertices: np.ndarray, k: int = 0) -> Shape:
         """Object k's source elements on other vertices (its rows, dim)."""
-        s = self.terms[k].source
-        return Shape(vertices=vertices, elements=s.elements, kind=s.kind, input_dim=self.dim, name=s.name)
+        return self.terms[k].source.moved(vertices, input_dim=self.dim)
 
     def data(self, vertices: np.ndarray, gradient: bool = True) -> tuple[float, np.ndarray | None]:
         """sum_k w_k D_k of the flowed vertices (all objects' rows) and its gradient with

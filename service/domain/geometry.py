@@ -178,7 +178,7 @@ def _corner_sums(shape: Shape, rows: np.ndarray) -> np.ndarray:
         inc.sort_indices()
         return inc
 
-    return np.asarray(shape.cached("corner incidence", incidence) @ rows)
+    return np.asarray(shape.cached_topology("corner incidence", incidence) @ rows)
 
 
 def _halved_sides(shape: Shape) -> tuple[np.ndarray, np.ndarray]:

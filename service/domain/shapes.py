@@ -50,6 +50,8 @@ class Shape:
     dropped: int = 0
     name: str | None = None
     _cache: dict[str, Any] = dataclasses.field(default_factory=dict, repr=False)
+    # what depends on the elements alone, shared by the shapes ``moved`` from this one
+    _topology: dict[str, Any] = dataclasses.field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         for field in ("vertices", "elements"):
@@ -63,6 +65,23 @@ class Shape:
         if hit is None:
             hit = self._cache[key] = compute()
         return hit
+
+    def cached_topology(self, key: str, compute: Callable[[], T]) -> T:
+        """What ``compute()`` derives from the elements alone (not the vertices' places),
+        computed once for this shape and every shape ``moved`` from it."""
+        hit = self._topology.get(key)
+        if hit is None:
+            hit = self._topology[key] = compute()
+        return hit
+
+    def moved(self, vertices: np.ndarray, input_dim: int | None = None) -> Shape:
+        """This shape's elements on other vertices (n_vertices, dim): a registration's
+        flowed source, sharing what depends on the elements alone (``input_dim``: the
+        columns its gradients take, by default this shape's)."""
+        dim = self.input_dim if input_dim is None else input_dim
+        out = Shape(vertices, self.elements, self.kind, dim, self.dropped, self.name)
+        out._topology = self._topology
+        return out
 
     @property
     def dim(self) -> int:
