@@ -203,6 +203,23 @@ def test_the_reported_numbers_are_what_the_returned_geometry_gives(device):
     assert (last["J"], last["data_term"], last["regularity"]) == (r.J, r.data_term, r.regularity)
 
 
+@pytest.mark.parametrize("variables", ["whitened", "smoothed"])
+def test_the_optimiser_in_other_variables_reports_what_its_momenta_give(device, variables):
+    """deformation.momenta_variables changes what L-BFGS-B steps in (p0 = K^a z), not what
+    it answers: the returned momenta and control points give the reported J, and J falls;
+    the first evaluation is the same as on the momenta (p0 = 0 in every variable)."""
+    S, T = _curves()
+    metric = {"lengthscale": 0.4, "precision": "double"}
+    deformation = {"lengthscale": 0.6, "time_points": 6, "momenta_variables": variables}
+    r = register(S, T, metric, deformation, noise_std=0.05, max_iterations=15, device=device)
+    plain = register(S, T, metric, {"lengthscale": 0.6, "time_points": 6}, 0.05, 15, device=device)
+    assert r.history[0] == {**plain.history[0], "elapsed_s": r.history[0]["elapsed_s"]}
+    assert r.J < 0.5 * r.history[0]["J"] and r.history[1]["J"] != plain.history[1]["J"]
+    obj = Objective(S, T, metric, Deformation.parse(deformation), 0.05, device)
+    J, D, R, *_ = obj.value_and_grad(r.control_points, r.momenta)
+    assert (J, D, R) == (r.J, r.data_term, r.regularity)
+
+
 def test_frozen_control_points_stay_where_they_were_given(device):
     S, T = _curves()
     given = [[-1.0, 0.0], [0.0, 0.5], [1.0, 0.0], [0.0, -0.5]]
@@ -291,6 +308,7 @@ def test_a_registration_can_be_cancelled(client):
         ({"deformation": {"lengthscale": 1.0, "spacing": 1e-4}}, 422, "control points: at most"),
         ({"deformation": {"lengthscale": 1.0, "control_points": [[0, 0, 0, 0]]}}, 422, "deformation.control_points"),
         ({"deformation": {"lengthscale": 1.0, "unknown": 1}}, 422, None),
+        ({"deformation": {"lengthscale": 1.0, "momenta_variables": "velocities"}}, 422, "momenta_variables"),
         ({"noise_std": -1}, 422, None),
         ({"metric": {"lengthscale": 0.3, "kernel": "cauchy", "tolerance": 1e-6}}, 422, None),
     ],

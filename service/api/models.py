@@ -88,6 +88,11 @@ class DeformationModel(BaseModel):
     spacing: float | None = Field(None, gt=0, description="of the grid; default sqrt(2) l_V")
     time_points: int = Field(20, ge=2, le=1000, description="of the shooting over [0, 1] (midpoint rule)")
     freeze_control_points: bool = Field(False, description="optimise the momenta only")
+    momenta_variables: Literal["momenta", "whitened", "smoothed"] = Field(
+        "momenta",
+        description="what L-BFGS-B works on: p0 itself; z = K^(1/2) p0 (whitened: p0' K p0 = |z|^2); "
+        "or z = K^(-1/2) p0 (smoothed: steps along K g, Deformetrica's Sobolev gradient); docs/registration.md",
+    )
 
 
 REGISTRATION_EXAMPLE: dict[str, Any] = {

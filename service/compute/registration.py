@@ -346,6 +346,16 @@ class BatchObjective:
         return out
 
 
+def _kernel_powers(q: np.ndarray, c: float, power: float) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(K^a, K^-a) (n, n) of K(q, q) for ``power`` a (None, None for 0); eigenvalues below
+    1e-12 of the largest are raised to it, so that both stay finite."""
+    if power == 0:
+        return None, None
+    w, V = np.linalg.eigh(lddmm.gaussian(q, q, c))
+    w = np.maximum(w, 1e-12 * w.max())
+    return (V * w**power) @ V.T, (V * w ** (-power)) @ V.T
+
+
 class Cancelled(Exception):
     pass
 
@@ -381,6 +391,12 @@ def register(
     registration runs the iterations left, its history continued. L-BFGS starts again with
     an empty memory of curvature, so a resumed run's later iterates are not those of an
     uninterrupted one, though their J is comparable (tests/test_registration_resume.py).
+
+    L-BFGS-B works on z with p0 = K(q, q)^a z, K at the starting control points, a by
+    ``deformation.momenta_variables`` (a linear change of variables; "momenta": a = 0, on
+    p0 itself; "whitened": -1/2, p0'Kp0 = |z|^2; "smoothed": +1/2, steps along the
+    kernel-smoothed gradient K g, Deformetrica's Sobolev gradient). bench/optimiser.py
+    compares them.
     """
     t0 = time.perf_counter() - (resume.history[-1]["elapsed_s"] if resume is not None else 0.0)
     if not isinstance(deformation, Deformation):
@@ -402,9 +418,12 @@ def register(
         q_start = np.asarray(resume.control_points, float).reshape(n, d)
     free_q = not deformation.freeze_control_points
     last: dict[str, Any] = {}
+    to_p, from_p = _kernel_powers(q_start, obj.c, deformation.momenta_power)
 
     def unpack(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p = z[: n * d].reshape(n, d)
+        if to_p is not None:
+            p = to_p @ p
         q = z[n * d :].reshape(n, d) if free_q else q0
         return q, p
 
@@ -419,10 +438,13 @@ def register(
         if gq is None or gp is None or not (math.isfinite(J) and np.all(np.isfinite(gp)) and np.all(np.isfinite(gq))):
             return math.inf, np.zeros_like(z)
         last.update(z=z.copy(), J=J, D=D, R=R, x=x, Ds=list(obj.last_data_terms))
+        if to_p is not None:
+            gp = to_p @ gp  # symmetric: dJ/dz = (K^a)' dJ/dp0
         g = gp.ravel() if not free_q else np.concatenate([gp.ravel(), gq.ravel()])
         return J, g
 
-    z0 = p_init.ravel() if not free_q else np.concatenate([p_init.ravel(), q_start.ravel()])
+    z_init = p_init if from_p is None else from_p @ p_init
+    z0 = z_init.ravel() if not free_q else np.concatenate([z_init.ravel(), q_start.ravel()])
     J0, D0, R0, _, _, x0 = obj.value_and_grad(q_start, p_init, with_grad=False)
     if not math.isfinite(J0):
         if not np.all(np.isfinite(x0)):

@@ -19,17 +19,28 @@ LENGTH_RANGE = (1e-150, 1e150)
 MIN_RELATIVE_LENGTHSCALE = 1e-6
 
 
+# the variables L-BFGS-B works on: z with p0 = K(q, q)^a z, a by name (docs/registration.md)
+MOMENTA_VARIABLES = {"momenta": 0.0, "whitened": -0.5, "smoothed": 0.5}
+
+
 @dataclasses.dataclass(frozen=True)
 class Deformation:
     """The deformation model: Gaussian kernel of ``lengthscale`` (l_V), control points
     on a ``"grid"`` of ``spacing`` (default sqrt(2) l_V) or given (n, d), ``time_points``
-    of the shooting, control points optimised unless ``freeze_control_points``."""
+    of the shooting, control points optimised unless ``freeze_control_points``; the
+    optimiser works on ``momenta_variables`` (a name of ``MOMENTA_VARIABLES``)."""
 
     lengthscale: float
     control_points: str | tuple[tuple[float, ...], ...] = "grid"
     spacing: float | None = None
     time_points: int = 20
     freeze_control_points: bool = False
+    momenta_variables: str = "momenta"
+
+    @property
+    def momenta_power(self) -> float:
+        """a of p0 = K^a z."""
+        return MOMENTA_VARIABLES[self.momenta_variables]
 
     @staticmethod
     def parse(obj: dict[str, Any] | None) -> Deformation:
@@ -62,6 +73,12 @@ class Deformation:
         freeze = obj.get("freeze_control_points", False)
         if not isinstance(freeze, bool):
             raise InvalidRequest("deformation.freeze_control_points must be true or false", code="bad-deformation")
+        variables = obj.get("momenta_variables", "momenta")
+        if variables not in MOMENTA_VARIABLES:
+            raise InvalidRequest(
+                f"deformation.momenta_variables must be one of {', '.join(MOMENTA_VARIABLES)}; got {variables!r}",
+                code="bad-deformation",
+            )
         cp = obj.get("control_points", "grid")
         if not isinstance(cp, str):
             try:
@@ -81,7 +98,7 @@ class Deformation:
                 f'deformation.control_points must be "grid" or a list of points; got {cp!r}', code="bad-deformation"
             )
         assert l is not None  # positive(l) above
-        return Deformation(float(l), cp, None if spacing is None else float(spacing), tp, freeze)
+        return Deformation(float(l), cp, None if spacing is None else float(spacing), tp, freeze, variables)
 
     def grid_spacing(self) -> float:
         return self.spacing or math.sqrt(2.0) * self.lengthscale

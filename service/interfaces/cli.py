@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from ..domain import metric_schema as schema
+from ..domain.deformation import MOMENTA_VARIABLES
 from ..domain.errors import CurrentsError, NoDeviceError, ShapeError
 from ..domain.metrics import GRADIENTS, MetricSpec
 
@@ -209,6 +210,7 @@ def cmd_register(args) -> int:
         "lengthscale": args.deformation_lengthscale,
         "time_points": args.time_points,
         "freeze_control_points": args.freeze_control_points,
+        "momenta_variables": args.momenta_variables,
     }
     if args.spacing is not None:
         deformation["spacing"] = args.spacing
@@ -364,6 +366,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--spacing", type=float, default=None, help="of the control points' grid (default sqrt(2) L_V)")
     g.add_argument("--time-points", type=int, default=20)
     g.add_argument("--freeze-control-points", action="store_true")
+    g.add_argument(
+        "--momenta-variables",
+        choices=list(MOMENTA_VARIABLES),
+        default="momenta",
+        help="what L-BFGS-B works on (docs/registration.md: whitened often needs fewer iterations)",
+    )
     g.add_argument(
         "--noise-std",
         type=float,
