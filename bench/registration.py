@@ -14,6 +14,8 @@ time per iteration grows with vertices and control points.
    (icospheres) and of control points (the grid's spacing).
 4. Sixteen registrations from one template evaluated in turn and as one batch
    (BatchObjective), against one alone.
+5. Deformetrica's Registration2 (six curves a skull, one deformation, an object its noise)
+   through POST /registrations, 100 iterations, next to Deformetrica 4.3's figures.
 
     python bench/registration.py                  # needs CURRENTS_TEST_DATA for 1 and 2
     python bench/registration.py --skip-data      # 3 only
@@ -129,6 +131,52 @@ def skulls(client, data: Path, max_iterations: int, rows: list):
                 f"{res['regularity']:>9.4g} {res['J']:>10.4g} {ref['J']:>9.4g} {ref['s']:>7.2f} {reach:>15}",
                 flush=True,
             )
+
+
+# Deformetrica 4.3's Registration2 (float32, one thread, measured here): 100 iterations
+REGISTRATION2 = {"s": 1.57, "D_weighted0": 1.612e9, "D_weighted": 8.647e6, "regularity": 3.126e4, "J": 8.678e6}
+
+
+def skull_objects(client, data: Path, rows: list):
+    """Registration2: the six curves of the australopithecus skull onto the sapiens', one
+    deformation, noise 0.005, 0.002, 0.005, 0.002, 0.005, 0.005, the rest as Registration1."""
+    f = data / "deformetrica"
+    ids = {}
+    for who in ("australopithecus", "sapiens"):
+        names = [f"Registration2__skull_{who}_curve_{k}.vtk" for k in range(1, 7)]
+        ids[who] = [client.post("/shapes", files={"file": (n, (f / n).read_bytes())}).json()["id"] for n in names]
+    noise = [0.005, 0.002, 0.005, 0.002, 0.005, 0.005]
+    body = {
+        "source": ids["australopithecus"],
+        "target": ids["sapiens"],
+        "noise_std": noise,
+        "max_iterations": 100,
+        "tolerance": 0.0,
+        "metric": {"lengthscale": 30 / math.sqrt(2), "precision": "double"},
+        "deformation": {"lengthscale": 40 / math.sqrt(2), "spacing": 40.0, "time_points": 20},
+    }
+    res, wall = run_job(client, body)
+    weighted = sum(d / s**2 for d, s in zip(res["data_terms"], noise))
+    row = {
+        "case": "registration2",
+        "iterations": res["iterations"],
+        "wall_s": wall,
+        "D_weighted": weighted,
+        "regularity": res["regularity"],
+        "J": res["J"],
+        "J0": res["history"][0]["J"],
+        "control_points": len(res["control_points"]),
+        "deformetrica": REGISTRATION2,
+    }
+    rows.append(row)
+    print(
+        f"\nRegistration2 (six curves a skull, one deformation): {res['iterations']} iterations in {wall:.2f} s "
+        f"(Deformetrica 4.3: {REGISTRATION2['s']} s); J0 {row['J0']:.4g}; weighted D {weighted:.4g} "
+        f"(Def. {REGISTRATION2['D_weighted']:.4g}), p'Kp {res['regularity']:.4g} "
+        f"(Def. {REGISTRATION2['regularity']:.4g}), "
+        f"J {res['J']:.4g} (Def. {REGISTRATION2['J']:.4g})",
+        flush=True,
+    )
 
 
 def hippocampi(client, data: Path, rows: list):
@@ -329,6 +377,7 @@ def main(argv=None):
             TestClient(create_app(Settings(data_dir=Path(d), allowed_hosts="testserver"))) as client,
         ):
             skulls(client, Path(args.data), args.max_iterations, rows)
+            skull_objects(client, Path(args.data), rows)
             hippocampi(client, Path(args.data), rows)
     scaling(rows, args.repeats)
     batched(rows, args.repeats)
