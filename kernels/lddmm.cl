@@ -324,16 +324,18 @@ __kernel void cp_vertices(const __global double *Q, const __global double *P, co
     }
 }
 
-/* the VJP of the rates (dq/dt, dp/dt) at (q, p) weighted (a, b), row i, as lddmm._rates_vjp */
+/* the VJP of the rates (dq/dt, dp/dt) at (q, p) weighted (s a, s b), row i, as lddmm._rates_vjp
+   (the weights scaled as they are read: the bits of scaling them first) */
 inline void cp_vjp(const __global double *q, const __global double *p, const __global double *a,
-                   const __global double *b, const int n, const int i, const double c, double *gq, double *gp)
+                   const __global double *b, const double s, const int n, const int i, const double c, double *gq,
+                   double *gp)
 {
     double qi[DIM], pi[DIM], ai[DIM], bi[DIM];
     for (int f = 0; f < DIM; ++f) {
         qi[f] = AT(q, n, i, f);
         pi[f] = AT(p, n, i, f);
-        ai[f] = AT(a, n, i, f);
-        bi[f] = AT(b, n, i, f);
+        ai[f] = s * AT(a, n, i, f);
+        bi[f] = s * AT(b, n, i, f);
     }
     double bq_i = bi[0] * qi[0];
     for (int f = 1; f < DIM; ++f)
@@ -345,16 +347,16 @@ inline void cp_vjp(const __global double *q, const __global double *p, const __g
     for (int j = 0; j < n; j += LW) {
         vec d = qi[0] - LANES(q, n, j, 0);
         vec r2 = d * d;
-        vec ap = ai[0] * LANES(p, n, j, 0) + LANES(a, n, j, 0) * pi[0];
-        vec bqj = bi[0] * LANES(q, n, j, 0), bjqj = LANES(b, n, j, 0) * LANES(q, n, j, 0);
-        vec bjqi = LANES(b, n, j, 0) * qi[0], pp = pi[0] * LANES(p, n, j, 0);
+        vec ap = ai[0] * LANES(p, n, j, 0) + s * LANES(a, n, j, 0) * pi[0];
+        vec bqj = bi[0] * LANES(q, n, j, 0), bjqj = s * LANES(b, n, j, 0) * LANES(q, n, j, 0);
+        vec bjqi = s * LANES(b, n, j, 0) * qi[0], pp = pi[0] * LANES(p, n, j, 0);
         for (int f = 1; f < DIM; ++f) {
             d = qi[f] - LANES(q, n, j, f);
             r2 += d * d;
-            ap += ai[f] * LANES(p, n, j, f) + LANES(a, n, j, f) * pi[f];
+            ap += ai[f] * LANES(p, n, j, f) + s * LANES(a, n, j, f) * pi[f];
             bqj += bi[f] * LANES(q, n, j, f);
-            bjqj += LANES(b, n, j, f) * LANES(q, n, j, f);
-            bjqi += LANES(b, n, j, f) * qi[f];
+            bjqj += s * LANES(b, n, j, f) * LANES(q, n, j, f);
+            bjqi += s * LANES(b, n, j, f) * qi[f];
             pp += pi[f] * LANES(p, n, j, f);
         }
         const vec k = gaussv(c, r2);
@@ -369,8 +371,8 @@ inline void cp_vjp(const __global double *q, const __global double *p, const __g
         for (int f = 0; f < DIM; ++f) {
             w1qv[f] += w1 * LANES(q, n, j, f);
             w2qv[f] += w2 * LANES(q, n, j, f);
-            kpbv[f] += kpp * LANES(b, n, j, f);
-            kav[f] += k * LANES(a, n, j, f);
+            kpbv[f] += kpp * s * LANES(b, n, j, f);
+            kav[f] += k * s * LANES(a, n, j, f);
             kbpv[f] += kb * LANES(p, n, j, f);
         }
     }
@@ -382,11 +384,33 @@ inline void cp_vjp(const __global double *q, const __global double *p, const __g
     }
 }
 
+/* row i of a stage back through the rates at (q, p): out = VJP(q, p; scale w) + C, and with
+   `add` also plus the out and w rows it had (the state's cotangent taking the midpoint's):
+     midpoint k: M = VJP(mid k; h G) + C[2k + 1]
+     state k:    G = G + M + VJP(state k; h/2 M) + C[2k]
+   a work-item writes only its own row of out, which no other reads in the same stage */
+inline void cp_back_row(const __global double *q, const __global double *p, const __global double *wq,
+                        const __global double *wp, const double scale, const __global double *cq,
+                        const __global double *cp, __global double *oq, __global double *op, const int add,
+                        const int n, const int i, const double c)
+{
+    double gq[DIM], gp[DIM];
+    cp_vjp(q, p, wq, wp, scale, n, i, c, gq, gp);
+    for (int f = 0; f < DIM; ++f) {
+        if (add) {
+            AT(oq, n, i, f) = AT(oq, n, i, f) + AT(wq, n, i, f) + (gq[f] + AT(cq, n, i, f));
+            AT(op, n, i, f) = AT(op, n, i, f) + AT(wp, n, i, f) + (gp[f] + AT(cp, n, i, f));
+        } else {
+            AT(oq, n, i, f) = gq[f] + AT(cq, n, i, f);
+            AT(op, n, i, f) = gp[f] + AT(cp, n, i, f);
+        }
+    }
+}
+
 __kernel void cp_backward(const __global double *Q, const __global double *P, const __global double *QM,
-                          const __global double *PM, const __global double *CQ,
-                          const __global double *CP, __global double *GQ, __global double *GP, __global double *WA,
-                          __global double *WB, __global double *MQ, __global double *MP, const int n,
-                          const int steps, const double c, const double h)
+                          const __global double *PM, const __global double *CQ, const __global double *CP,
+                          __global double *GQ, __global double *GP, __global double *MQ, __global double *MP,
+                          const int n, const int steps, const double c, const double h)
 {
     const int lid = get_local_id(0), L = get_local_size(0), nd = n * DIM, b = get_global_id(1);
     STATES(Q, nd);
@@ -397,43 +421,77 @@ __kernel void cp_backward(const __global double *Q, const __global double *P, co
     STAGES(CP, nd);
     ONE(GQ, nd);
     ONE(GP, nd);
-    ONE(WA, nd);
-    ONE(WB, nd);
     ONE(MQ, nd);
     ONE(MP, nd);
     for (int r = lid; r < nd; r += L)
         GQ[r] = GP[r] = 0.0;
     barrier(CLK_GLOBAL_MEM_FENCE);
     for (int k = steps - 1; k >= 0; --k) {
-        for (int r = lid; r < nd; r += L) {
-            WA[r] = h * GQ[r];
-            WB[r] = h * GP[r];
-        }
+        for (int i = lid; i < n; i += L)
+            cp_back_row(QM + k * nd, PM + k * nd, GQ, GP, h, CQ + (2 * k + 1) * nd, CP + (2 * k + 1) * nd, MQ, MP,
+                        0, n, i, c);
         barrier(CLK_GLOBAL_MEM_FENCE);
-        const int s2 = 2 * k + 1;
-        for (int i = lid; i < n; i += L) {
-            double gq[DIM], gp[DIM];
-            cp_vjp(QM + k * nd, PM + k * nd, WA, WB, n, i, c, gq, gp);
-            for (int f = 0; f < DIM; ++f) {
-                AT(MQ, n, i, f) = gq[f] + AT(CQ + s2 * nd, n, i, f);
-                AT(MP, n, i, f) = gp[f] + AT(CP + s2 * nd, n, i, f);
-            }
-        }
-        barrier(CLK_GLOBAL_MEM_FENCE);
-        for (int r = lid; r < nd; r += L) {
-            WA[r] = 0.5 * h * MQ[r];
-            WB[r] = 0.5 * h * MP[r];
-        }
-        barrier(CLK_GLOBAL_MEM_FENCE);
-        const int s1 = 2 * k;
-        for (int i = lid; i < n; i += L) {
-            double gq[DIM], gp[DIM];
-            cp_vjp(Q + k * nd, P + k * nd, WA, WB, n, i, c, gq, gp);
-            for (int f = 0; f < DIM; ++f) {
-                AT(GQ, n, i, f) = AT(GQ, n, i, f) + AT(MQ, n, i, f) + (gq[f] + AT(CQ + s1 * nd, n, i, f));
-                AT(GP, n, i, f) = AT(GP, n, i, f) + AT(MP, n, i, f) + (gp[f] + AT(CP + s1 * nd, n, i, f));
-            }
-        }
+        for (int i = lid; i < n; i += L)
+            cp_back_row(Q + k * nd, P + k * nd, MQ, MP, 0.5 * h, CQ + 2 * k * nd, CP + 2 * k * nd, GQ, GP, 1, n, i, c);
         barrier(CLK_GLOBAL_MEM_FENCE);
     }
+}
+
+/*
+ * The wide path, for many control points: each stage of the control points' path a launch,
+ * a work-item a control point (over every core), instead of cp_forward's and cp_backward's
+ * one work-group. The same rows with the same arithmetic: the same bits. An array argument
+ * comes with its offset in a registration's block and the block's length (doubles).
+ */
+
+/* (Q, P) at state 0 of every registration of the batch, from Q0, P0 */
+__kernel void cp_start(const __global double *Q0, const __global double *P0, __global double *Q, __global double *P,
+                       const int n, const int steps)
+{
+    const int r = get_global_id(0), nd = n * DIM, b = get_global_id(1);
+    if (r >= nd)
+        return;
+    ONE(Q0, nd);
+    ONE(P0, nd);
+    STATES(Q, nd);
+    STATES(P, nd);
+    Q[r] = Q0[r];
+    P[r] = P0[r];
+}
+
+/* out = base + scale * rates(at), rows of n control points */
+__kernel void cp_stage(const __global double *QA, const __global double *PA, const long a_off, const long a_len,
+                       const __global double *QB, const __global double *PB, const long b_off, const long b_len,
+                       __global double *QO, __global double *PO, const long o_off, const long o_len, const int n,
+                       const double c, const double scale)
+{
+    const int i = get_global_id(0), b = get_global_id(1);
+    if (i >= n)
+        return;
+    QA += b * a_len + a_off;
+    PA += b * a_len + a_off;
+    QB += b * b_len + b_off;
+    PB += b * b_len + b_off;
+    QO += b * o_len + o_off;
+    PO += b * o_len + o_off;
+    double dq[DIM], dp[DIM];
+    cp_rates(QA, PA, n, i, c, dq, dp);
+    for (int f = 0; f < DIM; ++f) {
+        AT(QO, n, i, f) = AT(QB, n, i, f) + scale * dq[f];
+        AT(PO, n, i, f) = AT(PB, n, i, f) + scale * dp[f];
+    }
+}
+
+/* one stage back: cp_back_row for every control point, a work-item each */
+__kernel void cp_back_stage(const __global double *Q, const __global double *P, const long q_off, const long q_len,
+                            const __global double *WQ, const __global double *WP, const double scale,
+                            const __global double *CQ, const __global double *CP, const long c_off,
+                            const long c_len, __global double *OQ, __global double *OP, const int add,
+                            const int n, const double c)
+{
+    const int i = get_global_id(0), b = get_global_id(1), nd = n * DIM;
+    if (i >= n)
+        return;
+    cp_back_row(Q + b * q_len + q_off, P + b * q_len + q_off, WQ + b * nd, WP + b * nd, scale,
+                CQ + b * c_len + c_off, CP + b * c_len + c_off, OQ + b * nd, OP + b * nd, add, n, i, c);
 }

@@ -1,7 +1,9 @@
 """The shooting and its reverse pass on the device (kernels/lddmm.cl) against the numpy
 reference (compute/lddmm.py), in double precision: the final vertices and the gradients
 with respect to (q0, p0) to 1e-12 of their largest row, in 2D and 3D, from random states,
-with counts that are not multiples of the kernels' vector width (the device pads them)."""
+with counts that are not multiples of the kernels' vector width (the device pads them); the
+control points' path in one work-group and a stage a launch (the wide path) give the same
+bits."""
 
 import numpy as np
 import pytest
@@ -10,15 +12,16 @@ from service.compute import lddmm
 from service.compute.shooting import DeviceShooting
 
 
+@pytest.mark.parametrize("wide", [False, True], ids=["one-work-group", "a-launch-a-stage"])
 @pytest.mark.parametrize("dim, n, m, time_points", [(2, 9, 31, 2), (2, 16, 70, 6), (3, 27, 100, 11), (3, 70, 45, 4)])
-def test_the_device_shooting_is_the_numpy_one(device, dim, n, m, time_points):
+def test_the_device_shooting_is_the_numpy_one(device, dim, n, m, time_points, wide):
     rng = np.random.default_rng(dim * 1000 + n)
     q0, p0 = rng.normal(size=(n, dim)), 0.4 * rng.normal(size=(n, dim))
     x0, gx = rng.normal(size=(m, dim)), rng.normal(size=(m, dim))
     lengthscale = 0.7
     traj = lddmm.shoot(q0, p0, x0, lengthscale, time_points)
     gq, gp = lddmm.pullback(traj, gx, lengthscale)
-    shooting = DeviceShooting(device, lengthscale, dim, time_points, n, m)
+    shooting = DeviceShooting(device, lengthscale, dim, time_points, n, m, wide=wide)
     for _ in range(2):  # the buffers are reused: a second evaluation gives the same
         final = shooting.shoot(q0, p0, x0)
         dq, dp = shooting.pullback(gx)
@@ -73,3 +76,18 @@ def test_a_batch_refuses_arrays_it_cannot_hold(device):
         batch.shoot_batch([z((4, 2))], [z((4, 2))], [z((5, 2))])
     with pytest.raises(ValueError, match="6 vertex rows; this shooting holds 5"):
         batch.shoot_batch([z((4, 2))] * 2, [z((4, 2))] * 2, [z((5, 2)), z((6, 2))])
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_wide_path_gives_the_one_work_groups_bits(device, dim):
+    rng = np.random.default_rng(dim)
+    n, m = 37, 23
+    q0, p0 = [rng.normal(size=(n, dim)) for _ in range(2)], [0.3 * rng.normal(size=(n, dim)) for _ in range(2)]
+    x0, gx = [rng.normal(size=(m, dim)) for _ in range(2)], [rng.normal(size=(m, dim)) for _ in range(2)]
+    answers = []
+    for wide in (False, True):
+        shooting = DeviceShooting(device, 0.9, dim, 5, n, m, batch=2, wide=wide)
+        answers.append((shooting.shoot_batch(q0, p0, x0), shooting.pullback_batch(gx)))
+    (f1, g1), (f2, g2) = answers
+    assert all(np.array_equal(a, b) for a, b in zip(f1, f2))
+    assert all(np.array_equal(a, b) for (a, c), (b, d) in zip(g1, g2) for a, b in ((a, b), (c, d)))

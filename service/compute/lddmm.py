@@ -237,5 +237,5 @@ def device_bytes(n: int, m: int, dim: int, time_points: int, batch: int = 1) -> 
     every time point and midpoint, the vertices' cotangent weights and the control points'
     shares at every stage and a few (n, dim) and (m, dim) arrays, their rows ``padded``."""
     steps, n, m_ = time_points - 1, padded(n), padded(m)
-    arrays = 8 * dim * ((2 * steps + 1) * (2 * n + m_) + 2 * steps * (m_ + 2 * n) + 8 * n + 3 * m_)
+    arrays = 8 * dim * ((2 * steps + 1) * (2 * n + m_) + 2 * steps * (m_ + 2 * n) + 6 * n + 3 * m_)
     return batch * arrays

@@ -23,6 +23,9 @@ from .platforms import kernel_dir
 
 GROUP = 64  # work-items of the control points' work-group
 SPREAD = 32  # work-items of a work-group of vertices (many groups: every core)
+# padded control points from which each stage of their path is a launch over every core
+# (lddmm.cl's wide path) rather than one work-group's loop (docs/performance.md)
+WIDE_ROWS = 256
 
 
 class DeviceShooting:
@@ -36,7 +39,19 @@ class DeviceShooting:
     array a registration, each with its own counts (at most n and m).
     """
 
-    def __init__(self, device: Device, lengthscale: float, dim: int, time_points: int, n: int, m: int, batch: int = 1):
+    def __init__(
+        self,
+        device: Device,
+        lengthscale: float,
+        dim: int,
+        time_points: int,
+        n: int,
+        m: int,
+        batch: int = 1,
+        wide: bool | None = None,
+    ):
+        """``wide``: the control points' path a stage a launch (True), or one work-group's
+        loop (False); by default wide from WIDE_ROWS padded control points."""
         if time_points < 2:
             raise ValueError("time_points must be at least 2")
         if batch < 1:
@@ -49,7 +64,16 @@ class DeviceShooting:
         self.c = 1.0 / lengthscale**2
         self.h = 1.0 / (time_points - 1)
         path = kernel_dir() / "lddmm.cl"
-        names = ("cp_forward", "x_forward", "x_backward", "cp_vertices", "cp_backward")
+        names = (
+            "cp_forward",
+            "x_forward",
+            "x_backward",
+            "cp_vertices",
+            "cp_backward",
+            "cp_start",
+            "cp_stage",
+            "cp_back_stage",
+        )
         defines = {"DIM": dim, "LW": LANES}
         self.kernels = {k: device.build(path, k, defines) for k in names}
         states, stages = time_points, 2 * self.steps
@@ -71,8 +95,6 @@ class DeviceShooting:
             "CP": stages * N,
             "GQ": N,
             "GP": N,
-            "WA": N,
-            "WB": N,
             "MQ": N,
             "MP": N,
         }
@@ -80,7 +102,8 @@ class DeviceShooting:
         self.buffers = {
             k: cl.Buffer(device.context, mf.READ_WRITE, 8 * max(v, 1) * dim * batch) for k, v in sizes.items()
         }
-        self._shot: list[int] | None = None  # the latest shooting's vertex counts
+        self._shot: list[int] | None = None  # the latest shooting's control point counts
+        self.wide = N >= WIDE_ROWS if wide is None else wide
 
     def _run(self, name: str, global_size: int, local_size: int, *args: Any) -> None:
         knl = self.kernels[name]
@@ -144,12 +167,130 @@ class DeviceShooting:
             self._write("Q0", q0, "n", pad_with_first=True)
             self._write("P0", p0, "n")
             self._write("X0", x0, "m", pad_with_first=True)
-            self._launch("cp_forward", GROUP, GROUP, "Q0 P0 Q P QM PM", n, s, c, h)
+            if self.wide:
+                self._wide_forward(check)
+            else:
+                self._launch("cp_forward", GROUP, GROUP, "Q0 P0 Q P QM PM", n, s, c, h)
             self._launch("x_forward", M, SPREAD, "Q P QM PM X0 X XM XF", n, m, s, c, h)
             final = self._read("XF", "m", [len(x) for x in x0])
             self.device.launches += 2
         self._shot = [len(q) for q in q0]
         return final
+
+    def _lengths(self) -> tuple[int, int, int, int]:
+        """(n dim, a trajectory's, the midpoints', the stages' lengths) in doubles."""
+        nd = self.rows["n"] * self.dim
+        return nd, (self.steps + 1) * nd, self.steps * nd, 2 * self.steps * nd
+
+    def _wide_forward(self, check: Callable[[], None] | None) -> None:
+        """The control points' path a stage a launch (cp_stage), every control point a
+        work-item; the lock is held."""
+        nd, sl, ml, _ = self._lengths()
+        rows = self.rows["n"]
+        n, c, h, L = np.int32(rows), np.float64(self.c), self.h, np.int64
+        self._launch("cp_start", nd, SPREAD, "Q0 P0 Q P", n, np.int32(self.steps))
+        for k in range(self.steps):
+            if check is not None:
+                check()
+            st, mid, nxt = L(k * nd), L(k * nd), L((k + 1) * nd)
+            b = self.buffers
+            self._run(
+                "cp_stage",
+                rows,
+                16,
+                b["Q"],
+                b["P"],
+                st,
+                L(sl),
+                b["Q"],
+                b["P"],
+                st,
+                L(sl),
+                b["QM"],
+                b["PM"],
+                mid,
+                L(ml),
+                n,
+                c,
+                np.float64(0.5 * h),
+            )
+            self._run(
+                "cp_stage",
+                rows,
+                16,
+                b["QM"],
+                b["PM"],
+                mid,
+                L(ml),
+                b["Q"],
+                b["P"],
+                st,
+                L(sl),
+                b["Q"],
+                b["P"],
+                nxt,
+                L(sl),
+                n,
+                c,
+                np.float64(h),
+            )
+        self.device.launches += 1 + 2 * self.steps
+
+    def _wide_backward(self, check: Callable[[], None] | None) -> None:
+        """The control points' cotangents back a stage a launch (cp_back_stage); the lock is
+        held."""
+        nd, sl, ml, cl_len = self._lengths()
+        rows = self.rows["n"]
+        n, c, h, L = np.int32(rows), np.float64(self.c), self.h, np.int64
+        b = self.buffers
+        for name in ("GQ", "GP"):
+            self.cl.enqueue_fill_buffer(self.device.queue, b[name], np.zeros(1), 0, b[name].size)
+        for k in range(self.steps - 1, -1, -1):
+            if check is not None:
+                check()
+            self._run(
+                "cp_back_stage",
+                rows,
+                16,
+                b["QM"],
+                b["PM"],
+                L(k * nd),
+                L(ml),
+                b["GQ"],
+                b["GP"],
+                np.float64(h),
+                b["CQ"],
+                b["CP"],
+                L((2 * k + 1) * nd),
+                L(cl_len),
+                b["MQ"],
+                b["MP"],
+                np.int32(0),
+                n,
+                c,
+            )
+            self._run(
+                "cp_back_stage",
+                rows,
+                16,
+                b["Q"],
+                b["P"],
+                L(k * nd),
+                L(sl),
+                b["MQ"],
+                b["MP"],
+                np.float64(0.5 * h),
+                b["CQ"],
+                b["CP"],
+                L(2 * k * nd),
+                L(cl_len),
+                b["GQ"],
+                b["GP"],
+                np.int32(1),
+                n,
+                c,
+            )
+        self.device.launches += 2 * self.steps
 
     def pullback(self, gx: np.ndarray, check: Callable[[], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(d/dq0, d/dp0) (n, dim) from the gradient ``gx`` (m, dim) at the final vertices
@@ -173,7 +314,10 @@ class DeviceShooting:
             self._write("GX", gx, "m")
             self._launch("x_backward", M, SPREAD, "Q P QM PM X XM GX E", n, m, s, c, h)
             self._launch("cp_vertices", 2 * self.steps * N, SPREAD, "Q P QM PM X XM E CQ CP", n, m, s, c)
-            self._launch("cp_backward", GROUP, GROUP, "Q P QM PM CQ CP GQ GP WA WB MQ MP", n, s, c, h)
+            if self.wide:
+                self._wide_backward(check)
+            else:
+                self._launch("cp_backward", GROUP, GROUP, "Q P QM PM CQ CP GQ GP MQ MP", n, s, c, h)
             gq, gp = self._read("GQ", "n", self._shot), self._read("GP", "n", self._shot)
             self.device.launches += 3
         return list(zip(gq, gp))
