@@ -12,9 +12,10 @@ time per iteration grows with vertices and control points.
 3. Time per evaluation of J and its gradient, split into the deformation (shooting and
    reverse pass, numpy) and the data term (the kernels), against the number of vertices
    (icospheres) and of control points (the grid's spacing).
-4. Sixteen registrations from one template evaluated in turn and as one batch
+4. The control points' path in one work-group against a launch a stage (the wide path).
+5. Sixteen registrations from one template evaluated in turn and as one batch
    (BatchObjective), against one alone.
-5. Deformetrica's Registration2 (six curves a skull, one deformation, an object its noise)
+6. Deformetrica's Registration2 (six curves a skull, one deformation, an object its noise)
    through POST /registrations, 100 iterations, next to Deformetrica 4.3's figures.
 
     python bench/registration.py                  # needs CURRENTS_TEST_DATA for 1 and 2
@@ -290,6 +291,34 @@ def scaling(rows: list, repeats: int):
         )
 
 
+def wide_path(rows: list, repeats: int):
+    """The control points' path in one work-group against a launch a stage over every core
+    (lddmm.cl's wide path; the service takes it from shooting.WIDE_ROWS padded control
+    points): the deformation's shooting and reverse pass alone, random states."""
+    from service.compute.shooting import WIDE_ROWS, DeviceShooting
+
+    dev = default_device()
+    rng = np.random.default_rng(0)
+    print(f"\nthe control points' path: one work-group or a launch a stage (wide from {WIDE_ROWS}), min of", repeats)
+    head = f"{'vertices':>8} {'ctrl pts':>8} {'one group ms':>12} {'wide ms':>8} {'one / wide':>10}"
+    print(head)
+    print("-" * len(head))
+    for m, n in ((162, 64), (2562, 125), (2562, 216), (2562, 343), (2562, 1331)):
+        x, q0, gx = rng.normal(size=(m, 3)), rng.normal(size=(n, 3)), rng.normal(size=(m, 3))
+        p0 = 0.01 * rng.normal(size=(n, 3))
+        ways = {w: DeviceShooting(dev, 0.3, 3, 20, n, m, wide=w) for w in (False, True)}
+        took: dict[bool, list[float]] = {w: [] for w in ways}
+        for _ in range(repeats):
+            for w, shooting in ways.items():
+                t = time.perf_counter()
+                shooting.shoot(q0, p0, x)
+                shooting.pullback(gx)
+                took[w].append(1000 * (time.perf_counter() - t))
+        one, wide = min(took[False]), min(took[True])
+        rows.append({"case": "wide path", "vertices": m, "control_points": n, "one_group_ms": one, "wide_ms": wide})
+        print(f"{m:>8} {n:>8} {one:>12.1f} {wide:>8.1f} {one / wide:>10.2f}", flush=True)
+
+
 def batched(rows: list, repeats: int, sizes=(16,)):
     """One template (an icosphere) onto B different targets, one deformation: B registrations
     evaluated apart (B x one Objective) and together (one BatchObjective: one launch a pass
@@ -380,6 +409,7 @@ def main(argv=None):
             skull_objects(client, Path(args.data), rows)
             hippocampi(client, Path(args.data), rows)
     scaling(rows, args.repeats)
+    wide_path(rows, args.repeats)
     batched(rows, args.repeats)
     results_file.write("registration", {"rows": rows}, args.json, default_device())
 

@@ -124,8 +124,13 @@ def _surfaces():
 @pytest.mark.parametrize("shapes", [_curves, _surfaces], ids=["curves", "surfaces"])
 @pytest.mark.parametrize(
     "metric",
-    [{"metric": "currents"}, {"metric": "varifold", "orientation": "unoriented"}],
-    ids=["currents", "varifold"],
+    [
+        {"metric": "currents"},
+        {"metric": "varifold", "orientation": "unoriented"},
+        {"metric": "varifold", "orientation": "oriented"},
+        {"metric": "normal_cycles"},
+    ],
+    ids=["currents", "varifold", "oriented-varifold", "normal-cycles"],
 )
 def test_the_gradient_of_J_matches_finite_differences(shapes, metric, device):
     S, T = shapes()

@@ -222,7 +222,8 @@ class Objective:
         if np.all(np.isfinite(final)):
             return None
         self.last_data_terms = [math.inf] * len(self.terms)
-        return math.inf, math.inf, lddmm.regularity(q0, p0, self.c)
+        with np.errstate(over="ignore", invalid="ignore"):  # such momenta's p'Kp may overflow too
+            return math.inf, math.inf, lddmm.regularity(q0, p0, self.c)
 
     def total(self, q0: np.ndarray, p0: np.ndarray, weighted: float) -> tuple[float, float, float]:
         """(J, D, regularity): J = sum_k w_k D_k + p0' K p0, D the objects' D_k summed."""
