@@ -1,0 +1,297 @@
+"""Spectral currents: a shape as the Fourier coefficients of its current, so that inner
+products between shapes are weighted dot products and a database's Gram matrix one matrix
+product (docs/metrics.md, "Spectral inner products").
+
+For a Gaussian point kernel (one lengthscale or several, summed) and a pairing that is a
+finite sum of products, pair(a, b) = phi(a) . phi(b) (``FEATURES``),
+
+    <S, T> = sum_ij k(p_i - q_j) phi(a_i) . phi(b_j)
+           ~ sum_k w_k Re(A_k . conj(B_k)),   A_k = sum_i phi(a_i) exp(i w_k . p_i),
+
+over the frequencies w_k = 2 pi k / L of a period L longer than the shapes' extent plus the
+kernel's reach, with w_k = (1 / L^d) sum_s (2 pi l_s^2)^(d/2) exp(-l_s^2 |w_k|^2 / 2) the
+periodised kernel's Fourier weights. The A_k are one type-1 non-uniform FFT a feature
+(finufft). Three errors, each bounded or estimated per pair (``Grid``, ``pair_error``):
+
+- periodisation (the images of the kernel one period away): rigorous, a Gaussian tail;
+- truncation (the modes outside the ball |w| <= Omega left out): rigorous, the weights of
+  the modes left out, summed;
+- the NUFFT's own error: finufft documents the relative l2 error of its output as about its
+  tolerance; an estimate, not a bound.
+
+Modes come in conjugate pairs for real features, so only a half-space of the ball is kept
+(with twice the weight); a shape's coefficients are then one real vector v (``Spectrum``)
+with <S, T> ~ v_S . v_T.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from ..domain.metrics import BoundMetric, Plan
+from ..domain.shapes import Shape
+
+EPS64 = 2.0**-53
+
+
+def _dot(a: np.ndarray) -> np.ndarray:
+    return a
+
+
+def _varifold_unoriented(a: np.ndarray) -> np.ndarray:
+    """w u (x) u of (u, w): (u . u')^2 w w' = sum_ab (w u_a u_b)(w' u'_a u'_b), the upper
+    triangle kept with the off-diagonal entries times sqrt(2)."""
+    u, w = a[:, :-1], a[:, -1]
+    d = u.shape[1]
+    cols = []
+    for i in range(d):
+        for j in range(i, d):
+            cols.append((1.0 if i == j else math.sqrt(2.0)) * w * u[:, i] * u[:, j])
+    return np.stack(cols, axis=1)
+
+
+def _dotdot(a: np.ndarray) -> np.ndarray:
+    """a1 (x) a2 of (a1, a2): <a1, b1> <a2, b2> = (a1 (x) a2) . (b1 (x) b2)."""
+    h = a.shape[1] // 2
+    return np.asarray((a[:, :h, None] * a[:, None, h:]).reshape(len(a), h * h))
+
+
+# pair(a, b) = phi(a) . phi(b): the pairings a spectral representation applies to
+FEATURES: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    "dot": _dot,
+    "varifold_unoriented": _varifold_unoriented,
+    "dotdot": _dotdot,
+}
+
+# why the others keep the exact path
+NOT_SPECTRAL = {
+    "varifold_oriented": "the oriented varifold's exp(<u, u'>) is not a finite sum of products of the two normals",
+    "cauchy": "the Cauchy kernel's Fourier transform decays as exp(-l |w|) and its tail as 1 / r^2: "
+    "no grid of a reasonable size bounds its periodisation",
+}
+
+
+def why_not(metric: BoundMetric) -> str | None:
+    """Why ``metric`` has no spectral representation (None: it has one)."""
+    if metric.spec.kernel != "gaussian":
+        return NOT_SPECTRAL["cauchy"]
+    if metric.spec.metric == "varifold" and (metric.spec.orientation or "oriented") == "oriented":
+        return NOT_SPECTRAL["varifold_oriented"]
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class Grid:
+    """The frequencies of a set of shapes compared under one Gaussian kernel.
+
+    dim : 2 or 3
+    centre : (dim,) the box's centre, the origin of every shape's phases
+    period : L
+    modes : N, odd: integer frequencies -(N - 1) / 2 .. (N - 1) / 2 an axis
+    kept : (K,) flat indices (in the (N,) * dim cube, C order) of the modes kept
+    weights : (K,) w_k of the kept modes, twice for those whose conjugate is left out
+    truncation : sum of w_k over every mode left out of the ball (both halves)
+    periodisation : sum over the lengthscales of (1 + tau_s)^dim - 1, the images' share
+    tolerance : the NUFFT's
+    """
+
+    dim: int
+    centre: tuple[float, ...]
+    period: float
+    modes: int
+    kept: np.ndarray
+    weights: np.ndarray
+    truncation: float
+    periodisation: float
+    tolerance: float
+
+    @property
+    def size(self) -> int:
+        """Numbers in one feature's part of a ``Spectrum`` vector (real and imaginary parts)."""
+        return 2 * len(self.kept)
+
+
+def _tail_1d(sigma: float, period: float, start: int) -> float:
+    """sum_{|k| >= start} sqrt(2 pi) sigma / L exp(-sigma^2 (2 pi k / L)^2 / 2), summed
+    term by term from the largest (no cancellation)."""
+    total, k = 0.0, start
+    step = 2.0 * math.pi / period
+    while True:
+        term = math.sqrt(2.0 * math.pi) * sigma / period * math.exp(-0.5 * (sigma * step * k) ** 2)
+        total += 2.0 * term
+        if term < 1e-300 or term < 1e-18 * total:
+            return total
+        k += 1
+
+
+def _all_1d(sigma: float, period: float) -> float:
+    return _tail_1d(sigma, period, 1) + math.sqrt(2.0 * math.pi) * sigma / period
+
+
+def make_grid(
+    lo: np.ndarray,
+    hi: np.ndarray,
+    lengthscales: Sequence[float],
+    tolerance: float = 1e-10,
+    nufft_tolerance: float = 1e-12,
+) -> Grid:
+    """The grid for shapes inside the box [lo, hi] (dim,) under the Gaussian kernel of
+    ``lengthscales``: the period the extent plus the reach where the widest scale falls
+    below ``tolerance``, the ball where the narrowest's weights do."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    dim = len(lo)
+    extent = float(np.max(hi - lo))
+    ls = [float(v) for v in lengthscales]
+    r = math.sqrt(2.0 * math.log(1.0 / tolerance))
+    period = max(extent + r * max(ls), 1e-300) * (1.0 + 1e-9)
+    omega = r / min(ls)
+    half = int(math.ceil(omega * period / (2.0 * math.pi)))
+    n = 2 * half + 1
+    k = np.arange(-half, half + 1, dtype=float)
+    axes = np.meshgrid(*([k] * dim), indexing="ij")
+    k2 = sum(a * a for a in axes).reshape(-1)
+    w2 = (2.0 * math.pi / period) ** 2 * k2
+    ghat = np.zeros_like(w2)
+    for s in ls:
+        ghat += (2.0 * math.pi * s * s) ** (dim / 2.0) * np.exp(-0.5 * s * s * w2)
+    ghat /= period**dim
+    # the half-space: the first nonzero integer coordinate (last axis first) positive
+    flat = np.stack([a.reshape(-1) for a in axes], axis=1)
+    first = np.zeros(len(flat))
+    for axis in range(dim - 1, -1, -1):
+        first = np.where(first == 0, flat[:, axis], first)
+    ball = k2 * (2.0 * math.pi / period) ** 2 <= omega * omega
+    kept = np.nonzero(ball & (first >= 0))[0]
+    weights = np.where(first[kept] > 0, 2.0 * ghat[kept], ghat[kept])
+    # what is left out: the cube's modes outside the ball, and those outside the cube
+    outside_cube = 0.0
+    for s in ls:
+        total_1d, tail_1d = _all_1d(s, period), _tail_1d(s, period, half + 1)
+        outside_cube += dim * tail_1d * total_1d ** (dim - 1)
+    truncation = float(ghat[~ball].sum()) + outside_cube
+    periodisation = 0.0
+    for s in ls:
+        tau, m = 0.0, 1
+        while True:
+            gap = m * period - extent
+            term = math.exp(-0.5 * (gap / s) ** 2)
+            tau += 2.0 * term
+            if term < 1e-300 or term < 1e-18 * tau:
+                break
+            m += 1
+        periodisation += math.expm1(dim * math.log1p(tau))
+    centre = tuple(float(v) for v in 0.5 * (lo + hi))
+    return Grid(dim, centre, period, n, kept, weights, truncation, periodisation, nufft_tolerance)
+
+
+@dataclasses.dataclass(frozen=True)
+class Spectrum:
+    """A shape's spectral representation on one grid: ``vector`` (size,) with
+    <S, T> ~ v_S . v_T, ``mass`` sum_i |phi(a_i)| over every term (scaled: the bounds'
+    factor), and the NUFFT error estimate's factors ``norm`` |A| and ``weighted`` |w A|
+    (over the kept modes, every term)."""
+
+    vector: np.ndarray
+    mass: float
+    norm: float
+    weighted: float
+
+
+def _transform(points: np.ndarray, strengths: np.ndarray, grid: Grid) -> np.ndarray:
+    """A_k (F, K) of the kept modes: sum_i strengths[f, i] exp(i k . x_i) with x the points
+    (m, dim) as phases of the period around the grid's centre."""
+    import finufft
+
+    x = (2.0 * math.pi / grid.period) * (points - np.asarray(grid.centre))
+    c = np.ascontiguousarray(strengths, dtype=np.complex128)
+    shape = (grid.modes,) * grid.dim
+    if grid.dim == 2:
+        out = finufft.nufft2d1(x[:, 0].copy(), x[:, 1].copy(), c, shape, eps=grid.tolerance, isign=1)
+    else:
+        out = finufft.nufft3d1(x[:, 0].copy(), x[:, 1].copy(), x[:, 2].copy(), c, shape, eps=grid.tolerance, isign=1)
+    return np.asarray(out).reshape(len(c), -1)[:, grid.kept]
+
+
+def spectrum(plan: Plan, grid: Grid) -> Spectrum:
+    """The ``Spectrum`` of a shape's ``plan`` (every term spectral: ``why_not`` is None) on
+    ``grid``; the terms' vectors scaled by the square roots of their scales, one after the
+    other."""
+    parts, mass, norm2, weighted2 = [], 0.0, 0.0, 0.0
+    root = np.sqrt(grid.weights)
+    for term in plan.terms:
+        if term.scale <= 0:
+            raise ValueError("a spectral term needs a positive scale")
+        phi = FEATURES[term.kernel.pairing](term.elements.attrs)
+        scale = math.sqrt(term.scale)
+        if len(phi) == 0:
+            parts.append(np.zeros(phi.shape[1] * grid.size))
+            continue
+        a = _transform(term.elements.points, phi.T, grid)
+        mass += scale * float(np.sqrt((phi * phi).sum(axis=1)).sum())
+        norm2 += term.scale * float((np.abs(a) ** 2).sum())
+        weighted2 += term.scale * float((np.abs(a * grid.weights) ** 2).sum())
+        ra = scale * a * root
+        parts.append(np.concatenate([ra.real, ra.imag], axis=1).reshape(-1))
+    return Spectrum(np.concatenate(parts), mass, math.sqrt(norm2), math.sqrt(weighted2))
+
+
+def pair_error(grid: Grid, s: Spectrum, t: Spectrum) -> tuple[float, float]:
+    """(bound, estimate) on |v_S . v_T - <S, T>|: the periodisation's and the truncation's
+    rigorous bound with the dot product's rounding, and the NUFFT's estimate."""
+    bound = (grid.periodisation + grid.truncation) * s.mass * t.mass
+    bound += 2.0 * len(s.vector) * EPS64 * float(np.linalg.norm(s.vector) * np.linalg.norm(t.vector))
+    estimate = grid.tolerance * (s.norm * t.weighted + s.weighted * t.norm)
+    return bound, estimate
+
+
+def grid_for(shapes: Sequence[Shape], metric: BoundMetric, tolerance: float = 1e-10) -> Grid:
+    """The grid of a set of shapes (already in the metric's dimension) under ``metric``."""
+    pts = [p for s in shapes for p in (s.vertices,) if len(p)]
+    lo = np.min([p.min(axis=0) for p in pts], axis=0)
+    hi = np.max([p.max(axis=0) for p in pts], axis=0)
+    ls = metric.spec.lengthscale
+    return make_grid(lo, hi, ls if isinstance(ls, tuple) else (ls,), tolerance)
+
+
+def squared_distances(
+    spectra: Sequence[Spectrum], grid: Grid, block: int = 256
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(d^2, bound, estimate) (N, N) of every pair: d^2 = n_i + n_j - 2 G_ij with G = V V'
+    (blocked: at most ``block`` rows of V' at once beside V), each entry's bound the three
+    inner products' (``pair_error``) and its estimate likewise."""
+    V = np.stack([s.vector for s in spectra])
+    count = len(spectra)
+    norms = np.einsum("ij,ij->i", V, V)
+    G = np.empty((count, count))
+    for i in range(0, count, block):
+        G[i : i + block] = V[i : i + block] @ V.T
+    d2 = (norms[:, None] + norms[None, :]) - 2.0 * G
+    np.fill_diagonal(d2, 0.0)
+    mass = np.array([s.mass for s in spectra])
+    nrm = np.array([s.norm for s in spectra])
+    wtd = np.array([s.weighted for s in spectra])
+    vlen = np.sqrt(norms)
+    per_mass = (grid.periodisation + grid.truncation) * mass
+    rounding = 2.0 * V.shape[1] * EPS64 * vlen
+    # <S,S> + <T,T> - 2 <S,T>: each inner product's bound, summed
+    bound = (
+        (per_mass * mass)[:, None]
+        + (per_mass * mass)[None, :]
+        + 2.0 * per_mass[:, None] * mass[None, :]
+        + (rounding * vlen)[:, None]
+        + (rounding * vlen)[None, :]
+        + 2.0 * rounding[:, None] * vlen[None, :]
+        + 4.0 * EPS64 * (norms[:, None] + norms[None, :])
+    )
+    est = grid.tolerance * (
+        2.0 * (nrm * wtd)[:, None]
+        + 2.0 * (nrm * wtd)[None, :]
+        + 2.0 * (nrm[:, None] * wtd[None, :] + wtd[:, None] * nrm[None, :])
+    )
+    np.fill_diagonal(bound, 0.0)
+    np.fill_diagonal(est, 0.0)
+    return d2, bound, est
