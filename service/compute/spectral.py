@@ -201,25 +201,39 @@ class Spectrum:
     weighted: float
 
 
-def _transform(points: np.ndarray, strengths: np.ndarray, grid: Grid) -> np.ndarray:
-    """A_k (F, K) of the kept modes: sum_i strengths[f, i] exp(i k . x_i) with x the points
-    (m, dim) as phases of the period around the grid's centre."""
-    import finufft
+class Transforms:
+    """The type-1 NUFFTs of one grid, one finufft plan a feature count, made once and reused
+    for every shape (a plan's set-up, FFTW's included, is most of a small shape's cost). Not
+    for several threads at once."""
 
-    x = (2.0 * math.pi / grid.period) * (points - np.asarray(grid.centre))
-    c = np.ascontiguousarray(strengths, dtype=np.complex128)
-    shape = (grid.modes,) * grid.dim
-    if grid.dim == 2:
-        out = finufft.nufft2d1(x[:, 0].copy(), x[:, 1].copy(), c, shape, eps=grid.tolerance, isign=1)
-    else:
-        out = finufft.nufft3d1(x[:, 0].copy(), x[:, 1].copy(), x[:, 2].copy(), c, shape, eps=grid.tolerance, isign=1)
-    return np.asarray(out).reshape(len(c), -1)[:, grid.kept]
+    def __init__(self, grid: Grid):
+        self.grid = grid
+        self._plans: dict[int, object] = {}
+
+    def __call__(self, points: np.ndarray, strengths: np.ndarray) -> np.ndarray:
+        """A_k (F, K) of the kept modes: sum_i strengths[f, i] exp(i k . x_i), x the points
+        (m, dim) as phases of the period around the grid's centre."""
+        import finufft
+
+        grid = self.grid
+        features = len(strengths)
+        plan = self._plans.get(features)
+        if plan is None:
+            plan = self._plans[features] = finufft.Plan(
+                1, (grid.modes,) * grid.dim, n_trans=features, eps=grid.tolerance, isign=1
+            )
+        x = (2.0 * math.pi / grid.period) * (points - np.asarray(grid.centre))
+        plan.setpts(*(np.ascontiguousarray(x[:, axis]) for axis in range(grid.dim)))  # type: ignore[attr-defined]
+        c = np.ascontiguousarray(strengths, dtype=np.complex128)
+        out = plan.execute(c if features > 1 else c[0])  # type: ignore[attr-defined]
+        return np.asarray(out).reshape(features, -1)[:, grid.kept]
 
 
-def spectrum(plan: Plan, grid: Grid) -> Spectrum:
+def spectrum(plan: Plan, grid: Grid, transforms: Transforms | None = None) -> Spectrum:
     """The ``Spectrum`` of a shape's ``plan`` (every term spectral: ``why_not`` is None) on
     ``grid``; the terms' vectors scaled by the square roots of their scales, one after the
-    other."""
+    other. ``transforms``: the grid's, kept for the next shape."""
+    transforms = transforms or Transforms(grid)
     parts, mass, norm2, weighted2 = [], 0.0, 0.0, 0.0
     root = np.sqrt(grid.weights)
     for term in plan.terms:
@@ -230,13 +244,19 @@ def spectrum(plan: Plan, grid: Grid) -> Spectrum:
         if len(phi) == 0:
             parts.append(np.zeros(phi.shape[1] * grid.size))
             continue
-        a = _transform(term.elements.points, phi.T, grid)
+        a = transforms(term.elements.points, phi.T)
         mass += scale * float(np.sqrt((phi * phi).sum(axis=1)).sum())
         norm2 += term.scale * float((np.abs(a) ** 2).sum())
         weighted2 += term.scale * float((np.abs(a * grid.weights) ** 2).sum())
         ra = scale * a * root
         parts.append(np.concatenate([ra.real, ra.imag], axis=1).reshape(-1))
     return Spectrum(np.concatenate(parts), mass, math.sqrt(norm2), math.sqrt(weighted2))
+
+
+def spectra(plans: Sequence[Plan], grid: Grid) -> list[Spectrum]:
+    """``spectrum`` of every plan, with one set of transforms."""
+    transforms = Transforms(grid)
+    return [spectrum(p, grid, transforms) for p in plans]
 
 
 def pair_error(grid: Grid, s: Spectrum, t: Spectrum) -> tuple[float, float]:
