@@ -111,7 +111,10 @@ def test_a_cancelled_registration_resumed_goes_on_from_its_checkpoint(client):
     done = wait(client, job, timeout=120)
     result = client.get(f"/jobs/{job}/result").json()
     n = result["iterations"]
-    assert done["status"] == "succeeded" and stopped < n <= total and len(result["history"]) == n + 1
+    # the checkpoint is at least the progress seen (one UPDATE writes both), so the history
+    # keeps at least 150 iterations; the restarted L-BFGS may end before the total, saying why
+    assert done["status"] == "succeeded" and 150 <= n <= total and len(result["history"]) == n + 1
+    assert n == total or "ITERATIONS REACHED LIMIT" not in result["message"]
     assert [h["iteration"] for h in result["history"]] == list(range(n + 1))
     # the iterations after the checkpoint only: a run from the start takes one evaluation an
     # iteration at least
