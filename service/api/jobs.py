@@ -153,8 +153,9 @@ def labelled_result(ctx: AppContext, job: dict, partial: bool) -> LabelledMatrix
     rows = job["rows"]
     cols = rows if job["columns"] is None else job["columns"]
     kept = ctx.store.job_result(job["id"]) if job["status"] == "succeeded" else None
+    estimates = None
     if kept is not None:
-        (d2, bounds), partial = kept, False
+        (d2, bounds, estimates), partial = kept, False
     else:
         d2, bounds = ctx.jobs.partial_matrix(job)
     # the labels of the job's owner: other owners of the same geometry have their own
@@ -168,6 +169,8 @@ def labelled_result(ctx: AppContext, job: dict, partial: bool) -> LabelledMatrix
         [label(names[s], s) for s in cols],
         MetricSpec.from_key(job["metric_key"]).to_dict(),
         partial,
+        "exact" if estimates is None else "spectral",
+        estimates,
     )
 
 

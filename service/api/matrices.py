@@ -6,6 +6,7 @@ import dataclasses
 
 from fastapi import APIRouter
 
+from ..compute.matrix import check_method
 from ..compute.pair_kernel import range_precision
 from ..domain.errors import InvalidRequest, NotFound, TooLarge
 from ..domain.metrics import MetricSpec, bind_matrix
@@ -61,6 +62,8 @@ def create_matrix_job(req: MatrixRequest, ctx: Context, caller: CallerDep):
     bound = bind_matrix(spec, [(r["kind"], r["dim"]) for r in records])
     # numbers no precision holds: 422 now, as /distances answers (auto with coordinates single
     # cannot square runs in double)
-    spec = range_precision([ctx.shapes.get(r["id"]) for r in records], bound.spec)
+    loaded = [ctx.shapes.get(r["id"]) for r in records]
+    spec = range_precision(loaded, bound.spec)
+    check_method(loaded, bound)
     job = MatrixJob(rows, req.columns, dataclasses.replace(bound, spec=spec), ctx.jobs.tile_evaluations)
     return job_accepted(ctx.jobs.submit(job, owner=caller.owner))

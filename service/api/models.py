@@ -295,7 +295,13 @@ class MatrixResult(BaseModel):
         description="bounds on |squared_distance - exact| from float rounding (null where unknown)"
     )
     distances: list[list[float | None]]
+    error_estimates: list[list[float | None]] | None = Field(
+        None,
+        description="spectral only: the NUFFT's estimated error of each entry (an estimate, not a bound; "
+        "error_bounds holds the rigorous part)",
+    )
     metric: dict[str, Any]
+    method: Literal["exact", "spectral"] = Field(description="which computed the matrix (the metric's method)")
     partial: bool
 
 

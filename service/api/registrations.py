@@ -7,7 +7,7 @@ from fastapi import APIRouter
 
 from ..compute.lddmm import footprint  # (compute.registration imports scipy: not at start-up)
 from ..domain.deformation import Deformation, check_noise_std, per_object
-from ..domain.errors import InvalidRequest, TooLarge
+from ..domain.errors import InvalidRequest, MetricError, TooLarge
 from ..domain.metrics import BoundMetric, MetricSpec, bind_objects
 from ..domain.shapes import Shape
 from ..jobs.distances import evaluations
@@ -83,6 +83,10 @@ def create_registration_job(req: RegistrationRequest, ctx: Context, caller: Call
     sources = [visible_shape(ctx, caller, i) for i in source_ids]
     targets = [visible_shape(ctx, caller, i) for i in target_ids]
     bound = bind_objects(specs, sources, targets)  # checked here, once, as the deformation below
+    if any(b.spec.method == "spectral" for b in bound):
+        raise MetricError(
+            "method", "method spectral applies to matrices (POST /matrices) so far: a registration's data term is exact"
+        )
     deformation = Deformation.parse(req.deformation.model_dump())
     for sigma in noise:
         check_noise_std(sigma)

@@ -19,7 +19,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from ..domain.errors import OutOfRange
+from ..domain.errors import MetricError, OutOfRange
 from ..domain.metrics import (
     AUTO_TOLERANCE,
     EPS64,
@@ -512,6 +512,12 @@ def squared_distance(
         raise ValueError(f"gradient must be one of {', '.join(GRADIENTS)}; got {gradient!r}")
     bound, ids, shapes = _prepare(source, target, metric)
     spec = bound.spec
+    if spec.method == "spectral":
+        raise MetricError(
+            "method",
+            "method spectral applies to matrices (POST /matrices) so far: a distance, its gradient and a "
+            "registration's data term are summed exactly (method exact or auto)",
+        )
     want = gradient_sides(gradient)
     dev = _device(device)
     if not isinstance(self_terms, dict):
@@ -562,6 +568,8 @@ def source_distances(
     summed). A truncated metric (a tolerance) sums each pair on its own, as do the pairs of a
     batch whose numbers do not fit a precision that precision auto tried first."""
     dev = _device(device)
+    if metric.spec.method == "spectral":
+        raise MetricError("method", "method spectral applies to matrices (POST /matrices) so far")
     known = [{} if t is None else t for t in (target_terms or [None] * len(pairs))]
     if metric.spec.tolerance > 0:
         return [

@@ -15,7 +15,9 @@ from typing import Any
 
 import numpy as np
 
+from ..domain.errors import InvalidRequest
 from ..domain.metrics import (
+    AUTO_TOLERANCE,
     EPS64,
     BoundMetric,
     MetricSpec,
@@ -318,17 +320,28 @@ class MatrixRun:
         return d2, bounds
 
 
-def compute_matrix(
+@dataclasses.dataclass
+class MatrixAnswer:
+    """A matrix in-process: squared distances and their bounds (r, c), the ``method`` that
+    computed them, and a spectral matrix's NUFFT ``error_estimates`` (None: exact)."""
+
+    squared_distances: np.ndarray
+    error_bounds: np.ndarray
+    method: str
+    error_estimates: np.ndarray | None = None
+
+
+def solve_matrix(
     shapes: list[Shape],
     columns: list[Shape] | None,
     metric: dict[str, Any] | MetricSpec | BoundMetric,
     device: Device,
     progress: Callable[[int, int], None] | None = None,
     tile_evaluations: int = DEFAULT_TILE_EVALUATIONS,
-    with_bounds: bool = False,
-) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
-    """Squared distances between ``shapes`` (square) or ``shapes`` x ``columns``, in-process
-    (and their error bounds, with ``with_bounds``).
+) -> MatrixAnswer:
+    """Squared distances between ``shapes`` (square) or ``shapes`` x ``columns``, in-process,
+    by the method ``choose_method`` picks (auto keeps the spectral path only where its
+    bounds hold what precision auto promises).
 
     Shapes of equal geometry (the same content hash) are computed once and give equal
     rows. ``progress(done_pairs, total_pairs)`` is called after every tile.
@@ -337,6 +350,15 @@ def compute_matrix(
         raise ValueError("a matrix needs at least one shape")
     kinds = [(s.kind, s.dim) for s in [*shapes, *(columns or [])]]
     bound = metric if isinstance(metric, BoundMetric) else bind_matrix(metric, kinds)
+    check_method([*shapes, *(columns or [])], bound)
+    if choose_method(shapes, columns, bound) == "spectral":
+        by_spectra = spectral_matrix(shapes, columns, bound)
+        if bound.spec.method == "spectral" or by_spectra.holds(AUTO_TOLERANCE):
+            if progress:
+                progress(1, 1)
+            return MatrixAnswer(
+                by_spectra.squared_distances, by_spectra.error_bounds, "spectral", by_spectra.error_estimates
+            )
     ids = [s.content_hash() for s in shapes]
     col_ids = None if columns is None else [s.content_hash() for s in columns]
     by_id = {sid: s for sid, s in zip(ids + (col_ids or []), list(shapes) + list(columns or []))}
@@ -358,4 +380,114 @@ def compute_matrix(
         for t in range(len(second.tiles)):
             values[offset + t] = second.run_tile(t)
     d2, bounds = run.assemble(terms, values, terms2)
-    return (d2, bounds) if with_bounds else d2
+    return MatrixAnswer(d2, bounds, "exact")
+
+
+def compute_matrix(
+    shapes: list[Shape],
+    columns: list[Shape] | None,
+    metric: dict[str, Any] | MetricSpec | BoundMetric,
+    device: Device,
+    progress: Callable[[int, int], None] | None = None,
+    tile_evaluations: int = DEFAULT_TILE_EVALUATIONS,
+    with_bounds: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """``solve_matrix``'s squared distances (and their error bounds, with ``with_bounds``;
+    a spectral matrix's leave its NUFFT estimate out)."""
+    answer = solve_matrix(shapes, columns, metric, device, progress, tile_evaluations)
+    return (answer.squared_distances, answer.error_bounds) if with_bounds else answer.squared_distances
+
+
+@dataclasses.dataclass
+class SpectralMatrix:
+    """A matrix by the spectral path: squared distances, their rigorous bounds and the
+    NUFFT's error estimates (r, c)."""
+
+    squared_distances: np.ndarray
+    error_bounds: np.ndarray
+    error_estimates: np.ndarray
+    scale: np.ndarray  # (r, c) <S,S> + <T,T> of every entry, by the same path
+
+    def holds(self, tolerance: float) -> bool:
+        """Whether every entry's bound and estimate are within ``tolerance`` (<S,S> + <T,T>):
+        what precision auto promises, which an auto matrix keeps the spectral path for."""
+        return bool(np.all(self.error_bounds + self.error_estimates <= tolerance * self.scale))
+
+
+def choose_method(shapes: Sequence[Shape], columns: Sequence[Shape] | None, bound: BoundMetric) -> str:
+    """ "exact" or "spectral" for a matrix under ``bound``: as its method asks, and for auto
+    the spectral path where it applies and the cost model (``spectral.costs``) finds it
+    ``spectral.MARGIN`` times cheaper. Method spectral where it does not apply is refused
+    when the metric is parsed (``metric_schema``)."""
+    from . import spectral
+
+    method = bound.spec.method
+    if method != "auto":
+        return method
+    if bound.spec.spectral_refusal is not None:
+        return "exact"
+    everyone = [s.embedded(bound.dim) for s in [*shapes, *(columns or [])]]
+    if spectral.fits(everyone, bound) is not None:
+        return "exact"
+    grid = spectral.grid_for(everyone, bound)
+    concrete = bound.with_precision("double")
+    features = spectral.features_of(concrete.plan(everyone[0]))
+    sizes = [s.n_elements for s in shapes]
+    column_sizes = None if columns is None else [s.n_elements for s in columns]
+    exact, by_spectra = spectral.costs(sizes, column_sizes, features, grid, bound.spec.precision)
+    return "spectral" if by_spectra * spectral.MARGIN < exact else "exact"
+
+
+def spectral_matrix(
+    shapes: Sequence[Shape],
+    columns: Sequence[Shape] | None,
+    bound: BoundMetric,
+    check: Callable[[], None] | None = None,
+) -> SpectralMatrix:
+    """The matrix of ``shapes`` (square) or ``shapes`` x ``columns`` by the spectral path:
+    one grid for all, each shape's coefficients once (``check()`` before each), one blocked
+    product. Shapes of one geometry give equal rows, as exact matrices do."""
+    from . import spectral
+
+    rows = [s.embedded(bound.dim) for s in shapes]
+    cols = None if columns is None else [s.embedded(bound.dim) for s in columns]
+    grid = spectral.grid_for(rows + (cols or []), bound)
+    concrete = bound.with_precision("double")
+    transforms = spectral.Transforms(grid)
+    known: dict[str, spectral.Spectrum] = {}
+
+    def of(shape: Shape) -> spectral.Spectrum:
+        key = shape.content_hash()
+        if key not in known:
+            if check is not None:
+                check()
+            known[key] = spectral.spectrum(concrete.plan(shape), grid, transforms)
+        return known[key]
+
+    row_spectra = [of(s) for s in rows]
+    col_spectra = None if cols is None else [of(s) for s in cols]
+    d2, b, e = spectral.squared_distances(row_spectra, grid, columns=col_spectra)
+    energy_rows = np.array([float(v.vector @ v.vector) for v in row_spectra])
+    energy_cols = energy_rows if col_spectra is None else np.array([float(v.vector @ v.vector) for v in col_spectra])
+    scale = energy_rows[:, None] + energy_cols[None, :]
+    if cols is None:  # one geometry twice: d^2 is 0, as the exact path gives it
+        ids = [s.content_hash() for s in rows]
+        same = np.array([[a == c for c in ids] for a in ids])
+        d2[same], b[same], e[same] = 0.0, 0.0, 0.0
+    return SpectralMatrix(d2, b, e, scale)
+
+
+def check_method(shapes: Sequence[Shape], bound: BoundMetric) -> None:
+    """Refuse (InvalidRequest) method spectral where its grid would not fit: before a job
+    is accepted."""
+    from . import spectral
+
+    if bound.spec.method != "spectral":
+        return
+    n = spectral.fits([s.embedded(bound.dim) for s in shapes], bound)
+    if n is not None:
+        raise InvalidRequest(
+            f"method spectral: these shapes at this lengthscale need a grid of {n}^{bound.dim} modes, more than "
+            f"{spectral.MAX_CUBE:,}: use a larger lengthscale, or method exact or auto",
+            code="bad-metric",
+        )

@@ -67,21 +67,10 @@ FEATURES: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "dotdot": _dotdot,
 }
 
-# why the others keep the exact path
-NOT_SPECTRAL = {
-    "varifold_oriented": "the oriented varifold's exp(<u, u'>) is not a finite sum of products of the two normals",
-    "cauchy": "the Cauchy kernel's Fourier transform decays as exp(-l |w|) and its tail as 1 / r^2: "
-    "no grid of a reasonable size bounds its periodisation",
-}
-
 
 def why_not(metric: BoundMetric) -> str | None:
     """Why ``metric`` has no spectral representation (None: it has one)."""
-    if metric.spec.kernel != "gaussian":
-        return NOT_SPECTRAL["cauchy"]
-    if metric.spec.metric == "varifold" and (metric.spec.orientation or "oriented") == "oriented":
-        return NOT_SPECTRAL["varifold_oriented"]
-    return None
+    return metric.spec.spectral_refusal
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,6 +121,28 @@ def _all_1d(sigma: float, period: float) -> float:
     return _tail_1d(sigma, period, 1) + math.sqrt(2.0 * math.pi) * sigma / period
 
 
+MAX_CUBE = 2**24  # modes of a grid's cube (its FFT's): beyond, the spectral path is refused
+
+
+def modes_for(extent: float, lengthscales: Sequence[float], tolerance: float = 1e-10) -> int:
+    """Integer frequencies an axis of the grid ``make_grid`` makes for shapes ``extent``
+    across (odd), without making it."""
+    r = math.sqrt(2.0 * math.log(1.0 / tolerance))
+    period = max(extent + r * max(lengthscales), 1e-300) * (1.0 + 1e-9)
+    turns = r / min(lengthscales) * period / (2.0 * math.pi)
+    return 2 * int(math.ceil(turns)) + 1 if turns < 2**40 else 2**41 + 1
+
+
+def fits(shapes: Sequence[Shape], metric: BoundMetric, tolerance: float = 1e-10) -> int | None:
+    """None where a grid for ``shapes`` fits in MAX_CUBE modes, else its modes an axis."""
+    pts = [s.vertices for s in shapes if len(s.vertices)]
+    lo = np.min([p.min(axis=0) for p in pts], axis=0)
+    hi = np.max([p.max(axis=0) for p in pts], axis=0)
+    ls = metric.spec.lengthscale
+    n = modes_for(float(np.max(hi - lo)), ls if isinstance(ls, tuple) else (ls,), tolerance)
+    return None if float(n) ** metric.dim <= MAX_CUBE else n
+
+
 def make_grid(
     lo: np.ndarray,
     hi: np.ndarray,
@@ -149,8 +160,10 @@ def make_grid(
     r = math.sqrt(2.0 * math.log(1.0 / tolerance))
     period = max(extent + r * max(ls), 1e-300) * (1.0 + 1e-9)
     omega = r / min(ls)
-    half = int(math.ceil(omega * period / (2.0 * math.pi)))
-    n = 2 * half + 1
+    n = modes_for(extent, ls, tolerance)
+    if float(n) ** dim > MAX_CUBE:
+        raise ValueError(f"a grid of {n}^{dim} modes: more than {MAX_CUBE}")
+    half = n // 2
     k = np.arange(-half, half + 1, dtype=float)
     axes = np.meshgrid(*([k] * dim), indexing="ij")
     k2 = sum(a * a for a in axes).reshape(-1)
@@ -278,40 +291,86 @@ def grid_for(shapes: Sequence[Shape], metric: BoundMetric, tolerance: float = 1e
 
 
 def squared_distances(
-    spectra: Sequence[Spectrum], grid: Grid, block: int = 256
+    spectra: Sequence[Spectrum], grid: Grid, block: int = 256, columns: Sequence[Spectrum] | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(d^2, bound, estimate) (N, N) of every pair: d^2 = n_i + n_j - 2 G_ij with G = V V'
-    (blocked: at most ``block`` rows of V' at once beside V), each entry's bound the three
-    inner products' (``pair_error``) and its estimate likewise."""
+    """(d^2, bound, estimate) (N, N) of every pair (or (N, M) against ``columns``):
+    d^2 = n_i + n_j - 2 G_ij with G = V W' (blocked: ``block`` rows of V at once), each
+    entry's bound the three inner products' (``pair_error``) and its estimate likewise;
+    a square matrix's diagonal 0."""
+    cols = spectra if columns is None else columns
     V = np.stack([s.vector for s in spectra])
-    count = len(spectra)
-    norms = np.einsum("ij,ij->i", V, V)
-    G = np.empty((count, count))
-    for i in range(0, count, block):
-        G[i : i + block] = V[i : i + block] @ V.T
-    d2 = (norms[:, None] + norms[None, :]) - 2.0 * G
-    np.fill_diagonal(d2, 0.0)
-    mass = np.array([s.mass for s in spectra])
-    nrm = np.array([s.norm for s in spectra])
-    wtd = np.array([s.weighted for s in spectra])
-    vlen = np.sqrt(norms)
-    per_mass = (grid.periodisation + grid.truncation) * mass
-    rounding = 2.0 * V.shape[1] * EPS64 * vlen
+    W = V if columns is None else np.stack([s.vector for s in cols])
+    norms_v, norms_w = np.einsum("ij,ij->i", V, V), np.einsum("ij,ij->i", W, W)
+    G = np.empty((len(V), len(W)))
+    for i in range(0, len(V), block):
+        G[i : i + block] = V[i : i + block] @ W.T
+    d2 = (norms_v[:, None] + norms_w[None, :]) - 2.0 * G
+
+    def parts(group: Sequence[Spectrum], norms: np.ndarray) -> tuple[np.ndarray, ...]:
+        mass = np.array([s.mass for s in group])
+        vlen = np.sqrt(norms)
+        return (
+            mass,
+            (grid.periodisation + grid.truncation) * mass,
+            2.0 * V.shape[1] * EPS64 * vlen,
+            vlen,
+            np.array([s.norm for s in group]),
+            np.array([s.weighted for s in group]),
+        )
+
+    ma, pa, ra, la, na, wa = parts(spectra, norms_v)
+    mb, pb, rb, lb, nb, wb = parts(cols, norms_w)
     # <S,S> + <T,T> - 2 <S,T>: each inner product's bound, summed
     bound = (
-        (per_mass * mass)[:, None]
-        + (per_mass * mass)[None, :]
-        + 2.0 * per_mass[:, None] * mass[None, :]
-        + (rounding * vlen)[:, None]
-        + (rounding * vlen)[None, :]
-        + 2.0 * rounding[:, None] * vlen[None, :]
-        + 4.0 * EPS64 * (norms[:, None] + norms[None, :])
+        (pa * ma)[:, None]
+        + (pb * mb)[None, :]
+        + 2.0 * pa[:, None] * mb[None, :]
+        + (ra * la)[:, None]
+        + (rb * lb)[None, :]
+        + 2.0 * ra[:, None] * lb[None, :]
+        + 4.0 * EPS64 * (norms_v[:, None] + norms_w[None, :])
     )
     est = grid.tolerance * (
-        2.0 * (nrm * wtd)[:, None]
-        + 2.0 * (nrm * wtd)[None, :]
-        + 2.0 * (nrm[:, None] * wtd[None, :] + wtd[:, None] * nrm[None, :])
+        2.0 * (na * wa)[:, None]
+        + 2.0 * (nb * wb)[None, :]
+        + 2.0 * (na[:, None] * wb[None, :] + wa[:, None] * nb[None, :])
     )
-    np.fill_diagonal(bound, 0.0)
-    np.fill_diagonal(est, 0.0)
+    if columns is None:
+        np.fill_diagonal(d2, 0.0)
+        np.fill_diagonal(bound, 0.0)
+        np.fill_diagonal(est, 0.0)
     return d2, bound, est
+
+
+# the cost model's rates on a 2-core CPU (docs/performance.md, "Spectral matrices"):
+# seconds a kernel evaluation of the exact sums, in single and in double
+EXACT_S = {"single": 0.3e-9, "double": 0.7e-9}
+TRANSFORM_S_PER_POINT = 1.5e-6  # a type-1 transform's spreading, per element and feature
+TRANSFORM_S_PER_MODE = 3e-8  # and its FFT, per mode of the cube and feature
+PRODUCT_S = 0.5e-9  # the Gram product, per multiply-add
+MARGIN = 2.0  # auto takes the spectral path only where it costs less than exact / MARGIN
+
+
+def costs(
+    sizes: Sequence[int], column_sizes: Sequence[int] | None, features: int, grid: Grid, precision: str
+) -> tuple[float, float]:
+    """(exact, spectral) seconds a matrix is estimated to cost: the exact sums' kernel
+    evaluations (the cross sums and the self-terms) at ``EXACT_S``, against the transforms
+    of every shape and the product."""
+    rows = np.asarray(sizes, float)
+    cols = rows if column_sizes is None else np.asarray(column_sizes, float)
+    square = column_sizes is None
+    cross = float(np.outer(rows, cols).sum()) * (0.5 if square else 1.0)
+    selfs = float((rows * rows).sum()) + (0.0 if square else float((cols * cols).sum()))
+    exact = (cross + selfs) * EXACT_S["double" if precision == "double" else "single"]
+    every = rows if square else np.concatenate([rows, cols])
+    cube = float(grid.modes**grid.dim)
+    transforms = float(every.sum()) * features * TRANSFORM_S_PER_POINT
+    transforms += len(every) * features * cube * TRANSFORM_S_PER_MODE
+    product = len(rows) * len(cols) * features * grid.size * PRODUCT_S * (0.5 if square else 1.0)
+    return exact, transforms + product
+
+
+def features_of(plan: Plan) -> int:
+    """Features of a plan's terms, summed (the transforms a shape takes)."""
+    return sum(FEATURES[t.kernel.pairing](np.zeros((1, t.elements.adim))).shape[1] for t in plan.terms)

@@ -25,12 +25,14 @@ Orientation = Literal["oriented", "unoriented"]
 Normalization = Literal["seed", "exact"]
 Quadrature = Literal["midpoint", "gauss2"]
 Precision = Literal["auto", "single", "double"]
+Method = Literal["auto", "exact", "spectral"]
 METRICS: tuple[str, ...] = get_args(MetricName)
 KERNELS: tuple[str, ...] = get_args(KernelName)
 ORIENTATIONS: tuple[str, ...] = get_args(Orientation)
 NORMALIZATIONS: tuple[str, ...] = get_args(Normalization)
 QUADRATURES: tuple[str, ...] = get_args(Quadrature)
 PRECISIONS: tuple[str, ...] = get_args(Precision)
+METHODS: tuple[str, ...] = get_args(Method)
 MAX_SCALES = 16  # lengthscales of one multiscale kernel: each is a full pass over the pairs
 # lengthscales float64 can square and divide by, with room for the coordinates around them
 LENGTHSCALE_RANGE = (1e-150, 1e150)
@@ -44,6 +46,13 @@ APPLIES_TO = {
     "normal_lengthscale": "the oriented varifold",
     "normalization": "metric 'normal_cycles'",
     "quadrature": "metric 'normal_cycles'",
+}
+# why a metric has no spectral form (method "spectral" refused; "auto" sums it exactly)
+NOT_SPECTRAL = {
+    "varifold_oriented": "the oriented varifold's exp(<u, u'>) is not a finite sum of products of the two normals",
+    "cauchy": "the Cauchy kernel's Fourier transform decays as exp(-l |w|) and its tail as 1 / r^2: "
+    "no grid of a reasonable size bounds its periodisation",
+    "tolerance": "a tolerance truncates exact sums; the spectral path has its own grid tolerance",
 }
 HINTS = {
     "sigma": "; kernels here take a lengthscale l in exp(-r^2 / (2 l^2)): for exp(-r^2 / sigma^2) "
@@ -161,6 +170,12 @@ class _Metric(BaseModel):
         "redone in double where the single-precision error bound exceeds 1e-5 (<S,S> + <T,T>)",
     )
     tolerance: Tolerance = Field(0.0)
+    method: Method = Field(
+        "auto",
+        description="exact: the pair sums; spectral (matrices of gaussian kernels, pairings that are sums of "
+        "products): Fourier coefficients, error_bound rigorous and error_estimate the NUFFT's; auto: spectral "
+        "where the cost model says it is faster and its bound holds, else exact (docs/metrics.md)",
+    )
 
     @model_validator(mode="after")
     def _tolerance_needs_a_gaussian(self) -> _Metric:
@@ -170,6 +185,10 @@ class _Metric(BaseModel):
                 "a tolerance needs the gaussian kernel: the cauchy kernel's tails fall as "
                 "1 / r^2, so no pair is negligible with a bound",
             )
+        if self.method == "spectral":
+            why = spectral_refusal(self)
+            if why is not None:
+                raise _refuse("method", f"method spectral does not apply: {why}")
         return self
 
 
@@ -230,8 +249,21 @@ _CHOICES = {
     "orientation": ORIENTATIONS,
     "normalization": NORMALIZATIONS,
     "quadrature": QUADRATURES,
+    "method": METHODS,
 }
 _ALL_FIELDS = set(_CHOICES) | {"lengthscale", "normal_lengthscale", "tolerance"}
+
+
+def spectral_refusal(metric: Any) -> str | None:
+    """Why a metric (its fields: kernel, metric, orientation, tolerance) has no spectral form;
+    None where it has one."""
+    if metric.kernel != "gaussian":
+        return NOT_SPECTRAL["cauchy"]
+    if metric.metric == "varifold" and (getattr(metric, "orientation", None) or "oriented") == "oriented":
+        return NOT_SPECTRAL["varifold_oriented"]
+    if metric.tolerance > 0:
+        return NOT_SPECTRAL["tolerance"]
+    return None
 
 
 def metric_error(errors: Sequence[Mapping[str, Any]], obj: Any = None) -> MetricError:

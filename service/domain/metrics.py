@@ -43,6 +43,7 @@ class MetricSpec:
     normalization: str | None = None
     quadrature: str | None = None
     tolerance: float = 0.0
+    method: str = "auto"
 
     @classmethod
     def parse(cls, obj: dict[str, Any] | MetricSpec | BaseModel | None = None, **overrides: Any) -> MetricSpec:
@@ -80,6 +81,7 @@ class MetricSpec:
             normalization,
             quadrature,
             float(m.tolerance),
+            m.method,
         )
 
     def with_precision(self, precision: str) -> MetricSpec:
@@ -124,7 +126,17 @@ class MetricSpec:
         out["precision"] = self.precision
         if self.tolerance > 0:  # exact sums keep the keys they always had
             out["tolerance"] = self.tolerance
+        if self.method != "auto":  # so do metrics that leave the method to the service
+            out["method"] = self.method
         return out
+
+    def with_method(self, method: str) -> MetricSpec:
+        return self if method == self.method else dataclasses.replace(self, method=method)
+
+    @property
+    def spectral_refusal(self) -> str | None:
+        """Why this metric has no spectral form (None: it has one)."""
+        return metric_schema.spectral_refusal(self)
 
     def key(self) -> str:
         """A canonical string, for cache keys."""
@@ -328,8 +340,10 @@ def check_matrix_compatible(kinds: list[tuple[str, int]], spec: MetricSpec) -> t
 
 def self_term_key(spec: MetricSpec, shape_dim: int, dim: int) -> str:
     """The cache key of <S,S> for a ``shape_dim`` shape compared in ``dim`` dimensions
-    (a planar shape's self-term in 3D is another sum, rounded apart)."""
-    return spec.key() if shape_dim == dim else f"{spec.key()}|{dim}d"
+    (a planar shape's self-term in 3D is another sum, rounded apart); the exact sums' key
+    whatever the method asked for (self-terms are summed exactly)."""
+    key = spec.with_method("auto").key()
+    return key if shape_dim == dim else f"{key}|{dim}d"
 
 
 @dataclasses.dataclass(frozen=True)

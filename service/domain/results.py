@@ -36,7 +36,8 @@ def label(names: list[str], fallback: str) -> str:
 @dataclasses.dataclass
 class LabelledMatrix:
     """squared_distances (r, c) float64 and their error bounds (r, c), with the ids and
-    labels of its rows and columns."""
+    labels of its rows and columns; the ``method`` that computed it ("exact" or
+    "spectral") and, spectral, the NUFFT's ``error_estimates`` (r, c) beside the bounds."""
 
     squared_distances: np.ndarray
     error_bounds: np.ndarray
@@ -46,6 +47,8 @@ class LabelledMatrix:
     column_labels: list[str]
     metric: dict[str, Any]
     partial: bool = False
+    method: str = "exact"
+    error_estimates: np.ndarray | None = None
 
     @property
     def distances(self) -> np.ndarray:
@@ -81,18 +84,23 @@ class LabelledMatrix:
             "column_labels": self.column_labels,
         }
         yield json.dumps(head)[:-1].encode()
-        for key, a in (
+        arrays: list[tuple[str, np.ndarray | None]] = [
             ("squared_distances", self.squared_distances),
             ("error_bounds", self.error_bounds),
             ("distances", None),
-        ):
+        ]
+        if self.error_estimates is not None:
+            arrays.append(("error_estimates", self.error_estimates))
+        for key, a in arrays:
             yield f', "{key}": ['.encode()
             for i in range(0, self.squared_distances.shape[0], chunk):
                 block = self.distances_of(i, i + chunk) if a is None else a[i : i + chunk]
                 text = ", ".join(json.dumps([None if math.isnan(x) else x for x in row]) for row in block.tolist())
                 yield ((", " if i else "") + text).encode()
             yield b"]"
-        yield f', "metric": {json.dumps(self.metric)}, "partial": {json.dumps(self.partial)}}}'.encode()
+        tail = ', "error_estimates": null' if self.error_estimates is None else ""
+        tail += f', "metric": {json.dumps(self.metric)}, "method": {json.dumps(self.method)}'
+        yield (tail + f', "partial": {json.dumps(self.partial)}}}').encode()
 
     def distances_of(self, start: int, stop: int) -> np.ndarray:
         with np.errstate(invalid="ignore"):
@@ -109,6 +117,7 @@ class LabelledMatrix:
         members = [
             ("squared_distances", self.squared_distances),
             ("error_bounds", self.error_bounds),
+            *([] if self.error_estimates is None else [("error_estimates", self.error_estimates)]),
             ("rows", np.array(self.rows, dtype=str)),
             ("columns", np.array(self.columns, dtype=str)),
             ("row_labels", np.array(self.row_labels, dtype=str)),

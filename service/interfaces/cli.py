@@ -43,6 +43,13 @@ def _metric_options(p: argparse.ArgumentParser) -> None:
         metavar="T",
         help="gaussian kernels: skip pairs while |d^2 - exact| <= T (<S,S> + <T,T>) (default 0: every pair)",
     )
+    g.add_argument(
+        "--method",
+        choices=schema.METHODS,
+        default=None,
+        help="default auto: matrices by Fourier coefficients where that is faster (gaussian kernels; "
+        "docs/metrics.md), else the exact sums; distances are exact",
+    )
 
 
 def _spec(args) -> MetricSpec:
@@ -55,6 +62,7 @@ def _spec(args) -> MetricSpec:
         "quadrature": args.quadrature,
         "precision": args.precision,
         "tolerance": args.tolerance,
+        "method": args.method,
         "lengthscale": args.lengthscale[0] if len(args.lengthscale) == 1 else args.lengthscale,
     }
     return MetricSpec.parse({k: v for k, v in obj.items() if v is not None})
@@ -135,7 +143,7 @@ class Progress:
 
 def cmd_matrix(args) -> int:
     from ..compute.device import default_device
-    from ..compute.matrix import compute_matrix
+    from ..compute.matrix import solve_matrix
     from ..domain.results import RESULT_FORMATS, LabelledMatrix
     from ..formats.readers import read_shape
 
@@ -153,11 +161,23 @@ def cmd_matrix(args) -> int:
             raise ShapeError(exc.code, f"{path}: {exc}") from None
     progress = Progress()
     try:
-        d2, bounds = compute_matrix(shapes, None, spec, default_device(), progress=progress, with_bounds=True)
+        answer = solve_matrix(shapes, None, spec, default_device(), progress=progress)
     finally:
         progress.close()
     files = list(args.files)
-    result = LabelledMatrix(d2, bounds, files, files, files, files, spec.to_dict())
+    d2 = answer.squared_distances
+    result = LabelledMatrix(
+        d2,
+        answer.error_bounds,
+        files,
+        files,
+        files,
+        files,
+        spec.to_dict(),
+        False,
+        answer.method,
+        answer.error_estimates,
+    )
     if args.plot or args.embedding:
         from . import plots
 

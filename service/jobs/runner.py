@@ -22,8 +22,11 @@ from ..compute.device import Device
 from ..compute.matrix import (
     MatrixComputation,
     MatrixRun,
+    choose_method,
+    spectral_matrix,
 )
 from ..domain.errors import ShapeGone
+from ..domain.metrics import AUTO_TOLERANCE
 from ..domain.shapes import Shape
 from ..settings import TILE_EVALUATIONS as DEFAULT_TILE_EVALUATIONS
 from .backends import InProcessTiles, TileBackend
@@ -294,6 +297,8 @@ class JobRunner:
         if isinstance(typed, RegistrationJob):
             return self._run_registration(job_id, typed, job.get("owner", ""))
         run = self._matrix(typed, self.device)
+        if choose_method(run.shapes, None, typed.metric) == "spectral" and self._run_spectral(job_id, typed, run):
+            return
         values = self.store.job_tiles(job_id)
         try:
             terms = self._terms(run.first)
@@ -308,6 +313,28 @@ class JobRunner:
         if job_id in self._cancelled:
             raise JobCancelled
         self.store.put_result(job_id, *run.assemble(terms, values, terms2))
+
+    def _run_spectral(self, job_id: str, job: MatrixJob, run: MatrixRun) -> bool:
+        """A matrix by the spectral path: the layout's distinct shapes' coefficients (a cancel
+        or a shutdown looked for before each), one product, the result in the job's layout;
+        False where auto chose it and its bounds miss what auto promises (the exact sums
+        run instead). It keeps no tiles: interrupted, it starts again (it is seconds where
+        it is chosen)."""
+        try:
+            result = spectral_matrix(run.shapes, None, job.metric, check=lambda: self._check(job_id))
+        except _Interrupted:
+            return True
+        if job.metric.spec.method == "auto" and not result.holds(AUTO_TOLERANCE):
+            return False
+        layout = run.layout
+        r, c = layout.rows, layout.cols
+        self.store.put_result(
+            job_id,
+            result.squared_distances[np.ix_(r, c)],
+            result.error_bounds[np.ix_(r, c)],
+            result.error_estimates[np.ix_(r, c)],
+        )
+        return True
 
     def _run_distance(self, job_id: str, job: DistanceJob) -> None:
         from .distances import cached_distance

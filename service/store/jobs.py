@@ -208,27 +208,33 @@ class JobRecords:
         tiles = {r["tile"]: _array(r["cross_terms"]) for r in rows}
         return {t: a for t, a in tiles.items() if a.ndim == 2}
 
-    def put_result(self, job_id: str, squared_distances: np.ndarray, bounds: np.ndarray) -> None:
-        """Keep the matrix and its bounds, mark the job succeeded and drop its tiles, in
-        one transaction."""
+    def put_result(
+        self, job_id: str, squared_distances: np.ndarray, bounds: np.ndarray, estimates: np.ndarray | None = None
+    ) -> None:
+        """Keep the matrix and its bounds (and a spectral matrix's error estimates), mark the
+        job succeeded and drop its tiles, in one transaction."""
+        layers = [squared_distances, bounds] + ([] if estimates is None else [estimates])
         conn = self._conn()
         with conn:
             cur = conn.execute(
                 "UPDATE jobs SET result = ?, status = 'succeeded', updated_at = ?, done_pairs = total_pairs"
                 " WHERE id = ? AND status IN ('queued', 'running')",
-                (_blob(np.stack([squared_distances, bounds])), _now(), job_id),
+                (_blob(np.stack(layers)), _now(), job_id),
             )
             if cur.rowcount:
                 conn.execute("DELETE FROM tiles WHERE job_id = ?", (job_id,))
 
-    def job_result(self, job_id: str) -> tuple[np.ndarray, np.ndarray] | None:
-        """(squared distances, their bounds); the bounds are NaN for a result an earlier
-        version stored without them."""
+    def job_result(self, job_id: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+        """(squared distances, their bounds, the error estimates of a spectral matrix or
+        None for an exact one); the bounds are NaN for a result an earlier version stored
+        without them."""
         row = self._conn().execute("SELECT result FROM jobs WHERE id = ?", (job_id,)).fetchone()
         if row is None or row["result"] is None:
             return None
         a = _array(row["result"])
-        return (a[0], a[1]) if a.ndim == 3 else (a, np.full_like(a, np.nan))
+        if a.ndim != 3:
+            return a, np.full_like(a, np.nan), None
+        return a[0], a[1], (a[2] if len(a) > 2 else None)
 
     def count_active_jobs(self, owner: str) -> int:
         """``owner``'s queued and running jobs."""
