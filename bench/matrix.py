@@ -183,6 +183,8 @@ def run(args):
     rows = []
     for name in args.sets:
         shapes, spec = load_set(name)
+        if spec is not None:
+            spec = {**spec, "method": "exact"}  # the exact sums' speed (bench/spectral.py: the other path)
         if shapes is None:
             print(f"{name:<11} skipped: {SHARED / name} is absent")
             continue

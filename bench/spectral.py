@@ -3,7 +3,8 @@ matrix (compute_matrix: the device's pair sums, tiles, self-terms) and the spect
 (compute/spectral.py: a grid for the set, every shape's coefficients by finufft, one
 blocked matrix product), their wall times, and the largest deviation of a spectral entry
 from the exact one relative to <S,S> + <T,T>, beside the largest stated bound and estimate
-(relative likewise). The exact matrix runs in the service's default precision (auto:
+(relative likewise), and what method auto chose and its time (``solve_matrix``: the
+choice, then that path). The exact matrix runs in the service's default precision (auto:
 single, double where single cannot bound an entry) unless ``--exact-precision`` says
 otherwise; the spectral one is double.
 
@@ -36,7 +37,7 @@ import results_file  # noqa: E402
 
 from service.compute import spectral  # noqa: E402
 from service.compute.device import default_device  # noqa: E402
-from service.compute.matrix import compute_matrix  # noqa: E402
+from service.compute.matrix import compute_matrix, solve_matrix  # noqa: E402
 from service.domain.metrics import bind_matrix  # noqa: E402
 from service.domain.shapes import from_arrays  # noqa: E402
 from service.formats.readers import read_shape  # noqa: E402
@@ -66,7 +67,7 @@ def compare(name: str, shapes, metric: dict, rows: list, dev, tolerance: float, 
     bound = bind_matrix({**metric, "precision": "double"}, [(s.kind, s.dim) for s in shapes])
     shapes = [s.embedded(bound.dim) for s in shapes]
     t = time.perf_counter()
-    exact_metric = bind_matrix({**metric, "precision": precision}, [(s.kind, s.dim) for s in shapes])
+    exact_metric = bind_matrix({**metric, "precision": precision, "method": "exact"}, [(s.kind, s.dim) for s in shapes])
     exact, exact_bounds = compute_matrix(shapes, None, exact_metric, dev, with_bounds=True)
     exact_s = time.perf_counter() - t
     t = time.perf_counter()
@@ -76,6 +77,11 @@ def compare(name: str, shapes, metric: dict, rows: list, dev, tolerance: float, 
     t = time.perf_counter()
     d2, b, e = spectral.squared_distances(spectra, grid)
     product_s = time.perf_counter() - t
+    t = time.perf_counter()
+    auto = solve_matrix(
+        shapes, None, bind_matrix({**metric, "precision": precision}, [(s.kind, s.dim) for s in shapes]), dev
+    )
+    auto_s = time.perf_counter() - t
     energies = np.array([float(s.vector @ s.vector) for s in spectra])
     scale = energies[:, None] + energies[None, :]
     off = ~np.eye(len(shapes), dtype=bool)
@@ -95,6 +101,9 @@ def compare(name: str, shapes, metric: dict, rows: list, dev, tolerance: float, 
         "product_s": product_s,
         "spectral_s": transforms_s + product_s,
         "speedup": exact_s / (transforms_s + product_s),
+        "auto_method": auto.method,
+        "auto_s": auto_s,
+        "auto_vs_exact": auto_s / exact_s,
         "max_deviation": deviation,
         "max_bound": float((b / scale)[off].max()),
         "max_estimate": float((e / scale)[off].max()),
@@ -105,7 +114,7 @@ def compare(name: str, shapes, metric: dict, rows: list, dev, tolerance: float, 
     print(
         f"{name:<22} {len(shapes):>6} {row['elements']:>8} {grid.modes:>5} {8 * len(spectra[0].vector) / 2**20:>8.2f} "
         f"{exact_s:>9.2f} {transforms_s:>9.2f} {product_s:>8.2f} {row['speedup']:>8.1f} {deviation:>9.1e} "
-        f"{row['max_bound']:>9.1e} {row['max_estimate']:>9.1e}",
+        f"{row['max_bound']:>9.1e} {row['max_estimate']:>9.1e} {auto.method:>8} {auto_s:>7.2f}",
         flush=True,
     )
 
@@ -128,7 +137,7 @@ def main(argv=None):
     dev = default_device()
     head = (
         f"{'set':<22} {'shapes':>6} {'elements':>8} {'modes':>5} {'MiB/shape':>8} {'exact s':>9} {'transf. s':>9} "
-        f"{'product s':>8} {'speed-up':>8} {'deviation':>9} {'bound':>9} {'estimate':>9}"
+        f"{'product s':>8} {'speed-up':>8} {'deviation':>9} {'bound':>9} {'estimate':>9} {'auto':>8} {'auto s':>7}"
     )
     print(
         f"(exact: {args.exact_precision} precision; deviation, bound, estimate: the largest over the pairs, "

@@ -345,6 +345,7 @@ def squared_distances(
 # the cost model's rates on a 2-core CPU (docs/performance.md, "Spectral matrices"):
 # seconds a kernel evaluation of the exact sums, in single and in double
 EXACT_S = {"single": 0.3e-9, "double": 0.7e-9}
+EXACT_S_PER_PAIR = 3e-5  # and what the exact path spends a pair of shapes around its sums
 TRANSFORM_S_PER_POINT = 1.5e-6  # a type-1 transform's spreading, per element and feature
 TRANSFORM_S_PER_MODE = 3e-8  # and its FFT, per mode of the cube and feature
 PRODUCT_S = 0.5e-9  # the Gram product, per multiply-add
@@ -363,6 +364,7 @@ def costs(
     cross = float(np.outer(rows, cols).sum()) * (0.5 if square else 1.0)
     selfs = float((rows * rows).sum()) + (0.0 if square else float((cols * cols).sum()))
     exact = (cross + selfs) * EXACT_S["double" if precision == "double" else "single"]
+    exact += len(rows) * len(cols) * (0.5 if square else 1.0) * EXACT_S_PER_PAIR
     every = rows if square else np.concatenate([rows, cols])
     cube = float(grid.modes**grid.dim)
     transforms = float(every.sum()) * features * TRANSFORM_S_PER_POINT
