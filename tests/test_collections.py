@@ -494,6 +494,8 @@ def test_cli_matrix_ctrl_c_exits_130_with_one_line(tmp_path):
             "0.05",
             "--precision",
             "double",
+            "--method",
+            "exact",  # the pair sums, a second a pair (auto would take the seconds-long spectral path)
             "-o",
             str(tmp_path / "m.npy"),
         ],

@@ -352,10 +352,17 @@ def solve_matrix(
     bound = metric if isinstance(metric, BoundMetric) else bind_matrix(metric, kinds)
     check_method([*shapes, *(columns or [])], bound)
     if choose_method(shapes, columns, bound) == "spectral":
-        by_spectra = spectral_matrix(shapes, columns, bound)
-        if bound.spec.method == "spectral" or by_spectra.holds(AUTO_TOLERANCE):
+        # progress in the exact path's units: the pairs, a share of them a shape transformed
+        pairs = len(shapes) * (len(shapes) - 1) // 2 if columns is None else len(shapes) * len(columns)
+        if progress:
+            progress(0, pairs)
+
+        def transformed(done: int, total: int) -> None:
             if progress:
-                progress(1, 1)
+                progress(pairs * done // total, pairs)
+
+        by_spectra = spectral_matrix(shapes, columns, bound, transformed=transformed)
+        if bound.spec.method == "spectral" or by_spectra.holds(AUTO_TOLERANCE):
             return MatrixAnswer(
                 by_spectra.squared_distances, by_spectra.error_bounds, "spectral", by_spectra.error_estimates
             )
@@ -443,10 +450,12 @@ def spectral_matrix(
     columns: Sequence[Shape] | None,
     bound: BoundMetric,
     check: Callable[[], None] | None = None,
+    transformed: Callable[[int, int], None] | None = None,
 ) -> SpectralMatrix:
     """The matrix of ``shapes`` (square) or ``shapes`` x ``columns`` by the spectral path:
     one grid for all, each shape's coefficients once (``check()`` before each), one blocked
-    product. Shapes of one geometry give equal rows, as exact matrices do."""
+    product (``transformed(done, total)`` after each shape's coefficients). Shapes of one
+    geometry give equal rows, as exact matrices do."""
     from . import spectral
 
     rows = [s.embedded(bound.dim) for s in shapes]
@@ -455,6 +464,7 @@ def spectral_matrix(
     concrete = bound.with_precision("double")
     transforms = spectral.Transforms(grid)
     known: dict[str, spectral.Spectrum] = {}
+    distinct = len({s.content_hash() for s in rows + (cols or [])})
 
     def of(shape: Shape) -> spectral.Spectrum:
         key = shape.content_hash()
@@ -462,6 +472,8 @@ def spectral_matrix(
             if check is not None:
                 check()
             known[key] = spectral.spectrum(concrete.plan(shape), grid, transforms)
+            if transformed is not None:
+                transformed(len(known), distinct)
         return known[key]
 
     row_spectra = [of(s) for s in rows]
