@@ -86,9 +86,12 @@ def test_large_uploads_and_downloads_leave_the_event_loop_free(tmp_path):
                 t.start()
             for t in threads:
                 t.join()
-            return httpx.get(f"{url}/shapes/{sid}/geometry", timeout=120).json()
+            # the bytes only: parsing 20 MB of JSON here would hold this process's GIL and
+            # delay the /health poller beside it, a stall of the test's, not the server's
+            return httpx.get(f"{url}/shapes/{sid}/geometry", timeout=120).content
 
-        (geo,), slowest = health_while(url, downloads)
+        (raw,), slowest = health_while(url, downloads)
+        geo = json.loads(raw)
         assert np.array_equal(geo["faces"], f) and np.array_equal(geo["vertices"], x) and slowest < 1.0
         peak = peak_rss_mb(server.proc.pid)
     print(f"server peak RSS {peak:.0f} MiB")
