@@ -104,3 +104,14 @@ def test_what_has_no_spectral_form_says_why(metric, why):
     x, e = ellipse(20)
     assert why in spectral.why_not(bind(metric, shape(x, e), shape(x, e)))
     assert spectral.why_not(bind({"lengthscale": 0.3}, shape(x, e), shape(x, e))) is None
+
+
+def test_a_spectral_matrix_too_large_to_hold_says_which_limit():
+    """The grid's cube and the shapes' coefficients are counted from the shapes' boxes,
+    before anything is built."""
+    x, f = icosphere(1)
+    one = shape(x, f)
+    bound = bind({"lengthscale": 0.03}, one, one)  # 161 modes an axis: the cube fits
+    assert spectral.fits([one] * 10, bound, features=3) is None
+    assert "GiB of coefficients, more than 2 GiB" in spectral.fits([one] * 50, bound, features=3)
+    assert "modes, more than" in spectral.fits([one], bind({"lengthscale": 0.01}, one, one))

@@ -434,11 +434,11 @@ def choose_method(shapes: Sequence[Shape], columns: Sequence[Shape] | None, boun
     if bound.spec.spectral_refusal is not None:
         return "exact"
     everyone = [s.embedded(bound.dim) for s in [*shapes, *(columns or [])]]
-    if spectral.fits(everyone, bound) is not None:
-        return "exact"
-    grid = spectral.grid_for(everyone, bound)
     concrete = bound.with_precision("double")
     features = spectral.features_of(concrete.plan(everyone[0]))
+    if spectral.fits(everyone, bound, features=features) is not None:
+        return "exact"
+    grid = spectral.grid_for(everyone, bound)
     sizes = [s.n_elements for s in shapes]
     column_sizes = None if columns is None else [s.n_elements for s in columns]
     exact, by_spectra = spectral.costs(sizes, column_sizes, features, grid, bound.spec.precision)
@@ -490,16 +490,18 @@ def spectral_matrix(
 
 
 def check_method(shapes: Sequence[Shape], bound: BoundMetric) -> None:
-    """Refuse (InvalidRequest) method spectral where its grid would not fit: before a job
-    is accepted."""
+    """Refuse (InvalidRequest) method spectral where its grid or its coefficients would not
+    fit (``spectral.fits``): before a job is accepted."""
     from . import spectral
 
     if bound.spec.method != "spectral":
         return
-    n = spectral.fits([s.embedded(bound.dim) for s in shapes], bound)
-    if n is not None:
+    everyone = [s.embedded(bound.dim) for s in shapes]
+    features = spectral.features_of(bound.with_precision("double").plan(everyone[0]))
+    why = spectral.fits(everyone, bound, features=features)
+    if why is not None:
         raise InvalidRequest(
-            f"method spectral: these shapes at this lengthscale need a grid of {n}^{bound.dim} modes, more than "
-            f"{spectral.MAX_CUBE:,}: use a larger lengthscale, or method exact or auto",
+            f"method spectral: these shapes at this lengthscale need {why}: use a larger lengthscale, "
+            "fewer shapes, or method exact or auto",
             code="bad-metric",
         )

@@ -121,7 +121,10 @@ def _all_1d(sigma: float, period: float) -> float:
     return _tail_1d(sigma, period, 1) + math.sqrt(2.0 * math.pi) * sigma / period
 
 
-MAX_CUBE = 2**24  # modes of a grid's cube (its FFT's): beyond, the spectral path is refused
+MAX_CUBE = 2**22  # modes of a grid's cube (its FFT's, and the grid's own arrays): beyond, no spectral path
+MAX_VECTORS_BYTES = 2 * 2**30  # the shapes' vectors of one spectral matrix, held at once
+# kept modes / the cube's: the half of the ball inscribed in it (pi / 8 in 2D, pi / 12 in 3D)
+KEPT_SHARE = {2: math.pi / 8, 3: math.pi / 12}
 
 
 def modes_for(extent: float, lengthscales: Sequence[float], tolerance: float = 1e-10) -> int:
@@ -133,14 +136,22 @@ def modes_for(extent: float, lengthscales: Sequence[float], tolerance: float = 1
     return 2 * int(math.ceil(turns)) + 1 if turns < 2**40 else 2**41 + 1
 
 
-def fits(shapes: Sequence[Shape], metric: BoundMetric, tolerance: float = 1e-10) -> int | None:
-    """None where a grid for ``shapes`` fits in MAX_CUBE modes, else its modes an axis."""
+def fits(shapes: Sequence[Shape], metric: BoundMetric, tolerance: float = 1e-10, features: int = 9) -> str | None:
+    """None where a spectral matrix of ``shapes`` fits: its grid's cube within MAX_CUBE
+    modes and the shapes' vectors (``features`` a shape at most) within MAX_VECTORS_BYTES;
+    else what does not, in a sentence."""
     pts = [s.vertices for s in shapes if len(s.vertices)]
     lo = np.min([p.min(axis=0) for p in pts], axis=0)
     hi = np.max([p.max(axis=0) for p in pts], axis=0)
     ls = metric.spec.lengthscale
     n = modes_for(float(np.max(hi - lo)), ls if isinstance(ls, tuple) else (ls,), tolerance)
-    return None if float(n) ** metric.dim <= MAX_CUBE else n
+    cube = float(n) ** metric.dim
+    if cube > MAX_CUBE:
+        return f"a grid of {n}^{metric.dim} modes, more than {MAX_CUBE:,}"
+    vectors = len(shapes) * 2 * KEPT_SHARE[metric.dim] * cube * features * 8
+    if vectors > MAX_VECTORS_BYTES:
+        return f"{vectors / 2**30:.1f} GiB of coefficients, more than {MAX_VECTORS_BYTES / 2**30:g} GiB"
+    return None
 
 
 def make_grid(
