@@ -378,6 +378,7 @@ def test_openapi_json_is_up_to_date():
         "list_jobs",
         "list_shapes",
         "picture_distance_gradient",
+        "query_nearest",
         "resume_job",
         "upload_shape",
     ]

@@ -50,6 +50,12 @@ def test_the_client_uploads_computes_and_labels(server, tmp_path, capsys):
         assert list(frame.index) == m.row_labels and frame.shape == (3, 3) and frame.iloc[0, 2] == 0
         v, g = c.geometry(b)
         assert np.array_equal(v, y) and np.array_equal(g, f)
+        assert m.method == "exact" and m.error_estimates is None
+        spectral = c.matrix([a, b], {"lengthscale": 0.4, "method": "spectral"}, progress=False)
+        assert spectral.method == "spectral" and spectral.error_estimates.shape == (2, 2)
+        near = c.nearest(a, {"lengthscale": 0.4}, k=5)
+        assert [n["id"] for n in near["results"]] == [b] and near["results"][0]["name"] == "blob"
+        assert near["results"][0]["squared_distance"] == m.squared_distances[0, 1]
         with pytest.raises(ServiceError) as err:
             c.distance(a, ring["id"], {"lengthscale": 0.4})
         assert (err.value.status, err.value.code) == (422, "incompatible-shapes")

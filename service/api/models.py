@@ -75,6 +75,36 @@ class MatrixRequest(BaseModel):
     metric: Metric = Field(..., description=METRIC_DOC, examples=[METRIC_EXAMPLE])
 
 
+class QueryRequest(BaseModel):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"shape": "SHAPE_ID", "among": "all", "metric": METRIC_EXAMPLE, "k": 10}]},
+    )
+    shape: str = Field(description="id of the stored shape whose nearest neighbours are asked for")
+    among: Literal["all"] | Annotated[list[str], Field(min_length=1)] = Field(
+        "all",
+        description='ids of stored shapes, or "all": every shape of its kind the caller sees '
+        "(the shape itself left out)",
+    )
+    metric: Metric = Field(..., description=METRIC_DOC, examples=[METRIC_EXAMPLE])
+    k: int = Field(10, ge=1, le=10_000, description="how many of the nearest, in ascending order")
+
+
+class Neighbour(BaseModel):
+    id: str
+    name: str = Field(description="the shape's names joined by ' | ' (its id if it has none)")
+    squared_distance: float
+    error_bound: float = Field(description="as a matrix entry's (spectral: the rigorous part)")
+    error_estimate: float | None = Field(description="spectral only: the NUFFT's estimated error")
+
+
+class QueryResponse(BaseModel):
+    shape: str
+    metric: dict[str, Any]
+    method: Literal["exact", "spectral"] = Field(description="which computed the distances")
+    results: list[Neighbour] = Field(description="the k nearest (fewer if there are fewer), ascending")
+
+
 class DeformationModel(BaseModel):
     model_config = ConfigDict(extra="forbid")
     lengthscale: float = Field(

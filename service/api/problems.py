@@ -114,6 +114,7 @@ OPERATION_PROBLEMS = {
     "delete_shape": (404, 500, 503, 507),
     "compute_distance": (400, 404, 413, 422, 429, 500, 503, 507),
     "create_matrix_job": (400, 404, 413, 422, 429, 500, 503, 507),
+    "query_nearest": (400, 404, 413, 422, 429, 500, 503),
     "create_registration_job": (400, 404, 413, 422, 429, 500, 503, 507),
     "list_jobs": (422, 500),
     "get_job": (404, 500),

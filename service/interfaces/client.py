@@ -155,6 +155,14 @@ class Client:
             raw.get("target_gradient_error_bound"),
         )
 
+    def nearest(self, shape: str, metric: dict, k: int = 10, among: list[str] | None = None) -> dict:
+        """The ``k`` stored shapes nearest to ``shape`` (POST /queries): {"shape", "metric",
+        "method", "results": [{"id", "name", "squared_distance", "error_bound",
+        "error_estimate"}, ...]} ascending; ``among`` ids (default: every shape seen)."""
+        body = {"shape": shape, "metric": metric, "k": k, "among": "all" if among is None else among}
+        result: dict = self._check(self.http.post("/queries", json=body)).json()
+        return result
+
     def heatmap(self, job_id: str, path: str | Path | None = None) -> bytes:
         """A matrix job's heatmap (rows clustered), as PNG bytes (also written to ``path``)."""
         data = self._check(self.http.get(f"/jobs/{job_id}/heatmap.png")).content
@@ -260,6 +268,7 @@ class Client:
         rows, columns, row_labels, column_labels = (
             npz[k].tolist() for k in ("rows", "columns", "row_labels", "column_labels")
         )
+        spectral = "error_estimates" in npz.files  # a spectral matrix's result carries them
         return Matrix(
             npz["squared_distances"],
             npz["error_bounds"],
@@ -268,5 +277,7 @@ class Client:
             row_labels,
             column_labels,
             job["metric"],
+            method="spectral" if spectral else "exact",
+            error_estimates=npz["error_estimates"] if spectral else None,
             job_id=job_id,
         )
