@@ -123,3 +123,27 @@ def test_all_means_the_shapes_of_the_querys_kind(client):
     assert "no other surface" in alone["detail"]
     mixed = assert_problem(client.post("/queries", json={"shape": ids[0], "among": [ball], "metric": METRIC}), 422)
     assert "surface" in mixed["detail"] and "curve" in mixed["detail"]
+
+
+def test_the_nearest_command_lists_the_nearest_files(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from factories import write_vtk
+
+    x, e = ellipse(30)
+    files = []
+    for s in range(4):
+        path = tmp_path / f"s{s}.vtk"
+        write_vtk(path, deform(x, 0.05 * (s + 1), seed=s), e)
+        files.append(str(path))
+    cmd = [sys.executable, "-m", "service", "nearest", files[0], *files, "--lengthscale", "0.3", "-k", "2"]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()
+    rows = [json.loads(line) for line in out]
+    assert len(rows) == 2 and files[0] not in [r["file"] for r in rows]
+    assert rows[0]["squared_distance"] <= rows[1]["squared_distance"] and rows[0]["error_estimate"] is None
+    target = tmp_path / "near.json"
+    subprocess.run([*cmd, "--method", "spectral", "-o", str(target)], check=True, capture_output=True)
+    body = json.loads(target.read_text())
+    assert body["method"] == "spectral" and [r["file"] for r in body["results"]] == [r["file"] for r in rows]

@@ -334,6 +334,48 @@ def cmd_openapi(args) -> int:
     return 0
 
 
+def cmd_nearest(args) -> int:
+    """The ``-k`` shape files nearest to ``shape`` among ``files``, ascending, as JSON lines
+    (one a neighbour) or one JSON document with ``-o``."""
+    from ..compute.device import default_device
+    from ..compute.matrix import solve_matrix
+    from ..formats.readers import read_shape
+
+    spec = _spec(args)
+
+    def read(path):
+        try:
+            return read_shape(path)
+        except ShapeError as exc:
+            raise ShapeError(exc.code, f"{path}: {exc}") from None
+
+    query = read(args.shape)
+    others = [f for f in dict.fromkeys(args.files) if Path(f).resolve() != Path(args.shape).resolve()]
+    if not others:
+        raise ShapeError("empty-query", "there is no other shape file to compare with")
+    shapes = [read(f) for f in others]
+    answer = solve_matrix([query], shapes, spec, default_device())
+    d2 = answer.squared_distances[0]
+    order = sorted(range(len(others)), key=lambda j: (d2[j], others[j]))[: args.k]
+    results = [
+        {
+            "file": others[j],
+            "squared_distance": float(d2[j]),
+            "error_bound": float(answer.error_bounds[0, j]),
+            "error_estimate": None if answer.error_estimates is None else float(answer.error_estimates[0, j]),
+        }
+        for j in order
+    ]
+    body = {"shape": args.shape, "metric": spec.to_dict(), "method": answer.method, "results": results}
+    if args.output:
+        Path(args.output).write_text(json.dumps(body, indent=1) + "\n")
+        print(f"wrote {args.output}: the {len(results)} nearest of {len(others)}", file=sys.stderr)
+    else:
+        for row in results:
+            print(json.dumps(row))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="currents", description="Kernel shape distances on OpenCL.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -360,6 +402,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="OUT.json, OUT.npy, OUT.npz (with ids and labels) or OUT.csv (header row, label column)",
     )
     m.set_defaults(func=cmd_matrix)
+
+    q = sub.add_parser("nearest", help="the shape files nearest to one, ascending (JSON lines, or -o FILE.json)")
+    q.add_argument("shape", help="the shape file whose nearest are asked for")
+    q.add_argument("files", nargs="+", help="the shape files to search (the shape itself left out)")
+    _metric_options(q)
+    q.add_argument("-k", type=int, default=10, help="how many (default 10)")
+    q.add_argument("-o", "--output", help="one JSON document here instead of JSON lines on stdout")
+    q.set_defaults(func=cmd_nearest)
 
     r = sub.add_parser(
         "register",
