@@ -306,21 +306,12 @@ def self_energy(shape: Shape, metric: dict[str, Any] | MetricSpec | BoundMetric,
     return self_term(shape, metric, device).energy
 
 
-def _distance_in(
-    metric: BoundMetric,
-    shapes: tuple[Shape, Shape],
-    ids: list[str],
-    want: tuple[bool, bool],
-    known: tuple[SelfTerm | None, SelfTerm | None],
-    dev: Device,
-) -> tuple[float, float, tuple[SelfTerm, SelfTerm], list[np.ndarray | None], list[float | None], int]:
-    """d^2 in one concrete precision: (d^2, bound, self-terms, gradients, their bounds,
-    computed). Under a tolerance a gradient is kept only if its bound is at most tolerance x
-    its largest row; otherwise what budgets cut by a quarter of the ratio it missed by add
-    to its sums is summed and added (a pass over the shell of pairs between the two
-    thresholds), and should that not do, its sums run whole."""
-    spec = metric.spec
-    plans = [metric.plan(s) for s in shapes]
+def _distance_pairs(
+    ids: list[str], want: tuple[bool, bool], known: tuple[SelfTerm | None, SelfTerm | None]
+) -> tuple[Pair, list[Pair], list[Pair], int]:
+    """The sums a distance between shapes 0 and 1 needs: (the cross pair in its canonical
+    orientation, every pair to sum, those summed with a gradient, how many self-terms are
+    summed because ``known`` lacks them or their gradient)."""
     cross = _canonical(0, 1, ids)
     pairs: list[Pair] = [cross]
     graded: list[Pair] = []
@@ -337,6 +328,25 @@ def _distance_in(
             pair = _cross_gradient(side, cross)
             pairs.append(pair)
             graded.append(pair)
+    return cross, pairs, graded, computed
+
+
+def _distance_in(
+    metric: BoundMetric,
+    shapes: tuple[Shape, Shape],
+    ids: list[str],
+    want: tuple[bool, bool],
+    known: tuple[SelfTerm | None, SelfTerm | None],
+    dev: Device,
+) -> tuple[float, float, tuple[SelfTerm, SelfTerm], list[np.ndarray | None], list[float | None], int]:
+    """d^2 in one concrete precision: (d^2, bound, self-terms, gradients, their bounds,
+    computed). Under a tolerance a gradient is kept only if its bound is at most tolerance x
+    its largest row; otherwise what budgets cut by a quarter of the ratio it missed by add
+    to its sums is summed and added (a pass over the shell of pairs between the two
+    thresholds), and should that not do, its sums run whole."""
+    spec = metric.spec
+    plans = [metric.plan(s) for s in shapes]
+    cross, pairs, graded, computed = _distance_pairs(ids, want, known)
     if spec.tolerance <= 0:
         return (*_assemble(shapes, plans, want, known, pair_sums(dev, plans, pairs, graded), cross), computed)
     packs: dict[int, Packed] = {}  # the sets packed once for every pass
@@ -637,20 +647,7 @@ def _source_distances_in(
     local: list[tuple[Pair, list[tuple[Pair, Pair]], int]] = []
     for b, (_, item_ids, given) in enumerate(items):
         index = (b, count + b)
-        cross = _canonical(0, 1, item_ids)
-        mine: list[Pair] = [cross]
-        mine_graded: list[Pair] = []
-        computed = 0
-        for side in (0, 1):
-            term = given[side]
-            if term is None or not term.covers(want[side]):
-                mine.append((side, side))
-                computed += 1
-                if want[side]:
-                    mine_graded.append((side, side))
-        pair = _cross_gradient(0, cross)
-        mine.append(pair)
-        mine_graded.append(pair)
+        cross, mine, mine_graded, computed = _distance_pairs(item_ids, want, given)
         mapping = [(p, (index[p[0]], index[p[1]])) for p in dict.fromkeys(mine)]
         every += [g for _, g in mapping]
         graded += [(index[p[0]], index[p[1]]) for p in mine_graded]

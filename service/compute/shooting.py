@@ -160,9 +160,8 @@ class DeviceShooting:
         self._check_counts(x0, self.m, "vertex")
         if check is not None:
             check()
-        N, M = self.rows["n"], self.rows["m"]
-        n, m, s = np.int32(N), np.int32(M), np.int32(self.steps)
-        c, h = np.float64(self.c), np.float64(self.h)
+        M = self.rows["m"]
+        n, m, s, c, h = self._scalars()
         with self.device.lock:
             self._write("Q0", q0, "n", pad_with_first=True)
             self._write("P0", p0, "n")
@@ -176,6 +175,11 @@ class DeviceShooting:
             self.device.launches += 2
         self._shot = [len(q) for q in q0]
         return final
+
+    def _scalars(self) -> tuple[np.int32, np.int32, np.int32, np.float64, np.float64]:
+        """The launches' scalar arguments: padded n, padded m, steps, c, h."""
+        N, M = self.rows["n"], self.rows["m"]
+        return np.int32(N), np.int32(M), np.int32(self.steps), np.float64(self.c), np.float64(self.h)
 
     def _lengths(self) -> tuple[int, int, int, int]:
         """(n dim, a trajectory's, the midpoints', the stages' lengths) in doubles."""
@@ -308,8 +312,7 @@ class DeviceShooting:
         if check is not None:
             check()
         N, M = self.rows["n"], self.rows["m"]
-        n, m, s = np.int32(N), np.int32(M), np.int32(self.steps)
-        c, h = np.float64(self.c), np.float64(self.h)
+        n, m, s, c, h = self._scalars()
         with self.device.lock:
             self._write("GX", gx, "m")
             self._launch("x_backward", M, SPREAD, "Q P QM PM X XM GX E", n, m, s, c, h)

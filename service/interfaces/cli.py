@@ -68,19 +68,22 @@ def _spec(args) -> MetricSpec:
     return MetricSpec.parse({k: v for k, v in obj.items() if v is not None})
 
 
+def _read(path: str):
+    """The shape in ``path``; a read error names the file."""
+    from ..formats.readers import read_shape
+
+    try:
+        return read_shape(path)
+    except ShapeError as exc:
+        raise ShapeError(exc.code, f"{path}: {exc}") from None
+
+
 def cmd_distance(args) -> int:
     from ..compute import engine
-    from ..formats.readers import read_shape
 
     spec = _spec(args)
 
-    def read(path):
-        try:
-            return read_shape(path)
-        except ShapeError as exc:
-            raise ShapeError(exc.code, f"{path}: {exc}") from None
-
-    source, target = read(args.a), read(args.b)
+    source, target = _read(args.a), _read(args.b)
     result = engine.squared_distance(source, target, spec, gradient=args.gradient)
     text = json.dumps(result.to_dict(source=args.a, target=args.b), indent=args.indent)
     if args.plot:
@@ -145,7 +148,6 @@ def cmd_matrix(args) -> int:
     from ..compute.device import default_device
     from ..compute.matrix import solve_matrix
     from ..domain.results import RESULT_FORMATS, LabelledMatrix
-    from ..formats.readers import read_shape
 
     spec = _spec(args)
     out = args.output
@@ -153,12 +155,7 @@ def cmd_matrix(args) -> int:
     if fmt not in RESULT_FORMATS:
         print(f"currents matrix: -o must name a {', '.join('.' + f for f in RESULT_FORMATS)} file", file=sys.stderr)
         return 2
-    shapes = []
-    for path in args.files:
-        try:
-            shapes.append(read_shape(path))
-        except ShapeError as exc:
-            raise ShapeError(exc.code, f"{path}: {exc}") from None
+    shapes = [_read(path) for path in args.files]
     progress = Progress()
     try:
         answer = solve_matrix(shapes, None, spec, default_device(), progress=progress)
@@ -339,21 +336,14 @@ def cmd_nearest(args) -> int:
     (one a neighbour) or one JSON document with ``-o``."""
     from ..compute.device import default_device
     from ..compute.matrix import solve_matrix
-    from ..formats.readers import read_shape
 
     spec = _spec(args)
 
-    def read(path):
-        try:
-            return read_shape(path)
-        except ShapeError as exc:
-            raise ShapeError(exc.code, f"{path}: {exc}") from None
-
-    query = read(args.shape)
+    query = _read(args.shape)
     others = [f for f in dict.fromkeys(args.files) if Path(f).resolve() != Path(args.shape).resolve()]
     if not others:
         raise ShapeError("empty-query", "there is no other shape file to compare with")
-    shapes = [read(f) for f in others]
+    shapes = [_read(f) for f in others]
     answer = solve_matrix([query], shapes, spec, default_device())
     d2 = answer.squared_distances[0]
     order = sorted(range(len(others)), key=lambda j: (d2[j], others[j]))[: args.k]
