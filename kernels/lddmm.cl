@@ -15,7 +15,8 @@
  *                  midpoint kept
  *   x_forward      a work-item a vertex: its path through every step
  *   x_backward     a work-item a vertex: its cotangent back through every stage, the
- *                  weight e its velocity's VJP takes at each stage kept
+ *                  weight e its velocity's VJP takes at each stage kept, its cotangent
+ *                  at t = 0 written over the one at t = 1 it read (GX)
  *   cp_vertices    a work-item a (stage, control point): what the vertices' VJPs give the
  *                  control point at that stage, sum_m over the vertices
  *   cp_backward    one work-group a registration: the cotangents of (q, p) back through
@@ -235,7 +236,7 @@ inline void x_vjp(const double *x, const double *e, const __global double *q, co
 
 __kernel void x_backward(const __global double *Q, const __global double *P, const __global double *QM,
                          const __global double *PM, const __global double *X, const __global double *XM,
-                         const __global double *GX, __global double *E, const int n,
+                         __global double *GX, __global double *E, const int n,
                          const int m, const int steps, const double c, const double h)
 {
     const int v = get_global_id(0), nd = n * DIM, md = m * DIM, b = get_global_id(1);
@@ -270,6 +271,10 @@ __kernel void x_backward(const __global double *Q, const __global double *P, con
         for (int f = 0; f < DIM; ++f)
             g[f] = g[f] + mx[f] + sx[f];
     }
+    /* the cotangent of the vertex at t = 0, in place of the one at t = 1 (an atlas's
+       template moves: its gradient) */
+    for (int f = 0; f < DIM; ++f)
+        AT(GX, m, v, f) = g[f];
 }
 
 /* per (stage s, control point j): the vertices' share of the cotangents of q_j and p_j,

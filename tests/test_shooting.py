@@ -30,6 +30,27 @@ def test_the_device_shooting_is_the_numpy_one(device, dim, n, m, time_points, wi
             assert np.abs(got - want).max() <= 1e-12 * largest
 
 
+@pytest.mark.parametrize("dim, n, m, batch", [(2, 9, 31, 1), (3, 27, 100, 3)])
+def test_the_device_gradient_at_the_start_is_the_numpy_one(device, dim, n, m, batch):
+    """An atlas's template gradient: the vertices' cotangent at t = 0, for every registration
+    of a batch, against lddmm.pullback_all to 1e-12 of its largest row."""
+    rng = np.random.default_rng(7 + dim)
+    items = [
+        (rng.normal(size=(n, dim)), 0.4 * rng.normal(size=(n, dim)), rng.normal(size=(m - b, dim)))
+        for b in range(batch)
+    ]
+    gxs = [rng.normal(size=x.shape) for _, _, x in items]
+    shooting = DeviceShooting(device, 0.7, dim, 5, n, m, batch=batch)
+    with pytest.raises(RuntimeError, match="need a pullback first"):
+        shooting.initial_vertex_gradients()
+    shooting.shoot_batch(*zip(*items))
+    shooting.pullback_batch(gxs)
+    for (q0, p0, x0), gx, got in zip(items, gxs, shooting.initial_vertex_gradients()):
+        want = lddmm.pullback_all(lddmm.shoot(q0, p0, x0, 0.7, 5), gx, 0.7)[2]
+        assert got.shape == x0.shape
+        assert np.abs(got - want).max() <= 1e-12 * np.sqrt((want**2).sum(axis=1)).max()
+
+
 def test_a_pullback_needs_a_shooting(device):
     shooting = DeviceShooting(device, 1.0, 2, 3, 4, 5)
     with pytest.raises(RuntimeError, match="needs a shooting first"):

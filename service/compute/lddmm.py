@@ -162,6 +162,15 @@ def pullback(
     """The gradient of a function of the final points with respect to (q0, p0), from its
     gradient ``gx`` (m, d) with respect to the final points: the reverse pass of ``shoot``
     (``check()`` before every step, as there)."""
+    gq, gp, _ = pullback_all(traj, gx, lengthscale, check)
+    return gq, gp
+
+
+def pullback_all(
+    traj: Trajectory, gx: np.ndarray, lengthscale: float, check: Callable[[], None] | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``pullback``'s (d/dq0, d/dp0) (n, d) and the gradient with respect to the points at
+    t = 0 (m, d) (an atlas's template)."""
     c = 1.0 / lengthscale**2
     h = traj.h
     gq, gp, gx = np.zeros_like(traj.q[0]), np.zeros_like(traj.p[0]), np.array(gx, float)
@@ -183,7 +192,7 @@ def pullback(
         # first stage: mid = state_k + h/2 rates(state_k)
         sq, sp, sx = stage(traj.q[k], traj.p[k], traj.x[k], 2 * k, 0.5 * h * mq, 0.5 * h * mp, 0.5 * h * mx)
         gq, gp, gx = gq + mq + sq, gp + mp + sp, gx + mx + sx
-    return gq, gp
+    return gq, gp, gx
 
 
 @dataclasses.dataclass(frozen=True)

@@ -301,11 +301,20 @@ class BatchObjective:
         )
 
     def value_and_grad(
-        self, q0: Sequence[np.ndarray], p0: Sequence[np.ndarray], with_grad: bool = True
+        self,
+        q0: Sequence[np.ndarray],
+        p0: Sequence[np.ndarray],
+        with_grad: bool = True,
+        vertices: Sequence[np.ndarray] | None = None,
     ) -> list[Evaluation]:
-        """``Objective.value_and_grad`` of every registration b at (q0[b], p0[b])."""
+        """``Objective.value_and_grad`` of every registration b at (q0[b], p0[b]), its
+        sources' vertices at t = 0 ``vertices[b]`` (all its objects' rows, its own by
+        default: an atlas's template moves); with the gradients, ``vertex_gradients[b]`` is
+        then J_b's with respect to them (None where J_b is not finite)."""
         objs = self.objectives
-        finals = self.shooting.shoot_batch(q0, p0, [o.vertices for o in objs], self.check)
+        x0 = [o.vertices for o in objs] if vertices is None else list(vertices)
+        self.vertex_gradients: list[np.ndarray | None] = [None] * len(objs)
+        finals = self.shooting.shoot_batch(q0, p0, x0, self.check)
         off = [o.diverged(q, p, x) for o, q, p, x in zip(objs, q0, p0, finals)]
         live = [b for b in range(len(objs)) if off[b] is None]
         # every object of every registration still finite, grouped by its bound metric
@@ -332,6 +341,8 @@ class BatchObjective:
                 [np.zeros_like(f) if g is None else g for f, g in zip(finals, gx)], self.check
             )
             pulled = [back[b] if b in data else None for b in range(len(objs))]
+            at_start = self.shooting.initial_vertex_gradients()
+            self.vertex_gradients = [at_start[b] if b in data else None for b in range(len(objs))]
         out: list[Evaluation] = []
         for b, o in enumerate(objs):
             state = off[b]

@@ -103,6 +103,7 @@ class DeviceShooting:
             k: cl.Buffer(device.context, mf.READ_WRITE, 8 * max(v, 1) * dim * batch) for k, v in sizes.items()
         }
         self._shot: list[int] | None = None  # the latest shooting's control point counts
+        self._pulled: list[int] | None = None  # the latest pullback's vertex counts
         self.wide = N >= WIDE_ROWS if wide is None else wide
 
     def _run(self, name: str, global_size: int, local_size: int, *args: Any) -> None:
@@ -308,6 +309,7 @@ class DeviceShooting:
         registration b's final vertices, for the latest ``shoot_batch``."""
         if self._shot is None:
             raise RuntimeError("pullback needs a shooting first")
+        self._pulled = None
         self._check_counts(gx, self.m, "vertex gradient")
         if check is not None:
             check()
@@ -322,5 +324,14 @@ class DeviceShooting:
             else:
                 self._launch("cp_backward", GROUP, GROUP, "Q P QM PM CQ CP GQ GP MQ MP", n, s, c, h)
             gq, gp = self._read("GQ", "n", self._shot), self._read("GP", "n", self._shot)
+            self._pulled = [len(g) for g in gx]
             self.device.launches += 3
         return list(zip(gq, gp))
+
+    def initial_vertex_gradients(self) -> list[np.ndarray]:
+        """Each registration's gradient (m_b, dim) with respect to its vertices at t = 0
+        (an atlas's template), of the latest ``pullback_batch``'s function."""
+        if self._pulled is None:
+            raise RuntimeError("the vertices' gradients need a pullback first")
+        with self.device.lock:
+            return self._read("GX", "m", self._pulled)
