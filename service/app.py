@@ -11,7 +11,7 @@ import contextlib
 from fastapi import FastAPI
 
 from . import __version__
-from .api import distances, docs, health, jobs, matrices, problems, queries, registrations, shapes, web
+from .api import atlases, distances, docs, health, jobs, matrices, problems, queries, registrations, shapes, web
 from .api.context import AppContext, ShapeCache
 from .api.device_queue import DeviceQueue
 from .api.limits import BodyLimit
@@ -80,6 +80,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["*"], allow_headers=["*"])
     app.add_middleware(problems.CatchAll)  # outside BodyLimit, whose 413 is an exception inside it
     app.add_middleware(Guard, settings=settings, keys=keys)  # outermost: before the body is read
-    for module in (shapes, distances, matrices, queries, registrations, jobs, health):
+    for module in (shapes, distances, matrices, queries, registrations, atlases, jobs, health):
         app.include_router(module.router)
     return app

@@ -364,6 +364,7 @@ def test_openapi_json_is_up_to_date():
     assert sorted(ops) == [
         "cancel_job",
         "compute_distance",
+        "create_atlas_job",
         "create_matrix_job",
         "create_registration_job",
         "delete_shape",
@@ -371,7 +372,9 @@ def test_openapi_json_is_up_to_date():
         "get_job_embedding",
         "get_job_embedding_png",
         "get_job_heatmap",
+        "get_job_modes",
         "get_job_result",
+        "get_job_summary",
         "get_shape",
         "get_shape_geometry",
         "health",

@@ -14,9 +14,22 @@ from ..domain.metrics import MetricSpec
 from ..domain.results import MEDIA_TYPES, LabelledMatrix, ResultFormat, label
 from .context import AppContext
 from .deps import CallerDep, Context, StoredJob, page_cursor
-from .models import DistanceResponse, Embedding, JobList, JobStatus, JobStatusName, MatrixResult, RegistrationResult
+from .models import (
+    AtlasModes,
+    AtlasResult,
+    DistanceResponse,
+    Embedding,
+    JobList,
+    JobStatus,
+    JobStatusName,
+    MatrixResult,
+    MatrixSummary,
+    RegistrationResult,
+)
 
 router = APIRouter(tags=["jobs"])
+ITERATING = ("registration", "atlas")  # kinds whose progress counts an optimiser's iterations
+ANSWERED = ("distance", "registration", "atlas")  # kinds whose result is one JSON answer
 
 
 def _status(job: dict) -> dict:
@@ -29,13 +42,13 @@ def _status(job: dict) -> dict:
     return {
         "job_id": job["id"],
         "kind": job["kind"],
-        "registration": job["progress"] if job["kind"] == "registration" else None,
+        "registration": job["progress"] if job["kind"] in ITERATING else None,
         "status": job["status"],
         "error": job["error"],
         "progress": {
             **(
                 {"iteration": done, "max_iterations": total}
-                if job["kind"] == "registration"
+                if job["kind"] in ITERATING
                 else {"done_pairs": done, "total_pairs": total}
             ),
             "fraction": 1.0 if total == 0 or job["status"] == "succeeded" else done / total,
@@ -178,12 +191,13 @@ def labelled_result(ctx: AppContext, job: dict, partial: bool) -> LabelledMatrix
     "/jobs/{job_id}/result",
     operation_id="get_job_result",
     # one model a job kind: a matrix's, a distance's (POST /distances's answer), a registration's
-    response_model=MatrixResult | DistanceResponse | RegistrationResult,
+    response_model=MatrixResult | DistanceResponse | RegistrationResult | AtlasResult,
     responses={
         200: {
             "content": {"application/octet-stream": {}, "text/csv": {}},
-            "description": "a matrix as JSON (a distance or registration job: its answer as JSON, see "
-            "POST /distances and POST /registrations); with format=npy the squared distances as a .npy file; "
+            "description": "a matrix as JSON (a distance, registration or atlas job: its answer as JSON, see "
+            "POST /distances, POST /registrations and POST /atlases); "
+            "with format=npy the squared distances as a .npy file; "
             "npz: squared_distances, rows, columns, row_labels, column_labels; "
             "csv: a header row and a label column",
         }
@@ -199,7 +213,7 @@ def get_job_result(
     ] = False,
 ):
     job_id = job["id"]
-    if job["kind"] in ("distance", "registration"):
+    if job["kind"] in ANSWERED:
         if job["status"] != "succeeded":
             raise Conflict(
                 f"job {job_id} is {job['status']}: the answer exists once it has succeeded",
@@ -219,3 +233,41 @@ def get_job_result(
     # memory, and the event loop runs between the chunks
     headers = {} if format == "json" else {"Content-Disposition": f'attachment; filename="{job_id}.{format}"'}
     return StreamingResponse(result.stream(format), media_type=MEDIA_TYPES[format], headers=headers)
+
+
+@router.get("/jobs/{job_id}/modes", operation_id="get_job_modes", response_model=AtlasModes)
+def get_job_modes(job: StoredJob, ctx: Context):
+    """A succeeded atlas's statistics: the principal modes of its momenta in the
+    deformation's metric (explained variance, scores, each mode's momenta and meshes)."""
+    if job["kind"] != "atlas" or job["status"] != "succeeded":
+        raise Conflict(
+            f"job {job['id']} is a {job['kind']} job, {job['status']}: modes are of succeeded atlas jobs",
+            code="job-not-finished",
+        )
+    answer = ctx.store.job_answer(job["id"])
+    return JSONResponse(answer["statistics"])
+
+
+@router.get("/jobs/{job_id}/summary", operation_id="get_job_summary", response_model=MatrixSummary)
+def get_job_summary(
+    job: StoredJob, ctx: Context, nearest: Annotated[int, Query(ge=0, le=1000, description="neighbours a shape")] = 3
+):
+    """A square matrix's population statistics without deformations: the medoid, kernel PCA
+    of the shapes' currents (the centred Gram matrix -1/2 C D C of the squared distances)
+    and each shape's nearest others."""
+    from ..compute import statistics
+
+    m = _finished_matrix(job, ctx, square=True)
+    d2 = m.squared_distances
+    comp = statistics.components(statistics.gram_from_distances(d2))
+    names = ctx.store.names(m.rows, job.get("owner", ""))
+    refs = [{"id": s, "name": label(names[s], s)} for s in m.rows]
+    return {
+        "medoid": refs[statistics.medoid(d2)],
+        "sums_of_squared_distances": d2.sum(axis=1).tolist(),
+        "explained_variance": comp.explained_variance.tolist(),
+        "eigenvalues": comp.eigenvalues.tolist(),
+        "scores": comp.scores.tolist(),
+        "nearest": [[refs[j] for j in row] for row in statistics.nearest(d2, nearest)],
+        "labels": m.row_labels,
+    }

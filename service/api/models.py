@@ -168,6 +168,145 @@ class RegistrationRequest(BaseModel):
     store_result: bool = Field(False, description="store the deformed source as a shape (its id in the result)")
 
 
+ATLAS_EXAMPLE: dict[str, Any] = {
+    "subjects": ["SUBJECT_1", "SUBJECT_2", "SUBJECT_3"],
+    "template": "TEMPLATE_ID",
+    "metric": {"metric": "currents", "lengthscale": 20},
+    "deformation": {"lengthscale": 20, "time_points": 11},
+    "noise_std": 1.0,
+    "freeze_control_points": True,
+}
+MAX_SUBJECTS = 10_000
+
+
+class AtlasRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [ATLAS_EXAMPLE]})
+    subjects: (
+        Annotated[list[str], Field(min_length=1, max_length=MAX_SUBJECTS)]
+        | Annotated[
+            list[Annotated[list[str], Field(min_length=1, max_length=MAX_OBJECTS)]],
+            Field(min_length=1, max_length=MAX_SUBJECTS),
+        ]
+    ) = Field(description="ids of the subjects' shapes; or, a subject of several objects, a list of ids each")
+    template: str | Annotated[list[str], Field(min_length=1, max_length=MAX_OBJECTS)] = Field(
+        "medoid",
+        description='the starting template: a shape id (a list, one an object), or "medoid": the subject with '
+        "the least sum of sum_k D_k / sigma_k^2 to the others",
+    )
+    metric: Metric | Annotated[list[Metric], Field(min_length=1, max_length=MAX_OBJECTS)] = Field(
+        ..., description=METRIC_DOC + "; one for all objects or one an object", examples=[METRIC_EXAMPLE]
+    )
+    deformation: DeformationModel
+    noise_std: (
+        Annotated[float, Field(gt=0)]
+        | Annotated[list[Annotated[float, Field(gt=0)]], Field(min_length=1, max_length=MAX_OBJECTS)]
+    ) = Field(
+        1.0, description="sigma_k of J = sum_i [sum_k D_ik / sigma_k^2 + p_i' K p_i]: one for all or one an object"
+    )
+    max_iterations: int = Field(100, ge=1, le=100_000, description="of L-BFGS")
+    tolerance: float = Field(1e-4, ge=0, lt=1, description="stop when J decreases by less than this, relatively")
+    freeze_template: bool = Field(False, description="optimise the momenta (and control points) only")
+    freeze_control_points: bool | None = Field(
+        None, description="the same as deformation.freeze_control_points (this one wins where both are given)"
+    )
+    template_gradient: Literal["sobolev", "plain"] = Field(
+        "sobolev",
+        description="sobolev: the template moves by K_s(T0, T0) a, its gradient Deformetrica's Sobolev-smoothed one "
+        "(docs/registration.md); plain: by a itself",
+    )
+    sobolev_lengthscale: float | None = Field(None, gt=0, description="of K_s; default the deformation's lengthscale")
+    orient_template: bool = Field(
+        False,
+        description="flip the template objects that an oriented metric finds oriented against most subjects "
+        "(the result's orientation says which; without this it is only reported)",
+    )
+    store_result: bool = Field(False, description="store the template as a shape (its id in the result)")
+
+
+class AtlasSubject(BaseModel):
+    data_term: float = Field(description="sum_k D_ik")
+    data_terms: list[float] | None = Field(None, description="several objects: each D_ik")
+    regularity: float = Field(description="p_i' K(q, q) p_i")
+    deformed_vertices: list[list[float]] | list[list[list[float]]] = Field(
+        description="the template flowed onto the subject (several objects: one an object)"
+    )
+
+
+class AtlasOrientation(BaseModel):
+    object: int
+    orientation: Literal["with", "against", "not-compared"] = Field(
+        description="against: most subjects are nearer the flipped template (an oriented metric)"
+    )
+    subjects_against: int
+    flipped: bool | None = Field(None, description="with orient_template: whether it was flipped")
+
+
+class ModeMesh(BaseModel):
+    sd: float = Field(description="standard deviations along the mode")
+    vertices: list[list[list[float]]] = Field(description="one (m_k, d) array a template object")
+
+
+class Mode(BaseModel):
+    mode: int
+    explained_variance: float
+    sd: float = Field(description="the mode's standard deviation, sqrt(eigenvalue / (N - 1))")
+    direction: list[list[float]] = Field(description="momenta (n, d) of unit norm p' K(q, q) p")
+    meshes: list[ModeMesh]
+
+
+class AtlasModes(BaseModel):
+    explained_variance: list[float] = Field(description="each mode's fraction of the total variance, descending")
+    eigenvalues: list[float]
+    sd: list[float]
+    scores: list[list[float]] = Field(description="(subjects, modes): each subject's coordinate on each mode")
+    steps: list[float] = Field(description="the standard deviations each mode's meshes are shot to")
+    modes: list[Mode] = Field(description="the first modes as momenta and meshes (the template shot along them)")
+
+
+class AtlasResult(BaseModel):
+    """An atlas job's result (``GET /jobs/{id}/result``)."""
+
+    subjects: list[AtlasSubject]
+    template_vertices: list[list[float]] | list[list[list[float]]]
+    J: float
+    data_term: float = Field(description="sum_i sum_k D_ik")
+    weighted_data_term: float = Field(description="sum_i sum_k D_ik / sigma_k^2")
+    regularity: float = Field(description="sum_i p_i' K p_i")
+    control_points: list[list[float]]
+    momenta: list[list[list[float]]] = Field(description="(subjects, n, d)")
+    orientation: list[AtlasOrientation]
+    history: list[RegistrationStep]
+    iterations: int
+    evaluations: int
+    converged: bool
+    message: str
+    elapsed_s: float
+    statistics: AtlasModes
+    subject_ids: list[str] | list[list[str]]
+    template_ids: list[str] | list[list[str]] = Field(description="the template it started from")
+    metric: dict[str, Any] | list[dict[str, Any]]
+    deformation: dict[str, Any]
+    noise_std: float | list[float]
+    template_shape_id: str | list[str] | None = Field(None, description="with store_result: the template's id")
+
+
+class ShapeRef(BaseModel):
+    id: str
+    name: str
+
+
+class MatrixSummary(BaseModel):
+    """A square matrix's population statistics without deformations."""
+
+    medoid: ShapeRef = Field(description="the shape with the least sum of squared distances to the others")
+    sums_of_squared_distances: list[float]
+    explained_variance: list[float] = Field(description="kernel PCA of the currents: fractions, descending")
+    eigenvalues: list[float]
+    scores: list[list[float]] = Field(description="(shapes, components)")
+    nearest: list[list[ShapeRef]] = Field(description="each shape's nearest others, ascending")
+    labels: list[str]
+
+
 class DistanceResponse(BaseModel):
     source: str
     target: str

@@ -116,6 +116,7 @@ OPERATION_PROBLEMS = {
     "create_matrix_job": (400, 404, 413, 422, 429, 500, 503, 507),
     "query_nearest": (400, 404, 413, 422, 429, 500, 503),
     "create_registration_job": (400, 404, 413, 422, 429, 500, 503, 507),
+    "create_atlas_job": (400, 404, 413, 422, 429, 500, 503, 507),
     "list_jobs": (422, 500),
     "get_job": (404, 500),
     "cancel_job": (404, 409, 500, 503, 507),
@@ -125,6 +126,8 @@ OPERATION_PROBLEMS = {
     "picture_distance_gradient": (400, 404, 413, 422, 500, 503),
     "get_job_embedding": (404, 409, 500),
     "get_job_embedding_png": (404, 409, 500),
+    "get_job_modes": (404, 409, 500),
+    "get_job_summary": (404, 409, 422, 500),
 }
 PROBLEM_SCHEMA = {
     "title": "Problem",
@@ -183,6 +186,7 @@ LINKS = [
     ("upload_shape", "201", "shape_id", "id", ("get_shape", "get_shape_geometry", "delete_shape")),
     ("create_matrix_job", "202", "job_id", "job_id", ("get_job", "get_job_result", "cancel_job", "resume_job")),
     ("create_registration_job", "202", "job_id", "job_id", ("get_job", "get_job_result", "cancel_job")),
+    ("create_atlas_job", "202", "job_id", "job_id", ("get_job", "get_job_result", "get_job_modes", "cancel_job")),
 ]
 _TITLES = {
     409: "Conflict",

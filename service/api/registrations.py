@@ -19,41 +19,55 @@ from .models import JobAccepted, RegistrationRequest, job_accepted
 router = APIRouter(tags=["registrations"])
 
 
-def _admit(
+def admit(
     ctx: AppContext,
     sources: list[Shape],
-    targets: list[Shape],
+    target_sets: list[list[Shape]],
     bound: list[BoundMetric],
     deformation: Deformation,
     max_iterations: int,
+    extra_evaluations: int = 0,
+    what: str = "registration",
 ) -> None:
-    """422 for control points that cannot be (too many, of another dimension), 413 for a
-    registration whose estimated memory or work is over the settings' limits: counted from
-    the sizes (every object's), before any grid or kernel is built."""
+    """422 for control points that cannot be (too many, of another dimension), 413 for
+    registrations of ``sources`` onto each of ``target_sets`` (a registration: one set; an
+    atlas: a set a subject, run as one batch) whose estimated memory or work (with
+    ``extra_evaluations``) is over the settings' limits: counted from the sizes (every
+    object's), before any grid or kernel is built."""
     dim = bound[0].dim
     vertices = np.concatenate([s.embedded(dim).vertices for s in sources])
     n = deformation.count_points(vertices)
     if deformation.control_points != "grid":
         deformation.initial_points(vertices)  # given points of another dimension: 422 now
     n_vertices = len(vertices)
-    cost = sum(evaluations(s, t, b) for s, t, b in zip(sources, targets, bound))
-    est = footprint(n, n_vertices, dim, deformation.time_points, max_iterations, cost)
-    mb, limit_mb = est.bytes / 2**20, ctx.settings.max_registration_mb
+    estimates = [
+        footprint(
+            n,
+            n_vertices,
+            dim,
+            deformation.time_points,
+            max_iterations,
+            sum(evaluations(s, t, b) for s, t, b in zip(sources, targets, bound)),
+        )
+        for targets in target_sets
+    ]
+    mb, limit_mb = sum(e.bytes for e in estimates) / 2**20, ctx.settings.max_registration_mb
     if mb > limit_mb:
         raise TooLarge(
-            f"this registration ({n} control points, {n_vertices} vertices, "
-            f"{deformation.time_points} time points) needs about {mb:,.0f} MiB, more than the limit of "
-            f"{limit_mb:g} MiB (CURRENTS_MAX_REGISTRATION_MB): raise the spacing or give fewer "
-            "control points",
+            f"this {what} ({n} control points, {n_vertices} vertices, {deformation.time_points} time points"
+            f"{'' if len(target_sets) == 1 else f', {len(target_sets)} subjects'}) needs about {mb:,.0f} MiB, "
+            f"more than the limit of {limit_mb:g} MiB (CURRENTS_MAX_REGISTRATION_MB): raise the spacing or give "
+            "fewer control points",
             estimate_mb=round(mb, 1),
         )
+    work = sum(e.evaluations for e in estimates) + extra_evaluations
     limit = ctx.settings.max_registration_evaluations
-    if est.evaluations > limit:
+    if work > limit:
         raise TooLarge(
-            f"this registration needs about {est.evaluations:.3g} kernel evaluations in "
+            f"this {what} needs about {work:.3g} kernel evaluations in "
             f"{max_iterations} iterations, more than the limit of {limit:.3g} "
             "(CURRENTS_MAX_REGISTRATION_EVALUATIONS): fewer iterations, time points or control points",
-            estimate_evaluations=est.evaluations,
+            estimate_evaluations=work,
         )
 
 
@@ -90,7 +104,7 @@ def create_registration_job(req: RegistrationRequest, ctx: Context, caller: Call
     deformation = Deformation.parse(req.deformation.model_dump())
     for sigma in noise:
         check_noise_std(sigma)
-    _admit(ctx, sources, targets, bound, deformation, req.max_iterations)
+    admit(ctx, sources, [targets], bound, deformation, req.max_iterations)
     ctx.check_jobs(caller.owner)
     ctx.check_quota()  # its result (and the stored deformed shapes) is kept
     job = RegistrationJob(

@@ -4,7 +4,8 @@ store's ``jobs`` table and read back.
 A row's columns are shared by every kind: ``rows`` and ``columns`` are the ids of the shapes
 the job reads (a matrix's rows and columns; ``[source]`` and ``[target]`` otherwise),
 ``total_pairs`` the units its progress counts (a matrix's pairs, a distance's one answer, a
-registration's iterations), ``tile_evaluations`` a matrix's tile budget (a distance's cost),
+registration's or an atlas's iterations; an atlas's ``rows`` are its subjects' ids, every
+object's, and its ``columns`` its template's), ``tile_evaluations`` a matrix's tile budget (a distance's cost),
 and ``params`` the rest of a kind's fields as JSON, the metric's binding (``BoundMetric``:
 the kind and dimension of the shapes) among them. Only this module reads or writes that
 encoding (``Job.record``, ``job_of``).
@@ -21,7 +22,7 @@ from ..domain.errors import ShapeGone
 from ..domain.metrics import BoundMetric
 
 LANES = ("compute", "registrations")
-JobKind = Literal["matrix", "distance", "registration"]
+JobKind = Literal["matrix", "distance", "registration", "atlas"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,9 +132,76 @@ class RegistrationJob:
         )
 
 
-Job = MatrixJob | DistanceJob | RegistrationJob
-KINDS: dict[str, type[MatrixJob] | type[DistanceJob] | type[RegistrationJob]] = {
-    k.KIND: k for k in (MatrixJob, DistanceJob, RegistrationJob)
+@dataclasses.dataclass(frozen=True)
+class AtlasJob:
+    """The deterministic atlas of ``subjects`` (each a list of one shape id an object) from
+    ``template`` (one id an object; None: the subjects' medoid), object k's metric and
+    noise, one deformation a subject from the template; the template stored as shapes
+    with ``store_result``. ``several``: the request named subjects of several objects."""
+
+    KIND: ClassVar[str] = "atlas"
+    LANE: ClassVar[str] = "registrations"
+
+    subjects: list[list[str]]
+    template: list[str] | None
+    metrics: list[BoundMetric]
+    deformation: Deformation
+    noise_stds: list[float]
+    max_iterations: int
+    tolerance: float
+    freeze_template: bool = False
+    template_gradient: str = "sobolev"
+    sobolev_lengthscale: float | None = None
+    orient_template: bool = False
+    store_result: bool = False
+    several: bool = False
+
+    @property
+    def metric(self) -> BoundMetric:
+        return self.metrics[0]
+
+    def record(self) -> dict[str, Any]:
+        params: dict[str, Any] = {
+            "subjects": self.subjects,
+            "template": self.template,
+            "objects": [{"metric": m.spec.key(), "bound": m.to_dict()} for m in self.metrics],
+            "deformation": self.deformation.to_dict(),
+            "noise_std": self.noise_stds,
+            "max_iterations": self.max_iterations,
+            "tolerance": self.tolerance,
+            "freeze_template": self.freeze_template,
+            "template_gradient": self.template_gradient,
+            "sobolev_lengthscale": self.sobolev_lengthscale,
+            "orient_template": self.orient_template,
+            "store_result": self.store_result,
+            "several": self.several,
+        }
+        rows = [i for subject in self.subjects for i in subject]
+        return _record(self, rows, list(self.template or []), self.max_iterations, 0, params)
+
+    @classmethod
+    def from_row(cls, row: dict[str, Any]) -> AtlasJob:
+        p = row["params"]
+        return cls(
+            [list(s) for s in p["subjects"]],
+            None if p["template"] is None else list(p["template"]),
+            [BoundMetric.stored(o["metric"], o["bound"]["kind"], o["bound"]["dim"]) for o in p["objects"]],
+            Deformation.parse(p["deformation"]),
+            [float(v) for v in p["noise_std"]],
+            p["max_iterations"],
+            p["tolerance"],
+            bool(p["freeze_template"]),
+            p["template_gradient"],
+            p["sobolev_lengthscale"],
+            bool(p["orient_template"]),
+            bool(p["store_result"]),
+            bool(p["several"]),
+        )
+
+
+Job = MatrixJob | DistanceJob | RegistrationJob | AtlasJob
+KINDS: dict[str, type[MatrixJob] | type[DistanceJob] | type[RegistrationJob] | type[AtlasJob]] = {
+    k.KIND: k for k in (MatrixJob, DistanceJob, RegistrationJob, AtlasJob)
 }
 
 

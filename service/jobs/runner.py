@@ -30,7 +30,7 @@ from ..domain.metrics import AUTO_TOLERANCE
 from ..domain.shapes import Shape
 from ..settings import TILE_EVALUATIONS as DEFAULT_TILE_EVALUATIONS
 from .backends import InProcessTiles, TileBackend
-from .kinds import LANES, DistanceJob, Job, MatrixJob, RegistrationJob, job_of, lane_of
+from .kinds import LANES, AtlasJob, DistanceJob, Job, MatrixJob, RegistrationJob, job_of, lane_of
 
 log = logging.getLogger(__name__)
 PROGRESS_INTERVAL = 0.2  # seconds between a registration's progress writes
@@ -296,6 +296,8 @@ class JobRunner:
             return self._run_distance(job_id, typed)
         if isinstance(typed, RegistrationJob):
             return self._run_registration(job_id, typed, job.get("owner", ""))
+        if isinstance(typed, AtlasJob):
+            return self._run_atlas(job_id, typed, job.get("owner", ""))
         run = self._matrix(typed, self.device)
         if choose_method(run.shapes, None, typed.metric) == "spectral" and self._run_spectral(job_id, typed, run):
             return
@@ -348,22 +350,14 @@ class JobRunner:
             raise JobCancelled
         self.store.put_answer(job_id, result.to_dict(source=job.source, target=job.target))
 
-    def _run_registration(self, job_id: str, job: RegistrationJob, owner: str) -> None:
-        """Register the job's source onto its target, from its latest checkpoint when it has
-        one (a restart, a resumed cancel); its progress and checkpoint written together,
-        at most every PROGRESS_INTERVAL."""
-        from ..compute.registration import Cancelled, Checkpoint, register
-        from ..domain import geometry
-        from ..domain.shapes import with_vertices
-
-        sources, targets = [self._load(i) for i in job.sources], [self._load(i) for i in job.targets]
-        kept = self.store.job_checkpoint(job_id)
-        resume = None if kept is None else Checkpoint.from_dict(kept)
-
+    def _iterations(self, job_id: str) -> tuple[Callable[[Any], None], Callable[[dict], bool], Callable[[], bool]]:
+        """(checkpoint, progress, stop) for an optimiser's job (a registration, an atlas):
+        its progress and latest checkpoint written together, at most every PROGRESS_INTERVAL;
+        a cancel or a shutdown stops it."""
         written = [0.0]
-        latest: list[Checkpoint | None] = [None]
+        latest: list[Any] = [None]
 
-        def checkpoint(state: Checkpoint) -> None:
+        def checkpoint(state: Any) -> None:
             latest[0] = state
 
         def progress(record: dict) -> bool:
@@ -382,6 +376,88 @@ class JobRunner:
         def stop() -> bool:
             return job_id in self._cancelled or self._stop.is_set()
 
+        return checkpoint, progress, stop
+
+    def _run_atlas(self, job_id: str, job: AtlasJob, owner: str) -> None:
+        """The job's atlas, from its latest checkpoint when it has one; the template (the
+        medoid's chosen again from the same shapes, the same) stored with store_result."""
+        from ..compute.atlas import AtlasCheckpoint, build_atlas, medoid_subject
+        from ..compute.registration import Cancelled
+        from ..domain import geometry
+        from ..domain.shapes import with_vertices
+
+        subjects = [[self._load(i) for i in subject] for subject in job.subjects]
+        specs = [m.spec for m in job.metrics]
+        kept = self.store.job_checkpoint(job_id)
+        resume = None if kept is None else AtlasCheckpoint.from_dict(kept)
+        checkpoint, progress, stop = self._iterations(job_id)
+        try:
+            template_ids = job.template
+            if template_ids is None:
+                self._check(job_id)
+                template_ids = job.subjects[medoid_subject(subjects, specs, job.noise_stds, self.device)]
+            template = [self._load(i) for i in template_ids]
+            result = build_atlas(
+                template,
+                subjects,
+                specs,
+                job.deformation,
+                job.noise_stds,
+                self.device,
+                job.max_iterations,
+                job.tolerance,
+                job.freeze_template,
+                job.template_gradient,
+                job.sobolev_lengthscale,
+                job.orient_template,
+                progress,
+                stop,
+                resume,
+                checkpoint,
+            )
+        except _Interrupted:
+            return
+        except Cancelled:
+            if self._stop.is_set() and job_id not in self._cancelled:
+                return  # left running: the next runner starts it again
+            raise JobCancelled from None
+
+        def one_or_all(values: list[Any]) -> Any:
+            return values if job.several else values[0]
+
+        answer = {
+            "subject_ids": [one_or_all(s) for s in job.subjects],
+            "template_ids": one_or_all(template_ids),
+            "metric": one_or_all([m.spec.to_dict() for m in job.metrics]),
+            "deformation": job.deformation.to_dict(),
+            "noise_std": one_or_all(job.noise_stds),
+        }
+        answer.update(result.to_dict(job.several))
+        if job.store_result:
+            ids = []
+            for sid, shape, vertices in zip(template_ids, template, result.template):
+                name = registered_name(self.store.label(sid, owner) or sid, "atlas")
+                stored = with_vertices(shape, vertices, name)
+                rec, _ = self.store.add_shape(stored, geometry.all_representations(stored), owner)
+                ids.append(rec["id"])
+            answer["template_shape_id"] = one_or_all(ids)
+        if job_id in self._cancelled:
+            raise JobCancelled
+        self.store.set_job_progress(job_id, result.iterations, result.history[-1])
+        self.store.put_answer(job_id, answer)
+
+    def _run_registration(self, job_id: str, job: RegistrationJob, owner: str) -> None:
+        """Register the job's source onto its target, from its latest checkpoint when it has
+        one (a restart, a resumed cancel); its progress and checkpoint written together,
+        at most every PROGRESS_INTERVAL."""
+        from ..compute.registration import Cancelled, Checkpoint, register
+        from ..domain import geometry
+        from ..domain.shapes import with_vertices
+
+        sources, targets = [self._load(i) for i in job.sources], [self._load(i) for i in job.targets]
+        kept = self.store.job_checkpoint(job_id)
+        resume = None if kept is None else Checkpoint.from_dict(kept)
+        checkpoint, progress, stop = self._iterations(job_id)
         try:
             result = register(
                 sources if job.several else sources[0],
@@ -445,9 +521,9 @@ class JobRunner:
             backend.close()
 
 
-def registered_name(name: str) -> str:
-    """The name a registered shape is stored under: its source's, less a file extension,
-    with "-registered"."""
+def registered_name(name: str, suffix: str = "registered") -> str:
+    """The name a registered shape (an atlas's template: ``suffix`` "atlas") is stored
+    under: its source's, less a file extension, with "-" and the suffix."""
     from ..domain.errors import UnknownFormat
     from ..formats.readers import format_from_name
 
@@ -458,7 +534,7 @@ def registered_name(name: str) -> str:
             name = stem
         except UnknownFormat:  # not a shape file's extension: the name as it is
             pass
-    return f"{name[:240]}-registered"
+    return f"{name[:240]}-{suffix}"
 
 
 class _Interrupted(Exception):

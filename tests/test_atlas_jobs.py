@@ -1,0 +1,199 @@
+"""POST /atlases over HTTP: the job's progress and result, its modes, the template stored,
+the medoid template, several objects, cancel and resume, another tenant's shapes refused and
+every bad request refused before a job exists; /jobs/{id}/summary on a matrix job against a
+direct numpy computation."""
+
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.compute import statistics
+from service.settings import Settings
+
+from factories import deform, ellipse
+from helpers import assert_problem, upload_arrays, wait
+
+METRIC = {"metric": "currents", "lengthscale": 0.3}
+DEFORMATION = {"lengthscale": 0.6, "spacing": 0.6, "time_points": 6}
+
+
+@pytest.fixture()
+def client(tmp_path):
+    with TestClient(create_app(Settings(data_dir=tmp_path / "store", allowed_hosts="testserver"))) as c:
+        yield c
+
+
+def cohort(client, n=4):
+    """A template ellipse and n subjects deformed from it: (template id, subject ids)."""
+    x, e = ellipse(30)
+    template = upload_arrays(client, x, e, name="template.vtk")["id"]
+    subjects = [upload_arrays(client, deform(x, 0.08, seed=s), e, name=f"s{s}")["id"] for s in range(n)]
+    return template, subjects
+
+
+def test_an_atlas_job_runs_and_answers(client):
+    template, subjects = cohort(client)
+    body = {
+        "subjects": subjects,
+        "template": template,
+        "metric": METRIC,
+        "deformation": DEFORMATION,
+        "noise_std": 0.05,
+        "max_iterations": 30,
+        "store_result": True,
+    }
+    r = client.post("/atlases", json=body)
+    assert r.status_code == 202, r.text
+    job = r.json()["job_id"]
+    status = wait(client, job)
+    assert status["status"] == "succeeded" and status["kind"] == "atlas"
+    assert status["progress"]["max_iterations"] == 30 and status["registration"]["J"] > 0
+    res = client.get(f"/jobs/{job}/result").json()
+    assert res["subject_ids"] == subjects and res["template_ids"] == template
+    assert len(res["subjects"]) == 4 and np.shape(res["momenta"])[0] == 4
+    assert res["J"] < res["history"][0]["J"]
+    assert np.isclose(res["J"], res["weighted_data_term"] + res["regularity"])
+    assert np.isclose(res["weighted_data_term"], res["data_term"] / 0.05**2)
+    assert res["orientation"] == [{"object": 0, "orientation": "with", "subjects_against": 0}]
+    assert np.shape(res["template_vertices"]) == (30, 2)
+    stored = client.get(f"/shapes/{res['template_shape_id']}").json()
+    assert stored["name"] == "template-atlas" and stored["n_vertices"] == 30
+    geometry = client.get(f"/shapes/{res['template_shape_id']}/geometry?format=json").json()
+    assert np.allclose(geometry["vertices"], res["template_vertices"])
+    modes = client.get(f"/jobs/{job}/modes").json()
+    assert modes == res["statistics"]
+    assert abs(sum(modes["explained_variance"]) - 1) < 1e-9 and len(modes["scores"]) == 4
+    assert np.allclose(np.sum(modes["scores"], axis=0), 0, atol=1e-6)
+    assert len(modes["modes"][0]["meshes"]) == 4
+
+
+def test_the_medoid_template_and_several_objects(client):
+    x, e = ellipse(24)
+    inner = 0.5 * x
+    subjects = [
+        [
+            upload_arrays(client, deform(x, 0.05, seed=s), e)["id"],
+            upload_arrays(client, deform(inner, 0.03, s), e)["id"],
+        ]
+        for s in range(3)
+    ]
+    body = {
+        "subjects": subjects,
+        "template": "medoid",
+        "metric": [METRIC, {"metric": "varifold", "orientation": "unoriented", "lengthscale": 0.2}],
+        "deformation": DEFORMATION,
+        "noise_std": [0.1, 0.05],
+        "max_iterations": 10,
+        "freeze_control_points": True,
+    }
+    job = client.post("/atlases", json=body).json()["job_id"]
+    assert wait(client, job)["status"] == "succeeded"
+    res = client.get(f"/jobs/{job}/result").json()
+    assert res["template_ids"] in subjects and res["subject_ids"] == subjects
+    assert len(res["template_vertices"]) == 2 and len(res["subjects"][0]["data_terms"]) == 2
+    assert res["deformation"]["freeze_control_points"] is True
+    assert len(res["orientation"]) == 2 and res["orientation"][1]["orientation"] == "not-compared"
+
+
+def test_an_atlas_is_cancelled_and_resumed(client):
+    template, subjects = cohort(client, 3)
+    body = {
+        "subjects": subjects,
+        "template": template,
+        "metric": {"metric": "currents", "lengthscale": 0.05},
+        "deformation": {"lengthscale": 0.1, "time_points": 6},
+        "noise_std": 0.001,
+        "max_iterations": 100000,
+        "tolerance": 0,
+    }
+    job = client.post("/atlases", json=body).json()["job_id"]
+    deadline = time.monotonic() + 60
+    while (client.get(f"/jobs/{job}").json()["registration"] or {}).get("iteration", 0) < 3:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert client.delete(f"/jobs/{job}").json()["status"] == "cancelled"
+    done = wait(client, job)["progress"]["iteration"]
+    assert client.post(f"/jobs/{job}/resume").json()["status"] == "queued"
+    deadline = time.monotonic() + 60
+    while client.get(f"/jobs/{job}").json()["progress"]["iteration"] <= done + 2:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    history_start = client.get(f"/jobs/{job}").json()["registration"]["iteration"]
+    assert history_start > done  # counted on from the checkpoint, not from 0
+    client.delete(f"/jobs/{job}")
+    assert wait(client, job)["status"] == "cancelled"
+
+
+@pytest.mark.parametrize(
+    "change, status, detail",
+    [
+        ({"subjects": []}, 422, "subjects"),
+        ({"template": "medoid", "subjects": ["S0"]}, 422, 'template "medoid" needs at least two subjects'),
+        ({"subjects": [["S0", "S1"], ["S2", "S3"]]}, 422, "the template has 1 objects and subject 0 2"),
+        ({"subjects": [["S0"], "S1"]}, 422, "subjects.0: Input should be a valid string"),
+        ({"noise_std": [0.1, 0.2]}, 422, "2 noise_std values for 1 objects"),
+        ({"metric": {"metric": "currents", "lengthscale": 0.3, "method": "spectral"}}, 422, "method"),
+        ({"deformation": {"lengthscale": 0.6, "momenta_variables": "whitened"}}, 422, "momenta_variables"),
+        ({"template_gradient": "smooth"}, 422, "template_gradient"),
+        ({"subjects": ["S0", "missing"]}, 404, "missing"),
+        ({"max_iterations": 100000, "deformation": {"lengthscale": 0.6, "spacing": 0.001}}, 422, "control points"),
+    ],
+)
+def test_bad_atlases_are_refused_before_a_job_exists(client, change, status, detail):
+    template, subjects = cohort(client, 4)
+    body = {"subjects": subjects[:2], "template": template, "metric": METRIC, "deformation": DEFORMATION}
+    ids = {f"S{i}": s for i, s in enumerate(subjects)}
+
+    def fill(v):
+        if isinstance(v, list):
+            return [fill(i) for i in v]
+        return ids.get(v, v) if isinstance(v, str) else v
+
+    body.update({k: fill(v) for k, v in change.items()})
+    r = client.post("/atlases", json=body)
+    assert r.status_code in (status, 413), r.text
+    assert detail in r.json()["detail"]
+    assert client.get("/jobs").json()["jobs"] == []
+
+
+def test_a_caller_cannot_put_another_callers_shapes_into_its_atlas(tmp_path):
+    settings = Settings(data_dir=tmp_path / "store", api_keys="alice,bob", allowed_hosts="testserver")
+    with TestClient(create_app(settings)) as c:
+        x, e = ellipse(20)
+        bob = c.post(
+            "/shapes", json={"vertices": x.tolist(), "edges": e.tolist()}, headers={"Authorization": "Bearer bob"}
+        ).json()["id"]
+        alice = c.post(
+            "/shapes",
+            json={"vertices": deform(x, 0.1, 1).tolist(), "edges": e.tolist()},
+            headers={"Authorization": "Bearer alice"},
+        ).json()["id"]
+        body = {"subjects": [alice, bob], "template": alice, "metric": METRIC, "deformation": DEFORMATION}
+        r = c.post("/atlases", json=body, headers={"Authorization": "Bearer alice"})
+        assert_problem(r, 404)
+        assert bob in r.json()["detail"]
+        assert c.get("/jobs", headers={"Authorization": "Bearer alice"}).json()["jobs"] == []
+
+
+def test_a_matrix_summary_is_the_numpy_medoid_and_kernel_pca(client):
+    _, subjects = cohort(client, 6)
+    job = client.post("/matrices", json={"shapes": subjects, "metric": METRIC}).json()["job_id"]
+    assert wait(client, job)["status"] == "succeeded"
+    d2 = np.asarray(client.get(f"/jobs/{job}/result").json()["squared_distances"])
+    summary = client.get(f"/jobs/{job}/summary?nearest=2").json()
+    assert summary["medoid"]["id"] == subjects[int(np.argmin(d2.sum(axis=1)))]
+    n = len(d2)
+    c = np.eye(n) - 1.0 / n
+    w = np.sort(np.linalg.eigvalsh(-0.5 * c @ d2 @ c))[::-1]
+    w = w[w > 1e-12 * w[0]][: n - 1]
+    assert np.allclose(summary["eigenvalues"], w, rtol=1e-9)
+    assert np.allclose(summary["explained_variance"], w / w.sum(), rtol=1e-9)
+    assert np.allclose(np.sum(summary["scores"], axis=0), 0, atol=1e-9 * np.abs(d2).max())
+    for i, row in enumerate(summary["nearest"]):
+        want = [subjects[j] for j in statistics.nearest(d2, 2)[i]]
+        assert [r["id"] for r in row] == want
+    assert_problem(client.get(f"/jobs/{job}/modes"), 409)
+    assert_problem(client.get(f"/jobs/{job}/summary?nearest=-1"), 422)
