@@ -245,6 +245,8 @@ def get_job_modes(job: StoredJob, ctx: Context):
             code="job-not-finished",
         )
     answer = ctx.store.job_answer(job["id"])
+    if answer is None:
+        raise NotFound("job", job["id"])  # deleted since it was read
     return JSONResponse(answer["statistics"])
 
 
