@@ -119,3 +119,53 @@ def test_a_cancelled_registration_resumed_goes_on_from_its_checkpoint(client):
     # the iterations after the checkpoint only: a run from the start takes one evaluation an
     # iteration at least
     assert result["evaluations"] < n
+
+
+@pytest.mark.slow
+def test_an_atlas_killed_mid_run_resumes_from_its_checkpoint(tmp_path):
+    """The same for an atlas of three subjects: its iterations before the kill are the
+    uninterrupted atlas's to the bit, and it ends no higher than a few percent above it."""
+    from service.compute.atlas import build_atlas
+
+    x, e = ellipse(120)
+    subjects = [deform(x, 0.2, seed=s) for s in (1, 2, 3)]
+    deformation = {"lengthscale": 0.3, "time_points": 20, "freeze_control_points": True}
+    body = {"metric": METRIC, "deformation": deformation, "noise_std": NOISE, "max_iterations": 120, "tolerance": 0}
+    port = free_port()
+    with Server(tmp_path, port) as server:
+        body.update(template=_upload(server.url, x, e), subjects=[_upload(server.url, s, e) for s in subjects])
+        job = httpx.post(server.url + "/atlases", json=body).json()["job_id"]
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            status = httpx.get(f"{server.url}/jobs/{job}").json()
+            if (status["progress"]["iteration"] or 0) >= 10:
+                break
+            time.sleep(0.05)
+        before = status["progress"]["iteration"]
+        assert status["status"] == "running" and 10 <= before < 120
+        server.proc.send_signal(signal.SIGKILL)
+        server.proc.wait(10)
+    with Server(tmp_path, port) as server:
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline:
+            status = httpx.get(f"{server.url}/jobs/{job}").json()
+            if status["status"] not in ("queued", "running"):
+                break
+            time.sleep(0.1)
+        assert status["status"] == "succeeded", status
+        resumed = httpx.get(f"{server.url}/jobs/{job}/result").json()
+    whole = build_atlas(
+        from_arrays(x, edges=e),
+        [from_arrays(s, edges=e) for s in subjects],
+        METRIC,
+        deformation,
+        NOISE,
+        default_device(),
+        120,
+        0.0,
+    )
+    same = [a["J"] == b["J"] for a, b in zip(resumed["history"], whole.history)]
+    kept = same.index(False) if False in same else len(same)
+    assert before <= kept  # the iterations up to the checkpoint were not run again
+    assert all(same[:kept])
+    assert resumed["J"] <= 1.05 * whole.J
