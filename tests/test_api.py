@@ -369,6 +369,7 @@ def test_openapi_json_is_up_to_date():
         "create_registration_job",
         "delete_shape",
         "get_job",
+        "get_job_atlas_png",
         "get_job_embedding",
         "get_job_embedding_png",
         "get_job_heatmap",

@@ -68,6 +68,15 @@ def test_an_atlas_job_runs_and_answers(client):
     assert abs(sum(modes["explained_variance"]) - 1) < 1e-9 and len(modes["scores"]) == 4
     assert np.allclose(np.sum(modes["scores"], axis=0), 0, atol=1e-6)
     assert len(modes["modes"][0]["meshes"]) == 4
+    assert res["template_elements"] == client.get(f"/shapes/{template}/geometry?format=json").json()["edges"]
+    png = client.get(f"/jobs/{job}/atlas.png")
+    assert png.status_code == 200 and png.headers["content-type"] == "image/png"
+    import io
+
+    from PIL import Image
+
+    image = np.asarray(Image.open(io.BytesIO(png.content)).convert("L"))
+    assert image.shape[1] >= 800 and (image < 128).mean() > 0.005  # lines and bars drawn, not a blank page
 
 
 def test_the_medoid_template_and_several_objects(client):
@@ -197,3 +206,53 @@ def test_a_matrix_summary_is_the_numpy_medoid_and_kernel_pca(client):
         assert [r["id"] for r in row] == want
     assert_problem(client.get(f"/jobs/{job}/modes"), 409)
     assert_problem(client.get(f"/jobs/{job}/summary?nearest=-1"), 422)
+
+
+def test_the_client_runs_an_atlas_and_reads_its_modes_and_a_summary(tmp_path):
+    from service.interfaces.client import Client
+
+    from helpers import Server, free_port
+
+    with Server(tmp_path, free_port()) as server:
+        c = Client(server.url)
+        x, e = ellipse(24)
+        records = [c.upload((deform(x, 0.08, seed=s), e), name=f"s{s}") for s in range(3)]
+        result = c.atlas(
+            records, METRIC, DEFORMATION, template="medoid", noise_std=0.05, max_iterations=5, progress=False
+        )
+        assert result["template_vertices"].shape == (24, 2) and result["momenta"].shape[0] == 3
+        modes = c.modes(result["job_id"])
+        assert modes["scores"].shape[0] == 3
+        matrix = c.matrix([r["id"] for r in records], METRIC, progress=False)
+        summary = c.summary(matrix.job_id, nearest=1)
+        assert summary["medoid"]["id"] in [r["id"] for r in records] and len(summary["nearest"][0]) == 1
+
+
+def test_the_cli_builds_an_atlas_of_files(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    x, e = ellipse(24)
+    files = []
+    for s in range(3):
+        path = tmp_path / f"s{s}.json"
+        path.write_text(json.dumps({"vertices": deform(x, 0.08, seed=s).tolist(), "edges": e.tolist()}))
+        files.append(str(path))
+    out, png, full = tmp_path / "template.vtk", tmp_path / "atlas.png", tmp_path / "atlas.json"
+    cmd = [sys.executable, "-m", "service", "atlas", *files, "--lengthscale", "0.3", "--deformation-lengthscale"]
+    cmd += ["0.6", "--noise-std", "0.05", "--max-iterations", "5", "-o", str(out), "--plot", str(png)]
+    cmd += ["--json", str(full)]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    assert summary["template"] in files and summary["iterations"] <= 5 and summary["output"] == str(out)
+    assert out.read_bytes().startswith(b"# vtk DataFile") and png.read_bytes()[:4] == b"\x89PNG"
+    assert json.loads(full.read_text())["subject_files"] == files
+    bad = subprocess.run(
+        [*cmd[:4], files[0], "--lengthscale", "0.3", "--deformation-lengthscale", "0.6"],
+        text=True,
+        capture_output=True,
+        timeout=300,
+    )
+    assert bad.returncode != 0 and "medoid" in bad.stderr

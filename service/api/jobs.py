@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 from typing import Annotated, Any
 
+import numpy as np
 from fastapi import APIRouter, Query, Response
 from fastapi.responses import JSONResponse, StreamingResponse
 
@@ -239,15 +240,44 @@ def get_job_result(
 def get_job_modes(job: StoredJob, ctx: Context):
     """A succeeded atlas's statistics: the principal modes of its momenta in the
     deformation's metric (explained variance, scores, each mode's momenta and meshes)."""
+    return JSONResponse(_finished_atlas(job, ctx)["statistics"])
+
+
+@router.get("/jobs/{job_id}/atlas.png", operation_id="get_job_atlas_png", responses=PNG, response_class=Response)
+def get_job_atlas_png(job: StoredJob, ctx: Context):
+    """A succeeded atlas on one page: its modes' explained variance, the subjects' scores,
+    the template over each subject's deformed template, the first mode at -2 and +2 sd."""
+    from ..interfaces import plots
+
+    answer = _finished_atlas(job, ctx)
+    several = isinstance(answer["subject_ids"][0], list)
+
+    def objects(v: Any) -> list[Any]:
+        return v if several else [v]
+
+    names = ctx.store.names([s[0] if several else s for s in answer["subject_ids"]], job.get("owner", ""))
+    labels = [label(names[s[0] if several else s], s[0] if several else s) for s in answer["subject_ids"]]
+    png = plots.atlas(
+        [np.asarray(v, float) for v in objects(answer["template_vertices"])],
+        [np.asarray(c, int) for c in objects(answer["template_elements"])],
+        [[np.asarray(v, float) for v in objects(s["deformed_vertices"])] for s in answer["subjects"]],
+        answer["statistics"],
+        labels,
+    )
+    return Response(png, media_type="image/png")
+
+
+def _finished_atlas(job: dict, ctx: AppContext) -> dict[str, Any]:
+    """A succeeded atlas job's answer (409 otherwise)."""
     if job["kind"] != "atlas" or job["status"] != "succeeded":
         raise Conflict(
-            f"job {job['id']} is a {job['kind']} job, {job['status']}: modes are of succeeded atlas jobs",
+            f"job {job['id']} is a {job['kind']} job, {job['status']}: this is of succeeded atlas jobs",
             code="job-not-finished",
         )
     answer = ctx.store.job_answer(job["id"])
     if answer is None:
         raise NotFound("job", job["id"])  # deleted since it was read
-    return JSONResponse(answer["statistics"])
+    return answer
 
 
 @router.get("/jobs/{job_id}/summary", operation_id="get_job_summary", response_model=MatrixSummary)

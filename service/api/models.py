@@ -268,6 +268,10 @@ class AtlasResult(BaseModel):
 
     subjects: list[AtlasSubject]
     template_vertices: list[list[float]] | list[list[list[float]]]
+    template_elements: list[list[int]] | list[list[list[int]]] = Field(
+        description="the template's faces or edges (several objects: one list an object), which the deformed "
+        "templates and the modes' meshes share"
+    )
     J: float
     data_term: float = Field(description="sum_i sum_k D_ik")
     weighted_data_term: float = Field(description="sum_i sum_k D_ik / sigma_k^2")

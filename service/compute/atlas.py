@@ -126,6 +126,7 @@ class Atlas:
     orientation: list[dict[str, Any]]
     modes: statistics.MomentaModes
     mode_meshes: list[list[list[np.ndarray]]]
+    elements: list[np.ndarray] = dataclasses.field(default_factory=list)  # each template object's faces or edges
 
     def statistics(self) -> dict[str, Any]:
         """The modes as ``/jobs/{id}/modes`` gives them."""
@@ -162,6 +163,7 @@ class Atlas:
             "weighted_data_term": self.weighted_data_term,
             "regularity": self.regularity,
             "template_vertices": one_or_all([t.tolist() for t in self.template]),
+            "template_elements": one_or_all([e.tolist() for e in self.elements]),
             "control_points": self.control_points.tolist(),
             "momenta": self.momenta.tolist(),
             "subjects": [
@@ -509,6 +511,7 @@ def build_atlas(
         orientation=orientation,
         modes=modes,
         mode_meshes=meshes,
+        elements=[np.asarray(s.elements) for s in objects],
     )
 
 

@@ -1,4 +1,5 @@
-"""The ``currents`` command: ``distance``, ``matrix``, ``register``, ``serve``, ``worker`` and ``openapi``."""
+"""The ``currents`` command: ``distance``, ``matrix``, ``nearest``, ``register``, ``atlas``, ``serve``,
+``worker`` and ``openapi``."""
 
 from __future__ import annotations
 
@@ -269,6 +270,87 @@ def cmd_register(args) -> int:
     return 0
 
 
+def cmd_atlas(args) -> int:
+    from ..compute.atlas import build_atlas, medoid_subject
+    from ..compute.device import default_device
+    from ..domain.shapes import with_vertices
+    from ..formats import writers
+    from ..formats.readers import format_from_name
+
+    spec = _spec(args)
+    fmt = None
+    if args.output:
+        fmt = format_from_name(args.output)
+        if fmt not in writers.GEOMETRY_FORMATS:
+            raise ShapeError("unknown-format", f"-o {args.output}: write .{' or .'.join(writers.GEOMETRY_FORMATS)}")
+    subjects = [_read(path) for path in args.files]
+    device = default_device()
+    if args.template == "medoid":
+        if len(subjects) < 2:
+            raise ShapeError("bad-atlas", 'a "medoid" template needs at least two subjects: give --template FILE')
+        chosen = medoid_subject([[s] for s in subjects], [spec], [args.noise_std], device)
+        template, template_name = subjects[chosen], args.files[chosen]
+        print(f"template: the medoid, {template_name}", file=sys.stderr)
+    else:
+        template, template_name = _read(args.template), args.template
+    deformation = {
+        "lengthscale": args.deformation_lengthscale,
+        "time_points": args.time_points,
+        "freeze_control_points": args.freeze_control_points,
+    }
+    if args.spacing is not None:
+        deformation["spacing"] = args.spacing
+    bar = Progress(unit="iteration", interval=args.log_interval)
+
+    def progress(record):
+        bar(record["iteration"], args.max_iterations)
+        if bar.bar is not None:
+            bar.bar.set_postfix(J=f"{record['J']:.5g}", refresh=False)
+
+    try:
+        result = build_atlas(
+            template,
+            subjects,
+            spec,
+            deformation,
+            args.noise_std,
+            device,
+            args.max_iterations,
+            args.stop_tolerance,
+            args.freeze_template,
+            args.template_gradient,
+            orient_template=args.orient_template,
+            progress=progress,
+        )
+    finally:
+        bar.close()
+    answer = result.to_dict(several=False)
+    summary = {
+        k: answer[k] for k in ("J", "data_term", "regularity", "iterations", "converged", "elapsed_s", "orientation")
+    }
+    summary["template"] = template_name
+    summary["explained_variance"] = answer["statistics"]["explained_variance"][:5]
+    if args.output and fmt is not None:
+        data, _ = writers.write(with_vertices(template, result.template[0], template.name), fmt)
+        Path(args.output).write_bytes(data)
+        summary["output"] = args.output
+    if args.json:
+        Path(args.json).write_text(json.dumps({"subject_files": list(args.files), **answer}) + "\n")
+    if args.plot:
+        from . import plots
+
+        plots.atlas(
+            result.template,
+            result.elements,
+            result.deformed,
+            answer["statistics"],
+            [Path(f).name for f in args.files],
+            path=args.plot,
+        )
+    print(json.dumps(summary))
+    return 0
+
+
 def cmd_serve(args) -> int:
     import uvicorn
 
@@ -455,6 +537,31 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", help="the whole result (control points, momenta, history) as JSON here")
     r.add_argument("--log-interval", type=float, default=10.0, help="seconds between progress lines off a terminal")
     r.set_defaults(func=cmd_register)
+
+    a = sub.add_parser(
+        "atlas",
+        help="the deterministic atlas of shape files (a template and one deformation a subject), the template to a "
+        "file, its modes and a picture",
+    )
+    a.add_argument("files", nargs="+", help="the subjects' shape files (one kind and dimension)")
+    a.add_argument("--template", default="medoid", help='the starting template\'s file, or "medoid" (the default)')
+    _metric_options(a)
+    g = a.add_argument_group("deformation")
+    g.add_argument("--deformation-lengthscale", type=float, required=True, metavar="L_V")
+    g.add_argument("--spacing", type=float, default=None, help="of the control points' grid (default sqrt(2) L_V)")
+    g.add_argument("--time-points", type=int, default=11)
+    g.add_argument("--freeze-control-points", action="store_true")
+    g.add_argument("--freeze-template", action="store_true")
+    g.add_argument("--template-gradient", choices=["sobolev", "plain"], default="sobolev")
+    g.add_argument("--orient-template", action="store_true", help="flip a template oriented against its subjects")
+    g.add_argument("--noise-std", type=float, default=1.0)
+    g.add_argument("--max-iterations", type=int, default=100)
+    g.add_argument("--stop-tolerance", type=float, default=1e-4)
+    a.add_argument("-o", "--output", help="the template: OUT.vtk, OUT.ply or OUT.json")
+    a.add_argument("--json", help="the whole result (momenta, subjects, history, modes) as JSON here")
+    a.add_argument("--plot", help="PNG: explained variance, scores, the template over the deformed, mode 1")
+    a.add_argument("--log-interval", type=float, default=10.0, help="seconds between progress lines off a terminal")
+    a.set_defaults(func=cmd_atlas)
 
     s = sub.add_parser("serve", help="run the HTTP service (settings from CURRENTS_* variables)")
     s.add_argument("--host", default=None, help="default: CURRENTS_HOST or 127.0.0.1")

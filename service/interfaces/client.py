@@ -186,10 +186,10 @@ class Client:
             while True:
                 job = self._check(self.http.get(f"/jobs/{job_id}")).json()
                 if progress:
-                    # a matrix counts pairs, a registration iterations
+                    # a matrix counts pairs, a registration or an atlas iterations
                     done, total = (
                         ("iteration", "max_iterations")
-                        if job["kind"] == "registration"
+                        if "iteration" in job["progress"]
                         else ("done_pairs", "total_pairs")
                     )
                     if bar is None:
@@ -248,6 +248,63 @@ class Client:
             result["deformed_vertices"] = np.asarray(result["deformed_vertices"], float)
         result["job_id"] = job_id
         return result
+
+    def atlas(
+        self,
+        subjects: list[Any],
+        metric: dict | list[dict],
+        deformation: dict,
+        template: Any = "medoid",
+        noise_std: float | list[float] = 1.0,
+        max_iterations: int = 100,
+        tolerance: float = 1e-4,
+        progress: bool = True,
+        poll: float = 0.2,
+        **options: Any,
+    ) -> dict:
+        """The deterministic atlas of ``subjects`` (ids or records; a subject of several
+        objects: a list of them) from ``template`` (an id or record, a list an object, or
+        "medoid") as a job, following its iterations; the job's result with
+        ``template_vertices`` as arrays (a list of arrays with several objects) and
+        ``momenta`` as a (subjects, n, d) array. ``options``: the other fields of
+        POST /atlases (freeze_template, freeze_control_points, template_gradient,
+        sobolev_lengthscale, orient_template, store_result)."""
+        several = isinstance(subjects[0], (list, tuple))
+        body = {
+            "subjects": [[_id(o) for o in s] for s in subjects] if several else [_id(s) for s in subjects],
+            "template": template
+            if template == "medoid"
+            else [_id(t) for t in template]
+            if isinstance(template, (list, tuple))
+            else _id(template),
+            "metric": metric,
+            "deformation": deformation,
+            "noise_std": noise_std,
+            "max_iterations": max_iterations,
+            "tolerance": tolerance,
+            **options,
+        }
+        job_id = self._check(self.http.post("/atlases", json=body)).json()["job_id"]
+        self._follow(job_id, "iteration", progress, poll)
+        result = self._check(self.http.get(f"/jobs/{job_id}/result")).json()
+        t = result["template_vertices"]
+        result["template_vertices"] = [np.asarray(v, float) for v in t] if several else np.asarray(t, float)
+        result["momenta"] = np.asarray(result["momenta"], float)
+        result["job_id"] = job_id
+        return result
+
+    def modes(self, job_id: str) -> dict:
+        """An atlas job's statistics (``/jobs/{id}/modes``): explained_variance, scores (a
+        (subjects, modes) array), sd and each mode's momenta and meshes."""
+        out = self._check(self.http.get(f"/jobs/{job_id}/modes")).json()
+        out["scores"] = np.asarray(out["scores"], float)
+        return out
+
+    def summary(self, job_id: str, nearest: int = 3) -> dict:
+        """A square matrix job's medoid, kernel PCA and nearest shapes (``/jobs/{id}/summary``)."""
+        out = self._check(self.http.get(f"/jobs/{job_id}/summary", params={"nearest": nearest})).json()
+        out["scores"] = np.asarray(out["scores"], float)
+        return out
 
     def matrix(
         self,

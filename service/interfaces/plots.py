@@ -146,3 +146,80 @@ def gradient(
         fig.colorbar(cm.ScalarMappable(norm=scale, cmap="inferno"), ax=ax, label="gradient norm", shrink=0.7)
     ax.set_title(title)
     return _png(plt, fig, path)
+
+
+def atlas(
+    template: list[np.ndarray],
+    cells: list[np.ndarray],
+    deformed: list[list[np.ndarray]],
+    statistics: dict,
+    labels: list[str] | None = None,
+    groups: list[str] | None = None,
+    path: str | Path | None = None,
+) -> bytes:
+    """An atlas on one page: the explained variance of its modes, the subjects' scores on
+    the first two (coloured by ``groups`` where given), the template (black) over each
+    subject's deformed template (faint), and the template along the first mode at -2 and +2
+    standard deviations. ``template`` and ``cells`` one array an object ((m_k, d),
+    (e_k, 2 or 3)), ``deformed[i][k]`` subject i's object k; surfaces are drawn by their
+    edges in their first two coordinates."""
+    plt, fig = _figure(11.0, 8.4)
+    ev = np.asarray(statistics["explained_variance"], float)
+    ax = fig.add_subplot(2, 2, 1)
+    ax.bar(np.arange(1, len(ev) + 1), ev, color="tab:blue")
+    ax.plot(np.arange(1, len(ev) + 1), np.cumsum(ev), "k.-", label="cumulative")
+    ax.set_xlabel("mode")
+    ax.set_ylabel("fraction of the variance")
+    ax.set_ylim(0, 1.02)
+    ax.legend(loc="center right")
+    ax.set_title("explained variance")
+    scores = np.asarray(statistics["scores"], float).reshape(len(deformed), -1)
+    ax = fig.add_subplot(2, 2, 2)
+    x = scores[:, 0] if scores.shape[1] else np.zeros(len(scores))
+    y = scores[:, 1] if scores.shape[1] > 1 else np.zeros(len(scores))
+    if groups:
+        for name in dict.fromkeys(groups):
+            pick = np.array([g == name for g in groups])
+            ax.scatter(x[pick], y[pick], s=30, label=name)
+        ax.legend(fontsize=7, title="group")
+    else:
+        ax.scatter(x, y, s=30, c="tab:blue")
+    if labels and len(labels) <= 30:
+        for px, py, text in zip(x, y, labels):
+            ax.annotate(text, (px, py), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_xlabel("mode 1 score")
+    ax.set_ylabel("mode 2 score")
+    ax.set_title("the subjects' scores")
+    ax = fig.add_subplot(2, 2, 3)
+    for subject in deformed:
+        for v, c in zip(subject, cells):
+            _outline(ax, np.asarray(v), c, color="tab:orange", alpha=0.25, lw=0.8)
+    for v, c in zip(template, cells):
+        _outline(ax, np.asarray(v), c, color="black", alpha=1.0, lw=1.5)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title("template (black), deformed onto each subject")
+    ax = fig.add_subplot(2, 2, 4)
+    modes = statistics.get("modes") or []
+    if modes:
+        colours = {-2.0: "tab:blue", 2.0: "tab:red"}
+        for mesh in modes[0]["meshes"]:
+            if mesh["sd"] in colours:
+                for v, c in zip(mesh["vertices"], cells):
+                    _outline(ax, np.asarray(v), c, color=colours[mesh["sd"]], alpha=0.9, lw=1.0)
+        for v, c in zip(template, cells):
+            _outline(ax, np.asarray(v), c, color="black", alpha=0.6, lw=1.0)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title("mode 1: -2 sd (blue), template, +2 sd (red)")
+    fig.tight_layout()
+    return _png(plt, fig, path)
+
+
+def _outline(ax, vertices: np.ndarray, cells: np.ndarray, **style) -> None:
+    """A shape's edges (a surface's: its triangles' sides) in its first two coordinates."""
+    from matplotlib.collections import LineCollection
+
+    c = np.asarray(cells)
+    edges = c if c.shape[1] == 2 else np.concatenate([c[:, [0, 1]], c[:, [1, 2]], c[:, [2, 0]]])
+    color, alpha, lw = style["color"], style["alpha"], style["lw"]
+    ax.add_collection(LineCollection(vertices[edges][:, :, :2], colors=color, alpha=alpha, linewidths=lw))
+    ax.autoscale()
