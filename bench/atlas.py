@@ -150,7 +150,7 @@ def brain(client, data: Path, rows: list):
     report("brain structures", res, wall, rows, {"deformetrica": ref, "control_points": len(res["control_points"])})
 
 
-def hippocampi(client, data: Path, rows: list, sizes: list[int]):
+def hippocampi(client, data: Path, rows: list, sizes: list[int], iterations: int):
     f = data / "hippocampi"
     template = upload(client, f / "ForInitialization_Template_FromRegression_Smooth.vtk")
     subjects = [upload(client, p) for p in sorted(f.glob("sub-*.vtk"))]
@@ -179,8 +179,8 @@ def hippocampi(client, data: Path, rows: list, sizes: list[int]):
             f"{row['control_points']} control points",
             flush=True,
         )
-    print("\nhippocampi: the whole cohort to convergence")
-    res, wall = run_job(client, {**body, "subjects": subjects, "max_iterations": 1000, "tolerance": 1e-4})
+    print(f"\nhippocampi: the whole cohort to convergence (at most {iterations} iterations)")
+    res, wall = run_job(client, {**body, "subjects": subjects, "max_iterations": iterations, "tolerance": 1e-4})
     report("hippocampi", res, wall, rows)
 
 
@@ -189,6 +189,7 @@ def main(argv=None):
     ap.add_argument("--data", type=Path, default=os.environ.get("CURRENTS_TEST_DATA"))
     ap.add_argument("--subjects", type=int, nargs="*", default=[8, 16, 32, 73])
     ap.add_argument("--skip-cohort", action="store_true", help="skulls and brain structures only")
+    ap.add_argument("--cohort-iterations", type=int, default=1000, help="at most, for the whole cohort's atlas")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     if args.data is None:
@@ -206,7 +207,7 @@ def main(argv=None):
         skulls(client, Path(args.data), rows)
         brain(client, Path(args.data), rows)
         if not args.skip_cohort:
-            hippocampi(client, Path(args.data), rows, args.subjects)
+            hippocampi(client, Path(args.data), rows, args.subjects, args.cohort_iterations)
     results_file.write("atlas", {"rows": rows}, args.json, default_device())
 
 

@@ -1,8 +1,8 @@
 """Every job kind's result matches the model openapi.json documents for it (a distance
 job's is POST /distances's answer, a registration's its own): once documented as a matrix's
-for all three."""
+for all of them."""
 
-from service.api.models import DistanceResponse, MatrixResult, RegistrationResult
+from service.api.models import AtlasResult, DistanceResponse, MatrixResult, RegistrationResult
 
 from factories import deform, ellipse
 from helpers import upload_arrays, wait
@@ -28,8 +28,23 @@ def test_each_job_kind_answers_its_documented_result(client):
                 "store_result": True,
             },
         ).json()["job_id"],
+        "atlas": client.post(
+            "/atlases",
+            json={
+                "subjects": [a, b],
+                "metric": metric,
+                "deformation": {"lengthscale": 0.5},
+                "max_iterations": 3,
+                "store_result": True,
+            },
+        ).json()["job_id"],
     }
-    models = {"matrix": MatrixResult, "distance": DistanceResponse, "registration": RegistrationResult}
+    models = {
+        "matrix": MatrixResult,
+        "distance": DistanceResponse,
+        "registration": RegistrationResult,
+        "atlas": AtlasResult,
+    }
     for kind, job in jobs.items():
         assert wait(client, job)["status"] == "succeeded"
         body = client.get(f"/jobs/{job}/result").json()
@@ -41,4 +56,5 @@ def test_each_job_kind_answers_its_documented_result(client):
         "MatrixResult",
         "DistanceResponse",
         "RegistrationResult",
+        "AtlasResult",
     }

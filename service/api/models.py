@@ -287,7 +287,7 @@ class AtlasResult(BaseModel):
     elapsed_s: float
     statistics: AtlasModes
     subject_ids: list[str] | list[list[str]]
-    template_ids: list[str] | list[list[str]] = Field(description="the template it started from")
+    template_ids: str | list[str] = Field(description="the template it started from (a list an object with several)")
     metric: dict[str, Any] | list[dict[str, Any]]
     deformation: dict[str, Any]
     noise_std: float | list[float]
