@@ -6,9 +6,9 @@ an iteration's time grows with the number of subjects.
    template gradient, L-BFGS tolerance 1e-4), the template re-oriented like its subjects
    (orient_template), currents, on the three skulls of CURRENTS_TEST_DATA: to convergence.
    Deformetrica's own figures (five skulls, one thread) beside, for scale.
-2. Its brain-structures atlas (amygdala and hippocampus templates, the two subjects of
-   CURRENTS_TEST_DATA, each of two objects; the same kind of parameters: widths 10 and 5,
-   noise 1 per object), currents.
+2. Its brain-structures atlas (examples/atlas/landmark/3d/brain_structures: amygdala and
+   hippocampus templates, currents of width 15, noise 10 and 6, deformation width 7,
+   control points frozen), on the two subjects of CURRENTS_TEST_DATA (each of two objects).
 3. The hippocampi of CURRENTS_TEST_DATA (73 subjects, the longitudinal study's template),
    deformation width 10, data width 5, noise 0.5, 11 time points: to convergence, with the
    modes' explained variance; and the time per iteration (median of the first iterations)
@@ -139,9 +139,10 @@ def brain(client, data: Path, rows: list):
     body = {
         "subjects": subjects,
         "template": template,
-        "metric": {"metric": "currents", "lengthscale": 5 * W, "precision": "double"},
-        "deformation": {"lengthscale": 10 * W, "time_points": 11},
-        "noise_std": 1.0,
+        "metric": {"metric": "currents", "lengthscale": 15 * W, "precision": "double"},
+        "deformation": {"lengthscale": 7 * W, "time_points": 11},
+        "freeze_control_points": True,
+        "noise_std": [10.0, 6.0],
         "tolerance": 1e-4,
         "max_iterations": 500,
         "orient_template": True,

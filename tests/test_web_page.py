@@ -1,6 +1,7 @@
 """The web page at /, in headless Chromium against a live server (no network but the
 server's): upload two files through the page, compute a distance and see its gradient
-picture, run a matrix and see the heatmap and the embedding appear."""
+picture, run a matrix and see the heatmap and the embedding appear, run an atlas of the same
+shapes and see its picture."""
 
 import pytest
 
@@ -66,6 +67,23 @@ def test_upload_distance_and_matrix_through_the_page(tmp_path, browser, collecti
         )
         assert browser.find_element(By.ID, "matrix-status").text.startswith("succeeded: 3 / 3 pairs")
         screenshot(browser, "web-page-matrix.png", tmp_path)
+        # the atlas of the same three (all still ticked), the medoid as its template
+        browser.find_element(By.ID, "atlas-lengthscale").clear()
+        browser.find_element(By.ID, "atlas-lengthscale").send_keys("7")
+        browser.find_element(By.ID, "atlas-iterations").clear()
+        browser.find_element(By.ID, "atlas-iterations").send_keys("5")
+        browser.find_element(By.ID, "atlas-go").click()
+        wait_until(
+            browser,
+            lambda d: d.execute_script(
+                "const i = document.getElementById('atlas-img'); return !i.hidden && i.naturalWidth > 0"
+            ),
+            timeout=180,
+        )
+        atlas_status = browser.find_element(By.ID, "atlas-status").text
+        assert atlas_status.startswith("succeeded: iteration") and "modes explain" in atlas_status, atlas_status
+        browser.execute_script("document.getElementById('atlas').scrollIntoView()")
+        screenshot(browser, "web-page-atlas.png", tmp_path)
         errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
         assert errors == [], errors
     assert "±" in shown and "ms" in shown

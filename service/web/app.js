@@ -110,6 +110,46 @@ async function matrix() {
   }
 }
 
+async function atlas() {
+  const ids = [...document.querySelectorAll(".pick:checked")].map((c) => c.value);
+  const status = $("atlas-status");
+  status.className = "";
+  try {
+    if (ids.length < 2) throw new Error("tick at least two shapes");
+    const body = JSON.stringify({
+      subjects: ids, template: "medoid", metric: metric(),
+      deformation: { lengthscale: parseFloat($("atlas-lengthscale").value) },
+      noise_std: parseFloat($("atlas-noise").value),
+      max_iterations: parseInt($("atlas-iterations").value, 10),
+      orient_template: $("atlas-orient").checked,
+    });
+    const job = await (await api("/atlases", { method: "POST", body,
+                                               headers: { "content-type": "application/json" } })).json();
+    $("atlas-progress").hidden = false;
+    for (;;) {
+      const j = await (await api(`/jobs/${job.job_id}`)).json();
+      $("atlas-progress").value = j.progress.fraction;
+      const r = j.registration;
+      status.textContent = `${j.status}: iteration ${j.progress.iteration} / ${j.progress.max_iterations}` +
+        (r ? `, J = ${r.J.toPrecision(6)}` : "");
+      if (["succeeded", "failed", "cancelled"].includes(j.status)) {
+        if (j.status !== "succeeded") throw new Error(j.error || j.status);
+        break;
+      }
+      await new Promise((ok) => setTimeout(ok, 200));
+    }
+    const modes = await (await api(`/jobs/${job.job_id}/modes`)).json();
+    const ev = modes.explained_variance.slice(0, 3).map((v) => (100 * v).toFixed(1) + "%").join(", ");
+    status.textContent += `; modes explain ${ev}`;
+    const png = await (await api(`/jobs/${job.job_id}/atlas.png`)).blob();
+    $("atlas-img").src = URL.createObjectURL(png);
+    $("atlas-img").hidden = false;
+  } catch (e) {
+    status.textContent = e.message;
+    status.className = "error";
+  }
+}
+
 $("files").addEventListener("change", (e) => upload(e.target.files));
 const drop = $("drop");
 drop.addEventListener("dragover", (e) => { e.preventDefault(); drop.classList.add("over"); });
@@ -118,4 +158,5 @@ drop.addEventListener("drop", (e) => { e.preventDefault(); drop.classList.remove
 $("all").addEventListener("change", (e) => document.querySelectorAll(".pick").forEach((c) => { c.checked = e.target.checked; }));
 $("distance-go").addEventListener("click", distance);
 $("matrix-go").addEventListener("click", matrix);
+$("atlas-go").addEventListener("click", atlas);
 refresh();
