@@ -111,3 +111,48 @@ def test_auto_precision_falls_back_per_pair_on_the_cluster_too(cluster, tmp_path
     assert np.array_equal(on_cluster, in_process) and np.array_equal(b1, b2)
     assert one["precision_used"] == "double" and one["squared_distance"] == on_cluster[0, 1]
     assert one["error_bound"] == b1[0, 1]
+
+
+def test_an_atlas_on_the_cluster_is_the_in_process_one(cluster, tmp_path):
+    """An atlas's subjects in two groups, one a worker: each subject's terms are the
+    in-process batch's to the bit, the summed gradients to rounding; the job over HTTP with
+    CURRENTS_DASK_SCHEDULER ends where the in-process job ends."""
+    from service.compute.atlas import BatchSubjects
+    from service.compute.device import default_device
+    from service.domain.deformation import Deformation
+    from service.domain.metrics import MetricSpec
+    from service.domain.shapes import from_arrays
+    from service.jobs.cluster import DaskSubjects, connect
+
+    from factories import ellipse
+
+    x, e = ellipse(30)
+    template = [from_arrays(x, edges=e)]
+    cohort = [[from_arrays(deform(x, 0.1, seed=s), edges=e)] for s in range(5)]
+    specs = [MetricSpec.parse({"lengthscale": 0.3, "precision": "double"})]
+    deformation = Deformation.parse({"lengthscale": 0.6, "time_points": 6})
+    q = deformation.initial_points(x)
+    rng = np.random.default_rng(0)
+    p = 0.05 * rng.normal(size=(5, *q.shape))
+    here = BatchSubjects(template, cohort, specs, [0.1], deformation, default_device())(p, x, q, True)
+    with connect(cluster[0]) as client:
+        there = DaskSubjects(client, template, cohort, specs, [0.1], deformation)
+        assert len(there.slices) == 2
+        got = there(p, x, q, True)
+    assert got.J == here.J and got.Ds == here.Ds and np.array_equal(got.gp, here.gp)
+    assert all(np.array_equal(a, b) for a, b in zip(got.finals, here.finals))
+    for a, b in ((got.gq, here.gq), (got.gx, here.gx)):
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
+
+    def run(path, dask=None):
+        with TestClient(create_app(Settings(data_dir=path, dask_scheduler=dask, allowed_hosts="testserver"))) as c:
+            ids = [upload_arrays(c, s[0].vertices, e)["id"] for s in cohort]
+            body = {"subjects": ids, "template": ids[0], "metric": {"lengthscale": 0.3, "precision": "double"}}
+            body.update(deformation={"lengthscale": 0.6, "time_points": 6}, noise_std=0.1, max_iterations=8)
+            job = c.post("/atlases", json=body).json()["job_id"]
+            assert wait(c, job, timeout=180)["status"] == "succeeded"
+            return c.get(f"/jobs/{job}/result").json()
+
+    alone, spread = run(tmp_path / "a"), run(tmp_path / "b", cluster[0])
+    assert spread["history"][0]["J"] == alone["history"][0]["J"]
+    assert np.isclose(spread["J"], alone["J"], rtol=1e-6)

@@ -33,7 +33,7 @@ from ..domain.metrics import MetricSpec
 from ..domain.shapes import Shape
 from . import engine, lddmm, statistics
 from .device import Device
-from .registration import BatchObjective, Cancelled, Metrics
+from .registration import BatchObjective, Cancelled, Metrics, Objective
 from .shooting import DeviceShooting
 
 TEMPLATE_GRADIENTS = ("sobolev", "plain")
@@ -230,11 +230,94 @@ def medoid_subject(
     return statistics.medoid(total)
 
 
+@dataclasses.dataclass
+class SubjectTerms:
+    """What the subjects' registrations give at (p, x, q): each subject's J_i, D_i (its
+    objects' D_ik summed), R_i, D_ik and final vertices (m, d); with the gradients, each
+    dJ_i/dp_i (N, n, d) and the sums over the subjects of dJ_i/dq (n, d) and dJ_i/dx (m, d)."""
+
+    J: list[float]
+    D: list[float]
+    R: list[float]
+    Ds: list[list[float]]
+    finals: list[np.ndarray]
+    gp: np.ndarray | None = None
+    gq: np.ndarray | None = None
+    gx: np.ndarray | None = None
+
+
+def merge(parts: Sequence[SubjectTerms]) -> SubjectTerms:
+    """Groups of subjects' terms, in order, as one (gradients summed group by group)."""
+    out = SubjectTerms([], [], [], [], [])
+    for part in parts:
+        out.J += part.J
+        out.D += part.D
+        out.R += part.R
+        out.Ds += part.Ds
+        out.finals += part.finals
+    if all(part.gp is not None for part in parts):
+        out.gp = np.concatenate([part.gp for part in parts if part.gp is not None])
+        out.gq = np.sum([part.gq for part in parts if part.gq is not None], axis=0)
+        out.gx = np.sum([part.gx for part in parts if part.gx is not None], axis=0)
+    return out
+
+
+Subjects = Callable[[np.ndarray, np.ndarray, np.ndarray, bool], SubjectTerms | None]
+
+
+class BatchSubjects:
+    """The subjects' registrations from one template in one ``BatchObjective`` on ``device``:
+    called with (momenta (N, n, d), template (m, d), control points (n, d), with_grad), their
+    ``SubjectTerms``, or None where a J or a gradient is not finite."""
+
+    def __init__(
+        self,
+        objects: Sequence[Shape],
+        cohort: Sequence[Sequence[Shape]],
+        specs: Sequence[Metrics],
+        noise: Sequence[float],
+        deformation: Deformation,
+        device: Device,
+        check: Callable[[], None] | None = None,
+    ):
+        self.batch = BatchObjective(
+            [(objects, subject, specs, noise) for subject in cohort], deformation, device, check
+        )
+
+    def __call__(self, p: np.ndarray, x: np.ndarray, q: np.ndarray, with_grad: bool) -> SubjectTerms | None:
+        batch, N = self.batch, len(p)
+        evals = batch.value_and_grad([q] * N, list(p), with_grad, [x] * N)
+        if not all(math.isfinite(e[0]) for e in evals):
+            return None
+        out = SubjectTerms(
+            [e[0] for e in evals],
+            [e[1] for e in evals],
+            [e[2] for e in evals],
+            [list(o.last_data_terms) for o in batch.objectives],
+            [e[5] for e in evals],
+        )
+        if with_grad:
+            gps = [e[4] for e in evals if e[4] is not None]
+            gqs = [e[3] for e in evals if e[3] is not None]
+            gxs = [g for g in batch.vertex_gradients if g is not None]
+            if not len(gps) == len(gqs) == len(gxs) == N:
+                return None
+            out.gp, out.gq, out.gx = np.stack(gps), np.sum(gqs, axis=0), np.sum(gxs, axis=0)
+        return out
+
+
+# (objects, cohort, specs, noise, deformation) -> the subjects' evaluator somewhere else (Dask)
+Spread = Callable[
+    [Sequence[Shape], Sequence[Sequence[Shape]], Sequence[MetricSpec], Sequence[float], Deformation], Subjects
+]
+
+
 class AtlasObjective:
     """J and its gradient over the optimiser's variables z = (the momenta (N, n, d), the
     template's a (m, d) unless frozen, the control points (n, d) unless frozen), every
-    subject's registration in one ``BatchObjective``; x_base, q_start, p_start the start
-    (``resume``'s, else the template, its grid and zero momenta)."""
+    subject's registration in one ``BatchSubjects`` on ``device`` (or where ``spread``
+    sends them); x_base, q_start, p_start the start (``resume``'s, else the template, its
+    grid and zero momenta)."""
 
     def __init__(
         self,
@@ -249,11 +332,15 @@ class AtlasObjective:
         template_gradient: str = "sobolev",
         sobolev_lengthscale: float | None = None,
         resume: AtlasCheckpoint | None = None,
+        spread: Spread | None = None,
     ):
-        self.batch = BatchObjective(
-            [(objects, subject, specs, noise) for subject in cohort], deformation, device, check
-        )
-        first = self.first = self.batch.objectives[0]
+        if spread is None:
+            self.subjects: Subjects = BatchSubjects(objects, cohort, specs, noise, deformation, device, check)
+        else:
+            self.subjects = spread(objects, cohort, specs, noise, deformation)
+        # subject 0's registration: the template's rows, dimension and control points
+        first = self.first = Objective(objects, cohort[0], specs, deformation, noise, None, own_shooting=False)
+        self.evaluations = 0
         N, dim = self.N, self.dim = len(cohort), first.dim
         self.x_base = (
             first.vertices if resume is None else np.asarray(resume.template, float).reshape(first.vertices.shape)
@@ -287,28 +374,25 @@ class AtlasObjective:
     def evaluate(self, p: np.ndarray, x: np.ndarray, q: np.ndarray, with_grad: bool) -> dict[str, Any] | None:
         """J and its parts (and gradients gp (N, n, d), gx (m, d), gq (n, d)) at (p, x, q);
         None where J or a gradient is not finite."""
-        batch, N = self.batch, self.N
-        evals = batch.value_and_grad([q] * N, list(p), with_grad, [x] * N)
-        if not all(math.isfinite(e[0]) for e in evals):
+        terms = self.subjects(p, x, q, with_grad)
+        self.evaluations += 1
+        if terms is None:
             return None
         out: dict[str, Any] = {
-            "J": math.fsum(e[0] for e in evals),
-            "D": math.fsum(e[1] for e in evals),
-            "R": math.fsum(e[2] for e in evals),
-            "Ds": [list(o.last_data_terms) for o in batch.objectives],
-            "Rs": [e[2] for e in evals],
-            "finals": [e[5] for e in evals],
+            "J": math.fsum(terms.J),
+            "D": math.fsum(terms.D),
+            "R": math.fsum(terms.R),
+            "Ds": terms.Ds,
+            "Rs": terms.R,
+            "finals": terms.finals,
             "p": p,
             "x": x,
             "q": q,
         }
         if with_grad:
-            gps = [e[4] for e in evals if e[4] is not None]
-            gqs = [e[3] for e in evals if e[3] is not None]
-            gxs = [g for g in batch.vertex_gradients if g is not None]
-            if not len(gps) == len(gqs) == len(gxs) == N:
+            if terms.gp is None or terms.gq is None or terms.gx is None:
                 return None
-            out["gp"], out["gq"], out["gx"] = np.stack(gps), np.sum(gqs, axis=0), np.sum(gxs, axis=0)
+            out["gp"], out["gq"], out["gx"] = terms.gp, terms.gq, terms.gx
             if not all(np.all(np.isfinite(out[g])) for g in ("gp", "gq", "gx")):
                 return None
         return out
@@ -349,6 +433,7 @@ def build_atlas(
     stop: Callable[[], bool] | None = None,
     resume: AtlasCheckpoint | None = None,
     checkpoint: Callable[[AtlasCheckpoint], None] | None = None,
+    spread: Spread | None = None,
 ) -> Atlas:
     """Estimate the atlas of ``subjects`` (each a shape, or a list of one shape an object of
     ``template``) from ``template``: minimise J with L-BFGS-B from zero momenta (or from
@@ -356,7 +441,8 @@ def build_atlas(
     ``tolerance`` relatively. ``metric`` and ``noise_std``: one for all objects or one an
     object. ``orient_template``: flip the template objects the orientation report finds
     against their subjects before starting. ``progress``, ``stop``, ``checkpoint`` as for
-    ``registration.register``."""
+    ``registration.register``; ``spread`` evaluates the subjects elsewhere (a Dask cluster:
+    ``jobs.cluster.DaskSubjects``) instead of in one batch on ``device``."""
     t0 = time.perf_counter() - (resume.history[-1]["elapsed_s"] if resume is not None else 0.0)
     if device is None:
         raise InvalidRequest("an atlas runs on a device: none is open", code="bad-atlas")
@@ -406,6 +492,7 @@ def build_atlas(
         template_gradient,
         sobolev_lengthscale,
         resume,
+        spread,
     )
     first, dim = problem.first, problem.dim
     last: dict[str, Any] = {}
@@ -504,7 +591,7 @@ def build_atlas(
         deformed=deformed,
         history=history,
         iterations=len(history) - 1,
-        evaluations=first.evaluations,
+        evaluations=problem.evaluations,
         converged=converged,
         message=message,
         elapsed_s=time.perf_counter() - t0,

@@ -1,10 +1,15 @@
-"""Matrix tiles on a Dask distributed cluster (CURRENTS_DASK_SCHEDULER=tcp://host:8786).
+"""Matrix tiles and atlases' subjects on a Dask distributed cluster
+(CURRENTS_DASK_SCHEDULER=tcp://host:8786).
 
 The server keeps planning, progress, cancel and results (``jobs.JobRunner``); this module
 is a ``TileBackend`` that only moves tiles: each job's element arrays are scattered to every worker once (so a dead
 worker loses no data), each tile is one task, and each worker process builds its own
 OpenCL device and packs a job's elements on it once (a per-process lazy global: contexts,
 queues and programs are never pickled).
+
+An atlas (``DaskSubjects``) splits its subjects into a group a worker: each group's shapes
+are scattered once, each worker keeps the group's ``BatchSubjects`` (its device buffers)
+between evaluations, and an evaluation of J is one task a group, their terms merged here.
 
 Start workers with ``currents worker tcp://host:8786`` (one Dask thread per process, PoCL
 using the cores), or ``dask worker ADDRESS --nthreads 1 --preload service.jobs.cluster``.
@@ -29,6 +34,8 @@ from ..domain.metrics import KernelSpec
 _lock = threading.Lock()
 _packed: collections.OrderedDict[str, list[tuple[PairKernel, Packed]]] = collections.OrderedDict()
 _PACKED_JOBS = 2  # jobs whose elements a worker keeps on its device
+_subjects: collections.OrderedDict[str, Any] = collections.OrderedDict()
+_SUBJECT_GROUPS = 4  # atlases' groups of subjects a worker keeps on its device
 
 
 def run_tile(
@@ -56,6 +63,98 @@ def run_tile(
         for n, (k, p) in enumerate(packed)
     ]
     return values, time.perf_counter() - t0
+
+
+ShapeTuple = tuple[np.ndarray, np.ndarray, str, int]  # vertices, elements, kind, input_dim
+
+
+def _shape(t: ShapeTuple):
+    from ..domain.shapes import Shape
+
+    return Shape(t[0], t[1], t[2], t[3])
+
+
+def _tuple(shape) -> ShapeTuple:
+    return (np.asarray(shape.vertices), np.asarray(shape.elements), shape.kind, shape.input_dim)
+
+
+def run_atlas_group(
+    group_key: str, payload: tuple, p: np.ndarray, x: np.ndarray, q: np.ndarray, with_grad: bool
+) -> Any:
+    """Worker side: an atlas's group of subjects' ``SubjectTerms`` (or None) at (p, x, q),
+    its ``BatchSubjects`` built on this process's device at the first call and kept."""
+    from ..compute.atlas import BatchSubjects
+    from ..domain.deformation import Deformation
+    from ..domain.metrics import MetricSpec
+
+    device = default_device()
+    with _lock:
+        subjects = _subjects.get(group_key)
+        if subjects is None:
+            objects, cohort, specs, noise, deformation = payload
+            subjects = _subjects[group_key] = BatchSubjects(
+                [_shape(o) for o in objects],
+                [[_shape(o) for o in subject] for subject in cohort],
+                [MetricSpec.parse(m) for m in specs],
+                list(noise),
+                Deformation.parse(deformation),
+                device,
+            )
+            while len(_subjects) > _SUBJECT_GROUPS:
+                _subjects.popitem(last=False)
+        else:
+            _subjects.move_to_end(group_key)
+    return subjects(p, x, q, with_grad)
+
+
+class DaskSubjects:
+    """An atlas's subjects evaluated on the cluster (``compute.atlas.Subjects``): contiguous
+    groups, one a worker (``groups``: how many, by default the workers at the start), one
+    task a group an evaluation; ``stop()`` True cancels the tasks and raises
+    ``registration.Cancelled``."""
+
+    def __init__(self, client, objects, cohort, specs, noise, deformation, stop=None, groups: int | None = None):
+        self.client, self.stop = client, stop
+        n = len(cohort)
+        count = max(1, min(groups or len(client.scheduler_info()["workers"]) or 1, n))
+        ends = np.linspace(0, n, count + 1).astype(int)
+        self.slices = [slice(int(a), int(b)) for a, b in zip(ends[:-1], ends[1:]) if b > a]
+        self.key = uuid.uuid4().hex
+        head = ([_tuple(o) for o in objects], None, [m.to_dict() for m in specs], list(noise), deformation.to_dict())
+        self.data = [
+            client.scatter(
+                [(head[0], [[_tuple(o) for o in s] for s in cohort[sl]], *head[2:])], broadcast=True, hash=False
+            )[0]
+            for sl in self.slices
+        ]
+
+    def __call__(self, p: np.ndarray, x: np.ndarray, q: np.ndarray, with_grad: bool):
+        from ..compute.atlas import merge
+        from ..compute.registration import Cancelled
+
+        futures = [
+            self.client.submit(
+                run_atlas_group,
+                f"{self.key}-{g}",
+                data,
+                p[sl],
+                x,
+                q,
+                with_grad,
+                pure=False,
+                key=f"currents-atlas-{uuid.uuid4().hex}",
+            )
+            for g, (sl, data) in enumerate(zip(self.slices, self.data))
+        ]
+        while not all(f.done() for f in futures):
+            if self.stop is not None and self.stop():
+                self.client.cancel(futures)
+                raise Cancelled
+            time.sleep(0.002)
+        parts = [f.result() for f in futures]  # a task lost with its worker was rerun elsewhere
+        if any(part is None for part in parts):
+            return None
+        return merge(parts)
 
 
 def dask_setup(worker) -> None:

@@ -128,12 +128,18 @@ class JobRunner:
             return InProcessTiles(comp)
         from . import cluster
 
+        return cluster.DaskTiles(self._dask(), comp)
+
+    def _dask(self):
+        """The Dask client of CURRENTS_DASK_SCHEDULER, connected at the first use."""
+        from . import cluster
+
         if self._client is None:
             try:
                 self._client = cluster.connect(self.dask_scheduler)
             except Exception as exc:
                 raise RuntimeError(f"cannot reach the Dask scheduler at {self.dask_scheduler}: {exc}") from None
-        return cluster.DaskTiles(self._client, comp)
+        return self._client
 
     # -------------------------------------------------------------- API side
 
@@ -391,6 +397,15 @@ class JobRunner:
         kept = self.store.job_checkpoint(job_id)
         resume = None if kept is None else AtlasCheckpoint.from_dict(kept)
         checkpoint, progress, stop = self._iterations(job_id)
+        spread = None
+        if self.dask_scheduler is not None:
+            from .cluster import DaskSubjects
+
+            client = self._dask()
+
+            def spread(objects, cohort, specs, noise, deformation):
+                return DaskSubjects(client, objects, cohort, specs, noise, deformation, stop)
+
         try:
             template_ids = job.template
             if template_ids is None:
@@ -414,6 +429,7 @@ class JobRunner:
                 stop,
                 resume,
                 checkpoint,
+                spread,
             )
         except _Interrupted:
             return
