@@ -12,7 +12,8 @@ an iteration's time grows with the number of subjects.
 3. The hippocampi of CURRENTS_TEST_DATA (73 subjects, the longitudinal study's template),
    deformation width 10, data width 5, noise 0.5, 11 time points: to convergence, with the
    modes' explained variance; and the time per iteration (median of the first iterations)
-   against the number of subjects (8, 16, 32, 73).
+   against the number of subjects (8, 16, 32, 73), in process and (--dask) on two local
+   Dask workers of one core each.
 
 Deformetrica's kernel width w is sqrt(2) times the service's lengthscale.
 
@@ -151,7 +152,28 @@ def brain(client, data: Path, rows: list):
     report("brain structures", res, wall, rows, {"deformetrica": ref, "control_points": len(res["control_points"])})
 
 
-def hippocampi(client, data: Path, rows: list, sizes: list[int], iterations: int):
+def per_iteration(client, body, subjects, sizes, rows, where):
+    for n in sizes:
+        n = min(n, len(subjects))
+        res, wall = run_job(client, {**body, "subjects": subjects[:n], "max_iterations": 10, "tolerance": 0})
+        steps = np.diff([h["elapsed_s"] for h in res["history"]])
+        row = {
+            "case": "hippocampi per iteration",
+            "where": where,
+            "subjects": n,
+            "iteration_ms": 1000 * float(np.median(steps)),
+            "per_subject_ms": 1000 * float(np.median(steps)) / n,
+            "control_points": len(res["control_points"]),
+        }
+        rows.append(row)
+        print(
+            f"  {where:>16} {n:>3} subjects: {row['iteration_ms']:.0f} ms an iteration "
+            f"({row['per_subject_ms']:.1f} ms a subject), {row['control_points']} control points",
+            flush=True,
+        )
+
+
+def hippocampus_body(client, data: Path):
     f = data / "hippocampi"
     template = upload(client, f / "ForInitialization_Template_FromRegression_Smooth.vtk")
     subjects = [upload(client, p) for p in sorted(f.glob("sub-*.vtk"))]
@@ -162,24 +184,13 @@ def hippocampi(client, data: Path, rows: list, sizes: list[int], iterations: int
         "freeze_control_points": True,
         "noise_std": 0.5,
     }
+    return body, subjects
+
+
+def hippocampi(client, data: Path, rows: list, sizes: list[int], iterations: int):
+    body, subjects = hippocampus_body(client, data)
     print(f"\nhippocampi: time per iteration against the number of subjects (of {len(subjects)})")
-    for n in sizes:
-        n = min(n, len(subjects))
-        res, wall = run_job(client, {**body, "subjects": subjects[:n], "max_iterations": 10, "tolerance": 0})
-        steps = np.diff([h["elapsed_s"] for h in res["history"]])
-        row = {
-            "case": "hippocampi per iteration",
-            "subjects": n,
-            "iteration_ms": 1000 * float(np.median(steps)),
-            "per_subject_ms": 1000 * float(np.median(steps)) / n,
-            "control_points": len(res["control_points"]),
-        }
-        rows.append(row)
-        print(
-            f"  {n:>3} subjects: {row['iteration_ms']:.0f} ms an iteration ({row['per_subject_ms']:.1f} ms a subject), "
-            f"{row['control_points']} control points",
-            flush=True,
-        )
+    per_iteration(client, body, subjects, sizes, rows, "in process")
     print(f"\nhippocampi: the whole cohort to convergence (at most {iterations} iterations)")
     res, wall = run_job(client, {**body, "subjects": subjects, "max_iterations": iterations, "tolerance": 1e-4})
     report("hippocampi", res, wall, rows)
@@ -191,6 +202,7 @@ def main(argv=None):
     ap.add_argument("--subjects", type=int, nargs="*", default=[8, 16, 32, 73])
     ap.add_argument("--skip-cohort", action="store_true", help="skulls and brain structures only")
     ap.add_argument("--cohort-iterations", type=int, default=1000, help="at most, for the whole cohort's atlas")
+    ap.add_argument("--dask", action="store_true", help="the per-iteration table on 2 local Dask workers too")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     if args.data is None:
@@ -209,6 +221,19 @@ def main(argv=None):
         brain(client, Path(args.data), rows)
         if not args.skip_cohort:
             hippocampi(client, Path(args.data), rows, args.subjects, args.cohort_iterations)
+    if args.dask:
+        from service.jobs.cluster import LocalProcesses
+
+        with (
+            LocalProcesses(workers=2, threads=1) as cluster,
+            tempfile.TemporaryDirectory() as d,
+            TestClient(
+                create_app(Settings(data_dir=Path(d), allowed_hosts="testserver", dask_scheduler=cluster.address))
+            ) as client,
+        ):
+            body, subjects = hippocampus_body(client, Path(args.data))
+            print("\nhippocampi on 2 Dask workers (one core each)")
+            per_iteration(client, body, subjects, args.subjects, rows, "2 Dask workers")
     results_file.write("atlas", {"rows": rows}, args.json, default_device())
 
 

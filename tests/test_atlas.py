@@ -40,12 +40,19 @@ def known_cohort(amplitudes=(-1.0, -0.5, 0.0, 0.5, 1.0), lengthscale=0.5):
 
 @pytest.mark.parametrize("template_gradient", ["sobolev", "plain"])
 @pytest.mark.parametrize("frozen", [False, True], ids=["free-control-points", "frozen-control-points"])
-def test_the_atlas_gradient_is_central_differences(device, template_gradient, frozen):
+@pytest.mark.parametrize("variables", ["momenta", "whitened"])
+def test_the_atlas_gradient_is_central_differences(device, template_gradient, frozen, variables):
     base, edges, _ = ellipse(20)
     rng = np.random.default_rng(0)
     subjects = [[from_arrays(base * (1 + 0.1 * k) + 0.05 * rng.normal(size=base.shape), edges=edges)] for k in range(3)]
     deformation = Deformation.parse(
-        {"lengthscale": 0.6, "spacing": 0.6, "time_points": 5, "freeze_control_points": frozen}
+        {
+            "lengthscale": 0.6,
+            "spacing": 0.6,
+            "time_points": 5,
+            "freeze_control_points": frozen,
+            "momenta_variables": variables,
+        }
     )
     problem = atlas.AtlasObjective(
         [from_arrays(base, edges=edges)],
@@ -97,17 +104,25 @@ def test_the_atlas_gradient_on_surfaces_in_3d(device):
 
 def test_a_cohort_of_known_deformations_is_recovered(device):
     """Five subjects shot from an ellipse along one direction (amplitudes -1 .. 1): from a
-    template 10% too large, the atlas finds a template within 0.03 of the ellipse (a
-    curve's vertices may slide along it: measured as the distance to the true curve; the
-    subjects span 0.15), J no higher than 1.15 times J at the truth, the first mode the
-    direction (cosine in the K-metric above 0.9) explaining above 99% of the variance."""
+    template 10% too large, run to convergence, the atlas finds a template within 0.01 of
+    the ellipse (a curve's vertices may slide along it: measured as the distance to the true
+    curve; the subjects span 0.15; measured 0.001 with the Sobolev gradient), J no higher than
+    1.02 times J at the truth (measured: 0.9997 times), the first mode the direction
+    (cosine in the K-metric above 0.9) explaining above 99% of the variance."""
     base, edges, q, direction, deformation, subjects = known_cohort()
     res = atlas.build_atlas(
-        from_arrays(base * 1.1, edges=edges), subjects, CURRENTS, deformation, 0.05, device, max_iterations=300
+        from_arrays(base * 1.1, edges=edges),
+        subjects,
+        CURRENTS,
+        deformation,
+        0.05,
+        device,
+        max_iterations=500,
+        tolerance=1e-9,
     )
     dense = ellipse(4000)[0]
     distance = np.sqrt(((res.template[0][:, None, :] - dense[None]) ** 2).sum(-1)).min(axis=1).max()
-    assert distance < 0.03
+    assert distance < 0.01
     truth = atlas.AtlasObjective(
         [from_arrays(base, edges=edges)],
         [[s] for s in subjects],
@@ -117,7 +132,7 @@ def test_a_cohort_of_known_deformations_is_recovered(device):
         device,
         freeze_template=True,
     ).evaluate(np.stack([a * direction for a in (-1.0, -0.5, 0.0, 0.5, 1.0)]), base, q, False)
-    assert res.J <= 1.15 * truth["J"]
+    assert res.J <= 1.02 * truth["J"]
     K = lddmm.gaussian(q, q, 1 / 0.5**2)
     unit = direction / np.sqrt(np.sum(direction * (K @ direction)))
     first = res.modes.directions[0]
@@ -241,8 +256,6 @@ def test_bad_atlases_are_refused(device):
         atlas.build_atlas(T, [[T, T]], CURRENTS, d, device=device)
     with pytest.raises(InvalidRequest, match="template_gradient"):
         atlas.build_atlas(T, [T], CURRENTS, d, device=device, template_gradient="smooth")
-    with pytest.raises(InvalidRequest, match="momenta_variables"):
-        atlas.build_atlas(T, [T], CURRENTS, {**d, "momenta_variables": "whitened"}, device=device)
     with pytest.raises(InvalidRequest, match="noise_std"):
         atlas.build_atlas(T, [T], CURRENTS, d, noise_std=-1, device=device)
 

@@ -145,7 +145,6 @@ def test_an_atlas_is_cancelled_and_resumed(client):
         ({"subjects": [["S0"], "S1"]}, 422, "subjects.0: Input should be a valid string"),
         ({"noise_std": [0.1, 0.2]}, 422, "2 noise_std values for 1 objects"),
         ({"metric": {"metric": "currents", "lengthscale": 0.3, "method": "spectral"}}, 422, "method"),
-        ({"deformation": {"lengthscale": 0.6, "momenta_variables": "whitened"}}, 422, "momenta_variables"),
         ({"template_gradient": "smooth"}, 422, "template_gradient"),
         ({"subjects": ["S0", "missing"]}, 404, "missing"),
         ({"max_iterations": 100000, "deformation": {"lengthscale": 0.6, "spacing": 0.001}}, 422, "control points"),

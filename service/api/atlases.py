@@ -74,11 +74,6 @@ def create_atlas_job(req: AtlasRequest, ctx: Context, caller: CallerDep):
     if req.freeze_control_points is not None:
         fields["freeze_control_points"] = req.freeze_control_points
     deformation = Deformation.parse(fields)
-    if deformation.momenta_variables != "momenta":
-        raise InvalidRequest(
-            "an atlas optimises the momenta themselves: deformation.momenta_variables applies to registrations",
-            code="bad-atlas",
-        )
     medoid_cost = 0
     if medoid:
         pair = max(sum(evaluations(a, b, m) for a, b, m in zip(s, s, bound)) for s in subjects)

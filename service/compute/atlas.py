@@ -9,10 +9,10 @@ objective. All N registrations are evaluated in one batch on the device
 t = 0, the control points' the sum of theirs. L-BFGS-B minimises J over every subject's
 momenta, the template (unless frozen) and the control points (unless frozen).
 
-The template moves as T = T0 + S a with a the optimiser's variables and S either the
+The template moves as T = T0 + S a / N with a the optimiser's variables and S either the
 identity ("plain") or the Gaussian Gram matrix K_s(T0, T0) of the template's vertices
 ("sobolev", lengthscale l_s, by default the deformation's): the gradient with respect to a
-is then S g, Deformetrica's Sobolev-smoothed template gradient, but as the exact gradient of
+is then S g / N, Deformetrica's Sobolev-smoothed template gradient, but as the exact gradient of
 a change of variables, so that L-BFGS's line search and curvature pairs stay consistent.
 """
 
@@ -33,7 +33,7 @@ from ..domain.metrics import MetricSpec
 from ..domain.shapes import Shape
 from . import engine, lddmm, statistics
 from .device import Device
-from .registration import BatchObjective, Cancelled, Metrics, Objective
+from .registration import BatchObjective, Cancelled, Metrics, Objective, kernel_powers
 from .shooting import DeviceShooting
 
 TEMPLATE_GRADIENTS = ("sobolev", "plain")
@@ -349,24 +349,32 @@ class AtlasObjective:
         n = self.n = len(self.q_start)
         self.p_start = np.zeros((N, n, dim)) if resume is None else np.asarray(resume.momenta, float).reshape(N, n, dim)
         self.free_q, self.free_x = not deformation.freeze_control_points, not freeze_template
-        self.smooth = (
-            smoothing(self.x_base, sobolev_lengthscale or deformation.lengthscale)
-            if template_gradient == "sobolev"
-            else (lambda a: a)
+        # the template's gradient sums N subjects' pull-backs (and its curvature N subjects'
+        # too): its variables scaled by 1 / N keep L-BFGS's one step size fit for them and
+        # for each subject's momenta alike (docs/atlas.md)
+        scale = 1.0 / N
+        kernel = smoothing(self.x_base, sobolev_lengthscale or deformation.lengthscale)
+        self.smooth: Callable[[np.ndarray], np.ndarray] = (
+            (lambda a: scale * kernel(a)) if template_gradient == "sobolev" else (lambda a: scale * a)
         )
         m = self.m = len(self.x_base)
         self.sizes = [N * n * dim, m * dim if self.free_x else 0, n * dim if self.free_q else 0]
         self.ends = np.cumsum([0] + self.sizes)
+        # p_i = K^a z_i, K at the starting control points (registration.register's variables)
+        self.to_p, self.from_p = kernel_powers(self.q_start, first.c, deformation.momenta_power)
 
     def start(self) -> np.ndarray:
         """z at the start."""
         q = self.q_start.ravel() if self.free_q else np.zeros(0)
-        return np.concatenate([self.p_start.ravel(), np.zeros(self.sizes[1]), q])
+        z = self.p_start if self.from_p is None else np.einsum("ab,ibd->iad", self.from_p, self.p_start)
+        return np.concatenate([z.ravel(), np.zeros(self.sizes[1]), q])
 
     def unpack(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(momenta (N, n, d), template (m, d), control points (n, d)) of z."""
         e = self.ends
         p = z[: e[1]].reshape(self.N, self.n, self.dim)
+        if self.to_p is not None:
+            p = np.einsum("ab,ibd->iad", self.to_p, p)
         x = self.x_base + self.smooth(z[e[1] : e[2]].reshape(self.m, self.dim)) if self.free_x else self.x_base
         q = z[e[2] :].reshape(self.n, self.dim) if self.free_q else self.q_start
         return p, x, q
@@ -408,7 +416,8 @@ class AtlasObjective:
         if ev is None:
             return math.inf, np.zeros_like(z), None
         ev["z"] = z.copy()
-        parts = [ev["gp"].ravel()]
+        gp = ev["gp"] if self.to_p is None else np.einsum("ab,ibd->iad", self.to_p, ev["gp"])  # K^a symmetric
+        parts = [gp.ravel()]
         if self.free_x:
             parts.append(self.smooth(ev["gx"]).ravel())
         if self.free_q:
@@ -448,11 +457,6 @@ def build_atlas(
         raise InvalidRequest("an atlas runs on a device: none is open", code="bad-atlas")
     if not isinstance(deformation, Deformation):
         deformation = Deformation.parse(deformation)
-    if deformation.momenta_variables != "momenta":
-        raise InvalidRequest(
-            "an atlas optimises the momenta themselves: momenta_variables other than 'momenta' apply to registrations",
-            code="bad-atlas",
-        )
     if template_gradient not in TEMPLATE_GRADIENTS:
         raise InvalidRequest(
             f"template_gradient {template_gradient!r}: one of {', '.join(TEMPLATE_GRADIENTS)}", code="bad-atlas"

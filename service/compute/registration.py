@@ -358,7 +358,7 @@ class BatchObjective:
         return out
 
 
-def _kernel_powers(q: np.ndarray, c: float, power: float) -> tuple[np.ndarray | None, np.ndarray | None]:
+def kernel_powers(q: np.ndarray, c: float, power: float) -> tuple[np.ndarray | None, np.ndarray | None]:
     """(K^a, K^-a) (n, n) of K(q, q) for ``power`` a (None, None for 0); eigenvalues below
     1e-12 of the largest are raised to it, so that both stay finite."""
     if power == 0:
@@ -430,7 +430,7 @@ def register(
         q_start = np.asarray(resume.control_points, float).reshape(n, d)
     free_q = not deformation.freeze_control_points
     last: dict[str, Any] = {}
-    to_p, from_p = _kernel_powers(q_start, obj.c, deformation.momenta_power)
+    to_p, from_p = kernel_powers(q_start, obj.c, deformation.momenta_power)
 
     def unpack(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p = z[: n * d].reshape(n, d)
