@@ -19,6 +19,7 @@ Deformetrica's kernel width w is sqrt(2) times the service's lengthscale.
 
     python bench/atlas.py                      # needs CURRENTS_TEST_DATA
     python bench/atlas.py --subjects 8 16      # only those cohort sizes in the scaling table
+    python bench/atlas.py --optimiser --skip-cohort --json bench/results/atlas-optimiser-DATE.json
 """
 
 from __future__ import annotations
@@ -196,6 +197,48 @@ def hippocampi(client, data: Path, rows: list, sizes: list[int], iterations: int
     report("hippocampi", res, wall, rows)
 
 
+def optimiser(data: Path, rows: list, device):
+    """The template's scale and the momenta's variables, through build_atlas: J after 100
+    iterations (60 for 32 subjects) on the first hippocampi."""
+    from service.compute.atlas import build_atlas
+    from service.formats.readers import read_shape
+
+    f = data / "hippocampi"
+    template = read_shape(str(f / "ForInitialization_Template_FromRegression_Smooth.vtk"))
+    subjects = [read_shape(str(p)) for p in sorted(f.glob("sub-*.vtk"))]
+    metric = {"metric": "currents", "lengthscale": 5 * W}
+    print("\nthe optimiser: J after k iterations, hippocampi")
+    runs = [(16, 100, "momenta", s) for s in ("1", "N^-1/2", "1/N", "1/(4N)")]
+    runs += [(8, 100, "momenta", s) for s in ("1", "1/N")] + [(32, 60, "momenta", s) for s in ("1", "1/N")]
+    runs += [(8, 100, v, "1/N") for v in ("whitened", "smoothed")]
+    for n, iterations, variables, scale in runs:
+        value = {"1": 1.0, "N^-1/2": n**-0.5, "1/N": 1.0 / n, "1/(4N)": 0.25 / n}[scale]
+        deformation = {"lengthscale": 10 * W, "time_points": 11, "freeze_control_points": True}
+        t0 = time.perf_counter()
+        res = build_atlas(
+            template,
+            subjects[:n],
+            metric,
+            {**deformation, "momenta_variables": variables},
+            0.5,
+            device,
+            max_iterations=iterations,
+            tolerance=0.0,
+            template_scale=value,
+        )
+        row = {
+            "case": "optimiser",
+            "subjects": n,
+            "iterations": res.iterations,
+            "momenta_variables": variables,
+            "template_scale": scale,
+            "J": res.J,
+            "s": time.perf_counter() - t0,
+        }
+        rows.append(row)
+        print(f"  {n:>3} subjects, {variables:>8}, template scale {scale:>7}: J {res.J:.4g} after {res.iterations}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=os.environ.get("CURRENTS_TEST_DATA"))
@@ -203,6 +246,7 @@ def main(argv=None):
     ap.add_argument("--skip-cohort", action="store_true", help="skulls and brain structures only")
     ap.add_argument("--cohort-iterations", type=int, default=1000, help="at most, for the whole cohort's atlas")
     ap.add_argument("--dask", action="store_true", help="the per-iteration table on 2 local Dask workers too")
+    ap.add_argument("--optimiser", action="store_true", help="the template's scale and the momenta's variables")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     if args.data is None:
@@ -221,6 +265,8 @@ def main(argv=None):
         brain(client, Path(args.data), rows)
         if not args.skip_cohort:
             hippocampi(client, Path(args.data), rows, args.subjects, args.cohort_iterations)
+    if args.optimiser:
+        optimiser(Path(args.data), rows, default_device())
     if args.dask:
         from service.jobs.cluster import LocalProcesses
 

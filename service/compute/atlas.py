@@ -333,7 +333,10 @@ class AtlasObjective:
         sobolev_lengthscale: float | None = None,
         resume: AtlasCheckpoint | None = None,
         spread: Spread | None = None,
+        template_scale: float | None = None,
     ):
+        """``template_scale``: of the template's variables, 1 / N by default (bench/atlas.py
+        compares others)."""
         if spread is None:
             self.subjects: Subjects = BatchSubjects(objects, cohort, specs, noise, deformation, device, check)
         else:
@@ -352,7 +355,7 @@ class AtlasObjective:
         # the template's gradient sums N subjects' pull-backs (and its curvature N subjects'
         # too): its variables scaled by 1 / N keep L-BFGS's one step size fit for them and
         # for each subject's momenta alike (docs/atlas.md)
-        scale = 1.0 / N
+        scale = 1.0 / N if template_scale is None else float(template_scale)
         kernel = smoothing(self.x_base, sobolev_lengthscale or deformation.lengthscale)
         self.smooth: Callable[[np.ndarray], np.ndarray] = (
             (lambda a: scale * kernel(a)) if template_gradient == "sobolev" else (lambda a: scale * a)
@@ -443,6 +446,7 @@ def build_atlas(
     resume: AtlasCheckpoint | None = None,
     checkpoint: Callable[[AtlasCheckpoint], None] | None = None,
     spread: Spread | None = None,
+    template_scale: float | None = None,
 ) -> Atlas:
     """Estimate the atlas of ``subjects`` (each a shape, or a list of one shape an object of
     ``template``) from ``template``: minimise J with L-BFGS-B from zero momenta (or from
@@ -497,6 +501,7 @@ def build_atlas(
         sobolev_lengthscale,
         resume,
         spread,
+        template_scale,
     )
     first, dim = problem.first, problem.dim
     last: dict[str, Any] = {}
