@@ -77,6 +77,9 @@ def test_an_atlas_job_runs_and_answers(client):
 
     image = np.asarray(Image.open(io.BytesIO(png.content)).convert("L"))
     assert image.shape[1] >= 800 and (image < 128).mean() > 0.005  # lines and bars drawn, not a blank page
+    grouped = client.get(f"/jobs/{job}/atlas.png", params={"groups": ["a", "a", "b", "b"]})
+    assert grouped.status_code == 200 and grouped.content != png.content
+    assert_problem(client.get(f"/jobs/{job}/atlas.png", params={"groups": ["a"]}), 422)
 
 
 def test_the_medoid_template_and_several_objects(client):
@@ -221,6 +224,8 @@ def test_the_client_runs_an_atlas_and_reads_its_modes_and_a_summary(tmp_path):
         )
         assert result["template_vertices"].shape == (24, 2) and result["momenta"].shape[0] == 3
         modes = c.modes(result["job_id"])
+        png = c.atlas_picture(result["job_id"], tmp_path / "atlas.png", groups=["x", "y", "x"])
+        assert png[:4] == b"\x89PNG" and (tmp_path / "atlas.png").read_bytes() == png
         assert modes["scores"].shape[0] == 3
         matrix = c.matrix([r["id"] for r in records], METRIC, progress=False)
         summary = c.summary(matrix.job_id, nearest=1)

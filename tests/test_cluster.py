@@ -136,7 +136,7 @@ def test_an_atlas_on_the_cluster_is_the_in_process_one(cluster, tmp_path):
     p = 0.05 * rng.normal(size=(5, *q.shape))
     here = BatchSubjects(template, cohort, specs, [0.1], deformation, default_device())(p, x, q, True)
     with connect(cluster[0]) as client:
-        there = DaskSubjects(client, template, cohort, specs, [0.1], deformation)
+        there = DaskSubjects(client, template, cohort, specs, [0.1], deformation, groups=2)
         assert len(there.slices) == 2
         got = there(p, x, q, True)
     assert got.J == here.J and got.Ds == here.Ds and np.array_equal(got.gp, here.gp)

@@ -10,7 +10,7 @@ import numpy as np
 from fastapi import APIRouter, Query, Response
 from fastapi.responses import JSONResponse, StreamingResponse
 
-from ..domain.errors import Conflict, NotFound
+from ..domain.errors import Conflict, InvalidRequest, NotFound
 from ..domain.metrics import MetricSpec
 from ..domain.results import MEDIA_TYPES, LabelledMatrix, ResultFormat, label
 from .context import AppContext
@@ -244,12 +244,27 @@ def get_job_modes(job: StoredJob, ctx: Context):
 
 
 @router.get("/jobs/{job_id}/atlas.png", operation_id="get_job_atlas_png", responses=PNG, response_class=Response)
-def get_job_atlas_png(job: StoredJob, ctx: Context):
-    """A succeeded atlas on one page: its modes' explained variance, the subjects' scores,
-    the template over each subject's deformed template, the first mode at -2 and +2 sd."""
+def get_job_atlas_png(
+    job: StoredJob,
+    ctx: Context,
+    groups: Annotated[
+        list[str] | None,
+        Query(
+            description="a label a subject, in the subjects' order, to colour their scores by (repeat the parameter)"
+        ),
+    ] = None,
+):
+    """A succeeded atlas on one page: its modes' explained variance, the subjects' scores
+    (coloured by ``groups`` where given), the template over each subject's deformed
+    template, the first mode at -2 and +2 sd."""
     from ..interfaces import plots
 
     answer = _finished_atlas(job, ctx)
+    if groups is not None and len(groups) != len(answer["subjects"]):
+        raise InvalidRequest(
+            f"{len(groups)} groups for {len(answer['subjects'])} subjects: give one a subject, in their order",
+            code="bad-groups",
+        )
     several = isinstance(answer["subject_ids"][0], list)
 
     def objects(v: Any) -> list[Any]:
@@ -263,6 +278,7 @@ def get_job_atlas_png(job: StoredJob, ctx: Context):
         [[np.asarray(v, float) for v in objects(s["deformed_vertices"])] for s in answer["subjects"]],
         answer["statistics"],
         labels,
+        groups,
     )
     return Response(png, media_type="image/png")
 

@@ -178,6 +178,16 @@ class Client:
             Path(path).write_bytes(self._check(self.http.get(f"/jobs/{job_id}/embedding.png")).content)
         return np.asarray(body["coordinates"]), body["stress"], body["labels"]
 
+    def atlas_picture(self, job_id: str, path: str | Path | None = None, groups: list[str] | None = None) -> bytes:
+        """An atlas job's picture (explained variance, scores coloured by ``groups``, one a
+        subject, the template over the deformed, mode 1), as PNG bytes (also written to
+        ``path``)."""
+        params = {"groups": groups} if groups else None
+        data = self._check(self.http.get(f"/jobs/{job_id}/atlas.png", params=params)).content
+        if path is not None:
+            Path(path).write_bytes(data)
+        return data
+
     def _follow(self, job_id: str, unit: str, progress: bool, poll: float) -> dict:
         """Poll a job until it ends, with a tqdm bar (notebook-aware); its last status, or
         ServiceError when it did not succeed."""
