@@ -19,6 +19,7 @@ Deformetrica's kernel width w is sqrt(2) times the service's lengthscale.
 
     python bench/atlas.py                      # needs CURRENTS_TEST_DATA
     python bench/atlas.py --subjects 8 16      # only those cohort sizes in the scaling table
+    python bench/atlas.py --deformetrica /path/to/venv/bin/python   # Deformetrica 4.3 on the same skulls
     python bench/atlas.py --optimiser --skip-cohort --json bench/results/atlas-optimiser-DATE.json
 """
 
@@ -93,7 +94,91 @@ def report(case, res, wall, rows, extra=None):
     return row
 
 
-def skulls(client, data: Path, rows: list):
+# run by --deformetrica's Python (a venv of its own: Deformetrica 4.3 installed with --no-deps
+# beside torch, numpy<2, scikit-learn, matplotlib, nibabel, pillow, psutil, vtk, pykeops,
+# PyQt5 and setuptools<70): the same atlas from the same files, its log on stdout
+DEFORMETRICA_RUN = """
+import json, sys, time
+import deformetrica as dfca
+spec = json.loads(sys.argv[1])
+d = dfca.Deformetrica(output_dir=spec["out"], verbosity="INFO")
+objects = {k: {"deformable_object_type": o["type"], "kernel_type": "torch", "kernel_width": o["width"],
+               "noise_std": o["noise"], "filename": o["template"], "attachment_type": "current"}
+           for k, o in spec["objects"].items()}
+dataset = {"dataset_filenames": [{k: f for k, f in s.items()} for s in spec["subjects"]],
+           "subject_ids": [str(i) for i in range(len(spec["subjects"]))]}
+dataset["dataset_filenames"] = [[s] for s in dataset["dataset_filenames"]]
+t = time.perf_counter()
+try:
+    d.estimate_deterministic_atlas(objects, dataset, model_options=spec["model"], estimator_options=spec["estimator"])
+except AttributeError as exc:  # 4.3 decodes scipy's message, a str in today's scipy: after the estimate
+    print("after the estimate:", exc)
+print("WALL", time.perf_counter() - t)
+"""
+
+
+def deformetrica(python: str, objects: dict, subjects: list[dict], model: dict, method: str) -> dict:
+    """Deformetrica 4.3's deterministic atlas in its own Python, one thread: its iterations,
+    last J (minus its log-likelihood) and its parts, and the wall time of the estimate."""
+    import json
+    import re
+    import subprocess
+
+    with tempfile.TemporaryDirectory() as out:
+        spec = {
+            "out": out,
+            "objects": objects,
+            "subjects": subjects,
+            "model": model,
+            "estimator": {
+                "optimization_method_type": method,
+                "max_iterations": 500,
+                "convergence_tolerance": 1e-4,
+                "use_sobolev_gradient": True,
+            },
+        }
+        env = dict(os.environ, OMP_NUM_THREADS="1", QT_QPA_PLATFORM="offscreen")
+        run = subprocess.run(
+            [python, "-c", DEFORMETRICA_RUN, json.dumps(spec)], capture_output=True, text=True, env=env, timeout=1800
+        )
+    log = run.stdout + run.stderr
+    found = re.findall(r"Log-likelihood = (\S+)\s+\[ attachment = (\S+) ; regularity = (\S+) \]", log)
+    iterations = re.findall(r"Iteration: (\d+)", log)
+    wall = re.findall(r"WALL (\S+)", log)
+    if not found or not wall:
+        raise RuntimeError(f"Deformetrica did not run: {log[-2000:]}")
+    J, attachment, regularity = (-float(v) for v in found[-1])
+    return {
+        "method": method,
+        "iterations": int(iterations[-1]) if iterations else 0,
+        "J": J,
+        "attachment": attachment,
+        "regularity": regularity,
+        "s": float(wall[-1]),
+    }
+
+
+def as_lines(path: Path, out: Path, flip: bool = False) -> str:
+    """A curve or surface file as legacy VTK (a curve's edges as LINES, which Deformetrica's
+    reader takes), flipped with ``flip``: the path written."""
+    from service.compute.atlas import flipped
+    from service.formats import writers
+    from service.formats.readers import read_shape
+
+    shape = read_shape(str(path))
+    target = out / (("flipped-" if flip else "") + path.name)
+    target.write_bytes(writers.write(flipped(shape) if flip else shape, "vtk")[0])
+    return str(target)
+
+
+def first_reaching(history: list[dict], J: float):
+    for h in history:
+        if h["J"] <= J:
+            return h["elapsed_s"], h["iteration"]
+    return None, None
+
+
+def skulls(client, data: Path, rows: list, python: str | None = None):
     f = data / "deformetrica"
     template = upload(client, f / "AtlasConstruction1__skull_template.vtk")
     subjects = [
@@ -116,14 +201,45 @@ def skulls(client, data: Path, rows: list):
         "orient_template": True,
     }
     res, wall = run_job(client, body)
-    report("skulls", res, wall, rows, {"deformetrica": ref, "control_points": len(res["control_points"])})
+    row = report("skulls", res, wall, rows, {"deformetrica": ref, "control_points": len(res["control_points"])})
+    if python:
+        with tempfile.TemporaryDirectory() as d:
+            names = ("australopithecus", "neandertalis", "sapiens")
+            files = [{"skull": as_lines(f / f"Registration1__skull_{n}.vtk", Path(d))} for n in names]
+            objects = {
+                "skull": {
+                    "type": "polyline",
+                    "width": 20.0,
+                    "noise": 1.0,
+                    "template": as_lines(f / "AtlasConstruction1__skull_template.vtk", Path(d), flip=True),
+                }
+            }
+            model = {
+                "deformation_kernel_type": "torch",
+                "deformation_kernel_width": 20.0,
+                "number_of_time_points": 11,
+                "freeze_control_points": True,
+                "initial_cp_spacing": 20.0,
+                "dimension": 2,
+            }
+            for method in ("ScipyLBFGS", "GradientAscent"):
+                theirs = deformetrica(python, objects, files, model, method)
+                at, it = first_reaching(res["history"], theirs["J"])
+                row.setdefault("deformetrica_here", []).append({**theirs, "ours_reached_it_s": at, "at_iteration": it})
+                reach = f"{at:.2f} s (iteration {it})" if at is not None else "never"
+                print(
+                    f"  Deformetrica 4.3 ({method}, one thread, the same three skulls): {theirs['iterations']} "
+                    f"iterations in {theirs['s']:.2f} s, J {theirs['J']:.6g} (attachment {theirs['attachment']:.6g}, "
+                    f"regularity {theirs['regularity']:.6g}); ours reached that J in {reach}",
+                    flush=True,
+                )
     plain, wall = run_job(client, {**body, "template_gradient": "plain"})
     report("skulls, plain template gradient", plain, wall, rows)
     kept, wall = run_job(client, {**body, "orient_template": False, "max_iterations": 50})
     report("skulls, template not re-oriented (50 iterations)", kept, wall, rows)
 
 
-def brain(client, data: Path, rows: list):
+def brain(client, data: Path, rows: list, python: str | None = None):
     f = data / "deformetrica"
     template = [
         upload(client, f / "AtlasConstruction2__amyg_prototype_template.vtk"),
@@ -150,7 +266,46 @@ def brain(client, data: Path, rows: list):
         "orient_template": True,
     }
     res, wall = run_job(client, body)
-    report("brain structures", res, wall, rows, {"deformetrica": ref, "control_points": len(res["control_points"])})
+    row = report(
+        "brain structures", res, wall, rows, {"deformetrica": ref, "control_points": len(res["control_points"])}
+    )
+    if python:
+        with tempfile.TemporaryDirectory() as d:
+            out = Path(d)
+            flip = {o["object"]: bool(o.get("flipped")) for o in res["orientation"]}
+            objects = {
+                name: {
+                    "type": "SurfaceMesh",
+                    "width": 15.0,
+                    "noise": noise,
+                    "template": as_lines(f / f"AtlasConstruction2__{stem}_prototype_template.vtk", out, flip[k]),
+                }
+                for k, (name, stem, noise) in enumerate((("amygdala", "amyg", 10.0), ("hippo", "hippo", 6.0)))
+            }
+            files = [
+                {
+                    "amygdala": as_lines(f / f"AtlasConstruction2__amygdala{i}.vtk", out),
+                    "hippo": as_lines(f / f"AtlasConstruction2__hippo{i}.vtk", out),
+                }
+                for i in (1, 2)
+            ]
+            model = {
+                "deformation_kernel_type": "torch",
+                "deformation_kernel_width": 7.0,
+                "number_of_time_points": 11,
+                "freeze_control_points": True,
+                "dimension": 3,
+            }
+            for method in ("ScipyLBFGS", "GradientAscent"):
+                theirs = deformetrica(python, objects, files, model, method)
+                at, it = first_reaching(res["history"], theirs["J"])
+                row.setdefault("deformetrica_here", []).append({**theirs, "ours_reached_it_s": at, "at_iteration": it})
+                reach = f"{at:.2f} s (iteration {it})" if at is not None else "never"
+                print(
+                    f"  Deformetrica 4.3 ({method}, one thread, the same two subjects): {theirs['iterations']} "
+                    f"iterations in {theirs['s']:.2f} s, J {theirs['J']:.6g}; ours reached that J in {reach}",
+                    flush=True,
+                )
 
 
 def per_iteration(client, body, subjects, sizes, rows, where):
@@ -247,6 +402,9 @@ def main(argv=None):
     ap.add_argument("--cohort-iterations", type=int, default=1000, help="at most, for the whole cohort's atlas")
     ap.add_argument("--dask", action="store_true", help="the per-iteration table on 2 local Dask workers too")
     ap.add_argument("--optimiser", action="store_true", help="the template's scale and the momenta's variables")
+    ap.add_argument(
+        "--deformetrica", metavar="PYTHON", help="a Python with Deformetrica 4.3: its skull atlas beside ours"
+    )
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     if args.data is None:
@@ -261,8 +419,8 @@ def main(argv=None):
         tempfile.TemporaryDirectory() as d,
         TestClient(create_app(Settings(data_dir=Path(d), allowed_hosts="testserver"))) as client,
     ):
-        skulls(client, Path(args.data), rows)
-        brain(client, Path(args.data), rows)
+        skulls(client, Path(args.data), rows, args.deformetrica)
+        brain(client, Path(args.data), rows, args.deformetrica)
         if not args.skip_cohort:
             hippocampi(client, Path(args.data), rows, args.subjects, args.cohort_iterations)
     if args.optimiser:
