@@ -158,14 +158,15 @@ def atlas(
     path: str | Path | None = None,
 ) -> bytes:
     """An atlas on one page: the explained variance of its modes, the subjects' scores on
-    the first two (coloured by ``groups`` where given), the template (black) over each
-    subject's deformed template (faint), and the template along the first mode at -2 and +2
-    standard deviations. ``template`` and ``cells`` one array an object ((m_k, d),
-    (e_k, 2 or 3)), ``deformed[i][k]`` subject i's object k; surfaces are drawn by their
-    edges in their first two coordinates."""
-    plt, fig = _figure(11.0, 8.4)
+    the first two (coloured by ``groups`` where given, the labels in a legend past 30
+    subjects), the template (black) over each subject's deformed template (faint), and the
+    first three modes side by side, the template shot to -2 and +2 standard deviations.
+    ``template`` and ``cells`` one array an object ((m_k, d), (e_k, 2 or 3)),
+    ``deformed[i][k]`` subject i's object k; surfaces are drawn by their edges in their
+    first two coordinates."""
+    plt, fig = _figure(13.5, 8.4)
     ev = np.asarray(statistics["explained_variance"], float)
-    ax = fig.add_subplot(2, 2, 1)
+    ax = fig.add_subplot(2, 3, 1)
     ax.bar(np.arange(1, len(ev) + 1), ev, color="tab:blue")
     ax.plot(np.arange(1, len(ev) + 1), np.cumsum(ev), "k.-", label="cumulative")
     ax.set_xlabel("mode")
@@ -174,7 +175,7 @@ def atlas(
     ax.legend(loc="center right")
     ax.set_title("explained variance")
     scores = np.asarray(statistics["scores"], float).reshape(len(deformed), -1)
-    ax = fig.add_subplot(2, 2, 2)
+    ax = fig.add_subplot(2, 3, 2)
     x = scores[:, 0] if scores.shape[1] else np.zeros(len(scores))
     y = scores[:, 1] if scores.shape[1] > 1 else np.zeros(len(scores))
     if groups:
@@ -190,26 +191,26 @@ def atlas(
     ax.set_xlabel("mode 1 score")
     ax.set_ylabel("mode 2 score")
     ax.set_title("the subjects' scores")
-    ax = fig.add_subplot(2, 2, 3)
+    ax = fig.add_subplot(2, 3, 3)
     for subject in deformed:
         for v, c in zip(subject, cells):
             _outline(ax, np.asarray(v), c, color="tab:orange", alpha=0.25, lw=0.8)
     for v, c in zip(template, cells):
         _outline(ax, np.asarray(v), c, color="black", alpha=1.0, lw=1.5)
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title("template (black), deformed onto each subject")
-    ax = fig.add_subplot(2, 2, 4)
-    modes = statistics.get("modes") or []
-    if modes:
-        colours = {-2.0: "tab:blue", 2.0: "tab:red"}
-        for mesh in modes[0]["meshes"]:
+    ax.set_title("template (black), deformed onto each subject", fontsize=10)
+    colours = {-2.0: "tab:blue", 2.0: "tab:red"}
+    for m, mode in enumerate((statistics.get("modes") or [])[:3]):
+        ax = fig.add_subplot(2, 3, 4 + m)
+        for mesh in mode["meshes"]:
             if mesh["sd"] in colours:
                 for v, c in zip(mesh["vertices"], cells):
                     _outline(ax, np.asarray(v), c, color=colours[mesh["sd"]], alpha=0.9, lw=1.0)
         for v, c in zip(template, cells):
             _outline(ax, np.asarray(v), c, color="black", alpha=0.6, lw=1.0)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title("mode 1: -2 sd (blue), template, +2 sd (red)")
+        ax.set_aspect("equal", adjustable="datalim")
+        share = 100 * float(mode["explained_variance"])
+        ax.set_title(f"mode {m + 1} ({share:.0f}%): -2 sd blue, +2 sd red", fontsize=10)
     fig.tight_layout()
     return _png(plt, fig, path)
 
