@@ -54,8 +54,9 @@ def run_job(client, body):
     r = client.post("/atlases", json=body)
     assert r.status_code == 202, r.text
     job = r.json()["job_id"]
+    # polled every 50 ms: the poller shares the job's process (and its GIL) here
     while client.get(f"/jobs/{job}").json()["status"] in ("queued", "running"):
-        time.sleep(0.01)
+        time.sleep(0.05)
     status = client.get(f"/jobs/{job}").json()
     assert status["status"] == "succeeded", status
     return client.get(f"/jobs/{job}/result").json(), time.perf_counter() - t0
@@ -178,6 +179,17 @@ def first_reaching(history: list[dict], J: float):
     return None, None
 
 
+BODY_SKULLS = {
+    "metric": {"metric": "currents", "lengthscale": 20 * W, "precision": "double"},
+    "deformation": {"lengthscale": 20 * W, "spacing": 20.0, "time_points": 11},
+    "freeze_control_points": True,
+    "noise_std": 1.0,
+    "tolerance": 1e-4,
+    "max_iterations": 500,
+    "orient_template": True,
+}
+
+
 def skulls(client, data: Path, rows: list, python: str | None = None):
     f = data / "deformetrica"
     template = upload(client, f / "AtlasConstruction1__skull_template.vtk")
@@ -185,21 +197,13 @@ def skulls(client, data: Path, rows: list, python: str | None = None):
         upload(client, f / f"Registration1__skull_{n}.vtk") for n in ("australopithecus", "neandertalis", "sapiens")
     ]
     ref = DEFORMETRICA["skulls"]
+    # a warm server: its first atlas builds the kernels and imports the optimiser, once a process
+    run_job(client, {**BODY_SKULLS, "subjects": subjects, "template": template, "max_iterations": 1})
     print(
         f"\nskull atlas (three skulls; Deformetrica on its five: J {ref['J']:.6g}, {ref['iterations']} iterations, "
         f"{ref['s']} s)"
     )
-    body = {
-        "subjects": subjects,
-        "template": template,
-        "metric": {"metric": "currents", "lengthscale": 20 * W, "precision": "double"},
-        "deformation": {"lengthscale": 20 * W, "spacing": 20.0, "time_points": 11},
-        "freeze_control_points": True,
-        "noise_std": 1.0,
-        "tolerance": 1e-4,
-        "max_iterations": 500,
-        "orient_template": True,
-    }
+    body = {**BODY_SKULLS, "subjects": subjects, "template": template}
     res, wall = run_job(client, body)
     row = report("skulls", res, wall, rows, {"deformetrica": ref, "control_points": len(res["control_points"])})
     if python:
