@@ -55,7 +55,7 @@ def run_job(client, body):
     t0 = time.perf_counter()
     job = client.post("/registrations", json=body).json()["job_id"]
     while client.get(f"/jobs/{job}").json()["status"] in ("queued", "running"):
-        time.sleep(0.01)
+        time.sleep(0.05)  # the poller shares the job's process (and its GIL) here
     res = client.get(f"/jobs/{job}/result").json()
     return res, time.perf_counter() - t0
 
