@@ -108,17 +108,24 @@ def test_a_cancelled_registration_resumed_goes_on_from_its_checkpoint(client):
     stopped = wait(client, job)["progress"]["iteration"]
     assert 150 <= stopped < total
     assert client.post(f"/jobs/{job}/resume").status_code == 200
+    # watched as it runs again: its progress never goes back below the checkpoint (a run
+    # from the start would count 1, 2, ... again; the first progress it writes is at once)
+    seen, deadline = [], time.monotonic() + 120
+    while time.monotonic() < deadline:
+        status = client.get(f"/jobs/{job}").json()
+        seen.append(status["progress"]["iteration"])
+        if status["status"] not in ("queued", "running"):
+            break
+        time.sleep(0.01)
     done = wait(client, job, timeout=120)
     result = client.get(f"/jobs/{job}/result").json()
+    assert min(seen) >= stopped, seen[:20]
     n = result["iterations"]
     # the checkpoint is at least the progress seen (one UPDATE writes both), so the history
     # keeps at least 150 iterations; the restarted L-BFGS may end before the total, saying why
     assert done["status"] == "succeeded" and 150 <= n <= total and len(result["history"]) == n + 1
     assert n == total or "ITERATIONS REACHED LIMIT" not in result["message"]
     assert [h["iteration"] for h in result["history"]] == list(range(n + 1))
-    # the iterations after the checkpoint only: a run from the start takes one evaluation an
-    # iteration at least
-    assert result["evaluations"] < n
 
 
 @pytest.mark.slow
