@@ -128,7 +128,10 @@ def test_an_atlas_is_cancelled_and_resumed(client):
         time.sleep(0.05)
     assert client.delete(f"/jobs/{job}").json()["status"] == "cancelled"
     done = wait(client, job)["progress"]["iteration"]
-    assert client.post(f"/jobs/{job}/resume").json()["status"] == "queued"
+    assert client.post(f"/jobs/{job}/resume").json()["status"] in (
+        "queued",
+        "running",
+    )  # the runner may take it at once
     deadline = time.monotonic() + 60
     while client.get(f"/jobs/{job}").json()["progress"]["iteration"] <= done + 2:
         assert time.monotonic() < deadline
