@@ -152,6 +152,8 @@ def test_an_atlas_is_cancelled_and_resumed(client):
         ({"noise_std": [0.1, 0.2]}, 422, "2 noise_std values for 1 objects"),
         ({"metric": {"metric": "currents", "lengthscale": 0.3, "method": "spectral"}}, 422, "method"),
         ({"template_gradient": "smooth"}, 422, "template_gradient"),
+        ({"sobolev_lengthscale": 1e-300}, 422, "sobolev_lengthscale 1e-300 is outside"),
+        ({"noise_std": 1e-300}, 422, "noise_std"),
         ({"subjects": ["S0", "missing"]}, 404, "missing"),
         ({"max_iterations": 100000, "deformation": {"lengthscale": 0.6, "spacing": 0.001}}, 422, "control points"),
     ],

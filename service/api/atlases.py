@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from ..domain.deformation import Deformation, check_noise_std, per_object
+from ..domain.deformation import Deformation, check_length, check_noise_std, per_object
 from ..domain.errors import InvalidRequest, MetricError
 from ..domain.metrics import BoundMetric, MetricSpec, bind_objects
 from ..domain.shapes import Shape
@@ -74,6 +74,8 @@ def create_atlas_job(req: AtlasRequest, ctx: Context, caller: CallerDep):
     if req.freeze_control_points is not None:
         fields["freeze_control_points"] = req.freeze_control_points
     deformation = Deformation.parse(fields)
+    if req.sobolev_lengthscale is not None:
+        check_length(req.sobolev_lengthscale, "sobolev_lengthscale", "bad-atlas")
     medoid_cost = 0
     if medoid:
         pair = max(sum(evaluations(a, b, m) for a, b, m in zip(s, s, bound)) for s in subjects)

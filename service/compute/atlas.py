@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize
 
-from ..domain.deformation import Deformation, check_noise_std, per_object
+from ..domain.deformation import Deformation, check_length, check_noise_std, per_object
 from ..domain.errors import InvalidRequest, OutOfRange
 from ..domain.metrics import MetricSpec
 from ..domain.shapes import Shape
@@ -461,6 +461,8 @@ def build_atlas(
         raise InvalidRequest("an atlas runs on a device: none is open", code="bad-atlas")
     if not isinstance(deformation, Deformation):
         deformation = Deformation.parse(deformation)
+    if sobolev_lengthscale is not None:
+        check_length(sobolev_lengthscale, "sobolev_lengthscale", "bad-atlas")
     if template_gradient not in TEMPLATE_GRADIENTS:
         raise InvalidRequest(
             f"template_gradient {template_gradient!r}: one of {', '.join(TEMPLATE_GRADIENTS)}", code="bad-atlas"

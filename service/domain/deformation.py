@@ -59,12 +59,8 @@ class Deformation:
                 f"deformation.spacing must be a positive number; got {spacing!r}", code="bad-deformation"
             )
         for field, value in (("lengthscale", l), ("spacing", spacing)):
-            if value is not None and not LENGTH_RANGE[0] <= value <= LENGTH_RANGE[1]:
-                raise InvalidRequest(
-                    f"deformation.{field} {value:g} is outside [{LENGTH_RANGE[0]:g}, "
-                    f"{LENGTH_RANGE[1]:g}], where its square and inverse square are numbers",
-                    code="bad-deformation",
-                )
+            if value is not None:
+                check_length(value, f"deformation.{field}", "bad-deformation")
         tp = obj.get("time_points", 20)
         if isinstance(tp, bool) or not isinstance(tp, int) or not 2 <= tp <= 1000:
             raise InvalidRequest(
@@ -150,6 +146,18 @@ class Deformation:
             out["control_points"] = [list(p) for p in self.control_points]
         out["spacing"] = self.spacing if self.spacing is not None else math.sqrt(2.0) * self.lengthscale
         return out
+
+
+def check_length(value: float, name: str, code: str) -> float:
+    """A length whose square and inverse square are normal float64 (``InvalidRequest``
+    naming ``name`` otherwise)."""
+    if not LENGTH_RANGE[0] <= value <= LENGTH_RANGE[1]:
+        raise InvalidRequest(
+            f"{name} {value:g} is outside [{LENGTH_RANGE[0]:g}, {LENGTH_RANGE[1]:g}], where its square and inverse "
+            "square are numbers",
+            code=code,
+        )
+    return float(value)
 
 
 def check_noise_std(sigma: object) -> float:
