@@ -159,6 +159,22 @@ def deformetrica(python: str, objects: dict, subjects: list[dict], model: dict, 
     }
 
 
+def beside_deformetrica(python: str, objects: dict, files: list[dict], model: dict, res: dict, row: dict, what: str):
+    """Deformetrica's L-BFGS and gradient ascent on the same atlas, each into ``row`` with
+    when ours (``res``) first reached its J."""
+    for method in ("ScipyLBFGS", "GradientAscent"):
+        theirs = deformetrica(python, objects, files, model, method)
+        at, it = first_reaching(res["history"], theirs["J"])
+        row.setdefault("deformetrica_here", []).append({**theirs, "ours_reached_it_s": at, "at_iteration": it})
+        reach = f"{at:.2f} s (iteration {it})" if at is not None else "never"
+        print(
+            f"  Deformetrica 4.3 ({method}, one thread, {what}): {theirs['iterations']} iterations in "
+            f"{theirs['s']:.2f} s, J {theirs['J']:.6g} (attachment {theirs['attachment']:.6g}, regularity "
+            f"{theirs['regularity']:.6g}); ours reached that J in {reach}",
+            flush=True,
+        )
+
+
 def as_lines(path: Path, out: Path, flip: bool = False) -> str:
     """A curve or surface file as legacy VTK (a curve's edges as LINES, which Deformetrica's
     reader takes), flipped with ``flip``: the path written."""
@@ -226,17 +242,7 @@ def skulls(client, data: Path, rows: list, python: str | None = None):
                 "initial_cp_spacing": 20.0,
                 "dimension": 2,
             }
-            for method in ("ScipyLBFGS", "GradientAscent"):
-                theirs = deformetrica(python, objects, files, model, method)
-                at, it = first_reaching(res["history"], theirs["J"])
-                row.setdefault("deformetrica_here", []).append({**theirs, "ours_reached_it_s": at, "at_iteration": it})
-                reach = f"{at:.2f} s (iteration {it})" if at is not None else "never"
-                print(
-                    f"  Deformetrica 4.3 ({method}, one thread, the same three skulls): {theirs['iterations']} "
-                    f"iterations in {theirs['s']:.2f} s, J {theirs['J']:.6g} (attachment {theirs['attachment']:.6g}, "
-                    f"regularity {theirs['regularity']:.6g}); ours reached that J in {reach}",
-                    flush=True,
-                )
+            beside_deformetrica(python, objects, files, model, res, row, "the same three skulls")
     plain, wall = run_job(client, {**body, "template_gradient": "plain"})
     report("skulls, plain template gradient", plain, wall, rows)
     kept, wall = run_job(client, {**body, "orient_template": False, "max_iterations": 50})
@@ -300,16 +306,7 @@ def brain(client, data: Path, rows: list, python: str | None = None):
                 "freeze_control_points": True,
                 "dimension": 3,
             }
-            for method in ("ScipyLBFGS", "GradientAscent"):
-                theirs = deformetrica(python, objects, files, model, method)
-                at, it = first_reaching(res["history"], theirs["J"])
-                row.setdefault("deformetrica_here", []).append({**theirs, "ours_reached_it_s": at, "at_iteration": it})
-                reach = f"{at:.2f} s (iteration {it})" if at is not None else "never"
-                print(
-                    f"  Deformetrica 4.3 ({method}, one thread, the same two subjects): {theirs['iterations']} "
-                    f"iterations in {theirs['s']:.2f} s, J {theirs['J']:.6g}; ours reached that J in {reach}",
-                    flush=True,
-                )
+            beside_deformetrica(python, objects, files, model, res, row, "the same two subjects")
 
 
 def per_iteration(client, body, subjects, sizes, rows, where):

@@ -33,6 +33,28 @@ def _upload(url, x, e):
     return r.json()["id"]
 
 
+def _until_iteration(url, job, k, timeout=120):
+    """The job's status once its progress reached iteration k (or the timeout)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        status = httpx.get(f"{url}/jobs/{job}").json()
+        if (status["progress"]["iteration"] or 0) >= k:
+            break
+        time.sleep(0.05)
+    return status
+
+
+def _until_ended(url, job, timeout):
+    """The job's status once it is no longer queued or running (or the timeout)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        status = httpx.get(f"{url}/jobs/{job}").json()
+        if status["status"] not in ("queued", "running"):
+            break
+        time.sleep(0.1)
+    return status
+
+
 @pytest.mark.slow
 def test_a_registration_killed_mid_run_resumes_from_its_checkpoint(tmp_path):
     (xs, es), (xt, et) = _shapes()
@@ -47,23 +69,13 @@ def test_a_registration_killed_mid_run_resumes_from_its_checkpoint(tmp_path):
     with Server(tmp_path, port) as server:
         body.update(source=_upload(server.url, xs, es), target=_upload(server.url, xt, et))
         job = httpx.post(server.url + "/registrations", json=body).json()["job_id"]
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            status = httpx.get(f"{server.url}/jobs/{job}").json()
-            if (status["progress"]["iteration"] or 0) >= 20:
-                break
-            time.sleep(0.05)
+        status = _until_iteration(server.url, job, 20)
         before = status["progress"]["iteration"]
         assert status["status"] == "running" and 20 <= before < ITERATIONS
         server.proc.send_signal(signal.SIGKILL)
         server.proc.wait(10)
     with Server(tmp_path, port) as server:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            status = httpx.get(f"{server.url}/jobs/{job}").json()
-            if status["status"] not in ("queued", "running"):
-                break
-            time.sleep(0.1)
+        status = _until_ended(server.url, job, 120)
         assert status["status"] == "succeeded", status
         resumed = httpx.get(f"{server.url}/jobs/{job}/result").json()
         done = resumed["iterations"]
@@ -142,23 +154,13 @@ def test_an_atlas_killed_mid_run_resumes_from_its_checkpoint(tmp_path):
     with Server(tmp_path, port) as server:
         body.update(template=_upload(server.url, x, e), subjects=[_upload(server.url, s, e) for s in subjects])
         job = httpx.post(server.url + "/atlases", json=body).json()["job_id"]
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            status = httpx.get(f"{server.url}/jobs/{job}").json()
-            if (status["progress"]["iteration"] or 0) >= 10:
-                break
-            time.sleep(0.05)
+        status = _until_iteration(server.url, job, 10)
         before = status["progress"]["iteration"]
         assert status["status"] == "running" and 10 <= before < 120
         server.proc.send_signal(signal.SIGKILL)
         server.proc.wait(10)
     with Server(tmp_path, port) as server:
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline:
-            status = httpx.get(f"{server.url}/jobs/{job}").json()
-            if status["status"] not in ("queued", "running"):
-                break
-            time.sleep(0.1)
+        status = _until_ended(server.url, job, 180)
         assert status["status"] == "succeeded", status
         resumed = httpx.get(f"{server.url}/jobs/{job}/result").json()
     whole = build_atlas(

@@ -25,7 +25,6 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize
 
 from ..domain.deformation import Deformation, check_length, check_noise_std, per_object
 from ..domain.errors import InvalidRequest, OutOfRange
@@ -33,7 +32,7 @@ from ..domain.metrics import MetricSpec
 from ..domain.shapes import Shape
 from . import engine, lddmm, statistics
 from .device import Device
-from .registration import BatchObjective, Cancelled, Metrics, Objective, kernel_powers
+from .registration import BatchObjective, Cancelled, Metrics, Objective, as_uploaded, kernel_powers, lbfgs, step
 from .shooting import DeviceShooting
 
 TEMPLATE_GRADIENTS = ("sobolev", "plain")
@@ -514,7 +513,6 @@ def build_atlas(
             last.update(ev)
         return J, g
 
-    z0 = problem.start()
     start = problem.evaluate(problem.p_start, problem.x_base, problem.q_start, False)
     if start is None:
         raise InvalidRequest(
@@ -523,15 +521,7 @@ def build_atlas(
             code="bad-atlas",
         )
     if resume is None:
-        history = [
-            {
-                "iteration": 0,
-                "J": start["J"],
-                "data_term": start["D"],
-                "regularity": start["R"],
-                "elapsed_s": time.perf_counter() - t0,
-            }
-        ]
+        history = [step(0, start["J"], start["D"], start["R"], t0)]
         if progress is not None and progress(history[-1]) is False:
             raise Cancelled
     else:
@@ -542,15 +532,7 @@ def build_atlas(
         if last.get("z") is None or not np.array_equal(last["z"], zk):
             fun(zk)  # the iterate L-BFGS kept is not the last point it tried
         best.update({k: last[k] for k in ("J", "D", "R", "Ds", "Rs", "finals", "p", "x", "q")})
-        history.append(
-            {
-                "iteration": len(history),
-                "J": last["J"],
-                "data_term": last["D"],
-                "regularity": last["R"],
-                "elapsed_s": time.perf_counter() - t0,
-            }
-        )
+        history.append(step(len(history), last["J"], last["D"], last["R"], t0))
         if checkpoint is not None:
             checkpoint(
                 AtlasCheckpoint([dict(h) for h in history], last["x"].copy(), last["q"].copy(), last["p"].copy())
@@ -558,34 +540,11 @@ def build_atlas(
         if progress is not None and progress(history[-1]) is False:
             raise Cancelled
 
-    left = int(max_iterations) - (len(history) - 1)
-    converged, message = False, "the iterations were all done before the restart"
-    if left > 0:
-        res = minimize(
-            fun,
-            z0,
-            jac=True,
-            method="L-BFGS-B",
-            callback=callback,
-            options={
-                "maxiter": left,
-                "ftol": float(tolerance),
-                "gtol": 0.0,
-                "maxcor": 10,
-                "maxfun": max(20 * left, 100),
-            },
-        )
-        converged, message = bool(res.success), str(res.message)
+    converged, message = lbfgs(fun, problem.start(), callback, int(max_iterations) - (len(history) - 1), tolerance)
     p, x, q = best["p"], best["x"], best["q"]
     ends_k = [term.rows for term in first.terms]
-    as_uploaded = [
-        np.asarray(s.full_gradient(rows_of) if s.dim == dim else rows_of, float)
-        for s, rows_of in ((s, x[r]) for s, r in zip(objects, ends_k))
-    ]
-    deformed = [
-        [np.asarray(s.full_gradient(f[r]) if s.dim == dim else f[r], float) for s, r in zip(objects, ends_k)]
-        for f in best["finals"]
-    ]
+    uploaded = [as_uploaded(s, x[r], dim) for s, r in zip(objects, ends_k)]
+    deformed = [[as_uploaded(s, f[r], dim) for s, r in zip(objects, ends_k)] for f in best["finals"]]
     modes = statistics.momenta_modes(q, p, 1.0 / deformation.lengthscale**2)
     meshes = mode_meshes(modes, q, x, objects, ends_k, dim, deformation, device, check)
     weighted = best["J"] - best["R"]
@@ -594,7 +553,7 @@ def build_atlas(
         data_term=float(best["D"]),
         weighted_data_term=float(weighted),
         regularity=float(best["R"]),
-        template=as_uploaded,
+        template=uploaded,
         control_points=q.copy(),
         momenta=p.copy(),
         subject_data_terms=[[float(v) for v in ds] for ds in best["Ds"]],
@@ -636,7 +595,5 @@ def mode_meshes(
     )
     out: list[list[list[np.ndarray]]] = [[] for _ in range(count)]
     for (m, _), f in zip(shots, finals):
-        out[m].append(
-            [np.asarray(s.full_gradient(f[r]) if s.dim == dim else f[r], float) for s, r in zip(objects, rows)]
-        )
+        out[m].append([as_uploaded(s, f[r], dim) for s, r in zip(objects, rows)])
     return out

@@ -372,6 +372,47 @@ class Cancelled(Exception):
     pass
 
 
+def step(iteration: int, J: float, D: float, R: float, t0: float) -> dict[str, Any]:
+    """A history's record of one iteration (0 the start): J, the data term, the regularity
+    and the seconds since ``t0`` (``time.perf_counter``)."""
+    return {"iteration": iteration, "J": J, "data_term": D, "regularity": R, "elapsed_s": time.perf_counter() - t0}
+
+
+def lbfgs(
+    fun: Callable[[np.ndarray], tuple[float, np.ndarray]],
+    z0: np.ndarray,
+    callback: Callable[[np.ndarray], None],
+    iterations: int,
+    tolerance: float,
+) -> tuple[bool, str]:
+    """L-BFGS-B on ``fun`` (J and its gradient) from z0 for at most ``iterations``, stopping
+    when J decreases by less than ``tolerance`` relatively: (converged, its message); none
+    left to do (a resumed run that had done them all) says so."""
+    if iterations <= 0:
+        return False, "the iterations were all done before the restart"
+    res = minimize(
+        fun,
+        z0,
+        jac=True,
+        method="L-BFGS-B",
+        callback=callback,
+        options={
+            "maxiter": iterations,
+            "ftol": float(tolerance),
+            "gtol": 0.0,
+            "maxcor": 10,
+            "maxfun": max(20 * iterations, 100),
+        },
+    )
+    return bool(res.success), str(res.message)
+
+
+def as_uploaded(shape: Shape, vertices: np.ndarray, dim: int) -> np.ndarray:
+    """``shape``'s rows of flowed vertices (n, dim) in its upload's columns (a planar shape
+    moved in 3D keeps all three)."""
+    return np.asarray(shape.full_gradient(vertices) if shape.dim == dim else vertices, float)
+
+
 def register(
     source: Objects,
     target: Objects,
@@ -471,7 +512,7 @@ def register(
             code="bad-registration",
         )
     if resume is None:
-        history = [{"iteration": 0, "J": J0, "data_term": D0, "regularity": R0, "elapsed_s": time.perf_counter() - t0}]
+        history = [step(0, J0, D0, R0, t0)]
         if progress is not None and progress(history[-1]) is False:
             raise Cancelled
     else:
@@ -482,44 +523,16 @@ def register(
         if last.get("z") is None or not np.array_equal(last["z"], zk):
             fun(zk)  # the iterate L-BFGS kept is not the last point it tried
         best.update(z=zk.copy(), J=last["J"], D=last["D"], R=last["R"], x=last["x"], Ds=last["Ds"])
-        history.append(
-            {
-                "iteration": len(history),
-                "J": last["J"],
-                "data_term": last["D"],
-                "regularity": last["R"],
-                "elapsed_s": time.perf_counter() - t0,
-            }
-        )
+        history.append(step(len(history), last["J"], last["D"], last["R"], t0))
         if checkpoint is not None:
             cq, cp = unpack(zk)
             checkpoint(Checkpoint([dict(h) for h in history], cq.copy(), cp.copy()))
         if progress is not None and progress(history[-1]) is False:
             raise Cancelled
 
-    left = int(max_iterations) - (len(history) - 1)
-    converged, message = False, "the iterations were all done before the restart"
-    if left > 0:
-        res = minimize(
-            fun,
-            z0,
-            jac=True,
-            method="L-BFGS-B",
-            callback=callback,
-            options={
-                "maxiter": left,
-                "ftol": float(tolerance),
-                "gtol": 0.0,
-                "maxcor": 10,
-                "maxfun": max(20 * left, 100),
-            },
-        )
-        converged, message = bool(res.success), str(res.message)
+    converged, message = lbfgs(fun, z0, callback, int(max_iterations) - (len(history) - 1), tolerance)
     q, p = unpack(best["z"])
-    deformed = [
-        np.asarray(s.full_gradient(best["x"][t.rows]) if s.dim == obj.dim else best["x"][t.rows], float)
-        for s, t in zip(obj.sources, obj.terms)
-    ]
+    deformed = [as_uploaded(s, best["x"][t.rows], obj.dim) for s, t in zip(obj.sources, obj.terms)]
     return Registration(
         J=float(best["J"]),
         data_term=float(best["D"]),

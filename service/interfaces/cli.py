@@ -191,6 +191,35 @@ def cmd_matrix(args) -> int:
     return 0
 
 
+def _deformation(args, **more) -> dict:
+    """The deformation object of the deformation options (register, atlas)."""
+    out = {
+        "lengthscale": args.deformation_lengthscale,
+        "time_points": args.time_points,
+        "freeze_control_points": args.freeze_control_points,
+        **more,
+    }
+    if args.spacing is not None:
+        out["spacing"] = args.spacing
+    return out
+
+
+def _iterations(args, with_data_term: bool):
+    """(bar, progress): an optimiser's progress callback drawing its iterations and J (and
+    D) on a bar of --max-iterations; close the bar after."""
+    bar = Progress(unit="iteration", interval=args.log_interval)
+
+    def progress(record):
+        bar(record["iteration"], args.max_iterations)
+        if bar.bar is not None:
+            shown = {"J": f"{record['J']:.5g}"}
+            if with_data_term:
+                shown["D"] = f"{record['data_term']:.4g}"
+            bar.bar.set_postfix(**shown, refresh=False)
+
+    return bar, progress
+
+
 def cmd_register(args) -> int:
     from ..compute.device import default_device
     from ..compute.registration import register
@@ -224,20 +253,8 @@ def cmd_register(args) -> int:
             raise ShapeError("unknown-format", f"-o {out}: write .{' or .'.join(writers.GEOMETRY_FORMATS)}")
         formats.append(fmt)
     sources, targets = [read_shape(f) for f in source_paths], [read_shape(f) for f in target_paths]
-    deformation = {
-        "lengthscale": args.deformation_lengthscale,
-        "time_points": args.time_points,
-        "freeze_control_points": args.freeze_control_points,
-        "momenta_variables": args.momenta_variables,
-    }
-    if args.spacing is not None:
-        deformation["spacing"] = args.spacing
-    bar = Progress(unit="iteration", interval=args.log_interval)
-
-    def progress(record):
-        bar(record["iteration"], args.max_iterations)
-        if bar.bar is not None:
-            bar.bar.set_postfix(J=f"{record['J']:.5g}", D=f"{record['data_term']:.4g}", refresh=False)
+    deformation = _deformation(args, momenta_variables=args.momenta_variables)
+    bar, progress = _iterations(args, with_data_term=True)
 
     try:
         result = register(
@@ -293,19 +310,8 @@ def cmd_atlas(args) -> int:
         print(f"template: the medoid, {template_name}", file=sys.stderr)
     else:
         template, template_name = _read(args.template), args.template
-    deformation = {
-        "lengthscale": args.deformation_lengthscale,
-        "time_points": args.time_points,
-        "freeze_control_points": args.freeze_control_points,
-    }
-    if args.spacing is not None:
-        deformation["spacing"] = args.spacing
-    bar = Progress(unit="iteration", interval=args.log_interval)
-
-    def progress(record):
-        bar(record["iteration"], args.max_iterations)
-        if bar.bar is not None:
-            bar.bar.set_postfix(J=f"{record['J']:.5g}", refresh=False)
+    deformation = _deformation(args)
+    bar, progress = _iterations(args, with_data_term=False)
 
     try:
         result = build_atlas(

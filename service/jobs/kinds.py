@@ -107,7 +107,7 @@ class RegistrationJob:
             "store_result": self.store_result,
         }
         if self.several:
-            params["objects"] = [{"metric": m.spec.key(), "bound": m.to_dict()} for m in self.metrics]
+            params["objects"] = _objects(self.metrics)
         return _record(self, self.sources, self.targets, self.max_iterations, 0, params)
 
     @classmethod
@@ -115,7 +115,7 @@ class RegistrationJob:
         p = row["params"]
         several = "objects" in p
         if several:
-            metrics = [BoundMetric.stored(o["metric"], o["bound"]["kind"], o["bound"]["dim"]) for o in p["objects"]]
+            metrics = _object_metrics(p["objects"])
             noise = [float(v) for v in p["noise_std"]]
         else:
             metrics, noise = [_metric(row)], [float(p["noise_std"])]
@@ -164,7 +164,7 @@ class AtlasJob:
         params: dict[str, Any] = {
             "subjects": self.subjects,
             "template": self.template,
-            "objects": [{"metric": m.spec.key(), "bound": m.to_dict()} for m in self.metrics],
+            "objects": _objects(self.metrics),
             "deformation": self.deformation.to_dict(),
             "noise_std": self.noise_stds,
             "max_iterations": self.max_iterations,
@@ -185,7 +185,7 @@ class AtlasJob:
         return cls(
             [list(s) for s in p["subjects"]],
             None if p["template"] is None else list(p["template"]),
-            [BoundMetric.stored(o["metric"], o["bound"]["kind"], o["bound"]["dim"]) for o in p["objects"]],
+            _object_metrics(p["objects"]),
             Deformation.parse(p["deformation"]),
             [float(v) for v in p["noise_std"]],
             p["max_iterations"],
@@ -235,3 +235,12 @@ def _metric(row: dict[str, Any]) -> BoundMetric:
     if bound is None:  # a job of an earlier version whose shapes were gone when the store was migrated
         raise ShapeGone("a shape of this job is no longer stored (deleted after the job was submitted)")
     return BoundMetric.stored(row["metric_key"], bound["kind"], bound["dim"])
+
+
+def _objects(metrics: list[BoundMetric]) -> list[dict[str, Any]]:
+    """Each object's bound metric as a row's params keep it (``_object_metrics`` reads it)."""
+    return [{"metric": m.spec.key(), "bound": m.to_dict()} for m in metrics]
+
+
+def _object_metrics(objects: list[dict[str, Any]]) -> list[BoundMetric]:
+    return [BoundMetric.stored(o["metric"], o["bound"]["kind"], o["bound"]["dim"]) for o in objects]

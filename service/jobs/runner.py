@@ -389,8 +389,6 @@ class JobRunner:
         medoid's chosen again from the same shapes, the same) stored with store_result."""
         from ..compute.atlas import AtlasCheckpoint, build_atlas, medoid_subject
         from ..compute.registration import Cancelled
-        from ..domain import geometry
-        from ..domain.shapes import with_vertices
 
         subjects = [[self._load(i) for i in subject] for subject in job.subjects]
         specs = [m.spec for m in job.metrics]
@@ -450,16 +448,28 @@ class JobRunner:
         }
         answer.update(result.to_dict(job.several))
         if job.store_result:
-            ids = []
-            for sid, shape, vertices in zip(template_ids, template, result.template):
-                name = registered_name(self.store.label(sid, owner) or sid, "atlas")
-                stored = with_vertices(shape, vertices, name)
-                rec, _ = self.store.add_shape(stored, geometry.all_representations(stored), owner)
-                ids.append(rec["id"])
+            ids = self._store_moved(template_ids, template, result.template, owner, "atlas")
             answer["template_shape_id"] = one_or_all(ids)
+        self._answer(job_id, answer, result.iterations, result.history[-1])
+
+    def _store_moved(self, ids: list[str], shapes: list[Shape], vertices: list, owner: str, suffix: str) -> list[str]:
+        """Each of ``shapes`` (stored as ``ids``) on its new ``vertices``, stored for
+        ``owner`` under its name with ``suffix`` (``registered_name``): their ids."""
+        from ..domain import geometry
+        from ..domain.shapes import with_vertices
+
+        out = []
+        for sid, shape, moved in zip(ids, shapes, vertices):
+            stored = with_vertices(shape, moved, registered_name(self.store.label(sid, owner) or sid, suffix))
+            rec, _ = self.store.add_shape(stored, geometry.all_representations(stored), owner)
+            out.append(rec["id"])
+        return out
+
+    def _answer(self, job_id: str, answer: dict, iterations: int, last: dict) -> None:
+        """An optimiser's job's answer and last progress, unless it was cancelled meanwhile."""
         if job_id in self._cancelled:
             raise JobCancelled
-        self.store.set_job_progress(job_id, result.iterations, result.history[-1])
+        self.store.set_job_progress(job_id, iterations, last)
         self.store.put_answer(job_id, answer)
 
     def _run_registration(self, job_id: str, job: RegistrationJob, owner: str) -> None:
@@ -467,8 +477,6 @@ class JobRunner:
         one (a restart, a resumed cancel); its progress and checkpoint written together,
         at most every PROGRESS_INTERVAL."""
         from ..compute.registration import Cancelled, Checkpoint, register
-        from ..domain import geometry
-        from ..domain.shapes import with_vertices
 
         sources, targets = [self._load(i) for i in job.sources], [self._load(i) for i in job.targets]
         kept = self.store.job_checkpoint(job_id)
@@ -509,16 +517,8 @@ class JobRunner:
             deformed = (
                 result.deformed_vertices if isinstance(result.deformed_vertices, list) else [result.deformed_vertices]
             )
-            ids = []
-            for sid, source, vertices in zip(job.sources, sources, deformed):
-                shape = with_vertices(source, vertices, registered_name(self.store.label(sid, owner) or sid))
-                rec, _ = self.store.add_shape(shape, geometry.all_representations(shape), owner)
-                ids.append(rec["id"])
-            answer["shape_id"] = one_or_all(ids)
-        if job_id in self._cancelled:
-            raise JobCancelled
-        self.store.set_job_progress(job_id, result.iterations, result.history[-1])
-        self.store.put_answer(job_id, answer)
+            answer["shape_id"] = one_or_all(self._store_moved(job.sources, sources, deformed, owner, "registered"))
+        self._answer(job_id, answer, result.iterations, result.history[-1])
 
     def _tiles(self, job_id: str, comp: MatrixComputation, values: dict, offset: int, count: bool) -> None:
         """Run a phase's missing tiles (stored as ``offset + t``), persisting each."""
