@@ -52,6 +52,7 @@ typedef double real_t;
 typedef CAT(double, LW) realv;
 typedef realv vec;
 #include "kexp2.h"
+#include "vectors.h"
 
 inline vec gaussv(const double c, const vec r2)
 {
@@ -61,9 +62,7 @@ inline vec gaussv(const double c, const vec r2)
 /* coordinate f of row j of a (DIM, count) array, and of its rows j .. j + 3 as one vector;
    HSUM adds a vector's lanes, in one fixed order */
 #define AT(a, count, j, f) ((a)[(f) * (count) + (j)])
-#define LANES(a, count, j, f) CAT(vload, LW)(0, (a) + (f) * (count) + (j))
-#define VSTORE CAT(vstore, LW)
-#define VLOAD CAT(vload, LW)
+#define LANES(a, count, j, f) VLOAD_AS(__global, double, 0, (a) + (f) * (count) + (j))
 #if LW == 16
 #define HSUM8_(v) ((((v).s0 + (v).s1) + ((v).s2 + (v).s3)) + (((v).s4 + (v).s5) + ((v).s6 + (v).s7)))
 #define HSUM(v) (HSUM8_((v).lo) + HSUM8_((v).hi))

@@ -43,9 +43,6 @@
 typedef CAT(long, VW) longv;
 #define AS_LONGV CAT(as_long, VW)
 #define AS_ACCV CAT(as_double, VW)
-#define LONGV_TO_ACCV CAT(convert_double, VW)
-#define ACCV_TO_LONGV CAT(convert_long, VW)
-#define VSTORE_LONG CAT(vstore, VW)
 
 /* 0, 1, .., VW - 1 */
 #if VW == 16
@@ -67,8 +64,8 @@ inline accv vabs(const accv x) { return x < 0 ? -x : x; }
 inline accv exp_upper(const accv y)
 {
     const accv t = vmin(y * 1.4426950408889634, (accv)(1000.0));
-    const longv n = ACCV_TO_LONGV(t);
-    return AS_ACCV((1023 - n) << 52) * (1 - 0.5 * (t - LONGV_TO_ACCV(n)));
+    const longv n = CONVERT(long, t);
+    return AS_ACCV((1023 - n) << 52) * (1 - 0.5 * (t - CONVERT(double, n)));
 }
 
 /*
@@ -217,10 +214,10 @@ __kernel void pairsum(
     const double4 bc,                       /* the bound's constants, see block_weights */
     __global double *restrict out           /* (n_units, 2): value, bound; with WITH_GRAD then
                                                (graded rows, FIELDS, VW) gradients: the graded
-                                               units' rows come first (opencl.Launch.perm) */
+                                               units' rows come first (Launch.perm) */
 )
 {
-    /* one buffer in and one out: each buffer and read is a command PoCL schedules (~0.1 ms) */
+    /* one buffer in and one out: each buffer and read is a command PoCL schedules, each with its own cost */
     const int u = get_global_id(0);
     const int n_units = get_global_size(0);
     const int4 unit = work[u];
@@ -250,11 +247,11 @@ __kernel void pairsum(
     realv p0[PDIM], a[ADIM];
     #pragma unroll
     for (int f = 0; f < PDIM; ++f)
-        p0[f] = VLOAD(blk, elems + f * stride);
+        p0[f] = VLOAD_AS(__global, real, blk, elems + f * stride);
     #pragma unroll
     for (int c = 0; c < ADIM; ++c)
-        a[c] = VLOAD(blk, elems + (PDIM + c) * stride);
-    const realv mag = VLOAD(blk, elems + FIELDS * stride);
+        a[c] = VLOAD_AS(__global, real, blk, elems + (PDIM + c) * stride);
+    const realv mag = VLOAD_AS(__global, real, blk, elems + FIELDS * stride);
 
     accv acc = (accv)(0), acc_b = (accv)(0);
     double once_all = 0;  /* the bound's block-pair terms, the same for every source lane */
@@ -274,7 +271,7 @@ __kernel void pairsum(
         const int jg_end = jg + VW * VW < j_end ? jg + VW * VW : j_end;
         accv ct[PDIM];
         #pragma unroll
-        for (int f = 0; f < PDIM; ++f) ct[f] = VLOAD(0, blocks + f * nb + b0);
+        for (int f = 0; f < PDIM; ++f) ct[f] = VLOAD_AS(__global, double, 0, blocks + f * nb + b0);
         /* the shift from the source block to each target block, as two real_t numbers
          * (in double one), VW blocks at a time: the small one is added first, so that the
          * sources land in a target block's frame rounded at their size there, not the shift's */
@@ -286,23 +283,23 @@ __kernel void pairsum(
         for (int f = 0; f < PDIM; ++f) {
             const accv d = base[f] - ct[f];
 #if REAL_DOUBLE
-            VSTORE(d, 0, hi_of[f]);
+            VSTORE_AS(__private, real, d, 0, hi_of[f]);
 #else
-            const realv hi = CAT(convert_float, VW)(d);
-            VSTORE(hi, 0, hi_of[f]);
-            VSTORE(CAT(convert_float, VW)(d - TO_ACC(hi)), 0, lo_of[f]);
+            const realv hi = CONVERT(float, d);
+            VSTORE_AS(__private, real, hi, 0, hi_of[f]);
+            VSTORE_AS(__private, real, CONVERT(float, d - TO_ACC(hi)), 0, lo_of[f]);
 #endif
         }
 #if WITH_BOUND
         accv a0, rho, once;
-        const longv whole = block_weights(base, rs, ct, VLOAD(0, blocks + 3 * nb + b0),
-                                          VLOAD(0, blocks + 4 * nb + b0), bcp, &a0, &rho, &once);
+        const longv whole = block_weights(base, rs, ct, VLOAD_AS(__global, double, 0, blocks + 3 * nb + b0),
+                                          VLOAD_AS(__global, double, 0, blocks + 4 * nb + b0), bcp, &a0, &rho, &once);
         once_all += lane_sum(LANE_INDEX < (jg_end - jg) / VW ? once : (accv)(0));
         double a0_of[VW], rho_of[VW];
         long whole_of[VW];
-        VSTORE(a0, 0, a0_of);
-        VSTORE(rho, 0, rho_of);
-        VSTORE_LONG(whole, 0, whole_of);
+        VSTORE_AS(__private, double, a0, 0, a0_of);
+        VSTORE_AS(__private, double, rho, 0, rho_of);
+        VSTORE_AS(__private, long, whole, 0, whole_of);
 #endif
         for (int js = jg; js < jg_end; js += VW) {
             /* one target block: the sources moved into its frame, partial sums in real_t
@@ -358,9 +355,9 @@ __kernel void pairsum(
     /* d r2 / d p_i = 2 (p_i - q_j) */
     #pragma unroll
     for (int f = 0; f < PDIM; ++f)
-        VSTORE((double)2 * acc_gp[f], f, g);
+        VSTORE_AS(__global, double, (double)2 * acc_gp[f], f, g);
     #pragma unroll
     for (int c = 0; c < ADIM; ++c)
-        VSTORE(acc_ga[c], PDIM + c, g);
+        VSTORE_AS(__global, double, acc_ga[c], PDIM + c, g);
 #endif
 }

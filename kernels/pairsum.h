@@ -48,11 +48,10 @@ typedef CAT(double, VW) realv;
 #else
 typedef float real_t;
 typedef CAT(float, VW) realv;
-#define TO_ACC(x) CAT(convert_double, VW)(x)
+#define TO_ACC(x) CONVERT(double, x)
 #endif
 typedef CAT(double, VW) accv;
-#define VLOAD CAT(vload, VW)
-#define VSTORE CAT(vstore, VW)
+#include "vectors.h"
 
 /* sum of the lanes, in a fixed order */
 inline double lane_sum(const accv x)
@@ -111,7 +110,7 @@ typedef CAT(int, VW) maskv;
  * zeroing move gone (x86: masked FMAs), one operation a pair less. In double with one
  * gaussian scale, without gradients only: single clamps instead, a multiscale k adds its
  * scales first, and with the gradient's six more masked sums PoCL spilled more than the
- * move saved (measured 3% slower). */
+ * move saved (measured slower, docs/performance.md). */
 #if REAL_DOUBLE && EXP_IMPL == 2 && POINT_KERNEL == KERNEL_GAUSSIAN && NSCALES == 1 && !WITH_GRAD
 #define LEAVE_OUT_FAR 1
 #else
@@ -144,7 +143,7 @@ inline realv kexp_scaled(const real_t a, const realv y)
  * derivative dk/dr2 (dead code, hence free, when WITH_GRAD is 0), and, with WITH_BOUND,
  * m k added to *bnd (m the target's magnitude): one fused operation per pair, from which
  * the host bounds the rounding of the sum (the gaussian's sensitivity to its argument, k x,
- * is bounded there from the same sum, see opencl.py).
+ * is bounded there from the same sum, see compute/pair_kernel.py).
  *   gaussian: coef = 1 / (2 l^2),  k = exp(-coef r2)
  *   cauchy:   coef = 1 / l^2,      k = 1 / (1 + coef r2)
  * (coef and r2 in the units the host normalised the points to.)

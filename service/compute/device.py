@@ -175,7 +175,9 @@ class Device:
         knl = self._kernels.get(key)
         if knl is None:
             options = [f"-D{k}={v}" for k, v in {**codes(), **defines}.items()]
-            options += ["-I", str(kernel_dir())]
+            # -w: a compiler's warnings are no user's business (PoCL on a CPU that LLVM names
+            # without AVX-512 warns of every 16-lane argument); errors are still raised
+            options += ["-I", str(kernel_dir()), "-w"]
             if denormals_to_zero:
                 # denormal products of tiny area-weighted normals are slow (measured);
                 # flushing them changes results far below the accuracy bounds
