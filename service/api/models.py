@@ -393,7 +393,7 @@ class DeviceModel(BaseModel):
 
 
 class JobsHealth(BaseModel):
-    runner: Literal["running", "dead"] = Field(description="the background thread that runs matrix jobs")
+    runner: Literal["running", "dead"] = Field(description="the background threads that run jobs")
     queued: int = Field(description="jobs waiting for the runner")
 
 

@@ -15,7 +15,7 @@ from ..domain.errors import NoDeviceError
 @functools.cache
 def kernel_dir() -> Path:
     """Folder holding ``pairsum.cl``: ``service/kernels`` in a wheel, ``kernels/`` in a checkout
-    (found once: resolving paths cost 0.7 ms a distance, a quarter of a small pair's)."""
+    (found once: resolving paths is a measurable share of a small pair's time, docs/performance.md)."""
     here = Path(__file__).resolve().parents[1]
     for candidate in (here / "kernels", here.parent / "kernels"):
         if (candidate / "pairsum.cl").is_file():

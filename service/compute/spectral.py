@@ -177,7 +177,7 @@ def make_grid(
     half = n // 2
     k = np.arange(-half, half + 1, dtype=float)
     axes = np.meshgrid(*([k] * dim), indexing="ij")
-    k2 = sum(a * a for a in axes).reshape(-1)
+    k2 = np.add.reduce([a * a for a in axes]).reshape(-1)  # whole numbers: exact in any order
     w2 = (2.0 * math.pi / period) ** 2 * k2
     ghat = np.zeros_like(w2)
     for s in ls:
