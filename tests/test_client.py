@@ -133,3 +133,36 @@ def test_the_client_registers_several_objects_given_as_records(server):
         assert len(r["shape_id"]) == 2 and len(r["data_terms"]) == 2
         for sid, v in zip(r["shape_id"], r["deformed_vertices"]):
             np.testing.assert_allclose(c.geometry(sid)[0], v, rtol=1e-12)
+
+
+def test_every_client_method_takes_ids_records_paths_and_arrays(server, tmp_path):
+    """Records as ``upload`` returns them, paths and arrays are shapes wherever ids are
+    (matrix took only ids: records gave one 'valid string' error each)."""
+    x, e = ellipse(24)
+    y = deform(x, 0.1, seed=5)
+    path = write_vtk(tmp_path / "other.vtk", y, e)
+    metric = {"lengthscale": 0.4, "precision": "double"}
+    with Client(server.url) as c:
+        a, b = c.upload((x, e), name="first"), c.upload(path)
+        m = c.matrix([a, b, str(path)], metric, progress=False)
+        assert m.rows == [a["id"], b["id"], b["id"]]
+        by_id = c.matrix([a["id"], b["id"]], metric, columns=[b["id"]], progress=False)
+        by_record = c.matrix([a, path], metric, columns=[b], progress=False)
+        assert np.array_equal(by_id.squared_distances, by_record.squared_distances)
+        d = c.distance((x, e), path, metric)
+        assert d.squared_distance == c.distance(a["id"], b["id"], metric).squared_distance
+        assert [n["id"] for n in c.nearest(a, metric, among=[b, path])["results"]] == [b["id"]]
+        with pytest.raises(TypeError, match="a shape is an id"):
+            c.distance(3.5, a, metric)
+
+
+def test_the_client_answers_a_registration_as_a_typed_result(server):
+    x, e = ellipse(24)
+    metric, deformation = {"lengthscale": 0.3, "precision": "double"}, {"lengthscale": 0.5}
+    with Client(server.url) as c:
+        r = c.register((x, e), (deform(x, 0.1, seed=6), e), metric, deformation, 0.05, 6, progress=False)
+        assert isinstance(r, service.interfaces.client.Registration)
+        assert r.control_points.shape == r.momenta.shape and r.momenta.shape[1] == 2
+        assert r.deformed_vertices.shape == (24, 2) and r.iterations == len(r.history) - 1
+        assert r.J == r["J"] == r.raw["J"] and r["evaluations"] == r.raw["evaluations"]
+        assert r.J == pytest.approx(r.data_term / 0.05**2 + r.regularity, rel=1e-12)

@@ -83,7 +83,11 @@ def test_shell_block(served, doc, k, block):
 
 
 @pytest.mark.parametrize("doc,k,block", PY, ids=[f"{d}-py{k}" for d, k, _ in PY])
-def test_python_block(doc, k, block):
-    out = subprocess.run([sys.executable, "-c", block], cwd=ROOT, capture_output=True, text=True, timeout=300)
+def test_python_block(request, doc, k, block):
+    env = None
+    if "Client(" in block:  # the client's examples talk to the quick start's server
+        served = request.getfixturevalue("served")
+        env = dict(served, CURRENTS_URL=f"http://127.0.0.1:{served['CURRENTS_PORT']}")
+    out = subprocess.run([sys.executable, "-c", block], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, f"{doc} block {k} failed:\n{block}\n--- stderr\n{out.stderr}"
     assert out.stdout.strip()

@@ -1,11 +1,11 @@
 """A Python client of the HTTP service, on httpx: shapes in (files, trimesh meshes, arrays),
 distances and labelled matrices out as numpy arrays.
 
-    from service.interfaces.client import Client
+    from service import Client
 
     c = Client("http://127.0.0.1:8000")          # api_key defaults to $CURRENTS_API_KEY
-    a = c.upload("sub-01.vtk")["id"]
-    r = c.distance(a, b, {"lengthscale": 5.0})     # r.squared_distance, r.source_gradient (n, d)
+    a = c.upload("sub-01.vtk")                     # its record; ids, records and paths are shapes alike
+    r = c.distance(a, "sub-02.vtk", {"lengthscale": 5.0})  # r.squared_distance, r.source_gradient (n, d)
     m = c.matrix([a, b, a], {"lengthscale": 5.0})  # m.squared_distances (3, 3), m.row_labels, m.to_pandas()
 
 Every error the service answers raises ``ServiceError`` with its status, code and detail.
@@ -60,9 +60,44 @@ class Matrix(LabelledMatrix):
     job_id: str = ""
 
 
-def _id(shape: Any) -> str:
-    """A shape's id from its id or its record (what ``upload`` returns)."""
-    return str(shape["id"]) if isinstance(shape, dict) else str(shape)
+@dataclasses.dataclass
+class Registration:
+    """A registration job's result: J and its terms, ``control_points`` and ``momenta``
+    (n_cp, d) arrays, ``deformed_vertices`` an (n, d) array (a list of them, one an object,
+    with several objects), ``history`` one record an iteration, ``shape_id`` the stored
+    deformed shape(s) with ``store_result``. ``r["J"]`` reads the job's result as sent."""
+
+    J: float
+    data_term: float
+    regularity: float
+    control_points: np.ndarray
+    momenta: np.ndarray
+    deformed_vertices: np.ndarray | list[np.ndarray]
+    history: list[dict]
+    iterations: int
+    converged: bool
+    job_id: str
+    raw: dict
+    data_terms: list[float] | None = None
+    shape_id: str | list[str] | None = None
+
+    def __getitem__(self, key: str) -> Any:
+        return getattr(self, key) if key in _REGISTRATION_FIELDS else self.raw[key]
+
+
+_REGISTRATION_FIELDS = {f.name for f in dataclasses.fields(Registration)}
+
+
+def _is_arrays(shape: Any) -> bool:
+    """Whether ``shape`` is one shape given as ``(vertices, cells)`` arrays."""
+    return (isinstance(shape, tuple) and len(shape) == 2 and all(isinstance(a, np.ndarray) for a in shape)) or (
+        hasattr(shape, "vertices") and hasattr(shape, "faces")
+    )
+
+
+def _several(shapes: Any) -> bool:
+    """Whether ``shapes`` is a list of objects (several objects of one subject)."""
+    return isinstance(shapes, (list, tuple)) and not _is_arrays(shapes)
 
 
 def _array(a) -> np.ndarray | None:
@@ -70,10 +105,12 @@ def _array(a) -> np.ndarray | None:
 
 
 class Client:
-    """A session with one service. ``api_key`` (default: ``$CURRENTS_API_KEY``) is sent as
+    """A session with one service at ``base_url`` (default: ``$CURRENTS_URL``, else
+    http://127.0.0.1:8000). ``api_key`` (default: ``$CURRENTS_API_KEY``) is sent as
     ``Authorization: Bearer <key>``."""
 
-    def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None, timeout: float = 300.0):
+    def __init__(self, base_url: str | None = None, api_key: str | None = None, timeout: float = 300.0):
+        base_url = base_url or os.environ.get("CURRENTS_URL") or "http://127.0.0.1:8000"
         key = api_key if api_key is not None else os.environ.get("CURRENTS_API_KEY")
         headers = {"Authorization": f"Bearer {key}"} if key else {}
         self.http = httpx.Client(base_url=base_url.rstrip("/"), headers=headers, timeout=timeout)
@@ -98,6 +135,19 @@ class Client:
         return r
 
     # ------------------------------------------------------------ shapes
+
+    def ref(self, shape: Any) -> str:
+        """The id of ``shape``, given as an id, a record (what ``upload`` and ``shapes``
+        return), a file path (a ``Path``, or a string naming an existing file), a
+        ``trimesh.Trimesh`` or ``(vertices, cells)`` arrays: files, meshes and arrays are
+        uploaded first (the store keeps one copy of the same content)."""
+        if isinstance(shape, dict):
+            return str(shape["id"])
+        if isinstance(shape, Path) or (isinstance(shape, str) and os.path.isfile(shape)) or _is_arrays(shape):
+            return str(self.upload(shape)["id"])
+        if isinstance(shape, str):
+            return shape
+        raise TypeError(f"a shape is an id, a record, a path, a trimesh mesh or (vertices, cells); not {type(shape)}")
 
     def upload(self, shape, name: str | None = None) -> dict:
         """Upload a file path, a ``trimesh.Trimesh``, or ``(vertices, faces | edges)``
@@ -138,9 +188,10 @@ class Client:
 
     # ------------------------------------------------------------ distances and matrices
 
-    def distance(self, source: str, target: str, metric: dict, gradient: str = "source") -> Distance:
-        """d^2 between two stored shapes, with its gradients as arrays."""
-        body = {"source": source, "target": target, "metric": metric, "gradient": gradient}
+    def distance(self, source: Any, target: Any, metric: dict, gradient: str = "source") -> Distance:
+        """d^2 between two shapes (ids, records, paths or arrays: ``ref``), with its gradients
+        as arrays."""
+        body = {"source": self.ref(source), "target": self.ref(target), "metric": metric, "gradient": gradient}
         raw = self._check(self.http.post("/distances", json=body)).json()
         return Distance(
             raw["squared_distance"],
@@ -155,11 +206,12 @@ class Client:
             raw.get("target_gradient_error_bound"),
         )
 
-    def nearest(self, shape: str, metric: dict, k: int = 10, among: list[str] | None = None) -> dict:
+    def nearest(self, shape: Any, metric: dict, k: int = 10, among: list[Any] | None = None) -> dict:
         """The ``k`` stored shapes nearest to ``shape`` (POST /queries): {"shape", "metric",
         "method", "results": [{"id", "name", "squared_distance", "error_bound",
         "error_estimate"}, ...]} ascending; ``among`` ids (default: every shape seen)."""
-        body = {"shape": shape, "metric": metric, "k": k, "among": "all" if among is None else among}
+        pool = "all" if among is None else [self.ref(s) for s in among]
+        body = {"shape": self.ref(shape), "metric": metric, "k": k, "among": pool}
         result: dict = self._check(self.http.post("/queries", json=body)).json()
         return result
 
@@ -231,17 +283,16 @@ class Client:
         store_result: bool = False,
         progress: bool = True,
         poll: float = 0.2,
-    ) -> dict:
-        """Register a stored shape onto another as a job, following its iterations; the
-        job's result (J, data_term, regularity, control_points, momenta, history as
-        lists; deformed_vertices as an (n, d) array; shape_id with ``store_result``).
-        Several objects: ``source`` and ``target`` lists (ids or records), ``metric`` and
-        ``noise_std`` one for all or one an object; ``deformed_vertices`` is then a list of
-        arrays, one an object, as are ``shape_id`` and ``data_terms``."""
-        several = isinstance(source, (list, tuple))
+    ) -> Registration:
+        """Register a shape onto another (ids, records, paths or arrays: ``ref``) as a job,
+        following its iterations; the job's result as a ``Registration``. Several objects:
+        ``source`` and ``target`` lists, ``metric`` and ``noise_std`` one for all or one an
+        object; ``deformed_vertices`` is then a list of arrays, one an object, as are
+        ``shape_id`` and ``data_terms``."""
+        several = _several(source)
         body = {
-            "source": [_id(s) for s in source] if several else _id(source),
-            "target": [_id(t) for t in target] if isinstance(target, (list, tuple)) else _id(target),
+            "source": [self.ref(s) for s in source] if several else self.ref(source),
+            "target": [self.ref(t) for t in target] if _several(target) else self.ref(target),
             "metric": metric,
             "deformation": deformation,
             "noise_std": noise_std,
@@ -251,13 +302,23 @@ class Client:
         }
         job_id = self._check(self.http.post("/registrations", json=body)).json()["job_id"]
         self._follow(job_id, "iteration", progress, poll)
-        result = self._check(self.http.get(f"/jobs/{job_id}/result")).json()
-        if several:
-            result["deformed_vertices"] = [np.asarray(v, float) for v in result["deformed_vertices"]]
-        else:
-            result["deformed_vertices"] = np.asarray(result["deformed_vertices"], float)
-        result["job_id"] = job_id
-        return result
+        raw = self._check(self.http.get(f"/jobs/{job_id}/result")).json()
+        moved = raw["deformed_vertices"]
+        return Registration(
+            raw["J"],
+            raw["data_term"],
+            raw["regularity"],
+            np.asarray(raw["control_points"], float),
+            np.asarray(raw["momenta"], float),
+            [np.asarray(v, float) for v in moved] if several else np.asarray(moved, float),
+            raw["history"],
+            raw["iterations"],
+            raw["converged"],
+            job_id,
+            raw,
+            raw.get("data_terms"),
+            raw.get("shape_id"),
+        )
 
     def atlas(
         self,
@@ -279,14 +340,14 @@ class Client:
         ``momenta`` as a (subjects, n, d) array. ``options``: the other fields of
         POST /atlases (freeze_template, freeze_control_points, template_gradient,
         sobolev_lengthscale, orient_template, store_result)."""
-        several = isinstance(subjects[0], (list, tuple))
+        several = _several(subjects[0])
         body = {
-            "subjects": [[_id(o) for o in s] for s in subjects] if several else [_id(s) for s in subjects],
+            "subjects": [[self.ref(o) for o in s] for s in subjects] if several else [self.ref(s) for s in subjects],
             "template": template
-            if template == "medoid"
-            else [_id(t) for t in template]
-            if isinstance(template, (list, tuple))
-            else _id(template),
+            if isinstance(template, str) and template == "medoid"
+            else [self.ref(t) for t in template]
+            if _several(template)
+            else self.ref(template),
             "metric": metric,
             "deformation": deformation,
             "noise_std": noise_std,
@@ -318,15 +379,17 @@ class Client:
 
     def matrix(
         self,
-        shapes: list[str],
+        shapes: list[Any],
         metric: dict,
-        columns: list[str] | None = None,
+        columns: list[Any] | None = None,
         progress: bool = True,
         poll: float = 0.2,
     ) -> Matrix:
-        """Submit a matrix job, follow its progress (a tqdm bar, notebook-aware) and return
-        its labelled result."""
-        body = {"shapes": shapes, "metric": metric, **({"columns": columns} if columns is not None else {})}
+        """Submit a matrix job over ``shapes`` (ids, records, paths or arrays: ``ref``),
+        follow its progress (a tqdm bar, notebook-aware) and return its labelled result."""
+        body: dict[str, Any] = {"shapes": [self.ref(s) for s in shapes], "metric": metric}
+        if columns is not None:
+            body["columns"] = [self.ref(s) for s in columns]
         job_id = self._check(self.http.post("/matrices", json=body)).json()["job_id"]
         job = self._follow(job_id, "pair", progress, poll)
         npz = np.load(
