@@ -118,3 +118,63 @@ def test_matrix_command_writes_npy_and_json(tmp_path, device):
     assert body["metric"]["metric"] == "normal_cycles"
     bad = run("matrix", paths[0], "--lengthscale", "0.3", "-o", tmp_path / "m.xlsx")
     assert bad.returncode == 2 and "-o must name a .json, .npy, .npz, .csv file" in bad.stderr
+
+
+def test_matrix_command_plots_without_an_output_file_and_labels_by_name(tmp_path):
+    """--plot alone was refused (-o was required); CSV labels were full paths."""
+    x, e = ellipse(24)
+    (tmp_path / "b").mkdir()
+    paths = [write_vtk(tmp_path / "a.vtk", x, e), write_vtk(tmp_path / "b" / "b.vtk", deform(x, 0.2, seed=1), e)]
+    paths.append(write_vtk(tmp_path / "a2.vtk", deform(x, 0.1, seed=2), e))
+    out = run("matrix", *paths, "--lengthscale", "0.3", "--plot", tmp_path / "h.png")
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "h.png").read_bytes()[:4] == b"\x89PNG"
+    rows = out.stdout.strip().splitlines()  # the CSV on stdout
+    assert [r.split(",")[0] for r in rows[1:]] == ["a.vtk", "b.vtk", "a2.vtk"]
+    assert np.loadtxt(rows[1:], delimiter=",", usecols=(1, 2, 3)).shape == (3, 3)
+    out = run("matrix", *paths, "--lengthscale", "0.3", "-o", tmp_path / "m.csv")
+    assert (tmp_path / "m.csv").read_text().splitlines()[1].startswith("a.vtk,")
+
+
+def test_same_named_files_keep_their_paths_as_labels(tmp_path):
+    x, e = ellipse(20)
+    (tmp_path / "one").mkdir(), (tmp_path / "two").mkdir()
+    paths = [write_vtk(tmp_path / d / "s.vtk", deform(x, 0.1, seed=k), e) for k, d in enumerate(("one", "two"))]
+    out = run("matrix", *paths, "--lengthscale", "0.3")
+    assert [r.split(",")[0] for r in out.stdout.strip().splitlines()[1:]] == [str(p) for p in paths]
+
+
+def test_distance_on_a_terminal_prints_a_summary_and_json_when_asked(tmp_path):
+    """A terminal got kilobytes of gradient JSON; pipes and --json keep the whole answer."""
+    import os
+    import pty
+
+    x, e = ellipse(200)
+    a, b = write_vtk(tmp_path / "a.vtk", x, e), write_vtk(tmp_path / "b.vtk", deform(x, 0.2, seed=1), e)
+
+    def on_a_terminal(*extra):
+        leader, follower = pty.openpty()
+        cmd = [sys.executable, "-m", "service", "distance", str(a), str(b), "--lengthscale", "0.3", *extra]
+        proc = subprocess.run(cmd, stdout=follower, stderr=subprocess.PIPE, text=True)
+        os.close(follower)
+        chunks = []
+        while True:
+            try:
+                chunk = os.read(leader, 65536)
+            except OSError:  # the follower side is closed: everything was read
+                break
+            if not chunk:
+                break
+            chunks.append(chunk)
+        os.close(leader)
+        assert proc.returncode == 0, proc.stderr
+        return b"".join(chunks).decode()
+
+    summary = on_a_terminal()
+    assert "squared distance" in summary and len(summary) < 1000
+    whole = json.loads(on_a_terminal("--json"))
+    piped = json.loads(run("distance", a, b, "--lengthscale", "0.3").stdout)
+    rows, cols = np.shape(whole["source_gradient"])  # VTK files hold a z column
+    assert rows == 200 and f"source gradient  {rows} x {cols}" in summary
+    assert whole["squared_distance"] == piped["squared_distance"]
+    assert f"{piped['squared_distance']:.10g}" in summary

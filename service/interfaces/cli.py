@@ -86,19 +86,41 @@ def cmd_distance(args) -> int:
 
     source, target = _read(args.a), _read(args.b)
     result = engine.squared_distance(source, target, spec, gradient=args.gradient)
-    text = json.dumps(result.to_dict(source=args.a, target=args.b), indent=args.indent)
+    answer = result.to_dict(source=args.a, target=args.b)
     if args.plot:
         from . import plots
 
         if result.source_gradient is None:
             raise ShapeError("no-gradient", "--plot shows the source gradient: leave --gradient at source or both")
         plots.gradient(source.vertices, source.elements, result.source_gradient[:, : source.dim], path=args.plot)
+    text = json.dumps(answer, indent=args.indent)
     if args.output:
         with open(args.output, "w") as fh:
             fh.write(text + "\n")
-    else:
+    elif args.json or not sys.stdout.isatty():
         print(text)
+    else:
+        print(_distance_summary(answer, result))
     return 0
+
+
+def _distance_summary(answer: dict[str, Any], result: Any) -> str:
+    """A few lines for a terminal: d^2 with its bound, and each gradient's size (the whole
+    answer, gradients included, is ``--json`` or ``-o``)."""
+    import numpy as np
+
+    lines = [
+        f"squared distance {answer['squared_distance']:.10g} (error bound {answer['error_bound']:.3g}, "
+        f"{answer['precision_used']})",
+        f"distance         {answer['distance']:.10g}",
+    ]
+    for side in ("source", "target"):
+        g = getattr(result, f"{side}_gradient")
+        if g is not None:
+            norms = np.linalg.norm(g, axis=1)
+            lines.append(f"{side} gradient  {g.shape[0]} x {g.shape[1]}, largest row norm {norms.max():.4g}")
+    lines.append("(--json or -o FILE for the whole answer, gradients included)")
+    return "\n".join(lines)
 
 
 class _Lines:
@@ -152,7 +174,7 @@ def cmd_matrix(args) -> int:
 
     spec = _spec(args)
     out = args.output
-    fmt = out.rsplit(".", 1)[-1].lower() if "." in out else ""
+    fmt = (out.rsplit(".", 1)[-1].lower() if "." in out else "") if out else "csv"
     if fmt not in RESULT_FORMATS:
         print(f"currents matrix: -o must name a {', '.join('.' + f for f in RESULT_FORMATS)} file", file=sys.stderr)
         return 2
@@ -163,14 +185,15 @@ def cmd_matrix(args) -> int:
     finally:
         progress.close()
     files = list(args.files)
+    names = _labels(files)
     d2 = answer.squared_distances
     result = LabelledMatrix(
         d2,
         answer.error_bounds,
         files,
         files,
-        files,
-        files,
+        names,
+        names,
         spec.to_dict(),
         False,
         answer.method,
@@ -179,16 +202,24 @@ def cmd_matrix(args) -> int:
     if args.plot or args.embedding:
         from . import plots
 
-        names = [Path(f).name for f in files]
         if args.plot:
             plots.heatmap(d2, names, path=args.plot)
         if args.embedding:
             _, _, stress = plots.embedding(d2, names, path=args.embedding)
             print(f"embedding: classical MDS, stress {stress:.3f}", file=sys.stderr)
+    if out is None:
+        sys.stdout.write(result.encode("csv").decode())
+        return 0
     with open(out, "wb") as fh:
         fh.write(result.encode(fmt))
     print(f"wrote {out}: {len(shapes)} x {len(shapes)} squared distances", file=sys.stderr)
     return 0
+
+
+def _labels(files: list[str]) -> list[str]:
+    """Each file's label: its name, or its path where two files share a name."""
+    names = [Path(f).name for f in files]
+    return [n if names.count(n) == 1 else f for n, f in zip(names, files)]
 
 
 def _deformation(args, **more) -> dict:
@@ -465,6 +496,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--gradient", choices=GRADIENTS, default="source")
     d.add_argument("--indent", type=int, default=None, help="pretty-print the JSON")
     d.add_argument("-o", "--output", help="write the JSON here instead of stdout")
+    d.add_argument(
+        "--json", action="store_true", help="the whole JSON on stdout even on a terminal (default there: a summary)"
+    )
     d.add_argument("--plot", help="PNG of the source coloured by the norm of its d^2 gradient")
     d.set_defaults(func=cmd_distance)
 
@@ -476,8 +510,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument(
         "-o",
         "--output",
-        required=True,
-        help="OUT.json, OUT.npy, OUT.npz (with ids and labels) or OUT.csv (header row, label column)",
+        help="OUT.json, OUT.npy, OUT.npz (with ids and labels) or OUT.csv (header row, label column); "
+        "default: CSV on stdout",
     )
     m.set_defaults(func=cmd_matrix)
 
