@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install serve test test-fast test-torch fuzz lint test-image bench clean
+.PHONY: install serve test test-fast torch test-torch fuzz lint test-image bench clean
 
 install: $(STAMP)
 
@@ -24,9 +24,15 @@ test: lint
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
 
-# the PyTorch bridge: torch installed into .venv (the CPU build), then its tests
-test-torch: $(STAMP)
-	$(PY) -m pip install --quiet 'torch==2.13.0'
+# PyTorch for the bridge (docs/torch.md), into .venv: TORCH (default torch==2.13.0) from
+# TORCH_INDEX when given, e.g. PyTorch's CPU-only index (PyPI's Linux wheels bundle CUDA: GBs)
+TORCH       ?= torch==2.13.0
+TORCH_INDEX ?=
+torch: $(STAMP)
+	$(PY) -m pip install --quiet '$(TORCH)' $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
+
+# the PyTorch bridge's tests, torch installed first
+test-torch: torch
 	$(PY) -m pytest -q tests/test_torch.py
 
 # schemathesis against a real server, longer than in make test
