@@ -26,17 +26,16 @@ RUN apt-get update \
  && apt-get install -y --no-install-recommends pocl-opencl-icd \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --system --uid 10001 --home-dir /data --shell /usr/sbin/nologin currents \
- && mkdir -p /data /var/cache/currents/pocl \
- && chown -R currents /data /var/cache/currents
+ && mkdir -p /data \
+ && chown -R currents /data
 COPY --from=build /opt/currents /opt/currents
 ENV PATH=/opt/currents/bin:$PATH \
     CURRENTS_DATA_DIR=/data \
     CURRENTS_HOST=0.0.0.0 \
     CURRENTS_PORT=8000 \
-    POCL_CACHE_DIR=/var/cache/currents/pocl \
     PYTHONUNBUFFERED=1
 # the PoCL thread count follows the container's CPU allowance (cgroup cpu.max) unless
-# CURRENTS_POCL_THREADS is set
+# CURRENTS_POCL_THREADS is set; PoCL's built kernels are kept on the volume (/data/kernel-cache)
 USER currents
 VOLUME ["/data"]
 EXPOSE 8000

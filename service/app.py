@@ -1,7 +1,8 @@
 """The FastAPI application: ``create_app(settings)``.
 
-The lifespan creates the OpenCL context and queue (programs are built on first use and kept
-for the context's life) and opens the store; both are released at shutdown.
+The lifespan creates the OpenCL context and queue (programs are built on first use, or
+before by ``jobs.warmup``, and kept for the context's life; PoCL keeps them on disk too) and
+opens the store; both are released at shutdown.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from .api.limits import BodyLimit
 from .api.security import PUBLIC, Guard, Keys
 from .compute.device import Device
 from .jobs.runner import JobRunner
+from .jobs.warmup import Warmup
 from .settings import Settings
 from .store.database import Store
 
@@ -29,7 +31,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
-        settings.apply_pocl_environment()
+        settings.apply_pocl_environment(beside_store=True)
         device = Device(settings.opencl_platform, settings.opencl_device)
         store = Store(settings.data_dir, exclusive=True, timeout=settings.store_timeout)
         cache = ShapeCache(store)
@@ -45,9 +47,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             queue=DeviceQueue(settings.max_queued),
         )
         jobs.resume_unfinished()
+        warmup = Warmup(device, store.kinds()) if settings.warm_kernels else None
         try:
             yield
         finally:
+            if warmup is not None:
+                warmup.close()
             app.state.ctx.queue.close()
             jobs.shutdown()
             store.close()

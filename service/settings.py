@@ -24,6 +24,16 @@ class Settings(BaseSettings):
     )
     opencl_device: str | None = Field(None, description="substring of the OpenCL device name to use")
     pocl_threads: int | None = Field(None, ge=1, description="worker threads of PoCL's CPU device (default: all cores)")
+    kernel_cache: str | None = Field(
+        None,
+        description="folder of PoCL's built kernels (POCL_CACHE_DIR), kept across restarts; default: "
+        "POCL_CACHE_DIR when set, else kernel-cache/ in the data directory; 'off': PoCL's own default",
+    )
+    warm_kernels: bool = Field(
+        True,
+        description="build, in the background at start-up, the kernels the stored shapes' default metrics "
+        "need (the first request of a metric otherwise waits for its build)",
+    )
     tile_evaluations: int = Field(
         TILE_EVALUATIONS, ge=1000, description="kernel evaluations per matrix tile (one launch per metric term)"
     )
@@ -81,17 +91,33 @@ class Settings(BaseSettings):
         2_000_000, ge=1, description="most faces (edges) or vertices of one shape, after parsing and instancing"
     )
 
-    def apply_pocl_environment(self) -> None:
-        """Pass the PoCL thread count on (PoCL reads it once, when its device is created):
-        CURRENTS_POCL_THREADS if set, else an explicit POCL_MAX_PTHREAD_COUNT, else the CPU
-        allowance of the process (a container's quota or CPU set) when it is below the
-        machine's core count."""
+    def apply_pocl_environment(self, beside_store: bool = False) -> None:
+        """Pass the PoCL thread count and kernel cache on (PoCL reads them once, when its
+        device is created). Threads: CURRENTS_POCL_THREADS if set, else an explicit
+        POCL_MAX_PTHREAD_COUNT, else the CPU allowance of the process (a container's quota or
+        CPU set) when it is below the machine's core count. Cache: ``kernel_cache_dir(beside_store)``
+        (the server's is beside its store; the CLI and the Python API keep PoCL's unless
+        told)."""
+        cache = self.kernel_cache_dir(beside_store)
+        if cache is not None:
+            cache.mkdir(parents=True, exist_ok=True)
+            os.environ["POCL_CACHE_DIR"] = str(cache)
         if self.pocl_threads is not None:
             os.environ["POCL_MAX_PTHREAD_COUNT"] = str(self.pocl_threads)
         elif "POCL_MAX_PTHREAD_COUNT" not in os.environ:
             allowed = cpu_allowance()
             if allowed is not None and allowed < (os.cpu_count() or allowed):
                 os.environ["POCL_MAX_PTHREAD_COUNT"] = str(allowed)
+
+    def kernel_cache_dir(self, beside_store: bool = False) -> Path | None:
+        """Where PoCL keeps built kernels: CURRENTS_KERNEL_CACHE, else POCL_CACHE_DIR when
+        set, else (``beside_store``) ``<data_dir>/kernel-cache``, so that a restarted server
+        or a recreated container finds the kernels it built; None: PoCL's default."""
+        if self.kernel_cache is not None:
+            return None if self.kernel_cache.strip().lower() == "off" else Path(self.kernel_cache)
+        if os.environ.get("POCL_CACHE_DIR"):
+            return Path(os.environ["POCL_CACHE_DIR"])
+        return self.data_dir / "kernel-cache" if beside_store else None
 
 
 def cpu_allowance(cgroup_root: Path = Path("/sys/fs/cgroup")) -> int | None:

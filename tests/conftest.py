@@ -19,6 +19,9 @@ sys.path.insert(0, str(Path(__file__).parent))
 # Starlette's TestClient sends "Host: testserver", a name the service does not answer to by
 # default; the suite's apps allow it (tests/test_hosts.py checks the default without it)
 os.environ.setdefault("CURRENTS_ALLOWED_HOSTS", "127.0.0.1,localhost,[::1],testserver")
+# the servers the suite starts share PoCL's usual kernel cache instead of one in each new data
+# directory (tests/test_kernel_cache.py starts servers without it)
+os.environ.setdefault("POCL_CACHE_DIR", str(Path.home() / ".cache" / "pocl" / "kcache"))
 
 SHIPPED = Path(__file__).resolve().parent / "data"
 

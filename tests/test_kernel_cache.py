@@ -1,0 +1,78 @@
+"""Built kernels kept beside the store and built before they are asked for: a restarted
+server finds in ``<data_dir>/kernel-cache`` what it built, and a server whose store holds
+shapes builds their default metric's kernels at start-up without being asked."""
+
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from service.settings import Settings
+
+from factories import deform, ellipse
+from helpers import Server, free_port
+
+pytestmark = pytest.mark.slow  # starts servers
+
+
+def _programs(cache):
+    """The programs PoCL keeps in ``cache`` (one folder with a program.bc each)."""
+    return {p.parent for p in cache.rglob("program.bc")}
+
+
+def _upload(url, x, e):
+    body = {"vertices": x.tolist(), "edges": e.tolist()}
+    r = httpx.post(url + "/shapes", json=body, timeout=30)
+    assert r.status_code in (200, 201), r.text
+    return r.json()["id"]
+
+
+def test_the_kernel_cache_setting(tmp_path, monkeypatch):
+    monkeypatch.delenv("POCL_CACHE_DIR", raising=False)
+    s = Settings(data_dir=tmp_path)
+    assert s.kernel_cache_dir(beside_store=True) == tmp_path / "kernel-cache"
+    assert s.kernel_cache_dir() is None  # the CLI and the Python API keep PoCL's default
+    monkeypatch.setenv("POCL_CACHE_DIR", str(tmp_path / "pocl"))
+    assert s.kernel_cache_dir(beside_store=True) == tmp_path / "pocl"
+    assert Settings(data_dir=tmp_path, kernel_cache=str(tmp_path / "k")).kernel_cache_dir() == tmp_path / "k"
+    assert Settings(data_dir=tmp_path, kernel_cache="off").kernel_cache_dir(beside_store=True) is None
+
+
+def test_a_restarted_server_builds_nothing_it_built_before(tmp_path):
+    data = tmp_path / "store"
+    cache = data / "kernel-cache"
+    x, e = ellipse(40)
+    body = {"metric": {"metric": "varifold", "lengthscale": 0.3}, "gradient": "both"}
+    env = {"POCL_CACHE_DIR": "", "CURRENTS_WARM_KERNELS": "false"}
+    with Server(data, free_port(), **env) as s:
+        a, b = _upload(s.url, x, e), _upload(s.url, deform(x, 0.2, seed=1), e)
+        first = httpx.post(s.url + "/distances", json={"source": a, "target": b, **body}, timeout=60).json()
+    built = _programs(cache)
+    assert built, "the server kept no program in its data directory"
+    with Server(data, free_port(), **env) as s:
+        again = httpx.post(s.url + "/distances", json={"source": a, "target": b, **body}, timeout=60).json()
+    assert again["squared_distance"] == first["squared_distance"]
+    assert _programs(cache) == built  # loaded from the cache, not built again
+
+
+def test_a_server_builds_its_shapes_default_kernels_at_start_up(tmp_path):
+    data = tmp_path / "store"
+    cache = data / "kernel-cache"
+    x, e = ellipse(30)
+    with Server(data, free_port(), POCL_CACHE_DIR="", CURRENTS_WARM_KERNELS="false") as s:
+        _upload(s.url, x, e)  # a 2D curve in the store; nothing computed
+    assert not _programs(cache)
+    with Server(data, free_port(), POCL_CACHE_DIR="") as s:
+        assert httpx.get(s.url + "/health", timeout=5).status_code == 200  # not held by the builds
+        deadline = time.monotonic() + 120
+        while len(_programs(cache)) < 4 and time.monotonic() < deadline:
+            time.sleep(0.5)
+        warmed = _programs(cache)
+        assert len(warmed) >= 4  # single and double, with and without the gradient
+        y = np.asarray(deform(x, 0.2, seed=2))
+        b = _upload(s.url, y, e)
+        a = _upload(s.url, x, e)
+        r = httpx.post(s.url + "/distances", json={"source": a, "target": b, "metric": {"lengthscale": 0.4}})
+        assert r.status_code == 200 and np.isfinite(r.json()["squared_distance"])
+    assert _programs(cache) == warmed  # the default request's programs were among them
