@@ -386,3 +386,27 @@ def test_openapi_json_is_up_to_date():
         "resume_job",
         "upload_shape",
     ]
+
+
+def test_the_page_s_numbers_then_picture_compute_the_distance_once(client, monkeypatch):
+    """The page posts /distances, then /distances/gradient.png with the same body: the
+    picture draws the numbers' answer instead of computing it again."""
+    x, e = ellipse(40)
+    a = upload_arrays(client, x, e)["id"]
+    b = upload_arrays(client, deform(x, 0.3, seed=11), e)["id"]
+    calls = []
+    real = engine.squared_distance
+
+    def counted(*args, **kwargs):
+        calls.append(kwargs.get("gradient"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(engine, "squared_distance", counted)
+    body = {"source": a, "target": b, "metric": {"lengthscale": 0.35}, "gradient": "source"}
+    assert client.post("/distances", json=body).status_code == 200
+    png = client.post("/distances/gradient.png", json=body)
+    assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
+    assert calls == ["source"]
+    other = {**body, "metric": {"lengthscale": 0.5}}  # another metric is another answer
+    assert client.post("/distances/gradient.png", json=other).status_code == 200
+    assert calls == ["source", "source"]

@@ -1,4 +1,5 @@
-"""What the routers share: settings, store, device, a cache of loaded shapes, counters."""
+"""What the routers share: settings, store, device, a cache of loaded shapes, the last few
+distances, counters."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import threading
 from ..compute.device import Device
 from ..domain.errors import NotFound, StoreFull, TooManyJobs
 from ..domain.shapes import Shape
+from ..jobs.distances import RecentDistances
 from ..jobs.runner import JobRunner
 from ..settings import Settings
 from ..store.database import Store
@@ -52,6 +54,7 @@ class AppContext:
     jobs: JobRunner
     queue: DeviceQueue
     counters: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    recent: RecentDistances = dataclasses.field(default_factory=RecentDistances)
 
     def check_jobs(self, owner: str) -> None:
         """429 when ``owner`` already has CURRENTS_MAX_JOBS_PER_OWNER jobs queued or running."""

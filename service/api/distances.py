@@ -50,7 +50,9 @@ async def compute_distance(
     _admit(ctx, cost)
 
     def compute():
-        result = cached_distance(ctx.store, ctx.device, req.source, source, req.target, target, bound, req.gradient)
+        result = cached_distance(
+            ctx.store, ctx.device, req.source, source, req.target, target, bound, req.gradient, ctx.recent
+        )
         ctx.counters["self_terms_computed"] += result.computed_self_terms
         ctx.counters["distances"] += 1
         # serialised here, off the event loop, as FastAPI would (the model's serialiser) but
@@ -97,7 +99,10 @@ async def picture_distance_gradient(req: DistanceRequest, request: Request, ctx:
     _admit(ctx, evaluations(source, target, bound))
 
     def draw():
-        r = cached_distance(ctx.store, ctx.device, req.source, source, req.target, target, bound, "source")
+        # the page asks for the numbers first: their answer, when kept, is this one's
+        r = ctx.recent.source_gradient(req.source, req.target, bound) or cached_distance(
+            ctx.store, ctx.device, req.source, source, req.target, target, bound, "source"
+        )
         name = ctx.store.label(req.source, caller.sees) or req.source  # the caller's own name for it
         png = plots.gradient(
             source.vertices, source.elements, r.source_gradient[:, : source.dim], title=f"|d d^2 / d x| of {name}"
