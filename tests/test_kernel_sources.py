@@ -11,7 +11,9 @@ import pytest
 
 KERNELS = Path(__file__).resolve().parents[1] / "kernels"
 SOURCES = sorted([*KERNELS.glob("*.cl"), *KERNELS.glob("*.h"), Path(__file__).parent / "kexp.cl"])
-BUILTIN = re.compile(r"\b(vload|vstore)(_half)?\d*\s*\(|\bconvert_[a-z]+\d*(_sat)?(_rt[enpz])?\s*\(|CAT\((vload|vstore|convert_)")
+BUILTIN = re.compile(
+    r"\b(vload|vstore)(_half)?\d*\s*\(|\bconvert_[a-z]+\d*(_sat)?(_rt[enpz])?\s*\(|CAT\((vload|vstore|convert_)"
+)
 
 
 def _code(text: str) -> str:
