@@ -1,6 +1,8 @@
-"""The web page at / (plain HTML, CSS and a small script shipped in the package, no build
-step): upload, the shape list, a distance with its gradient picture, a matrix job with its
-progress, heatmap and embedding. It uses the JSON API only."""
+"""The web page at / (plain HTML, CSS and scripts shipped in the package, no build step; its
+3D viewer's three.js is vendored in web/vendor/ as one built file, tools/vendor-three):
+upload, the shape list, the viewer, a distance with its gradient, a registration with its
+live curve, a matrix job with its numbers, heatmap and embedding, an atlas. It uses the JSON
+API only."""
 
 from __future__ import annotations
 

@@ -13,8 +13,52 @@ async function api(path, options = {}) {
 }
 
 function metric() {
-  return { metric: $("metric").value, kernel: $("kernel").value,
-           lengthscale: parseFloat($("lengthscale").value), precision: $("precision").value };
+  const m = { metric: $("metric").value, kernel: $("kernel").value,
+              lengthscale: parseFloat($("lengthscale").value), precision: $("precision").value };
+  if (m.metric === "varifold") {
+    m.orientation = $("orientation").value;
+    if (m.orientation === "oriented") m.normal_lengthscale = parseFloat($("normal-lengthscale").value);
+  }
+  return m;
+}
+
+// the viewer (viewer.js, a module: it may load after this script)
+function withViewer(f) {
+  if (window.currentsViewer) return f(window.currentsViewer);
+  return new Promise((ok) => document.addEventListener("viewer-ready", () => ok(f(window.currentsViewer)),
+                                                       { once: true }));
+}
+
+const names = new Map(); // shape id -> the label the page shows
+
+// draw `layers` ([shape id, options, key label]) in the viewer, framed, with their key
+async function view(layers) {
+  return withViewer(async (v) => {
+    const status = $("viewer-status");
+    status.className = "";
+    status.textContent = "";
+    try {
+      v.clear();
+      const key = $("viewer-key");
+      key.innerHTML = "";
+      for (const [id, options, label] of layers) {
+        await v.add(id, options);
+        const li = document.createElement("li");
+        li.style.setProperty("--c", options.colour || "#4c72b0");
+        li.textContent = label;
+        key.appendChild(li);
+      }
+      v.showArrows($("view-arrows").checked);
+      v.fit();
+    } catch (e) {
+      status.textContent = e.message;
+      status.className = "error";
+    }
+  });
+}
+
+function showShape(id) {
+  return view([[id, {}, names.get(id) || id]]);
 }
 
 async function refresh() {
@@ -41,6 +85,18 @@ async function refresh() {
     if (keep) sel.value = keep;
   }
   if (shapes.length > 1 && $("target").selectedIndex === 0) $("target").selectedIndex = 1;
+  const pick = $("view-shape");
+  const shown = pick.value;
+  pick.innerHTML = "";
+  for (const s of shapes) {
+    names.set(s.id, s.names[0] || s.id.slice(0, 12));
+    const o = document.createElement("option");
+    o.value = s.id;
+    o.textContent = names.get(s.id) + ` (${s.kind})`;
+    pick.appendChild(o);
+  }
+  if (shown) pick.value = shown;
+  if (!shown && shapes.length) await showShape(shapes[0].id); // the first shape, when the page opens
 }
 
 async function upload(files) {
@@ -70,6 +126,12 @@ async function distance() {
     const d = await (await api("/distances", { method: "POST", body, headers })).json();
     out.textContent = `d² = ${d.squared_distance.toPrecision(8)} (± ${d.error_bound.toPrecision(2)}, ` +
       `${d.precision_used}), d = ${d.distance.toPrecision(8)}, ${d.elapsed_ms.toFixed(1)} ms`;
+    const g = d.source_gradient;
+    await view([
+      [$("target").value, { colour: "#999999", opacity: 0.3 }, `${names.get($("target").value)} (target)`],
+      [$("source").value, { values: g.map((row) => Math.hypot(...row)), arrows: g, label: "|d d² / d x|" },
+       `${names.get($("source").value)} (source, by its gradient)`],
+    ]);
     const png = await (await api("/distances/gradient.png", { method: "POST", body, headers })).blob();
     $("gradient-img").src = URL.createObjectURL(png);
     $("gradient-img").hidden = false;
@@ -99,6 +161,10 @@ async function matrix() {
       }
       await new Promise((ok) => setTimeout(ok, 200));
     }
+    const csv = await (await api(`/jobs/${job.job_id}/result?format=csv`)).text();
+    $("matrix-csv-link").href = URL.createObjectURL(new Blob([csv], { type: "text/csv" }));
+    $("matrix-csv").hidden = false;
+    matrixTable(csv);
     for (const [img, path] of [["heatmap-img", "heatmap.png"], ["embedding-img", "embedding.png"]]) {
       const png = await (await api(`/jobs/${job.job_id}/${path}`)).blob();
       $(img).src = URL.createObjectURL(png);
@@ -108,6 +174,101 @@ async function matrix() {
     status.textContent = e.message;
     status.className = "error";
   }
+}
+
+// the matrix's numbers as a table (its CSV: a header row, then a label and the row's numbers)
+function matrixTable(csv) {
+  const cells = (line) => line.split(/,(?=(?:[^"]*"[^"]*")*[^"]*$)/).map((c) => c.replace(/^"(.*)"$/, "$1").replace(/""/g, "\""));
+  const rows = csv.trim().split("\n").map(cells);
+  const table = document.createElement("table");
+  rows.forEach((cells, i) => {
+    const tr = table.insertRow();
+    cells.forEach((c, j) => {
+      const cell = document.createElement(i === 0 || j === 0 ? "th" : "td");
+      cell.textContent = i > 0 && j > 0 && c !== "" ? Number(c).toPrecision(5) : c;
+      tr.appendChild(cell);
+    });
+  });
+  $("matrix-table").replaceChildren(table);
+}
+
+// J and the data term by iteration, on a log scale
+function drawCurve(points) {
+  const c = $("reg-curve"), ctx = c.getContext("2d");
+  ctx.clearRect(0, 0, c.width, c.height);
+  if (!points.length) return;
+  const series = [["J", "#4c72b0"], ["data_term", "#dd8452"]];
+  const values = points.flatMap((p) => series.map(([k]) => p[k])).filter((v) => v > 0);
+  const lo = Math.log10(Math.min(...values)), hi = Math.log10(Math.max(...values)) + 1e-9;
+  const last = Math.max(points[points.length - 1].iteration, 1);
+  const x = (i) => 40 + (c.width - 50) * (i / last), y = (v) => c.height - 20 - (c.height - 30) *
+    ((Math.log10(Math.max(v, 10 ** lo)) - lo) / (hi - lo || 1));
+  ctx.font = "11px sans-serif";
+  series.forEach(([k, colour], s) => {
+    ctx.strokeStyle = ctx.fillStyle = colour;
+    ctx.beginPath();
+    points.forEach((p, i) => (i ? ctx.lineTo : ctx.moveTo).call(ctx, x(p.iteration), y(p[k])));
+    ctx.stroke();
+    ctx.fillText(`${k} ${points[points.length - 1][k].toPrecision(4)}`, 50 + 130 * s, 12);
+  });
+  ctx.fillStyle = "#666";
+  ctx.fillText(`iteration ${last}`, c.width - 90, c.height - 5);
+  ctx.fillText(`1e${hi.toFixed(1)}`, 2, 20);
+  ctx.fillText(`1e${lo.toFixed(1)}`, 2, c.height - 20);
+}
+
+let registering = null; // the running registration's job id
+
+async function register() {
+  const status = $("reg-status");
+  status.className = "";
+  const source = $("source").value, target = $("target").value;
+  const points = [];
+  try {
+    const body = JSON.stringify({
+      source, target, metric: metric(),
+      deformation: { lengthscale: parseFloat($("reg-lengthscale").value) },
+      noise_std: parseFloat($("reg-noise").value), max_iterations: parseInt($("reg-iterations").value, 10),
+    });
+    const job = await (await api("/registrations", { method: "POST", body,
+                                                     headers: { "content-type": "application/json" } })).json();
+    registering = job.job_id;
+    $("reg-cancel").disabled = false;
+    for (;;) {
+      const j = await (await api(`/jobs/${job.job_id}`)).json();
+      const r = j.registration;
+      if (r && (!points.length || points[points.length - 1].iteration !== r.iteration)) {
+        points.push(r);
+        drawCurve(points);
+      }
+      status.textContent = `${j.status}: iteration ${j.progress.iteration} / ${j.progress.max_iterations}` +
+        (r ? `, J = ${r.J.toPrecision(6)}` : "");
+      if (["succeeded", "failed", "cancelled"].includes(j.status)) {
+        if (j.status !== "succeeded") throw new Error(j.error || j.status);
+        break;
+      }
+      await new Promise((ok) => setTimeout(ok, 200));
+    }
+    const result = await (await api(`/jobs/${job.job_id}/result`)).json();
+    drawCurve(result.history); // every iteration, the polls' gaps filled
+    status.textContent = `succeeded: J ${result.history[0].J.toPrecision(5)} -> ${result.J.toPrecision(5)} ` +
+      `in ${result.iterations} iterations`;
+    await view([
+      [source, { colour: "#999999", opacity: 0.35 }, `${names.get(source)} (source)`],
+      [target, { colour: "#dd8452" }, `${names.get(target)} (target)`],
+      [source, { colour: "#4c72b0", vertices: result.deformed_vertices }, `${names.get(source)} deformed`],
+    ]);
+  } catch (e) {
+    status.textContent = e.message;
+    status.className = "error";
+  } finally {
+    registering = null;
+    $("reg-cancel").disabled = true;
+  }
+}
+
+async function cancelRegistration() {
+  if (registering) await api(`/jobs/${registering}`, { method: "DELETE" });
 }
 
 async function atlas() {
@@ -159,4 +320,9 @@ $("all").addEventListener("change", (e) => document.querySelectorAll(".pick").fo
 $("distance-go").addEventListener("click", distance);
 $("matrix-go").addEventListener("click", matrix);
 $("atlas-go").addEventListener("click", atlas);
+$("reg-go").addEventListener("click", register);
+$("reg-cancel").addEventListener("click", cancelRegistration);
+$("view-shape").addEventListener("change", (e) => showShape(e.target.value));
+$("view-arrows").addEventListener("change", (e) => withViewer((v) => v.showArrows(e.target.checked)));
+$("metric").addEventListener("change", () => { $("varifold-options").hidden = $("metric").value !== "varifold"; });
 refresh();

@@ -1,0 +1,99 @@
+"""The page's 3D viewer, registration panel and matrix table, in headless Chromium against a
+live server (WebGL through Chromium's software renderer; no network but the server's): the
+viewer draws the first stored shape when the page opens, a distance's source by its gradient
+over the target, a registration's source, target and deformed source; the registration's
+curve is drawn as it runs; the matrix comes as a table and a CSV download."""
+
+import io
+
+import numpy as np
+import pytest
+
+from browser import driver, screenshot
+from factories import deform, ellipse, write_vtk
+from helpers import Server, free_port
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def browser():
+    drv = driver(1280, 2400)
+    yield drv
+    drv.quit()
+
+
+def wait_until(drv, condition, timeout=60):
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    return WebDriverWait(drv, timeout).until(lambda d: condition(d))
+
+
+def drawn(element) -> np.ndarray:
+    """The element's pixels (h, w, 3), as the page shows them."""
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(element.screenshot_as_png)).convert("RGB")).astype(int)
+
+
+def ink(pixels: np.ndarray) -> float:
+    """The share of pixels that are not the white background."""
+    return float((np.abs(pixels - 255).sum(axis=2) > 30).mean())
+
+
+def test_the_viewer_the_registration_panel_and_the_matrix_table(tmp_path, browser, collection):
+    from selenium.webdriver.common.by import By
+
+    with Server(tmp_path / "store", free_port()) as server:
+        import httpx
+
+        x, e = ellipse(60)
+        paths = [write_vtk(tmp_path / "ring.vtk", x, e), write_vtk(tmp_path / "blob.vtk", deform(x, 0.25, seed=3), e)]
+        for p in paths:
+            with open(p, "rb") as fh:
+                assert httpx.post(server.url + "/shapes", files={"file": (p.name, fh.read())}).status_code == 201
+        browser.get(server.url + "/")
+        canvas = browser.find_element(By.ID, "viewer")
+        wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#viewer-key li"))
+        assert "ring.vtk" in browser.find_element(By.ID, "viewer-key").text  # the first shape, unasked
+        first = drawn(canvas)
+        assert 0.002 < ink(first) < 0.5  # a curve's lines on the background, not an empty or a full canvas
+        # a distance: the source coloured by its gradient, with arrows, over the faint target
+        browser.find_element(By.ID, "lengthscale").clear()
+        browser.find_element(By.ID, "lengthscale").send_keys("0.4")
+        browser.find_element(By.ID, "distance-go").click()
+        wait_until(browser, lambda d: "by its gradient" in d.find_element(By.ID, "viewer-key").text)
+        assert browser.find_element(By.ID, "viewer-legend").is_displayed()
+        with_gradient = drawn(canvas)
+        assert ink(with_gradient) > ink(first)  # the target and the arrows added
+        red = (with_gradient[..., 0] > 150) & (with_gradient[..., 1] < 120) & (with_gradient[..., 2] < 120)
+        assert red.sum() > 20  # the arrows
+        screenshot(browser, "web-page-viewer-gradient.png", tmp_path)
+        browser.find_element(By.ID, "view-arrows").click()  # arrows off
+        assert ink(drawn(canvas)) < ink(with_gradient)
+        # a registration, its curve while it runs, then the three shapes overlaid
+        for field, value in (("reg-lengthscale", "0.6"), ("reg-noise", "0.1"), ("reg-iterations", "25")):
+            browser.find_element(By.ID, field).clear()
+            browser.find_element(By.ID, field).send_keys(value)
+        browser.find_element(By.ID, "reg-go").click()
+        wait_until(browser, lambda d: d.find_element(By.ID, "reg-status").text.startswith("succeeded"), timeout=180)
+        status = browser.find_element(By.ID, "reg-status").text
+        first_j, last_j = (float(v) for v in status.split("J ")[1].split(" in ")[0].split(" -> "))
+        assert last_j < first_j
+        assert ink(drawn(browser.find_element(By.ID, "reg-curve"))) > 0.005
+        key = browser.find_element(By.ID, "viewer-key").text
+        assert "(source)" in key and "(target)" in key and "deformed" in key
+        browser.execute_script("document.getElementById('view').scrollIntoView()")
+        screenshot(browser, "web-page-viewer-registration.png", tmp_path)
+        # the matrix of both: its numbers as a table beside the pictures, and the CSV
+        browser.find_element(By.ID, "all").click()
+        browser.find_element(By.ID, "matrix-go").click()
+        wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#matrix-table td"), timeout=120)
+        cells = [
+            c.text
+            for c in browser.find_elements(By.CSS_SELECTOR, "#matrix-table tr")[1].find_elements(By.CSS_SELECTOR, "td")
+        ]
+        assert float(cells[0]) == 0 and float(cells[1]) > 0
+        assert browser.find_element(By.ID, "matrix-csv-link").get_attribute("href").startswith("blob:")
+        errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+        assert errors == [], errors
