@@ -384,6 +384,7 @@ def test_openapi_json_is_up_to_date():
         "picture_distance_gradient",
         "query_nearest",
         "resume_job",
+        "suggest_lengthscales",
         "upload_shape",
     ]
 
@@ -410,3 +411,22 @@ def test_the_page_s_numbers_then_picture_compute_the_distance_once(client, monke
     other = {**body, "metric": {"lengthscale": 0.5}}  # another metric is another answer
     assert client.post("/distances/gradient.png", json=other).status_code == 200
     assert calls == ["source", "source"]
+
+
+def test_every_shape_states_its_diameter_and_lengthscales_are_suggested_from_them(tmp_path):
+    with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
+        x, e = ellipse(50)
+        small = upload_arrays(c, 0.5 * x, e, name="small")
+        big = upload_arrays(c, 3.0 * x, e, name="big")
+        mid = upload_arrays(c, x + [5.0, 0.0], e, name="mid")
+        for rec, scale in ((small, 0.5), (big, 3.0), (mid, 1.0)):
+            want = float(np.linalg.norm(np.ptp(scale * x, axis=0)))
+            assert rec["diameter"] == pytest.approx(want, rel=1e-12)
+            assert c.get(f"/shapes/{rec['id']}").json()["diameter"] == rec["diameter"]
+        every = c.get("/lengthscales").json()
+        assert every["shapes"] == 3 and every["median_diameter"] == mid["diameter"]  # one odd shape set nothing
+        assert every["lengthscale"] == pytest.approx(0.1 * mid["diameter"])
+        assert every["deformation_lengthscale"] == pytest.approx(0.2 * mid["diameter"])
+        two = c.get("/lengthscales", params={"shapes": [small["id"], big["id"]]}).json()
+        assert two["median_diameter"] == pytest.approx((small["diameter"] + big["diameter"]) / 2)
+        assert c.get("/lengthscales", params={"shapes": ["nope"]}).status_code == 404

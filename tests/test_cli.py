@@ -155,19 +155,19 @@ def test_distance_on_a_terminal_prints_a_summary_and_json_when_asked(tmp_path):
     def on_a_terminal(*extra):
         leader, follower = pty.openpty()
         cmd = [sys.executable, "-m", "service", "distance", str(a), str(b), "--lengthscale", "0.3", *extra]
-        proc = subprocess.run(cmd, stdout=follower, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(cmd, stdout=follower, stderr=subprocess.DEVNULL)
         os.close(follower)
-        chunks = []
+        chunks = []  # read while it writes: a terminal holds only a few KB
         while True:
             try:
                 chunk = os.read(leader, 65536)
-            except OSError:  # the follower side is closed: everything was read
+            except OSError:  # the writer is gone: everything was read
                 break
             if not chunk:
                 break
             chunks.append(chunk)
         os.close(leader)
-        assert proc.returncode == 0, proc.stderr
+        assert proc.wait(60) == 0
         return b"".join(chunks).decode()
 
     summary = on_a_terminal()
@@ -178,3 +178,17 @@ def test_distance_on_a_terminal_prints_a_summary_and_json_when_asked(tmp_path):
     assert rows == 200 and f"source gradient  {rows} x {cols}" in summary
     assert whole["squared_distance"] == piped["squared_distance"]
     assert f"{piped['squared_distance']:.10g}" in summary
+
+
+def test_without_a_lengthscale_the_cli_uses_and_prints_the_suggested_one(tmp_path):
+    x, e = ellipse(40)
+    y = deform(4.0 * x, 0.3, seed=2)
+    a, b = write_vtk(tmp_path / "a.vtk", 4.0 * x, e), write_vtk(tmp_path / "b.vtk", y, e)
+    out = run("distance", a, b)
+    assert out.returncode == 0, out.stderr
+    diameter = float(np.mean([np.linalg.norm(np.ptp(v, axis=0)) for v in (4.0 * x, y)]))  # the median of two
+    assert "--lengthscale not given" in out.stderr and f"{diameter:.4g}" in out.stderr
+    answer = json.loads(out.stdout)
+    assert answer["metric"]["lengthscale"] == pytest.approx(0.1 * diameter, rel=1e-2)
+    given = json.loads(run("distance", a, b, "--lengthscale", str(answer["metric"]["lengthscale"])).stdout)
+    assert given["squared_distance"] == answer["squared_distance"]

@@ -90,3 +90,28 @@ def test_jobs_of_an_earlier_version_gain_their_metrics_binding(tmp_path):
     assert json.loads(key) == job.metric.spec.to_dict()
     with pytest.raises(ShapeGone):
         job_of(store.get_job("gone"))
+
+
+def test_shapes_of_an_earlier_version_gain_their_diameters(tmp_path):
+    """Version 3 -> 4: a store's shapes state their bounding box's diagonal, read from the
+    stored vertices (the column dropped here, as a version-3 store lacks it)."""
+    import sqlite3
+
+    import numpy as np
+
+    from service.domain import geometry
+    from service.domain.shapes import from_arrays
+    from service.store.database import Store
+
+    store = Store(tmp_path)
+    x = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 4.0, 0.0], [0.0, 0.0, 12.0]])
+    tetra = from_arrays(x, faces=np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]))
+    sid = store.add_shape(tetra, geometry.all_representations(tetra))[0]["id"]
+    store.close()
+    conn = sqlite3.connect(tmp_path / "currents.sqlite3")
+    conn.execute("ALTER TABLE shapes DROP COLUMN diameter")
+    conn.execute("PRAGMA user_version = 3")
+    conn.commit()
+    conn.close()
+    store = Store(tmp_path)
+    assert store.get_record(sid)["diameter"] == 13.0

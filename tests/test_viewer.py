@@ -56,6 +56,11 @@ def test_the_viewer_the_registration_panel_and_the_matrix_table(tmp_path, browse
         canvas = browser.find_element(By.ID, "viewer")
         wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#viewer-key li"))
         assert "ring.vtk" in browser.find_element(By.ID, "viewer-key").text  # the first shape, unasked
+        diameters = [r["diameter"] for r in httpx.get(server.url + "/shapes").json()["shapes"]]
+        suggested = float(browser.find_element(By.ID, "lengthscale").get_attribute("value"))
+        assert suggested == pytest.approx(0.1 * np.median(diameters), rel=1e-2)  # filled in from the diameters
+        deformation = float(browser.find_element(By.ID, "reg-lengthscale").get_attribute("value"))
+        assert deformation == pytest.approx(0.2 * np.median(diameters), rel=1e-2)
         first = drawn(canvas)
         assert 0.002 < ink(first) < 0.5  # a curve's lines on the background, not an empty or a full canvas
         # a distance: the source coloured by its gradient, with arrows, over the faint target

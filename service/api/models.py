@@ -33,7 +33,18 @@ class ShapeRecord(BaseModel):
     n_vertices: int
     n_elements: int
     dropped_elements: int
+    diameter: float = Field(
+        description="the diagonal of the vertices' bounding box, in the upload's units (GET /lengthscales "
+        "suggests lengthscales from it)"
+    )
     created_at: str = Field(description="when the caller first uploaded it (UTC, ISO 8601)")
+
+
+class LengthscaleSuggestion(BaseModel):
+    shapes: int = Field(description="how many shapes the suggestion is drawn from")
+    median_diameter: float = Field(description="the median of their diameters (1 when there are none)")
+    lengthscale: float = Field(description="for the metric: a tenth of the median diameter")
+    deformation_lengthscale: float = Field(description="for a registration's or an atlas's deformation: a fifth")
 
 
 class ShapeList(BaseModel):

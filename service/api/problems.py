@@ -109,6 +109,7 @@ async def send_problem(send, status: int, title: str, detail: str, code: str, he
 OPERATION_PROBLEMS = {
     "upload_shape": (400, 413, 415, 422, 500, 503, 507),
     "list_shapes": (422, 500),
+    "suggest_lengthscales": (404, 422, 500),
     "get_shape": (404, 500),
     "get_shape_geometry": (404, 422, 500),
     "delete_shape": (404, 500, 503, 507),

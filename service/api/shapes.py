@@ -11,13 +11,13 @@ from starlette.concurrency import run_in_threadpool
 
 from ..domain import geometry
 from ..domain.errors import InvalidRequest, NotFound
-from ..domain.shapes import check_name
+from ..domain.shapes import check_name, suggested_lengthscales
 from ..formats import jsontext, writers
 from ..formats.json_arrays import read_json
 from ..formats.readers import FORMATS, check_size, format_from_name, normalise_format, read_shape
 from ..formats.writers import CurveCells, GeometryFormat
 from .deps import CallerDep, Context, ShapeRecordDep, StoredShape, page_cursor
-from .models import ShapeArrays, ShapeList, ShapeRecord
+from .models import LengthscaleSuggestion, ShapeArrays, ShapeList, ShapeRecord
 from .problems import InvalidBody, UnsupportedMediaType
 
 router = APIRouter(tags=["shapes"])
@@ -127,6 +127,26 @@ def list_shapes(
     after = page_cursor(cursor, 0)
     records, nxt = ctx.store.list_records(limit=limit, cursor=after, owner=caller.sees)
     return {"shapes": records, "next_cursor": None if nxt is None else str(nxt)}
+
+
+@router.get("/lengthscales", operation_id="suggest_lengthscales", response_model=LengthscaleSuggestion)
+def suggest_lengthscales(
+    ctx: Context,
+    caller: CallerDep,
+    shapes: Annotated[list[str] | None, Query(description="ids (default: every shape the caller sees)")] = None,
+):
+    """Lengthscales for these shapes: the metric's a tenth of their median diameter, the
+    deformation's a fifth (docs/metrics.md, "Choosing a lengthscale")."""
+    if shapes:
+        records = []
+        for sid in shapes:
+            rec = ctx.store.get_record(sid, caller.sees)
+            if rec is None:
+                raise NotFound("shape", sid)
+            records.append(rec)
+    else:
+        records = ctx.store.list_records(limit=10**9, owner=caller.sees)[0]
+    return {**suggested_lengthscales([r["diameter"] for r in records]), "shapes": len(records)}
 
 
 @router.get("/shapes/{shape_id}", operation_id="get_shape", response_model=ShapeRecord)

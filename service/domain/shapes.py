@@ -92,6 +92,12 @@ class Shape:
         return int(self.vertices.shape[0])
 
     @property
+    def diameter(self) -> float:
+        """The diagonal of the vertices' bounding box: the shape's size, from which a
+        lengthscale is suggested (``suggested_lengthscales``)."""
+        return float(np.linalg.norm(np.ptp(self.vertices, axis=0))) if self.n_vertices else 0.0
+
+    @property
     def n_elements(self) -> int:
         return int(self.elements.shape[0])
 
@@ -311,3 +317,22 @@ def with_vertices(shape: Shape, vertices: ArrayLike, name: str | None = None) ->
     deformed copy)."""
     cells = {"faces" if shape.kind == "surface" else "edges": shape.elements}
     return from_arrays(vertices, name=name, **cells)
+
+
+# a suggested lengthscale as a fraction of the shapes' median diameter: the metric's resolves
+# details of a tenth of a shape (Deformetrica's tutorials: 5-10%), the deformation's moves
+# regions of a fifth of it as one (docs/metrics.md, "Choosing a lengthscale")
+METRIC_FRACTION = 0.1
+DEFORMATION_FRACTION = 0.2
+
+
+def suggested_lengthscales(diameters: list[float]) -> dict[str, float]:
+    """The metric's and the deformation's suggested lengthscales from the shapes' diameters
+    (their median, so that one odd shape does not set the scale of a collection)."""
+    positive = [d for d in diameters if d > 0]
+    median = float(np.median(positive)) if positive else 1.0
+    return {
+        "median_diameter": median,
+        "lengthscale": METRIC_FRACTION * median,
+        "deformation_lengthscale": DEFORMATION_FRACTION * median,
+    }

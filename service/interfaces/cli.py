@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from pathlib import Path
@@ -23,9 +24,10 @@ def _metric_options(p: argparse.ArgumentParser) -> None:
         "--lengthscale",
         type=float,
         nargs="+",
-        required=True,
+        default=None,
         metavar="L",
-        help="one lengthscale, or several for a multiscale kernel (their sum)",
+        help="one lengthscale, or several for a multiscale kernel (their sum); default: a tenth of the "
+        "shapes' median diameter (printed on stderr)",
     )
     g.add_argument("--orientation", choices=schema.ORIENTATIONS, default=None, help="varifold only")
     g.add_argument("--normal-lengthscale", type=float, default=None, help="oriented varifold only")
@@ -53,7 +55,20 @@ def _metric_options(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _spec(args) -> MetricSpec:
+def _spec(args, paths: list[str]) -> MetricSpec:
+    """The metric of the options; without --lengthscale, the one suggested by the diameters of
+    the shapes in ``paths`` (said on stderr)."""
+    if args.lengthscale is None:
+        from ..domain.shapes import suggested_lengthscales
+
+        s = suggested_lengthscales([_read(p).diameter for p in paths])
+        args.lengthscale = [float(f"{s['lengthscale']:.3g}")]
+        print(
+            f"--lengthscale not given: {args.lengthscale[0]:g}, a tenth of the shapes' median diameter "
+            f"{s['median_diameter']:.4g} (a deformation's would be a fifth: {s['deformation_lengthscale']:.3g}; "
+            "docs/metrics.md, 'Choosing a lengthscale')",
+            file=sys.stderr,
+        )
     obj = {
         "metric": args.metric,
         "kernel": args.kernel,
@@ -69,8 +84,9 @@ def _spec(args) -> MetricSpec:
     return MetricSpec.parse({k: v for k, v in obj.items() if v is not None})
 
 
+@functools.cache
 def _read(path: str):
-    """The shape in ``path``; a read error names the file."""
+    """The shape in ``path`` (read once: shapes are read-only); a read error names the file."""
     from ..formats.readers import read_shape
 
     try:
@@ -82,8 +98,7 @@ def _read(path: str):
 def cmd_distance(args) -> int:
     from ..compute import engine
 
-    spec = _spec(args)
-
+    spec = _spec(args, [args.a, args.b])
     source, target = _read(args.a), _read(args.b)
     result = engine.squared_distance(source, target, spec, gradient=args.gradient)
     answer = result.to_dict(source=args.a, target=args.b)
@@ -172,7 +187,7 @@ def cmd_matrix(args) -> int:
     from ..compute.matrix import solve_matrix
     from ..domain.results import RESULT_FORMATS, LabelledMatrix
 
-    spec = _spec(args)
+    spec = _spec(args, args.files)
     out = args.output
     fmt = (out.rsplit(".", 1)[-1].lower() if "." in out else "") if out else "csv"
     if fmt not in RESULT_FORMATS:
@@ -258,9 +273,9 @@ def cmd_register(args) -> int:
     from ..formats import writers
     from ..formats.readers import format_from_name, read_shape
 
-    spec = _spec(args)
     source_paths = ([args.source] if args.source else []) + list(args.sources)
     target_paths = ([args.target] if args.target else []) + list(args.targets)
+    spec = _spec(args, source_paths + target_paths)
     if not source_paths or len(source_paths) != len(target_paths):
         raise ShapeError(
             "bad-registration",
@@ -325,7 +340,7 @@ def cmd_atlas(args) -> int:
     from ..formats import writers
     from ..formats.readers import format_from_name
 
-    spec = _spec(args)
+    spec = _spec(args, args.files)
     fmt = None
     if args.output:
         fmt = format_from_name(args.output)
@@ -456,8 +471,7 @@ def cmd_nearest(args) -> int:
     from ..compute.device import default_device
     from ..compute.matrix import solve_matrix
 
-    spec = _spec(args)
-
+    spec = _spec(args, [args.shape, *args.files])
     query = _read(args.shape)
     others = [f for f in dict.fromkeys(args.files) if Path(f).resolve() != Path(args.shape).resolve()]
     if not others:

@@ -178,6 +178,13 @@ class Client:
             if cursor is None:
                 return out
 
+    def lengthscales(self, shapes: list[Any] | None = None) -> dict:
+        """Suggested lengthscales (GET /lengthscales) for ``shapes`` (default: every shape
+        the key sees): {"lengthscale", "deformation_lengthscale", "median_diameter", "shapes"}."""
+        params = {"shapes": [self.ref(s) for s in shapes]} if shapes else None
+        result: dict = self._check(self.http.get("/lengthscales", params=params)).json()
+        return result
+
     def geometry(self, shape_id: str) -> tuple[np.ndarray, np.ndarray]:
         """(vertices (n, d), faces or edges (m, k)) of a stored shape, in upload order."""
         body = self._check(self.http.get(f"/shapes/{shape_id}/geometry")).json()

@@ -12,6 +12,9 @@ import json
 import sqlite3
 from collections.abc import Callable
 
+import numpy as np
+
+from .codecs import _array
 from .directory import DirectoryUnusable
 
 SCHEMA = """
@@ -25,6 +28,7 @@ CREATE TABLE IF NOT EXISTS shapes (
     n_vertices   INTEGER NOT NULL,
     n_elements   INTEGER NOT NULL,
     dropped      INTEGER NOT NULL,
+    diameter     REAL NOT NULL DEFAULT 0,
     created_at   TEXT NOT NULL,
     vertices     BLOB NOT NULL,
     elements     BLOB NOT NULL
@@ -163,10 +167,21 @@ def _job_checkpoints(c: sqlite3.Connection) -> None:
         c.execute("ALTER TABLE jobs ADD COLUMN checkpoint TEXT")
 
 
+def _shape_diameters(c: sqlite3.Connection) -> None:
+    """Version 3 -> 4: every shape states its diameter (its bounding box's diagonal), read
+    from its stored vertices."""
+    if "diameter" not in {r[1] for r in c.execute("PRAGMA table_info(shapes)")}:
+        c.execute("ALTER TABLE shapes ADD COLUMN diameter REAL NOT NULL DEFAULT 0")
+    for sid, blob in c.execute("SELECT id, vertices FROM shapes").fetchall():
+        v = _array(blob)
+        c.execute("UPDATE shapes SET diameter = ? WHERE id = ?", (float(np.linalg.norm(np.ptp(v, axis=0))), sid))
+
+
 MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (
     _catch_up_unversioned,
     _bind_job_metrics,
     _job_checkpoints,
+    _shape_diameters,
 )
 VERSION = len(MIGRATIONS)
 

@@ -35,6 +35,7 @@ def record(row: sqlite3.Row, names: list[str], created_at: str | None = None) ->
         "n_vertices": row["n_vertices"],
         "n_elements": row["n_elements"],
         "dropped_elements": row["dropped"],
+        "diameter": row["diameter"],
         "created_at": created_at or row["created_at"],
     }
 
@@ -63,7 +64,7 @@ class ShapeRecords:
             with conn:  # one transaction
                 conn.execute(
                     "INSERT INTO shapes (id, name, kind, dim, input_dim, n_vertices, n_elements, dropped,"
-                    " created_at, vertices, elements) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+                    " diameter, created_at, vertices, elements) VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
                     (
                         sid,
                         None,
@@ -73,6 +74,7 @@ class ShapeRecords:
                         shape.n_vertices,
                         shape.n_elements,
                         shape.dropped,
+                        shape.diameter,
                         now,
                         _blob(shape.vertices),
                         _blob(shape.elements),
@@ -149,7 +151,7 @@ class ShapeRecords:
                     out[r["shape_id"]].append(r["name"])
         return out
 
-    _RECORD_COLUMNS = "seq, id, name, kind, dim, input_dim, n_vertices, n_elements, dropped, created_at"
+    _RECORD_COLUMNS = "seq, id, name, kind, dim, input_dim, n_vertices, n_elements, dropped, diameter, created_at"
 
     def created(self, sids: list[str], owner: str | None) -> dict[str, str]:
         """When ``owner`` first uploaded each of ``sids`` (an administrator, None: nothing:

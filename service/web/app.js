@@ -96,7 +96,23 @@ async function refresh() {
     pick.appendChild(o);
   }
   if (shown) pick.value = shown;
+  if (shapes.length) await suggestLengthscales();
   if (!shown && shapes.length) await showShape(shapes[0].id); // the first shape, when the page opens
+}
+
+// lengthscales from the stored shapes' diameters, in the fields the user has not edited
+async function suggestLengthscales() {
+  const s = await (await api("/lengthscales")).json();
+  const fill = [["lengthscale", s.lengthscale], ["reg-lengthscale", s.deformation_lengthscale],
+                ["atlas-lengthscale", s.deformation_lengthscale]];
+  for (const [id, value] of fill) {
+    const field = $(id);
+    if (!field.dataset.edited) {
+      field.value = Number(value.toPrecision(3));
+      field.title = `suggested: a ${id === "lengthscale" ? "tenth" : "fifth"} of the median diameter ` +
+        `${s.median_diameter.toPrecision(4)} of ${s.shapes} shapes`;
+    }
+  }
 }
 
 async function upload(files) {
@@ -323,6 +339,9 @@ $("atlas-go").addEventListener("click", atlas);
 $("reg-go").addEventListener("click", register);
 $("reg-cancel").addEventListener("click", cancelRegistration);
 $("view-shape").addEventListener("change", (e) => showShape(e.target.value));
+for (const id of ["lengthscale", "reg-lengthscale", "atlas-lengthscale"]) {
+  $(id).addEventListener("input", () => { $(id).dataset.edited = "1"; });
+}
 $("view-arrows").addEventListener("change", (e) => withViewer((v) => v.showArrows(e.target.checked)));
 $("metric").addEventListener("change", () => { $("varifold-options").hidden = $("metric").value !== "varifold"; });
 refresh();
