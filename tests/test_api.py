@@ -374,6 +374,7 @@ def test_openapi_json_is_up_to_date():
         "get_job_embedding_png",
         "get_job_heatmap",
         "get_job_modes",
+        "get_job_overlay_png",
         "get_job_result",
         "get_job_summary",
         "get_shape",

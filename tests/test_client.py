@@ -166,3 +166,4 @@ def test_the_client_answers_a_registration_as_a_typed_result(server):
         assert r.deformed_vertices.shape == (24, 2) and r.iterations == len(r.history) - 1
         assert r.J == r["J"] == r.raw["J"] and r["evaluations"] == r.raw["evaluations"]
         assert r.J == pytest.approx(r.data_term / 0.05**2 + r.regularity, rel=1e-12)
+        assert c.overlay(r.job_id)[:4] == b"\x89PNG"

@@ -279,11 +279,34 @@ def test_a_registration_job_reports_its_iterations_and_stores_the_result(client,
     np.testing.assert_allclose(geo["vertices"], res["deformed_vertices"], rtol=1e-12)
     assert client.get(f"/shapes/{res['shape_id']}").json()["name"] == f"{collection.skulls[0].stem}-registered"
     assert client.get(f"/shapes/{res['shape_id']}/geometry", params={"format": "vtk"}).status_code == 200
+    # its overlay picture: the deformed source (blue) drawn, nearer the target than the source
+    png = client.get(f"/jobs/{job['job_id']}/overlay.png")
+    assert png.status_code == 200 and png.headers["content-type"] == "image/png"
+    assert _blue_share(png.content) > 0.001
     # the answer is the one the Python API gives for the same request
     again = register(
         source, read_shape(collection.skulls[1]), body["metric"], body["deformation"], body["noise_std"], 25
     )
     assert again.J == pytest.approx(res["J"], rel=1e-9)
+
+
+def _blue_share(png: bytes) -> float:
+    """The share of a picture's pixels in matplotlib's tab:blue (the deformed source)."""
+    import io
+
+    from PIL import Image
+
+    rgb = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    return float((np.abs(rgb - [31, 119, 180]).sum(axis=2) < 60).mean())
+
+
+def test_an_overlay_is_of_succeeded_registrations(client):
+    x, e = ellipse(30)
+    a = upload_arrays(client, x, e)["id"]
+    job = client.post("/matrices", json={"shapes": [a, a], "metric": {"lengthscale": 0.5}}).json()
+    wait(client, job["job_id"])
+    r = client.get(f"/jobs/{job['job_id']}/overlay.png")
+    assert r.status_code == 409 and "succeeded registration" in r.json()["detail"]
 
 
 def test_a_registration_can_be_cancelled(client):
@@ -367,11 +390,14 @@ def test_the_register_command_writes_the_deformed_shape(tmp_path, collection):
         out,
         "--json",
         full,
+        "--plot",
+        tmp_path / "overlay.png",
     ]
     run = subprocess.run([sys.executable, "-m", "service", *map(str, args)], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     summary = json.loads(run.stdout)
     assert summary["iterations"] == 10 and summary["output"] == str(out)
+    assert _blue_share((tmp_path / "overlay.png").read_bytes()) > 0.001
     assert "iteration" in run.stderr  # the progress bar
     deformed = read_shape(out)
     result = json.loads(full.read_text())

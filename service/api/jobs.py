@@ -13,6 +13,7 @@ from fastapi.responses import JSONResponse, StreamingResponse
 from ..domain.errors import Conflict, InvalidRequest, NotFound
 from ..domain.metrics import MetricSpec
 from ..domain.results import MEDIA_TYPES, LabelledMatrix, ResultFormat, label
+from ..jobs.kinds import RegistrationJob, job_of
 from .context import AppContext
 from .deps import CallerDep, Context, StoredJob, page_cursor
 from .models import (
@@ -279,6 +280,41 @@ def get_job_atlas_png(
         answer["statistics"],
         labels,
         groups,
+    )
+    return Response(png, media_type="image/png")
+
+
+@router.get("/jobs/{job_id}/overlay.png", operation_id="get_job_overlay_png", responses=PNG, response_class=Response)
+def get_job_overlay_png(job: StoredJob, ctx: Context):
+    """A succeeded registration at a glance: each object's source (grey), target (orange)
+    and deformed source (blue); 3D shapes in three views."""
+    from ..interfaces import plots
+
+    if job["kind"] != "registration" or job["status"] != "succeeded":
+        raise Conflict(
+            f"job {job['id']} is a {job['kind']} job, {job['status']}: this is of succeeded registration jobs",
+            code="job-not-finished",
+        )
+    answer = ctx.store.job_answer(job["id"])
+    if answer is None:
+        raise NotFound("job", job["id"])  # deleted since it was read
+    registration = job_of(job)
+    assert isinstance(registration, RegistrationJob)
+    sources = [ctx.shapes.get(s) for s in registration.sources]
+    targets = [ctx.shapes.get(t) for t in registration.targets]
+    moved = answer["deformed_vertices"] if registration.several else [answer["deformed_vertices"]]
+    names = ctx.store.names(registration.sources + registration.targets, job.get("owner", ""))
+    first = [
+        label(names[registration.sources[0]], registration.sources[0]),
+        label(names[registration.targets[0]], registration.targets[0]),
+    ]
+    png = plots.overlay(
+        [s.vertices for s in sources],
+        [t.vertices for t in targets],
+        [np.asarray(v, float) for v in moved],
+        [s.elements for s in sources],
+        [t.elements for t in targets],
+        title=f"{first[0]} onto {first[1]}: J {answer['J']:.4g} after {answer['iterations']} iterations",
     )
     return Response(png, media_type="image/png")
 

@@ -329,6 +329,20 @@ def cmd_register(args) -> int:
         summary["output"] = outputs if several else outputs[0]
     if args.json:
         Path(args.json).write_text(json.dumps(result.to_dict()) + "\n")
+    if args.plot:
+        from . import plots
+
+        plots.overlay(
+            [s.vertices for s in sources],
+            [t.vertices for t in targets],
+            deformed,
+            [s.elements for s in sources],
+            [t.elements for t in targets],
+            path=args.plot,
+            title=f"{Path(source_paths[0]).name} onto {Path(target_paths[0]).name}: J {result.J:.4g} "
+            f"after {result.iterations} iterations",
+        )
+        summary["plot"] = args.plot
     print(json.dumps(summary))
     return 0
 
@@ -589,6 +603,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="the deformed source: OUT.vtk, OUT.ply or OUT.json (several objects: one -o an object, in order)",
     )
     r.add_argument("--json", help="the whole result (control points, momenta, history) as JSON here")
+    r.add_argument("--plot", help="PNG: each object's source, target and deformed source overlaid")
     r.add_argument("--log-interval", type=float, default=10.0, help="seconds between progress lines off a terminal")
     r.set_defaults(func=cmd_register)
 

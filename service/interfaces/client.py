@@ -237,6 +237,14 @@ class Client:
             Path(path).write_bytes(self._check(self.http.get(f"/jobs/{job_id}/embedding.png")).content)
         return np.asarray(body["coordinates"]), body["stress"], body["labels"]
 
+    def overlay(self, job_id: str, path: str | Path | None = None) -> bytes:
+        """A registration job's overlay (source grey, target orange, deformed blue), as PNG
+        bytes (also written to ``path``)."""
+        data = self._check(self.http.get(f"/jobs/{job_id}/overlay.png")).content
+        if path is not None:
+            Path(path).write_bytes(data)
+        return data
+
     def atlas_picture(self, job_id: str, path: str | Path | None = None, groups: list[str] | None = None) -> bytes:
         """An atlas job's picture (explained variance, scores coloured by ``groups``, one a
         subject, the template over the deformed, mode 1), as PNG bytes (also written to

@@ -215,6 +215,52 @@ def atlas(
     return _png(plt, fig, path)
 
 
+# a registration's overlay: what is drawn, how, in this order (the deformed source on top)
+OVERLAY_STYLES = (
+    ("source", {"color": "0.6", "alpha": 0.5, "lw": 0.8}),
+    ("target", {"color": "tab:orange", "alpha": 0.9, "lw": 1.2}),
+    ("deformed source", {"color": "tab:blue", "alpha": 0.9, "lw": 1.2}),
+)
+
+
+def overlay(
+    sources: list[np.ndarray],
+    targets: list[np.ndarray],
+    deformed: list[np.ndarray],
+    source_cells: list[np.ndarray],
+    target_cells: list[np.ndarray],
+    path: str | Path | None = None,
+    title: str = "registration",
+) -> bytes:
+    """A registration at a glance: each object's source (grey), target (orange) and deformed
+    source (blue) drawn by their edges (a surface's: its triangles' sides); planar shapes in
+    one panel, 3D ones in three views (x-y, x-z, y-z). Arrays one an object: vertices
+    (n, d), cells (e, 2 or 3)."""
+    dim = max(np.asarray(v).shape[1] for v in [*sources, *targets])
+    flat = dim == 2 or all(np.ptp(np.asarray(v)[:, 2]) == 0 for v in [*sources, *targets] if v.shape[1] > 2)
+    views = [(0, 1)] if flat else [(0, 1), (0, 2), (1, 2)]
+    plt, fig = _figure(5.6 * len(views), 5.2)
+    drawn = (
+        (sources, source_cells),
+        (targets, target_cells),
+        (deformed, source_cells),
+    )
+    for p, (i, j) in enumerate(views):
+        ax = fig.add_subplot(1, len(views), p + 1)
+        for (name, style), (shapes, cells) in zip(OVERLAY_STYLES, drawn):
+            for v, c in zip(shapes, cells):
+                _outline(ax, np.asarray(v, float)[:, [i, j]], c, **style)
+            ax.plot([], [], color=style["color"], label=name)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("xyz"[i])
+        ax.set_ylabel("xyz"[j])
+        if p == 0:
+            ax.legend(fontsize=8, loc="best")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _png(plt, fig, path)
+
+
 def _outline(ax, vertices: np.ndarray, cells: np.ndarray, **style) -> None:
     """A shape's edges (a surface's: its triangles' sides) in its first two coordinates."""
     from matplotlib.collections import LineCollection
