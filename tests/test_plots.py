@@ -106,6 +106,10 @@ def test_pictures_over_http(tmp_path):
         c0, c1 = x[groups == 0].mean(0), x[groups == 1].mean(0)
         assert np.linalg.norm(c0 - c1) > np.linalg.norm(x[groups == 0] - c0, axis=1).max()
         assert c.get(f"/jobs/{job}/embedding.png").content[:4] == b"\x89PNG"
+        named = ["ellipse" if g == 0 else "star" for g in groups]
+        assert c.get(f"/jobs/{job}/embedding.png", params={"groups": named}).content[:4] == b"\x89PNG"
+        bad = c.get(f"/jobs/{job}/embedding.png", params={"groups": named[:3]})
+        assert bad.status_code == 422 and "3 groups for 8 rows" in bad.json()["detail"]
         rect = c.post(
             "/matrices", json={"shapes": ids[:2], "columns": ids[2:4], "metric": {"lengthscale": 0.3}}
         ).json()["job_id"]
@@ -146,3 +150,34 @@ def test_pictures_from_the_cli(tmp_path):
     )
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "g.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_embedding_s_labels_never_overlap(device):
+    """Twenty shapes in two tight groups with long labels: every label written is clear of
+    every other and of every point; the others are numbered and named in the key."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(4)
+    x = np.concatenate([rng.normal(0, 0.05, (10, 2)), rng.normal(3, 0.05, (10, 2))])
+    labels = [f"subject-{k:02d}-a-long-file-name.vtk" for k in range(20)]
+    fig = plt.figure(figsize=(8.6, 5.6))
+    ax = fig.add_axes((0.08, 0.08, 0.62, 0.84))
+    ax.scatter(x[:, 0], x[:, 1])
+    keyed = plots.place_labels(fig, ax, x, labels)
+    renderer = fig.canvas.get_renderer()
+    written = [t for t in ax.texts if t.get_text() in labels]
+    boxes = [t.get_window_extent(renderer) for t in written]
+    assert len(written) + len(keyed) == 20 and keyed  # crowded: some got a number
+    frame = ax.get_window_extent(renderer)
+    for i, a in enumerate(boxes):
+        assert not any(a.overlaps(b) for b in boxes[i + 1 :])
+        assert frame.x0 <= a.x0 and a.x1 <= frame.x1  # inside the picture's axes
+    plt.close(fig)
+    d2 = np.sum((x[:, None] - x[None]) ** 2, axis=2)
+    png, _, _ = plots.embedding(d2, labels, groups=["a"] * 10 + ["b"] * 10)
+    img = mpimg.imread(io.BytesIO(png))[..., :3]
+    orange = (np.abs(img - np.array([1.0, 0.498, 0.055])).sum(axis=2) < 0.15).sum()  # tab:orange, group b
+    assert orange > 20

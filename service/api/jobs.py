@@ -157,11 +157,24 @@ def get_job_embedding(job: StoredJob, ctx: Context):
 @router.get(
     "/jobs/{job_id}/embedding.png", operation_id="get_job_embedding_png", responses=PNG, response_class=Response
 )
-def get_job_embedding_png(job: StoredJob, ctx: Context):
+def get_job_embedding_png(
+    job: StoredJob,
+    ctx: Context,
+    groups: Annotated[
+        list[str] | None,
+        Query(description="a label a row, in the rows' order, to colour the points by (repeat the parameter)"),
+    ] = None,
+):
+    """The embedding's picture: labels never overlap (those that find no place are numbered
+    and named in a key), points coloured by ``groups`` where given."""
     from ..interfaces import plots
 
     m = _finished_matrix(job, ctx, square=True)
-    return Response(plots.embedding(m.squared_distances, m.row_labels)[0], media_type="image/png")
+    if groups is not None and len(groups) != len(m.row_labels):
+        raise InvalidRequest(
+            f"{len(groups)} groups for {len(m.row_labels)} rows: give one a row, in their order", code="bad-groups"
+        )
+    return Response(plots.embedding(m.squared_distances, m.row_labels, groups=groups)[0], media_type="image/png")
 
 
 def labelled_result(ctx: AppContext, job: dict, partial: bool) -> LabelledMatrix:

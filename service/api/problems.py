@@ -126,7 +126,7 @@ OPERATION_PROBLEMS = {
     "get_job_heatmap": (404, 409, 500),
     "picture_distance_gradient": (400, 404, 413, 422, 500, 503),
     "get_job_embedding": (404, 409, 500),
-    "get_job_embedding_png": (404, 409, 500),
+    "get_job_embedding_png": (404, 409, 422, 500),
     "get_job_modes": (404, 409, 500),
     "get_job_overlay_png": (404, 409, 500),
     "get_job_atlas_png": (404, 409, 422, 500),

@@ -229,12 +229,17 @@ class Client:
             Path(path).write_bytes(data)
         return data
 
-    def embedding(self, job_id: str, path: str | Path | None = None) -> tuple[np.ndarray, float, list[str]]:
+    def embedding(
+        self, job_id: str, path: str | Path | None = None, groups: list[str] | None = None
+    ) -> tuple[np.ndarray, float, list[str]]:
         """A square matrix job's classical MDS embedding: (coordinates (n, 2), stress,
-        labels); its picture written to ``path`` when given."""
+        labels); its picture written to ``path`` when given (points coloured by ``groups``,
+        one a row)."""
         body = self._check(self.http.get(f"/jobs/{job_id}/embedding")).json()
         if path is not None:
-            Path(path).write_bytes(self._check(self.http.get(f"/jobs/{job_id}/embedding.png")).content)
+            params = {"groups": groups} if groups else None
+            png = self._check(self.http.get(f"/jobs/{job_id}/embedding.png", params=params)).content
+            Path(path).write_bytes(png)
         return np.asarray(body["coordinates"]), body["stress"], body["labels"]
 
     def overlay(self, job_id: str, path: str | Path | None = None) -> bytes:

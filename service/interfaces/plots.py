@@ -98,18 +98,67 @@ def mds(d2: np.ndarray, dim: int = 2) -> tuple[np.ndarray, float]:
     return x, stress
 
 
-def embedding(d2: np.ndarray, labels: list[str], path: str | Path | None = None) -> tuple[bytes, np.ndarray, float]:
-    """A 2D embedding of the shapes by classical MDS: (PNG, coordinates (n, 2), stress)."""
+def embedding(
+    d2: np.ndarray, labels: list[str], path: str | Path | None = None, groups: list[str] | None = None
+) -> tuple[bytes, np.ndarray, float]:
+    """A 2D embedding of the shapes by classical MDS: (PNG, coordinates (n, 2), stress).
+    Points coloured by ``groups`` (one a shape) where given; labels placed where they overlap
+    no other label, and the rest numbered beside their points and named in a key."""
     x, stress = mds(d2)
-    plt, fig = _figure(6.4, 5.6)
-    ax = fig.add_subplot(1, 1, 1)
-    ax.scatter(x[:, 0], x[:, 1], s=30, c="tab:blue")
-    if len(labels) <= 60:
-        for (px, py), text in zip(x, labels):
-            ax.annotate(text, (px, py), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    plt, fig = _figure(8.6, 5.6)
+    ax = fig.add_axes((0.08, 0.08, 0.62, 0.84))
+    if groups:
+        for name in dict.fromkeys(groups):
+            pick = np.array([g == name for g in groups])
+            ax.scatter(x[pick, 0], x[pick, 1], s=30, label=name)
+        ax.legend(fontsize=7, title="group", loc="best")
+    else:
+        ax.scatter(x[:, 0], x[:, 1], s=30, c="tab:blue")
     ax.set_title(f"classical MDS of the distances (stress {stress:.3f})")
     ax.set_aspect("equal", adjustable="datalim")
+    keyed = place_labels(fig, ax, x, labels)
+    if keyed:
+        shown = keyed[:40]
+        text = "\n".join(f"{k + 1}: {labels[i]}" for k, i in enumerate(shown))
+        if len(keyed) > len(shown):
+            text += f"\n... {len(keyed) - len(shown)} more"
+        fig.text(0.72, 0.92, text, fontsize=6, va="top", family="monospace")
     return _png(plt, fig, path), x, stress
+
+
+# where a label may go around its point (points of offset), tried in this order
+LABEL_OFFSETS = ((4, 4), (4, -10), (-4, 4), (-4, -10), (6, -3), (-6, -3), (0, 8), (0, -14))
+
+
+def place_labels(fig, ax, x: np.ndarray, labels: list[str]) -> list[int]:
+    """Write each point's label (x (n, 2)) where its box lies inside the axes and overlaps no
+    label already written and no point; the points whose label found no place get a number instead (the numbers
+    may touch: they are short). Returns those points' indices, in numbering order."""
+    from matplotlib.transforms import Bbox
+
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    points = ax.transData.transform(x)
+    frame = ax.get_window_extent(renderer)
+    dots = [Bbox.from_bounds(px - 3, py - 3, 6, 6) for px, py in points]
+    placed: list[Bbox] = []
+    keyed: list[int] = []
+    for i, text in enumerate(labels):
+        for dx, dy in LABEL_OFFSETS:
+            ha = "left" if dx >= 0 else "right"
+            t = ax.annotate(text, x[i], fontsize=7, xytext=(dx, dy), textcoords="offset points", ha=ha)
+            box = t.get_window_extent(renderer).expanded(1.05, 1.1)
+            inside = frame.x0 <= box.x0 and box.x1 <= frame.x1 and frame.y0 <= box.y0 and box.y1 <= frame.y1
+            if inside and not any(box.overlaps(b) for b in placed) and not any(
+                box.overlaps(d) for j, d in enumerate(dots) if j != i
+            ):
+                placed.append(box)
+                break
+            t.remove()
+        else:
+            keyed.append(i)
+            ax.annotate(str(len(keyed)), x[i], fontsize=6, xytext=(3, 3), textcoords="offset points", color="0.3")
+    return keyed
 
 
 def gradient(
