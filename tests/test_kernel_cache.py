@@ -10,7 +10,7 @@ import pytest
 
 from service.settings import Settings
 
-from factories import deform, ellipse
+from factories import deform, ellipse, icosphere
 from helpers import Server, free_port
 
 pytestmark = pytest.mark.slow  # starts servers
@@ -22,7 +22,7 @@ def _programs(cache):
 
 
 def _upload(url, x, e):
-    body = {"vertices": x.tolist(), "edges": e.tolist()}
+    body = {"vertices": x.tolist(), ("faces" if e.shape[1] == 3 else "edges"): e.tolist()}
     r = httpx.post(url + "/shapes", json=body, timeout=30)
     assert r.status_code in (200, 201), r.text
     return r.json()["id"]
@@ -60,19 +60,20 @@ def test_a_server_builds_its_shapes_default_kernels_at_start_up(tmp_path):
     data = tmp_path / "store"
     cache = data / "kernel-cache"
     x, e = ellipse(30)
+    ball, faces = icosphere(1)
     with Server(data, free_port(), POCL_CACHE_DIR="", CURRENTS_WARM_KERNELS="false") as s:
-        _upload(s.url, x, e)  # a 2D curve in the store; nothing computed
+        _upload(s.url, x, e)  # a 2D curve and a 3D surface in the store; nothing computed
+        _upload(s.url, ball, faces)
     assert not _programs(cache)
     with Server(data, free_port(), POCL_CACHE_DIR="") as s:
         assert httpx.get(s.url + "/health", timeout=5).status_code == 200  # not held by the builds
-        deadline = time.monotonic() + 120
-        while len(_programs(cache)) < 4 and time.monotonic() < deadline:
+        deadline = time.monotonic() + 180
+        while len(_programs(cache)) < 8 and time.monotonic() < deadline:
             time.sleep(0.5)
         warmed = _programs(cache)
-        assert len(warmed) >= 4  # single and double, with and without the gradient
-        y = np.asarray(deform(x, 0.2, seed=2))
-        b = _upload(s.url, y, e)
-        a = _upload(s.url, x, e)
-        r = httpx.post(s.url + "/distances", json={"source": a, "target": b, "metric": {"lengthscale": 0.4}})
-        assert r.status_code == 200 and np.isfinite(r.json()["squared_distance"])
-    assert _programs(cache) == warmed  # the default request's programs were among them
+        assert len(warmed) >= 8  # each kind: single and double, with and without the gradient
+        for v, cells in ((x, e), (ball, faces)):
+            a, b = _upload(s.url, v, cells), _upload(s.url, np.asarray(deform(v, 0.2, seed=2)), cells)
+            r = httpx.post(s.url + "/distances", json={"source": a, "target": b, "metric": {"lengthscale": 0.4}})
+            assert r.status_code == 200 and np.isfinite(r.json()["squared_distance"])
+    assert _programs(cache) == warmed  # the default requests' programs were among them

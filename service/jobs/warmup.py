@@ -29,7 +29,7 @@ def probe(kind: str, dim: int) -> Shape | None:
     shape of that kind and dimension); None for a kind without pair kernels."""
     x = np.zeros((4, dim))
     x[1, 0] = x[2, 1] = 1.0
-    x[3, :2] = 1.0
+    x[3, :] = 1.0  # off the plane in 3D: a flat shape is compared in 2D, with other kernels
     try:
         if kind == "curve":
             return from_arrays(x, edges=np.array([[0, 1], [1, 3]]))
