@@ -69,3 +69,10 @@ def screenshot(drv, name: str, tmp_path: Path) -> Path:
     drv.save_screenshot(str(path))
     assert path.stat().st_size > 10_000, "an empty page"
     return path
+
+
+def wait_until(drv, condition, timeout=60):
+    """``condition(drv)``'s first true value, polled until ``timeout`` seconds."""
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    return WebDriverWait(drv, timeout).until(lambda d: condition(d))

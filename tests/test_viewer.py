@@ -9,7 +9,7 @@ import io
 import numpy as np
 import pytest
 
-from browser import driver, screenshot
+from browser import driver, screenshot, wait_until
 from factories import deform, ellipse, write_vtk
 from helpers import Server, free_port
 
@@ -21,12 +21,6 @@ def browser():
     drv = driver(1280, 2400)
     yield drv
     drv.quit()
-
-
-def wait_until(drv, condition, timeout=60):
-    from selenium.webdriver.support.ui import WebDriverWait
-
-    return WebDriverWait(drv, timeout).until(lambda d: condition(d))
 
 
 def drawn(element) -> np.ndarray:

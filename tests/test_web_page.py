@@ -5,7 +5,7 @@ shapes and see its picture."""
 
 import pytest
 
-from browser import driver, screenshot
+from browser import driver, screenshot, wait_until
 from helpers import Server, free_port
 
 pytestmark = pytest.mark.slow
@@ -16,12 +16,6 @@ def browser():
     drv = driver(1280, 1800)
     yield drv
     drv.quit()
-
-
-def wait_until(drv, condition, timeout=60):
-    from selenium.webdriver.support.ui import WebDriverWait
-
-    return WebDriverWait(drv, timeout).until(lambda d: condition(d))
 
 
 def test_upload_distance_and_matrix_through_the_page(tmp_path, browser, collection):

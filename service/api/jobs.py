@@ -303,14 +303,7 @@ def get_job_overlay_png(job: StoredJob, ctx: Context):
     and deformed source (blue); 3D shapes in three views."""
     from ..interfaces import plots
 
-    if job["kind"] != "registration" or job["status"] != "succeeded":
-        raise Conflict(
-            f"job {job['id']} is a {job['kind']} job, {job['status']}: this is of succeeded registration jobs",
-            code="job-not-finished",
-        )
-    answer = ctx.store.job_answer(job["id"])
-    if answer is None:
-        raise NotFound("job", job["id"])  # deleted since it was read
+    answer = _finished_answer(job, ctx, "registration")
     registration = job_of(job)
     assert isinstance(registration, RegistrationJob)
     sources = [ctx.shapes.get(s) for s in registration.sources]
@@ -334,9 +327,14 @@ def get_job_overlay_png(job: StoredJob, ctx: Context):
 
 def _finished_atlas(job: dict, ctx: AppContext) -> dict[str, Any]:
     """A succeeded atlas job's answer (409 otherwise)."""
-    if job["kind"] != "atlas" or job["status"] != "succeeded":
+    return _finished_answer(job, ctx, "atlas")
+
+
+def _finished_answer(job: dict, ctx: AppContext, kind: str) -> dict[str, Any]:
+    """A succeeded ``kind`` job's answer (409 for another kind or a job not succeeded)."""
+    if job["kind"] != kind or job["status"] != "succeeded":
         raise Conflict(
-            f"job {job['id']} is a {job['kind']} job, {job['status']}: this is of succeeded atlas jobs",
+            f"job {job['id']} is a {job['kind']} job, {job['status']}: this is of succeeded {kind} jobs",
             code="job-not-finished",
         )
     answer = ctx.store.job_answer(job["id"])

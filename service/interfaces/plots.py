@@ -149,8 +149,10 @@ def place_labels(fig, ax, x: np.ndarray, labels: list[str]) -> list[int]:
             t = ax.annotate(text, x[i], fontsize=7, xytext=(dx, dy), textcoords="offset points", ha=ha)
             box = t.get_window_extent(renderer).expanded(1.05, 1.1)
             inside = frame.x0 <= box.x0 and box.x1 <= frame.x1 and frame.y0 <= box.y0 and box.y1 <= frame.y1
-            if inside and not any(box.overlaps(b) for b in placed) and not any(
-                box.overlaps(d) for j, d in enumerate(dots) if j != i
+            if (
+                inside
+                and not any(box.overlaps(b) for b in placed)
+                and not any(box.overlaps(d) for j, d in enumerate(dots) if j != i)
             ):
                 placed.append(box)
                 break

@@ -166,17 +166,11 @@ async function matrix() {
     const job = await (await api("/matrices", { method: "POST", body,
                                                 headers: { "content-type": "application/json" } })).json();
     $("matrix-progress").hidden = false;
-    for (;;) {
-      const j = await (await api(`/jobs/${job.job_id}`)).json();
+    await follow(job.job_id, (j) => {
       $("matrix-progress").value = j.progress.fraction;
       status.textContent = `${j.status}: ${j.progress.done_pairs} / ${j.progress.total_pairs} pairs` +
         (j.eta_s != null ? `, ${j.eta_s.toFixed(1)} s left` : "");
-      if (["succeeded", "failed", "cancelled"].includes(j.status)) {
-        if (j.status !== "succeeded") throw new Error(j.error || j.status);
-        break;
-      }
-      await new Promise((ok) => setTimeout(ok, 200));
-    }
+    });
     const csv = await (await api(`/jobs/${job.job_id}/result?format=csv`)).text();
     $("matrix-csv-link").href = URL.createObjectURL(new Blob([csv], { type: "text/csv" }));
     $("matrix-csv").hidden = false;
@@ -190,6 +184,27 @@ async function matrix() {
     status.textContent = e.message;
     status.className = "error";
   }
+}
+
+// poll a job every 200 ms, `shown(status)` after each poll, until it ends; an error unless it
+// succeeded
+async function follow(jobId, shown) {
+  for (;;) {
+    const j = await (await api(`/jobs/${jobId}`)).json();
+    shown(j);
+    if (["succeeded", "failed", "cancelled"].includes(j.status)) {
+      if (j.status !== "succeeded") throw new Error(j.error || j.status);
+      return j;
+    }
+    await new Promise((ok) => setTimeout(ok, 200));
+  }
+}
+
+// a registration's or an atlas's status line
+function iterations(j) {
+  const r = j.registration;
+  return `${j.status}: iteration ${j.progress.iteration} / ${j.progress.max_iterations}` +
+    (r ? `, J = ${r.J.toPrecision(6)}` : "");
 }
 
 // the matrix's numbers as a table (its CSV: a header row, then a label and the row's numbers)
@@ -250,21 +265,14 @@ async function register() {
                                                      headers: { "content-type": "application/json" } })).json();
     registering = job.job_id;
     $("reg-cancel").disabled = false;
-    for (;;) {
-      const j = await (await api(`/jobs/${job.job_id}`)).json();
+    await follow(job.job_id, (j) => {
       const r = j.registration;
       if (r && (!points.length || points[points.length - 1].iteration !== r.iteration)) {
         points.push(r);
         drawCurve(points);
       }
-      status.textContent = `${j.status}: iteration ${j.progress.iteration} / ${j.progress.max_iterations}` +
-        (r ? `, J = ${r.J.toPrecision(6)}` : "");
-      if (["succeeded", "failed", "cancelled"].includes(j.status)) {
-        if (j.status !== "succeeded") throw new Error(j.error || j.status);
-        break;
-      }
-      await new Promise((ok) => setTimeout(ok, 200));
-    }
+      status.textContent = iterations(j);
+    });
     const result = await (await api(`/jobs/${job.job_id}/result`)).json();
     drawCurve(result.history); // every iteration, the polls' gaps filled
     status.textContent = `succeeded: J ${result.history[0].J.toPrecision(5)} -> ${result.J.toPrecision(5)} ` +
@@ -303,18 +311,10 @@ async function atlas() {
     const job = await (await api("/atlases", { method: "POST", body,
                                                headers: { "content-type": "application/json" } })).json();
     $("atlas-progress").hidden = false;
-    for (;;) {
-      const j = await (await api(`/jobs/${job.job_id}`)).json();
+    await follow(job.job_id, (j) => {
       $("atlas-progress").value = j.progress.fraction;
-      const r = j.registration;
-      status.textContent = `${j.status}: iteration ${j.progress.iteration} / ${j.progress.max_iterations}` +
-        (r ? `, J = ${r.J.toPrecision(6)}` : "");
-      if (["succeeded", "failed", "cancelled"].includes(j.status)) {
-        if (j.status !== "succeeded") throw new Error(j.error || j.status);
-        break;
-      }
-      await new Promise((ok) => setTimeout(ok, 200));
-    }
+      status.textContent = iterations(j);
+    });
     const modes = await (await api(`/jobs/${job.job_id}/modes`)).json();
     const ev = modes.explained_variance.slice(0, 3).map((v) => (100 * v).toFixed(1) + "%").join(", ");
     status.textContent += `; modes explain ${ev}`;
