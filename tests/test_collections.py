@@ -469,11 +469,13 @@ def test_cli_matrix_labels_repeats_and_plain_progress_lines(tmp_path, device):
     npz = np.load(tmp_path / "m.npz")
     d2 = npz["squared_distances"]
     assert d2[0, 3] == 0 and np.array_equal(d2[0], d2[3])
-    assert npz["row_labels"].tolist() == [str(p) for p in files]
+    # labelled by file name, as the pictures are (the paths stay the rows' ids)
+    names = [p.name for p in files]
+    assert npz["row_labels"].tolist() == names and npz["rows"].tolist() == [str(p) for p in files]
     table = list(csv.reader(open(tmp_path / "m.csv")))
-    assert table[0] == ["label", *map(str, files)] and [r[0] for r in table[1:]] == [str(p) for p in files]
+    assert table[0] == ["label", *names] and [r[0] for r in table[1:]] == names
     body = json.loads((tmp_path / "m.json").read_text())
-    assert body["row_labels"] == [str(p) for p in files]
+    assert body["row_labels"] == names and body["rows"] == [str(p) for p in files]
     assert np.array_equal(np.array(body["squared_distances"]), d2)
 
 
