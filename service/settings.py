@@ -100,8 +100,12 @@ class Settings(BaseSettings):
         told)."""
         cache = self.kernel_cache_dir(beside_store)
         if cache is not None:
-            cache.mkdir(parents=True, exist_ok=True)
-            os.environ["POCL_CACHE_DIR"] = str(cache)
+            try:
+                cache.mkdir(parents=True, exist_ok=True)
+            except OSError:  # unwritable: PoCL keeps its own cache; a store there says why itself
+                pass
+            else:
+                os.environ["POCL_CACHE_DIR"] = str(cache)
         if self.pocl_threads is not None:
             os.environ["POCL_MAX_PTHREAD_COUNT"] = str(self.pocl_threads)
         elif "POCL_MAX_PTHREAD_COUNT" not in os.environ:

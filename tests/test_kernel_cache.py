@@ -2,6 +2,7 @@
 server finds in ``<data_dir>/kernel-cache`` what it built, and a server whose store holds
 shapes builds their default metric's kernels at start-up without being asked."""
 
+import os
 import time
 
 import httpx
@@ -37,6 +38,11 @@ def test_the_kernel_cache_setting(tmp_path, monkeypatch):
     assert s.kernel_cache_dir(beside_store=True) == tmp_path / "pocl"
     assert Settings(data_dir=tmp_path, kernel_cache=str(tmp_path / "k")).kernel_cache_dir() == tmp_path / "k"
     assert Settings(data_dir=tmp_path, kernel_cache="off").kernel_cache_dir(beside_store=True) is None
+    # a data directory where nothing can be made: PoCL's own cache, and the store says why
+    (tmp_path / "a-file").write_text("")
+    monkeypatch.setenv("POCL_CACHE_DIR", "/kept")
+    Settings(data_dir=tmp_path, kernel_cache=str(tmp_path / "a-file" / "cache")).apply_pocl_environment(True)
+    assert os.environ["POCL_CACHE_DIR"] == "/kept"
 
 
 def test_a_restarted_server_builds_nothing_it_built_before(tmp_path):
