@@ -181,3 +181,16 @@ def test_the_embedding_s_labels_never_overlap(device):
     img = mpimg.imread(io.BytesIO(png))[..., :3]
     orange = (np.abs(img - np.array([1.0, 0.498, 0.055])).sum(axis=2) < 0.15).sum()  # tab:orange, group b
     assert orange > 20
+
+
+def test_a_surface_s_gradient_picture_has_three_views_over_the_faint_target(device):
+    x, f = icosphere(2)
+    y = deform(x, 0.2) + [0.3, 0.0, 0.0]  # beside the source: the target shows in every view
+    r = engine_distance(x, f, y, f)
+    png = plots.gradient(x, f, r.source_gradient, target=(y, f), views=3)
+    img = mpimg.imread(io.BytesIO(png))[..., :3]
+    one = mpimg.imread(io.BytesIO(plots.gradient(x, f, r.source_gradient)))[..., :3]
+    assert img.shape[1] > 2.5 * one.shape[1] // 1.2  # three panels side by side
+    grey = (np.ptp(img, axis=2) < 0.03) & (img.mean(axis=2) > 0.6) & (img.mean(axis=2) < 0.95)
+    thirds = np.array_split(grey, 3, axis=1)
+    assert all(part.mean() > 0.002 for part in thirds)  # the faint target in each view

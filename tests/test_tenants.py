@@ -111,8 +111,14 @@ def test_gradient_pictures_and_registrations_carry_the_callers_name(app):
     png = app.post("/distances/gradient.png", json=req, headers=auth(A))
     d = app.post("/distances", json={**req, "gradient": "source"}, headers=auth(A)).json()
     x = np.array(curve(1)["vertices"])
+    target = (np.array(curve(2)["vertices"]), np.array(curve(2)["edges"]))
     expected = plots.gradient(
-        x, np.array(curve(1)["edges"]), np.array(d["source_gradient"]), title="|d d^2 / d x| of A-name"
+        x,
+        np.array(curve(1)["edges"]),
+        np.array(d["source_gradient"]),
+        title="|d d^2 / d x| of A-name",
+        target=target,
+        views=3,
     )
     assert png.status_code == 200 and png.content == expected
     body = {**req, "deformation": {"lengthscale": 1.0}, "max_iterations": 2, "store_result": True}

@@ -105,7 +105,12 @@ async def picture_distance_gradient(req: DistanceRequest, request: Request, ctx:
         )
         name = ctx.store.label(req.source, caller.sees) or req.source  # the caller's own name for it
         png = plots.gradient(
-            source.vertices, source.elements, r.source_gradient[:, : source.dim], title=f"|d d^2 / d x| of {name}"
+            source.vertices,
+            source.elements,
+            r.source_gradient[:, : source.dim],
+            title=f"|d d^2 / d x| of {name}",
+            target=(target.vertices, target.elements),
+            views=3,
         )
         return Response(png, media_type="image/png")
 

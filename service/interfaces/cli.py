@@ -107,7 +107,14 @@ def cmd_distance(args) -> int:
 
         if result.source_gradient is None:
             raise ShapeError("no-gradient", "--plot shows the source gradient: leave --gradient at source or both")
-        plots.gradient(source.vertices, source.elements, result.source_gradient[:, : source.dim], path=args.plot)
+        plots.gradient(
+            source.vertices,
+            source.elements,
+            result.source_gradient[:, : source.dim],
+            path=args.plot,
+            target=(target.vertices, target.elements),
+            views=3,
+        )
     text = json.dumps(answer, indent=args.indent)
     if args.output:
         with open(args.output, "w") as fh:

@@ -169,34 +169,63 @@ def gradient(
     grad: np.ndarray,
     path: str | Path | None = None,
     title: str = "|d d^2 / d x| per vertex",
+    target: tuple[np.ndarray, np.ndarray] | None = None,
+    views: int = 1,
 ) -> bytes:
     """A shape coloured by the norm of its d^2 gradient per vertex: curves as coloured
-    segments, surfaces as a shaded 3D surface (planar ones flat)."""
+    segments, surfaces as a shaded 3D surface (planar ones flat), ``target`` ((vertices,
+    cells)) drawn faintly behind it; a 3D surface seen from ``views`` directions (1 to 3:
+    front, side, top)."""
     norm = np.linalg.norm(grad, axis=1)
-    plt, fig = _figure()
     from matplotlib import cm, colors
 
     scale = colors.Normalize(vmin=0.0, vmax=float(norm.max()) or 1.0)
     if cells.shape[1] == 2:
         from matplotlib.collections import LineCollection
 
+        plt, fig = _figure()
         ax = fig.add_subplot(1, 1, 1)
+        if target is not None:
+            _outline(ax, np.asarray(target[0], float), target[1], color="0.6", alpha=0.5, lw=1.0)
         segs = vertices[cells][:, :, :2]
         lines = LineCollection(segs, array=norm[cells].mean(axis=1), cmap="inferno", norm=scale, linewidths=2.5)
         ax.add_collection(lines)
         ax.autoscale()
         ax.set_aspect("equal", adjustable="datalim")
         fig.colorbar(lines, ax=ax, label="gradient norm")
-    else:
-        v = vertices if vertices.shape[1] == 3 else np.concatenate([vertices, np.zeros((len(vertices), 1))], 1)
-        ax = fig.add_subplot(1, 1, 1, projection="3d")
-        face_values = norm[cells].mean(axis=1)
+        ax.set_title(title)
+        return _png(plt, fig, path)
+
+    def in_3d(v: np.ndarray) -> np.ndarray:
+        return v if v.shape[1] == 3 else np.concatenate([v, np.zeros((len(v), 1))], 1)
+
+    v = in_3d(vertices)
+    directions = GRADIENT_VIEWS[: max(1, min(views, len(GRADIENT_VIEWS)))]
+    plt, fig = _figure(6.4 if len(directions) == 1 else 4.6 * len(directions) + 1.0, 5.2)
+    face_values = norm[cells].mean(axis=1)
+    axes = []
+    for k, (name, elev, azim) in enumerate(directions):
+        ax = fig.add_subplot(1, len(directions), k + 1, projection="3d")
+        if target is not None:
+            w = in_3d(np.asarray(target[0], float))
+            ax.plot_trisurf(w[:, 0], w[:, 1], w[:, 2], triangles=target[1], color="0.7", alpha=0.15, linewidth=0)
         surf = ax.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=cells, shade=False, linewidth=0)
         surf.set_facecolors(cm.inferno(scale(face_values)))
         ax.set_box_aspect(np.maximum(np.ptp(v, axis=0), 1e-9 * np.ptp(v).max()))  # true proportions
-        fig.colorbar(cm.ScalarMappable(norm=scale, cmap="inferno"), ax=ax, label="gradient norm", shrink=0.7)
-    ax.set_title(title)
+        if len(directions) > 1:
+            ax.view_init(elev=elev, azim=azim)
+            ax.set_title(name, fontsize=9)
+        axes.append(ax)
+    fig.colorbar(cm.ScalarMappable(norm=scale, cmap="inferno"), ax=axes, label="gradient norm", shrink=0.7)
+    if len(directions) > 1:
+        fig.suptitle(title)
+    else:
+        axes[0].set_title(title)
     return _png(plt, fig, path)
+
+
+# a 3D gradient picture's directions: (name, elevation, azimuth) in degrees
+GRADIENT_VIEWS = (("front", 20.0, -60.0), ("side", 20.0, 30.0), ("top", 90.0, -90.0))
 
 
 def atlas(
