@@ -93,9 +93,8 @@ class Shape:
 
     @property
     def diameter(self) -> float:
-        """The diagonal of the vertices' bounding box: the shape's size, from which a
-        lengthscale is suggested (``suggested_lengthscales``)."""
-        return float(np.linalg.norm(np.ptp(self.vertices, axis=0))) if self.n_vertices else 0.0
+        """The diagonal of the vertices' bounding box (``diameter_of``)."""
+        return diameter_of(self.vertices)
 
     @property
     def n_elements(self) -> int:
@@ -324,6 +323,12 @@ def with_vertices(shape: Shape, vertices: ArrayLike, name: str | None = None) ->
 # regions of a fifth of it as one (docs/metrics.md, "Choosing a lengthscale")
 METRIC_FRACTION = 0.1
 DEFORMATION_FRACTION = 0.2
+
+
+def diameter_of(vertices: np.ndarray) -> float:
+    """The diagonal of the bounding box of vertices (n, d): a shape's size, from which a
+    lengthscale is suggested (``suggested_lengthscales``); 0 without vertices."""
+    return float(np.linalg.norm(np.ptp(vertices, axis=0))) if len(vertices) else 0.0
 
 
 def suggested_lengthscales(diameters: list[float]) -> dict[str, float]:

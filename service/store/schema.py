@@ -12,8 +12,7 @@ import json
 import sqlite3
 from collections.abc import Callable
 
-import numpy as np
-
+from ..domain.shapes import diameter_of
 from .codecs import _array
 from .directory import DirectoryUnusable
 
@@ -173,8 +172,7 @@ def _shape_diameters(c: sqlite3.Connection) -> None:
     if "diameter" not in {r[1] for r in c.execute("PRAGMA table_info(shapes)")}:
         c.execute("ALTER TABLE shapes ADD COLUMN diameter REAL NOT NULL DEFAULT 0")
     for sid, blob in c.execute("SELECT id, vertices FROM shapes").fetchall():
-        v = _array(blob)
-        c.execute("UPDATE shapes SET diameter = ? WHERE id = ?", (float(np.linalg.norm(np.ptp(v, axis=0))), sid))
+        c.execute("UPDATE shapes SET diameter = ? WHERE id = ?", (diameter_of(_array(blob)), sid))
 
 
 MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (

@@ -237,4 +237,9 @@ class ShapeRecords:
         return [r["id"] for r in self.list_records(limit=10**9, owner=owner)[0]]
 
     def kinds(self, owner: str | None = None) -> list[tuple[str, int]]:
-        return sorted({(r["kind"], r["dim"]) for r in self.list_records(limit=10**9, owner=owner)[0]})
+        """The (kind, dim) pairs of ``owner``'s (or every) stored shapes, sorted (read by one
+        query: the server's start-up asks for them)."""
+        sql, args = "SELECT DISTINCT kind, dim FROM shapes", []
+        if owner is not None:
+            sql, args = sql + " WHERE id IN (SELECT shape_id FROM shape_owners WHERE owner = ?)", [owner]
+        return sorted((str(k), int(d)) for k, d in self._conn().execute(sql, args).fetchall())
