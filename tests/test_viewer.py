@@ -2,7 +2,9 @@
 live server (WebGL through Chromium's software renderer; no network but the server's): the
 viewer draws the first stored shape when the page opens, a distance's source by its gradient
 over the target, a registration's source, target and deformed source; the registration's
-curve is drawn as it runs; the matrix comes as a table and a CSV download."""
+curve is drawn as it runs; the matrix comes as a table and a CSV download; an atlas's
+template is drawn with its subjects and moved along a mode by a slider; the jobs list
+cancels, deletes and shows jobs."""
 
 import io
 
@@ -94,5 +96,88 @@ def test_the_viewer_the_registration_panel_and_the_matrix_table(tmp_path, browse
         ]
         assert float(cells[0]) == 0 and float(cells[1]) > 0
         assert browser.find_element(By.ID, "matrix-csv-link").get_attribute("href").startswith("blob:")
+        # the jobs list: the registration shown again from its row, after another shape was drawn
+        browser.execute_script("document.getElementById('view-shape').dispatchEvent(new Event('change'))")
+        wait_until(browser, lambda d: "deformed" not in d.find_element(By.ID, "viewer-key").text)
+        row = "#job-rows tr[data-status='succeeded']"
+        wait_until(browser, lambda d: len(d.find_elements(By.CSS_SELECTOR, row)) == 2)
+        rows = {r.find_element(By.CSS_SELECTOR, "td").text: r for r in browser.find_elements(By.CSS_SELECTOR, row)}
+        assert set(rows) == {"matrix", "registration"}
+        rows["registration"].find_element(By.CSS_SELECTOR, "button[data-action='show']").click()
+        wait_until(browser, lambda d: "deformed" in d.find_element(By.ID, "viewer-key").text)
+        key = browser.find_element(By.ID, "viewer-key").text
+        assert "ring.vtk (source)" in key and "blob.vtk (target)" in key
+        errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+        assert errors == [], errors
+
+
+def test_the_atlas_in_the_viewer_its_modes_slider_and_the_jobs_list(tmp_path, browser):
+    from selenium.webdriver.common.by import By
+
+    from helpers import endless_registration
+
+    with Server(tmp_path / "store", free_port()) as server:
+        import httpx
+
+        x, e = ellipse(40)
+        ids = []
+        for i in range(4):
+            p = write_vtk(tmp_path / f"s{i}.vtk", deform(x, 0.15, seed=10 + i), e)
+            with open(p, "rb") as fh:
+                r = httpx.post(server.url + "/shapes", files={"file": (p.name, fh.read())})
+            assert r.status_code == 201
+            ids.append(r.json()["id"])
+        browser.get(server.url + "/")
+        wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#viewer-key li"))
+        canvas = browser.find_element(By.ID, "viewer")
+        # an atlas of the four, then its first mode from -2 to +2 standard deviations
+        browser.find_element(By.ID, "all").click()
+        for field, value in (("atlas-noise", "0.1"), ("atlas-iterations", "15")):
+            browser.find_element(By.ID, field).clear()
+            browser.find_element(By.ID, field).send_keys(value)
+        browser.find_element(By.ID, "atlas-go").click()
+        wait_until(browser, lambda d: "of 4 subjects" in d.find_element(By.ID, "viewer-key").text, timeout=180)
+        assert "template" in browser.find_element(By.ID, "viewer-key").text
+        modes = browser.find_elements(By.CSS_SELECTOR, "#atlas-mode option")
+        assert len(modes) >= 1 and "% of the variance" in modes[0].text
+        at_zero = drawn(canvas)
+        assert ink(at_zero) > 0.002
+        slide = "const s = document.getElementById('atlas-sd'); s.value = arguments[0];"
+        slide += "s.dispatchEvent(new Event('input'))"
+        shown = {}
+        for sd in (2, -2):
+            browser.execute_script(slide, sd)
+            wait_until(browser, lambda d, sd=sd: f"at {sd:+d} sd" in d.find_element(By.ID, "viewer-key").text)
+            assert browser.find_element(By.ID, "atlas-sd-value").text == f"{sd:+d} sd"
+            shown[sd] = drawn(canvas)
+        # the camera stays while the slider moves, so the drawn shape itself changed
+
+        def changed(a, b):
+            return float((np.abs(a - b).sum(axis=2) > 60).mean())
+
+        assert changed(shown[2], at_zero) > 0.001 and changed(shown[2], shown[-2]) > 0.001
+        browser.execute_script("document.getElementById('view').scrollIntoView()")
+        browser.execute_script(slide, 2)
+        screenshot(browser, "web-page-viewer-atlas.png", tmp_path)
+        # the jobs list: a registration started elsewhere shows up running; cancel, delete
+        job = httpx.post(server.url + "/registrations", json=endless_registration(ids[0], ids[1])).json()["job_id"]
+        browser.find_element(By.ID, "jobs-refresh").click()
+        row = f"#job-rows tr[data-job='{job}']"
+        wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, row + " button[data-action='cancel']"))
+        listed = browser.find_elements(By.CSS_SELECTOR, "#job-rows tr")
+        kinds = {r.find_element(By.CSS_SELECTOR, "td").text for r in listed}
+        assert kinds == {"atlas", "registration"}
+        browser.find_element(By.CSS_SELECTOR, row + " button[data-action='cancel']").click()
+        wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, row + "[data-status='cancelled']"), timeout=30)
+        assert httpx.get(f"{server.url}/jobs/{job}").json()["status"] == "cancelled"
+        browser.find_element(By.CSS_SELECTOR, row + " button[data-action='delete']").click()
+        wait_until(browser, lambda d: not d.find_elements(By.CSS_SELECTOR, row))
+        assert httpx.get(f"{server.url}/jobs/{job}").status_code == 404
+        # the atlas's row shows it again after something else was drawn
+        browser.execute_script("document.getElementById('view-shape').dispatchEvent(new Event('change'))")
+        wait_until(browser, lambda d: "template" not in d.find_element(By.ID, "viewer-key").text)
+        atlas_row = browser.find_elements(By.CSS_SELECTOR, "#job-rows tr[data-status='succeeded']")[0]
+        atlas_row.find_element(By.CSS_SELECTOR, "button[data-action='show']").click()
+        wait_until(browser, lambda d: "of 4 subjects" in d.find_element(By.ID, "viewer-key").text)
         errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
         assert errors == [], errors

@@ -31,8 +31,9 @@ function withViewer(f) {
 
 const names = new Map(); // shape id -> the label the page shows
 
-// draw `layers` ([shape id, options, key label]) in the viewer, framed, with their key
-async function view(layers) {
+// draw `layers` ([shape id or geometry, options, key label or null]) in the viewer with their
+// key, framed unless `frame` is false (a slider's next position: the camera stays)
+async function view(layers, frame = true) {
   return withViewer(async (v) => {
     const status = $("viewer-status");
     status.className = "";
@@ -43,13 +44,15 @@ async function view(layers) {
       key.innerHTML = "";
       for (const [id, options, label] of layers) {
         await v.add(id, options);
+        if (!label) continue;
         const li = document.createElement("li");
         li.style.setProperty("--c", options.colour || "#4c72b0");
         li.textContent = label;
         key.appendChild(li);
       }
       v.showArrows($("view-arrows").checked);
-      v.fit();
+      if (frame) v.fit();
+      else v.render();
     } catch (e) {
       status.textContent = e.message;
       status.className = "error";
@@ -166,23 +169,37 @@ async function matrix() {
     const job = await (await api("/matrices", { method: "POST", body,
                                                 headers: { "content-type": "application/json" } })).json();
     $("matrix-progress").hidden = false;
+    refreshJobs();
     await follow(job.job_id, (j) => {
       $("matrix-progress").value = j.progress.fraction;
       status.textContent = `${j.status}: ${j.progress.done_pairs} / ${j.progress.total_pairs} pairs` +
         (j.eta_s != null ? `, ${j.eta_s.toFixed(1)} s left` : "");
     });
-    const csv = await (await api(`/jobs/${job.job_id}/result?format=csv`)).text();
-    $("matrix-csv-link").href = URL.createObjectURL(new Blob([csv], { type: "text/csv" }));
-    $("matrix-csv").hidden = false;
-    matrixTable(csv);
-    for (const [img, path] of [["heatmap-img", "heatmap.png"], ["embedding-img", "embedding.png"]]) {
-      const png = await (await api(`/jobs/${job.job_id}/${path}`)).blob();
-      $(img).src = URL.createObjectURL(png);
-      $(img).hidden = false;
-    }
+    await showMatrix(job.job_id);
   } catch (e) {
     status.textContent = e.message;
     status.className = "error";
+  }
+}
+
+// a succeeded matrix job: its numbers as a table, the CSV, the heatmap and, for a square
+// matrix, the embedding
+async function showMatrix(jobId) {
+  const csv = await (await api(`/jobs/${jobId}/result?format=csv`)).text();
+  $("matrix-csv-link").href = URL.createObjectURL(new Blob([csv], { type: "text/csv" }));
+  $("matrix-csv").hidden = false;
+  matrixTable(csv);
+  $("embedding-img").hidden = true;
+  for (const [img, path] of [["heatmap-img", "heatmap.png"], ["embedding-img", "embedding.png"]]) {
+    let png;
+    try {
+      png = await (await api(`/jobs/${jobId}/${path}`)).blob();
+    } catch (e) {
+      if (img === "embedding-img" && e.message.startsWith("409")) continue; // rows and columns apart: no embedding
+      throw e;
+    }
+    $(img).src = URL.createObjectURL(png);
+    $(img).hidden = false;
   }
 }
 
@@ -265,6 +282,7 @@ async function register() {
                                                      headers: { "content-type": "application/json" } })).json();
     registering = job.job_id;
     $("reg-cancel").disabled = false;
+    refreshJobs();
     await follow(job.job_id, (j) => {
       const r = j.registration;
       if (r && (!points.length || points[points.length - 1].iteration !== r.iteration)) {
@@ -277,11 +295,7 @@ async function register() {
     drawCurve(result.history); // every iteration, the polls' gaps filled
     status.textContent = `succeeded: J ${result.history[0].J.toPrecision(5)} -> ${result.J.toPrecision(5)} ` +
       `in ${result.iterations} iterations`;
-    await view([
-      [source, { colour: "#999999", opacity: 0.35 }, `${names.get(source)} (source)`],
-      [target, { colour: "#dd8452" }, `${names.get(target)} (target)`],
-      [source, { colour: "#4c72b0", vertices: result.deformed_vertices }, `${names.get(source)} deformed`],
-    ]);
+    await showRegistration(result, [source], [target]);
   } catch (e) {
     status.textContent = e.message;
     status.className = "error";
@@ -289,6 +303,80 @@ async function register() {
     registering = null;
     $("reg-cancel").disabled = true;
   }
+}
+
+// one answer a list an object (a job of several objects) or the one object's
+function objectsOf(value, several) {
+  return several ? value : [value];
+}
+
+// a registration's answer in the viewer: each source (faint), its target and its deformed
+// source; `sources`, `targets` the objects' shape ids
+async function showRegistration(result, sources, targets) {
+  const several = Array.isArray(result.deformed_vertices[0][0]);
+  const deformed = objectsOf(result.deformed_vertices, several);
+  const named = (ids, what) => (ids.length > 1 ? `${ids.length} objects (${what})` : `${names.get(ids[0])} (${what})`);
+  const layers = [];
+  sources.forEach((source, k) => {
+    layers.push([source, { colour: "#999999", opacity: 0.35 }, k ? null : named(sources, "source")]);
+    layers.push([targets[k], { colour: "#dd8452" }, k ? null : named(targets, "target")]);
+    layers.push([source, { colour: "#4c72b0", vertices: deformed[k] },
+                 k ? null : named(sources, "source").replace("(source)", "deformed")]);
+  });
+  await view(layers);
+}
+
+// a template object's geometry for the viewer: (m, d) vertices and its faces or edges
+function geometryOf(vertices, elements) {
+  if (!elements.length) return { vertices };
+  return elements[0].length === 3 ? { vertices, faces: elements } : { vertices, edges: elements };
+}
+
+let atlasShown = null; // the atlas drawn in the viewer: {result, several}
+
+// a succeeded atlas in the viewer, its modes in the mode list, at 0 standard deviations
+async function showAtlas(jobId) {
+  const result = await (await api(`/jobs/${jobId}/result`)).json();
+  atlasShown = { result, several: Array.isArray(result.template_vertices[0][0]) };
+  const pick = $("atlas-mode");
+  pick.innerHTML = "";
+  for (const m of result.statistics.modes) {
+    const o = document.createElement("option");
+    o.value = m.mode;
+    o.textContent = `${m.mode + 1} (${(100 * m.explained_variance).toFixed(1)}% of the variance)`;
+    pick.appendChild(o);
+  }
+  $("atlas-sd").value = 0;
+  $("atlas-sd").disabled = !result.statistics.modes.length;
+  $("atlas-view").hidden = false;
+  await drawAtlas(true);
+}
+
+// the atlas at the mode and standard deviations chosen: the template shot along the mode,
+// over the template (faint) and the template deformed onto each subject
+async function drawAtlas(frame = false) {
+  if (!atlasShown) return;
+  const { result, several } = atlasShown;
+  const sd = parseInt($("atlas-sd").value, 10);
+  const signed = `${sd > 0 ? "+" : ""}${sd} sd`;
+  $("atlas-sd-value").textContent = signed;
+  const template = objectsOf(result.template_vertices, several);
+  const elements = objectsOf(result.template_elements, several);
+  const mode = result.statistics.modes[parseInt($("atlas-mode").value, 10)];
+  const shot = sd === 0 || !mode ? template : mode.meshes.find((m) => m.sd === sd).vertices;
+  const layers = [];
+  if ($("atlas-subjects").checked) {
+    result.subjects.forEach((s, i) => objectsOf(s.deformed_vertices, several).forEach((v, k) => layers.push(
+      [geometryOf(v, elements[k]), { colour: "#dd8452", opacity: 0.3 },
+       i || k ? null : `the template deformed onto each of ${result.subjects.length} subjects`])));
+  }
+  if (sd !== 0) {
+    template.forEach((v, k) => layers.push([geometryOf(v, elements[k]), { colour: "#999999", opacity: 0.45 },
+                                            k ? null : "template"]));
+  }
+  const label = sd === 0 ? "template" : `template, mode ${mode.mode + 1} at ${signed}`;
+  shot.forEach((v, k) => layers.push([geometryOf(v, elements[k]), { colour: "#4c72b0" }, k ? null : label]));
+  await view(layers, frame);
 }
 
 async function cancelRegistration() {
@@ -311,6 +399,7 @@ async function atlas() {
     const job = await (await api("/atlases", { method: "POST", body,
                                                headers: { "content-type": "application/json" } })).json();
     $("atlas-progress").hidden = false;
+    refreshJobs();
     await follow(job.job_id, (j) => {
       $("atlas-progress").value = j.progress.fraction;
       status.textContent = iterations(j);
@@ -321,10 +410,84 @@ async function atlas() {
     const png = await (await api(`/jobs/${job.job_id}/atlas.png`)).blob();
     $("atlas-img").src = URL.createObjectURL(png);
     $("atlas-img").hidden = false;
+    await showAtlas(job.job_id);
   } catch (e) {
     status.textContent = e.message;
     status.className = "error";
   }
+}
+
+// the caller's jobs, newest first, each with what can be done to it; polled while any runs
+async function jobs() {
+  const status = $("jobs-status");
+  let list;
+  try {
+    list = (await (await api("/jobs?limit=100")).json()).jobs;
+  } catch (e) {
+    status.textContent = e.message;
+    status.className = "error";
+    return;
+  }
+  const rows = $("job-rows");
+  rows.innerHTML = "";
+  for (const j of list) {
+    const tr = rows.insertRow();
+    tr.dataset.job = j.job_id;
+    tr.dataset.status = j.status;
+    const p = j.progress;
+    const progress = "iteration" in p ? `${p.iteration} / ${p.max_iterations} iterations`
+      : `${p.done_pairs} / ${p.total_pairs} pairs`;
+    const cells = [j.kind, j.status + (j.error ? `: ${j.error}` : ""), progress,
+                   j.created_at.replace("T", " ").slice(0, 19), j.job_id];
+    for (const text of cells) tr.insertCell().textContent = text;
+    tr.cells[4].className = "id";
+    const actions = tr.insertCell();
+    const button = (label, f) => {
+      const b = document.createElement("button");
+      b.textContent = label;
+      b.dataset.action = label;
+      b.addEventListener("click", async () => {
+        status.textContent = "";
+        status.className = "";
+        try {
+          await f();
+        } catch (e) {
+          status.textContent = e.message;
+          status.className = "error";
+        }
+        await refreshJobs();
+      });
+      actions.appendChild(b);
+    };
+    const running = ["queued", "running"].includes(j.status);
+    if (running) button("cancel", () => api(`/jobs/${j.job_id}`, { method: "DELETE" }));
+    if (["failed", "cancelled"].includes(j.status)) {
+      button("resume", () => api(`/jobs/${j.job_id}/resume`, { method: "POST" }));
+    }
+    if (j.status === "succeeded") {
+      const show = {
+        matrix: () => showMatrix(j.job_id),
+        registration: async () => {
+          const r = await (await api(`/jobs/${j.job_id}/result`)).json();
+          await showRegistration(r, [r.source].flat(), [r.target].flat());
+        },
+        atlas: () => showAtlas(j.job_id),
+      }[j.kind];
+      if (show) button("show", show);
+    }
+    if (!running) button("delete", () => api(`/jobs/${j.job_id}`, { method: "DELETE" }));
+  }
+  clearTimeout(jobsTimer);
+  if (list.some((j) => ["queued", "running"].includes(j.status))) jobsTimer = setTimeout(refreshJobs, 1000);
+}
+
+let jobsTimer = null;
+let jobsDone = Promise.resolve();
+
+// one listing at a time, in the order asked
+function refreshJobs() {
+  jobsDone = jobsDone.then(jobs, jobs);
+  return jobsDone;
 }
 
 $("files").addEventListener("change", (e) => upload(e.target.files));
@@ -344,4 +507,9 @@ for (const id of ["lengthscale", "reg-lengthscale", "atlas-lengthscale"]) {
 }
 $("view-arrows").addEventListener("change", (e) => withViewer((v) => v.showArrows(e.target.checked)));
 $("metric").addEventListener("change", () => { $("varifold-options").hidden = $("metric").value !== "varifold"; });
+$("jobs-refresh").addEventListener("click", refreshJobs);
+$("atlas-sd").addEventListener("input", () => drawAtlas());
+$("atlas-mode").addEventListener("change", () => drawAtlas());
+$("atlas-subjects").addEventListener("change", () => drawAtlas());
 refresh();
+refreshJobs();

@@ -70,7 +70,7 @@ export class Viewer {
     this.render();
   }
 
-  // Draw one shape: `geometry` {vertices, faces | edges}, or a stored shape's id with
+  // Draw one shape: `geometry` {vertices, faces | edges | neither}, or a stored shape's id with
   // `vertices` (n, d) to move it (a registration's deformed source). Options: colour
   // (a CSS colour), opacity, values (one number a vertex: coloured by them, with the legend),
   // arrows (n, d) drawn from each vertex, scaled so that the longest is a tenth of the shape.
@@ -98,8 +98,13 @@ export class Viewer {
         color: colours ? 0xffffff : colour, vertexColors: Boolean(colours), side: T.DoubleSide,
         roughness: 0.75, metalness: 0.0, transparent, opacity, depthWrite: !transparent,
       }));
+    } else if (!(g.edges && g.edges.length)) { // vertices alone: a point set
+      object = new T.Points(geometry, new T.PointsMaterial({
+        size: 4, sizeAttenuation: false, color: colours ? 0xffffff : colour, vertexColors: Boolean(colours),
+        transparent, opacity,
+      }));
     } else {
-      const edges = g.edges || [];
+      const edges = g.edges;
       geometry.setIndex(edges.flat());
       object = new T.LineSegments(geometry, new T.LineBasicMaterial({
         color: colours ? 0xffffff : colour, vertexColors: Boolean(colours), transparent, opacity,
