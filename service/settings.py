@@ -12,7 +12,7 @@ TILE_EVALUATIONS = 200_000_000  # kernel evaluations per matrix tile: a fraction
 
 
 class Settings(BaseSettings):
-    """Service configuration (see the README's table of CURRENTS_* variables)."""
+    """Service configuration (docs/operations.md's table of CURRENTS_* variables)."""
 
     model_config = SettingsConfigDict(env_prefix="CURRENTS_", extra="ignore")
 
@@ -87,6 +87,10 @@ class Settings(BaseSettings):
     body_timeout: float = Field(30.0, gt=0, description="seconds a request's body may pause between two parts")
     store_timeout: float = Field(30.0, gt=0, description="seconds a store write waits for another writer's lock")
     max_store_mb: float | None = Field(None, gt=0, description="quota of the store on disk, MiB (507 beyond)")
+    tls_cert: Path | None = Field(
+        None, description="PEM certificate chain `currents serve` answers HTTPS with (with CURRENTS_TLS_KEY)"
+    )
+    tls_key: Path | None = Field(None, description="PEM private key of CURRENTS_TLS_CERT")
     max_elements: int = Field(
         2_000_000, ge=1, description="most faces (edges) or vertices of one shape, after parsing and instancing"
     )

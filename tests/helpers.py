@@ -3,6 +3,7 @@
 import os
 import signal
 import socket
+import ssl
 import subprocess
 import sys
 import time
@@ -105,9 +106,17 @@ def free_port() -> int:
 
 
 class Server:
+    """``currents serve`` in a process of its own on ``port``; with CURRENTS_TLS_CERT in
+    ``env``, over HTTPS, that certificate trusted by ``get``."""
+
     def __init__(self, data_dir, port, **env):
         self.data_dir, self.port, self.env = data_dir, port, env
-        self.url = f"http://127.0.0.1:{port}"
+        tls = "CURRENTS_TLS_CERT" in env
+        self.verify = ssl.create_default_context(cafile=env["CURRENTS_TLS_CERT"]) if tls else True
+        self.url = f"{'https' if tls else 'http'}://127.0.0.1:{port}"
+
+    def get(self, path: str, **kw) -> httpx.Response:
+        return httpx.get(self.url + path, verify=self.verify, **kw)
 
     def __enter__(self):
         env = dict(os.environ, CURRENTS_DATA_DIR=str(self.data_dir), **self.env)
@@ -131,7 +140,7 @@ class Server:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"server exited: {self.proc.stdout.read().decode()}")
             try:
-                if httpx.get(self.url + "/health", timeout=2).status_code == 200:
+                if self.get("/health", timeout=2).status_code == 200:
                     return self
             except httpx.HTTPError:
                 time.sleep(0.2)
@@ -144,3 +153,35 @@ class Server:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
+
+
+def serve_and_exit(env: dict, data_dir, read_only=False) -> subprocess.CompletedProcess:
+    """``currents serve`` with ``env``, for one that is expected to refuse to start (60 s at
+    most); ``read_only``: its data directory mounted read-only
+    (a bind mount in a mount namespace of its own, as root; file modes otherwise)."""
+    cmd = [
+        sys.executable,
+        "-m",
+        "service",
+        "serve",
+        "--port",
+        str(free_port()),
+        "--data-dir",
+        str(data_dir),
+    ]
+    if read_only:
+        data_dir.mkdir(parents=True, exist_ok=True)
+        if os.geteuid() == 0:  # root writes through file modes
+            d = str(data_dir)
+            cmd = [
+                "unshare",
+                "-m",
+                "sh",
+                "-c",
+                f'mount --bind "{d}" "{d}" && mount -o remount,bind,ro "{d}" && exec "$@"',
+                "sh",
+                *cmd,
+            ]
+        else:
+            data_dir.chmod(0o555)
+    return subprocess.run(cmd, env={**os.environ, **env}, capture_output=True, text=True, timeout=60)

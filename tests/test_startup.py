@@ -14,7 +14,7 @@ from service.app import create_app
 from service.settings import Settings
 from service.store.directory import DirectoryUnusable
 
-from helpers import free_port
+from helpers import serve_and_exit
 
 
 def digest(key):
@@ -63,37 +63,6 @@ def test_a_data_directory_that_cannot_be_written_is_refused(tmp_path):
             pass
 
 
-def serve(env: dict, data_dir, read_only=False) -> subprocess.CompletedProcess:
-    """``currents serve`` with ``env``; ``read_only``: its data directory mounted read-only
-    (a bind mount in a mount namespace of its own, as root; file modes otherwise)."""
-    cmd = [
-        sys.executable,
-        "-m",
-        "service",
-        "serve",
-        "--port",
-        str(free_port()),
-        "--data-dir",
-        str(data_dir),
-    ]
-    if read_only:
-        data_dir.mkdir(parents=True, exist_ok=True)
-        if os.geteuid() == 0:  # root writes through file modes
-            d = str(data_dir)
-            cmd = [
-                "unshare",
-                "-m",
-                "sh",
-                "-c",
-                f'mount --bind "{d}" "{d}" && mount -o remount,bind,ro "{d}" && exec "$@"',
-                "sh",
-                *cmd,
-            ]
-        else:
-            data_dir.chmod(0o555)
-    return subprocess.run(cmd, env={**os.environ, **env}, capture_output=True, text=True, timeout=60)
-
-
 @pytest.mark.slow
 def test_the_serve_command_refuses_with_one_line(tmp_path):
     cases = [
@@ -102,7 +71,7 @@ def test_the_serve_command_refuses_with_one_line(tmp_path):
         ({}, "cannot be written: Read-only file system" if os.geteuid() == 0 else "cannot be written", True),
     ]
     for n, (env, message, read_only) in enumerate(cases):
-        out = serve(env, tmp_path / f"store-{n}", read_only)
+        out = serve_and_exit(env, tmp_path / f"store-{n}", read_only)
         assert out.returncode == 2, out
         lines = out.stderr.strip().splitlines()
         assert len(lines) == 1 and message in lines[0] and lines[0].startswith("currents serve: "), out.stderr

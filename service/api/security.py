@@ -40,6 +40,35 @@ class BadKeys(CurrentsError):
     code, title = "bad-keys", "Unusable API keys"
 
 
+class BadTLS(CurrentsError):
+    code, title = "bad-tls", "Unusable TLS files"
+
+
+def tls_files(settings: Settings) -> tuple[str | None, str | None]:
+    """uvicorn's ``ssl_certfile`` and ``ssl_keyfile`` from CURRENTS_TLS_CERT and
+    CURRENTS_TLS_KEY (both None: plain HTTP). ``BadTLS`` unless both are set, readable, and the key
+    is the certificate's: a server asked for HTTPS never starts on plain HTTP, nor fails
+    later with a traceback."""
+    import ssl
+
+    cert, key = settings.tls_cert, settings.tls_key
+    if cert is None and key is None:
+        return None, None
+    if cert is None or key is None:
+        names = ("CURRENTS_TLS_CERT", "CURRENTS_TLS_KEY")
+        given, missing = names if key is None else names[::-1]
+        raise BadTLS(f"{given} is set but {missing} is not: HTTPS needs both the certificate and its key")
+    try:
+        ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_cert_chain(str(cert), str(key))
+    except FileNotFoundError as exc:
+        raise BadTLS(f"CURRENTS_TLS_CERT or CURRENTS_TLS_KEY: no file {exc.filename}") from None
+    except (ssl.SSLError, OSError) as exc:
+        raise BadTLS(
+            f"CURRENTS_TLS_CERT {cert} and CURRENTS_TLS_KEY {key} are not a PEM certificate and its key ({exc})"
+        ) from None
+    return str(cert), str(key)
+
+
 HEX_DIGEST = re.compile(r"[0-9a-f]{64}")
 
 

@@ -438,12 +438,22 @@ def cmd_serve(args) -> int:
     app = create_app(settings)
     lock_directory(Path(settings.data_dir)).close()
     from ..api.http_protocol import guarded_protocol
+    from ..api.security import tls_files
+
+    certfile, keyfile = tls_files(settings)
 
     # the protocol bounds the connections (per client address, and all of them, making room
     # by closing stalled ones), so uvicorn's own cap, which 503s once stalled ones fill it, is off
     protocol = guarded_protocol(settings.header_timeout, settings.max_connections, settings.max_connections_per_client)
     uvicorn.run(
-        app, host=settings.host, port=settings.port, log_level=args.log_level, timeout_keep_alive=5, http=protocol
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=args.log_level,
+        timeout_keep_alive=5,
+        http=protocol,
+        ssl_certfile=certfile,
+        ssl_keyfile=keyfile,
     )
     return 0
 
