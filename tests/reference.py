@@ -1,8 +1,9 @@
 """A float64 numpy reference for every metric, written from metrics.md without the service's
 geometry code: dense pair sums over blocks, and central finite differences for gradients.
 
-A shape here is a plain tuple ``(vertices (n, d), elements (m, 3 | 2))``; 2D shapes have
-2 columns. A metric is the api.md dict with ``lengthscale`` a number or a list.
+A shape here is a plain tuple ``(vertices (n, d), elements (m, 3 | 2))``, a point set's
+``(points (n, d), weights (n,))``; 2D shapes have 2 columns. A metric is the api.md dict
+with ``lengthscale`` a number or a list.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ def normal_cycle_elements(x, el):
 
 def _pair(spec, A, B):
     metric = spec.get("metric", "currents")
-    if metric in ("currents", "normal_cycles"):
+    if metric in ("currents", "normal_cycles", "measure"):  # a measure's A, B: its weights, (n, 1)
         return A @ B.T
     wa, wb = np.linalg.norm(A, axis=1), np.linalg.norm(B, axis=1)
     s = (A / wa[:, None]) @ (B / wb[:, None]).T
@@ -79,6 +80,8 @@ def _constant(spec, dim):
 
 def elements(spec, shape):
     x, el = shape
+    if spec.get("metric", "currents") == "measure":  # each point a mass of its weight
+        return x, np.asarray(el, float)[:, None]
     if spec.get("metric", "currents") == "normal_cycles":
         return normal_cycle_elements(x, el)
     return currents_elements(x, el)
@@ -86,7 +89,7 @@ def elements(spec, shape):
 
 def inner(spec, S, T):
     """<S, T> as a blocked dense sum in float64."""
-    if spec.get("metric") == "normal_cycles" and S[1].shape[1] == 3:
+    if spec.get("metric") == "normal_cycles" and S[1].ndim == 2 and S[1].shape[1] == 3:
         return surface_normal_cycle_inner(spec, S, T)
     P, A = elements(spec, S)
     Q, B = elements(spec, T)

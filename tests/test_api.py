@@ -114,7 +114,7 @@ def test_curves_upload_as_2d(client, tmp_path):
         (
             dict(files={"file": ("a.xyz", b"1 2 3")}),
             415,
-            "unknown format 'xyz': expected one of ply, obj, stl, off, glb, vtk, json",
+            "unknown format 'xyz': expected one of ply, obj, stl, off, glb, vtk, json, csv",
         ),
         (
             dict(files={"file": ("a.vtk", b"# vtk DataFile Version 3.0\nx\nASCII\nDATASET POLYDATA\n")}),
@@ -270,7 +270,7 @@ def test_second_identical_request_does_no_self_energy_work(client):
         (
             {"source": "A", "target": "A", "metric": {"lengthscale": 1, "metric": "l2"}},
             422,
-            "metric must be one of currents, normal_cycles, varifold; got 'l2'",
+            "metric must be one of currents, normal_cycles, varifold, measure; got 'l2'",
         ),
         (
             {"source": "P", "target": "P", "metric": {"lengthscale": 1, "metric": "normal_cycles"}},

@@ -167,3 +167,21 @@ def test_the_client_answers_a_registration_as_a_typed_result(server):
         assert r.J == r["J"] == r.raw["J"] and r["evaluations"] == r.raw["evaluations"]
         assert r.J == pytest.approx(r.data_term / 0.05**2 + r.regularity, rel=1e-12)
         assert c.overlay(r.job_id)[:4] == b"\x89PNG"
+
+
+def test_the_client_and_the_in_process_api_take_point_sets_as_arrays(server, device):
+    """A point set as ``(points, weights)`` (the weights one-dimensional) or points alone."""
+    rng = np.random.default_rng(3)
+    x, w = rng.normal(size=(30, 3)), rng.uniform(0.5, 2.0, 30)
+    y = x + 0.1
+    metric = {"metric": "measure", "lengthscale": 0.5, "precision": "double"}
+    with Client(server.url) as c:
+        a, b = c.upload((x, w), name="weighted"), c.upload(y)
+        assert (a["kind"], b["kind"]) == ("points", "points")
+        points, weights = c.geometry(a["id"])
+        np.testing.assert_array_equal(points, x)
+        np.testing.assert_array_equal(weights, w)
+        remote = c.distance(a, b, metric)
+    local = service.distance((x, w), y, metric)
+    assert remote.squared_distance == pytest.approx(local.squared_distance, rel=1e-12)
+    np.testing.assert_allclose(remote.source_gradient, local.source_gradient, rtol=1e-10, atol=1e-12)

@@ -336,7 +336,7 @@ def test_geometry_round_trips_through_every_format(client, fmt):
             assert_problem(
                 client.get(f"/shapes/{rec['id']}/geometry", params={"format": fmt}),
                 422,
-                "PLY output holds surfaces: ask for format=json or vtk for a curve",
+                "PLY output holds surfaces and point sets: ask for format=json or vtk for a curve",
             )
             continue
         stored = client.app.state.ctx.shapes.get(rec["id"])

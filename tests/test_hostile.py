@@ -35,16 +35,21 @@ def _count(client):
     return len(client.get("/shapes", params={"limit": 1000}).json()["shapes"])
 
 
+NOT_A_SHAPE = (
+    'JSON shapes are objects with "vertices" and "faces" or "edges", or point sets with "points" (and "weights")'
+)
+
+
 @pytest.mark.parametrize(
     "kwargs,status,detail",
     [
-        (dict(json=[]), 422, 'JSON shapes are objects with "vertices" and "faces" or "edges"'),
+        (dict(json=[]), 422, NOT_A_SHAPE),
         (
             dict(content=b"null", headers={"content-type": "application/json"}),
             422,
-            'JSON shapes are objects with "vertices" and "faces" or "edges"',
+            NOT_A_SHAPE,
         ),
-        (dict(json=3.0), 422, 'JSON shapes are objects with "vertices" and "faces" or "edges"'),
+        (dict(json=3.0), 422, NOT_A_SHAPE),
         (
             dict(json={"vertices": [[0, 0, 1], [1, 0, 1], [0, 1, 1]], "faces": [[0, 1, 2], [0, 1]]}),
             422,

@@ -7,6 +7,7 @@ import sys
 import pytest
 
 from service.compute import engine
+from service.domain.metric_schema import METRICS
 from service.domain.metrics import IncompatibleShapes, MetricError, MetricSpec
 
 from factories import disk2d, ellipse, helix, icosphere, shape
@@ -58,7 +59,7 @@ def test_defaults_are_filled_in_and_options_kept_to_their_metric():
         (
             {"lengthscale": 1, "metric": "foo"},
             "metric",
-            "metric must be one of currents, normal_cycles, varifold; got 'foo'",
+            "metric must be one of currents, normal_cycles, varifold, measure; got 'foo'",
         ),
         ({"lengthscale": 1, "kernel": "laplace"}, "kernel", "kernel must be one of gaussian, cauchy; got 'laplace'"),
         (
@@ -100,7 +101,7 @@ def test_defaults_are_filled_in_and_options_kept_to_their_metric():
         ({"lengthscale": 1, "foo": 2, "bar": 1}, "bar", "unknown metric field(s): bar, foo"),
         ({"lengthscale": True}, "lengthscale", "lengthscale must be a positive number; got True"),
         ({"lengthscale": [1] * 17}, "lengthscale", "lengthscale lists hold at most 16 scales; got 17"),
-        ({"lengthscale": 1, "metric": 3}, "metric", "metric must be one of currents, normal_cycles, varifold; got 3"),
+        ({"lengthscale": 1, "metric": 3}, "metric", f"metric must be one of {', '.join(METRICS)}; got 3"),
         ({"lengthscale": 1, "quadrature": "gauss2"}, "quadrature", "quadrature applies to metric 'normal_cycles' only"),
     ],
 )

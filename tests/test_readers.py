@@ -186,7 +186,7 @@ V3 = [[0, 0, 1], [1, 0, 1], [0, 1, 1]]
         (
             lambda: read_shape(b"solid x", "xyz"),
             "unknown-format",
-            "unknown format 'xyz': expected one of ply, obj, stl, off, glb, vtk, json",
+            "unknown format 'xyz': expected one of ply, obj, stl, off, glb, vtk, json, csv",
         ),
         (lambda: read_shape(b"   ", "ply"), "empty", "the file is empty"),
         (

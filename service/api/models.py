@@ -27,7 +27,7 @@ class ShapeRecord(BaseModel):
         description="every name the caller uploaded the same geometry under, in order "
         "(owners share stored geometry, never each other's names)"
     )
-    kind: Literal["surface", "curve"]
+    kind: Literal["surface", "curve", "points"] = Field(description="points: a weighted point set (a measure)")
     dim: Literal[2, 3] = Field(description="2 for a planar shape (2 columns, or z identically 0)")
     input_dim: Literal[2, 3] = Field(description="coordinate columns of the upload (and of its gradients)")
     n_vertices: int
@@ -59,6 +59,15 @@ class ShapeArrays(BaseModel):
     vertices: list[list[float]]
     faces: list[list[int]] | None = None
     edges: list[list[int]] | None = None
+    name: str | None = None
+
+
+class PointArrays(BaseModel):
+    """JSON upload: a point set (a measure: metric "measure"), each point weighted (default 1)."""
+
+    model_config = ConfigDict(extra="forbid")
+    points: list[list[float]]
+    weights: list[float] | None = Field(None, description="one a point, finite and >= 0 (0: dropped)")
     name: str | None = None
 
 

@@ -17,7 +17,7 @@ from ..formats.json_arrays import read_json
 from ..formats.readers import FORMATS, check_size, format_from_name, normalise_format, read_shape
 from ..formats.writers import CurveCells, GeometryFormat
 from .deps import CallerDep, Context, ShapeRecordDep, StoredShape, page_cursor
-from .models import LengthscaleSuggestion, ShapeArrays, ShapeList, ShapeRecord
+from .models import LengthscaleSuggestion, PointArrays, ShapeArrays, ShapeList, ShapeRecord
 from .problems import InvalidBody, UnsupportedMediaType
 
 router = APIRouter(tags=["shapes"])
@@ -45,7 +45,9 @@ UPLOAD_BODY = {
                     },
                 }
             },
-            "application/json": {"schema": ShapeArrays.model_json_schema()},
+            "application/json": {
+                "schema": {"oneOf": [ShapeArrays.model_json_schema(), PointArrays.model_json_schema()]}
+            },
         },
     }
 }
@@ -160,8 +162,8 @@ def get_shape(rec: ShapeRecordDep):
     responses={
         200: {
             "content": {"application/json": {}, "application/octet-stream": {}},
-            "description": "json: {vertices, faces | edges, name} (the body POST /shapes takes); "
-            "vtk: legacy ASCII POLYDATA; ply: ASCII PLY (surfaces)",
+            "description": "json: {vertices, faces | edges, name}, or {points, weights, name} (the body POST "
+            "/shapes takes); vtk: legacy ASCII POLYDATA (surfaces, curves); ply: ASCII PLY (surfaces, point sets)",
         }
     },
 )
@@ -176,12 +178,11 @@ def get_shape_geometry(
         Query(description="VTK cells of a curve's edges: LINES, or 2-point POLYGONS"),
     ] = "lines",
 ):
-    """The stored vertices (as many columns as uploaded) and faces or edges, in upload order:
-    the rows gradients index, so a moved shape can be uploaded again."""
-    if format == "ply" and shape.kind != "surface":
-        raise InvalidRequest(
-            "PLY output holds surfaces: ask for format=json or vtk for a curve", code="unsupported-output"
-        )
+    """The stored vertices (as many columns as uploaded) and faces or edges (a point set:
+    its points and weights), in upload order: the rows gradients index, so a moved shape can
+    be uploaded again."""
+    if (shape.kind, format) in writers.NO_OUTPUT:
+        raise InvalidRequest(writers.NO_OUTPUT[(shape.kind, format)], code="unsupported-output")
     # the caller's own name for it: stored geometry is shared by the owners who uploaded it
     named = dataclasses.replace(shape, name=ctx.store.label(shape_id, caller.sees), _cache=shape._cache)
     # written as it is sent: a large mesh's text is never whole, the event loop runs between parts

@@ -45,7 +45,13 @@ def flipped(shape: Shape) -> Shape:
     """``shape`` with every face's (edge's) vertex order reversed: normals (tangents) the
     other way, the same vertices."""
     return Shape(
-        shape.vertices, np.ascontiguousarray(shape.elements[:, ::-1]), shape.kind, shape.input_dim, 0, shape.name
+        shape.vertices,
+        np.ascontiguousarray(shape.elements[:, ::-1]),
+        shape.kind,
+        shape.input_dim,
+        0,
+        shape.name,
+        shape.weights,
     )
 
 

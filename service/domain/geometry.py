@@ -10,6 +10,7 @@ the shape once computed.
     varifold        point: face centre / edge midpoint    attribute: (unit normal u, weight |n|)
     nc_edges        point: edge midpoint (3D surfaces)    attribute: (edge vector, normal jump N_e)
     nc_boundary     point: boundary vertex                attribute: A_v (weighted unit edge vectors)
+    measure         point: a point set's point               attribute: its weight w (a point mass)
 """
 
 from __future__ import annotations
@@ -403,6 +404,20 @@ def _nc_boundary_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.ndarr
     return out
 
 
+def _measure(shape: Shape) -> tuple[np.ndarray, np.ndarray]:
+    assert shape.weights is not None, "a measure is of a point set"
+    return np.array(shape.vertices, dtype=np.float64), shape.weights[:, None].astype(np.float64)
+
+
+def _measure_backprop(shape: Shape, gp: np.ndarray, ga: np.ndarray) -> np.ndarray:
+    # each element is its own vertex, in order; the weights are data, not moved
+    return np.array(gp, dtype=np.float64)
+
+
+def _measure_bound(shape: Shape, ep: np.ndarray, ea: np.ndarray) -> np.ndarray:
+    return np.asarray(ep, dtype=np.float64)
+
+
 # name -> (shape -> (points, attrs), (shape, gp, ga) -> vertex gradient, its bound)
 _REPRESENTATIONS = {
     "currents": (_currents, _currents_backprop, _currents_bound),
@@ -411,11 +426,14 @@ _REPRESENTATIONS = {
     "nc_edges": (_nc_edges, _nc_edges_backprop, _nc_edges_bound),
     "nc_edges_gauss2": (_nc_edges_gauss2, _nc_edges_gauss2_backprop, _nc_edges_gauss2_bound),
     "nc_boundary": (_nc_boundary, _nc_boundary_backprop, _nc_boundary_bound),
+    "measure": (_measure, _measure_backprop, _measure_bound),
 }
 
 
 def names_for(shape: Shape) -> tuple[str, ...]:
     """The representations that exist for this shape."""
+    if shape.kind == "points":
+        return ("measure",)
     if shape.kind == "curve":
         return ("currents", "normal_cycle", "varifold")
     if shape.dim == 3:

@@ -19,7 +19,7 @@ from pydantic_core import PydanticCustomError
 from .errors import MetricError
 
 # each set of choices once: the Literal (the schema's enum) and its tuple (the CLI's choices)
-MetricName = Literal["currents", "normal_cycles", "varifold"]
+MetricName = Literal["currents", "normal_cycles", "varifold", "measure"]
 KernelName = Literal["gaussian", "cauchy"]
 Orientation = Literal["oriented", "unoriented"]
 Normalization = Literal["seed", "exact"]
@@ -229,6 +229,13 @@ class VarifoldMetric(_Metric):
         return self
 
 
+class MeasureMetric(_Metric):
+    """Point sets as measures: each point a mass of its weight, paired by w w' (the kernel
+    MMD, GeomLoss's "gaussian")."""
+
+    metric: Literal["measure"]
+
+
 def _tag(value: Any) -> Any:
     if isinstance(value, dict):
         return value.get("metric", "currents")
@@ -238,7 +245,8 @@ def _tag(value: Any) -> Any:
 Metric = Annotated[
     Annotated[CurrentsMetric, Tag("currents")]
     | Annotated[NormalCyclesMetric, Tag("normal_cycles")]
-    | Annotated[VarifoldMetric, Tag("varifold")],
+    | Annotated[VarifoldMetric, Tag("varifold")]
+    | Annotated[MeasureMetric, Tag("measure")],
     Discriminator(_tag),
 ]
 _ADAPTER = TypeAdapter(Metric)
@@ -296,9 +304,9 @@ def metric_error(errors: Sequence[Mapping[str, Any]], obj: Any = None) -> Metric
     return MetricError(str(first["loc"][-1]) if first["loc"] else "metric", str(first["msg"]))
 
 
-def validate(obj: Any) -> CurrentsMetric | NormalCyclesMetric | VarifoldMetric:
+def validate(obj: Any) -> CurrentsMetric | NormalCyclesMetric | VarifoldMetric | MeasureMetric:
     """The metric object as its model; raises MetricError."""
-    if isinstance(obj, (CurrentsMetric, NormalCyclesMetric, VarifoldMetric)):
+    if isinstance(obj, (CurrentsMetric, NormalCyclesMetric, VarifoldMetric, MeasureMetric)):
         return obj
     if not isinstance(obj, dict):
         raise metric_error([], obj)

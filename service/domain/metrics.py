@@ -93,8 +93,21 @@ class MetricSpec:
         return ("single", "double") if self.precision == "auto" else (self.precision,)
 
     def for_kind(self, kind: str) -> MetricSpec:
-        """This spec for shapes of ``kind`` ("surface" | "curve"): the normal-cycle option of
-        the other kind refused, the default of this kind's filled in."""
+        """This spec for shapes of ``kind`` ("surface" | "curve" | "points"): a metric of
+        another kind of shape refused (point sets are measures, and measures are point
+        sets), the normal-cycle option of the other kind refused, the default of this kind's
+        filled in."""
+        if kind == "points" and self.metric != "measure":
+            raise MetricError(
+                "metric",
+                f"point sets have no faces or edges for {self.metric}: compare them as measures (metric 'measure')",
+            )
+        if kind != "points" and self.metric == "measure":
+            raise MetricError(
+                "metric",
+                f"metric 'measure' compares point sets; these shapes are {kind}s: use currents, varifold or "
+                "normal_cycles",
+            )
         if self.metric != "normal_cycles":
             return self
         if kind == "curve":
@@ -275,6 +288,8 @@ def _plan(spec: MetricSpec, shape: Shape) -> Plan:
 
     if spec.metric == "currents":
         return Plan((term(geometry.currents(shape)),))
+    if spec.metric == "measure":  # w w': a dot product of one-number attributes
+        return Plan((term(geometry.representation(shape, "measure")),))
     if spec.metric == "varifold":
         orientation = spec.orientation or "oriented"
         param = 2.0 / (spec.normal_lengthscale or 0.5) ** 2 if orientation == "oriented" else 0.0
@@ -292,12 +307,15 @@ def _plan(spec: MetricSpec, shape: Shape) -> Plan:
     )
 
 
+KIND_NAMES = {"surface": "surface", "curve": "curve", "points": "point set"}  # a kind in a sentence
+
+
 def check_compatible(source: Shape, target: Shape) -> int:
     """The dimension two shapes are compared in (metrics.md): the same kind is required;
     two planar shapes are compared in 2D, a planar and a 3D shape in 3D (the planar one at
     z = 0)."""
     if source.kind != target.kind:
-        raise IncompatibleShapes(f"cannot compare a {source.kind} with a {target.kind}")
+        raise IncompatibleShapes(f"cannot compare a {KIND_NAMES[source.kind]} with a {KIND_NAMES[target.kind]}")
     return max(source.dim, target.dim)
 
 
@@ -322,7 +340,9 @@ def check_matrix_compatible(kinds: list[tuple[str, int]], spec: MetricSpec) -> t
     kind = kinds[0][0]
     for other, _ in kinds:
         if other != kind:
-            raise IncompatibleShapes(f"cannot compare a {kind} with a {other}: a matrix compares shapes of one kind")
+            raise IncompatibleShapes(
+                f"cannot compare a {KIND_NAMES[kind]} with a {KIND_NAMES[other]}: a matrix compares shapes of one kind"
+            )
     dims = {d for _, d in kinds}
     if len(dims) > 1 and depends_on_dimension(spec, kind):
         what = (

@@ -1,4 +1,5 @@
-"""Shapes: triangle meshes and polylines, validated, with their degenerate elements dropped.
+"""Shapes: triangle meshes, polylines and weighted point sets, validated, with their
+degenerate elements (and weightless points) dropped.
 
 A ``Shape`` is immutable once built (its arrays are read-only); what is derived from it (the
 discrete representations of ``geometry``, its embedding in 3D) is computed on first use and
@@ -28,19 +29,22 @@ DEGENERATE_SINE = 1e-12
 
 @dataclasses.dataclass(eq=False)
 class Shape:
-    """A surface (triangles) or a curve (edges) in 2D or 3D.
+    """A surface (triangles), a curve (edges) or a weighted point set (a measure) in 2D or 3D.
 
     Attributes
     ----------
     vertices : (n, dim) float64
         Coordinates; ``dim`` is 2 for planar input (2 columns, or a z column of zeros).
-    elements : (m, 3) or (m, 2) int64
-        Faces of a surface or edges of a curve, indices into ``vertices``.
-    kind : "surface" | "curve"
+    elements : (m, 3), (m, 2) or (n, 1) int64
+        Faces of a surface or edges of a curve, indices into ``vertices``; a point set's
+        elements are its points, each its own vertex (``arange(n)[:, None]``).
+    kind : "surface" | "curve" | "points"
     input_dim : int
         Number of coordinate columns as uploaded (gradients are returned with as many).
     dropped : int
-        Zero-area faces / zero-length edges removed at ingestion.
+        Zero-area faces / zero-length edges / zero-weight points removed at ingestion.
+    weights : (n,) float64 or None
+        A point set's positive weights (its measure's masses); None for other kinds.
     """
 
     vertices: np.ndarray
@@ -49,12 +53,15 @@ class Shape:
     input_dim: int
     dropped: int = 0
     name: str | None = None
+    weights: np.ndarray | None = None
     _cache: dict[str, Any] = dataclasses.field(default_factory=dict, repr=False)
     # what depends on the elements alone, shared by the shapes ``moved`` from this one
     _topology: dict[str, Any] = dataclasses.field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
-        for field in ("vertices", "elements"):
+        for field in ("vertices", "elements", "weights"):
+            if getattr(self, field) is None:
+                continue
             a = getattr(self, field).view()
             a.flags.writeable = False  # shared by every cached representation
             object.__setattr__(self, field, a)
@@ -79,7 +86,7 @@ class Shape:
         flowed source, sharing what depends on the elements alone (``input_dim``: the
         columns its gradients take, by default this shape's)."""
         dim = self.input_dim if input_dim is None else input_dim
-        out = Shape(vertices, self.elements, self.kind, dim, self.dropped, self.name)
+        out = Shape(vertices, self.elements, self.kind, dim, self.dropped, self.name, self.weights)
         out._topology = self._topology
         return out
 
@@ -117,6 +124,8 @@ class Shape:
         h.update(f"{self.kind}:{self.dim}:{self.input_dim}:".encode())
         h.update(np.ascontiguousarray(self.vertices, "<f8").tobytes())
         h.update(np.ascontiguousarray(self.elements, "<i8").tobytes())
+        if self.weights is not None:
+            h.update(b"weights:" + np.ascontiguousarray(self.weights, "<f8").tobytes())
         return h.hexdigest()
 
     def full_gradient(self, grad: np.ndarray) -> np.ndarray:
@@ -154,6 +163,7 @@ class Shape:
                 input_dim=self.input_dim,
                 dropped=self.dropped,
                 name=self.name,
+                weights=self.weights,
             )
 
         return self.cached(f"embedded-{dim}d", embed)
@@ -311,9 +321,55 @@ def from_arrays(
     return Shape(vertices=v, elements=cells, kind=kind, input_dim=input_dim, dropped=dropped, name=name)
 
 
+def from_points(vertices: ArrayLike, weights: ArrayLike | None = None, name: str | None = None) -> Shape:
+    """Build a validated point set (a measure: kind "points") from vertices (n, 2) or (n, 3)
+    and their weights (n,) (default: 1 each). Weights must be finite and not negative;
+    points of weight 0 are dropped and counted in ``dropped``.
+
+    Raises
+    ------
+    ShapeError
+        With ``code`` one of: bad-array, wrong-dimension, empty, non-finite, out-of-range,
+        bad-weights, no-elements.
+    """
+    v = _as_vertices(vertices)
+    if weights is None:
+        w = np.ones(v.shape[0])
+    else:
+        try:
+            w = np.asarray(weights, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ShapeError("bad-weights", f"weights must be an array of numbers: {exc}") from None
+        if w.shape != (v.shape[0],):
+            raise ShapeError(
+                "bad-weights", f"{v.shape[0]} points need {v.shape[0]} weights, one a point; got shape {tuple(w.shape)}"
+            )
+        bad = np.flatnonzero(~np.isfinite(w) | (w < 0))
+        if bad.size:
+            first = float(w[bad[0]])
+            raise ShapeError("bad-weights", f"weight {bad[0]} is {first!r}: weights are finite and at least 0")
+        if float(w.max()) > COORDINATE_RANGE[1]:
+            raise ShapeError(
+                "bad-weights", f"weights must be at most {COORDINATE_RANGE[1]:g}; the largest is {float(w.max()):g}"
+            )
+    keep = w > 0
+    dropped = int((~keep).sum())
+    if dropped == v.shape[0]:
+        raise ShapeError("no-elements", f"all {dropped} points have weight 0: nothing is left to compare")
+    v, w = v[keep], w[keep]
+    input_dim = v.shape[1]
+    if input_dim == 3 and not np.any(v[:, 2]):
+        v = v[:, :2]  # planar input stored with z = 0
+    v, w = np.ascontiguousarray(v), np.ascontiguousarray(w)
+    elements = np.arange(v.shape[0], dtype=np.int64)[:, None]
+    return Shape(v, elements, "points", input_dim, dropped, name, w)
+
+
 def with_vertices(shape: Shape, vertices: ArrayLike, name: str | None = None) -> Shape:
-    """A validated shape with ``shape``'s faces or edges on other vertices (n, d) (a
-    deformed copy)."""
+    """A validated shape with ``shape``'s faces or edges (or weights) on other vertices
+    (n, d) (a deformed copy)."""
+    if shape.kind == "points":
+        return from_points(vertices, shape.weights, name)
     cells = {"faces" if shape.kind == "surface" else "edges": shape.elements}
     return from_arrays(vertices, name=name, **cells)
 

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from ..domain.errors import ShapeError, TooLarge
-from ..domain.shapes import Shape, check_name, from_arrays
+from ..domain.shapes import Shape, check_name, from_arrays, from_points
 from . import jsontext
 
 
@@ -59,8 +59,14 @@ def read_json(data: Any, name: str | None = None, max_elements: int | None = Non
         if isinstance(data, (bytes, bytearray, str))
         else data
     )
+    if isinstance(obj, dict) and "points" in obj:
+        return _read_points(obj, name, max_elements)
     if not isinstance(obj, dict) or "vertices" not in obj:
-        raise ShapeError("bad-array", 'JSON shapes are objects with "vertices" and "faces" or "edges"')
+        raise ShapeError(
+            "bad-array",
+            'JSON shapes are objects with "vertices" and "faces" or "edges", or point sets with "points" '
+            '(and "weights")',
+        )
     sizes = {k: len(obj[k]) if isinstance(obj.get(k), list) else 0 for k in ("vertices", "faces", "edges")}
     if max_elements is not None and max(sizes.values()) > max_elements:
         raise TooLarge(
@@ -79,3 +85,24 @@ def read_json(data: Any, name: str | None = None, max_elements: int | None = Non
         edges=edges,
         name=check_name(label) if label is not None else name,
     )
+
+
+def _read_points(obj: dict, name: str | None, max_elements: int | None) -> Shape:
+    """``{"points": [[x, y(, z)], ...], "weights": [w, ...], "name"}``: a point set."""
+    unknown = set(obj) - {"points", "weights", "name"}
+    if unknown:
+        raise ShapeError("bad-array", f"unknown JSON fields of a point set: {', '.join(sorted(unknown)[:5])}")
+    n = len(obj["points"]) if isinstance(obj["points"], list) else 0
+    if max_elements is not None and n > max_elements:
+        raise TooLarge(f"the point set has {n} points, more than the limit of {max_elements} (CURRENTS_MAX_ELEMENTS)")
+    weights = obj.get("weights")
+    if weights is not None and not (isinstance(weights, list) and all(_is_number(w) for w in weights)):
+        raise ShapeError("bad-weights", "weights must be a list of numbers, one a point")
+    label = obj.get("name")
+    return from_points(
+        _numbers(obj["points"], "points"), weights, name=check_name(label) if label is not None else name
+    )
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)

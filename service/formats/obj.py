@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..domain.errors import ShapeError, TooLarge
-from ..domain.shapes import Shape, from_arrays
+from ..domain.shapes import Shape, from_arrays, from_points
 
 # statements that carry no geometry of ours: texture coordinates, normals, groups, materials
 _OBJ_IGNORED = {
@@ -60,8 +60,9 @@ def _count_obj(data: bytes, max_elements: int | None) -> None:
 
 def read_obj(data: bytes, name: str | None = None, max_elements: int | None = None) -> Shape:
     """Wavefront OBJ: ``v`` records are the vertices, in file order; ``f`` polygons are
-    fan-triangulated, ``l`` polylines give curve edges. Indices may be 1-based or negative
-    (relative to the vertices read so far); ``v/vt/vn`` references keep only the ``v``.
+    fan-triangulated, ``l`` polylines give curve edges; ``v`` records alone are a point set.
+    Indices may be 1-based or negative (relative to the vertices read so far); ``v/vt/vn``
+    references keep only the ``v``.
     Past ``max_elements`` of anything, ``TooLarge`` (counted before parsing, and as it goes)."""
     _count_obj(data, max_elements)
     limit = max_elements if max_elements is not None else float("inf")
@@ -128,6 +129,8 @@ def read_obj(data: bytes, name: str | None = None, max_elements: int | None = No
             raise ShapeError("unreadable", f"OBJ line {lineno}: unknown statement {key[:40]!r}")
     if not vertices:
         raise ShapeError("empty", "the OBJ file has no vertices ('v' lines)")
+    if not faces and not edges:  # vertices alone: a point set
+        return from_points(np.array(vertices), name=name)
     return from_arrays(
         np.array(vertices),
         faces=np.array(faces, np.int64).reshape(-1, 3),

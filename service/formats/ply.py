@@ -137,12 +137,19 @@ def _coordinates(names: list[str], columns: Callable[[str], Any]) -> np.ndarray:
     return np.stack([np.asarray(columns(k), np.float64) for k in keys], axis=1)
 
 
-def read_ply(
-    data: bytes, max_elements: int | None = None
-) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None] | None:
+def _weights(names: list[str], columns: Callable[[str], Any]) -> np.ndarray | None:
+    """(n,) float64 from the vertices' ``weight`` property (a point set's masses), if any."""
+    return np.asarray(columns("weight"), np.float64) if "weight" in names else None
+
+
+PlyArrays = tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None]
+
+
+def read_ply(data: bytes, max_elements: int | None = None) -> PlyArrays | None:
     """(vertices (n, d) float64, triangles (t, 3) int64 or None (polygons fanned), edges
-    (m, 2) int64 or None), or None when the layout needs a general parser (ASCII faces of
-    several sizes, list properties on other elements)."""
+    (m, 2) int64 or None, the vertices' ``weight`` property (n,) float64 or None), or None
+    when the layout needs a general parser (ASCII faces of several sizes, list properties on
+    other elements)."""
     fmt, elements, body = _header(data)
     _check_counts(elements, max_elements)
     if fmt == "ascii":
@@ -197,12 +204,11 @@ def _mixed_faces(
     return np.array(triangles, np.int64).reshape(-1, 3), at
 
 
-def _read_binary(
-    data: bytes, elements: list[_Element], offset: int, order: str
-) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None] | None:
+def _read_binary(data: bytes, elements: list[_Element], offset: int, order: str) -> PlyArrays | None:
     vertices: np.ndarray | None = None
     faces: np.ndarray | None = None
     edges: np.ndarray | None = None
+    weights: np.ndarray | None = None
     for e in elements:
         if e.fixed:
             dtype = np.dtype([(n, order + t) for n, t, _ in e.props])
@@ -212,6 +218,7 @@ def _read_binary(
             records = np.frombuffer(data, dtype, e.count, offset)
             if e.name == "vertex":
                 vertices = _coordinates(list(dtype.names or ()), lambda k: records[k])
+                weights = _weights(list(dtype.names or ()), lambda k: records[k])
             elif e.name == "edge" and {"vertex1", "vertex2"} <= set(dtype.names or ()):
                 edges = np.stack([records["vertex1"], records["vertex2"]], axis=1).astype(np.int64)
             offset += need
@@ -244,7 +251,7 @@ def _read_binary(
         offset += dtype.itemsize * e.count
     if vertices is None:
         raise _fail("the file has no vertex element")
-    return vertices, faces, edges
+    return vertices, faces, edges, weights
 
 
 def _read_ascii(data: bytes, elements: list[_Element], offset: int):
@@ -255,7 +262,7 @@ def _read_ascii(data: bytes, elements: list[_Element], offset: int):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # numpy warns where it stops at a word that is no number
         numbers = np.fromstring(data[offset:].decode("ascii", "replace"), sep=" ")
-    vertices = faces = edges = None
+    vertices = faces = edges = weights = None
     at = 0
     for e in elements:
         if e.fixed:
@@ -267,6 +274,7 @@ def _read_ascii(data: bytes, elements: list[_Element], offset: int):
             names = [n for n, _, _ in e.props]
             if e.name == "vertex":
                 vertices = _coordinates(names, lambda k: block[:, names.index(k)])
+                weights = _weights(names, lambda k: block[:, names.index(k)])
             elif e.name == "edge" and {"vertex1", "vertex2"} <= set(names):
                 edges = block[:, [names.index("vertex1"), names.index("vertex2")]].astype(np.int64)
             at += width * e.count
@@ -289,7 +297,7 @@ def _read_ascii(data: bytes, elements: list[_Element], offset: int):
             faces, at = _ascii_mixed(numbers, elements, e, k, at)
     if vertices is None:
         raise _fail("the file has no vertex element")
-    return vertices, faces, edges
+    return vertices, faces, edges, weights
 
 
 def _indices(values: np.ndarray) -> np.ndarray:

@@ -1,5 +1,7 @@
 """Files -> ``Shape``: the table of loaders, one format a module: PLY (ply.py), OFF (off.py),
-OBJ (obj.py), legacy VTK POLYDATA (vtk.py) and JSON arrays (json_arrays.py) read strictly;
+OBJ (obj.py), legacy VTK POLYDATA (vtk.py), JSON arrays (json_arrays.py) and CSV point sets
+(csv_points.py) read strictly; vertices with no faces or edges are a point set (kind
+``points``, weighted by a PLY ``weight`` property, a CSV ``w`` column or JSON ``weights``);
 STL and GLB (its scene counted first: glb.py) through trimesh (via_trimesh.py).
 
 The vertex rows of a shape are the file's vertex records in file order (gradients come back
@@ -14,7 +16,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ..domain.errors import ShapeError, TooLarge, UnknownFormat
-from ..domain.shapes import Shape, from_arrays
+from ..domain.shapes import Shape, from_arrays, from_points
+from .csv_points import read_csv
 from .json_arrays import read_json
 from .obj import read_obj
 from .off import read_off
@@ -32,6 +35,8 @@ def _ply(data: bytes, name: str | None, max_elements: int | None) -> Shape:
 
 def _off(data: bytes, name: str | None, max_elements: int | None) -> Shape:
     vertices, faces = read_off(data, max_elements)
+    if not len(faces):  # vertices alone: a point set
+        return from_points(vertices, name=name)
     return from_arrays(vertices, faces=faces, name=name)
 
 
@@ -44,6 +49,7 @@ LOADERS: dict[str, Loader] = {
     "glb": lambda data, name, max_elements: read_trimesh(data, "glb", name, max_elements),
     "vtk": lambda data, name, max_elements: read_vtk(data, name),
     "json": read_json,
+    "csv": read_csv,
 }
 FORMATS = tuple(LOADERS)
 

@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 
 from ..domain.errors import ShapeError, TooLarge
-from ..domain.shapes import Shape, from_arrays
+from ..domain.shapes import Shape, from_arrays, from_points
 from . import glb
 
 
@@ -97,15 +97,20 @@ def read_trimesh(data: bytes, fmt: str, name: str | None = None, max_elements: i
 
 
 def from_ply(
-    vertices: np.ndarray, faces: np.ndarray | None, edges: np.ndarray | None, name: str | None = None
+    vertices: np.ndarray,
+    faces: np.ndarray | None,
+    edges: np.ndarray | None,
+    weights: np.ndarray | None = None,
+    name: str | None = None,
 ) -> Shape:
     """A shape from read_ply's arrays: a surface, or a curve of its edges (faces win when a
-    file has both, as in trimesh)."""
+    file has both, as in trimesh), or a point set of vertices alone (weighted by their
+    ``weight`` property, else 1 each)."""
     if faces is not None and len(faces):
         return from_arrays(vertices, faces=faces, name=name)
     if edges is not None and len(edges):
         return from_arrays(vertices, edges=edges, name=name)
-    raise ShapeError("no-elements", "the PLY data holds no triangle mesh (no faces, no edges)")
+    return from_points(vertices, weights, name=name)
 
 
 def _check_ply_counts(data: bytes, parts) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..domain.errors import ShapeError
-from ..domain.shapes import Shape, from_arrays
+from ..domain.shapes import Shape, from_arrays, from_points
 
 _VTK_TYPES = {
     "float": "f4",
@@ -180,7 +180,8 @@ def read_vtk(data: bytes, name: str | None = None) -> Shape:
     """Legacy VTK POLYDATA, ASCII or BINARY, cells in the 4.x or the 5.x layout.
 
     POLYGONS of 3+ points are fan-triangulated, 2-point POLYGONS and LINES are curve edges,
-    TRIANGLE_STRIPS alternate orientation like VTK. Point and cell data are ignored.
+    TRIANGLE_STRIPS alternate orientation like VTK; POINTS with no LINES or POLYGONS are a
+    point set of weight 1 each. Point and cell data are ignored.
     """
     head = data.split(b"\n", 4)
     if len(head) < 4 or not head[0].lstrip().lower().startswith(b"# vtk datafile"):
@@ -235,4 +236,6 @@ def read_vtk(data: bytes, name: str | None = None) -> Shape:
         raise ShapeError("unreadable", "VTK: the file has no POINTS section")
     f = np.concatenate(faces) if faces else np.zeros((0, 3), np.int64)
     e = np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
+    if not len(f) and not len(e):  # POINTS (and VERTICES) alone: a point set of unit weights
+        return from_points(points, name=name)
     return from_arrays(points, faces=f, edges=e, name=name)

@@ -1,4 +1,5 @@
-"""Shapes -> files: JSON arrays, legacy VTK POLYDATA and PLY, in the upload's vertex order.
+"""Shapes -> files: JSON arrays, legacy VTK POLYDATA and PLY, in the upload's vertex order
+(point sets: JSON and PLY, with their weights).
 
 What is written is what gradients index: the vertices as uploaded (as many columns as the
 upload had) and the faces or edges kept at ingestion (degenerate ones were dropped then).
@@ -38,16 +39,26 @@ ROWS_A_CHUNK = 8192  # rows of vertices or elements written at a time: a downloa
 
 
 def _rows_json(a: np.ndarray, chunk: int) -> Iterator[bytes]:
-    """A 2D array as the text of a JSON list of lists, ``chunk`` rows at a time."""
+    """A 2D array as the text of a JSON list of lists (of one column: a list of numbers),
+    ``chunk`` rows at a time."""
     yield b"["
     for i in range(0, len(a), chunk):
-        text = json.dumps(a[i : i + chunk].tolist())[1:-1]
+        rows = a[i : i + chunk]
+        text = json.dumps((rows[:, 0] if a.shape[1] == 1 else rows).tolist())[1:-1]
         yield ((", " if i else "") + text).encode()
     yield b"]"
 
 
 def stream_json(shape: Shape, chunk: int = ROWS_A_CHUNK) -> Iterator[bytes]:
-    """``{"vertices", "faces" | "edges", "name"}``: the body ``POST /shapes`` takes."""
+    """``{"vertices", "faces" | "edges", "name"}`` (a point set: ``{"points", "weights",
+    "name"}``): the body ``POST /shapes`` takes."""
+    if shape.weights is not None:
+        yield b'{"points": '
+        yield from _rows_json(upload_vertices(shape), chunk)
+        yield b', "weights": '
+        yield from _rows_json(shape.weights[:, None], chunk)
+        yield f', "name": {json.dumps(shape.name)}}}'.encode()
+        return
     key = "faces" if shape.kind == "surface" else "edges"
     yield b'{"vertices": '
     yield from _rows_json(upload_vertices(shape), chunk)
@@ -93,7 +104,19 @@ def stream_vtk(
 
 def stream_ply(shape: Shape, chunk: int = ROWS_A_CHUNK) -> Iterator[bytes]:
     """ASCII PLY of a surface (``stream`` refuses a curve): double-precision x y z vertices,
-    triangle faces."""
+    triangle faces; of a point set, vertices with their ``weight`` and no faces."""
+    if shape.weights is not None:
+        yield (
+            "ply\nformat ascii 1.0\ncomment written by currents-service: a point set\n"
+            f"element vertex {shape.n_vertices}\nproperty double x\nproperty double y\nproperty double z\n"
+            "property double weight\nend_header\n"
+        ).encode()
+        for i in range(0, shape.n_vertices, chunk):
+            v = np.zeros((min(chunk, shape.n_vertices - i), 4))
+            v[:, : shape.dim] = shape.vertices[i : i + chunk]
+            v[:, 3] = shape.weights[i : i + chunk]
+            yield "".join(" ".join(_number(c) for c in row) + "\n" for row in v).encode()
+        return
     yield (
         "ply\nformat ascii 1.0\ncomment written by currents-service\n"
         f"element vertex {shape.n_vertices}\nproperty double x\nproperty double y\nproperty double z\n"
@@ -102,6 +125,13 @@ def stream_ply(shape: Shape, chunk: int = ROWS_A_CHUNK) -> Iterator[bytes]:
     yield from _points(shape, chunk)
     yield from _cells(shape.elements, chunk)
 
+
+# what a format cannot hold, and where to turn instead
+NO_OUTPUT = {
+    ("curve", "ply"): "PLY output holds surfaces and point sets: ask for format=json or vtk for a curve",
+    ("points", "vtk"): "VTK output holds surfaces and curves: ask for format=json or ply for a point set "
+    "(they keep its weights)",
+}
 
 MEDIA_TYPES = {"json": "application/json", "vtk": "application/octet-stream", "ply": "application/octet-stream"}
 
@@ -112,10 +142,12 @@ def stream(shape: Shape, fmt: str, curve_cells: str = "lines") -> tuple[Iterator
     if fmt == "json":
         return stream_json(shape), MEDIA_TYPES[fmt]
     if fmt == "vtk":
+        if shape.kind == "points":
+            raise ValueError(NO_OUTPUT[("points", "vtk")])
         return stream_vtk(shape, curve_cells), MEDIA_TYPES[fmt]
     if fmt == "ply":
-        if shape.kind != "surface":
-            raise ValueError("PLY output holds surfaces: write a curve as json or vtk")
+        if shape.kind == "curve":
+            raise ValueError(NO_OUTPUT[("curve", "ply")])
         return stream_ply(shape), MEDIA_TYPES[fmt]
     raise ValueError(f"unknown geometry format {fmt!r}: expected one of {', '.join(GEOMETRY_FORMATS)}")
 

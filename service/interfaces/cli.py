@@ -18,7 +18,7 @@ from ..domain.metrics import GRADIENTS, MetricSpec
 
 def _metric_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("metric (api.md's metric object)")
-    g.add_argument("--metric", choices=schema.METRICS, default=None)
+    g.add_argument("--metric", choices=schema.METRICS, default=None, help="default: currents (measure for point sets)")
     g.add_argument("--kernel", choices=schema.KERNELS, default=None)
     g.add_argument(
         "--lengthscale",
@@ -57,7 +57,8 @@ def _metric_options(p: argparse.ArgumentParser) -> None:
 
 def _spec(args, paths: list[str]) -> MetricSpec:
     """The metric of the options; without --lengthscale, the one suggested by the diameters of
-    the shapes in ``paths`` (said on stderr)."""
+    the shapes in ``paths`` (said on stderr); without --metric, currents, or measure for
+    point sets."""
     if args.lengthscale is None:
         from ..domain.shapes import suggested_lengthscales
 
@@ -69,8 +70,11 @@ def _spec(args, paths: list[str]) -> MetricSpec:
             "docs/metrics.md, 'Choosing a lengthscale')",
             file=sys.stderr,
         )
+    metric = args.metric
+    if metric is None and paths and all(_read(p).kind == "points" for p in paths):
+        metric = "measure"
     obj = {
-        "metric": args.metric,
+        "metric": metric,
         "kernel": args.kernel,
         "orientation": args.orientation,
         "normal_lengthscale": args.normal_lengthscale,

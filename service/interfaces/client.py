@@ -89,9 +89,12 @@ _REGISTRATION_FIELDS = {f.name for f in dataclasses.fields(Registration)}
 
 
 def _is_arrays(shape: Any) -> bool:
-    """Whether ``shape`` is one shape given as ``(vertices, cells)`` arrays."""
-    return (isinstance(shape, tuple) and len(shape) == 2 and all(isinstance(a, np.ndarray) for a in shape)) or (
-        hasattr(shape, "vertices") and hasattr(shape, "faces")
+    """Whether ``shape`` is one shape given as ``(vertices, cells)`` arrays (a point set:
+    ``(points, weights)``, or a points array alone)."""
+    return (
+        (isinstance(shape, tuple) and len(shape) == 2 and all(isinstance(a, np.ndarray) for a in shape))
+        or (hasattr(shape, "vertices") and hasattr(shape, "faces"))
+        or (isinstance(shape, np.ndarray) and shape.ndim == 2)
     )
 
 
@@ -139,7 +142,7 @@ class Client:
     def ref(self, shape: Any) -> str:
         """The id of ``shape``, given as an id, a record (what ``upload`` and ``shapes``
         return), a file path (a ``Path``, or a string naming an existing file), a
-        ``trimesh.Trimesh`` or ``(vertices, cells)`` arrays: files, meshes and arrays are
+        ``trimesh.Trimesh``, ``(vertices, cells)`` arrays or a point set's arrays: files, meshes and arrays are
         uploaded first (the store keeps one copy of the same content)."""
         if isinstance(shape, dict):
             return str(shape["id"])
@@ -150,20 +153,29 @@ class Client:
         raise TypeError(f"a shape is an id, a record, a path, a trimesh mesh or (vertices, cells); not {type(shape)}")
 
     def upload(self, shape, name: str | None = None) -> dict:
-        """Upload a file path, a ``trimesh.Trimesh``, or ``(vertices, faces | edges)``
-        arrays (edges when the second array has 2 columns); the shape record."""
+        """Upload a file path, a ``trimesh.Trimesh``, ``(vertices, faces | edges)`` arrays
+        (edges when the second array has 2 columns), or a point set: ``(points, weights)``
+        (the second array one-dimensional) or a points array alone; the shape record."""
         if isinstance(shape, (str, Path)):
             path = Path(shape)
             data = {"name": name} if name else {}
             r = self.http.post("/shapes", files={"file": (path.name, path.read_bytes())}, data=data)
         elif hasattr(shape, "vertices") and hasattr(shape, "faces"):  # a trimesh.Trimesh
-            body = {"vertices": np.asarray(shape.vertices).tolist(), "faces": np.asarray(shape.faces).tolist()}
+            body: dict[str, Any] = {
+                "vertices": np.asarray(shape.vertices).tolist(),
+                "faces": np.asarray(shape.faces).tolist(),
+            }
             r = self.http.post("/shapes", json={**body, **({"name": name} if name else {})})
         else:
-            vertices, cells = shape
-            cells = np.asarray(cells)
-            key = "edges" if cells.ndim == 2 and cells.shape[1] == 2 else "faces"
-            body = {"vertices": np.asarray(vertices, dtype=float).tolist(), key: cells.tolist()}
+            vertices, cells = (shape, None) if isinstance(shape, np.ndarray) else shape
+            cells = None if cells is None else np.asarray(cells)
+            if cells is None or cells.ndim == 1:  # a point set, with its weights or 1 each
+                body = {"points": np.asarray(vertices, dtype=float).tolist()}
+                if cells is not None:
+                    body["weights"] = cells.astype(float).tolist()
+            else:
+                key = "edges" if cells.ndim == 2 and cells.shape[1] == 2 else "faces"
+                body = {"vertices": np.asarray(vertices, dtype=float).tolist(), key: cells.tolist()}
             r = self.http.post("/shapes", json={**body, **({"name": name} if name else {})})
         return self._check(r).json()
 
@@ -186,8 +198,11 @@ class Client:
         return result
 
     def geometry(self, shape_id: str) -> tuple[np.ndarray, np.ndarray]:
-        """(vertices (n, d), faces or edges (m, k)) of a stored shape, in upload order."""
+        """(vertices (n, d), faces or edges (m, k)) of a stored shape, in upload order; a
+        point set's (points (n, d), weights (n,))."""
         body = self._check(self.http.get(f"/shapes/{shape_id}/geometry")).json()
+        if "points" in body:
+            return np.asarray(body["points"], float), np.asarray(body["weights"], float)
         return np.asarray(body["vertices"], float), np.asarray(body.get("faces") or body.get("edges"), np.int64)
 
     def delete(self, shape_id: str) -> None:

@@ -180,6 +180,16 @@ def gradient(
     from matplotlib import cm, colors
 
     scale = colors.Normalize(vmin=0.0, vmax=float(norm.max()) or 1.0)
+    if cells.shape[1] == 1 and (vertices.shape[1] == 2 or not np.any(vertices[:, 2])):  # a planar point set
+        plt, fig = _figure()
+        ax = fig.add_subplot(1, 1, 1)
+        if target is not None:
+            _outline(ax, np.asarray(target[0], float), target[1], color="0.6", alpha=0.5, lw=1.0)
+        dots = ax.scatter(vertices[:, 0], vertices[:, 1], c=norm, cmap="inferno", norm=scale, s=14)
+        ax.set_aspect("equal", adjustable="datalim")
+        fig.colorbar(dots, ax=ax, label="gradient norm")
+        ax.set_title(title)
+        return _png(plt, fig, path)
     if cells.shape[1] == 2:
         from matplotlib.collections import LineCollection
 
@@ -208,9 +218,15 @@ def gradient(
         ax = fig.add_subplot(1, len(directions), k + 1, projection="3d")
         if target is not None:
             w = in_3d(np.asarray(target[0], float))
-            ax.plot_trisurf(w[:, 0], w[:, 1], w[:, 2], triangles=target[1], color="0.7", alpha=0.15, linewidth=0)
-        surf = ax.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=cells, shade=False, linewidth=0)
-        surf.set_facecolors(cm.inferno(scale(face_values)))
+            if np.shape(target[1])[1] == 1:
+                ax.scatter(w[:, 0], w[:, 1], w[:, 2], color="0.6", alpha=0.3, s=4)
+            else:
+                ax.plot_trisurf(w[:, 0], w[:, 1], w[:, 2], triangles=target[1], color="0.7", alpha=0.15, linewidth=0)
+        if cells.shape[1] == 1:  # a point set: its points coloured
+            ax.scatter(v[:, 0], v[:, 1], v[:, 2], c=cm.inferno(scale(norm)), s=10, depthshade=False)
+        else:
+            surf = ax.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=cells, shade=False, linewidth=0)
+            surf.set_facecolors(cm.inferno(scale(face_values)))
         ax.set_box_aspect(np.maximum(np.ptp(v, axis=0), 1e-9 * np.ptp(v).max()))  # true proportions
         if len(directions) > 1:
             ax.view_init(elev=elev, azim=azim)
@@ -342,11 +358,16 @@ def overlay(
 
 
 def _outline(ax, vertices: np.ndarray, cells: np.ndarray, **style) -> None:
-    """A shape's edges (a surface's: its triangles' sides) in its first two coordinates."""
+    """A shape's edges (a surface's: its triangles' sides; a point set's points) in its first
+    two coordinates."""
     from matplotlib.collections import LineCollection
 
     c = np.asarray(cells)
-    edges = c if c.shape[1] == 2 else np.concatenate([c[:, [0, 1]], c[:, [1, 2]], c[:, [2, 0]]])
     color, alpha, lw = style["color"], style["alpha"], style["lw"]
+    if c.shape[1] == 1:  # a point set: its points
+        ax.scatter(vertices[c[:, 0], 0], vertices[c[:, 0], 1], color=color, alpha=alpha, s=4 * lw + 2, linewidths=0)
+        ax.autoscale()
+        return
+    edges = c if c.shape[1] == 2 else np.concatenate([c[:, [0, 1]], c[:, [1, 2]], c[:, [2, 0]]])
     ax.add_collection(LineCollection(vertices[edges][:, :, :2], colors=color, alpha=alpha, linewidths=lw))
     ax.autoscale()

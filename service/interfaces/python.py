@@ -12,20 +12,25 @@ import numpy as np
 from ..compute import engine
 from ..compute.device import Device, default_device
 from ..compute.matrix import compute_matrix
-from ..domain.shapes import Shape, from_arrays
+from ..domain.shapes import Shape, from_arrays, from_points
 from ..formats.readers import read_shape
 
 
 def as_shape(obj) -> Shape:
-    """A Shape from a path, a trimesh mesh, (vertices, cells) arrays, or a Shape."""
+    """A Shape from a path, a trimesh mesh, (vertices, cells) arrays, a point set as
+    (points (n, d), weights (n,)) or points (n, d) alone (unit weights), or a Shape."""
     if isinstance(obj, Shape):
         return obj
     if isinstance(obj, (str, Path)):
         return read_shape(obj)
     if hasattr(obj, "vertices") and hasattr(obj, "faces"):
         return from_arrays(np.asarray(obj.vertices), faces=np.asarray(obj.faces))
+    if isinstance(obj, np.ndarray):
+        return from_points(obj)
     vertices, cells = obj
     cells = np.asarray(cells)
+    if cells.ndim == 1:
+        return from_points(vertices, cells)
     if cells.ndim == 2 and cells.shape[1] == 2:
         return from_arrays(vertices, edges=cells)
     return from_arrays(vertices, faces=cells)

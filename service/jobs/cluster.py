@@ -65,17 +65,19 @@ def run_tile(
     return values, time.perf_counter() - t0
 
 
-ShapeTuple = tuple[np.ndarray, np.ndarray, str, int]  # vertices, elements, kind, input_dim
+# vertices, elements, kind, input_dim, weights (a point set's; None for other kinds)
+ShapeTuple = tuple[np.ndarray, np.ndarray, str, int, np.ndarray | None]
 
 
 def _shape(t: ShapeTuple):
     from ..domain.shapes import Shape
 
-    return Shape(t[0], t[1], t[2], t[3])
+    return Shape(t[0], t[1], t[2], t[3], weights=t[4])
 
 
 def _tuple(shape) -> ShapeTuple:
-    return (np.asarray(shape.vertices), np.asarray(shape.elements), shape.kind, shape.input_dim)
+    weights = None if shape.weights is None else np.asarray(shape.weights)
+    return (np.asarray(shape.vertices), np.asarray(shape.elements), shape.kind, shape.input_dim, weights)
 
 
 def run_atlas_group(

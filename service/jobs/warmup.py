@@ -16,12 +16,13 @@ import numpy as np
 from ..compute import engine
 from ..compute.device import Device
 from ..domain.errors import CurrentsError
-from ..domain.shapes import Shape, from_arrays
+from ..domain.shapes import Shape, from_arrays, from_points
 
 # what a default request computes: the default metric in the precisions `auto` may use,
 # with the source's gradient (the API's default) and without (matrices)
 WARM_PRECISIONS = ("single", "double")
 WARM_GRADIENTS = ("source", "none")
+DEFAULT_METRIC = {"points": "measure"}  # the metric a kind is compared by when currents do not apply
 
 
 def probe(kind: str, dim: int) -> Shape | None:
@@ -35,6 +36,8 @@ def probe(kind: str, dim: int) -> Shape | None:
             return from_arrays(x, edges=np.array([[0, 1], [1, 3]]))
         if kind == "surface":
             return from_arrays(x, faces=np.array([[0, 1, 2], [1, 3, 2]]))
+        if kind == "points":
+            return from_points(x)
     except CurrentsError:
         pass
     return None
@@ -52,7 +55,7 @@ def warm(device: Device, kinds: Iterable[tuple[str, int]], stop: threading.Event
             for gradient in WARM_GRADIENTS:
                 if stop.is_set():
                     return done
-                metric = {"lengthscale": 1.0, "precision": precision}
+                metric = {"metric": DEFAULT_METRIC.get(kind, "currents"), "lengthscale": 1.0, "precision": precision}
                 engine.squared_distance(shape, shape, metric, gradient=gradient, device=device)
                 done += 1
     return done

@@ -30,7 +30,8 @@ CREATE TABLE IF NOT EXISTS shapes (
     diameter     REAL NOT NULL DEFAULT 0,
     created_at   TEXT NOT NULL,
     vertices     BLOB NOT NULL,
-    elements     BLOB NOT NULL
+    elements     BLOB NOT NULL,
+    weights      BLOB
 );
 CREATE TABLE IF NOT EXISTS representations (
     shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
@@ -175,11 +176,19 @@ def _shape_diameters(c: sqlite3.Connection) -> None:
         c.execute("UPDATE shapes SET diameter = ? WHERE id = ?", (diameter_of(_array(blob)), sid))
 
 
+def _point_weights(c: sqlite3.Connection) -> None:
+    """Version 4 -> 5: a point set keeps its weights (``weights``, .npy; NULL for surfaces
+    and curves, which every earlier shape is)."""
+    if "weights" not in {r[1] for r in c.execute("PRAGMA table_info(shapes)")}:
+        c.execute("ALTER TABLE shapes ADD COLUMN weights BLOB")
+
+
 MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (
     _catch_up_unversioned,
     _bind_job_metrics,
     _job_checkpoints,
     _shape_diameters,
+    _point_weights,
 )
 VERSION = len(MIGRATIONS)
 

@@ -64,7 +64,7 @@ class ShapeRecords:
             with conn:  # one transaction
                 conn.execute(
                     "INSERT INTO shapes (id, name, kind, dim, input_dim, n_vertices, n_elements, dropped,"
-                    " diameter, created_at, vertices, elements) VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
+                    " diameter, created_at, vertices, elements, weights) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
                     (
                         sid,
                         None,
@@ -78,6 +78,7 @@ class ShapeRecords:
                         now,
                         _blob(shape.vertices),
                         _blob(shape.elements),
+                        None if shape.weights is None else _blob(shape.weights),
                     ),
                 )
                 for name, el in representations.items():  # one blob pair at a time: a large mesh's
@@ -208,6 +209,7 @@ class ShapeRecords:
             kind=row["kind"],
             input_dim=row["input_dim"],
             dropped=row["dropped"],
+            weights=None if row["weights"] is None else _array(row["weights"]),
         )  # no name: a name is an owner's label (``label``), the content is everyone's
         for rep in conn.execute("SELECT name, points, attrs FROM representations WHERE shape_id = ?", (sid,)):
             geometry.attach(shape, rep["name"], _array(rep["points"]), _array(rep["attrs"]))

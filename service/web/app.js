@@ -326,9 +326,10 @@ async function showRegistration(result, sources, targets) {
   await view(layers);
 }
 
-// a template object's geometry for the viewer: (m, d) vertices and its faces or edges
+// a template object's geometry for the viewer: (m, d) vertices and its faces or edges (a
+// point set's elements are its points, one index each)
 function geometryOf(vertices, elements) {
-  if (!elements.length) return { vertices };
+  if (!elements.length || elements[0].length === 1) return { vertices };
   return elements[0].length === 3 ? { vertices, faces: elements } : { vertices, edges: elements };
 }
 

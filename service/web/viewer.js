@@ -76,7 +76,7 @@ export class Viewer {
   // arrows (n, d) drawn from each vertex, scaled so that the longest is a tenth of the shape.
   async add(shape, options = {}) {
     const g = typeof shape === "string" ? await this.geometry(shape) : shape;
-    const vertices = (options.vertices || g.vertices).map(xyz);
+    const vertices = (options.vertices || g.vertices || g.points).map(xyz); // a point set's JSON: points
     const position = new T.Float32BufferAttribute(vertices.flat(), 3);
     const geometry = new T.BufferGeometry();
     geometry.setAttribute("position", position);
