@@ -333,3 +333,25 @@ def test_the_pictures_draw_point_sets(client, dim, tmp_path):
     job = client.post("/registrations", json=reg).json()["job_id"]
     assert wait(client, job, timeout=120)["status"] == "succeeded"
     assert client.get(f"/jobs/{job}/overlay.png").status_code == 200
+
+
+def test_a_tolerance_skips_far_points_within_its_budget():
+    rng = np.random.default_rng(14)
+    x = 10 * rng.normal(size=(20000, 3))  # spread out against the lengthscale: most pairs are far
+    w = rng.uniform(0.2, 2.0, len(x))
+    S, T = from_points(x, w), from_points(x + 0.05 * rng.normal(size=x.shape), w)
+    metric = {"metric": "measure", "lengthscale": 0.3, "precision": "double"}
+    exact = engine.squared_distance(S, T, metric, gradient="none")
+    cut = engine.squared_distance(S, T, {**metric, "tolerance": 1e-6}, gradient="none")
+    assert cut.error_bound > exact.error_bound  # pairs were skipped, and counted in the bound
+    assert abs(cut.squared_distance - exact.squared_distance) <= cut.error_bound
+    assert cut.error_bound <= 1e-6 * sum(exact.self_energies) + exact.error_bound
+
+
+def test_a_point_set_crosses_to_dask_workers_with_its_weights():
+    from service.jobs.cluster import _shape, _tuple
+
+    shape = from_points(*_cloud(12, 2, seed=16))
+    back = _shape(_tuple(shape))
+    assert back.kind == "points" and back.content_hash() == shape.content_hash()
+    np.testing.assert_array_equal(back.weights, shape.weights)
