@@ -55,3 +55,27 @@ def test_hippocampus_surfaces(spec, collection, device):
 def test_starmen(collection, device):
     s = collection.starmen
     _check(read_shape(s[0]), read_shape(s[1]), {"metric": "normal_cycles", "lengthscale": 0.3}, device)
+
+
+@pytest.mark.parametrize(
+    "spec", [{"metric": "measure", "lengthscale": 5.0}, {"metric": "measure", "lengthscale": [8.0, 2.0]}]
+)
+def test_hippocampus_vertices_as_measures(spec, collection, device):
+    """A surface's vertices as a point set (each of weight 1, or its share of the area)."""
+    from service.domain.shapes import from_points
+
+    a, b = read_shape(collection.hippocampi[0]), read_shape(collection.hippocampi[1])
+    for weights in (lambda s: None, lambda s: _vertex_areas(s)):
+        pa, pb = from_points(a.vertices, weights(a)), from_points(b.vertices, weights(b))
+        want, scale = ref.squared_distance(spec, (pa.vertices, pa.weights), (pb.vertices, pb.weights))
+        r = engine.squared_distance(pa, pb, dict(spec, precision="double"), gradient="source", device=device)
+        assert abs(r.squared_distance - want) <= r.error_bound <= 1e-11 * scale
+
+
+def _vertex_areas(s):
+    """A third of each face's area at each of its corners: (n,)."""
+    x, f = s.vertices, s.elements
+    area = 0.5 * np.linalg.norm(np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]]), axis=1)
+    out = np.zeros(len(x))
+    np.add.at(out, f.ravel(), np.repeat(area / 3, 3))
+    return out
