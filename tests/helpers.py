@@ -105,6 +105,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def serve_command(port: int) -> list[str]:
+    """``currents serve`` on ``port`` as a command line of this Python."""
+    return [sys.executable, "-m", "service", "serve", "--port", str(port)]
+
+
 class Server:
     """``currents serve`` in a process of its own on ``port``; with CURRENTS_TLS_CERT in
     ``env``, over HTTPS, that certificate trusted by ``get``."""
@@ -121,16 +126,7 @@ class Server:
     def __enter__(self):
         env = dict(os.environ, CURRENTS_DATA_DIR=str(self.data_dir), **self.env)
         self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "service",
-                "serve",
-                "--port",
-                str(self.port),
-                "--log-level",
-                "warning",
-            ],
+            [*serve_command(self.port), "--log-level", "warning"],
             env=env,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -159,16 +155,7 @@ def serve_and_exit(env: dict, data_dir, read_only=False) -> subprocess.Completed
     """``currents serve`` with ``env``, for one that is expected to refuse to start (60 s at
     most); ``read_only``: its data directory mounted read-only
     (a bind mount in a mount namespace of its own, as root; file modes otherwise)."""
-    cmd = [
-        sys.executable,
-        "-m",
-        "service",
-        "serve",
-        "--port",
-        str(free_port()),
-        "--data-dir",
-        str(data_dir),
-    ]
+    cmd = [*serve_command(free_port()), "--data-dir", str(data_dir)]
     if read_only:
         data_dir.mkdir(parents=True, exist_ok=True)
         if os.geteuid() == 0:  # root writes through file modes

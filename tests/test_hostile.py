@@ -7,7 +7,6 @@ import json
 import logging
 import sqlite3
 import subprocess
-import sys
 import time
 
 import numpy as np
@@ -20,7 +19,7 @@ from service.domain.errors import CurrentsError
 from service.settings import Settings
 
 from factories import deform, ellipse, icosphere
-from helpers import PROBLEM, Server, assert_problem, free_port, submit_matrix, upload_arrays, wait
+from helpers import PROBLEM, Server, assert_problem, free_port, serve_and_exit, submit_matrix, upload_arrays, wait
 
 TRI = {"vertices": [[0, 0, 1], [1, 0, 1], [0, 1, 1]], "faces": [[0, 1, 2]]}
 
@@ -319,21 +318,7 @@ def test_a_second_app_on_a_directory_in_use_is_refused(tmp_path):
 def test_a_second_server_process_exits_at_once_naming_the_first(tmp_path):
     with Server(tmp_path, free_port()) as first:
         t0 = time.monotonic()
-        out = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "service",
-                "serve",
-                "--port",
-                str(free_port()),
-                "--data-dir",
-                str(tmp_path),
-            ],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        out = serve_and_exit({}, tmp_path)
         assert out.returncode == 2 and time.monotonic() - t0 < 20
         assert (
             f"the data directory {tmp_path} is in use by another currents server (pid {first.proc.pid})" in out.stderr
