@@ -1,6 +1,8 @@
 """The Python client against a real uvicorn process (uploads of every kind, distance,
 matrix with progress, errors, keys), and the in-process API on trimesh meshes and arrays."""
 
+import time
+
 import numpy as np
 import pytest
 import trimesh
@@ -185,3 +187,45 @@ def test_the_client_and_the_in_process_api_take_point_sets_as_arrays(server, dev
     local = service.distance((x, w), y, metric)
     assert remote.squared_distance == pytest.approx(local.squared_distance, rel=1e-12)
     np.testing.assert_allclose(remote.source_gradient, local.source_gradient, rtol=1e-10, atol=1e-12)
+
+
+def test_the_client_lists_cancels_resumes_and_deletes_jobs(server, monkeypatch):
+    import service.interfaces.client as client_module
+
+    from helpers import endless_registration
+
+    x, e = ellipse(40)
+    with Client(server.url) as c:
+        a, b = c.upload((x, e)), c.upload((deform(x, 0.2, seed=9), e))
+        job = c.http.post("/registrations", json=endless_registration(a["id"], b["id"])).json()["job_id"]
+        assert job in [j["job_id"] for j in c.jobs()] and c.job(job)["kind"] == "registration"
+        assert c.cancel(job)["status"] in ("running", "cancelled", "queued")
+        for _ in range(200):
+            if c.job(job)["status"] == "cancelled":
+                break
+            time.sleep(0.05)
+        assert c.job(job)["status"] == "cancelled" and job in [j["job_id"] for j in c.jobs("cancelled")]
+        assert c.cancel(job)["status"] == "cancelled"  # an ended job is left as it is, not deleted
+        assert c.resume(job)["status"] in ("queued", "running")
+        c.delete_job(job)  # running again: cancelled, then deleted
+        with pytest.raises(ServiceError) as err:
+            c.job(job)
+        assert err.value.status == 404
+
+        # a caller that gives up while following (Ctrl-C) cancels the job it followed
+        def interrupted(seconds):
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(client_module.time, "sleep", interrupted)
+        metric = {"lengthscale": 0.05}
+        with pytest.raises(KeyboardInterrupt):
+            c.register(
+                a, b, metric, {"lengthscale": 0.1}, noise_std=0.001, max_iterations=100000, tolerance=0, progress=False
+            )
+        monkeypatch.undo()
+        newest = c.jobs()[0]
+        for _ in range(200):
+            if c.job(newest["job_id"])["status"] == "cancelled":
+                break
+            time.sleep(0.05)
+        assert newest["kind"] == "registration" and c.job(newest["job_id"])["status"] == "cancelled"

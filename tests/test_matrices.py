@@ -189,6 +189,9 @@ def test_bad_matrix_requests(tmp_path):
         assert done["status"] == "succeeded" and done["progress"]["total_pairs"] == 0
         assert c.get(f"/jobs/{job['job_id']}/result").json()["squared_distances"] == [[0.0]]
         assert_problem(c.get(f"/jobs/{job['job_id']}/result", params={"format": "xlsx"}), 422)
+        kept = c.delete(f"/jobs/{job['job_id']}", params={"cancel_only": "true"})
+        assert kept.status_code == 200 and kept.json()["status"] == "succeeded"  # a cancel leaves an ended job
+        assert c.get(f"/jobs/{job['job_id']}/result").status_code == 200
         assert c.delete(f"/jobs/{job['job_id']}").status_code == 204  # an ended job is deleted (once a 409)
 
 

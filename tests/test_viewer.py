@@ -170,6 +170,11 @@ def test_the_atlas_in_the_viewer_its_modes_slider_and_the_jobs_list(tmp_path, br
         browser.find_element(By.CSS_SELECTOR, row + " button[data-action='cancel']").click()
         wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, row + "[data-status='cancelled']"), timeout=30)
         assert httpx.get(f"{server.url}/jobs/{job}").json()["status"] == "cancelled"
+        browser.find_element(By.CSS_SELECTOR, row + " button[data-action='resume']").click()  # it runs again
+        wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, row + " button[data-action='cancel']"))
+        assert httpx.get(f"{server.url}/jobs/{job}").json()["status"] in ("queued", "running")
+        browser.find_element(By.CSS_SELECTOR, row + " button[data-action='cancel']").click()
+        wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, row + "[data-status='cancelled']"), timeout=30)
         browser.find_element(By.CSS_SELECTOR, row + " button[data-action='delete']").click()
         wait_until(browser, lambda d: not d.find_elements(By.CSS_SELECTOR, row))
         assert httpx.get(f"{server.url}/jobs/{job}").status_code == 404

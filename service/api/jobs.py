@@ -89,11 +89,21 @@ def get_job(job: StoredJob):
     response_model=JobStatus,
     responses={204: {"description": "an ended job, deleted with its result"}},
 )
-def cancel_job(job: StoredJob, ctx: Context):
+def cancel_job(
+    job: StoredJob,
+    ctx: Context,
+    cancel_only: Annotated[
+        bool, Query(description="true: cancel a queued or running job, and leave an ended one as it is (200)")
+    ] = False,
+):
     """Cancel a queued or running job (the runner stops at its next tile, within a second or
     so; a registration at its next time step) and answer its status; delete an ended job
-    (succeeded, failed or cancelled) with its result and answer 204."""
+    (succeeded, failed or cancelled) with its result and answer 204, unless ``cancel_only``
+    (then its status, unchanged: a client that cancels cannot delete a job that ended
+    meanwhile)."""
     if job["status"] not in ("queued", "running") or not ctx.jobs.cancel(job["id"]):
+        if cancel_only:
+            return _status(_current(ctx, job["id"]))
         if not ctx.store.delete_job(job["id"]):
             raise Conflict(f"job {job['id']} changed while it was being deleted: try again", code="job-busy")
         return Response(status_code=204)

@@ -277,7 +277,7 @@ class Client:
 
     def _follow(self, job_id: str, unit: str, progress: bool, poll: float) -> dict:
         """Poll a job until it ends, with a tqdm bar (notebook-aware); its last status, or
-        ServiceError when it did not succeed."""
+        ServiceError when it did not succeed. Interrupted (Ctrl-C), it cancels the job."""
         bar = None
         try:
             while True:
@@ -299,12 +299,53 @@ class Client:
                 if job["status"] in ("succeeded", "failed", "cancelled"):
                     break
                 time.sleep(poll)
+        except KeyboardInterrupt:  # the caller gave up on it: so does the service
+            self.cancel(job_id)
+            raise
         finally:
             if bar is not None:
                 bar.close()
         if job["status"] != "succeeded":
             raise ServiceError(409, f"job-{job['status']}", job.get("error") or f"job {job_id} {job['status']}", job)
         return job
+
+    # ------------------------------------------------------------ jobs
+
+    def jobs(self, status: str | None = None) -> list[dict]:
+        """Every job the key sees (GET /jobs, all pages), newest first; only those of
+        ``status`` (queued, running, succeeded, failed, cancelled) when given."""
+        out: list[dict] = []
+        params: dict[str, Any] = {"limit": 1000, **({"status": status} if status else {})}
+        while True:
+            page = self._check(self.http.get("/jobs", params=params)).json()
+            out.extend(page["jobs"])
+            if page["next_cursor"] is None:
+                return out
+            params["cursor"] = page["next_cursor"]
+
+    def job(self, job_id: str) -> dict:
+        """A job's status (GET /jobs/{id})."""
+        result: dict = self._check(self.http.get(f"/jobs/{job_id}")).json()
+        return result
+
+    def cancel(self, job_id: str) -> dict:
+        """Cancel a queued or running job; its status (an ended job is left as it is)."""
+        result: dict = self._check(self.http.delete(f"/jobs/{job_id}", params={"cancel_only": "true"})).json()
+        return result
+
+    def resume(self, job_id: str) -> dict:
+        """Queue a failed or cancelled job again, from its finished tiles or checkpoint."""
+        result: dict = self._check(self.http.post(f"/jobs/{job_id}/resume")).json()
+        return result
+
+    def delete_job(self, job_id: str, timeout: float = 60.0) -> None:
+        """Delete a job with its result; a queued or running one is cancelled first (and
+        deleted once it has stopped, within ``timeout`` seconds)."""
+        deadline = time.monotonic() + timeout
+        while self._check(self.http.delete(f"/jobs/{job_id}")).status_code != 204:
+            if time.monotonic() > deadline:
+                raise ServiceError(409, "job-busy", f"job {job_id} did not stop within {timeout:g} s", {})
+            time.sleep(0.05)
 
     def register(
         self,

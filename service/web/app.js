@@ -381,7 +381,7 @@ async function drawAtlas(frame = false) {
 }
 
 async function cancelRegistration() {
-  if (registering) await api(`/jobs/${registering}`, { method: "DELETE" });
+  if (registering) await api(`/jobs/${registering}?cancel_only=true`, { method: "DELETE" });
 }
 
 async function atlas() {
@@ -461,7 +461,8 @@ async function jobs() {
       actions.appendChild(b);
     };
     const running = ["queued", "running"].includes(j.status);
-    if (running) button("cancel", () => api(`/jobs/${j.job_id}`, { method: "DELETE" }));
+    // cancel_only: a job that ended since the list was drawn is left, not deleted
+    if (running) button("cancel", () => api(`/jobs/${j.job_id}?cancel_only=true`, { method: "DELETE" }));
     if (["failed", "cancelled"].includes(j.status)) {
       button("resume", () => api(`/jobs/${j.job_id}/resume`, { method: "POST" }));
     }
