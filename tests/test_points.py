@@ -355,3 +355,18 @@ def test_a_point_set_crosses_to_dask_workers_with_its_weights():
     back = _shape(_tuple(shape))
     assert back.kind == "points" and back.content_hash() == shape.content_hash()
     np.testing.assert_array_equal(back.weights, shape.weights)
+
+
+def test_a_spectral_distance_of_point_sets_and_its_gradients():
+    (x, wx), (y, wy) = _cloud(80, 3, seed=17), _cloud(60, 3, seed=18, shift=0.2)
+    S, T = from_points(x, wx), from_points(y, wy)
+    metric = {"metric": "measure", "lengthscale": 0.5}
+    spectral = engine.squared_distance(S, T, {**metric, "method": "spectral"}, gradient="both")
+    exact = engine.squared_distance(S, T, {**metric, "precision": "double"}, gradient="both")
+    want = ref.squared_distance(metric, (x, wx), (y, wy))[0]
+    assert abs(spectral.squared_distance - want) <= spectral.error_bound + spectral.error_estimate
+    for got, expected in (
+        (spectral.source_gradient, exact.source_gradient),
+        (spectral.target_gradient, exact.target_gradient),
+    ):
+        assert np.abs(got - expected).max() <= 1e-7 * np.abs(expected).max()

@@ -115,3 +115,33 @@ def test_a_spectral_matrix_too_large_to_hold_says_which_limit():
     assert spectral.fits([one] * 10, bound, features=3) is None
     assert "GiB of coefficients, more than 2 GiB" in spectral.fits([one] * 50, bound, features=3)
     assert "modes, more than" in spectral.fits([one], bind({"lengthscale": 0.01}, one, one))
+
+
+@pytest.mark.parametrize("metric", METRICS, ids=lambda m: f"{m['metric']}-{m['lengthscale']}")
+@pytest.mark.parametrize("case", ["surface", "open-surface", "planar-curve", "space-curve"])
+def test_a_spectral_distance_and_its_gradients_against_the_reference(metric, case, device):
+    """squared_distance with method spectral: d^2 within its bound plus estimate of the
+    float64 reference; both gradients against the exact double-precision ones (which
+    tests/test_accuracy.py holds to central differences)."""
+    from service.compute import engine
+
+    S, T = _pairs()[case]
+    a, b = shape(*S), shape(*T)
+    r = engine.squared_distance(a, b, {**metric, "method": "spectral"}, gradient="both", device=device)
+    want, _ = ref.squared_distance(metric, S, T)
+    assert r.method == "spectral" and r.precision_used == "double"
+    assert abs(r.squared_distance - want) <= r.error_bound + r.error_estimate
+    exact = engine.squared_distance(a, b, {**metric, "precision": "double"}, gradient="both", device=device)
+    for got, expected in ((r.source_gradient, exact.source_gradient), (r.target_gradient, exact.target_gradient)):
+        assert np.abs(got - expected).max() <= 1e-7 * np.abs(expected).max()
+    assert r.to_dict()["method"] == "spectral" and r.to_dict()["error_estimate"] == r.error_estimate
+
+
+def test_a_spectral_distance_too_large_for_a_grid_says_so():
+    from service.compute import engine
+    from service.domain.errors import MetricError
+
+    x, e = ellipse(20)
+    far = x + 1e6  # the grid would need the extent over the lengthscale in modes an axis
+    with pytest.raises(MetricError, match="method spectral does not fit this pair"):
+        engine.squared_distance(shape(x, e), shape(far, e), {"lengthscale": 0.01, "method": "spectral"})

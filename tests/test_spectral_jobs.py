@@ -98,12 +98,18 @@ def test_the_python_api_follows_the_metrics_method(device):
     assert not np.array_equal(spectral, exact)  # another computation
 
 
-def test_a_distance_with_method_spectral_is_refused_by_name(client):
-    x, e = ellipse(20)
+def test_a_distance_with_method_spectral_through_http(client):
+    x, e = ellipse(40)
     a, b = (upload_arrays(client, deform(x, 0.2, seed=s), e)["id"] for s in range(2))
-    body = {"source": a, "target": b, "metric": {"lengthscale": 0.3, "method": "spectral"}}
-    problem = assert_problem(client.post("/distances", json=body), 422)
-    assert "method spectral applies to matrices" in problem["detail"]
+    body = {"source": a, "target": b, "metric": {"lengthscale": 0.3, "method": "spectral"}, "gradient": "both"}
+    spectral = client.post("/distances", json=body).json()
+    exact = client.post("/distances", json={**body, "metric": {"lengthscale": 0.3, "precision": "double"}}).json()
+    assert (spectral["method"], exact["method"]) == ("spectral", "exact") and exact["error_estimate"] is None
+    slack = spectral["error_bound"] + spectral["error_estimate"] + exact["error_bound"]
+    assert abs(spectral["squared_distance"] - exact["squared_distance"]) <= slack
+    for side in ("source_gradient", "target_gradient"):
+        got, want = np.asarray(spectral[side]), np.asarray(exact[side])
+        assert np.abs(got - want).max() <= 1e-8 * np.abs(want).max()
 
 
 def test_a_registration_with_method_spectral_is_refused_before_it_runs(client):
@@ -111,7 +117,7 @@ def test_a_registration_with_method_spectral_is_refused_before_it_runs(client):
     a, b = (upload_arrays(client, deform(x, 0.2, seed=s), e)["id"] for s in range(2))
     body = {"source": a, "target": b, "metric": {"lengthscale": 0.3, "method": "spectral"}}
     problem = assert_problem(client.post("/registrations", json={**body, "deformation": {"lengthscale": 0.5}}), 422)
-    assert "method spectral applies to matrices" in problem["detail"]
+    assert "method spectral applies to matrices, distances and queries" in problem["detail"]
 
 
 def test_the_cli_writes_which_method_computed_its_matrix(tmp_path):

@@ -62,7 +62,8 @@ def create_atlas_job(req: AtlasRequest, ctx: Context, caller: CallerDep):
     noise = [check_noise_std(v) for v in per_object(req.noise_std, n_objects, "noise_std values")]
     if any(s.method == "spectral" for s in specs):
         raise MetricError(
-            "method", "method spectral applies to matrices (POST /matrices) so far: an atlas's data terms are exact"
+            "method",
+            "method spectral applies to matrices, distances and queries so far: an atlas's data terms are exact",
         )
     subjects = [[visible_shape(ctx, caller, i) for i in s] for s in subject_ids]
     if template_ids is None:  # the largest subject stands in for the template in what is admitted

@@ -350,6 +350,14 @@ class DistanceResponse(BaseModel):
     )
     target_gradient_error_bound: float | None = Field(None, description="the same for target_gradient")
     precision_used: Literal["single", "double"] = Field(description="the precision the answer was computed in")
+    method: Literal["exact", "spectral"] = Field(
+        description="which computed it: the pair sums, or (metric method spectral) the shapes' Fourier coefficients"
+    )
+    error_estimate: float | None = Field(
+        None,
+        description="spectral only: the NUFFT's estimated error of squared_distance (an estimate, not a bound; "
+        "error_bound holds the rigorous part)",
+    )
     elapsed_ms: float
 
 

@@ -99,7 +99,8 @@ def create_registration_job(req: RegistrationRequest, ctx: Context, caller: Call
     bound = bind_objects(specs, sources, targets)  # checked here, once, as the deformation below
     if any(b.spec.method == "spectral" for b in bound):
         raise MetricError(
-            "method", "method spectral applies to matrices (POST /matrices) so far: a registration's data term is exact"
+            "method",
+            "method spectral applies to matrices, distances and queries so far: a registration's data term is exact",
         )
     deformation = Deformation.parse(req.deformation.model_dump())
     for sigma in noise:

@@ -68,6 +68,8 @@ class DistanceResult:
     gradient_error_bounds: tuple[float | None, float | None] = (None, None)
     precision_used: str = "single"
     self_terms_by_precision: dict[str, tuple[SelfTerm, SelfTerm]] = dataclasses.field(default_factory=dict)
+    method: str = "exact"  # or "spectral": from Fourier coefficients (spectral.py)
+    error_estimate: float | None = None  # spectral: the NUFFT's estimated error of squared_distance
 
     @property
     def self_energies(self) -> tuple[float, float]:
@@ -95,6 +97,8 @@ class DistanceResult:
             "source_gradient_error_bound": self.gradient_error_bounds[0],
             "target_gradient_error_bound": self.gradient_error_bounds[1],
             "precision_used": self.precision_used,
+            "method": self.method,
+            "error_estimate": self.error_estimate,
             "elapsed_ms": self.elapsed_ms,
         }
 
@@ -522,13 +526,9 @@ def squared_distance(
         raise ValueError(f"gradient must be one of {', '.join(GRADIENTS)}; got {gradient!r}")
     bound, ids, shapes = _prepare(source, target, metric)
     spec = bound.spec
-    if spec.method == "spectral":
-        raise MetricError(
-            "method",
-            "method spectral applies to matrices (POST /matrices) so far: a distance, its gradient and a "
-            "registration's data term are summed exactly (method exact or auto)",
-        )
     want = gradient_sides(gradient)
+    if spec.method == "spectral":
+        return _spectral_distance(bound, shapes, want, t0)
     dev = _device(device)
     if not isinstance(self_terms, dict):
         self_terms = {p: tuple(self_terms) for p in spec.precisions}
@@ -565,6 +565,52 @@ def squared_distance(
     )
 
 
+def _spectral_distance(
+    bound: BoundMetric, shapes: tuple[Shape, Shape], want: tuple[bool, bool], t0: float
+) -> DistanceResult:
+    """``squared_distance`` by the spectral path (the metric's method spectral): both shapes'
+    coefficients on one grid, d^2 from their dot products, the bound and the NUFFT's
+    estimate as a matrix entry's (``spectral.squared_distances``), and each gradient asked
+    for as the field of the difference of the two spectra at the side's elements
+    (``spectral.field_gradients``: d(<S,S> - 2 <S,T>)/dS = 2 d<S, S - T>/dS), taken to the
+    vertices by the exact chain rule. Nothing is cached: the self-terms are the grid's."""
+    from . import spectral
+
+    concrete = bound.with_precision("double")
+    plans = [concrete.plan(s) for s in shapes]
+    why = spectral.fits(list(shapes), concrete, features=max(spectral.features_of(p) for p in plans))
+    if why is not None:
+        raise MetricError("method", f"method spectral does not fit this pair: {why}; use method exact")
+    grid = spectral.grid_for(list(shapes), concrete)
+    transforms = spectral.Transforms(grid)
+    spectra = [spectral.spectrum(p, grid, transforms) for p in plans]
+    d2, bounds, estimates = spectral.squared_distances(spectra[:1], grid, columns=spectra[1:])
+    ss, tt = (float(s.vector @ s.vector) for s in spectra)
+    difference = spectra[0].vector - spectra[1].vector
+    grads: list[np.ndarray | None] = [None, None]
+    for side, (shape, plan_, sign) in enumerate(zip(shapes, plans, (1.0, -1.0))):
+        if want[side]:
+            fields = spectral.field_gradients(plan_, grid, sign * difference)
+            grads[side] = shape.full_gradient(plan_.vertex_gradient([2.0 * g for g in fields]))
+    terms = (
+        SelfTerm(ss, bound=spectral.pair_error(grid, spectra[0], spectra[0])[0]),
+        SelfTerm(tt, bound=spectral.pair_error(grid, spectra[1], spectra[1])[0]),
+    )
+    return DistanceResult(
+        concrete.spec.with_precision(bound.spec.precision),
+        float(d2[0, 0]),
+        grads[0],
+        grads[1],
+        1000.0 * (time.perf_counter() - t0),
+        terms,
+        2,
+        error_bound=float(bounds[0, 0]),
+        precision_used="double",
+        method="spectral",
+        error_estimate=float(estimates[0, 0]),
+    )
+
+
 def source_distances(
     pairs: Sequence[tuple[Shape, Shape]],
     metric: BoundMetric,
@@ -579,7 +625,7 @@ def source_distances(
     batch whose numbers do not fit a precision that precision auto tried first."""
     dev = _device(device)
     if metric.spec.method == "spectral":
-        raise MetricError("method", "method spectral applies to matrices (POST /matrices) so far")
+        raise MetricError("method", "method spectral applies to matrices, distances and queries so far")
     known = [{} if t is None else t for t in (target_terms or [None] * len(pairs))]
     if metric.spec.tolerance > 0:
         return [

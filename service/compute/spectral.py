@@ -60,11 +60,44 @@ def _dotdot(a: np.ndarray) -> np.ndarray:
     return np.asarray((a[:, :h, None] * a[:, None, h:]).reshape(len(a), h * h))
 
 
-# pair(a, b) = phi(a) . phi(b): the pairings a spectral representation applies to
+def _dot_vjp(a: np.ndarray, g: np.ndarray) -> np.ndarray:
+    return g
+
+
+def _varifold_unoriented_vjp(a: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """g (m, F) . d phi / d(u, w) of ``_varifold_unoriented``: (m, d + 1)."""
+    u, w = a[:, :-1], a[:, -1]
+    d = u.shape[1]
+    gu, gw = np.zeros_like(u), np.zeros_like(w)
+    f = 0
+    for i in range(d):
+        for j in range(i, d):
+            s = (1.0 if i == j else math.sqrt(2.0)) * g[:, f]
+            gw += s * u[:, i] * u[:, j]
+            gu[:, i] += s * w * u[:, j]
+            gu[:, j] += s * w * u[:, i]
+            f += 1
+    return np.concatenate([gu, gw[:, None]], axis=1)
+
+
+def _dotdot_vjp(a: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """g (m, h h) . d phi / d(a1, a2) of ``_dotdot``: (m, 2 h)."""
+    h = a.shape[1] // 2
+    G = g.reshape(len(a), h, h)
+    return np.concatenate([np.einsum("mab,mb->ma", G, a[:, h:]), np.einsum("mab,ma->mb", G, a[:, :h])], axis=1)
+
+
+# pair(a, b) = phi(a) . phi(b): the pairings a spectral representation applies to, each
+# feature map beside its vector-Jacobian product (a gradient on phi -> one on a)
 FEATURES: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "dot": _dot,
     "varifold_unoriented": _varifold_unoriented,
     "dotdot": _dotdot,
+}
+FEATURE_VJPS: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
+    "dot": _dot_vjp,
+    "varifold_unoriented": _varifold_unoriented_vjp,
+    "dotdot": _dotdot_vjp,
 }
 
 
@@ -281,6 +314,59 @@ def spectra(plans: Sequence[Plan], grid: Grid) -> list[Spectrum]:
     """``spectrum`` of every plan, with one set of transforms."""
     transforms = Transforms(grid)
     return [spectrum(p, grid, transforms) for p in plans]
+
+
+def frequencies(grid: Grid) -> np.ndarray:
+    """(K, dim) the integer frequencies of the kept modes (axis a of the cube: coordinate a,
+    as the transforms lay them out)."""
+    half = grid.modes // 2
+    indices = np.stack(np.unravel_index(grid.kept, (grid.modes,) * grid.dim), axis=1)
+    return np.asarray(np.asarray(indices, dtype=float) - half)
+
+
+def field_gradients(plan: Plan, grid: Grid, other: np.ndarray) -> list[np.ndarray]:
+    """d(v . other) / d(each term's element fields), (m_k, p + a) arrays, each divided by its
+    term's scale (the element gradients of the terms' own sums, which ``Plan.vertex_gradient``
+    scales), with v the ``spectrum`` vector of ``plan`` on ``grid`` and ``other`` a vector of
+    the same layout (another shape's, or a difference of two). For feature f of a term,
+    v . other / scale is sum_k sqrt(w_k / scale) Re(A_fk conj(o_fk)), so its derivatives at
+    an element's point x are the field F_f(x) = Re sum_k c_fk e^{i k x} (c = sqrt(w / scale)
+    conj(o)) and its gradient, one type-2 transform each (the derivative's coefficients
+    i k c); the point's gradient sums phi_f grad F_f, the attribute's is phi's VJP of F."""
+    import finufft
+
+    freq = frequencies(grid)
+    root = np.sqrt(grid.weights)
+    K, dim, cube = len(grid.kept), grid.dim, (grid.modes,) * grid.dim
+    step = 2.0 * math.pi / grid.period
+    out, at = [], 0
+    for term in plan.terms:
+        attrs, points = term.elements.attrs, term.elements.points
+        phi = FEATURES[term.kernel.pairing](attrs)
+        F = phi.shape[1]
+        block = other[at : at + 2 * F * K].reshape(F, 2, K)
+        at += 2 * F * K
+        if len(points) == 0:
+            out.append(np.zeros((0, points.shape[1] + attrs.shape[1])))
+            continue
+        transform = finufft.Plan(2, cube, n_trans=1 + dim, eps=grid.tolerance, isign=1)
+        x = step * (points - np.asarray(grid.centre))
+        transform.setpts(*(np.ascontiguousarray(x[:, a]) for a in range(dim)))
+        values = np.empty((F, len(points)))
+        slopes = np.zeros((len(points), dim))
+        for f in range(F):
+            c = root * (block[f, 0] - 1j * block[f, 1]) / math.sqrt(term.scale)
+            coefficients = np.zeros((1 + dim, grid.modes**dim), np.complex128)
+            coefficients[0, grid.kept] = c
+            for a in range(dim):
+                coefficients[1 + a, grid.kept] = c * (1j * freq[:, a])
+            out_f = transform.execute(coefficients.reshape(1 + dim, *cube))
+            fields = np.asarray(out_f).reshape(1 + dim, len(points)).real
+            values[f] = fields[0]
+            slopes += phi[:, f, None] * (step * fields[1:].T)
+        ga = FEATURE_VJPS[term.kernel.pairing](attrs, values.T)
+        out.append(np.concatenate([slopes, ga], axis=1))
+    return out
 
 
 def pair_error(grid: Grid, s: Spectrum, t: Spectrum) -> tuple[float, float]:

@@ -172,9 +172,10 @@ class _Metric(BaseModel):
     tolerance: Tolerance = Field(0.0)
     method: Method = Field(
         "auto",
-        description="exact: the pair sums; spectral (matrices of gaussian kernels, pairings that are sums of "
-        "products): Fourier coefficients, error_bound rigorous and error_estimate the NUFFT's; auto: spectral "
-        "where the cost model says it is faster and its bound holds, else exact (docs/metrics.md)",
+        description="exact: the pair sums; spectral (gaussian kernels, pairings that are sums of products; "
+        "matrices, queries and distances with their gradients): Fourier coefficients, error_bound rigorous and "
+        "error_estimate the NUFFT's; auto: for matrices and queries spectral where the cost model says it is "
+        "faster and its bound holds, else exact; distances exact (docs/metrics.md)",
     )
 
     @model_validator(mode="after")

@@ -51,7 +51,7 @@ def _metric_options(p: argparse.ArgumentParser) -> None:
         choices=schema.METHODS,
         default=None,
         help="default auto: matrices by Fourier coefficients where that is faster (gaussian kernels; "
-        "docs/metrics.md), else the exact sums; distances are exact",
+        "docs/metrics.md), else the exact sums; distances exact unless spectral is asked for",
     )
 
 
