@@ -118,6 +118,23 @@ NOT_A_SHAPE = (
             422,
             None,
         ),
+        # point sets that lie: coordinates and weights that are no numbers, too many rows,
+        # a header that promises columns the rows do not hold, weights of the wrong count
+        (dict(files={"file": ("p.csv", b"x,y,z\n0,0,nan\n1,1,1\n")}), 422, None),
+        (dict(files={"file": ("p.csv", b"x,y,w\n0,0,1e400\n")}), 422, None),
+        (
+            dict(files={"file": ("p.csv", b"0,0\n" * 50_001)}),
+            413,
+            "the CSV data has 50001 rows, more than the limit of 50000 (CURRENTS_MAX_ELEMENTS)",
+        ),
+        (dict(files={"file": ("p.csv", b"x,y,z\n0,0\n")}), 422, None),
+        (dict(json={"points": [[0, 0]] * 3, "weights": [1, 2]}), 422, None),
+        (
+            dict(json={"points": [[0, 0]] * 50_001}),
+            413,
+            "the point set has 50001 points, more than the limit of 50000 (CURRENTS_MAX_ELEMENTS)",
+        ),
+        (dict(files={"file": ("p.csv", b"\xff\xfe\x00garbage")}), 422, None),
     ],
 )
 def test_hostile_uploads_are_4xx_problems_and_store_nothing(client, kwargs, status, detail):

@@ -186,3 +186,26 @@ def test_the_atlas_in_the_viewer_its_modes_slider_and_the_jobs_list(tmp_path, br
         wait_until(browser, lambda d: "of 4 subjects" in d.find_element(By.ID, "viewer-key").text)
         errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
         assert errors == [], errors
+
+
+def test_point_sets_on_the_page(tmp_path, browser):
+    from selenium.webdriver.common.by import By
+
+    with Server(tmp_path / "store", free_port()) as server:
+        import httpx
+
+        rng = np.random.default_rng(4)
+        for k in range(2):
+            x = rng.normal(size=(80, 3)) + 0.3 * k
+            csv = "x,y,z,w\n" + "".join(f"{a},{b},{c},{1 + k}\n" for a, b, c in x.tolist())
+            r = httpx.post(server.url + "/shapes", files={"file": (f"cloud{k}.csv", csv.encode())})
+            assert r.status_code == 201 and r.json()["kind"] == "points"
+        browser.get(server.url + "/")
+        wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#viewer-key li"))
+        assert ink(drawn(browser.find_element(By.ID, "viewer"))) > 0.001  # the points
+        assert browser.find_element(By.ID, "metric").get_attribute("value") == "measure"  # what point sets take
+        browser.find_element(By.ID, "distance-go").click()
+        wait_until(browser, lambda d: "by its gradient" in d.find_element(By.ID, "viewer-key").text)
+        assert browser.find_element(By.ID, "distance-out").text.startswith("d² = ")
+        errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+        assert errors == [], errors

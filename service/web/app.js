@@ -30,6 +30,17 @@ function withViewer(f) {
 }
 
 const names = new Map(); // shape id -> the label the page shows
+const kinds = new Map(); // shape id -> its kind (surface, curve, points)
+
+// point sets take the metric measure and nothing else, other shapes anything but it: the
+// metric follows the source chosen where it could not apply
+function metricForSource() {
+  const points = kinds.get($("source").value) === "points";
+  const m = $("metric");
+  if (points && m.value !== "measure") m.value = "measure";
+  else if (!points && m.value === "measure") m.value = "currents";
+  $("varifold-options").hidden = m.value !== "varifold";
+}
 
 // draw `layers` ([shape id or geometry, options, key label or null]) in the viewer with their
 // key, framed unless `frame` is false (a slider's next position: the camera stays)
@@ -93,12 +104,14 @@ async function refresh() {
   pick.innerHTML = "";
   for (const s of shapes) {
     names.set(s.id, s.names[0] || s.id.slice(0, 12));
+    kinds.set(s.id, s.kind);
     const o = document.createElement("option");
     o.value = s.id;
     o.textContent = names.get(s.id) + ` (${s.kind})`;
     pick.appendChild(o);
   }
   if (shown) pick.value = shown;
+  metricForSource();
   if (shapes.length) await suggestLengthscales();
   if (!shown && shapes.length) await showShape(shapes[0].id); // the first shape, when the page opens
 }
@@ -510,6 +523,7 @@ for (const id of ["lengthscale", "reg-lengthscale", "atlas-lengthscale"]) {
 $("view-arrows").addEventListener("change", (e) => withViewer((v) => v.showArrows(e.target.checked)));
 $("metric").addEventListener("change", () => { $("varifold-options").hidden = $("metric").value !== "varifold"; });
 $("jobs-refresh").addEventListener("click", refreshJobs);
+$("source").addEventListener("change", metricForSource);
 $("atlas-sd").addEventListener("input", () => drawAtlas());
 $("atlas-mode").addEventListener("change", () => drawAtlas());
 $("atlas-subjects").addEventListener("change", () => drawAtlas());
