@@ -40,8 +40,11 @@ def test_distance_between_two_files_prints_the_api_answer(tmp_path, device):
         "source_gradient_error_bound",
         "target_gradient_error_bound",
         "precision_used",
+        "method",
+        "error_estimate",
         "elapsed_ms",
     }
+    assert (answer["method"], answer["error_estimate"]) == ("exact", None)
     assert answer["source_gradient_error_bound"] == answer["target_gradient_error_bound"] == 0.0  # nothing skipped
     assert answer["source"] == str(a) and answer["target"] == str(b)
     assert answer["metric"] == {"metric": "currents", "kernel": "gaussian", "lengthscale": 0.4, "precision": "double"}
