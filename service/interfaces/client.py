@@ -13,6 +13,7 @@ Every error the service answers raises ``ServiceError`` with its status, code an
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import os
@@ -299,8 +300,9 @@ class Client:
                 if job["status"] in ("succeeded", "failed", "cancelled"):
                     break
                 time.sleep(poll)
-        except KeyboardInterrupt:  # the caller gave up on it: so does the service
-            self.cancel(job_id)
+        except KeyboardInterrupt:  # the caller gave up on it: so does the service, if it can be reached
+            with contextlib.suppress(ServiceError, httpx.HTTPError):
+                self.cancel(job_id)
             raise
         finally:
             if bar is not None:
