@@ -139,3 +139,18 @@ def test_the_cli_writes_which_method_computed_its_matrix(tmp_path):
     body = json.loads(out.read_text())
     assert body["method"] == "spectral" and body["metric"]["method"] == "spectral"
     assert len(body["error_estimates"]) == 3
+
+
+def test_a_spectral_matrix_job_reports_its_progress_as_it_transforms(client):
+    import time
+
+    x, f = icosphere(3)
+    ids = [upload_arrays(client, deform(x, 0.1, seed=s), f)["id"] for s in range(16)]
+    body = {"shapes": ids, "metric": {"lengthscale": 0.1, "method": "spectral"}}
+    job = client.post("/matrices", json=body).json()["job_id"]
+    seen = set()
+    while (status := client.get(f"/jobs/{job}").json())["status"] in ("queued", "running"):
+        seen.add(status["progress"]["done_pairs"])
+        time.sleep(0.01)
+    assert status["status"] == "succeeded" and status["progress"]["done_pairs"] == 16 * 15 // 2
+    assert any(0 < done < 120 for done in seen), sorted(seen)  # partway, before the product

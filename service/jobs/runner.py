@@ -326,10 +326,22 @@ class JobRunner:
         """A matrix by the spectral path: the layout's distinct shapes' coefficients (a cancel
         or a shutdown looked for before each), one product, the result in the job's layout;
         False where auto chose it and its bounds miss what auto promises (the exact sums
-        run instead). It keeps no tiles: interrupted, it starts again (it is seconds where
-        it is chosen)."""
+        run instead). Its progress counts the pairs in proportion to the shapes transformed
+        (the product their last share), written at most every PROGRESS_INTERVAL. It keeps no
+        tiles: interrupted, it starts again (it is seconds where it is chosen)."""
+        total = run.layout.total_pairs()
+        last = [0.0]
+
+        def transformed(done: int, shapes: int) -> None:
+            now = time.monotonic()
+            if now - last[0] >= PROGRESS_INTERVAL:
+                last[0] = now
+                self.store.set_job_progress(job_id, total * done // (shapes + 1), {})
+
         try:
-            result = spectral_matrix(run.shapes, None, job.metric, check=lambda: self._check(job_id))
+            result = spectral_matrix(
+                run.shapes, None, job.metric, check=lambda: self._check(job_id), transformed=transformed
+            )
         except _Interrupted:
             return True
         if job.metric.spec.method == "auto" and not result.holds(AUTO_TOLERANCE):
