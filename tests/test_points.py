@@ -201,12 +201,14 @@ def test_point_sets_over_http_distances_matrices_queries_and_downloads(client, t
     q = client.post("/queries", json={"shape": a["id"], "metric": metric, "k": 2}).json()
     assert [r["id"] for r in q["results"]] == sorted([b["id"], c["id"]], key=lambda i: _d2(client, a["id"], i, metric))
     # a download reads back to the same shape (its id), weights and all
-    for fmt in ("json", "ply"):
+    for fmt in ("json", "ply", "csv"):
         body = client.get(f"/shapes/{a['id']}/geometry?format={fmt}")
         assert body.status_code == 200
         again = client.post("/shapes", files={"file": (f"again.{fmt}", body.content)}).json()
         assert again["id"] == a["id"], fmt
     assert_problem(client.get(f"/shapes/{a['id']}/geometry?format=vtk"), 422, startswith="VTK output holds surfaces")
+    surface = client.post("/shapes", json={"vertices": np.eye(3).tolist(), "faces": [[0, 1, 2]]}).json()["id"]
+    assert_problem(client.get(f"/shapes/{surface}/geometry?format=csv"), 422, startswith="CSV output holds point sets")
 
 
 def _d2(client, s, t, metric):
@@ -370,3 +372,25 @@ def test_a_spectral_distance_of_point_sets_and_its_gradients():
         (spectral.target_gradient, exact.target_gradient),
     ):
         assert np.abs(got - expected).max() <= 1e-7 * np.abs(expected).max()
+
+
+def test_the_cli_writes_point_sets_as_they_can_be_and_refuses_vtk_before_it_starts(tmp_path):
+    import subprocess
+    import sys
+
+    paths = []
+    for k in range(2):
+        x, w = _cloud(30, 2, seed=20 + k)
+        p = tmp_path / f"p{k}.csv"
+        p.write_text("x,y,w\n" + "".join(f"{a!r},{b!r},{c!r}\n" for (a, b), c in zip(x.tolist(), w.tolist())))
+        paths.append(p)
+    cmd = [sys.executable, "-m", "service", "register", *map(str, paths), "--deformation-lengthscale", "1"]
+    cmd += ["--noise-std", "0.1", "--max-iterations", "3"]
+    refused = subprocess.run([*cmd, "-o", str(tmp_path / "out.vtk")], capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert "VTK output holds surfaces and curves" in refused.stderr and "iteration" not in refused.stderr
+    done = subprocess.run([*cmd, "-o", str(tmp_path / "out.csv")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    back = read_shape(tmp_path / "out.csv")
+    assert back.kind == "points" and back.n_vertices == 30
+    np.testing.assert_array_equal(back.weights, read_shape(paths[0]).weights)

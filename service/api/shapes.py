@@ -163,7 +163,8 @@ def get_shape(rec: ShapeRecordDep):
         200: {
             "content": {"application/json": {}, "application/octet-stream": {}},
             "description": "json: {vertices, faces | edges, name}, or {points, weights, name} (the body POST "
-            "/shapes takes); vtk: legacy ASCII POLYDATA (surfaces, curves); ply: ASCII PLY (surfaces, point sets)",
+            "/shapes takes); vtk: legacy ASCII POLYDATA (surfaces, curves); ply: ASCII PLY (surfaces, point sets); "
+            "csv: x,y[,z],w a point (point sets)",
         }
     },
 )

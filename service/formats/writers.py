@@ -1,5 +1,5 @@
 """Shapes -> files: JSON arrays, legacy VTK POLYDATA and PLY, in the upload's vertex order
-(point sets: JSON and PLY, with their weights).
+(point sets: JSON, PLY and CSV, with their weights).
 
 What is written is what gradients index: the vertices as uploaded (as many columns as the
 upload had) and the faces or edges kept at ingestion (degenerate ones were dropped then).
@@ -16,7 +16,7 @@ import numpy as np
 
 from ..domain.shapes import Shape
 
-GeometryFormat = Literal["json", "vtk", "ply"]
+GeometryFormat = Literal["json", "vtk", "ply", "csv"]
 CurveCells = Literal["lines", "polygons"]
 GEOMETRY_FORMATS: tuple[str, ...] = get_args(GeometryFormat)
 CURVE_CELLS: tuple[str, ...] = get_args(CurveCells)
@@ -126,28 +126,46 @@ def stream_ply(shape: Shape, chunk: int = ROWS_A_CHUNK) -> Iterator[bytes]:
     yield from _cells(shape.elements, chunk)
 
 
+def stream_csv(shape: Shape, chunk: int = ROWS_A_CHUNK) -> Iterator[bytes]:
+    """A point set as CSV: a header ``x,y[,z],w``, then a point a row (the upload's columns)."""
+    assert shape.weights is not None, "CSV output holds point sets"
+    v = upload_vertices(shape)
+    yield (",".join("xyz"[: v.shape[1]]) + ",w\n").encode()
+    for i in range(0, len(v), chunk):
+        rows = np.concatenate([v[i : i + chunk], shape.weights[i : i + chunk, None]], axis=1)
+        yield "".join(",".join(_number(c) for c in row) + "\n" for row in rows).encode()
+
+
 # what a format cannot hold, and where to turn instead
 NO_OUTPUT = {
     ("curve", "ply"): "PLY output holds surfaces and point sets: ask for format=json or vtk for a curve",
-    ("points", "vtk"): "VTK output holds surfaces and curves: ask for format=json or ply for a point set "
+    ("points", "vtk"): "VTK output holds surfaces and curves: ask for format=json, ply or csv for a point set "
     "(they keep its weights)",
+    ("surface", "csv"): "CSV output holds point sets: ask for format=json, vtk or ply for a surface",
+    ("curve", "csv"): "CSV output holds point sets: ask for format=json or vtk for a curve",
 }
 
-MEDIA_TYPES = {"json": "application/json", "vtk": "application/octet-stream", "ply": "application/octet-stream"}
+MEDIA_TYPES = {
+    "json": "application/json",
+    "vtk": "application/octet-stream",
+    "ply": "application/octet-stream",
+    "csv": "text/csv",
+}
 
 
 def stream(shape: Shape, fmt: str, curve_cells: str = "lines") -> tuple[Iterator[bytes], str]:
     """(bytes of ``shape`` in ``fmt`` a few thousand rows at a time, media type); ``fmt``
-    one of ``GEOMETRY_FORMATS``."""
+    one of ``GEOMETRY_FORMATS``; ValueError where the format cannot hold the shape
+    (``NO_OUTPUT``)."""
+    if (shape.kind, fmt) in NO_OUTPUT:
+        raise ValueError(NO_OUTPUT[(shape.kind, fmt)])
+    if fmt == "csv":
+        return stream_csv(shape), MEDIA_TYPES[fmt]
     if fmt == "json":
         return stream_json(shape), MEDIA_TYPES[fmt]
     if fmt == "vtk":
-        if shape.kind == "points":
-            raise ValueError(NO_OUTPUT[("points", "vtk")])
         return stream_vtk(shape, curve_cells), MEDIA_TYPES[fmt]
     if fmt == "ply":
-        if shape.kind == "curve":
-            raise ValueError(NO_OUTPUT[("curve", "ply")])
         return stream_ply(shape), MEDIA_TYPES[fmt]
     raise ValueError(f"unknown geometry format {fmt!r}: expected one of {', '.join(GEOMETRY_FORMATS)}")
 

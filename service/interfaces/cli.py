@@ -88,6 +88,14 @@ def _spec(args, paths: list[str]) -> MetricSpec:
     return MetricSpec.parse({k: v for k, v in obj.items() if v is not None})
 
 
+def _check_output(path: str, fmt: str, shape) -> None:
+    """Refuse, before any work, an output file whose format cannot hold ``shape``'s kind."""
+    from ..formats import writers
+
+    if (shape.kind, fmt) in writers.NO_OUTPUT:
+        raise ShapeError("unsupported-output", f"-o {path}: {writers.NO_OUTPUT[(shape.kind, fmt)]}")
+
+
 @functools.cache
 def _read(path: str):
     """The shape in ``path`` (read once: shapes are read-only); a read error names the file."""
@@ -310,6 +318,8 @@ def cmd_register(args) -> int:
             raise ShapeError("unknown-format", f"-o {out}: write .{' or .'.join(writers.GEOMETRY_FORMATS)}")
         formats.append(fmt)
     sources, targets = [read_shape(f) for f in source_paths], [read_shape(f) for f in target_paths]
+    for out, fmt, source in zip(outputs, formats, sources):
+        _check_output(out, fmt, source)
     deformation = _deformation(args, momenta_variables=args.momenta_variables)
     bar, progress = _iterations(args, with_data_term=True)
 
@@ -372,6 +382,8 @@ def cmd_atlas(args) -> int:
         if fmt not in writers.GEOMETRY_FORMATS:
             raise ShapeError("unknown-format", f"-o {args.output}: write .{' or .'.join(writers.GEOMETRY_FORMATS)}")
     subjects = [_read(path) for path in args.files]
+    if fmt is not None:
+        _check_output(args.output, fmt, subjects[0])
     device = default_device()
     if args.template == "medoid":
         if len(subjects) < 2:
