@@ -12,7 +12,6 @@ so a self-term keeps, and a cache holds, its gradient on its elements.
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any, TypeVar
@@ -37,7 +36,9 @@ from ..domain.metrics import (
 from ..domain.shapes import Shape
 from . import truncation
 from .device import Device, default_device
+from .distance_result import DistanceResult as DistanceResult
 from .packing import Packed
+from .spectral_distance import spectral_distance
 
 Pair = tuple[int, int]  # (a, b): <S_a, S_b>, indices into a call's shapes
 T = TypeVar("T")
@@ -46,61 +47,6 @@ T = TypeVar("T")
 def gradient_sides(gradient: str) -> tuple[bool, bool]:
     """Whether ``gradient`` (one of GRADIENTS) asks for the source's and the target's."""
     return gradient in ("source", "both"), gradient == "both"
-
-
-@dataclasses.dataclass
-class DistanceResult:
-    """squared_distance, distance = sqrt(max(d^2, 0)); gradients (n, input_dim) or None.
-
-    self_terms are the <S,S> and <T,T> used; computed_self_terms how many of them ran
-    on the device for this call (0 when both came from the caller).
-    """
-
-    metric: MetricSpec
-    squared_distance: float
-    source_gradient: np.ndarray | None
-    target_gradient: np.ndarray | None
-    elapsed_ms: float
-    self_terms: tuple[SelfTerm, SelfTerm]
-    computed_self_terms: int = 0
-    error_bound: float = 0.0  # |squared_distance - exact| <= error_bound (float rounding)
-    # per gradient (or None): every row's |gradient - exact| <= it, beyond float rounding
-    gradient_error_bounds: tuple[float | None, float | None] = (None, None)
-    precision_used: str = "single"
-    self_terms_by_precision: dict[str, tuple[SelfTerm, SelfTerm]] = dataclasses.field(default_factory=dict)
-    method: str = "exact"  # or "spectral": from Fourier coefficients (spectral.py)
-    error_estimate: float | None = None  # spectral: the NUFFT's estimated error of squared_distance
-
-    @property
-    def self_energies(self) -> tuple[float, float]:
-        return self.self_terms[0].energy, self.self_terms[1].energy
-
-    @property
-    def distance(self) -> float:
-        return math.sqrt(max(self.squared_distance, 0.0))
-
-    def to_dict(self, source: str | None = None, target: str | None = None) -> dict[str, Any]:
-        """The JSON answer of ``POST /distances`` (api.md)."""
-
-        def grad(g: np.ndarray | None) -> list[Any] | None:
-            return None if g is None else list(g.tolist())
-
-        return {
-            "source": source,
-            "target": target,
-            "metric": self.metric.to_dict(),
-            "squared_distance": self.squared_distance,
-            "distance": self.distance,
-            "source_gradient": grad(self.source_gradient),
-            "target_gradient": grad(self.target_gradient),
-            "error_bound": self.error_bound,
-            "source_gradient_error_bound": self.gradient_error_bounds[0],
-            "target_gradient_error_bound": self.gradient_error_bounds[1],
-            "precision_used": self.precision_used,
-            "method": self.method,
-            "error_estimate": self.error_estimate,
-            "elapsed_ms": self.elapsed_ms,
-        }
 
 
 def _device(device: Device | None) -> Device:
@@ -528,7 +474,7 @@ def squared_distance(
     spec = bound.spec
     want = gradient_sides(gradient)
     if spec.method == "spectral":
-        return _spectral_distance(bound, shapes, want, t0)
+        return spectral_distance(bound, shapes, want, t0)
     dev = _device(device)
     if not isinstance(self_terms, dict):
         self_terms = {p: tuple(self_terms) for p in spec.precisions}
@@ -562,52 +508,6 @@ def squared_distance(
         gradient_error_bounds=(grad_bounds[0], grad_bounds[1]),
         precision_used=concrete.spec.precision,
         self_terms_by_precision=used,
-    )
-
-
-def _spectral_distance(
-    bound: BoundMetric, shapes: tuple[Shape, Shape], want: tuple[bool, bool], t0: float
-) -> DistanceResult:
-    """``squared_distance`` by the spectral path (the metric's method spectral): both shapes'
-    coefficients on one grid, d^2 from their dot products, the bound and the NUFFT's
-    estimate as a matrix entry's (``spectral.squared_distances``), and each gradient asked
-    for as the field of the difference of the two spectra at the side's elements
-    (``spectral.field_gradients``: d(<S,S> - 2 <S,T>)/dS = 2 d<S, S - T>/dS), taken to the
-    vertices by the exact chain rule. Nothing is cached: the self-terms are the grid's."""
-    from . import spectral
-
-    concrete = bound.with_precision("double")
-    plans = [concrete.plan(s) for s in shapes]
-    why = spectral.fits(list(shapes), concrete, features=max(spectral.features_of(p) for p in plans))
-    if why is not None:
-        raise MetricError("method", f"method spectral does not fit this pair: {why}; use method exact")
-    grid = spectral.grid_for(list(shapes), concrete)
-    transforms = spectral.Transforms(grid)
-    spectra = [spectral.spectrum(p, grid, transforms) for p in plans]
-    d2, bounds, estimates = spectral.squared_distances(spectra[:1], grid, columns=spectra[1:])
-    ss, tt = (float(s.vector @ s.vector) for s in spectra)
-    difference = spectra[0].vector - spectra[1].vector
-    grads: list[np.ndarray | None] = [None, None]
-    for side, (shape, plan_, sign) in enumerate(zip(shapes, plans, (1.0, -1.0))):
-        if want[side]:
-            fields = spectral.field_gradients(plan_, grid, sign * difference)
-            grads[side] = shape.full_gradient(plan_.vertex_gradient([2.0 * g for g in fields]))
-    terms = (
-        SelfTerm(ss, bound=spectral.pair_error(grid, spectra[0], spectra[0])[0]),
-        SelfTerm(tt, bound=spectral.pair_error(grid, spectra[1], spectra[1])[0]),
-    )
-    return DistanceResult(
-        concrete.spec.with_precision(bound.spec.precision),
-        float(d2[0, 0]),
-        grads[0],
-        grads[1],
-        1000.0 * (time.perf_counter() - t0),
-        terms,
-        2,
-        error_bound=float(bounds[0, 0]),
-        precision_used="double",
-        method="spectral",
-        error_estimate=float(estimates[0, 0]),
     )
 
 

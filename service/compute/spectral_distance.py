@@ -1,0 +1,58 @@
+"""One distance and its gradients by the spectral path (the metric's method spectral):
+both shapes' Fourier coefficients on one grid (``spectral``)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..domain.errors import MetricError
+from ..domain.metrics import BoundMetric, SelfTerm
+from ..domain.shapes import Shape
+from . import spectral
+from .distance_result import DistanceResult
+
+
+def spectral_distance(
+    bound: BoundMetric, shapes: tuple[Shape, Shape], want: tuple[bool, bool], t0: float
+) -> DistanceResult:
+    """``engine.squared_distance`` by the spectral path (the metric's method spectral): both shapes'
+    coefficients on one grid, d^2 from their dot products, the bound and the NUFFT's
+    estimate as a matrix entry's (``spectral.squared_distances``), and each gradient asked
+    for as the field of the difference of the two spectra at the side's elements
+    (``spectral.field_gradients``: d(<S,S> - 2 <S,T>)/dS = 2 d<S, S - T>/dS), taken to the
+    vertices by the exact chain rule. Nothing is cached: the self-terms are the grid's."""
+    concrete = bound.with_precision("double")
+    plans = [concrete.plan(s) for s in shapes]
+    why = spectral.fits(list(shapes), concrete, features=max(spectral.features_of(p) for p in plans))
+    if why is not None:
+        raise MetricError("method", f"method spectral does not fit this pair: {why}; use method exact")
+    grid = spectral.grid_for(list(shapes), concrete)
+    transforms = spectral.Transforms(grid)
+    spectra = [spectral.spectrum(p, grid, transforms) for p in plans]
+    d2, bounds, estimates = spectral.squared_distances(spectra[:1], grid, columns=spectra[1:])
+    ss, tt = (float(s.vector @ s.vector) for s in spectra)
+    difference = spectra[0].vector - spectra[1].vector
+    grads: list[np.ndarray | None] = [None, None]
+    for side, (shape, plan_, sign) in enumerate(zip(shapes, plans, (1.0, -1.0))):
+        if want[side]:
+            fields = spectral.field_gradients(plan_, grid, sign * difference)
+            grads[side] = shape.full_gradient(plan_.vertex_gradient([2.0 * g for g in fields]))
+    terms = (
+        SelfTerm(ss, bound=spectral.pair_error(grid, spectra[0], spectra[0])[0]),
+        SelfTerm(tt, bound=spectral.pair_error(grid, spectra[1], spectra[1])[0]),
+    )
+    return DistanceResult(
+        concrete.spec.with_precision(bound.spec.precision),
+        float(d2[0, 0]),
+        grads[0],
+        grads[1],
+        1000.0 * (time.perf_counter() - t0),
+        terms,
+        2,
+        error_bound=float(bounds[0, 0]),
+        precision_used="double",
+        method="spectral",
+        error_estimate=float(estimates[0, 0]),
+    )
