@@ -39,12 +39,10 @@ ROWS_A_CHUNK = 8192  # rows of vertices or elements written at a time: a downloa
 
 
 def _rows_json(a: np.ndarray, chunk: int) -> Iterator[bytes]:
-    """A 2D array as the text of a JSON list of lists (of one column: a list of numbers),
-    ``chunk`` rows at a time."""
+    """An array as the text of a JSON list (of lists, for 2D), ``chunk`` rows at a time."""
     yield b"["
     for i in range(0, len(a), chunk):
-        rows = a[i : i + chunk]
-        text = json.dumps((rows[:, 0] if a.shape[1] == 1 else rows).tolist())[1:-1]
+        text = json.dumps(a[i : i + chunk].tolist())[1:-1]
         yield ((", " if i else "") + text).encode()
     yield b"]"
 
@@ -56,7 +54,7 @@ def stream_json(shape: Shape, chunk: int = ROWS_A_CHUNK) -> Iterator[bytes]:
         yield b'{"points": '
         yield from _rows_json(upload_vertices(shape), chunk)
         yield b', "weights": '
-        yield from _rows_json(shape.weights[:, None], chunk)
+        yield from _rows_json(shape.weights, chunk)
         yield f', "name": {json.dumps(shape.name)}}}'.encode()
         return
     key = "faces" if shape.kind == "surface" else "edges"
