@@ -72,7 +72,8 @@ def compare(name: str, shapes, metric: dict, rows: list, dev, tolerance: float, 
     exact_s = time.perf_counter() - t
     t = time.perf_counter()
     grid = spectral.grid_for(shapes, bound, tolerance)
-    spectra = spectral.spectra([bound.plan(s) for s in shapes], grid)
+    keys = [(s.content_hash(), spectral.terms_key(bound, s.dim)) for s in shapes]
+    spectra = spectral.spectra(lambda i: bound.plan(shapes[i]), keys, grid)
     transforms_s = time.perf_counter() - t
     t = time.perf_counter()
     d2, b, e = spectral.squared_distances(spectra, grid)
@@ -82,7 +83,7 @@ def compare(name: str, shapes, metric: dict, rows: list, dev, tolerance: float, 
         shapes, None, bind_matrix({**metric, "precision": precision}, [(s.kind, s.dim) for s in shapes]), dev
     )
     auto_s = time.perf_counter() - t
-    energies = np.array([float(s.vector @ s.vector) for s in spectra])
+    energies = np.array([s.energy for s in spectra])
     scale = energies[:, None] + energies[None, :]
     off = ~np.eye(len(shapes), dtype=bool)
     deviation = float((np.abs(d2 - exact) / scale)[off].max())

@@ -19,6 +19,7 @@ from .api.limits import BodyLimit
 from .api.security import PUBLIC, Guard, Keys
 from .compute.device import Device
 from .jobs.runner import JobRunner
+from .jobs.spectra import StoredSpectra
 from .jobs.warmup import Warmup
 from .settings import Settings
 from .store.database import Store
@@ -35,8 +36,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         device = Device(settings.opencl_platform, settings.opencl_device)
         store = Store(settings.data_dir, exclusive=True, timeout=settings.store_timeout)
         cache = ShapeCache(store)
+        spectra = StoredSpectra(store, int(settings.spectra_memory_mb * 2**20))
         jobs = JobRunner(
-            store, device, cache.get, settings.tile_evaluations, settings.dask_scheduler, settings.job_workers
+            store,
+            device,
+            cache.get,
+            settings.tile_evaluations,
+            settings.dask_scheduler,
+            settings.job_workers,
+            spectra=spectra,
         )
         app.state.ctx = AppContext(
             settings=settings,
@@ -44,6 +52,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             device=device,
             shapes=cache,
             jobs=jobs,
+            spectra=spectra,
             queue=DeviceQueue(settings.max_queued),
         )
         jobs.resume_unfinished()

@@ -87,6 +87,12 @@ class Settings(BaseSettings):
     body_timeout: float = Field(30.0, gt=0, description="seconds a request's body may pause between two parts")
     store_timeout: float = Field(30.0, gt=0, description="seconds a store write waits for another writer's lock")
     max_store_mb: float | None = Field(None, gt=0, description="quota of the store on disk, MiB (507 beyond)")
+    spectra_memory_mb: float = Field(
+        2048.0,
+        ge=0,
+        description="memory, MiB, for the spectral path's coefficients of the shapes used most recently (all "
+        "are kept in the store; a query among a database reads them from memory)",
+    )
     tls_cert: Path | None = Field(
         None, description="PEM certificate chain `currents serve` answers HTTPS with (with CURRENTS_TLS_KEY)"
     )

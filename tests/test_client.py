@@ -55,9 +55,14 @@ def test_the_client_uploads_computes_and_labels(server, tmp_path, capsys):
         assert m.method == "exact" and m.error_estimates is None
         spectral = c.matrix([a, b], {"lengthscale": 0.4, "method": "spectral"}, progress=False)
         assert spectral.method == "spectral" and spectral.error_estimates.shape == (2, 2)
-        near = c.nearest(a, {"lengthscale": 0.4}, k=5)
+        near = c.nearest(a, {"lengthscale": 0.4, "method": "exact"}, k=5)
         assert [n["id"] for n in near["results"]] == [b] and near["results"][0]["name"] == "blob"
         assert near["results"][0]["squared_distance"] == m.squared_distances[0, 1]
+        # auto, now that both spectra are kept: the cost model may take the spectral path
+        near = c.nearest(a, {"lengthscale": 0.4}, k=5)
+        hit = near["results"][0]
+        slack = hit["error_bound"] + (hit["error_estimate"] or 0) + m.error_bounds[0, 1]
+        assert abs(hit["squared_distance"] - m.squared_distances[0, 1]) <= slack
         with pytest.raises(ServiceError) as err:
             c.distance(a, ring["id"], {"lengthscale": 0.4})
         assert (err.value.status, err.value.code) == (422, "incompatible-shapes")

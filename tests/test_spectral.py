@@ -111,7 +111,7 @@ def test_a_spectral_matrix_too_large_to_hold_says_which_limit():
     before anything is built."""
     x, f = icosphere(1)
     one = shape(x, f)
-    bound = bind({"lengthscale": 0.03}, one, one)  # 161 modes an axis: the cube fits
+    bound = bind({"lengthscale": 0.033}, one, one)  # 157 modes an axis: the cube fits
     assert spectral.fits([one] * 10, bound, features=3) is None
     assert "GiB of coefficients, more than 2 GiB" in spectral.fits([one] * 50, bound, features=3)
     assert "modes, more than" in spectral.fits([one], bind({"lengthscale": 0.01}, one, one))

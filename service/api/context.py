@@ -12,6 +12,7 @@ from ..domain.errors import NotFound, StoreFull, TooManyJobs
 from ..domain.shapes import Shape
 from ..jobs.distances import RecentDistances
 from ..jobs.runner import JobRunner
+from ..jobs.spectra import StoredSpectra
 from ..settings import Settings
 from ..store.database import Store
 from .device_queue import DeviceQueue
@@ -53,6 +54,7 @@ class AppContext:
     shapes: ShapeCache
     jobs: JobRunner
     queue: DeviceQueue
+    spectra: StoredSpectra
     counters: collections.Counter = dataclasses.field(default_factory=collections.Counter)
     recent: RecentDistances = dataclasses.field(default_factory=RecentDistances)
 

@@ -51,7 +51,7 @@ async def compute_distance(
 
     def compute():
         result = cached_distance(
-            ctx.store, ctx.device, req.source, source, req.target, target, bound, req.gradient, ctx.recent
+            ctx.store, ctx.device, req.source, source, req.target, target, bound, req.gradient, ctx.recent, ctx.spectra
         )
         ctx.counters["self_terms_computed"] += result.computed_self_terms
         ctx.counters["distances"] += 1
@@ -101,7 +101,7 @@ async def picture_distance_gradient(req: DistanceRequest, request: Request, ctx:
     def draw():
         # the page asks for the numbers first: their answer, when kept, is this one's
         r = ctx.recent.source_gradient(req.source, req.target, bound) or cached_distance(
-            ctx.store, ctx.device, req.source, source, req.target, target, bound, "source"
+            ctx.store, ctx.device, req.source, source, req.target, target, bound, "source", spectra=ctx.spectra
         )
         name = ctx.store.label(req.source, caller.sees) or req.source  # the caller's own name for it
         png = plots.gradient(

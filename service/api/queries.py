@@ -46,7 +46,7 @@ async def query_nearest(req: QueryRequest, request: Request, ctx: Context, calle
     spec = range_precision([query, *shapes], bound.spec)
     bound = dataclasses.replace(bound, spec=spec)
     check_method([query, *shapes], bound)
-    if choose_method([query], shapes, bound) == "exact":
+    if choose_method([query], shapes, bound, ctx.spectra) == "exact":
         cost = sum(query.n_elements * s.n_elements for s in shapes)
         limit = ctx.settings.max_pair_evaluations
         if cost > limit:
@@ -57,7 +57,7 @@ async def query_nearest(req: QueryRequest, request: Request, ctx: Context, calle
             )
 
     def compute():
-        answer = solve_matrix([query], shapes, bound, ctx.device)
+        answer = solve_matrix([query], shapes, bound, ctx.device, cache=ctx.spectra)
         names = ctx.store.names(among, caller.owner)
         order = sorted(range(len(among)), key=lambda j: (answer.squared_distances[0, j], among[j]))[: req.k]
         estimates = answer.error_estimates

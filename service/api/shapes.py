@@ -201,4 +201,5 @@ def delete_shape(shape_id: str, ctx: Context, caller: CallerDep):
         raise NotFound("shape", shape_id)
     if not ctx.store.exists(shape_id):
         ctx.shapes.forget(shape_id)
+        ctx.spectra.forget(shape_id)
     return Response(status_code=204)

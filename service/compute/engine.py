@@ -38,6 +38,7 @@ from . import truncation
 from .device import Device, default_device
 from .distance_result import DistanceResult as DistanceResult
 from .packing import Packed
+from .spectral import SpectrumCache
 from .spectral_distance import spectral_distance
 
 Pair = tuple[int, int]  # (a, b): <S_a, S_b>, indices into a call's shapes
@@ -445,6 +446,7 @@ def squared_distance(
     gradient: str = "source",
     device: Device | None = None,
     self_terms: Any = (None, None),
+    spectra: SpectrumCache | None = None,
 ) -> DistanceResult:
     """d^2(S, T) and its gradients, as a 1 x 1 batch of the matrices' primitive, with a
     bound on its rounding error.
@@ -462,6 +464,8 @@ def squared_distance(
         or {precision: pair} (under ``metrics.self_term_key`` of that precision); missing
         ones, or ones without the gradient a side needs, are computed and returned in the
         result. A planar shape against a 3D one is compared in 3D at z = 0.
+    spectra : the spectral path's coefficients kept between calls (method spectral), read
+        and kept there.
 
     Returns
     -------
@@ -474,7 +478,8 @@ def squared_distance(
     spec = bound.spec
     want = gradient_sides(gradient)
     if spec.method == "spectral":
-        return spectral_distance(bound, shapes, want, t0)
+        originals = ((source.content_hash(), source.dim), (target.content_hash(), target.dim))
+        return spectral_distance(bound, shapes, want, t0, originals, spectra)
     dev = _device(device)
     if not isinstance(self_terms, dict):
         self_terms = {p: tuple(self_terms) for p in spec.precisions}

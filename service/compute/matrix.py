@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,6 +33,9 @@ from . import truncation
 from .device import Device
 from .packing import Packed
 from .pair_kernel import PairKernel
+
+if TYPE_CHECKING:
+    from .spectral import SpectrumCache
 
 
 @dataclasses.dataclass(frozen=True)
@@ -338,20 +341,22 @@ def solve_matrix(
     device: Device,
     progress: Callable[[int, int], None] | None = None,
     tile_evaluations: int = DEFAULT_TILE_EVALUATIONS,
+    cache: SpectrumCache | None = None,
 ) -> MatrixAnswer:
     """Squared distances between ``shapes`` (square) or ``shapes`` x ``columns``, in-process,
     by the method ``choose_method`` picks (auto keeps the spectral path only where its
     bounds hold what precision auto promises).
 
     Shapes of equal geometry (the same content hash) are computed once and give equal
-    rows. ``progress(done_pairs, total_pairs)`` is called after every tile.
+    rows. ``progress(done_pairs, total_pairs)`` is called after every tile. ``cache``: the
+    spectra kept between calls (``spectral_matrix``).
     """
     if not shapes:
         raise ValueError("a matrix needs at least one shape")
     kinds = [(s.kind, s.dim) for s in [*shapes, *(columns or [])]]
     bound = metric if isinstance(metric, BoundMetric) else bind_matrix(metric, kinds)
     check_method([*shapes, *(columns or [])], bound)
-    if choose_method(shapes, columns, bound) == "spectral":
+    if choose_method(shapes, columns, bound, cache) == "spectral":
         # progress in the exact path's units: the pairs, a share of them a shape transformed
         pairs = len(shapes) * (len(shapes) - 1) // 2 if columns is None else len(shapes) * len(columns)
         if progress:
@@ -361,7 +366,7 @@ def solve_matrix(
             if progress:
                 progress(pairs * done // total, pairs)
 
-        by_spectra = spectral_matrix(shapes, columns, bound, transformed=transformed)
+        by_spectra = spectral_matrix(shapes, columns, bound, transformed=transformed, cache=cache)
         if bound.spec.method == "spectral" or by_spectra.holds(AUTO_TOLERANCE):
             return MatrixAnswer(
                 by_spectra.squared_distances, by_spectra.error_bounds, "spectral", by_spectra.error_estimates
@@ -421,11 +426,17 @@ class SpectralMatrix:
         return bool(np.all(self.error_bounds + self.error_estimates <= tolerance * self.scale))
 
 
-def choose_method(shapes: Sequence[Shape], columns: Sequence[Shape] | None, bound: BoundMetric) -> str:
+def choose_method(
+    shapes: Sequence[Shape],
+    columns: Sequence[Shape] | None,
+    bound: BoundMetric,
+    cache: SpectrumCache | None = None,
+) -> str:
     """ "exact" or "spectral" for a matrix under ``bound``: as its method asks, and for auto
-    the spectral path where it applies and the cost model (``spectral.costs``) finds it
-    ``spectral.MARGIN`` times cheaper. Method spectral where it does not apply is refused
-    when the metric is parsed (``metric_schema``)."""
+    the spectral path where it applies and the cost model (``spectral.costs``: the shapes
+    whose spectra ``cache`` keeps cost no transform) finds it ``spectral.MARGIN`` times
+    cheaper. Method spectral where it does not apply is refused when the metric is parsed
+    (``metric_schema``)."""
     from . import spectral
 
     method = bound.spec.method
@@ -433,15 +444,22 @@ def choose_method(shapes: Sequence[Shape], columns: Sequence[Shape] | None, boun
         return method
     if bound.spec.spectral_refusal is not None:
         return "exact"
-    everyone = [s.embedded(bound.dim) for s in [*shapes, *(columns or [])]]
+    originals = [*shapes, *(columns or [])]
+    everyone = [s.embedded(bound.dim) for s in originals]
     concrete = bound.with_precision("double")
     features = spectral.features_of(concrete.plan(everyone[0]))
     if spectral.fits(everyone, bound, features=features) is not None:
         return "exact"
-    grid = spectral.grid_for(everyone, bound)
+    keys = [(s.content_hash(), spectral.terms_key(bound, s.dim)) for s in originals]
+    grid = spectral.grid_for(everyone, bound, cache=cache, keys=keys, features=features)
+    kept: set[str] = set()
+    if cache is not None:
+        for terms in dict.fromkeys(k for _, k in keys):
+            kept.update(cache.which([h for h, k in keys if k == terms], terms, grid.key))
     sizes = [s.n_elements for s in shapes]
     column_sizes = None if columns is None else [s.n_elements for s in columns]
-    exact, by_spectra = spectral.costs(sizes, column_sizes, features, grid, bound.spec.precision)
+    to_transform = [0 if s.content_hash() in kept else s.n_elements for s in originals]
+    exact, by_spectra = spectral.costs(sizes, column_sizes, features, grid, bound.spec.precision, to_transform)
     return "spectral" if by_spectra * spectral.MARGIN < exact else "exact"
 
 
@@ -451,39 +469,32 @@ def spectral_matrix(
     bound: BoundMetric,
     check: Callable[[], None] | None = None,
     transformed: Callable[[int, int], None] | None = None,
+    cache: SpectrumCache | None = None,
 ) -> SpectralMatrix:
     """The matrix of ``shapes`` (square) or ``shapes`` x ``columns`` by the spectral path:
-    one grid for all, each shape's coefficients once (``check()`` before each), one blocked
-    product (``transformed(done, total)`` after each shape's coefficients). Shapes of one
-    geometry give equal rows, as exact matrices do."""
+    one grid for all, each shape's coefficients once (read from ``cache`` where it keeps
+    them, kept there otherwise; ``check()`` before each transform), one blocked product
+    (``transformed(done, total)`` after each shape's coefficients). Shapes of one geometry
+    give equal rows, as exact matrices do."""
     from . import spectral
 
-    rows = [s.embedded(bound.dim) for s in shapes]
-    cols = None if columns is None else [s.embedded(bound.dim) for s in columns]
-    grid = spectral.grid_for(rows + (cols or []), bound)
+    originals = [*shapes, *(columns or [])]
+    everyone = [s.embedded(bound.dim) for s in originals]
     concrete = bound.with_precision("double")
-    transforms = spectral.Transforms(grid)
-    known: dict[str, spectral.Spectrum] = {}
-    distinct = len({s.content_hash() for s in rows + (cols or [])})
-
-    def of(shape: Shape) -> spectral.Spectrum:
-        key = shape.content_hash()
-        if key not in known:
-            if check is not None:
-                check()
-            known[key] = spectral.spectrum(concrete.plan(shape), grid, transforms)
-            if transformed is not None:
-                transformed(len(known), distinct)
-        return known[key]
-
-    row_spectra = [of(s) for s in rows]
-    col_spectra = None if cols is None else [of(s) for s in cols]
+    keys = [(s.content_hash(), spectral.terms_key(bound, s.dim)) for s in originals]
+    features = spectral.features_of(concrete.plan(everyone[0]))
+    grid = spectral.grid_for(everyone, bound, cache=cache, keys=keys, features=features)
+    found = spectral.spectra(
+        lambda i: concrete.plan(everyone[i]), keys, grid, cache=cache, check=check, transformed=transformed
+    )
+    row_spectra = found[: len(shapes)]
+    col_spectra = None if columns is None else found[len(shapes) :]
     d2, b, e = spectral.squared_distances(row_spectra, grid, columns=col_spectra)
-    energy_rows = np.array([float(v.vector @ v.vector) for v in row_spectra])
-    energy_cols = energy_rows if col_spectra is None else np.array([float(v.vector @ v.vector) for v in col_spectra])
+    energy_rows = np.array([v.energy for v in row_spectra])
+    energy_cols = energy_rows if col_spectra is None else np.array([v.energy for v in col_spectra])
     scale = energy_rows[:, None] + energy_cols[None, :]
-    if cols is None:  # one geometry twice: d^2 is 0, as the exact path gives it
-        ids = [s.content_hash() for s in rows]
+    if columns is None:  # one geometry twice: d^2 is 0, as the exact path gives it
+        ids = [s.content_hash() for s in shapes]
         same = np.array([[a == c for c in ids] for a in ids])
         d2[same], b[same], e[same] = 0.0, 0.0, 0.0
     return SpectralMatrix(d2, b, e, scale)

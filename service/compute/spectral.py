@@ -22,13 +22,27 @@ periodised kernel's Fourier weights. The A_k are one type-1 non-uniform FFT a fe
 Modes come in conjugate pairs for real features, so only a half-space of the ball is kept
 (with twice the weight); a shape's coefficients are then one real vector v (``Spectrum``)
 with <S, T> ~ v_S . v_T.
+
+A shape's coefficients depend on the grid only through its key (``Grid.key``: the period,
+on a ladder of powers of 2^(1/8), the modes and the tolerances), not on the other shapes:
+the phases are taken from the coordinates' origin (integer frequencies make them periodic,
+so the transform runs about the shape's own centre and a phase factor brings it back), and
+the period is the ladder's next step above what the set needs. So a shape's coefficients
+are computed once and serve every set whose extent the same step covers
+(``SpectrumCache``); a set that outgrows it moves to the next step, with new coefficients.
 """
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import dataclasses
+import functools
 import math
+import os
+import threading
 from collections.abc import Callable, Sequence
+from typing import Protocol
 
 import numpy as np
 
@@ -111,18 +125,21 @@ class Grid:
     """The frequencies of a set of shapes compared under one Gaussian kernel.
 
     dim : 2 or 3
-    centre : (dim,) the box's centre, the origin of every shape's phases
+    step : the period's step on the ladder: L = 2^(step / LADDER)
     period : L
     modes : N, odd: integer frequencies -(N - 1) / 2 .. (N - 1) / 2 an axis
     kept : (K,) flat indices (in the (N,) * dim cube, C order) of the modes kept
     weights : (K,) w_k of the kept modes, twice for those whose conjugate is left out
     truncation : sum of w_k over every mode left out of the ball (both halves)
-    periodisation : sum over the lengthscales of (1 + tau_s)^dim - 1, the images' share
+    periodisation : sum over the lengthscales of (1 + tau_s)^dim - 1, the images' share,
+        for shapes within ``extent`` of each other
     tolerance : the NUFFT's
+    lengthscales, tail : the kernel's scales and the tolerance its tails were cut at
+    extent : the largest side of the set's box
     """
 
     dim: int
-    centre: tuple[float, ...]
+    step: int
     period: float
     modes: int
     kept: np.ndarray
@@ -130,11 +147,40 @@ class Grid:
     truncation: float
     periodisation: float
     tolerance: float
+    lengthscales: tuple[float, ...]
+    tail: float
+    extent: float
 
     @property
     def size(self) -> int:
         """Numbers in one feature's part of a ``Spectrum`` vector (real and imaginary parts)."""
         return 2 * len(self.kept)
+
+    @property
+    def key(self) -> str:
+        """What a shape's coefficients on this grid depend on besides the shape and the
+        metric's terms (the same for any set of shapes this grid serves)."""
+        scales = ",".join(repr(v) for v in self.lengthscales)
+        return (
+            f"spectrum-{SPECTRUM_VERSION}|{self.dim}d|L=2^({self.step}/{LADDER})|N={self.modes}"
+            f"|l={scales}|tail={self.tail!r}|nufft={self.tolerance!r}"
+        )
+
+
+# what the coefficients' layout and arithmetic are: stored coefficients of another are dropped
+SPECTRUM_VERSION = 1
+LADDER = 8  # steps of the period's ladder an octave: a period at most 2^(1/8) longer than needed
+
+
+def period_step(extent: float, lengthscales: Sequence[float], tolerance: float) -> tuple[int, float]:
+    """(step, period): the ladder's shortest period longer than ``extent`` plus the reach where
+    the widest scale falls below ``tolerance``."""
+    r = math.sqrt(2.0 * math.log(1.0 / tolerance))
+    needed = max(extent + r * max(lengthscales), 1e-300) * (1.0 + 1e-9)
+    step = math.ceil(LADDER * math.log2(needed))
+    while 2.0 ** (step / LADDER) < needed:  # log2's rounding
+        step += 1
+    return step, 2.0 ** (step / LADDER)
 
 
 def _tail_1d(sigma: float, period: float, start: int) -> float:
@@ -164,7 +210,7 @@ def modes_for(extent: float, lengthscales: Sequence[float], tolerance: float = 1
     """Integer frequencies an axis of the grid ``make_grid`` makes for shapes ``extent``
     across (odd), without making it."""
     r = math.sqrt(2.0 * math.log(1.0 / tolerance))
-    period = max(extent + r * max(lengthscales), 1e-300) * (1.0 + 1e-9)
+    period = period_step(extent, lengthscales, tolerance)[1]
     turns = r / min(lengthscales) * period / (2.0 * math.pi)
     return 2 * int(math.ceil(turns)) + 1 if turns < 2**40 else 2**41 + 1
 
@@ -187,26 +233,12 @@ def fits(shapes: Sequence[Shape], metric: BoundMetric, tolerance: float = 1e-10,
     return None
 
 
-def make_grid(
-    lo: np.ndarray,
-    hi: np.ndarray,
-    lengthscales: Sequence[float],
-    tolerance: float = 1e-10,
-    nufft_tolerance: float = 1e-12,
-) -> Grid:
-    """The grid for shapes inside the box [lo, hi] (dim,) under the Gaussian kernel of
-    ``lengthscales``: the period the extent plus the reach where the widest scale falls
-    below ``tolerance``, the ball where the narrowest's weights do."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    dim = len(lo)
-    extent = float(np.max(hi - lo))
-    ls = [float(v) for v in lengthscales]
-    r = math.sqrt(2.0 * math.log(1.0 / tolerance))
-    period = max(extent + r * max(ls), 1e-300) * (1.0 + 1e-9)
-    omega = r / min(ls)
-    n = modes_for(extent, ls, tolerance)
-    if float(n) ** dim > MAX_CUBE:
-        raise ValueError(f"a grid of {n}^{dim} modes: more than {MAX_CUBE}")
+@functools.lru_cache(maxsize=8)
+def _modes(
+    dim: int, period: float, n: int, ls: tuple[float, ...], omega: float
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """(kept, weights, truncation) of ``make_grid``'s grid: what depends on the grid's key
+    alone, made once for the grids in use (a pass over the whole cube)."""
     half = n // 2
     k = np.arange(-half, half + 1, dtype=float)
     axes = np.meshgrid(*([k] * dim), indexing="ij")
@@ -230,6 +262,36 @@ def make_grid(
         total_1d, tail_1d = _all_1d(s, period), _tail_1d(s, period, half + 1)
         outside_cube += dim * tail_1d * total_1d ** (dim - 1)
     truncation = float(ghat[~ball].sum()) + outside_cube
+    kept.setflags(write=False)
+    weights.setflags(write=False)
+    return kept, weights, truncation
+
+
+def make_grid(
+    lo: np.ndarray,
+    hi: np.ndarray,
+    lengthscales: Sequence[float],
+    tolerance: float = 1e-10,
+    nufft_tolerance: float = 1e-12,
+    step: int | None = None,
+) -> Grid:
+    """The grid for shapes inside the box [lo, hi] (dim,) under the Gaussian kernel of
+    ``lengthscales``: the period the ladder's step above the extent plus the reach where the
+    widest scale falls below ``tolerance`` (``period_step``), the ball where the narrowest's
+    weights do; or the period of ladder's ``step``, where that is longer."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    dim = len(lo)
+    extent = float(np.max(hi - lo))
+    ls = [float(v) for v in lengthscales]
+    r = math.sqrt(2.0 * math.log(1.0 / tolerance))
+    needed = period_step(extent, ls, tolerance)
+    step, period = needed if step is None or step <= needed[0] else (step, 2.0 ** (step / LADDER))
+    omega = r / min(ls)
+    turns = omega * period / (2.0 * math.pi)
+    n = 2 * int(math.ceil(turns)) + 1 if turns < 2**40 else 2**41 + 1
+    if float(n) ** dim > MAX_CUBE:
+        raise ValueError(f"a grid of {n}^{dim} modes: more than {MAX_CUBE}")
+    kept, weights, truncation = _modes(dim, period, n, tuple(ls), omega)
     periodisation = 0.0
     for s in ls:
         tau, m = 0.0, 1
@@ -241,35 +303,77 @@ def make_grid(
                 break
             m += 1
         periodisation += math.expm1(dim * math.log1p(tau))
-    centre = tuple(float(v) for v in 0.5 * (lo + hi))
-    return Grid(dim, centre, period, n, kept, weights, truncation, periodisation, nufft_tolerance)
+    return Grid(
+        dim, step, period, n, kept, weights, truncation, periodisation, nufft_tolerance, tuple(ls), tolerance, extent
+    )
 
 
 @dataclasses.dataclass(frozen=True)
 class Spectrum:
     """A shape's spectral representation on one grid: ``vector`` (size,) with
-    <S, T> ~ v_S . v_T, ``mass`` sum_i |phi(a_i)| over every term (scaled: the bounds'
-    factor), and the NUFFT error estimate's factors ``norm`` |A| and ``weighted`` |w A|
-    (over the kept modes, every term)."""
+    <S, T> ~ v_S . v_T, ``energy`` v . v, ``mass`` sum_i |phi(a_i)| over every term (scaled:
+    the bounds' factor), and the NUFFT error estimate's factors ``norm`` |A| and ``weighted``
+    |w A| (over the kept modes, every term)."""
 
     vector: np.ndarray
     mass: float
     norm: float
     weighted: float
+    energy: float
+
+
+class SpectrumCache(Protocol):
+    """Spectra kept between calls, by the shape's content hash, the metric's terms
+    (``terms_key``) and the grid (``Grid.key``)."""
+
+    def get(self, hashes: Sequence[str], terms: str, grid: str) -> dict[str, Spectrum]:
+        """The kept spectra of those of ``hashes`` that have one."""
+        ...
+
+    def keep(self, content_hash: str, terms: str, grid: Grid, spectrum: Spectrum) -> None: ...
+
+    def which(self, hashes: Sequence[str], terms: str, grid: str) -> set[str]:
+        """Those of ``hashes`` that have a kept spectrum (none is read)."""
+        ...
+
+    def steps(self, hashes: Sequence[str], terms: str) -> dict[int, int]:
+        """How many of ``hashes`` have a kept spectrum on each period's step (``Grid.step``)."""
+        ...
+
+
+def terms_key(bound: BoundMetric, shape_dim: int) -> str:
+    """What a ``shape_dim`` shape's spectrum under ``bound`` depends on besides the shape
+    and the grid: its terms (``BoundMetric.self_term_key`` in double precision)."""
+    return bound.with_precision("double").self_term_key(shape_dim)
+
+
+def _phases(frequency: np.ndarray, grid: Grid, origin: np.ndarray) -> np.ndarray:
+    """(K,) exp(i k . origin 2 pi / L) of the kept modes ``frequency`` (K, dim): what turns
+    coefficients about ``origin`` into coefficients about 0. ``origin`` is folded into one
+    period first (fmod is exact; integer k make the phase periodic), so its size costs no
+    digits."""
+    folded = np.fmod(np.asarray(origin, float), grid.period)
+    return np.asarray(np.exp(1j * (2.0 * math.pi / grid.period) * (frequency @ folded)))
+
+
+def _origin(points: np.ndarray) -> np.ndarray:
+    """(dim,) the centre of the points' box, where a transform runs (its phases within one turn)."""
+    return np.asarray(0.5 * (points.min(axis=0) + points.max(axis=0)))
 
 
 class Transforms:
     """The type-1 NUFFTs of one grid, one finufft plan a feature count, made once and reused
-    for every shape (a plan's set-up, FFTW's included, is most of a small shape's cost). Not
-    for several threads at once."""
+    for every shape (a plan's set-up, FFTW's included, is most of a small shape's cost), each
+    on one thread (the same bits every run). Not for several threads at once."""
 
     def __init__(self, grid: Grid):
         self.grid = grid
         self._plans: dict[int, object] = {}
+        self._frequency = frequencies(grid)
 
     def __call__(self, points: np.ndarray, strengths: np.ndarray) -> np.ndarray:
-        """A_k (F, K) of the kept modes: sum_i strengths[f, i] exp(i k . x_i), x the points
-        (m, dim) as phases of the period around the grid's centre."""
+        """A_k (F, K) of the kept modes: sum_i strengths[f, i] exp(i k . x_i 2 pi / L), x the
+        points (m, dim) about the coordinates' origin."""
         import finufft
 
         grid = self.grid
@@ -277,13 +381,15 @@ class Transforms:
         plan = self._plans.get(features)
         if plan is None:
             plan = self._plans[features] = finufft.Plan(
-                1, (grid.modes,) * grid.dim, n_trans=features, eps=grid.tolerance, isign=1
+                1, (grid.modes,) * grid.dim, n_trans=features, eps=grid.tolerance, isign=1, nthreads=1
             )
-        x = (2.0 * math.pi / grid.period) * (points - np.asarray(grid.centre))
+        origin = _origin(points)
+        x = (2.0 * math.pi / grid.period) * (points - origin)
         plan.setpts(*(np.ascontiguousarray(x[:, axis]) for axis in range(grid.dim)))  # type: ignore[attr-defined]
         c = np.ascontiguousarray(strengths, dtype=np.complex128)
         out = plan.execute(c if features > 1 else c[0])  # type: ignore[attr-defined]
-        return np.asarray(out).reshape(features, -1)[:, grid.kept]
+        kept = np.asarray(out).reshape(features, -1)[:, grid.kept]
+        return np.asarray(kept * _phases(self._frequency, grid, origin))
 
 
 def spectrum(plan: Plan, grid: Grid, transforms: Transforms | None = None) -> Spectrum:
@@ -307,13 +413,61 @@ def spectrum(plan: Plan, grid: Grid, transforms: Transforms | None = None) -> Sp
         weighted2 += term.scale * float((np.abs(a * grid.weights) ** 2).sum())
         ra = scale * a * root
         parts.append(np.concatenate([ra.real, ra.imag], axis=1).reshape(-1))
-    return Spectrum(np.concatenate(parts), mass, math.sqrt(norm2), math.sqrt(weighted2))
+    vector = np.concatenate(parts)
+    return Spectrum(vector, mass, math.sqrt(norm2), math.sqrt(weighted2), float(vector @ vector))
 
 
-def spectra(plans: Sequence[Plan], grid: Grid) -> list[Spectrum]:
-    """``spectrum`` of every plan, with one set of transforms."""
-    transforms = Transforms(grid)
-    return [spectrum(p, grid, transforms) for p in plans]
+def spectra(
+    plan_of: Callable[[int], Plan],
+    keys: Sequence[tuple[str, str]],
+    grid: Grid,
+    cache: SpectrumCache | None = None,
+    check: Callable[[], None] | None = None,
+    transformed: Callable[[int, int], None] | None = None,
+) -> list[Spectrum]:
+    """The ``spectrum`` of shape i's plan (``plan_of(i)``) for each of ``keys`` (content hash,
+    ``terms_key``), a key seen before computed once; with ``cache``, those it keeps on this
+    grid read from it and the others computed and kept. Shapes are transformed side by side,
+    one a core (each transform on one thread: finufft's threads sum in an order that changes
+    from run to run, and a kept spectrum must not depend on when it was computed).
+    ``check()`` before each transform, ``transformed(done, total)`` after each, over the
+    distinct keys."""
+    found: dict[tuple[str, str], Spectrum] = {}
+    if cache is not None:
+        for terms in dict.fromkeys(k for _, k in keys):
+            hashes = list(dict.fromkeys(h for h, k in keys if k == terms))
+            found.update(((h, terms), v) for h, v in cache.get(hashes, terms, grid.key).items())
+    distinct, done = len(set(keys)), len(found)
+    first: dict[tuple[str, str], int] = {}
+    for i, key in enumerate(keys):
+        if key not in found:
+            first.setdefault(key, i)
+    missing = [(i, key) for key, i in first.items()]
+    if not missing:
+        return [found[k] for k in keys]
+    local = threading.local()
+
+    def run(i: int) -> Spectrum:
+        if not hasattr(local, "transforms"):
+            local.transforms = Transforms(grid)
+        return spectrum(plan_of(i), grid, local.transforms)
+
+    workers = max(1, min(len(os.sched_getaffinity(0)), len(missing)))
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        pending: collections.deque[tuple[tuple[str, str], concurrent.futures.Future[Spectrum]]] = collections.deque()
+        for at, (i, key) in enumerate(missing):
+            if check is not None:
+                check()
+            pending.append((key, pool.submit(run, i)))
+            while pending and (len(pending) > 2 * workers or at == len(missing) - 1):
+                ready, future = pending.popleft()
+                found[ready] = future.result()
+                if cache is not None:
+                    cache.keep(ready[0], ready[1], grid, found[ready])
+                done += 1
+                if transformed is not None:
+                    transformed(done, distinct)
+    return [found[k] for k in keys]
 
 
 def frequencies(grid: Grid) -> np.ndarray:
@@ -350,12 +504,14 @@ def field_gradients(plan: Plan, grid: Grid, other: np.ndarray) -> list[np.ndarra
             out.append(np.zeros((0, points.shape[1] + attrs.shape[1])))
             continue
         transform = finufft.Plan(2, cube, n_trans=1 + dim, eps=grid.tolerance, isign=1)
-        x = step * (points - np.asarray(grid.centre))
+        origin = _origin(points)
+        x = step * (points - origin)
         transform.setpts(*(np.ascontiguousarray(x[:, a]) for a in range(dim)))
+        phase = _phases(freq, grid, origin)
         values = np.empty((F, len(points)))
         slopes = np.zeros((len(points), dim))
         for f in range(F):
-            c = root * (block[f, 0] - 1j * block[f, 1]) / math.sqrt(term.scale)
+            c = root * phase * (block[f, 0] - 1j * block[f, 1]) / math.sqrt(term.scale)
             coefficients = np.zeros((1 + dim, grid.modes**dim), np.complex128)
             coefficients[0, grid.kept] = c
             for a in range(dim):
@@ -378,13 +534,50 @@ def pair_error(grid: Grid, s: Spectrum, t: Spectrum) -> tuple[float, float]:
     return bound, estimate
 
 
-def grid_for(shapes: Sequence[Shape], metric: BoundMetric, tolerance: float = 1e-10) -> Grid:
-    """The grid of a set of shapes (already in the metric's dimension) under ``metric``."""
+STRETCH = LADDER  # steps above what a set needs at which a grid its shapes' spectra are on is still used
+
+
+def grid_for(
+    shapes: Sequence[Shape],
+    metric: BoundMetric,
+    tolerance: float = 1e-10,
+    cache: SpectrumCache | None = None,
+    keys: Sequence[tuple[str, str]] | None = None,
+    features: int = 9,
+) -> Grid:
+    """The grid of a set of shapes (already in the metric's dimension) under ``metric``: the
+    ladder's step the set needs, or, with ``cache`` and the shapes' ``keys`` (content hash,
+    ``terms_key``), the step most of them have kept spectra on, where it is at most
+    ``STRETCH`` steps longer and its grid fits (``MAX_CUBE``, and ``MAX_VECTORS_BYTES`` at
+    ``features`` a shape): a longer period only lowers the periodisation's error, and the
+    ball of modes is the lengthscale's, so a database's grid serves every smaller set of it
+    instead of each set transforming its shapes again."""
     pts = [p for s in shapes for p in (s.vertices,) if len(p)]
     lo = np.min([p.min(axis=0) for p in pts], axis=0)
     hi = np.max([p.max(axis=0) for p in pts], axis=0)
     ls = metric.spec.lengthscale
-    return make_grid(lo, hi, ls if isinstance(ls, tuple) else (ls,), tolerance)
+    scales = ls if isinstance(ls, tuple) else (ls,)
+    step = None
+    if cache is not None and keys:
+        needed = period_step(float(np.max(hi - lo)), scales, tolerance)[0]
+        counts: dict[int, int] = {}
+        for terms in dict.fromkeys(k for _, k in keys):
+            for at, count in cache.steps([h for h, k in keys if k == terms], terms).items():
+                counts[at] = counts.get(at, 0) + count
+        r = math.sqrt(2.0 * math.log(1.0 / tolerance))
+
+        def fits_at(at: int) -> bool:
+            n = 2 * math.ceil(r / min(scales) * 2.0 ** (at / LADDER) / (2.0 * math.pi)) + 1
+            cube = float(n) ** len(lo)
+            return cube <= MAX_CUBE and len(keys) * 2 * KEPT_SHARE[len(lo)] * cube * features * 8 <= MAX_VECTORS_BYTES
+
+        usable = [at for at in counts if needed <= at <= needed + STRETCH and fits_at(at)]
+        if usable:
+            step = max(usable, key=lambda at: (counts[at], -at))
+    return make_grid(lo, hi, scales, tolerance, step=step)
+
+
+FEW_ROWS = 4  # rows of a product computed column by column instead of as one matrix product
 
 
 def squared_distances(
@@ -395,12 +588,19 @@ def squared_distances(
     entry's bound the three inner products' (``pair_error``) and its estimate likewise;
     a square matrix's diagonal 0."""
     cols = spectra if columns is None else columns
-    V = np.stack([s.vector for s in spectra])
-    W = V if columns is None else np.stack([s.vector for s in cols])
-    norms_v, norms_w = np.einsum("ij,ij->i", V, V), np.einsum("ij,ij->i", W, W)
-    G = np.empty((len(V), len(W)))
-    for i in range(0, len(V), block):
-        G[i : i + block] = V[i : i + block] @ W.T
+    norms_v = np.array([s.energy for s in spectra])
+    norms_w = norms_v if columns is None else np.array([s.energy for s in cols])
+    length = len(spectra[0].vector) if spectra else 0
+    if columns is not None and len(spectra) <= FEW_ROWS:
+        # a query's row or two: one pass over each column's vector, none stacked (a copy
+        # of a database's coefficients)
+        G = np.array([[float(v.vector @ w.vector) for w in cols] for v in spectra]).reshape(len(spectra), len(cols))
+    else:
+        V = np.stack([s.vector for s in spectra])
+        W = V if columns is None else np.stack([s.vector for s in cols])
+        G = np.empty((len(V), len(W)))
+        for i in range(0, len(V), block):
+            G[i : i + block] = V[i : i + block] @ W.T
     d2 = (norms_v[:, None] + norms_w[None, :]) - 2.0 * G
 
     def parts(group: Sequence[Spectrum], norms: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -409,7 +609,7 @@ def squared_distances(
         return (
             mass,
             (grid.periodisation + grid.truncation) * mass,
-            2.0 * V.shape[1] * EPS64 * vlen,
+            2.0 * length * EPS64 * vlen,
             vlen,
             np.array([s.norm for s in group]),
             np.array([s.weighted for s in group]),
@@ -450,11 +650,17 @@ MARGIN = 2.0  # auto takes the spectral path only where it costs less than exact
 
 
 def costs(
-    sizes: Sequence[int], column_sizes: Sequence[int] | None, features: int, grid: Grid, precision: str
+    sizes: Sequence[int],
+    column_sizes: Sequence[int] | None,
+    features: int,
+    grid: Grid,
+    precision: str,
+    to_transform: Sequence[int] | None = None,
 ) -> tuple[float, float]:
     """(exact, spectral) seconds a matrix is estimated to cost: the exact sums' kernel
     evaluations (the cross sums and the self-terms) at ``EXACT_S``, against the transforms
-    of every shape and the product."""
+    of the shapes (of every one, or of the elements ``to_transform`` lists: 0 for a shape
+    whose spectrum is kept) and the product."""
     rows = np.asarray(sizes, float)
     cols = rows if column_sizes is None else np.asarray(column_sizes, float)
     square = column_sizes is None
@@ -462,10 +668,10 @@ def costs(
     selfs = float((rows * rows).sum()) + (0.0 if square else float((cols * cols).sum()))
     exact = (cross + selfs) * EXACT_S["double" if precision == "double" else "single"]
     exact += len(rows) * len(cols) * (0.5 if square else 1.0) * EXACT_S_PER_PAIR
-    every = rows if square else np.concatenate([rows, cols])
+    every = (rows if square else np.concatenate([rows, cols])) if to_transform is None else np.asarray(to_transform)
     cube = float(grid.modes**grid.dim)
     transforms = float(every.sum()) * features * TRANSFORM_S_PER_POINT
-    transforms += len(every) * features * cube * TRANSFORM_S_PER_MODE
+    transforms += int(np.count_nonzero(every)) * features * cube * TRANSFORM_S_PER_MODE
     product = len(rows) * len(cols) * features * grid.size * PRODUCT_S * (0.5 if square else 1.0)
     return exact, transforms + product
 

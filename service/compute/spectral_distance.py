@@ -15,22 +15,31 @@ from .distance_result import DistanceResult
 
 
 def spectral_distance(
-    bound: BoundMetric, shapes: tuple[Shape, Shape], want: tuple[bool, bool], t0: float
+    bound: BoundMetric,
+    shapes: tuple[Shape, Shape],
+    want: tuple[bool, bool],
+    t0: float,
+    originals: tuple[tuple[str, int], tuple[str, int]] | None = None,
+    cache: spectral.SpectrumCache | None = None,
 ) -> DistanceResult:
     """``engine.squared_distance`` by the spectral path (the metric's method spectral): both shapes'
     coefficients on one grid, d^2 from their dot products, the bound and the NUFFT's
     estimate as a matrix entry's (``spectral.squared_distances``), and each gradient asked
     for as the field of the difference of the two spectra at the side's elements
     (``spectral.field_gradients``: d(<S,S> - 2 <S,T>)/dS = 2 d<S, S - T>/dS), taken to the
-    vertices by the exact chain rule. Nothing is cached: the self-terms are the grid's."""
+    vertices by the exact chain rule. The self-terms are the grid's. With ``cache``, the
+    shapes' spectra are read from it or kept there, under ``originals`` (each shape's content
+    hash and dimension as uploaded; default: the compared shapes')."""
     concrete = bound.with_precision("double")
     plans = [concrete.plan(s) for s in shapes]
     why = spectral.fits(list(shapes), concrete, features=max(spectral.features_of(p) for p in plans))
     if why is not None:
         raise MetricError("method", f"method spectral does not fit this pair: {why}; use method exact")
-    grid = spectral.grid_for(list(shapes), concrete)
-    transforms = spectral.Transforms(grid)
-    spectra = [spectral.spectrum(p, grid, transforms) for p in plans]
+    originals = originals or ((shapes[0].content_hash(), shapes[0].dim), (shapes[1].content_hash(), shapes[1].dim))
+    keys = [(h, spectral.terms_key(bound, dim)) for h, dim in originals]
+    features = max(spectral.features_of(p) for p in plans)
+    grid = spectral.grid_for(list(shapes), concrete, cache=cache, keys=keys, features=features)
+    spectra = spectral.spectra(lambda i: plans[i], keys, grid, cache=cache)
     d2, bounds, estimates = spectral.squared_distances(spectra[:1], grid, columns=spectra[1:])
     ss, tt = (float(s.vector @ s.vector) for s in spectra)
     difference = spectra[0].vector - spectra[1].vector

@@ -9,6 +9,7 @@ import threading
 
 from ..compute import engine
 from ..compute.device import Device
+from ..compute.spectral import SpectrumCache
 from ..domain.metrics import BoundMetric
 from ..domain.shapes import Shape
 from ..store.database import Store
@@ -66,14 +67,22 @@ def cached_distance(
     bound: BoundMetric,
     gradient: str,
     recent: RecentDistances | None = None,
+    spectra: SpectrumCache | None = None,
 ) -> engine.DistanceResult:
     """d^2 and its gradients, from and into the store's cache of self-terms; kept in
-    ``recent`` when given (which it does not read: a request computes its answer)."""
+    ``recent`` when given (which it does not read: a request computes its answer); the
+    spectral path's coefficients from and into ``spectra``."""
     ids = [source_id, target_id]
     keys = {p: [bound.with_precision(p).self_term_key(s.dim) for s in (source, target)] for p in bound.precisions}
     known = {p: store.get_self_terms(ids, keys[p], engine.gradient_sides(gradient)) for p in bound.precisions}
     result = engine.squared_distance(
-        source, target, bound, gradient=gradient, device=device, self_terms={p: tuple(k) for p, k in known.items()}
+        source,
+        target,
+        bound,
+        gradient=gradient,
+        device=device,
+        self_terms={p: tuple(k) for p, k in known.items()},
+        spectra=spectra,
     )
     for p, used in result.self_terms_by_precision.items():
         store.keep_self_terms(ids, keys[p], known[p], used)

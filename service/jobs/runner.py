@@ -25,6 +25,7 @@ from ..compute.matrix import (
     choose_method,
     spectral_matrix,
 )
+from ..compute.spectral import SpectrumCache
 from ..domain.errors import ShapeGone
 from ..domain.metrics import AUTO_TOLERANCE
 from ..domain.shapes import Shape
@@ -110,8 +111,11 @@ class JobRunner:
         tile_evaluations: int = DEFAULT_TILE_EVALUATIONS,
         dask_scheduler: str | None = None,
         workers: int = 3,
+        spectra: SpectrumCache | None = None,
     ):
+        """``spectra``: where matrices by the spectral path read and keep coefficients."""
         self.store, self.device, self.load_shape = store, device, load_shape
+        self.spectra = spectra
         self.tile_evaluations = tile_evaluations
         self.dask_scheduler = dask_scheduler
         self._client = None
@@ -305,7 +309,8 @@ class JobRunner:
         if isinstance(typed, AtlasJob):
             return self._run_atlas(job_id, typed, job.get("owner", ""))
         run = self._matrix(typed, self.device)
-        if choose_method(run.shapes, None, typed.metric) == "spectral" and self._run_spectral(job_id, typed, run):
+        spectral = choose_method(run.shapes, None, typed.metric, self.spectra) == "spectral"
+        if spectral and self._run_spectral(job_id, typed, run):
             return
         values = self.store.job_tiles(job_id)
         try:
@@ -340,7 +345,12 @@ class JobRunner:
 
         try:
             result = spectral_matrix(
-                run.shapes, None, job.metric, check=lambda: self._check(job_id), transformed=transformed
+                run.shapes,
+                None,
+                job.metric,
+                check=lambda: self._check(job_id),
+                transformed=transformed,
+                cache=self.spectra,
             )
         except _Interrupted:
             return True
@@ -362,7 +372,15 @@ class JobRunner:
         self._check(job_id)
         source, target = self._load(job.source), self._load(job.target)
         result = cached_distance(
-            self.store, self.device, job.source, source, job.target, target, job.metric, job.gradient
+            self.store,
+            self.device,
+            job.source,
+            source,
+            job.target,
+            target,
+            job.metric,
+            job.gradient,
+            spectra=self.spectra,
         )
         if job_id in self._cancelled:
             raise JobCancelled

@@ -22,14 +22,16 @@ from .jobs import JobRecords
 from .schema import create_or_migrate
 from .self_terms import SelfTermRecords
 from .shapes import ShapeRecords
+from .spectra import SpectrumRecords
 
 log = logging.getLogger(__name__)
 
 
-class Store(ShapeRecords, SelfTermRecords, JobRecords):
+class Store(ShapeRecords, SelfTermRecords, SpectrumRecords, JobRecords):
     """SQLite store; safe to use from several threads (one connection per thread). Shapes,
     their names and representations in ``ShapeRecords``, cached self-terms in
-    ``SelfTermRecords``, jobs, tiles and results in ``JobRecords``; the tables in ``schema``."""
+    ``SelfTermRecords``, cached spectra in ``SpectrumRecords``, jobs, tiles and results in
+    ``JobRecords``; the tables in ``schema``."""
 
     def __init__(self, data_dir: Path | str, exclusive: bool = False, timeout: float = 30.0):
         """``exclusive``: this process is the directory's one server (``DirectoryInUse``

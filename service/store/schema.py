@@ -89,6 +89,18 @@ CREATE TABLE IF NOT EXISTS self_terms (
     gradient_bound REAL NOT NULL DEFAULT 0,
     PRIMARY KEY (shape_id, metric)
 );
+CREATE TABLE IF NOT EXISTS spectra (
+    shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
+    metric       TEXT NOT NULL,
+    grid         TEXT NOT NULL,
+    step         INTEGER NOT NULL,
+    vector       BLOB NOT NULL,
+    mass         REAL NOT NULL,
+    norm         REAL NOT NULL,
+    weighted     REAL NOT NULL,
+    energy       REAL NOT NULL,
+    PRIMARY KEY (shape_id, metric)
+);
 CREATE TABLE IF NOT EXISTS meta (
     key          TEXT PRIMARY KEY,
     value        TEXT NOT NULL
@@ -183,12 +195,18 @@ def _point_weights(c: sqlite3.Connection) -> None:
         c.execute("ALTER TABLE shapes ADD COLUMN weights BLOB")
 
 
+def _spectra(c: sqlite3.Connection) -> None:
+    """Version 5 -> 6: the spectral path's coefficients kept per shape and metric
+    (``spectra``: one grid's at a time; ``SCHEMA`` has made the table, empty)."""
+
+
 MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (
     _catch_up_unversioned,
     _bind_job_metrics,
     _job_checkpoints,
     _shape_diameters,
     _point_weights,
+    _spectra,
 )
 VERSION = len(MIGRATIONS)
 

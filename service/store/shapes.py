@@ -16,9 +16,12 @@ from .codecs import _array, _blob, _now
 T = TypeVar("T")
 
 
+ID_LENGTH = 32  # hex digits of the content hash a shape's id keeps
+
+
 def shape_id(shape: Shape) -> str:
     """Content-derived id: the same geometry uploaded twice gets the same id."""
-    return shape.content_hash()[:32]
+    return shape.content_hash()[:ID_LENGTH]
 
 
 def record(row: sqlite3.Row, names: list[str], created_at: str | None = None) -> dict:
