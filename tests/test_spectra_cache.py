@@ -188,3 +188,34 @@ def test_cached_answers_are_the_fresh_ones_to_the_bit(tmp_path):
     solve_matrix(shapes, None, other, None, cache=cache)
     assert cache.transformed == 8 and store.count_spectra() == 8
     store.close()
+
+
+def test_a_distance_under_auto_takes_the_spectral_path_once_it_pays(tmp_path):
+    """/distances with method auto: exact sums while nothing is kept (the cost model finds
+    transforming both shapes dearer), the spectral path once both shapes' coefficients and
+    self-terms are kept (the product alone is far cheaper than the cross sums), within the
+    stated errors of the exact answer; method exact still gives the exact bits. A gradient
+    (a type-2 transform a feature and coordinate) and small shapes stay exact even then."""
+    x, f = icosphere(4)
+    metric = {"lengthscale": 0.3}
+    with TestClient(create_app(Settings(data_dir=tmp_path))) as c:
+        a, b = (upload_arrays(c, deform(x, 0.1 * (k + 1), seed=k), f)["id"] for k in range(2))
+        body = {"source": a, "target": b, "metric": metric, "gradient": "none"}
+        exact = c.post("/distances", json=body).json()
+        assert exact["method"] == "exact"
+        _matrix(c, [a, b], {**metric, "method": "spectral"})
+        transformed = c.app.state.ctx.spectra.transformed
+        auto = c.post("/distances", json=body).json()
+        assert auto["method"] == "spectral" and "method" not in auto["metric"]  # auto, as asked
+        assert c.app.state.ctx.spectra.transformed == transformed
+        slack = auto["error_bound"] + auto["error_estimate"] + exact["error_bound"]
+        assert abs(auto["squared_distance"] - exact["squared_distance"]) <= slack
+        assert c.post("/distances", json={**body, "gradient": "source"}).json()["method"] == "exact"
+        again = c.post("/distances", json={**body, "metric": {**metric, "method": "exact"}}).json()
+        assert again["squared_distance"] == exact["squared_distance"] and again["method"] == "exact"
+        y, g = icosphere(1)
+        p, q = (upload_arrays(c, deform(y, 0.1 * (k + 1), seed=k), g)["id"] for k in range(2))
+        _matrix(c, [p, q], {**metric, "method": "spectral"})
+        c.post("/distances", json={"source": p, "target": q, "metric": metric})
+        small = c.post("/distances", json={"source": p, "target": q, "metric": metric}).json()
+        assert small["method"] == "exact"

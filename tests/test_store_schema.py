@@ -115,3 +115,34 @@ def test_shapes_of_an_earlier_version_gain_their_diameters(tmp_path):
     conn.close()
     store = Store(tmp_path)
     assert store.get_record(sid)["diameter"] == 13.0
+
+
+def test_shapes_of_an_earlier_version_gain_their_boxes(tmp_path):
+    """Version 5 -> 6: a store's shapes keep their box, read from the stored vertices (the
+    column dropped here, as a version-5 store lacks it), which the spectral path's outlines
+    read instead of the geometry."""
+    import sqlite3
+
+    import numpy as np
+
+    from service.domain import geometry
+    from service.domain.shapes import from_arrays
+    from service.store.database import Store
+
+    store = Store(tmp_path)
+    x = np.array([[0.0, -1.0, 0.0], [3.0, 0.0, 0.0], [0.0, 4.0, 0.0], [0.0, 0.0, 12.0]])
+    tetra = from_arrays(x, faces=np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]))
+    sid = store.add_shape(tetra, geometry.all_representations(tetra))[0]["id"]
+    assert np.array_equal(store.outlines([sid], store.load_shape)[sid].box, [[0, -1, 0], [3, 4, 12]])
+    store.close()
+    conn = sqlite3.connect(tmp_path / "currents.sqlite3")
+    conn.execute("ALTER TABLE shapes DROP COLUMN box")
+    conn.execute("PRAGMA user_version = 5")
+    conn.commit()
+    conn.close()
+    store = Store(tmp_path)
+    outline = store.outlines([sid, "0" * 32], store.load_shape)
+    assert list(outline) == [sid] and np.array_equal(outline[sid].box, [[0, -1, 0], [3, 4, 12]])
+    assert (outline[sid].kind, outline[sid].dim, outline[sid].n_elements) == ("surface", 3, 4)
+    assert outline[sid].load().content_hash()[:32] == sid
+    store.close()

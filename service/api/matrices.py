@@ -62,8 +62,12 @@ def create_matrix_job(req: MatrixRequest, ctx: Context, caller: CallerDep):
     bound = bind_matrix(spec, [(r["kind"], r["dim"]) for r in records])
     # numbers no precision holds: 422 now, as /distances answers (auto with coordinates single
     # cannot square runs in double)
-    loaded = [ctx.shapes.get(r["id"]) for r in records]
-    spec = range_precision(loaded, bound.spec)
-    check_method(loaded, bound)
+    outlines = ctx.store.outlines([r["id"] for r in records], ctx.shapes.get)
+    gone = [r["id"] for r in records if r["id"] not in outlines]
+    if gone:  # deleted since it was checked
+        raise NotFound("shape", gone[0])
+    described = [outlines[r["id"]] for r in records]
+    spec = range_precision(described, bound.spec)
+    check_method(described, bound)
     job = MatrixJob(rows, req.columns, dataclasses.replace(bound, spec=spec), ctx.jobs.tile_evaluations)
     return job_accepted(ctx.jobs.submit(job, owner=caller.owner))

@@ -12,7 +12,7 @@ from fastapi.responses import Response
 
 from ..compute.matrix import check_method, choose_method, solve_matrix
 from ..compute.pair_kernel import range_precision
-from ..domain.errors import InvalidRequest, TooLarge
+from ..domain.errors import InvalidRequest, NotFound, TooLarge
 from ..domain.metrics import MetricSpec, bind_matrix
 from ..domain.results import label
 from .deps import CallerDep, Context, visible_shape
@@ -42,7 +42,12 @@ async def query_nearest(req: QueryRequest, request: Request, ctx: Context, calle
         if not among:
             raise InvalidRequest(f"no other {query.kind} is stored to compare with", code="empty-query")
     bound = bind_matrix(spec, [(query.kind, query.dim)] + [(r["kind"], r["dim"]) for r in records])
-    shapes = [ctx.shapes.get(sid) for sid in among]
+    # outlines: a shape is read only where its coefficients are not kept or the sums are exact
+    outlines = ctx.store.outlines(among, ctx.shapes.get)
+    gone = [sid for sid in among if sid not in outlines]
+    if gone:  # deleted since it was checked
+        raise NotFound("shape", gone[0])
+    shapes = [outlines[sid] for sid in among]
     spec = range_precision([query, *shapes], bound.spec)
     bound = dataclasses.replace(bound, spec=spec)
     check_method([query, *shapes], bound)

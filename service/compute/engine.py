@@ -39,7 +39,7 @@ from .device import Device, default_device
 from .distance_result import DistanceResult as DistanceResult
 from .packing import Packed
 from .spectral import SpectrumCache
-from .spectral_distance import spectral_distance
+from .spectral_distance import spectral_distance, spectral_if_it_pays
 
 Pair = tuple[int, int]  # (a, b): <S_a, S_b>, indices into a call's shapes
 T = TypeVar("T")
@@ -514,6 +514,26 @@ def squared_distance(
         precision_used=concrete.spec.precision,
         self_terms_by_precision=used,
     )
+
+
+def spectral_where_it_pays(
+    source: Shape,
+    target: Shape,
+    bound: BoundMetric,
+    gradient: str,
+    spectra: SpectrumCache | None,
+    self_known: tuple[bool, bool],
+) -> DistanceResult | None:
+    """The service's distance under method auto: the spectral path's answer where it pays and
+    holds what auto promises (``spectral_distance.spectral_if_it_pays``), None where
+    ``squared_distance``'s exact sums are to run. ``squared_distance`` itself sums auto
+    exactly (registrations' data terms depend on it giving the batch's bits)."""
+    t0 = time.perf_counter()
+    if bound.spec.method != "auto":
+        return None
+    shapes = (source.embedded(bound.dim), target.embedded(bound.dim))
+    originals = ((source.content_hash(), source.dim), (target.content_hash(), target.dim))
+    return spectral_if_it_pays(bound, shapes, gradient_sides(gradient), t0, originals, spectra, self_known)
 
 
 def source_distances(

@@ -27,7 +27,7 @@ from ..domain.metrics import (
     squared_bound,
     squared_from,
 )
-from ..domain.shapes import Shape
+from ..domain.shapes import Outline, Shape
 from ..settings import TILE_EVALUATIONS as DEFAULT_TILE_EVALUATIONS
 from . import truncation
 from .device import Device
@@ -335,8 +335,8 @@ class MatrixAnswer:
 
 
 def solve_matrix(
-    shapes: list[Shape],
-    columns: list[Shape] | None,
+    shapes: Sequence[Shape | Outline],
+    columns: Sequence[Shape | Outline] | None,
     metric: dict[str, Any] | MetricSpec | BoundMetric,
     device: Device,
     progress: Callable[[int, int], None] | None = None,
@@ -371,6 +371,8 @@ def solve_matrix(
             return MatrixAnswer(
                 by_spectra.squared_distances, by_spectra.error_bounds, "spectral", by_spectra.error_estimates
             )
+    shapes = [s.load() for s in shapes]
+    columns = None if columns is None else [s.load() for s in columns]
     ids = [s.content_hash() for s in shapes]
     col_ids = None if columns is None else [s.content_hash() for s in columns]
     by_id = {sid: s for sid, s in zip(ids + (col_ids or []), list(shapes) + list(columns or []))}
@@ -427,8 +429,8 @@ class SpectralMatrix:
 
 
 def choose_method(
-    shapes: Sequence[Shape],
-    columns: Sequence[Shape] | None,
+    shapes: Sequence[Shape | Outline],
+    columns: Sequence[Shape | Outline] | None,
     bound: BoundMetric,
     cache: SpectrumCache | None = None,
 ) -> str:
@@ -436,7 +438,7 @@ def choose_method(
     the spectral path where it applies and the cost model (``spectral.costs``: the shapes
     whose spectra ``cache`` keeps cost no transform) finds it ``spectral.MARGIN`` times
     cheaper. Method spectral where it does not apply is refused when the metric is parsed
-    (``metric_schema``)."""
+    (``metric_schema``). Reads one shape (``load``) for its metric terms' features."""
     from . import spectral
 
     method = bound.spec.method
@@ -445,13 +447,11 @@ def choose_method(
     if bound.spec.spectral_refusal is not None:
         return "exact"
     originals = [*shapes, *(columns or [])]
-    everyone = [s.embedded(bound.dim) for s in originals]
-    concrete = bound.with_precision("double")
-    features = spectral.features_of(concrete.plan(everyone[0]))
-    if spectral.fits(everyone, bound, features=features) is not None:
+    features = _features(originals[0], bound)
+    if spectral.fits(originals, bound, features=features) is not None:
         return "exact"
     keys = [(s.content_hash(), spectral.terms_key(bound, s.dim)) for s in originals]
-    grid = spectral.grid_for(everyone, bound, cache=cache, keys=keys, features=features)
+    grid = spectral.grid_for(originals, bound, cache=cache, keys=keys, features=features)
     kept: set[str] = set()
     if cache is not None:
         for terms in dict.fromkeys(k for _, k in keys):
@@ -463,9 +463,16 @@ def choose_method(
     return "spectral" if by_spectra * spectral.MARGIN < exact else "exact"
 
 
+def _features(shape: Shape | Outline, bound: BoundMetric) -> int:
+    """Features of the metric's terms on shapes of ``shape``'s kind (``spectral.features_of``)."""
+    from . import spectral
+
+    return spectral.features_of(bound.with_precision("double").plan(shape.load().embedded(bound.dim)))
+
+
 def spectral_matrix(
-    shapes: Sequence[Shape],
-    columns: Sequence[Shape] | None,
+    shapes: Sequence[Shape | Outline],
+    columns: Sequence[Shape | Outline] | None,
     bound: BoundMetric,
     check: Callable[[], None] | None = None,
     transformed: Callable[[int, int], None] | None = None,
@@ -473,19 +480,23 @@ def spectral_matrix(
 ) -> SpectralMatrix:
     """The matrix of ``shapes`` (square) or ``shapes`` x ``columns`` by the spectral path:
     one grid for all, each shape's coefficients once (read from ``cache`` where it keeps
-    them, kept there otherwise; ``check()`` before each transform), one blocked product
-    (``transformed(done, total)`` after each shape's coefficients). Shapes of one geometry
-    give equal rows, as exact matrices do."""
+    them, kept there otherwise; ``check()`` before each transform, and only then the shape
+    read: ``load``), one blocked product (``transformed(done, total)`` after each shape's
+    coefficients). Shapes of one geometry give equal rows, as exact matrices do."""
     from . import spectral
 
     originals = [*shapes, *(columns or [])]
-    everyone = [s.embedded(bound.dim) for s in originals]
     concrete = bound.with_precision("double")
     keys = [(s.content_hash(), spectral.terms_key(bound, s.dim)) for s in originals]
-    features = spectral.features_of(concrete.plan(everyone[0]))
-    grid = spectral.grid_for(everyone, bound, cache=cache, keys=keys, features=features)
+    features = _features(originals[0], bound)
+    grid = spectral.grid_for(originals, bound, cache=cache, keys=keys, features=features)
     found = spectral.spectra(
-        lambda i: concrete.plan(everyone[i]), keys, grid, cache=cache, check=check, transformed=transformed
+        lambda i: concrete.plan(originals[i].load().embedded(bound.dim)),
+        keys,
+        grid,
+        cache=cache,
+        check=check,
+        transformed=transformed,
     )
     row_spectra = found[: len(shapes)]
     col_spectra = None if columns is None else found[len(shapes) :]
@@ -500,16 +511,14 @@ def spectral_matrix(
     return SpectralMatrix(d2, b, e, scale)
 
 
-def check_method(shapes: Sequence[Shape], bound: BoundMetric) -> None:
+def check_method(shapes: Sequence[Shape | Outline], bound: BoundMetric) -> None:
     """Refuse (InvalidRequest) method spectral where its grid or its coefficients would not
     fit (``spectral.fits``): before a job is accepted."""
     from . import spectral
 
     if bound.spec.method != "spectral":
         return
-    everyone = [s.embedded(bound.dim) for s in shapes]
-    features = spectral.features_of(bound.with_precision("double").plan(everyone[0]))
-    why = spectral.fits(everyone, bound, features=features)
+    why = spectral.fits(shapes, bound, features=_features(shapes[0], bound))
     if why is not None:
         raise InvalidRequest(
             f"method spectral: these shapes at this lengthscale need {why}: use a larger lengthscale, "

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..domain.errors import OutOfRange
 from ..domain.metrics import KernelSpec, MetricSpec
-from ..domain.shapes import Shape
+from ..domain.shapes import Outline, Shape
 from .formulas import PAIRINGS, POINT_KERNELS, ExpError, Pairing
 
 EPS = {False: 2.0**-24, True: 2.0**-53}  # unit roundoff of float32, float64
@@ -30,13 +30,13 @@ EXP_ROUNDING = {0: 6, 1: 6, 2: 5}
 SMALLEST_NORMAL = 2.0**-126  # float32 products below it are flushed (-cl-denorms-are-zero)
 
 
-def range_precision(shapes: Iterable[Shape], spec: MetricSpec) -> MetricSpec:
+def range_precision(shapes: Iterable[Shape | Outline], spec: MetricSpec) -> MetricSpec:
     """``spec`` in a precision that can square the coordinates of all of ``shapes`` (their
     half extent in units of the smallest lengthscale, as a launch packs them): itself when
     it can; for ``auto`` whose single pass cannot, double alone; ``OutOfRange`` when its own
     precision cannot (single), or double cannot either, saying what would."""
     unit = power_of_two(min(spec.lengthscale))
-    radius = max((0.5 * float(np.ptp(s.vertices, axis=0).max()) / unit for s in shapes if s.n_vertices), default=0.0)
+    radius = max((0.5 * float((s.box[1] - s.box[0]).max()) / unit for s in shapes), default=0.0)
     if radius <= MAX_RADIUS[False] or (spec.precision == "double" and radius <= MAX_RADIUS[True]):
         return spec
     if spec.precision == "auto" and radius <= MAX_RADIUS[True]:

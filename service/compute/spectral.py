@@ -47,7 +47,7 @@ from typing import Protocol
 import numpy as np
 
 from ..domain.metrics import BoundMetric, Plan
-from ..domain.shapes import Shape
+from ..domain.shapes import Outline, Shape
 
 EPS64 = 2.0**-53
 
@@ -215,13 +215,22 @@ def modes_for(extent: float, lengthscales: Sequence[float], tolerance: float = 1
     return 2 * int(math.ceil(turns)) + 1 if turns < 2**40 else 2**41 + 1
 
 
-def fits(shapes: Sequence[Shape], metric: BoundMetric, tolerance: float = 1e-10, features: int = 9) -> str | None:
+def set_box(shapes: Sequence[Shape | Outline], dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) (dim,) the box of the shapes' boxes, each in ``dim`` coordinates (a planar
+    shape's at z = 0, as it is compared)."""
+    boxes = np.zeros((len(shapes), 2, dim))
+    for i, s in enumerate(shapes):
+        boxes[i, :, : s.box.shape[1]] = s.box
+    return boxes[:, 0].min(axis=0), boxes[:, 1].max(axis=0)
+
+
+def fits(
+    shapes: Sequence[Shape | Outline], metric: BoundMetric, tolerance: float = 1e-10, features: int = 9
+) -> str | None:
     """None where a spectral matrix of ``shapes`` fits: its grid's cube within MAX_CUBE
     modes and the shapes' vectors (``features`` a shape at most) within MAX_VECTORS_BYTES;
     else what does not, in a sentence."""
-    pts = [s.vertices for s in shapes if len(s.vertices)]
-    lo = np.min([p.min(axis=0) for p in pts], axis=0)
-    hi = np.max([p.max(axis=0) for p in pts], axis=0)
+    lo, hi = set_box(shapes, metric.dim)
     ls = metric.spec.lengthscale
     n = modes_for(float(np.max(hi - lo)), ls if isinstance(ls, tuple) else (ls,), tolerance)
     cube = float(n) ** metric.dim
@@ -538,23 +547,21 @@ STRETCH = LADDER  # steps above what a set needs at which a grid its shapes' spe
 
 
 def grid_for(
-    shapes: Sequence[Shape],
+    shapes: Sequence[Shape | Outline],
     metric: BoundMetric,
     tolerance: float = 1e-10,
     cache: SpectrumCache | None = None,
     keys: Sequence[tuple[str, str]] | None = None,
     features: int = 9,
 ) -> Grid:
-    """The grid of a set of shapes (already in the metric's dimension) under ``metric``: the
+    """The grid of a set of shapes (compared in the metric's dimension) under ``metric``: the
     ladder's step the set needs, or, with ``cache`` and the shapes' ``keys`` (content hash,
     ``terms_key``), the step most of them have kept spectra on, where it is at most
     ``STRETCH`` steps longer and its grid fits (``MAX_CUBE``, and ``MAX_VECTORS_BYTES`` at
     ``features`` a shape): a longer period only lowers the periodisation's error, and the
     ball of modes is the lengthscale's, so a database's grid serves every smaller set of it
     instead of each set transforming its shapes again."""
-    pts = [p for s in shapes for p in (s.vertices,) if len(p)]
-    lo = np.min([p.min(axis=0) for p in pts], axis=0)
-    hi = np.max([p.max(axis=0) for p in pts], axis=0)
+    lo, hi = set_box(shapes, metric.dim)
     ls = metric.spec.lengthscale
     scales = ls if isinstance(ls, tuple) else (ls,)
     step = None
@@ -674,6 +681,35 @@ def costs(
     transforms += int(np.count_nonzero(every)) * features * cube * TRANSFORM_S_PER_MODE
     product = len(rows) * len(cols) * features * grid.size * PRODUCT_S * (0.5 if square else 1.0)
     return exact, transforms + product
+
+
+GRADIENT_EXACT = 1.35  # what a side's gradient adds to the exact sums, a share of d^2's cost
+
+
+def pair_costs(
+    sizes: tuple[int, int],
+    features: int,
+    grid: Grid,
+    precision: str,
+    sides: tuple[bool, bool],
+    to_transform: tuple[int, int],
+    self_known: tuple[bool, bool],
+) -> tuple[float, float]:
+    """(exact, spectral) seconds one distance is estimated to cost: ``costs`` of the 1 x 1
+    matrix (the self-terms ``self_known`` left out of the exact sums, the elements
+    ``to_transform`` transformed), each gradient side asked for (``sides``) adding
+    GRADIENT_EXACT of the exact sums, or one type-2 transform of the field and its
+    gradient a feature."""
+    n_s, n_t = sizes
+    exact = n_s * n_t + (0 if self_known[0] else n_s * n_s) + (0 if self_known[1] else n_t * n_t)
+    exact_s = exact * EXACT_S["double" if precision == "double" else "single"] + EXACT_S_PER_PAIR
+    exact_s *= 1.0 + GRADIENT_EXACT * sum(sides)
+    spectral_s = costs([n_s], [n_t], features, grid, precision, list(to_transform))[1]
+    cube = float(grid.modes**grid.dim)
+    for side, n in zip(sides, sizes):
+        if side:
+            spectral_s += features * (1 + grid.dim) * (n * TRANSFORM_S_PER_POINT + cube * TRANSFORM_S_PER_MODE)
+    return exact_s, spectral_s
 
 
 def features_of(plan: Plan) -> int:

@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 from ..domain.errors import MetricError
-from ..domain.metrics import BoundMetric, SelfTerm
+from ..domain.metrics import AUTO_TOLERANCE, BoundMetric, SelfTerm
 from ..domain.shapes import Shape
 from . import spectral
 from .distance_result import DistanceResult
@@ -65,3 +65,42 @@ def spectral_distance(
         method="spectral",
         error_estimate=float(estimates[0, 0]),
     )
+
+
+def spectral_if_it_pays(
+    bound: BoundMetric,
+    shapes: tuple[Shape, Shape],
+    want: tuple[bool, bool],
+    t0: float,
+    originals: tuple[tuple[str, int], tuple[str, int]],
+    cache: spectral.SpectrumCache | None,
+    self_known: tuple[bool, bool],
+) -> DistanceResult | None:
+    """For precision auto's method auto: the spectral distance where the cost model
+    (``spectral.pair_costs``: kept coefficients and kept self-terms are free) finds it
+    ``spectral.MARGIN`` times cheaper than the exact sums and its bound and estimate hold
+    what auto promises (AUTO_TOLERANCE of <S,S> + <T,T>); None where the exact sums are to
+    run."""
+    if bound.spec.spectral_refusal is not None or bound.spec.tolerance > 0:
+        return None
+    concrete = bound.with_precision("double")
+    plans = [concrete.plan(s) for s in shapes]
+    features = max(spectral.features_of(p) for p in plans)
+    if spectral.fits(list(shapes), concrete, features=features) is not None:
+        return None
+    keys = [(h, spectral.terms_key(bound, dim)) for h, dim in originals]
+    grid = spectral.grid_for(list(shapes), concrete, cache=cache, keys=keys, features=features)
+    kept: set[str] = set()
+    if cache is not None:
+        for terms in dict.fromkeys(k for _, k in keys):
+            kept |= cache.which([h for h, k in keys if k == terms], terms, grid.key)
+    sizes = (shapes[0].n_elements, shapes[1].n_elements)
+    to_transform = (0 if originals[0][0] in kept else sizes[0], 0 if originals[1][0] in kept else sizes[1])
+    exact, by_spectra = spectral.pair_costs(sizes, features, grid, bound.spec.precision, want, to_transform, self_known)
+    if by_spectra * spectral.MARGIN >= exact:
+        return None
+    result = spectral_distance(bound, shapes, want, t0, originals, cache)
+    scale = sum(result.self_energies)
+    if result.error_bound + (result.error_estimate or 0.0) > AUTO_TOLERANCE * scale:
+        return None
+    return result

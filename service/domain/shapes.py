@@ -115,6 +115,15 @@ class Shape:
     def edges(self) -> np.ndarray | None:
         return self.elements if self.kind == "curve" else None
 
+    @property
+    def box(self) -> np.ndarray:
+        """(2, dim) the vertices' lowest and highest coordinates (``box_of``)."""
+        return self.cached("box", lambda: box_of(self.vertices))
+
+    def load(self) -> Shape:
+        """The shape itself (an ``Outline`` reads its shape)."""
+        return self
+
     def content_hash(self) -> str:
         """Hex digest of the canonical arrays: the same geometry gives the same id."""
         return self.cached("content-hash", self._digest)
@@ -379,6 +388,31 @@ def with_vertices(shape: Shape, vertices: ArrayLike, name: str | None = None) ->
 # regions of a fifth of it as one (docs/metrics.md, "Choosing a lengthscale")
 METRIC_FRACTION = 0.1
 DEFORMATION_FRACTION = 0.2
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Outline:
+    """A stored shape as its record describes it, without its geometry: what choosing a
+    matrix's method and the spectral path need of a shape whose coefficients are kept.
+    ``load()`` reads the shape where more is needed; ``content_hash()`` is the id (the
+    store's prefix of the shape's)."""
+
+    id: str
+    kind: str
+    dim: int
+    n_elements: int
+    box: np.ndarray  # (2, dim) the vertices' lowest and highest coordinates
+    load: Callable[[], Shape]
+
+    def content_hash(self) -> str:
+        return self.id
+
+
+def box_of(vertices: np.ndarray) -> np.ndarray:
+    """(2, d) the lowest and highest coordinates of vertices (n, d); zeros without vertices."""
+    if not len(vertices):
+        return np.zeros((2, vertices.shape[1]))
+    return np.stack([vertices.min(axis=0), vertices.max(axis=0)])
 
 
 def diameter_of(vertices: np.ndarray) -> float:

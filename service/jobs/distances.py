@@ -71,10 +71,19 @@ def cached_distance(
 ) -> engine.DistanceResult:
     """d^2 and its gradients, from and into the store's cache of self-terms; kept in
     ``recent`` when given (which it does not read: a request computes its answer); the
-    spectral path's coefficients from and into ``spectra``."""
+    spectral path's coefficients from and into ``spectra``. Under method auto, the spectral
+    path where the cost model finds it cheaper (``engine.spectral_where_it_pays``)."""
     ids = [source_id, target_id]
     keys = {p: [bound.with_precision(p).self_term_key(s.dim) for s in (source, target)] for p in bound.precisions}
     known = {p: store.get_self_terms(ids, keys[p], engine.gradient_sides(gradient)) for p in bound.precisions}
+    first = known[bound.precisions[0]]
+    by_spectra = engine.spectral_where_it_pays(
+        source, target, bound, gradient, spectra, (first[0] is not None, first[1] is not None)
+    )
+    if by_spectra is not None:
+        if recent is not None:
+            recent.keep((source_id, target_id, bound, gradient), by_spectra)
+        return by_spectra
     result = engine.squared_distance(
         source,
         target,

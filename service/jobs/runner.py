@@ -28,7 +28,7 @@ from ..compute.matrix import (
 from ..compute.spectral import SpectrumCache
 from ..domain.errors import ShapeGone
 from ..domain.metrics import AUTO_TOLERANCE
-from ..domain.shapes import Shape
+from ..domain.shapes import Outline, Shape
 from ..settings import TILE_EVALUATIONS as DEFAULT_TILE_EVALUATIONS
 from .backends import InProcessTiles, TileBackend
 from .kinds import LANES, AtlasJob, DistanceJob, Job, MatrixJob, RegistrationJob, job_of, lane_of
@@ -196,6 +196,14 @@ class JobRunner:
         except Exception:
             raise ShapeGone(f"shape {sid} is no longer stored (deleted after the job was submitted)") from None
 
+    def _read(self, sid: str) -> Shape:
+        """The stored shape, read past the shape cache: a spectral matrix reads each shape
+        once, to transform it, and a database's would push out every other."""
+        shape = self.store.load_shape(sid)
+        if shape is None:
+            raise ShapeGone(f"shape {sid} is no longer stored (deleted after the job was submitted)")
+        return shape
+
     def _enqueue(self, job_id: str) -> None:
         job = self.store.get_job(job_id)
         self._pending.put(job_id, lane_of(job["kind"] if job else "matrix"))
@@ -308,10 +316,16 @@ class JobRunner:
             return self._run_registration(job_id, typed, job.get("owner", ""))
         if isinstance(typed, AtlasJob):
             return self._run_atlas(job_id, typed, job.get("owner", ""))
+        # the spectral path reads a shape only to transform it: outlines first (a shape gone
+        # is the exact path's ShapeGone below)
+        ids = list(typed.layout.ids)
+        outlines = self.store.outlines(ids, self._read)
+        if all(sid in outlines for sid in ids):
+            shapes = [outlines[sid] for sid in ids]
+            spectral = choose_method(shapes, None, typed.metric, self.spectra) == "spectral"
+            if spectral and self._run_spectral(job_id, typed, shapes):
+                return
         run = self._matrix(typed, self.device)
-        spectral = choose_method(run.shapes, None, typed.metric, self.spectra) == "spectral"
-        if spectral and self._run_spectral(job_id, typed, run):
-            return
         values = self.store.job_tiles(job_id)
         try:
             terms = self._terms(run.first)
@@ -327,25 +341,27 @@ class JobRunner:
             raise JobCancelled
         self.store.put_result(job_id, *run.assemble(terms, values, terms2))
 
-    def _run_spectral(self, job_id: str, job: MatrixJob, run: MatrixRun) -> bool:
+    def _run_spectral(self, job_id: str, job: MatrixJob, shapes: list[Outline]) -> bool:
         """A matrix by the spectral path: the layout's distinct shapes' coefficients (a cancel
         or a shutdown looked for before each), one product, the result in the job's layout;
         False where auto chose it and its bounds miss what auto promises (the exact sums
         run instead). Its progress counts the pairs in proportion to the shapes transformed
         (the product their last share), written at most every PROGRESS_INTERVAL. It keeps no
-        tiles: interrupted, it starts again (it is seconds where it is chosen)."""
-        total = run.layout.total_pairs()
+        tiles but every shape's coefficients (``spectra``): interrupted, it starts again and
+        transforms only the shapes it had not reached. A shape is read only to be transformed."""
+        layout = job.layout
+        total = layout.total_pairs()
         last = [0.0]
 
-        def transformed(done: int, shapes: int) -> None:
+        def transformed(done: int, count: int) -> None:
             now = time.monotonic()
             if now - last[0] >= PROGRESS_INTERVAL:
                 last[0] = now
-                self.store.set_job_progress(job_id, total * done // (shapes + 1), {})
+                self.store.set_job_progress(job_id, total * done // (count + 1), {})
 
         try:
             result = spectral_matrix(
-                run.shapes,
+                shapes,
                 None,
                 job.metric,
                 check=lambda: self._check(job_id),
@@ -356,7 +372,6 @@ class JobRunner:
             return True
         if job.metric.spec.method == "auto" and not result.holds(AUTO_TOLERANCE):
             return False
-        layout = run.layout
         r, c = layout.rows, layout.cols
         self.store.put_result(
             job_id,

@@ -12,8 +12,8 @@ import json
 import sqlite3
 from collections.abc import Callable
 
-from ..domain.shapes import diameter_of
-from .codecs import _array
+from ..domain.shapes import box_of, diameter_of
+from .codecs import _array, _blob
 from .directory import DirectoryUnusable
 
 SCHEMA = """
@@ -31,7 +31,8 @@ CREATE TABLE IF NOT EXISTS shapes (
     created_at   TEXT NOT NULL,
     vertices     BLOB NOT NULL,
     elements     BLOB NOT NULL,
-    weights      BLOB
+    weights      BLOB,
+    box          BLOB
 );
 CREATE TABLE IF NOT EXISTS representations (
     shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
@@ -197,7 +198,13 @@ def _point_weights(c: sqlite3.Connection) -> None:
 
 def _spectra(c: sqlite3.Connection) -> None:
     """Version 5 -> 6: the spectral path's coefficients kept per shape and metric
-    (``spectra``: one grid's at a time; ``SCHEMA`` has made the table, empty)."""
+    (``spectra``: one grid's at a time; ``SCHEMA`` has made the table, empty), and every
+    shape's box (``box``, .npy (2, dim): its vertices' lowest and highest coordinates, read
+    from its stored vertices), which a matrix's grid is made from without its geometry."""
+    if "box" not in {r[1] for r in c.execute("PRAGMA table_info(shapes)")}:
+        c.execute("ALTER TABLE shapes ADD COLUMN box BLOB")
+    for sid, blob in c.execute("SELECT id, vertices FROM shapes WHERE box IS NULL").fetchall():
+        c.execute("UPDATE shapes SET box = ? WHERE id = ?", (_blob(box_of(_array(blob))), sid))
 
 
 MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (

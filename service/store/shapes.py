@@ -3,6 +3,7 @@ upload time, and the discrete representations computed at upload (``ShapeRecords
 
 from __future__ import annotations
 
+import functools
 import sqlite3
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -10,7 +11,7 @@ from typing import Any, TypeVar
 from ..domain import geometry
 from ..domain.errors import ShapeGone
 from ..domain.geometry import Elements
-from ..domain.shapes import Shape
+from ..domain.shapes import Outline, Shape
 from .codecs import _array, _blob, _now
 
 T = TypeVar("T")
@@ -67,7 +68,8 @@ class ShapeRecords:
             with conn:  # one transaction
                 conn.execute(
                     "INSERT INTO shapes (id, name, kind, dim, input_dim, n_vertices, n_elements, dropped,"
-                    " diameter, created_at, vertices, elements, weights) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                    " diameter, created_at, vertices, elements, weights, box)"
+                    " VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
                     (
                         sid,
                         None,
@@ -82,6 +84,7 @@ class ShapeRecords:
                         _blob(shape.vertices),
                         _blob(shape.elements),
                         None if shape.weights is None else _blob(shape.weights),
+                        _blob(shape.box),
                     ),
                 )
                 for name, el in representations.items():  # one blob pair at a time: a large mesh's
@@ -199,6 +202,19 @@ class ShapeRecords:
         ids = [r["id"] for r in rows]
         names, created = self.names(ids, owner), self.created(ids, owner)
         return [record(r, names[r["id"]], created.get(r["id"])) for r in rows], nxt
+
+    def outlines(self, sids: list[str], load: Callable[[str], Shape]) -> dict[str, Outline]:
+        """The ``Outline`` of each of ``sids`` that is stored (its geometry read by ``load``
+        when asked for)."""
+        conn = self._conn()
+        out = {}
+        for sid in sids:
+            row = conn.execute("SELECT kind, dim, n_elements, box FROM shapes WHERE id = ?", (sid,)).fetchone()
+            if row is not None:
+                out[sid] = Outline(
+                    sid, row["kind"], row["dim"], row["n_elements"], _array(row["box"]), functools.partial(load, sid)
+                )
+        return out
 
     def load_shape(self, sid: str) -> Shape | None:
         """The shape with its stored representations attached (nothing recomputed)."""

@@ -1,0 +1,145 @@
+"""The spectral path's transform (a shape's type-1 NUFFT, one a feature) by finufft, as the
+service runs it (one thread a shape, shapes side by side) and with its own threads, against
+the project's OpenCL device summing the same coefficients directly (``bench/nudft.cl``: one
+work-item a kept mode, a loop over the elements). Same shapes, same grid (that of a database
+of such surfaces at ``--fraction`` of its diagonal), same run; the direct sums are also
+the float64 reference finufft's error is measured against. The spreading step alone, done
+by the pair kernels instead of finufft, is priced from their measured rate
+(``--pair-ns``, docs/performance.md) at the kernel width finufft uses for its tolerance.
+
+    python bench/transforms.py
+    python bench/transforms.py --subdivisions 3 4 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import results_file  # noqa: E402
+from database import sphere  # noqa: E402
+
+from service.compute import spectral  # noqa: E402
+from service.compute.device import Device  # noqa: E402
+from service.domain.metrics import bind_matrix  # noqa: E402
+from service.domain.shapes import from_arrays  # noqa: E402
+
+
+def best(f, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--subdivisions", type=int, nargs="*", default=[4, 5])
+    ap.add_argument("--fraction", type=float, default=0.05)
+    ap.add_argument("--set", type=int, default=50, help="surfaces whose box makes the grid")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--pair-ns", type=float, default=0.65, help="the double pair kernel's ns an evaluation")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+
+    import finufft
+    import pyopencl as cl
+
+    device = Device()
+    source = (Path(__file__).resolve().parent / "nudft.cl").read_text()
+    rows = []
+    print(
+        f"{'faces':>7} {'modes':>6} {'kept':>7} {'finufft 1 thread':>17} {'2 at once':>10} {'finufft threads':>16} "
+        f"{'OpenCL direct':>14} {'direct / finufft':>17} {'finufft error':>14} {'spread by pair kernels':>23}"
+    )
+    for sub in args.subdivisions:
+        shapes = [from_arrays(*sphere(k, sub)) for k in range(args.set)]
+        bound = bind_matrix({"lengthscale": 1.0, "precision": "double"}, [(s.kind, s.dim) for s in shapes])
+        lo, hi = spectral.set_box(shapes, 3)
+        ls = args.fraction * float(np.linalg.norm(hi - lo))
+        bound = bind_matrix({"lengthscale": ls, "precision": "double"}, [(s.kind, s.dim) for s in shapes])
+        grid = spectral.grid_for(shapes, bound)
+        term = bound.plan(shapes[0]).terms[0]
+        points, phi = term.elements.points, spectral.FEATURES[term.kernel.pairing](term.elements.attrs)
+        F, n, K = phi.shape[1], len(points), len(grid.kept)
+
+        one = spectral.Transforms(grid)
+        by_finufft = one(points, phi.T)
+        one_s = best(lambda: one(points, phi.T), args.repeats)
+        two = [(str(i), "") for i in range(2)]
+        pair_s = best(lambda: spectral.spectra(lambda i: bound.plan(shapes[i]), two, grid), 3)
+
+        threaded = finufft.Plan(1, (grid.modes,) * 3, n_trans=F, eps=grid.tolerance, isign=1)
+        origin = 0.5 * (points.min(axis=0) + points.max(axis=0))
+        x = (2 * math.pi / grid.period) * (points - origin)
+        c = np.ascontiguousarray(phi.T, dtype=np.complex128)
+
+        def by_threads():
+            threaded.setpts(*(np.ascontiguousarray(x[:, a]) for a in range(3)))
+            return threaded.execute(c)
+
+        threads_s = best(by_threads, args.repeats)
+
+        program = cl.Program(device.context, source).build(options=f"-DFEATURES={F} -DDIM=3")
+        kernel = cl.Kernel(program, "nudft")
+        freq = np.ascontiguousarray(spectral.frequencies(grid).T)
+        mf = cl.mem_flags
+        buffers = [
+            cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a, np.float64))
+            for a in (x.T, phi.T, freq)
+        ]
+        out = np.empty((F, 2, K))
+        out_b = cl.Buffer(device.context, mf.WRITE_ONLY, out.nbytes)
+        kernel.set_args(np.int32(n), np.int32(K), *buffers, out_b)
+        local = 64
+        size = (K + local - 1) // local * local
+
+        def by_device():
+            cl.enqueue_nd_range_kernel(device.queue, kernel, (size,), (local,))
+            cl.enqueue_copy(device.queue, out, out_b)
+            device.queue.finish()
+
+        by_device()
+        device_s = best(by_device, max(1, args.repeats // 2))
+        phase = spectral._phases(spectral.frequencies(grid), grid, origin)
+        direct = (out[:, 0] + 1j * out[:, 1]) * phase
+        error = float(np.linalg.norm(by_finufft - direct) / np.linalg.norm(direct))
+        width = math.ceil(-math.log10(grid.tolerance / 10))  # finufft's kernel width at upsampling 2
+        spread_s = n * width**3 * F * args.pair_ns * 1e-9
+        row = {
+            "faces": n,
+            "modes": grid.modes,
+            "kept": K,
+            "features": F,
+            "lengthscale": ls,
+            "finufft_one_thread_s": one_s,
+            "finufft_two_shapes_at_once_s": pair_s,
+            "finufft_threads_s": threads_s,
+            "opencl_direct_s": device_s,
+            "direct_over_finufft": device_s / one_s,
+            "finufft_relative_error": error,
+            "spread_width": width,
+            "spread_by_pair_kernels_s": spread_s,
+        }
+        rows.append(row)
+        print(
+            f"{n:>7} {grid.modes:>6} {K:>7} {1e3 * one_s:>14.1f} ms {1e3 * pair_s / 2:>7.1f} ms "
+            f"{1e3 * threads_s:>13.1f} ms {1e3 * device_s:>11.1f} ms {device_s / one_s:>17.1f} {error:>14.1e} "
+            f"{1e3 * spread_s:>20.1f} ms",
+            flush=True,
+        )
+    results_file.write("transforms", {"rows": rows, "pair_ns": args.pair_ns}, args.json, device)
+
+
+if __name__ == "__main__":
+    main()
