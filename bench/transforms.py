@@ -6,6 +6,8 @@ of such surfaces at ``--fraction`` of its diagonal), same run; the direct sums a
 the float64 reference finufft's error is measured against. The spreading step alone, done
 by the pair kernels instead of finufft, is priced from their measured rate
 (``--pair-ns``, docs/performance.md) at the kernel width finufft uses for its tolerance.
+Then the product a matrix ends with, a Gram block V V^T, by numpy's BLAS and by the device
+(``bench/gram.cl``, a tiled product), same data.
 
     python bench/transforms.py
     python bench/transforms.py --subdivisions 3 4 5
@@ -49,6 +51,8 @@ def main(argv=None):
     ap.add_argument("--set", type=int, default=50, help="surfaces whose box makes the grid")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--pair-ns", type=float, default=0.65, help="the double pair kernel's ns an evaluation")
+    ap.add_argument("--product-rows", type=int, nargs="*", default=[256, 1024], help="of the Gram blocks timed")
+    ap.add_argument("--length", type=int, default=100_206, help="numbers a vector (a database's of 20,480 faces)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -138,7 +142,45 @@ def main(argv=None):
             f"{1e3 * spread_s:>20.1f} ms",
             flush=True,
         )
-    results_file.write("transforms", {"rows": rows, "pair_ns": args.pair_ns}, args.json, device)
+    products = [product(device, m, args.length, args.repeats) for m in args.product_rows]
+    results_file.write("transforms", {"rows": rows, "pair_ns": args.pair_ns, "products": products}, args.json, device)
+
+
+def product(device, m: int, p: int, repeats: int) -> dict:
+    """A square Gram block V V^T of m random vectors of p numbers (a database's rows) by
+    numpy's BLAS and by ``bench/gram.cl`` on the device, same data."""
+    import pyopencl as cl
+
+    rng = np.random.default_rng(m)
+    V = rng.standard_normal((m, p))
+    blas_s = best(lambda: V @ V.T, repeats)
+    want = V @ V.T
+    tile = 16
+    program = cl.Program(device.context, (Path(__file__).resolve().parent / "gram.cl").read_text())
+    kernel = cl.Kernel(program.build(options=f"-DTILE={tile}"), "gram")
+    mf = cl.mem_flags
+    vb = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=V)
+    out = np.empty((m, m))
+    ob = cl.Buffer(device.context, mf.WRITE_ONLY, out.nbytes)
+    kernel.set_args(np.int32(m), np.int32(m), np.int32(p), vb, vb, ob)
+    size = (m + tile - 1) // tile * tile
+
+    def on_device():
+        cl.enqueue_nd_range_kernel(device.queue, kernel, (size, size), (tile, tile))
+        cl.enqueue_copy(device.queue, out, ob)
+        device.queue.finish()
+
+    on_device()
+    device_s = best(on_device, max(1, repeats // 2))
+    deviation = float(np.abs(out - want).max() / np.abs(want).max())
+    flops = 2.0 * m * m * p
+    print(
+        f"product {m} x {m} of {p}: BLAS {1e3 * blas_s:.1f} ms ({flops / blas_s / 1e9:.1f} GFLOP/s), "
+        f"device {1e3 * device_s:.1f} ms ({flops / device_s / 1e9:.1f} GFLOP/s), {device_s / blas_s:.1f}x; "
+        f"deviation {deviation:.1e}",
+        flush=True,
+    )
+    return {"rows": m, "length": p, "blas_s": blas_s, "device_s": device_s, "deviation": deviation}
 
 
 if __name__ == "__main__":
