@@ -79,3 +79,33 @@ def _vertex_areas(s):
     out = np.zeros(len(x))
     np.add.at(out, f.ravel(), np.repeat(area / 3, 3))
     return out
+
+
+SPECTRAL_SPECS = [
+    ("skulls", {"metric": "currents", "lengthscale": 15.0}),
+    ("skulls", {"metric": "varifold", "orientation": "unoriented", "lengthscale": 15.0}),
+    ("skulls", {"metric": "normal_cycles", "lengthscale": 15.0}),
+    ("hippocampi", {"metric": "currents", "lengthscale": 5.0}),
+    ("hippocampi", {"metric": "varifold", "orientation": "unoriented", "lengthscale": [10.0, 2.5]}),
+    ("hippocampi", {"metric": "normal_cycles", "lengthscale": 5.0}),
+]
+
+
+@pytest.mark.parametrize("which, spec", SPECTRAL_SPECS, ids=lambda v: v if isinstance(v, str) else v["metric"])
+def test_a_collections_spectral_matrix_against_the_reference(which, spec, collection):
+    """The spectral matrix of a few shapes of a collection (its real ones when
+    CURRENTS_TEST_DATA is set): every entry within its stated bound plus estimate of the
+    float64 reference."""
+    from service.compute.matrix import spectral_matrix
+    from service.domain.metrics import bind_matrix
+
+    shapes = [read_shape(p) for p in getattr(collection, which)[:4]]
+    bound = bind_matrix({**spec, "precision": "double", "method": "spectral"}, [(s.kind, s.dim) for s in shapes])
+    m = spectral_matrix(shapes, None, bound)
+    for i in range(len(shapes)):
+        for j in range(i + 1, len(shapes)):
+            a, b = shapes[i], shapes[j]
+            want, scale = ref.squared_distance(spec, (a.vertices, a.elements), (b.vertices, b.elements))
+            slack = m.error_bounds[i, j] + m.error_estimates[i, j] + 1e-12 * scale
+            assert abs(m.squared_distances[i, j] - want) <= slack
+            assert m.error_bounds[i, j] <= 1e-6 * scale
