@@ -219,3 +219,20 @@ def test_a_distance_under_auto_takes_the_spectral_path_once_it_pays(tmp_path):
         c.post("/distances", json={"source": p, "target": q, "metric": metric})
         small = c.post("/distances", json={"source": p, "target": q, "metric": metric}).json()
         assert small["method"] == "exact"
+
+
+def test_transforming_opens_no_store_connection_per_job(tmp_path):
+    """Shapes are read for their transforms in the caller's thread (a store connection is
+    its thread's for good, and the transforms' threads are made per call)."""
+    from service.compute.matrix import spectral_matrix
+
+    store = Store(tmp_path)
+    cache = StoredSpectra(store, 2**30)
+    for round_ in range(3):
+        sids = [_put(store, s) for s in _spheres(3, seed=10 * round_)]
+        outlines = store.outlines(sids, store.load_shape)
+        bound = bind_matrix(METRIC, [(o.kind, o.dim) for o in outlines.values()])
+        spectral_matrix([outlines[sid] for sid in sids], None, bound, cache=cache)
+        assert len(store._all) == 1
+    assert cache.transformed == 9
+    store.close()

@@ -119,7 +119,7 @@ def test_shapes_of_an_earlier_version_gain_their_diameters(tmp_path):
 
 def test_shapes_of_an_earlier_version_gain_their_boxes(tmp_path):
     """Version 5 -> 6: a store's shapes keep their box, read from the stored vertices (the
-    column dropped here, as a version-5 store lacks it), which the spectral path's outlines
+    table dropped here, as a version-5 store lacks it), which the spectral path's outlines
     read instead of the geometry."""
     import sqlite3
 
@@ -136,7 +136,7 @@ def test_shapes_of_an_earlier_version_gain_their_boxes(tmp_path):
     assert np.array_equal(store.outlines([sid], store.load_shape)[sid].box, [[0, -1, 0], [3, 4, 12]])
     store.close()
     conn = sqlite3.connect(tmp_path / "currents.sqlite3")
-    conn.execute("ALTER TABLE shapes DROP COLUMN box")
+    conn.execute("DROP TABLE shape_boxes")
     conn.execute("PRAGMA user_version = 5")
     conn.commit()
     conn.close()

@@ -450,7 +450,7 @@ def choose_method(
     features = _features(originals[0], bound)
     if spectral.fits(originals, bound, features=features) is not None:
         return "exact"
-    keys = [(s.content_hash(), spectral.terms_key(bound, s.dim)) for s in originals]
+    keys = spectral.keys_of(originals, bound)
     grid = spectral.grid_for(originals, bound, cache=cache, keys=keys, features=features)
     kept: set[str] = set()
     if cache is not None:
@@ -487,7 +487,7 @@ def spectral_matrix(
 
     originals = [*shapes, *(columns or [])]
     concrete = bound.with_precision("double")
-    keys = [(s.content_hash(), spectral.terms_key(bound, s.dim)) for s in originals]
+    keys = spectral.keys_of(originals, bound)
     features = _features(originals[0], bound)
     grid = spectral.grid_for(originals, bound, cache=cache, keys=keys, features=features)
     found = spectral.spectra(

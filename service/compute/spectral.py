@@ -356,6 +356,13 @@ def terms_key(bound: BoundMetric, shape_dim: int) -> str:
     return bound.with_precision("double").self_term_key(shape_dim)
 
 
+def keys_of(shapes: Sequence[Shape | Outline], bound: BoundMetric) -> list[tuple[str, str]]:
+    """(content hash, ``terms_key``) of each shape: ``spectra``'s keys (a key a dimension,
+    made once)."""
+    terms = {dim: terms_key(bound, dim) for dim in {s.dim for s in shapes}}
+    return [(s.content_hash(), terms[s.dim]) for s in shapes]
+
+
 def _phases(frequency: np.ndarray, grid: Grid, origin: np.ndarray) -> np.ndarray:
     """(K,) exp(i k . origin 2 pi / L) of the kept modes ``frequency`` (K, dim): what turns
     coefficients about ``origin`` into coefficients about 0. ``origin`` is folded into one
@@ -456,10 +463,10 @@ def spectra(
         return [found[k] for k in keys]
     local = threading.local()
 
-    def run(i: int) -> Spectrum:
+    def run(plan: Plan) -> Spectrum:
         if not hasattr(local, "transforms"):
             local.transforms = Transforms(grid)
-        return spectrum(plan_of(i), grid, local.transforms)
+        return spectrum(plan, grid, local.transforms)
 
     workers = max(1, min(len(os.sched_getaffinity(0)), len(missing)))
     with concurrent.futures.ThreadPoolExecutor(workers) as pool:
@@ -467,7 +474,9 @@ def spectra(
         for at, (i, key) in enumerate(missing):
             if check is not None:
                 check()
-            pending.append((key, pool.submit(run, i)))
+            # the plan here, in the caller's thread: reading a shape may open a store
+            # connection, which is the thread's for good
+            pending.append((key, pool.submit(run, plan_of(i))))
             while pending and (len(pending) > 2 * workers or at == len(missing) - 1):
                 ready, future = pending.popleft()
                 found[ready] = future.result()

@@ -12,8 +12,10 @@ import json
 import sqlite3
 from collections.abc import Callable
 
+import numpy as np
+
 from ..domain.shapes import box_of, diameter_of
-from .codecs import _array, _blob
+from .codecs import _array
 from .directory import DirectoryUnusable
 
 SCHEMA = """
@@ -31,8 +33,7 @@ CREATE TABLE IF NOT EXISTS shapes (
     created_at   TEXT NOT NULL,
     vertices     BLOB NOT NULL,
     elements     BLOB NOT NULL,
-    weights      BLOB,
-    box          BLOB
+    weights      BLOB
 );
 CREATE TABLE IF NOT EXISTS representations (
     shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
@@ -89,6 +90,10 @@ CREATE TABLE IF NOT EXISTS self_terms (
     gradient     BLOB,
     gradient_bound REAL NOT NULL DEFAULT 0,
     PRIMARY KEY (shape_id, metric)
+);
+CREATE TABLE IF NOT EXISTS shape_boxes (
+    shape_id     TEXT PRIMARY KEY REFERENCES shapes(id) ON DELETE CASCADE,
+    box          BLOB NOT NULL
 );
 CREATE TABLE IF NOT EXISTS spectra (
     shape_id     TEXT NOT NULL REFERENCES shapes(id) ON DELETE CASCADE,
@@ -199,12 +204,15 @@ def _point_weights(c: sqlite3.Connection) -> None:
 def _spectra(c: sqlite3.Connection) -> None:
     """Version 5 -> 6: the spectral path's coefficients kept per shape and metric
     (``spectra``: one grid's at a time; ``SCHEMA`` has made the table, empty), and every
-    shape's box (``box``, .npy (2, dim): its vertices' lowest and highest coordinates, read
-    from its stored vertices), which a matrix's grid is made from without its geometry."""
-    if "box" not in {r[1] for r in c.execute("PRAGMA table_info(shapes)")}:
-        c.execute("ALTER TABLE shapes ADD COLUMN box BLOB")
-    for sid, blob in c.execute("SELECT id, vertices FROM shapes WHERE box IS NULL").fetchall():
-        c.execute("UPDATE shapes SET box = ? WHERE id = ?", (_blob(box_of(_array(blob))), sid))
+    shape's box (``shape_boxes``, (2, dim) little-endian float64: its vertices' lowest and
+    highest coordinates, read from its stored vertices), which a matrix's grid is made from
+    without reading the geometry (a table of its own: a column after the shapes' blobs is
+    read through their overflow pages)."""
+    for sid, blob in c.execute(
+        "SELECT id, vertices FROM shapes WHERE id NOT IN (SELECT shape_id FROM shape_boxes)"
+    ).fetchall():
+        box = np.ascontiguousarray(box_of(_array(blob)), "<f8").tobytes()
+        c.execute("INSERT INTO shape_boxes (shape_id, box) VALUES (?, ?)", (sid, box))
 
 
 MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (

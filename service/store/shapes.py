@@ -8,6 +8,8 @@ import sqlite3
 from collections.abc import Callable
 from typing import Any, TypeVar
 
+import numpy as np
+
 from ..domain import geometry
 from ..domain.errors import ShapeGone
 from ..domain.geometry import Elements
@@ -68,8 +70,7 @@ class ShapeRecords:
             with conn:  # one transaction
                 conn.execute(
                     "INSERT INTO shapes (id, name, kind, dim, input_dim, n_vertices, n_elements, dropped,"
-                    " diameter, created_at, vertices, elements, weights, box)"
-                    " VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                    " diameter, created_at, vertices, elements, weights) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
                     (
                         sid,
                         None,
@@ -84,8 +85,11 @@ class ShapeRecords:
                         _blob(shape.vertices),
                         _blob(shape.elements),
                         None if shape.weights is None else _blob(shape.weights),
-                        _blob(shape.box),
                     ),
+                )
+                conn.execute(
+                    "INSERT INTO shape_boxes (shape_id, box) VALUES (?, ?)",
+                    (sid, np.ascontiguousarray(shape.box, "<f8").tobytes()),
                 )
                 for name, el in representations.items():  # one blob pair at a time: a large mesh's
                     conn.execute(  # representations are hundreds of MiB
@@ -208,13 +212,18 @@ class ShapeRecords:
         when asked for)."""
         conn = self._conn()
         out = {}
-        for sid in sids:
-            row = conn.execute("SELECT kind, dim, n_elements, box FROM shapes WHERE id = ?", (sid,)).fetchone()
-            if row is not None:
-                out[sid] = Outline(
-                    sid, row["kind"], row["dim"], row["n_elements"], _array(row["box"]), functools.partial(load, sid)
-                )
-        return out
+        for at in range(0, len(sids), 500):  # SQLite's bound on a statement's parameters
+            chunk = sids[at : at + 500]
+            marks = ",".join("?" * len(chunk))
+            for row in conn.execute(
+                "SELECT id, kind, dim, n_elements, box FROM shapes JOIN shape_boxes ON shape_id = id"
+                f" WHERE id IN ({marks})",
+                chunk,
+            ):
+                sid = row["id"]
+                box = np.frombuffer(row["box"], "<f8").reshape(2, row["dim"])
+                out[sid] = Outline(sid, row["kind"], row["dim"], row["n_elements"], box, functools.partial(load, sid))
+        return {sid: out[sid] for sid in sids if sid in out}
 
     def load_shape(self, sid: str) -> Shape | None:
         """The shape with its stored representations attached (nothing recomputed)."""
