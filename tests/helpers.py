@@ -172,3 +172,15 @@ def serve_and_exit(env: dict, data_dir, read_only=False) -> subprocess.Completed
         else:
             data_dir.chmod(0o555)
     return subprocess.run(cmd, env={**os.environ, **env}, capture_output=True, text=True, timeout=60)
+
+
+def downgrade_store(data_dir, undo: str, version: int) -> None:
+    """Make the (closed) store in ``data_dir`` look like one of an earlier ``version``: the
+    SQL ``undo`` takes away what that version lacked, and the version stamp is set back."""
+    import sqlite3
+
+    conn = sqlite3.connect(os.path.join(data_dir, "currents.sqlite3"))
+    conn.execute(undo)
+    conn.execute(f"PRAGMA user_version = {version}")
+    conn.commit()
+    conn.close()

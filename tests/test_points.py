@@ -20,7 +20,7 @@ from service.formats.readers import read_shape
 from service.settings import Settings
 
 import reference as ref
-from helpers import assert_problem, wait
+from helpers import assert_problem, downgrade_store, wait
 
 
 def _cloud(n=60, dim=3, seed=0, shift=0.0):
@@ -258,7 +258,6 @@ def test_a_point_set_is_kept_with_its_weights_across_restarts(tmp_path):
 
 
 def test_a_store_of_version_4_gains_the_weights_column(tmp_path):
-    import sqlite3
 
     from service.domain import geometry
     from service.domain.shapes import from_arrays
@@ -268,11 +267,7 @@ def test_a_store_of_version_4_gains_the_weights_column(tmp_path):
     tri = from_arrays(np.eye(3), faces=np.array([[0, 1, 2]]))
     sid = store.add_shape(tri, geometry.all_representations(tri))[0]["id"]
     store.close()
-    conn = sqlite3.connect(tmp_path / "currents.sqlite3")
-    conn.execute("ALTER TABLE shapes DROP COLUMN weights")
-    conn.execute("PRAGMA user_version = 4")
-    conn.commit()
-    conn.close()
+    downgrade_store(tmp_path, "ALTER TABLE shapes DROP COLUMN weights", 4)
     store = Store(tmp_path)
     assert store.load_shape(sid).weights is None
     points = from_points(np.eye(3), [1.0, 2.0, 3.0])

@@ -236,3 +236,32 @@ def test_transforming_opens_no_store_connection_per_job(tmp_path):
         assert len(store._all) == 1
     assert cache.transformed == 9
     store.close()
+
+
+@pytest.mark.parametrize(
+    "error, raised",
+    [("database or disk is full", False), ("disk I/O error", False), ("no such table: spectra", True)],
+)
+def test_a_cache_write_on_a_full_disk_is_a_warning_not_an_error(tmp_path, caplog, error, raised):
+    """What was computed is answered all the same: a self-term's or a spectrum's row that the
+    disk cannot take is logged and dropped; any other failure is raised."""
+    import sqlite3
+
+    from service.store.codecs import _keep_cached
+
+    class Failing:
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def execute(self, *args):
+            raise sqlite3.OperationalError(error)
+
+    if raised:
+        with pytest.raises(sqlite3.OperationalError):
+            _keep_cached(Failing(), "INSERT", (), "a shape's spectrum")
+    else:
+        _keep_cached(Failing(), "INSERT", (), "a shape's spectrum")
+        assert "a shape's spectrum was computed but not cached" in caplog.text

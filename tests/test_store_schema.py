@@ -1,5 +1,7 @@
 """The store's schema: written whole in one place, and older stores brought up to it."""
 
+from helpers import downgrade_store
+
 
 def test_a_new_store_has_the_whole_schema_and_an_old_one_is_brought_up_to_it(tmp_path):
     """SCHEMA alone makes every column; a jobs table of the first layout gains them."""
@@ -95,7 +97,6 @@ def test_jobs_of_an_earlier_version_gain_their_metrics_binding(tmp_path):
 def test_shapes_of_an_earlier_version_gain_their_diameters(tmp_path):
     """Version 3 -> 4: a store's shapes state their bounding box's diagonal, read from the
     stored vertices (the column dropped here, as a version-3 store lacks it)."""
-    import sqlite3
 
     import numpy as np
 
@@ -108,11 +109,7 @@ def test_shapes_of_an_earlier_version_gain_their_diameters(tmp_path):
     tetra = from_arrays(x, faces=np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]))
     sid = store.add_shape(tetra, geometry.all_representations(tetra))[0]["id"]
     store.close()
-    conn = sqlite3.connect(tmp_path / "currents.sqlite3")
-    conn.execute("ALTER TABLE shapes DROP COLUMN diameter")
-    conn.execute("PRAGMA user_version = 3")
-    conn.commit()
-    conn.close()
+    downgrade_store(tmp_path, "ALTER TABLE shapes DROP COLUMN diameter", 3)
     store = Store(tmp_path)
     assert store.get_record(sid)["diameter"] == 13.0
 
@@ -121,7 +118,6 @@ def test_shapes_of_an_earlier_version_gain_their_boxes(tmp_path):
     """Version 5 -> 6: a store's shapes keep their box, read from the stored vertices (the
     table dropped here, as a version-5 store lacks it), which the spectral path's outlines
     read instead of the geometry."""
-    import sqlite3
 
     import numpy as np
 
@@ -135,11 +131,7 @@ def test_shapes_of_an_earlier_version_gain_their_boxes(tmp_path):
     sid = store.add_shape(tetra, geometry.all_representations(tetra))[0]["id"]
     assert np.array_equal(store.outlines([sid], store.load_shape)[sid].box, [[0, -1, 0], [3, 4, 12]])
     store.close()
-    conn = sqlite3.connect(tmp_path / "currents.sqlite3")
-    conn.execute("DROP TABLE shape_boxes")
-    conn.execute("PRAGMA user_version = 5")
-    conn.commit()
-    conn.close()
+    downgrade_store(tmp_path, "DROP TABLE shape_boxes", 5)
     store = Store(tmp_path)
     outline = store.outlines([sid, "0" * 32], store.load_shape)
     assert list(outline) == [sid] and np.array_equal(outline[sid].box, [[0, -1, 0], [3, 4, 12]])

@@ -5,14 +5,32 @@ from __future__ import annotations
 
 import datetime as dt
 import io
+import logging
 import sqlite3
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 
 def _disk_full(exc: sqlite3.OperationalError) -> bool:
     text = str(exc)
     return "full" in text or "disk I/O" in text
+
+
+def _keep_cached(conn: sqlite3.Connection, statement: str, params: tuple, what: str) -> None:
+    """Write one row of a cache (``what``, for the log) in its own transaction: nothing when
+    its shape was deleted meanwhile, a warning instead of an error on a full disk (what was
+    computed is answered all the same)."""
+    try:
+        with conn:
+            conn.execute(statement, params)
+    except sqlite3.IntegrityError:
+        pass  # the shape was deleted meanwhile: nothing to cache
+    except sqlite3.OperationalError as exc:
+        if not _disk_full(exc):
+            raise
+        log.warning("the disk is full: %s was computed but not cached", what)
 
 
 def _blob(a: np.ndarray) -> memoryview:

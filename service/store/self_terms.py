@@ -3,13 +3,10 @@ metric (``SelfTermRecords``)."""
 
 from __future__ import annotations
 
-import logging
 import sqlite3
 
 from ..domain.metrics import SelfTerm
-from .codecs import _arrays, _blob_of_arrays, _disk_full
-
-log = logging.getLogger(__name__)
+from .codecs import _arrays, _blob_of_arrays, _keep_cached
 
 
 class SelfTermRecords:
@@ -52,22 +49,16 @@ class SelfTermRecords:
         bits, see ``compute.device``); a gradient computed later is added to it, with its bound."""
         grad = None if term.element_gradients is None else _blob_of_arrays(term.element_gradients)
         conn = self._conn()
-        try:
-            with conn:
-                conn.execute(
-                    "INSERT INTO self_terms (shape_id, metric, energy, bound, gradient, gradient_bound)"
-                    " VALUES (?,?,?,?,?,?) ON CONFLICT (shape_id, metric) DO UPDATE SET"
-                    " gradient_bound = CASE WHEN self_terms.gradient IS NULL THEN excluded.gradient_bound"
-                    " ELSE self_terms.gradient_bound END,"
-                    " gradient = COALESCE(self_terms.gradient, excluded.gradient)",
-                    (sid, metric_key, term.energy, term.bound, grad, term.gradient_bound),
-                )
-        except sqlite3.IntegrityError:
-            pass  # the shape was deleted meanwhile: nothing to cache
-        except sqlite3.OperationalError as exc:
-            if not _disk_full(exc):
-                raise
-            log.warning("the disk is full: a self-term was computed but not cached")
+        _keep_cached(
+            conn,
+            "INSERT INTO self_terms (shape_id, metric, energy, bound, gradient, gradient_bound)"
+            " VALUES (?,?,?,?,?,?) ON CONFLICT (shape_id, metric) DO UPDATE SET"
+            " gradient_bound = CASE WHEN self_terms.gradient IS NULL THEN excluded.gradient_bound"
+            " ELSE self_terms.gradient_bound END,"
+            " gradient = COALESCE(self_terms.gradient, excluded.gradient)",
+            (sid, metric_key, term.energy, term.bound, grad, term.gradient_bound),
+            "a self-term",
+        )
 
     def count_self_terms(self, sid: str | None = None) -> int:
         if sid is None:

@@ -3,14 +3,11 @@ metric, on one grid at a time (``spectral.Grid.key``)."""
 
 from __future__ import annotations
 
-import logging
 import sqlite3
 from collections.abc import Sequence
 
 from ..compute.spectral import Spectrum
-from .codecs import _array, _blob, _disk_full
-
-log = logging.getLogger(__name__)
+from .codecs import _array, _blob, _keep_cached
 
 
 class SpectrumRecords:
@@ -60,30 +57,23 @@ class SpectrumRecords:
     def put_spectrum(self, sid: str, metric: str, grid: str, step: int, spectrum: Spectrum) -> None:
         """Keep a shape's spectrum on ``grid`` (of the period's ``step``), in place of any other
         grid's under ``metric``."""
-        conn = self._conn()
-        try:
-            with conn:
-                conn.execute(
-                    "INSERT OR REPLACE INTO spectra (shape_id, metric, grid, step, vector, mass, norm, weighted,"
-                    " energy) VALUES (?,?,?,?,?,?,?,?,?)",
-                    (
-                        sid,
-                        metric,
-                        grid,
-                        step,
-                        _blob(spectrum.vector),
-                        spectrum.mass,
-                        spectrum.norm,
-                        spectrum.weighted,
-                        spectrum.energy,
-                    ),
-                )
-        except sqlite3.IntegrityError:
-            pass  # the shape was deleted meanwhile: nothing to cache
-        except sqlite3.OperationalError as exc:
-            if not _disk_full(exc):
-                raise
-            log.warning("the disk is full: a shape's spectrum was computed but not cached")
+        _keep_cached(
+            self._conn(),
+            "INSERT OR REPLACE INTO spectra (shape_id, metric, grid, step, vector, mass, norm, weighted, energy)"
+            " VALUES (?,?,?,?,?,?,?,?,?)",
+            (
+                sid,
+                metric,
+                grid,
+                step,
+                _blob(spectrum.vector),
+                spectrum.mass,
+                spectrum.norm,
+                spectrum.weighted,
+                spectrum.energy,
+            ),
+            "a shape's spectrum",
+        )
 
     def count_spectra(self, sid: str | None = None) -> int:
         if sid is None:
