@@ -72,17 +72,19 @@ def skulls(client, data: Path, max_iterations: int, rows: list):
     ids = []
     for name in ("Registration1__skull_australopithecus.vtk", "Registration1__skull_sapiens.vtk"):
         ids.append(client.post("/shapes", files={"file": (name, (f / name).read_bytes())}).json()["id"])
-    # a warm server: its first registration imports the optimiser (about 0.5 s, once a process)
-    run_job(
-        client,
-        {
-            "source": ids[0],
-            "target": ids[1],
-            "metric": {"lengthscale": 20.0},
-            "deformation": {"lengthscale": 28.0},
-            "max_iterations": 1,
-        },
-    )
+    # a warm server: its first registration imports the optimiser (about 0.5 s, once a process),
+    # and the first of a metric builds its kernels (a second or so on a new kernel cache)
+    for metric in METRICS.values():
+        run_job(
+            client,
+            {
+                "source": ids[0],
+                "target": ids[1],
+                "metric": {**metric, "lengthscale": 30 / math.sqrt(2), "precision": "double"},
+                "deformation": {"lengthscale": 40 / math.sqrt(2), "spacing": 40.0, "time_points": 20},
+                "max_iterations": 1,
+            },
+        )
     print("\nskull tutorial (double precision data term), Deformetrica 4.3 beside")
     head = (
         f"{'data term':>9} {'run':>9} {'iters':>6} {'wall s':>7} {'D0':>9} {'D':>8} {'pKp':>9} {'J':>10} "
