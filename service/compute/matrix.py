@@ -435,11 +435,11 @@ def choose_method(
     cache: SpectrumCache | None = None,
 ) -> str:
     """ "exact" or "spectral" for a matrix under ``bound``: as its method asks, and for auto
-    the spectral path where it applies and the cost model (``spectral.costs``: the shapes
-    whose spectra ``cache`` keeps cost no transform) finds it ``spectral.MARGIN`` times
+    the spectral path where it applies and the cost model (``spectral_costs.costs``: the shapes
+    whose spectra ``cache`` keeps cost no transform) finds it ``spectral_costs.MARGIN`` times
     cheaper. Method spectral where it does not apply is refused when the metric is parsed
     (``metric_schema``). Reads one shape (``load``) for its metric terms' features."""
-    from . import spectral
+    from . import spectral, spectral_costs
 
     method = bound.spec.method
     if method != "auto":
@@ -452,15 +452,12 @@ def choose_method(
         return "exact"
     keys = spectral.keys_of(originals, bound)
     grid = spectral.grid_for(originals, bound, cache=cache, keys=keys, features=features)
-    kept: set[str] = set()
-    if cache is not None:
-        for terms in dict.fromkeys(k for _, k in keys):
-            kept.update(cache.which([h for h, k in keys if k == terms], terms, grid.key))
+    kept = spectral.kept_by(cache, keys, grid)
     sizes = [s.n_elements for s in shapes]
     column_sizes = None if columns is None else [s.n_elements for s in columns]
     to_transform = [0 if s.content_hash() in kept else s.n_elements for s in originals]
-    exact, by_spectra = spectral.costs(sizes, column_sizes, features, grid, bound.spec.precision, to_transform)
-    return "spectral" if by_spectra * spectral.MARGIN < exact else "exact"
+    exact, by_spectra = spectral_costs.costs(sizes, column_sizes, features, grid, bound.spec.precision, to_transform)
+    return "spectral" if by_spectra * spectral_costs.MARGIN < exact else "exact"
 
 
 def _features(shape: Shape | Outline, bound: BoundMetric) -> int:

@@ -10,7 +10,7 @@ import numpy as np
 from ..domain.errors import MetricError
 from ..domain.metrics import AUTO_TOLERANCE, BoundMetric, SelfTerm
 from ..domain.shapes import Shape
-from . import spectral
+from . import spectral, spectral_costs
 from .distance_result import DistanceResult
 
 
@@ -77,8 +77,8 @@ def spectral_if_it_pays(
     self_known: tuple[bool, bool],
 ) -> DistanceResult | None:
     """For precision auto's method auto: the spectral distance where the cost model
-    (``spectral.pair_costs``: kept coefficients and kept self-terms are free) finds it
-    ``spectral.MARGIN`` times cheaper than the exact sums and its bound and estimate hold
+    (``spectral_costs.pair_costs``: kept coefficients and kept self-terms are free) finds it
+    ``spectral_costs.MARGIN`` times cheaper than the exact sums and its bound and estimate hold
     what auto promises (AUTO_TOLERANCE of <S,S> + <T,T>); None where the exact sums are to
     run."""
     if bound.spec.spectral_refusal is not None or bound.spec.tolerance > 0:
@@ -90,14 +90,13 @@ def spectral_if_it_pays(
         return None
     keys = [(h, spectral.terms_key(bound, dim)) for h, dim in originals]
     grid = spectral.grid_for(list(shapes), concrete, cache=cache, keys=keys, features=features)
-    kept: set[str] = set()
-    if cache is not None:
-        for terms in dict.fromkeys(k for _, k in keys):
-            kept |= cache.which([h for h, k in keys if k == terms], terms, grid.key)
+    kept = spectral.kept_by(cache, keys, grid)
     sizes = (shapes[0].n_elements, shapes[1].n_elements)
     to_transform = (0 if originals[0][0] in kept else sizes[0], 0 if originals[1][0] in kept else sizes[1])
-    exact, by_spectra = spectral.pair_costs(sizes, features, grid, bound.spec.precision, want, to_transform, self_known)
-    if by_spectra * spectral.MARGIN >= exact:
+    exact, by_spectra = spectral_costs.pair_costs(
+        sizes, features, grid, bound.spec.precision, want, to_transform, self_known
+    )
+    if by_spectra * spectral_costs.MARGIN >= exact:
         return None
     result = spectral_distance(bound, shapes, want, t0, originals, cache)
     scale = sum(result.self_energies)

@@ -54,10 +54,13 @@ class StoredSpectra:
     def get(self, hashes: Sequence[str], terms: str, grid: str) -> dict[str, Spectrum]:
         out = {h: hit[2] for h, hit in self._held(hashes, terms).items() if hit[0] == grid}
         missing = {h[:ID_LENGTH]: h for h in hashes if h not in out}
-        steps = self.store.spectrum_steps(list(missing), terms) if missing else {}
-        for sid, spectrum in self.store.get_spectra(list(missing), terms, grid).items():
-            self._remember((sid, terms), grid, steps[sid], spectrum)
-            out[missing[sid]] = spectrum
+        read = self.store.get_spectra(list(missing), terms, grid)
+        if read:  # all on one grid, so on one step: looked up once
+            first = next(iter(read))
+            step = self.store.spectrum_steps([first], terms)[first]
+            for sid, spectrum in read.items():
+                self._remember((sid, terms), grid, step, spectrum)
+                out[missing[sid]] = spectrum
         return out
 
     def keep(self, content_hash: str, terms: str, grid: Grid, spectrum: Spectrum) -> None:
