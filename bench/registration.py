@@ -158,6 +158,7 @@ def skull_objects(client, data: Path, rows: list):
         "metric": {"lengthscale": 30 / math.sqrt(2), "precision": "double"},
         "deformation": {"lengthscale": 40 / math.sqrt(2), "spacing": 40.0, "time_points": 20},
     }
+    run_job(client, {**body, "max_iterations": 1})  # warm, when run without the skulls before it
     res, wall = run_job(client, body)
     weighted = sum(d / s**2 for d, s in zip(res["data_terms"], noise))
     row = {
@@ -393,9 +394,12 @@ def main(argv=None):
     ap.add_argument("--max-iterations", type=int, default=5000, help="of the runs to convergence")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--json", type=Path, default=None)
+    parts = ("skulls", "objects", "hippocampi", "scaling", "wide", "batched")
+    ap.add_argument("--only", nargs="+", choices=parts, default=parts, help="the parts of the bench to run")
     args = ap.parse_args(argv)
     rows: list = []
-    if not args.skip_data:
+    only = set(args.only) - ({"skulls", "objects", "hippocampi"} if args.skip_data else set())
+    if only & {"skulls", "objects", "hippocampi"}:
         if args.data is None:
             ap.error("the real shapes are needed: set CURRENTS_TEST_DATA or pass --data (or --skip-data)")
         from fastapi.testclient import TestClient
@@ -407,12 +411,18 @@ def main(argv=None):
             tempfile.TemporaryDirectory() as d,
             TestClient(create_app(Settings(data_dir=Path(d), allowed_hosts="testserver"))) as client,
         ):
-            skulls(client, Path(args.data), args.max_iterations, rows)
-            skull_objects(client, Path(args.data), rows)
-            hippocampi(client, Path(args.data), rows)
-    scaling(rows, args.repeats)
-    wide_path(rows, args.repeats)
-    batched(rows, args.repeats)
+            if "skulls" in only:
+                skulls(client, Path(args.data), args.max_iterations, rows)
+            if "objects" in only:
+                skull_objects(client, Path(args.data), rows)
+            if "hippocampi" in only:
+                hippocampi(client, Path(args.data), rows)
+    if "scaling" in only:
+        scaling(rows, args.repeats)
+    if "wide" in only:
+        wide_path(rows, args.repeats)
+    if "batched" in only:
+        batched(rows, args.repeats)
     results_file.write("registration", {"rows": rows}, args.json, default_device())
 
 

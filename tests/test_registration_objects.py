@@ -73,6 +73,33 @@ def test_one_object_as_a_list_is_the_single_registration_to_the_bit(device):
     assert [h["J"] for h in listed.history] == [h["J"] for h in one.history]
 
 
+def test_objects_under_one_metric_are_summed_in_one_launch_with_their_own_bits(device):
+    """Deformetrica's Registration2 has six curves under one metric: their data terms are one
+    launch an evaluation (engine.source_distances), each D_k and its gradient the bits of
+    its own squared distance; two metrics, two launches."""
+    x, e = ellipse(24)
+    sources = [from_arrays(s * x + [2.0 * k, 0.0], edges=e) for k, s in enumerate((1.0, 0.5, 0.8, 0.3))]
+    targets = [from_arrays(deform(s.vertices, 0.05, seed=k), edges=e) for k, s in enumerate(sources)]
+    metric = {"lengthscale": 0.5, "precision": "double"}
+    d = Deformation.parse({"lengthscale": 0.8, "time_points": 6})
+    rng = np.random.default_rng(4)
+    for metrics, launches in ((metric, 1), ([metric, METRICS[1]] * 2, 2)):
+        obj = Objective(sources, targets, metrics, d, [0.1, 0.2, 0.1, 0.3], device)
+        p0 = 0.2 * rng.normal(size=obj.q0.shape)
+        obj.value_and_grad(obj.q0, p0)  # the targets' self-terms, summed once
+        final = obj.shooting.shoot(obj.q0, p0, obj.vertices)
+        before = device.launches
+        weighted, grad = obj.data(final)
+        assert device.launches - before == launches
+        for k, term in enumerate(obj.terms):
+            alone = engine.squared_distance(
+                obj.shape_at(final[term.rows], k), term.target, term.metric, gradient="source", device=device
+            )
+            assert obj.last_data_terms[k] == alone.squared_distance
+            assert np.array_equal(grad[term.rows], term.weight * alone.source_gradient)
+        assert weighted == sum(t.weight * v for t, v in zip(obj.terms, obj.last_data_terms))
+
+
 def test_the_control_points_default_to_a_grid_over_every_source():
     sources, targets = _objects()
     d = Deformation.parse({"lengthscale": 0.8})

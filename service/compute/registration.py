@@ -179,19 +179,23 @@ class Objective:
 
     def data(self, vertices: np.ndarray, gradient: bool = True) -> tuple[float, np.ndarray | None]:
         """sum_k w_k D_k of the flowed vertices (all objects' rows) and its gradient with
-        respect to them (None without ``gradient``); each D_k kept in ``last_data_terms``."""
+        respect to them (None without ``gradient``); each D_k kept in ``last_data_terms``.
+        With the gradient, the objects under one metric are summed in one launch a term
+        (``data_results``)."""
+        if gradient:
+            return self.combine(data_results([(self, vertices, k) for k in range(len(self.terms))], self.device), True)
         results = [
             engine.squared_distance(
                 self.shape_at(vertices[term.rows], k),
                 term.target,
                 term.metric,
-                gradient="source" if gradient else "none",
+                gradient="none",
                 device=self.device,
                 self_terms=term.target_terms or (None, None),
             )
             for k, term in enumerate(self.terms)
         ]
-        return self.combine(results, gradient)
+        return self.combine(results, False)
 
     def known_target_terms(self, k: int) -> dict[str, SelfTerm]:
         """Object k's <T, T> by precision, as far as earlier evaluations summed them."""
@@ -317,19 +321,9 @@ class BatchObjective:
         finals = self.shooting.shoot_batch(q0, p0, x0, self.check)
         off = [o.diverged(q, p, x) for o, q, p, x in zip(objs, q0, p0, finals)]
         live = [b for b in range(len(objs)) if off[b] is None]
-        # every object of every registration still finite, grouped by its bound metric
-        groups: dict[BoundMetric, list[tuple[int, int]]] = {}
-        for b in live:
-            for k, term in enumerate(objs[b].terms):
-                groups.setdefault(term.metric, []).append((b, k))
-        results: dict[tuple[int, int], engine.DistanceResult] = {}
-        for metric, members in groups.items():
-            pairs = [
-                (objs[b].shape_at(finals[b][objs[b].terms[k].rows], k), objs[b].terms[k].target) for b, k in members
-            ]
-            known = [objs[b].known_target_terms(k) for b, k in members]
-            for member, res in zip(members, engine.source_distances(pairs, metric, self.device, known)):
-                results[member] = res
+        # every object of every registration still finite, those under one metric summed together
+        keys = [(b, k) for b in live for k in range(len(objs[b].terms))]
+        results = dict(zip(keys, data_results([(objs[b], finals[b], k) for b, k in keys], self.device)))
         data: dict[int, tuple[float, np.ndarray | None]] = {
             b: objs[b].combine([results[(b, k)] for k in range(len(objs[b].terms))], True) for b in live
         }
@@ -356,6 +350,25 @@ class BatchObjective:
             else:
                 out.append((J, D, R, *o.with_regularity(q0[b], p0[b], *grads), finals[b]))
         return out
+
+
+def data_results(
+    members: Sequence[tuple[Objective, np.ndarray, int]], device: Device | None
+) -> list[engine.DistanceResult]:
+    """Each member (objective, its flowed vertices (all its objects' rows, dim), k)'s d^2 of
+    object k with its source gradient: the members under one bound metric in one launch a
+    term (``engine.source_distances``, the same bits as one ``squared_distance`` each), the
+    targets' self-terms that earlier evaluations summed reused."""
+    groups: dict[BoundMetric, list[int]] = {}
+    for i, (o, _, k) in enumerate(members):
+        groups.setdefault(o.terms[k].metric, []).append(i)
+    out: list[engine.DistanceResult | None] = [None] * len(members)
+    for metric, rows in groups.items():
+        pairs = [(o.shape_at(x[o.terms[k].rows], k), o.terms[k].target) for o, x, k in (members[i] for i in rows)]
+        known = [members[i][0].known_target_terms(members[i][2]) for i in rows]
+        for i, res in zip(rows, engine.source_distances(pairs, metric, device, known)):
+            out[i] = res
+    return [r for r in out if r is not None]
 
 
 def kernel_powers(q: np.ndarray, c: float, power: float) -> tuple[np.ndarray | None, np.ndarray | None]:

@@ -26,6 +26,9 @@ SPREAD = 32  # work-items of a work-group of vertices (many groups: every core)
 # padded control points from which each stage of their path is a launch over every core
 # (lddmm.cl's wide path) rather than one work-group's loop (docs/performance.md)
 WIDE_ROWS = 256
+# buffers one after the other in one allocation, copied as one: the shooting's start, the
+# gradients at t = 0 (each region's size a multiple of 16 doubles: OpenCL's 128-byte alignment)
+GROUPS = (("Q0", "P0", "X0"), ("GQ", "GP"))
 
 
 class DeviceShooting:
@@ -54,8 +57,8 @@ class DeviceShooting:
         loop (False); by default wide from WIDE_ROWS padded control points."""
         if time_points < 2:
             raise ValueError("time_points must be at least 2")
-        if batch < 1:
-            raise ValueError("batch must be at least 1")
+        if batch < 1 or n < 1 or m < 1:
+            raise ValueError("a shooting needs at least one registration, control point and vertex")
         import pyopencl as cl
 
         self.cl, self.device = cl, device
@@ -99,9 +102,21 @@ class DeviceShooting:
             "MP": N,
         }
         mf = cl.mem_flags
-        self.buffers = {
-            k: cl.Buffer(device.context, mf.READ_WRITE, 8 * max(v, 1) * dim * batch) for k, v in sizes.items()
-        }
+        self.sizes = {k: v * dim * batch for k, v in sizes.items()}  # doubles, multiples of 16
+        self.buffers: dict[str, Any] = {}  # by name: its own allocation or a region of a group's
+        self.groups: dict[str, Any] = {}  # "Q0 P0 X0" -> the allocation its regions share
+        # arrays written together (the shooting's start) or read together (the gradients) are
+        # regions of one buffer: one copy each way, and each copy costs a wait on the device
+        for group in GROUPS:
+            parent = cl.Buffer(device.context, mf.READ_WRITE, 8 * sum(self.sizes[k] for k in group))
+            start = 0
+            for k in group:
+                self.buffers[k] = parent.get_sub_region(8 * start, 8 * self.sizes[k])
+                start += self.sizes[k]
+            self.groups[" ".join(group)] = parent
+        for k, v in self.sizes.items():
+            if k not in self.buffers:
+                self.buffers[k] = cl.Buffer(device.context, mf.READ_WRITE, 8 * v)
         self._shot: list[int] | None = None  # the latest shooting's control point counts
         self._pulled: list[int] | None = None  # the latest pullback's vertex counts
         self.wide = N >= WIDE_ROWS if wide is None else wide
@@ -116,24 +131,30 @@ class DeviceShooting:
         ``scalars``, for every registration of the batch."""
         self._run(name, global_size, local_size, *(self.buffers[k] for k in buffers.split()), *scalars)
 
-    def _write(self, name: str, arrays: Sequence[np.ndarray], rows: str, pad_with_first: bool = False) -> None:
-        """One (count, dim) array a registration into buffer ``name``, each as (dim, padded
-        count): the padding rows zero, or copies of the first row (points: finite, and moved
-        by zero momenta)."""
+    def _host(self, arrays: Sequence[np.ndarray], rows: str, pad_with_first: bool = False) -> np.ndarray:
+        """One (count, dim) array a registration as the device holds them, (batch, dim,
+        padded count): the padding rows zero, or copies of the first row (points: finite,
+        and moved by zero momenta)."""
         out = np.zeros((self.batch, self.dim, self.rows[rows]))
         for b, a in enumerate(arrays):
             a = np.asarray(a, np.float64)
             out[b, :, : len(a)] = a.T
             if pad_with_first and len(a):
                 out[b, :, len(a) :] = a[0][:, None]
-        self.cl.enqueue_copy(self.device.queue, self.buffers[name], out, is_blocking=True)
+        return out
 
-    def _read(self, name: str, rows: str, counts: Sequence[int]) -> list[np.ndarray]:
-        """The first ``counts[b]`` rows (count, dim) of each registration's array in buffer
-        ``name`` (one (dim, padded) array each)."""
-        out = np.empty((self.batch, self.dim, self.rows[rows]))
-        self.cl.enqueue_copy(self.device.queue, out, self.buffers[name], is_blocking=True)
-        return [np.ascontiguousarray(out[b, :, :k].T) for b, k in enumerate(counts)]
+    def _write(self, name: str, *hosts: np.ndarray) -> None:
+        """``_host`` arrays into buffer ``name`` (a group's: its regions' in order), one copy."""
+        whole = hosts[0] if len(hosts) == 1 else np.concatenate([h.ravel() for h in hosts])
+        self.cl.enqueue_copy(self.device.queue, self.groups.get(name) or self.buffers[name], whole, is_blocking=True)
+
+    def _read(self, names: str, rows: str, counts: Sequence[int]) -> list[list[np.ndarray]]:
+        """For each of ``names`` (one buffer or a group's regions, ``rows`` each), the first
+        ``counts[b]`` rows (count, dim) of each registration's array, in one copy."""
+        keys = names.split()
+        out = np.empty((len(keys), self.batch, self.dim, self.rows[rows]))
+        self.cl.enqueue_copy(self.device.queue, out, self.groups.get(names) or self.buffers[names], is_blocking=True)
+        return [[np.ascontiguousarray(o[b, :, :k].T) for b, k in enumerate(counts)] for o in out]
 
     def _check_counts(self, arrays: Sequence[np.ndarray], most: int, what: str) -> None:
         if len(arrays) != self.batch:
@@ -164,15 +185,18 @@ class DeviceShooting:
         M = self.rows["m"]
         n, m, s, c, h = self._scalars()
         with self.device.lock:
-            self._write("Q0", q0, "n", pad_with_first=True)
-            self._write("P0", p0, "n")
-            self._write("X0", x0, "m", pad_with_first=True)
+            self._write(
+                "Q0 P0 X0",
+                self._host(q0, "n", pad_with_first=True),
+                self._host(p0, "n"),
+                self._host(x0, "m", pad_with_first=True),
+            )
             if self.wide:
                 self._wide_forward(check)
             else:
                 self._launch("cp_forward", GROUP, GROUP, "Q0 P0 Q P QM PM", n, s, c, h)
             self._launch("x_forward", M, SPREAD, "Q P QM PM X0 X XM XF", n, m, s, c, h)
-            final = self._read("XF", "m", [len(x) for x in x0])
+            (final,) = self._read("XF", "m", [len(x) for x in x0])
             self.device.launches += 2
         self._shot = [len(q) for q in q0]
         return final
@@ -316,14 +340,14 @@ class DeviceShooting:
         N, M = self.rows["n"], self.rows["m"]
         n, m, s, c, h = self._scalars()
         with self.device.lock:
-            self._write("GX", gx, "m")
+            self._write("GX", self._host(gx, "m"))
             self._launch("x_backward", M, SPREAD, "Q P QM PM X XM GX E", n, m, s, c, h)
             self._launch("cp_vertices", 2 * self.steps * N, SPREAD, "Q P QM PM X XM E CQ CP", n, m, s, c)
             if self.wide:
                 self._wide_backward(check)
             else:
                 self._launch("cp_backward", GROUP, GROUP, "Q P QM PM CQ CP GQ GP MQ MP", n, s, c, h)
-            gq, gp = self._read("GQ", "n", self._shot), self._read("GP", "n", self._shot)
+            gq, gp = self._read("GQ GP", "n", self._shot)
             self._pulled = [len(g) for g in gx]
             self.device.launches += 3
         return list(zip(gq, gp))
@@ -334,4 +358,4 @@ class DeviceShooting:
         if self._pulled is None:
             raise RuntimeError("the vertices' gradients need a pullback first")
         with self.device.lock:
-            return self._read("GX", "m", self._pulled)
+            return self._read("GX", "m", self._pulled)[0]
