@@ -84,3 +84,41 @@ def test_a_batch_moves_shapes_in_one_dimension(device):
             Deformation.parse({"lengthscale": 0.5}),
             device,
         )
+
+
+def test_under_precision_auto_a_term_that_needed_double_begins_there_next_time(device):
+    """A unit sphere under a kernel of width 2 needs double (single's bound is too loose):
+    after one evaluation its data term is summed in double alone, one launch instead of a
+    single-precision try and then double, with the bits a fresh evaluation ends in."""
+    v, f = icosphere(2)
+    S, T = from_arrays(v, faces=f), from_arrays(deform(v, 0.05, seed=1), faces=f)
+    d = Deformation.parse({"lengthscale": 1.0, "time_points": 5})
+    rng = np.random.default_rng(2)
+
+    def objective():
+        return Objective(S, T, {"lengthscale": 2.0}, d, 0.1, device)
+
+    obj = objective()
+    p0 = 0.05 * rng.normal(size=obj.q0.shape)
+    obj.value_and_grad(obj.q0, p0)
+    assert obj.terms[0].precision == "double"
+    p1 = p0 + 0.05 * rng.normal(size=p0.shape)
+    final = obj.shooting.shoot(obj.q0, p1, obj.vertices)
+    fresh = objective()
+    fresh.data(final, gradient=False)  # its target's self-terms, as obj's first evaluation summed them
+    fresh.terms[0].precision = None
+    counts = []
+    answers = []
+    for o in (obj, fresh):
+        before = device.launches
+        answers.append(o.data(final))
+        counts.append(device.launches - before)
+    assert counts == [1, 2]  # double alone; single, then double
+    assert answers[0][0] == answers[1][0] and np.array_equal(answers[0][1], answers[1][1])
+    # and in a batch, the same
+    batch = BatchObjective([(S, T, {"lengthscale": 2.0}, 0.1)] * 2, d, device)
+    batch.value_and_grad([obj.q0] * 2, [p0, p0])
+    assert [o.terms[0].precision for o in batch.objectives] == ["double", "double"]
+    (J0, *_), (J1, *_) = batch.value_and_grad([obj.q0] * 2, [p1, p1])
+    J, *_ = obj.value_and_grad(obj.q0, p1)
+    assert J0 == J1 == J

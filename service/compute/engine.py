@@ -541,13 +541,16 @@ def source_distances(
     metric: BoundMetric,
     device: Device | None = None,
     target_terms: Sequence[dict[str, SelfTerm] | None] | None = None,
+    start: Sequence[str | None] | None = None,
 ) -> list[DistanceResult]:
     """``squared_distance(S_b, T_b, metric, "source")`` for every pair b, with the same
     bits, their sums in one launch a term: the data terms of a batch of registrations.
     ``metric`` is bound to every pair (one kind, one dimension); ``target_terms[b]``:
     {precision: <T_b, T_b>} known (a result's ``self_terms_by_precision`` gives the ones it
     summed). A truncated metric (a tolerance) sums each pair on its own, as do the pairs of a
-    batch whose numbers do not fit a precision that precision auto tried first."""
+    batch whose numbers do not fit a precision that precision auto tried first.
+    ``start[b]``: the precision of ``metric.precisions`` pair b begins in (None: the first),
+    skipping the tries before it (an optimiser's evaluation starts where its last ended)."""
     dev = _device(device)
     if metric.spec.method == "spectral":
         raise MetricError("method", "method spectral applies to matrices, distances and queries so far")
@@ -561,9 +564,14 @@ def source_distances(
     shapes = [(s.embedded(metric.dim), t.embedded(metric.dim)) for s, t in pairs]
     ids = [[s.content_hash(), t.content_hash()] for s, t in pairs]
     results: list[DistanceResult | None] = [None] * len(pairs)
-    pending = list(range(len(pairs)))
-    last = len(metric.precisions) - 1
-    for n, precision in enumerate(metric.precisions):
+    order = metric.precisions
+    first = [0 if p is None or p not in order else order.index(p) for p in (start or [None] * len(pairs))]
+    pending: list[int] = []
+    last = len(order) - 1
+    for n, precision in enumerate(order):
+        pending += [b for b in range(len(pairs)) if first[b] == n]  # those that begin here join
+        if not pending:
+            continue
         concrete = metric.with_precision(precision)
         items = [(shapes[b], ids[b], (None, known[b].get(precision))) for b in pending]
         try:
@@ -576,7 +584,7 @@ def source_distances(
                 given = {p: (None, known[b].get(p)) for p in metric.precisions}
                 results[b] = squared_distance(s, t, metric, "source", dev, given)
             pending = []
-            break
+            continue
         still = []
         for b, (d2, error, terms, grads, grad_bounds, computed) in zip(pending, outs):
             if n == last or not needs_double(terms[0].energy, terms[1].energy, error, metric.spec.tolerance):
@@ -596,8 +604,6 @@ def source_distances(
             else:
                 still.append(b)
         pending = still
-        if not pending:
-            break
     out = [r for r in results if r is not None]
     assert len(out) == len(pairs)  # every pair ends in some precision
     return out

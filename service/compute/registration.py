@@ -98,7 +98,9 @@ class Checkpoint:
 class DataTerm:
     """Object k of a registration: its source (in the deformation's dimension), its rows in
     the flowed vertices, its target, its metric bound to them and its weight 1 / sigma_k^2;
-    the target's self-terms, computed at the first evaluation and reused."""
+    the target's self-terms by precision, each computed once and reused; the precision the
+    latest evaluation ended in, where the next begins (precision auto: a term that needed
+    double is not tried in single again, a try whose answer it would not use)."""
 
     source: Shape
     rows: slice
@@ -106,6 +108,7 @@ class DataTerm:
     metric: BoundMetric
     weight: float
     target_terms: dict[str, tuple[None, SelfTerm]] | None = None
+    precision: str | None = None
 
 
 Objects = Shape | Sequence[Shape]
@@ -207,7 +210,10 @@ class Objective:
         values, grads = [], []
         for term, res in zip(self.terms, results):
             if term.target_terms is None:
-                term.target_terms = {p: (None, t[1]) for p, t in res.self_terms_by_precision.items()}
+                term.target_terms = {}
+            for p, t in res.self_terms_by_precision.items():
+                term.target_terms.setdefault(p, (None, t[1]))
+            term.precision = res.precision_used
             values.append(res.squared_distance)
             if res.source_gradient is not None:
                 grads.append(term.weight * res.source_gradient)
@@ -358,7 +364,8 @@ def data_results(
     """Each member (objective, its flowed vertices (all its objects' rows, dim), k)'s d^2 of
     object k with its source gradient: the members under one bound metric in one launch a
     term (``engine.source_distances``, the same bits as one ``squared_distance`` each), the
-    targets' self-terms that earlier evaluations summed reused."""
+    targets' self-terms that earlier evaluations summed reused, each term begun in the
+    precision its previous evaluation ended in."""
     groups: dict[BoundMetric, list[int]] = {}
     for i, (o, _, k) in enumerate(members):
         groups.setdefault(o.terms[k].metric, []).append(i)
@@ -366,7 +373,8 @@ def data_results(
     for metric, rows in groups.items():
         pairs = [(o.shape_at(x[o.terms[k].rows], k), o.terms[k].target) for o, x, k in (members[i] for i in rows)]
         known = [members[i][0].known_target_terms(members[i][2]) for i in rows]
-        for i, res in zip(rows, engine.source_distances(pairs, metric, device, known)):
+        start = [members[i][0].terms[members[i][2]].precision for i in rows]
+        for i, res in zip(rows, engine.source_distances(pairs, metric, device, known, start)):
             out[i] = res
     return [r for r in out if r is not None]
 
