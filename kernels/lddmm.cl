@@ -13,12 +13,12 @@
  * over a batch of independent registrations, its second dimension):
  *   cp_forward     one work-group a registration: (q, p) over every step, each state and
  *                  midpoint kept
- *   x_forward      a work-item a vertex: its path through every step
- *   x_backward     a work-item a vertex: its cotangent back through every stage, the
+ *   x_forward      a work-item LW vertices (a lane each): their paths through every step
+ *   x_backward     a work-item LW vertices: their cotangents back through every stage, the
  *                  weight e its velocity's VJP takes at each stage kept, its cotangent
  *                  at t = 0 written over the one at t = 1 it read (GX)
- *   cp_vertices    a work-item a (stage, control point): what the vertices' VJPs give the
- *                  control point at that stage, sum_m over the vertices
+ *   cp_vertices    a work-item a stage and LW control points: what the vertices' VJPs give
+ *                  each control point at that stage, sum_m over the vertices
  *   cp_backward    one work-group a registration: the cotangents of (q, p) back through
  *                  every stage
  *
@@ -154,26 +154,27 @@ __kernel void cp_forward(const __global double *Q0, const __global double *P0, _
     }
 }
 
-/* v(x) = sum_j K(x, q_j) p_j at one point */
-inline void velocity(const double *x, const __global double *q, const __global double *p, const int n,
-                     const double c, double *v)
+/* The vertex passes: LW vertices a work-item, one a lane, the control points a loop (each
+   control point's numbers read once for LW vertices, and no lanes added together). */
+#define STORE_LANES(a, count, j, f, v) VSTORE_AS(__global, double, (v), 0, (a) + (f) * (count) + (j))
+
+/* v(x) = sum_j K(x, q_j) p_j at LW points x (DIM vectors) */
+inline void velocity(const vec *x, const __global double *q, const __global double *p, const int n,
+                     const double c, vec *v)
 {
-    vec acc[DIM];
     for (int f = 0; f < DIM; ++f)
-        acc[f] = (vec)(0.0);
-    for (int j = 0; j < n; j += LW) {
-        vec d = x[0] - LANES(q, n, j, 0);
+        v[f] = (vec)(0.0);
+    for (int j = 0; j < n; ++j) {
+        vec d = x[0] - AT(q, n, j, 0);
         vec r2 = d * d;
         for (int f = 1; f < DIM; ++f) {
-            d = x[f] - LANES(q, n, j, f);
+            d = x[f] - AT(q, n, j, f);
             r2 += d * d;
         }
         const vec k = gaussv(c, r2);
         for (int f = 0; f < DIM; ++f)
-            acc[f] += k * LANES(p, n, j, f);
+            v[f] += k * AT(p, n, j, f);
     }
-    for (int f = 0; f < DIM; ++f)
-        v[f] = HSUM(acc[f]);
 }
 
 __kernel void x_forward(const __global double *Q, const __global double *P, const __global double *QM,
@@ -181,7 +182,7 @@ __kernel void x_forward(const __global double *Q, const __global double *P, cons
                         __global double *XM, __global double *XF, const int n, const int m, const int steps,
                         const double c, const double h)
 {
-    const int v = get_global_id(0), nd = n * DIM, md = m * DIM, b = get_global_id(1);
+    const int v = LW * get_global_id(0), nd = n * DIM, md = m * DIM, b = get_global_id(1);
     if (v >= m)
         return;
     STATES(Q, nd);
@@ -192,45 +193,50 @@ __kernel void x_forward(const __global double *Q, const __global double *P, cons
     STATES(X, md);
     MIDS(XM, md);
     ONE(XF, md);
-    double x[DIM], xm[DIM], vel[DIM];
-    for (int f = 0; f < DIM; ++f)
-        AT(X, m, v, f) = x[f] = AT(X0, m, v, f);
+    vec x[DIM], xm[DIM], vel[DIM];
+    for (int f = 0; f < DIM; ++f) {
+        x[f] = LANES(X0, m, v, f);
+        STORE_LANES(X, m, v, f, x[f]);
+    }
     for (int k = 0; k < steps; ++k) {
         velocity(x, Q + k * nd, P + k * nd, n, c, vel);
-        for (int f = 0; f < DIM; ++f)
-            AT(XM + k * md, m, v, f) = xm[f] = x[f] + 0.5 * h * vel[f];
+        for (int f = 0; f < DIM; ++f) {
+            xm[f] = x[f] + 0.5 * h * vel[f];
+            STORE_LANES(XM + k * md, m, v, f, xm[f]);
+        }
         velocity(xm, QM + k * nd, PM + k * nd, n, c, vel);
-        for (int f = 0; f < DIM; ++f)
-            AT(X + (k + 1) * md, m, v, f) = x[f] = x[f] + h * vel[f];
+        for (int f = 0; f < DIM; ++f) {
+            x[f] = x[f] + h * vel[f];
+            STORE_LANES(X + (k + 1) * md, m, v, f, x[f]);
+        }
     }
     for (int f = 0; f < DIM; ++f)
-        AT(XF, m, v, f) = x[f];
+        STORE_LANES(XF, m, v, f, x[f]);
 }
 
-/* the vertex part of the velocity's VJP: -c (x sum_j w_j - sum_j w_j q_j),
+/* the vertex part of the velocity's VJP at LW points: -c (x sum_j w_j - sum_j w_j q_j),
    w_j = K(x, q_j) (e . p_j) */
-inline void x_vjp(const double *x, const double *e, const __global double *q, const __global double *p,
-                  const int n, const double c, double *out)
+inline void x_vjp(const vec *x, const vec *e, const __global double *q, const __global double *p, const int n,
+                  const double c, vec *out)
 {
-    vec wsv = (vec)(0.0), wqv[DIM];
+    vec ws = (vec)(0.0), wq[DIM];
     for (int f = 0; f < DIM; ++f)
-        wqv[f] = (vec)(0.0);
-    for (int j = 0; j < n; j += LW) {
-        vec d = x[0] - LANES(q, n, j, 0), ep = e[0] * LANES(p, n, j, 0);
+        wq[f] = (vec)(0.0);
+    for (int j = 0; j < n; ++j) {
+        vec d = x[0] - AT(q, n, j, 0), ep = e[0] * AT(p, n, j, 0);
         vec r2 = d * d;
         for (int f = 1; f < DIM; ++f) {
-            d = x[f] - LANES(q, n, j, f);
+            d = x[f] - AT(q, n, j, f);
             r2 += d * d;
-            ep += e[f] * LANES(p, n, j, f);
+            ep += e[f] * AT(p, n, j, f);
         }
         const vec w = gaussv(c, r2) * ep;
-        wsv += w;
+        ws += w;
         for (int f = 0; f < DIM; ++f)
-            wqv[f] += w * LANES(q, n, j, f);
+            wq[f] += w * AT(q, n, j, f);
     }
-    const double ws = HSUM(wsv);
     for (int f = 0; f < DIM; ++f)
-        out[f] = -c * (x[f] * ws - HSUM(wqv[f]));
+        out[f] = -c * (x[f] * ws - wq[f]);
 }
 
 __kernel void x_backward(const __global double *Q, const __global double *P, const __global double *QM,
@@ -238,7 +244,7 @@ __kernel void x_backward(const __global double *Q, const __global double *P, con
                          __global double *GX, __global double *E, const int n,
                          const int m, const int steps, const double c, const double h)
 {
-    const int v = get_global_id(0), nd = n * DIM, md = m * DIM, b = get_global_id(1);
+    const int v = LW * get_global_id(0), nd = n * DIM, md = m * DIM, b = get_global_id(1);
     if (v >= m)
         return;
     STATES(Q, nd);
@@ -249,22 +255,22 @@ __kernel void x_backward(const __global double *Q, const __global double *P, con
     MIDS(XM, md);
     ONE(GX, md);
     STAGES(E, md);
-    double g[DIM], e[DIM], x[DIM], mx[DIM], sx[DIM];
+    vec g[DIM], e[DIM], x[DIM], mx[DIM], sx[DIM];
     for (int f = 0; f < DIM; ++f)
-        g[f] = AT(GX, m, v, f);
+        g[f] = LANES(GX, m, v, f);
     for (int k = steps - 1; k >= 0; --k) {
         /* second stage, at midpoint k, weighted h g */
         for (int f = 0; f < DIM; ++f) {
             e[f] = h * g[f];
-            AT(E + (2 * k + 1) * md, m, v, f) = e[f];
-            x[f] = AT(XM + k * md, m, v, f);
+            STORE_LANES(E + (2 * k + 1) * md, m, v, f, e[f]);
+            x[f] = LANES(XM + k * md, m, v, f);
         }
         x_vjp(x, e, QM + k * nd, PM + k * nd, n, c, mx);
         /* first stage, at state k, weighted h/2 of the midpoint's cotangent */
         for (int f = 0; f < DIM; ++f) {
             e[f] = 0.5 * h * mx[f];
-            AT(E + 2 * k * md, m, v, f) = e[f];
-            x[f] = AT(X + k * md, m, v, f);
+            STORE_LANES(E + 2 * k * md, m, v, f, e[f]);
+            x[f] = LANES(X + k * md, m, v, f);
         }
         x_vjp(x, e, Q + k * nd, P + k * nd, n, c, sx);
         for (int f = 0; f < DIM; ++f)
@@ -273,18 +279,19 @@ __kernel void x_backward(const __global double *Q, const __global double *P, con
     /* the cotangent of the vertex at t = 0, in place of the one at t = 1 (an atlas's
        template moves: its gradient) */
     for (int f = 0; f < DIM; ++f)
-        AT(GX, m, v, f) = g[f];
+        STORE_LANES(GX, m, v, f, g[f]);
 }
 
 /* per (stage s, control point j): the vertices' share of the cotangents of q_j and p_j,
-   -c (q_j sum_m w_mj - sum_m w_mj x_m) and sum_m K_mj e_m, w_mj = K_mj (e_m . p_j) */
+   -c (q_j sum_m w_mj - sum_m w_mj x_m) and sum_m K_mj e_m, w_mj = K_mj (e_m . p_j); a
+   work-item a stage and LW control points (a lane each), the vertices a loop */
 __kernel void cp_vertices(const __global double *Q, const __global double *P, const __global double *QM,
                           const __global double *PM, const __global double *X, const __global double *XM,
                           const __global double *E, __global double *CQ,
                           __global double *CP, const int n, const int m, const int steps, const double c)
 {
-    const int id = get_global_id(0), nd = n * DIM, md = m * DIM, b = get_global_id(1);
-    if (id >= 2 * steps * n)
+    const int id = get_global_id(0), nd = n * DIM, md = m * DIM, b = get_global_id(1), blocks = n / LW;
+    if (id >= 2 * steps * blocks)
         return;
     STATES(Q, nd);
     STATES(P, nd);
@@ -295,36 +302,33 @@ __kernel void cp_vertices(const __global double *Q, const __global double *P, co
     STAGES(E, md);
     STAGES(CQ, nd);
     STAGES(CP, nd);
-    const int s = id / n, j = id % n, k = s / 2;
+    const int s = id / blocks, j = LW * (id % blocks), k = s / 2;
     const __global double *q = (s % 2 ? QM : Q) + k * nd, *p = (s % 2 ? PM : P) + k * nd;
     const __global double *x = (s % 2 ? XM : X) + k * md, *e = E + s * md;
-    double qj[DIM], pj[DIM];
+    vec qj[DIM], pj[DIM], ws = (vec)(0.0), wx[DIM], ke[DIM];
     for (int f = 0; f < DIM; ++f) {
-        qj[f] = AT(q, n, j, f);
-        pj[f] = AT(p, n, j, f);
+        qj[f] = LANES(q, n, j, f);
+        pj[f] = LANES(p, n, j, f);
+        wx[f] = ke[f] = (vec)(0.0);
     }
-    vec wsv = (vec)(0.0), wxv[DIM], kev[DIM];
-    for (int f = 0; f < DIM; ++f)
-        wxv[f] = kev[f] = (vec)(0.0);
-    for (int v = 0; v < m; v += LW) {  /* LW vertices a vector */
-        vec d = LANES(x, m, v, 0) - qj[0], ep = LANES(e, m, v, 0) * pj[0];
+    for (int v = 0; v < m; ++v) {
+        vec d = AT(x, m, v, 0) - qj[0], ep = AT(e, m, v, 0) * pj[0];
         vec r2 = d * d;
         for (int f = 1; f < DIM; ++f) {
-            d = LANES(x, m, v, f) - qj[f];
+            d = AT(x, m, v, f) - qj[f];
             r2 += d * d;
-            ep += LANES(e, m, v, f) * pj[f];
+            ep += AT(e, m, v, f) * pj[f];
         }
         const vec kv = gaussv(c, r2), w = kv * ep;
-        wsv += w;
+        ws += w;
         for (int f = 0; f < DIM; ++f) {
-            wxv[f] += w * LANES(x, m, v, f);
-            kev[f] += kv * LANES(e, m, v, f);
+            wx[f] += w * AT(x, m, v, f);
+            ke[f] += kv * AT(e, m, v, f);
         }
     }
-    const double ws = HSUM(wsv);
     for (int f = 0; f < DIM; ++f) {
-        AT(CQ + s * nd, n, j, f) = -c * (qj[f] * ws - HSUM(wxv[f]));
-        AT(CP + s * nd, n, j, f) = HSUM(kev[f]);
+        STORE_LANES(CQ + s * nd, n, j, f, -c * (qj[f] * ws - wx[f]));
+        STORE_LANES(CP + s * nd, n, j, f, ke[f]);
     }
 }
 

@@ -5,9 +5,12 @@ through the HTTP app and its store. The registration's were recorded again when 
 shooting moved onto the device (kernels/lddmm.cl: sums in another order, the same values
 to 1e-15), and again when lddmm.cl took sixteen rows a vector and the polynomial exp (the
 shooting the same to 1e-15 again; the data term, in single precision, turns that into
-changes of 1e-7 of J once a line search's trial point differs); everything else is
-98d378a's. Record again (python tests/answers/fixed_requests.py tests/answers/recorded.json)
-only where a change means to change the bits, and say so."""
+changes of 1e-7 of J once a line search's trial point differs), and again when its vertex
+passes took sixteen vertices a work-item (2026-12-24: the same to 1e-12 of the numpy
+reference, J 3.5e-6 lower relatively after the four iterations of L-BFGS through the
+single-precision data term); everything else is 98d378a's. Record again (python
+tests/answers/fixed_requests.py tests/answers/recorded.json) only where a change means to
+change the bits, and say so."""
 
 import json
 import sys

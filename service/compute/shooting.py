@@ -4,10 +4,11 @@ the trajectory kept on the device between them.
 
 The control points' path (q, p) does not depend on the vertices, and each vertex moves,
 and its cotangent moves back, on its own along that path: the control points run in one
-work-group, the vertices one a work-item over the whole device, and what the vertices give
-back to the control points is summed a (stage, control point) a work-item. The device's
-arrays are coordinate-major, (dim, rows), their rows padded to a multiple of four
-(``lddmm.padded``): zero momenta and zero gradients, which change no sum.
+work-group, the vertices LANES a work-item (one a lane) over the whole device, and what the
+vertices give back to the control points is summed a stage and LANES control points a
+work-item.
+The device's arrays are coordinate-major, (dim, rows), their rows padded to a multiple of
+LANES (``lddmm.padded``): zero momenta and zero gradients, which change no sum.
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ from .lddmm import LANES, padded
 from .platforms import kernel_dir
 
 GROUP = 64  # work-items of the control points' work-group
-SPREAD = 32  # work-items of a work-group of vertices (many groups: every core)
+SPREAD = 32  # work-items of a work-group of cp_start (a number each)
+VERTEX_GROUP = 4  # work-items (LANES vertices, or LANES control points, each) of a vertex pass's work-group
 # padded control points from which each stage of their path is a launch over every core
 # (lddmm.cl's wide path) rather than one work-group's loop (docs/performance.md)
 WIDE_ROWS = 256
@@ -195,7 +197,7 @@ class DeviceShooting:
                 self._wide_forward(check)
             else:
                 self._launch("cp_forward", GROUP, GROUP, "Q0 P0 Q P QM PM", n, s, c, h)
-            self._launch("x_forward", M, SPREAD, "Q P QM PM X0 X XM XF", n, m, s, c, h)
+            self._launch("x_forward", M // LANES, VERTEX_GROUP, "Q P QM PM X0 X XM XF", n, m, s, c, h)
             (final,) = self._read("XF", "m", [len(x) for x in x0])
             self.device.launches += 2
         self._shot = [len(q) for q in q0]
@@ -341,8 +343,8 @@ class DeviceShooting:
         n, m, s, c, h = self._scalars()
         with self.device.lock:
             self._write("GX", self._host(gx, "m"))
-            self._launch("x_backward", M, SPREAD, "Q P QM PM X XM GX E", n, m, s, c, h)
-            self._launch("cp_vertices", 2 * self.steps * N, SPREAD, "Q P QM PM X XM E CQ CP", n, m, s, c)
+            self._launch("x_backward", M // LANES, VERTEX_GROUP, "Q P QM PM X XM GX E", n, m, s, c, h)
+            self._launch("cp_vertices", 2 * self.steps * N // LANES, VERTEX_GROUP, "Q P QM PM X XM E CQ CP", n, m, s, c)
             if self.wide:
                 self._wide_backward(check)
             else:
