@@ -275,6 +275,9 @@ def brain(client, data: Path, rows: list, python: str | None = None):
         "max_iterations": 500,
         "orient_template": True,
     }
+    # warm: its surfaces' kernels in double are not the skulls' (the first atlas of a new
+    # kernel cache builds them, several seconds)
+    run_job(client, {**body, "max_iterations": 1})
     res, wall = run_job(client, body)
     row = report(
         "brain structures", res, wall, rows, {"deformetrica": ref, "control_points": len(res["control_points"])}

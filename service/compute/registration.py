@@ -376,7 +376,9 @@ def data_results(
         start = [members[i][0].terms[members[i][2]].precision for i in rows]
         for i, res in zip(rows, engine.source_distances(pairs, metric, device, known, start)):
             out[i] = res
-    return [r for r in out if r is not None]
+    done = [r for r in out if r is not None]
+    assert len(done) == len(members)  # every member is in one group
+    return done
 
 
 def kernel_powers(q: np.ndarray, c: float, power: float) -> tuple[np.ndarray | None, np.ndarray | None]:

@@ -29,7 +29,7 @@ VERTEX_GROUP = 4  # work-items (LANES vertices, or LANES control points, each) o
 # (lddmm.cl's wide path) rather than one work-group's loop (docs/performance.md)
 WIDE_ROWS = 256
 # buffers one after the other in one allocation, copied as one: the shooting's start, the
-# gradients at t = 0 (each region's size a multiple of 16 doubles: OpenCL's 128-byte alignment)
+# gradients at t = 0
 GROUPS = (("Q0", "P0", "X0"), ("GQ", "GP"))
 
 
@@ -104,18 +104,22 @@ class DeviceShooting:
             "MP": N,
         }
         mf = cl.mem_flags
-        self.sizes = {k: v * dim * batch for k, v in sizes.items()}  # doubles, multiples of 16
+        self.sizes = {k: v * dim * batch for k, v in sizes.items()}  # doubles
         self.buffers: dict[str, Any] = {}  # by name: its own allocation or a region of a group's
-        self.groups: dict[str, Any] = {}  # "Q0 P0 X0" -> the allocation its regions share
+        self.groups: dict[str, tuple[Any, list[int], int]] = {}  # "Q0 P0 X0" -> (allocation, starts, doubles)
         # arrays written together (the shooting's start) or read together (the gradients) are
-        # regions of one buffer: one copy each way, and each copy costs a wait on the device
+        # regions of one buffer: one copy each way, and each copy costs a wait on the device;
+        # each region begins on the device's alignment for sub-buffers
+        align = max(1, int(device.device.mem_base_addr_align) // 64)  # bits -> doubles
         for group in GROUPS:
-            parent = cl.Buffer(device.context, mf.READ_WRITE, 8 * sum(self.sizes[k] for k in group))
-            start = 0
+            starts, end = [], 0
             for k in group:
+                starts.append(end)
+                end = -(-(end + self.sizes[k]) // align) * align
+            parent = cl.Buffer(device.context, mf.READ_WRITE, 8 * end)
+            for k, start in zip(group, starts):
                 self.buffers[k] = parent.get_sub_region(8 * start, 8 * self.sizes[k])
-                start += self.sizes[k]
-            self.groups[" ".join(group)] = parent
+            self.groups[" ".join(group)] = (parent, starts, end)
         for k, v in self.sizes.items():
             if k not in self.buffers:
                 self.buffers[k] = cl.Buffer(device.context, mf.READ_WRITE, 8 * v)
@@ -146,17 +150,30 @@ class DeviceShooting:
         return out
 
     def _write(self, name: str, *hosts: np.ndarray) -> None:
-        """``_host`` arrays into buffer ``name`` (a group's: its regions' in order), one copy."""
-        whole = hosts[0] if len(hosts) == 1 else np.concatenate([h.ravel() for h in hosts])
-        self.cl.enqueue_copy(self.device.queue, self.groups.get(name) or self.buffers[name], whole, is_blocking=True)
+        """``_host`` arrays into buffer ``name`` (a group's: one a region, in order), one copy."""
+        if name not in self.groups:
+            self.cl.enqueue_copy(self.device.queue, self.buffers[name], hosts[0], is_blocking=True)
+            return
+        parent, starts, end = self.groups[name]
+        whole = np.zeros(end)
+        for h, start in zip(hosts, starts):
+            whole[start : start + h.size] = h.ravel()
+        self.cl.enqueue_copy(self.device.queue, parent, whole, is_blocking=True)
 
     def _read(self, names: str, rows: str, counts: Sequence[int]) -> list[list[np.ndarray]]:
         """For each of ``names`` (one buffer or a group's regions, ``rows`` each), the first
         ``counts[b]`` rows (count, dim) of each registration's array, in one copy."""
-        keys = names.split()
-        out = np.empty((len(keys), self.batch, self.dim, self.rows[rows]))
-        self.cl.enqueue_copy(self.device.queue, out, self.groups.get(names) or self.buffers[names], is_blocking=True)
-        return [[np.ascontiguousarray(o[b, :, :k].T) for b, k in enumerate(counts)] for o in out]
+        shape = (self.batch, self.dim, self.rows[rows])
+        if names in self.groups:
+            parent, starts, end = self.groups[names]
+            whole = np.empty(end)
+            self.cl.enqueue_copy(self.device.queue, whole, parent, is_blocking=True)
+            size = int(np.prod(shape))
+            arrays = [whole[start : start + size].reshape(shape) for start in starts]
+        else:
+            arrays = [np.empty(shape)]
+            self.cl.enqueue_copy(self.device.queue, arrays[0], self.buffers[names], is_blocking=True)
+        return [[np.ascontiguousarray(a[b, :, :k].T) for b, k in enumerate(counts)] for a in arrays]
 
     def _check_counts(self, arrays: Sequence[np.ndarray], most: int, what: str) -> None:
         if len(arrays) != self.batch:
