@@ -243,20 +243,30 @@ def test_a_distances_launch_is_kept_with_its_pack_and_gives_the_bits_of_a_fresh_
     first = device.pair_sums(kernel, packed, pairs, graded)
     assert len(packed.launches) == 1
     calls = []
-    original = device_module.exact_units
+    from service.compute import plans as plans_module
+
+    original = plans_module.exact_units
 
     def counted(*args):
         calls.append(1)
         return original(*args)
 
-    monkeypatch.setattr(device_module, "exact_units", counted)
+    monkeypatch.setattr(plans_module, "exact_units", counted)
     again = device.pair_sums(kernel, packed, pairs, graded)
     assert calls == []  # the kept work list, not laid out again
+    # a new pack of sets of the same counts (an optimiser's source, moved): its launch is
+    # new, its work list the one kept by the counts (plans.ExactPlans)
+    moved = [sets[0] * 1.01, sets[1]]
     fresh = device.pair_sums(kernel, device.pack(sets, kernel), pairs, graded)
+    shifted = device.pair_sums(kernel, device.pack(moved, kernel), pairs, graded)
+    assert calls == []
+    device.exact_plans = plans_module.ExactPlans()  # none kept: laid out again, the same bits
+    unkept = device.pair_sums(kernel, device.pack(sets, kernel), pairs, graded)
     assert calls == [1]
-    for one in (again, fresh):
+    for one in (again, fresh, unkept):
         assert np.array_equal(one.values, first.values) and np.array_equal(one.bounds, first.bounds)
         assert one.grads[1] is None and all(np.array_equal(g, h) for g, h in zip(one.grads[::2], first.grads[::2]))
+    assert not np.array_equal(shifted.values, first.values)
     # other pairs, or the same pairs with other gradients, are other launches; a few kept
     for k in range(device_module.LAUNCHES_KEPT + 1):
         device.pair_sums(kernel, packed, pairs[: 1 + k % 3], [bool(k & 4)] * (1 + k % 3))

@@ -37,6 +37,7 @@ from .pair_kernel import (
     out_of_range,
 )
 from .plans import (
+    ExactPlans,
     exact_units,
     halves,
     launch_order,
@@ -139,6 +140,7 @@ class Device:
             tuple[Any, ...], tuple[list[SetLayout], Packed]
         ] = {}  # (layout key, layout ids) -> (layouts, Packed), see pack
         self._packs_lock = threading.Lock()
+        self.exact_plans = ExactPlans()  # exact launches' work lists by the packed sets' counts
         self.lock = threading.RLock()
         self.launches = 0  # kernel launches so far (tests and benches read it)
         # units one large pair is spread over, for every core to stay busy to the end; never
@@ -434,13 +436,11 @@ class Device:
         shifts[:, :pdim] = np.clip(shift, -limit, limit)  # farther apart: k = 0 either way
         factor = np.prod(packed.scales[a] * packed.scales[b], axis=1)  # exact: powers of two
         skipped, far = np.zeros(len(pairs)), None
+        order: np.ndarray | None = None
         if budgets is None:
-            # a set against itself takes its value from half its block pairs, with a gradient
-            # too (which needs them all, the rest weighing 0): the same bits whatever was asked
-            units, weights = exact_units(packed, pairs, halves(packed, pairs), self.units_wanted, graded)
-            owner = units[:, 3].astype(np.int64)
-            per_pair = np.bincount(owner, minlength=len(pairs))
-            units, ranges = one_range_units(units)
+            units, weights, ranges, owner, per_pair, order = self.exact_plans.get(
+                packed, pairs, graded, with_grad, self.units_wanted
+            )
         else:
             if spec.point_kernel != "gaussian":
                 raise ValueError("only gaussian kernels' sums can be truncated with a bound")
@@ -451,8 +451,10 @@ class Device:
             )
             owner = units[:, 3].astype(np.int64)
             per_pair = np.bincount(owner, minlength=len(pairs))
-        if with_grad:  # the units of pairs without a gradient hold ~pair (pairsum.cl)
-            units[~graded[owner], 3] = ~units[~graded[owner], 3]
+            if with_grad:  # the units of pairs without a gradient hold ~pair (pairsum.cl)
+                units[~graded[owner], 3] = ~units[~graded[owner], 3]
+            if (weights != 1).any():  # a half sum's units range from a block to a whole set: lightest first
+                order = launch_order(units, ranges, with_grad)
         # the float64 steps before the cast (centring, block frames, the shift between
         # blocks), in units of the precision's roundoff on a coordinate of size 1
         centring = (np.abs(packed.origins[a]).max(axis=1) + np.abs(packed.origins[b]).max(axis=1)) / packed.unit
@@ -481,9 +483,6 @@ class Device:
         grad_scales[:, :pdim] /= packed.unit
         for gi, sl in enumerate(kernel.groups):
             grad_scales[:, pdim + sl.start : pdim + sl.stop] /= packed.scales[a, gi][:, None]
-        # a half sum's units range from a block to a whole set: launched lightest first
-        balance = bool((weights != 1).any())
-        order = launch_order(units, ranges, with_grad) if balance else None
         first = np.concatenate([[0], np.cumsum(per_pair)[:-1]]).tolist()
         readback = [
             (sa, first[k], int(per_pair[k]), packed.blocks_of(sa)) if graded[k] else None

@@ -383,3 +383,52 @@ def plan_units(packed: PackedSets, pairs: np.ndarray, wanted: int) -> tuple[np.n
     units[:, 2] = end
     units[:, 3] = owner
     return units, owner, per_pair
+
+
+# an exact launch's work list: units (u, 4) int32, weights (u,), ranges (u, 2) int32, owner
+# (u,) int64, units per pair (k,), the launch order (u,) or None
+ExactPlan = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]
+
+
+class ExactPlans:
+    """Exact launches' work lists by what they depend on: the packed sets' counts and
+    offsets, the pairs, which are graded, the units wanted; not the sets' numbers. An
+    optimiser's moving source is packed again at every evaluation with the same counts, and
+    its work list is then this cache's (the ``kept`` latest, shared read-only)."""
+
+    def __init__(self, kept: int = 64):
+        import threading
+
+        self.kept = kept
+        self._plans: dict[tuple[Any, ...], ExactPlan] = {}
+        self._lock = threading.Lock()
+
+    def get(self, packed: PackedSets, pairs: np.ndarray, graded: np.ndarray, with_grad: bool, wanted: int) -> ExactPlan:
+        """The work list of ``pairs`` (k, 2) over ``packed``, ``graded`` (k,) the pairs whose
+        gradients are wanted: the units of pairs without a gradient hold ~pair (pairsum.cl)."""
+        counts, offsets = np.asarray(packed.counts), np.asarray(packed.offsets)
+        key = (packed.vw, counts.tobytes(), offsets.tobytes(), pairs.tobytes(), graded.tobytes(), with_grad, wanted)
+        with self._lock:
+            plan = self._plans.pop(key, None)
+            if plan is not None:
+                self._plans[key] = plan  # the latest last
+                return plan
+        # a set against itself takes its value from half its block pairs, with a gradient
+        # too (which needs them all, the rest weighing 0): the same bits whatever was asked
+        units, weights = exact_units(packed, pairs, halves(packed, pairs), wanted, graded)
+        owner = units[:, 3].astype(np.int64)
+        per_pair = np.bincount(owner, minlength=len(pairs))
+        units, ranges = one_range_units(units)
+        if with_grad:
+            units[~graded[owner], 3] = ~units[~graded[owner], 3]
+        # a half sum's units range from a block to a whole set: launched lightest first
+        order = launch_order(units, ranges, with_grad) if bool((weights != 1).any()) else None
+        plan = (units, weights, ranges, owner, per_pair, order)
+        for a in plan:
+            if a is not None:
+                a.flags.writeable = False
+        with self._lock:
+            self._plans[key] = plan
+            while len(self._plans) > self.kept:
+                self._plans.pop(next(iter(self._plans)))
+        return plan
