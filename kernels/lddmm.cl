@@ -59,7 +59,7 @@ inline vec gaussv(const double c, const vec r2)
     return kexp2((-0.5 * c * 1.4426950408889634) * r2);
 }
 
-/* coordinate f of row j of a (DIM, count) array, and of its rows j .. j + 3 as one vector;
+/* coordinate f of row j of a (DIM, count) array, and of its rows j .. j + LW - 1 as one vector;
    HSUM adds a vector's lanes, in one fixed order */
 #define AT(a, count, j, f) ((a)[(f) * (count) + (j)])
 #define LANES(a, count, j, f) VLOAD_AS(__global, double, 0, (a) + (f) * (count) + (j))

@@ -282,6 +282,44 @@ def test_a_distances_launch_is_kept_with_its_pack_and_gives_the_bits_of_a_fresh_
     assert large.launches == {} and np.array_equal(again.values, first.values)
 
 
+def test_the_kept_work_lists_stay_within_their_count_and_bytes(device):
+    import numpy as np
+
+    from service.compute.plans import ExactPlans
+    from service.domain.metrics import plan
+
+    spec = MetricSpec.parse({"lengthscale": 0.5, "precision": "single"})
+    kernel = None
+    sets = []
+    for sub in (1, 2, 3):
+        x, f = icosphere(sub)
+        term = plan(spec, shape(x, f)).terms[0]
+        kernel = device.kernel(term.kernel)
+        sets.append(term.elements.fields)
+    packed = device.pack(sets, kernel)
+    lists = {}
+    for pairs in ([(0, 0)], [(1, 1)], [(2, 2)], [(0, 2), (2, 0)]):
+        pairs = np.array(pairs)
+        graded = np.ones(len(pairs), bool)
+        lists[pairs.tobytes()] = ExactPlans().get(packed, pairs, graded, True, device.units_wanted)
+    sizes = {k: sum(a.nbytes for a in v if a is not None) for k, v in lists.items()}
+    budget = 8 * max(sizes.values())  # every list small enough to be kept
+    cache = ExactPlans(kept=3, budget=budget)
+    for k in lists:
+        got = cache.get(
+            packed, np.frombuffer(k, np.int64).reshape(-1, 2), np.ones(len(k) // 16, bool), True, device.units_wanted
+        )
+        assert all(a is None or not a.flags.writeable for a in got)  # shared: read-only
+        assert len(cache._plans) <= 3 and cache._bytes <= budget
+    assert cache._bytes == sum(sum(a.nbytes for a in v if a is not None) for v in cache._plans.values())
+    small = ExactPlans(budget=8 * min(sizes.values()) - 8)  # the smallest list is above an eighth
+    for k in lists:
+        small.get(
+            packed, np.frombuffer(k, np.int64).reshape(-1, 2), np.ones(len(k) // 16, bool), True, device.units_wanted
+        )
+    assert small._plans == {} and small._bytes == 0
+
+
 def test_launches_in_turn_on_one_built_kernel_each_get_their_own_arguments(device):
     import numpy as np
 

@@ -394,13 +394,16 @@ class ExactPlans:
     """Exact launches' work lists by what they depend on: the packed sets' counts and
     offsets, the pairs, which are graded, the units wanted; not the sets' numbers. An
     optimiser's moving source is packed again at every evaluation with the same counts, and
-    its work list is then this cache's (the ``kept`` latest, shared read-only)."""
+    its work list is then this cache's: the latest, shared read-only, at most ``kept`` of
+    them and ``budget`` bytes in all (a list above an eighth of it is not kept: a large
+    matrix tile's, laid out in a fraction of its sums' time)."""
 
-    def __init__(self, kept: int = 64):
+    def __init__(self, kept: int = 64, budget: int = 64 << 20):
         import threading
 
-        self.kept = kept
+        self.kept, self.budget = kept, budget
         self._plans: dict[tuple[Any, ...], ExactPlan] = {}
+        self._bytes = 0
         self._lock = threading.Lock()
 
     def get(self, packed: PackedSets, pairs: np.ndarray, graded: np.ndarray, with_grad: bool, wanted: int) -> ExactPlan:
@@ -424,11 +427,21 @@ class ExactPlans:
         # a half sum's units range from a block to a whole set: launched lightest first
         order = launch_order(units, ranges, with_grad) if bool((weights != 1).any()) else None
         plan = (units, weights, ranges, owner, per_pair, order)
+        size = 0
         for a in plan:
             if a is not None:
                 a.flags.writeable = False
+                size += a.nbytes
+        if size > self.budget // 8:
+            return plan
         with self._lock:
-            self._plans[key] = plan
-            while len(self._plans) > self.kept:
-                self._plans.pop(next(iter(self._plans)))
+            if key not in self._plans:
+                self._plans[key] = plan
+                self._bytes += size
+            while self._plans and (len(self._plans) > self.kept or self._bytes > self.budget):
+                self._bytes -= _nbytes(self._plans.pop(next(iter(self._plans))))
         return plan
+
+
+def _nbytes(plan: ExactPlan) -> int:
+    return sum(a.nbytes for a in plan if a is not None)
