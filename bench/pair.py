@@ -27,6 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import results_file  # noqa: E402
+from timing import seconds  # noqa: E402
 
 from service.compute import engine  # noqa: E402
 from service.compute.device import default_device  # noqa: E402
@@ -208,16 +209,6 @@ def numpy_distance(S, T, lengthscale, grad):
 
 
 # ------------------------------------------------------------ the run
-
-
-def best_of(fn, repeats):
-    fn()  # warm-up: program build, first-touch of buffers
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def bound_cost(dev, S, T, lengthscale, runs: int) -> dict:
@@ -406,33 +397,33 @@ def main(argv=None):
                         "precision": precision,
                         **variant,
                     }
-                    t_d2 = best_of(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev), rep)
-                    t_gr = best_of(lambda: engine.squared_distance(S, T, spec, gradient="source", device=dev), rep)
+                    t_d2 = seconds(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev), rep)
+                    t_gr = seconds(lambda: engine.squared_distance(S, T, spec, gradient="source", device=dev), rep)
                 elif variant == "swapped":
                     spec = {"lengthscale": args.lengthscale, "precision": precision}
-                    t_d2 = best_of(lambda: engine.squared_distance(T, S, spec, gradient="none", device=dev), rep)
-                    t_gr = best_of(lambda: engine.squared_distance(T, S, spec, gradient="source", device=dev), rep)
+                    t_d2 = seconds(lambda: engine.squared_distance(T, S, spec, gradient="none", device=dev), rep)
+                    t_gr = seconds(lambda: engine.squared_distance(T, S, spec, gradient="source", device=dev), rep)
                 elif variant is not None:
-                    t_d2 = best_of(
+                    t_d2 = seconds(
                         lambda: variant_distance(dev, S, T, args.lengthscale, precision, False, **variant), rep
                     )
-                    t_gr = best_of(
+                    t_gr = seconds(
                         lambda: variant_distance(dev, S, T, args.lengthscale, precision, True, **variant), rep
                     )
                 elif precision in ("keops", "torch"):
                     fn = keops_distance if precision == "keops" else torch_distance
-                    t_d2 = best_of(lambda: fn(S, T, args.lengthscale, False), rep)
-                    t_gr = best_of(lambda: fn(S, T, args.lengthscale, True), rep)
+                    t_d2 = seconds(lambda: fn(S, T, args.lengthscale, False), rep)
+                    t_gr = seconds(lambda: fn(S, T, args.lengthscale, True), rep)
                 elif precision:
                     spec = {"lengthscale": args.lengthscale, "precision": precision}
                     used = engine.squared_distance(S, T, spec, gradient="none", device=dev).precision_used
                     if precision == "auto":
                         print(f"{'':>7} auto answered in {used}")
-                    t_d2 = best_of(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev), rep)
-                    t_gr = best_of(lambda: engine.squared_distance(S, T, spec, gradient="source", device=dev), rep)
+                    t_d2 = seconds(lambda: engine.squared_distance(S, T, spec, gradient="none", device=dev), rep)
+                    t_gr = seconds(lambda: engine.squared_distance(S, T, spec, gradient="source", device=dev), rep)
                 else:
-                    t_d2 = best_of(lambda: numpy_distance(S, T, args.lengthscale, False), rep)
-                    t_gr = best_of(lambda: numpy_distance(S, T, args.lengthscale, True), rep)
+                    t_d2 = seconds(lambda: numpy_distance(S, T, args.lengthscale, False), rep)
+                    t_gr = seconds(lambda: numpy_distance(S, T, args.lengthscale, True), rep)
                 n_pairs = pairs
                 if variant is not None and "quadrature" in variant:  # per edge pair (x4 nodes with gauss2)
                     n_pairs = 3.0 * (1.5 * F) ** 2

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import results_file  # noqa: E402
+from timing import best  # noqa: E402
 
 from service.compute import engine  # noqa: E402
 from service.compute.device import default_device  # noqa: E402
@@ -37,16 +37,6 @@ def pair(subdivisions: int):
     rng = np.random.default_rng(subdivisions)
     y = x * (1 + 0.1 * np.sin(3 * x[:, [1, 2, 0]])) + 0.05 * rng.normal(size=3)
     return from_arrays(x, faces=f), from_arrays(y, faces=f)
-
-
-def best(f, repeats: int):
-    f()  # warm: kernels built, plans made
-    times, out = [], None
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = f()
-        times.append(time.perf_counter() - t)
-    return min(times), out
 
 
 def main(argv=None) -> int:

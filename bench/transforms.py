@@ -29,20 +29,12 @@ sys.path.insert(0, str(ROOT))
 
 import results_file  # noqa: E402
 from database import sphere  # noqa: E402
+from timing import seconds  # noqa: E402
 
 from service.compute import spectral  # noqa: E402
 from service.compute.device import Device  # noqa: E402
 from service.domain.metrics import bind_matrix  # noqa: E402
 from service.domain.shapes import from_arrays  # noqa: E402
-
-
-def best(f, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        f()
-        times.append(time.perf_counter() - t)
-    return min(times)
 
 
 def main(argv=None):
@@ -82,9 +74,9 @@ def main(argv=None):
 
         one = spectral.Transforms(grid)
         by_finufft = one(points, phi.T)
-        one_s = best(lambda: one(points, phi.T), args.repeats)
+        one_s = seconds(lambda: one(points, phi.T), args.repeats, warm=False)
         two = [(str(i), "") for i in range(2)]
-        pair_s = best(lambda: spectral.spectra(lambda i: bound.plan(shapes[i]), two, grid), 3)
+        pair_s = seconds(lambda: spectral.spectra(lambda i: bound.plan(shapes[i]), two, grid), 3, warm=False)
 
         threaded = finufft.Plan(1, (grid.modes,) * 3, n_trans=F, eps=grid.tolerance, isign=1)
         origin = 0.5 * (points.min(axis=0) + points.max(axis=0))
@@ -95,7 +87,7 @@ def main(argv=None):
             threaded.setpts(*(np.ascontiguousarray(x[:, a]) for a in range(3)))
             return threaded.execute(c)
 
-        threads_s = best(by_threads, args.repeats)
+        threads_s = seconds(by_threads, args.repeats, warm=False)
 
         program = cl.Program(device.context, source).build(options=f"-DFEATURES={F} -DDIM=3")
         kernel = cl.Kernel(program, "nudft")
@@ -117,7 +109,7 @@ def main(argv=None):
             device.queue.finish()
 
         by_device()
-        device_s = best(by_device, max(1, args.repeats // 2))
+        device_s = seconds(by_device, max(1, args.repeats // 2), warm=False)
         phase = spectral._phases(spectral.frequencies(grid), grid, origin)
         direct = (out[:, 0] + 1j * out[:, 1]) * phase
         error = float(np.linalg.norm(by_finufft - direct) / np.linalg.norm(direct))
@@ -224,7 +216,7 @@ def product(device, m: int, p: int, repeats: int) -> dict:
 
     rng = np.random.default_rng(m)
     V = rng.standard_normal((m, p))
-    blas_s = best(lambda: V @ V.T, repeats)
+    blas_s = seconds(lambda: V @ V.T, repeats, warm=False)
     want = V @ V.T
     tile = 16
     program = cl.Program(device.context, (Path(__file__).resolve().parent / "gram.cl").read_text())
@@ -242,7 +234,7 @@ def product(device, m: int, p: int, repeats: int) -> dict:
         device.queue.finish()
 
     on_device()
-    device_s = best(on_device, max(1, repeats // 2))
+    device_s = seconds(on_device, max(1, repeats // 2), warm=False)
     deviation = float(np.abs(out - want).max() / np.abs(want).max())
     flops = 2.0 * m * m * p
     print(

@@ -40,7 +40,7 @@ from .plans import (
     ExactPlans,
     exact_units,
     halves,
-    launch_order,
+    launchable,
     one_range_units,
     truncated_units,
 )
@@ -436,7 +436,6 @@ class Device:
         shifts[:, :pdim] = np.clip(shift, -limit, limit)  # farther apart: k = 0 either way
         factor = np.prod(packed.scales[a] * packed.scales[b], axis=1)  # exact: powers of two
         skipped, far = np.zeros(len(pairs)), None
-        order: np.ndarray | None = None
         if budgets is None:
             units, weights, ranges, owner, per_pair, order = self.exact_plans.get(
                 packed, pairs, graded, with_grad, self.units_wanted
@@ -449,12 +448,7 @@ class Device:
             units, weights, ranges, skipped, far = self._truncated_plan(
                 kernel, packed, pairs, shifts, cut, graded, kept
             )
-            owner = units[:, 3].astype(np.int64)
-            per_pair = np.bincount(owner, minlength=len(pairs))
-            if with_grad:  # the units of pairs without a gradient hold ~pair (pairsum.cl)
-                units[~graded[owner], 3] = ~units[~graded[owner], 3]
-            if (weights != 1).any():  # a half sum's units range from a block to a whole set: lightest first
-                order = launch_order(units, ranges, with_grad)
+            owner, per_pair, order = launchable(units, weights, ranges, graded, with_grad)
         # the float64 steps before the cast (centring, block frames, the shift between
         # blocks), in units of the precision's roundoff on a coordinate of size 1
         centring = (np.abs(packed.origins[a]).max(axis=1) + np.abs(packed.origins[b]).max(axis=1)) / packed.unit

@@ -11,6 +11,7 @@ bits never depend on what it is launched with.
 from __future__ import annotations
 
 import math
+import threading
 from typing import Any, Protocol
 
 import numpy as np
@@ -274,6 +275,22 @@ def launch_order(units: np.ndarray, ranges: np.ndarray, with_grad: bool) -> np.n
     return np.argsort(cost, kind="stable")
 
 
+def launchable(
+    units: np.ndarray, weights: np.ndarray, ranges: np.ndarray, graded: np.ndarray, with_grad: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """A work list (units (u, 4) as ``one_range_units`` gives them, their weights and ranges)
+    made ready for the kernel, for pairs of which ``graded`` (k,) want a gradient: (owner
+    (u,) int64 the pair of each unit, units per pair (k,), the launch order or None). In
+    place, the units of pairs without a gradient get ~pair (pairsum.cl)."""
+    owner = units[:, 3].astype(np.int64)
+    per_pair = np.bincount(owner, minlength=len(graded))
+    if with_grad:
+        units[~graded[owner], 3] = ~units[~graded[owner], 3]
+    # a half sum's units range from a block to a whole set: launched lightest first
+    order = launch_order(units, ranges, with_grad) if bool((weights != 1).any()) else None
+    return owner, per_pair, order
+
+
 HALF_MIN_BLOCKS = 16  # a set of fewer blocks is summed against itself over all its block pairs
 
 
@@ -399,8 +416,6 @@ class ExactPlans:
     matrix tile's, laid out in a fraction of its sums' time)."""
 
     def __init__(self, kept: int = 64, budget: int = 64 << 20):
-        import threading
-
         self.kept, self.budget = kept, budget
         self._plans: dict[tuple[Any, ...], ExactPlan] = {}
         self._bytes = 0
@@ -419,13 +434,8 @@ class ExactPlans:
         # a set against itself takes its value from half its block pairs, with a gradient
         # too (which needs them all, the rest weighing 0): the same bits whatever was asked
         units, weights = exact_units(packed, pairs, halves(packed, pairs), wanted, graded)
-        owner = units[:, 3].astype(np.int64)
-        per_pair = np.bincount(owner, minlength=len(pairs))
         units, ranges = one_range_units(units)
-        if with_grad:
-            units[~graded[owner], 3] = ~units[~graded[owner], 3]
-        # a half sum's units range from a block to a whole set: launched lightest first
-        order = launch_order(units, ranges, with_grad) if bool((weights != 1).any()) else None
+        owner, per_pair, order = launchable(units, weights, ranges, graded, with_grad)
         plan = (units, weights, ranges, owner, per_pair, order)
         size = 0
         for a in plan:

@@ -104,7 +104,7 @@ class DeviceShooting:
             "MP": N,
         }
         mf = cl.mem_flags
-        self.sizes = {k: v * dim * batch for k, v in sizes.items()}  # doubles
+        doubles = {k: v * dim * batch for k, v in sizes.items()}
         self.buffers: dict[str, Any] = {}  # by name: its own allocation or a region of a group's
         self.groups: dict[str, tuple[Any, list[int], int]] = {}  # "Q0 P0 X0" -> (allocation, starts, doubles)
         # arrays written together (the shooting's start) or read together (the gradients) are
@@ -115,12 +115,12 @@ class DeviceShooting:
             starts, end = [], 0
             for k in group:
                 starts.append(end)
-                end = -(-(end + self.sizes[k]) // align) * align
+                end = -(-(end + doubles[k]) // align) * align
             parent = cl.Buffer(device.context, mf.READ_WRITE, 8 * end)
             for k, start in zip(group, starts):
-                self.buffers[k] = parent.get_sub_region(8 * start, 8 * self.sizes[k])
+                self.buffers[k] = parent.get_sub_region(8 * start, 8 * doubles[k])
             self.groups[" ".join(group)] = (parent, starts, end)
-        for k, v in self.sizes.items():
+        for k, v in doubles.items():
             if k not in self.buffers:
                 self.buffers[k] = cl.Buffer(device.context, mf.READ_WRITE, 8 * v)
         self._shot: list[int] | None = None  # the latest shooting's control point counts
