@@ -343,7 +343,7 @@ def test_a_distance_from_cached_self_terms_is_the_bits_of_a_fresh_one(tmp_path, 
 def test_the_order_a_launch_runs_its_units_in_changes_no_bits(device, monkeypatch):
     # a half sum's units run lightest first (plans.launch_order); in any other order each
     # writes the same row and every sum is the same bits
-    from service.compute import device as device_module
+    from service.compute import plans as plans_module
     from service.domain.metrics import MetricSpec, plan
 
     x, f = icosphere(4)
@@ -357,9 +357,15 @@ def test_the_order_a_launch_runs_its_units_in_changes_no_bits(device, monkeypatc
     cum = np.concatenate([[0], np.cumsum(launch.ranges[:, 1] - launch.ranges[:, 0])])
     cost = (cum[launch.units[:, 2]] - cum[launch.units[:, 1]]) * np.where(launch.units[:, 3] >= 0, 1.6, 1.0)
     assert launch.order is not None and np.all(np.diff(cost[launch.order]) >= 0)
+    # the order is made with the work list, kept by the sets' counts (plans.ExactPlans): a
+    # cache of its own, for the list to be laid out again in the order patched in
     monkeypatch.setattr(
-        device_module, "launch_order", lambda units, ranges, with_grad: np.arange(len(units))[::-1].copy()
+        plans_module, "launch_order", lambda units, ranges, with_grad: np.arange(len(units))[::-1].copy()
     )
-    reversed_ = device.pair_sums(kernel, device.pack([a.elements.fields, b.elements.fields], kernel), pairs, graded)
+    monkeypatch.setattr(device, "exact_plans", plans_module.ExactPlans())
+    again = device.pack([a.elements.fields, b.elements.fields], kernel)
+    reversed_ = device.pair_sums(kernel, again, pairs, graded)
+    (other,) = again.launches.values()
+    assert np.array_equal(other.order, np.arange(len(other.units))[::-1])
     assert np.array_equal(lightest.values, reversed_.values) and np.array_equal(lightest.bounds, reversed_.bounds)
     assert all(np.array_equal(g, h) for g, h in zip(lightest.grads[:2], reversed_.grads[:2]))
