@@ -69,10 +69,15 @@ def test_a_busy_device_keeps_health_answered_bounds_its_queue_and_drops_the_depa
         }
         tiny = {"source": small[0], "target": small[1], "metric": {"lengthscale": 0.5}}
         statuses, lock = [], threading.Lock()
+        # clients made before the clock starts, one pool for the posts and one for the looks at
+        # /health: a client costs tens of ms of the GIL to make, and fifty made at once in this
+        # process would be timed below as the server's slowness
+        posts = httpx.Client(base_url=server.url, limits=httpx.Limits(max_connections=sent + 8))
+        looks = httpx.Client(base_url=server.url, timeout=5)
 
         def post(body, timeout=120):
             try:
-                r = httpx.post(server.url + "/distances", json=body, timeout=timeout)
+                r = posts.post("/distances", json=body, timeout=timeout)
                 with lock:
                     statuses.append((r.status_code, r.headers.get("retry-after")))
             except httpx.TimeoutException:
@@ -88,7 +93,7 @@ def test_a_busy_device_keeps_health_answered_bounds_its_queue_and_drops_the_depa
         deadline = time.monotonic() + 10
         while True:  # every look at /health is fast, while the queue fills behind the big pair
             t0 = time.monotonic()
-            health = httpx.get(server.url + "/health", timeout=5)
+            health = looks.get("/health")
             took = time.monotonic() - t0
             assert health.status_code == 200 and took < 1.0, took
             if health.json()["queue"]["waiting"] == min(limit, sent) or time.monotonic() > deadline:
@@ -110,3 +115,5 @@ def test_a_busy_device_keeps_health_answered_bounds_its_queue_and_drops_the_depa
         assert statuses[-2:] == [("timeout", None), (200, None)] or ("timeout", None) in statuses[-2:]
         assert httpx.get(server.url + "/health").json()["queue"]["dropped"] >= 1
         assert np.isfinite(httpx.post(server.url + "/distances", json=tiny).json()["squared_distance"])
+        posts.close()
+        looks.close()
