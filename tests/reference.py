@@ -108,10 +108,16 @@ def squared_distance(spec, S, T):
 
 
 def fd_gradient(spec, S, T, h=None, which="source"):
-    """Central finite differences of d^2 in every vertex coordinate of S (or T)."""
-    x = (S if which == "source" else T)[0]
+    """Central finite differences of d^2 in every vertex coordinate of S (or T): of the terms
+    that move with it, <Y, Y> - 2 <Y, other> (the fixed shape's self-term cancels)."""
+    x, el = S if which == "source" else T
+    other = T if which == "source" else S
     if h is None:
         h = 1e-5 * float(np.ptp(x, axis=0).max())
+
+    def moving(y):
+        return inner(spec, (y, el), (y, el)) - 2 * inner(spec, (y, el), other)
+
     grad = np.zeros_like(x)
     for i in range(x.shape[0]):
         for c in range(x.shape[1]):
@@ -119,10 +125,7 @@ def fd_gradient(spec, S, T, h=None, which="source"):
             for sign in (1, -1):
                 y = x.copy()
                 y[i, c] += sign * h
-                if which == "source":
-                    vals.append(squared_distance(spec, (y, S[1]), T)[0])
-                else:
-                    vals.append(squared_distance(spec, S, (y, T[1]))[0])
+                vals.append(moving(y))
             grad[i, c] = (vals[0] - vals[1]) / (2 * h)
     return grad
 

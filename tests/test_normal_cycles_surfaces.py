@@ -17,6 +17,9 @@ MESHES = {
     "book": (lambda: book(3), 0.8),
 }
 BOUND = {"single": 1e-5, "double": 1e-11}
+# the finite differences' meshes: the closed one is the icosahedron, whose 12 vertices and 30
+# sharp edges cost the python reference a fraction of the icosphere's 42 and 120
+FD_MESHES = {"icosahedron": (lambda: icosphere(0), 0.6), **{k: v for k, v in MESHES.items() if k != "icosphere"}}
 
 
 def spec(ls, quadrature, precision="double", kernel="gaussian"):
@@ -46,9 +49,9 @@ def test_matches_the_closed_form(mesh, kernel, quadrature, precision, device):
 
 @pytest.mark.slow  # finite differences of a python reference: seconds each
 @pytest.mark.parametrize("quadrature", ["midpoint", "gauss2"])
-@pytest.mark.parametrize("mesh", list(MESHES))
+@pytest.mark.parametrize("mesh", list(FD_MESHES))
 def test_gradients_match_finite_differences(mesh, quadrature, device):
-    make, ls = MESHES[mesh]
+    make, ls = FD_MESHES[mesh]
     x, f = make()
     S, T = (x, f), (deform(x, 0.15, seed=4), f)
     m = spec(ls, quadrature)
