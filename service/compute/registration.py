@@ -24,6 +24,7 @@ from ..domain.metrics import BoundMetric, MetricSpec, SelfTerm, bind_objects
 from ..domain.shapes import Shape
 from . import engine, lddmm
 from .device import Device
+from .host_threads import one_blas_thread
 from .shooting import DeviceShooting
 
 
@@ -413,20 +414,21 @@ def lbfgs(
     left to do (a resumed run that had done them all) says so."""
     if iterations <= 0:
         return False, "the iterations were all done before the restart"
-    res = minimize(
-        fun,
-        z0,
-        jac=True,
-        method="L-BFGS-B",
-        callback=callback,
-        options={
-            "maxiter": iterations,
-            "ftol": float(tolerance),
-            "gtol": 0.0,
-            "maxcor": 10,
-            "maxfun": max(20 * iterations, 100),
-        },
-    )
+    with one_blas_thread():  # the device's threads have the cores (host_threads)
+        res = minimize(
+            fun,
+            z0,
+            jac=True,
+            method="L-BFGS-B",
+            callback=callback,
+            options={
+                "maxiter": iterations,
+                "ftol": float(tolerance),
+                "gtol": 0.0,
+                "maxcor": 10,
+                "maxfun": max(20 * iterations, 100),
+            },
+        )
     return bool(res.success), str(res.message)
 
 
