@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from ..compute.device import default_device
+from ..compute.host_threads import one_blas_thread
 from ..compute.packing import Packed
 from ..compute.pair_kernel import PairKernel
 from ..domain.metrics import KernelSpec
@@ -106,7 +107,8 @@ def run_atlas_group(
                 _subjects.popitem(last=False)
         else:
             _subjects.move_to_end(group_key)
-    return subjects(p, x, q, with_grad)
+    with one_blas_thread():  # as in process: this worker's PoCL threads have its cores
+        return subjects(p, x, q, with_grad)
 
 
 class DaskSubjects:
