@@ -39,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import results_file  # noqa: E402
 
 from service.compute.device import default_device  # noqa: E402
+from service.compute.host_threads import one_blas_thread  # noqa: E402
 from service.compute.registration import BatchObjective, Deformation, Objective  # noqa: E402
 from service.domain.metrics import MetricSpec  # noqa: E402
 from service.domain.shapes import from_arrays  # noqa: E402
@@ -417,12 +418,14 @@ def main(argv=None):
                 skull_objects(client, Path(args.data), rows)
             if "hippocampi" in only:
                 hippocampi(client, Path(args.data), rows)
-    if "scaling" in only:
-        scaling(rows, args.repeats)
-    if "wide" in only:
-        wide_path(rows, args.repeats)
-    if "batched" in only:
-        batched(rows, args.repeats)
+    # the evaluations as a registration runs them: BLAS on one thread (an L-BFGS run's limit)
+    with one_blas_thread():
+        if "scaling" in only:
+            scaling(rows, args.repeats)
+        if "wide" in only:
+            wide_path(rows, args.repeats)
+        if "batched" in only:
+            batched(rows, args.repeats)
     results_file.write("registration", {"rows": rows}, args.json, default_device())
 
 
