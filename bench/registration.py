@@ -203,6 +203,7 @@ def hippocampi(client, data: Path, rows: list):
                 "metric": {**metric, "lengthscale": 5 / math.sqrt(2), "precision": precision},
                 "deformation": {"lengthscale": 10 / math.sqrt(2)},
             }
+            run_job(client, {**body, "max_iterations": 1})  # its kernels built before the clock starts
             res, wall = run_job(client, body)
             row = {
                 "case": "hippocampus",
