@@ -96,8 +96,9 @@ def report(case, res, wall, rows, extra=None):
 
 
 # run by --deformetrica's Python (a venv of its own: Deformetrica 4.3 installed with --no-deps
-# beside torch, numpy<2, scikit-learn, matplotlib, nibabel, pillow, psutil, vtk, pykeops,
-# PyQt5 and setuptools<70): the same atlas from the same files, its log on stdout
+# beside torch, numpy<2, scikit-learn, matplotlib, nibabel, pillow, psutil, vtk, pykeops
+# 1.4.1 (--no-deps --no-build-isolation: its setup imports numpy), PyQt5 and setuptools<70):
+# the same atlas from the same files, its log on stdout
 DEFORMETRICA_RUN = """
 import json, sys, time
 import deformetrica as dfca
