@@ -107,6 +107,17 @@ def squared_distance(spec, S, T):
     return ss - 2 * inner(spec, S, T) + tt, ss + tt
 
 
+_ONCE: dict = {}
+
+
+def once(key, make):
+    """``make()``, made once for ``key`` in this test session (a float64 reference that
+    several parametrised tests compare with, e.g. both precisions)."""
+    if key not in _ONCE:
+        _ONCE[key] = make()
+    return _ONCE[key]
+
+
 def fd_gradient(spec, S, T, h=None, which="source"):
     """Central finite differences of d^2 in every vertex coordinate of S (or T): of the terms
     that move with it, <Y, Y> - 2 <Y, other> (the fixed shape's self-term cancels)."""

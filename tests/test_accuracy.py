@@ -97,7 +97,6 @@ def test_gradients_match_finite_differences(m, kind, device):
             assert np.abs(got - want).max() <= tol * np.abs(want).max(), precision
 
 
-_LARGE_REFERENCE: dict[tuple[str, str], float] = {}
 LARGE = {  # sets of at least HALF_MIN_BLOCKS blocks: a self-term sums half its block pairs
     "surface": (lambda: icosphere(4), 0.3),
     "curve2d": (lambda: ellipse(4200), 0.2),
@@ -114,10 +113,8 @@ def test_self_terms_of_large_sets_match_reference(m, kind, precision, device):
     make, ls = LARGE[kind]
     x, el = make()
     spec = spec_for(m, ls, precision)
-    key = (repr(sorted(m.items())), kind)
-    if key not in _LARGE_REFERENCE:  # the float64 reference, the same for both precisions
-        _LARGE_REFERENCE[key] = ref.inner(spec, (x, el), (x, el))
-    want = _LARGE_REFERENCE[key]
+    # the float64 reference, the same for both precisions
+    want = ref.once(("large self-term", repr(sorted(m.items())), kind), lambda: ref.inner(spec, (x, el), (x, el)))
     got = engine.self_term(shape(x, el), spec, device)
     assert abs(got.energy - want) <= BOUND[precision] * abs(want)
     assert abs(got.energy - want) <= got.bound  # the stated bound holds for the half too

@@ -101,9 +101,6 @@ SPECS_3D = [
 ]
 
 
-_FD_SQUARE: dict[str, np.ndarray] = {}  # the reference's finite differences by metric, made once
-
-
 @pytest.mark.slow  # finite differences of the python reference
 @pytest.mark.parametrize("spec", SPECS_3D, ids=lambda s: "-".join(str(v) for v in s.values()))
 @pytest.mark.parametrize("precision", ["single", "double"])
@@ -117,10 +114,10 @@ def test_planar_square_against_a_cylinder_piece_is_a_3d_comparison(client, spec,
     zero = upload_arrays(client, sq3, sqf)  # a zero z column
     assert flat["dim"] == zero["dim"] == 2 and (flat["input_dim"], zero["input_dim"]) == (2, 3)
     cid = upload_arrays(client, cyl, cf)["id"]
-    key = repr(sorted((k, v) for k, v in spec.items() if k != "precision"))
-    if key not in _FD_SQUARE:  # the same reference for both precisions
-        _FD_SQUARE[key] = ref.fd_gradient(dict(spec, precision="double"), (sq3, sqf), (cyl, cf))
-    fd = _FD_SQUARE[key]
+    key = ("square against cylinder", repr(sorted((k, v) for k, v in spec.items() if k != "precision")))
+    fd = ref.once(
+        key, lambda: ref.fd_gradient(dict(spec, precision="double"), (sq3, sqf), (cyl, cf))
+    )  # both precisions'
     for rec, cols in ((flat, 2), (zero, 3)):
         r = client.post("/distances", json={"source": rec["id"], "target": cid, "metric": spec, "gradient": "both"})
         assert r.status_code == 200, r.text

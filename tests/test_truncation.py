@@ -8,7 +8,7 @@ from service.domain.metrics import MetricSpec, plan
 from service.domain.shapes import from_arrays
 
 from factories import deform, ellipse, icosphere
-from reference import point_kernel
+from reference import once, point_kernel
 
 PAIRS = np.array([[0, 0], [0, 1], [1, 1]])
 
@@ -31,19 +31,17 @@ def _surfaces(sub=3, seed=1):
     return from_arrays(x, faces=f), from_arrays(deform(x, 0.1, seed=seed), faces=f)
 
 
-_EXACT: dict[str, np.ndarray] = {}
-
-
 @pytest.mark.parametrize("precision", ["single", "double"])
 @pytest.mark.parametrize("lengthscale", [0.05, [0.1, 0.03]], ids=["one scale", "two scales"])
 def test_truncated_sums_are_within_their_bound_of_the_exact_ones(device, precision, lengthscale):
     S, T = _surfaces(sub=4)
     spec = MetricSpec.parse({"lengthscale": lengthscale, "precision": precision})
     kernel, packed, a, b = _packed(device, S, T, spec)
-    key = str(lengthscale)
-    if key not in _EXACT:  # the float64 reference, the same for both precisions
-        _EXACT[key] = np.array([pair_sum(spec, e, f) for e, f in ((a, a), (a, b), (b, b))])
-    exact = _EXACT[key]
+    # the float64 reference, the same for both precisions
+    exact = once(
+        ("truncated sums", str(lengthscale)),
+        lambda: np.array([pair_sum(spec, e, f) for e, f in ((a, a), (a, b), (b, b))]),
+    )
     full, _, _, _, _ = device.pair_sums(kernel, packed, PAIRS)
     for tolerance in (1e-6, 1e-3):
         budgets = tolerance * (full[0] + full[2]) * np.array([0.5, 0.25, 0.5])

@@ -437,11 +437,10 @@ class ExactPlans:
         units, ranges = one_range_units(units)
         owner, per_pair, order = launchable(units, weights, ranges, graded, with_grad)
         plan = (units, weights, ranges, owner, per_pair, order)
-        size = 0
         for a in plan:
             if a is not None:
                 a.flags.writeable = False
-                size += a.nbytes
+        size = _nbytes(plan)
         if size > self.budget // 8:
             return plan
         with self._lock:
