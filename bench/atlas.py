@@ -81,6 +81,8 @@ def report(case, res, wall, rows, extra=None):
         "message": res["message"],
         "orientation": res["orientation"],
         "explained_variance": res["statistics"]["explained_variance"][:5],
+        # J and the job's clock at every iteration: when a run passed another's J
+        "history": [[h["iteration"], h["elapsed_s"], h["J"]] for h in res["history"]],
         **(extra or {}),
     }
     rows.append(row)

@@ -235,9 +235,14 @@ def scaling(rows: list, repeats: int):
         repeats,
         "\n(deform: the shooting and its reverse; numpy: the reference, kernels: lddmm.cl, the one registrations run)",
     )
+    print(
+        "(M terms: Gaussian kernel terms an evaluation, the deformation's 2 S (2 n^2 + 3 m n) over S steps, the "
+        "data term's F^2 + F F_target;\n ns/term: the kernels' time over those terms; floor: the terms at the "
+        "lowest ns/term of this run's table)"
+    )
     head = (
         f"{'vertices':>8} {'faces':>7} {'ctrl pts':>8} {'numpy ms':>9} {'kernels ms':>10} {'data ms':>9} "
-        f"{'total ms':>9}"
+        f"{'total ms':>9} {'M terms':>8} {'ns/term':>8} {'data M':>7} {'ns/term':>8}"
     )
     print(head)
     print("-" * len(head))
@@ -279,6 +284,9 @@ def scaling(rows: list, repeats: int):
             deform[way] = float(np.median(total)) - float(np.median(data_ms))
         dat = float(np.median(data_ms))
         tot = deform["kernels"] + dat
+        n, m, steps = len(obj.q0), S.n_vertices, obj.deformation.time_points - 1
+        terms = 2 * steps * (2 * n * n + 3 * m * n)  # the five passes of kernels/lddmm.cl
+        data_terms = S.n_elements * (S.n_elements + T.n_elements)  # <S, S> and <S, T>; <T, T> is kept
         row = {
             "vertices": S.n_vertices,
             "faces": S.n_elements,
@@ -287,13 +295,26 @@ def scaling(rows: list, repeats: int):
             "deformation_kernels_ms": deform["kernels"],
             "data_ms": dat,
             "total_ms": tot,
+            "deformation_terms": terms,
+            "deformation_ns_per_term": 1e6 * deform["kernels"] / terms,
+            "data_terms": data_terms,
+            "data_ns_per_term": 1e6 * dat / data_terms,
         }
         rows.append(row)
         print(
             f"{S.n_vertices:>8} {S.n_elements:>7} {len(obj.q0):>8} {deform['numpy']:>9.1f} "
-            f"{deform['kernels']:>10.1f} {dat:>9.1f} {tot:>9.1f}",
+            f"{deform['kernels']:>10.1f} {dat:>9.1f} {tot:>9.1f} {terms / 1e6:>8.2f} "
+            f"{row['deformation_ns_per_term']:>8.3f} "
+            f"{data_terms / 1e6:>7.1f} {row['data_ns_per_term']:>8.3f}",
             flush=True,
         )
+    table = [r for r in rows if "deformation_terms" in r]
+    best = min(r["deformation_ns_per_term"] for r in table), min(r["data_ns_per_term"] for r in table)
+    print("\nthe floor: each row's terms at this run's lowest ns/term (deformation, data)")
+    for r in table:
+        r["floor_ms"] = 1e-6 * (r["deformation_terms"] * best[0] + r["data_terms"] * best[1])
+        floor, total = r["floor_ms"], r["total_ms"]
+        print(f"{r['vertices']:>8} x {r['control_points']:>5}: {floor:8.2f} ms (measured {total:.2f} ms)")
 
 
 def wide_path(rows: list, repeats: int):

@@ -102,12 +102,46 @@ def test_the_atlas_gradient_on_surfaces_in_3d(device):
         assert abs(g[i] - fd) <= 1e-7 * np.abs(g).max()
 
 
+@pytest.mark.parametrize("sobolev_lengthscale", [None, 0.25])
+def test_the_sobolev_template_moves_by_the_gaussian_of_the_sobolev_width_over_root_two(device, sobolev_lengthscale):
+    """T = T0 + S a / N, S the Gaussian Gram matrix of T0 of lengthscale l_s / sqrt(2) (l_s
+    the Sobolev kernel's, by default the deformation's), so that a step S S g / N^2 is
+    smoothed as Deformetrica's K_s g is: S S is a multiple of K_s where the vertices are even
+    and the shape flat at the kernel's scale."""
+    base, edges, _ = ellipse(60)
+    subjects = [[from_arrays(base * (1 + 0.1 * k), edges=edges)] for k in range(3)]
+    deformation = Deformation.parse({"lengthscale": 0.4, "spacing": 0.6, "time_points": 5})
+    problem = atlas.AtlasObjective(
+        [from_arrays(base, edges=edges)],
+        subjects,
+        [MetricSpec.parse(CURRENTS)],
+        [0.1],
+        deformation,
+        device,
+        sobolev_lengthscale=sobolev_lengthscale,
+    )
+    a = np.random.default_rng(2).normal(size=base.shape)
+    ls = sobolev_lengthscale or 0.4
+    S = lddmm.gaussian(base, base, 2.0 / ls**2)
+    z = problem.start()
+    z[problem.ends[1] : problem.ends[2]] = a.ravel()
+    assert np.allclose(problem.unpack(z)[1], base + S @ a / 3, rtol=0, atol=1e-12)
+    # on a evenly sampled curve that is flat at the kernel's scale (a circle of radius 5,
+    # spacing 0.1): S S and K_s as functions of the distance
+    t = np.linspace(0, 2 * np.pi, 315, endpoint=False)
+    circle = 5 * np.c_[np.cos(t), np.sin(t)]
+    SS = lddmm.gaussian(circle, circle, 2.0 / ls**2) @ lddmm.gaussian(circle, circle, 2.0 / ls**2)
+    Ks = lddmm.gaussian(circle, circle, 1.0 / ls**2)
+    scale = np.sum(SS * Ks) / np.sum(Ks * Ks)
+    assert np.abs(SS - scale * Ks).max() < 1e-3 * SS.max()
+
+
 def test_a_cohort_of_known_deformations_is_recovered(device):
     """Five subjects shot from an ellipse along one direction (amplitudes -1 .. 1): from a
     template 10% too large, run to convergence, the atlas finds a template within 0.01 of
     the ellipse (a curve's vertices may slide along it: measured as the distance to the true
-    curve; the subjects span 0.15; measured 0.001 with the Sobolev gradient), J no higher than
-    1.02 times J at the truth (measured: 0.9997 times), the first mode the direction
+    curve; the subjects span 0.15; measured 0.0006 with the Sobolev gradient), J no higher than
+    1.02 times J at the truth (measured: 0.9996 times), the first mode the direction
     (cosine in the K-metric above 0.9) explaining above 99% of the variance."""
     base, edges, q, direction, deformation, subjects = known_cohort()
     res = atlas.build_atlas(

@@ -231,10 +231,12 @@ class AtlasRequest(BaseModel):
     )
     template_gradient: Literal["sobolev", "plain"] = Field(
         "sobolev",
-        description="sobolev: the template moves by K_s(T0, T0) a, its gradient Deformetrica's Sobolev-smoothed one "
-        "(docs/registration.md); plain: by a itself",
+        description="sobolev: the template moves by S a, S a Gaussian of sobolev_lengthscale / sqrt(2) (S S ~ K_s): "
+        "its steps Deformetrica's Sobolev-smoothed ones (docs/atlas.md); plain: by a itself",
     )
-    sobolev_lengthscale: float | None = Field(None, gt=0, description="of K_s; default the deformation's lengthscale")
+    sobolev_lengthscale: float | None = Field(
+        None, gt=0, description="of the Sobolev kernel K_s; default the deformation's lengthscale"
+    )
     orient_template: bool = Field(
         False,
         description="flip the template objects that an oriented metric finds oriented against most subjects "

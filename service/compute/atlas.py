@@ -10,10 +10,12 @@ t = 0, the control points' the sum of theirs. L-BFGS-B minimises J over every su
 momenta, the template (unless frozen) and the control points (unless frozen).
 
 The template moves as T = T0 + S a / N with a the optimiser's variables and S either the
-identity ("plain") or the Gaussian Gram matrix K_s(T0, T0) of the template's vertices
-("sobolev", lengthscale l_s, by default the deformation's): the gradient with respect to a
-is then S g / N, Deformetrica's Sobolev-smoothed template gradient, but as the exact gradient of
-a change of variables, so that L-BFGS's line search and curvature pairs stay consistent.
+identity ("plain") or ("sobolev") the Gaussian Gram matrix of the template's vertices of
+lengthscale l_s / sqrt(2), l_s the Sobolev kernel's (by default the deformation's): the
+gradient with respect to a is S g / N, and a step along it moves the template by S S g / N^2,
+S S being close to a multiple of the Sobolev kernel K_s (a Gaussian convolved with itself is
+one sqrt(2) wider): Deformetrica's Sobolev-smoothed step, but as the exact gradient of a
+change of variables, so that L-BFGS's line search and curvature pairs stay consistent.
 """
 
 from __future__ import annotations
@@ -361,7 +363,10 @@ class AtlasObjective:
         # too): its variables scaled by 1 / N keep L-BFGS's one step size fit for them and
         # for each subject's momenta alike (docs/atlas.md)
         scale = 1.0 / N if template_scale is None else float(template_scale)
-        kernel = smoothing(self.x_base, sobolev_lengthscale or deformation.lengthscale)
+        # S of lengthscale l_s / sqrt(2): S S ~ K_s, Deformetrica's smoothing; S = K_s itself
+        # would smooth the steps by K_s^2, a kernel sqrt(2) wider, and L-BFGS would take far
+        # more iterations (docs/atlas.md)
+        kernel = smoothing(self.x_base, (sobolev_lengthscale or deformation.lengthscale) / math.sqrt(2))
         self.smooth: Callable[[np.ndarray], np.ndarray] = (
             (lambda a: scale * kernel(a)) if template_gradient == "sobolev" else (lambda a: scale * a)
         )
