@@ -54,9 +54,9 @@ def run_job(client, body):
     r = client.post("/atlases", json=body)
     assert r.status_code == 202, r.text
     job = r.json()["job_id"]
-    # polled every 50 ms: the poller shares the job's process (and its GIL) here
-    while client.get(f"/jobs/{job}").json()["status"] in ("queued", "running"):
-        time.sleep(0.05)
+    # one request waiting for the end (GET /jobs/{id}?wait=): no polls sharing the job's GIL
+    while client.get(f"/jobs/{job}", params={"wait": 60}).json()["status"] in ("queued", "running"):
+        pass
     status = client.get(f"/jobs/{job}").json()
     assert status["status"] == "succeeded", status
     return client.get(f"/jobs/{job}/result").json(), time.perf_counter() - t0

@@ -55,8 +55,9 @@ METRICS = {"currents": {"metric": "currents"}, "varifold": {"metric": "varifold"
 def run_job(client, body):
     t0 = time.perf_counter()
     job = client.post("/registrations", json=body).json()["job_id"]
-    while client.get(f"/jobs/{job}").json()["status"] in ("queued", "running"):
-        time.sleep(0.05)  # the poller shares the job's process (and its GIL) here
+    # one request waiting for the end (GET /jobs/{id}?wait=): no polls sharing the job's GIL
+    while client.get(f"/jobs/{job}", params={"wait": 60}).json()["status"] in ("queued", "running"):
+        pass
     res = client.get(f"/jobs/{job}/result").json()
     return res, time.perf_counter() - t0
 

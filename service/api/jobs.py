@@ -8,11 +8,13 @@ from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, Query, Response
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, StreamingResponse
 
 from ..domain.errors import Conflict, InvalidRequest, NotFound
 from ..domain.metrics import MetricSpec
 from ..domain.results import MEDIA_TYPES, LabelledMatrix, ResultFormat, label
+from ..jobs.endings import ENDED, RECHECK_S
 from ..jobs.kinds import RegistrationJob, job_of
 from .context import AppContext
 from .deps import CallerDep, Context, StoredJob, page_cursor
@@ -32,6 +34,7 @@ from .models import (
 router = APIRouter(tags=["jobs"])
 ITERATING = ("registration", "atlas")  # kinds whose progress counts an optimiser's iterations
 ANSWERED = ("distance", "registration", "atlas")  # kinds whose result is one JSON answer
+MAX_WAIT_S = 60.0  # the longest GET /jobs/{id}?wait= holds a request open
 
 
 def _status(job: dict) -> dict:
@@ -79,7 +82,37 @@ def list_jobs(
 
 
 @router.get("/jobs/{job_id}", operation_id="get_job", response_model=JobStatus)
-def get_job(job: StoredJob):
+async def get_job(
+    job: StoredJob,
+    ctx: Context,
+    caller: CallerDep,
+    wait: Annotated[
+        float,
+        Query(
+            ge=0,
+            le=MAX_WAIT_S,
+            description="seconds to wait for the job to end before answering (at most 60): the status is "
+            "given as soon as the job ends, or as it stands when the time is up; 0 (the default) answers at once",
+        ),
+    ] = 0.0,
+):
+    if wait > 0 and job["status"] not in ENDED:
+        # a wait holds no thread: a future of this event loop, set by the runner when a job ends
+        deadline = time.monotonic() + wait
+        while job["status"] not in ENDED:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            woken = ctx.jobs.endings.waiter()
+            try:
+                again = await run_in_threadpool(ctx.store.get_job, job["id"], caller.sees)
+                if again is None:  # deleted meanwhile
+                    raise NotFound("job", job["id"])
+                job = again
+                if job["status"] not in ENDED:
+                    await ctx.jobs.endings.wait(woken, min(left, RECHECK_S))
+            finally:
+                ctx.jobs.endings.forget(woken)
     return _status(job)
 
 

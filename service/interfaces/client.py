@@ -282,7 +282,9 @@ class Client:
         bar = None
         try:
             while True:
-                job = self._check(self.http.get(f"/jobs/{job_id}")).json()
+                # the service answers when the job ends, or after ``poll`` s with its progress
+                asked = time.monotonic()
+                job = self._check(self.http.get(f"/jobs/{job_id}", params={"wait": min(poll, 60.0)})).json()
                 if progress:
                     # a matrix counts pairs, a registration or an atlas iterations
                     done, total = (
@@ -299,7 +301,7 @@ class Client:
                         bar.set_postfix(J=f"{job['registration']['J']:.4g}", refresh=False)
                 if job["status"] in ("succeeded", "failed", "cancelled"):
                     break
-                time.sleep(poll)
+                time.sleep(max(0.0, poll - (time.monotonic() - asked)))  # a service that does not wait
         except KeyboardInterrupt:  # the caller gave up on it: so does the service, if it can be reached
             with contextlib.suppress(ServiceError, httpx.HTTPError):
                 self.cancel(job_id)

@@ -31,6 +31,7 @@ from ..domain.metrics import AUTO_TOLERANCE
 from ..domain.shapes import Outline, Shape
 from ..settings import TILE_EVALUATIONS as DEFAULT_TILE_EVALUATIONS
 from .backends import InProcessTiles, TileBackend
+from .endings import JobEndings
 from .kinds import LANES, AtlasJob, DistanceJob, Job, MatrixJob, RegistrationJob, job_of, lane_of
 
 log = logging.getLogger(__name__)
@@ -124,6 +125,7 @@ class JobRunner:
         self._cancelled: set[str] = set()
         self._stop = threading.Event()
         self._locked: dict[str, int] = {}  # job -> times it met a locked store
+        self.endings = JobEndings()  # requests waiting for a job's end
         self._start()
 
     def _backend(self, comp: MatrixComputation) -> TileBackend:
@@ -159,6 +161,7 @@ class JobRunner:
         if not self.store.cancel_job(job_id):
             return False
         self._cancelled.add(job_id)
+        self.endings.ended()  # a queued job ends here; a running one again when its run stops
         return True
 
     def _matrix(self, job: MatrixJob, device: Device | None) -> MatrixRun:
@@ -277,6 +280,7 @@ class JobRunner:
             finally:
                 self._cancelled.discard(job_id)
                 self._pending.done(lane)
+                self.endings.ended()
 
     def _fail(self, job_id: str, exc: Exception) -> None:
         log.error("job %s failed", job_id, exc_info=exc)

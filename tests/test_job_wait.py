@@ -1,0 +1,119 @@
+"""GET /jobs/{id}?wait=S: the status as soon as the job ends (or as it stands after S
+seconds), another caller's job unseen, bad waits refused, and many waiters holding no
+thread: the server answers others while they wait."""
+
+import threading
+import time
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+
+from factories import deform, ellipse
+from helpers import Server, assert_problem, endless_registration, free_port, upload_arrays
+
+ALICE, BOB = {"Authorization": "Bearer alice"}, {"Authorization": "Bearer bob"}
+
+
+def _pair(c, headers=None):
+    x, e = ellipse(30)
+    ids = []
+    for k in range(2):
+        body = {"vertices": deform(x, 0.05 * k, k).tolist(), "edges": e.tolist()}
+        ids.append(c.post("/shapes", json=body, headers=headers).json()["id"])
+    return ids
+
+
+def test_a_wait_answers_when_the_job_ends_and_a_short_one_with_it_running(tmp_path):
+    with TestClient(create_app(Settings(data_dir=tmp_path / "store", allowed_hosts="testserver"))) as c:
+        a, b = _pair(c)
+        body = {"source": a, "target": b, "metric": {"lengthscale": 0.3}, "deformation": {"lengthscale": 0.5}}
+        job = c.post("/registrations", json={**body, "max_iterations": 5}).json()["job_id"]
+        status = c.get(f"/jobs/{job}", params={"wait": 60}).json()
+        assert status["status"] == "succeeded"  # one request: it waited for the end
+        assert c.get(f"/jobs/{job}/result").status_code == 200
+        assert c.get(f"/jobs/{job}", params={"wait": 60}).json()["status"] == "succeeded"  # ended: at once
+
+        endless = c.post("/registrations", json=endless_registration(a, b)).json()["job_id"]
+        t = time.monotonic()
+        status = c.get(f"/jobs/{endless}", params={"wait": 0.4}).json()
+        assert status["status"] in ("queued", "running") and time.monotonic() - t >= 0.4
+        done: dict = {}
+
+        def waiting():
+            done["status"] = c.get(f"/jobs/{endless}", params={"wait": 60}).json()["status"]
+
+        waiter = threading.Thread(target=waiting)
+        waiter.start()
+        time.sleep(0.3)
+        assert "status" not in done
+        assert c.delete(f"/jobs/{endless}", params={"cancel_only": True}).status_code == 200
+        waiter.join(30)
+        assert done["status"] == "cancelled"
+
+
+@pytest.mark.parametrize("wait", ["-1", "61", "nan", "inf", "soon", "1e400"])
+def test_a_bad_wait_is_422_and_names_it(client, wait):
+    a, b = _pair(client)
+    body = {"source": a, "target": b, "metric": {"lengthscale": 0.3}, "deformation": {"lengthscale": 0.5}}
+    job = client.post("/registrations", json={**body, "max_iterations": 1}).json()["job_id"]
+    problem = assert_problem(client.get(f"/jobs/{job}", params={"wait": wait}), 422)
+    assert "wait" in problem["detail"]
+
+
+def test_another_callers_job_is_404_with_or_without_a_wait(tmp_path):
+    settings = Settings(data_dir=tmp_path / "store", api_keys="alice,bob", allowed_hosts="testserver")
+    with TestClient(create_app(settings)) as c:
+        a, b = _pair(c, ALICE)
+        job = c.post("/registrations", json=endless_registration(a, b), headers=ALICE).json()["job_id"]
+        t = time.monotonic()
+        for wait in (0, 5):
+            r = c.get(f"/jobs/{job}", params={"wait": wait}, headers=BOB)
+            assert_problem(r, 404)
+            assert job in r.json()["detail"]
+        assert time.monotonic() - t < 5  # refused at once, not after the wait
+        assert c.delete(f"/jobs/{job}", params={"cancel_only": True}, headers=ALICE).status_code == 200
+        assert c.get(f"/jobs/{job}", params={"wait": 30}, headers=ALICE).json()["status"] == "cancelled"
+
+
+@pytest.mark.slow
+def test_sixty_waiters_hold_no_thread_the_server_answers_beside_them(tmp_path):
+    """More waiters than the server's thread pool (40): a look at /health, an upload and a
+    job's status still answer while they wait, and all of them learn of the cancel."""
+    with Server(tmp_path / "store", free_port()) as server:
+        x, e = ellipse(30)
+        ids = [
+            httpx.post(
+                server.url + "/shapes",
+                json={"vertices": deform(x, 0.05 * k, k).tolist(), "edges": e.tolist()},
+                timeout=60,
+            ).json()["id"]
+            for k in range(2)
+        ]
+        job = httpx.post(server.url + "/registrations", json=endless_registration(*ids), timeout=60).json()["job_id"]
+        pool = httpx.Client(base_url=server.url, timeout=120, limits=httpx.Limits(max_connections=80))
+        seen: list[str] = []
+
+        def waiting():
+            seen.append(pool.get(f"/jobs/{job}", params={"wait": 60}).json()["status"])
+
+        waiters = [threading.Thread(target=waiting) for _ in range(60)]
+        for w in waiters:
+            w.start()
+        time.sleep(1.0)
+        assert seen == []  # all still waiting
+        look = httpx.Client(base_url=server.url, timeout=30)
+        t = time.monotonic()
+        assert look.get("/health").status_code == 200
+        assert look.get(f"/jobs/{job}").json()["status"] == "running"
+        assert upload_arrays(look, x, e)["id"]
+        assert time.monotonic() - t < 5, "the server stalled behind its waiters"
+        assert look.delete(f"/jobs/{job}", params={"cancel_only": True}).status_code == 200
+        for w in waiters:
+            w.join(60)
+        assert seen == ["cancelled"] * 60
+        look.close()
+        pool.close()
