@@ -216,17 +216,19 @@ async function showMatrix(jobId) {
   }
 }
 
-// poll a job every 200 ms, `shown(status)` after each poll, until it ends; an error unless it
-// succeeded
+// follow a job until it ends, `shown(status)` at least every 200 ms: each request waits up
+// to 0.2 s and the service answers at once when the job ends; an error unless it succeeded
 async function follow(jobId, shown) {
   for (;;) {
-    const j = await (await api(`/jobs/${jobId}`)).json();
+    const asked = performance.now();
+    const j = await (await api(`/jobs/${jobId}?wait=0.2`)).json();
     shown(j);
     if (["succeeded", "failed", "cancelled"].includes(j.status)) {
       if (j.status !== "succeeded") throw new Error(j.error || j.status);
       return j;
     }
-    await new Promise((ok) => setTimeout(ok, 200));
+    const left = 200 - (performance.now() - asked); // a service that did not wait
+    if (left > 0) await new Promise((ok) => setTimeout(ok, left));
   }
 }
 
