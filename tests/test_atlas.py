@@ -38,6 +38,14 @@ def known_cohort(amplitudes=(-1.0, -0.5, 0.0, 0.5, 1.0), lengthscale=0.5):
     return base, edges, q, direction, deformation, subjects
 
 
+def curve_problem(device, base, edges, subjects, deformation, **options):
+    """The atlas objective of a curve template (base, edges) and its subjects under CURRENTS,
+    noise 0.1."""
+    return atlas.AtlasObjective(
+        [from_arrays(base, edges=edges)], subjects, [MetricSpec.parse(CURRENTS)], [0.1], deformation, device, **options
+    )
+
+
 @pytest.mark.parametrize("template_gradient", ["sobolev", "plain"])
 @pytest.mark.parametrize("frozen", [False, True], ids=["free-control-points", "frozen-control-points"])
 @pytest.mark.parametrize("variables", ["momenta", "whitened"])
@@ -54,15 +62,7 @@ def test_the_atlas_gradient_is_central_differences(device, template_gradient, fr
             "momenta_variables": variables,
         }
     )
-    problem = atlas.AtlasObjective(
-        [from_arrays(base, edges=edges)],
-        subjects,
-        [MetricSpec.parse(CURRENTS)],
-        [0.1],
-        deformation,
-        device,
-        template_gradient=template_gradient,
-    )
+    problem = curve_problem(device, base, edges, subjects, deformation, template_gradient=template_gradient)
     z = problem.start() + 0.01 * rng.normal(size=problem.start().shape)
     J, g, _ = problem.fun(z)
     e = problem.ends
@@ -111,15 +111,7 @@ def test_the_sobolev_template_moves_by_the_gaussian_of_the_sobolev_width_over_ro
     base, edges, _ = ellipse(60)
     subjects = [[from_arrays(base * (1 + 0.1 * k), edges=edges)] for k in range(3)]
     deformation = Deformation.parse({"lengthscale": 0.4, "spacing": 0.6, "time_points": 5})
-    problem = atlas.AtlasObjective(
-        [from_arrays(base, edges=edges)],
-        subjects,
-        [MetricSpec.parse(CURRENTS)],
-        [0.1],
-        deformation,
-        device,
-        sobolev_lengthscale=sobolev_lengthscale,
-    )
+    problem = curve_problem(device, base, edges, subjects, deformation, sobolev_lengthscale=sobolev_lengthscale)
     a = np.random.default_rng(2).normal(size=base.shape)
     ls = sobolev_lengthscale or 0.4
     S = lddmm.gaussian(base, base, 2.0 / ls**2)
