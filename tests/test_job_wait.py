@@ -55,6 +55,31 @@ def test_a_wait_answers_when_the_job_ends_and_a_short_one_with_it_running(tmp_pa
         assert done["status"] == "cancelled"
 
 
+def test_a_waiter_not_woken_sees_the_end_at_its_next_look(tmp_path):
+    """The runner's wake-up lost (an end written by another process, say): the waiter reads
+    the store again every RECHECK_S and answers with the end."""
+    with TestClient(create_app(Settings(data_dir=tmp_path / "store", allowed_hosts="testserver"))) as c:
+        c.app.state.ctx.jobs.endings.ended = lambda: None
+        a, b = _pair(c)
+        job = c.post("/registrations", json=endless_registration(a, b)).json()["job_id"]
+        seen: dict = {}
+
+        def waiting():
+            seen["status"] = c.get(f"/jobs/{job}", params={"wait": 30}).json()["status"]
+            seen["at"] = time.monotonic()
+
+        waiter = threading.Thread(target=waiting)
+        waiter.start()
+        time.sleep(0.5)
+        assert "status" not in seen
+        c.app.state.ctx.store.cancel_job(job)  # behind the runner's back: no wake-up
+        ended = time.monotonic()
+        waiter.join(30)
+        assert seen["status"] == "cancelled"
+        assert seen["at"] - ended < 10  # a look or two, not the whole wait
+        c.app.state.ctx.jobs.cancel(job)  # the runner stops it too
+
+
 @pytest.mark.parametrize("wait", ["-1", "61", "nan", "inf", "soon", "1e400"])
 def test_a_bad_wait_is_422_and_names_it(client, wait):
     a, b = _pair(client)

@@ -1,8 +1,8 @@
 """A job's end, told to the requests waiting for it (``GET /jobs/{id}?wait=``) without
 holding a thread each: a waiter is a future of its event loop, set from the runner's thread.
 
-A waiter learns only that some job ended and reads its own job's status again; a job ended
-by another process sharing the store is seen at the waiter's next look (``RECHECK_S``).
+A waiter learns only that some job ended and reads its own job's status again; an end it
+was not woken for (written by another process, say) is seen at its next look (``RECHECK_S``).
 """
 
 from __future__ import annotations
