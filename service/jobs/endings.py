@@ -52,10 +52,6 @@ class JobEndings:
         with self._lock:
             self._waiters.discard((future.get_loop(), future))
 
-    def __len__(self) -> int:
-        with self._lock:
-            return len(self._waiters)
-
 
 def _wake(future: asyncio.Future[None]) -> None:
     if not future.done():
