@@ -2,6 +2,7 @@
 seconds), another caller's job unseen, bad waits refused, and many waiters holding no
 thread: the server answers others while they wait."""
 
+import signal
 import threading
 import time
 
@@ -142,3 +143,41 @@ def test_sixty_waiters_hold_no_thread_the_server_answers_beside_them(tmp_path):
         assert seen == ["cancelled"] * 60
         look.close()
         pool.close()
+
+
+@pytest.mark.slow
+def test_a_server_stopping_answers_its_waiters_at_once_and_exits(tmp_path):
+    """Graceful shutdown waits for open requests: a waiter told of it answers with the job
+    as it stands (running: it resumes with the next server), and the server exits without
+    sitting out the wait."""
+    server = Server(tmp_path / "store", free_port())
+    server.__enter__()
+    try:
+        x, e = ellipse(30)
+        ids = [
+            httpx.post(
+                server.url + "/shapes",
+                json={"vertices": deform(x, 0.05 * k, k).tolist(), "edges": e.tolist()},
+                timeout=60,
+            ).json()["id"]
+            for k in range(2)
+        ]
+        job = httpx.post(server.url + "/registrations", json=endless_registration(*ids), timeout=60).json()["job_id"]
+        seen: dict = {}
+
+        def waiting():
+            seen["status"] = httpx.get(server.url + f"/jobs/{job}", params={"wait": 60}, timeout=120).json()["status"]
+
+        waiter = threading.Thread(target=waiting)
+        waiter.start()
+        time.sleep(1.0)
+        t = time.monotonic()
+        server.proc.send_signal(signal.SIGINT)
+        server.proc.wait(30)
+        waiter.join(30)
+        assert time.monotonic() - t < 15, "the shutdown sat out the wait"
+        assert seen["status"] == "running"
+    finally:
+        if server.proc.poll() is None:
+            server.proc.kill()
+            server.proc.wait()

@@ -113,6 +113,8 @@ async def get_job(
                     await ctx.jobs.endings.wait(woken, min(left, RECHECK_S))
             finally:
                 ctx.jobs.endings.forget(woken)
+            if ctx.jobs.endings.closed:  # the server stops: the status as it stands
+                break
     return _status(job)
 
 

@@ -4,6 +4,7 @@ checks, the guarded connections, HTTPS) and a Dask worker's."""
 from __future__ import annotations
 
 import sys
+import threading
 from pathlib import Path
 
 
@@ -28,7 +29,7 @@ def cmd_serve(args) -> int:
     # the protocol bounds the connections (per client address, and all of them, making room
     # by closing stalled ones), so uvicorn's own cap, which 503s once stalled ones fill it, is off
     protocol = guarded_protocol(settings.header_timeout, settings.max_connections, settings.max_connections_per_client)
-    uvicorn.run(
+    config = uvicorn.Config(
         app,
         host=settings.host,
         port=settings.port,
@@ -38,6 +39,19 @@ def cmd_serve(args) -> int:
         ssl_certfile=certfile,
         ssl_keyfile=keyfile,
     )
+
+    class Server(uvicorn.Server):
+        """uvicorn's, telling the requests that wait for a job's end (``?wait=``) that it
+        stops: its graceful shutdown waits for open requests, and they would hold it for
+        their whole wait."""
+
+        def handle_exit(self, sig, frame) -> None:
+            ctx = getattr(app.state, "ctx", None)
+            if ctx is not None:  # from a thread: the signal may have come while the loop held the lock
+                threading.Thread(target=ctx.jobs.endings.close, daemon=True).start()
+            super().handle_exit(sig, frame)
+
+    Server(config).run()
     return 0
 
 

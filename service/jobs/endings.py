@@ -20,6 +20,12 @@ class JobEndings:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._waiters: set[tuple[asyncio.AbstractEventLoop, asyncio.Future[None]]] = set()
+        self.closed = False  # the server stops: waits end at once (its shutdown waits for open requests)
+
+    def close(self) -> None:
+        """The server stops: every waiter is woken, and later waits return at once."""
+        self.closed = True
+        self.ended()
 
     def ended(self) -> None:
         """A job ended (any way): wake every waiter. Called from any thread."""
@@ -38,6 +44,8 @@ class JobEndings:
         future: asyncio.Future[None] = loop.create_future()
         with self._lock:
             self._waiters.add((loop, future))
+        if self.closed:  # after the add: a close between the two has woken it, or this does
+            _wake(future)
         return future
 
     async def wait(self, future: asyncio.Future[None], timeout: float) -> None:

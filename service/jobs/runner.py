@@ -220,6 +220,7 @@ class JobRunner:
     def shutdown(self, timeout: float = 30.0) -> None:
         """Stop after the current tile (a registration: its current time step); an
         unfinished job stays resumable."""
+        self.endings.close()
         self._stop.set()
         self._pending.close()
         deadline = time.monotonic() + timeout
