@@ -265,3 +265,35 @@ def test_the_cli_builds_an_atlas_of_files(tmp_path):
         timeout=300,
     )
     assert bad.returncode != 0 and "medoid" in bad.stderr
+
+
+def test_an_atlas_works_on_whitened_momenta_unless_told_otherwise(client):
+    """An atlas's deformation without momenta_variables is whitened (a registration's:
+    momenta), through the API and build_atlas alike; one that names them is obeyed."""
+    from service.compute.atlas import build_atlas
+    from service.compute.device import default_device
+    from service.domain.shapes import from_arrays
+
+    template, subjects = cohort(client, 3)
+    body = {"subjects": subjects, "template": template, "metric": METRIC, "max_iterations": 3}
+    answers = {}
+    for variables in (None, "momenta", "whitened"):
+        deformation = DEFORMATION if variables is None else {**DEFORMATION, "momenta_variables": variables}
+        job = client.post("/atlases", json={**body, "deformation": deformation}).json()["job_id"]
+        assert wait(client, job)["status"] == "succeeded"
+        answers[variables] = client.get(f"/jobs/{job}/result").json()
+    assert answers[None]["deformation"]["momenta_variables"] == "whitened"
+    assert answers["momenta"]["deformation"]["momenta_variables"] == "momenta"
+    Js = {k: [h["J"] for h in a["history"]] for k, a in answers.items()}
+    assert Js[None] == Js["whitened"] and Js[None] != Js["momenta"]
+    x, e = ellipse(30)
+    direct = build_atlas(
+        from_arrays(x, edges=e),
+        [from_arrays(deform(x, 0.08, seed=s), edges=e) for s in range(3)],
+        METRIC,
+        DEFORMATION,
+        1.0,
+        default_device(),
+        max_iterations=3,
+    )
+    assert [h["J"] for h in direct.history] == Js[None]

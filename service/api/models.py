@@ -145,6 +145,14 @@ class DeformationModel(BaseModel):
     )
 
 
+class AtlasDeformationModel(DeformationModel):
+    momenta_variables: Literal["momenta", "whitened", "smoothed"] = Field(
+        "whitened",
+        description="as a registration's, but whitened by default: on the 73 hippocampi of the tests it met the "
+        "tolerance in two thirds of the momenta's time, at a lower J (docs/atlas.md)",
+    )
+
+
 REGISTRATION_EXAMPLE: dict[str, Any] = {
     "source": "SOURCE_ID",
     "target": "TARGET_ID",
@@ -216,7 +224,7 @@ class AtlasRequest(BaseModel):
     metric: Metric | Annotated[list[Metric], Field(min_length=1, max_length=MAX_OBJECTS)] = Field(
         ..., description=METRIC_DOC + "; one for all objects or one an object", examples=[METRIC_EXAMPLE]
     )
-    deformation: DeformationModel
+    deformation: AtlasDeformationModel
     noise_std: (
         Annotated[float, Field(gt=0)]
         | Annotated[list[Annotated[float, Field(gt=0)]], Field(min_length=1, max_length=MAX_OBJECTS)]
