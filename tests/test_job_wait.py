@@ -28,6 +28,16 @@ def _pair(c, headers=None):
     return ids
 
 
+def _endless_job(url):
+    """An endless registration of two curves on the server at ``url``: its job id."""
+    x, e = ellipse(30)
+    ids = []
+    for k in range(2):
+        body = {"vertices": deform(x, 0.05 * k, k).tolist(), "edges": e.tolist()}
+        ids.append(httpx.post(url + "/shapes", json=body, timeout=60).json()["id"])
+    return httpx.post(url + "/registrations", json=endless_registration(*ids), timeout=60).json()["job_id"]
+
+
 def test_a_wait_answers_when_the_job_ends_and_a_short_one_with_it_running(tmp_path):
     with TestClient(create_app(Settings(data_dir=tmp_path / "store", allowed_hosts="testserver"))) as c:
         a, b = _pair(c)
@@ -110,16 +120,7 @@ def test_sixty_waiters_hold_no_thread_the_server_answers_beside_them(tmp_path):
     """More waiters than the server's thread pool (40): a look at /health, an upload and a
     job's status still answer while they wait, and all of them learn of the cancel."""
     with Server(tmp_path / "store", free_port()) as server:
-        x, e = ellipse(30)
-        ids = [
-            httpx.post(
-                server.url + "/shapes",
-                json={"vertices": deform(x, 0.05 * k, k).tolist(), "edges": e.tolist()},
-                timeout=60,
-            ).json()["id"]
-            for k in range(2)
-        ]
-        job = httpx.post(server.url + "/registrations", json=endless_registration(*ids), timeout=60).json()["job_id"]
+        job = _endless_job(server.url)
         pool = httpx.Client(base_url=server.url, timeout=120, limits=httpx.Limits(max_connections=80))
         seen: list[str] = []
 
@@ -132,6 +133,7 @@ def test_sixty_waiters_hold_no_thread_the_server_answers_beside_them(tmp_path):
         time.sleep(1.0)
         assert seen == []  # all still waiting
         look = httpx.Client(base_url=server.url, timeout=30)
+        x, e = ellipse(12)
         t = time.monotonic()
         assert look.get("/health").status_code == 200
         assert look.get(f"/jobs/{job}").json()["status"] == "running"
@@ -153,16 +155,7 @@ def test_a_server_stopping_answers_its_waiters_at_once_and_exits(tmp_path):
     server = Server(tmp_path / "store", free_port())
     server.__enter__()
     try:
-        x, e = ellipse(30)
-        ids = [
-            httpx.post(
-                server.url + "/shapes",
-                json={"vertices": deform(x, 0.05 * k, k).tolist(), "edges": e.tolist()},
-                timeout=60,
-            ).json()["id"]
-            for k in range(2)
-        ]
-        job = httpx.post(server.url + "/registrations", json=endless_registration(*ids), timeout=60).json()["job_id"]
+        job = _endless_job(server.url)
         seen: dict = {}
 
         def waiting():
