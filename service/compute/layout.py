@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 _BITS = {1: 63, 2: 31, 3: 21}  # bits per coordinate in a 63-bit code
+_SHIFTS = {d: np.arange(d, dtype=np.uint64)[:, None] for d in _BITS}  # coordinate f's bits at f, f + d, ...
 
 
 # bit spreading by masks (bit b of a coordinate to bit dim * b): (shift, mask) steps
@@ -32,10 +33,13 @@ _SPREAD_STEPS = {
 }
 
 
+_SPREAD_UINT = {d: [(np.uint64(s), np.uint64(m)) for s, m in steps] for d, steps in _SPREAD_STEPS.items()}
+
+
 def _spread(v: np.ndarray, dim: int) -> np.ndarray:
-    """(n,) uint64 with bit b of v (< 2^_BITS[dim]) moved to bit dim * b."""
-    for shift, mask in _SPREAD_STEPS.get(dim, []):
-        v = (v | (v << np.uint64(shift))) & np.uint64(mask)
+    """uint64 array (any shape) with bit b of each number (< 2^_BITS[dim]) moved to bit dim * b."""
+    for shift, mask in _SPREAD_UINT.get(dim, []):
+        v = (v | (v << shift)) & mask
     return v
 
 
@@ -51,10 +55,10 @@ def spatial_order(points: np.ndarray) -> np.ndarray:
     span = float((hi - lo).max())
     span = span if span > 0 else 1.0
     top = float(2 ** _BITS[dim] - 1)
-    code = np.zeros(n, np.uint64)
-    for f in range(dim):
-        q = np.floor((points[f] - lo[f]) / span * top).clip(0, top).astype(np.uint64)
-        code |= _spread(q, dim) << np.uint64(f)
+    # every coordinate at once (the same numbers as one at a time): a set's layout is made
+    # at each evaluation of a registration, and its small arrays make the calls the cost
+    q = np.floor((points - lo[:, None]) / span * top).clip(0, top).astype(np.uint64)
+    code = np.bitwise_or.reduce(_spread(q, dim) << _SHIFTS[dim], axis=0)
     return np.argsort(code, kind="stable")
 
 
