@@ -14,7 +14,6 @@ from fastapi.responses import JSONResponse, StreamingResponse
 from ..domain.errors import Conflict, InvalidRequest, NotFound
 from ..domain.metrics import MetricSpec
 from ..domain.results import MEDIA_TYPES, LabelledMatrix, ResultFormat, label
-from ..jobs.endings import ENDED, RECHECK_S
 from ..jobs.kinds import RegistrationJob, job_of
 from .context import AppContext
 from .deps import CallerDep, Context, StoredJob, page_cursor
@@ -96,25 +95,16 @@ async def get_job(
         ),
     ] = 0.0,
 ):
-    if wait > 0 and job["status"] not in ENDED:
-        # a wait holds no thread: a future of this event loop, set by the runner when a job ends
-        deadline = time.monotonic() + wait
-        while job["status"] not in ENDED:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                break
-            woken = ctx.jobs.endings.waiter()
-            try:
-                again = await run_in_threadpool(ctx.store.get_job, job["id"], caller.sees)
-                if again is None:  # deleted meanwhile
-                    raise NotFound("job", job["id"])
-                job = again
-                if job["status"] not in ENDED:
-                    await ctx.jobs.endings.wait(woken, min(left, RECHECK_S))
-            finally:
-                ctx.jobs.endings.forget(woken)
-            if ctx.jobs.endings.closed:  # the server stops: the status as it stands
-                break
+    if wait > 0:
+        # a wait holds no thread: it awaits a future of this event loop, set when a job ends
+
+        async def read() -> dict:
+            again = await run_in_threadpool(ctx.store.get_job, job["id"], caller.sees)
+            if again is None:  # deleted meanwhile
+                raise NotFound("job", job["id"])
+            return again
+
+        job = await ctx.jobs.endings.until_ended(job, read, wait)
     return _status(job)
 
 

@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
+from ..domain.deformation import ATLAS_MOMENTA_VARIABLES
 from ..domain.metric_schema import Metric
 from ..domain.metrics import Gradient
 from ..jobs.kinds import JobKind
@@ -147,7 +148,7 @@ class DeformationModel(BaseModel):
 
 class AtlasDeformationModel(DeformationModel):
     momenta_variables: Literal["momenta", "whitened", "smoothed"] = Field(
-        "whitened",
+        ATLAS_MOMENTA_VARIABLES,
         description="as a registration's, but whitened by default: on the 73 hippocampi of the tests it met the "
         "tolerance in two thirds of the momenta's time, at a lower J (docs/atlas.md)",
     )

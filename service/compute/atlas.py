@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from ..domain.deformation import Deformation, check_length, check_noise_std, per_object
+from ..domain.deformation import ATLAS_MOMENTA_VARIABLES, Deformation, check_length, check_noise_std, per_object
 from ..domain.errors import InvalidRequest, OutOfRange
 from ..domain.metrics import MetricSpec
 from ..domain.shapes import Shape
@@ -40,9 +40,6 @@ from .shooting import DeviceShooting
 TEMPLATE_GRADIENTS = ("sobolev", "plain")
 MODE_STEPS = (-2.0, -1.0, 1.0, 2.0)  # standard deviations a mode's meshes are shot to
 MODE_MESHES = 5  # modes given as meshes (every mode's variance and scores are given)
-# an atlas's momenta variables where its deformation names none (docs/atlas.md): whitened
-# met the tolerance sooner, at a lower J, on the largest cohort measured
-MOMENTA_VARIABLES = "whitened"
 SMOOTHING_ROWS = 512  # rows of K_s formed at once
 
 
@@ -473,7 +470,7 @@ def build_atlas(
     if device is None:
         raise InvalidRequest("an atlas runs on a device: none is open", code="bad-atlas")
     if not isinstance(deformation, Deformation):
-        deformation = Deformation.parse({"momenta_variables": MOMENTA_VARIABLES, **deformation})
+        deformation = Deformation.parse({"momenta_variables": ATLAS_MOMENTA_VARIABLES, **deformation})
     if sobolev_lengthscale is not None:
         check_length(sobolev_lengthscale, "sobolev_lengthscale", "bad-atlas")
     if template_gradient not in TEMPLATE_GRADIENTS:

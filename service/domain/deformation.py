@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, TypeGuard
+from typing import Any, Final, TypeGuard
 
 import numpy as np
 
@@ -21,6 +21,9 @@ MIN_RELATIVE_LENGTHSCALE = 1e-6
 
 # the variables L-BFGS-B works on: z with p0 = K(q, q)^a z, a by name (docs/registration.md)
 MOMENTA_VARIABLES = {"momenta": 0.0, "whitened": -0.5, "smoothed": 0.5}
+# an atlas's where its deformation names none (a registration's: "momenta"): whitened met the
+# tolerance sooner, at a lower J, on the largest cohort measured (docs/atlas.md)
+ATLAS_MOMENTA_VARIABLES: Final = "whitened"
 
 
 @dataclasses.dataclass(frozen=True)

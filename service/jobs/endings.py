@@ -8,7 +8,10 @@ was not woken for (written by another process, say) is seen at its next look (``
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import threading
+import time
+from collections.abc import Awaitable, Callable
 
 RECHECK_S = 1.0  # the longest a waiter sleeps between looks at the store
 ENDED = ("succeeded", "failed", "cancelled")
@@ -37,9 +40,28 @@ class JobEndings:
             except RuntimeError:  # its loop closed: nobody waits there any more
                 pass
 
-    def waiter(self) -> asyncio.Future[None]:
-        """A future of the running loop set at the next end; make it before looking at the
-        job's status, so that an end between the look and the wait is not missed."""
+    async def until_ended(self, job: dict, read: Callable[[], Awaitable[dict]], timeout: float) -> dict:
+        """``job`` (a store record) as ``read()`` gives it again once it has ended, or when
+        ``timeout`` s have passed or the server stops: the latest read."""
+        deadline = time.monotonic() + timeout
+        while job["status"] not in ENDED and not self.closed:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            # made before the read: an end between the read and the wait still wakes it
+            future = self._waiter()
+            try:
+                job = await read()
+                if job["status"] not in ENDED:
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(asyncio.shield(future), min(left, RECHECK_S))
+            finally:
+                with self._lock:
+                    self._waiters.discard((future.get_loop(), future))
+        return job
+
+    def _waiter(self) -> asyncio.Future[None]:
+        """A future of the running loop, set at the next end (at once after a close)."""
         loop = asyncio.get_running_loop()
         future: asyncio.Future[None] = loop.create_future()
         with self._lock:
@@ -47,18 +69,6 @@ class JobEndings:
         if self.closed:  # after the add: a close between the two has woken it, or this does
             _wake(future)
         return future
-
-    async def wait(self, future: asyncio.Future[None], timeout: float) -> None:
-        """Until ``future`` (a ``waiter``) is set or ``timeout`` s have passed."""
-        try:
-            await asyncio.wait_for(asyncio.shield(future), max(0.0, timeout))
-        except TimeoutError:
-            pass
-
-    def forget(self, future: asyncio.Future[None]) -> None:
-        """``future`` is waited for no more (set or not)."""
-        with self._lock:
-            self._waiters.discard((future.get_loop(), future))
 
 
 def _wake(future: asyncio.Future[None]) -> None:
