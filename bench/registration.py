@@ -237,7 +237,7 @@ def scaling(rows: list, repeats: int):
         "\n(deform: the shooting and its reverse; numpy: the reference, kernels: lddmm.cl, the one registrations run)",
     )
     print(
-        "(M terms: Gaussian kernel terms an evaluation, the deformation's 2 S (2 n^2 + 3 m n) over S steps, the "
+        "(M terms: Gaussian kernel terms an evaluation, the deformation's 2 S (2 n^2 + 2 m n) over S steps, the "
         "data term's F^2 + F F_target;\n ns/term: the kernels' time over those terms; floor: the terms at the "
         "lowest ns/term of this run's table)"
     )
@@ -286,7 +286,7 @@ def scaling(rows: list, repeats: int):
         dat = float(np.median(data_ms))
         tot = deform["kernels"] + dat
         n, m, steps = len(obj.q0), S.n_vertices, obj.deformation.time_points - 1
-        terms = 2 * steps * (2 * n * n + 3 * m * n)  # the five passes of kernels/lddmm.cl
+        terms = 2 * steps * (2 * n * n + 2 * m * n)  # each stage's K(q, q) and K(x, q), forward and back
         data_terms = S.n_elements * (S.n_elements + T.n_elements)  # <S, S> and <S, T>; <T, T> is kept
         row = {
             "vertices": S.n_vertices,

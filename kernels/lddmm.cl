@@ -1,7 +1,8 @@
 /*
  * LDDMM on control points in double precision: the shooting of (q, p) and the vertices x
  * by the midpoint rule, and its exact reverse pass, as service/compute/lddmm.py writes them
- * in numpy (the reference the tests compare with). Build define: DIM (2 or 3).
+ * in numpy (the reference the tests compare with). Build defines: DIM (2 or 3), LW and XV
+ * (below).
  *
  * K(x, y) = exp(-c |x - y|^2 / 2), c = 1 / l_V^2.
  *   dq_i/dt = sum_j K_ij p_j
@@ -9,18 +10,18 @@
  *   dx_m/dt = sum_j K(x_m, q_j) p_j
  *
  * The control points' path does not depend on the vertices, and each vertex moves (and its
- * cotangent moves back) on its own given that path, so the work is five launches (each
+ * cotangent moves back) on its own given that path, so the work is four launches (each
  * over a batch of independent registrations, its second dimension):
  *   cp_forward     one work-group a registration: (q, p) over every step, each state and
  *                  midpoint kept
  *   x_forward      a work-item LW vertices (a lane each): their paths through every step
- *   x_backward     a work-item LW vertices: their cotangents back through every stage, the
- *                  weight e its velocity's VJP takes at each stage kept, its cotangent
- *                  at t = 0 written over the one at t = 1 it read (GX)
- *   cp_vertices    a work-item a stage and LW control points: what the vertices' VJPs give
- *                  each control point at that stage, sum_m over the vertices
+ *   x_backward     a work-item XV vectors of LW vertices: their cotangents back through
+ *                  every stage, and at each stage what they give each control point,
+ *                  summed over its vertices (each kernel value computed once for both);
+ *                  its cotangent at t = 0 written over the one at t = 1 it read (GX)
  *   cp_backward    one work-group a registration: the cotangents of (q, p) back through
- *                  every stage
+ *                  every stage, taking at each the vertices' share: x_backward's sums
+ *                  added over its work-items
  *
  * Layout: an array of `count` rows is stored coordinate-major, (DIM, count) doubles, so
  * that LW consecutive rows' coordinate f are one vector load; a trajectory is (states,
@@ -36,7 +37,7 @@
 #error "build with DIM (2 or 3)"
 #endif
 /* LW: rows a vector (4, 8 or 16; the host pads every count to a multiple of it). K is
-   computed again in the reverse passes rather than kept: with the polynomial exp that is
+   computed again in the reverse pass rather than kept: with the polynomial exp that is
    faster than the memory traffic of keeping it (docs/performance.md) */
 #ifndef LW
 #define LW 16
@@ -214,39 +215,30 @@ __kernel void x_forward(const __global double *Q, const __global double *P, cons
         STORE_LANES(XF, m, v, f, x[f]);
 }
 
-/* the vertex part of the velocity's VJP at LW points: -c (x sum_j w_j - sum_j w_j q_j),
-   w_j = K(x, q_j) (e . p_j) */
-inline void x_vjp(const vec *x, const vec *e, const __global double *q, const __global double *p, const int n,
-                  const double c, vec *out)
-{
-    vec ws = (vec)(0.0), wq[DIM];
-    for (int f = 0; f < DIM; ++f)
-        wq[f] = (vec)(0.0);
-    for (int j = 0; j < n; ++j) {
-        vec d = x[0] - AT(q, n, j, 0), ep = e[0] * AT(p, n, j, 0);
-        vec r2 = d * d;
-        for (int f = 1; f < DIM; ++f) {
-            d = x[f] - AT(q, n, j, f);
-            r2 += d * d;
-            ep += e[f] * AT(p, n, j, f);
-        }
-        const vec w = gaussv(c, r2) * ep;
-        ws += w;
-        for (int f = 0; f < DIM; ++f)
-            wq[f] += w * AT(q, n, j, f);
-    }
-    for (int f = 0; f < DIM; ++f)
-        out[f] = -c * (x[f] * ws - wq[f]);
-}
+/* The reverse pass over the vertices: a work-item XV vectors of LW vertices (the last one the
+   rest), their cotangents back through every stage. At stage s the velocity's VJP at a vertex
+   x_m with weight e_m = (h or h/2) times its cotangent sums over the control points
+     w_mj = K(x_m, q_j) (e_m . p_j):  the vertex's part  -c (x_m sum_j w_mj - sum_j w_mj q_j),
+   and gives control point j  -c (q_j sum_m w_mj - sum_m w_mj x_m)  (to q) and
+   sum_m K_mj e_m  (to p). Each K_mj is computed once for both: the control points' sums
+   (sum_m w_mj, sum_m w_mj x_m, sum_m K_mj e_m: SUMS numbers) are added over the work-item's
+   vertices, its XV vectors lane by lane and their lanes once, and written for the control
+   points' reverse pass to add over the work-items (vertex_share; a work-item's own rows: no
+   two write the same number). */
+#define SUMS (1 + 2 * DIM)
+#ifndef XV
+#define XV 16
+#endif
 
 __kernel void x_backward(const __global double *Q, const __global double *P, const __global double *QM,
                          const __global double *PM, const __global double *X, const __global double *XM,
-                         __global double *GX, __global double *E, const int n,
-                         const int m, const int steps, const double c, const double h)
+                         __global double *GX, __global double *PART, const int n, const int m, const int steps,
+                         const double c, const double h, const int items)
 {
-    const int v = LW * get_global_id(0), nd = n * DIM, md = m * DIM, b = get_global_id(1);
-    if (v >= m)
+    const int it = get_global_id(0), nd = n * DIM, md = m * DIM, b = get_global_id(1);
+    if (it >= items)
         return;
+    const int v0 = XV * LW * it, nu = min(XV, (m - v0) / LW);
     STATES(Q, nd);
     STATES(P, nd);
     MIDS(QM, nd);
@@ -254,82 +246,73 @@ __kernel void x_backward(const __global double *Q, const __global double *P, con
     STATES(X, md);
     MIDS(XM, md);
     ONE(GX, md);
-    STAGES(E, md);
-    vec g[DIM], e[DIM], x[DIM], mx[DIM], sx[DIM];
-    for (int f = 0; f < DIM; ++f)
-        g[f] = LANES(GX, m, v, f);
-    for (int k = steps - 1; k >= 0; --k) {
-        /* second stage, at midpoint k, weighted h g */
-        for (int f = 0; f < DIM; ++f) {
-            e[f] = h * g[f];
-            STORE_LANES(E + (2 * k + 1) * md, m, v, f, e[f]);
-            x[f] = LANES(XM + k * md, m, v, f);
-        }
-        x_vjp(x, e, QM + k * nd, PM + k * nd, n, c, mx);
-        /* first stage, at state k, weighted h/2 of the midpoint's cotangent */
-        for (int f = 0; f < DIM; ++f) {
-            e[f] = 0.5 * h * mx[f];
-            STORE_LANES(E + 2 * k * md, m, v, f, e[f]);
-            x[f] = LANES(X + k * md, m, v, f);
-        }
-        x_vjp(x, e, Q + k * nd, P + k * nd, n, c, sx);
+    PART += (size_t)b * 2 * steps * items * n * SUMS;
+    vec g[XV][DIM], e[XV][DIM], x[XV][DIM], mx[XV][DIM], ws[XV], wq[XV][DIM];
+    for (int u = 0; u < nu; ++u)
         for (int f = 0; f < DIM; ++f)
-            g[f] = g[f] + mx[f] + sx[f];
+            g[u][f] = LANES(GX, m, v0 + u * LW, f);
+    /* stage 2k + 1 (midpoint k) weighted h g, then stage 2k (state k) weighted h/2 of the
+       midpoint's cotangent mx; after both g = g + mx + sx */
+    for (int s = 2 * steps - 1; s >= 0; --s) {
+        const int k = s / 2, mid = s % 2;
+        const __global double *q = (mid ? QM : Q) + k * nd, *p = (mid ? PM : P) + k * nd;
+        const __global double *xs = (mid ? XM : X) + k * md;
+        for (int u = 0; u < nu; ++u) {
+            ws[u] = (vec)(0.0);
+            for (int f = 0; f < DIM; ++f) {
+                e[u][f] = mid ? h * g[u][f] : 0.5 * h * mx[u][f];
+                x[u][f] = LANES(xs, m, v0 + u * LW, f);
+                wq[u][f] = (vec)(0.0);
+            }
+        }
+        __global double *part = PART + ((size_t)s * items + it) * n * SUMS;
+        for (int j = 0; j < n; ++j) {
+            double qj[DIM], pj[DIM];
+            for (int f = 0; f < DIM; ++f) {
+                qj[f] = AT(q, n, j, f);
+                pj[f] = AT(p, n, j, f);
+            }
+            vec sw = (vec)(0.0), swx[DIM], ske[DIM];
+            for (int f = 0; f < DIM; ++f)
+                swx[f] = ske[f] = (vec)(0.0);
+            for (int u = 0; u < nu; ++u) {
+                vec d = x[u][0] - qj[0], ep = e[u][0] * pj[0];
+                vec r2 = d * d;
+                for (int f = 1; f < DIM; ++f) {
+                    d = x[u][f] - qj[f];
+                    r2 += d * d;
+                    ep += e[u][f] * pj[f];
+                }
+                const vec kv = gaussv(c, r2), w = kv * ep;
+                ws[u] += w;
+                sw += w;
+                for (int f = 0; f < DIM; ++f) {
+                    wq[u][f] += w * qj[f];
+                    swx[f] += w * x[u][f];
+                    ske[f] += kv * e[u][f];
+                }
+            }
+            __global double *r = part + (size_t)j * SUMS;
+            r[0] = HSUM(sw);
+            for (int f = 0; f < DIM; ++f) {
+                r[1 + f] = HSUM(swx[f]);
+                r[1 + DIM + f] = HSUM(ske[f]);
+            }
+        }
+        for (int u = 0; u < nu; ++u)
+            for (int f = 0; f < DIM; ++f) {
+                const vec o = -c * (x[u][f] * ws[u] - wq[u][f]);
+                if (mid)
+                    mx[u][f] = o;
+                else
+                    g[u][f] = g[u][f] + mx[u][f] + o;
+            }
     }
     /* the cotangent of the vertex at t = 0, in place of the one at t = 1 (an atlas's
        template moves: its gradient) */
-    for (int f = 0; f < DIM; ++f)
-        STORE_LANES(GX, m, v, f, g[f]);
-}
-
-/* per (stage s, control point j): the vertices' share of the cotangents of q_j and p_j,
-   -c (q_j sum_m w_mj - sum_m w_mj x_m) and sum_m K_mj e_m, w_mj = K_mj (e_m . p_j); a
-   work-item a stage and LW control points (a lane each), the vertices a loop */
-__kernel void cp_vertices(const __global double *Q, const __global double *P, const __global double *QM,
-                          const __global double *PM, const __global double *X, const __global double *XM,
-                          const __global double *E, __global double *CQ,
-                          __global double *CP, const int n, const int m, const int steps, const double c)
-{
-    const int id = get_global_id(0), nd = n * DIM, md = m * DIM, b = get_global_id(1), blocks = n / LW;
-    if (id >= 2 * steps * blocks)
-        return;
-    STATES(Q, nd);
-    STATES(P, nd);
-    MIDS(QM, nd);
-    MIDS(PM, nd);
-    STATES(X, md);
-    MIDS(XM, md);
-    STAGES(E, md);
-    STAGES(CQ, nd);
-    STAGES(CP, nd);
-    const int s = id / blocks, j = LW * (id % blocks), k = s / 2;
-    const __global double *q = (s % 2 ? QM : Q) + k * nd, *p = (s % 2 ? PM : P) + k * nd;
-    const __global double *x = (s % 2 ? XM : X) + k * md, *e = E + s * md;
-    vec qj[DIM], pj[DIM], ws = (vec)(0.0), wx[DIM], ke[DIM];
-    for (int f = 0; f < DIM; ++f) {
-        qj[f] = LANES(q, n, j, f);
-        pj[f] = LANES(p, n, j, f);
-        wx[f] = ke[f] = (vec)(0.0);
-    }
-    for (int v = 0; v < m; ++v) {
-        vec d = AT(x, m, v, 0) - qj[0], ep = AT(e, m, v, 0) * pj[0];
-        vec r2 = d * d;
-        for (int f = 1; f < DIM; ++f) {
-            d = AT(x, m, v, f) - qj[f];
-            r2 += d * d;
-            ep += AT(e, m, v, f) * pj[f];
-        }
-        const vec kv = gaussv(c, r2), w = kv * ep;
-        ws += w;
-        for (int f = 0; f < DIM; ++f) {
-            wx[f] += w * AT(x, m, v, f);
-            ke[f] += kv * AT(e, m, v, f);
-        }
-    }
-    for (int f = 0; f < DIM; ++f) {
-        STORE_LANES(CQ + s * nd, n, j, f, -c * (qj[f] * ws - wx[f]));
-        STORE_LANES(CP + s * nd, n, j, f, ke[f]);
-    }
+    for (int u = 0; u < nu; ++u)
+        for (int f = 0; f < DIM; ++f)
+            STORE_LANES(GX, m, v0 + u * LW, f, g[u][f]);
 }
 
 /* the VJP of the rates (dq/dt, dp/dt) at (q, p) weighted (s a, s b), row i, as lddmm._rates_vjp
@@ -392,41 +375,61 @@ inline void cp_vjp(const __global double *q, const __global double *p, const __g
     }
 }
 
-/* row i of a stage back through the rates at (q, p): out = VJP(q, p; scale w) + C, and with
-   `add` also plus the out and w rows it had (the state's cotangent taking the midpoint's):
-     midpoint k: M = VJP(mid k; h G) + C[2k + 1]
-     state k:    G = G + M + VJP(state k; h/2 M) + C[2k]
+/* control point i's share of the vertices' VJPs at a stage, from x_backward's sums there
+   ((items, n, SUMS) doubles), added over its work-items in their order: to q
+   -c (q_i sum_m w_mi - sum_m w_mi x_m), to p sum_m K_mi e_m */
+inline void vertex_share(const __global double *sums, const int items, const __global double *q, const int n,
+                         const int i, const double c, double *vq, double *vp)
+{
+    double a[SUMS];
+    for (int t = 0; t < SUMS; ++t)
+        a[t] = 0.0;
+    for (int it = 0; it < items; ++it)
+        for (int t = 0; t < SUMS; ++t)
+            a[t] += sums[((size_t)it * n + i) * SUMS + t];
+    for (int f = 0; f < DIM; ++f) {
+        vq[f] = -c * (AT(q, n, i, f) * a[0] - a[1 + f]);
+        vp[f] = a[1 + DIM + f];
+    }
+}
+
+/* row i of stage s back through the rates at (q, p): out = VJP(q, p; scale w) + V, V the
+   vertices' share (vertex_share of the stage's sums), and with `add` also plus the out and
+   w rows it had (the state's cotangent taking the midpoint's):
+     midpoint k: M = VJP(mid k; h G) + V[2k + 1]
+     state k:    G = G + M + VJP(state k; h/2 M) + V[2k]
    a work-item writes only its own row of out, which no other reads in the same stage */
 inline void cp_back_row(const __global double *q, const __global double *p, const __global double *wq,
-                        const __global double *wp, const double scale, const __global double *cq,
-                        const __global double *cp, __global double *oq, __global double *op, const int add,
-                        const int n, const int i, const double c)
+                        const __global double *wp, const double scale, const __global double *sums,
+                        const int items, __global double *oq, __global double *op, const int add, const int n,
+                        const int i, const double c)
 {
-    double gq[DIM], gp[DIM];
+    double gq[DIM], gp[DIM], vq[DIM], vp[DIM];
     cp_vjp(q, p, wq, wp, scale, n, i, c, gq, gp);
+    vertex_share(sums, items, q, n, i, c, vq, vp);
     for (int f = 0; f < DIM; ++f) {
         if (add) {
-            AT(oq, n, i, f) = AT(oq, n, i, f) + AT(wq, n, i, f) + (gq[f] + AT(cq, n, i, f));
-            AT(op, n, i, f) = AT(op, n, i, f) + AT(wp, n, i, f) + (gp[f] + AT(cp, n, i, f));
+            AT(oq, n, i, f) = AT(oq, n, i, f) + AT(wq, n, i, f) + (gq[f] + vq[f]);
+            AT(op, n, i, f) = AT(op, n, i, f) + AT(wp, n, i, f) + (gp[f] + vp[f]);
         } else {
-            AT(oq, n, i, f) = gq[f] + AT(cq, n, i, f);
-            AT(op, n, i, f) = gp[f] + AT(cp, n, i, f);
+            AT(oq, n, i, f) = gq[f] + vq[f];
+            AT(op, n, i, f) = gp[f] + vp[f];
         }
     }
 }
 
 __kernel void cp_backward(const __global double *Q, const __global double *P, const __global double *QM,
-                          const __global double *PM, const __global double *CQ, const __global double *CP,
-                          __global double *GQ, __global double *GP, __global double *MQ, __global double *MP,
-                          const int n, const int steps, const double c, const double h)
+                          const __global double *PM, const __global double *S, __global double *GQ,
+                          __global double *GP, __global double *MQ, __global double *MP, const int n,
+                          const int steps, const double c, const double h, const int items)
 {
     const int lid = get_local_id(0), L = get_local_size(0), nd = n * DIM, b = get_global_id(1);
+    const size_t stage = (size_t)items * n * SUMS; /* x_backward's sums a stage */
     STATES(Q, nd);
     STATES(P, nd);
     MIDS(QM, nd);
     MIDS(PM, nd);
-    STAGES(CQ, nd);
-    STAGES(CP, nd);
+    S += (size_t)b * 2 * steps * stage;
     ONE(GQ, nd);
     ONE(GP, nd);
     ONE(MQ, nd);
@@ -436,11 +439,10 @@ __kernel void cp_backward(const __global double *Q, const __global double *P, co
     barrier(CLK_GLOBAL_MEM_FENCE);
     for (int k = steps - 1; k >= 0; --k) {
         for (int i = lid; i < n; i += L)
-            cp_back_row(QM + k * nd, PM + k * nd, GQ, GP, h, CQ + (2 * k + 1) * nd, CP + (2 * k + 1) * nd, MQ, MP,
-                        0, n, i, c);
+            cp_back_row(QM + k * nd, PM + k * nd, GQ, GP, h, S + (2 * k + 1) * stage, items, MQ, MP, 0, n, i, c);
         barrier(CLK_GLOBAL_MEM_FENCE);
         for (int i = lid; i < n; i += L)
-            cp_back_row(Q + k * nd, P + k * nd, MQ, MP, 0.5 * h, CQ + 2 * k * nd, CP + 2 * k * nd, GQ, GP, 1, n, i, c);
+            cp_back_row(Q + k * nd, P + k * nd, MQ, MP, 0.5 * h, S + 2 * k * stage, items, GQ, GP, 1, n, i, c);
         barrier(CLK_GLOBAL_MEM_FENCE);
     }
 }
@@ -493,13 +495,13 @@ __kernel void cp_stage(const __global double *QA, const __global double *PA, con
 /* one stage back: cp_back_row for every control point, a work-item each */
 __kernel void cp_back_stage(const __global double *Q, const __global double *P, const long q_off, const long q_len,
                             const __global double *WQ, const __global double *WP, const double scale,
-                            const __global double *CQ, const __global double *CP, const long c_off,
-                            const long c_len, __global double *OQ, __global double *OP, const int add,
-                            const int n, const double c)
+                            const __global double *S, const long s_off, const long s_len, const int items,
+                            __global double *OQ, __global double *OP, const int add, const int n, const double c)
 {
     const int i = get_global_id(0), b = get_global_id(1), nd = n * DIM;
     if (i >= n)
         return;
-    cp_back_row(Q + b * q_len + q_off, P + b * q_len + q_off, WQ + b * nd, WP + b * nd, scale,
-                CQ + b * c_len + c_off, CP + b * c_len + c_off, OQ + b * nd, OP + b * nd, add, n, i, c);
+    cp_back_row(Q + b * q_len + q_off, P + b * q_len + q_off, WQ + b * nd, WP + b * nd, scale, S + b * s_len + s_off,
+                items, OQ + b * nd, OP + b * nd, add, n, i, c);
 }
+

@@ -108,7 +108,8 @@ def test_a_registration_over_the_memory_limit_is_refused_with_its_estimate(clien
     finally:
         tracemalloc.stop()
     problem = assert_problem(r, 413)
-    want = footprint(6000, 30, 2, 20, 100).bytes / 2**20  # (the data term's evaluations do not count in bytes)
+    # (the data term's evaluations do not count in bytes)
+    want = footprint(6000, 30, 2, 20, 100).bytes / 2**20
     assert want > 1024
     assert (
         f"needs about {want:,.0f} MiB, more than the limit of 1024 MiB (CURRENTS_MAX_REGISTRATION_MB)"

@@ -72,7 +72,7 @@ def test_a_batch_shoots_each_registration_as_it_would_alone(device):
     vertices and gradients are those of its own shooting, to the bit (the padding adds exact
     zeros), and match numpy's."""
     rng = np.random.default_rng(7)
-    sizes = [(9, 31), (20, 17), (3, 50)]
+    sizes = [(9, 31), (20, 17), (3, 50), (40, 700)]  # the last: several vectors of vertices a work-item back
     items = [
         (rng.normal(size=(n, 3)), 0.4 * rng.normal(size=(n, 3)), rng.normal(size=(m, 3)), rng.normal(size=(m, 3)))
         for n, m in sizes
@@ -88,6 +88,37 @@ def test_a_batch_shoots_each_registration_as_it_would_alone(device):
         for got, want in zip((final, dq, dp), (traj.final, *lddmm.pullback(traj, gx, 0.8))):
             assert got.shape == want.shape
             assert np.abs(got - want).max() <= 1e-12 * np.sqrt((want**2).sum(axis=1)).max()
+
+
+@pytest.mark.parametrize("vectors", [1, 2, 3, 16, 64])
+def test_any_vertex_vectors_a_work_item_give_numpys_gradients(device, vectors):
+    """The reverse pass's vertices a work-item (lddmm.cl's XV): each choice, a last work-item
+    with fewer vectors than the others included, against numpy to 1e-12 of the largest row."""
+    rng = np.random.default_rng(vectors)
+    dim, n, m, time_points = 3, 21, 16 * 37 + 5, 6
+    q0, p0 = rng.normal(size=(n, dim)), 0.4 * rng.normal(size=(n, dim))
+    x0, gx = rng.normal(size=(m, dim)), rng.normal(size=(m, dim))
+    traj = lddmm.shoot(q0, p0, x0, 0.9, time_points)
+    want = (*lddmm.pullback(traj, gx, 0.9), lddmm.pullback_all(traj, gx, 0.9)[2])
+    shooting = DeviceShooting(device, 0.9, dim, time_points, n, m, vectors=vectors)
+    assert shooting.items == -(-38 // vectors)
+    shooting.shoot(q0, p0, x0)
+    got = (*shooting.pullback(gx), shooting.initial_vertex_gradients()[0])
+    for g, w in zip(got, want):
+        assert np.abs(g - w).max() <= 1e-12 * np.sqrt((w**2).sum(axis=1)).max()
+
+
+def test_the_reverse_pass_spreads_its_work_items_and_bounds_their_sums():
+    """lddmm.reverse_items, from the sizes alone: the most vectors a work-item that still
+    give SPREAD_ITEMS work-items, and more where the sums would pass MAX_SUMS_BYTES."""
+    from service.compute.lddmm import MAX_SUMS_BYTES, reverse_items
+
+    assert reverse_items(48, 642, 3, 20) == (4, 11)  # 41 vectors
+    assert reverse_items(64, 162, 3, 20) == (1, 11)
+    assert reverse_items(64, 10242, 3, 20) == (16, 41)
+    assert reverse_items(1331, 2562, 3, 20) == (16, 11)
+    xv, items = reverse_items(1331, 10242, 3, 20)  # 16 vectors a work-item: 116 MB of sums
+    assert (xv, items) == (32, 21) and 8 * 38 * items * 1344 * 7 <= MAX_SUMS_BYTES
 
 
 def test_a_batch_refuses_arrays_it_cannot_hold(device):

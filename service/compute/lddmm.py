@@ -215,7 +215,12 @@ EVALUATIONS_PER_ITERATION = 1.5
 
 
 def footprint(
-    n_points: int, n_vertices: int, dim: int, time_points: int, max_iterations: int, data_evaluations: float = 0.0
+    n_points: int,
+    n_vertices: int,
+    dim: int,
+    time_points: int,
+    max_iterations: int,
+    data_evaluations: float = 0.0,
 ) -> Footprint:
     """The ``Footprint`` of a registration of ``n_points`` control points flowing a source of
     ``n_vertices`` (m) in ``dim`` D over ``time_points``, for ``max_iterations``, as the device
@@ -241,10 +246,36 @@ def padded(rows: int) -> int:
     return -(-int(rows) // LANES) * LANES
 
 
+# x_backward's vectors of LANES vertices a work-item (lddmm.cl's XV, a power of two): from
+# MOST_VECTORS, fewer while a registration would have fewer than SPREAD_ITEMS work-items, more
+# (up to 4 MOST_VECTORS) while the control points' sums they write would pass MAX_SUMS_BYTES.
+# Only the sizes choose it, not the device or the batch: the sums' order, and so the bits,
+# are a registration's own on any number of cores, alone or in a batch.
+MOST_VECTORS, SPREAD_ITEMS, MAX_SUMS_BYTES = 16, 8, 64 << 20
+
+
+def _sums_bytes(items: int, n: int, dim: int, stages: int) -> int:
+    """x_backward's sums: (stages, work-items, padded n, 1 + 2 dim) doubles a registration."""
+    return 8 * stages * items * n * (1 + 2 * dim)
+
+
+def reverse_items(n: int, m: int, dim: int, time_points: int) -> tuple[int, int]:
+    """(vertex vectors a work-item, work-items) of lddmm.cl's x_backward for a registration
+    of n control points and m vertices."""
+    vectors, n_, stages = padded(m) // LANES, padded(n), 2 * (time_points - 1)
+    xv = MOST_VECTORS
+    while xv > 1 and -(-vectors // xv) < SPREAD_ITEMS:
+        xv //= 2
+    while xv < 4 * MOST_VECTORS and _sums_bytes(-(-vectors // xv), n_, dim, stages) > MAX_SUMS_BYTES:
+        xv *= 2
+    return xv, -(-vectors // xv)
+
+
 def device_bytes(n: int, m: int, dim: int, time_points: int, batch: int = 1) -> int:
-    """What ``shooting.DeviceShooting`` allocates for ``batch`` registrations: q, p and x at
-    every time point and midpoint, the vertices' cotangent weights and the control points'
-    shares at every stage and a few (n, dim) and (m, dim) arrays, their rows ``padded``."""
-    steps, n, m_ = time_points - 1, padded(n), padded(m)
-    arrays = 8 * dim * ((2 * steps + 1) * (2 * n + m_) + 2 * steps * (m_ + 2 * n) + 6 * n + 3 * m_)
-    return batch * arrays
+    """What ``shooting.DeviceShooting`` allocates for ``batch`` registrations: q, p and x at every time point
+    and midpoint, x_backward's sums at every stage and a few (n, dim) and (m, dim) arrays,
+    their rows ``padded``."""
+    steps, n_, m_ = time_points - 1, padded(n), padded(m)
+    arrays = 8 * dim * ((2 * steps + 1) * (2 * n_ + m_) + 6 * n_ + 3 * m_)
+    items = reverse_items(n, m, dim, time_points)[1]
+    return batch * (arrays + _sums_bytes(items, n_, dim, 2 * steps))

@@ -1,12 +1,14 @@
 """The shooting and its reverse pass on the device (``kernels/lddmm.cl``), in double
-precision: ``lddmm.shoot`` and ``lddmm.pullback`` (the numpy reference) in five launches,
+precision: ``lddmm.shoot`` and ``lddmm.pullback`` (the numpy reference) in four launches,
 the trajectory kept on the device between them.
 
 The control points' path (q, p) does not depend on the vertices, and each vertex moves,
 and its cotangent moves back, on its own along that path: the control points run in one
-work-group, the vertices LANES a work-item (one a lane) over the whole device, and what the
-vertices give back to the control points is summed a stage and LANES control points a
-work-item.
+work-group, the vertices over the whole device: LANES a work-item (one a lane) forward,
+some vectors of LANES a work-item back (``lddmm.reverse_items``). What the vertices give
+back to the control points at each stage is summed over each work-item's vertices as their
+cotangents move back, each kernel value computed once for both; the control points' own
+reverse pass adds those sums over the work-items at each stage.
 The device's arrays are coordinate-major, (dim, rows), their rows padded to a multiple of
 LANES (``lddmm.padded``): zero momenta and zero gradients, which change no sum.
 """
@@ -19,12 +21,12 @@ from typing import Any
 import numpy as np
 
 from .device import Device
-from .lddmm import LANES, padded
+from .lddmm import LANES, padded, reverse_items
 from .platforms import kernel_dir
 
 GROUP = 64  # work-items of the control points' work-group
 SPREAD = 32  # work-items of a work-group of cp_start (a number each)
-VERTEX_GROUP = 4  # work-items (LANES vertices, or LANES control points, each) of a vertex pass's work-group
+VERTEX_GROUP = 4  # work-items (LANES vertices each) of x_forward's work-group
 # padded control points from which each stage of their path is a launch over every core
 # (lddmm.cl's wide path) rather than one work-group's loop (docs/performance.md)
 WIDE_ROWS = 256
@@ -54,9 +56,12 @@ class DeviceShooting:
         m: int,
         batch: int = 1,
         wide: bool | None = None,
+        vectors: int | None = None,
     ):
         """``wide``: the control points' path a stage a launch (True), or one work-group's
-        loop (False); by default wide from WIDE_ROWS padded control points."""
+        loop (False); by default wide from WIDE_ROWS padded control points. ``vectors``: the
+        reverse pass's vectors of LANES vertices a work-item (by default
+        ``lddmm.reverse_items``'s)."""
         if time_points < 2:
             raise ValueError("time_points must be at least 2")
         if batch < 1 or n < 1 or m < 1:
@@ -69,20 +74,15 @@ class DeviceShooting:
         self.c = 1.0 / lengthscale**2
         self.h = 1.0 / (time_points - 1)
         path = kernel_dir() / "lddmm.cl"
-        names = (
-            "cp_forward",
-            "x_forward",
-            "x_backward",
-            "cp_vertices",
-            "cp_backward",
-            "cp_start",
-            "cp_stage",
-            "cp_back_stage",
-        )
-        defines = {"DIM": dim, "LW": LANES}
-        self.kernels = {k: device.build(path, k, defines) for k in names}
+        names = ("cp_forward", "x_forward", "cp_backward", "cp_start", "cp_stage", "cp_back_stage")
         states, stages = time_points, 2 * self.steps
         N, M = self.rows["n"], self.rows["m"]
+        self.vectors, self.items = reverse_items(n, m, dim, time_points)
+        if vectors is not None:
+            self.vectors, self.items = vectors, -(-(M // LANES) // vectors)
+        defines = {"DIM": dim, "LW": LANES}
+        self.kernels = {k: device.build(path, k, defines) for k in names}
+        self.kernels["x_backward"] = device.build(path, "x_backward", {**defines, "XV": self.vectors})
         sizes = {
             "Q0": N,
             "P0": N,
@@ -95,9 +95,6 @@ class DeviceShooting:
             "XM": self.steps * M,
             "XF": M,
             "GX": M,
-            "E": stages * M,
-            "CQ": stages * N,
-            "CP": stages * N,
             "GQ": N,
             "GP": N,
             "MQ": N,
@@ -105,6 +102,7 @@ class DeviceShooting:
         }
         mf = cl.mem_flags
         doubles = {k: v * dim * batch for k, v in sizes.items()}
+        doubles["SUMS"] = stages * self.items * N * (1 + 2 * dim) * batch  # x_backward's, for the control points
         self.buffers: dict[str, Any] = {}  # by name: its own allocation or a region of a group's
         self.groups: dict[str, tuple[Any, list[int], int]] = {}  # "Q0 P0 X0" -> (allocation, starts, doubles)
         # arrays written together (the shooting's start) or read together (the gradients) are
@@ -225,15 +223,15 @@ class DeviceShooting:
         N, M = self.rows["n"], self.rows["m"]
         return np.int32(N), np.int32(M), np.int32(self.steps), np.float64(self.c), np.float64(self.h)
 
-    def _lengths(self) -> tuple[int, int, int, int]:
-        """(n dim, a trajectory's, the midpoints', the stages' lengths) in doubles."""
+    def _lengths(self) -> tuple[int, int, int]:
+        """(n dim, a trajectory's, the midpoints' lengths) in doubles."""
         nd = self.rows["n"] * self.dim
-        return nd, (self.steps + 1) * nd, self.steps * nd, 2 * self.steps * nd
+        return nd, (self.steps + 1) * nd, self.steps * nd
 
     def _wide_forward(self, check: Callable[[], None] | None) -> None:
         """The control points' path a stage a launch (cp_stage), every control point a
         work-item; the lock is held."""
-        nd, sl, ml, _ = self._lengths()
+        nd, sl, ml = self._lengths()
         rows = self.rows["n"]
         n, c, h, L = np.int32(rows), np.float64(self.c), self.h, np.int64
         self._launch("cp_start", nd, SPREAD, "Q0 P0 Q P", n, np.int32(self.steps))
@@ -287,9 +285,11 @@ class DeviceShooting:
     def _wide_backward(self, check: Callable[[], None] | None) -> None:
         """The control points' cotangents back a stage a launch (cp_back_stage); the lock is
         held."""
-        nd, sl, ml, cl_len = self._lengths()
+        nd, sl, ml = self._lengths()
         rows = self.rows["n"]
         n, c, h, L = np.int32(rows), np.float64(self.c), self.h, np.int64
+        stage = self.items * rows * (1 + 2 * self.dim)  # x_backward's sums a stage (doubles)
+        items, sums_len = np.int32(self.items), L(2 * self.steps * stage)
         b = self.buffers
         for name in ("GQ", "GP"):
             self.cl.enqueue_fill_buffer(self.device.queue, b[name], np.zeros(1), 0, b[name].size)
@@ -307,10 +307,10 @@ class DeviceShooting:
                 b["GQ"],
                 b["GP"],
                 np.float64(h),
-                b["CQ"],
-                b["CP"],
-                L((2 * k + 1) * nd),
-                L(cl_len),
+                b["SUMS"],
+                L((2 * k + 1) * stage),
+                sums_len,
+                items,
                 b["MQ"],
                 b["MP"],
                 np.int32(0),
@@ -328,10 +328,10 @@ class DeviceShooting:
                 b["MQ"],
                 b["MP"],
                 np.float64(0.5 * h),
-                b["CQ"],
-                b["CP"],
-                L(2 * k * nd),
-                L(cl_len),
+                b["SUMS"],
+                L(2 * k * stage),
+                sums_len,
+                items,
                 b["GQ"],
                 b["GP"],
                 np.int32(1),
@@ -356,19 +356,18 @@ class DeviceShooting:
         self._check_counts(gx, self.m, "vertex gradient")
         if check is not None:
             check()
-        N, M = self.rows["n"], self.rows["m"]
         n, m, s, c, h = self._scalars()
         with self.device.lock:
             self._write("GX", self._host(gx, "m"))
-            self._launch("x_backward", M // LANES, VERTEX_GROUP, "Q P QM PM X XM GX E", n, m, s, c, h)
-            self._launch("cp_vertices", 2 * self.steps * N // LANES, VERTEX_GROUP, "Q P QM PM X XM E CQ CP", n, m, s, c)
+            items = np.int32(self.items)
+            self._launch("x_backward", self.items, 1, "Q P QM PM X XM GX SUMS", n, m, s, c, h, items)
             if self.wide:
                 self._wide_backward(check)
             else:
-                self._launch("cp_backward", GROUP, GROUP, "Q P QM PM CQ CP GQ GP MQ MP", n, s, c, h)
+                self._launch("cp_backward", GROUP, GROUP, "Q P QM PM SUMS GQ GP MQ MP", n, s, c, h, items)
             gq, gp = self._read("GQ GP", "n", self._shot)
             self._pulled = [len(g) for g in gx]
-            self.device.launches += 3
+            self.device.launches += 1 if self.wide else 2
         return list(zip(gq, gp))
 
     def initial_vertex_gradients(self) -> list[np.ndarray]:
