@@ -224,7 +224,10 @@ __kernel void x_forward(const __global double *Q, const __global double *P, cons
    (sum_m w_mj, sum_m w_mj x_m, sum_m K_mj e_m: SUMS numbers) are added over the work-item's
    vertices, its XV vectors lane by lane and their lanes once, and written for the control
    points' reverse pass to add over the work-items (vertex_share; a work-item's own rows: no
-   two write the same number). */
+   two write the same number). A registration's vectors a work-item and work-items are its
+   own (VX: two ints a registration, the host's lddmm.reverse_items), at most XV and `items`:
+   a batch's registration sums as it would alone (vectors past its own are zero padding, whose
+   terms are exact zeros). */
 #define SUMS (1 + 2 * DIM)
 #ifndef XV
 #define XV 16
@@ -232,13 +235,14 @@ __kernel void x_forward(const __global double *Q, const __global double *P, cons
 
 __kernel void x_backward(const __global double *Q, const __global double *P, const __global double *QM,
                          const __global double *PM, const __global double *X, const __global double *XM,
-                         __global double *GX, __global double *PART, const int n, const int m, const int steps,
-                         const double c, const double h, const int items)
+                         __global double *GX, __global double *PART, const __global int *VX, const int n,
+                         const int m, const int steps, const double c, const double h, const int items)
 {
     const int it = get_global_id(0), nd = n * DIM, md = m * DIM, b = get_global_id(1);
-    if (it >= items)
+    const int xv = VX[2 * b];
+    if (it >= VX[2 * b + 1])
         return;
-    const int v0 = XV * LW * it, nu = min(XV, (m - v0) / LW);
+    const int v0 = xv * LW * it, nu = min(xv, (m - v0) / LW);
     STATES(Q, nd);
     STATES(P, nd);
     MIDS(QM, nd);
@@ -376,15 +380,16 @@ inline void cp_vjp(const __global double *q, const __global double *p, const __g
 }
 
 /* control point i's share of the vertices' VJPs at a stage, from x_backward's sums there
-   ((items, n, SUMS) doubles), added over its work-items in their order: to q
+   ((items, n, SUMS) doubles, the first `own` the registration's), added over its work-items
+   in their order: to q
    -c (q_i sum_m w_mi - sum_m w_mi x_m), to p sum_m K_mi e_m */
-inline void vertex_share(const __global double *sums, const int items, const __global double *q, const int n,
+inline void vertex_share(const __global double *sums, const int own, const __global double *q, const int n,
                          const int i, const double c, double *vq, double *vp)
 {
     double a[SUMS];
     for (int t = 0; t < SUMS; ++t)
         a[t] = 0.0;
-    for (int it = 0; it < items; ++it)
+    for (int it = 0; it < own; ++it)
         for (int t = 0; t < SUMS; ++t)
             a[t] += sums[((size_t)it * n + i) * SUMS + t];
     for (int f = 0; f < DIM; ++f) {
@@ -401,12 +406,12 @@ inline void vertex_share(const __global double *sums, const int items, const __g
    a work-item writes only its own row of out, which no other reads in the same stage */
 inline void cp_back_row(const __global double *q, const __global double *p, const __global double *wq,
                         const __global double *wp, const double scale, const __global double *sums,
-                        const int items, __global double *oq, __global double *op, const int add, const int n,
+                        const int own, __global double *oq, __global double *op, const int add, const int n,
                         const int i, const double c)
 {
     double gq[DIM], gp[DIM], vq[DIM], vp[DIM];
     cp_vjp(q, p, wq, wp, scale, n, i, c, gq, gp);
-    vertex_share(sums, items, q, n, i, c, vq, vp);
+    vertex_share(sums, own, q, n, i, c, vq, vp);
     for (int f = 0; f < DIM; ++f) {
         if (add) {
             AT(oq, n, i, f) = AT(oq, n, i, f) + AT(wq, n, i, f) + (gq[f] + vq[f]);
@@ -420,10 +425,12 @@ inline void cp_back_row(const __global double *q, const __global double *p, cons
 
 __kernel void cp_backward(const __global double *Q, const __global double *P, const __global double *QM,
                           const __global double *PM, const __global double *S, __global double *GQ,
-                          __global double *GP, __global double *MQ, __global double *MP, const int n,
-                          const int steps, const double c, const double h, const int items)
+                          __global double *GP, __global double *MQ, __global double *MP,
+                          const __global int *VX, const int n, const int steps, const double c, const double h,
+                          const int items)
 {
     const int lid = get_local_id(0), L = get_local_size(0), nd = n * DIM, b = get_global_id(1);
+    const int own = VX[2 * b + 1];
     const size_t stage = (size_t)items * n * SUMS; /* x_backward's sums a stage */
     STATES(Q, nd);
     STATES(P, nd);
@@ -439,10 +446,10 @@ __kernel void cp_backward(const __global double *Q, const __global double *P, co
     barrier(CLK_GLOBAL_MEM_FENCE);
     for (int k = steps - 1; k >= 0; --k) {
         for (int i = lid; i < n; i += L)
-            cp_back_row(QM + k * nd, PM + k * nd, GQ, GP, h, S + (2 * k + 1) * stage, items, MQ, MP, 0, n, i, c);
+            cp_back_row(QM + k * nd, PM + k * nd, GQ, GP, h, S + (2 * k + 1) * stage, own, MQ, MP, 0, n, i, c);
         barrier(CLK_GLOBAL_MEM_FENCE);
         for (int i = lid; i < n; i += L)
-            cp_back_row(Q + k * nd, P + k * nd, MQ, MP, 0.5 * h, S + 2 * k * stage, items, GQ, GP, 1, n, i, c);
+            cp_back_row(Q + k * nd, P + k * nd, MQ, MP, 0.5 * h, S + 2 * k * stage, own, GQ, GP, 1, n, i, c);
         barrier(CLK_GLOBAL_MEM_FENCE);
     }
 }
@@ -495,13 +502,13 @@ __kernel void cp_stage(const __global double *QA, const __global double *PA, con
 /* one stage back: cp_back_row for every control point, a work-item each */
 __kernel void cp_back_stage(const __global double *Q, const __global double *P, const long q_off, const long q_len,
                             const __global double *WQ, const __global double *WP, const double scale,
-                            const __global double *S, const long s_off, const long s_len, const int items,
+                            const __global double *S, const long s_off, const long s_len, const __global int *VX,
                             __global double *OQ, __global double *OP, const int add, const int n, const double c)
 {
     const int i = get_global_id(0), b = get_global_id(1), nd = n * DIM;
     if (i >= n)
         return;
     cp_back_row(Q + b * q_len + q_off, P + b * q_len + q_off, WQ + b * nd, WP + b * nd, scale, S + b * s_len + s_off,
-                items, OQ + b * nd, OP + b * nd, add, n, i, c);
+                VX[2 * b + 1], OQ + b * nd, OP + b * nd, add, n, i, c);
 }
 

@@ -9,8 +9,9 @@ changes of 1e-7 of J once a line search's trial point differs), and again when i
 passes took sixteen vertices a work-item (2026-12-24: the same to 1e-12 of the numpy
 reference, J 3.5e-6 lower relatively after the four iterations of L-BFGS through the
 single-precision data term), and again when the reverse pass computed each kernel value once
-(2026-12-24: the control points' shares summed in another order; J 1.1e-15 lower
-relatively); everything else is 98d378a's. Record again (python
+(2026-12-24: the control points' shares summed in another order; J 3.5e-6 higher
+relatively after the four iterations through the single-precision data term); everything
+else is 98d378a's. Record again (python
 tests/answers/fixed_requests.py tests/answers/recorded.json) only where a change means to
 change the bits, and say so."""
 

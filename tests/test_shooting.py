@@ -70,18 +70,20 @@ def test_the_footprint_counts_the_device_buffers(device):
 def test_a_batch_shoots_each_registration_as_it_would_alone(device):
     """Registrations of different sizes side by side in one launch a pass: each one's final
     vertices and gradients are those of its own shooting, to the bit (the padding adds exact
-    zeros), and match numpy's."""
+    zeros, and each takes the reverse pass's work-items it takes alone), and match numpy's."""
     rng = np.random.default_rng(7)
     sizes = [(9, 31), (20, 17), (3, 50), (40, 700)]  # the last: several vectors of vertices a work-item back
     items = [
         (rng.normal(size=(n, 3)), 0.4 * rng.normal(size=(n, 3)), rng.normal(size=(m, 3)), rng.normal(size=(m, 3)))
         for n, m in sizes
     ]
-    batch = DeviceShooting(device, 0.8, 3, 7, max(n for n, _ in sizes), max(m for _, m in sizes), batch=len(sizes))
+    most = max(n for n, _ in sizes), max(m for _, m in sizes)
+    batch = DeviceShooting(device, 0.8, 3, 7, *most, batch=len(sizes), sizes=sizes)
+    assert len({r[0] for r in batch.reverse}) > 1  # the registrations' reverse passes differ
     finals = batch.shoot_batch([i[0] for i in items], [i[1] for i in items], [i[2] for i in items])
     grads = batch.pullback_batch([i[3] for i in items])
-    for (q0, p0, x0, gx), final, (dq, dp) in zip(items, finals, grads):
-        alone = DeviceShooting(device, 0.8, 3, 7, batch.n, batch.m)
+    for (q0, p0, x0, gx), final, (dq, dp), (n, m) in zip(items, finals, grads, sizes):
+        alone = DeviceShooting(device, 0.8, 3, 7, n, m)
         assert np.array_equal(alone.shoot(q0, p0, x0), final)
         assert all(np.array_equal(a, b) for a, b in zip(alone.pullback(gx), (dq, dp)))
         traj = lddmm.shoot(q0, p0, x0, 0.8, 7)
@@ -109,14 +111,16 @@ def test_any_vertex_vectors_a_work_item_give_numpys_gradients(device, vectors):
 
 
 def test_the_reverse_pass_spreads_its_work_items_and_bounds_their_sums():
-    """lddmm.reverse_items, from the sizes alone: the most vectors a work-item that still
-    give SPREAD_ITEMS work-items, and more where the sums would pass MAX_SUMS_BYTES."""
+    """lddmm.reverse_items, from the sizes alone: about the square root of the vectors of
+    vertices a work-item, at most MOST_VECTORS, more where the sums would pass MAX_SUMS_BYTES."""
     from service.compute.lddmm import MAX_SUMS_BYTES, reverse_items
 
-    assert reverse_items(48, 642, 3, 20) == (4, 11)  # 41 vectors
-    assert reverse_items(64, 162, 3, 20) == (1, 11)
-    assert reverse_items(64, 10242, 3, 20) == (16, 41)
-    assert reverse_items(1331, 2562, 3, 20) == (16, 11)
+    assert reverse_items(64, 16, 3, 20) == (1, 1)
+    assert reverse_items(64, 80, 3, 20) == (2, 3)  # 5 vectors
+    assert reverse_items(64, 162, 3, 20) == (4, 3)  # 11
+    assert reverse_items(48, 642, 3, 20) == (8, 6)  # 41
+    assert reverse_items(1331, 2562, 3, 20) == (16, 11)  # 161
+    assert reverse_items(64, 10242, 3, 20) == (16, 41)  # 641: at most 16
     xv, items = reverse_items(1331, 10242, 3, 20)  # 16 vectors a work-item: 116 MB of sums
     assert (xv, items) == (32, 21) and 8 * 38 * items * 1344 * 7 <= MAX_SUMS_BYTES
 

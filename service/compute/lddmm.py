@@ -17,6 +17,7 @@ continuous equations). All arrays are float64; ``c`` is 1 / l^2 throughout.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -246,12 +247,13 @@ def padded(rows: int) -> int:
     return -(-int(rows) // LANES) * LANES
 
 
-# x_backward's vectors of LANES vertices a work-item (lddmm.cl's XV, a power of two): from
-# MOST_VECTORS, fewer while a registration would have fewer than SPREAD_ITEMS work-items, more
-# (up to 4 MOST_VECTORS) while the control points' sums they write would pass MAX_SUMS_BYTES.
-# Only the sizes choose it, not the device or the batch: the sums' order, and so the bits,
-# are a registration's own on any number of cores, alone or in a batch.
-MOST_VECTORS, SPREAD_ITEMS, MAX_SUMS_BYTES = 16, 8, 64 << 20
+# x_backward's vectors of LANES vertices a work-item (lddmm.cl's XV, a power of two): about
+# the square root of a registration's vectors (as many vectors a work-item as work-items),
+# at most MOST_VECTORS, and more (up to 64) while the control points' sums they write would
+# pass MAX_SUMS_BYTES. Only the sizes choose it, not the device or the batch: the sums'
+# order, and so the bits, are a registration's own on any number of cores, alone or in a
+# batch (docs/performance.md).
+MOST_VECTORS, MAX_SUMS_BYTES = 16, 64 << 20
 
 
 def _sums_bytes(items: int, n: int, dim: int, stages: int) -> int:
@@ -263,19 +265,17 @@ def reverse_items(n: int, m: int, dim: int, time_points: int) -> tuple[int, int]
     """(vertex vectors a work-item, work-items) of lddmm.cl's x_backward for a registration
     of n control points and m vertices."""
     vectors, n_, stages = padded(m) // LANES, padded(n), 2 * (time_points - 1)
-    xv = MOST_VECTORS
-    while xv > 1 and -(-vectors // xv) < SPREAD_ITEMS:
-        xv //= 2
-    while xv < 4 * MOST_VECTORS and _sums_bytes(-(-vectors // xv), n_, dim, stages) > MAX_SUMS_BYTES:
+    xv = min(MOST_VECTORS, 2 ** math.floor(math.log2(vectors) / 2 + 0.5))
+    while xv < 64 and _sums_bytes(-(-vectors // xv), n_, dim, stages) > MAX_SUMS_BYTES:
         xv *= 2
     return xv, -(-vectors // xv)
 
 
 def device_bytes(n: int, m: int, dim: int, time_points: int, batch: int = 1) -> int:
     """What ``shooting.DeviceShooting`` allocates for ``batch`` registrations: q, p and x at every time point
-    and midpoint, x_backward's sums at every stage and a few (n, dim) and (m, dim) arrays,
-    their rows ``padded``."""
+    and midpoint, x_backward's sums at every stage, a few (n, dim) and (m, dim) arrays, their
+    rows ``padded``, and two ints a registration (its reverse pass's work-items)."""
     steps, n_, m_ = time_points - 1, padded(n), padded(m)
     arrays = 8 * dim * ((2 * steps + 1) * (2 * n_ + m_) + 6 * n_ + 3 * m_)
     items = reverse_items(n, m, dim, time_points)[1]
-    return batch * (arrays + _sums_bytes(items, n_, dim, 2 * steps))
+    return batch * (arrays + _sums_bytes(items, n_, dim, 2 * steps) + 8)

@@ -309,6 +309,7 @@ class BatchObjective:
             max(len(o.q0) for o in self.objectives),
             max(len(o.vertices) for o in self.objectives),
             batch=len(self.objectives),
+            sizes=[(len(o.q0), len(o.vertices)) for o in self.objectives],
         )
 
     def value_and_grad(

@@ -57,11 +57,14 @@ class DeviceShooting:
         batch: int = 1,
         wide: bool | None = None,
         vectors: int | None = None,
+        sizes: Sequence[tuple[int, int]] | None = None,
     ):
         """``wide``: the control points' path a stage a launch (True), or one work-group's
-        loop (False); by default wide from WIDE_ROWS padded control points. ``vectors``: the
-        reverse pass's vectors of LANES vertices a work-item (by default
-        ``lddmm.reverse_items``'s)."""
+        loop (False); by default wide from WIDE_ROWS padded control points. ``sizes``: each
+        registration's (control points, vertices), at most (n, m) (by default (n, m) for
+        all): its reverse pass's work-items are those it would have alone, and so are its
+        bits. ``vectors``: the reverse pass's vectors of LANES vertices a work-item for all
+        (by default each registration's ``lddmm.reverse_items``)."""
         if time_points < 2:
             raise ValueError("time_points must be at least 2")
         if batch < 1 or n < 1 or m < 1:
@@ -77,13 +80,19 @@ class DeviceShooting:
         names = ("cp_forward", "x_forward", "cp_backward", "cp_start", "cp_stage", "cp_back_stage")
         states, stages = time_points, 2 * self.steps
         N, M = self.rows["n"], self.rows["m"]
-        self.vectors, self.items = reverse_items(n, m, dim, time_points)
-        if vectors is not None:
-            self.vectors, self.items = vectors, -(-(M // LANES) // vectors)
+        each = [(n, m)] * batch if sizes is None else list(sizes)
+        if len(each) != batch or any(not (1 <= a <= n and 1 <= b <= m) for a, b in each):
+            raise ValueError(f"sizes must give {batch} (control points, vertices) of at most ({n}, {m})")
+        # each registration's (vectors a work-item, work-items) of x_backward, as alone
+        self.reverse = [
+            reverse_items(a, b, dim, time_points) if vectors is None else (vectors, -(-padded(b) // LANES // vectors))
+            for a, b in each
+        ]
+        self.vectors, self.items = (max(r[k] for r in self.reverse) for k in (0, 1))  # its XV; the sums' stride
         defines = {"DIM": dim, "LW": LANES}
         self.kernels = {k: device.build(path, k, defines) for k in names}
         self.kernels["x_backward"] = device.build(path, "x_backward", {**defines, "XV": self.vectors})
-        sizes = {
+        rows = {
             "Q0": N,
             "P0": N,
             "Q": states * N,
@@ -101,7 +110,7 @@ class DeviceShooting:
             "MP": N,
         }
         mf = cl.mem_flags
-        doubles = {k: v * dim * batch for k, v in sizes.items()}
+        doubles = {k: v * dim * batch for k, v in rows.items()}
         doubles["SUMS"] = stages * self.items * N * (1 + 2 * dim) * batch  # x_backward's, for the control points
         self.buffers: dict[str, Any] = {}  # by name: its own allocation or a region of a group's
         self.groups: dict[str, tuple[Any, list[int], int]] = {}  # "Q0 P0 X0" -> (allocation, starts, doubles)
@@ -121,6 +130,9 @@ class DeviceShooting:
         for k, v in doubles.items():
             if k not in self.buffers:
                 self.buffers[k] = cl.Buffer(device.context, mf.READ_WRITE, 8 * v)
+        self.buffers["VX"] = cl.Buffer(
+            device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.array(self.reverse, np.int32).ravel()
+        )
         self._shot: list[int] | None = None  # the latest shooting's control point counts
         self._pulled: list[int] | None = None  # the latest pullback's vertex counts
         self.wide = N >= WIDE_ROWS if wide is None else wide
@@ -289,7 +301,7 @@ class DeviceShooting:
         rows = self.rows["n"]
         n, c, h, L = np.int32(rows), np.float64(self.c), self.h, np.int64
         stage = self.items * rows * (1 + 2 * self.dim)  # x_backward's sums a stage (doubles)
-        items, sums_len = np.int32(self.items), L(2 * self.steps * stage)
+        sums_len = L(2 * self.steps * stage)
         b = self.buffers
         for name in ("GQ", "GP"):
             self.cl.enqueue_fill_buffer(self.device.queue, b[name], np.zeros(1), 0, b[name].size)
@@ -310,7 +322,7 @@ class DeviceShooting:
                 b["SUMS"],
                 L((2 * k + 1) * stage),
                 sums_len,
-                items,
+                b["VX"],
                 b["MQ"],
                 b["MP"],
                 np.int32(0),
@@ -331,7 +343,7 @@ class DeviceShooting:
                 b["SUMS"],
                 L(2 * k * stage),
                 sums_len,
-                items,
+                b["VX"],
                 b["GQ"],
                 b["GP"],
                 np.int32(1),
@@ -360,11 +372,11 @@ class DeviceShooting:
         with self.device.lock:
             self._write("GX", self._host(gx, "m"))
             items = np.int32(self.items)
-            self._launch("x_backward", self.items, 1, "Q P QM PM X XM GX SUMS", n, m, s, c, h, items)
+            self._launch("x_backward", self.items, 1, "Q P QM PM X XM GX SUMS VX", n, m, s, c, h, items)
             if self.wide:
                 self._wide_backward(check)
             else:
-                self._launch("cp_backward", GROUP, GROUP, "Q P QM PM SUMS GQ GP MQ MP", n, s, c, h, items)
+                self._launch("cp_backward", GROUP, GROUP, "Q P QM PM SUMS GQ GP MQ MP VX", n, s, c, h, items)
             gq, gp = self._read("GQ GP", "n", self._shot)
             self._pulled = [len(g) for g in gx]
             self.device.launches += 1 if self.wide else 2
