@@ -167,7 +167,10 @@ def test_cpu_allowance_follows_the_cgroup_quota(tmp_path, monkeypatch):
 def test_pocl_threads_setting_is_passed_on(monkeypatch):
     from service.settings import Settings
 
-    monkeypatch.delenv("POCL_MAX_PTHREAD_COUNT", raising=False)
+    # set first, then removed: delenv alone records nothing where the variable is absent, and
+    # the 3 below would stay in the environment of every later test (and the servers they start)
+    monkeypatch.setenv("POCL_MAX_PTHREAD_COUNT", "0")
+    monkeypatch.delenv("POCL_MAX_PTHREAD_COUNT")
     Settings(pocl_threads=3).apply_pocl_environment()
     assert os.environ["POCL_MAX_PTHREAD_COUNT"] == "3"
 
