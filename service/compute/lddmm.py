@@ -216,12 +216,7 @@ EVALUATIONS_PER_ITERATION = 1.5
 
 
 def footprint(
-    n_points: int,
-    n_vertices: int,
-    dim: int,
-    time_points: int,
-    max_iterations: int,
-    data_evaluations: float = 0.0,
+    n_points: int, n_vertices: int, dim: int, time_points: int, max_iterations: int, data_evaluations: float = 0.0
 ) -> Footprint:
     """The ``Footprint`` of a registration of ``n_points`` control points flowing a source of
     ``n_vertices`` (m) in ``dim`` D over ``time_points``, for ``max_iterations``, as the device
@@ -272,9 +267,10 @@ def reverse_items(n: int, m: int, dim: int, time_points: int) -> tuple[int, int]
 
 
 def device_bytes(n: int, m: int, dim: int, time_points: int, batch: int = 1) -> int:
-    """What ``shooting.DeviceShooting`` allocates for ``batch`` registrations: q, p and x at every time point
-    and midpoint, x_backward's sums at every stage, a few (n, dim) and (m, dim) arrays, their
-    rows ``padded``, and two ints a registration (its reverse pass's work-items)."""
+    """What ``shooting.DeviceShooting`` allocates for ``batch`` registrations of these sizes:
+    q, p and x at every time point and midpoint, x_backward's sums at every stage, a few
+    (n, dim) and (m, dim) arrays, their rows ``padded``, and two ints a registration (its
+    reverse pass's work-items)."""
     steps, n_, m_ = time_points - 1, padded(n), padded(m)
     arrays = 8 * dim * ((2 * steps + 1) * (2 * n_ + m_) + 6 * n_ + 3 * m_)
     items = reverse_items(n, m, dim, time_points)[1]
