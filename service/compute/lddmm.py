@@ -251,9 +251,15 @@ def padded(rows: int) -> int:
 MOST_VECTORS, MAX_SUMS_BYTES = 16, 64 << 20
 
 
+def stage_sums(items: int, n: int, dim: int) -> int:
+    """Doubles of x_backward's sums at one stage of a registration: (work-items, padded n,
+    1 + 2 dim), lddmm.cl's SUMS numbers a control point."""
+    return items * n * (1 + 2 * dim)
+
+
 def _sums_bytes(items: int, n: int, dim: int, stages: int) -> int:
-    """x_backward's sums: (stages, work-items, padded n, 1 + 2 dim) doubles a registration."""
-    return 8 * stages * items * n * (1 + 2 * dim)
+    """x_backward's sums over every stage of a registration, in bytes."""
+    return 8 * stages * stage_sums(items, n, dim)
 
 
 def reverse_items(n: int, m: int, dim: int, time_points: int) -> tuple[int, int]:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from .device import Device
-from .lddmm import LANES, padded, reverse_items
+from .lddmm import LANES, padded, reverse_items, stage_sums
 from .platforms import kernel_dir
 
 GROUP = 64  # work-items of the control points' work-group
@@ -111,7 +111,7 @@ class DeviceShooting:
         }
         mf = cl.mem_flags
         doubles = {k: v * dim * batch for k, v in rows.items()}
-        doubles["SUMS"] = stages * self.items * N * (1 + 2 * dim) * batch  # x_backward's, for the control points
+        doubles["SUMS"] = stages * stage_sums(self.items, N, dim) * batch  # x_backward's, for the control points
         self.buffers: dict[str, Any] = {}  # by name: its own allocation or a region of a group's
         self.groups: dict[str, tuple[Any, list[int], int]] = {}  # "Q0 P0 X0" -> (allocation, starts, doubles)
         # arrays written together (the shooting's start) or read together (the gradients) are
@@ -300,7 +300,7 @@ class DeviceShooting:
         nd, sl, ml = self._lengths()
         rows = self.rows["n"]
         n, c, h, L = np.int32(rows), np.float64(self.c), self.h, np.int64
-        stage = self.items * rows * (1 + 2 * self.dim)  # x_backward's sums a stage (doubles)
+        stage = stage_sums(self.items, rows, self.dim)
         sums_len = L(2 * self.steps * stage)
         b = self.buffers
         for name in ("GQ", "GP"):
