@@ -60,18 +60,26 @@ inline vec gaussv(const double c, const vec r2)
     return kexp2((-0.5 * c * 1.4426950408889634) * r2);
 }
 
-/* coordinate f of row j of a (DIM, count) array, and of its rows j .. j + LW - 1 as one vector;
-   HSUM adds a vector's lanes, in one fixed order */
+/* coordinate f of row j of a (DIM, count) array, and of its rows j .. j + LW - 1 as one vector */
 #define AT(a, count, j, f) ((a)[(f) * (count) + (j)])
 #define LANES(a, count, j, f) VLOAD_AS(__global, double, 0, (a) + (f) * (count) + (j))
+
+/* a vector's lanes added in one fixed order: its halves added, vector by vector, down to
+   one lane (log2 LW vector additions instead of LW - 1 scalar ones of lanes taken apart) */
+inline double hsum(const vec v)
+{
 #if LW == 16
-#define HSUM8_(v) ((((v).s0 + (v).s1) + ((v).s2 + (v).s3)) + (((v).s4 + (v).s5) + ((v).s6 + (v).s7)))
-#define HSUM(v) (HSUM8_((v).lo) + HSUM8_((v).hi))
+    const double8 h8 = v.lo + v.hi;
+    const double4 h4 = h8.lo + h8.hi;
 #elif LW == 8
-#define HSUM(v) ((((v).s0 + (v).s1) + ((v).s2 + (v).s3)) + (((v).s4 + (v).s5) + ((v).s6 + (v).s7)))
+    const double4 h4 = v.lo + v.hi;
 #else
-#define HSUM(v) (((v).s0 + (v).s1) + ((v).s2 + (v).s3))
+    const double4 h4 = v;
 #endif
+    const double2 h2 = h4.lo + h4.hi;
+    return h2.x + h2.y;
+}
+#define HSUM(v) hsum(v)
 
 /* Batches: a launch's second dimension numbers the registrations it runs side by side, each
    with its own arrays, one after the other in every buffer; these move a kernel's

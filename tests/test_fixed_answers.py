@@ -10,7 +10,10 @@ passes took sixteen vertices a work-item (2026-12-24: the same to 1e-12 of the n
 reference, J 3.5e-6 lower relatively after the four iterations of L-BFGS through the
 single-precision data term), and again when the reverse pass computed each kernel value once
 (2026-12-24: the control points' shares summed in another order; J 3.5e-6 higher
-relatively after the four iterations through the single-precision data term); everything
+relatively after the four iterations through the single-precision data term), and again when
+the lanes were added by halves and the reverse pass's vertices shared out evenly over its
+work-items (2026-12-24, afternoon: the double-precision registrations the same to 5e-14; J
+3.5e-6 lower relatively after the four iterations through the single-precision data term); everything
 else is 98d378a's. Record again (python
 tests/answers/fixed_requests.py tests/answers/recorded.json) only where a change means to
 change the bits, and say so."""

@@ -242,12 +242,13 @@ def padded(rows: int) -> int:
     return -(-int(rows) // LANES) * LANES
 
 
-# x_backward's vectors of LANES vertices a work-item (lddmm.cl's XV, a power of two): about
-# the square root of a registration's vectors (as many vectors a work-item as work-items),
-# at most MOST_VECTORS, and more (up to 64) while the control points' sums they write would
-# pass MAX_SUMS_BYTES. Only the sizes choose it, not the device or the batch: the sums'
-# order, and so the bits, are a registration's own on any number of cores, alone or in a
-# batch (docs/performance.md).
+# x_backward's vectors of LANES vertices a work-item: about the square root of a
+# registration's vectors (as many vectors a work-item as work-items; a power of two), at
+# most MOST_VECTORS, and more (up to 64) while the control points' sums they write would
+# pass MAX_SUMS_BYTES; then as few as still give that many work-items, so that they take
+# equal shares and no core waits on the others over a short last one. Only the sizes choose
+# it, not the device or the batch: the sums' order, and so the bits, are a registration's
+# own on any number of cores, alone or in a batch (docs/performance.md).
 MOST_VECTORS, MAX_SUMS_BYTES = 16, 64 << 20
 
 
@@ -269,7 +270,14 @@ def reverse_items(n: int, m: int, dim: int, time_points: int) -> tuple[int, int]
     xv = min(MOST_VECTORS, 2 ** math.floor(math.log2(vectors) / 2 + 0.5))
     while xv < 64 and _sums_bytes(-(-vectors // xv), n_, dim, stages) > MAX_SUMS_BYTES:
         xv *= 2
-    return xv, -(-vectors // xv)
+    items = -(-vectors // xv)
+    return -(-vectors // items), items
+
+
+def vector_bound(vectors: int) -> int:
+    """lddmm.cl's XV, the vectors a work-item its arrays hold: the power of two from
+    ``vectors`` up (a few builds of x_backward serve every size)."""
+    return 1 << max(0, int(vectors) - 1).bit_length()
 
 
 def device_bytes(n: int, m: int, dim: int, time_points: int, batch: int = 1) -> int:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from .device import Device
-from .lddmm import LANES, padded, reverse_items, stage_sums
+from .lddmm import LANES, padded, reverse_items, stage_sums, vector_bound
 from .platforms import kernel_dir
 
 GROUP = 64  # work-items of the control points' work-group
@@ -88,10 +88,11 @@ class DeviceShooting:
             reverse_items(a, b, dim, time_points) if vectors is None else (vectors, -(-padded(b) // LANES // vectors))
             for a, b in each
         ]
-        self.vectors, self.items = (max(r[k] for r in self.reverse) for k in (0, 1))  # its XV; the sums' stride
+        self.vectors, self.items = (max(r[k] for r in self.reverse) for k in (0, 1))  # the most; the sums' stride
         defines = {"DIM": dim, "LW": LANES}
         self.kernels = {k: device.build(path, k, defines) for k in names}
-        self.kernels["x_backward"] = device.build(path, "x_backward", {**defines, "XV": self.vectors})
+        xv = vector_bound(self.vectors)
+        self.kernels["x_backward"] = device.build(path, "x_backward", {**defines, "XV": xv})
         rows = {
             "Q0": N,
             "P0": N,
