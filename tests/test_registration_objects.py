@@ -93,7 +93,12 @@ def test_objects_under_one_metric_are_summed_in_one_launch_with_their_own_bits(d
         assert device.launches - before == launches
         for k, term in enumerate(obj.terms):
             alone = engine.squared_distance(
-                obj.shape_at(final[term.rows], k), term.target, term.metric, gradient="source", device=device
+                obj.shape_at(final[term.rows], k),
+                term.target,
+                term.metric,
+                gradient="source",
+                device=device,
+                source_first=True,
             )
             assert obj.last_data_terms[k] == alone.squared_distance
             assert np.array_equal(grad[term.rows], term.weight * alone.source_gradient)

@@ -258,12 +258,16 @@ def self_energy(shape: Shape, metric: dict[str, Any] | MetricSpec | BoundMetric,
 
 
 def _distance_pairs(
-    ids: list[str], want: tuple[bool, bool], known: tuple[SelfTerm | None, SelfTerm | None]
+    ids: list[str],
+    want: tuple[bool, bool],
+    known: tuple[SelfTerm | None, SelfTerm | None],
+    source_first: bool = False,
 ) -> tuple[Pair, list[Pair], list[Pair], int]:
-    """The sums a distance between shapes 0 and 1 needs: (the cross pair in its canonical
-    orientation, every pair to sum, those summed with a gradient, how many self-terms are
-    summed because ``known`` lacks them or their gradient)."""
-    cross = _canonical(0, 1, ids)
+    """The sums a distance between shapes 0 and 1 needs: (the cross pair whose value d^2
+    takes, every pair to sum, those summed with a gradient, how many self-terms are summed
+    because ``known`` lacks them or their gradient). The cross pair is in its canonical
+    orientation, or with ``source_first`` (0, 1), the sum shape 0's gradient needs."""
+    cross = (0, 0) if source_first and ids[0] == ids[1] else (0, 1) if source_first else _canonical(0, 1, ids)
     pairs: list[Pair] = [cross]
     graded: list[Pair] = []
     computed = 0
@@ -289,15 +293,17 @@ def _distance_in(
     want: tuple[bool, bool],
     known: tuple[SelfTerm | None, SelfTerm | None],
     dev: Device,
+    source_first: bool = False,
 ) -> tuple[float, float, tuple[SelfTerm, SelfTerm], list[np.ndarray | None], list[float | None], int]:
     """d^2 in one concrete precision: (d^2, bound, self-terms, gradients, their bounds,
-    computed). Under a tolerance a gradient is kept only if its bound is at most tolerance x
-    its largest row; otherwise what budgets cut by a quarter of the ratio it missed by add
-    to its sums is summed and added (a pass over the shell of pairs between the two
-    thresholds), and should that not do, its sums run whole."""
+    computed), its cross pair as ``_distance_pairs`` chooses it. Under a tolerance a
+    gradient is kept only if its bound is at most tolerance x its largest row; otherwise
+    what budgets cut by a quarter of the ratio it missed by add to its sums is summed and
+    added (a pass over the shell of pairs between the two thresholds), and should that not
+    do, its sums run whole."""
     spec = metric.spec
     plans = [metric.plan(s) for s in shapes]
-    cross, pairs, graded, computed = _distance_pairs(ids, want, known)
+    cross, pairs, graded, computed = _distance_pairs(ids, want, known, source_first)
     if spec.tolerance <= 0:
         return (*_assemble(shapes, plans, want, known, pair_sums(dev, plans, pairs, graded), cross), computed)
     packs: dict[int, Packed] = {}  # the sets packed once for every pass
@@ -447,6 +453,7 @@ def squared_distance(
     device: Device | None = None,
     self_terms: Any = (None, None),
     spectra: SpectrumCache | None = None,
+    source_first: bool = False,
 ) -> DistanceResult:
     """d^2(S, T) and its gradients, as a 1 x 1 batch of the matrices' primitive, with a
     bound on its rounding error.
@@ -466,6 +473,11 @@ def squared_distance(
         result. A planar shape against a 3D one is compared in 3D at z = 0.
     spectra : the spectral path's coefficients kept between calls (method spectral), read
         and kept there.
+    source_first : <S, T> summed with S as the pair's source, the sum S's gradient needs,
+        rather than in the canonical orientation (``_canonical``) every other path sums it
+        in: with a source gradient, one sum of the cross term instead of two wherever T's
+        id sorts first; the same value within the error bound, not those paths' bits (a
+        registration's data term, whose source moves at every evaluation).
 
     Returns
     -------
@@ -491,7 +503,7 @@ def squared_distance(
     ) -> tuple[tuple[float, float, list[np.ndarray | None], list[float | None]], Any]:
         nonlocal computed
         d2, error, terms, grads, grad_bounds, n = _distance_in(
-            concrete, shapes, ids, want, self_terms.get(concrete.spec.precision, (None, None)), dev
+            concrete, shapes, ids, want, self_terms.get(concrete.spec.precision, (None, None)), dev, source_first
         )
         used[concrete.spec.precision] = terms
         computed += n
@@ -543,8 +555,9 @@ def source_distances(
     target_terms: Sequence[dict[str, SelfTerm] | None] | None = None,
     start: Sequence[str | None] | None = None,
 ) -> list[DistanceResult]:
-    """``squared_distance(S_b, T_b, metric, "source")`` for every pair b, with the same
-    bits, their sums in one launch a term: the data terms of a batch of registrations.
+    """``squared_distance(S_b, T_b, metric, "source", source_first=True)`` for every pair b,
+    with the same bits, their sums in one launch a term: the data terms of a batch of
+    registrations.
     ``metric`` is bound to every pair (one kind, one dimension); ``target_terms[b]``:
     {precision: <T_b, T_b>} known (a result's ``self_terms_by_precision`` gives the ones it
     summed). A truncated metric (a tolerance) sums each pair on its own, as do the pairs of a
@@ -557,7 +570,9 @@ def source_distances(
     known = [{} if t is None else t for t in (target_terms or [None] * len(pairs))]
     if metric.spec.tolerance > 0:
         return [
-            squared_distance(s, t, metric, "source", dev, {p: (None, k.get(p)) for p in metric.precisions})
+            squared_distance(
+                s, t, metric, "source", dev, {p: (None, k.get(p)) for p in metric.precisions}, source_first=True
+            )
             for (s, t), k in zip(pairs, known)
         ]
     t0 = time.perf_counter()
@@ -582,7 +597,7 @@ def source_distances(
             for b in pending:
                 s, t = pairs[b]
                 given = {p: (None, known[b].get(p)) for p in metric.precisions}
-                results[b] = squared_distance(s, t, metric, "source", dev, given)
+                results[b] = squared_distance(s, t, metric, "source", dev, given, source_first=True)
             pending = []
             continue
         still = []
@@ -624,7 +639,7 @@ def _source_distances_in(
     local: list[tuple[Pair, list[tuple[Pair, Pair]], int]] = []
     for b, (_, item_ids, given) in enumerate(items):
         index = (b, count + b)
-        cross, mine, mine_graded, computed = _distance_pairs(item_ids, want, given)
+        cross, mine, mine_graded, computed = _distance_pairs(item_ids, want, given, source_first=True)
         mapping = [(p, (index[p[0]], index[p[1]])) for p in dict.fromkeys(mine)]
         every += [g for _, g in mapping]
         graded += [(index[p[0]], index[p[1]]) for p in mine_graded]

@@ -196,6 +196,7 @@ class Objective:
                 gradient="none",
                 device=self.device,
                 self_terms=term.target_terms or (None, None),
+                source_first=True,  # the orientation of the evaluations with a gradient
             )
             for k, term in enumerate(self.terms)
         ]
@@ -365,9 +366,9 @@ def data_results(
 ) -> list[engine.DistanceResult]:
     """Each member (objective, its flowed vertices (all its objects' rows, dim), k)'s d^2 of
     object k with its source gradient: the members under one bound metric in one launch a
-    term (``engine.source_distances``, the same bits as one ``squared_distance`` each), the
-    targets' self-terms that earlier evaluations summed reused, each term begun in the
-    precision its previous evaluation ended in."""
+    term (``engine.source_distances``: each the bits of its own ``squared_distance`` with
+    ``source_first``), the targets' self-terms that earlier evaluations summed reused, each
+    term begun in the precision its previous evaluation ended in."""
     groups: dict[BoundMetric, list[int]] = {}
     for i, (o, _, k) in enumerate(members):
         groups.setdefault(o.terms[k].metric, []).append(i)
