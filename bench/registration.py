@@ -8,7 +8,9 @@ time per iteration grows with vertices and control points.
    iterations, and
    until L-BFGS stops (the default tolerance 1e-4, and 1e-5). Wall time from the POST
    to the result, the time the history says J first reached Deformetrica's J, D, p'Kp, J.
-2. A hippocampus pair (the template onto a subject, surfaces) with its figures.
+2. A hippocampus pair (the template onto a subject, surfaces) with its figures; in process
+   (``floor``), where its evaluation's time goes: each kernel timed alone, and their time
+   over the evaluations of 100 iterations.
 3. Time per evaluation of J and its gradient, split into the deformation (shooting and
    reverse pass, numpy) and the data term (the kernels), against the number of vertices
    (icospheres) and of control points (the grid's spacing).
@@ -227,6 +229,83 @@ def hippocampi(client, data: Path, rows: list):
             )
 
 
+def hippocampus_floor(data: Path, rows: list, repeats: int):
+    """The hippocampus pair's evaluation, in process: 100 iterations of ``register`` (their
+    evaluations), then each kernel of an evaluation timed alone (the queue emptied before
+    and after it) against the evaluation's own time; the kernels' time over those
+    evaluations is what 100 iterations cannot go below on this device."""
+    from service.compute import registration as reg
+    from service.compute.device import Device
+    from service.formats.readers import read_shape
+
+    f = data / "hippocampi"
+    S = read_shape(f / "ForInitialization_Template_FromRegression_Smooth.vtk")
+    T = read_shape(f / "sub-ADNI002S0729_ses-M00.vtk")
+    dev = default_device()
+    print("\nhippocampus pair in process: where an evaluation's time goes (each kernel timed alone, medians)")
+    head = (
+        f"{'precision':>9} {'100 its s':>9} {'evals':>5} {'eval ms':>8} {'kernels ms':>10}  "
+        f"{'kernels x evals s':>17}  kernels"
+    )
+    print(head)
+    print("-" * len(head))
+    for precision in ("single", "double"):
+        metric = {"lengthscale": 5 / math.sqrt(2), "precision": precision}
+        deformation = {"lengthscale": 10 / math.sqrt(2)}
+        reg.register(S, T, metric, deformation, 0.5, max_iterations=2, tolerance=0.0, device=dev)  # built, warm
+        t = time.perf_counter()
+        res = reg.register(S, T, metric, deformation, 0.5, max_iterations=100, tolerance=0.0, device=dev)
+        wall = time.perf_counter() - t
+        obj = Objective(S, T, MetricSpec.parse(metric), Deformation.parse(deformation), 0.5, dev)
+        q, p = np.asarray(res.control_points), np.asarray(res.momenta)  # where its last iteration was
+        for _ in range(5):
+            obj.value_and_grad(q, p)
+        plain = []
+        for _ in range(max(repeats, 30)):
+            t = time.perf_counter()
+            obj.value_and_grad(q, p)
+            plain.append(time.perf_counter() - t)
+        times: dict[str, list[float]] = {}
+        shooting_run, pair_run = obj.shooting._run, Device._run
+
+        def alone(name, fn, *a):
+            dev.queue.finish()
+            t = time.perf_counter()
+            out = fn(*a)
+            dev.queue.finish()
+            times.setdefault(name, []).append(time.perf_counter() - t)
+            return out
+
+        obj.shooting._run = lambda name, *a: alone(name, shooting_run, name, *a)
+        Device._run = lambda self, *a: alone("pairsum", pair_run, self, *a)
+        try:
+            for _ in range(max(repeats, 30)):
+                obj.value_and_grad(q, p)
+        finally:
+            Device._run = pair_run
+            obj.shooting._run = shooting_run
+        each = {k: 1000 * float(np.median(v)) for k, v in times.items()}
+        kernels, ev = sum(each.values()), 1000 * float(np.median(plain))
+        rows.append(
+            {
+                "case": "hippocampus-kernels",
+                "precision": precision,
+                "iterations": res.iterations,
+                "evaluations": res.evaluations,
+                "wall_s": wall,
+                "evaluation_ms": ev,
+                "kernels_ms": kernels,
+                "kernel_ms": each,
+                "kernels_floor_s": kernels * res.evaluations / 1000,
+            }
+        )
+        print(
+            f"{precision:>9} {wall:>9.2f} {res.evaluations:>5} {ev:>8.2f} {kernels:>10.2f}  "
+            f"{kernels * res.evaluations / 1000:>17.2f}  " + ", ".join(f"{k} {v:.2f}" for k, v in each.items()),
+            flush=True,
+        )
+
+
 def scaling(rows: list, repeats: int):
     import trimesh
 
@@ -418,14 +497,14 @@ def main(argv=None):
     ap.add_argument("--max-iterations", type=int, default=5000, help="of the runs to convergence")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--json", type=Path, default=None)
-    parts = ("skulls", "objects", "hippocampi", "scaling", "wide", "batched")
+    parts = ("skulls", "objects", "hippocampi", "floor", "scaling", "wide", "batched")
     ap.add_argument("--only", nargs="+", choices=parts, default=parts, help="the parts of the bench to run")
     args = ap.parse_args(argv)
     rows: list = []
-    only = set(args.only) - ({"skulls", "objects", "hippocampi"} if args.skip_data else set())
+    only = set(args.only) - ({"skulls", "objects", "hippocampi", "floor"} if args.skip_data else set())
+    if only & {"skulls", "objects", "hippocampi", "floor"} and args.data is None:
+        ap.error("the real shapes are needed: set CURRENTS_TEST_DATA or pass --data (or --skip-data)")
     if only & {"skulls", "objects", "hippocampi"}:
-        if args.data is None:
-            ap.error("the real shapes are needed: set CURRENTS_TEST_DATA or pass --data (or --skip-data)")
         from fastapi.testclient import TestClient
 
         from service.app import create_app
@@ -443,6 +522,8 @@ def main(argv=None):
                 hippocampi(client, Path(args.data), rows)
     # the evaluations as a registration runs them: BLAS on one thread (an L-BFGS run's limit)
     with one_blas_thread():
+        if "floor" in only:
+            hippocampus_floor(Path(args.data), rows, args.repeats)
         if "scaling" in only:
             scaling(rows, args.repeats)
         if "wide" in only:
