@@ -56,7 +56,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             queue=DeviceQueue(settings.max_queued),
         )
         jobs.resume_unfinished()
-        warmup = Warmup(device, store.kinds()) if settings.warm_kernels else None
+        warmup = app.state.ctx.warmup = Warmup(device, store.kinds()) if settings.warm_kernels else None
         try:
             yield
         finally:

@@ -32,7 +32,8 @@ class Settings(BaseSettings):
     warm_kernels: bool = Field(
         True,
         description="build, in the background at start-up, the kernels the stored shapes' default metrics "
-        "need (the first request of a metric otherwise waits for its build)",
+        "and registrations need (the first request of a metric or a registration otherwise waits for its build; "
+        "/health's kernels.warm_up says when they are done)",
     )
     tile_evaluations: int = Field(
         TILE_EVALUATIONS, ge=1000, description="kernel evaluations per matrix tile (one launch per metric term)"

@@ -72,14 +72,34 @@ def test_a_server_builds_its_shapes_default_kernels_at_start_up(tmp_path):
         _upload(s.url, ball, faces)
     assert not _programs(cache)
     with Server(data, free_port(), POCL_CACHE_DIR="") as s:
-        assert httpx.get(s.url + "/health", timeout=5).status_code == 200  # not held by the builds
-        deadline = time.monotonic() + 180
-        while len(_programs(cache)) < 8 and time.monotonic() < deadline:
+        health = httpx.get(s.url + "/health", timeout=5)
+        assert health.status_code == 200  # not held by the builds
+        assert health.json()["kernels"]["warm_up"] in ("building", "done")
+        deadline = time.monotonic() + 300
+        while httpx.get(s.url + "/health", timeout=5).json()["kernels"]["warm_up"] == "building":
+            assert time.monotonic() < deadline, "the start-up's builds did not end"
             time.sleep(0.5)
+        assert httpx.get(s.url + "/health", timeout=5).json()["kernels"]["warm_up"] == "done"
         warmed = _programs(cache)
-        assert len(warmed) >= 8  # each kind: single and double, with and without the gradient
+        # each kind: single and double, with and without the gradient; each dimension: the
+        # shooting's program and x_backward's for 1, 2, 4, 8 and 16 vectors a work-item
+        assert len(warmed) >= 8 + 2 * 6
         for v, cells in ((x, e), (ball, faces)):
             a, b = _upload(s.url, v, cells), _upload(s.url, np.asarray(deform(v, 0.2, seed=2)), cells)
             r = httpx.post(s.url + "/distances", json={"source": a, "target": b, "metric": {"lengthscale": 0.4}})
             assert r.status_code == 200 and np.isfinite(r.json()["squared_distance"])
-    assert _programs(cache) == warmed  # the default requests' programs were among them
+            body = {"source": a, "target": b, "metric": {"lengthscale": 0.4}, "deformation": {"lengthscale": 0.6}}
+            job = httpx.post(s.url + "/registrations", json={**body, "max_iterations": 3}, timeout=30)
+            assert job.status_code == 202, job.text
+            done = httpx.get(s.url + f"/jobs/{job.json()['job_id']}", params={"wait": 60}, timeout=90).json()
+            assert done["status"] == "succeeded", done
+    assert _programs(cache) == warmed  # the default requests' and registrations' programs were among them
+
+
+def test_health_says_the_warm_up_is_off_when_it_is(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+
+    with TestClient(create_app(Settings(data_dir=tmp_path, warm_kernels=False))) as c:
+        assert c.get("/health").json()["kernels"] == {"warm_up": "off"}

@@ -13,6 +13,7 @@ from ..domain.shapes import Shape
 from ..jobs.distances import RecentDistances
 from ..jobs.runner import JobRunner
 from ..jobs.spectra import StoredSpectra
+from ..jobs.warmup import Warmup
 from ..settings import Settings
 from ..store.database import Store
 from .device_queue import DeviceQueue
@@ -55,6 +56,7 @@ class AppContext:
     jobs: JobRunner
     queue: DeviceQueue
     spectra: StoredSpectra
+    warmup: Warmup | None = None  # the start-up's kernel builds (None: CURRENTS_WARM_KERNELS off)
     counters: collections.Counter = dataclasses.field(default_factory=collections.Counter)
     recent: RecentDistances = dataclasses.field(default_factory=RecentDistances)
 

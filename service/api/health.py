@@ -37,6 +37,7 @@ async def health(ctx: Context):
         "status": "ok" if alive else "unhealthy",
         "jobs": {"runner": "running" if alive else "dead", "queued": ctx.jobs.queued()},
         "queue": {"waiting": ctx.queue.waiting, "limit": ctx.queue.limit, "dropped": ctx.counters["dropped"]},
+        "kernels": {"warm_up": "off" if ctx.warmup is None else ctx.warmup.state},
         "device": {
             "platform": info.platform,
             "name": info.name,

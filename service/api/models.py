@@ -442,11 +442,19 @@ class QueueHealth(BaseModel):
     dropped: int = Field(description="distances dropped because their client went away while they waited")
 
 
+class KernelsHealth(BaseModel):
+    warm_up: Literal["off", "building", "done", "failed"] = Field(
+        description="the start-up's kernel builds (CURRENTS_WARM_KERNELS): the stored shapes' default metrics, "
+        "then the registrations' kernels; failed: a build failed, which the first request needing it reports"
+    )
+
+
 class Health(BaseModel):
     status: Literal["ok", "unhealthy"]
     device: DeviceModel
     jobs: JobsHealth
     queue: QueueHealth
+    kernels: KernelsHealth
     versions: dict[str, str]
 
 

@@ -130,6 +130,7 @@ class Device:
         )
         self.is_cpu = bool(cl_device.type & cl.device_type.CPU)
         self._kernels: dict[tuple[Any, ...], Any] = {}  # build defines -> built cl.Kernel
+        self._programs: dict[tuple[str, tuple[str, ...]], Any] = {}  # (source, options) -> built cl.Program
         self._sources: dict[str, str] = {}
         self._launchables: dict[
             tuple[PairKernel, bool], tuple[Any, Any]
@@ -157,6 +158,7 @@ class Device:
         with self.lock:
             self.queue.finish()
             self._kernels.clear()
+            self._programs.clear()
             self._launchables.clear()
             self._arguments.clear()
             with self._packs_lock:
@@ -172,7 +174,8 @@ class Device:
     def build(self, path: Path, function: str, defines: dict[str, int], denormals_to_zero: bool = False) -> Any:
         """Kernel ``function`` of the OpenCL source ``path`` built with ``defines``, once per
         context (``pairsum.h`` is on the include path, the codes of its point kernels and
-        pairings, ``formulas.codes()``, among the defines)."""
+        pairings, ``formulas.codes()``, among the defines); the kernels of one source and
+        defines come from one build of its program."""
         key = (str(path), function, tuple(sorted(defines.items())))
         knl = self._kernels.get(key)
         if knl is None:
@@ -184,10 +187,13 @@ class Device:
                 # denormal products of tiny area-weighted normals are slow (measured);
                 # flushing them changes results far below the accuracy bounds
                 options.append("-cl-denorms-are-zero")
-            text = self._sources.get(str(path))
-            if text is None:
-                text = self._sources[str(path)] = Path(path).read_text()
-            prog = self._cl.Program(self.context, text).build(options=options)
+            program_key = (str(path), tuple(options))
+            prog = self._programs.get(program_key)
+            if prog is None:
+                text = self._sources.get(str(path))
+                if text is None:
+                    text = self._sources[str(path)] = Path(path).read_text()
+                prog = self._programs[program_key] = self._cl.Program(self.context, text).build(options=options)
             knl = self._kernels[key] = self._cl.Kernel(prog, function)
         return knl
 
