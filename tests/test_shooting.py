@@ -115,6 +115,7 @@ def test_the_reverse_pass_spreads_its_work_items_and_bounds_their_sums():
     vertices a work-item, at most MOST_VECTORS, more where the sums would pass MAX_SUMS_BYTES,
     then shared out evenly over that many work-items (no short last one)."""
     from service.compute.lddmm import MAX_SUMS_BYTES, padded, reverse_items, vector_bound
+    from service.jobs.warmup import WARM_VECTORS
 
     assert reverse_items(64, 16, 3, 20) == (1, 1)
     assert reverse_items(64, 80, 3, 20) == (2, 3)  # 5 vectors: 2, 2, 1
@@ -124,11 +125,14 @@ def test_the_reverse_pass_spreads_its_work_items_and_bounds_their_sums():
     assert reverse_items(64, 10242, 3, 20) == (16, 41)  # 641: at most 16
     xv, items = reverse_items(1331, 10242, 3, 20)  # 16 vectors a work-item: 116 MB of sums
     assert (xv, items) == (31, 21) and 8 * 38 * items * 1344 * 7 <= MAX_SUMS_BYTES
+    bounds = set()
     for m in range(1, 3000, 7):
         xv, items = reverse_items(64, m, 3, 20)
         vectors = padded(m) // 16
         assert (items - 1) * xv < vectors <= items * xv  # every work-item has vectors
         assert vectors - (items - 1) * xv >= xv - items + 1  # the last at most items - 1 short
+        bounds.add(vector_bound(xv))
+    assert bounds == set(WARM_VECTORS) == {1, 2, 4, 8, 16}  # the x_backward builds a server's start-up warms
     assert [vector_bound(v) for v in (1, 2, 3, 4, 5, 7, 8, 9, 15, 16, 31)] == [1, 2, 4, 4, 8, 8, 8, 16, 16, 16, 32]
 
 

@@ -27,6 +27,8 @@ from ..domain.shapes import Shape, from_arrays, from_points
 WARM_PRECISIONS = ("single", "double")
 WARM_GRADIENTS = ("source", "none")
 DEFAULT_METRIC = {"points": "measure"}  # the metric a kind is compared by when currents do not apply
+# x_backward's vectors a work-item warmed: its builds (lddmm.cl's XV, powers of two) up to MOST_VECTORS
+WARM_VECTORS = tuple(1 << k for k in range(MOST_VECTORS.bit_length()))
 
 
 def probe(kind: str, dim: int) -> Shape | None:
@@ -81,7 +83,7 @@ def warm_shootings(device: Device, dims: Iterable[int], stop: threading.Event) -
     shootings. Stops between them once ``stop`` is set."""
     done = 0
     for dim in dims:
-        sizes = [(1 << k, False) for k in range(MOST_VECTORS.bit_length())] + [(1, True)]
+        sizes = [(xv, False) for xv in WARM_VECTORS] + [(1, True)]
         for xv, wide in sizes:
             if stop.is_set():
                 return done
