@@ -54,6 +54,12 @@ DEFORMETRICA = {
 METRICS = {"currents": {"metric": "currents"}, "varifold": {"metric": "varifold", "orientation": "unoriented"}}
 
 
+def print_head(head: str) -> None:
+    """A table's column heads and the rule under them."""
+    print(head)
+    print("-" * len(head))
+
+
 def run_job(client, body):
     t0 = time.perf_counter()
     job = client.post("/registrations", json=body).json()["job_id"]
@@ -94,8 +100,7 @@ def skulls(client, data: Path, max_iterations: int, rows: list):
         f"{'data term':>9} {'run':>9} {'iters':>6} {'wall s':>7} {'D0':>9} {'D':>8} {'pKp':>9} {'J':>10} "
         f"{'Def. J':>9} {'Def. s':>7} {'ours to Def. J':>15}"
     )
-    print(head)
-    print("-" * len(head))
+    print_head(head)
     for name, metric in METRICS.items():
         for run, iters, tol in (
             ("100", 100, 0.0),
@@ -247,8 +252,7 @@ def hippocampus_floor(data: Path, rows: list, repeats: int):
         f"{'precision':>9} {'100 its s':>9} {'evals':>5} {'eval ms':>8} {'kernels ms':>10}  "
         f"{'kernels x evals s':>17}  kernels"
     )
-    print(head)
-    print("-" * len(head))
+    print_head(head)
     for precision in ("single", "double"):
         metric = {"lengthscale": 5 / math.sqrt(2), "precision": precision}
         deformation = {"lengthscale": 10 / math.sqrt(2)}
@@ -324,8 +328,7 @@ def scaling(rows: list, repeats: int):
         f"{'vertices':>8} {'faces':>7} {'ctrl pts':>8} {'numpy ms':>9} {'kernels ms':>10} {'data ms':>9} "
         f"{'total ms':>9} {'M terms':>8} {'ns/term':>8} {'data M':>7} {'ns/term':>8}"
     )
-    print(head)
-    print("-" * len(head))
+    print_head(head)
     for sub, spacing in ((2, 0.6), (3, 0.6), (4, 0.6), (5, 0.6), (5, 1.2), (4, 1.2), (4, 0.4), (4, 0.3), (4, 0.2)):
         s = trimesh.creation.icosphere(subdivisions=sub)
         x = np.asarray(s.vertices)
@@ -407,8 +410,7 @@ def wide_path(rows: list, repeats: int):
     rng = np.random.default_rng(0)
     print(f"\nthe control points' path: one work-group or a launch a stage (wide from {WIDE_ROWS}), min of", repeats)
     head = f"{'vertices':>8} {'ctrl pts':>8} {'one group ms':>12} {'wide ms':>8} {'one / wide':>10}"
-    print(head)
-    print("-" * len(head))
+    print_head(head)
     for m, n in ((162, 64), (2562, 125), (2562, 216), (2562, 343), (2562, 1331)):
         x, q0, gx = rng.normal(size=(m, 3)), rng.normal(size=(n, 3)), rng.normal(size=(m, 3))
         p0 = 0.01 * rng.normal(size=(n, 3))
@@ -441,8 +443,7 @@ def batched(rows: list, repeats: int, sizes=(16,)):
         f"{'vertices':>8} {'ctrl pts':>8} {'B':>3} {'one ms':>8} {'apart ms':>9} {'batch ms':>9} "
         f"{'batch/one':>9} {'apart/batch':>11}"
     )
-    print(head)
-    print("-" * len(head))
+    print_head(head)
     for sub, spacing in ((2, 0.6), (3, 0.6)):
         s = trimesh.creation.icosphere(subdivisions=sub)
         x = np.asarray(s.vertices)

@@ -79,7 +79,6 @@ inline double hsum(const vec v)
     const double2 h2 = h4.lo + h4.hi;
     return h2.x + h2.y;
 }
-#define HSUM(v) hsum(v)
 
 /* Batches: a launch's second dimension numbers the registrations it runs side by side, each
    with its own arrays, one after the other in every buffer; these move a kernel's
@@ -117,10 +116,10 @@ inline void cp_rates(const __global double *q, const __global double *p, const i
             wqv[f] += w * LANES(q, n, j, f);
         }
     }
-    const double ws = HSUM(wsv);
+    const double ws = hsum(wsv);
     for (int f = 0; f < DIM; ++f) {
-        dq[f] = HSUM(kpv[f]);
-        dp[f] = c * (qi[f] * ws - HSUM(wqv[f]));
+        dq[f] = hsum(kpv[f]);
+        dp[f] = c * (qi[f] * ws - hsum(wqv[f]));
     }
 }
 
@@ -305,10 +304,10 @@ __kernel void x_backward(const __global double *Q, const __global double *P, con
                 }
             }
             __global double *r = part + (size_t)j * SUMS;
-            r[0] = HSUM(sw);
+            r[0] = hsum(sw);
             for (int f = 0; f < DIM; ++f) {
-                r[1 + f] = HSUM(swx[f]);
-                r[1 + DIM + f] = HSUM(ske[f]);
+                r[1 + f] = hsum(swx[f]);
+                r[1 + DIM + f] = hsum(ske[f]);
             }
         }
         for (int u = 0; u < nu; ++u)
@@ -379,11 +378,11 @@ inline void cp_vjp(const __global double *q, const __global double *p, const __g
             kbpv[f] += kb * LANES(p, n, j, f);
         }
     }
-    const double w1s = HSUM(w1sv), w2s = HSUM(w2sv), kps = HSUM(kpsv);
+    const double w1s = hsum(w1sv), w2s = hsum(w2sv), kps = hsum(kpsv);
     for (int f = 0; f < DIM; ++f) {
-        gq[f] = -c * (qi[f] * w1s - HSUM(w1qv[f])) + c * (bi[f] * kps - HSUM(kpbv[f]))
-                - c * c * (qi[f] * w2s - HSUM(w2qv[f]));
-        gp[f] = HSUM(kav[f]) + c * HSUM(kbpv[f]);
+        gq[f] = -c * (qi[f] * w1s - hsum(w1qv[f])) + c * (bi[f] * kps - hsum(kpbv[f]))
+                - c * c * (qi[f] * w2s - hsum(w2qv[f]));
+        gp[f] = hsum(kav[f]) + c * hsum(kbpv[f]);
     }
 }
 

@@ -267,7 +267,10 @@ def _distance_pairs(
     takes, every pair to sum, those summed with a gradient, how many self-terms are summed
     because ``known`` lacks them or their gradient). The cross pair is in its canonical
     orientation, or with ``source_first`` (0, 1), the sum shape 0's gradient needs."""
-    cross = (0, 0) if source_first and ids[0] == ids[1] else (0, 1) if source_first else _canonical(0, 1, ids)
+    if source_first:
+        cross = (0, 0) if ids[0] == ids[1] else (0, 1)
+    else:
+        cross = _canonical(0, 1, ids)
     pairs: list[Pair] = [cross]
     graded: list[Pair] = []
     computed = 0

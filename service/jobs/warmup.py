@@ -17,7 +17,7 @@ import numpy as np
 
 from ..compute import engine
 from ..compute.device import Device
-from ..compute.lddmm import MOST_VECTORS
+from ..compute.lddmm import LANES, MOST_VECTORS
 from ..compute.shooting import DeviceShooting
 from ..domain.errors import CurrentsError
 from ..domain.shapes import Shape, from_arrays, from_points
@@ -87,8 +87,8 @@ def warm_shootings(device: Device, dims: Iterable[int], stop: threading.Event) -
         for xv, wide in sizes:
             if stop.is_set():
                 return done
-            shooting = DeviceShooting(device, 1.0, dim, 2, 1, 16 * xv, wide=wide, vectors=xv)
-            x = np.zeros((16 * xv, dim))
+            shooting = DeviceShooting(device, 1.0, dim, 2, 1, LANES * xv, wide=wide, vectors=xv)
+            x = np.zeros((LANES * xv, dim))  # xv vectors: one work-item
             shooting.shoot(np.zeros((1, dim)), np.zeros((1, dim)), x)
             shooting.pullback(x)
             done += 1
