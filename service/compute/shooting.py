@@ -88,10 +88,10 @@ class DeviceShooting:
             reverse_items(a, b, dim, time_points) if vectors is None else (vectors, -(-padded(b) // LANES // vectors))
             for a, b in each
         ]
-        self.vectors, self.items = (max(r[k] for r in self.reverse) for k in (0, 1))  # the most; the sums' stride
+        self.items = max(r[1] for r in self.reverse)  # the sums' stride
         defines = {"DIM": dim, "LW": LANES}
         self.kernels = {k: device.build(path, k, defines) for k in names}
-        xv = vector_bound(self.vectors)
+        xv = vector_bound(max(r[0] for r in self.reverse))  # the arrays of the most vectors a work-item
         self.kernels["x_backward"] = device.build(path, "x_backward", {**defines, "XV": xv})
         rows = {
             "Q0": N,
