@@ -26,7 +26,9 @@ from .platforms import kernel_dir
 
 GROUP = 64  # work-items of the control points' work-group
 SPREAD = 32  # work-items of a work-group of cp_start (a number each)
-VERTEX_GROUP = 4  # work-items (LANES vertices each) of x_forward's work-group
+# work-items (LANES vertices each) of x_forward's work-group: one, so that the vertices'
+# vectors are shared over the cores one at a time (each sums alone: the same bits at any size)
+VERTEX_GROUP = 1
 # padded control points from which each stage of their path is a launch over every core
 # (lddmm.cl's wide path) rather than one work-group's loop (docs/performance.md)
 WIDE_ROWS = 256
