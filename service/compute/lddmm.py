@@ -245,10 +245,12 @@ def padded(rows: int) -> int:
 # x_backward's vectors of LANES vertices a work-item: about the square root of a
 # registration's vectors (as many vectors a work-item as work-items; a power of two), at
 # most MOST_VECTORS, and more (up to 64) while the control points' sums they write would
-# pass MAX_SUMS_BYTES; then as few as still give that many work-items, so that they take
-# equal shares and no core waits on the others over a short last one. Only the sizes choose
-# it, not the device or the batch: the sums' order, and so the bits, are a registration's
-# own on any number of cores, alone or in a batch (docs/performance.md).
+# pass MAX_SUMS_BYTES; an odd count of work-items then one more (or else one fewer) where
+# the shares stay within those limits, since an even count leaves no core of an even number
+# waiting on the last; then as few vectors as still give that many work-items, so that they
+# take equal shares and no core waits on the others over a short last one. Only the sizes
+# choose it, not the device or the batch: the sums' order, and so the bits, are a
+# registration's own on any number of cores, alone or in a batch (docs/performance.md).
 MOST_VECTORS, MAX_SUMS_BYTES = 16, 64 << 20
 
 
@@ -271,6 +273,13 @@ def reverse_items(n: int, m: int, dim: int, time_points: int) -> tuple[int, int]
     while xv < 64 and _sums_bytes(-(-vectors // xv), n_, dim, stages) > MAX_SUMS_BYTES:
         xv *= 2
     items = -(-vectors // xv)
+    if items % 2 and items > 1:
+        for even in (items + 1, items - 1):
+            share = -(-vectors // even)  # vectors a work-item, all but the last
+            fits = share <= max(xv, MOST_VECTORS) and _sums_bytes(even, n_, dim, stages) <= MAX_SUMS_BYTES
+            if fits and -(-vectors // share) == even:  # every one of them has vectors
+                items = even
+                break
     return -(-vectors // items), items
 
 
