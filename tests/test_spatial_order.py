@@ -1,6 +1,7 @@
 """The sets' Morton order (compute/layout.spatial_order) against a coordinate-at-a-time
 reference: bit b of coordinate f of each point's cell at bit dim * b + f, points sorted by
-that code, ties in their order."""
+that code, ties in their order; and the blocks' frames (compute/layout.block_frames) against
+a block-at-a-time reference."""
 
 import numpy as np
 import pytest
@@ -45,3 +46,20 @@ def test_a_flat_set_sorts_along_its_long_side():
     points = np.vstack([x[::-1], 1e-9 * np.sin(x)])
     assert np.array_equal(layout.spatial_order(points), reference_order(points))
     assert np.array_equal(layout.spatial_order(points), np.arange(50)[::-1])
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("n", [1, 5, 16, 17, 300])
+@pytest.mark.parametrize("vw", [4, 8, 16])
+def test_the_blocks_frames_are_the_reference(dim, n, vw):
+    """Each block of vw consecutive points: the centre of its box, its radius (the largest
+    distance from that centre) and its points relative to it, to the bit."""
+    points = np.random.default_rng(dim * 100 + n + vw).normal(size=(dim, n)) * 1e3
+    centres, radii, relative = layout.block_frames(points, vw)
+    assert centres.shape == (-(-n // vw), dim) and radii.shape == (-(-n // vw),) and relative.shape == (dim, n)
+    for b in range(len(centres)):
+        cell = points[:, b * vw : (b + 1) * vw]
+        centre = 0.5 * (cell.min(axis=1) + cell.max(axis=1))
+        assert np.array_equal(centres[b], centre)
+        assert radii[b] == max(float(np.sqrt(((cell[:, j] - centre) ** 2).sum())) for j in range(cell.shape[1]))
+        assert np.array_equal(relative[:, b * vw : (b + 1) * vw], cell - centre[:, None])

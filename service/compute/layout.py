@@ -62,15 +62,22 @@ def spatial_order(points: np.ndarray) -> np.ndarray:
     return np.argsort(code, kind="stable")
 
 
-def block_frames(points: np.ndarray, vw: int) -> tuple[np.ndarray, np.ndarray]:
+def block_frames(points: np.ndarray, vw: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per block of ``vw`` consecutive points (dim, n): the centre of its bounding box
-    (n_blocks, dim) and its radius (n_blocks,), the largest distance of a point from it."""
+    (n_blocks, dim) and its radius (n_blocks,), the largest distance of a point from it;
+    and each point relative to its block's centre (dim, n)."""
     dim, n = points.shape
     nb = -(-n // vw)
     padded = np.empty((dim, nb * vw))
     padded[:, :n] = points
     padded[:, n:] = points[:, -1:] if n else 0.0  # repeat the last point: no effect on boxes
     cells = padded.reshape(dim, nb, vw)
-    centres = 0.5 * (cells.min(axis=2) + cells.max(axis=2))  # (dim, nb)
-    radii = np.sqrt(((cells - centres[:, :, None]) ** 2).sum(axis=0)).max(axis=1)
-    return centres.T, radii
+    # the blocks' lanes as the first axis (vw, dim, nb): their min, max and the largest
+    # distance are then whole-array steps, where numpy reduces a short last axis row by row
+    lanes = np.ascontiguousarray(cells.transpose(2, 0, 1))
+    centres = 0.5 * (lanes.min(axis=0) + lanes.max(axis=0))  # (dim, nb)
+    relative = cells - centres[:, :, None]
+    # the square root of the largest square: the same number as the largest root (sqrt is
+    # correctly rounded, so monotonic)
+    radii = np.sqrt(((lanes - centres) ** 2).sum(axis=1).max(axis=0))
+    return centres.T, radii, relative.reshape(dim, nb * vw)[:, :n]

@@ -112,18 +112,16 @@ def set_layout(a: np.ndarray, kernel: PairKernel) -> SetLayout:
     points = (a[:pdim] - origin[:, None]) / kernel.unit
     radius = float(np.abs(points).max())
     order = spatial_order(points)
-    block = np.array(a[:, order], np.float64)
-    points = points[:, order]
-    centres, block_radii = block_frames(points, vw)
-    block[:pdim] = points - np.repeat(centres.T, vw, axis=1)[:, :n]
-    attrs = block[pdim:]
+    centres, block_radii, relative = block_frames(points.take(order, axis=1), vw)
+    attrs = a[pdim:].take(order, axis=1).astype(np.float64, copy=False)
     for g, sl in enumerate(groups):
         top = float(np.abs(attrs[sl]).max())
         if top > 0:
             scales[g] = power_of_two(top)
             attrs[sl] /= scales[g]
     host = np.empty((fields + 1, n), kernel.dtype)
-    host[:fields] = block
+    host[:pdim] = relative
+    host[pdim:fields] = attrs
     norms = np.empty((1 + len(kernel.parts), n))
     norms[0] = kernel.magnitude(attrs)
     host[fields] = norms[0]
