@@ -13,8 +13,10 @@ single-precision data term), and again when the reverse pass computed each kerne
 relatively after the four iterations through the single-precision data term), and again when
 the lanes were added by halves and the reverse pass's vertices shared out evenly over its
 work-items (2026-12-24, afternoon: the double-precision registrations the same to 5e-14; J
-3.5e-6 lower relatively after the four iterations through the single-precision data term); everything
-else is 98d378a's. Record again (python
+3.5e-6 lower relatively after the four iterations through the single-precision data term), and
+again when precision auto held an optimiser's data term to 1e-5 of d^2 itself as well
+(2026-12-24, evening: this registration's data term, under auto, then summed in double; J
+7.2e-7 lower relatively); everything else is 98d378a's. Record again (python
 tests/answers/fixed_requests.py tests/answers/recorded.json) only where a change means to
 change the bits, and say so."""
 

@@ -233,6 +233,35 @@ def test_frozen_control_points_stay_where_they_were_given(device):
     assert r.control_points.tolist() == given and r.momenta.shape == (4, 2)
 
 
+DEFORMATION_40 = {"lengthscale": 0.3, "time_points": 40}
+
+
+def test_under_auto_a_data_term_is_single_only_within_1e_5_of_itself(device, monkeypatch):
+    """Precision auto on a registration's data term: single precision only while its bound is
+    within 1e-5 of d^2 itself (metrics.needs_double), as the shapes come to match and d^2
+    shrinks far below <S,S> + <T,T>; held to the self-terms alone, this registration's line
+    searches stalled on the rounding after 84 iterations, at J 0.71."""
+    from service.domain.metrics import AUTO_TOLERANCE
+
+    seen = []
+    real = engine.source_distances
+
+    def spy(*args, **kwargs):
+        out = real(*args, **kwargs)
+        seen.extend((r.precision_used, r.error_bound, r.squared_distance) for r in out)
+        return out
+
+    monkeypatch.setattr(engine, "source_distances", spy)
+    x, e = ellipse(300)
+    S, T = shape(x, e), shape(deform(x, 0.3, seed=3), e)
+    res = register(S, T, {"lengthscale": 0.2}, DEFORMATION_40, 0.02, 150, 0.0, device)
+    assert res.iterations == 150 and len(seen) == res.evaluations - 1  # the first J: no gradient
+    assert all(bound <= AUTO_TOLERANCE * d2 for p, bound, d2 in seen if p == "single")
+    assert "double" in {p for p, _, _ in seen}
+    double = register(S, T, {"lengthscale": 0.2, "precision": "double"}, DEFORMATION_40, 0.02, 150, 0.0, device)
+    assert res.J <= 1.01 * double.J
+
+
 def test_the_grid_is_centred_in_the_bounding_box():
     q = regular_grid(np.array([[0.0, 0.0], [10.0, 3.0]]), 4.0)
     assert sorted(set(q[:, 0].tolist())) == [1.0, 5.0, 9.0] and sorted(set(q[:, 1].tolist())) == [1.5]

@@ -480,7 +480,9 @@ def squared_distance(
         rather than in the canonical orientation (``_canonical``) every other path sums it
         in: with a source gradient, one sum of the cross term instead of two wherever T's
         id sorts first; the same value within the error bound, not those paths' bits (a
-        registration's data term, whose source moves at every evaluation).
+        registration's data term, whose source moves at every evaluation). Under precision
+        auto such a d^2 must also be within 1e-5 of itself in single precision
+        (``metrics.needs_double``), or it is computed in double.
 
     Returns
     -------
@@ -511,7 +513,7 @@ def squared_distance(
         used[concrete.spec.precision] = terms
         computed += n
         return (d2, error, grads, grad_bounds), not needs_double(
-            terms[0].energy, terms[1].energy, error, spec.tolerance
+            terms[0].energy, terms[1].energy, error, spec.tolerance, d2 if source_first else None
         )
 
     concrete, (d2, error, grads, grad_bounds) = _in_precisions(bound, run)
@@ -580,7 +582,7 @@ def source_distances(
         ]
     t0 = time.perf_counter()
     shapes = [(s.embedded(metric.dim), t.embedded(metric.dim)) for s, t in pairs]
-    ids = [[s.content_hash(), t.content_hash()] for s, t in pairs]
+    ids = [_first_ids(s, t) for s, t in pairs]
     results: list[DistanceResult | None] = [None] * len(pairs)
     order = metric.precisions
     first = [0 if p is None or p not in order else order.index(p) for p in (start or [None] * len(pairs))]
@@ -605,7 +607,7 @@ def source_distances(
             continue
         still = []
         for b, (d2, error, terms, grads, grad_bounds, computed) in zip(pending, outs):
-            if n == last or not needs_double(terms[0].energy, terms[1].energy, error, metric.spec.tolerance):
+            if n == last or not needs_double(terms[0].energy, terms[1].energy, error, metric.spec.tolerance, d2):
                 results[b] = DistanceResult(
                     metric.spec,
                     d2,
@@ -625,6 +627,14 @@ def source_distances(
     out = [r for r in results if r is not None]
     assert len(out) == len(pairs)  # every pair ends in some precision
     return out
+
+
+def _first_ids(source: Shape, target: Shape) -> list[str]:
+    """The ids of a source-first sum, of which ``_distance_pairs`` asks only whether they are
+    equal: the target's content id twice where the source has its content, else the target's
+    and one that is no content id (a moved source is not hashed at every evaluation)."""
+    tid = target.content_hash()
+    return [tid, tid] if source.same_content(target) else ["(a source of other content)", tid]
 
 
 def _source_distances_in(

@@ -250,10 +250,17 @@ def squared_bound(ss: Real, tt: Real, st: Real, b_ss: Real, b_tt: Real, b_st: Re
     return (b_ss + b_tt + 2.0 * b_st) + 4.0 * EPS64 * (abs(ss) + abs(tt) + 2.0 * abs(st))
 
 
-def needs_double(ss: Real, tt: Real, bound: Real, tolerance: float = 0.0) -> Real:
+def needs_double(ss: Real, tt: Real, bound: Real, tolerance: float = 0.0, d2: float | None = None) -> Real:
     """Whether a single-precision d^2 with this bound misses the accuracy precision auto
-    promises (floats or arrays), beyond the ``tolerance`` a truncated sum was given."""
-    return bound > (AUTO_TOLERANCE + tolerance) * (abs(ss) + abs(tt))
+    promises (floats or arrays), beyond the ``tolerance`` a truncated sum was given. An
+    optimiser's data term (``d2`` given: a registration's, an atlas's) must also be within
+    AUTO_TOLERANCE of d^2 itself: the optimiser compares its changes, which shrink with d^2
+    as the shapes come to match, not with <S,S> + <T,T>; beyond that its line searches stall
+    on the rounding."""
+    scale = (AUTO_TOLERANCE + tolerance) * (abs(ss) + abs(tt))
+    if d2 is not None:
+        scale = min(scale, (AUTO_TOLERANCE + tolerance) * abs(d2))
+    return bound > scale
 
 
 def applicable(spec: MetricSpec, kind: str, dim: int) -> MetricSpec:

@@ -128,6 +128,27 @@ class Shape:
         """Hex digest of the canonical arrays: the same geometry gives the same id."""
         return self.cached("content-hash", self._digest)
 
+    def same_content(self, other: Shape) -> bool:
+        """Whether ``other`` has this shape's content hash, from the arrays themselves: a
+        few comparisons where they plainly differ, no hash of a shape that moves at every
+        evaluation of a registration."""
+        if other is self:
+            return True
+        if (self.kind, self.dim, self.input_dim) != (other.kind, other.dim, other.input_dim):
+            return False
+        if self.vertices.shape != other.vertices.shape or self.elements.shape != other.elements.shape:
+            return False
+        if (self.weights is None) != (other.weights is None):
+            return False
+
+        def digested(a: np.ndarray, dtype: str) -> bytes:  # what _digest hashes
+            return np.ascontiguousarray(a, dtype).tobytes()
+
+        pairs = [(self.vertices, other.vertices, "<f8"), (self.elements, other.elements, "<i8")]
+        if self.weights is not None and other.weights is not None:
+            pairs.append((self.weights, other.weights, "<f8"))
+        return all(digested(a, t) == digested(b, t) for a, b, t in pairs)
+
     def _digest(self) -> str:
         h = hashlib.sha256()
         h.update(f"{self.kind}:{self.dim}:{self.input_dim}:".encode())
