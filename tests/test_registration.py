@@ -262,6 +262,23 @@ def test_under_auto_a_data_term_is_single_only_within_1e_5_of_itself(device, mon
     assert res.J <= 1.01 * double.J
 
 
+def test_an_optimisers_rule_for_double_precision():
+    """metrics.needs_double: /distances' rule is the bound against 1e-5 (<S,S> + <T,T>) (plus
+    a tolerance's share); an optimiser's data term (d2 given) is also held to 1e-5 of d^2
+    for its rounding, a tolerance's skipped part still counted against the self-terms."""
+    from service.domain.metrics import needs_double
+
+    ss, tt = 3.0, 1.0  # <S,S> + <T,T> = 4
+    assert not needs_double(ss, tt, 3.9e-5) and needs_double(ss, tt, 4.1e-5)
+    assert not needs_double(ss, tt, 3.9e-5, d2=10.0)  # d^2 above the self-terms: theirs rules
+    assert needs_double(ss, tt, 2e-6, d2=0.1) and not needs_double(ss, tt, 0.9e-6, d2=0.1)
+    assert needs_double(ss, tt, 1e-9, d2=0.0)  # shapes that match: double
+    # a tolerance of 1e-3: 4e-3 may be skipped, and the rounding 1e-5 d^2 beside it
+    assert not needs_double(ss, tt, 4.0e-3, 1e-3)
+    assert not needs_double(ss, tt, 4.0e-3 + 0.9e-6, 1e-3, d2=0.1)
+    assert needs_double(ss, tt, 4.0e-3 + 1.1e-6, 1e-3, d2=0.1)
+
+
 def test_the_grid_is_centred_in_the_bounding_box():
     q = regular_grid(np.array([[0.0, 0.0], [10.0, 3.0]]), 4.0)
     assert sorted(set(q[:, 0].tolist())) == [1.0, 5.0, 9.0] and sorted(set(q[:, 1].tolist())) == [1.5]

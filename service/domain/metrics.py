@@ -253,13 +253,15 @@ def squared_bound(ss: Real, tt: Real, st: Real, b_ss: Real, b_tt: Real, b_st: Re
 def needs_double(ss: Real, tt: Real, bound: Real, tolerance: float = 0.0, d2: float | None = None) -> Real:
     """Whether a single-precision d^2 with this bound misses the accuracy precision auto
     promises (floats or arrays), beyond the ``tolerance`` a truncated sum was given. An
-    optimiser's data term (``d2`` given: a registration's, an atlas's) must also be within
-    AUTO_TOLERANCE of d^2 itself: the optimiser compares its changes, which shrink with d^2
-    as the shapes come to match, not with <S,S> + <T,T>; beyond that its line searches stall
-    on the rounding."""
-    scale = (AUTO_TOLERANCE + tolerance) * (abs(ss) + abs(tt))
+    optimiser's data term (``d2`` given: a registration's, an atlas's) must also round
+    within AUTO_TOLERANCE of d^2 itself: the optimiser compares its changes, which shrink
+    with d^2 as the shapes come to match, not with <S,S> + <T,T>; beyond that its line
+    searches stall on the rounding (what a tolerance skips stays in its own units: double
+    precision would not sum it)."""
+    selves = abs(ss) + abs(tt)
+    scale = (AUTO_TOLERANCE + tolerance) * selves
     if d2 is not None:
-        scale = min(scale, (AUTO_TOLERANCE + tolerance) * abs(d2))
+        scale = min(scale, AUTO_TOLERANCE * abs(d2) + tolerance * selves)
     return bound > scale
 
 
