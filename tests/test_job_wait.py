@@ -157,6 +157,10 @@ def test_a_server_stopping_answers_its_waiters_at_once_and_exits(tmp_path):
     try:
         job = _endless_job(server.url)
         seen: dict = {}
+        # running before the waiter comes (a loaded machine may take more than a second to start it)
+        deadline = time.monotonic() + 60
+        while httpx.get(server.url + f"/jobs/{job}").json()["status"] != "running" and time.monotonic() < deadline:
+            time.sleep(0.05)
 
         def waiting():
             seen["status"] = httpx.get(server.url + f"/jobs/{job}", params={"wait": 60}, timeout=120).json()["status"]
