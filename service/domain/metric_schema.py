@@ -167,7 +167,8 @@ class _Metric(BaseModel):
     precision: Precision = Field(
         "auto",
         description="single: float32 pair terms with float64 sums; double: float64 throughout; auto: single, "
-        "redone in double where the single-precision error bound exceeds 1e-5 (<S,S> + <T,T>)",
+        "redone in double where the single-precision error bound exceeds 1e-5 (<S,S> + <T,T>) "
+        "(a registration's or an atlas's data term: or 1e-5 d^2)",
     )
     tolerance: Tolerance = Field(0.0)
     method: Method = Field(
