@@ -113,14 +113,14 @@ def test_any_vertex_vectors_a_work_item_give_numpys_gradients(device, vectors):
 def test_the_reverse_pass_spreads_its_work_items_and_bounds_their_sums():
     """lddmm.reverse_items, from the sizes alone: about the square root of the vectors of
     vertices a work-item, at most MOST_VECTORS, more where the sums would pass MAX_SUMS_BYTES,
-    an even number of work-items where the shares allow one, then shared out evenly over
-    that many work-items (no short last one)."""
+    an even number of work-items from five on where the shares allow one, then shared out
+    evenly over that many work-items (no short last one)."""
     from service.compute.lddmm import MAX_SUMS_BYTES, padded, reverse_items, vector_bound
     from service.jobs.warmup import WARM_VECTORS
 
     assert reverse_items(64, 16, 3, 20) == (1, 1)
-    assert reverse_items(64, 80, 3, 20) == (3, 2)  # 5 vectors: 3, 2 (four would leave one none)
-    assert reverse_items(64, 162, 3, 20) == (3, 4)  # 11: 3, 3, 3, 2 (not 4, 4, 3)
+    assert reverse_items(64, 80, 3, 20) == (2, 3)  # 5 vectors: 2, 2, 1 (three: left odd)
+    assert reverse_items(64, 162, 3, 20) == (4, 3)  # 11: 4, 4, 3 (three: left odd)
     assert reverse_items(48, 642, 3, 20) == (7, 6)  # 41: 8 a work-item would leave 1 to the last
     assert reverse_items(1331, 2562, 3, 20) == (14, 12)  # 161 (not 11 of 15)
     assert reverse_items(64, 10242, 3, 20) == (16, 41)  # 641: at most 16, so 41 (42 would leave one none)
@@ -132,7 +132,7 @@ def test_the_reverse_pass_spreads_its_work_items_and_bounds_their_sums():
         vectors = padded(m) // 16
         assert (items - 1) * xv < vectors <= items * xv  # every work-item has vectors
         assert vectors - (items - 1) * xv >= xv - items + 1  # the last at most items - 1 short
-        odd += items % 2 == 1 and items > 1
+        odd += items % 2 == 1 and items >= 5
         bounds.add(vector_bound(xv))
     assert odd <= 20  # of 429 sizes: only where neither neighbouring even count fits
     assert bounds == set(WARM_VECTORS) == {1, 2, 4, 8, 16}  # the x_backward builds a server's start-up warms

@@ -245,9 +245,11 @@ def padded(rows: int) -> int:
 # x_backward's vectors of LANES vertices a work-item: about the square root of a
 # registration's vectors (as many vectors a work-item as work-items; a power of two), at
 # most MOST_VECTORS, and more (up to 64) while the control points' sums they write would
-# pass MAX_SUMS_BYTES; an odd count of work-items then one more (or else one fewer) where
-# the shares stay within those limits, since an even count leaves no core of an even number
-# waiting on the last; then as few vectors as still give that many work-items, so that they
+# pass MAX_SUMS_BYTES; an odd count of five or more work-items then one more (or else one
+# fewer) where the shares stay within those limits, since an even count leaves no core of an
+# even number waiting on the last (three gained nothing alone and lost in a batch, whose
+# cores are busy anyway and which pays for every work-item's sums: docs/performance.md);
+# then as few vectors as still give that many work-items, so that they
 # take equal shares and no core waits on the others over a short last one. Only the sizes
 # choose it, not the device or the batch: the sums' order, and so the bits, are a
 # registration's own on any number of cores, alone or in a batch (docs/performance.md).
@@ -273,7 +275,7 @@ def reverse_items(n: int, m: int, dim: int, time_points: int) -> tuple[int, int]
     while xv < 64 and _sums_bytes(-(-vectors // xv), n_, dim, stages) > MAX_SUMS_BYTES:
         xv *= 2
     items = -(-vectors // xv)
-    if items % 2 and items > 1:
+    if items % 2 and items >= 5:
         for even in (items + 1, items - 1):
             share = -(-vectors // even)  # vectors a work-item, all but the last
             fits = share <= max(xv, MOST_VECTORS) and _sums_bytes(even, n_, dim, stages) <= MAX_SUMS_BYTES
