@@ -176,12 +176,13 @@ def _canonical(a: int, b: int, ids: list[str]) -> tuple[int, int]:
 
 
 def _prepare(
-    source: Shape, target: Shape, metric: dict[str, Any] | MetricSpec | BoundMetric
+    source: Shape, target: Shape, metric: dict[str, Any] | MetricSpec | BoundMetric, source_first: bool = False
 ) -> tuple[BoundMetric, list[str], tuple[Shape, Shape]]:
     """(the metric bound to the pair, their content ids, the pair in its dimension): a
-    ``BoundMetric`` is taken as it is, anything else is bound (checked) here."""
+    ``BoundMetric`` is taken as it is, anything else is bound (checked) here. A source-first
+    sum's ids are ``_first_ids``'."""
     bound = bind(metric, source, target)
-    ids = [source.content_hash(), target.content_hash()]
+    ids = _first_ids(source, target) if source_first else [source.content_hash(), target.content_hash()]
     return bound, ids, (source.embedded(bound.dim), target.embedded(bound.dim))
 
 
@@ -491,7 +492,7 @@ def squared_distance(
     t0 = time.perf_counter()
     if gradient not in GRADIENTS:
         raise ValueError(f"gradient must be one of {', '.join(GRADIENTS)}; got {gradient!r}")
-    bound, ids, shapes = _prepare(source, target, metric)
+    bound, ids, shapes = _prepare(source, target, metric, source_first)
     spec = bound.spec
     want = gradient_sides(gradient)
     if spec.method == "spectral":
